@@ -1,0 +1,141 @@
+//! `ljepa encode`: one clip (or a batch of clips) through the VideoSAUR encoder.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use serde_json::json;
+
+use crate::checkpoint::{kind, LjepaFile, FORMAT_VERSION, KEY_CONFIG, KEY_KIND, KEY_VERSION};
+use crate::data::clip::Clip;
+use crate::device::parse_device;
+use crate::models::videosaur::{EncodeOptions, VideoSaur};
+use crate::util::{save_safetensors, seeded_normal, sha256_file};
+
+pub const ENCODED_CLIP: &str = "encoded_clip";
+
+#[derive(Args, Debug, Clone)]
+pub struct EncodeArgs {
+    /// Exported encoder (export/export_videosaur.py)
+    #[arg(long)]
+    pub encoder: PathBuf,
+    /// Clip: `frames` f32 [T,3,S,S] (normalised) or `rgb` u8 [T,H,W,3]; optional `noise` [N,D]
+    #[arg(long)]
+    pub frames: PathBuf,
+    /// Output safetensors: slots, predicted_slots, masks [, decoder_masks]
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Seed of the slot initialisation ε (ignored when the clip carries `noise`)
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Also run the SlotMixer decoder and write its masks
+    #[arg(long)]
+    pub decoder: bool,
+    /// Also write the backbone features [T,P,C]
+    #[arg(long)]
+    pub backbone_features: bool,
+    /// Frames per backbone batch
+    #[arg(long, default_value_t = 16)]
+    pub frame_batch: usize,
+    /// cpu or cuda:N
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+pub fn run(args: &EncodeArgs) -> Result<()> {
+    let device = parse_device(&args.device)?;
+    let file = LjepaFile::open_kind(&args.encoder, kind::VIDEOSAUR_ENCODER, &device)?;
+    let model = VideoSaur::from_file(&file, &device)?;
+    let cfg = &model.cfg;
+    let clip = Clip::load(
+        &args.frames,
+        cfg.image_size,
+        cfg.slot_dim,
+        cfg.image_mean,
+        cfg.image_std,
+        &device,
+    )?;
+    let single = clip.frames.dims().len() == 5 && args_single_clip(&args.frames)?;
+    let (b, t) = (clip.frames.dim(0)?, clip.frames.dim(1)?);
+    let (noise, noise_source) = match &clip.noise {
+        Some(n) => (n.clone(), "clip".to_string()),
+        None => (
+            seeded_normal(args.seed, &[b, cfg.num_slots, cfg.slot_dim], &device)?,
+            format!("seed {}", args.seed),
+        ),
+    };
+    if args.decoder && !model.has_decoder() {
+        anyhow::bail!(
+            "{}: --decoder was asked for, but this encoder was exported without its decoder",
+            args.encoder.display()
+        );
+    }
+    let start = Instant::now();
+    let out = model
+        .encode(
+            &clip.frames,
+            &noise,
+            EncodeOptions {
+                decoder: args.decoder,
+                keep_backbone_features: args.backbone_features,
+                frame_batch: args.frame_batch,
+            },
+        )
+        .with_context(|| format!("{}: cannot encode", args.frames.display()))?;
+    let secs = start.elapsed().as_secs_f64();
+    tracing::info!(
+        clips = b,
+        frames = b * t,
+        seconds = secs,
+        fps = (b * t) as f64 / secs,
+        "encoded"
+    );
+    let squeeze = |x: candle_core::Tensor| -> Result<candle_core::Tensor> {
+        Ok(if single { x.squeeze(0)? } else { x })
+    };
+    let mut tensors = vec![
+        ("slots".to_string(), squeeze(out.slots)?),
+        ("predicted_slots".to_string(), squeeze(out.predicted_slots)?),
+        ("masks".to_string(), squeeze(out.masks)?),
+    ];
+    if let Some(m) = out.decoder_masks {
+        tensors.push(("decoder_masks".to_string(), squeeze(m)?));
+    }
+    if let Some(f) = out.backbone_features {
+        tensors.push(("backbone_features".to_string(), squeeze(f)?));
+    }
+    let config = json!({
+        "encoder": file.config,
+        "encoder_file": args.encoder.display().to_string(),
+        "encoder_sha256": sha256_file(&args.encoder)?,
+        "clip_file": args.frames.display().to_string(),
+        "clip_sha256": sha256_file(&args.frames)?,
+        "noise": noise_source,
+        "seed": args.seed,
+        "decoder": args.decoder,
+    });
+    let meta = HashMap::from([
+        (KEY_KIND.to_string(), ENCODED_CLIP.to_string()),
+        (KEY_VERSION.to_string(), FORMAT_VERSION.to_string()),
+        (KEY_CONFIG.to_string(), config.to_string()),
+    ]);
+    save_safetensors(&args.out, &tensors, Some(meta))?;
+    eprintln!(
+        "wrote {}: {b} clip(s) x {t} frames, {:.2} frames/s",
+        args.out.display(),
+        (b * t) as f64 / secs
+    );
+    Ok(())
+}
+
+/// A clip file without a batch axis gets outputs without one.
+fn args_single_clip(path: &std::path::Path) -> Result<bool> {
+    let (_, table) = crate::checkpoint::read_header(path)?;
+    Ok(table
+        .get("frames")
+        .or_else(|| table.get("rgb"))
+        .map(|e| e.shape.len() == 4)
+        .unwrap_or(false))
+}

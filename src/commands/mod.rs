@@ -1,0 +1,14 @@
+//! The `ljepa` subcommands, as library functions over clap argument structs.
+
+pub mod encode;
+pub mod inspect;
+
+/// Logs to stderr through `tracing`; `RUST_LOG` sets the filter (default `info`).
+pub fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}

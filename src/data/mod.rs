@@ -1,0 +1,4 @@
+//! Inputs: clips for the encoder, preprocessing, (later) LIBERO demo files.
+
+pub mod clip;
+pub mod preprocess;

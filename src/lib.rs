@@ -1,0 +1,12 @@
+//! libero-jepa: run and fine-tune object-centric JEPA world models (a frozen VideoSAUR slot
+//! encoder over DINOv2, and a C-JEPA-style action-conditioned predictor) on candle.
+//!
+//! One module per concern: `checkpoint` (the exported file format), `models`, `data`,
+//! `commands` (what the `ljepa` binary runs; the binary itself only parses arguments).
+
+pub mod checkpoint;
+pub mod commands;
+pub mod data;
+pub mod device;
+pub mod models;
+pub mod util;

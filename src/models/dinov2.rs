@@ -1,0 +1,167 @@
+//! DINOv2 ViT backbone with transformers-4.x parameter names (videosaur.md §3.2).
+//!
+//! Our own module rather than candle-transformers' `dinov2`: that one uses LN eps 1e-5, tanh
+//! GELU, a nearest-neighbour position resize and fails for batch > 1 (candle.md §4). Here the
+//! position table arrives already resampled by the exporter
+//! (`embeddings.position_embeddings_resampled`), so Rust never resamples.
+
+use candle_core::{Result, Tensor, D};
+use candle_nn::{Linear, Module, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use super::layers::{linear, LayerNorm};
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Dinov2Config {
+    pub hidden_size: usize,
+    pub num_layers: usize,
+    pub num_heads: usize,
+    pub mlp_dim: usize,
+    pub patch_size: usize,
+    /// Side of the grid the checkpoint's position table was trained for (37 for 518 px).
+    pub source_grid: usize,
+    pub layer_norm_eps: f64,
+    /// `hf` (transformers-4.x names) or `timm`; the export always stores HF names.
+    pub naming: String,
+    /// HF checkpoints take features after the final LayerNorm; timm feature extractors before it.
+    pub final_layernorm: bool,
+    /// How the exporter resampled the position table (recorded for provenance).
+    pub pos_interp: String,
+}
+
+struct Dinov2Layer {
+    norm1: LayerNorm,
+    qkv: Linear,
+    dense: Linear,
+    layer_scale1: Tensor,
+    norm2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+    layer_scale2: Tensor,
+    num_heads: usize,
+}
+
+impl Dinov2Layer {
+    fn new(vb: &VarBuilder, c: &Dinov2Config) -> Result<Self> {
+        let h = c.hidden_size;
+        let att = vb.pp("attention").pp("attention");
+        // q, k and v are separate Linears in HF; one packed matmul computes the same numbers faster.
+        let w = Tensor::cat(
+            &[
+                att.get((h, h), "query.weight")?,
+                att.get((h, h), "key.weight")?,
+                att.get((h, h), "value.weight")?,
+            ],
+            0,
+        )?;
+        let b = Tensor::cat(
+            &[
+                att.get(h, "query.bias")?,
+                att.get(h, "key.bias")?,
+                att.get(h, "value.bias")?,
+            ],
+            0,
+        )?;
+        Ok(Self {
+            norm1: LayerNorm::new(&vb.pp("norm1"), h, c.layer_norm_eps)?,
+            qkv: Linear::new(w, Some(b)),
+            dense: linear(&vb.pp("attention").pp("output").pp("dense"), h, h, true)?,
+            layer_scale1: vb.get(h, "layer_scale1.lambda1")?,
+            norm2: LayerNorm::new(&vb.pp("norm2"), h, c.layer_norm_eps)?,
+            fc1: linear(&vb.pp("mlp").pp("fc1"), h, c.mlp_dim, true)?,
+            fc2: linear(&vb.pp("mlp").pp("fc2"), c.mlp_dim, h, true)?,
+            layer_scale2: vb.get(h, "layer_scale2.lambda1")?,
+            num_heads: c.num_heads,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (m, n, d) = x.dims3()?;
+        let hd = d / self.num_heads;
+        let qkv = self
+            .qkv
+            .forward(&self.norm1.forward(x)?)?
+            .reshape((m, n, 3, self.num_heads, hd))?
+            .permute((2, 0, 3, 1, 4))?;
+        let q = (qkv.get(0)?.contiguous()? * (1.0 / (hd as f64).sqrt()))?;
+        let k = qkv.get(1)?.contiguous()?;
+        let v = qkv.get(2)?.contiguous()?;
+        let att = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?;
+        let o = att.matmul(&v)?.transpose(1, 2)?.reshape((m, n, d))?;
+        let x = (x + self.dense.forward(&o)?.broadcast_mul(&self.layer_scale1)?)?;
+        // exact (erf) GELU, as HF's "gelu"
+        let h = self
+            .fc2
+            .forward(&self.fc1.forward(&self.norm2.forward(&x)?)?.gelu_erf()?)?;
+        x + h.broadcast_mul(&self.layer_scale2)?
+    }
+}
+
+pub struct Dinov2 {
+    cfg: Dinov2Config,
+    patch_weight: Tensor,
+    patch_bias: Tensor,
+    cls_token: Tensor,
+    pos_table: Tensor,
+    layers: Vec<Dinov2Layer>,
+    layernorm: Option<LayerNorm>,
+    grid: usize,
+}
+
+impl Dinov2 {
+    /// `vb` points at `encoder.module.backbone`.
+    pub fn new(vb: &VarBuilder, cfg: &Dinov2Config, image_size: usize) -> Result<Self> {
+        let (h, p) = (cfg.hidden_size, cfg.patch_size);
+        let grid = image_size / p;
+        let emb = vb.pp("embeddings");
+        let patch_weight = emb
+            .get((h, 3, p, p), "patch_embeddings.projection.weight")?
+            .reshape((h, 3 * p * p))?;
+        let layers = (0..cfg.num_layers)
+            .map(|i| Dinov2Layer::new(&vb.pp("encoder").pp("layer").pp(i), cfg))
+            .collect::<Result<_>>()?;
+        let layernorm = if cfg.final_layernorm {
+            Some(LayerNorm::new(&vb.pp("layernorm"), h, cfg.layer_norm_eps)?)
+        } else {
+            None
+        };
+        Ok(Self {
+            cfg: cfg.clone(),
+            patch_weight: patch_weight.t()?.contiguous()?,
+            patch_bias: emb.get(h, "patch_embeddings.projection.bias")?,
+            cls_token: emb.get((1, 1, h), "cls_token")?,
+            pos_table: emb.get((1, 1 + grid * grid, h), "position_embeddings_resampled")?,
+            layers,
+            layernorm,
+            grid,
+        })
+    }
+
+    pub fn config(&self) -> &Dinov2Config {
+        &self.cfg
+    }
+
+    /// `frames` [M,3,H,W] (normalised) -> patch features [M, grid², hidden] (CLS dropped).
+    pub fn forward(&self, frames: &Tensor) -> Result<Tensor> {
+        let (m, _, _, _) = frames.dims4()?;
+        let (g, p, h) = (self.grid, self.cfg.patch_size, self.cfg.hidden_size);
+        // The stride-p convolution as a matmul over flattened patches (row-major, token = g*row + col).
+        let patches = frames
+            .reshape(vec![m, 3, g, p, g, p])?
+            .permute(vec![0, 2, 4, 1, 3, 5])?
+            .reshape((m * g * g, 3 * p * p))?;
+        let x = patches
+            .matmul(&self.patch_weight)?
+            .broadcast_add(&self.patch_bias)?
+            .reshape((m, g * g, h))?;
+        let cls = self.cls_token.broadcast_as((m, 1, h))?;
+        let mut x = Tensor::cat(&[&cls, &x], 1)?.broadcast_add(&self.pos_table)?;
+        for layer in &self.layers {
+            x = layer.forward(&x)?;
+        }
+        if let Some(ln) = &self.layernorm {
+            x = ln.forward(&x)?;
+        }
+        x.narrow(D::Minus2, 1, g * g)?.contiguous()
+    }
+}

@@ -1,0 +1,5 @@
+//! Model definitions, one file per model, parameter paths mirroring the PyTorch names.
+
+pub mod dinov2;
+pub mod layers;
+pub mod videosaur;

@@ -1,0 +1,536 @@
+//! The VideoSAUR slot encoder as C-JEPA's public code runs it (shared/spec/videosaur.md).
+//!
+//! DINOv2 → feature MLP → RandomInit slots → per frame: slot attention (GRU update) corrects the
+//! slots, a one-block transformer carries them to the next frame. The optional SlotMixer decoder
+//! gives per-patch masks. Parameter paths mirror the checkpoint's state_dict keys.
+
+use std::path::Path;
+
+use anyhow::{bail, ensure, Context};
+use candle_core::{Device, Result, Tensor, D};
+use candle_nn::{Linear, Module, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use super::dinov2::{Dinov2, Dinov2Config};
+use super::layers::{linear, LayerNorm, VideoSaurTransformer};
+use crate::checkpoint::{kind, LjepaFile};
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct DecoderConfig {
+    pub num_blocks: usize,
+    pub num_heads: usize,
+    pub mlp_dim: usize,
+    pub renderer_dims: Vec<usize>,
+    pub output_dim: usize,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct VideoSaurConfig {
+    pub image_size: usize,
+    pub backbone: Dinov2Config,
+    pub feature_mlp_hidden: usize,
+    pub slot_dim: usize,
+    pub num_slots: usize,
+    pub kvq_dim: usize,
+    /// Slot-attention iterations per frame, and on the first frame of a scan.
+    pub n_iters: usize,
+    pub n_iters_first: usize,
+    pub slot_attention_eps: f64,
+    /// eps of every VideoSAUR LayerNorm (the backbone has its own).
+    pub ln_eps: f64,
+    pub predictor_blocks: usize,
+    pub predictor_heads: usize,
+    pub predictor_mlp_dim: usize,
+    pub decoder: Option<DecoderConfig>,
+    pub image_mean: [f32; 3],
+    pub image_std: [f32; 3],
+}
+
+impl VideoSaurConfig {
+    pub fn grid(&self) -> usize {
+        self.image_size / self.backbone.patch_size
+    }
+
+    pub fn n_patches(&self) -> usize {
+        self.grid() * self.grid()
+    }
+
+    fn validate(&self) -> anyhow::Result<()> {
+        let b = &self.backbone;
+        ensure!(
+            b.patch_size > 0 && self.image_size % b.patch_size == 0,
+            "image_size {} is not a multiple of patch_size {}",
+            self.image_size,
+            b.patch_size
+        );
+        ensure!(
+            b.num_heads > 0 && b.hidden_size % b.num_heads == 0,
+            "backbone width {} is not divisible by {} heads",
+            b.hidden_size,
+            b.num_heads
+        );
+        ensure!(
+            self.predictor_heads > 0 && self.slot_dim % self.predictor_heads == 0,
+            "slot_dim {} is not divisible by {} predictor heads",
+            self.slot_dim,
+            self.predictor_heads
+        );
+        ensure!(
+            self.num_slots > 0 && self.n_iters > 0 && self.n_iters_first > 0,
+            "num_slots, n_iters and n_iters_first must be positive"
+        );
+        if let Some(d) = &self.decoder {
+            ensure!(
+                d.num_heads > 0 && self.slot_dim % d.num_heads == 0,
+                "slot_dim {} is not divisible by {} decoder heads",
+                self.slot_dim,
+                d.num_heads
+            );
+        }
+        Ok(())
+    }
+}
+
+/// `RandomInit`: slots₀ = mean + ε ⊙ exp(log_std), one Gaussian shared by all slots.
+struct RandomInit {
+    mean: Tensor,
+    std: Tensor,
+}
+
+impl RandomInit {
+    fn new(vb: &VarBuilder, d: usize) -> Result<Self> {
+        Ok(Self {
+            mean: vb.get((1, 1, d), "mean")?,
+            std: vb.get((1, 1, d), "log_std")?.exp()?,
+        })
+    }
+
+    fn forward(&self, noise: &Tensor) -> Result<Tensor> {
+        noise.broadcast_mul(&self.std)?.broadcast_add(&self.mean)
+    }
+}
+
+/// `encoder.module.output_transform`: LN → Linear → ReLU → Linear (indices 0, 1, 3).
+struct FeatureMlp {
+    norm: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl FeatureMlp {
+    fn new(vb: &VarBuilder, c: &VideoSaurConfig) -> Result<Self> {
+        let l = vb.pp("layers");
+        let inp = c.backbone.hidden_size;
+        Ok(Self {
+            norm: LayerNorm::new(&l.pp(0), inp, c.ln_eps)?,
+            fc1: linear(&l.pp(1), inp, c.feature_mlp_hidden, true)?,
+            fc2: linear(&l.pp(3), c.feature_mlp_hidden, c.slot_dim, true)?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2
+            .forward(&self.fc1.forward(&self.norm.forward(x)?)?.relu()?)
+    }
+}
+
+/// `nn.GRUCell` with PyTorch's gate order (r, z, n) in the rows of the packed weights.
+struct GruCell {
+    ih: Linear,
+    hh: Linear,
+    hidden: usize,
+}
+
+impl GruCell {
+    fn new(vb: &VarBuilder, input: usize, hidden: usize) -> Result<Self> {
+        Ok(Self {
+            ih: Linear::new(
+                vb.get((3 * hidden, input), "weight_ih")?,
+                Some(vb.get(3 * hidden, "bias_ih")?),
+            ),
+            hh: Linear::new(
+                vb.get((3 * hidden, hidden), "weight_hh")?,
+                Some(vb.get(3 * hidden, "bias_hh")?),
+            ),
+            hidden,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, h: &Tensor) -> Result<Tensor> {
+        let d = self.hidden;
+        let gi = self.ih.forward(x)?;
+        let gh = self.hh.forward(h)?;
+        let part = |t: &Tensor, i: usize| t.narrow(D::Minus1, i * d, d);
+        let r = candle_nn::ops::sigmoid(&(part(&gi, 0)? + part(&gh, 0)?)?)?;
+        let z = candle_nn::ops::sigmoid(&(part(&gi, 1)? + part(&gh, 1)?)?)?;
+        let n = (part(&gi, 2)? + (r * part(&gh, 2)?)?)?.tanh()?;
+        // h' = (1 - z) ⊙ n + z ⊙ h  =  n + z ⊙ (h - n)
+        &n + (z * (h - &n)?)?
+    }
+}
+
+/// `processor.module.corrector`: single-head slot attention with a GRU update and no MLP.
+struct SlotAttention {
+    to_q: Linear,
+    to_k: Linear,
+    to_v: Linear,
+    gru: GruCell,
+    norm_features: LayerNorm,
+    norm_slots: LayerNorm,
+    eps: f64,
+    scale: f64,
+}
+
+impl SlotAttention {
+    fn new(vb: &VarBuilder, c: &VideoSaurConfig) -> Result<Self> {
+        let (d, k) = (c.slot_dim, c.kvq_dim);
+        Ok(Self {
+            to_q: linear(&vb.pp("to_q"), d, k, false)?,
+            to_k: linear(&vb.pp("to_k"), d, k, false)?,
+            to_v: linear(&vb.pp("to_v"), d, k, false)?,
+            gru: GruCell::new(&vb.pp("gru"), k, d)?,
+            norm_features: LayerNorm::new(&vb.pp("norm_features"), d, c.ln_eps)?,
+            norm_slots: LayerNorm::new(&vb.pp("norm_slots"), d, c.ln_eps)?,
+            eps: c.slot_attention_eps,
+            scale: 1.0 / (k as f64).sqrt(),
+        })
+    }
+
+    /// One frame: slots [B,N,D], features [B,P,D] -> (corrected slots, masks [B,N,P] of the last iteration).
+    fn forward(
+        &self,
+        slots: &Tensor,
+        features: &Tensor,
+        n_iters: usize,
+    ) -> Result<(Tensor, Tensor)> {
+        let (b, n, d) = slots.dims3()?;
+        let f = self.norm_features.forward(features)?;
+        let k = (self.to_k.forward(&f)? * self.scale)?;
+        let v = self.to_v.forward(&f)?;
+        let mut slots = slots.clone();
+        let mut masks_t = None;
+        for _ in 0..n_iters {
+            let s_hat = self.norm_slots.forward(&slots)?;
+            let q = self.to_q.forward(&s_hat)?;
+            // logits laid out [B,P,N] so that the softmax over *slots* runs on the last axis
+            let a_t = candle_nn::ops::softmax_last_dim(&k.matmul(&q.t()?)?)?;
+            let a_eps = (&a_t + self.eps)?;
+            let weights = a_eps.broadcast_div(&a_eps.sum_keepdim(1)?)?; // weighted mean over inputs
+            let updates = weights.t()?.matmul(&v)?;
+            // the GRU's hidden state is the *normed* slots Ŝ, not the previous slots (videosaur.md §0.4)
+            slots = self
+                .gru
+                .forward(&updates.reshape((b * n, ()))?, &s_hat.reshape((b * n, d))?)?
+                .reshape((b, n, d))?;
+            masks_t = Some(a_t);
+        }
+        let masks = masks_t.expect("n_iters > 0").t()?.contiguous()?;
+        Ok((slots, masks))
+    }
+}
+
+/// `decoder.module`: SlotMixer. Only its masks are used by the toolkit.
+struct SlotMixerDecoder {
+    pos_emb: Tensor,
+    allocator: VideoSaurTransformer,
+    to_q: Linear,
+    to_k: Linear,
+    norm_q: LayerNorm,
+    norm_k: LayerNorm,
+    norm_memory: LayerNorm,
+    renderer: Vec<Linear>,
+    output_transform: Linear,
+    scale: f64,
+}
+
+impl SlotMixerDecoder {
+    fn new(vb: &VarBuilder, c: &VideoSaurConfig, dc: &DecoderConfig) -> Result<Self> {
+        let d = c.slot_dim;
+        let mut renderer = vec![];
+        let mut prev = d;
+        for (i, &h) in dc.renderer_dims.iter().enumerate() {
+            renderer.push(linear(
+                &vb.pp("renderer").pp("layers").pp(2 * i),
+                prev,
+                h,
+                true,
+            )?);
+            prev = h;
+        }
+        Ok(Self {
+            pos_emb: vb.get((1, c.n_patches(), d), "pos_emb")?,
+            allocator: VideoSaurTransformer::new(
+                &vb.pp("allocator"),
+                dc.num_blocks,
+                d,
+                dc.num_heads,
+                dc.mlp_dim,
+                c.ln_eps,
+            )?,
+            to_q: linear(&vb.pp("to_q"), d, d, false)?,
+            to_k: linear(&vb.pp("to_k"), d, d, false)?,
+            norm_q: LayerNorm::new(&vb.pp("norm_q"), d, c.ln_eps)?,
+            norm_k: LayerNorm::new(&vb.pp("norm_k"), d, c.ln_eps)?,
+            norm_memory: LayerNorm::new(&vb.pp("norm_memory"), d, c.ln_eps)?,
+            renderer,
+            output_transform: linear(&vb.pp("output_transform"), prev, dc.output_dim, true)?,
+            scale: 1.0 / (d as f64).sqrt(),
+        })
+    }
+
+    /// slots [M,N,D] -> (alpha [M,P,N], pos [M,P,D]).
+    fn alpha(&self, slots: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (m, _, d) = slots.dims3()?;
+        let pos = self
+            .pos_emb
+            .broadcast_as((m, self.pos_emb.dim(1)?, d))?
+            .contiguous()?;
+        let mem = self.norm_memory.forward(slots)?;
+        // cross-attention only: positions attend to the normed slots
+        let x = self.allocator.forward(&pos, Some(&mem))?;
+        let q = (self.to_q.forward(&self.norm_q.forward(&x)?)? * self.scale)?;
+        let k = self.to_k.forward(&self.norm_k.forward(slots)?)?; // raw slots through norm_k, not mem
+        Ok((candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?, pos))
+    }
+
+    /// slots [M,N,D] -> masks [M,N,P]; per patch they sum to 1 over the slots.
+    fn masks(&self, slots: &Tensor) -> Result<Tensor> {
+        self.alpha(slots)?.0.t()?.contiguous()
+    }
+
+    /// slots [M,N,D] -> reconstruction [M,P,output_dim] (DINOv2 features, then similarity logits).
+    fn reconstruct(&self, slots: &Tensor) -> Result<Tensor> {
+        let (alpha, pos) = self.alpha(slots)?;
+        let mut x = (alpha.matmul(slots)? + pos)?; // mixes the *raw* slots
+        for l in &self.renderer {
+            x = l.forward(&x)?.relu()?; // ReLU after every renderer layer, the last one included
+        }
+        self.output_transform.forward(&x)
+    }
+}
+
+/// What one encode produces (shapes for B clips of T frames).
+#[derive(Debug, Clone)]
+pub struct EncoderOutput {
+    /// [B,T,P,C], only when asked for (it is large).
+    pub backbone_features: Option<Tensor>,
+    /// [B,T,P,D]
+    pub features: Tensor,
+    /// [B,T,N,D]: the corrected slots, what the predictor consumes.
+    pub slots: Tensor,
+    /// [B,T,N,D]: the transition predictor's output (seeds the next frame).
+    pub predicted_slots: Tensor,
+    /// [B,T,N,P]: slot-attention masks of the last iteration.
+    pub masks: Tensor,
+    /// [B,T,N,P]: SlotMixer masks, when the decoder ran.
+    pub decoder_masks: Option<Tensor>,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct EncodeOptions {
+    pub decoder: bool,
+    pub keep_backbone_features: bool,
+    /// How many frames go through the backbone at once (bounds memory).
+    pub frame_batch: usize,
+}
+
+impl Default for EncodeOptions {
+    fn default() -> Self {
+        Self {
+            decoder: false,
+            keep_backbone_features: false,
+            frame_batch: 16,
+        }
+    }
+}
+
+pub struct VideoSaur {
+    pub cfg: VideoSaurConfig,
+    backbone: Dinov2,
+    feature_mlp: FeatureMlp,
+    initializer: RandomInit,
+    corrector: SlotAttention,
+    predictor: VideoSaurTransformer,
+    decoder: Option<SlotMixerDecoder>,
+    device: Device,
+}
+
+impl VideoSaur {
+    pub fn new(vb: &VarBuilder, cfg: &VideoSaurConfig) -> Result<Self> {
+        let enc = vb.pp("encoder").pp("module");
+        let proc = vb.pp("processor").pp("module");
+        Ok(Self {
+            cfg: cfg.clone(),
+            backbone: Dinov2::new(&enc.pp("backbone"), &cfg.backbone, cfg.image_size)?,
+            feature_mlp: FeatureMlp::new(&enc.pp("output_transform"), cfg)?,
+            initializer: RandomInit::new(&vb.pp("initializer"), cfg.slot_dim)?,
+            corrector: SlotAttention::new(&proc.pp("corrector"), cfg)?,
+            predictor: VideoSaurTransformer::new(
+                &proc.pp("predictor"),
+                cfg.predictor_blocks,
+                cfg.slot_dim,
+                cfg.predictor_heads,
+                cfg.predictor_mlp_dim,
+                cfg.ln_eps,
+            )?,
+            decoder: match &cfg.decoder {
+                Some(dc) => Some(SlotMixerDecoder::new(
+                    &vb.pp("decoder").pp("module"),
+                    cfg,
+                    dc,
+                )?),
+                None => None,
+            },
+            device: vb.device().clone(),
+        })
+    }
+
+    /// Loads an exported encoder (`export/export_videosaur.py`).
+    pub fn load(path: &Path, device: &Device) -> anyhow::Result<Self> {
+        let file = LjepaFile::open_kind(path, kind::VIDEOSAUR_ENCODER, device)?;
+        Self::from_file(&file, device)
+    }
+
+    pub fn from_file(file: &LjepaFile, device: &Device) -> anyhow::Result<Self> {
+        let cfg: VideoSaurConfig = file.parse_config()?;
+        cfg.validate()
+            .with_context(|| format!("{}: invalid encoder configuration", file.path.display()))?;
+        Ok(Self::new(&file.var_builder(device), &cfg)?)
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    pub fn has_decoder(&self) -> bool {
+        self.decoder.is_some()
+    }
+
+    /// [M,3,H,W] -> [M,P,C]
+    pub fn backbone_features(&self, frames: &Tensor) -> Result<Tensor> {
+        self.backbone.forward(frames)
+    }
+
+    /// [..,P,C] -> [..,P,D]
+    pub fn features(&self, backbone_features: &Tensor) -> Result<Tensor> {
+        self.feature_mlp.forward(backbone_features)
+    }
+
+    /// ε [B,N,D] -> slots₀ [B,N,D]
+    pub fn initial_slots(&self, noise: &Tensor) -> Result<Tensor> {
+        self.initializer.forward(noise)
+    }
+
+    /// The scan over time (videosaur.md §3.8). `slots0` [B,N,D], `features` [B,T,P,D] ->
+    /// (slots, predicted slots, masks). The first frame of every scan gets `n_iters_first`.
+    pub fn scan(&self, slots0: &Tensor, features: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let t = features.dim(1)?;
+        let (mut states, mut preds, mut masks) = (vec![], vec![], vec![]);
+        let mut s = slots0.clone();
+        for i in 0..t {
+            let iters = if i == 0 {
+                self.cfg.n_iters_first
+            } else {
+                self.cfg.n_iters
+            };
+            let (s_t, m_t) =
+                self.corrector
+                    .forward(&s, &features.get_on_dim(1, i)?.contiguous()?, iters)?;
+            let p_t = self.predictor.forward(&s_t, None)?;
+            states.push(s_t);
+            masks.push(m_t);
+            preds.push(p_t.clone());
+            s = p_t;
+        }
+        Ok((
+            Tensor::stack(&states, 1)?,
+            Tensor::stack(&preds, 1)?,
+            Tensor::stack(&masks, 1)?,
+        ))
+    }
+
+    /// SlotMixer masks for slots [M,N,D] -> [M,N,P].
+    pub fn decoder_masks(&self, slots: &Tensor) -> anyhow::Result<Tensor> {
+        match &self.decoder {
+            Some(d) => Ok(d.masks(slots)?),
+            None => bail!("this encoder was exported without its decoder (rerun the export without --no-decoder)"),
+        }
+    }
+
+    /// SlotMixer reconstruction for slots [M,N,D] -> [M,P,output_dim].
+    pub fn decoder_reconstruction(&self, slots: &Tensor) -> anyhow::Result<Tensor> {
+        match &self.decoder {
+            Some(d) => Ok(d.reconstruct(slots)?),
+            None => bail!("this encoder was exported without its decoder"),
+        }
+    }
+
+    /// Checks that `frames` is [B,T,3,S,S] and `noise` [B,N,D] for this encoder.
+    pub fn check_inputs(&self, frames: &Tensor, noise: &Tensor) -> anyhow::Result<()> {
+        let c = &self.cfg;
+        let fd = frames.dims();
+        ensure!(
+            fd.len() == 5 && fd[2] == 3 && fd[3] == c.image_size && fd[4] == c.image_size,
+            "frames have shape {fd:?}, expected [B,T,3,{s},{s}]",
+            s = c.image_size
+        );
+        ensure!(fd[1] > 0, "a clip needs at least one frame");
+        let nd = noise.dims();
+        ensure!(
+            nd.len() == 3 && nd[0] == fd[0] && nd[2] == c.slot_dim,
+            "noise has shape {nd:?}, expected [{}, N, {}]",
+            fd[0],
+            c.slot_dim
+        );
+        Ok(())
+    }
+
+    /// Encodes B clips at once: frames [B,T,3,S,S] (normalised), noise ε [B,N,D].
+    pub fn encode(
+        &self,
+        frames: &Tensor,
+        noise: &Tensor,
+        opts: EncodeOptions,
+    ) -> anyhow::Result<EncoderOutput> {
+        self.check_inputs(frames, noise)?;
+        let (b, t) = (frames.dim(0)?, frames.dim(1)?);
+        let flat = frames.flatten_to(1)?;
+        let m = b * t;
+        let step = opts.frame_batch.max(1);
+        let (mut bbs, mut feats) = (vec![], vec![]);
+        for start in (0..m).step_by(step) {
+            let len = step.min(m - start);
+            let bb = self.backbone_features(&flat.narrow(0, start, len)?.contiguous()?)?;
+            feats.push(self.features(&bb)?);
+            if opts.keep_backbone_features {
+                bbs.push(bb);
+            }
+        }
+        let p = self.cfg.n_patches();
+        let features = Tensor::cat(&feats, 0)?.reshape((b, t, p, self.cfg.slot_dim))?;
+        let backbone_features = if opts.keep_backbone_features {
+            Some(Tensor::cat(&bbs, 0)?.reshape((b, t, p, self.cfg.backbone.hidden_size))?)
+        } else {
+            None
+        };
+        let slots0 = self.initial_slots(noise)?;
+        let (slots, predicted_slots, masks) = self.scan(&slots0, &features)?;
+        let decoder_masks = if opts.decoder {
+            let n = slots.dim(2)?;
+            Some(
+                self.decoder_masks(&slots.flatten_to(1)?)?
+                    .reshape((b, t, n, p))?,
+            )
+        } else {
+            None
+        };
+        Ok(EncoderOutput {
+            backbone_features,
+            features,
+            slots,
+            predicted_slots,
+            masks,
+            decoder_masks,
+        })
+    }
+}
