@@ -58,15 +58,16 @@ impl Clip {
             (None, None) => bail!("{p}: tensor `frames` (f32 [T,3,{image_size},{image_size}]) or `rgb` (u8 [T,H,W,3]) is missing"),
             (Some(f), None) => {
                 ensure!(f.dtype() == DType::F32, "{p}: tensor `frames` has dtype {:?}, expected F32", f.dtype());
+                let stored = f.dims().to_vec();
                 let f = match f.rank() {
                     4 => f.unsqueeze(0)?,
                     5 => f,
-                    _ => bail!("{p}: tensor `frames` has shape {:?}, expected [T,3,{image_size},{image_size}] or [B,T,3,..]", f.dims()),
+                    _ => bail!("{p}: tensor `frames` has shape {stored:?}, expected [T,3,{image_size},{image_size}] or [B,T,3,..]"),
                 };
                 let d = f.dims();
                 ensure!(
                     d[2] == 3 && d[3] == image_size && d[4] == image_size && d[1] > 0,
-                    "{p}: tensor `frames` has shape {d:?}, but this encoder needs [T,3,{image_size},{image_size}]"
+                    "{p}: tensor `frames` has shape {stored:?}, but this encoder needs [T,3,{image_size},{image_size}] (or [B,T,3,{image_size},{image_size}])"
                 );
                 crate::util::check_finite(&f, &format!("{p}: tensor `frames`"))?;
                 f.to_device(device)?
