@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Installs what libero-jepa needs on a fresh Debian machine of this project's kind, then builds it:
+# the HDF5 C library, a Python virtual environment at .venv (torch + the export/ packages + `just`),
+# and the release build of the `ljepa` binary. Safe to run again: finished steps are skipped quickly.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+need_apt=()
+for pkg in libhdf5-dev pkg-config; do
+  dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
+done
+if [ ${#need_apt[@]} -gt 0 ]; then
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_apt[@]}"
+fi
+
+if [ ! -x .venv/bin/python ]; then
+  python3 -m venv .venv
+fi
+if ! .venv/bin/python -c "import torch, torchvision, safetensors, numpy, scipy, h5py" 2>/dev/null || [ ! -x .venv/bin/just ]; then
+  .venv/bin/pip install --quiet --disable-pip-version-check -r export/requirements.txt
+fi
+
+cargo build --release --quiet
+echo "setup done: .venv ready, target/release/ljepa built"
