@@ -10,6 +10,7 @@ use candle_nn::{Linear, Module, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
+use super::ops::gelu_erf_inference;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Dinov2Config {
@@ -29,26 +30,37 @@ pub struct Dinov2Config {
     pub pos_interp: String,
 }
 
+/// One pre-norm ViT block. The constant factors of the PyTorch graph are folded into the weights
+/// at load time (the numbers equal the unfolded graph's up to f32 rounding, ~1e-7 relative):
+/// the 1/√head_dim attention scale into the query rows, and each LayerScale γ into the rows of
+/// the projection it multiplies, `γ ⊙ (x·Wᵀ + b) = x·(γ ⊙ W)ᵀ + γ ⊙ b`.
 struct Dinov2Layer {
     norm1: LayerNorm,
     qkv: Linear,
     dense: Linear,
-    layer_scale1: Tensor,
     norm2: LayerNorm,
     fc1: Linear,
     fc2: Linear,
-    layer_scale2: Tensor,
     num_heads: usize,
+}
+
+/// Scales the output rows of a Linear by `gamma` [out].
+fn scale_rows(w: Tensor, b: Tensor, gamma: &Tensor) -> Result<Linear> {
+    Ok(Linear::new(
+        w.broadcast_mul(&gamma.unsqueeze(1)?)?,
+        Some(b.mul(gamma)?),
+    ))
 }
 
 impl Dinov2Layer {
     fn new(vb: &VarBuilder, c: &Dinov2Config) -> Result<Self> {
         let h = c.hidden_size;
         let att = vb.pp("attention").pp("attention");
+        let q_scale = 1.0 / ((h / c.num_heads) as f64).sqrt();
         // q, k and v are separate Linears in HF; one packed matmul computes the same numbers faster.
         let w = Tensor::cat(
             &[
-                att.get((h, h), "query.weight")?,
+                (att.get((h, h), "query.weight")? * q_scale)?,
                 att.get((h, h), "key.weight")?,
                 att.get((h, h), "value.weight")?,
             ],
@@ -56,21 +68,29 @@ impl Dinov2Layer {
         )?;
         let b = Tensor::cat(
             &[
-                att.get(h, "query.bias")?,
+                (att.get(h, "query.bias")? * q_scale)?,
                 att.get(h, "key.bias")?,
                 att.get(h, "value.bias")?,
             ],
             0,
         )?;
+        let dense = vb.pp("attention").pp("output").pp("dense");
+        let fc2 = vb.pp("mlp").pp("fc2");
         Ok(Self {
             norm1: LayerNorm::new(&vb.pp("norm1"), h, c.layer_norm_eps)?,
             qkv: Linear::new(w, Some(b)),
-            dense: linear(&vb.pp("attention").pp("output").pp("dense"), h, h, true)?,
-            layer_scale1: vb.get(h, "layer_scale1.lambda1")?,
+            dense: scale_rows(
+                dense.get((h, h), "weight")?,
+                dense.get(h, "bias")?,
+                &vb.get(h, "layer_scale1.lambda1")?,
+            )?,
             norm2: LayerNorm::new(&vb.pp("norm2"), h, c.layer_norm_eps)?,
             fc1: linear(&vb.pp("mlp").pp("fc1"), h, c.mlp_dim, true)?,
-            fc2: linear(&vb.pp("mlp").pp("fc2"), c.mlp_dim, h, true)?,
-            layer_scale2: vb.get(h, "layer_scale2.lambda1")?,
+            fc2: scale_rows(
+                fc2.get((h, c.mlp_dim), "weight")?,
+                fc2.get(h, "bias")?,
+                &vb.get(h, "layer_scale2.lambda1")?,
+            )?,
             num_heads: c.num_heads,
         })
     }
@@ -83,17 +103,15 @@ impl Dinov2Layer {
             .forward(&self.norm1.forward(x)?)?
             .reshape((m, n, 3, self.num_heads, hd))?
             .permute((2, 0, 3, 1, 4))?;
-        let q = (qkv.get(0)?.contiguous()? * (1.0 / (hd as f64).sqrt()))?;
+        let q = qkv.get(0)?.contiguous()?;
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
         let att = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?;
         let o = att.matmul(&v)?.transpose(1, 2)?.reshape((m, n, d))?;
-        let x = (x + self.dense.forward(&o)?.broadcast_mul(&self.layer_scale1)?)?;
-        // exact (erf) GELU, as HF's "gelu"
-        let h = self
-            .fc2
-            .forward(&self.fc1.forward(&self.norm2.forward(&x)?)?.gelu_erf()?)?;
-        x + h.broadcast_mul(&self.layer_scale2)?
+        let x = (x + self.dense.forward(&o)?)?;
+        // exact (erf) GELU, as HF's "gelu", through the vectorised kernel (see ops.rs)
+        let h = gelu_erf_inference(&self.fc1.forward(&self.norm2.forward(&x)?)?)?;
+        x + self.fc2.forward(&h)?
     }
 }
 

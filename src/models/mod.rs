@@ -2,4 +2,5 @@
 
 pub mod dinov2;
 pub mod layers;
+pub mod ops;
 pub mod videosaur;
