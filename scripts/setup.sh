@@ -18,7 +18,7 @@ fi
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
 fi
-if ! .venv/bin/python -c "import torch, torchvision, safetensors, numpy, scipy, h5py" 2>/dev/null || [ ! -x .venv/bin/just ]; then
+if ! .venv/bin/python -c "import torch, torchvision, safetensors, numpy, scipy, h5py, transformers" 2>/dev/null || [ ! -x .venv/bin/just ]; then
   .venv/bin/pip install --quiet --disable-pip-version-check -r export/requirements.txt
 fi
 
