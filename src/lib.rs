@@ -9,4 +9,5 @@ pub mod commands;
 pub mod data;
 pub mod device;
 pub mod models;
+pub mod report;
 pub mod util;

@@ -9,8 +9,15 @@ fn reference_backbone_equals_transformers_dinov2() {
         .arg(common::root().join("export/check_reference_vs_hf.py"))
         .output()
         .unwrap();
-    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
     eprintln!("{text}");
     assert!(out.status.success(), "{text}");
-    assert!(text.contains("full: reference vs transformers Dinov2Model"), "{text}");
+    assert!(
+        text.contains("full: reference vs transformers Dinov2Model"),
+        "{text}"
+    );
 }

@@ -1,0 +1,4 @@
+//! The action-sensitivity report (PROTOCOL §3.3): statistics, plots, tables.
+
+pub mod plot;
+pub mod stats;
