@@ -1,0 +1,75 @@
+//! `ljepa report`: the action-sensitivity table (GT / Zero / Random, the GT-Zero gap,
+//! persistence) over the test split of an `ljepa extract` output, for one or more predictors.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Result;
+use clap::Args;
+
+use crate::device::parse_device;
+use crate::report::action_sensitivity::{run as run_report, ReportOptions};
+
+#[derive(Args, Debug, Clone)]
+pub struct ReportArgs {
+    /// Output folder of `ljepa extract` (holds manifest.json)
+    #[arg(long)]
+    pub slots: PathBuf,
+    /// Exported or fine-tuned predictor; repeat for several checkpoints (one table row each)
+    #[arg(long = "predictor", required = true)]
+    pub predictors: Vec<PathBuf>,
+    /// Horizons k (predicted frames) to score
+    #[arg(long, value_delimiter = ',', default_value = "1,3,5,10")]
+    pub horizons: Vec<usize>,
+    /// Test trajectories to draw (seeded)
+    #[arg(long, default_value_t = 100)]
+    pub trajectories: usize,
+    /// Seed of the trajectory/start choice, the random and shuffled actions and the bootstrap
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Predicted frames appended per predictor call (1..=T_p)
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Do not Hungarian-reorder predicted slots before appending them
+    #[arg(long)]
+    pub no_reorder: bool,
+    /// Bootstrap resamples for the 95 % intervals
+    #[arg(long, default_value_t = 1000)]
+    pub bootstrap: usize,
+    /// Trajectories per predictor call
+    #[arg(long, default_value_t = 100)]
+    pub batch: usize,
+    /// Also write every rollout and its targets to rollouts.safetensors
+    #[arg(long)]
+    pub dump_rollouts: bool,
+    /// cpu or cuda:N
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Output folder: report.md, report.json, delta_vs_horizon.png [, delta_vs_step.png]
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+pub fn run(a: &ReportArgs) -> Result<()> {
+    let device = parse_device(&a.device)?;
+    let t0 = Instant::now();
+    let out = run_report(
+        &ReportOptions {
+            slots: a.slots.clone(),
+            predictors: a.predictors.clone(),
+            horizons: a.horizons.clone(),
+            trajectories: a.trajectories,
+            seed: a.seed,
+            out: a.out.clone(),
+            stride: a.stride,
+            reorder: !a.no_reorder,
+            bootstrap: a.bootstrap,
+            batch: a.batch,
+            dump_rollouts: a.dump_rollouts,
+        },
+        &device,
+    )?;
+    print!("{}", out.markdown);
+    eprintln!("report written to {} in {:.1} s", a.out.display(), t0.elapsed().as_secs_f64());
+    Ok(())
+}

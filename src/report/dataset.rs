@@ -1,0 +1,162 @@
+//! Reading the output of `ljepa extract`: the manifest (split, statistics) and per-demo slots,
+//! stacked actions and proprio from the per-task HDF5 files.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, ensure, Context, Result};
+use candle_core::{Device, Tensor};
+use serde_json::Value;
+
+use crate::data::extract::{MANIFEST_FORMAT, MANIFEST_NAME};
+use crate::util::sha256_file;
+
+/// Per-dimension z-score statistics. Dimensions whose std is below `STD_FLOOR` (constant over the
+/// training split, e.g. an unused rotation axis) are left unscaled (std taken as 1), so that
+/// normalising a condition's raw actions cannot blow up.
+#[derive(Debug, Clone)]
+pub struct Stats {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+}
+
+pub const STD_FLOOR: f32 = 1e-6;
+
+impl Stats {
+    fn from_json(v: &Value, what: &str, path: &Path) -> Result<Self> {
+        let arr = |k: &str| -> Result<Vec<f32>> {
+            v.get(k)
+                .and_then(Value::as_array)
+                .with_context(|| format!("{}: stats.{what}.{k} is missing", path.display()))?
+                .iter()
+                .map(|x| x.as_f64().map(|f| f as f32).with_context(|| format!("{}: stats.{what}.{k} holds a non-number", path.display())))
+                .collect()
+        };
+        let (mean, std) = (arr("mean")?, arr("std")?);
+        ensure!(mean.len() == std.len() && !mean.is_empty(), "{}: stats.{what} mean/std lengths differ", path.display());
+        ensure!(mean.iter().chain(&std).all(|x| x.is_finite()), "{}: stats.{what} holds NaN", path.display());
+        let std = std.into_iter().map(|s| if s < STD_FLOOR { 1.0 } else { s }).collect();
+        Ok(Self { mean, std })
+    }
+
+    pub fn normalise(&self, raw: &Tensor) -> Result<Tensor> {
+        let d = raw.device();
+        let mean = Tensor::new(self.mean.as_slice(), d)?.to_dtype(raw.dtype())?;
+        let std = Tensor::new(self.std.as_slice(), d)?.to_dtype(raw.dtype())?;
+        Ok(raw.broadcast_sub(&mean)?.broadcast_div(&std)?)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct TaskEntry {
+    pub task: String,
+    pub output_file: PathBuf,
+    pub train: Vec<usize>,
+    pub test: Vec<usize>,
+    /// (demo index, kept frames)
+    pub frames: Vec<(usize, usize)>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Manifest {
+    pub dir: PathBuf,
+    pub path: PathBuf,
+    pub sha256: String,
+    pub raw: Value,
+    pub num_slots: usize,
+    pub slot_dim: usize,
+    pub action_dim: usize,
+    pub proprio_dim: usize,
+    pub action_stats: Stats,
+    pub proprio_stats: Stats,
+    pub tasks: Vec<TaskEntry>,
+}
+
+impl Manifest {
+    /// Opens `<dir>/manifest.json`, written by `ljepa extract` once every task file is done.
+    pub fn open(dir: &Path) -> Result<Self> {
+        let path = dir.join(MANIFEST_NAME);
+        let p = path.display();
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!("{p}: cannot read the manifest (is {} the output folder of a finished `ljepa extract`?)", dir.display())
+        })?;
+        let raw: Value = serde_json::from_str(&text).with_context(|| format!("{p}: not valid JSON"))?;
+        ensure!(raw.get("format").and_then(Value::as_str) == Some(MANIFEST_FORMAT), "{p}: not an ljepa slot manifest");
+        let num = |k: &str| -> Result<usize> {
+            raw.get(k).and_then(Value::as_u64).map(|v| v as usize).with_context(|| format!("{p}: `{k}` is missing"))
+        };
+        let stats = raw.get("stats").with_context(|| format!("{p}: the normalisation statistics (`stats`) are missing"))?;
+        let action_stats = Stats::from_json(stats.get("action").unwrap_or(&Value::Null), "action", &path)?;
+        let proprio_stats = Stats::from_json(stats.get("proprio").unwrap_or(&Value::Null), "proprio", &path)?;
+        let mut tasks = vec![];
+        for t in raw.get("tasks").and_then(Value::as_array).with_context(|| format!("{p}: `tasks` is missing"))? {
+            let ids = |k: &str| -> Vec<usize> {
+                t.get(k).and_then(Value::as_array).map(|a| a.iter().filter_map(Value::as_u64).map(|v| v as usize).collect()).unwrap_or_default()
+            };
+            let frames = t
+                .get("demos")
+                .and_then(Value::as_array)
+                .map(|a| {
+                    a.iter()
+                        .filter_map(|d| Some((d.get("index")?.as_u64()? as usize, d.get("frames")?.as_u64()? as usize)))
+                        .collect()
+                })
+                .unwrap_or_default();
+            let out = t.get("output_file").and_then(Value::as_str).with_context(|| format!("{p}: a task has no output_file"))?;
+            tasks.push(TaskEntry {
+                task: t.get("task").and_then(Value::as_str).unwrap_or("").to_string(),
+                output_file: dir.join(out),
+                train: ids("train"),
+                test: ids("test"),
+                frames,
+            });
+        }
+        let m = Self {
+            dir: dir.to_path_buf(),
+            sha256: sha256_file(&path)?,
+            path: path.clone(),
+            num_slots: num("num_slots")?,
+            slot_dim: num("slot_dim")?,
+            action_dim: num("action_dim")?,
+            proprio_dim: num("proprio_dim")?,
+            action_stats,
+            proprio_stats,
+            tasks,
+            raw,
+        };
+        ensure!(m.action_stats.mean.len() == m.action_dim, "{p}: action stats have {} dims, action_dim is {}", m.action_stats.mean.len(), m.action_dim);
+        ensure!(m.proprio_stats.mean.len() == m.proprio_dim, "{p}: proprio stats have {} dims, proprio_dim is {}", m.proprio_stats.mean.len(), m.proprio_dim);
+        Ok(m)
+    }
+}
+
+/// One demo's extracted arrays: slots [T,N,D], raw stacked actions [T,A], raw proprio [T,P].
+#[derive(Debug, Clone)]
+pub struct DemoArrays {
+    pub slots: Tensor,
+    pub actions: Tensor,
+    pub proprio: Tensor,
+}
+
+pub fn read_demo(m: &Manifest, task: &TaskEntry, demo: usize, device: &Device) -> Result<DemoArrays> {
+    let p = task.output_file.display();
+    let f = hdf5::File::open(&task.output_file).with_context(|| format!("{p}: cannot open"))?;
+    let g = f.group(&format!("data/demo_{demo}")).with_context(|| format!("{p}: demo_{demo} is missing"))?;
+    let read = |name: &str, width: &[usize]| -> Result<Tensor> {
+        let ds = g.dataset(name).with_context(|| format!("{p}: demo_{demo}/{name} is missing"))?;
+        let shape = ds.shape();
+        ensure!(
+            shape.len() == width.len() + 1 && shape[1..] == *width,
+            "{p}: demo_{demo}/{name} has shape {shape:?}, expected [T,{}]",
+            width.iter().map(|w| w.to_string()).collect::<Vec<_>>().join(",")
+        );
+        let v: Vec<f32> = ds.read_raw().with_context(|| format!("{p}: demo_{demo}/{name} cannot be read as f32"))?;
+        if v.iter().any(|x| !x.is_finite()) {
+            bail!("{p}: demo_{demo}/{name} holds NaN or infinite values");
+        }
+        Ok(Tensor::from_vec(v, shape, device)?)
+    };
+    let slots = read("slots", &[m.num_slots, m.slot_dim])?;
+    let actions = read("actions", &[m.action_dim])?;
+    let proprio = read("proprio", &[m.proprio_dim])?;
+    Ok(DemoArrays { slots, actions, proprio })
+}
