@@ -1,0 +1,68 @@
+//! Learning-rate schedules, as a factor of each group's base learning rate.
+//!
+//! `step` is the 0-based index of the optimiser step about to be taken (the number of steps
+//! already done), so the lr of step `t` is what torch's scheduler reports after `t` calls of
+//! `scheduler.step()`.
+//!
+//! * `constant`: factor 1.
+//! * `cosine` (C-JEPA, cjepa.md §3.4): torch's `CosineAnnealingLR(T_max = total, eta_min = 0)`
+//!   in closed form, `(1 + cos(π t / T)) / 2`. torch updates the lr recursively; the two agree
+//!   to rounding (the fixture test checks the torch sequence to 1e-12 of the base lr).
+//! * warmup `W > 0` (either kind): the first `W` steps rise linearly, factor `(t + 1) / (W + 1)`
+//!   for `t < W`, so no step has lr 0 and step `W` is the first at the full base lr. The cosine
+//!   then runs over the remaining `T − W` steps: factor `(1 + cos(π (t − W) / (T − W))) / 2`.
+//!   This is exactly torch's `SequentialLR([LinearLR(start_factor = 1/(W+1), total_iters = W),
+//!   CosineAnnealingLR(T_max = T − W)], milestones = [W])`, which the fixture test also checks.
+
+use anyhow::{bail, Result};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ScheduleKind {
+    Constant,
+    Cosine,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Schedule {
+    pub kind: ScheduleKind,
+    pub total_steps: u64,
+    pub warmup: u64,
+}
+
+impl Schedule {
+    pub fn new(kind: ScheduleKind, total_steps: u64, warmup: u64) -> Result<Self> {
+        if total_steps == 0 {
+            bail!("schedule: the number of steps must be > 0");
+        }
+        if kind == ScheduleKind::Cosine && warmup >= total_steps {
+            bail!("schedule: warmup ({warmup}) must be shorter than the run ({total_steps} steps) for a cosine schedule");
+        }
+        Ok(Self {
+            kind,
+            total_steps,
+            warmup,
+        })
+    }
+
+    /// The factor of the base lr at 0-based step `step`.
+    pub fn factor(&self, step: u64) -> f64 {
+        let w = self.warmup;
+        if step < w {
+            return (step + 1) as f64 / (w + 1) as f64;
+        }
+        match self.kind {
+            ScheduleKind::Constant => 1.0,
+            ScheduleKind::Cosine => {
+                let t = (step - w) as f64;
+                let tmax = (self.total_steps - w) as f64;
+                (1.0 + (std::f64::consts::PI * t / tmax).cos()) / 2.0
+            }
+        }
+    }
+
+    pub fn lr(&self, base: f64, step: u64) -> f64 {
+        base * self.factor(step)
+    }
+}

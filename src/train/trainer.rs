@@ -1,0 +1,350 @@
+//! The training loop, independent of the model: the model is a set of named `Var`s and a loss
+//! closure. It owns the optimiser, schedule, clipping, EMA, RNG, metrics and checkpoints, and
+//! resumes exactly: everything a step reads is either in the checkpoint (weights, EMA, moments,
+//! step counts, RNG position) or recomputed from it (learning rates from the step, data order
+//! from (seed, epoch), see [`super::rng::epoch_batch`]).
+//!
+//! One step `s` (0-based; the checkpoint and metrics count `s + 1` steps done):
+//! 1. each group's lr = schedule factor(s) × its base lr;
+//! 2. `loss_fn` computes the total loss (and named terms), drawing randomness from the run's RNG;
+//! 3. backward; the global gradient norm is computed, and the gradients clipped if asked;
+//! 4. AdamW step, then EMA update;
+//! 5. one metrics line; every `ckpt_every` steps and at the end, the checkpoint (after the
+//!    metrics line, so a checkpoint at step S always has its S lines before it).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor, Var};
+
+use super::checkpoint::{self as ckpt, TrainCheckpoint, TrainMeta, TRAIN_META_VERSION};
+use super::ema::Ema;
+use super::metrics::{MetricsWriter, StepRecord};
+use super::optim::{AdamW, ParamGroup};
+use super::rng::TrainRng;
+use super::schedule::Schedule;
+
+pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
+pub const METRICS_FILE: &str = "metrics.jsonl";
+/// Name of the training RNG stream in `ljepa.train.rng`.
+pub const RNG_TRAIN: &str = "train";
+
+#[derive(Debug, Clone)]
+pub struct TrainerConfig {
+    /// Run folder: `checkpoint.safetensors` and `metrics.jsonl` live there.
+    pub run_dir: PathBuf,
+    pub total_steps: u64,
+    pub seed: u64,
+    pub schedule: Schedule,
+    /// Max global gradient norm (`--clip`); `None`: no clipping.
+    pub clip: Option<f64>,
+    /// EMA decay (`--ema`) and the weights it covers; `None`: no EMA.
+    pub ema: Option<(f64, Vec<String>)>,
+    /// Checkpoint every this many steps (and always at the end).
+    pub ckpt_every: u64,
+    /// `ljepa.kind` of the checkpoint (the model's export kind).
+    pub kind: String,
+    /// `ljepa.config`: the model configuration, as the model's export writes it.
+    pub model_config: serde_json::Value,
+    pub source: Option<serde_json::Value>,
+    /// Every training option; a resume refuses a checkpoint whose options differ.
+    pub train_config: serde_json::Value,
+    pub data_stats: serde_json::Value,
+    pub inputs: BTreeMap<String, String>,
+    /// Continue from `run_dir/checkpoint.safetensors` when it exists.
+    pub resume: bool,
+}
+
+/// What the loss closure returns.
+pub struct StepLoss {
+    /// The scalar that is differentiated.
+    pub total: Tensor,
+    /// Named terms to log (their values only; `total` is logged as well).
+    pub terms: Vec<(String, f64)>,
+    pub extra: BTreeMap<String, serde_json::Value>,
+}
+
+/// What the loss closure sees.
+pub struct StepCtx<'a> {
+    /// 0-based index of this step.
+    pub step: u64,
+    pub vars: &'a BTreeMap<String, Var>,
+    pub rng: &'a mut TrainRng,
+}
+
+pub struct Trainer {
+    cfg: TrainerConfig,
+    vars: BTreeMap<String, Var>,
+    opt: AdamW,
+    base_lr: BTreeMap<String, f64>,
+    ema: Option<Ema>,
+    rng: TrainRng,
+    step: u64,
+    /// Always `Some` once `new` returns (opened after a possible restore, which sets the step).
+    metrics: Option<MetricsWriter>,
+}
+
+impl Trainer {
+    /// Sets up a run over `vars` (name → Var, initialised by the caller) and `groups` (base lrs
+    /// in `ParamGroup::lr`). With `cfg.resume` and a checkpoint in the run folder, restores it;
+    /// without `resume`, refuses a run folder that already holds a checkpoint.
+    pub fn new(
+        cfg: TrainerConfig,
+        vars: BTreeMap<String, Var>,
+        groups: Vec<ParamGroup>,
+    ) -> Result<Self> {
+        if cfg.ckpt_every == 0 {
+            bail!("checkpoint interval must be > 0 steps");
+        }
+        if cfg.schedule.total_steps != cfg.total_steps {
+            bail!(
+                "the schedule covers {} steps but the run has {}",
+                cfg.schedule.total_steps,
+                cfg.total_steps
+            );
+        }
+        let base_lr = groups.iter().map(|g| (g.name.clone(), g.lr)).collect();
+        let opt = AdamW::new(groups, &vars)?;
+        let ema = match &cfg.ema {
+            Some((d, names)) => Some(Ema::new(*d, &vars, names)?),
+            None => None,
+        };
+        std::fs::create_dir_all(&cfg.run_dir)
+            .with_context(|| format!("{}: cannot create the run folder", cfg.run_dir.display()))?;
+        let ck_path = cfg.run_dir.join(CHECKPOINT_FILE);
+        let metrics_path = cfg.run_dir.join(METRICS_FILE);
+        let exists = ck_path.exists();
+        if exists && !cfg.resume {
+            bail!(
+                "{}: the run folder already holds a checkpoint; pass --resume to continue it, or choose another folder",
+                ck_path.display()
+            );
+        }
+        let mut t = Self {
+            rng: TrainRng::from_seed(cfg.seed),
+            metrics: None,
+            cfg,
+            vars,
+            opt,
+            base_lr,
+            ema,
+            step: 0,
+        };
+        if exists {
+            t.restore(&ck_path)?;
+            t.metrics = Some(MetricsWriter::resume(&metrics_path, t.step)?);
+            tracing::info!(
+                "{}: resumed at step {} of {}",
+                ck_path.display(),
+                t.step,
+                t.cfg.total_steps
+            );
+        } else {
+            if t.cfg.resume {
+                tracing::warn!(
+                    "{}: no checkpoint to resume from; starting from step 0",
+                    ck_path.display()
+                );
+            }
+            t.metrics = Some(MetricsWriter::create(&metrics_path)?);
+        }
+        Ok(t)
+    }
+
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+
+    pub fn vars(&self) -> &BTreeMap<String, Var> {
+        &self.vars
+    }
+
+    pub fn optimizer(&self) -> &AdamW {
+        &self.opt
+    }
+
+    pub fn ema(&self) -> Option<&Ema> {
+        self.ema.as_ref()
+    }
+
+    pub fn checkpoint_path(&self) -> PathBuf {
+        self.cfg.run_dir.join(CHECKPOINT_FILE)
+    }
+
+    /// Runs the remaining steps. `after_step(steps_done)` is called after each step's metrics
+    /// line and checkpoint (e.g. for evaluation hooks).
+    pub fn run(
+        &mut self,
+        mut loss_fn: impl FnMut(&mut StepCtx) -> Result<StepLoss>,
+        mut after_step: impl FnMut(u64) -> Result<()>,
+    ) -> Result<()> {
+        while self.step < self.cfg.total_steps {
+            let s = self.step;
+            let mut lr = BTreeMap::new();
+            for (g, base) in &self.base_lr {
+                let v = self.cfg.schedule.lr(*base, s);
+                self.opt.set_lr(g, v)?;
+                lr.insert(g.clone(), v);
+            }
+            let out = loss_fn(&mut StepCtx {
+                step: s,
+                vars: &self.vars,
+                rng: &mut self.rng,
+            })
+            .with_context(|| format!("step {}: loss", s + 1))?;
+            let total = out.total.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()
+                .with_context(|| format!("step {}: the total loss must be a scalar", s + 1))?
+                as f64;
+            if !total.is_finite() {
+                bail!("step {}: the loss is {total}", s + 1);
+            }
+            let mut grads = out.total.backward()?;
+            let grad_norm = match self.cfg.clip {
+                Some(c) => self.opt.clip_grad_norm(&mut grads, c)?,
+                None => self.opt.grad_norm(&grads)?,
+            };
+            self.opt.step(&grads)?;
+            if let Some(e) = &mut self.ema {
+                e.update(&self.vars)?;
+            }
+            self.step = s + 1;
+            let mut loss: BTreeMap<String, f64> = out.terms.into_iter().collect();
+            loss.insert("total".into(), total);
+            let metrics = self.metrics.as_mut().expect("opened by Trainer::new");
+            metrics.write(&StepRecord {
+                step: self.step,
+                loss,
+                lr,
+                grad_norm: Some(grad_norm),
+                extra: out.extra,
+            })?;
+            if self.step % self.cfg.ckpt_every == 0 || self.step == self.cfg.total_steps {
+                self.save(&self.checkpoint_path())?;
+            }
+            after_step(self.step)?;
+        }
+        Ok(())
+    }
+
+    /// Writes the full training state to `path` (atomically).
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let weights = self
+            .vars
+            .iter()
+            .map(|(n, v)| (n.clone(), v.as_detached_tensor()))
+            .collect();
+        let (optim, optim_meta) = self.opt.export_state();
+        let ck = TrainCheckpoint {
+            kind: self.cfg.kind.clone(),
+            config: self.cfg.model_config.clone(),
+            source: self.cfg.source.clone(),
+            weights,
+            ema: self
+                .ema
+                .as_ref()
+                .map(|e| e.tensors().clone())
+                .unwrap_or_default(),
+            optim: optim.into_iter().collect(),
+            meta: TrainMeta {
+                version: TRAIN_META_VERSION,
+                step: self.step,
+                total_steps: self.cfg.total_steps,
+                seed: self.cfg.seed,
+                rng: [(RNG_TRAIN.to_string(), self.rng.state())].into(),
+                optim: optim_meta,
+                ema: self.ema.as_ref().map(|e| e.meta()),
+                data_stats: self.cfg.data_stats.clone(),
+                inputs: self.cfg.inputs.clone(),
+                train_config: self.cfg.train_config.clone(),
+            },
+        };
+        ckpt::write(path, &ck)?;
+        tracing::info!("{}: checkpoint at step {}", path.display(), self.step);
+        Ok(())
+    }
+
+    fn restore(&mut self, path: &Path) -> Result<()> {
+        let p = path.display().to_string();
+        let device = self
+            .vars
+            .values()
+            .next()
+            .map(|v| v.device().clone())
+            .unwrap_or(Device::Cpu);
+        let ck = ckpt::read(path, &self.cfg.kind, &device)?;
+        let m = &ck.meta;
+        let same = |what: &str, a: &serde_json::Value, b: &serde_json::Value| -> Result<()> {
+            if a != b {
+                bail!("{p}: the checkpoint's {what} differs from this run's:\n  checkpoint: {a}\n  this run:   {b}\nresume with the same options, or start a new run folder");
+            }
+            Ok(())
+        };
+        same("model configuration", &ck.config, &self.cfg.model_config)?;
+        same("training options", &m.train_config, &self.cfg.train_config)?;
+        same("data statistics", &m.data_stats, &self.cfg.data_stats)?;
+        same(
+            "input files",
+            &serde_json::to_value(&m.inputs)?,
+            &serde_json::to_value(&self.cfg.inputs)?,
+        )?;
+        if m.total_steps != self.cfg.total_steps || m.seed != self.cfg.seed {
+            bail!(
+                "{p}: the checkpoint is of a {}-step run with seed {}, this run has {} steps and seed {}",
+                m.total_steps,
+                m.seed,
+                self.cfg.total_steps,
+                self.cfg.seed
+            );
+        }
+        for (n, v) in &self.vars {
+            let t = ck
+                .weights
+                .get(n)
+                .with_context(|| format!("{p}: weight `{n}` is missing"))?;
+            if t.dims() != v.dims() {
+                bail!(
+                    "{p}: weight `{n}` has shape {:?}, the model's is {:?}",
+                    t.dims(),
+                    v.dims()
+                );
+            }
+            v.set(&t.to_dtype(v.dtype())?)?;
+        }
+        if let Some(extra) = ck.weights.keys().find(|k| !self.vars.contains_key(*k)) {
+            bail!("{p}: weight `{extra}` is not part of this model");
+        }
+        match (&mut self.ema, &m.ema) {
+            (Some(e), Some(em)) => e.import(
+                &ck.ema
+                    .iter()
+                    .map(|(n, t)| (format!("{}{n}", super::ema::EMA_PREFIX), t.clone()))
+                    .collect(),
+                em,
+                &p,
+            )?,
+            (None, None) => {}
+            (Some(_), None) => bail!("{p}: holds no EMA, but this run keeps one"),
+            (None, Some(_)) => bail!("{p}: holds an EMA, but this run keeps none"),
+        }
+        for (saved, here) in m.optim.groups.iter().zip(self.opt.groups()) {
+            let settings = |g: &ParamGroup| (g.weight_decay, g.betas, g.eps);
+            if saved.name == here.name && settings(saved) != settings(here) {
+                bail!(
+                    "{p}: group `{}` was trained with (weight decay, betas, eps) = {:?}, this run has {:?}",
+                    saved.name,
+                    settings(saved),
+                    settings(here)
+                );
+            }
+        }
+        self.opt.import_state(&ck.optim, &m.optim, &p)?;
+        let rs = m
+            .rng
+            .get(RNG_TRAIN)
+            .with_context(|| format!("{p}: no `{RNG_TRAIN}` RNG state"))?;
+        self.rng = TrainRng::from_state(rs).with_context(|| format!("{p}: bad RNG state"))?;
+        self.step = m.step;
+        Ok(())
+    }
+}
