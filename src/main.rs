@@ -20,6 +20,9 @@ enum Command {
     Encode(EncodeArgs),
     /// Show the kind, configuration and tensors of an exported file
     Inspect(InspectArgs),
+    /// Development: the resumable training loop on a toy model
+    #[command(hide = true)]
+    ToyTrain(commands::toy_train::ToyTrainArgs),
 }
 
 fn main() {
@@ -28,6 +31,7 @@ fn main() {
     let result = match &cli.command {
         Command::Encode(a) => commands::encode::run(a),
         Command::Inspect(a) => commands::inspect::run(a),
+        Command::ToyTrain(a) => commands::toy_train::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -301,6 +301,25 @@ fn training_checkpoint_round_trips_bit_exactly() {
 }
 
 #[test]
+fn training_state_floats_survive_the_json_metadata_exactly() {
+    // Group settings come back from the checkpoint's JSON, so a 1-ulp parse error would break
+    // bit-exact resumes; serde_json needs `float_roundtrip` for that.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("ck.safetensors");
+    let mut ck = sample_checkpoint();
+    let awkward = [0.1 + 0.2, 1.0 / 3.0, 0.2496191114187241f32 as f64, 2e-4 * 0.999f64.powi(7), f64::MIN_POSITIVE];
+    ck.meta.optim.groups[0].lr = awkward[0];
+    ck.meta.optim.groups[0].betas = (awkward[1], awkward[3]);
+    ck.meta.data_stats = serde_json::json!({ "v": awkward });
+    tck::write(&path, &ck).unwrap();
+    let back = tck::read(&path, kind::CJEPA_PREDICTOR, &Device::Cpu).unwrap();
+    let g = &back.meta.optim.groups[0];
+    assert_eq!((g.lr.to_bits(), g.betas.0.to_bits(), g.betas.1.to_bits()), (awkward[0].to_bits(), awkward[1].to_bits(), awkward[3].to_bits()));
+    let v: Vec<u64> = back.meta.data_stats["v"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap().to_bits()).collect();
+    assert_eq!(v, awkward.map(f64::to_bits).to_vec());
+}
+
+#[test]
 fn bad_training_checkpoints_are_refused_with_the_file_named() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("ck.safetensors");

@@ -2,6 +2,7 @@
 
 pub mod encode;
 pub mod inspect;
+pub mod toy_train;
 
 /// Logs to stderr through `tracing`; `RUST_LOG` sets the filter (default `info`).
 pub fn init_logging() {
