@@ -7,11 +7,13 @@ use std::collections::{BTreeMap, HashMap};
 
 use candle_core::{DType, Device, Tensor, Var};
 use libero_jepa::checkpoint::{kind, LjepaFile};
-use libero_jepa::train::checkpoint::{self as tck, TrainCheckpoint, TrainMeta, TRAIN_META_VERSION};
+use libero_jepa::train::checkpoint::{self as tck, LoopSettings, TrainCheckpoint, TrainMeta, TRAIN_META_VERSION};
+use libero_jepa::train::schedule::{Schedule, ScheduleKind};
 use libero_jepa::train::ema::Ema;
 use libero_jepa::train::metrics::{MetricsWriter, StepRecord};
 use libero_jepa::train::optim::{OptimMeta, ParamGroup};
 use libero_jepa::train::rng::{epoch_batch, TrainRng};
+use libero_jepa::train::trainer::{StepCtx, StepLoss, Trainer, TrainerConfig};
 use rand::RngCore;
 
 fn v32(t: &Tensor) -> Vec<f32> {
@@ -271,6 +273,11 @@ fn sample_checkpoint() -> TrainCheckpoint {
             data_stats: serde_json::json!({"action_mean": [0.1, -0.2]}),
             inputs: [("data".to_string(), "ab".repeat(32))].into(),
             train_config: serde_json::json!({"lr": 2e-4}),
+            loop_settings: LoopSettings {
+                schedule: Schedule::new(ScheduleKind::Cosine, 10, 2).unwrap(),
+                clip: Some(1.0),
+                base_lr: [("predictor".to_string(), 2e-4)].into(),
+            },
         },
     }
 }
@@ -298,6 +305,20 @@ fn training_checkpoint_round_trips_bit_exactly() {
     let f = LjepaFile::open_kind(&path, kind::CJEPA_PREDICTOR, &Device::Cpu).unwrap();
     assert_eq!(f.config, ck.config);
     assert!(f.tensors.contains_key("blocks.0.weight") && f.tensors.contains_key("ema.blocks.0.weight"));
+    // Evaluating the EMA: its weights under the live names, the rest (the bias, outside the
+    // EMA) as they are; moments dropped.
+    let e = tck::ema_view(&f).unwrap();
+    let mut names: Vec<&String> = e.tensors.keys().collect();
+    names.sort();
+    assert_eq!(names, ["blocks.0.bias", "blocks.0.weight"]);
+    assert_eq!(bits(&e.tensors["blocks.0.weight"]), bits(&ck.ema["blocks.0.weight"]));
+    assert_eq!(bits(&e.tensors["blocks.0.bias"]), bits(&ck.weights["blocks.0.bias"]));
+    let mut no_ema = ck.clone();
+    no_ema.ema.clear();
+    no_ema.meta.ema = None;
+    tck::write(&path, &no_ema).unwrap();
+    let f = LjepaFile::open(&path, &Device::Cpu).unwrap();
+    assert!(tck::ema_view(&f).err().unwrap().to_string().contains("holds no EMA"));
 }
 
 #[test]
@@ -375,4 +396,56 @@ fn bad_training_checkpoints_are_refused_with_the_file_named() {
     let mut ck = sample_checkpoint();
     ck.weights.insert("ema.x".into(), Tensor::zeros(1, DType::F32, &dev).unwrap());
     assert!(tck::write(&path, &ck).unwrap_err().to_string().contains("reserved"));
+}
+
+fn tiny_trainer(dir: &std::path::Path, clip: Option<f64>, resume: bool) -> anyhow::Result<Trainer> {
+    let dev = Device::Cpu;
+    let vars: BTreeMap<String, Var> = [
+        ("w".to_string(), Var::from_tensor(&TrainRng::from_seed(0).normal(&[4], &dev)?)?),
+        // In no group: frozen, but saved and restored with the weights.
+        ("frozen".to_string(), Var::from_tensor(&Tensor::ones(2, DType::F32, &dev)?)?),
+    ]
+    .into();
+    let cfg = TrainerConfig {
+        run_dir: dir.to_path_buf(),
+        total_steps: 4,
+        seed: 1,
+        schedule: Schedule::new(ScheduleKind::Cosine, 4, 1)?,
+        clip,
+        ema: Some((0.9, vec!["w".into()])),
+        ckpt_every: 2,
+        kind: "toy".into(),
+        model_config: serde_json::json!({}),
+        source: None,
+        train_config: serde_json::json!({"same": true}),
+        data_stats: serde_json::json!(null),
+        inputs: BTreeMap::new(),
+        resume,
+    };
+    Trainer::new(cfg, vars, vec![ParamGroup::new("g", 0.1, vec!["w".into()])])
+}
+
+fn tiny_loss(ctx: &mut StepCtx) -> anyhow::Result<StepLoss> {
+    let noise = ctx.rng.normal(&[4], &Device::Cpu)?;
+    let total = ctx.vars["w"].as_tensor().broadcast_mul(&noise)?.sqr()?.sum_all()?;
+    Ok(StepLoss { total, terms: vec![], extra: BTreeMap::new() })
+}
+
+#[test]
+fn trainer_checks_its_own_settings_on_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = tiny_trainer(dir.path(), Some(1.0), false).unwrap();
+    t.run(tiny_loss, |s| if s == 2 { anyhow::bail!("stop") } else { Ok(()) }).unwrap_err();
+    assert_eq!(t.step(), 2);
+    let frozen_before = v32(t.vars()["frozen"].as_tensor());
+    // Same caller options but another clip: the loop's own record refuses it.
+    let e = tiny_trainer(dir.path(), None, true).err().unwrap().to_string();
+    assert!(e.contains("checkpoint.safetensors") && e.contains("schedule, clipping"), "{e}");
+    let mut t = tiny_trainer(dir.path(), Some(1.0), true).unwrap();
+    assert_eq!(t.step(), 2);
+    t.run(tiny_loss, |_| Ok(())).unwrap();
+    assert_eq!(t.step(), 4);
+    assert_eq!(v32(t.vars()["frozen"].as_tensor()), frozen_before, "a var in no group moved");
+    assert_eq!(t.optimizer().param_state("w").unwrap().step, 4);
+    assert!(t.optimizer().param_state("frozen").is_none());
 }

@@ -185,6 +185,13 @@ fn resume_refuses_other_options_and_is_a_no_op_when_done() {
     // Other options: refused, naming the file and what differs.
     let (ok, _, err) = run_ljepa(&args(o, &["--ckpt-every", "10", "--resume", "--lr", "0.1"]));
     assert!(!ok && err.contains(&ck.display().to_string()) && err.contains("training options"), "{err}");
+    // The loop's own settings are checked too: --clip and --warmup are also in the toy's
+    // training options, so take the error of either.
+    let mut a = args(o, &["--ckpt-every", "10", "--resume"]);
+    let i = a.iter().position(|x| *x == "--clip").unwrap();
+    a[i + 1] = "2.0";
+    let (ok, _, err) = run_ljepa(&a);
+    assert!(!ok && err.contains(&ck.display().to_string()), "{err}");
     // A finished run resumed: nothing changes.
     run_ok(&run, &["--ckpt-every", "10", "--resume"]);
     let after = read_ckpt(&ck);

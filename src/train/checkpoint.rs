@@ -46,6 +46,18 @@ pub struct TrainMeta {
     pub inputs: BTreeMap<String, String>,
     /// The training options, as the caller records them; a resume must match them.
     pub train_config: serde_json::Value,
+    /// What the loop itself needs equal on resume (checked even if the caller's
+    /// `train_config` forgets an option).
+    pub loop_settings: LoopSettings,
+}
+
+/// The loop options that change the numbers of a run (the checkpoint interval does not).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LoopSettings {
+    pub schedule: super::schedule::Schedule,
+    pub clip: Option<f64>,
+    /// Base learning rate of every group (the saved group lr is the scheduled one).
+    pub base_lr: BTreeMap<String, f64>,
 }
 
 #[derive(Debug, Clone)]
@@ -59,6 +71,31 @@ pub struct TrainCheckpoint {
     /// Optimiser tensors under their full names (`optim.<group>.<param>.exp_avg`).
     pub optim: HashMap<String, Tensor>,
     pub meta: TrainMeta,
+}
+
+/// The file's EMA weights under the live names, in place of the live ones, so that `predict`,
+/// `rollout` and `report` evaluate the EMA (PROTOCOL §4: "used for evaluation when asked")
+/// through the usual `LjepaFile::var_builder`. Fails, naming the file, when it holds no EMA.
+pub fn ema_view(f: &LjepaFile) -> Result<LjepaFile> {
+    let p = f.path.display();
+    let mut tensors = HashMap::new();
+    for (n, t) in f.tensors.iter() {
+        if let Some(live) = n.strip_prefix(EMA_PREFIX) {
+            tensors.insert(live.to_string(), t.clone());
+        }
+    }
+    if tensors.is_empty() {
+        bail!("{p}: holds no EMA weights (`{EMA_PREFIX}*` tensors); it is not a training checkpoint with --ema");
+    }
+    // Weights outside the EMA (e.g. frozen ones) keep their live values.
+    for (n, t) in f.tensors.iter() {
+        if !n.starts_with(EMA_PREFIX) && !n.starts_with(OPTIM_PREFIX) && !tensors.contains_key(n) {
+            tensors.insert(n.clone(), t.clone());
+        }
+    }
+    let mut out = f.clone();
+    out.tensors = std::sync::Arc::new(tensors);
+    Ok(out)
 }
 
 /// Writes `ck` to `path` atomically (a kill mid-write leaves the previous checkpoint intact).

@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor, Var};
 
-use super::checkpoint::{self as ckpt, TrainCheckpoint, TrainMeta, TRAIN_META_VERSION};
+use super::checkpoint::{self as ckpt, LoopSettings, TrainCheckpoint, TrainMeta, TRAIN_META_VERSION};
 use super::ema::Ema;
 use super::metrics::{MetricsWriter, StepRecord};
 use super::optim::{AdamW, ParamGroup};
@@ -257,11 +257,20 @@ impl Trainer {
                 data_stats: self.cfg.data_stats.clone(),
                 inputs: self.cfg.inputs.clone(),
                 train_config: self.cfg.train_config.clone(),
+                loop_settings: self.loop_settings(),
             },
         };
         ckpt::write(path, &ck)?;
         tracing::info!("{}: checkpoint at step {}", path.display(), self.step);
         Ok(())
+    }
+
+    fn loop_settings(&self) -> LoopSettings {
+        LoopSettings {
+            schedule: self.cfg.schedule,
+            clip: self.cfg.clip,
+            base_lr: self.base_lr.clone(),
+        }
     }
 
     fn restore(&mut self, path: &Path) -> Result<()> {
@@ -287,6 +296,11 @@ impl Trainer {
             "input files",
             &serde_json::to_value(&m.inputs)?,
             &serde_json::to_value(&self.cfg.inputs)?,
+        )?;
+        same(
+            "schedule, clipping and base learning rates",
+            &serde_json::to_value(&m.loop_settings)?,
+            &serde_json::to_value(self.loop_settings())?,
         )?;
         if m.total_steps != self.cfg.total_steps || m.seed != self.cfg.seed {
             bail!(
