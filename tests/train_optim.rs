@@ -130,6 +130,7 @@ fn adamw_two_groups_matches_torch() {
     // had no gradient at step 2, so it took 2 steps.
     let (tensors, om) = opt.export_state();
     let tensors: HashMap<String, Tensor> = tensors.into_iter().collect();
+    let mut worst_m = 0f64;
     for n in names {
         let group = if n == "a" { "action" } else { "base" };
         for m in ["exp_avg", "exp_avg_sq"] {
@@ -140,6 +141,7 @@ fn adamw_two_groups_matches_torch() {
             // vectorised lerp uses a fused multiply-add, candle has none) is of the terms' size.
             let scale = vals(want).iter().fold(0f64, |m, x| m.max(x.abs()));
             let e = max_rel(got, want, scale);
+            worst_m = worst_m.max(e);
             assert!(e < 1e-6, "`{n}` {m}: max rel. error {e:.3e} vs torch");
         }
         assert_eq!(
@@ -148,7 +150,7 @@ fn adamw_two_groups_matches_torch() {
             "step count of `{n}`"
         );
     }
-    eprintln!("AdamW vs torch: max rel. error of the parameters over {n_steps} steps {worst:.3e}");
+    eprintln!("AdamW vs torch over {n_steps} steps: parameters max rel. error {worst:.3e}; moments max error / tensor max {worst_m:.3e}");
 }
 
 #[test]
