@@ -11,3 +11,4 @@ pub mod device;
 pub mod models;
 pub mod report;
 pub mod util;
+pub mod train;
