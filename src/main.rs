@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 use libero_jepa::commands::{self, encode::EncodeArgs, inspect::InspectArgs};
+use libero_jepa::commands::{extract::ExtractArgs, synth::SynthArgs};
 
 #[derive(Parser)]
 #[command(
@@ -20,6 +21,10 @@ enum Command {
     Encode(EncodeArgs),
     /// Show the kind, configuration and tensors of an exported file
     Inspect(InspectArgs),
+    /// Write small LIBERO-schema demo files from a procedural pushing scene
+    Synth(SynthArgs),
+    /// Encode every demo of a LIBERO data folder into slot files (resumable, shardable)
+    Extract(ExtractArgs),
 }
 
 fn main() {
@@ -28,6 +33,8 @@ fn main() {
     let result = match &cli.command {
         Command::Encode(a) => commands::encode::run(a),
         Command::Inspect(a) => commands::inspect::run(a),
+        Command::Synth(a) => commands::synth::run(a),
+        Command::Extract(a) => commands::extract::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -12,3 +12,5 @@ pub fn init_logging() {
         .with_writer(std::io::stderr)
         .try_init();
 }
+pub mod extract;
+pub mod synth;

@@ -2,3 +2,6 @@
 
 pub mod clip;
 pub mod preprocess;
+pub mod extract;
+pub mod libero;
+pub mod synth;

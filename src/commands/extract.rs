@@ -1,0 +1,74 @@
+//! `ljepa extract`: LIBERO task files → slot files + manifest (see `data::extract`).
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Result;
+use clap::Args;
+
+use crate::data::extract::{report, run as run_job, ExtractOptions, Shard};
+use crate::data::libero::Flip;
+use crate::device::parse_device;
+
+#[derive(Args, Debug, Clone)]
+pub struct ExtractArgs {
+    /// Exported VideoSAUR encoder (export/export_videosaur.py)
+    #[arg(long)]
+    pub encoder: PathBuf,
+    /// Folder of task files (`*.hdf5` in it or in its subfolders, e.g. libero_10/ and libero_90/)
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Output folder: one slot file per task file (same relative path) and manifest.json
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Keep raw frames 0, K, 2K, …; each kept frame gets the K raw actions after it (7K values)
+    #[arg(long, default_value_t = 4)]
+    pub frameskip: usize,
+    /// Frames per backbone batch
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// cpu or cuda:N
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Handle only shard I of N (0-based), e.g. --shard $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT
+    #[arg(long, default_value = "0/1")]
+    pub shard: Shard,
+    /// Redo task files whose output already exists
+    #[arg(long)]
+    pub force: bool,
+    /// Seed of the slot initialisation (each demo's noise derives from it, the file and the demo)
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// How stored (upside-down) frames are turned upright
+    #[arg(long, value_enum, default_value = "vertical")]
+    pub flip: Flip,
+    /// 0: kept frame f gets actions[f..f+K]; 1: actions[f+1..=f+K] (the ones between obs[f] and obs[f+K] in released files)
+    #[arg(long, default_value_t = 0)]
+    pub action_offset: usize,
+    /// Hide the progress bar
+    #[arg(long)]
+    pub no_progress: bool,
+    /// Sleep this long after every demo (the kill-and-resume test needs a slow run)
+    #[arg(long, default_value_t = 0, hide = true)]
+    pub pause_per_demo_ms: u64,
+}
+
+pub fn run(a: &ExtractArgs) -> Result<()> {
+    let opts = ExtractOptions {
+        encoder: a.encoder.clone(),
+        data: a.data.clone(),
+        out: a.out.clone(),
+        frameskip: a.frameskip,
+        batch: a.batch,
+        device: parse_device(&a.device)?,
+        shard: a.shard,
+        force: a.force,
+        seed: a.seed,
+        flip: a.flip,
+        action_offset: a.action_offset,
+        pause_per_demo: Duration::from_millis(a.pause_per_demo_ms),
+        progress: !a.no_progress,
+    };
+    let summary = run_job(&opts)?;
+    report(&summary)
+}

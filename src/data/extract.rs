@@ -1,0 +1,843 @@
+//! The batch slot-extraction job: every demo of every task file under a data folder through the
+//! VideoSAUR encoder, one output HDF5 per task file, and a manifest (split + normalisation
+//! statistics) once all task files are done.
+//!
+//! Crash safety, in three layers:
+//! - a finished task output exists only under its final name, and only once complete: it is
+//!   written to a temporary sibling, fsynced, then renamed;
+//! - finished demos of an unfinished task are kept as small per-demo files under
+//!   `<out>/.partial/` (each written atomically), so a killed run loses at most one demo;
+//! - every output is a pure function of (inputs, encoder, options): the slot-init noise of each
+//!   demo is seeded from (seed, task file, demo number), so resumed and sharded runs write the
+//!   same bytes as one uninterrupted run.
+
+use std::collections::HashMap;
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, ensure, Context, Result};
+use candle_core::{Device, Tensor};
+use hdf5::types::VarLenUnicode;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use ndarray::{Array1, Array2, Array3};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use sha2::{Digest, Sha256};
+
+use super::libero::{list_task_files, read_int_attr, read_string_attr, Flip, TaskFile};
+use super::preprocess::preprocess_rgb;
+use crate::checkpoint::{kind, LjepaFile};
+use crate::models::videosaur::VideoSaur;
+use crate::util::{seeded_normal, sha256_file, write_bytes_atomic};
+
+pub const OUTPUT_FORMAT: &str = "ljepa-slots";
+pub const MANIFEST_FORMAT: &str = "ljepa-slots-manifest";
+pub const FORMAT_VERSION: i64 = 1;
+pub const MANIFEST_NAME: &str = "manifest.json";
+pub const PARTIAL_DIR: &str = ".partial";
+/// Fraction of each task's demos (the last ones by number) held out as the test split.
+pub const TEST_FRACTION: f64 = 0.1;
+
+/// `--shard I/N`: this run handles task files number I, I+N, I+2N, … of the sorted listing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl Default for Shard {
+    fn default() -> Self {
+        Self { index: 0, count: 1 }
+    }
+}
+
+impl std::str::FromStr for Shard {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        let (i, n) = s
+            .split_once('/')
+            .ok_or_else(|| anyhow!("--shard {s}: expected I/N (0-based I, e.g. 0/4)"))?;
+        let index: usize = i.trim().parse().map_err(|_| anyhow!("--shard {s}: I is not a number"))?;
+        let count: usize = n.trim().parse().map_err(|_| anyhow!("--shard {s}: N is not a number"))?;
+        ensure!(count > 0 && index < count, "--shard {s}: need 0 <= I < N");
+        Ok(Self { index, count })
+    }
+}
+
+impl std::fmt::Display for Shard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.index, self.count)
+    }
+}
+
+/// Positions (in the sorted listing of `n` files) that `shard` handles. Round-robin, so every
+/// shard gets a mix of suites and file sizes; depends only on the listing, never on progress.
+pub fn shard_indices(n: usize, shard: Shard) -> Vec<usize> {
+    (0..n).filter(|i| i % shard.count == shard.index).collect()
+}
+
+#[derive(Debug, Clone)]
+pub struct ExtractOptions {
+    pub encoder: PathBuf,
+    pub data: PathBuf,
+    pub out: PathBuf,
+    pub frameskip: usize,
+    /// Frames per backbone batch.
+    pub batch: usize,
+    pub device: Device,
+    pub shard: Shard,
+    pub force: bool,
+    pub seed: u64,
+    pub flip: Flip,
+    /// 0: the action of kept frame f is actions[f .. f+K]; 1: actions[f+1 ..= f+K] (the steps
+    /// that lead from obs[f] to obs[f+K] in the released time alignment, libero.md §2.4).
+    pub action_offset: usize,
+    /// Sleep after every demo (for the kill-and-resume test, which needs a slow run).
+    pub pause_per_demo: Duration,
+    pub progress: bool,
+}
+
+/// Everything an output depends on besides its inputs; stored in each output and checked on
+/// resume, so outputs of different settings never mix in one folder.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct JobKey {
+    pub encoder_sha256: String,
+    pub frameskip: usize,
+    pub action_offset: usize,
+    pub flip: String,
+    pub seed: u64,
+}
+
+/// Seconds spent per phase.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Timings {
+    pub hash: f64,
+    pub decode: f64,
+    pub preprocess: f64,
+    pub backbone: f64,
+    pub slot_attention: f64,
+    pub write: f64,
+}
+
+impl Timings {
+    fn total(&self) -> f64 {
+        self.hash + self.decode + self.preprocess + self.backbone + self.slot_attention + self.write
+    }
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Summary {
+    pub tasks_total: usize,
+    pub tasks_in_shard: usize,
+    pub tasks_done: usize,
+    pub tasks_skipped: usize,
+    pub demos_encoded: usize,
+    pub demos_resumed: usize,
+    pub frames_encoded: usize,
+    pub seconds: f64,
+    pub frames_per_second: f64,
+    pub timings: Timings,
+    pub failed: Vec<(String, String)>,
+    pub manifest: Option<String>,
+}
+
+/// Kept raw frame indices for a demo of `t` steps: every frame that has a full block of K
+/// actions after it (given the offset).
+pub fn kept_frames(t: usize, k: usize, offset: usize) -> Vec<usize> {
+    let n = t.saturating_sub(offset) / k;
+    (0..n).map(|i| i * k).collect()
+}
+
+/// Test demos of a task: the last ⌈10 %⌉ by number, keeping at least one training demo.
+pub fn test_count(n: usize) -> usize {
+    if n < 2 {
+        return 0;
+    }
+    ((n as f64 * TEST_FRACTION).ceil() as usize).min(n - 1)
+}
+
+/// The slot-init seed of one demo, from (seed, task file, demo number) only.
+pub fn demo_seed(seed: u64, task_rel: &str, demo_index: usize) -> u64 {
+    let h = Sha256::digest(format!("ljepa-extract/{seed}/{task_rel}/{demo_index}").as_bytes());
+    u64::from_le_bytes(h[..8].try_into().expect("8 bytes"))
+}
+
+fn rel_string(data: &Path, path: &Path) -> String {
+    path.strip_prefix(data)
+        .unwrap_or(path)
+        .to_string_lossy()
+        .replace('\\', "/")
+}
+
+fn hostname() -> String {
+    fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .map(|s| s.trim().to_string())
+        .filter(|s| !s.is_empty())
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_else(|| "host".into())
+}
+
+/// Temporary sibling of `path`, unique per machine and process (shards may share a folder).
+fn temp_sibling(path: &Path) -> PathBuf {
+    let name = path.file_name().unwrap_or_default().to_string_lossy();
+    path.with_file_name(format!(".{name}.{}.{}.tmp", hostname(), std::process::id()))
+}
+
+/// Removes temporaries that a killed run left for `path` (this shard owns the task file).
+fn remove_stale_temps(path: &Path) {
+    let (Some(dir), Some(name)) = (path.parent(), path.file_name()) else { return };
+    let prefix = format!(".{}.", name.to_string_lossy());
+    if let Ok(rd) = fs::read_dir(dir) {
+        for e in rd.flatten() {
+            let n = e.file_name().to_string_lossy().into_owned();
+            if n.starts_with(&prefix) && n.ends_with(".tmp") {
+                tracing::info!(file = %e.path().display(), "removing a temporary left by an interrupted run");
+                let _ = fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
+fn str_attr(loc: &hdf5::Location, name: &str, value: &str) -> Result<()> {
+    let v: VarLenUnicode = value.parse().map_err(|e| anyhow!("attribute {name}: {e}"))?;
+    loc.new_attr::<VarLenUnicode>().shape(()).create(name)?.write_scalar(&v)?;
+    Ok(())
+}
+
+fn i64_attr(loc: &hdf5::Location, name: &str, v: i64) -> Result<()> {
+    loc.new_attr::<i64>().shape(()).create(name)?.write_scalar(&v)?;
+    Ok(())
+}
+
+fn u64_attr(loc: &hdf5::Location, name: &str, v: u64) -> Result<()> {
+    loc.new_attr::<u64>().shape(()).create(name)?.write_scalar(&v)?;
+    Ok(())
+}
+
+fn group(parent: &hdf5::Group, name: &str) -> Result<hdf5::Group> {
+    // no timestamps in object headers, so reruns write byte-identical files
+    Ok(parent.create_group_builder().obj_track_times(false).create(name)?)
+}
+
+/// Reads the job key stored in an output file.
+pub fn read_job_key(path: &Path) -> Result<JobKey> {
+    let f = hdf5::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
+    let fmt = read_string_attr(&f, "format").with_context(|| format!("{}: not an ljepa slot file", path.display()))?;
+    ensure!(fmt == OUTPUT_FORMAT, "{}: format is {fmt}, expected {OUTPUT_FORMAT}", path.display());
+    Ok(JobKey {
+        encoder_sha256: read_string_attr(&f, "encoder_sha256")?,
+        frameskip: read_int_attr(&f, "frameskip")? as usize,
+        action_offset: read_int_attr(&f, "action_offset")? as usize,
+        flip: read_string_attr(&f, "flip")?,
+        seed: f.attr("seed")?.read_scalar::<u64>()?,
+    })
+}
+
+/// One demo's extracted arrays.
+struct DemoOut {
+    index: usize,
+    key: String,
+    raw_len: usize,
+    frames: Vec<usize>,
+    noise_seed: u64,
+    /// [T', N, D]
+    slots: Vec<f32>,
+    /// [T', 7K]
+    actions: Vec<f32>,
+    /// [T', 8]
+    proprio: Vec<f32>,
+}
+
+struct Job<'a> {
+    opts: &'a ExtractOptions,
+    key: JobKey,
+    encoder_name: String,
+    encoder_config: serde_json::Value,
+    model: Option<VideoSaur>,
+    timings: Timings,
+    bar: ProgressBar,
+}
+
+impl Job<'_> {
+    fn model(&mut self) -> Result<&VideoSaur> {
+        if self.model.is_none() {
+            let file = LjepaFile::open_kind(&self.opts.encoder, kind::VIDEOSAUR_ENCODER, &self.opts.device)?;
+            self.model = Some(VideoSaur::from_file(&file, &self.opts.device)?);
+        }
+        Ok(self.model.as_ref().expect("loaded"))
+    }
+
+    /// The per-demo cache key: the job key plus what could change the numerics (batch, device).
+    fn cache_key(&self) -> String {
+        format!(
+            "{}|batch={}|device={:?}",
+            serde_json::to_string(&self.key).expect("json"),
+            self.opts.batch,
+            self.opts.device.location()
+        )
+    }
+
+    fn sync(&self) -> Result<()> {
+        self.opts.device.synchronize()?;
+        Ok(())
+    }
+
+    /// Encodes the kept frames of one demo: [T', N, D].
+    fn encode(&mut self, demo: &super::libero::Demo, noise_seed: u64) -> Result<Vec<f32>> {
+        let batch = self.opts.batch.max(1);
+        let device = self.opts.device.clone();
+        let t0 = Instant::now();
+        let (n, (h, w)) = (demo.frames.len(), demo.hw);
+        let cfg = self.model()?.cfg.clone();
+        let frames = preprocess_rgb(&demo.rgb, (n, h, w), cfg.image_size, cfg.image_mean, cfg.image_std, &device)?;
+        self.sync()?;
+        let t1 = Instant::now();
+        self.timings.preprocess += (t1 - t0).as_secs_f64();
+        let model = self.model.as_ref().expect("loaded");
+        let mut feats = vec![];
+        for start in (0..n).step_by(batch) {
+            let len = batch.min(n - start);
+            let bb = model.backbone_features(&frames.narrow(0, start, len)?)?;
+            feats.push(model.features(&bb)?);
+        }
+        let features = Tensor::cat(&feats, 0)?.unsqueeze(0)?;
+        self.opts.device.synchronize()?;
+        let t2 = Instant::now();
+        self.timings.backbone += (t2 - t1).as_secs_f64();
+        let noise = seeded_normal(noise_seed, &[1, cfg.num_slots, cfg.slot_dim], &device)?;
+        let slots0 = model.initial_slots(&noise)?;
+        let (slots, _, _) = model.scan(&slots0, &features)?;
+        let v = slots.squeeze(0)?.flatten_all()?.to_vec1::<f32>()?;
+        self.timings.slot_attention += t2.elapsed().as_secs_f64();
+        crate::util::check_finite(&Tensor::from_slice(&v, v.len(), &Device::Cpu)?, "slots")?;
+        Ok(v)
+    }
+
+    fn process_task(&mut self, path: &Path, rel: &str, out_path: &Path, summary: &mut Summary) -> Result<()> {
+        let th = Instant::now();
+        let source_sha = sha256_file(path)?;
+        self.timings.hash += th.elapsed().as_secs_f64();
+        let td = Instant::now();
+        let task = TaskFile::open(path)?;
+        self.timings.decode += td.elapsed().as_secs_f64();
+        let k = self.opts.frameskip;
+        let o = self.opts.action_offset;
+        for d in &task.demos {
+            ensure!(
+                !kept_frames(d.len, k, o).is_empty(),
+                "{}: data/{}: {} steps is too short for frameskip {k} (action offset {o})",
+                path.display(),
+                d.key,
+                d.len
+            );
+        }
+        remove_stale_temps(out_path);
+        let partial = self.opts.out.join(PARTIAL_DIR).join(rel.trim_end_matches(".hdf5"));
+        if self.opts.force && partial.exists() {
+            fs::remove_dir_all(&partial).with_context(|| format!("{}: cannot clear", partial.display()))?;
+        }
+        fs::create_dir_all(&partial).with_context(|| format!("{}: cannot create", partial.display()))?;
+        let cache_key = self.cache_key();
+        let mut outs = vec![];
+        for d in &task.demos {
+            let frames = kept_frames(d.len, k, o);
+            let noise_seed = demo_seed(self.opts.seed, rel, d.index);
+            let cache = partial.join(format!("demo_{}.safetensors", d.index));
+            let td = Instant::now();
+            let demo = task.read_demo(d, &frames, self.opts.flip)?;
+            self.timings.decode += td.elapsed().as_secs_f64();
+            let cached = read_cache(&cache, &cache_key, frames.len())?;
+            let slots = match cached {
+                Some(s) => {
+                    summary.demos_resumed += 1;
+                    s
+                }
+                None => {
+                    let s = self
+                        .encode(&demo, noise_seed)
+                        .with_context(|| format!("{}: data/{}: encoding failed", path.display(), d.key))?;
+                    let tw = Instant::now();
+                    let cfg = &self.model.as_ref().expect("loaded").cfg;
+                    let t = Tensor::from_slice(&s, (frames.len(), cfg.num_slots, cfg.slot_dim), &Device::Cpu)?;
+                    crate::util::save_safetensors(
+                        &cache,
+                        &[("slots".to_string(), t)],
+                        Some(HashMap::from([("ljepa.cache_key".to_string(), cache_key.clone())])),
+                    )?;
+                    self.timings.write += tw.elapsed().as_secs_f64();
+                    summary.demos_encoded += 1;
+                    summary.frames_encoded += frames.len();
+                    s
+                }
+            };
+            self.bar.inc(frames.len() as u64);
+            let mut actions = Vec::with_capacity(frames.len() * 7 * k);
+            let mut proprio = Vec::with_capacity(frames.len() * 8);
+            for &f in &frames {
+                actions.extend(demo.actions[(f + o) * 7..(f + o + k) * 7].iter().map(|&x| x as f32));
+                proprio.extend(demo.proprio[f * 8..f * 8 + 8].iter().map(|&x| x as f32));
+            }
+            outs.push(DemoOut {
+                index: d.index,
+                key: d.key.clone(),
+                raw_len: d.len,
+                frames,
+                noise_seed,
+                slots,
+                actions,
+                proprio,
+            });
+            if !self.opts.pause_per_demo.is_zero() {
+                std::thread::sleep(self.opts.pause_per_demo);
+            }
+        }
+        let tw = Instant::now();
+        self.write_output(out_path, rel, &source_sha, &task, &outs)?;
+        self.timings.write += tw.elapsed().as_secs_f64();
+        // The partial files are only removed after the final output is in place.
+        let _ = fs::remove_dir_all(&partial);
+        // and the folders above it, once empty (remove_dir refuses non-empty ones)
+        let root = self.opts.out.join(PARTIAL_DIR);
+        let mut dir = partial.parent();
+        while let Some(d) = dir {
+            if !d.starts_with(&root) || fs::remove_dir(d).is_err() {
+                break;
+            }
+            dir = d.parent();
+        }
+        Ok(())
+    }
+
+    fn write_output(&self, out_path: &Path, rel: &str, source_sha: &str, task: &TaskFile, demos: &[DemoOut]) -> Result<()> {
+        let cfg = &self.model.as_ref().expect("loaded").cfg;
+        let (n_slots, d_slot) = (cfg.num_slots, cfg.slot_dim);
+        let k = self.opts.frameskip;
+        if let Some(dir) = out_path.parent() {
+            fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+        }
+        let tmp = temp_sibling(out_path);
+        let result = (|| -> Result<()> {
+            let f = hdf5::File::create(&tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
+            str_attr(&f, "format", OUTPUT_FORMAT)?;
+            i64_attr(&f, "format_version", FORMAT_VERSION)?;
+            str_attr(&f, "ljepa_version", env!("CARGO_PKG_VERSION"))?;
+            str_attr(&f, "encoder_file", &self.encoder_name)?;
+            str_attr(&f, "encoder_sha256", &self.key.encoder_sha256)?;
+            str_attr(&f, "encoder_config", &self.encoder_config.to_string())?;
+            i64_attr(&f, "frameskip", k as i64)?;
+            i64_attr(&f, "action_offset", self.opts.action_offset as i64)?;
+            str_attr(&f, "flip", &self.key.flip)?;
+            u64_attr(&f, "seed", self.key.seed)?;
+            str_attr(&f, "source_file", rel)?;
+            str_attr(&f, "source_sha256", source_sha)?;
+            str_attr(&f, "source_variant", &format!("{:?}", task.variant).to_lowercase())?;
+            str_attr(&f, "task_name", &task.task_name)?;
+            str_attr(&f, "scene", &task.scene)?;
+            str_attr(&f, "suite", task.suite.as_deref().unwrap_or(""))?;
+            str_attr(&f, "language", &task.language)?;
+            str_attr(&f, "language_stored", task.language_stored.as_deref().unwrap_or(""))?;
+            i64_attr(&f, "num_slots", n_slots as i64)?;
+            i64_attr(&f, "slot_dim", d_slot as i64)?;
+            i64_attr(&f, "action_dim", 7 * k as i64)?;
+            i64_attr(&f, "proprio_dim", 8)?;
+            let data = group(&f, "data")?;
+            i64_attr(&data, "num_demos", demos.len() as i64)?;
+            i64_attr(&data, "total", demos.iter().map(|d| d.frames.len() as i64).sum())?;
+            let n_test = test_count(demos.len());
+            for (i, d) in demos.iter().enumerate() {
+                let t = d.frames.len();
+                let g = group(&data, &d.key)?;
+                g.new_dataset_builder()
+                    .with_data(&Array3::from_shape_vec((t, n_slots, d_slot), d.slots.clone())?)
+                    .create("slots")?;
+                g.new_dataset_builder()
+                    .with_data(&Array2::from_shape_vec((t, 7 * k), d.actions.clone())?)
+                    .create("actions")?;
+                g.new_dataset_builder()
+                    .with_data(&Array2::from_shape_vec((t, 8), d.proprio.clone())?)
+                    .create("proprio")?;
+                g.new_dataset_builder()
+                    .with_data(&Array1::from_iter(d.frames.iter().map(|&x| x as i64)))
+                    .create("frame_index")?;
+                str_attr(&g, "source_demo", &d.key)?;
+                i64_attr(&g, "demo_index", d.index as i64)?;
+                i64_attr(&g, "num_samples", d.raw_len as i64)?;
+                i64_attr(&g, "num_frames", t as i64)?;
+                u64_attr(&g, "noise_seed", d.noise_seed)?;
+                str_attr(&g, "split", if i + n_test >= demos.len() { "test" } else { "train" })?;
+            }
+            f.close()?;
+            fs::File::open(&tmp)?.sync_all()?;
+            fs::rename(&tmp, out_path).with_context(|| format!("{}: cannot rename into place", out_path.display()))?;
+            if let Some(dir) = out_path.parent() {
+                // make the rename itself durable
+                if let Ok(d) = fs::File::open(dir) {
+                    let _ = d.sync_all();
+                }
+            }
+            Ok(())
+        })();
+        if result.is_err() {
+            let _ = fs::remove_file(&tmp);
+        }
+        result
+    }
+}
+
+/// A finished demo from the per-demo cache, when it was made with the same settings.
+fn read_cache(path: &Path, key: &str, frames: usize) -> Result<Option<Vec<f32>>> {
+    if !path.exists() {
+        return Ok(None);
+    }
+    let bytes = fs::read(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let Ok((_, meta)) = safetensors::SafeTensors::read_metadata(&bytes) else {
+        return Ok(None);
+    };
+    let same = meta.metadata().as_ref().and_then(|m| m.get("ljepa.cache_key")).map(|k| k == key).unwrap_or(false);
+    if !same {
+        return Ok(None);
+    }
+    let Ok(st) = safetensors::SafeTensors::deserialize(&bytes) else { return Ok(None) };
+    let Ok(view) = st.tensor("slots") else { return Ok(None) };
+    if view.dtype() != safetensors::Dtype::F32 || view.shape().first() != Some(&frames) {
+        return Ok(None);
+    }
+    Ok(Some(
+        view.data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect(),
+    ))
+}
+
+/// Output path of a task file: the same relative path under `out`.
+pub fn output_path(data: &Path, out: &Path, input: &Path) -> PathBuf {
+    out.join(input.strip_prefix(data).unwrap_or(input))
+}
+
+/// Runs the job. Failures of single task files are collected in the summary (the caller exits
+/// non-zero); errors that stop everything (bad encoder, bad folder) are returned.
+pub fn run(opts: &ExtractOptions) -> Result<Summary> {
+    ensure!(opts.frameskip >= 1, "--frameskip must be at least 1");
+    ensure!(opts.action_offset <= 1, "--action-offset must be 0 or 1");
+    ensure!(opts.data.is_dir(), "{}: not a folder", opts.data.display());
+    let start = Instant::now();
+    let files = list_task_files(&opts.data)?;
+    ensure!(!files.is_empty(), "{}: no .hdf5 task files (looked in it and its subfolders)", opts.data.display());
+    if opts.out.starts_with(&opts.data) && opts.out != opts.data {
+        tracing::warn!("the output folder is inside the data folder; its files will not be taken as inputs only if they sit deeper than one level");
+    }
+    fs::create_dir_all(&opts.out).with_context(|| format!("{}: cannot create", opts.out.display()))?;
+    let encoder_file = LjepaFile::open_kind(&opts.encoder, kind::VIDEOSAUR_ENCODER, &Device::Cpu)?;
+    let key = JobKey {
+        encoder_sha256: sha256_file(&opts.encoder)?,
+        frameskip: opts.frameskip,
+        action_offset: opts.action_offset,
+        flip: opts.flip.to_string(),
+        seed: opts.seed,
+    };
+    let mine = shard_indices(files.len(), opts.shard);
+    let mut summary = Summary {
+        tasks_total: files.len(),
+        tasks_in_shard: mine.len(),
+        ..Default::default()
+    };
+    // What is left to do, and how many frames that is (for the progress bar).
+    let mut pending = vec![];
+    let mut total_frames = 0u64;
+    for &i in &mine {
+        let path = &files[i];
+        let out_path = output_path(&opts.data, &opts.out, path);
+        if out_path.exists() && !opts.force {
+            match read_job_key(&out_path) {
+                Ok(k) if k == key => {
+                    summary.tasks_skipped += 1;
+                    tracing::debug!(file = %out_path.display(), "already done");
+                }
+                Ok(k) => summary.failed.push((
+                    rel_string(&opts.data, path),
+                    format!(
+                        "{} exists but was made with other settings ({k:?}); use --force to redo it or another --out",
+                        out_path.display()
+                    ),
+                )),
+                Err(e) => summary.failed.push((
+                    rel_string(&opts.data, path),
+                    format!("{}: exists but cannot be read ({e:#}); delete it or use --force", out_path.display()),
+                )),
+            }
+            continue;
+        }
+        match TaskFile::open(path) {
+            Ok(t) => {
+                total_frames += t
+                    .demos
+                    .iter()
+                    .map(|d| kept_frames(d.len, opts.frameskip, opts.action_offset).len() as u64)
+                    .sum::<u64>();
+                pending.push((path.clone(), out_path));
+            }
+            Err(e) => {
+                tracing::error!("{e:#}");
+                summary.failed.push((rel_string(&opts.data, path), format!("{e:#}")));
+            }
+        }
+    }
+    tracing::info!(
+        shard = %opts.shard,
+        files = files.len(),
+        in_shard = mine.len(),
+        done_already = summary.tasks_skipped,
+        to_do = pending.len(),
+        frames = total_frames,
+        frameskip = opts.frameskip,
+        "slot extraction"
+    );
+    let bar = if opts.progress && total_frames > 0 {
+        let b = ProgressBar::with_draw_target(Some(total_frames), ProgressDrawTarget::stderr());
+        b.set_style(
+            ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} frames  {per_sec}  ETA {eta}  {msg}",
+            )
+            .expect("template"),
+        );
+        b
+    } else {
+        ProgressBar::hidden()
+    };
+    let mut job = Job {
+        opts,
+        key: key.clone(),
+        encoder_name: opts
+            .encoder
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        encoder_config: encoder_file.config.clone(),
+        model: None,
+        timings: Timings::default(),
+        bar: bar.clone(),
+    };
+    drop(encoder_file);
+    let loop_start = Instant::now();
+    for (path, out_path) in &pending {
+        let rel = rel_string(&opts.data, path);
+        bar.set_message(rel.clone());
+        let t0 = Instant::now();
+        let before = summary.frames_encoded;
+        match job.process_task(path, &rel, out_path, &mut summary) {
+            Ok(()) => {
+                summary.tasks_done += 1;
+                let secs = t0.elapsed().as_secs_f64();
+                bar.suspend(|| {
+                    tracing::info!(
+                        file = %rel,
+                        frames = summary.frames_encoded - before,
+                        seconds = format!("{secs:.1}"),
+                        "task done"
+                    )
+                });
+            }
+            Err(e) => {
+                bar.suspend(|| tracing::error!("{e:#}"));
+                summary.failed.push((rel, format!("{e:#}")));
+            }
+        }
+    }
+    bar.finish_and_clear();
+    // throughput over the work loop (model load and listing excluded)
+    let loop_secs = loop_start.elapsed().as_secs_f64();
+    summary.timings = job.timings.clone();
+    summary.seconds = start.elapsed().as_secs_f64();
+    summary.frames_per_second = if loop_secs > 0.0 {
+        summary.frames_encoded as f64 / loop_secs
+    } else {
+        0.0
+    };
+    // The manifest needs every task file of the folder, whichever shard made it.
+    let missing: Vec<&PathBuf> = files
+        .iter()
+        .filter(|p| !output_path(&opts.data, &opts.out, p).exists())
+        .collect();
+    if missing.is_empty() && summary.failed.is_empty() {
+        let m = build_manifest(&opts.data, &opts.out, &files, &key)?;
+        summary.manifest = Some(m.display().to_string());
+    } else if summary.failed.is_empty() {
+        tracing::info!(
+            waiting_for = missing.len(),
+            "manifest not written yet: other shards still have task files to finish (any later run builds it)"
+        );
+    }
+    Ok(summary)
+}
+
+#[derive(Default)]
+struct Moments {
+    n: u64,
+    sum: Vec<f64>,
+    sumsq: Vec<f64>,
+}
+
+impl Moments {
+    fn add(&mut self, rows: &[f32], dim: usize) {
+        if self.sum.is_empty() {
+            self.sum = vec![0.0; dim];
+            self.sumsq = vec![0.0; dim];
+        }
+        for r in rows.chunks_exact(dim) {
+            for (j, &x) in r.iter().enumerate() {
+                self.sum[j] += x as f64;
+                self.sumsq[j] += (x as f64) * (x as f64);
+            }
+            self.n += 1;
+        }
+    }
+
+    fn to_json(&self) -> serde_json::Value {
+        let n = self.n.max(1) as f64;
+        let mean: Vec<f64> = self.sum.iter().map(|s| s / n).collect();
+        let std: Vec<f64> = self
+            .sumsq
+            .iter()
+            .zip(&mean)
+            .map(|(q, m)| (q / n - m * m).max(0.0).sqrt())
+            .collect();
+        json!({"mean": mean, "std": std, "count": self.n})
+    }
+}
+
+/// Reads every task output and writes `<out>/manifest.json` atomically.
+pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) -> Result<PathBuf> {
+    let mut tasks = vec![];
+    let (mut act, mut pro) = (Moments::default(), Moments::default());
+    let (mut n_demos, mut n_train, mut n_frames, mut n_train_frames) = (0usize, 0usize, 0usize, 0usize);
+    let mut first: Option<(serde_json::Value, String, i64, i64)> = None;
+    for p in files {
+        let rel = rel_string(data, p);
+        let op = output_path(data, out, p);
+        let k = read_job_key(&op)?;
+        ensure!(
+            &k == key,
+            "{}: made with other settings ({k:?}) than this run ({key:?}); the folder mixes jobs",
+            op.display()
+        );
+        let f = hdf5::File::open(&op)?;
+        let enc_cfg: serde_json::Value = serde_json::from_str(&read_string_attr(&f, "encoder_config")?)?;
+        let enc_name = read_string_attr(&f, "encoder_file")?;
+        let n_slots = read_int_attr(&f, "num_slots")?;
+        let d_slot = read_int_attr(&f, "slot_dim")?;
+        if first.is_none() {
+            first = Some((enc_cfg, enc_name, n_slots, d_slot));
+        }
+        let g = f.group("data")?;
+        let mut names: Vec<(usize, String)> = g
+            .member_names()?
+            .into_iter()
+            .filter_map(|n| n.strip_prefix("demo_").and_then(|i| i.parse().ok()).map(|i| (i, n.clone())))
+            .collect();
+        names.sort();
+        let (mut train, mut test, mut demos) = (vec![], vec![], vec![]);
+        let mut task_frames = 0;
+        for (idx, name) in &names {
+            let d = g.group(name)?;
+            let split = read_string_attr(&d, "split")?;
+            let frames = read_int_attr(&d, "num_frames")? as usize;
+            task_frames += frames;
+            demos.push(json!({"index": idx, "key": name, "frames": frames,
+                              "raw_steps": read_int_attr(&d, "num_samples")?, "split": split}));
+            if split == "train" {
+                train.push(*idx);
+                n_train_frames += frames;
+                let a: Vec<f32> = d.dataset("actions")?.read_raw()?;
+                let q: Vec<f32> = d.dataset("proprio")?.read_raw()?;
+                act.add(&a, 7 * key.frameskip);
+                pro.add(&q, 8);
+            } else {
+                test.push(*idx);
+            }
+        }
+        n_demos += names.len();
+        n_train += train.len();
+        n_frames += task_frames;
+        let s = |n: &str| read_string_attr(&f, n);
+        tasks.push(json!({
+            "task": s("task_name")?,
+            "suite": s("suite")?,
+            "scene": s("scene")?,
+            "language": s("language")?,
+            "language_stored": s("language_stored")?,
+            "source_file": rel,
+            "source_sha256": s("source_sha256")?,
+            "output_file": rel,
+            "num_demos": names.len(),
+            "num_frames": task_frames,
+            "train": train,
+            "test": test,
+            "demos": demos,
+        }));
+    }
+    let (enc_cfg, enc_name, n_slots, d_slot) = first.ok_or_else(|| anyhow!("no task outputs"))?;
+    let manifest = json!({
+        "format": MANIFEST_FORMAT,
+        "format_version": FORMAT_VERSION,
+        "ljepa_version": env!("CARGO_PKG_VERSION"),
+        "encoder_file": enc_name,
+        "encoder_sha256": key.encoder_sha256,
+        "encoder_config": enc_cfg,
+        "frameskip": key.frameskip,
+        "action_offset": key.action_offset,
+        "flip": key.flip,
+        "seed": key.seed,
+        "num_slots": n_slots,
+        "slot_dim": d_slot,
+        "action_dim": 7 * key.frameskip,
+        "proprio_dim": 8,
+        "proprio_layout": "ee_pos(3) | ee_ori axis-angle(3) | gripper_states(2)",
+        "split_rule": format!("per task, the last ceil({TEST_FRACTION} x demos) demos by demo number are test (at least one demo stays in train)"),
+        "tasks": tasks,
+        "totals": {"tasks": files.len(), "demos": n_demos, "train_demos": n_train,
+                   "test_demos": n_demos - n_train, "frames": n_frames, "train_frames": n_train_frames},
+        "stats": {"split": "train", "action": act.to_json(), "proprio": pro.to_json()},
+    });
+    let path = out.join(MANIFEST_NAME);
+    let mut text = serde_json::to_string_pretty(&manifest)?;
+    text.push('\n');
+    write_bytes_atomic(&path, text.as_bytes())?;
+    tracing::info!(file = %path.display(), tasks = files.len(), demos = n_demos, "manifest written");
+    Ok(path)
+}
+
+/// Prints the end-of-run summary (and returns an error listing failures, for the exit code).
+pub fn report(s: &Summary) -> Result<()> {
+    let t = &s.timings;
+    let tot = t.total().max(1e-9);
+    let pct = |x: f64| 100.0 * x / tot;
+    eprintln!(
+        "extract: {} task files in folder, {} in this shard: {} done now, {} already done, {} failed",
+        s.tasks_total,
+        s.tasks_in_shard,
+        s.tasks_done,
+        s.tasks_skipped,
+        s.failed.len()
+    );
+    eprintln!(
+        "  demos encoded {} (+{} resumed from partial files), frames {} in {:.1} s: {:.2} frames/s",
+        s.demos_encoded, s.demos_resumed, s.frames_encoded, s.seconds, s.frames_per_second
+    );
+    eprintln!(
+        "  time: hash {:.1}s ({:.0}%), decode {:.1}s ({:.0}%), preprocess {:.1}s ({:.0}%), backbone {:.1}s ({:.0}%), slot attention {:.1}s ({:.0}%), write {:.1}s ({:.0}%)",
+        t.hash, pct(t.hash), t.decode, pct(t.decode), t.preprocess, pct(t.preprocess),
+        t.backbone, pct(t.backbone), t.slot_attention, pct(t.slot_attention), t.write, pct(t.write)
+    );
+    tracing::info!(summary = %serde_json::to_string(s).unwrap_or_default(), "extract summary");
+    if let Some(m) = &s.manifest {
+        eprintln!("  manifest: {m}");
+    }
+    if !s.failed.is_empty() {
+        let list: Vec<String> = s.failed.iter().map(|(f, e)| format!("  {f}: {e}")).collect();
+        bail!("{} task file(s) failed:\n{}", s.failed.len(), list.join("\n"));
+    }
+    Ok(())
+}

@@ -1,0 +1,769 @@
+//! Synthetic LIBERO demo files: a procedural tabletop in which a gripper, moved by OSC_POSE-like
+//! delta actions, pushes coloured objects. The files follow the released schema exactly
+//! (libero.md §2 and §7: every key, dtype and attribute, contiguous datasets, images upside
+//! down, `demo_10` listing before `demo_2`), so they serve as the embedded demo data and as the
+//! test data of the reader and the extractor. Because the objects only move when the gripper
+//! pushes them, the future frames really depend on the actions.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{ensure, Context, Result};
+use hdf5::types::{FixedAscii, TypeDescriptor, VarLenUnicode};
+use ndarray::{Array1, Array2, Array4};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+use super::libero::{task_table, TaskInfo};
+use crate::util::write_atomic;
+
+/// Half-extent of the table (m); the gripper and objects stay inside it.
+const TABLE: f64 = 0.3;
+/// Metres per unit of normalised translation action per step (OSC_POSE scales [-1, 1] to
+/// ±0.05 m of commanded motion; the arm reaches a fraction of that in one 20 Hz step).
+const POS_SCALE: f64 = 0.02;
+const YAW_SCALE: f64 = 0.05;
+/// Finger travel per step towards open (0.04) or closed (0).
+const FINGER_RATE: f64 = 0.008;
+const FINGER_OPEN: f64 = 0.04;
+/// Height (m above the table) below which the fingers touch objects.
+const CONTACT_Z: f64 = 0.04;
+/// World z of the table surface (LIBERO's tables sit around 0.9 m).
+const TABLE_Z: f64 = 0.9;
+
+const PALETTE: [[u8; 3]; 6] = [
+    [200, 40, 40],
+    [40, 160, 60],
+    [40, 80, 200],
+    [220, 190, 30],
+    [230, 120, 20],
+    [140, 50, 170],
+];
+/// The upright image has a wall at the top and a window in the top-left corner; tests use the
+/// window to tell a vertical flip from a 180° rotation.
+pub const WINDOW_RGB: [u8; 3] = [150, 200, 240];
+pub const WALL_RGB: [u8; 3] = [190, 185, 175];
+
+#[derive(Debug, Clone)]
+pub struct Object {
+    pub pos: [f64; 2],
+    pub radius: f64,
+    pub color: [u8; 3],
+    pub square: bool,
+}
+
+/// The simulated state: gripper pose, finger opening, objects.
+#[derive(Debug, Clone)]
+pub struct Scene {
+    /// Gripper x, y (table frame, m) and z (fingertip height above the table, m).
+    pub gripper: [f64; 3],
+    pub yaw: f64,
+    /// One finger's joint position, 0 (closed) … 0.04 (open); the other is its negative.
+    pub finger: f64,
+    pub objects: Vec<Object>,
+    pub time: f64,
+}
+
+impl Scene {
+    /// A scene with `n` objects placed without overlap, from `rng`.
+    pub fn random(n: usize, rng: &mut ChaCha8Rng) -> Self {
+        let mut objects: Vec<Object> = vec![];
+        let mut k = 0;
+        while objects.len() < n {
+            let radius = rng.random_range(0.035..0.05);
+            let pos = [rng.random_range(-0.18..0.18), rng.random_range(-0.18..0.18)];
+            let ok = objects
+                .iter()
+                .all(|o| dist(o.pos, pos) > o.radius + radius + 0.03);
+            k += 1;
+            if ok || k > 1000 {
+                objects.push(Object {
+                    pos,
+                    radius,
+                    color: PALETTE[objects.len() % PALETTE.len()],
+                    square: objects.len() % 2 == 1,
+                });
+            }
+        }
+        Self {
+            gripper: [rng.random_range(-0.1..0.1), rng.random_range(-0.25..-0.15), 0.15],
+            yaw: rng.random_range(-0.3..0.3),
+            finger: FINGER_OPEN,
+            objects,
+            time: 0.0,
+        }
+    }
+
+    /// One 20 Hz control step under action `a` = [dx, dy, dz, drx, dry, drz, g] (first six in
+    /// [-1, 1], g = -1 open / +1 close). Only z rotation is simulated.
+    pub fn step(&mut self, a: &[f64; 7]) {
+        let g = &mut self.gripper;
+        g[0] = (g[0] + POS_SCALE * a[0].clamp(-1.0, 1.0)).clamp(-TABLE + 0.02, TABLE - 0.02);
+        g[1] = (g[1] + POS_SCALE * a[1].clamp(-1.0, 1.0)).clamp(-TABLE + 0.02, TABLE - 0.02);
+        g[2] = (g[2] + POS_SCALE * a[2].clamp(-1.0, 1.0)).clamp(0.005, 0.25);
+        self.yaw += YAW_SCALE * a[5].clamp(-1.0, 1.0);
+        let target = if a[6] > 0.0 { 0.0 } else { FINGER_OPEN };
+        self.finger += (target - self.finger).clamp(-FINGER_RATE, FINGER_RATE);
+        if self.gripper[2] < CONTACT_Z {
+            let gp = [self.gripper[0], self.gripper[1]];
+            let gr = self.gripper_radius();
+            for o in &mut self.objects {
+                push_apart(&mut o.pos, gp, o.radius + gr);
+            }
+        }
+        // objects push each other (a few relaxation passes are enough at these speeds)
+        for _ in 0..3 {
+            for i in 0..self.objects.len() {
+                for j in i + 1..self.objects.len() {
+                    let (a, b) = self.objects.split_at_mut(j);
+                    let (oi, oj) = (&mut a[i], &mut b[0]);
+                    let min = oi.radius + oj.radius;
+                    let d = dist(oi.pos, oj.pos);
+                    if d < min && d > 1e-9 {
+                        let n = [(oj.pos[0] - oi.pos[0]) / d, (oj.pos[1] - oi.pos[1]) / d];
+                        let h = 0.5 * (min - d);
+                        oi.pos = [oi.pos[0] - n[0] * h, oi.pos[1] - n[1] * h];
+                        oj.pos = [oj.pos[0] + n[0] * h, oj.pos[1] + n[1] * h];
+                    }
+                }
+            }
+        }
+        for o in &mut self.objects {
+            let lim = TABLE - o.radius;
+            o.pos = [o.pos[0].clamp(-lim, lim), o.pos[1].clamp(-lim, lim)];
+        }
+        self.time += 0.05;
+    }
+
+    /// Footprint radius of the fingers: wider when open.
+    pub fn gripper_radius(&self) -> f64 {
+        0.015 + 0.5 * self.finger
+    }
+
+    /// End-effector position in the world frame.
+    pub fn ee_pos(&self) -> [f64; 3] {
+        [self.gripper[0], self.gripper[1], TABLE_Z + self.gripper[2]]
+    }
+
+    /// robosuite quaternion (x, y, z, w): pointing down (π about x), then yaw about z.
+    pub fn ee_quat_xyzw(&self) -> [f64; 4] {
+        let (c, s) = ((self.yaw / 2.0).cos(), (self.yaw / 2.0).sin());
+        [c, s, 0.0, 0.0]
+    }
+
+    /// robosuite's `quat2axisangle`: axis × 2·acos(w).
+    pub fn ee_axis_angle(&self) -> [f64; 3] {
+        let q = self.ee_quat_xyzw();
+        let w = q[3].clamp(-1.0, 1.0);
+        let den = (1.0 - w * w).sqrt();
+        if den < 1e-12 {
+            return [0.0; 3];
+        }
+        let angle = 2.0 * w.acos();
+        [q[0] * angle / den, q[1] * angle / den, q[2] * angle / den]
+    }
+
+    /// A plausible Panda joint configuration for the current pose (a smooth made-up map; the
+    /// toolkit never reads joints, the schema only needs them present and consistent).
+    pub fn joints(&self) -> [f64; 7] {
+        let [x, y, z] = self.gripper;
+        let r = (x * x + (y + 0.5) * (y + 0.5)).sqrt();
+        [
+            x.atan2(y + 0.5),
+            0.2 + 1.2 * (r - 0.5) - 0.8 * z,
+            0.0,
+            -2.2 + 1.5 * (r - 0.3) + 0.5 * z,
+            0.0,
+            2.0 + 0.6 * z,
+            self.yaw + std::f64::consts::FRAC_PI_4,
+        ]
+    }
+
+    /// Flattened state of width `s`: [time, qpos(joints, fingers, object poses), qvel], padded
+    /// with zeros (static fixtures) to the scene's width.
+    pub fn flat_state(&self, s: usize) -> Vec<f64> {
+        let mut v = vec![self.time];
+        v.extend(self.joints());
+        v.extend([self.finger, -self.finger]);
+        for o in &self.objects {
+            v.extend([o.pos[0], o.pos[1], TABLE_Z + o.radius, 1.0, 0.0, 0.0, 0.0]);
+        }
+        v.resize(s, 0.0);
+        v
+    }
+
+    /// The agent-view camera image, upright, [size, size, 3] u8.
+    pub fn render_agentview(&self, size: usize) -> Vec<u8> {
+        let k = size as f64 / 128.0;
+        let mut img = vec![0u8; size * size * 3];
+        let top = 20.0 * k; // rows above are wall
+        let depth = 104.0 * k;
+        // pseudo-perspective: the far edge (y = +TABLE) is narrower than the near edge
+        let to_world = |u: f64, v: f64| -> (f64, f64, f64) {
+            let fy = ((v - top) / depth).clamp(0.0, 1.0); // 0 far … 1 near
+            let y = TABLE - fy * 2.0 * TABLE;
+            let scale = (0.8 + 0.2 * fy) * size as f64 / (2.0 * TABLE) * 0.95;
+            let x = (u - size as f64 / 2.0) / scale;
+            (x, y, scale)
+        };
+        let to_image = |x: f64, y: f64, z: f64| -> (f64, f64, f64) {
+            let fy = (TABLE - y) / (2.0 * TABLE);
+            let scale = (0.8 + 0.2 * fy) * size as f64 / (2.0 * TABLE) * 0.95;
+            (size as f64 / 2.0 + x * scale, top + fy * depth - z * scale * 1.2, scale)
+        };
+        let (gu, gv, gs) = to_image(self.gripper[0], self.gripper[1], self.gripper[2]);
+        let gap = (0.012 + self.finger) * gs;
+        let finger_w = 0.008 * gs;
+        let finger_h = 0.03 * gs;
+        let (ca, sa) = (self.yaw.cos(), self.yaw.sin());
+        for v in 0..size {
+            for u in 0..size {
+                let (uf, vf) = (u as f64 + 0.5, v as f64 + 0.5);
+                let mut c: [f64; 3];
+                if vf < top {
+                    c = WALL_RGB.map(|x| x as f64);
+                    if uf < 20.0 * k && vf > 2.0 * k && vf < 14.0 * k && uf > 3.0 * k {
+                        c = WINDOW_RGB.map(|x| x as f64);
+                    }
+                } else {
+                    let (x, y, _) = to_world(uf, vf);
+                    if x.abs() > TABLE {
+                        c = [90.0, 80.0, 70.0];
+                    } else {
+                        // wood: base colour with grain stripes along x
+                        let grain = 0.5 + 0.5 * (y * 90.0 + (x * 7.0).sin()).sin();
+                        c = [170.0 + 20.0 * grain, 130.0 + 15.0 * grain, 90.0 + 10.0 * grain];
+                        // gripper shadow, larger and fainter when high
+                        let sr = self.gripper_radius() + 0.3 * self.gripper[2];
+                        let sd = dist([x, y], [self.gripper[0], self.gripper[1]]);
+                        if sd < sr {
+                            let f = 1.0 - 0.35 * (1.0 - self.gripper[2] / 0.3);
+                            c = c.map(|x| x * f);
+                        }
+                        for o in &self.objects {
+                            let dx = x - o.pos[0];
+                            let dy = y - o.pos[1];
+                            let inside = if o.square {
+                                dx.abs() < o.radius * 0.9 && dy.abs() < o.radius * 0.9
+                            } else {
+                                dx * dx + dy * dy < o.radius * o.radius
+                            };
+                            if inside {
+                                // light from the top left: brighter on that side
+                                let shade = 0.85 + 0.3 * ((-dx - dy) / (2.0 * o.radius)).clamp(-0.5, 0.5);
+                                c = o.color.map(|x| (x as f64 * shade).min(255.0));
+                            }
+                        }
+                    }
+                }
+                // gripper fingers, drawn in image space above the table (rotated by yaw)
+                let (du, dv) = (uf - gu, vf - gv);
+                let (ru, rv) = (ca * du + sa * dv, -sa * du + ca * dv);
+                let in_finger = (ru.abs() - gap).abs() < finger_w && rv > -finger_h && rv < 0.3 * finger_h;
+                let in_palm = ru.abs() < gap + finger_w && rv > -finger_h - 0.015 * gs && rv < -finger_h;
+                if in_finger || in_palm {
+                    c = [60.0, 60.0, 70.0];
+                }
+                let px = (v * size + u) * 3;
+                for ch in 0..3 {
+                    img[px + ch] = c[ch].round().clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+        img
+    }
+
+    /// The wrist camera: a zoomed top view centred on the gripper, fingers at the bottom.
+    pub fn render_eye_in_hand(&self, size: usize) -> Vec<u8> {
+        let mut img = vec![0u8; size * size * 3];
+        let span = 0.12 + 0.4 * self.gripper[2];
+        for v in 0..size {
+            for u in 0..size {
+                let x = self.gripper[0] + ((u as f64 + 0.5) / size as f64 - 0.5) * span;
+                let y = self.gripper[1] - ((v as f64 + 0.5) / size as f64 - 0.5) * span;
+                let mut c = if x.abs() > TABLE || y.abs() > TABLE {
+                    [90u8, 80, 70]
+                } else {
+                    [180, 138, 95]
+                };
+                for o in &self.objects {
+                    if dist([x, y], o.pos) < o.radius {
+                        c = o.color;
+                    }
+                }
+                let fu = (u as f64 / size as f64 - 0.5).abs();
+                if v as f64 > 0.8 * size as f64 && (fu - 0.1 - self.finger * 3.0).abs() < 0.04 {
+                    c = [60, 60, 70];
+                }
+                img[(v * size + u) * 3..(v * size + u) * 3 + 3].copy_from_slice(&c);
+            }
+        }
+        img
+    }
+}
+
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+/// Moves `p` out of the disc of radius `min` around `c`.
+fn push_apart(p: &mut [f64; 2], c: [f64; 2], min: f64) {
+    let d = dist(*p, c);
+    if d < min {
+        let n = if d > 1e-9 {
+            [(p[0] - c[0]) / d, (p[1] - c[1]) / d]
+        } else {
+            [0.0, 1.0]
+        };
+        *p = [c[0] + n[0] * min, c[1] + n[1] * min];
+    }
+}
+
+/// The scripted, noisy pushing policy: go behind the target object, descend, close the gripper
+/// and push the object to the goal, then lift and open. Closed-loop on the object's position.
+pub struct PushPolicy {
+    pub target: usize,
+    pub goal: [f64; 2],
+    phase: u8,
+    noise: Normal<f64>,
+}
+
+impl PushPolicy {
+    pub fn new(target: usize, goal: [f64; 2]) -> Self {
+        Self {
+            target,
+            goal,
+            phase: 0,
+            noise: Normal::new(0.0, 0.12).expect("valid normal"),
+        }
+    }
+
+    pub fn act(&mut self, s: &Scene, rng: &mut ChaCha8Rng) -> [f64; 7] {
+        let o = &s.objects[self.target];
+        let to_goal = [self.goal[0] - o.pos[0], self.goal[1] - o.pos[1]];
+        let dg = (to_goal[0].hypot(to_goal[1])).max(1e-9);
+        let dir = [to_goal[0] / dg, to_goal[1] / dg];
+        let behind = o.radius + s.gripper_radius() + 0.01;
+        let pre = [o.pos[0] - dir[0] * behind, o.pos[1] - dir[1] * behind];
+        let g = s.gripper;
+        let (target, grip) = match self.phase {
+            0 => {
+                if dist([g[0], g[1]], pre) < 0.015 {
+                    self.phase = 1;
+                }
+                ([pre[0], pre[1], 0.10], -1.0)
+            }
+            1 => {
+                if g[2] < 0.02 {
+                    self.phase = 2;
+                }
+                ([pre[0], pre[1], 0.012], -1.0)
+            }
+            2 => {
+                if dg < 0.02 {
+                    self.phase = 3;
+                }
+                // aim a little past the object's near side, so the fingers keep contact
+                let ahead = [o.pos[0] - dir[0] * (behind - 0.02), o.pos[1] - dir[1] * (behind - 0.02)];
+                // re-approach from behind when the object has slid off to the side
+                if dist([g[0], g[1]], pre) > 0.06 {
+                    self.phase = 0;
+                }
+                ([ahead[0], ahead[1], 0.012], 1.0)
+            }
+            _ => ([g[0], g[1], 0.15], -1.0),
+        };
+        let mut a = [0.0; 7];
+        for i in 0..3 {
+            a[i] = ((target[i] - g[i]) / POS_SCALE * 0.5 + self.noise.sample(rng)).clamp(-1.0, 1.0);
+        }
+        a[3] = (0.3 * self.noise.sample(rng)).clamp(-1.0, 1.0);
+        a[4] = (0.3 * self.noise.sample(rng)).clamp(-1.0, 1.0);
+        a[5] = (-s.yaw + 0.5 * self.noise.sample(rng)).clamp(-1.0, 1.0);
+        a[6] = grip;
+        a
+    }
+}
+
+/// One recorded demo, in the released time alignment (libero.md §2.4): `states[t]` before
+/// `actions[t]`, every `obs[t]` after it (or before it, for OpenVLA-style files).
+#[derive(Debug, Clone)]
+pub struct SynthDemo {
+    pub index: usize,
+    pub actions: Vec<[f64; 7]>,
+    pub states: Vec<Vec<f64>>,
+    pub robot_states: Vec<[f64; 9]>,
+    pub agentview: Vec<u8>,
+    pub eye_in_hand: Vec<u8>,
+    pub ee_pos: Vec<[f64; 3]>,
+    pub ee_ori: Vec<[f64; 3]>,
+    pub gripper: Vec<[f64; 2]>,
+    pub joints: Vec<[f64; 7]>,
+}
+
+impl SynthDemo {
+    pub fn len(&self) -> usize {
+        self.actions.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+}
+
+/// Renders one observation (upright images are flipped into OpenGL row order, as stored).
+fn observe(d: &mut SynthDemo, s: &Scene, size: usize) {
+    let mut a = s.render_agentview(size);
+    let mut e = s.render_eye_in_hand(size);
+    super::libero::apply_flip(&mut a, (1, size, size), super::libero::Flip::Vertical);
+    super::libero::apply_flip(&mut e, (1, size, size), super::libero::Flip::Vertical);
+    d.agentview.extend(a);
+    d.eye_in_hand.extend(e);
+    let p = s.ee_pos();
+    let q = s.ee_quat_xyzw();
+    d.ee_pos.push(p);
+    d.ee_ori.push(s.ee_axis_angle());
+    d.gripper.push([s.finger, -s.finger]);
+    d.joints.push(s.joints());
+    d.robot_states
+        .push([s.finger, -s.finger, p[0], p[1], p[2], q[0], q[1], q[2], q[3]]);
+}
+
+/// Simulates one demo of `steps` steps for task `task_idx`.
+pub fn simulate_demo(
+    task_idx: usize,
+    index: usize,
+    steps: usize,
+    state_dim: usize,
+    image_size: usize,
+    obs_before_action: bool,
+    rng: &mut ChaCha8Rng,
+) -> SynthDemo {
+    // The task fixes how many objects there are and which one goes where; demos vary the layout.
+    let n_obj = 2 + task_idx % 3;
+    let mut scene = Scene::random(n_obj, rng);
+    let goal_angle = task_idx as f64 * 2.4;
+    let goal = [0.15 * goal_angle.cos(), 0.15 * goal_angle.sin()];
+    let mut policy = PushPolicy::new(task_idx % n_obj, goal);
+    let mut d = SynthDemo {
+        index,
+        actions: vec![],
+        states: vec![],
+        robot_states: vec![],
+        agentview: vec![],
+        eye_in_hand: vec![],
+        ee_pos: vec![],
+        ee_ori: vec![],
+        gripper: vec![],
+        joints: vec![],
+    };
+    for _ in 0..steps {
+        d.states.push(scene.flat_state(state_dim));
+        let a = policy.act(&scene, rng);
+        if obs_before_action {
+            observe(&mut d, &scene, image_size);
+        }
+        scene.step(&a);
+        if !obs_before_action {
+            observe(&mut d, &scene, image_size);
+        }
+        d.actions.push(a);
+    }
+    d
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SynthVariant {
+    /// The released schema (libero.md §2).
+    Released,
+    /// OpenVLA "no_noops" re-render: no attributes, gaps in demo numbers, 256-px images,
+    /// observations recorded before the action.
+    Openvla,
+}
+
+#[derive(Debug, Clone)]
+pub struct SynthOptions {
+    pub tasks: usize,
+    pub demos: usize,
+    pub seed: u64,
+    pub min_steps: usize,
+    pub max_steps: usize,
+    /// Image side; `None` = 128 for released files, 256 for OpenVLA ones.
+    pub image_size: Option<usize>,
+    /// Write string attributes as fixed-length strings instead of vlen UTF-8.
+    pub fixed_strings: bool,
+    pub variant: SynthVariant,
+}
+
+impl Default for SynthOptions {
+    fn default() -> Self {
+        Self {
+            tasks: 4,
+            demos: 12,
+            seed: 0,
+            min_steps: 40,
+            max_steps: 80,
+            image_size: None,
+            fixed_strings: false,
+            variant: SynthVariant::Released,
+        }
+    }
+}
+
+/// The tasks `synth` writes: spread over the table (both suites, several scenes).
+pub fn pick_tasks(n: usize, seed: u64) -> Vec<TaskInfo> {
+    let table = task_table();
+    (0..n.min(table.len()))
+        .map(|i| table[(i * table.len() / n.max(1) + seed as usize) % table.len()].clone())
+        .collect()
+}
+
+/// Writes the synthetic data set under `out` (`<suite>/<TASK>_demo.hdf5`); returns the files.
+pub fn write_dataset(out: &Path, opts: &SynthOptions) -> Result<Vec<PathBuf>> {
+    ensure!(opts.tasks > 0 && opts.demos > 0, "--tasks and --demos must be positive");
+    ensure!(
+        opts.min_steps >= 1 && opts.max_steps >= opts.min_steps,
+        "need 1 <= --min-steps <= --max-steps"
+    );
+    let size = opts.image_size.unwrap_or(match opts.variant {
+        SynthVariant::Released => 128,
+        SynthVariant::Openvla => 256,
+    });
+    let mut files = vec![];
+    for (ti, task) in pick_tasks(opts.tasks, opts.seed).iter().enumerate() {
+        let mut rng = ChaCha8Rng::seed_from_u64(opts.seed.wrapping_mul(1_000_003).wrapping_add(task.idx as u64 + 1000 * (task.suite == "libero_90") as u64));
+        let mut demos = vec![];
+        for i in 0..opts.demos {
+            // OpenVLA re-renders drop demos whose replay failed: leave gaps (every 4th, not demo_0)
+            let index = match opts.variant {
+                SynthVariant::Released => i,
+                SynthVariant::Openvla => i + i / 3,
+            };
+            let steps = rng.random_range(opts.min_steps..=opts.max_steps);
+            demos.push(simulate_demo(
+                ti + task.idx,
+                index,
+                steps,
+                task.state_dim,
+                size,
+                opts.variant == SynthVariant::Openvla,
+                &mut rng,
+            ));
+        }
+        let path = out
+            .join(&task.suite)
+            .join(format!("{}_demo.hdf5", task.task_name));
+        write_task_file(&path, task, &demos, size, opts)?;
+        tracing::info!(file = %path.display(), demos = demos.len(), "wrote synthetic task file");
+        files.push(path);
+    }
+    Ok(files)
+}
+
+/// Python `json.dumps` with default separators, keys in insertion order (libero.md §2.1).
+#[derive(Debug, Clone)]
+enum PyJson {
+    S(String),
+    I(i64),
+    F(f64),
+    B(bool),
+    Null,
+    A(Vec<PyJson>),
+    O(Vec<(&'static str, PyJson)>),
+}
+
+impl PyJson {
+    fn dump(&self) -> String {
+        match self {
+            PyJson::S(s) => serde_json::to_string(s).expect("string"),
+            PyJson::I(i) => i.to_string(),
+            PyJson::F(f) => {
+                let s = format!("{f}");
+                if s.contains('.') || s.contains('e') { s } else { format!("{s}.0") }
+            }
+            PyJson::B(b) => if *b { "true" } else { "false" }.to_string(),
+            PyJson::Null => "null".to_string(),
+            PyJson::A(v) => format!("[{}]", v.iter().map(|x| x.dump()).collect::<Vec<_>>().join(", ")),
+            PyJson::O(kv) => format!(
+                "{{{}}}",
+                kv.iter()
+                    .map(|(k, v)| format!("{}: {}", serde_json::to_string(k).expect("key"), v.dump()))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        }
+    }
+}
+
+fn env_name(task: &str) -> &'static str {
+    if task.starts_with("KITCHEN") {
+        "Libero_Kitchen_Tabletop_Manipulation"
+    } else if task.starts_with("LIVING_ROOM") {
+        "Libero_Living_Room_Tabletop_Manipulation"
+    } else {
+        "Libero_Study_Tabletop_Manipulation"
+    }
+}
+
+fn env_args(task: &TaskInfo, size: usize) -> String {
+    use PyJson::*;
+    let name = env_name(&task.task_name);
+    let bddl = format!("chiliocosm/bddl_files/libero_100/{}.bddl", task.task_name);
+    let f = |v: &[f64]| A(v.iter().map(|x| F(*x)).collect());
+    O(vec![
+        ("type", I(1)),
+        ("env_name", S(name.to_string())),
+        ("problem_name", S(name.to_lowercase())),
+        ("bddl_file", S(bddl.clone())),
+        (
+            "env_kwargs",
+            O(vec![
+                ("robots", A(vec![S("Panda".into())])),
+                (
+                    "controller_configs",
+                    O(vec![
+                        ("type", S("OSC_POSE".into())),
+                        ("input_max", I(1)),
+                        ("input_min", I(-1)),
+                        ("output_max", f(&[0.05, 0.05, 0.05, 0.5, 0.5, 0.5])),
+                        ("output_min", f(&[-0.05, -0.05, -0.05, -0.5, -0.5, -0.5])),
+                        ("kp", I(150)),
+                        ("damping_ratio", I(1)),
+                        ("impedance_mode", S("fixed".into())),
+                        ("kp_limits", A(vec![I(0), I(300)])),
+                        ("damping_ratio_limits", A(vec![I(0), I(10)])),
+                        ("position_limits", Null),
+                        ("orientation_limits", Null),
+                        ("uncouple_pos_ori", B(true)),
+                        ("control_delta", B(true)),
+                        ("interpolation", Null),
+                        ("ramp_ratio", F(0.2)),
+                    ]),
+                ),
+                ("bddl_file_name", S(bddl)),
+                ("has_renderer", B(false)),
+                ("has_offscreen_renderer", B(true)),
+                ("ignore_done", B(true)),
+                ("use_camera_obs", B(true)),
+                ("camera_depths", B(false)),
+                ("camera_names", A(vec![S("robot0_eye_in_hand".into()), S("agentview".into())])),
+                ("reward_shaping", B(true)),
+                ("control_freq", I(20)),
+                ("camera_heights", I(size as i64)),
+                ("camera_widths", I(size as i64)),
+                ("camera_segmentations", Null),
+            ]),
+        ),
+    ])
+    .dump()
+}
+
+fn problem_info(task: &TaskInfo) -> String {
+    use PyJson::*;
+    O(vec![
+        ("problem_name", S(env_name(&task.task_name).to_lowercase())),
+        ("domain_name", S("robosuite".into())),
+        ("language_instruction", S(task.language.clone())),
+    ])
+    .dump()
+}
+
+fn model_file(task: &TaskInfo, d: &SynthDemo) -> String {
+    // A MuJoCo-shaped XML naming the synthetic bodies; opaque to every reader.
+    let mut x = String::from("<mujoco model=\"base\">\n  <compiler angle=\"radian\" meshdir=\"meshes/\"/>\n  <worldbody>\n");
+    x += &format!("    <!-- ljepa synth: {} demo {} -->\n", task.task_name, d.index);
+    x += "    <body name=\"table\" pos=\"0 0 0.9\"/>\n    <body name=\"robot0_base\" pos=\"0 -0.5 0.9\"/>\n";
+    let n_obj = (d.states[0].len().saturating_sub(10)) / 7;
+    for i in 0..n_obj.min(4) {
+        x += &format!("    <body name=\"object_{i}\"><freejoint/></body>\n");
+    }
+    x += "  </worldbody>\n</mujoco>\n";
+    x
+}
+
+fn str_attr(loc: &hdf5::Location, name: &str, value: &str, fixed: bool) -> Result<()> {
+    if fixed {
+        // Fixed-length, null-padded, exactly as long as the text (what numpy `S` strings give).
+        let dtype = hdf5::Datatype::from_descriptor(&TypeDescriptor::FixedAscii(value.len().max(1)))?;
+        let attr = loc.new_attr_builder().empty_as(&dtype).shape(()).create(name)?;
+        ensure!(value.len() <= 4096, "attribute {name}: too long for a fixed-length synthetic string");
+        let v = FixedAscii::<4096>::from_ascii(value.as_bytes())
+            .with_context(|| format!("attribute {name}: not ASCII"))?;
+        attr.as_writer().write_scalar(&v)?;
+    } else {
+        let v: VarLenUnicode = value.parse().with_context(|| format!("attribute {name}"))?;
+        loc.new_attr::<VarLenUnicode>().shape(()).create(name)?.write_scalar(&v)?;
+    }
+    Ok(())
+}
+
+fn i64_attr(loc: &hdf5::Location, name: &str, v: i64) -> Result<()> {
+    loc.new_attr::<i64>().shape(()).create(name)?.write_scalar(&v)?;
+    Ok(())
+}
+
+fn group(parent: &hdf5::Group, name: &str) -> Result<hdf5::Group> {
+    // no timestamps in object headers: the same seed gives byte-identical files
+    Ok(parent.create_group_builder().obj_track_times(false).create(name)?)
+}
+
+fn flat<const K: usize>(rows: &[[f64; K]]) -> Result<Array2<f64>> {
+    Ok(Array2::from_shape_vec((rows.len(), K), rows.iter().flatten().copied().collect())?)
+}
+
+fn write_task_file(path: &Path, task: &TaskInfo, demos: &[SynthDemo], size: usize, opts: &SynthOptions) -> Result<()> {
+    let attrs = opts.variant == SynthVariant::Released;
+    let fixed = opts.fixed_strings;
+    write_atomic(path, |tmp| {
+        let f = hdf5::File::create(tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
+        let data = group(&f, "data")?;
+        if attrs {
+            str_attr(&data, "bddl_file_name", &format!("libero/libero/bddl_files/{}/{}.bddl", task.suite, task.task_name), fixed)?;
+            str_attr(&data, "env_args", &env_args(task, size), fixed)?;
+            str_attr(&data, "env_name", env_name(&task.task_name), fixed)?;
+            str_attr(&data, "macros_image_convention", "opengl", fixed)?;
+            i64_attr(&data, "num_demos", demos.len() as i64)?;
+            str_attr(&data, "problem_info", &problem_info(task), fixed)?;
+            str_attr(&data, "tag", "libero-v1", fixed)?;
+            i64_attr(&data, "total", demos.iter().map(|d| d.len() as i64).sum())?;
+        }
+        for d in demos {
+            let t = d.len();
+            let g = group(&data, &format!("demo_{}", d.index))?;
+            let ds = |g: &hdf5::Group| g.new_dataset_builder();
+            ds(&g).with_data(&flat(&d.actions)?).create("actions")?;
+            let mut last = Array1::<u8>::zeros(t);
+            last[t - 1] = 1;
+            ds(&g).with_data(&last).create("dones")?;
+            let obs = group(&g, "obs")?;
+            let img = |v: &[u8]| Array4::from_shape_vec((t, size, size, 3), v.to_vec());
+            ds(&obs).with_data(&img(&d.agentview)?).create("agentview_rgb")?;
+            ds(&obs).with_data(&flat(&d.ee_ori)?).create("ee_ori")?;
+            ds(&obs).with_data(&flat(&d.ee_pos)?).create("ee_pos")?;
+            let ee_states: Vec<[f64; 6]> = d
+                .ee_pos
+                .iter()
+                .zip(&d.ee_ori)
+                .map(|(p, o)| [p[0], p[1], p[2], o[0], o[1], o[2]])
+                .collect();
+            ds(&obs).with_data(&flat(&ee_states)?).create("ee_states")?;
+            ds(&obs).with_data(&img(&d.eye_in_hand)?).create("eye_in_hand_rgb")?;
+            ds(&obs).with_data(&flat(&d.gripper)?).create("gripper_states")?;
+            ds(&obs).with_data(&flat(&d.joints)?).create("joint_states")?;
+            ds(&g).with_data(&last).create("rewards")?;
+            ds(&g).with_data(&flat(&d.robot_states)?).create("robot_states")?;
+            let s = d.states[0].len();
+            let states = Array2::from_shape_vec((t, s), d.states.iter().flatten().copied().collect())?;
+            ds(&g).with_data(&states).create("states")?;
+            if attrs {
+                g.new_attr_builder()
+                    .with_data(&Array1::from_vec(d.states[0].clone()))
+                    .create("init_state")?;
+                str_attr(&g, "model_file", &model_file(task, d), fixed)?;
+                i64_attr(&g, "num_samples", t as i64)?;
+            }
+        }
+        f.close()?;
+        Ok(())
+    })
+}
