@@ -29,7 +29,7 @@ use super::libero::{list_task_files, read_int_attr, read_string_attr, Flip, Task
 use super::preprocess::preprocess_rgb;
 use crate::checkpoint::{kind, LjepaFile};
 use crate::models::videosaur::VideoSaur;
-use crate::util::{seeded_normal, sha256_file, write_bytes_atomic};
+use crate::util::{seeded_normal, sha256_file};
 
 pub const OUTPUT_FORMAT: &str = "ljepa-slots";
 pub const MANIFEST_FORMAT: &str = "ljepa-slots-manifest";
@@ -196,6 +196,31 @@ fn remove_stale_temps(path: &Path) {
                 tracing::info!(file = %e.path().display(), "removing a temporary left by an interrupted run");
                 let _ = fs::remove_file(e.path());
             }
+        }
+    }
+}
+
+/// Removes temporaries of `path` whose writer is gone: on this machine, a process that no
+/// longer exists; on another machine (a shard elsewhere), anything older than an hour. Several
+/// shards may build the manifest at the same moment, so live writers' files must stay.
+fn remove_dead_temps(path: &Path) {
+    let (Some(dir), Some(name)) = (path.parent(), path.file_name()) else { return };
+    let prefix = format!(".{}.", name.to_string_lossy());
+    let host = hostname();
+    let Ok(rd) = fs::read_dir(dir) else { return };
+    for e in rd.flatten() {
+        let n = e.file_name().to_string_lossy().into_owned();
+        let Some(mid) = n.strip_prefix(&prefix).and_then(|r| r.strip_suffix(".tmp")) else { continue };
+        let dead = match mid.rsplit_once('.') {
+            Some((h, pid)) if h == host => !Path::new(&format!("/proc/{pid}")).exists(),
+            _ => e
+                .metadata()
+                .and_then(|m| m.modified())
+                .map(|t| t.elapsed().map(|a| a > Duration::from_secs(3600)).unwrap_or(false))
+                .unwrap_or(false),
+        };
+        if dead {
+            let _ = fs::remove_file(e.path());
         }
     }
 }
@@ -397,16 +422,7 @@ impl Job<'_> {
         self.write_output(out_path, rel, &source_sha, &task, &outs)?;
         self.timings.write += tw.elapsed().as_secs_f64();
         // The partial files are only removed after the final output is in place.
-        let _ = fs::remove_dir_all(&partial);
-        // and the folders above it, once empty (remove_dir refuses non-empty ones)
-        let root = self.opts.out.join(PARTIAL_DIR);
-        let mut dir = partial.parent();
-        while let Some(d) = dir {
-            if !d.starts_with(&root) || fs::remove_dir(d).is_err() {
-                break;
-            }
-            dir = d.parent();
-        }
+        remove_partial(&self.opts.out, rel);
         Ok(())
     }
 
@@ -486,6 +502,23 @@ impl Job<'_> {
     }
 }
 
+/// Removes the per-demo files of a finished task, and the folders above them once empty.
+fn remove_partial(out: &Path, rel: &str) {
+    let root = out.join(PARTIAL_DIR);
+    let partial = root.join(rel.trim_end_matches(".hdf5"));
+    if partial.exists() {
+        let _ = fs::remove_dir_all(&partial);
+    }
+    let mut dir = partial.parent();
+    while let Some(d) = dir {
+        // remove_dir refuses non-empty folders, which belong to unfinished tasks
+        if !d.starts_with(&root) || fs::remove_dir(d).is_err() {
+            break;
+        }
+        dir = d.parent();
+    }
+}
+
 /// A finished demo from the per-demo cache, when it was made with the same settings.
 fn read_cache(path: &Path, key: &str, frames: usize) -> Result<Option<Vec<f32>>> {
     if !path.exists() {
@@ -554,6 +587,8 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
             match read_job_key(&out_path) {
                 Ok(k) if k == key => {
                     summary.tasks_skipped += 1;
+                    // a run killed between the rename and the clean-up leaves the demo files
+                    remove_partial(&opts.out, &rel_string(&opts.data, path));
                     tracing::debug!(file = %out_path.display(), "already done");
                 }
                 Ok(k) => summary.failed.push((
@@ -627,6 +662,7 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
         bar.set_message(rel.clone());
         let t0 = Instant::now();
         let before = summary.frames_encoded;
+        let resumed_before = summary.demos_resumed;
         match job.process_task(path, &rel, out_path, &mut summary) {
             Ok(()) => {
                 summary.tasks_done += 1;
@@ -635,6 +671,7 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
                     tracing::info!(
                         file = %rel,
                         frames = summary.frames_encoded - before,
+                        resumed_demos = summary.demos_resumed - resumed_before,
                         seconds = format!("{secs:.1}"),
                         "task done"
                     )
@@ -804,7 +841,15 @@ pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) 
     let path = out.join(MANIFEST_NAME);
     let mut text = serde_json::to_string_pretty(&manifest)?;
     text.push('\n');
-    write_bytes_atomic(&path, text.as_bytes())?;
+    remove_dead_temps(&path);
+    let tmp = temp_sibling(&path);
+    let written = fs::write(&tmp, text.as_bytes())
+        .and_then(|_| fs::File::open(&tmp)?.sync_all())
+        .and_then(|_| fs::rename(&tmp, &path));
+    if let Err(e) = written {
+        let _ = fs::remove_file(&tmp);
+        bail!("{}: cannot write ({e})", path.display());
+    }
     tracing::info!(file = %path.display(), tasks = files.len(), demos = n_demos, "manifest written");
     Ok(path)
 }
