@@ -137,6 +137,9 @@ pub struct Summary {
     pub frames_encoded: usize,
     pub seconds: f64,
     pub frames_per_second: f64,
+    /// CPU time of this process over the work loop (user + system), to tell a slow machine from
+    /// a shared one: on an idle machine it is close to seconds × cores used.
+    pub cpu_seconds: f64,
     pub timings: Timings,
     pub failed: Vec<(String, String)>,
     pub manifest: Option<String>,
@@ -198,6 +201,17 @@ fn remove_stale_temps(path: &Path) {
             }
         }
     }
+}
+
+/// User + system CPU seconds of this process so far (Linux /proc; 0 elsewhere).
+fn process_cpu_seconds() -> f64 {
+    let Ok(stat) = fs::read_to_string("/proc/self/stat") else { return 0.0 };
+    // fields after the parenthesised command name; utime and stime are fields 14 and 15
+    let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r) else { return 0.0 };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
+    // field 3 is f[0] here; the clock tick is 100 Hz on every Linux configuration we target
+    (ticks(11) + ticks(12)) / 100.0
 }
 
 /// Removes temporaries of `path` whose writer is gone: on this machine, a process that no
@@ -370,10 +384,12 @@ impl Job<'_> {
             let frames = kept_frames(d.len, k, o);
             let noise_seed = demo_seed(self.opts.seed, rel, d.index);
             let cache = partial.join(format!("demo_{}.safetensors", d.index));
-            let td = Instant::now();
-            let demo = task.read_demo(d, &frames, self.opts.flip)?;
-            self.timings.decode += td.elapsed().as_secs_f64();
             let cached = read_cache(&cache, &cache_key, frames.len())?;
+            // a demo finished by an earlier (killed) run needs its actions and proprio, not its images
+            let image_frames: &[usize] = if cached.is_some() { &[] } else { &frames };
+            let td = Instant::now();
+            let demo = task.read_demo(d, image_frames, self.opts.flip)?;
+            self.timings.decode += td.elapsed().as_secs_f64();
             let slots = match cached {
                 Some(s) => {
                     summary.demos_resumed += 1;
@@ -657,6 +673,7 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
     };
     drop(encoder_file);
     let loop_start = Instant::now();
+    let cpu_start = process_cpu_seconds();
     for (path, out_path) in &pending {
         let rel = rel_string(&opts.data, path);
         bar.set_message(rel.clone());
@@ -686,6 +703,7 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
     bar.finish_and_clear();
     // throughput over the work loop (model load and listing excluded)
     let loop_secs = loop_start.elapsed().as_secs_f64();
+    summary.cpu_seconds = process_cpu_seconds() - cpu_start;
     summary.timings = job.timings.clone();
     summary.seconds = start.elapsed().as_secs_f64();
     summary.frames_per_second = if loop_secs > 0.0 {
@@ -868,8 +886,14 @@ pub fn report(s: &Summary) -> Result<()> {
         s.failed.len()
     );
     eprintln!(
-        "  demos encoded {} (+{} resumed from partial files), frames {} in {:.1} s: {:.2} frames/s",
-        s.demos_encoded, s.demos_resumed, s.frames_encoded, s.seconds, s.frames_per_second
+        "  demos encoded {} (+{} resumed from partial files), frames {} in {:.1} s: {:.2} frames/s ({:.1} CPU-s, {:.2} CPU-s/frame)",
+        s.demos_encoded,
+        s.demos_resumed,
+        s.frames_encoded,
+        s.seconds,
+        s.frames_per_second,
+        s.cpu_seconds,
+        s.cpu_seconds / s.frames_encoded.max(1) as f64
     );
     eprintln!(
         "  time: hash {:.1}s ({:.0}%), decode {:.1}s ({:.0}%), preprocess {:.1}s ({:.0}%), backbone {:.1}s ({:.0}%), slot attention {:.1}s ({:.0}%), write {:.1}s ({:.0}%)",
