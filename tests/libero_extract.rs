@@ -387,3 +387,25 @@ fn kill_9_at_any_moment_then_resume_gives_identical_outputs() {
     assert!(stray.is_empty(), "temporaries left behind: {stray:?}");
     assert_same_tree(&reference, &out);
 }
+
+#[test]
+fn openvla_re_renders_extract_with_their_demo_numbers() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let (ok, _, err) = common::run_ljepa(&[
+        "synth", "--out", data.to_str().unwrap(), "--tasks", "1", "--demos", "5", "--variant", "openvla",
+        "--min-steps", "8", "--max-steps", "12", "--image-size", "64",
+    ]);
+    assert!(ok, "{err}");
+    let out = dir.path().join("out");
+    let (ok, err) = extract(&data, &out, &["--flip", "rotate180"]);
+    assert!(ok, "{err}");
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+    let t = &m["tasks"][0];
+    // demos 0, 1, 2, 4, 5 (3 was dropped by the re-render): the last one by number is the test demo
+    assert_eq!(t["train"], serde_json::json!([0, 1, 2, 4]));
+    assert_eq!(t["test"], serde_json::json!([5]));
+    assert_eq!(t["language_stored"], "");
+    assert_eq!(m["flip"], "rotate180");
+}

@@ -650,7 +650,7 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
         let b = ProgressBar::with_draw_target(Some(total_frames), ProgressDrawTarget::stderr());
         b.set_style(
             ProgressStyle::with_template(
-                "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} frames  {per_sec}  ETA {eta}  {msg}",
+                "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} frames  {per_sec}  ETA {eta}  {wide_msg}",
             )
             .expect("template"),
         );
@@ -886,7 +886,7 @@ pub fn report(s: &Summary) -> Result<()> {
         s.failed.len()
     );
     eprintln!(
-        "  demos encoded {} (+{} resumed from partial files), frames {} in {:.1} s: {:.2} frames/s ({:.1} CPU-s, {:.2} CPU-s/frame)",
+        "  demos encoded {} (+{} resumed from partial files), frames {} in {:.1} s: {:.2} frames/s ({:.1} CPU-s, {:.3} CPU-s/frame)",
         s.demos_encoded,
         s.demos_resumed,
         s.frames_encoded,
