@@ -174,7 +174,8 @@ fn slots_equal_the_encoder_run_directly() {
             .unwrap()
             .unsqueeze(0)
             .unwrap();
-        let noise = seeded_normal(demo_seed(7, &rel, d.index), &[1, c.num_slots, c.slot_dim], &Device::Cpu).unwrap();
+        let name = src.file_name().unwrap().to_str().unwrap();
+        let noise = seeded_normal(demo_seed(7, name, d.index), &[1, c.num_slots, c.slot_dim], &Device::Cpu).unwrap();
         let want = model.encode(&x, &noise, EncodeOptions::default()).unwrap().slots.squeeze(0).unwrap();
         let got: Array3<f32> = o.dataset(&format!("data/{}/slots", d.key)).unwrap().read().unwrap();
         let want = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
@@ -188,6 +189,9 @@ fn slots_equal_the_encoder_run_directly() {
     let a: Vec<f32> = o.dataset("data/demo_0/slots").unwrap().read_raw().unwrap();
     let b: Vec<f32> = hdf5::File::open(out2.join(&rel)).unwrap().dataset("data/demo_0/slots").unwrap().read_raw().unwrap();
     assert_ne!(a, b);
+    // the output folder may not be the data folder
+    let (ok, err) = extract(&data, &data, &[]);
+    assert!(!ok && err.contains("is the data folder"), "{err}");
 }
 
 #[test]

@@ -160,9 +160,11 @@ pub fn test_count(n: usize) -> usize {
     ((n as f64 * TEST_FRACTION).ceil() as usize).min(n - 1)
 }
 
-/// The slot-init seed of one demo, from (seed, task file, demo number) only.
-pub fn demo_seed(seed: u64, task_rel: &str, demo_index: usize) -> u64 {
-    let h = Sha256::digest(format!("ljepa-extract/{seed}/{task_rel}/{demo_index}").as_bytes());
+/// The slot-init seed of one demo, from (seed, task file name, demo number) only. The file name
+/// (not the path) identifies the task, so the same demo gets the same slots however the data
+/// folder is laid out or sharded.
+pub fn demo_seed(seed: u64, task_file_name: &str, demo_index: usize) -> u64 {
+    let h = Sha256::digest(format!("ljepa-extract/{seed}/{task_file_name}/{demo_index}").as_bytes());
     u64::from_le_bytes(h[..8].try_into().expect("8 bytes"))
 }
 
@@ -378,11 +380,13 @@ impl Job<'_> {
             fs::remove_dir_all(&partial).with_context(|| format!("{}: cannot clear", partial.display()))?;
         }
         fs::create_dir_all(&partial).with_context(|| format!("{}: cannot create", partial.display()))?;
-        let cache_key = self.cache_key();
+        // the source hash is part of the key: a re-downloaded file never reuses old demos
+        let cache_key = format!("{}|source={source_sha}", self.cache_key());
+        let file_name = path.file_name().unwrap_or_default().to_string_lossy().into_owned();
         let mut outs = vec![];
         for d in &task.demos {
             let frames = kept_frames(d.len, k, o);
-            let noise_seed = demo_seed(self.opts.seed, rel, d.index);
+            let noise_seed = demo_seed(self.opts.seed, &file_name, d.index);
             let cache = partial.join(format!("demo_{}.safetensors", d.index));
             let cached = read_cache(&cache, &cache_key, frames.len())?;
             // a demo finished by an earlier (killed) run needs its actions and proprio, not its images
@@ -575,10 +579,20 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
     let start = Instant::now();
     let files = list_task_files(&opts.data)?;
     ensure!(!files.is_empty(), "{}: no .hdf5 task files (looked in it and its subfolders)", opts.data.display());
-    if opts.out.starts_with(&opts.data) && opts.out != opts.data {
-        tracing::warn!("the output folder is inside the data folder; its files will not be taken as inputs only if they sit deeper than one level");
-    }
     fs::create_dir_all(&opts.out).with_context(|| format!("{}: cannot create", opts.out.display()))?;
+    // Outputs mirror the inputs' relative paths, so the two folders must differ, and outputs
+    // inside the data folder must not be taken for inputs.
+    let (data_abs, out_abs) = (fs::canonicalize(&opts.data)?, fs::canonicalize(&opts.out)?);
+    ensure!(
+        data_abs != out_abs,
+        "--out {} is the data folder; outputs would replace the inputs",
+        opts.out.display()
+    );
+    let files: Vec<PathBuf> = files
+        .into_iter()
+        .filter(|p| fs::canonicalize(p).map(|c| !c.starts_with(&out_abs)).unwrap_or(true))
+        .collect();
+    ensure!(!files.is_empty(), "{}: no task files outside the output folder", opts.data.display());
     let encoder_file = LjepaFile::open_kind(&opts.encoder, kind::VIDEOSAUR_ENCODER, &Device::Cpu)?;
     let key = JobKey {
         encoder_sha256: sha256_file(&opts.encoder)?,
