@@ -28,8 +28,19 @@ fn synth(dir: &Path, tasks: usize) -> PathBuf {
     let data = dir.join("data");
     let t = tasks.to_string();
     let (ok, _, err) = common::run_ljepa(&[
-        "synth", "--out", data.to_str().unwrap(), "--tasks", &t, "--demos", "11", "--seed", "1",
-        "--min-steps", "9", "--max-steps", "26",
+        "synth",
+        "--out",
+        data.to_str().unwrap(),
+        "--tasks",
+        &t,
+        "--demos",
+        "11",
+        "--seed",
+        "1",
+        "--min-steps",
+        "9",
+        "--max-steps",
+        "26",
     ]);
     assert!(ok, "{err}");
     data
@@ -37,8 +48,16 @@ fn synth(dir: &Path, tasks: usize) -> PathBuf {
 
 fn extract_args<'a>(data: &'a Path, out: &'a Path, extra: &[&'a str]) -> Vec<String> {
     let mut v: Vec<String> = [
-        "extract", "--encoder", encoder().to_str().unwrap(), "--data", data.to_str().unwrap(), "--out",
-        out.to_str().unwrap(), "--no-progress", "--batch", "5",
+        "extract",
+        "--encoder",
+        encoder().to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-progress",
+        "--batch",
+        "5",
     ]
     .iter()
     .map(|s| s.to_string())
@@ -61,7 +80,10 @@ fn tree(dir: &Path) -> BTreeMap<String, Vec<u8>> {
             if p.is_dir() {
                 walk(root, &p, out);
             } else {
-                out.insert(p.strip_prefix(root).unwrap().display().to_string(), std::fs::read(&p).unwrap());
+                out.insert(
+                    p.strip_prefix(root).unwrap().display().to_string(),
+                    std::fs::read(&p).unwrap(),
+                );
             }
         }
     }
@@ -72,9 +94,18 @@ fn tree(dir: &Path) -> BTreeMap<String, Vec<u8>> {
 
 fn assert_same_tree(a: &Path, b: &Path) {
     let (ta, tb) = (tree(a), tree(b));
-    assert_eq!(ta.keys().collect::<Vec<_>>(), tb.keys().collect::<Vec<_>>(), "different files");
+    assert_eq!(
+        ta.keys().collect::<Vec<_>>(),
+        tb.keys().collect::<Vec<_>>(),
+        "different files"
+    );
     for (k, v) in &ta {
-        assert!(v == &tb[k], "{k} differs between {} and {}", a.display(), b.display());
+        assert!(
+            v == &tb[k],
+            "{k} differs between {} and {}",
+            a.display(),
+            b.display()
+        );
     }
 }
 
@@ -141,10 +172,18 @@ fn outputs_and_manifest_per_h5py() {
     let out = dir.path().join("out");
     let (ok, err) = extract(&data, &out, &[]);
     assert!(ok, "{err}");
-    assert!(err.contains("frames/s") && err.contains("backbone"), "no summary: {err}");
+    assert!(
+        err.contains("frames/s") && err.contains("backbone"),
+        "no summary: {err}"
+    );
     let script = dir.path().join("check.py");
     std::fs::write(&script, OUTPUT_CHECK).unwrap();
-    let o = Command::new(common::python()).arg(&script).arg(&data).arg(&out).output().unwrap();
+    let o = Command::new(common::python())
+        .arg(&script)
+        .arg(&data)
+        .arg(&out)
+        .output()
+        .unwrap();
     assert!(
         o.status.success(),
         "h5py check failed:\n{}{}",
@@ -161,7 +200,12 @@ fn slots_equal_the_encoder_run_directly() {
     let out = dir.path().join("out");
     let (ok, err) = extract(&data, &out, &["--seed", "7"]);
     assert!(ok, "{err}");
-    let src = std::fs::read_dir(data.join("libero_10")).unwrap().next().unwrap().unwrap().path();
+    let src = std::fs::read_dir(data.join("libero_10"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
     let rel = src.strip_prefix(&data).unwrap().display().to_string();
     let task = TaskFile::open(&src).unwrap();
     let model = VideoSaur::load(&encoder(), &Device::Cpu).unwrap();
@@ -170,16 +214,41 @@ fn slots_equal_the_encoder_run_directly() {
     for d in [&task.demos[0], &task.demos[10]] {
         let frames = kept_frames(d.len, 4, 0);
         let demo = task.read_demo(d, &frames, Flip::Vertical).unwrap();
-        let x = preprocess_rgb(&demo.rgb, (frames.len(), 128, 128), c.image_size, c.image_mean, c.image_std, &Device::Cpu)
-            .unwrap()
-            .unsqueeze(0)
-            .unwrap();
+        let x = preprocess_rgb(
+            &demo.rgb,
+            (frames.len(), 128, 128),
+            c.image_size,
+            c.image_mean,
+            c.image_std,
+            &Device::Cpu,
+        )
+        .unwrap()
+        .unsqueeze(0)
+        .unwrap();
         let name = src.file_name().unwrap().to_str().unwrap();
-        let noise = seeded_normal(demo_seed(7, name, d.index), &[1, c.num_slots, c.slot_dim], &Device::Cpu).unwrap();
-        let want = model.encode(&x, &noise, EncodeOptions::default()).unwrap().slots.squeeze(0).unwrap();
-        let got: Array3<f32> = o.dataset(&format!("data/{}/slots", d.key)).unwrap().read().unwrap();
+        let noise = seeded_normal(
+            demo_seed(7, name, d.index),
+            &[1, c.num_slots, c.slot_dim],
+            &Device::Cpu,
+        )
+        .unwrap();
+        let want = model
+            .encode(&x, &noise, EncodeOptions::default())
+            .unwrap()
+            .slots
+            .squeeze(0)
+            .unwrap();
+        let got: Array3<f32> = o
+            .dataset(&format!("data/{}/slots", d.key))
+            .unwrap()
+            .read()
+            .unwrap();
         let want = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let diff = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        let diff = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
         assert_eq!(got.len(), want.len());
         assert!(diff < 1e-5, "{}: slots differ by {diff}", d.key);
     }
@@ -187,7 +256,12 @@ fn slots_equal_the_encoder_run_directly() {
     let out2 = dir.path().join("out2");
     assert!(extract(&data, &out2, &["--seed", "8"]).0);
     let a: Vec<f32> = o.dataset("data/demo_0/slots").unwrap().read_raw().unwrap();
-    let b: Vec<f32> = hdf5::File::open(out2.join(&rel)).unwrap().dataset("data/demo_0/slots").unwrap().read_raw().unwrap();
+    let b: Vec<f32> = hdf5::File::open(out2.join(&rel))
+        .unwrap()
+        .dataset("data/demo_0/slots")
+        .unwrap()
+        .read_raw()
+        .unwrap();
     assert_ne!(a, b);
     // the output folder may not be the data folder
     let (ok, err) = extract(&data, &data, &[]);
@@ -207,8 +281,15 @@ fn shards_partition_every_file_exactly_once() {
             assert!(seen.iter().all(|&c| c == 1), "n={n} N={count}: {seen:?}");
         }
     }
-    assert!("3/3".parse::<Shard>().is_err() && "1/0".parse::<Shard>().is_err() && "x".parse::<Shard>().is_err());
-    assert_eq!("2/5".parse::<Shard>().unwrap(), Shard { index: 2, count: 5 });
+    assert!(
+        "3/3".parse::<Shard>().is_err()
+            && "1/0".parse::<Shard>().is_err()
+            && "x".parse::<Shard>().is_err()
+    );
+    assert_eq!(
+        "2/5".parse::<Shard>().unwrap(),
+        Shard { index: 2, count: 5 }
+    );
     assert_eq!(test_count(50), 5);
     assert_eq!(test_count(11), 2);
     assert_eq!(test_count(1), 0);
@@ -222,7 +303,10 @@ fn shards_partition_every_file_exactly_once() {
     let out = dir.path().join("sharded");
     let (ok, err) = extract(&data, &out, &["--shard", "1/2"]);
     assert!(ok, "{err}");
-    assert!(!out.join("manifest.json").exists(), "manifest written before all shards finished");
+    assert!(
+        !out.join("manifest.json").exists(),
+        "manifest written before all shards finished"
+    );
     let outputs = |d: &Path| tree(d).keys().filter(|k| k.ends_with(".hdf5")).count();
     assert_eq!(outputs(&out), 1);
     let (ok, err) = extract(&data, &out, &["--shard", "0/2"]);
@@ -236,9 +320,15 @@ fn shards_partition_every_file_exactly_once() {
 fn bad_files_are_reported_and_skipped() {
     let dir = tempfile::tempdir().unwrap();
     let data = synth(dir.path(), 2);
-    let bad1 = data.join("libero_90/KITCHEN_SCENE1_open_the_bottom_drawer_of_the_cabinet_demo.hdf5");
+    let bad1 =
+        data.join("libero_90/KITCHEN_SCENE1_open_the_bottom_drawer_of_the_cabinet_demo.hdf5");
     std::fs::write(&bad1, b"truncated download").unwrap();
-    let good = std::fs::read_dir(data.join("libero_10")).unwrap().next().unwrap().unwrap().path();
+    let good = std::fs::read_dir(data.join("libero_10"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
     let bad2 = data.join("libero_90/KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5");
     std::fs::copy(&good, &bad2).unwrap();
     // edited in a child process, for the same reason as in `synth`
@@ -252,8 +342,14 @@ fn bad_files_are_reported_and_skipped() {
     let (ok, err) = extract(&data, &out, &[]);
     assert!(!ok, "must exit non-zero");
     assert!(err.contains("2 task file(s) failed"), "{err}");
-    assert!(err.contains("KITCHEN_SCENE1_open_the_bottom_drawer_of_the_cabinet_demo.hdf5"), "{err}");
-    assert!(err.contains("KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5") && err.contains("data/demo_4"), "{err}");
+    assert!(
+        err.contains("KITCHEN_SCENE1_open_the_bottom_drawer_of_the_cabinet_demo.hdf5"),
+        "{err}"
+    );
+    assert!(
+        err.contains("KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5") && err.contains("data/demo_4"),
+        "{err}"
+    );
     let t = tree(&out);
     let done: Vec<&String> = t.keys().filter(|k| k.ends_with(".hdf5")).collect();
     assert_eq!(done.len(), 2, "the good files must be processed: {done:?}");
@@ -278,7 +374,11 @@ fn finished_files_are_kept_unless_forced_and_settings_never_mix() {
     let mtime = std::fs::metadata(&f).unwrap().modified().unwrap();
     let (ok, err) = extract(&data, &out, &[]);
     assert!(ok && err.contains("0 done now, 1 already done"), "{err}");
-    assert_eq!(std::fs::metadata(&f).unwrap().modified().unwrap(), mtime, "a finished file was rewritten");
+    assert_eq!(
+        std::fs::metadata(&f).unwrap().modified().unwrap(),
+        mtime,
+        "a finished file was rewritten"
+    );
     let (ok, err) = extract(&data, &out, &["--force"]);
     assert!(ok && err.contains("1 done now"), "{err}");
     assert_eq!(tree(&out), first, "a forced redo must give the same bytes");
@@ -315,14 +415,20 @@ fn strip_ansi(s: &str) -> String {
 fn wait_for(what: &str, mut cond: impl FnMut() -> bool) {
     let start = Instant::now();
     while !cond() {
-        assert!(start.elapsed() < Duration::from_secs(120), "gave up waiting for {what}");
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "gave up waiting for {what}"
+        );
         std::thread::sleep(Duration::from_millis(5));
     }
 }
 
 /// SIGKILL (`kill -9`); panics if the child had already finished, which would void the test.
 fn kill9(mut c: Child, when: &str) {
-    assert!(c.try_wait().unwrap().is_none(), "the run finished before the kill {when}");
+    assert!(
+        c.try_wait().unwrap().is_none(),
+        "the run finished before the kill {when}"
+    );
     c.kill().unwrap();
     let st = c.wait().unwrap();
     assert!(!st.success(), "killed run reported success");
@@ -341,14 +447,20 @@ fn kill_9_at_any_moment_then_resume_gives_identical_outputs() {
         if !out.exists() {
             return 0;
         }
-        tree(out).keys().filter(|k| k.ends_with(".hdf5") && !k.starts_with(".partial")).count()
+        tree(out)
+            .keys()
+            .filter(|k| k.ends_with(".hdf5") && !k.starts_with(".partial"))
+            .count()
     };
     let partials = |out: &Path| -> usize {
         let p = out.join(".partial");
         if !p.exists() {
             return 0;
         }
-        tree(&p).keys().filter(|k| k.ends_with(".safetensors")).count()
+        tree(&p)
+            .keys()
+            .filter(|k| k.ends_with(".safetensors"))
+            .count()
     };
     // 1. killed in the middle of the first task file, after some demos are finished
     let log = dir.path().join("log.txt");
@@ -360,7 +472,10 @@ fn kill_9_at_any_moment_then_resume_gives_identical_outputs() {
     // 2. resumed, killed right after the first task file went into place
     let c = spawn(&data, &out, 40, &log);
     wait_for("the first finished task file", || {
-        finished(&out) >= 1 && std::fs::read_to_string(&log).unwrap_or_default().contains("task done")
+        finished(&out) >= 1
+            && std::fs::read_to_string(&log)
+                .unwrap_or_default()
+                .contains("task done")
     });
     kill9(c, "after the first task");
     // the demos finished before the first kill were taken over, not encoded again
@@ -372,7 +487,10 @@ fn kill_9_at_any_moment_then_resume_gives_identical_outputs() {
         .and_then(|r| r.split_whitespace().next())
         .and_then(|n| n.parse().ok())
         .unwrap_or_else(|| panic!("no task-done line in {text}"));
-    assert!(resumed >= kept.min(11) && resumed > 0, "resumed {resumed} of {kept} finished demos");
+    assert!(
+        resumed >= kept.min(11) && resumed > 0,
+        "resumed {resumed} of {kept} finished demos"
+    );
     // 3. resumed, killed at arbitrary moments (partial writes of demos or outputs included)
     for ms in [150u64, 420, 90] {
         let c = spawn(&data, &out, 40, &log);
@@ -387,7 +505,10 @@ fn kill_9_at_any_moment_then_resume_gives_identical_outputs() {
     assert!(ok, "{err}");
     assert!(err.contains("already done"), "{err}");
     assert!(!out.join(".partial").exists(), "partial files left behind");
-    let stray: Vec<String> = tree(&out).into_keys().filter(|k| k.ends_with(".tmp")).collect();
+    let stray: Vec<String> = tree(&out)
+        .into_keys()
+        .filter(|k| k.ends_with(".tmp"))
+        .collect();
     assert!(stray.is_empty(), "temporaries left behind: {stray:?}");
     assert_same_tree(&reference, &out);
 }
@@ -397,8 +518,21 @@ fn openvla_re_renders_extract_with_their_demo_numbers() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
     let (ok, _, err) = common::run_ljepa(&[
-        "synth", "--out", data.to_str().unwrap(), "--tasks", "1", "--demos", "5", "--variant", "openvla",
-        "--min-steps", "8", "--max-steps", "12", "--image-size", "64",
+        "synth",
+        "--out",
+        data.to_str().unwrap(),
+        "--tasks",
+        "1",
+        "--demos",
+        "5",
+        "--variant",
+        "openvla",
+        "--min-steps",
+        "8",
+        "--max-steps",
+        "12",
+        "--image-size",
+        "64",
     ]);
     assert!(ok, "{err}");
     let out = dir.path().join("out");

@@ -119,8 +119,19 @@ fn check_schema(fixed: bool) {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("synth");
     let mut args = vec![
-        "synth", "--out", out.to_str().unwrap(), "--tasks", "2", "--demos", "11", "--min-steps", "5",
-        "--max-steps", "12", "--seed", "0",
+        "synth",
+        "--out",
+        out.to_str().unwrap(),
+        "--tasks",
+        "2",
+        "--demos",
+        "11",
+        "--min-steps",
+        "5",
+        "--max-steps",
+        "12",
+        "--seed",
+        "0",
     ];
     if fixed {
         args.push("--fixed-strings");
@@ -160,15 +171,34 @@ fn synth_is_reproducible_and_seed_dependent() {
     let run = |name: &str, seed: &str| {
         let out = dir.path().join(name);
         let (ok, _, err) = common::run_ljepa(&[
-            "synth", "--out", out.to_str().unwrap(), "--tasks", "1", "--demos", "2", "--min-steps", "5",
-            "--max-steps", "9", "--seed", seed,
+            "synth",
+            "--out",
+            out.to_str().unwrap(),
+            "--tasks",
+            "1",
+            "--demos",
+            "2",
+            "--min-steps",
+            "5",
+            "--max-steps",
+            "9",
+            "--seed",
+            seed,
         ]);
         assert!(ok, "{err}");
-        let f = std::fs::read_dir(out.join("libero_10")).unwrap().next().unwrap().unwrap().path();
+        let f = std::fs::read_dir(out.join("libero_10"))
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap()
+            .path();
         std::fs::read(f).unwrap()
     };
     let a = run("a", "5");
-    assert!(a == run("b", "5"), "same seed must give byte-identical files");
+    assert!(
+        a == run("b", "5"),
+        "same seed must give byte-identical files"
+    );
     assert!(a != run("c", "6"), "another seed must give other demos");
 }
 

@@ -1,7 +1,9 @@
 //! The `ljepa` subcommands, as library functions over clap argument structs.
 
 pub mod encode;
+pub mod extract;
 pub mod inspect;
+pub mod synth;
 
 /// Logs to stderr through `tracing`; `RUST_LOG` sets the filter (default `info`).
 pub fn init_logging() {
@@ -12,5 +14,3 @@ pub fn init_logging() {
         .with_writer(std::io::stderr)
         .try_init();
 }
-pub mod extract;
-pub mod synth;

@@ -58,8 +58,14 @@ impl std::str::FromStr for Shard {
         let (i, n) = s
             .split_once('/')
             .ok_or_else(|| anyhow!("--shard {s}: expected I/N (0-based I, e.g. 0/4)"))?;
-        let index: usize = i.trim().parse().map_err(|_| anyhow!("--shard {s}: I is not a number"))?;
-        let count: usize = n.trim().parse().map_err(|_| anyhow!("--shard {s}: N is not a number"))?;
+        let index: usize = i
+            .trim()
+            .parse()
+            .map_err(|_| anyhow!("--shard {s}: I is not a number"))?;
+        let count: usize = n
+            .trim()
+            .parse()
+            .map_err(|_| anyhow!("--shard {s}: N is not a number"))?;
         ensure!(count > 0 && index < count, "--shard {s}: need 0 <= I < N");
         Ok(Self { index, count })
     }
@@ -164,7 +170,8 @@ pub fn test_count(n: usize) -> usize {
 /// (not the path) identifies the task, so the same demo gets the same slots however the data
 /// folder is laid out or sharded.
 pub fn demo_seed(seed: u64, task_file_name: &str, demo_index: usize) -> u64 {
-    let h = Sha256::digest(format!("ljepa-extract/{seed}/{task_file_name}/{demo_index}").as_bytes());
+    let h =
+        Sha256::digest(format!("ljepa-extract/{seed}/{task_file_name}/{demo_index}").as_bytes());
     u64::from_le_bytes(h[..8].try_into().expect("8 bytes"))
 }
 
@@ -192,7 +199,9 @@ fn temp_sibling(path: &Path) -> PathBuf {
 
 /// Removes temporaries that a killed run left for `path` (this shard owns the task file).
 fn remove_stale_temps(path: &Path) {
-    let (Some(dir), Some(name)) = (path.parent(), path.file_name()) else { return };
+    let (Some(dir), Some(name)) = (path.parent(), path.file_name()) else {
+        return;
+    };
     let prefix = format!(".{}.", name.to_string_lossy());
     if let Ok(rd) = fs::read_dir(dir) {
         for e in rd.flatten() {
@@ -207,9 +216,13 @@ fn remove_stale_temps(path: &Path) {
 
 /// User + system CPU seconds of this process so far (Linux /proc; 0 elsewhere).
 fn process_cpu_seconds() -> f64 {
-    let Ok(stat) = fs::read_to_string("/proc/self/stat") else { return 0.0 };
+    let Ok(stat) = fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
     // fields after the parenthesised command name; utime and stime are fields 14 and 15
-    let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r) else { return 0.0 };
+    let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r) else {
+        return 0.0;
+    };
     let f: Vec<&str> = rest.split_whitespace().collect();
     let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
     // field 3 is f[0] here; the clock tick is 100 Hz on every Linux configuration we target
@@ -220,19 +233,27 @@ fn process_cpu_seconds() -> f64 {
 /// longer exists; on another machine (a shard elsewhere), anything older than an hour. Several
 /// shards may build the manifest at the same moment, so live writers' files must stay.
 fn remove_dead_temps(path: &Path) {
-    let (Some(dir), Some(name)) = (path.parent(), path.file_name()) else { return };
+    let (Some(dir), Some(name)) = (path.parent(), path.file_name()) else {
+        return;
+    };
     let prefix = format!(".{}.", name.to_string_lossy());
     let host = hostname();
     let Ok(rd) = fs::read_dir(dir) else { return };
     for e in rd.flatten() {
         let n = e.file_name().to_string_lossy().into_owned();
-        let Some(mid) = n.strip_prefix(&prefix).and_then(|r| r.strip_suffix(".tmp")) else { continue };
+        let Some(mid) = n.strip_prefix(&prefix).and_then(|r| r.strip_suffix(".tmp")) else {
+            continue;
+        };
         let dead = match mid.rsplit_once('.') {
             Some((h, pid)) if h == host => !Path::new(&format!("/proc/{pid}")).exists(),
             _ => e
                 .metadata()
                 .and_then(|m| m.modified())
-                .map(|t| t.elapsed().map(|a| a > Duration::from_secs(3600)).unwrap_or(false))
+                .map(|t| {
+                    t.elapsed()
+                        .map(|a| a > Duration::from_secs(3600))
+                        .unwrap_or(false)
+                })
                 .unwrap_or(false),
         };
         if dead {
@@ -242,31 +263,50 @@ fn remove_dead_temps(path: &Path) {
 }
 
 fn str_attr(loc: &hdf5::Location, name: &str, value: &str) -> Result<()> {
-    let v: VarLenUnicode = value.parse().map_err(|e| anyhow!("attribute {name}: {e}"))?;
-    loc.new_attr::<VarLenUnicode>().shape(()).create(name)?.write_scalar(&v)?;
+    let v: VarLenUnicode = value
+        .parse()
+        .map_err(|e| anyhow!("attribute {name}: {e}"))?;
+    loc.new_attr::<VarLenUnicode>()
+        .shape(())
+        .create(name)?
+        .write_scalar(&v)?;
     Ok(())
 }
 
 fn i64_attr(loc: &hdf5::Location, name: &str, v: i64) -> Result<()> {
-    loc.new_attr::<i64>().shape(()).create(name)?.write_scalar(&v)?;
+    loc.new_attr::<i64>()
+        .shape(())
+        .create(name)?
+        .write_scalar(&v)?;
     Ok(())
 }
 
 fn u64_attr(loc: &hdf5::Location, name: &str, v: u64) -> Result<()> {
-    loc.new_attr::<u64>().shape(()).create(name)?.write_scalar(&v)?;
+    loc.new_attr::<u64>()
+        .shape(())
+        .create(name)?
+        .write_scalar(&v)?;
     Ok(())
 }
 
 fn group(parent: &hdf5::Group, name: &str) -> Result<hdf5::Group> {
     // no timestamps in object headers, so reruns write byte-identical files
-    Ok(parent.create_group_builder().obj_track_times(false).create(name)?)
+    Ok(parent
+        .create_group_builder()
+        .obj_track_times(false)
+        .create(name)?)
 }
 
 /// Reads the job key stored in an output file.
 pub fn read_job_key(path: &Path) -> Result<JobKey> {
     let f = hdf5::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
-    let fmt = read_string_attr(&f, "format").with_context(|| format!("{}: not an ljepa slot file", path.display()))?;
-    ensure!(fmt == OUTPUT_FORMAT, "{}: format is {fmt}, expected {OUTPUT_FORMAT}", path.display());
+    let fmt = read_string_attr(&f, "format")
+        .with_context(|| format!("{}: not an ljepa slot file", path.display()))?;
+    ensure!(
+        fmt == OUTPUT_FORMAT,
+        "{}: format is {fmt}, expected {OUTPUT_FORMAT}",
+        path.display()
+    );
     Ok(JobKey {
         encoder_sha256: read_string_attr(&f, "encoder_sha256")?,
         frameskip: read_int_attr(&f, "frameskip")? as usize,
@@ -304,7 +344,11 @@ struct Job<'a> {
 impl Job<'_> {
     fn model(&mut self) -> Result<&VideoSaur> {
         if self.model.is_none() {
-            let file = LjepaFile::open_kind(&self.opts.encoder, kind::VIDEOSAUR_ENCODER, &self.opts.device)?;
+            let file = LjepaFile::open_kind(
+                &self.opts.encoder,
+                kind::VIDEOSAUR_ENCODER,
+                &self.opts.device,
+            )?;
             self.model = Some(VideoSaur::from_file(&file, &self.opts.device)?);
         }
         Ok(self.model.as_ref().expect("loaded"))
@@ -332,7 +376,14 @@ impl Job<'_> {
         let t0 = Instant::now();
         let (n, (h, w)) = (demo.frames.len(), demo.hw);
         let cfg = self.model()?.cfg.clone();
-        let frames = preprocess_rgb(&demo.rgb, (n, h, w), cfg.image_size, cfg.image_mean, cfg.image_std, &device)?;
+        let frames = preprocess_rgb(
+            &demo.rgb,
+            (n, h, w),
+            cfg.image_size,
+            cfg.image_mean,
+            cfg.image_std,
+            &device,
+        )?;
         self.sync()?;
         let t1 = Instant::now();
         self.timings.preprocess += (t1 - t0).as_secs_f64();
@@ -356,7 +407,13 @@ impl Job<'_> {
         Ok(v)
     }
 
-    fn process_task(&mut self, path: &Path, rel: &str, out_path: &Path, summary: &mut Summary) -> Result<()> {
+    fn process_task(
+        &mut self,
+        path: &Path,
+        rel: &str,
+        out_path: &Path,
+        summary: &mut Summary,
+    ) -> Result<()> {
         let th = Instant::now();
         let source_sha = sha256_file(path)?;
         self.timings.hash += th.elapsed().as_secs_f64();
@@ -375,14 +432,24 @@ impl Job<'_> {
             );
         }
         remove_stale_temps(out_path);
-        let partial = self.opts.out.join(PARTIAL_DIR).join(rel.trim_end_matches(".hdf5"));
+        let partial = self
+            .opts
+            .out
+            .join(PARTIAL_DIR)
+            .join(rel.trim_end_matches(".hdf5"));
         if self.opts.force && partial.exists() {
-            fs::remove_dir_all(&partial).with_context(|| format!("{}: cannot clear", partial.display()))?;
+            fs::remove_dir_all(&partial)
+                .with_context(|| format!("{}: cannot clear", partial.display()))?;
         }
-        fs::create_dir_all(&partial).with_context(|| format!("{}: cannot create", partial.display()))?;
+        fs::create_dir_all(&partial)
+            .with_context(|| format!("{}: cannot create", partial.display()))?;
         // the source hash is part of the key: a re-downloaded file never reuses old demos
         let cache_key = format!("{}|source={source_sha}", self.cache_key());
-        let file_name = path.file_name().unwrap_or_default().to_string_lossy().into_owned();
+        let file_name = path
+            .file_name()
+            .unwrap_or_default()
+            .to_string_lossy()
+            .into_owned();
         let mut outs = vec![];
         for d in &task.demos {
             let frames = kept_frames(d.len, k, o);
@@ -400,16 +467,23 @@ impl Job<'_> {
                     s
                 }
                 None => {
-                    let s = self
-                        .encode(&demo, noise_seed)
-                        .with_context(|| format!("{}: data/{}: encoding failed", path.display(), d.key))?;
+                    let s = self.encode(&demo, noise_seed).with_context(|| {
+                        format!("{}: data/{}: encoding failed", path.display(), d.key)
+                    })?;
                     let tw = Instant::now();
                     let cfg = &self.model.as_ref().expect("loaded").cfg;
-                    let t = Tensor::from_slice(&s, (frames.len(), cfg.num_slots, cfg.slot_dim), &Device::Cpu)?;
+                    let t = Tensor::from_slice(
+                        &s,
+                        (frames.len(), cfg.num_slots, cfg.slot_dim),
+                        &Device::Cpu,
+                    )?;
                     crate::util::save_safetensors(
                         &cache,
                         &[("slots".to_string(), t)],
-                        Some(HashMap::from([("ljepa.cache_key".to_string(), cache_key.clone())])),
+                        Some(HashMap::from([(
+                            "ljepa.cache_key".to_string(),
+                            cache_key.clone(),
+                        )])),
                     )?;
                     self.timings.write += tw.elapsed().as_secs_f64();
                     summary.demos_encoded += 1;
@@ -421,7 +495,11 @@ impl Job<'_> {
             let mut actions = Vec::with_capacity(frames.len() * 7 * k);
             let mut proprio = Vec::with_capacity(frames.len() * 8);
             for &f in &frames {
-                actions.extend(demo.actions[(f + o) * 7..(f + o + k) * 7].iter().map(|&x| x as f32));
+                actions.extend(
+                    demo.actions[(f + o) * 7..(f + o + k) * 7]
+                        .iter()
+                        .map(|&x| x as f32),
+                );
                 proprio.extend(demo.proprio[f * 8..f * 8 + 8].iter().map(|&x| x as f32));
             }
             outs.push(DemoOut {
@@ -446,7 +524,14 @@ impl Job<'_> {
         Ok(())
     }
 
-    fn write_output(&self, out_path: &Path, rel: &str, source_sha: &str, task: &TaskFile, demos: &[DemoOut]) -> Result<()> {
+    fn write_output(
+        &self,
+        out_path: &Path,
+        rel: &str,
+        source_sha: &str,
+        task: &TaskFile,
+        demos: &[DemoOut],
+    ) -> Result<()> {
         let cfg = &self.model.as_ref().expect("loaded").cfg;
         let (n_slots, d_slot) = (cfg.num_slots, cfg.slot_dim);
         let k = self.opts.frameskip;
@@ -455,7 +540,8 @@ impl Job<'_> {
         }
         let tmp = temp_sibling(out_path);
         let result = (|| -> Result<()> {
-            let f = hdf5::File::create(&tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
+            let f = hdf5::File::create(&tmp)
+                .with_context(|| format!("{}: cannot create", tmp.display()))?;
             str_attr(&f, "format", OUTPUT_FORMAT)?;
             i64_attr(&f, "format_version", FORMAT_VERSION)?;
             str_attr(&f, "ljepa_version", env!("CARGO_PKG_VERSION"))?;
@@ -468,25 +554,40 @@ impl Job<'_> {
             u64_attr(&f, "seed", self.key.seed)?;
             str_attr(&f, "source_file", rel)?;
             str_attr(&f, "source_sha256", source_sha)?;
-            str_attr(&f, "source_variant", &format!("{:?}", task.variant).to_lowercase())?;
+            str_attr(
+                &f,
+                "source_variant",
+                &format!("{:?}", task.variant).to_lowercase(),
+            )?;
             str_attr(&f, "task_name", &task.task_name)?;
             str_attr(&f, "scene", &task.scene)?;
             str_attr(&f, "suite", task.suite.as_deref().unwrap_or(""))?;
             str_attr(&f, "language", &task.language)?;
-            str_attr(&f, "language_stored", task.language_stored.as_deref().unwrap_or(""))?;
+            str_attr(
+                &f,
+                "language_stored",
+                task.language_stored.as_deref().unwrap_or(""),
+            )?;
             i64_attr(&f, "num_slots", n_slots as i64)?;
             i64_attr(&f, "slot_dim", d_slot as i64)?;
             i64_attr(&f, "action_dim", 7 * k as i64)?;
             i64_attr(&f, "proprio_dim", 8)?;
             let data = group(&f, "data")?;
             i64_attr(&data, "num_demos", demos.len() as i64)?;
-            i64_attr(&data, "total", demos.iter().map(|d| d.frames.len() as i64).sum())?;
+            i64_attr(
+                &data,
+                "total",
+                demos.iter().map(|d| d.frames.len() as i64).sum(),
+            )?;
             let n_test = test_count(demos.len());
             for (i, d) in demos.iter().enumerate() {
                 let t = d.frames.len();
                 let g = group(&data, &d.key)?;
                 g.new_dataset_builder()
-                    .with_data(&Array3::from_shape_vec((t, n_slots, d_slot), d.slots.clone())?)
+                    .with_data(&Array3::from_shape_vec(
+                        (t, n_slots, d_slot),
+                        d.slots.clone(),
+                    )?)
                     .create("slots")?;
                 g.new_dataset_builder()
                     .with_data(&Array2::from_shape_vec((t, 7 * k), d.actions.clone())?)
@@ -502,11 +603,20 @@ impl Job<'_> {
                 i64_attr(&g, "num_samples", d.raw_len as i64)?;
                 i64_attr(&g, "num_frames", t as i64)?;
                 u64_attr(&g, "noise_seed", d.noise_seed)?;
-                str_attr(&g, "split", if i + n_test >= demos.len() { "test" } else { "train" })?;
+                str_attr(
+                    &g,
+                    "split",
+                    if i + n_test >= demos.len() {
+                        "test"
+                    } else {
+                        "train"
+                    },
+                )?;
             }
             f.close()?;
             fs::File::open(&tmp)?.sync_all()?;
-            fs::rename(&tmp, out_path).with_context(|| format!("{}: cannot rename into place", out_path.display()))?;
+            fs::rename(&tmp, out_path)
+                .with_context(|| format!("{}: cannot rename into place", out_path.display()))?;
             if let Some(dir) = out_path.parent() {
                 // make the rename itself durable
                 if let Ok(d) = fs::File::open(dir) {
@@ -548,12 +658,21 @@ fn read_cache(path: &Path, key: &str, frames: usize) -> Result<Option<Vec<f32>>>
     let Ok((_, meta)) = safetensors::SafeTensors::read_metadata(&bytes) else {
         return Ok(None);
     };
-    let same = meta.metadata().as_ref().and_then(|m| m.get("ljepa.cache_key")).map(|k| k == key).unwrap_or(false);
+    let same = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get("ljepa.cache_key"))
+        .map(|k| k == key)
+        .unwrap_or(false);
     if !same {
         return Ok(None);
     }
-    let Ok(st) = safetensors::SafeTensors::deserialize(&bytes) else { return Ok(None) };
-    let Ok(view) = st.tensor("slots") else { return Ok(None) };
+    let Ok(st) = safetensors::SafeTensors::deserialize(&bytes) else {
+        return Ok(None);
+    };
+    let Ok(view) = st.tensor("slots") else {
+        return Ok(None);
+    };
     if view.dtype() != safetensors::Dtype::F32 || view.shape().first() != Some(&frames) {
         return Ok(None);
     }
@@ -578,8 +697,13 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
     ensure!(opts.data.is_dir(), "{}: not a folder", opts.data.display());
     let start = Instant::now();
     let files = list_task_files(&opts.data)?;
-    ensure!(!files.is_empty(), "{}: no .hdf5 task files (looked in it and its subfolders)", opts.data.display());
-    fs::create_dir_all(&opts.out).with_context(|| format!("{}: cannot create", opts.out.display()))?;
+    ensure!(
+        !files.is_empty(),
+        "{}: no .hdf5 task files (looked in it and its subfolders)",
+        opts.data.display()
+    );
+    fs::create_dir_all(&opts.out)
+        .with_context(|| format!("{}: cannot create", opts.out.display()))?;
     // Outputs mirror the inputs' relative paths, so the two folders must differ, and outputs
     // inside the data folder must not be taken for inputs.
     let (data_abs, out_abs) = (fs::canonicalize(&opts.data)?, fs::canonicalize(&opts.out)?);
@@ -590,9 +714,17 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
     );
     let files: Vec<PathBuf> = files
         .into_iter()
-        .filter(|p| fs::canonicalize(p).map(|c| !c.starts_with(&out_abs)).unwrap_or(true))
+        .filter(|p| {
+            fs::canonicalize(p)
+                .map(|c| !c.starts_with(&out_abs))
+                .unwrap_or(true)
+        })
         .collect();
-    ensure!(!files.is_empty(), "{}: no task files outside the output folder", opts.data.display());
+    ensure!(
+        !files.is_empty(),
+        "{}: no task files outside the output folder",
+        opts.data.display()
+    );
     let encoder_file = LjepaFile::open_kind(&opts.encoder, kind::VIDEOSAUR_ENCODER, &Device::Cpu)?;
     let key = JobKey {
         encoder_sha256: sha256_file(&opts.encoder)?,
@@ -646,7 +778,9 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
             }
             Err(e) => {
                 tracing::error!("{e:#}");
-                summary.failed.push((rel_string(&opts.data, path), format!("{e:#}")));
+                summary
+                    .failed
+                    .push((rel_string(&opts.data, path), format!("{e:#}")));
             }
         }
     }
@@ -781,7 +915,8 @@ impl Moments {
 pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) -> Result<PathBuf> {
     let mut tasks = vec![];
     let (mut act, mut pro) = (Moments::default(), Moments::default());
-    let (mut n_demos, mut n_train, mut n_frames, mut n_train_frames) = (0usize, 0usize, 0usize, 0usize);
+    let (mut n_demos, mut n_train, mut n_frames, mut n_train_frames) =
+        (0usize, 0usize, 0usize, 0usize);
     let mut first: Option<(serde_json::Value, String, i64, i64)> = None;
     for p in files {
         let rel = rel_string(data, p);
@@ -793,7 +928,8 @@ pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) 
             op.display()
         );
         let f = hdf5::File::open(&op)?;
-        let enc_cfg: serde_json::Value = serde_json::from_str(&read_string_attr(&f, "encoder_config")?)?;
+        let enc_cfg: serde_json::Value =
+            serde_json::from_str(&read_string_attr(&f, "encoder_config")?)?;
         let enc_name = read_string_attr(&f, "encoder_file")?;
         let n_slots = read_int_attr(&f, "num_slots")?;
         let d_slot = read_int_attr(&f, "slot_dim")?;
@@ -804,7 +940,11 @@ pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) 
         let mut names: Vec<(usize, String)> = g
             .member_names()?
             .into_iter()
-            .filter_map(|n| n.strip_prefix("demo_").and_then(|i| i.parse().ok()).map(|i| (i, n.clone())))
+            .filter_map(|n| {
+                n.strip_prefix("demo_")
+                    .and_then(|i| i.parse().ok())
+                    .map(|i| (i, n.clone()))
+            })
             .collect();
         names.sort();
         let (mut train, mut test, mut demos) = (vec![], vec![], vec![]);
@@ -919,8 +1059,16 @@ pub fn report(s: &Summary) -> Result<()> {
         eprintln!("  manifest: {m}");
     }
     if !s.failed.is_empty() {
-        let list: Vec<String> = s.failed.iter().map(|(f, e)| format!("  {f}: {e}")).collect();
-        bail!("{} task file(s) failed:\n{}", s.failed.len(), list.join("\n"));
+        let list: Vec<String> = s
+            .failed
+            .iter()
+            .map(|(f, e)| format!("  {f}: {e}"))
+            .collect();
+        bail!(
+            "{} task file(s) failed:\n{}",
+            s.failed.len(),
+            list.join("\n")
+        );
     }
     Ok(())
 }

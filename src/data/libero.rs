@@ -10,7 +10,9 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, bail, ensure, Context, Result};
-use hdf5::types::{FixedAscii, FixedUnicode, FloatSize, IntSize, TypeDescriptor, VarLenAscii, VarLenUnicode};
+use hdf5::types::{
+    FixedAscii, FixedUnicode, FloatSize, IntSize, TypeDescriptor, VarLenAscii, VarLenUnicode,
+};
 use ndarray::s;
 use rayon::prelude::*;
 
@@ -173,7 +175,10 @@ pub struct Demo {
 }
 
 fn is_float(d: &TypeDescriptor) -> bool {
-    matches!(d, TypeDescriptor::Float(FloatSize::U4) | TypeDescriptor::Float(FloatSize::U8))
+    matches!(
+        d,
+        TypeDescriptor::Float(FloatSize::U4) | TypeDescriptor::Float(FloatSize::U8)
+    )
 }
 
 /// Reads a string attribute of either kind (scalar vlen UTF-8/ASCII, or fixed-length).
@@ -216,7 +221,10 @@ pub fn read_string_attr(loc: &hdf5::Location, name: &str) -> Result<String> {
 /// Reads an integer scalar attribute (int64 in released files; any integer accepted).
 pub fn read_int_attr(loc: &hdf5::Location, name: &str) -> Result<i64> {
     let attr = loc.attr(name)?;
-    ensure!(attr.is_scalar() || attr.size() == 1, "attribute {name} is not a scalar");
+    ensure!(
+        attr.is_scalar() || attr.size() == 1,
+        "attribute {name} is not a scalar"
+    );
     match attr.dtype()?.to_descriptor()? {
         TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => {
             Ok(attr.as_reader().read_raw::<i64>()?[0])
@@ -230,8 +238,9 @@ impl TaskFile {
     pub fn open(path: &Path) -> Result<Self> {
         let p = path.display().to_string();
         let task_name = task_name_from_path(path)?;
-        let file = hdf5::File::open(path)
-            .map_err(|e| anyhow!("{p}: cannot open as HDF5 ({e}); is the file truncated or still downloading?"))?;
+        let file = hdf5::File::open(path).map_err(|e| {
+            anyhow!("{p}: cannot open as HDF5 ({e}); is the file truncated or still downloading?")
+        })?;
         let data = file
             .group("data")
             .map_err(|_| anyhow!("{p}: no `data` group (not a LIBERO demo file)"))?;
@@ -266,7 +275,9 @@ impl TaskFile {
             let index = key
                 .strip_prefix("demo_")
                 .and_then(|n| n.parse::<usize>().ok())
-                .ok_or_else(|| anyhow!("{p}: data/{key}: unexpected member (expected demo_<number>)"))?;
+                .ok_or_else(|| {
+                    anyhow!("{p}: data/{key}: unexpected member (expected demo_<number>)")
+                })?;
             demos.push((index, key));
         }
         ensure!(!demos.is_empty(), "{p}: `data` holds no demo_<i> groups");
@@ -275,16 +286,20 @@ impl TaskFile {
         let mut infos = vec![];
         let mut image_hw = None;
         for (index, key) in demos {
-            let (len, hw) = validate_demo(&data, &key)
-                .with_context(|| format!("{p}: data/{key}"))?;
+            let (len, hw) =
+                validate_demo(&data, &key).with_context(|| format!("{p}: data/{key}"))?;
             if let Some(prev) = image_hw {
-                ensure!(prev == hw, "{p}: data/{key}: images are {hw:?}, other demos {prev:?}");
+                ensure!(
+                    prev == hw,
+                    "{p}: data/{key}: images are {hw:?}, other demos {prev:?}"
+                );
             }
             image_hw = Some(hw);
             infos.push(DemoInfo { index, key, len });
         }
         if variant == Variant::Released {
-            let n = read_int_attr(&data, "num_demos").with_context(|| format!("{p}: data.attrs"))?;
+            let n =
+                read_int_attr(&data, "num_demos").with_context(|| format!("{p}: data.attrs"))?;
             if n as usize != infos.len() {
                 tracing::warn!(file = %p, num_demos = n, found = infos.len(), "num_demos does not match the demo groups");
             }
@@ -313,15 +328,25 @@ impl TaskFile {
     pub fn read_demo(&self, demo: &DemoInfo, frames: &[usize], flip: Flip) -> Result<Demo> {
         let ctx = || format!("{}: data/{}", self.path.display(), demo.key);
         let file = hdf5::File::open(&self.path).with_context(ctx)?;
-        let g = file.group(&format!("data/{}", demo.key)).with_context(ctx)?;
+        let g = file
+            .group(&format!("data/{}", demo.key))
+            .with_context(ctx)?;
         let t = demo.len;
         let actions: Vec<f64> = g.dataset("actions")?.read_raw().with_context(ctx)?;
         let proprio = read_proprio(&g, t).with_context(ctx)?;
         if let Some(i) = actions.iter().position(|x| !x.is_finite()) {
-            bail!("{}: actions hold a non-finite value at step {}", ctx(), i / 7);
+            bail!(
+                "{}: actions hold a non-finite value at step {}",
+                ctx(),
+                i / 7
+            );
         }
         if let Some(i) = proprio.iter().position(|x| !x.is_finite()) {
-            bail!("{}: proprio holds a non-finite value at step {}", ctx(), i / 8);
+            bail!(
+                "{}: proprio holds a non-finite value at step {}",
+                ctx(),
+                i / 8
+            );
         }
         let (h, w) = self.image_hw;
         let img = g.dataset("obs/agentview_rgb").with_context(ctx)?;
@@ -334,14 +359,20 @@ impl TaskFile {
                 ctx(),
                 frames.last().unwrap()
             );
-            let step = if frames.len() > 1 { frames[1] - frames[0] } else { 1 };
+            let step = if frames.len() > 1 {
+                frames[1] - frames[0]
+            } else {
+                1
+            };
             ensure!(
                 frames.windows(2).all(|f| f[1] - f[0] == step) && step > 0,
                 "frames must be evenly spaced"
             );
             // A strided hyperslab reads only the kept frames (a quarter of the bytes at frameskip 4).
             let sel = s![frames[0]..=*frames.last().unwrap();step, .., .., ..];
-            let arr = img.read_slice::<u8, _, ndarray::Ix4>(sel).with_context(ctx)?;
+            let arr = img
+                .read_slice::<u8, _, ndarray::Ix4>(sel)
+                .with_context(ctx)?;
             arr.into_raw_vec_and_offset().0
         };
         apply_flip(&mut rgb, (frames.len(), h, w), flip);
@@ -365,27 +396,38 @@ fn read_proprio(g: &hdf5::Group, t: usize) -> Result<Vec<f64>> {
         let pos: Vec<f64> = obs.dataset("ee_pos")?.read_raw()?;
         let ori: Vec<f64> = obs.dataset("ee_ori")?.read_raw()?;
         (0..t)
-            .flat_map(|i| pos[i * 3..i * 3 + 3].iter().chain(&ori[i * 3..i * 3 + 3]).copied().collect::<Vec<_>>())
+            .flat_map(|i| {
+                pos[i * 3..i * 3 + 3]
+                    .iter()
+                    .chain(&ori[i * 3..i * 3 + 3])
+                    .copied()
+                    .collect::<Vec<_>>()
+            })
             .collect()
     } else {
         obs.dataset("ee_states")?.read_raw()?
     };
     let grip: Vec<f64> = obs.dataset("gripper_states")?.read_raw()?;
     Ok((0..t)
-        .flat_map(|i| ee[i * 6..i * 6 + 6].iter().chain(&grip[i * 2..i * 2 + 2]).copied().collect::<Vec<_>>())
+        .flat_map(|i| {
+            ee[i * 6..i * 6 + 6]
+                .iter()
+                .chain(&grip[i * 2..i * 2 + 2])
+                .copied()
+                .collect::<Vec<_>>()
+        })
         .collect())
 }
 
 /// Checks one demo group; returns (T, (H, W)).
 fn validate_demo(data: &hdf5::Group, key: &str) -> Result<(usize, (usize, usize))> {
-    let g = data
-        .group(key)
-        .map_err(|_| anyhow!("is not a group"))?;
+    let g = data.group(key).map_err(|_| anyhow!("is not a group"))?;
     let dataset = |name: &str| -> Result<hdf5::Dataset> {
         if !g.link_exists(name.split('/').next().unwrap()) || !g.link_exists(name) {
             bail!("missing dataset `{name}`");
         }
-        g.dataset(name).map_err(|e| anyhow!("`{name}` cannot be opened ({e})"))
+        g.dataset(name)
+            .map_err(|e| anyhow!("`{name}` cannot be opened ({e})"))
     };
     let actions = dataset("actions")?;
     let ashape = actions.shape();
@@ -393,7 +435,10 @@ fn validate_demo(data: &hdf5::Group, key: &str) -> Result<(usize, (usize, usize)
         ashape.len() == 2 && ashape[1] == 7,
         "`actions` has shape {ashape:?}, expected [T, 7]"
     );
-    ensure!(is_float(&actions.dtype()?.to_descriptor()?), "`actions` is not a float dataset");
+    ensure!(
+        is_float(&actions.dtype()?.to_descriptor()?),
+        "`actions` is not a float dataset"
+    );
     let t = ashape[0];
     ensure!(t > 0, "has no steps (actions is empty)");
     let img = dataset("obs/agentview_rgb")?;
@@ -418,8 +463,15 @@ fn validate_demo(data: &hdf5::Group, key: &str) -> Result<(usize, (usize, usize)
             sh.len() == 2 && sh[1] == width,
             "`{name}` has shape {sh:?}, expected [T, {width}]"
         );
-        ensure!(sh[0] == t, "`{name}` has {} rows but `actions` has {t} steps", sh[0]);
-        ensure!(is_float(&d.dtype()?.to_descriptor()?), "`{name}` is not a float dataset");
+        ensure!(
+            sh[0] == t,
+            "`{name}` has {} rows but `actions` has {t} steps",
+            sh[0]
+        );
+        ensure!(
+            is_float(&d.dtype()?.to_descriptor()?),
+            "`{name}` is not a float dataset"
+        );
         Ok(())
     };
     let obs = g.group("obs").map_err(|_| anyhow!("missing group `obs`"))?;
@@ -444,7 +496,8 @@ fn validate_demo(data: &hdf5::Group, key: &str) -> Result<(usize, (usize, usize)
 /// layout is `libero_10/…` and `libero_90/…`), sorted by relative path.
 pub fn list_task_files(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut out = vec![];
-    let entries = std::fs::read_dir(dir).with_context(|| format!("{}: cannot list", dir.display()))?;
+    let entries =
+        std::fs::read_dir(dir).with_context(|| format!("{}: cannot list", dir.display()))?;
     for e in entries {
         let e = e?;
         let path = e.path();
@@ -455,7 +508,11 @@ pub fn list_task_files(dir: &Path) -> Result<Vec<PathBuf>> {
         if path.is_dir() {
             for e2 in std::fs::read_dir(&path)? {
                 let p2 = e2?.path();
-                let n2 = p2.file_name().unwrap_or_default().to_string_lossy().into_owned();
+                let n2 = p2
+                    .file_name()
+                    .unwrap_or_default()
+                    .to_string_lossy()
+                    .into_owned();
                 if p2.is_file() && n2.ends_with(".hdf5") && !n2.starts_with('.') {
                     out.push(p2);
                 }

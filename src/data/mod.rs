@@ -1,7 +1,7 @@
 //! Inputs: clips for the encoder, preprocessing, (later) LIBERO demo files.
 
 pub mod clip;
-pub mod preprocess;
 pub mod extract;
 pub mod libero;
+pub mod preprocess;
 pub mod synth;

@@ -86,7 +86,11 @@ impl Scene {
             }
         }
         Self {
-            gripper: [rng.random_range(-0.1..0.1), rng.random_range(-0.25..-0.15), 0.15],
+            gripper: [
+                rng.random_range(-0.1..0.1),
+                rng.random_range(-0.25..-0.15),
+                0.15,
+            ],
             yaw: rng.random_range(-0.3..0.3),
             finger: FINGER_OPEN,
             objects,
@@ -209,7 +213,11 @@ impl Scene {
         let to_image = |x: f64, y: f64, z: f64| -> (f64, f64, f64) {
             let fy = (TABLE - y) / (2.0 * TABLE);
             let scale = (0.8 + 0.2 * fy) * size as f64 / (2.0 * TABLE) * 0.95;
-            (size as f64 / 2.0 + x * scale, top + fy * depth - z * scale * 1.2, scale)
+            (
+                size as f64 / 2.0 + x * scale,
+                top + fy * depth - z * scale * 1.2,
+                scale,
+            )
         };
         let (gu, gv, gs) = to_image(self.gripper[0], self.gripper[1], self.gripper[2]);
         let gap = (0.012 + self.finger) * gs;
@@ -232,7 +240,11 @@ impl Scene {
                     } else {
                         // wood: base colour with grain stripes along x
                         let grain = 0.5 + 0.5 * (y * 90.0 + (x * 7.0).sin()).sin();
-                        c = [170.0 + 20.0 * grain, 130.0 + 15.0 * grain, 90.0 + 10.0 * grain];
+                        c = [
+                            170.0 + 20.0 * grain,
+                            130.0 + 15.0 * grain,
+                            90.0 + 10.0 * grain,
+                        ];
                         // gripper shadow, larger and fainter when high
                         let sr = self.gripper_radius() + 0.3 * self.gripper[2];
                         let sd = dist([x, y], [self.gripper[0], self.gripper[1]]);
@@ -250,7 +262,8 @@ impl Scene {
                             };
                             if inside {
                                 // light from the top left: brighter on that side
-                                let shade = 0.85 + 0.3 * ((-dx - dy) / (2.0 * o.radius)).clamp(-0.5, 0.5);
+                                let shade =
+                                    0.85 + 0.3 * ((-dx - dy) / (2.0 * o.radius)).clamp(-0.5, 0.5);
                                 c = o.color.map(|x| (x as f64 * shade).min(255.0));
                             }
                         }
@@ -259,8 +272,10 @@ impl Scene {
                 // gripper fingers, drawn in image space above the table (rotated by yaw)
                 let (du, dv) = (uf - gu, vf - gv);
                 let (ru, rv) = (ca * du + sa * dv, -sa * du + ca * dv);
-                let in_finger = (ru.abs() - gap).abs() < finger_w && rv > -finger_h && rv < 0.3 * finger_h;
-                let in_palm = ru.abs() < gap + finger_w && rv > -finger_h - 0.015 * gs && rv < -finger_h;
+                let in_finger =
+                    (ru.abs() - gap).abs() < finger_w && rv > -finger_h && rv < 0.3 * finger_h;
+                let in_palm =
+                    ru.abs() < gap + finger_w && rv > -finger_h - 0.015 * gs && rv < -finger_h;
                 if in_finger || in_palm {
                     c = [60.0, 60.0, 70.0];
                 }
@@ -364,7 +379,10 @@ impl PushPolicy {
                     self.phase = 3;
                 }
                 // aim a little past the object's near side, so the fingers keep contact
-                let ahead = [o.pos[0] - dir[0] * (behind - 0.02), o.pos[1] - dir[1] * (behind - 0.02)];
+                let ahead = [
+                    o.pos[0] - dir[0] * (behind - 0.02),
+                    o.pos[1] - dir[1] * (behind - 0.02),
+                ];
                 // re-approach from behind when the object has slid off to the side
                 if dist([g[0], g[1]], pre) > 0.06 {
                     self.phase = 0;
@@ -425,8 +443,9 @@ fn observe(d: &mut SynthDemo, s: &Scene, size: usize) {
     d.ee_ori.push(s.ee_axis_angle());
     d.gripper.push([s.finger, -s.finger]);
     d.joints.push(s.joints());
-    d.robot_states
-        .push([s.finger, -s.finger, p[0], p[1], p[2], q[0], q[1], q[2], q[3]]);
+    d.robot_states.push([
+        s.finger, -s.finger, p[0], p[1], p[2], q[0], q[1], q[2], q[3],
+    ]);
 }
 
 /// Simulates one demo of `steps` steps for task `task_idx`.
@@ -520,7 +539,10 @@ pub fn pick_tasks(n: usize, seed: u64) -> Vec<TaskInfo> {
 
 /// Writes the synthetic data set under `out` (`<suite>/<TASK>_demo.hdf5`); returns the files.
 pub fn write_dataset(out: &Path, opts: &SynthOptions) -> Result<Vec<PathBuf>> {
-    ensure!(opts.tasks > 0 && opts.demos > 0, "--tasks and --demos must be positive");
+    ensure!(
+        opts.tasks > 0 && opts.demos > 0,
+        "--tasks and --demos must be positive"
+    );
     ensure!(
         opts.min_steps >= 1 && opts.max_steps >= opts.min_steps,
         "need 1 <= --min-steps <= --max-steps"
@@ -531,7 +553,11 @@ pub fn write_dataset(out: &Path, opts: &SynthOptions) -> Result<Vec<PathBuf>> {
     });
     let mut files = vec![];
     for (ti, task) in pick_tasks(opts.tasks, opts.seed).iter().enumerate() {
-        let mut rng = ChaCha8Rng::seed_from_u64(opts.seed.wrapping_mul(1_000_003).wrapping_add(task.idx as u64 + 1000 * (task.suite == "libero_90") as u64));
+        let mut rng = ChaCha8Rng::seed_from_u64(
+            opts.seed
+                .wrapping_mul(1_000_003)
+                .wrapping_add(task.idx as u64 + 1000 * (task.suite == "libero_90") as u64),
+        );
         let mut demos = vec![];
         for i in 0..opts.demos {
             // OpenVLA re-renders drop demos whose replay failed: leave gaps (every 4th, not demo_0)
@@ -579,15 +605,26 @@ impl PyJson {
             PyJson::I(i) => i.to_string(),
             PyJson::F(f) => {
                 let s = format!("{f}");
-                if s.contains('.') || s.contains('e') { s } else { format!("{s}.0") }
+                if s.contains('.') || s.contains('e') {
+                    s
+                } else {
+                    format!("{s}.0")
+                }
             }
             PyJson::B(b) => if *b { "true" } else { "false" }.to_string(),
             PyJson::Null => "null".to_string(),
-            PyJson::A(v) => format!("[{}]", v.iter().map(|x| x.dump()).collect::<Vec<_>>().join(", ")),
+            PyJson::A(v) => format!(
+                "[{}]",
+                v.iter().map(|x| x.dump()).collect::<Vec<_>>().join(", ")
+            ),
             PyJson::O(kv) => format!(
                 "{{{}}}",
                 kv.iter()
-                    .map(|(k, v)| format!("{}: {}", serde_json::to_string(k).expect("key"), v.dump()))
+                    .map(|(k, v)| format!(
+                        "{}: {}",
+                        serde_json::to_string(k).expect("key"),
+                        v.dump()
+                    ))
                     .collect::<Vec<_>>()
                     .join(", ")
             ),
@@ -646,7 +683,10 @@ fn env_args(task: &TaskInfo, size: usize) -> String {
                 ("ignore_done", B(true)),
                 ("use_camera_obs", B(true)),
                 ("camera_depths", B(false)),
-                ("camera_names", A(vec![S("robot0_eye_in_hand".into()), S("agentview".into())])),
+                (
+                    "camera_names",
+                    A(vec![S("robot0_eye_in_hand".into()), S("agentview".into())]),
+                ),
                 ("reward_shaping", B(true)),
                 ("control_freq", I(20)),
                 ("camera_heights", I(size as i64)),
@@ -671,7 +711,10 @@ fn problem_info(task: &TaskInfo) -> String {
 fn model_file(task: &TaskInfo, d: &SynthDemo) -> String {
     // A MuJoCo-shaped XML naming the synthetic bodies; opaque to every reader.
     let mut x = String::from("<mujoco model=\"base\">\n  <compiler angle=\"radian\" meshdir=\"meshes/\"/>\n  <worldbody>\n");
-    x += &format!("    <!-- ljepa synth: {} demo {} -->\n", task.task_name, d.index);
+    x += &format!(
+        "    <!-- ljepa synth: {} demo {} -->\n",
+        task.task_name, d.index
+    );
     x += "    <body name=\"table\" pos=\"0 0 0.9\"/>\n    <body name=\"robot0_base\" pos=\"0 -0.5 0.9\"/>\n";
     let n_obj = (d.states[0].len().saturating_sub(10)) / 7;
     for i in 0..n_obj.min(4) {
@@ -684,41 +727,76 @@ fn model_file(task: &TaskInfo, d: &SynthDemo) -> String {
 fn str_attr(loc: &hdf5::Location, name: &str, value: &str, fixed: bool) -> Result<()> {
     if fixed {
         // Fixed-length, null-padded, exactly as long as the text (what numpy `S` strings give).
-        let dtype = hdf5::Datatype::from_descriptor(&TypeDescriptor::FixedAscii(value.len().max(1)))?;
-        let attr = loc.new_attr_builder().empty_as(&dtype).shape(()).create(name)?;
-        ensure!(value.len() <= 4096, "attribute {name}: too long for a fixed-length synthetic string");
+        let dtype =
+            hdf5::Datatype::from_descriptor(&TypeDescriptor::FixedAscii(value.len().max(1)))?;
+        let attr = loc
+            .new_attr_builder()
+            .empty_as(&dtype)
+            .shape(())
+            .create(name)?;
+        ensure!(
+            value.len() <= 4096,
+            "attribute {name}: too long for a fixed-length synthetic string"
+        );
         let v = FixedAscii::<4096>::from_ascii(value.as_bytes())
             .with_context(|| format!("attribute {name}: not ASCII"))?;
         attr.as_writer().write_scalar(&v)?;
     } else {
         let v: VarLenUnicode = value.parse().with_context(|| format!("attribute {name}"))?;
-        loc.new_attr::<VarLenUnicode>().shape(()).create(name)?.write_scalar(&v)?;
+        loc.new_attr::<VarLenUnicode>()
+            .shape(())
+            .create(name)?
+            .write_scalar(&v)?;
     }
     Ok(())
 }
 
 fn i64_attr(loc: &hdf5::Location, name: &str, v: i64) -> Result<()> {
-    loc.new_attr::<i64>().shape(()).create(name)?.write_scalar(&v)?;
+    loc.new_attr::<i64>()
+        .shape(())
+        .create(name)?
+        .write_scalar(&v)?;
     Ok(())
 }
 
 fn group(parent: &hdf5::Group, name: &str) -> Result<hdf5::Group> {
     // no timestamps in object headers: the same seed gives byte-identical files
-    Ok(parent.create_group_builder().obj_track_times(false).create(name)?)
+    Ok(parent
+        .create_group_builder()
+        .obj_track_times(false)
+        .create(name)?)
 }
 
 fn flat<const K: usize>(rows: &[[f64; K]]) -> Result<Array2<f64>> {
-    Ok(Array2::from_shape_vec((rows.len(), K), rows.iter().flatten().copied().collect())?)
+    Ok(Array2::from_shape_vec(
+        (rows.len(), K),
+        rows.iter().flatten().copied().collect(),
+    )?)
 }
 
-fn write_task_file(path: &Path, task: &TaskInfo, demos: &[SynthDemo], size: usize, opts: &SynthOptions) -> Result<()> {
+fn write_task_file(
+    path: &Path,
+    task: &TaskInfo,
+    demos: &[SynthDemo],
+    size: usize,
+    opts: &SynthOptions,
+) -> Result<()> {
     let attrs = opts.variant == SynthVariant::Released;
     let fixed = opts.fixed_strings;
     write_atomic(path, |tmp| {
-        let f = hdf5::File::create(tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
+        let f =
+            hdf5::File::create(tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
         let data = group(&f, "data")?;
         if attrs {
-            str_attr(&data, "bddl_file_name", &format!("libero/libero/bddl_files/{}/{}.bddl", task.suite, task.task_name), fixed)?;
+            str_attr(
+                &data,
+                "bddl_file_name",
+                &format!(
+                    "libero/libero/bddl_files/{}/{}.bddl",
+                    task.suite, task.task_name
+                ),
+                fixed,
+            )?;
             str_attr(&data, "env_args", &env_args(task, size), fixed)?;
             str_attr(&data, "env_name", env_name(&task.task_name), fixed)?;
             str_attr(&data, "macros_image_convention", "opengl", fixed)?;
@@ -737,7 +815,9 @@ fn write_task_file(path: &Path, task: &TaskInfo, demos: &[SynthDemo], size: usiz
             ds(&g).with_data(&last).create("dones")?;
             let obs = group(&g, "obs")?;
             let img = |v: &[u8]| Array4::from_shape_vec((t, size, size, 3), v.to_vec());
-            ds(&obs).with_data(&img(&d.agentview)?).create("agentview_rgb")?;
+            ds(&obs)
+                .with_data(&img(&d.agentview)?)
+                .create("agentview_rgb")?;
             ds(&obs).with_data(&flat(&d.ee_ori)?).create("ee_ori")?;
             ds(&obs).with_data(&flat(&d.ee_pos)?).create("ee_pos")?;
             let ee_states: Vec<[f64; 6]> = d
@@ -747,13 +827,22 @@ fn write_task_file(path: &Path, task: &TaskInfo, demos: &[SynthDemo], size: usiz
                 .map(|(p, o)| [p[0], p[1], p[2], o[0], o[1], o[2]])
                 .collect();
             ds(&obs).with_data(&flat(&ee_states)?).create("ee_states")?;
-            ds(&obs).with_data(&img(&d.eye_in_hand)?).create("eye_in_hand_rgb")?;
-            ds(&obs).with_data(&flat(&d.gripper)?).create("gripper_states")?;
-            ds(&obs).with_data(&flat(&d.joints)?).create("joint_states")?;
+            ds(&obs)
+                .with_data(&img(&d.eye_in_hand)?)
+                .create("eye_in_hand_rgb")?;
+            ds(&obs)
+                .with_data(&flat(&d.gripper)?)
+                .create("gripper_states")?;
+            ds(&obs)
+                .with_data(&flat(&d.joints)?)
+                .create("joint_states")?;
             ds(&g).with_data(&last).create("rewards")?;
-            ds(&g).with_data(&flat(&d.robot_states)?).create("robot_states")?;
+            ds(&g)
+                .with_data(&flat(&d.robot_states)?)
+                .create("robot_states")?;
             let s = d.states[0].len();
-            let states = Array2::from_shape_vec((t, s), d.states.iter().flatten().copied().collect())?;
+            let states =
+                Array2::from_shape_vec((t, s), d.states.iter().flatten().copied().collect())?;
             ds(&g).with_data(&states).create("states")?;
             if attrs {
                 g.new_attr_builder()
