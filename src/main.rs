@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 use libero_jepa::commands::{self, encode::EncodeArgs, inspect::InspectArgs};
+use libero_jepa::commands::{extract::ExtractArgs, synth::SynthArgs};
 
 #[derive(Parser)]
 #[command(
@@ -20,6 +21,10 @@ enum Command {
     Encode(EncodeArgs),
     /// Show the kind, configuration and tensors of an exported file
     Inspect(InspectArgs),
+    /// Write small LIBERO-schema demo files from a procedural pushing scene
+    Synth(SynthArgs),
+    /// Encode every demo of a LIBERO data folder into slot files (resumable, shardable)
+    Extract(ExtractArgs),
     /// Development: the resumable training loop on a toy model
     #[command(hide = true)]
     ToyTrain(commands::toy_train::ToyTrainArgs),
@@ -31,6 +36,8 @@ fn main() {
     let result = match &cli.command {
         Command::Encode(a) => commands::encode::run(a),
         Command::Inspect(a) => commands::inspect::run(a),
+        Command::Synth(a) => commands::synth::run(a),
+        Command::Extract(a) => commands::extract::run(a),
         Command::ToyTrain(a) => commands::toy_train::run(a),
     };
     if let Err(e) = result {

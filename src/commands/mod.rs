@@ -1,7 +1,9 @@
 //! The `ljepa` subcommands, as library functions over clap argument structs.
 
 pub mod encode;
+pub mod extract;
 pub mod inspect;
+pub mod synth;
 pub mod toy_train;
 
 /// Logs to stderr through `tracing`; `RUST_LOG` sets the filter (default `info`).
