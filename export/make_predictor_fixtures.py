@@ -14,8 +14,9 @@ One folder per configuration (OUT/<name>/):
                bare predictor + separate encoder state_dicts
   libero_fac   MLP action encoder, no proprio, FAC on, no L2 norm, k=3 fixed, Lightning dict
 Files: predictor.safetensors (the export), inputs.safetensors (slots [B,T,N,D], actions [B,T,A],
-proprio [B,T,P], masked [k]), expected.safetensors (tokens [B,T,S,D]; infer_h{n} [B,T_p,S,D] for
-n = 1..T_h; train and train_drop [B,T,S,D]; dropmask.{i} the keep masks of train_drop in order).
+proprio [B,T,P], masked [k]), expected.safetensors (float64: tokens [B,T,S,D]; infer_h{n}
+[B,T_p,S,D] for n = 1..T_h; train and train_drop [B,T,S,D]; dropmask.{i}: the 0/1 keep masks of
+train_drop in the order the forward uses them).
 OUT/bad/ holds checkpoints the exporter must refuse.
 """
 
@@ -192,7 +193,8 @@ def reference(model: CJepaModel, cfg: PredictorConfig, g: torch.Generator, maske
         out["train_drop"] = m.predictor(hist, masked, fa, masks=masks)
         for i, mk in enumerate(masks):
             out[f"dropmask.{i}"] = mk
-    return inputs, {k: v.float().contiguous() for k, v in out.items()}
+    # float64 as computed (the Rust F64 path is compared at 1e-9); the keep masks are 0/1
+    return inputs, {k: (v.float() if k.startswith("dropmask") else v).contiguous() for k, v in out.items()}
 
 
 def same_tensors(a: Path, b: Path) -> None:

@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 use libero_jepa::commands::{self, encode::EncodeArgs, inspect::InspectArgs};
+use libero_jepa::commands::predict::PredictArgs;
 
 #[derive(Parser)]
 #[command(
@@ -20,6 +21,8 @@ enum Command {
     Encode(EncodeArgs),
     /// Show the kind, configuration and tensors of an exported file
     Inspect(InspectArgs),
+    /// Predict the next frames' tokens with an exported C-JEPA predictor
+    Predict(PredictArgs),
 }
 
 fn main() {
@@ -28,6 +31,7 @@ fn main() {
     let result = match &cli.command {
         Command::Encode(a) => commands::encode::run(a),
         Command::Inspect(a) => commands::inspect::run(a),
+        Command::Predict(a) => commands::predict::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

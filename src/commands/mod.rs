@@ -12,3 +12,4 @@ pub fn init_logging() {
         .with_writer(std::io::stderr)
         .try_init();
 }
+pub mod predict;

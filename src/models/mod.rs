@@ -3,3 +3,4 @@
 pub mod dinov2;
 pub mod layers;
 pub mod videosaur;
+pub mod cjepa;

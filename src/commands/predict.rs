@@ -1,0 +1,110 @@
+//! `ljepa predict`: one inference call of an exported C-JEPA predictor on given slots.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use clap::Args;
+use serde_json::json;
+
+use crate::checkpoint::{kind, LjepaFile, FORMAT_VERSION, KEY_CONFIG, KEY_KIND, KEY_VERSION};
+use crate::device::parse_device;
+use crate::models::cjepa::Cjepa;
+use crate::util::{check_finite, save_safetensors, sha256_file};
+
+pub const PREDICTION: &str = "prediction";
+
+#[derive(Args, Debug, Clone)]
+pub struct PredictArgs {
+    /// Exported predictor (export/export_predictor.py)
+    #[arg(long)]
+    pub predictor: PathBuf,
+    /// Input safetensors: `slots` [B,T',N,D]; `actions` [B,T',A] (with FAC [B,T'+T_p,A]) and
+    /// `proprio` [B,T',P], normalised, when the predictor has those tokens. A missing batch axis
+    /// is allowed (then the output has none either).
+    #[arg(long)]
+    pub input: PathBuf,
+    /// Output safetensors: `pred` [B,T_p,S,D], the full predicted token grid
+    #[arg(long)]
+    pub out: PathBuf,
+    /// cpu or cuda:N
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+/// Reads the input tensors, checking dtype and finiteness; the error names the file and tensor.
+fn read_inputs(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
+    let p = path.display();
+    let bytes = std::fs::read(path).with_context(|| format!("{p}: cannot read"))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| anyhow::anyhow!("{p}: not a valid safetensors file ({e})"))?;
+    let mut out = HashMap::new();
+    for (name, view) in st.tensors() {
+        if !matches!(name.as_str(), "slots" | "actions" | "proprio") {
+            tracing::warn!(tensor = name, "{p}: ignoring an input tensor predict does not use");
+            continue;
+        }
+        let t = Tensor::from_raw_buffer(
+            view.data(),
+            match view.dtype() {
+                safetensors::Dtype::F32 => DType::F32,
+                safetensors::Dtype::F64 => DType::F64,
+                d => bail!("{p}: tensor `{name}` has dtype {d:?}, expected F32"),
+            },
+            view.shape(),
+            &Device::Cpu,
+        )?
+        .to_dtype(DType::F32)?;
+        check_finite(&t, &format!("{p}: tensor `{name}`"))?;
+        out.insert(name, t.to_device(device)?);
+    }
+    Ok(out)
+}
+
+pub fn run(args: &PredictArgs) -> Result<()> {
+    let device = parse_device(&args.device)?;
+    let file = LjepaFile::open_kind(&args.predictor, kind::CJEPA_PREDICTOR, &device)?;
+    let model = Cjepa::from_file(&file, &device)?;
+    let inputs = read_inputs(&args.input, &device)?;
+    let ip = args.input.display();
+    let slots = inputs
+        .get("slots")
+        .with_context(|| format!("{ip}: no `slots` tensor [B,T',N,D]"))?;
+    let unbatched = slots.rank() == 3;
+    let batch = |t: &Tensor, rank: usize| -> Result<Tensor> {
+        Ok(if unbatched && t.rank() == rank - 1 { t.unsqueeze(0)? } else { t.clone() })
+    };
+    let slots = batch(slots, 4)?;
+    let actions = inputs.get("actions").map(|t| batch(t, 3)).transpose()?;
+    let proprio = inputs.get("proprio").map(|t| batch(t, 3)).transpose()?;
+    let start = Instant::now();
+    let pred = model
+        .predict(&slots, actions.as_ref(), proprio.as_ref())
+        .with_context(|| format!("{ip} does not fit the predictor {}", args.predictor.display()))?;
+    tracing::info!(
+        batch = slots.dim(0)?,
+        history = slots.dim(1)?,
+        seconds = start.elapsed().as_secs_f64(),
+        "predicted"
+    );
+    let pred = if unbatched { pred.squeeze(0)? } else { pred };
+    let config = json!({
+        "predictor": file.config,
+        "predictor_file": args.predictor.display().to_string(),
+        "predictor_sha256": sha256_file(&args.predictor)?,
+        "input_file": args.input.display().to_string(),
+        "input_sha256": sha256_file(&args.input)?,
+        "history": slots.dim(1)?,
+        "token_order": model.cfg.token_order,
+    });
+    let meta = HashMap::from([
+        (KEY_KIND.to_string(), PREDICTION.to_string()),
+        (KEY_VERSION.to_string(), FORMAT_VERSION.to_string()),
+        (KEY_CONFIG.to_string(), config.to_string()),
+    ]);
+    save_safetensors(&args.out, &[("pred".to_string(), pred.clone())], Some(meta))?;
+    eprintln!("wrote {}: pred {:?}", args.out.display(), pred.dims());
+    Ok(())
+}

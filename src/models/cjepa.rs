@@ -1,0 +1,872 @@
+//! The C-JEPA masked slot predictor with its action and proprio encoders, as the public code runs
+//! it (shared/spec/cjepa.md §1), plus the LIBERO-JEPA options of PROTOCOL §1.2.
+//!
+//! Tokens per frame are `[obj_0 .. obj_{N-1}, proprio?, action?]` (C-JEPA order). The predictor
+//! works on the flattened grid of T·S tokens (index t·S + s) with a time-only positional table,
+//! queries built as `mask_token + PE[t] + id_projector(x[0, s])`, and a transformer whose attention
+//! has no pre-norm. Parameter paths mirror the PyTorch module names.
+//!
+//! Everything here is differentiable in candle (own LayerNorm through `layer_norm_slow`,
+//! `softmax(x, D::Minus1)`, erf GELU), so the fine-tuning code runs the same forward as inference.
+//! Randomness (dropout keep masks, random mask selection) comes from the caller's seeded streams.
+
+use std::collections::VecDeque;
+use std::path::Path;
+
+use anyhow::{bail, ensure, Context};
+use candle_core::{DType, Device, Result, Tensor, D};
+use candle_nn::{Linear, Module, VarBuilder};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::layers::linear;
+use crate::checkpoint::{kind, LjepaFile};
+
+// ------------------------------------------------------------------------------------------------
+// Configuration
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionEncoderKind {
+    /// No action token (the video-only MaskedSlotPredictor: CLEVRER, Phyre).
+    None,
+    /// C-JEPA's Conv1d(k=1), i.e. one Linear per time step.
+    Linear,
+    /// LIBERO-JEPA: Linear → LayerNorm → GELU → Linear.
+    Mlp,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum MaskingMode {
+    /// C-JEPA: numpy RandomState(42) on every call, so always the same slots.
+    Fixed,
+    /// LIBERO-JEPA: a fresh set per batch from the trainer's seeded stream.
+    Random,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct MaskingConfig {
+    /// Masked object slots per training forward.
+    pub k: usize,
+    pub mode: MaskingMode,
+    /// The fixed-mode indices as the exporter computed them with numpy; checked against
+    /// [`fixed_mask_indices`].
+    #[serde(default)]
+    pub fixed_indices: Option<Vec<usize>>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct CjepaConfig {
+    /// Object slots N per frame.
+    pub num_slots: usize,
+    /// Slot (and model) width D.
+    pub slot_dim: usize,
+    /// Tokens per frame S = N + proprio + action.
+    pub tokens_per_frame: usize,
+    /// Token groups in order: "objects", then "proprio" and "action" when present.
+    pub token_order: Vec<String>,
+    /// History frames T_h and predicted frames T_p of the time table (T = T_h + T_p rows).
+    pub history: usize,
+    pub num_preds: usize,
+    pub depth: usize,
+    pub heads: usize,
+    pub mlp_dim: usize,
+    pub dropout: f64,
+    pub ln_eps: f64,
+    pub action_encoder: ActionEncoderKind,
+    /// Raw action width and the number stacked per step (frameskip): input = dim × block.
+    pub action_dim: usize,
+    pub action_block: usize,
+    #[serde(default)]
+    pub action_mlp_hidden: usize,
+    pub proprio: bool,
+    pub proprio_dim: usize,
+    /// Future action conditioning: future action tokens carry encoded actions instead of queries.
+    pub fac: bool,
+    /// L2-normalise object slots before the predictor.
+    pub slot_l2norm: bool,
+    pub masking: MaskingConfig,
+    #[serde(default)]
+    pub source_form: Option<String>,
+    #[serde(default)]
+    pub source_sha256: Option<String>,
+}
+
+impl CjepaConfig {
+    pub fn has_action(&self) -> bool {
+        self.action_encoder != ActionEncoderKind::None
+    }
+
+    /// Width of one (stacked, normalised) action row.
+    pub fn action_width(&self) -> usize {
+        self.action_dim * self.action_block
+    }
+
+    pub fn total_frames(&self) -> usize {
+        self.history + self.num_preds
+    }
+
+    /// Token index of the proprio token, if any.
+    pub fn proprio_index(&self) -> Option<usize> {
+        self.proprio.then_some(self.num_slots)
+    }
+
+    /// Token index of the action token, if any (always the last one).
+    pub fn action_index(&self) -> Option<usize> {
+        self.has_action().then_some(self.tokens_per_frame - 1)
+    }
+
+    pub fn expected_token_order(&self) -> Vec<String> {
+        let mut v = vec!["objects".to_string()];
+        if self.proprio {
+            v.push("proprio".into());
+        }
+        if self.has_action() {
+            v.push("action".into());
+        }
+        v
+    }
+
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let d = self.slot_dim;
+        ensure!(self.num_slots > 0 && d > 0, "num_slots and slot_dim must be positive");
+        ensure!(
+            self.heads > 0 && d % self.heads == 0,
+            "slot_dim {d} is not divisible by {} heads",
+            self.heads
+        );
+        ensure!(
+            self.history > 0 && self.num_preds > 0,
+            "history and num_preds must be positive"
+        );
+        ensure!(self.depth > 0 && self.mlp_dim > 0, "depth and mlp_dim must be positive");
+        ensure!(
+            (0.0..1.0).contains(&self.dropout),
+            "dropout {} is not in [0, 1)",
+            self.dropout
+        );
+        let s = self.num_slots + self.proprio as usize + self.has_action() as usize;
+        ensure!(
+            self.tokens_per_frame == s,
+            "tokens_per_frame {} does not match {} object slots{}{}",
+            self.tokens_per_frame,
+            self.num_slots,
+            if self.proprio { " + proprio" } else { "" },
+            if self.has_action() { " + action" } else { "" }
+        );
+        ensure!(
+            self.token_order == self.expected_token_order(),
+            "token_order {:?} is not the C-JEPA order {:?}",
+            self.token_order,
+            self.expected_token_order()
+        );
+        if self.has_action() {
+            ensure!(
+                self.action_dim > 0 && self.action_block > 0,
+                "action_dim and action_block must be positive with an action encoder"
+            );
+            if self.action_encoder == ActionEncoderKind::Mlp {
+                ensure!(self.action_mlp_hidden > 0, "action_mlp_hidden must be positive");
+            }
+        }
+        ensure!(!self.fac || self.has_action(), "fac needs an action token");
+        ensure!(!self.proprio || self.proprio_dim > 0, "proprio_dim must be positive");
+        let m = &self.masking;
+        ensure!(
+            m.k <= self.num_slots,
+            "masking.k {} exceeds the {} object slots",
+            m.k,
+            self.num_slots
+        );
+        if m.mode == MaskingMode::Fixed {
+            if let (Some(stored), Some(ours)) =
+                (&m.fixed_indices, fixed_mask_indices(self.num_slots, m.k))
+            {
+                ensure!(
+                    *stored == ours,
+                    "masking.fixed_indices {stored:?} differ from numpy RandomState(42) {ours:?}"
+                );
+            }
+            ensure!(
+                self.fixed_mask().is_some(),
+                "no fixed mask for {} slots: the file carries no masking.fixed_indices",
+                self.num_slots
+            );
+        }
+        Ok(())
+    }
+
+    /// The masked object slots of fixed mode.
+    pub fn fixed_mask(&self) -> Option<Vec<usize>> {
+        self.masking
+            .fixed_indices
+            .clone()
+            .or_else(|| fixed_mask_indices(self.num_slots, self.masking.k))
+    }
+}
+
+/// `numpy.random.RandomState(42).permutation(n)` for n = 1..=12. C-JEPA draws its masked slots as
+/// `choice(n, k, replace=False)` from a fresh RandomState(42), which is this permutation's first k
+/// entries (cjepa.md §1.4), so the lists are hard-coded rather than reimplementing MT19937.
+const NUMPY_SEED42_PERMUTATIONS: [&[usize]; 12] = [
+    &[0],
+    &[1, 0],
+    &[0, 1, 2],
+    &[1, 3, 0, 2],
+    &[1, 4, 2, 0, 3],
+    &[0, 1, 5, 2, 4, 3],
+    &[0, 1, 5, 2, 4, 3, 6],
+    &[1, 5, 0, 7, 2, 4, 3, 6],
+    &[7, 1, 5, 0, 8, 2, 4, 3, 6],
+    &[8, 1, 5, 0, 7, 2, 9, 4, 3, 6],
+    &[5, 0, 9, 10, 2, 1, 8, 4, 7, 3, 6],
+    &[10, 9, 0, 8, 5, 2, 1, 11, 4, 7, 3, 6],
+];
+
+/// C-JEPA's fixed masked set for `n` object slots and `k` masked, or None outside the table.
+pub fn fixed_mask_indices(n: usize, k: usize) -> Option<Vec<usize>> {
+    if k == 0 {
+        return Some(vec![]);
+    }
+    if n == 0 || n > NUMPY_SEED42_PERMUTATIONS.len() || k > n {
+        return None;
+    }
+    Some(NUMPY_SEED42_PERMUTATIONS[n - 1][..k].to_vec())
+}
+
+/// Picks the masked object slots of one training batch.
+pub fn sample_mask(cfg: &CjepaConfig, rng: &mut ChaCha8Rng) -> Vec<usize> {
+    match cfg.masking.mode {
+        MaskingMode::Fixed => cfg.fixed_mask().unwrap_or_default(),
+        MaskingMode::Random => {
+            // partial Fisher-Yates: k distinct object slots, uniformly
+            let mut idx: Vec<usize> = (0..cfg.num_slots).collect();
+            for i in 0..cfg.masking.k {
+                let j = rng.random_range(i..idx.len());
+                idx.swap(i, j);
+            }
+            idx.truncate(cfg.masking.k);
+            idx
+        }
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// Dropout keep masks
+
+/// Where the training forward gets its dropout keep masks from. Each call returns the *scaled*
+/// mask (0 or 1/(1-p)) of `shape`, as torch's dropout multiplies by; the forward asks, per block,
+/// for the attention probabilities [B,H,L,L], the FFN hidden [B,L,mlp] and the FFN output [B,L,D].
+pub trait DropoutSource {
+    fn keep_mask(&mut self, shape: &[usize], p: f64, device: &Device) -> Result<Tensor>;
+}
+
+/// Bernoulli keep masks from a seeded ChaCha8 stream (candle's own RNG cannot be seeded).
+#[derive(Debug, Clone)]
+pub struct SeededDropout {
+    pub rng: ChaCha8Rng,
+}
+
+impl SeededDropout {
+    pub fn new(seed: u64) -> Self {
+        Self {
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+}
+
+impl DropoutSource for SeededDropout {
+    fn keep_mask(&mut self, shape: &[usize], p: f64, device: &Device) -> Result<Tensor> {
+        let n: usize = shape.iter().product();
+        let scale = (1.0 / (1.0 - p)) as f32;
+        let v: Vec<f32> = (0..n)
+            .map(|_| {
+                if self.rng.random::<f64>() < p {
+                    0.0
+                } else {
+                    scale
+                }
+            })
+            .collect();
+        Tensor::from_vec(v, shape, device)
+    }
+}
+
+/// Given 0/1 keep masks, used in order (parity tests against PyTorch with the same masks).
+#[derive(Debug, Clone, Default)]
+pub struct FixedDropout {
+    pub masks: VecDeque<Tensor>,
+}
+
+impl DropoutSource for FixedDropout {
+    fn keep_mask(&mut self, shape: &[usize], p: f64, _: &Device) -> Result<Tensor> {
+        let m = self.masks.pop_front().ok_or_else(|| {
+            candle_core::Error::Msg("FixedDropout: ran out of dropout masks".into())
+        })?;
+        if m.dims() != shape {
+            candle_core::bail!(
+                "FixedDropout: next mask has shape {:?}, the forward needs {shape:?}",
+                m.dims()
+            );
+        }
+        m.affine(1.0 / (1.0 - p), 0.0)
+    }
+}
+
+fn dropout(x: &Tensor, p: f64, src: &mut Option<&mut dyn DropoutSource>) -> Result<Tensor> {
+    match src {
+        Some(s) if p > 0.0 => {
+            let m = s.keep_mask(x.dims(), p, x.device())?.to_dtype(x.dtype())?;
+            x * m
+        }
+        _ => Ok(x.clone()),
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// Layers
+
+/// `nn.LayerNorm` through `layer_norm_slow`: candle's fused kernel passes no gradient
+/// (candle.md §0.1) and this module is fine-tuned.
+#[derive(Clone, Debug)]
+pub struct LayerNorm {
+    pub weight: Tensor,
+    pub bias: Tensor,
+    pub eps: f64,
+}
+
+impl LayerNorm {
+    pub fn new(vb: &VarBuilder, dim: usize, eps: f64) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get(dim, "weight")?,
+            bias: vb.get(dim, "bias")?,
+            eps,
+        })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, self.eps as f32)
+    }
+}
+
+/// `torch.nn.MultiheadAttention(D, heads, batch_first=True)` as self-attention, no mask.
+/// The packed `in_proj_weight` holds Q, K, V as row blocks; heads are contiguous D/heads-wide
+/// chunks of the feature axis (16 heads × 8 dims at D = 128: `dim_head` of the public config is
+/// never used).
+#[derive(Clone, Debug)]
+pub struct SelfAttention {
+    in_proj: Linear,
+    out_proj: Linear,
+    heads: usize,
+}
+
+impl SelfAttention {
+    pub fn new(vb: &VarBuilder, dim: usize, heads: usize) -> Result<Self> {
+        let w = vb.get((3 * dim, dim), "in_proj_weight")?;
+        let b = vb.get(3 * dim, "in_proj_bias")?;
+        Ok(Self {
+            in_proj: Linear::new(w, Some(b)),
+            out_proj: linear(&vb.pp("out_proj"), dim, dim, true)?,
+            heads,
+        })
+    }
+
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        p: f64,
+        drop: &mut Option<&mut dyn DropoutSource>,
+    ) -> Result<Tensor> {
+        let (b, n, d) = x.dims3()?;
+        let hd = d / self.heads;
+        let qkv = self.in_proj.forward(x)?;
+        let split = |i: usize| -> Result<Tensor> {
+            qkv.narrow(D::Minus1, i * d, d)?
+                .reshape((b, n, self.heads, hd))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        // torch scales q by 1/sqrt(head_dim) before the product
+        let q = (split(0)? * (1.0 / (hd as f64).sqrt()))?;
+        let (k, v) = (split(1)?, split(2)?);
+        let att = candle_nn::ops::softmax(&q.matmul(&k.t()?)?, D::Minus1)?;
+        let att = dropout(&att, p, drop)?;
+        let o = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))?;
+        self.out_proj.forward(&o)
+    }
+}
+
+/// One block: `x += MHA(x)` with **no LayerNorm before the attention**, then the pre-norm FFN
+/// `x += Dropout(fc2(Dropout(GELU(fc1(LN(x))))))` (`layers.{i}.1.{0,1,4}`).
+#[derive(Clone, Debug)]
+pub struct Block {
+    attn: SelfAttention,
+    ln: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Block {
+    pub fn new(vb: &VarBuilder, cfg: &CjepaConfig) -> Result<Self> {
+        let (d, m) = (cfg.slot_dim, cfg.mlp_dim);
+        Ok(Self {
+            attn: SelfAttention::new(&vb.pp("0"), d, cfg.heads)?,
+            ln: LayerNorm::new(&vb.pp("1").pp("0"), d, cfg.ln_eps)?,
+            fc1: linear(&vb.pp("1").pp("1"), d, m, true)?,
+            fc2: linear(&vb.pp("1").pp("4"), m, d, true)?,
+        })
+    }
+
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        p: f64,
+        drop: &mut Option<&mut dyn DropoutSource>,
+    ) -> Result<Tensor> {
+        let x = (x + self.attn.forward(x, p, drop)?)?;
+        let h = self.fc1.forward(&self.ln.forward(&x)?)?.gelu_erf()?;
+        let h = dropout(&h, p, drop)?;
+        let h = dropout(&self.fc2.forward(&h)?, p, drop)?;
+        x + h
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// Predictor
+
+/// `MaskedSlotPredictor` / `MaskedSlot_AP_Predictor` (the AP variant adds no parameters).
+#[derive(Clone, Debug)]
+pub struct Predictor {
+    pub cfg: CjepaConfig,
+    /// [1,1,D]
+    pub mask_token: Tensor,
+    /// [1,T,1,D]: time only, broadcast over the tokens of a frame.
+    pub time_pos_embed: Tensor,
+    pub id_projector: Linear,
+    pub blocks: Vec<Block>,
+    pub norm: LayerNorm,
+    pub to_out: Linear,
+}
+
+impl Predictor {
+    pub fn new(vb: &VarBuilder, cfg: &CjepaConfig) -> Result<Self> {
+        let d = cfg.slot_dim;
+        let tv = vb.pp("transformer");
+        Ok(Self {
+            cfg: cfg.clone(),
+            mask_token: vb.get((1, 1, d), "mask_token")?,
+            time_pos_embed: vb.get((1, cfg.total_frames(), 1, d), "time_pos_embed")?,
+            id_projector: linear(&vb.pp("id_projector"), d, d, true)?,
+            blocks: (0..cfg.depth)
+                .map(|i| Block::new(&tv.pp("layers").pp(i), cfg))
+                .collect::<Result<_>>()?,
+            norm: LayerNorm::new(&tv.pp("norm"), d, cfg.ln_eps)?,
+            to_out: linear(&vb.pp("to_out"), d, d, true)?,
+        })
+    }
+
+    /// The shared core of both forwards. `x` [B,T',S,D] are the visible history tokens,
+    /// `pe_start` the first time-table row they use, `masked` the object slots hidden at
+    /// t = 1..T'-1, `future_action` [B,T_p,D] the FAC action tokens. Returns [B,T'+T_p,S,D].
+    fn grid(
+        &self,
+        x: &Tensor,
+        pe_start: usize,
+        masked: &[usize],
+        future_action: Option<&Tensor>,
+        mut drop: Option<&mut dyn DropoutSource>,
+    ) -> Result<Tensor> {
+        let (b, th, s, d) = x.dims4()?;
+        let tp = self.cfg.num_preds;
+        let t = th + tp;
+        let pe = self.time_pos_embed.narrow(1, pe_start, t)?; // [1,T',1,D]
+        // Identity anchor: every token's query carries id_projector of its value in frame 0 of
+        // the window (the oldest frame), proprio and action tokens included.
+        let anchor = self.id_projector.forward(&x.narrow(1, 0, 1)?)?; // [B,1,S,D]
+        let query = self
+            .mask_token
+            .reshape((1, 1, 1, d))?
+            .broadcast_add(&pe)?
+            .broadcast_add(&anchor)?; // [B,T',S,D]
+        // What would be visible at each position: the history, then (FAC) the future actions.
+        let future = match future_action {
+            Some(fa) => {
+                let zeros = Tensor::zeros((b, tp, s - 1, d), x.dtype(), x.device())?;
+                Tensor::cat(&[&zeros, &fa.unsqueeze(2)?], 2)?
+            }
+            None => Tensor::zeros((b, tp, s, d), x.dtype(), x.device())?,
+        };
+        let visible = Tensor::cat(&[x, &future], 1)?.broadcast_add(&pe)?;
+        // 1 = real token, 0 = query. Frame 0 is always visible (masked slots included); masked
+        // objects are queries at t = 1..T'-1; every future token is a query, except FAC actions.
+        let mut keep = vec![0f32; t * s];
+        for ti in 0..th {
+            for si in 0..s {
+                keep[ti * s + si] = if ti > 0 && masked.contains(&si) { 0.0 } else { 1.0 };
+            }
+        }
+        if future_action.is_some() {
+            for ti in th..t {
+                keep[ti * s + s - 1] = 1.0;
+            }
+        }
+        let keep = Tensor::from_vec(keep, (1, t, s, 1), x.device())?.to_dtype(x.dtype())?;
+        let grid = (visible.broadcast_mul(&keep)? + query.broadcast_mul(&(1.0 - &keep)?)?)?;
+        let mut h = grid.reshape((b, t * s, d))?;
+        let p = self.cfg.dropout;
+        for blk in &self.blocks {
+            h = blk.forward(&h, p, &mut drop)?;
+        }
+        let h = self.norm.forward(&h)?;
+        self.to_out.forward(&h)?.reshape((b, t, s, d))
+    }
+
+    /// Inference (cjepa.md §1.5): no masking, dropout off. `x` [B,T',S,D] with 1 ≤ T' ≤ T_h; a
+    /// shorter history uses the *last* T'+T_p rows of the time table, so its newest frame sits at
+    /// row T_h-1 as in training. Returns the T_p predicted frames [B,T_p,S,D] (all tokens).
+    pub fn inference(&self, x: &Tensor, future_action: Option<&Tensor>) -> anyhow::Result<Tensor> {
+        let th = self.check_tokens(x, future_action)?;
+        let out = self.grid(x, self.cfg.history - th, &[], future_action, None)?;
+        Ok(out.narrow(1, th, self.cfg.num_preds)?)
+    }
+
+    /// Training forward (cjepa.md §1.4) over the full T_h history [B,T_h,S,D]: the `masked`
+    /// object slots are queries at t = 1..T_h-1, all future tokens are queries (FAC: except the
+    /// actions). `dropout` None = eval numerics. Returns the full grid [B,T_h+T_p,S,D]; slice
+    /// [:, :T_h] for the history loss and [:, T_h:] for the future.
+    pub fn forward_train(
+        &self,
+        x: &Tensor,
+        masked: &[usize],
+        future_action: Option<&Tensor>,
+        dropout: Option<&mut dyn DropoutSource>,
+    ) -> anyhow::Result<Tensor> {
+        let th = self.check_tokens(x, future_action)?;
+        ensure!(
+            th == self.cfg.history,
+            "the training forward takes the full history of {} frames, got {th}",
+            self.cfg.history
+        );
+        for &m in masked {
+            ensure!(
+                m < self.cfg.num_slots,
+                "masked index {m} is not an object slot (0..{})",
+                self.cfg.num_slots
+            );
+        }
+        Ok(self.grid(x, 0, masked, future_action, dropout)?)
+    }
+
+    fn check_tokens(&self, x: &Tensor, future_action: Option<&Tensor>) -> anyhow::Result<usize> {
+        let c = &self.cfg;
+        let dims = x.dims();
+        ensure!(
+            dims.len() == 4 && dims[2] == c.tokens_per_frame && dims[3] == c.slot_dim,
+            "tokens have shape {dims:?}, the predictor takes [B,T',{},{}] ({:?})",
+            c.tokens_per_frame,
+            c.slot_dim,
+            c.token_order
+        );
+        let th = dims[1];
+        ensure!(
+            (1..=c.history).contains(&th),
+            "history of {th} frames; the predictor takes 1..={}",
+            c.history
+        );
+        match (c.fac, future_action) {
+            (true, None) => bail!("this predictor uses future action conditioning: future action tokens [B,{},{}] are needed", c.num_preds, c.slot_dim),
+            (false, Some(_)) => bail!("future action tokens given, but this predictor does not use future action conditioning"),
+            (true, Some(fa)) => ensure!(
+                fa.dims() == [dims[0], c.num_preds, c.slot_dim],
+                "future action tokens have shape {:?}, expected [{},{},{}]",
+                fa.dims(), dims[0], c.num_preds, c.slot_dim
+            ),
+            (false, None) => {}
+        }
+        Ok(th)
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// Encoders and the whole model
+
+/// `action_encoder`: C-JEPA's Conv1d(k=1) (`patch_embed`, weight stored [D,A,1]) or the
+/// LIBERO-JEPA MLP (`0` Linear, `1` LayerNorm, GELU, `3` Linear).
+#[derive(Clone, Debug)]
+pub enum ActionEncoder {
+    Linear(Linear),
+    Mlp {
+        fc1: Linear,
+        ln: LayerNorm,
+        fc2: Linear,
+    },
+}
+
+impl ActionEncoder {
+    pub fn new(vb: &VarBuilder, cfg: &CjepaConfig) -> Result<Option<Self>> {
+        let (a, d) = (cfg.action_width(), cfg.slot_dim);
+        Ok(match cfg.action_encoder {
+            ActionEncoderKind::None => None,
+            ActionEncoderKind::Linear => Some(Self::Linear(conv1x1(&vb.pp("patch_embed"), a, d)?)),
+            ActionEncoderKind::Mlp => {
+                let hid = cfg.action_mlp_hidden;
+                Some(Self::Mlp {
+                    fc1: linear(&vb.pp("0"), a, hid, true)?,
+                    ln: LayerNorm::new(&vb.pp("1"), hid, cfg.ln_eps)?,
+                    fc2: linear(&vb.pp("3"), hid, d, true)?,
+                })
+            }
+        })
+    }
+}
+
+impl Module for ActionEncoder {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Self::Linear(l) => l.forward(x),
+            Self::Mlp { fc1, ln, fc2 } => fc2.forward(&ln.forward(&fc1.forward(x)?)?.gelu_erf()?),
+        }
+    }
+}
+
+/// A Conv1d with kernel 1 (weight [out,in,1]) is a Linear per time step.
+fn conv1x1(vb: &VarBuilder, in_dim: usize, out_dim: usize) -> Result<Linear> {
+    let w = vb.get((out_dim, in_dim, 1), "weight")?.squeeze(2)?;
+    Ok(Linear::new(w, Some(vb.get(out_dim, "bias")?)))
+}
+
+/// Predictor + encoders: what a `cjepa_predictor` file holds.
+#[derive(Clone, Debug)]
+pub struct Cjepa {
+    pub cfg: CjepaConfig,
+    pub predictor: Predictor,
+    pub action_encoder: Option<ActionEncoder>,
+    pub proprio_encoder: Option<Linear>,
+    device: Device,
+}
+
+impl Cjepa {
+    pub fn new(vb: &VarBuilder, cfg: &CjepaConfig) -> anyhow::Result<Self> {
+        cfg.validate()?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            predictor: Predictor::new(&vb.pp("predictor"), cfg)?,
+            action_encoder: ActionEncoder::new(&vb.pp("action_encoder"), cfg)?,
+            proprio_encoder: if cfg.proprio {
+                Some(conv1x1(&vb.pp("proprio_encoder").pp("patch_embed"), cfg.proprio_dim, cfg.slot_dim)?)
+            } else {
+                None
+            },
+            device: vb.device().clone(),
+        })
+    }
+
+    pub fn load(path: &Path, device: &Device) -> anyhow::Result<Self> {
+        Self::load_with_dtype(path, device, DType::F32)
+    }
+
+    /// Loads with the weights in `dtype`: F32 normally; F64 for parity and gradient checks
+    /// against the float64 PyTorch reference (the file stores float32 values, exact in F64).
+    pub fn load_with_dtype(path: &Path, device: &Device, dtype: DType) -> anyhow::Result<Self> {
+        let file = LjepaFile::open_kind(path, kind::CJEPA_PREDICTOR, device)?;
+        Self::from_file_with_dtype(&file, device, dtype)
+    }
+
+    pub fn from_file(file: &LjepaFile, device: &Device) -> anyhow::Result<Self> {
+        Self::from_file_with_dtype(file, device, DType::F32)
+    }
+
+    pub fn from_file_with_dtype(
+        file: &LjepaFile,
+        device: &Device,
+        dtype: DType,
+    ) -> anyhow::Result<Self> {
+        let cfg: CjepaConfig = file.parse_config()?;
+        let p = file.path.display();
+        cfg.validate()
+            .with_context(|| format!("{p}: inconsistent predictor configuration"))?;
+        let known = expected_tensor_names(&cfg);
+        let mut extra: Vec<&String> = file.tensors.keys().filter(|k| !known.contains(*k)).collect();
+        extra.sort();
+        if !extra.is_empty() {
+            bail!(
+                "{p}: holds tensors the configuration does not account for (token layout {:?}): {:?}",
+                cfg.token_order,
+                extra
+            );
+        }
+        Self::new(&file.var_builder(device).set_dtype(dtype), &cfg)
+            .with_context(|| format!("{p}: cannot build the predictor"))
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Encodes normalised stacked actions [B,T,A] into action tokens [B,T,D].
+    pub fn encode_actions(&self, actions: &Tensor) -> anyhow::Result<Tensor> {
+        let enc = self
+            .action_encoder
+            .as_ref()
+            .context("this predictor has no action token (video-only layout); actions cannot be used")?;
+        let a = self.cfg.action_width();
+        ensure!(
+            actions.rank() == 3 && actions.dim(2)? == a,
+            "actions have shape {:?}, expected [B,T,{a}] ({} × {} stacked)",
+            actions.dims(),
+            self.cfg.action_dim,
+            self.cfg.action_block
+        );
+        Ok(enc.forward(actions)?)
+    }
+
+    /// Encodes normalised proprio [B,T,P] into proprio tokens [B,T,D].
+    pub fn encode_proprio(&self, proprio: &Tensor) -> anyhow::Result<Tensor> {
+        let enc = self
+            .proprio_encoder
+            .as_ref()
+            .context("this predictor has no proprio token; proprio cannot be used")?;
+        let p = self.cfg.proprio_dim;
+        ensure!(
+            proprio.rank() == 3 && proprio.dim(2)? == p,
+            "proprio has shape {:?}, expected [B,T,{p}]",
+            proprio.dims()
+        );
+        Ok(enc.forward(proprio)?)
+    }
+
+    /// Object slots as the predictor sees them (L2-normalised over D when `slot_l2norm`,
+    /// F.normalize's eps 1e-12).
+    pub fn prepare_slots(&self, slots: &Tensor) -> Result<Tensor> {
+        if !self.cfg.slot_l2norm {
+            return Ok(slots.clone());
+        }
+        let n = slots.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.maximum(1e-12)?;
+        slots.broadcast_div(&n)
+    }
+
+    /// Builds the token grid [B,T,S,D] from object slots [B,T,N,D] and (when the layout has
+    /// them) normalised actions [B,T,A] and proprio [B,T,P].
+    pub fn tokens(
+        &self,
+        slots: &Tensor,
+        actions: Option<&Tensor>,
+        proprio: Option<&Tensor>,
+    ) -> anyhow::Result<Tensor> {
+        let c = &self.cfg;
+        let dims = slots.dims();
+        ensure!(dims.len() == 4, "slots have shape {dims:?}, expected [B,T,N,D]");
+        ensure!(
+            dims[3] == c.slot_dim,
+            "slots have D = {} but the predictor was exported for slot_dim {} (slots from another encoder?)",
+            dims[3],
+            c.slot_dim
+        );
+        ensure!(
+            dims[2] == c.num_slots,
+            "slots have N = {} object slots per frame but the predictor's token layout has {} ({:?})",
+            dims[2],
+            c.num_slots,
+            c.token_order
+        );
+        let (b, t) = (dims[0], dims[1]);
+        let mut parts = vec![self.prepare_slots(slots)?];
+        match (c.proprio, proprio) {
+            (true, Some(p)) => {
+                ensure!(
+                    p.dims()[..2.min(p.rank())] == [b, t],
+                    "proprio has shape {:?}, expected [{b},{t},{}]",
+                    p.dims(),
+                    c.proprio_dim
+                );
+                parts.push(self.encode_proprio(p)?.unsqueeze(2)?);
+            }
+            (true, None) => bail!("this predictor has a proprio token: `proprio` [B,T,{}] is needed", c.proprio_dim),
+            (false, Some(_)) => bail!("proprio given, but this predictor's token layout {:?} has no proprio token", c.token_order),
+            (false, None) => {}
+        }
+        match (c.has_action(), actions) {
+            (true, Some(a)) => {
+                ensure!(
+                    a.dims()[..2.min(a.rank())] == [b, t],
+                    "actions have shape {:?}, expected [{b},{t},{}]",
+                    a.dims(),
+                    c.action_width()
+                );
+                parts.push(self.encode_actions(a)?.unsqueeze(2)?);
+            }
+            (true, None) => bail!("this predictor has an action token: `actions` [B,T,{}] is needed", c.action_width()),
+            (false, Some(_)) => bail!("actions given, but this predictor's token layout {:?} has no action token", c.token_order),
+            (false, None) => {}
+        }
+        Ok(Tensor::cat(&parts, 2)?)
+    }
+
+    /// `ljepa predict`: slots [B,T',N,D], actions [B,T',A] (FAC: [B,T'+T_p,A], the future rows
+    /// feed the future action tokens), proprio [B,T',P] → the predicted grid [B,T_p,S,D].
+    pub fn predict(
+        &self,
+        slots: &Tensor,
+        actions: Option<&Tensor>,
+        proprio: Option<&Tensor>,
+    ) -> anyhow::Result<Tensor> {
+        let th = if slots.rank() == 4 { slots.dim(1)? } else { 0 };
+        let (hist_actions, future) = match actions {
+            Some(a) if self.cfg.fac => {
+                let want = th + self.cfg.num_preds;
+                ensure!(
+                    a.rank() == 3 && a.dim(1)? == want,
+                    "with future action conditioning, actions cover the history and the {} predicted frames: expected [B,{want},{}], got {:?}",
+                    self.cfg.num_preds,
+                    self.cfg.action_width(),
+                    a.dims()
+                );
+                let fut = self.encode_actions(&a.narrow(1, th, self.cfg.num_preds)?)?;
+                (Some(a.narrow(1, 0, th)?), Some(fut))
+            }
+            other => (other.cloned(), None),
+        };
+        let tokens = self.tokens(slots, hist_actions.as_ref(), proprio)?;
+        self.predictor.inference(&tokens, future.as_ref())
+    }
+}
+
+/// Every tensor name a file with this configuration holds.
+pub fn expected_tensor_names(cfg: &CjepaConfig) -> Vec<String> {
+    let mut v: Vec<String> = ["mask_token", "time_pos_embed", "id_projector.weight", "id_projector.bias",
+        "transformer.norm.weight", "transformer.norm.bias", "to_out.weight", "to_out.bias"]
+        .iter()
+        .map(|s| format!("predictor.{s}"))
+        .collect();
+    for i in 0..cfg.depth {
+        let p = format!("predictor.transformer.layers.{i}");
+        for s in ["0.in_proj_weight", "0.in_proj_bias", "0.out_proj.weight", "0.out_proj.bias"] {
+            v.push(format!("{p}.{s}"));
+        }
+        for j in [0, 1, 4] {
+            v.push(format!("{p}.1.{j}.weight"));
+            v.push(format!("{p}.1.{j}.bias"));
+        }
+    }
+    let wb = |v: &mut Vec<String>, p: &str| {
+        v.push(format!("{p}.weight"));
+        v.push(format!("{p}.bias"));
+    };
+    match cfg.action_encoder {
+        ActionEncoderKind::None => {}
+        ActionEncoderKind::Linear => wb(&mut v, "action_encoder.patch_embed"),
+        ActionEncoderKind::Mlp => {
+            for j in [0, 1, 3] {
+                wb(&mut v, &format!("action_encoder.{j}"));
+            }
+        }
+    }
+    if cfg.proprio {
+        wb(&mut v, "proprio_encoder.patch_embed");
+    }
+    v
+}
