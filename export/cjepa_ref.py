@@ -266,3 +266,45 @@ def randomize_(model: nn.Module, seed: int) -> None:
 
 def config_dict(cfg: PredictorConfig) -> dict:
     return asdict(cfg)
+
+
+def rollout(model: CJepaModel, slots, actions, proprio, steps: int, stride: int, reorder: bool):
+    """PROTOCOL §3.1 rollout, written from the text: slots [B,T_h,N,D] history, actions
+    [B,K,A] normalised with row g the action token of frame g, proprio [B,T_h,P].
+    Returns the predicted token grid of frames T_h..T_h+steps-1, [B,steps,S,D]."""
+    from scipy.optimize import linear_sum_assignment
+
+    cfg = model.cfg
+    n, th = cfg.num_slots, slots.shape[1]
+    enc = model.encode_actions(actions) if cfg.has_action else None
+    norm = (lambda s: F.normalize(s, dim=-1)) if cfg.slot_l2norm else (lambda s: s)
+    parts = [norm(slots)]
+    if cfg.proprio:
+        parts.append(model.proprio_encoder(proprio)[:, :, None])
+    if cfg.has_action:
+        parts.append(enc[:, :th, None])
+    window = torch.cat(parts, 2)
+    outs, produced = [], 0
+    while produced < steps:
+        w = window[:, -cfg.history:]
+        first = th + produced
+        fa = enc[:, first:first + cfg.num_preds] if cfg.fac else None
+        pred = model.predictor.inference(w, fa).clone()
+        if reorder:
+            last, cand = w[:, -1, :n], pred[:, 0, :n]
+            for b in range(pred.shape[0]):
+                cost = ((last[b][:, None] - cand[b][None]) ** 2).sum(-1)
+                _, col = linear_sum_assignment(cost.detach().cpu().numpy())
+                pred[b, :, :n] = pred[b, :, torch.as_tensor(col)]
+        take = min(stride, steps - produced)
+        kept = pred[:, :take]
+        outs.append(kept)
+        produced += take
+        if produced < steps:
+            new = [norm(kept[:, :, :n])]
+            if cfg.proprio:
+                new.append(kept[:, :, n:n + 1])
+            if cfg.has_action:
+                new.append(enc[:, first:first + take, None])
+            window = torch.cat([window, torch.cat(new, 2)], 1)
+    return torch.cat(outs, 1)

@@ -35,7 +35,7 @@ from safetensors.torch import load_file, save_file
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 import export_predictor  # noqa: E402
-from cjepa_ref import CJepaModel, PredictorConfig, fixed_mask_indices, randomize_  # noqa: E402
+from cjepa_ref import CJepaModel, PredictorConfig, fixed_mask_indices, randomize_, rollout  # noqa: E402
 
 B = 2
 
@@ -197,6 +197,33 @@ def reference(model: CJepaModel, cfg: PredictorConfig, g: torch.Generator, maske
     return inputs, {k: (v.float() if k.startswith("dropmask") else v).contiguous() for k, v in out.items()}
 
 
+ROLLOUT_STEPS = 5
+
+
+def make_rollout(model: CJepaModel, cfg: PredictorConfig, g: torch.Generator, out: Path) -> None:
+    """rollout_inputs: slots [B,T_h,N,D], actions [B,T_h+k+T_p,A], proprio [B,T_h,P];
+    rollout_expected: the token grids [B,k,S,D] of each case (float64)."""
+    th, k = cfg.history, ROLLOUT_STEPS
+    inputs = {"slots": torch.randn(B, th, cfg.num_slots, cfg.slot_dim, generator=g) * 0.7}
+    if cfg.has_action:
+        inputs["actions"] = torch.randn(B, th + k + cfg.num_preds, cfg.action_dim * cfg.action_block, generator=g)
+    if cfg.proprio:
+        inputs["proprio"] = torch.randn(B, th, cfg.proprio_dim, generator=g)
+    x = {k_: v.double() for k_, v in inputs.items()}
+    cases = {"s1_on": (th, 1, True), "sP_on": (th, cfg.num_preds, True), "s1_off": (th, 1, False),
+             "short_s1_on": (min(2, th), 1, True)}
+    exp = {}
+    with torch.no_grad():
+        for name, (h, stride, reorder) in cases.items():
+            sl = x["slots"][:, th - h:]
+            pr = x["proprio"][:, th - h:] if cfg.proprio else None
+            ac = x["actions"][:, th - h:] if cfg.has_action else None
+            exp[name] = rollout(model, sl, ac, pr, k, stride, reorder).contiguous()
+    assert (exp["s1_on"] - exp["s1_off"]).abs().max() > 1e-3, "reordering changed nothing: a weak test"
+    save_file({k_: v.contiguous() for k_, v in inputs.items()}, str(out / "rollout_inputs.safetensors"))
+    save_file(exp, str(out / "rollout_expected.safetensors"))
+
+
 def same_tensors(a: Path, b: Path) -> None:
     x, y = load_file(str(a)), load_file(str(b))
     assert x.keys() == y.keys(), f"{a} and {b} hold different tensors"
@@ -259,6 +286,7 @@ def make_one(name: str, cfg: PredictorConfig, form: str, out: Path, seed: int) -
     inputs, expected = reference(model, cfg, g, masked)
     save_file({k: v.contiguous() for k, v in inputs.items()}, str(out / "inputs.safetensors"))
     save_file(expected, str(out / "expected.safetensors"))
+    make_rollout(model, cfg, g, out)
     print(f"  {name}: {form}, S={cfg.tokens_per_frame}, T_h={cfg.history}, T_p={cfg.num_preds}, masked {masked}")
 
 

@@ -10,3 +10,4 @@ pub mod data;
 pub mod device;
 pub mod models;
 pub mod util;
+pub mod eval;

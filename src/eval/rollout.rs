@@ -1,0 +1,354 @@
+//! The autoregressive rollout engine of PROTOCOL §3.1, over in-memory tensors and batched over
+//! trajectories, plus the action conditions of §3.2 and the persistence baseline.
+//!
+//! Frame indices are global: history frames 0..T_h-1, predicted frames T_h, T_h+1, ... Action
+//! row g is the (stacked) action leading from frame g to g+1, i.e. the action token of frame g,
+//! so the last history frame's token already carries the action into the first predicted frame.
+//!
+//! Each step: the last ≤ cfg.history frames of the window go through the predictor's inference
+//! forward; the T_p predicted frames have their object slots Hungarian-reordered to the window's
+//! last frame (squared L2, matched on the first predicted frame, the same permutation for all
+//! T_p; proprio and action tokens are not permuted); `stride` of them are kept; when more frames
+//! are needed they are appended with their action token overwritten by the encoded action of
+//! that step (the predicted proprio token is kept as predicted), and the oldest frames leave the
+//! window.
+
+use anyhow::{bail, ensure, Context, Result};
+use candle_core::Tensor;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::hungarian::{match_slots, permute_slots, SlotCost};
+use crate::models::cjepa::Cjepa;
+
+/// Actions as normalised stacked rows [B,K,A] (encoded here) or already-encoded tokens [B,K,D].
+#[derive(Debug, Clone, Copy)]
+pub enum Actions<'a> {
+    Raw(&'a Tensor),
+    Encoded(&'a Tensor),
+}
+
+#[derive(Debug, Clone)]
+pub struct RolloutOptions {
+    /// Frames to predict (k).
+    pub steps: usize,
+    /// Predicted frames appended per predictor call, 1..=T_p.
+    pub stride: usize,
+    /// Hungarian-reorder predicted object slots to the window's last frame before appending.
+    pub reorder: bool,
+}
+
+impl Default for RolloutOptions {
+    fn default() -> Self {
+        Self {
+            steps: 1,
+            stride: 1,
+            reorder: true,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct RolloutOutput {
+    /// Predicted object slots [B,k,N,D] (frames T_h .. T_h+k-1), as the predictor output them
+    /// (reordered when asked).
+    pub slots: Tensor,
+    /// The full predicted token grid of those frames [B,k,S,D], before any action overwrite.
+    pub tokens: Tensor,
+}
+
+/// Action rows a rollout reads, counted from history frame 0: T_h + k - 1 without FAC (the last
+/// predicted frame is never appended), more with FAC (every call's T_p future action tokens).
+pub fn required_action_rows(model: &Cjepa, history: usize, opts: &RolloutOptions) -> usize {
+    let need = history + opts.steps.saturating_sub(1);
+    if !model.cfg.fac {
+        return need;
+    }
+    let mut produced = 0;
+    let mut need_fac = need;
+    while produced < opts.steps {
+        need_fac = need_fac.max(history + produced + model.cfg.num_preds);
+        produced += opts.stride.min(opts.steps - produced);
+    }
+    need_fac
+}
+
+/// Rolls `opts.steps` frames forward from `history_slots` [B,T_h,N,D] (any T_h ≥ 1; the window
+/// holds at most the predictor's T_h). `actions` has at least [`required_action_rows`] rows
+/// (extra rows are ignored); `history_proprio` [B,T_h,P] when the model has a proprio token.
+pub fn rollout(
+    model: &Cjepa,
+    history_slots: &Tensor,
+    actions: Option<Actions>,
+    history_proprio: Option<&Tensor>,
+    opts: &RolloutOptions,
+) -> Result<RolloutOutput> {
+    let cfg = &model.cfg;
+    let (b, th, _, _) = history_slots
+        .dims4()
+        .with_context(|| format!("history slots have shape {:?}, expected [B,T_h,N,D]", history_slots.dims()))?;
+    ensure!(th >= 1, "the rollout needs at least one history frame");
+    ensure!(opts.steps >= 1, "the rollout needs steps ≥ 1");
+    ensure!(
+        (1..=cfg.num_preds).contains(&opts.stride),
+        "stride {} must be in 1..={} (the predictor's T_p)",
+        opts.stride,
+        cfg.num_preds
+    );
+    // Encoded action tokens for every row.
+    let enc = match (cfg.has_action(), actions) {
+        (true, Some(Actions::Raw(a))) => Some(model.encode_actions(a)?),
+        (true, Some(Actions::Encoded(e))) => {
+            ensure!(
+                e.rank() == 3 && e.dim(2)? == cfg.slot_dim,
+                "encoded actions have shape {:?}, expected [B,K,{}]",
+                e.dims(),
+                cfg.slot_dim
+            );
+            Some(e.clone())
+        }
+        (true, None) => bail!("this predictor has an action token: the rollout needs actions"),
+        (false, Some(_)) => bail!("actions given, but this predictor has no action token ({:?})", cfg.token_order),
+        (false, None) => None,
+    };
+    if let Some(e) = &enc {
+        let need = required_action_rows(model, th, opts);
+        ensure!(
+            e.dim(0)? == b,
+            "actions are for {} trajectories, the history for {b}",
+            e.dim(0)?
+        );
+        ensure!(
+            e.dim(1)? >= need,
+            "{} action rows given; a rollout of {} steps from {th} history frames (stride {}{}) needs {need}",
+            e.dim(1)?,
+            opts.steps,
+            opts.stride,
+            if cfg.fac { ", FAC" } else { "" }
+        );
+    }
+    let hist_actions = enc.as_ref().map(|e| e.narrow(1, 0, th)).transpose()?;
+    // The history's tokens; actions are already encoded, so the action token is added here.
+    let mut window = {
+        let no_action = model_tokens_without_action(model, history_slots, history_proprio)?;
+        match &hist_actions {
+            Some(a) => Tensor::cat(&[&no_action, &a.unsqueeze(2)?], 2)?,
+            None => no_action,
+        }
+    };
+    let n = cfg.num_slots;
+    let mut out = Vec::new();
+    let mut produced = 0;
+    while produced < opts.steps {
+        let len = window.dim(1)?;
+        let w = window.narrow(1, len.saturating_sub(cfg.history), len.min(cfg.history))?;
+        let first = th + produced; // global index of the first predicted frame
+        let fa = match (&enc, cfg.fac) {
+            (Some(e), true) => Some(e.narrow(1, first, cfg.num_preds)?),
+            _ => None,
+        };
+        let mut pred = model.predictor.inference(&w, fa.as_ref())?; // [B,T_p,S,D]
+        if opts.reorder {
+            let last = w.narrow(1, w.dim(1)? - 1, 1)?.squeeze(1)?.narrow(1, 0, n)?;
+            let cand = pred.narrow(1, 0, 1)?.squeeze(1)?.narrow(1, 0, n)?;
+            let perms = match_slots(&last, &cand, SlotCost::SquaredL2)?;
+            let objects = permute_slots(&pred.narrow(2, 0, n)?, &perms)?;
+            let rest = cfg.tokens_per_frame - n;
+            pred = if rest > 0 {
+                Tensor::cat(&[&objects, &pred.narrow(2, n, rest)?], 2)?
+            } else {
+                objects
+            };
+        }
+        let take = opts.stride.min(opts.steps - produced);
+        let kept = pred.narrow(1, 0, take)?;
+        out.push(kept.clone());
+        produced += take;
+        if produced < opts.steps {
+            window = Tensor::cat(&[&window, &as_input_frames(model, &kept, enc.as_ref(), first)?], 1)?;
+        }
+    }
+    let tokens = Tensor::cat(&out, 1)?;
+    Ok(RolloutOutput {
+        slots: tokens.narrow(2, 0, n)?,
+        tokens,
+    })
+}
+
+/// Tokens of the history frames without the action token (added from the encoded rows).
+fn model_tokens_without_action(model: &Cjepa, slots: &Tensor, proprio: Option<&Tensor>) -> Result<Tensor> {
+    let cfg = &model.cfg;
+    let dims = slots.dims();
+    ensure!(
+        dims[3] == cfg.slot_dim,
+        "history slots have D = {} but the predictor was exported for slot_dim {} (slots from another encoder?)",
+        dims[3],
+        cfg.slot_dim
+    );
+    ensure!(
+        dims[2] == cfg.num_slots,
+        "history slots have N = {} object slots per frame but the predictor's token layout has {} ({:?})",
+        dims[2],
+        cfg.num_slots,
+        cfg.token_order
+    );
+    let mut parts = vec![model.prepare_slots(slots)?];
+    match (cfg.proprio, proprio) {
+        (true, Some(p)) => {
+            ensure!(
+                p.dims()[..2.min(p.rank())] == dims[..2],
+                "history proprio has shape {:?}, expected [{},{},{}]",
+                p.dims(),
+                dims[0],
+                dims[1],
+                cfg.proprio_dim
+            );
+            parts.push(model.encode_proprio(p)?.unsqueeze(2)?)
+        }
+        (true, None) => bail!("this predictor has a proprio token: the rollout needs history proprio"),
+        (false, Some(_)) => bail!("proprio given, but this predictor has no proprio token ({:?})", cfg.token_order),
+        (false, None) => {}
+    }
+    Ok(Tensor::cat(&parts, 2)?)
+}
+
+/// Predicted frames as window input: object slots re-normalised when the model L2-normalises
+/// its inputs (so fed-back predictions are in the distribution it was trained on), the action
+/// token overwritten with the encoded action of that step.
+fn as_input_frames(model: &Cjepa, kept: &Tensor, enc: Option<&Tensor>, first: usize) -> Result<Tensor> {
+    let cfg = &model.cfg;
+    let (_, t, s, _) = kept.dims4()?;
+    let n = cfg.num_slots;
+    let mut parts = vec![model.prepare_slots(&kept.narrow(2, 0, n)?)?];
+    if cfg.proprio {
+        parts.push(kept.narrow(2, n, 1)?);
+    }
+    if let Some(e) = enc {
+        parts.push(e.narrow(1, first, t)?.unsqueeze(2)?);
+    }
+    let f = Tensor::cat(&parts, 2)?;
+    debug_assert_eq!(f.dim(2)?, s);
+    Ok(f)
+}
+
+/// The persistence baseline: the last history frame [B,N,D] repeated for k frames → [B,k,N,D].
+pub fn persistence(history_slots: &Tensor, steps: usize) -> Result<Tensor> {
+    let (b, t, n, d) = history_slots.dims4()?;
+    Ok(history_slots
+        .narrow(1, t - 1, 1)?
+        .broadcast_as((b, steps, n, d))?
+        .contiguous()?)
+}
+
+// ------------------------------------------------------------------------------------------------
+// Action conditions (PROTOCOL §3.2)
+
+/// Per-dimension statistics of the stacked actions (training split), for normalising raw actions.
+#[derive(Debug, Clone)]
+pub struct ActionStats {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+}
+
+impl ActionStats {
+    fn check(&self, width: usize) -> Result<()> {
+        ensure!(
+            self.mean.len() == width && self.std.len() == width,
+            "action statistics have {} / {} dims, the actions {width}",
+            self.mean.len(),
+            self.std.len()
+        );
+        if let Some(i) = self.std.iter().position(|s| !(s.is_finite() && *s > 0.0)) {
+            bail!("action std of dim {i} is {}; it must be positive", self.std[i]);
+        }
+        Ok(())
+    }
+
+    /// (raw − mean) / std over the last axis.
+    pub fn normalise(&self, raw: &Tensor) -> Result<Tensor> {
+        let w = raw.dim(candle_core::D::Minus1)?;
+        self.check(w)?;
+        let mean = Tensor::new(self.mean.as_slice(), raw.device())?.to_dtype(raw.dtype())?;
+        let std = Tensor::new(self.std.as_slice(), raw.device())?.to_dtype(raw.dtype())?;
+        Ok(raw.broadcast_sub(&mean)?.broadcast_div(&std)?)
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ActionCondition {
+    /// The demo's own actions.
+    Gt,
+    /// Raw zeros (no motion, gripper 0), normalised.
+    Zero,
+    /// Raw uniform in [−1, 1] per dimension, the gripper dimension ±1, seeded, normalised.
+    Random { seed: u64 },
+    /// Another trajectory's actions: a seeded derangement of the batch.
+    Shuffled { seed: u64 },
+}
+
+/// Applies a condition to normalised stacked GT actions [B,K,A] from row `from` on (rows before
+/// it stay GT). For a rollout from T_h history frames, `from = T_h - 1`: the last history frame's
+/// action token is the action into the first predicted frame. `action_dim` is the raw width
+/// (A = action_dim × block); `gripper` the raw index of the gripper dimension (LIBERO: 6).
+pub fn condition_actions(
+    gt: &Tensor,
+    cond: ActionCondition,
+    from: usize,
+    stats: &ActionStats,
+    action_dim: usize,
+    gripper: Option<usize>,
+) -> Result<Tensor> {
+    let (b, k, a) = gt.dims3()?;
+    ensure!(from <= k, "condition starts at row {from}, the actions have {k}");
+    ensure!(
+        action_dim > 0 && a % action_dim == 0,
+        "stacked action width {a} is not a multiple of action_dim {action_dim}"
+    );
+    if let Some(g) = gripper {
+        ensure!(g < action_dim, "gripper index {g} ≥ action_dim {action_dim}");
+    }
+    stats.check(a)?;
+    let rows = k - from;
+    let replaced = match cond {
+        ActionCondition::Gt => return Ok(gt.clone()),
+        ActionCondition::Zero => stats.normalise(&Tensor::zeros((b, rows, a), gt.dtype(), gt.device())?)?,
+        ActionCondition::Random { seed } => {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let v: Vec<f32> = (0..b * rows * a)
+                .map(|i| {
+                    if Some(i % a % action_dim) == gripper {
+                        if rng.random::<bool>() { 1.0 } else { -1.0 }
+                    } else {
+                        rng.random_range(-1.0f32..=1.0)
+                    }
+                })
+                .collect();
+            let raw = Tensor::from_vec(v, (b, rows, a), gt.device())?.to_dtype(gt.dtype())?;
+            stats.normalise(&raw)?
+        }
+        ActionCondition::Shuffled { seed } => {
+            ensure!(b >= 2, "the shuffled condition needs at least two trajectories");
+            let perm = derangement(b, &mut ChaCha8Rng::seed_from_u64(seed));
+            let idx = Tensor::from_vec(perm.iter().map(|&i| i as u32).collect::<Vec<_>>(), b, gt.device())?;
+            gt.index_select(&idx, 0)?.narrow(1, from, rows)?
+        }
+    };
+    Ok(Tensor::cat(&[&gt.narrow(1, 0, from)?, &replaced.to_dtype(gt.dtype())?], 1)?)
+}
+
+/// A uniformly random cyclic permutation of 0..n (Sattolo's algorithm): no element keeps its
+/// place, so every trajectory gets another one's actions. n must be ≥ 2.
+pub fn derangement(n: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
+    let mut p: Vec<usize> = (0..n).collect();
+    for i in (1..n).rev() {
+        let j = rng.random_range(0..i);
+        p.swap(i, j);
+    }
+    p
+}
+
+/// Helper for callers holding F64 tensors from elsewhere: the rollout runs in the model's dtype.
+pub fn to_model_dtype(model: &Cjepa, t: &Tensor) -> Result<Tensor> {
+    let dt = model.predictor.mask_token.dtype();
+    Ok(if t.dtype() == dt { t.clone() } else { t.to_dtype(dt)? })
+}
