@@ -268,10 +268,26 @@ def config_dict(cfg: PredictorConfig) -> dict:
     return asdict(cfg)
 
 
-def rollout(model: CJepaModel, slots, actions, proprio, steps: int, stride: int, reorder: bool):
+def assignment_gap(cost, col) -> float:
+    """Relative margin between the optimal assignment and the second best (fixtures avoid
+    near-ties, where float32 rounding may legitimately pick the other matching)."""
+    from scipy.optimize import linear_sum_assignment
+    n = cost.shape[0]
+    best = cost[range(n), col].sum()
+    second = float("inf")
+    for i in range(n):
+        c = cost.copy()
+        c[i, col[i]] = 1e30
+        r, k = linear_sum_assignment(c)
+        second = min(second, c[r, k].sum())
+    return (second - best) / max(abs(best), 1e-12)
+
+
+def rollout(model: CJepaModel, slots, actions, proprio, steps: int, stride: int, reorder: bool, gaps=None):
     """PROTOCOL §3.1 rollout, written from the text: slots [B,T_h,N,D] history, actions
     [B,K,A] normalised with row g the action token of frame g, proprio [B,T_h,P].
-    Returns the predicted token grid of frames T_h..T_h+steps-1, [B,steps,S,D]."""
+    Returns the predicted token grid of frames T_h..T_h+steps-1, [B,steps,S,D].
+    `gaps`, a list, receives the matching margin of every reordering."""
     from scipy.optimize import linear_sum_assignment
 
     cfg = model.cfg
@@ -294,7 +310,10 @@ def rollout(model: CJepaModel, slots, actions, proprio, steps: int, stride: int,
             last, cand = w[:, -1, :n], pred[:, 0, :n]
             for b in range(pred.shape[0]):
                 cost = ((last[b][:, None] - cand[b][None]) ** 2).sum(-1)
-                _, col = linear_sum_assignment(cost.detach().cpu().numpy())
+                cost = cost.detach().cpu().numpy()
+                _, col = linear_sum_assignment(cost)
+                if gaps is not None and cost.shape[0] > 1:
+                    gaps.append(assignment_gap(cost, col))
                 pred[b, :, :n] = pred[b, :, torch.as_tensor(col)]
         take = min(stride, steps - produced)
         kept = pred[:, :take]

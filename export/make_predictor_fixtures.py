@@ -198,27 +198,33 @@ def reference(model: CJepaModel, cfg: PredictorConfig, g: torch.Generator, maske
 
 
 ROLLOUT_STEPS = 5
+MIN_GAP = 2e-5  # relative margin of every Hungarian matching in the rollout fixtures
 
 
 def make_rollout(model: CJepaModel, cfg: PredictorConfig, g: torch.Generator, out: Path) -> None:
     """rollout_inputs: slots [B,T_h,N,D], actions [B,T_h+k+T_p,A], proprio [B,T_h,P];
     rollout_expected: the token grids [B,k,S,D] of each case (float64)."""
     th, k = cfg.history, ROLLOUT_STEPS
-    inputs = {"slots": torch.randn(B, th, cfg.num_slots, cfg.slot_dim, generator=g) * 0.7}
-    if cfg.has_action:
-        inputs["actions"] = torch.randn(B, th + k + cfg.num_preds, cfg.action_dim * cfg.action_block, generator=g)
-    if cfg.proprio:
-        inputs["proprio"] = torch.randn(B, th, cfg.proprio_dim, generator=g)
-    x = {k_: v.double() for k_, v in inputs.items()}
     cases = {"s1_on": (th, 1, True), "sP_on": (th, cfg.num_preds, True), "s1_off": (th, 1, False),
              "short_s1_on": (min(2, th), 1, True)}
-    exp = {}
-    with torch.no_grad():
-        for name, (h, stride, reorder) in cases.items():
-            sl = x["slots"][:, th - h:]
-            pr = x["proprio"][:, th - h:] if cfg.proprio else None
-            ac = x["actions"][:, th - h:] if cfg.has_action else None
-            exp[name] = rollout(model, sl, ac, pr, k, stride, reorder).contiguous()
+    for _attempt in range(50):  # redraw inputs until no matching is a near-tie
+        inputs = {"slots": torch.randn(B, th, cfg.num_slots, cfg.slot_dim, generator=g) * 0.7}
+        if cfg.has_action:
+            inputs["actions"] = torch.randn(B, th + k + cfg.num_preds, cfg.action_dim * cfg.action_block, generator=g)
+        if cfg.proprio:
+            inputs["proprio"] = torch.randn(B, th, cfg.proprio_dim, generator=g)
+        x = {k_: v.double() for k_, v in inputs.items()}
+        exp, gaps = {}, []
+        with torch.no_grad():
+            for name, (h, stride, reorder) in cases.items():
+                sl = x["slots"][:, th - h:]
+                pr = x["proprio"][:, th - h:] if cfg.proprio else None
+                ac = x["actions"][:, th - h:] if cfg.has_action else None
+                exp[name] = rollout(model, sl, ac, pr, k, stride, reorder, gaps).contiguous()
+        if min(gaps) > MIN_GAP:
+            break
+    else:
+        raise RuntimeError("could not draw rollout inputs without near-tied matchings")
     assert (exp["s1_on"] - exp["s1_off"]).abs().max() > 1e-3, "reordering changed nothing: a weak test"
     save_file({k_: v.contiguous() for k_, v in inputs.items()}, str(out / "rollout_inputs.safetensors"))
     save_file(exp, str(out / "rollout_expected.safetensors"))
