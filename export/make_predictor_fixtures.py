@@ -197,6 +197,28 @@ def reference(model: CJepaModel, cfg: PredictorConfig, g: torch.Generator, maske
     return inputs, {k: (v.float() if k.startswith("dropmask") else v).contiguous() for k, v in out.items()}
 
 
+def make_grads(model: CJepaModel, cfg: PredictorConfig, inputs: dict, expected: dict, g: torch.Generator,
+               out: Path) -> None:
+    """grads.safetensors: `weights` R [B,T,S,D] and `grad.<param>` of L = sum(R * train_drop) for every
+    parameter (predictor and encoders, through the token building), float64 (for the fine-tuning
+    issue's gradient parity and for checking that the Rust training path is differentiable)."""
+    m = model.double().train(False)
+    x = {k: v.double() for k, v in inputs.items()}
+    masked = [int(i) for i in inputs["masked"].tolist()]
+    masks = [expected[f"dropmask.{i}"].double() for i in range(3 * cfg.depth)]
+    tokens = m.tokens(x["slots"], x.get("actions"), x.get("proprio"))
+    fa = tokens[:, cfg.history:, -1] if cfg.fac else None
+    pred = m.predictor(tokens[:, :cfg.history], masked, fa, masks=masks)
+    r = torch.randn(pred.shape, generator=g, dtype=torch.float64)
+    m.zero_grad()
+    (r * pred).sum().backward()
+    grads = {"weights": r}
+    for name, p in m.named_parameters():
+        assert p.grad is not None, f"no torch gradient for {name}"
+        grads[f"grad.{name}"] = p.grad.detach().clone()
+    save_file({k: v.contiguous() for k, v in grads.items()}, str(out / "grads.safetensors"))
+
+
 ROLLOUT_STEPS = 5
 MIN_GAP = 2e-5  # relative margin of every Hungarian matching in the rollout fixtures
 
@@ -292,6 +314,7 @@ def make_one(name: str, cfg: PredictorConfig, form: str, out: Path, seed: int) -
     inputs, expected = reference(model, cfg, g, masked)
     save_file({k: v.contiguous() for k, v in inputs.items()}, str(out / "inputs.safetensors"))
     save_file(expected, str(out / "expected.safetensors"))
+    make_grads(model, cfg, inputs, expected, g, out)
     make_rollout(model, cfg, g, out)
     print(f"  {name}: {form}, S={cfg.tokens_per_frame}, T_h={cfg.history}, T_p={cfg.num_preds}, masked {masked}")
 

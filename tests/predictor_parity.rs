@@ -166,3 +166,78 @@ fn full_size_libero_mlp_proprio_l2norm_random_mask_matches_pytorch() {
 fn full_size_libero_fac_matches_pytorch() {
     check("full", "libero_fac", "predictor.safetensors");
 }
+
+/// Gradients of L = Σ R ⊙ train_drop for every parameter (through the token building, dropout
+/// on) against torch's autograd: relative L2 error per parameter. The F64 bound is 1e-6, not
+/// ~1e-12 like the forward: candle's `gelu_erf` backward hard-codes 1/√(2π) as 0.398942
+/// (relative error 7e-7), which shows up in the FFN weights' gradients.
+fn check_grads(size: &str, name: &str, dtype: DType, tol: f64) {
+    use candle_core::Var;
+    use candle_nn::VarBuilder;
+    use libero_jepa::checkpoint::LjepaFile;
+    use libero_jepa::models::cjepa::CjepaConfig;
+    let dev = Device::Cpu;
+    let dir = fixture_dir(size, "predictor").join(name);
+    let file = LjepaFile::open(&dir.join("predictor.safetensors"), &dev).unwrap();
+    let cfg: CjepaConfig = file.parse_config().unwrap();
+    let vars: HashMap<String, Var> = file
+        .tensors
+        .iter()
+        .map(|(k, t)| (k.clone(), Var::from_tensor(&t.to_dtype(dtype).unwrap()).unwrap()))
+        .collect();
+    let tensors: HashMap<String, Tensor> = vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+    let model = Cjepa::new(&VarBuilder::from_tensors(tensors, dtype, &dev), &cfg).unwrap();
+    let cast = |m: HashMap<String, Tensor>| -> HashMap<String, Tensor> {
+        m.into_iter().map(|(k, v)| (k, v.to_dtype(dtype).unwrap())).collect()
+    };
+    let inp = cast(load(&dir.join("inputs.safetensors")));
+    let exp = load(&dir.join("expected.safetensors"));
+    let want = load(&dir.join("grads.safetensors"));
+    let tok = model.tokens(&inp["slots"], inp.get("actions"), inp.get("proprio")).unwrap();
+    let th = cfg.history;
+    let fa = cfg.fac.then(|| {
+        tok.narrow(1, th, cfg.num_preds).unwrap().narrow(2, cfg.tokens_per_frame - 1, 1).unwrap().squeeze(2).unwrap()
+    });
+    let c = Case { model: model.clone(), inputs: inp.clone(), expected: HashMap::new() };
+    let mut drop = FixedDropout {
+        masks: (0..3 * cfg.depth).map(|i| exp[&format!("dropmask.{i}")].clone()).collect(),
+    };
+    let out = model
+        .predictor
+        .forward_train(&tok.narrow(1, 0, th).unwrap(), &masked(&c), fa.as_ref(), Some(&mut drop))
+        .unwrap();
+    let loss = (out * want["weights"].to_dtype(dtype).unwrap()).unwrap().sum_all().unwrap();
+    let grads = loss.backward().unwrap();
+    let mut worst = (String::new(), 0.0f64);
+    for (k, v) in &vars {
+        // the export names encoders `action_encoder.*` / `proprio_encoder.*`, as torch does
+        let g = grads.get(v.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient for {k}"));
+        let w = &want[&format!("grad.{k}")];
+        let g = g.to_dtype(DType::F64).unwrap().reshape(w.shape()).unwrap();
+        let num = (&g - w).unwrap().sqr().unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap().sqrt();
+        let den = w.sqr().unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap().sqrt();
+        let rel = num / den.max(1e-30);
+        if rel > worst.1 {
+            worst = (k.clone(), rel);
+        }
+        assert!(rel <= tol, "{size} {dtype:?} {name}: gradient of {k} has relative error {rel:e} (> {tol:e})");
+    }
+    assert_eq!(vars.len() + 1, want.len(), "{name}: parameter count differs from torch");
+    eprintln!("{size} {dtype:?} {name:10} gradients: worst relative error {:.3e} ({})", worst.1, worst.0);
+}
+
+#[test]
+fn tiny_gradients_match_pytorch() {
+    for name in CONFIGS {
+        check_grads("tiny", name, DType::F64, 1e-6);
+        check_grads("tiny", name, DType::F32, 1e-4);
+    }
+}
+
+#[test]
+fn full_size_gradients_match_pytorch() {
+    for name in CONFIGS {
+        check_grads("full", name, DType::F64, 1e-6);
+        check_grads("full", name, DType::F32, 1e-3);
+    }
+}
