@@ -220,10 +220,13 @@ def make_grads(model: CJepaModel, cfg: PredictorConfig, inputs: dict, expected: 
 
 
 ROLLOUT_STEPS = 5
-MIN_GAP = 2e-5  # relative margin of every Hungarian matching in the rollout fixtures
+# Relative margin every Hungarian matching of the rollout fixtures must have, so that float32
+# rounding cannot pick the other matching: tiny fixtures are also checked in F32; full-size
+# rollouts only in F64 (slot L2 normalisation makes relative margins small at D = 128).
+MIN_GAP = {"tiny": 2e-5, "full": 1e-9}
 
 
-def make_rollout(model: CJepaModel, cfg: PredictorConfig, g: torch.Generator, out: Path) -> None:
+def make_rollout(model: CJepaModel, cfg: PredictorConfig, g: torch.Generator, out: Path, min_gap: float) -> None:
     """rollout_inputs: slots [B,T_h,N,D], actions [B,T_h+k+T_p,A], proprio [B,T_h,P];
     rollout_expected: the token grids [B,k,S,D] of each case (float64)."""
     th, k = cfg.history, ROLLOUT_STEPS
@@ -243,7 +246,7 @@ def make_rollout(model: CJepaModel, cfg: PredictorConfig, g: torch.Generator, ou
                 pr = x["proprio"][:, th - h:] if cfg.proprio else None
                 ac = x["actions"][:, th - h:] if cfg.has_action else None
                 exp[name] = rollout(model, sl, ac, pr, k, stride, reorder, gaps).contiguous()
-        if min(gaps) > MIN_GAP:
+        if min(gaps) > min_gap:
             break
     else:
         raise RuntimeError("could not draw rollout inputs without near-tied matchings")
@@ -259,7 +262,7 @@ def same_tensors(a: Path, b: Path) -> None:
         assert torch.equal(x[k], y[k]), f"{a} and {b} differ in {k}"
 
 
-def make_one(name: str, cfg: PredictorConfig, form: str, out: Path, seed: int) -> None:
+def make_one(name: str, cfg: PredictorConfig, form: str, out: Path, seed: int, min_gap: float) -> None:
     out.mkdir(parents=True, exist_ok=True)
     model = CJepaModel(cfg)
     randomize_(model, seed)
@@ -315,7 +318,7 @@ def make_one(name: str, cfg: PredictorConfig, form: str, out: Path, seed: int) -
     save_file({k: v.contiguous() for k, v in inputs.items()}, str(out / "inputs.safetensors"))
     save_file(expected, str(out / "expected.safetensors"))
     make_grads(model, cfg, inputs, expected, g, out)
-    make_rollout(model, cfg, g, out)
+    make_rollout(model, cfg, g, out, min_gap)
     print(f"  {name}: {form}, S={cfg.tokens_per_frame}, T_h={cfg.history}, T_p={cfg.num_preds}, masked {masked}")
 
 
@@ -350,7 +353,7 @@ def main(argv=None):
     out = Path(a.out)
     torch.manual_seed(a.seed)
     for i, (name, (cfg, form)) in enumerate(configs(a.size).items()):
-        make_one(name, cfg, form, out / name, a.seed + 10 * i)
+        make_one(name, cfg, form, out / name, a.seed + 10 * i, MIN_GAP[a.size])
     if a.size == "tiny":
         make_bad(out / "bad")
     print(f"fixtures ({a.size}) written to {out}")

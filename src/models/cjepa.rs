@@ -133,7 +133,7 @@ impl CjepaConfig {
         let d = self.slot_dim;
         ensure!(self.num_slots > 0 && d > 0, "num_slots and slot_dim must be positive");
         ensure!(
-            self.heads > 0 && d % self.heads == 0,
+            self.heads > 0 && d.is_multiple_of(self.heads),
             "slot_dim {d} is not divisible by {} heads",
             self.heads
         );
