@@ -261,12 +261,14 @@ fn masking_and_dropout_are_seeded() {
     assert_eq!(fixed_mask_indices(7, 3).unwrap(), vec![0, 1, 5]);
     assert_eq!(fixed_mask_indices(7, 4).unwrap(), vec![0, 1, 5, 2]);
     assert_eq!(fixed_mask_indices(8, 4).unwrap(), vec![1, 5, 0, 7]);
-    // dropout: reproducible, rate p, scaled by 1/(1-p)
-    let m1 = SeededDropout::new(9).keep_mask(&[100, 100], 0.1, &dev).unwrap();
-    let m2 = SeededDropout::new(9).keep_mask(&[100, 100], 0.1, &dev).unwrap();
-    assert_eq!(max_abs_diff(&m1, &m2), 0.0);
-    let v = m1.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let zeros = v.iter().filter(|&&x| x == 0.0).count();
+    // dropout: reproducible, rate p, 0/1 masks
+    let mask = |seed| {
+        SeededDropout::new(seed).keep_mask(&[100, 100], 0.1, &dev).unwrap().flatten_all().unwrap().to_vec1::<u8>().unwrap()
+    };
+    let v = mask(9);
+    assert_eq!(v, mask(9));
+    assert_ne!(v, mask(10));
+    let zeros = v.iter().filter(|&&x| x == 0).count();
     assert!((800..1200).contains(&zeros), "{zeros} of 10000 dropped at p = 0.1");
-    assert!(v.iter().all(|&x| x == 0.0 || (x - 1.0 / 0.9).abs() < 1e-6));
+    assert!(v.iter().all(|&x| x <= 1));
 }

@@ -168,9 +168,9 @@ fn full_size_libero_fac_matches_pytorch() {
 }
 
 /// Gradients of L = Σ R ⊙ train_drop for every parameter (through the token building, dropout
-/// on) against torch's autograd: relative L2 error per parameter. The F64 bound is 1e-6, not
-/// ~1e-12 like the forward: candle's `gelu_erf` backward hard-codes 1/√(2π) as 0.398942
-/// (relative error 7e-7), which shows up in the FFN weights' gradients.
+/// on) against torch's autograd: relative L2 error per parameter. F64 checks the backward itself
+/// (~1e-11 measured); F32 at full size is looser for the reason the forward is (random weights,
+/// sharp attention: worst measured 2e-4, in a LayerNorm weight).
 fn check_grads(size: &str, name: &str, dtype: DType, tol: f64) {
     use candle_core::Var;
     use candle_nn::VarBuilder;
@@ -217,6 +217,9 @@ fn check_grads(size: &str, name: &str, dtype: DType, tol: f64) {
         let num = (&g - w).unwrap().sqr().unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap().sqrt();
         let den = w.sqr().unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap().sqrt();
         let rel = num / den.max(1e-30);
+        if std::env::var("LJEPA_GRAD_DEBUG").is_ok() {
+            eprintln!("  {k:50} {rel:.3e}");
+        }
         if rel > worst.1 {
             worst = (k.clone(), rel);
         }
@@ -229,7 +232,7 @@ fn check_grads(size: &str, name: &str, dtype: DType, tol: f64) {
 #[test]
 fn tiny_gradients_match_pytorch() {
     for name in CONFIGS {
-        check_grads("tiny", name, DType::F64, 1e-6);
+        check_grads("tiny", name, DType::F64, 1e-9);
         check_grads("tiny", name, DType::F32, 1e-4);
     }
 }
@@ -237,7 +240,7 @@ fn tiny_gradients_match_pytorch() {
 #[test]
 fn full_size_gradients_match_pytorch() {
     for name in CONFIGS {
-        check_grads("full", name, DType::F64, 1e-6);
+        check_grads("full", name, DType::F64, 1e-9);
         check_grads("full", name, DType::F32, 1e-3);
     }
 }

@@ -256,14 +256,16 @@ pub fn sample_mask(cfg: &CjepaConfig, rng: &mut ChaCha8Rng) -> Vec<usize> {
 // ------------------------------------------------------------------------------------------------
 // Dropout keep masks
 
-/// Where the training forward gets its dropout keep masks from. Each call returns the *scaled*
-/// mask (0 or 1/(1-p)) of `shape`, as torch's dropout multiplies by; the forward asks, per block,
-/// for the attention probabilities [B,H,L,L], the FFN hidden [B,L,mlp] and the FFN output [B,L,D].
+/// Where the training forward gets its dropout keep masks from: 0/1 keep masks of `shape` (1 =
+/// keep). The forward scales them by 1/(1-p) in the activations' dtype, as torch's dropout does,
+/// and asks, per block, for the attention probabilities [B,H,L,L], the FFN hidden [B,L,mlp] and
+/// the FFN output [B,L,D].
 pub trait DropoutSource {
     fn keep_mask(&mut self, shape: &[usize], p: f64, device: &Device) -> Result<Tensor>;
 }
 
-/// Bernoulli keep masks from a seeded ChaCha8 stream (candle's own RNG cannot be seeded).
+/// Bernoulli keep masks from a seeded ChaCha8 stream (candle's own RNG cannot be seeded). The
+/// stream is public so a trainer can checkpoint and restore it (`get_word_pos`/`set_word_pos`).
 #[derive(Debug, Clone)]
 pub struct SeededDropout {
     pub rng: ChaCha8Rng,
@@ -280,15 +282,8 @@ impl SeededDropout {
 impl DropoutSource for SeededDropout {
     fn keep_mask(&mut self, shape: &[usize], p: f64, device: &Device) -> Result<Tensor> {
         let n: usize = shape.iter().product();
-        let scale = (1.0 / (1.0 - p)) as f32;
-        let v: Vec<f32> = (0..n)
-            .map(|_| {
-                if self.rng.random::<f64>() < p {
-                    0.0
-                } else {
-                    scale
-                }
-            })
+        let v: Vec<u8> = (0..n)
+            .map(|_| (self.rng.random::<f64>() >= p) as u8)
             .collect();
         Tensor::from_vec(v, shape, device)
     }
@@ -301,7 +296,7 @@ pub struct FixedDropout {
 }
 
 impl DropoutSource for FixedDropout {
-    fn keep_mask(&mut self, shape: &[usize], p: f64, _: &Device) -> Result<Tensor> {
+    fn keep_mask(&mut self, shape: &[usize], _: f64, _: &Device) -> Result<Tensor> {
         let m = self.masks.pop_front().ok_or_else(|| {
             candle_core::Error::Msg("FixedDropout: ran out of dropout masks".into())
         })?;
@@ -311,14 +306,19 @@ impl DropoutSource for FixedDropout {
                 m.dims()
             );
         }
-        m.affine(1.0 / (1.0 - p), 0.0)
+        Ok(m)
     }
 }
 
+/// `x * (keep / (1 - p))`, the scale formed in x's dtype (an f32 1/0.9 would put F64 gradients
+/// 4e-8 off PyTorch's).
 fn dropout(x: &Tensor, p: f64, src: &mut Option<&mut dyn DropoutSource>) -> Result<Tensor> {
     match src {
         Some(s) if p > 0.0 => {
-            let m = s.keep_mask(x.dims(), p, x.device())?.to_dtype(x.dtype())?;
+            let m = s
+                .keep_mask(x.dims(), p, x.device())?
+                .to_dtype(x.dtype())?
+                .affine(1.0 / (1.0 - p), 0.0)?;
             x * m
         }
         _ => Ok(x.clone()),
@@ -400,6 +400,14 @@ impl SelfAttention {
     }
 }
 
+/// Exact (erf) GELU, `nn.GELU()`'s default, from primitive ops: `0.5 x (1 + erf(x / √2))`.
+/// Not `Tensor::gelu_erf`: its backward hard-codes 1/√(2π) as 0.398942 (relative error 7e-7),
+/// which leaves F64 gradients ~3e-7 off PyTorch's instead of ~1e-11 (measured on the full-size
+/// fixtures; F32 gradients are the same either way). `erf`'s backward uses the exact constant.
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    (x * 0.5)? * (x * std::f64::consts::FRAC_1_SQRT_2)?.erf()?.affine(1.0, 1.0)?
+}
+
 /// One block: `x += MHA(x)` with **no LayerNorm before the attention**, then the pre-norm FFN
 /// `x += Dropout(fc2(Dropout(GELU(fc1(LN(x))))))` (`layers.{i}.1.{0,1,4}`).
 #[derive(Clone, Debug)]
@@ -428,7 +436,7 @@ impl Block {
         drop: &mut Option<&mut dyn DropoutSource>,
     ) -> Result<Tensor> {
         let x = (x + self.attn.forward(x, p, drop)?)?;
-        let h = self.fc1.forward(&self.ln.forward(&x)?)?.gelu_erf()?;
+        let h = gelu(&self.fc1.forward(&self.ln.forward(&x)?)?)?;
         let h = dropout(&h, p, drop)?;
         let h = dropout(&self.fc2.forward(&h)?, p, drop)?;
         x + h
@@ -628,7 +636,7 @@ impl Module for ActionEncoder {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match self {
             Self::Linear(l) => l.forward(x),
-            Self::Mlp { fc1, ln, fc2 } => fc2.forward(&ln.forward(&fc1.forward(x)?)?.gelu_erf()?),
+            Self::Mlp { fc1, ln, fc2 } => fc2.forward(&gelu(&ln.forward(&fc1.forward(x)?)?)?),
         }
     }
 }
