@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 use libero_jepa::commands::{self, encode::EncodeArgs, inspect::InspectArgs};
 use libero_jepa::commands::{extract::ExtractArgs, synth::SynthArgs};
+use libero_jepa::commands::{predict::PredictArgs, report::ReportArgs};
 
 #[derive(Parser)]
 #[command(
@@ -28,6 +29,10 @@ enum Command {
     /// Development: the resumable training loop on a toy model
     #[command(hide = true)]
     ToyTrain(commands::toy_train::ToyTrainArgs),
+    /// Predict the next frames' tokens with an exported C-JEPA predictor
+    Predict(PredictArgs),
+    /// Action-sensitivity report: GT / Zero / Random rollouts, the GT-Zero gap, persistence
+    Report(ReportArgs),
 }
 
 fn main() {
@@ -39,6 +44,8 @@ fn main() {
         Command::Synth(a) => commands::synth::run(a),
         Command::Extract(a) => commands::extract::run(a),
         Command::ToyTrain(a) => commands::toy_train::run(a),
+        Command::Predict(a) => commands::predict::run(a),
+        Command::Report(a) => commands::report::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -57,10 +57,17 @@ fn groups_of(meta: &serde_json::Value) -> Vec<ParamGroup> {
                 .iter()
                 .map(|p| p.as_str().unwrap().to_string())
                 .collect();
-            ParamGroup::new(g["name"].as_str().unwrap(), g["lr"].as_f64().unwrap(), params)
-                .with_weight_decay(g["weight_decay"].as_f64().unwrap())
-                .with_betas(g["betas"][0].as_f64().unwrap(), g["betas"][1].as_f64().unwrap())
-                .with_eps(g["eps"].as_f64().unwrap())
+            ParamGroup::new(
+                g["name"].as_str().unwrap(),
+                g["lr"].as_f64().unwrap(),
+                params,
+            )
+            .with_weight_decay(g["weight_decay"].as_f64().unwrap())
+            .with_betas(
+                g["betas"][0].as_f64().unwrap(),
+                g["betas"][1].as_f64().unwrap(),
+            )
+            .with_eps(g["eps"].as_f64().unwrap())
         })
         .collect()
 }
@@ -212,33 +219,64 @@ fn adamw_state_round_trip_continues_identically() {
 fn adamw_rejects_bad_groups_and_state() {
     let vars: BTreeMap<String, Var> = [("x", 3usize), ("y", 2)]
         .iter()
-        .map(|(n, d)| (n.to_string(), Var::zeros(*d, candle_core::DType::F32, &Device::Cpu).unwrap()))
+        .map(|(n, d)| {
+            (
+                n.to_string(),
+                Var::zeros(*d, candle_core::DType::F32, &Device::Cpu).unwrap(),
+            )
+        })
         .collect();
     let err = |groups: Vec<ParamGroup>| AdamW::new(groups, &vars).err().unwrap().to_string();
-    assert!(err(vec![ParamGroup::new("g", 1e-3, vec!["z".into()])]).contains("no parameter named `z`"));
+    assert!(
+        err(vec![ParamGroup::new("g", 1e-3, vec!["z".into()])]).contains("no parameter named `z`")
+    );
     assert!(err(vec![
         ParamGroup::new("g", 1e-3, vec!["x".into()]),
         ParamGroup::new("h", 1e-3, vec!["x".into()])
     ])
     .contains("is in groups `g` and `h`"));
     assert!(err(vec![ParamGroup::new("a.b", 1e-3, vec!["x".into()])]).contains("without dots"));
-    assert!(err(vec![ParamGroup::new("g", 1e-3, vec!["x".into()]).with_betas(1.0, 0.9)]).contains("betas"));
+    assert!(err(vec![
+        ParamGroup::new("g", 1e-3, vec!["x".into()]).with_betas(1.0, 0.9)
+    ])
+    .contains("betas"));
 
-    let mut opt = AdamW::new(vec![ParamGroup::new("g", 1e-3, vec!["x".into(), "y".into()])], &vars).unwrap();
-    let loss = (vars["x"].as_tensor().sum_all().unwrap() + vars["y"].as_tensor().sum_all().unwrap()).unwrap();
+    let mut opt = AdamW::new(
+        vec![ParamGroup::new("g", 1e-3, vec!["x".into(), "y".into()])],
+        &vars,
+    )
+    .unwrap();
+    let loss = (vars["x"].as_tensor().sum_all().unwrap()
+        + vars["y"].as_tensor().sum_all().unwrap())
+    .unwrap();
     opt.step(&loss.backward().unwrap()).unwrap();
     let (tensors, meta) = opt.export_state();
     let mut t: HashMap<String, Tensor> = tensors.into_iter().collect();
     // A moment with the wrong shape, then a missing one: both named with the file.
-    t.insert("optim.g.y.exp_avg".into(), Tensor::zeros(5, candle_core::DType::F32, &Device::Cpu).unwrap());
-    let e = opt.import_state(&t, &meta, "ck.safetensors").unwrap_err().to_string();
-    assert!(e.contains("ck.safetensors") && e.contains("optim.g.y.exp_avg") && e.contains("shape"), "{e}");
+    t.insert(
+        "optim.g.y.exp_avg".into(),
+        Tensor::zeros(5, candle_core::DType::F32, &Device::Cpu).unwrap(),
+    );
+    let e = opt
+        .import_state(&t, &meta, "ck.safetensors")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("ck.safetensors") && e.contains("optim.g.y.exp_avg") && e.contains("shape"),
+        "{e}"
+    );
     t.remove("optim.g.y.exp_avg");
-    let e = opt.import_state(&t, &meta, "ck.safetensors").unwrap_err().to_string();
+    let e = opt
+        .import_state(&t, &meta, "ck.safetensors")
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("`optim.g.y.exp_avg` is missing"), "{e}");
     let mut other = meta.clone();
     other.groups[0].params.pop();
-    let e = opt.import_state(&t, &other, "ck.safetensors").unwrap_err().to_string();
+    let e = opt
+        .import_state(&t, &other, "ck.safetensors")
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("groups differ"), "{e}");
 }
 
@@ -251,7 +289,10 @@ fn clip_grad_norm_matches_torch() {
             .iter()
             .map(|n| {
                 let g = &fx.t[&format!("clip.{case}.in.{n}")];
-                (n.to_string(), Var::zeros(g.dims(), g.dtype(), &Device::Cpu).unwrap())
+                (
+                    n.to_string(),
+                    Var::zeros(g.dims(), g.dtype(), &Device::Cpu).unwrap(),
+                )
             })
             .collect();
         let given = ["g1", "g2"]
@@ -260,10 +301,14 @@ fn clip_grad_norm_matches_torch() {
             .collect();
         let mut grads = grads_for(&vars, &given);
         let before = grad_norm(vars.values(), &grads).unwrap();
-        let total = clip_grad_norm(vars.values(), &mut grads, c["max_norm"].as_f64().unwrap()).unwrap();
+        let total =
+            clip_grad_norm(vars.values(), &mut grads, c["max_norm"].as_f64().unwrap()).unwrap();
         assert_eq!(before, total);
         let want = c["total_norm"].as_f64().unwrap();
-        assert!(((total - want) / want).abs() < 1e-6, "{case}: norm {total} vs torch {want}");
+        assert!(
+            ((total - want) / want).abs() < 1e-6,
+            "{case}: norm {total} vs torch {want}"
+        );
         for n in ["g1", "g2"] {
             let got = grads.get(vars[n].as_tensor()).unwrap();
             let e = max_rel(got, &fx.t[&format!("clip.{case}.out.{n}")], 1e-3);
@@ -277,7 +322,10 @@ fn clip_grad_norm_matches_torch() {
     }
     let v = Var::zeros(2, candle_core::DType::F32, &Device::Cpu).unwrap();
     let mut g = v.as_tensor().sum_all().unwrap().backward().unwrap();
-    assert!(clip_grad_norm([&v], &mut g, 0.0).is_err(), "max norm 0 must be refused");
+    assert!(
+        clip_grad_norm([&v], &mut g, 0.0).is_err(),
+        "max norm 0 must be refused"
+    );
 }
 
 #[test]

@@ -14,7 +14,17 @@ use common::*;
 use libero_jepa::checkpoint::read_header;
 
 const BASE: &[&str] = &[
-    "toy-train", "--steps", "40", "--seed", "3", "--clip", "1.0", "--warmup", "4", "--dropout", "0.2",
+    "toy-train",
+    "--steps",
+    "40",
+    "--seed",
+    "3",
+    "--clip",
+    "1.0",
+    "--warmup",
+    "4",
+    "--dropout",
+    "0.2",
 ];
 
 /// Kills the child on drop, so that a failing test leaves no process behind.
@@ -129,9 +139,16 @@ fn sigkill_then_resume_equals_an_uninterrupted_run() {
     wait_for(&mut child, "step 25", || killed.join(".waiting").exists());
     kill9(&mut child);
     let ck = killed.join("checkpoint.safetensors");
-    assert_eq!(train_meta(&ck)["step"], 20, "the checkpoint before the kill");
     assert_eq!(
-        std::fs::read_to_string(killed.join("metrics.jsonl")).unwrap().lines().count(),
+        train_meta(&ck)["step"],
+        20,
+        "the checkpoint before the kill"
+    );
+    assert_eq!(
+        std::fs::read_to_string(killed.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .count(),
         25
     );
     run_ok(&killed, &["--ckpt-every", "10", "--resume"]);
@@ -181,10 +198,16 @@ fn resume_refuses_other_options_and_is_a_no_op_when_done() {
 
     // Without --resume, an existing run is not overwritten.
     let (ok, _, err) = run_ljepa(&args(o, &["--ckpt-every", "10"]));
-    assert!(!ok && err.contains("--resume") && err.contains(&ck.display().to_string()), "{err}");
+    assert!(
+        !ok && err.contains("--resume") && err.contains(&ck.display().to_string()),
+        "{err}"
+    );
     // Other options: refused, naming the file and what differs.
     let (ok, _, err) = run_ljepa(&args(o, &["--ckpt-every", "10", "--resume", "--lr", "0.1"]));
-    assert!(!ok && err.contains(&ck.display().to_string()) && err.contains("training options"), "{err}");
+    assert!(
+        !ok && err.contains(&ck.display().to_string()) && err.contains("training options"),
+        "{err}"
+    );
     // The loop's own settings are checked too: --clip and --warmup are also in the toy's
     // training options, so take the error of either.
     let mut a = args(o, &["--ckpt-every", "10", "--resume"]);

@@ -3,6 +3,8 @@
 pub mod encode;
 pub mod extract;
 pub mod inspect;
+pub mod predict;
+pub mod report;
 pub mod synth;
 pub mod toy_train;
 

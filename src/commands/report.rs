@@ -70,6 +70,10 @@ pub fn run(a: &ReportArgs) -> Result<()> {
         &device,
     )?;
     print!("{}", out.markdown);
-    eprintln!("report written to {} in {:.1} s", a.out.display(), t0.elapsed().as_secs_f64());
+    eprintln!(
+        "report written to {} in {:.1} s",
+        a.out.display(),
+        t0.elapsed().as_secs_f64()
+    );
     Ok(())
 }

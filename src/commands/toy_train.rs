@@ -106,7 +106,11 @@ fn init_vars(seed: u64, dev: &Device) -> Result<BTreeMap<String, Var>> {
     let shapes: [(&str, &[usize], f64); 5] = [
         ("fc1.weight", &[HIDDEN, STATE], (1.0 / STATE as f64).sqrt()),
         ("fc1.bias", &[HIDDEN], 0.0),
-        ("action_encoder.weight", &[HIDDEN, ACTION], (1.0 / ACTION as f64).sqrt()),
+        (
+            "action_encoder.weight",
+            &[HIDDEN, ACTION],
+            (1.0 / ACTION as f64).sqrt(),
+        ),
         ("fc2.weight", &[STATE, HIDDEN], (1.0 / HIDDEN as f64).sqrt()),
         ("fc2.bias", &[STATE], 0.0),
     ];
@@ -125,11 +129,14 @@ fn forward(
     dropout: f64,
     rng: &mut crate::train::rng::TrainRng,
 ) -> Result<Tensor> {
-    let h = (s.matmul(&v["fc1.weight"].t()?)?.broadcast_add(&v["fc1.bias"])?
+    let h = (s
+        .matmul(&v["fc1.weight"].t()?)?
+        .broadcast_add(&v["fc1.bias"])?
         + a.matmul(&v["action_encoder.weight"].t()?)?)?
     .gelu_erf()?;
     let h = rng.dropout(&h, dropout, true)?;
-    Ok(h.matmul(&v["fc2.weight"].t()?)?.broadcast_add(&v["fc2.bias"])?)
+    Ok(h.matmul(&v["fc2.weight"].t()?)?
+        .broadcast_add(&v["fc2.bias"])?)
 }
 
 pub fn run(args: &ToyTrainArgs) -> Result<()> {
@@ -151,7 +158,11 @@ pub fn run(args: &ToyTrainArgs) -> Result<()> {
                 "fc2.bias".into(),
             ],
         ),
-        ParamGroup::new("action", args.action_lr, vec!["action_encoder.weight".into()]),
+        ParamGroup::new(
+            "action",
+            args.action_lr,
+            vec!["action_encoder.weight".into()],
+        ),
     ];
     let cfg = TrainerConfig {
         run_dir: args.out.clone(),
@@ -199,9 +210,13 @@ pub fn run(args: &ToyTrainArgs) -> Result<()> {
         let dist = ((&pred - &pred_neg)?.sqr()?.sum(D::Minus1)? + 1e-12)?.sqrt()?;
         let l_con = dist.affine(-1.0, MARGIN)?.relu()?.mean_all()?;
         let total = (&l_pred + l_con.affine(LAMBDA_CONTRAST, 0.0)?)?;
-        let scalar = |t: &Tensor| -> Result<f64> { Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?) };
+        let scalar =
+            |t: &Tensor| -> Result<f64> { Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?) };
         Ok(StepLoss {
-            terms: vec![("pred".into(), scalar(&l_pred)?), ("contrast".into(), scalar(&l_con)?)],
+            terms: vec![
+                ("pred".into(), scalar(&l_pred)?),
+                ("contrast".into(), scalar(&l_con)?),
+            ],
             total,
             extra: BTreeMap::new(),
         })

@@ -1,5 +1,6 @@
 //! Model definitions, one file per model, parameter paths mirroring the PyTorch names.
 
+pub mod cjepa;
 pub mod dinov2;
 pub mod layers;
 pub mod ops;

@@ -18,7 +18,10 @@ use super::plot::{line_plot_png, Series};
 use super::stats::{bootstrap_mean, Estimate};
 use crate::checkpoint::{LjepaFile, KEY_SOURCE};
 use crate::eval::hungarian::{linear_sum_assignment, slot_cost, SlotCost};
-use crate::eval::rollout::{condition_actions, persistence, rollout, required_action_rows, ActionCondition, ActionStats, Actions, RolloutOptions};
+use crate::eval::rollout::{
+    condition_actions, persistence, required_action_rows, rollout, ActionCondition, ActionStats,
+    Actions, RolloutOptions,
+};
 use crate::models::cjepa::Cjepa;
 use crate::util::{save_safetensors, sha256_file, write_bytes_atomic};
 
@@ -63,7 +66,9 @@ fn checkpoint_step(file: &LjepaFile) -> Option<u64> {
         let v: Value = serde_json::from_str(file.metadata.get(key)?).ok()?;
         v.get(field)?.as_u64()
     };
-    from("ljepa.train", "step").or_else(|| from(KEY_SOURCE, "global_step")).or_else(|| from(KEY_SOURCE, "step"))
+    from("ljepa.train", "step")
+        .or_else(|| from(KEY_SOURCE, "global_step"))
+        .or_else(|| from(KEY_SOURCE, "step"))
 }
 
 fn load_checkpoints(paths: &[PathBuf], m: &Manifest, device: &Device) -> Result<Vec<Checkpoint>> {
@@ -86,13 +91,28 @@ fn load_checkpoints(paths: &[PathBuf], m: &Manifest, device: &Device) -> Result<
             );
         }
         if c.proprio {
-            ensure!(c.proprio_dim == m.proprio_dim, "{p}: the predictor takes proprio of {} dims, the slots carry {}", c.proprio_dim, m.proprio_dim);
+            ensure!(
+                c.proprio_dim == m.proprio_dim,
+                "{p}: the predictor takes proprio of {} dims, the slots carry {}",
+                c.proprio_dim,
+                m.proprio_dim
+            );
         }
-        let mut name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "predictor".into());
+        let mut name = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "predictor".into());
         if out.iter().any(|o| o.name == name) {
             name = format!("{name}#{}", out.len() + 1);
         }
-        out.push(Checkpoint { name, sha256: sha256_file(path)?, step: checkpoint_step(&file), config: file.config.clone(), path: path.clone(), model });
+        out.push(Checkpoint {
+            name,
+            sha256: sha256_file(path)?,
+            step: checkpoint_step(&file),
+            config: file.config.clone(),
+            path: path.clone(),
+            model,
+        });
     }
     Ok(out)
 }
@@ -114,18 +134,31 @@ pub fn choose_windows(m: &Manifest, need: usize, n: usize, seed: u64) -> Vec<Win
     cands.shuffle(&mut rng);
     cands.truncate(n);
     cands.sort();
-    cands.into_iter().map(|(task, demo, frames)| Window { start: rng.random_range(0..=frames - need), task, demo }).collect()
+    cands
+        .into_iter()
+        .map(|(task, demo, frames)| Window {
+            start: rng.random_range(0..=frames - need),
+            task,
+            demo,
+        })
+        .collect()
 }
 
 /// Per-trajectory cos@k after Hungarian matching on 1 − cos: target [B,N,D], prediction [B,N,D].
 pub fn matched_cosine(target: &Tensor, pred: &Tensor) -> Result<Vec<f64>> {
-    let cost = slot_cost(target, pred, SlotCost::Cosine)?.to_dtype(DType::F64)?.to_vec3::<f64>()?;
+    let cost = slot_cost(target, pred, SlotCost::Cosine)?
+        .to_dtype(DType::F64)?
+        .to_vec3::<f64>()?;
     cost.iter()
         .map(|c| {
             let n = c.len();
             let flat: Vec<f64> = c.iter().flatten().copied().collect();
             let pairs = linear_sum_assignment(&flat, n, n)?;
-            Ok(pairs.iter().map(|&(i, j)| 1.0 - flat[i * n + j]).sum::<f64>() / n as f64)
+            Ok(pairs
+                .iter()
+                .map(|&(i, j)| 1.0 - flat[i * n + j])
+                .sum::<f64>()
+                / n as f64)
         })
         .collect()
 }
@@ -139,19 +172,48 @@ struct Batch {
 
 /// Everything the windows need, stacked: history slots [B,T_h,N,D], normalised actions
 /// [B,rows,A] and proprio [B,T_h,P] from the window start, target slots [B,K,N,D].
-fn load_windows(m: &Manifest, windows: &[Window], t_h: usize, k: usize, rows: usize, device: &Device) -> Result<Batch> {
+fn load_windows(
+    m: &Manifest,
+    windows: &[Window],
+    t_h: usize,
+    k: usize,
+    rows: usize,
+    device: &Device,
+) -> Result<Batch> {
     let (mut hs, mut acts, mut props, mut tgts) = (vec![], vec![], vec![], vec![]);
     for w in windows {
-        let task = m.tasks.iter().find(|t| t.task == w.task).expect("window from the manifest");
+        let task = m
+            .tasks
+            .iter()
+            .find(|t| t.task == w.task)
+            .expect("window from the manifest");
         let d = read_demo(m, task, w.demo, device)?;
         let avail = d.actions.dim(0)?.saturating_sub(w.start);
-        ensure!(avail >= rows, "{}: demo_{} has {} action rows from frame {}, {rows} needed", task.output_file.display(), w.demo, avail, w.start);
+        ensure!(
+            avail >= rows,
+            "{}: demo_{} has {} action rows from frame {}, {rows} needed",
+            task.output_file.display(),
+            w.demo,
+            avail,
+            w.start
+        );
         hs.push(d.slots.narrow(0, w.start, t_h)?);
         tgts.push(d.slots.narrow(0, w.start + t_h, k)?);
-        acts.push(m.action_stats.normalise(&d.actions.narrow(0, w.start, rows)?)?);
-        props.push(m.proprio_stats.normalise(&d.proprio.narrow(0, w.start, t_h)?)?);
+        acts.push(
+            m.action_stats
+                .normalise(&d.actions.narrow(0, w.start, rows)?)?,
+        );
+        props.push(
+            m.proprio_stats
+                .normalise(&d.proprio.narrow(0, w.start, t_h)?)?,
+        );
     }
-    Ok(Batch { history: Tensor::stack(&hs, 0)?, actions: Tensor::stack(&acts, 0)?, proprio: Tensor::stack(&props, 0)?, targets: Tensor::stack(&tgts, 0)? })
+    Ok(Batch {
+        history: Tensor::stack(&hs, 0)?,
+        actions: Tensor::stack(&acts, 0)?,
+        proprio: Tensor::stack(&props, 0)?,
+        targets: Tensor::stack(&tgts, 0)?,
+    })
 }
 
 fn fmt_est(e: &Estimate) -> String {
@@ -165,13 +227,25 @@ pub struct ReportOutput {
 
 pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
     ensure!(!opts.predictors.is_empty(), "give at least one --predictor");
-    ensure!(!opts.horizons.is_empty() && opts.horizons.iter().all(|&k| k >= 1), "horizons must be ≥ 1");
+    ensure!(
+        !opts.horizons.is_empty() && opts.horizons.iter().all(|&k| k >= 1),
+        "horizons must be ≥ 1"
+    );
     let m = Manifest::open(&opts.slots)?;
     let cks = load_checkpoints(&opts.predictors, &m, device)?;
     let k_max = *opts.horizons.iter().max().unwrap();
     let t_h = cks.iter().map(|c| c.model.cfg.history).max().unwrap();
-    let ro = RolloutOptions { steps: k_max, stride: opts.stride, reorder: opts.reorder };
-    let rows = cks.iter().map(|c| required_action_rows(&c.model, t_h, &ro)).max().unwrap().max(t_h);
+    let ro = RolloutOptions {
+        steps: k_max,
+        stride: opts.stride,
+        reorder: opts.reorder,
+    };
+    let rows = cks
+        .iter()
+        .map(|c| required_action_rows(&c.model, t_h, &ro))
+        .max()
+        .unwrap()
+        .max(t_h);
     let need = (t_h + k_max).max(rows);
     let windows = choose_windows(&m, need, opts.trajectories, opts.seed);
     ensure!(
@@ -181,16 +255,33 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
         windows.len()
     );
     if windows.len() < opts.trajectories {
-        tracing::warn!(asked = opts.trajectories, found = windows.len(), "fewer long-enough test trajectories than asked for");
+        tracing::warn!(
+            asked = opts.trajectories,
+            found = windows.len(),
+            "fewer long-enough test trajectories than asked for"
+        );
     }
     let batch = load_windows(&m, &windows, t_h, k_max, rows, device)?;
     let b = windows.len();
-    let action_stats = ActionStats { mean: m.action_stats.mean.clone(), std: m.action_stats.std.clone() };
+    let action_stats = ActionStats {
+        mean: m.action_stats.mean.clone(),
+        std: m.action_stats.std.clone(),
+    };
     let conditions = [
         ("gt", ActionCondition::Gt),
         ("zero", ActionCondition::Zero),
-        ("random", ActionCondition::Random { seed: opts.seed.wrapping_add(1) }),
-        ("shuffled", ActionCondition::Shuffled { seed: opts.seed.wrapping_add(2) }),
+        (
+            "random",
+            ActionCondition::Random {
+                seed: opts.seed.wrapping_add(1),
+            },
+        ),
+        (
+            "shuffled",
+            ActionCondition::Shuffled {
+                seed: opts.seed.wrapping_add(2),
+            },
+        ),
     ];
     // per checkpoint → condition → horizon → per-trajectory cos@k
     let mut values: BTreeMap<String, BTreeMap<String, BTreeMap<usize, Vec<f64>>>> = BTreeMap::new();
@@ -199,7 +290,10 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
     let mut pers_vals = BTreeMap::new();
     for &k in &opts.horizons {
         let tgt = batch.targets.narrow(1, k - 1, 1)?.squeeze(1)?;
-        pers_vals.insert(k, matched_cosine(&tgt, &pers.narrow(1, k - 1, 1)?.squeeze(1)?)?);
+        pers_vals.insert(
+            k,
+            matched_cosine(&tgt, &pers.narrow(1, k - 1, 1)?.squeeze(1)?)?,
+        );
     }
     dumps.push(("persistence".into(), pers));
     for ck in &cks {
@@ -218,21 +312,37 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
                     // the shuffled condition draws its partner among this chunk's trajectories
                     // LIBERO's raw action is xyz, rotation, gripper: the gripper (index 6) is ±1
                     let gripper = (mcfg.action_dim == 7).then_some(6);
-                    Some(condition_actions(&acts_all, *cond, th_m - 1, &action_stats, mcfg.action_dim, gripper)?)
+                    Some(condition_actions(
+                        &acts_all,
+                        *cond,
+                        th_m - 1,
+                        &action_stats,
+                        mcfg.action_dim,
+                        gripper,
+                    )?)
                 } else {
                     None
                 };
                 let prop = batch.proprio.narrow(0, start, len)?;
                 let prop = prop.narrow(1, t_h - th_m, th_m)?;
-                let out = rollout(&ck.model, &hist, acts.as_ref().map(Actions::Raw), mcfg.proprio.then_some(&prop), &ro)
-                    .with_context(|| format!("{}: rollout failed", ck.path.display()))?;
+                let out = rollout(
+                    &ck.model,
+                    &hist,
+                    acts.as_ref().map(Actions::Raw),
+                    mcfg.proprio.then_some(&prop),
+                    &ro,
+                )
+                .with_context(|| format!("{}: rollout failed", ck.path.display()))?;
                 preds.push(out.slots);
             }
             let pred = Tensor::cat(&preds, 0)?;
             let mut per_k = BTreeMap::new();
             for &k in &opts.horizons {
                 let tgt = batch.targets.narrow(1, k - 1, 1)?.squeeze(1)?;
-                per_k.insert(k, matched_cosine(&tgt, &pred.narrow(1, k - 1, 1)?.squeeze(1)?)?);
+                per_k.insert(
+                    k,
+                    matched_cosine(&tgt, &pred.narrow(1, k - 1, 1)?.squeeze(1)?)?,
+                );
             }
             per_cond.insert(cname.to_string(), per_k);
             if opts.dump_rollouts {
@@ -243,13 +353,23 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
         values.insert(ck.name.clone(), per_cond);
     }
     // aggregate
-    let boot = |v: &[f64], tag: u64| bootstrap_mean(v, opts.bootstrap, opts.seed.wrapping_mul(1_000_003).wrapping_add(tag));
+    let boot = |v: &[f64], tag: u64| {
+        bootstrap_mean(
+            v,
+            opts.bootstrap,
+            opts.seed.wrapping_mul(1_000_003).wrapping_add(tag),
+        )
+    };
     let diff = |a: &[f64], c: &[f64]| -> Vec<f64> { a.iter().zip(c).map(|(x, y)| x - y).collect() };
     let mut results = vec![];
     let mut md_rows = vec![];
     for (ci, ck) in cks.iter().enumerate() {
         let v = &values[&ck.name];
-        let mut row = format!("| {} | {} |", ck.name, ck.step.map(|s| s.to_string()).unwrap_or_else(|| "–".into()));
+        let mut row = format!(
+            "| {} | {} |",
+            ck.name,
+            ck.step.map(|s| s.to_string()).unwrap_or_else(|| "–".into())
+        );
         for (hi, &k) in opts.horizons.iter().enumerate() {
             let tag = (ci as u64) << 32 | (hi as u64) << 8;
             let gt = &v["gt"][&k];
@@ -264,7 +384,13 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
                 "persistence": boot(&pers_vals[&k], tag + 7),
             });
             let e = |key: &str| -> Estimate { serde_json::from_value(est[key].clone()).unwrap() };
-            row += &format!(" {} | {} | {} | {} |", fmt_est(&e("gt")), fmt_est(&e("delta_zero")), fmt_est(&e("delta_random")), fmt_est(&e("persistence")));
+            row += &format!(
+                " {} | {} | {} | {} |",
+                fmt_est(&e("gt")),
+                fmt_est(&e("delta_zero")),
+                fmt_est(&e("delta_random")),
+                fmt_est(&e("persistence"))
+            );
             results.push(json!({"checkpoint": ck.name, "horizon": k, "estimates": est}));
         }
         md_rows.push(row);
@@ -281,9 +407,18 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
         sep += "---|---|---|---|";
     }
     md += &format!("\n{sep}\n{}\n", md_rows.join("\n"));
-    md += &format!("\nSlots: `{}` (manifest sha256 {}).\n", m.dir.display(), &m.sha256[..16]);
+    md += &format!(
+        "\nSlots: `{}` (manifest sha256 {}).\n",
+        m.dir.display(),
+        &m.sha256[..16]
+    );
     for ck in &cks {
-        md += &format!("- `{}`: `{}` (sha256 {})\n", ck.name, ck.path.display(), &ck.sha256[..16]);
+        md += &format!(
+            "- `{}`: `{}` (sha256 {})\n",
+            ck.name,
+            ck.path.display(),
+            &ck.sha256[..16]
+        );
     }
     let json = json!({
         "report": "action_sensitivity",
@@ -307,12 +442,20 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
         "results": results,
         "per_trajectory": {"persistence": pers_vals, "checkpoints": values},
     });
-    std::fs::create_dir_all(&opts.out).with_context(|| format!("{}: cannot create", opts.out.display()))?;
+    std::fs::create_dir_all(&opts.out)
+        .with_context(|| format!("{}: cannot create", opts.out.display()))?;
     let mut text = serde_json::to_string_pretty(&json)?;
     text.push('\n');
     write_bytes_atomic(&opts.out.join("report.json"), text.as_bytes())?;
     write_bytes_atomic(&opts.out.join("report.md"), md.as_bytes())?;
-    draw_plots(&opts.out, &json, &cks.iter().map(|c| (c.name.clone(), c.step)).collect::<Vec<_>>(), &opts.horizons)?;
+    draw_plots(
+        &opts.out,
+        &json,
+        &cks.iter()
+            .map(|c| (c.name.clone(), c.step))
+            .collect::<Vec<_>>(),
+        &opts.horizons,
+    )?;
     if opts.dump_rollouts {
         save_safetensors(&opts.out.join("rollouts.safetensors"), &dumps, None)?;
     }
@@ -320,15 +463,36 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
 }
 
 fn estimate(json: &Value, ck: &str, k: usize, key: &str) -> Option<Estimate> {
-    json["results"].as_array()?.iter().find(|r| r["checkpoint"] == ck && r["horizon"] == k).and_then(|r| serde_json::from_value(r["estimates"][key].clone()).ok())
+    json["results"]
+        .as_array()?
+        .iter()
+        .find(|r| r["checkpoint"] == ck && r["horizon"] == k)
+        .and_then(|r| serde_json::from_value(r["estimates"][key].clone()).ok())
 }
 
-fn draw_plots(out: &Path, json: &Value, cks: &[(String, Option<u64>)], horizons: &[usize]) -> Result<()> {
+fn draw_plots(
+    out: &Path,
+    json: &Value,
+    cks: &[(String, Option<u64>)],
+    horizons: &[usize],
+) -> Result<()> {
     let by_k: Vec<Series> = cks
         .iter()
-        .map(|(n, _)| Series { label: n.clone(), points: horizons.iter().filter_map(|&k| Some((k as f64, estimate(json, n, k, "delta_zero")?))).collect() })
+        .map(|(n, _)| Series {
+            label: n.clone(),
+            points: horizons
+                .iter()
+                .filter_map(|&k| Some((k as f64, estimate(json, n, k, "delta_zero")?)))
+                .collect(),
+        })
         .collect();
-    line_plot_png(&out.join("delta_vs_horizon.png"), "GT - Zero gap against horizon", "horizon k (predicted frames)", "delta cos@k (GT - Zero)", &by_k)?;
+    line_plot_png(
+        &out.join("delta_vs_horizon.png"),
+        "GT - Zero gap against horizon",
+        "horizon k (predicted frames)",
+        "delta cos@k (GT - Zero)",
+        &by_k,
+    )?;
     let steps: Vec<u64> = cks.iter().filter_map(|c| c.1).collect();
     let mut distinct = steps.clone();
     distinct.sort();
@@ -338,10 +502,21 @@ fn draw_plots(out: &Path, json: &Value, cks: &[(String, Option<u64>)], horizons:
             .iter()
             .map(|&k| Series {
                 label: format!("k = {k}"),
-                points: cks.iter().filter_map(|(n, s)| Some((s.unwrap() as f64, estimate(json, n, k, "delta_zero")?))).collect(),
+                points: cks
+                    .iter()
+                    .filter_map(|(n, s)| {
+                        Some((s.unwrap() as f64, estimate(json, n, k, "delta_zero")?))
+                    })
+                    .collect(),
             })
             .collect();
-        line_plot_png(&out.join("delta_vs_step.png"), "GT - Zero gap during training", "training step", "delta cos@k (GT - Zero)", &by_step)?;
+        line_plot_png(
+            &out.join("delta_vs_step.png"),
+            "GT - Zero gap during training",
+            "training step",
+            "delta cos@k (GT - Zero)",
+            &by_step,
+        )?;
     }
     Ok(())
 }

@@ -3,7 +3,7 @@
 //! The resampling stream is SplitMix64, a generator simple enough to replicate exactly in NumPy
 //! with integer arithmetic, so that a test can recompute every interval independently.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// SplitMix64 (Steele, Lea, Flood 2014): 64-bit state, one addition and three xor-shift-multiplies.
 #[derive(Debug, Clone)]
@@ -24,7 +24,7 @@ impl SplitMix64 {
     }
 }
 
-#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
 pub struct Estimate {
     pub mean: f64,
     /// 2.5th and 97.5th percentiles of the bootstrap means

@@ -121,7 +121,10 @@ pub fn write(path: &Path, ck: &TrainCheckpoint) -> Result<()> {
     }
     for (n, t) in &tensors {
         if t.dtype() != DType::F32 {
-            bail!("{p}: tensor `{n}` is {:?}; the container holds float32 only", t.dtype());
+            bail!(
+                "{p}: tensor `{n}` is {:?}; the container holds float32 only",
+                t.dtype()
+            );
         }
     }
     let mut meta = HashMap::new();
@@ -152,7 +155,11 @@ pub fn read(path: &Path, expected_kind: &str, device: &Device) -> Result<TrainCh
         );
     }
     if meta.step > meta.total_steps {
-        bail!("{p}: step {} is past the run's {} steps", meta.step, meta.total_steps);
+        bail!(
+            "{p}: step {} is past the run's {} steps",
+            meta.step,
+            meta.total_steps
+        );
     }
     let mut weights = BTreeMap::new();
     let mut ema = BTreeMap::new();

@@ -71,10 +71,16 @@ impl ParamGroup {
             bail!("parameter group name `{n}` must be non-empty and without dots (it is part of checkpoint tensor names)");
         }
         if !(self.lr.is_finite() && self.lr >= 0.0) {
-            bail!("group `{n}`: learning rate {} must be finite and >= 0", self.lr);
+            bail!(
+                "group `{n}`: learning rate {} must be finite and >= 0",
+                self.lr
+            );
         }
         if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
-            bail!("group `{n}`: weight decay {} must be finite and >= 0", self.weight_decay);
+            bail!(
+                "group `{n}`: weight decay {} must be finite and >= 0",
+                self.weight_decay
+            );
         }
         let (b1, b2) = self.betas;
         if !((0.0..1.0).contains(&b1) && (0.0..1.0).contains(&b2)) {
@@ -276,7 +282,9 @@ impl AdamW {
         origin: &str,
     ) -> Result<()> {
         let names = |gs: &[ParamGroup]| -> Vec<(String, Vec<String>)> {
-            gs.iter().map(|g| (g.name.clone(), g.params.clone())).collect()
+            gs.iter()
+                .map(|g| (g.name.clone(), g.params.clone()))
+                .collect()
         };
         if names(&meta.groups) != names(&self.groups) {
             bail!(
@@ -286,7 +294,8 @@ impl AdamW {
             );
         }
         for g in &meta.groups {
-            g.validate().with_context(|| format!("{origin}: bad optimiser group"))?;
+            g.validate()
+                .with_context(|| format!("{origin}: bad optimiser group"))?;
         }
         let mut state = HashMap::new();
         for (g, vars) in meta.groups.iter().zip(&self.vars) {

@@ -70,10 +70,12 @@ impl TrainRng {
             *b = u8::from_str_radix(&s.seed[2 * i..2 * i + 2], 16)
                 .with_context(|| format!("RNG state: seed {:?} is not hex", s.seed))?;
         }
-        let pos: u128 = s
-            .word_pos
-            .parse()
-            .with_context(|| format!("RNG state: word position {:?} is not an integer", s.word_pos))?;
+        let pos: u128 = s.word_pos.parse().with_context(|| {
+            format!(
+                "RNG state: word position {:?} is not an integer",
+                s.word_pos
+            )
+        })?;
         let mut inner = ChaCha8Rng::from_seed(key);
         inner.set_stream(s.stream);
         inner.set_word_pos(pos);
@@ -194,12 +196,20 @@ impl TrainRng {
     /// Standard-normal f32 values.
     pub fn normal(&mut self, shape: &[usize], device: &Device) -> Result<Tensor> {
         let n: usize = shape.iter().product();
-        let v: Vec<f32> = (0..n).map(|_| StandardNormal.sample(&mut self.inner)).collect();
+        let v: Vec<f32> = (0..n)
+            .map(|_| StandardNormal.sample(&mut self.inner))
+            .collect();
         Ok(Tensor::from_vec(v, shape, device)?)
     }
 
     /// Uniform f32 values in `[lo, hi)`.
-    pub fn uniform(&mut self, shape: &[usize], lo: f32, hi: f32, device: &Device) -> Result<Tensor> {
+    pub fn uniform(
+        &mut self,
+        shape: &[usize],
+        lo: f32,
+        hi: f32,
+        device: &Device,
+    ) -> Result<Tensor> {
         if !(lo < hi) {
             bail!("uniform: need lo < hi, got [{lo}, {hi})");
         }

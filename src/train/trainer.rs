@@ -18,7 +18,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor, Var};
 
-use super::checkpoint::{self as ckpt, LoopSettings, TrainCheckpoint, TrainMeta, TRAIN_META_VERSION};
+use super::checkpoint::{
+    self as ckpt, LoopSettings, TrainCheckpoint, TrainMeta, TRAIN_META_VERSION,
+};
 use super::ema::Ema;
 use super::metrics::{MetricsWriter, StepRecord};
 use super::optim::{AdamW, ParamGroup};
@@ -193,7 +195,10 @@ impl Trainer {
                 rng: &mut self.rng,
             })
             .with_context(|| format!("step {}: loss", s + 1))?;
-            let total = out.total.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()
+            let total = out
+                .total
+                .to_dtype(candle_core::DType::F32)?
+                .to_scalar::<f32>()
                 .with_context(|| format!("step {}: the total loss must be a scalar", s + 1))?
                 as f64;
             if !total.is_finite() {
