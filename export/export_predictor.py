@@ -293,6 +293,12 @@ def export(src, dst, args) -> dict:
     source = {"file": src.name, "sha256": cfg["source_sha256"], "form": form}
     if missing_classes:
         source["stand_in_classes"] = missing_classes
+    # the training step/epoch, when the checkpoint records them (Lightning does), lets `report`
+    # plot the GT-Zero gap against training step for several checkpoints of one run
+    if isinstance(obj, dict):
+        for key in ("global_step", "epoch"):
+            if isinstance(obj.get(key), int) and not isinstance(obj.get(key), bool):
+                source[key] = obj[key]
     save_ljepa(dst, KIND, cfg, tensors, source=source)
     return cfg
 
