@@ -3,7 +3,7 @@
 use clap::{Parser, Subcommand};
 use libero_jepa::commands::{self, encode::EncodeArgs, inspect::InspectArgs};
 use libero_jepa::commands::{extract::ExtractArgs, synth::SynthArgs};
-use libero_jepa::commands::{predict::PredictArgs, report::ReportArgs};
+use libero_jepa::commands::{predict::PredictArgs, report::ReportArgs, rollout::RolloutArgs};
 
 #[derive(Parser)]
 #[command(
@@ -33,6 +33,8 @@ enum Command {
     Predict(PredictArgs),
     /// Action-sensitivity report: GT / Zero / Random rollouts, the GT-Zero gap, persistence
     Report(ReportArgs),
+    /// Predicted slot trajectories for a split, under one action condition
+    Rollout(RolloutArgs),
 }
 
 fn main() {
@@ -46,6 +48,7 @@ fn main() {
         Command::ToyTrain(a) => commands::toy_train::run(a),
         Command::Predict(a) => commands::predict::run(a),
         Command::Report(a) => commands::report::run(a),
+        Command::Rollout(a) => commands::rollout::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -17,26 +17,67 @@ fn slots_dir() -> &'static PathBuf {
         let base = std::env::temp_dir().join(format!("ljepa-report-test-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&base);
         let (data, slots) = (base.join("data"), base.join("slots"));
-        let (ok, _, err) = run_ljepa(&["synth", "--out", data.to_str().unwrap(), "--tasks", "2", "--demos", "12", "--min-steps", "60", "--max-steps", "72", "--seed", "3"]);
+        let (ok, _, err) = run_ljepa(&[
+            "synth",
+            "--out",
+            data.to_str().unwrap(),
+            "--tasks",
+            "2",
+            "--demos",
+            "12",
+            "--min-steps",
+            "60",
+            "--max-steps",
+            "72",
+            "--seed",
+            "3",
+        ]);
         assert!(ok, "{err}");
         let enc = fixture_dir("tiny", "encoder").join("encoder_hf.safetensors");
-        let (ok, _, err) = run_ljepa(&["extract", "--encoder", enc.to_str().unwrap(), "--data", data.to_str().unwrap(), "--out", slots.to_str().unwrap(), "--no-progress"]);
+        let (ok, _, err) = run_ljepa(&[
+            "extract",
+            "--encoder",
+            enc.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            slots.to_str().unwrap(),
+            "--no-progress",
+        ]);
         assert!(ok, "{err}");
         slots
     })
 }
 
 fn predictor(name: &str) -> String {
-    fixture_dir("tiny", "report").join(format!("{name}.safetensors")).display().to_string()
+    fixture_dir("tiny", "report")
+        .join(format!("{name}.safetensors"))
+        .display()
+        .to_string()
 }
 
 fn report(out: &Path, seed: &str, extra: &[&str]) -> (bool, String, String) {
     let main = predictor("predictor");
-    let mut args = vec!["report", "--slots", slots_dir().to_str().unwrap(), "--predictor", &main, "--horizons", "1,3,5", "--trajectories", "20", "--bootstrap", "200", "--seed", seed, "--out", out.to_str().unwrap()];
+    let mut args = vec![
+        "report",
+        "--slots",
+        slots_dir().to_str().unwrap(),
+        "--predictor",
+        &main,
+        "--horizons",
+        "1,3,5",
+        "--trajectories",
+        "20",
+        "--bootstrap",
+        "200",
+        "--seed",
+        seed,
+        "--out",
+        out.to_str().unwrap(),
+    ];
     args.extend_from_slice(extra);
     run_ljepa(&args)
 }
-
 
 #[test]
 fn numbers_match_numpy_and_json_is_reproducible() {
@@ -45,26 +86,50 @@ fn numbers_match_numpy_and_json_is_reproducible() {
     let lin = predictor("predictor_linear");
     let (ok, stdout, err) = report(&a, "5", &["--predictor", &lin, "--dump-rollouts"]);
     assert!(ok, "{err}");
-    assert!(stdout.contains("| predictor | 100 |") && stdout.contains("| predictor_linear | 200 |"), "Table 1 rows with steps: {stdout}");
-    for f in ["report.json", "report.md", "delta_vs_horizon.png", "delta_vs_step.png", "rollouts.safetensors"] {
+    assert!(
+        stdout.contains("| predictor | 100 |") && stdout.contains("| predictor_linear | 200 |"),
+        "Table 1 rows with steps: {stdout}"
+    );
+    for f in [
+        "report.json",
+        "report.md",
+        "delta_vs_horizon.png",
+        "delta_vs_step.png",
+        "rollouts.safetensors",
+    ] {
         assert!(a.join(f).exists(), "{f} missing");
     }
-    let out = Command::new(python()).arg(root().join("export/check_report_numpy.py")).arg(&a).output().unwrap();
+    let out = Command::new(python())
+        .arg(root().join("export/check_report_numpy.py"))
+        .arg(&a)
+        .output()
+        .unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
     eprintln!("{text}");
-    assert!(out.status.success(), "NumPy disagrees: {text}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "NumPy disagrees: {text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     // same inputs and seed -> byte-identical JSON (without the dump, which is not part of the JSON)
     let (ok, _, err) = report(&b, "5", &["--predictor", &lin]);
     assert!(ok, "{err}");
-    assert_eq!(std::fs::read(a.join("report.json")).unwrap(), std::fs::read(b.join("report.json")).unwrap());
-    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(a.join("report.json")).unwrap()).unwrap();
+    assert_eq!(
+        std::fs::read(a.join("report.json")).unwrap(),
+        std::fs::read(b.join("report.json")).unwrap()
+    );
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(a.join("report.json")).unwrap()).unwrap();
     assert_eq!(json["config"]["seed"], 5);
     assert_eq!(json["checkpoints"][0]["sha256"].as_str().unwrap().len(), 64);
     assert!(json["inputs"]["manifest_sha256"].as_str().unwrap().len() == 64);
     // another seed draws other random actions: the report changes
     let c = dir.path().join("c");
     assert!(report(&c, "6", &["--predictor", &lin]).0);
-    assert_ne!(std::fs::read(a.join("report.json")).unwrap(), std::fs::read(c.join("report.json")).unwrap());
+    assert_ne!(
+        std::fs::read(a.join("report.json")).unwrap(),
+        std::fs::read(c.join("report.json")).unwrap()
+    );
 }
 
 #[test]
@@ -72,8 +137,21 @@ fn slots_of_another_encoder_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("r");
     let p = predictor("predictor_d32");
-    let (ok, _, err) = run_ljepa(&["report", "--slots", slots_dir().to_str().unwrap(), "--predictor", &p, "--out", out.to_str().unwrap()]);
-    assert!(!ok && err.contains("predictor_d32.safetensors") && err.contains("slots of 32") && err.contains("slots of 16"), "{err}");
+    let (ok, _, err) = run_ljepa(&[
+        "report",
+        "--slots",
+        slots_dir().to_str().unwrap(),
+        "--predictor",
+        &p,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("predictor_d32.safetensors")
+            && err.contains("slots of 32")
+            && err.contains("slots of 16"),
+        "{err}"
+    );
     assert!(!out.join("report.json").exists());
 }
 
@@ -81,8 +159,21 @@ fn slots_of_another_encoder_are_refused() {
 fn token_layout_mismatch_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let p = predictor("predictor_block5");
-    let (ok, _, err) = run_ljepa(&["report", "--slots", slots_dir().to_str().unwrap(), "--predictor", &p, "--out", dir.path().to_str().unwrap()]);
-    assert!(!ok && err.contains("predictor_block5.safetensors") && err.contains("35 values") && err.contains("have 28"), "{err}");
+    let (ok, _, err) = run_ljepa(&[
+        "report",
+        "--slots",
+        slots_dir().to_str().unwrap(),
+        "--predictor",
+        &p,
+        "--out",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("predictor_block5.safetensors")
+            && err.contains("35 values")
+            && err.contains("have 28"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -91,13 +182,36 @@ fn missing_statistics_are_refused() {
     // a copy of the slots folder whose manifest lost its statistics
     let copy = dir.path().join("slots");
     std::fs::create_dir_all(&copy).unwrap();
-    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(slots_dir().join("manifest.json")).unwrap()).unwrap();
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(slots_dir().join("manifest.json")).unwrap()).unwrap();
     let mut m2 = m.clone();
     m2.as_object_mut().unwrap().remove("stats");
     std::fs::write(copy.join("manifest.json"), serde_json::to_vec(&m2).unwrap()).unwrap();
     let p = predictor("predictor");
-    let (ok, _, err) = run_ljepa(&["report", "--slots", copy.to_str().unwrap(), "--predictor", &p, "--out", dir.path().join("r").to_str().unwrap()]);
-    assert!(!ok && err.contains("manifest.json") && err.contains("statistics"), "{err}");
-    let (ok, _, err) = run_ljepa(&["report", "--slots", dir.path().join("nowhere").to_str().unwrap(), "--predictor", &p, "--out", dir.path().join("r").to_str().unwrap()]);
-    assert!(!ok && err.contains("nowhere") && err.contains("manifest"), "{err}");
+    let (ok, _, err) = run_ljepa(&[
+        "report",
+        "--slots",
+        copy.to_str().unwrap(),
+        "--predictor",
+        &p,
+        "--out",
+        dir.path().join("r").to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("manifest.json") && err.contains("statistics"),
+        "{err}"
+    );
+    let (ok, _, err) = run_ljepa(&[
+        "report",
+        "--slots",
+        dir.path().join("nowhere").to_str().unwrap(),
+        "--predictor",
+        &p,
+        "--out",
+        dir.path().join("r").to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("nowhere") && err.contains("manifest"),
+        "{err}"
+    );
 }

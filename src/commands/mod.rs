@@ -5,6 +5,7 @@ pub mod extract;
 pub mod inspect;
 pub mod predict;
 pub mod report;
+pub mod rollout;
 pub mod synth;
 pub mod toy_train;
 

@@ -43,6 +43,13 @@ pub struct ReportOptions {
     pub dump_rollouts: bool,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    Train,
+    Test,
+}
+
 /// A test trajectory window: history frames start .. start + T_h, targets after them.
 #[derive(Debug, Clone)]
 pub struct Window {
@@ -51,13 +58,13 @@ pub struct Window {
     pub start: usize,
 }
 
-struct Checkpoint {
-    name: String,
-    path: PathBuf,
-    sha256: String,
-    step: Option<u64>,
-    model: Cjepa,
-    config: Value,
+pub struct Checkpoint {
+    pub name: String,
+    pub path: PathBuf,
+    pub sha256: String,
+    pub step: Option<u64>,
+    pub model: Cjepa,
+    pub config: Value,
 }
 
 fn checkpoint_step(file: &LjepaFile) -> Option<u64> {
@@ -71,7 +78,11 @@ fn checkpoint_step(file: &LjepaFile) -> Option<u64> {
         .or_else(|| from(KEY_SOURCE, "step"))
 }
 
-fn load_checkpoints(paths: &[PathBuf], m: &Manifest, device: &Device) -> Result<Vec<Checkpoint>> {
+pub fn load_checkpoints(
+    paths: &[PathBuf],
+    m: &Manifest,
+    device: &Device,
+) -> Result<Vec<Checkpoint>> {
     let mut out: Vec<Checkpoint> = vec![];
     for path in paths {
         let p = path.display();
@@ -119,10 +130,14 @@ fn load_checkpoints(paths: &[PathBuf], m: &Manifest, device: &Device) -> Result<
 
 /// Seeded choice of test windows: every test demo long enough for `need` frames, shuffled, the
 /// first `n` kept (then sorted by task and demo), each with a seeded start.
-pub fn choose_windows(m: &Manifest, need: usize, n: usize, seed: u64) -> Vec<Window> {
+pub fn choose_windows(m: &Manifest, split: Split, need: usize, n: usize, seed: u64) -> Vec<Window> {
     let mut cands = vec![];
     for t in &m.tasks {
-        for &d in &t.test {
+        let demos = match split {
+            Split::Train => &t.train,
+            Split::Test => &t.test,
+        };
+        for &d in demos {
             if let Some(&(_, frames)) = t.frames.iter().find(|(i, _)| *i == d) {
                 if frames >= need {
                     cands.push((t.task.clone(), d, frames));
@@ -163,16 +178,71 @@ pub fn matched_cosine(target: &Tensor, pred: &Tensor) -> Result<Vec<f64>> {
         .collect()
 }
 
-struct Batch {
-    history: Tensor,
-    actions: Tensor,
-    proprio: Tensor,
-    targets: Tensor,
+/// Rolls one predictor out over every window under one action condition, `chunk` windows per
+/// call: [B,k,N,D]. Predictors with a shorter history see the last frames of the window.
+pub fn rollout_condition(
+    model: &Cjepa,
+    batch: &Batch,
+    t_h: usize,
+    cond: ActionCondition,
+    ro: &RolloutOptions,
+    chunk: usize,
+) -> Result<Tensor> {
+    let mcfg = &model.cfg;
+    let b = batch.history.dim(0)?;
+    let stats = &batch.action_stats;
+    let mut preds = vec![];
+    for start in (0..b).step_by(chunk.max(1)) {
+        let len = chunk.max(1).min(b - start);
+        let th_m = mcfg.history.min(t_h);
+        let hist = batch
+            .history
+            .narrow(0, start, len)?
+            .narrow(1, t_h - th_m, th_m)?;
+        let acts_all = batch.actions.narrow(0, start, len)?;
+        let acts_all = acts_all.narrow(1, t_h - th_m, acts_all.dim(1)? - (t_h - th_m))?;
+        let acts = if mcfg.has_action() {
+            // LIBERO's raw action is xyz, rotation, gripper: the gripper (index 6) is ±1; the
+            // shuffled condition draws its partner among this chunk's trajectories
+            let gripper = (mcfg.action_dim == 7).then_some(6);
+            Some(condition_actions(
+                &acts_all,
+                cond,
+                th_m - 1,
+                stats,
+                mcfg.action_dim,
+                gripper,
+            )?)
+        } else {
+            None
+        };
+        let prop = batch
+            .proprio
+            .narrow(0, start, len)?
+            .narrow(1, t_h - th_m, th_m)?;
+        let out = rollout(
+            model,
+            &hist,
+            acts.as_ref().map(Actions::Raw),
+            mcfg.proprio.then_some(&prop),
+            ro,
+        )?;
+        preds.push(out.slots);
+    }
+    Ok(Tensor::cat(&preds, 0)?)
+}
+
+pub struct Batch {
+    pub history: Tensor,
+    pub actions: Tensor,
+    pub proprio: Tensor,
+    pub targets: Tensor,
+    pub action_stats: ActionStats,
 }
 
 /// Everything the windows need, stacked: history slots [B,T_h,N,D], normalised actions
 /// [B,rows,A] and proprio [B,T_h,P] from the window start, target slots [B,K,N,D].
-fn load_windows(
+pub fn load_windows(
     m: &Manifest,
     windows: &[Window],
     t_h: usize,
@@ -213,6 +283,10 @@ fn load_windows(
         actions: Tensor::stack(&acts, 0)?,
         proprio: Tensor::stack(&props, 0)?,
         targets: Tensor::stack(&tgts, 0)?,
+        action_stats: ActionStats {
+            mean: m.action_stats.mean.clone(),
+            std: m.action_stats.std.clone(),
+        },
     })
 }
 
@@ -247,7 +321,7 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
         .unwrap()
         .max(t_h);
     let need = (t_h + k_max).max(rows);
-    let windows = choose_windows(&m, need, opts.trajectories, opts.seed);
+    let windows = choose_windows(&m, Split::Test, need, opts.trajectories, opts.seed);
     ensure!(
         windows.len() >= 2,
         "{}: only {} test trajectories have the {need} frames a rollout of {k_max} steps from {t_h} history frames needs",
@@ -263,10 +337,6 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
     }
     let batch = load_windows(&m, &windows, t_h, k_max, rows, device)?;
     let b = windows.len();
-    let action_stats = ActionStats {
-        mean: m.action_stats.mean.clone(),
-        std: m.action_stats.std.clone(),
-    };
     let conditions = [
         ("gt", ActionCondition::Gt),
         ("zero", ActionCondition::Zero),
@@ -297,45 +367,10 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
     }
     dumps.push(("persistence".into(), pers));
     for ck in &cks {
-        let mcfg = &ck.model.cfg;
         let mut per_cond = BTreeMap::new();
         for (cname, cond) in &conditions {
-            let mut preds = vec![];
-            for start in (0..b).step_by(opts.batch.max(1)) {
-                let len = opts.batch.max(1).min(b - start);
-                let hist = batch.history.narrow(0, start, len)?;
-                let hist = hist.narrow(1, t_h - mcfg.history.min(t_h), mcfg.history.min(t_h))?;
-                let th_m = hist.dim(1)?;
-                let acts_all = batch.actions.narrow(0, start, len)?;
-                let acts_all = acts_all.narrow(1, t_h - th_m, acts_all.dim(1)? - (t_h - th_m))?;
-                let acts = if mcfg.has_action() {
-                    // the shuffled condition draws its partner among this chunk's trajectories
-                    // LIBERO's raw action is xyz, rotation, gripper: the gripper (index 6) is ±1
-                    let gripper = (mcfg.action_dim == 7).then_some(6);
-                    Some(condition_actions(
-                        &acts_all,
-                        *cond,
-                        th_m - 1,
-                        &action_stats,
-                        mcfg.action_dim,
-                        gripper,
-                    )?)
-                } else {
-                    None
-                };
-                let prop = batch.proprio.narrow(0, start, len)?;
-                let prop = prop.narrow(1, t_h - th_m, th_m)?;
-                let out = rollout(
-                    &ck.model,
-                    &hist,
-                    acts.as_ref().map(Actions::Raw),
-                    mcfg.proprio.then_some(&prop),
-                    &ro,
-                )
+            let pred = rollout_condition(&ck.model, &batch, t_h, *cond, &ro, opts.batch)
                 .with_context(|| format!("{}: rollout failed", ck.path.display()))?;
-                preds.push(out.slots);
-            }
-            let pred = Tensor::cat(&preds, 0)?;
             let mut per_k = BTreeMap::new();
             for &k in &opts.horizons {
                 let tgt = batch.targets.narrow(1, k - 1, 1)?.squeeze(1)?;

@@ -1,0 +1,141 @@
+//! `ljepa rollout`: predicted slot trajectories for a split of an `ljepa extract` output, under
+//! one action condition (PROTOCOL §3.1–3.2), written with their ground truth.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use anyhow::{ensure, Result};
+use clap::{Args, ValueEnum};
+use serde_json::json;
+
+use crate::checkpoint::{FORMAT_VERSION, KEY_CONFIG, KEY_KIND, KEY_VERSION};
+use crate::device::parse_device;
+use crate::eval::rollout::{persistence, required_action_rows, ActionCondition, RolloutOptions};
+use crate::report::action_sensitivity::{
+    choose_windows, load_checkpoints, load_windows, rollout_condition, Split,
+};
+use crate::report::dataset::Manifest;
+use crate::util::save_safetensors;
+
+pub const ROLLOUT_KIND: &str = "rollout";
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Condition {
+    Gt,
+    Zero,
+    Random,
+    Shuffled,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct RolloutArgs {
+    /// Output folder of `ljepa extract` (holds manifest.json)
+    #[arg(long)]
+    pub slots: PathBuf,
+    /// Exported or fine-tuned predictor
+    #[arg(long)]
+    pub predictor: PathBuf,
+    /// Which demos to roll out
+    #[arg(long, value_enum, default_value = "test")]
+    pub split: Split,
+    /// Action condition of the predicted steps
+    #[arg(long, value_enum, default_value = "gt")]
+    pub condition: Condition,
+    /// Frames to predict
+    #[arg(long, default_value_t = 10)]
+    pub steps: usize,
+    /// Predicted frames appended per predictor call (1..=T_p)
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Do not Hungarian-reorder predicted slots before appending them
+    #[arg(long)]
+    pub no_reorder: bool,
+    /// At most this many trajectories (seeded choice; default: every long-enough demo)
+    #[arg(long)]
+    pub trajectories: Option<usize>,
+    /// Seed of the window choice and of the random/shuffled actions
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Trajectories per predictor call
+    #[arg(long, default_value_t = 100)]
+    pub batch: usize,
+    /// cpu or cuda:N
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Output safetensors: pred, targets, history, persistence [B,…]
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+pub fn run(a: &RolloutArgs) -> Result<()> {
+    let device = parse_device(&a.device)?;
+    let m = Manifest::open(&a.slots)?;
+    let ck = load_checkpoints(std::slice::from_ref(&a.predictor), &m, &device)?.remove(0);
+    let t_h = ck.model.cfg.history;
+    let ro = RolloutOptions {
+        steps: a.steps,
+        stride: a.stride,
+        reorder: !a.no_reorder,
+    };
+    let rows = required_action_rows(&ck.model, t_h, &ro).max(t_h);
+    let need = (t_h + a.steps).max(rows);
+    let windows = choose_windows(
+        &m,
+        a.split,
+        need,
+        a.trajectories.unwrap_or(usize::MAX),
+        a.seed,
+    );
+    ensure!(
+        !windows.is_empty(),
+        "{}: no {:?} demo has the {need} frames this rollout needs",
+        m.path.display(),
+        a.split
+    );
+    ensure!(
+        a.condition != Condition::Shuffled || windows.len() >= 2,
+        "the shuffled condition needs at least two trajectories"
+    );
+    let batch = load_windows(&m, &windows, t_h, a.steps, rows, &device)?;
+    let cond = match a.condition {
+        Condition::Gt => ActionCondition::Gt,
+        Condition::Zero => ActionCondition::Zero,
+        Condition::Random => ActionCondition::Random {
+            seed: a.seed.wrapping_add(1),
+        },
+        Condition::Shuffled => ActionCondition::Shuffled {
+            seed: a.seed.wrapping_add(2),
+        },
+    };
+    let pred = rollout_condition(&ck.model, &batch, t_h, cond, &ro, a.batch)?;
+    let config = json!({
+        "slots_dir": a.slots.display().to_string(), "manifest_sha256": m.sha256,
+        "predictor": a.predictor.display().to_string(), "predictor_sha256": ck.sha256, "predictor_config": ck.config,
+        "split": a.split, "condition": format!("{:?}", a.condition).to_lowercase(), "steps": a.steps, "stride": a.stride,
+        "reorder": !a.no_reorder, "seed": a.seed, "history_frames": t_h,
+        "trajectories": windows.iter().map(|w| json!({"task": w.task, "demo": w.demo, "start": w.start})).collect::<Vec<_>>(),
+    });
+    let meta = HashMap::from([
+        (KEY_KIND.to_string(), ROLLOUT_KIND.to_string()),
+        (KEY_VERSION.to_string(), FORMAT_VERSION.to_string()),
+        (KEY_CONFIG.to_string(), config.to_string()),
+    ]);
+    let tensors = vec![
+        ("pred".to_string(), pred),
+        ("targets".to_string(), batch.targets.clone()),
+        ("history".to_string(), batch.history.clone()),
+        (
+            "persistence".to_string(),
+            persistence(&batch.history, a.steps)?,
+        ),
+    ];
+    save_safetensors(&a.out, &tensors, Some(meta))?;
+    eprintln!(
+        "wrote {}: {} trajectories x {} predicted frames ({:?} actions)",
+        a.out.display(),
+        windows.len(),
+        a.steps,
+        a.condition
+    );
+    Ok(())
+}
