@@ -9,10 +9,16 @@ build:
 
 # untrained full-size demo weights, made through our own export path (skipped when present)
 demo-weights:
-    test -f weights/videosaur_demo.safetensors || {{python}} export/make_demo_weights.py --out weights
+    test -f weights/videosaur_demo.safetensors -a -f weights/predictor_demo.safetensors || {{python}} export/make_demo_weights.py --out weights
 
-# the main job on the embedded demo data
+# the main job on the embedded demo data: synthetic LIBERO files -> slots -> the GT-Zero gap table
 demo: build demo-weights
+    {{ljepa}} synth --out out/demo/libero --tasks 5 --demos 14 --min-steps 64 --max-steps 88 --seed 0
+    {{ljepa}} extract --encoder weights/videosaur_demo.safetensors --data out/demo/libero --out out/demo/slots
+    {{ljepa}} report --slots out/demo/slots --predictor weights/predictor_demo.safetensors --horizons 1,3,5,10 --seed 0 --out out/demo/report
+
+# encode the shipped 16-frame clip (the encoder alone)
+demo-clip: build demo-weights
     mkdir -p out/demo
     {{ljepa}} encode --encoder weights/videosaur_demo.safetensors --frames demo/clip_rgb.safetensors --out out/demo/clip_slots.safetensors --seed 0 --decoder
     {{ljepa}} inspect out/demo/clip_slots.safetensors
@@ -25,8 +31,17 @@ fixtures:
     if [ "$(cat fixtures/full/.stamp 2>/dev/null)" != "$stamp" ]; then
         rm -rf fixtures/full
         {{python}} export/make_encoder_fixtures.py --size full --out fixtures/full/encoder
+        {{python}} export/make_predictor_fixtures.py --size full --out fixtures/full/predictor
         echo "$stamp" > fixtures/full/.stamp
     fi
+
+# the committed tiny fixtures (rerun after changing a reference module or exporter; commit the result)
+fixtures-tiny:
+    {{python}} export/make_encoder_fixtures.py --size tiny --out fixtures/encoder/tiny
+    {{python}} export/make_predictor_fixtures.py --size tiny --out fixtures/predictor/tiny
+    {{python}} export/make_hungarian_fixtures.py --out fixtures/hungarian/cases.json
+    {{python}} export/make_optim_fixtures.py --out fixtures/train/tiny
+    {{python}} export/make_report_fixtures.py --out fixtures/report/tiny
 
 # the whole test suite
 test: build fixtures

@@ -215,3 +215,34 @@ fn missing_statistics_are_refused() {
         "{err}"
     );
 }
+
+/// `ljepa rollout` with the report's settings gives exactly the report's GT rollouts.
+#[test]
+fn rollout_command_agrees_with_the_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let rep = dir.path().join("rep");
+    assert!(report(&rep, "5", &["--dump-rollouts"]).0);
+    let out = dir.path().join("gt.safetensors");
+    let p = predictor("predictor");
+    let (ok, _, err) = run_ljepa(&[
+        "rollout",
+        "--slots",
+        slots_dir().to_str().unwrap(),
+        "--predictor",
+        &p,
+        "--steps",
+        "5",
+        "--trajectories",
+        "20",
+        "--seed",
+        "5",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let (got, dump) = (load(&out), load(&rep.join("rollouts.safetensors")));
+    assert_eq!(max_abs_diff(&got["pred"], &dump["predictor/gt"]), 0.0);
+    assert_eq!(max_abs_diff(&got["targets"], &dump["targets"]), 0.0);
+    let (meta, _) = libero_jepa::checkpoint::read_header(&out).unwrap();
+    assert_eq!(meta["ljepa.kind"], "rollout");
+}
