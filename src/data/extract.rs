@@ -18,13 +18,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, ensure, Context, Result};
 use candle_core::{Device, Tensor};
-use hdf5::types::VarLenUnicode;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use ndarray::{Array1, Array2, Array3};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use sha2::{Digest, Sha256};
 
+use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{list_task_files, read_int_attr, read_string_attr, Flip, TaskFile};
 use super::preprocess::preprocess_rgb;
 use crate::checkpoint::{kind, LjepaFile};
@@ -260,41 +260,6 @@ fn remove_dead_temps(path: &Path) {
             let _ = fs::remove_file(e.path());
         }
     }
-}
-
-fn str_attr(loc: &hdf5::Location, name: &str, value: &str) -> Result<()> {
-    let v: VarLenUnicode = value
-        .parse()
-        .map_err(|e| anyhow!("attribute {name}: {e}"))?;
-    loc.new_attr::<VarLenUnicode>()
-        .shape(())
-        .create(name)?
-        .write_scalar(&v)?;
-    Ok(())
-}
-
-fn i64_attr(loc: &hdf5::Location, name: &str, v: i64) -> Result<()> {
-    loc.new_attr::<i64>()
-        .shape(())
-        .create(name)?
-        .write_scalar(&v)?;
-    Ok(())
-}
-
-fn u64_attr(loc: &hdf5::Location, name: &str, v: u64) -> Result<()> {
-    loc.new_attr::<u64>()
-        .shape(())
-        .create(name)?
-        .write_scalar(&v)?;
-    Ok(())
-}
-
-fn group(parent: &hdf5::Group, name: &str) -> Result<hdf5::Group> {
-    // no timestamps in object headers, so reruns write byte-identical files
-    Ok(parent
-        .create_group_builder()
-        .obj_track_times(false)
-        .create(name)?)
 }
 
 /// Reads the job key stored in an output file.
@@ -542,39 +507,39 @@ impl Job<'_> {
         let result = (|| -> Result<()> {
             let f = hdf5::File::create(&tmp)
                 .with_context(|| format!("{}: cannot create", tmp.display()))?;
-            str_attr(&f, "format", OUTPUT_FORMAT)?;
-            i64_attr(&f, "format_version", FORMAT_VERSION)?;
-            str_attr(&f, "ljepa_version", env!("CARGO_PKG_VERSION"))?;
-            str_attr(&f, "encoder_file", &self.encoder_name)?;
-            str_attr(&f, "encoder_sha256", &self.key.encoder_sha256)?;
-            str_attr(&f, "encoder_config", &self.encoder_config.to_string())?;
-            i64_attr(&f, "frameskip", k as i64)?;
-            i64_attr(&f, "action_offset", self.opts.action_offset as i64)?;
-            str_attr(&f, "flip", &self.key.flip)?;
-            u64_attr(&f, "seed", self.key.seed)?;
-            str_attr(&f, "source_file", rel)?;
-            str_attr(&f, "source_sha256", source_sha)?;
-            str_attr(
+            vlen_str_attr(&f, "format", OUTPUT_FORMAT)?;
+            scalar_attr::<i64>(&f, "format_version", FORMAT_VERSION)?;
+            vlen_str_attr(&f, "ljepa_version", env!("CARGO_PKG_VERSION"))?;
+            vlen_str_attr(&f, "encoder_file", &self.encoder_name)?;
+            vlen_str_attr(&f, "encoder_sha256", &self.key.encoder_sha256)?;
+            vlen_str_attr(&f, "encoder_config", &self.encoder_config.to_string())?;
+            scalar_attr::<i64>(&f, "frameskip", k as i64)?;
+            scalar_attr::<i64>(&f, "action_offset", self.opts.action_offset as i64)?;
+            vlen_str_attr(&f, "flip", &self.key.flip)?;
+            scalar_attr::<u64>(&f, "seed", self.key.seed)?;
+            vlen_str_attr(&f, "source_file", rel)?;
+            vlen_str_attr(&f, "source_sha256", source_sha)?;
+            vlen_str_attr(
                 &f,
                 "source_variant",
                 &format!("{:?}", task.variant).to_lowercase(),
             )?;
-            str_attr(&f, "task_name", &task.task_name)?;
-            str_attr(&f, "scene", &task.scene)?;
-            str_attr(&f, "suite", task.suite.as_deref().unwrap_or(""))?;
-            str_attr(&f, "language", &task.language)?;
-            str_attr(
+            vlen_str_attr(&f, "task_name", &task.task_name)?;
+            vlen_str_attr(&f, "scene", &task.scene)?;
+            vlen_str_attr(&f, "suite", task.suite.as_deref().unwrap_or(""))?;
+            vlen_str_attr(&f, "language", &task.language)?;
+            vlen_str_attr(
                 &f,
                 "language_stored",
                 task.language_stored.as_deref().unwrap_or(""),
             )?;
-            i64_attr(&f, "num_slots", n_slots as i64)?;
-            i64_attr(&f, "slot_dim", d_slot as i64)?;
-            i64_attr(&f, "action_dim", 7 * k as i64)?;
-            i64_attr(&f, "proprio_dim", 8)?;
-            let data = group(&f, "data")?;
-            i64_attr(&data, "num_demos", demos.len() as i64)?;
-            i64_attr(
+            scalar_attr::<i64>(&f, "num_slots", n_slots as i64)?;
+            scalar_attr::<i64>(&f, "slot_dim", d_slot as i64)?;
+            scalar_attr::<i64>(&f, "action_dim", 7 * k as i64)?;
+            scalar_attr::<i64>(&f, "proprio_dim", 8)?;
+            let data = untimed_group(&f, "data")?;
+            scalar_attr::<i64>(&data, "num_demos", demos.len() as i64)?;
+            scalar_attr::<i64>(
                 &data,
                 "total",
                 demos.iter().map(|d| d.frames.len() as i64).sum(),
@@ -582,7 +547,7 @@ impl Job<'_> {
             let n_test = test_count(demos.len());
             for (i, d) in demos.iter().enumerate() {
                 let t = d.frames.len();
-                let g = group(&data, &d.key)?;
+                let g = untimed_group(&data, &d.key)?;
                 g.new_dataset_builder()
                     .with_data(&Array3::from_shape_vec(
                         (t, n_slots, d_slot),
@@ -598,12 +563,12 @@ impl Job<'_> {
                 g.new_dataset_builder()
                     .with_data(&Array1::from_iter(d.frames.iter().map(|&x| x as i64)))
                     .create("frame_index")?;
-                str_attr(&g, "source_demo", &d.key)?;
-                i64_attr(&g, "demo_index", d.index as i64)?;
-                i64_attr(&g, "num_samples", d.raw_len as i64)?;
-                i64_attr(&g, "num_frames", t as i64)?;
-                u64_attr(&g, "noise_seed", d.noise_seed)?;
-                str_attr(
+                vlen_str_attr(&g, "source_demo", &d.key)?;
+                scalar_attr::<i64>(&g, "demo_index", d.index as i64)?;
+                scalar_attr::<i64>(&g, "num_samples", d.raw_len as i64)?;
+                scalar_attr::<i64>(&g, "num_frames", t as i64)?;
+                scalar_attr::<u64>(&g, "noise_seed", d.noise_seed)?;
+                vlen_str_attr(
                     &g,
                     "split",
                     if i + n_test >= demos.len() {

@@ -8,12 +8,13 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{ensure, Context, Result};
-use hdf5::types::{FixedAscii, TypeDescriptor, VarLenUnicode};
+use hdf5::types::{FixedAscii, TypeDescriptor};
 use ndarray::{Array1, Array2, Array4};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
+use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{task_table, TaskInfo};
 use crate::util::write_atomic;
 
@@ -742,29 +743,9 @@ fn str_attr(loc: &hdf5::Location, name: &str, value: &str, fixed: bool) -> Resul
             .with_context(|| format!("attribute {name}: not ASCII"))?;
         attr.as_writer().write_scalar(&v)?;
     } else {
-        let v: VarLenUnicode = value.parse().with_context(|| format!("attribute {name}"))?;
-        loc.new_attr::<VarLenUnicode>()
-            .shape(())
-            .create(name)?
-            .write_scalar(&v)?;
+        vlen_str_attr(loc, name, value)?;
     }
     Ok(())
-}
-
-fn i64_attr(loc: &hdf5::Location, name: &str, v: i64) -> Result<()> {
-    loc.new_attr::<i64>()
-        .shape(())
-        .create(name)?
-        .write_scalar(&v)?;
-    Ok(())
-}
-
-fn group(parent: &hdf5::Group, name: &str) -> Result<hdf5::Group> {
-    // no timestamps in object headers: the same seed gives byte-identical files
-    Ok(parent
-        .create_group_builder()
-        .obj_track_times(false)
-        .create(name)?)
 }
 
 fn flat<const K: usize>(rows: &[[f64; K]]) -> Result<Array2<f64>> {
@@ -786,7 +767,7 @@ fn write_task_file(
     write_atomic(path, |tmp| {
         let f =
             hdf5::File::create(tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
-        let data = group(&f, "data")?;
+        let data = untimed_group(&f, "data")?;
         if attrs {
             str_attr(
                 &data,
@@ -800,20 +781,20 @@ fn write_task_file(
             str_attr(&data, "env_args", &env_args(task, size), fixed)?;
             str_attr(&data, "env_name", env_name(&task.task_name), fixed)?;
             str_attr(&data, "macros_image_convention", "opengl", fixed)?;
-            i64_attr(&data, "num_demos", demos.len() as i64)?;
+            scalar_attr::<i64>(&data, "num_demos", demos.len() as i64)?;
             str_attr(&data, "problem_info", &problem_info(task), fixed)?;
             str_attr(&data, "tag", "libero-v1", fixed)?;
-            i64_attr(&data, "total", demos.iter().map(|d| d.len() as i64).sum())?;
+            scalar_attr::<i64>(&data, "total", demos.iter().map(|d| d.len() as i64).sum())?;
         }
         for d in demos {
             let t = d.len();
-            let g = group(&data, &format!("demo_{}", d.index))?;
+            let g = untimed_group(&data, &format!("demo_{}", d.index))?;
             let ds = |g: &hdf5::Group| g.new_dataset_builder();
             ds(&g).with_data(&flat(&d.actions)?).create("actions")?;
             let mut last = Array1::<u8>::zeros(t);
             last[t - 1] = 1;
             ds(&g).with_data(&last).create("dones")?;
-            let obs = group(&g, "obs")?;
+            let obs = untimed_group(&g, "obs")?;
             let img = |v: &[u8]| Array4::from_shape_vec((t, size, size, 3), v.to_vec());
             ds(&obs)
                 .with_data(&img(&d.agentview)?)
@@ -849,7 +830,7 @@ fn write_task_file(
                     .with_data(&Array1::from_vec(d.states[0].clone()))
                     .create("init_state")?;
                 str_attr(&g, "model_file", &model_file(task, d), fixed)?;
-                i64_attr(&g, "num_samples", t as i64)?;
+                scalar_attr::<i64>(&g, "num_samples", t as i64)?;
             }
         }
         f.close()?;
