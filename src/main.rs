@@ -33,6 +33,8 @@ enum Command {
     Predict(PredictArgs),
     /// Action-sensitivity report: GT / Zero / Random rollouts, the GT-Zero gap, persistence
     Report(ReportArgs),
+    /// Fine-tune a predictor on extracted slots (contrastive action loss and its baselines)
+    Finetune(commands::finetune::FinetuneArgs),
 }
 
 fn main() {
@@ -46,6 +48,7 @@ fn main() {
         Command::ToyTrain(a) => commands::toy_train::run(a),
         Command::Predict(a) => commands::predict::run(a),
         Command::Report(a) => commands::report::run(a),
+        Command::Finetune(a) => commands::finetune::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -2,6 +2,7 @@
 
 pub mod encode;
 pub mod extract;
+pub mod finetune;
 pub mod inspect;
 pub mod predict;
 pub mod report;

@@ -725,6 +725,7 @@ impl Cjepa {
             .tensors
             .keys()
             .filter(|k| !known.contains(*k))
+            .filter(|k| !is_training_side_tensor(file, k))
             .collect();
         extra.sort();
         if !extra.is_empty() {
@@ -886,6 +887,16 @@ impl Cjepa {
         let tokens = self.tokens(slots, hist_actions.as_ref(), proprio)?;
         self.predictor.inference(&tokens, future.as_ref())
     }
+}
+
+/// Tensors a fine-tuning checkpoint (`ljepa.train` in its metadata) holds beside the model's:
+/// EMA weights, optimiser moments and the inverse-dynamics head. The predictor loaders skip
+/// them, so `predict`, `report` and rollouts read a training checkpoint as an export.
+pub fn is_training_side_tensor(file: &LjepaFile, name: &str) -> bool {
+    file.metadata.contains_key("ljepa.train")
+        && ["ema.", "optim.", "inverse_dynamics."]
+            .iter()
+            .any(|p| name.starts_with(p))
 }
 
 /// Every tensor name a file with this configuration holds.

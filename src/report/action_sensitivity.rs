@@ -163,16 +163,16 @@ pub fn matched_cosine(target: &Tensor, pred: &Tensor) -> Result<Vec<f64>> {
         .collect()
 }
 
-struct Batch {
-    history: Tensor,
-    actions: Tensor,
-    proprio: Tensor,
-    targets: Tensor,
+pub struct Batch {
+    pub history: Tensor,
+    pub actions: Tensor,
+    pub proprio: Tensor,
+    pub targets: Tensor,
 }
 
 /// Everything the windows need, stacked: history slots [B,T_h,N,D], normalised actions
 /// [B,rows,A] and proprio [B,T_h,P] from the window start, target slots [B,K,N,D].
-fn load_windows(
+pub fn load_windows(
     m: &Manifest,
     windows: &[Window],
     t_h: usize,

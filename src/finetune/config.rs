@@ -1,0 +1,190 @@
+//! The resolved settings of a fine-tuning run and the paper's named variants.
+//!
+//! A preset fills in every knob of its recipe; options given on the command line override it.
+//! Without a preset the defaults are PROTOCOL §4's (H-MSE, action-encoder lr 1e-3, EMA 0.996,
+//! the init file's masking and FAC setting).
+//!
+//! | preset  | masking    | L_pred | extra term                | FAC | action lr |
+//! |---------|------------|--------|---------------------------|-----|-----------|
+//! | oc-jepa | k = 0      | hmse   | –                         | no  | 2e-4      |
+//! | v6b     | k=3 random | hmse   | –                         | no  | 2e-4      |
+//! | v6d     | k=3 random | hmse   | –                         | yes | 2e-4      |
+//! | v6e     | k=3 random | hmse   | contrastive λ 0.1, m 0.5  | no  | 1e-3      |
+//! | v6f     | k=3 random | hmse   | inverse dynamics λ 0.05   | no  | 2e-4      |
+//!
+//! All: base lr 2e-4, AdamW weight decay 0.01, EMA 0.996, cosine schedule without warmup or
+//! clipping (C-JEPA's CosineAnnealingLR, cjepa.md §3.4), batch 64. Where the paper is loose:
+//! it names the 5× action-encoder lr as one of the two changes of v6e (§5.6, "without this
+//! multiplier ..."), so the baselines keep the action encoder at the base lr; its masking is
+//! k = 3 of 7 slots, resampled per batch (PROTOCOL §1.2), and OC-JEPA is the same recipe with
+//! k = 0 (§5.7).
+
+use serde::{Deserialize, Serialize};
+
+use super::loss::{LossConfig, PredLoss};
+use crate::models::cjepa::MaskingMode;
+use crate::train::schedule::ScheduleKind;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Preset {
+    /// No slot masking (the paper's OC-JEPA baseline)
+    OcJepa,
+    /// Hungarian MSE
+    V6b,
+    /// Hungarian MSE with future action conditioning
+    V6d,
+    /// Hungarian MSE + the contrastive action loss, action encoder at 5× lr (the paper's method)
+    V6e,
+    /// Hungarian MSE + inverse dynamics
+    V6f,
+}
+
+/// Every knob that changes the numbers of a run; stored as `train_config` in the checkpoint,
+/// and a resume must match it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FinetuneConfig {
+    pub preset: Option<Preset>,
+    pub loss: LossConfig,
+    pub fac: bool,
+    pub mask_k: usize,
+    pub mask_mode: MaskingMode,
+    pub lr: f64,
+    pub action_lr: f64,
+    pub weight_decay: f64,
+    pub steps: u64,
+    pub batch: usize,
+    pub seed: u64,
+    /// EMA decay; None: no EMA.
+    pub ema: Option<f64>,
+    pub schedule: ScheduleKind,
+    pub warmup: u64,
+    pub clip: Option<f64>,
+    /// Evaluate and checkpoint every this many steps (and at the end).
+    pub eval_every: u64,
+    pub eval_horizon: usize,
+    pub eval_trajectories: usize,
+    pub eval_seed: u64,
+    /// Evaluate the EMA weights instead of the live ones.
+    pub eval_ema: bool,
+}
+
+/// What the command line gave; `None` = take the preset's (or the default) value.
+#[derive(Debug, Clone, Default)]
+pub struct Overrides {
+    pub preset: Option<Preset>,
+    pub pred_loss: Option<PredLoss>,
+    pub contrastive: Option<f64>,
+    pub margin: Option<f64>,
+    pub inverse_dynamics: Option<f64>,
+    pub inv_hidden: Option<usize>,
+    pub fac: bool,
+    pub mask: Option<usize>,
+    pub mask_mode: Option<MaskingMode>,
+    pub lr: Option<f64>,
+    pub action_lr: Option<f64>,
+    pub weight_decay: Option<f64>,
+    pub steps: Option<u64>,
+    pub batch: Option<usize>,
+    pub seed: Option<u64>,
+    /// 0 turns the EMA off.
+    pub ema: Option<f64>,
+    pub schedule: Option<ScheduleKind>,
+    pub warmup: Option<u64>,
+    pub clip: Option<f64>,
+    pub eval_every: Option<u64>,
+    pub eval_horizon: Option<usize>,
+    pub eval_trajectories: Option<usize>,
+    pub eval_seed: Option<u64>,
+    pub eval_ema: bool,
+}
+
+pub const BASE_LR: f64 = 2e-4;
+pub const ACTION_LR: f64 = 1e-3;
+
+impl FinetuneConfig {
+    /// Resolves the run's settings: command line over preset over defaults. `init_mask` and
+    /// `init_fac` are the init file's masking (k, mode) and FAC flag.
+    pub fn resolve(o: &Overrides, init_mask: (usize, MaskingMode), init_fac: bool) -> Self {
+        let mut c = FinetuneConfig {
+            preset: o.preset,
+            loss: LossConfig {
+                pred_loss: PredLoss::Hmse,
+                contrastive: 0.0,
+                margin: 0.5,
+                inverse_dynamics: 0.0,
+                inv_hidden: 256,
+            },
+            fac: init_fac,
+            mask_k: init_mask.0,
+            mask_mode: init_mask.1,
+            lr: BASE_LR,
+            action_lr: ACTION_LR,
+            weight_decay: 0.01,
+            steps: 1000,
+            batch: 64,
+            seed: 0,
+            ema: Some(0.996),
+            schedule: ScheduleKind::Cosine,
+            warmup: 0,
+            clip: None,
+            eval_every: 100,
+            eval_horizon: 10,
+            eval_trajectories: 32,
+            eval_seed: 0,
+            eval_ema: false,
+        };
+        if let Some(p) = o.preset {
+            c.mask_k = 3;
+            c.mask_mode = MaskingMode::Random;
+            c.action_lr = BASE_LR;
+            c.fac = false;
+            match p {
+                Preset::OcJepa => c.mask_k = 0,
+                Preset::V6b => {}
+                Preset::V6d => c.fac = true,
+                Preset::V6e => {
+                    c.loss.contrastive = 0.1;
+                    c.loss.margin = 0.5;
+                    c.action_lr = ACTION_LR;
+                }
+                Preset::V6f => c.loss.inverse_dynamics = 0.05,
+            }
+        }
+        macro_rules! take {
+            ($field:expr, $opt:expr) => {
+                if let Some(v) = $opt {
+                    $field = v;
+                }
+            };
+        }
+        take!(c.loss.pred_loss, o.pred_loss);
+        take!(c.loss.contrastive, o.contrastive);
+        take!(c.loss.margin, o.margin);
+        take!(c.loss.inverse_dynamics, o.inverse_dynamics);
+        take!(c.loss.inv_hidden, o.inv_hidden);
+        c.fac |= o.fac;
+        take!(c.mask_k, o.mask);
+        take!(c.mask_mode, o.mask_mode);
+        take!(c.lr, o.lr);
+        take!(c.action_lr, o.action_lr);
+        take!(c.weight_decay, o.weight_decay);
+        take!(c.steps, o.steps);
+        take!(c.batch, o.batch);
+        take!(c.seed, o.seed);
+        if let Some(e) = o.ema {
+            c.ema = (e > 0.0).then_some(e);
+        }
+        take!(c.schedule, o.schedule);
+        take!(c.warmup, o.warmup);
+        if o.clip.is_some() {
+            c.clip = o.clip;
+        }
+        take!(c.eval_every, o.eval_every);
+        take!(c.eval_horizon, o.eval_horizon);
+        take!(c.eval_trajectories, o.eval_trajectories);
+        take!(c.eval_seed, o.eval_seed);
+        c.eval_ema |= o.eval_ema;
+        c
+    }
+}

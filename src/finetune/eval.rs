@@ -1,0 +1,134 @@
+//! Evaluation during fine-tuning: the GT-Zero gap (the paper's Figure 1) on a fixed held-out
+//! batch of test-split windows, chosen once from the run's seed with the report's own window
+//! choice and scored with the report's own metric (cos@k after Hungarian matching on 1 − cos,
+//! rollouts with stride 1 and reordering, as `ljepa report` runs by default).
+
+use std::path::Path;
+
+use anyhow::{ensure, Result};
+use candle_core::Device;
+use serde::{Deserialize, Serialize};
+
+use crate::eval::rollout::{
+    condition_actions, required_action_rows, rollout, ActionCondition, ActionStats, Actions,
+    RolloutOptions,
+};
+use crate::models::cjepa::Cjepa;
+use crate::report::action_sensitivity::{choose_windows, load_windows, matched_cosine, Batch};
+use crate::report::dataset::Manifest;
+use crate::report::plot::{line_plot_png, Series};
+use crate::report::stats::{bootstrap_mean, Estimate};
+
+pub struct EvalSet {
+    batch: Batch,
+    pub trajectories: usize,
+    pub horizon: usize,
+    stats: ActionStats,
+    opts: RolloutOptions,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct EvalResult {
+    pub horizon: usize,
+    pub trajectories: usize,
+    /// Mean cos@k under the ground-truth actions.
+    pub gt_cos: f64,
+    pub zero_cos: f64,
+    /// GT − Zero, mean over trajectories with a 95 % bootstrap interval.
+    pub delta: Estimate,
+}
+
+impl EvalSet {
+    /// Up to `n` test windows long enough for a `horizon`-step rollout from the model's T_h
+    /// history frames, chosen with `seed`.
+    pub fn new(
+        m: &Manifest,
+        model: &Cjepa,
+        horizon: usize,
+        n: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self> {
+        let th = model.cfg.history;
+        let opts = RolloutOptions {
+            steps: horizon,
+            stride: 1,
+            reorder: true,
+        };
+        let rows = required_action_rows(model, th, &opts).max(th);
+        let need = (th + horizon).max(rows);
+        let windows = choose_windows(m, need, n, seed);
+        ensure!(
+            windows.len() >= 2,
+            "{}: only {} test trajectories have the {need} frames a {horizon}-step evaluation rollout needs (lower --eval-horizon, or extract longer demos)",
+            m.path.display(),
+            windows.len()
+        );
+        let batch = load_windows(m, &windows, th, horizon, rows, device)?;
+        Ok(Self {
+            trajectories: windows.len(),
+            batch,
+            horizon,
+            stats: ActionStats {
+                mean: m.action_stats.mean.clone(),
+                std: m.action_stats.std.clone(),
+            },
+            opts,
+        })
+    }
+
+    /// GT and Zero rollouts of `model` (eval numerics: no dropout, no masking).
+    pub fn evaluate(&self, model: &Cjepa, bootstrap_seed: u64) -> Result<EvalResult> {
+        let c = &model.cfg;
+        let th = c.history;
+        let k = self.horizon;
+        let tgt = self.batch.targets.narrow(1, k - 1, 1)?.squeeze(1)?;
+        let mut cos = vec![];
+        for cond in [ActionCondition::Gt, ActionCondition::Zero] {
+            let gripper = (c.action_dim == 7).then_some(6);
+            let acts = condition_actions(
+                &self.batch.actions,
+                cond,
+                th - 1,
+                &self.stats,
+                c.action_dim,
+                gripper,
+            )?;
+            let out = rollout(
+                model,
+                &self.batch.history,
+                c.has_action().then_some(Actions::Raw(&acts)),
+                c.proprio.then_some(&self.batch.proprio),
+                &self.opts,
+            )?;
+            cos.push(matched_cosine(
+                &tgt,
+                &out.slots.narrow(1, k - 1, 1)?.squeeze(1)?,
+            )?);
+        }
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        let diff: Vec<f64> = cos[0].iter().zip(&cos[1]).map(|(a, b)| a - b).collect();
+        Ok(EvalResult {
+            horizon: k,
+            trajectories: self.trajectories,
+            gt_cos: mean(&cos[0]),
+            zero_cos: mean(&cos[1]),
+            delta: bootstrap_mean(&diff, 1000, bootstrap_seed),
+        })
+    }
+}
+
+/// The Figure 1 curve of one run: Δ (GT − Zero) at horizon k against the training step.
+pub fn plot_delta(path: &Path, label: &str, points: &[(u64, EvalResult)]) -> Result<()> {
+    let k = points.first().map(|p| p.1.horizon).unwrap_or(10);
+    line_plot_png(
+        path,
+        &format!("GT - Zero gap at k = {k} during fine-tuning"),
+        "training step",
+        &format!("delta cos@{k} (GT - Zero)"),
+        &[Series {
+            label: label.to_string(),
+            points: points.iter().map(|(s, r)| (*s as f64, r.delta)).collect(),
+        }],
+    )
+}

@@ -1,0 +1,442 @@
+//! One fine-tuning run: checks the inputs, builds the trainable model over `Var`s, and drives
+//! the generic resumable [`Trainer`] with the losses of [`super::loss`], evaluating the GT-Zero
+//! gap every `eval_every` steps.
+//!
+//! Run folder: `checkpoint.safetensors` (the training checkpoint, readable by `predict`,
+//! `report` and rollouts as an exported predictor), `metrics.jsonl` (one line per step: every
+//! loss term, the learning rates, the gradient norm), `eval.jsonl` (one line per evaluation,
+//! in the same record format, the numbers under `extra.eval`), `delta_vs_step.png` (Δ against
+//! step, the paper's Figure 1 curve) and `config.json` (the resolved settings).
+//!
+//! Every random draw of a step (masked slots, the contrastive derangement, dropout) comes from
+//! the trainer's checkpointed stream in a fixed order, and the data order from (seed, epoch),
+//! so a resumed run reproduces an uninterrupted one bit for bit.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, ensure, Context, Result};
+use candle_core::{DType, Device, Tensor, Var};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use rand::Rng;
+use serde_json::json;
+
+use super::config::FinetuneConfig;
+use super::data::{check_compatible, Windows};
+use super::eval::{plot_delta, EvalResult, EvalSet};
+use super::loss::{build, Draws, InverseDynamics, INV_PREFIX};
+use crate::checkpoint::{kind, LjepaFile};
+use crate::models::cjepa::{
+    expected_tensor_names, fixed_mask_indices, Cjepa, CjepaConfig, DropoutSource, MaskingConfig,
+    MaskingMode,
+};
+use crate::report::dataset::Manifest;
+use crate::train::metrics::{MetricsWriter, StepRecord};
+use crate::train::optim::ParamGroup;
+use crate::train::rng::{epoch_batch, TrainRng};
+use crate::train::schedule::Schedule;
+use crate::train::trainer::{StepCtx, StepLoss, Trainer, TrainerConfig};
+use crate::util::{sha256_file, write_bytes_atomic};
+
+pub const EVAL_FILE: &str = "eval.jsonl";
+pub const PLOT_FILE: &str = "delta_vs_step.png";
+pub const CONFIG_FILE: &str = "config.json";
+
+pub struct RunInputs {
+    pub init: PathBuf,
+    pub slots: PathBuf,
+    pub out: PathBuf,
+    pub resume: bool,
+    /// Test hook: after this step (its checkpoint and evaluation), mark OUT/.waiting and block.
+    pub wait_at_step: Option<u64>,
+    pub progress: bool,
+}
+
+/// Dropout keep masks from the trainer's stream.
+struct RngDropout<'a>(&'a mut TrainRng);
+
+impl DropoutSource for RngDropout<'_> {
+    fn keep_mask(
+        &mut self,
+        shape: &[usize],
+        p: f64,
+        device: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let n: usize = shape.iter().product();
+        let r = self.0.inner();
+        let v: Vec<u8> = (0..n).map(|_| (r.random::<f64>() >= p) as u8).collect();
+        Tensor::from_vec(v, shape, device)
+    }
+}
+
+/// The model configuration the run trains: the init file's, with the run's masking and FAC.
+pub fn training_model_config(base: &CjepaConfig, c: &FinetuneConfig, what: &str) -> Result<CjepaConfig> {
+    let mut cfg = base.clone();
+    ensure!(
+        c.mask_k <= cfg.num_slots,
+        "--mask {} exceeds the predictor's {} object slots",
+        c.mask_k,
+        cfg.num_slots
+    );
+    let fixed_indices = match c.mask_mode {
+        MaskingMode::Fixed => Some(fixed_mask_indices(cfg.num_slots, c.mask_k).with_context(|| {
+            format!("no C-JEPA fixed mask for {} slots (k = {}); use --mask-mode random", cfg.num_slots, c.mask_k)
+        })?),
+        MaskingMode::Random => None,
+    };
+    cfg.masking = MaskingConfig {
+        k: c.mask_k,
+        mode: c.mask_mode,
+        fixed_indices,
+    };
+    if c.fac {
+        ensure!(
+            cfg.has_action(),
+            "{what}: --fac needs a predictor with an action token (its layout is {:?})",
+            cfg.token_order
+        );
+        cfg.fac = true;
+    } else if cfg.fac {
+        bail!("{what}: the predictor was exported with future action conditioning; keep --fac (or a FAC preset)");
+    }
+    if c.loss.contrastive > 0.0 || c.loss.inverse_dynamics > 0.0 {
+        ensure!(
+            cfg.has_action(),
+            "{what}: the contrastive and inverse-dynamics losses need an action token; the predictor's layout is {:?}",
+            cfg.token_order
+        );
+    }
+    cfg.validate()
+        .with_context(|| format!("{what}: the training configuration is inconsistent"))?;
+    Ok(cfg)
+}
+
+fn check_settings(c: &FinetuneConfig) -> Result<()> {
+    ensure!(c.steps > 0, "--steps must be > 0");
+    ensure!(c.eval_every > 0, "--eval-every must be > 0");
+    ensure!(c.eval_horizon > 0, "--eval-horizon must be > 0");
+    ensure!(
+        c.batch >= 2 || c.loss.contrastive == 0.0,
+        "--batch must be >= 2 for the contrastive loss (its negative deranges the batch)"
+    );
+    ensure!(c.lr > 0.0 && c.action_lr > 0.0, "learning rates must be > 0");
+    ensure!(c.loss.margin > 0.0, "--margin must be > 0");
+    ensure!(
+        c.loss.contrastive >= 0.0 && c.loss.inverse_dynamics >= 0.0,
+        "loss weights must be >= 0"
+    );
+    if let Some(e) = c.ema {
+        ensure!((0.0..1.0).contains(&e), "--ema {e} must lie in [0, 1)");
+    }
+    Ok(())
+}
+
+/// Initial Var values: the init file's predictor and encoder tensors (its live weights when it
+/// is itself a training checkpoint), and the inverse-dynamics head (from the init file when it
+/// has one, else fresh from the seed).
+fn initial_vars(
+    file: &LjepaFile,
+    cfg: &CjepaConfig,
+    c: &FinetuneConfig,
+    device: &Device,
+) -> Result<BTreeMap<String, Var>> {
+    let p = file.path.display();
+    let mut vars = BTreeMap::new();
+    for name in expected_tensor_names(cfg) {
+        let t = file
+            .tensors
+            .get(&name)
+            .with_context(|| format!("{p}: tensor `{name}` is missing"))?;
+        vars.insert(name, Var::from_tensor(&t.to_dtype(DType::F32)?)?);
+    }
+    if c.loss.inverse_dynamics > 0.0 {
+        let shapes = InverseDynamics::shapes(cfg.slot_dim, c.loss.inv_hidden, cfg.action_width());
+        let have = shapes.iter().all(|(n, _)| file.tensors.contains_key(n));
+        let init = if have {
+            let mut v = vec![];
+            for (n, s) in shapes {
+                let t = file.tensors[&n].clone();
+                ensure!(
+                    t.dims() == s.as_slice(),
+                    "{p}: `{n}` has shape {:?}, the inverse-dynamics head with --inv-hidden {} needs {s:?}",
+                    t.dims(),
+                    c.loss.inv_hidden
+                );
+                v.push((n, t));
+            }
+            v
+        } else {
+            InverseDynamics::init_tensors(
+                c.seed,
+                cfg.slot_dim,
+                c.loss.inv_hidden,
+                cfg.action_width(),
+                device,
+            )?
+        };
+        for (n, t) in init {
+            vars.insert(n, Var::from_tensor(&t)?);
+        }
+    } else if file.tensors.keys().any(|k| k.starts_with(INV_PREFIX)) {
+        tracing::warn!("{p}: its inverse-dynamics head is not trained in this run and is left out of the checkpoint");
+    }
+    Ok(vars)
+}
+
+fn read_evals(path: &Path) -> Result<Vec<(u64, EvalResult)>> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(vec![]),
+        Err(e) => return Err(e).with_context(|| format!("{}: cannot read", path.display())),
+    };
+    let mut out = vec![];
+    for (i, line) in text.lines().enumerate() {
+        let rec: StepRecord = serde_json::from_str(line)
+            .with_context(|| format!("{}: line {} is not an evaluation record", path.display(), i + 1))?;
+        let r: EvalResult = serde_json::from_value(
+            rec.extra
+                .get("eval")
+                .cloned()
+                .with_context(|| format!("{}: line {} has no `eval`", path.display(), i + 1))?,
+        )?;
+        out.push((rec.step, r));
+    }
+    Ok(out)
+}
+
+/// Runs (or resumes) a fine-tuning run; returns the evaluations of the run, by step.
+pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(u64, EvalResult)>> {
+    check_settings(c)?;
+    let ip = inp.init.display().to_string();
+    // --- inputs, all checked before the first step
+    let file = LjepaFile::open_kind(&inp.init, kind::CJEPA_PREDICTOR, device)?;
+    // the loader's own layout checks (unknown tensors, inconsistent config), with its errors
+    Cjepa::from_file(&file, device)?;
+    let base: CjepaConfig = file.parse_config()?;
+    let cfg = training_model_config(&base, c, &ip)?;
+    let m = Manifest::open(&inp.slots)?;
+    check_compatible(&m, &cfg, &ip)?;
+    let frames = cfg.total_frames();
+    let windows = Windows::load(&m, frames, device)?;
+    ensure!(
+        c.batch <= windows.len(),
+        "--batch {} exceeds the {} training windows of {frames} frames in {}",
+        c.batch,
+        windows.len(),
+        m.path.display()
+    );
+    tracing::info!(
+        windows = windows.len(),
+        demos = windows.train_demos,
+        "training windows of {frames} frames (stride 1) from the training split"
+    );
+
+    let vars = initial_vars(&file, &cfg, c, device)?;
+    let tensors: HashMap<String, Tensor> = vars
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    let ft = build(tensors, &cfg, &c.loss, DType::F32, device)?;
+    let eval_set = EvalSet::new(
+        &m,
+        &ft.model,
+        c.eval_horizon,
+        c.eval_trajectories,
+        c.eval_seed,
+        device,
+    )?;
+
+    let names: Vec<String> = vars.keys().cloned().collect();
+    let (action, rest): (Vec<String>, Vec<String>) =
+        names.iter().cloned().partition(|n| n.starts_with("action_encoder."));
+    let mut groups = vec![ParamGroup::new("predictor", c.lr, rest).with_weight_decay(c.weight_decay)];
+    if !action.is_empty() {
+        groups.push(ParamGroup::new("action_encoder", c.action_lr, action).with_weight_decay(c.weight_decay));
+    }
+    let mut inputs = BTreeMap::new();
+    inputs.insert("init".to_string(), sha256_file(&inp.init)?);
+    inputs.insert("manifest".to_string(), m.sha256.clone());
+    if let Some(e) = m.raw.get("encoder_sha256").and_then(|v| v.as_str()) {
+        inputs.insert("encoder".to_string(), e.to_string());
+    }
+    let data_stats = json!({
+        "manifest": m.path.display().to_string(),
+        "stats": m.raw.get("stats"),
+        "std_floor": crate::report::dataset::STD_FLOOR,
+        "num_slots": m.num_slots, "slot_dim": m.slot_dim,
+        "action_dim": m.action_dim, "proprio_dim": m.proprio_dim,
+        "frameskip": m.raw.get("frameskip"),
+        "train_windows": windows.len(), "window_frames": frames,
+    });
+    let train_config = serde_json::to_value(c)?;
+    let tcfg = TrainerConfig {
+        run_dir: inp.out.clone(),
+        total_steps: c.steps,
+        seed: c.seed,
+        schedule: Schedule::new(c.schedule, c.steps, c.warmup)?,
+        clip: c.clip,
+        ema: c.ema.map(|d| (d, names.clone())),
+        ckpt_every: c.eval_every,
+        kind: kind::CJEPA_PREDICTOR.to_string(),
+        model_config: serde_json::to_value(&cfg)?,
+        source: Some(json!({
+            "finetune": {"init": ip, "init_sha256": inputs["init"], "preset": c.preset},
+            "init_source": file.source,
+        })),
+        train_config,
+        data_stats,
+        inputs,
+        resume: inp.resume,
+    };
+    let mut trainer = Trainer::new(tcfg, vars, groups)?;
+    let mut cfg_text = serde_json::to_string_pretty(&json!({"finetune": c, "model": cfg}))?;
+    cfg_text.push('\n');
+    write_bytes_atomic(&inp.out.join(CONFIG_FILE), cfg_text.as_bytes())?;
+
+    // --- evaluation log (cut back to the checkpoint's step on resume, as the metrics are)
+    let eval_path = inp.out.join(EVAL_FILE);
+    let start = trainer.step();
+    let mut eval_log = if start > 0 {
+        MetricsWriter::resume(&eval_path, start)?
+    } else {
+        MetricsWriter::create(&eval_path)?
+    };
+    let eval_model = |ema: Option<&BTreeMap<String, Tensor>>| -> Result<Option<Cjepa>> {
+        match ema {
+            Some(t) if c.eval_ema => {
+                let vb = candle_nn::VarBuilder::from_tensors(
+                    t.iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
+                    DType::F32,
+                    device,
+                );
+                Ok(Some(Cjepa::new(&vb, &cfg)?))
+            }
+            _ => Ok(None),
+        }
+    };
+    let bootstrap_seed = c.eval_seed.wrapping_mul(1_000_003);
+    let mut evaluate = |step: u64, ema: Option<&BTreeMap<String, Tensor>>| -> Result<()> {
+        let em = eval_model(ema)?;
+        let r = eval_set.evaluate(em.as_ref().unwrap_or(&ft.model), bootstrap_seed)?;
+        tracing::info!(
+            step,
+            "eval: GT cos@{k} {:.4}, Zero {:.4}, Δ {:+.4} [{:+.4}, {:+.4}] over {} test windows",
+            r.gt_cos,
+            r.zero_cos,
+            r.delta.mean,
+            r.delta.lo,
+            r.delta.hi,
+            r.trajectories,
+            k = r.horizon
+        );
+        let mut extra = BTreeMap::new();
+        extra.insert("eval".to_string(), serde_json::to_value(&r)?);
+        extra.insert(
+            "weights".to_string(),
+            json!(if em.is_some() { "ema" } else { "live" }),
+        );
+        eval_log.write(&StepRecord {
+            step,
+            extra,
+            ..Default::default()
+        })
+    };
+    let is_eval_step = |s: u64| s % c.eval_every == 0 || s == c.steps;
+    let done = read_evals(&eval_path)?;
+    if start == 0 || (is_eval_step(start) && done.last().map(|d| d.0) != Some(start)) {
+        // the kill came between the checkpoint and its evaluation, or this is step 0
+        evaluate(start, trainer.ema().map(|e| e.tensors()))?;
+    }
+
+    // --- the loop
+    let bar = if inp.progress {
+        ProgressBar::with_draw_target(Some(c.steps), ProgressDrawTarget::stderr())
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} steps {per_sec} eta {eta} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_position(start);
+    let (batch, seed, n_win) = (c.batch, c.seed, windows.len());
+    let (mask_k, mask_mode) = (c.mask_k, c.mask_mode);
+    let fixed = cfg.fixed_mask().unwrap_or_default();
+    let contrastive = c.loss.contrastive > 0.0;
+    let p_drop = cfg.dropout;
+    let loss_fn = |ctx: &mut StepCtx| -> Result<StepLoss> {
+        let ids = epoch_batch(seed, ctx.step, n_win, batch)?;
+        let b = windows.batch(&ids, &cfg, DType::F32)?;
+        // draw order: masked slots, derangement, then dropout inside the forwards
+        let masked = match mask_mode {
+            MaskingMode::Random => ctx.rng.subset(cfg.num_slots, mask_k)?,
+            MaskingMode::Fixed => fixed.clone(),
+        };
+        let perm = if contrastive {
+            Some(ctx.rng.derangement(batch)?)
+        } else {
+            None
+        };
+        let mut drop = RngDropout(ctx.rng);
+        let l = ft.losses(
+            &b,
+            Draws {
+                masked: masked.clone(),
+                perm,
+                dropout: (p_drop > 0.0).then_some(&mut drop as &mut dyn DropoutSource),
+            },
+        )?;
+        let mut terms = vec![];
+        for (n, t) in &l.terms {
+            terms.push((n.clone(), t.to_dtype(DType::F64)?.to_scalar::<f64>()?));
+        }
+        let mut extra = BTreeMap::new();
+        extra.insert("masked".to_string(), json!(masked));
+        Ok(StepLoss {
+            total: l.total,
+            terms,
+            extra,
+        })
+    };
+    let out = inp.out.clone();
+    let wait = inp.wait_at_step;
+    // the trainer is borrowed by `run`; the EMA for evaluation is read through a pointer-free
+    // route: evaluations of EMA weights reopen the checkpoint just written at that step.
+    let ck_path = trainer.checkpoint_path();
+    trainer.run(loss_fn, |step| {
+        bar.set_position(step);
+        if is_eval_step(step) {
+            let ema = if c.eval_ema {
+                let f = LjepaFile::open_kind(&ck_path, kind::CJEPA_PREDICTOR, device)?;
+                let v = crate::train::checkpoint::ema_view(&f)?;
+                Some(
+                    v.tensors
+                        .iter()
+                        .map(|(k, t)| (k.clone(), t.clone()))
+                        .collect::<BTreeMap<_, _>>(),
+                )
+            } else {
+                None
+            };
+            bar.suspend(|| evaluate(step, ema.as_ref()))?;
+        }
+        if wait == Some(step) {
+            write_bytes_atomic(&out.join(".waiting"), step.to_string().as_bytes())?;
+            tracing::info!("step {step}: waiting to be killed (--wait-at-step)");
+            // bounded, so that an orphan whose test died does not live forever
+            std::thread::sleep(std::time::Duration::from_secs(600));
+            bail!("--wait-at-step {step}: nobody killed this process");
+        }
+        Ok(())
+    })?;
+    bar.finish_and_clear();
+    let evals = read_evals(&eval_path)?;
+    plot_delta(
+        &inp.out.join(PLOT_FILE),
+        &c.preset
+            .map(|p| format!("{p:?}").to_lowercase())
+            .unwrap_or_else(|| "fine-tuned".into()),
+        &evals,
+    )?;
+    Ok(evals)
+}
