@@ -256,8 +256,12 @@ impl FinetuneModel {
                 masked.len(),
                 tokens.device(),
             )?;
-            let ph = pred.narrow(1, 0, th)?.index_select(&idx, 2)?;
-            let xh = tokens.narrow(1, 0, th)?.index_select(&idx, 2)?.detach();
+            let ph = pred.narrow(1, 0, th)?.contiguous()?.index_select(&idx, 2)?;
+            let xh = tokens
+                .narrow(1, 0, th)?
+                .contiguous()?
+                .index_select(&idx, 2)?
+                .detach();
             let l_hist = (&ph - &xh)?.sqr()?.mean_all()?;
             total = (total + &l_hist)?;
             terms.push(("hist".into(), l_hist));
@@ -289,7 +293,7 @@ impl FinetuneModel {
                 b,
                 acts.device(),
             )?;
-            let shuffled = acts.index_select(&idx, 0)?;
+            let shuffled = acts.contiguous()?.index_select(&idx, 0)?;
             let tokens_neg =
                 self.model
                     .tokens(&batch.slots, Some(&shuffled), batch.proprio.as_ref())?;
