@@ -38,6 +38,10 @@ from import_finetuned import load_model  # noqa: E402
 
 INV_HIDDEN = {"tiny": 12, "full": 256}
 BATCH = {"tiny": 4, "full": 4}
+# Relative margin every Hungarian matching must have (cjepa_ref.assignment_gap): float32 rounding
+# must not pick the other matching. At D = 128 with L2-normalised targets margins are small, so
+# the full-size F32 check is looser (the F64 one is the parity check).
+MIN_GAP = {"tiny": 1e-4, "full": 1e-6}
 BASE = {"pred_loss": "hmse", "contrastive": 0.0, "margin": 0.5, "inverse_dynamics": 0.0}
 CONFIGS = {
     "hmse": ({}, False, True),
@@ -118,7 +122,7 @@ def make(size: str, out: Path, predictor: Path | None, seed: int) -> None:
                         gaps.append(assignment_gap(cost, linear_sum_assignment(cost)[1]))
             # ... and, for the contrastive case, an active hinge (else its gradient is zero)
             active = "contrast" not in terms or terms["contrast"].item() > 0.05
-            if min(gaps) > 1e-4 and active:
+            if min(gaps) > MIN_GAP[size] and active:
                 break
         else:
             raise RuntimeError(f"{name}: no inputs without near-tied matchings")
