@@ -108,6 +108,16 @@ def make(size: str, out: Path, predictor: Path | None, seed: int) -> None:
             xd = {k: v.double() for k, v in x.items()}
             model.zero_grad()
             head.zero_grad()
+            if loss_cfg["contrastive"] > 0:
+                # The margin of the fixture is set from the data so that the hinge is active for
+                # every sample (with random weights ‖z̄(a) − z̄(a′)‖ may exceed the paper's 0.5,
+                # and an inactive hinge has no gradient to compare).
+                with torch.no_grad():
+                    th = cfg.history
+                    zp = model.predictor(model.tokens(xd["slots"], xd["actions"], xd["proprio"])[:, :th], masked)
+                    zn = model.predictor(model.tokens(xd["slots"], xd["actions"][perm], xd["proprio"])[:, :th], masked)
+                    dist = ((zp[:, th, :n].mean(1) - zn[:, th, :n].mean(1)) ** 2).sum(-1).sqrt()
+                loss_cfg["margin"] = float(torch.tensor(1.5 * dist.max().item() + 0.05).float())
             total, terms = losses(model, head, xd["slots"], xd["actions"], xd["proprio"], masked, perm, loss_cfg)
             # no near-tied matching (float32 rounding could pick the other one) ...
             with torch.no_grad():
@@ -121,7 +131,7 @@ def make(size: str, out: Path, predictor: Path | None, seed: int) -> None:
                         cost = ((fut[i, j, :, None] - tgt[i, j, None]) ** 2).sum(-1).numpy()
                         gaps.append(assignment_gap(cost, linear_sum_assignment(cost)[1]))
             # ... and, for the contrastive case, an active hinge (else its gradient is zero)
-            active = "contrast" not in terms or terms["contrast"].item() > 0.05
+            active = "contrast" not in terms or terms["contrast"].item() > 0
             if min(gaps) > MIN_GAP[size] and active:
                 break
         else:
