@@ -259,8 +259,9 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
     if let Some(e) = m.raw.get("encoder_sha256").and_then(|v| v.as_str()) {
         inputs.insert("encoder".to_string(), e.to_string());
     }
+    // no paths here: a resume checks these for equality, and moving the slot folder is fine
+    // (its manifest's hash is among the inputs)
     let data_stats = json!({
-        "manifest": m.path.display().to_string(),
         "stats": m.raw.get("stats"),
         "std_floor": crate::report::dataset::STD_FLOOR,
         "num_slots": m.num_slots, "slot_dim": m.slot_dim,
