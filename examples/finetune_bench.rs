@@ -23,7 +23,9 @@ use libero_jepa::util::seeded_normal;
 
 fn main() -> Result<()> {
     let a: Vec<String> = std::env::args().collect();
-    let path = a.get(1).context("usage: finetune_bench PREDICTOR [BATCH] [v6b|v6e|v6f] [STEPS]")?;
+    let path = a
+        .get(1)
+        .context("usage: finetune_bench PREDICTOR [BATCH] [v6b|v6e|v6f] [STEPS]")?;
     let batch: usize = a.get(2).map(|s| s.parse()).transpose()?.unwrap_or(64);
     let variant = a.get(3).map(String::as_str).unwrap_or("v6e");
     let steps: usize = a.get(4).map(|s| s.parse()).transpose()?.unwrap_or(5);
@@ -42,18 +44,26 @@ fn main() -> Result<()> {
         vars.insert(n.clone(), Var::from_tensor(&file.tensors[&n])?);
     }
     if loss.inverse_dynamics > 0.0 {
-        for (n, t) in InverseDynamics::init_tensors(0, cfg.slot_dim, 256, cfg.action_width(), &dev)? {
+        for (n, t) in InverseDynamics::init_tensors(0, cfg.slot_dim, 256, cfg.action_width(), &dev)?
+        {
             vars.insert(n, Var::from_tensor(&t)?);
         }
     }
-    let tensors: HashMap<String, Tensor> =
-        vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+    let tensors: HashMap<String, Tensor> = vars
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
     let ft = build(tensors, &cfg, &loss, DType::F32, &dev)?;
     let names: Vec<String> = vars.keys().cloned().collect();
-    let (act, rest): (Vec<String>, Vec<String>) =
-        names.iter().cloned().partition(|n| n.starts_with("action_encoder."));
+    let (act, rest): (Vec<String>, Vec<String>) = names
+        .iter()
+        .cloned()
+        .partition(|n| n.starts_with("action_encoder."));
     let mut opt = AdamW::new(
-        vec![ParamGroup::new("predictor", 2e-4, rest), ParamGroup::new("action_encoder", 1e-3, act)],
+        vec![
+            ParamGroup::new("predictor", 2e-4, rest),
+            ParamGroup::new("action_encoder", 1e-3, act),
+        ],
         &vars,
     )?;
     let mut ema = Ema::new(0.996, &vars, &names)?;
@@ -61,7 +71,10 @@ fn main() -> Result<()> {
     let b = Batch {
         slots: seeded_normal(1, &[batch, t, cfg.num_slots, cfg.slot_dim], &dev)?,
         actions: Some(seeded_normal(2, &[batch, t, cfg.action_width()], &dev)?),
-        proprio: cfg.proprio.then(|| seeded_normal(3, &[batch, t, cfg.proprio_dim], &dev)).transpose()?,
+        proprio: cfg
+            .proprio
+            .then(|| seeded_normal(3, &[batch, t, cfg.proprio_dim], &dev))
+            .transpose()?,
     };
     let mut rng = TrainRng::from_seed(0);
     let mut drop = SeededDropout::new(0);
@@ -69,14 +82,26 @@ fn main() -> Result<()> {
     for i in 0..=steps {
         let t0 = Instant::now();
         let masked = rng.subset(cfg.num_slots, cfg.masking.k)?;
-        let perm = (loss.contrastive > 0.0).then(|| rng.derangement(batch)).transpose()?;
-        let l = ft.losses(&b, Draws { masked, perm, dropout: Some(&mut drop) })?;
+        let perm = (loss.contrastive > 0.0)
+            .then(|| rng.derangement(batch))
+            .transpose()?;
+        let l = ft.losses(
+            &b,
+            Draws {
+                masked,
+                perm,
+                dropout: Some(&mut drop),
+            },
+        )?;
         let grads = l.total.backward()?;
         let gn = opt.grad_norm(&grads)?;
         opt.step(&grads)?;
         ema.update(&vars)?;
         let dt = t0.elapsed().as_secs_f64();
-        eprintln!("step {i}: {dt:.3} s, loss {:.4}, grad norm {gn:.3}", l.total.to_scalar::<f32>()?);
+        eprintln!(
+            "step {i}: {dt:.3} s, loss {:.4}, grad norm {gn:.3}",
+            l.total.to_scalar::<f32>()?
+        );
         if i > 0 {
             times.push(dt);
         }

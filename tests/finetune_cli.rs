@@ -23,14 +23,28 @@ fn slots() -> &'static Path {
         let root = tempfile::tempdir().unwrap().keep();
         let (data, out) = (root.join("synth"), root.join("slots"));
         let (ok, _, err) = run_ljepa(&[
-            "synth", "--out", data.to_str().unwrap(), "--tasks", "2", "--demos", "6",
-            "--min-steps", "64", "--max-steps", "88",
+            "synth",
+            "--out",
+            data.to_str().unwrap(),
+            "--tasks",
+            "2",
+            "--demos",
+            "6",
+            "--min-steps",
+            "64",
+            "--max-steps",
+            "88",
         ]);
         assert!(ok, "synth failed: {err}");
         let enc = root_path("fixtures/encoder/tiny/encoder_hf.safetensors");
         let (ok, _, err) = run_ljepa(&[
-            "extract", "--encoder", enc.to_str().unwrap(), "--data", data.to_str().unwrap(),
-            "--out", out.to_str().unwrap(),
+            "extract",
+            "--encoder",
+            enc.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
         ]);
         assert!(ok, "extract failed: {err}");
         out
@@ -48,11 +62,37 @@ fn predictor() -> PathBuf {
 /// v6e with inverse dynamics added, so every kind of draw and the extra head are covered.
 fn base_args(out: &Path) -> Vec<String> {
     [
-        "finetune", "--init", predictor().to_str().unwrap(), "--slots", slots().to_str().unwrap(),
-        "--out", out.to_str().unwrap(), "--preset", "v6e", "--mask", "1", "--inverse-dynamics",
-        "0.05", "--inv-hidden", "8", "--steps", "24", "--batch", "8", "--seed", "3", "--clip",
-        "1.0", "--warmup", "2", "--eval-every", "8", "--eval-horizon", "5",
-        "--eval-trajectories", "2",
+        "finetune",
+        "--init",
+        predictor().to_str().unwrap(),
+        "--slots",
+        slots().to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--preset",
+        "v6e",
+        "--mask",
+        "1",
+        "--inverse-dynamics",
+        "0.05",
+        "--inv-hidden",
+        "8",
+        "--steps",
+        "24",
+        "--batch",
+        "8",
+        "--seed",
+        "3",
+        "--clip",
+        "1.0",
+        "--warmup",
+        "2",
+        "--eval-every",
+        "8",
+        "--eval-horizon",
+        "5",
+        "--eval-trajectories",
+        "2",
     ]
     .iter()
     .map(|s| s.to_string())
@@ -108,9 +148,12 @@ fn sigkill_then_resume_equals_an_uninterrupted_run() {
     let ck_full = full.join("checkpoint.safetensors");
     assert_eq!(train_meta(&ck_full)["step"], 24);
     let names = tensors_bits(&ck_full);
-    for want in ["inverse_dynamics.0.weight", "ema.inverse_dynamics.2.bias",
-        "ema.predictor.mask_token", "optim.action_encoder.action_encoder.0.weight.exp_avg"]
-    {
+    for want in [
+        "inverse_dynamics.0.weight",
+        "ema.inverse_dynamics.2.bias",
+        "ema.predictor.mask_token",
+        "optim.action_encoder.action_encoder.0.weight.exp_avg",
+    ] {
         assert!(names.contains_key(want), "checkpoint lacks {want}");
     }
 
@@ -148,7 +191,10 @@ fn sigkill_then_resume_equals_an_uninterrupted_run() {
     for (n, v) in &x {
         assert!(*v == y[n], "tensor `{n}` differs between the runs");
     }
-    assert_eq!(read_header(&ck_full).unwrap().0, read_header(&ck).unwrap().0);
+    assert_eq!(
+        read_header(&ck_full).unwrap().0,
+        read_header(&ck).unwrap().0
+    );
     for f in ["metrics.jsonl", "eval.jsonl"] {
         assert!(
             std::fs::read(full.join(f)).unwrap() == std::fs::read(killed.join(f)).unwrap(),
@@ -159,13 +205,21 @@ fn sigkill_then_resume_equals_an_uninterrupted_run() {
     let evals = std::fs::read_to_string(full.join("eval.jsonl")).unwrap();
     let steps: Vec<u64> = evals
         .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["step"].as_u64().unwrap())
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                .as_u64()
+                .unwrap()
+        })
         .collect();
     assert_eq!(steps, [0, 8, 16, 24]);
-    assert!(std::fs::metadata(full.join("delta_vs_step.png")).unwrap().len() > 1000);
+    assert!(
+        std::fs::metadata(full.join("delta_vs_step.png"))
+            .unwrap()
+            .len()
+            > 1000
+    );
     // every term, both learning rates and the gradient norm are logged per step
-    let first: serde_json::Value =
-        serde_json::from_str(lines.lines().next().unwrap()).unwrap();
+    let first: serde_json::Value = serde_json::from_str(lines.lines().next().unwrap()).unwrap();
     for t in ["pred", "hist", "proprio", "contrast", "inv", "total"] {
         assert!(first["loss"][t].is_number(), "no loss term {t}: {first}");
     }
@@ -183,7 +237,10 @@ fn sigkill_then_resume_equals_an_uninterrupted_run() {
 
     // a resume with other options is refused, naming the file
     let err = run_err(&with(base_args(&full), &["--resume", "--margin", "0.7"]));
-    assert!(err.contains(&ck_full.display().to_string()) && err.contains("training options"), "{err}");
+    assert!(
+        err.contains(&ck_full.display().to_string()) && err.contains("training options"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -191,11 +248,20 @@ fn mismatched_inputs_are_refused_before_the_first_step() {
     let dir = tempfile::tempdir().unwrap();
     let cases: Vec<(PathBuf, &str)> = vec![
         // 4 slots of 16: the predictor of another encoder configuration
-        (root_path("fixtures/predictor/tiny/libero/predictor.safetensors"), "another encoder"),
+        (
+            root_path("fixtures/predictor/tiny/libero/predictor.safetensors"),
+            "another encoder",
+        ),
         // 3 slots of 16 but 2 × 5 stacked actions and proprio of 4: another token layout
-        (root_path("fixtures/predictor/tiny/pusht/predictor.safetensors"), "another frameskip"),
+        (
+            root_path("fixtures/predictor/tiny/pusht/predictor.safetensors"),
+            "another frameskip",
+        ),
         // not a predictor at all
-        (root_path("fixtures/encoder/tiny/encoder_hf.safetensors"), "cjepa_predictor"),
+        (
+            root_path("fixtures/encoder/tiny/encoder_hf.safetensors"),
+            "cjepa_predictor",
+        ),
     ];
     for (i, (init, want)) in cases.iter().enumerate() {
         let out = dir.path().join(format!("run{i}"));
@@ -203,7 +269,10 @@ fn mismatched_inputs_are_refused_before_the_first_step() {
         let k = a.iter().position(|s| s == "--init").unwrap();
         a[k + 1] = init.display().to_string();
         let err = run_err(&a);
-        assert!(err.contains(want) && err.contains(&init.display().to_string()), "{init:?}: {err}");
+        assert!(
+            err.contains(want) && err.contains(&init.display().to_string()),
+            "{init:?}: {err}"
+        );
         assert!(!out.join("checkpoint.safetensors").exists());
     }
     // slots whose manifest lost its statistics
@@ -221,7 +290,10 @@ fn mismatched_inputs_are_refused_before_the_first_step() {
     let k = a.iter().position(|s| s == "--slots").unwrap();
     a[k + 1] = bad.display().to_string();
     let err = run_err(&a);
-    assert!(err.contains("statistics") && err.contains(&mpath.display().to_string()), "{err}");
+    assert!(
+        err.contains("statistics") && err.contains(&mpath.display().to_string()),
+        "{err}"
+    );
     // more masked slots than the predictor has
     let mut a = base_args(&dir.path().join("run_mask"));
     let k = a.iter().position(|s| s == "--mask").unwrap();
@@ -234,9 +306,16 @@ fn mismatched_inputs_are_refused_before_the_first_step() {
 fn presets_resolve_to_the_paper_recipes() {
     let resolved = |preset: &str| -> serde_json::Value {
         let out = run_ok(&[
-            "finetune".into(), "--init".into(), predictor().display().to_string(), "--slots".into(),
-            "/nonexistent".into(), "--out".into(), "/nonexistent".into(), "--preset".into(),
-            preset.into(), "--dry-run".into(),
+            "finetune".into(),
+            "--init".into(),
+            predictor().display().to_string(),
+            "--slots".into(),
+            "/nonexistent".into(),
+            "--out".into(),
+            "/nonexistent".into(),
+            "--preset".into(),
+            preset.into(),
+            "--dry-run".into(),
         ]);
         serde_json::from_str(&out).unwrap()
     };
@@ -244,11 +323,23 @@ fn presets_resolve_to_the_paper_recipes() {
     assert_eq!(v6e["loss"]["contrastive"], 0.1);
     assert_eq!(v6e["loss"]["margin"], 0.5);
     assert_eq!(v6e["loss"]["pred_loss"], "hmse");
-    assert_eq!((v6e["lr"].as_f64(), v6e["action_lr"].as_f64()), (Some(2e-4), Some(1e-3)));
-    assert_eq!((v6e["mask_k"].as_u64(), v6e["mask_mode"].as_str()), (Some(3), Some("random")));
+    assert_eq!(
+        (v6e["lr"].as_f64(), v6e["action_lr"].as_f64()),
+        (Some(2e-4), Some(1e-3))
+    );
+    assert_eq!(
+        (v6e["mask_k"].as_u64(), v6e["mask_mode"].as_str()),
+        (Some(3), Some("random"))
+    );
     assert_eq!(v6e["ema"], 0.996);
     let v6b = resolved("v6b");
-    assert_eq!((v6b["loss"]["contrastive"].as_f64(), v6b["action_lr"].as_f64()), (Some(0.0), Some(2e-4)));
+    assert_eq!(
+        (
+            v6b["loss"]["contrastive"].as_f64(),
+            v6b["action_lr"].as_f64()
+        ),
+        (Some(0.0), Some(2e-4))
+    );
     assert_eq!(resolved("v6d")["fac"], true);
     assert_eq!(resolved("v6f")["loss"]["inverse_dynamics"], 0.05);
     assert_eq!(resolved("oc-jepa")["mask_k"], 0);
@@ -268,14 +359,13 @@ fn finetuned_checkpoint_reads_as_a_predictor_and_round_trips_to_pytorch() {
     let dev = Device::Cpu;
     let model = Cjepa::load(&ck, &dev).unwrap();
     let init = Cjepa::load(&predictor(), &dev).unwrap();
-    let ema_file = libero_jepa::train::checkpoint::ema_view(
-        &LjepaFile::open(&ck, &dev).unwrap(),
-    )
-    .unwrap();
+    let ema_file =
+        libero_jepa::train::checkpoint::ema_view(&LjepaFile::open(&ck, &dev).unwrap()).unwrap();
     let ema = Cjepa::from_file(&ema_file, &dev).unwrap();
     let c = &model.cfg;
     let th = c.history;
-    let g = |seed: u64, shape: &[usize]| libero_jepa::util::seeded_normal(seed, shape, &dev).unwrap();
+    let g =
+        |seed: u64, shape: &[usize]| libero_jepa::util::seeded_normal(seed, shape, &dev).unwrap();
     let inputs = [
         ("slots".to_string(), g(1, &[2, th, c.num_slots, c.slot_dim])),
         ("actions".to_string(), g(2, &[2, th, c.action_width()])),
@@ -283,21 +373,33 @@ fn finetuned_checkpoint_reads_as_a_predictor_and_round_trips_to_pytorch() {
     ];
     let inp_path = dir.path().join("inputs.safetensors");
     libero_jepa::util::save_safetensors(&inp_path, &inputs, None).unwrap();
-    let predict = |m: &Cjepa| m.predict(&inputs[0].1, Some(&inputs[1].1), Some(&inputs[2].1)).unwrap();
+    let predict = |m: &Cjepa| {
+        m.predict(&inputs[0].1, Some(&inputs[1].1), Some(&inputs[2].1))
+            .unwrap()
+    };
     let (ours, ours_ema, before) = (predict(&model), predict(&ema), predict(&init));
-    assert!(max_abs_diff(&ours, &before) > 1e-4, "fine-tuning changed nothing: a weak test");
+    assert!(
+        max_abs_diff(&ours, &before) > 1e-4,
+        "fine-tuning changed nothing: a weak test"
+    );
     for (flag, want) in [(None, &ours), (Some("--ema"), &ours_ema)] {
         let sd = dir.path().join("model.pt");
         let pred = dir.path().join("torch_pred.safetensors");
         let mut cmd = Command::new(python());
-        cmd.arg(root_path("export/import_finetuned.py")).arg(&ck).arg(&sd);
+        cmd.arg(root_path("export/import_finetuned.py"))
+            .arg(&ck)
+            .arg(&sd);
         if let Some(f) = flag {
             cmd.arg(f);
         }
         cmd.arg("--inverse-dynamics").arg(dir.path().join("inv.pt"));
         cmd.arg("--check").arg(&inp_path).arg(&pred);
         let o = cmd.output().unwrap();
-        assert!(o.status.success(), "import_finetuned.py failed:\n{}", String::from_utf8_lossy(&o.stderr));
+        assert!(
+            o.status.success(),
+            "import_finetuned.py failed:\n{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
         assert!(String::from_utf8_lossy(&o.stdout).contains("strict load OK"));
         let theirs = load(&pred)["pred"].to_dtype(DType::F32).unwrap();
         let err = max_abs_diff(&theirs, want);

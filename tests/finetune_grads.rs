@@ -55,7 +55,12 @@ fn check(dir: &Path, name: &str, dtype: DType, tol: f64) -> f64 {
     }
     let vars: HashMap<String, Var> = src
         .iter()
-        .map(|(k, t)| (k.clone(), Var::from_tensor(&t.to_dtype(dtype).unwrap()).unwrap()))
+        .map(|(k, t)| {
+            (
+                k.clone(),
+                Var::from_tensor(&t.to_dtype(dtype).unwrap()).unwrap(),
+            )
+        })
         .collect();
     let ft = build(
         vars.iter()
@@ -106,7 +111,11 @@ fn check(dir: &Path, name: &str, dtype: DType, tol: f64) -> f64 {
         );
     }
     let n_torch_terms = want.keys().filter(|k| k.starts_with("loss.")).count();
-    assert_eq!(terms.len(), n_torch_terms, "{name}: loss terms differ from torch's");
+    assert_eq!(
+        terms.len(),
+        n_torch_terms,
+        "{name}: loss terms differ from torch's"
+    );
     let grads = l.total.backward().unwrap();
     let mut worst = (String::new(), 0.0f64);
     let mut n_grads = 0;
@@ -141,7 +150,10 @@ fn check(dir: &Path, name: &str, dtype: DType, tol: f64) -> f64 {
         );
     }
     let n_want = want.keys().filter(|k| k.starts_with("grad.")).count();
-    assert_eq!(n_grads, n_want, "{name}: parameter count differs from torch");
+    assert_eq!(
+        n_grads, n_want,
+        "{name}: parameter count differs from torch"
+    );
     eprintln!(
         "{dtype:?} {name:17} {n_grads} gradients: worst relative error {:.3e} ({})",
         worst.1, worst.0

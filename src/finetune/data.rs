@@ -77,7 +77,9 @@ impl Windows {
                     arr.proprio.dim(0)?
                 );
                 if t < frames {
-                    tracing::warn!("{p}: demo_{d} has {t} frames, fewer than a window's {frames}; skipped");
+                    tracing::warn!(
+                        "{p}: demo_{d} has {t} frames, fewer than a window's {frames}; skipped"
+                    );
                     continue;
                 }
                 let i = demos.len();
@@ -120,10 +122,15 @@ impl Windows {
             a.push(demo.actions.narrow(0, start, self.frames)?);
             p.push(demo.proprio.narrow(0, start, self.frames)?);
         }
-        let stack = |v: Vec<Tensor>| -> Result<Tensor> { Ok(Tensor::stack(&v, 0)?.to_dtype(dtype)?) };
+        let stack =
+            |v: Vec<Tensor>| -> Result<Tensor> { Ok(Tensor::stack(&v, 0)?.to_dtype(dtype)?) };
         Ok(Batch {
             slots: stack(s)?,
-            actions: if cfg.has_action() { Some(stack(a)?) } else { None },
+            actions: if cfg.has_action() {
+                Some(stack(a)?)
+            } else {
+                None
+            },
             proprio: if cfg.proprio { Some(stack(p)?) } else { None },
         })
     }

@@ -226,9 +226,9 @@ impl FinetuneModel {
             tb == t,
             "a training window has {tb} frames, the predictor needs T_h + T_p = {t}"
         );
-        let tokens = self
-            .model
-            .tokens(&batch.slots, batch.actions.as_ref(), batch.proprio.as_ref())?;
+        let tokens =
+            self.model
+                .tokens(&batch.slots, batch.actions.as_ref(), batch.proprio.as_ref())?;
         let pred = self.predict(&tokens, &masked, &mut dropout)?;
         let mut terms: Vec<(String, Tensor)> = vec![];
 
@@ -276,7 +276,11 @@ impl FinetuneModel {
         }
 
         // z̄ at the first predicted frame
-        let zbar = pred.narrow(1, th, 1)?.narrow(2, 0, n)?.squeeze(1)?.mean(1)?;
+        let zbar = pred
+            .narrow(1, th, 1)?
+            .narrow(2, 0, n)?
+            .squeeze(1)?
+            .mean(1)?;
 
         if self.loss.contrastive > 0.0 {
             let perm = perm.context("the contrastive loss needs a derangement of the batch")?;

@@ -70,7 +70,11 @@ impl DropoutSource for RngDropout<'_> {
 }
 
 /// The model configuration the run trains: the init file's, with the run's masking and FAC.
-pub fn training_model_config(base: &CjepaConfig, c: &FinetuneConfig, what: &str) -> Result<CjepaConfig> {
+pub fn training_model_config(
+    base: &CjepaConfig,
+    c: &FinetuneConfig,
+    what: &str,
+) -> Result<CjepaConfig> {
     let mut cfg = base.clone();
     ensure!(
         c.mask_k <= cfg.num_slots,
@@ -79,9 +83,14 @@ pub fn training_model_config(base: &CjepaConfig, c: &FinetuneConfig, what: &str)
         cfg.num_slots
     );
     let fixed_indices = match c.mask_mode {
-        MaskingMode::Fixed => Some(fixed_mask_indices(cfg.num_slots, c.mask_k).with_context(|| {
-            format!("no C-JEPA fixed mask for {} slots (k = {}); use --mask-mode random", cfg.num_slots, c.mask_k)
-        })?),
+        MaskingMode::Fixed => Some(fixed_mask_indices(cfg.num_slots, c.mask_k).with_context(
+            || {
+                format!(
+                    "no C-JEPA fixed mask for {} slots (k = {}); use --mask-mode random",
+                    cfg.num_slots, c.mask_k
+                )
+            },
+        )?),
         MaskingMode::Random => None,
     };
     cfg.masking = MaskingConfig {
@@ -119,7 +128,10 @@ fn check_settings(c: &FinetuneConfig) -> Result<()> {
         c.batch >= 2 || c.loss.contrastive == 0.0,
         "--batch must be >= 2 for the contrastive loss (its negative deranges the batch)"
     );
-    ensure!(c.lr > 0.0 && c.action_lr > 0.0, "learning rates must be > 0");
+    ensure!(
+        c.lr > 0.0 && c.action_lr > 0.0,
+        "learning rates must be > 0"
+    );
     ensure!(c.loss.margin > 0.0, "--margin must be > 0");
     ensure!(
         c.loss.contrastive >= 0.0 && c.loss.inverse_dynamics >= 0.0,
@@ -191,8 +203,13 @@ fn read_evals(path: &Path) -> Result<Vec<(u64, EvalResult)>> {
     };
     let mut out = vec![];
     for (i, line) in text.lines().enumerate() {
-        let rec: StepRecord = serde_json::from_str(line)
-            .with_context(|| format!("{}: line {} is not an evaluation record", path.display(), i + 1))?;
+        let rec: StepRecord = serde_json::from_str(line).with_context(|| {
+            format!(
+                "{}: line {} is not an evaluation record",
+                path.display(),
+                i + 1
+            )
+        })?;
         let r: EvalResult = serde_json::from_value(
             rec.extra
                 .get("eval")
@@ -247,11 +264,17 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
     )?;
 
     let names: Vec<String> = vars.keys().cloned().collect();
-    let (action, rest): (Vec<String>, Vec<String>) =
-        names.iter().cloned().partition(|n| n.starts_with("action_encoder."));
-    let mut groups = vec![ParamGroup::new("predictor", c.lr, rest).with_weight_decay(c.weight_decay)];
+    let (action, rest): (Vec<String>, Vec<String>) = names
+        .iter()
+        .cloned()
+        .partition(|n| n.starts_with("action_encoder."));
+    let mut groups =
+        vec![ParamGroup::new("predictor", c.lr, rest).with_weight_decay(c.weight_decay)];
     if !action.is_empty() {
-        groups.push(ParamGroup::new("action_encoder", c.action_lr, action).with_weight_decay(c.weight_decay));
+        groups.push(
+            ParamGroup::new("action_encoder", c.action_lr, action)
+                .with_weight_decay(c.weight_decay),
+        );
     }
     let mut inputs = BTreeMap::new();
     inputs.insert("init".to_string(), sha256_file(&inp.init)?);
