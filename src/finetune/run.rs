@@ -137,6 +137,10 @@ fn check_settings(c: &FinetuneConfig) -> Result<()> {
         c.loss.contrastive >= 0.0 && c.loss.inverse_dynamics >= 0.0,
         "loss weights must be >= 0"
     );
+    ensure!(
+        !c.eval_ema || c.ema.is_some(),
+        "--eval-ema needs an EMA (--ema 0 turns it off)"
+    );
     if let Some(e) = c.ema {
         ensure!((0.0..1.0).contains(&e), "--ema {e} must lie in [0, 1)");
     }
