@@ -93,11 +93,17 @@ fn main() -> Result<()> {
                 dropout: Some(&mut drop),
             },
         )?;
+        let t_fwd = t0.elapsed().as_secs_f64();
         let grads = l.total.backward()?;
+        let t_bwd = t0.elapsed().as_secs_f64() - t_fwd;
         let gn = opt.grad_norm(&grads)?;
         opt.step(&grads)?;
         ema.update(&vars)?;
         let dt = t0.elapsed().as_secs_f64();
+        eprintln!(
+            "  losses (forwards) {t_fwd:.3} s, backward {t_bwd:.3} s, norm + AdamW + EMA {:.3} s",
+            dt - t_fwd - t_bwd
+        );
         eprintln!(
             "step {i}: {dt:.3} s, loss {:.4}, grad norm {gn:.3}",
             l.total.to_scalar::<f32>()?
