@@ -35,6 +35,8 @@ enum Command {
     Report(ReportArgs),
     /// Predicted slot trajectories for a split, under one action condition
     Rollout(RolloutArgs),
+    /// Fine-tune a predictor on extracted slots (contrastive action loss and its baselines)
+    Finetune(commands::finetune::FinetuneArgs),
 }
 
 fn main() {
@@ -49,6 +51,7 @@ fn main() {
         Command::Predict(a) => commands::predict::run(a),
         Command::Report(a) => commands::report::run(a),
         Command::Rollout(a) => commands::rollout::run(a),
+        Command::Finetune(a) => commands::finetune::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
