@@ -17,6 +17,16 @@ demo: build demo-weights
     {{ljepa}} extract --encoder weights/videosaur_demo.safetensors --data out/demo/libero --out out/demo/slots
     {{ljepa}} report --slots out/demo/slots --predictor weights/predictor_demo.safetensors --horizons 1,3,5,10 --seed 0 --out out/demo/report
 
+# fine-tuning on the demo data, small: the tiny encoder's slots, a tiny predictor, v6b and v6e for
+# 300 steps each, then both in one report with the untrained start (about a minute)
+demo-finetune: build
+    {{ljepa}} synth --out out/ft/libero --tasks 5 --demos 14 --min-steps 64 --max-steps 88 --seed 0
+    {{ljepa}} extract --encoder fixtures/encoder/tiny/encoder_hf.safetensors --data out/ft/libero --out out/ft/slots
+    rm -rf out/ft/v6b out/ft/v6e
+    {{ljepa}} finetune --init fixtures/finetune/tiny/predictor.safetensors --slots out/ft/slots --out out/ft/v6b --preset v6b --mask 1 --steps 300 --batch 16 --eval-every 50 --seed 0
+    {{ljepa}} finetune --init fixtures/finetune/tiny/predictor.safetensors --slots out/ft/slots --out out/ft/v6e --preset v6e --mask 1 --steps 300 --batch 16 --eval-every 50 --seed 0
+    {{ljepa}} report --slots out/ft/slots --predictor fixtures/finetune/tiny/predictor.safetensors --predictor out/ft/v6b/checkpoint.safetensors --predictor out/ft/v6e/checkpoint.safetensors --horizons 1,3,5,10 --seed 0 --out out/ft/report
+
 # encode the shipped 16-frame clip (the encoder alone)
 demo-clip: build demo-weights
     mkdir -p out/demo
@@ -24,7 +34,7 @@ demo-clip: build demo-weights
     {{ljepa}} inspect out/demo/clip_slots.safetensors
 
 # full-size parity fixtures (too large for git), remade when the scripts that make them change
-fixtures:
+fixtures: demo-weights
     #!/usr/bin/env bash
     set -euo pipefail
     stamp=$(cat export/*.py | sha256sum | cut -c1-16)
@@ -32,6 +42,7 @@ fixtures:
         rm -rf fixtures/full
         {{python}} export/make_encoder_fixtures.py --size full --out fixtures/full/encoder
         {{python}} export/make_predictor_fixtures.py --size full --out fixtures/full/predictor
+        {{python}} export/make_finetune_fixtures.py --size full --out fixtures/full/finetune --predictor weights/predictor_demo.safetensors
         echo "$stamp" > fixtures/full/.stamp
     fi
 
@@ -42,6 +53,7 @@ fixtures-tiny:
     {{python}} export/make_hungarian_fixtures.py --out fixtures/hungarian/cases.json
     {{python}} export/make_optim_fixtures.py --out fixtures/train/tiny
     {{python}} export/make_report_fixtures.py --out fixtures/report/tiny
+    {{python}} export/make_finetune_fixtures.py --size tiny --out fixtures/finetune/tiny
 
 # the whole test suite
 test: build fixtures

@@ -113,6 +113,12 @@ pub fn load_checkpoints(
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_else(|| "predictor".into());
+        // a fine-tuning run folder holds `checkpoint.safetensors`: the run's name says more
+        if name == "checkpoint" {
+            if let Some(run) = path.parent().and_then(|p| p.file_name()) {
+                name = run.to_string_lossy().into_owned();
+            }
+        }
         if out.iter().any(|o| o.name == name) {
             name = format!("{name}#{}", out.len() + 1);
         }
