@@ -21,6 +21,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::layers::linear;
+use super::ops::{bias_gelu_erf_inference, matmul_wt, packed_attention_inference};
 use crate::checkpoint::{kind, LjepaFile};
 
 // ------------------------------------------------------------------------------------------------
@@ -365,6 +366,13 @@ impl Module for LayerNorm {
     }
 }
 
+impl LayerNorm {
+    /// candle's fused kernel (one pass, no temporaries): the same numbers, but no gradient.
+    pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
+        candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps as f32)
+    }
+}
+
 /// `torch.nn.MultiheadAttention(D, heads, batch_first=True)` as self-attention, no mask.
 /// The packed `in_proj_weight` holds Q, K, V as row blocks; heads are contiguous D/heads-wide
 /// chunks of the feature axis (16 heads × 8 dims at D = 128: `dim_head` of the public config is
@@ -408,6 +416,15 @@ impl SelfAttention {
         let att = candle_nn::ops::softmax(&q.matmul(&k.t()?)?, D::Minus1)?;
         let att = dropout(&att, p, drop)?;
         let o = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))?;
+        self.out_proj.forward(&o)
+    }
+
+    /// The same numbers without dropout and without a backward, through the fused attention
+    /// kernel (ops.rs): no head-split copies, no [B,H,L,L] logits tensor.
+    pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
+        let d = x.dim(D::Minus1)?;
+        let scale = 1.0 / ((d / self.heads) as f64).sqrt();
+        let o = packed_attention_inference(&self.in_proj.forward(x)?, self.heads, scale)?;
         self.out_proj.forward(&o)
     }
 }
@@ -456,6 +473,18 @@ impl Block {
         let h = dropout(&self.fc2.forward(&h)?, p, drop)?;
         x + h
     }
+
+    /// Inference only (no dropout, no backward): fused LayerNorm, fused attention, and fc1's
+    /// bias folded into the GELU kernel. `forward` stays the differentiable reference.
+    pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
+        let x = (x + self.attn.forward_inference(x)?)?;
+        let h = self.ln.forward_inference(&x)?;
+        let h = match self.fc1.bias() {
+            Some(b) => bias_gelu_erf_inference(&matmul_wt(&h, self.fc1.weight())?, b)?,
+            None => crate::models::ops::gelu_erf_inference(&self.fc1.forward(&h)?)?,
+        };
+        x + self.fc2.forward(&h)?
+    }
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -501,7 +530,20 @@ impl Predictor {
         pe_start: usize,
         masked: &[usize],
         future_action: Option<&Tensor>,
+        drop: Option<&mut dyn DropoutSource>,
+    ) -> Result<Tensor> {
+        self.grid_impl(x, pe_start, masked, future_action, drop, false)
+    }
+
+    /// `grid`, with `fast` = the inference-only blocks (no dropout, no gradient).
+    fn grid_impl(
+        &self,
+        x: &Tensor,
+        pe_start: usize,
+        masked: &[usize],
+        future_action: Option<&Tensor>,
         mut drop: Option<&mut dyn DropoutSource>,
+        fast: bool,
     ) -> Result<Tensor> {
         let (b, th, s, d) = x.dims4()?;
         let tp = self.cfg.num_preds;
@@ -545,6 +587,13 @@ impl Predictor {
         let grid = (visible.broadcast_mul(&keep)? + query.broadcast_mul(&(1.0 - &keep)?)?)?;
         let mut h = grid.reshape((b, t * s, d))?;
         let p = self.cfg.dropout;
+        if fast {
+            for blk in &self.blocks {
+                h = blk.forward_inference(&h)?;
+            }
+            let h = self.norm.forward_inference(&h)?;
+            return self.to_out.forward(&h)?.reshape((b, t, s, d));
+        }
         for blk in &self.blocks {
             h = blk.forward(&h, p, &mut drop)?;
         }
@@ -557,7 +606,10 @@ impl Predictor {
     /// row T_h-1 as in training. Returns the T_p predicted frames [B,T_p,S,D] (all tokens).
     pub fn inference(&self, x: &Tensor, future_action: Option<&Tensor>) -> anyhow::Result<Tensor> {
         let th = self.check_tokens(x, future_action)?;
-        let out = self.grid(x, self.cfg.history - th, &[], future_action, None)?;
+        // The fused inference kernels are f32 (on CPU; elsewhere they fall back to candle's ops):
+        // F64, the parity-check dtype, keeps the differentiable path.
+        let fast = x.dtype() == DType::F32;
+        let out = self.grid_impl(x, self.cfg.history - th, &[], future_action, None, fast)?;
         Ok(out.narrow(1, th, self.cfg.num_preds)?)
     }
 

@@ -1,9 +1,19 @@
-//! Fused element-wise kernels for the CPU hot paths, as candle custom ops.
+//! Fused kernels for the CPU inference hot paths, as candle custom ops (no backward: inference only).
 //!
 //! Profiling the DINOv2 backbone showed ~17 % of the time in libm's scalar `erff` (exact GELU),
-//! so GELU gets a branch-free rational approximation of erf that the compiler vectorises.
+//! so GELU gets a branch-free rational approximation of erf that the compiler vectorises. The
+//! predictor's attention (16 heads × 8 dims over 72 tokens) is dominated by op overhead and
+//! temporaries in candle's composition (three head-split copies, a [B,H,L,L] logits tensor, a
+//! scalar-`expf` softmax, a transpose copy), so it gets one fused kernel reading the packed qkv.
+//!
+//! The crate is compiled for baseline x86-64 (SSE2), so the compiler vectorises these loops
+//! 4 lanes wide; each kernel is also compiled with AVX-512 (and AVX2+FMA) enabled and picked at
+//! run time. No fast-math: mul and add are not contracted into FMA, so every variant gives the
+//! same bits.
+//!
+//! Every op falls back to candle's own ops on other devices and dtypes (the CUDA build).
 
-use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// erf(x) ≈ x·P(x²)/Q(x²) on x clamped to [−4, 4] (beyond that erf is ±1 in f32). The rational
@@ -32,6 +42,79 @@ fn gelu_f32(x: f32) -> f32 {
     0.5 * x * (1.0 + erf_f32(x * std::f32::consts::FRAC_1_SQRT_2))
 }
 
+/// Defines `$name(args)` that runs the `#[inline(always)]` body `$generic(args)` compiled with
+/// AVX-512 or AVX2+FMA when the CPU has them (checked once per call; the check is cached by std).
+macro_rules! simd_dispatch {
+    ($name:ident => $generic:ident ( $($arg:ident : $ty:ty),* )) => {
+        fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
+                unsafe fn v4($($arg: $ty),*) { $generic($($arg),*) }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn v3($($arg: $ty),*) { $generic($($arg),*) }
+                if std::is_x86_feature_detected!("avx512f")
+                    && std::is_x86_feature_detected!("avx512vl")
+                    && std::is_x86_feature_detected!("avx512dq")
+                    && std::is_x86_feature_detected!("avx512bw")
+                {
+                    // SAFETY: the CPU has every feature v4 is compiled for.
+                    return unsafe { v4($($arg),*) };
+                }
+                if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                    // SAFETY: as above, for v3.
+                    return unsafe { v3($($arg),*) };
+                }
+            }
+            $generic($($arg),*)
+        }
+    };
+}
+
+/// e^x, branch-free so it vectorises (libm's `expf` is a scalar call; it was 5 % of the encoder's
+/// time inside candle's softmax). Cephes' single-precision scheme: x = n·ln2 + r with |r| ≤ ln2/2
+/// (ln2 split in two for an exact reduction), a degree-6 polynomial for e^r, and 2^n put straight
+/// into the exponent bits. Relative error ≤ 2e-7 on the clamped range (unit test); inputs below
+/// −87.3 give ~1e-38 instead of a denormal or 0, which softmax cannot tell apart.
+#[inline(always)]
+pub fn exp_f32(x: f32) -> f32 {
+    let x = x.clamp(-87.3, 88.3);
+    // round-to-nearest of x·log2(e) with the 1.5·2²³ trick (plain adds, no rounding instruction)
+    const SHIFT: f32 = 12_582_912.0;
+    let t = x * std::f32::consts::LOG2_E + SHIFT;
+    let n = t - SHIFT;
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let mut p = 1.987_569_1e-4_f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 5.000_000_1e-1;
+    let y = p * r * r + r + 1.0;
+    // n is in [-126, 128) here, so n + 127 is a valid biased exponent
+    let bits = (t.to_bits() as i32 - SHIFT.to_bits() as i32 + 127) << 23;
+    y * f32::from_bits(bits as u32)
+}
+
+#[inline(always)]
+fn gelu_slice_generic(o: &mut [f32], i: &[f32]) {
+    for (o, &x) in o.iter_mut().zip(i) {
+        *o = gelu_f32(x);
+    }
+}
+simd_dispatch!(gelu_slice => gelu_slice_generic(o: &mut [f32], i: &[f32]));
+
+/// One row block of `gelu(x + bias)`: `i` holds whole rows of `bias.len()` values.
+#[inline(always)]
+fn bias_gelu_rows_generic(o: &mut [f32], i: &[f32], bias: &[f32]) {
+    for (o, i) in o.chunks_exact_mut(bias.len()).zip(i.chunks_exact(bias.len())) {
+        for ((o, &x), &b) in o.iter_mut().zip(i).zip(bias) {
+            *o = gelu_f32(x + b);
+        }
+    }
+}
+simd_dispatch!(bias_gelu_rows => bias_gelu_rows_generic(o: &mut [f32], i: &[f32], bias: &[f32]));
+
 struct GeluErf;
 
 impl CustomOp1 for GeluErf {
@@ -51,9 +134,7 @@ impl CustomOp1 for GeluErf {
         out.par_chunks_mut(1 << 14)
             .zip(src.par_chunks(1 << 14))
             .for_each(|(o, i)| {
-                for (o, &x) in o.iter_mut().zip(i) {
-                    *o = gelu_f32(x);
-                }
+                gelu_slice(o, i);
             });
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
@@ -69,9 +150,195 @@ pub fn gelu_erf_inference(x: &Tensor) -> Result<Tensor> {
     }
 }
 
+/// `gelu(x + bias)` in one pass over x (the FFN's fc1 output, the largest activation of the
+/// predictor: [B·L, 2048]); saves the bias-add temporary and one sweep over memory.
+struct BiasGelu;
+
+impl CustomOp2 for BiasGelu {
+    fn name(&self) -> &'static str {
+        "bias-gelu-erf-fast"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(x), CpuStorage::F32(b)) = (s1, s2) else {
+            candle_core::bail!("bias-gelu-erf-fast: f32 only")
+        };
+        let (Some((xs, xe)), Some((bs, be))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
+            candle_core::bail!("bias-gelu-erf-fast: contiguous inputs only")
+        };
+        let (x, bias) = (&x[xs..xe], &b[bs..be]);
+        let m = bias.len();
+        if m == 0 || x.len() % m != 0 {
+            candle_core::bail!("bias-gelu-erf-fast: bias of {m} does not divide {}", x.len());
+        }
+        let rows = (1usize << 14).div_ceil(m).max(1) * m;
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(rows)
+            .zip(x.par_chunks(rows))
+            .for_each(|(o, i)| bias_gelu_rows(o, i, bias));
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// `gelu_erf(x + bias)` over the last axis, inference only. F32 CPU takes the fused kernel, the
+/// rest candle's ops.
+pub fn bias_gelu_erf_inference(x: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    if x.device().is_cpu() && x.dtype() == DType::F32 && bias.dtype() == DType::F32 {
+        x.contiguous()?
+            .apply_op2_no_bwd(&bias.contiguous()?, &BiasGelu)
+    } else {
+        gelu_erf_inference(&x.broadcast_add(bias)?)
+    }
+}
+
+/// Self-attention over a packed projection, softmax(q·kᵀ·scale)·v per head, straight from
+/// `qkv` [B,L,3D] (row blocks q | k | v, heads contiguous hd-wide column chunks, as torch's
+/// MultiheadAttention and DINOv2 pack them) to the merged heads [B,L,D] that the output
+/// projection takes. Samples run in parallel; softmax uses `exp_f32`.
+struct PackedAttention {
+    heads: usize,
+    scale: f32,
+}
+
+/// One sample. Everything is laid out with the query index i innermost (qᵀ [hd][L], logitsᵀ
+/// [L_k][L_q], oᵀ [hd][L]), so every loop, the softmax's max and sum included, is an element-wise
+/// sweep over queries that the compiler vectorises; row-wise reductions over keys would be serial
+/// (float sums are not reassociated) and a head width of 8 is too short a vector.
+#[inline(always)]
+fn attention_sample_generic(qkv: &[f32], out: &mut [f32], l: usize, heads: usize, scale: f32) {
+    let d = out.len() / l;
+    let hd = d / heads;
+    let mut qt = vec![0f32; hd * l];
+    let mut st = vec![0f32; l * l];
+    let mut ot = vec![0f32; hd * l];
+    let mut m = vec![0f32; l];
+    let mut sum = vec![0f32; l];
+    for h in 0..heads {
+        let (qo, ko, vo) = (h * hd, d + h * hd, 2 * d + h * hd);
+        for i in 0..l {
+            for c in 0..hd {
+                qt[c * l + i] = qkv[i * 3 * d + qo + c] * scale;
+            }
+        }
+        // logitsᵀ[j][i] = Σ_c k[j][c] · q[i][c]
+        st.fill(0.0);
+        for j in 0..l {
+            let kj = &qkv[j * 3 * d + ko..j * 3 * d + ko + hd];
+            let row = &mut st[j * l..(j + 1) * l];
+            for (c, &k) in kj.iter().enumerate() {
+                for (s, &q) in row.iter_mut().zip(&qt[c * l..(c + 1) * l]) {
+                    *s += k * q;
+                }
+            }
+        }
+        m.fill(f32::NEG_INFINITY);
+        for row in st.chunks_exact(l) {
+            for (m, &x) in m.iter_mut().zip(row) {
+                *m = if x > *m { x } else { *m };
+            }
+        }
+        sum.fill(0.0);
+        for row in st.chunks_exact_mut(l) {
+            for ((x, &m), s) in row.iter_mut().zip(&m).zip(sum.iter_mut()) {
+                *x = exp_f32(*x - m);
+                *s += *x;
+            }
+        }
+        // oᵀ[c][i] = Σ_j v[j][c] · p[i][j]
+        ot.fill(0.0);
+        for (j, row) in st.chunks_exact(l).enumerate() {
+            let vj = &qkv[j * 3 * d + vo..j * 3 * d + vo + hd];
+            for (c, &v) in vj.iter().enumerate() {
+                for (o, &p) in ot[c * l..(c + 1) * l].iter_mut().zip(row) {
+                    *o += v * p;
+                }
+            }
+        }
+        for i in 0..l {
+            let inv = 1.0 / sum[i];
+            for c in 0..hd {
+                out[i * d + qo + c] = ot[c * l + i] * inv;
+            }
+        }
+    }
+}
+simd_dispatch!(attention_sample => attention_sample_generic(qkv: &[f32], out: &mut [f32], l: usize, heads: usize, scale: f32));
+
+impl CustomOp1 for PackedAttention {
+    fn name(&self) -> &'static str {
+        "packed-attention"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, lay: &Layout) -> Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(data) = s else {
+            candle_core::bail!("packed-attention: f32 only")
+        };
+        let Some((start, end)) = lay.contiguous_offsets() else {
+            candle_core::bail!("packed-attention: contiguous input only")
+        };
+        let (b, l, d3) = lay.shape().dims3()?;
+        let d = d3 / 3;
+        if d3 % 3 != 0 || d % self.heads != 0 {
+            candle_core::bail!("packed-attention: width {d3} is not 3 × heads × head_dim");
+        }
+        let src = &data[start..end];
+        let mut out = vec![0f32; b * l * d];
+        out.par_chunks_mut(l * d)
+            .zip(src.par_chunks(l * d3))
+            .for_each(|(o, x)| attention_sample(x, o, l, self.heads, self.scale));
+        Ok((CpuStorage::F32(out), Shape::from((b, l, d))))
+    }
+}
+
+/// The same computation from candle's ops: the fallback for other devices and dtypes, and the
+/// reference of the kernel's unit test.
+pub fn packed_attention_reference(qkv: &Tensor, heads: usize, scale: f64) -> Result<Tensor> {
+    let (b, l, d3) = qkv.dims3()?;
+    let (d, hd) = (d3 / 3, d3 / 3 / heads);
+    let qkv = qkv.reshape((b, l, 3, heads, hd))?.permute((2, 0, 3, 1, 4))?;
+    let q = (qkv.get(0)?.contiguous()? * scale)?;
+    let k = qkv.get(1)?.contiguous()?;
+    let v = qkv.get(2)?.contiguous()?;
+    let att = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?;
+    att.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d))
+}
+
+/// Self-attention from a packed `qkv` [B,L,3D] to merged heads [B,L,D], logits scaled by
+/// `scale`. Inference only: F32 CPU runs the fused kernel, anything else
+/// [`packed_attention_reference`].
+pub fn packed_attention_inference(qkv: &Tensor, heads: usize, scale: f64) -> Result<Tensor> {
+    if qkv.device().is_cpu() && qkv.dtype() == DType::F32 {
+        qkv.contiguous()?.apply_op1_no_bwd(&PackedAttention {
+            heads,
+            scale: scale as f32,
+        })
+    } else {
+        packed_attention_reference(qkv, heads, scale)
+    }
+}
+
+/// `x·Wᵀ` for x [.., in] and W [out, in] (an nn.Linear without its bias), as one 2-D matmul.
+pub fn matmul_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let k = dims[dims.len() - 1];
+    let rows: usize = dims[..dims.len() - 1].iter().product();
+    let y = x.contiguous()?.reshape((rows, k))?.matmul(&w.t()?)?;
+    let mut out = dims;
+    *out.last_mut().unwrap() = w.dim(0)?;
+    y.reshape(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_nn::Module;
 
     /// libm's double-precision erf is the reference (exact to about 1 ulp).
     #[test]
@@ -109,5 +376,68 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert!(d < 1e-6, "{d}");
+    }
+
+    fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    #[test]
+    fn exp_approximation_is_within_2e7_relative_of_libm() {
+        let mut worst = 0f64;
+        for i in -1_000_000..=1_000_000 {
+            let x = i as f64 * 8.7e-5; // [-87, 87]
+            let e = exp_f32(x as f32) as f64;
+            let r = (x as f32 as f64).exp();
+            worst = worst.max(((e - r) / r).abs());
+        }
+        assert!(worst < 2e-7, "max rel error {worst:e}");
+        assert!(exp_f32(-1e30) >= 0.0 && exp_f32(-1e30) < 1e-37);
+        assert!(exp_f32(1e30).is_finite());
+    }
+
+    #[test]
+    fn fused_bias_gelu_matches_candle() {
+        let dev = candle_core::Device::Cpu;
+        let x = crate::util::seeded_normal(3, &[5, 7, 96], &dev).unwrap();
+        let bias = crate::util::seeded_normal(4, &[96], &dev).unwrap();
+        let a = bias_gelu_erf_inference(&x, &bias).unwrap();
+        let b = x.broadcast_add(&bias).unwrap().gelu_erf().unwrap();
+        assert_eq!(a.dims(), b.dims());
+        assert!(max_abs(&a, &b) < 2e-6);
+    }
+
+    /// Head widths of the predictor (8), DINOv2-S (64) and an odd one; batch 1 and several.
+    #[test]
+    fn fused_attention_matches_candle_composition() {
+        let dev = candle_core::Device::Cpu;
+        for (b, l, heads, hd) in [(3, 72, 16, 8), (1, 197, 6, 64), (2, 5, 3, 5)] {
+            let qkv = crate::util::seeded_normal(5, &[b, l, 3 * heads * hd], &dev).unwrap();
+            let scale = 1.0 / (hd as f64).sqrt();
+            let a = packed_attention_inference(&qkv, heads, scale).unwrap();
+            let r = packed_attention_reference(&qkv, heads, scale).unwrap();
+            assert_eq!(a.dims(), [b, l, heads * hd]);
+            let d = max_abs(&a, &r);
+            assert!(d < 2e-5, "b {b} l {l} heads {heads} hd {hd}: {d}");
+        }
+    }
+
+    #[test]
+    fn matmul_wt_is_a_bias_free_linear() {
+        let dev = candle_core::Device::Cpu;
+        let x = crate::util::seeded_normal(6, &[2, 3, 16], &dev).unwrap();
+        let w = crate::util::seeded_normal(7, &[24, 16], &dev).unwrap();
+        let a = matmul_wt(&x, &w).unwrap();
+        let b = candle_nn::Linear::new(w, None).forward(&x).unwrap();
+        assert!(max_abs(&a, &b) < 1e-6);
     }
 }

@@ -1,0 +1,140 @@
+//! The Rust side of `export/bench_compare.py`: runs the issue-6 workloads at full model size on
+//! CPU and prints one JSON object per workload (wall seconds of every repeat and CPU seconds per
+//! repeat, from /proc/self/stat, which other load on the machine does not inflate).
+//!
+//! `cargo run --release --example bench_workloads -- [--reps N] [--only a,b,...]`
+//! Thread count: `RAYON_NUM_THREADS` (candle's CPU ops run on rayon's global pool).
+
+use std::path::Path;
+use std::time::Instant;
+
+use candle_core::Device;
+use libero_jepa::eval::rollout::{
+    condition_actions, rollout, ActionCondition, ActionStats, Actions, RolloutOptions,
+};
+use libero_jepa::models::cjepa::Cjepa;
+use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
+use libero_jepa::util::seeded_normal;
+
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap();
+    let f: Vec<&str> = stat
+        .rsplit(')')
+        .next()
+        .unwrap()
+        .split_whitespace()
+        .collect();
+    (f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap()) / 100.0
+}
+
+/// One warm-up call, then `reps` timed ones.
+fn measure(name: &str, items: usize, unit: &str, reps: usize, mut f: impl FnMut()) {
+    f();
+    let c0 = cpu_seconds();
+    let walls: Vec<f64> = (0..reps)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        })
+        .collect();
+    let cpu = (cpu_seconds() - c0) / reps as f64;
+    println!(
+        "{{\"workload\":\"{name}\",\"items\":{items},\"unit\":\"{unit}\",\"wall_s\":{walls:?},\"cpu_s\":{cpu:.4}}}"
+    );
+}
+
+fn main() {
+    let mut reps = 5usize;
+    let mut only: Option<Vec<String>> = None;
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        match a.as_str() {
+            "--reps" => reps = args.next().unwrap().parse().unwrap(),
+            "--only" => {
+                only = Some(
+                    args.next()
+                        .unwrap()
+                        .split(',')
+                        .map(String::from)
+                        .collect(),
+                )
+            }
+            other => panic!("unknown argument {other}"),
+        }
+    }
+    let want = |w: &str| only.as_ref().is_none_or(|o| o.iter().any(|x| w.starts_with(x.as_str())));
+    let dev = Device::Cpu;
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+
+    let model = Cjepa::load(&root.join("weights/predictor_demo.safetensors"), &dev).unwrap();
+    let c = model.cfg.clone();
+    let (th, s, n, d) = (c.history, c.tokens_per_frame, c.num_slots, c.slot_dim);
+    for b in [1usize, 32, 300] {
+        let name = format!("predictor_forward_b{b}");
+        if !want(&name) {
+            continue;
+        }
+        let x = seeded_normal(10, &[b, th, s, d], &dev).unwrap();
+        measure(&name, b, "forwards/s", reps, || {
+            model.predictor.inference(&x, None).unwrap();
+        });
+    }
+
+    let stats = ActionStats {
+        mean: vec![0.0; c.action_width()],
+        std: vec![1.0; c.action_width()],
+    };
+    // (workload, trajectories, history frames, predicted frames, conditions)
+    let rollouts: [(&str, usize, usize, usize, &[(&str, ActionCondition)]); 2] = [
+        (
+            "rollout_100x10",
+            100,
+            th,
+            10,
+            &[
+                ("gt", ActionCondition::Gt),
+                ("random", ActionCondition::Random { seed: 1 }),
+                ("shuffled", ActionCondition::Shuffled { seed: 2 }),
+            ],
+        ),
+        // CEM (cjepa.md §5): one observed frame, 300 candidates, horizon 5
+        (
+            "cem_300x5",
+            300,
+            1,
+            5,
+            &[("gt", ActionCondition::Gt)],
+        ),
+    ];
+    for (base, b, h, steps, conds) in rollouts {
+        let hist = seeded_normal(20, &[b, h, n, d], &dev).unwrap();
+        let proprio = seeded_normal(21, &[b, h, c.proprio_dim], &dev).unwrap();
+        let gt = seeded_normal(22, &[b, h + steps - 1, c.action_width()], &dev).unwrap();
+        let opts = RolloutOptions {
+            steps,
+            stride: 1,
+            reorder: true,
+        };
+        for (cname, cond) in conds {
+            let name = format!("{base}_{cname}");
+            if !want(&name) {
+                continue;
+            }
+            let a = condition_actions(&gt, *cond, h - 1, &stats, c.action_dim, Some(6)).unwrap();
+            measure(&name, b, "rollouts/s", reps, || {
+                rollout(&model, &hist, Some(Actions::Raw(&a)), Some(&proprio), &opts).unwrap();
+            });
+        }
+    }
+
+    if want("encode_16_frames") {
+        let enc = VideoSaur::load(&root.join("weights/videosaur_demo.safetensors"), &dev).unwrap();
+        let (t, sz) = (16, enc.cfg.image_size);
+        let frames = seeded_normal(1, &[1, t, 3, sz, sz], &dev).unwrap();
+        let noise = seeded_normal(2, &[1, enc.cfg.num_slots, enc.cfg.slot_dim], &dev).unwrap();
+        measure("encode_16_frames", t, "frames/s", reps.min(3), || {
+            enc.encode(&frames, &noise, EncodeOptions::default()).unwrap();
+        });
+    }
+}
