@@ -4,6 +4,7 @@
 //!
 //! `cargo run --release --example bench_workloads -- [--reps N] [--only a,b,...]`
 //! Thread count: `RAYON_NUM_THREADS` (candle's CPU ops run on rayon's global pool).
+//! `LJEPA_NO_MALLOPT=1` leaves glibc's allocator settings alone (to measure that lever).
 
 use std::path::Path;
 use std::time::Instant;
@@ -45,6 +46,9 @@ fn measure(name: &str, items: usize, unit: &str, reps: usize, mut f: impl FnMut(
 }
 
 fn main() {
+    if std::env::var_os("LJEPA_NO_MALLOPT").is_none() {
+        libero_jepa::models::ops::keep_freed_memory();
+    }
     let mut reps = 5usize;
     let mut only: Option<Vec<String>> = None;
     let mut args = std::env::args().skip(1);

@@ -19,6 +19,9 @@ fn cpu_seconds() -> f64 {
 }
 
 fn main() {
+    if std::env::var_os("LJEPA_NO_MALLOPT").is_none() {
+        libero_jepa::models::ops::keep_freed_memory();
+    }
     let args: Vec<usize> = std::env::args()
         .skip(1)
         .map(|a| a.parse().unwrap())

@@ -160,7 +160,45 @@ impl Dinov2 {
     }
 
     /// `frames` [M,3,H,W] (normalised) -> patch features [M, grid², hidden] (CLS dropped).
+    ///
+    /// On CPU with several rayon threads, the frames are split into one group per thread and
+    /// the groups run side by side, each on a private one-thread pool. Why: one batch on two
+    /// threads keeps only ~1.15 of 2 cores busy (GEMM splits its blocks but every element-wise
+    /// op, LayerNorm and softmax ends in a barrier, and candle's small ops do not split at all),
+    /// whereas independent frames need no synchronisation. Per-frame numbers are unchanged: each
+    /// frame's computation does not depend on which others share its batch.
     pub fn forward(&self, frames: &Tensor) -> Result<Tensor> {
+        let m = frames.dim(0)?;
+        let threads = rayon::current_num_threads();
+        if !frames.device().is_cpu() || threads < 2 || m < 2 || std::env::var_os("LJEPA_NO_FRAME_SPLIT").is_some() {
+            return self.forward_batch(frames);
+        }
+        let groups = threads.min(m);
+        let per = m.div_ceil(groups);
+        let outs: Vec<Result<Tensor>> = std::thread::scope(|sc| {
+            let handles: Vec<_> = (0..m)
+                .step_by(per)
+                .map(|start| {
+                    let len = per.min(m - start);
+                    sc.spawn(move || -> Result<Tensor> {
+                        let pool = rayon::ThreadPoolBuilder::new()
+                            .num_threads(1)
+                            .build()
+                            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+                        pool.install(|| self.forward_batch(&frames.narrow(0, start, len)?))
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().unwrap_or_else(|_| Err(candle_core::Error::Msg("backbone worker panicked".into()))))
+                .collect()
+        });
+        let outs = outs.into_iter().collect::<Result<Vec<_>>>()?;
+        Tensor::cat(&outs, 0)
+    }
+
+    fn forward_batch(&self, frames: &Tensor) -> Result<Tensor> {
         let (m, _, _, _) = frames.dims4()?;
         let (g, p, h) = (self.grid, self.cfg.patch_size, self.cfg.hidden_size);
         // The stride-p convolution as a matmul over flattened patches (row-major, token = g*row + col).

@@ -1,0 +1,188 @@
+#!/usr/bin/env python3
+"""Same-run comparison of the Rust build against the PyTorch reference modules (eager, float32,
+the same thread count), on the issue-6 workloads at full model size, printed as a table.
+
+    python export/bench_compare.py --threads 2 --reps 3 [--only predictor,rollout] [--json out.json]
+
+The Rust side is `examples/bench_workloads.rs` (built here with `cargo build --release`); the
+PyTorch side runs the same shapes through export/cjepa_ref.py and export/videosaur_ref.py. Both
+report the best wall time of `reps` timed repeats after one warm-up, and CPU seconds per repeat
+(process CPU time: the number to trust when other work shares the machine). Inputs are seeded
+random tensors of the right shapes (speed does not depend on their values; the Hungarian
+matching's cost varies a little with them).
+
+GFLOP/s counts the matmul FLOPs of the model (2·m·n·k per product, attention's two products
+included), not element-wise work; the encoder counts the DINOv2 backbone only (97 % of its time).
+The f32 peak of this 2-core AVX-512 CPU is ≈ 300 GFLOP/s (shared/spec/candle.md §5).
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "export"))
+PEAK = 300.0
+
+
+def predictor_flops(cfg, th):
+    """Matmul FLOPs of one predictor inference forward for one sample with th history frames."""
+    d, m, s = cfg["slot_dim"], cfg["mlp_dim"], cfg["tokens_per_frame"]
+    l = (th + cfg["num_preds"]) * s
+    per_layer = 2 * l * d * 3 * d + 2 * l * d * d + 2 * 2 * l * d * m + 2 * 2 * l * l * d
+    return cfg["depth"] * per_layer + 2 * l * d * d + 2 * s * d * d  # + to_out, id_projector
+
+
+def rollout_flops(cfg, th, steps):
+    """Predictor calls of a stride-1 rollout: the window grows to T_h frames, then slides."""
+    return sum(predictor_flops(cfg, min(th + k, cfg["history"])) for k in range(steps))
+
+
+def dinov2_flops(bb, image_size):
+    n_p = (image_size // bb["patch_size"]) ** 2
+    n, d, m = n_p + 1, bb["hidden_size"], bb["mlp_dim"]
+    per_layer = 2 * n * (4 * d * d + 2 * d * m) + 2 * 2 * n * n * d
+    return bb["num_layers"] * per_layer + 2 * n_p * 3 * bb["patch_size"] ** 2 * d
+
+
+def workloads(pcfg, vcfg):
+    """name -> (items per call, unit, FLOPs per call)."""
+    w = {f"predictor_forward_b{b}": (b, "forwards/s", b * predictor_flops(pcfg, pcfg["history"]))
+         for b in (1, 32, 300)}
+    for c in ("gt", "random", "shuffled"):
+        w[f"rollout_100x10_{c}"] = (100, "rollouts/s", 100 * rollout_flops(pcfg, pcfg["history"], 10))
+    w["cem_300x5_gt"] = (300, "rollouts/s", 300 * rollout_flops(pcfg, 1, 5))
+    w["encode_16_frames"] = (16, "frames/s", 16 * dinov2_flops(vcfg["backbone"], vcfg["image_size"]))
+    return w
+
+
+def measure(fn, reps):
+    fn()
+    c0 = time.process_time()
+    walls = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        walls.append(time.perf_counter() - t0)
+    return walls, (time.process_time() - c0) / reps
+
+
+def run_torch(names, reps, threads):
+    import torch
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+    from cjepa_ref import CJepaModel, PredictorConfig, rollout
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    path = ROOT / "weights/predictor_demo.safetensors"
+    with safe_open(str(path), "pt") as f:
+        c = json.loads(f.metadata()["ljepa.config"])
+    cfg = PredictorConfig(num_slots=c["num_slots"], slot_dim=c["slot_dim"], history=c["history"],
+                          num_preds=c["num_preds"], depth=c["depth"], heads=c["heads"], mlp_dim=c["mlp_dim"],
+                          dropout=c["dropout"], ln_eps=c["ln_eps"], action_encoder=c["action_encoder"],
+                          action_dim=c["action_dim"], action_block=c["action_block"],
+                          action_mlp_hidden=c["action_mlp_hidden"], proprio=c["proprio"],
+                          proprio_dim=c["proprio_dim"], fac=c["fac"], slot_l2norm=c["slot_l2norm"])
+    model = CJepaModel(cfg)
+    model.load_state_dict(load_file(str(path)))
+    model.eval()
+    th, s, n, d = cfg.history, cfg.tokens_per_frame, cfg.num_slots, cfg.slot_dim
+    a_w = cfg.action_dim * cfg.action_block
+    out = {}
+    with torch.inference_mode():
+        for b in (1, 32, 300):
+            name = f"predictor_forward_b{b}"
+            if name in names:
+                x = torch.randn(b, th, s, d)
+                out[name] = measure(lambda: model.predictor.inference(x), reps)
+        for base, b, h, steps, conds in (("rollout_100x10", 100, th, 10, ("gt", "random", "shuffled")),
+                                         ("cem_300x5", 300, 1, 5, ("gt",))):
+            slots = torch.randn(b, h, n, d)
+            proprio = torch.randn(b, h, cfg.proprio_dim)
+            gt = torch.randn(b, h + steps - 1, a_w)
+            for cname in conds:
+                name = f"{base}_{cname}"
+                if name not in names:
+                    continue
+                a = gt.clone()
+                if cname == "random":
+                    a[:, h - 1:] = torch.rand_like(a[:, h - 1:]) * 2 - 1
+                elif cname == "shuffled":
+                    a[:, h - 1:] = gt[torch.roll(torch.arange(b), 1), h - 1:]
+                out[name] = measure(lambda: rollout(model, slots, a, proprio, steps, 1, True), reps)
+        if "encode_16_frames" in names:
+            from bench_encoder import load_reference
+            enc, vcfg = load_reference(str(ROOT / "weights/videosaur_demo.safetensors"))
+            enc.decoder = None  # the Rust workload encodes without the decoder
+            frames = torch.randn(1, 16, 3, vcfg.image_size, vcfg.image_size)
+            noise = torch.randn(1, vcfg.num_slots, vcfg.slot_dim)
+            out["encode_16_frames"] = measure(lambda: enc(frames, noise), min(reps, 3))
+    return {k: {"wall_s": w, "cpu_s": c} for k, (w, c) in out.items()}
+
+
+def run_rust(names, reps, threads, binary=None):
+    if binary is None:
+        subprocess.run(["cargo", "build", "--release", "--quiet", "--example", "bench_workloads"], cwd=ROOT,
+                       check=True)
+        binary = ROOT / "target/release/examples/bench_workloads"
+    env = {**os.environ, "RAYON_NUM_THREADS": str(threads)}
+    res = subprocess.run([str(binary), "--reps", str(reps),
+                          "--only", ",".join(names)], cwd=ROOT, env=env, check=True, capture_output=True, text=True)
+    out = {}
+    for line in res.stdout.splitlines():
+        r = json.loads(line)
+        out[r["workload"]] = {"wall_s": r["wall_s"], "cpu_s": r["cpu_s"]}
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--only", default="", help="comma-separated workload name prefixes")
+    ap.add_argument("--json", help="also write the raw numbers here")
+    ap.add_argument("--skip-torch", action="store_true")
+    ap.add_argument("--rust-bin", help="a prebuilt bench_workloads binary (e.g. of an older commit)")
+    a = ap.parse_args()
+    from safetensors import safe_open
+    with safe_open(str(ROOT / "weights/predictor_demo.safetensors"), "np") as f:
+        pcfg = json.loads(f.metadata()["ljepa.config"])
+    with safe_open(str(ROOT / "weights/videosaur_demo.safetensors"), "np") as f:
+        vcfg = json.loads(f.metadata()["ljepa.config"])
+    wl = workloads(pcfg, vcfg)
+    prefixes = [p for p in a.only.split(",") if p]
+    names = [k for k in wl if not prefixes or any(k.startswith(p) for p in prefixes)]
+    rust = run_rust(names, a.reps, a.threads, a.rust_bin)
+    torch_r = {} if a.skip_torch else run_torch(names, a.reps, a.threads)
+
+    print(f"threads {a.threads}, reps {a.reps}; rate = items / best wall s; cpu = CPU-s per item; "
+          f"ratio = ours / PyTorch (>1: we are faster); GFLOP/s at the best wall time, % of {PEAK:.0f}")
+    print("| workload | unit | ours | PyTorch | ratio (wall) | ratio (CPU) | ours GFLOP/s | PyTorch GFLOP/s |")
+    print("|---|---|---|---|---|---|---|---|")
+    for k in names:
+        items, unit, flops = wl[k]
+        r, t = rust.get(k), torch_r.get(k)
+
+        def rate(x):
+            return items / min(x["wall_s"]) if x else float("nan")
+
+        def gf(x):
+            return flops / min(x["wall_s"]) / 1e9 if x else float("nan")
+
+        rr, tr = rate(r), rate(t)
+        cr = (t["cpu_s"] / r["cpu_s"]) if (r and t and r["cpu_s"] > 0) else float("nan")
+        fmt = lambda x: "–" if x != x else f"{x:.3g}"  # noqa: E731
+        print(f"| {k} | {unit} | {fmt(rr)} | {fmt(tr)} | {fmt(rr / tr) if t else '–'} | {fmt(cr)} | "
+              f"{fmt(gf(r))} ({fmt(100 * gf(r) / PEAK)} %) | {fmt(gf(t))} ({fmt(100 * gf(t) / PEAK)} %) |")
+    if a.json:
+        Path(a.json).write_text(json.dumps({"threads": a.threads, "reps": a.reps, "rust": rust, "torch": torch_r,
+                                            "flops": {k: wl[k][2] for k in names}}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
