@@ -78,8 +78,8 @@ fn bench_predictor(cr: &mut Criterion) {
         ("random", ActionCondition::Random { seed: 1 }),
         ("shuffled", ActionCondition::Shuffled { seed: 2 }),
     ] {
-        let a = condition_actions(&inp.gt, cond, c.history - 1, &stats, c.action_dim, Some(6))
-            .unwrap();
+        let a =
+            condition_actions(&inp.gt, cond, c.history - 1, &stats, c.action_dim, Some(6)).unwrap();
         g.bench_function(name, |bn| {
             bn.iter(|| {
                 rollout(

@@ -55,19 +55,14 @@ fn main() {
     while let Some(a) = args.next() {
         match a.as_str() {
             "--reps" => reps = args.next().unwrap().parse().unwrap(),
-            "--only" => {
-                only = Some(
-                    args.next()
-                        .unwrap()
-                        .split(',')
-                        .map(String::from)
-                        .collect(),
-                )
-            }
+            "--only" => only = Some(args.next().unwrap().split(',').map(String::from).collect()),
             other => panic!("unknown argument {other}"),
         }
     }
-    let want = |w: &str| only.as_ref().is_none_or(|o| o.iter().any(|x| w.starts_with(x.as_str())));
+    let want = |w: &str| {
+        only.as_ref()
+            .is_none_or(|o| o.iter().any(|x| w.starts_with(x.as_str())))
+    };
     let dev = Device::Cpu;
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
 
@@ -103,13 +98,7 @@ fn main() {
             ],
         ),
         // CEM (cjepa.md §5): one observed frame, 300 candidates, horizon 5
-        (
-            "cem_300x5",
-            300,
-            1,
-            5,
-            &[("gt", ActionCondition::Gt)],
-        ),
+        ("cem_300x5", 300, 1, 5, &[("gt", ActionCondition::Gt)]),
     ];
     for (base, b, h, steps, conds) in rollouts {
         let hist = seeded_normal(20, &[b, h, n, d], &dev).unwrap();
@@ -138,7 +127,8 @@ fn main() {
         let frames = seeded_normal(1, &[1, t, 3, sz, sz], &dev).unwrap();
         let noise = seeded_normal(2, &[1, enc.cfg.num_slots, enc.cfg.slot_dim], &dev).unwrap();
         measure("encode_16_frames", t, "frames/s", reps.min(3), || {
-            enc.encode(&frames, &noise, EncodeOptions::default()).unwrap();
+            enc.encode(&frames, &noise, EncodeOptions::default())
+                .unwrap();
         });
     }
 }

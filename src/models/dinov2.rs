@@ -170,7 +170,11 @@ impl Dinov2 {
     pub fn forward(&self, frames: &Tensor) -> Result<Tensor> {
         let m = frames.dim(0)?;
         let threads = rayon::current_num_threads();
-        if !frames.device().is_cpu() || threads < 2 || m < 2 || std::env::var_os("LJEPA_NO_FRAME_SPLIT").is_some() {
+        if !frames.device().is_cpu()
+            || threads < 2
+            || m < 2
+            || std::env::var_os("LJEPA_NO_FRAME_SPLIT").is_some()
+        {
             return self.forward_batch(frames);
         }
         let groups = threads.min(m);
@@ -191,7 +195,11 @@ impl Dinov2 {
                 .collect();
             handles
                 .into_iter()
-                .map(|h| h.join().unwrap_or_else(|_| Err(candle_core::Error::Msg("backbone worker panicked".into()))))
+                .map(|h| {
+                    h.join().unwrap_or_else(|_| {
+                        Err(candle_core::Error::Msg("backbone worker panicked".into()))
+                    })
+                })
                 .collect()
         });
         let outs = outs.into_iter().collect::<Result<Vec<_>>>()?;

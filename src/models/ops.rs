@@ -107,7 +107,10 @@ simd_dispatch!(gelu_slice => gelu_slice_generic(o: &mut [f32], i: &[f32]));
 /// One row block of `gelu(x + bias)`: `i` holds whole rows of `bias.len()` values.
 #[inline(always)]
 fn bias_gelu_rows_generic(o: &mut [f32], i: &[f32], bias: &[f32]) {
-    for (o, i) in o.chunks_exact_mut(bias.len()).zip(i.chunks_exact(bias.len())) {
+    for (o, i) in o
+        .chunks_exact_mut(bias.len())
+        .zip(i.chunks_exact(bias.len()))
+    {
         for ((o, &x), &b) in o.iter_mut().zip(i).zip(bias) {
             *o = gelu_f32(x + b);
         }
@@ -176,7 +179,10 @@ impl CustomOp2 for BiasGelu {
         let (x, bias) = (&x[xs..xe], &b[bs..be]);
         let m = bias.len();
         if m == 0 || x.len() % m != 0 {
-            candle_core::bail!("bias-gelu-erf-fast: bias of {m} does not divide {}", x.len());
+            candle_core::bail!(
+                "bias-gelu-erf-fast: bias of {m} does not divide {}",
+                x.len()
+            );
         }
         let rows = (1usize << 14).div_ceil(m).max(1) * m;
         let mut out = vec![0f32; x.len()];
@@ -302,7 +308,9 @@ impl CustomOp1 for PackedAttention {
 pub fn packed_attention_reference(qkv: &Tensor, heads: usize, scale: f64) -> Result<Tensor> {
     let (b, l, d3) = qkv.dims3()?;
     let (d, hd) = (d3 / 3, d3 / 3 / heads);
-    let qkv = qkv.reshape((b, l, 3, heads, hd))?.permute((2, 0, 3, 1, 4))?;
+    let qkv = qkv
+        .reshape((b, l, 3, heads, hd))?
+        .permute((2, 0, 3, 1, 4))?;
     let q = (qkv.get(0)?.contiguous()? * scale)?;
     let k = qkv.get(1)?.contiguous()?;
     let v = qkv.get(2)?.contiguous()?;
