@@ -59,6 +59,10 @@ fixtures-tiny:
 test: build fixtures
     cargo test --release
 
-# throughput benchmarks
-bench: build
+# throughput benchmarks (criterion; needs the demo weights)
+bench: build demo-weights
     cargo bench
+
+# same-run speed comparison with the PyTorch reference (see benches/README.md)
+bench-compare threads="2": build demo-weights
+    {{python}} export/bench_compare.py --threads {{threads}} --reps 3
