@@ -20,7 +20,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::layers::linear;
+use super::layers::{linear, LayerNorm};
 use super::ops::{bias_gelu_erf_inference, matmul_wt, packed_attention_inference};
 use crate::checkpoint::{kind, LjepaFile};
 
@@ -341,38 +341,6 @@ fn dropout(x: &Tensor, p: f64, src: &mut Option<&mut dyn DropoutSource>) -> Resu
 // ------------------------------------------------------------------------------------------------
 // Layers
 
-/// `nn.LayerNorm` through `layer_norm_slow`: candle's fused kernel passes no gradient
-/// (candle.md §0.1) and this module is fine-tuned.
-#[derive(Clone, Debug)]
-pub struct LayerNorm {
-    pub weight: Tensor,
-    pub bias: Tensor,
-    pub eps: f64,
-}
-
-impl LayerNorm {
-    pub fn new(vb: &VarBuilder, dim: usize, eps: f64) -> Result<Self> {
-        Ok(Self {
-            weight: vb.get(dim, "weight")?,
-            bias: vb.get(dim, "bias")?,
-            eps,
-        })
-    }
-}
-
-impl Module for LayerNorm {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, self.eps as f32)
-    }
-}
-
-impl LayerNorm {
-    /// candle's fused kernel (one pass, no temporaries): the same numbers, but no gradient.
-    pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
-        candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps as f32)
-    }
-}
-
 /// `torch.nn.MultiheadAttention(D, heads, batch_first=True)` as self-attention, no mask.
 /// The packed `in_proj_weight` holds Q, K, V as row blocks; heads are contiguous D/heads-wide
 /// chunks of the feature axis (16 heads × 8 dims at D = 128: `dim_head` of the public config is
@@ -468,7 +436,7 @@ impl Block {
         drop: &mut Option<&mut dyn DropoutSource>,
     ) -> Result<Tensor> {
         let x = (x + self.attn.forward(x, p, drop)?)?;
-        let h = gelu(&self.fc1.forward(&self.ln.forward(&x)?)?)?;
+        let h = gelu(&self.fc1.forward(&self.ln.forward_differentiable(&x)?)?)?;
         let h = dropout(&h, p, drop)?;
         let h = dropout(&self.fc2.forward(&h)?, p, drop)?;
         x + h
@@ -478,7 +446,7 @@ impl Block {
     /// bias folded into the GELU kernel. `forward` stays the differentiable reference.
     pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
         let x = (x + self.attn.forward_inference(x)?)?;
-        let h = self.ln.forward_inference(&x)?;
+        let h = self.ln.forward(&x)?;
         let h = match self.fc1.bias() {
             Some(b) => bias_gelu_erf_inference(&matmul_wt(&h, self.fc1.weight())?, b)?,
             None => crate::models::ops::gelu_erf_inference(&self.fc1.forward(&h)?)?,
@@ -591,13 +559,13 @@ impl Predictor {
             for blk in &self.blocks {
                 h = blk.forward_inference(&h)?;
             }
-            let h = self.norm.forward_inference(&h)?;
+            let h = self.norm.forward(&h)?;
             return self.to_out.forward(&h)?.reshape((b, t, s, d));
         }
         for blk in &self.blocks {
             h = blk.forward(&h, p, &mut drop)?;
         }
-        let h = self.norm.forward(&h)?;
+        let h = self.norm.forward_differentiable(&h)?;
         self.to_out.forward(&h)?.reshape((b, t, s, d))
     }
 
@@ -707,7 +675,9 @@ impl Module for ActionEncoder {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match self {
             Self::Linear(l) => l.forward(x),
-            Self::Mlp { fc1, ln, fc2 } => fc2.forward(&gelu(&ln.forward(&fc1.forward(x)?)?)?),
+            Self::Mlp { fc1, ln, fc2 } => {
+                fc2.forward(&gelu(&ln.forward_differentiable(&fc1.forward(x)?)?)?)
+            }
         }
     }
 }

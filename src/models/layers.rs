@@ -30,6 +30,11 @@ impl LayerNorm {
             eps,
         })
     }
+    /// Through `layer_norm_slow`, built from primitive ops: the path for modules that are
+    /// fine-tuned, because candle's fused kernel passes no gradient (candle.md §0.1).
+    pub fn forward_differentiable(&self, x: &Tensor) -> Result<Tensor> {
+        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, self.eps as f32)
+    }
 }
 
 impl Module for LayerNorm {
