@@ -21,33 +21,19 @@ fn slots() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
         let root = tempfile::tempdir().unwrap().keep();
-        let (data, out) = (root.join("synth"), root.join("slots"));
-        let (ok, _, err) = run_ljepa(&[
-            "synth",
-            "--out",
-            data.to_str().unwrap(),
-            "--tasks",
-            "2",
-            "--demos",
-            "6",
-            "--min-steps",
-            "64",
-            "--max-steps",
-            "88",
-        ]);
-        assert!(ok, "synth failed: {err}");
-        let enc = root_path("fixtures/encoder/tiny/encoder_hf.safetensors");
-        let (ok, _, err) = run_ljepa(&[
-            "extract",
-            "--encoder",
-            enc.to_str().unwrap(),
-            "--data",
-            data.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ]);
-        assert!(ok, "extract failed: {err}");
-        out
+        synth_and_extract_tiny(
+            &root,
+            &[
+                "--tasks",
+                "2",
+                "--demos",
+                "6",
+                "--min-steps",
+                "64",
+                "--max-steps",
+                "88",
+            ],
+        )
     })
 }
 

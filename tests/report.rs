@@ -16,36 +16,21 @@ fn slots_dir() -> &'static PathBuf {
     DIR.get_or_init(|| {
         let base = std::env::temp_dir().join(format!("ljepa-report-test-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&base);
-        let (data, slots) = (base.join("data"), base.join("slots"));
-        let (ok, _, err) = run_ljepa(&[
-            "synth",
-            "--out",
-            data.to_str().unwrap(),
-            "--tasks",
-            "2",
-            "--demos",
-            "12",
-            "--min-steps",
-            "60",
-            "--max-steps",
-            "72",
-            "--seed",
-            "3",
-        ]);
-        assert!(ok, "{err}");
-        let enc = fixture_dir("tiny", "encoder").join("encoder_hf.safetensors");
-        let (ok, _, err) = run_ljepa(&[
-            "extract",
-            "--encoder",
-            enc.to_str().unwrap(),
-            "--data",
-            data.to_str().unwrap(),
-            "--out",
-            slots.to_str().unwrap(),
-            "--no-progress",
-        ]);
-        assert!(ok, "{err}");
-        slots
+        synth_and_extract_tiny(
+            &base,
+            &[
+                "--tasks",
+                "2",
+                "--demos",
+                "12",
+                "--min-steps",
+                "60",
+                "--max-steps",
+                "72",
+                "--seed",
+                "3",
+            ],
+        )
     })
 }
 

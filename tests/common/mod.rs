@@ -69,3 +69,26 @@ pub fn run_ljepa(args: &[&str]) -> (bool, String, String) {
         String::from_utf8_lossy(&out.stderr).into_owned(),
     )
 }
+
+/// `ljepa synth` then `ljepa extract` with the tiny encoder into `base/{data,slots}`; returns the
+/// slots folder. `synth_args` are the synth options (tasks, demos, lengths, seed).
+pub fn synth_and_extract_tiny(base: &Path, synth_args: &[&str]) -> PathBuf {
+    let (data, slots) = (base.join("data"), base.join("slots"));
+    let mut args = vec!["synth", "--out", data.to_str().unwrap()];
+    args.extend_from_slice(synth_args);
+    let (ok, _, err) = run_ljepa(&args);
+    assert!(ok, "synth failed: {err}");
+    let enc = fixture_dir("tiny", "encoder").join("encoder_hf.safetensors");
+    let (ok, _, err) = run_ljepa(&[
+        "extract",
+        "--encoder",
+        enc.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        slots.to_str().unwrap(),
+        "--no-progress",
+    ]);
+    assert!(ok, "extract failed: {err}");
+    slots
+}
