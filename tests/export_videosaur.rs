@@ -183,26 +183,13 @@ fn truncated_and_missing_checkpoints_are_refused() {
 #[test]
 fn wrong_image_size_for_the_decoder_is_refused() {
     let dir = tempfile::tempdir().unwrap();
-    let o = Command::new(python())
-        .arg(root().join("export/export_videosaur.py"))
-        .arg(fixture_dir("tiny", "encoder").join("videosaur_hf.ckpt"))
-        .arg(dir.path().join("enc.safetensors"))
-        .args([
-            "--image-size",
-            "40",
-            "--num-slots",
-            "3",
-            "--backbone-heads",
-            "2",
-            "--predictor-heads",
-            "2",
-            "--decoder-heads",
-            "2",
-        ])
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(2), "{err}");
+    // argparse keeps the last value, so this overrides the helper's --image-size 32
+    let (code, _, err) = export(
+        &fixture_dir("tiny", "encoder").join("videosaur_hf.ckpt"),
+        &dir.path().join("enc.safetensors"),
+        &["--image-size", "40"],
+    );
+    assert_eq!(code, 2, "{err}");
     assert!(
         err.contains("pos_emb has 64 positions") && err.contains("100 patches"),
         "{err}"
