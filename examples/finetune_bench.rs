@@ -22,6 +22,7 @@ use libero_jepa::train::rng::TrainRng;
 use libero_jepa::util::seeded_normal;
 
 fn main() -> Result<()> {
+    libero_jepa::models::ops::keep_freed_memory();
     let a: Vec<String> = std::env::args().collect();
     let path = a
         .get(1)

@@ -22,6 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
 use super::ops::{bias_gelu_erf_inference, matmul_wt, packed_attention_inference};
+use super::train_ops;
 use crate::checkpoint::{kind, LjepaFile};
 
 // ------------------------------------------------------------------------------------------------
@@ -275,6 +276,15 @@ pub fn sample_mask(cfg: &CjepaConfig, rng: &mut ChaCha8Rng) -> Vec<usize> {
 /// the FFN output [B,L,D].
 pub trait DropoutSource {
     fn keep_mask(&mut self, shape: &[usize], p: f64, device: &Device) -> Result<Tensor>;
+
+    /// The same mask as flat values (row-major), for the fused training kernels.
+    fn keep_mask_values(&mut self, shape: &[usize], p: f64) -> Result<Vec<u8>> {
+        // masks given as floats (fixtures) are 0/1 too
+        self.keep_mask(shape, p, &Device::Cpu)?
+            .ne(0f64)?
+            .flatten_all()?
+            .to_vec1::<u8>()
+    }
 }
 
 /// Bernoulli keep masks from a seeded ChaCha8 stream (candle's own RNG cannot be seeded). The
@@ -294,11 +304,14 @@ impl SeededDropout {
 
 impl DropoutSource for SeededDropout {
     fn keep_mask(&mut self, shape: &[usize], p: f64, device: &Device) -> Result<Tensor> {
+        Tensor::from_vec(self.keep_mask_values(shape, p)?, shape, device)
+    }
+
+    fn keep_mask_values(&mut self, shape: &[usize], p: f64) -> Result<Vec<u8>> {
         let n: usize = shape.iter().product();
-        let v: Vec<u8> = (0..n)
+        Ok((0..n)
             .map(|_| (self.rng.random::<f64>() >= p) as u8)
-            .collect();
-        Tensor::from_vec(v, shape, device)
+            .collect())
     }
 }
 
@@ -320,6 +333,55 @@ impl DropoutSource for FixedDropout {
             );
         }
         Ok(m)
+    }
+}
+
+/// The next keep mask as flat values when dropout is on (the fused kernels take them so).
+fn next_keep(
+    shape: &[usize],
+    p: f64,
+    src: &mut Option<&mut dyn DropoutSource>,
+) -> Result<Option<Vec<u8>>> {
+    match src {
+        Some(s) if p > 0.0 => Ok(Some(s.keep_mask_values(shape, p)?)),
+        _ => Ok(None),
+    }
+}
+
+/// An `nn.Linear` for the differentiable forward. On CPU (f32/f64) the matmul runs as one 2-D
+/// GEMM over all rows and the bias, the activation (`gelu`) and the dropout (`keep`, scaled by
+/// 1/(1-p)) as one fused op with its own backward (train_ops.rs); candle's `Linear` on a 3-D
+/// input broadcasts the weight to [B, out, in], so its backward builds a weight gradient per
+/// sample and then sums them. Elsewhere: candle's ops.
+pub(crate) fn linear_train(
+    x: &Tensor,
+    lin: &Linear,
+    gelu_act: bool,
+    keep: Option<Vec<u8>>,
+    p: f64,
+) -> Result<Tensor> {
+    if train_ops::supported(x) {
+        let y = matmul_wt(x, lin.weight())?;
+        let zero;
+        let bias = match lin.bias() {
+            Some(b) => b,
+            None => {
+                zero = Tensor::zeros(lin.weight().dim(0)?, x.dtype(), x.device())?;
+                &zero
+            }
+        };
+        return train_ops::bias_act(&y, bias, gelu_act, keep, 1.0 / (1.0 - p));
+    }
+    let y = lin.forward(x)?;
+    let y = if gelu_act { gelu(&y)? } else { y };
+    match keep {
+        Some(k) => {
+            let m = Tensor::from_vec(k, y.dims(), y.device())?
+                .to_dtype(y.dtype())?
+                .affine(1.0 / (1.0 - p), 0.0)?;
+            y * m
+        }
+        None => Ok(y),
     }
 }
 
@@ -371,6 +433,14 @@ impl SelfAttention {
     ) -> Result<Tensor> {
         let (b, n, d) = x.dims3()?;
         let hd = d / self.heads;
+        if train_ops::supported(x) {
+            // fused: softmax, dropout and the head split/merge in one op with its own backward
+            let qkv = linear_train(x, &self.in_proj, false, None, 0.0)?;
+            let keep = next_keep(&[b, self.heads, n, n], p, drop)?;
+            let scale = 1.0 / (hd as f64).sqrt();
+            let o = train_ops::attention(&qkv, self.heads, scale, keep, 1.0 / (1.0 - p))?;
+            return linear_train(&o, &self.out_proj, false, None, 0.0);
+        }
         let qkv = self.in_proj.forward(x)?;
         let split = |i: usize| -> Result<Tensor> {
             qkv.narrow(D::Minus1, i * d, d)?
@@ -436,6 +506,14 @@ impl Block {
         drop: &mut Option<&mut dyn DropoutSource>,
     ) -> Result<Tensor> {
         let x = (x + self.attn.forward(x, p, drop)?)?;
+        if train_ops::supported(&x) {
+            let (b, n, _) = x.dims3()?;
+            let h = self.ln.forward_differentiable(&x)?;
+            let keep = next_keep(&[b, n, self.fc1.weight().dim(0)?], p, drop)?;
+            let h = linear_train(&h, &self.fc1, true, keep, p)?;
+            let keep = next_keep(&[b, n, self.fc2.weight().dim(0)?], p, drop)?;
+            return x + linear_train(&h, &self.fc2, false, keep, p)?;
+        }
         let h = gelu(&self.fc1.forward(&self.ln.forward_differentiable(&x)?)?)?;
         let h = dropout(&h, p, drop)?;
         let h = dropout(&self.fc2.forward(&h)?, p, drop)?;
@@ -519,7 +597,12 @@ impl Predictor {
         let pe = self.time_pos_embed.narrow(1, pe_start, t)?; // [1,T',1,D]
                                                               // Identity anchor: every token's query carries id_projector of its value in frame 0 of
                                                               // the window (the oldest frame), proprio and action tokens included.
-        let anchor = self.id_projector.forward(&x.narrow(1, 0, 1)?)?; // [B,1,S,D]
+        let first = x.narrow(1, 0, 1)?;
+        let anchor = if fast {
+            self.id_projector.forward(&first)?
+        } else {
+            linear_train(&first, &self.id_projector, false, None, 0.0)?
+        }; // [B,1,S,D]
         let query = self
             .mask_token
             .reshape((1, 1, 1, d))?
@@ -566,7 +649,7 @@ impl Predictor {
             h = blk.forward(&h, p, &mut drop)?;
         }
         let h = self.norm.forward_differentiable(&h)?;
-        self.to_out.forward(&h)?.reshape((b, t, s, d))
+        linear_train(&h, &self.to_out, false, None, 0.0)?.reshape((b, t, s, d))
     }
 
     /// Inference (cjepa.md §1.5): no masking, dropout off. `x` [B,T',S,D] with 1 ≤ T' ≤ T_h; a

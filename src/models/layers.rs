@@ -30,9 +30,13 @@ impl LayerNorm {
             eps,
         })
     }
-    /// Through `layer_norm_slow`, built from primitive ops: the path for modules that are
-    /// fine-tuned, because candle's fused kernel passes no gradient (candle.md §0.1).
+    /// The path for modules that are fine-tuned, because candle's fused kernel passes no
+    /// gradient (candle.md §0.1): on CPU our fused LayerNorm with its own backward
+    /// (`train_ops::layer_norm`), elsewhere `layer_norm_slow`, built from primitive ops.
     pub fn forward_differentiable(&self, x: &Tensor) -> Result<Tensor> {
+        if super::train_ops::supported(x) {
+            return super::train_ops::layer_norm(x, &self.weight, &self.bias, self.eps);
+        }
         candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, self.eps as f32)
     }
 }

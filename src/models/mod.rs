@@ -4,4 +4,5 @@ pub mod cjepa;
 pub mod dinov2;
 pub mod layers;
 pub mod ops;
+pub mod train_ops;
 pub mod videosaur;

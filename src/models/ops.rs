@@ -45,14 +45,14 @@ fn gelu_f32(x: f32) -> f32 {
 /// Defines `$name(args)` that runs the `#[inline(always)]` body `$generic(args)` compiled with
 /// AVX-512 or AVX2+FMA when the CPU has them (checked once per call; the check is cached by std).
 macro_rules! simd_dispatch {
-    ($name:ident => $generic:ident ( $($arg:ident : $ty:ty),* )) => {
+    ($name:ident => $generic:ident $(::<$t:ty>)? ( $($arg:ident : $ty:ty),* )) => {
         fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
-                unsafe fn v4($($arg: $ty),*) { $generic($($arg),*) }
+                unsafe fn v4($($arg: $ty),*) { $generic $(::<$t>)? ($($arg),*) }
                 #[target_feature(enable = "avx2,fma")]
-                unsafe fn v3($($arg: $ty),*) { $generic($($arg),*) }
+                unsafe fn v3($($arg: $ty),*) { $generic $(::<$t>)? ($($arg),*) }
                 if std::is_x86_feature_detected!("avx512f")
                     && std::is_x86_feature_detected!("avx512vl")
                     && std::is_x86_feature_detected!("avx512dq")
@@ -66,10 +66,11 @@ macro_rules! simd_dispatch {
                     return unsafe { v3($($arg),*) };
                 }
             }
-            $generic($($arg),*)
+            $generic $(::<$t>)? ($($arg),*)
         }
     };
 }
+pub(crate) use simd_dispatch;
 
 /// e^x, branch-free so it vectorises (libm's `expf` is a scalar call; it was 5 % of the encoder's
 /// time inside candle's softmax). Cephes' single-precision scheme: x = n·ln2 + r with |r| ≤ ln2/2
