@@ -18,7 +18,6 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, ensure, Context, Result};
 use candle_core::{DType, Device, Tensor, Var};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use rand::Rng;
 use serde_json::json;
 
 use super::config::FinetuneConfig;
@@ -27,8 +26,8 @@ use super::eval::{plot_delta, EvalResult, EvalSet};
 use super::loss::{build, Draws, InverseDynamics, INV_PREFIX};
 use crate::checkpoint::{kind, LjepaFile};
 use crate::models::cjepa::{
-    expected_tensor_names, fixed_mask_indices, Cjepa, CjepaConfig, DropoutSource, MaskingConfig,
-    MaskingMode,
+    draw_keep_mask, expected_tensor_names, fixed_mask_indices, Cjepa, CjepaConfig, DropoutSource,
+    MaskingConfig, MaskingMode,
 };
 use crate::report::dataset::Manifest;
 use crate::train::metrics::{MetricsWriter, StepRecord};
@@ -62,10 +61,11 @@ impl DropoutSource for RngDropout<'_> {
         p: f64,
         device: &Device,
     ) -> candle_core::Result<Tensor> {
-        let n: usize = shape.iter().product();
-        let r = self.0.inner();
-        let v: Vec<u8> = (0..n).map(|_| (r.random::<f64>() >= p) as u8).collect();
-        Tensor::from_vec(v, shape, device)
+        Tensor::from_vec(self.keep_mask_values(shape, p)?, shape, device)
+    }
+
+    fn keep_mask_values(&mut self, shape: &[usize], p: f64) -> candle_core::Result<Vec<u8>> {
+        Ok(draw_keep_mask(self.0.inner(), shape.iter().product(), p))
     }
 }
 

@@ -16,7 +16,7 @@ use std::path::Path;
 use anyhow::{bail, ensure, Context};
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{Linear, Module, VarBuilder};
-use rand::{Rng, SeedableRng};
+use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -308,12 +308,38 @@ impl DropoutSource for SeededDropout {
     }
 
     fn keep_mask_values(&mut self, shape: &[usize], p: f64) -> Result<Vec<u8>> {
-        let n: usize = shape.iter().product();
-        Ok((0..n)
-            .map(|_| (self.rng.random::<f64>() >= p) as u8)
-            .collect())
+        Ok(draw_keep_mask(&mut self.rng, shape.iter().product(), p))
     }
 }
+
+/// Dropout keep values for `n` elements (1 = keep, with probability 1 − p) from one 64-bit draw
+/// of `rng`: element i is kept iff the high 32 bits of the i-th output of SplitMix64 seeded with
+/// that draw are ≥ p·2³². Counter-based, so the mask fills in parallel, vectorised, with the
+/// same values for any thread count (drawing every element from ChaCha, as f64s, was 9–11 % of a
+/// fine-tuning step).
+pub fn draw_keep_mask(rng: &mut ChaCha8Rng, n: usize, p: f64) -> Vec<u8> {
+    use rayon::prelude::*;
+    const CHUNK: usize = 1 << 16;
+    let seed = rng.next_u64();
+    let threshold = (p.clamp(0.0, 1.0) * 4_294_967_296.0).round() as u64;
+    let mut out = vec![0u8; n];
+    out.par_chunks_mut(CHUNK)
+        .enumerate()
+        .for_each(|(c, o)| fill_keep(o, seed, (c * CHUNK) as u64, threshold));
+    out
+}
+
+#[inline(always)]
+fn fill_keep_generic(o: &mut [u8], seed: u64, start: u64, threshold: u64) {
+    for (i, o) in o.iter_mut().enumerate() {
+        let mut z = seed.wrapping_add((start + i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        *o = ((z >> 32) >= threshold) as u8;
+    }
+}
+super::ops::simd_dispatch!(fill_keep => fill_keep_generic(o: &mut [u8], seed: u64, start: u64, threshold: u64));
 
 /// Given 0/1 keep masks, used in order (parity tests against PyTorch with the same masks).
 #[derive(Debug, Clone, Default)]
@@ -1051,4 +1077,36 @@ pub fn expected_tensor_names(cfg: &CjepaConfig) -> Vec<String> {
         wb(&mut v, "proprio_encoder.patch_embed");
     }
     v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keep_masks_have_the_right_rate_and_ignore_the_thread_count() {
+        let n = 1_000_003;
+        let draw = |threads: usize, p: f64| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| draw_keep_mask(&mut ChaCha8Rng::seed_from_u64(5), n, p))
+        };
+        for p in [0.1, 0.5] {
+            let m = draw(1, p);
+            assert_eq!(m, draw(4, p), "p {p}");
+            let kept = m.iter().map(|&k| k as f64).sum::<f64>() / n as f64;
+            // binomial standard deviation is < 5e-4 here
+            assert!((kept - (1.0 - p)).abs() < 3e-3, "p {p}: kept {kept}");
+        }
+        assert!(draw(2, 0.0).iter().all(|&k| k == 1));
+        assert!(draw(2, 1.0).iter().all(|&k| k == 0));
+        // successive masks from one stream differ
+        let mut r = ChaCha8Rng::seed_from_u64(5);
+        assert_ne!(
+            draw_keep_mask(&mut r, 4096, 0.5),
+            draw_keep_mask(&mut r, 4096, 0.5)
+        );
+    }
 }
