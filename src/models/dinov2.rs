@@ -10,7 +10,10 @@ use candle_nn::{Linear, Module, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
-use super::ops::gelu_erf_inference;
+use super::ops::{
+    add_bias_residual_inference, bias_gelu_erf_inference, gelu_erf_inference, matmul_wt,
+    softmax_last_dim_inference,
+};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Dinov2Config {
@@ -106,12 +109,26 @@ impl Dinov2Layer {
         let q = qkv.get(0)?.contiguous()?;
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
-        let att = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?;
+        let att = softmax_last_dim_inference(&q.matmul(&k.t()?)?)?;
         let o = att.matmul(&v)?.transpose(1, 2)?.reshape((m, n, d))?;
-        let x = (x + self.dense.forward(&o)?)?;
-        // exact (erf) GELU, as HF's "gelu", through the vectorised kernel (see ops.rs)
-        let h = gelu_erf_inference(&self.fc1.forward(&self.norm2.forward(&x)?)?)?;
-        x + self.fc2.forward(&h)?
+        let x = residual_linear(x, &o, &self.dense)?;
+        // exact (erf) GELU, as HF's "gelu", through the vectorised kernel with fc1's bias folded
+        // in (see ops.rs)
+        let h = self.norm2.forward(&x)?;
+        let h = match self.fc1.bias() {
+            Some(b) => bias_gelu_erf_inference(&matmul_wt(&h, self.fc1.weight())?, b)?,
+            None => gelu_erf_inference(&self.fc1.forward(&h)?)?,
+        };
+        residual_linear(&x, &h, &self.fc2)
+    }
+}
+
+/// `x + lin(h)`: one 2-D GEMM over all tokens, then the bias and the residual in one pass.
+fn residual_linear(x: &Tensor, h: &Tensor, lin: &Linear) -> Result<Tensor> {
+    let y = matmul_wt(h, lin.weight())?;
+    match lin.bias() {
+        Some(b) => add_bias_residual_inference(x, &y, b),
+        None => x + y,
     }
 }
 

@@ -1,4 +1,5 @@
-//! Fused kernels for the CPU inference hot paths, as candle custom ops (no backward: inference only).
+//! Fused kernels for the CPU inference hot paths, as candle custom ops (no backward: inference only;
+//! the training kernels, with their backward, are in train_ops.rs).
 //!
 //! Profiling the DINOv2 backbone showed ~17 % of the time in libm's scalar `erff` (exact GELU),
 //! so GELU gets a branch-free rational approximation of erf that the compiler vectorises. The
@@ -13,7 +14,9 @@
 //!
 //! Every op falls back to candle's own ops on other devices and dtypes (the CUDA build).
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
+};
 use rayon::prelude::*;
 
 /// erf(x) ≈ x·P(x²)/Q(x²) on x clamped to [−4, 4] (beyond that erf is ±1 in f32). The rational
@@ -333,6 +336,153 @@ pub fn packed_attention_inference(qkv: &Tensor, heads: usize, scale: f64) -> Res
     }
 }
 
+// ------------------------------------------------------------------------------------------------
+// DINOv2's attention pieces (head width 64: GEMM does the products, these do the glue)
+
+/// Row softmax: max and sum with eight accumulators (vectorised reductions), `exp_f32`.
+#[inline(always)]
+fn softmax_rows_generic(o: &mut [f32], i: &[f32], n: usize) {
+    for (o, x) in o.chunks_exact_mut(n).zip(i.chunks_exact(n)) {
+        let n8 = n / 8 * 8;
+        let mut m8 = [f32::NEG_INFINITY; 8];
+        for c in x[..n8].chunks_exact(8) {
+            for k in 0..8 {
+                m8[k] = if c[k] > m8[k] { c[k] } else { m8[k] };
+            }
+        }
+        let mut m = m8.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        for &v in &x[n8..] {
+            m = m.max(v);
+        }
+        let mut s8 = [0f32; 8];
+        for (oc, xc) in o[..n8].chunks_exact_mut(8).zip(x[..n8].chunks_exact(8)) {
+            for k in 0..8 {
+                oc[k] = exp_f32(xc[k] - m);
+                s8[k] += oc[k];
+            }
+        }
+        let mut sum: f32 = s8.iter().sum();
+        for (o, &v) in o[n8..].iter_mut().zip(&x[n8..]) {
+            *o = exp_f32(v - m);
+            sum += *o;
+        }
+        let inv = 1.0 / sum;
+        for o in o.iter_mut() {
+            *o *= inv;
+        }
+    }
+}
+simd_dispatch!(softmax_rows => softmax_rows_generic(o: &mut [f32], i: &[f32], n: usize));
+
+struct SoftmaxLastDim;
+
+impl CustomOp1 for SoftmaxLastDim {
+    fn name(&self) -> &'static str {
+        "softmax-fast"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(data) = s else {
+            candle_core::bail!("softmax-fast: f32 only")
+        };
+        let Some((start, end)) = l.contiguous_offsets() else {
+            candle_core::bail!("softmax-fast: contiguous input only")
+        };
+        let n = *l.shape().dims().last().unwrap_or(&1);
+        let src = &data[start..end];
+        let mut out = vec![0f32; src.len()];
+        let rows = (1 << 14) / n.max(1) + 1;
+        out.par_chunks_mut(rows * n)
+            .zip(src.par_chunks(rows * n))
+            .for_each(|(o, i)| softmax_rows(o, i, n));
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+}
+
+/// Softmax over the last axis (inference only): f32 CPU through the vectorised kernel (candle's
+/// `softmax_last_dim` calls scalar `expf`: 8 % of the encoder's time), else candle's op.
+pub fn softmax_last_dim_inference(x: &Tensor) -> Result<Tensor> {
+    if x.device().is_cpu() && x.dtype() == DType::F32 {
+        x.contiguous()?.apply_op1_no_bwd(&SoftmaxLastDim)
+    } else {
+        candle_nn::ops::softmax_last_dim(x)
+    }
+}
+
+struct AddBiasResidual;
+
+impl CustomOp3 for AddBiasResidual {
+    fn name(&self) -> &'static str {
+        "add-bias-residual"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(x), CpuStorage::F32(y), CpuStorage::F32(b)) = (s1, s2, s3) else {
+            candle_core::bail!("add-bias-residual: f32 only")
+        };
+        let (Some((xa, xb)), Some((ya, yb)), Some((ba, bb))) = (
+            l1.contiguous_offsets(),
+            l2.contiguous_offsets(),
+            l3.contiguous_offsets(),
+        ) else {
+            candle_core::bail!("add-bias-residual: contiguous inputs only")
+        };
+        let (x, y, b) = (&x[xa..xb], &y[ya..yb], &b[ba..bb]);
+        if x.len() != y.len()
+            || x.len() % b.len() != 0
+            || l1.shape().dims().last() != Some(&b.len())
+        {
+            candle_core::bail!(
+                "add-bias-residual: shapes {:?} {:?} {:?}",
+                l1.shape(),
+                l2.shape(),
+                l3.shape()
+            );
+        }
+        let n = b.len();
+        let chunk = ((1 << 14) / n + 1) * n;
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(chunk)
+            .zip(x.par_chunks(chunk).zip(y.par_chunks(chunk)))
+            .for_each(|(o, (x, y))| add_bias_residual_rows(o, x, y, b));
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+#[inline(always)]
+fn add_bias_residual_rows_generic(o: &mut [f32], x: &[f32], y: &[f32], b: &[f32]) {
+    let n = b.len();
+    for ((o, x), y) in o
+        .chunks_exact_mut(n)
+        .zip(x.chunks_exact(n))
+        .zip(y.chunks_exact(n))
+    {
+        for (((o, &x), &y), &b) in o.iter_mut().zip(x).zip(y).zip(b) {
+            *o = x + (y + b);
+        }
+    }
+}
+simd_dispatch!(add_bias_residual_rows => add_bias_residual_rows_generic(o: &mut [f32], x: &[f32], y: &[f32], b: &[f32]));
+
+/// `x + (y + bias)` (a residual around an `nn.Linear` whose matmul gave `y`), one pass instead of
+/// candle's two broadcast adds. Inference only; f32 CPU fused, else candle's ops.
+pub fn add_bias_residual_inference(x: &Tensor, y: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    if x.device().is_cpu() && x.dtype() == DType::F32 && y.dtype() == DType::F32 {
+        x.contiguous()?
+            .apply_op3_no_bwd(&y.contiguous()?, &bias.contiguous()?, &AddBiasResidual)
+    } else {
+        x + y.broadcast_add(bias)?
+    }
+}
+
 /// `x·Wᵀ` for x [.., in] and W [out, in] (an nn.Linear without its bias), as one 2-D matmul.
 pub fn matmul_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     let dims = x.dims().to_vec();
@@ -461,6 +611,28 @@ mod tests {
             let d = max_abs(&a, &r);
             assert!(d < 2e-5, "b {b} l {l} heads {heads} hd {hd}: {d}");
         }
+    }
+
+    #[test]
+    fn fused_softmax_matches_candle() {
+        let dev = candle_core::Device::Cpu;
+        for shape in [vec![2, 6, 197, 197], vec![3, 5], vec![4, 1]] {
+            let x = (crate::util::seeded_normal(8, &shape, &dev).unwrap() * 4.0).unwrap();
+            let a = softmax_last_dim_inference(&x).unwrap();
+            let b = candle_nn::ops::softmax_last_dim(&x).unwrap();
+            assert!(max_abs(&a, &b) < 1e-6, "{shape:?}");
+        }
+    }
+
+    #[test]
+    fn fused_bias_residual_matches_candle() {
+        let dev = candle_core::Device::Cpu;
+        let x = crate::util::seeded_normal(9, &[3, 7, 40], &dev).unwrap();
+        let y = crate::util::seeded_normal(10, &[3, 7, 40], &dev).unwrap();
+        let b = crate::util::seeded_normal(11, &[40], &dev).unwrap();
+        let a = add_bias_residual_inference(&x, &y, &b).unwrap();
+        let r = (&x + y.broadcast_add(&b).unwrap()).unwrap();
+        assert_eq!(max_abs(&a, &r), 0.0);
     }
 
     #[test]
