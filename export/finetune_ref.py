@@ -6,8 +6,10 @@ the choices where the paper is loose), over the reference C-JEPA module of cjepa
 `model` a CJepaModel, `inv` the inverse-dynamics nn.Sequential or None, batch tensors [B,T,...]
 with T = T_h + T_p, `masked` the masked object slots, `perm` the contrastive derangement (sample
 b takes the actions of perm[b]), `loss` a dict: pred_loss ("hmse" | "mse"), contrastive,
-margin, inverse_dynamics. Dropout is off here (the model in eval mode): the dropout path of the
-training forward has its own parity test (tests/predictor_parity.rs).
+margin, inverse_dynamics. Dropout: `masks=None` is eval numerics; otherwise a list of 0/1 keep
+masks, 3·depth per predictor forward in the order the forward takes them (cjepa_ref
+`forward_masks`: attention [B,H,L,L], FFN hidden [B,L,mlp], FFN output [B,L,D] per block), the
+positive forward's first, then the contrastive negative's.
 """
 
 from __future__ import annotations
@@ -28,13 +30,19 @@ def hungarian_cols(fut: torch.Tensor, tgt: torch.Tensor):
     return cols
 
 
-def losses(model, inv, slots, actions, proprio, masked, perm, loss):
+def losses(model, inv, slots, actions, proprio, masked, perm, loss, masks=None):
     c = model.cfg
     th, tp, n = c.history, c.num_preds, c.num_slots
+    pending = None if masks is None else list(masks)
 
     def predict(tok):
         fa = tok[:, th:, -1] if c.fac else None
-        return model.predictor(tok[:, :th], masked, fa)
+        if pending is None:
+            return model.predictor(tok[:, :th], masked, fa)
+        mine = pending[:3 * c.depth]
+        del pending[:3 * c.depth]
+        assert len(mine) == 3 * c.depth, "too few dropout masks"
+        return model.predictor(tok[:, :th], masked, fa, masks=mine)
 
     tokens = model.tokens(slots, actions, proprio)
     pred = predict(tokens)
@@ -66,4 +74,5 @@ def losses(model, inv, slots, actions, proprio, masked, perm, loss):
         a_hat = inv(torch.cat([z_t, zbar - z_t], -1))
         terms["inv"] = ((a_hat - actions[:, th - 1]) ** 2).mean()
         total = total + loss["inverse_dynamics"] * terms["inv"]
+    assert not pending, "unused dropout masks"
     return total, terms

@@ -13,6 +13,8 @@ OUT/inv.safetensors        an inverse-dynamics head (inverse_dynamics.{0,2}.*, h
 OUT/<config>/inputs.safetensors  slots [B,T,N,D], actions [B,T,A], proprio [B,T,P] (float32
                            values), masked [k], perm [B] (the contrastive derangement)
 OUT/<config>/grads.safetensors   float64: loss.<term>, loss.total, grad.<param> of the total
+OUT/<config>/dropout.safetensors the same batch with dropout on: dropmask.<i> (0/1 keep masks, in
+                           the order the forwards take them) and float64 loss.* / grad.* as above
 OUT/configs.json           each configuration's loss settings and FAC flag
 """
 
@@ -76,6 +78,20 @@ def inv_head(d: int, hidden: int, a: int, g: torch.Generator) -> torch.nn.Sequen
     return head
 
 
+def gradients(model, head, total, terms, loss_cfg, name) -> dict:
+    """Backward of `total`: loss.* values and grad.* of every parameter (float64)."""
+    total.backward()
+    grads = {"loss.total": total.detach()}
+    grads.update({f"loss.{k}": v.detach() for k, v in terms.items()})
+    for k, p in model.named_parameters():
+        assert p.grad is not None, f"{name}: no gradient for {k}"
+        grads[f"grad.{k}"] = p.grad.detach().clone()
+    if loss_cfg["inverse_dynamics"] > 0:
+        for k, p in head.named_parameters():
+            grads[f"grad.inverse_dynamics.{k}"] = p.grad.detach().clone()
+    return grads
+
+
 def make(size: str, out: Path, predictor: Path | None, seed: int) -> None:
     out.mkdir(parents=True, exist_ok=True)
     if size == "tiny":
@@ -93,7 +109,7 @@ def make(size: str, out: Path, predictor: Path | None, seed: int) -> None:
     head = head.double()
     b, t = BATCH[size], cfg.history + cfg.num_preds
     meta = {}
-    for name, (over, fac, mask) in CONFIGS.items():
+    for ci, (name, (over, fac, mask)) in enumerate(CONFIGS.items()):
         loss_cfg = {**BASE, **over}
         model.cfg.fac = fac
         model.predictor.cfg.fac = fac
@@ -136,24 +152,30 @@ def make(size: str, out: Path, predictor: Path | None, seed: int) -> None:
                 break
         else:
             raise RuntimeError(f"{name}: no inputs without near-tied matchings")
-        total.backward()
-        grads = {"loss.total": total.detach()}
-        grads.update({f"loss.{k}": v.detach() for k, v in terms.items()})
-        for k, p in model.named_parameters():
-            assert p.grad is not None, f"{name}: no gradient for {k}"
-            grads[f"grad.{k}"] = p.grad.detach().clone()
-        if loss_cfg["inverse_dynamics"] > 0:
-            for k, p in head.named_parameters():
-                grads[f"grad.inverse_dynamics.{k}"] = p.grad.detach().clone()
+        grads = gradients(model, head, total, terms, loss_cfg, name)
+        # the same batch with dropout on (its own generator: the inputs above stay as they were)
+        gd = torch.Generator().manual_seed(seed + 1000 + ci)
+        seq = (cfg.history + cfg.num_preds) * cfg.tokens_per_frame
+        shapes = [(b, cfg.heads, seq, seq), (b, seq, cfg.mlp_dim), (b, seq, d)] * cfg.depth
+        forwards = 2 if loss_cfg["contrastive"] > 0 else 1
+        masks = [(torch.rand(sh, generator=gd) >= cfg.dropout).double() for sh in shapes * forwards]
+        model.zero_grad()
+        head.zero_grad()
+        total_d, terms_d = losses(model, head, xd["slots"], xd["actions"], xd["proprio"], masked, perm, loss_cfg,
+                                  masks=masks)
+        drop = gradients(model, head, total_d, terms_d, loss_cfg, name)
+        drop.update({f"dropmask.{i}": m.float() for i, m in enumerate(masks)})
         sub = out / name
         sub.mkdir(exist_ok=True)
         save_file({**{k: v.contiguous() for k, v in x.items()},
                    "masked": torch.tensor(masked, dtype=torch.float32),
                    "perm": perm.float()}, str(sub / "inputs.safetensors"))
         save_file({k: v.contiguous().reshape(v.shape) for k, v in grads.items()}, str(sub / "grads.safetensors"))
+        save_file({k: v.contiguous().reshape(v.shape) for k, v in drop.items()}, str(sub / "dropout.safetensors"))
         meta[name] = {"loss": loss_cfg, "fac": fac}
         print(f"  {name}: " + ", ".join(f"{k} {v.item():.5f}" for k, v in terms.items())
-              + f", min matching gap {min(gaps):.2e}")
+              + f", min matching gap {min(gaps):.2e}; with dropout: "
+              + ", ".join(f"{k} {v.item():.5f}" for k, v in terms_d.items()))
     (out / "configs.json").write_text(json.dumps({"inv_hidden": INV_HIDDEN[size], "configs": meta}, indent=1) + "\n")
     print(f"finetune fixtures ({size}) written to {out}")
 

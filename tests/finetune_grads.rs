@@ -1,7 +1,8 @@
 //! Gradient parity of the fine-tuning losses with PyTorch (export/finetune_ref.py, float64
 //! autograd), one batch per loss configuration: H-MSE, MSE, contrastive, inverse dynamics, FAC,
-//! no masking (OC-JEPA). Relative L2 error per parameter's gradient ≤ 1e-4 in F64 (measured
-//! ~1e-12 on the tiny fixtures, ~1e-11 at full size), plus a looser F32 check. Full-size fixtures:
+//! no masking (OC-JEPA), each with dropout off (eval numerics) and on (the fixture's keep masks,
+//! fed in through `FixedDropout`). Relative L2 error per parameter's gradient ≤ 1e-4 in F64
+//! (measured ~1e-15 on the tiny fixtures, ~1e-13 at full size), plus a looser F32 check. Full-size fixtures:
 //! `python export/make_finetune_fixtures.py --size full --out fixtures/full/finetune
 //! --predictor weights/predictor_demo.safetensors`.
 
@@ -14,7 +15,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use common::*;
 use libero_jepa::checkpoint::LjepaFile;
 use libero_jepa::finetune::loss::{build, Batch, Draws, LossConfig, PredLoss};
-use libero_jepa::models::cjepa::CjepaConfig;
+use libero_jepa::models::cjepa::{CjepaConfig, DropoutSource, FixedDropout};
 
 const CONFIGS: [&str; 6] = [
     "hmse",
@@ -29,7 +30,8 @@ fn scalar(t: &Tensor) -> f64 {
     t.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
 }
 
-fn check(dir: &Path, name: &str, dtype: DType, tol: f64) -> f64 {
+/// Dropout off (`grads.safetensors`) or on (`dropout.safetensors`, masks included).
+fn check(dir: &Path, name: &str, dtype: DType, tol: f64, with_dropout: bool) -> f64 {
     let dev = Device::Cpu;
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("configs.json")).unwrap()).unwrap();
@@ -73,7 +75,24 @@ fn check(dir: &Path, name: &str, dtype: DType, tol: f64) -> f64 {
     )
     .unwrap();
     let inp = load(&dir.join(name).join("inputs.safetensors"));
-    let want = load(&dir.join(name).join("grads.safetensors"));
+    let want = load(&dir.join(name).join(if with_dropout {
+        "dropout.safetensors"
+    } else {
+        "grads.safetensors"
+    }));
+    let mut drop = FixedDropout::default();
+    if with_dropout {
+        for i in 0.. {
+            match want.get(&format!("dropmask.{i}")) {
+                Some(m) => drop.masks.push_back(m.clone()),
+                None => break,
+            }
+        }
+        assert!(
+            !drop.masks.is_empty(),
+            "{name}: no dropout masks in the fixture"
+        );
+    }
     let ints = |k: &str| -> Vec<usize> {
         inp[k]
             .to_vec1::<f32>()
@@ -94,10 +113,11 @@ fn check(dir: &Path, name: &str, dtype: DType, tol: f64) -> f64 {
             Draws {
                 masked: ints("masked"),
                 perm: (loss.contrastive > 0.0).then(|| ints("perm")),
-                dropout: None,
+                dropout: with_dropout.then_some(&mut drop as &mut dyn DropoutSource),
             },
         )
         .unwrap();
+    assert!(drop.masks.is_empty(), "{name}: unused dropout masks");
     // the loss values themselves
     let mut terms = l.terms.clone();
     terms.push(("total".into(), l.total.clone()));
@@ -155,7 +175,7 @@ fn check(dir: &Path, name: &str, dtype: DType, tol: f64) -> f64 {
         "{name}: parameter count differs from torch"
     );
     eprintln!(
-        "{dtype:?} {name:17} {n_grads} gradients: worst relative error {:.3e} ({})",
+        "{dtype:?} {name:17} dropout {with_dropout:5} {n_grads} gradients: worst relative error {:.3e} ({})",
         worst.1, worst.0
     );
     worst.1
@@ -165,8 +185,10 @@ fn check(dir: &Path, name: &str, dtype: DType, tol: f64) -> f64 {
 fn tiny_finetune_gradients_match_pytorch() {
     let dir = root().join("fixtures/finetune/tiny");
     for name in CONFIGS {
-        check(&dir, name, DType::F64, 1e-9);
-        check(&dir, name, DType::F32, 1e-3);
+        for drop in [false, true] {
+            check(&dir, name, DType::F64, 1e-9, drop);
+            check(&dir, name, DType::F32, 1e-3, drop);
+        }
     }
 }
 
@@ -174,7 +196,9 @@ fn tiny_finetune_gradients_match_pytorch() {
 fn full_size_finetune_gradients_match_pytorch() {
     let dir = fixture_dir("full", "finetune");
     for name in CONFIGS {
-        check(&dir, name, DType::F64, 1e-4);
-        check(&dir, name, DType::F32, 5e-3);
+        for drop in [false, true] {
+            check(&dir, name, DType::F64, 1e-4, drop);
+            check(&dir, name, DType::F32, 5e-3, drop);
+        }
     }
 }
