@@ -11,11 +11,15 @@ build:
 demo-weights:
     test -f weights/videosaur_demo.safetensors -a -f weights/predictor_demo.safetensors || {{python}} export/make_demo_weights.py --out weights
 
-# the main job on the embedded demo data: synthetic LIBERO files -> slots -> the GT-Zero gap table
+# the main job on the embedded demo data: synthetic LIBERO files -> slots -> fine-tune the demo
+# predictor with v6b and v6e -> the GT-Zero gap table of the start and both runs (about 15 min on
+# 2 cores; a killed run picks up where it stopped: extract and finetune resume)
 demo: build demo-weights
     {{ljepa}} synth --out out/demo/libero --tasks 5 --demos 14 --min-steps 64 --max-steps 88 --seed 0
     {{ljepa}} extract --encoder weights/videosaur_demo.safetensors --data out/demo/libero --out out/demo/slots
-    {{ljepa}} report --slots out/demo/slots --predictor weights/predictor_demo.safetensors --horizons 1,3,5,10 --seed 0 --out out/demo/report
+    {{ljepa}} finetune --init weights/predictor_demo.safetensors --slots out/demo/slots --out out/demo/v6b --preset v6b --steps 200 --batch 8 --eval-every 50 --seed 0 --resume
+    {{ljepa}} finetune --init weights/predictor_demo.safetensors --slots out/demo/slots --out out/demo/v6e --preset v6e --steps 200 --batch 8 --eval-every 50 --seed 0 --resume
+    {{ljepa}} report --slots out/demo/slots --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --horizons 1,3,5,10 --seed 0 --out out/demo/report
 
 # fine-tuning on the demo data, small: the tiny encoder's slots, a tiny predictor, v6b and v6e for
 # 300 steps each, then both in one report with the untrained start (about a minute)

@@ -131,4 +131,16 @@ fn main() {
                 .unwrap();
         });
     }
+
+    if want("finetune_step_b64_v6e") {
+        let mut step = libero_jepa::finetune::bench::BenchStep::new(
+            &root.join("weights/predictor_demo.safetensors"),
+            64,
+            "v6e",
+        )
+        .unwrap();
+        measure("finetune_step_b64_v6e", 1, "steps/s", reps.min(3), || {
+            step.step().unwrap();
+        });
+    }
 }

@@ -57,6 +57,9 @@ def workloads(pcfg, vcfg):
         w[f"rollout_100x10_{c}"] = (100, "rollouts/s", 100 * rollout_flops(pcfg, pcfg["history"], 10))
     w["cem_300x5_gt"] = (300, "rollouts/s", 300 * rollout_flops(pcfg, 1, 5))
     w["encode_16_frames"] = (16, "frames/s", 16 * dinov2_flops(vcfg["backbone"], vcfg["image_size"]))
+    # a v6e step: two training forwards (positive, contrastive negative) over T_h + T_p frames,
+    # each with a backward of twice its matmul FLOPs
+    w["finetune_step_b64_v6e"] = (1, "steps/s", 64 * 2 * 3 * predictor_flops(pcfg, pcfg["history"]))
     return w
 
 
@@ -122,6 +125,9 @@ def run_torch(names, reps, threads):
             frames = torch.randn(1, 16, 3, vcfg.image_size, vcfg.image_size)
             noise = torch.randn(1, vcfg.num_slots, vcfg.slot_dim)
             out["encode_16_frames"] = measure(lambda: enc(frames, noise), min(reps, 3))
+    if "finetune_step_b64_v6e" in names:
+        from bench_finetune import make_step
+        out["finetune_step_b64_v6e"] = measure(make_step(str(path), 64, "v6e"), min(reps, 3))
     return {k: {"wall_s": w, "cpu_s": c} for k, (w, c) in out.items()}
 
 

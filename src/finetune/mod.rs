@@ -2,6 +2,7 @@
 //! paper's contrastive action loss and its baselines (PROTOCOL §4), on the model-independent
 //! training infrastructure of [`crate::train`].
 
+pub mod bench;
 pub mod config;
 pub mod data;
 pub mod eval;

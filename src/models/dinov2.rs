@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use super::layers::{linear, LayerNorm};
 use super::ops::{
     add_bias_residual_inference, bias_gelu_erf_inference, gelu_erf_inference, matmul_wt,
-    softmax_last_dim_inference,
+    softmax_last_dim_inference, split_heads_bias_inference,
 };
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -101,14 +101,17 @@ impl Dinov2Layer {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (m, n, d) = x.dims3()?;
         let hd = d / self.num_heads;
-        let qkv = self
-            .qkv
-            .forward(&self.norm1.forward(x)?)?
-            .reshape((m, n, 3, self.num_heads, hd))?
-            .permute((2, 0, 3, 1, 4))?;
-        let q = qkv.get(0)?.contiguous()?;
-        let k = qkv.get(1)?.contiguous()?;
-        let v = qkv.get(2)?.contiguous()?;
+        let y = matmul_wt(&self.norm1.forward(x)?, self.qkv.weight())?;
+        let [q, k, v] = match self.qkv.bias() {
+            Some(b) => split_heads_bias_inference(&y, b, self.num_heads)?,
+            None => {
+                let t = y
+                    .reshape((m, n, 3, self.num_heads, hd))?
+                    .permute((2, 0, 3, 1, 4))?
+                    .contiguous()?;
+                [t.get(0)?, t.get(1)?, t.get(2)?]
+            }
+        };
         let att = softmax_last_dim_inference(&q.matmul(&k.t()?)?)?;
         let o = att.matmul(&v)?.transpose(1, 2)?.reshape((m, n, d))?;
         let x = residual_linear(x, &o, &self.dense)?;

@@ -483,6 +483,72 @@ pub fn add_bias_residual_inference(x: &Tensor, y: &Tensor, bias: &Tensor) -> Res
     }
 }
 
+struct SplitHeadsBias {
+    heads: usize,
+}
+
+impl CustomOp2 for SplitHeadsBias {
+    fn name(&self) -> &'static str {
+        "split-heads-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(y), CpuStorage::F32(b)) = (s1, s2) else {
+            candle_core::bail!("split-heads-bias: f32 only")
+        };
+        let (Some((ya, yb)), Some((ba, bb))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
+            candle_core::bail!("split-heads-bias: contiguous inputs only")
+        };
+        let (m, n, d3) = l1.shape().dims3()?;
+        let (y, b) = (&y[ya..yb], &b[ba..bb]);
+        let h = self.heads;
+        if d3 % (3 * h) != 0 || b.len() != d3 {
+            candle_core::bail!("split-heads-bias: width {d3}, bias {}, {h} heads", b.len());
+        }
+        let hd = d3 / 3 / h;
+        // out[s][i][head][t][c] = y[i][t][s·D + head·hd + c] + b[s·D + head·hd + c]
+        let mut out = vec![0f32; y.len()];
+        out.par_chunks_mut(n * hd).enumerate().for_each(|(blk, o)| {
+            let head = blk % h;
+            let i = (blk / h) % m;
+            let s = blk / (h * m);
+            let col = s * h * hd + head * hd;
+            let bias = &b[col..col + hd];
+            for (t, o) in o.chunks_exact_mut(hd).enumerate() {
+                let src = &y[(i * n + t) * d3 + col..(i * n + t) * d3 + col + hd];
+                for ((o, &v), &bb) in o.iter_mut().zip(src).zip(bias) {
+                    *o = v + bb;
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((3, m, h, n, hd))))
+    }
+}
+
+/// q, k, v [B,H,L,hd] (contiguous) from a packed projection `y` [B,L,3D] *without* its bias and
+/// the bias [3D]: the bias add and the three head-split copies in one pass. Inference only; f32
+/// CPU fused, else candle's ops.
+pub fn split_heads_bias_inference(y: &Tensor, bias: &Tensor, heads: usize) -> Result<[Tensor; 3]> {
+    let (m, n, d3) = y.dims3()?;
+    let t = if y.device().is_cpu() && y.dtype() == DType::F32 {
+        y.contiguous()?
+            .apply_op2_no_bwd(&bias.contiguous()?, &SplitHeadsBias { heads })?
+    } else {
+        y.broadcast_add(bias)?
+            .reshape((m, n, 3, heads, d3 / 3 / heads))?
+            .permute((2, 0, 3, 1, 4))?
+            .contiguous()?
+    };
+    Ok([t.get(0)?, t.get(1)?, t.get(2)?])
+}
+
 /// `x·Wᵀ` for x [.., in] and W [out, in] (an nn.Linear without its bias), as one 2-D matmul.
 pub fn matmul_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     let dims = x.dims().to_vec();
@@ -633,6 +699,26 @@ mod tests {
         let a = add_bias_residual_inference(&x, &y, &b).unwrap();
         let r = (&x + y.broadcast_add(&b).unwrap()).unwrap();
         assert_eq!(max_abs(&a, &r), 0.0);
+    }
+
+    #[test]
+    fn fused_head_split_matches_candle() {
+        let dev = candle_core::Device::Cpu;
+        let (m, n, h, hd) = (2, 9, 3, 4);
+        let y = crate::util::seeded_normal(12, &[m, n, 3 * h * hd], &dev).unwrap();
+        let b = crate::util::seeded_normal(13, &[3 * h * hd], &dev).unwrap();
+        let got = split_heads_bias_inference(&y, &b, h).unwrap();
+        let r = y
+            .broadcast_add(&b)
+            .unwrap()
+            .reshape((m, n, 3, h, hd))
+            .unwrap()
+            .permute((2, 0, 3, 1, 4))
+            .unwrap();
+        for (i, g) in got.iter().enumerate() {
+            assert!(g.is_contiguous());
+            assert_eq!(max_abs(g, &r.get(i).unwrap().contiguous().unwrap()), 0.0);
+        }
     }
 
     #[test]
