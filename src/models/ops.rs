@@ -217,69 +217,81 @@ struct PackedAttention {
     scale: f32,
 }
 
-/// One sample. Everything is laid out with the query index i innermost (qᵀ [hd][L], logitsᵀ
-/// [L_k][L_q], oᵀ [hd][L]), so every loop, the softmax's max and sum included, is an element-wise
-/// sweep over queries that the compiler vectorises; row-wise reductions over keys would be serial
-/// (float sums are not reassociated) and a head width of 8 is too short a vector.
+/// One head of one sample, written transposed: `ot[c·l + i]` = output feature c of query i.
+/// Everything is laid out with the query index i innermost (qᵀ [hd][L], logitsᵀ [L_k][L_q],
+/// oᵀ [hd][L]), so every loop, the softmax's max and sum included, is an element-wise sweep over
+/// queries that the compiler vectorises; row-wise reductions over keys would be serial (float
+/// sums are not reassociated) and a head width of 8 is too short a vector.
 #[inline(always)]
-fn attention_sample_generic(qkv: &[f32], out: &mut [f32], l: usize, heads: usize, scale: f32) {
-    let d = out.len() / l;
+fn attention_head_generic(
+    qkv: &[f32],
+    ot: &mut [f32],
+    l: usize,
+    heads: usize,
+    h: usize,
+    scale: f32,
+) {
+    let d = qkv.len() / l / 3;
     let hd = d / heads;
     let mut qt = vec![0f32; hd * l];
     let mut st = vec![0f32; l * l];
-    let mut ot = vec![0f32; hd * l];
-    let mut m = vec![0f32; l];
+    let mut m = vec![f32::NEG_INFINITY; l];
     let mut sum = vec![0f32; l];
-    for h in 0..heads {
-        let (qo, ko, vo) = (h * hd, d + h * hd, 2 * d + h * hd);
-        for i in 0..l {
-            for c in 0..hd {
-                qt[c * l + i] = qkv[i * 3 * d + qo + c] * scale;
-            }
+    let (qo, ko, vo) = (h * hd, d + h * hd, 2 * d + h * hd);
+    for i in 0..l {
+        for c in 0..hd {
+            qt[c * l + i] = qkv[i * 3 * d + qo + c] * scale;
         }
-        // logitsᵀ[j][i] = Σ_c k[j][c] · q[i][c]
-        st.fill(0.0);
-        for j in 0..l {
-            let kj = &qkv[j * 3 * d + ko..j * 3 * d + ko + hd];
-            let row = &mut st[j * l..(j + 1) * l];
-            for (c, &k) in kj.iter().enumerate() {
-                for (s, &q) in row.iter_mut().zip(&qt[c * l..(c + 1) * l]) {
-                    *s += k * q;
-                }
-            }
-        }
-        m.fill(f32::NEG_INFINITY);
-        for row in st.chunks_exact(l) {
-            for (m, &x) in m.iter_mut().zip(row) {
-                *m = if x > *m { x } else { *m };
-            }
-        }
-        sum.fill(0.0);
-        for row in st.chunks_exact_mut(l) {
-            for ((x, &m), s) in row.iter_mut().zip(&m).zip(sum.iter_mut()) {
-                *x = exp_f32(*x - m);
-                *s += *x;
-            }
-        }
-        // oᵀ[c][i] = Σ_j v[j][c] · p[i][j]
-        ot.fill(0.0);
-        for (j, row) in st.chunks_exact(l).enumerate() {
-            let vj = &qkv[j * 3 * d + vo..j * 3 * d + vo + hd];
-            for (c, &v) in vj.iter().enumerate() {
-                for (o, &p) in ot[c * l..(c + 1) * l].iter_mut().zip(row) {
-                    *o += v * p;
-                }
-            }
-        }
-        for i in 0..l {
-            let inv = 1.0 / sum[i];
-            for c in 0..hd {
-                out[i * d + qo + c] = ot[c * l + i] * inv;
+    }
+    // logitsᵀ[j][i] = Σ_c k[j][c] · q[i][c]
+    for j in 0..l {
+        let kj = &qkv[j * 3 * d + ko..j * 3 * d + ko + hd];
+        let row = &mut st[j * l..(j + 1) * l];
+        for (c, &k) in kj.iter().enumerate() {
+            for (s, &q) in row.iter_mut().zip(&qt[c * l..(c + 1) * l]) {
+                *s += k * q;
             }
         }
     }
+    for row in st.chunks_exact(l) {
+        for (m, &x) in m.iter_mut().zip(row) {
+            *m = if x > *m { x } else { *m };
+        }
+    }
+    for row in st.chunks_exact_mut(l) {
+        for ((x, &m), s) in row.iter_mut().zip(&m).zip(sum.iter_mut()) {
+            *x = exp_f32(*x - m);
+            *s += *x;
+        }
+    }
+    // oᵀ[c][i] = Σ_j v[j][c] · p[i][j]
+    ot.fill(0.0);
+    for (j, row) in st.chunks_exact(l).enumerate() {
+        let vj = &qkv[j * 3 * d + vo..j * 3 * d + vo + hd];
+        for (c, &v) in vj.iter().enumerate() {
+            for (o, &p) in ot[c * l..(c + 1) * l].iter_mut().zip(row) {
+                *o += v * p;
+            }
+        }
+    }
+    for c in 0..hd {
+        for (o, &s) in ot[c * l..(c + 1) * l].iter_mut().zip(&sum) {
+            *o /= s;
+        }
+    }
 }
-simd_dispatch!(attention_sample => attention_sample_generic(qkv: &[f32], out: &mut [f32], l: usize, heads: usize, scale: f32));
+simd_dispatch!(attention_head => attention_head_generic(qkv: &[f32], ot: &mut [f32], l: usize, heads: usize, h: usize, scale: f32));
+
+/// Writes one head's transposed output into the merged-heads rows of its sample.
+fn scatter_head(ot: &[f32], out: &mut [f32], l: usize, heads: usize, h: usize) {
+    let d = out.len() / l;
+    let hd = d / heads;
+    for i in 0..l {
+        for c in 0..hd {
+            out[i * d + h * hd + c] = ot[c * l + i];
+        }
+    }
+}
 
 impl CustomOp1 for PackedAttention {
     fn name(&self) -> &'static str {
@@ -299,10 +311,36 @@ impl CustomOp1 for PackedAttention {
             candle_core::bail!("packed-attention: width {d3} is not 3 × heads × head_dim");
         }
         let src = &data[start..end];
+        let heads = self.heads;
+        let hd = d / heads;
         let mut out = vec![0f32; b * l * d];
-        out.par_chunks_mut(l * d)
-            .zip(src.par_chunks(l * d3))
-            .for_each(|(o, x)| attention_sample(x, o, l, self.heads, self.scale));
+        if b >= 2 * rayon::current_num_threads() {
+            // enough samples to keep every thread busy: one task per sample
+            out.par_chunks_mut(l * d)
+                .zip(src.par_chunks(l * d3))
+                .for_each(|(o, x)| {
+                    let mut ot = vec![0f32; hd * l];
+                    for h in 0..heads {
+                        attention_head(x, &mut ot, l, heads, h, self.scale);
+                        scatter_head(&ot, o, l, heads, h);
+                    }
+                });
+        } else {
+            // small batches (a batch-1 rollout): one task per (sample, head)
+            let per_head: Vec<Vec<f32>> = (0..b * heads)
+                .into_par_iter()
+                .map(|t| {
+                    let mut ot = vec![0f32; hd * l];
+                    let x = &src[(t / heads) * l * d3..(t / heads + 1) * l * d3];
+                    attention_head(x, &mut ot, l, heads, t % heads, self.scale);
+                    ot
+                })
+                .collect();
+            for (t, ot) in per_head.iter().enumerate() {
+                let o = &mut out[(t / heads) * l * d..(t / heads + 1) * l * d];
+                scatter_head(ot, o, l, heads, t % heads);
+            }
+        }
         Ok((CpuStorage::F32(out), Shape::from((b, l, d))))
     }
 }

@@ -250,7 +250,7 @@ fn sum<T: Real>(a: &[T]) -> T {
 
 /// The softmax probabilities of head `h` of one sample, transposed: `pt[j·l + i]` = P(query i →
 /// key j), with `qt[c·l + i]` = q[i][c]·scale filled on the way. Query-innermost, as in the
-/// inference kernel (`ops::attention_sample_generic`), so every loop vectorises over queries.
+/// inference kernel (`ops::attention_head_generic`), so every loop vectorises over queries.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn head_probabilities<T: Real>(
