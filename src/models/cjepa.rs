@@ -21,7 +21,10 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
-use super::ops::{bias_gelu_erf_inference, matmul_wt, packed_attention_inference};
+use super::ops::{
+    bias_gelu_erf_inference, linear_inference, matmul_wt, matmul_wt_inference,
+    packed_attention_inference, residual_linear_inference,
+};
 use super::train_ops;
 use crate::checkpoint::{kind, LjepaFile};
 
@@ -376,9 +379,9 @@ fn next_keep(
 
 /// An `nn.Linear` for the differentiable forward. On CPU (f32/f64) the matmul runs as one 2-D
 /// GEMM over all rows and the bias, the activation (`gelu`) and the dropout (`keep`, scaled by
-/// 1/(1-p)) as one fused op with its own backward (train_ops.rs); candle's `Linear` on a 3-D
-/// input broadcasts the weight to [B, out, in], so its backward builds a weight gradient per
-/// sample and then sums them. Elsewhere: candle's ops.
+/// 1/(1-p)) as one fused op with its own backward (train_ops.rs), instead of a broadcast add
+/// (whose backward is a strided reduction), an activation and a mask multiply, each a graph node
+/// with its own zero-filled gradient. Elsewhere: candle's ops.
 pub(crate) fn linear_train(
     x: &Tensor,
     lin: &Linear,
@@ -488,8 +491,18 @@ impl SelfAttention {
     pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
         let d = x.dim(D::Minus1)?;
         let scale = 1.0 / ((d / self.heads) as f64).sqrt();
-        let o = packed_attention_inference(&self.in_proj.forward(x)?, self.heads, scale)?;
-        self.out_proj.forward(&o)
+        let o =
+            packed_attention_inference(&linear_inference(x, &self.in_proj)?, self.heads, scale)?;
+        linear_inference(&o, &self.out_proj)
+    }
+
+    /// `x + self(x)` for inference, the output projection's bias and the residual in one pass.
+    fn residual_inference(&self, x: &Tensor) -> Result<Tensor> {
+        let d = x.dim(D::Minus1)?;
+        let scale = 1.0 / ((d / self.heads) as f64).sqrt();
+        let o =
+            packed_attention_inference(&linear_inference(x, &self.in_proj)?, self.heads, scale)?;
+        residual_linear_inference(x, &o, &self.out_proj)
     }
 }
 
@@ -549,13 +562,13 @@ impl Block {
     /// Inference only (no dropout, no backward): fused LayerNorm, fused attention, and fc1's
     /// bias folded into the GELU kernel. `forward` stays the differentiable reference.
     pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
-        let x = (x + self.attn.forward_inference(x)?)?;
+        let x = self.attn.residual_inference(&x.contiguous()?)?;
         let h = self.ln.forward(&x)?;
         let h = match self.fc1.bias() {
-            Some(b) => bias_gelu_erf_inference(&matmul_wt(&h, self.fc1.weight())?, b)?,
+            Some(b) => bias_gelu_erf_inference(&matmul_wt_inference(&h, self.fc1.weight())?, b)?,
             None => crate::models::ops::gelu_erf_inference(&self.fc1.forward(&h)?)?,
         };
-        x + self.fc2.forward(&h)?
+        residual_linear_inference(&x, &h, &self.fc2)
     }
 }
 

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
 use super::ops::{
-    add_bias_residual_inference, bias_gelu_erf_inference, gelu_erf_inference, matmul_wt,
+    bias_gelu_erf_inference, gelu_erf_inference, matmul_wt_inference, residual_linear_inference,
     softmax_last_dim_inference, split_heads_bias_inference,
 };
 
@@ -101,7 +101,7 @@ impl Dinov2Layer {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (m, n, d) = x.dims3()?;
         let hd = d / self.num_heads;
-        let y = matmul_wt(&self.norm1.forward(x)?, self.qkv.weight())?;
+        let y = matmul_wt_inference(&self.norm1.forward(x)?, self.qkv.weight())?;
         let [q, k, v] = match self.qkv.bias() {
             Some(b) => split_heads_bias_inference(&y, b, self.num_heads)?,
             None => {
@@ -114,24 +114,15 @@ impl Dinov2Layer {
         };
         let att = softmax_last_dim_inference(&q.matmul(&k.t()?)?)?;
         let o = att.matmul(&v)?.transpose(1, 2)?.reshape((m, n, d))?;
-        let x = residual_linear(x, &o, &self.dense)?;
+        let x = residual_linear_inference(x, &o, &self.dense)?;
         // exact (erf) GELU, as HF's "gelu", through the vectorised kernel with fc1's bias folded
         // in (see ops.rs)
         let h = self.norm2.forward(&x)?;
         let h = match self.fc1.bias() {
-            Some(b) => bias_gelu_erf_inference(&matmul_wt(&h, self.fc1.weight())?, b)?,
+            Some(b) => bias_gelu_erf_inference(&matmul_wt_inference(&h, self.fc1.weight())?, b)?,
             None => gelu_erf_inference(&self.fc1.forward(&h)?)?,
         };
-        residual_linear(&x, &h, &self.fc2)
-    }
-}
-
-/// `x + lin(h)`: one 2-D GEMM over all tokens, then the bias and the residual in one pass.
-fn residual_linear(x: &Tensor, h: &Tensor, lin: &Linear) -> Result<Tensor> {
-    let y = matmul_wt(h, lin.weight())?;
-    match lin.bias() {
-        Some(b) => add_bias_residual_inference(x, &y, b),
-        None => x + y,
+        residual_linear_inference(&x, &h, &self.fc2)
     }
 }
 

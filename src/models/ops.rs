@@ -137,7 +137,7 @@ impl CustomOp1 for GeluErf {
             candle_core::bail!("gelu-erf-fast: contiguous input only")
         };
         let src = &data[start..end];
-        let mut out = vec![0f32; src.len()];
+        let mut out = output_buffer(src.len());
         out.par_chunks_mut(1 << 14)
             .zip(src.par_chunks(1 << 14))
             .for_each(|(o, i)| {
@@ -189,7 +189,7 @@ impl CustomOp2 for BiasGelu {
             );
         }
         let rows = (1usize << 14).div_ceil(m).max(1) * m;
-        let mut out = vec![0f32; x.len()];
+        let mut out = output_buffer(x.len());
         out.par_chunks_mut(rows)
             .zip(x.par_chunks(rows))
             .for_each(|(o, i)| bias_gelu_rows(o, i, bias));
@@ -313,7 +313,7 @@ impl CustomOp1 for PackedAttention {
         let src = &data[start..end];
         let heads = self.heads;
         let hd = d / heads;
-        let mut out = vec![0f32; b * l * d];
+        let mut out = output_buffer(b * l * d);
         if b >= 2 * rayon::current_num_threads() {
             // enough samples to keep every thread busy: one task per sample
             out.par_chunks_mut(l * d)
@@ -428,7 +428,7 @@ impl CustomOp1 for SoftmaxLastDim {
         };
         let n = *l.shape().dims().last().unwrap_or(&1);
         let src = &data[start..end];
-        let mut out = vec![0f32; src.len()];
+        let mut out = output_buffer(src.len());
         let rows = (1 << 14) / n.max(1) + 1;
         out.par_chunks_mut(rows * n)
             .zip(src.par_chunks(rows * n))
@@ -487,7 +487,7 @@ impl CustomOp3 for AddBiasResidual {
         }
         let n = b.len();
         let chunk = ((1 << 14) / n + 1) * n;
-        let mut out = vec![0f32; x.len()];
+        let mut out = output_buffer(x.len());
         out.par_chunks_mut(chunk)
             .zip(x.par_chunks(chunk).zip(y.par_chunks(chunk)))
             .for_each(|(o, (x, y))| add_bias_residual_rows(o, x, y, b));
@@ -552,7 +552,7 @@ impl CustomOp2 for SplitHeadsBias {
         }
         let hd = d3 / 3 / h;
         // out[s][i][head][t][c] = y[i][t][s·D + head·hd + c] + b[s·D + head·hd + c]
-        let mut out = vec![0f32; y.len()];
+        let mut out = output_buffer(y.len());
         out.par_chunks_mut(n * hd).enumerate().for_each(|(blk, o)| {
             let head = blk % h;
             let i = (blk / h) % m;
@@ -585,6 +585,128 @@ pub fn split_heads_bias_inference(y: &Tensor, bias: &Tensor, heads: usize) -> Re
             .contiguous()?
     };
     Ok([t.get(0)?, t.get(1)?, t.get(2)?])
+}
+
+/// An output buffer that the kernel overwrites completely before anything reads it: a zeroed
+/// `vec!` costs a `memset` pass (7 % of an encode, with candle's own zero-filled matmul outputs).
+fn output_buffer(n: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(n);
+    // SAFETY: f32 has no invalid bit patterns, and every caller writes all n elements before
+    // the buffer is read or returned.
+    #[allow(clippy::uninit_vec)]
+    unsafe {
+        v.set_len(n)
+    };
+    v
+}
+
+/// `x·Wᵀ` for a contiguous x [R, K] and W [N, K] straight through `gemm` into a fresh buffer
+/// (candle's matmul zero-fills its output first).
+struct GemmWt;
+
+impl CustomOp2 for GemmWt {
+    fn name(&self) -> &'static str {
+        "gemm-wt"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(x), CpuStorage::F32(w)) = (s1, s2) else {
+            candle_core::bail!("gemm-wt: f32 only")
+        };
+        let (Some((xa, xb)), Some((wa, wb))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
+            candle_core::bail!("gemm-wt: contiguous inputs only")
+        };
+        let (m, k) = l1.shape().dims2()?;
+        let (n, k2) = l2.shape().dims2()?;
+        if k != k2 {
+            candle_core::bail!(
+                "gemm-wt: x {:?} and W {:?} do not chain",
+                l1.shape(),
+                l2.shape()
+            );
+        }
+        let (x, w) = (&x[xa..xb], &w[wa..wb]);
+        let mut out = output_buffer(m * n);
+        let threads = rayon::current_num_threads();
+        let par = if threads > 1 {
+            gemm::Parallelism::Rayon(threads)
+        } else {
+            gemm::Parallelism::None
+        };
+        // SAFETY: the pointers cover m·k, n·k and m·n f32 values with the strides given; the
+        // destination is not read (read_dst false), so its contents do not matter.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                out.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                x.as_ptr(),
+                1,
+                k as isize,
+                w.as_ptr(),
+                k as isize,
+                1,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                par,
+            )
+        };
+        Ok((CpuStorage::F32(out), Shape::from((m, n))))
+    }
+}
+
+/// [`matmul_wt`] for inference: f32 CPU through [`GemmWt`] (no zero fill), else candle's matmul.
+pub fn matmul_wt_inference(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    if !(x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32) {
+        return matmul_wt(x, w);
+    }
+    let dims = x.dims().to_vec();
+    let k = dims[dims.len() - 1];
+    let rows: usize = dims[..dims.len() - 1].iter().product();
+    let y = x
+        .contiguous()?
+        .reshape((rows, k))?
+        .apply_op2_no_bwd(&w.contiguous()?, &GemmWt)?;
+    let mut out = dims;
+    *out.last_mut().unwrap() = w.dim(0)?;
+    y.reshape(out)
+}
+
+/// `x + lin(h)` for inference: one 2-D GEMM over all rows, then the bias and the residual in one
+/// pass.
+pub fn residual_linear_inference(
+    x: &Tensor,
+    h: &Tensor,
+    lin: &candle_nn::Linear,
+) -> Result<Tensor> {
+    let y = matmul_wt_inference(h, lin.weight())?;
+    match lin.bias() {
+        Some(b) => add_bias_residual_inference(x, &y, b),
+        None => x + y,
+    }
+}
+
+/// `lin(x)` for inference through [`matmul_wt_inference`].
+pub fn linear_inference(x: &Tensor, lin: &candle_nn::Linear) -> Result<Tensor> {
+    let y = matmul_wt_inference(x, lin.weight())?;
+    match lin.bias() {
+        Some(b) => y.broadcast_add(b),
+        None => Ok(y),
+    }
 }
 
 /// `x·Wᵀ` for x [.., in] and W [out, in] (an nn.Linear without its bias), as one 2-D matmul.
@@ -765,7 +887,10 @@ mod tests {
         let x = crate::util::seeded_normal(6, &[2, 3, 16], &dev).unwrap();
         let w = crate::util::seeded_normal(7, &[24, 16], &dev).unwrap();
         let a = matmul_wt(&x, &w).unwrap();
+        let c = matmul_wt_inference(&x, &w).unwrap();
         let b = candle_nn::Linear::new(w, None).forward(&x).unwrap();
         assert!(max_abs(&a, &b) < 1e-6);
+        assert_eq!(c.dims(), b.dims());
+        assert!(max_abs(&c, &b) < 1e-6);
     }
 }
