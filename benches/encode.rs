@@ -7,14 +7,7 @@ use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
 use libero_jepa::util::seeded_normal;
 
 fn encoder() -> VideoSaur {
-    libero_jepa::models::ops::keep_freed_memory();
-    let path =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/videosaur_demo.safetensors");
-    assert!(
-        path.exists(),
-        "{} is missing: run `just demo-weights`",
-        path.display()
-    );
+    let path = libero_jepa::util::demo_weights("videosaur_demo.safetensors");
     VideoSaur::load(&path, &Device::Cpu).unwrap()
 }
 

@@ -8,14 +8,7 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use libero_jepa::finetune::bench::BenchStep;
 
 fn bench_finetune(cr: &mut Criterion) {
-    libero_jepa::models::ops::keep_freed_memory();
-    let path =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/predictor_demo.safetensors");
-    assert!(
-        path.exists(),
-        "{} is missing: run `just demo-weights`",
-        path.display()
-    );
+    let path = libero_jepa::util::demo_weights("predictor_demo.safetensors");
     let mut g = cr.benchmark_group("finetune_step");
     g.sample_size(10)
         .warm_up_time(std::time::Duration::from_secs(1))

@@ -13,14 +13,7 @@ use libero_jepa::models::cjepa::Cjepa;
 use libero_jepa::util::seeded_normal;
 
 fn model() -> Cjepa {
-    libero_jepa::models::ops::keep_freed_memory();
-    let path =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/predictor_demo.safetensors");
-    assert!(
-        path.exists(),
-        "{} is missing: run `just demo-weights`",
-        path.display()
-    );
+    let path = libero_jepa::util::demo_weights("predictor_demo.safetensors");
     Cjepa::load(&path, &Device::Cpu).unwrap()
 }
 

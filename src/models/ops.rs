@@ -100,6 +100,17 @@ pub fn exp_f32(x: f32) -> f32 {
     y * f32::from_bits(bits as u32)
 }
 
+/// The values of a contiguous f32 CPU input of the op `op` (every op here is f32, contiguous).
+fn f32_contiguous<'a>(op: &str, s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
+    let CpuStorage::F32(data) = s else {
+        candle_core::bail!("{op}: f32 only")
+    };
+    let Some((start, end)) = l.contiguous_offsets() else {
+        candle_core::bail!("{op}: contiguous input only")
+    };
+    Ok(&data[start..end])
+}
+
 #[inline(always)]
 fn gelu_slice_generic(o: &mut [f32], i: &[f32]) {
     for (o, &x) in o.iter_mut().zip(i) {
@@ -130,13 +141,8 @@ impl CustomOp1 for GeluErf {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(data) = s else {
-            candle_core::bail!("gelu-erf-fast: f32 only")
-        };
-        let Some((start, end)) = l.contiguous_offsets() else {
-            candle_core::bail!("gelu-erf-fast: contiguous input only")
-        };
-        let src = &data[start..end];
+        let data = f32_contiguous("gelu-erf-fast", s, l)?;
+        let src = data;
         let mut out = output_buffer(src.len());
         out.par_chunks_mut(1 << 14)
             .zip(src.par_chunks(1 << 14))
@@ -173,14 +179,8 @@ impl CustomOp2 for BiasGelu {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(x), CpuStorage::F32(b)) = (s1, s2) else {
-            candle_core::bail!("bias-gelu-erf-fast: f32 only")
-        };
-        let (Some((xs, xe)), Some((bs, be))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
-        else {
-            candle_core::bail!("bias-gelu-erf-fast: contiguous inputs only")
-        };
-        let (x, bias) = (&x[xs..xe], &b[bs..be]);
+        let x = f32_contiguous("bias-gelu-erf-fast", s1, l1)?;
+        let bias = f32_contiguous("bias-gelu-erf-fast", s2, l2)?;
         let m = bias.len();
         if m == 0 || x.len() % m != 0 {
             candle_core::bail!(
@@ -299,18 +299,13 @@ impl CustomOp1 for PackedAttention {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, lay: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(data) = s else {
-            candle_core::bail!("packed-attention: f32 only")
-        };
-        let Some((start, end)) = lay.contiguous_offsets() else {
-            candle_core::bail!("packed-attention: contiguous input only")
-        };
+        let data = f32_contiguous("packed-attention", s, lay)?;
         let (b, l, d3) = lay.shape().dims3()?;
         let d = d3 / 3;
         if d3 % 3 != 0 || d % self.heads != 0 {
             candle_core::bail!("packed-attention: width {d3} is not 3 × heads × head_dim");
         }
-        let src = &data[start..end];
+        let src = data;
         let heads = self.heads;
         let hd = d / heads;
         let mut out = output_buffer(b * l * d);
@@ -420,14 +415,9 @@ impl CustomOp1 for SoftmaxLastDim {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(data) = s else {
-            candle_core::bail!("softmax-fast: f32 only")
-        };
-        let Some((start, end)) = l.contiguous_offsets() else {
-            candle_core::bail!("softmax-fast: contiguous input only")
-        };
+        let data = f32_contiguous("softmax-fast", s, l)?;
         let n = *l.shape().dims().last().unwrap_or(&1);
-        let src = &data[start..end];
+        let src = data;
         let mut out = output_buffer(src.len());
         let rows = (1 << 14) / n.max(1) + 1;
         out.par_chunks_mut(rows * n)
@@ -463,17 +453,9 @@ impl CustomOp3 for AddBiasResidual {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(x), CpuStorage::F32(y), CpuStorage::F32(b)) = (s1, s2, s3) else {
-            candle_core::bail!("add-bias-residual: f32 only")
-        };
-        let (Some((xa, xb)), Some((ya, yb)), Some((ba, bb))) = (
-            l1.contiguous_offsets(),
-            l2.contiguous_offsets(),
-            l3.contiguous_offsets(),
-        ) else {
-            candle_core::bail!("add-bias-residual: contiguous inputs only")
-        };
-        let (x, y, b) = (&x[xa..xb], &y[ya..yb], &b[ba..bb]);
+        let x = f32_contiguous("add-bias-residual", s1, l1)?;
+        let y = f32_contiguous("add-bias-residual", s2, l2)?;
+        let b = f32_contiguous("add-bias-residual", s3, l3)?;
         if x.len() != y.len()
             || x.len() % b.len() != 0
             || l1.shape().dims().last() != Some(&b.len())
@@ -537,15 +519,9 @@ impl CustomOp2 for SplitHeadsBias {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(y), CpuStorage::F32(b)) = (s1, s2) else {
-            candle_core::bail!("split-heads-bias: f32 only")
-        };
-        let (Some((ya, yb)), Some((ba, bb))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
-        else {
-            candle_core::bail!("split-heads-bias: contiguous inputs only")
-        };
+        let y = f32_contiguous("split-heads-bias", s1, l1)?;
+        let b = f32_contiguous("split-heads-bias", s2, l2)?;
         let (m, n, d3) = l1.shape().dims3()?;
-        let (y, b) = (&y[ya..yb], &b[ba..bb]);
         let h = self.heads;
         if d3 % (3 * h) != 0 || b.len() != d3 {
             candle_core::bail!("split-heads-bias: width {d3}, bias {}, {h} heads", b.len());
@@ -616,13 +592,8 @@ impl CustomOp2 for GemmWt {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(x), CpuStorage::F32(w)) = (s1, s2) else {
-            candle_core::bail!("gemm-wt: f32 only")
-        };
-        let (Some((xa, xb)), Some((wa, wb))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
-        else {
-            candle_core::bail!("gemm-wt: contiguous inputs only")
-        };
+        let x = f32_contiguous("gemm-wt", s1, l1)?;
+        let w = f32_contiguous("gemm-wt", s2, l2)?;
         let (m, k) = l1.shape().dims2()?;
         let (n, k2) = l2.shape().dims2()?;
         if k != k2 {
@@ -632,7 +603,6 @@ impl CustomOp2 for GemmWt {
                 l2.shape()
             );
         }
-        let (x, w) = (&x[xa..xb], &w[wa..wb]);
         let mut out = output_buffer(m * n);
         let threads = rayon::current_num_threads();
         let par = if threads > 1 {
