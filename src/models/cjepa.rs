@@ -486,18 +486,10 @@ impl SelfAttention {
         self.out_proj.forward(&o)
     }
 
-    /// The same numbers without dropout and without a backward, through the fused attention
-    /// kernel (ops.rs): no head-split copies, no [B,H,L,L] logits tensor.
-    pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
-        let d = x.dim(D::Minus1)?;
-        let scale = 1.0 / ((d / self.heads) as f64).sqrt();
-        let o =
-            packed_attention_inference(&linear_inference(x, &self.in_proj)?, self.heads, scale)?;
-        linear_inference(&o, &self.out_proj)
-    }
-
-    /// `x + self(x)` for inference, the output projection's bias and the residual in one pass.
-    fn residual_inference(&self, x: &Tensor) -> Result<Tensor> {
+    /// `x + self(x)` without dropout and without a backward, through the fused attention kernel
+    /// (ops.rs: no head-split copies, no [B,H,L,L] logits tensor), with the output projection's
+    /// bias and the residual added in one pass.
+    pub fn residual_inference(&self, x: &Tensor) -> Result<Tensor> {
         let d = x.dim(D::Minus1)?;
         let scale = 1.0 / ((d / self.heads) as f64).sqrt();
         let o =
