@@ -92,6 +92,28 @@ fn tree(dir: &Path) -> BTreeMap<String, Vec<u8>> {
     m
 }
 
+/// Relative paths of the files under `dir` while another process may be writing there: entries
+/// that vanish between listing and looking (a temporary file renamed into place) are skipped,
+/// and nothing is read.
+fn live_file_names(dir: &Path) -> Vec<String> {
+    fn walk(root: &Path, d: &Path, out: &mut Vec<String>) {
+        let Ok(entries) = std::fs::read_dir(d) else {
+            return; // the folder itself went away
+        };
+        for e in entries.flatten() {
+            let p = e.path();
+            match std::fs::metadata(&p) {
+                Ok(m) if m.is_dir() => walk(root, &p, out),
+                Ok(_) => out.push(p.strip_prefix(root).unwrap().display().to_string()),
+                Err(_) => {}
+            }
+        }
+    }
+    let mut v = vec![];
+    walk(dir, dir, &mut v);
+    v
+}
+
 fn assert_same_tree(a: &Path, b: &Path) {
     let (ta, tb) = (tree(a), tree(b));
     assert_eq!(
@@ -443,22 +465,17 @@ fn kill_9_at_any_moment_then_resume_gives_identical_outputs() {
     assert!(ok, "{err}");
 
     let out = dir.path().join("out");
+    // polled while the extraction runs, so through `live_file_names` (a full `tree` read raced
+    // with files being renamed into place)
     let finished = |out: &Path| -> usize {
-        if !out.exists() {
-            return 0;
-        }
-        tree(out)
-            .keys()
+        live_file_names(out)
+            .iter()
             .filter(|k| k.ends_with(".hdf5") && !k.starts_with(".partial"))
             .count()
     };
     let partials = |out: &Path| -> usize {
-        let p = out.join(".partial");
-        if !p.exists() {
-            return 0;
-        }
-        tree(&p)
-            .keys()
+        live_file_names(&out.join(".partial"))
+            .iter()
             .filter(|k| k.ends_with(".safetensors"))
             .count()
     };
