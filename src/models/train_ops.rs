@@ -678,7 +678,8 @@ impl LayerNormOp {
                 })
             })
         })?;
-        let (dw, db) = add_partials(partial, d);
+        let (pw, pb): (Vec<Vec<T>>, Vec<Vec<T>>) = partial.into_iter().unzip();
+        let (dw, db) = (sum_in_order(pw, d), sum_in_order(pb, d));
         Ok((
             Tensor::from_vec(dx, x.shape(), &Device::Cpu)?,
             Tensor::from_vec(dw, d, &Device::Cpu)?,
@@ -900,12 +901,7 @@ impl BiasAct {
                 })
             })
         })?;
-        let mut db = vec![T::ZERO; m];
-        for p in partial {
-            for (a, b) in db.iter_mut().zip(p) {
-                *a += b;
-            }
-        }
+        let db = sum_in_order(partial, m);
         Ok((
             Tensor::from_vec(dx, x.shape(), &Device::Cpu)?,
             Tensor::from_vec(db, m, &Device::Cpu)?,
@@ -994,18 +990,16 @@ fn with_cpu<T: WithDType, R>(t: &Tensor, f: impl FnOnce(&[T]) -> Result<R>) -> R
     f(contiguous(T::cpu_storage_as_slice(cs)?, lay)?)
 }
 
-/// Adds the per-chunk (dw, db) partial sums in chunk order.
-fn add_partials<T: Real>(partial: Vec<(Vec<T>, Vec<T>)>, d: usize) -> (Vec<T>, Vec<T>) {
-    let (mut dw, mut db) = (vec![T::ZERO; d], vec![T::ZERO; d]);
-    for (pw, pb) in partial {
-        for (a, b) in dw.iter_mut().zip(pw) {
-            *a += b;
-        }
-        for (a, b) in db.iter_mut().zip(pb) {
+/// The element-wise sum of per-chunk partial sums (each of length `d`), added in chunk order so
+/// that the result does not depend on the thread count.
+fn sum_in_order<T: Real>(partial: Vec<Vec<T>>, d: usize) -> Vec<T> {
+    let mut out = vec![T::ZERO; d];
+    for p in partial {
+        for (a, b) in out.iter_mut().zip(p) {
             *a += b;
         }
     }
-    (dw, db)
+    out
 }
 
 #[cfg(test)]
