@@ -75,7 +75,10 @@ fn main() {
             continue;
         }
         let x = seeded_normal(10, &[b, th, s, d], &dev).unwrap();
-        measure(&name, b, "forwards/s", reps, || {
+        // batch 1: 30× the repeats (as bench_compare.py's repeat_factor), a forward being
+        // ~5-10 ms, too short for a best of a few on a shared host
+        let r = if b == 1 { reps * 30 } else { reps };
+        measure(&name, b, "forwards/s", r, || {
             model.predictor.inference(&x, None).unwrap();
         });
     }

@@ -6,8 +6,9 @@ the same thread count), on the issue-6 workloads at full model size, printed as 
 
 The Rust side is `examples/bench_workloads.rs` (built here with `cargo build --release`); the
 PyTorch side runs the same shapes through export/cjepa_ref.py and export/videosaur_ref.py. Both
-report the best wall time of `reps` timed repeats after one warm-up, and CPU seconds per repeat
-(process CPU time: the number to trust when other work shares the machine). Inputs are seeded
+report the best (and the median) wall time of `reps` timed repeats after one warm-up (batch 1:
+30 × reps), and CPU seconds per repeat (process CPU time: the number to trust when other work
+shares the machine). Inputs are seeded
 random tensors of the right shapes (speed does not depend on their values; the Hungarian
 matching's cost varies a little with them).
 
@@ -63,6 +64,12 @@ def workloads(pcfg, vcfg):
     return w
 
 
+def repeat_factor(batch):
+    """Batch 1 takes 30× the repeats (as in bench_workloads.rs): one forward lasts ~5-10 ms, and a
+    best of three that short is mostly the shared host's noise."""
+    return 30 if batch == 1 else 1
+
+
 def measure(fn, reps):
     fn()
     c0 = time.process_time()
@@ -102,7 +109,7 @@ def run_torch(names, reps, threads):
             name = f"predictor_forward_b{b}"
             if name in names:
                 x = torch.randn(b, th, s, d)
-                out[name] = measure(lambda: model.predictor.inference(x), reps)
+                out[name] = measure(lambda: model.predictor.inference(x), reps * repeat_factor(b))
         for base, b, h, steps, conds in (("rollout_100x10", 100, th, 10, ("gt", "random", "shuffled")),
                                          ("cem_300x5", 300, 1, 5, ("gt",))):
             slots = torch.randn(b, h, n, d)
@@ -168,8 +175,8 @@ def main():
 
     print(f"threads {a.threads}, reps {a.reps}; rate = items / best wall s; cpu = CPU-s per item; "
           f"ratio = ours / PyTorch (>1: we are faster); GFLOP/s at the best wall time, % of {PEAK:.0f}")
-    print("| workload | unit | ours | PyTorch | ratio (wall) | ratio (CPU) | ours GFLOP/s | PyTorch GFLOP/s |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| workload | unit | ours | PyTorch | ratio (wall) | ratio (median wall) | ratio (CPU) | ours GFLOP/s | PyTorch GFLOP/s |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for k in names:
         items, unit, flops = wl[k]
         r, t = rust.get(k), torch_r.get(k)
@@ -180,10 +187,15 @@ def main():
         def gf(x):
             return flops / min(x["wall_s"]) / 1e9 if x else float("nan")
 
+        def median(x):
+            w = sorted(x["wall_s"])
+            return w[len(w) // 2]
+
         rr, tr = rate(r), rate(t)
+        mr = median(t) / median(r) if (r and t) else float("nan")
         cr = (t["cpu_s"] / r["cpu_s"]) if (r and t and r["cpu_s"] > 0) else float("nan")
         fmt = lambda x: "–" if x != x else f"{x:.3g}"  # noqa: E731
-        print(f"| {k} | {unit} | {fmt(rr)} | {fmt(tr)} | {fmt(rr / tr) if t else '–'} | {fmt(cr)} | "
+        print(f"| {k} | {unit} | {fmt(rr)} | {fmt(tr)} | {fmt(rr / tr) if t else '–'} | {fmt(mr)} | {fmt(cr)} | "
               f"{fmt(gf(r))} ({fmt(100 * gf(r) / PEAK)} %) | {fmt(gf(t))} ({fmt(100 * gf(t) / PEAK)} %) |")
     if a.json:
         Path(a.json).write_text(json.dumps({"threads": a.threads, "reps": a.reps, "rust": rust, "torch": torch_r,

@@ -22,8 +22,8 @@ use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
 use super::ops::{
-    bias_gelu_erf_inference, linear_inference, matmul_wt, matmul_wt_inference,
-    packed_attention_inference, residual_linear_inference,
+    gelu_linear_inference, linear_inference, matmul_wt, packed_attention_inference,
+    residual_linear_inference,
 };
 use super::train_ops;
 use crate::checkpoint::{kind, LjepaFile};
@@ -556,10 +556,7 @@ impl Block {
     pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
         let x = self.attn.residual_inference(&x.contiguous()?)?;
         let h = self.ln.forward(&x)?;
-        let h = match self.fc1.bias() {
-            Some(b) => bias_gelu_erf_inference(&matmul_wt_inference(&h, self.fc1.weight())?, b)?,
-            None => crate::models::ops::gelu_erf_inference(&self.fc1.forward(&h)?)?,
-        };
+        let h = gelu_linear_inference(&h, &self.fc1)?;
         residual_linear_inference(&x, &h, &self.fc2)
     }
 }

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
 use super::ops::{
-    bias_gelu_erf_inference, gelu_erf_inference, matmul_wt_inference, residual_linear_inference,
+    gelu_linear_inference, matmul_wt_inference, residual_linear_inference,
     softmax_last_dim_inference, split_heads_bias_inference,
 };
 
@@ -118,10 +118,7 @@ impl Dinov2Layer {
         // exact (erf) GELU, as HF's "gelu", through the vectorised kernel with fc1's bias folded
         // in (see ops.rs)
         let h = self.norm2.forward(&x)?;
-        let h = match self.fc1.bias() {
-            Some(b) => bias_gelu_erf_inference(&matmul_wt_inference(&h, self.fc1.weight())?, b)?,
-            None => gelu_erf_inference(&self.fc1.forward(&h)?)?,
-        };
+        let h = gelu_linear_inference(&h, &self.fc1)?;
         residual_linear_inference(&x, &h, &self.fc2)
     }
 }

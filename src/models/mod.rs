@@ -4,5 +4,7 @@ pub mod cjepa;
 pub mod dinov2;
 pub mod layers;
 pub mod ops;
+pub mod small_attention;
+pub mod small_gemm;
 pub mod train_ops;
 pub mod videosaur;

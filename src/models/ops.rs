@@ -41,14 +41,14 @@ pub fn erf_f32(x: f32) -> f32 {
 }
 
 #[inline(always)]
-fn gelu_f32(x: f32) -> f32 {
+pub(crate) fn gelu_f32(x: f32) -> f32 {
     0.5 * x * (1.0 + erf_f32(x * std::f32::consts::FRAC_1_SQRT_2))
 }
 
 /// Defines `$name(args)` that runs the `#[inline(always)]` body `$generic(args)` compiled with
 /// AVX-512 or AVX2+FMA when the CPU has them (checked once per call; the check is cached by std).
 macro_rules! simd_dispatch {
-    ($name:ident => $generic:ident $(::<$t:ty>)? ( $($arg:ident : $ty:ty),* )) => {
+    ($name:ident => $generic:ident $(::<$t:tt>)? ( $($arg:ident : $ty:ty),* )) => {
         fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
@@ -282,6 +282,14 @@ fn attention_head_generic(
 }
 simd_dispatch!(attention_head => attention_head_generic(qkv: &[f32], ot: &mut [f32], l: usize, heads: usize, h: usize, scale: f32));
 
+/// One head (see [`attention_head_generic`]), through `small_attention`'s AVX-512 kernel where
+/// the CPU and the head width have one.
+fn attention_one_head(qkv: &[f32], ot: &mut [f32], l: usize, heads: usize, h: usize, scale: f32) {
+    if !super::small_attention::head(qkv, ot, l, heads, h, scale) {
+        attention_head(qkv, ot, l, heads, h, scale)
+    }
+}
+
 /// Writes one head's transposed output into the merged-heads rows of its sample.
 fn scatter_head(ot: &[f32], out: &mut [f32], l: usize, heads: usize, h: usize) {
     let d = out.len() / l;
@@ -316,7 +324,7 @@ impl CustomOp1 for PackedAttention {
                 .for_each(|(o, x)| {
                     let mut ot = vec![0f32; hd * l];
                     for h in 0..heads {
-                        attention_head(x, &mut ot, l, heads, h, self.scale);
+                        attention_one_head(x, &mut ot, l, heads, h, self.scale);
                         scatter_head(&ot, o, l, heads, h);
                     }
                 });
@@ -327,7 +335,7 @@ impl CustomOp1 for PackedAttention {
                 .map(|t| {
                     let mut ot = vec![0f32; hd * l];
                     let x = &src[(t / heads) * l * d3..(t / heads + 1) * l * d3];
-                    attention_head(x, &mut ot, l, heads, t % heads, self.scale);
+                    attention_one_head(x, &mut ot, l, heads, t % heads, self.scale);
                     ot
                 })
                 .collect();
@@ -644,6 +652,10 @@ pub fn matmul_wt_inference(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     if !(x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32) {
         return matmul_wt(x, w);
     }
+    if use_small_gemm() {
+        let no_bias = candle_nn::Linear::new(w.clone(), None);
+        return fused_linear_inference(x, &no_bias, After::Nothing);
+    }
     let dims = x.dims().to_vec();
     let k = dims[dims.len() - 1];
     let rows: usize = dims[..dims.len() - 1].iter().product();
@@ -656,27 +668,125 @@ pub fn matmul_wt_inference(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     y.reshape(out)
 }
 
-/// `x + lin(h)` for inference: one 2-D GEMM over all rows, then the bias and the residual in one
-/// pass.
+/// What [`fused_linear_inference`] does after the matmul and the bias.
+#[derive(Clone, Copy)]
+pub enum After<'a> {
+    Nothing,
+    /// erf GELU
+    Gelu,
+    /// `residual + ·` (same shape as the output)
+    Residual(&'a Tensor),
+}
+
+/// Which matmul the f32 CPU inference paths use: the AVX-512 kernel of `small_gemm` where the CPU
+/// has it, unless `LJEPA_GEMM=crate` asks for the `gemm` crate (to measure the two against each
+/// other).
+fn use_small_gemm() -> bool {
+    static USE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *USE.get_or_init(|| {
+        super::small_gemm::available() && std::env::var("LJEPA_GEMM").map_or(true, |v| v != "crate")
+    })
+}
+
+/// The contiguous f32 values behind a CPU tensor's storage guard.
+fn storage_f32<'a>(storage: &'a candle_core::Storage, layout: &Layout) -> Result<&'a [f32]> {
+    let candle_core::Storage::Cpu(cpu) = storage else {
+        candle_core::bail!("small_gemm: not a CPU tensor")
+    };
+    f32_contiguous("small_gemm", cpu, layout)
+}
+
+/// `after(lin(x))` for inference, with `lin` an `nn.Linear` [out, in] and x [.., in]: on
+/// AVX-512 CPUs one pass of `small_gemm` with the bias and `after` applied to each finished tile;
+/// elsewhere (or with `LJEPA_GEMM=crate`) `gemm` into an unfilled buffer and fused element-wise
+/// kernels after it; off the CPU or off f32, candle's ops.
+pub fn fused_linear_inference(x: &Tensor, lin: &candle_nn::Linear, after: After) -> Result<Tensor> {
+    let w = lin.weight();
+    let cpu_f32 = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32;
+    if !(cpu_f32 && use_small_gemm()) {
+        let y = matmul_wt_inference(x, w)?; // gemm crate or candle: no recursion back here
+        return match (after, lin.bias()) {
+            (After::Nothing, None) => Ok(y),
+            (After::Nothing, Some(b)) => y.broadcast_add(b),
+            (After::Gelu, Some(b)) => bias_gelu_erf_inference(&y, b),
+            (After::Gelu, None) => gelu_erf_inference(&y),
+            (After::Residual(r), Some(b)) => add_bias_residual_inference(r, &y, b),
+            (After::Residual(r), None) => r + y,
+        };
+    }
+    let dims = x.dims().to_vec();
+    let k = dims[dims.len() - 1];
+    let m: usize = dims[..dims.len() - 1].iter().product();
+    let (n, k2) = w.dims2()?;
+    if k != k2 {
+        candle_core::bail!(
+            "linear: input {:?} does not chain with weight {:?}",
+            x.shape(),
+            w.shape()
+        );
+    }
+    let mut shape = dims;
+    *shape.last_mut().unwrap() = n;
+    let x = x.contiguous()?;
+    let w = w.contiguous()?;
+    // a missing bias is a zero one (only matmul_wt_inference has none; its epilogue is None)
+    let bias = match lin.bias() {
+        Some(b) => b.contiguous()?,
+        None => Tensor::zeros(n, DType::F32, x.device())?,
+    };
+    let no_bias = lin.bias().is_none() && matches!(after, After::Nothing);
+    let residual = match after {
+        After::Residual(r) => {
+            if r.dims() != shape.as_slice() {
+                candle_core::bail!(
+                    "linear: residual {:?} is not the output shape {shape:?}",
+                    r.shape()
+                );
+            }
+            Some(r.contiguous()?)
+        }
+        _ => None,
+    };
+    let (xg, xl) = x.storage_and_layout();
+    let (wg, wl) = w.storage_and_layout();
+    let (bg, bl) = bias.storage_and_layout();
+    let (xs, ws, bs) = (
+        storage_f32(&xg, xl)?,
+        storage_f32(&wg, wl)?,
+        storage_f32(&bg, bl)?,
+    );
+    let rg = residual.as_ref().map(|r| r.storage_and_layout());
+    let epilogue = match (&rg, after) {
+        (Some((g, l)), _) => super::small_gemm::Epilogue::BiasResidual {
+            bias: bs,
+            residual: storage_f32(g, l)?,
+        },
+        (None, _) if no_bias => super::small_gemm::Epilogue::None,
+        (None, After::Gelu) => super::small_gemm::Epilogue::BiasGelu(bs),
+        (None, _) => super::small_gemm::Epilogue::Bias(bs),
+    };
+    let mut out = output_buffer(m * n);
+    super::small_gemm::gemm_wt(xs, ws, m, n, k, epilogue, &mut out);
+    Tensor::from_vec(out, shape, x.device())
+}
+
+/// `x + lin(h)` for inference (see [`fused_linear_inference`]).
 pub fn residual_linear_inference(
     x: &Tensor,
     h: &Tensor,
     lin: &candle_nn::Linear,
 ) -> Result<Tensor> {
-    let y = matmul_wt_inference(h, lin.weight())?;
-    match lin.bias() {
-        Some(b) => add_bias_residual_inference(x, &y, b),
-        None => x + y,
-    }
+    fused_linear_inference(h, lin, After::Residual(x))
 }
 
-/// `lin(x)` for inference through [`matmul_wt_inference`].
+/// `lin(x)` for inference (see [`fused_linear_inference`]).
 pub fn linear_inference(x: &Tensor, lin: &candle_nn::Linear) -> Result<Tensor> {
-    let y = matmul_wt_inference(x, lin.weight())?;
-    match lin.bias() {
-        Some(b) => y.broadcast_add(b),
-        None => Ok(y),
-    }
+    fused_linear_inference(x, lin, After::Nothing)
+}
+
+/// `gelu_erf(lin(x))` for inference (see [`fused_linear_inference`]).
+pub fn gelu_linear_inference(x: &Tensor, lin: &candle_nn::Linear) -> Result<Tensor> {
+    fused_linear_inference(x, lin, After::Gelu)
 }
 
 /// `x·Wᵀ` for x [.., in] and W [out, in] (an nn.Linear without its bias), as one 2-D matmul.
@@ -798,7 +908,13 @@ mod tests {
     #[test]
     fn fused_attention_matches_candle_composition() {
         let dev = candle_core::Device::Cpu;
-        for (b, l, heads, hd) in [(3, 72, 16, 8), (1, 197, 6, 64), (2, 5, 3, 5)] {
+        for (b, l, heads, hd) in [
+            (3, 72, 16, 8),
+            (1, 197, 6, 64),
+            (2, 5, 3, 5),
+            (2, 33, 2, 16),
+            (1, 7, 4, 8),
+        ] {
             let qkv = crate::util::seeded_normal(5, &[b, l, 3 * heads * hd], &dev).unwrap();
             let scale = 1.0 / (hd as f64).sqrt();
             let a = packed_attention_inference(&qkv, heads, scale).unwrap();

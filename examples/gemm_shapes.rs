@@ -1,0 +1,103 @@
+//! `x·Wᵀ` at the predictor's and the encoder's shapes: `small_gemm` (with its bias epilogue)
+//! against the `gemm` crate (the matmul alone), in GFLOP/s at the best of many calls, so a
+//! change to either kernel can be judged without a whole forward's noise.
+//!
+//! `cargo run --release --example gemm_shapes -- [--reps N]`; threads: `RAYON_NUM_THREADS`.
+
+use std::time::Instant;
+
+use libero_jepa::models::small_gemm::{self, Epilogue};
+
+fn best_seconds(reps: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    (0..reps)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+fn main() {
+    let mut reps = 200usize;
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        match a.as_str() {
+            "--reps" => reps = args.next().unwrap().parse().unwrap(),
+            other => panic!("unknown argument {other}"),
+        }
+    }
+    if !small_gemm::available() {
+        eprintln!("this CPU has no AVX-512: small_gemm does not run here");
+        return;
+    }
+    let threads = rayon::current_num_threads();
+    println!("threads {threads}");
+    println!(
+        "{:<28} {:>10} {:>10} {:>7}",
+        "m × n × k", "small GF/s", "gemm GF/s", "ratio"
+    );
+    // predictor b1 / b32 (72 / 2304 tokens): qkv, out-proj, fc1, fc2; DINOv2 frame (197 tokens)
+    let shapes = [
+        ("pred b1 qkv", 72, 384, 128),
+        ("pred b1 out", 72, 128, 128),
+        ("pred b1 fc1", 72, 2048, 128),
+        ("pred b1 fc2", 72, 128, 2048),
+        ("pred b32 fc1", 2304, 2048, 128),
+        ("pred b32 fc2", 2304, 128, 2048),
+        ("dino qkv", 197, 1152, 384),
+        ("dino fc1", 197, 1536, 384),
+        ("dino fc2", 197, 384, 1536),
+    ];
+    for (name, m, n, k) in shapes {
+        let x: Vec<f32> = (0..m * k)
+            .map(|i| ((i % 97) as f32 - 48.0) / 97.0)
+            .collect();
+        let w: Vec<f32> = (0..n * k)
+            .map(|i| ((i % 89) as f32 - 44.0) / 89.0)
+            .collect();
+        let b: Vec<f32> = (0..n).map(|i| i as f32 / n as f32).collect();
+        let mut out = vec![0f32; m * n];
+        let flops = 2.0 * (m * n * k) as f64;
+        let ours = best_seconds(reps, || {
+            small_gemm::gemm_wt(&x, &w, m, n, k, Epilogue::Bias(&b), &mut out)
+        });
+        let par = if threads > 1 {
+            gemm::Parallelism::Rayon(threads)
+        } else {
+            gemm::Parallelism::None
+        };
+        let theirs = best_seconds(reps, || unsafe {
+            // SAFETY: the pointers cover m·k, n·k and m·n values with these strides.
+            gemm::gemm(
+                m,
+                n,
+                k,
+                out.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                x.as_ptr(),
+                1,
+                k as isize,
+                w.as_ptr(),
+                k as isize,
+                1,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                par,
+            )
+        });
+        println!(
+            "{:<28} {:>10.1} {:>10.1} {:>7.2}",
+            format!("{name} {m}×{n}×{k}"),
+            flops / ours / 1e9,
+            flops / theirs / 1e9,
+            theirs / ours
+        );
+    }
+}
