@@ -1,12 +1,12 @@
-//! `x·Wᵀ` at the predictor's and the encoder's shapes: `small_gemm` (with its bias epilogue)
-//! against the `gemm` crate (the matmul alone), in GFLOP/s at the best of many calls, so a
+//! `x·Wᵀ` at the predictor's and the encoder's shapes: `small_gemm` (with its bias epilogue,
+//! packing during the call and packed ahead) against the `gemm` crate (the matmul alone), in GFLOP/s at the best of many calls, so a
 //! change to either kernel can be judged without a whole forward's noise.
 //!
 //! `cargo run --release --example gemm_shapes -- [--reps N]`; threads: `RAYON_NUM_THREADS`.
 
 use std::time::Instant;
 
-use libero_jepa::models::small_gemm::{self, Epilogue};
+use libero_jepa::models::small_gemm::{self, Epilogue, PackedWeight, Weights};
 
 fn best_seconds(reps: usize, mut f: impl FnMut()) -> f64 {
     f();
@@ -35,11 +35,13 @@ fn main() {
     let threads = rayon::current_num_threads();
     println!("threads {threads}");
     println!(
-        "{:<28} {:>10} {:>10} {:>7}",
-        "m × n × k", "small GF/s", "gemm GF/s", "ratio"
+        "{:<28} {:>10} {:>10} {:>10} {:>7}",
+        "m × n × k", "small GF/s", "packed", "gemm GF/s", "ratio"
     );
     // predictor b1 / b32 (72 / 2304 tokens): qkv, out-proj, fc1, fc2; DINOv2 frame (197 tokens)
     let shapes = [
+        ("one panel", 72, 64, 128),
+        ("one panel K=1024", 72, 64, 1024),
         ("pred b1 qkv", 72, 384, 128),
         ("pred b1 out", 72, 128, 128),
         ("pred b1 fc1", 72, 2048, 128),
@@ -61,7 +63,19 @@ fn main() {
         let mut out = vec![0f32; m * n];
         let flops = 2.0 * (m * n * k) as f64;
         let ours = best_seconds(reps, || {
-            small_gemm::gemm_wt(&x, &w, m, n, k, Epilogue::Bias(&b), &mut out)
+            small_gemm::gemm_wt(&x, Weights::Rows(&w), m, n, k, Epilogue::Bias(&b), &mut out)
+        });
+        let packed = PackedWeight::new(&w, n, k);
+        let ours_packed = best_seconds(reps, || {
+            small_gemm::gemm_wt(
+                &x,
+                Weights::Packed(&packed),
+                m,
+                n,
+                k,
+                Epilogue::Bias(&b),
+                &mut out,
+            )
         });
         let par = if threads > 1 {
             gemm::Parallelism::Rayon(threads)
@@ -93,9 +107,10 @@ fn main() {
             )
         });
         println!(
-            "{:<28} {:>10.1} {:>10.1} {:>7.2}",
+            "{:<28} {:>10.1} {:>10.1} {:>10.1} {:>7.2}",
             format!("{name} {m}×{n}×{k}"),
             flops / ours / 1e9,
+            flops / ours_packed / 1e9,
             flops / theirs / 1e9,
             theirs / ours
         );

@@ -126,3 +126,17 @@ pub fn demo_weights(file: &str) -> std::path::PathBuf {
     );
     path
 }
+
+/// Runs `f` on a thread of rayon's global pool (directly, if this is one already).
+///
+/// Why: the CPU kernels split their work with rayon. Called from a thread outside the pool (a
+/// binary's main thread), every parallel op hands its work to the pool and the caller sleeps on
+/// a futex until it is done, then has to be woken: tens of µs on a VM, for each of the ~40
+/// parallel ops of a batch-1 predictor forward. On a worker the same ops are work-stealing
+/// joins: the calling worker takes a share itself and nobody sleeps between ops.
+pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() {
+        return f();
+    }
+    rayon::scope(|_| f())
+}

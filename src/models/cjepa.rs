@@ -22,8 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
 use super::ops::{
-    gelu_linear_inference, linear_inference, matmul_wt, packed_attention_inference,
-    residual_linear_inference,
+    matmul_wt, packed_attention_inference, packed_linear_inference, After, WeightPack,
 };
 use super::train_ops;
 use crate::checkpoint::{kind, LjepaFile};
@@ -441,6 +440,8 @@ pub struct SelfAttention {
     in_proj: Linear,
     out_proj: Linear,
     heads: usize,
+    /// in_proj's and out_proj's weights packed for the inference GEMM
+    packs: [WeightPack; 2],
 }
 
 impl SelfAttention {
@@ -451,6 +452,7 @@ impl SelfAttention {
             in_proj: Linear::new(w, Some(b)),
             out_proj: linear(&vb.pp("out_proj"), dim, dim, true)?,
             heads,
+            packs: Default::default(),
         })
     }
 
@@ -492,9 +494,9 @@ impl SelfAttention {
     pub fn residual_inference(&self, x: &Tensor) -> Result<Tensor> {
         let d = x.dim(D::Minus1)?;
         let scale = 1.0 / ((d / self.heads) as f64).sqrt();
-        let o =
-            packed_attention_inference(&linear_inference(x, &self.in_proj)?, self.heads, scale)?;
-        residual_linear_inference(x, &o, &self.out_proj)
+        let qkv = packed_linear_inference(x, &self.in_proj, Some(&self.packs[0]), After::Nothing)?;
+        let o = packed_attention_inference(&qkv, self.heads, scale)?;
+        packed_linear_inference(&o, &self.out_proj, Some(&self.packs[1]), After::Residual(x))
     }
 }
 
@@ -517,6 +519,8 @@ pub struct Block {
     ln: LayerNorm,
     fc1: Linear,
     fc2: Linear,
+    /// fc1's and fc2's weights packed for the inference GEMM
+    packs: [WeightPack; 2],
 }
 
 impl Block {
@@ -527,6 +531,7 @@ impl Block {
             ln: LayerNorm::new(&vb.pp("1").pp("0"), d, cfg.ln_eps)?,
             fc1: linear(&vb.pp("1").pp("1"), d, m, true)?,
             fc2: linear(&vb.pp("1").pp("4"), m, d, true)?,
+            packs: Default::default(),
         })
     }
 
@@ -556,8 +561,8 @@ impl Block {
     pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
         let x = self.attn.residual_inference(&x.contiguous()?)?;
         let h = self.ln.forward(&x)?;
-        let h = gelu_linear_inference(&h, &self.fc1)?;
-        residual_linear_inference(&x, &h, &self.fc2)
+        let h = packed_linear_inference(&h, &self.fc1, Some(&self.packs[0]), After::Gelu)?;
+        packed_linear_inference(&h, &self.fc2, Some(&self.packs[1]), After::Residual(&x))
     }
 }
 
@@ -688,7 +693,9 @@ impl Predictor {
         // The fused inference kernels are f32 (on CPU; elsewhere they fall back to candle's ops):
         // F64, the parity-check dtype, keeps the differentiable path.
         let fast = x.dtype() == DType::F32;
-        let out = self.grid_impl(x, self.cfg.history - th, &[], future_action, None, fast)?;
+        let out = crate::util::on_pool(|| {
+            self.grid_impl(x, self.cfg.history - th, &[], future_action, None, fast)
+        })?;
         Ok(out.narrow(1, th, self.cfg.num_preds)?)
     }
 

@@ -11,8 +11,8 @@ use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
 use super::ops::{
-    gelu_linear_inference, matmul_wt_inference, residual_linear_inference,
-    softmax_last_dim_inference, split_heads_bias_inference,
+    packed_linear_inference, softmax_last_dim_inference, split_heads_bias_inference, After,
+    WeightPack,
 };
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -45,6 +45,8 @@ struct Dinov2Layer {
     fc1: Linear,
     fc2: Linear,
     num_heads: usize,
+    /// qkv's, dense's, fc1's and fc2's weights packed for the inference GEMM
+    packs: [WeightPack; 4],
 }
 
 /// Scales the output rows of a Linear by `gamma` [out].
@@ -95,13 +97,17 @@ impl Dinov2Layer {
                 &vb.get(h, "layer_scale2.lambda1")?,
             )?,
             num_heads: c.num_heads,
+            packs: Default::default(),
         })
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (m, n, d) = x.dims3()?;
         let hd = d / self.num_heads;
-        let y = matmul_wt_inference(&self.norm1.forward(x)?, self.qkv.weight())?;
+        // the bias goes in with the head split below
+        let no_bias = Linear::new(self.qkv.weight().clone(), None);
+        let h = self.norm1.forward(x)?;
+        let y = packed_linear_inference(&h, &no_bias, Some(&self.packs[0]), After::Nothing)?;
         let [q, k, v] = match self.qkv.bias() {
             Some(b) => split_heads_bias_inference(&y, b, self.num_heads)?,
             None => {
@@ -114,12 +120,12 @@ impl Dinov2Layer {
         };
         let att = softmax_last_dim_inference(&q.matmul(&k.t()?)?)?;
         let o = att.matmul(&v)?.transpose(1, 2)?.reshape((m, n, d))?;
-        let x = residual_linear_inference(x, &o, &self.dense)?;
+        let x = packed_linear_inference(&o, &self.dense, Some(&self.packs[1]), After::Residual(x))?;
         // exact (erf) GELU, as HF's "gelu", through the vectorised kernel with fc1's bias folded
         // in (see ops.rs)
         let h = self.norm2.forward(&x)?;
-        let h = gelu_linear_inference(&h, &self.fc1)?;
-        residual_linear_inference(&x, &h, &self.fc2)
+        let h = packed_linear_inference(&h, &self.fc1, Some(&self.packs[2]), After::Gelu)?;
+        packed_linear_inference(&h, &self.fc2, Some(&self.packs[3]), After::Residual(&x))
     }
 }
 

@@ -696,11 +696,66 @@ fn storage_f32<'a>(storage: &'a candle_core::Storage, layout: &Layout) -> Result
     f32_contiguous("small_gemm", cpu, layout)
 }
 
+/// The packed copy of one `nn.Linear` weight for `small_gemm`, made by the first inference
+/// forward that uses it and kept for the next ones (a model struct holds one per Linear;
+/// clones share it). Only for weights that cannot change: a weight that is a `Var` (a model
+/// being fine-tuned, whose live weights are also evaluated) is packed during every call
+/// instead, and the copy is tied to the weight tensor's id, so a struct given another weight
+/// never reads a stale one.
+#[derive(Clone, Default)]
+pub struct WeightPack(
+    std::sync::Arc<
+        std::sync::OnceLock<Option<(candle_core::TensorId, super::small_gemm::PackedWeight)>>,
+    >,
+);
+
+impl std::fmt::Debug for WeightPack {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let state = match self.0.get() {
+            None => "not packed",
+            Some(None) => "not packable",
+            Some(Some(_)) => "packed",
+        };
+        write!(f, "WeightPack({state})")
+    }
+}
+
+impl WeightPack {
+    /// The packed copy of `w` [N, K], made now if this is the first call; None where the
+    /// kernel does not run or `w` may change.
+    fn get(&self, w: &Tensor) -> Option<&super::small_gemm::PackedWeight> {
+        if w.is_variable() || !w.device().is_cpu() || w.dtype() != DType::F32 || !use_small_gemm() {
+            return None;
+        }
+        let entry = self.0.get_or_init(|| {
+            let (n, k) = w.dims2().ok()?;
+            let values = w.contiguous().ok()?;
+            let (g, l) = values.storage_and_layout();
+            let ws = storage_f32(&g, l).ok()?;
+            Some((w.id(), super::small_gemm::PackedWeight::new(ws, n, k)))
+        });
+        match entry {
+            Some((id, packed)) if *id == w.id() => Some(packed),
+            _ => None,
+        }
+    }
+}
+
 /// `after(lin(x))` for inference, with `lin` an `nn.Linear` [out, in] and x [.., in]: on
 /// AVX-512 CPUs one pass of `small_gemm` with the bias and `after` applied to each finished tile;
 /// elsewhere (or with `LJEPA_GEMM=crate`) `gemm` into an unfilled buffer and fused element-wise
 /// kernels after it; off the CPU or off f32, candle's ops.
 pub fn fused_linear_inference(x: &Tensor, lin: &candle_nn::Linear, after: After) -> Result<Tensor> {
+    packed_linear_inference(x, lin, None, after)
+}
+
+/// [`fused_linear_inference`] with the weight packed once in `pack` (see [`WeightPack`]).
+pub fn packed_linear_inference(
+    x: &Tensor,
+    lin: &candle_nn::Linear,
+    pack: Option<&WeightPack>,
+    after: After,
+) -> Result<Tensor> {
     let w = lin.weight();
     let cpu_f32 = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32;
     if !(cpu_f32 && use_small_gemm()) {
@@ -766,7 +821,11 @@ pub fn fused_linear_inference(x: &Tensor, lin: &candle_nn::Linear, after: After)
         (None, _) => super::small_gemm::Epilogue::Bias(bs),
     };
     let mut out = output_buffer(m * n);
-    super::small_gemm::gemm_wt(xs, ws, m, n, k, epilogue, &mut out);
+    let weights = match pack.and_then(|p| p.get(lin.weight())) {
+        Some(packed) => super::small_gemm::Weights::Packed(packed),
+        None => super::small_gemm::Weights::Rows(ws),
+    };
+    super::small_gemm::gemm_wt(xs, weights, m, n, k, epilogue, &mut out);
     Tensor::from_vec(out, shape, x.device())
 }
 
@@ -978,5 +1037,42 @@ mod tests {
         assert!(max_abs(&a, &b) < 1e-6);
         assert_eq!(c.dims(), b.dims());
         assert!(max_abs(&c, &b) < 1e-6);
+    }
+
+    #[test]
+    fn packed_weights_are_kept_only_for_weights_that_cannot_change() {
+        let dev = candle_core::Device::Cpu;
+        let x = crate::util::seeded_normal(8, &[2, 9, 40], &dev).unwrap();
+        let w = crate::util::seeded_normal(9, &[70, 40], &dev).unwrap();
+        let w2 = crate::util::seeded_normal(10, &[70, 40], &dev).unwrap();
+        let b = crate::util::seeded_normal(11, &[70], &dev).unwrap();
+        let reference = |w: &Tensor| {
+            candle_nn::Linear::new(w.clone(), Some(b.clone()))
+                .forward(&x)
+                .unwrap()
+        };
+        let run = |lin: &candle_nn::Linear, pack: &WeightPack| {
+            packed_linear_inference(&x, lin, Some(pack), After::Nothing).unwrap()
+        };
+        // a plain tensor: packed on the first call, the copy used on the next
+        let pack = WeightPack::default();
+        let lin = candle_nn::Linear::new(w.clone(), Some(b.clone()));
+        assert!(max_abs(&run(&lin, &pack), &reference(&w)) < 1e-5);
+        assert!(max_abs(&run(&lin, &pack), &reference(&w)) < 1e-5);
+        let packed = format!("{pack:?}");
+        if use_small_gemm() {
+            assert_eq!(packed, "WeightPack(packed)");
+        }
+        // the same pack given another weight does not serve the old copy
+        let other = candle_nn::Linear::new(w2.clone(), Some(b.clone()));
+        assert!(max_abs(&run(&other, &pack), &reference(&w2)) < 1e-5);
+        // a Var (a model being fine-tuned) is never cached: an update shows at once
+        let var = candle_core::Var::from_tensor(&w).unwrap();
+        let pack = WeightPack::default();
+        let lin = candle_nn::Linear::new(var.as_tensor().clone(), Some(b.clone()));
+        assert!(max_abs(&run(&lin, &pack), &reference(&w)) < 1e-5);
+        var.set(&w2).unwrap();
+        assert!(max_abs(&run(&lin, &pack), &reference(&w2)) < 1e-5);
+        assert_eq!(format!("{pack:?}"), "WeightPack(not packed)");
     }
 }

@@ -5,27 +5,31 @@
 //! [out, in] is that side *transposed*, so its packing is a strided scalar gather: 26 % of a
 //! batch-1 predictor forward in `perf`, beside 33 % in the microkernel. Keeping transposed
 //! copies of the weights (so `gemm` reads them unpacked) moved the cost into its microkernel
-//! instead (benches/README.md). Here a panel of 32 weight rows is transposed with 16×16
-//! register transposes into a [K][32] buffer that stays in L1/L2 while every row block of x
-//! runs over it, so the weights are read once per call in their own layout and nothing needs
-//! caching (a fine-tuned model's weights change between calls).
+//! instead (benches/README.md). Here a panel of 64 weight rows is transposed with 16×16
+//! register transposes into a 64-byte aligned [K][64] buffer that stays in L1/L2 while every
+//! row block of x runs over it, so the weights are read once per call in their own layout and
+//! nothing needs caching (a fine-tuned model's weights change between calls). The next panel is
+//! prefetched while one computes: packing reads a panel as 16 short strided streams, which the
+//! hardware prefetcher does not follow, and at batch 1 the 13.5 MB of predictor weights come
+//! from L3 on every forward.
 //!
-//! Register tile: 12 rows × 32 columns = 24 zmm accumulators, 2 for the panel, 1 broadcast (of
-//! 32). K is blocked by 256 so a panel block (32 KB) and a row block of x (12 KB) sit in L1.
-//! The epilogue (bias, bias + erf-GELU, bias + residual) runs on each finished tile while it is
-//! in L1, instead of a second pass over the output. Work is split over rayon's pool by column
-//! panels (and by row chunks when there are many rows); every output element is computed by one
-//! task in one fixed order, so results do not depend on the thread count.
+//! Register tile: 6 rows × 64 columns = 24 zmm accumulators, 4 for the panel, 1 broadcast (of
+//! 32); the k loop is unrolled by 4. (12 × 32 measured slower: 12 broadcasts per 24 FMAs and
+//! more address arithmetic.) K is blocked by 256. The epilogue (bias, bias + erf-GELU, bias +
+//! residual) runs on each finished panel's rows while they are in cache, instead of a second
+//! pass over the output. Work is split over rayon's pool by column panels (and by row chunks
+//! when there are many rows); every output element is computed by one task in one fixed order,
+//! so results do not depend on the thread count.
 
 use rayon::prelude::*;
 
-/// Columns of W per panel: two 16-lane vectors.
+/// Columns of W per panel: four 16-lane vectors.
 const NR: usize = 64;
 /// Rows of x per register tile.
 const MR: usize = 6;
-/// K per block: 256 × 32 × 4 B = 32 KB of panel.
+/// K per block: 256 × 64 × 4 B = 64 KB of panel (128 measured the same).
 const KC: usize = 256;
-/// Rows per task when x is tall (a batch-32 or batch-300 forward): 16 tiles.
+/// Rows per task when x is tall (a batch-32 or batch-300 forward): 32 tiles.
 const MC: usize = 32 * MR;
 
 /// What is applied to each output row `y` (the N values of x_r·Wᵀ) before it is stored.
@@ -63,6 +67,9 @@ pub fn available() -> bool {
 /// A raw pointer that tasks writing disjoint parts of one buffer may share.
 #[derive(Clone, Copy)]
 struct SharedOut(*mut f32);
+
+// SAFETY: the packed weight is read-only once built.
+unsafe impl Sync for PackedWeight {}
 // SAFETY: every task writes a disjoint set of output elements (its rows × its panels).
 unsafe impl Send for SharedOut {}
 unsafe impl Sync for SharedOut {}
@@ -74,11 +81,64 @@ impl SharedOut {
     }
 }
 
+/// A weight [N, K] already in the kernel's layout: every panel of 64 rows transposed to
+/// [K][64] (zero-padded past N), 64-byte aligned, panels one after another. Packing on every
+/// call was 15 % of a batch-1 forward, mostly waiting for the weights to arrive from L3 in
+/// short strided streams; a packed panel is one sequential block. Costs a copy of the weight.
+pub struct PackedWeight {
+    n: usize,
+    k: usize,
+    store: Vec<f32>,
+    skip: usize,
+}
+
+impl PackedWeight {
+    /// Packs `w` [N, K] (row-major). Panics without AVX-512 (check [`available`]).
+    pub fn new(w: &[f32], n: usize, k: usize) -> Self {
+        assert!(available(), "small_gemm needs AVX-512F");
+        assert!(w.len() >= n * k);
+        let panels = n.div_ceil(NR);
+        let mut store = vec![0f32; panels * k * NR + 16];
+        let skip = store.as_ptr().align_offset(64);
+        if k > 0 {
+            store[skip..skip + panels * k * NR]
+                .par_chunks_mut(k * NR)
+                .enumerate()
+                .for_each(|(p, bp)| {
+                    let c0 = p * NR;
+                    // SAFETY: AVX-512F checked above; w covers [N, K], bp one panel.
+                    #[cfg(target_arch = "x86_64")]
+                    unsafe {
+                        x86::pack_panel(w, k, c0, NR.min(n - c0), bp)
+                    }
+                });
+        }
+        Self { n, k, store, skip }
+    }
+
+    /// [N, K] of the weight this packs.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.n, self.k)
+    }
+
+    fn panel(&self, p: usize) -> *const f32 {
+        self.store[self.skip + p * self.k * NR..].as_ptr()
+    }
+}
+
+/// The weight operand of [`gemm_wt`].
+#[derive(Clone, Copy)]
+pub enum Weights<'a> {
+    /// [N, K] row-major, as an `nn.Linear` stores it: packed panel by panel during the call
+    Rows(&'a [f32]),
+    Packed(&'a PackedWeight),
+}
+
 /// `out[M, N] = epilogue(x[M, K] · w[N, K]ᵀ)`, all row-major and contiguous. Panics if the CPU
 /// lacks AVX-512 (check [`available`]) or a slice is shorter than its shape.
 pub fn gemm_wt(
     x: &[f32],
-    w: &[f32],
+    w: Weights,
     m: usize,
     n: usize,
     k: usize,
@@ -86,7 +146,11 @@ pub fn gemm_wt(
     out: &mut [f32],
 ) {
     assert!(available(), "small_gemm needs AVX-512F");
-    assert!(x.len() >= m * k && w.len() >= n * k && out.len() >= m * n);
+    assert!(x.len() >= m * k && out.len() >= m * n);
+    match w {
+        Weights::Rows(w) => assert!(w.len() >= n * k),
+        Weights::Packed(p) => assert_eq!(p.dims(), (n, k), "packed weight of another shape"),
+    }
     match epilogue {
         Epilogue::None => {}
         Epilogue::Bias(b) | Epilogue::BiasGelu(b) => assert_eq!(b.len(), n),
@@ -153,7 +217,7 @@ fn finish_row(y: &mut [f32], epilogue: Epilogue, n: usize, r: usize, c0: usize) 
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{finish_row, Epilogue, KC, MR, NR};
+    use super::{finish_row, Epilogue, Weights, KC, MR, NR};
 
     /// zmm vectors per panel row
     const V: usize = NR / 16;
@@ -170,7 +234,7 @@ mod x86 {
     #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn task(
         x: &[f32],
-        w: &[f32],
+        w: Weights,
         _m: usize,
         n: usize,
         k: usize,
@@ -185,23 +249,39 @@ mod x86 {
             let mut store = store.borrow_mut();
             // 64-byte aligned: an unaligned panel splits every one of its vector loads over two
             // cache lines (malloc gives 16-byte alignment)
-            if store.len() < k * NR + 16 {
-                store.resize(k * NR + 16, 0.0);
+            let need = if matches!(w, Weights::Rows(_)) {
+                k * NR + 16
+            } else {
+                0
+            };
+            if store.len() < need {
+                store.resize(need, 0.0);
             }
             let skip = store.as_ptr().align_offset(64);
-            let buf = &mut store[skip..skip + k * NR];
             for p in p0..p1 {
                 let c0 = p * NR;
                 let cols = NR.min(n - c0);
-                pack_panel(w, k, c0, cols, buf);
-                // The next panel's weight rows are one contiguous block, but packing reads them
-                // as 16 short strided streams that the hardware prefetcher does not pick up
-                // (the loads missed on every line): fetch it into L2 a slice per tile while
-                // this panel computes.
+                let bp = match w {
+                    Weights::Rows(w) => {
+                        let buf = &mut store[skip..skip + k * NR];
+                        pack_panel(w, k, c0, cols, buf);
+                        buf.as_ptr()
+                    }
+                    Weights::Packed(pw) => pw.panel(p),
+                };
+                // Fetch the next panel into L2, a slice per tile, while this one computes.
+                // Unpacked, its weight rows are one contiguous block that packing reads as 16
+                // short strided streams, which the hardware prefetcher does not pick up (the
+                // loads missed on every line).
                 let next = if p + 1 < p1 {
-                    let c1 = c0 + NR;
-                    let bytes = NR.min(n - c1) * k * 4;
-                    (w.as_ptr().add(c1 * k) as *const i8, bytes.div_ceil(64))
+                    match w {
+                        Weights::Rows(w) => {
+                            let c1 = c0 + NR;
+                            let bytes = NR.min(n - c1) * k * 4;
+                            (w.as_ptr().add(c1 * k) as *const i8, bytes.div_ceil(64))
+                        }
+                        Weights::Packed(pw) => (pw.panel(p + 1) as *const i8, k * NR * 4 / 64),
+                    }
                 } else {
                     (std::ptr::null(), 0)
                 };
@@ -221,7 +301,7 @@ mod x86 {
                         let tr = MR.min(rows - r);
                         let a = x.as_ptr().add((r0 + r) * k + kb);
                         let c = out.add((r0 + r) * n + c0);
-                        tile(tr, a, k, buf.as_ptr().add(kb * NR), kc, c, n, kb > 0, cols);
+                        tile(tr, a, k, bp.add(kb * NR), kc, c, n, kb > 0, cols);
                         r += tr;
                     }
                     kb += kc;
@@ -235,9 +315,9 @@ mod x86 {
         });
     }
 
-    /// `bp[kk·32 + j] = w[(c0 + j)·k + kk]` for j < cols, 0 for cols ≤ j < 32.
+    /// `bp[kk·64 + j] = w[(c0 + j)·k + kk]` for j < cols, 0 for cols ≤ j < 64.
     #[target_feature(enable = "avx512f")]
-    unsafe fn pack_panel(w: &[f32], k: usize, c0: usize, cols: usize, bp: &mut [f32]) {
+    pub(super) unsafe fn pack_panel(w: &[f32], k: usize, c0: usize, cols: usize, bp: &mut [f32]) {
         let full = k / 16 * 16;
         if cols == NR {
             for jb in (0..NR).step_by(16) {
@@ -474,15 +554,20 @@ mod tests {
                 },
             ] {
                 let want = reference(&x, &w, m, n, k, ep);
-                let mut got = vec![f32::NAN; m * n];
-                gemm_wt(&x, &w, m, n, k, ep, &mut got);
+                let packed = PackedWeight::new(&w, n, k);
+                let mut rows = vec![f32::NAN; m * n];
+                gemm_wt(&x, Weights::Rows(&w), m, n, k, ep, &mut rows);
                 let tol = 2e-6 * (k as f32).sqrt() + 1e-6;
-                for (i, (g, r)) in got.iter().zip(&want).enumerate() {
+                for (i, (g, r)) in rows.iter().zip(&want).enumerate() {
                     assert!(
                         (g - r).abs() <= tol * (1.0 + r.abs()),
                         "{m}×{n}×{k} at {i}: {g} vs {r}"
                     );
                 }
+                // packed ahead or during the call: the same panels, the same sums
+                let mut pre = vec![f32::NAN; m * n];
+                gemm_wt(&x, Weights::Packed(&packed), m, n, k, ep, &mut pre);
+                assert_eq!(rows, pre, "{m}×{n}×{k}: packed ahead differs");
             }
         }
     }
@@ -502,7 +587,7 @@ mod tests {
                 .build()
                 .unwrap();
             let mut out = vec![0f32; m * n];
-            pool.install(|| gemm_wt(&x, &w, m, n, k, Epilogue::None, &mut out));
+            pool.install(|| gemm_wt(&x, Weights::Rows(&w), m, n, k, Epilogue::None, &mut out));
             out
         };
         assert_eq!(run(1), run(3));
