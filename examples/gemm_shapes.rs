@@ -40,8 +40,6 @@ fn main() {
     );
     // predictor b1 / b32 (72 / 2304 tokens): qkv, out-proj, fc1, fc2; DINOv2 frame (197 tokens)
     let shapes = [
-        ("one panel", 72, 64, 128),
-        ("one panel K=1024", 72, 64, 1024),
         ("pred b1 qkv", 72, 384, 128),
         ("pred b1 out", 72, 128, 128),
         ("pred b1 fc1", 72, 2048, 128),
@@ -51,6 +49,10 @@ fn main() {
         ("dino qkv", 197, 1152, 384),
         ("dino fc1", 197, 1536, 384),
         ("dino fc2", 197, 384, 1536),
+        // an encoder thread's group of 8 frames
+        ("dino×8 qkv", 1576, 1152, 384),
+        ("dino×8 fc1", 1576, 1536, 384),
+        ("dino×8 fc2", 1576, 384, 1536),
     ];
     for (name, m, n, k) in shapes {
         let x: Vec<f32> = (0..m * k)
