@@ -101,8 +101,11 @@ impl PackedWeight {
         let mut store = vec![0f32; panels * k * NR + 16];
         let skip = store.as_ptr().align_offset(64);
         if k > 0 {
+            // Sequential on purpose: this runs inside a OnceLock's init, and a rayon join here
+            // would let this thread steal other work meanwhile, which could be a forward
+            // asking for the same OnceLock (a re-entrant init). It runs once per weight.
             store[skip..skip + panels * k * NR]
-                .par_chunks_mut(k * NR)
+                .chunks_mut(k * NR)
                 .enumerate()
                 .for_each(|(p, bp)| {
                     let c0 = p * NR;
