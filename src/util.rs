@@ -33,13 +33,18 @@ pub fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// A temporary sibling of `path` (same folder, so the final rename is atomic).
+/// A temporary sibling of `path` (same folder, so the final rename is atomic), unique to this
+/// process and this call: the pid alone let two threads writing the same file share one
+/// temporary name. (Extraction, whose output folder may be shared by several machines, names
+/// its own with the host as well: data/extract.rs.)
 pub fn temp_path(path: &Path) -> PathBuf {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let name = path
         .file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
-    path.with_file_name(format!(".{name}.{}.tmp", std::process::id()))
+    path.with_file_name(format!(".{name}.{}.{n}.tmp", std::process::id()))
 }
 
 /// Writes through `write` into a temporary file, fsyncs it, then renames it over `path`:
@@ -139,4 +144,36 @@ pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
         return f();
     }
     rayon::scope(|_| f())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn concurrent_atomic_writes_of_one_file_do_not_share_a_temporary() {
+        let dir = std::env::temp_dir().join(format!("ljepa-util-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("out.json");
+        let (a, b) = (temp_path(&path), temp_path(&path));
+        assert_ne!(a, b);
+        assert_eq!(a.parent(), path.parent());
+        // eight writers of one path at once: each rename must find its own temporary file
+        let texts: Vec<String> = (0..8).map(|i| format!("{i}").repeat(100_000)).collect();
+        std::thread::scope(|s| {
+            for t in &texts {
+                let path = &path;
+                s.spawn(move || write_bytes_atomic(path, t.as_bytes()).unwrap());
+            }
+        });
+        let got = fs::read_to_string(&path).unwrap();
+        assert!(texts.contains(&got), "a mix of writes: {} bytes", got.len());
+        let left: Vec<_> = fs::read_dir(&dir)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
+            .collect();
+        assert!(left.is_empty(), "temporary files left behind");
+        fs::remove_dir_all(&dir).unwrap();
+    }
 }
