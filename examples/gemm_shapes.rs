@@ -79,34 +79,8 @@ fn main() {
                 &mut out,
             )
         });
-        let par = if threads > 1 {
-            gemm::Parallelism::Rayon(threads)
-        } else {
-            gemm::Parallelism::None
-        };
-        let theirs = best_seconds(reps, || unsafe {
-            // SAFETY: the pointers cover m·k, n·k and m·n values with these strides.
-            gemm::gemm(
-                m,
-                n,
-                k,
-                out.as_mut_ptr(),
-                1,
-                n as isize,
-                false,
-                x.as_ptr(),
-                1,
-                k as isize,
-                w.as_ptr(),
-                k as isize,
-                1,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
-                par,
-            )
+        let theirs = best_seconds(reps, || {
+            libero_jepa::models::ops::gemm_crate_wt(&x, &w, m, n, k, &mut out)
         });
         println!(
             "{:<28} {:>10.1} {:>10.1} {:>10.1} {:>7.2}",

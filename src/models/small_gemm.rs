@@ -387,7 +387,7 @@ mod x86 {
         }
     }
 
-    /// One register tile of `rows` ≤ 12 rows, dispatched to a kernel with the row count fixed at
+    /// One register tile of `rows` ≤ MR rows, dispatched to a kernel with the row count fixed at
     /// compile time (so its accumulators live in registers).
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
