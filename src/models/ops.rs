@@ -654,14 +654,15 @@ impl CustomOp2 for GemmWt {
     }
 }
 
-/// [`matmul_wt`] for inference: f32 CPU through [`GemmWt`] (no zero fill), else candle's matmul.
+/// [`matmul_wt`] for inference: f32 CPU through `small_gemm` on AVX-512, else [`GemmWt`] (no zero
+/// fill); off the CPU or off f32, candle's matmul.
 pub fn matmul_wt_inference(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     if !(x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32) {
         return matmul_wt(x, w);
     }
     if use_small_gemm() {
         let no_bias = candle_nn::Linear::new(w.clone(), None);
-        return fused_linear_inference(x, &no_bias, After::Nothing);
+        return packed_linear_inference(x, &no_bias, None, After::Nothing);
     }
     let dims = x.dims().to_vec();
     let k = dims[dims.len() - 1];
@@ -675,7 +676,7 @@ pub fn matmul_wt_inference(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     y.reshape(out)
 }
 
-/// What [`fused_linear_inference`] does after the matmul and the bias.
+/// What [`packed_linear_inference`] does after the matmul and the bias.
 #[derive(Clone, Copy)]
 pub enum After<'a> {
     Nothing,
@@ -749,14 +750,10 @@ impl WeightPack {
 }
 
 /// `after(lin(x))` for inference, with `lin` an `nn.Linear` [out, in] and x [.., in]: on
-/// AVX-512 CPUs one pass of `small_gemm` with the bias and `after` applied to each finished tile;
+/// AVX-512 CPUs one pass of `small_gemm` with the bias and `after` applied to each finished tile,
+/// reading the weight from `pack` (packed on first use, see [`WeightPack`]) where given;
 /// elsewhere (or with `LJEPA_GEMM=crate`) `gemm` into an unfilled buffer and fused element-wise
 /// kernels after it; off the CPU or off f32, candle's ops.
-pub fn fused_linear_inference(x: &Tensor, lin: &candle_nn::Linear, after: After) -> Result<Tensor> {
-    packed_linear_inference(x, lin, None, after)
-}
-
-/// [`fused_linear_inference`] with the weight packed once in `pack` (see [`WeightPack`]).
 pub fn packed_linear_inference(
     x: &Tensor,
     lin: &candle_nn::Linear,
@@ -834,25 +831,6 @@ pub fn packed_linear_inference(
     };
     super::small_gemm::gemm_wt(xs, weights, m, n, k, epilogue, &mut out);
     Tensor::from_vec(out, shape, x.device())
-}
-
-/// `x + lin(h)` for inference (see [`fused_linear_inference`]).
-pub fn residual_linear_inference(
-    x: &Tensor,
-    h: &Tensor,
-    lin: &candle_nn::Linear,
-) -> Result<Tensor> {
-    fused_linear_inference(h, lin, After::Residual(x))
-}
-
-/// `lin(x)` for inference (see [`fused_linear_inference`]).
-pub fn linear_inference(x: &Tensor, lin: &candle_nn::Linear) -> Result<Tensor> {
-    fused_linear_inference(x, lin, After::Nothing)
-}
-
-/// `gelu_erf(lin(x))` for inference (see [`fused_linear_inference`]).
-pub fn gelu_linear_inference(x: &Tensor, lin: &candle_nn::Linear) -> Result<Tensor> {
-    fused_linear_inference(x, lin, After::Gelu)
 }
 
 /// `x·Wᵀ` for x [.., in] and W [out, in] (an nn.Linear without its bias), as one 2-D matmul.

@@ -188,7 +188,7 @@ pub fn gemm_wt(
             // p0..p1 are its own; the slices cover the shapes (asserted above).
             unsafe {
                 #[cfg(target_arch = "x86_64")]
-                x86::task(x, w, m, n, k, epilogue, dst.ptr(), r0, rows, p0, p1);
+                x86::task(x, w, n, k, epilogue, dst.ptr(), r0, rows, p0, p1);
             }
         });
 }
@@ -238,7 +238,6 @@ mod x86 {
     pub(super) unsafe fn task(
         x: &[f32],
         w: Weights,
-        _m: usize,
         n: usize,
         k: usize,
         epilogue: Epilogue,
