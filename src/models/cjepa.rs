@@ -22,7 +22,8 @@ use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
 use super::ops::{
-    matmul_wt, packed_attention_inference, packed_linear_inference, After, WeightPack,
+    matmul_wt, packed_attention_inference, packed_linear_inference, residual_mlp_inference, After,
+    WeightPack,
 };
 use super::train_ops;
 use crate::checkpoint::{kind, LjepaFile};
@@ -560,9 +561,8 @@ impl Block {
     /// bias folded into the GELU kernel. `forward` stays the differentiable reference.
     pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
         let x = self.attn.residual_inference(&x.contiguous()?)?;
-        let h = self.ln.forward(&x)?;
-        let h = packed_linear_inference(&h, &self.fc1, Some(&self.packs[0]), After::Gelu)?;
-        packed_linear_inference(&h, &self.fc2, Some(&self.packs[1]), After::Residual(&x))
+        let packs = [&self.packs[0], &self.packs[1]];
+        residual_mlp_inference(&x, &self.ln, &self.fc1, &self.fc2, packs)
     }
 }
 

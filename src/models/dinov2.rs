@@ -11,8 +11,8 @@ use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
 use super::ops::{
-    packed_linear_inference, softmax_last_dim_inference, split_heads_bias_inference, After,
-    WeightPack,
+    packed_linear_inference, residual_mlp_inference, softmax_last_dim_inference,
+    split_heads_bias_inference, After, WeightPack,
 };
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -121,11 +121,9 @@ impl Dinov2Layer {
         let att = softmax_last_dim_inference(&q.matmul(&k.t()?)?)?;
         let o = att.matmul(&v)?.transpose(1, 2)?.reshape((m, n, d))?;
         let x = packed_linear_inference(&o, &self.dense, Some(&self.packs[1]), After::Residual(x))?;
-        // exact (erf) GELU, as HF's "gelu", through the vectorised kernel with fc1's bias folded
-        // in (see ops.rs)
-        let h = self.norm2.forward(&x)?;
-        let h = packed_linear_inference(&h, &self.fc1, Some(&self.packs[2]), After::Gelu)?;
-        packed_linear_inference(&h, &self.fc2, Some(&self.packs[3]), After::Residual(&x))
+        // exact (erf) GELU, as HF's "gelu"; the layer scale is folded into fc2
+        let packs = [&self.packs[2], &self.packs[3]];
+        residual_mlp_inference(&x, &self.norm2, &self.fc1, &self.fc2, packs)
     }
 }
 

@@ -833,6 +833,67 @@ pub fn packed_linear_inference(
     Tensor::from_vec(out, shape, x.device())
 }
 
+/// `x + fc2(gelu(fc1(norm(x))))`, the MLP half of a pre-norm block, for inference. Where both
+/// weights pack (f32 CPU with AVX-512, weights that are not `Var`s) one fused pass of
+/// `small_gemm::residual_mlp`, whose hidden activations never leave L2 and whose result is
+/// bit-equal to the three ops it replaces (its LayerNorm is its own, not candle's); elsewhere
+/// LayerNorm, fc1 with the GELU, and fc2 with the residual, one op each.
+pub fn residual_mlp_inference(
+    x: &Tensor,
+    norm: &super::layers::LayerNorm,
+    fc1: &candle_nn::Linear,
+    fc2: &candle_nn::Linear,
+    packs: [&WeightPack; 2],
+) -> Result<Tensor> {
+    let fused = x.device().is_cpu()
+        && x.dtype() == DType::F32
+        && norm.weight.dtype() == DType::F32
+        && fc1.bias().is_some()
+        && fc2.bias().is_some();
+    let packed = if fused {
+        packs[0].get(fc1.weight()).zip(packs[1].get(fc2.weight()))
+    } else {
+        None
+    };
+    let Some((p1, p2)) = packed else {
+        let h = candle_nn::Module::forward(norm, x)?;
+        let h = packed_linear_inference(&h, fc1, Some(packs[0]), After::Gelu)?;
+        return packed_linear_inference(&h, fc2, Some(packs[1]), After::Residual(x));
+    };
+    let d = *x.dims().last().unwrap_or(&0);
+    if p1.dims().1 != d || p2.dims() != (d, p1.dims().0) {
+        candle_core::bail!(
+            "mlp: input {:?} does not chain with fc1 {:?} and fc2 {:?}",
+            x.shape(),
+            fc1.weight().shape(),
+            fc2.weight().shape()
+        );
+    }
+    let m = x.elem_count() / d.max(1);
+    let x = x.contiguous()?;
+    let tensors = [
+        norm.weight.contiguous()?,
+        norm.bias.contiguous()?,
+        fc1.bias().expect("checked above").contiguous()?,
+        fc2.bias().expect("checked above").contiguous()?,
+    ];
+    let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
+    let values = guards
+        .iter()
+        .map(|(g, l)| storage_f32(g, l))
+        .collect::<Result<Vec<_>>>()?;
+    let (xg, xl) = x.storage_and_layout();
+    let xs = storage_f32(&xg, xl)?;
+    let rn = super::small_gemm::RowNorm {
+        weight: values[0],
+        bias: values[1],
+        eps: norm.eps as f32,
+    };
+    let mut out = output_buffer(m * d);
+    super::small_gemm::residual_mlp(xs, m, rn, p1, values[2], p2, values[3], &mut out);
+    Tensor::from_vec(out, x.shape(), x.device())
+}
+
 /// `x·Wᵀ` for x [.., in] and W [out, in] (an nn.Linear without its bias), as one 2-D matmul.
 pub fn matmul_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     let dims = x.dims().to_vec();

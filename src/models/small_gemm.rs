@@ -166,9 +166,7 @@ pub fn gemm_wt(
         return;
     }
     let panels = n.div_ceil(NR);
-    let row_chunks = if m <= 2 * MC { 1 } else { m.div_ceil(MC) };
-    let chunk_rows = m.div_ceil(row_chunks).div_ceil(MR) * MR;
-    let row_chunks = m.div_ceil(chunk_rows);
+    let (row_chunks, chunk_rows) = row_split(m);
     // Enough tasks for rayon to balance two or more threads, few enough that each packs a
     // panel for many rows.
     let want_tasks = 2 * rayon::current_num_threads();
@@ -191,6 +189,164 @@ pub fn gemm_wt(
                 x86::task(x, w, n, k, epilogue, dst.ptr(), r0, rows, p0, p1);
             }
         });
+}
+
+/// How `m` rows are split into tasks: (chunks, rows per chunk, a multiple of MR). One chunk up
+/// to 2·MC rows; a function of the shape alone, so the split never depends on the thread count.
+fn row_split(m: usize) -> (usize, usize) {
+    let row_chunks = if m <= 2 * MC { 1 } else { m.div_ceil(MC) };
+    let chunk_rows = m.div_ceil(row_chunks).div_ceil(MR) * MR;
+    (m.div_ceil(chunk_rows), chunk_rows)
+}
+
+/// Hidden units per chunk of [`residual_mlp`]: fc2's K block, so the chunks' partial sums add
+/// in the order `gemm_wt` adds its K blocks and the fused MLP is bit-equal to the two GEMMs.
+const HC: usize = KC;
+
+/// A LayerNorm's affine parameters [D] and eps, for [`residual_mlp`].
+#[derive(Clone, Copy)]
+pub struct RowNorm<'a> {
+    pub weight: &'a [f32],
+    pub bias: &'a [f32],
+    pub eps: f32,
+}
+
+/// LayerNorm of each row of `x` [rows, D] into `out` (biased variance, eps inside the root, as
+/// `nn.LayerNorm`), two passes over the row in f32 with 16 partial sums.
+pub fn layer_norm_rows(x: &[f32], d: usize, norm: RowNorm, out: &mut [f32]) {
+    assert!(norm.weight.len() == d && norm.bias.len() == d && out.len() >= x.len());
+    for (y, x) in out.chunks_exact_mut(d).zip(x.chunks_exact(d)) {
+        let d16 = d / 16 * 16;
+        let mut s16 = [0f32; 16];
+        for c in x[..d16].chunks_exact(16) {
+            for i in 0..16 {
+                s16[i] += c[i];
+            }
+        }
+        let mean = (s16.iter().sum::<f32>() + x[d16..].iter().sum::<f32>()) / d as f32;
+        let mut q16 = [0f32; 16];
+        for c in x[..d16].chunks_exact(16) {
+            for i in 0..16 {
+                q16[i] += (c[i] - mean) * (c[i] - mean);
+            }
+        }
+        let tail: f32 = x[d16..].iter().map(|v| (v - mean) * (v - mean)).sum();
+        let var = (q16.iter().sum::<f32>() + tail) / d as f32;
+        let inv = 1.0 / (var + norm.eps).sqrt();
+        for (((y, &v), &w), &b) in y.iter_mut().zip(x).zip(norm.weight).zip(norm.bias) {
+            *y = (v - mean) * inv * w + b;
+        }
+    }
+}
+
+/// The MLP half of a pre-norm transformer block for inference, in one parallel pass:
+/// `out = x + (fc2(gelu(fc1(LN(x)) + b1)) + b2)`, x and out [M, D], fc1 [H, D], fc2 [D, H].
+///
+/// Why fused: as two GEMMs the [M, H] hidden activations (H = 16·D in the predictor) go to
+/// memory and back, and a batch-1 forward pays two parallel regions, of which fc2's (two
+/// 64-column panels) has only two tasks. Here a task takes a block of rows and a chunk of 256
+/// hidden units: fc1's panels for the chunk into an L2-resident buffer, the GELU, then the
+/// chunk's share of fc2. Tall inputs split by rows only, each task running every chunk into its
+/// output rows; short ones (a batch-1 rollout's 72 rows) also split by chunk, each chunk's
+/// share going to a buffer of its own, added in chunk order afterwards. Either way every sum
+/// runs in `gemm_wt`'s order, so the result is bit-equal to `gemm_wt(fc1, BiasGelu)` then
+/// `gemm_wt(fc2, BiasResidual)` on [`layer_norm_rows`], whatever the thread count.
+#[allow(clippy::too_many_arguments)]
+pub fn residual_mlp(
+    x: &[f32],
+    m: usize,
+    norm: RowNorm,
+    fc1: &PackedWeight,
+    b1: &[f32],
+    fc2: &PackedWeight,
+    b2: &[f32],
+    out: &mut [f32],
+) {
+    assert!(available(), "small_gemm needs AVX-512F");
+    let (hidden, d) = fc1.dims();
+    assert_eq!(fc2.dims(), (d, hidden), "fc2 does not chain with fc1");
+    assert!(hidden > 0 && b1.len() == hidden && b2.len() == d);
+    assert!(norm.weight.len() == d && norm.bias.len() == d);
+    assert!(x.len() >= m * d && out.len() >= m * d);
+    if m == 0 || d == 0 {
+        return;
+    }
+    let (row_chunks, chunk_rows) = row_split(m);
+    let chunks = hidden.div_ceil(HC);
+    // a function of the shape only (see row_split)
+    let split = row_chunks < 4 && chunks > 1;
+    let groups = if split { chunks } else { 1 };
+    // split: every chunk's task needs all rows normalised, so normalise them once, here
+    let normed = if split {
+        let mut nm = vec![0f32; m * d];
+        layer_norm_rows(&x[..m * d], d, norm, &mut nm);
+        nm
+    } else {
+        Vec::new()
+    };
+    let mut partial = if split {
+        vec![0f32; chunks * m * d]
+    } else {
+        Vec::new()
+    };
+    let dst = SharedOut(if split {
+        partial.as_mut_ptr()
+    } else {
+        out.as_mut_ptr()
+    });
+    let normed = split.then_some(normed.as_slice());
+    (0..row_chunks * groups).into_par_iter().for_each(|t| {
+        let (rc, g) = (t / groups, t % groups);
+        let r0 = rc * chunk_rows;
+        let rows = chunk_rows.min(m - r0);
+        let (j0, j1) = if split { (g, g + 1) } else { (0, chunks) };
+        // this task's rows of its own output block: a chunk's buffer or `out` itself
+        let offset = if split { g * m * d } else { 0 } + r0 * d;
+        // SAFETY: AVX-512F checked above; the task writes rows r0..r0+rows of its own block.
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            let task = x86::MlpTask {
+                x,
+                d,
+                hidden,
+                norm,
+                normed: normed.map(|nm| &nm[r0 * d..(r0 + rows) * d]),
+                fc1,
+                b1,
+                fc2,
+                b2,
+                out: dst.ptr().add(offset),
+                r0,
+                rows,
+                finish: !split,
+            };
+            task.run(j0, j1)
+        }
+    });
+    if split {
+        for r in 0..m {
+            let y = &mut out[r * d..(r + 1) * d];
+            y.copy_from_slice(&partial[r * d..(r + 1) * d]);
+            for g in 1..chunks {
+                for (y, &p) in y
+                    .iter_mut()
+                    .zip(&partial[(g * m + r) * d..(g * m + r + 1) * d])
+                {
+                    *y += p;
+                }
+            }
+            finish_row(
+                y,
+                Epilogue::BiasResidual {
+                    bias: b2,
+                    residual: x,
+                },
+                d,
+                r,
+                0,
+            );
+        }
+    }
 }
 
 /// The epilogue of row `r` of the output, columns `c0..c0 + y.len()`, applied in place.
@@ -220,7 +376,7 @@ fn finish_row(y: &mut [f32], epilogue: Epilogue, n: usize, r: usize, c0: usize) 
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{finish_row, Epilogue, Weights, KC, MR, NR};
+    use super::{finish_row, Epilogue, PackedWeight, RowNorm, Weights, HC, KC, MR, NR};
 
     /// zmm vectors per panel row
     const V: usize = NR / 16;
@@ -275,39 +431,21 @@ mod x86 {
                 // Unpacked, its weight rows are one contiguous block that packing reads as 16
                 // short strided streams, which the hardware prefetcher does not pick up (the
                 // loads missed on every line).
-                let next = if p + 1 < p1 {
+                let mut fetch = if p + 1 < p1 {
                     match w {
                         Weights::Rows(w) => {
                             let c1 = c0 + NR;
                             let bytes = NR.min(n - c1) * k * 4;
-                            (w.as_ptr().add(c1 * k) as *const i8, bytes.div_ceil(64))
+                            Prefetch::new(w.as_ptr().add(c1 * k), bytes, rows, k)
                         }
-                        Weights::Packed(pw) => (pw.panel(p + 1) as *const i8, k * NR * 4 / 64),
+                        Weights::Packed(pw) => Prefetch::new(pw.panel(p + 1), k * NR * 4, rows, k),
                     }
                 } else {
-                    (std::ptr::null(), 0)
+                    Prefetch::none()
                 };
-                let tiles = rows.div_ceil(MR) * k.div_ceil(KC);
-                let per_tile = next.1.div_ceil(tiles);
-                let mut fetched = 0;
-                let mut kb = 0;
-                while kb < k {
-                    let kc = KC.min(k - kb);
-                    let mut r = 0;
-                    while r < rows {
-                        let upto = (fetched + per_tile).min(next.1);
-                        for line in fetched..upto {
-                            _mm_prefetch::<_MM_HINT_T1>(next.0.add(line * 64));
-                        }
-                        fetched = upto;
-                        let tr = MR.min(rows - r);
-                        let a = x.as_ptr().add((r0 + r) * k + kb);
-                        let c = out.add((r0 + r) * n + c0);
-                        tile(tr, a, k, bp.add(kb * NR), kc, c, n, kb > 0, cols);
-                        r += tr;
-                    }
-                    kb += kc;
-                }
+                let a = x.as_ptr().add(r0 * k);
+                let c = out.add(r0 * n + c0);
+                panel_product(a, k, rows, bp, k, c, n, false, cols, &mut fetch);
                 // the tiles are done for every k: apply the epilogue while they are warm
                 for r in r0..r0 + rows {
                     let y = std::slice::from_raw_parts_mut(out.add(r * n + c0), cols);
@@ -383,6 +521,200 @@ mod x86 {
                 dst.add((12 + p) * ldd),
                 _mm512_shuffle_f32x4::<0xDD>(v1, v3),
             );
+        }
+    }
+
+    thread_local! {
+        /// One thread's normalised rows and hidden activations for `MlpTask`.
+        static MLP_BUFFERS: RefCell<(Vec<f32>, Vec<f32>)> = const {
+            RefCell::new((Vec::new(), Vec::new()))
+        };
+    }
+
+    /// One task of `residual_mlp`: rows `r0..r0 + rows` through hidden chunks `j0..j1`.
+    pub(super) struct MlpTask<'a> {
+        pub x: &'a [f32],
+        pub d: usize,
+        pub hidden: usize,
+        pub norm: RowNorm<'a>,
+        /// this task's rows already normalised, or None to normalise them here
+        pub normed: Option<&'a [f32]>,
+        pub fc1: &'a PackedWeight,
+        pub b1: &'a [f32],
+        pub fc2: &'a PackedWeight,
+        pub b2: &'a [f32],
+        /// row r0 of this task's output block, row stride d
+        pub out: *mut f32,
+        pub r0: usize,
+        pub rows: usize,
+        /// whether this task's chunks are all of them: then add b2 and the residual
+        pub finish: bool,
+    }
+
+    impl MlpTask<'_> {
+        #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
+        pub(super) unsafe fn run(&self, j0: usize, j1: usize) {
+            let (d, hidden, rows, r0) = (self.d, self.hidden, self.rows, self.r0);
+            MLP_BUFFERS.with(|bufs| {
+                let (ln, h) = &mut *bufs.borrow_mut();
+                let a = match self.normed {
+                    Some(nm) => nm,
+                    None => {
+                        ln.resize(rows * d, 0.0);
+                        super::layer_norm_rows(&self.x[r0 * d..(r0 + rows) * d], d, self.norm, ln);
+                        &ln[..]
+                    }
+                };
+                h.resize(rows * HC, 0.0);
+                let hp = h.as_mut_ptr();
+                let fc2_panels = d.div_ceil(NR);
+                for j in j0..j1 {
+                    let hc = HC.min(hidden - j * HC);
+                    let first = j * HC / NR;
+                    let panels = hc.div_ceil(NR);
+                    // fc1 for this chunk, then its GELU, into h [rows][HC]
+                    for q in 0..panels {
+                        let p = first + q;
+                        let cols = NR.min(hidden - p * NR);
+                        let mut fetch = if q + 1 < panels {
+                            Prefetch::new(self.fc1.panel(p + 1), d * NR * 4, rows, d)
+                        } else {
+                            Prefetch::new(self.fc2.panel(0).add(j * HC * NR), hc * NR * 4, rows, d)
+                        };
+                        let c = hp.add(q * NR);
+                        panel_product(
+                            a.as_ptr(),
+                            d,
+                            rows,
+                            self.fc1.panel(p),
+                            d,
+                            c,
+                            HC,
+                            false,
+                            cols,
+                            &mut fetch,
+                        );
+                        let bias = Epilogue::BiasGelu(&self.b1[j * HC..j * HC + hc]);
+                        for r in 0..rows {
+                            let y = std::slice::from_raw_parts_mut(c.add(r * HC), cols);
+                            finish_row(y, bias, HC, r, q * NR);
+                        }
+                    }
+                    // this chunk's share of fc2: h · fc2[:, chunk]ᵀ, added to the earlier ones
+                    for p2 in 0..fc2_panels {
+                        let cols = NR.min(d - p2 * NR);
+                        let mut fetch = if p2 + 1 < fc2_panels {
+                            Prefetch::new(
+                                self.fc2.panel(p2 + 1).add(j * HC * NR),
+                                hc * NR * 4,
+                                rows,
+                                hc,
+                            )
+                        } else if j + 1 < j1 {
+                            Prefetch::new(self.fc1.panel(first + panels), d * NR * 4, rows, hc)
+                        } else {
+                            Prefetch::none()
+                        };
+                        let bp = self.fc2.panel(p2).add(j * HC * NR);
+                        let c = self.out.add(p2 * NR);
+                        panel_product(hp, HC, rows, bp, hc, c, d, j > j0, cols, &mut fetch);
+                    }
+                }
+                if self.finish {
+                    let ep = Epilogue::BiasResidual {
+                        bias: self.b2,
+                        residual: self.x,
+                    };
+                    for r in 0..rows {
+                        let y = std::slice::from_raw_parts_mut(self.out.add(r * d), d);
+                        finish_row(y, ep, d, r0 + r, 0);
+                    }
+                }
+            });
+        }
+    }
+
+    /// Lines of a block to bring into L2 while the tiles of one panel compute: a slice before
+    /// each tile, so the loads spread over the panel's work instead of queueing at its start.
+    pub(super) struct Prefetch {
+        base: *const i8,
+        lines: usize,
+        fetched: usize,
+        per_tile: usize,
+    }
+
+    impl Prefetch {
+        /// `bytes` from `base`, spread over the tiles of a `rows` × `k` product.
+        pub(super) fn new(base: *const f32, bytes: usize, rows: usize, k: usize) -> Self {
+            let lines = bytes.div_ceil(64);
+            let tiles = (rows.div_ceil(MR) * k.div_ceil(KC)).max(1);
+            Self {
+                base: base as *const i8,
+                lines,
+                fetched: 0,
+                per_tile: lines.div_ceil(tiles),
+            }
+        }
+
+        pub(super) fn none() -> Self {
+            Self {
+                base: std::ptr::null(),
+                lines: 0,
+                fetched: 0,
+                per_tile: 0,
+            }
+        }
+
+        #[inline(always)]
+        unsafe fn step(&mut self) {
+            let upto = (self.fetched + self.per_tile).min(self.lines);
+            for line in self.fetched..upto {
+                _mm_prefetch::<_MM_HINT_T1>(self.base.add(line * 64));
+            }
+            self.fetched = upto;
+        }
+    }
+
+    /// `c[rows × cols] (+)= a[rows × k] · bp[k × 64]` for one packed panel `bp`, tile by tile,
+    /// K in blocks of KC (each block's sum added to the last: the order every caller shares).
+    /// `a` and `c` have row strides `lda` and `ldc`; `accumulate` adds the first block to `c`
+    /// too.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn panel_product(
+        a: *const f32,
+        lda: usize,
+        rows: usize,
+        bp: *const f32,
+        k: usize,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+        cols: usize,
+        fetch: &mut Prefetch,
+    ) {
+        let mut kb = 0;
+        while kb < k {
+            let kc = KC.min(k - kb);
+            let mut r = 0;
+            while r < rows {
+                fetch.step();
+                let tr = MR.min(rows - r);
+                let (ar, cr) = (a.add(r * lda + kb), c.add(r * ldc));
+                tile(
+                    tr,
+                    ar,
+                    lda,
+                    bp.add(kb * NR),
+                    kc,
+                    cr,
+                    ldc,
+                    accumulate || kb > 0,
+                    cols,
+                );
+                r += tr;
+            }
+            kb += kc;
         }
     }
 
@@ -570,6 +902,88 @@ mod tests {
                 let mut pre = vec![f32::NAN; m * n];
                 gemm_wt(&x, Weights::Packed(&packed), m, n, k, ep, &mut pre);
                 assert_eq!(rows, pre, "{m}×{n}×{k}: packed ahead differs");
+            }
+        }
+    }
+
+    #[test]
+    fn layer_norm_rows_matches_a_float64_reference() {
+        let (rows, d) = (5, 37);
+        let x: Vec<f32> = values(rows * d, 7).iter().map(|v| 3.0 + 2.0 * v).collect();
+        let (w, b) = (values(d, 8), values(d, 9));
+        let norm = RowNorm {
+            weight: &w,
+            bias: &b,
+            eps: 1e-5,
+        };
+        let mut got = vec![0f32; rows * d];
+        layer_norm_rows(&x, d, norm, &mut got);
+        for r in 0..rows {
+            let row: Vec<f64> = x[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
+            let mean = row.iter().sum::<f64>() / d as f64;
+            let var = row.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / d as f64;
+            for c in 0..d {
+                let want = (row[c] - mean) / (var + 1e-5).sqrt() * w[c] as f64 + b[c] as f64;
+                let g = got[r * d + c] as f64;
+                assert!((g - want).abs() < 1e-5, "row {r} col {c}: {g} vs {want}");
+            }
+        }
+    }
+
+    /// The fused MLP against its parts (LN rows, fc1 + GELU, fc2 + residual): bit-equal, in
+    /// both task splits (chunks for short inputs, rows only for tall ones), with partial panels
+    /// and a partial last chunk, on 1 and 3 threads.
+    #[test]
+    fn fused_mlp_is_bit_equal_to_its_two_gemms() {
+        if !available() {
+            eprintln!("skipped: no AVX-512F");
+            return;
+        }
+        for &(m, d, hidden) in &[
+            (72, 128, 2048),
+            (13, 40, 300),
+            (500, 96, 600),
+            (800, 64, 520),
+        ] {
+            let x = values(m * d, 10);
+            let (lw, lb) = (values(d, 11), values(d, 12));
+            let norm = RowNorm {
+                weight: &lw,
+                bias: &lb,
+                eps: 1e-6,
+            };
+            let (w1, b1) = (values(hidden * d, 13), values(hidden, 14));
+            let (w2, b2) = (values(d * hidden, 15), values(d, 16));
+            let (p1, p2) = (
+                PackedWeight::new(&w1, hidden, d),
+                PackedWeight::new(&w2, d, hidden),
+            );
+            let mut ln = vec![0f32; m * d];
+            layer_norm_rows(&x, d, norm, &mut ln);
+            let mut h = vec![0f32; m * hidden];
+            gemm_wt(
+                &ln,
+                Weights::Packed(&p1),
+                m,
+                hidden,
+                d,
+                Epilogue::BiasGelu(&b1),
+                &mut h,
+            );
+            let mut want = vec![0f32; m * d];
+            let ep = Epilogue::BiasResidual {
+                bias: &b2,
+                residual: &x,
+            };
+            gemm_wt(&h, Weights::Packed(&p2), m, d, hidden, ep, &mut want);
+            for threads in [1, 3] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                let mut got = vec![f32::NAN; m * d];
+                pool.install(|| residual_mlp(&x, m, norm, &p1, &b1, &p2, &b2, &mut got));
+                assert_eq!(got, want, "{m}×{d}×{hidden} on {threads} threads");
             }
         }
     }
