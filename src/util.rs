@@ -146,9 +146,72 @@ pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     rayon::scope(|_| f())
 }
 
+/// [`on_pool`] for a caller outside the pool, with the pool's other threads kept awake until
+/// `f` returns: each runs a task that takes pending work (`rayon::yield_now`) or spins, instead
+/// of going to sleep between `f`'s parallel ops. Inside the pool, just `f()`.
+///
+/// Why: a rayon worker that finds no work sleeps after a few µs, and on a VM a sleeping vCPU
+/// halts and is given back to the host; waking it takes the host's scheduler, up to a
+/// millisecond when the host is busy. A batch-1 predictor forward has ~20 parallel ops 0.1 ms
+/// apart, so most of them waited for a wake-up (measured, 2 threads: best-of-30 forward 3.65 →
+/// 3.12 ms, median of those 4.11 → 3.42 ms, for 8.0 → 11.8 CPU-ms of which the rest is
+/// spinning). PyTorch's OpenMP threads spin between ops the same way.
+pub fn on_pool_hot<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    if rayon::current_thread_index().is_some() {
+        return f();
+    }
+    let done = AtomicBool::new(false);
+    rayon::scope(|s| {
+        let home = rayon::current_thread_index();
+        for _ in 1..rayon::current_num_threads() {
+            let done = &done;
+            s.spawn(move |_| {
+                // the thread running `f` may pick this task up while it waits inside one of
+                // f's joins: spinning there would wait for itself
+                if rayon::current_thread_index() == home {
+                    return;
+                }
+                while !done.load(Ordering::Acquire) {
+                    if rayon::yield_now() != Some(rayon::Yield::Executed) {
+                        std::hint::spin_loop();
+                    }
+                }
+            });
+        }
+        let r = f();
+        done.store(true, Ordering::Release);
+        r
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// From outside the pool (the keepers run on the global pool's other threads while `f`'s
+    /// parallel ops run, and stop when it returns), nested, and from inside a pool of one.
+    #[test]
+    fn on_pool_hot_returns_what_f_returns_and_ends() {
+        use rayon::prelude::*;
+        let sums = || -> u64 {
+            (0..50u64)
+                .map(|i| (0..10_000u64).into_par_iter().map(|x| x ^ i).sum::<u64>())
+                .sum()
+        };
+        let want: u64 = (0..50u64)
+            .map(|i| (0..10_000u64).map(|x| x ^ i).sum::<u64>())
+            .sum();
+        for _ in 0..20 {
+            assert_eq!(on_pool_hot(sums), want);
+            assert_eq!(on_pool_hot(|| on_pool_hot(sums) + 1), want + 1);
+        }
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        assert_eq!(one.install(|| on_pool_hot(sums)), want);
+    }
 
     #[test]
     fn concurrent_atomic_writes_of_one_file_do_not_share_a_temporary() {

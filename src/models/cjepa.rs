@@ -21,10 +21,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
-use super::ops::{
-    matmul_wt, packed_attention_inference, packed_linear_inference, residual_mlp_inference, After,
-    WeightPack,
-};
+use super::ops::{matmul_wt, residual_attention_inference, residual_mlp_inference, WeightPack};
 use super::train_ops;
 use crate::checkpoint::{kind, LjepaFile};
 
@@ -495,9 +492,8 @@ impl SelfAttention {
     pub fn residual_inference(&self, x: &Tensor) -> Result<Tensor> {
         let d = x.dim(D::Minus1)?;
         let scale = 1.0 / ((d / self.heads) as f64).sqrt();
-        let qkv = packed_linear_inference(x, &self.in_proj, Some(&self.packs[0]), After::Nothing)?;
-        let o = packed_attention_inference(&qkv, self.heads, scale)?;
-        packed_linear_inference(&o, &self.out_proj, Some(&self.packs[1]), After::Residual(x))
+        let packs = [&self.packs[0], &self.packs[1]];
+        residual_attention_inference(x, &self.in_proj, &self.out_proj, self.heads, scale, packs)
     }
 }
 
@@ -693,9 +689,14 @@ impl Predictor {
         // The fused inference kernels are f32 (on CPU; elsewhere they fall back to candle's ops):
         // F64, the parity-check dtype, keeps the differentiable path.
         let fast = x.dtype() == DType::F32;
-        let out = crate::util::on_pool(|| {
-            self.grid_impl(x, self.cfg.history - th, &[], future_action, None, fast)
-        })?;
+        let run = || self.grid_impl(x, self.cfg.history - th, &[], future_action, None, fast);
+        // Keeping the pool awake pays where the parallel ops are short (a few samples: 0.1 ms
+        // each at batch 1); at batch 32 they take milliseconds and the spinning only costs CPU.
+        let out = if x.device().is_cpu() && x.dim(0)? <= 4 {
+            crate::util::on_pool_hot(run)
+        } else {
+            crate::util::on_pool(run)
+        }?;
         Ok(out.narrow(1, th, self.cfg.num_preds)?)
     }
 

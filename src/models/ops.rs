@@ -573,7 +573,7 @@ pub fn split_heads_bias_inference(y: &Tensor, bias: &Tensor, heads: usize) -> Re
 
 /// An output buffer that the kernel overwrites completely before anything reads it: a zeroed
 /// `vec!` costs a `memset` pass (7 % of an encode, with candle's own zero-filled matmul outputs).
-fn output_buffer(n: usize) -> Vec<f32> {
+pub(crate) fn output_buffer(n: usize) -> Vec<f32> {
     let mut v = Vec::with_capacity(n);
     // SAFETY: f32 has no invalid bit patterns, and every caller writes all n elements before
     // the buffer is read or returned.
@@ -831,6 +831,69 @@ pub fn packed_linear_inference(
     };
     super::small_gemm::gemm_wt(xs, weights, m, n, k, epilogue, &mut out);
     Tensor::from_vec(out, shape, x.device())
+}
+
+/// `x + out_proj(MHA(in_proj(x)))` over x [B, L, D] for inference, softmax logits scaled by
+/// `scale`. Where both weights pack and D is a multiple of 64, one fused pass of
+/// `small_gemm::residual_attention` (q, k, v, the heads and the out-projection per sample and
+/// head group, no [B, L, 3D] tensor); elsewhere the in-projection, the fused attention op and
+/// the out-projection with the residual, one op each.
+pub fn residual_attention_inference(
+    x: &Tensor,
+    in_proj: &candle_nn::Linear,
+    out_proj: &candle_nn::Linear,
+    heads: usize,
+    scale: f64,
+    packs: [&WeightPack; 2],
+) -> Result<Tensor> {
+    let (b, l, d) = x.dims3()?;
+    let x = x.contiguous()?;
+    let usable = x.device().is_cpu()
+        && x.dtype() == DType::F32
+        && in_proj.bias().is_some()
+        && out_proj.bias().is_some();
+    let packed = if usable {
+        packs[0]
+            .get(in_proj.weight())
+            .zip(packs[1].get(out_proj.weight()))
+    } else {
+        None
+    };
+    if let Some((pq, po)) = packed {
+        if pq.dims() != (3 * d, d) || po.dims() != (d, d) {
+            candle_core::bail!(
+                "attention: input {:?} does not chain with in_proj {:?} and out_proj {:?}",
+                x.shape(),
+                in_proj.weight().shape(),
+                out_proj.weight().shape()
+            );
+        }
+        let biases = [
+            in_proj.bias().expect("checked above").contiguous()?,
+            out_proj.bias().expect("checked above").contiguous()?,
+        ];
+        let (qg, ql) = biases[0].storage_and_layout();
+        let (og, ol) = biases[1].storage_and_layout();
+        let (xg, xl) = x.storage_and_layout();
+        let (bq, bo, xs) = (
+            storage_f32(&qg, ql)?,
+            storage_f32(&og, ol)?,
+            storage_f32(&xg, xl)?,
+        );
+        let mut out = output_buffer(b * l * d);
+        let attend = |qkv: &[f32], ot: &mut [f32], l: usize, heads: usize, h: usize, s: f32| {
+            attention_one_head(qkv, ot, l, heads, h, s)
+        };
+        let (s, dims) = (scale as f32, (b, l));
+        if super::small_gemm::residual_attention(
+            xs, dims, pq, bq, heads, s, &attend, po, bo, &mut out,
+        ) {
+            return Tensor::from_vec(out, (b, l, d), x.device());
+        }
+    }
+    let qkv = packed_linear_inference(&x, in_proj, Some(packs[0]), After::Nothing)?;
+    let o = packed_attention_inference(&qkv, heads, scale)?;
+    packed_linear_inference(&o, out_proj, Some(packs[1]), After::Residual(&x))
 }
 
 /// `x + fc2(gelu(fc1(norm(x))))`, the MLP half of a pre-norm block, for inference. Where both
@@ -1120,5 +1183,81 @@ mod tests {
         var.set(&w2).unwrap();
         assert!(max_abs(&run(&lin, &pack), &reference(&w2)) < 1e-5);
         assert_eq!(format!("{pack:?}"), "WeightPack(not packed)");
+    }
+
+    /// The fused attention half of the predictor's block against the unfused ops (the
+    /// in-projection, the attention op, the out-projection with the residual) and candle's own
+    /// ops: bit-equal from 8 samples up (every head in one task), within f32 rounding below
+    /// (the out-projection sums its two head groups apart), and the same on 1 and 3 threads.
+    #[test]
+    fn fused_attention_block_matches_the_unfused_ops() {
+        let dev = candle_core::Device::Cpu;
+        let (l, d, heads) = (72, 128, 16);
+        let scale = 1.0 / ((d / heads) as f64).sqrt();
+        let lin = |seed: u64, n: usize| {
+            let w = (crate::util::seeded_normal(seed, &[n, d], &dev).unwrap() * 0.1).unwrap();
+            let b = crate::util::seeded_normal(seed + 1, &[n], &dev).unwrap();
+            candle_nn::Linear::new(w, Some(b))
+        };
+        let (inp, outp) = (lin(20, 3 * d), lin(22, d));
+        let packs = [WeightPack::default(), WeightPack::default()];
+        for b in [1, 3, 8] {
+            let x = crate::util::seeded_normal(30 + b as u64, &[b, l, d], &dev).unwrap();
+            let qkv = packed_linear_inference(&x, &inp, None, After::Nothing).unwrap();
+            let o = packed_attention_inference(&qkv, heads, scale).unwrap();
+            let unfused = packed_linear_inference(&o, &outp, None, After::Residual(&x)).unwrap();
+            let o = packed_attention_reference(&inp.forward(&x).unwrap(), heads, scale).unwrap();
+            let candle = (&x + outp.forward(&o).unwrap()).unwrap();
+            let run = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                let [p0, p1] = &packs;
+                pool.install(|| {
+                    residual_attention_inference(&x, &inp, &outp, heads, scale, [p0, p1]).unwrap()
+                })
+            };
+            let fused = run(1);
+            assert!(
+                max_abs(&fused, &candle) < 2e-5,
+                "b {b}: {}",
+                max_abs(&fused, &candle)
+            );
+            if b >= 8 && use_small_gemm() {
+                assert_eq!(max_abs(&fused, &unfused), 0.0, "b {b}");
+            } else {
+                assert!(max_abs(&fused, &unfused) < 1e-5, "b {b}");
+            }
+            assert_eq!(max_abs(&fused, &run(3)), 0.0, "b {b}: thread count");
+        }
+    }
+
+    /// The fused MLP half against candle's LayerNorm, Linear and erf GELU.
+    #[test]
+    fn fused_mlp_block_matches_candle() {
+        let dev = candle_core::Device::Cpu;
+        let (d, hidden) = (64, 520);
+        let x = crate::util::seeded_normal(40, &[3, 50, d], &dev).unwrap();
+        let norm = super::super::layers::LayerNorm {
+            weight: crate::util::seeded_normal(41, &[d], &dev).unwrap(),
+            bias: crate::util::seeded_normal(42, &[d], &dev).unwrap(),
+            eps: 1e-5,
+        };
+        let lin = |seed: u64, n: usize, k: usize| {
+            let w = (crate::util::seeded_normal(seed, &[n, k], &dev).unwrap() * 0.1).unwrap();
+            let b = crate::util::seeded_normal(seed + 1, &[n], &dev).unwrap();
+            candle_nn::Linear::new(w, Some(b))
+        };
+        let (fc1, fc2) = (lin(43, hidden, d), lin(45, d, hidden));
+        let packs = [WeightPack::default(), WeightPack::default()];
+        let fused = residual_mlp_inference(&x, &norm, &fc1, &fc2, [&packs[0], &packs[1]]).unwrap();
+        let h = fc1
+            .forward(&norm.forward(&x).unwrap())
+            .unwrap()
+            .gelu_erf()
+            .unwrap();
+        let want = (&x + fc2.forward(&h).unwrap()).unwrap();
+        assert!(max_abs(&fused, &want) < 2e-5, "{}", max_abs(&fused, &want));
     }
 }

@@ -278,14 +278,15 @@ pub fn residual_mlp(
     let groups = if split { chunks } else { 1 };
     // split: every chunk's task needs all rows normalised, so normalise them once, here
     let normed = if split {
-        let mut nm = vec![0f32; m * d];
+        let mut nm = super::ops::output_buffer(m * d); // written whole by layer_norm_rows
         layer_norm_rows(&x[..m * d], d, norm, &mut nm);
         nm
     } else {
         Vec::new()
     };
     let mut partial = if split {
-        vec![0f32; chunks * m * d]
+        // each task writes its chunk's block whole before add_partials reads it
+        super::ops::output_buffer(chunks * m * d)
     } else {
         Vec::new()
     };
@@ -324,29 +325,107 @@ pub fn residual_mlp(
         }
     });
     if split {
-        for r in 0..m {
-            let y = &mut out[r * d..(r + 1) * d];
-            y.copy_from_slice(&partial[r * d..(r + 1) * d]);
-            for g in 1..chunks {
-                for (y, &p) in y
-                    .iter_mut()
-                    .zip(&partial[(g * m + r) * d..(g * m + r + 1) * d])
-                {
-                    *y += p;
-                }
-            }
-            finish_row(
-                y,
-                Epilogue::BiasResidual {
-                    bias: b2,
-                    residual: x,
-                },
-                d,
-                r,
-                0,
-            );
+        // SAFETY: AVX-512F checked above; every block of `partial` was written by its task.
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            x86::add_partials(&partial, chunks, m, d, x, b2, out)
         }
     }
+}
+
+/// One head's softmax attention, as `ops`' kernels take it: (qkv [L, 3·d], out [hd][L]
+/// transposed, L, heads in qkv, head, scale).
+pub type HeadAttention = dyn Fn(&[f32], &mut [f32], usize, usize, usize, f32) + Sync;
+
+/// The attention half of the predictor's block for inference, in one parallel pass:
+/// `out = x + (MHA(x) + bo)` for x and out [B·L, D], with `qkv` the packed in-projection
+/// [3D, D] (bias `bq`), `proj` the out-projection [D, D], `attend` one head's attention.
+///
+/// Why fused: as separate ops a batch-1 forward pays three parallel regions per block for 14 %
+/// of its FLOPs (the qkv GEMM, the heads, the out-projection), and the [L, 3D] projections go
+/// through memory. Here a task takes one sample and a group of heads: its q, k, v columns into
+/// an L1/L2 buffer, its heads, and its heads' share of the out-projection. From 8 samples up a
+/// task takes every head of its sample, and every sum runs as in `gemm_wt` (bit-equal to the
+/// unfused ops); below that, heads go in groups of 64 features (8 heads of 8 in the
+/// predictor), each group's share of the out-projection into a buffer of its own, added in
+/// group order: the out-projection's sum over features is split in two, so results differ
+/// from the unfused ops in the last bits, but not with the thread count. Needs D a multiple of
+/// 64 (q, k and v each whole panels); returns false, writing nothing, otherwise.
+#[allow(clippy::too_many_arguments)]
+pub fn residual_attention(
+    x: &[f32],
+    (b, l): (usize, usize),
+    qkv: &PackedWeight,
+    bq: &[f32],
+    heads: usize,
+    scale: f32,
+    attend: &HeadAttention,
+    proj: &PackedWeight,
+    bo: &[f32],
+    out: &mut [f32],
+) -> bool {
+    assert!(available(), "small_gemm needs AVX-512F");
+    let (d3, d) = qkv.dims();
+    assert!(
+        d3 == 3 * d && proj.dims() == (d, d),
+        "qkv / out-projection shapes"
+    );
+    assert!(bq.len() == d3 && bo.len() == d && x.len() >= b * l * d && out.len() >= b * l * d);
+    if !d.is_multiple_of(NR) || heads == 0 || !d.is_multiple_of(heads) {
+        return false;
+    }
+    if b == 0 || l == 0 {
+        return true;
+    }
+    let hd = d / heads;
+    let groups = if b < 8 && NR.is_multiple_of(hd) {
+        d / NR
+    } else {
+        1
+    };
+    let split = groups > 1;
+    let mut partial = if split {
+        // each task writes its group's block whole before add_partials reads it
+        super::ops::output_buffer(groups * b * l * d)
+    } else {
+        Vec::new()
+    };
+    let dst = SharedOut(if split {
+        partial.as_mut_ptr()
+    } else {
+        out.as_mut_ptr()
+    });
+    (0..b * groups).into_par_iter().for_each(|t| {
+        let (sample, g) = (t / groups, t % groups);
+        let offset = if split { g * b * l * d } else { 0 } + sample * l * d;
+        // SAFETY: AVX-512F checked above; the task writes its sample's rows of its own block.
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            let task = x86::AttentionTask {
+                x: &x[sample * l * d..(sample + 1) * l * d],
+                l,
+                d,
+                qkv,
+                bq,
+                heads,
+                scale,
+                attend,
+                proj,
+                bo,
+                out: dst.ptr().add(offset),
+                finish: !split,
+            };
+            task.run(g, groups)
+        }
+    });
+    if split {
+        // SAFETY: AVX-512F checked above; every block of `partial` was written by its task.
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            x86::add_partials(&partial, groups, b * l, d, x, bo, out)
+        }
+    }
+    true
 }
 
 /// The epilogue of row `r` of the output, columns `c0..c0 + y.len()`, applied in place.
@@ -376,7 +455,9 @@ fn finish_row(y: &mut [f32], epilogue: Epilogue, n: usize, r: usize, c0: usize) 
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{finish_row, Epilogue, PackedWeight, RowNorm, Weights, HC, KC, MR, NR};
+    use super::{
+        finish_row, Epilogue, HeadAttention, PackedWeight, RowNorm, Weights, HC, KC, MR, NR,
+    };
 
     /// zmm vectors per panel row
     const V: usize = NR / 16;
@@ -631,6 +712,137 @@ mod x86 {
                     }
                 }
             });
+        }
+    }
+
+    thread_local! {
+        /// One thread's q/k/v columns [L][3·dg], merged heads [L][dg] and one head's output
+        /// [hd][L] for `AttentionTask`.
+        static ATTENTION_BUFFERS: RefCell<(Vec<f32>, Vec<f32>, Vec<f32>)> = const {
+            RefCell::new((Vec::new(), Vec::new(), Vec::new()))
+        };
+    }
+
+    /// One task of `residual_attention`: one sample's rows through head group `g` of `groups`.
+    pub(super) struct AttentionTask<'a> {
+        /// this sample's rows [L, D]
+        pub x: &'a [f32],
+        pub l: usize,
+        pub d: usize,
+        pub qkv: &'a PackedWeight,
+        pub bq: &'a [f32],
+        pub heads: usize,
+        pub scale: f32,
+        pub attend: &'a HeadAttention,
+        pub proj: &'a PackedWeight,
+        pub bo: &'a [f32],
+        /// this sample's first row in this task's output block, row stride D
+        pub out: *mut f32,
+        /// whether the task has every head: then add bo and the residual
+        pub finish: bool,
+    }
+
+    impl AttentionTask<'_> {
+        #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
+        pub(super) unsafe fn run(&self, g: usize, groups: usize) {
+            let (l, d) = (self.l, self.d);
+            let dg = d / groups;
+            let (hd, hg) = (d / self.heads, self.heads / groups);
+            let (panels, group_panels) = (d / NR, dg / NR);
+            ATTENTION_BUFFERS.with(|bufs| {
+                let (qkv, merged, ot) = &mut *bufs.borrow_mut();
+                qkv.resize(l * 3 * dg, 0.0);
+                merged.resize(l * dg, 0.0);
+                ot.resize(hd * l, 0.0);
+                // the group's q, k and v columns, side by side as a [L, 3·dg] projection
+                for part in 0..3 {
+                    for q in 0..group_panels {
+                        let p = part * panels + g * group_panels + q;
+                        let c0 = part * dg + q * NR;
+                        let c = qkv.as_mut_ptr().add(c0);
+                        let mut fetch = Prefetch::none();
+                        panel_product(
+                            self.x.as_ptr(),
+                            d,
+                            l,
+                            self.qkv.panel(p),
+                            d,
+                            c,
+                            3 * dg,
+                            false,
+                            NR,
+                            &mut fetch,
+                        );
+                        let bias = Epilogue::Bias(&self.bq[p * NR..(p + 1) * NR]);
+                        for r in 0..l {
+                            finish_row(
+                                &mut qkv[r * 3 * dg + c0..r * 3 * dg + c0 + NR],
+                                bias,
+                                3 * dg,
+                                r,
+                                0,
+                            );
+                        }
+                    }
+                }
+                for h in 0..hg {
+                    (self.attend)(qkv, ot, l, hg, h, self.scale);
+                    for i in 0..l {
+                        for c in 0..hd {
+                            merged[i * dg + h * hd + c] = ot[c * l + i];
+                        }
+                    }
+                }
+                // the group's share of the out-projection: its features' rows of the weight
+                for p2 in 0..panels {
+                    let bp = self.proj.panel(p2).add(g * dg * NR);
+                    let c = self.out.add(p2 * NR);
+                    let mut fetch = Prefetch::none();
+                    panel_product(merged.as_ptr(), dg, l, bp, dg, c, d, false, NR, &mut fetch);
+                }
+                if self.finish {
+                    let ep = Epilogue::BiasResidual {
+                        bias: self.bo,
+                        residual: self.x,
+                    };
+                    for r in 0..l {
+                        finish_row(
+                            std::slice::from_raw_parts_mut(self.out.add(r * d), d),
+                            ep,
+                            d,
+                            r,
+                            0,
+                        );
+                    }
+                }
+            });
+        }
+    }
+
+    /// `out = x + (Σ_g partial[g] + bias)` row by row, the blocks of `partial` ([groups][M][D])
+    /// added in order from the first: the order in which a K-blocked tile adds its blocks.
+    #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn add_partials(
+        partial: &[f32],
+        groups: usize,
+        m: usize,
+        d: usize,
+        x: &[f32],
+        bias: &[f32],
+        out: &mut [f32],
+    ) {
+        let ep = Epilogue::BiasResidual { bias, residual: x };
+        for r in 0..m {
+            let y = &mut out[r * d..(r + 1) * d];
+            y.copy_from_slice(&partial[r * d..(r + 1) * d]);
+            for g in 1..groups {
+                let p = &partial[(g * m + r) * d..(g * m + r + 1) * d];
+                for (y, &p) in y.iter_mut().zip(p) {
+                    *y += p;
+                }
+            }
+            finish_row(y, ep, d, r, 0);
         }
     }
 
