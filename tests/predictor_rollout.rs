@@ -8,10 +8,11 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Tensor};
 use common::*;
 use libero_jepa::eval::rollout::{
-    condition_actions, derangement, persistence, required_action_rows, rollout, ActionCondition,
-    ActionStats, Actions, RolloutOptions,
+    condition_actions, persistence, required_action_rows, rollout, ActionCondition, ActionStats,
+    Actions, RolloutOptions,
 };
 use libero_jepa::models::cjepa::Cjepa;
+use libero_jepa::train::rng::derangement;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -354,16 +355,58 @@ fn action_conditions() {
     .is_err());
 }
 
+/// The shuffled condition's partners: a derangement uniform over all of them, not only the
+/// single cycles (Sattolo's algorithm, which the evaluation used before it shared the
+/// training's sampler, never swaps two trajectories: of 4, it never gives [1, 0, 3, 2]).
 #[test]
-fn derangements_have_no_fixed_points() {
+fn shuffled_partners_are_uniform_derangements() {
+    let dev = Device::Cpu;
+    let (b, rows, a) = (4, 3, 2);
+    // trajectory i's actions are all i, so a row's value names the partner it came from
+    let gt = Tensor::from_vec(
+        (0..b * rows * a)
+            .map(|v| (v / (rows * a)) as f32)
+            .collect::<Vec<_>>(),
+        (b, rows, a),
+        &dev,
+    )
+    .unwrap();
+    let stats = ActionStats {
+        mean: vec![0.0; a],
+        std: vec![1.0; a],
+    };
+    let mut seen = std::collections::BTreeSet::new();
+    for seed in 0..200 {
+        let s =
+            condition_actions(&gt, ActionCondition::Shuffled { seed }, 1, &stats, a, None).unwrap();
+        let partner: Vec<usize> = (0..b)
+            .map(|i| {
+                s.get(i)
+                    .unwrap()
+                    .get(2)
+                    .unwrap()
+                    .get(0)
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap() as usize
+            })
+            .collect();
+        assert!(
+            partner.iter().enumerate().all(|(i, &j)| i != j),
+            "{partner:?}"
+        );
+        seen.insert(partner);
+    }
+    assert_eq!(seen.len(), 9, "derangements of 4 drawn: {seen:?}");
+    assert!(seen.contains(&vec![1, 0, 3, 2]));
+    // and the shared sampler itself, over sizes
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     for n in 2..20 {
-        for _ in 0..20 {
-            let p = derangement(n, &mut rng);
-            let mut sorted = p.clone();
-            sorted.sort();
-            assert_eq!(sorted, (0..n).collect::<Vec<_>>());
-            assert!(p.iter().enumerate().all(|(i, &j)| i != j), "{p:?}");
-        }
+        let p = derangement(n, &mut rng).unwrap();
+        let mut sorted = p.clone();
+        sorted.sort();
+        assert_eq!(sorted, (0..n).collect::<Vec<_>>());
+        assert!(p.iter().enumerate().all(|(i, &j)| i != j), "{p:?}");
     }
+    assert!(derangement(1, &mut rng).is_err());
 }

@@ -20,6 +20,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::hungarian::{match_slots, permute_slots, SlotCost};
 use crate::models::cjepa::Cjepa;
+use crate::train::rng::derangement;
 
 /// Actions as normalised stacked rows [B,K,A] (encoded here) or already-encoded tokens [B,K,D].
 #[derive(Debug, Clone, Copy)]
@@ -372,7 +373,7 @@ pub fn condition_actions(
                 b >= 2,
                 "the shuffled condition needs at least two trajectories"
             );
-            let perm = derangement(b, &mut ChaCha8Rng::seed_from_u64(seed));
+            let perm = derangement(b, &mut ChaCha8Rng::seed_from_u64(seed))?;
             let idx = Tensor::from_vec(
                 perm.iter().map(|&i| i as u32).collect::<Vec<_>>(),
                 b,
@@ -385,17 +386,6 @@ pub fn condition_actions(
         &[&gt.narrow(1, 0, from)?, &replaced.to_dtype(gt.dtype())?],
         1,
     )?)
-}
-
-/// A uniformly random cyclic permutation of 0..n (Sattolo's algorithm): no element keeps its
-/// place, so every trajectory gets another one's actions. n must be ≥ 2.
-pub fn derangement(n: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
-    let mut p: Vec<usize> = (0..n).collect();
-    for i in (1..n).rev() {
-        let j = rng.random_range(0..i);
-        p.swap(i, j);
-    }
-    p
 }
 
 /// Helper for callers holding F64 tensors from elsewhere: the rollout runs in the model's dtype.

@@ -15,6 +15,35 @@ use serde::{Deserialize, Serialize};
 
 pub const ALGORITHM: &str = "chacha8";
 
+/// A uniform permutation of `0..n` (Fisher–Yates).
+pub fn permutation(n: usize, rng: &mut impl Rng) -> Vec<usize> {
+    let mut p: Vec<usize> = (0..n).collect();
+    for i in (1..n).rev() {
+        let j = rng.random_range(0..=i);
+        p.swap(i, j);
+    }
+    p
+}
+
+/// A permutation of `0..n` without fixed points (`d[i] != i` for every i), uniform over all
+/// derangements: the training's contrastive negative and the evaluation's shuffled-action
+/// condition. Uniform permutations are drawn until one has no fixed point (about e ≈ 2.7 draws
+/// on average). Sattolo's algorithm would be cheaper but only yields the (n−1)! single-cycle
+/// permutations, e.g. 6 of the 9 derangements of 4, so no two samples would ever swap.
+pub fn derangement(n: usize, rng: &mut impl Rng) -> Result<Vec<usize>> {
+    if n < 2 {
+        bail!("a derangement needs at least 2 elements, got {n}");
+    }
+    // The chance of 1000 rejections in a row is (1 − 1/e)^1000 ≈ 1e-200.
+    for _ in 0..1000 {
+        let p = permutation(n, rng);
+        if p.iter().enumerate().all(|(i, &j)| i != j) {
+            return Ok(p);
+        }
+    }
+    bail!("no derangement of {n} found in 1000 draws (the RNG is broken)")
+}
+
 /// A stream's position, as stored in the checkpoint's `ljepa.train` JSON. The 128-bit word
 /// position is a decimal string so that no JSON reader rounds it through a double.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -94,31 +123,12 @@ impl TrainRng {
 
     /// A uniform permutation of `0..n` (Fisher–Yates).
     pub fn permutation(&mut self, n: usize) -> Vec<usize> {
-        let mut p: Vec<usize> = (0..n).collect();
-        for i in (1..n).rev() {
-            let j = self.inner.random_range(0..=i);
-            p.swap(i, j);
-        }
-        p
+        permutation(n, &mut self.inner)
     }
 
-    /// A permutation of `0..n` without fixed points (`d[i] != i` for every i), uniform over all
-    /// derangements: uniform permutations are drawn until one has no fixed point (about e ≈ 2.7
-    /// draws on average). Sattolo's algorithm would be cheaper but only yields the (n−1)!
-    /// single-cycle permutations, e.g. 6 of the 9 derangements of 4, so a contrastive negative
-    /// would never swap two samples with each other.
+    /// A uniform derangement of `0..n` (see [`derangement`]).
     pub fn derangement(&mut self, n: usize) -> Result<Vec<usize>> {
-        if n < 2 {
-            bail!("a derangement needs at least 2 elements (the contrastive negative needs batch >= 2), got {n}");
-        }
-        // The chance of 1000 rejections in a row is (1 − 1/e)^1000 ≈ 1e-200.
-        for _ in 0..1000 {
-            let p = self.permutation(n);
-            if p.iter().enumerate().all(|(i, &j)| i != j) {
-                return Ok(p);
-            }
-        }
-        bail!("no derangement of {n} found in 1000 draws (the RNG is broken)")
+        derangement(n, &mut self.inner).context("the contrastive negative needs batch >= 2")
     }
 
     /// A uniform k-subset of `0..n`, sorted (partial Fisher–Yates).
