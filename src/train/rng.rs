@@ -128,7 +128,8 @@ impl TrainRng {
 
     /// A uniform derangement of `0..n` (see [`derangement`]).
     pub fn derangement(&mut self, n: usize) -> Result<Vec<usize>> {
-        derangement(n, &mut self.inner).context("the contrastive negative needs batch >= 2")
+        derangement(n, &mut self.inner)
+            .context("the contrastive negative needs a batch of at least 2")
     }
 
     /// A uniform k-subset of `0..n`, sorted (partial Fisher–Yates).
