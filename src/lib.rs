@@ -11,6 +11,7 @@ pub mod device;
 pub mod eval;
 pub mod finetune;
 pub mod models;
+pub mod progress;
 pub mod report;
 pub mod train;
 pub mod util;

@@ -10,12 +10,13 @@ pub mod rollout;
 pub mod synth;
 pub mod toy_train;
 
-/// Logs to stderr through `tracing`; `RUST_LOG` sets the filter (default `info`).
+/// Logs to stderr through `tracing`, around the progress bar that is showing
+/// (`progress::LogWriter`); `RUST_LOG` sets the filter (default `info`).
 pub fn init_logging() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
+        .with_writer(crate::progress::LogWriter)
         .try_init();
 }

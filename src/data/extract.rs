@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, ensure, Context, Result};
 use candle_core::{Device, Tensor};
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use indicatif::ProgressBar;
 use ndarray::{Array1, Array2, Array3};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -759,18 +759,11 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
         frameskip = opts.frameskip,
         "slot extraction"
     );
-    let bar = if opts.progress && total_frames > 0 {
-        let b = ProgressBar::with_draw_target(Some(total_frames), ProgressDrawTarget::stderr());
-        b.set_style(
-            ProgressStyle::with_template(
-                "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} frames  {per_sec}  ETA {eta}  {wide_msg}",
-            )
-            .expect("template"),
-        );
-        b
-    } else {
-        ProgressBar::hidden()
-    };
+    // log lines (each task's, the workers' warnings) are written around the bar
+    let template =
+        "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} frames  {per_sec}  ETA {eta}  {wide_msg}";
+    let (bar, _shown) =
+        crate::progress::bar(total_frames, template, opts.progress && total_frames > 0);
     let mut job = Job {
         opts,
         key: key.clone(),
@@ -797,18 +790,16 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
             Ok(()) => {
                 summary.tasks_done += 1;
                 let secs = t0.elapsed().as_secs_f64();
-                bar.suspend(|| {
-                    tracing::info!(
-                        file = %rel,
-                        frames = summary.frames_encoded - before,
-                        resumed_demos = summary.demos_resumed - resumed_before,
-                        seconds = format!("{secs:.1}"),
-                        "task done"
-                    )
-                });
+                tracing::info!(
+                    file = %rel,
+                    frames = summary.frames_encoded - before,
+                    resumed_demos = summary.demos_resumed - resumed_before,
+                    seconds = format!("{secs:.1}"),
+                    "task done"
+                );
             }
             Err(e) => {
-                bar.suspend(|| tracing::error!("{e:#}"));
+                tracing::error!("{e:#}");
                 summary.failed.push((rel, format!("{e:#}")));
             }
         }

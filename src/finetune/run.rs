@@ -17,7 +17,6 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, ensure, Context, Result};
 use candle_core::{DType, Device, Tensor, Var};
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde_json::json;
 
 use super::config::FinetuneConfig;
@@ -377,15 +376,9 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
     }
 
     // --- the loop
-    let bar = if inp.progress {
-        ProgressBar::with_draw_target(Some(c.steps), ProgressDrawTarget::stderr())
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} steps {per_sec} eta {eta} {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
+    // log lines (each step's losses, the evaluations) are written around the bar
+    let template = "{bar:40} {pos}/{len} steps {per_sec} eta {eta} {msg}";
+    let (bar, _shown) = crate::progress::bar(c.steps, template, inp.progress);
     bar.set_position(start);
     let (batch, seed, n_win) = (c.batch, c.seed, windows.len());
     let (mask_k, mask_mode) = (c.mask_k, c.mask_mode);
@@ -446,7 +439,7 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
             } else {
                 None
             };
-            bar.suspend(|| evaluate(step, ema.as_ref()))?;
+            evaluate(step, ema.as_ref())?;
         }
         if wait == Some(step) {
             write_bytes_atomic(&out.join(".waiting"), step.to_string().as_bytes())?;

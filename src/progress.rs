@@ -1,0 +1,146 @@
+//! Progress bars and log lines on one terminal.
+//!
+//! A bar redraws its line in place; a log line written to stderr meanwhile lands in the middle
+//! of it and the next redraw leaves half a bar above the log. So every `tracing` line goes
+//! through [`LogWriter`], which hides the bar that is showing (if any) for the one write and
+//! draws it again after. Only one write is ever made under the bar's lock, and nothing logs
+//! inside it, so a log from any thread (a rayon worker in the middle of an evaluation) waits
+//! for at most one other line, never for work that is itself waiting on the log.
+
+use std::io::Write;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
+
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+/// The bar log lines go around: the last one made visible by [`Shown::new`] (with its guard's
+/// number), until its guard is dropped.
+static SHOWN: Mutex<Option<(u64, ProgressBar)>> = Mutex::new(None);
+static NEXT_GUARD: AtomicU64 = AtomicU64::new(0);
+
+/// A bar of `len` steps drawn to stderr in `template` (indicatif's syntax), or a hidden one
+/// when `visible` is false (`--no-progress`, tests), shown until the guard is dropped.
+pub fn bar(len: u64, template: &str, visible: bool) -> (ProgressBar, Shown) {
+    let bar = if visible {
+        ProgressBar::with_draw_target(Some(len), ProgressDrawTarget::stderr())
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let shown = Shown::new(&bar);
+    (bar, shown)
+}
+
+/// While alive, log lines are written around `bar`; dropping it (or the bar finishing)
+/// restores plain writes.
+pub struct Shown(u64);
+
+impl Shown {
+    pub fn new(bar: &ProgressBar) -> Self {
+        let id = NEXT_GUARD.fetch_add(1, Ordering::Relaxed);
+        *SHOWN.lock().unwrap_or_else(|e| e.into_inner()) = Some((id, bar.clone()));
+        Self(id)
+    }
+}
+
+impl Drop for Shown {
+    fn drop(&mut self) {
+        let mut shown = SHOWN.lock().unwrap_or_else(|e| e.into_inner());
+        // a later bar may have replaced this one: leave that in place
+        if shown.as_ref().is_some_and(|(id, _)| *id == self.0) {
+            *shown = None;
+        }
+    }
+}
+
+/// `tracing_subscriber`'s writer for stderr: each event is collected whole, then written in
+/// one call, around the bar that is showing.
+#[derive(Clone, Copy, Default)]
+pub struct LogWriter;
+
+impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for LogWriter {
+    type Writer = LogLine;
+
+    fn make_writer(&'a self) -> Self::Writer {
+        LogLine(Vec::with_capacity(256))
+    }
+}
+
+/// One event's text, written to stderr when dropped.
+pub struct LogLine(Vec<u8>);
+
+impl Write for LogLine {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.extend_from_slice(buf);
+        Ok(buf.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl Drop for LogLine {
+    fn drop(&mut self) {
+        if self.0.is_empty() {
+            return;
+        }
+        // the bar is cloned out so that SHOWN is not held while the bar's own lock is taken
+        let bar = SHOWN
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .as_ref()
+            .map(|(_, b)| b.clone());
+        let write = || {
+            let _ = std::io::stderr().lock().write_all(&self.0);
+        };
+        match bar {
+            Some(bar) if !bar.is_finished() && !bar.is_hidden() => bar.suspend(write),
+            _ => write(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Log lines from several threads while the bar advances, and from a rayon worker while
+    /// the main thread waits for it (an evaluation between training steps): all return.
+    #[test]
+    fn logs_from_other_threads_while_a_bar_shows_do_not_block() {
+        let (bar, shown) = bar(1000, "{bar:20} {pos}/{len}", true);
+        std::thread::scope(|s| {
+            for t in 0..4 {
+                s.spawn(move || {
+                    for i in 0..25 {
+                        let mut line = LogLine(Vec::new());
+                        writeln!(line, "progress test: thread {t} line {i}").unwrap();
+                    }
+                });
+            }
+            for _ in 0..1000 {
+                bar.inc(1);
+            }
+        });
+        let from_worker = rayon::join(
+            || {
+                let mut line = LogLine(Vec::new());
+                writeln!(line, "progress test: from a worker").unwrap();
+                1
+            },
+            || 2,
+        );
+        assert_eq!(from_worker, (1, 2));
+        assert!(SHOWN
+            .lock()
+            .unwrap()
+            .as_ref()
+            .is_some_and(|(id, _)| *id == shown.0));
+        drop(shown);
+        assert!(SHOWN.lock().unwrap().is_none());
+        bar.finish_and_clear();
+    }
+}
