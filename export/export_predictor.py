@@ -32,7 +32,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from cjepa_ref import fixed_mask_indices  # noqa: E402
-from ljepa_format import ExportError, key_report, save_ljepa, sha256_file  # noqa: E402
+from ljepa_format import ExportError, key_report, run_exporter, save_ljepa, sha256_file  # noqa: E402
 
 KIND = "cjepa_predictor"
 
@@ -324,17 +324,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def describe(args, cfg) -> str:
+    return (f"wrote {args.out}: {KIND} ({cfg['source_form']}), {cfg['num_slots']} slots x {cfg['slot_dim']}, "
+            f"tokens {cfg['token_order']}, T_h {cfg['history']} T_p {cfg['num_preds']}, depth {cfg['depth']}, "
+            f"action {cfg['action_encoder']} {cfg['action_dim']}x{cfg['action_block']}, proprio {cfg['proprio_dim']}")
+
+
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        cfg = export(args.checkpoint, args.out, args)
-    except ExportError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(f"wrote {args.out}: {KIND} ({cfg['source_form']}), {cfg['num_slots']} slots x {cfg['slot_dim']}, "
-          f"tokens {cfg['token_order']}, T_h {cfg['history']} T_p {cfg['num_preds']}, depth {cfg['depth']}, "
-          f"action {cfg['action_encoder']} {cfg['action_dim']}x{cfg['action_block']}, proprio {cfg['proprio_dim']}")
-    return 0
+    return run_exporter(build_parser(), export, describe, argv)
 
 
 if __name__ == "__main__":

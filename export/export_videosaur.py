@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from ljepa_format import (ExportError, key_report, load_torch_checkpoint, save_ljepa,  # noqa: E402
+from ljepa_format import (ExportError, key_report, load_torch_checkpoint, run_exporter, save_ljepa,  # noqa: E402
                           sha256_file, state_dict_of)
 from videosaur_ref import resample_pos_table  # noqa: E402
 
@@ -258,18 +258,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        cfg = export(args.checkpoint, args.out, args)
-    except ExportError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+def describe(args, cfg) -> str:
     b = cfg["backbone"]
-    print(f"wrote {args.out}: {KIND}, backbone {b['naming']} {b['num_layers']}x{b['hidden_size']} "
-          f"(final LN {'on' if b['final_layernorm'] else 'off'}, pos {b['pos_interp']}), "
-          f"{cfg['num_slots']} slots x {cfg['slot_dim']}, decoder {'yes' if cfg['decoder'] else 'no'}")
-    return 0
+    return (f"wrote {args.out}: {KIND}, backbone {b['naming']} {b['num_layers']}x{b['hidden_size']} "
+            f"(final LN {'on' if b['final_layernorm'] else 'off'}, pos {b['pos_interp']}), "
+            f"{cfg['num_slots']} slots x {cfg['slot_dim']}, decoder {'yes' if cfg['decoder'] else 'no'}")
+
+
+def main(argv=None) -> int:
+    return run_exporter(build_parser(), export, describe, argv)
 
 
 if __name__ == "__main__":

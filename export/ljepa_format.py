@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -97,3 +98,16 @@ def save_ljepa(path: str | os.PathLike, kind: str, config: dict, tensors: dict[s
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def run_exporter(parser, export, describe, argv=None) -> int:
+    """The command line of an exporter: parse, `export(checkpoint, out, args)` -> config, print
+    `describe(args, config)`; an ExportError is one line on stderr and exit status 2."""
+    args = parser.parse_args(argv)
+    try:
+        cfg = export(args.checkpoint, args.out, args)
+    except ExportError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(describe(args, cfg))
+    return 0
