@@ -12,7 +12,7 @@ demo-weights:
     test -f weights/videosaur_demo.safetensors -a -f weights/predictor_demo.safetensors || {{python}} export/make_demo_weights.py --out weights
 
 # the main job on the embedded demo data: synthetic LIBERO files -> slots -> fine-tune the demo
-# predictor with v6b and v6e -> the GT-Zero gap table of the start and both runs (about 12 min on
+# predictor with v6b and v6e -> the GT-Zero gap table of the start and both runs (about 10-12 min on
 # 2 cores; a killed run picks up where it stopped: extract and finetune resume)
 demo: build demo-weights
     {{ljepa}} synth --out out/demo/libero --tasks 5 --demos 14 --min-steps 64 --max-steps 88 --seed 0
