@@ -146,9 +146,11 @@ pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     rayon::scope(|_| f())
 }
 
-/// [`on_pool`] for a caller outside the pool, with the pool's other threads kept awake until
-/// `f` returns: each runs a task that takes pending work (`rayon::yield_now`) or spins, instead
-/// of going to sleep between `f`'s parallel ops. Inside the pool, just `f()`.
+/// [`on_pool`] for a caller outside the pool, with up to `awake - 1` of the pool's other threads
+/// kept awake until `f` returns: each runs a task that takes pending work (`rayon::yield_now`)
+/// or spins, instead of going to sleep between `f`'s parallel ops. `awake` is the parallelism
+/// `f`'s ops can use (a pool of 16 has no use for 15 spinners when an op has 8 tasks). Inside
+/// the pool, just `f()`.
 ///
 /// Why: a rayon worker that finds no work sleeps after a few µs, and on a VM a sleeping vCPU
 /// halts and is given back to the host; waking it takes the host's scheduler, up to a
@@ -156,7 +158,7 @@ pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
 /// apart, so most of them waited for a wake-up (measured, 2 threads: best-of-30 forward 3.65 →
 /// 3.12 ms, median of those 4.11 → 3.42 ms, for 8.0 → 11.8 CPU-ms of which the rest is
 /// spinning). PyTorch's OpenMP threads spin between ops the same way.
-pub fn on_pool_hot<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+pub fn on_pool_hot<R: Send>(awake: usize, f: impl FnOnce() -> R + Send) -> R {
     use std::sync::atomic::{AtomicBool, Ordering};
     if rayon::current_thread_index().is_some() {
         return f();
@@ -164,7 +166,7 @@ pub fn on_pool_hot<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     let done = AtomicBool::new(false);
     rayon::scope(|s| {
         let home = rayon::current_thread_index();
-        for _ in 1..rayon::current_num_threads() {
+        for _ in 1..rayon::current_num_threads().min(awake) {
             let done = &done;
             s.spawn(move |_| {
                 // the thread running `f` may pick this task up while it waits inside one of
@@ -203,14 +205,14 @@ mod tests {
             .map(|i| (0..10_000u64).map(|x| x ^ i).sum::<u64>())
             .sum();
         for _ in 0..20 {
-            assert_eq!(on_pool_hot(sums), want);
-            assert_eq!(on_pool_hot(|| on_pool_hot(sums) + 1), want + 1);
+            assert_eq!(on_pool_hot(8, sums), want);
+            assert_eq!(on_pool_hot(2, || on_pool_hot(8, sums) + 1), want + 1);
         }
         let one = rayon::ThreadPoolBuilder::new()
             .num_threads(1)
             .build()
             .unwrap();
-        assert_eq!(one.install(|| on_pool_hot(sums)), want);
+        assert_eq!(one.install(|| on_pool_hot(8, sums)), want);
     }
 
     #[test]

@@ -692,8 +692,10 @@ impl Predictor {
         let run = || self.grid_impl(x, self.cfg.history - th, &[], future_action, None, fast);
         // Keeping the pool awake pays where the parallel ops are short (a few samples: 0.1 ms
         // each at batch 1); at batch 32 they take milliseconds and the spinning only costs CPU.
+        // Up to 4 samples, no op splits into more than 8 tasks (the MLP's hidden chunks; the
+        // attention's 2 head groups per sample), so 8 threads at most are kept awake.
         let out = if x.device().is_cpu() && x.dim(0)? <= 4 {
-            crate::util::on_pool_hot(run)
+            crate::util::on_pool_hot(8, run)
         } else {
             crate::util::on_pool(run)
         }?;
