@@ -45,6 +45,9 @@ pub struct ReportArgs {
     /// cpu or cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Hide the progress bar
+    #[arg(long)]
+    pub no_progress: bool,
     /// Output folder: report.md, report.json, delta_vs_horizon.png [, delta_vs_step.png]
     #[arg(long)]
     pub out: PathBuf,
@@ -66,6 +69,7 @@ pub fn run(a: &ReportArgs) -> Result<()> {
             bootstrap: a.bootstrap,
             batch: a.batch,
             dump_rollouts: a.dump_rollouts,
+            progress: !a.no_progress,
         },
         &device,
     )?;

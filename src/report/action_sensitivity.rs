@@ -41,6 +41,8 @@ pub struct ReportOptions {
     pub batch: usize,
     /// Also write every rollout and target to `rollouts.safetensors` (for independent checks).
     pub dump_rollouts: bool,
+    /// Show a progress bar (on a terminal) over checkpoints × conditions × trajectories.
+    pub progress: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
@@ -372,9 +374,13 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
         );
     }
     dumps.push(("persistence".into(), pers));
+    let total = (cks.len() * conditions.len() * b) as u64;
+    let template = "{bar:30} {pos}/{len} trajectory rollouts  {per_sec}  ETA {eta}  {msg}";
+    let (bar, _shown) = crate::progress::bar(total, template, opts.progress);
     for ck in &cks {
         let mut per_cond = BTreeMap::new();
         for (cname, cond) in &conditions {
+            bar.set_message(format!("{} {cname}", ck.name));
             let pred = rollout_condition(&ck.model, &batch, t_h, *cond, &ro, opts.batch)
                 .with_context(|| format!("{}: rollout failed", ck.path.display()))?;
             let mut per_k = BTreeMap::new();
@@ -390,9 +396,11 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
                 dumps.push((format!("{}/{}", ck.name, cname), pred));
             }
             tracing::info!(checkpoint = %ck.name, condition = cname, "rolled out");
+            bar.inc(b as u64);
         }
         values.insert(ck.name.clone(), per_cond);
     }
+    bar.finish_and_clear();
     // aggregate
     let boot = |v: &[f64], tag: u64| {
         bootstrap_mean(
