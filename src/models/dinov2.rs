@@ -11,8 +11,8 @@ use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
 use super::ops::{
-    packed_linear_inference, residual_mlp_inference, softmax_last_dim_inference,
-    split_heads_bias_inference, After, WeightPack,
+    packed_linear_inference, residual_mlp_inference, wide_head_attention_inference, After,
+    WeightPack,
 };
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -102,24 +102,18 @@ impl Dinov2Layer {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (m, n, d) = x.dims3()?;
-        let hd = d / self.num_heads;
-        // the bias goes in with the head split below
+        let d = x.dim(2)?;
+        // the bias goes in as the attention gathers each head's q, k and v
         let no_bias = Linear::new(self.qkv.weight().clone(), None);
         let h = self.norm1.forward(x)?;
         let y = packed_linear_inference(&h, &no_bias, Some(&self.packs[0]), After::Nothing)?;
-        let [q, k, v] = match self.qkv.bias() {
-            Some(b) => split_heads_bias_inference(&y, b, self.num_heads)?,
+        let o = match self.qkv.bias() {
+            Some(b) => wide_head_attention_inference(&y, b, self.num_heads)?,
             None => {
-                let t = y
-                    .reshape((m, n, 3, self.num_heads, hd))?
-                    .permute((2, 0, 3, 1, 4))?
-                    .contiguous()?;
-                [t.get(0)?, t.get(1)?, t.get(2)?]
+                let zero = Tensor::zeros(3 * d, y.dtype(), y.device())?;
+                wide_head_attention_inference(&y, &zero, self.num_heads)?
             }
         };
-        let att = softmax_last_dim_inference(&q.matmul(&k.t()?)?)?;
-        let o = att.matmul(&v)?.transpose(1, 2)?.reshape((m, n, d))?;
         let x = packed_linear_inference(&o, &self.dense, Some(&self.packs[1]), After::Residual(x))?;
         // exact (erf) GELU, as HF's "gelu"; the layer scale is folded into fc2
         let packs = [&self.packs[2], &self.packs[3]];

@@ -571,6 +571,39 @@ pub fn split_heads_bias_inference(y: &Tensor, bias: &Tensor, heads: usize) -> Re
     Ok([t.get(0)?, t.get(1)?, t.get(2)?])
 }
 
+/// Self-attention for inference from a packed projection `y` [B, L, 3D] *without* its bias and
+/// the bias [3D] to merged heads [B, L, D], logits unscaled (the caller folds the scale into q).
+/// f32 CPU with AVX-512: `small_gemm::wide_head_attention` (both products on its tiles, no
+/// head-split copies); elsewhere the bias-adding head split, candle's matmuls and the
+/// vectorised softmax.
+pub fn wide_head_attention_inference(y: &Tensor, bias: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, l, d3) = y.dims3()?;
+    if y.device().is_cpu()
+        && y.dtype() == DType::F32
+        && bias.dtype() == DType::F32
+        && use_small_gemm()
+    {
+        if d3 % (3 * heads.max(1)) != 0 || bias.dims1()? != d3 {
+            candle_core::bail!(
+                "attention: projection {:?} and bias {:?} are not 3 × {heads} heads",
+                y.shape(),
+                bias.shape()
+            );
+        }
+        let (y, bias) = (y.contiguous()?, bias.contiguous()?);
+        let (yg, yl) = y.storage_and_layout();
+        let (bg, bl) = bias.storage_and_layout();
+        let (ys, bs) = (storage_f32(&yg, yl)?, storage_f32(&bg, bl)?);
+        let mut out = output_buffer(b * l * d3 / 3);
+        let softmax = |o: &mut [f32], i: &[f32], n: usize| softmax_rows(o, i, n);
+        super::small_gemm::wide_head_attention(ys, bs, (b, l), heads, &softmax, &mut out);
+        return Tensor::from_vec(out, (b, l, d3 / 3), y.device());
+    }
+    let [q, k, v] = split_heads_bias_inference(y, bias, heads)?;
+    let att = softmax_last_dim_inference(&q.matmul(&k.t()?)?)?;
+    att.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d3 / 3))
+}
+
 /// An output buffer that the kernel overwrites completely before anything reads it: a zeroed
 /// `vec!` costs a `memset` pass (7 % of an encode, with candle's own zero-filled matmul outputs).
 pub(crate) fn output_buffer(n: usize) -> Vec<f32> {
@@ -1259,5 +1292,42 @@ mod tests {
             .unwrap();
         let want = (&x + fc2.forward(&h).unwrap()).unwrap();
         assert!(max_abs(&fused, &want) < 2e-5, "{}", max_abs(&fused, &want));
+    }
+
+    /// The wide-head attention (DINOv2's head width 64, and 80 for a partial panel of v)
+    /// against candle's ops, with sequence lengths off the 64-key panels.
+    #[test]
+    fn wide_head_attention_matches_candle() {
+        let dev = candle_core::Device::Cpu;
+        for &(b, l, heads, hd) in &[(2, 70, 3, 64), (1, 257, 6, 64), (3, 9, 2, 80)] {
+            let d = heads * hd;
+            let y = crate::util::seeded_normal(50 + l as u64, &[b, l, 3 * d], &dev).unwrap();
+            let bias = crate::util::seeded_normal(51, &[3 * d], &dev).unwrap();
+            let got = wide_head_attention_inference(&y, &bias, heads).unwrap();
+            let t = y
+                .broadcast_add(&bias)
+                .unwrap()
+                .reshape((b, l, 3, heads, hd))
+                .unwrap()
+                .permute((2, 0, 3, 1, 4))
+                .unwrap()
+                .contiguous()
+                .unwrap();
+            let (q, k, v) = (t.get(0).unwrap(), t.get(1).unwrap(), t.get(2).unwrap());
+            let att =
+                candle_nn::ops::softmax_last_dim(&q.matmul(&k.t().unwrap()).unwrap()).unwrap();
+            let want = att
+                .matmul(&v)
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .reshape((b, l, d))
+                .unwrap();
+            assert!(
+                max_abs(&got, &want) < 2e-5,
+                "{b}×{l}×{heads}×{hd}: {}",
+                max_abs(&got, &want)
+            );
+        }
     }
 }

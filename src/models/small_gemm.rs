@@ -428,6 +428,57 @@ pub fn residual_attention(
     true
 }
 
+/// Row softmax, as `ops`' kernel takes it: (out, in, row length).
+pub type RowSoftmax = dyn Fn(&mut [f32], &[f32], usize) + Sync;
+
+/// Self-attention for heads too wide for `small_attention` (DINOv2's 64), both products on this
+/// file's tiles: `out` [B, L, D] (heads merged) from the packed projection `y` [B, L, 3D] without
+/// its bias, `bias` [3D]. The logits are not scaled here (DINOv2 folds the scale into q).
+///
+/// Why: through candle the products were a batched `gemm` call each (its packing, a zero-filled
+/// [B, H, L, L] output) around three head-split copies and a transpose copy back. Here one task
+/// per (sample, head) gathers its q, k and vᵀ with the bias added, computes its [L, L] logits
+/// panel by panel into an L2 buffer, takes their softmax, and writes p·v straight into its
+/// head's columns of `out`.
+#[allow(clippy::too_many_arguments)]
+pub fn wide_head_attention(
+    y: &[f32],
+    bias: &[f32],
+    (b, l): (usize, usize),
+    heads: usize,
+    softmax: &RowSoftmax,
+    out: &mut [f32],
+) {
+    assert!(available(), "small_gemm needs AVX-512F");
+    assert!(
+        heads > 0 && bias.len() % (3 * heads) == 0,
+        "bias of 3 × heads × head_dim"
+    );
+    let d = bias.len() / 3;
+    assert!(y.len() >= b * l * 3 * d && out.len() >= b * l * d);
+    if b == 0 || l == 0 || d == 0 {
+        return;
+    }
+    let dst = SharedOut(out.as_mut_ptr());
+    (0..b * heads).into_par_iter().for_each(|t| {
+        let (sample, h) = (t / heads, t % heads);
+        // SAFETY: AVX-512F checked above; the task writes its head's columns of its sample.
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            let rows = &y[sample * l * 3 * d..(sample + 1) * l * 3 * d];
+            x86::wide_head(
+                rows,
+                bias,
+                l,
+                heads,
+                h,
+                softmax,
+                dst.ptr().add(sample * l * d),
+            )
+        }
+    });
+}
+
 /// The epilogue of row `r` of the output, columns `c0..c0 + y.len()`, applied in place.
 #[inline(always)]
 fn finish_row(y: &mut [f32], epilogue: Epilogue, n: usize, r: usize, c0: usize) {
@@ -462,7 +513,8 @@ fn finish_row(y: &mut [f32], epilogue: Epilogue, n: usize, r: usize, c0: usize) 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{
-        finish_row, Epilogue, HeadAttention, PackedWeight, RowNorm, Weights, HC, KC, MR, NR,
+        finish_row, Epilogue, HeadAttention, PackedWeight, RowNorm, RowSoftmax, Weights, HC, KC,
+        MR, NR,
     };
 
     /// zmm vectors per panel row
@@ -908,6 +960,104 @@ mod x86 {
         let r = _mm512_mul_ps(r, _mm512_fnmadd_ps(q, r, c(2.0)));
         let erf = _mm512_mul_ps(_mm512_mul_ps(t, p), r);
         _mm512_mul_ps(_mm512_mul_ps(c(0.5), x), _mm512_add_ps(c(1.0), erf))
+    }
+
+    thread_local! {
+        /// One thread's q [L][hd], k [L][hd], logits and probabilities [L][L], a panel
+        /// buffer for k, and v as the second product's panels, for `wide_head`.
+        static WIDE_HEAD_BUFFERS: RefCell<[Vec<f32>; 6]> = const {
+            RefCell::new([Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new()])
+        };
+    }
+
+    /// Head `h` of one sample: `rows` [L, 3D] of the projection without its bias; writes the
+    /// head's [L, hd] output at `out` (row stride D), columns h·hd.. .
+    #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
+    pub(super) unsafe fn wide_head(
+        rows: &[f32],
+        bias: &[f32],
+        l: usize,
+        heads: usize,
+        h: usize,
+        softmax: &RowSoftmax,
+        out: *mut f32,
+    ) {
+        let d = bias.len() / 3;
+        let hd = d / heads;
+        let v_panels = hd.div_ceil(NR);
+        WIDE_HEAD_BUFFERS.with(|bufs| {
+            let [q, k, logits, probs, kpanel, vpanels] = &mut *bufs.borrow_mut();
+            q.resize(l * hd, 0.0);
+            k.resize(l * hd, 0.0);
+            logits.resize(l * l, 0.0);
+            probs.resize(l * l, 0.0);
+            kpanel.resize(hd * NR + 16, 0.0);
+            vpanels.resize(v_panels * l * NR + 16, 0.0);
+            // the kernel's panel loads are aligned
+            let (ks, vs) = (
+                kpanel.as_ptr().align_offset(64),
+                vpanels.as_ptr().align_offset(64),
+            );
+            let vp = &mut vpanels[vs..vs + v_panels * l * NR];
+            let (qo, ko, vo) = (h * hd, d + h * hd, 2 * d + h * hd);
+            let add = |dst: &mut [f32], src: &[f32], b: &[f32]| {
+                for ((o, &x), &b) in dst.iter_mut().zip(src).zip(b) {
+                    *o = x + b;
+                }
+            };
+            for r in 0..l {
+                let row = &rows[r * 3 * d..(r + 1) * 3 * d];
+                add(
+                    &mut q[r * hd..(r + 1) * hd],
+                    &row[qo..qo + hd],
+                    &bias[qo..qo + hd],
+                );
+                add(
+                    &mut k[r * hd..(r + 1) * hd],
+                    &row[ko..ko + hd],
+                    &bias[ko..ko + hd],
+                );
+                // p·v as x·Wᵀ takes W = vᵀ, whose packed panels are v's own rows: [L][64]
+                for p in 0..v_panels {
+                    let (c0, cols) = (p * NR, NR.min(hd - p * NR));
+                    let dst = &mut vp[(p * l + r) * NR..(p * l + r + 1) * NR];
+                    add(
+                        &mut dst[..cols],
+                        &row[vo + c0..vo + c0 + cols],
+                        &bias[vo + c0..vo + c0 + cols],
+                    );
+                    dst[cols..].fill(0.0);
+                }
+            }
+            let mut none = Prefetch::none();
+            // logits [L][L] = q · kᵀ, one panel of 64 keys at a time
+            for p in 0..l.div_ceil(NR) {
+                let (c0, cols) = (p * NR, NR.min(l - p * NR));
+                let bp = &mut kpanel[ks..ks + hd * NR];
+                pack_panel(k, hd, c0, cols, bp);
+                let c = logits.as_mut_ptr().add(c0);
+                panel_product(
+                    q.as_ptr(),
+                    hd,
+                    l,
+                    bp.as_ptr(),
+                    hd,
+                    c,
+                    l,
+                    false,
+                    cols,
+                    &mut none,
+                );
+            }
+            softmax(probs, logits, l);
+            // out [L][hd] = probs · v
+            for p in 0..v_panels {
+                let (c0, cols) = (p * NR, NR.min(hd - p * NR));
+                let bp = vp[p * l * NR..].as_ptr();
+                let c = out.add(h * hd + c0);
+                panel_product(probs.as_ptr(), l, l, bp, l, c, d, false, cols, &mut none);
+            }
+        });
     }
 
     /// Lines of a block to bring into L2 while the tiles of one panel compute: a slice before
