@@ -583,7 +583,7 @@ pub fn wide_head_attention_inference(y: &Tensor, bias: &Tensor, heads: usize) ->
         && bias.dtype() == DType::F32
         && use_small_gemm()
     {
-        if d3 % (3 * heads.max(1)) != 0 || bias.dims1()? != d3 {
+        if !d3.is_multiple_of(3 * heads.max(1)) || bias.dims1()? != d3 {
             candle_core::bail!(
                 "attention: projection {:?} and bias {:?} are not 3 × {heads} heads",
                 y.shape(),

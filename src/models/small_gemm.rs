@@ -451,7 +451,7 @@ pub fn wide_head_attention(
 ) {
     assert!(available(), "small_gemm needs AVX-512F");
     assert!(
-        heads > 0 && bias.len() % (3 * heads) == 0,
+        heads > 0 && bias.len().is_multiple_of(3 * heads),
         "bias of 3 × heads × head_dim"
     );
     let d = bias.len() / 3;
