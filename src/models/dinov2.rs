@@ -39,7 +39,10 @@ pub struct Dinov2Config {
 /// the projection it multiplies, `γ ⊙ (x·Wᵀ + b) = x·(γ ⊙ W)ᵀ + γ ⊙ b`.
 struct Dinov2Layer {
     norm1: LayerNorm,
+    /// q, k and v stacked, without their bias: the attention adds `qkv_bias` as it gathers
+    /// each head's q, k and v
     qkv: Linear,
+    qkv_bias: Tensor,
     dense: Linear,
     norm2: LayerNorm,
     fc1: Linear,
@@ -83,7 +86,8 @@ impl Dinov2Layer {
         let fc2 = vb.pp("mlp").pp("fc2");
         Ok(Self {
             norm1: LayerNorm::new(&vb.pp("norm1"), h, c.layer_norm_eps)?,
-            qkv: Linear::new(w, Some(b)),
+            qkv: Linear::new(w, None),
+            qkv_bias: b,
             dense: scale_rows(
                 dense.get((h, h), "weight")?,
                 dense.get(h, "bias")?,
@@ -102,18 +106,9 @@ impl Dinov2Layer {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let d = x.dim(2)?;
-        // the bias goes in as the attention gathers each head's q, k and v
-        let no_bias = Linear::new(self.qkv.weight().clone(), None);
         let h = self.norm1.forward(x)?;
-        let y = packed_linear_inference(&h, &no_bias, Some(&self.packs[0]), After::Nothing)?;
-        let o = match self.qkv.bias() {
-            Some(b) => wide_head_attention_inference(&y, b, self.num_heads)?,
-            None => {
-                let zero = Tensor::zeros(3 * d, y.dtype(), y.device())?;
-                wide_head_attention_inference(&y, &zero, self.num_heads)?
-            }
-        };
+        let y = packed_linear_inference(&h, &self.qkv, Some(&self.packs[0]), After::Nothing)?;
+        let o = wide_head_attention_inference(&y, &self.qkv_bias, self.num_heads)?;
         let x = packed_linear_inference(&o, &self.dense, Some(&self.packs[1]), After::Residual(x))?;
         // exact (erf) GELU, as HF's "gelu"; the layer scale is folded into fc2
         let packs = [&self.packs[2], &self.packs[3]];

@@ -544,23 +544,12 @@ mod x86 {
     ) {
         PANEL.with(|store| {
             let mut store = store.borrow_mut();
-            // 64-byte aligned: an unaligned panel splits every one of its vector loads over two
-            // cache lines (malloc gives 16-byte alignment)
-            let need = if matches!(w, Weights::Rows(_)) {
-                k * NR + 16
-            } else {
-                0
-            };
-            if store.len() < need {
-                store.resize(need, 0.0);
-            }
-            let skip = store.as_ptr().align_offset(64);
             for p in p0..p1 {
                 let c0 = p * NR;
                 let cols = NR.min(n - c0);
                 let bp = match w {
                     Weights::Rows(w) => {
-                        let buf = &mut store[skip..skip + k * NR];
+                        let buf = aligned(&mut store, k * NR);
                         pack_panel(w, k, c0, cols, buf);
                         buf.as_ptr()
                     }
@@ -991,14 +980,8 @@ mod x86 {
             k.resize(l * hd, 0.0);
             logits.resize(l * l, 0.0);
             probs.resize(l * l, 0.0);
-            kpanel.resize(hd * NR + 16, 0.0);
-            vpanels.resize(v_panels * l * NR + 16, 0.0);
-            // the kernel's panel loads are aligned
-            let (ks, vs) = (
-                kpanel.as_ptr().align_offset(64),
-                vpanels.as_ptr().align_offset(64),
-            );
-            let vp = &mut vpanels[vs..vs + v_panels * l * NR];
+            let kp = aligned(kpanel, hd * NR);
+            let vp = aligned(vpanels, v_panels * l * NR);
             let (qo, ko, vo) = (h * hd, d + h * hd, 2 * d + h * hd);
             let add = |dst: &mut [f32], src: &[f32], b: &[f32]| {
                 for ((o, &x), &b) in dst.iter_mut().zip(src).zip(b) {
@@ -1033,14 +1016,13 @@ mod x86 {
             // logits [L][L] = q · kᵀ, one panel of 64 keys at a time
             for p in 0..l.div_ceil(NR) {
                 let (c0, cols) = (p * NR, NR.min(l - p * NR));
-                let bp = &mut kpanel[ks..ks + hd * NR];
-                pack_panel(k, hd, c0, cols, bp);
+                pack_panel(k, hd, c0, cols, kp);
                 let c = logits.as_mut_ptr().add(c0);
                 panel_product(
                     q.as_ptr(),
                     hd,
                     l,
-                    bp.as_ptr(),
+                    kp.as_ptr(),
                     hd,
                     c,
                     l,
@@ -1058,6 +1040,17 @@ mod x86 {
                 panel_product(probs.as_ptr(), l, l, bp, l, c, d, false, cols, &mut none);
             }
         });
+    }
+
+    /// `len` values of `buf` (grown as needed) starting on a 64-byte boundary: the kernel's
+    /// panel loads are aligned, and an unaligned panel would split every vector load over two
+    /// cache lines (malloc gives 16-byte alignment).
+    fn aligned(buf: &mut Vec<f32>, len: usize) -> &mut [f32] {
+        if buf.len() < len + 16 {
+            buf.resize(len + 16, 0.0);
+        }
+        let skip = buf.as_ptr().align_offset(64);
+        &mut buf[skip..skip + len]
     }
 
     /// Lines of a block to bring into L2 while the tiles of one panel compute: a slice before
