@@ -48,36 +48,46 @@ pub fn temp_path(path: &Path) -> PathBuf {
 }
 
 /// Writes through `write` into a temporary file, fsyncs it, then renames it over `path`:
-/// a reader never sees a half-written file, and a killed writer leaves only a `.tmp` behind.
+/// a reader never sees a half-written file, and a failed or killed writer leaves nothing at
+/// `path` (a killed one, only a `.tmp`). Errors name `path`, not the hidden temporary.
 pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let p = path.display();
     if let Some(dir) = path.parent() {
         if !dir.as_os_str().is_empty() {
             fs::create_dir_all(dir)
-                .with_context(|| format!("{}: cannot create folder", dir.display()))?;
+                .with_context(|| format!("{p}: cannot create its folder {}", dir.display()))?;
         }
     }
     let tmp = temp_path(path);
-    let result = write(&tmp).and_then(|_| {
-        fs::File::open(&tmp)?.sync_all()?;
-        fs::rename(&tmp, path)
-            .with_context(|| format!("{}: cannot rename into place", path.display()))
-    });
+    let result = write(&tmp)
+        .and_then(|_| Ok(fs::File::open(&tmp)?.sync_all()?))
+        .map_err(|e| anyhow::anyhow!("{p}: cannot write ({})", root_cause_text(&e)))
+        .and_then(|_| {
+            fs::rename(&tmp, path).with_context(|| format!("{p}: cannot rename into place"))
+        });
     if result.is_err() {
         let _ = fs::remove_file(&tmp);
     }
     result
 }
 
+/// The innermost cause of an error (an io error's text, say), without the context around it.
+fn root_cause_text(e: &anyhow::Error) -> String {
+    e.root_cause().to_string()
+}
+
 pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     write_atomic(path, |tmp| {
-        let mut f =
-            fs::File::create(tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
+        let mut f = fs::File::create(tmp)?;
         f.write_all(bytes)?;
         Ok(())
     })
 }
 
 /// Saves named tensors (any dtype) and string metadata as one safetensors file, atomically.
+/// The bytes are a function of the contents alone: the safetensors crate writes the metadata
+/// map in hash order (two runs of the same job gave files with different sha256), so the header
+/// is written again here with every map in sorted key order.
 pub fn save_safetensors(
     path: &Path,
     tensors: &[(String, Tensor)],
@@ -89,7 +99,33 @@ pub fn save_safetensors(
         .collect::<Result<_>>()?;
     let bytes = safetensors::serialize(contiguous.iter().map(|(k, t)| (k.as_str(), t)), metadata)
         .with_context(|| format!("{}: cannot serialise tensors", path.display()))?;
+    let bytes = with_sorted_header(bytes)
+        .with_context(|| format!("{}: cannot serialise tensors", path.display()))?;
     write_bytes_atomic(path, &bytes)
+}
+
+/// Rewrites a serialised safetensors file's JSON header with sorted keys (same entries, so the
+/// same length once padded; the data offsets do not move).
+fn with_sorted_header(mut bytes: Vec<u8>) -> Result<Vec<u8>> {
+    use std::collections::BTreeMap;
+    let n = u64::from_le_bytes(bytes[..8].try_into()?) as usize;
+    let header: BTreeMap<String, serde_json::Value> = serde_json::from_slice(&bytes[8..8 + n])?;
+    let sorted: BTreeMap<&str, serde_json::Value> = header
+        .iter()
+        .map(|(k, v)| {
+            let v = match v.as_object() {
+                // every object in the header, `__metadata__` included, in key order
+                Some(o) => serde_json::to_value(o.iter().collect::<BTreeMap<_, _>>())?,
+                None => v.clone(),
+            };
+            Ok((k.as_str(), v))
+        })
+        .collect::<Result<_>>()?;
+    let mut text = serde_json::to_vec(&sorted)?;
+    anyhow::ensure!(text.len() <= n, "the sorted header grew");
+    text.resize(n, b' ');
+    bytes[8..8 + n].copy_from_slice(&text);
+    Ok(bytes)
 }
 
 /// Standard-normal values from a seeded ChaCha8 stream. candle's CPU RNG cannot be seeded

@@ -11,13 +11,26 @@ use serde_json::json;
 use crate::checkpoint::{FORMAT_VERSION, KEY_CONFIG, KEY_KIND, KEY_VERSION};
 use crate::device::parse_device;
 use crate::eval::rollout::{persistence, required_action_rows, ActionCondition, RolloutOptions};
-use crate::report::action_sensitivity::{
-    choose_windows, load_checkpoints, load_windows, rollout_condition, Split,
-};
-use crate::report::dataset::Manifest;
+use crate::eval::windows::{choose_windows, load_checkpoints, load_windows, rollout_condition, Split};
+use crate::data::slots::Manifest;
 use crate::util::save_safetensors;
 
 pub const ROLLOUT_KIND: &str = "rollout";
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum SplitArg {
+    Train,
+    Test,
+}
+
+impl From<SplitArg> for Split {
+    fn from(s: SplitArg) -> Self {
+        match s {
+            SplitArg::Train => Split::Train,
+            SplitArg::Test => Split::Test,
+        }
+    }
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Condition {
@@ -37,7 +50,7 @@ pub struct RolloutArgs {
     pub predictor: PathBuf,
     /// Which demos to roll out
     #[arg(long, value_enum, default_value = "test")]
-    pub split: Split,
+    pub split: SplitArg,
     /// Action condition of the predicted steps
     #[arg(long, value_enum, default_value = "gt")]
     pub condition: Condition,
@@ -81,7 +94,7 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
     let need = (t_h + a.steps).max(rows);
     let windows = choose_windows(
         &m,
-        a.split,
+        a.split.into(),
         need,
         a.trajectories.unwrap_or(usize::MAX),
         a.seed,
@@ -111,9 +124,9 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
     let config = json!({
         "slots_dir": a.slots.display().to_string(), "manifest_sha256": m.sha256,
         "predictor": a.predictor.display().to_string(), "predictor_sha256": ck.sha256, "predictor_config": ck.config,
-        "split": a.split, "condition": format!("{:?}", a.condition).to_lowercase(), "steps": a.steps, "stride": a.stride,
+        "split": Split::from(a.split), "condition": format!("{:?}", a.condition).to_lowercase(), "steps": a.steps, "stride": a.stride,
         "reorder": !a.no_reorder, "seed": a.seed, "history_frames": t_h,
-        "trajectories": windows.iter().map(|w| json!({"task": w.task, "demo": w.demo, "start": w.start})).collect::<Vec<_>>(),
+        "trajectories": windows.iter().map(|w| json!({"file": w.file, "task": w.task, "demo": w.demo, "start": w.start})).collect::<Vec<_>>(),
     });
     let meta = HashMap::from([
         (KEY_KIND.to_string(), ROLLOUT_KIND.to_string()),

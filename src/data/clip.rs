@@ -66,7 +66,7 @@ impl Clip {
                 };
                 let d = f.dims();
                 ensure!(
-                    d[2] == 3 && d[3] == image_size && d[4] == image_size && d[1] > 0,
+                    d[2] == 3 && d[3] == image_size && d[4] == image_size && d[0] > 0 && d[1] > 0,
                     "{p}: tensor `frames` has shape {stored:?}, but this encoder needs [T,3,{image_size},{image_size}] (or [B,T,3,{image_size},{image_size}])"
                 );
                 crate::util::check_finite(&f, &format!("{p}: tensor `frames`"))?;
@@ -80,7 +80,10 @@ impl Clip {
                     _ => bail!("{p}: tensor `rgb` has shape {:?}, expected [T,H,W,3] or [B,T,H,W,3]", r.dims()),
                 };
                 let d = r.dims().to_vec();
-                ensure!(d[4] == 3 && d[1] > 0, "{p}: tensor `rgb` has shape {d:?}, expected [T,H,W,3]");
+                ensure!(
+                    d[4] == 3 && d[..4].iter().all(|&x| x > 0),
+                    "{p}: tensor `rgb` has shape {d:?}, expected [T,H,W,3] (or [B,T,H,W,3]) with no axis of size 0"
+                );
                 let bytes = r.flatten_all()?.to_vec1::<u8>()?;
                 let f = preprocess_rgb(&bytes, (d[0] * d[1], d[2], d[3]), image_size, mean, std, device)?;
                 f.reshape((d[0], d[1], 3, image_size, image_size))?

@@ -25,10 +25,11 @@ use serde_json::json;
 use sha2::{Digest, Sha256};
 
 use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
+use super::lock::{Acquired, TaskLock};
 use super::libero::{list_task_files, read_int_attr, read_string_attr, Flip, TaskFile};
 use super::preprocess::preprocess_rgb;
 use crate::checkpoint::{kind, LjepaFile};
-use crate::models::videosaur::VideoSaur;
+use crate::models::videosaur::{VideoSaur, VideoSaurConfig};
 use crate::util::{seeded_normal, sha256_file};
 
 pub const OUTPUT_FORMAT: &str = "ljepa-slots";
@@ -138,6 +139,8 @@ pub struct Summary {
     pub tasks_in_shard: usize,
     pub tasks_done: usize,
     pub tasks_skipped: usize,
+    /// Task files another live run held the lock of (left to it).
+    pub tasks_elsewhere: usize,
     pub demos_encoded: usize,
     pub demos_resumed: usize,
     pub frames_encoded: usize,
@@ -182,7 +185,7 @@ fn rel_string(data: &Path, path: &Path) -> String {
         .replace('\\', "/")
 }
 
-fn hostname() -> String {
+pub(crate) fn hostname() -> String {
     fs::read_to_string("/proc/sys/kernel/hostname")
         .ok()
         .map(|s| s.trim().to_string())
@@ -301,6 +304,9 @@ struct Job<'a> {
     key: JobKey,
     encoder_name: String,
     encoder_config: serde_json::Value,
+    /// (N slots, D) from the encoder's config: a task whose demos all come from the cache is
+    /// written without ever loading the encoder's weights.
+    slot_shape: (usize, usize),
     model: Option<VideoSaur>,
     timings: Timings,
     bar: ProgressBar,
@@ -316,7 +322,9 @@ impl Job<'_> {
             )?;
             self.model = Some(VideoSaur::from_file(&file, &self.opts.device)?);
         }
-        Ok(self.model.as_ref().expect("loaded"))
+        self.model
+            .as_ref()
+            .ok_or_else(|| anyhow!("{}: the encoder did not load", self.opts.encoder.display()))
     }
 
     /// The per-demo cache key: the job key plus what could change the numerics (batch, device).
@@ -340,7 +348,8 @@ impl Job<'_> {
         let device = self.opts.device.clone();
         let t0 = Instant::now();
         let (n, (h, w)) = (demo.frames.len(), demo.hw);
-        let cfg = self.model()?.cfg.clone();
+        let model = self.model()?;
+        let cfg = model.cfg.clone();
         let frames = preprocess_rgb(
             &demo.rgb,
             (n, h, w),
@@ -352,7 +361,11 @@ impl Job<'_> {
         self.sync()?;
         let t1 = Instant::now();
         self.timings.preprocess += (t1 - t0).as_secs_f64();
-        let model = self.model.as_ref().expect("loaded");
+        // a field borrow (not `self.model()`), so the timings below stay writable
+        let model = self
+            .model
+            .as_ref()
+            .ok_or_else(|| anyhow!("{}: the encoder did not load", self.opts.encoder.display()))?;
         let mut feats = vec![];
         for start in (0..n).step_by(batch) {
             let len = batch.min(n - start);
@@ -436,12 +449,8 @@ impl Job<'_> {
                         format!("{}: data/{}: encoding failed", path.display(), d.key)
                     })?;
                     let tw = Instant::now();
-                    let cfg = &self.model.as_ref().expect("loaded").cfg;
-                    let t = Tensor::from_slice(
-                        &s,
-                        (frames.len(), cfg.num_slots, cfg.slot_dim),
-                        &Device::Cpu,
-                    )?;
+                    let (n_slots, d_slot) = self.slot_shape;
+                    let t = Tensor::from_slice(&s, (frames.len(), n_slots, d_slot), &Device::Cpu)?;
                     crate::util::save_safetensors(
                         &cache,
                         &[("slots".to_string(), t)],
@@ -484,8 +493,8 @@ impl Job<'_> {
         let tw = Instant::now();
         self.write_output(out_path, rel, &source_sha, &task, &outs)?;
         self.timings.write += tw.elapsed().as_secs_f64();
-        // The partial files are only removed after the final output is in place.
-        remove_partial(&self.opts.out, rel);
+        // the caller removes the partial files once the lock is released (they outlive a
+        // failed write, for the next run)
         Ok(())
     }
 
@@ -497,8 +506,7 @@ impl Job<'_> {
         task: &TaskFile,
         demos: &[DemoOut],
     ) -> Result<()> {
-        let cfg = &self.model.as_ref().expect("loaded").cfg;
-        let (n_slots, d_slot) = (cfg.num_slots, cfg.slot_dim);
+        let (n_slots, d_slot) = self.slot_shape;
         let k = self.opts.frameskip;
         if let Some(dir) = out_path.parent() {
             fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
@@ -691,6 +699,8 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
         opts.data.display()
     );
     let encoder_file = LjepaFile::open_kind(&opts.encoder, kind::VIDEOSAUR_ENCODER, &Device::Cpu)?;
+    let enc_cfg: VideoSaurConfig = encoder_file.parse_config()?;
+    let slot_shape = (enc_cfg.num_slots, enc_cfg.slot_dim);
     let key = JobKey {
         encoder_sha256: sha256_file(&opts.encoder)?,
         frameskip: opts.frameskip,
@@ -734,12 +744,13 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
         }
         match TaskFile::open(path) {
             Ok(t) => {
-                total_frames += t
+                let frames = t
                     .demos
                     .iter()
                     .map(|d| kept_frames(d.len, opts.frameskip, opts.action_offset).len() as u64)
                     .sum::<u64>();
-                pending.push((path.clone(), out_path));
+                total_frames += frames;
+                pending.push((path.clone(), out_path, frames));
             }
             Err(e) => {
                 tracing::error!("{e:#}");
@@ -773,6 +784,7 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_default(),
         encoder_config: encoder_file.config.clone(),
+        slot_shape,
         model: None,
         timings: Timings::default(),
         bar: bar.clone(),
@@ -780,14 +792,43 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
     drop(encoder_file);
     let loop_start = Instant::now();
     let cpu_start = process_cpu_seconds();
-    for (path, out_path) in &pending {
+    for (path, out_path, frames) in &pending {
         let rel = rel_string(&opts.data, path);
         bar.set_message(rel.clone());
+        // One run per task file at a time: concurrent runs and overlapping shards leave each
+        // other's temporaries and caches alone (data::lock).
+        let lock_path = opts.out.join(PARTIAL_DIR).join(format!("{rel}.lock"));
+        let lock = match TaskLock::try_acquire(&lock_path) {
+            Ok(Acquired::Mine(l)) => l,
+            Ok(Acquired::HeldBy(who)) => {
+                tracing::info!(file = %rel, holder = %who, "being extracted by another run; left to it");
+                summary.tasks_elsewhere += 1;
+                bar.inc(*frames);
+                continue;
+            }
+            Err(e) => {
+                tracing::error!("{e:#}");
+                summary.failed.push((rel, format!("{e:#}")));
+                continue;
+            }
+        };
+        // another run may have finished it between the listing above and the lock
+        if !opts.force && out_path.exists() && read_job_key(out_path).is_ok_and(|k| k == key) {
+            lock.release_and_remove();
+            remove_partial(&opts.out, &rel);
+            summary.tasks_skipped += 1;
+            bar.inc(*frames);
+            continue;
+        }
         let t0 = Instant::now();
         let before = summary.frames_encoded;
         let resumed_before = summary.demos_resumed;
-        match job.process_task(path, &rel, out_path, &mut summary) {
+        let result = job.process_task(path, &rel, out_path, &mut summary);
+        lock.release_and_remove();
+        match result {
             Ok(()) => {
+                // the partial files go only once the final output is in place
+                remove_partial(&opts.out, &rel);
                 summary.tasks_done += 1;
                 let secs = t0.elapsed().as_secs_f64();
                 tracing::info!(
@@ -826,7 +867,7 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
     } else if summary.failed.is_empty() {
         tracing::info!(
             waiting_for = missing.len(),
-            "manifest not written yet: other shards still have task files to finish (any later run builds it)"
+            "manifest not written yet: other shards or runs still have task files to finish (the last of them, or any later run, builds it)"
         );
     }
     Ok(summary)
@@ -988,11 +1029,12 @@ pub fn report(s: &Summary) -> Result<()> {
     let tot = t.total().max(1e-9);
     let pct = |x: f64| 100.0 * x / tot;
     eprintln!(
-        "extract: {} task files in folder, {} in this shard: {} done now, {} already done, {} failed",
+        "extract: {} task files in folder, {} in this shard: {} done now, {} already done, {} left to another run, {} failed",
         s.tasks_total,
         s.tasks_in_shard,
         s.tasks_done,
         s.tasks_skipped,
+        s.tasks_elsewhere,
         s.failed.len()
     );
     eprintln!(

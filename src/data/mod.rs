@@ -1,8 +1,11 @@
-//! Inputs: LIBERO demo files (reader, synthetic writer), the extraction job, clips, preprocessing.
+//! Inputs: LIBERO demo files (reader, synthetic writer), the extraction job and the reader of its
+//! output folder (`slots`), clips, preprocessing.
 
 pub mod clip;
 pub mod extract;
 pub mod h5;
 pub mod libero;
+pub mod lock;
 pub mod preprocess;
+pub mod slots;
 pub mod synth;

@@ -90,6 +90,10 @@ pub fn preprocess_rgb(
     device: &Device,
 ) -> Result<Tensor> {
     ensure!(
+        t > 0 && h > 0 && w > 0,
+        "rgb frames have shape [{t},{h},{w},3]; every axis needs at least one element"
+    );
+    ensure!(
         rgb.len() == t * h * w * 3,
         "rgb buffer has {} bytes, expected {t}x{h}x{w}x3",
         rgb.len()

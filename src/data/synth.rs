@@ -531,6 +531,11 @@ impl Default for SynthOptions {
 }
 
 /// The tasks `synth` writes: spread over the table (both suites, several scenes).
+/// Image sides `synth` accepts: below 16 pixels the objects are under a pixel wide; above 1024
+/// one demo's frames no longer fit comfortably in memory.
+pub const MIN_IMAGE_SIZE: usize = 16;
+pub const MAX_IMAGE_SIZE: usize = 1024;
+
 pub fn pick_tasks(n: usize, seed: u64) -> Vec<TaskInfo> {
     let table = task_table();
     (0..n.min(table.len()))
@@ -548,10 +553,21 @@ pub fn write_dataset(out: &Path, opts: &SynthOptions) -> Result<Vec<PathBuf>> {
         opts.min_steps >= 1 && opts.max_steps >= opts.min_steps,
         "need 1 <= --min-steps <= --max-steps"
     );
+    let known = task_table().len();
+    // more would repeat task names, and a repeated name overwrites its file
+    ensure!(
+        opts.tasks <= known,
+        "--tasks {}: the synthetic scene has {known} distinct LIBERO tasks (libero_10 and libero_90), so at most {known} task files",
+        opts.tasks
+    );
     let size = opts.image_size.unwrap_or(match opts.variant {
         SynthVariant::Released => 128,
         SynthVariant::Openvla => 256,
     });
+    ensure!(
+        (MIN_IMAGE_SIZE..=MAX_IMAGE_SIZE).contains(&size),
+        "--image-size {size}: must be in {MIN_IMAGE_SIZE}..={MAX_IMAGE_SIZE} pixels"
+    );
     let mut files = vec![];
     for (ti, task) in pick_tasks(opts.tasks, opts.seed).iter().enumerate() {
         let mut rng = ChaCha8Rng::seed_from_u64(

@@ -3,3 +3,4 @@
 
 pub mod hungarian;
 pub mod rollout;
+pub mod windows;

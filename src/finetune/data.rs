@@ -11,7 +11,7 @@ use candle_core::{DType, Device, Tensor};
 
 use super::loss::Batch;
 use crate::models::cjepa::CjepaConfig;
-use crate::report::dataset::{read_demo, Manifest};
+use crate::data::slots::{read_demo, Manifest};
 
 struct Demo {
     slots: Tensor,
@@ -25,39 +25,6 @@ pub struct Windows {
     index: Vec<(usize, usize)>,
     frames: usize,
     pub train_demos: usize,
-}
-
-/// Checks that the slots in `m` fit the predictor `cfg` (before anything is trained): the same
-/// encoder layout (N slots of D), the same stacked action width, proprio of the same width.
-pub fn check_compatible(m: &Manifest, cfg: &CjepaConfig, predictor: &str) -> Result<()> {
-    let mp = m.path.display();
-    ensure!(
-        cfg.num_slots == m.num_slots && cfg.slot_dim == m.slot_dim,
-        "{predictor}: the predictor's token layout takes {} object slots of {} values, but {mp} holds {} slots of {} (slots of another encoder configuration?)",
-        cfg.num_slots,
-        cfg.slot_dim,
-        m.num_slots,
-        m.slot_dim
-    );
-    if cfg.has_action() {
-        ensure!(
-            cfg.action_width() == m.action_dim,
-            "{predictor}: the predictor's action token takes {} values ({} × {}), the stacked actions in {mp} have {} (another frameskip?)",
-            cfg.action_width(),
-            cfg.action_dim,
-            cfg.action_block,
-            m.action_dim
-        );
-    }
-    if cfg.proprio {
-        ensure!(
-            cfg.proprio_dim == m.proprio_dim,
-            "{predictor}: the predictor's proprio token takes {} values, the proprio in {mp} has {}",
-            cfg.proprio_dim,
-            m.proprio_dim
-        );
-    }
-    Ok(())
 }
 
 impl Windows {

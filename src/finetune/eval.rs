@@ -11,10 +11,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::eval::rollout::{required_action_rows, ActionCondition, RolloutOptions};
 use crate::models::cjepa::Cjepa;
-use crate::report::action_sensitivity::{
+use crate::eval::windows::{
     choose_windows, load_windows, matched_cosine, rollout_condition, Batch, Split,
 };
-use crate::report::dataset::Manifest;
+use crate::data::slots::Manifest;
 use crate::report::plot::{line_plot_png, Series};
 use crate::report::stats::{bootstrap_mean, Estimate};
 

@@ -20,7 +20,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use serde_json::json;
 
 use super::config::FinetuneConfig;
-use super::data::{check_compatible, Windows};
+use super::data::Windows;
 use super::eval::{plot_delta, EvalResult, EvalSet};
 use super::loss::{build, Draws, InverseDynamics, INV_PREFIX};
 use crate::checkpoint::{kind, LjepaFile};
@@ -28,7 +28,7 @@ use crate::models::cjepa::{
     draw_keep_mask, expected_tensor_names, fixed_mask_indices, Cjepa, CjepaConfig, DropoutSource,
     MaskingConfig, MaskingMode,
 };
-use crate::report::dataset::Manifest;
+use crate::data::slots::Manifest;
 use crate::train::metrics::{MetricsWriter, StepRecord};
 use crate::train::optim::ParamGroup;
 use crate::train::rng::{epoch_batch, TrainRng};
@@ -235,7 +235,7 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
     let base: CjepaConfig = file.parse_config()?;
     let cfg = training_model_config(&base, c, &ip)?;
     let m = Manifest::open(&inp.slots)?;
-    check_compatible(&m, &cfg, &ip)?;
+    m.check_predictor(&cfg, &inp.init)?;
     let frames = cfg.total_frames();
     let windows = Windows::load(&m, frames, device)?;
     ensure!(
@@ -289,7 +289,7 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
     // (its manifest's hash is among the inputs)
     let data_stats = json!({
         "stats": m.raw.get("stats"),
-        "std_floor": crate::report::dataset::STD_FLOOR,
+        "std_floor": crate::data::slots::STD_FLOOR,
         "num_slots": m.num_slots, "slot_dim": m.slot_dim,
         "action_dim": m.action_dim, "proprio_dim": m.proprio_dim,
         "frameskip": m.raw.get("frameskip"),

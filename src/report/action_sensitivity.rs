@@ -7,23 +7,17 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{ensure, Context, Result};
-use candle_core::{DType, Device, Tensor};
-use rand::seq::SliceRandom;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use candle_core::{Device, Tensor};
 use serde_json::{json, Value};
 
-use super::dataset::{read_demo, Manifest};
 use super::plot::{line_plot_png, Series};
 use super::stats::{bootstrap_mean, Estimate};
-use crate::checkpoint::{LjepaFile, KEY_SOURCE};
-use crate::eval::hungarian::{linear_sum_assignment, slot_cost, SlotCost};
-use crate::eval::rollout::{
-    condition_actions, persistence, required_action_rows, rollout, ActionCondition, ActionStats,
-    Actions, RolloutOptions,
+use crate::data::slots::Manifest;
+use crate::eval::rollout::{persistence, required_action_rows, ActionCondition, RolloutOptions};
+use crate::eval::windows::{
+    choose_windows, load_checkpoints, load_windows, matched_cosine, rollout_condition, Split,
 };
-use crate::models::cjepa::Cjepa;
-use crate::util::{save_safetensors, sha256_file, write_bytes_atomic};
+use crate::util::{save_safetensors, write_bytes_atomic};
 
 pub const CONDITIONS: [&str; 4] = ["gt", "zero", "random", "shuffled"];
 
@@ -43,259 +37,6 @@ pub struct ReportOptions {
     pub dump_rollouts: bool,
     /// Show a progress bar (on a terminal) over checkpoints × conditions × trajectories.
     pub progress: bool,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Split {
-    Train,
-    Test,
-}
-
-/// A test trajectory window: history frames start .. start + T_h, targets after them.
-#[derive(Debug, Clone)]
-pub struct Window {
-    pub task: String,
-    pub demo: usize,
-    pub start: usize,
-}
-
-pub struct Checkpoint {
-    pub name: String,
-    pub path: PathBuf,
-    pub sha256: String,
-    pub step: Option<u64>,
-    pub model: Cjepa,
-    pub config: Value,
-}
-
-fn checkpoint_step(file: &LjepaFile) -> Option<u64> {
-    // fine-tuned checkpoints record their step in `ljepa.train`; exports may carry the source's
-    let from = |key: &str, field: &str| -> Option<u64> {
-        let v: Value = serde_json::from_str(file.metadata.get(key)?).ok()?;
-        v.get(field)?.as_u64()
-    };
-    from("ljepa.train", "step")
-        .or_else(|| from(KEY_SOURCE, "global_step"))
-        .or_else(|| from(KEY_SOURCE, "step"))
-}
-
-pub fn load_checkpoints(
-    paths: &[PathBuf],
-    m: &Manifest,
-    device: &Device,
-) -> Result<Vec<Checkpoint>> {
-    let mut out: Vec<Checkpoint> = vec![];
-    for path in paths {
-        let p = path.display();
-        let file = LjepaFile::open_kind(path, crate::checkpoint::kind::CJEPA_PREDICTOR, device)?;
-        let model = Cjepa::from_file(&file, device)?;
-        let c = &model.cfg;
-        ensure!(
-            c.slot_dim == m.slot_dim && c.num_slots == m.num_slots,
-            "{p}: the predictor takes {} slots of {}, but {} holds {} slots of {} (slots from another encoder?)",
-            c.num_slots, c.slot_dim, m.path.display(), m.num_slots, m.slot_dim
-        );
-        if c.has_action() {
-            ensure!(
-                c.action_width() == m.action_dim,
-                "{p}: the predictor's action token takes {} values ({} × {}), the slots' stacked actions have {} (another frameskip?)",
-                c.action_width(), c.action_dim, c.action_block, m.action_dim
-            );
-        }
-        if c.proprio {
-            ensure!(
-                c.proprio_dim == m.proprio_dim,
-                "{p}: the predictor takes proprio of {} dims, the slots carry {}",
-                c.proprio_dim,
-                m.proprio_dim
-            );
-        }
-        let mut name = path
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "predictor".into());
-        // a fine-tuning run folder holds `checkpoint.safetensors`: the run's name says more
-        if name == "checkpoint" {
-            if let Some(run) = path.parent().and_then(|p| p.file_name()) {
-                name = run.to_string_lossy().into_owned();
-            }
-        }
-        if out.iter().any(|o| o.name == name) {
-            name = format!("{name}#{}", out.len() + 1);
-        }
-        out.push(Checkpoint {
-            name,
-            sha256: sha256_file(path)?,
-            step: checkpoint_step(&file),
-            config: file.config.clone(),
-            path: path.clone(),
-            model,
-        });
-    }
-    Ok(out)
-}
-
-/// Seeded choice of test windows: every test demo long enough for `need` frames, shuffled, the
-/// first `n` kept (then sorted by task and demo), each with a seeded start.
-pub fn choose_windows(m: &Manifest, split: Split, need: usize, n: usize, seed: u64) -> Vec<Window> {
-    let mut cands = vec![];
-    for t in &m.tasks {
-        let demos = match split {
-            Split::Train => &t.train,
-            Split::Test => &t.test,
-        };
-        for &d in demos {
-            if let Some(&(_, frames)) = t.frames.iter().find(|(i, _)| *i == d) {
-                if frames >= need {
-                    cands.push((t.task.clone(), d, frames));
-                }
-            }
-        }
-    }
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    cands.shuffle(&mut rng);
-    cands.truncate(n);
-    cands.sort();
-    cands
-        .into_iter()
-        .map(|(task, demo, frames)| Window {
-            start: rng.random_range(0..=frames - need),
-            task,
-            demo,
-        })
-        .collect()
-}
-
-/// Per-trajectory cos@k after Hungarian matching on 1 − cos: target [B,N,D], prediction [B,N,D].
-pub fn matched_cosine(target: &Tensor, pred: &Tensor) -> Result<Vec<f64>> {
-    let cost = slot_cost(target, pred, SlotCost::Cosine)?
-        .to_dtype(DType::F64)?
-        .to_vec3::<f64>()?;
-    cost.iter()
-        .map(|c| {
-            let n = c.len();
-            let flat: Vec<f64> = c.iter().flatten().copied().collect();
-            let pairs = linear_sum_assignment(&flat, n, n)?;
-            Ok(pairs
-                .iter()
-                .map(|&(i, j)| 1.0 - flat[i * n + j])
-                .sum::<f64>()
-                / n as f64)
-        })
-        .collect()
-}
-
-/// Rolls one predictor out over every window under one action condition, `chunk` windows per
-/// call: [B,k,N,D]. Predictors with a shorter history see the last frames of the window.
-pub fn rollout_condition(
-    model: &Cjepa,
-    batch: &Batch,
-    t_h: usize,
-    cond: ActionCondition,
-    ro: &RolloutOptions,
-    chunk: usize,
-) -> Result<Tensor> {
-    let mcfg = &model.cfg;
-    let b = batch.history.dim(0)?;
-    let stats = &batch.action_stats;
-    let mut preds = vec![];
-    for start in (0..b).step_by(chunk.max(1)) {
-        let len = chunk.max(1).min(b - start);
-        let th_m = mcfg.history.min(t_h);
-        let hist = batch
-            .history
-            .narrow(0, start, len)?
-            .narrow(1, t_h - th_m, th_m)?;
-        let acts_all = batch.actions.narrow(0, start, len)?;
-        let acts_all = acts_all.narrow(1, t_h - th_m, acts_all.dim(1)? - (t_h - th_m))?;
-        let acts = if mcfg.has_action() {
-            // LIBERO's raw action is xyz, rotation, gripper: the gripper (index 6) is ±1; the
-            // shuffled condition draws its partner among this chunk's trajectories
-            let gripper = (mcfg.action_dim == 7).then_some(6);
-            Some(condition_actions(
-                &acts_all,
-                cond,
-                th_m - 1,
-                stats,
-                mcfg.action_dim,
-                gripper,
-            )?)
-        } else {
-            None
-        };
-        let prop = batch
-            .proprio
-            .narrow(0, start, len)?
-            .narrow(1, t_h - th_m, th_m)?;
-        let out = rollout(
-            model,
-            &hist,
-            acts.as_ref().map(Actions::Raw),
-            mcfg.proprio.then_some(&prop),
-            ro,
-        )?;
-        preds.push(out.slots);
-    }
-    Ok(Tensor::cat(&preds, 0)?)
-}
-
-pub struct Batch {
-    pub history: Tensor,
-    pub actions: Tensor,
-    pub proprio: Tensor,
-    pub targets: Tensor,
-    pub action_stats: ActionStats,
-}
-
-/// Everything the windows need, stacked: history slots [B,T_h,N,D], normalised actions
-/// [B,rows,A] and proprio [B,T_h,P] from the window start, target slots [B,K,N,D].
-pub fn load_windows(
-    m: &Manifest,
-    windows: &[Window],
-    t_h: usize,
-    k: usize,
-    rows: usize,
-    device: &Device,
-) -> Result<Batch> {
-    let (mut hs, mut acts, mut props, mut tgts) = (vec![], vec![], vec![], vec![]);
-    for w in windows {
-        let task = m
-            .tasks
-            .iter()
-            .find(|t| t.task == w.task)
-            .expect("window from the manifest");
-        let d = read_demo(m, task, w.demo, device)?;
-        let avail = d.actions.dim(0)?.saturating_sub(w.start);
-        ensure!(
-            avail >= rows,
-            "{}: demo_{} has {} action rows from frame {}, {rows} needed",
-            task.output_file.display(),
-            w.demo,
-            avail,
-            w.start
-        );
-        hs.push(d.slots.narrow(0, w.start, t_h)?);
-        tgts.push(d.slots.narrow(0, w.start + t_h, k)?);
-        acts.push(
-            m.action_stats
-                .normalise(&d.actions.narrow(0, w.start, rows)?)?,
-        );
-        props.push(
-            m.proprio_stats
-                .normalise(&d.proprio.narrow(0, w.start, t_h)?)?,
-        );
-    }
-    Ok(Batch {
-        history: Tensor::stack(&hs, 0)?,
-        actions: Tensor::stack(&acts, 0)?,
-        proprio: Tensor::stack(&props, 0)?,
-        targets: Tensor::stack(&tgts, 0)?,
-        action_stats: ActionStats {
-            mean: m.action_stats.mean.clone(),
-            std: m.action_stats.std.clone(),
-        },
-    })
 }
 
 fn fmt_est(e: &Estimate) -> String {
@@ -487,7 +228,7 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
             "proprio_stats": {"mean": m.proprio_stats.mean, "std": m.proprio_stats.std},
         },
         "checkpoints": cks.iter().map(|c| json!({"name": c.name, "file": c.path.display().to_string(), "sha256": c.sha256, "step": c.step, "config": c.config})).collect::<Vec<_>>(),
-        "trajectories": windows.iter().map(|w| json!({"task": w.task, "demo": w.demo, "start": w.start})).collect::<Vec<_>>(),
+        "trajectories": windows.iter().map(|w| json!({"file": w.file, "task": w.task, "demo": w.demo, "start": w.start})).collect::<Vec<_>>(),
         "results": results,
         "per_trajectory": {"persistence": pers_vals, "checkpoints": values},
     });

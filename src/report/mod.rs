@@ -1,6 +1,5 @@
 //! The action-sensitivity report (PROTOCOL §3.3): statistics, plots, tables.
 
 pub mod action_sensitivity;
-pub mod dataset;
 pub mod plot;
 pub mod stats;

@@ -52,9 +52,10 @@ pub fn mean(v: &[f64]) -> f64 {
 /// Resample r draws n indices `rng.below(n)` in order; its mean is their average.
 pub fn bootstrap_mean(values: &[f64], resamples: usize, seed: u64) -> Estimate {
     let n = values.len();
-    if n == 0 {
+    // no values or no resamples: no interval (callers validate `--bootstrap` >= 1)
+    if n == 0 || resamples == 0 {
         return Estimate {
-            mean: f64::NAN,
+            mean: if n == 0 { f64::NAN } else { mean(values) },
             lo: f64::NAN,
             hi: f64::NAN,
             n,

@@ -1,5 +1,9 @@
-//! Reading the output of `ljepa extract`: the manifest (split, statistics) and per-demo slots,
-//! stacked actions and proprio from the per-task HDF5 files.
+//! Reading the output of `ljepa extract` (written by `data::extract`): the manifest (split,
+//! statistics) and per-demo slots, stacked actions and proprio from the per-task HDF5 files.
+//!
+//! A task is identified everywhere by its output file's path relative to the slots folder (the
+//! manifest's `output_file`), never by its task name: the released `libero_10/` and OpenVLA's
+//! `libero_10_no_noops/` hold files of the same name side by side.
 
 use std::path::{Path, PathBuf};
 
@@ -8,6 +12,7 @@ use candle_core::{Device, Tensor};
 use serde_json::Value;
 
 use crate::data::extract::{MANIFEST_FORMAT, MANIFEST_NAME};
+use crate::models::cjepa::CjepaConfig;
 use crate::util::sha256_file;
 
 /// Per-dimension z-score statistics. Dimensions whose std is below `STD_FLOOR` (constant over the
@@ -36,6 +41,14 @@ impl Stats {
                 .collect()
         };
         let (mean, std) = (arr("mean")?, arr("std")?);
+        // `extract` writes square roots; a negative std is a hand edit that would flip signs
+        if let Some(i) = std.iter().position(|&s| s < 0.0) {
+            bail!(
+                "{}: stats.{what}.std[{i}] is {}; a standard deviation cannot be negative",
+                path.display(),
+                std[i]
+            );
+        }
         ensure!(
             mean.len() == std.len() && !mean.is_empty(),
             "{}: stats.{what} mean/std lengths differ",
@@ -64,6 +77,8 @@ impl Stats {
 #[derive(Debug, Clone)]
 pub struct TaskEntry {
     pub task: String,
+    /// The task's identity: its output file relative to the slots folder (`output_file`).
+    pub file: String,
     pub output_file: PathBuf,
     pub train: Vec<usize>,
     pub test: Vec<usize>,
@@ -151,15 +166,28 @@ impl Manifest {
                 .get("output_file")
                 .and_then(Value::as_str)
                 .with_context(|| format!("{p}: a task has no output_file"))?;
+            ensure!(
+                !out.is_empty() && !Path::new(out).is_absolute() && !out.split('/').any(|c| c == ".."),
+                "{p}: output_file {out:?} is not a path inside the slots folder"
+            );
+            ensure!(
+                !tasks.iter().any(|e: &TaskEntry| e.file == out),
+                "{p}: output_file {out} is listed twice"
+            );
+            let (train, test) = (ids("train"), ids("test"));
+            if let Some(d) = train.iter().find(|d| test.contains(d)) {
+                bail!("{p}: {out}: demo {d} is in both the train and the test split");
+            }
             tasks.push(TaskEntry {
+                file: out.to_string(),
                 task: t
                     .get("task")
                     .and_then(Value::as_str)
                     .unwrap_or("")
                     .to_string(),
                 output_file: dir.join(out),
-                train: ids("train"),
-                test: ids("test"),
+                train,
+                test,
                 frames,
             });
         }
@@ -189,6 +217,50 @@ impl Manifest {
             m.proprio_dim
         );
         Ok(m)
+    }
+}
+
+impl Manifest {
+    /// The task whose output file is `file` (relative to the slots folder).
+    pub fn task(&self, file: &str) -> Result<&TaskEntry> {
+        self.tasks
+            .iter()
+            .find(|t| t.file == file)
+            .with_context(|| format!("{}: no task with output_file {file}", self.path.display()))
+    }
+
+    /// Checks that these slots fit the predictor `cfg` read from `predictor` (before anything
+    /// runs): the same encoder layout (N slots of D), the same stacked action width, proprio of
+    /// the same width.
+    pub fn check_predictor(&self, cfg: &CjepaConfig, predictor: &Path) -> Result<()> {
+        let (pp, mp) = (predictor.display(), self.path.display());
+        ensure!(
+            cfg.num_slots == self.num_slots && cfg.slot_dim == self.slot_dim,
+            "{pp}: the predictor takes {} object slots of {} values, but {mp} holds {} slots of {} (slots of another encoder configuration?)",
+            cfg.num_slots,
+            cfg.slot_dim,
+            self.num_slots,
+            self.slot_dim
+        );
+        if cfg.has_action() {
+            ensure!(
+                cfg.action_width() == self.action_dim,
+                "{pp}: the predictor's action token takes {} values ({} × {}), the stacked actions in {mp} have {} (another frameskip?)",
+                cfg.action_width(),
+                cfg.action_dim,
+                cfg.action_block,
+                self.action_dim
+            );
+        }
+        if cfg.proprio {
+            ensure!(
+                cfg.proprio_dim == self.proprio_dim,
+                "{pp}: the predictor's proprio token takes {} values, the proprio in {mp} has {}",
+                cfg.proprio_dim,
+                self.proprio_dim
+            );
+        }
+        Ok(())
     }
 }
 

@@ -1,0 +1,271 @@
+//! The evaluation's inputs and glue, shared by `report`, `rollout` and the fine-tuning
+//! evaluation: the predictors to score (checked against the slots folder), the seeded choice of
+//! trajectory windows, their stacked tensors, the rollout of every window under one action
+//! condition, and the matched-cosine metric.
+//!
+//! Results never depend on batching: a condition's actions (random draws, shuffled partners)
+//! are drawn once for the whole window set from its seed, before the set is cut into chunks of
+//! `--batch` windows, and every window's rollout is a function of its own rows only.
+
+use std::path::PathBuf;
+
+use anyhow::{ensure, Result};
+use candle_core::{DType, Device, Tensor};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde_json::Value;
+
+use super::hungarian::{linear_sum_assignment, slot_cost, SlotCost};
+use super::rollout::{condition_actions, rollout, ActionCondition, ActionStats, Actions, RolloutOptions};
+use crate::checkpoint::{LjepaFile, KEY_SOURCE};
+use crate::data::slots::{read_demo, Manifest};
+use crate::models::cjepa::Cjepa;
+use crate::util::sha256_file;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    Train,
+    Test,
+}
+
+/// A trajectory window: history frames start .. start + T_h, targets after them. `file` (the
+/// task's output file relative to the slots folder) identifies the task; `task` is its name.
+#[derive(Debug, Clone)]
+pub struct Window {
+    pub file: String,
+    pub task: String,
+    pub demo: usize,
+    pub start: usize,
+}
+
+pub struct Checkpoint {
+    pub name: String,
+    pub path: PathBuf,
+    pub sha256: String,
+    pub step: Option<u64>,
+    pub model: Cjepa,
+    pub config: Value,
+}
+
+fn checkpoint_step(file: &LjepaFile) -> Option<u64> {
+    // fine-tuned checkpoints record their step in `ljepa.train`; exports may carry the source's
+    let from = |key: &str, field: &str| -> Option<u64> {
+        let v: Value = serde_json::from_str(file.metadata.get(key)?).ok()?;
+        v.get(field)?.as_u64()
+    };
+    from("ljepa.train", "step")
+        .or_else(|| from(KEY_SOURCE, "global_step"))
+        .or_else(|| from(KEY_SOURCE, "step"))
+}
+
+pub fn load_checkpoints(
+    paths: &[PathBuf],
+    m: &Manifest,
+    device: &Device,
+) -> Result<Vec<Checkpoint>> {
+    let mut out: Vec<Checkpoint> = vec![];
+    for path in paths {
+        let file = LjepaFile::open_kind(path, crate::checkpoint::kind::CJEPA_PREDICTOR, device)?;
+        let model = Cjepa::from_file(&file, device)?;
+        m.check_predictor(&model.cfg, path)?;
+        let mut name = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "predictor".into());
+        // a fine-tuning run folder holds `checkpoint.safetensors`: the run's name says more
+        if name == "checkpoint" {
+            if let Some(run) = path.parent().and_then(|p| p.file_name()) {
+                name = run.to_string_lossy().into_owned();
+            }
+        }
+        if out.iter().any(|o| o.name == name) {
+            name = format!("{name}#{}", out.len() + 1);
+        }
+        out.push(Checkpoint {
+            name,
+            sha256: sha256_file(path)?,
+            step: checkpoint_step(&file),
+            config: file.config.clone(),
+            path: path.clone(),
+            model,
+        });
+    }
+    Ok(out)
+}
+
+/// Seeded choice of test windows: every test demo long enough for `need` frames, shuffled, the
+/// first `n` kept (then sorted by task and demo), each with a seeded start.
+pub fn choose_windows(m: &Manifest, split: Split, need: usize, n: usize, seed: u64) -> Vec<Window> {
+    let mut cands = vec![];
+    for t in &m.tasks {
+        let demos = match split {
+            Split::Train => &t.train,
+            Split::Test => &t.test,
+        };
+        for &d in demos {
+            if let Some(&(_, frames)) = t.frames.iter().find(|(i, _)| *i == d) {
+                if frames >= need {
+                    cands.push((t.task.clone(), t.file.clone(), d, frames));
+                }
+            }
+        }
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    cands.shuffle(&mut rng);
+    cands.truncate(n);
+    // by task name first, so a folder without duplicate names keeps its historical order
+    cands.sort();
+    cands
+        .into_iter()
+        .map(|(task, file, demo, frames)| Window {
+            start: rng.random_range(0..=frames - need),
+            file,
+            task,
+            demo,
+        })
+        .collect()
+}
+
+/// Per-trajectory cos@k after Hungarian matching on 1 − cos: target [B,N,D], prediction [B,N,D].
+pub fn matched_cosine(target: &Tensor, pred: &Tensor) -> Result<Vec<f64>> {
+    let cost = slot_cost(target, pred, SlotCost::Cosine)?
+        .to_dtype(DType::F64)?
+        .to_vec3::<f64>()?;
+    cost.iter()
+        .map(|c| {
+            let n = c.len();
+            let flat: Vec<f64> = c.iter().flatten().copied().collect();
+            let pairs = linear_sum_assignment(&flat, n, n)?;
+            Ok(pairs
+                .iter()
+                .map(|&(i, j)| 1.0 - flat[i * n + j])
+                .sum::<f64>()
+                / n as f64)
+        })
+        .collect()
+}
+
+/// The normalised action rows of every window under `cond`, as the model's window sees them
+/// (the last `min(T_h(model), t_h)` history frames on): [B,rows,A]. Drawn once for the whole
+/// window set, so a window's actions do not depend on how the set is later cut into chunks.
+pub fn condition_rows(
+    model: &Cjepa,
+    batch: &Batch,
+    t_h: usize,
+    cond: ActionCondition,
+) -> Result<Option<Tensor>> {
+    let mcfg = &model.cfg;
+    if !mcfg.has_action() {
+        return Ok(None);
+    }
+    let th_m = mcfg.history.min(t_h);
+    let rows = batch.actions.dim(1)? - (t_h - th_m);
+    let acts = batch.actions.narrow(1, t_h - th_m, rows)?;
+    // LIBERO's raw action is xyz, rotation, gripper: the gripper (index 6) is ±1
+    let gripper = (mcfg.action_dim == 7).then_some(6);
+    Ok(Some(condition_actions(
+        &acts,
+        cond,
+        th_m - 1,
+        &batch.action_stats,
+        mcfg.action_dim,
+        gripper,
+    )?))
+}
+
+/// Rolls one predictor out over every window under one action condition, `chunk` windows per
+/// call: [B,k,N,D]. Predictors with a shorter history see the last frames of the window.
+/// `chunk` changes the speed only (see the module's note).
+pub fn rollout_condition(
+    model: &Cjepa,
+    batch: &Batch,
+    t_h: usize,
+    cond: ActionCondition,
+    ro: &RolloutOptions,
+    chunk: usize,
+) -> Result<Tensor> {
+    ensure!(chunk >= 1, "the rollout batch must be at least 1");
+    let mcfg = &model.cfg;
+    let b = batch.history.dim(0)?;
+    let th_m = mcfg.history.min(t_h);
+    let acts = condition_rows(model, batch, t_h, cond)?;
+    let mut preds = vec![];
+    for start in (0..b).step_by(chunk) {
+        let len = chunk.min(b - start);
+        let hist = batch
+            .history
+            .narrow(0, start, len)?
+            .narrow(1, t_h - th_m, th_m)?;
+        let acts = acts.as_ref().map(|a| a.narrow(0, start, len)).transpose()?;
+        let prop = batch
+            .proprio
+            .narrow(0, start, len)?
+            .narrow(1, t_h - th_m, th_m)?;
+        let out = rollout(
+            model,
+            &hist,
+            acts.as_ref().map(Actions::Raw),
+            mcfg.proprio.then_some(&prop),
+            ro,
+        )?;
+        preds.push(out.slots);
+    }
+    Ok(Tensor::cat(&preds, 0)?)
+}
+
+pub struct Batch {
+    pub history: Tensor,
+    pub actions: Tensor,
+    pub proprio: Tensor,
+    pub targets: Tensor,
+    pub action_stats: ActionStats,
+}
+
+/// Everything the windows need, stacked: history slots [B,T_h,N,D], normalised actions
+/// [B,rows,A] and proprio [B,T_h,P] from the window start, target slots [B,K,N,D].
+pub fn load_windows(
+    m: &Manifest,
+    windows: &[Window],
+    t_h: usize,
+    k: usize,
+    rows: usize,
+    device: &Device,
+) -> Result<Batch> {
+    let (mut hs, mut acts, mut props, mut tgts) = (vec![], vec![], vec![], vec![]);
+    for w in windows {
+        let task = m.task(&w.file)?;
+        let d = read_demo(m, task, w.demo, device)?;
+        let avail = d.actions.dim(0)?.saturating_sub(w.start);
+        ensure!(
+            avail >= rows,
+            "{}: demo_{} has {} action rows from frame {}, {rows} needed",
+            task.output_file.display(),
+            w.demo,
+            avail,
+            w.start
+        );
+        hs.push(d.slots.narrow(0, w.start, t_h)?);
+        tgts.push(d.slots.narrow(0, w.start + t_h, k)?);
+        acts.push(
+            m.action_stats
+                .normalise(&d.actions.narrow(0, w.start, rows)?)?,
+        );
+        props.push(
+            m.proprio_stats
+                .normalise(&d.proprio.narrow(0, w.start, t_h)?)?,
+        );
+    }
+    Ok(Batch {
+        history: Tensor::stack(&hs, 0)?,
+        actions: Tensor::stack(&acts, 0)?,
+        proprio: Tensor::stack(&props, 0)?,
+        targets: Tensor::stack(&tgts, 0)?,
+        action_stats: ActionStats {
+            mean: m.action_stats.mean.clone(),
+            std: m.action_stats.std.clone(),
+        },
+    })
+}
+
