@@ -2,10 +2,10 @@
 //! encoder over DINOv2, and a C-JEPA-style action-conditioned predictor) on candle.
 //!
 //! One module per concern: `checkpoint` (the exported file format), `models`, `data`,
-//! `commands` (what the `ljepa` binary runs; the binary itself only parses arguments).
+//! `eval`,
+//! `report`, `finetune`, `train`. The `ljepa` binary (src/bin/ljepa/) owns the command line.
 
 pub mod checkpoint;
-pub mod commands;
 pub mod data;
 pub mod device;
 pub mod eval;

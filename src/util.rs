@@ -12,6 +12,76 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use sha2::{Digest, Sha256};
 
+/// An option whose value is one of a fixed set of names (a preset, a loss, a schedule …). The
+/// library parses the names; the `ljepa` binary lists them in its help and errors.
+pub trait Choice: Sized + Copy + PartialEq + 'static {
+    const CHOICES: &'static [(&'static str, Self)];
+
+    fn from_name(name: &str) -> Option<Self> {
+        Self::CHOICES.iter().find(|c| c.0 == name).map(|c| c.1)
+    }
+
+    fn name(self) -> &'static str {
+        Self::CHOICES
+            .iter()
+            .find(|c| c.1 == self)
+            .map_or("?", |c| c.0)
+    }
+}
+
+/// Fault injection for the resume tests (tests/finetune_resume.rs, tests/libero_extract.rs).
+/// Every place where a resumable job makes progress durable calls this with a stable name
+/// (`write:<file>` before a temporary is renamed into place, `renamed:<file>` after, …). With
+/// `LJEPA_CRASH_AT=<name>#<n>` the process aborts the n-th time it reaches `<name>` — no
+/// destructors, no flushing, as under `kill -9`; with `LJEPA_CRASH_LOG=<file>` every point
+/// reached is appended to that file, so a test can enumerate them and crash at each. Without
+/// either variable it costs one cached environment lookup.
+pub fn crash_point(name: &str) {
+    use std::sync::{Mutex, OnceLock};
+    struct Armed {
+        at: Option<(String, usize)>,
+        log: Option<PathBuf>,
+        seen: Mutex<HashMap<String, usize>>,
+    }
+    static ARMED: OnceLock<Option<Armed>> = OnceLock::new();
+    let armed = ARMED.get_or_init(|| {
+        let at = std::env::var("LJEPA_CRASH_AT").ok().and_then(|v| {
+            let (n, k) = v.rsplit_once('#')?;
+            Some((n.to_string(), k.parse().ok()?))
+        });
+        let log = std::env::var_os("LJEPA_CRASH_LOG").map(PathBuf::from);
+        (at.is_some() || log.is_some()).then(|| Armed {
+            at,
+            log,
+            seen: Mutex::new(HashMap::new()),
+        })
+    });
+    let Some(a) = armed else { return };
+    let Ok(mut seen) = a.seen.lock() else { return };
+    let n = seen.entry(name.to_string()).or_insert(0);
+    *n += 1;
+    if let Some(log) = &a.log {
+        if let Ok(mut f) = fs::OpenOptions::new().create(true).append(true).open(log) {
+            let _ = writeln!(f, "{name}#{n}");
+        }
+    }
+    if a.at.as_ref().is_some_and(|(at, k)| at == name && k == n) {
+        std::process::abort();
+    }
+}
+
+/// Whether a crash point is armed (`LJEPA_CRASH_AT` or `LJEPA_CRASH_LOG` set): writers that
+/// could leave a torn record split their write in two only then.
+pub fn crash_points_armed() -> bool {
+    std::env::var_os("LJEPA_CRASH_AT").is_some() || std::env::var_os("LJEPA_CRASH_LOG").is_some()
+}
+
+pub fn file_label(path: &Path) -> String {
+    path.file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}
+
 /// SHA-256 of a file's bytes, hex encoded (recorded in every report and checkpoint).
 pub fn sha256_file(path: &Path) -> Result<String> {
     let mut f = fs::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
@@ -59,12 +129,17 @@ pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Res
         }
     }
     let tmp = temp_path(path);
+    let label = file_label(path);
     let result = write(&tmp)
         .and_then(|_| Ok(fs::File::open(&tmp)?.sync_all()?))
         .map_err(|e| anyhow::anyhow!("{p}: cannot write ({})", root_cause_text(&e)))
         .and_then(|_| {
+            crash_point(&format!("write:{label}"));
             fs::rename(&tmp, path).with_context(|| format!("{p}: cannot rename into place"))
         });
+    if result.is_ok() {
+        crash_point(&format!("renamed:{label}"));
+    }
     if result.is_err() {
         let _ = fs::remove_file(&tmp);
     }
@@ -74,6 +149,31 @@ pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Res
 /// The innermost cause of an error (an io error's text, say), without the context around it.
 fn root_cause_text(e: &anyhow::Error) -> String {
     e.root_cause().to_string()
+}
+
+/// Removes the temporaries that killed writers left in `dir` ([`temp_path`] names: a leading
+/// dot, the writer's pid, a counter, `.tmp`), when their writer no longer runs on this machine.
+/// Live writers' files stay, so two jobs writing into one folder never delete each other's.
+pub fn remove_dead_temps(dir: &Path) {
+    let Ok(rd) = fs::read_dir(dir) else { return };
+    for e in rd.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(stem) = name.strip_prefix('.').and_then(|n| n.strip_suffix(".tmp")) else {
+            continue;
+        };
+        // <file name>.<pid>.<counter>
+        let mut parts = stem.rsplitn(3, '.');
+        let (Some(counter), Some(pid), Some(_)) = (parts.next(), parts.next(), parts.next()) else {
+            continue;
+        };
+        if counter.parse::<u64>().is_err() || pid.parse::<u32>().is_err() {
+            continue;
+        }
+        if pid != std::process::id().to_string() && !Path::new(&format!("/proc/{pid}")).exists() {
+            tracing::info!(file = %e.path().display(), "removing a temporary left by a killed run");
+            let _ = fs::remove_file(e.path());
+        }
+    }
 }
 
 pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {

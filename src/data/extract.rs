@@ -30,7 +30,7 @@ use super::libero::{list_task_files, read_int_attr, read_string_attr, Flip, Task
 use super::preprocess::preprocess_rgb;
 use crate::checkpoint::{kind, LjepaFile};
 use crate::models::videosaur::{VideoSaur, VideoSaurConfig};
-use crate::util::{seeded_normal, sha256_file};
+use crate::util::{crash_point, seeded_normal, sha256_file};
 
 pub const OUTPUT_FORMAT: &str = "ljepa-slots";
 pub const MANIFEST_FORMAT: &str = "ljepa-slots-manifest";
@@ -588,8 +588,10 @@ impl Job<'_> {
             }
             f.close()?;
             fs::File::open(&tmp)?.sync_all()?;
+            crash_point(&format!("write:{rel}"));
             fs::rename(&tmp, out_path)
                 .with_context(|| format!("{}: cannot rename into place", out_path.display()))?;
+            crash_point(&format!("renamed:{rel}"));
             if let Some(dir) = out_path.parent() {
                 // make the rename itself durable
                 if let Ok(d) = fs::File::open(dir) {
@@ -829,6 +831,7 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
             Ok(()) => {
                 // the partial files go only once the final output is in place
                 remove_partial(&opts.out, &rel);
+                crash_point(&format!("cleaned:{rel}"));
                 summary.tasks_done += 1;
                 let secs = t0.elapsed().as_secs_f64();
                 tracing::info!(
@@ -1014,6 +1017,7 @@ pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) 
     let tmp = temp_sibling(&path);
     let written = fs::write(&tmp, text.as_bytes())
         .and_then(|_| fs::File::open(&tmp)?.sync_all())
+        .map(|_| crash_point(&format!("write:{MANIFEST_NAME}")))
         .and_then(|_| fs::rename(&tmp, &path));
     if let Err(e) = written {
         let _ = fs::remove_file(&tmp);

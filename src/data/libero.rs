@@ -52,12 +52,20 @@ pub fn task_table() -> Vec<TaskInfo> {
 /// How stored frames are turned upright. Released frames are in OpenGL row order (bottom row
 /// first); `vertical` is the correct fix, `rotate180` is what OpenVLA-trained models expect
 /// (upright but mirrored left–right), `none` keeps the stored bytes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Flip {
     #[default]
     Vertical,
     Rotate180,
     None,
+}
+
+impl crate::util::Choice for Flip {
+    const CHOICES: &'static [(&'static str, Self)] = &[
+        ("vertical", Self::Vertical),
+        ("rotate180", Self::Rotate180),
+        ("none", Self::None),
+    ];
 }
 
 impl fmt::Display for Flip {

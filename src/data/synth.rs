@@ -492,13 +492,18 @@ pub fn simulate_demo(
     d
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SynthVariant {
     /// The released schema (libero.md §2).
     Released,
     /// OpenVLA "no_noops" re-render: no attributes, gaps in demo numbers, 256-px images,
     /// observations recorded before the action.
     Openvla,
+}
+
+impl crate::util::Choice for SynthVariant {
+    const CHOICES: &'static [(&'static str, Self)] =
+        &[("released", Self::Released), ("openvla", Self::Openvla)];
 }
 
 #[derive(Debug, Clone)]

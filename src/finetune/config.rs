@@ -25,7 +25,7 @@ use super::loss::{LossConfig, PredLoss};
 use crate::models::cjepa::MaskingMode;
 use crate::train::schedule::ScheduleKind;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Preset {
     /// No slot masking (the paper's OC-JEPA baseline)
@@ -38,6 +38,16 @@ pub enum Preset {
     V6e,
     /// Hungarian MSE + inverse dynamics
     V6f,
+}
+
+impl crate::util::Choice for Preset {
+    const CHOICES: &'static [(&'static str, Self)] = &[
+        ("oc-jepa", Self::OcJepa),
+        ("v6b", Self::V6b),
+        ("v6d", Self::V6d),
+        ("v6e", Self::V6e),
+        ("v6f", Self::V6f),
+    ];
 }
 
 /// Every knob that changes the numbers of a run; stored as `train_config` in the checkpoint,

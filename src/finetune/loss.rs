@@ -45,13 +45,17 @@ use crate::models::cjepa::{gelu, Cjepa, DropoutSource};
 /// loaders; `export/import_finetuned.py` writes it to its own file).
 pub const INV_PREFIX: &str = "inverse_dynamics";
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum PredLoss {
     /// Hungarian-matched, Σ_d, mean over slots and future frames.
     Hmse,
     /// Element-mean MSE, slots compared by index.
     Mse,
+}
+
+impl crate::util::Choice for PredLoss {
+    const CHOICES: &'static [(&'static str, Self)] = &[("hmse", Self::Hmse), ("mse", Self::Mse)];
 }
 
 /// The weights and settings of the loss terms.

@@ -119,8 +119,44 @@ pub fn training_model_config(
     Ok(cfg)
 }
 
-fn check_settings(c: &FinetuneConfig) -> Result<()> {
+/// Every option on its own, before any input is read or any file written (a bad value must
+/// not surface later from inside candle, or after the run folder exists).
+pub fn check_settings(c: &FinetuneConfig) -> Result<()> {
     ensure!(c.steps > 0, "--steps must be > 0");
+    ensure!(c.batch >= 1, "--batch must be at least 1");
+    ensure!(
+        c.eval_trajectories >= 2,
+        "--eval-trajectories must be at least 2 (the evaluation's bootstrap interval needs two)"
+    );
+    ensure!(
+        c.loss.inv_hidden >= 1,
+        "--inv-hidden must be at least 1 (the inverse-dynamics MLP's hidden width)"
+    );
+    for (name, v) in [
+        ("--lr", c.lr),
+        ("--action-lr", c.action_lr),
+        ("--weight-decay", c.weight_decay),
+        ("--margin", c.loss.margin),
+        ("--contrastive", c.loss.contrastive),
+        ("--inverse-dynamics", c.loss.inverse_dynamics),
+    ] {
+        ensure!(v.is_finite(), "{name} {v} is not a finite number");
+    }
+    ensure!(c.weight_decay >= 0.0, "--weight-decay must be >= 0");
+    if let Some(clip) = c.clip {
+        ensure!(
+            clip.is_finite() && clip > 0.0,
+            "--clip {clip} must be a positive number"
+        );
+    }
+    if c.schedule == crate::train::schedule::ScheduleKind::Cosine {
+        ensure!(
+            c.warmup < c.steps,
+            "--warmup {} must be shorter than --steps {} for the cosine schedule",
+            c.warmup,
+            c.steps
+        );
+    }
     ensure!(c.eval_every > 0, "--eval-every must be > 0");
     ensure!(c.eval_horizon > 0, "--eval-horizon must be > 0");
     ensure!(
@@ -316,6 +352,7 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
         resume: inp.resume,
     };
     let mut trainer = Trainer::new(tcfg, vars, groups)?;
+    crate::util::remove_dead_temps(&inp.out);
     let mut cfg_text = serde_json::to_string_pretty(&json!({"finetune": c, "model": cfg}))?;
     cfg_text.push('\n');
     write_bytes_atomic(&inp.out.join(CONFIG_FILE), cfg_text.as_bytes())?;

@@ -51,11 +51,30 @@ pub struct ReportOutput {
 pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
     ensure!(!opts.predictors.is_empty(), "give at least one --predictor");
     ensure!(
+        opts.trajectories >= 2,
+        "--trajectories must be at least 2 (the shuffled condition pairs every trajectory with another)"
+    );
+    ensure!(
+        opts.bootstrap >= 1,
+        "--bootstrap must be at least 1 (resamples of the 95 % interval)"
+    );
+    ensure!(opts.batch >= 1, "--batch must be at least 1");
+    ensure!(opts.stride >= 1, "--stride must be at least 1");
+    ensure!(
         !opts.horizons.is_empty() && opts.horizons.iter().all(|&k| k >= 1),
         "horizons must be ≥ 1"
     );
     let m = Manifest::open(&opts.slots)?;
     let cks = load_checkpoints(&opts.predictors, &m, device)?;
+    for c in &cks {
+        ensure!(
+            opts.stride <= c.model.cfg.num_preds,
+            "--stride {} exceeds the {} frames {} predicts per call (T_p)",
+            opts.stride,
+            c.model.cfg.num_preds,
+            c.path.display()
+        );
+    }
     let k_max = *opts.horizons.iter().max().unwrap();
     let t_h = cks.iter().map(|c| c.model.cfg.history).max().unwrap();
     let ro = RolloutOptions {
@@ -234,6 +253,7 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
     });
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("{}: cannot create", opts.out.display()))?;
+    crate::util::remove_dead_temps(&opts.out);
     let mut text = serde_json::to_string_pretty(&json)?;
     text.push('\n');
     write_bytes_atomic(&opts.out.join("report.json"), text.as_bytes())?;

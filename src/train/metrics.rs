@@ -100,11 +100,20 @@ impl MetricsWriter {
     pub fn write(&mut self, rec: &StepRecord) -> Result<()> {
         let mut line = serde_json::to_string(rec)?;
         line.push('\n');
-        // One write call per line, so that a kill leaves at most one torn line.
+        // One write call per line, so that a kill leaves at most one torn line (the resume
+        // tests make that torn line on purpose: half a line, then a crash point).
+        let mut rest = line.as_bytes();
+        if crate::util::crash_points_armed() {
+            let (head, tail) = rest.split_at(rest.len() / 2);
+            self.file.write_all(head).and_then(|_| self.file.flush())?;
+            crate::util::crash_point(&format!("torn-line:{}", crate::util::file_label(&self.path)));
+            rest = tail;
+        }
         self.file
-            .write_all(line.as_bytes())
+            .write_all(rest)
             .and_then(|_| self.file.flush())
             .with_context(|| format!("{}: cannot write", self.path.display()))?;
+        crate::util::crash_point(&format!("line:{}", crate::util::file_label(&self.path)));
         tracing::info!(target: "train", step = rec.step, "{}", summary(rec));
         Ok(())
     }

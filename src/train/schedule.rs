@@ -17,11 +17,16 @@
 use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ScheduleKind {
     Constant,
     Cosine,
+}
+
+impl crate::util::Choice for ScheduleKind {
+    const CHOICES: &'static [(&'static str, Self)] =
+        &[("constant", Self::Constant), ("cosine", Self::Cosine)];
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

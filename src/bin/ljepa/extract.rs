@@ -6,9 +6,9 @@ use std::time::Duration;
 use anyhow::Result;
 use clap::Args;
 
-use crate::data::extract::{report, run as run_job, ExtractOptions, Shard};
-use crate::data::libero::Flip;
-use crate::device::parse_device;
+use libero_jepa::data::extract::{report, run as run_job, ExtractOptions, Shard};
+use libero_jepa::data::libero::Flip;
+use libero_jepa::device::parse_device;
 
 #[derive(Args, Debug, Clone)]
 pub struct ExtractArgs {
@@ -40,7 +40,7 @@ pub struct ExtractArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// How stored (upside-down) frames are turned upright
-    #[arg(long, value_enum, default_value = "vertical")]
+    #[arg(long, value_parser = crate::choice::<Flip>(), default_value = "vertical")]
     pub flip: Flip,
     /// 0: kept frame f gets actions[f..f+K]; 1: actions[f+1..=f+K] (the ones between obs[f] and obs[f+K] in released files)
     #[arg(long, default_value_t = 0)]

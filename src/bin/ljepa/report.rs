@@ -7,8 +7,8 @@ use std::time::Instant;
 use anyhow::Result;
 use clap::Args;
 
-use crate::device::parse_device;
-use crate::report::action_sensitivity::{run as run_report, ReportOptions};
+use libero_jepa::device::parse_device;
+use libero_jepa::report::action_sensitivity::{run as run_report, ReportOptions};
 
 #[derive(Args, Debug, Clone)]
 pub struct ReportArgs {

@@ -7,12 +7,12 @@ use std::time::Instant;
 use anyhow::Result;
 use clap::{Args, ValueEnum};
 
-use crate::device::parse_device;
-use crate::finetune::config::{FinetuneConfig, Overrides, Preset};
-use crate::finetune::loss::PredLoss;
-use crate::finetune::run::{run as run_finetune, RunInputs};
-use crate::models::cjepa::MaskingMode;
-use crate::train::schedule::ScheduleKind;
+use libero_jepa::device::parse_device;
+use libero_jepa::finetune::config::{FinetuneConfig, Overrides, Preset};
+use libero_jepa::finetune::loss::PredLoss;
+use libero_jepa::finetune::run::{run as run_finetune, RunInputs};
+use libero_jepa::models::cjepa::MaskingMode;
+use libero_jepa::train::schedule::ScheduleKind;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum MaskModeArg {
@@ -34,10 +34,10 @@ pub struct FinetuneArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// The paper's variants: oc-jepa, v6b (H-MSE), v6d (FAC), v6e (contrastive), v6f (inverse dynamics); options given here override it
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = crate::choice::<Preset>())]
     pub preset: Option<Preset>,
     /// Future-slot loss: hmse (Hungarian-matched, Σ over D) or mse (element mean) [default: hmse]
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = crate::choice::<PredLoss>())]
     pub pred_loss: Option<PredLoss>,
     /// Weight λ of the contrastive action loss (0: off) [default: 0; v6e: 0.1]
     #[arg(long, value_name = "λ")]
@@ -82,7 +82,7 @@ pub struct FinetuneArgs {
     #[arg(long)]
     pub ema: Option<f64>,
     /// Learning-rate schedule [default: cosine]
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = crate::choice::<ScheduleKind>())]
     pub schedule: Option<ScheduleKind>,
     /// Linear warmup steps [default: 0]
     #[arg(long)]
@@ -114,6 +114,9 @@ pub struct FinetuneArgs {
     /// cpu or cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Hide the progress bar
+    #[arg(long)]
+    pub no_progress: bool,
     /// Test hook: after this step, create OUT/.waiting and block until killed
     #[arg(long, hide = true)]
     pub wait_at_step: Option<u64>,
@@ -155,18 +158,19 @@ impl FinetuneArgs {
 
 pub fn run(a: &FinetuneArgs) -> Result<()> {
     let device = parse_device(&a.device)?;
-    let file = crate::checkpoint::LjepaFile::open_kind(
+    let file = libero_jepa::checkpoint::LjepaFile::open_kind(
         &a.init,
-        crate::checkpoint::kind::CJEPA_PREDICTOR,
+        libero_jepa::checkpoint::kind::CJEPA_PREDICTOR,
         &device,
     )?;
-    let base: crate::models::cjepa::CjepaConfig = file.parse_config()?;
+    let base: libero_jepa::models::cjepa::CjepaConfig = file.parse_config()?;
     drop(file);
     let cfg = FinetuneConfig::resolve(
         &a.overrides(),
         (base.masking.k, base.masking.mode),
         base.fac,
     );
+    libero_jepa::finetune::run::check_settings(&cfg)?;
     if a.dry_run {
         println!("{}", serde_json::to_string_pretty(&cfg)?);
         return Ok(());
@@ -179,7 +183,7 @@ pub fn run(a: &FinetuneArgs) -> Result<()> {
             out: a.out.clone(),
             resume: a.resume,
             wait_at_step: a.wait_at_step,
-            progress: true,
+            progress: !a.no_progress,
         },
         &cfg,
         &device,

@@ -1,9 +1,34 @@
-//! `ljepa`: the command line over the libero-jepa library.
+//! `ljepa`: the command line over the libero-jepa library. This binary owns the CLI (clap
+//! argument structs, one file per subcommand); each subcommand parses and validates its options,
+//! then calls the library.
+
+mod encode;
+mod extract;
+mod finetune;
+mod inspect;
+mod logging;
+mod predict;
+mod report;
+mod rollout;
+mod synth;
 
 use clap::{Parser, Subcommand};
-use libero_jepa::commands::{self, encode::EncodeArgs, inspect::InspectArgs};
-use libero_jepa::commands::{extract::ExtractArgs, synth::SynthArgs};
-use libero_jepa::commands::{predict::PredictArgs, report::ReportArgs, rollout::RolloutArgs};
+use libero_jepa::util::Choice;
+
+/// clap's parser for a library [`Choice`]: the names are listed in `--help` and in the error.
+fn choice<T: Choice + Clone + Send + Sync>() -> impl clap::builder::TypedValueParser<Value = T> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(T::CHOICES.iter().map(|c| c.0)).try_map(|s| {
+        T::from_name(&s).ok_or_else(|| format!("{s}: not one of the accepted values"))
+    })
+}
+use encode::EncodeArgs;
+use extract::ExtractArgs;
+use inspect::InspectArgs;
+use predict::PredictArgs;
+use report::ReportArgs;
+use rollout::RolloutArgs;
+use synth::SynthArgs;
 
 #[derive(Parser)]
 #[command(
@@ -26,9 +51,6 @@ enum Command {
     Synth(SynthArgs),
     /// Encode every demo of a LIBERO data folder into slot files (resumable, shardable)
     Extract(ExtractArgs),
-    /// Development: the resumable training loop on a toy model
-    #[command(hide = true)]
-    ToyTrain(commands::toy_train::ToyTrainArgs),
     /// Predict the next frames' tokens with an exported C-JEPA predictor
     Predict(PredictArgs),
     /// Action-sensitivity report: GT / Zero / Random rollouts, the GT-Zero gap, persistence
@@ -36,11 +58,11 @@ enum Command {
     /// Predicted slot trajectories for a split, under one action condition
     Rollout(RolloutArgs),
     /// Fine-tune a predictor on extracted slots (contrastive action loss and its baselines)
-    Finetune(commands::finetune::FinetuneArgs),
+    Finetune(finetune::FinetuneArgs),
 }
 
 fn main() {
-    commands::init_logging();
+    logging::init_logging();
     // candle allocates a fresh buffer per op; keeping freed heap memory avoids a page-fault storm
     // (-15 to -25 % CPU in extraction and rollouts, benches/README.md). LJEPA_NO_MALLOPT=1 opts out.
     if std::env::var_os("LJEPA_NO_MALLOPT").is_none() {
@@ -48,15 +70,14 @@ fn main() {
     }
     let cli = Cli::parse();
     let result = match &cli.command {
-        Command::Encode(a) => commands::encode::run(a),
-        Command::Inspect(a) => commands::inspect::run(a),
-        Command::Synth(a) => commands::synth::run(a),
-        Command::Extract(a) => commands::extract::run(a),
-        Command::ToyTrain(a) => commands::toy_train::run(a),
-        Command::Predict(a) => commands::predict::run(a),
-        Command::Report(a) => commands::report::run(a),
-        Command::Rollout(a) => commands::rollout::run(a),
-        Command::Finetune(a) => commands::finetune::run(a),
+        Command::Encode(a) => encode::run(a),
+        Command::Inspect(a) => inspect::run(a),
+        Command::Synth(a) => synth::run(a),
+        Command::Extract(a) => extract::run(a),
+        Command::Predict(a) => predict::run(a),
+        Command::Report(a) => report::run(a),
+        Command::Rollout(a) => rollout::run(a),
+        Command::Finetune(a) => finetune::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -1,14 +1,4 @@
-//! The `ljepa` subcommands, as library functions over clap argument structs.
-
-pub mod encode;
-pub mod extract;
-pub mod finetune;
-pub mod inspect;
-pub mod predict;
-pub mod report;
-pub mod rollout;
-pub mod synth;
-pub mod toy_train;
+//! Logging set-up of the `ljepa` binary.
 
 /// Logs to stderr through `tracing`, around the progress bar that is showing
 /// (`progress::LogWriter`); `RUST_LOG` sets the filter (default `info`).
@@ -17,7 +7,7 @@ pub fn init_logging() {
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(crate::progress::LogWriter)
+        .with_writer(libero_jepa::progress::LogWriter)
         // colours for a terminal only: a log file or a CI capture gets plain text
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .try_init();

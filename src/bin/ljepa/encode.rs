@@ -8,11 +8,11 @@ use anyhow::{Context, Result};
 use clap::Args;
 use serde_json::json;
 
-use crate::checkpoint::{kind, LjepaFile, FORMAT_VERSION, KEY_CONFIG, KEY_KIND, KEY_VERSION};
-use crate::data::clip::Clip;
-use crate::device::parse_device;
-use crate::models::videosaur::{EncodeOptions, VideoSaur};
-use crate::util::{save_safetensors, seeded_normal, sha256_file};
+use libero_jepa::checkpoint::{kind, LjepaFile, FORMAT_VERSION, KEY_CONFIG, KEY_KIND, KEY_VERSION};
+use libero_jepa::data::clip::Clip;
+use libero_jepa::device::parse_device;
+use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
+use libero_jepa::util::{save_safetensors, seeded_normal, sha256_file};
 
 pub const ENCODED_CLIP: &str = "encoded_clip";
 
@@ -132,7 +132,7 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
 
 /// A clip file without a batch axis gets outputs without one.
 fn args_single_clip(path: &std::path::Path) -> Result<bool> {
-    let (_, table) = crate::checkpoint::read_header(path)?;
+    let (_, table) = libero_jepa::checkpoint::read_header(path)?;
     Ok(table
         .get("frames")
         .or_else(|| table.get("rgb"))

@@ -9,10 +9,10 @@ use candle_core::{DType, Device, Tensor};
 use clap::Args;
 use serde_json::json;
 
-use crate::checkpoint::{kind, LjepaFile, FORMAT_VERSION, KEY_CONFIG, KEY_KIND, KEY_VERSION};
-use crate::device::parse_device;
-use crate::models::cjepa::Cjepa;
-use crate::util::{check_finite, save_safetensors, sha256_file};
+use libero_jepa::checkpoint::{kind, LjepaFile, FORMAT_VERSION, KEY_CONFIG, KEY_KIND, KEY_VERSION};
+use libero_jepa::device::parse_device;
+use libero_jepa::models::cjepa::Cjepa;
+use libero_jepa::util::{check_finite, save_safetensors, sha256_file};
 
 pub const PREDICTION: &str = "prediction";
 

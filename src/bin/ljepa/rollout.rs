@@ -4,16 +4,16 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-use anyhow::{ensure, Result};
+use anyhow::{bail, ensure, Result};
 use clap::{Args, ValueEnum};
 use serde_json::json;
 
-use crate::checkpoint::{FORMAT_VERSION, KEY_CONFIG, KEY_KIND, KEY_VERSION};
-use crate::device::parse_device;
-use crate::eval::rollout::{persistence, required_action_rows, ActionCondition, RolloutOptions};
-use crate::eval::windows::{choose_windows, load_checkpoints, load_windows, rollout_condition, Split};
-use crate::data::slots::Manifest;
-use crate::util::save_safetensors;
+use libero_jepa::checkpoint::{FORMAT_VERSION, KEY_CONFIG, KEY_KIND, KEY_VERSION};
+use libero_jepa::device::parse_device;
+use libero_jepa::eval::rollout::{persistence, required_action_rows, ActionCondition, RolloutOptions};
+use libero_jepa::eval::windows::{choose_windows, load_checkpoints, load_windows, rollout_condition, Split};
+use libero_jepa::data::slots::Manifest;
+use libero_jepa::util::save_safetensors;
 
 pub const ROLLOUT_KIND: &str = "rollout";
 
@@ -81,10 +81,27 @@ pub struct RolloutArgs {
 }
 
 pub fn run(a: &RolloutArgs) -> Result<()> {
+    ensure!(a.steps >= 1, "--steps must be at least 1");
+    ensure!(a.batch >= 1, "--batch must be at least 1");
+    ensure!(a.stride >= 1, "--stride must be at least 1");
+    match (a.trajectories, a.condition) {
+        (Some(0), _) => bail!("--trajectories must be at least 1"),
+        (Some(1), Condition::Shuffled) => bail!(
+            "--trajectories must be at least 2 for --condition shuffled (it pairs every trajectory with another)"
+        ),
+        _ => {}
+    }
     let device = parse_device(&a.device)?;
     let m = Manifest::open(&a.slots)?;
     let ck = load_checkpoints(std::slice::from_ref(&a.predictor), &m, &device)?.remove(0);
     let t_h = ck.model.cfg.history;
+    ensure!(
+        a.stride <= ck.model.cfg.num_preds,
+        "--stride {} exceeds the {} frames {} predicts per call (T_p)",
+        a.stride,
+        ck.model.cfg.num_preds,
+        a.predictor.display()
+    );
     let ro = RolloutOptions {
         steps: a.steps,
         stride: a.stride,

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::Args;
 
-use crate::data::synth::{write_dataset, SynthOptions, SynthVariant};
+use libero_jepa::data::synth::{write_dataset, SynthOptions, SynthVariant};
 
 #[derive(Args, Debug, Clone)]
 pub struct SynthArgs {
@@ -33,7 +33,7 @@ pub struct SynthArgs {
     #[arg(long)]
     pub fixed_strings: bool,
     /// released: the published schema; openvla: an OpenVLA no_noops re-render
-    #[arg(long, value_enum, default_value = "released")]
+    #[arg(long, value_parser = crate::choice::<SynthVariant>(), default_value = "released")]
     pub variant: SynthVariant,
 }
 
