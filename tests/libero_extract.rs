@@ -564,3 +564,80 @@ fn openvla_re_renders_extract_with_their_demo_numbers() {
     assert_eq!(t["language_stored"], "");
     assert_eq!(m["flip"], "rotate180");
 }
+
+/// Every point where the job makes progress durable (each demo's cache file before and after its
+/// rename, each task file before and after its rename and after its caches are cleared, the
+/// manifest), crashed at (abort: no clean-up, as under kill -9), then rerun: the rerun ends
+/// with the same bytes as an uninterrupted run and nothing else in the folder. The point after
+/// the last demo's cache of a task, before the task file is renamed, is the one where a rerun
+/// used to panic (every demo cached, so the encoder was never loaded).
+#[test]
+fn crashed_at_every_durable_point_then_rerun_ends_identical() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let (ok, _, err) = common::run_ljepa(&[
+        "synth", "--out", data.to_str().unwrap(), "--tasks", "2", "--demos", "3", "--seed", "1",
+        "--min-steps", "9", "--max-steps", "14",
+    ]);
+    assert!(ok, "{err}");
+    let reference = dir.path().join("reference");
+    let log = dir.path().join("points.log");
+    let o = Command::new(common::ljepa_bin())
+        .args(extract_args(&data, &reference, &[]))
+        .env("LJEPA_CRASH_LOG", &log)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let points: Vec<String> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .map(str::to_string)
+        .collect();
+    assert!(
+        points.iter().any(|p| p == "renamed:demo_2.safetensors#1")
+            && points.iter().filter(|p| p.starts_with("write:") && p.ends_with(".hdf5#1")).count() == 2
+            && points.iter().any(|p| p == "write:manifest.json#1"),
+        "{points:?}"
+    );
+    for point in &points {
+        let out = dir.path().join("out");
+        let o = Command::new(common::ljepa_bin())
+            .args(extract_args(&data, &out, &[]))
+            .env("LJEPA_CRASH_AT", point)
+            .output()
+            .unwrap();
+        assert!(!o.status.success(), "{point}: the run did not crash there");
+        let (ok, err) = extract(&data, &out, &[]);
+        assert!(ok, "{point}: the rerun failed: {err}");
+        assert_same_tree(&reference, &out);
+        std::fs::remove_dir_all(&out).unwrap();
+    }
+}
+
+/// Two runs into one output folder: the second leaves the task the first is working on alone
+/// (its lock names the first run's process), does the other, and the folder ends as one run's.
+#[test]
+fn concurrent_runs_into_one_folder_leave_each_other_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth(dir.path(), 2);
+    let reference = dir.path().join("reference");
+    let (ok, err) = extract(&data, &reference, &[]);
+    assert!(ok, "{err}");
+    let out = dir.path().join("out");
+    let log = dir.path().join("first.log");
+    let mut first = spawn(&data, &out, 150, &log);
+    wait_for("the first run's first cached demo", || {
+        live_file_names(&out.join(".partial"))
+            .iter()
+            .any(|k| k.ends_with(".safetensors"))
+    });
+    let (ok, err) = extract(&data, &out, &[]);
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("1 left to another run") && err.contains(&format!("pid {}", first.id())),
+        "{err}"
+    );
+    let st = first.wait().unwrap();
+    assert!(st.success(), "the first run failed: {}", std::fs::read_to_string(&log).unwrap());
+    assert_same_tree(&reference, &out);
+}

@@ -545,47 +545,53 @@ impl Job<'_> {
             scalar_attr::<i64>(&f, "slot_dim", d_slot as i64)?;
             scalar_attr::<i64>(&f, "action_dim", 7 * k as i64)?;
             scalar_attr::<i64>(&f, "proprio_dim", 8)?;
-            let data = untimed_group(&f, "data")?;
-            scalar_attr::<i64>(&data, "num_demos", demos.len() as i64)?;
-            scalar_attr::<i64>(
-                &data,
-                "total",
-                demos.iter().map(|d| d.frames.len() as i64).sum(),
-            )?;
-            let n_test = test_count(demos.len());
-            for (i, d) in demos.iter().enumerate() {
-                let t = d.frames.len();
-                let g = untimed_group(&data, &d.key)?;
-                g.new_dataset_builder()
-                    .with_data(&Array3::from_shape_vec(
-                        (t, n_slots, d_slot),
-                        d.slots.clone(),
-                    )?)
-                    .create("slots")?;
-                g.new_dataset_builder()
-                    .with_data(&Array2::from_shape_vec((t, 7 * k), d.actions.clone())?)
-                    .create("actions")?;
-                g.new_dataset_builder()
-                    .with_data(&Array2::from_shape_vec((t, 8), d.proprio.clone())?)
-                    .create("proprio")?;
-                g.new_dataset_builder()
-                    .with_data(&Array1::from_iter(d.frames.iter().map(|&x| x as i64)))
-                    .create("frame_index")?;
-                vlen_str_attr(&g, "source_demo", &d.key)?;
-                scalar_attr::<i64>(&g, "demo_index", d.index as i64)?;
-                scalar_attr::<i64>(&g, "num_samples", d.raw_len as i64)?;
-                scalar_attr::<i64>(&g, "num_frames", t as i64)?;
-                scalar_attr::<u64>(&g, "noise_seed", d.noise_seed)?;
-                vlen_str_attr(
-                    &g,
-                    "split",
-                    if i + n_test >= demos.len() {
-                        "test"
-                    } else {
-                        "train"
-                    },
+            // every group and dataset handle is dropped at the end of this block: the file is
+            // only complete on disk once the last handle is closed, and it must be complete
+            // before the rename (a kill -9 right after it left an unreadable "finished" file)
+            {
+                let data = untimed_group(&f, "data")?;
+                scalar_attr::<i64>(&data, "num_demos", demos.len() as i64)?;
+                scalar_attr::<i64>(
+                    &data,
+                    "total",
+                    demos.iter().map(|d| d.frames.len() as i64).sum(),
                 )?;
+                let n_test = test_count(demos.len());
+                for (i, d) in demos.iter().enumerate() {
+                    let t = d.frames.len();
+                    let g = untimed_group(&data, &d.key)?;
+                    g.new_dataset_builder()
+                        .with_data(&Array3::from_shape_vec(
+                            (t, n_slots, d_slot),
+                            d.slots.clone(),
+                        )?)
+                        .create("slots")?;
+                    g.new_dataset_builder()
+                        .with_data(&Array2::from_shape_vec((t, 7 * k), d.actions.clone())?)
+                        .create("actions")?;
+                    g.new_dataset_builder()
+                        .with_data(&Array2::from_shape_vec((t, 8), d.proprio.clone())?)
+                        .create("proprio")?;
+                    g.new_dataset_builder()
+                        .with_data(&Array1::from_iter(d.frames.iter().map(|&x| x as i64)))
+                        .create("frame_index")?;
+                    vlen_str_attr(&g, "source_demo", &d.key)?;
+                    scalar_attr::<i64>(&g, "demo_index", d.index as i64)?;
+                    scalar_attr::<i64>(&g, "num_samples", d.raw_len as i64)?;
+                    scalar_attr::<i64>(&g, "num_frames", t as i64)?;
+                    scalar_attr::<u64>(&g, "noise_seed", d.noise_seed)?;
+                    vlen_str_attr(
+                        &g,
+                        "split",
+                        if i + n_test >= demos.len() {
+                            "test"
+                        } else {
+                            "train"
+                        },
+                    )?;
+                }
             }
+            f.flush()?;
             f.close()?;
             fs::File::open(&tmp)?.sync_all()?;
             crash_point(&format!("write:{rel}"));
@@ -605,6 +611,23 @@ impl Job<'_> {
         }
         result
     }
+}
+
+/// Lock file of the task `rel` (its path relative to the data folder) under `out`.
+fn lock_path(out: &Path, rel: &str) -> PathBuf {
+    out.join(PARTIAL_DIR).join(format!("{rel}.lock"))
+}
+
+/// What a killed run may have left of a task whose output is in place: its lock file (unless a
+/// live run holds it) and its per-demo files.
+fn clean_finished(out: &Path, rel: &str) {
+    let lock = lock_path(out, rel);
+    if lock.exists() {
+        if let Ok(Acquired::Mine(l)) = TaskLock::try_acquire(&lock) {
+            l.release_and_remove();
+        }
+    }
+    remove_partial(out, rel);
 }
 
 /// Removes the per-demo files of a finished task, and the folders above them once empty.
@@ -727,7 +750,8 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
                 Ok(k) if k == key => {
                     summary.tasks_skipped += 1;
                     // a run killed between the rename and the clean-up leaves the demo files
-                    remove_partial(&opts.out, &rel_string(&opts.data, path));
+                    // and its lock file
+                    clean_finished(&opts.out, &rel_string(&opts.data, path));
                     tracing::debug!(file = %out_path.display(), "already done");
                 }
                 Ok(k) => summary.failed.push((
@@ -799,8 +823,7 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
         bar.set_message(rel.clone());
         // One run per task file at a time: concurrent runs and overlapping shards leave each
         // other's temporaries and caches alone (data::lock).
-        let lock_path = opts.out.join(PARTIAL_DIR).join(format!("{rel}.lock"));
-        let lock = match TaskLock::try_acquire(&lock_path) {
+        let lock = match TaskLock::try_acquire(&lock_path(&opts.out, &rel)) {
             Ok(Acquired::Mine(l)) => l,
             Ok(Acquired::HeldBy(who)) => {
                 tracing::info!(file = %rel, holder = %who, "being extracted by another run; left to it");

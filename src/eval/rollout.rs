@@ -23,11 +23,7 @@ use crate::models::cjepa::Cjepa;
 use crate::train::rng::derangement;
 
 /// Actions as normalised stacked rows [B,K,A] (encoded here) or already-encoded tokens [B,K,D].
-#[derive(Debug, Clone, Copy)]
-pub enum Actions<'a> {
-    Raw(&'a Tensor),
-    Encoded(&'a Tensor),
-}
+pub use crate::models::cjepa::TokenActions as Actions;
 
 #[derive(Debug, Clone)]
 pub struct RolloutOptions {
@@ -101,7 +97,7 @@ pub fn rollout(
     );
     // Encoded action tokens for every row.
     let enc = match (cfg.has_action(), actions) {
-        (true, Some(Actions::Raw(a))) => Some(model.encode_actions(a)?),
+        (true, Some(Actions::Raw(a))) => Some(model.encode_actions_inference(a)?),
         (true, Some(Actions::Encoded(e))) => {
             ensure!(
                 e.rank() == 3 && e.dim(2)? == cfg.slot_dim,
@@ -135,14 +131,14 @@ pub fn rollout(
         );
     }
     let hist_actions = enc.as_ref().map(|e| e.narrow(1, 0, th)).transpose()?;
-    // The history's tokens; actions are already encoded, so the action token is added here.
-    let mut window = {
-        let no_action = model_tokens_without_action(model, history_slots, history_proprio)?;
-        match &hist_actions {
-            Some(a) => Tensor::cat(&[&no_action, &a.unsqueeze(2)?], 2)?,
-            None => no_action,
-        }
-    };
+    // The history's tokens, from the model's own token builder (actions already encoded).
+    let mut window = model
+        .tokens_inference(
+            history_slots,
+            hist_actions.as_ref().map(Actions::Encoded),
+            history_proprio,
+        )
+        .context("the rollout's history")?;
     let n = cfg.num_slots;
     let mut out = Vec::new();
     let mut produced = 0;
@@ -186,52 +182,6 @@ pub fn rollout(
         slots: tokens.narrow(2, 0, n)?,
         tokens,
     })
-}
-
-/// Tokens of the history frames without the action token (added from the encoded rows).
-fn model_tokens_without_action(
-    model: &Cjepa,
-    slots: &Tensor,
-    proprio: Option<&Tensor>,
-) -> Result<Tensor> {
-    let cfg = &model.cfg;
-    let dims = slots.dims();
-    ensure!(
-        dims[3] == cfg.slot_dim,
-        "history slots have D = {} but the predictor was exported for slot_dim {} (slots from another encoder?)",
-        dims[3],
-        cfg.slot_dim
-    );
-    ensure!(
-        dims[2] == cfg.num_slots,
-        "history slots have N = {} object slots per frame but the predictor's token layout has {} ({:?})",
-        dims[2],
-        cfg.num_slots,
-        cfg.token_order
-    );
-    let mut parts = vec![model.prepare_slots(slots)?];
-    match (cfg.proprio, proprio) {
-        (true, Some(p)) => {
-            ensure!(
-                p.dims()[..2.min(p.rank())] == dims[..2],
-                "history proprio has shape {:?}, expected [{},{},{}]",
-                p.dims(),
-                dims[0],
-                dims[1],
-                cfg.proprio_dim
-            );
-            parts.push(model.encode_proprio(p)?.unsqueeze(2)?)
-        }
-        (true, None) => {
-            bail!("this predictor has a proprio token: the rollout needs history proprio")
-        }
-        (false, Some(_)) => bail!(
-            "proprio given, but this predictor has no proprio token ({:?})",
-            cfg.token_order
-        ),
-        (false, None) => {}
-    }
-    Ok(Tensor::cat(&parts, 2)?)
 }
 
 /// Predicted frames as window input: object slots re-normalised when the model L2-normalises

@@ -21,7 +21,10 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
-use super::ops::{matmul_wt, residual_attention_inference, residual_mlp_inference, WeightPack};
+use super::ops::{
+    matmul_wt, packed_linear_inference, residual_attention_inference, residual_mlp_inference, After,
+    WeightPack,
+};
 use super::train_ops;
 use crate::checkpoint::{kind, LjepaFile};
 
@@ -627,8 +630,10 @@ impl Predictor {
                                                               // Identity anchor: every token's query carries id_projector of its value in frame 0 of
                                                               // the window (the oldest frame), proprio and action tokens included.
         let first = x.narrow(1, 0, 1)?;
+        // the inference path's Linears go through the row-wise inference GEMM: candle's batched
+        // matmul gave a window other last bits in a chunk of one trajectory than of nine
         let anchor = if fast {
-            self.id_projector.forward(&first)?
+            packed_linear_inference(&first.contiguous()?, &self.id_projector, None, After::Nothing)?
         } else {
             linear_train(&first, &self.id_projector, false, None, 0.0)?
         }; // [B,1,S,D]
@@ -672,7 +677,8 @@ impl Predictor {
                 h = blk.forward_inference(&h)?;
             }
             let h = self.norm.forward(&h)?;
-            return self.to_out.forward(&h)?.reshape((b, t, s, d));
+            return packed_linear_inference(&h, &self.to_out, None, After::Nothing)?
+                .reshape((b, t, s, d));
         }
         for blk in &self.blocks {
             h = blk.forward(&h, p, &mut drop)?;
@@ -803,10 +809,40 @@ impl Module for ActionEncoder {
     }
 }
 
+impl ActionEncoder {
+    /// The inference path (rollouts, `predict`): the Linears through the packed inference GEMM,
+    /// whose result for a row does not depend on how many rows go in together. candle's matmul
+    /// gave other last bits for a trajectory encoded in a chunk of 4 than in a chunk of 9, so
+    /// `--batch` changed report numbers.
+    pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
+        use super::ops::gelu_erf_inference;
+        // F64 (the parity-check dtype) keeps the differentiable path, as the predictor does
+        if x.dtype() != DType::F32 {
+            return self.forward(x);
+        }
+        match self {
+            Self::Linear(l) => packed_linear_inference(x, l, None, After::Nothing),
+            Self::Mlp { fc1, ln, fc2 } => {
+                let h = packed_linear_inference(x, fc1, None, After::Nothing)?;
+                let h = gelu_erf_inference(&ln.forward(&h)?)?;
+                packed_linear_inference(&h, fc2, None, After::Nothing)
+            }
+        }
+    }
+}
+
 /// A Conv1d with kernel 1 (weight [out,in,1]) is a Linear per time step.
 fn conv1x1(vb: &VarBuilder, in_dim: usize, out_dim: usize) -> Result<Linear> {
     let w = vb.get((out_dim, in_dim, 1), "weight")?.squeeze(2)?;
     Ok(Linear::new(w, Some(vb.get(out_dim, "bias")?)))
+}
+
+/// Actions for a token grid: normalised stacked rows [B,T,A] (encoded by the model) or action
+/// tokens [B,T,D] already encoded.
+#[derive(Debug, Clone, Copy)]
+pub enum TokenActions<'a> {
+    Raw(&'a Tensor),
+    Encoded(&'a Tensor),
 }
 
 /// Predictor + encoders: what a `cjepa_predictor` file holds.
@@ -886,8 +922,18 @@ impl Cjepa {
         &self.device
     }
 
-    /// Encodes normalised stacked actions [B,T,A] into action tokens [B,T,D].
+    /// Encodes normalised stacked actions [B,T,A] into action tokens [B,T,D] (differentiable:
+    /// the training path).
     pub fn encode_actions(&self, actions: &Tensor) -> anyhow::Result<Tensor> {
+        Ok(self.action_encoder_checked(actions)?.forward(actions)?)
+    }
+
+    /// [`Self::encode_actions`] for inference: a row's tokens do not depend on the batch.
+    pub fn encode_actions_inference(&self, actions: &Tensor) -> anyhow::Result<Tensor> {
+        Ok(self.action_encoder_checked(actions)?.forward_inference(actions)?)
+    }
+
+    fn action_encoder_checked(&self, actions: &Tensor) -> anyhow::Result<&ActionEncoder> {
         let enc = self.action_encoder.as_ref().context(
             "this predictor has no action token (video-only layout); actions cannot be used",
         )?;
@@ -899,11 +945,26 @@ impl Cjepa {
             self.cfg.action_dim,
             self.cfg.action_block
         );
-        Ok(enc.forward(actions)?)
+        Ok(enc)
     }
 
-    /// Encodes normalised proprio [B,T,P] into proprio tokens [B,T,D].
+    /// Encodes normalised proprio [B,T,P] into proprio tokens [B,T,D] (differentiable).
     pub fn encode_proprio(&self, proprio: &Tensor) -> anyhow::Result<Tensor> {
+        Ok(self.proprio_encoder_checked(proprio)?.forward(proprio)?)
+    }
+
+    /// [`Self::encode_proprio`] for inference: a row's token does not depend on the batch.
+    pub fn encode_proprio_inference(&self, proprio: &Tensor) -> anyhow::Result<Tensor> {
+        let enc = self.proprio_encoder_checked(proprio)?;
+        Ok(super::ops::packed_linear_inference(
+            proprio,
+            enc,
+            None,
+            super::ops::After::Nothing,
+        )?)
+    }
+
+    fn proprio_encoder_checked(&self, proprio: &Tensor) -> anyhow::Result<&Linear> {
         let enc = self
             .proprio_encoder
             .as_ref()
@@ -914,7 +975,7 @@ impl Cjepa {
             "proprio has shape {:?}, expected [B,T,{p}]",
             proprio.dims()
         );
-        Ok(enc.forward(proprio)?)
+        Ok(enc)
     }
 
     /// Object slots as the predictor sees them (L2-normalised over D when `slot_l2norm`,
@@ -932,12 +993,33 @@ impl Cjepa {
     }
 
     /// Builds the token grid [B,T,S,D] from object slots [B,T,N,D] and (when the layout has
-    /// them) normalised actions [B,T,A] and proprio [B,T,P].
+    /// them) normalised actions [B,T,A] and proprio [B,T,P]; differentiable (training).
     pub fn tokens(
         &self,
         slots: &Tensor,
         actions: Option<&Tensor>,
         proprio: Option<&Tensor>,
+    ) -> anyhow::Result<Tensor> {
+        self.token_grid(slots, actions.map(TokenActions::Raw), proprio, false)
+    }
+
+    /// [`Self::tokens`] for inference (`predict`, rollouts), with the actions either normalised
+    /// rows or already-encoded action tokens [B,T,D] (a rollout encodes every row once).
+    pub fn tokens_inference(
+        &self,
+        slots: &Tensor,
+        actions: Option<TokenActions>,
+        proprio: Option<&Tensor>,
+    ) -> anyhow::Result<Tensor> {
+        self.token_grid(slots, actions, proprio, true)
+    }
+
+    fn token_grid(
+        &self,
+        slots: &Tensor,
+        actions: Option<TokenActions>,
+        proprio: Option<&Tensor>,
+        inference: bool,
     ) -> anyhow::Result<Tensor> {
         let c = &self.cfg;
         let dims = slots.dims();
@@ -968,7 +1050,12 @@ impl Cjepa {
                     p.dims(),
                     c.proprio_dim
                 );
-                parts.push(self.encode_proprio(p)?.unsqueeze(2)?);
+                let tok = if inference {
+                    self.encode_proprio_inference(p)?
+                } else {
+                    self.encode_proprio(p)?
+                };
+                parts.push(tok.unsqueeze(2)?);
             }
             (true, None) => bail!(
                 "this predictor has a proprio token: `proprio` [B,T,{}] is needed",
@@ -982,13 +1069,27 @@ impl Cjepa {
         }
         match (c.has_action(), actions) {
             (true, Some(a)) => {
+                let (TokenActions::Raw(x) | TokenActions::Encoded(x)) = a;
                 ensure!(
-                    a.dims()[..2.min(a.rank())] == [b, t],
+                    x.dims()[..2.min(x.rank())] == [b, t],
                     "actions have shape {:?}, expected [{b},{t},{}]",
-                    a.dims(),
+                    x.dims(),
                     c.action_width()
                 );
-                parts.push(self.encode_actions(a)?.unsqueeze(2)?);
+                let tok = match a {
+                    TokenActions::Raw(x) if inference => self.encode_actions_inference(x)?,
+                    TokenActions::Raw(x) => self.encode_actions(x)?,
+                    TokenActions::Encoded(e) => {
+                        ensure!(
+                            e.rank() == 3 && e.dim(2)? == c.slot_dim,
+                            "encoded actions have shape {:?}, expected [{b},{t},{}]",
+                            e.dims(),
+                            c.slot_dim
+                        );
+                        e.clone()
+                    }
+                };
+                parts.push(tok.unsqueeze(2)?);
             }
             (true, None) => bail!(
                 "this predictor has an action token: `actions` [B,T,{}] is needed",
@@ -1022,12 +1123,14 @@ impl Cjepa {
                     self.cfg.action_width(),
                     a.dims()
                 );
-                let fut = self.encode_actions(&a.narrow(1, th, self.cfg.num_preds)?)?;
+                let fut =
+                    self.encode_actions_inference(&a.narrow(1, th, self.cfg.num_preds)?)?;
                 (Some(a.narrow(1, 0, th)?), Some(fut))
             }
             other => (other.cloned(), None),
         };
-        let tokens = self.tokens(slots, hist_actions.as_ref(), proprio)?;
+        let tokens =
+            self.tokens_inference(slots, hist_actions.as_ref().map(TokenActions::Raw), proprio)?;
         self.predictor.inference(&tokens, future.as_ref())
     }
 }
