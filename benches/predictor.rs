@@ -47,7 +47,7 @@ fn bench_predictor(cr: &mut Criterion) {
         .unwrap();
         g.throughput(Throughput::Elements(b as u64));
         g.bench_function(format!("batch_{b}"), |bn| {
-            bn.iter(|| m.predictor.inference(&x, None).unwrap())
+            bn.iter(|| m.predictor.forward_inference(&x, None).unwrap())
         });
     }
     g.finish();

@@ -47,7 +47,7 @@ fn measure(name: &str, items: usize, unit: &str, reps: usize, mut f: impl FnMut(
 
 fn main() {
     if std::env::var_os("LJEPA_NO_MALLOPT").is_none() {
-        libero_jepa::models::ops::keep_freed_memory();
+        ljepa_kernels::keep_freed_memory();
     }
     let mut reps = 5usize;
     let mut only: Option<Vec<String>> = None;
@@ -79,7 +79,7 @@ fn main() {
         // ~5-10 ms, too short for a best of a few on a shared host
         let r = if b == 1 { reps * 30 } else { reps };
         measure(&name, b, "forwards/s", r, || {
-            model.predictor.inference(&x, None).unwrap();
+            model.predictor.forward_inference(&x, None).unwrap();
         });
     }
 

@@ -20,7 +20,7 @@ fn cpu_seconds() -> f64 {
 
 fn main() {
     if std::env::var_os("LJEPA_NO_MALLOPT").is_none() {
-        libero_jepa::models::ops::keep_freed_memory();
+        ljepa_kernels::keep_freed_memory();
     }
     let args: Vec<usize> = std::env::args()
         .skip(1)

@@ -11,7 +11,7 @@ use anyhow::{Context, Result};
 use libero_jepa::finetune::bench::BenchStep;
 
 fn main() -> Result<()> {
-    libero_jepa::models::ops::keep_freed_memory();
+    ljepa_kernels::keep_freed_memory();
     let a: Vec<String> = std::env::args().collect();
     let path = a
         .get(1)

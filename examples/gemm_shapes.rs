@@ -6,7 +6,7 @@
 
 use std::time::Instant;
 
-use libero_jepa::models::small_gemm::{self, Epilogue, PackedWeight, Weights};
+use ljepa_kernels::gemm::{self as small_gemm, Epilogue, PackedWeight, Weights};
 
 fn best_seconds(reps: usize, mut f: impl FnMut()) -> f64 {
     f();
@@ -28,7 +28,7 @@ fn main() {
             other => panic!("unknown argument {other}"),
         }
     }
-    if !small_gemm::available() {
+    if !ljepa_kernels::cpu::has_avx512() {
         eprintln!("this CPU has no AVX-512: small_gemm does not run here");
         return;
     }
@@ -80,7 +80,7 @@ fn main() {
             )
         });
         let theirs = best_seconds(reps, || {
-            libero_jepa::models::ops::gemm_crate_wt(&x, &w, m, n, k, &mut out)
+            small_gemm::gemm_crate_wt(&x, &w, m, n, k, &mut out)
         });
         println!(
             "{:<28} {:>10.1} {:>10.1} {:>10.1} {:>7.2}",

@@ -4,6 +4,11 @@
 //! One module per concern: `checkpoint` (the exported file format), `models`, `data`,
 //! `commands` (what the `ljepa` binary runs; the binary itself only parses arguments).
 
+// Only the kernel crate (crates/ljepa-kernels) uses `unsafe`. `deny` rather than `forbid`
+// because ndarray's `s!` macro expands to an `#[allow(unsafe_code)]`, which `forbid` rejects;
+// no `unsafe` is written in this crate.
+#![deny(unsafe_code)]
+
 pub mod checkpoint;
 pub mod commands;
 pub mod data;

@@ -44,7 +44,7 @@ fn main() {
     // candle allocates a fresh buffer per op; keeping freed heap memory avoids a page-fault storm
     // (-15 to -25 % CPU in extraction and rollouts, benches/README.md). LJEPA_NO_MALLOPT=1 opts out.
     if std::env::var_os("LJEPA_NO_MALLOPT").is_none() {
-        libero_jepa::models::ops::keep_freed_memory();
+        ljepa_kernels::keep_freed_memory();
     }
     let cli = Cli::parse();
     let result = match &cli.command {

@@ -120,7 +120,7 @@ pub fn check_finite(t: &Tensor, what: &str) -> Result<()> {
 /// `keep_freed_memory` (as the `ljepa` binary does); panics with the recipe that makes it when
 /// the file is missing.
 pub fn demo_weights(file: &str) -> std::path::PathBuf {
-    crate::models::ops::keep_freed_memory();
+    ljepa_kernels::keep_freed_memory();
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("weights")
         .join(file);

@@ -326,7 +326,7 @@ fn training_forward_is_differentiable() {
         let mask = sample_mask(&cfg, &mut ChaCha8Rng::seed_from_u64(1));
         let out = model
             .predictor
-            .forward_train(
+            .forward(
                 &tok.narrow(1, 0, th).unwrap(),
                 &mask,
                 fa.as_ref(),

@@ -109,7 +109,7 @@ fn check_dtype(size: &str, name: &str, file: &str, dtype: DType, tol: f32) {
     for h in 1..=th {
         let want = &c.expected[&format!("infer_h{h}")];
         let x = tokens.narrow(1, th - h, h).unwrap();
-        let got = c.model.predictor.inference(&x, fa.as_ref()).unwrap();
+        let got = c.model.predictor.forward_inference(&x, fa.as_ref()).unwrap();
         cmp(format!("inference T'={h}"), &got, want);
         // the public entry point from raw inputs gives the same
         let narrow = |t: &Tensor, n: usize| t.narrow(1, th - h, n).unwrap();
@@ -133,7 +133,7 @@ fn check_dtype(size: &str, name: &str, file: &str, dtype: DType, tol: f32) {
     let got = c
         .model
         .predictor
-        .forward_train(&hist, &m, fa.as_ref(), None)
+        .forward(&hist, &m, fa.as_ref(), None)
         .unwrap();
     cmp("train".into(), &got, &c.expected["train"]);
     let mut masks = VecDeque::new();
@@ -144,7 +144,7 @@ fn check_dtype(size: &str, name: &str, file: &str, dtype: DType, tol: f32) {
     let got = c
         .model
         .predictor
-        .forward_train(&hist, &m, fa.as_ref(), Some(&mut drop))
+        .forward(&hist, &m, fa.as_ref(), Some(&mut drop))
         .unwrap();
     assert!(
         drop.masks.is_empty(),
@@ -257,7 +257,7 @@ fn check_grads(size: &str, name: &str, dtype: DType, tol: f64) {
     };
     let out = model
         .predictor
-        .forward_train(
+        .forward(
             &tok.narrow(1, 0, th).unwrap(),
             &masked(&c),
             fa.as_ref(),

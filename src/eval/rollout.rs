@@ -154,7 +154,7 @@ pub fn rollout(
             (Some(e), true) => Some(e.narrow(1, first, cfg.num_preds)?),
             _ => None,
         };
-        let mut pred = model.predictor.inference(&w, fa.as_ref())?; // [B,T_p,S,D]
+        let mut pred = model.predictor.forward_inference(&w, fa.as_ref())?; // [B,T_p,S,D]
         if opts.reorder {
             let last = w.narrow(1, w.dim(1)? - 1, 1)?.squeeze(1)?.narrow(1, 0, n)?;
             let cand = pred.narrow(1, 0, 1)?.squeeze(1)?.narrow(1, 0, n)?;

@@ -3,7 +3,7 @@
 //!
 //! For a batch of windows of T = T_h + T_p frames (object slots [B,T,N,D], normalised stacked
 //! actions [B,T,A], normalised proprio [B,T,P]) the tokens of all T frames are built once; the
-//! history [:, :T_h] goes through `Predictor::forward_train` with the batch's masked slots, and:
+//! history [:, :T_h] goes through `Predictor::forward` with the batch's masked slots, and:
 //!
 //! * `L_pred` (future object slots, all T_p frames, against the (L2-normalised) ground-truth
 //!   slots, detached): `hmse` matches each (sample, frame) with the Hungarian algorithm on
@@ -208,7 +208,7 @@ impl FinetuneModel {
         };
         self.model
             .predictor
-            .forward_train(&hist, masked, fa.as_ref(), d)
+            .forward(&hist, masked, fa.as_ref(), d)
     }
 
     /// The loss of one batch under the given random draws.

@@ -21,8 +21,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
+use super::ops::train;
 use super::ops::{matmul_wt, residual_attention_inference, residual_mlp_inference, WeightPack};
-use super::train_ops;
 use crate::checkpoint::{kind, LjepaFile};
 
 // ------------------------------------------------------------------------------------------------
@@ -318,28 +318,10 @@ impl DropoutSource for SeededDropout {
 /// same values for any thread count (drawing every element from ChaCha, as f64s, was 9–11 % of a
 /// fine-tuning step).
 pub fn draw_keep_mask(rng: &mut ChaCha8Rng, n: usize, p: f64) -> Vec<u8> {
-    use rayon::prelude::*;
-    const CHUNK: usize = 1 << 16;
     let seed = rng.next_u64();
     let threshold = (p.clamp(0.0, 1.0) * 4_294_967_296.0).round() as u64;
-    let mut out = vec![0u8; n];
-    out.par_chunks_mut(CHUNK)
-        .enumerate()
-        .for_each(|(c, o)| fill_keep(o, seed, (c * CHUNK) as u64, threshold));
-    out
+    ljepa_kernels::dropout::keep_mask(seed, n, threshold)
 }
-
-#[inline(always)]
-fn fill_keep_generic(o: &mut [u8], seed: u64, start: u64, threshold: u64) {
-    for (i, o) in o.iter_mut().enumerate() {
-        let mut z = seed.wrapping_add((start + i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
-        *o = ((z >> 32) >= threshold) as u8;
-    }
-}
-super::ops::simd_dispatch!(fill_keep => fill_keep_generic(o: &mut [u8], seed: u64, start: u64, threshold: u64));
 
 /// Given 0/1 keep masks, used in order (parity tests against PyTorch with the same masks).
 #[derive(Debug, Clone, Default)]
@@ -376,7 +358,7 @@ fn next_keep(
 
 /// An `nn.Linear` for the differentiable forward. On CPU (f32/f64) the matmul runs as one 2-D
 /// GEMM over all rows and the bias, the activation (`gelu`) and the dropout (`keep`, scaled by
-/// 1/(1-p)) as one fused op with its own backward (train_ops.rs), instead of a broadcast add
+/// 1/(1-p)) as one fused op with its own backward (ops/train.rs), instead of a broadcast add
 /// (whose backward is a strided reduction), an activation and a mask multiply, each a graph node
 /// with its own zero-filled gradient. Elsewhere: candle's ops.
 pub(crate) fn linear_train(
@@ -386,7 +368,7 @@ pub(crate) fn linear_train(
     keep: Option<Vec<u8>>,
     p: f64,
 ) -> Result<Tensor> {
-    if train_ops::supported(x) {
+    if train::supported(x) {
         let y = matmul_wt(x, lin.weight())?;
         let zero;
         let bias = match lin.bias() {
@@ -396,7 +378,7 @@ pub(crate) fn linear_train(
                 &zero
             }
         };
-        return train_ops::bias_act(&y, bias, gelu_act, keep, 1.0 / (1.0 - p));
+        return train::bias_act(&y, bias, gelu_act, keep, 1.0 / (1.0 - p));
     }
     let y = lin.forward(x)?;
     let y = if gelu_act { gelu(&y)? } else { y };
@@ -462,12 +444,12 @@ impl SelfAttention {
     ) -> Result<Tensor> {
         let (b, n, d) = x.dims3()?;
         let hd = d / self.heads;
-        if train_ops::supported(x) {
+        if train::supported(x) {
             // fused: softmax, dropout and the head split/merge in one op with its own backward
             let qkv = linear_train(x, &self.in_proj, false, None, 0.0)?;
             let keep = next_keep(&[b, self.heads, n, n], p, drop)?;
             let scale = 1.0 / (hd as f64).sqrt();
-            let o = train_ops::attention(&qkv, self.heads, scale, keep, 1.0 / (1.0 - p))?;
+            let o = train::attention(&qkv, self.heads, scale, keep, 1.0 / (1.0 - p))?;
             return linear_train(&o, &self.out_proj, false, None, 0.0);
         }
         let qkv = self.in_proj.forward(x)?;
@@ -489,7 +471,7 @@ impl SelfAttention {
     /// `x + self(x)` without dropout and without a backward, through the fused attention kernel
     /// (ops.rs: no head-split copies, no [B,H,L,L] logits tensor), with the output projection's
     /// bias and the residual added in one pass.
-    pub fn residual_inference(&self, x: &Tensor) -> Result<Tensor> {
+    pub fn forward_inference_residual(&self, x: &Tensor) -> Result<Tensor> {
         let d = x.dim(D::Minus1)?;
         let scale = 1.0 / ((d / self.heads) as f64).sqrt();
         let packs = [&self.packs[0], &self.packs[1]];
@@ -539,15 +521,15 @@ impl Block {
         drop: &mut Option<&mut dyn DropoutSource>,
     ) -> Result<Tensor> {
         let x = (x + self.attn.forward(x, p, drop)?)?;
-        if train_ops::supported(&x) {
+        if train::supported(&x) {
             let (b, n, _) = x.dims3()?;
-            let h = self.ln.forward_differentiable(&x)?;
+            let h = self.ln.forward(&x)?;
             let keep = next_keep(&[b, n, self.fc1.weight().dim(0)?], p, drop)?;
             let h = linear_train(&h, &self.fc1, true, keep, p)?;
             let keep = next_keep(&[b, n, self.fc2.weight().dim(0)?], p, drop)?;
             return x + linear_train(&h, &self.fc2, false, keep, p)?;
         }
-        let h = gelu(&self.fc1.forward(&self.ln.forward_differentiable(&x)?)?)?;
+        let h = gelu(&self.fc1.forward(&self.ln.forward(&x)?)?)?;
         let h = dropout(&h, p, drop)?;
         let h = dropout(&self.fc2.forward(&h)?, p, drop)?;
         x + h
@@ -556,9 +538,9 @@ impl Block {
     /// Inference only (no dropout, no backward): fused LayerNorm, fused attention, and fc1's
     /// bias folded into the GELU kernel. `forward` stays the differentiable reference.
     pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
-        let x = self.attn.residual_inference(&x.contiguous()?)?;
+        let x = self.attn.forward_inference_residual(&x.contiguous()?)?;
         let packs = [&self.packs[0], &self.packs[1]];
-        residual_mlp_inference(&x, &self.ln, &self.fc1, &self.fc2, packs)
+        residual_mlp_inference(&x, self.ln.parts(), &self.fc1, &self.fc2, packs)
     }
 }
 
@@ -671,20 +653,24 @@ impl Predictor {
             for blk in &self.blocks {
                 h = blk.forward_inference(&h)?;
             }
-            let h = self.norm.forward(&h)?;
+            let h = self.norm.forward_inference(&h)?;
             return self.to_out.forward(&h)?.reshape((b, t, s, d));
         }
         for blk in &self.blocks {
             h = blk.forward(&h, p, &mut drop)?;
         }
-        let h = self.norm.forward_differentiable(&h)?;
+        let h = self.norm.forward(&h)?;
         linear_train(&h, &self.to_out, false, None, 0.0)?.reshape((b, t, s, d))
     }
 
     /// Inference (cjepa.md §1.5): no masking, dropout off. `x` [B,T',S,D] with 1 ≤ T' ≤ T_h; a
     /// shorter history uses the *last* T'+T_p rows of the time table, so its newest frame sits at
     /// row T_h-1 as in training. Returns the T_p predicted frames [B,T_p,S,D] (all tokens).
-    pub fn inference(&self, x: &Tensor, future_action: Option<&Tensor>) -> anyhow::Result<Tensor> {
+    pub fn forward_inference(
+        &self,
+        x: &Tensor,
+        future_action: Option<&Tensor>,
+    ) -> anyhow::Result<Tensor> {
         let th = self.check_tokens(x, future_action)?;
         // The fused inference kernels are f32 (on CPU; elsewhere they fall back to candle's ops):
         // F64, the parity-check dtype, keeps the differentiable path.
@@ -706,7 +692,7 @@ impl Predictor {
     /// object slots are queries at t = 1..T_h-1, all future tokens are queries (FAC: except the
     /// actions). `dropout` None = eval numerics. Returns the full grid [B,T_h+T_p,S,D]; slice
     /// [:, :T_h] for the history loss and [:, T_h:] for the future.
-    pub fn forward_train(
+    pub fn forward(
         &self,
         x: &Tensor,
         masked: &[usize],
@@ -797,7 +783,7 @@ impl Module for ActionEncoder {
         match self {
             Self::Linear(l) => l.forward(x),
             Self::Mlp { fc1, ln, fc2 } => {
-                fc2.forward(&gelu(&ln.forward_differentiable(&fc1.forward(x)?)?)?)
+                fc2.forward(&gelu(&ln.forward(&fc1.forward(x)?)?)?)
             }
         }
     }
@@ -1028,7 +1014,7 @@ impl Cjepa {
             other => (other.cloned(), None),
         };
         let tokens = self.tokens(slots, hist_actions.as_ref(), proprio)?;
-        self.predictor.inference(&tokens, future.as_ref())
+        self.predictor.forward_inference(&tokens, future.as_ref())
     }
 }
 

@@ -1,12 +1,12 @@
-//! DINOv2 ViT backbone with transformers-4.x parameter names (videosaur.md §3.2).
+//! DINOv2 ViT backbone with transformers-4.x parameter names (docs/videosaur.md §3.2).
 //!
 //! Our own module rather than candle-transformers' `dinov2`: that one uses LN eps 1e-5, tanh
-//! GELU, a nearest-neighbour position resize and fails for batch > 1 (candle.md §4). Here the
+//! GELU, a nearest-neighbour position resize and fails for batch > 1 (docs/candle.md §4). Here the
 //! position table arrives already resampled by the exporter
 //! (`embeddings.position_embeddings_resampled`), so Rust never resamples.
 
 use candle_core::{Result, Tensor, D};
-use candle_nn::{Linear, Module, VarBuilder};
+use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
@@ -105,14 +105,14 @@ impl Dinov2Layer {
         })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = self.norm1.forward(x)?;
+    fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
+        let h = self.norm1.forward_inference(x)?;
         let y = packed_linear_inference(&h, &self.qkv, Some(&self.packs[0]), After::Nothing)?;
         let o = wide_head_attention_inference(&y, &self.qkv_bias, self.num_heads)?;
         let x = packed_linear_inference(&o, &self.dense, Some(&self.packs[1]), After::Residual(x))?;
         // exact (erf) GELU, as HF's "gelu"; the layer scale is folded into fc2
         let packs = [&self.packs[2], &self.packs[3]];
-        residual_mlp_inference(&x, &self.norm2, &self.fc1, &self.fc2, packs)
+        residual_mlp_inference(&x, self.norm2.parts(), &self.fc1, &self.fc2, packs)
     }
 }
 
@@ -168,7 +168,7 @@ impl Dinov2 {
     /// op, LayerNorm and softmax ends in a barrier, and candle's small ops do not split at all),
     /// whereas independent frames need no synchronisation. Per-frame numbers are unchanged: each
     /// frame's computation does not depend on which others share its batch.
-    pub fn forward(&self, frames: &Tensor) -> Result<Tensor> {
+    pub fn forward_inference(&self, frames: &Tensor) -> Result<Tensor> {
         let m = frames.dim(0)?;
         let threads = rayon::current_num_threads();
         if !frames.device().is_cpu()
@@ -176,7 +176,7 @@ impl Dinov2 {
             || m < 2
             || std::env::var_os("LJEPA_NO_FRAME_SPLIT").is_some()
         {
-            return self.forward_batch(frames);
+            return self.forward_inference_batch(frames);
         }
         let groups = threads.min(m);
         let per = m.div_ceil(groups);
@@ -190,7 +190,7 @@ impl Dinov2 {
                             .num_threads(1)
                             .build()
                             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-                        pool.install(|| self.forward_batch(&frames.narrow(0, start, len)?))
+                        pool.install(|| self.forward_inference_batch(&frames.narrow(0, start, len)?))
                     })
                 })
                 .collect();
@@ -207,7 +207,7 @@ impl Dinov2 {
         Tensor::cat(&outs, 0)
     }
 
-    fn forward_batch(&self, frames: &Tensor) -> Result<Tensor> {
+    fn forward_inference_batch(&self, frames: &Tensor) -> Result<Tensor> {
         let (m, _, _, _) = frames.dims4()?;
         let (g, p, h) = (self.grid, self.cfg.patch_size, self.cfg.hidden_size);
         // The stride-p convolution as a matmul over flattened patches (row-major, token = g*row + col).
@@ -222,10 +222,10 @@ impl Dinov2 {
         let cls = self.cls_token.broadcast_as((m, 1, h))?;
         let mut x = Tensor::cat(&[&cls, &x], 1)?.broadcast_add(&self.pos_table)?;
         for layer in &self.layers {
-            x = layer.forward(&x)?;
+            x = layer.forward_inference(&x)?;
         }
         if let Some(ln) = &self.layernorm {
-            x = ln.forward(&x)?;
+            x = ln.forward_inference(&x)?;
         }
         x.narrow(D::Minus2, 1, g * g)?.contiguous()
     }

@@ -12,7 +12,7 @@ use candle_nn::{Linear, Module, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::dinov2::{Dinov2, Dinov2Config};
-use super::layers::{linear, LayerNorm, VideoSaurTransformer};
+use super::layers::{linear, LayerNorm};
 use crate::checkpoint::{kind, LjepaFile};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -128,11 +128,145 @@ impl FeatureMlp {
         })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
         self.fc2
-            .forward(&self.fc1.forward(&self.norm.forward(x)?)?.relu()?)
+            .forward(&self.fc1.forward(&self.norm.forward_inference(x)?)?.relu()?)
     }
 }
+
+// ------------------------------------------------------------------------------------------------
+// Transformer blocks (VideoSAUR's own: the predictor and the decoder's allocator)
+
+/// Multi-head attention over a packed `qkv` projection (VideoSAUR `self_attn`).
+///
+/// Quirk kept from the source (docs/videosaur.md §0.3): the code computes `q / head_dim**-0.5`, so the
+/// logits are **multiplied** by √head_dim instead of divided.
+#[derive(Clone, Debug)]
+struct PackedQkvAttention {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    qkv: Linear,
+    out_proj: Linear,
+    heads: usize,
+    dim: usize,
+}
+
+impl PackedQkvAttention {
+    pub fn new(vb: &VarBuilder, dim: usize, heads: usize) -> Result<Self> {
+        let qkv_w = vb.get((3 * dim, dim), "qkv.weight")?;
+        let qkv_b = vb.get(3 * dim, "qkv.bias")?;
+        let part = |i: usize| -> Result<Linear> {
+            Ok(Linear::new(
+                qkv_w.narrow(0, i * dim, dim)?.contiguous()?,
+                Some(qkv_b.narrow(0, i * dim, dim)?.contiguous()?),
+            ))
+        };
+        Ok(Self {
+            q: part(0)?,
+            k: part(1)?,
+            v: part(2)?,
+            qkv: Linear::new(qkv_w, Some(qkv_b)),
+            out_proj: linear(&vb.pp("out_proj"), dim, dim, true)?,
+            heads,
+            dim,
+        })
+    }
+
+    fn split_heads(&self, t: &Tensor) -> Result<Tensor> {
+        let (b, n, _) = t.dims3()?;
+        t.reshape((b, n, self.heads, self.dim / self.heads))?
+            .transpose(1, 2)?
+            .contiguous()
+    }
+
+    /// `x` [B,Nq,D] gives the queries; keys and values come from `memory` [B,Nk,D] when given
+    /// (cross-attention, the decoder's allocator), else from `x`.
+    pub fn forward_inference(&self, x: &Tensor, memory: Option<&Tensor>) -> Result<Tensor> {
+        let (b, nq, d) = x.dims3()?;
+        let (q, k, v) = match memory {
+            None => {
+                let qkv = self.qkv.forward(x)?;
+                (
+                    qkv.narrow(D::Minus1, 0, d)?,
+                    qkv.narrow(D::Minus1, d, d)?,
+                    qkv.narrow(D::Minus1, 2 * d, d)?,
+                )
+            }
+            Some(m) => (self.q.forward(x)?, self.k.forward(m)?, self.v.forward(m)?),
+        };
+        let hd = d / self.heads;
+        let q = (self.split_heads(&q)? * (hd as f64).sqrt())?;
+        let (k, v) = (self.split_heads(&k)?, self.split_heads(&v)?);
+        let att = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?;
+        let o = att.matmul(&v)?.transpose(1, 2)?.reshape((b, nq, d))?;
+        self.out_proj.forward(&o)
+    }
+}
+
+/// VideoSAUR `TransformerEncoderLayer`: pre-norm, ReLU FFN, no LayerScale, dropout 0.
+#[derive(Clone, Debug)]
+struct VideoSaurBlock {
+    self_attn: PackedQkvAttention,
+    linear1: Linear,
+    linear2: Linear,
+    norm1: LayerNorm,
+    norm2: LayerNorm,
+}
+
+impl VideoSaurBlock {
+    pub fn new(vb: &VarBuilder, dim: usize, heads: usize, mlp: usize, eps: f64) -> Result<Self> {
+        Ok(Self {
+            self_attn: PackedQkvAttention::new(&vb.pp("self_attn"), dim, heads)?,
+            linear1: linear(&vb.pp("linear1"), dim, mlp, true)?,
+            linear2: linear(&vb.pp("linear2"), mlp, dim, true)?,
+            norm1: LayerNorm::new(&vb.pp("norm1"), dim, eps)?,
+            norm2: LayerNorm::new(&vb.pp("norm2"), dim, eps)?,
+        })
+    }
+
+    /// `memory` is used as it is: the block does not normalise it (docs/videosaur.md §3.6).
+    pub fn forward_inference(&self, x: &Tensor, memory: Option<&Tensor>) -> Result<Tensor> {
+        let x = (x + self.self_attn.forward_inference(&self.norm1.forward_inference(x)?, memory)?)?;
+        let h = self
+            .linear2
+            .forward(&self.linear1.forward(&self.norm2.forward_inference(&x)?)?.relu()?)?;
+        x + h
+    }
+}
+
+/// VideoSAUR `TransformerEncoder`: a stack of blocks, no final norm.
+#[derive(Clone, Debug)]
+struct VideoSaurTransformer {
+    blocks: Vec<VideoSaurBlock>,
+}
+
+impl VideoSaurTransformer {
+    pub fn new(
+        vb: &VarBuilder,
+        n_blocks: usize,
+        dim: usize,
+        heads: usize,
+        mlp: usize,
+        eps: f64,
+    ) -> Result<Self> {
+        let blocks = (0..n_blocks)
+            .map(|i| VideoSaurBlock::new(&vb.pp("blocks").pp(i), dim, heads, mlp, eps))
+            .collect::<Result<_>>()?;
+        Ok(Self { blocks })
+    }
+
+    pub fn forward_inference(&self, x: &Tensor, memory: Option<&Tensor>) -> Result<Tensor> {
+        let mut x = x.clone();
+        for b in &self.blocks {
+            x = b.forward_inference(&x, memory)?;
+        }
+        Ok(x)
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// Slot attention
 
 /// `nn.GRUCell` with PyTorch's gate order (r, z, n) in the rows of the packed weights.
 struct GruCell {
@@ -197,20 +331,20 @@ impl SlotAttention {
     }
 
     /// One frame: slots [B,N,D], features [B,P,D] -> (corrected slots, masks [B,N,P] of the last iteration).
-    fn forward(
+    fn forward_inference(
         &self,
         slots: &Tensor,
         features: &Tensor,
         n_iters: usize,
     ) -> Result<(Tensor, Tensor)> {
         let (b, n, d) = slots.dims3()?;
-        let f = self.norm_features.forward(features)?;
+        let f = self.norm_features.forward_inference(features)?;
         let k = (self.to_k.forward(&f)? * self.scale)?;
         let v = self.to_v.forward(&f)?;
         let mut slots = slots.clone();
         let mut masks_t = None;
         for _ in 0..n_iters {
-            let s_hat = self.norm_slots.forward(&slots)?;
+            let s_hat = self.norm_slots.forward_inference(&slots)?;
             let q = self.to_q.forward(&s_hat)?;
             // logits laid out [B,P,N] so that the softmax over *slots* runs on the last axis
             let a_t = candle_nn::ops::softmax_last_dim(&k.matmul(&q.t()?)?)?;
@@ -285,11 +419,11 @@ impl SlotMixerDecoder {
             .pos_emb
             .broadcast_as((m, self.pos_emb.dim(1)?, d))?
             .contiguous()?;
-        let mem = self.norm_memory.forward(slots)?;
+        let mem = self.norm_memory.forward_inference(slots)?;
         // cross-attention only: positions attend to the normed slots
-        let x = self.allocator.forward(&pos, Some(&mem))?;
-        let q = (self.to_q.forward(&self.norm_q.forward(&x)?)? * self.scale)?;
-        let k = self.to_k.forward(&self.norm_k.forward(slots)?)?; // raw slots through norm_k, not mem
+        let x = self.allocator.forward_inference(&pos, Some(&mem))?;
+        let q = (self.to_q.forward(&self.norm_q.forward_inference(&x)?)? * self.scale)?;
+        let k = self.to_k.forward(&self.norm_k.forward_inference(slots)?)?; // raw slots through norm_k, not mem
         Ok((candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?, pos))
     }
 
@@ -408,12 +542,12 @@ impl VideoSaur {
 
     /// [M,3,H,W] -> [M,P,C]
     pub fn backbone_features(&self, frames: &Tensor) -> Result<Tensor> {
-        self.backbone.forward(frames)
+        self.backbone.forward_inference(frames)
     }
 
     /// [..,P,C] -> [..,P,D]
     pub fn features(&self, backbone_features: &Tensor) -> Result<Tensor> {
-        self.feature_mlp.forward(backbone_features)
+        self.feature_mlp.forward_inference(backbone_features)
     }
 
     /// ε [B,N,D] -> slots₀ [B,N,D]
@@ -435,8 +569,8 @@ impl VideoSaur {
             };
             let (s_t, m_t) =
                 self.corrector
-                    .forward(&s, &features.get_on_dim(1, i)?.contiguous()?, iters)?;
-            let p_t = self.predictor.forward(&s_t, None)?;
+                    .forward_inference(&s, &features.get_on_dim(1, i)?.contiguous()?, iters)?;
+            let p_t = self.predictor.forward_inference(&s_t, None)?;
             states.push(s_t);
             masks.push(m_t);
             preds.push(p_t.clone());

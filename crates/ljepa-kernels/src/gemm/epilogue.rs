@@ -1,0 +1,50 @@
+//! The epilogues of the GEMM: what is applied to each output row while its tile is in cache
+//! (instead of a second pass over the output).
+
+/// What is applied to each output row `y` (the N values of x_r·Wᵀ) before it is stored.
+#[derive(Clone, Copy)]
+pub enum Epilogue<'a> {
+    /// `y`
+    None,
+    /// `y + bias`
+    Bias(&'a [f32]),
+    /// `gelu_erf(y + bias)`
+    BiasGelu(&'a [f32]),
+    /// `residual + (y + bias)`, with `residual` [M, N] row-major
+    BiasResidual {
+        bias: &'a [f32],
+        residual: &'a [f32],
+    },
+}
+
+
+/// The epilogue of row `r` of the output, columns `c0..c0 + y.len()`, applied in place.
+#[inline(always)]
+pub(crate) fn finish_row(y: &mut [f32], epilogue: Epilogue, n: usize, r: usize, c0: usize) {
+    let cols = c0..c0 + y.len();
+    match epilogue {
+        Epilogue::None => {}
+        Epilogue::Bias(b) => {
+            for (y, &b) in y.iter_mut().zip(&b[cols]) {
+                *y += b;
+            }
+        }
+        Epilogue::BiasGelu(b) => {
+            // SAFETY: every caller runs only where `has_avx512()` holds (AVX-512F)
+            #[cfg(target_arch = "x86_64")]
+            unsafe {
+                super::x86::bias_gelu_row(y, &b[cols])
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            for (y, &b) in y.iter_mut().zip(&b[cols]) {
+                *y = crate::math::gelu_f32(*y + b);
+            }
+        }
+        Epilogue::BiasResidual { bias, residual } => {
+            let res = &residual[r * n + c0..r * n + c0 + y.len()];
+            for ((y, &b), &x) in y.iter_mut().zip(&bias[cols]).zip(res) {
+                *y = x + (*y + b);
+            }
+        }
+    }
+}

@@ -1,0 +1,190 @@
+//! f32 `x·Wᵀ` (+ an epilogue) for the inference paths on CPUs with AVX-512, written for the
+//! short activations of a batch-1 rollout (72 rows of 128 features).
+//!
+//! Why not `gemm`: it packs the right-hand side on every call, and an `nn.Linear` weight
+//! [out, in] is that side *transposed*, so its packing is a strided scalar gather: 26 % of a
+//! batch-1 predictor forward in `perf`, beside 33 % in the microkernel. Keeping transposed
+//! copies of the weights (so `gemm` reads them unpacked) moved the cost into its microkernel
+//! instead (benches/README.md). Here a panel of 64 weight rows is transposed with 16×16
+//! register transposes into a 64-byte aligned [K][64] buffer that stays in L1/L2 while every
+//! row block of x runs over it, so the weights are read once per call in their own layout and
+//! nothing needs caching (a fine-tuned model's weights change between calls). The next panel is
+//! prefetched while one computes: packing reads a panel as 16 short strided streams, which the
+//! hardware prefetcher does not follow, and at batch 1 the 13.5 MB of predictor weights come
+//! from L3 on every forward.
+//!
+//! Register tile: 6 rows × 64 columns = 24 zmm accumulators, 4 for the panel, 1 broadcast (of
+//! 32); the k loop is unrolled by 4. (12 × 32 measured slower: 12 broadcasts per 24 FMAs and
+//! more address arithmetic.) K is blocked by 256. The epilogue (bias, bias + erf-GELU, bias +
+//! residual) runs on each finished panel's rows while they are in cache, instead of a second
+//! pass over the output. Work is split over rayon's pool by column panels (and by row chunks
+//! when there are many rows); every output element is computed by one task in one fixed order,
+//! so results do not depend on the thread count.
+//!
+//! Files: this one (the operands, the packed weights, the GEMM's task split), `epilogue.rs`
+//! (what is applied to each finished row), `fused.rs` (the fused blocks on the same tiles: the
+//! MLP half, the attention half, wide-head attention), `x86/` (the intrinsics), `fallback.rs`
+//! (the `gemm` crate, where this kernel does not run).
+
+use rayon::prelude::*;
+
+use crate::cpu::has_avx512;
+
+mod epilogue;
+pub mod fallback;
+mod fused;
+#[cfg(target_arch = "x86_64")]
+mod x86;
+#[cfg(test)]
+mod tests;
+
+pub use epilogue::Epilogue;
+pub use fallback::gemm_crate_wt;
+pub use fused::{residual_attention, residual_mlp, wide_head_attention};
+
+/// Columns of W per panel: four 16-lane vectors.
+pub(crate) const NR: usize = 64;
+/// Rows of x per register tile.
+pub(crate) const MR: usize = 6;
+/// K per block: 256 × 64 × 4 B = 64 KB of panel (128 measured the same).
+pub(crate) const KC: usize = 256;
+/// Rows per task when x is tall (a batch-32 or batch-300 forward): 32 tiles.
+pub(crate) const MC: usize = 32 * MR;
+
+/// A raw pointer that tasks writing disjoint parts of one buffer may share.
+#[derive(Clone, Copy)]
+pub(crate) struct SharedOut(*mut f32);
+
+// SAFETY: the packed weight is read-only once built.
+unsafe impl Sync for PackedWeight {}
+// SAFETY: every task writes a disjoint set of output elements (its rows × its panels).
+unsafe impl Send for SharedOut {}
+unsafe impl Sync for SharedOut {}
+
+impl SharedOut {
+    /// Through a method, so closures capture the whole (Sync) wrapper, not its raw field.
+    pub(crate) fn ptr(&self) -> *mut f32 {
+        self.0
+    }
+}
+
+
+/// A weight [N, K] already in the kernel's layout: every panel of 64 rows transposed to
+/// [K][64] (zero-padded past N), 64-byte aligned, panels one after another. Packing on every
+/// call was 15 % of a batch-1 forward, mostly waiting for the weights to arrive from L3 in
+/// short strided streams; a packed panel is one sequential block. Costs a copy of the weight.
+pub struct PackedWeight {
+    n: usize,
+    k: usize,
+    store: Vec<f32>,
+    skip: usize,
+}
+
+impl PackedWeight {
+    /// Packs `w` [N, K] (row-major). Panics without AVX-512 (check [`has_avx512`]).
+    pub fn new(w: &[f32], n: usize, k: usize) -> Self {
+        assert!(has_avx512(), "small_gemm needs AVX-512F");
+        assert!(w.len() >= n * k);
+        let panels = n.div_ceil(NR);
+        let mut store = vec![0f32; panels * k * NR + 16];
+        let skip = store.as_ptr().align_offset(64);
+        if k > 0 {
+            // Sequential on purpose: this runs inside a OnceLock's init, and a rayon join here
+            // would let this thread steal other work meanwhile, which could be a forward
+            // asking for the same OnceLock (a re-entrant init). It runs once per weight.
+            store[skip..skip + panels * k * NR]
+                .chunks_mut(k * NR)
+                .enumerate()
+                .for_each(|(p, bp)| {
+                    let c0 = p * NR;
+                    // SAFETY: AVX-512F checked above; w covers [N, K], bp one panel.
+                    #[cfg(target_arch = "x86_64")]
+                    unsafe {
+                        x86::pack_panel(w, k, c0, NR.min(n - c0), bp)
+                    }
+                });
+        }
+        Self { n, k, store, skip }
+    }
+
+    /// [N, K] of the weight this packs.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.n, self.k)
+    }
+
+    pub(crate) fn panel(&self, p: usize) -> *const f32 {
+        self.store[self.skip + p * self.k * NR..].as_ptr()
+    }
+}
+
+
+/// The weight operand of [`gemm_wt`].
+#[derive(Clone, Copy)]
+pub enum Weights<'a> {
+    /// [N, K] row-major, as an `nn.Linear` stores it: packed panel by panel during the call
+    Rows(&'a [f32]),
+    Packed(&'a PackedWeight),
+}
+
+
+/// `out[M, N] = epilogue(x[M, K] · w[N, K]ᵀ)`, all row-major and contiguous. Panics if the CPU
+/// lacks AVX-512 (check [`has_avx512`]) or a slice is shorter than its shape.
+pub fn gemm_wt(
+    x: &[f32],
+    w: Weights,
+    m: usize,
+    n: usize,
+    k: usize,
+    epilogue: Epilogue,
+    out: &mut [f32],
+) {
+    assert!(has_avx512(), "small_gemm needs AVX-512F");
+    assert!(x.len() >= m * k && out.len() >= m * n);
+    match w {
+        Weights::Rows(w) => assert!(w.len() >= n * k),
+        Weights::Packed(p) => assert_eq!(p.dims(), (n, k), "packed weight of another shape"),
+    }
+    match epilogue {
+        Epilogue::None => {}
+        Epilogue::Bias(b) | Epilogue::BiasGelu(b) => assert_eq!(b.len(), n),
+        Epilogue::BiasResidual { bias, residual } => {
+            assert_eq!(bias.len(), n);
+            assert!(residual.len() >= m * n);
+        }
+    }
+    if m == 0 || n == 0 {
+        return;
+    }
+    let panels = n.div_ceil(NR);
+    let (row_chunks, chunk_rows) = row_split(m);
+    // Enough tasks for rayon to balance two or more threads, few enough that each packs a
+    // panel for many rows.
+    let want_tasks = 2 * rayon::current_num_threads();
+    let panel_groups = want_tasks.div_ceil(row_chunks).clamp(1, panels);
+    let group = panels.div_ceil(panel_groups);
+    let panel_groups = panels.div_ceil(group);
+    let dst = SharedOut(out.as_mut_ptr());
+    (0..row_chunks * panel_groups)
+        .into_par_iter()
+        .for_each(|task| {
+            let (rc, pg) = (task / panel_groups, task % panel_groups);
+            let r0 = rc * chunk_rows;
+            let rows = chunk_rows.min(m - r0);
+            let p0 = pg * group;
+            let p1 = (p0 + group).min(panels);
+            // SAFETY: AVX-512F checked above; the task's rows r0..r0+rows and columns of panels
+            // p0..p1 are its own; the slices cover the shapes (asserted above).
+            unsafe {
+                #[cfg(target_arch = "x86_64")]
+                x86::task(x, w, n, k, epilogue, dst.ptr(), r0, rows, p0, p1);
+            }
+        });
+}
+
+/// How `m` rows are split into tasks: (chunks, rows per chunk, a multiple of MR). One chunk up
+/// to 2·MC rows; a function of the shape alone, so the split never depends on the thread count.
+pub(crate) fn row_split(m: usize) -> (usize, usize) {
+    let row_chunks = if m <= 2 * MC { 1 } else { m.div_ceil(MC) };
+    let chunk_rows = m.div_ceil(row_chunks).div_ceil(MR) * MR;
+    (m.div_ceil(chunk_rows), chunk_rows)
+}

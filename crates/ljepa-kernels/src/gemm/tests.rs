@@ -1,0 +1,204 @@
+//! The GEMM, its epilogues and the fused MLP against float64 references and against each other.
+
+use super::epilogue::finish_row;
+use super::*;
+use crate::cpu::has_avx512;
+use crate::rows::{layer_norm_rows, RowNorm};
+
+fn reference(x: &[f32], w: &[f32], m: usize, n: usize, k: usize, ep: Epilogue) -> Vec<f32> {
+    let mut out = vec![0f32; m * n];
+    for r in 0..m {
+        for c in 0..n {
+            let mut s = 0f64;
+            for kk in 0..k {
+                s += x[r * k + kk] as f64 * w[c * k + kk] as f64;
+            }
+            out[r * n + c] = s as f32;
+        }
+        finish_row(&mut out[r * n..(r + 1) * n], ep, n, r, 0);
+    }
+    out
+}
+
+fn values(len: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..len)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+        })
+        .collect()
+}
+
+#[test]
+fn transpose16_transposes() {
+    if !has_avx512() {
+        eprintln!("skipped: no AVX-512F");
+        return;
+    }
+    let src: Vec<f32> = (0..16 * 20).map(|i| i as f32).collect();
+    let mut dst = vec![-1f32; 16 * 40];
+    x86::transpose16_for_test(&src[3..], 20, &mut dst, 40);
+    for r in 0..16 {
+        for c in 0..16 {
+            assert_eq!(dst[c * 40 + r], src[3 + r * 20 + c], "row {r} col {c}");
+        }
+    }
+}
+
+#[test]
+fn matches_a_float64_reference_for_odd_shapes_and_every_epilogue() {
+    if !has_avx512() {
+        eprintln!("skipped: no AVX-512F");
+        return;
+    }
+    // rows below and above one tile and one task chunk, K with a remainder of 16 and above
+    // one block, N with a partial panel
+    for &(m, n, k) in &[
+        (1, 32, 16),
+        (5, 7, 3),
+        (13, 45, 37),
+        (72, 384, 128),
+        (72, 128, 2048),
+        (401, 70, 300),
+    ] {
+        let x = values(m * k, 1);
+        let w = values(n * k, 2);
+        let b = values(n, 3);
+        let res = values(m * n, 4);
+        for ep in [
+            Epilogue::None,
+            Epilogue::Bias(&b),
+            Epilogue::BiasGelu(&b),
+            Epilogue::BiasResidual {
+                bias: &b,
+                residual: &res,
+            },
+        ] {
+            let want = reference(&x, &w, m, n, k, ep);
+            let packed = PackedWeight::new(&w, n, k);
+            let mut rows = vec![f32::NAN; m * n];
+            gemm_wt(&x, Weights::Rows(&w), m, n, k, ep, &mut rows);
+            let tol = 2e-6 * (k as f32).sqrt() + 1e-6;
+            for (i, (g, r)) in rows.iter().zip(&want).enumerate() {
+                assert!(
+                    (g - r).abs() <= tol * (1.0 + r.abs()),
+                    "{m}×{n}×{k} at {i}: {g} vs {r}"
+                );
+            }
+            // packed ahead or during the call: the same panels, the same sums
+            let mut pre = vec![f32::NAN; m * n];
+            gemm_wt(&x, Weights::Packed(&packed), m, n, k, ep, &mut pre);
+            assert_eq!(rows, pre, "{m}×{n}×{k}: packed ahead differs");
+        }
+    }
+}
+
+/// The fused MLP against its parts (LN rows, fc1 + GELU, fc2 + residual): bit-equal, in
+/// both task splits (chunks for short inputs, rows only for tall ones), with partial panels
+/// and a partial last chunk, on 1 and 3 threads.
+#[test]
+fn fused_mlp_is_bit_equal_to_its_two_gemms() {
+    if !has_avx512() {
+        eprintln!("skipped: no AVX-512F");
+        return;
+    }
+    for &(m, d, hidden) in &[
+        (72, 128, 2048),
+        (13, 40, 300),
+        (500, 96, 600),
+        (800, 64, 520),
+    ] {
+        let x = values(m * d, 10);
+        let (lw, lb) = (values(d, 11), values(d, 12));
+        let norm = RowNorm {
+            weight: &lw,
+            bias: &lb,
+            eps: 1e-6,
+        };
+        let (w1, b1) = (values(hidden * d, 13), values(hidden, 14));
+        let (w2, b2) = (values(d * hidden, 15), values(d, 16));
+        let (p1, p2) = (
+            PackedWeight::new(&w1, hidden, d),
+            PackedWeight::new(&w2, d, hidden),
+        );
+        let mut ln = vec![0f32; m * d];
+        layer_norm_rows(&x, d, norm, &mut ln);
+        let mut h = vec![0f32; m * hidden];
+        gemm_wt(
+            &ln,
+            Weights::Packed(&p1),
+            m,
+            hidden,
+            d,
+            Epilogue::BiasGelu(&b1),
+            &mut h,
+        );
+        let mut want = vec![0f32; m * d];
+        let ep = Epilogue::BiasResidual {
+            bias: &b2,
+            residual: &x,
+        };
+        gemm_wt(&h, Weights::Packed(&p2), m, d, hidden, ep, &mut want);
+        for threads in [1, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let mut got = vec![f32::NAN; m * d];
+            pool.install(|| residual_mlp(&x, m, norm, &p1, &b1, &p2, &b2, &mut got));
+            assert_eq!(got, want, "{m}×{d}×{hidden} on {threads} threads");
+        }
+    }
+}
+
+#[test]
+fn gelu_epilogue_is_as_close_to_the_exact_gelu_as_the_scalar_kernel() {
+    if !has_avx512() {
+        eprintln!("skipped: no AVX-512F");
+        return;
+    }
+    // 37 values per row: two full vectors and a masked tail
+    let xs: Vec<f32> = (-120_000..=120_000).map(|i| i as f32 * 5e-5).collect();
+    let (mut worst, mut worst_scalar) = (0f64, 0f64);
+    for row in xs.chunks(37) {
+        let mut y = row.to_vec();
+        let b = vec![0f32; row.len()];
+        finish_row(&mut y, Epilogue::BiasGelu(&b), row.len(), 0, 0);
+        for (&x, &g) in row.iter().zip(&y) {
+            let x = x as f64;
+            let want = 0.5 * x * (1.0 + libm::erf(x / std::f64::consts::SQRT_2));
+            let scalar = crate::math::gelu_f32(x as f32) as f64;
+            worst = worst.max((g as f64 - want).abs() / (1.0 + want.abs()));
+            worst_scalar = worst_scalar.max((scalar - want).abs() / (1.0 + want.abs()));
+        }
+    }
+    // measured: 1.09e-6 here, 1.23e-6 for the scalar kernel (the erf approximation's own)
+    assert!(
+        worst < 1.5e-6 && worst <= worst_scalar,
+        "max error {worst:e} vs {worst_scalar:e}"
+    );
+}
+
+#[test]
+fn result_does_not_depend_on_the_thread_count() {
+    if !has_avx512() {
+        eprintln!("skipped: no AVX-512F");
+        return;
+    }
+    let (m, n, k) = (500, 96, 600);
+    let x = values(m * k, 5);
+    let w = values(n * k, 6);
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        let mut out = vec![0f32; m * n];
+        pool.install(|| gemm_wt(&x, Weights::Rows(&w), m, n, k, Epilogue::None, &mut out));
+        out
+    };
+    assert_eq!(run(1), run(3));
+}

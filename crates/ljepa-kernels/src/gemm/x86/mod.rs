@@ -1,0 +1,392 @@
+//! The x86-64 part of the GEMM: AVX-512 intrinsics for the register tile, the panel packing
+//! (16×16 register transposes), the prefetching and the GELU epilogue. The fused blocks' tasks
+//! are in `fused.rs`. Every function here requires AVX-512 F (callers check
+//! `cpu::has_avx512()`).
+
+use super::epilogue::finish_row;
+use super::{Epilogue, Weights, KC, MR, NR};
+
+mod fused;
+pub(crate) use fused::{add_partials, wide_head, AttentionTask, MlpTask};
+
+/// zmm vectors per panel row
+const V: usize = NR / 16;
+use std::arch::x86_64::*;
+use std::cell::RefCell;
+
+thread_local! {
+    /// One thread's transposed panel, [K][32].
+    static PANEL: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// One task: rows `r0..r0 + rows` × the columns of panels `p0..p1`.
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn task(
+    x: &[f32],
+    w: Weights,
+    n: usize,
+    k: usize,
+    epilogue: Epilogue,
+    out: *mut f32,
+    r0: usize,
+    rows: usize,
+    p0: usize,
+    p1: usize,
+) {
+    PANEL.with(|store| {
+        let mut store = store.borrow_mut();
+        for p in p0..p1 {
+            let c0 = p * NR;
+            let cols = NR.min(n - c0);
+            let bp = match w {
+                Weights::Rows(w) => {
+                    let buf = aligned(&mut store, k * NR);
+                    pack_panel(w, k, c0, cols, buf);
+                    buf.as_ptr()
+                }
+                Weights::Packed(pw) => pw.panel(p),
+            };
+            // Fetch the next panel into L2, a slice per tile, while this one computes.
+            // Unpacked, its weight rows are one contiguous block that packing reads as 16
+            // short strided streams, which the hardware prefetcher does not pick up (the
+            // loads missed on every line).
+            let mut fetch = if p + 1 < p1 {
+                match w {
+                    Weights::Rows(w) => {
+                        let c1 = c0 + NR;
+                        let bytes = NR.min(n - c1) * k * 4;
+                        Prefetch::new(w.as_ptr().add(c1 * k), bytes, rows, k)
+                    }
+                    Weights::Packed(pw) => Prefetch::new(pw.panel(p + 1), k * NR * 4, rows, k),
+                }
+            } else {
+                Prefetch::none()
+            };
+            let a = x.as_ptr().add(r0 * k);
+            let c = out.add(r0 * n + c0);
+            panel_product(a, k, rows, bp, k, c, n, false, cols, &mut fetch);
+            // the tiles are done for every k: apply the epilogue while they are warm
+            for r in r0..r0 + rows {
+                let y = std::slice::from_raw_parts_mut(out.add(r * n + c0), cols);
+                finish_row(y, epilogue, n, r, c0);
+            }
+        }
+    });
+}
+
+/// `bp[kk·64 + j] = w[(c0 + j)·k + kk]` for j < cols, 0 for cols ≤ j < 64.
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn pack_panel(w: &[f32], k: usize, c0: usize, cols: usize, bp: &mut [f32]) {
+    let full = k / 16 * 16;
+    if cols == NR {
+        for jb in (0..NR).step_by(16) {
+            let src = w.as_ptr().add((c0 + jb) * k);
+            for kb in (0..full).step_by(16) {
+                // the 16 rows are 16 short streams the hardware does not prefetch: ask for
+                // each row's line four blocks ahead
+                if kb + 64 < k {
+                    for r in 0..16 {
+                        _mm_prefetch::<_MM_HINT_T0>(src.add(r * k + kb + 64) as *const i8);
+                    }
+                }
+                transpose16(src.add(kb), k, bp.as_mut_ptr().add(kb * NR + jb), NR);
+            }
+        }
+    } else {
+        for kk in 0..full {
+            for j in 0..NR {
+                bp[kk * NR + j] = if j < cols { w[(c0 + j) * k + kk] } else { 0.0 };
+            }
+        }
+    }
+    for kk in full..k {
+        for j in 0..NR {
+            bp[kk * NR + j] = if j < cols { w[(c0 + j) * k + kk] } else { 0.0 };
+        }
+    }
+}
+
+/// Writes the transpose of the 16×16 block at `src` (row stride `lds`) to `dst` (row stride
+/// `ldd`): dst[c][r] = src[r][c]. Three shuffle stages: pairs of rows within 128-bit lanes,
+/// groups of four rows within lanes, then lanes across registers.
+#[target_feature(enable = "avx512f")]
+unsafe fn transpose16(src: *const f32, lds: usize, dst: *mut f32, ldd: usize) {
+    let r: [__m512; 16] = std::array::from_fn(|i| _mm512_loadu_ps(src.add(i * lds)));
+    let mut t = [_mm512_setzero_ps(); 16];
+    for i in 0..8 {
+        t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+    }
+    // u[4g + p], p = 0..3: rows 4g..4g+3 at the lane-local column p
+    let mut u = [_mm512_setzero_ps(); 16];
+    for g in 0..4 {
+        let (a, b, c, d) = (t[4 * g], t[4 * g + 1], t[4 * g + 2], t[4 * g + 3]);
+        u[4 * g] = _mm512_shuffle_ps::<0x44>(a, c);
+        u[4 * g + 1] = _mm512_shuffle_ps::<0xEE>(a, c);
+        u[4 * g + 2] = _mm512_shuffle_ps::<0x44>(b, d);
+        u[4 * g + 3] = _mm512_shuffle_ps::<0xEE>(b, d);
+    }
+    for p in 0..4 {
+        let (a, b, c, d) = (u[p], u[4 + p], u[8 + p], u[12 + p]);
+        let v0 = _mm512_shuffle_f32x4::<0x88>(a, b);
+        let v1 = _mm512_shuffle_f32x4::<0xDD>(a, b);
+        let v2 = _mm512_shuffle_f32x4::<0x88>(c, d);
+        let v3 = _mm512_shuffle_f32x4::<0xDD>(c, d);
+        // output column 4·lane + p
+        _mm512_storeu_ps(dst.add(p * ldd), _mm512_shuffle_f32x4::<0x88>(v0, v2));
+        _mm512_storeu_ps(dst.add((4 + p) * ldd), _mm512_shuffle_f32x4::<0x88>(v1, v3));
+        _mm512_storeu_ps(dst.add((8 + p) * ldd), _mm512_shuffle_f32x4::<0xDD>(v0, v2));
+        _mm512_storeu_ps(
+            dst.add((12 + p) * ldd),
+            _mm512_shuffle_f32x4::<0xDD>(v1, v3),
+        );
+    }
+}
+
+
+/// `y = gelu_erf(y + b)` 16 lanes at a time: `math::erf_f32`'s rational form with FMAs,
+/// and its division as a reciprocal estimate refined by one Newton step (the division's
+/// latency stalled the epilogue: 4 % of a batch-1 forward). Relative error 1.1e-6 against the
+/// exact GELU (unit test; the scalar kernel's is 1.2e-6), not bit-equal to `math::gelu_f32`.
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn bias_gelu_row(y: &mut [f32], b: &[f32]) {
+    let n = y.len().min(b.len());
+    let mut i = 0;
+    while i < n {
+        let live = (n - i).min(16);
+        let m: __mmask16 = if live == 16 {
+            0xFFFF
+        } else {
+            ((1u32 << live) - 1) as u16
+        };
+        let x = _mm512_add_ps(
+            _mm512_maskz_loadu_ps(m, y.as_ptr().add(i)),
+            _mm512_maskz_loadu_ps(m, b.as_ptr().add(i)),
+        );
+        _mm512_mask_storeu_ps(y.as_mut_ptr().add(i), m, gelu16(x));
+        i += 16;
+    }
+}
+
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn gelu16(x: __m512) -> __m512 {
+    let c = |v: f32| _mm512_set1_ps(v);
+    let t = _mm512_mul_ps(x, c(std::f32::consts::FRAC_1_SQRT_2));
+    let t = _mm512_min_ps(_mm512_max_ps(t, c(-4.0)), c(4.0));
+    let t2 = _mm512_mul_ps(t, t);
+    let mut p = c(-2.726_142_3e-10);
+    for k in [
+        2.770_681_4e-8,
+        -2.101_024e-6,
+        -5.692_506_4e-5,
+        -7.349_906_3e-4,
+        -2.954_600_1e-3,
+        -1.609_603_3e-2,
+    ] {
+        p = _mm512_fmadd_ps(p, t2, c(k));
+    }
+    let mut q = c(-1.456_607_2e-5);
+    for k in [
+        -2.133_740_6e-4,
+        -1.682_827e-3,
+        -7.373_329_4e-3,
+        -1.426_474e-2,
+    ] {
+        q = _mm512_fmadd_ps(q, t2, c(k));
+    }
+    // 1/q: a 14-bit estimate, then r·(2 − q·r)
+    let r = _mm512_rcp14_ps(q);
+    let r = _mm512_mul_ps(r, _mm512_fnmadd_ps(q, r, c(2.0)));
+    let erf = _mm512_mul_ps(_mm512_mul_ps(t, p), r);
+    _mm512_mul_ps(_mm512_mul_ps(c(0.5), x), _mm512_add_ps(c(1.0), erf))
+}
+
+
+/// `len` values of `buf` (grown as needed) starting on a 64-byte boundary: the kernel's
+/// panel loads are aligned, and an unaligned panel would split every vector load over two
+/// cache lines (malloc gives 16-byte alignment).
+pub(crate) fn aligned(buf: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    if buf.len() < len + 16 {
+        buf.resize(len + 16, 0.0);
+    }
+    let skip = buf.as_ptr().align_offset(64);
+    &mut buf[skip..skip + len]
+}
+
+/// Lines of a block to bring into L2 while the tiles of one panel compute: a slice before
+/// each tile, so the loads spread over the panel's work instead of queueing at its start.
+pub(crate) struct Prefetch {
+    base: *const i8,
+    lines: usize,
+    fetched: usize,
+    per_tile: usize,
+}
+
+impl Prefetch {
+    /// `bytes` from `base`, spread over the tiles of a `rows` × `k` product.
+    pub(crate) fn new(base: *const f32, bytes: usize, rows: usize, k: usize) -> Self {
+        let lines = bytes.div_ceil(64);
+        let tiles = (rows.div_ceil(MR) * k.div_ceil(KC)).max(1);
+        Self {
+            base: base as *const i8,
+            lines,
+            fetched: 0,
+            per_tile: lines.div_ceil(tiles),
+        }
+    }
+
+    pub(crate) fn none() -> Self {
+        Self {
+            base: std::ptr::null(),
+            lines: 0,
+            fetched: 0,
+            per_tile: 0,
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn step(&mut self) {
+        let upto = (self.fetched + self.per_tile).min(self.lines);
+        for line in self.fetched..upto {
+            _mm_prefetch::<_MM_HINT_T1>(self.base.add(line * 64));
+        }
+        self.fetched = upto;
+    }
+}
+
+/// `c[rows × cols] (+)= a[rows × k] · bp[k × 64]` for one packed panel `bp`, tile by tile,
+/// K in blocks of KC (each block's sum added to the last: the order every caller shares).
+/// `a` and `c` have row strides `lda` and `ldc`; `accumulate` adds the first block to `c`
+/// too.
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn panel_product(
+    a: *const f32,
+    lda: usize,
+    rows: usize,
+    bp: *const f32,
+    k: usize,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+    cols: usize,
+    fetch: &mut Prefetch,
+) {
+    let mut kb = 0;
+    while kb < k {
+        let kc = KC.min(k - kb);
+        let mut r = 0;
+        while r < rows {
+            fetch.step();
+            let tr = MR.min(rows - r);
+            let (ar, cr) = (a.add(r * lda + kb), c.add(r * ldc));
+            tile(
+                tr,
+                ar,
+                lda,
+                bp.add(kb * NR),
+                kc,
+                cr,
+                ldc,
+                accumulate || kb > 0,
+                cols,
+            );
+            r += tr;
+        }
+        kb += kc;
+    }
+}
+
+/// One register tile of `rows` ≤ MR rows, dispatched to a kernel with the row count fixed at
+/// compile time (so its accumulators live in registers).
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile(
+    rows: usize,
+    a: *const f32,
+    lda: usize,
+    bp: *const f32,
+    kc: usize,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+    cols: usize,
+) {
+    macro_rules! go {
+        ($($r:literal)*) => {
+            match rows {
+                $($r => kernel::<$r>(a, lda, bp, kc, c, ldc, accumulate, cols),)*
+                _ => unreachable!("tile of {rows} rows"),
+            }
+        };
+    }
+    go!(1 2 3 4 5 6)
+}
+
+#[target_feature(enable = "avx512f")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel<const R: usize>(
+    a: *const f32,
+    lda: usize,
+    bp: *const f32,
+    kc: usize,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+    cols: usize,
+) {
+    let mut acc = [[_mm512_setzero_ps(); V]; R];
+    // one pointer per row, so each broadcast is a plain [row + 4·kk] load
+    let rows: [*const f32; R] = std::array::from_fn(|i| a.add(i * lda));
+    let step = |acc: &mut [[__m512; V]; R], kk: usize| {
+        let b: [__m512; V] = std::array::from_fn(|v| _mm512_load_ps(bp.add(kk * NR + 16 * v)));
+        for (acc, row) in acc.iter_mut().zip(&rows) {
+            let av = _mm512_set1_ps(*row.add(kk));
+            for v in 0..V {
+                acc[v] = _mm512_fmadd_ps(av, b[v], acc[v]);
+            }
+        }
+    };
+    // unrolled by 4: the loop's own increments and branch are shared by 96 FMAs
+    let mut kk = 0;
+    while kk + 4 <= kc {
+        step(&mut acc, kk);
+        step(&mut acc, kk + 1);
+        step(&mut acc, kk + 2);
+        step(&mut acc, kk + 3);
+        kk += 4;
+    }
+    while kk < kc {
+        step(&mut acc, kk);
+        kk += 1;
+    }
+    // columns beyond `cols` are padding: mask them out of loads and stores
+    let masks: [__mmask16; V] = std::array::from_fn(|v| {
+        let live = cols.saturating_sub(16 * v).min(16);
+        if live == 16 {
+            0xFFFF
+        } else {
+            ((1u32 << live) - 1) as u16
+        }
+    });
+    for (i, acc) in acc.iter().enumerate() {
+        let row = c.add(i * ldc);
+        for v in 0..V {
+            let mut y = acc[v];
+            if accumulate {
+                y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(masks[v], row.add(16 * v)));
+            }
+            _mm512_mask_storeu_ps(row.add(16 * v), masks[v], y);
+        }
+    }
+}
+
+#[cfg(test)]
+pub(crate) fn transpose16_for_test(src: &[f32], lds: usize, dst: &mut [f32], ldd: usize) {
+    assert!(src.len() >= 15 * lds + 16 && dst.len() >= 15 * ldd + 16);
+    // SAFETY: the test runs only where AVX-512F is available; the slices cover the blocks.
+    unsafe { transpose16(src.as_ptr(), lds, dst.as_mut_ptr(), ldd) }
+}

@@ -1,0 +1,33 @@
+//! The CPU kernels of libero-jepa, on plain slices: no tensor library, slices in and slices out.
+//! The main crate's `models::ops` wraps them as candle custom ops (with the fallbacks to candle's
+//! own ops on other devices and dtypes); this crate knows nothing of tensors. The design and the
+//! measurements behind each kernel are in docs/kernels.md.
+//!
+//! The modules import downward only, in this order (each uses only those above it):
+//!
+//! * [`cpu`]: the one CPU-feature check and the one dispatch macro (`simd_dispatch!`);
+//! * [`alloc`]: output buffers that are not zero-filled, and the allocator set-up
+//!   ([`keep_freed_memory`]);
+//! * [`math`]: branch-free erf, exp and GELU that the compiler vectorises;
+//! * [`rows`]: row kernels of the inference paths (softmax, LayerNorm, bias + GELU,
+//!   bias + residual, the head split);
+//! * [`attention`]: softmax attention over a packed qkv (the portable kernel and the AVX-512
+//!   small-head kernel);
+//! * [`gemm`]: the small AVX-512 GEMM `x·Wᵀ` with its epilogues, its packed weights, and the
+//!   fused blocks built on its tiles (the MLP half, the attention half, wide-head attention);
+//! * [`train`]: the training kernels with their backward, generic over f32 and f64;
+//! * [`dropout`]: counter-based dropout keep masks.
+//!
+//! No fast-math anywhere: every variant of a kernel gives the same bits (except where a comment
+//! says otherwise, e.g. the GEMM's FMA epilogue), and no result depends on the thread count.
+
+pub mod alloc;
+pub mod attention;
+pub mod cpu;
+pub mod dropout;
+pub mod gemm;
+pub mod math;
+pub mod rows;
+pub mod train;
+
+pub use alloc::keep_freed_memory;

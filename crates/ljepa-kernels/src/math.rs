@@ -1,0 +1,88 @@
+//! Branch-free erf, e^x and the exact-form GELU in f32, written so that the compiler vectorises
+//! the loops that call them (libm's `erff` and `expf` are scalar calls).
+//!
+//! Why: profiling the DINOv2 backbone showed ~17 % of the time in libm's scalar `erff` (exact
+//! GELU), and `expf` was 5 % of the encoder's time inside candle's softmax.
+
+/// erf(x) ≈ x·P(x²)/Q(x²) on x clamped to [−4, 4] (beyond that erf is ±1 in f32). The rational
+/// form is the classic single-precision one (as in Eigen); max abs error ≈ 4e-7 (a few f32 ulps near ±1), checked in tests.
+#[inline(always)]
+pub fn erf_f32(x: f32) -> f32 {
+    let x = x.clamp(-4.0, 4.0);
+    let x2 = x * x;
+    let mut p = -2.726_142_3e-10_f32;
+    p = p * x2 + 2.770_681_4e-8;
+    p = p * x2 + -2.101_024e-6;
+    p = p * x2 + -5.692_506_4e-5;
+    p = p * x2 + -7.349_906_3e-4;
+    p = p * x2 + -2.954_600_1e-3;
+    p = p * x2 + -1.609_603_3e-2;
+    let mut q = -1.456_607_2e-5_f32;
+    q = q * x2 + -2.133_740_6e-4;
+    q = q * x2 + -1.682_827e-3;
+    q = q * x2 + -7.373_329_4e-3;
+    q = q * x2 + -1.426_474e-2;
+    x * p / q
+}
+
+/// The exact-form GELU 0.5·x·(1 + erf(x/√2)) on [`erf_f32`].
+#[inline(always)]
+pub fn gelu_f32(x: f32) -> f32 {
+    0.5 * x * (1.0 + erf_f32(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+/// e^x, branch-free so it vectorises (libm's `expf` is a scalar call; it was 5 % of the encoder's
+/// time inside candle's softmax). Cephes' single-precision scheme: x = n·ln2 + r with |r| ≤ ln2/2
+/// (ln2 split in two for an exact reduction), a degree-6 polynomial for e^r, and 2^n put straight
+/// into the exponent bits. Relative error ≤ 2e-7 on the clamped range (unit test); inputs below
+/// −87.3 give ~1e-38 instead of a denormal or 0, which softmax cannot tell apart.
+#[inline(always)]
+pub fn exp_f32(x: f32) -> f32 {
+    let x = x.clamp(-87.3, 88.3);
+    // round-to-nearest of x·log2(e) with the 1.5·2²³ trick (plain adds, no rounding instruction)
+    const SHIFT: f32 = 12_582_912.0;
+    let t = x * std::f32::consts::LOG2_E + SHIFT;
+    let n = t - SHIFT;
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let mut p = 1.987_569_1e-4_f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 5.000_000_1e-1;
+    let y = p * r * r + r + 1.0;
+    // n is in [-126, 128) here, so n + 127 is a valid biased exponent
+    let bits = (t.to_bits() as i32 - SHIFT.to_bits() as i32 + 127) << 23;
+    y * f32::from_bits(bits as u32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// libm's double-precision erf is the reference (exact to about 1 ulp).
+    #[test]
+    fn erf_approximation_is_within_5e7_of_libm() {
+        let mut worst = 0f64;
+        for i in -100_000..=100_000 {
+            let x = i as f64 * 6e-5; // [-6, 6]
+            let e = (erf_f32(x as f32) as f64 - libm::erf(x)).abs();
+            worst = worst.max(e);
+        }
+        assert!(worst < 5e-7, "max abs error {worst:e}");
+    }
+
+    #[test]
+    fn exp_approximation_is_within_2e7_relative_of_libm() {
+        let mut worst = 0f64;
+        for i in -1_000_000..=1_000_000 {
+            let x = i as f64 * 8.7e-5; // [-87, 87]
+            let e = exp_f32(x as f32) as f64;
+            let r = (x as f32 as f64).exp();
+            worst = worst.max(((e - r) / r).abs());
+        }
+        assert!(worst < 2e-7, "max rel error {worst:e}");
+        assert!(exp_f32(-1e30) >= 0.0 && exp_f32(-1e30) < 1e-37);
+        assert!(exp_f32(1e30).is_finite());
+    }
+}

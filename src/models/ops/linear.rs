@@ -1,0 +1,343 @@
+//! `x·Wᵀ` for inference with its epilogues, the weight packs tied to a tensor id, and the fused
+//! MLP and attention halves of a block: the small AVX-512 GEMM of `ljepa_kernels::gemm` on f32
+//! CPU tensors, the `gemm` crate where it does not run (or `LJEPA_GEMM=crate`), candle's ops off
+//! the CPU or off f32.
+
+use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use ljepa_kernels::alloc::output_buffer;
+use ljepa_kernels::gemm::{self, Epilogue, Weights};
+use ljepa_kernels::rows::RowNorm;
+
+use super::inference::{
+    add_bias_residual_inference, bias_gelu_erf_inference, gelu_erf_inference,
+    layer_norm_inference, packed_attention_inference,
+};
+use super::{cpu_values, storage_values, use_small_gemm};
+
+/// The name the storage errors of this file carry.
+const OP: &str = "small_gemm";
+
+/// `x·Wᵀ` for a contiguous x [R, K] and W [N, K] straight through `gemm` into a fresh buffer
+/// (candle's matmul zero-fills its output first).
+struct GemmWt;
+
+impl CustomOp2 for GemmWt {
+    fn name(&self) -> &'static str {
+        "gemm-wt"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = cpu_values::<f32>(self.name(), s1, l1)?;
+        let w = cpu_values::<f32>(self.name(), s2, l2)?;
+        let (m, k) = l1.shape().dims2()?;
+        let (n, k2) = l2.shape().dims2()?;
+        if k != k2 {
+            bail!(
+                "gemm-wt: x {:?} and W {:?} do not chain",
+                l1.shape(),
+                l2.shape()
+            );
+        }
+        let mut out = output_buffer(m * n);
+        gemm::gemm_crate_wt(x, w, m, n, k, &mut out);
+        Ok((CpuStorage::F32(out), Shape::from((m, n))))
+    }
+}
+
+/// [`matmul_wt`] for inference: f32 CPU through the small GEMM on AVX-512, else [`GemmWt`] (no zero
+/// fill); off the CPU or off f32, candle's matmul.
+pub fn matmul_wt_inference(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    if !(x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32) {
+        return matmul_wt(x, w);
+    }
+    if use_small_gemm() {
+        let no_bias = candle_nn::Linear::new(w.clone(), None);
+        return packed_linear_inference(x, &no_bias, None, After::Nothing);
+    }
+    let dims = x.dims().to_vec();
+    let k = dims[dims.len() - 1];
+    let rows: usize = dims[..dims.len() - 1].iter().product();
+    let y = x
+        .contiguous()?
+        .reshape((rows, k))?
+        .apply_op2_no_bwd(&w.contiguous()?, &GemmWt)?;
+    let mut out = dims;
+    *out.last_mut().unwrap() = w.dim(0)?;
+    y.reshape(out)
+}
+
+/// What [`packed_linear_inference`] does after the matmul and the bias.
+#[derive(Clone, Copy)]
+pub enum After<'a> {
+    Nothing,
+    /// erf GELU
+    Gelu,
+    /// `residual + ·` (same shape as the output)
+    Residual(&'a Tensor),
+}
+
+/// The packed copy of one `nn.Linear` weight for the small GEMM (`gemm::PackedWeight`), made by the first inference
+/// forward that uses it and kept for the next ones (a model struct holds one per Linear;
+/// clones share it). Only for weights that cannot change: a weight that is a `Var` (a model
+/// being fine-tuned, whose live weights are also evaluated) is packed during every call
+/// instead, and the copy is tied to the weight tensor's id, so a struct given another weight
+/// never reads a stale one.
+#[derive(Clone, Default)]
+pub struct WeightPack(
+    std::sync::Arc<
+        std::sync::OnceLock<Option<(candle_core::TensorId, gemm::PackedWeight)>>,
+    >,
+);
+
+impl std::fmt::Debug for WeightPack {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let state = match self.0.get() {
+            None => "not packed",
+            Some(None) => "not packable",
+            Some(Some(_)) => "packed",
+        };
+        write!(f, "WeightPack({state})")
+    }
+}
+
+impl WeightPack {
+    /// The packed copy of `w` [N, K], made now if this is the first call; None where the
+    /// kernel does not run or `w` may change.
+    fn get(&self, w: &Tensor) -> Option<&gemm::PackedWeight> {
+        if w.is_variable() || !w.device().is_cpu() || w.dtype() != DType::F32 || !use_small_gemm() {
+            return None;
+        }
+        let entry = self.0.get_or_init(|| {
+            let (n, k) = w.dims2().ok()?;
+            let values = w.contiguous().ok()?;
+            let (g, l) = values.storage_and_layout();
+            let ws = storage_values(OP, &g, l).ok()?;
+            Some((w.id(), gemm::PackedWeight::new(ws, n, k)))
+        });
+        match entry {
+            Some((id, packed)) if *id == w.id() => Some(packed),
+            _ => None,
+        }
+    }
+}
+
+/// `after(lin(x))` for inference, with `lin` an `nn.Linear` [out, in] and x [.., in]: on
+/// AVX-512 CPUs one pass of the small GEMM with the bias and `after` applied to each finished tile,
+/// reading the weight from `pack` (packed on first use, see [`WeightPack`]) where given;
+/// elsewhere (or with `LJEPA_GEMM=crate`) `gemm` into an unfilled buffer and fused element-wise
+/// kernels after it; off the CPU or off f32, candle's ops.
+pub fn packed_linear_inference(
+    x: &Tensor,
+    lin: &candle_nn::Linear,
+    pack: Option<&WeightPack>,
+    after: After,
+) -> Result<Tensor> {
+    let w = lin.weight();
+    let cpu_f32 = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32;
+    if !(cpu_f32 && use_small_gemm()) {
+        let y = matmul_wt_inference(x, w)?; // gemm crate or candle: no recursion back here
+        return match (after, lin.bias()) {
+            (After::Nothing, None) => Ok(y),
+            (After::Nothing, Some(b)) => y.broadcast_add(b),
+            (After::Gelu, Some(b)) => bias_gelu_erf_inference(&y, b),
+            (After::Gelu, None) => gelu_erf_inference(&y),
+            (After::Residual(r), Some(b)) => add_bias_residual_inference(r, &y, b),
+            (After::Residual(r), None) => r + y,
+        };
+    }
+    let dims = x.dims().to_vec();
+    let k = dims[dims.len() - 1];
+    let m: usize = dims[..dims.len() - 1].iter().product();
+    let (n, k2) = w.dims2()?;
+    if k != k2 {
+        bail!(
+            "linear: input {:?} does not chain with weight {:?}",
+            x.shape(),
+            w.shape()
+        );
+    }
+    let mut shape = dims;
+    *shape.last_mut().unwrap() = n;
+    let x = x.contiguous()?;
+    let w = w.contiguous()?;
+    // a missing bias is a zero one (only matmul_wt_inference has none; its epilogue is None)
+    let bias = match lin.bias() {
+        Some(b) => b.contiguous()?,
+        None => Tensor::zeros(n, DType::F32, x.device())?,
+    };
+    let no_bias = lin.bias().is_none() && matches!(after, After::Nothing);
+    let residual = match after {
+        After::Residual(r) => {
+            if r.dims() != shape.as_slice() {
+                bail!(
+                    "linear: residual {:?} is not the output shape {shape:?}",
+                    r.shape()
+                );
+            }
+            Some(r.contiguous()?)
+        }
+        _ => None,
+    };
+    let (xg, xl) = x.storage_and_layout();
+    let (wg, wl) = w.storage_and_layout();
+    let (bg, bl) = bias.storage_and_layout();
+    let (xs, ws, bs) = (
+        storage_values(OP, &xg, xl)?,
+        storage_values(OP, &wg, wl)?,
+        storage_values(OP, &bg, bl)?,
+    );
+    let rg = residual.as_ref().map(|r| r.storage_and_layout());
+    let epilogue = match (&rg, after) {
+        (Some((g, l)), _) => Epilogue::BiasResidual {
+            bias: bs,
+            residual: storage_values(OP, g, l)?,
+        },
+        (None, _) if no_bias => Epilogue::None,
+        (None, After::Gelu) => Epilogue::BiasGelu(bs),
+        (None, _) => Epilogue::Bias(bs),
+    };
+    let mut out = output_buffer(m * n);
+    let weights = match pack.and_then(|p| p.get(lin.weight())) {
+        Some(packed) => Weights::Packed(packed),
+        None => Weights::Rows(ws),
+    };
+    gemm::gemm_wt(xs, weights, m, n, k, epilogue, &mut out);
+    Tensor::from_vec(out, shape, x.device())
+}
+
+/// `x + out_proj(MHA(in_proj(x)))` over x [B, L, D] for inference, softmax logits scaled by
+/// `scale`. Where both weights pack and D is a multiple of 64, one fused pass of
+/// `gemm::residual_attention` (q, k, v, the heads and the out-projection per sample and
+/// head group, no [B, L, 3D] tensor); elsewhere the in-projection, the fused attention op and
+/// the out-projection with the residual, one op each.
+pub fn residual_attention_inference(
+    x: &Tensor,
+    in_proj: &candle_nn::Linear,
+    out_proj: &candle_nn::Linear,
+    heads: usize,
+    scale: f64,
+    packs: [&WeightPack; 2],
+) -> Result<Tensor> {
+    let (b, l, d) = x.dims3()?;
+    let x = x.contiguous()?;
+    let usable = x.device().is_cpu()
+        && x.dtype() == DType::F32
+        && in_proj.bias().is_some()
+        && out_proj.bias().is_some();
+    let packed = if usable {
+        packs[0]
+            .get(in_proj.weight())
+            .zip(packs[1].get(out_proj.weight()))
+    } else {
+        None
+    };
+    if let Some((pq, po)) = packed {
+        if pq.dims() != (3 * d, d) || po.dims() != (d, d) {
+            bail!(
+                "attention: input {:?} does not chain with in_proj {:?} and out_proj {:?}",
+                x.shape(),
+                in_proj.weight().shape(),
+                out_proj.weight().shape()
+            );
+        }
+        let biases = [
+            in_proj.bias().expect("checked above").contiguous()?,
+            out_proj.bias().expect("checked above").contiguous()?,
+        ];
+        let (qg, ql) = biases[0].storage_and_layout();
+        let (og, ol) = biases[1].storage_and_layout();
+        let (xg, xl) = x.storage_and_layout();
+        let (bq, bo, xs) = (
+            storage_values(OP, &qg, ql)?,
+            storage_values(OP, &og, ol)?,
+            storage_values(OP, &xg, xl)?,
+        );
+        let mut out = output_buffer(b * l * d);
+        let (s, dims) = (scale as f32, (b, l));
+        if gemm::residual_attention(xs, dims, pq, bq, heads, s, po, bo, &mut out) {
+            return Tensor::from_vec(out, (b, l, d), x.device());
+        }
+    }
+    let qkv = packed_linear_inference(&x, in_proj, Some(packs[0]), After::Nothing)?;
+    let o = packed_attention_inference(&qkv, heads, scale)?;
+    packed_linear_inference(&o, out_proj, Some(packs[1]), After::Residual(&x))
+}
+
+/// `x + fc2(gelu(fc1(norm(x))))`, the MLP half of a pre-norm block, for inference, with `norm`
+/// a LayerNorm given as (weight, bias, eps). Where both
+/// weights pack (f32 CPU with AVX-512, weights that are not `Var`s) one fused pass of
+/// `gemm::residual_mlp`, whose hidden activations never leave L2 and whose result is
+/// bit-equal to the three ops it replaces (its LayerNorm is its own, not candle's); elsewhere
+/// LayerNorm, fc1 with the GELU, and fc2 with the residual, one op each.
+pub fn residual_mlp_inference(
+    x: &Tensor,
+    (norm_weight, norm_bias, eps): (&Tensor, &Tensor, f64),
+    fc1: &candle_nn::Linear,
+    fc2: &candle_nn::Linear,
+    packs: [&WeightPack; 2],
+) -> Result<Tensor> {
+    let fused = x.device().is_cpu()
+        && x.dtype() == DType::F32
+        && norm_weight.dtype() == DType::F32
+        && fc1.bias().is_some()
+        && fc2.bias().is_some();
+    let packed = if fused {
+        packs[0].get(fc1.weight()).zip(packs[1].get(fc2.weight()))
+    } else {
+        None
+    };
+    let Some((p1, p2)) = packed else {
+        let h = layer_norm_inference(x, norm_weight, norm_bias, eps)?;
+        let h = packed_linear_inference(&h, fc1, Some(packs[0]), After::Gelu)?;
+        return packed_linear_inference(&h, fc2, Some(packs[1]), After::Residual(x));
+    };
+    let d = *x.dims().last().unwrap_or(&0);
+    if p1.dims().1 != d || p2.dims() != (d, p1.dims().0) {
+        bail!(
+            "mlp: input {:?} does not chain with fc1 {:?} and fc2 {:?}",
+            x.shape(),
+            fc1.weight().shape(),
+            fc2.weight().shape()
+        );
+    }
+    let m = x.elem_count() / d.max(1);
+    let x = x.contiguous()?;
+    let tensors = [
+        norm_weight.contiguous()?,
+        norm_bias.contiguous()?,
+        fc1.bias().expect("checked above").contiguous()?,
+        fc2.bias().expect("checked above").contiguous()?,
+    ];
+    let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
+    let values = guards
+        .iter()
+        .map(|(g, l)| storage_values(OP, g, l))
+        .collect::<Result<Vec<_>>>()?;
+    let (xg, xl) = x.storage_and_layout();
+    let xs = storage_values(OP, &xg, xl)?;
+    let rn = RowNorm {
+        weight: values[0],
+        bias: values[1],
+        eps: eps as f32,
+    };
+    let mut out = output_buffer(m * d);
+    gemm::residual_mlp(xs, m, rn, p1, values[2], p2, values[3], &mut out);
+    Tensor::from_vec(out, x.shape(), x.device())
+}
+
+/// `x·Wᵀ` for x [.., in] and W [out, in] (an nn.Linear without its bias), as one 2-D matmul.
+pub fn matmul_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let k = dims[dims.len() - 1];
+    let rows: usize = dims[..dims.len() - 1].iter().product();
+    let y = x.contiguous()?.reshape((rows, k))?.matmul(&w.t()?)?;
+    let mut out = dims;
+    *out.last_mut().unwrap() = w.dim(0)?;
+    y.reshape(out)
+}

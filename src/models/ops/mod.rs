@@ -1,0 +1,83 @@
+//! The candle adaptors of the kernels in `ljepa_kernels`: every custom op, every fallback to
+//! candle's own ops, and the weight packs tied to a tensor id, in one place. The kernels take
+//! slices; this module takes tensors, checks shapes, reaches the storage and picks the path.
+//!
+//! * `inference.rs`: element-wise and attention ops without a backward (GELU, bias + GELU,
+//!   softmax, bias + residual, the head split, packed and wide-head attention);
+//! * `linear.rs`: `x·Wᵀ` with its epilogues, the weight packs ([`WeightPack`]), and the fused
+//!   MLP and attention halves of a block;
+//! * `train.rs`: the training ops, each with its backward.
+//!
+//! Every op runs its kernel on f32 (training: f32 and f64) CPU tensors and falls back to
+//! candle's own ops on other devices and dtypes (the CUDA build). `LJEPA_GEMM=crate` switches
+//! the inference matmuls from the small AVX-512 GEMM to the `gemm` crate (to measure the two
+//! against each other). Imports run downward only: the kernels below, the layers and models
+//! above (docs/kernels.md).
+
+use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor, WithDType};
+
+mod inference;
+mod linear;
+pub mod train;
+
+#[cfg(test)]
+mod tests;
+
+pub use inference::{
+    bias_gelu_erf_inference, gelu_erf_inference, layer_norm_inference, packed_attention_inference,
+    packed_attention_reference, softmax_last_dim_inference, split_heads_bias_inference,
+    wide_head_attention_inference, add_bias_residual_inference,
+};
+pub use linear::{
+    matmul_wt, matmul_wt_inference, packed_linear_inference, residual_attention_inference,
+    residual_mlp_inference, After, WeightPack,
+};
+
+/// Which matmul the f32 CPU inference paths use: the AVX-512 kernel of `ljepa_kernels::gemm`
+/// where the CPU has it, unless `LJEPA_GEMM=crate` asks for the `gemm` crate (to measure the two
+/// against each other).
+fn use_small_gemm() -> bool {
+    static USE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *USE.get_or_init(|| {
+        ljepa_kernels::cpu::has_avx512()
+            && std::env::var("LJEPA_GEMM").map_or(true, |v| v != "crate")
+    })
+}
+
+// ------------------------------------------------------------------------------------------------
+// Storage access: one set for every op here (each op takes contiguous inputs)
+
+/// The values of a contiguous input `v` with layout `l` of the op `op`.
+fn contiguous<'a, T>(op: &str, v: &'a [T], l: &Layout) -> Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((start, end)) => Ok(&v[start..end]),
+        None => bail!("{op}: contiguous inputs only"),
+    }
+}
+
+/// The values of a contiguous CPU input of dtype `T` of the op `op`.
+fn cpu_values<'a, T: WithDType>(op: &str, s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
+    let Ok(v) = T::cpu_storage_as_slice(s) else {
+        bail!("{op}: {:?} inputs only", T::DTYPE)
+    };
+    contiguous(op, v, l)
+}
+
+/// The values behind a (contiguous) tensor's storage guard, which must be on the CPU.
+fn storage_values<'a, T: WithDType>(op: &str, s: &'a Storage, l: &Layout) -> Result<&'a [T]> {
+    let Storage::Cpu(cpu) = s else {
+        bail!("{op}: CPU tensors only")
+    };
+    cpu_values(op, cpu, l)
+}
+
+/// Runs `f` on the values of a CPU tensor (made contiguous first).
+fn with_values<T: WithDType, R>(
+    op: &str,
+    t: &Tensor,
+    f: impl FnOnce(&[T]) -> Result<R>,
+) -> Result<R> {
+    let t = t.contiguous()?;
+    let (s, l) = t.storage_and_layout();
+    f(storage_values(op, &s, l)?)
+}

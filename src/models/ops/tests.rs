@@ -1,0 +1,275 @@
+//! The inference ops against candle's own ops.
+
+use super::*;
+use super::use_small_gemm;
+use candle_core::Tensor;
+use candle_nn::Module;
+
+#[test]
+fn fused_gelu_matches_candle() {
+    let x = Tensor::arange(-3000f32, 3000f32, &candle_core::Device::Cpu)
+        .unwrap()
+        .affine(2e-3, 0.0)
+        .unwrap();
+    let a = gelu_erf_inference(&x).unwrap();
+    let b = x.gelu_erf().unwrap();
+    let d = (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(d < 1e-6, "{d}");
+}
+
+fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+#[test]
+fn fused_bias_gelu_matches_candle() {
+    let dev = candle_core::Device::Cpu;
+    let x = crate::util::seeded_normal(3, &[5, 7, 96], &dev).unwrap();
+    let bias = crate::util::seeded_normal(4, &[96], &dev).unwrap();
+    let a = bias_gelu_erf_inference(&x, &bias).unwrap();
+    let b = x.broadcast_add(&bias).unwrap().gelu_erf().unwrap();
+    assert_eq!(a.dims(), b.dims());
+    assert!(max_abs(&a, &b) < 2e-6);
+}
+
+/// Head widths of the predictor (8), DINOv2-S (64) and an odd one; batch 1 and several.
+#[test]
+fn fused_attention_matches_candle_composition() {
+    let dev = candle_core::Device::Cpu;
+    for (b, l, heads, hd) in [
+        (3, 72, 16, 8),
+        (1, 197, 6, 64),
+        (2, 5, 3, 5),
+        (2, 33, 2, 16),
+        (1, 7, 4, 8),
+    ] {
+        let qkv = crate::util::seeded_normal(5, &[b, l, 3 * heads * hd], &dev).unwrap();
+        let scale = 1.0 / (hd as f64).sqrt();
+        let a = packed_attention_inference(&qkv, heads, scale).unwrap();
+        let r = packed_attention_reference(&qkv, heads, scale).unwrap();
+        assert_eq!(a.dims(), [b, l, heads * hd]);
+        let d = max_abs(&a, &r);
+        assert!(d < 2e-5, "b {b} l {l} heads {heads} hd {hd}: {d}");
+    }
+}
+
+#[test]
+fn fused_softmax_matches_candle() {
+    let dev = candle_core::Device::Cpu;
+    for shape in [vec![2, 6, 197, 197], vec![3, 5], vec![4, 1]] {
+        let x = (crate::util::seeded_normal(8, &shape, &dev).unwrap() * 4.0).unwrap();
+        let a = softmax_last_dim_inference(&x).unwrap();
+        let b = candle_nn::ops::softmax_last_dim(&x).unwrap();
+        assert!(max_abs(&a, &b) < 1e-6, "{shape:?}");
+    }
+}
+
+#[test]
+fn fused_bias_residual_matches_candle() {
+    let dev = candle_core::Device::Cpu;
+    let x = crate::util::seeded_normal(9, &[3, 7, 40], &dev).unwrap();
+    let y = crate::util::seeded_normal(10, &[3, 7, 40], &dev).unwrap();
+    let b = crate::util::seeded_normal(11, &[40], &dev).unwrap();
+    let a = add_bias_residual_inference(&x, &y, &b).unwrap();
+    let r = (&x + y.broadcast_add(&b).unwrap()).unwrap();
+    assert_eq!(max_abs(&a, &r), 0.0);
+}
+
+#[test]
+fn fused_head_split_matches_candle() {
+    let dev = candle_core::Device::Cpu;
+    let (m, n, h, hd) = (2, 9, 3, 4);
+    let y = crate::util::seeded_normal(12, &[m, n, 3 * h * hd], &dev).unwrap();
+    let b = crate::util::seeded_normal(13, &[3 * h * hd], &dev).unwrap();
+    let got = split_heads_bias_inference(&y, &b, h).unwrap();
+    let r = y
+        .broadcast_add(&b)
+        .unwrap()
+        .reshape((m, n, 3, h, hd))
+        .unwrap()
+        .permute((2, 0, 3, 1, 4))
+        .unwrap();
+    for (i, g) in got.iter().enumerate() {
+        assert!(g.is_contiguous());
+        assert_eq!(max_abs(g, &r.get(i).unwrap().contiguous().unwrap()), 0.0);
+    }
+}
+
+#[test]
+fn matmul_wt_is_a_bias_free_linear() {
+    let dev = candle_core::Device::Cpu;
+    let x = crate::util::seeded_normal(6, &[2, 3, 16], &dev).unwrap();
+    let w = crate::util::seeded_normal(7, &[24, 16], &dev).unwrap();
+    let a = matmul_wt(&x, &w).unwrap();
+    let c = matmul_wt_inference(&x, &w).unwrap();
+    let b = candle_nn::Linear::new(w, None).forward(&x).unwrap();
+    assert!(max_abs(&a, &b) < 1e-6);
+    assert_eq!(c.dims(), b.dims());
+    assert!(max_abs(&c, &b) < 1e-6);
+}
+
+#[test]
+fn packed_weights_are_kept_only_for_weights_that_cannot_change() {
+    let dev = candle_core::Device::Cpu;
+    let x = crate::util::seeded_normal(8, &[2, 9, 40], &dev).unwrap();
+    let w = crate::util::seeded_normal(9, &[70, 40], &dev).unwrap();
+    let w2 = crate::util::seeded_normal(10, &[70, 40], &dev).unwrap();
+    let b = crate::util::seeded_normal(11, &[70], &dev).unwrap();
+    let reference = |w: &Tensor| {
+        candle_nn::Linear::new(w.clone(), Some(b.clone()))
+            .forward(&x)
+            .unwrap()
+    };
+    let run = |lin: &candle_nn::Linear, pack: &WeightPack| {
+        packed_linear_inference(&x, lin, Some(pack), After::Nothing).unwrap()
+    };
+    // a plain tensor: packed on the first call, the copy used on the next
+    let pack = WeightPack::default();
+    let lin = candle_nn::Linear::new(w.clone(), Some(b.clone()));
+    assert!(max_abs(&run(&lin, &pack), &reference(&w)) < 1e-5);
+    assert!(max_abs(&run(&lin, &pack), &reference(&w)) < 1e-5);
+    let packed = format!("{pack:?}");
+    if use_small_gemm() {
+        assert_eq!(packed, "WeightPack(packed)");
+    }
+    // the same pack given another weight does not serve the old copy
+    let other = candle_nn::Linear::new(w2.clone(), Some(b.clone()));
+    assert!(max_abs(&run(&other, &pack), &reference(&w2)) < 1e-5);
+    // a Var (a model being fine-tuned) is never cached: an update shows at once
+    let var = candle_core::Var::from_tensor(&w).unwrap();
+    let pack = WeightPack::default();
+    let lin = candle_nn::Linear::new(var.as_tensor().clone(), Some(b.clone()));
+    assert!(max_abs(&run(&lin, &pack), &reference(&w)) < 1e-5);
+    var.set(&w2).unwrap();
+    assert!(max_abs(&run(&lin, &pack), &reference(&w2)) < 1e-5);
+    assert_eq!(format!("{pack:?}"), "WeightPack(not packed)");
+}
+
+/// The fused attention half of the predictor's block against the unfused ops (the
+/// in-projection, the attention op, the out-projection with the residual) and candle's own
+/// ops: bit-equal from 8 samples up (every head in one task), within f32 rounding below
+/// (the out-projection sums its two head groups apart), and the same on 1 and 3 threads.
+#[test]
+fn fused_attention_block_matches_the_unfused_ops() {
+    let dev = candle_core::Device::Cpu;
+    let (l, d, heads) = (72, 128, 16);
+    let scale = 1.0 / ((d / heads) as f64).sqrt();
+    let lin = |seed: u64, n: usize| {
+        let w = (crate::util::seeded_normal(seed, &[n, d], &dev).unwrap() * 0.1).unwrap();
+        let b = crate::util::seeded_normal(seed + 1, &[n], &dev).unwrap();
+        candle_nn::Linear::new(w, Some(b))
+    };
+    let (inp, outp) = (lin(20, 3 * d), lin(22, d));
+    let packs = [WeightPack::default(), WeightPack::default()];
+    for b in [1, 3, 8] {
+        let x = crate::util::seeded_normal(30 + b as u64, &[b, l, d], &dev).unwrap();
+        let qkv = packed_linear_inference(&x, &inp, None, After::Nothing).unwrap();
+        let o = packed_attention_inference(&qkv, heads, scale).unwrap();
+        let unfused = packed_linear_inference(&o, &outp, None, After::Residual(&x)).unwrap();
+        let o = packed_attention_reference(&inp.forward(&x).unwrap(), heads, scale).unwrap();
+        let candle = (&x + outp.forward(&o).unwrap()).unwrap();
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let [p0, p1] = &packs;
+            pool.install(|| {
+                residual_attention_inference(&x, &inp, &outp, heads, scale, [p0, p1]).unwrap()
+            })
+        };
+        let fused = run(1);
+        assert!(
+            max_abs(&fused, &candle) < 2e-5,
+            "b {b}: {}",
+            max_abs(&fused, &candle)
+        );
+        if b >= 8 && use_small_gemm() {
+            assert_eq!(max_abs(&fused, &unfused), 0.0, "b {b}");
+        } else {
+            assert!(max_abs(&fused, &unfused) < 1e-5, "b {b}");
+        }
+        assert_eq!(max_abs(&fused, &run(3)), 0.0, "b {b}: thread count");
+    }
+}
+
+/// The fused MLP half against candle's LayerNorm, Linear and erf GELU.
+#[test]
+fn fused_mlp_block_matches_candle() {
+    let dev = candle_core::Device::Cpu;
+    let (d, hidden) = (64, 520);
+    let x = crate::util::seeded_normal(40, &[3, 50, d], &dev).unwrap();
+    let (nw, nb) = (
+        crate::util::seeded_normal(41, &[d], &dev).unwrap(),
+        crate::util::seeded_normal(42, &[d], &dev).unwrap(),
+    );
+    let lin = |seed: u64, n: usize, k: usize| {
+        let w = (crate::util::seeded_normal(seed, &[n, k], &dev).unwrap() * 0.1).unwrap();
+        let b = crate::util::seeded_normal(seed + 1, &[n], &dev).unwrap();
+        candle_nn::Linear::new(w, Some(b))
+    };
+    let (fc1, fc2) = (lin(43, hidden, d), lin(45, d, hidden));
+    let packs = [WeightPack::default(), WeightPack::default()];
+    let norm = (&nw, &nb, 1e-5);
+    let fused = residual_mlp_inference(&x, norm, &fc1, &fc2, [&packs[0], &packs[1]]).unwrap();
+    let h = fc1
+        .forward(&candle_nn::ops::layer_norm(&x, &nw, &nb, 1e-5).unwrap())
+        .unwrap()
+        .gelu_erf()
+        .unwrap();
+    let want = (&x + fc2.forward(&h).unwrap()).unwrap();
+    assert!(max_abs(&fused, &want) < 2e-5, "{}", max_abs(&fused, &want));
+}
+
+/// The wide-head attention (DINOv2's head width 64, and 80 for a partial panel of v)
+/// against candle's ops, with sequence lengths off the 64-key panels.
+#[test]
+fn wide_head_attention_matches_candle() {
+    let dev = candle_core::Device::Cpu;
+    for &(b, l, heads, hd) in &[(2, 70, 3, 64), (1, 257, 6, 64), (3, 9, 2, 80)] {
+        let d = heads * hd;
+        let y = crate::util::seeded_normal(50 + l as u64, &[b, l, 3 * d], &dev).unwrap();
+        let bias = crate::util::seeded_normal(51, &[3 * d], &dev).unwrap();
+        let got = wide_head_attention_inference(&y, &bias, heads).unwrap();
+        let t = y
+            .broadcast_add(&bias)
+            .unwrap()
+            .reshape((b, l, 3, heads, hd))
+            .unwrap()
+            .permute((2, 0, 3, 1, 4))
+            .unwrap()
+            .contiguous()
+            .unwrap();
+        let (q, k, v) = (t.get(0).unwrap(), t.get(1).unwrap(), t.get(2).unwrap());
+        let att =
+            candle_nn::ops::softmax_last_dim(&q.matmul(&k.t().unwrap()).unwrap()).unwrap();
+        let want = att
+            .matmul(&v)
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .reshape((b, l, d))
+            .unwrap();
+        assert!(
+            max_abs(&got, &want) < 2e-5,
+            "{b}×{l}×{heads}×{hd}: {}",
+            max_abs(&got, &want)
+        );
+    }
+}

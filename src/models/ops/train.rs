@@ -1,0 +1,573 @@
+//! The training ops **with their own backward** for the predictor's training forward
+//! (fine-tuning): candle custom ops around the kernels of `ljepa_kernels::train`.
+//!
+//! The differentiable predictor built from candle's primitive ops spends most of a training step
+//! outside GEMM (`perf` on a batch-16 v6e step: element-wise binary ops 19 %, strided copies and
+//! reductions 9 %, zero-filled gradient buffers 4 %, scalar `expf`/`erff` 7 %, page faults; GEMM
+//! 13 %): every op of the composition is a graph node with a fresh output, a zero-initialised
+//! gradient and its own backward sweep. Three groups of ops carry almost all of it, and each
+//! becomes one candle custom op whose backward is one more fused kernel:
+//!
+//! * `attention`: packed qkv [B,L,3D] → merged heads [B,L,D], softmax and attention dropout
+//!   inside. The backward recomputes the probabilities (L = 72 at full size: cheaper than
+//!   keeping [B,H,L,L] alive) and uses δᵢ = dOᵢ·Oᵢ for the softmax's row term (FlashAttention's
+//!   identity, which holds with dropout because O is the output after it).
+//! * `layer_norm`: LayerNorm over the last axis with weight and bias (candle's fused LN has no
+//!   backward at all; `layer_norm_slow` is seven ops).
+//! * `bias_act`: `act(x + bias) · keep/(1−p)` for an `nn.Linear` whose matmul ran as one 2-D GEMM:
+//!   the bias add, the exact GELU (or identity) and the dropout that follows it in one sweep.
+//!
+//! The kernels are generic over f32 (what runs) and f64 (the dtype of the parity tests against
+//! PyTorch, which hold these backwards to ~1e-11). Reductions over rows (the bias and LN
+//! parameter gradients) run over fixed 64-row chunks whose partial sums are added in order, so
+//! the result does not depend on the thread count: resumed runs stay bit-exact. Every kernel is
+//! also compiled with AVX-512 / AVX2 and picked at run time (see `ljepa_kernels::cpu`).
+//!
+//! CPU only; `supported` says whether a tensor can take this path, and the predictor keeps its
+//! composition of candle ops for every other device (the CUDA build).
+
+use std::sync::Arc;
+
+use candle_core::{
+    bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Device, Layout, Result, Shape,
+    Tensor, WithDType,
+};
+use ljepa_kernels::train::{self, Real};
+
+use super::{contiguous, with_values};
+
+const OP_LN: &str = "train-layer-norm";
+const OP_BA: &str = "train-bias-act";
+
+/// Whether `t` can use the fused training kernels (CPU, f32 or f64).
+pub fn supported(t: &Tensor) -> bool {
+    t.device().is_cpu() && matches!(t.dtype(), DType::F32 | DType::F64)
+}
+
+// ------------------------------------------------------------------------------------------------
+// Attention
+
+struct Attention {
+    heads: usize,
+    scale: f64,
+    /// Dropout keep masks [B, H, L, L] (1 = keep), or None.
+    keep: Option<Arc<Vec<u8>>>,
+    /// 1/(1−p), applied to kept entries.
+    drop_scale: f64,
+}
+
+impl Attention {
+    fn dims(&self, shape: &Shape) -> Result<(usize, usize, usize)> {
+        let (b, l, d3) = shape.dims3()?;
+        let d = d3 / 3;
+        if d3 % 3 != 0 || d % self.heads != 0 {
+            bail!(
+                "train-attention: width {d3} is not 3 × {} heads × head_dim",
+                self.heads
+            );
+        }
+        if let Some(k) = &self.keep {
+            if k.len() != b * self.heads * l * l {
+                bail!(
+                    "train-attention: dropout mask of {} values, expected [{b},{},{l},{l}]",
+                    k.len(),
+                    self.heads
+                );
+            }
+        }
+        Ok((b, l, d))
+    }
+
+    fn fwd<T: Real>(&self, x: &[T], b: usize, l: usize, d: usize) -> Vec<T> {
+        let keep = self.keep.as_deref().map(|k| k.as_slice());
+        train::attention_forward(x, keep, (b, l, d), self.heads, self.scale, self.drop_scale)
+    }
+
+    fn bwd_typed<T: Real + WithDType>(&self, x: &Tensor, out: &Tensor, g: &Tensor) -> Result<Tensor> {
+        let (b, l, d) = self.dims(x.shape())?;
+        let keep = self.keep.as_deref().map(|k| k.as_slice());
+        let op = "train-attention";
+        let dx = with_values::<T, _>(op, x, |xs| {
+            with_values::<T, _>(op, out, |os| {
+                with_values::<T, _>(op, g, |gs| {
+                    let (s, ds) = (self.scale, self.drop_scale);
+                    Ok(train::attention_backward(xs, os, gs, keep, (b, l, d), self.heads, s, ds))
+                })
+            })
+        })?;
+        Tensor::from_vec(dx, (b, l, 3 * d), &Device::Cpu)
+    }
+}
+
+impl CustomOp1 for Attention {
+    fn name(&self) -> &'static str {
+        "train-attention"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, lay: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, l, d) = self.dims(lay.shape())?;
+        let out = match s {
+            CpuStorage::F32(v) => CpuStorage::F32(self.fwd(contiguous(self.name(), v, lay)?, b, l, d)),
+            CpuStorage::F64(v) => CpuStorage::F64(self.fwd(contiguous(self.name(), v, lay)?, b, l, d)),
+            _ => bail!("train-attention: f32 or f64 only"),
+        };
+        Ok((out, Shape::from((b, l, d))))
+    }
+
+    fn bwd(&self, arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(match arg.dtype() {
+            DType::F32 => self.bwd_typed::<f32>(arg, res, grad)?,
+            DType::F64 => self.bwd_typed::<f64>(arg, res, grad)?,
+            dt => bail!("train-attention: no backward for {dt:?}"),
+        }))
+    }
+}
+
+/// Multi-head self-attention over a packed `qkv` [B,L,3D] (q | k | v row blocks, heads
+/// contiguous column chunks, as torch's MultiheadAttention packs them): softmax(q·scale·kᵀ),
+/// then dropout with the given keep masks [B,H,L,L] scaled by `drop_scale`, then ·v, heads
+/// merged to [B,L,D]. Differentiable with respect to `qkv`.
+pub fn attention(
+    qkv: &Tensor,
+    heads: usize,
+    scale: f64,
+    keep: Option<Vec<u8>>,
+    drop_scale: f64,
+) -> Result<Tensor> {
+    qkv.contiguous()?.apply_op1(Attention {
+        heads,
+        scale,
+        keep: keep.map(Arc::new),
+        drop_scale,
+    })
+}
+
+// ------------------------------------------------------------------------------------------------
+// LayerNorm
+
+struct LayerNormOp {
+    eps: f64,
+}
+
+impl LayerNormOp {
+    fn fwd<T: Real>(&self, x: &[T], w: &[T], b: &[T]) -> Vec<T> {
+        train::layer_norm_forward(x, w, b, self.eps)
+    }
+
+    fn bwd_typed<T: Real + WithDType>(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let d = w.elem_count();
+        let op = "train-layer-norm";
+        let (dx, dw, db) = with_values::<T, _>(op, x, |xs| {
+            with_values::<T, _>(op, w, |ws| {
+                with_values::<T, _>(op, g, |gs| Ok(train::layer_norm_backward(xs, ws, gs, self.eps)))
+            })
+        })?;
+        Ok((
+            Tensor::from_vec(dx, x.shape(), &Device::Cpu)?,
+            Tensor::from_vec(dw, d, &Device::Cpu)?,
+            Tensor::from_vec(db, d, &Device::Cpu)?,
+        ))
+    }
+}
+
+impl CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "train-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = l2.shape().elem_count();
+        if l1.shape().dims().last() != Some(&d) || l3.shape().elem_count() != d {
+            bail!(
+                "train-layer-norm: input {:?}, weight {:?}, bias {:?}",
+                l1.shape(),
+                l2.shape(),
+                l3.shape()
+            );
+        }
+        let out = match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => CpuStorage::F32(
+                self.fwd(contiguous(OP_LN, x, l1)?, contiguous(OP_LN, w, l2)?, contiguous(OP_LN, b, l3)?),
+            ),
+            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => CpuStorage::F64(
+                self.fwd(contiguous(OP_LN, x, l1)?, contiguous(OP_LN, w, l2)?, contiguous(OP_LN, b, l3)?),
+            ),
+            _ => bail!("train-layer-norm: f32 or f64 only, all three the same dtype"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, db) = match x.dtype() {
+            DType::F32 => self.bwd_typed::<f32>(x, w, grad)?,
+            DType::F64 => self.bwd_typed::<f64>(x, w, grad)?,
+            dt => bail!("train-layer-norm: no backward for {dt:?}"),
+        };
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+/// `nn.LayerNorm` over the last axis (biased variance, eps inside the root), differentiable in
+/// the input, the weight and the bias.
+pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(
+        &weight.contiguous()?,
+        &bias.contiguous()?,
+        LayerNormOp { eps },
+    )
+}
+
+// ------------------------------------------------------------------------------------------------
+// Bias + activation + dropout
+
+struct BiasAct {
+    gelu: bool,
+    /// Dropout keep masks, one per element of the input (1 = keep), or None.
+    keep: Option<Arc<Vec<u8>>>,
+    drop_scale: f64,
+}
+
+impl BiasAct {
+    fn check(&self, x: &Shape, bias: &Shape) -> Result<usize> {
+        let m = bias.elem_count();
+        if x.dims().last() != Some(&m) {
+            bail!("train-bias-act: input {x:?} does not end in the bias width {m}");
+        }
+        if let Some(k) = &self.keep {
+            if k.len() != x.elem_count() {
+                bail!(
+                    "train-bias-act: dropout mask of {} values for an input {x:?}",
+                    k.len()
+                );
+            }
+        }
+        Ok(m)
+    }
+
+    fn fwd<T: Real>(&self, x: &[T], bias: &[T]) -> Vec<T> {
+        let keep = self.keep.as_deref().map(|k| k.as_slice());
+        train::bias_act_forward(x, bias, keep, self.gelu, self.drop_scale)
+    }
+
+    fn bwd_typed<T: Real + WithDType>(
+        &self,
+        x: &Tensor,
+        bias: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let m = self.check(x.shape(), bias.shape())?;
+        let keep = self.keep.as_deref().map(|k| k.as_slice());
+        let op = "train-bias-act";
+        let (dx, db) = with_values::<T, _>(op, x, |xs| {
+            with_values::<T, _>(op, bias, |bs| {
+                with_values::<T, _>(op, g, |gs| {
+                    Ok(train::bias_act_backward(xs, bs, keep, gs, self.gelu, self.drop_scale))
+                })
+            })
+        })?;
+        Ok((
+            Tensor::from_vec(dx, x.shape(), &Device::Cpu)?,
+            Tensor::from_vec(db, m, &Device::Cpu)?,
+        ))
+    }
+}
+
+impl CustomOp2 for BiasAct {
+    fn name(&self) -> &'static str {
+        "train-bias-act"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.check(l1.shape(), l2.shape())?;
+        let out = match (s1, s2) {
+            (CpuStorage::F32(x), CpuStorage::F32(b)) => {
+                CpuStorage::F32(self.fwd(contiguous(OP_BA, x, l1)?, contiguous(OP_BA, b, l2)?))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(b)) => {
+                CpuStorage::F64(self.fwd(contiguous(OP_BA, x, l1)?, contiguous(OP_BA, b, l2)?))
+            }
+            _ => bail!("train-bias-act: f32 or f64 only, both the same dtype"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, db) = match x.dtype() {
+            DType::F32 => self.bwd_typed::<f32>(x, bias, grad)?,
+            DType::F64 => self.bwd_typed::<f64>(x, bias, grad)?,
+            dt => bail!("train-bias-act: no backward for {dt:?}"),
+        };
+        Ok((Some(dx), Some(db)))
+    }
+}
+
+/// `act(x + bias)`, then dropout with one keep value per element (`keep`, scaled by
+/// `drop_scale`), over the last axis of `x` [.., M] with `bias` [M]; `gelu` picks the exact
+/// (erf) GELU, otherwise the identity. Differentiable in `x` and `bias`.
+pub fn bias_act(
+    x: &Tensor,
+    bias: &Tensor,
+    gelu: bool,
+    keep: Option<Vec<u8>>,
+    drop_scale: f64,
+) -> Result<Tensor> {
+    x.contiguous()?.apply_op2(
+        &bias.contiguous()?,
+        BiasAct {
+            gelu,
+            keep: keep.map(Arc::new),
+            drop_scale,
+        },
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Var;
+
+    fn randn(seed: u64, shape: &[usize], dtype: DType) -> Tensor {
+        crate::util::seeded_normal(seed, shape, &Device::Cpu)
+            .unwrap()
+            .to_dtype(dtype)
+            .unwrap()
+    }
+
+    fn keep_mask(seed: u64, n: usize) -> Vec<u8> {
+        use rand::{Rng, SeedableRng};
+        let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..n).map(|_| (r.random::<f64>() >= 0.3) as u8).collect()
+    }
+
+    fn rel(a: &Tensor, b: &Tensor) -> f64 {
+        let a = a.to_dtype(DType::F64).unwrap().flatten_all().unwrap();
+        let b = b.to_dtype(DType::F64).unwrap().flatten_all().unwrap();
+        let n = (&a - &b).unwrap().sqr().unwrap().sum_all().unwrap();
+        let d = b.sqr().unwrap().sum_all().unwrap();
+        (n.to_scalar::<f64>().unwrap() / d.to_scalar::<f64>().unwrap().max(1e-300)).sqrt()
+    }
+
+    /// The composition of candle ops that each fused op replaces (the predictor's reference path).
+    fn attention_reference(
+        qkv: &Tensor,
+        heads: usize,
+        scale: f64,
+        keep: Option<&[u8]>,
+        ds: f64,
+    ) -> Tensor {
+        let (b, l, d3) = qkv.dims3().unwrap();
+        let d = d3 / 3;
+        let hd = d / heads;
+        let split = |i: usize| {
+            qkv.narrow(2, i * d, d)
+                .unwrap()
+                .reshape((b, l, heads, hd))
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .contiguous()
+                .unwrap()
+        };
+        let q = (split(0) * scale).unwrap();
+        let mut att =
+            candle_nn::ops::softmax(&q.matmul(&split(1).t().unwrap()).unwrap(), 3).unwrap();
+        if let Some(k) = keep {
+            let m = Tensor::from_vec(k.to_vec(), (b, heads, l, l), &Device::Cpu)
+                .unwrap()
+                .to_dtype(qkv.dtype())
+                .unwrap()
+                .affine(ds, 0.0)
+                .unwrap();
+            att = (att * m).unwrap();
+        }
+        att.matmul(&split(2))
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .reshape((b, l, d))
+            .unwrap()
+    }
+
+    /// Forward values and the gradients of a random linear functional Σ r∘y, fused vs reference.
+    fn compare(
+        inputs: &[Tensor],
+        fused: impl Fn(&[Tensor]) -> Tensor,
+        reference: impl Fn(&[Tensor]) -> Tensor,
+        tol: f64,
+        what: &str,
+    ) {
+        let vars: Vec<Var> = inputs
+            .iter()
+            .map(|t| Var::from_tensor(t).unwrap())
+            .collect();
+        let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+        let yf = fused(&ts);
+        let yr = reference(&ts);
+        assert_eq!(yf.dims(), yr.dims(), "{what}");
+        let e = rel(&yf, &yr);
+        assert!(e <= tol, "{what}: forward relative error {e:e}");
+        let r = randn(99, yf.dims(), yf.dtype());
+        let gf = (&yf * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let gr = (&yr * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        for (i, v) in vars.iter().enumerate() {
+            let (a, b) = (gf.get(v).unwrap(), gr.get(v).unwrap());
+            let e = rel(a, b);
+            assert!(
+                e <= tol,
+                "{what}: gradient of input {i}: relative error {e:e}"
+            );
+        }
+    }
+
+    #[test]
+    fn fused_attention_forward_and_backward_match_the_composition() {
+        for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 2e-5)] {
+            for (b, l, heads, hd, drop) in [
+                (2, 72, 16, 8, true),
+                (3, 9, 2, 5, false),
+                (1, 13, 3, 4, true),
+            ] {
+                let qkv = randn(1, &[b, l, 3 * heads * hd], dtype);
+                let scale = 1.0 / (hd as f64).sqrt();
+                let keep = drop.then(|| keep_mask(2, b * heads * l * l));
+                let k2 = keep.clone();
+                compare(
+                    &[qkv],
+                    |t| attention(&t[0], heads, scale, k2.clone(), 1.0 / 0.7).unwrap(),
+                    |t| attention_reference(&t[0], heads, scale, keep.as_deref(), 1.0 / 0.7),
+                    tol,
+                    &format!("attention {dtype:?} b{b} l{l} h{heads}x{hd} dropout {drop}"),
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn fused_layer_norm_matches_layer_norm_slow() {
+        for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 1e-5)] {
+            for shape in [vec![4, 70, 128], vec![3, 5], vec![130, 17]] {
+                let d = *shape.last().unwrap();
+                let x = (randn(3, &shape, dtype) * 2.0)
+                    .unwrap()
+                    .affine(1.0, 0.5)
+                    .unwrap();
+                let w = randn(4, &[d], dtype);
+                let b = randn(5, &[d], dtype);
+                compare(
+                    &[x, w, b],
+                    |t| layer_norm(&t[0], &t[1], &t[2], 1e-5).unwrap(),
+                    |t| candle_nn::ops::layer_norm_slow(&t[0], &t[1], &t[2], 1e-5).unwrap(),
+                    tol,
+                    &format!("layer norm {dtype:?} {shape:?}"),
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn fused_bias_gelu_dropout_matches_the_composition() {
+        for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 2e-6)] {
+            for (shape, gelu, drop) in [
+                (vec![2, 70, 96], true, true),
+                (vec![2, 70, 96], false, true),
+                (vec![130, 7], true, false),
+                (vec![5, 3], false, false),
+            ] {
+                let m = *shape.last().unwrap();
+                let n: usize = shape.iter().product();
+                let x = (randn(6, &shape, dtype) * 2.0).unwrap();
+                let bias = randn(7, &[m], dtype);
+                let keep = drop.then(|| keep_mask(8, n));
+                let k2 = keep.clone();
+                let shape2 = shape.clone();
+                compare(
+                    &[x, bias],
+                    |t| bias_act(&t[0], &t[1], gelu, k2.clone(), 1.0 / 0.7).unwrap(),
+                    |t| {
+                        let z = t[0].broadcast_add(&t[1]).unwrap();
+                        let y = if gelu {
+                            crate::models::cjepa::gelu(&z).unwrap()
+                        } else {
+                            z
+                        };
+                        match &keep {
+                            Some(k) => {
+                                let m =
+                                    Tensor::from_vec(k.clone(), shape2.as_slice(), &Device::Cpu)
+                                        .unwrap()
+                                        .to_dtype(dtype)
+                                        .unwrap()
+                                        .affine(1.0 / 0.7, 0.0)
+                                        .unwrap();
+                                (y * m).unwrap()
+                            }
+                            None => y,
+                        }
+                    },
+                    tol,
+                    &format!("bias act {dtype:?} {shape:?} gelu {gelu} dropout {drop}"),
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn row_reductions_do_not_depend_on_the_thread_count() {
+        let x = randn(9, &[300, 128], DType::F32);
+        let w = randn(10, &[128], DType::F32);
+        let b = randn(11, &[128], DType::F32);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let (xv, wv, bv) = (
+                    Var::from_tensor(&x).unwrap(),
+                    Var::from_tensor(&w).unwrap(),
+                    Var::from_tensor(&b).unwrap(),
+                );
+                let y = layer_norm(xv.as_tensor(), wv.as_tensor(), bv.as_tensor(), 1e-5).unwrap();
+                let y = bias_act(&y, bv.as_tensor(), true, None, 1.0).unwrap();
+                let g = y.sum_all().unwrap().backward().unwrap();
+                [&wv, &bv]
+                    .iter()
+                    .map(|v| g.get(v).unwrap().to_vec1::<f32>().unwrap())
+                    .collect::<Vec<_>>()
+            })
+        };
+        assert_eq!(run(1), run(3));
+    }
+}
