@@ -1,14 +1,20 @@
 //! The C-JEPA masked slot predictor with its action and proprio encoders, as the public code runs
-//! it (shared/spec/cjepa.md §1), plus the LIBERO-JEPA options of PROTOCOL §1.2.
+//! it (docs/cjepa.md §1), plus the LIBERO-JEPA options of docs/protocol.md §1.2.
 //!
 //! Tokens per frame are `[obj_0 .. obj_{N-1}, proprio?, action?]` (C-JEPA order). The predictor
 //! works on the flattened grid of T·S tokens (index t·S + s) with a time-only positional table,
 //! queries built as `mask_token + PE[t] + id_projector(x[0, s])`, and a transformer whose attention
 //! has no pre-norm. Parameter paths mirror the PyTorch module names.
 //!
-//! Everything here is differentiable in candle (own LayerNorm through `layer_norm_slow`,
-//! `softmax(x, D::Minus1)`, erf GELU), so the fine-tuning code runs the same forward as inference.
-//! Randomness (dropout keep masks, random mask selection) comes from the caller's seeded streams.
+//! Every module has two paths: `forward`, differentiable (on CPU the fused training ops of
+//! `ops::train` with their own backward; elsewhere candle's primitive ops: `layer_norm_slow`,
+//! `softmax(x, D::Minus1)`, erf GELU), which the fine-tuning code runs; and `forward_inference`,
+//! the fused f32 inference kernels without a backward. Randomness (dropout keep masks, random mask
+//! selection) comes from the caller's seeded streams.
+//!
+//! Over ~600 lines because the configuration, the dropout sources, the layers, the predictor and
+//! the whole model (with its file loading) are one model's parts that change together; the
+//! kernels they run are in `ops` and `ljepa_kernels`.
 
 use std::collections::VecDeque;
 use std::path::Path;
@@ -223,7 +229,7 @@ impl CjepaConfig {
 
 /// `numpy.random.RandomState(42).permutation(n)` for n = 1..=12. C-JEPA draws its masked slots as
 /// `choice(n, k, replace=False)` from a fresh RandomState(42), which is this permutation's first k
-/// entries (cjepa.md §1.4), so the lists are hard-coded rather than reimplementing MT19937.
+/// entries (docs/cjepa.md §1.4), so the lists are hard-coded rather than reimplementing MT19937.
 const NUMPY_SEED42_PERMUTATIONS: [&[usize]; 12] = [
     &[0],
     &[1, 0],
@@ -663,7 +669,7 @@ impl Predictor {
         linear_train(&h, &self.to_out, false, None, 0.0)?.reshape((b, t, s, d))
     }
 
-    /// Inference (cjepa.md §1.5): no masking, dropout off. `x` [B,T',S,D] with 1 ≤ T' ≤ T_h; a
+    /// Inference (docs/cjepa.md §1.5): no masking, dropout off. `x` [B,T',S,D] with 1 ≤ T' ≤ T_h; a
     /// shorter history uses the *last* T'+T_p rows of the time table, so its newest frame sits at
     /// row T_h-1 as in training. Returns the T_p predicted frames [B,T_p,S,D] (all tokens).
     pub fn forward_inference(
@@ -688,7 +694,7 @@ impl Predictor {
         Ok(out.narrow(1, th, self.cfg.num_preds)?)
     }
 
-    /// Training forward (cjepa.md §1.4) over the full T_h history [B,T_h,S,D]: the `masked`
+    /// Training forward (docs/cjepa.md §1.4) over the full T_h history [B,T_h,S,D]: the `masked`
     /// object slots are queries at t = 1..T_h-1, all future tokens are queries (FAC: except the
     /// actions). `dropout` None = eval numerics. Returns the full grid [B,T_h+T_p,S,D]; slice
     /// [:, :T_h] for the history loss and [:, T_h:] for the future.
