@@ -788,9 +788,7 @@ impl Module for ActionEncoder {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match self {
             Self::Linear(l) => l.forward(x),
-            Self::Mlp { fc1, ln, fc2 } => {
-                fc2.forward(&gelu(&ln.forward(&fc1.forward(x)?)?)?)
-            }
+            Self::Mlp { fc1, ln, fc2 } => fc2.forward(&gelu(&ln.forward(&fc1.forward(x)?)?)?),
         }
     }
 }

@@ -190,7 +190,9 @@ impl Dinov2 {
                             .num_threads(1)
                             .build()
                             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-                        pool.install(|| self.forward_inference_batch(&frames.narrow(0, start, len)?))
+                        pool.install(|| {
+                            self.forward_inference_batch(&frames.narrow(0, start, len)?)
+                        })
                     })
                 })
                 .collect();

@@ -232,10 +232,15 @@ impl VideoSaurBlock {
 
     /// `memory` is used as it is: the block does not normalise it (docs/videosaur.md §3.6).
     pub fn forward_inference(&self, x: &Tensor, memory: Option<&Tensor>) -> Result<Tensor> {
-        let x = (x + self.self_attn.forward_inference(&self.norm1.forward_inference(x)?, memory)?)?;
-        let h = self
-            .linear2
-            .forward(&self.linear1.forward(&self.norm2.forward_inference(&x)?)?.relu()?)?;
+        let x = (x + self
+            .self_attn
+            .forward_inference(&self.norm1.forward_inference(x)?, memory)?)?;
+        let h = self.linear2.forward(
+            &self
+                .linear1
+                .forward(&self.norm2.forward_inference(&x)?)?
+                .relu()?,
+        )?;
         x + h
     }
 }
@@ -572,9 +577,11 @@ impl VideoSaur {
             } else {
                 self.cfg.n_iters
             };
-            let (s_t, m_t) =
-                self.corrector
-                    .forward_inference(&s, &features.get_on_dim(1, i)?.contiguous()?, iters)?;
+            let (s_t, m_t) = self.corrector.forward_inference(
+                &s,
+                &features.get_on_dim(1, i)?.contiguous()?,
+                iters,
+            )?;
             let p_t = self.predictor.forward_inference(&s_t, None)?;
             states.push(s_t);
             masks.push(m_t);

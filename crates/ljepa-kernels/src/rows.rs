@@ -97,7 +97,6 @@ fn bias_gelu_rows_generic(o: &mut [f32], i: &[f32], bias: &[f32]) {
 }
 simd_dispatch!(bias_gelu_rows => bias_gelu_rows_generic(o: &mut [f32], i: &[f32], bias: &[f32]));
 
-
 /// Row softmax: max and sum with eight accumulators (vectorised reductions), `exp_f32`.
 #[inline(always)]
 fn softmax_rows_generic(o: &mut [f32], i: &[f32], n: usize) {
@@ -133,7 +132,6 @@ fn softmax_rows_generic(o: &mut [f32], i: &[f32], n: usize) {
 }
 simd_dispatch!(pub(crate) softmax_rows => softmax_rows_generic(o: &mut [f32], i: &[f32], n: usize));
 
-
 #[inline(always)]
 fn add_bias_residual_rows_generic(o: &mut [f32], x: &[f32], y: &[f32], b: &[f32]) {
     let n = b.len();
@@ -148,7 +146,6 @@ fn add_bias_residual_rows_generic(o: &mut [f32], x: &[f32], y: &[f32], b: &[f32]
     }
 }
 simd_dispatch!(add_bias_residual_rows => add_bias_residual_rows_generic(o: &mut [f32], x: &[f32], y: &[f32], b: &[f32]));
-
 
 /// A LayerNorm's affine parameters [D] and eps, for [`layer_norm_rows`] and the fused MLP (`gemm::residual_mlp`).
 #[derive(Clone, Copy)]

@@ -289,6 +289,11 @@ pub fn wide_head_attention_inference(y: &Tensor, bias: &Tensor, heads: usize) ->
 
 /// `nn.LayerNorm` over the last axis through candle's fused kernel: fast, but it passes no
 /// gradient (docs/candle.md §0.1), so only frozen, inference-only modules use it.
-pub fn layer_norm_inference(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+pub fn layer_norm_inference(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    eps: f64,
+) -> Result<Tensor> {
     candle_nn::ops::layer_norm(&x.contiguous()?, weight, bias, eps as f32)
 }

@@ -9,8 +9,8 @@ use ljepa_kernels::gemm::{self, Epilogue, Weights};
 use ljepa_kernels::rows::RowNorm;
 
 use super::inference::{
-    add_bias_residual_inference, bias_gelu_erf_inference, gelu_erf_inference,
-    layer_norm_inference, packed_attention_inference,
+    add_bias_residual_inference, bias_gelu_erf_inference, gelu_erf_inference, layer_norm_inference,
+    packed_attention_inference,
 };
 use super::{cpu_values, storage_values, use_small_gemm};
 
@@ -90,9 +90,7 @@ pub enum After<'a> {
 /// never reads a stale one.
 #[derive(Clone, Default)]
 pub struct WeightPack(
-    std::sync::Arc<
-        std::sync::OnceLock<Option<(candle_core::TensorId, gemm::PackedWeight)>>,
-    >,
+    std::sync::Arc<std::sync::OnceLock<Option<(candle_core::TensorId, gemm::PackedWeight)>>>,
 );
 
 impl std::fmt::Debug for WeightPack {

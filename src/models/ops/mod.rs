@@ -24,9 +24,9 @@ pub mod train;
 mod tests;
 
 pub use inference::{
-    bias_gelu_erf_inference, gelu_erf_inference, layer_norm_inference, packed_attention_inference,
-    packed_attention_reference, softmax_last_dim_inference, split_heads_bias_inference,
-    wide_head_attention_inference, add_bias_residual_inference,
+    add_bias_residual_inference, bias_gelu_erf_inference, gelu_erf_inference, layer_norm_inference,
+    packed_attention_inference, packed_attention_reference, softmax_last_dim_inference,
+    split_heads_bias_inference, wide_head_attention_inference,
 };
 pub use linear::{
     matmul_wt, matmul_wt_inference, packed_linear_inference, residual_attention_inference,

@@ -1,7 +1,7 @@
 //! The inference ops against candle's own ops.
 
-use super::*;
 use super::use_small_gemm;
+use super::*;
 use candle_core::Tensor;
 use candle_nn::Module;
 
@@ -257,8 +257,7 @@ fn wide_head_attention_matches_candle() {
             .contiguous()
             .unwrap();
         let (q, k, v) = (t.get(0).unwrap(), t.get(1).unwrap(), t.get(2).unwrap());
-        let att =
-            candle_nn::ops::softmax_last_dim(&q.matmul(&k.t().unwrap()).unwrap()).unwrap();
+        let att = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t().unwrap()).unwrap()).unwrap();
         let want = att
             .matmul(&v)
             .unwrap()

@@ -83,7 +83,12 @@ impl Attention {
         train::attention_forward(x, keep, (b, l, d), self.heads, self.scale, self.drop_scale)
     }
 
-    fn bwd_typed<T: Real + WithDType>(&self, x: &Tensor, out: &Tensor, g: &Tensor) -> Result<Tensor> {
+    fn bwd_typed<T: Real + WithDType>(
+        &self,
+        x: &Tensor,
+        out: &Tensor,
+        g: &Tensor,
+    ) -> Result<Tensor> {
         let (b, l, d) = self.dims(x.shape())?;
         let keep = self.keep.as_deref().map(|k| k.as_slice());
         let op = "train-attention";
@@ -91,7 +96,16 @@ impl Attention {
             with_values::<T, _>(op, out, |os| {
                 with_values::<T, _>(op, g, |gs| {
                     let (s, ds) = (self.scale, self.drop_scale);
-                    Ok(train::attention_backward(xs, os, gs, keep, (b, l, d), self.heads, s, ds))
+                    Ok(train::attention_backward(
+                        xs,
+                        os,
+                        gs,
+                        keep,
+                        (b, l, d),
+                        self.heads,
+                        s,
+                        ds,
+                    ))
                 })
             })
         })?;
@@ -107,8 +121,12 @@ impl CustomOp1 for Attention {
     fn cpu_fwd(&self, s: &CpuStorage, lay: &Layout) -> Result<(CpuStorage, Shape)> {
         let (b, l, d) = self.dims(lay.shape())?;
         let out = match s {
-            CpuStorage::F32(v) => CpuStorage::F32(self.fwd(contiguous(self.name(), v, lay)?, b, l, d)),
-            CpuStorage::F64(v) => CpuStorage::F64(self.fwd(contiguous(self.name(), v, lay)?, b, l, d)),
+            CpuStorage::F32(v) => {
+                CpuStorage::F32(self.fwd(contiguous(self.name(), v, lay)?, b, l, d))
+            }
+            CpuStorage::F64(v) => {
+                CpuStorage::F64(self.fwd(contiguous(self.name(), v, lay)?, b, l, d))
+            }
             _ => bail!("train-attention: f32 or f64 only"),
         };
         Ok((out, Shape::from((b, l, d))))
@@ -164,7 +182,9 @@ impl LayerNormOp {
         let op = "train-layer-norm";
         let (dx, dw, db) = with_values::<T, _>(op, x, |xs| {
             with_values::<T, _>(op, w, |ws| {
-                with_values::<T, _>(op, g, |gs| Ok(train::layer_norm_backward(xs, ws, gs, self.eps)))
+                with_values::<T, _>(op, g, |gs| {
+                    Ok(train::layer_norm_backward(xs, ws, gs, self.eps))
+                })
             })
         })?;
         Ok((
@@ -199,12 +219,20 @@ impl CustomOp3 for LayerNormOp {
             );
         }
         let out = match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => CpuStorage::F32(
-                self.fwd(contiguous(OP_LN, x, l1)?, contiguous(OP_LN, w, l2)?, contiguous(OP_LN, b, l3)?),
-            ),
-            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => CpuStorage::F64(
-                self.fwd(contiguous(OP_LN, x, l1)?, contiguous(OP_LN, w, l2)?, contiguous(OP_LN, b, l3)?),
-            ),
+            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => {
+                CpuStorage::F32(self.fwd(
+                    contiguous(OP_LN, x, l1)?,
+                    contiguous(OP_LN, w, l2)?,
+                    contiguous(OP_LN, b, l3)?,
+                ))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => {
+                CpuStorage::F64(self.fwd(
+                    contiguous(OP_LN, x, l1)?,
+                    contiguous(OP_LN, w, l2)?,
+                    contiguous(OP_LN, b, l3)?,
+                ))
+            }
             _ => bail!("train-layer-norm: f32 or f64 only, all three the same dtype"),
         };
         Ok((out, l1.shape().clone()))
@@ -281,7 +309,14 @@ impl BiasAct {
         let (dx, db) = with_values::<T, _>(op, x, |xs| {
             with_values::<T, _>(op, bias, |bs| {
                 with_values::<T, _>(op, g, |gs| {
-                    Ok(train::bias_act_backward(xs, bs, keep, gs, self.gelu, self.drop_scale))
+                    Ok(train::bias_act_backward(
+                        xs,
+                        bs,
+                        keep,
+                        gs,
+                        self.gelu,
+                        self.drop_scale,
+                    ))
                 })
             })
         })?;

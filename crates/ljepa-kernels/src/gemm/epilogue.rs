@@ -17,7 +17,6 @@ pub enum Epilogue<'a> {
     },
 }
 
-
 /// The epilogue of row `r` of the output, columns `c0..c0 + y.len()`, applied in place.
 #[inline(always)]
 pub(crate) fn finish_row(y: &mut [f32], epilogue: Epilogue, n: usize, r: usize, c0: usize) {

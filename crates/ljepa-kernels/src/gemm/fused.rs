@@ -4,9 +4,9 @@
 
 use rayon::prelude::*;
 
-use super::{row_split, PackedWeight, SharedOut, KC, NR};
 #[cfg(target_arch = "x86_64")]
 use super::x86;
+use super::{row_split, PackedWeight, SharedOut, KC, NR};
 use crate::alloc::output_buffer;
 use crate::cpu::has_avx512;
 use crate::rows::{layer_norm_rows, RowNorm};
@@ -233,14 +233,7 @@ pub fn wide_head_attention(
         #[cfg(target_arch = "x86_64")]
         unsafe {
             let rows = &y[sample * l * 3 * d..(sample + 1) * l * 3 * d];
-            x86::wide_head(
-                rows,
-                bias,
-                l,
-                heads,
-                h,
-                dst.ptr().add(sample * l * d),
-            )
+            x86::wide_head(rows, bias, l, heads, h, dst.ptr().add(sample * l * d))
         }
     });
 }

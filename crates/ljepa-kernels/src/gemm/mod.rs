@@ -33,10 +33,10 @@ use crate::cpu::has_avx512;
 mod epilogue;
 pub mod fallback;
 mod fused;
-#[cfg(target_arch = "x86_64")]
-mod x86;
 #[cfg(test)]
 mod tests;
+#[cfg(target_arch = "x86_64")]
+mod x86;
 
 pub use epilogue::Epilogue;
 pub use fallback::gemm_crate_wt;
@@ -67,7 +67,6 @@ impl SharedOut {
         self.0
     }
 }
-
 
 /// A weight [N, K] already in the kernel's layout: every panel of 64 rows transposed to
 /// [K][64] (zero-padded past N), 64-byte aligned, panels one after another. Packing on every
@@ -117,7 +116,6 @@ impl PackedWeight {
     }
 }
 
-
 /// The weight operand of [`gemm_wt`].
 #[derive(Clone, Copy)]
 pub enum Weights<'a> {
@@ -125,7 +123,6 @@ pub enum Weights<'a> {
     Rows(&'a [f32]),
     Packed(&'a PackedWeight),
 }
-
 
 /// `out[M, N] = epilogue(x[M, K] · w[N, K]ᵀ)`, all row-major and contiguous. Panics if the CPU
 /// lacks AVX-512 (check [`has_avx512`]) or a slice is shorter than its shape.

@@ -204,4 +204,3 @@ pub(super) fn attention_bwd_sample<T: Real>(
         }
     }
 }
-

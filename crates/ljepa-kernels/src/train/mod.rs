@@ -42,7 +42,6 @@ pub const ROW_CHUNK: usize = 64;
 // ------------------------------------------------------------------------------------------------
 // The element type
 
-
 /// f32 and f64: the arithmetic the kernels need, and the kernels themselves compiled per type
 /// (each through `simd_dispatch`).
 pub trait Real:
@@ -215,7 +214,6 @@ macro_rules! impl_real {
     };
 }
 
-
 impl_real!(f32, exp_f32, erf_f32);
 impl_real!(
     f64,
@@ -263,7 +261,6 @@ fn sum<T: Real>(a: &[T]) -> T {
     }
     s
 }
-
 
 /// The element-wise sum of per-chunk partial sums (each of length `d`), added in chunk order so
 /// that the result does not depend on the thread count.

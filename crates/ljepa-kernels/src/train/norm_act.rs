@@ -76,7 +76,6 @@ pub(super) fn ln_bwd_rows<T: Real>(
     }
 }
 
-
 // Bias + activation + dropout
 
 const SQRT_2PI_INV: f64 = 0.398_942_280_401_432_7; // 1/√(2π), to f64 precision
@@ -159,4 +158,3 @@ pub(super) fn bias_act_bwd_rows<T: Real>(
         }
     }
 }
-

@@ -250,7 +250,6 @@ pub(crate) unsafe fn add_partials(
     }
 }
 
-
 thread_local! {
     /// One thread's q [L][hd], k [L][hd], logits and probabilities [L][L], a panel
     /// buffer for k, and v as the second product's panels, for `wide_head`.
@@ -340,4 +339,3 @@ pub(crate) unsafe fn wide_head(
         }
     });
 }
-

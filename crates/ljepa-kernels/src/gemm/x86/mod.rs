@@ -144,7 +144,6 @@ unsafe fn transpose16(src: *const f32, lds: usize, dst: *mut f32, ldd: usize) {
     }
 }
 
-
 /// `y = gelu_erf(y + b)` 16 lanes at a time: `math::erf_f32`'s rational form with FMAs,
 /// and its division as a reciprocal estimate refined by one Newton step (the division's
 /// latency stalled the epilogue: 4 % of a batch-1 forward). Relative error 1.1e-6 against the
@@ -202,7 +201,6 @@ unsafe fn gelu16(x: __m512) -> __m512 {
     let erf = _mm512_mul_ps(_mm512_mul_ps(t, p), r);
     _mm512_mul_ps(_mm512_mul_ps(c(0.5), x), _mm512_add_ps(c(1.0), erf))
 }
-
 
 /// `len` values of `buf` (grown as needed) starting on a 64-byte boundary: the kernel's
 /// panel loads are aligned, and an unaligned panel would split every vector load over two
