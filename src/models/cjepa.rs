@@ -19,7 +19,7 @@
 use std::collections::VecDeque;
 use std::path::Path;
 
-use anyhow::{bail, ensure, Context};
+use anyhow::Context;
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{Linear, Module, VarBuilder};
 use rand::{Rng, RngCore, SeedableRng};
@@ -27,6 +27,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
+use super::{bail, ensure};
 use super::ops::train;
 use super::ops::{matmul_wt, residual_attention_inference, residual_mlp_inference, WeightPack};
 use crate::checkpoint::{kind, LjepaFile};
@@ -137,7 +138,7 @@ impl CjepaConfig {
         v
     }
 
-    pub fn validate(&self) -> anyhow::Result<()> {
+    pub fn validate(&self) -> Result<()> {
         let d = self.slot_dim;
         ensure!(
             self.num_slots > 0 && d > 0,
@@ -676,7 +677,7 @@ impl Predictor {
         &self,
         x: &Tensor,
         future_action: Option<&Tensor>,
-    ) -> anyhow::Result<Tensor> {
+    ) -> Result<Tensor> {
         let th = self.check_tokens(x, future_action)?;
         // The fused inference kernels are f32 (on CPU; elsewhere they fall back to candle's ops):
         // F64, the parity-check dtype, keeps the differentiable path.
@@ -704,7 +705,7 @@ impl Predictor {
         masked: &[usize],
         future_action: Option<&Tensor>,
         dropout: Option<&mut dyn DropoutSource>,
-    ) -> anyhow::Result<Tensor> {
+    ) -> Result<Tensor> {
         let th = self.check_tokens(x, future_action)?;
         ensure!(
             th == self.cfg.history,
@@ -721,7 +722,7 @@ impl Predictor {
         Ok(self.grid(x, 0, masked, future_action, dropout)?)
     }
 
-    fn check_tokens(&self, x: &Tensor, future_action: Option<&Tensor>) -> anyhow::Result<usize> {
+    fn check_tokens(&self, x: &Tensor, future_action: Option<&Tensor>) -> Result<usize> {
         let c = &self.cfg;
         let dims = x.dims();
         ensure!(
@@ -810,7 +811,7 @@ pub struct Cjepa {
 }
 
 impl Cjepa {
-    pub fn new(vb: &VarBuilder, cfg: &CjepaConfig) -> anyhow::Result<Self> {
+    pub fn new(vb: &VarBuilder, cfg: &CjepaConfig) -> Result<Self> {
         cfg.validate()?;
         Ok(Self {
             cfg: cfg.clone(),
@@ -862,7 +863,7 @@ impl Cjepa {
             .collect();
         extra.sort();
         if !extra.is_empty() {
-            bail!(
+            anyhow::bail!(
                 "{p}: holds tensors the configuration does not account for (token layout {:?}): {:?}",
                 cfg.token_order,
                 extra
@@ -877,10 +878,10 @@ impl Cjepa {
     }
 
     /// Encodes normalised stacked actions [B,T,A] into action tokens [B,T,D].
-    pub fn encode_actions(&self, actions: &Tensor) -> anyhow::Result<Tensor> {
-        let enc = self.action_encoder.as_ref().context(
-            "this predictor has no action token (video-only layout); actions cannot be used",
-        )?;
+    pub fn encode_actions(&self, actions: &Tensor) -> Result<Tensor> {
+        let Some(enc) = self.action_encoder.as_ref() else {
+            bail!("this predictor has no action token (video-only layout); actions cannot be used")
+        };
         let a = self.cfg.action_width();
         ensure!(
             actions.rank() == 3 && actions.dim(2)? == a,
@@ -893,11 +894,10 @@ impl Cjepa {
     }
 
     /// Encodes normalised proprio [B,T,P] into proprio tokens [B,T,D].
-    pub fn encode_proprio(&self, proprio: &Tensor) -> anyhow::Result<Tensor> {
-        let enc = self
-            .proprio_encoder
-            .as_ref()
-            .context("this predictor has no proprio token; proprio cannot be used")?;
+    pub fn encode_proprio(&self, proprio: &Tensor) -> Result<Tensor> {
+        let Some(enc) = self.proprio_encoder.as_ref() else {
+            bail!("this predictor has no proprio token; proprio cannot be used")
+        };
         let p = self.cfg.proprio_dim;
         ensure!(
             proprio.rank() == 3 && proprio.dim(2)? == p,
@@ -928,7 +928,7 @@ impl Cjepa {
         slots: &Tensor,
         actions: Option<&Tensor>,
         proprio: Option<&Tensor>,
-    ) -> anyhow::Result<Tensor> {
+    ) -> Result<Tensor> {
         let c = &self.cfg;
         let dims = slots.dims();
         ensure!(
@@ -1000,7 +1000,7 @@ impl Cjepa {
         slots: &Tensor,
         actions: Option<&Tensor>,
         proprio: Option<&Tensor>,
-    ) -> anyhow::Result<Tensor> {
+    ) -> Result<Tensor> {
         let th = if slots.rank() == 4 { slots.dim(1)? } else { 0 };
         let (hist_actions, future) = match actions {
             Some(a) if self.cfg.fac => {

@@ -10,3 +10,24 @@ pub mod dinov2;
 pub mod layers;
 pub mod ops;
 pub mod videosaur;
+
+/// `return Err(candle_core::Error::Msg(format!(..)))`: how the models refuse their inputs, in
+/// candle's error type (the models' one; `anyhow` stays at the edges, loading files included).
+/// Unlike `candle_core::bail!` it records no backtrace, so a message reads the same whatever
+/// `RUST_BACKTRACE` says.
+macro_rules! bail {
+    ($($arg:tt)+) => {
+        return Err(candle_core::Error::Msg(format!($($arg)+)))
+    };
+}
+
+/// [`bail!`] unless `cond` holds.
+macro_rules! ensure {
+    ($cond:expr, $($arg:tt)+) => {
+        if !$cond {
+            $crate::models::bail!($($arg)+)
+        }
+    };
+}
+pub(crate) use {bail, ensure};
+

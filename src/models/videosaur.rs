@@ -11,13 +11,14 @@
 
 use std::path::Path;
 
-use anyhow::{bail, ensure, Context};
+use anyhow::Context;
 use candle_core::{Device, Result, Tensor, D};
 use candle_nn::{Linear, Module, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::dinov2::{Dinov2, Dinov2Config};
 use super::layers::{linear, LayerNorm};
+use super::{bail, ensure};
 use crate::checkpoint::{kind, LjepaFile};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -60,7 +61,7 @@ impl VideoSaurConfig {
         self.grid() * self.grid()
     }
 
-    fn validate(&self) -> anyhow::Result<()> {
+    fn validate(&self) -> Result<()> {
         let b = &self.backbone;
         ensure!(
             b.patch_size > 0 && self.image_size % b.patch_size == 0,
@@ -596,7 +597,7 @@ impl VideoSaur {
     }
 
     /// SlotMixer masks for slots [M,N,D] -> [M,N,P].
-    pub fn decoder_masks(&self, slots: &Tensor) -> anyhow::Result<Tensor> {
+    pub fn decoder_masks(&self, slots: &Tensor) -> Result<Tensor> {
         match &self.decoder {
             Some(d) => Ok(d.masks(slots)?),
             None => bail!("this encoder was exported without its decoder (rerun the export without --no-decoder)"),
@@ -604,7 +605,7 @@ impl VideoSaur {
     }
 
     /// SlotMixer reconstruction for slots [M,N,D] -> [M,P,output_dim].
-    pub fn decoder_reconstruction(&self, slots: &Tensor) -> anyhow::Result<Tensor> {
+    pub fn decoder_reconstruction(&self, slots: &Tensor) -> Result<Tensor> {
         match &self.decoder {
             Some(d) => Ok(d.reconstruct(slots)?),
             None => bail!("this encoder was exported without its decoder"),
@@ -612,7 +613,7 @@ impl VideoSaur {
     }
 
     /// Checks that `frames` is [B,T,3,S,S] and `noise` [B,N,D] for this encoder.
-    pub fn check_inputs(&self, frames: &Tensor, noise: &Tensor) -> anyhow::Result<()> {
+    pub fn check_inputs(&self, frames: &Tensor, noise: &Tensor) -> Result<()> {
         let c = &self.cfg;
         let fd = frames.dims();
         ensure!(
@@ -637,7 +638,7 @@ impl VideoSaur {
         frames: &Tensor,
         noise: &Tensor,
         opts: EncodeOptions,
-    ) -> anyhow::Result<EncoderOutput> {
+    ) -> Result<EncoderOutput> {
         self.check_inputs(frames, noise)?;
         let (b, t) = (frames.dim(0)?, frames.dim(1)?);
         let flat = frames.flatten_to(1)?;
