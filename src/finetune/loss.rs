@@ -206,7 +206,10 @@ impl FinetuneModel {
             Some(x) => Some(&mut **x),
             None => None,
         };
-        Ok(self.model.predictor.forward(&hist, masked, fa.as_ref(), d)?)
+        Ok(self
+            .model
+            .predictor
+            .forward(&hist, masked, fa.as_ref(), d)?)
     }
 
     /// The loss of one batch under the given random draws.

@@ -27,9 +27,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
-use super::{bail, ensure};
 use super::ops::train;
 use super::ops::{matmul_wt, residual_attention_inference, residual_mlp_inference, WeightPack};
+use super::{bail, ensure};
 use crate::checkpoint::{kind, LjepaFile};
 
 // ------------------------------------------------------------------------------------------------
@@ -673,11 +673,7 @@ impl Predictor {
     /// Inference (docs/cjepa.md §1.5): no masking, dropout off. `x` [B,T',S,D] with 1 ≤ T' ≤ T_h; a
     /// shorter history uses the *last* T'+T_p rows of the time table, so its newest frame sits at
     /// row T_h-1 as in training. Returns the T_p predicted frames [B,T_p,S,D] (all tokens).
-    pub fn forward_inference(
-        &self,
-        x: &Tensor,
-        future_action: Option<&Tensor>,
-    ) -> Result<Tensor> {
+    pub fn forward_inference(&self, x: &Tensor, future_action: Option<&Tensor>) -> Result<Tensor> {
         let th = self.check_tokens(x, future_action)?;
         // The fused inference kernels are f32 (on CPU; elsewhere they fall back to candle's ops):
         // F64, the parity-check dtype, keeps the differentiable path.

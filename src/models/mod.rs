@@ -30,4 +30,3 @@ macro_rules! ensure {
     };
 }
 pub(crate) use {bail, ensure};
-

@@ -32,7 +32,7 @@ pub(crate) fn finish_row(y: &mut [f32], epilogue: Epilogue, n: usize, r: usize, 
             // SAFETY: every caller runs only where `has_avx512()` holds (AVX-512F)
             #[cfg(target_arch = "x86_64")]
             unsafe {
-                super::x86::bias_gelu_row(y, &b[cols])
+                super::x86::gelu::bias_gelu_row(y, &b[cols])
             }
             #[cfg(not(target_arch = "x86_64"))]
             for (y, &b) in y.iter_mut().zip(&b[cols]) {

@@ -1,12 +1,13 @@
 //! The x86-64 part of the GEMM: AVX-512 intrinsics for the register tile, the panel packing
-//! (16×16 register transposes), the prefetching and the GELU epilogue. The fused blocks' tasks
-//! are in `fused.rs`. Every function here requires AVX-512 F (callers check
+//! (16×16 register transposes) and the prefetching. The fused blocks' tasks are in `fused.rs`, the
+//! GELU epilogue in `gelu.rs`. Every function here requires AVX-512 F (callers check
 //! `cpu::has_avx512()`).
 
 use super::epilogue::finish_row;
 use super::{Epilogue, Weights, KC, MR, NR};
 
 mod fused;
+pub(crate) mod gelu;
 pub(crate) use fused::{add_partials, wide_head, AttentionTask, MlpTask};
 
 /// zmm vectors per panel row
@@ -142,64 +143,6 @@ unsafe fn transpose16(src: *const f32, lds: usize, dst: *mut f32, ldd: usize) {
             _mm512_shuffle_f32x4::<0xDD>(v1, v3),
         );
     }
-}
-
-/// `y = gelu_erf(y + b)` 16 lanes at a time: `math::erf_f32`'s rational form with FMAs,
-/// and its division as a reciprocal estimate refined by one Newton step (the division's
-/// latency stalled the epilogue: 4 % of a batch-1 forward). Relative error 1.1e-6 against the
-/// exact GELU (unit test; the scalar kernel's is 1.2e-6), not bit-equal to `math::gelu_f32`.
-#[target_feature(enable = "avx512f")]
-pub(crate) unsafe fn bias_gelu_row(y: &mut [f32], b: &[f32]) {
-    let n = y.len().min(b.len());
-    let mut i = 0;
-    while i < n {
-        let live = (n - i).min(16);
-        let m: __mmask16 = if live == 16 {
-            0xFFFF
-        } else {
-            ((1u32 << live) - 1) as u16
-        };
-        let x = _mm512_add_ps(
-            _mm512_maskz_loadu_ps(m, y.as_ptr().add(i)),
-            _mm512_maskz_loadu_ps(m, b.as_ptr().add(i)),
-        );
-        _mm512_mask_storeu_ps(y.as_mut_ptr().add(i), m, gelu16(x));
-        i += 16;
-    }
-}
-
-#[target_feature(enable = "avx512f")]
-#[inline]
-unsafe fn gelu16(x: __m512) -> __m512 {
-    let c = |v: f32| _mm512_set1_ps(v);
-    let t = _mm512_mul_ps(x, c(std::f32::consts::FRAC_1_SQRT_2));
-    let t = _mm512_min_ps(_mm512_max_ps(t, c(-4.0)), c(4.0));
-    let t2 = _mm512_mul_ps(t, t);
-    let mut p = c(-2.726_142_3e-10);
-    for k in [
-        2.770_681_4e-8,
-        -2.101_024e-6,
-        -5.692_506_4e-5,
-        -7.349_906_3e-4,
-        -2.954_600_1e-3,
-        -1.609_603_3e-2,
-    ] {
-        p = _mm512_fmadd_ps(p, t2, c(k));
-    }
-    let mut q = c(-1.456_607_2e-5);
-    for k in [
-        -2.133_740_6e-4,
-        -1.682_827e-3,
-        -7.373_329_4e-3,
-        -1.426_474e-2,
-    ] {
-        q = _mm512_fmadd_ps(q, t2, c(k));
-    }
-    // 1/q: a 14-bit estimate, then r·(2 − q·r)
-    let r = _mm512_rcp14_ps(q);
-    let r = _mm512_mul_ps(r, _mm512_fnmadd_ps(q, r, c(2.0)));
-    let erf = _mm512_mul_ps(_mm512_mul_ps(t, p), r);
-    _mm512_mul_ps(_mm512_mul_ps(c(0.5), x), _mm512_add_ps(c(1.0), erf))
 }
 
 /// `len` values of `buf` (grown as needed) starting on a 64-byte boundary: the kernel's

@@ -1,0 +1,215 @@
+//! Each training op, forward and backward, against the composition of candle ops it replaces.
+
+use super::*;
+use candle_core::Var;
+
+fn randn(seed: u64, shape: &[usize], dtype: DType) -> Tensor {
+    crate::util::seeded_normal(seed, shape, &Device::Cpu)
+        .unwrap()
+        .to_dtype(dtype)
+        .unwrap()
+}
+
+fn keep_mask(seed: u64, n: usize) -> Vec<u8> {
+    use rand::{Rng, SeedableRng};
+    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    (0..n).map(|_| (r.random::<f64>() >= 0.3) as u8).collect()
+}
+
+fn rel(a: &Tensor, b: &Tensor) -> f64 {
+    let a = a.to_dtype(DType::F64).unwrap().flatten_all().unwrap();
+    let b = b.to_dtype(DType::F64).unwrap().flatten_all().unwrap();
+    let n = (&a - &b).unwrap().sqr().unwrap().sum_all().unwrap();
+    let d = b.sqr().unwrap().sum_all().unwrap();
+    (n.to_scalar::<f64>().unwrap() / d.to_scalar::<f64>().unwrap().max(1e-300)).sqrt()
+}
+
+/// The composition of candle ops that each fused op replaces (the predictor's reference path).
+fn attention_reference(
+    qkv: &Tensor,
+    heads: usize,
+    scale: f64,
+    keep: Option<&[u8]>,
+    ds: f64,
+) -> Tensor {
+    let (b, l, d3) = qkv.dims3().unwrap();
+    let d = d3 / 3;
+    let hd = d / heads;
+    let split = |i: usize| {
+        qkv.narrow(2, i * d, d)
+            .unwrap()
+            .reshape((b, l, heads, hd))
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .contiguous()
+            .unwrap()
+    };
+    let q = (split(0) * scale).unwrap();
+    let mut att = candle_nn::ops::softmax(&q.matmul(&split(1).t().unwrap()).unwrap(), 3).unwrap();
+    if let Some(k) = keep {
+        let m = Tensor::from_vec(k.to_vec(), (b, heads, l, l), &Device::Cpu)
+            .unwrap()
+            .to_dtype(qkv.dtype())
+            .unwrap()
+            .affine(ds, 0.0)
+            .unwrap();
+        att = (att * m).unwrap();
+    }
+    att.matmul(&split(2))
+        .unwrap()
+        .transpose(1, 2)
+        .unwrap()
+        .reshape((b, l, d))
+        .unwrap()
+}
+
+/// Forward values and the gradients of a random linear functional Σ r∘y, fused vs reference.
+fn compare(
+    inputs: &[Tensor],
+    fused: impl Fn(&[Tensor]) -> Tensor,
+    reference: impl Fn(&[Tensor]) -> Tensor,
+    tol: f64,
+    what: &str,
+) {
+    let vars: Vec<Var> = inputs
+        .iter()
+        .map(|t| Var::from_tensor(t).unwrap())
+        .collect();
+    let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+    let yf = fused(&ts);
+    let yr = reference(&ts);
+    assert_eq!(yf.dims(), yr.dims(), "{what}");
+    let e = rel(&yf, &yr);
+    assert!(e <= tol, "{what}: forward relative error {e:e}");
+    let r = randn(99, yf.dims(), yf.dtype());
+    let gf = (&yf * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    let gr = (&yr * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    for (i, v) in vars.iter().enumerate() {
+        let (a, b) = (gf.get(v).unwrap(), gr.get(v).unwrap());
+        let e = rel(a, b);
+        assert!(
+            e <= tol,
+            "{what}: gradient of input {i}: relative error {e:e}"
+        );
+    }
+}
+
+#[test]
+fn fused_attention_forward_and_backward_match_the_composition() {
+    for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 2e-5)] {
+        for (b, l, heads, hd, drop) in [
+            (2, 72, 16, 8, true),
+            (3, 9, 2, 5, false),
+            (1, 13, 3, 4, true),
+        ] {
+            let qkv = randn(1, &[b, l, 3 * heads * hd], dtype);
+            let scale = 1.0 / (hd as f64).sqrt();
+            let keep = drop.then(|| keep_mask(2, b * heads * l * l));
+            let k2 = keep.clone();
+            compare(
+                &[qkv],
+                |t| attention(&t[0], heads, scale, k2.clone(), 1.0 / 0.7).unwrap(),
+                |t| attention_reference(&t[0], heads, scale, keep.as_deref(), 1.0 / 0.7),
+                tol,
+                &format!("attention {dtype:?} b{b} l{l} h{heads}x{hd} dropout {drop}"),
+            );
+        }
+    }
+}
+
+#[test]
+fn fused_layer_norm_matches_layer_norm_slow() {
+    for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 1e-5)] {
+        for shape in [vec![4, 70, 128], vec![3, 5], vec![130, 17]] {
+            let d = *shape.last().unwrap();
+            let x = (randn(3, &shape, dtype) * 2.0)
+                .unwrap()
+                .affine(1.0, 0.5)
+                .unwrap();
+            let w = randn(4, &[d], dtype);
+            let b = randn(5, &[d], dtype);
+            compare(
+                &[x, w, b],
+                |t| layer_norm(&t[0], &t[1], &t[2], 1e-5).unwrap(),
+                |t| candle_nn::ops::layer_norm_slow(&t[0], &t[1], &t[2], 1e-5).unwrap(),
+                tol,
+                &format!("layer norm {dtype:?} {shape:?}"),
+            );
+        }
+    }
+}
+
+#[test]
+fn fused_bias_gelu_dropout_matches_the_composition() {
+    for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 2e-6)] {
+        for (shape, gelu, drop) in [
+            (vec![2, 70, 96], true, true),
+            (vec![2, 70, 96], false, true),
+            (vec![130, 7], true, false),
+            (vec![5, 3], false, false),
+        ] {
+            let m = *shape.last().unwrap();
+            let n: usize = shape.iter().product();
+            let x = (randn(6, &shape, dtype) * 2.0).unwrap();
+            let bias = randn(7, &[m], dtype);
+            let keep = drop.then(|| keep_mask(8, n));
+            let k2 = keep.clone();
+            let shape2 = shape.clone();
+            compare(
+                &[x, bias],
+                |t| bias_act(&t[0], &t[1], gelu, k2.clone(), 1.0 / 0.7).unwrap(),
+                |t| {
+                    let z = t[0].broadcast_add(&t[1]).unwrap();
+                    let y = if gelu {
+                        crate::models::cjepa::gelu(&z).unwrap()
+                    } else {
+                        z
+                    };
+                    match &keep {
+                        Some(k) => {
+                            let m = Tensor::from_vec(k.clone(), shape2.as_slice(), &Device::Cpu)
+                                .unwrap()
+                                .to_dtype(dtype)
+                                .unwrap()
+                                .affine(1.0 / 0.7, 0.0)
+                                .unwrap();
+                            (y * m).unwrap()
+                        }
+                        None => y,
+                    }
+                },
+                tol,
+                &format!("bias act {dtype:?} {shape:?} gelu {gelu} dropout {drop}"),
+            );
+        }
+    }
+}
+
+#[test]
+fn row_reductions_do_not_depend_on_the_thread_count() {
+    let x = randn(9, &[300, 128], DType::F32);
+    let w = randn(10, &[128], DType::F32);
+    let b = randn(11, &[128], DType::F32);
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let (xv, wv, bv) = (
+                Var::from_tensor(&x).unwrap(),
+                Var::from_tensor(&w).unwrap(),
+                Var::from_tensor(&b).unwrap(),
+            );
+            let y = layer_norm(xv.as_tensor(), wv.as_tensor(), bv.as_tensor(), 1e-5).unwrap();
+            let y = bias_act(&y, bv.as_tensor(), true, None, 1.0).unwrap();
+            let g = y.sum_all().unwrap().backward().unwrap();
+            [&wv, &bv]
+                .iter()
+                .map(|v| g.get(v).unwrap().to_vec1::<f32>().unwrap())
+                .collect::<Vec<_>>()
+        })
+    };
+    assert_eq!(run(1), run(3));
+}
