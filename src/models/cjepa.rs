@@ -475,9 +475,9 @@ impl SelfAttention {
         self.out_proj.forward(&o)
     }
 
-    /// `x + self(x)` without dropout and without a backward, through the fused attention kernel
-    /// (ops.rs: no head-split copies, no [B,H,L,L] logits tensor), with the output projection's
-    /// bias and the residual added in one pass.
+    /// `x + self.forward(x)` without dropout and without a backward, through the fused attention
+    /// kernel (`ops::residual_attention_inference`: no head-split copies, no [B,H,L,L] logits
+    /// tensor), with the output projection's bias and the residual added in one pass.
     pub fn forward_inference_residual(&self, x: &Tensor) -> Result<Tensor> {
         let d = x.dim(D::Minus1)?;
         let scale = 1.0 / ((d / self.heads) as f64).sqrt();
