@@ -109,7 +109,11 @@ fn check_dtype(size: &str, name: &str, file: &str, dtype: DType, tol: f32) {
     for h in 1..=th {
         let want = &c.expected[&format!("infer_h{h}")];
         let x = tokens.narrow(1, th - h, h).unwrap();
-        let got = c.model.predictor.forward_inference(&x, fa.as_ref()).unwrap();
+        let got = c
+            .model
+            .predictor
+            .forward_inference(&x, fa.as_ref())
+            .unwrap();
         cmp(format!("inference T'={h}"), &got, want);
         // the public entry point from raw inputs gives the same
         let narrow = |t: &Tensor, n: usize| t.narrow(1, th - h, n).unwrap();
