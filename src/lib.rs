@@ -5,6 +5,11 @@
 //! `eval`,
 //! `report`, `finetune`, `train`. The `ljepa` binary (src/bin/ljepa/) owns the command line.
 
+// Only the kernel crate (crates/ljepa-kernels) uses `unsafe`. `deny` rather than `forbid`
+// because ndarray's `s!` macro expands to an `#[allow(unsafe_code)]`, which `forbid` rejects;
+// no `unsafe` is written in this crate.
+#![deny(unsafe_code)]
+
 pub mod checkpoint;
 pub mod data;
 pub mod device;

@@ -192,3 +192,30 @@ fn walk_hdf5(dir: &Path) -> Vec<PathBuf> {
     }
     v
 }
+
+/// The full-size demo predictor (whose blocks take the fused AVX-512 paths the tiny one does
+/// not): a window's rollout is the same alone, in a chunk of 4, or among 9.
+#[test]
+fn full_size_rollout_of_a_window_does_not_depend_on_its_chunk() {
+    use libero_jepa::eval::rollout::{rollout, Actions, RolloutOptions};
+    use libero_jepa::models::cjepa::Cjepa;
+    use libero_jepa::util::seeded_normal;
+    let path = root().join("weights/predictor_demo.safetensors");
+    assert!(path.exists(), "{} is missing: run `just demo-weights`", path.display());
+    let dev = Device::Cpu;
+    let m = Cjepa::load(&path, &dev).unwrap();
+    let c = &m.cfg;
+    let b = 9;
+    let slots = seeded_normal(1, &[b, c.history, c.num_slots, c.slot_dim], &dev).unwrap();
+    let acts = seeded_normal(2, &[b, c.history + 8, c.action_width()], &dev).unwrap();
+    let prop = seeded_normal(3, &[b, c.history, c.proprio_dim], &dev).unwrap();
+    let ro = RolloutOptions { steps: 6, stride: 1, reorder: true };
+    let run = |n: usize| {
+        let (s, a, p) = (slots.narrow(0, 0, n).unwrap(), acts.narrow(0, 0, n).unwrap(), prop.narrow(0, 0, n).unwrap());
+        rollout(&m, &s, Some(Actions::Raw(&a)), c.proprio.then_some(&p), &ro).unwrap().tokens
+    };
+    let all = run(b);
+    for n in [1, 4] {
+        assert_eq!(max_abs_diff(&all.narrow(0, 0, n).unwrap(), &run(n)), 0.0, "chunk of {n}");
+    }
+}

@@ -84,7 +84,7 @@ fn check(size: &str, name: &str, dtype: DType, tol: f64) {
         assert_eq!(out.slots.dims(), &[2, STEPS, n, model.cfg.slot_dim]);
         // with pre-encoded actions the result is the same
         if let Some(a) = &actions {
-            let enc = model.encode_actions(a).unwrap();
+            let enc = model.encode_actions_inference(a).unwrap();
             let again = rollout(
                 &model,
                 &slots,

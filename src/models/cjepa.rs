@@ -1,19 +1,25 @@
 //! The C-JEPA masked slot predictor with its action and proprio encoders, as the public code runs
-//! it (shared/spec/cjepa.md §1), plus the LIBERO-JEPA options of PROTOCOL §1.2.
+//! it (docs/cjepa.md §1), plus the LIBERO-JEPA options of docs/protocol.md §1.2.
 //!
 //! Tokens per frame are `[obj_0 .. obj_{N-1}, proprio?, action?]` (C-JEPA order). The predictor
 //! works on the flattened grid of T·S tokens (index t·S + s) with a time-only positional table,
 //! queries built as `mask_token + PE[t] + id_projector(x[0, s])`, and a transformer whose attention
 //! has no pre-norm. Parameter paths mirror the PyTorch module names.
 //!
-//! Everything here is differentiable in candle (own LayerNorm through `layer_norm_slow`,
-//! `softmax(x, D::Minus1)`, erf GELU), so the fine-tuning code runs the same forward as inference.
-//! Randomness (dropout keep masks, random mask selection) comes from the caller's seeded streams.
+//! Every module has two paths: `forward`, differentiable (on CPU the fused training ops of
+//! `ops::train` with their own backward; elsewhere candle's primitive ops: `layer_norm_slow`,
+//! `softmax(x, D::Minus1)`, erf GELU), which the fine-tuning code runs; and `forward_inference`,
+//! the fused f32 inference kernels without a backward. Randomness (dropout keep masks, random mask
+//! selection) comes from the caller's seeded streams.
+//!
+//! Over ~600 lines because the configuration, the dropout sources, the layers, the predictor and
+//! the whole model (with its file loading) are one model's parts that change together; the
+//! kernels they run are in `ops` and `ljepa_kernels`.
 
 use std::collections::VecDeque;
 use std::path::Path;
 
-use anyhow::{bail, ensure, Context};
+use anyhow::Context;
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{Linear, Module, VarBuilder};
 use rand::{Rng, RngCore, SeedableRng};
@@ -21,11 +27,12 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
+use super::ops::train;
 use super::ops::{
     matmul_wt, packed_linear_inference, residual_attention_inference, residual_mlp_inference, After,
     WeightPack,
 };
-use super::train_ops;
+use super::{bail, ensure};
 use crate::checkpoint::{kind, LjepaFile};
 
 // ------------------------------------------------------------------------------------------------
@@ -134,7 +141,7 @@ impl CjepaConfig {
         v
     }
 
-    pub fn validate(&self) -> anyhow::Result<()> {
+    pub fn validate(&self) -> Result<()> {
         let d = self.slot_dim;
         ensure!(
             self.num_slots > 0 && d > 0,
@@ -226,7 +233,7 @@ impl CjepaConfig {
 
 /// `numpy.random.RandomState(42).permutation(n)` for n = 1..=12. C-JEPA draws its masked slots as
 /// `choice(n, k, replace=False)` from a fresh RandomState(42), which is this permutation's first k
-/// entries (cjepa.md §1.4), so the lists are hard-coded rather than reimplementing MT19937.
+/// entries (docs/cjepa.md §1.4), so the lists are hard-coded rather than reimplementing MT19937.
 const NUMPY_SEED42_PERMUTATIONS: [&[usize]; 12] = [
     &[0],
     &[1, 0],
@@ -321,28 +328,10 @@ impl DropoutSource for SeededDropout {
 /// same values for any thread count (drawing every element from ChaCha, as f64s, was 9–11 % of a
 /// fine-tuning step).
 pub fn draw_keep_mask(rng: &mut ChaCha8Rng, n: usize, p: f64) -> Vec<u8> {
-    use rayon::prelude::*;
-    const CHUNK: usize = 1 << 16;
     let seed = rng.next_u64();
     let threshold = (p.clamp(0.0, 1.0) * 4_294_967_296.0).round() as u64;
-    let mut out = vec![0u8; n];
-    out.par_chunks_mut(CHUNK)
-        .enumerate()
-        .for_each(|(c, o)| fill_keep(o, seed, (c * CHUNK) as u64, threshold));
-    out
+    ljepa_kernels::dropout::keep_mask(seed, n, threshold)
 }
-
-#[inline(always)]
-fn fill_keep_generic(o: &mut [u8], seed: u64, start: u64, threshold: u64) {
-    for (i, o) in o.iter_mut().enumerate() {
-        let mut z = seed.wrapping_add((start + i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
-        *o = ((z >> 32) >= threshold) as u8;
-    }
-}
-super::ops::simd_dispatch!(fill_keep => fill_keep_generic(o: &mut [u8], seed: u64, start: u64, threshold: u64));
 
 /// Given 0/1 keep masks, used in order (parity tests against PyTorch with the same masks).
 #[derive(Debug, Clone, Default)]
@@ -379,7 +368,7 @@ fn next_keep(
 
 /// An `nn.Linear` for the differentiable forward. On CPU (f32/f64) the matmul runs as one 2-D
 /// GEMM over all rows and the bias, the activation (`gelu`) and the dropout (`keep`, scaled by
-/// 1/(1-p)) as one fused op with its own backward (train_ops.rs), instead of a broadcast add
+/// 1/(1-p)) as one fused op with its own backward (ops/train.rs), instead of a broadcast add
 /// (whose backward is a strided reduction), an activation and a mask multiply, each a graph node
 /// with its own zero-filled gradient. Elsewhere: candle's ops.
 pub(crate) fn linear_train(
@@ -389,7 +378,7 @@ pub(crate) fn linear_train(
     keep: Option<Vec<u8>>,
     p: f64,
 ) -> Result<Tensor> {
-    if train_ops::supported(x) {
+    if train::supported(x) {
         let y = matmul_wt(x, lin.weight())?;
         let zero;
         let bias = match lin.bias() {
@@ -399,7 +388,7 @@ pub(crate) fn linear_train(
                 &zero
             }
         };
-        return train_ops::bias_act(&y, bias, gelu_act, keep, 1.0 / (1.0 - p));
+        return train::bias_act(&y, bias, gelu_act, keep, 1.0 / (1.0 - p));
     }
     let y = lin.forward(x)?;
     let y = if gelu_act { gelu(&y)? } else { y };
@@ -465,12 +454,12 @@ impl SelfAttention {
     ) -> Result<Tensor> {
         let (b, n, d) = x.dims3()?;
         let hd = d / self.heads;
-        if train_ops::supported(x) {
+        if train::supported(x) {
             // fused: softmax, dropout and the head split/merge in one op with its own backward
             let qkv = linear_train(x, &self.in_proj, false, None, 0.0)?;
             let keep = next_keep(&[b, self.heads, n, n], p, drop)?;
             let scale = 1.0 / (hd as f64).sqrt();
-            let o = train_ops::attention(&qkv, self.heads, scale, keep, 1.0 / (1.0 - p))?;
+            let o = train::attention(&qkv, self.heads, scale, keep, 1.0 / (1.0 - p))?;
             return linear_train(&o, &self.out_proj, false, None, 0.0);
         }
         let qkv = self.in_proj.forward(x)?;
@@ -489,10 +478,10 @@ impl SelfAttention {
         self.out_proj.forward(&o)
     }
 
-    /// `x + self(x)` without dropout and without a backward, through the fused attention kernel
-    /// (ops.rs: no head-split copies, no [B,H,L,L] logits tensor), with the output projection's
-    /// bias and the residual added in one pass.
-    pub fn residual_inference(&self, x: &Tensor) -> Result<Tensor> {
+    /// `x + self.forward(x)` without dropout and without a backward, through the fused attention
+    /// kernel (`ops::residual_attention_inference`: no head-split copies, no [B,H,L,L] logits
+    /// tensor), with the output projection's bias and the residual added in one pass.
+    pub fn forward_inference_residual(&self, x: &Tensor) -> Result<Tensor> {
         let d = x.dim(D::Minus1)?;
         let scale = 1.0 / ((d / self.heads) as f64).sqrt();
         let packs = [&self.packs[0], &self.packs[1]];
@@ -542,15 +531,15 @@ impl Block {
         drop: &mut Option<&mut dyn DropoutSource>,
     ) -> Result<Tensor> {
         let x = (x + self.attn.forward(x, p, drop)?)?;
-        if train_ops::supported(&x) {
+        if train::supported(&x) {
             let (b, n, _) = x.dims3()?;
-            let h = self.ln.forward_differentiable(&x)?;
+            let h = self.ln.forward(&x)?;
             let keep = next_keep(&[b, n, self.fc1.weight().dim(0)?], p, drop)?;
             let h = linear_train(&h, &self.fc1, true, keep, p)?;
             let keep = next_keep(&[b, n, self.fc2.weight().dim(0)?], p, drop)?;
             return x + linear_train(&h, &self.fc2, false, keep, p)?;
         }
-        let h = gelu(&self.fc1.forward(&self.ln.forward_differentiable(&x)?)?)?;
+        let h = gelu(&self.fc1.forward(&self.ln.forward(&x)?)?)?;
         let h = dropout(&h, p, drop)?;
         let h = dropout(&self.fc2.forward(&h)?, p, drop)?;
         x + h
@@ -559,9 +548,9 @@ impl Block {
     /// Inference only (no dropout, no backward): fused LayerNorm, fused attention, and fc1's
     /// bias folded into the GELU kernel. `forward` stays the differentiable reference.
     pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
-        let x = self.attn.residual_inference(&x.contiguous()?)?;
+        let x = self.attn.forward_inference_residual(&x.contiguous()?)?;
         let packs = [&self.packs[0], &self.packs[1]];
-        residual_mlp_inference(&x, &self.ln, &self.fc1, &self.fc2, packs)
+        residual_mlp_inference(&x, self.ln.parts(), &self.fc1, &self.fc2, packs)
     }
 }
 
@@ -676,21 +665,21 @@ impl Predictor {
             for blk in &self.blocks {
                 h = blk.forward_inference(&h)?;
             }
-            let h = self.norm.forward(&h)?;
+            let h = self.norm.forward_inference(&h)?;
             return packed_linear_inference(&h, &self.to_out, None, After::Nothing)?
                 .reshape((b, t, s, d));
         }
         for blk in &self.blocks {
             h = blk.forward(&h, p, &mut drop)?;
         }
-        let h = self.norm.forward_differentiable(&h)?;
+        let h = self.norm.forward(&h)?;
         linear_train(&h, &self.to_out, false, None, 0.0)?.reshape((b, t, s, d))
     }
 
-    /// Inference (cjepa.md §1.5): no masking, dropout off. `x` [B,T',S,D] with 1 ≤ T' ≤ T_h; a
+    /// Inference (docs/cjepa.md §1.5): no masking, dropout off. `x` [B,T',S,D] with 1 ≤ T' ≤ T_h; a
     /// shorter history uses the *last* T'+T_p rows of the time table, so its newest frame sits at
     /// row T_h-1 as in training. Returns the T_p predicted frames [B,T_p,S,D] (all tokens).
-    pub fn inference(&self, x: &Tensor, future_action: Option<&Tensor>) -> anyhow::Result<Tensor> {
+    pub fn forward_inference(&self, x: &Tensor, future_action: Option<&Tensor>) -> Result<Tensor> {
         let th = self.check_tokens(x, future_action)?;
         // The fused inference kernels are f32 (on CPU; elsewhere they fall back to candle's ops):
         // F64, the parity-check dtype, keeps the differentiable path.
@@ -708,17 +697,17 @@ impl Predictor {
         Ok(out.narrow(1, th, self.cfg.num_preds)?)
     }
 
-    /// Training forward (cjepa.md §1.4) over the full T_h history [B,T_h,S,D]: the `masked`
+    /// Training forward (docs/cjepa.md §1.4) over the full T_h history [B,T_h,S,D]: the `masked`
     /// object slots are queries at t = 1..T_h-1, all future tokens are queries (FAC: except the
     /// actions). `dropout` None = eval numerics. Returns the full grid [B,T_h+T_p,S,D]; slice
     /// [:, :T_h] for the history loss and [:, T_h:] for the future.
-    pub fn forward_train(
+    pub fn forward(
         &self,
         x: &Tensor,
         masked: &[usize],
         future_action: Option<&Tensor>,
         dropout: Option<&mut dyn DropoutSource>,
-    ) -> anyhow::Result<Tensor> {
+    ) -> Result<Tensor> {
         let th = self.check_tokens(x, future_action)?;
         ensure!(
             th == self.cfg.history,
@@ -735,7 +724,7 @@ impl Predictor {
         Ok(self.grid(x, 0, masked, future_action, dropout)?)
     }
 
-    fn check_tokens(&self, x: &Tensor, future_action: Option<&Tensor>) -> anyhow::Result<usize> {
+    fn check_tokens(&self, x: &Tensor, future_action: Option<&Tensor>) -> Result<usize> {
         let c = &self.cfg;
         let dims = x.dims();
         ensure!(
@@ -802,9 +791,7 @@ impl Module for ActionEncoder {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match self {
             Self::Linear(l) => l.forward(x),
-            Self::Mlp { fc1, ln, fc2 } => {
-                fc2.forward(&gelu(&ln.forward_differentiable(&fc1.forward(x)?)?)?)
-            }
+            Self::Mlp { fc1, ln, fc2 } => fc2.forward(&gelu(&ln.forward(&fc1.forward(x)?)?)?),
         }
     }
 }
@@ -824,7 +811,7 @@ impl ActionEncoder {
             Self::Linear(l) => packed_linear_inference(x, l, None, After::Nothing),
             Self::Mlp { fc1, ln, fc2 } => {
                 let h = packed_linear_inference(x, fc1, None, After::Nothing)?;
-                let h = gelu_erf_inference(&ln.forward(&h)?)?;
+                let h = gelu_erf_inference(&ln.forward_inference(&h)?)?;
                 packed_linear_inference(&h, fc2, None, After::Nothing)
             }
         }
@@ -856,7 +843,7 @@ pub struct Cjepa {
 }
 
 impl Cjepa {
-    pub fn new(vb: &VarBuilder, cfg: &CjepaConfig) -> anyhow::Result<Self> {
+    pub fn new(vb: &VarBuilder, cfg: &CjepaConfig) -> Result<Self> {
         cfg.validate()?;
         Ok(Self {
             cfg: cfg.clone(),
@@ -908,7 +895,7 @@ impl Cjepa {
             .collect();
         extra.sort();
         if !extra.is_empty() {
-            bail!(
+            anyhow::bail!(
                 "{p}: holds tensors the configuration does not account for (token layout {:?}): {:?}",
                 cfg.token_order,
                 extra
@@ -924,19 +911,19 @@ impl Cjepa {
 
     /// Encodes normalised stacked actions [B,T,A] into action tokens [B,T,D] (differentiable:
     /// the training path).
-    pub fn encode_actions(&self, actions: &Tensor) -> anyhow::Result<Tensor> {
-        Ok(self.action_encoder_checked(actions)?.forward(actions)?)
+    pub fn encode_actions(&self, actions: &Tensor) -> Result<Tensor> {
+        self.action_encoder_checked(actions)?.forward(actions)
     }
 
     /// [`Self::encode_actions`] for inference: a row's tokens do not depend on the batch.
-    pub fn encode_actions_inference(&self, actions: &Tensor) -> anyhow::Result<Tensor> {
-        Ok(self.action_encoder_checked(actions)?.forward_inference(actions)?)
+    pub fn encode_actions_inference(&self, actions: &Tensor) -> Result<Tensor> {
+        self.action_encoder_checked(actions)?.forward_inference(actions)
     }
 
-    fn action_encoder_checked(&self, actions: &Tensor) -> anyhow::Result<&ActionEncoder> {
-        let enc = self.action_encoder.as_ref().context(
-            "this predictor has no action token (video-only layout); actions cannot be used",
-        )?;
+    fn action_encoder_checked(&self, actions: &Tensor) -> Result<&ActionEncoder> {
+        let Some(enc) = self.action_encoder.as_ref() else {
+            bail!("this predictor has no action token (video-only layout); actions cannot be used")
+        };
         let a = self.cfg.action_width();
         ensure!(
             actions.rank() == 3 && actions.dim(2)? == a,
@@ -949,26 +936,20 @@ impl Cjepa {
     }
 
     /// Encodes normalised proprio [B,T,P] into proprio tokens [B,T,D] (differentiable).
-    pub fn encode_proprio(&self, proprio: &Tensor) -> anyhow::Result<Tensor> {
-        Ok(self.proprio_encoder_checked(proprio)?.forward(proprio)?)
+    pub fn encode_proprio(&self, proprio: &Tensor) -> Result<Tensor> {
+        self.proprio_encoder_checked(proprio)?.forward(proprio)
     }
 
     /// [`Self::encode_proprio`] for inference: a row's token does not depend on the batch.
-    pub fn encode_proprio_inference(&self, proprio: &Tensor) -> anyhow::Result<Tensor> {
+    pub fn encode_proprio_inference(&self, proprio: &Tensor) -> Result<Tensor> {
         let enc = self.proprio_encoder_checked(proprio)?;
-        Ok(super::ops::packed_linear_inference(
-            proprio,
-            enc,
-            None,
-            super::ops::After::Nothing,
-        )?)
+        packed_linear_inference(proprio, enc, None, After::Nothing)
     }
 
-    fn proprio_encoder_checked(&self, proprio: &Tensor) -> anyhow::Result<&Linear> {
-        let enc = self
-            .proprio_encoder
-            .as_ref()
-            .context("this predictor has no proprio token; proprio cannot be used")?;
+    fn proprio_encoder_checked(&self, proprio: &Tensor) -> Result<&Linear> {
+        let Some(enc) = self.proprio_encoder.as_ref() else {
+            bail!("this predictor has no proprio token; proprio cannot be used")
+        };
         let p = self.cfg.proprio_dim;
         ensure!(
             proprio.rank() == 3 && proprio.dim(2)? == p,
@@ -999,7 +980,7 @@ impl Cjepa {
         slots: &Tensor,
         actions: Option<&Tensor>,
         proprio: Option<&Tensor>,
-    ) -> anyhow::Result<Tensor> {
+    ) -> Result<Tensor> {
         self.token_grid(slots, actions.map(TokenActions::Raw), proprio, false)
     }
 
@@ -1010,7 +991,7 @@ impl Cjepa {
         slots: &Tensor,
         actions: Option<TokenActions>,
         proprio: Option<&Tensor>,
-    ) -> anyhow::Result<Tensor> {
+    ) -> Result<Tensor> {
         self.token_grid(slots, actions, proprio, true)
     }
 
@@ -1020,7 +1001,7 @@ impl Cjepa {
         actions: Option<TokenActions>,
         proprio: Option<&Tensor>,
         inference: bool,
-    ) -> anyhow::Result<Tensor> {
+    ) -> Result<Tensor> {
         let c = &self.cfg;
         let dims = slots.dims();
         ensure!(
@@ -1111,7 +1092,7 @@ impl Cjepa {
         slots: &Tensor,
         actions: Option<&Tensor>,
         proprio: Option<&Tensor>,
-    ) -> anyhow::Result<Tensor> {
+    ) -> Result<Tensor> {
         let th = if slots.rank() == 4 { slots.dim(1)? } else { 0 };
         let (hist_actions, future) = match actions {
             Some(a) if self.cfg.fac => {
@@ -1131,7 +1112,7 @@ impl Cjepa {
         };
         let tokens =
             self.tokens_inference(slots, hist_actions.as_ref().map(TokenActions::Raw), proprio)?;
-        self.predictor.inference(&tokens, future.as_ref())
+        self.predictor.forward_inference(&tokens, future.as_ref())
     }
 }
 
