@@ -88,7 +88,7 @@ fn bench_predictor(cr: &mut Criterion) {
     }
     g.finish();
 
-    // CEM (cjepa.md §5): one observed frame, 300 candidates, horizon 5
+    // CEM (docs/cjepa.md §5): one observed frame, 300 candidates, horizon 5
     let inp = inputs(&m, 300, 1, 5);
     let opts = RolloutOptions {
         steps: 5,

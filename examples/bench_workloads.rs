@@ -100,7 +100,7 @@ fn main() {
                 ("shuffled", ActionCondition::Shuffled { seed: 2 }),
             ],
         ),
-        // CEM (cjepa.md §5): one observed frame, 300 candidates, horizon 5
+        // CEM (docs/cjepa.md §5): one observed frame, 300 candidates, horizon 5
         ("cem_300x5", 300, 1, 5, &[("gt", ActionCondition::Gt)]),
     ];
     for (base, b, h, steps, conds) in rollouts {

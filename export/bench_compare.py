@@ -14,7 +14,7 @@ matching's cost varies a little with them).
 
 GFLOP/s counts the matmul FLOPs of the model (2·m·n·k per product, attention's two products
 included), not element-wise work; the encoder counts the DINOv2 backbone only (97 % of its time).
-The f32 peak of this 2-core AVX-512 CPU is ≈ 300 GFLOP/s (shared/spec/candle.md §5).
+The f32 peak of this 2-core AVX-512 CPU is ≈ 300 GFLOP/s (docs/candle.md §5).
 """
 
 import argparse

@@ -1,6 +1,6 @@
-"""Reference C-JEPA predictor and action/proprio encoders, written from shared/spec/cjepa.md §1.
+"""Reference C-JEPA predictor and action/proprio encoders, written from docs/cjepa.md §1.
 
-The module tree and state_dict keys are the public code's (cjepa.md §1.2-1.3):
+The module tree and state_dict keys are the public code's (docs/cjepa.md §1.2-1.3):
 
     predictor.mask_token                        (1,1,D)
     predictor.time_pos_embed                    (1,T,1,D)     time only, broadcast over tokens
@@ -13,7 +13,7 @@ The module tree and state_dict keys are the public code's (cjepa.md §1.2-1.3):
     action_encoder.{0,1,3}.*                    Linear, LayerNorm, GELU, Linear  (LIBERO-JEPA "mlp")
     proprio_encoder.patch_embed.*               Conv1d(k=1)
 
-plus the LIBERO-JEPA options of PROTOCOL §1.2 (FAC, slot L2 normalisation, masking mode).
+plus the LIBERO-JEPA options of docs/protocol.md §1.2 (FAC, slot L2 normalisation, masking mode).
 
 Two transformer paths: the stock torch modules (what the public code runs), and a hand-written
 path over the same parameters that takes explicit dropout masks, so the Rust training forward can
@@ -33,7 +33,7 @@ import torch.nn.functional as F
 
 def fixed_mask_indices(num_objects: int, k: int) -> list[int]:
     """C-JEPA's fixed mask: a fresh numpy RandomState(42) on every call, choice(n, k, replace=False)
-    over the object slots only (cjepa.md §1.4)."""
+    over the object slots only (docs/cjepa.md §1.4)."""
     if k == 0:
         return []
     return [int(i) for i in np.random.RandomState(42).choice(num_objects, k, replace=False)]
@@ -182,12 +182,12 @@ class MaskedSlotPredictor(nn.Module):
         return self.to_out(out).reshape(b, th + tp, s, d)
 
     def forward(self, x, masked, future_action=None, masks=None):
-        """Training forward (cjepa.md §1.4): x is the full T_h history; returns [B,T,S,D]."""
+        """Training forward (docs/cjepa.md §1.4): x is the full T_h history; returns [B,T,S,D]."""
         assert x.shape[1] == self.cfg.history
         return self._grid(x, self.time_pos_embed[0, :, 0], masked, future_action, masks)
 
     def inference(self, x, future_action=None):
-        """Inference forward (cjepa.md §1.5): the last T'+T_p rows of the time table; returns [B,T_p,S,D]."""
+        """Inference forward (docs/cjepa.md §1.5): the last T'+T_p rows of the time table; returns [B,T_p,S,D]."""
         th = x.shape[1]
         pe = self.time_pos_embed[0, -(th + self.cfg.num_preds):, 0]
         return self._grid(x, pe, [], future_action, None)[:, th:]
@@ -212,7 +212,7 @@ def mlp_action_encoder(in_dim, hidden, out_dim, eps=1e-5) -> nn.Sequential:
 
 
 class CJepaModel(nn.Module):
-    """predictor + action_encoder + proprio_encoder, with the token building of cjepa.md §3.1."""
+    """predictor + action_encoder + proprio_encoder, with the token building of docs/cjepa.md §3.1."""
 
     def __init__(self, cfg: PredictorConfig):
         super().__init__()
@@ -284,7 +284,7 @@ def assignment_gap(cost, col) -> float:
 
 
 def rollout(model: CJepaModel, slots, actions, proprio, steps: int, stride: int, reorder: bool, gaps=None):
-    """PROTOCOL §3.1 rollout, written from the text: slots [B,T_h,N,D] history, actions
+    """docs/protocol.md §3.1 rollout, written from the text: slots [B,T_h,N,D] history, actions
     [B,K,A] normalised with row g the action token of frame g, proprio [B,T_h,P].
     Returns the predicted token grid of frames T_h..T_h+steps-1, [B,steps,S,D].
     `gaps`, a list, receives the matching margin of every reordering."""

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Export a C-JEPA predictor with its action/proprio encoders to one libero-jepa safetensors file.
 
-Accepted checkpoint forms (shared/spec/cjepa.md §1.3, §7):
+Accepted checkpoint forms (docs/cjepa.md §1.3, §7):
   * a Lightning-style dict whose `state_dict` holds `model.predictor.*`, `model.action_encoder.*`,
     `model.proprio_encoder.*` (other entries, e.g. the frozen `model.encoder.*`, are ignored);
   * a bare predictor state_dict (`mask_token`, `time_pos_embed`, ...; the CLEVRER form), with the

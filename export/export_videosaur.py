@@ -2,7 +2,7 @@
 """Export a VideoSAUR checkpoint (C-JEPA / VideoSAUR public code) to one libero-jepa safetensors file.
 
 Accepts a Lightning checkpoint (`state_dict` inside) or a bare state_dict, with the backbone under
-either naming of shared/spec/videosaur.md section 4: transformers-4.x Dinov2 names (the C-JEPA
+either naming of docs/videosaur.md §4: transformers-4.x Dinov2 names (the C-JEPA
 "_hf" checkpoints; features after the final LayerNorm) or timm names (official VideoSAUR; no final
 LayerNorm). The training codebase need not be installed: only tensors are read.
 

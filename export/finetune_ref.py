@@ -1,4 +1,4 @@
-"""Reference fine-tuning losses (PROTOCOL §4, written from the text; see src/finetune/loss.rs for
+"""Reference fine-tuning losses (docs/protocol.md §4, written from the text; see src/finetune/loss.rs for
 the choices where the paper is loose), over the reference C-JEPA module of cjepa_ref.py.
 
     losses(model, inv, slots, actions, proprio, masked, perm, loss) -> (total, {name: term})

@@ -5,7 +5,7 @@ They are *untrained*: full-size modules with seeded random values, saved as chec
 public code's layouts, then exported by our exporters:
   weights/videosaur_demo.safetensors   VideoSAUR: DINOv2-S/14 at 196 px, 7 slots x 128, SlotMixer
                                        decoder (Lightning checkpoint -> export_videosaur.py)
-  weights/predictor_demo.safetensors   C-JEPA predictor in the LIBERO-JEPA setting of PROTOCOL §1.2:
+  weights/predictor_demo.safetensors   C-JEPA predictor in the LIBERO-JEPA setting of docs/protocol.md §1.2:
                                        7 slots x 128, T_h 5, T_p 3, depth 6, 16 heads, MLP action
                                        encoder 7x4 -> 128, proprio 8, slot L2 norm, k = 3 random
                                        masking (Lightning-style dict -> export_predictor.py) They exercise every code path at real sizes and speeds; they do

@@ -32,7 +32,7 @@ def adamw_case(out: dict, meta: dict) -> None:
     shapes = {"w": (3, 4), "b": (4,), "s": (2, 3), "a": (5, 2)}
     params = {n: torch.nn.Parameter(torch.randn(*s, generator=g)) for n, s in shapes.items()}
     groups = [
-        # The PROTOCOL defaults, like the predictor group.
+        # The docs/protocol.md §4 defaults, like the predictor group.
         {"name": "base", "params": ["w", "b", "s"], "lr": 1e-3, "weight_decay": 0.01,
          "betas": (0.9, 0.999), "eps": 1e-8},
         # Everything different, so a setting taken from the wrong group shows.

@@ -1,7 +1,7 @@
 """PyTorch reference of the VideoSAUR slot encoder as C-JEPA's public code runs it.
 
-Written from shared/spec/videosaur.md (sections 3 and 6), not from memory. Module and parameter
-names reproduce the checkpoint's state_dict keys exactly (spec section 4), so `state_dict()` of
+Written from docs/videosaur.md (§3 and §6), not from memory. Module and parameter
+names reproduce the checkpoint's state_dict keys exactly (docs/videosaur.md §4), so `state_dict()` of
 `VideoSaurRef` has the layout of a real C-JEPA "_hf" Lightning checkpoint.
 
 Used for two things only: building test fixtures (random weights, exact outputs), and as the
@@ -31,7 +31,7 @@ class BackboneConfig:
     # side of the position-embedding grid the checkpoint was trained with (518 / 14 = 37)
     source_grid: int = 37
     layer_norm_eps: float = 1e-6
-    # HF-4.x names apply the final `layernorm`; timm feature extractors drop it (spec section 0.2)
+    # HF-4.x names apply the final `layernorm`; timm feature extractors drop it (docs/videosaur.md §0.2)
     naming: str = "hf"
     final_layernorm: bool = True
     # how the position table reaches the 196-px grid: "bicubic" (transformers >= 4.45),
@@ -102,7 +102,7 @@ def full_config() -> VideoSaurConfig:
 
 
 # ----------------------------------------------------------------------------------------------
-# position-table resampling (spec section 3.2)
+# position-table resampling (docs/videosaur.md §3.2)
 
 def resample_pos_table(table: torch.Tensor, target_grid: int, mode: str) -> torch.Tensor:
     """[1, 1 + g*g, C] -> [1, 1 + target*target, C], computed in float32 as the source code does."""
@@ -286,7 +286,7 @@ class SlotAttention(nn.Module):
             a = masks + self.eps
             a = a / a.sum(dim=-1, keepdim=True)  # weighted mean over inputs
             updates = a @ v
-            # the GRU's hidden state is the *normed* slots (spec section 0.4)
+            # the GRU's hidden state is the *normed* slots (docs/videosaur.md §0.4)
             slots = self.gru(updates.reshape(b * n, -1), s_hat.reshape(b * n, d)).reshape(b, n, d)
         return slots, masks
 

@@ -93,7 +93,7 @@ pub fn save_safetensors(
 }
 
 /// Standard-normal values from a seeded ChaCha8 stream. candle's CPU RNG cannot be seeded
-/// (candle.md §0.5), so every random tensor of the toolkit comes from here.
+/// (docs/candle.md §0.5), so every random tensor of the toolkit comes from here.
 pub fn seeded_normal(seed: u64, shape: &[usize], device: &Device) -> Result<Tensor> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let n: usize = shape.iter().product();

@@ -374,7 +374,7 @@ fn masking_and_dropout_are_seeded() {
         seen.insert(m.clone());
     }
     assert!(seen.len() > 5, "random masking barely varies: {seen:?}");
-    // fixed mode is C-JEPA's numpy RandomState(42) choice (cjepa.md §1.4)
+    // fixed mode is C-JEPA's numpy RandomState(42) choice (docs/cjepa.md §1.4)
     assert_eq!(fixed_mask_indices(4, 1).unwrap(), vec![1]);
     assert_eq!(fixed_mask_indices(4, 2).unwrap(), vec![1, 3]);
     assert_eq!(fixed_mask_indices(4, 4).unwrap(), vec![1, 3, 0, 2]);

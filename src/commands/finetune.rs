@@ -1,5 +1,5 @@
 //! `ljepa finetune`: fine-tunes an exported (or fine-tuned) C-JEPA predictor on the slots of
-//! `ljepa extract` with PROTOCOL §4's losses; presets reproduce the paper's variants.
+//! `ljepa extract` with docs/protocol.md §4's losses; presets reproduce the paper's variants.
 
 use std::path::PathBuf;
 use std::time::Instant;

@@ -1,5 +1,5 @@
 //! `ljepa rollout`: predicted slot trajectories for a split of an `ljepa extract` output, under
-//! one action condition (PROTOCOL §3.1–3.2), written with their ground truth.
+//! one action condition (docs/protocol.md §3.1–3.2), written with their ground truth.
 
 use std::collections::HashMap;
 use std::path::PathBuf;

@@ -3,10 +3,10 @@
 //! bit for bit, as an uninterrupted one.
 //!
 //! The model stands in for the predictor's structure: an MLP over (state, action) with the
-//! action through its own encoder (its own optimiser group at a higher lr, as PROTOCOL §4 has
+//! action through its own encoder (its own optimiser group at a higher lr, as docs/protocol.md §4 has
 //! for the action encoder), dropout from the run's RNG, a regression loss, and a
 //! contrastive-style hinge between the predictions under the true actions and under actions
-//! deranged across the batch (the paper's L_contrast, PROTOCOL §4). Data are synthetic and
+//! deranged across the batch (the paper's L_contrast, docs/protocol.md §4). Data are synthetic and
 //! seeded; batches follow per-epoch shuffles derived from the seed.
 
 use std::collections::BTreeMap;

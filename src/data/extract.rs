@@ -97,7 +97,7 @@ pub struct ExtractOptions {
     pub seed: u64,
     pub flip: Flip,
     /// 0: the action of kept frame f is actions[f .. f+K]; 1: actions[f+1 ..= f+K] (the steps
-    /// that lead from obs[f] to obs[f+K] in the released time alignment, libero.md §2.4).
+    /// that lead from obs[f] to obs[f+K] in the released time alignment, docs/libero.md §2.4).
     pub action_offset: usize,
     /// Sleep after every demo (for the kill-and-resume test, which needs a slow run).
     pub pause_per_demo: Duration,

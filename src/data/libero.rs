@@ -1,4 +1,4 @@
-//! Reader for LIBERO demonstration files exactly as released (shared/spec/libero.md), plus the
+//! Reader for LIBERO demonstration files exactly as released (docs/libero.md), plus the
 //! derived variants users meet in practice (OpenVLA "no_noops" re-renders: demo-number gaps,
 //! 256-px images, no attributes; fixed-length string attributes).
 //!
@@ -16,7 +16,7 @@ use hdf5::types::{
 use ndarray::s;
 use rayon::prelude::*;
 
-/// The 100 LIBERO-100 tasks (copy of shared/spec/libero_tasks.tsv).
+/// The 100 LIBERO-100 tasks (the table of docs/libero.md §9).
 pub const TASKS_TSV: &str = include_str!("libero_tasks.tsv");
 
 /// One row of the task table.
@@ -121,7 +121,7 @@ pub fn split_task_name(task: &str) -> Option<(String, String)> {
     Some((words[..=pos].join("_"), words[pos + 1..].join(" ")))
 }
 
-/// Which family a file belongs to (libero.md §6.10).
+/// Which family a file belongs to (docs/libero.md §6.10).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Variant {
     /// `data` carries `num_demos` and the other released attributes.
@@ -147,7 +147,7 @@ pub struct TaskFile {
     pub scene: String,
     /// Language derived from the file name (what LIBERO's `task.language` uses).
     pub language: String,
-    /// `problem_info.language_instruction`, when the file carries it (may differ, libero.md §4).
+    /// `problem_info.language_instruction`, when the file carries it (may differ, docs/libero.md §4).
     pub language_stored: Option<String>,
     /// `libero_10`, `libero_90`, … from the parent folder, when it names a suite.
     pub suite: Option<String>,

@@ -1,4 +1,4 @@
-//! Image preprocessing of the slot-extraction path (videosaur.md §3.1): uint8 RGB → float in
+//! Image preprocessing of the slot-extraction path (docs/videosaur.md §3.1): uint8 RGB → float in
 //! [0, 1] → antialiased bilinear resize (torchvision `Resize` on tensors, i.e. PyTorch's
 //! `_upsample_bilinear2d_aa`) → ImageNet normalisation.
 

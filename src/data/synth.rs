@@ -1,6 +1,6 @@
 //! Synthetic LIBERO demo files: a procedural tabletop in which a gripper, moved by OSC_POSE-like
 //! delta actions, pushes coloured objects. The files follow the released schema exactly
-//! (libero.md §2 and §7: every key, dtype and attribute, contiguous datasets, images upside
+//! (docs/libero.md §2 and §7: every key, dtype and attribute, contiguous datasets, images upside
 //! down, `demo_10` listing before `demo_2`), so they serve as the embedded demo data and as the
 //! test data of the reader and the extractor. Because the objects only move when the gripper
 //! pushes them, the future frames really depend on the actions.
@@ -404,7 +404,7 @@ impl PushPolicy {
     }
 }
 
-/// One recorded demo, in the released time alignment (libero.md §2.4): `states[t]` before
+/// One recorded demo, in the released time alignment (docs/libero.md §2.4): `states[t]` before
 /// `actions[t]`, every `obs[t]` after it (or before it, for OpenVLA-style files).
 #[derive(Debug, Clone)]
 pub struct SynthDemo {
@@ -494,7 +494,7 @@ pub fn simulate_demo(
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum SynthVariant {
-    /// The released schema (libero.md §2).
+    /// The released schema (docs/libero.md §2).
     Released,
     /// OpenVLA "no_noops" re-render: no attributes, gaps in demo numbers, 256-px images,
     /// observations recorded before the action.
@@ -587,7 +587,7 @@ pub fn write_dataset(out: &Path, opts: &SynthOptions) -> Result<Vec<PathBuf>> {
     Ok(files)
 }
 
-/// Python `json.dumps` with default separators, keys in insertion order (libero.md §2.1).
+/// Python `json.dumps` with default separators, keys in insertion order (docs/libero.md §2.1).
 #[derive(Debug, Clone)]
 enum PyJson {
     S(String),

@@ -2,8 +2,8 @@
 //!
 //! `linear_sum_assignment` follows scipy's function of that name: it minimises the total cost of
 //! a rectangular matrix and returns the matched (row, column) pairs sorted by row. Slot matching
-//! uses squared-L2 cost over D (C-JEPA's rollout reordering, cjepa.md §2.1) or 1 − cos (the
-//! cos@k metric, PROTOCOL §3.3).
+//! uses squared-L2 cost over D (C-JEPA's rollout reordering, docs/cjepa.md §2.1) or 1 − cos (the
+//! cos@k metric, docs/protocol.md §3.3).
 
 use anyhow::{bail, ensure, Result};
 use candle_core::{DType, Tensor, D};

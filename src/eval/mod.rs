@@ -1,5 +1,5 @@
 //! Evaluation machinery over in-memory tensors: optimal slot matching and the autoregressive
-//! rollout engine of PROTOCOL §3.
+//! rollout engine of docs/protocol.md §3.
 
 pub mod hungarian;
 pub mod rollout;

@@ -1,5 +1,5 @@
-//! The autoregressive rollout engine of PROTOCOL §3.1, over in-memory tensors and batched over
-//! trajectories, plus the action conditions of §3.2 and the persistence baseline.
+//! The autoregressive rollout engine of docs/protocol.md §3.1, over in-memory tensors and batched over
+//! trajectories, plus the action conditions of docs/protocol.md §3.2 and the persistence baseline.
 //!
 //! Frame indices are global: history frames 0..T_h-1, predicted frames T_h, T_h+1, ... Action
 //! row g is the (stacked) action leading from frame g to g+1, i.e. the action token of frame g,
@@ -268,7 +268,7 @@ pub fn persistence(history_slots: &Tensor, steps: usize) -> Result<Tensor> {
 }
 
 // ------------------------------------------------------------------------------------------------
-// Action conditions (PROTOCOL §3.2)
+// Action conditions (docs/protocol.md §3.2)
 
 /// Per-dimension statistics of the stacked actions (training split), for normalising raw actions.
 #[derive(Debug, Clone)]

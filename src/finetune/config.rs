@@ -1,7 +1,7 @@
 //! The resolved settings of a fine-tuning run and the paper's named variants.
 //!
 //! A preset fills in every knob of its recipe; options given on the command line override it.
-//! Without a preset the defaults are PROTOCOL §4's (H-MSE, action-encoder lr 1e-3, EMA 0.996,
+//! Without a preset the defaults are docs/protocol.md §4's (H-MSE, action-encoder lr 1e-3, EMA 0.996,
 //! the init file's masking and FAC setting).
 //!
 //! | preset  | masking    | L_pred | extra term                | FAC | action lr |
@@ -13,10 +13,10 @@
 //! | v6f     | k=3 random | hmse   | inverse dynamics λ 0.05   | no  | 2e-4      |
 //!
 //! All: base lr 2e-4, AdamW weight decay 0.01, EMA 0.996, cosine schedule without warmup or
-//! clipping (C-JEPA's CosineAnnealingLR, cjepa.md §3.4), batch 64. Where the paper is loose:
+//! clipping (C-JEPA's CosineAnnealingLR, docs/cjepa.md §3.4), batch 64. Where the paper is loose:
 //! it names the 5× action-encoder lr as one of the two changes of v6e (§5.6, "without this
 //! multiplier ..."), so the baselines keep the action encoder at the base lr; its masking is
-//! k = 3 of 7 slots, resampled per batch (PROTOCOL §1.2), and OC-JEPA is the same recipe with
+//! k = 3 of 7 slots, resampled per batch (docs/protocol.md §1.2), and OC-JEPA is the same recipe with
 //! k = 0 (§5.7).
 
 use serde::{Deserialize, Serialize};

@@ -1,5 +1,5 @@
 //! Training windows from the output of `ljepa extract`: every run of T_h + T_p consecutive
-//! frames (stride 1, the paper's §6.2) of every training-split demo, with actions and proprio
+//! frames (stride 1, the paper's §6.2; docs/protocol.md §2) of every training-split demo, with actions and proprio
 //! normalised by the manifest's statistics (computed over the training split by `extract`).
 //!
 //! All training demos are held in memory (slots are small: N × D floats a frame); a batch is the

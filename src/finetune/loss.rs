@@ -1,4 +1,4 @@
-//! The fine-tuning objective of PROTOCOL §4 (the paper's §2.2, §2.3, §5.6, §5.7) on top of the
+//! The fine-tuning objective of docs/protocol.md §4 (the paper's §2.2, §2.3, §5.6, §5.7) on top of the
 //! predictor's differentiable training forward.
 //!
 //! For a batch of windows of T = T_h + T_p frames (object slots [B,T,N,D], normalised stacked
@@ -8,14 +8,14 @@
 //! * `L_pred` (future object slots, all T_p frames, against the (L2-normalised) ground-truth
 //!   slots, detached): `hmse` matches each (sample, frame) with the Hungarian algorithm on
 //!   Σ_d (pred − tgt)² of detached tensors, then Σ_d over the matched pairs, mean over
-//!   B·T_p·N (cjepa.md §3.2: a per-slot squared L2, D × the element mean); `mse` is the
+//!   B·T_p·N (docs/cjepa.md §3.2: a per-slot squared L2, D × the element mean); `mse` is the
 //!   element mean without matching (C-JEPA's default).
 //! * `L_hist`: element-mean MSE of the masked object slots at every history frame (t = 0
-//!   included, where they are visible, as the public code does: cjepa.md §3.1) against the
+//!   included, where they are visible, as the public code does: docs/cjepa.md §3.1) against the
 //!   detached input slots; weight 1; dropped when nothing is masked.
 //! * `L_proprio` (layouts with a proprio token): element-mean MSE of the predicted future proprio
 //!   tokens against the proprio encoder applied to the ground-truth future proprio, detached
-//!   (cjepa.md §3.1 step 4; here over all T_p future frames); weight 1.
+//!   (docs/cjepa.md §3.1 step 4; here over all T_p future frames); weight 1.
 //! * `L_contrast` (weight λ_c, margin m): a second forward with the whole action sequence
 //!   (history and, with FAC, future action tokens) taken from another sample of the batch by a
 //!   derangement; z̄ = mean over object slots at the first predicted frame;
@@ -29,7 +29,7 @@
 //!   action token that leads into the first predicted frame) by the element-mean MSE.
 //!
 //! Total = L_pred + L_hist + L_proprio + λ_c L_contrast + λ_i L_inv. The future action tokens are
-//! never supervised (cjepa.md §3.1).
+//! never supervised (docs/cjepa.md §3.1).
 
 use std::collections::HashMap;
 

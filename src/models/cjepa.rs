@@ -1,5 +1,5 @@
 //! The C-JEPA masked slot predictor with its action and proprio encoders, as the public code runs
-//! it (shared/spec/cjepa.md §1), plus the LIBERO-JEPA options of PROTOCOL §1.2.
+//! it (docs/cjepa.md §1), plus the LIBERO-JEPA options of docs/protocol.md §1.2.
 //!
 //! Tokens per frame are `[obj_0 .. obj_{N-1}, proprio?, action?]` (C-JEPA order). The predictor
 //! works on the flattened grid of T·S tokens (index t·S + s) with a time-only positional table,
@@ -223,7 +223,7 @@ impl CjepaConfig {
 
 /// `numpy.random.RandomState(42).permutation(n)` for n = 1..=12. C-JEPA draws its masked slots as
 /// `choice(n, k, replace=False)` from a fresh RandomState(42), which is this permutation's first k
-/// entries (cjepa.md §1.4), so the lists are hard-coded rather than reimplementing MT19937.
+/// entries (docs/cjepa.md §1.4), so the lists are hard-coded rather than reimplementing MT19937.
 const NUMPY_SEED42_PERMUTATIONS: [&[usize]; 12] = [
     &[0],
     &[1, 0],
@@ -681,7 +681,7 @@ impl Predictor {
         linear_train(&h, &self.to_out, false, None, 0.0)?.reshape((b, t, s, d))
     }
 
-    /// Inference (cjepa.md §1.5): no masking, dropout off. `x` [B,T',S,D] with 1 ≤ T' ≤ T_h; a
+    /// Inference (docs/cjepa.md §1.5): no masking, dropout off. `x` [B,T',S,D] with 1 ≤ T' ≤ T_h; a
     /// shorter history uses the *last* T'+T_p rows of the time table, so its newest frame sits at
     /// row T_h-1 as in training. Returns the T_p predicted frames [B,T_p,S,D] (all tokens).
     pub fn inference(&self, x: &Tensor, future_action: Option<&Tensor>) -> anyhow::Result<Tensor> {
@@ -702,7 +702,7 @@ impl Predictor {
         Ok(out.narrow(1, th, self.cfg.num_preds)?)
     }
 
-    /// Training forward (cjepa.md §1.4) over the full T_h history [B,T_h,S,D]: the `masked`
+    /// Training forward (docs/cjepa.md §1.4) over the full T_h history [B,T_h,S,D]: the `masked`
     /// object slots are queries at t = 1..T_h-1, all future tokens are queries (FAC: except the
     /// actions). `dropout` None = eval numerics. Returns the full grid [B,T_h+T_p,S,D]; slice
     /// [:, :T_h] for the history loss and [:, T_h:] for the future.

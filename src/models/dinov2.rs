@@ -1,7 +1,7 @@
-//! DINOv2 ViT backbone with transformers-4.x parameter names (videosaur.md §3.2).
+//! DINOv2 ViT backbone with transformers-4.x parameter names (docs/videosaur.md §3.2).
 //!
 //! Our own module rather than candle-transformers' `dinov2`: that one uses LN eps 1e-5, tanh
-//! GELU, a nearest-neighbour position resize and fails for batch > 1 (candle.md §4). Here the
+//! GELU, a nearest-neighbour position resize and fails for batch > 1 (docs/candle.md §4). Here the
 //! position table arrives already resampled by the exporter
 //! (`embeddings.position_embeddings_resampled`), so Rust never resamples.
 

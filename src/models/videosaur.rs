@@ -1,4 +1,4 @@
-//! The VideoSAUR slot encoder as C-JEPA's public code runs it (shared/spec/videosaur.md).
+//! The VideoSAUR slot encoder as C-JEPA's public code runs it (docs/videosaur.md; as implemented: docs/models.md §2).
 //!
 //! DINOv2 → feature MLP → RandomInit slots → per frame: slot attention (GRU update) corrects the
 //! slots, a one-block transformer carries them to the next frame. The optional SlotMixer decoder
@@ -217,7 +217,7 @@ impl SlotAttention {
             let a_eps = (&a_t + self.eps)?;
             let weights = a_eps.broadcast_div(&a_eps.sum_keepdim(1)?)?; // weighted mean over inputs
             let updates = weights.t()?.matmul(&v)?;
-            // the GRU's hidden state is the *normed* slots Ŝ, not the previous slots (videosaur.md §0.4)
+            // the GRU's hidden state is the *normed* slots Ŝ, not the previous slots (docs/videosaur.md §0.4)
             slots = self
                 .gru
                 .forward(&updates.reshape((b * n, ()))?, &s_hat.reshape((b * n, d))?)?
@@ -421,7 +421,7 @@ impl VideoSaur {
         self.initializer.forward(noise)
     }
 
-    /// The scan over time (videosaur.md §3.8). `slots0` [B,N,D], `features` [B,T,P,D] ->
+    /// The scan over time (docs/videosaur.md §3.8). `slots0` [B,N,D], `features` [B,T,P,D] ->
     /// (slots, predicted slots, masks). The first frame of every scan gets `n_iters_first`.
     pub fn scan(&self, slots0: &Tensor, features: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
         let t = features.dim(1)?;

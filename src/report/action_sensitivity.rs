@@ -1,4 +1,4 @@
-//! The action-sensitivity report (PROTOCOL §3.3, the paper's Table 1 and Figure 1): roll each
+//! The action-sensitivity report (docs/protocol.md §3.3, the paper's Table 1 and Figure 1): roll each
 //! predictor out from ground-truth history under GT, zero, random and shuffled actions, score
 //! cos@k against the ground-truth slots after Hungarian matching on 1 − cos, and the persistence
 //! baseline; means with 95 % bootstrap intervals over trajectories.

@@ -1,4 +1,4 @@
-//! The action-sensitivity report (PROTOCOL §3.3): statistics, plots, tables.
+//! The action-sensitivity report (docs/protocol.md §3.3): statistics, plots, tables.
 
 pub mod action_sensitivity;
 pub mod dataset;

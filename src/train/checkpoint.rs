@@ -74,7 +74,7 @@ pub struct TrainCheckpoint {
 }
 
 /// The file's EMA weights under the live names, in place of the live ones, so that `predict`,
-/// `rollout` and `report` evaluate the EMA (PROTOCOL §4: "used for evaluation when asked")
+/// `rollout` and `report` evaluate the EMA (docs/protocol.md §4: "used for evaluation when asked")
 /// through the usual `LjepaFile::var_builder`. Fails, naming the file, when it holds no EMA.
 pub fn ema_view(f: &LjepaFile) -> Result<LjepaFile> {
     let p = f.path.display();

@@ -1,4 +1,4 @@
-//! Exponential moving average of named weights, kept beside the live ones (PROTOCOL §4).
+//! Exponential moving average of named weights, kept beside the live ones (docs/protocol.md §4).
 //!
 //! Update, torch-style (`ema.mul_(decay).add_(live, alpha=1-decay)`):
 //! `ema = decay * ema + (1 - decay) * live`, after every optimiser step. The shadow starts as

@@ -1,6 +1,6 @@
 //! AdamW with parameter groups and a state that can be saved, plus gradient-norm clipping.
 //!
-//! candle's `AdamW` has one learning rate, no groups and private moments (candle.md §2), so a
+//! candle's `AdamW` has one learning rate, no groups and private moments (docs/candle.md §2), so a
 //! checkpointed run could not resume exactly. This one follows `torch.optim.AdamW`
 //! (`foreach=False`, `amsgrad=False`, `maximize=False`) operation by operation:
 //!
@@ -38,7 +38,7 @@ pub struct ParamGroup {
 }
 
 impl ParamGroup {
-    /// A group with PROTOCOL §4's AdamW settings (β 0.9/0.999, ε 1e-8, weight decay 0.01).
+    /// A group with docs/protocol.md §4's AdamW settings (β 0.9/0.999, ε 1e-8, weight decay 0.01).
     pub fn new(name: &str, lr: f64, params: Vec<String>) -> Self {
         Self {
             name: name.to_string(),

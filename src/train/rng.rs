@@ -1,6 +1,6 @@
 //! The seeded random stream of a training run, whose exact position can be checkpointed.
 //!
-//! candle's CPU RNG cannot be seeded (candle.md §0.5), so every random draw of training
+//! candle's CPU RNG cannot be seeded (docs/candle.md §0.5), so every random draw of training
 //! (dropout, slot masking, the contrastive derangement, data order) comes from a ChaCha8
 //! stream here and reaches candle through `Tensor::from_vec`. ChaCha's state is just
 //! (seed, stream, word position), so saving those three and seeking back restores the stream

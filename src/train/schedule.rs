@@ -5,7 +5,7 @@
 //! `scheduler.step()`.
 //!
 //! * `constant`: factor 1.
-//! * `cosine` (C-JEPA, cjepa.md §3.4): torch's `CosineAnnealingLR(T_max = total, eta_min = 0)`
+//! * `cosine` (C-JEPA, docs/cjepa.md §3.4): torch's `CosineAnnealingLR(T_max = total, eta_min = 0)`
 //!   in closed form, `(1 + cos(π t / T)) / 2`. torch updates the lr recursively; the two agree
 //!   to rounding (the fixture test checks the torch sequence to 1e-12 of the base lr).
 //! * warmup `W > 0` (either kind): the first `W` steps rise linearly, factor `(t + 1) / (W + 1)`
