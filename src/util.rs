@@ -229,7 +229,7 @@ fn with_sorted_header(mut bytes: Vec<u8>) -> Result<Vec<u8>> {
 }
 
 /// Standard-normal values from a seeded ChaCha8 stream. candle's CPU RNG cannot be seeded
-/// (candle.md §0.5), so every random tensor of the toolkit comes from here.
+/// (docs/candle.md §0.5), so every random tensor of the toolkit comes from here.
 pub fn seeded_normal(seed: u64, shape: &[usize], device: &Device) -> Result<Tensor> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let n: usize = shape.iter().product();

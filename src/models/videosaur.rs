@@ -1,4 +1,5 @@
-//! The VideoSAUR slot encoder as C-JEPA's public code runs it (docs/videosaur.md).
+//! The VideoSAUR slot encoder as C-JEPA's public code runs it (docs/videosaur.md; as
+//! implemented here: docs/models.md §2).
 //!
 //! DINOv2 → feature MLP → RandomInit slots → per frame: slot attention (GRU update) corrects the
 //! slots, a one-block transformer carries them to the next frame. The optional SlotMixer decoder

@@ -1,4 +1,4 @@
-//! The action-sensitivity report (PROTOCOL §3.3, the paper's Table 1 and Figure 1): roll each
+//! The action-sensitivity report (docs/protocol.md §3.3, the paper's Table 1 and Figure 1): roll each
 //! predictor out from ground-truth history under GT, zero, random and shuffled actions, score
 //! cos@k against the ground-truth slots after Hungarian matching on 1 − cos, and the persistence
 //! baseline; means with 95 % bootstrap intervals over trajectories.
@@ -204,7 +204,7 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
         }
         md_rows.push(row);
     }
-    let mut md = String::from("# Action sensitivity (PROTOCOL §3.3, the paper's Table 1)\n\n");
+    let mut md = String::from("# Action sensitivity (docs/protocol.md §3.3, the paper's Table 1)\n\n");
     md += &format!(
         "cos@k between predicted and ground-truth slots after Hungarian matching on 1 − cos; {} test trajectories, {} history frames, stride {}, reordering {}; mean [95 % bootstrap interval, {} resamples]. Δ = GT − Zero.\n\n",
         b, t_h, opts.stride, if opts.reorder { "on" } else { "off" }, opts.bootstrap
