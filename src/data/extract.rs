@@ -691,6 +691,7 @@ pub fn output_path(data: &Path, out: &Path, input: &Path) -> PathBuf {
 /// non-zero); errors that stop everything (bad encoder, bad folder) are returned.
 pub fn run(opts: &ExtractOptions) -> Result<Summary> {
     ensure!(opts.frameskip >= 1, "--frameskip must be at least 1");
+    ensure!(opts.batch >= 1, "--batch must be at least 1");
     ensure!(opts.action_offset <= 1, "--action-offset must be 0 or 1");
     ensure!(opts.data.is_dir(), "{}: not a folder", opts.data.display());
     let start = Instant::now();
@@ -700,8 +701,44 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
         "{}: no .hdf5 task files (looked in it and its subfolders)",
         opts.data.display()
     );
+    // the encoder is checked before anything is created, so a bad one leaves no folder behind
+    let encoder_file = LjepaFile::open_kind(&opts.encoder, kind::VIDEOSAUR_ENCODER, &Device::Cpu)?;
+    let enc_cfg: VideoSaurConfig = encoder_file.parse_config()?;
+    let slot_shape = (enc_cfg.num_slots, enc_cfg.slot_dim);
+    let out_existed = opts.out.exists();
     fs::create_dir_all(&opts.out)
-        .with_context(|| format!("{}: cannot create", opts.out.display()))?;
+        .with_context(|| format!("--out {}: cannot create", opts.out.display()))?;
+    let result = run_in(opts, files, encoder_file, slot_shape, start);
+    // a run that finished nothing leaves no empty folders behind in a folder it created
+    // (cached demos of failed tasks stay, for the next run)
+    if !out_existed && result.as_ref().map_or(true, |s| s.tasks_done + s.tasks_skipped == 0) {
+        prune_empty_dirs(&opts.out);
+    }
+    result
+}
+
+/// Removes the empty folders under `dir`, and `dir` itself when it ends empty.
+fn prune_empty_dirs(dir: &Path) -> bool {
+    let Ok(rd) = fs::read_dir(dir) else {
+        return false;
+    };
+    let mut empty = true;
+    for e in rd.flatten() {
+        let p = e.path();
+        if !(p.is_dir() && prune_empty_dirs(&p)) {
+            empty = false;
+        }
+    }
+    empty && fs::remove_dir(dir).is_ok()
+}
+
+fn run_in(
+    opts: &ExtractOptions,
+    files: Vec<PathBuf>,
+    encoder_file: LjepaFile,
+    slot_shape: (usize, usize),
+    start: Instant,
+) -> Result<Summary> {
     // Outputs mirror the inputs' relative paths, so the two folders must differ, and outputs
     // inside the data folder must not be taken for inputs.
     let (data_abs, out_abs) = (fs::canonicalize(&opts.data)?, fs::canonicalize(&opts.out)?);
@@ -723,9 +760,6 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
         "{}: no task files outside the output folder",
         opts.data.display()
     );
-    let encoder_file = LjepaFile::open_kind(&opts.encoder, kind::VIDEOSAUR_ENCODER, &Device::Cpu)?;
-    let enc_cfg: VideoSaurConfig = encoder_file.parse_config()?;
-    let slot_shape = (enc_cfg.num_slots, enc_cfg.slot_dim);
     let key = JobKey {
         encoder_sha256: sha256_file(&opts.encoder)?,
         frameskip: opts.frameskip,
@@ -867,6 +901,8 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
             }
             Err(e) => {
                 tracing::error!("{e:#}");
+                // the task's cache folder stays only if it holds finished demos
+                prune_empty_dirs(&opts.out.join(PARTIAL_DIR));
                 summary.failed.push((rel, format!("{e:#}")));
             }
         }

@@ -31,17 +31,26 @@ pub enum Acquired {
 impl TaskLock {
     /// Takes the lock at `path` (creating the file and its folders) without waiting.
     pub fn try_acquire(path: &Path) -> Result<Acquired> {
-        if let Some(dir) = path.parent() {
-            fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
-        }
+        let mut attempts = 0;
         loop {
-            let mut file = fs::OpenOptions::new()
+            if let Some(dir) = path.parent() {
+                fs::create_dir_all(dir)
+                    .with_context(|| format!("{}: cannot create", dir.display()))?;
+            }
+            let opened = fs::OpenOptions::new()
                 .read(true)
                 .write(true)
                 .create(true)
                 .truncate(false)
-                .open(path)
-                .with_context(|| format!("{}: cannot open the lock file", path.display()))?;
+                .open(path);
+            let mut file = match opened {
+                // another run pruned the empty folder between our create and our open
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound && attempts < 3 => {
+                    attempts += 1;
+                    continue;
+                }
+                r => r.with_context(|| format!("{}: cannot open the lock file", path.display()))?,
+            };
             match file.try_lock() {
                 Ok(()) => {}
                 Err(fs::TryLockError::WouldBlock) => {

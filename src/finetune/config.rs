@@ -183,7 +183,8 @@ impl FinetuneConfig {
         take!(c.batch, o.batch);
         take!(c.seed, o.seed);
         if let Some(e) = o.ema {
-            c.ema = (e > 0.0).then_some(e);
+            // 0 turns the EMA off; anything else (NaN included) is kept for check_settings
+            c.ema = (e != 0.0).then_some(e);
         }
         take!(c.schedule, o.schedule);
         take!(c.warmup, o.warmup);

@@ -1022,6 +1022,10 @@ impl Cjepa {
             c.token_order
         );
         let (b, t) = (dims[0], dims[1]);
+        ensure!(
+            b > 0 && t > 0,
+            "slots have shape {dims:?}: a batch and a history of at least one frame are needed"
+        );
         let mut parts = vec![self.prepare_slots(slots)?];
         match (c.proprio, proprio) {
             (true, Some(p)) => {

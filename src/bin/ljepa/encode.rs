@@ -45,6 +45,7 @@ pub struct EncodeArgs {
 }
 
 pub fn run(args: &EncodeArgs) -> Result<()> {
+    anyhow::ensure!(args.frame_batch >= 1, "--frame-batch must be at least 1");
     let device = parse_device(&args.device)?;
     let file = LjepaFile::open_kind(&args.encoder, kind::VIDEOSAUR_ENCODER, &device)?;
     let model = VideoSaur::from_file(&file, &device)?;

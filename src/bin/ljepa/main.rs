@@ -41,23 +41,33 @@ struct Cli {
     command: Command,
 }
 
+// allow_negative_numbers: `--seed -1` is read as a value (and refused by its parser, naming
+// the option), not as an unknown flag
 #[derive(Subcommand)]
 enum Command {
     /// Encode a clip into slots with an exported VideoSAUR encoder
+    #[command(allow_negative_numbers = true)]
     Encode(EncodeArgs),
     /// Show the kind, configuration and tensors of an exported file
+    #[command(allow_negative_numbers = true)]
     Inspect(InspectArgs),
     /// Write small LIBERO-schema demo files from a procedural pushing scene
+    #[command(allow_negative_numbers = true)]
     Synth(SynthArgs),
     /// Encode every demo of a LIBERO data folder into slot files (resumable, shardable)
+    #[command(allow_negative_numbers = true)]
     Extract(ExtractArgs),
     /// Predict the next frames' tokens with an exported C-JEPA predictor
+    #[command(allow_negative_numbers = true)]
     Predict(PredictArgs),
     /// Action-sensitivity report: GT / Zero / Random rollouts, the GT-Zero gap, persistence
+    #[command(allow_negative_numbers = true)]
     Report(ReportArgs),
     /// Predicted slot trajectories for a split, under one action condition
+    #[command(allow_negative_numbers = true)]
     Rollout(RolloutArgs),
     /// Fine-tune a predictor on extracted slots (contrastive action loss and its baselines)
+    #[command(allow_negative_numbers = true)]
     Finetune(finetune::FinetuneArgs),
 }
 
