@@ -82,6 +82,16 @@ pub fn file_label(path: &Path) -> String {
         .unwrap_or_default()
 }
 
+/// This machine's name (temporaries and locks of shards on several machines carry it).
+pub fn hostname() -> String {
+    fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .map(|s| s.trim().to_string())
+        .filter(|s| !s.is_empty())
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_else(|| "host".into())
+}
+
 /// SHA-256 of a file's bytes, hex encoded (recorded in every report and checkpoint).
 pub fn sha256_file(path: &Path) -> Result<String> {
     let mut f = fs::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;

@@ -30,7 +30,7 @@ use super::libero::{list_task_files, read_int_attr, read_string_attr, Flip, Task
 use super::preprocess::preprocess_rgb;
 use crate::checkpoint::{kind, LjepaFile};
 use crate::models::videosaur::{VideoSaur, VideoSaurConfig};
-use crate::util::{crash_point, seeded_normal, sha256_file};
+use crate::util::{crash_point, hostname, seeded_normal, sha256_file};
 
 pub const OUTPUT_FORMAT: &str = "ljepa-slots";
 pub const MANIFEST_FORMAT: &str = "ljepa-slots-manifest";
@@ -183,15 +183,6 @@ fn rel_string(data: &Path, path: &Path) -> String {
         .unwrap_or(path)
         .to_string_lossy()
         .replace('\\', "/")
-}
-
-pub(crate) fn hostname() -> String {
-    fs::read_to_string("/proc/sys/kernel/hostname")
-        .ok()
-        .map(|s| s.trim().to_string())
-        .filter(|s| !s.is_empty())
-        .or_else(|| std::env::var("HOSTNAME").ok())
-        .unwrap_or_else(|| "host".into())
 }
 
 /// Temporary sibling of `path`, unique per machine and process (shards may share a folder).

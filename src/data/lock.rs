@@ -84,7 +84,7 @@ impl TaskLock {
                 file,
                 "pid {} on host {}",
                 std::process::id(),
-                super::extract::hostname()
+                crate::util::hostname()
             )?;
             file.flush()?;
             return Ok(Acquired::Mine(TaskLock {
