@@ -416,7 +416,8 @@ fn training_state_floats_survive_the_json_metadata_exactly() {
     let awkward = [
         0.1 + 0.2,
         1.0 / 3.0,
-        0.2496191114187241f32 as f64,
+        #[allow(clippy::excessive_precision)] // an f32 whose f64 widening has many digits
+        { 0.2496191114187241f32 as f64 },
         2e-4 * 0.999f64.powi(7),
         f64::MIN_POSITIVE,
     ];

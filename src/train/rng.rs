@@ -221,6 +221,8 @@ impl TrainRng {
         hi: f32,
         device: &Device,
     ) -> Result<Tensor> {
+        // also refuses NaN bounds, which `lo >= hi` would let through
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(lo < hi) {
             bail!("uniform: need lo < hi, got [{lo}, {hi})");
         }

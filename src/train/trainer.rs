@@ -224,7 +224,7 @@ impl Trainer {
                 grad_norm: Some(grad_norm),
                 extra: out.extra,
             })?;
-            if self.step % self.cfg.ckpt_every == 0 || self.step == self.cfg.total_steps {
+            if self.step.is_multiple_of(self.cfg.ckpt_every) || self.step == self.cfg.total_steps {
                 self.save(&self.checkpoint_path())?;
             }
             after_step(self.step)?;

@@ -41,11 +41,15 @@ pub fn has_avx2_fma() -> bool {
 /// per call).
 macro_rules! simd_dispatch {
     ($vis:vis $name:ident => $generic:ident $(::<$t:tt>)? ( $($arg:ident : $ty:ty),* )) => {
+        // the dispatcher takes what the kernel takes, however many that is
+        #[allow(clippy::too_many_arguments)]
         $vis fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
+                #[allow(clippy::too_many_arguments)]
                 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
                 unsafe fn v4($($arg: $ty),*) { $generic $(::<$t>)? ($($arg),*) }
+                #[allow(clippy::too_many_arguments)]
                 #[target_feature(enable = "avx2,fma")]
                 unsafe fn v3($($arg: $ty),*) { $generic $(::<$t>)? ($($arg),*) }
                 if $crate::cpu::has_avx512() {

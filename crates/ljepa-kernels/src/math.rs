@@ -49,7 +49,7 @@ pub fn exp_f32(x: f32) -> f32 {
     p = p * r + 8.333_452e-3;
     p = p * r + 4.166_579_6e-2;
     p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
+    p = p * r + 5e-1 /* Cephes: 5.0000001e-1, which is 0.5 in f32 */;
     let y = p * r * r + r + 1.0;
     // n is in [-126, 128) here, so n + 127 is a valid biased exponent
     let bits = (t.to_bits() as i32 - SHIFT.to_bits() as i32 + 127) << 23;

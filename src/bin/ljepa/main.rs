@@ -43,6 +43,8 @@ struct Cli {
 
 // allow_negative_numbers: `--seed -1` is read as a value (and refused by its parser, naming
 // the option), not as an unknown flag
+// parsed once per process: the size difference between the variants costs nothing
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum Command {
     /// Encode a clip into slots with an exported VideoSAUR encoder

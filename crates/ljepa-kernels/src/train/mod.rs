@@ -222,7 +222,6 @@ impl_real!(
 );
 
 /// Σ aᵢbᵢ with eight independent accumulators, so the compiler vectorises it (a single running
-
 /// sum is a serial dependency chain: float addition is not reassociated).
 #[inline(always)]
 fn dot<T: Real>(a: &[T], b: &[T]) -> T {
