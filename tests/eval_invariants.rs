@@ -17,13 +17,10 @@ use libero_jepa::data::slots::{read_demo, Manifest};
 /// 3 tasks x 21 demos: 3 test demos each, 9 test trajectories (9 = 2 x 4 + 1).
 fn slots() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let root = tempfile::tempdir().unwrap().keep();
-        synth_and_extract_tiny(
-            &root,
-            &["--tasks", "3", "--demos", "21", "--min-steps", "60", "--max-steps", "72", "--seed", "3"],
-        )
-    })
+    tiny_slots_once(
+        &DIR,
+        &["--tasks", "3", "--demos", "21", "--min-steps", "60", "--max-steps", "72", "--seed", "3"],
+    )
 }
 
 fn predictor() -> String {

@@ -19,22 +19,7 @@ use libero_jepa::models::cjepa::Cjepa;
 /// Tiny slots, made once per test binary.
 fn slots() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let root = tempfile::tempdir().unwrap().keep();
-        synth_and_extract_tiny(
-            &root,
-            &[
-                "--tasks",
-                "2",
-                "--demos",
-                "6",
-                "--min-steps",
-                "64",
-                "--max-steps",
-                "88",
-            ],
-        )
-    })
+    tiny_slots_once(&DIR, &["--tasks", "2", "--demos", "6", "--min-steps", "64", "--max-steps", "88"])
 }
 
 fn root_path(rel: &str) -> PathBuf {

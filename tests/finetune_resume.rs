@@ -18,13 +18,7 @@ use common::*;
 
 fn slots() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let root = tempfile::tempdir().unwrap().keep();
-        synth_and_extract_tiny(
-            &root,
-            &["--tasks", "2", "--demos", "6", "--min-steps", "64", "--max-steps", "88"],
-        )
-    })
+    tiny_slots_once(&DIR, &["--tasks", "2", "--demos", "6", "--min-steps", "64", "--max-steps", "88"])
 }
 
 /// v6e with inverse dynamics and dropout, so every kind of draw is crossed by a crash.

@@ -70,6 +70,18 @@ pub fn run_ljepa(args: &[&str]) -> (bool, String, String) {
     )
 }
 
+/// Tiny slots made once per test binary (in a folder that outlives the tests) and shared by its
+/// tests: `cell` is the binary's own static.
+pub fn tiny_slots_once(
+    cell: &'static std::sync::OnceLock<PathBuf>,
+    synth_args: &[&str],
+) -> &'static Path {
+    cell.get_or_init(|| {
+        let root = tempfile::tempdir().unwrap().keep();
+        synth_and_extract_tiny(&root, synth_args)
+    })
+}
+
 /// `ljepa synth` then `ljepa extract` with the tiny encoder into `base/{data,slots}`; returns the
 /// slots folder. `synth_args` are the synth options (tasks, demos, lengths, seed).
 pub fn synth_and_extract_tiny(base: &Path, synth_args: &[&str]) -> PathBuf {
