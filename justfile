@@ -61,7 +61,7 @@ fixtures-tiny:
 
 # the whole test suite
 test: build fixtures
-    cargo test --release
+    cargo test --release --workspace
 
 # throughput benchmarks (criterion; needs the demo weights)
 bench: build demo-weights
