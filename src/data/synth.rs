@@ -4,6 +4,10 @@
 //! down, `demo_10` listing before `demo_2`), so they serve as the embedded demo data and as the
 //! test data of the reader and the extractor. Because the objects only move when the gripper
 //! pushes them, the future frames really depend on the actions.
+//!
+//! Over 600 lines on purpose: the scene, its renderer and the writer of the released schema change
+//! together (a new object state is a new rendered feature and a new `obs` key), and about half the
+//! file is that writer, key by key as docs/libero.md lists them.
 
 use std::path::{Path, PathBuf};
 
