@@ -732,6 +732,9 @@ fn prune_empty_dirs(dir: &Path) -> bool {
     empty && fs::remove_dir(dir).is_ok()
 }
 
+/// A task file still to extract: its path, its output path, and its kept frames (for the bar).
+type Pending = (PathBuf, PathBuf, u64);
+
 fn run_in(
     opts: &ExtractOptions,
     files: Vec<PathBuf>,
@@ -739,6 +742,71 @@ fn run_in(
     slot_shape: (usize, usize),
     start: Instant,
 ) -> Result<Summary> {
+    let files = inputs_outside_out(opts, files)?;
+    let key = JobKey {
+        encoder_sha256: sha256_file(&opts.encoder)?,
+        frameskip: opts.frameskip,
+        action_offset: opts.action_offset,
+        flip: opts.flip.to_string(),
+        seed: opts.seed,
+    };
+    let mine = shard_indices(files.len(), opts.shard);
+    let mut summary = Summary {
+        tasks_total: files.len(),
+        tasks_in_shard: mine.len(),
+        ..Default::default()
+    };
+    let (pending, total_frames) = plan(opts, &files, &mine, &key, &mut summary);
+    tracing::info!(
+        shard = %opts.shard,
+        files = files.len(),
+        in_shard = mine.len(),
+        done_already = summary.tasks_skipped,
+        to_do = pending.len(),
+        frames = total_frames,
+        frameskip = opts.frameskip,
+        "slot extraction"
+    );
+    // log lines (each task's, the workers' warnings) are written around the bar
+    let template =
+        "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} frames  {per_sec}  ETA {eta}  {wide_msg}";
+    let (bar, _shown) =
+        crate::progress::bar(total_frames, template, opts.progress && total_frames > 0);
+    let mut job = Job {
+        opts,
+        key: key.clone(),
+        encoder_name: opts
+            .encoder
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        encoder_config: encoder_file.config.clone(),
+        slot_shape,
+        model: None,
+        timings: Timings::default(),
+        bar: bar.clone(),
+    };
+    drop(encoder_file);
+    let loop_start = Instant::now();
+    let cpu_start = process_cpu_seconds();
+    work_loop(opts, &pending, &mut job, &mut summary);
+    bar.finish_and_clear();
+    // throughput over the work loop (model load and listing excluded)
+    let loop_secs = loop_start.elapsed().as_secs_f64();
+    summary.cpu_seconds = process_cpu_seconds() - cpu_start;
+    summary.timings = job.timings.clone();
+    summary.seconds = start.elapsed().as_secs_f64();
+    summary.frames_per_second = if loop_secs > 0.0 {
+        summary.frames_encoded as f64 / loop_secs
+    } else {
+        0.0
+    };
+    finish_manifest(opts, &files, &key, &mut summary)?;
+    Ok(summary)
+}
+
+/// The task files that are not inside the output folder.
+fn inputs_outside_out(opts: &ExtractOptions, files: Vec<PathBuf>) -> Result<Vec<PathBuf>> {
     // Outputs mirror the inputs' relative paths, so the two folders must differ, and outputs
     // inside the data folder must not be taken for inputs.
     let (data_abs, out_abs) = (fs::canonicalize(&opts.data)?, fs::canonicalize(&opts.out)?);
@@ -760,28 +828,27 @@ fn run_in(
         "{}: no task files outside the output folder",
         opts.data.display()
     );
-    let key = JobKey {
-        encoder_sha256: sha256_file(&opts.encoder)?,
-        frameskip: opts.frameskip,
-        action_offset: opts.action_offset,
-        flip: opts.flip.to_string(),
-        seed: opts.seed,
-    };
-    let mine = shard_indices(files.len(), opts.shard);
-    let mut summary = Summary {
-        tasks_total: files.len(),
-        tasks_in_shard: mine.len(),
-        ..Default::default()
-    };
-    // What is left to do, and how many frames that is (for the progress bar).
+    Ok(files)
+}
+
+/// What is left to do in this shard, and how many frames that is (for the progress bar).
+/// Outputs already done with the same settings are counted as skipped; outputs of other
+/// settings and unreadable task files are failures.
+fn plan(
+    opts: &ExtractOptions,
+    files: &[PathBuf],
+    mine: &[usize],
+    key: &JobKey,
+    summary: &mut Summary,
+) -> (Vec<Pending>, u64) {
     let mut pending = vec![];
     let mut total_frames = 0u64;
-    for &i in &mine {
+    for &i in mine {
         let path = &files[i];
         let out_path = output_path(&opts.data, &opts.out, path);
         if out_path.exists() && !opts.force {
             match read_job_key(&out_path) {
-                Ok(k) if k == key => {
+                Ok(k) if k == *key => {
                     summary.tasks_skipped += 1;
                     // a run killed between the rename and the clean-up leaves the demo files
                     // and its lock file
@@ -820,39 +887,14 @@ fn run_in(
             }
         }
     }
-    tracing::info!(
-        shard = %opts.shard,
-        files = files.len(),
-        in_shard = mine.len(),
-        done_already = summary.tasks_skipped,
-        to_do = pending.len(),
-        frames = total_frames,
-        frameskip = opts.frameskip,
-        "slot extraction"
-    );
-    // log lines (each task's, the workers' warnings) are written around the bar
-    let template =
-        "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} frames  {per_sec}  ETA {eta}  {wide_msg}";
-    let (bar, _shown) =
-        crate::progress::bar(total_frames, template, opts.progress && total_frames > 0);
-    let mut job = Job {
-        opts,
-        key: key.clone(),
-        encoder_name: opts
-            .encoder
-            .file_name()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default(),
-        encoder_config: encoder_file.config.clone(),
-        slot_shape,
-        model: None,
-        timings: Timings::default(),
-        bar: bar.clone(),
-    };
-    drop(encoder_file);
-    let loop_start = Instant::now();
-    let cpu_start = process_cpu_seconds();
-    for (path, out_path, frames) in &pending {
+    (pending, total_frames)
+}
+
+/// Extracts each pending task file under its lock; a task's failure is recorded in the
+/// summary and the loop goes on.
+fn work_loop(opts: &ExtractOptions, pending: &[Pending], job: &mut Job, summary: &mut Summary) {
+    let bar = job.bar.clone();
+    for (path, out_path, frames) in pending {
         let rel = rel_string(&opts.data, path);
         bar.set_message(rel.clone());
         // One run per task file at a time: concurrent runs and overlapping shards leave each
@@ -872,7 +914,8 @@ fn run_in(
             }
         };
         // another run may have finished it between the listing above and the lock
-        if !opts.force && out_path.exists() && read_job_key(out_path).is_ok_and(|k| k == key) {
+        if !opts.force && out_path.exists() && read_job_key(out_path).is_ok_and(|k| k == job.key)
+        {
             lock.release_and_remove();
             remove_partial(&opts.out, &rel);
             summary.tasks_skipped += 1;
@@ -882,7 +925,7 @@ fn run_in(
         let t0 = Instant::now();
         let before = summary.frames_encoded;
         let resumed_before = summary.demos_resumed;
-        let result = job.process_task(path, &rel, out_path, &mut summary);
+        let result = job.process_task(path, &rel, out_path, summary);
         lock.release_and_remove();
         match result {
             Ok(()) => {
@@ -907,24 +950,22 @@ fn run_in(
             }
         }
     }
-    bar.finish_and_clear();
-    // throughput over the work loop (model load and listing excluded)
-    let loop_secs = loop_start.elapsed().as_secs_f64();
-    summary.cpu_seconds = process_cpu_seconds() - cpu_start;
-    summary.timings = job.timings.clone();
-    summary.seconds = start.elapsed().as_secs_f64();
-    summary.frames_per_second = if loop_secs > 0.0 {
-        summary.frames_encoded as f64 / loop_secs
-    } else {
-        0.0
-    };
+}
+
+/// Writes the manifest once every task file of the folder has its output and nothing failed.
+fn finish_manifest(
+    opts: &ExtractOptions,
+    files: &[PathBuf],
+    key: &JobKey,
+    summary: &mut Summary,
+) -> Result<()> {
     // The manifest needs every task file of the folder, whichever shard made it.
     let missing: Vec<&PathBuf> = files
         .iter()
         .filter(|p| !output_path(&opts.data, &opts.out, p).exists())
         .collect();
     if missing.is_empty() && summary.failed.is_empty() {
-        let m = build_manifest(&opts.data, &opts.out, &files, &key)?;
+        let m = build_manifest(&opts.data, &opts.out, files, key)?;
         summary.manifest = Some(m.display().to_string());
     } else if summary.failed.is_empty() {
         tracing::info!(
@@ -932,7 +973,7 @@ fn run_in(
             "manifest not written yet: other shards or runs still have task files to finish (the last of them, or any later run, builds it)"
         );
     }
-    Ok(summary)
+    Ok(())
 }
 
 #[derive(Default)]

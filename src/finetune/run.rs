@@ -22,7 +22,7 @@ use serde_json::json;
 use super::config::FinetuneConfig;
 use super::data::Windows;
 use super::eval::{plot_delta, EvalResult, EvalSet};
-use super::loss::{build, Draws, InverseDynamics, INV_PREFIX};
+use super::loss::{build, Draws, FinetuneModel, InverseDynamics, INV_PREFIX};
 use crate::checkpoint::{kind, LjepaFile};
 use crate::models::cjepa::{
     draw_keep_mask, expected_tensor_names, fixed_mask_indices, Cjepa, CjepaConfig, DropoutSource,
@@ -260,11 +260,66 @@ fn read_evals(path: &Path) -> Result<Vec<(u64, EvalResult)>> {
     Ok(out)
 }
 
+/// The inputs of a run, each read and checked before the first step.
+struct Checked {
+    /// The init file's path, as given (error messages, the checkpoint's `source`).
+    ip: String,
+    file: LjepaFile,
+    cfg: CjepaConfig,
+    m: Manifest,
+    windows: Windows,
+}
+
 /// Runs (or resumes) a fine-tuning run; returns the evaluations of the run, by step.
 pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(u64, EvalResult)>> {
     check_settings(c)?;
+    let checked = check_inputs(inp, c, device)?;
+    let vars = initial_vars(&checked.file, &checked.cfg, c, device)?;
+    let tensors: HashMap<String, Tensor> = vars
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    let ft = build(tensors, &checked.cfg, &c.loss, DType::F32, device)?;
+    let eval_set = EvalSet::new(
+        &checked.m,
+        &ft.model,
+        c.eval_horizon,
+        c.eval_trajectories,
+        c.eval_seed,
+        device,
+    )?;
+    let names: Vec<String> = vars.keys().cloned().collect();
+    let groups = param_groups(&names, c);
+    let tcfg = trainer_config(inp, c, &checked, names)?;
+    let mut trainer = Trainer::new(tcfg, vars, groups)?;
+    crate::util::remove_dead_temps(&inp.out);
+    write_config(&inp.out, c, &checked.cfg)?;
+
+    let mut eval_log = EvalLog::open(
+        &inp.out,
+        trainer.step(),
+        eval_set,
+        &ft.model,
+        &checked.cfg,
+        c,
+        device,
+    )?;
+    let start = trainer.step();
+    let done = read_evals(&eval_log.path)?;
+    if start == 0 || (eval_log.is_eval_step(start) && done.last().map(|d| d.0) != Some(start)) {
+        // the kill came between the checkpoint and its evaluation, or this is step 0
+        eval_log.evaluate(start, trainer.ema().map(|e| e.tensors()))?;
+    }
+    train_loop(&mut trainer, &ft, &checked, &mut eval_log, inp, c, device)?;
+    let evals = read_evals(&eval_log.path)?;
+    plot(inp, c, &evals)?;
+    Ok(evals)
+}
+
+/// The init file (as a predictor, through the loader's own checks), the training model
+/// configuration, the slot folder and its training windows.
+fn check_inputs(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Checked> {
     let ip = inp.init.display().to_string();
-    // --- inputs, all checked before the first step
     let file = LjepaFile::open_kind(&inp.init, kind::CJEPA_PREDICTOR, device)?;
     // the loader's own layout checks (unknown tensors, inconsistent config), with its errors
     Cjepa::from_file(&file, device)?;
@@ -286,23 +341,17 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
         demos = windows.train_demos,
         "training windows of {frames} frames (stride 1) from the training split"
     );
+    Ok(Checked {
+        ip,
+        file,
+        cfg,
+        m,
+        windows,
+    })
+}
 
-    let vars = initial_vars(&file, &cfg, c, device)?;
-    let tensors: HashMap<String, Tensor> = vars
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-        .collect();
-    let ft = build(tensors, &cfg, &c.loss, DType::F32, device)?;
-    let eval_set = EvalSet::new(
-        &m,
-        &ft.model,
-        c.eval_horizon,
-        c.eval_trajectories,
-        c.eval_seed,
-        device,
-    )?;
-
-    let names: Vec<String> = vars.keys().cloned().collect();
+/// The optimiser groups: the predictor, and the action encoder at its own learning rate.
+fn param_groups(names: &[String], c: &FinetuneConfig) -> Vec<ParamGroup> {
     let (action, rest): (Vec<String>, Vec<String>) = names
         .iter()
         .cloned()
@@ -315,6 +364,25 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
                 .with_weight_decay(c.weight_decay),
         );
     }
+    groups
+}
+
+/// The trainer's settings, with what a resume checks for equality (inputs, data statistics,
+/// every training option).
+fn trainer_config(
+    inp: &RunInputs,
+    c: &FinetuneConfig,
+    checked: &Checked,
+    names: Vec<String>,
+) -> Result<TrainerConfig> {
+    let Checked {
+        ip,
+        file,
+        cfg,
+        m,
+        windows,
+    } = checked;
+    let frames = cfg.total_frames();
     let mut inputs = BTreeMap::new();
     inputs.insert("init".to_string(), sha256_file(&inp.init)?);
     inputs.insert("manifest".to_string(), m.sha256.clone());
@@ -332,16 +400,16 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
         "train_windows": windows.len(), "window_frames": frames,
     });
     let train_config = serde_json::to_value(c)?;
-    let tcfg = TrainerConfig {
+    Ok(TrainerConfig {
         run_dir: inp.out.clone(),
         total_steps: c.steps,
         seed: c.seed,
         schedule: Schedule::new(c.schedule, c.steps, c.warmup)?,
         clip: c.clip,
-        ema: c.ema.map(|d| (d, names.clone())),
+        ema: c.ema.map(|d| (d, names)),
         ckpt_every: c.eval_every,
         kind: kind::CJEPA_PREDICTOR.to_string(),
-        model_config: serde_json::to_value(&cfg)?,
+        model_config: serde_json::to_value(cfg)?,
         source: Some(json!({
             "finetune": {"init": ip, "init_sha256": inputs["init"], "preset": c.preset},
             "init_source": file.source,
@@ -350,38 +418,82 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
         data_stats,
         inputs,
         resume: inp.resume,
-    };
-    let mut trainer = Trainer::new(tcfg, vars, groups)?;
-    crate::util::remove_dead_temps(&inp.out);
+    })
+}
+
+/// `config.json`: the resolved settings and the trained model's configuration.
+fn write_config(out: &Path, c: &FinetuneConfig, cfg: &CjepaConfig) -> Result<()> {
     let mut cfg_text = serde_json::to_string_pretty(&json!({"finetune": c, "model": cfg}))?;
     cfg_text.push('\n');
-    write_bytes_atomic(&inp.out.join(CONFIG_FILE), cfg_text.as_bytes())?;
+    write_bytes_atomic(&out.join(CONFIG_FILE), cfg_text.as_bytes())
+}
 
-    // --- evaluation log (cut back to the checkpoint's step on resume, as the metrics are)
-    let eval_path = inp.out.join(EVAL_FILE);
-    let start = trainer.step();
-    let mut eval_log = if start > 0 {
-        MetricsWriter::resume(&eval_path, start)?
-    } else {
-        MetricsWriter::create(&eval_path)?
-    };
-    let eval_model = |ema: Option<&BTreeMap<String, Tensor>>| -> Result<Option<Cjepa>> {
+/// The evaluation log, `eval.jsonl`, and what an evaluation needs.
+struct EvalLog<'a> {
+    path: PathBuf,
+    log: MetricsWriter,
+    set: EvalSet,
+    /// The live weights' model (shares the trained `Var`s).
+    live: &'a Cjepa,
+    cfg: &'a CjepaConfig,
+    c: &'a FinetuneConfig,
+    device: &'a Device,
+    bootstrap_seed: u64,
+}
+
+impl<'a> EvalLog<'a> {
+    /// Opens the log, cut back to the checkpoint's step on resume, as the metrics are.
+    fn open(
+        out: &Path,
+        start: u64,
+        set: EvalSet,
+        live: &'a Cjepa,
+        cfg: &'a CjepaConfig,
+        c: &'a FinetuneConfig,
+        device: &'a Device,
+    ) -> Result<Self> {
+        let path = out.join(EVAL_FILE);
+        let log = if start > 0 {
+            MetricsWriter::resume(&path, start)?
+        } else {
+            MetricsWriter::create(&path)?
+        };
+        Ok(Self {
+            path,
+            log,
+            set,
+            live,
+            cfg,
+            c,
+            device,
+            bootstrap_seed: c.eval_seed.wrapping_mul(1_000_003),
+        })
+    }
+
+    fn is_eval_step(&self, s: u64) -> bool {
+        s % self.c.eval_every == 0 || s == self.c.steps
+    }
+
+    /// The EMA weights' model when the run evaluates them, else `None` (the live model).
+    fn eval_model(&self, ema: Option<&BTreeMap<String, Tensor>>) -> Result<Option<Cjepa>> {
         match ema {
-            Some(t) if c.eval_ema => {
+            Some(t) if self.c.eval_ema => {
                 let vb = candle_nn::VarBuilder::from_tensors(
                     t.iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
                     DType::F32,
-                    device,
+                    self.device,
                 );
-                Ok(Some(Cjepa::new(&vb, &cfg)?))
+                Ok(Some(Cjepa::new(&vb, self.cfg)?))
             }
             _ => Ok(None),
         }
-    };
-    let bootstrap_seed = c.eval_seed.wrapping_mul(1_000_003);
-    let mut evaluate = |step: u64, ema: Option<&BTreeMap<String, Tensor>>| -> Result<()> {
-        let em = eval_model(ema)?;
-        let r = eval_set.evaluate(em.as_ref().unwrap_or(&ft.model), bootstrap_seed)?;
+    }
+
+    fn evaluate(&mut self, step: u64, ema: Option<&BTreeMap<String, Tensor>>) -> Result<()> {
+        let em = self.eval_model(ema)?;
+        let r = self
+            .set
+            .evaluate(em.as_ref().unwrap_or(self.live), self.bootstrap_seed)?;
         tracing::info!(
             step,
             "eval: GT cos@{k} {:.4}, Zero {:.4}, Δ {:+.4} [{:+.4}, {:+.4}] over {} test windows",
@@ -399,20 +511,26 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
             "weights".to_string(),
             json!(if em.is_some() { "ema" } else { "live" }),
         );
-        eval_log.write(&StepRecord {
+        self.log.write(&StepRecord {
             step,
             extra,
             ..Default::default()
         })
-    };
-    let is_eval_step = |s: u64| s % c.eval_every == 0 || s == c.steps;
-    let done = read_evals(&eval_path)?;
-    if start == 0 || (is_eval_step(start) && done.last().map(|d| d.0) != Some(start)) {
-        // the kill came between the checkpoint and its evaluation, or this is step 0
-        evaluate(start, trainer.ema().map(|e| e.tensors()))?;
     }
+}
 
-    // --- the loop
+/// The remaining steps, with an evaluation at every evaluation step.
+fn train_loop(
+    trainer: &mut Trainer,
+    ft: &FinetuneModel,
+    checked: &Checked,
+    eval_log: &mut EvalLog,
+    inp: &RunInputs,
+    c: &FinetuneConfig,
+    device: &Device,
+) -> Result<()> {
+    let (cfg, windows) = (&checked.cfg, &checked.windows);
+    let start = trainer.step();
     // log lines (each step's losses, the evaluations) are written around the bar
     let template = "{bar:40} {pos}/{len} steps {per_sec} eta {eta} {msg}";
     let (bar, _shown) = crate::progress::bar(c.steps, template, inp.progress);
@@ -424,7 +542,7 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
     let p_drop = cfg.dropout;
     let loss_fn = |ctx: &mut StepCtx| -> Result<StepLoss> {
         let ids = epoch_batch(seed, ctx.step, n_win, batch)?;
-        let b = windows.batch(&ids, &cfg, DType::F32)?;
+        let b = windows.batch(&ids, cfg, DType::F32)?;
         // draw order: masked slots, derangement, then dropout inside the forwards
         let masked = match mask_mode {
             MaskingMode::Random => ctx.rng.subset(cfg.num_slots, mask_k)?,
@@ -463,7 +581,7 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
     let ck_path = trainer.checkpoint_path();
     trainer.run(loss_fn, |step| {
         bar.set_position(step);
-        if is_eval_step(step) {
+        if eval_log.is_eval_step(step) {
             let ema = if c.eval_ema {
                 let f = LjepaFile::open_kind(&ck_path, kind::CJEPA_PREDICTOR, device)?;
                 let v = crate::train::checkpoint::ema_view(&f)?;
@@ -476,7 +594,7 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
             } else {
                 None
             };
-            evaluate(step, ema.as_ref())?;
+            eval_log.evaluate(step, ema.as_ref())?;
         }
         if wait == Some(step) {
             write_bytes_atomic(&out.join(".waiting"), step.to_string().as_bytes())?;
@@ -488,13 +606,16 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
         Ok(())
     })?;
     bar.finish_and_clear();
-    let evals = read_evals(&eval_path)?;
+    Ok(())
+}
+
+/// `delta_vs_step.png`: Δ against step, labelled by the preset.
+fn plot(inp: &RunInputs, c: &FinetuneConfig, evals: &[(u64, EvalResult)]) -> Result<()> {
     plot_delta(
         &inp.out.join(PLOT_FILE),
         &c.preset
             .map(|p| format!("{p:?}").to_lowercase())
             .unwrap_or_else(|| "fine-tuned".into()),
-        &evals,
-    )?;
-    Ok(evals)
+        evals,
+    )
 }

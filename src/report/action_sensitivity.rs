@@ -15,7 +15,8 @@ use super::stats::{bootstrap_mean, Estimate};
 use crate::data::slots::Manifest;
 use crate::eval::rollout::{persistence, required_action_rows, ActionCondition, RolloutOptions};
 use crate::eval::windows::{
-    choose_windows, load_checkpoints, load_windows, matched_cosine, rollout_condition, Split,
+    choose_windows, load_checkpoints, load_windows, matched_cosine, rollout_condition, Batch,
+    Checkpoint, Split, Window,
 };
 use crate::util::{save_safetensors, write_bytes_atomic};
 
@@ -48,7 +49,42 @@ pub struct ReportOutput {
     pub markdown: String,
 }
 
+/// Per checkpoint → condition → horizon → per-trajectory cos@k.
+type Values = BTreeMap<String, BTreeMap<String, BTreeMap<usize, Vec<f64>>>>;
+
+/// The slot folder, the checkpoints and the chosen test windows, loaded.
+struct Loaded {
+    m: Manifest,
+    cks: Vec<Checkpoint>,
+    windows: Vec<Window>,
+    batch: Batch,
+    /// Longest horizon and longest history over the checkpoints.
+    k_max: usize,
+    t_h: usize,
+    ro: RolloutOptions,
+}
+
+/// The per-trajectory scores: every checkpoint and condition, and the persistence baseline.
+struct Scores {
+    values: Values,
+    persistence: BTreeMap<usize, Vec<f64>>,
+    /// `rollouts.safetensors`'s tensors (the targets and persistence always, the rollouts
+    /// with `--dump-rollouts`).
+    dumps: Vec<(String, Tensor)>,
+}
+
 pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
+    check_options(opts)?;
+    let l = load(opts, device)?;
+    let s = score(opts, &l)?;
+    let (results, md_rows) = aggregate(opts, &l.cks, &s);
+    let md = markdown(opts, &l, &md_rows);
+    let json = report_json(opts, &l, &s, results);
+    write_outputs(opts, &l.cks, &json, &md, &s.dumps)?;
+    Ok(ReportOutput { json, markdown: md })
+}
+
+fn check_options(opts: &ReportOptions) -> Result<()> {
     ensure!(!opts.predictors.is_empty(), "give at least one --predictor");
     ensure!(
         opts.trajectories >= 2,
@@ -64,6 +100,12 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
         !opts.horizons.is_empty() && opts.horizons.iter().all(|&k| k >= 1),
         "horizons must be ≥ 1"
     );
+    Ok(())
+}
+
+/// Opens the slot folder and the checkpoints, chooses the test windows that are long enough
+/// for every checkpoint, and loads them.
+fn load(opts: &ReportOptions, device: &Device) -> Result<Loaded> {
     let m = Manifest::open(&opts.slots)?;
     let cks = load_checkpoints(&opts.predictors, &m, device)?;
     for c in &cks {
@@ -104,7 +146,22 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
         );
     }
     let batch = load_windows(&m, &windows, t_h, k_max, rows, device)?;
-    let b = windows.len();
+    Ok(Loaded {
+        m,
+        cks,
+        windows,
+        batch,
+        k_max,
+        t_h,
+        ro,
+    })
+}
+
+/// Rolls every checkpoint out under every condition and scores cos@k at each horizon, with
+/// the persistence baseline.
+fn score(opts: &ReportOptions, l: &Loaded) -> Result<Scores> {
+    let (batch, cks, t_h) = (&l.batch, &l.cks, l.t_h);
+    let b = l.windows.len();
     let conditions = [
         ("gt", ActionCondition::Gt),
         ("zero", ActionCondition::Zero),
@@ -121,10 +178,9 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
             },
         ),
     ];
-    // per checkpoint → condition → horizon → per-trajectory cos@k
-    let mut values: BTreeMap<String, BTreeMap<String, BTreeMap<usize, Vec<f64>>>> = BTreeMap::new();
+    let mut values: Values = BTreeMap::new();
     let mut dumps: Vec<(String, Tensor)> = vec![("targets".into(), batch.targets.clone())];
-    let pers = persistence(&batch.history, k_max)?;
+    let pers = persistence(&batch.history, l.k_max)?;
     let mut pers_vals = BTreeMap::new();
     for &k in &opts.horizons {
         let tgt = batch.targets.narrow(1, k - 1, 1)?.squeeze(1)?;
@@ -137,11 +193,11 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
     let total = (cks.len() * conditions.len() * b) as u64;
     let template = "{bar:30} {pos}/{len} trajectory rollouts  {per_sec}  ETA {eta}  {msg}";
     let (bar, _shown) = crate::progress::bar(total, template, opts.progress);
-    for ck in &cks {
+    for ck in cks {
         let mut per_cond = BTreeMap::new();
         for (cname, cond) in &conditions {
             bar.set_message(format!("{} {cname}", ck.name));
-            let pred = rollout_condition(&ck.model, &batch, t_h, *cond, &ro, opts.batch)
+            let pred = rollout_condition(&ck.model, batch, t_h, *cond, &l.ro, opts.batch)
                 .with_context(|| format!("{}: rollout failed", ck.path.display()))?;
             let mut per_k = BTreeMap::new();
             for &k in &opts.horizons {
@@ -161,7 +217,16 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
         values.insert(ck.name.clone(), per_cond);
     }
     bar.finish_and_clear();
-    // aggregate
+    Ok(Scores {
+        values,
+        persistence: pers_vals,
+        dumps,
+    })
+}
+
+/// Means with bootstrap intervals: the `results` entries of report.json and the markdown
+/// table's rows.
+fn aggregate(opts: &ReportOptions, cks: &[Checkpoint], s: &Scores) -> (Vec<Value>, Vec<String>) {
     let boot = |v: &[f64], tag: u64| {
         bootstrap_mean(
             v,
@@ -173,7 +238,7 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
     let mut results = vec![];
     let mut md_rows = vec![];
     for (ci, ck) in cks.iter().enumerate() {
-        let v = &values[&ck.name];
+        let v = &s.values[&ck.name];
         let mut row = format!(
             "| {} | {} |",
             ck.name,
@@ -190,7 +255,7 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
                 "delta_zero": boot(&diff(gt, &v["zero"][&k]), tag + 4),
                 "delta_random": boot(&diff(gt, &v["random"][&k]), tag + 5),
                 "delta_shuffled": boot(&diff(gt, &v["shuffled"][&k]), tag + 6),
-                "persistence": boot(&pers_vals[&k], tag + 7),
+                "persistence": boot(&s.persistence[&k], tag + 7),
             });
             let e = |key: &str| -> Estimate { serde_json::from_value(est[key].clone()).unwrap() };
             row += &format!(
@@ -204,6 +269,12 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
         }
         md_rows.push(row);
     }
+    (results, md_rows)
+}
+
+/// report.md: the table, the settings, and the inputs with their hashes.
+fn markdown(opts: &ReportOptions, l: &Loaded, md_rows: &[String]) -> String {
+    let (m, b, t_h) = (&l.m, l.windows.len(), l.t_h);
     let mut md = String::from("# Action sensitivity (docs/protocol.md §3.3, the paper's Table 1)\n\n");
     md += &format!(
         "cos@k between predicted and ground-truth slots after Hungarian matching on 1 − cos; {} test trajectories, {} history frames, stride {}, reordering {}; mean [95 % bootstrap interval, {} resamples]. Δ = GT − Zero.\n\n",
@@ -221,7 +292,7 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
         m.dir.display(),
         &m.sha256[..16]
     );
-    for ck in &cks {
+    for ck in &l.cks {
         md += &format!(
             "- `{}`: `{}` (sha256 {})\n",
             ck.name,
@@ -229,7 +300,14 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
             &ck.sha256[..16]
         );
     }
-    let json = json!({
+    md
+}
+
+/// report.json: the settings, the inputs, the estimates and every per-trajectory score.
+fn report_json(opts: &ReportOptions, l: &Loaded, s: &Scores, results: Vec<Value>) -> Value {
+    let (m, cks, windows, b, t_h) = (&l.m, &l.cks, &l.windows, l.windows.len(), l.t_h);
+    let (pers_vals, values) = (&s.persistence, &s.values);
+    json!({
         "report": "action_sensitivity",
         "ljepa_version": env!("CARGO_PKG_VERSION"),
         "config": {
@@ -250,27 +328,38 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
         "trajectories": windows.iter().map(|w| json!({"file": w.file, "task": w.task, "demo": w.demo, "start": w.start})).collect::<Vec<_>>(),
         "results": results,
         "per_trajectory": {"persistence": pers_vals, "checkpoints": values},
-    });
+    })
+}
+
+/// The output folder: report.json, report.md, the plots, and the rollouts when asked.
+fn write_outputs(
+    opts: &ReportOptions,
+    cks: &[Checkpoint],
+    json: &Value,
+    md: &str,
+    dumps: &[(String, Tensor)],
+) -> Result<()> {
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("{}: cannot create", opts.out.display()))?;
     crate::util::remove_dead_temps(&opts.out);
-    let mut text = serde_json::to_string_pretty(&json)?;
+    let mut text = serde_json::to_string_pretty(json)?;
     text.push('\n');
     write_bytes_atomic(&opts.out.join("report.json"), text.as_bytes())?;
     write_bytes_atomic(&opts.out.join("report.md"), md.as_bytes())?;
     draw_plots(
         &opts.out,
-        &json,
+        json,
         &cks.iter()
             .map(|c| (c.name.clone(), c.step))
             .collect::<Vec<_>>(),
         &opts.horizons,
     )?;
     if opts.dump_rollouts {
-        save_safetensors(&opts.out.join("rollouts.safetensors"), &dumps, None)?;
+        save_safetensors(&opts.out.join("rollouts.safetensors"), dumps, None)?;
     }
-    Ok(ReportOutput { json, markdown: md })
+    Ok(())
 }
+
 
 fn estimate(json: &Value, ck: &str, k: usize, key: &str) -> Option<Estimate> {
     json["results"]
