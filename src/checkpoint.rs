@@ -14,17 +14,7 @@ use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
 use serde::de::DeserializeOwned;
 
-pub const FORMAT_VERSION: u32 = 1;
-pub const KEY_KIND: &str = "ljepa.kind";
-pub const KEY_VERSION: &str = "ljepa.format_version";
-pub const KEY_CONFIG: &str = "ljepa.config";
-pub const KEY_SOURCE: &str = "ljepa.source";
-
-/// What a file holds.
-pub mod kind {
-    pub const VIDEOSAUR_ENCODER: &str = "videosaur_encoder";
-    pub const CJEPA_PREDICTOR: &str = "cjepa_predictor";
-}
+use crate::formats::{FORMAT_VERSION, KEY_CONFIG, KEY_KIND, KEY_SOURCE, KEY_VERSION};
 
 /// Shape and dtype of one stored tensor, read from the header without loading data.
 #[derive(Debug, Clone)]

@@ -28,15 +28,14 @@ use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::lock::{Acquired, TaskLock};
 use super::libero::{list_task_files, read_int_attr, read_string_attr, Flip, TaskFile};
 use super::preprocess::preprocess_rgb;
-use crate::checkpoint::{kind, LjepaFile};
+use crate::checkpoint::LjepaFile;
+use crate::formats::{
+    kind, KEY_CACHE, MANIFEST_FORMAT, MANIFEST_NAME, PARTIAL_DIR, SLOTS_FORMAT,
+    SLOTS_FORMAT_VERSION,
+};
 use crate::models::videosaur::{VideoSaur, VideoSaurConfig};
 use crate::util::{crash_point, seeded_normal, sha256_file};
 
-pub const OUTPUT_FORMAT: &str = "ljepa-slots";
-pub const MANIFEST_FORMAT: &str = "ljepa-slots-manifest";
-pub const FORMAT_VERSION: i64 = 1;
-pub const MANIFEST_NAME: &str = "manifest.json";
-pub const PARTIAL_DIR: &str = ".partial";
 /// Fraction of each task's demos (the last ones by number) held out as the test split.
 pub const TEST_FRACTION: f64 = 0.1;
 
@@ -271,8 +270,8 @@ pub fn read_job_key(path: &Path) -> Result<JobKey> {
     let fmt = read_string_attr(&f, "format")
         .with_context(|| format!("{}: not an ljepa slot file", path.display()))?;
     ensure!(
-        fmt == OUTPUT_FORMAT,
-        "{}: format is {fmt}, expected {OUTPUT_FORMAT}",
+        fmt == SLOTS_FORMAT,
+        "{}: format is {fmt}, expected {SLOTS_FORMAT}",
         path.display()
     );
     Ok(JobKey {
@@ -455,7 +454,7 @@ impl Job<'_> {
                         &cache,
                         &[("slots".to_string(), t)],
                         Some(HashMap::from([(
-                            "ljepa.cache_key".to_string(),
+                            KEY_CACHE.to_string(),
                             cache_key.clone(),
                         )])),
                     )?;
@@ -515,8 +514,8 @@ impl Job<'_> {
         let result = (|| -> Result<()> {
             let f = hdf5::File::create(&tmp)
                 .with_context(|| format!("{}: cannot create", tmp.display()))?;
-            vlen_str_attr(&f, "format", OUTPUT_FORMAT)?;
-            scalar_attr::<i64>(&f, "format_version", FORMAT_VERSION)?;
+            vlen_str_attr(&f, "format", SLOTS_FORMAT)?;
+            scalar_attr::<i64>(&f, "format_version", i64::from(SLOTS_FORMAT_VERSION))?;
             vlen_str_attr(&f, "ljepa_version", env!("CARGO_PKG_VERSION"))?;
             vlen_str_attr(&f, "encoder_file", &self.encoder_name)?;
             vlen_str_attr(&f, "encoder_sha256", &self.key.encoder_sha256)?;
@@ -659,7 +658,7 @@ fn read_cache(path: &Path, key: &str, frames: usize) -> Result<Option<Vec<f32>>>
     let same = meta
         .metadata()
         .as_ref()
-        .and_then(|m| m.get("ljepa.cache_key"))
+        .and_then(|m| m.get(KEY_CACHE))
         .map(|k| k == key)
         .unwrap_or(false);
     if !same {
@@ -1090,7 +1089,7 @@ pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) 
     let (enc_cfg, enc_name, n_slots, d_slot) = first.ok_or_else(|| anyhow!("no task outputs"))?;
     let manifest = json!({
         "format": MANIFEST_FORMAT,
-        "format_version": FORMAT_VERSION,
+        "format_version": SLOTS_FORMAT_VERSION,
         "ljepa_version": env!("CARGO_PKG_VERSION"),
         "encoder_file": enc_name,
         "encoder_sha256": key.encoder_sha256,

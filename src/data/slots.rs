@@ -11,7 +11,7 @@ use anyhow::{bail, ensure, Context, Result};
 use candle_core::{Device, Tensor};
 use serde_json::Value;
 
-use crate::data::extract::{MANIFEST_FORMAT, MANIFEST_NAME};
+use crate::formats::{MANIFEST_FORMAT, MANIFEST_NAME};
 use crate::models::cjepa::CjepaConfig;
 use crate::util::sha256_file;
 

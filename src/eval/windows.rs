@@ -18,7 +18,8 @@ use serde_json::Value;
 
 use super::hungarian::{linear_sum_assignment, slot_cost, SlotCost};
 use super::rollout::{condition_actions, rollout, ActionCondition, ActionStats, Actions, RolloutOptions};
-use crate::checkpoint::{LjepaFile, KEY_SOURCE};
+use crate::checkpoint::LjepaFile;
+use crate::formats::{kind, KEY_SOURCE, KEY_TRAIN};
 use crate::data::slots::{read_demo, Manifest};
 use crate::models::cjepa::Cjepa;
 use crate::util::sha256_file;
@@ -55,7 +56,7 @@ fn checkpoint_step(file: &LjepaFile) -> Option<u64> {
         let v: Value = serde_json::from_str(file.metadata.get(key)?).ok()?;
         v.get(field)?.as_u64()
     };
-    from("ljepa.train", "step")
+    from(KEY_TRAIN, "step")
         .or_else(|| from(KEY_SOURCE, "global_step"))
         .or_else(|| from(KEY_SOURCE, "step"))
 }
@@ -67,7 +68,7 @@ pub fn load_checkpoints(
 ) -> Result<Vec<Checkpoint>> {
     let mut out: Vec<Checkpoint> = vec![];
     for path in paths {
-        let file = LjepaFile::open_kind(path, crate::checkpoint::kind::CJEPA_PREDICTOR, device)?;
+        let file = LjepaFile::open_kind(path, kind::CJEPA_PREDICTOR, device)?;
         let model = Cjepa::from_file(&file, device)?;
         m.check_predictor(&model.cfg, path)?;
         let mut name = path

@@ -23,7 +23,8 @@ use super::config::FinetuneConfig;
 use super::data::Windows;
 use super::eval::{plot_delta, EvalResult, EvalSet};
 use super::loss::{build, Draws, FinetuneModel, InverseDynamics, INV_PREFIX};
-use crate::checkpoint::{kind, LjepaFile};
+use crate::checkpoint::LjepaFile;
+use crate::formats::kind;
 use crate::models::cjepa::{
     draw_keep_mask, expected_tensor_names, fixed_mask_indices, Cjepa, CjepaConfig, DropoutSource,
     MaskingConfig, MaskingMode,

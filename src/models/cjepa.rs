@@ -33,7 +33,8 @@ use super::ops::{
     WeightPack,
 };
 use super::{bail, ensure};
-use crate::checkpoint::{kind, LjepaFile};
+use crate::checkpoint::LjepaFile;
+use crate::formats::{kind, KEY_TRAIN};
 
 // ------------------------------------------------------------------------------------------------
 // Configuration
@@ -1124,7 +1125,7 @@ impl Cjepa {
 /// EMA weights, optimiser moments and the inverse-dynamics head. The predictor loaders skip
 /// them, so `predict`, `report` and rollouts read a training checkpoint as an export.
 pub fn is_training_side_tensor(file: &LjepaFile, name: &str) -> bool {
-    file.metadata.contains_key("ljepa.train")
+    file.metadata.contains_key(KEY_TRAIN)
         && ["ema.", "optim.", "inverse_dynamics."]
             .iter()
             .any(|p| name.starts_with(p))

@@ -20,7 +20,8 @@ use serde::{Deserialize, Serialize};
 use super::dinov2::{Dinov2, Dinov2Config};
 use super::layers::{linear, LayerNorm};
 use super::{bail, ensure};
-use crate::checkpoint::{kind, LjepaFile};
+use crate::checkpoint::LjepaFile;
+use crate::formats::kind;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct DecoderConfig {

@@ -13,6 +13,7 @@ use serde_json::{json, Value};
 use super::plot::{line_plot_png, Series};
 use super::stats::{bootstrap_mean, Estimate};
 use crate::data::slots::Manifest;
+use crate::formats::REPORT_ACTION_SENSITIVITY;
 use crate::eval::rollout::{persistence, required_action_rows, ActionCondition, RolloutOptions};
 use crate::eval::windows::{
     choose_windows, load_checkpoints, load_windows, matched_cosine, rollout_condition, Batch,
@@ -308,7 +309,7 @@ fn report_json(opts: &ReportOptions, l: &Loaded, s: &Scores, results: Vec<Value>
     let (m, cks, windows, b, t_h) = (&l.m, &l.cks, &l.windows, l.windows.len(), l.t_h);
     let (pers_vals, values) = (&s.persistence, &s.values);
     json!({
-        "report": "action_sensitivity",
+        "report": REPORT_ACTION_SENSITIVITY,
         "ljepa_version": env!("CARGO_PKG_VERSION"),
         "config": {
             "horizons": opts.horizons, "trajectories_requested": opts.trajectories, "trajectories": b,

@@ -22,12 +22,10 @@ use serde::{Deserialize, Serialize};
 use super::ema::{EmaMeta, EMA_PREFIX};
 use super::optim::OptimMeta;
 use super::rng::RngState;
-use crate::checkpoint::{LjepaFile, FORMAT_VERSION, KEY_CONFIG, KEY_KIND, KEY_SOURCE, KEY_VERSION};
+use crate::checkpoint::LjepaFile;
+use crate::formats::{metadata, KEY_SOURCE, KEY_TRAIN, TRAIN_META_VERSION};
 
-pub const KEY_TRAIN: &str = "ljepa.train";
 pub const OPTIM_PREFIX: &str = "optim.";
-/// Version of the `ljepa.train` JSON.
-pub const TRAIN_META_VERSION: u32 = 1;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainMeta {
@@ -127,10 +125,7 @@ pub fn write(path: &Path, ck: &TrainCheckpoint) -> Result<()> {
             );
         }
     }
-    let mut meta = HashMap::new();
-    meta.insert(KEY_KIND.to_string(), ck.kind.clone());
-    meta.insert(KEY_VERSION.to_string(), FORMAT_VERSION.to_string());
-    meta.insert(KEY_CONFIG.to_string(), serde_json::to_string(&ck.config)?);
+    let mut meta = metadata(&ck.kind, &ck.config);
     if let Some(s) = &ck.source {
         meta.insert(KEY_SOURCE.to_string(), serde_json::to_string(s)?);
     }

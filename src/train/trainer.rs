@@ -19,8 +19,9 @@ use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor, Var};
 
 use super::checkpoint::{
-    self as ckpt, LoopSettings, TrainCheckpoint, TrainMeta, TRAIN_META_VERSION,
+    self as ckpt, LoopSettings, TrainCheckpoint, TrainMeta,
 };
+use crate::formats::TRAIN_META_VERSION;
 use super::ema::Ema;
 use super::metrics::{MetricsWriter, StepRecord};
 use super::optim::{AdamW, ParamGroup};

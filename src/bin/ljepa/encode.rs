@@ -1,6 +1,5 @@
 //! `ljepa encode`: one clip (or a batch of clips) through the VideoSAUR encoder.
 
-use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -8,13 +7,12 @@ use anyhow::{Context, Result};
 use clap::Args;
 use serde_json::json;
 
-use libero_jepa::checkpoint::{kind, LjepaFile, FORMAT_VERSION, KEY_CONFIG, KEY_KIND, KEY_VERSION};
+use libero_jepa::checkpoint::LjepaFile;
+use libero_jepa::formats::{kind, metadata};
 use libero_jepa::data::clip::Clip;
 use libero_jepa::device::parse_device;
 use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
 use libero_jepa::util::{save_safetensors, seeded_normal, sha256_file};
-
-pub const ENCODED_CLIP: &str = "encoded_clip";
 
 #[derive(Args, Debug, Clone)]
 pub struct EncodeArgs {
@@ -117,11 +115,7 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
         "seed": args.seed,
         "decoder": args.decoder,
     });
-    let meta = HashMap::from([
-        (KEY_KIND.to_string(), ENCODED_CLIP.to_string()),
-        (KEY_VERSION.to_string(), FORMAT_VERSION.to_string()),
-        (KEY_CONFIG.to_string(), config.to_string()),
-    ]);
+    let meta = metadata(kind::ENCODED_CLIP, &config);
     save_safetensors(&args.out, &tensors, Some(meta))?;
     eprintln!(
         "wrote {}: {b} clip(s) x {t} frames, {:.2} frames/s",

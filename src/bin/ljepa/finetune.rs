@@ -160,7 +160,7 @@ pub fn run(a: &FinetuneArgs) -> Result<()> {
     let device = parse_device(&a.device)?;
     let file = libero_jepa::checkpoint::LjepaFile::open_kind(
         &a.init,
-        libero_jepa::checkpoint::kind::CJEPA_PREDICTOR,
+        libero_jepa::formats::kind::CJEPA_PREDICTOR,
         &device,
     )?;
     let base: libero_jepa::models::cjepa::CjepaConfig = file.parse_config()?;

@@ -9,12 +9,11 @@ use candle_core::{DType, Device, Tensor};
 use clap::Args;
 use serde_json::json;
 
-use libero_jepa::checkpoint::{kind, LjepaFile, FORMAT_VERSION, KEY_CONFIG, KEY_KIND, KEY_VERSION};
+use libero_jepa::checkpoint::LjepaFile;
+use libero_jepa::formats::{kind, metadata};
 use libero_jepa::device::parse_device;
 use libero_jepa::models::cjepa::Cjepa;
 use libero_jepa::util::{check_finite, save_safetensors, sha256_file};
-
-pub const PREDICTION: &str = "prediction";
 
 #[derive(Args, Debug, Clone)]
 pub struct PredictArgs {
@@ -111,11 +110,7 @@ pub fn run(args: &PredictArgs) -> Result<()> {
         "history": slots.dim(1)?,
         "token_order": model.cfg.token_order,
     });
-    let meta = HashMap::from([
-        (KEY_KIND.to_string(), PREDICTION.to_string()),
-        (KEY_VERSION.to_string(), FORMAT_VERSION.to_string()),
-        (KEY_CONFIG.to_string(), config.to_string()),
-    ]);
+    let meta = metadata(kind::PREDICTION, &config);
     save_safetensors(&args.out, &[("pred".to_string(), pred.clone())], Some(meta))?;
     eprintln!("wrote {}: pred {:?}", args.out.display(), pred.dims());
     Ok(())

@@ -1,21 +1,18 @@
 //! `ljepa rollout`: predicted slot trajectories for a split of an `ljepa extract` output, under
 //! one action condition (docs/protocol.md §3.1–3.2), written with their ground truth.
 
-use std::collections::HashMap;
 use std::path::PathBuf;
 
 use anyhow::{bail, ensure, Result};
 use clap::{Args, ValueEnum};
 use serde_json::json;
 
-use libero_jepa::checkpoint::{FORMAT_VERSION, KEY_CONFIG, KEY_KIND, KEY_VERSION};
+use libero_jepa::formats::{kind, metadata};
 use libero_jepa::device::parse_device;
 use libero_jepa::eval::rollout::{persistence, required_action_rows, ActionCondition, RolloutOptions};
 use libero_jepa::eval::windows::{choose_windows, load_checkpoints, load_windows, rollout_condition, Split};
 use libero_jepa::data::slots::Manifest;
 use libero_jepa::util::save_safetensors;
-
-pub const ROLLOUT_KIND: &str = "rollout";
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum SplitArg {
@@ -145,11 +142,7 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
         "reorder": !a.no_reorder, "seed": a.seed, "history_frames": t_h,
         "trajectories": windows.iter().map(|w| json!({"file": w.file, "task": w.task, "demo": w.demo, "start": w.start})).collect::<Vec<_>>(),
     });
-    let meta = HashMap::from([
-        (KEY_KIND.to_string(), ROLLOUT_KIND.to_string()),
-        (KEY_VERSION.to_string(), FORMAT_VERSION.to_string()),
-        (KEY_CONFIG.to_string(), config.to_string()),
-    ]);
+    let meta = metadata(kind::ROLLOUT, &config);
     let tensors = vec![
         ("pred".to_string(), pred),
         ("targets".to_string(), batch.targets.clone()),

@@ -1,0 +1,62 @@
+//! Every file kind, format name and format version libero-jepa reads or writes, the metadata
+//! keys of its safetensors files, and the builder of their `ljepa.*` metadata (docs/formats.md
+//! describes each file).
+//!
+//! Format versions are `u32` throughout; the slot files store theirs as an HDF5 `i64`
+//! attribute (as they always have), converted at the write.
+
+use std::collections::HashMap;
+
+/// `ljepa.format_version` of the safetensors container (`export/ljepa_format.py` writes the
+/// same); a reader refuses a newer one.
+pub const FORMAT_VERSION: u32 = 1;
+/// `format_version` of the slot files and of their manifest (`ljepa extract`).
+pub const SLOTS_FORMAT_VERSION: u32 = 1;
+/// `version` inside `ljepa.train`, the training state of a fine-tuning checkpoint.
+pub const TRAIN_META_VERSION: u32 = 1;
+
+/// Safetensors metadata keys.
+pub const KEY_KIND: &str = "ljepa.kind";
+pub const KEY_VERSION: &str = "ljepa.format_version";
+pub const KEY_CONFIG: &str = "ljepa.config";
+pub const KEY_SOURCE: &str = "ljepa.source";
+/// The training state of a fine-tuning checkpoint (JSON).
+pub const KEY_TRAIN: &str = "ljepa.train";
+/// The settings hash of one demo's slot cache (`ljepa extract`'s `.partial/`).
+pub const KEY_CACHE: &str = "ljepa.cache_key";
+
+/// What a safetensors file holds (`ljepa.kind`).
+pub mod kind {
+    /// An exported VideoSAUR encoder (export/export_videosaur.py).
+    pub const VIDEOSAUR_ENCODER: &str = "videosaur_encoder";
+    /// An exported C-JEPA predictor; a fine-tuning checkpoint has this kind as well (it is
+    /// readable wherever an export is).
+    pub const CJEPA_PREDICTOR: &str = "cjepa_predictor";
+    /// `ljepa encode`'s output.
+    pub const ENCODED_CLIP: &str = "encoded_clip";
+    /// `ljepa predict`'s output.
+    pub const PREDICTION: &str = "prediction";
+    /// `ljepa rollout`'s output.
+    pub const ROLLOUT: &str = "rollout";
+}
+
+/// `format` attribute of a slot file (one per task file, `ljepa extract`).
+pub const SLOTS_FORMAT: &str = "ljepa-slots";
+/// `format` of a slot folder's manifest.
+pub const MANIFEST_FORMAT: &str = "ljepa-slots-manifest";
+/// The manifest's file name in a slot folder.
+pub const MANIFEST_NAME: &str = "manifest.json";
+/// Folder of a slot folder that holds the per-demo caches and locks of unfinished tasks.
+pub const PARTIAL_DIR: &str = ".partial";
+/// `report` field of the action-sensitivity report's report.json.
+pub const REPORT_ACTION_SENSITIVITY: &str = "action_sensitivity";
+
+/// The `ljepa.kind`, `ljepa.format_version` and `ljepa.config` metadata of a file this crate
+/// writes (the config as compact JSON).
+pub fn metadata(kind: &str, config: &serde_json::Value) -> HashMap<String, String> {
+    HashMap::from([
+        (KEY_KIND.to_string(), kind.to_string()),
+        (KEY_VERSION.to_string(), FORMAT_VERSION.to_string()),
+        (KEY_CONFIG.to_string(), config.to_string()),
+    ])
+}
