@@ -6,6 +6,7 @@
 use rayon::prelude::*;
 
 use crate::cpu::simd_dispatch;
+use crate::rng::SplitMix64;
 
 /// `n` keep values (1 = keep) from `seed`, each kept iff its SplitMix64 output's high 32 bits
 /// are ≥ `threshold` (= p·2³², rounded).
@@ -21,10 +22,7 @@ pub fn keep_mask(seed: u64, n: usize, threshold: u64) -> Vec<u8> {
 #[inline(always)]
 fn fill_keep_generic(o: &mut [u8], seed: u64, start: u64, threshold: u64) {
     for (i, o) in o.iter_mut().enumerate() {
-        let mut z = seed.wrapping_add((start + i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
+        let z = SplitMix64::at(seed, start + i as u64);
         *o = ((z >> 32) >= threshold) as u8;
     }
 }

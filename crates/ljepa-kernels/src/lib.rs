@@ -16,6 +16,7 @@
 //! * [`gemm`]: the small AVX-512 GEMM `x·Wᵀ` with its epilogues, its packed weights, and the
 //!   fused blocks built on its tiles (the MLP half, the attention half, wide-head attention);
 //! * [`train`]: the training kernels with their backward, generic over f32 and f64;
+//! * [`rng`]: SplitMix64, the one small generator (the report's bootstrap, the dropout masks);
 //! * [`dropout`]: counter-based dropout keep masks.
 //!
 //! No fast-math anywhere: every variant of a kernel gives the same bits (except where a comment
@@ -27,6 +28,7 @@ pub mod cpu;
 pub mod dropout;
 pub mod gemm;
 pub mod math;
+pub mod rng;
 pub mod rows;
 pub mod train;
 

@@ -187,17 +187,7 @@ pub fn layer_norm_rows(x: &[f32], d: usize, norm: RowNorm, out: &mut [f32]) {
 mod tests {
     use super::*;
 
-    fn values(len: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        (0..len)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                (s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-            })
-            .collect()
-    }
+    use crate::rng::test_values as values;
 
     #[test]
     fn layer_norm_rows_matches_a_float64_reference() {

@@ -3,6 +3,7 @@
 use super::epilogue::finish_row;
 use super::*;
 use crate::cpu::has_avx512;
+use crate::rng::test_values as values;
 use crate::rows::{layer_norm_rows, RowNorm};
 
 fn reference(x: &[f32], w: &[f32], m: usize, n: usize, k: usize, ep: Epilogue) -> Vec<f32> {
@@ -18,18 +19,6 @@ fn reference(x: &[f32], w: &[f32], m: usize, n: usize, k: usize, ep: Epilogue) -
         finish_row(&mut out[r * n..(r + 1) * n], ep, n, r, 0);
     }
     out
-}
-
-fn values(len: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..len)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-        })
-        .collect()
 }
 
 #[test]
