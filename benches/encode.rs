@@ -1,13 +1,15 @@
 //! Slot-encoding throughput at full size (DINOv2-S/14 at 196 px, 7 slots × 128) on CPU.
 //! Needs the demo weights: `just demo-weights`. Criterion reports elements/s = frames/s.
 
+mod common;
+
 use candle_core::{Device, Tensor};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
 use libero_jepa::util::seeded_normal;
 
 fn encoder() -> VideoSaur {
-    let path = libero_jepa::util::demo_weights("videosaur_demo.safetensors");
+    let path = common::demo_weights("videosaur_demo.safetensors");
     VideoSaur::load(&path, &Device::Cpu).unwrap()
 }
 

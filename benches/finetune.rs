@@ -5,10 +5,12 @@
 //! `cargo bench --bench finetune`; threads from `RAYON_NUM_THREADS`.
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use libero_jepa::finetune::bench::BenchStep;
+
+mod common;
+use common::BenchStep;
 
 fn bench_finetune(cr: &mut Criterion) {
-    let path = libero_jepa::util::demo_weights("predictor_demo.safetensors");
+    let path = common::demo_weights("predictor_demo.safetensors");
     let mut g = cr.benchmark_group("finetune_step");
     g.sample_size(10)
         .warm_up_time(std::time::Duration::from_secs(1))

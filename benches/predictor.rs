@@ -4,6 +4,8 @@
 //!
 //! `cargo bench --bench predictor [-- <filter>]`; threads from `RAYON_NUM_THREADS`.
 
+mod common;
+
 use candle_core::{Device, Tensor};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use libero_jepa::eval::rollout::{
@@ -13,7 +15,7 @@ use libero_jepa::models::cjepa::Cjepa;
 use libero_jepa::util::seeded_normal;
 
 fn model() -> Cjepa {
-    let path = libero_jepa::util::demo_weights("predictor_demo.safetensors");
+    let path = common::demo_weights("predictor_demo.safetensors");
     Cjepa::load(&path, &Device::Cpu).unwrap()
 }
 

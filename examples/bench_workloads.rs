@@ -6,6 +6,9 @@
 //! Thread count: `RAYON_NUM_THREADS` (candle's CPU ops run on rayon's global pool).
 //! `LJEPA_NO_MALLOPT=1` leaves glibc's allocator settings alone (to measure that lever).
 
+#[path = "../benches/common/mod.rs"]
+mod common;
+
 use std::path::Path;
 use std::time::Instant;
 
@@ -136,7 +139,7 @@ fn main() {
     }
 
     if want("finetune_step_b64_v6e") {
-        let mut step = libero_jepa::finetune::bench::BenchStep::new(
+        let mut step = common::BenchStep::new(
             &root.join("weights/predictor_demo.safetensors"),
             64,
             "v6e",

@@ -4,11 +4,14 @@
 //!     RAYON_NUM_THREADS=2 cargo run --release --example finetune_bench -- \
 //!         weights/predictor_demo.safetensors 64 v6e 5
 //!
-//! The step is `libero_jepa::finetune::bench::BenchStep` (what `cargo bench --bench finetune`
+//! The step is `BenchStep` of benches/common (what `cargo bench --bench finetune`
 //! times). The first step is a warm-up and is not timed. Prints steps/s.
 
 use anyhow::{Context, Result};
-use libero_jepa::finetune::bench::BenchStep;
+
+#[path = "../benches/common/mod.rs"]
+mod common;
+use common::BenchStep;
 
 fn main() -> Result<()> {
     ljepa_kernels::keep_freed_memory();

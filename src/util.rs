@@ -252,22 +252,6 @@ pub fn check_finite(t: &Tensor, what: &str) -> Result<()> {
     Ok(())
 }
 
-/// `weights/<file>` of this checkout (the demo weights the benchmarks run on), after
-/// `keep_freed_memory` (as the `ljepa` binary does); panics with the recipe that makes it when
-/// the file is missing.
-pub fn demo_weights(file: &str) -> std::path::PathBuf {
-    ljepa_kernels::keep_freed_memory();
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("weights")
-        .join(file);
-    assert!(
-        path.exists(),
-        "{} is missing: run `just demo-weights`",
-        path.display()
-    );
-    path
-}
-
 /// Runs `f` on a thread of rayon's global pool (directly, if this is one already).
 ///
 /// Why: the CPU kernels split their work with rayon. Called from a thread outside the pool (a

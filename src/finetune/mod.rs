@@ -2,7 +2,6 @@
 //! paper's contrastive action loss and its baselines (docs/protocol.md §4), on the model-independent
 //! training infrastructure of [`crate::train`].
 
-pub mod bench;
 pub mod config;
 pub mod data;
 pub mod eval;

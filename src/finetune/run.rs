@@ -22,7 +22,7 @@ use serde_json::json;
 use super::config::FinetuneConfig;
 use super::data::Windows;
 use super::eval::{plot_delta, EvalResult, EvalSet};
-use super::loss::{build, Draws, FinetuneModel, InverseDynamics, INV_PREFIX};
+use super::loss::{build, Batch, Draws, FinetuneModel, InverseDynamics, Losses, INV_PREFIX};
 use crate::checkpoint::LjepaFile;
 use crate::formats::kind;
 use crate::models::cjepa::{
@@ -186,7 +186,7 @@ pub fn check_settings(c: &FinetuneConfig) -> Result<()> {
 /// Initial Var values: the init file's predictor and encoder tensors (its live weights when it
 /// is itself a training checkpoint), and the inverse-dynamics head (from the init file when it
 /// has one, else fresh from the seed).
-fn initial_vars(
+pub fn initial_vars(
     file: &LjepaFile,
     cfg: &CjepaConfig,
     c: &FinetuneConfig,
@@ -352,7 +352,7 @@ fn check_inputs(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<
 }
 
 /// The optimiser groups: the predictor, and the action encoder at its own learning rate.
-fn param_groups(names: &[String], c: &FinetuneConfig) -> Vec<ParamGroup> {
+pub fn param_groups(names: &[String], c: &FinetuneConfig) -> Vec<ParamGroup> {
     let (action, rest): (Vec<String>, Vec<String>) = names
         .iter()
         .cloned()
@@ -427,6 +427,37 @@ fn write_config(out: &Path, c: &FinetuneConfig, cfg: &CjepaConfig) -> Result<()>
     let mut cfg_text = serde_json::to_string_pretty(&json!({"finetune": c, "model": cfg}))?;
     cfg_text.push('\n');
     write_bytes_atomic(&out.join(CONFIG_FILE), cfg_text.as_bytes())
+}
+
+/// One step's losses on the batch `b`, with the step's draws from `rng` in a fixed order: the
+/// masked slots, the contrastive derangement, then dropout inside the forwards. Returns the
+/// losses and the masked slots. (The benchmark's step, benches/common, calls it too.)
+pub fn step_losses(
+    ft: &FinetuneModel,
+    b: &Batch,
+    cfg: &CjepaConfig,
+    c: &FinetuneConfig,
+    rng: &mut TrainRng,
+) -> Result<(Losses, Vec<usize>)> {
+    let masked = match c.mask_mode {
+        MaskingMode::Random => rng.subset(cfg.num_slots, c.mask_k)?,
+        MaskingMode::Fixed => cfg.fixed_mask().unwrap_or_default(),
+    };
+    let perm = if c.loss.contrastive > 0.0 {
+        Some(rng.derangement(c.batch)?)
+    } else {
+        None
+    };
+    let mut drop = RngDropout(rng);
+    let l = ft.losses(
+        b,
+        Draws {
+            masked: masked.clone(),
+            perm,
+            dropout: (cfg.dropout > 0.0).then_some(&mut drop as &mut dyn DropoutSource),
+        },
+    )?;
+    Ok((l, masked))
 }
 
 /// The evaluation log, `eval.jsonl`, and what an evaluation needs.
@@ -537,32 +568,10 @@ fn train_loop(
     let (bar, _shown) = crate::progress::bar(c.steps, template, inp.progress);
     bar.set_position(start);
     let (batch, seed, n_win) = (c.batch, c.seed, windows.len());
-    let (mask_k, mask_mode) = (c.mask_k, c.mask_mode);
-    let fixed = cfg.fixed_mask().unwrap_or_default();
-    let contrastive = c.loss.contrastive > 0.0;
-    let p_drop = cfg.dropout;
     let loss_fn = |ctx: &mut StepCtx| -> Result<StepLoss> {
         let ids = epoch_batch(seed, ctx.step, n_win, batch)?;
         let b = windows.batch(&ids, cfg, DType::F32)?;
-        // draw order: masked slots, derangement, then dropout inside the forwards
-        let masked = match mask_mode {
-            MaskingMode::Random => ctx.rng.subset(cfg.num_slots, mask_k)?,
-            MaskingMode::Fixed => fixed.clone(),
-        };
-        let perm = if contrastive {
-            Some(ctx.rng.derangement(batch)?)
-        } else {
-            None
-        };
-        let mut drop = RngDropout(ctx.rng);
-        let l = ft.losses(
-            &b,
-            Draws {
-                masked: masked.clone(),
-                perm,
-                dropout: (p_drop > 0.0).then_some(&mut drop as &mut dyn DropoutSource),
-            },
-        )?;
+        let (l, masked) = step_losses(ft, &b, cfg, c, ctx.rng)?;
         let mut terms = vec![];
         for (n, t) in &l.terms {
             terms.push((n.clone(), t.to_dtype(DType::F64)?.to_scalar::<f64>()?));
