@@ -16,12 +16,11 @@ fn bench_finetune(cr: &mut Criterion) {
         .warm_up_time(std::time::Duration::from_secs(1))
         .measurement_time(std::time::Duration::from_secs(60))
         .throughput(Throughput::Elements(1));
-    for variant in ["v6e"] {
-        let mut step = BenchStep::new(&path, 64, variant).unwrap();
-        g.bench_function(format!("{variant}_batch_64"), |bn| {
-            bn.iter(|| step.step().unwrap())
-        });
-    }
+    let variant = "v6e";
+    let mut step = BenchStep::new(&path, 64, variant).unwrap();
+    g.bench_function(format!("{variant}_batch_64"), |bn| {
+        bn.iter(|| step.step().unwrap())
+    });
     g.finish();
 }
 

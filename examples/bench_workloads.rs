@@ -20,6 +20,15 @@ use libero_jepa::models::cjepa::Cjepa;
 use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
 use libero_jepa::util::seeded_normal;
 
+/// (workload, trajectories, history frames, predicted frames, conditions)
+type RolloutWorkload<'a> = (
+    &'a str,
+    usize,
+    usize,
+    usize,
+    &'a [(&'a str, ActionCondition)],
+);
+
 fn cpu_seconds() -> f64 {
     let stat = std::fs::read_to_string("/proc/self/stat").unwrap();
     let f: Vec<&str> = stat
@@ -91,7 +100,7 @@ fn main() {
         std: vec![1.0; c.action_width()],
     };
     // (workload, trajectories, history frames, predicted frames, conditions)
-    let rollouts: [(&str, usize, usize, usize, &[(&str, ActionCondition)]); 2] = [
+    let rollouts: [RolloutWorkload; 2] = [
         (
             "rollout_100x10",
             100,
@@ -139,12 +148,9 @@ fn main() {
     }
 
     if want("finetune_step_b64_v6e") {
-        let mut step = common::BenchStep::new(
-            &root.join("weights/predictor_demo.safetensors"),
-            64,
-            "v6e",
-        )
-        .unwrap();
+        let mut step =
+            common::BenchStep::new(&root.join("weights/predictor_demo.safetensors"), 64, "v6e")
+                .unwrap();
         measure("finetune_step_b64_v6e", 1, "steps/s", reps.min(3), || {
             step.step().unwrap();
         });

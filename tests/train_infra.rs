@@ -407,6 +407,8 @@ fn training_checkpoint_round_trips_bit_exactly() {
         .contains("holds no EMA"));
 }
 
+// the f64 digits of an f32 value, as training state holds it
+#[allow(clippy::excessive_precision)]
 #[test]
 fn training_state_floats_survive_the_json_metadata_exactly() {
     // Group settings come back from the checkpoint's JSON, so a 1-ulp parse error would break

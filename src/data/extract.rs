@@ -25,8 +25,8 @@ use serde_json::json;
 use sha2::{Digest, Sha256};
 
 use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
-use super::lock::{Acquired, TaskLock};
 use super::libero::{list_task_files, read_int_attr, read_string_attr, Flip, TaskFile};
+use super::lock::{Acquired, TaskLock};
 use super::preprocess::preprocess_rgb;
 use crate::checkpoint::LjepaFile;
 use crate::formats::{
@@ -453,10 +453,7 @@ impl Job<'_> {
                     crate::util::save_safetensors(
                         &cache,
                         &[("slots".to_string(), t)],
-                        Some(HashMap::from([(
-                            KEY_CACHE.to_string(),
-                            cache_key.clone(),
-                        )])),
+                        Some(HashMap::from([(KEY_CACHE.to_string(), cache_key.clone())])),
                     )?;
                     self.timings.write += tw.elapsed().as_secs_f64();
                     summary.demos_encoded += 1;
@@ -710,7 +707,11 @@ pub fn run(opts: &ExtractOptions) -> Result<Summary> {
     let result = run_in(opts, files, encoder_file, slot_shape, start);
     // a run that finished nothing leaves no empty folders behind in a folder it created
     // (cached demos of failed tasks stay, for the next run)
-    if !out_existed && result.as_ref().map_or(true, |s| s.tasks_done + s.tasks_skipped == 0) {
+    if !out_existed
+        && result
+            .as_ref()
+            .map_or(true, |s| s.tasks_done + s.tasks_skipped == 0)
+    {
         prune_empty_dirs(&opts.out);
     }
     result
@@ -913,8 +914,7 @@ fn work_loop(opts: &ExtractOptions, pending: &[Pending], job: &mut Job, summary:
             }
         };
         // another run may have finished it between the listing above and the lock
-        if !opts.force && out_path.exists() && read_job_key(out_path).is_ok_and(|k| k == job.key)
-        {
+        if !opts.force && out_path.exists() && read_job_key(out_path).is_ok_and(|k| k == job.key) {
             lock.release_and_remove();
             remove_partial(&opts.out, &rel);
             summary.tasks_skipped += 1;

@@ -19,8 +19,8 @@ use serde_json::Value;
 use super::hungarian::{linear_sum_assignment, slot_cost, SlotCost};
 use super::rollout::{condition_actions, rollout, ActionCondition, ActionStats, Actions, RolloutOptions};
 use crate::checkpoint::LjepaFile;
-use crate::formats::{kind, KEY_SOURCE, KEY_TRAIN};
 use crate::data::slots::{read_demo, Manifest};
+use crate::formats::{kind, KEY_SOURCE, KEY_TRAIN};
 use crate::models::cjepa::Cjepa;
 use crate::util::sha256_file;
 

@@ -24,12 +24,12 @@ use super::data::Windows;
 use super::eval::{plot_delta, EvalResult, EvalSet};
 use super::loss::{build, Batch, Draws, FinetuneModel, InverseDynamics, Losses, INV_PREFIX};
 use crate::checkpoint::LjepaFile;
+use crate::data::slots::Manifest;
 use crate::formats::kind;
 use crate::models::cjepa::{
     draw_keep_mask, expected_tensor_names, fixed_mask_indices, Cjepa, CjepaConfig, DropoutSource,
     MaskingConfig, MaskingMode,
 };
-use crate::data::slots::Manifest;
 use crate::train::metrics::{MetricsWriter, StepRecord};
 use crate::train::optim::ParamGroup;
 use crate::train::rng::{epoch_batch, TrainRng};
@@ -503,7 +503,7 @@ impl<'a> EvalLog<'a> {
     }
 
     fn is_eval_step(&self, s: u64) -> bool {
-        s % self.c.eval_every == 0 || s == self.c.steps
+        s.is_multiple_of(self.c.eval_every) || s == self.c.steps
     }
 
     /// The EMA weights' model when the run evaluates them, else `None` (the live model).

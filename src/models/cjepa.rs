@@ -695,7 +695,7 @@ impl Predictor {
         } else {
             crate::util::on_pool(run)
         }?;
-        Ok(out.narrow(1, th, self.cfg.num_preds)?)
+        out.narrow(1, th, self.cfg.num_preds)
     }
 
     /// Training forward (docs/cjepa.md §1.4) over the full T_h history [B,T_h,S,D]: the `masked`
@@ -722,7 +722,7 @@ impl Predictor {
                 self.cfg.num_slots
             );
         }
-        Ok(self.grid(x, 0, masked, future_action, dropout)?)
+        self.grid(x, 0, masked, future_action, dropout)
     }
 
     fn check_tokens(&self, x: &Tensor, future_action: Option<&Tensor>) -> Result<usize> {
@@ -1087,7 +1087,7 @@ impl Cjepa {
             ),
             (false, None) => {}
         }
-        Ok(Tensor::cat(&parts, 2)?)
+        Tensor::cat(&parts, 2)
     }
 
     /// `ljepa predict`: slots [B,T',N,D], actions [B,T',A] (FAC: [B,T'+T_p,A], the future rows

@@ -66,19 +66,19 @@ impl VideoSaurConfig {
     fn validate(&self) -> Result<()> {
         let b = &self.backbone;
         ensure!(
-            b.patch_size > 0 && self.image_size % b.patch_size == 0,
+            b.patch_size > 0 && self.image_size.is_multiple_of(b.patch_size),
             "image_size {} is not a multiple of patch_size {}",
             self.image_size,
             b.patch_size
         );
         ensure!(
-            b.num_heads > 0 && b.hidden_size % b.num_heads == 0,
+            b.num_heads > 0 && b.hidden_size.is_multiple_of(b.num_heads),
             "backbone width {} is not divisible by {} heads",
             b.hidden_size,
             b.num_heads
         );
         ensure!(
-            self.predictor_heads > 0 && self.slot_dim % self.predictor_heads == 0,
+            self.predictor_heads > 0 && self.slot_dim.is_multiple_of(self.predictor_heads),
             "slot_dim {} is not divisible by {} predictor heads",
             self.slot_dim,
             self.predictor_heads
@@ -89,7 +89,7 @@ impl VideoSaurConfig {
         );
         if let Some(d) = &self.decoder {
             ensure!(
-                d.num_heads > 0 && self.slot_dim % d.num_heads == 0,
+                d.num_heads > 0 && self.slot_dim.is_multiple_of(d.num_heads),
                 "slot_dim {} is not divisible by {} decoder heads",
                 self.slot_dim,
                 d.num_heads

@@ -13,12 +13,12 @@ use serde_json::{json, Value};
 use super::plot::{line_plot_png, Series};
 use super::stats::{bootstrap_mean, Estimate};
 use crate::data::slots::Manifest;
-use crate::formats::REPORT_ACTION_SENSITIVITY;
 use crate::eval::rollout::{persistence, required_action_rows, ActionCondition, RolloutOptions};
 use crate::eval::windows::{
     choose_windows, load_checkpoints, load_windows, matched_cosine, rollout_condition, Batch,
     Checkpoint, Split, Window,
 };
+use crate::formats::REPORT_ACTION_SENSITIVITY;
 use crate::util::{save_safetensors, write_bytes_atomic};
 
 pub const CONDITIONS: [&str; 4] = ["gt", "zero", "random", "shuffled"];
@@ -276,7 +276,8 @@ fn aggregate(opts: &ReportOptions, cks: &[Checkpoint], s: &Scores) -> (Vec<Value
 /// report.md: the table, the settings, and the inputs with their hashes.
 fn markdown(opts: &ReportOptions, l: &Loaded, md_rows: &[String]) -> String {
     let (m, b, t_h) = (&l.m, l.windows.len(), l.t_h);
-    let mut md = String::from("# Action sensitivity (docs/protocol.md §3.3, the paper's Table 1)\n\n");
+    let mut md =
+        String::from("# Action sensitivity (docs/protocol.md §3.3, the paper's Table 1)\n\n");
     md += &format!(
         "cos@k between predicted and ground-truth slots after Hungarian matching on 1 − cos; {} test trajectories, {} history frames, stride {}, reordering {}; mean [95 % bootstrap interval, {} resamples]. Δ = GT − Zero.\n\n",
         b, t_h, opts.stride, if opts.reorder { "on" } else { "off" }, opts.bootstrap
@@ -360,7 +361,6 @@ fn write_outputs(
     }
     Ok(())
 }
-
 
 fn estimate(json: &Value, ck: &str, k: usize, key: &str) -> Option<Estimate> {
     json["results"]

@@ -18,15 +18,13 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor, Var};
 
-use super::checkpoint::{
-    self as ckpt, LoopSettings, TrainCheckpoint, TrainMeta,
-};
-use crate::formats::TRAIN_META_VERSION;
+use super::checkpoint::{self as ckpt, LoopSettings, TrainCheckpoint, TrainMeta};
 use super::ema::Ema;
 use super::metrics::{MetricsWriter, StepRecord};
 use super::optim::{AdamW, ParamGroup};
 use super::rng::TrainRng;
 use super::schedule::Schedule;
+use crate::formats::TRAIN_META_VERSION;
 
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 pub const METRICS_FILE: &str = "metrics.jsonl";
@@ -225,7 +223,7 @@ impl Trainer {
                 grad_norm: Some(grad_norm),
                 extra: out.extra,
             })?;
-            if self.step % self.cfg.ckpt_every == 0 || self.step == self.cfg.total_steps {
+            if self.step.is_multiple_of(self.cfg.ckpt_every) || self.step == self.cfg.total_steps {
                 self.save(&self.checkpoint_path())?;
             }
             after_step(self.step)?;

@@ -69,7 +69,11 @@ mod tests {
         for seed in [0u64, 1, 0xDEAD_BEEF, u64::MAX] {
             let mut r = SplitMix64(seed);
             for i in 0..100 {
-                assert_eq!(SplitMix64::at(seed, i), r.next_u64(), "seed {seed}, output {i}");
+                assert_eq!(
+                    SplitMix64::at(seed, i),
+                    r.next_u64(),
+                    "seed {seed}, output {i}"
+                );
             }
         }
     }

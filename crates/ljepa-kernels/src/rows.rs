@@ -22,7 +22,7 @@ pub fn gelu(x: &[f32], out: &mut [f32]) {
 /// and one sweep over memory. Panics unless the bias width divides x.
 pub fn bias_gelu(x: &[f32], bias: &[f32], out: &mut [f32]) {
     let m = bias.len();
-    assert!(m > 0 && x.len() % m == 0 && out.len() == x.len());
+    assert!(m > 0 && x.len().is_multiple_of(m) && out.len() == x.len());
     let rows = (1usize << 14).div_ceil(m).max(1) * m;
     out.par_chunks_mut(rows)
         .zip(x.par_chunks(rows))
@@ -43,7 +43,7 @@ pub fn softmax(x: &[f32], n: usize, out: &mut [f32]) {
 /// whose matmul gave `y`), one pass instead of two broadcast adds.
 pub fn add_bias_residual(x: &[f32], y: &[f32], bias: &[f32], out: &mut [f32]) {
     let n = bias.len();
-    assert!(n > 0 && x.len() == y.len() && x.len() % n == 0 && out.len() == x.len());
+    assert!(n > 0 && x.len() == y.len() && x.len().is_multiple_of(n) && out.len() == x.len());
     let chunk = ((1 << 14) / n + 1) * n;
     out.par_chunks_mut(chunk)
         .zip(x.par_chunks(chunk).zip(y.par_chunks(chunk)))
@@ -55,7 +55,7 @@ pub fn add_bias_residual(x: &[f32], y: &[f32], bias: &[f32], out: &mut [f32]) {
 pub fn split_heads_bias(y: &[f32], b: &[f32], (m, n): (usize, usize), heads: usize) -> Vec<f32> {
     let d3 = b.len();
     let h = heads;
-    assert!(h > 0 && d3 % (3 * h) == 0 && y.len() == m * n * d3);
+    assert!(h > 0 && d3.is_multiple_of(3 * h) && y.len() == m * n * d3);
     let hd = d3 / 3 / h;
     // out[s][i][head][t][c] = y[i][t][s·D + head·hd + c] + b[s·D + head·hd + c]
     let mut out = output_buffer(y.len());

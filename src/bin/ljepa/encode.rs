@@ -8,9 +8,9 @@ use clap::Args;
 use serde_json::json;
 
 use libero_jepa::checkpoint::LjepaFile;
-use libero_jepa::formats::{kind, metadata};
 use libero_jepa::data::clip::Clip;
 use libero_jepa::device::parse_device;
+use libero_jepa::formats::{kind, metadata};
 use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
 use libero_jepa::util::{save_safetensors, seeded_normal, sha256_file};
 

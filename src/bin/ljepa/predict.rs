@@ -10,8 +10,8 @@ use clap::Args;
 use serde_json::json;
 
 use libero_jepa::checkpoint::LjepaFile;
-use libero_jepa::formats::{kind, metadata};
 use libero_jepa::device::parse_device;
+use libero_jepa::formats::{kind, metadata};
 use libero_jepa::models::cjepa::Cjepa;
 use libero_jepa::util::{check_finite, save_safetensors, sha256_file};
 

@@ -7,11 +7,15 @@ use anyhow::{bail, ensure, Result};
 use clap::{Args, ValueEnum};
 use serde_json::json;
 
-use libero_jepa::formats::{kind, metadata};
-use libero_jepa::device::parse_device;
-use libero_jepa::eval::rollout::{persistence, required_action_rows, ActionCondition, RolloutOptions};
-use libero_jepa::eval::windows::{choose_windows, load_checkpoints, load_windows, rollout_condition, Split};
 use libero_jepa::data::slots::Manifest;
+use libero_jepa::device::parse_device;
+use libero_jepa::eval::rollout::{
+    persistence, required_action_rows, ActionCondition, RolloutOptions,
+};
+use libero_jepa::eval::windows::{
+    choose_windows, load_checkpoints, load_windows, rollout_condition, Split,
+};
+use libero_jepa::formats::{kind, metadata};
 use libero_jepa::util::save_safetensors;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
