@@ -11,6 +11,11 @@
 //! Every random draw of a step (masked slots, the contrastive derangement, dropout) comes from
 //! the trainer's checkpointed stream in a fixed order, and the data order from (seed, epoch),
 //! so a resumed run reproduces an uninterrupted one bit for bit.
+//!
+//! [`run`]'s steps, in order, each a function here: `check_settings`, `check_inputs`,
+//! `initial_vars`, `param_groups`, `trainer_config`, `write_config`, the `EvalLog`, `train_loop`
+//! (whose every step is [`step_losses`]) and `plot`. The file is over 600 lines because these
+//! steps stay together, in the order a run takes them.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
