@@ -6,6 +6,9 @@
 //! Thread count: `RAYON_NUM_THREADS` (candle's CPU ops run on rayon's global pool).
 //! `LJEPA_NO_MALLOPT=1` leaves glibc's allocator settings alone (to measure that lever).
 
+#[path = "../benches/common/mod.rs"]
+mod common;
+
 use std::path::Path;
 use std::time::Instant;
 
@@ -16,6 +19,15 @@ use libero_jepa::eval::rollout::{
 use libero_jepa::models::cjepa::Cjepa;
 use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
 use libero_jepa::util::seeded_normal;
+
+/// (workload, trajectories, history frames, predicted frames, conditions)
+type RolloutWorkload<'a> = (
+    &'a str,
+    usize,
+    usize,
+    usize,
+    &'a [(&'a str, ActionCondition)],
+);
 
 fn cpu_seconds() -> f64 {
     let stat = std::fs::read_to_string("/proc/self/stat").unwrap();
@@ -88,7 +100,7 @@ fn main() {
         std: vec![1.0; c.action_width()],
     };
     // (workload, trajectories, history frames, predicted frames, conditions)
-    let rollouts: [(&str, usize, usize, usize, &[(&str, ActionCondition)]); 2] = [
+    let rollouts: [RolloutWorkload; 2] = [
         (
             "rollout_100x10",
             100,
@@ -136,12 +148,9 @@ fn main() {
     }
 
     if want("finetune_step_b64_v6e") {
-        let mut step = libero_jepa::finetune::bench::BenchStep::new(
-            &root.join("weights/predictor_demo.safetensors"),
-            64,
-            "v6e",
-        )
-        .unwrap();
+        let mut step =
+            common::BenchStep::new(&root.join("weights/predictor_demo.safetensors"), 64, "v6e")
+                .unwrap();
         measure("finetune_step_b64_v6e", 1, "steps/s", reps.min(3), || {
             step.step().unwrap();
         });

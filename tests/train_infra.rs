@@ -6,9 +6,10 @@ mod common;
 use std::collections::{BTreeMap, HashMap};
 
 use candle_core::{DType, Device, Tensor, Var};
-use libero_jepa::checkpoint::{kind, LjepaFile};
+use libero_jepa::checkpoint::LjepaFile;
+use libero_jepa::formats::{kind, TRAIN_META_VERSION};
 use libero_jepa::train::checkpoint::{
-    self as tck, LoopSettings, TrainCheckpoint, TrainMeta, TRAIN_META_VERSION,
+    self as tck, LoopSettings, TrainCheckpoint, TrainMeta,
 };
 use libero_jepa::train::ema::Ema;
 use libero_jepa::train::metrics::{MetricsWriter, StepRecord};
@@ -406,6 +407,8 @@ fn training_checkpoint_round_trips_bit_exactly() {
         .contains("holds no EMA"));
 }
 
+// the f64 digits of an f32 value, as training state holds it
+#[allow(clippy::excessive_precision)]
 #[test]
 fn training_state_floats_survive_the_json_metadata_exactly() {
     // Group settings come back from the checkpoint's JSON, so a 1-ulp parse error would break

@@ -18,14 +18,13 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor, Var};
 
-use super::checkpoint::{
-    self as ckpt, LoopSettings, TrainCheckpoint, TrainMeta, TRAIN_META_VERSION,
-};
+use super::checkpoint::{self as ckpt, LoopSettings, TrainCheckpoint, TrainMeta};
 use super::ema::Ema;
 use super::metrics::{MetricsWriter, StepRecord};
 use super::optim::{AdamW, ParamGroup};
 use super::rng::TrainRng;
 use super::schedule::Schedule;
+use crate::formats::TRAIN_META_VERSION;
 
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 pub const METRICS_FILE: &str = "metrics.jsonl";
