@@ -352,7 +352,9 @@ fn bad_clips_are_rejected() {
     let dir = tempfile::tempdir().unwrap();
     let enc = tiny().join("encoder_hf.safetensors");
     let clip = load(&tiny().join("clip.safetensors"));
-    let cases: Vec<(&str, Vec<(String, Tensor)>, Vec<&str>)> = vec![
+    // (file name, its tensors, what the error must say)
+    type BadClip<'a> = (&'a str, Vec<(String, Tensor)>, Vec<&'a str>);
+    let cases: Vec<BadClip> = vec![
         (
             "size.safetensors",
             vec![(

@@ -10,6 +10,12 @@
 //! - every output is a pure function of (inputs, encoder, options): the slot-init noise of each
 //!   demo is seeded from (seed, task file, demo number), so resumed and sharded runs write the
 //!   same bytes as one uninterrupted run.
+//!
+//! Over 600 lines because the job's parts share one set of crash-safety rules that are easiest to
+//! check side by side: the per-demo cache and its key, the task's lock and temporaries, the
+//! output writer (whose handles must close before the rename), the listing that skips and cleans
+//! finished tasks, and the manifest that only the last task's run builds. The reader of the
+//! output is `data::slots`, the lock `data::lock`.
 
 use std::collections::HashMap;
 use std::fs;
