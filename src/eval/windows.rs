@@ -50,6 +50,19 @@ pub struct Checkpoint {
     pub config: Value,
 }
 
+impl Checkpoint {
+    /// `--stride` (predicted frames appended per call) fits this predictor's T_p.
+    pub fn check_stride(&self, stride: usize) -> Result<()> {
+        ensure!(
+            stride <= self.model.cfg.num_preds,
+            "--stride {stride} exceeds the {} frames {} predicts per call (T_p)",
+            self.model.cfg.num_preds,
+            self.path.display()
+        );
+        Ok(())
+    }
+}
+
 fn checkpoint_step(file: &LjepaFile) -> Option<u64> {
     // fine-tuned checkpoints record their step in `ljepa.train`; exports may carry the source's
     let from = |key: &str, field: &str| -> Option<u64> {

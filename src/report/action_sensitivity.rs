@@ -110,13 +110,7 @@ fn load(opts: &ReportOptions, device: &Device) -> Result<Loaded> {
     let m = Manifest::open(&opts.slots)?;
     let cks = load_checkpoints(&opts.predictors, &m, device)?;
     for c in &cks {
-        ensure!(
-            opts.stride <= c.model.cfg.num_preds,
-            "--stride {} exceeds the {} frames {} predicts per call (T_p)",
-            opts.stride,
-            c.model.cfg.num_preds,
-            c.path.display()
-        );
+        c.check_stride(opts.stride)?;
     }
     let k_max = *opts.horizons.iter().max().unwrap();
     let t_h = cks.iter().map(|c| c.model.cfg.history).max().unwrap();

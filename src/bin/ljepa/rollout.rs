@@ -96,13 +96,7 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
     let m = Manifest::open(&a.slots)?;
     let ck = load_checkpoints(std::slice::from_ref(&a.predictor), &m, &device)?.remove(0);
     let t_h = ck.model.cfg.history;
-    ensure!(
-        a.stride <= ck.model.cfg.num_preds,
-        "--stride {} exceeds the {} frames {} predicts per call (T_p)",
-        a.stride,
-        ck.model.cfg.num_preds,
-        a.predictor.display()
-    );
+    ck.check_stride(a.stride)?;
     let ro = RolloutOptions {
         steps: a.steps,
         stride: a.stride,
