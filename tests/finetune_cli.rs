@@ -378,3 +378,29 @@ fn finetuned_checkpoint_reads_as_a_predictor_and_round_trips_to_pytorch() {
         assert!(dir.path().join("inv.pt").exists());
     }
 }
+
+/// Each step logs the fraction of the batch whose contrastive hinge is active: all of it when the
+/// margin is far beyond any distance between predictions, none when the margin is tiny, and no
+/// entry without the contrastive loss.
+#[test]
+fn the_fraction_of_active_hinges_is_logged_per_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let active = |name: &str, extra: &[&str]| -> Vec<Option<f64>> {
+        let out = dir.path().join(name);
+        let mut a = base_args(&out);
+        let i = a.iter().position(|s| s == "--steps").unwrap();
+        a[i + 1] = "3".into();
+        run_ok(&with(a, extra));
+        std::fs::read_to_string(out.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                serde_json::from_str::<serde_json::Value>(l).unwrap()["extra"]["contrast_active"]
+                    .as_f64()
+            })
+            .collect()
+    };
+    assert_eq!(active("wide", &["--margin", "1e9"]), [Some(1.0); 3]);
+    assert_eq!(active("tiny", &["--margin", "1e-9"]), [Some(0.0); 3]);
+    assert_eq!(active("off", &["--contrastive", "0"]), [None; 3]);
+}

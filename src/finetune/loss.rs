@@ -163,6 +163,10 @@ pub struct Losses {
     pub total: Tensor,
     /// Unweighted terms by name: pred, hist, proprio, contrast, inv (those that are on).
     pub terms: Vec<(String, Tensor)>,
+    /// With the contrastive loss: the fraction of samples whose hinge is active (their
+    /// predictions under the true and the deranged actions are closer than the margin). At 0
+    /// the term passes no gradient: the margin is met without the actions having to matter.
+    pub hinge_active: Option<f64>,
 }
 
 impl FinetuneModel {
@@ -236,6 +240,7 @@ impl FinetuneModel {
                 .tokens(&batch.slots, batch.actions.as_ref(), batch.proprio.as_ref())?;
         let pred = self.predict(&tokens, &masked, &mut dropout)?;
         let mut terms: Vec<(String, Tensor)> = vec![];
+        let mut hinge_active = None;
 
         // L_pred on the future object slots
         let fut = pred.narrow(1, th, tp)?.narrow(2, 0, n)?;
@@ -313,7 +318,15 @@ impl FinetuneModel {
                 .squeeze(1)?
                 .mean(1)?;
             let dist = ((&zbar - &zbar_neg)?.sqr()?.sum(D::Minus1)? + 1e-12)?.sqrt()?;
-            let l_con = dist.affine(-1.0, self.loss.margin)?.relu()?.mean_all()?;
+            let hinge = dist.affine(-1.0, self.loss.margin)?;
+            let active = hinge
+                .to_dtype(DType::F64)?
+                .to_vec1::<f64>()?
+                .iter()
+                .filter(|&&h| h > 0.0)
+                .count();
+            hinge_active = Some(active as f64 / b as f64);
+            let l_con = hinge.relu()?.mean_all()?;
             total = (total + (&l_con * self.loss.contrastive)?)?;
             terms.push(("contrast".into(), l_con));
         }
@@ -335,7 +348,11 @@ impl FinetuneModel {
             total = (total + (&l_inv * self.loss.inverse_dynamics)?)?;
             terms.push(("inv".into(), l_inv));
         }
-        Ok(Losses { total, terms })
+        Ok(Losses {
+            total,
+            terms,
+            hinge_active,
+        })
     }
 }
 

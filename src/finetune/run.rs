@@ -583,6 +583,10 @@ fn train_loop(
         }
         let mut extra = BTreeMap::new();
         extra.insert("masked".to_string(), json!(masked));
+        if let Some(f) = l.hinge_active {
+            // the fraction of the batch whose contrastive hinge is active (0: the margin is met)
+            extra.insert("contrast_active".to_string(), json!(f));
+        }
         Ok(StepLoss {
             total: l.total,
             terms,
