@@ -404,3 +404,31 @@ fn the_fraction_of_active_hinges_is_logged_per_step() {
     assert_eq!(active("tiny", &["--margin", "1e-9"]), [Some(0.0); 3]);
     assert_eq!(active("off", &["--contrastive", "0"]), [None; 3]);
 }
+
+/// `--eval-zero-mode normalised`: the evaluation's Zero condition feeds the mean action; the
+/// choice is recorded in config.json (and left out when it is the default, raw).
+#[test]
+fn eval_zero_mode_is_an_option_and_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str, extra: &[&str]| -> (serde_json::Value, f64, f64) {
+        let out = dir.path().join(name);
+        let mut a = base_args(&out);
+        let i = a.iter().position(|s| s == "--steps").unwrap();
+        a[i + 1] = "3".into();
+        run_ok(&with(a, extra));
+        let cfg: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
+        let first: serde_json::Value = serde_json::from_str(
+            std::fs::read_to_string(out.join("eval.jsonl")).unwrap().lines().next().unwrap(),
+        )
+        .unwrap();
+        let e = &first["extra"]["eval"];
+        (cfg, e["gt_cos"].as_f64().unwrap(), e["zero_cos"].as_f64().unwrap())
+    };
+    let (ca, gt_a, zero_a) = run("raw", &[]);
+    let (cb, gt_b, zero_b) = run("normalised", &["--eval-zero-mode", "normalised"]);
+    assert!(ca["finetune"].get("eval_zero_mode").is_none(), "{}", ca["finetune"]);
+    assert_eq!(cb["finetune"]["eval_zero_mode"], "normalised");
+    assert_eq!(gt_a, gt_b);
+    assert_ne!(zero_a, zero_b);
+}

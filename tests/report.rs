@@ -231,3 +231,24 @@ fn rollout_command_agrees_with_the_report() {
     let (meta, _) = libero_jepa::checkpoint::read_header(&out).unwrap();
     assert_eq!(meta["ljepa.kind"], "rollout");
 }
+
+/// `--zero-mode normalised` zeroes the actions in normalised space (the mean action) instead of
+/// raw zeros: the GT column stays, the Zero column moves, and the choice is recorded.
+#[test]
+fn zero_mode_is_an_option_and_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("raw"), dir.path().join("normalised"));
+    let (ok, _, err) = report(&a, "1", &["--no-progress"]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = report(&b, "1", &["--no-progress", "--zero-mode", "normalised"]);
+    assert!(ok, "{err}");
+    let read = |d: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(d.join("report.json")).unwrap()).unwrap()
+    };
+    let (ja, jb) = (read(&a), read(&b));
+    assert_eq!(ja["config"]["zero_mode"], "raw");
+    assert_eq!(jb["config"]["zero_mode"], "normalised");
+    let est = |j: &serde_json::Value, key: &str| j["results"][0]["estimates"][key]["mean"].as_f64().unwrap();
+    assert_eq!(est(&ja, "gt"), est(&jb, "gt"));
+    assert_ne!(est(&ja, "zero"), est(&jb, "zero"));
+}

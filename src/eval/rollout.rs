@@ -258,12 +258,29 @@ impl ActionStats {
 pub enum ActionCondition {
     /// The demo's own actions.
     Gt,
-    /// Raw zeros (no motion, gripper 0), normalised.
-    Zero,
+    /// No action: raw zeros (no motion, gripper 0) normalised, or zeros in normalised space.
+    Zero(ZeroMode),
     /// Raw uniform in [−1, 1] per dimension, the gripper dimension ±1, seeded, normalised.
     Random { seed: u64 },
     /// Another trajectory's actions: a seeded derangement of the batch.
     Shuffled { seed: u64 },
+}
+
+/// What the Zero condition zeroes. `Raw` (the default): raw zeros — no motion, gripper 0 —
+/// then normalised, so the model sees −mean/std. `Normalised`: zeros in normalised space, i.e.
+/// the mean training action, which is what a PyTorch script zeroing the model's (already
+/// normalised) input feeds it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ZeroMode {
+    #[default]
+    Raw,
+    Normalised,
+}
+
+impl crate::util::Choice for ZeroMode {
+    const CHOICES: &'static [(&'static str, Self)] =
+        &[("raw", Self::Raw), ("normalised", Self::Normalised)];
 }
 
 /// Applies a condition to normalised stacked GT actions [B,K,A] from row `from` on (rows before
@@ -297,8 +314,11 @@ pub fn condition_actions(
     let rows = k - from;
     let replaced = match cond {
         ActionCondition::Gt => return Ok(gt.clone()),
-        ActionCondition::Zero => {
+        ActionCondition::Zero(ZeroMode::Raw) => {
             stats.normalise(&Tensor::zeros((b, rows, a), gt.dtype(), gt.device())?)?
+        }
+        ActionCondition::Zero(ZeroMode::Normalised) => {
+            Tensor::zeros((b, rows, a), gt.dtype(), gt.device())?
         }
         ActionCondition::Random { seed } => {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);

@@ -23,6 +23,7 @@ use serde::{Deserialize, Serialize};
 
 use super::loss::{LossConfig, PredLoss};
 use crate::models::cjepa::MaskingMode;
+use crate::eval::rollout::ZeroMode;
 use crate::train::schedule::ScheduleKind;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -77,6 +78,14 @@ pub struct FinetuneConfig {
     pub eval_seed: u64,
     /// Evaluate the EMA weights instead of the live ones.
     pub eval_ema: bool,
+    /// What the evaluation's Zero condition zeroes. Left out of the stored settings when raw
+    /// (the default), so runs made before the option existed still resume.
+    #[serde(default, skip_serializing_if = "is_raw")]
+    pub eval_zero_mode: ZeroMode,
+}
+
+fn is_raw(z: &ZeroMode) -> bool {
+    *z == ZeroMode::Raw
 }
 
 /// What the command line gave; `None` = take the preset's (or the default) value.
@@ -107,6 +116,7 @@ pub struct Overrides {
     pub eval_trajectories: Option<usize>,
     pub eval_seed: Option<u64>,
     pub eval_ema: bool,
+    pub eval_zero_mode: Option<ZeroMode>,
 }
 
 pub const BASE_LR: f64 = 2e-4;
@@ -143,6 +153,7 @@ impl FinetuneConfig {
             eval_trajectories: 32,
             eval_seed: 0,
             eval_ema: false,
+            eval_zero_mode: ZeroMode::Raw,
         };
         if let Some(p) = o.preset {
             c.mask_k = 3;
@@ -195,6 +206,7 @@ impl FinetuneConfig {
         take!(c.eval_horizon, o.eval_horizon);
         take!(c.eval_trajectories, o.eval_trajectories);
         take!(c.eval_seed, o.eval_seed);
+        take!(c.eval_zero_mode, o.eval_zero_mode);
         c.eval_ema |= o.eval_ema;
         c
     }

@@ -9,7 +9,7 @@ use anyhow::{ensure, Result};
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::rollout::{required_action_rows, ActionCondition, RolloutOptions};
+use crate::eval::rollout::{required_action_rows, ActionCondition, RolloutOptions, ZeroMode};
 use crate::models::cjepa::Cjepa;
 use crate::eval::windows::{
     choose_windows, load_windows, matched_cosine, rollout_condition, Batch, Split,
@@ -23,6 +23,7 @@ pub struct EvalSet {
     pub trajectories: usize,
     pub horizon: usize,
     opts: RolloutOptions,
+    zero_mode: ZeroMode,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -45,6 +46,7 @@ impl EvalSet {
         horizon: usize,
         n: usize,
         seed: u64,
+        zero_mode: ZeroMode,
         device: &Device,
     ) -> Result<Self> {
         let th = model.cfg.history;
@@ -68,6 +70,7 @@ impl EvalSet {
             batch,
             horizon,
             opts,
+            zero_mode,
         })
     }
 
@@ -78,7 +81,7 @@ impl EvalSet {
         let k = self.horizon;
         let tgt = self.batch.targets.narrow(1, k - 1, 1)?.squeeze(1)?;
         let mut cos = vec![];
-        for cond in [ActionCondition::Gt, ActionCondition::Zero] {
+        for cond in [ActionCondition::Gt, ActionCondition::Zero(self.zero_mode)] {
             let b = self.batch.history.dim(0)?;
             let pred = rollout_condition(model, &self.batch, th, cond, &self.opts, b)?;
             cos.push(matched_cosine(

@@ -292,6 +292,7 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
         c.eval_horizon,
         c.eval_trajectories,
         c.eval_seed,
+        c.eval_zero_mode,
         device,
     )?;
     let names: Vec<String> = vars.keys().cloned().collect();

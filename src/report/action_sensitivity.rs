@@ -13,7 +13,7 @@ use serde_json::{json, Value};
 use super::plot::{line_plot_png, Series};
 use super::stats::{bootstrap_mean, Estimate};
 use crate::data::slots::Manifest;
-use crate::eval::rollout::{persistence, required_action_rows, ActionCondition, RolloutOptions};
+use crate::eval::rollout::{ZeroMode, persistence, required_action_rows, ActionCondition, RolloutOptions};
 use crate::eval::windows::{
     choose_windows, load_checkpoints, load_windows, matched_cosine, rollout_condition, Batch,
     Checkpoint, Split, Window,
@@ -33,6 +33,8 @@ pub struct ReportOptions {
     pub out: PathBuf,
     pub stride: usize,
     pub reorder: bool,
+    /// What the Zero condition zeroes (raw actions, the default, or normalised ones).
+    pub zero_mode: ZeroMode,
     pub bootstrap: usize,
     pub batch: usize,
     /// Also write every rollout and target to `rollouts.safetensors` (for independent checks).
@@ -159,7 +161,7 @@ fn score(opts: &ReportOptions, l: &Loaded) -> Result<Scores> {
     let b = l.windows.len();
     let conditions = [
         ("gt", ActionCondition::Gt),
-        ("zero", ActionCondition::Zero),
+        ("zero", ActionCondition::Zero(opts.zero_mode)),
         (
             "random",
             ActionCondition::Random {
@@ -309,7 +311,7 @@ fn report_json(opts: &ReportOptions, l: &Loaded, s: &Scores, results: Vec<Value>
         "config": {
             "horizons": opts.horizons, "trajectories_requested": opts.trajectories, "trajectories": b,
             "seed": opts.seed, "stride": opts.stride, "reorder": opts.reorder, "bootstrap_resamples": opts.bootstrap,
-            "history_frames": t_h, "conditions": CONDITIONS,
+            "history_frames": t_h, "conditions": CONDITIONS, "zero_mode": opts.zero_mode,
             "condition_seeds": {"random": opts.seed.wrapping_add(1), "shuffled": opts.seed.wrapping_add(2)},
             "metric": "cos@k, mean over slots after Hungarian matching on 1 - cos",
             "bootstrap": "percentile, SplitMix64 stream seeded with seed*1000003 + tag (see src/report/stats.rs)",

@@ -8,6 +8,7 @@ use anyhow::Result;
 use clap::{Args, ValueEnum};
 
 use libero_jepa::device::parse_device;
+use libero_jepa::eval::rollout::ZeroMode;
 use libero_jepa::finetune::config::{FinetuneConfig, Overrides, Preset};
 use libero_jepa::finetune::loss::PredLoss;
 use libero_jepa::finetune::run::{run as run_finetune, RunInputs};
@@ -105,6 +106,9 @@ pub struct FinetuneArgs {
     /// Evaluate the EMA weights instead of the live ones
     #[arg(long)]
     pub eval_ema: bool,
+    /// The evaluation's Zero condition: raw zero actions, normalised (raw), or zeros in normalised space, the mean action (normalised) [default: raw]
+    #[arg(long, value_parser = crate::choice::<ZeroMode>())]
+    pub eval_zero_mode: Option<ZeroMode>,
     /// Continue the run in --out from its checkpoint
     #[arg(long)]
     pub resume: bool,
@@ -152,6 +156,7 @@ impl FinetuneArgs {
             eval_trajectories: self.eval_trajectories,
             eval_seed: self.eval_seed,
             eval_ema: self.eval_ema,
+            eval_zero_mode: self.eval_zero_mode,
         }
     }
 }

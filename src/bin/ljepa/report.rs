@@ -1,6 +1,7 @@
 //! `ljepa report`: the action-sensitivity table (GT / Zero / Random, the GT-Zero gap,
 //! persistence) over the test split of an `ljepa extract` output, for one or more predictors.
 
+use libero_jepa::eval::rollout::ZeroMode;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -33,6 +34,9 @@ pub struct ReportArgs {
     /// Do not Hungarian-reorder predicted slots before appending them
     #[arg(long)]
     pub no_reorder: bool,
+    /// The Zero condition: raw zero actions, normalised (raw), or zeros in normalised space, the mean action (normalised)
+    #[arg(long, value_parser = crate::choice::<ZeroMode>(), default_value = "raw")]
+    pub zero_mode: ZeroMode,
     /// Bootstrap resamples for the 95 % intervals
     #[arg(long, default_value_t = 1000)]
     pub bootstrap: usize,
@@ -66,6 +70,7 @@ pub fn run(a: &ReportArgs) -> Result<()> {
             out: a.out.clone(),
             stride: a.stride,
             reorder: !a.no_reorder,
+            zero_mode: a.zero_mode,
             bootstrap: a.bootstrap,
             batch: a.batch,
             dump_rollouts: a.dump_rollouts,

@@ -1,6 +1,7 @@
 //! `ljepa rollout`: predicted slot trajectories for a split of an `ljepa extract` output, under
 //! one action condition (docs/protocol.md §3.1–3.2), written with their ground truth.
 
+use libero_jepa::eval::rollout::ZeroMode;
 use std::path::PathBuf;
 
 use anyhow::{bail, ensure, Result};
@@ -64,6 +65,9 @@ pub struct RolloutArgs {
     /// Do not Hungarian-reorder predicted slots before appending them
     #[arg(long)]
     pub no_reorder: bool,
+    /// The Zero condition: raw zero actions, normalised (raw), or zeros in normalised space, the mean action (normalised)
+    #[arg(long, value_parser = crate::choice::<ZeroMode>(), default_value = "raw")]
+    pub zero_mode: ZeroMode,
     /// At most this many trajectories (seeded choice; default: every long-enough demo)
     #[arg(long)]
     pub trajectories: Option<usize>,
@@ -124,7 +128,7 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
     let batch = load_windows(&m, &windows, t_h, a.steps, rows, &device)?;
     let cond = match a.condition {
         Condition::Gt => ActionCondition::Gt,
-        Condition::Zero => ActionCondition::Zero,
+        Condition::Zero => ActionCondition::Zero(a.zero_mode),
         Condition::Random => ActionCondition::Random {
             seed: a.seed.wrapping_add(1),
         },
@@ -137,7 +141,7 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
         "slots_dir": a.slots.display().to_string(), "manifest_sha256": m.sha256,
         "predictor": a.predictor.display().to_string(), "predictor_sha256": ck.sha256, "predictor_config": ck.config,
         "split": Split::from(a.split), "condition": format!("{:?}", a.condition).to_lowercase(), "steps": a.steps, "stride": a.stride,
-        "reorder": !a.no_reorder, "seed": a.seed, "history_frames": t_h,
+        "reorder": !a.no_reorder, "zero_mode": a.zero_mode, "seed": a.seed, "history_frames": t_h,
         "trajectories": windows.iter().map(|w| json!({"file": w.file, "task": w.task, "demo": w.demo, "start": w.start})).collect::<Vec<_>>(),
     });
     let meta = metadata(kind::ROLLOUT, &config);
