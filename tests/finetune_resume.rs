@@ -52,6 +52,8 @@ fn args(out: &Path, extra: &[&str]) -> Vec<String> {
         "5",
         "--eval-trajectories",
         "2",
+        "--keep-every",
+        "4",
         "--no-progress",
     ]
     .iter()
@@ -94,8 +96,26 @@ fn crashed_at_every_durable_point_then_resumed_ends_byte_identical() {
     let want = folder(&full);
     assert_eq!(
         want.keys().collect::<Vec<_>>(),
-        ["checkpoint.safetensors", "config.json", "delta_vs_step.png", "eval.jsonl", "metrics.jsonl"]
+        [
+            "checkpoint-step-00000004.safetensors",
+            "checkpoint-step-00000008.safetensors",
+            "checkpoint-step-00000012.safetensors",
+            "checkpoint.safetensors",
+            "config.json",
+            "delta_vs_step.png",
+            "eval.jsonl",
+            "metrics.jsonl"
+        ]
     );
+    // --keep-every 4: the kept checkpoints are training checkpoints of their steps, and the last
+    // is the final checkpoint itself
+    assert!(want["checkpoint-step-00000012.safetensors"] == want["checkpoint.safetensors"]);
+    for step in [4u64, 8] {
+        let p = full.join(format!("checkpoint-step-{step:08}.safetensors"));
+        let (meta, _) = libero_jepa::checkpoint::read_header(&p).unwrap();
+        let train: serde_json::Value = serde_json::from_str(&meta["ljepa.train"]).unwrap();
+        assert_eq!(train["step"], step, "{}", p.display());
+    }
     let points: Vec<String> = std::fs::read_to_string(&log)
         .unwrap()
         .lines()

@@ -548,6 +548,7 @@ fn tiny_trainer(dir: &std::path::Path, clip: Option<f64>, resume: bool) -> anyho
         clip,
         ema: Some((0.9, vec!["w".into()])),
         ckpt_every: 2,
+        keep_every: 0,
         kind: "toy".into(),
         model_config: serde_json::json!({}),
         source: None,

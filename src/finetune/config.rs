@@ -78,10 +78,18 @@ pub struct FinetuneConfig {
     pub eval_seed: u64,
     /// Evaluate the EMA weights instead of the live ones.
     pub eval_ema: bool,
+    /// Keep the checkpoint of every this many steps beside the latest (0: none). Left out of the
+    /// stored settings when 0, so runs made before the option existed still resume.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub keep_every: u64,
     /// What the evaluation's Zero condition zeroes. Left out of the stored settings when raw
     /// (the default), so runs made before the option existed still resume.
     #[serde(default, skip_serializing_if = "is_raw")]
     pub eval_zero_mode: ZeroMode,
+}
+
+fn is_zero(k: &u64) -> bool {
+    *k == 0
 }
 
 fn is_raw(z: &ZeroMode) -> bool {
@@ -117,6 +125,7 @@ pub struct Overrides {
     pub eval_seed: Option<u64>,
     pub eval_ema: bool,
     pub eval_zero_mode: Option<ZeroMode>,
+    pub keep_every: Option<u64>,
 }
 
 pub const BASE_LR: f64 = 2e-4;
@@ -154,6 +163,7 @@ impl FinetuneConfig {
             eval_seed: 0,
             eval_ema: false,
             eval_zero_mode: ZeroMode::Raw,
+            keep_every: 0,
         };
         if let Some(p) = o.preset {
             c.mask_k = 3;
@@ -207,6 +217,7 @@ impl FinetuneConfig {
         take!(c.eval_trajectories, o.eval_trajectories);
         take!(c.eval_seed, o.eval_seed);
         take!(c.eval_zero_mode, o.eval_zero_mode);
+        take!(c.keep_every, o.keep_every);
         c.eval_ema |= o.eval_ema;
         c
     }

@@ -415,6 +415,7 @@ fn trainer_config(
         clip: c.clip,
         ema: c.ema.map(|d| (d, names)),
         ckpt_every: c.eval_every,
+        keep_every: c.keep_every,
         kind: kind::CJEPA_PREDICTOR.to_string(),
         model_config: serde_json::to_value(cfg)?,
         source: Some(json!({

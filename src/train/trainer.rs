@@ -44,6 +44,9 @@ pub struct TrainerConfig {
     pub ema: Option<(f64, Vec<String>)>,
     /// Checkpoint every this many steps (and always at the end).
     pub ckpt_every: u64,
+    /// Also keep the checkpoint of every this many steps, as `checkpoint-step-<step>.safetensors`
+    /// beside the latest (0: keep none).
+    pub keep_every: u64,
     /// `ljepa.kind` of the checkpoint (the model's export kind).
     pub kind: String,
     /// `ljepa.config`: the model configuration, as the model's export writes it.
@@ -55,6 +58,12 @@ pub struct TrainerConfig {
     pub inputs: BTreeMap<String, String>,
     /// Continue from `run_dir/checkpoint.safetensors` when it exists.
     pub resume: bool,
+}
+
+/// `RUN/checkpoint-step-<step, 8 digits>.safetensors`: a kept checkpoint (`--keep-every`), named
+/// so that the files sort in step order.
+pub fn kept_checkpoint_path(run_dir: &Path, step: u64) -> PathBuf {
+    run_dir.join(format!("checkpoint-step-{step:08}.safetensors"))
 }
 
 /// What the loss closure returns.
@@ -173,6 +182,11 @@ impl Trainer {
         self.cfg.run_dir.join(CHECKPOINT_FILE)
     }
 
+    /// Where `--keep-every` keeps the checkpoint of `step`.
+    pub fn kept_checkpoint_path(&self, step: u64) -> PathBuf {
+        kept_checkpoint_path(&self.cfg.run_dir, step)
+    }
+
     /// Runs the remaining steps. `after_step(steps_done)` is called after each step's metrics
     /// line and checkpoint (e.g. for evaluation hooks).
     pub fn run(
@@ -223,6 +237,12 @@ impl Trainer {
                 grad_norm: Some(grad_norm),
                 extra: out.extra,
             })?;
+            // the kept checkpoint goes first: once the latest checkpoint says step S, the kept
+            // one of S exists (a resume from S would never write it); a run killed between the
+            // two redoes the step and writes the same bytes again
+            if self.cfg.keep_every > 0 && self.step.is_multiple_of(self.cfg.keep_every) {
+                self.save(&self.kept_checkpoint_path(self.step))?;
+            }
             if self.step.is_multiple_of(self.cfg.ckpt_every) || self.step == self.cfg.total_steps {
                 self.save(&self.checkpoint_path())?;
             }

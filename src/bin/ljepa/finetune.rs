@@ -109,6 +109,9 @@ pub struct FinetuneArgs {
     /// The evaluation's Zero condition: raw zero actions, normalised (raw), or zeros in normalised space, the mean action (normalised) [default: raw]
     #[arg(long, value_parser = crate::choice::<ZeroMode>())]
     pub eval_zero_mode: Option<ZeroMode>,
+    /// Also keep the checkpoint of every K-th step, as checkpoint-step-<step>.safetensors (the latest is still checkpoint.safetensors) [default: none]
+    #[arg(long, value_name = "K")]
+    pub keep_every: Option<u64>,
     /// Continue the run in --out from its checkpoint
     #[arg(long)]
     pub resume: bool,
@@ -157,6 +160,7 @@ impl FinetuneArgs {
             eval_seed: self.eval_seed,
             eval_ema: self.eval_ema,
             eval_zero_mode: self.eval_zero_mode,
+            keep_every: self.keep_every,
         }
     }
 }
