@@ -432,3 +432,63 @@ fn eval_zero_mode_is_an_option_and_recorded() {
     assert_eq!(gt_a, gt_b);
     assert_ne!(zero_a, zero_b);
 }
+
+/// The paper's Figure 1 across methods: `report` takes run folders (every kept checkpoint, in
+/// step order, named `<run>@<step>`), scores them on the report's trajectories and draws Δ against
+/// step, one line per run, in figure1.png; a folder without checkpoints is refused.
+#[test]
+fn report_takes_run_folders_and_draws_figure1() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut runs = vec![];
+    for (name, preset) in [("v6b", "v6b"), ("v6e", "v6e")] {
+        let out = dir.path().join(name);
+        let mut a = base_args(&out);
+        for (flag, value) in [("--steps", "6"), ("--preset", preset), ("--eval-every", "3")] {
+            let i = a.iter().position(|s| s == flag).unwrap();
+            a[i + 1] = value.into();
+        }
+        run_ok(&with(a, &["--keep-every", "2"]));
+        runs.push(out);
+    }
+    let rep = dir.path().join("report");
+    let args: Vec<String> = [
+        "report", "--slots", slots().to_str().unwrap(), "--predictor", runs[0].to_str().unwrap(),
+        "--predictor", runs[1].to_str().unwrap(), "--horizons", "1,5", "--trajectories", "4",
+        "--bootstrap", "50", "--no-progress", "--out", rep.to_str().unwrap(),
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    run_ok(&args);
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rep.join("report.json")).unwrap()).unwrap();
+    let cks: Vec<(String, String, u64)> = j["checkpoints"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| {
+            (
+                c["name"].as_str().unwrap().to_string(),
+                c["run"].as_str().unwrap().to_string(),
+                c["step"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    let want: Vec<(String, String, u64)> = ["v6b", "v6e"]
+        .iter()
+        .flat_map(|r| [2u64, 4, 6].map(|s| (format!("{r}@{s}"), r.to_string(), s)))
+        .collect();
+    assert_eq!(cks, want);
+    assert!(std::fs::metadata(rep.join("figure1.png")).unwrap().len() > 1000);
+    // the steps of two runs are not one axis: no single-line-per-horizon plot
+    assert!(!rep.join("delta_vs_step.png").exists());
+    // a folder without checkpoints
+    let empty = dir.path().join("empty_run");
+    std::fs::create_dir_all(&empty).unwrap();
+    let mut bad = args.clone();
+    bad[4] = empty.to_str().unwrap().into();
+    let last = bad.len() - 1;
+    bad[last] = dir.path().join("r2").to_str().unwrap().into();
+    let err = run_err(&bad);
+    assert!(err.contains(&empty.display().to_string()) && err.contains("no fine-tuning checkpoint"), "{err}");
+}

@@ -7,9 +7,9 @@
 //! are drawn once for the whole window set from its seed, before the set is cut into chunks of
 //! `--batch` windows, and every window's rollout is a function of its own rows only.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-use anyhow::{ensure, Result};
+use anyhow::{ensure, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -43,6 +43,8 @@ pub struct Window {
 
 pub struct Checkpoint {
     pub name: String,
+    /// The fine-tuning run folder it was taken from, when `--predictor` named a folder.
+    pub run: Option<String>,
     pub path: PathBuf,
     pub sha256: String,
     pub step: Option<u64>,
@@ -74,13 +76,63 @@ fn checkpoint_step(file: &LjepaFile) -> Option<u64> {
         .or_else(|| from(KEY_SOURCE, "step"))
 }
 
+/// The checkpoints of a fine-tuning run folder, in step order: every kept one
+/// (`checkpoint-step-*.safetensors`, `finetune --keep-every`), and the latest
+/// (`checkpoint.safetensors`) when it is not also kept.
+pub fn run_checkpoints(dir: &Path) -> Result<Vec<PathBuf>> {
+    let rd = std::fs::read_dir(dir).with_context(|| format!("{}: cannot read", dir.display()))?;
+    let mut kept: Vec<PathBuf> = rd
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("checkpoint-step-") && n.ends_with(".safetensors"))
+        })
+        .collect();
+    kept.sort();
+    let latest = dir.join(crate::train::trainer::CHECKPOINT_FILE);
+    if latest.exists() {
+        let step = |p: &Path| -> Option<u64> {
+            let (meta, _) = crate::checkpoint::read_header(p).ok()?;
+            let v: Value = serde_json::from_str(meta.get(KEY_TRAIN)?).ok()?;
+            v.get("step")?.as_u64()
+        };
+        let last = step(&latest);
+        if last.is_none() || !kept.iter().any(|k| step(k) == last) {
+            kept.push(latest);
+        }
+    }
+    ensure!(
+        !kept.is_empty(),
+        "{}: a folder, but no fine-tuning checkpoint in it (checkpoint.safetensors or checkpoint-step-*.safetensors)",
+        dir.display()
+    );
+    Ok(kept)
+}
+
+/// Loads every `--predictor`: a file, or a run folder (all its checkpoints, in step order, each
+/// named `<run>@<step>` and grouped by run for the Figure 1 plot).
 pub fn load_checkpoints(
     paths: &[PathBuf],
     m: &Manifest,
     device: &Device,
 ) -> Result<Vec<Checkpoint>> {
+    let mut files: Vec<(PathBuf, Option<String>)> = vec![];
+    for p in paths {
+        if p.is_dir() {
+            let run = p
+                .file_name()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "run".into());
+            files.extend(run_checkpoints(p)?.into_iter().map(|f| (f, Some(run.clone()))));
+        } else {
+            files.push((p.clone(), None));
+        }
+    }
     let mut out: Vec<Checkpoint> = vec![];
-    for path in paths {
+    for (path, run) in &files {
+        let path = &path;
         let file = LjepaFile::open_kind(path, kind::CJEPA_PREDICTOR, device)?;
         let model = Cjepa::from_file(&file, device)?;
         m.check_predictor(&model.cfg, path)?;
@@ -94,15 +146,20 @@ pub fn load_checkpoints(
                 name = run.to_string_lossy().into_owned();
             }
         }
+        let step = checkpoint_step(&file);
+        if let Some(run) = run {
+            name = format!("{run}@{}", step.map_or("?".to_string(), |s| s.to_string()));
+        }
         if out.iter().any(|o| o.name == name) {
             name = format!("{name}#{}", out.len() + 1);
         }
         out.push(Checkpoint {
             name,
+            run: run.clone(),
             sha256: sha256_file(path)?,
-            step: checkpoint_step(&file),
+            step,
             config: file.config.clone(),
-            path: path.clone(),
+            path: path.to_path_buf(),
             model,
         });
     }

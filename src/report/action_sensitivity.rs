@@ -322,7 +322,7 @@ fn report_json(opts: &ReportOptions, l: &Loaded, s: &Scores, results: Vec<Value>
             "action_stats": {"mean": m.action_stats.mean, "std": m.action_stats.std},
             "proprio_stats": {"mean": m.proprio_stats.mean, "std": m.proprio_stats.std},
         },
-        "checkpoints": cks.iter().map(|c| json!({"name": c.name, "file": c.path.display().to_string(), "sha256": c.sha256, "step": c.step, "config": c.config})).collect::<Vec<_>>(),
+        "checkpoints": cks.iter().map(|c| json!({"name": c.name, "run": c.run, "file": c.path.display().to_string(), "sha256": c.sha256, "step": c.step, "config": c.config})).collect::<Vec<_>>(),
         "trajectories": windows.iter().map(|w| json!({"file": w.file, "task": w.task, "demo": w.demo, "start": w.start})).collect::<Vec<_>>(),
         "results": results,
         "per_trajectory": {"persistence": pers_vals, "checkpoints": values},
@@ -351,7 +351,9 @@ fn write_outputs(
             .map(|c| (c.name.clone(), c.step))
             .collect::<Vec<_>>(),
         &opts.horizons,
+        several_runs(cks),
     )?;
+    draw_figure1(&opts.out, json, cks, &opts.horizons)?;
     if opts.dump_rollouts {
         save_safetensors(&opts.out.join("rollouts.safetensors"), dumps, None)?;
     }
@@ -366,11 +368,59 @@ fn estimate(json: &Value, ck: &str, k: usize, key: &str) -> Option<Estimate> {
         .and_then(|r| serde_json::from_value(r["estimates"][key].clone()).ok())
 }
 
+/// The paper's Figure 1 across methods: Δ (GT − Zero) at the largest horizon against the training
+/// step, one line per fine-tuning run given as a folder (its kept checkpoints), with the 95 %
+/// intervals, scored on the report's own trajectories. Drawn when a run folder was given.
+fn draw_figure1(out: &Path, json: &Value, cks: &[Checkpoint], horizons: &[usize]) -> Result<()> {
+    let Some(&k) = horizons.iter().max() else {
+        return Ok(());
+    };
+    let mut runs: Vec<&str> = vec![];
+    for c in cks {
+        if let Some(r) = c.run.as_deref() {
+            if !runs.contains(&r) {
+                runs.push(r);
+            }
+        }
+    }
+    if runs.is_empty() {
+        return Ok(());
+    }
+    let series: Vec<Series> = runs
+        .iter()
+        .map(|&r| Series {
+            label: r.to_string(),
+            points: cks
+                .iter()
+                .filter(|c| c.run.as_deref() == Some(r))
+                .filter_map(|c| Some((c.step? as f64, estimate(json, &c.name, k, "delta_zero")?)))
+                .collect(),
+        })
+        .collect();
+    line_plot_png(
+        &out.join("figure1.png"),
+        &format!("GT - Zero gap at k = {k} during fine-tuning"),
+        "training step",
+        &format!("delta cos@{k} (GT - Zero)"),
+        &series,
+    )
+}
+
+/// Whether the checkpoints come from two or more run folders (their steps are then not one
+/// axis: figure1.png draws one line per run instead of delta_vs_step.png).
+fn several_runs(cks: &[Checkpoint]) -> bool {
+    let mut runs: Vec<Option<&str>> = cks.iter().map(|c| c.run.as_deref()).collect();
+    runs.sort();
+    runs.dedup();
+    runs.len() >= 2
+}
+
 fn draw_plots(
     out: &Path,
     json: &Value,
     cks: &[(String, Option<u64>)],
     horizons: &[usize],
+    several_runs: bool,
 ) -> Result<()> {
     let by_k: Vec<Series> = cks
         .iter()
@@ -393,7 +443,7 @@ fn draw_plots(
     let mut distinct = steps.clone();
     distinct.sort();
     distinct.dedup();
-    if steps.len() == cks.len() && distinct.len() >= 2 {
+    if !several_runs && steps.len() == cks.len() && distinct.len() >= 2 {
         let by_step: Vec<Series> = horizons
             .iter()
             .map(|&k| Series {

@@ -16,7 +16,7 @@ pub struct ReportArgs {
     /// Output folder of `ljepa extract` (holds manifest.json)
     #[arg(long)]
     pub slots: PathBuf,
-    /// Exported or fine-tuned predictor; repeat for several checkpoints (one table row each)
+    /// Exported or fine-tuned predictor, or a fine-tuning run folder (every checkpoint it kept, `finetune --keep-every`, in step order: one line of figure1.png); repeat for several (one table row per checkpoint)
     #[arg(long = "predictor", required = true)]
     pub predictors: Vec<PathBuf>,
     /// Horizons k (predicted frames) to score

@@ -96,6 +96,12 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
         ),
         _ => {}
     }
+    ensure!(
+        !a.predictor.is_dir(),
+        "--predictor {} is a folder: rollout takes one checkpoint file (e.g. {})",
+        a.predictor.display(),
+        a.predictor.join("checkpoint.safetensors").display()
+    );
     let device = parse_device(&a.device)?;
     let m = Manifest::open(&a.slots)?;
     let ck = load_checkpoints(std::slice::from_ref(&a.predictor), &m, &device)?.remove(0);
