@@ -252,3 +252,46 @@ fn zero_mode_is_an_option_and_recorded() {
     assert_eq!(est(&ja, "gt"), est(&jb, "gt"));
     assert_ne!(est(&ja, "zero"), est(&jb, "zero"));
 }
+
+/// The public code's rollout defaults: a stride of T_p (every predicted frame of a call is
+/// appended) and conditions that replace every action token of the window, the history's too;
+/// `--stride 1` and `--keep-history-actions` give the other behaviours, and each is recorded.
+#[test]
+fn defaults_follow_the_public_rollout_and_are_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    let read = |d: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(d.join("report.json")).unwrap()).unwrap()
+    };
+    let est = |j: &serde_json::Value, key: &str| j["results"][2]["estimates"][key]["mean"].as_f64().unwrap();
+    let run = |name: &str, extra: &[&str]| -> serde_json::Value {
+        let out = dir.path().join(name);
+        let mut args = vec!["--no-progress"];
+        args.extend_from_slice(extra);
+        let (ok, _, err) = report(&out, "2", &args);
+        assert!(ok, "{err}");
+        read(&out)
+    };
+    let default = run("default", &[]);
+    let t_p = {
+        let f = libero_jepa::checkpoint::LjepaFile::open(
+            Path::new(&predictor("predictor")),
+            &candle_core::Device::Cpu,
+        )
+        .unwrap();
+        let c: libero_jepa::models::cjepa::CjepaConfig = f.parse_config().unwrap();
+        c.num_preds
+    };
+    assert!(t_p >= 2, "the fixture's T_p must exceed 1 for this test");
+    assert_eq!(default["config"]["stride"], "t_p");
+    assert_eq!(default["checkpoints"][0]["stride"], t_p);
+    assert_eq!(default["config"]["history_actions"], "replace");
+    // stride 1: other numbers at k = 5 (GT included: the rollout itself changes)
+    let s1 = run("stride1", &["--stride", "1"]);
+    assert_eq!(s1["config"]["stride"], 1);
+    assert_ne!(est(&default, "gt"), est(&s1, "gt"));
+    // keeping the history's actions: GT is the same rollout, the conditions are not
+    let keep = run("keep", &["--keep-history-actions"]);
+    assert_eq!(keep["config"]["history_actions"], "keep");
+    assert_eq!(est(&default, "gt"), est(&keep, "gt"));
+    assert_ne!(est(&default, "zero"), est(&keep, "zero"));
+}

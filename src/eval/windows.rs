@@ -218,6 +218,18 @@ pub fn matched_cosine(target: &Tensor, pred: &Tensor) -> Result<Vec<f64>> {
         .collect()
 }
 
+/// Which action tokens of a window a condition replaces. `Replace` (the default, as the public
+/// code does): all of them, the history's included. `Keep`: the history keeps the demo's own
+/// actions; only the last history frame's token (the action into the first predicted frame) and
+/// the appended frames' tokens take the condition's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum HistoryActions {
+    #[default]
+    Replace,
+    Keep,
+}
+
 /// The normalised action rows of every window under `cond`, as the model's window sees them
 /// (the last `min(T_h(model), t_h)` history frames on): [B,rows,A]. Drawn once for the whole
 /// window set, so a window's actions do not depend on how the set is later cut into chunks.
@@ -226,6 +238,7 @@ pub fn condition_rows(
     batch: &Batch,
     t_h: usize,
     cond: ActionCondition,
+    scope: HistoryActions,
 ) -> Result<Option<Tensor>> {
     let mcfg = &model.cfg;
     if !mcfg.has_action() {
@@ -236,10 +249,18 @@ pub fn condition_rows(
     let acts = batch.actions.narrow(1, t_h - th_m, rows)?;
     // LIBERO's raw action is xyz, rotation, gripper: the gripper (index 6) is ±1
     let gripper = (mcfg.action_dim == 7).then_some(6);
+    // Replace: every action token of the window, the history's included (the public planning
+    // rollout overwrites the history's action tokens with the candidate sequence, and the
+    // training negative deranges every row); Keep: the history's own actions up to the last
+    // history frame, whose token is the action into the first predicted frame
+    let from = match scope {
+        HistoryActions::Replace => 0,
+        HistoryActions::Keep => th_m - 1,
+    };
     Ok(Some(condition_actions(
         &acts,
         cond,
-        th_m - 1,
+        from,
         &batch.action_stats,
         mcfg.action_dim,
         gripper,
@@ -254,6 +275,7 @@ pub fn rollout_condition(
     batch: &Batch,
     t_h: usize,
     cond: ActionCondition,
+    scope: HistoryActions,
     ro: &RolloutOptions,
     chunk: usize,
 ) -> Result<Tensor> {
@@ -261,7 +283,7 @@ pub fn rollout_condition(
     let mcfg = &model.cfg;
     let b = batch.history.dim(0)?;
     let th_m = mcfg.history.min(t_h);
-    let acts = condition_rows(model, batch, t_h, cond)?;
+    let acts = condition_rows(model, batch, t_h, cond, scope)?;
     let mut preds = vec![];
     for start in (0..b).step_by(chunk) {
         let len = chunk.min(b - start);

@@ -24,6 +24,7 @@ use serde::{Deserialize, Serialize};
 use super::loss::{LossConfig, PredLoss};
 use crate::models::cjepa::MaskingMode;
 use crate::eval::rollout::ZeroMode;
+use crate::eval::windows::HistoryActions;
 use crate::train::schedule::ScheduleKind;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -82,6 +83,14 @@ pub struct FinetuneConfig {
     /// stored settings when 0, so runs made before the option existed still resume.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub keep_every: u64,
+    /// Predicted frames appended per call in the evaluation's rollouts; None: the predictor's
+    /// T_p (the public code's rollout). Stored as null when so.
+    #[serde(default)]
+    pub eval_stride: Option<usize>,
+    /// Which action tokens the evaluation's Zero condition replaces. Left out when the default
+    /// (all of them, the history's too).
+    #[serde(default, skip_serializing_if = "is_replace")]
+    pub eval_history_actions: HistoryActions,
     /// What the evaluation's Zero condition zeroes. Left out of the stored settings when raw
     /// (the default), so runs made before the option existed still resume.
     #[serde(default, skip_serializing_if = "is_raw")]
@@ -90,6 +99,10 @@ pub struct FinetuneConfig {
 
 fn is_zero(k: &u64) -> bool {
     *k == 0
+}
+
+fn is_replace(h: &HistoryActions) -> bool {
+    *h == HistoryActions::Replace
 }
 
 fn is_raw(z: &ZeroMode) -> bool {
@@ -126,6 +139,8 @@ pub struct Overrides {
     pub eval_ema: bool,
     pub eval_zero_mode: Option<ZeroMode>,
     pub keep_every: Option<u64>,
+    pub eval_stride: Option<usize>,
+    pub eval_keep_history_actions: bool,
 }
 
 pub const BASE_LR: f64 = 2e-4;
@@ -164,6 +179,8 @@ impl FinetuneConfig {
             eval_ema: false,
             eval_zero_mode: ZeroMode::Raw,
             keep_every: 0,
+            eval_stride: None,
+            eval_history_actions: HistoryActions::Replace,
         };
         if let Some(p) = o.preset {
             c.mask_k = 3;
@@ -218,6 +235,12 @@ impl FinetuneConfig {
         take!(c.eval_seed, o.eval_seed);
         take!(c.eval_zero_mode, o.eval_zero_mode);
         take!(c.keep_every, o.keep_every);
+        if o.eval_stride.is_some() {
+            c.eval_stride = o.eval_stride;
+        }
+        if o.eval_keep_history_actions {
+            c.eval_history_actions = HistoryActions::Keep;
+        }
         c.eval_ema |= o.eval_ema;
         c
     }

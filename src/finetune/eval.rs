@@ -1,7 +1,8 @@
 //! Evaluation during fine-tuning: the GT-Zero gap (the paper's Figure 1) on a fixed held-out
 //! batch of test-split windows, chosen once from the run's seed with the report's own window
 //! choice and scored with the report's own metric (cos@k after Hungarian matching on 1 − cos,
-//! rollouts with stride 1 and reordering, as `ljepa report` runs by default).
+//! rollouts with stride T_p, conditions replacing every action token, and reordering, as
+//! `ljepa report` runs by default; each is an option).
 
 use std::path::Path;
 
@@ -11,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::eval::rollout::{required_action_rows, ActionCondition, RolloutOptions, ZeroMode};
 use crate::models::cjepa::Cjepa;
-use crate::eval::windows::{
+use crate::eval::windows::{HistoryActions, 
     choose_windows, load_windows, matched_cosine, rollout_condition, Batch, Split,
 };
 use crate::data::slots::Manifest;
@@ -24,6 +25,19 @@ pub struct EvalSet {
     pub horizon: usize,
     opts: RolloutOptions,
     zero_mode: ZeroMode,
+    history_actions: HistoryActions,
+}
+
+/// What the evaluation runs: the horizon, how many windows from which seed, and the rollout's
+/// settings (stride, None = T_p; the Zero condition; which action tokens a condition replaces).
+#[derive(Debug, Clone)]
+pub struct EvalSpec {
+    pub horizon: usize,
+    pub trajectories: usize,
+    pub seed: u64,
+    pub stride: Option<usize>,
+    pub zero_mode: ZeroMode,
+    pub history_actions: HistoryActions,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -38,21 +52,20 @@ pub struct EvalResult {
 }
 
 impl EvalSet {
-    /// Up to `n` test windows long enough for a `horizon`-step rollout from the model's T_h
-    /// history frames, chosen with `seed`.
-    pub fn new(
-        m: &Manifest,
-        model: &Cjepa,
-        horizon: usize,
-        n: usize,
-        seed: u64,
-        zero_mode: ZeroMode,
-        device: &Device,
-    ) -> Result<Self> {
+    /// Up to `spec.trajectories` test windows long enough for a `spec.horizon`-step rollout
+    /// from the model's T_h history frames, chosen with `spec.seed`.
+    pub fn new(m: &Manifest, model: &Cjepa, spec: &EvalSpec, device: &Device) -> Result<Self> {
+        let (horizon, n, seed) = (spec.horizon, spec.trajectories, spec.seed);
         let th = model.cfg.history;
+        let stride = spec.stride.unwrap_or(model.cfg.num_preds);
+        ensure!(
+            (1..=model.cfg.num_preds).contains(&stride),
+            "--eval-stride {stride} must be in 1..={} (the predictor's T_p)",
+            model.cfg.num_preds
+        );
         let opts = RolloutOptions {
             steps: horizon,
-            stride: 1,
+            stride,
             reorder: true,
         };
         let rows = required_action_rows(model, th, &opts).max(th);
@@ -70,7 +83,8 @@ impl EvalSet {
             batch,
             horizon,
             opts,
-            zero_mode,
+            zero_mode: spec.zero_mode,
+            history_actions: spec.history_actions,
         })
     }
 
@@ -83,7 +97,15 @@ impl EvalSet {
         let mut cos = vec![];
         for cond in [ActionCondition::Gt, ActionCondition::Zero(self.zero_mode)] {
             let b = self.batch.history.dim(0)?;
-            let pred = rollout_condition(model, &self.batch, th, cond, &self.opts, b)?;
+            let pred = rollout_condition(
+                model,
+                &self.batch,
+                th,
+                cond,
+                self.history_actions,
+                &self.opts,
+                b,
+            )?;
             cos.push(matched_cosine(
                 &tgt,
                 &pred.narrow(1, k - 1, 1)?.squeeze(1)?,

@@ -26,7 +26,7 @@ use serde_json::json;
 
 use super::config::FinetuneConfig;
 use super::data::Windows;
-use super::eval::{plot_delta, EvalResult, EvalSet};
+use super::eval::{EvalSpec, plot_delta, EvalResult, EvalSet};
 use super::loss::{build, Batch, Draws, FinetuneModel, InverseDynamics, Losses, INV_PREFIX};
 use crate::checkpoint::LjepaFile;
 use crate::data::slots::Manifest;
@@ -289,10 +289,14 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
     let eval_set = EvalSet::new(
         &checked.m,
         &ft.model,
-        c.eval_horizon,
-        c.eval_trajectories,
-        c.eval_seed,
-        c.eval_zero_mode,
+        &EvalSpec {
+            horizon: c.eval_horizon,
+            trajectories: c.eval_trajectories,
+            seed: c.eval_seed,
+            stride: c.eval_stride,
+            zero_mode: c.eval_zero_mode,
+            history_actions: c.eval_history_actions,
+        },
         device,
     )?;
     let names: Vec<String> = vars.keys().cloned().collect();

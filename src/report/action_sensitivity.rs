@@ -14,7 +14,7 @@ use super::plot::{line_plot_png, Series};
 use super::stats::{bootstrap_mean, Estimate};
 use crate::data::slots::Manifest;
 use crate::eval::rollout::{ZeroMode, persistence, required_action_rows, ActionCondition, RolloutOptions};
-use crate::eval::windows::{
+use crate::eval::windows::{HistoryActions, 
     choose_windows, load_checkpoints, load_windows, matched_cosine, rollout_condition, Batch,
     Checkpoint, Split, Window,
 };
@@ -31,8 +31,12 @@ pub struct ReportOptions {
     pub trajectories: usize,
     pub seed: u64,
     pub out: PathBuf,
-    pub stride: usize,
+    /// Predicted frames appended per predictor call; None: each predictor's T_p (the public
+    /// code's rollout appends every frame of a call).
+    pub stride: Option<usize>,
     pub reorder: bool,
+    /// Which action tokens a condition replaces (the history's too, by default).
+    pub history_actions: HistoryActions,
     /// What the Zero condition zeroes (raw actions, the default, or normalised ones).
     pub zero_mode: ZeroMode,
     pub bootstrap: usize,
@@ -64,7 +68,8 @@ struct Loaded {
     /// Longest horizon and longest history over the checkpoints.
     k_max: usize,
     t_h: usize,
-    ro: RolloutOptions,
+    /// The rollout options of each checkpoint (its stride).
+    ros: Vec<RolloutOptions>,
 }
 
 /// The per-trajectory scores: every checkpoint and condition, and the persistence baseline.
@@ -98,7 +103,7 @@ fn check_options(opts: &ReportOptions) -> Result<()> {
         "--bootstrap must be at least 1 (resamples of the 95 % interval)"
     );
     ensure!(opts.batch >= 1, "--batch must be at least 1");
-    ensure!(opts.stride >= 1, "--stride must be at least 1");
+    ensure!(opts.stride != Some(0), "--stride must be at least 1");
     ensure!(
         !opts.horizons.is_empty() && opts.horizons.iter().all(|&k| k >= 1),
         "horizons must be ≥ 1"
@@ -111,19 +116,25 @@ fn check_options(opts: &ReportOptions) -> Result<()> {
 fn load(opts: &ReportOptions, device: &Device) -> Result<Loaded> {
     let m = Manifest::open(&opts.slots)?;
     let cks = load_checkpoints(&opts.predictors, &m, device)?;
-    for c in &cks {
-        c.check_stride(opts.stride)?;
+    if let Some(s) = opts.stride {
+        for c in &cks {
+            c.check_stride(s)?;
+        }
     }
     let k_max = *opts.horizons.iter().max().unwrap();
     let t_h = cks.iter().map(|c| c.model.cfg.history).max().unwrap();
-    let ro = RolloutOptions {
-        steps: k_max,
-        stride: opts.stride,
-        reorder: opts.reorder,
-    };
+    let ros: Vec<RolloutOptions> = cks
+        .iter()
+        .map(|c| RolloutOptions {
+            steps: k_max,
+            stride: opts.stride.unwrap_or(c.model.cfg.num_preds),
+            reorder: opts.reorder,
+        })
+        .collect();
     let rows = cks
         .iter()
-        .map(|c| required_action_rows(&c.model, t_h, &ro))
+        .zip(&ros)
+        .map(|(c, ro)| required_action_rows(&c.model, t_h, ro))
         .max()
         .unwrap()
         .max(t_h);
@@ -150,7 +161,7 @@ fn load(opts: &ReportOptions, device: &Device) -> Result<Loaded> {
         batch,
         k_max,
         t_h,
-        ro,
+        ros,
     })
 }
 
@@ -190,11 +201,11 @@ fn score(opts: &ReportOptions, l: &Loaded) -> Result<Scores> {
     let total = (cks.len() * conditions.len() * b) as u64;
     let template = "{bar:30} {pos}/{len} trajectory rollouts  {per_sec}  ETA {eta}  {msg}";
     let (bar, _shown) = crate::progress::bar(total, template, opts.progress);
-    for ck in cks {
+    for (ck, ro) in cks.iter().zip(&l.ros) {
         let mut per_cond = BTreeMap::new();
         for (cname, cond) in &conditions {
             bar.set_message(format!("{} {cname}", ck.name));
-            let pred = rollout_condition(&ck.model, batch, t_h, *cond, &l.ro, opts.batch)
+            let pred = rollout_condition(&ck.model, batch, t_h, *cond, opts.history_actions, ro, opts.batch)
                 .with_context(|| format!("{}: rollout failed", ck.path.display()))?;
             let mut per_k = BTreeMap::new();
             for &k in &opts.horizons {
@@ -275,8 +286,16 @@ fn markdown(opts: &ReportOptions, l: &Loaded, md_rows: &[String]) -> String {
     let mut md =
         String::from("# Action sensitivity (docs/protocol.md §3.3, the paper's Table 1)\n\n");
     md += &format!(
-        "cos@k between predicted and ground-truth slots after Hungarian matching on 1 − cos; {} test trajectories, {} history frames, stride {}, reordering {}; mean [95 % bootstrap interval, {} resamples]. Δ = GT − Zero.\n\n",
-        b, t_h, opts.stride, if opts.reorder { "on" } else { "off" }, opts.bootstrap
+        "cos@k between predicted and ground-truth slots after Hungarian matching on 1 − cos; {} test trajectories, {} history frames, stride {}, reordering {}, conditions replacing {}; mean [95 % bootstrap interval, {} resamples]. Δ = GT − Zero.\n\n",
+        b,
+        t_h,
+        opts.stride.map_or("T_p".to_string(), |s| s.to_string()),
+        if opts.reorder { "on" } else { "off" },
+        match opts.history_actions {
+            HistoryActions::Replace => "every action token (the history's too)",
+            HistoryActions::Keep => "the action tokens from the last history frame on",
+        },
+        opts.bootstrap
     );
     md += "| checkpoint | step |";
     let mut sep = String::from("|---|---|");
@@ -310,7 +329,8 @@ fn report_json(opts: &ReportOptions, l: &Loaded, s: &Scores, results: Vec<Value>
         "ljepa_version": env!("CARGO_PKG_VERSION"),
         "config": {
             "horizons": opts.horizons, "trajectories_requested": opts.trajectories, "trajectories": b,
-            "seed": opts.seed, "stride": opts.stride, "reorder": opts.reorder, "bootstrap_resamples": opts.bootstrap,
+            "seed": opts.seed, "stride": opts.stride.map_or(json!("t_p"), |s| json!(s)), "reorder": opts.reorder,
+            "history_actions": opts.history_actions, "bootstrap_resamples": opts.bootstrap,
             "history_frames": t_h, "conditions": CONDITIONS, "zero_mode": opts.zero_mode,
             "condition_seeds": {"random": opts.seed.wrapping_add(1), "shuffled": opts.seed.wrapping_add(2)},
             "metric": "cos@k, mean over slots after Hungarian matching on 1 - cos",
@@ -322,7 +342,7 @@ fn report_json(opts: &ReportOptions, l: &Loaded, s: &Scores, results: Vec<Value>
             "action_stats": {"mean": m.action_stats.mean, "std": m.action_stats.std},
             "proprio_stats": {"mean": m.proprio_stats.mean, "std": m.proprio_stats.std},
         },
-        "checkpoints": cks.iter().map(|c| json!({"name": c.name, "run": c.run, "file": c.path.display().to_string(), "sha256": c.sha256, "step": c.step, "config": c.config})).collect::<Vec<_>>(),
+        "checkpoints": cks.iter().zip(&l.ros).map(|(c, ro)| json!({"name": c.name, "run": c.run, "stride": ro.stride, "file": c.path.display().to_string(), "sha256": c.sha256, "step": c.step, "config": c.config})).collect::<Vec<_>>(),
         "trajectories": windows.iter().map(|w| json!({"file": w.file, "task": w.task, "demo": w.demo, "start": w.start})).collect::<Vec<_>>(),
         "results": results,
         "per_trajectory": {"persistence": pers_vals, "checkpoints": values},

@@ -109,6 +109,12 @@ pub struct FinetuneArgs {
     /// The evaluation's Zero condition: raw zero actions, normalised (raw), or zeros in normalised space, the mean action (normalised) [default: raw]
     #[arg(long, value_parser = crate::choice::<ZeroMode>())]
     pub eval_zero_mode: Option<ZeroMode>,
+    /// Predicted frames appended per call in the evaluation's rollouts, 1..=T_p [default: T_p]
+    #[arg(long)]
+    pub eval_stride: Option<usize>,
+    /// The evaluation's Zero condition keeps the history's own action tokens [default: it replaces them all]
+    #[arg(long)]
+    pub eval_keep_history_actions: bool,
     /// Also keep the checkpoint of every K-th step, as checkpoint-step-<step>.safetensors (the latest is still checkpoint.safetensors) [default: none]
     #[arg(long, value_name = "K")]
     pub keep_every: Option<u64>,
@@ -161,6 +167,8 @@ impl FinetuneArgs {
             eval_ema: self.eval_ema,
             eval_zero_mode: self.eval_zero_mode,
             keep_every: self.keep_every,
+            eval_stride: self.eval_stride,
+            eval_keep_history_actions: self.eval_keep_history_actions,
         }
     }
 }

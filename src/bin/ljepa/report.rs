@@ -1,6 +1,7 @@
 //! `ljepa report`: the action-sensitivity table (GT / Zero / Random, the GT-Zero gap,
 //! persistence) over the test split of an `ljepa extract` output, for one or more predictors.
 
+use libero_jepa::eval::windows::HistoryActions;
 use libero_jepa::eval::rollout::ZeroMode;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -28,9 +29,12 @@ pub struct ReportArgs {
     /// Seed of the trajectory/start choice, the random and shuffled actions and the bootstrap
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Predicted frames appended per predictor call (1..=T_p)
-    #[arg(long, default_value_t = 1)]
-    pub stride: usize,
+    /// Predicted frames appended per predictor call, 1..=T_p [default: T_p, every frame of a call, as the public code's rollout]
+    #[arg(long)]
+    pub stride: Option<usize>,
+    /// Conditions keep the history's own action tokens (only the last history frame's and the appended frames' take the condition's) [default: replace them all, as the public code's rollout]
+    #[arg(long)]
+    pub keep_history_actions: bool,
     /// Do not Hungarian-reorder predicted slots before appending them
     #[arg(long)]
     pub no_reorder: bool,
@@ -69,6 +73,11 @@ pub fn run(a: &ReportArgs) -> Result<()> {
             seed: a.seed,
             out: a.out.clone(),
             stride: a.stride,
+            history_actions: if a.keep_history_actions {
+                HistoryActions::Keep
+            } else {
+                HistoryActions::Replace
+            },
             reorder: !a.no_reorder,
             zero_mode: a.zero_mode,
             bootstrap: a.bootstrap,

@@ -13,7 +13,7 @@ use libero_jepa::device::parse_device;
 use libero_jepa::eval::rollout::{
     persistence, required_action_rows, ActionCondition, RolloutOptions,
 };
-use libero_jepa::eval::windows::{
+use libero_jepa::eval::windows::{HistoryActions, 
     choose_windows, load_checkpoints, load_windows, rollout_condition, Split,
 };
 use libero_jepa::formats::{kind, metadata};
@@ -59,9 +59,12 @@ pub struct RolloutArgs {
     /// Frames to predict
     #[arg(long, default_value_t = 10)]
     pub steps: usize,
-    /// Predicted frames appended per predictor call (1..=T_p)
-    #[arg(long, default_value_t = 1)]
-    pub stride: usize,
+    /// Predicted frames appended per predictor call, 1..=T_p [default: T_p, every frame of a call, as the public code's rollout]
+    #[arg(long)]
+    pub stride: Option<usize>,
+    /// Conditions keep the history's own action tokens (only the last history frame's and the appended frames' take the condition's) [default: replace them all, as the public code's rollout]
+    #[arg(long)]
+    pub keep_history_actions: bool,
     /// Do not Hungarian-reorder predicted slots before appending them
     #[arg(long)]
     pub no_reorder: bool,
@@ -88,7 +91,7 @@ pub struct RolloutArgs {
 pub fn run(a: &RolloutArgs) -> Result<()> {
     ensure!(a.steps >= 1, "--steps must be at least 1");
     ensure!(a.batch >= 1, "--batch must be at least 1");
-    ensure!(a.stride >= 1, "--stride must be at least 1");
+    ensure!(a.stride != Some(0), "--stride must be at least 1");
     match (a.trajectories, a.condition) {
         (Some(0), _) => bail!("--trajectories must be at least 1"),
         (Some(1), Condition::Shuffled) => bail!(
@@ -106,10 +109,16 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
     let m = Manifest::open(&a.slots)?;
     let ck = load_checkpoints(std::slice::from_ref(&a.predictor), &m, &device)?.remove(0);
     let t_h = ck.model.cfg.history;
-    ck.check_stride(a.stride)?;
+    let stride = a.stride.unwrap_or(ck.model.cfg.num_preds);
+    ck.check_stride(stride)?;
+    let history_actions = if a.keep_history_actions {
+        HistoryActions::Keep
+    } else {
+        HistoryActions::Replace
+    };
     let ro = RolloutOptions {
         steps: a.steps,
-        stride: a.stride,
+        stride,
         reorder: !a.no_reorder,
     };
     let rows = required_action_rows(&ck.model, t_h, &ro).max(t_h);
@@ -142,11 +151,11 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
             seed: a.seed.wrapping_add(2),
         },
     };
-    let pred = rollout_condition(&ck.model, &batch, t_h, cond, &ro, a.batch)?;
+    let pred = rollout_condition(&ck.model, &batch, t_h, cond, history_actions, &ro, a.batch)?;
     let config = json!({
         "slots_dir": a.slots.display().to_string(), "manifest_sha256": m.sha256,
         "predictor": a.predictor.display().to_string(), "predictor_sha256": ck.sha256, "predictor_config": ck.config,
-        "split": Split::from(a.split), "condition": format!("{:?}", a.condition).to_lowercase(), "steps": a.steps, "stride": a.stride,
+        "split": Split::from(a.split), "condition": format!("{:?}", a.condition).to_lowercase(), "steps": a.steps, "stride": stride, "history_actions": history_actions,
         "reorder": !a.no_reorder, "zero_mode": a.zero_mode, "seed": a.seed, "history_frames": t_h,
         "trajectories": windows.iter().map(|w| json!({"file": w.file, "task": w.task, "demo": w.demo, "start": w.start})).collect::<Vec<_>>(),
     });
