@@ -138,7 +138,7 @@ data, out = sys.argv[1], sys.argv[2]
 K = 4
 m = json.load(open(os.path.join(out, "manifest.json")))
 assert m["format"] == "ljepa-slots-manifest" and m["format_version"] == 1
-assert m["frameskip"] == K and m["action_dim"] == 28 and m["proprio_dim"] == 8 and m["flip"] == "vertical"
+assert m["frameskip"] == K and m["action_dim"] == 28 and m["proprio_dim"] == 8 and m["flip"] == "vertical" and m["action_offset"] == "auto"
 assert m["num_slots"] == 3 and m["slot_dim"] == 16 and m["seed"] == 0
 srcs = sorted(os.path.relpath(p, data) for p in glob.glob(os.path.join(data, "*", "*.hdf5")))
 assert [t["source_file"] for t in m["tasks"]] == srcs, ([t["source_file"] for t in m["tasks"]], srcs)
@@ -156,15 +156,18 @@ for t in m["tasks"]:
     assert sorted(o["data"].keys(), key=lambda k: int(k[5:])) == keys
     n = len(keys); n_test = min(math.ceil(n * 0.1), n - 1)
     assert t["test"] == [int(k[5:]) for k in keys[n - n_test:]] and t["train"] == [int(k[5:]) for k in keys[:n - n_test]]
+    # released files: actions from kept frame f to f+K are steps f+1 .. f+K (offset by variant)
+    off = t["action_offset"]
+    assert off == 1 and int(o.attrs["action_offset"]) == 1 and o.attrs["action_offset_setting"] == "auto"
     for k in keys:
         s, g = src["data"][k], o["data"][k]
-        T = s["actions"].shape[0]; Tp = T // K
+        T = s["actions"].shape[0]; Tp = (T - off) // K
         assert g["slots"].shape == (Tp, 3, 16) and g["slots"].dtype == np.float32, g["slots"].shape
         assert np.isfinite(g["slots"][()]).all()
         fi = g["frame_index"][()]
         np.testing.assert_array_equal(fi, np.arange(Tp) * K)
         a = s["actions"][()]
-        want = np.stack([a[f:f + K].reshape(-1) for f in fi]).astype(np.float32)
+        want = np.stack([a[f + off:f + off + K].reshape(-1) for f in fi]).astype(np.float32)
         assert g["actions"].shape == (Tp, 28) and g["actions"].dtype == np.float32
         np.testing.assert_array_equal(g["actions"][()], want)
         ob = s["obs"]
@@ -234,7 +237,8 @@ fn slots_equal_the_encoder_run_directly() {
     let c = &model.cfg;
     let o = hdf5::File::open(out.join(&rel)).unwrap();
     for d in [&task.demos[0], &task.demos[10]] {
-        let frames = kept_frames(d.len, 4, 0);
+        // released files: offset 1 by variant
+        let frames = kept_frames(d.len, 4, 1);
         let demo = task.read_demo(d, &frames, Flip::Vertical).unwrap();
         let x = preprocess_rgb(
             &demo.rgb,
@@ -563,6 +567,17 @@ fn openvla_re_renders_extract_with_their_demo_numbers() {
     assert_eq!(t["test"], serde_json::json!([5]));
     assert_eq!(t["language_stored"], "");
     assert_eq!(m["flip"], "rotate180");
+    // a re-render records the observation before stepping: offset 0 by variant
+    assert_eq!(t["action_offset"], 0);
+    assert_eq!(m["action_offset"], "auto");
+    // an explicit offset overrides the variant, and is recorded as the setting
+    let out1 = dir.path().join("out1");
+    let (ok, err) = extract(&data, &out1, &["--flip", "rotate180", "--action-offset", "1"]);
+    assert!(ok, "{err}");
+    let m1: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out1.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(m1["tasks"][0]["action_offset"], 1);
+    assert_eq!(m1["action_offset"], 1);
 }
 
 /// Every point where the job makes progress durable (each demo's cache file before and after its

@@ -31,7 +31,7 @@ use serde_json::json;
 use sha2::{Digest, Sha256};
 
 use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
-use super::libero::{list_task_files, read_int_attr, read_string_attr, Flip, TaskFile};
+use super::libero::{list_task_files, read_int_attr, read_string_attr, Flip, TaskFile, Variant};
 use super::lock::{Acquired, TaskLock};
 use super::preprocess::preprocess_rgb;
 use crate::checkpoint::LjepaFile;
@@ -104,7 +104,8 @@ pub struct ExtractOptions {
     pub flip: Flip,
     /// 0: the action of kept frame f is actions[f .. f+K]; 1: actions[f+1 ..= f+K] (the steps
     /// that lead from obs[f] to obs[f+K] in the released time alignment, docs/libero.md §2.4).
-    pub action_offset: usize,
+    /// None: by each file's variant ([`action_offset_for`]).
+    pub action_offset: Option<usize>,
     /// Sleep after every demo (for the kill-and-resume test, which needs a slow run).
     pub pause_per_demo: Duration,
     pub progress: bool,
@@ -116,7 +117,8 @@ pub struct ExtractOptions {
 pub struct JobKey {
     pub encoder_sha256: String,
     pub frameskip: usize,
-    pub action_offset: usize,
+    /// The setting (None: by file variant); each output also records the offset it used.
+    pub action_offset: Option<usize>,
     pub flip: String,
     pub seed: u64,
 }
@@ -157,6 +159,17 @@ pub struct Summary {
     pub timings: Timings,
     pub failed: Vec<(String, String)>,
     pub manifest: Option<String>,
+}
+
+/// The action offset a file gets: the one given, or by its variant — 1 for the released files
+/// (LIBERO's dataset script steps the environment, then records the observation, so `obs[t]`
+/// follows `actions[t]` and the actions from kept frame f to f+K are steps f+1 … f+K), 0 for
+/// OpenVLA's regenerated files (the observation is recorded before stepping). docs/libero.md §2.4.
+pub fn action_offset_for(setting: Option<usize>, variant: Variant) -> usize {
+    setting.unwrap_or(match variant {
+        Variant::Released => 1,
+        Variant::Derived => 0,
+    })
 }
 
 /// Kept raw frame indices for a demo of `t` steps: every frame that has a full block of K
@@ -274,7 +287,14 @@ pub fn read_job_key(path: &Path) -> Result<JobKey> {
     Ok(JobKey {
         encoder_sha256: read_string_attr(&f, "encoder_sha256")?,
         frameskip: read_int_attr(&f, "frameskip")? as usize,
-        action_offset: read_int_attr(&f, "action_offset")? as usize,
+        action_offset: match read_string_attr(&f, "action_offset_setting") {
+            Ok(s) if s == "auto" => None,
+            Ok(s) => Some(s.parse().with_context(|| {
+                format!("{}: action_offset_setting {s:?} is not auto or a number", path.display())
+            })?),
+            // files written before the setting existed hold the offset they used
+            Err(_) => Some(read_int_attr(&f, "action_offset")? as usize),
+        },
         flip: read_string_attr(&f, "flip")?,
         seed: f.attr("seed")?.read_scalar::<u64>()?,
     })
@@ -395,7 +415,7 @@ impl Job<'_> {
         let task = TaskFile::open(path)?;
         self.timings.decode += td.elapsed().as_secs_f64();
         let k = self.opts.frameskip;
-        let o = self.opts.action_offset;
+        let o = action_offset_for(self.opts.action_offset, task.variant);
         for d in &task.demos {
             ensure!(
                 !kept_frames(d.len, k, o).is_empty(),
@@ -515,7 +535,16 @@ impl Job<'_> {
             vlen_str_attr(&f, "encoder_sha256", &self.key.encoder_sha256)?;
             vlen_str_attr(&f, "encoder_config", &self.encoder_config.to_string())?;
             scalar_attr::<i64>(&f, "frameskip", k as i64)?;
-            scalar_attr::<i64>(&f, "action_offset", self.opts.action_offset as i64)?;
+            scalar_attr::<i64>(
+                &f,
+                "action_offset",
+                action_offset_for(self.opts.action_offset, task.variant) as i64,
+            )?;
+            vlen_str_attr(
+                &f,
+                "action_offset_setting",
+                &self.opts.action_offset.map_or("auto".to_string(), |o| o.to_string()),
+            )?;
             vlen_str_attr(&f, "flip", &self.key.flip)?;
             scalar_attr::<u64>(&f, "seed", self.key.seed)?;
             vlen_str_attr(&f, "source_file", rel)?;
@@ -685,7 +714,10 @@ pub fn output_path(data: &Path, out: &Path, input: &Path) -> PathBuf {
 pub fn run(opts: &ExtractOptions) -> Result<Summary> {
     ensure!(opts.frameskip >= 1, "--frameskip must be at least 1");
     ensure!(opts.batch >= 1, "--batch must be at least 1");
-    ensure!(opts.action_offset <= 1, "--action-offset must be 0 or 1");
+    ensure!(
+        opts.action_offset.is_none_or(|o| o <= 1),
+        "--action-offset must be 0 or 1"
+    );
     ensure!(opts.data.is_dir(), "{}: not a folder", opts.data.display());
     let start = Instant::now();
     let files = list_task_files(&opts.data)?;
@@ -871,7 +903,10 @@ fn plan(
                 let frames = t
                     .demos
                     .iter()
-                    .map(|d| kept_frames(d.len, opts.frameskip, opts.action_offset).len() as u64)
+                    .map(|d| {
+                        let o = action_offset_for(opts.action_offset, t.variant);
+                        kept_frames(d.len, opts.frameskip, o).len() as u64
+                    })
                     .sum::<u64>();
                 total_frames += frames;
                 pending.push((path.clone(), out_path, frames));
@@ -1076,6 +1111,7 @@ pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) 
             "source_file": rel,
             "source_sha256": s("source_sha256")?,
             "output_file": rel,
+            "action_offset": read_int_attr(&f, "action_offset")?,
             "num_demos": names.len(),
             "num_frames": task_frames,
             "train": train,
@@ -1092,7 +1128,7 @@ pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) 
         "encoder_sha256": key.encoder_sha256,
         "encoder_config": enc_cfg,
         "frameskip": key.frameskip,
-        "action_offset": key.action_offset,
+        "action_offset": key.action_offset.map_or(json!("auto"), |o| json!(o)),
         "flip": key.flip,
         "seed": key.seed,
         "num_slots": n_slots,

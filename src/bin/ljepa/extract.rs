@@ -42,9 +42,9 @@ pub struct ExtractArgs {
     /// How stored (upside-down) frames are turned upright
     #[arg(long, value_parser = crate::choice::<Flip>(), default_value = "vertical")]
     pub flip: Flip,
-    /// 0: kept frame f gets actions[f..f+K]; 1: actions[f+1..=f+K] (the ones between obs[f] and obs[f+K] in released files)
-    #[arg(long, default_value_t = 0)]
-    pub action_offset: usize,
+    /// 0: kept frame f gets actions[f..f+K]; 1: actions[f+1..=f+K] (the ones between obs[f] and obs[f+K] in released files) [default: by file variant, 1 for released files, 0 for OpenVLA re-renders]
+    #[arg(long)]
+    pub action_offset: Option<usize>,
     /// Hide the progress bar
     #[arg(long)]
     pub no_progress: bool,
