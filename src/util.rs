@@ -29,6 +29,32 @@ pub trait Choice: Sized + Copy + PartialEq + 'static {
     }
 }
 
+/// The armed crash points (`LJEPA_CRASH_AT`, `LJEPA_CRASH_LOG`), read once; None when neither
+/// variable is set.
+struct CrashPoints {
+    at: Option<(String, usize)>,
+    log: Option<PathBuf>,
+    seen: std::sync::Mutex<HashMap<String, usize>>,
+}
+
+fn crash_points() -> Option<&'static CrashPoints> {
+    static ARMED: std::sync::OnceLock<Option<CrashPoints>> = std::sync::OnceLock::new();
+    ARMED
+        .get_or_init(|| {
+            let at = std::env::var("LJEPA_CRASH_AT").ok().and_then(|v| {
+                let (n, k) = v.rsplit_once('#')?;
+                Some((n.to_string(), k.parse().ok()?))
+            });
+            let log = std::env::var_os("LJEPA_CRASH_LOG").map(PathBuf::from);
+            (at.is_some() || log.is_some()).then(|| CrashPoints {
+                at,
+                log,
+                seen: std::sync::Mutex::new(HashMap::new()),
+            })
+        })
+        .as_ref()
+}
+
 /// Fault injection for the resume tests (tests/finetune_resume.rs, tests/libero_extract.rs).
 /// Every place where a resumable job makes progress durable calls this with a stable name
 /// (`write:<file>` before a temporary is renamed into place, `renamed:<file>` after, …). With
@@ -37,26 +63,7 @@ pub trait Choice: Sized + Copy + PartialEq + 'static {
 /// reached is appended to that file, so a test can enumerate them and crash at each. Without
 /// either variable it costs one cached environment lookup.
 pub fn crash_point(name: &str) {
-    use std::sync::{Mutex, OnceLock};
-    struct Armed {
-        at: Option<(String, usize)>,
-        log: Option<PathBuf>,
-        seen: Mutex<HashMap<String, usize>>,
-    }
-    static ARMED: OnceLock<Option<Armed>> = OnceLock::new();
-    let armed = ARMED.get_or_init(|| {
-        let at = std::env::var("LJEPA_CRASH_AT").ok().and_then(|v| {
-            let (n, k) = v.rsplit_once('#')?;
-            Some((n.to_string(), k.parse().ok()?))
-        });
-        let log = std::env::var_os("LJEPA_CRASH_LOG").map(PathBuf::from);
-        (at.is_some() || log.is_some()).then(|| Armed {
-            at,
-            log,
-            seen: Mutex::new(HashMap::new()),
-        })
-    });
-    let Some(a) = armed else { return };
+    let Some(a) = crash_points() else { return };
     let Ok(mut seen) = a.seen.lock() else { return };
     let n = seen.entry(name.to_string()).or_insert(0);
     *n += 1;
@@ -70,10 +77,10 @@ pub fn crash_point(name: &str) {
     }
 }
 
-/// Whether a crash point is armed (`LJEPA_CRASH_AT` or `LJEPA_CRASH_LOG` set): writers that
-/// could leave a torn record split their write in two only then.
+/// Whether a crash point is armed: writers that could leave a torn record split their write in
+/// two only then.
 pub fn crash_points_armed() -> bool {
-    std::env::var_os("LJEPA_CRASH_AT").is_some() || std::env::var_os("LJEPA_CRASH_LOG").is_some()
+    crash_points().is_some()
 }
 
 pub fn file_label(path: &Path) -> String {
@@ -114,9 +121,10 @@ pub fn hex(bytes: &[u8]) -> String {
 }
 
 /// A temporary sibling of `path` (same folder, so the final rename is atomic), unique to this
-/// process and this call: the pid alone let two threads writing the same file share one
-/// temporary name. (Extraction, whose output folder may be shared by several machines, names
-/// its own with the host as well: data/extract.rs.)
+/// machine, process and call: `.<name>.<pid>@<host>.<n>.tmp` (the pid alone let two threads
+/// writing the same file share one temporary name; the host tells apart the shards of one
+/// extraction on several machines, which write into one folder). [`remove_dead_temps`] reads
+/// the name back.
 pub fn temp_path(path: &Path) -> PathBuf {
     static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -124,7 +132,7 @@ pub fn temp_path(path: &Path) -> PathBuf {
         .file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
-    path.with_file_name(format!(".{name}.{}.{n}.tmp", std::process::id()))
+    path.with_file_name(format!(".{name}.{}@{}.{n}.tmp", std::process::id(), hostname()))
 }
 
 /// Writes through `write` into a temporary file, fsyncs it, then renames it over `path`:
@@ -142,44 +150,60 @@ pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Res
     let label = file_label(path);
     let result = write(&tmp)
         .and_then(|_| Ok(fs::File::open(&tmp)?.sync_all()?))
-        .map_err(|e| anyhow::anyhow!("{p}: cannot write ({})", root_cause_text(&e)))
+        .map_err(|e| anyhow::anyhow!("{p}: cannot write ({e:#})"))
         .and_then(|_| {
             crash_point(&format!("write:{label}"));
             fs::rename(&tmp, path).with_context(|| format!("{p}: cannot rename into place"))
         });
-    if result.is_ok() {
-        crash_point(&format!("renamed:{label}"));
+    match result {
+        Ok(()) => {
+            crash_point(&format!("renamed:{label}"));
+            // make the rename itself durable
+            if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+                if let Ok(d) = fs::File::open(dir) {
+                    let _ = d.sync_all();
+                }
+            }
+            Ok(())
+        }
+        Err(e) => {
+            let _ = fs::remove_file(&tmp);
+            Err(e)
+        }
     }
-    if result.is_err() {
-        let _ = fs::remove_file(&tmp);
-    }
-    result
 }
 
-/// The innermost cause of an error (an io error's text, say), without the context around it.
-fn root_cause_text(e: &anyhow::Error) -> String {
-    e.root_cause().to_string()
-}
-
-/// Removes the temporaries that killed writers left in `dir` ([`temp_path`] names: a leading
-/// dot, the writer's pid, a counter, `.tmp`), when their writer no longer runs on this machine.
-/// Live writers' files stay, so two jobs writing into one folder never delete each other's.
+/// Removes the temporaries that dead writers left in `dir` ([`temp_path`] names): on this
+/// machine, those whose process no longer exists; from another machine, those older than an
+/// hour. Live writers' files stay, so two jobs writing into one folder (shards building the
+/// manifest at the same moment, say) never delete each other's.
 pub fn remove_dead_temps(dir: &Path) {
     let Ok(rd) = fs::read_dir(dir) else { return };
+    let host = hostname();
     for e in rd.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
-        let Some(stem) = name.strip_prefix('.').and_then(|n| n.strip_suffix(".tmp")) else {
+        // .<file name>.<pid>@<host>.<counter>.tmp
+        let Some((writer, _counter)) = name
+            .strip_prefix('.')
+            .and_then(|n| n.strip_suffix(".tmp"))
+            .and_then(|n| n.rsplit_once('.'))
+        else {
             continue;
         };
-        // <file name>.<pid>.<counter>
-        let mut parts = stem.rsplitn(3, '.');
-        let (Some(counter), Some(pid), Some(_)) = (parts.next(), parts.next(), parts.next()) else {
+        let Some((pid, writer_host)) = writer
+            .rsplit_once('@')
+            .and_then(|(a, h)| Some((a.rsplit_once('.')?.1, h)))
+        else {
             continue;
         };
-        if counter.parse::<u64>().is_err() || pid.parse::<u32>().is_err() {
-            continue;
-        }
-        if pid != std::process::id().to_string() && !Path::new(&format!("/proc/{pid}")).exists() {
+        let dead = if writer_host == host {
+            pid != std::process::id().to_string() && !Path::new(&format!("/proc/{pid}")).exists()
+        } else {
+            e.metadata()
+                .and_then(|m| m.modified())
+                .is_ok_and(|t| t.elapsed().is_ok_and(|a| a.as_secs() > 3600))
+        };
+        if dead {
             tracing::info!(file = %e.path().display(), "removing a temporary left by a killed run");
             let _ = fs::remove_file(e.path());
         }

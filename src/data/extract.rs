@@ -40,7 +40,9 @@ use crate::formats::{
     SLOTS_FORMAT_VERSION,
 };
 use crate::models::videosaur::{VideoSaur, VideoSaurConfig};
-use crate::util::{crash_point, hostname, seeded_normal, sha256_file};
+use crate::util::{
+    crash_point, remove_dead_temps, seeded_normal, sha256_file, write_atomic, write_bytes_atomic,
+};
 
 /// Fraction of each task's demos (the last ones by number) held out as the test split.
 pub const TEST_FRACTION: f64 = 0.1;
@@ -203,12 +205,6 @@ fn rel_string(data: &Path, path: &Path) -> String {
         .replace('\\', "/")
 }
 
-/// Temporary sibling of `path`, unique per machine and process (shards may share a folder).
-fn temp_sibling(path: &Path) -> PathBuf {
-    let name = path.file_name().unwrap_or_default().to_string_lossy();
-    path.with_file_name(format!(".{name}.{}.{}.tmp", hostname(), std::process::id()))
-}
-
 /// Removes temporaries that a killed run left for `path` (this shard owns the task file).
 fn remove_stale_temps(path: &Path) {
     let (Some(dir), Some(name)) = (path.parent(), path.file_name()) else {
@@ -239,39 +235,6 @@ fn process_cpu_seconds() -> f64 {
     let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
     // field 3 is f[0] here; the clock tick is 100 Hz on every Linux configuration we target
     (ticks(11) + ticks(12)) / 100.0
-}
-
-/// Removes temporaries of `path` whose writer is gone: on this machine, a process that no
-/// longer exists; on another machine (a shard elsewhere), anything older than an hour. Several
-/// shards may build the manifest at the same moment, so live writers' files must stay.
-fn remove_dead_temps(path: &Path) {
-    let (Some(dir), Some(name)) = (path.parent(), path.file_name()) else {
-        return;
-    };
-    let prefix = format!(".{}.", name.to_string_lossy());
-    let host = hostname();
-    let Ok(rd) = fs::read_dir(dir) else { return };
-    for e in rd.flatten() {
-        let n = e.file_name().to_string_lossy().into_owned();
-        let Some(mid) = n.strip_prefix(&prefix).and_then(|r| r.strip_suffix(".tmp")) else {
-            continue;
-        };
-        let dead = match mid.rsplit_once('.') {
-            Some((h, pid)) if h == host => !Path::new(&format!("/proc/{pid}")).exists(),
-            _ => e
-                .metadata()
-                .and_then(|m| m.modified())
-                .map(|t| {
-                    t.elapsed()
-                        .map(|a| a > Duration::from_secs(3600))
-                        .unwrap_or(false)
-                })
-                .unwrap_or(false),
-        };
-        if dead {
-            let _ = fs::remove_file(e.path());
-        }
-    }
 }
 
 /// Reads the job key stored in an output file.
@@ -504,7 +467,7 @@ impl Job<'_> {
             }
         }
         let tw = Instant::now();
-        self.write_output(out_path, rel, &source_sha, &task, &outs)?;
+        self.write_output(out_path, rel, &source_sha, &task, o, &outs)?;
         self.timings.write += tw.elapsed().as_secs_f64();
         // the caller removes the partial files once the lock is released (they outlive a
         // failed write, for the next run)
@@ -517,17 +480,13 @@ impl Job<'_> {
         rel: &str,
         source_sha: &str,
         task: &TaskFile,
+        action_offset: usize,
         demos: &[DemoOut],
     ) -> Result<()> {
         let (n_slots, d_slot) = self.slot_shape;
         let k = self.opts.frameskip;
-        if let Some(dir) = out_path.parent() {
-            fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
-        }
-        let tmp = temp_sibling(out_path);
-        let result = (|| -> Result<()> {
-            let f = hdf5::File::create(&tmp)
-                .with_context(|| format!("{}: cannot create", tmp.display()))?;
+        write_atomic(out_path, |tmp| {
+            let f = hdf5::File::create(tmp)?;
             vlen_str_attr(&f, "format", SLOTS_FORMAT)?;
             scalar_attr::<i64>(&f, "format_version", i64::from(SLOTS_FORMAT_VERSION))?;
             vlen_str_attr(&f, "ljepa_version", env!("CARGO_PKG_VERSION"))?;
@@ -535,11 +494,7 @@ impl Job<'_> {
             vlen_str_attr(&f, "encoder_sha256", &self.key.encoder_sha256)?;
             vlen_str_attr(&f, "encoder_config", &self.encoder_config.to_string())?;
             scalar_attr::<i64>(&f, "frameskip", k as i64)?;
-            scalar_attr::<i64>(
-                &f,
-                "action_offset",
-                action_offset_for(self.opts.action_offset, task.variant) as i64,
-            )?;
+            scalar_attr::<i64>(&f, "action_offset", action_offset as i64)?;
             vlen_str_attr(
                 &f,
                 "action_offset_setting",
@@ -615,23 +570,8 @@ impl Job<'_> {
             }
             f.flush()?;
             f.close()?;
-            fs::File::open(&tmp)?.sync_all()?;
-            crash_point(&format!("write:{rel}"));
-            fs::rename(&tmp, out_path)
-                .with_context(|| format!("{}: cannot rename into place", out_path.display()))?;
-            crash_point(&format!("renamed:{rel}"));
-            if let Some(dir) = out_path.parent() {
-                // make the rename itself durable
-                if let Ok(d) = fs::File::open(dir) {
-                    let _ = d.sync_all();
-                }
-            }
             Ok(())
-        })();
-        if result.is_err() {
-            let _ = fs::remove_file(&tmp);
-        }
-        result
+        })
     }
 }
 
@@ -1145,16 +1085,8 @@ pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) 
     let path = out.join(MANIFEST_NAME);
     let mut text = serde_json::to_string_pretty(&manifest)?;
     text.push('\n');
-    remove_dead_temps(&path);
-    let tmp = temp_sibling(&path);
-    let written = fs::write(&tmp, text.as_bytes())
-        .and_then(|_| fs::File::open(&tmp)?.sync_all())
-        .map(|_| crash_point(&format!("write:{MANIFEST_NAME}")))
-        .and_then(|_| fs::rename(&tmp, &path));
-    if let Err(e) = written {
-        let _ = fs::remove_file(&tmp);
-        bail!("{}: cannot write ({e})", path.display());
-    }
+    remove_dead_temps(out);
+    write_bytes_atomic(&path, text.as_bytes())?;
     tracing::info!(file = %path.display(), tasks = files.len(), demos = n_demos, "manifest written");
     Ok(path)
 }
