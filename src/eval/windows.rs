@@ -31,6 +31,10 @@ pub enum Split {
     Test,
 }
 
+impl crate::util::Choice for Split {
+    const CHOICES: &'static [(&'static str, Self)] = &[("train", Self::Train), ("test", Self::Test)];
+}
+
 /// A trajectory window: history frames start .. start + T_h, targets after them. `file` (the
 /// task's output file relative to the slots folder) identifies the task; `task` is its name.
 #[derive(Debug, Clone)]
@@ -228,6 +232,17 @@ pub enum HistoryActions {
     #[default]
     Replace,
     Keep,
+}
+
+impl HistoryActions {
+    /// `Keep` when `keep` (a `--keep-history-actions` flag), else the default.
+    pub fn keeping(keep: bool) -> Self {
+        if keep {
+            Self::Keep
+        } else {
+            Self::Replace
+        }
+    }
 }
 
 /// The normalised action rows of every window under `cond`, as the model's window sees them

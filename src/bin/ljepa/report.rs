@@ -73,11 +73,7 @@ pub fn run(a: &ReportArgs) -> Result<()> {
             seed: a.seed,
             out: a.out.clone(),
             stride: a.stride,
-            history_actions: if a.keep_history_actions {
-                HistoryActions::Keep
-            } else {
-                HistoryActions::Replace
-            },
+            history_actions: HistoryActions::keeping(a.keep_history_actions),
             reorder: !a.no_reorder,
             zero_mode: a.zero_mode,
             bootstrap: a.bootstrap,

@@ -20,21 +20,6 @@ use libero_jepa::formats::{kind, metadata};
 use libero_jepa::util::save_safetensors;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum SplitArg {
-    Train,
-    Test,
-}
-
-impl From<SplitArg> for Split {
-    fn from(s: SplitArg) -> Self {
-        match s {
-            SplitArg::Train => Split::Train,
-            SplitArg::Test => Split::Test,
-        }
-    }
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Condition {
     Gt,
     Zero,
@@ -51,8 +36,8 @@ pub struct RolloutArgs {
     #[arg(long)]
     pub predictor: PathBuf,
     /// Which demos to roll out
-    #[arg(long, value_enum, default_value = "test")]
-    pub split: SplitArg,
+    #[arg(long, value_parser = crate::choice::<Split>(), default_value = "test")]
+    pub split: Split,
     /// Action condition of the predicted steps
     #[arg(long, value_enum, default_value = "gt")]
     pub condition: Condition,
@@ -111,11 +96,7 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
     let t_h = ck.model.cfg.history;
     let stride = a.stride.unwrap_or(ck.model.cfg.num_preds);
     ck.check_stride(stride)?;
-    let history_actions = if a.keep_history_actions {
-        HistoryActions::Keep
-    } else {
-        HistoryActions::Replace
-    };
+    let history_actions = HistoryActions::keeping(a.keep_history_actions);
     let ro = RolloutOptions {
         steps: a.steps,
         stride,
@@ -125,7 +106,7 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
     let need = (t_h + a.steps).max(rows);
     let windows = choose_windows(
         &m,
-        a.split.into(),
+        a.split,
         need,
         a.trajectories.unwrap_or(usize::MAX),
         a.seed,
@@ -155,7 +136,7 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
     let config = json!({
         "slots_dir": a.slots.display().to_string(), "manifest_sha256": m.sha256,
         "predictor": a.predictor.display().to_string(), "predictor_sha256": ck.sha256, "predictor_config": ck.config,
-        "split": Split::from(a.split), "condition": format!("{:?}", a.condition).to_lowercase(), "steps": a.steps, "stride": stride, "history_actions": history_actions,
+        "split": a.split, "condition": format!("{:?}", a.condition).to_lowercase(), "steps": a.steps, "stride": stride, "history_actions": history_actions,
         "reorder": !a.no_reorder, "zero_mode": a.zero_mode, "seed": a.seed, "history_frames": t_h,
         "trajectories": windows.iter().map(|w| json!({"file": w.file, "task": w.task, "demo": w.demo, "start": w.start})).collect::<Vec<_>>(),
     });
