@@ -132,7 +132,11 @@ pub fn temp_path(path: &Path) -> PathBuf {
         .file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
-    path.with_file_name(format!(".{name}.{}@{}.{n}.tmp", std::process::id(), hostname()))
+    path.with_file_name(format!(
+        ".{name}.{}@{}.{n}.tmp",
+        std::process::id(),
+        hostname()
+    ))
 }
 
 /// Writes through `write` into a temporary file, fsyncs it, then renames it over `path`:

@@ -116,7 +116,16 @@ fn malformed_inputs_and_options_never_panic_and_leave_nothing_behind() {
     let other_layout = fixture_dir("tiny", "predictor").join("pusht/predictor.safetensors");
     let slots = synth_and_extract_tiny(
         &base.join("data"),
-        &["--tasks", "2", "--demos", "12", "--min-steps", "60", "--max-steps", "72"],
+        &[
+            "--tasks",
+            "2",
+            "--demos",
+            "12",
+            "--min-steps",
+            "60",
+            "--max-steps",
+            "72",
+        ],
     );
     let data = base.join("data/data");
     let bad = bad_files(&inp, &predictor);
@@ -132,7 +141,11 @@ fn malformed_inputs_and_options_never_panic_and_leave_nothing_behind() {
         let path = inp.join("nan_frames.safetensors");
         let mut v = vec![0f32; 2 * 3 * 28 * 28];
         v[5] = f32::NAN;
-        save(&path, &[("frames", Tensor::from_vec(v, (2, 3, 28, 28), &dev).unwrap())], None);
+        save(
+            &path,
+            &[("frames", Tensor::from_vec(v, (2, 3, 28, 28), &dev).unwrap())],
+            None,
+        );
         path
     };
     let wrong_dtype_clip = {
@@ -146,7 +159,12 @@ fn malformed_inputs_and_options_never_panic_and_leave_nothing_behind() {
             .unwrap()
             .parse_config()
             .unwrap();
-    let (n, d, a, pd) = (cfg.num_slots, cfg.slot_dim, cfg.action_width(), cfg.proprio_dim);
+    let (n, d, a, pd) = (
+        cfg.num_slots,
+        cfg.slot_dim,
+        cfg.action_width(),
+        cfg.proprio_dim,
+    );
     let th = cfg.history;
     let pred_input = |name: &str, slots_shape: &[usize], nan: bool, drop: &str| -> PathBuf {
         let ns: usize = slots_shape.iter().product();
@@ -157,8 +175,14 @@ fn malformed_inputs_and_options_never_panic_and_leave_nothing_behind() {
         let b = slots_shape.first().copied().unwrap_or(1);
         let mut t = vec![
             ("slots", Tensor::from_vec(v, slots_shape, &dev).unwrap()),
-            ("actions", Tensor::zeros((b, th, a), DType::F32, &dev).unwrap()),
-            ("proprio", Tensor::zeros((b, th, pd), DType::F32, &dev).unwrap()),
+            (
+                "actions",
+                Tensor::zeros((b, th, a), DType::F32, &dev).unwrap(),
+            ),
+            (
+                "proprio",
+                Tensor::zeros((b, th, pd), DType::F32, &dev).unwrap(),
+            ),
         ];
         t.retain(|(k, _)| *k != drop);
         let path = inp.join(name);
@@ -216,26 +240,59 @@ fn malformed_inputs_and_options_never_panic_and_leave_nothing_behind() {
     let proc_out = "/proc/ljepa-test/out".to_string();
     let mut cases: Vec<Case> = vec![];
     let mut add = |command: &'static str, what: &str, args: Vec<String>, names: String| {
-        cases.push(Case { command, what: what.to_string(), args, names })
+        cases.push(Case {
+            command,
+            what: what.to_string(),
+            args,
+            names,
+        })
     };
 
     // ---- inspect
     for (what, f) in &bad {
         add("inspect", what, vec!["inspect".into(), s(f)], s(f));
     }
-    add("inspect", "a clip (not an ljepa file)", vec!["inspect".into(), s(&good_clip)], s(&good_clip));
+    add(
+        "inspect",
+        "a clip (not an ljepa file)",
+        vec!["inspect".into(), s(&good_clip)],
+        s(&good_clip),
+    );
 
     // ---- encode
     let encode = |enc: &Path, frames: &Path, out: &Path, extra: &[&str]| -> Vec<String> {
-        let mut v = vec!["encode".into(), "--encoder".into(), s(enc), "--frames".into(), s(frames), "--out".into(), s(out)];
+        let mut v = vec![
+            "encode".into(),
+            "--encoder".into(),
+            s(enc),
+            "--frames".into(),
+            s(frames),
+            "--out".into(),
+            s(out),
+        ];
         v.extend(extra.iter().map(|x| x.to_string()));
         v
     };
     for (what, f) in &bad {
-        add("encode", &format!("encoder {what}"), encode(f, &good_clip, &o("e.safetensors"), &[]), s(f));
-        add("encode", &format!("clip {what}"), encode(&encoder, f, &o("e.safetensors"), &[]), s(f));
+        add(
+            "encode",
+            &format!("encoder {what}"),
+            encode(f, &good_clip, &o("e.safetensors"), &[]),
+            s(f),
+        );
+        add(
+            "encode",
+            &format!("clip {what}"),
+            encode(&encoder, f, &o("e.safetensors"), &[]),
+            s(f),
+        );
     }
-    add("encode", "a predictor as encoder", encode(&predictor, &good_clip, &o("e.safetensors"), &[]), s(&predictor));
+    add(
+        "encode",
+        "a predictor as encoder",
+        encode(&predictor, &good_clip, &o("e.safetensors"), &[]),
+        s(&predictor),
+    );
     for (what, shape) in [
         ("rgb height 0", vec![2usize, 0, 24, 3]),
         ("rgb width 0", vec![2, 24, 0, 3]),
@@ -245,16 +302,74 @@ fn malformed_inputs_and_options_never_panic_and_leave_nothing_behind() {
         ("rgb 4 channels", vec![2, 24, 24, 4]),
         ("rgb rank 3", vec![24, 24, 3]),
     ] {
-        let f = rgb(&format!("{}.safetensors", what.replace(' ', "_").replace('=', "")), &shape);
-        add("encode", what, encode(&encoder, &f, &o("e.safetensors"), &[]), s(&f));
+        let f = rgb(
+            &format!("{}.safetensors", what.replace(' ', "_").replace('=', "")),
+            &shape,
+        );
+        add(
+            "encode",
+            what,
+            encode(&encoder, &f, &o("e.safetensors"), &[]),
+            s(&f),
+        );
     }
-    add("encode", "NaN frames", encode(&encoder, &nan_frames, &o("e.safetensors"), &[]), s(&nan_frames));
-    add("encode", "i64 rgb", encode(&encoder, &wrong_dtype_clip, &o("e.safetensors"), &[]), s(&wrong_dtype_clip));
-    add("encode", "--frame-batch 0", encode(&encoder, &good_clip, &o("e.safetensors"), &["--frame-batch", "0"]), "--frame-batch".into());
-    add("encode", "--frame-batch -1", encode(&encoder, &good_clip, &o("e.safetensors"), &["--frame-batch", "-1"]), "--frame-batch".into());
-    add("encode", "--out under /proc", encode(&encoder, &good_clip, Path::new(&proc_out), &[]), proc_out.clone());
-    add("encode", "--out a folder", encode(&encoder, &good_clip, &inp.join("a_folder.safetensors"), &[]), s(inp.join("a_folder.safetensors")));
-    add("encode", "--device bogus", encode(&encoder, &good_clip, &o("e.safetensors"), &["--device", "tpu"]), "tpu".into());
+    add(
+        "encode",
+        "NaN frames",
+        encode(&encoder, &nan_frames, &o("e.safetensors"), &[]),
+        s(&nan_frames),
+    );
+    add(
+        "encode",
+        "i64 rgb",
+        encode(&encoder, &wrong_dtype_clip, &o("e.safetensors"), &[]),
+        s(&wrong_dtype_clip),
+    );
+    add(
+        "encode",
+        "--frame-batch 0",
+        encode(
+            &encoder,
+            &good_clip,
+            &o("e.safetensors"),
+            &["--frame-batch", "0"],
+        ),
+        "--frame-batch".into(),
+    );
+    add(
+        "encode",
+        "--frame-batch -1",
+        encode(
+            &encoder,
+            &good_clip,
+            &o("e.safetensors"),
+            &["--frame-batch", "-1"],
+        ),
+        "--frame-batch".into(),
+    );
+    add(
+        "encode",
+        "--out under /proc",
+        encode(&encoder, &good_clip, Path::new(&proc_out), &[]),
+        proc_out.clone(),
+    );
+    add(
+        "encode",
+        "--out a folder",
+        encode(&encoder, &good_clip, &inp.join("a_folder.safetensors"), &[]),
+        s(inp.join("a_folder.safetensors")),
+    );
+    add(
+        "encode",
+        "--device bogus",
+        encode(
+            &encoder,
+            &good_clip,
+            &o("e.safetensors"),
+            &["--device", "tpu"],
+        ),
+        "tpu".into(),
+    );
 
     // ---- synth
     let synth = |extra: &[&str]| -> Vec<String> {
@@ -269,70 +384,230 @@ fn malformed_inputs_and_options_never_panic_and_leave_nothing_behind() {
         ("--tasks -1", vec!["--tasks", "-1"], "--tasks"),
         ("--demos 0", vec!["--demos", "0"], "--demos"),
         ("--image-size 0", vec!["--image-size", "0"], "--image-size"),
-        ("--image-size 100000", vec!["--image-size", "100000"], "--image-size"),
+        (
+            "--image-size 100000",
+            vec!["--image-size", "100000"],
+            "--image-size",
+        ),
         ("--min-steps 0", vec!["--min-steps", "0"], "--min-steps"),
-        ("--max-steps below --min-steps", vec!["--min-steps", "40", "--max-steps", "20"], "--max-steps"),
+        (
+            "--max-steps below --min-steps",
+            vec!["--min-steps", "40", "--max-steps", "20"],
+            "--max-steps",
+        ),
         ("--variant bogus", vec!["--variant", "bogus"], "--variant"),
         ("--seed NaN", vec!["--seed", "NaN"], "--seed"),
     ] {
         add("synth", what, synth(&extra), names.into());
     }
-    add("synth", "--out under /proc", vec!["synth".into(), "--out".into(), proc_out.clone(), "--tasks".into(), "1".into(), "--demos".into(), "1".into()], "/proc/ljepa-test".into());
+    add(
+        "synth",
+        "--out under /proc",
+        vec![
+            "synth".into(),
+            "--out".into(),
+            proc_out.clone(),
+            "--tasks".into(),
+            "1".into(),
+            "--demos".into(),
+            "1".into(),
+        ],
+        "/proc/ljepa-test".into(),
+    );
 
     // ---- extract
     let extract = |enc: &Path, data: &Path, out: &Path, extra: &[&str]| -> Vec<String> {
-        let mut v = vec!["extract".into(), "--encoder".into(), s(enc), "--data".into(), s(data), "--out".into(), s(out), "--no-progress".into()];
+        let mut v = vec![
+            "extract".into(),
+            "--encoder".into(),
+            s(enc),
+            "--data".into(),
+            s(data),
+            "--out".into(),
+            s(out),
+            "--no-progress".into(),
+        ];
         v.extend(extra.iter().map(|x| x.to_string()));
         v
     };
     for (what, f) in &bad {
-        add("extract", &format!("encoder {what}"), extract(f, &data, &o("x"), &[]), s(f));
+        add(
+            "extract",
+            &format!("encoder {what}"),
+            extract(f, &data, &o("x"), &[]),
+            s(f),
+        );
     }
-    add("extract", "a predictor as encoder", extract(&predictor, &data, &o("x"), &[]), s(&predictor));
-    add("extract", "--data missing", extract(&encoder, &base.join("nope"), &o("x"), &[]), s(base.join("nope")));
-    add("extract", "--data a file", extract(&encoder, &good_clip, &o("x"), &[]), s(&good_clip));
-    add("extract", "--data without task files", extract(&encoder, &empty_data, &o("x"), &[]), s(&empty_data));
-    add("extract", "a truncated task file", extract(&encoder, &bad_hdf5_data, &o("x"), &[]), "X_demo.hdf5".into());
-    add("extract", "--out is --data", extract(&encoder, &data, &data, &[]), "--out".into());
-    add("extract", "--out under /proc", extract(&encoder, &data, Path::new(&proc_out), &[]), proc_out.clone());
+    add(
+        "extract",
+        "a predictor as encoder",
+        extract(&predictor, &data, &o("x"), &[]),
+        s(&predictor),
+    );
+    add(
+        "extract",
+        "--data missing",
+        extract(&encoder, &base.join("nope"), &o("x"), &[]),
+        s(base.join("nope")),
+    );
+    add(
+        "extract",
+        "--data a file",
+        extract(&encoder, &good_clip, &o("x"), &[]),
+        s(&good_clip),
+    );
+    add(
+        "extract",
+        "--data without task files",
+        extract(&encoder, &empty_data, &o("x"), &[]),
+        s(&empty_data),
+    );
+    add(
+        "extract",
+        "a truncated task file",
+        extract(&encoder, &bad_hdf5_data, &o("x"), &[]),
+        "X_demo.hdf5".into(),
+    );
+    add(
+        "extract",
+        "--out is --data",
+        extract(&encoder, &data, &data, &[]),
+        "--out".into(),
+    );
+    add(
+        "extract",
+        "--out under /proc",
+        extract(&encoder, &data, Path::new(&proc_out), &[]),
+        proc_out.clone(),
+    );
     for (what, extra, names) in [
         ("--frameskip 0", vec!["--frameskip", "0"], "--frameskip"),
-        ("--frameskip 1000", vec!["--frameskip", "1000"], "frameskip 1000"),
+        (
+            "--frameskip 1000",
+            vec!["--frameskip", "1000"],
+            "frameskip 1000",
+        ),
         ("--batch 0", vec!["--batch", "0"], "--batch"),
         ("--shard 3/2", vec!["--shard", "3/2"], "--shard"),
         ("--shard x", vec!["--shard", "x"], "--shard"),
         ("--shard 0/0", vec!["--shard", "0/0"], "--shard"),
-        ("--action-offset 2", vec!["--action-offset", "2"], "--action-offset"),
+        (
+            "--action-offset 2",
+            vec!["--action-offset", "2"],
+            "--action-offset",
+        ),
         ("--flip bogus", vec!["--flip", "bogus"], "--flip"),
     ] {
-        add("extract", what, extract(&encoder, &data, &o("x"), &extra), names.into());
+        add(
+            "extract",
+            what,
+            extract(&encoder, &data, &o("x"), &extra),
+            names.into(),
+        );
     }
 
     // ---- predict
     let predict = |p: &Path, input: &Path, out: &Path| -> Vec<String> {
-        vec!["predict".into(), "--predictor".into(), s(p), "--input".into(), s(input), "--out".into(), s(out)]
+        vec![
+            "predict".into(),
+            "--predictor".into(),
+            s(p),
+            "--input".into(),
+            s(input),
+            "--out".into(),
+            s(out),
+        ]
     };
     for (what, f) in &bad {
-        add("predict", &format!("predictor {what}"), predict(f, &good_input, &o("p.safetensors")), s(f));
-        add("predict", &format!("input {what}"), predict(&predictor, f, &o("p.safetensors")), s(f));
+        add(
+            "predict",
+            &format!("predictor {what}"),
+            predict(f, &good_input, &o("p.safetensors")),
+            s(f),
+        );
+        add(
+            "predict",
+            &format!("input {what}"),
+            predict(&predictor, f, &o("p.safetensors")),
+            s(f),
+        );
     }
-    add("predict", "an encoder as predictor", predict(&encoder, &good_input, &o("p.safetensors")), s(&encoder));
-    add("predict", "NaN slots", predict(&predictor, &nan_input, &o("p.safetensors")), s(&nan_input));
-    add("predict", "slots of another width", predict(&predictor, &wrong_d_input, &o("p.safetensors")), s(&wrong_d_input));
-    add("predict", "no slots tensor", predict(&predictor, &no_slots_input, &o("p.safetensors")), s(&no_slots_input));
-    add("predict", "no actions tensor", predict(&predictor, &no_actions_input, &o("p.safetensors")), s(&no_actions_input));
-    add("predict", "a batch of 0", predict(&predictor, &empty_batch_input, &o("p.safetensors")), s(&empty_batch_input));
-    add("predict", "a history too long", predict(&predictor, &long_input, &o("p.safetensors")), s(&long_input));
-    add("predict", "--out under /proc", predict(&predictor, &good_input, Path::new(&proc_out)), proc_out.clone());
+    add(
+        "predict",
+        "an encoder as predictor",
+        predict(&encoder, &good_input, &o("p.safetensors")),
+        s(&encoder),
+    );
+    add(
+        "predict",
+        "NaN slots",
+        predict(&predictor, &nan_input, &o("p.safetensors")),
+        s(&nan_input),
+    );
+    add(
+        "predict",
+        "slots of another width",
+        predict(&predictor, &wrong_d_input, &o("p.safetensors")),
+        s(&wrong_d_input),
+    );
+    add(
+        "predict",
+        "no slots tensor",
+        predict(&predictor, &no_slots_input, &o("p.safetensors")),
+        s(&no_slots_input),
+    );
+    add(
+        "predict",
+        "no actions tensor",
+        predict(&predictor, &no_actions_input, &o("p.safetensors")),
+        s(&no_actions_input),
+    );
+    add(
+        "predict",
+        "a batch of 0",
+        predict(&predictor, &empty_batch_input, &o("p.safetensors")),
+        s(&empty_batch_input),
+    );
+    add(
+        "predict",
+        "a history too long",
+        predict(&predictor, &long_input, &o("p.safetensors")),
+        s(&long_input),
+    );
+    add(
+        "predict",
+        "--out under /proc",
+        predict(&predictor, &good_input, Path::new(&proc_out)),
+        proc_out.clone(),
+    );
 
     // ---- report and rollout: the same bad slot folders and predictors
     let report = |sl: &Path, p: &Path, extra: &[&str]| -> Vec<String> {
-        let mut v = vec!["report".into(), "--slots".into(), s(sl), "--predictor".into(), s(p), "--out".into(), s(o("r")), "--no-progress".into(), "--horizons".into(), "1,3".into()];
+        let mut v = vec![
+            "report".into(),
+            "--slots".into(),
+            s(sl),
+            "--predictor".into(),
+            s(p),
+            "--out".into(),
+            s(o("r")),
+            "--no-progress".into(),
+            "--horizons".into(),
+            "1,3".into(),
+        ];
         v.extend(extra.iter().map(|x| x.to_string()));
         v
     };
     let rollout = |sl: &Path, p: &Path, extra: &[&str]| -> Vec<String> {
-        let mut v = vec!["rollout".into(), "--slots".into(), s(sl), "--predictor".into(), s(p), "--out".into(), s(o("ro.safetensors"))];
+        let mut v = vec![
+            "rollout".into(),
+            "--slots".into(),
+            s(sl),
+            "--predictor".into(),
+            s(p),
+            "--out".into(),
+            s(o("ro.safetensors")),
+        ];
         if !extra.contains(&"--steps") {
             v.extend(["--steps".to_string(), "3".to_string()]);
         }
@@ -354,15 +629,43 @@ fn malformed_inputs_and_options_never_panic_and_leave_nothing_behind() {
         add("rollout", what, rollout(sl, &predictor, &[]), s(sl));
     }
     for (what, f) in &bad {
-        add("report", &format!("predictor {what}"), report(&slots, f, &[]), s(f));
-        add("rollout", &format!("predictor {what}"), rollout(&slots, f, &[]), s(f));
+        add(
+            "report",
+            &format!("predictor {what}"),
+            report(&slots, f, &[]),
+            s(f),
+        );
+        add(
+            "rollout",
+            &format!("predictor {what}"),
+            rollout(&slots, f, &[]),
+            s(f),
+        );
     }
-    add("report", "a predictor of another layout", report(&slots, &other_layout, &[]), s(&other_layout));
-    add("rollout", "a predictor of another layout", rollout(&slots, &other_layout, &[]), s(&other_layout));
+    add(
+        "report",
+        "a predictor of another layout",
+        report(&slots, &other_layout, &[]),
+        s(&other_layout),
+    );
+    add(
+        "rollout",
+        "a predictor of another layout",
+        rollout(&slots, &other_layout, &[]),
+        s(&other_layout),
+    );
     for (what, extra, names) in [
         ("--bootstrap 0", vec!["--bootstrap", "0"], "--bootstrap"),
-        ("--trajectories 0", vec!["--trajectories", "0"], "--trajectories"),
-        ("--trajectories 1", vec!["--trajectories", "1"], "--trajectories"),
+        (
+            "--trajectories 0",
+            vec!["--trajectories", "0"],
+            "--trajectories",
+        ),
+        (
+            "--trajectories 1",
+            vec!["--trajectories", "1"],
+            "--trajectories",
+        ),
         ("--batch 0", vec!["--batch", "0"], "--batch"),
         ("--stride 0", vec!["--stride", "0"], "--stride"),
         ("--stride 99", vec!["--stride", "99"], "--stride"),
@@ -372,93 +675,217 @@ fn malformed_inputs_and_options_never_panic_and_leave_nothing_behind() {
         ("--seed -1", vec!["--seed", "-1"], "--seed"),
         ("--device bogus", vec!["--device", "tpu"], "tpu"),
     ] {
-        add("report", what, report(&slots, &predictor, &extra), names.into());
+        add(
+            "report",
+            what,
+            report(&slots, &predictor, &extra),
+            names.into(),
+        );
     }
-    add("report", "--out under /proc", {
-        let mut v = report(&slots, &predictor, &[]);
-        let i = v.iter().position(|x| x == "--out").unwrap();
-        v[i + 1] = proc_out.clone();
-        v
-    }, proc_out.clone());
+    add(
+        "report",
+        "--out under /proc",
+        {
+            let mut v = report(&slots, &predictor, &[]);
+            let i = v.iter().position(|x| x == "--out").unwrap();
+            v[i + 1] = proc_out.clone();
+            v
+        },
+        proc_out.clone(),
+    );
     for (what, extra, names) in [
         ("--steps 0", vec!["--steps", "0"], "--steps"),
-        ("--trajectories 0", vec!["--trajectories", "0"], "--trajectories"),
-        ("--condition shuffled --trajectories 1", vec!["--condition", "shuffled", "--trajectories", "1"], "--trajectories"),
+        (
+            "--trajectories 0",
+            vec!["--trajectories", "0"],
+            "--trajectories",
+        ),
+        (
+            "--condition shuffled --trajectories 1",
+            vec!["--condition", "shuffled", "--trajectories", "1"],
+            "--trajectories",
+        ),
         ("--batch 0", vec!["--batch", "0"], "--batch"),
         ("--stride 0", vec!["--stride", "0"], "--stride"),
         ("--stride 99", vec!["--stride", "99"], "--stride"),
         ("--steps 100000", vec!["--steps", "100000"], "frames"),
         ("--split bogus", vec!["--split", "bogus"], "--split"),
-        ("--condition bogus", vec!["--condition", "bogus"], "--condition"),
+        (
+            "--condition bogus",
+            vec!["--condition", "bogus"],
+            "--condition",
+        ),
     ] {
-        add("rollout", what, rollout(&slots, &predictor, &extra), names.into());
+        add(
+            "rollout",
+            what,
+            rollout(&slots, &predictor, &extra),
+            names.into(),
+        );
     }
-    add("rollout", "--out under /proc", {
-        let mut v = rollout(&slots, &predictor, &[]);
-        let i = v.iter().position(|x| x == "--out").unwrap();
-        v[i + 1] = proc_out.clone();
-        v
-    }, proc_out.clone());
+    add(
+        "rollout",
+        "--out under /proc",
+        {
+            let mut v = rollout(&slots, &predictor, &[]);
+            let i = v.iter().position(|x| x == "--out").unwrap();
+            v[i + 1] = proc_out.clone();
+            v
+        },
+        proc_out.clone(),
+    );
 
     // ---- finetune
     let ft_init = root().join("fixtures/finetune/tiny/predictor.safetensors");
     let finetune = |init: &Path, sl: &Path, extra: &[&str]| -> Vec<String> {
         let mut v = vec![
-            "finetune".into(), "--init".into(), s(init), "--slots".into(), s(sl), "--out".into(), s(o("ft")),
-            "--preset".into(), "v6e".into(), "--mask".into(), "1".into(), "--steps".into(), "4".into(),
-            "--batch".into(), "4".into(), "--eval-every".into(), "2".into(), "--eval-horizon".into(), "3".into(),
-            "--eval-trajectories".into(), "2".into(), "--no-progress".into(),
+            "finetune".into(),
+            "--init".into(),
+            s(init),
+            "--slots".into(),
+            s(sl),
+            "--out".into(),
+            s(o("ft")),
+            "--preset".into(),
+            "v6e".into(),
+            "--mask".into(),
+            "1".into(),
+            "--steps".into(),
+            "4".into(),
+            "--batch".into(),
+            "4".into(),
+            "--eval-every".into(),
+            "2".into(),
+            "--eval-horizon".into(),
+            "3".into(),
+            "--eval-trajectories".into(),
+            "2".into(),
+            "--no-progress".into(),
         ];
         v.extend(extra.iter().map(|x| x.to_string()));
         v
     };
     for (what, f) in &bad {
-        add("finetune", &format!("init {what}"), finetune(f, &slots, &[]), s(f));
+        add(
+            "finetune",
+            &format!("init {what}"),
+            finetune(f, &slots, &[]),
+            s(f),
+        );
     }
-    add("finetune", "an encoder as init", finetune(&encoder, &slots, &[]), s(&encoder));
-    add("finetune", "a predictor of another layout", finetune(&other_layout, &slots, &[]), s(&other_layout));
+    add(
+        "finetune",
+        "an encoder as init",
+        finetune(&encoder, &slots, &[]),
+        s(&encoder),
+    );
+    add(
+        "finetune",
+        "a predictor of another layout",
+        finetune(&other_layout, &slots, &[]),
+        s(&other_layout),
+    );
     for (what, sl) in &bad_slots {
         add("finetune", what, finetune(&ft_init, sl, &[]), s(sl));
     }
     for (what, extra, names) in [
-        ("--inv-hidden 0", vec!["--inverse-dynamics", "0.05", "--inv-hidden", "0"], "--inv-hidden"),
+        (
+            "--inv-hidden 0",
+            vec!["--inverse-dynamics", "0.05", "--inv-hidden", "0"],
+            "--inv-hidden",
+        ),
         ("--batch 0", vec!["--batch", "0"], "--batch"),
-        ("--batch 1 with the contrastive loss", vec!["--batch", "1"], "--batch"),
+        (
+            "--batch 1 with the contrastive loss",
+            vec!["--batch", "1"],
+            "--batch",
+        ),
         ("--batch 100000", vec!["--batch", "100000"], "--batch"),
         ("--steps 0", vec!["--steps", "0"], "--steps"),
         ("--lr 0", vec!["--lr", "0"], "learning rates"),
         ("--lr NaN", vec!["--lr", "NaN"], "--lr"),
         ("--lr inf", vec!["--lr", "inf"], "--lr"),
-        ("--action-lr -1", vec!["--action-lr", "-1"], "learning rates"),
-        ("--weight-decay NaN", vec!["--weight-decay", "NaN"], "--weight-decay"),
-        ("--weight-decay -1", vec!["--weight-decay", "-1"], "--weight-decay"),
+        (
+            "--action-lr -1",
+            vec!["--action-lr", "-1"],
+            "learning rates",
+        ),
+        (
+            "--weight-decay NaN",
+            vec!["--weight-decay", "NaN"],
+            "--weight-decay",
+        ),
+        (
+            "--weight-decay -1",
+            vec!["--weight-decay", "-1"],
+            "--weight-decay",
+        ),
         ("--margin 0", vec!["--margin", "0"], "--margin"),
-        ("--contrastive -1", vec!["--contrastive", "-1"], "loss weights"),
+        (
+            "--contrastive -1",
+            vec!["--contrastive", "-1"],
+            "loss weights",
+        ),
         ("--ema 1", vec!["--ema", "1"], "--ema"),
         ("--ema NaN", vec!["--ema", "NaN"], "--ema"),
         ("--eval-every 0", vec!["--eval-every", "0"], "--eval-every"),
-        ("--eval-horizon 0", vec!["--eval-horizon", "0"], "--eval-horizon"),
-        ("--eval-horizon 100000", vec!["--eval-horizon", "100000"], "--eval-horizon"),
-        ("--eval-trajectories 1", vec!["--eval-trajectories", "1"], "--eval-trajectories"),
+        (
+            "--eval-horizon 0",
+            vec!["--eval-horizon", "0"],
+            "--eval-horizon",
+        ),
+        (
+            "--eval-horizon 100000",
+            vec!["--eval-horizon", "100000"],
+            "--eval-horizon",
+        ),
+        (
+            "--eval-trajectories 1",
+            vec!["--eval-trajectories", "1"],
+            "--eval-trajectories",
+        ),
         ("--clip 0", vec!["--clip", "0"], "--clip"),
         ("--clip NaN", vec!["--clip", "NaN"], "--clip"),
         ("--warmup past --steps", vec!["--warmup", "10"], "--warmup"),
         ("--mask 99", vec!["--mask", "99"], "--mask"),
         ("--preset bogus", vec!["--preset", "bogus"], "--preset"),
-        ("--schedule bogus", vec!["--schedule", "bogus"], "--schedule"),
-        ("--eval-ema without an EMA", vec!["--eval-ema", "--ema", "0"], "--eval-ema"),
+        (
+            "--schedule bogus",
+            vec!["--schedule", "bogus"],
+            "--schedule",
+        ),
+        (
+            "--eval-ema without an EMA",
+            vec!["--eval-ema", "--ema", "0"],
+            "--eval-ema",
+        ),
         ("--device bogus", vec!["--device", "tpu"], "tpu"),
     ] {
-        add("finetune", what, finetune(&ft_init, &slots, &extra), names.into());
+        add(
+            "finetune",
+            what,
+            finetune(&ft_init, &slots, &extra),
+            names.into(),
+        );
     }
-    add("finetune", "--out under /proc", {
-        let mut v = finetune(&ft_init, &slots, &[]);
-        let i = v.iter().position(|x| x == "--out").unwrap();
-        v[i + 1] = proc_out.clone();
-        v
-    }, proc_out.clone());
+    add(
+        "finetune",
+        "--out under /proc",
+        {
+            let mut v = finetune(&ft_init, &slots, &[]);
+            let i = v.iter().position(|x| x == "--out").unwrap();
+            v[i + 1] = proc_out.clone();
+            v
+        },
+        proc_out.clone(),
+    );
     add("(none)", "no subcommand", vec![], "Usage".into());
-    add("(none)", "an unknown subcommand", vec!["train".into()], "train".into());
+    add(
+        "(none)",
+        "an unknown subcommand",
+        vec!["train".into()],
+        "train".into(),
+    );
 
     // ---- run the table
     let before = listing(base);
@@ -496,11 +923,23 @@ fn malformed_inputs_and_options_never_panic_and_leave_nothing_behind() {
             }
         }
         if !problems.is_empty() {
-            failures.push(format!("{} / {}: {}\n    stderr: {}", c.command, c.what, problems.join("; "), err.trim_end().replace('\n', "\n            ")));
+            failures.push(format!(
+                "{} / {}: {}\n    stderr: {}",
+                c.command,
+                c.what,
+                problems.join("; "),
+                err.trim_end().replace('\n', "\n            ")
+            ));
         }
     }
     eprintln!("cases per command: {counts:?} ({} in all)", cases.len());
-    assert!(failures.is_empty(), "{} of {} cases failed:\n{}", failures.len(), cases.len(), failures.join("\n"));
+    assert!(
+        failures.is_empty(),
+        "{} of {} cases failed:\n{}",
+        failures.len(),
+        cases.len(),
+        failures.join("\n")
+    );
 }
 
 fn walk(dir: &Path) -> Vec<PathBuf> {

@@ -19,7 +19,19 @@ use libero_jepa::models::cjepa::Cjepa;
 /// Tiny slots, made once per test binary.
 fn slots() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    tiny_slots_once(&DIR, &["--tasks", "2", "--demos", "6", "--min-steps", "64", "--max-steps", "88"])
+    tiny_slots_once(
+        &DIR,
+        &[
+            "--tasks",
+            "2",
+            "--demos",
+            "6",
+            "--min-steps",
+            "64",
+            "--max-steps",
+            "88",
+        ],
+    )
 }
 
 fn root_path(rel: &str) -> PathBuf {
@@ -417,17 +429,30 @@ fn eval_zero_mode_is_an_option_and_recorded() {
         a[i + 1] = "3".into();
         run_ok(&with(a, extra));
         let cfg: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
+            serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap())
+                .unwrap();
         let first: serde_json::Value = serde_json::from_str(
-            std::fs::read_to_string(out.join("eval.jsonl")).unwrap().lines().next().unwrap(),
+            std::fs::read_to_string(out.join("eval.jsonl"))
+                .unwrap()
+                .lines()
+                .next()
+                .unwrap(),
         )
         .unwrap();
         let e = &first["extra"]["eval"];
-        (cfg, e["gt_cos"].as_f64().unwrap(), e["zero_cos"].as_f64().unwrap())
+        (
+            cfg,
+            e["gt_cos"].as_f64().unwrap(),
+            e["zero_cos"].as_f64().unwrap(),
+        )
     };
     let (ca, gt_a, zero_a) = run("raw", &[]);
     let (cb, gt_b, zero_b) = run("normalised", &["--eval-zero-mode", "normalised"]);
-    assert!(ca["finetune"].get("eval_zero_mode").is_none(), "{}", ca["finetune"]);
+    assert!(
+        ca["finetune"].get("eval_zero_mode").is_none(),
+        "{}",
+        ca["finetune"]
+    );
     assert_eq!(cb["finetune"]["eval_zero_mode"], "normalised");
     assert_eq!(gt_a, gt_b);
     assert_ne!(zero_a, zero_b);
@@ -443,7 +468,11 @@ fn report_takes_run_folders_and_draws_figure1() {
     for (name, preset) in [("v6b", "v6b"), ("v6e", "v6e")] {
         let out = dir.path().join(name);
         let mut a = base_args(&out);
-        for (flag, value) in [("--steps", "6"), ("--preset", preset), ("--eval-every", "3")] {
+        for (flag, value) in [
+            ("--steps", "6"),
+            ("--preset", preset),
+            ("--eval-every", "3"),
+        ] {
             let i = a.iter().position(|s| s == flag).unwrap();
             a[i + 1] = value.into();
         }
@@ -452,9 +481,22 @@ fn report_takes_run_folders_and_draws_figure1() {
     }
     let rep = dir.path().join("report");
     let args: Vec<String> = [
-        "report", "--slots", slots().to_str().unwrap(), "--predictor", runs[0].to_str().unwrap(),
-        "--predictor", runs[1].to_str().unwrap(), "--horizons", "1,5", "--trajectories", "4",
-        "--bootstrap", "50", "--no-progress", "--out", rep.to_str().unwrap(),
+        "report",
+        "--slots",
+        slots().to_str().unwrap(),
+        "--predictor",
+        runs[0].to_str().unwrap(),
+        "--predictor",
+        runs[1].to_str().unwrap(),
+        "--horizons",
+        "1,5",
+        "--trajectories",
+        "4",
+        "--bootstrap",
+        "50",
+        "--no-progress",
+        "--out",
+        rep.to_str().unwrap(),
     ]
     .iter()
     .map(|s| s.to_string())
@@ -490,5 +532,8 @@ fn report_takes_run_folders_and_draws_figure1() {
     let last = bad.len() - 1;
     bad[last] = dir.path().join("r2").to_str().unwrap().into();
     let err = run_err(&bad);
-    assert!(err.contains(&empty.display().to_string()) && err.contains("no fine-tuning checkpoint"), "{err}");
+    assert!(
+        err.contains(&empty.display().to_string()) && err.contains("no fine-tuning checkpoint"),
+        "{err}"
+    );
 }

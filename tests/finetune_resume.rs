@@ -18,7 +18,19 @@ use common::*;
 
 fn slots() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    tiny_slots_once(&DIR, &["--tasks", "2", "--demos", "6", "--min-steps", "64", "--max-steps", "88"])
+    tiny_slots_once(
+        &DIR,
+        &[
+            "--tasks",
+            "2",
+            "--demos",
+            "6",
+            "--min-steps",
+            "64",
+            "--max-steps",
+            "88",
+        ],
+    )
 }
 
 /// v6e with inverse dynamics and dropout, so every kind of draw is crossed by a crash.
@@ -91,7 +103,10 @@ fn crashed_at_every_durable_point_then_resumed_ends_byte_identical() {
     let dir = tempfile::tempdir().unwrap();
     let full = dir.path().join("full");
     let log = dir.path().join("points.log");
-    let o = run(&args(&full, &[]), &[("LJEPA_CRASH_LOG", log.to_str().unwrap())]);
+    let o = run(
+        &args(&full, &[]),
+        &[("LJEPA_CRASH_LOG", log.to_str().unwrap())],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let want = folder(&full);
     assert_eq!(
@@ -123,13 +138,24 @@ fn crashed_at_every_durable_point_then_resumed_ends_byte_identical() {
         .collect();
     // 12 steps, evaluations at 0, 4, 8, 12: each step's metrics line in two halves, three
     // checkpoints, the run's files created atomically
-    for kind in ["write:checkpoint.safetensors#3", "torn-line:metrics.jsonl#12", "line:eval.jsonl#4"] {
-        assert!(points.iter().any(|p| p == kind), "{kind} not among {points:?}");
+    for kind in [
+        "write:checkpoint.safetensors#3",
+        "torn-line:metrics.jsonl#12",
+        "line:eval.jsonl#4",
+    ] {
+        assert!(
+            points.iter().any(|p| p == kind),
+            "{kind} not among {points:?}"
+        );
     }
     for (i, point) in points.iter().enumerate() {
         let out = dir.path().join(format!("crash{i}"));
         let o = run(&args(&out, &[]), &[("LJEPA_CRASH_AT", point)]);
-        assert_eq!(o.status.signal(), Some(6), "{point}: the run did not crash there");
+        assert_eq!(
+            o.status.signal(),
+            Some(6),
+            "{point}: the run did not crash there"
+        );
         let o = run(&args(&out, &["--resume"]), &[]);
         assert!(
             o.status.success(),
@@ -143,7 +169,10 @@ fn crashed_at_every_durable_point_then_resumed_ends_byte_identical() {
             "{point}: the run folder holds other files"
         );
         for (name, bytes) in &want {
-            assert!(got[name] == *bytes, "{point}: {name} differs from the uninterrupted run's");
+            assert!(
+                got[name] == *bytes,
+                "{point}: {name} differs from the uninterrupted run's"
+            );
         }
         std::fs::remove_dir_all(&out).unwrap();
     }
@@ -169,15 +198,24 @@ fn resume_refuses_other_options_and_is_a_no_op_when_done() {
     };
     // without --resume an existing run is not overwritten
     let e = err(run(&args(&out, &[]), &[]));
-    assert!(e.contains("--resume") && e.contains(&ck.display().to_string()), "{e}");
+    assert!(
+        e.contains("--resume") && e.contains(&ck.display().to_string()),
+        "{e}"
+    );
     // other training options: refused, naming the file
     let e = err(run(&args(&out, &["--resume", "--lr", "0.1"]), &[]));
-    assert!(e.contains(&ck.display().to_string()) && e.contains("training options"), "{e}");
+    assert!(
+        e.contains(&ck.display().to_string()) && e.contains("training options"),
+        "{e}"
+    );
     let e = err(run(&args(&out, &["--resume", "--clip", "2.0"]), &[]));
     assert!(e.contains(&ck.display().to_string()), "{e}");
     // a finished run resumed: nothing changes
     assert!(run(&args(&out, &["--resume"]), &[]).status.success());
-    assert!(folder(&out) == before, "a finished run changed when resumed");
+    assert!(
+        folder(&out) == before,
+        "a finished run changed when resumed"
+    );
     // a damaged checkpoint: refused, naming the file
     let bytes = std::fs::read(&ck).unwrap();
     std::fs::write(&ck, &bytes[..bytes.len() / 2]).unwrap();

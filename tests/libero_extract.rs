@@ -572,10 +572,15 @@ fn openvla_re_renders_extract_with_their_demo_numbers() {
     assert_eq!(m["action_offset"], "auto");
     // an explicit offset overrides the variant, and is recorded as the setting
     let out1 = dir.path().join("out1");
-    let (ok, err) = extract(&data, &out1, &["--flip", "rotate180", "--action-offset", "1"]);
+    let (ok, err) = extract(
+        &data,
+        &out1,
+        &["--flip", "rotate180", "--action-offset", "1"],
+    );
     assert!(ok, "{err}");
     let m1: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out1.join("manifest.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(out1.join("manifest.json")).unwrap())
+            .unwrap();
     assert_eq!(m1["tasks"][0]["action_offset"], 1);
     assert_eq!(m1["action_offset"], 1);
 }
@@ -591,8 +596,19 @@ fn crashed_at_every_durable_point_then_rerun_ends_identical() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
     let (ok, _, err) = common::run_ljepa(&[
-        "synth", "--out", data.to_str().unwrap(), "--tasks", "2", "--demos", "3", "--seed", "1",
-        "--min-steps", "9", "--max-steps", "14",
+        "synth",
+        "--out",
+        data.to_str().unwrap(),
+        "--tasks",
+        "2",
+        "--demos",
+        "3",
+        "--seed",
+        "1",
+        "--min-steps",
+        "9",
+        "--max-steps",
+        "14",
     ]);
     assert!(ok, "{err}");
     let reference = dir.path().join("reference");
@@ -610,7 +626,11 @@ fn crashed_at_every_durable_point_then_rerun_ends_identical() {
         .collect();
     assert!(
         points.iter().any(|p| p == "renamed:demo_2.safetensors#1")
-            && points.iter().filter(|p| p.starts_with("write:") && p.ends_with(".hdf5#1")).count() == 2
+            && points
+                .iter()
+                .filter(|p| p.starts_with("write:") && p.ends_with(".hdf5#1"))
+                .count()
+                == 2
             && points.iter().any(|p| p == "write:manifest.json#1"),
         "{points:?}"
     );
@@ -653,6 +673,10 @@ fn concurrent_runs_into_one_folder_leave_each_other_alone() {
         "{err}"
     );
     let st = first.wait().unwrap();
-    assert!(st.success(), "the first run failed: {}", std::fs::read_to_string(&log).unwrap());
+    assert!(
+        st.success(),
+        "the first run failed: {}",
+        std::fs::read_to_string(&log).unwrap()
+    );
     assert_same_tree(&reference, &out);
 }

@@ -266,14 +266,30 @@ fn action_conditions() {
     let g = condition_actions(&gt, ActionCondition::Gt, from, &stats, dim, Some(6)).unwrap();
     assert_eq!(max_err(&g, &gt), 0.0);
     // zero: raw zeros from `from` on, GT before
-    let z = condition_actions(&gt, ActionCondition::Zero(ZeroMode::Raw), from, &stats, dim, Some(6)).unwrap();
+    let z = condition_actions(
+        &gt,
+        ActionCondition::Zero(ZeroMode::Raw),
+        from,
+        &stats,
+        dim,
+        Some(6),
+    )
+    .unwrap();
     assert_eq!(max_err(&head(&z), &head(&gt)), 0.0);
     assert!(
         raw(&z).iter().all(|x| x.abs() < 1e-5),
         "zero condition is not raw zero"
     );
     // zero in normalised space: the rows the model sees are 0 (the mean action), GT before
-    let zn = condition_actions(&gt, ActionCondition::Zero(ZeroMode::Normalised), from, &stats, dim, Some(6)).unwrap();
+    let zn = condition_actions(
+        &gt,
+        ActionCondition::Zero(ZeroMode::Normalised),
+        from,
+        &stats,
+        dim,
+        Some(6),
+    )
+    .unwrap();
     assert_eq!(max_err(&head(&zn), &head(&gt)), 0.0);
     let zn_tail = tail(&zn);
     assert_eq!(max_err(&zn_tail, &zn_tail.zeros_like().unwrap()), 0.0);
@@ -348,7 +364,15 @@ fn action_conditions() {
         mean: stats.mean.clone(),
         std: vec![0.0; a],
     };
-    assert!(condition_actions(&gt, ActionCondition::Zero(ZeroMode::Raw), from, &bad, dim, Some(6)).is_err());
+    assert!(condition_actions(
+        &gt,
+        ActionCondition::Zero(ZeroMode::Raw),
+        from,
+        &bad,
+        dim,
+        Some(6)
+    )
+    .is_err());
     let one = gt.narrow(0, 0, 1).unwrap();
     assert!(condition_actions(
         &one,

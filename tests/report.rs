@@ -248,7 +248,9 @@ fn zero_mode_is_an_option_and_recorded() {
     let (ja, jb) = (read(&a), read(&b));
     assert_eq!(ja["config"]["zero_mode"], "raw");
     assert_eq!(jb["config"]["zero_mode"], "normalised");
-    let est = |j: &serde_json::Value, key: &str| j["results"][0]["estimates"][key]["mean"].as_f64().unwrap();
+    let est = |j: &serde_json::Value, key: &str| {
+        j["results"][0]["estimates"][key]["mean"].as_f64().unwrap()
+    };
     assert_eq!(est(&ja, "gt"), est(&jb, "gt"));
     assert_ne!(est(&ja, "zero"), est(&jb, "zero"));
 }
@@ -262,7 +264,9 @@ fn defaults_follow_the_public_rollout_and_are_recorded() {
     let read = |d: &Path| -> serde_json::Value {
         serde_json::from_str(&std::fs::read_to_string(d.join("report.json")).unwrap()).unwrap()
     };
-    let est = |j: &serde_json::Value, key: &str| j["results"][2]["estimates"][key]["mean"].as_f64().unwrap();
+    let est = |j: &serde_json::Value, key: &str| {
+        j["results"][2]["estimates"][key]["mean"].as_f64().unwrap()
+    };
     let run = |name: &str, extra: &[&str]| -> serde_json::Value {
         let out = dir.path().join(name);
         let mut args = vec!["--no-progress"];

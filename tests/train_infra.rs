@@ -8,9 +8,7 @@ use std::collections::{BTreeMap, HashMap};
 use candle_core::{DType, Device, Tensor, Var};
 use libero_jepa::checkpoint::LjepaFile;
 use libero_jepa::formats::{kind, TRAIN_META_VERSION};
-use libero_jepa::train::checkpoint::{
-    self as tck, LoopSettings, TrainCheckpoint, TrainMeta,
-};
+use libero_jepa::train::checkpoint::{self as tck, LoopSettings, TrainCheckpoint, TrainMeta};
 use libero_jepa::train::ema::Ema;
 use libero_jepa::train::metrics::{MetricsWriter, StepRecord};
 use libero_jepa::train::optim::{OptimMeta, ParamGroup};
@@ -420,7 +418,9 @@ fn training_state_floats_survive_the_json_metadata_exactly() {
         0.1 + 0.2,
         1.0 / 3.0,
         #[allow(clippy::excessive_precision)] // an f32 whose f64 widening has many digits
-        { 0.2496191114187241f32 as f64 },
+        {
+            0.2496191114187241f32 as f64
+        },
         2e-4 * 0.999f64.powi(7),
         f64::MIN_POSITIVE,
     ];

@@ -253,7 +253,10 @@ pub fn read_job_key(path: &Path) -> Result<JobKey> {
         action_offset: match read_string_attr(&f, "action_offset_setting") {
             Ok(s) if s == "auto" => None,
             Ok(s) => Some(s.parse().with_context(|| {
-                format!("{}: action_offset_setting {s:?} is not auto or a number", path.display())
+                format!(
+                    "{}: action_offset_setting {s:?} is not auto or a number",
+                    path.display()
+                )
             })?),
             // files written before the setting existed hold the offset they used
             Err(_) => Some(read_int_attr(&f, "action_offset")? as usize),
@@ -498,7 +501,10 @@ impl Job<'_> {
             vlen_str_attr(
                 &f,
                 "action_offset_setting",
-                &self.opts.action_offset.map_or("auto".to_string(), |o| o.to_string()),
+                &self
+                    .opts
+                    .action_offset
+                    .map_or("auto".to_string(), |o| o.to_string()),
             )?;
             vlen_str_attr(&f, "flip", &self.key.flip)?;
             scalar_attr::<u64>(&f, "seed", self.key.seed)?;

@@ -167,7 +167,9 @@ impl Manifest {
                 .and_then(Value::as_str)
                 .with_context(|| format!("{p}: a task has no output_file"))?;
             ensure!(
-                !out.is_empty() && !Path::new(out).is_absolute() && !out.split('/').any(|c| c == ".."),
+                !out.is_empty()
+                    && !Path::new(out).is_absolute()
+                    && !out.split('/').any(|c| c == ".."),
                 "{p}: output_file {out:?} is not a path inside the slots folder"
             );
             ensure!(

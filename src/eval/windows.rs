@@ -17,7 +17,9 @@ use rand_chacha::ChaCha8Rng;
 use serde_json::Value;
 
 use super::hungarian::{linear_sum_assignment, slot_cost, SlotCost};
-use super::rollout::{condition_actions, rollout, ActionCondition, ActionStats, Actions, RolloutOptions};
+use super::rollout::{
+    condition_actions, rollout, ActionCondition, ActionStats, Actions, RolloutOptions,
+};
 use crate::checkpoint::LjepaFile;
 use crate::data::slots::{read_demo, Manifest};
 use crate::formats::{kind, KEY_SOURCE, KEY_TRAIN};
@@ -32,7 +34,8 @@ pub enum Split {
 }
 
 impl crate::util::Choice for Split {
-    const CHOICES: &'static [(&'static str, Self)] = &[("train", Self::Train), ("test", Self::Test)];
+    const CHOICES: &'static [(&'static str, Self)] =
+        &[("train", Self::Train), ("test", Self::Test)];
 }
 
 /// A trajectory window: history frames start .. start + T_h, targets after them. `file` (the
@@ -129,7 +132,11 @@ pub fn load_checkpoints(
                 .file_name()
                 .map(|s| s.to_string_lossy().into_owned())
                 .unwrap_or_else(|| "run".into());
-            files.extend(run_checkpoints(p)?.into_iter().map(|f| (f, Some(run.clone()))));
+            files.extend(
+                run_checkpoints(p)?
+                    .into_iter()
+                    .map(|f| (f, Some(run.clone()))),
+            );
         } else {
             files.push((p.clone(), None));
         }
@@ -376,4 +383,3 @@ pub fn load_windows(
         },
     })
 }
-

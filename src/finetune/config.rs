@@ -22,9 +22,9 @@
 use serde::{Deserialize, Serialize};
 
 use super::loss::{LossConfig, PredLoss};
-use crate::models::cjepa::MaskingMode;
 use crate::eval::rollout::ZeroMode;
 use crate::eval::windows::HistoryActions;
+use crate::models::cjepa::MaskingMode;
 use crate::train::schedule::ScheduleKind;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -10,8 +10,8 @@ use anyhow::{ensure, Context, Result};
 use candle_core::{DType, Device, Tensor};
 
 use super::loss::Batch;
-use crate::models::cjepa::CjepaConfig;
 use crate::data::slots::{read_demo, Manifest};
+use crate::models::cjepa::CjepaConfig;
 
 struct Demo {
     slots: Tensor,

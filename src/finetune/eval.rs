@@ -10,12 +10,12 @@ use anyhow::{ensure, Result};
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::rollout::{required_action_rows, ActionCondition, RolloutOptions, ZeroMode};
-use crate::models::cjepa::Cjepa;
-use crate::eval::windows::{HistoryActions, 
-    choose_windows, load_windows, matched_cosine, rollout_condition, Batch, Split,
-};
 use crate::data::slots::Manifest;
+use crate::eval::rollout::{required_action_rows, ActionCondition, RolloutOptions, ZeroMode};
+use crate::eval::windows::{
+    choose_windows, load_windows, matched_cosine, rollout_condition, Batch, HistoryActions, Split,
+};
+use crate::models::cjepa::Cjepa;
 use crate::report::plot::{line_plot_png, Series};
 use crate::report::stats::{bootstrap_mean, Estimate};
 

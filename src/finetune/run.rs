@@ -26,7 +26,7 @@ use serde_json::json;
 
 use super::config::FinetuneConfig;
 use super::data::Windows;
-use super::eval::{EvalSpec, plot_delta, EvalResult, EvalSet};
+use super::eval::{plot_delta, EvalResult, EvalSet, EvalSpec};
 use super::loss::{build, Batch, Draws, FinetuneModel, InverseDynamics, Losses, INV_PREFIX};
 use crate::checkpoint::LjepaFile;
 use crate::data::slots::Manifest;

@@ -29,8 +29,8 @@ use serde::{Deserialize, Serialize};
 use super::layers::{linear, LayerNorm};
 use super::ops::train;
 use super::ops::{
-    matmul_wt, packed_linear_inference, residual_attention_inference, residual_mlp_inference, After,
-    WeightPack,
+    matmul_wt, packed_linear_inference, residual_attention_inference, residual_mlp_inference,
+    After, WeightPack,
 };
 use super::{bail, ensure};
 use crate::checkpoint::LjepaFile;
@@ -623,7 +623,12 @@ impl Predictor {
         // the inference path's Linears go through the row-wise inference GEMM: candle's batched
         // matmul gave a window other last bits in a chunk of one trajectory than of nine
         let anchor = if fast {
-            packed_linear_inference(&first.contiguous()?, &self.id_projector, None, After::Nothing)?
+            packed_linear_inference(
+                &first.contiguous()?,
+                &self.id_projector,
+                None,
+                After::Nothing,
+            )?
         } else {
             linear_train(&first, &self.id_projector, false, None, 0.0)?
         }; // [B,1,S,D]
@@ -918,7 +923,8 @@ impl Cjepa {
 
     /// [`Self::encode_actions`] for inference: a row's tokens do not depend on the batch.
     pub fn encode_actions_inference(&self, actions: &Tensor) -> Result<Tensor> {
-        self.action_encoder_checked(actions)?.forward_inference(actions)
+        self.action_encoder_checked(actions)?
+            .forward_inference(actions)
     }
 
     fn action_encoder_checked(&self, actions: &Tensor) -> Result<&ActionEncoder> {
@@ -1109,8 +1115,7 @@ impl Cjepa {
                     self.cfg.action_width(),
                     a.dims()
                 );
-                let fut =
-                    self.encode_actions_inference(&a.narrow(1, th, self.cfg.num_preds)?)?;
+                let fut = self.encode_actions_inference(&a.narrow(1, th, self.cfg.num_preds)?)?;
                 (Some(a.narrow(1, 0, th)?), Some(fut))
             }
             other => (other.cloned(), None),

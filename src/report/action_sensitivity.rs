@@ -13,10 +13,12 @@ use serde_json::{json, Value};
 use super::plot::{line_plot_png, Series};
 use super::stats::{bootstrap_mean, Estimate};
 use crate::data::slots::Manifest;
-use crate::eval::rollout::{ZeroMode, persistence, required_action_rows, ActionCondition, RolloutOptions};
-use crate::eval::windows::{HistoryActions, 
+use crate::eval::rollout::{
+    persistence, required_action_rows, ActionCondition, RolloutOptions, ZeroMode,
+};
+use crate::eval::windows::{
     choose_windows, load_checkpoints, load_windows, matched_cosine, rollout_condition, Batch,
-    Checkpoint, Split, Window,
+    Checkpoint, HistoryActions, Split, Window,
 };
 use crate::formats::REPORT_ACTION_SENSITIVITY;
 use crate::util::{save_safetensors, write_bytes_atomic};
@@ -205,8 +207,16 @@ fn score(opts: &ReportOptions, l: &Loaded) -> Result<Scores> {
         let mut per_cond = BTreeMap::new();
         for (cname, cond) in &conditions {
             bar.set_message(format!("{} {cname}", ck.name));
-            let pred = rollout_condition(&ck.model, batch, t_h, *cond, opts.history_actions, ro, opts.batch)
-                .with_context(|| format!("{}: rollout failed", ck.path.display()))?;
+            let pred = rollout_condition(
+                &ck.model,
+                batch,
+                t_h,
+                *cond,
+                opts.history_actions,
+                ro,
+                opts.batch,
+            )
+            .with_context(|| format!("{}: rollout failed", ck.path.display()))?;
             let mut per_k = BTreeMap::new();
             for &k in &opts.horizons {
                 let tgt = batch.targets.narrow(1, k - 1, 1)?.squeeze(1)?;

@@ -106,7 +106,10 @@ impl MetricsWriter {
         if crate::util::crash_points_armed() {
             let (head, tail) = rest.split_at(rest.len() / 2);
             self.file.write_all(head).and_then(|_| self.file.flush())?;
-            crate::util::crash_point(&format!("torn-line:{}", crate::util::file_label(&self.path)));
+            crate::util::crash_point(&format!(
+                "torn-line:{}",
+                crate::util::file_label(&self.path)
+            ));
             rest = tail;
         }
         self.file

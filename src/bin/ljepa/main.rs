@@ -18,9 +18,8 @@ use libero_jepa::util::Choice;
 /// clap's parser for a library [`Choice`]: the names are listed in `--help` and in the error.
 fn choice<T: Choice + Clone + Send + Sync>() -> impl clap::builder::TypedValueParser<Value = T> {
     use clap::builder::TypedValueParser;
-    clap::builder::PossibleValuesParser::new(T::CHOICES.iter().map(|c| c.0)).try_map(|s| {
-        T::from_name(&s).ok_or_else(|| format!("{s}: not one of the accepted values"))
-    })
+    clap::builder::PossibleValuesParser::new(T::CHOICES.iter().map(|c| c.0))
+        .try_map(|s| T::from_name(&s).ok_or_else(|| format!("{s}: not one of the accepted values")))
 }
 use encode::EncodeArgs;
 use extract::ExtractArgs;

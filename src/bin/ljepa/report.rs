@@ -1,8 +1,8 @@
 //! `ljepa report`: the action-sensitivity table (GT / Zero / Random, the GT-Zero gap,
 //! persistence) over the test split of an `ljepa extract` output, for one or more predictors.
 
-use libero_jepa::eval::windows::HistoryActions;
 use libero_jepa::eval::rollout::ZeroMode;
+use libero_jepa::eval::windows::HistoryActions;
 use std::path::PathBuf;
 use std::time::Instant;
 

@@ -13,8 +13,8 @@ use libero_jepa::device::parse_device;
 use libero_jepa::eval::rollout::{
     persistence, required_action_rows, ActionCondition, RolloutOptions,
 };
-use libero_jepa::eval::windows::{HistoryActions, 
-    choose_windows, load_checkpoints, load_windows, rollout_condition, Split,
+use libero_jepa::eval::windows::{
+    choose_windows, load_checkpoints, load_windows, rollout_condition, HistoryActions, Split,
 };
 use libero_jepa::formats::{kind, metadata};
 use libero_jepa::util::save_safetensors;

@@ -205,8 +205,13 @@ fn fused_attention_block_matches_the_unfused_ops() {
         // a sample's result does not depend on the batch it is in
         let first = x.narrow(0, 0, 1).unwrap();
         let [p0, p1] = &packs;
-        let alone = residual_attention_inference(&first, &inp, &outp, heads, scale, [p0, p1]).unwrap();
-        assert_eq!(max_abs(&fused.narrow(0, 0, 1).unwrap(), &alone), 0.0, "b {b}: batch");
+        let alone =
+            residual_attention_inference(&first, &inp, &outp, heads, scale, [p0, p1]).unwrap();
+        assert_eq!(
+            max_abs(&fused.narrow(0, 0, 1).unwrap(), &alone),
+            0.0,
+            "b {b}: batch"
+        );
     }
 }
 

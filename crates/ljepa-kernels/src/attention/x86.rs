@@ -34,7 +34,7 @@ unsafe fn exp16(x: __m512) -> __m512 {
         8.333_452e-3,
         4.166_579_6e-2,
         1.666_666_5e-1,
-        5e-1 /* Cephes: 5.0000001e-1, which is 0.5 in f32 */,
+        5e-1, /* Cephes: 5.0000001e-1, which is 0.5 in f32 */
     ] {
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
     }

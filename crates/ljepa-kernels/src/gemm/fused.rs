@@ -152,11 +152,7 @@ pub fn residual_attention(
         return true;
     }
     let hd = d / heads;
-    let groups = if NR.is_multiple_of(hd) {
-        d / NR
-    } else {
-        1
-    };
+    let groups = if NR.is_multiple_of(hd) { d / NR } else { 1 };
     let split = groups > 1;
     let mut partial = if split {
         // each task writes its group's block whole before add_partials reads it
