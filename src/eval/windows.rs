@@ -24,6 +24,7 @@ use crate::checkpoint::LjepaFile;
 use crate::data::slots::{read_demo, Manifest};
 use crate::formats::{kind, KEY_SOURCE, KEY_TRAIN};
 use crate::models::cjepa::Cjepa;
+use crate::train::trainer::{kept_checkpoint_path, CHECKPOINT_FILE, KEPT_CHECKPOINT_PREFIX};
 use crate::util::sha256_file;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -92,21 +93,21 @@ pub fn run_checkpoints(dir: &Path) -> Result<Vec<PathBuf>> {
         .flatten()
         .map(|e| e.path())
         .filter(|p| {
-            p.file_name()
-                .and_then(|n| n.to_str())
-                .is_some_and(|n| n.starts_with("checkpoint-step-") && n.ends_with(".safetensors"))
+            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| {
+                n.starts_with(KEPT_CHECKPOINT_PREFIX) && n.ends_with(".safetensors")
+            })
         })
         .collect();
     kept.sort();
-    let latest = dir.join(crate::train::trainer::CHECKPOINT_FILE);
+    let latest = dir.join(CHECKPOINT_FILE);
     if latest.exists() {
-        let step = |p: &Path| -> Option<u64> {
-            let (meta, _) = crate::checkpoint::read_header(p).ok()?;
-            let v: Value = serde_json::from_str(meta.get(KEY_TRAIN)?).ok()?;
-            v.get("step")?.as_u64()
-        };
-        let last = step(&latest);
-        if last.is_none() || !kept.iter().any(|k| step(k) == last) {
+        // the latest is also kept when its step's kept file exists (the trainer writes both)
+        let (meta, _) = crate::checkpoint::read_header(&latest)?;
+        let step = meta
+            .get(KEY_TRAIN)
+            .and_then(|t| serde_json::from_str::<Value>(t).ok())
+            .and_then(|v| v.get("step")?.as_u64());
+        if step.is_none_or(|s| !kept.contains(&kept_checkpoint_path(dir, s))) {
             kept.push(latest);
         }
     }

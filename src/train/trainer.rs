@@ -63,8 +63,11 @@ pub struct TrainerConfig {
 /// `RUN/checkpoint-step-<step, 8 digits>.safetensors`: a kept checkpoint (`--keep-every`), named
 /// so that the files sort in step order.
 pub fn kept_checkpoint_path(run_dir: &Path, step: u64) -> PathBuf {
-    run_dir.join(format!("checkpoint-step-{step:08}.safetensors"))
+    run_dir.join(format!("{KEPT_CHECKPOINT_PREFIX}{step:08}.safetensors"))
 }
+
+/// The file-name prefix of a kept checkpoint.
+pub const KEPT_CHECKPOINT_PREFIX: &str = "checkpoint-step-";
 
 /// What the loss closure returns.
 pub struct StepLoss {
