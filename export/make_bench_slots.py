@@ -2,8 +2,9 @@
 """A large `ljepa extract`-shaped slot folder with random contents, to time `ljepa report` at the
 issue's size (100 test trajectories) without encoding 1,000 demos first. Same layout as the real
 output (src/data/extract.rs): per task `data/demo_<i>/{slots, actions, proprio}` with a `split`
-attribute, and a manifest with the split and training-split statistics. Values are random; only
-the timing means anything.
+attribute, and a manifest with the split, training-split statistics and each task's instruction
+(a distinct LIBERO instruction per task, from src/data/libero_tasks.tsv, for the task-match
+benchmark). Values are random; only the timing means anything.
 
     python export/make_bench_slots.py --out /tmp/bench-slots [--tasks 10] [--demos 100] [--frames 30]
 """
@@ -32,6 +33,11 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(a.seed)
     adim = 7 * a.frameskip
+    tsv = Path(__file__).resolve().parent.parent / "src/data/libero_tasks.tsv"
+    rows = [line.split("\t") for line in tsv.read_text().splitlines()[1:]]
+    instructions = sorted({r[6].strip() for r in rows})
+    if a.tasks > len(instructions):
+        raise SystemExit(f"--tasks {a.tasks}: LIBERO has {len(instructions)} distinct instructions")
     tasks, acts, props = [], [], []
     n_test = min(math.ceil(0.1 * a.demos), a.demos - 1)
     for t in range(a.tasks):
@@ -59,7 +65,7 @@ def main():
                 if split == "train":
                     acts.append(ac)
                     props.append(pr)
-        tasks.append({"task": name, "output_file": rel, "train": train, "test": test, "demos": demos})
+        tasks.append({"task": name, "language": instructions[t], "output_file": rel, "train": train, "test": test, "demos": demos})
     acts, props = np.concatenate(acts), np.concatenate(props)
     manifest = {
         "format": "ljepa-slots-manifest", "format_version": 1, "note": "random benchmark data (make_bench_slots.py)",

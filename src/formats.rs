@@ -22,6 +22,9 @@ pub const KEY_CONFIG: &str = "ljepa.config";
 pub const KEY_SOURCE: &str = "ljepa.source";
 /// The training state of a fine-tuning checkpoint (JSON).
 pub const KEY_TRAIN: &str = "ljepa.train";
+/// The task-match settings of an ALOE head trained by `aloe train` (JSON: question, choices,
+/// the instruction pool).
+pub const KEY_TASK_MATCH: &str = "ljepa.task_match";
 /// The settings hash of one demo's slot cache (`ljepa extract`'s `.partial/`).
 pub const KEY_CACHE: &str = "ljepa.cache_key";
 
@@ -50,6 +53,8 @@ pub const MANIFEST_NAME: &str = "manifest.json";
 pub const PARTIAL_DIR: &str = ".partial";
 /// `report` field of the action-sensitivity report's report.json.
 pub const REPORT_ACTION_SENSITIVITY: &str = "action_sensitivity";
+/// `report` field of the horizon sweep's sweep.json.
+pub const REPORT_HORIZON_SWEEP: &str = "horizon_sweep";
 
 /// The `ljepa.kind`, `ljepa.format_version` and `ljepa.config` metadata of a file this crate
 /// writes (the config as compact JSON).

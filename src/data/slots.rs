@@ -80,6 +80,9 @@ pub struct TaskEntry {
     /// The task's identity: its output file relative to the slots folder (`output_file`).
     pub file: String,
     pub output_file: PathBuf,
+    /// The task's instruction (`language` in the manifest, as LIBERO derives it from the file
+    /// name); empty when the manifest has none.
+    pub language: String,
     pub train: Vec<usize>,
     pub test: Vec<usize>,
     /// (demo index, kept frames)
@@ -188,6 +191,11 @@ impl Manifest {
                     .unwrap_or("")
                     .to_string(),
                 output_file: dir.join(out),
+                language: t
+                    .get("language")
+                    .and_then(Value::as_str)
+                    .unwrap_or("")
+                    .to_string(),
                 train,
                 test,
                 frames,

@@ -155,10 +155,10 @@ pub fn check_settings(c: &FinetuneConfig) -> Result<()> {
             "--clip {clip} must be a positive number"
         );
     }
-    if c.schedule == crate::train::schedule::ScheduleKind::Cosine {
+    if c.schedule != crate::train::schedule::ScheduleKind::Constant {
         ensure!(
             c.warmup < c.steps,
-            "--warmup {} must be shorter than --steps {} for the cosine schedule",
+            "--warmup {} must be shorter than --steps {} for a cosine schedule",
             c.warmup,
             c.steps
         );

@@ -25,6 +25,12 @@ pub struct Series {
     pub points: Vec<(f64, Estimate)>,
 }
 
+/// A dashed horizontal reference line, in the legend when it has a label.
+pub struct RefLine {
+    pub label: Option<String>,
+    pub y: f64,
+}
+
 /// Draws one line per series (mean, with the interval as error bars) and a dashed zero line,
 /// written to a temporary file and renamed into place.
 pub fn line_plot_png(
@@ -33,6 +39,19 @@ pub fn line_plot_png(
     x_label: &str,
     y_label: &str,
     series: &[Series],
+) -> Result<()> {
+    let zero = RefLine { label: None, y: 0.0 };
+    line_plot_png_with_refs(path, title, x_label, y_label, series, &[zero])
+}
+
+/// [`line_plot_png`] with other reference lines than zero (an upper bound, chance).
+pub fn line_plot_png_with_refs(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[Series],
+    refs: &[RefLine],
 ) -> Result<()> {
     register_font();
     let all: Vec<&(f64, Estimate)> = series
@@ -46,9 +65,13 @@ pub fn line_plot_png(
     let (mut x0, mut x1) = all.iter().fold((f64::MAX, f64::MIN), |(a, b), (x, _)| {
         (a.min(*x), b.max(*x))
     });
-    let (mut y0, mut y1) = all.iter().fold((0f64, 0f64), |(a, b), (_, e)| {
-        (a.min(e.lo.min(e.mean)), b.max(e.hi.max(e.mean)))
-    });
+    // the y range covers every point, interval and reference line (NaN bounds are skipped)
+    let (mut y0, mut y1) = all
+        .iter()
+        .flat_map(|(_, e)| [e.lo, e.mean, e.hi])
+        .chain(refs.iter().map(|r| r.y))
+        .filter(|v| v.is_finite())
+        .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(v), b.max(v)));
     if x1 <= x0 {
         (x0, x1) = (x0 - 1.0, x1 + 1.0);
     }
@@ -74,14 +97,23 @@ pub fn line_plot_png(
             .label_style(("sans-serif", 15))
             .draw()
             .map_err(|e| err(&e))?;
-        chart
-            .draw_series(DashedLineSeries::new(
-                vec![(x0 - xpad, 0.0), (x1 + xpad, 0.0)],
-                6,
-                4,
-                BLACK.mix(0.5).stroke_width(1),
-            ))
-            .map_err(|e| err(&e))?;
+        for (i, r) in refs.iter().enumerate() {
+            // grey for the first line, darker greys after it, so two lines stay apart
+            let style = BLACK.mix(0.5 - 0.15 * (i as f64).min(2.0)).stroke_width(1);
+            let drawn = chart
+                .draw_series(DashedLineSeries::new(
+                    vec![(x0 - xpad, r.y), (x1 + xpad, r.y)],
+                    6,
+                    4,
+                    style,
+                ))
+                .map_err(|e| err(&e))?;
+            if let Some(l) = &r.label {
+                drawn.label(l.clone()).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], style)
+                });
+            }
+        }
         for (i, s) in series.iter().enumerate() {
             let color = Palette99::pick(i).to_rgba();
             let pts: Vec<(f64, f64)> = s.points.iter().map(|(x, e)| (*x, e.mean)).collect();
