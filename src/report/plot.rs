@@ -10,7 +10,7 @@ use super::stats::Estimate;
 
 static FONT: Once = Once::new();
 
-fn register_font() {
+pub(crate) fn register_font() {
     FONT.call_once(|| {
         // The embedded font means plots never depend on the machine's font set-up.
         let bytes: &'static [u8] = include_bytes!("../../assets/DejaVuSans.ttf");
