@@ -4,6 +4,7 @@
 
 mod encode;
 mod extract;
+mod figures;
 mod finetune;
 mod inspect;
 mod logging;
@@ -70,6 +71,9 @@ enum Command {
     /// Fine-tune a predictor on extracted slots (contrastive action loss and its baselines)
     #[command(allow_negative_numbers = true)]
     Finetune(finetune::FinetuneArgs),
+    /// The paper's Figure 2: one trajectory's frames, GT and predicted slot masks at each horizon
+    #[command(allow_negative_numbers = true)]
+    Figures(figures::FiguresArgs),
 }
 
 fn main() {
@@ -89,6 +93,7 @@ fn main() {
         Command::Report(a) => report::run(a),
         Command::Rollout(a) => rollout::run(a),
         Command::Finetune(a) => finetune::run(a),
+        Command::Figures(a) => figures::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
