@@ -525,6 +525,14 @@ fn bad_inputs_are_refused_with_a_message_naming_the_problem() {
         .to_string();
     let empty = dir.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();
+    // a data folder whose files have the right names but other bytes (another download, say)
+    let other = dir.path().join("other");
+    let manifest = read_json(&base().join("slots").join("manifest.json"));
+    for t in manifest["tasks"].as_array().unwrap() {
+        let p = other.join(t["source_file"].as_str().unwrap());
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        std::fs::write(p, b"not the extracted file").unwrap();
+    }
     let (s, dat, e) = (slots(), data(), encoder());
     let run = |args: &[&str]| -> (Option<i32>, String) {
         let mut a = vec!["figures", "--out", out.to_str().unwrap()];
@@ -549,6 +557,7 @@ fn bad_inputs_are_refused_with_a_message_naming_the_problem() {
     };
     let nodec_s = nodec.display().to_string();
     let empty_s = empty.display().to_string();
+    let other_s = other.display().to_string();
     let cases: Vec<(Vec<String>, Vec<&str>)> = vec![
         (
             common(&nodec_s, &l2, "0", &dat, &[]),
@@ -584,6 +593,13 @@ fn bad_inputs_are_refused_with_a_message_naming_the_problem() {
         (
             common(&e, &l2, "0", &empty_s, &[]),
             vec!["--data", "is missing", "the file the slots of task"],
+        ),
+        (
+            common(&e, &l2, "0", &other_s, &[]),
+            vec![
+                "differs from the file the slots were extracted from",
+                "--data",
+            ],
         ),
         (
             common(&e, &l2, "0", &dat, &["--cell-size", "4"]),
