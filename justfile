@@ -55,6 +55,7 @@ fixtures-tiny:
     {{python}} export/make_encoder_fixtures.py --size tiny --out fixtures/encoder/tiny
     {{python}} export/make_predictor_fixtures.py --size tiny --out fixtures/predictor/tiny
     {{python}} export/make_hungarian_fixtures.py --out fixtures/hungarian/cases.json
+    {{python}} export/make_ari_fixtures.py --out fixtures/ari/cases.json
     {{python}} export/make_optim_fixtures.py --out fixtures/train/tiny
     {{python}} export/make_report_fixtures.py --out fixtures/report/tiny
     {{python}} export/make_finetune_fixtures.py --size tiny --out fixtures/finetune/tiny

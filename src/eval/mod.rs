@@ -1,6 +1,8 @@
-//! Evaluation machinery over in-memory tensors: optimal slot matching and the autoregressive
-//! rollout engine of docs/protocol.md §3.
+//! Evaluation machinery over in-memory tensors: optimal slot matching, the autoregressive
+//! rollout engine of docs/protocol.md §3, and the FG-ARI of predicted slot masks against the
+//! synthetic scene's ground truth (`ari`).
 
+pub mod ari;
 pub mod hungarian;
 pub mod rollout;
 pub mod windows;
