@@ -60,3 +60,10 @@ pub fn metadata(kind: &str, config: &serde_json::Value) -> HashMap<String, Strin
         (KEY_CONFIG.to_string(), config.to_string()),
     ])
 }
+
+/// `format` attribute of the ground-truth side file `ljepa synth` writes beside each task file
+/// (docs/formats.md §8), its version (stored as an HDF5 `i64`, like the slot files'), and the
+/// suffix that replaces `.hdf5` in the task file's name to give the side file's.
+pub const TRUTH_FORMAT: &str = "ljepa-synth-truth";
+pub const TRUTH_FORMAT_VERSION: u32 = 1;
+pub const TRUTH_SUFFIX: &str = ".truth.h5";

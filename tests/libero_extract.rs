@@ -227,10 +227,10 @@ fn slots_equal_the_encoder_run_directly() {
     assert!(ok, "{err}");
     let src = std::fs::read_dir(data.join("libero_10"))
         .unwrap()
-        .next()
-        .unwrap()
-        .unwrap()
-        .path();
+        .map(|e| e.unwrap().path())
+        // the task file, not its ground-truth side file (.truth.h5)
+        .find(|p| p.extension().is_some_and(|x| x == "hdf5"))
+        .unwrap();
     let rel = src.strip_prefix(&data).unwrap().display().to_string();
     let task = TaskFile::open(&src).unwrap();
     let model = VideoSaur::load(&encoder(), &Device::Cpu).unwrap();
@@ -351,10 +351,10 @@ fn bad_files_are_reported_and_skipped() {
     std::fs::write(&bad1, b"truncated download").unwrap();
     let good = std::fs::read_dir(data.join("libero_10"))
         .unwrap()
-        .next()
-        .unwrap()
-        .unwrap()
-        .path();
+        .map(|e| e.unwrap().path())
+        // the task file, not its ground-truth side file (.truth.h5)
+        .find(|p| p.extension().is_some_and(|x| x == "hdf5"))
+        .unwrap();
     let bad2 = data.join("libero_90/KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5");
     std::fs::copy(&good, &bad2).unwrap();
     // edited in a child process, for the same reason as in `synth`

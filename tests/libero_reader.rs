@@ -262,10 +262,10 @@ fn broken(dir: &Path, name: &str, edit: impl FnOnce(&hdf5::File)) -> PathBuf {
     }
     let good = std::fs::read_dir(src.join("libero_10"))
         .unwrap()
-        .next()
-        .unwrap()
-        .unwrap()
-        .path();
+        .map(|e| e.unwrap().path())
+        // the task file, not its ground-truth side file (.truth.h5)
+        .find(|p| p.extension().is_some_and(|x| x == "hdf5"))
+        .unwrap();
     let d = dir.join(name);
     std::fs::create_dir_all(&d).unwrap();
     let p = d.join(good.file_name().unwrap());

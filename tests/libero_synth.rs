@@ -188,10 +188,10 @@ fn synth_is_reproducible_and_seed_dependent() {
         assert!(ok, "{err}");
         let f = std::fs::read_dir(out.join("libero_10"))
             .unwrap()
-            .next()
-            .unwrap()
-            .unwrap()
-            .path();
+            .map(|e| e.unwrap().path())
+            // the task file, not its ground-truth side file (.truth.h5)
+            .find(|p| p.extension().is_some_and(|x| x == "hdf5"))
+            .unwrap();
         std::fs::read(f).unwrap()
     };
     let a = run("a", "5");

@@ -1,5 +1,5 @@
-//! Inputs: LIBERO demo files (reader, synthetic writer), the extraction job and the reader of its
-//! output folder (`slots`), clips, preprocessing.
+//! Inputs: LIBERO demo files (reader, synthetic writer and its ground-truth side files, `truth`),
+//! the extraction job and the reader of its output folder (`slots`), clips, preprocessing.
 
 pub mod clip;
 pub mod extract;
@@ -9,3 +9,4 @@ pub mod lock;
 pub mod preprocess;
 pub mod slots;
 pub mod synth;
+pub mod truth;

@@ -3,7 +3,9 @@
 //! (docs/libero.md §2 and §7: every key, dtype and attribute, contiguous datasets, images upside
 //! down, `demo_10` listing before `demo_2`), so they serve as the embedded demo data and as the
 //! test data of the reader and the extractor. Because the objects only move when the gripper
-//! pushes them, the future frames really depend on the actions.
+//! pushes them, the future frames really depend on the actions. What each frame shows (the
+//! renderer's own pixel ownership, object and gripper states) goes to a ground-truth side file
+//! beside each task file (`truth.rs`), never into it.
 //!
 //! Over 600 lines on purpose: the scene, its renderer and the writer of the released schema change
 //! together (a new object state is a new rendered feature and a new `obs` key), and about half the
@@ -13,13 +15,14 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{ensure, Context, Result};
 use hdf5::types::{FixedAscii, TypeDescriptor};
-use ndarray::{Array1, Array2, Array4};
+use ndarray::{Array1, Array2, Array3, Array4};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{task_table, TaskInfo};
+use super::truth::{truth_path, write_truth_file, ObjectShape, TruthDemo, TruthObject};
 use crate::util::write_atomic;
 
 /// Half-extent of the table (m); the gripper and objects stay inside it.
@@ -48,6 +51,13 @@ const PALETTE: [[u8; 3]; 6] = [
 /// window to tell a vertical flip from a 180° rotation.
 pub const WINDOW_RGB: [u8; 3] = [150, 200, 240];
 pub const WALL_RGB: [u8; 3] = [190, 185, 175];
+/// The fingers and palm, unshaded, in both cameras.
+pub const GRIPPER_RGB: [u8; 3] = [60, 60, 70];
+/// Ground-truth mask ids (docs/formats.md §8): what is not an object or the gripper, …
+pub const BACKGROUND_ID: u8 = 0;
+/// … and the gripper. Objects are 1..=K in `Scene::objects` order; the gripper's id is fixed
+/// rather than K + 1 so that it means the same in every task, whatever its object count.
+pub const GRIPPER_ID: u8 = 255;
 
 #[derive(Debug, Clone)]
 pub struct Object {
@@ -203,8 +213,22 @@ impl Scene {
 
     /// The agent-view camera image, upright, [size, size, 3] u8.
     pub fn render_agentview(&self, size: usize) -> Vec<u8> {
+        self.render_agentview_labelled(size).0
+    }
+
+    /// The agent-view image and, for every pixel, the id of what the renderer drew there last
+    /// ([size, size] u8, upright like the image): [`BACKGROUND_ID`] for table, wall, window, floor
+    /// and shadows, `k + 1` for `objects[k]`, [`GRIPPER_ID`] for the fingers and palm. The ids
+    /// are assigned where the colours are, in the same painter's order, so occlusion (a later
+    /// object over an earlier one, the fingers over everything) is the image's own.
+    pub fn render_agentview_labelled(&self, size: usize) -> (Vec<u8>, Vec<u8>) {
+        assert!(
+            self.objects.len() < GRIPPER_ID as usize,
+            "object ids must stay below the gripper's id"
+        );
         let k = size as f64 / 128.0;
         let mut img = vec![0u8; size * size * 3];
+        let mut owners = vec![BACKGROUND_ID; size * size];
         let top = 20.0 * k; // rows above are wall
         let depth = 104.0 * k;
         // pseudo-perspective: the far edge (y = +TABLE) is narrower than the near edge
@@ -233,6 +257,7 @@ impl Scene {
             for u in 0..size {
                 let (uf, vf) = (u as f64 + 0.5, v as f64 + 0.5);
                 let mut c: [f64; 3];
+                let mut owner = BACKGROUND_ID;
                 if vf < top {
                     c = WALL_RGB.map(|x| x as f64);
                     if uf < 20.0 * k && vf > 2.0 * k && vf < 14.0 * k && uf > 3.0 * k {
@@ -257,7 +282,7 @@ impl Scene {
                             let f = 1.0 - 0.35 * (1.0 - self.gripper[2] / 0.3);
                             c = c.map(|x| x * f);
                         }
-                        for o in &self.objects {
+                        for (id, o) in (1..).zip(&self.objects) {
                             let dx = x - o.pos[0];
                             let dy = y - o.pos[1];
                             let inside = if o.square {
@@ -270,6 +295,7 @@ impl Scene {
                                 let shade =
                                     0.85 + 0.3 * ((-dx - dy) / (2.0 * o.radius)).clamp(-0.5, 0.5);
                                 c = o.color.map(|x| (x as f64 * shade).min(255.0));
+                                owner = id;
                             }
                         }
                     }
@@ -282,15 +308,17 @@ impl Scene {
                 let in_palm =
                     ru.abs() < gap + finger_w && rv > -finger_h - 0.015 * gs && rv < -finger_h;
                 if in_finger || in_palm {
-                    c = [60.0, 60.0, 70.0];
+                    c = GRIPPER_RGB.map(|x| x as f64);
+                    owner = GRIPPER_ID;
                 }
                 let px = (v * size + u) * 3;
                 for ch in 0..3 {
                     img[px + ch] = c[ch].round().clamp(0.0, 255.0) as u8;
                 }
+                owners[v * size + u] = owner;
             }
         }
-        img
+        (img, owners)
     }
 
     /// The wrist camera: a zoomed top view centred on the gripper, fingers at the bottom.
@@ -313,7 +341,7 @@ impl Scene {
                 }
                 let fu = (u as f64 / size as f64 - 0.5).abs();
                 if v as f64 > 0.8 * size as f64 && (fu - 0.1 - self.finger * 3.0).abs() < 0.04 {
-                    c = [60, 60, 70];
+                    c = GRIPPER_RGB;
                 }
                 img[(v * size + u) * 3..(v * size + u) * 3 + 3].copy_from_slice(&c);
             }
@@ -422,6 +450,47 @@ pub struct SynthDemo {
     pub ee_ori: Vec<[f64; 3]>,
     pub gripper: Vec<[f64; 2]>,
     pub joints: Vec<[f64; 7]>,
+    /// What each observation shows (masks, object and gripper states), for the side file;
+    /// row t describes the scene of `agentview[t]`.
+    pub truth: TruthDemo,
+}
+
+/// The ground truth of one demo, frame by frame, as [`observe`] records it.
+#[derive(Default)]
+struct TruthFrames {
+    masks: Vec<u8>,
+    object_pos: Vec<f64>,
+    gripper_pos: Vec<f64>,
+    gripper_yaw: Vec<f64>,
+    gripper_finger: Vec<f64>,
+}
+
+impl TruthFrames {
+    fn finish(self, index: usize, objects: &[Object], size: usize) -> TruthDemo {
+        let t = self.gripper_yaw.len();
+        let k = objects.len();
+        TruthDemo {
+            index,
+            mask: Array3::from_shape_vec((t, size, size), self.masks).expect("T masks"),
+            objects: (1..)
+                .zip(objects)
+                .map(|(id, o)| TruthObject {
+                    id,
+                    radius: o.radius,
+                    color: o.color,
+                    shape: if o.square {
+                        ObjectShape::Square
+                    } else {
+                        ObjectShape::Disc
+                    },
+                })
+                .collect(),
+            object_pos: Array3::from_shape_vec((t, k, 3), self.object_pos).expect("T×K positions"),
+            gripper_pos: Array2::from_shape_vec((t, 3), self.gripper_pos).expect("T positions"),
+            gripper_yaw: Array1::from_vec(self.gripper_yaw),
+            gripper_finger: Array1::from_vec(self.gripper_finger),
+        }
+    }
 }
 
 impl SynthDemo {
@@ -434,14 +503,28 @@ impl SynthDemo {
     }
 }
 
-/// Renders one observation (upright images are flipped into OpenGL row order, as stored).
-fn observe(d: &mut SynthDemo, s: &Scene, size: usize) {
-    let mut a = s.render_agentview(size);
+/// Renders one observation (upright images are flipped into OpenGL row order, as stored) and
+/// records its ground truth: the agent view's pixel owners, flipped with the image so that
+/// mask and stored image share their rows, and the states the image was drawn from.
+fn observe(d: &mut SynthDemo, truth: &mut TruthFrames, s: &Scene, size: usize) {
+    let (mut a, owners) = s.render_agentview_labelled(size);
     let mut e = s.render_eye_in_hand(size);
     super::libero::apply_flip(&mut a, (1, size, size), super::libero::Flip::Vertical);
     super::libero::apply_flip(&mut e, (1, size, size), super::libero::Flip::Vertical);
     d.agentview.extend(a);
     d.eye_in_hand.extend(e);
+    // the same vertical flip, on one byte per pixel
+    truth
+        .masks
+        .extend(owners.chunks(size).rev().flatten().copied());
+    for o in &s.objects {
+        truth
+            .object_pos
+            .extend([o.pos[0], o.pos[1], TABLE_Z + o.radius]);
+    }
+    truth.gripper_pos.extend(s.ee_pos());
+    truth.gripper_yaw.push(s.yaw);
+    truth.gripper_finger.push(s.finger);
     let p = s.ee_pos();
     let q = s.ee_quat_xyzw();
     d.ee_pos.push(p);
@@ -480,19 +563,23 @@ pub fn simulate_demo(
         ee_ori: vec![],
         gripper: vec![],
         joints: vec![],
+        truth: TruthDemo::default(),
     };
+    let mut truth = TruthFrames::default();
     for _ in 0..steps {
         d.states.push(scene.flat_state(state_dim));
         let a = policy.act(&scene, rng);
         if obs_before_action {
-            observe(&mut d, &scene, image_size);
+            observe(&mut d, &mut truth, &scene, image_size);
         }
         scene.step(&a);
         if !obs_before_action {
-            observe(&mut d, &scene, image_size);
+            observe(&mut d, &mut truth, &scene, image_size);
         }
         d.actions.push(a);
     }
+    // radius, colour and shape never change during a demo; positions are per frame
+    d.truth = truth.finish(index, &scene.objects, image_size);
     d
 }
 
@@ -522,6 +609,8 @@ pub struct SynthOptions {
     /// Write string attributes as fixed-length strings instead of vlen UTF-8.
     pub fixed_strings: bool,
     pub variant: SynthVariant,
+    /// Write each task file's ground-truth side file beside it (docs/formats.md §8).
+    pub truth: bool,
 }
 
 impl Default for SynthOptions {
@@ -535,6 +624,7 @@ impl Default for SynthOptions {
             image_size: None,
             fixed_strings: false,
             variant: SynthVariant::Released,
+            truth: true,
         }
     }
 }
@@ -607,6 +697,20 @@ pub fn write_dataset(out: &Path, opts: &SynthOptions) -> Result<Vec<PathBuf>> {
             .join(format!("{}_demo.hdf5", task.task_name));
         write_task_file(&path, task, &demos, size, opts)?;
         tracing::info!(file = %path.display(), demos = demos.len(), "wrote synthetic task file");
+        // The side file after the task file, each atomic on its own: a run killed between the
+        // two leaves the new task file beside no side file or an earlier run's, which records the
+        // old task file's hash (`TruthFile::check_task_file` says so), never a torn file.
+        let side = truth_path(&path)?;
+        if opts.truth {
+            let truths: Vec<&TruthDemo> = demos.iter().map(|d| &d.truth).collect();
+            write_truth_file(&side, &path, &truths)?;
+        } else if side.exists() {
+            // a side file left by an earlier run describes the task file just replaced
+            std::fs::remove_file(&side).with_context(|| {
+                format!("{}: cannot remove the stale side file", side.display())
+            })?;
+            tracing::info!(file = %side.display(), "removed the ground truth of an earlier run");
+        }
         files.push(path);
     }
     Ok(files)

@@ -1,4 +1,5 @@
-//! `ljepa synth`: small LIBERO-schema task files from the procedural pushing scene.
+//! `ljepa synth`: small LIBERO-schema task files from the procedural pushing scene, each with its
+//! ground-truth side file (docs/formats.md §8).
 
 use std::path::PathBuf;
 
@@ -9,7 +10,8 @@ use libero_jepa::data::synth::{write_dataset, SynthOptions, SynthVariant};
 
 #[derive(Args, Debug, Clone)]
 pub struct SynthArgs {
-    /// Output folder (files go to <suite>/<TASK>_demo.hdf5, as released)
+    /// Output folder (files go to <suite>/<TASK>_demo.hdf5, as released; the ground truth of each
+    /// to <suite>/<TASK>_demo.truth.h5 beside it)
     #[arg(long)]
     pub out: PathBuf,
     /// Number of task files
@@ -35,6 +37,10 @@ pub struct SynthArgs {
     /// released: the published schema; openvla: an OpenVLA no_noops re-render
     #[arg(long, value_parser = crate::choice::<SynthVariant>(), default_value = "released")]
     pub variant: SynthVariant,
+    /// Write only the task files: no ground-truth side file <TASK>_demo.truth.h5 beside each
+    /// (one left there by an earlier run is removed, as it would describe the old task file)
+    #[arg(long)]
+    pub no_truth: bool,
 }
 
 pub fn run(a: &SynthArgs) -> Result<()> {
@@ -47,6 +53,7 @@ pub fn run(a: &SynthArgs) -> Result<()> {
         image_size: a.image_size,
         fixed_strings: a.fixed_strings,
         variant: a.variant,
+        truth: !a.no_truth,
     };
     let files = write_dataset(&a.out, &opts)?;
     eprintln!("wrote {} task files under {}", files.len(), a.out.display());
