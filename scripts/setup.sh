@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs what libero-jepa needs on a fresh Debian machine of this project's kind, then builds it:
-# the HDF5 C library, a Python virtual environment at .venv (torch + the export/ packages + `just`),
+# the HDF5 C library, a Python virtual environment at .venv (torch + the export/ packages + `just`,
+# and LIBERO's loader robomimic 0.2.0 without its dependencies),
 # and the release build of the `ljepa` binary. Safe to run again: finished steps are skipped quickly.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,8 +19,12 @@ fi
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
 fi
-if ! .venv/bin/python -c "import torch, torchvision, safetensors, numpy, scipy, h5py, transformers" 2>/dev/null || [ ! -x .venv/bin/just ]; then
+if ! .venv/bin/python -c "import torch, torchvision, safetensors, numpy, scipy, h5py, transformers, sklearn, six, tqdm" 2>/dev/null || [ ! -x .venv/bin/just ]; then
   .venv/bin/pip install --quiet --disable-pip-version-check -r export/requirements.txt
+fi
+# LIBERO's data loader without its training-time dependencies (see the file)
+if ! .venv/bin/python -c "import robomimic.utils.dataset" 2>/dev/null; then
+  .venv/bin/pip install --quiet --disable-pip-version-check --no-deps -r export/requirements-nodeps.txt
 fi
 
 cargo build --release --quiet

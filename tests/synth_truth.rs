@@ -1,7 +1,8 @@
 //! The ground-truth side files of `ljepa synth` (docs/formats.md §8): masks that agree with the
 //! stored images pixel for pixel (same orientation, occlusion included), states aligned with
 //! `obs`, deterministic files bound to their task file, a reader whose errors name the file, the
-//! extractor blind to them.
+//! extractor blind to them, and LIBERO's own loader (robomimic 0.2.0) reading the task files
+//! beside them.
 
 mod common;
 
@@ -475,4 +476,48 @@ fn reader_errors_name_the_file() {
     let newer = edit("newer.truth.h5", "f.attrs['format_version'] = 2");
     let e = msg(&newer, 0);
     assert!(e.contains("format_version 2"), "{e}");
+}
+
+#[test]
+fn libero_loader_reads_the_task_files_beside_their_side_files() {
+    let py = common::root().join(".venv/bin/python");
+    if !py.exists() {
+        println!(
+            "SKIPPED: {} is absent, so LIBERO's loader (robomimic 0.2.0) cannot be run; \
+             scripts/setup.sh installs it",
+            py.display()
+        );
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    synth(
+        &data,
+        &[
+            "--tasks",
+            "3",
+            "--demos",
+            "3",
+            "--min-steps",
+            "6",
+            "--max-steps",
+            "16",
+            "--seed",
+            "0",
+        ],
+    );
+    assert_eq!(side_files(&data).len(), 3);
+    let o = std::process::Command::new(&py)
+        .arg(common::root().join("export/check_robomimic_loader.py"))
+        .arg(&data)
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "LIBERO's loader failed on synth's files:\n{out}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(out.contains("read 3 task files"), "{out}");
+    println!("{}", out.trim());
 }
