@@ -420,7 +420,10 @@ fn reader_errors_name_the_file() {
     let msg = |p: &Path, demo: usize| format!("{:#}", read_truth(p, demo).unwrap_err());
     let missing = dir.path().join("missing.truth.h5");
     let e = msg(&missing, 0);
-    assert!(e.contains(&missing.display().to_string()), "{e}");
+    assert!(
+        e.contains(&missing.display().to_string()) && e.contains("no such"),
+        "{e}"
+    );
     let e = msg(task, 0);
     assert!(
         e.contains(&task.display().to_string()) && e.contains("not a ground-truth side file"),

@@ -223,6 +223,10 @@ impl TruthFile {
     /// name the file.
     pub fn open(path: &Path) -> Result<Self> {
         let p = path.display().to_string();
+        ensure!(
+            path.is_file(),
+            "{p}: no such ground-truth side file (`ljepa synth` writes one beside each task file unless --no-truth)"
+        );
         let f = hdf5::File::open(path)
             .map_err(|e| anyhow!("{p}: cannot open as HDF5 ({e}); is the file truncated?"))?;
         let format = read_string_attr(&f, "format").map_err(|_| {
