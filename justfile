@@ -7,9 +7,16 @@ ljepa := "target/release/ljepa"
 build:
     cargo build --release
 
-# untrained full-size demo weights, made through our own export path (skipped when present)
+# full-size demo weights, made through our own export path: the seeded backbone plus the committed
+# trained encoder parts, and the untrained predictor (skipped when newer than what they are made from)
 demo-weights:
-    test -f weights/videosaur_demo.safetensors -a -f weights/predictor_demo.safetensors || {{python}} export/make_demo_weights.py --out weights
+    test weights/videosaur_demo.safetensors -nt weights/videosaur_demo_trained.safetensors -a weights/videosaur_demo.safetensors -nt export/make_demo_weights.py -a -f weights/predictor_demo.safetensors || {{python}} export/make_demo_weights.py --out weights
+
+# retrain the demo encoder's trainable parts on synthetic frames and their true masks (under an hour
+# on 2 cores; a killed run resumes), then remake the demo weights from them (docs/models.md §2.6)
+demo-encoder: build
+    {{python}} export/train_demo_encoder.py
+    {{python}} export/make_demo_weights.py --out weights
 
 # the main job on the embedded demo data: synthetic LIBERO files -> slots -> fine-tune the demo
 # predictor with v6b and v6e -> the GT-Zero gap table of the start and both runs (about 10-12 min on

@@ -212,7 +212,9 @@ def expected_keys(cfg: dict) -> set[str]:
     return keys
 
 
-def export(src, dst, args) -> dict:
+def export(src, dst, args, source_info: dict | None = None) -> dict:
+    """`source_info`: extra entries for the output's `ljepa.source` record (what a made checkpoint
+    was made from), beside the checkpoint's own name and SHA-256."""
     src = Path(src)
     sd = state_dict_of(load_torch_checkpoint(src), src)
     naming = detect_naming(sd)
@@ -237,7 +239,13 @@ def export(src, dst, args) -> dict:
     tensors = {k: sd[k] for k in sorted(expected)}
     tensors[RESAMPLED] = resample_pos_table(sd[BB + "embeddings.position_embeddings"].float(),
                                             args.image_size // b["patch_size"], b["pos_interp"])
-    save_ljepa(dst, KIND, cfg, tensors, source={"file": src.name, "sha256": sha256_file(src)})
+    source = {"file": src.name, "sha256": sha256_file(src)}
+    if source_info:
+        clash = set(source_info) & set(source)
+        if clash:
+            raise ExportError(f"source_info may not override {sorted(clash)}")
+        source.update(source_info)
+    save_ljepa(dst, KIND, cfg, tensors, source=source)
     return cfg
 
 

@@ -1,20 +1,29 @@
 #!/usr/bin/env python3
 """Demo weights for the README's main job, made through our own export path.
 
-They are *untrained*: full-size modules with seeded random values, saved as checkpoints in the
-public code's layouts, then exported by our exporters:
   weights/videosaur_demo.safetensors   VideoSAUR: DINOv2-S/14 at 196 px, 7 slots x 128, SlotMixer
                                        decoder (Lightning checkpoint -> export_videosaur.py)
   weights/predictor_demo.safetensors   C-JEPA predictor in the LIBERO-JEPA setting of docs/protocol.md §1.2:
                                        7 slots x 128, T_h 5, T_p 3, depth 6, 16 heads, MLP action
                                        encoder 7x4 -> 128, proprio 8, slot L2 norm, k = 3 random
-                                       masking (Lightning-style dict -> export_predictor.py) They exercise every code path at real sizes and speeds; they do
-not see objects. Deterministic for a given torch version and seed.
+                                       masking (Lightning-style dict -> export_predictor.py)
+
+Every parameter first gets a seeded random value (`randomize_`, in parameter order). The
+VideoSAUR's frozen DINOv2 backbone keeps that value: it is untrained, rebuilt from its seed, never
+stored. The parts VideoSAUR trains (initializer, feature MLP, slot attention with its GRU,
+transition block, SlotMixer decoder) are then replaced by the committed tensors of
+weights/videosaur_demo_trained.safetensors, which export/train_demo_encoder.py trained on the
+synthetic tabletop's frames *and its ground-truth masks* (docs/models.md §2.6) — supervision no
+real VideoSAUR checkpoint has. `--untrained` leaves them random (the demo weights before that
+training). The predictor is untrained. Deterministic for a given torch version and seed.
 
     python export/make_demo_weights.py --out weights
 """
 
+from __future__ import annotations
+
 import argparse
+import json
 import sys
 import tempfile
 from pathlib import Path
@@ -26,26 +35,91 @@ import export_predictor  # noqa: E402
 import export_videosaur  # noqa: E402
 from cjepa_ref import CJepaModel, PredictorConfig  # noqa: E402
 from cjepa_ref import randomize_ as randomize_predictor_  # noqa: E402
+from ljepa_format import ExportError, sha256_file  # noqa: E402
 from videosaur_ref import VideoSaurRef, full_config, randomize_  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+DEMO_SEED = 2026
+TRAINED_FILE = ROOT / "weights" / "videosaur_demo_trained.safetensors"
+# What the trained-parts file says it is (its safetensors metadata).
+TRAINED_KIND = "videosaur_demo_trained_parts"
+# The parts VideoSAUR trains (docs/videosaur.md §4.2); everything else is the frozen backbone.
+TRAINABLE_PREFIXES = ("initializer.", "encoder.module.output_transform.", "processor.", "decoder.")
+
+
+def demo_videosaur(seed: int = DEMO_SEED) -> VideoSaurRef:
+    """The full-size demo VideoSAUR with every parameter from `seed`: the backbone is the demo
+    backbone (the one the trained parts were trained on when `seed` is theirs)."""
+    model = VideoSaurRef(full_config())
+    randomize_(model, seed)
+    return model
+
+
+def is_trainable(name: str) -> bool:
+    return name.startswith(TRAINABLE_PREFIXES)
+
+
+def trainable_state(model: VideoSaurRef) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in model.state_dict().items() if is_trainable(k)}
+
+
+def load_trained_parts(model: VideoSaurRef, path: Path, seed: int) -> dict:
+    """Copies the trained tensors of `path` into `model` (every trainable tensor, nothing else,
+    shapes checked) and returns the file's training record."""
+    from safetensors import safe_open
+
+    if not path.is_file():
+        raise ExportError(f"{path}: the trained demo-encoder tensors are missing (they are committed; "
+                          "`just demo-encoder` retrains them), or pass --untrained")
+    with safe_open(str(path), "pt") as f:
+        meta = f.metadata() or {}
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    if meta.get("ljepa.kind") != TRAINED_KIND:
+        raise ExportError(f"{path}: not a trained-parts file (ljepa.kind {meta.get('ljepa.kind')!r}, "
+                          f"expected {TRAINED_KIND!r})")
+    record = json.loads(meta["ljepa.training"])
+    if record["backbone_seed"] != seed:
+        raise ExportError(f"{path}: trained on the features of the backbone of seed {record['backbone_seed']}, "
+                          f"not of seed {seed}")
+    want = trainable_state(model)
+    missing, unexpected = set(want) - set(tensors), set(tensors) - set(want)
+    if missing or unexpected:
+        raise ExportError(f"{path}: not the trainable VideoSAUR parts: missing {sorted(missing)[:5]}, "
+                          f"unexpected {sorted(unexpected)[:5]}")
+    for k, v in want.items():
+        if tuple(tensors[k].shape) != tuple(v.shape):
+            raise ExportError(f"{path}: {k} is {tuple(tensors[k].shape)}, expected {tuple(v.shape)}")
+    model.load_state_dict({k: t.to(torch.float32) for k, t in tensors.items()}, strict=False)
+    return record
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="weights")
-    ap.add_argument("--seed", type=int, default=2026)
+    ap.add_argument("--seed", type=int, default=DEMO_SEED)
+    ap.add_argument("--trained", type=Path, default=TRAINED_FILE,
+                    help="the trained VideoSAUR parts (default: the committed weights/videosaur_demo_trained.safetensors)")
+    ap.add_argument("--untrained", action="store_true", help="keep every VideoSAUR part at its seeded random value")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = full_config()
-    model = VideoSaurRef(cfg)
-    randomize_(model, a.seed)
+    model = demo_videosaur(a.seed)
+    if a.untrained:
+        note = f"untrained demo weights, seed {a.seed}"
+        source_info = {"demo": note}
+    else:
+        record = load_trained_parts(model, a.trained, a.seed)
+        note = (f"demo weights: DINOv2 backbone untrained from seed {a.seed}; the trainable parts trained by "
+                f"export/train_demo_encoder.py with the synthetic scene's ground-truth masks")
+        source_info = {"demo": note, "trained_parts": a.trained.name,
+                       "trained_parts_sha256": sha256_file(a.trained), "training": record}
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = Path(tmp) / "videosaur_demo.ckpt"
         torch.save({"state_dict": model.state_dict(), "epoch": 0, "global_step": 0,
-                    "hyper_parameters": {"note": f"untrained demo weights, seed {a.seed}"}}, ckpt)
+                    "hyper_parameters": {"note": note}}, ckpt)
         args = export_videosaur.build_parser().parse_args([str(ckpt), str(out / "videosaur_demo.safetensors")])
-        export_videosaur.export(ckpt, out / "videosaur_demo.safetensors", args)
-    print(f"wrote {out / 'videosaur_demo.safetensors'} (untrained, seed {a.seed})")
+        export_videosaur.export(ckpt, out / "videosaur_demo.safetensors", args, source_info=source_info)
+    print(f"wrote {out / 'videosaur_demo.safetensors'} ({note})")
 
     pcfg = PredictorConfig(num_slots=7, slot_dim=128, history=5, num_preds=3, depth=6, heads=16, mlp_dim=2048,
                            action_encoder="mlp", action_dim=7, action_block=4, action_mlp_hidden=128,
@@ -64,4 +138,8 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except ExportError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)

@@ -4,7 +4,9 @@
 
 mod common;
 
-use libero_jepa::eval::ari::{adjusted_rand_index, argmax_slots, fg_ari, fg_ari_frames};
+use libero_jepa::eval::ari::{
+    adjusted_rand_index, argmax_slots, fg_ari, fg_ari_frames, upsample_masks,
+};
 use ndarray::{Array3, Array4, ArrayView2};
 use serde_json::Value;
 
@@ -200,4 +202,35 @@ fn bad_inputs_are_refused_with_what_is_wrong() {
     s4[(1, 0, 0, 0)] = f32::INFINITY;
     let e = fg_ari_frames(t.view(), s4.view()).unwrap_err();
     assert!(format!("{e:#}").contains("frame 1"), "{e:#}");
+}
+
+#[test]
+fn masks_are_upsampled_as_torch_interpolates_them() {
+    // 2 slots on a 3 × 4 grid to 5 × 7; the expected values are PyTorch's
+    // F.interpolate(m[:, None], size=(5, 7), mode="bilinear", align_corners=False) in float32
+    let m = Array3::from_shape_fn((2, 3, 4), |(s, y, x)| {
+        ((s * 7 + y * 3 + x * 5) % 11) as f32 / 10.0
+    });
+    #[rustfmt::skip]
+    let want: [[f32; 35]; 2] = [
+        [0.0, 0.1785714, 0.4642857, 0.7500001, 0.9571427, 0.6142856, 0.4, 0.12, 0.2985714,
+         0.5842857, 0.65, 0.6685713, 0.5771428, 0.52, 0.3, 0.4785714, 0.7642857, 0.4999999,
+         0.2357144, 0.5214286, 0.7, 0.48, 0.4228571, 0.3314285, 0.35, 0.4157144, 0.7014287, 0.88,
+         0.6, 0.3857143, 0.0428571, 0.2500001, 0.5357143, 0.8214287, 1.0],
+        [0.7, 0.4857142, 0.1428571, 0.3500001, 0.5571427, 0.2142856, 0.0, 0.82, 0.6057142,
+         0.2628571, 0.4700001, 0.6771427, 0.3342856, 0.12, 1.0, 0.7857143, 0.4428571, 0.65,
+         0.8571427, 0.5142856, 0.3, 0.5199999, 0.5414285, 0.5757143, 0.4999999, 0.4242856,
+         0.4585714, 0.48, 0.2, 0.3785714, 0.6642858, 0.3999999, 0.1357144, 0.4214287, 0.6],
+    ];
+    let got = upsample_masks(m.view(), 5, 7).unwrap();
+    assert_eq!(got.dim(), (2, 5, 7));
+    for (s, row) in want.iter().enumerate() {
+        for (i, w) in row.iter().enumerate() {
+            let g = got[(s, i / 7, i % 7)];
+            assert!((g - w).abs() < 1e-6, "slot {s} pixel {i}: {g} vs torch {w}");
+        }
+    }
+    // the same size is the identity
+    assert_eq!(upsample_masks(m.view(), 3, 4).unwrap(), m);
+    assert!(upsample_masks(m.view(), 0, 4).is_err());
 }

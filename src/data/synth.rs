@@ -38,6 +38,11 @@ const FINGER_OPEN: f64 = 0.04;
 const CONTACT_Z: f64 = 0.04;
 /// World z of the table surface (LIBERO's tables sit around 0.9 m).
 const TABLE_Z: f64 = 0.9;
+/// Object footprint radii (m) and the gripper's size, scaled for the 196-px slot encoder: at the
+/// encoder's 14 × 14 patches one patch is 9.1 px of a 128-px frame, so an object must span a few
+/// patches for its mask to be resolvable at all (docs/models.md §2.6).
+const OBJECT_SCALE: f64 = 1.7;
+const GRIPPER_SCALE: f64 = 1.8;
 
 const PALETTE: [[u8; 3]; 6] = [
     [200, 40, 40],
@@ -85,17 +90,21 @@ impl Scene {
         let mut objects: Vec<Object> = vec![];
         let mut k = 0;
         while objects.len() < n {
-            let radius = rng.random_range(0.035..0.05);
+            let radius = OBJECT_SCALE * rng.random_range(0.035..0.05);
             let pos = [rng.random_range(-0.18..0.18), rng.random_range(-0.18..0.18)];
             let ok = objects
                 .iter()
                 .all(|o| dist(o.pos, pos) > o.radius + radius + 0.03);
             k += 1;
             if ok || k > 1000 {
+                // Colours are drawn, repeats allowed: with a fixed colour per object index a slot
+                // encoder can bind objects by colour alone and keep no position in its slots, and
+                // then no decoder can place their masks (docs/models.md §2.6).
+                let color = PALETTE[rng.random_range(0..PALETTE.len())];
                 objects.push(Object {
                     pos,
                     radius,
-                    color: PALETTE[objects.len() % PALETTE.len()],
+                    color,
                     square: objects.len() % 2 == 1,
                 });
             }
@@ -156,7 +165,7 @@ impl Scene {
 
     /// Footprint radius of the fingers: wider when open.
     pub fn gripper_radius(&self) -> f64 {
-        0.015 + 0.5 * self.finger
+        GRIPPER_SCALE * (0.015 + 0.5 * self.finger)
     }
 
     /// End-effector position in the world frame.
@@ -249,8 +258,9 @@ impl Scene {
             )
         };
         let (gu, gv, gs) = to_image(self.gripper[0], self.gripper[1], self.gripper[2]);
+        let gs = GRIPPER_SCALE * gs;
         let gap = (0.012 + self.finger) * gs;
-        let finger_w = 0.008 * gs;
+        let finger_w = 0.012 * gs;
         let finger_h = 0.03 * gs;
         let (ca, sa) = (self.yaw.cos(), self.yaw.sin());
         for v in 0..size {
@@ -306,7 +316,7 @@ impl Scene {
                 let in_finger =
                     (ru.abs() - gap).abs() < finger_w && rv > -finger_h && rv < 0.3 * finger_h;
                 let in_palm =
-                    ru.abs() < gap + finger_w && rv > -finger_h - 0.015 * gs && rv < -finger_h;
+                    ru.abs() < gap + finger_w && rv > -finger_h - 0.02 * gs && rv < -finger_h;
                 if in_finger || in_palm {
                     c = GRIPPER_RGB.map(|x| x as f64);
                     owner = GRIPPER_ID;

@@ -10,7 +10,7 @@
 //! export/make_ari_fixtures.py) to 1e-12.
 
 use anyhow::{bail, ensure, Result};
-use ndarray::{ArrayView2, ArrayView3, ArrayView4, Axis};
+use ndarray::{Array3, ArrayView2, ArrayView3, ArrayView4, Axis};
 
 /// The true label that FG-ARI leaves out (the ground-truth side files' background id,
 /// docs/formats.md §8).
@@ -98,6 +98,38 @@ where
         cols: sum_sq_runs(&p),
     }
     .ari()
+}
+
+/// Bilinear taps (align_corners=False, no antialias) from `g` source pixels to `out`
+/// (docs/videosaur.md §3.9): per output pixel (first tap, second tap, weight of the second).
+pub fn bilinear_taps(g: usize, out: usize) -> Vec<(usize, usize, f32)> {
+    (0..out)
+        .map(|i| {
+            let x = ((i as f64 + 0.5) * g as f64 / out as f64 - 0.5).max(0.0);
+            let i0 = (x.floor() as usize).min(g - 1);
+            let i1 = (i0 + 1).min(g - 1);
+            (i0, i1, (x - i0 as f64) as f32)
+        })
+        .collect()
+}
+
+/// Slot masks on the encoder's patch grid [N, gh, gw] resized to the image, [N, h, w]: bilinear,
+/// align_corners=False, no antialias, as the public code resizes masks for display and probing
+/// (docs/videosaur.md §3.9) and PyTorch's `F.interpolate(mode="bilinear")` does. FG-ARI of an
+/// encoder's masks against a side file's masks is taken on these (docs/protocol.md §3.5).
+pub fn upsample_masks(masks: ArrayView3<f32>, h: usize, w: usize) -> Result<Array3<f32>> {
+    let (n, gh, gw) = masks.dim();
+    ensure!(
+        gh > 0 && gw > 0 && h > 0 && w > 0,
+        "upsample_masks: empty grid {gh}×{gw} or target {h}×{w}"
+    );
+    let (ty, tx) = (bilinear_taps(gh, h), bilinear_taps(gw, w));
+    Ok(Array3::from_shape_fn((n, h, w), |(s, y, x)| {
+        let ((y0, y1, wy), (x0, x1, wx)) = (ty[y], tx[x]);
+        let top = masks[(s, y0, x0)] * (1.0 - wx) + masks[(s, y0, x1)] * wx;
+        let bottom = masks[(s, y1, x0)] * (1.0 - wx) + masks[(s, y1, x1)] * wx;
+        top * (1.0 - wy) + bottom * wy
+    }))
 }
 
 /// The predicted segmentation of per-slot masks [N, H, W]: per pixel the slot with the largest

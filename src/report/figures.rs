@@ -23,6 +23,7 @@ use crate::checkpoint::LjepaFile;
 use crate::data::libero::{read_string_attr, Flip, TaskFile};
 use crate::data::preprocess::preprocess_rgb_frame;
 use crate::data::slots::Manifest;
+use crate::eval::ari::bilinear_taps;
 use crate::eval::hungarian::{match_slots, permute_slots, SlotCost};
 use crate::eval::rollout::{required_action_rows, ActionCondition, RolloutOptions, ZeroMode};
 use crate::eval::windows::{
@@ -659,19 +660,6 @@ fn cells(opts: &FiguresOptions, cks: &[Checkpoint], r: &Rolled) -> Result<Vec<Ve
     grid.extend(ck_rows);
     grid.push(pers_row);
     Ok(grid)
-}
-
-/// Bilinear taps (align_corners=False, no antialias) from `g` source pixels to `out`
-/// (docs/videosaur.md §3.9): per output pixel (first tap, second tap, weight of the second).
-fn bilinear_taps(g: usize, out: usize) -> Vec<(usize, usize, f32)> {
-    (0..out)
-        .map(|i| {
-            let x = ((i as f64 + 0.5) * g as f64 / out as f64 - 0.5).max(0.0);
-            let i0 = (x.floor() as usize).min(g - 1);
-            let i1 = (i0 + 1).min(g - 1);
-            (i0, i1, (x - i0 as f64) as f32)
-        })
-        .collect()
 }
 
 /// Hard masks at `cell` × `cell`: each slot's g × g mask upsampled bilinearly, then the argmax

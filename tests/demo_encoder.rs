@@ -1,0 +1,202 @@
+//! The demo encoder segments the synthetic scene: FG-ARI (docs/protocol.md §3.5) of the SlotMixer
+//! decoder masks of weights/videosaur_demo.safetensors, through `ljepa encode --decoder`, against
+//! the ground-truth side files' masks of held-out demos (a synth seed that
+//! export/train_demo_encoder.py never used: it trains on seed 0 and validates on seed 1). The
+//! masks are upsampled from the 14 × 14 patches to the 128-px frames as docs/videosaur.md §3.9
+//! says (`eval::ari::upsample_masks`), the true masks turned upright as the frames are.
+//!
+//! The demo encoder learned from those masks (docs/models.md §2.6); a real VideoSAUR checkpoint
+//! never sees any.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use common::*;
+use libero_jepa::checkpoint::read_header;
+use libero_jepa::data::libero::{list_task_files, Flip, TaskFile};
+use libero_jepa::data::truth::{read_truth, truth_path};
+use libero_jepa::eval::ari::{fg_ari, upsample_masks};
+use libero_jepa::util::save_safetensors;
+use ndarray::{s, Array3, Array4};
+
+/// The README's number: this test's measurement, printed by it (`-- --nocapture`).
+const README_FG_ARI: f64 = 0.0;
+/// Room for float differences between machines (an arg-max tie flipping a few pixels) — the
+/// measurement itself is deterministic for given weights.
+const TOLERANCE: f64 = 0.02;
+/// Below this the encoder does not segment the scene in any useful sense, whatever the README says.
+const FLOOR: f64 = 0.7;
+
+/// Held-out synthetic demos: seed 1234, never a training or validation seed.
+const HELD_OUT: &[&str] = &[
+    "--tasks",
+    "3",
+    "--demos",
+    "2",
+    "--seed",
+    "1234",
+    "--min-steps",
+    "64",
+    "--max-steps",
+    "88",
+];
+/// Kept frames per demo: 0, 4, …, as `extract` keeps them (frameskip 4).
+const FRAMES: usize = 8;
+const FRAMESKIP: usize = 4;
+
+fn demo_encoder() -> PathBuf {
+    let p = root().join("weights/videosaur_demo.safetensors");
+    assert!(
+        p.exists(),
+        "{} is missing: run `just demo-weights` (export/make_demo_weights.py)",
+        p.display()
+    );
+    let (meta, _) = read_header(&p).unwrap();
+    let source = meta.get("ljepa.source").cloned().unwrap_or_default();
+    assert!(
+        source.contains("trained_parts"),
+        "{} holds the untrained demo encoder (made with --untrained or before the trained \
+         parts existed): remake it with `.venv/bin/python export/make_demo_weights.py --out weights`",
+        p.display()
+    );
+    p
+}
+
+struct Measured {
+    mean: f64,
+    frames: usize,
+}
+
+/// Encodes every held-out demo's first `frames` kept frames as one batch of clips and scores
+/// each frame's decoder masks against its true masks.
+fn measure(dir: &Path, synth_args: &[&str], frames: usize) -> Measured {
+    let encoder = demo_encoder();
+    let data = dir.join("libero");
+    let mut args = vec!["synth", "--out", data.to_str().unwrap()];
+    args.extend_from_slice(synth_args);
+    let (ok, _, err) = run_ljepa(&args);
+    assert!(ok, "synth failed: {err}");
+
+    // [B, T, H, W, 3] upright frames, and the upright true masks of the same frames
+    let kept: Vec<usize> = (0..frames).map(|i| i * FRAMESKIP).collect();
+    let (mut rgb, mut truths) = (vec![], vec![]);
+    let mut hw = (0, 0);
+    for f in list_task_files(&data).unwrap() {
+        let task = TaskFile::open(&f).unwrap();
+        for d in &task.demos {
+            assert!(d.len > *kept.last().unwrap(), "{}: demo too short", d.key);
+            let demo = task.read_demo(d, &kept, Flip::Vertical).unwrap();
+            hw = demo.hw;
+            rgb.extend(demo.rgb);
+            let truth = read_truth(&truth_path(&f).unwrap(), d.index).unwrap();
+            let upright = truth.mask_flipped(Flip::Vertical);
+            let picked: Vec<_> = kept.iter().map(|&t| upright.slice(s![t, .., ..])).collect();
+            truths.push(ndarray::stack(ndarray::Axis(0), &picked).unwrap());
+        }
+    }
+    let b = truths.len();
+    let clip = dir.join("clip.safetensors");
+    let t = Tensor::from_vec(rgb, (b, frames, hw.0, hw.1, 3), &Device::Cpu).unwrap();
+    save_safetensors(&clip, &[("rgb".into(), t)], None).unwrap();
+    let out = dir.join("encoded.safetensors");
+    let (ok, _, err) = run_ljepa(&[
+        "encode",
+        "--encoder",
+        encoder.to_str().unwrap(),
+        "--frames",
+        clip.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--seed",
+        "0",
+        "--decoder",
+    ]);
+    assert!(ok, "encode failed: {err}");
+    let masks = load(&out)["decoder_masks"].clone();
+    let (mb, mt, n, p) = masks.dims4().unwrap();
+    assert_eq!((mb, mt), (b, frames));
+    let g = (p as f64).sqrt() as usize;
+    assert_eq!(g * g, p, "decoder masks over {p} patches: not a square grid");
+    let masks = Array4::from_shape_vec(
+        (b, frames, n, p),
+        masks.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+    )
+    .unwrap();
+
+    let mut scores = vec![];
+    for (c, truth) in truths.iter().enumerate() {
+        for f in 0..frames {
+            let grid: Array3<f32> = masks
+                .slice(s![c, f, .., ..])
+                .to_owned()
+                .into_shape_with_order((n, g, g))
+                .unwrap();
+            let up = upsample_masks(grid.view(), hw.0, hw.1).unwrap();
+            let tm = truth.slice(s![f, .., ..]);
+            assert!(tm.iter().any(|v| *v != 0), "clip {c} frame {f}: no foreground");
+            scores.push(fg_ari(tm, up.view()).unwrap());
+        }
+    }
+    let mean = scores.iter().sum::<f64>() / scores.len() as f64;
+    let worst = scores.iter().cloned().fold(f64::INFINITY, f64::min);
+    eprintln!(
+        "demo encoder FG-ARI on {} held-out frames ({b} demos x {frames}): mean {mean:.4}, worst frame {worst:.3}",
+        scores.len()
+    );
+    Measured {
+        mean,
+        frames: scores.len(),
+    }
+}
+
+#[test]
+fn demo_encoder_segments_held_out_demos_as_the_readme_says() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = measure(dir.path(), HELD_OUT, FRAMES);
+    assert_eq!(m.frames, 6 * FRAMES);
+    // the README quotes the same number, to three decimals
+    let readme = std::fs::read_to_string(root().join("README.md")).unwrap();
+    let quoted = format!("FG-ARI {README_FG_ARI:.3}");
+    assert!(
+        readme.contains(&quoted),
+        "README.md does not quote this test's number as `{quoted}`"
+    );
+    assert!(
+        (m.mean - README_FG_ARI).abs() <= TOLERANCE,
+        "FG-ARI {:.4}, but the README says {README_FG_ARI:.3} (± {TOLERANCE})",
+        m.mean
+    );
+    assert!(
+        m.mean >= FLOOR,
+        "FG-ARI {:.4} is below the floor {FLOOR}",
+        m.mean
+    );
+}
+
+/// A larger held-out measurement for the README (5 task files × 4 demos × 16 kept frames;
+/// about 2 minutes on 2 cores): `cargo test --release --test demo_encoder -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn demo_encoder_on_more_held_out_demos() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = [
+        "--tasks",
+        "5",
+        "--demos",
+        "4",
+        "--seed",
+        "4321",
+        "--min-steps",
+        "64",
+        "--max-steps",
+        "88",
+    ];
+    let m = measure(dir.path(), &args, 16);
+    assert!(
+        m.mean >= FLOOR,
+        "FG-ARI {:.4} is below the floor {FLOOR}",
+        m.mean
+    );
+}
