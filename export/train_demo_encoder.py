@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frameskip", type=int, default=4)
     p.add_argument("--clip-len", type=int, default=3)
     p.add_argument("--batch", type=int, default=8, help="clips per step")
-    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--steps", type=int, default=4000)
     p.add_argument("--lr", type=float, default=4e-4)
     p.add_argument("--warmup", type=int, default=200)
     p.add_argument("--final-lr-frac", type=float, default=0.1, help="cosine decay to this fraction of --lr")
@@ -91,10 +91,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--w-rec", type=float, default=1.0, help="weight of the feature reconstruction")
     p.add_argument("--w-dec", type=float, default=2.0, help="weight of the decoder-mask cross-entropy + Dice")
     p.add_argument("--w-sa", type=float, default=1.0, help="weight of the slot-attention-mask cross-entropy + Dice")
-    p.add_argument("--w-purity", type=float, default=5.0,
+    p.add_argument("--w-purity", type=float, default=1.0,
                    help="weight of the purity of slot attention's weighted means (see purity_loss)")
     p.add_argument("--w-aux", type=float, default=1.0,
                    help="weight of the training-only head that reads each slot's target mask off the slot")
+    p.add_argument("--w-pos", type=float, default=0.0,
+                   help="weight of the training-only head that reads each matched object's centroid off its slot")
+    p.add_argument("--init-from", type=Path, default=None,
+                   help="start the trainable parts from another run's state.pt (exploration only)")
     p.add_argument("--bg-weight", type=float, default=0.5,
                    help="factor on the background's share of a patch in the mask targets")
     p.add_argument("--render-patches", type=int, default=64, help="patches per frame in the reconstruction")
@@ -367,6 +371,31 @@ def make_aux_head(cfg, seed: int) -> torch.nn.Linear:
         return torch.nn.Linear(cfg.slot_dim, cfg.n_patches)
 
 
+def make_pos_head(cfg, seed: int) -> torch.nn.Linear:
+    """A training-only linear read-out slot -> the (row, column) centroid of its matched object or
+    gripper, in [-1, 1] patch coordinates; discarded after training."""
+    with torch.random.fork_rng():
+        torch.manual_seed(seed + 2)
+        return torch.nn.Linear(cfg.slot_dim, 2)
+
+
+def centroid_loss(head, slots: torch.Tensor, slot_target: torch.Tensor, grid: int) -> torch.Tensor:
+    """MSE of the read-out centroid against the matched target's centroid, over the slots matched
+    to an object or the gripper (slot_target [M,N,P] from mask_losses; the background, matched
+    too, has no meaningful centre and is left out by its mass: see the caller)."""
+    coords = (torch.arange(grid * grid) // grid, torch.arange(grid * grid) % grid)
+    rc = torch.stack([c.float() for c in coords], -1) / (grid - 1) * 2 - 1  # [P,2]
+    mass = slot_target.sum(-1)  # [M,N]
+    cen = slot_target @ rc / mass.clamp_min(1e-12)[..., None]
+    pred = head(slots)
+    # object slots: matched, and not the one whose target covers most of the frame (background)
+    bg = mass.argmax(-1, keepdim=True)
+    use = (mass > 0) & ~torch.zeros_like(mass, dtype=torch.bool).scatter(1, bg, True)
+    if not use.any():
+        return slots.sum() * 0
+    return ((pred - cen) ** 2).sum(-1)[use].mean()
+
+
 def weighted_targets(frac: torch.Tensor, bg_weight: float) -> torch.Tensor:
     """Background share × bg_weight, renormalised per patch (docs/models.md §2.6)."""
     w = torch.ones(frac.shape[1])
@@ -505,7 +534,11 @@ def main(argv=None) -> None:
     for name, p in model.named_parameters():
         p.requires_grad_(is_trainable(name))
     aux_head = make_aux_head(cfg, a.seed)
-    params = [p for n, p in model.named_parameters() if is_trainable(n)] + list(aux_head.parameters())
+    pos_head = make_pos_head(cfg, a.seed)
+    if a.init_from is not None:
+        model.load_state_dict(torch.load(a.init_from, weights_only=False)["trainable"], strict=False)
+    params = ([p for n, p in model.named_parameters() if is_trainable(n)] + list(aux_head.parameters())
+              + list(pos_head.parameters()))
     opt = torch.optim.Adam(params, lr=a.lr)
     state_path, log_path = work / "run" / "state.pt", work / "run" / "log.jsonl"
     config = run_config(a)
@@ -517,20 +550,23 @@ def main(argv=None) -> None:
             sys.exit(f"error: {state_path} is a run with other settings {diff}; remove {work / 'run'} to start over")
         model.load_state_dict(st["trainable"], strict=False)
         aux_head.load_state_dict(st["aux_head"])
+        if "pos_head" in st:
+            pos_head.load_state_dict(st["pos_head"])
         opt.load_state_dict(st["optim"])
         step, log, train_secs = st["step"], st["log"], st["train_secs"]
         print(f"resumed at step {step} ({train_secs:.0f} s of training so far)", flush=True)
 
     def save():
         atomic_torch_save({"config": config, "step": step, "trainable": trainable_state(model),
-                           "aux_head": aux_head.state_dict(), "optim": opt.state_dict(), "log": log, "train_secs": train_secs}, state_path)
+                           "aux_head": aux_head.state_dict(),
+                           "pos_head": pos_head.state_dict(), "optim": opt.state_dict(), "log": log, "train_secs": train_secs}, state_path)
         atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in log))
 
     if step == 0 and not log:
         log.append({"step": 0, **evaluate(model, val, val_feats, a)})
         print(json.dumps(log[-1]), flush=True)
     acc = {"loss": 0.0, "rec": 0.0, "mask_dec": 0.0, "mask_sa": 0.0, "dice_dec": 0.0, "aux": 0.0, "purity": 0.0,
-           "n": 0}
+           "pos": 0.0, "n": 0}
     t_last = time.time()
     while step < a.steps:
         g = torch.Generator().manual_seed(a.seed * 1_000_003 + step)
@@ -553,7 +589,9 @@ def main(argv=None) -> None:
         mask_dec, mask_sa, dice_dec, slot_target = mask_losses(log_dec, log_sa, tgt, prs, a.w_sa)
         aux = F.binary_cross_entropy_with_logits(aux_head(slots.flatten(0, 1)), slot_target)
         purity = purity_loss(sa.flatten(0, 1), slot_target, cfg.slot_attention_eps)
-        loss = a.w_rec * rec + a.w_dec * mask_dec + a.w_sa * mask_sa + a.w_aux * aux + a.w_purity * purity
+        pos = centroid_loss(pos_head, slots.flatten(0, 1), slot_target, cfg.grid)
+        loss = (a.w_rec * rec + a.w_dec * mask_dec + a.w_sa * mask_sa + a.w_aux * aux + a.w_purity * purity
+                + a.w_pos * pos)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, a.clip_grad)
@@ -563,7 +601,7 @@ def main(argv=None) -> None:
         train_secs += now - t_last
         t_last = now
         for k, v in (("loss", loss), ("rec", rec), ("mask_dec", mask_dec), ("mask_sa", mask_sa),
-                     ("dice_dec", dice_dec), ("aux", aux), ("purity", purity)):
+                     ("dice_dec", dice_dec), ("aux", aux), ("purity", purity), ("pos", pos)):
             acc[k] += float(v.detach())
         acc["n"] += 1
         if step % a.eval_every == 0 or step == a.steps:

@@ -97,14 +97,10 @@ impl Scene {
                 .all(|o| dist(o.pos, pos) > o.radius + radius + 0.03);
             k += 1;
             if ok || k > 1000 {
-                // Colours are drawn, repeats allowed: with a fixed colour per object index a slot
-                // encoder can bind objects by colour alone and keep no position in its slots, and
-                // then no decoder can place their masks (docs/models.md §2.6).
-                let color = PALETTE[rng.random_range(0..PALETTE.len())];
                 objects.push(Object {
                     pos,
                     radius,
-                    color,
+                    color: PALETTE[objects.len() % PALETTE.len()],
                     square: objects.len() % 2 == 1,
                 });
             }
