@@ -1,5 +1,6 @@
 //! Inference ops without a backward: element-wise (GELU, bias + GELU, softmax, bias +
-//! residual), the bias-adding head split, and attention (packed, wide-head). Each runs its kernel
+//! residual), the bias-adding head split, and attention (packed, packed with a key-padding mask,
+//! wide-head). Each runs its kernel
 //! from `ljepa_kernels` on f32 CPU tensors and candle's own ops elsewhere.
 
 use candle_core::{
@@ -127,6 +128,113 @@ pub fn packed_attention_inference(qkv: &Tensor, heads: usize, scale: f64) -> Res
         })
     } else {
         packed_attention_reference(qkv, heads, scale)
+    }
+}
+
+/// Self-attention with a key-padding mask (`attention::packed_attention_masked`).
+struct PackedAttentionMasked {
+    heads: usize,
+    scale: f32,
+    /// [B, L], 0 = the key is ignored
+    key_keep: Vec<u8>,
+}
+
+impl CustomOp1 for PackedAttentionMasked {
+    fn name(&self) -> &'static str {
+        "packed-attention-masked"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, lay: &Layout) -> Result<(CpuStorage, Shape)> {
+        let src = cpu_values::<f32>(self.name(), s, lay)?;
+        let (b, l, d3) = lay.shape().dims3()?;
+        let d = d3 / 3;
+        if d3 % 3 != 0 || d % self.heads != 0 {
+            bail!("packed-attention-masked: width {d3} is not 3 × heads × head_dim");
+        }
+        check_key_keep(&self.key_keep, b, l)?;
+        let out = attention::packed_attention_masked(
+            src,
+            (b, l, d3),
+            self.heads,
+            self.scale,
+            &self.key_keep,
+        );
+        Ok((CpuStorage::F32(out), Shape::from((b, l, d))))
+    }
+}
+
+/// A key-padding mask of [b, l] values that keeps at least one key of every sample.
+fn check_key_keep(key_keep: &[u8], b: usize, l: usize) -> Result<()> {
+    if key_keep.len() != b * l {
+        bail!(
+            "attention: key mask of {} values, expected [{b},{l}]",
+            key_keep.len()
+        );
+    }
+    if key_keep
+        .chunks_exact(l.max(1))
+        .any(|k| k.iter().all(|&v| v == 0))
+    {
+        bail!("attention: a sample's key mask ignores every key");
+    }
+    Ok(())
+}
+
+/// [`packed_attention_reference`] with a key-padding mask, from candle's ops: the ignored keys'
+/// logits are −inf (torch's masked_fill), so their probability is exactly 0.
+pub fn packed_attention_masked_reference(
+    qkv: &Tensor,
+    heads: usize,
+    scale: f64,
+    key_keep: &[u8],
+) -> Result<Tensor> {
+    let (b, l, d3) = qkv.dims3()?;
+    check_key_keep(key_keep, b, l)?;
+    let (d, hd) = (d3 / 3, d3 / 3 / heads);
+    let qkv = qkv
+        .reshape((b, l, 3, heads, hd))?
+        .permute((2, 0, 3, 1, 4))?;
+    let q = (qkv.get(0)?.contiguous()? * scale)?;
+    let k = qkv.get(1)?.contiguous()?;
+    let v = qkv.get(2)?.contiguous()?;
+    let bias = key_padding_bias(key_keep, (b, l), q.dtype(), q.device())?;
+    let att = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?.broadcast_add(&bias)?)?;
+    att.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d))
+}
+
+/// The additive logit bias [B, 1, 1, L] of a key-padding mask: 0 for kept keys, −inf for ignored
+/// ones (differentiable paths add it before `softmax(x, D::Minus1)`).
+pub fn key_padding_bias(
+    key_keep: &[u8],
+    (b, l): (usize, usize),
+    dtype: DType,
+    device: &candle_core::Device,
+) -> Result<Tensor> {
+    let v: Vec<f32> = key_keep
+        .iter()
+        .map(|&k| if k != 0 { 0.0 } else { f32::NEG_INFINITY })
+        .collect();
+    Tensor::from_vec(v, (b, 1, 1, l), device)?.to_dtype(dtype)
+}
+
+/// Self-attention from a packed `qkv` [B,L,3D] to merged heads [B,L,D] with a key-padding mask
+/// `key_keep` [B, L] (flat; 0 = ignored key), logits scaled by `scale`. Inference only: F32 CPU
+/// runs the masked kernel (a sample's result independent of its batch and of the thread count),
+/// anything else [`packed_attention_masked_reference`].
+pub fn packed_attention_masked_inference(
+    qkv: &Tensor,
+    heads: usize,
+    scale: f64,
+    key_keep: &[u8],
+) -> Result<Tensor> {
+    if qkv.device().is_cpu() && qkv.dtype() == DType::F32 {
+        qkv.contiguous()?.apply_op1_no_bwd(&PackedAttentionMasked {
+            heads,
+            scale: scale as f32,
+            key_keep: key_keep.to_vec(),
+        })
+    } else {
+        packed_attention_masked_reference(qkv, heads, scale, key_keep)
     }
 }
 

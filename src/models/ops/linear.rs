@@ -78,6 +78,8 @@ pub enum After<'a> {
     Nothing,
     /// erf GELU
     Gelu,
+    /// ReLU
+    Relu,
     /// `residual + ·` (same shape as the output)
     Residual(&'a Tensor),
 }
@@ -145,6 +147,8 @@ pub fn packed_linear_inference(
             (After::Nothing, Some(b)) => y.broadcast_add(b),
             (After::Gelu, Some(b)) => bias_gelu_erf_inference(&y, b),
             (After::Gelu, None) => gelu_erf_inference(&y),
+            (After::Relu, Some(b)) => y.broadcast_add(b)?.relu(),
+            (After::Relu, None) => y.relu(),
             (After::Residual(r), Some(b)) => add_bias_residual_inference(r, &y, b),
             (After::Residual(r), None) => r + y,
         };
@@ -198,6 +202,7 @@ pub fn packed_linear_inference(
         },
         (None, _) if no_bias => Epilogue::None,
         (None, After::Gelu) => Epilogue::BiasGelu(bs),
+        (None, After::Relu) => Epilogue::BiasRelu(bs),
         (None, _) => Epilogue::Bias(bs),
     };
     let mut out = output_buffer(m * n);

@@ -3,7 +3,8 @@
 //! slices; this module takes tensors, checks shapes, reaches the storage and picks the path.
 //!
 //! * `inference.rs`: element-wise and attention ops without a backward (GELU, bias + GELU,
-//!   softmax, bias + residual, the head split, packed and wide-head attention);
+//!   softmax, bias + residual, the head split, packed (optionally key-masked) and wide-head
+//!   attention);
 //! * `linear.rs`: `x·Wᵀ` with its epilogues, the weight packs ([`WeightPack`]), and the fused
 //!   MLP and attention halves of a block;
 //! * `train.rs`: the training ops, each with its backward.
@@ -24,8 +25,9 @@ pub mod train;
 mod tests;
 
 pub use inference::{
-    add_bias_residual_inference, bias_gelu_erf_inference, gelu_erf_inference, layer_norm_inference,
-    packed_attention_inference, packed_attention_reference, softmax_last_dim_inference,
+    add_bias_residual_inference, bias_gelu_erf_inference, gelu_erf_inference, key_padding_bias,
+    layer_norm_inference, packed_attention_inference, packed_attention_masked_inference,
+    packed_attention_masked_reference, packed_attention_reference, softmax_last_dim_inference,
     split_heads_bias_inference, wide_head_attention_inference,
 };
 pub use linear::{

@@ -2,7 +2,7 @@
 
 use super::use_small_gemm;
 use super::*;
-use candle_core::Tensor;
+use candle_core::{DType, Tensor};
 use candle_nn::Module;
 
 #[test]
@@ -67,6 +67,111 @@ fn fused_attention_matches_candle_composition() {
         let d = max_abs(&a, &r);
         assert!(d < 2e-5, "b {b} l {l} heads {heads} hd {hd}: {d}");
     }
+}
+
+/// A key mask of [b, l] values: sample i ignores its last i + 1 keys (at least one key kept).
+fn key_mask(b: usize, l: usize) -> Vec<u8> {
+    (0..b * l)
+        .map(|i| ((i % l) + (i / l) + 1 < l) as u8)
+        .collect()
+}
+
+/// The masked kernel against candle's composition with −inf logits (the ALOE head's 18-wide
+/// heads among others); ignored keys take no part even when their values are huge.
+#[test]
+fn masked_attention_matches_candle_composition() {
+    let dev = candle_core::Device::Cpu;
+    for (b, l, heads, hd) in [(3, 40, 8, 18), (2, 5, 3, 5), (1, 9, 2, 16)] {
+        let mut v = crate::util::seeded_normal(6, &[b, l, 3 * heads * hd], &dev)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let keep = key_mask(b, l);
+        // the ignored keys' k and v rows: huge, so that any leak shows
+        let d3 = 3 * heads * hd;
+        for (i, &k) in keep.iter().enumerate() {
+            if k == 0 {
+                v[i * d3 + heads * hd..(i + 1) * d3]
+                    .iter_mut()
+                    .for_each(|x| *x = 1e4);
+            }
+        }
+        let qkv = Tensor::from_vec(v, (b, l, d3), &dev).unwrap();
+        let scale = 1.0 / (hd as f64).sqrt();
+        let a = packed_attention_masked_inference(&qkv, heads, scale, &keep).unwrap();
+        let r = packed_attention_masked_reference(&qkv, heads, scale, &keep).unwrap();
+        assert_eq!(a.dims(), [b, l, heads * hd]);
+        let d = max_abs(&a, &r);
+        assert!(d < 2e-5, "b {b} l {l} heads {heads} hd {hd}: {d}");
+        // all keys kept = the unmasked kernel
+        let all = vec![1u8; b * l];
+        let a = packed_attention_masked_inference(&qkv, heads, scale, &all).unwrap();
+        let u = packed_attention_inference(&qkv, heads, scale).unwrap();
+        assert!(max_abs(&a, &u) < 2e-5);
+    }
+    let qkv = Tensor::zeros((1, 3, 6), DType::F32, &dev).unwrap();
+    let e = packed_attention_masked_inference(&qkv, 1, 1.0, &[0, 0, 0]).unwrap_err();
+    assert!(e.to_string().contains("ignores every key"), "{e}");
+    let e = packed_attention_masked_inference(&qkv, 1, 1.0, &[1, 1]).unwrap_err();
+    assert!(e.to_string().contains("key mask of 2 values"), "{e}");
+}
+
+/// A sample's masked attention is the same alone, in a batch, and on any number of threads.
+#[test]
+fn masked_attention_does_not_depend_on_batch_or_threads() {
+    let dev = candle_core::Device::Cpu;
+    let (b, l, heads, hd) = (5, 30, 8, 18);
+    let qkv = crate::util::seeded_normal(7, &[b, l, 3 * heads * hd], &dev).unwrap();
+    let keep = key_mask(b, l);
+    let run = |threads: usize, x: &Tensor, k: &[u8]| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| packed_attention_masked_inference(x, heads, 0.3, k).unwrap())
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    let all = run(2, &qkv, &keep);
+    assert_eq!(all, run(1, &qkv, &keep));
+    assert_eq!(all, run(3, &qkv, &keep));
+    let n = l * heads * hd;
+    for i in 0..b {
+        let one = run(2, &qkv.narrow(0, i, 1).unwrap(), &keep[i * l..(i + 1) * l]);
+        assert_eq!(one, all[i * n..(i + 1) * n], "sample {i}");
+    }
+}
+
+/// The ReLU epilogue equals the bias add followed by candle's ReLU, bit for bit.
+#[test]
+fn relu_epilogue_is_bias_then_relu() {
+    let dev = candle_core::Device::Cpu;
+    let x = crate::util::seeded_normal(8, &[3, 11, 40], &dev).unwrap();
+    let w = crate::util::seeded_normal(9, &[24, 40], &dev).unwrap();
+    let b = crate::util::seeded_normal(10, &[24], &dev).unwrap();
+    let lin = candle_nn::Linear::new(w, Some(b.clone()));
+    let got = packed_linear_inference(&x, &lin, None, After::Relu).unwrap();
+    let plain = packed_linear_inference(
+        &x,
+        &candle_nn::Linear::new(lin.weight().clone(), None),
+        None,
+        After::Nothing,
+    )
+    .unwrap();
+    let want = plain.broadcast_add(&b).unwrap().relu().unwrap();
+    assert_eq!(max_abs(&got, &want), 0.0);
+    let min = got
+        .flatten_all()
+        .unwrap()
+        .min(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert_eq!(min, 0.0, "ReLU clips at 0");
 }
 
 #[test]

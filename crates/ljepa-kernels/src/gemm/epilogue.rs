@@ -10,6 +10,8 @@ pub enum Epilogue<'a> {
     Bias(&'a [f32]),
     /// `gelu_erf(y + bias)`
     BiasGelu(&'a [f32]),
+    /// `max(y + bias, 0)`: ReLU (the ALOE head), bit-equal to the bias add followed by a ReLU
+    BiasRelu(&'a [f32]),
     /// `residual + (y + bias)`, with `residual` [M, N] row-major
     BiasResidual {
         bias: &'a [f32],
@@ -37,6 +39,12 @@ pub(crate) fn finish_row(y: &mut [f32], epilogue: Epilogue, n: usize, r: usize, 
             #[cfg(not(target_arch = "x86_64"))]
             for (y, &b) in y.iter_mut().zip(&b[cols]) {
                 *y = crate::math::gelu_f32(*y + b);
+            }
+        }
+        Epilogue::BiasRelu(b) => {
+            for (y, &b) in y.iter_mut().zip(&b[cols]) {
+                let z = *y + b;
+                *y = if z > 0.0 { z } else { 0.0 };
             }
         }
         Epilogue::BiasResidual { bias, residual } => {

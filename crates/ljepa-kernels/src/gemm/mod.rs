@@ -143,7 +143,7 @@ pub fn gemm_wt(
     }
     match epilogue {
         Epilogue::None => {}
-        Epilogue::Bias(b) | Epilogue::BiasGelu(b) => assert_eq!(b.len(), n),
+        Epilogue::Bias(b) | Epilogue::BiasGelu(b) | Epilogue::BiasRelu(b) => assert_eq!(b.len(), n),
         Epilogue::BiasResidual { bias, residual } => {
             assert_eq!(bias.len(), n);
             assert!(residual.len() >= m * n);

@@ -61,6 +61,7 @@ fn matches_a_float64_reference_for_odd_shapes_and_every_epilogue() {
             Epilogue::None,
             Epilogue::Bias(&b),
             Epilogue::BiasGelu(&b),
+            Epilogue::BiasRelu(&b),
             Epilogue::BiasResidual {
                 bias: &b,
                 residual: &res,

@@ -1,14 +1,19 @@
-//! Attention forward and backward of one sample, all heads (f32 and f64).
+//! Attention forward and backward of one sample, all heads (f32 and f64), with an optional
+//! key-padding mask (`key_keep`, one value per key: 0 = the key is ignored, as torch's
+//! `key_padding_mask` = True).
 
 use super::{dot, Real};
 
 /// The softmax probabilities of head `h` of one sample, transposed: `pt[j·l + i]` = P(query i →
 /// key j), with `qt[c·l + i]` = q[i][c]·scale filled on the way. Query-innermost, as in the
 /// inference kernel (`attention::attention_head_generic`), so every loop vectorises over queries.
+/// A key with `key_keep[j] == 0` gets probability exactly 0 (its logits are never computed and
+/// take no part in the max or the sum), which is what torch's −inf logit gives: exp(−inf) = 0.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn head_probabilities<T: Real>(
     x: &[T],
+    key_keep: Option<&[u8]>,
     h: usize,
     l: usize,
     d: usize,
@@ -19,6 +24,7 @@ fn head_probabilities<T: Real>(
     m: &mut [T],
     s: &mut [T],
 ) {
+    let ignored = |j: usize| key_keep.is_some_and(|k| k[j] == 0);
     let (qo, ko) = (h * hd, d + h * hd);
     for i in 0..l {
         for c in 0..hd {
@@ -27,6 +33,9 @@ fn head_probabilities<T: Real>(
     }
     pt.fill(T::ZERO);
     for j in 0..l {
+        if ignored(j) {
+            continue;
+        }
         let kj = &x[j * 3 * d + ko..j * 3 * d + ko + hd];
         let row = &mut pt[j * l..(j + 1) * l];
         for (c, &k) in kj.iter().enumerate() {
@@ -36,13 +45,19 @@ fn head_probabilities<T: Real>(
         }
     }
     m.fill(T::NEG_INF);
-    for row in pt.chunks_exact(l) {
+    for (j, row) in pt.chunks_exact(l).enumerate() {
+        if ignored(j) {
+            continue;
+        }
         for (m, &x) in m.iter_mut().zip(row) {
             *m = if x > *m { x } else { *m };
         }
     }
     s.fill(T::ZERO);
-    for row in pt.chunks_exact_mut(l) {
+    for (j, row) in pt.chunks_exact_mut(l).enumerate() {
+        if ignored(j) {
+            continue; // the row stays 0
+        }
         for ((x, &m), s) in row.iter_mut().zip(m.iter()).zip(s.iter_mut()) {
             *x = (*x - m).exp_k();
             *s += *x;
@@ -69,9 +84,11 @@ fn head_keep<T: Real>(keep: &[u8], h: usize, l: usize, ds: T, mt: &mut [T]) {
 }
 
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 pub(super) fn attention_fwd_sample<T: Real>(
     x: &[T],
     keep: Option<&[u8]>,
+    key_keep: Option<&[u8]>,
     o: &mut [T],
     l: usize,
     heads: usize,
@@ -88,7 +105,9 @@ pub(super) fn attention_fwd_sample<T: Real>(
     let (mut m, mut s) = (vec![T::ZERO; l], vec![T::ZERO; l]);
     let mut mt = vec![T::ZERO; if keep.is_some() { l * l } else { 0 }];
     for h in 0..heads {
-        head_probabilities(x, h, l, d, hd, scale, &mut qt, &mut pt, &mut m, &mut s);
+        head_probabilities(
+            x, key_keep, h, l, d, hd, scale, &mut qt, &mut pt, &mut m, &mut s,
+        );
         if let Some(k) = keep {
             head_keep(k, h, l, ds, &mut mt);
             for (p, &f) in pt.iter_mut().zip(&mt) {
@@ -117,7 +136,8 @@ pub(super) fn attention_fwd_sample<T: Real>(
 /// Gradient of one sample's attention with respect to its packed qkv, from the output gradient
 /// `g` and the forward's output `out` (both [L, D]). Per head, with P the softmax, M the dropout
 /// factors and P̃ = P∘M: dV = P̃ᵀ dO, dP̃ = dO Vᵀ, dS = P∘(dP̃∘M − δ) with δᵢ = dOᵢ·Oᵢ,
-/// dq = scale·dS K, dk = dSᵀ (scale·q).
+/// dq = scale·dS K, dk = dSᵀ (scale·q). An ignored key has P = 0 in its column, so its dk, dv
+/// and its share of every dq come out exactly 0, as torch's.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 pub(super) fn attention_bwd_sample<T: Real>(
@@ -125,6 +145,7 @@ pub(super) fn attention_bwd_sample<T: Real>(
     out: &[T],
     g: &[T],
     keep: Option<&[u8]>,
+    key_keep: Option<&[u8]>,
     dx: &mut [T],
     l: usize,
     heads: usize,
@@ -145,7 +166,9 @@ pub(super) fn attention_bwd_sample<T: Real>(
     let mut mt = vec![T::ZERO; if keep.is_some() { l * l } else { 0 }];
     for h in 0..heads {
         let (qo, ko, vo) = (h * hd, d + h * hd, 2 * d + h * hd);
-        head_probabilities(x, h, l, d, hd, scale, &mut qt, &mut pt, &mut m, &mut s);
+        head_probabilities(
+            x, key_keep, h, l, d, hd, scale, &mut qt, &mut pt, &mut m, &mut s,
+        );
         if let Some(k) = keep {
             head_keep(k, h, l, ds, &mut mt);
         }

@@ -15,7 +15,8 @@
 //! * LayerNorm ([`layer_norm_forward`], [`layer_norm_backward`]): LayerNorm over the last axis with weight and bias (candle's fused LN has no
 //!   backward at all; `layer_norm_slow` is seven ops).
 //! * bias + activation + dropout ([`bias_act_forward`], [`bias_act_backward`]): `act(x + bias) · keep/(1−p)` for an `nn.Linear` whose matmul ran as one 2-D GEMM:
-//!   the bias add, the exact GELU (or identity) and the dropout that follows it in one sweep.
+//!   the bias add, the activation (identity, exact GELU or ReLU: [`Act`]) and the dropout that
+//!   follows it in one sweep.
 //!
 //! The kernels are generic over f32 (what runs) and f64 (the dtype of the parity tests against
 //! PyTorch, which hold these backwards to ~1e-11). Reductions over rows (the bias and LN
@@ -38,6 +39,15 @@ use norm_act::{bias_act_bwd_rows, bias_act_fwd_rows, ln_bwd_rows, ln_fwd_rows};
 
 /// Rows per chunk of the deterministic row reductions.
 pub const ROW_CHUNK: usize = 64;
+
+/// The activation of [`bias_act_forward`]: the identity (a plain `nn.Linear`), the exact (erf)
+/// GELU (the predictor's FFN) or ReLU (the ALOE head's FFN and answer MLPs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Act {
+    Identity,
+    Gelu,
+    Relu,
+}
 
 // ------------------------------------------------------------------------------------------------
 // The element type
@@ -72,6 +82,7 @@ pub trait Real:
     fn attention_fwd(
         x: &[Self],
         keep: Option<&[u8]>,
+        key_keep: Option<&[u8]>,
         o: &mut [Self],
         l: usize,
         heads: usize,
@@ -84,6 +95,7 @@ pub trait Real:
         out: &[Self],
         g: &[Self],
         keep: Option<&[u8]>,
+        key_keep: Option<&[u8]>,
         dx: &mut [Self],
         l: usize,
         heads: usize,
@@ -106,7 +118,7 @@ pub trait Real:
         bias: &[Self],
         keep: Option<&[u8]>,
         y: &mut [Self],
-        gelu: bool,
+        act: Act,
         ds: Self,
     );
     #[allow(clippy::too_many_arguments)]
@@ -117,7 +129,7 @@ pub trait Real:
         g: &[Self],
         dx: &mut [Self],
         db: &mut [Self],
-        gelu: bool,
+        act: Act,
         ds: Self,
     );
 }
@@ -147,28 +159,30 @@ macro_rules! impl_real {
             fn attention_fwd(
                 x: &[$t],
                 keep: Option<&[u8]>,
+                key_keep: Option<&[u8]>,
                 o: &mut [$t],
                 l: usize,
                 heads: usize,
                 scale: $t,
                 ds: $t,
             ) {
-                simd_dispatch!(k => attention_fwd_sample::<$t>(x: &[$t], keep: Option<&[u8]>, o: &mut [$t], l: usize, heads: usize, scale: $t, ds: $t));
-                k(x, keep, o, l, heads, scale, ds)
+                simd_dispatch!(k => attention_fwd_sample::<$t>(x: &[$t], keep: Option<&[u8]>, key_keep: Option<&[u8]>, o: &mut [$t], l: usize, heads: usize, scale: $t, ds: $t));
+                k(x, keep, key_keep, o, l, heads, scale, ds)
             }
             fn attention_bwd(
                 x: &[$t],
                 out: &[$t],
                 g: &[$t],
                 keep: Option<&[u8]>,
+                key_keep: Option<&[u8]>,
                 dx: &mut [$t],
                 l: usize,
                 heads: usize,
                 scale: $t,
                 ds: $t,
             ) {
-                simd_dispatch!(k => attention_bwd_sample::<$t>(x: &[$t], out: &[$t], g: &[$t], keep: Option<&[u8]>, dx: &mut [$t], l: usize, heads: usize, scale: $t, ds: $t));
-                k(x, out, g, keep, dx, l, heads, scale, ds)
+                simd_dispatch!(k => attention_bwd_sample::<$t>(x: &[$t], out: &[$t], g: &[$t], keep: Option<&[u8]>, key_keep: Option<&[u8]>, dx: &mut [$t], l: usize, heads: usize, scale: $t, ds: $t));
+                k(x, out, g, keep, key_keep, dx, l, heads, scale, ds)
             }
             fn ln_fwd(x: &[$t], w: &[$t], b: &[$t], y: &mut [$t], eps: $t) {
                 simd_dispatch!(k => ln_fwd_rows::<$t>(x: &[$t], w: &[$t], b: &[$t], y: &mut [$t], eps: $t));
@@ -191,11 +205,11 @@ macro_rules! impl_real {
                 bias: &[$t],
                 keep: Option<&[u8]>,
                 y: &mut [$t],
-                gelu: bool,
+                act: Act,
                 ds: $t,
             ) {
-                simd_dispatch!(k => bias_act_fwd_rows::<$t>(x: &[$t], bias: &[$t], keep: Option<&[u8]>, y: &mut [$t], gelu: bool, ds: $t));
-                k(x, bias, keep, y, gelu, ds)
+                simd_dispatch!(k => bias_act_fwd_rows::<$t>(x: &[$t], bias: &[$t], keep: Option<&[u8]>, y: &mut [$t], act: Act, ds: $t));
+                k(x, bias, keep, y, act, ds)
             }
             fn bias_act_bwd(
                 x: &[$t],
@@ -204,11 +218,11 @@ macro_rules! impl_real {
                 g: &[$t],
                 dx: &mut [$t],
                 db: &mut [$t],
-                gelu: bool,
+                act: Act,
                 ds: $t,
             ) {
-                simd_dispatch!(k => bias_act_bwd_rows::<$t>(x: &[$t], bias: &[$t], keep: Option<&[u8]>, g: &[$t], dx: &mut [$t], db: &mut [$t], gelu: bool, ds: $t));
-                k(x, bias, keep, g, dx, db, gelu, ds)
+                simd_dispatch!(k => bias_act_bwd_rows::<$t>(x: &[$t], bias: &[$t], keep: Option<&[u8]>, g: &[$t], dx: &mut [$t], db: &mut [$t], act: Act, ds: $t));
+                k(x, bias, keep, g, dx, db, act, ds)
             }
         }
     };
@@ -278,10 +292,13 @@ fn sum_in_order<T: Real>(partial: Vec<Vec<T>>, d: usize) -> Vec<T> {
 
 /// Attention forward over a packed `qkv` [B, L, 3D] (dims `(B, L, D)`): softmax(q·scale·kᵀ),
 /// dropout with the keep masks [B, H, L, L] scaled by `drop_scale`, ·v, heads merged to
-/// [B, L, D] (returned). One task per sample.
+/// [B, L, D] (returned). `key_keep` [B, L] is the key-padding mask (0 = the key is ignored by
+/// every query of its sample); each sample needs at least one key kept. One task per sample.
+#[allow(clippy::too_many_arguments)]
 pub fn attention_forward<T: Real>(
     x: &[T],
     keep: Option<&[u8]>,
+    key_keep: Option<&[u8]>,
     (b, l, d): (usize, usize, usize),
     heads: usize,
     scale: f64,
@@ -295,19 +312,22 @@ pub fn attention_forward<T: Real>(
         .enumerate()
         .for_each(|(bi, (o, x))| {
             let keep = keep.map(|k| &k[bi * hll..(bi + 1) * hll]);
-            T::attention_fwd(x, keep, o, l, heads, scale, ds)
+            let key_keep = key_keep.map(|k| &k[bi * l..(bi + 1) * l]);
+            T::attention_fwd(x, keep, key_keep, o, l, heads, scale, ds)
         });
     out
 }
 
 /// The gradient with respect to the packed qkv [B, L, 3D] of [`attention_forward`], from its
-/// input `x`, its output `out` and the output gradient `g` (both [B, L, D]).
+/// input `x`, its output `out` and the output gradient `g` (both [B, L, D]), with the same
+/// dropout and key-padding masks.
 #[allow(clippy::too_many_arguments)]
 pub fn attention_backward<T: Real>(
     x: &[T],
     out: &[T],
     g: &[T],
     keep: Option<&[u8]>,
+    key_keep: Option<&[u8]>,
     (b, l, d): (usize, usize, usize),
     heads: usize,
     scale: f64,
@@ -322,7 +342,8 @@ pub fn attention_backward<T: Real>(
         .enumerate()
         .for_each(|(bi, ((dx, x), (o, g)))| {
             let keep = keep.map(|k| &k[bi * hll..(bi + 1) * hll]);
-            T::attention_bwd(x, o, g, keep, dx, l, heads, scale, ds)
+            let key_keep = key_keep.map(|k| &k[bi * l..(bi + 1) * l]);
+            T::attention_bwd(x, o, g, keep, key_keep, dx, l, heads, scale, ds)
         });
     dx
 }
@@ -364,13 +385,13 @@ pub fn layer_norm_backward<T: Real>(
     (dx, sum_in_order(pw, d), sum_in_order(pb, d))
 }
 
-/// `act(x + bias)` over rows of `bias.len()` values (`gelu`: the exact GELU, else the
-/// identity), then dropout with one keep value per element scaled by `drop_scale`.
+/// `act(x + bias)` over rows of `bias.len()` values, then dropout with one keep value per
+/// element scaled by `drop_scale`.
 pub fn bias_act_forward<T: Real>(
     x: &[T],
     bias: &[T],
     keep: Option<&[u8]>,
-    gelu: bool,
+    act: Act,
     drop_scale: f64,
 ) -> Vec<T> {
     let m = bias.len();
@@ -382,7 +403,7 @@ pub fn bias_act_forward<T: Real>(
         .enumerate()
         .for_each(|(ci, (y, x))| {
             let keep = keep.map(|k| &k[ci * c..ci * c + x.len()]);
-            T::bias_act_fwd(x, bias, keep, y, gelu, ds)
+            T::bias_act_fwd(x, bias, keep, y, act, ds)
         });
     y
 }
@@ -394,7 +415,7 @@ pub fn bias_act_backward<T: Real>(
     bias: &[T],
     keep: Option<&[u8]>,
     g: &[T],
-    gelu: bool,
+    act: Act,
     drop_scale: f64,
 ) -> (Vec<T>, Vec<T>) {
     let m = bias.len();
@@ -409,7 +430,7 @@ pub fn bias_act_backward<T: Real>(
         .map(|(ci, ((dx, x), g))| {
             let keep = keep.map(|k| &k[ci * c..ci * c + x.len()]);
             let mut db = vec![T::ZERO; m];
-            T::bias_act_bwd(x, bias, keep, g, dx, &mut db, gelu, ds);
+            T::bias_act_bwd(x, bias, keep, g, dx, &mut db, act, ds);
             db
         })
         .collect();

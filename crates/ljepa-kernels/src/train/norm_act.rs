@@ -1,6 +1,6 @@
 //! LayerNorm rows and bias + activation + dropout rows, forward and backward (f32 and f64).
 
-use super::{dot, sum, Real};
+use super::{dot, sum, Act, Real};
 
 // LayerNorm
 
@@ -101,18 +101,27 @@ pub(super) fn bias_act_fwd_rows<T: Real>(
     bias: &[T],
     keep: Option<&[u8]>,
     y: &mut [T],
-    gelu: bool,
+    act: Act,
     ds: T,
 ) {
     let m = bias.len();
     for (r, (x, y)) in x.chunks_exact(m).zip(y.chunks_exact_mut(m)).enumerate() {
-        if gelu {
-            for ((y, &x), &b) in y.iter_mut().zip(x).zip(bias) {
-                *y = gelu_k(x + b);
+        match act {
+            Act::Gelu => {
+                for ((y, &x), &b) in y.iter_mut().zip(x).zip(bias) {
+                    *y = gelu_k(x + b);
+                }
             }
-        } else {
-            for ((y, &x), &b) in y.iter_mut().zip(x).zip(bias) {
-                *y = x + b;
+            Act::Relu => {
+                for ((y, &x), &b) in y.iter_mut().zip(x).zip(bias) {
+                    let z = x + b;
+                    *y = if z > T::ZERO { z } else { T::ZERO };
+                }
+            }
+            Act::Identity => {
+                for ((y, &x), &b) in y.iter_mut().zip(x).zip(bias) {
+                    *y = x + b;
+                }
             }
         }
         if let Some(k) = keep {
@@ -132,7 +141,7 @@ pub(super) fn bias_act_bwd_rows<T: Real>(
     g: &[T],
     dx: &mut [T],
     db: &mut [T],
-    gelu: bool,
+    act: Act,
     ds: T,
 ) {
     let m = bias.len();
@@ -148,10 +157,21 @@ pub(super) fn bias_act_bwd_rows<T: Real>(
                 *d *= if k != 0 { ds } else { T::ZERO };
             }
         }
-        if gelu {
-            for ((d, &x), &b) in dx.iter_mut().zip(x).zip(bias) {
-                *d *= gelu_grad_k(x + b);
+        match act {
+            Act::Gelu => {
+                for ((d, &x), &b) in dx.iter_mut().zip(x).zip(bias) {
+                    *d *= gelu_grad_k(x + b);
+                }
             }
+            // torch's threshold_backward: the gradient passes where the output is > 0
+            Act::Relu => {
+                for ((d, &x), &b) in dx.iter_mut().zip(x).zip(bias) {
+                    if x + b <= T::ZERO {
+                        *d = T::ZERO;
+                    }
+                }
+            }
+            Act::Identity => {}
         }
         for (db, &d) in db.iter_mut().zip(dx.iter()) {
             *db += d;

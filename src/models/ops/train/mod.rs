@@ -9,13 +9,14 @@
 //! becomes one candle custom op whose backward is one more fused kernel:
 //!
 //! * `attention`: packed qkv [B,L,3D] → merged heads [B,L,D], softmax and attention dropout
-//!   inside. The backward recomputes the probabilities (L = 72 at full size: cheaper than
+//!   inside (`attention_masked`: with a key-padding mask, for the ALOE head's padded text). The backward recomputes the probabilities (L = 72 at full size: cheaper than
 //!   keeping [B,H,L,L] alive) and uses δᵢ = dOᵢ·Oᵢ for the softmax's row term (FlashAttention's
 //!   identity, which holds with dropout because O is the output after it).
 //! * `layer_norm`: LayerNorm over the last axis with weight and bias (candle's fused LN has no
 //!   backward at all; `layer_norm_slow` is seven ops).
 //! * `bias_act`: `act(x + bias) · keep/(1−p)` for an `nn.Linear` whose matmul ran as one 2-D GEMM:
-//!   the bias add, the exact GELU (or identity) and the dropout that follows it in one sweep.
+//!   the bias add, the activation (identity, exact GELU or ReLU) and the dropout that follows it
+//!   in one sweep.
 //!
 //! The kernels are generic over f32 (what runs) and f64 (the dtype of the parity tests against
 //! PyTorch, which hold these backwards to ~1e-11). Reductions over rows (the bias and LN
@@ -33,6 +34,9 @@ use candle_core::{
     Tensor, WithDType,
 };
 use ljepa_kernels::train::{self, Real};
+
+/// The activation of [`bias_act_with`]: identity, exact GELU or ReLU.
+pub use ljepa_kernels::train::Act;
 
 use super::{contiguous, with_values};
 
@@ -54,6 +58,8 @@ struct Attention {
     keep: Option<Arc<Vec<u8>>>,
     /// 1/(1−p), applied to kept entries.
     drop_scale: f64,
+    /// Key-padding mask [B, L] (0 = the key is ignored), or None.
+    key_keep: Option<Arc<Vec<u8>>>,
 }
 
 impl Attention {
@@ -75,12 +81,25 @@ impl Attention {
                 );
             }
         }
+        if let Some(k) = &self.key_keep {
+            if k.len() != b * l {
+                bail!(
+                    "train-attention: key mask of {} values, expected [{b},{l}]",
+                    k.len()
+                );
+            }
+            if k.chunks_exact(l.max(1)).any(|s| s.iter().all(|&v| v == 0)) {
+                bail!("train-attention: a sample's key mask ignores every key");
+            }
+        }
         Ok((b, l, d))
     }
 
     fn fwd<T: Real>(&self, x: &[T], b: usize, l: usize, d: usize) -> Vec<T> {
         let keep = self.keep.as_deref().map(|k| k.as_slice());
-        train::attention_forward(x, keep, (b, l, d), self.heads, self.scale, self.drop_scale)
+        let key_keep = self.key_keep.as_deref().map(|k| k.as_slice());
+        let (s, ds) = (self.scale, self.drop_scale);
+        train::attention_forward(x, keep, key_keep, (b, l, d), self.heads, s, ds)
     }
 
     fn bwd_typed<T: Real + WithDType>(
@@ -91,6 +110,7 @@ impl Attention {
     ) -> Result<Tensor> {
         let (b, l, d) = self.dims(x.shape())?;
         let keep = self.keep.as_deref().map(|k| k.as_slice());
+        let key_keep = self.key_keep.as_deref().map(|k| k.as_slice());
         let op = "train-attention";
         let dx = with_values::<T, _>(op, x, |xs| {
             with_values::<T, _>(op, out, |os| {
@@ -101,6 +121,7 @@ impl Attention {
                         os,
                         gs,
                         keep,
+                        key_keep,
                         (b, l, d),
                         self.heads,
                         s,
@@ -152,11 +173,26 @@ pub fn attention(
     keep: Option<Vec<u8>>,
     drop_scale: f64,
 ) -> Result<Tensor> {
+    attention_masked(qkv, heads, scale, keep, drop_scale, None)
+}
+
+/// [`attention`] with a key-padding mask `key_keep` [B, L] (flat; 0 = the key is ignored by every
+/// query of its sample, torch's `key_padding_mask` = True): an ignored key gets probability
+/// exactly 0, and its k and v rows a zero gradient. Every sample must keep at least one key.
+pub fn attention_masked(
+    qkv: &Tensor,
+    heads: usize,
+    scale: f64,
+    keep: Option<Vec<u8>>,
+    drop_scale: f64,
+    key_keep: Option<Vec<u8>>,
+) -> Result<Tensor> {
     qkv.contiguous()?.apply_op1(Attention {
         heads,
         scale,
         keep: keep.map(Arc::new),
         drop_scale,
+        key_keep: key_keep.map(Arc::new),
     })
 }
 
@@ -269,7 +305,7 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Resul
 // Bias + activation + dropout
 
 struct BiasAct {
-    gelu: bool,
+    act: Act,
     /// Dropout keep masks, one per element of the input (1 = keep), or None.
     keep: Option<Arc<Vec<u8>>>,
     drop_scale: f64,
@@ -294,7 +330,7 @@ impl BiasAct {
 
     fn fwd<T: Real>(&self, x: &[T], bias: &[T]) -> Vec<T> {
         let keep = self.keep.as_deref().map(|k| k.as_slice());
-        train::bias_act_forward(x, bias, keep, self.gelu, self.drop_scale)
+        train::bias_act_forward(x, bias, keep, self.act, self.drop_scale)
     }
 
     fn bwd_typed<T: Real + WithDType>(
@@ -314,7 +350,7 @@ impl BiasAct {
                         bs,
                         keep,
                         gs,
-                        self.gelu,
+                        self.act,
                         self.drop_scale,
                     ))
                 })
@@ -378,10 +414,23 @@ pub fn bias_act(
     keep: Option<Vec<u8>>,
     drop_scale: f64,
 ) -> Result<Tensor> {
+    let act = if gelu { Act::Gelu } else { Act::Identity };
+    bias_act_with(x, bias, act, keep, drop_scale)
+}
+
+/// [`bias_act`] with any [`Act`] (ReLU included; its gradient passes where `x + bias` > 0, as
+/// torch's `threshold_backward` on the output).
+pub fn bias_act_with(
+    x: &Tensor,
+    bias: &Tensor,
+    act: Act,
+    keep: Option<Vec<u8>>,
+    drop_scale: f64,
+) -> Result<Tensor> {
     x.contiguous()?.apply_op2(
         &bias.contiguous()?,
         BiasAct {
-            gelu,
+            act,
             keep: keep.map(Arc::new),
             drop_scale,
         },

@@ -118,6 +118,161 @@ fn fused_attention_forward_and_backward_match_the_composition() {
     }
 }
 
+/// With a key-padding mask: the fused op against the composition with −inf logits, forward and
+/// backward (the ignored keys' rows of qkv get exactly zero gradient), with and without dropout.
+#[test]
+fn fused_masked_attention_matches_the_composition() {
+    for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 2e-5)] {
+        for (b, l, heads, hd, drop) in [(2, 30, 8, 18, true), (3, 9, 2, 5, false)] {
+            let qkv = randn(12, &[b, l, 3 * heads * hd], dtype);
+            let scale = 1.0 / (hd as f64).sqrt();
+            let keep = drop.then(|| keep_mask(13, b * heads * l * l));
+            // sample i ignores its last 2i + 1 keys
+            let kk: Vec<u8> = (0..b * l)
+                .map(|i| ((i % l) + 2 * (i / l) + 1 < l) as u8)
+                .collect();
+            let (k2, kk2) = (keep.clone(), kk.clone());
+            compare(
+                std::slice::from_ref(&qkv),
+                |t| {
+                    attention_masked(
+                        &t[0],
+                        heads,
+                        scale,
+                        k2.clone(),
+                        1.0 / 0.7,
+                        Some(kk2.clone()),
+                    )
+                    .unwrap()
+                },
+                |t| {
+                    masked_attention_reference(&t[0], heads, scale, keep.as_deref(), 1.0 / 0.7, &kk)
+                },
+                tol,
+                &format!("masked attention {dtype:?} b{b} l{l} h{heads}x{hd} dropout {drop}"),
+            );
+            let v = Var::from_tensor(&qkv).unwrap();
+            let y = attention_masked(
+                v.as_tensor(),
+                heads,
+                scale,
+                keep.clone(),
+                1.0 / 0.7,
+                Some(kk.clone()),
+            )
+            .unwrap();
+            let g = (&y * randn(14, y.dims(), dtype))
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let g = g.get(&v).unwrap().to_dtype(DType::F64).unwrap();
+            let d = heads * hd;
+            for (i, &k) in kk.iter().enumerate() {
+                let row = g.get(i / l).unwrap().get(i % l).unwrap();
+                let kv = row
+                    .narrow(0, d, 2 * d)
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .max(0)
+                    .unwrap();
+                let kv = kv.to_scalar::<f64>().unwrap();
+                if k == 0 {
+                    assert_eq!(kv, 0.0, "ignored key {i} got a gradient");
+                }
+            }
+        }
+    }
+    let x = Tensor::zeros((1, 2, 6), DType::F32, &Device::Cpu).unwrap();
+    let e = attention_masked(&x, 1, 1.0, None, 1.0, Some(vec![0, 0])).unwrap_err();
+    assert!(e.to_string().contains("ignores every key"), "{e}");
+}
+
+fn masked_attention_reference(
+    qkv: &Tensor,
+    heads: usize,
+    scale: f64,
+    keep: Option<&[u8]>,
+    ds: f64,
+    key_keep: &[u8],
+) -> Tensor {
+    let (b, l, d3) = qkv.dims3().unwrap();
+    let d = d3 / 3;
+    let hd = d / heads;
+    let split = |i: usize| {
+        qkv.narrow(2, i * d, d)
+            .unwrap()
+            .reshape((b, l, heads, hd))
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .contiguous()
+            .unwrap()
+    };
+    let q = (split(0) * scale).unwrap();
+    let bias =
+        crate::models::ops::key_padding_bias(key_keep, (b, l), qkv.dtype(), &Device::Cpu).unwrap();
+    let logits = q
+        .matmul(&split(1).t().unwrap())
+        .unwrap()
+        .broadcast_add(&bias)
+        .unwrap();
+    let mut att = candle_nn::ops::softmax(&logits, 3).unwrap();
+    if let Some(k) = keep {
+        let m = Tensor::from_vec(k.to_vec(), (b, heads, l, l), &Device::Cpu)
+            .unwrap()
+            .to_dtype(qkv.dtype())
+            .unwrap()
+            .affine(ds, 0.0)
+            .unwrap();
+        att = (att * m).unwrap();
+    }
+    att.matmul(&split(2))
+        .unwrap()
+        .transpose(1, 2)
+        .unwrap()
+        .reshape((b, l, d))
+        .unwrap()
+}
+
+#[test]
+fn fused_bias_relu_dropout_matches_the_composition() {
+    for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 1e-6)] {
+        for (shape, drop) in [(vec![2, 70, 96], true), (vec![130, 7], false)] {
+            let m = *shape.last().unwrap();
+            let n: usize = shape.iter().product();
+            let x = (randn(15, &shape, dtype) * 2.0).unwrap();
+            let bias = randn(16, &[m], dtype);
+            let keep = drop.then(|| keep_mask(17, n));
+            let k2 = keep.clone();
+            let shape2 = shape.clone();
+            compare(
+                &[x, bias],
+                |t| bias_act_with(&t[0], &t[1], Act::Relu, k2.clone(), 1.0 / 0.7).unwrap(),
+                |t| {
+                    let y = t[0].broadcast_add(&t[1]).unwrap().relu().unwrap();
+                    match &keep {
+                        Some(k) => {
+                            let m = Tensor::from_vec(k.clone(), shape2.as_slice(), &Device::Cpu)
+                                .unwrap()
+                                .to_dtype(dtype)
+                                .unwrap()
+                                .affine(1.0 / 0.7, 0.0)
+                                .unwrap();
+                            (y * m).unwrap()
+                        }
+                        None => y,
+                    }
+                },
+                tol,
+                &format!("bias relu {dtype:?} {shape:?} dropout {drop}"),
+            );
+        }
+    }
+}
+
 #[test]
 fn fused_layer_norm_matches_layer_norm_slow() {
     for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 1e-5)] {
