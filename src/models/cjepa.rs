@@ -16,17 +16,19 @@
 //! the whole model (with its file loading) are one model's parts that change together; the
 //! kernels they run are in `ops` and `ljepa_kernels`.
 
-use std::collections::VecDeque;
 use std::path::Path;
 
 use anyhow::Context;
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{Linear, Module, VarBuilder};
-use rand::{Rng, RngCore, SeedableRng};
+use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::layers::{linear, LayerNorm};
+/// The dropout sources live in `layers` (the ALOE head uses them too); re-exported here, where
+/// the fine-tuning code has always found them.
+pub use super::layers::{draw_keep_mask, DropoutSource, FixedDropout, SeededDropout};
+use super::layers::{dropout, linear, next_keep, LayerNorm};
 use super::ops::train;
 use super::ops::{
     matmul_wt, packed_linear_inference, residual_attention_inference, residual_mlp_inference,
@@ -278,95 +280,6 @@ pub fn sample_mask(cfg: &CjepaConfig, rng: &mut ChaCha8Rng) -> Vec<usize> {
     }
 }
 
-// ------------------------------------------------------------------------------------------------
-// Dropout keep masks
-
-/// Where the training forward gets its dropout keep masks from: 0/1 keep masks of `shape` (1 =
-/// keep). The forward scales them by 1/(1-p) in the activations' dtype, as torch's dropout does,
-/// and asks, per block, for the attention probabilities [B,H,L,L], the FFN hidden [B,L,mlp] and
-/// the FFN output [B,L,D].
-pub trait DropoutSource {
-    fn keep_mask(&mut self, shape: &[usize], p: f64, device: &Device) -> Result<Tensor>;
-
-    /// The same mask as flat values (row-major), for the fused training kernels.
-    fn keep_mask_values(&mut self, shape: &[usize], p: f64) -> Result<Vec<u8>> {
-        // masks given as floats (fixtures) are 0/1 too
-        self.keep_mask(shape, p, &Device::Cpu)?
-            .ne(0f64)?
-            .flatten_all()?
-            .to_vec1::<u8>()
-    }
-}
-
-/// Bernoulli keep masks from a seeded ChaCha8 stream (candle's own RNG cannot be seeded). The
-/// stream is public so a trainer can checkpoint and restore it (`get_word_pos`/`set_word_pos`).
-#[derive(Debug, Clone)]
-pub struct SeededDropout {
-    pub rng: ChaCha8Rng,
-}
-
-impl SeededDropout {
-    pub fn new(seed: u64) -> Self {
-        Self {
-            rng: ChaCha8Rng::seed_from_u64(seed),
-        }
-    }
-}
-
-impl DropoutSource for SeededDropout {
-    fn keep_mask(&mut self, shape: &[usize], p: f64, device: &Device) -> Result<Tensor> {
-        Tensor::from_vec(self.keep_mask_values(shape, p)?, shape, device)
-    }
-
-    fn keep_mask_values(&mut self, shape: &[usize], p: f64) -> Result<Vec<u8>> {
-        Ok(draw_keep_mask(&mut self.rng, shape.iter().product(), p))
-    }
-}
-
-/// Dropout keep values for `n` elements (1 = keep, with probability 1 − p) from one 64-bit draw
-/// of `rng`: element i is kept iff the high 32 bits of the i-th output of SplitMix64 seeded with
-/// that draw are ≥ p·2³². Counter-based, so the mask fills in parallel, vectorised, with the
-/// same values for any thread count (drawing every element from ChaCha, as f64s, was 9–11 % of a
-/// fine-tuning step).
-pub fn draw_keep_mask(rng: &mut ChaCha8Rng, n: usize, p: f64) -> Vec<u8> {
-    let seed = rng.next_u64();
-    let threshold = (p.clamp(0.0, 1.0) * 4_294_967_296.0).round() as u64;
-    ljepa_kernels::dropout::keep_mask(seed, n, threshold)
-}
-
-/// Given 0/1 keep masks, used in order (parity tests against PyTorch with the same masks).
-#[derive(Debug, Clone, Default)]
-pub struct FixedDropout {
-    pub masks: VecDeque<Tensor>,
-}
-
-impl DropoutSource for FixedDropout {
-    fn keep_mask(&mut self, shape: &[usize], _: f64, _: &Device) -> Result<Tensor> {
-        let m = self.masks.pop_front().ok_or_else(|| {
-            candle_core::Error::Msg("FixedDropout: ran out of dropout masks".into())
-        })?;
-        if m.dims() != shape {
-            candle_core::bail!(
-                "FixedDropout: next mask has shape {:?}, the forward needs {shape:?}",
-                m.dims()
-            );
-        }
-        Ok(m)
-    }
-}
-
-/// The next keep mask as flat values when dropout is on (the fused kernels take them so).
-fn next_keep(
-    shape: &[usize],
-    p: f64,
-    src: &mut Option<&mut dyn DropoutSource>,
-) -> Result<Option<Vec<u8>>> {
-    match src {
-        Some(s) if p > 0.0 => Ok(Some(s.keep_mask_values(shape, p)?)),
-        _ => Ok(None),
-    }
-}
-
 /// An `nn.Linear` for the differentiable forward. On CPU (f32/f64) the matmul runs as one 2-D
 /// GEMM over all rows and the bias, the activation (`gelu`) and the dropout (`keep`, scaled by
 /// 1/(1-p)) as one fused op with its own backward (ops/train.rs), instead of a broadcast add
@@ -401,21 +314,6 @@ pub(crate) fn linear_train(
             y * m
         }
         None => Ok(y),
-    }
-}
-
-/// `x * (keep / (1 - p))`, the scale formed in x's dtype (an f32 1/0.9 would put F64 gradients
-/// 4e-8 off PyTorch's).
-fn dropout(x: &Tensor, p: f64, src: &mut Option<&mut dyn DropoutSource>) -> Result<Tensor> {
-    match src {
-        Some(s) if p > 0.0 => {
-            let m = s
-                .keep_mask(x.dims(), p, x.device())?
-                .to_dtype(x.dtype())?
-                .affine(1.0 / (1.0 - p), 0.0)?;
-            x * m
-        }
-        _ => Ok(x.clone()),
     }
 }
 
@@ -1183,36 +1081,4 @@ pub fn expected_tensor_names(cfg: &CjepaConfig) -> Vec<String> {
         wb(&mut v, "proprio_encoder.patch_embed");
     }
     v
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn keep_masks_have_the_right_rate_and_ignore_the_thread_count() {
-        let n = 1_000_003;
-        let draw = |threads: usize, p: f64| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            pool.install(|| draw_keep_mask(&mut ChaCha8Rng::seed_from_u64(5), n, p))
-        };
-        for p in [0.1, 0.5] {
-            let m = draw(1, p);
-            assert_eq!(m, draw(4, p), "p {p}");
-            let kept = m.iter().map(|&k| k as f64).sum::<f64>() / n as f64;
-            // binomial standard deviation is < 5e-4 here
-            assert!((kept - (1.0 - p)).abs() < 3e-3, "p {p}: kept {kept}");
-        }
-        assert!(draw(2, 0.0).iter().all(|&k| k == 1));
-        assert!(draw(2, 1.0).iter().all(|&k| k == 0));
-        // successive masks from one stream differ
-        let mut r = ChaCha8Rng::seed_from_u64(5);
-        assert_ne!(
-            draw_keep_mask(&mut r, 4096, 0.5),
-            draw_keep_mask(&mut r, 4096, 0.5)
-        );
-    }
 }

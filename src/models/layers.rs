@@ -1,8 +1,13 @@
 //! Building blocks shared by the models, with PyTorch's parameter names (blocks that one model
-//! alone uses live in that model's file).
+//! alone uses live in that model's file), and the dropout keep-mask sources of their training
+//! forwards.
 
-use candle_core::{Result, Tensor};
+use std::collections::VecDeque;
+
+use candle_core::{Device, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
+use rand::{RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 use super::ops::layer_norm_inference;
 use super::ops::train;
@@ -54,5 +59,147 @@ impl LayerNorm {
     /// The parameters as the fused inference kernels take them: (weight, bias, eps).
     pub fn parts(&self) -> (&Tensor, &Tensor, f64) {
         (&self.weight, &self.bias, self.eps)
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// Dropout keep masks
+
+/// Where a training forward gets its dropout keep masks from: 0/1 keep masks of `shape` (1 =
+/// keep). The forward scales them by 1/(1-p) in the activations' dtype, as torch's dropout does.
+/// The C-JEPA predictor asks, per block, for the attention probabilities [B,H,L,L], the FFN
+/// hidden [B,L,mlp] and the FFN output [B,L,D]; the ALOE head for the attention probabilities,
+/// the attention output [B,L,D], the FFN hidden [B,L,ffn] and the FFN output [B,L,D]
+/// (`nn.TransformerEncoderLayer`'s order).
+pub trait DropoutSource {
+    fn keep_mask(&mut self, shape: &[usize], p: f64, device: &Device) -> Result<Tensor>;
+
+    /// The same mask as flat values (row-major), for the fused training kernels.
+    fn keep_mask_values(&mut self, shape: &[usize], p: f64) -> Result<Vec<u8>> {
+        // masks given as floats (fixtures) are 0/1 too
+        self.keep_mask(shape, p, &Device::Cpu)?
+            .ne(0f64)?
+            .flatten_all()?
+            .to_vec1::<u8>()
+    }
+}
+
+/// Bernoulli keep masks from a seeded ChaCha8 stream (candle's own RNG cannot be seeded). The
+/// stream is public so a trainer can checkpoint and restore it (`get_word_pos`/`set_word_pos`).
+#[derive(Debug, Clone)]
+pub struct SeededDropout {
+    pub rng: ChaCha8Rng,
+}
+
+impl SeededDropout {
+    pub fn new(seed: u64) -> Self {
+        Self {
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+}
+
+impl DropoutSource for SeededDropout {
+    fn keep_mask(&mut self, shape: &[usize], p: f64, device: &Device) -> Result<Tensor> {
+        Tensor::from_vec(self.keep_mask_values(shape, p)?, shape, device)
+    }
+
+    fn keep_mask_values(&mut self, shape: &[usize], p: f64) -> Result<Vec<u8>> {
+        Ok(draw_keep_mask(&mut self.rng, shape.iter().product(), p))
+    }
+}
+
+/// Dropout keep values for `n` elements (1 = keep, with probability 1 − p) from one 64-bit draw
+/// of `rng`: element i is kept iff the high 32 bits of the i-th output of SplitMix64 seeded with
+/// that draw are ≥ p·2³². Counter-based, so the mask fills in parallel, vectorised, with the
+/// same values for any thread count (drawing every element from ChaCha, as f64s, was 9–11 % of a
+/// fine-tuning step).
+pub fn draw_keep_mask(rng: &mut ChaCha8Rng, n: usize, p: f64) -> Vec<u8> {
+    let seed = rng.next_u64();
+    let threshold = (p.clamp(0.0, 1.0) * 4_294_967_296.0).round() as u64;
+    ljepa_kernels::dropout::keep_mask(seed, n, threshold)
+}
+
+/// Given 0/1 keep masks, used in order (parity tests against PyTorch with the same masks).
+#[derive(Debug, Clone, Default)]
+pub struct FixedDropout {
+    pub masks: VecDeque<Tensor>,
+}
+
+impl DropoutSource for FixedDropout {
+    fn keep_mask(&mut self, shape: &[usize], _: f64, _: &Device) -> Result<Tensor> {
+        let m = self.masks.pop_front().ok_or_else(|| {
+            candle_core::Error::Msg("FixedDropout: ran out of dropout masks".into())
+        })?;
+        if m.dims() != shape {
+            candle_core::bail!(
+                "FixedDropout: next mask has shape {:?}, the forward needs {shape:?}",
+                m.dims()
+            );
+        }
+        Ok(m)
+    }
+}
+
+/// The next keep mask as flat values when dropout is on (the fused kernels take them so).
+pub(crate) fn next_keep(
+    shape: &[usize],
+    p: f64,
+    src: &mut Option<&mut dyn DropoutSource>,
+) -> Result<Option<Vec<u8>>> {
+    match src {
+        Some(s) if p > 0.0 => Ok(Some(s.keep_mask_values(shape, p)?)),
+        _ => Ok(None),
+    }
+}
+
+/// `x * (keep / (1 - p))`, the scale formed in x's dtype (an f32 1/0.9 would put F64 gradients
+/// 4e-8 off PyTorch's).
+pub(crate) fn dropout(
+    x: &Tensor,
+    p: f64,
+    src: &mut Option<&mut dyn DropoutSource>,
+) -> Result<Tensor> {
+    match src {
+        Some(s) if p > 0.0 => {
+            let m = s
+                .keep_mask(x.dims(), p, x.device())?
+                .to_dtype(x.dtype())?
+                .affine(1.0 / (1.0 - p), 0.0)?;
+            x * m
+        }
+        _ => Ok(x.clone()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keep_masks_have_the_right_rate_and_ignore_the_thread_count() {
+        let n = 1_000_003;
+        let draw = |threads: usize, p: f64| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| draw_keep_mask(&mut ChaCha8Rng::seed_from_u64(5), n, p))
+        };
+        for p in [0.1, 0.5] {
+            let m = draw(1, p);
+            assert_eq!(m, draw(4, p), "p {p}");
+            let kept = m.iter().map(|&k| k as f64).sum::<f64>() / n as f64;
+            // binomial standard deviation is < 5e-4 here
+            assert!((kept - (1.0 - p)).abs() < 3e-3, "p {p}: kept {kept}");
+        }
+        assert!(draw(2, 0.0).iter().all(|&k| k == 1));
+        assert!(draw(2, 1.0).iter().all(|&k| k == 0));
+        // successive masks from one stream differ
+        let mut r = ChaCha8Rng::seed_from_u64(5);
+        assert_ne!(
+            draw_keep_mask(&mut r, 4096, 0.5),
+            draw_keep_mask(&mut r, 4096, 0.5)
+        );
     }
 }
