@@ -32,6 +32,8 @@ pub mod kind {
     /// An exported C-JEPA predictor; a fine-tuning checkpoint has this kind as well (it is
     /// readable wherever an export is).
     pub const CJEPA_PREDICTOR: &str = "cjepa_predictor";
+    /// SlotFormer's ALOE transformer head (export/export_aloe.py, or trained in Rust).
+    pub const ALOE_HEAD: &str = "aloe_head";
     /// `ljepa encode`'s output.
     pub const ENCODED_CLIP: &str = "encoded_clip";
     /// `ljepa predict`'s output.

@@ -1,10 +1,12 @@
 //! Model definitions, one file per model, parameter paths mirroring the PyTorch names.
 //!
 //! Layers, in import order: `ops` (the candle adaptors of the `ljepa_kernels` kernels), `layers`
-//! (building blocks shared by the models), then the models (`dinov2`, `videosaur`, `cjepa`).
+//! (building blocks shared by the models, and the dropout keep-mask sources), then the models
+//! (`dinov2`, `videosaur`, `cjepa`, and `aloe`: SlotFormer's ALOE question-answering head).
 //! Every module names its two paths alike: `forward` is the differentiable (training) path,
 //! `forward_inference` the fused inference path without a backward.
 
+pub mod aloe;
 pub mod cjepa;
 pub mod dinov2;
 pub mod layers;
