@@ -41,13 +41,25 @@ demo-clip: build demo-weights
 fixtures: demo-weights
     #!/usr/bin/env bash
     set -euo pipefail
-    stamp=$(cat export/*.py | sha256sum | cut -c1-16)
+    # the ALOE scripts make their own fixtures (fixtures-aloe), so they do not remake these
+    stamp=$(ls export/*.py | grep -v '/[a-z_]*aloe[a-z_]*\.py$' | xargs cat | sha256sum | cut -c1-16)
     if [ "$(cat fixtures/full/.stamp 2>/dev/null)" != "$stamp" ]; then
         rm -rf fixtures/full
         {{python}} export/make_encoder_fixtures.py --size full --out fixtures/full/encoder
         {{python}} export/make_predictor_fixtures.py --size full --out fixtures/full/predictor
         {{python}} export/make_finetune_fixtures.py --size full --out fixtures/full/finetune --predictor weights/predictor_demo.safetensors
         echo "$stamp" > fixtures/full/.stamp
+    fi
+
+# the paper-size ALOE head fixtures (gitignored, fixtures/full_aloe), remade when their scripts change
+fixtures-aloe:
+    #!/usr/bin/env bash
+    set -euo pipefail
+    stamp=$(cat export/ljepa_format.py export/aloe_ref.py export/export_aloe.py export/make_aloe_fixtures.py | sha256sum | cut -c1-16)
+    if [ "$(cat fixtures/full_aloe/.stamp 2>/dev/null)" != "$stamp" ]; then
+        rm -rf fixtures/full_aloe
+        {{python}} export/make_aloe_fixtures.py --size full --out fixtures/full_aloe
+        echo "$stamp" > fixtures/full_aloe/.stamp
     fi
 
 # the committed tiny fixtures (rerun after changing a reference module or exporter; commit the result)
@@ -58,9 +70,10 @@ fixtures-tiny:
     {{python}} export/make_optim_fixtures.py --out fixtures/train/tiny
     {{python}} export/make_report_fixtures.py --out fixtures/report/tiny
     {{python}} export/make_finetune_fixtures.py --size tiny --out fixtures/finetune/tiny
+    {{python}} export/make_aloe_fixtures.py --size tiny --out fixtures/aloe/tiny
 
 # the whole test suite
-test: build fixtures
+test: build fixtures fixtures-aloe
     cargo test --release --workspace
 
 # throughput benchmarks (criterion; needs the demo weights)
