@@ -243,7 +243,10 @@ def to_torch(src, dst, use_ema: bool = False, check=None) -> AloeConfig:
     cfg, sd = read_file(src, use_ema)
     model = AloeWrapper(cfg)
     prefixed = {PREFIX + k: v for k, v in sd.items()}
-    model.load_state_dict(prefixed, strict=True)  # the point: SlotFormer's module tree, strict
+    try:
+        model.load_state_dict(prefixed, strict=True)  # the point: SlotFormer's module tree, strict
+    except RuntimeError as e:
+        raise ExportError(f"{src}: its tensors do not load into SlotFormer's module: {e}") from e
     torch.save({"state_dict": model.state_dict()}, dst)
     if check:
         from safetensors.torch import load_file, save_file
