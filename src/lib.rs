@@ -4,7 +4,7 @@
 //! One module per concern: `checkpoint` (the exported file format), `formats`
 //! (every file kind, format version and metadata key), `models`, `data`,
 //! `eval`,
-//! `report`, `finetune`, `train`. The `ljepa` binary (src/bin/ljepa/) owns the command line.
+//! `report`, `finetune`, `train`, `task_match` (the ALOE head and the horizon sweep). The `ljepa` binary (src/bin/ljepa/) owns the command line.
 
 // Only the kernel crate (crates/ljepa-kernels) uses `unsafe`. `deny` rather than `forbid`
 // because ndarray's `s!` macro expands to an `#[allow(unsafe_code)]`, which `forbid` rejects;
@@ -20,5 +20,6 @@ pub mod formats;
 pub mod models;
 pub mod progress;
 pub mod report;
+pub mod task_match;
 pub mod train;
 pub mod util;

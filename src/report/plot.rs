@@ -40,7 +40,10 @@ pub fn line_plot_png(
     y_label: &str,
     series: &[Series],
 ) -> Result<()> {
-    let zero = RefLine { label: None, y: 0.0 };
+    let zero = RefLine {
+        label: None,
+        y: 0.0,
+    };
     line_plot_png_with_refs(path, title, x_label, y_label, series, &[zero])
 }
 
@@ -109,9 +112,9 @@ pub fn line_plot_png_with_refs(
                 ))
                 .map_err(|e| err(&e))?;
             if let Some(l) = &r.label {
-                drawn.label(l.clone()).legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], style)
-                });
+                drawn
+                    .label(l.clone())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
             }
         }
         for (i, s) in series.iter().enumerate() {

@@ -31,8 +31,7 @@ pub enum ScheduleKind {
 }
 
 impl crate::util::Choice for ScheduleKind {
-    const CHOICES: &'static [(&'static str, Self)] =
-        &[
+    const CHOICES: &'static [(&'static str, Self)] = &[
         ("constant", Self::Constant),
         ("cosine", Self::Cosine),
         ("warmup-cosine", Self::WarmupCosine),

@@ -2,6 +2,7 @@
 //! argument structs, one file per subcommand); each subcommand parses and validates its options,
 //! then calls the library.
 
+mod aloe;
 mod encode;
 mod extract;
 mod figures;
@@ -11,6 +12,7 @@ mod logging;
 mod predict;
 mod report;
 mod rollout;
+mod sweep;
 mod synth;
 
 use clap::{Parser, Subcommand};
@@ -74,6 +76,11 @@ enum Command {
     /// The paper's Figure 2: one trajectory's frames, GT and predicted slot masks at each horizon
     #[command(allow_negative_numbers = true)]
     Figures(figures::FiguresArgs),
+    /// The ALOE task-match head (the paper's Figure 3): `aloe train`
+    Aloe(aloe::AloeArgs),
+    /// Horizon sweep: task-match accuracy of a frozen ALOE head on partly predicted trajectories (Figure 3)
+    #[command(allow_negative_numbers = true)]
+    Sweep(sweep::SweepArgs),
 }
 
 fn main() {
@@ -94,6 +101,8 @@ fn main() {
         Command::Rollout(a) => rollout::run(a),
         Command::Finetune(a) => finetune::run(a),
         Command::Figures(a) => figures::run(a),
+        Command::Aloe(a) => aloe::run(a),
+        Command::Sweep(a) => sweep::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
