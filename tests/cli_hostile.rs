@@ -879,6 +879,218 @@ fn malformed_inputs_and_options_never_panic_and_leave_nothing_behind() {
         },
         proc_out.clone(),
     );
+    // ---- aloe train and sweep: heads made here through the library (a fresh head over the
+    // tiny slots' 3 × 16, and one over 5 × 8 slots that do not fit them)
+    let make_head = |name: &str, num_slots: usize, slot_dim: usize| -> PathBuf {
+        use libero_jepa::models::aloe::{Aloe, AloeConfig};
+        use libero_jepa::task_match::benchmark::{TaskMatchSpec, CHOICES};
+        let cfg = AloeConfig {
+            slot_dim,
+            num_slots,
+            frames: 4,
+            input_dim: 6,
+            heads: 2,
+            layers: 1,
+            ffn_dim: 8,
+            cls_mlp_dim: 8,
+            question_len: 2,
+            choice_len: 12,
+            answer_vocab: 0,
+            dropout: 0.0,
+            ln_eps: 1e-5,
+            slot_l2norm: true,
+            vocab: vec!["<pad>".into(), "a".into()],
+        };
+        let mut t: Vec<(String, Tensor)> = Aloe::init_tensors(&cfg, 0, &dev)
+            .unwrap()
+            .into_iter()
+            .collect();
+        t.sort_by(|a, b| a.0.cmp(&b.0));
+        let spec = TaskMatchSpec {
+            question: "a".into(),
+            choices: CHOICES,
+            instructions: vec![],
+        };
+        let path = inp.join(name);
+        libero_jepa::task_match::head::write_head(&path, &t, &cfg, &spec, &serde_json::json!({}))
+            .unwrap();
+        path
+    };
+    let head = make_head("head.safetensors", 3, 16);
+    let other_head = make_head("head_5x8.safetensors", 5, 8);
+    let aloe_train = |sl: &Path, extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = ["aloe", "train", "--slots"]
+            .iter()
+            .map(|x| x.to_string())
+            .collect();
+        v.extend([
+            s(sl),
+            "--out".into(),
+            s(o("aloe")),
+            "--no-progress".into(),
+            "--steps".into(),
+            "2".into(),
+        ]);
+        v.extend(extra.iter().map(|x| x.to_string()));
+        v
+    };
+    let sweep = |sl: &Path, h: &Path, p: &Path, extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = vec![
+            "sweep".into(),
+            "--slots".into(),
+            s(sl),
+            "--aloe".into(),
+            s(h),
+        ];
+        v.extend([
+            "--predictor".into(),
+            s(p),
+            "--out".into(),
+            s(o("sw")),
+            "--no-progress".into(),
+        ]);
+        v.extend(extra.iter().map(|x| x.to_string()));
+        v
+    };
+    for (what, sl) in &bad_slots {
+        add("aloe train", what, aloe_train(sl, &[]), s(sl));
+        add("sweep", what, sweep(sl, &head, &predictor, &[]), s(sl));
+    }
+    for (what, f) in &bad {
+        add(
+            "aloe train",
+            &format!("--init {what}"),
+            aloe_train(&slots, &["--init", &s(f)]),
+            s(f),
+        );
+        add(
+            "sweep",
+            &format!("head {what}"),
+            sweep(&slots, f, &predictor, &[]),
+            s(f),
+        );
+        add(
+            "sweep",
+            &format!("predictor {what}"),
+            sweep(&slots, &head, f, &[]),
+            s(f),
+        );
+    }
+    add(
+        "aloe train",
+        "--init of another kind",
+        aloe_train(&slots, &["--init", &s(&predictor)]),
+        "aloe_head".into(),
+    );
+    add(
+        "aloe train",
+        "--init with a shape option",
+        aloe_train(&slots, &["--init", &s(&head), "--layers", "2"]),
+        "--init".into(),
+    );
+    add(
+        "aloe train",
+        "--init over other slots",
+        aloe_train(&slots, &["--init", &s(&other_head)]),
+        s(&other_head),
+    );
+    add(
+        "aloe train",
+        "two tasks (fewer than four instructions)",
+        aloe_train(&slots, &[]),
+        "distinct instructions".into(),
+    );
+    for (what, extra, names) in [
+        ("--steps 0", vec!["--steps", "0"], "--steps"),
+        ("--batch 0", vec!["--batch", "0"], "--batch"),
+        ("--lr 0", vec!["--lr", "0"], "--lr"),
+        ("--lr NaN", vec!["--lr", "NaN"], "--lr"),
+        (
+            "--weight-decay -1",
+            vec!["--weight-decay", "-1"],
+            "--weight-decay",
+        ),
+        ("--clip 0", vec!["--clip", "0"], "--clip"),
+        ("--ema 1", vec!["--ema", "1"], "--ema"),
+        ("--warmup past the run", vec!["--warmup", "5"], "--warmup"),
+        ("--eval-every 0", vec!["--eval-every", "0"], "--eval-every"),
+        ("--eval-batch 0", vec!["--eval-batch", "0"], "--eval-batch"),
+        (
+            "--question without words",
+            vec!["--question", " ? "],
+            "--question",
+        ),
+        ("--frames 0", vec!["--frames", "0"], "--frames"),
+        ("--layers 0", vec!["--layers", "0"], "--layers"),
+        ("--dropout 1", vec!["--dropout", "1"], "--dropout"),
+        (
+            "--schedule bogus",
+            vec!["--schedule", "bogus"],
+            "--schedule",
+        ),
+        ("--seed -1", vec!["--seed", "-1"], "--seed"),
+        ("--device bogus", vec!["--device", "tpu"], "tpu"),
+    ] {
+        add("aloe train", what, aloe_train(&slots, &extra), names.into());
+    }
+    add(
+        "sweep",
+        "a head of another kind",
+        sweep(&slots, &predictor, &predictor, &[]),
+        "aloe_head".into(),
+    );
+    add(
+        "sweep",
+        "a head over other slots",
+        sweep(&slots, &other_head, &predictor, &[]),
+        s(&other_head),
+    );
+    add(
+        "sweep",
+        "a predictor of another layout",
+        sweep(&slots, &head, &other_layout, &[]),
+        s(&other_layout),
+    );
+    add(
+        "sweep",
+        "two tasks (fewer than four instructions)",
+        sweep(&slots, &head, &predictor, &[]),
+        "distinct instructions".into(),
+    );
+    for (what, extra, names) in [
+        ("--fractions 1", vec!["--fractions", "1"], "--fractions"),
+        ("--fractions 0", vec!["--fractions", "0"], "--fractions"),
+        (
+            "--fractions -0.5",
+            vec!["--fractions", "-0.5"],
+            "--fractions",
+        ),
+        ("--fractions NaN", vec!["--fractions", "NaN"], "--fractions"),
+        (
+            "--fractions twice",
+            vec!["--fractions", "0.5,0.5"],
+            "--fractions",
+        ),
+        ("--fractions x", vec!["--fractions", "x"], "--fractions"),
+        (
+            "--trajectories 0",
+            vec!["--trajectories", "0"],
+            "--trajectories",
+        ),
+        ("--bootstrap 0", vec!["--bootstrap", "0"], "--bootstrap"),
+        ("--batch 0", vec!["--batch", "0"], "--batch"),
+        ("--stride 0", vec!["--stride", "0"], "--stride"),
+        ("--stride 99", vec!["--stride", "99"], "--stride"),
+        ("--device bogus", vec!["--device", "tpu"], "tpu"),
+    ] {
+        add(
+            "sweep",
+            what,
+            sweep(&slots, &head, &predictor, &extra),
+            names.into(),
+        );
+    }
+
     add("(none)", "no subcommand", vec![], "Usage".into());
     add(
         "(none)",

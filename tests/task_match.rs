@@ -252,3 +252,38 @@ fn sweep_refuses_inputs_that_do_not_fit() {
     assert!(!ok);
     assert!(err.contains("aloe_head"), "{err}");
 }
+
+/// A head whose configuration says another frame count than its positional table holds (the
+/// table has 1 + F·N + Q + C rows): refused, naming the file and the tensor.
+#[test]
+fn sweep_refuses_a_head_whose_frame_count_does_not_fit_its_tensors() {
+    let dir = tempfile::tempdir().unwrap();
+    let bytes = std::fs::read(head()).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let mut meta = meta.metadata().clone().unwrap();
+    let mut cfg: serde_json::Value = serde_json::from_str(&meta["ljepa.config"]).unwrap();
+    cfg["frames"] = serde_json::json!(5);
+    meta.insert("ljepa.config".into(), cfg.to_string());
+    let tensors = candle_core::safetensors::load(head(), &candle_core::Device::Cpu).unwrap();
+    let bad = dir.path().join("frames5.safetensors");
+    let views: Vec<(&str, &candle_core::Tensor)> =
+        tensors.iter().map(|(k, v)| (k.as_str(), v)).collect();
+    std::fs::write(&bad, safetensors::serialize(views, Some(meta)).unwrap()).unwrap();
+    let p = predictor();
+    let out = dir.path().join("o");
+    let (ok, _, err) = run_ljepa(&[
+        "sweep",
+        "--slots",
+        slots_dir().to_str().unwrap(),
+        "--aloe",
+        bad.to_str().unwrap(),
+        "--predictor",
+        &p,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!ok);
+    assert!(err.contains(bad.to_str().unwrap()), "{err}");
+    assert!(err.contains("pos_embedding"), "{err}");
+    assert!(!out.exists());
+}

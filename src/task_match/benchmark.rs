@@ -169,10 +169,18 @@ pub fn trajectories(m: &Manifest, split: Split) -> Result<Vec<Trajectory>> {
     Ok(out)
 }
 
-/// The distinct instructions of the tasks in `m`, sorted.
-pub fn instruction_pool(m: &Manifest) -> Vec<String> {
+/// The distinct instructions of the tasks in `m`, sorted; at least [`CHOICES`] of them, or an
+/// error naming the manifest (every question needs three distractors that differ from it).
+pub fn instruction_pool(m: &Manifest) -> Result<Vec<String>> {
     let set: BTreeSet<String> = m.tasks.iter().map(|t| t.language.clone()).collect();
-    set.into_iter().filter(|s| !s.trim().is_empty()).collect()
+    let pool: Vec<String> = set.into_iter().filter(|s| !s.trim().is_empty()).collect();
+    ensure!(
+        pool.len() >= CHOICES,
+        "{}: the task-match benchmark needs at least {CHOICES} distinct instructions, the tasks here have {}",
+        m.path.display(),
+        pool.len()
+    );
+    Ok(pool)
 }
 
 /// The four choices of one trajectory and the position of the answer.

@@ -130,7 +130,7 @@ pub fn run(o: &SweepOptions, device: &Device) -> Result<SweepOutput> {
             o.aloe.display()
         );
     }
-    let pool = instruction_pool(&m);
+    let pool = instruction_pool(&m)?;
     let trajs = choose(&m, o.trajectories, o.seed)?;
     let choices = fixed_choices(&trajs, &pool, o.seed.wrapping_add(1))?;
     // every question fits the head before anything runs

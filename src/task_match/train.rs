@@ -313,15 +313,7 @@ fn head_config(
         (Some(f), _) => {
             let cfg: AloeConfig = f.parse_config()?;
             let p = f.path.display();
-            ensure!(
-                cfg.num_slots == m.num_slots && cfg.slot_dim == m.slot_dim,
-                "{p}: the head reads {} slots of {} values, {} holds {} of {}",
-                cfg.num_slots,
-                cfg.slot_dim,
-                m.path.display(),
-                m.num_slots,
-                m.slot_dim
-            );
+            check_fits(f, m)?;
             let vocab =
                 Vocab::from_words(cfg.vocab.clone()).with_context(|| format!("{p}: vocabulary"))?;
             vocab
@@ -359,6 +351,22 @@ fn head_config(
     Ok(cfg)
 }
 
+/// An exported head reads the slots of `m` (N slots of D values).
+fn check_fits(f: &LjepaFile, m: &Manifest) -> Result<()> {
+    let cfg: AloeConfig = f.parse_config()?;
+    ensure!(
+        cfg.num_slots == m.num_slots && cfg.slot_dim == m.slot_dim,
+        "{}: the head reads {} slots of {} values, {} holds {} of {}",
+        f.path.display(),
+        cfg.num_slots,
+        cfg.slot_dim,
+        m.path.display(),
+        m.num_slots,
+        m.slot_dim
+    );
+    Ok(())
+}
+
 /// Runs (or resumes) a head's training; returns the evaluations by step.
 pub fn run(
     inp: &AloeTrainInputs,
@@ -368,7 +376,6 @@ pub fn run(
     check_settings(c)?;
     ensure!(inp.eval_batch >= 1, "--eval-batch must be at least 1");
     let m = Manifest::open(&inp.slots)?;
-    let pool = instruction_pool(&m);
     let init = inp
         .init
         .as_ref()
@@ -378,6 +385,12 @@ pub fn run(
         init.is_none() || c.head.is_none(),
         "--init takes the head's shape from the file; leave out the shape options"
     );
+    if let Some(f) = &init {
+        // the file as a head (the loader's own checks), over these slots
+        Aloe::from_file(f, device)?;
+        check_fits(f, &m)?;
+    }
+    let pool = instruction_pool(&m)?;
     let cfg = head_config(init.as_ref(), c, &m, &pool)?;
     let vocab = Vocab::from_words(cfg.vocab.clone())?;
     let spec = TaskMatchSpec {
