@@ -12,14 +12,19 @@ demo-weights:
     test -f weights/videosaur_demo.safetensors -a -f weights/predictor_demo.safetensors || {{python}} export/make_demo_weights.py --out weights
 
 # the main job on the embedded demo data: synthetic LIBERO files -> slots -> fine-tune the demo
-# predictor with v6b and v6e -> the GT-Zero gap table of the start and both runs (about 10-12 min on
-# 2 cores; a killed run picks up where it stopped: extract and finetune resume)
+# predictor with v6b and v6e -> Table 1 and Figure 1 (the start and both runs), Figure 2 (one
+# trajectory's masks), a small task-match head on the ground-truth slots and the Figure 3 sweep
+# (about 8-10 min on 2 cores; a killed run picks up where it stopped: extract, finetune and
+# aloe train resume)
 demo: build demo-weights
     {{ljepa}} synth --out out/demo/libero --tasks 5 --demos 14 --min-steps 64 --max-steps 88 --seed 0
     {{ljepa}} extract --encoder weights/videosaur_demo.safetensors --data out/demo/libero --out out/demo/slots
-    {{ljepa}} finetune --init weights/predictor_demo.safetensors --slots out/demo/slots --out out/demo/v6b --preset v6b --steps 200 --batch 8 --eval-every 50 --seed 0 --resume
-    {{ljepa}} finetune --init weights/predictor_demo.safetensors --slots out/demo/slots --out out/demo/v6e --preset v6e --steps 200 --batch 8 --eval-every 50 --seed 0 --resume
-    {{ljepa}} report --slots out/demo/slots --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --horizons 1,3,5,10 --seed 0 --out out/demo/report
+    {{ljepa}} finetune --init weights/predictor_demo.safetensors --slots out/demo/slots --out out/demo/v6b --preset v6b --steps 200 --batch 8 --eval-every 50 --keep-every 50 --seed 0 --resume
+    {{ljepa}} finetune --init weights/predictor_demo.safetensors --slots out/demo/slots --out out/demo/v6e --preset v6e --steps 200 --batch 8 --eval-every 50 --keep-every 50 --seed 0 --resume
+    {{ljepa}} report --slots out/demo/slots --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b --predictor out/demo/v6e --horizons 1,3,5,10 --seed 0 --out out/demo/report
+    {{ljepa}} figures --slots out/demo/slots --data out/demo/libero --encoder weights/videosaur_demo.safetensors --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --trajectory 0 --seed 0 --out out/demo/figures
+    {{ljepa}} aloe train --slots out/demo/slots --out out/demo/aloe --steps 600 --batch 16 --layers 2 --frames 8 --input-dim 8 --heads 4 --ffn-dim 64 --cls-mlp-dim 32 --dropout 0 --eval-every 100 --seed 0 --resume
+    {{ljepa}} sweep --slots out/demo/slots --aloe out/demo/aloe/head.safetensors --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --seed 0 --out out/demo/sweep
 
 # fine-tuning on the demo data, small: the tiny encoder's slots, a tiny predictor, v6b and v6e for
 # 300 steps each, then both in one report with the untrained start (about a minute)
