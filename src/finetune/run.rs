@@ -35,7 +35,7 @@ use crate::models::cjepa::{
     draw_keep_mask, expected_tensor_names, fixed_mask_indices, Cjepa, CjepaConfig, DropoutSource,
     MaskingConfig, MaskingMode,
 };
-use crate::train::metrics::{MetricsWriter, StepRecord};
+use crate::train::metrics::{read_evals, MetricsWriter, StepRecord};
 use crate::train::optim::ParamGroup;
 use crate::train::rng::{epoch_batch, TrainRng};
 use crate::train::schedule::Schedule;
@@ -240,32 +240,6 @@ pub fn initial_vars(
     Ok(vars)
 }
 
-fn read_evals(path: &Path) -> Result<Vec<(u64, EvalResult)>> {
-    let text = match std::fs::read_to_string(path) {
-        Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(vec![]),
-        Err(e) => return Err(e).with_context(|| format!("{}: cannot read", path.display())),
-    };
-    let mut out = vec![];
-    for (i, line) in text.lines().enumerate() {
-        let rec: StepRecord = serde_json::from_str(line).with_context(|| {
-            format!(
-                "{}: line {} is not an evaluation record",
-                path.display(),
-                i + 1
-            )
-        })?;
-        let r: EvalResult = serde_json::from_value(
-            rec.extra
-                .get("eval")
-                .cloned()
-                .with_context(|| format!("{}: line {} has no `eval`", path.display(), i + 1))?,
-        )?;
-        out.push((rec.step, r));
-    }
-    Ok(out)
-}
-
 /// The inputs of a run, each read and checked before the first step.
 struct Checked {
     /// The init file's path, as given (error messages, the checkpoint's `source`).
@@ -316,13 +290,13 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
         device,
     )?;
     let start = trainer.step();
-    let done = read_evals(&eval_log.path)?;
+    let done = read_evals::<EvalResult>(&eval_log.path)?;
     if start == 0 || (eval_log.is_eval_step(start) && done.last().map(|d| d.0) != Some(start)) {
         // the kill came between the checkpoint and its evaluation, or this is step 0
         eval_log.evaluate(start, trainer.ema().map(|e| e.tensors()))?;
     }
     train_loop(&mut trainer, &ft, &checked, &mut eval_log, inp, c, device)?;
-    let evals = read_evals(&eval_log.path)?;
+    let evals = read_evals::<EvalResult>(&eval_log.path)?;
     plot(inp, c, &evals)?;
     Ok(evals)
 }

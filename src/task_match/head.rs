@@ -58,18 +58,7 @@ impl TaskHead {
 
     /// The slots of `m` fit the head (N slots of D values).
     pub fn check_slots(&self, m: &Manifest) -> Result<()> {
-        let c = &self.model.cfg;
-        ensure!(
-            c.num_slots == m.num_slots && c.slot_dim == m.slot_dim,
-            "{}: the head reads {} slots of {} values per frame, but {} holds {} slots of {}",
-            self.path.display(),
-            c.num_slots,
-            c.slot_dim,
-            m.path.display(),
-            m.num_slots,
-            m.slot_dim
-        );
-        Ok(())
+        check_head_fits(&self.model.cfg, &self.path, m)
     }
 
     /// The four logits of every trajectory: `slots` [B,F,N,D] (already resampled to the head's
@@ -110,6 +99,22 @@ impl TaskHead {
         }
         Ok(out)
     }
+}
+
+/// The head of configuration `cfg` (from the file `path`) reads the slots of `m`: N slots of D
+/// values per frame.
+pub fn check_head_fits(cfg: &AloeConfig, path: &Path, m: &Manifest) -> Result<()> {
+    ensure!(
+        cfg.num_slots == m.num_slots && cfg.slot_dim == m.slot_dim,
+        "{}: the head reads {} slots of {} values per frame, but {} holds {} slots of {}",
+        path.display(),
+        cfg.num_slots,
+        cfg.slot_dim,
+        m.path.display(),
+        m.num_slots,
+        m.slot_dim
+    );
+    Ok(())
 }
 
 /// Writes a head file atomically: the model's tensors, its configuration, the task-match

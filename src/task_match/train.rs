@@ -29,14 +29,14 @@ use super::benchmark::{
     draw_choices, instruction_pool, is_correct, repeat_per_choice, resample_slots, text_ids,
     tokenize, trajectories, Choices, TaskMatchSpec, Trajectory, Vocab, CHOICES,
 };
-use super::head::write_head;
+use super::head::{check_head_fits, write_head};
 use crate::checkpoint::LjepaFile;
 use crate::data::slots::{read_demo, Manifest};
 use crate::eval::windows::Split;
 use crate::formats::kind;
 use crate::models::aloe::{Aloe, AloeConfig};
 use crate::models::cjepa::{draw_keep_mask, DropoutSource};
-use crate::train::metrics::{MetricsWriter, StepRecord};
+use crate::train::metrics::{read_evals, MetricsWriter, StepRecord};
 use crate::train::optim::ParamGroup;
 use crate::train::rng::{epoch_batch, TrainRng};
 use crate::train::schedule::{Schedule, ScheduleKind};
@@ -353,18 +353,7 @@ fn head_config(
 
 /// An exported head reads the slots of `m` (N slots of D values).
 fn check_fits(f: &LjepaFile, m: &Manifest) -> Result<()> {
-    let cfg: AloeConfig = f.parse_config()?;
-    ensure!(
-        cfg.num_slots == m.num_slots && cfg.slot_dim == m.slot_dim,
-        "{}: the head reads {} slots of {} values, {} holds {} of {}",
-        f.path.display(),
-        cfg.num_slots,
-        cfg.slot_dim,
-        m.path.display(),
-        m.num_slots,
-        m.slot_dim
-    );
-    Ok(())
+    check_head_fits(&f.parse_config()?, &f.path, m)
 }
 
 /// Runs (or resumes) a head's training; returns the evaluations by step.
@@ -601,7 +590,7 @@ pub fn run(
         Ok(())
     })?;
     bar.finish_and_clear();
-    read_evals(&eval_path)
+    read_evals::<HeadEval>(&eval_path)
 }
 
 /// The head's tensors from a training checkpoint (the EMA's when `ema`), sorted by name.
@@ -629,32 +618,5 @@ fn checkpoint_weights(
 }
 
 fn last_step(path: &Path) -> Result<Option<u64>> {
-    Ok(read_evals(path)?.last().map(|e| e.0))
-}
-
-/// The evaluations of `eval.jsonl`, by step.
-pub fn read_evals(path: &Path) -> Result<Vec<(u64, HeadEval)>> {
-    let text = match std::fs::read_to_string(path) {
-        Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(vec![]),
-        Err(e) => return Err(e).with_context(|| format!("{}: cannot read", path.display())),
-    };
-    let mut out = vec![];
-    for (i, line) in text.lines().enumerate() {
-        let rec: StepRecord = serde_json::from_str(line).with_context(|| {
-            format!(
-                "{}: line {} is not an evaluation record",
-                path.display(),
-                i + 1
-            )
-        })?;
-        let e: HeadEval = serde_json::from_value(
-            rec.extra
-                .get("eval")
-                .cloned()
-                .with_context(|| format!("{}: line {} has no `eval`", path.display(), i + 1))?,
-        )?;
-        out.push((rec.step, e));
-    }
-    Ok(out)
+    Ok(read_evals::<HeadEval>(path)?.last().map(|e| e.0))
 }

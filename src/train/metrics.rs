@@ -140,3 +140,28 @@ fn summary(rec: &StepRecord) -> String {
     }
     s
 }
+
+/// The `extra.eval` of every line of an evaluation log (`eval.jsonl`), by step; an absent file
+/// is an empty log. Each caller names the evaluation type it wrote.
+pub fn read_evals<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<(u64, T)>> {
+    let p = path.display();
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(vec![]),
+        Err(e) => return Err(e).with_context(|| format!("{p}: cannot read")),
+    };
+    let mut out = vec![];
+    for (i, line) in text.lines().enumerate() {
+        let rec: StepRecord = serde_json::from_str(line)
+            .with_context(|| format!("{p}: line {} is not an evaluation record", i + 1))?;
+        let eval = rec
+            .extra
+            .get("eval")
+            .cloned()
+            .with_context(|| format!("{p}: line {} has no `eval`", i + 1))?;
+        let r: T = serde_json::from_value(eval)
+            .with_context(|| format!("{p}: line {} has an unreadable `eval`", i + 1))?;
+        out.push((rec.step, r));
+    }
+    Ok(out)
+}
