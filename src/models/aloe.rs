@@ -36,16 +36,16 @@ use std::path::Path;
 
 use anyhow::Context;
 use candle_core::{DType, Device, Result, Tensor, D};
-use candle_nn::{Linear, Module, VarBuilder};
+use candle_nn::{Linear, VarBuilder};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use super::layers::{linear, next_keep, DropoutSource, LayerNorm};
+use super::layers::{linear, linear_act_train, next_keep, DropoutSource, LayerNorm};
 use super::ops::train::{self, Act};
 use super::ops::{
-    key_padding_bias, layer_norm_inference, matmul_wt, packed_attention_masked_inference,
+    key_padding_bias, layer_norm_inference, packed_attention_masked_inference,
     packed_linear_inference, After, WeightPack,
 };
 use super::{bail, ensure};
@@ -198,9 +198,8 @@ enum Exec {
     Inference,
 }
 
-/// `nn.Linear` + activation + dropout (`keep`, scaled by 1/(1 − p)) for the differentiable paths:
-/// fused, one 2-D GEMM and the bias/activation/dropout op with its own backward; composed,
-/// candle's ops.
+/// `nn.Linear` + activation + dropout on a differentiable path ([`linear_act_train`]: fused
+/// kernels, or candle's ops when composed).
 fn linear_train(
     x: &Tensor,
     lin: &Linear,
@@ -209,33 +208,7 @@ fn linear_train(
     p: f64,
     exec: Exec,
 ) -> Result<Tensor> {
-    if exec == Exec::Fused {
-        let y = matmul_wt(x, lin.weight())?;
-        let zero;
-        let bias = match lin.bias() {
-            Some(b) => b,
-            None => {
-                zero = Tensor::zeros(lin.weight().dim(0)?, x.dtype(), x.device())?;
-                &zero
-            }
-        };
-        return train::bias_act_with(&y, bias, act, keep, 1.0 / (1.0 - p));
-    }
-    let y = lin.forward(x)?;
-    let y = match act {
-        Act::Identity => y,
-        Act::Relu => y.relu()?,
-        Act::Gelu => super::cjepa::gelu(&y)?,
-    };
-    match keep {
-        Some(k) => {
-            let m = Tensor::from_vec(k, y.dims(), y.device())?
-                .to_dtype(y.dtype())?
-                .affine(1.0 / (1.0 - p), 0.0)?;
-            y * m
-        }
-        None => Ok(y),
-    }
+    linear_act_train(x, lin, act, keep, p, exec == Exec::Fused)
 }
 
 /// A LayerNorm on a differentiable path: the fused kernel, or candle's `layer_norm_slow`

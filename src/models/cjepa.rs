@@ -25,14 +25,15 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+pub use super::layers::gelu;
 /// The dropout sources live in `layers` (the ALOE head uses them too); re-exported here, where
 /// the fine-tuning code has always found them.
 pub use super::layers::{draw_keep_mask, DropoutSource, FixedDropout, SeededDropout};
-use super::layers::{dropout, linear, next_keep, LayerNorm};
-use super::ops::train;
+use super::layers::{dropout, linear, linear_act_train, next_keep, LayerNorm};
+use super::ops::train::{self, Act};
 use super::ops::{
-    matmul_wt, packed_linear_inference, residual_attention_inference, residual_mlp_inference,
-    After, WeightPack,
+    packed_linear_inference, residual_attention_inference, residual_mlp_inference, After,
+    WeightPack,
 };
 use super::{bail, ensure};
 use crate::checkpoint::LjepaFile;
@@ -280,11 +281,8 @@ pub fn sample_mask(cfg: &CjepaConfig, rng: &mut ChaCha8Rng) -> Vec<usize> {
     }
 }
 
-/// An `nn.Linear` for the differentiable forward. On CPU (f32/f64) the matmul runs as one 2-D
-/// GEMM over all rows and the bias, the activation (`gelu`) and the dropout (`keep`, scaled by
-/// 1/(1-p)) as one fused op with its own backward (ops/train.rs), instead of a broadcast add
-/// (whose backward is a strided reduction), an activation and a mask multiply, each a graph node
-/// with its own zero-filled gradient. Elsewhere: candle's ops.
+/// An `nn.Linear` for the differentiable forward: [`linear_act_train`] with the fused kernels
+/// wherever they run (CPU, f32/f64), and the exact GELU or no activation.
 pub(crate) fn linear_train(
     x: &Tensor,
     lin: &Linear,
@@ -292,29 +290,8 @@ pub(crate) fn linear_train(
     keep: Option<Vec<u8>>,
     p: f64,
 ) -> Result<Tensor> {
-    if train::supported(x) {
-        let y = matmul_wt(x, lin.weight())?;
-        let zero;
-        let bias = match lin.bias() {
-            Some(b) => b,
-            None => {
-                zero = Tensor::zeros(lin.weight().dim(0)?, x.dtype(), x.device())?;
-                &zero
-            }
-        };
-        return train::bias_act(&y, bias, gelu_act, keep, 1.0 / (1.0 - p));
-    }
-    let y = lin.forward(x)?;
-    let y = if gelu_act { gelu(&y)? } else { y };
-    match keep {
-        Some(k) => {
-            let m = Tensor::from_vec(k, y.dims(), y.device())?
-                .to_dtype(y.dtype())?
-                .affine(1.0 / (1.0 - p), 0.0)?;
-            y * m
-        }
-        None => Ok(y),
-    }
+    let act = if gelu_act { Act::Gelu } else { Act::Identity };
+    linear_act_train(x, lin, act, keep, p, train::supported(x))
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -386,17 +363,6 @@ impl SelfAttention {
         let packs = [&self.packs[0], &self.packs[1]];
         residual_attention_inference(x, &self.in_proj, &self.out_proj, self.heads, scale, packs)
     }
-}
-
-/// Exact (erf) GELU, `nn.GELU()`'s default, from primitive ops: `0.5 x (1 + erf(x / √2))`.
-/// Not `Tensor::gelu_erf`: its backward hard-codes 1/√(2π) as 0.398942 (relative error 7e-7),
-/// which leaves F64 gradients ~3e-7 off PyTorch's instead of ~1e-11 (measured on the full-size
-/// fixtures; F32 gradients are the same either way). `erf`'s backward uses the exact constant.
-pub fn gelu(x: &Tensor) -> Result<Tensor> {
-    (x * 0.5)?
-        * (x * std::f64::consts::FRAC_1_SQRT_2)?
-            .erf()?
-            .affine(1.0, 1.0)?
 }
 
 /// One block: `x += MHA(x)` with **no LayerNorm before the attention**, then the pre-norm FFN

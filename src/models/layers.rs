@@ -5,12 +5,13 @@
 use std::collections::VecDeque;
 
 use candle_core::{Device, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::{Linear, Module, VarBuilder};
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::ops::layer_norm_inference;
-use super::ops::train;
+use super::ops::matmul_wt;
+use super::ops::train::{self, Act};
 
 /// `nn.Linear`: weight [out, in], optional bias.
 pub fn linear(vb: &VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
@@ -21,6 +22,60 @@ pub fn linear(vb: &VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Res
         None
     };
     Ok(Linear::new(w, b))
+}
+
+/// Exact (erf) GELU, `nn.GELU()`'s default, from primitive ops: `0.5 x (1 + erf(x / √2))`.
+/// Not `Tensor::gelu_erf`: its backward hard-codes 1/√(2π) as 0.398942 (relative error 7e-7),
+/// which leaves F64 gradients ~3e-7 off PyTorch's instead of ~1e-11 (measured on the full-size
+/// fixtures; F32 gradients are the same either way). `erf`'s backward uses the exact constant.
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    (x * 0.5)?
+        * (x * std::f64::consts::FRAC_1_SQRT_2)?
+            .erf()?
+            .affine(1.0, 1.0)?
+}
+
+/// `nn.Linear`, then an activation, then dropout with one keep value per element (`keep`, scaled
+/// by 1/(1 − p)), on a differentiable path. `fused` (CPU, f32/f64): the matmul as one 2-D GEMM
+/// over all rows and the bias, the activation and the dropout as one op with its own backward
+/// (ops/train), instead of a broadcast add (whose backward is a strided reduction), an activation
+/// and a mask multiply, each a graph node with its own zero-filled gradient. Otherwise candle's
+/// ops.
+pub(crate) fn linear_act_train(
+    x: &Tensor,
+    lin: &Linear,
+    act: Act,
+    keep: Option<Vec<u8>>,
+    p: f64,
+    fused: bool,
+) -> Result<Tensor> {
+    if fused {
+        let y = matmul_wt(x, lin.weight())?;
+        let zero;
+        let bias = match lin.bias() {
+            Some(b) => b,
+            None => {
+                zero = Tensor::zeros(lin.weight().dim(0)?, x.dtype(), x.device())?;
+                &zero
+            }
+        };
+        return train::bias_act_with(&y, bias, act, keep, 1.0 / (1.0 - p));
+    }
+    let y = lin.forward(x)?;
+    let y = match act {
+        Act::Identity => y,
+        Act::Relu => y.relu()?,
+        Act::Gelu => gelu(&y)?,
+    };
+    match keep {
+        Some(k) => {
+            let m = Tensor::from_vec(k, y.dims(), y.device())?
+                .to_dtype(y.dtype())?
+                .affine(1.0 / (1.0 - p), 0.0)?;
+            y * m
+        }
+        None => Ok(y),
+    }
 }
 
 /// `nn.LayerNorm` with an explicit eps (DINOv2 uses 1e-6, VideoSAUR and C-JEPA 1e-5).
