@@ -119,10 +119,23 @@ fn aloe_train_resumes_exactly_after_a_kill() {
     let dir = tempfile::tempdir().unwrap();
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     let (a_s, b_s) = (a.to_str().unwrap(), b.to_str().unwrap());
-    assert!(run_ljepa(&train_args(a_s, "20")).0);
+    // with an EMA, whose weights the head file then holds
+    let args = |out: &str| -> Vec<String> {
+        let mut v: Vec<String> = train_args(out, "20")
+            .iter()
+            .map(|x| x.to_string())
+            .collect();
+        v.extend(["--ema".to_string(), "0.9".to_string()]);
+        v
+    };
+    let run = |v: &[String]| run_ljepa(&v.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(run(&args(a_s)).0);
+    let (meta, _) = libero_jepa::checkpoint::read_header(&a.join("head.safetensors")).unwrap();
+    let source: serde_json::Value = serde_json::from_str(&meta["ljepa.source"]).unwrap();
+    assert_eq!(source["ema"], true);
     // killed right after the step-10 checkpoint (the second: step 0's is the first)
     let o = Command::new(ljepa_bin())
-        .args(train_args(b_s, "20"))
+        .args(args(b_s))
         .env("LJEPA_CRASH_AT", "renamed:checkpoint.safetensors#2")
         .output()
         .unwrap();
@@ -132,9 +145,9 @@ fn aloe_train_resumes_exactly_after_a_kill() {
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
-    let mut resume = train_args(b_s, "20");
-    resume.push("--resume");
-    let (ok, _, err) = run_ljepa(&resume);
+    let mut resume = args(b_s);
+    resume.push("--resume".to_string());
+    let (ok, _, err) = run(&resume);
     assert!(ok, "{err}");
     for f in [
         "checkpoint.safetensors",
