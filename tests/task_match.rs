@@ -117,8 +117,8 @@ fn aloe_train_learns_and_records_its_settings() {
 #[test]
 fn aloe_train_resumes_exactly_after_a_kill() {
     let dir = tempfile::tempdir().unwrap();
-    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
-    let (a_s, b_s) = (a.to_str().unwrap(), b.to_str().unwrap());
+    let a = dir.path().join("a");
+    let a_s = a.to_str().unwrap();
     // with an EMA, whose weights the head file then holds
     let args = |out: &str| -> Vec<String> {
         let mut v: Vec<String> = train_args(out, "20")
@@ -133,33 +133,45 @@ fn aloe_train_resumes_exactly_after_a_kill() {
     let (meta, _) = libero_jepa::checkpoint::read_header(&a.join("head.safetensors")).unwrap();
     let source: serde_json::Value = serde_json::from_str(&meta["ljepa.source"]).unwrap();
     assert_eq!(source["ema"], true);
-    // killed right after the step-10 checkpoint (the second: step 0's is the first)
-    let o = Command::new(ljepa_bin())
-        .args(args(b_s))
-        .env("LJEPA_CRASH_AT", "renamed:checkpoint.safetensors#2")
-        .output()
-        .unwrap();
-    assert_eq!(
-        o.status.signal(),
-        Some(6),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    let mut resume = args(b_s);
-    resume.push("--resume".to_string());
-    let (ok, _, err) = run(&resume);
-    assert!(ok, "{err}");
-    for f in [
-        "checkpoint.safetensors",
-        "head.safetensors",
-        "metrics.jsonl",
-        "eval.jsonl",
-    ] {
+    // killed right after the step-10 checkpoint (the second: step 0's is the first), between
+    // that evaluation's head file and its log line, and in the middle of that line
+    for (k, point) in [
+        "renamed:checkpoint.safetensors#2",
+        "renamed:head.safetensors#2",
+        "torn-line:eval.jsonl#2",
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let b = dir.path().join(format!("b{k}"));
+        let b_s = b.to_str().unwrap();
+        let o = Command::new(ljepa_bin())
+            .args(args(b_s))
+            .env("LJEPA_CRASH_AT", point)
+            .output()
+            .unwrap();
         assert_eq!(
-            std::fs::read(a.join(f)).unwrap(),
-            std::fs::read(b.join(f)).unwrap(),
-            "{f} differs after the resume"
+            o.status.signal(),
+            Some(6),
+            "{point}: {}",
+            String::from_utf8_lossy(&o.stderr)
         );
+        let mut resume = args(b_s);
+        resume.push("--resume".to_string());
+        let (ok, _, err) = run(&resume);
+        assert!(ok, "{point}: {err}");
+        for f in [
+            "checkpoint.safetensors",
+            "head.safetensors",
+            "metrics.jsonl",
+            "eval.jsonl",
+        ] {
+            assert_eq!(
+                std::fs::read(a.join(f)).unwrap(),
+                std::fs::read(b.join(f)).unwrap(),
+                "{point}: {f} differs after the resume"
+            );
+        }
     }
 }
 

@@ -497,15 +497,22 @@ pub fn run(
         .collect();
     // evaluates the weights of the checkpoint just written at `step` (its EMA when the run
     // keeps one) and writes them as the head file
+    // The head file is written before the evaluation's log line: a kill between the two leaves
+    // the line missing, so the resume evaluates again and rewrites the same head, never a log
+    // that says step S beside a head of an earlier step.
     let evaluate_at = |step: u64, log: &mut MetricsWriter| -> Result<()> {
         let (weights, from_ema) = checkpoint_weights(&ck_path, &names, c.ema.is_some(), device)?;
-        let vb = VarBuilder::from_tensors(weights.iter().cloned().collect(), DType::F32, device);
-        let head = if from_ema || step == 0 {
-            Aloe::new(&vb, &cfg)?
+        let ema_model;
+        let head: &Aloe = if from_ema {
+            let vb =
+                VarBuilder::from_tensors(weights.iter().cloned().collect(), DType::F32, device);
+            ema_model = Aloe::new(&vb, &cfg)?;
+            &ema_model
         } else {
-            model.clone()
+            // the live weights are the checkpoint's
+            &model
         };
-        let e = evaluate(&head, &vocab, &spec, &test, &test_choices, inp.eval_batch)?;
+        let e = evaluate(head, &vocab, &spec, &test, &test_choices, inp.eval_batch)?;
         tracing::info!(
             step,
             accuracy = e.accuracy,
@@ -513,21 +520,19 @@ pub fn run(
             "test split: task-match accuracy {:.1} %",
             100.0 * e.accuracy
         );
+        write_head(
+            &inp.out.join(HEAD_FILE),
+            &weights,
+            &cfg,
+            &spec,
+            &json!({"step": step, "ema": from_ema, "source": head_source}),
+        )?;
         log.write(&StepRecord {
             step,
             loss: BTreeMap::from([("bce".to_string(), e.loss)]),
             extra: BTreeMap::from([("eval".to_string(), serde_json::to_value(&e)?)]),
             ..Default::default()
-        })?;
-        let mut sorted = weights;
-        sorted.sort_by(|a, b| a.0.cmp(&b.0));
-        write_head(
-            &inp.out.join(HEAD_FILE),
-            &sorted,
-            &cfg,
-            &spec,
-            &json!({"step": step, "ema": from_ema, "source": head_source}),
-        )
+        })
     };
     if start == 0 {
         trainer.save(&ck_path)?;
@@ -614,6 +619,7 @@ fn checkpoint_weights(
             .with_context(|| format!("{}: the head's tensor {n} is missing", path.display()))?;
         out.push((n.clone(), t.clone()));
     }
+    out.sort_by(|a, b| a.0.cmp(&b.0));
     Ok((out, ema))
 }
 
