@@ -53,11 +53,9 @@ pub const WINDOW_RGB: [u8; 3] = [150, 200, 240];
 pub const WALL_RGB: [u8; 3] = [190, 185, 175];
 /// The fingers and palm, unshaded, in both cameras.
 pub const GRIPPER_RGB: [u8; 3] = [60, 60, 70];
-/// Ground-truth mask ids (docs/formats.md §8): what is not an object or the gripper, …
-pub const BACKGROUND_ID: u8 = 0;
-/// … and the gripper. Objects are 1..=K in `Scene::objects` order; the gripper's id is fixed
-/// rather than K + 1 so that it means the same in every task, whatever its object count.
-pub const GRIPPER_ID: u8 = 255;
+// the ground-truth mask ids belong to the side file's format (truth.rs); re-exported for the
+// renderer's readers
+pub use super::truth::{BACKGROUND_ID, GRIPPER_ID};
 
 #[derive(Debug, Clone)]
 pub struct Object {

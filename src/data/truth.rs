@@ -18,9 +18,14 @@ use ndarray::{s, Array1, Array2, Array3};
 
 use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{read_int_attr, read_string_attr, Flip};
-use super::synth::{BACKGROUND_ID, GRIPPER_ID};
 use crate::formats::{TRUTH_FORMAT, TRUTH_FORMAT_VERSION, TRUTH_SUFFIX};
 use crate::util::{sha256_file, write_atomic};
+
+/// Ground-truth mask ids (docs/formats.md §8): what is not an object or the gripper, …
+pub const BACKGROUND_ID: u8 = 0;
+/// … and the gripper. Objects are 1..=K in `Scene::objects` order; the gripper's id is fixed
+/// rather than K + 1 so that it means the same in every task, whatever its object count.
+pub const GRIPPER_ID: u8 = 255;
 
 /// The row order of the stored masks: robosuite's `opengl` convention, bottom image row first,
 /// as `data.attrs["macros_image_convention"]` of the task file says of its images.
