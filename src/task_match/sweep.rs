@@ -294,6 +294,19 @@ fn mixed_trajectories(
             })
             .collect();
         let rows = required_action_rows(&c.model, t_h, &ro);
+        // without FAC the rollout reads the actions up to the trajectory's last frame; with FAC
+        // every call also reads T_p future action rows, which run past the end of a demo
+        for (w, &i) in windows.iter().zip(&ids) {
+            let avail = trajs[i].frames - w.start;
+            ensure!(
+                rows <= avail,
+                "{}: predicting the last {k} frames of {} demo {} from frame {} needs {rows} action rows (future action conditioning reads T_p rows ahead), the demo has {avail}",
+                c.path.display(),
+                w.file,
+                w.demo,
+                w.start
+            );
+        }
         let batch = load_windows(m, &windows, t_h, k, rows, device)?;
         let pred = rollout_condition(
             &c.model,
