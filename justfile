@@ -19,14 +19,19 @@ demo-encoder: build
     {{python}} export/make_demo_weights.py --out weights
 
 # the main job on the embedded demo data: synthetic LIBERO files -> slots -> fine-tune the demo
-# predictor with v6b and v6e -> the GT-Zero gap table of the start and both runs (about 10-12 min on
-# 2 cores; a killed run picks up where it stopped: extract and finetune resume)
+# predictor with v6b and v6e -> Table 1 and Figure 1 (the start and both runs), Figure 2 (one
+# trajectory's masks), a small task-match head on the ground-truth slots and the Figure 3 sweep
+# (about 8-10 min on 2 cores; a killed run picks up where it stopped: extract, finetune and
+# aloe train resume)
 demo: build demo-weights
     {{ljepa}} synth --out out/demo/libero --tasks 5 --demos 14 --min-steps 64 --max-steps 88 --seed 0
     {{ljepa}} extract --encoder weights/videosaur_demo.safetensors --data out/demo/libero --out out/demo/slots
-    {{ljepa}} finetune --init weights/predictor_demo.safetensors --slots out/demo/slots --out out/demo/v6b --preset v6b --steps 200 --batch 8 --eval-every 50 --seed 0 --resume
-    {{ljepa}} finetune --init weights/predictor_demo.safetensors --slots out/demo/slots --out out/demo/v6e --preset v6e --steps 200 --batch 8 --eval-every 50 --seed 0 --resume
-    {{ljepa}} report --slots out/demo/slots --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --horizons 1,3,5,10 --seed 0 --out out/demo/report
+    {{ljepa}} finetune --init weights/predictor_demo.safetensors --slots out/demo/slots --out out/demo/v6b --preset v6b --steps 200 --batch 8 --eval-every 50 --keep-every 50 --seed 0 --resume
+    {{ljepa}} finetune --init weights/predictor_demo.safetensors --slots out/demo/slots --out out/demo/v6e --preset v6e --steps 200 --batch 8 --eval-every 50 --keep-every 50 --seed 0 --resume
+    {{ljepa}} report --slots out/demo/slots --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b --predictor out/demo/v6e --horizons 1,3,5,10 --seed 0 --out out/demo/report
+    {{ljepa}} figures --slots out/demo/slots --data out/demo/libero --encoder weights/videosaur_demo.safetensors --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --trajectory 0 --seed 0 --out out/demo/figures
+    {{ljepa}} aloe train --slots out/demo/slots --out out/demo/aloe --steps 600 --batch 16 --layers 2 --frames 8 --input-dim 8 --heads 4 --ffn-dim 64 --cls-mlp-dim 32 --dropout 0 --eval-every 100 --seed 0 --resume
+    {{ljepa}} sweep --slots out/demo/slots --aloe out/demo/aloe/head.safetensors --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --seed 0 --out out/demo/sweep
 
 # fine-tuning on the demo data, small: the tiny encoder's slots, a tiny predictor, v6b and v6e for
 # 300 steps each, then both in one report with the untrained start (about a minute)
@@ -48,13 +53,25 @@ demo-clip: build demo-weights
 fixtures: demo-weights
     #!/usr/bin/env bash
     set -euo pipefail
-    stamp=$(cat export/*.py | sha256sum | cut -c1-16)
+    # the ALOE scripts make their own fixtures (fixtures-aloe), so they do not remake these
+    stamp=$(ls export/*.py | grep -v '/[a-z_]*aloe[a-z_]*\.py$' | xargs cat | sha256sum | cut -c1-16)
     if [ "$(cat fixtures/full/.stamp 2>/dev/null)" != "$stamp" ]; then
         rm -rf fixtures/full
         {{python}} export/make_encoder_fixtures.py --size full --out fixtures/full/encoder
         {{python}} export/make_predictor_fixtures.py --size full --out fixtures/full/predictor
         {{python}} export/make_finetune_fixtures.py --size full --out fixtures/full/finetune --predictor weights/predictor_demo.safetensors
         echo "$stamp" > fixtures/full/.stamp
+    fi
+
+# the paper-size ALOE head fixtures (gitignored, fixtures/full_aloe), remade when their scripts change
+fixtures-aloe:
+    #!/usr/bin/env bash
+    set -euo pipefail
+    stamp=$(cat export/ljepa_format.py export/aloe_ref.py export/export_aloe.py export/make_aloe_fixtures.py | sha256sum | cut -c1-16)
+    if [ "$(cat fixtures/full_aloe/.stamp 2>/dev/null)" != "$stamp" ]; then
+        rm -rf fixtures/full_aloe
+        {{python}} export/make_aloe_fixtures.py --size full --out fixtures/full_aloe
+        echo "$stamp" > fixtures/full_aloe/.stamp
     fi
 
 # the committed tiny fixtures (rerun after changing a reference module or exporter; commit the result)
@@ -66,9 +83,10 @@ fixtures-tiny:
     {{python}} export/make_optim_fixtures.py --out fixtures/train/tiny
     {{python}} export/make_report_fixtures.py --out fixtures/report/tiny
     {{python}} export/make_finetune_fixtures.py --size tiny --out fixtures/finetune/tiny
+    {{python}} export/make_aloe_fixtures.py --size tiny --out fixtures/aloe/tiny
 
 # the whole test suite
-test: build fixtures
+test: build fixtures fixtures-aloe
     cargo test --release --workspace
 
 # throughput benchmarks (criterion; needs the demo weights)
