@@ -2,20 +2,36 @@
 
 python := ".venv/bin/python"
 ljepa := "target/release/ljepa"
+# the demo predictor's pretraining schedule (docs/models.md §3.8)
+pretrain_args := "--steps 1600 --batch 16 --lr 5e-4 --action-lr 5e-4 --eval-every 400 --keep-every 400"
 
 # build the release binary (the one profile used everywhere, tests included)
 build:
     cargo build --release
 
 # full-size demo weights, made through our own export path: the seeded backbone plus the committed
-# trained encoder parts, and the untrained predictor (skipped when newer than what they are made from)
+# trained encoder parts, and the committed pretrained predictor (remade when older than those)
 demo-weights:
-    test weights/videosaur_demo.safetensors -nt weights/videosaur_demo_trained.safetensors -a weights/videosaur_demo.safetensors -nt export/make_demo_weights.py -a -f weights/predictor_demo.safetensors || {{python}} export/make_demo_weights.py --out weights
+    test weights/videosaur_demo.safetensors -nt weights/videosaur_demo_trained.safetensors -a weights/videosaur_demo.safetensors -nt export/make_demo_weights.py -a weights/predictor_demo.safetensors -nt weights/predictor_demo_trained.safetensors || {{python}} export/make_demo_weights.py --out weights
 
-# retrain the demo encoder's trainable parts on synthetic frames and their true masks (under an hour
-# on 2 cores; a killed run resumes), then remake the demo weights from them (docs/models.md §2.6)
+# retrain the demo encoder's trainable parts on synthetic frames and their true masks, in two stages
+# (about an hour on 2 cores; a killed stage resumes), then remake the demo weights from them (docs/models.md §2.6)
 demo-encoder: build
-    {{python}} export/train_demo_encoder.py
+    {{python}} export/train_demo_encoder.py --run stage1 --stop-after 2500
+    {{python}} export/train_demo_encoder.py --run stage2 --init-from out/demo_encoder/stage1/state.pt --w-pos 5 --w-vpos 10 --dec-lr-mult 3 --steps 1500 --warmup 50 --eval-every 100
+    # the pretrained demo predictor was trained on the old encoder's slots: `just demo-predictor` next
+    {{python}} export/make_demo_weights.py --out weights --untrained-predictor
+
+# pretrain the demo predictor from its seeded start on synthetic slots of the demo encoder (other
+# demos than `just demo`'s), score it against persistence, pack it for committing and remake the
+# demo weights (docs/models.md §3.8; resumable: extract and finetune pick up where they stopped)
+demo-predictor: build
+    {{python}} export/make_demo_weights.py --out weights --untrained-predictor
+    {{ljepa}} synth --out out/pretrain/libero --tasks 10 --demos 20 --min-steps 64 --max-steps 88 --seed 100
+    {{ljepa}} extract --encoder weights/videosaur_demo.safetensors --data out/pretrain/libero --out out/pretrain/slots
+    {{ljepa}} finetune --init weights/predictor_demo_untrained.safetensors --slots out/pretrain/slots --out out/pretrain/run --preset v6b {{pretrain_args}} --seed 0 --resume
+    {{ljepa}} report --slots out/pretrain/slots --predictor out/pretrain/run/checkpoint.safetensors --horizons 1,3,5,10 --seed 0 --out out/pretrain/report
+    {{python}} export/pack_demo_predictor.py out/pretrain/run/checkpoint.safetensors --report out/pretrain/report/report.json --out weights/predictor_demo_trained.safetensors
     {{python}} export/make_demo_weights.py --out weights
 
 # the main job on the embedded demo data: synthetic LIBERO files -> slots -> fine-tune the demo

@@ -214,7 +214,9 @@ def _count(sd: dict, pattern: str) -> int:
     return max(idx) + 1 if idx else 0
 
 
-def export(src, dst, args) -> dict:
+def export(src, dst, args, source_info: dict | None = None) -> dict:
+    """`source_info`: extra entries for the output's `ljepa.source` record (what a made checkpoint
+    was made from), beside the checkpoint's own name, SHA-256 and form."""
     src = Path(src)
     obj, missing_classes = load_checkpoint(src)
     sd, form = flat_state(obj, src)
@@ -299,6 +301,11 @@ def export(src, dst, args) -> dict:
         for key in ("global_step", "epoch"):
             if isinstance(obj.get(key), int) and not isinstance(obj.get(key), bool):
                 source[key] = obj[key]
+    if source_info:
+        clash = set(source_info) & set(source)
+        if clash:
+            raise ExportError(f"source_info may not override {sorted(clash)}")
+        source.update(source_info)
     save_ljepa(dst, KIND, cfg, tensors, source=source)
     return cfg
 

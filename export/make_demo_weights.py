@@ -43,6 +43,8 @@ DEMO_SEED = 2026
 TRAINED_FILE = ROOT / "weights" / "videosaur_demo_trained.safetensors"
 # What the trained-parts file says it is (its safetensors metadata).
 TRAINED_KIND = "videosaur_demo_trained_parts"
+PREDICTOR_TRAINED_FILE = ROOT / "weights" / "predictor_demo_trained.safetensors"
+from pack_demo_predictor import TRAINED_KIND as PREDICTOR_TRAINED_KIND  # noqa: E402
 # The parts VideoSAUR trains (docs/videosaur.md §4.2); everything else is the frozen backbone.
 TRAINABLE_PREFIXES = ("initializer.", "encoder.module.output_transform.", "processor.", "decoder.")
 
@@ -100,6 +102,10 @@ def main(argv=None):
     ap.add_argument("--trained", type=Path, default=TRAINED_FILE,
                     help="the trained VideoSAUR parts (default: the committed weights/videosaur_demo_trained.safetensors)")
     ap.add_argument("--untrained", action="store_true", help="keep every VideoSAUR part at its seeded random value")
+    ap.add_argument("--predictor-trained", type=Path, default=PREDICTOR_TRAINED_FILE,
+                    help="the pretrained demo predictor's tensors (default: the committed weights/predictor_demo_trained.safetensors)")
+    ap.add_argument("--untrained-predictor", action="store_true",
+                    help="predictor_demo.safetensors = the seeded untrained predictor (as predictor_demo_untrained)")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -126,15 +132,56 @@ def main(argv=None):
                            proprio=True, proprio_dim=8, slot_l2norm=True, mask_k=3, mask_mode="random")
     pred = CJepaModel(pcfg)
     randomize_predictor_(pred, a.seed + 1)
+    # the seeded start of the demo predictor's pretraining (`just demo-predictor`)
+    export_demo_predictor(pred, out / "predictor_demo_untrained.safetensors")
+    print(f"wrote {out / 'predictor_demo_untrained.safetensors'} (untrained, seed {a.seed + 1})")
+    if a.untrained_predictor:
+        export_demo_predictor(pred, out / "predictor_demo.safetensors")
+        print(f"wrote {out / 'predictor_demo.safetensors'} (untrained, seed {a.seed + 1})")
+        return
+    record = load_trained_predictor(pred, a.predictor_trained)
+    export_demo_predictor(pred, out / "predictor_demo.safetensors",
+                          {"demo": "demo predictor pretrained by `ljepa finetune` on synthetic slots of the demo encoder",
+                           "trained_parts": a.predictor_trained.name,
+                           "trained_parts_sha256": sha256_file(a.predictor_trained), "training": record})
+    print(f"wrote {out / 'predictor_demo.safetensors'} (pretrained: step {record['step']}, {a.predictor_trained.name})")
+
+
+def export_demo_predictor(pred: CJepaModel, dst: Path, source_info: dict | None = None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = Path(tmp) / "predictor_demo.ckpt"
         torch.save({"state_dict": {"model." + k: v for k, v in pred.state_dict().items()}, "epoch": 0,
                     "global_step": 0}, ckpt)
         args = export_predictor.build_parser().parse_args(
-            [str(ckpt), str(out / "predictor_demo.safetensors"), "--num-slots", "7", "--history", "5",
+            [str(ckpt), str(dst), "--num-slots", "7", "--history", "5",
              "--heads", "16", "--action-block", "4", "--slot-l2norm", "--mask-k", "3", "--mask-mode", "random"])
-        export_predictor.export(ckpt, out / "predictor_demo.safetensors", args)
-    print(f"wrote {out / 'predictor_demo.safetensors'} (untrained, seed {a.seed + 1})")
+        export_predictor.export(ckpt, dst, args, source_info=source_info)
+
+
+def load_trained_predictor(pred: CJepaModel, path: Path) -> dict:
+    """Copies the packed demo-predictor tensors of `path` (export/pack_demo_predictor.py) into
+    `pred` (strict: every tensor, nothing else, shapes checked) and returns the training record."""
+    from safetensors import safe_open
+
+    if not path.is_file():
+        raise ExportError(f"{path}: the pretrained demo-predictor tensors are missing (they are committed; "
+                          "`just demo-predictor` retrains them), or pass --untrained-predictor")
+    with safe_open(str(path), "pt") as f:
+        meta = f.metadata() or {}
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    if meta.get("ljepa.kind") != PREDICTOR_TRAINED_KIND:
+        raise ExportError(f"{path}: not a packed demo predictor (ljepa.kind {meta.get('ljepa.kind')!r}, "
+                          f"expected {PREDICTOR_TRAINED_KIND!r})")
+    want = pred.state_dict()
+    missing, unexpected = set(want) - set(tensors), set(tensors) - set(want)
+    if missing or unexpected:
+        raise ExportError(f"{path}: not the demo predictor's tensors: missing {sorted(missing)[:5]}, "
+                          f"unexpected {sorted(unexpected)[:5]}")
+    for k, v in want.items():
+        if tuple(tensors[k].shape) != tuple(v.shape):
+            raise ExportError(f"{path}: {k} is {tuple(tensors[k].shape)}, expected {tuple(v.shape)}")
+    pred.load_state_dict({k: t.to(torch.float32) for k, t in tensors.items()}, strict=True)
+    return json.loads(meta["ljepa.training"])
 
 
 if __name__ == "__main__":

@@ -1,11 +1,12 @@
 #!/usr/bin/env python3
-"""The demo encoder's decoder masks over held-out synthetic frames, as a PNG.
+"""The demo encoder's decoder and slot-attention masks over held-out synthetic frames, as a PNG.
 
 Synthesises held-out demos (`ljepa synth`, a seed the training never used), encodes the first
 kept frames of each as one clip through the Rust encoder (`ljepa encode --decoder`), upsamples the
 14 x 14 SlotMixer masks to the frame bilinearly (align_corners=False, docs/videosaur.md §3.9) and
-draws, per demo, three rows over the same frames: the upright frame, the arg-max slot of the
-decoder masks over it (one colour per slot), and the ground-truth segments of the side file
+draws, per demo, four rows over the same frames: the upright frame, the arg-max slot of the
+decoder masks over it (one colour per slot), the same of slot attention's masks, and the
+ground-truth segments of the side file
 (docs/formats.md §8; background left uncoloured). Each mask cell is labelled with that frame's
 FG-ARI (docs/protocol.md §3.5).
 
@@ -40,6 +41,8 @@ def overlay(rgb: np.ndarray, labels: np.ndarray, colours: dict | np.ndarray, kee
         sel = labels == lab
         if keep is not None:
             sel &= keep
+        if isinstance(colours, dict) and int(lab) not in colours:
+            continue  # a label the caller leaves uncoloured (the true background)
         c = colours[int(lab)] if isinstance(colours, dict) else colours[int(lab) % len(colours)]
         out[sel] = 0.35 * out[sel] + 0.65 * np.asarray(c, dtype=np.float32)
     return out.clip(0, 255).astype(np.uint8)
@@ -71,28 +74,34 @@ def main(argv=None) -> None:
         subprocess.run([str(a.ljepa), "encode", "--encoder", str(a.encoder), "--frames", str(tmp / "clip.safetensors"),
                         "--out", str(tmp / "enc.safetensors"), "--seed", "0", "--decoder"], check=True,
                        stderr=subprocess.DEVNULL)
-        masks = load_file(str(tmp / "enc.safetensors"))["decoder_masks"]  # [B,T,N,P]
+        enc = load_file(str(tmp / "enc.safetensors"))
+        masks, sa_masks = enc["decoder_masks"], enc["masks"]  # [B,T,N,P] each
     b, t, n, p = masks.shape
     g, h = int(round(p ** 0.5)), demos[0]["rgb"].shape[1]
     up = upsample_masks(masks, g, h)  # [B,T,N,H,W]
-    cell, gap = h, 2
-    sheet = np.full((b * 3 * (cell + gap), t * (cell + gap), 3), 255, dtype=np.uint8)
+    up_sa = upsample_masks(sa_masks, g, h)
+    cell, gap, rows = h, 2, 4
+    sheet = np.full((b * rows * (cell + gap), t * (cell + gap), 3), 255, dtype=np.uint8)
     labels = []
-    scores = []
+    scores, scores_sa = [], []
     for i, d in enumerate(demos):
         for f in range(t):
             frame = d["rgb"][f]
             pred = up[i, f].argmax(0).numpy()
             fg = d["mask"][f] != 0
             s = fg_ari(d["mask"][f], up[i, f])
+            s_sa = fg_ari(d["mask"][f], up_sa[i, f])
             scores.append(s)
+            scores_sa.append(s_sa)
             x = f * (cell + gap)
             for r, img in enumerate((frame, overlay(frame, pred, SLOT_COLOURS),
+                                     overlay(frame, up_sa[i, f].argmax(0).numpy(), SLOT_COLOURS),
                                      overlay(frame, d["mask"][f], {**{k: SLOT_COLOURS[k - 1] for k in range(1, 8)},
                                                                    **TRUE_COLOURS}, keep=fg))):
-                y = (3 * i + r) * (cell + gap)
+                y = (rows * i + r) * (cell + gap)
                 sheet[y:y + cell, x:x + cell] = img
-            labels.append(((x + 3, (3 * i + 1) * (cell + gap) + 2), f"FG-ARI {s:.2f}"))
+            labels.append(((x + 3, (rows * i + 1) * (cell + gap) + 2), f"FG-ARI {s:.2f}"))
+            labels.append(((x + 3, (rows * i + 2) * (cell + gap) + 2), f"FG-ARI {s_sa:.2f}"))
     im = Image.fromarray(sheet)
     draw = ImageDraw.Draw(im)
     for xy, text in labels:
@@ -107,7 +116,8 @@ def main(argv=None) -> None:
     os.chmod(tmpf, 0o644)
     os.replace(tmpf, a.out)
     print(f"wrote {a.out} ({a.out.stat().st_size // 1024} KB): {b} held-out demos x {t} frames, "
-          f"mean FG-ARI {np.mean(scores):.3f} (rows: frame, decoder masks, true segments)")
+          f"mean FG-ARI {np.mean(scores):.3f} decoder, {np.mean(scores_sa):.3f} slot attention "
+          "(rows: frame, decoder masks, slot-attention masks, true segments)")
 
 
 if __name__ == "__main__":

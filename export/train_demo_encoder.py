@@ -68,6 +68,7 @@ MAX_SEGMENTS = 6  # background + up to 4 objects + the gripper (src/data/synth.r
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--work", type=Path, default=ROOT / "out" / "demo_encoder", help="run folder")
+    p.add_argument("--run", default="run", help="the run's subfolder of --work (data and feature cache are shared)")
     p.add_argument("--weights-out", type=Path, default=TRAINED_FILE)
     p.add_argument("--ljepa", type=Path, default=ROOT / "target" / "release" / "ljepa")
     p.add_argument("--backbone-seed", type=int, default=DEMO_SEED)
@@ -85,6 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=8, help="clips per step")
     p.add_argument("--steps", type=int, default=4000)
     p.add_argument("--lr", type=float, default=4e-4)
+    p.add_argument("--dec-lr-mult", type=float, default=1.0,
+                   help="the SlotMixer decoder's learning rate as a multiple of --lr")
     p.add_argument("--warmup", type=int, default=200)
     p.add_argument("--final-lr-frac", type=float, default=0.1, help="cosine decay to this fraction of --lr")
     p.add_argument("--clip-grad", type=float, default=1.0)
@@ -97,8 +100,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of the training-only head that reads each slot's target mask off the slot")
     p.add_argument("--w-pos", type=float, default=0.0,
                    help="weight of the training-only head that reads each matched object's centroid off its slot")
+    p.add_argument("--w-vpos", type=float, default=0.0,
+                   help="weight of the training-only head that reads a patch's position code off its slot-attention value")
+    p.add_argument("--decoder-only", action="store_true",
+                   help="train the SlotMixer decoder alone (reconstruction and decoder-mask terms) on the frozen "
+                        "encoder's slots (tried as a third stage: it lowered the validation FG-ARI, docs/models.md §2.6)")
     p.add_argument("--init-from", type=Path, default=None,
-                   help="start the trainable parts from another run's state.pt (exploration only)")
+                   help="start the trainable parts from another run's state.pt (the second stage of `just demo-encoder`)")
+    p.add_argument("--stop-after", type=int, default=None,
+                   help="stop (saving) after this many steps of the --steps schedule; a rerun with a larger value continues")
     p.add_argument("--bg-weight", type=float, default=0.5,
                    help="factor on the background's share of a patch in the mask targets")
     p.add_argument("--render-patches", type=int, default=64, help="patches per frame in the reconstruction")
@@ -396,6 +406,25 @@ def centroid_loss(head, slots: torch.Tensor, slot_target: torch.Tensor, grid: in
     return ((pred - cen) ** 2).sum(-1)[use].mean()
 
 
+def position_code(grid: int, freqs: int = 4) -> torch.Tensor:
+    """[P, 4·freqs]: sin and cos of each patch's row and column at `freqs` frequencies. Means of
+    these over a set of patches are a smoothed picture of the set, readable linearly."""
+    idx = torch.arange(grid * grid)
+    rc = torch.stack([idx // grid, idx % grid], -1).float() / grid * math.pi  # [P,2]
+    f = torch.arange(1, freqs + 1).float()
+    ang = rc[:, :, None] * f  # [P,2,F]
+    return torch.cat([ang.sin(), ang.cos()], -1).flatten(1)
+
+
+def make_vpos_head(cfg, seed: int, dim: int) -> torch.nn.Linear:
+    """A training-only linear read-out value -> position code (position_code), discarded after
+    training: slot attention's update is a weighted mean of the values, so values that carry a
+    position code give every slot the picture of its own support (see --w-vpos)."""
+    with torch.random.fork_rng():
+        torch.manual_seed(seed + 3)
+        return torch.nn.Linear(cfg.kvq_dim, dim)
+
+
 def weighted_targets(frac: torch.Tensor, bg_weight: float) -> torch.Tensor:
     """Background share × bg_weight, renormalised per patch (docs/models.md §2.6)."""
     w = torch.ones(frac.shape[1])
@@ -478,7 +507,7 @@ def lr_at(step: int, a) -> float:
 
 
 def run_config(a) -> dict:
-    skip = {"work", "weights_out", "ljepa", "threads", "eval_every", "save_every"}
+    skip = {"work", "run", "weights_out", "ljepa", "threads", "eval_every", "save_every", "stop_after"}
     return {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items() if k not in skip}
 
 
@@ -535,23 +564,44 @@ def main(argv=None) -> None:
         p.requires_grad_(is_trainable(name))
     aux_head = make_aux_head(cfg, a.seed)
     pos_head = make_pos_head(cfg, a.seed)
+    pcode = position_code(cfg.grid)
+    vpos_head = make_vpos_head(cfg, a.seed, pcode.shape[1])
+    init_record = None
     if a.init_from is not None:
-        model.load_state_dict(torch.load(a.init_from, weights_only=False)["trainable"], strict=False)
+        init = torch.load(a.init_from, weights_only=False)
+        model.load_state_dict(init["trainable"], strict=False)
+        # what the second stage started from, so the record describes the whole training
+        init_record = {"file": str(a.init_from), "sha256": sha256_file(a.init_from), "step": init["step"],
+                       "config": init["config"], "train_secs": init["train_secs"],
+                       "curve": [{k: r[k] for k in ("step", "val_fg_ari", "val_fg_ari_slot_attention") if k in r}
+                                 for r in init["log"]]}
     params = ([p for n, p in model.named_parameters() if is_trainable(n)] + list(aux_head.parameters())
-              + list(pos_head.parameters()))
-    opt = torch.optim.Adam(params, lr=a.lr)
-    state_path, log_path = work / "run" / "state.pt", work / "run" / "log.jsonl"
+              + list(pos_head.parameters()) + list(vpos_head.parameters()))
+    dec_params = [p for n, p in model.named_parameters() if n.startswith("decoder.")]
+    dec_ids = {id(p) for p in dec_params}
+    groups = [{"params": dec_params, "mult": a.dec_lr_mult}]
+    if not a.decoder_only:
+        groups.insert(0, {"params": [p for p in params if id(p) not in dec_ids], "mult": 1.0})
+    else:
+        # the slots are what they were after the previous stage: only the decoder learns
+        for n_, p_ in model.named_parameters():
+            p_.requires_grad_(n_.startswith("decoder."))
+        params = dec_params
+    opt = torch.optim.Adam(groups, lr=a.lr)
+    state_path, log_path = work / a.run / "state.pt", work / a.run / "log.jsonl"
     config = run_config(a)
     step, log, train_secs = 0, [], 0.0
     if state_path.exists():
         st = torch.load(state_path, weights_only=False)
         if st["config"] != config:
             diff = {k: (st["config"].get(k), v) for k, v in config.items() if st["config"].get(k) != v}
-            sys.exit(f"error: {state_path} is a run with other settings {diff}; remove {work / 'run'} to start over")
+            sys.exit(f"error: {state_path} is a run with other settings {diff}; remove {work / a.run} to start over")
         model.load_state_dict(st["trainable"], strict=False)
         aux_head.load_state_dict(st["aux_head"])
         if "pos_head" in st:
             pos_head.load_state_dict(st["pos_head"])
+        if "vpos_head" in st:
+            vpos_head.load_state_dict(st["vpos_head"])
         opt.load_state_dict(st["optim"])
         step, log, train_secs = st["step"], st["log"], st["train_secs"]
         print(f"resumed at step {step} ({train_secs:.0f} s of training so far)", flush=True)
@@ -559,16 +609,17 @@ def main(argv=None) -> None:
     def save():
         atomic_torch_save({"config": config, "step": step, "trainable": trainable_state(model),
                            "aux_head": aux_head.state_dict(),
-                           "pos_head": pos_head.state_dict(), "optim": opt.state_dict(), "log": log, "train_secs": train_secs}, state_path)
+                           "pos_head": pos_head.state_dict(), "vpos_head": vpos_head.state_dict(), "optim": opt.state_dict(), "log": log, "train_secs": train_secs}, state_path)
         atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in log))
 
     if step == 0 and not log:
         log.append({"step": 0, **evaluate(model, val, val_feats, a)})
         print(json.dumps(log[-1]), flush=True)
     acc = {"loss": 0.0, "rec": 0.0, "mask_dec": 0.0, "mask_sa": 0.0, "dice_dec": 0.0, "aux": 0.0, "purity": 0.0,
-           "pos": 0.0, "n": 0}
+           "pos": 0.0, "vpos": 0.0, "n": 0}
     t_last = time.time()
-    while step < a.steps:
+    end = a.steps if a.stop_after is None else min(a.steps, a.stop_after)
+    while step < end:
         g = torch.Generator().manual_seed(a.seed * 1_000_003 + step)
         pick = torch.randint(len(starts), (a.batch,), generator=g).tolist()
         bb = torch.stack([train_feats[starts[i][0]][starts[i][1]:starts[i][1] + a.clip_len] for i in pick])
@@ -578,10 +629,11 @@ def main(argv=None) -> None:
         m = a.batch * a.clip_len
         render = torch.rand(m, cfg.n_patches, generator=g).argsort(1)[:, :a.render_patches]
         for group in opt.param_groups:
-            group["lr"] = lr_at(step, a)
+            group["lr"] = lr_at(step, a) * group["mult"]
 
-        feats = model.encoder.module.output_transform(bb)
-        slots, sa = run_processor(model, feats, noise, cfg)
+        with torch.set_grad_enabled(not a.decoder_only):
+            feats = model.encoder.module.output_transform(bb)
+            slots, sa = run_processor(model, feats, noise, cfg)
         recon, log_dec = decode(model.decoder.module, slots.flatten(0, 1), render)
         target_feats = torch.gather(bb.flatten(0, 1), 1, render[..., None].expand(-1, -1, bb.shape[-1]))
         rec = F.mse_loss(recon[..., :bb.shape[-1]], target_feats)
@@ -590,8 +642,14 @@ def main(argv=None) -> None:
         aux = F.binary_cross_entropy_with_logits(aux_head(slots.flatten(0, 1)), slot_target)
         purity = purity_loss(sa.flatten(0, 1), slot_target, cfg.slot_attention_eps)
         pos = centroid_loss(pos_head, slots.flatten(0, 1), slot_target, cfg.grid)
-        loss = (a.w_rec * rec + a.w_dec * mask_dec + a.w_sa * mask_sa + a.w_aux * aux + a.w_purity * purity
-                + a.w_pos * pos)
+        corr = model.processor.module.corrector
+        values = corr.to_v(corr.norm_features(feats))  # [B,T,P,kvq]
+        vpos = F.mse_loss(vpos_head(values), pcode.expand_as(vpos_head(values)))
+        if a.decoder_only:
+            loss = a.w_rec * rec + a.w_dec * mask_dec
+        else:
+            loss = (a.w_vpos * vpos + a.w_rec * rec + a.w_dec * mask_dec + a.w_sa * mask_sa + a.w_aux * aux
+                    + a.w_purity * purity + a.w_pos * pos)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, a.clip_grad)
@@ -601,7 +659,7 @@ def main(argv=None) -> None:
         train_secs += now - t_last
         t_last = now
         for k, v in (("loss", loss), ("rec", rec), ("mask_dec", mask_dec), ("mask_sa", mask_sa),
-                     ("dice_dec", dice_dec), ("aux", aux), ("purity", purity), ("pos", pos)):
+                     ("dice_dec", dice_dec), ("aux", aux), ("purity", purity), ("pos", pos), ("vpos", vpos)):
             acc[k] += float(v.detach())
         acc["n"] += 1
         if step % a.eval_every == 0 or step == a.steps:
@@ -612,9 +670,12 @@ def main(argv=None) -> None:
             print(json.dumps(row), flush=True)
             acc = {k: 0.0 for k in acc} | {"n": 0}
             t_last = time.time()  # evaluation time is not training time
-        if step % a.save_every == 0 or step == a.steps:
+        if step % a.save_every == 0 or step == end:
             save()
             t_last = time.time()
+    if step < a.steps:
+        print(f"stopped after step {step} of {a.steps} (--stop-after); {state_path} continues it", flush=True)
+        return
 
     # the result as make_demo_weights.py will read it: rounded to float16, then scored again
     tmp_model = demo_videosaur(a.backbone_seed)
@@ -627,7 +688,7 @@ def main(argv=None) -> None:
                      "Dice on the decoder masks (x w_dec) and on slot attention's masks (x w_sa), the purity of slot "
                      "attention's weighted means (x w_purity), a training-only linear slot -> mask read-out (x w_aux, "
                      "not exported); docs/models.md §2.6",
-        "config": config, "backbone_seed": a.backbone_seed,
+        "config": config, "backbone_seed": a.backbone_seed, "init": init_record,
         "train_data": f"ljepa synth --tasks {a.train_tasks} --demos {a.train_demos} --seed {a.train_seed} "
                       f"--min-steps {a.min_steps} --max-steps {a.max_steps}; every {a.frameskip}th frame",
         "val_data": f"ljepa synth --tasks {a.val_tasks} --demos {a.val_demos} --seed {a.val_seed}; "
@@ -638,7 +699,7 @@ def main(argv=None) -> None:
         "torch": torch.__version__, "threads": a.threads, "host": platform.machine(),
     }
     save_trained(model, a.weights_out, record)
-    atomic_write_text(work / "run" / "result.json", json.dumps(record, indent=1, sort_keys=True))
+    atomic_write_text(work / a.run / "result.json", json.dumps(record, indent=1, sort_keys=True))
     print(f"wrote {a.weights_out} ({sha256_file(a.weights_out)[:12]}): validation FG-ARI "
           f"{final['val_fg_ari']:.3f} (float16 weights), {train_secs / 60:.1f} min of training", flush=True)
 

@@ -24,14 +24,17 @@ use ndarray::{s, Array3, Array4};
 
 /// The README's numbers: this test's measurements, printed by it (`-- --nocapture`), of the
 /// decoder's masks (what the issue asked to be scored) and of slot attention's.
-const README_FG_ARI_DECODER: f64 = 0.0;
-const README_FG_ARI_SLOT_ATTENTION: f64 = 0.0;
+const README_FG_ARI_DECODER: f64 = 0.472;
+const README_FG_ARI_SLOT_ATTENTION: f64 = 0.671;
 /// Room for float differences between machines (an arg-max tie flipping a few pixels) — the
 /// measurement itself is deterministic for given weights.
 const TOLERANCE: f64 = 0.02;
 /// Below this slot attention does not segment the scene in any useful sense, whatever the README
 /// says (the untrained demo encoder scores about 0.1).
 const FLOOR_SLOT_ATTENTION: f64 = 0.5;
+/// The same for the decoder's masks (the untrained demo decoder scores about 0.0: every
+/// foreground pixel goes to one slot).
+const FLOOR_DECODER: f64 = 0.3;
 
 /// Held-out synthetic demos: seed 1234, never a training or validation seed.
 const HELD_OUT: &[&str] = &[
@@ -187,6 +190,11 @@ fn demo_encoder_segments_held_out_demos_as_the_readme_says() {
         m.slot_attention >= FLOOR_SLOT_ATTENTION,
         "slot-attention masks: FG-ARI {:.4} is below the floor {FLOOR_SLOT_ATTENTION}",
         m.slot_attention
+    );
+    assert!(
+        m.decoder >= FLOOR_DECODER,
+        "decoder masks: FG-ARI {:.4} is below the floor {FLOOR_DECODER}",
+        m.decoder
     );
 }
 
