@@ -144,7 +144,10 @@ fn measure(dir: &Path, synth_args: &[&str], frames: usize) -> Measured {
                     .unwrap();
                 let up = upsample_masks(grid.view(), hw.0, hw.1).unwrap();
                 let tm = truth.slice(s![f, .., ..]);
-                assert!(tm.iter().any(|v| *v != 0), "clip {c} frame {f}: no foreground");
+                assert!(
+                    tm.iter().any(|v| *v != 0),
+                    "clip {c} frame {f}: no foreground"
+                );
                 scores.push(fg_ari(tm, up.view()).unwrap());
             }
         }
@@ -174,7 +177,11 @@ fn demo_encoder_segments_held_out_demos_as_the_readme_says() {
     let readme = std::fs::read_to_string(root().join("README.md")).unwrap();
     for (what, got, want) in [
         ("decoder masks", m.decoder, README_FG_ARI_DECODER),
-        ("slot-attention masks", m.slot_attention, README_FG_ARI_SLOT_ATTENTION),
+        (
+            "slot-attention masks",
+            m.slot_attention,
+            README_FG_ARI_SLOT_ATTENTION,
+        ),
     ] {
         let quoted = format!("{what}: FG-ARI {want:.3}");
         assert!(
