@@ -32,7 +32,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from cjepa_ref import fixed_mask_indices  # noqa: E402
-from ljepa_format import ExportError, key_report, run_exporter, save_ljepa, sha256_file  # noqa: E402
+from ljepa_format import ExportError, key_report, run_exporter, save_ljepa, sha256_file, with_source_info  # noqa: E402
 
 KIND = "cjepa_predictor"
 
@@ -301,11 +301,7 @@ def export(src, dst, args, source_info: dict | None = None) -> dict:
         for key in ("global_step", "epoch"):
             if isinstance(obj.get(key), int) and not isinstance(obj.get(key), bool):
                 source[key] = obj[key]
-    if source_info:
-        clash = set(source_info) & set(source)
-        if clash:
-            raise ExportError(f"source_info may not override {sorted(clash)}")
-        source.update(source_info)
+    source = with_source_info(source, source_info)
     save_ljepa(dst, KIND, cfg, tensors, source=source)
     return cfg
 

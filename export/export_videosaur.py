@@ -26,7 +26,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from ljepa_format import (ExportError, key_report, load_torch_checkpoint, run_exporter, save_ljepa,  # noqa: E402
-                          sha256_file, state_dict_of)
+                          sha256_file, state_dict_of, with_source_info)
 from videosaur_ref import resample_pos_table  # noqa: E402
 
 KIND = "videosaur_encoder"
@@ -240,11 +240,7 @@ def export(src, dst, args, source_info: dict | None = None) -> dict:
     tensors[RESAMPLED] = resample_pos_table(sd[BB + "embeddings.position_embeddings"].float(),
                                             args.image_size // b["patch_size"], b["pos_interp"])
     source = {"file": src.name, "sha256": sha256_file(src)}
-    if source_info:
-        clash = set(source_info) & set(source)
-        if clash:
-            raise ExportError(f"source_info may not override {sorted(clash)}")
-        source.update(source_info)
+    source = with_source_info(source, source_info)
     save_ljepa(dst, KIND, cfg, tensors, source=source)
     return cfg
 

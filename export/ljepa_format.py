@@ -70,10 +70,6 @@ def key_report(missing, unexpected, limit: int = 40) -> str:
 def save_ljepa(path: str | os.PathLike, kind: str, config: dict, tensors: dict[str, torch.Tensor],
                source: dict | None = None) -> None:
     """Write atomically: a temporary file in the same folder, then rename."""
-    from safetensors.torch import save_file
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     out = {}
     for k, v in tensors.items():
         if not torch.is_floating_point(v):
@@ -88,16 +84,60 @@ def save_ljepa(path: str | os.PathLike, kind: str, config: dict, tensors: dict[s
     }
     if source is not None:
         meta["ljepa.source"] = json.dumps(source, sort_keys=True)
+    atomic_save_file(out, path, meta)
+
+
+def atomic_save_file(tensors: dict[str, torch.Tensor], path: str | os.PathLike, metadata: dict[str, str]) -> None:
+    """safetensors' save_file under a temporary name in the same folder, then renamed: a killed
+    writer never leaves a half-written file under `path`."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
-        save_file(out, tmp, metadata=meta)
+        save_file(tensors, tmp, metadata=metadata)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def with_source_info(source: dict, info: dict | None) -> dict:
+    """`source` (what an export was made from) plus the maker's extra entries, which may not
+    override the checkpoint's own name and hash."""
+    if info:
+        clash = set(info) & set(source)
+        if clash:
+            raise ExportError(f"source_info may not override {sorted(clash)}")
+        source = {**source, **info}
+    return source
+
+
+def read_trained_tensors(path: Path, kind: str, want: dict[str, torch.Tensor], what: str, hint: str):
+    """The committed float16 tensors of a trained demo part (`ljepa.kind` = `kind`), widened to
+    float32 and checked against the module's state `want` (every tensor, nothing else, same
+    shapes), and the training record of its `ljepa.training` metadata."""
+    from safetensors import safe_open
+
+    if not path.is_file():
+        raise ExportError(f"{path}: the trained {what} tensors are missing ({hint})")
+    with safe_open(str(path), "pt") as f:
+        meta = f.metadata() or {}
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    if meta.get("ljepa.kind") != kind:
+        raise ExportError(f"{path}: not the trained {what} (ljepa.kind {meta.get('ljepa.kind')!r}, expected {kind!r})")
+    missing, unexpected = set(want) - set(tensors), set(tensors) - set(want)
+    if missing or unexpected:
+        raise ExportError(f"{path}: not the {what} tensors: missing {sorted(missing)[:5]}, "
+                          f"unexpected {sorted(unexpected)[:5]}")
+    for k, v in want.items():
+        if tuple(tensors[k].shape) != tuple(v.shape):
+            raise ExportError(f"{path}: {k} is {tuple(tensors[k].shape)}, expected {tuple(v.shape)}")
+    return {k: t.to(torch.float32) for k, t in tensors.items()}, json.loads(meta["ljepa.training"])
 
 
 def run_exporter(parser, export, describe, argv=None) -> int:

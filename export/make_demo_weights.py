@@ -23,7 +23,6 @@ training). The predictor is untrained. Deterministic for a given torch version a
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 from pathlib import Path
@@ -35,7 +34,7 @@ import export_predictor  # noqa: E402
 import export_videosaur  # noqa: E402
 from cjepa_ref import CJepaModel, PredictorConfig  # noqa: E402
 from cjepa_ref import randomize_ as randomize_predictor_  # noqa: E402
-from ljepa_format import ExportError, sha256_file  # noqa: E402
+from ljepa_format import ExportError, read_trained_tensors, sha256_file  # noqa: E402
 from videosaur_ref import VideoSaurRef, full_config, randomize_  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -68,30 +67,12 @@ def trainable_state(model: VideoSaurRef) -> dict[str, torch.Tensor]:
 def load_trained_parts(model: VideoSaurRef, path: Path, seed: int) -> dict:
     """Copies the trained tensors of `path` into `model` (every trainable tensor, nothing else,
     shapes checked) and returns the file's training record."""
-    from safetensors import safe_open
-
-    if not path.is_file():
-        raise ExportError(f"{path}: the trained demo-encoder tensors are missing (they are committed; "
-                          "`just demo-encoder` retrains them), or pass --untrained")
-    with safe_open(str(path), "pt") as f:
-        meta = f.metadata() or {}
-        tensors = {k: f.get_tensor(k) for k in f.keys()}
-    if meta.get("ljepa.kind") != TRAINED_KIND:
-        raise ExportError(f"{path}: not a trained-parts file (ljepa.kind {meta.get('ljepa.kind')!r}, "
-                          f"expected {TRAINED_KIND!r})")
-    record = json.loads(meta["ljepa.training"])
+    tensors, record = read_trained_tensors(path, TRAINED_KIND, trainable_state(model), "demo-encoder parts",
+                                           "they are committed; `just demo-encoder` retrains them, or pass --untrained")
     if record["backbone_seed"] != seed:
         raise ExportError(f"{path}: trained on the features of the backbone of seed {record['backbone_seed']}, "
                           f"not of seed {seed}")
-    want = trainable_state(model)
-    missing, unexpected = set(want) - set(tensors), set(tensors) - set(want)
-    if missing or unexpected:
-        raise ExportError(f"{path}: not the trainable VideoSAUR parts: missing {sorted(missing)[:5]}, "
-                          f"unexpected {sorted(unexpected)[:5]}")
-    for k, v in want.items():
-        if tuple(tensors[k].shape) != tuple(v.shape):
-            raise ExportError(f"{path}: {k} is {tuple(tensors[k].shape)}, expected {tuple(v.shape)}")
-    model.load_state_dict({k: t.to(torch.float32) for k, t in tensors.items()}, strict=False)
+    model.load_state_dict(tensors, strict=False)
     return record
 
 
@@ -161,27 +142,11 @@ def export_demo_predictor(pred: CJepaModel, dst: Path, source_info: dict | None 
 def load_trained_predictor(pred: CJepaModel, path: Path) -> dict:
     """Copies the packed demo-predictor tensors of `path` (export/pack_demo_predictor.py) into
     `pred` (strict: every tensor, nothing else, shapes checked) and returns the training record."""
-    from safetensors import safe_open
-
-    if not path.is_file():
-        raise ExportError(f"{path}: the pretrained demo-predictor tensors are missing (they are committed; "
-                          "`just demo-predictor` retrains them), or pass --untrained-predictor")
-    with safe_open(str(path), "pt") as f:
-        meta = f.metadata() or {}
-        tensors = {k: f.get_tensor(k) for k in f.keys()}
-    if meta.get("ljepa.kind") != PREDICTOR_TRAINED_KIND:
-        raise ExportError(f"{path}: not a packed demo predictor (ljepa.kind {meta.get('ljepa.kind')!r}, "
-                          f"expected {PREDICTOR_TRAINED_KIND!r})")
-    want = pred.state_dict()
-    missing, unexpected = set(want) - set(tensors), set(tensors) - set(want)
-    if missing or unexpected:
-        raise ExportError(f"{path}: not the demo predictor's tensors: missing {sorted(missing)[:5]}, "
-                          f"unexpected {sorted(unexpected)[:5]}")
-    for k, v in want.items():
-        if tuple(tensors[k].shape) != tuple(v.shape):
-            raise ExportError(f"{path}: {k} is {tuple(tensors[k].shape)}, expected {tuple(v.shape)}")
-    pred.load_state_dict({k: t.to(torch.float32) for k, t in tensors.items()}, strict=True)
-    return json.loads(meta["ljepa.training"])
+    tensors, record = read_trained_tensors(path, PREDICTOR_TRAINED_KIND, pred.state_dict(), "demo predictor",
+                                           "they are committed; `just demo-predictor` retrains them, "
+                                           "or pass --untrained-predictor")
+    pred.load_state_dict(tensors, strict=True)
+    return record
 
 
 if __name__ == "__main__":

@@ -14,17 +14,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import torch
-from safetensors.torch import save_file
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from import_finetuned import read  # noqa: E402
-from ljepa_format import ExportError, sha256_file  # noqa: E402
+from ljepa_format import ExportError, atomic_save_file, sha256_file  # noqa: E402
 
 # What the packed file says it is (its safetensors metadata); make_demo_weights.py insists on it.
 TRAINED_KIND = "cjepa_demo_trained"
@@ -53,18 +50,7 @@ def pack(ckpt: Path, out: Path, report: Path | None) -> dict:
         if not torch.isfinite(h).all():
             raise ExportError(f"{ckpt}: {k} does not fit float16")
         tensors[k] = h
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent)
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata={"ljepa.kind": TRAINED_KIND,
-                                          "ljepa.training": json.dumps(record, sort_keys=True)})
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, out)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_save_file(tensors, out, {"ljepa.kind": TRAINED_KIND, "ljepa.training": json.dumps(record, sort_keys=True)})
     return record
 
 
