@@ -87,17 +87,41 @@ def save_ljepa(path: str | os.PathLike, kind: str, config: dict, tensors: dict[s
     atomic_save_file(out, path, meta)
 
 
-def atomic_save_file(tensors: dict[str, torch.Tensor], path: str | os.PathLike, metadata: dict[str, str]) -> None:
-    """safetensors' save_file under a temporary name in the same folder, then renamed: a killed
-    writer never leaves a half-written file under `path`."""
-    from safetensors.torch import save_file
+# safetensors dtype names of the torch dtypes written here
+_ST_DTYPES = {torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16", torch.float64: "F64",
+              torch.int64: "I64", torch.int32: "I32", torch.uint8: "U8", torch.bool: "BOOL"}
 
+
+def safetensors_bytes(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> bytes:
+    """A safetensors file, byte for byte the same for the same tensors and metadata: the header's
+    keys sorted, the tensors stored in name order. (safetensors' own save_file writes the metadata
+    in hash-map order, which differs from run to run, so a remade file would change its SHA-256,
+    and everything keyed on it — extraction folders, resumable runs — would refuse it.)"""
+    header: dict[str, object] = {"__metadata__": dict(sorted(metadata.items()))}
+    blobs, offset = [], 0
+    for name in sorted(tensors):
+        t = tensors[name].detach().contiguous().cpu()
+        if t.dtype not in _ST_DTYPES:
+            raise ExportError(f"tensor {name}: dtype {t.dtype} cannot be stored")
+        raw = t.view(torch.int16).numpy().tobytes() if t.dtype == torch.bfloat16 else t.numpy().tobytes()
+        header[name] = {"dtype": _ST_DTYPES[t.dtype], "shape": list(t.shape), "data_offsets": [offset, offset + len(raw)]}
+        blobs.append(raw)
+        offset += len(raw)
+    h = json.dumps(header, separators=(",", ":")).encode()
+    h += b" " * (-len(h) % 8)  # the data starts 8-byte aligned
+    return len(h).to_bytes(8, "little") + h + b"".join(blobs)
+
+
+def atomic_save_file(tensors: dict[str, torch.Tensor], path: str | os.PathLike, metadata: dict[str, str]) -> None:
+    """A deterministic safetensors file (safetensors_bytes) under a temporary name in the same
+    folder, then renamed: a killed writer never leaves a half-written file under `path`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    data = safetensors_bytes(tensors, metadata)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
     try:
-        save_file(tensors, tmp, metadata=metadata)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:

@@ -55,7 +55,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from ljepa_format import sha256_file  # noqa: E402
+from ljepa_format import atomic_save_file, sha256_file  # noqa: E402
 from make_demo_weights import (DEMO_SEED, TRAINED_FILE, TRAINED_KIND, demo_videosaur, is_trainable,  # noqa: E402
                                trainable_state)
 from videosaur_ref import IMAGENET_MEAN, IMAGENET_STD, VideoSaurRef, full_config  # noqa: E402
@@ -514,17 +514,11 @@ def run_config(a) -> dict:
 def save_trained(model, path: Path, record: dict) -> None:
     """The trainable tensors in float16 (half the bytes of float32; make_demo_weights.py widens
     them back, and every number reported here is measured on the rounded values) and the record."""
-    from safetensors.torch import save_file
     tensors = {k: v.detach().to(torch.float16).contiguous() for k, v in trainable_state(model).items()}
     for k, v in tensors.items():
         if not torch.isfinite(v).all():
             sys.exit(f"error: {k} does not fit float16")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    save_file(tensors, tmp, metadata={"ljepa.kind": TRAINED_KIND, "ljepa.training": json.dumps(record, sort_keys=True)})
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    atomic_save_file(tensors, path, {"ljepa.kind": TRAINED_KIND, "ljepa.training": json.dumps(record, sort_keys=True)})
 
 
 def main(argv=None) -> None:
