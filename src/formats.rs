@@ -43,6 +43,10 @@ pub mod kind {
     pub const PREDICTION: &str = "prediction";
     /// `ljepa rollout`'s output.
     pub const ROLLOUT: &str = "rollout";
+    /// `ljepa plan score`'s output: the planning cost of given candidate sequences.
+    pub const PLAN_SCORE: &str = "plan_score";
+    /// `ljepa plan`'s output: a CEM plan.
+    pub const PLAN: &str = "plan";
 }
 
 /// `format` attribute of a slot file (one per task file, `ljepa extract`).
@@ -57,6 +61,10 @@ pub const PARTIAL_DIR: &str = ".partial";
 pub const REPORT_ACTION_SENSITIVITY: &str = "action_sensitivity";
 /// `report` field of the horizon sweep's sweep.json.
 pub const REPORT_HORIZON_SWEEP: &str = "horizon_sweep";
+/// `report` field of the offline planning evaluation's plan.json.
+pub const REPORT_PLAN_OFFLINE: &str = "plan_offline";
+/// `report` field of the closed-loop planning report's closed_loop.json.
+pub const REPORT_PLAN_CLOSED_LOOP: &str = "plan_closed_loop";
 
 /// The `ljepa.kind`, `ljepa.format_version` and `ljepa.config` metadata of a file this crate
 /// writes (the config as compact JSON).

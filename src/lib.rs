@@ -3,7 +3,7 @@
 //!
 //! One module per concern: `checkpoint` (the exported file format), `formats`
 //! (every file kind, format version and metadata key), `models`, `data`,
-//! `eval`,
+//! `eval`, `planning` (the C-JEPA planning cost, CEM, offline and closed-loop evaluation),
 //! `report`, `finetune`, `train`, `task_match` (the ALOE head and the horizon sweep). The `ljepa` binary (src/bin/ljepa/) owns the command line.
 
 // Only the kernel crate (crates/ljepa-kernels) uses `unsafe`. `deny` rather than `forbid`
@@ -18,6 +18,7 @@ pub mod eval;
 pub mod finetune;
 pub mod formats;
 pub mod models;
+pub mod planning;
 pub mod progress;
 pub mod report;
 pub mod task_match;

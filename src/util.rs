@@ -266,6 +266,38 @@ fn with_sorted_header(mut bytes: Vec<u8>) -> Result<Vec<u8>> {
     Ok(bytes)
 }
 
+/// Reads the tensors `names` of a safetensors input file as F32 on `device` (F32 or F64
+/// stored), each checked finite; other tensors are skipped with a warning. Errors name the file
+/// and the tensor.
+pub fn read_input_tensors(
+    path: &Path,
+    names: &[&str],
+    device: &Device,
+) -> Result<HashMap<String, Tensor>> {
+    use candle_core::DType;
+    let p = path.display();
+    let bytes = fs::read(path).with_context(|| format!("{p}: cannot read"))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| anyhow::anyhow!("{p}: not a valid safetensors file ({e})"))?;
+    let mut out = HashMap::new();
+    for (name, view) in st.tensors() {
+        if !names.contains(&name.as_str()) {
+            tracing::warn!(tensor = name, "{p}: ignoring an input tensor that is not used");
+            continue;
+        }
+        let dtype = match view.dtype() {
+            safetensors::Dtype::F32 => DType::F32,
+            safetensors::Dtype::F64 => DType::F64,
+            d => anyhow::bail!("{p}: tensor `{name}` has dtype {d:?}, expected F32"),
+        };
+        let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)?
+            .to_dtype(DType::F32)?;
+        check_finite(&t, &format!("{p}: tensor `{name}`"))?;
+        out.insert(name, t.to_device(device)?);
+    }
+    Ok(out)
+}
+
 /// Standard-normal values from a seeded ChaCha8 stream. candle's CPU RNG cannot be seeded
 /// (docs/candle.md §0.5), so every random tensor of the toolkit comes from here.
 pub fn seeded_normal(seed: u64, shape: &[usize], device: &Device) -> Result<Tensor> {

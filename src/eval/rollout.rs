@@ -52,6 +52,10 @@ pub struct RolloutOutput {
     pub slots: Tensor,
     /// The full predicted token grid of those frames [B,k,S,D], before any action overwrite.
     pub tokens: Tensor,
+    /// The whole sequence as the rollout holds it at the end, [B,T_h+k,S,D]: the history's
+    /// tokens, every appended frame as it was fed back (action token overwritten), and the last
+    /// call's kept frames as predicted. The planning cost reads its frames from here.
+    pub sequence: Tensor,
 }
 
 /// Action rows a rollout reads, counted from history frame 0: T_h + k - 1 without FAC (the last
@@ -70,6 +74,20 @@ pub fn required_action_rows(model: &Cjepa, history: usize, opts: &RolloutOptions
     need_fac
 }
 
+/// [`required_action_rows`] for an explicit schedule of kept frames per call.
+fn rows_for_chunks(model: &Cjepa, history: usize, chunks: &[usize]) -> usize {
+    let steps: usize = chunks.iter().sum();
+    let mut need = history + steps.saturating_sub(1);
+    if model.cfg.fac {
+        let mut produced = 0;
+        for c in chunks {
+            need = need.max(history + produced + model.cfg.num_preds);
+            produced += c;
+        }
+    }
+    need
+}
+
 /// Rolls `opts.steps` frames forward from `history_slots` [B,T_h,N,D] (any T_h ≥ 1; the window
 /// holds at most the predictor's T_h). `actions` has at least [`required_action_rows`] rows
 /// (extra rows are ignored); `history_proprio` [B,T_h,P] when the model has a proprio token.
@@ -80,7 +98,55 @@ pub fn rollout(
     history_proprio: Option<&Tensor>,
     opts: &RolloutOptions,
 ) -> Result<RolloutOutput> {
+    ensure!(opts.steps >= 1, "the rollout needs steps ≥ 1");
+    ensure!(
+        (1..=model.cfg.num_preds).contains(&opts.stride),
+        "stride {} must be in 1..={} (the predictor's T_p)",
+        opts.stride,
+        model.cfg.num_preds
+    );
+    let mut chunks = vec![];
+    let mut produced = 0;
+    while produced < opts.steps {
+        let take = opts.stride.min(opts.steps - produced);
+        chunks.push(take);
+        produced += take;
+    }
+    rollout_chunks(
+        model,
+        history_slots,
+        actions,
+        history_proprio,
+        &chunks,
+        opts.reorder,
+    )
+}
+
+/// [`rollout`] with an explicit schedule: predictor call i keeps `chunks[i]` (1..=T_p) of its
+/// predicted frames, and every call but the last appends them to the window. `rollout` cuts its
+/// `steps` into `stride`-sized chunks; the planning rollout (crate::planning) appends
+/// `min(T_p, remaining)` per call and then makes one more call that keeps one frame, as the
+/// public code's `CausalWM_AP.rollout` does (docs/cjepa.md §2.1).
+pub fn rollout_chunks(
+    model: &Cjepa,
+    history_slots: &Tensor,
+    actions: Option<Actions>,
+    history_proprio: Option<&Tensor>,
+    chunks: &[usize],
+    reorder: bool,
+) -> Result<RolloutOutput> {
     let cfg = &model.cfg;
+    let steps: usize = chunks.iter().sum();
+    ensure!(
+        !chunks.is_empty() && chunks.iter().all(|c| (1..=cfg.num_preds).contains(c)),
+        "every rollout call keeps 1..={} frames (the predictor's T_p), the schedule is {chunks:?}",
+        cfg.num_preds
+    );
+    let opts = &RolloutOptions {
+        steps,
+        stride: chunks[0],
+        reorder,
+    };
     let (b, th, _, _) = history_slots.dims4().with_context(|| {
         format!(
             "history slots have shape {:?}, expected [B,T_h,N,D]",
@@ -88,13 +154,6 @@ pub fn rollout(
         )
     })?;
     ensure!(th >= 1, "the rollout needs at least one history frame");
-    ensure!(opts.steps >= 1, "the rollout needs steps ≥ 1");
-    ensure!(
-        (1..=cfg.num_preds).contains(&opts.stride),
-        "stride {} must be in 1..={} (the predictor's T_p)",
-        opts.stride,
-        cfg.num_preds
-    );
     // Encoded action tokens for every row.
     let enc = match (cfg.has_action(), actions) {
         (true, Some(Actions::Raw(a))) => Some(model.encode_actions_inference(a)?),
@@ -115,7 +174,7 @@ pub fn rollout(
         (false, None) => None,
     };
     if let Some(e) = &enc {
-        let need = required_action_rows(model, th, opts);
+        let need = rows_for_chunks(model, th, chunks);
         ensure!(
             e.dim(0)? == b,
             "actions are for {} trajectories, the history for {b}",
@@ -142,7 +201,7 @@ pub fn rollout(
     let n = cfg.num_slots;
     let mut out = Vec::new();
     let mut produced = 0;
-    while produced < opts.steps {
+    for &take in chunks {
         let len = window.dim(1)?;
         let w = window.narrow(1, len.saturating_sub(cfg.history), len.min(cfg.history))?;
         let first = th + produced; // global index of the first predicted frame
@@ -163,7 +222,6 @@ pub fn rollout(
                 objects
             };
         }
-        let take = opts.stride.min(opts.steps - produced);
         let kept = pred.narrow(1, 0, take)?;
         out.push(kept.clone());
         produced += take;
@@ -178,9 +236,12 @@ pub fn rollout(
         }
     }
     let tokens = Tensor::cat(&out, 1)?;
+    let last = out.last().expect("at least one chunk");
+    let sequence = Tensor::cat(&[&window, last], 1)?;
     Ok(RolloutOutput {
         slots: tokens.narrow(2, 0, n)?,
         tokens,
+        sequence,
     })
 }
 

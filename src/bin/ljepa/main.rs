@@ -9,6 +9,7 @@ mod figures;
 mod finetune;
 mod inspect;
 mod logging;
+mod plan;
 mod predict;
 mod report;
 mod rollout;
@@ -81,6 +82,9 @@ enum Command {
     /// Horizon sweep: task-match accuracy of a frozen ALOE head on partly predicted trajectories (Figure 3)
     #[command(allow_negative_numbers = true)]
     Sweep(sweep::SweepArgs),
+    /// Planning in slot space: CEM toward a goal (`plan`), the planning cost of given candidates (`plan score`), offline evaluation (`plan eval`), the synthetic closed loop (`plan closed-loop`)
+    #[command(allow_negative_numbers = true)]
+    Plan(plan::PlanArgs),
 }
 
 fn main() {
@@ -103,6 +107,7 @@ fn main() {
         Command::Figures(a) => figures::run(a),
         Command::Aloe(a) => aloe::run(a),
         Command::Sweep(a) => sweep::run(a),
+        Command::Plan(a) => plan::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

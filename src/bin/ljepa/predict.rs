@@ -1,11 +1,10 @@
 //! `ljepa predict`: one inference call of an exported C-JEPA predictor on given slots.
 
-use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device, Tensor};
+use anyhow::{Context, Result};
+use candle_core::Tensor;
 use clap::Args;
 use serde_json::json;
 
@@ -13,7 +12,7 @@ use libero_jepa::checkpoint::LjepaFile;
 use libero_jepa::device::parse_device;
 use libero_jepa::formats::{kind, metadata};
 use libero_jepa::models::cjepa::Cjepa;
-use libero_jepa::util::{check_finite, save_safetensors, sha256_file};
+use libero_jepa::util::{read_input_tensors, save_safetensors, sha256_file};
 
 #[derive(Args, Debug, Clone)]
 pub struct PredictArgs {
@@ -33,43 +32,11 @@ pub struct PredictArgs {
     pub device: String,
 }
 
-/// Reads the input tensors, checking dtype and finiteness; the error names the file and tensor.
-fn read_inputs(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
-    let p = path.display();
-    let bytes = std::fs::read(path).with_context(|| format!("{p}: cannot read"))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes)
-        .map_err(|e| anyhow::anyhow!("{p}: not a valid safetensors file ({e})"))?;
-    let mut out = HashMap::new();
-    for (name, view) in st.tensors() {
-        if !matches!(name.as_str(), "slots" | "actions" | "proprio") {
-            tracing::warn!(
-                tensor = name,
-                "{p}: ignoring an input tensor predict does not use"
-            );
-            continue;
-        }
-        let t = Tensor::from_raw_buffer(
-            view.data(),
-            match view.dtype() {
-                safetensors::Dtype::F32 => DType::F32,
-                safetensors::Dtype::F64 => DType::F64,
-                d => bail!("{p}: tensor `{name}` has dtype {d:?}, expected F32"),
-            },
-            view.shape(),
-            &Device::Cpu,
-        )?
-        .to_dtype(DType::F32)?;
-        check_finite(&t, &format!("{p}: tensor `{name}`"))?;
-        out.insert(name, t.to_device(device)?);
-    }
-    Ok(out)
-}
-
 pub fn run(args: &PredictArgs) -> Result<()> {
     let device = parse_device(&args.device)?;
     let file = LjepaFile::open_kind(&args.predictor, kind::CJEPA_PREDICTOR, &device)?;
     let model = Cjepa::from_file(&file, &device)?;
-    let inputs = read_inputs(&args.input, &device)?;
+    let inputs = read_input_tensors(&args.input, &["slots", "actions", "proprio"], &device)?;
     let ip = args.input.display();
     let slots = inputs
         .get("slots")

@@ -1,0 +1,303 @@
+//! `ljepa plan`: CEM planning in slot space (docs/planning.md), and its subcommands `score` (the
+//! public planning cost of given candidates), `eval` (offline on extracted slots) and
+//! `closed-loop` (in the synthetic world).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use candle_core::Tensor;
+use clap::{Args, Subcommand};
+use serde_json::json;
+
+use libero_jepa::data::slots::Manifest;
+use libero_jepa::device::parse_device;
+use libero_jepa::eval::windows::HistoryActions;
+use libero_jepa::formats::{kind, metadata};
+use libero_jepa::models::cjepa::Cjepa;
+use libero_jepa::planning::{
+    self, denormalise, read_candidates, read_goal, read_history, CemOptions, CostFrame,
+    CostOptions, Distance, PlanCost,
+};
+use libero_jepa::util::{save_safetensors, sha256_file};
+
+#[derive(Args, Debug, Clone)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+pub struct PlanArgs {
+    #[command(subcommand)]
+    pub command: Option<PlanCommand>,
+    #[command(flatten)]
+    pub run: Option<PlanRunArgs>,
+}
+
+#[derive(Subcommand, Debug, Clone)]
+pub enum PlanCommand {
+    /// The public planning cost of given candidate action sequences
+    #[command(allow_negative_numbers = true)]
+    Score(ScoreArgs),
+    // EVAL_VARIANTS
+}
+
+/// The cost's options, shared by every planning command.
+#[derive(Args, Debug, Clone)]
+pub struct CostArgs {
+    /// Keep the history's own past action tokens; the candidate's first block becomes the last history frame's token [default: the candidate's first T_h blocks overwrite the history's action tokens, as the public code]
+    #[arg(long)]
+    pub keep_history_actions: bool,
+    /// Which frame the cost reads: the extra action-free prediction after the last block (extra, the public code) or the last appended frame (last-action)
+    #[arg(long, value_parser = crate::choice::<CostFrame>(), default_value = "extra")]
+    pub cost_frame: CostFrame,
+    /// Distance to the goal: Hungarian-matched element-mean squared error (mse, the public code), matched 1 − cos (cosine), or V-JEPA 2-AC's L1 on mean-pooled slots (l1-pooled)
+    #[arg(long, value_parser = crate::choice::<Distance>(), default_value = "mse")]
+    pub distance: Distance,
+    /// Weight of the proprio term (public: 1)
+    #[arg(long, default_value_t = 1.0)]
+    pub proprio_weight: f64,
+    /// Do not Hungarian-reorder appended frames to the window's last frame
+    #[arg(long)]
+    pub no_reorder: bool,
+}
+
+impl CostArgs {
+    pub fn options(&self) -> CostOptions {
+        CostOptions {
+            history_actions: HistoryActions::keeping(self.keep_history_actions),
+            cost_frame: self.cost_frame,
+            distance: self.distance,
+            proprio_weight: self.proprio_weight,
+            reorder: !self.no_reorder,
+        }
+    }
+}
+
+/// CEM's options, shared by `plan`, `plan eval` and `plan closed-loop`.
+#[derive(Args, Debug, Clone)]
+pub struct CemArgs {
+    /// Candidates per CEM iteration
+    #[arg(long, default_value_t = 300)]
+    pub samples: usize,
+    /// CEM iterations
+    #[arg(long, default_value_t = 30)]
+    pub iterations: usize,
+    /// Elites kept per iteration (their mean and unbiased std are the next distribution)
+    #[arg(long, default_value_t = 30)]
+    pub elites: usize,
+    /// Blocks per plan (each block is one stacked action row)
+    #[arg(long, default_value_t = 5)]
+    pub horizon: usize,
+    /// The initial standard deviation (the public code's "var_scale", used as a std)
+    #[arg(long, default_value_t = 1.0)]
+    pub init_std: f64,
+    /// Seed of the CEM noise
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl CemArgs {
+    pub fn options(&self, width: usize) -> CemOptions {
+        CemOptions {
+            samples: self.samples,
+            iterations: self.iterations,
+            elites: self.elites,
+            horizon: self.horizon,
+            width,
+            init_std: self.init_std,
+            seed: self.seed,
+        }
+    }
+
+    /// The options checked before any model is read (the width is checked later).
+    pub fn check(&self) -> Result<()> {
+        self.options(1).check()
+    }
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct ScoreArgs {
+    /// Exported or fine-tuned predictor
+    #[arg(long)]
+    pub predictor: PathBuf,
+    /// `slots` [T_h,N,D], `actions` [T_h,A] and `proprio` [T_h,P] (normalised)
+    #[arg(long)]
+    pub history: PathBuf,
+    /// `slots` [N,D] and `proprio` [P] (normalised)
+    #[arg(long)]
+    pub goal: PathBuf,
+    /// `actions` [K,H,A]: K candidate sequences of H normalised blocks
+    #[arg(long)]
+    pub candidates: PathBuf,
+    #[command(flatten)]
+    pub cost: CostArgs,
+    /// Candidates per predictor call (speed only)
+    #[arg(long, default_value_t = 300)]
+    pub batch: usize,
+    /// cpu or cuda:N
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Output safetensors: `cost` [K], `slot_cost` [K], `proprio_cost` [K], `predicted` [K,frames,S,D]
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct PlanRunArgs {
+    /// Exported or fine-tuned predictor
+    #[arg(long, required = true)]
+    pub predictor: PathBuf,
+    /// `slots` [T_h,N,D], `actions` [T_h,A] and `proprio` [T_h,P] (normalised)
+    #[arg(long, required = true)]
+    pub history: PathBuf,
+    /// `slots` [N,D] and `proprio` [P] (normalised)
+    #[arg(long, required = true)]
+    pub goal: PathBuf,
+    /// Output folder of `ljepa extract` whose action statistics give the plan in raw units
+    #[arg(long)]
+    pub slots: Option<PathBuf>,
+    #[command(flatten)]
+    pub cem: CemArgs,
+    #[command(flatten)]
+    pub cost: CostArgs,
+    /// Candidates per predictor call (speed only)
+    #[arg(long, default_value_t = 300)]
+    pub batch: usize,
+    /// cpu or cuda:N
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Hide the progress bar
+    #[arg(long)]
+    pub no_progress: bool,
+    /// Output safetensors: `plan` [H,A] (normalised), `plan_raw` [H,A] (with --slots), `std` [H,A], per-iteration costs
+    #[arg(long, required = true)]
+    pub out: PathBuf,
+}
+
+pub fn run(a: &PlanArgs) -> Result<()> {
+    match (&a.command, &a.run) {
+        (Some(PlanCommand::Score(s)), _) => score(s),
+        // EVAL_RUNS
+        (None, Some(r)) => run_cem(r),
+        (None, None) => anyhow::bail!("give a subcommand or the plan's options (see --help)"),
+    }
+}
+
+fn file_record(path: &Path) -> Result<serde_json::Value> {
+    Ok(json!({"file": path.display().to_string(), "sha256": sha256_file(path)?}))
+}
+
+/// The model and the prepared cost, every input error naming its file.
+fn load_cost<'a>(
+    model: &'a Cjepa,
+    predictor: &Path,
+    history: &Path,
+    goal: &Path,
+    horizon: usize,
+    opts: CostOptions,
+) -> Result<PlanCost<'a>> {
+    let dev = model.device();
+    let h = read_history(history, dev)?;
+    let g = read_goal(goal, dev)?;
+    PlanCost::new(model, &h, &g, horizon, opts).with_context(|| {
+        format!(
+            "{} / {} do not fit the predictor {}",
+            history.display(),
+            goal.display(),
+            predictor.display()
+        )
+    })
+}
+
+fn score(a: &ScoreArgs) -> Result<()> {
+    anyhow::ensure!(a.batch >= 1, "--batch must be at least 1");
+    let device = parse_device(&a.device)?;
+    let model = Cjepa::load(&a.predictor, &device)?;
+    let cands = read_candidates(&a.candidates, &device)?;
+    let horizon = if cands.rank() == 3 { cands.dim(1)? } else { 0 };
+    let opts = a.cost.options();
+    let cost = load_cost(&model, &a.predictor, &a.history, &a.goal, horizon, opts)?;
+    let t0 = Instant::now();
+    let s = cost
+        .score(&cands, a.batch, true)
+        .with_context(|| format!("{}: cannot be scored", a.candidates.display()))?;
+    tracing::info!(
+        candidates = s.cost.len(),
+        seconds = t0.elapsed().as_secs_f64(),
+        "scored"
+    );
+    let k = s.cost.len();
+    let vec = |v: &[f64]| Tensor::from_vec(v.iter().map(|&x| x as f32).collect::<Vec<_>>(), k, &candle_core::Device::Cpu);
+    let predicted = s.predicted.expect("asked for").to_device(&candle_core::Device::Cpu)?;
+    let config = json!({
+        "predictor": model.cfg, "predictor_file": file_record(&a.predictor)?,
+        "history_file": file_record(&a.history)?, "goal_file": file_record(&a.goal)?,
+        "candidates_file": file_record(&a.candidates)?, "cost": opts,
+        "history_frames": cost.history_frames(), "horizon": horizon,
+        "schedule": cost.schedule(), "sequence_frames": cost.sequence_frames(),
+    });
+    save_safetensors(
+        &a.out,
+        &[
+            ("cost".to_string(), vec(&s.cost)?),
+            ("slot_cost".to_string(), vec(&s.slot_term)?),
+            ("proprio_cost".to_string(), vec(&s.proprio_term)?),
+            ("predicted".to_string(), predicted.clone()),
+        ],
+        Some(metadata(kind::PLAN_SCORE, &config)),
+    )?;
+    eprintln!(
+        "wrote {}: cost [{k}], predicted {:?}",
+        a.out.display(),
+        predicted.dims()
+    );
+    Ok(())
+}
+
+fn run_cem(a: &PlanRunArgs) -> Result<()> {
+    anyhow::ensure!(a.batch >= 1, "--batch must be at least 1");
+    a.cem.check()?;
+    let device = parse_device(&a.device)?;
+    let model = Cjepa::load(&a.predictor, &device)?;
+    let manifest = a.slots.as_deref().map(Manifest::open).transpose()?;
+    if let Some(m) = &manifest {
+        m.check_predictor(&model.cfg, &a.predictor)?;
+    }
+    let opts = a.cost.options();
+    let cost = load_cost(&model, &a.predictor, &a.history, &a.goal, a.cem.horizon, opts)?;
+    let copts = a.cem.options(model.cfg.action_width());
+    let t0 = Instant::now();
+    let p = planning::plan(&cost, &copts, None, a.batch, !a.no_progress)?;
+    let secs = t0.elapsed().as_secs_f64();
+    let (h, w) = (copts.horizon, copts.width);
+    let cpu = candle_core::Device::Cpu;
+    let mut tensors = vec![
+        ("plan".to_string(), Tensor::from_slice(&p.cem.mean, (h, w), &cpu)?),
+        ("std".to_string(), Tensor::from_slice(&p.cem.std, (h, w), &cpu)?),
+    ];
+    for (name, f) in [
+        ("iteration_mean_cost", (|i: &planning::CemIteration| i.mean_cost) as fn(&planning::CemIteration) -> f64),
+        ("iteration_best_cost", |i| i.best_cost),
+        ("iteration_elite_cost", |i| i.elite_cost),
+    ] {
+        let v: Vec<f32> = p.cem.iterations.iter().map(|i| f(i) as f32).collect();
+        tensors.push((name.to_string(), Tensor::from_vec(v, copts.iterations, &cpu)?));
+    }
+    if let Some(m) = &manifest {
+        let raw = denormalise(&p.cem.mean, &m.action_stats)?;
+        tensors.push(("plan_raw".to_string(), Tensor::from_vec(raw, (h, w), &cpu)?));
+    }
+    let config = json!({
+        "predictor": model.cfg, "predictor_file": file_record(&a.predictor)?,
+        "history_file": file_record(&a.history)?, "goal_file": file_record(&a.goal)?,
+        "slots_manifest": manifest.as_ref().map(|m| json!({"file": m.path.display().to_string(), "sha256": m.sha256})),
+        "cem": copts, "cost": opts, "schedule": cost.schedule(),
+        "plan_cost": p.cost, "plan_slot_cost": p.slot_term, "plan_proprio_cost": p.proprio_term,
+    });
+    save_safetensors(&a.out, &tensors, Some(metadata(kind::PLAN, &config)))?;
+    tracing::info!(seconds = secs, cost = p.cost, "planned");
+    eprintln!(
+        "wrote {}: plan [{h},{w}], cost of the plan {:.6} (candidate 0 at the first iteration {:.6}), {secs:.1} s",
+        a.out.display(),
+        p.cost,
+        p.cem.iterations[0].mean_cost
+    );
+    Ok(())
+}
