@@ -47,13 +47,26 @@ fixtures: demo-weights
     #!/usr/bin/env bash
     set -euo pipefail
     # the ALOE scripts make their own fixtures (fixtures-aloe), so they do not remake these
-    stamp=$(ls export/*.py | grep -v '/[a-z_]*aloe[a-z_]*\.py$' | xargs cat | sha256sum | cut -c1-16)
+    # (nor the planning scripts, fixtures-plan)
+    stamp=$(ls export/*.py | grep -v '/[a-z_]*\(aloe\|plan\)[a-z_]*\.py$' | xargs cat | sha256sum | cut -c1-16)
     if [ "$(cat fixtures/full/.stamp 2>/dev/null)" != "$stamp" ]; then
         rm -rf fixtures/full
         {{python}} export/make_encoder_fixtures.py --size full --out fixtures/full/encoder
         {{python}} export/make_predictor_fixtures.py --size full --out fixtures/full/predictor
         {{python}} export/make_finetune_fixtures.py --size full --out fixtures/full/finetune --predictor weights/predictor_demo.safetensors
         echo "$stamp" > fixtures/full/.stamp
+    fi
+
+# the planning cost's fixtures (gitignored, fixtures/full_plan), from the full-size predictor
+# fixtures, remade when their scripts change
+fixtures-plan: fixtures
+    #!/usr/bin/env bash
+    set -euo pipefail
+    stamp=$(cat export/cjepa_ref.py export/import_finetuned.py export/plan_ref.py export/make_plan_fixtures.py | sha256sum | cut -c1-16)
+    if [ "$(cat fixtures/full_plan/.stamp 2>/dev/null)" != "$stamp" ]; then
+        rm -rf fixtures/full_plan
+        {{python}} export/make_plan_fixtures.py --out fixtures/full_plan
+        echo "$stamp" > fixtures/full_plan/.stamp
     fi
 
 # the paper-size ALOE head fixtures (gitignored, fixtures/full_aloe), remade when their scripts change
@@ -79,7 +92,7 @@ fixtures-tiny:
     {{python}} export/make_aloe_fixtures.py --size tiny --out fixtures/aloe/tiny
 
 # the whole test suite
-test: build fixtures fixtures-aloe
+test: build fixtures fixtures-aloe fixtures-plan
     cargo test --release --workspace
 
 # throughput benchmarks (criterion; needs the demo weights)

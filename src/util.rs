@@ -282,7 +282,10 @@ pub fn read_input_tensors(
     let mut out = HashMap::new();
     for (name, view) in st.tensors() {
         if !names.contains(&name.as_str()) {
-            tracing::warn!(tensor = name, "{p}: ignoring an input tensor that is not used");
+            tracing::warn!(
+                tensor = name,
+                "{p}: ignoring an input tensor that is not used"
+            );
             continue;
         }
         let dtype = match view.dtype() {

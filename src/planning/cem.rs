@@ -123,7 +123,10 @@ pub fn cem(
             opts.samples
         );
         if let Some(i) = costs.iter().position(|c| !c.is_finite()) {
-            anyhow::bail!("iteration {it}: candidate {i} has a non-finite cost {}", costs[i]);
+            anyhow::bail!(
+                "iteration {it}: candidate {i} has a non-finite cost {}",
+                costs[i]
+            );
         }
         let mut order: Vec<usize> = (0..opts.samples).collect();
         order.sort_by(|&a, &b| costs[a].total_cmp(&costs[b]).then(a.cmp(&b)));
@@ -182,7 +185,10 @@ mod tests {
     #[test]
     fn warm_start_shifts_and_zero_fills() {
         let m = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
-        assert_eq!(shift_warm_start(&m, 2, 1), vec![3.0, 4.0, 5.0, 6.0, 0.0, 0.0]);
+        assert_eq!(
+            shift_warm_start(&m, 2, 1),
+            vec![3.0, 4.0, 5.0, 6.0, 0.0, 0.0]
+        );
         assert_eq!(shift_warm_start(&m, 2, 3), vec![0.0; 6]);
         assert_eq!(shift_warm_start(&m, 2, 0), m.to_vec());
     }

@@ -225,7 +225,9 @@ impl<'a> PlanCost<'a> {
                 cfg.proprio_dim
             ),
             (false, Some(_)) => {
-                tracing::warn!("the predictor has no proprio token: the history's proprio is ignored");
+                tracing::warn!(
+                    "the predictor has no proprio token: the history's proprio is ignored"
+                );
                 history.proprio = None;
             }
             (false, None) => {}

@@ -224,8 +224,17 @@ fn score(a: &ScoreArgs) -> Result<()> {
         "scored"
     );
     let k = s.cost.len();
-    let vec = |v: &[f64]| Tensor::from_vec(v.iter().map(|&x| x as f32).collect::<Vec<_>>(), k, &candle_core::Device::Cpu);
-    let predicted = s.predicted.expect("asked for").to_device(&candle_core::Device::Cpu)?;
+    let vec = |v: &[f64]| {
+        Tensor::from_vec(
+            v.iter().map(|&x| x as f32).collect::<Vec<_>>(),
+            k,
+            &candle_core::Device::Cpu,
+        )
+    };
+    let predicted = s
+        .predicted
+        .expect("asked for")
+        .to_device(&candle_core::Device::Cpu)?;
     let config = json!({
         "predictor": model.cfg, "predictor_file": file_record(&a.predictor)?,
         "history_file": file_record(&a.history)?, "goal_file": file_record(&a.goal)?,
@@ -261,7 +270,14 @@ fn run_cem(a: &PlanRunArgs) -> Result<()> {
         m.check_predictor(&model.cfg, &a.predictor)?;
     }
     let opts = a.cost.options();
-    let cost = load_cost(&model, &a.predictor, &a.history, &a.goal, a.cem.horizon, opts)?;
+    let cost = load_cost(
+        &model,
+        &a.predictor,
+        &a.history,
+        &a.goal,
+        a.cem.horizon,
+        opts,
+    )?;
     let copts = a.cem.options(model.cfg.action_width());
     let t0 = Instant::now();
     let p = planning::plan(&cost, &copts, None, a.batch, !a.no_progress)?;
@@ -269,16 +285,28 @@ fn run_cem(a: &PlanRunArgs) -> Result<()> {
     let (h, w) = (copts.horizon, copts.width);
     let cpu = candle_core::Device::Cpu;
     let mut tensors = vec![
-        ("plan".to_string(), Tensor::from_slice(&p.cem.mean, (h, w), &cpu)?),
-        ("std".to_string(), Tensor::from_slice(&p.cem.std, (h, w), &cpu)?),
+        (
+            "plan".to_string(),
+            Tensor::from_slice(&p.cem.mean, (h, w), &cpu)?,
+        ),
+        (
+            "std".to_string(),
+            Tensor::from_slice(&p.cem.std, (h, w), &cpu)?,
+        ),
     ];
     for (name, f) in [
-        ("iteration_mean_cost", (|i: &planning::CemIteration| i.mean_cost) as fn(&planning::CemIteration) -> f64),
+        (
+            "iteration_mean_cost",
+            (|i: &planning::CemIteration| i.mean_cost) as fn(&planning::CemIteration) -> f64,
+        ),
         ("iteration_best_cost", |i| i.best_cost),
         ("iteration_elite_cost", |i| i.elite_cost),
     ] {
         let v: Vec<f32> = p.cem.iterations.iter().map(|i| f(i) as f32).collect();
-        tensors.push((name.to_string(), Tensor::from_vec(v, copts.iterations, &cpu)?));
+        tensors.push((
+            name.to_string(),
+            Tensor::from_vec(v, copts.iterations, &cpu)?,
+        ));
     }
     if let Some(m) = &manifest {
         let raw = denormalise(&p.cem.mean, &m.action_stats)?;
