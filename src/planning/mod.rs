@@ -5,7 +5,7 @@
 pub mod cem;
 // closed_loop
 pub mod cost;
-// offline
+pub mod offline;
 
 use std::path::Path;
 

@@ -35,7 +35,10 @@ pub enum PlanCommand {
     /// The public planning cost of given candidate action sequences
     #[command(allow_negative_numbers = true)]
     Score(ScoreArgs),
-    // EVAL_VARIANTS
+    /// Offline evaluation on extracted slots: planned vs demo, random and zero actions
+    #[command(allow_negative_numbers = true)]
+    Eval(crate::plan_eval::EvalArgs),
+    // CLOSED_LOOP_VARIANT
 }
 
 /// The cost's options, shared by every planning command.
@@ -174,7 +177,8 @@ pub struct PlanRunArgs {
 pub fn run(a: &PlanArgs) -> Result<()> {
     match (&a.command, &a.run) {
         (Some(PlanCommand::Score(s)), _) => score(s),
-        // EVAL_RUNS
+        (Some(PlanCommand::Eval(e)), _) => crate::plan_eval::run_eval(e),
+        // CLOSED_LOOP_RUN
         (None, Some(r)) => run_cem(r),
         (None, None) => anyhow::bail!("give a subcommand or the plan's options (see --help)"),
     }
