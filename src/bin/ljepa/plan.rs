@@ -27,7 +27,7 @@ pub struct PlanArgs {
     #[command(subcommand)]
     pub command: Option<PlanCommand>,
     #[command(flatten)]
-    pub run: Option<PlanRunArgs>,
+    pub run: PlanRunArgs,
 }
 
 #[derive(Subcommand, Debug, Clone)]
@@ -144,15 +144,15 @@ pub struct ScoreArgs {
 
 #[derive(Args, Debug, Clone)]
 pub struct PlanRunArgs {
-    /// Exported or fine-tuned predictor
-    #[arg(long, required = true)]
-    pub predictor: PathBuf,
-    /// `slots` [T_h,N,D], `actions` [T_h,A] and `proprio` [T_h,P] (normalised)
-    #[arg(long, required = true)]
-    pub history: PathBuf,
-    /// `slots` [N,D] and `proprio` [P] (normalised)
-    #[arg(long, required = true)]
-    pub goal: PathBuf,
+    /// Exported or fine-tuned predictor [required]
+    #[arg(long)]
+    pub predictor: Option<PathBuf>,
+    /// `slots` [T_h,N,D], `actions` [T_h,A] and `proprio` [T_h,P] (normalised) [required]
+    #[arg(long)]
+    pub history: Option<PathBuf>,
+    /// `slots` [N,D] and `proprio` [P] (normalised) [required]
+    #[arg(long)]
+    pub goal: Option<PathBuf>,
     /// Output folder of `ljepa extract` whose action statistics give the plan in raw units
     #[arg(long)]
     pub slots: Option<PathBuf>,
@@ -169,9 +169,9 @@ pub struct PlanRunArgs {
     /// Hide the progress bar
     #[arg(long)]
     pub no_progress: bool,
-    /// Output safetensors: `plan` [H,A] (normalised), `plan_raw` [H,A] (with --slots), `std` [H,A], per-iteration costs
-    #[arg(long, required = true)]
-    pub out: PathBuf,
+    /// Output safetensors: `plan` [H,A] (normalised), `plan_raw` [H,A] (with --slots), `std` [H,A], per-iteration costs [required]
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 pub fn run(a: &PlanArgs) -> Result<()> {
@@ -179,8 +179,7 @@ pub fn run(a: &PlanArgs) -> Result<()> {
         (Some(PlanCommand::Score(s)), _) => score(s),
         (Some(PlanCommand::Eval(e)), _) => crate::plan_eval::run_eval(e),
         // CLOSED_LOOP_RUN
-        (None, Some(r)) => run_cem(r),
-        (None, None) => anyhow::bail!("give a subcommand or the plan's options (see --help)"),
+        (None, r) => run_cem(r),
     }
 }
 
@@ -264,21 +263,53 @@ fn score(a: &ScoreArgs) -> Result<()> {
     Ok(())
 }
 
-fn run_cem(a: &PlanRunArgs) -> Result<()> {
+/// A missing required option of `ljepa plan` is a usage error (exit 2), as clap's own are; clap
+/// cannot require them itself because `plan`'s subcommands do not take them.
+fn required<'a>(v: &'a Option<PathBuf>, flag: &str) -> &'a Path {
+    match v {
+        Some(p) => p,
+        None => {
+            eprintln!("error: the following required argument was not provided: {flag} <{}>\n\nFor more information, try 'ljepa plan --help'.", flag.trim_start_matches('-').to_uppercase());
+            std::process::exit(2);
+        }
+    }
+}
+
+fn run_cem(r: &PlanRunArgs) -> Result<()> {
+    let a = PlanRun {
+        predictor: required(&r.predictor, "--predictor"),
+        history: required(&r.history, "--history"),
+        goal: required(&r.goal, "--goal"),
+        out: required(&r.out, "--out"),
+        r,
+    };
+    run_plan(&a)
+}
+
+struct PlanRun<'a> {
+    predictor: &'a Path,
+    history: &'a Path,
+    goal: &'a Path,
+    out: &'a Path,
+    r: &'a PlanRunArgs,
+}
+
+fn run_plan(f: &PlanRun) -> Result<()> {
+    let a = f.r;
     anyhow::ensure!(a.batch >= 1, "--batch must be at least 1");
     a.cem.check()?;
     let device = parse_device(&a.device)?;
-    let model = Cjepa::load(&a.predictor, &device)?;
+    let model = Cjepa::load(f.predictor, &device)?;
     let manifest = a.slots.as_deref().map(Manifest::open).transpose()?;
     if let Some(m) = &manifest {
-        m.check_predictor(&model.cfg, &a.predictor)?;
+        m.check_predictor(&model.cfg, f.predictor)?;
     }
     let opts = a.cost.options();
     let cost = load_cost(
         &model,
-        &a.predictor,
-        &a.history,
-        &a.goal,
+        f.predictor,
+        f.history,
+        f.goal,
         a.cem.horizon,
         opts,
     )?;
@@ -317,17 +348,17 @@ fn run_cem(a: &PlanRunArgs) -> Result<()> {
         tensors.push(("plan_raw".to_string(), Tensor::from_vec(raw, (h, w), &cpu)?));
     }
     let config = json!({
-        "predictor": model.cfg, "predictor_file": file_record(&a.predictor)?,
-        "history_file": file_record(&a.history)?, "goal_file": file_record(&a.goal)?,
+        "predictor": model.cfg, "predictor_file": file_record(f.predictor)?,
+        "history_file": file_record(f.history)?, "goal_file": file_record(f.goal)?,
         "slots_manifest": manifest.as_ref().map(|m| json!({"file": m.path.display().to_string(), "sha256": m.sha256})),
         "cem": copts, "cost": opts, "schedule": cost.schedule(),
         "plan_cost": p.cost, "plan_slot_cost": p.slot_term, "plan_proprio_cost": p.proprio_term,
     });
-    save_safetensors(&a.out, &tensors, Some(metadata(kind::PLAN, &config)))?;
+    save_safetensors(f.out, &tensors, Some(metadata(kind::PLAN, &config)))?;
     tracing::info!(seconds = secs, cost = p.cost, "planned");
     eprintln!(
         "wrote {}: plan [{h},{w}], cost of the plan {:.6} (candidate 0 at the first iteration {:.6}), {secs:.1} s",
-        a.out.display(),
+        f.out.display(),
         p.cost,
         p.cem.iterations[0].mean_cost
     );
