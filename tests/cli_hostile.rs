@@ -1091,6 +1091,372 @@ fn malformed_inputs_and_options_never_panic_and_leave_nothing_behind() {
         );
     }
 
+    // ---- plan, plan score, plan eval, plan closed-loop
+    let plan_file = |name: &str, tensors: Vec<(&str, Tensor)>| -> PathBuf {
+        let path = inp.join(name);
+        save(&path, &tensors, None);
+        path
+    };
+    let zeros = |shape: &[usize]| Tensor::zeros(shape, DType::F32, &dev).unwrap();
+    let p_hist = plan_file(
+        "plan_history.safetensors",
+        vec![
+            ("slots", zeros(&[1, n, d])),
+            ("actions", zeros(&[1, a])),
+            ("proprio", zeros(&[1, pd])),
+        ],
+    );
+    let p_goal = plan_file(
+        "plan_goal.safetensors",
+        vec![("slots", zeros(&[n, d])), ("proprio", zeros(&[pd]))],
+    );
+    let p_cands = plan_file(
+        "plan_cands.safetensors",
+        vec![("actions", zeros(&[3, 5, a]))],
+    );
+    let goal_other_n = plan_file(
+        "goal_other_n.safetensors",
+        vec![("slots", zeros(&[n + 1, d])), ("proprio", zeros(&[pd]))],
+    );
+    let goal_no_proprio = plan_file(
+        "goal_no_proprio.safetensors",
+        vec![("slots", zeros(&[n, d]))],
+    );
+    let cands_wide = plan_file(
+        "cands_wide.safetensors",
+        vec![("actions", zeros(&[3, 5, a + 1]))],
+    );
+    let cands_rank2 = plan_file("cands_rank2.safetensors", vec![("actions", zeros(&[3, a]))]);
+    let cands_empty = plan_file(
+        "cands_empty.safetensors",
+        vec![("actions", zeros(&[0, 5, a]))],
+    );
+    let hist_long = plan_file(
+        "hist_long.safetensors",
+        vec![
+            ("slots", zeros(&[th + 1, n, d])),
+            ("actions", zeros(&[th + 1, a])),
+            ("proprio", zeros(&[th + 1, pd])),
+        ],
+    );
+    let hist_nan = {
+        let mut v = vec![0f32; n * d];
+        v[3] = f32::NAN;
+        plan_file(
+            "hist_nan.safetensors",
+            vec![
+                ("slots", Tensor::from_vec(v, (1, n, d), &dev).unwrap()),
+                ("proprio", zeros(&[1, pd])),
+            ],
+        )
+    };
+    let score = |h: &Path, g: &Path, c: &Path, extra: &[&str]| -> Vec<String> {
+        let mut v = vec![
+            "plan".into(),
+            "score".into(),
+            "--predictor".into(),
+            s(&predictor),
+            "--history".into(),
+            s(h),
+            "--goal".into(),
+            s(g),
+            "--candidates".into(),
+            s(c),
+            "--out".into(),
+            s(outs.join("score.safetensors")),
+        ];
+        v.extend(extra.iter().map(|x| x.to_string()));
+        v
+    };
+    add(
+        "plan score",
+        "a goal with another slot count",
+        score(&p_hist, &goal_other_n, &p_cands, &[]),
+        s(&goal_other_n),
+    );
+    add(
+        "plan score",
+        "a goal without proprio",
+        score(&p_hist, &goal_no_proprio, &p_cands, &[]),
+        s(&goal_no_proprio),
+    );
+    add(
+        "plan score",
+        "candidates of the wrong action width",
+        score(&p_hist, &p_goal, &cands_wide, &[]),
+        s(&cands_wide),
+    );
+    add(
+        "plan score",
+        "candidates without a horizon axis",
+        score(&p_hist, &p_goal, &cands_rank2, &[]),
+        s(&cands_rank2),
+    );
+    add(
+        "plan score",
+        "zero candidates",
+        score(&p_hist, &p_goal, &cands_empty, &[]),
+        s(&cands_empty),
+    );
+    add(
+        "plan score",
+        "a history longer than the window",
+        score(&hist_long, &p_goal, &p_cands, &[]),
+        s(&hist_long),
+    );
+    add(
+        "plan score",
+        "a NaN history",
+        score(&hist_nan, &p_goal, &p_cands, &[]),
+        s(&hist_nan),
+    );
+    add(
+        "plan score",
+        "a negative proprio weight",
+        score(&p_hist, &p_goal, &p_cands, &["--proprio-weight", "-1"]),
+        "proprio weight".into(),
+    );
+    add(
+        "plan score",
+        "an unknown distance",
+        score(&p_hist, &p_goal, &p_cands, &["--distance", "l2"]),
+        "--distance".into(),
+    );
+    add(
+        "plan score",
+        "--batch 0",
+        score(&p_hist, &p_goal, &p_cands, &["--batch", "0"]),
+        "--batch".into(),
+    );
+    add(
+        "plan score",
+        "a video-only predictor",
+        {
+            let mut v = score(&p_hist, &p_goal, &p_cands, &[]);
+            v[3] = s(fixture_dir("tiny", "predictor").join("clevrer/predictor.safetensors"));
+            v
+        },
+        "action token".into(),
+    );
+    for (what, f) in &bad {
+        add(
+            "plan score",
+            &format!("candidates: {what}"),
+            score(&p_hist, &p_goal, f, &[]),
+            s(f),
+        );
+        add(
+            "plan score",
+            &format!("goal: {what}"),
+            score(&p_hist, f, &p_cands, &[]),
+            s(f),
+        );
+    }
+    let cem = |extra: &[&str]| -> Vec<String> {
+        let mut v = vec![
+            "plan".into(),
+            "--predictor".into(),
+            s(&predictor),
+            "--history".into(),
+            s(&p_hist),
+            "--goal".into(),
+            s(&p_goal),
+            "--samples".into(),
+            "8".into(),
+            "--elites".into(),
+            "4".into(),
+            "--iterations".into(),
+            "1".into(),
+            "--no-progress".into(),
+            "--out".into(),
+            s(outs.join("plan.safetensors")),
+        ];
+        v.extend(extra.iter().map(|x| x.to_string()));
+        v
+    };
+    for (what, extra, names) in [
+        ("--samples 1", vec!["--samples", "1"], "--samples"),
+        ("--elites 1", vec!["--elites", "1"], "--elites"),
+        (
+            "--elites above --samples",
+            vec!["--elites", "9"],
+            "--elites",
+        ),
+        ("--iterations 0", vec!["--iterations", "0"], "--iterations"),
+        ("--horizon 0", vec!["--horizon", "0"], "--horizon"),
+        ("--init-std 0", vec!["--init-std", "0"], "--init-std"),
+        ("--init-std NaN", vec!["--init-std", "NaN"], "--init-std"),
+        ("--seed -1", vec!["--seed", "-1"], "--seed"),
+        (
+            "--slots missing",
+            vec!["--slots", "/nonexistent/slots"],
+            "/nonexistent/slots",
+        ),
+    ] {
+        add("plan", what, cem(&extra), names.into());
+    }
+    add(
+        "plan",
+        "no --goal",
+        {
+            let mut v = cem(&[]);
+            let i = v.iter().position(|x| x == "--goal").unwrap();
+            v.drain(i..i + 2);
+            v
+        },
+        "--goal".into(),
+    );
+    add(
+        "plan",
+        "a goal with another slot count",
+        {
+            let mut v = cem(&[]);
+            let i = v.iter().position(|x| x == "--goal").unwrap();
+            v[i + 1] = s(&goal_other_n);
+            v
+        },
+        s(&goal_other_n),
+    );
+    add(
+        "plan",
+        "an output in a missing folder's file",
+        {
+            let mut v = cem(&[]);
+            let l = v.len();
+            v[l - 1] = s(p_cands.join("plan.safetensors"));
+            v
+        },
+        s(p_cands.join("plan.safetensors")),
+    );
+    let peval = |extra: &[&str]| -> Vec<String> {
+        let mut v = vec![
+            "plan".into(),
+            "eval".into(),
+            "--slots".into(),
+            s(&slots),
+            "--predictor".into(),
+            s(&predictor),
+            "--samples".into(),
+            "8".into(),
+            "--elites".into(),
+            "4".into(),
+            "--iterations".into(),
+            "1".into(),
+            "--no-progress".into(),
+            "--out".into(),
+            s(outs.join("plan_eval")),
+        ];
+        v.extend(extra.iter().map(|x| x.to_string()));
+        v
+    };
+    for (what, extra, names) in [
+        (
+            "a horizon beyond the demo",
+            vec!["--horizon", "999"],
+            s(slots.join("manifest.json")),
+        ),
+        (
+            "--windows 0",
+            vec!["--windows", "0"],
+            "--windows".to_string(),
+        ),
+        (
+            "--history-frames 0",
+            vec!["--history-frames", "0"],
+            "--history-frames".to_string(),
+        ),
+        (
+            "--history-frames beyond the window",
+            vec!["--history-frames", "99", "--horizon", "99"],
+            s(&predictor),
+        ),
+        (
+            "--bootstrap 0",
+            vec!["--bootstrap", "0"],
+            "--bootstrap".to_string(),
+        ),
+        ("--elites 1", vec!["--elites", "1"], "--elites".to_string()),
+    ] {
+        add("plan eval", what, peval(&extra), names);
+    }
+    add(
+        "plan eval",
+        "a predictor of another layout",
+        {
+            let mut v = peval(&[]);
+            v[5] = s(&other_layout);
+            v
+        },
+        s(&other_layout),
+    );
+    let closed = |extra: &[&str]| -> Vec<String> {
+        let mut v = vec![
+            "plan".into(),
+            "closed-loop".into(),
+            "--encoder".into(),
+            s(&encoder),
+            "--slots".into(),
+            s(&slots),
+            "--predictor".into(),
+            s(&predictor),
+            "--episodes".into(),
+            "2".into(),
+            "--samples".into(),
+            "8".into(),
+            "--elites".into(),
+            "4".into(),
+            "--iterations".into(),
+            "1".into(),
+            "--no-progress".into(),
+            "--out".into(),
+            s(outs.join("closed")),
+        ];
+        v.extend(extra.iter().map(|x| x.to_string()));
+        v
+    };
+    for (what, extra, names) in [
+        (
+            "--episodes 0",
+            vec!["--episodes", "0"],
+            "--episodes".to_string(),
+        ),
+        (
+            "--tolerance 0",
+            vec!["--tolerance", "0"],
+            "--tolerance".to_string(),
+        ),
+        (
+            "--receding above the horizon",
+            vec!["--receding", "9"],
+            "--receding".to_string(),
+        ),
+        (
+            "--strip-episode out of range",
+            vec!["--strip-episode", "5"],
+            "--strip-episode".to_string(),
+        ),
+        (
+            "--image-size 4",
+            vec!["--image-size", "4"],
+            "--image-size".to_string(),
+        ),
+        ("--budget 0", vec!["--budget", "0"], "--budget".to_string()),
+    ] {
+        add("plan closed-loop", what, closed(&extra), names);
+    }
+    for (what, f) in &bad {
+        add(
+            "plan closed-loop",
+            &format!("encoder: {what}"),
+            {
+                let mut v = closed(&[]);
+                v[3] = s(f);
+                v
+            },
+            s(f),
+        );
+    }
+
     add("(none)", "no subcommand", vec![], "Usage".into());
     add(
         "(none)",

@@ -240,11 +240,8 @@ impl Scene {
         let to_image = |x: f64, y: f64, z: f64| -> (f64, f64, f64) {
             let fy = (TABLE - y) / (2.0 * TABLE);
             let scale = (0.8 + 0.2 * fy) * size as f64 / (2.0 * TABLE) * 0.95;
-            (
-                size as f64 / 2.0 + x * scale,
-                top + fy * depth - z * scale * 1.2,
-                scale,
-            )
+            let (u, v) = agentview_pixel(x, y, z, size);
+            (u, v, scale)
         };
         let (gu, gv, gs) = to_image(self.gripper[0], self.gripper[1], self.gripper[2]);
         let gap = (0.012 + self.finger) * gs;
@@ -534,6 +531,40 @@ fn observe(d: &mut SynthDemo, truth: &mut TruthFrames, s: &Scene, size: usize) {
     ]);
 }
 
+/// The initial scene of a demo of task `task_idx` and its scripted expert: the task fixes how
+/// many objects there are and which one goes where (`policy.target` to `policy.goal`); demos
+/// vary the layout. The closed-loop planner (crate::planning::closed_loop) starts from here too.
+pub fn task_setup(task_idx: usize, rng: &mut ChaCha8Rng) -> (Scene, PushPolicy) {
+    let n_obj = 2 + task_idx % 3;
+    let scene = Scene::random(n_obj, rng);
+    let goal_angle = task_idx as f64 * 2.4;
+    let goal = [0.15 * goal_angle.cos(), 0.15 * goal_angle.sin()];
+    (scene, PushPolicy::new(task_idx % n_obj, goal))
+}
+
+/// The raw proprio of the scene as the demo files record it (docs/libero.md; the manifest's
+/// `proprio_layout`): ee_pos(3) | ee_ori axis-angle(3) | gripper_states(2).
+pub fn proprio(s: &Scene) -> [f64; 8] {
+    let (p, o) = (s.ee_pos(), s.ee_axis_angle());
+    [p[0], p[1], p[2], o[0], o[1], o[2], s.finger, -s.finger]
+}
+
+/// Pixel coordinates (u, v) of the table point (x, y, z) in the agent view of side `size`
+/// (upright), the renderer's own projection.
+pub fn agentview_pixel(x: f64, y: f64, z: f64, size: usize) -> (f64, f64) {
+    let k = size as f64 / 128.0;
+    let (top, depth) = (20.0 * k, 104.0 * k);
+    let fy = (TABLE - y) / (2.0 * TABLE);
+    let scale = (0.8 + 0.2 * fy) * size as f64 / (2.0 * TABLE) * 0.95;
+    (
+        size as f64 / 2.0 + x * scale,
+        top + fy * depth - z * scale * 1.2,
+    )
+}
+
+/// Metres of gripper motion per unit of translation action per step.
+pub const ACTION_POS_SCALE: f64 = POS_SCALE;
+
 /// Simulates one demo of `steps` steps for task `task_idx`.
 pub fn simulate_demo(
     task_idx: usize,
@@ -544,12 +575,7 @@ pub fn simulate_demo(
     obs_before_action: bool,
     rng: &mut ChaCha8Rng,
 ) -> SynthDemo {
-    // The task fixes how many objects there are and which one goes where; demos vary the layout.
-    let n_obj = 2 + task_idx % 3;
-    let mut scene = Scene::random(n_obj, rng);
-    let goal_angle = task_idx as f64 * 2.4;
-    let goal = [0.15 * goal_angle.cos(), 0.15 * goal_angle.sin()];
-    let mut policy = PushPolicy::new(task_idx % n_obj, goal);
+    let (mut scene, mut policy) = task_setup(task_idx, rng);
     let mut d = SynthDemo {
         index,
         actions: vec![],

@@ -3,7 +3,7 @@
 //! extracted slots (`offline`) and the closed loop in the synthetic world (`closed_loop`).
 
 pub mod cem;
-// closed_loop
+pub mod closed_loop;
 pub mod cost;
 pub mod offline;
 

@@ -24,7 +24,9 @@ use serde_json::{json, Value};
 use super::{plan, CemOptions, CostOptions, Goal, PlanCost, PlanHistory};
 use crate::data::slots::{read_demo, Manifest};
 use crate::eval::rollout::{condition_actions, ActionCondition, ActionStats, ZeroMode};
-use crate::eval::windows::{choose_windows, load_checkpoints, Checkpoint, HistoryActions, Split, Window};
+use crate::eval::windows::{
+    choose_windows, load_checkpoints, Checkpoint, HistoryActions, Split, Window,
+};
 use crate::formats::REPORT_PLAN_OFFLINE;
 use crate::report::plot::{line_plot_png_with_refs, RefLine, Series};
 use crate::report::stats::{bootstrap_mean, Estimate};
@@ -57,7 +59,11 @@ pub fn check_options(o: &OfflineOptions) -> Result<()> {
     ensure!(o.history_frames >= 1, "--history-frames must be at least 1");
     ensure!(o.bootstrap >= 1, "--bootstrap must be at least 1");
     ensure!(o.batch >= 1, "--batch must be at least 1");
-    CemOptions { width: 1, ..o.cem.clone() }.check()?;
+    CemOptions {
+        width: 1,
+        ..o.cem.clone()
+    }
+    .check()?;
     Ok(())
 }
 
@@ -127,9 +133,17 @@ pub fn run(o: &OfflineOptions, device: &Device) -> Result<OfflineOutput> {
         let mut v = vec![];
         for (wi, w) in windows.iter().enumerate() {
             bar.set_message(format!("{} {} demo {}", c.name, w.task, w.demo));
-            v.push(window(o, c, &m, &stats, w, wi, rows, device).with_context(|| {
-                format!("{}: {} demo {} from frame {}", c.path.display(), w.file, w.demo, w.start)
-            })?);
+            v.push(
+                window(o, c, &m, &stats, w, wi, rows, device).with_context(|| {
+                    format!(
+                        "{}: {} demo {} from frame {}",
+                        c.path.display(),
+                        w.file,
+                        w.demo,
+                        w.start
+                    )
+                })?,
+            );
             bar.inc(1);
         }
         results.insert(c.name.clone(), v);
@@ -144,8 +158,14 @@ pub fn run(o: &OfflineOptions, device: &Device) -> Result<OfflineOutput> {
             .iter()
             .map(|k| (format!("cost_{k}"), r.iter().map(|x| x.costs[k]).collect()))
             .collect();
-        metrics.push(("first_action_l1".into(), r.iter().map(|x| x.first_l1).collect()));
-        metrics.push(("first_action_cos".into(), r.iter().map(|x| x.first_cos).collect()));
+        metrics.push((
+            "first_action_l1".into(),
+            r.iter().map(|x| x.first_l1).collect(),
+        ));
+        metrics.push((
+            "first_action_cos".into(),
+            r.iter().map(|x| x.first_cos).collect(),
+        ));
         metrics.push((
             "plan_below_demo".into(),
             r.iter()
@@ -153,13 +173,17 @@ pub fn run(o: &OfflineOptions, device: &Device) -> Result<OfflineOutput> {
                 .collect(),
         ));
         for (mi, (name, vals)) in metrics.into_iter().enumerate() {
-            e.insert(name, bootstrap_mean(&vals, o.bootstrap, bseed((ci * 16 + mi) as u64)));
+            e.insert(
+                name,
+                bootstrap_mean(&vals, o.bootstrap, bseed((ci * 16 + mi) as u64)),
+            );
         }
         est.insert(c.name.clone(), e);
     }
     let json = report_json(o, &m, &cks, &windows, &results, &est, rows);
     let md = markdown(o, &cks, &est, windows.len());
-    std::fs::create_dir_all(&o.out).with_context(|| format!("{}: cannot create", o.out.display()))?;
+    std::fs::create_dir_all(&o.out)
+        .with_context(|| format!("{}: cannot create", o.out.display()))?;
     crate::util::remove_dead_temps(&o.out);
     let mut text = serde_json::to_string_pretty(&json)?;
     text.push('\n');
@@ -204,8 +228,22 @@ fn window(
     let gripper = (a_dim == 7).then_some(6);
     // per-window seeds, so a window's numbers do not depend on which others are evaluated
     let wseed = o.seed.wrapping_add(1 + wi as u64).wrapping_mul(0x9E37_79B9);
-    let random = condition_actions(&demo, ActionCondition::Random { seed: wseed }, 0, stats, a_dim, gripper)?;
-    let zero = condition_actions(&demo, ActionCondition::Zero(ZeroMode::Raw), 0, stats, a_dim, gripper)?;
+    let random = condition_actions(
+        &demo,
+        ActionCondition::Random { seed: wseed },
+        0,
+        stats,
+        a_dim,
+        gripper,
+    )?;
+    let zero = condition_actions(
+        &demo,
+        ActionCondition::Zero(ZeroMode::Raw),
+        0,
+        stats,
+        a_dim,
+        gripper,
+    )?;
     let copts = CemOptions {
         width: cfg.action_width(),
         seed: wseed,
@@ -215,13 +253,22 @@ fn window(
     let planned = Tensor::from_slice(&p.cem.mean, (1, h, copts.width), device)?;
     let all = Tensor::cat(&[&planned, &demo, &random, &zero], 0)?;
     let s = cost.score(&all, o.batch, false)?;
-    let costs: BTreeMap<&'static str, f64> = CONDITIONS.iter().copied().zip(s.cost.iter().copied()).collect();
+    let costs: BTreeMap<&'static str, f64> = CONDITIONS
+        .iter()
+        .copied()
+        .zip(s.cost.iter().copied())
+        .collect();
     // the first block in raw units
     let raw = |t: &Tensor| -> Result<Vec<f32>> {
         super::denormalise(&t.get(0)?.get(0)?.to_vec1::<f32>()?, &m.action_stats)
     };
     let (rp, rd) = (raw(&planned)?, raw(&demo)?);
-    let first_l1 = rp.iter().zip(&rd).map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / rp.len() as f64;
+    let first_l1 = rp
+        .iter()
+        .zip(&rd)
+        .map(|(a, b)| (a - b).abs() as f64)
+        .sum::<f64>()
+        / rp.len() as f64;
     // translation part: the first min(3, action_dim) raw dims of every stacked step
     let tr = |v: &[f32]| -> Vec<f64> {
         v.chunks(a_dim)
@@ -325,7 +372,10 @@ fn convergence_plot(
                 points: (0..len)
                     .map(|i| {
                         let v: Vec<f64> = r.iter().map(|x| x.trace[i]).collect();
-                        let seed = o.seed.wrapping_mul(7_919).wrapping_add((ci * 1000 + i) as u64);
+                        let seed = o
+                            .seed
+                            .wrapping_mul(7_919)
+                            .wrapping_add((ci * 1000 + i) as u64);
                         (i as f64, bootstrap_mean(&v, o.bootstrap, seed))
                     })
                     .collect(),

@@ -38,7 +38,9 @@ pub enum PlanCommand {
     /// Offline evaluation on extracted slots: planned vs demo, random and zero actions
     #[command(allow_negative_numbers = true)]
     Eval(crate::plan_eval::EvalArgs),
-    // CLOSED_LOOP_VARIANT
+    /// Closed loop in the synthetic world: render, encode, plan, act
+    #[command(allow_negative_numbers = true)]
+    ClosedLoop(crate::plan_eval::ClosedLoopArgs),
 }
 
 /// The cost's options, shared by every planning command.
@@ -178,7 +180,7 @@ pub fn run(a: &PlanArgs) -> Result<()> {
     match (&a.command, &a.run) {
         (Some(PlanCommand::Score(s)), _) => score(s),
         (Some(PlanCommand::Eval(e)), _) => crate::plan_eval::run_eval(e),
-        // CLOSED_LOOP_RUN
+        (Some(PlanCommand::ClosedLoop(c)), _) => crate::plan_eval::run_closed_loop(c),
         (None, r) => run_cem(r),
     }
 }
@@ -214,7 +216,14 @@ fn score(a: &ScoreArgs) -> Result<()> {
     let device = parse_device(&a.device)?;
     let model = Cjepa::load(&a.predictor, &device)?;
     let cands = read_candidates(&a.candidates, &device)?;
-    let horizon = if cands.rank() == 3 { cands.dim(1)? } else { 0 };
+    anyhow::ensure!(
+        cands.rank() == 3 && cands.dim(0)? >= 1 && cands.dim(1)? >= 1,
+        "{}: `actions` has shape {:?}, expected [K,H,{}] with K, H ≥ 1",
+        a.candidates.display(),
+        cands.dims(),
+        model.cfg.action_width()
+    );
+    let horizon = cands.dim(1)?;
     let opts = a.cost.options();
     let cost = load_cost(&model, &a.predictor, &a.history, &a.goal, horizon, opts)?;
     let t0 = Instant::now();
@@ -305,14 +314,7 @@ fn run_plan(f: &PlanRun) -> Result<()> {
         m.check_predictor(&model.cfg, f.predictor)?;
     }
     let opts = a.cost.options();
-    let cost = load_cost(
-        &model,
-        f.predictor,
-        f.history,
-        f.goal,
-        a.cem.horizon,
-        opts,
-    )?;
+    let cost = load_cost(&model, f.predictor, f.history, f.goal, a.cem.horizon, opts)?;
     let copts = a.cem.options(model.cfg.action_width());
     let t0 = Instant::now();
     let p = planning::plan(&cost, &copts, None, a.batch, !a.no_progress)?;

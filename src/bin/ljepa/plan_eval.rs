@@ -73,3 +73,94 @@ pub fn run_eval(a: &EvalArgs) -> Result<()> {
     );
     Ok(())
 }
+
+#[derive(Args, Debug, Clone)]
+pub struct ClosedLoopArgs {
+    /// The slot encoder (the demo encoder, or the one the slots were extracted with)
+    #[arg(long)]
+    pub encoder: PathBuf,
+    /// Exported or fine-tuned predictor, or a fine-tuning run folder; repeat to compare checkpoints
+    #[arg(long = "predictor", required = true)]
+    pub predictors: Vec<PathBuf>,
+    /// Output folder of `ljepa extract` the predictors were trained on (action and proprio statistics)
+    #[arg(long)]
+    pub slots: PathBuf,
+    /// Episodes (each a seeded task and initial scene)
+    #[arg(long, default_value_t = 50)]
+    pub episodes: usize,
+    /// Tasks the episodes cycle through (synth's task indices 0..tasks)
+    #[arg(long, default_value_t = 5)]
+    pub tasks: usize,
+    /// Steps of the scripted demo whose final frame is the goal
+    #[arg(long, default_value_t = 80)]
+    pub demo_steps: usize,
+    /// Environment steps per episode
+    #[arg(long, default_value_t = 80)]
+    pub budget: usize,
+    /// Success radius around the goal position of the task's object (m)
+    #[arg(long, default_value_t = 0.03)]
+    pub tolerance: f64,
+    /// Rendered image side (the synth data's)
+    #[arg(long, default_value_t = 128)]
+    pub image_size: usize,
+    /// Blocks executed per plan before replanning [default: the horizon, as the public code]
+    #[arg(long)]
+    pub receding: Option<usize>,
+    /// The episode drawn as closed_loop_episode.png
+    #[arg(long, default_value_t = 0)]
+    pub strip_episode: usize,
+    #[command(flatten)]
+    pub cem: CemArgs,
+    #[command(flatten)]
+    pub cost: CostArgs,
+    /// Bootstrap resamples for the 95 % intervals
+    #[arg(long, default_value_t = 1000)]
+    pub bootstrap: usize,
+    /// Candidates per predictor call (speed only)
+    #[arg(long, default_value_t = 300)]
+    pub batch: usize,
+    /// cpu or cuda:N
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Hide the progress bar
+    #[arg(long)]
+    pub no_progress: bool,
+    /// Output folder: closed_loop.md, closed_loop.json, closed_loop_episode.png
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+pub fn run_closed_loop(a: &ClosedLoopArgs) -> Result<()> {
+    use libero_jepa::planning::closed_loop::{self, ClosedLoopOptions};
+    let o = ClosedLoopOptions {
+        encoder: a.encoder.clone(),
+        predictors: a.predictors.clone(),
+        slots: a.slots.clone(),
+        episodes: a.episodes,
+        tasks: a.tasks,
+        demo_steps: a.demo_steps,
+        budget: a.budget,
+        tolerance: a.tolerance,
+        image_size: a.image_size,
+        receding: a.receding.unwrap_or(a.cem.horizon),
+        cem: a.cem.options(1),
+        cost: a.cost.options(),
+        seed: a.cem.seed,
+        bootstrap: a.bootstrap,
+        batch: a.batch,
+        out: a.out.clone(),
+        progress: !a.no_progress,
+        strip_episode: a.strip_episode,
+    };
+    closed_loop::check_options(&o)?;
+    let device = parse_device(&a.device)?;
+    let t0 = Instant::now();
+    let out = closed_loop::run(&o, &device)?;
+    print!("{}", out.markdown);
+    eprintln!(
+        "closed-loop report written to {} in {:.1} s",
+        a.out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
