@@ -75,6 +75,20 @@ impl CostArgs {
     }
 }
 
+/// How the planning commands run (speed and display only: no number depends on them).
+#[derive(Args, Debug, Clone)]
+pub struct ExecArgs {
+    /// Candidates per predictor call (speed only)
+    #[arg(long, default_value_t = 300)]
+    pub batch: usize,
+    /// cpu or cuda:N
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Hide the progress bar
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
 /// CEM's options, shared by `plan`, `plan eval` and `plan closed-loop`.
 #[derive(Args, Debug, Clone)]
 pub struct CemArgs {
@@ -162,15 +176,8 @@ pub struct PlanRunArgs {
     pub cem: CemArgs,
     #[command(flatten)]
     pub cost: CostArgs,
-    /// Candidates per predictor call (speed only)
-    #[arg(long, default_value_t = 300)]
-    pub batch: usize,
-    /// cpu or cuda:N
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
-    /// Hide the progress bar
-    #[arg(long)]
-    pub no_progress: bool,
+    #[command(flatten)]
+    pub exec: ExecArgs,
     /// Output safetensors: `plan` [H,A] (normalised), `plan_raw` [H,A] (with --slots), `std` [H,A], per-iteration costs [required]
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -305,9 +312,9 @@ struct PlanRun<'a> {
 
 fn run_plan(f: &PlanRun) -> Result<()> {
     let a = f.r;
-    anyhow::ensure!(a.batch >= 1, "--batch must be at least 1");
+    anyhow::ensure!(a.exec.batch >= 1, "--batch must be at least 1");
     a.cem.check()?;
-    let device = parse_device(&a.device)?;
+    let device = parse_device(&a.exec.device)?;
     let model = Cjepa::load(f.predictor, &device)?;
     let manifest = a.slots.as_deref().map(Manifest::open).transpose()?;
     if let Some(m) = &manifest {
@@ -317,7 +324,7 @@ fn run_plan(f: &PlanRun) -> Result<()> {
     let cost = load_cost(&model, f.predictor, f.history, f.goal, a.cem.horizon, opts)?;
     let copts = a.cem.options(model.cfg.action_width());
     let t0 = Instant::now();
-    let p = planning::plan(&cost, &copts, None, a.batch, !a.no_progress)?;
+    let p = planning::plan(&cost, &copts, None, a.exec.batch, !a.exec.no_progress)?;
     let secs = t0.elapsed().as_secs_f64();
     let (h, w) = (copts.horizon, copts.width);
     let cpu = candle_core::Device::Cpu;

@@ -10,7 +10,7 @@ use clap::Args;
 use libero_jepa::device::parse_device;
 use libero_jepa::planning::offline::{self, OfflineOptions};
 
-use crate::plan::{CemArgs, CostArgs};
+use crate::plan::{CemArgs, CostArgs, ExecArgs};
 
 #[derive(Args, Debug, Clone)]
 pub struct EvalArgs {
@@ -33,15 +33,8 @@ pub struct EvalArgs {
     /// Bootstrap resamples for the 95 % intervals
     #[arg(long, default_value_t = 1000)]
     pub bootstrap: usize,
-    /// Candidates per predictor call (speed only)
-    #[arg(long, default_value_t = 300)]
-    pub batch: usize,
-    /// cpu or cuda:N
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
-    /// Hide the progress bar
-    #[arg(long)]
-    pub no_progress: bool,
+    #[command(flatten)]
+    pub exec: ExecArgs,
     /// Output folder: plan.md, plan.json, plan_convergence.png
     #[arg(long)]
     pub out: PathBuf,
@@ -57,12 +50,12 @@ pub fn run_eval(a: &EvalArgs) -> Result<()> {
         cost: a.cost.options(),
         seed: a.cem.seed,
         bootstrap: a.bootstrap,
-        batch: a.batch,
+        batch: a.exec.batch,
         out: a.out.clone(),
-        progress: !a.no_progress,
+        progress: !a.exec.no_progress,
     };
     offline::check_options(&o)?;
-    let device = parse_device(&a.device)?;
+    let device = parse_device(&a.exec.device)?;
     let t0 = Instant::now();
     let out = offline::run(&o, &device)?;
     print!("{}", out.markdown);
@@ -116,15 +109,8 @@ pub struct ClosedLoopArgs {
     /// Bootstrap resamples for the 95 % intervals
     #[arg(long, default_value_t = 1000)]
     pub bootstrap: usize,
-    /// Candidates per predictor call (speed only)
-    #[arg(long, default_value_t = 300)]
-    pub batch: usize,
-    /// cpu or cuda:N
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
-    /// Hide the progress bar
-    #[arg(long)]
-    pub no_progress: bool,
+    #[command(flatten)]
+    pub exec: ExecArgs,
     /// Output folder: closed_loop.md, closed_loop.json, closed_loop_episode.png
     #[arg(long)]
     pub out: PathBuf,
@@ -147,13 +133,13 @@ pub fn run_closed_loop(a: &ClosedLoopArgs) -> Result<()> {
         cost: a.cost.options(),
         seed: a.cem.seed,
         bootstrap: a.bootstrap,
-        batch: a.batch,
+        batch: a.exec.batch,
         out: a.out.clone(),
-        progress: !a.no_progress,
+        progress: !a.exec.no_progress,
         strip_episode: a.strip_episode,
     };
     closed_loop::check_options(&o)?;
-    let device = parse_device(&a.device)?;
+    let device = parse_device(&a.exec.device)?;
     let t0 = Instant::now();
     let out = closed_loop::run(&o, &device)?;
     print!("{}", out.markdown);
