@@ -10,6 +10,7 @@ mod finetune;
 mod inspect;
 mod logging;
 mod plan;
+mod plan_args;
 mod plan_eval;
 mod predict;
 mod report;

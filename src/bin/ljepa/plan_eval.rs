@@ -10,7 +10,7 @@ use clap::Args;
 use libero_jepa::device::parse_device;
 use libero_jepa::planning::offline::{self, OfflineOptions};
 
-use crate::plan::{CemArgs, CostArgs, ExecArgs};
+use crate::plan_args::{CemArgs, CostArgs, ExecArgs};
 
 #[derive(Args, Debug, Clone)]
 pub struct EvalArgs {
