@@ -66,3 +66,86 @@ macro_rules! simd_dispatch {
     };
 }
 pub(crate) use simd_dispatch;
+
+/// Whether this CPU has AVX512-BF16 (`vdpbf16ps`) beside the AVX-512 set of [`has_avx512`]:
+/// the middle kernel of the bf16 GEMM (`gemm::bf16`).
+#[inline]
+pub fn has_avx512_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        has_avx512() && std::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Whether the AMX tiles can run `tdpbf16ps` in this process: the CPU has AMX-TILE and AMX-BF16
+/// (CPUID leaf 7), the OS saves the tile state (XCR0 bits 17 and 18), and Linux granted this
+/// process the tile data (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`; without it the
+/// first tile load faults with SIGILL). Asked once per process, on the first call; the grant is
+/// process-wide, so threads started before or after it may all use the tiles.
+pub fn has_amx_bf16() -> bool {
+    static AMX: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *AMX.get_or_init(amx_usable)
+}
+
+#[cfg(target_arch = "x86_64")]
+fn amx_usable() -> bool {
+    use std::arch::x86_64::{__cpuid, __cpuid_count, _xgetbv};
+    // leaf 7 only where the maximum leaf allows
+    let max_leaf = __cpuid(0).eax;
+    let leaf1 = __cpuid(1);
+    let leaf7 = if max_leaf >= 7 {
+        __cpuid_count(7, 0).edx
+    } else {
+        0
+    };
+    let (amx_bf16, amx_tile) = (leaf7 & (1 << 22) != 0, leaf7 & (1 << 24) != 0);
+    let osxsave = leaf1.ecx & (1 << 27) != 0;
+    if max_leaf < 7 || !amx_bf16 || !amx_tile || !osxsave || !has_avx512_bf16() {
+        return false;
+    }
+    // SAFETY: OSXSAVE is set, so XGETBV is enabled.
+    let xcr0 = unsafe { _xgetbv(0) };
+    if xcr0 & (0b11 << 17) != 0b11 << 17 {
+        return false;
+    }
+    request_tile_data()
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn amx_usable() -> bool {
+    false
+}
+
+/// `arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)` on Linux (raw syscall 158: the crate
+/// has no libc binding); true when the kernel granted it.
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn request_tile_data() -> bool {
+    const SYS_ARCH_PRCTL: i64 = 158;
+    const ARCH_REQ_XCOMP_PERM: i64 = 0x1023;
+    const XFEATURE_XTILEDATA: i64 = 18;
+    let ret: i64;
+    // SAFETY: arch_prctl with these arguments only changes this process's permitted XSAVE
+    // features; the syscall clobbers rcx and r11, declared here.
+    unsafe {
+        std::arch::asm!(
+            "syscall",
+            inlateout("rax") SYS_ARCH_PRCTL => ret,
+            in("rdi") ARCH_REQ_XCOMP_PERM,
+            in("rsi") XFEATURE_XTILEDATA,
+            lateout("rcx") _,
+            lateout("r11") _,
+            options(nostack),
+        );
+    }
+    ret == 0
+}
+
+/// Other systems: no known way to ask, so no tiles.
+#[cfg(all(target_arch = "x86_64", not(target_os = "linux")))]
+fn request_tile_data() -> bool {
+    false
+}

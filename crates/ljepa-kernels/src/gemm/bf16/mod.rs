@@ -1,0 +1,335 @@
+//! `x·Wᵀ` with bf16 inputs and f32 accumulation and output (+ the f32 GEMM's epilogues), for
+//! `--dtype bf16`: on the AMX tiles (`tdpbf16ps`), else with AVX512-BF16 (`vdpbf16ps`), else on
+//! the f32 small GEMM over the bf16-rounded values. All three compute the same thing — every
+//! input rounded to bf16 (round to nearest even, subnormals to zero), products exact in f32,
+//! sums in f32 — and differ only in the order of the f32 sums, so they agree to f32 rounding
+//! (not bit for bit; docs/kernels.md §8).
+//!
+//! The weight is rounded and packed once, into the chosen kernel's layout ([`PackedWeightBf16`]);
+//! the activations are rounded per call, by each task for its own rows (M·K conversions beside
+//! M·N·K products). Which kernel runs is fixed per packed weight, from the CPU alone (never
+//! from the shape), and every output element is summed by one task in one fixed order over
+//! K, so no result depends on the row count, the chunking of the rows or the thread count.
+//!
+//! Files: this one (rounding, the packed weight, the task split), `amx.rs` (the tile kernel,
+//! in `asm!`: the AMX intrinsics are not stable Rust), `dpbf16.rs` (the AVX512-BF16 kernel).
+
+use rayon::prelude::*;
+
+use super::epilogue::finish_row;
+use super::{gemm_wt, Epilogue, PackedWeight, SharedOut, Weights};
+use crate::cpu::{has_amx_bf16, has_avx512, has_avx512_bf16};
+
+#[cfg(target_arch = "x86_64")]
+mod amx;
+#[cfg(target_arch = "x86_64")]
+mod dpbf16;
+#[cfg(test)]
+mod tests;
+
+/// The bits of `x` rounded to bf16: round to nearest, ties to even; subnormal results flushed
+/// to a signed zero (the tile and `vdpbf16ps` instructions treat bf16 subnormals as zero, so
+/// every kernel sees the same inputs); NaN stays a (quiet) NaN.
+#[inline(always)]
+pub fn bf16_bits(x: f32) -> u16 {
+    let b = x.to_bits();
+    if x.is_nan() {
+        return ((b >> 16) as u16) | 0x0040;
+    }
+    let rounded = b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16;
+    if rounded & 0x7f80 == 0 {
+        // exponent 0: zero or subnormal
+        return (rounded & 0x8000) as u16;
+    }
+    rounded as u16
+}
+
+/// `x` rounded to bf16 and widened back to f32 (exactly representable).
+#[inline(always)]
+pub fn round_bf16(x: f32) -> f32 {
+    f32::from_bits((bf16_bits(x) as u32) << 16)
+}
+
+/// Which kernel computes the bf16 products. Chosen per packed weight; see [`Bf16Kernel::best`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Bf16Kernel {
+    /// AMX tiles, `tdpbf16ps`: 16×16 outputs × 32 k per instruction
+    Amx,
+    /// AVX512-BF16, `vdpbf16ps`: 16 outputs × 2 k per instruction
+    Avx512Bf16,
+    /// the f32 small GEMM over bf16-rounded values (a CPU with AVX-512 but without BF16)
+    F32,
+}
+
+impl Bf16Kernel {
+    /// The fastest kernel this CPU runs, or None without AVX-512 (the callers then round the
+    /// inputs themselves and use their f32 fallback).
+    pub fn best() -> Option<Self> {
+        [Self::Amx, Self::Avx512Bf16, Self::F32]
+            .into_iter()
+            .find(|k| k.available())
+    }
+
+    pub fn available(self) -> bool {
+        match self {
+            Self::Amx => has_amx_bf16(),
+            Self::Avx512Bf16 => has_avx512_bf16(),
+            Self::F32 => has_avx512(),
+        }
+    }
+
+    /// As recorded in outputs' metadata and printed by the benches.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Amx => "amx-bf16",
+            Self::Avx512Bf16 => "avx512-bf16",
+            Self::F32 => "f32-on-bf16-values",
+        }
+    }
+}
+
+/// AMX: columns per panel (two 16-column tiles).
+const AMX_NR: usize = 32;
+/// AMX: k per tile step (a tile row is 64 bytes: 32 bf16 of A, or 16 columns × a pair of k of B).
+const AMX_KB: usize = 32;
+/// AVX512-BF16: columns per panel, four 16-lane vectors (as the f32 GEMM).
+const DP_NR: usize = 64;
+
+/// A weight [N, K] rounded to bf16 and laid out for one kernel, 64-byte aligned:
+///
+/// * AMX: K padded to a multiple of 32 and N to 32; per panel of 32 columns, per step of 32 k,
+///   two 1 KB B tiles (columns 0–15, 16–31) in the tile instruction's pair layout,
+///   `tile[p][2j + e] = W[c + j][k + 2p + e]`;
+/// * AVX512-BF16: K padded to even and N to 64; per panel of 64 columns, per pair of k, the 64
+///   columns' pairs (`vdpbf16ps` multiplies lane pairs);
+/// * F32: the f32 small GEMM's own [`PackedWeight`] of the rounded values.
+///
+/// Padding is zeros, whose products add nothing. Costs half an f32 copy of the weight.
+pub struct PackedWeightBf16 {
+    kernel: Bf16Kernel,
+    n: usize,
+    k: usize,
+    /// K as packed (padded)
+    kp: usize,
+    store: Vec<u16>,
+    skip: usize,
+    f32_pack: Option<PackedWeight>,
+}
+
+// SAFETY: read-only once built.
+unsafe impl Sync for PackedWeightBf16 {}
+
+impl PackedWeightBf16 {
+    /// Rounds and packs `w` [N, K] (row-major) for [`Bf16Kernel::best`]. Panics without
+    /// AVX-512 (check that `best()` is Some).
+    pub fn new(w: &[f32], n: usize, k: usize) -> Self {
+        Self::for_kernel(
+            Bf16Kernel::best().expect("bf16 GEMM needs AVX-512"),
+            w,
+            n,
+            k,
+        )
+    }
+
+    /// Packs for a given kernel (tests and benches compare them). Panics if this CPU lacks it.
+    pub fn for_kernel(kernel: Bf16Kernel, w: &[f32], n: usize, k: usize) -> Self {
+        assert!(
+            kernel.available(),
+            "{} is not available here",
+            kernel.name()
+        );
+        assert!(w.len() >= n * k);
+        let (kp, len) = match kernel {
+            Bf16Kernel::Amx => {
+                let kp = k.div_ceil(AMX_KB) * AMX_KB;
+                (kp, n.div_ceil(AMX_NR) * AMX_NR * kp)
+            }
+            Bf16Kernel::Avx512Bf16 => {
+                let kp = k.div_ceil(2) * 2;
+                (kp, n.div_ceil(DP_NR) * DP_NR * kp)
+            }
+            Bf16Kernel::F32 => {
+                let rounded: Vec<f32> = w[..n * k].iter().map(|&v| round_bf16(v)).collect();
+                return Self {
+                    kernel,
+                    n,
+                    k,
+                    kp: k,
+                    store: Vec::new(),
+                    skip: 0,
+                    f32_pack: Some(PackedWeight::new(&rounded, n, k)),
+                };
+            }
+        };
+        let mut store = vec![0u16; len + 32];
+        let skip = store.as_ptr().align_offset(64);
+        let packed = &mut store[skip..skip + len];
+        let at = |c: usize, kk: usize| {
+            if c < n && kk < k {
+                bf16_bits(w[c * k + kk])
+            } else {
+                0
+            }
+        };
+        match kernel {
+            Bf16Kernel::Amx => {
+                // index of (column c, k kk): panel, step, tile, pair row, column, element
+                for (i, v) in packed.iter_mut().enumerate() {
+                    let (panel, rest) = (i / (AMX_NR * kp), i % (AMX_NR * kp));
+                    let (step, rest) = (rest / (AMX_NR * AMX_KB), rest % (AMX_NR * AMX_KB));
+                    let (tile, rest) = (rest / 512, rest % 512);
+                    let (pair, rest) = (rest / 32, rest % 32);
+                    let (j, e) = (rest / 2, rest % 2);
+                    let c = panel * AMX_NR + tile * 16 + j;
+                    *v = at(c, step * AMX_KB + 2 * pair + e);
+                }
+            }
+            Bf16Kernel::Avx512Bf16 => {
+                for (i, v) in packed.iter_mut().enumerate() {
+                    let (panel, rest) = (i / (DP_NR * kp), i % (DP_NR * kp));
+                    let (pair, rest) = (rest / (2 * DP_NR), rest % (2 * DP_NR));
+                    let (j, e) = (rest / 2, rest % 2);
+                    *v = at(panel * DP_NR + j, 2 * pair + e);
+                }
+            }
+            Bf16Kernel::F32 => unreachable!(),
+        }
+        Self {
+            kernel,
+            n,
+            k,
+            kp,
+            store,
+            skip,
+            f32_pack: None,
+        }
+    }
+
+    /// [N, K] of the weight this packs.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.n, self.k)
+    }
+
+    pub fn kernel(&self) -> Bf16Kernel {
+        self.kernel
+    }
+
+    /// The first value of panel `p` (of the kernel's panel width).
+    #[cfg(target_arch = "x86_64")]
+    fn panel(&self, p: usize, nr: usize) -> *const u16 {
+        self.store[self.skip + p * nr * self.kp..].as_ptr()
+    }
+}
+
+/// Rows of x per task when x is tall: 8 blocks of 32 (the AMX kernel's row block) and 42 tiles
+/// of 6 (the AVX512-BF16 kernel's), about 200 KB of bf16 activations at K = 384.
+const CHUNK_ROWS: usize = 256;
+
+/// `out[M, N] = epilogue(bf16(x)[M, K] · bf16(W)[N, K]ᵀ)` in f32, all row-major and
+/// contiguous. Panics if a slice is shorter than its shape or the epilogue's operands do not
+/// fit (as [`gemm_wt`]).
+pub fn gemm_wt_bf16(
+    x: &[f32],
+    w: &PackedWeightBf16,
+    m: usize,
+    n: usize,
+    k: usize,
+    epilogue: Epilogue,
+    out: &mut [f32],
+) {
+    assert_eq!(w.dims(), (n, k), "packed weight of another shape");
+    assert!(x.len() >= m * k && out.len() >= m * n);
+    match epilogue {
+        Epilogue::None => {}
+        Epilogue::Bias(b) | Epilogue::BiasGelu(b) | Epilogue::BiasRelu(b) => assert_eq!(b.len(), n),
+        Epilogue::BiasResidual { bias, residual } => {
+            assert_eq!(bias.len(), n);
+            assert!(residual.len() >= m * n);
+        }
+    }
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        // an empty sum (the tile kernel's step loop needs a step; the f32 GEMM writes nothing)
+        for (r, y) in out[..m * n].chunks_exact_mut(n).enumerate() {
+            y.fill(0.0);
+            finish_row(y, epilogue, n, r, 0);
+        }
+        return;
+    }
+    if let Some(p) = &w.f32_pack {
+        // no BF16 instructions: the f32 GEMM on rounded activations (exact products)
+        let xr: Vec<f32> = x[..m * k].iter().map(|&v| round_bf16(v)).collect();
+        gemm_wt(&xr, Weights::Packed(p), m, n, k, epilogue, out);
+        return;
+    }
+    let nr = match w.kernel {
+        Bf16Kernel::Amx => AMX_NR,
+        _ => DP_NR,
+    };
+    let panels = n.div_ceil(nr);
+    // a function of the shape alone: chunking never depends on the thread count
+    let row_chunks = if m <= 2 * CHUNK_ROWS {
+        1
+    } else {
+        m.div_ceil(CHUNK_ROWS)
+    };
+    let chunk_rows = m.div_ceil(row_chunks);
+    let want_tasks = 2 * rayon::current_num_threads();
+    let panel_groups = want_tasks.div_ceil(row_chunks).clamp(1, panels);
+    let group = panels.div_ceil(panel_groups);
+    let panel_groups = panels.div_ceil(group);
+    let dst = SharedOut(out.as_mut_ptr());
+    (0..row_chunks * panel_groups)
+        .into_par_iter()
+        .for_each(|task| {
+            let (rc, pg) = (task / panel_groups, task % panel_groups);
+            let r0 = rc * chunk_rows;
+            let rows = chunk_rows.min(m - r0);
+            let p0 = pg * group;
+            let p1 = (p0 + group).min(panels);
+            let xs = &x[r0 * k..(r0 + rows) * k];
+            // SAFETY: the kernel is available (checked when packing); the task's rows
+            // r0..r0+rows and the columns of panels p0..p1 are its own, and the slices cover
+            // the shapes (asserted above).
+            #[cfg(target_arch = "x86_64")]
+            unsafe {
+                let o = dst.ptr().add(r0 * n);
+                match w.kernel {
+                    Bf16Kernel::Amx => amx::task(xs, rows, w, epilogue, r0, o, p0, p1),
+                    _ => dpbf16::task(xs, rows, w, epilogue, r0, o, p0, p1),
+                }
+            }
+        });
+}
+
+/// The rows of `x` ([rows, k]) as bf16 in `buf`, [rows_padded, kp] with zero padding, starting
+/// on a 64-byte boundary.
+#[cfg(target_arch = "x86_64")]
+fn round_rows<'a>(
+    x: &[f32],
+    rows: usize,
+    rows_padded: usize,
+    k: usize,
+    kp: usize,
+    buf: &'a mut Vec<u16>,
+) -> &'a mut [u16] {
+    let len = rows_padded * kp;
+    if buf.len() < len + 32 {
+        buf.resize(len + 32, 0);
+    }
+    let skip = buf.as_ptr().align_offset(64);
+    let a = &mut buf[skip..skip + len];
+    for (r, dst) in a.chunks_exact_mut(kp).enumerate() {
+        if r < rows {
+            for (d, &v) in dst[..k].iter_mut().zip(&x[r * k..(r + 1) * k]) {
+                *d = bf16_bits(v);
+            }
+            dst[k..].fill(0);
+        } else {
+            dst.fill(0);
+        }
+    }
+    a
+}

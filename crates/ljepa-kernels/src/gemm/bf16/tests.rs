@@ -1,0 +1,193 @@
+//! The bf16 GEMM against a float64 reference of the bf16-rounded inputs, its kernels against
+//! each other, and its results against the row count, the row chunking and the thread count.
+
+use super::*;
+use crate::rng::test_values as values;
+
+/// Every kernel this CPU runs (the tests skip the others).
+fn kernels() -> Vec<Bf16Kernel> {
+    let all = [Bf16Kernel::Amx, Bf16Kernel::Avx512Bf16, Bf16Kernel::F32];
+    let here: Vec<_> = all.into_iter().filter(|k| k.available()).collect();
+    for k in all {
+        if !k.available() {
+            eprintln!("skipped here: {} (not on this CPU)", k.name());
+        }
+    }
+    here
+}
+
+/// f64 sums of the rounded inputs, and Σ|products| per output (the scale of the f32 error).
+fn reference(x: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> (Vec<f64>, Vec<f64>) {
+    let (mut sum, mut mag) = (vec![0f64; m * n], vec![0f64; m * n]);
+    for r in 0..m {
+        for c in 0..n {
+            for kk in 0..k {
+                let p = round_bf16(x[r * k + kk]) as f64 * round_bf16(w[c * k + kk]) as f64;
+                sum[r * n + c] += p;
+                mag[r * n + c] += p.abs();
+            }
+        }
+    }
+    (sum, mag)
+}
+
+fn run(kernel: Bf16Kernel, x: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> Vec<f32> {
+    let packed = PackedWeightBf16::for_kernel(kernel, w, n, k);
+    let mut out = vec![f32::NAN; m * n];
+    gemm_wt_bf16(x, &packed, m, n, k, Epilogue::None, &mut out);
+    out
+}
+
+#[test]
+fn rounding_is_to_nearest_even_with_subnormals_flushed() {
+    // exactly representable values pass through
+    for v in [
+        0.0f32,
+        -0.0,
+        1.0,
+        -2.5,
+        0.15625,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+    ] {
+        assert_eq!(round_bf16(v).to_bits(), v.to_bits(), "{v}");
+    }
+    // 1 + 2^-8 is halfway between 1 and 1 + 2^-7: ties to the even one (1)
+    assert_eq!(round_bf16(1.0 + 2f32.powi(-8)), 1.0);
+    // 1 + 3·2^-8 is halfway between 1 + 2^-7 (odd) and 1 + 2^-6: to 1 + 2^-6
+    assert_eq!(round_bf16(1.0 + 3.0 * 2f32.powi(-8)), 1.0 + 2f32.powi(-6));
+    // just above halfway rounds up
+    assert_eq!(
+        round_bf16(1.0 + 2f32.powi(-8) + 2f32.powi(-20)),
+        1.0 + 2f32.powi(-7)
+    );
+    // the largest finite f32 rounds to infinity, as in every bf16 conversion
+    assert_eq!(round_bf16(f32::MAX), f32::INFINITY);
+    // subnormals (and what rounds to one) become signed zeros
+    assert_eq!(round_bf16(1e-40).to_bits(), 0);
+    assert_eq!(round_bf16(-1e-40).to_bits(), 0x8000_0000);
+    assert!(round_bf16(f32::NAN).is_nan());
+    // the smallest normal stays
+    assert_eq!(round_bf16(f32::MIN_POSITIVE), f32::MIN_POSITIVE);
+}
+
+/// Each kernel equals the f64 sum of the rounded inputs up to the f32 accumulation error
+/// (|error| ≤ K·2⁻²⁴·Σ|products|, the classic bound for a sum of K terms), for shapes with
+/// partial tiles, panels and K steps. An unrounded input would miss by ~2⁻⁹ relative.
+#[test]
+fn matches_a_float64_reference_of_the_rounded_inputs() {
+    for &(m, n, k) in &[
+        (1, 32, 16),
+        (5, 7, 3),
+        (13, 45, 37),
+        (17, 33, 64),
+        (72, 384, 128),
+        (72, 128, 2048),
+        (401, 70, 300),
+        (600, 96, 40),
+    ] {
+        let x = values(m * k, 1);
+        let w = values(n * k, 2);
+        let (want, mag) = reference(&x, &w, m, n, k);
+        for kernel in kernels() {
+            let got = run(kernel, &x, &w, m, n, k);
+            for (i, &g) in got.iter().enumerate() {
+                let tol = k as f64 * 2f64.powi(-24) * mag[i] + 1e-30;
+                let err = (g as f64 - want[i]).abs();
+                assert!(
+                    err <= tol,
+                    "{} {m}×{n}×{k} at {i}: {g} vs {} (err {err:e} > {tol:e})",
+                    kernel.name(),
+                    want[i]
+                );
+            }
+        }
+    }
+}
+
+/// The epilogue is the f32 GEMM's, applied to the finished sums: bit-equal to running it on
+/// the plain product afterwards.
+#[test]
+fn epilogues_apply_to_the_finished_sums() {
+    let (m, n, k) = (45, 70, 96);
+    let x = values(m * k, 3);
+    let w = values(n * k, 4);
+    let b = values(n, 5);
+    let res = values(m * n, 6);
+    for kernel in kernels() {
+        let plain = run(kernel, &x, &w, m, n, k);
+        let packed = PackedWeightBf16::for_kernel(kernel, &w, n, k);
+        for ep in [
+            Epilogue::Bias(&b),
+            Epilogue::BiasGelu(&b),
+            Epilogue::BiasRelu(&b),
+            Epilogue::BiasResidual {
+                bias: &b,
+                residual: &res,
+            },
+        ] {
+            let mut want = plain.clone();
+            for (r, y) in want.chunks_exact_mut(n).enumerate() {
+                finish_row(y, ep, n, r, 0);
+            }
+            let mut got = vec![f32::NAN; m * n];
+            gemm_wt_bf16(&x, &packed, m, n, k, ep, &mut got);
+            assert_eq!(got, want, "{}", kernel.name());
+        }
+    }
+}
+
+/// A row's result is the same computed alone, in any slice of the rows (other tile and task
+/// boundaries, including the tall split into several chunks), and on 1 or 3 threads.
+#[test]
+fn results_do_not_depend_on_rows_chunking_or_threads() {
+    let (m, n, k) = (1100, 96, 200);
+    let x = values(m * k, 7);
+    let w = values(n * k, 8);
+    for kernel in kernels() {
+        let packed = PackedWeightBf16::for_kernel(kernel, &w, n, k);
+        let go = |threads: usize, r0: usize, rows: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let mut out = vec![f32::NAN; rows * n];
+            pool.install(|| {
+                gemm_wt_bf16(
+                    &x[r0 * k..(r0 + rows) * k],
+                    &packed,
+                    rows,
+                    n,
+                    k,
+                    Epilogue::None,
+                    &mut out,
+                )
+            });
+            out
+        };
+        let all = go(1, 0, m);
+        assert_eq!(go(3, 0, m), all, "{}: 1 vs 3 threads", kernel.name());
+        for &(r0, rows) in &[(0, 1), (5, 1), (3, 70), (31, 17), (500, 600), (999, 101)] {
+            assert_eq!(
+                go(2, r0, rows),
+                all[r0 * n..(r0 + rows) * n],
+                "{}: rows {r0}..{}",
+                kernel.name(),
+                r0 + rows
+            );
+        }
+    }
+}
+
+#[test]
+fn an_empty_k_gives_the_epilogue_of_zeros() {
+    let b = values(40, 9);
+    for kernel in kernels() {
+        let packed = PackedWeightBf16::for_kernel(kernel, &[], 40, 0);
+        let mut out = vec![f32::NAN; 3 * 40];
+        gemm_wt_bf16(&[], &packed, 3, 40, 0, Epilogue::Bias(&b), &mut out);
+        for row in out.chunks(40) {
+            assert_eq!(row, &b[..]);
+        }
+    }
+}
