@@ -2,11 +2,15 @@
 //! packing during the call and packed ahead) against the `gemm` crate (the matmul alone), in GFLOP/s at the best of many calls, so a
 //! change to either kernel can be judged without a whole forward's noise.
 //!
+//! The last column is the bf16 GEMM (`gemm_wt_bf16`, weight packed ahead, on the best bf16
+//! kernel of this CPU), and its ratio to the f32 packed column.
+//!
 //! `cargo run --release --example gemm_shapes -- [--reps N]`; threads: `RAYON_NUM_THREADS`.
 
 use std::time::Instant;
 
-use ljepa_kernels::gemm::{self as small_gemm, Epilogue, PackedWeight, Weights};
+use ljepa_kernels::gemm::{self as small_gemm, Bf16Kernel, Epilogue, PackedWeight, Weights};
+use ljepa_kernels::gemm::{gemm_wt_bf16, PackedWeightBf16};
 
 fn best_seconds(reps: usize, mut f: impl FnMut()) -> f64 {
     f();
@@ -33,10 +37,11 @@ fn main() {
         return;
     }
     let threads = rayon::current_num_threads();
-    println!("threads {threads}");
+    let bf16 = Bf16Kernel::best().expect("AVX-512 checked above");
+    println!("threads {threads}, bf16 kernel {}", bf16.name());
     println!(
-        "{:<28} {:>10} {:>10} {:>10} {:>7}",
-        "m × n × k", "small GF/s", "packed", "gemm GF/s", "ratio"
+        "{:<28} {:>10} {:>10} {:>10} {:>7} {:>10} {:>7}",
+        "m × n × k", "small GF/s", "packed", "gemm GF/s", "ratio", "bf16 GF/s", "÷packed"
     );
     // predictor b1 / b32 (72 / 2304 tokens): qkv, out-proj, fc1, fc2; DINOv2 frame (197 tokens)
     let shapes = [
@@ -82,13 +87,19 @@ fn main() {
         let theirs = best_seconds(reps, || {
             small_gemm::gemm_crate_wt(&x, &w, m, n, k, &mut out)
         });
+        let packed_bf16 = PackedWeightBf16::new(&w, n, k);
+        let ours_bf16 = best_seconds(reps, || {
+            gemm_wt_bf16(&x, &packed_bf16, m, n, k, Epilogue::Bias(&b), &mut out)
+        });
         println!(
-            "{:<28} {:>10.1} {:>10.1} {:>10.1} {:>7.2}",
+            "{:<28} {:>10.1} {:>10.1} {:>10.1} {:>7.2} {:>10.1} {:>7.2}",
             format!("{name} {m}×{n}×{k}"),
             flops / ours / 1e9,
             flops / ours_packed / 1e9,
             flops / theirs / 1e9,
-            theirs / ours
+            theirs / ours,
+            flops / ours_bf16 / 1e9,
+            ours_packed / ours_bf16
         );
     }
 }

@@ -33,7 +33,7 @@ use super::layers::{dropout, linear, linear_act_train, next_keep, LayerNorm};
 use super::ops::train::{self, Act};
 use super::ops::{
     packed_linear_inference, residual_attention_inference, residual_mlp_inference, After,
-    WeightPack,
+    Precision, WeightPack,
 };
 use super::{bail, ensure};
 use crate::checkpoint::LjepaFile;
@@ -357,6 +357,11 @@ impl SelfAttention {
     /// `x + self.forward(x)` without dropout and without a backward, through the fused attention
     /// kernel (`ops::residual_attention_inference`: no head-split copies, no [B,H,L,L] logits
     /// tensor), with the output projection's bias and the residual added in one pass.
+    /// New packs at `precision` for the inference products.
+    pub fn set_precision(&mut self, precision: Precision) {
+        self.packs = std::array::from_fn(|_| WeightPack::new(precision));
+    }
+
     pub fn forward_inference_residual(&self, x: &Tensor) -> Result<Tensor> {
         let d = x.dim(D::Minus1)?;
         let scale = 1.0 / ((d / self.heads) as f64).sqrt();
@@ -412,6 +417,12 @@ impl Block {
 
     /// Inference only (no dropout, no backward): fused LayerNorm, fused attention, and fc1's
     /// bias folded into the GELU kernel. `forward` stays the differentiable reference.
+    /// New packs at `precision` for the inference products.
+    pub fn set_precision(&mut self, precision: Precision) {
+        self.attn.set_precision(precision);
+        self.packs = std::array::from_fn(|_| WeightPack::new(precision));
+    }
+
     pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
         let x = self.attn.forward_inference_residual(&x.contiguous()?)?;
         let packs = [&self.packs[0], &self.packs[1]];
@@ -434,6 +445,8 @@ pub struct Predictor {
     pub blocks: Vec<Block>,
     pub norm: LayerNorm,
     pub to_out: Linear,
+    /// id_projector's and to_out's weights packed for the inference GEMM
+    packs: [WeightPack; 2],
 }
 
 impl Predictor {
@@ -450,7 +463,21 @@ impl Predictor {
                 .collect::<Result<_>>()?,
             norm: LayerNorm::new(&tv.pp("norm"), d, cfg.ln_eps)?,
             to_out: linear(&vb.pp("to_out"), d, d, true)?,
+            packs: Default::default(),
         })
+    }
+
+    /// The precision of the inference path's matrix products (every Linear of every block,
+    /// id_projector, to_out); new packs, so the weights are rounded once more on first use.
+    pub fn set_precision(&mut self, precision: Precision) {
+        for blk in &mut self.blocks {
+            blk.set_precision(precision);
+        }
+        self.packs = std::array::from_fn(|_| WeightPack::new(precision));
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.packs[0].precision()
     }
 
     /// The shared core of both forwards. `x` [B,T',S,D] are the visible history tokens,
@@ -490,7 +517,7 @@ impl Predictor {
             packed_linear_inference(
                 &first.contiguous()?,
                 &self.id_projector,
-                None,
+                Some(&self.packs[0]),
                 After::Nothing,
             )?
         } else {
@@ -536,8 +563,13 @@ impl Predictor {
                 h = blk.forward_inference(&h)?;
             }
             let h = self.norm.forward_inference(&h)?;
-            return packed_linear_inference(&h, &self.to_out, None, After::Nothing)?
-                .reshape((b, t, s, d));
+            return packed_linear_inference(
+                &h,
+                &self.to_out,
+                Some(&self.packs[1]),
+                After::Nothing,
+            )?
+            .reshape((b, t, s, d));
         }
         for blk in &self.blocks {
             h = blk.forward(&h, p, &mut drop)?;
@@ -671,18 +703,18 @@ impl ActionEncoder {
     /// whose result for a row does not depend on how many rows go in together. candle's matmul
     /// gave other last bits for a trajectory encoded in a chunk of 4 than in a chunk of 9, so
     /// `--batch` changed report numbers.
-    pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
+    pub fn forward_inference(&self, x: &Tensor, packs: [&WeightPack; 2]) -> Result<Tensor> {
         use super::ops::gelu_erf_inference;
         // F64 (the parity-check dtype) keeps the differentiable path, as the predictor does
         if x.dtype() != DType::F32 {
             return self.forward(x);
         }
         match self {
-            Self::Linear(l) => packed_linear_inference(x, l, None, After::Nothing),
+            Self::Linear(l) => packed_linear_inference(x, l, Some(packs[0]), After::Nothing),
             Self::Mlp { fc1, ln, fc2 } => {
-                let h = packed_linear_inference(x, fc1, None, After::Nothing)?;
+                let h = packed_linear_inference(x, fc1, Some(packs[0]), After::Nothing)?;
                 let h = gelu_erf_inference(&ln.forward_inference(&h)?)?;
-                packed_linear_inference(&h, fc2, None, After::Nothing)
+                packed_linear_inference(&h, fc2, Some(packs[1]), After::Nothing)
             }
         }
     }
@@ -710,6 +742,8 @@ pub struct Cjepa {
     pub action_encoder: Option<ActionEncoder>,
     pub proprio_encoder: Option<Linear>,
     device: Device,
+    /// the action encoder's (up to two) and the proprio encoder's weights packed for inference
+    packs: [WeightPack; 3],
 }
 
 impl Cjepa {
@@ -729,7 +763,19 @@ impl Cjepa {
                 None
             },
             device: vb.device().clone(),
+            packs: Default::default(),
         })
+    }
+
+    /// The precision of the inference path's matrix products: the predictor's and the
+    /// encoders' Linears (`--dtype`).
+    pub fn set_precision(&mut self, precision: Precision) {
+        self.predictor.set_precision(precision);
+        self.packs = std::array::from_fn(|_| WeightPack::new(precision));
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.predictor.precision()
     }
 
     pub fn load(path: &Path, device: &Device) -> anyhow::Result<Self> {
@@ -788,7 +834,7 @@ impl Cjepa {
     /// [`Self::encode_actions`] for inference: a row's tokens do not depend on the batch.
     pub fn encode_actions_inference(&self, actions: &Tensor) -> Result<Tensor> {
         self.action_encoder_checked(actions)?
-            .forward_inference(actions)
+            .forward_inference(actions, [&self.packs[0], &self.packs[1]])
     }
 
     fn action_encoder_checked(&self, actions: &Tensor) -> Result<&ActionEncoder> {
@@ -814,7 +860,7 @@ impl Cjepa {
     /// [`Self::encode_proprio`] for inference: a row's token does not depend on the batch.
     pub fn encode_proprio_inference(&self, proprio: &Tensor) -> Result<Tensor> {
         let enc = self.proprio_encoder_checked(proprio)?;
-        packed_linear_inference(proprio, enc, None, After::Nothing)
+        packed_linear_inference(proprio, enc, Some(&self.packs[2]), After::Nothing)
     }
 
     fn proprio_encoder_checked(&self, proprio: &Tensor) -> Result<&Linear> {

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use super::layers::{linear, LayerNorm};
 use super::ops::{
     packed_linear_inference, residual_mlp_inference, wide_head_attention_inference, After,
-    WeightPack,
+    Precision, WeightPack,
 };
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -105,6 +105,10 @@ impl Dinov2Layer {
         })
     }
 
+    fn set_precision(&mut self, precision: Precision) {
+        self.packs = std::array::from_fn(|_| WeightPack::new(precision));
+    }
+
     fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
         let h = self.norm1.forward_inference(x)?;
         let y = packed_linear_inference(&h, &self.qkv, Some(&self.packs[0]), After::Nothing)?;
@@ -158,6 +162,15 @@ impl Dinov2 {
 
     pub fn config(&self) -> &Dinov2Config {
         &self.cfg
+    }
+
+    /// The precision of the inference products of every layer (qkv, dense, fc1, fc2). The patch
+    /// embedding (1 % of a frame's FLOPs), the attention products, LayerNorm, softmax and GELU
+    /// stay f32.
+    pub fn set_precision(&mut self, precision: Precision) {
+        for layer in &mut self.layers {
+            layer.set_precision(precision);
+        }
     }
 
     /// `frames` [M,3,H,W] (normalised) -> patch features [M, grid², hidden] (CLS dropped).

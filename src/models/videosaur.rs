@@ -500,6 +500,7 @@ pub struct VideoSaur {
     predictor: VideoSaurTransformer,
     decoder: Option<SlotMixerDecoder>,
     device: Device,
+    precision: super::ops::Precision,
 }
 
 impl VideoSaur {
@@ -529,6 +530,7 @@ impl VideoSaur {
                 None => None,
             },
             device: vb.device().clone(),
+            precision: Default::default(),
         })
     }
 
@@ -547,6 +549,18 @@ impl VideoSaur {
 
     pub fn device(&self) -> &Device {
         &self.device
+    }
+
+    /// The precision of the backbone's matrix products (`--dtype`; 97 % of an encode's FLOPs).
+    /// The feature MLP, slot attention (its normalisation and the GRU), the transition
+    /// transformer and the decoder stay f32.
+    pub fn set_precision(&mut self, precision: super::ops::Precision) {
+        self.backbone.set_precision(precision);
+        self.precision = precision;
+    }
+
+    pub fn precision(&self) -> super::ops::Precision {
+        self.precision
     }
 
     pub fn has_decoder(&self) -> bool {

@@ -84,46 +84,131 @@ pub enum After<'a> {
     Residual(&'a Tensor),
 }
 
-/// The packed copy of one `nn.Linear` weight for the small GEMM (`gemm::PackedWeight`), made by the first inference
-/// forward that uses it and kept for the next ones (a model struct holds one per Linear;
-/// clones share it). Only for weights that cannot change: a weight that is a `Var` (a model
-/// being fine-tuned, whose live weights are also evaluated) is packed during every call
-/// instead, and the copy is tied to the weight tensor's id, so a struct given another weight
-/// never reads a stale one.
+/// The precision of an inference path's matrix products (`--dtype`): f32, or bf16 inputs with f32
+/// accumulation and output (`ljepa_kernels::gemm::bf16`). Everything else — LayerNorm
+/// statistics, softmax, the attention products, GELU, the slot-attention normalisation, the
+/// GRU, the Hungarian matching — stays f32 either way (docs/kernels.md §8).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Precision {
+    #[default]
+    F32,
+    Bf16,
+}
+
+impl Precision {
+    /// As `--dtype` takes it and outputs record it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::F32 => "f32",
+            Self::Bf16 => "bf16",
+        }
+    }
+
+    /// The kernel the matrix products run on at this precision here (for outputs' metadata).
+    pub fn kernel_name(self) -> &'static str {
+        match self {
+            Self::F32 if use_small_gemm() => "f32-small-gemm",
+            Self::F32 => "f32-gemm-crate",
+            Self::Bf16 => gemm::Bf16Kernel::best().map_or("bf16-rounded-f32-gemm", |k| k.name()),
+        }
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "f32" => Ok(Self::F32),
+            "bf16" => Ok(Self::Bf16),
+            other => Err(format!("unknown dtype {other:?} (f32 or bf16)")),
+        }
+    }
+}
+
+/// A packed copy, tied to the id of the weight tensor it was made from.
+type Tied<P> = std::sync::Arc<std::sync::OnceLock<Option<(candle_core::TensorId, P)>>>;
+
+/// The packed copy of one `nn.Linear` weight for the inference GEMM, at the precision the pack
+/// was made for: f32 (`gemm::PackedWeight`) or bf16 (`gemm::PackedWeightBf16`, rounded once per
+/// model). Made by the first inference forward that uses it and kept for the next ones (a model
+/// struct holds one per Linear; clones share it). Only for weights that cannot change: a weight
+/// that is a `Var` (a model being fine-tuned, whose live weights are also evaluated) is packed
+/// during every call instead, and the copy is tied to the weight tensor's id, so a struct given
+/// another weight never reads a stale one. A model's precision is that of its packs
+/// (`set_precision` on the models makes new ones).
 #[derive(Clone, Default)]
-pub struct WeightPack(
-    std::sync::Arc<std::sync::OnceLock<Option<(candle_core::TensorId, gemm::PackedWeight)>>>,
-);
+pub struct WeightPack {
+    precision: Precision,
+    f32: Tied<gemm::PackedWeight>,
+    bf16: Tied<gemm::PackedWeightBf16>,
+}
 
 impl std::fmt::Debug for WeightPack {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let state = match self.0.get() {
-            None => "not packed",
-            Some(None) => "not packable",
-            Some(Some(_)) => "packed",
+        let state = match (self.f32.get(), self.bf16.get()) {
+            (None, None) => "not packed",
+            (Some(Some(_)), _) | (_, Some(Some(_))) => "packed",
+            _ => "not packable",
         };
-        write!(f, "WeightPack({state})")
+        write!(f, "WeightPack({}, {state})", self.precision.name())
     }
 }
 
 impl WeightPack {
-    /// The packed copy of `w` [N, K], made now if this is the first call; None where the
-    /// kernel does not run or `w` may change.
+    /// An empty pack for products at `precision`.
+    pub fn new(precision: Precision) -> Self {
+        Self {
+            precision,
+            ..Self::default()
+        }
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// The f32 packed copy of `w` [N, K], made now if this is the first call; None where the
+    /// kernel does not run, `w` may change, or the pack is for bf16 products.
     fn get(&self, w: &Tensor) -> Option<&gemm::PackedWeight> {
-        if w.is_variable() || !w.device().is_cpu() || w.dtype() != DType::F32 || !use_small_gemm() {
+        if self.precision != Precision::F32 || !use_small_gemm() || !packable(w) {
             return None;
         }
-        let entry = self.0.get_or_init(|| {
-            let (n, k) = w.dims2().ok()?;
-            let values = w.contiguous().ok()?;
-            let (g, l) = values.storage_and_layout();
-            let ws = storage_values(OP, &g, l).ok()?;
-            Some((w.id(), gemm::PackedWeight::new(ws, n, k)))
-        });
-        match entry {
-            Some((id, packed)) if *id == w.id() => Some(packed),
-            _ => None,
+        tied(&self.f32, w, |ws, n, k| gemm::PackedWeight::new(ws, n, k))
+    }
+
+    /// The bf16 packed copy of `w`, as [`Self::get`]; None also where no bf16 kernel runs.
+    fn get_bf16(&self, w: &Tensor) -> Option<&gemm::PackedWeightBf16> {
+        if self.precision != Precision::Bf16 || gemm::Bf16Kernel::best().is_none() || !packable(w) {
+            return None;
         }
+        tied(&self.bf16, w, |ws, n, k| {
+            gemm::PackedWeightBf16::new(ws, n, k)
+        })
+    }
+}
+
+/// A weight that may be packed once: f32, on the CPU, not a `Var`.
+fn packable(w: &Tensor) -> bool {
+    !w.is_variable() && w.device().is_cpu() && w.dtype() == DType::F32
+}
+
+/// The copy in `cell`, packed from `w` by `pack` on the first call; None if `w` is not the
+/// tensor it was made from.
+fn tied<'a, P>(
+    cell: &'a Tied<P>,
+    w: &Tensor,
+    pack: impl FnOnce(&[f32], usize, usize) -> P,
+) -> Option<&'a P> {
+    let entry = cell.get_or_init(|| {
+        let (n, k) = w.dims2().ok()?;
+        let values = w.contiguous().ok()?;
+        let (g, l) = values.storage_and_layout();
+        let ws = storage_values(OP, &g, l).ok()?;
+        Some((w.id(), pack(ws, n, k)))
+    });
+    match entry {
+        Some((id, packed)) if *id == w.id() => Some(packed),
+        _ => None,
     }
 }
 
@@ -140,18 +225,13 @@ pub fn packed_linear_inference(
 ) -> Result<Tensor> {
     let w = lin.weight();
     let cpu_f32 = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32;
-    if !(cpu_f32 && use_small_gemm()) {
+    let bf16 = pack.is_some_and(|p| p.precision() == Precision::Bf16);
+    if bf16 && !(cpu_f32 && gemm::Bf16Kernel::best().is_some()) {
+        return rounded_linear_inference(x, lin, after);
+    }
+    if !bf16 && !(cpu_f32 && use_small_gemm()) {
         let y = matmul_wt_inference(x, w)?; // gemm crate or candle: no recursion back here
-        return match (after, lin.bias()) {
-            (After::Nothing, None) => Ok(y),
-            (After::Nothing, Some(b)) => y.broadcast_add(b),
-            (After::Gelu, Some(b)) => bias_gelu_erf_inference(&y, b),
-            (After::Gelu, None) => gelu_erf_inference(&y),
-            (After::Relu, Some(b)) => y.broadcast_add(b)?.relu(),
-            (After::Relu, None) => y.relu(),
-            (After::Residual(r), Some(b)) => add_bias_residual_inference(r, &y, b),
-            (After::Residual(r), None) => r + y,
-        };
+        return finish_unfused(y, lin.bias(), after);
     }
     let dims = x.dims().to_vec();
     let k = dims[dims.len() - 1];
@@ -206,12 +286,54 @@ pub fn packed_linear_inference(
         (None, _) => Epilogue::Bias(bs),
     };
     let mut out = output_buffer(m * n);
-    let weights = match pack.and_then(|p| p.get(lin.weight())) {
-        Some(packed) => Weights::Packed(packed),
-        None => Weights::Rows(ws),
-    };
-    gemm::gemm_wt(xs, weights, m, n, k, epilogue, &mut out);
+    if bf16 {
+        // a weight that may change (a Var) is rounded and packed for this call only
+        let owned;
+        let packed = match pack.and_then(|p| p.get_bf16(lin.weight())) {
+            Some(packed) => packed,
+            None => {
+                owned = gemm::PackedWeightBf16::new(ws, n, k);
+                &owned
+            }
+        };
+        gemm::gemm_wt_bf16(xs, packed, m, n, k, epilogue, &mut out);
+    } else {
+        let weights = match pack.and_then(|p| p.get(lin.weight())) {
+            Some(packed) => Weights::Packed(packed),
+            None => Weights::Rows(ws),
+        };
+        gemm::gemm_wt(xs, weights, m, n, k, epilogue, &mut out);
+    }
     Tensor::from_vec(out, shape, x.device())
+}
+
+/// The bias and `after` on a matmul's output `y`, one op each.
+fn finish_unfused(y: Tensor, bias: Option<&Tensor>, after: After) -> Result<Tensor> {
+    match (after, bias) {
+        (After::Nothing, None) => Ok(y),
+        (After::Nothing, Some(b)) => y.broadcast_add(b),
+        (After::Gelu, Some(b)) => bias_gelu_erf_inference(&y, b),
+        (After::Gelu, None) => gelu_erf_inference(&y),
+        (After::Relu, Some(b)) => y.broadcast_add(b)?.relu(),
+        (After::Relu, None) => y.relu(),
+        (After::Residual(r), Some(b)) => add_bias_residual_inference(r, &y, b),
+        (After::Residual(r), None) => r + y,
+    }
+}
+
+/// A bf16 product where no bf16 kernel of ours runs. Off the CPU (the CUDA build): candle's
+/// bf16 matmul, its output widened back to x's dtype. On a CPU without AVX-512: x and W rounded
+/// to bf16 (candle's conversion: ties to even, subnormals kept) and the f32 path, which
+/// computes the same products exactly and sums them in f32.
+fn rounded_linear_inference(x: &Tensor, lin: &candle_nn::Linear, after: After) -> Result<Tensor> {
+    let w = lin.weight();
+    if x.device().is_cpu() {
+        let round = |t: &Tensor| t.to_dtype(DType::BF16)?.to_dtype(t.dtype());
+        let rounded = candle_nn::Linear::new(round(w)?, lin.bias().cloned());
+        return packed_linear_inference(&round(x)?, &rounded, None, after);
+    }
+    let y = matmul_wt(&x.to_dtype(DType::BF16)?, &w.to_dtype(DType::BF16)?)?.to_dtype(x.dtype())?;
+    finish_unfused(y, lin.bias(), after)
 }
 
 /// `x + out_proj(MHA(in_proj(x)))` over x [B, L, D] for inference, softmax logits scaled by

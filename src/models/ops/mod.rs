@@ -32,7 +32,7 @@ pub use inference::{
 };
 pub use linear::{
     matmul_wt, matmul_wt_inference, packed_linear_inference, residual_attention_inference,
-    residual_mlp_inference, After, WeightPack,
+    residual_mlp_inference, After, Precision, WeightPack,
 };
 
 /// Which matmul the f32 CPU inference paths use: the AVX-512 kernel of `ljepa_kernels::gemm`

@@ -27,21 +27,21 @@ mod dpbf16;
 #[cfg(test)]
 mod tests;
 
-/// The bits of `x` rounded to bf16: round to nearest, ties to even; subnormal results flushed
-/// to a signed zero (the tile and `vdpbf16ps` instructions treat bf16 subnormals as zero, so
-/// every kernel sees the same inputs); NaN stays a (quiet) NaN.
+/// The bits of `x` rounded to bf16 as `vcvtneps2bf16` rounds (and the tile and `vdpbf16ps`
+/// instructions read): round to nearest, ties to even; a subnormal input becomes a signed zero;
+/// NaN stays a NaN (quieted, sign and top payload kept). So every kernel sees the same inputs,
+/// and the vector conversion of the activations equals this one bit for bit.
 #[inline(always)]
 pub fn bf16_bits(x: f32) -> u16 {
     let b = x.to_bits();
     if x.is_nan() {
         return ((b >> 16) as u16) | 0x0040;
     }
-    let rounded = b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16;
-    if rounded & 0x7f80 == 0 {
-        // exponent 0: zero or subnormal
-        return (rounded & 0x8000) as u16;
+    if b & 0x7f80_0000 == 0 {
+        // zero or subnormal
+        return ((b >> 16) & 0x8000) as u16;
     }
-    rounded as u16
+    (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16
 }
 
 /// `x` rounded to bf16 and widened back to f32 (exactly representable).
@@ -323,13 +323,43 @@ fn round_rows<'a>(
     let a = &mut buf[skip..skip + len];
     for (r, dst) in a.chunks_exact_mut(kp).enumerate() {
         if r < rows {
-            for (d, &v) in dst[..k].iter_mut().zip(&x[r * k..(r + 1) * k]) {
-                *d = bf16_bits(v);
-            }
+            convert(&x[r * k..(r + 1) * k], &mut dst[..k]);
             dst[k..].fill(0);
         } else {
             dst.fill(0);
         }
     }
     a
+}
+
+/// `dst[i] = bf16_bits(src[i])`, 16 at a time with `vcvtneps2bf16` (the scalar loop was as slow
+/// as a small product: 72 × 2048 activations beside a 72 × 128 × 2048 GEMM on the tiles).
+#[cfg(target_arch = "x86_64")]
+fn convert(src: &[f32], dst: &mut [u16]) {
+    debug_assert_eq!(src.len(), dst.len());
+    let full = src.len() / 16 * 16;
+    if has_avx512_bf16() {
+        // SAFETY: AVX512-BF16 checked; 16 values read and written per step, within the slices.
+        unsafe { convert16(&src[..full], &mut dst[..full]) }
+    } else {
+        for (d, &v) in dst[..full].iter_mut().zip(&src[..full]) {
+            *d = bf16_bits(v);
+        }
+    }
+    for (d, &v) in dst[full..].iter_mut().zip(&src[full..]) {
+        *d = bf16_bits(v);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512vl")]
+unsafe fn convert16(src: &[f32], dst: &mut [u16]) {
+    use std::arch::x86_64::*;
+    for (s, d) in src.chunks_exact(16).zip(dst.chunks_exact_mut(16)) {
+        let v = _mm512_cvtneps_pbh(_mm512_loadu_ps(s.as_ptr()));
+        _mm256_storeu_si256(
+            d.as_mut_ptr() as *mut __m256i,
+            std::mem::transmute::<__m256bh, __m256i>(v),
+        );
+    }
 }

@@ -38,6 +38,28 @@ fn run(kernel: Bf16Kernel, x: &[f32], w: &[f32], m: usize, n: usize, k: usize) -
     out
 }
 
+/// The vector conversion of the activations (`vcvtneps2bf16`) against `bf16_bits`, bit for bit,
+/// over every sign and exponent with assorted mantissas (ties, subnormals, NaNs, infinities).
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn vector_conversion_equals_the_scalar_rounding() {
+    if !crate::cpu::has_avx512_bf16() {
+        eprintln!("skipped: no AVX512-BF16");
+        return;
+    }
+    let mantissas = [
+        0u32, 1, 0x7fff, 0x8000, 0x8001, 0x1_8000, 0x7f_ffff, 0x40_0000, 0x12_3456,
+    ];
+    let src: Vec<f32> = (0..512u32)
+        .flat_map(|se| mantissas.iter().map(move |&m| f32::from_bits(se << 23 | m)))
+        .collect();
+    let mut got = vec![0u16; src.len()];
+    convert(&src, &mut got);
+    for (i, (&v, &g)) in src.iter().zip(&got).enumerate() {
+        assert_eq!(g, bf16_bits(v), "at {i}: {:#010x}", v.to_bits());
+    }
+}
+
 #[test]
 fn rounding_is_to_nearest_even_with_subnormals_flushed() {
     // exactly representable values pass through
@@ -63,7 +85,8 @@ fn rounding_is_to_nearest_even_with_subnormals_flushed() {
     );
     // the largest finite f32 rounds to infinity, as in every bf16 conversion
     assert_eq!(round_bf16(f32::MAX), f32::INFINITY);
-    // subnormals (and what rounds to one) become signed zeros
+    // subnormal inputs become signed zeros, even the largest (which would round up to normal)
+    assert_eq!(round_bf16(f32::from_bits(0x007f_ffff)).to_bits(), 0);
     assert_eq!(round_bf16(1e-40).to_bits(), 0);
     assert_eq!(round_bf16(-1e-40).to_bits(), 0x8000_0000);
     assert!(round_bf16(f32::NAN).is_nan());
@@ -89,6 +112,16 @@ fn matches_a_float64_reference_of_the_rounded_inputs() {
         let x = values(m * k, 1);
         let w = values(n * k, 2);
         let (want, mag) = reference(&x, &w, m, n, k);
+        let within = |got: &[f32], i: usize| {
+            (got[i] as f64 - want[i]).abs() <= k as f64 * 2f64.powi(-24) * mag[i] + 1e-30
+        };
+        // the bound tells rounded inputs from unrounded ones: the f32 GEMM misses it
+        if crate::cpu::has_avx512() && k >= 16 {
+            let mut f32_out = vec![0f32; m * n];
+            let ep = Epilogue::None;
+            gemm_wt(&x, Weights::Rows(&w), m, n, k, ep, &mut f32_out);
+            assert!((0..m * n).any(|i| !within(&f32_out, i)), "{m}×{n}×{k}");
+        }
         for kernel in kernels() {
             let got = run(kernel, &x, &w, m, n, k);
             for (i, &g) in got.iter().enumerate() {
