@@ -39,6 +39,7 @@ use crate::formats::{
     kind, KEY_CACHE, MANIFEST_FORMAT, MANIFEST_NAME, PARTIAL_DIR, SLOTS_FORMAT,
     SLOTS_FORMAT_VERSION,
 };
+use crate::models::ops::Precision;
 use crate::models::videosaur::{VideoSaur, VideoSaurConfig};
 use crate::util::{
     crash_point, remove_dead_temps, seeded_normal, sha256_file, write_atomic, write_bytes_atomic,
@@ -111,6 +112,8 @@ pub struct ExtractOptions {
     /// Sleep after every demo (for the kill-and-resume test, which needs a slow run).
     pub pause_per_demo: Duration,
     pub progress: bool,
+    /// Precision of the backbone's matrix products (`--dtype`).
+    pub precision: Precision,
 }
 
 /// Everything an output depends on besides its inputs; stored in each output and checked on
@@ -123,6 +126,14 @@ pub struct JobKey {
     pub action_offset: Option<usize>,
     pub flip: String,
     pub seed: u64,
+    /// `--dtype` of the backbone's products: f32 or bf16 slots never mix in one folder.
+    #[serde(default = "f32_name")]
+    pub dtype: String,
+}
+
+/// What outputs written before `--dtype` existed were computed in.
+fn f32_name() -> String {
+    Precision::F32.name().into()
 }
 
 /// Seconds spent per phase.
@@ -263,6 +274,8 @@ pub fn read_job_key(path: &Path) -> Result<JobKey> {
         },
         flip: read_string_attr(&f, "flip")?,
         seed: f.attr("seed")?.read_scalar::<u64>()?,
+        // files written before --dtype existed are f32
+        dtype: read_string_attr(&f, "dtype").unwrap_or_else(|_| f32_name()),
     })
 }
 
@@ -302,7 +315,9 @@ impl Job<'_> {
                 kind::VIDEOSAUR_ENCODER,
                 &self.opts.device,
             )?;
-            self.model = Some(VideoSaur::from_file(&file, &self.opts.device)?);
+            let mut model = VideoSaur::from_file(&file, &self.opts.device)?;
+            model.set_precision(self.opts.precision);
+            self.model = Some(model);
         }
         self.model
             .as_ref()
@@ -508,6 +523,8 @@ impl Job<'_> {
             )?;
             vlen_str_attr(&f, "flip", &self.key.flip)?;
             scalar_attr::<u64>(&f, "seed", self.key.seed)?;
+            vlen_str_attr(&f, "dtype", &self.key.dtype)?;
+            vlen_str_attr(&f, "matmul_kernel", self.opts.precision.kernel_name())?;
             vlen_str_attr(&f, "source_file", rel)?;
             vlen_str_attr(&f, "source_sha256", source_sha)?;
             vlen_str_attr(
@@ -724,6 +741,7 @@ fn run_in(
         action_offset: opts.action_offset,
         flip: opts.flip.to_string(),
         seed: opts.seed,
+        dtype: opts.precision.name().into(),
     };
     let mine = shard_indices(files.len(), opts.shard);
     let mut summary = Summary {
@@ -1077,6 +1095,7 @@ pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) 
         "action_offset": key.action_offset.map_or(json!("auto"), |o| json!(o)),
         "flip": key.flip,
         "seed": key.seed,
+        "dtype": key.dtype,
         "num_slots": n_slots,
         "slot_dim": d_slot,
         "action_dim": 7 * key.frameskip,

@@ -24,6 +24,7 @@ use crate::checkpoint::LjepaFile;
 use crate::data::slots::{read_demo, Manifest};
 use crate::formats::{kind, KEY_SOURCE, KEY_TRAIN};
 use crate::models::cjepa::Cjepa;
+use crate::models::ops::Precision;
 use crate::train::trainer::{kept_checkpoint_path, CHECKPOINT_FILE, KEPT_CHECKPOINT_PREFIX};
 use crate::util::sha256_file;
 
@@ -125,6 +126,7 @@ pub fn load_checkpoints(
     paths: &[PathBuf],
     m: &Manifest,
     device: &Device,
+    precision: Precision,
 ) -> Result<Vec<Checkpoint>> {
     let mut files: Vec<(PathBuf, Option<String>)> = vec![];
     for p in paths {
@@ -146,7 +148,8 @@ pub fn load_checkpoints(
     for (path, run) in &files {
         let path = &path;
         let file = LjepaFile::open_kind(path, kind::CJEPA_PREDICTOR, device)?;
-        let model = Cjepa::from_file(&file, device)?;
+        let mut model = Cjepa::from_file(&file, device)?;
+        model.set_precision(precision);
         m.check_predictor(&model.cfg, path)?;
         let mut name = path
             .file_stem()

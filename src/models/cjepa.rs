@@ -358,8 +358,12 @@ impl SelfAttention {
     /// kernel (`ops::residual_attention_inference`: no head-split copies, no [B,H,L,L] logits
     /// tensor), with the output projection's bias and the residual added in one pass.
     /// New packs at `precision` for the inference products.
+    ///
+    /// The in-projection stays f32 at every precision: q and k set the softmax logits, which
+    /// bf16 inputs moved the most (full-size parity predictors: mean prediction cosine to f32
+    /// 0.9987 with it in bf16, 0.9994 with it in f32), for 8 % of a block's products.
     pub fn set_precision(&mut self, precision: Precision) {
-        self.packs = std::array::from_fn(|_| WeightPack::new(precision));
+        self.packs = [WeightPack::new(Precision::F32), WeightPack::new(precision)];
     }
 
     pub fn forward_inference_residual(&self, x: &Tensor) -> Result<Tensor> {

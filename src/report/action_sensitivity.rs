@@ -21,6 +21,7 @@ use crate::eval::windows::{
     Checkpoint, HistoryActions, Split, Window,
 };
 use crate::formats::REPORT_ACTION_SENSITIVITY;
+use crate::models::ops::Precision;
 use crate::util::{save_safetensors, write_bytes_atomic};
 
 pub const CONDITIONS: [&str; 4] = ["gt", "zero", "random", "shuffled"];
@@ -47,6 +48,8 @@ pub struct ReportOptions {
     pub dump_rollouts: bool,
     /// Show a progress bar (on a terminal) over checkpoints × conditions × trajectories.
     pub progress: bool,
+    /// Precision of the predictors' matrix products (`--dtype`).
+    pub precision: Precision,
 }
 
 fn fmt_est(e: &Estimate) -> String {
@@ -117,7 +120,7 @@ fn check_options(opts: &ReportOptions) -> Result<()> {
 /// for every checkpoint, and loads them.
 fn load(opts: &ReportOptions, device: &Device) -> Result<Loaded> {
     let m = Manifest::open(&opts.slots)?;
-    let cks = load_checkpoints(&opts.predictors, &m, device)?;
+    let cks = load_checkpoints(&opts.predictors, &m, device, opts.precision)?;
     if let Some(s) = opts.stride {
         for c in &cks {
             c.check_stride(s)?;
@@ -342,6 +345,7 @@ fn report_json(opts: &ReportOptions, l: &Loaded, s: &Scores, results: Vec<Value>
             "seed": opts.seed, "stride": opts.stride.map_or(json!("t_p"), |s| json!(s)), "reorder": opts.reorder,
             "history_actions": opts.history_actions, "bootstrap_resamples": opts.bootstrap,
             "history_frames": t_h, "conditions": CONDITIONS, "zero_mode": opts.zero_mode,
+            "dtype": opts.precision.name(), "matmul_kernel": opts.precision.kernel_name(),
             "condition_seeds": {"random": opts.seed.wrapping_add(1), "shuffled": opts.seed.wrapping_add(2)},
             "metric": "cos@k, mean over slots after Hungarian matching on 1 - cos",
             "bootstrap": "percentile, SplitMix64 stream seeded with seed*1000003 + tag (see src/report/stats.rs)",

@@ -30,6 +30,7 @@ use crate::eval::windows::{
     HistoryActions, Split, Window,
 };
 use crate::formats::{kind, metadata};
+use crate::models::ops::Precision;
 use crate::models::videosaur::VideoSaur;
 use crate::util::{save_safetensors, sha256_file, write_bytes_atomic, Choice};
 
@@ -299,7 +300,7 @@ pub fn run(opts: &FiguresOptions, device: &Device) -> Result<FiguresOutput> {
 fn load(opts: &FiguresOptions, device: &Device) -> Result<Loaded> {
     let m = Manifest::open(&opts.slots)?;
     let (encoder, encoder_file, encoder_sha256) = open_encoder(opts, &m, device)?;
-    let cks = load_checkpoints(&opts.predictors, &m, device)?;
+    let cks = load_checkpoints(&opts.predictors, &m, device, Precision::F32)?;
     let ros = rollout_options(opts, &cks)?;
     let t_h = cks.iter().map(|c| c.model.cfg.history).max().unwrap_or(1);
     let k_max = *opts.horizons.iter().max().unwrap_or(&1);

@@ -32,6 +32,7 @@ use crate::eval::windows::{
     load_checkpoints, load_windows, rollout_condition, Checkpoint, HistoryActions, Split, Window,
 };
 use crate::formats::REPORT_HORIZON_SWEEP;
+use crate::models::ops::Precision;
 use crate::report::plot::{line_plot_png_with_refs, RefLine, Series};
 use crate::report::stats::{bootstrap_mean, Estimate};
 use crate::util::{save_safetensors, write_bytes_atomic};
@@ -118,7 +119,7 @@ pub fn run(o: &SweepOptions, device: &Device) -> Result<SweepOutput> {
     let m = Manifest::open(&o.slots)?;
     let head = TaskHead::load(&o.aloe, device)?;
     head.check_slots(&m)?;
-    let cks = load_checkpoints(&o.predictors, &m, device)?;
+    let cks = load_checkpoints(&o.predictors, &m, device, Precision::F32)?;
     for c in &cks {
         if let Some(s) = o.stride {
             c.check_stride(s)?;

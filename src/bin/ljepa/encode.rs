@@ -11,6 +11,7 @@ use libero_jepa::checkpoint::LjepaFile;
 use libero_jepa::data::clip::Clip;
 use libero_jepa::device::parse_device;
 use libero_jepa::formats::{kind, metadata};
+use libero_jepa::models::ops::Precision;
 use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
 use libero_jepa::util::{save_safetensors, seeded_normal, sha256_file};
 
@@ -37,6 +38,10 @@ pub struct EncodeArgs {
     /// Frames per backbone batch
     #[arg(long, default_value_t = 16)]
     pub frame_batch: usize,
+    /// Precision of the matrix products: f32, or bf16 inputs with f32 accumulation (AMX tiles
+    /// where the CPU has them; docs/kernels.md §8)
+    #[arg(long, default_value = "f32")]
+    pub dtype: Precision,
     /// cpu or cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -46,7 +51,8 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
     anyhow::ensure!(args.frame_batch >= 1, "--frame-batch must be at least 1");
     let device = parse_device(&args.device)?;
     let file = LjepaFile::open_kind(&args.encoder, kind::VIDEOSAUR_ENCODER, &device)?;
-    let model = VideoSaur::from_file(&file, &device)?;
+    let mut model = VideoSaur::from_file(&file, &device)?;
+    model.set_precision(args.dtype);
     let cfg = &model.cfg;
     let clip = Clip::load(
         &args.frames,
@@ -114,6 +120,8 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
         "noise": noise_source,
         "seed": args.seed,
         "decoder": args.decoder,
+        "dtype": args.dtype.name(),
+        "matmul_kernel": args.dtype.kernel_name(),
     });
     let meta = metadata(kind::ENCODED_CLIP, &config);
     save_safetensors(&args.out, &tensors, Some(meta))?;

@@ -13,6 +13,7 @@ use libero_jepa::checkpoint::LjepaFile;
 use libero_jepa::device::parse_device;
 use libero_jepa::formats::{kind, metadata};
 use libero_jepa::models::cjepa::Cjepa;
+use libero_jepa::models::ops::Precision;
 use libero_jepa::util::{check_finite, save_safetensors, sha256_file};
 
 #[derive(Args, Debug, Clone)]
@@ -28,6 +29,10 @@ pub struct PredictArgs {
     /// Output safetensors: `pred` [B,T_p,S,D], the full predicted token grid
     #[arg(long)]
     pub out: PathBuf,
+    /// Precision of the matrix products: f32, or bf16 inputs with f32 accumulation (AMX tiles
+    /// where the CPU has them; docs/kernels.md §8)
+    #[arg(long, default_value = "f32")]
+    pub dtype: Precision,
     /// cpu or cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -68,7 +73,8 @@ fn read_inputs(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> 
 pub fn run(args: &PredictArgs) -> Result<()> {
     let device = parse_device(&args.device)?;
     let file = LjepaFile::open_kind(&args.predictor, kind::CJEPA_PREDICTOR, &device)?;
-    let model = Cjepa::from_file(&file, &device)?;
+    let mut model = Cjepa::from_file(&file, &device)?;
+    model.set_precision(args.dtype);
     let inputs = read_inputs(&args.input, &device)?;
     let ip = args.input.display();
     let slots = inputs
@@ -109,6 +115,8 @@ pub fn run(args: &PredictArgs) -> Result<()> {
         "input_sha256": sha256_file(&args.input)?,
         "history": slots.dim(1)?,
         "token_order": model.cfg.token_order,
+        "dtype": args.dtype.name(),
+        "matmul_kernel": args.dtype.kernel_name(),
     });
     let meta = metadata(kind::PREDICTION, &config);
     save_safetensors(&args.out, &[("pred".to_string(), pred.clone())], Some(meta))?;

@@ -10,6 +10,7 @@ use anyhow::Result;
 use clap::Args;
 
 use libero_jepa::device::parse_device;
+use libero_jepa::models::ops::Precision;
 use libero_jepa::report::action_sensitivity::{run as run_report, ReportOptions};
 
 #[derive(Args, Debug, Clone)]
@@ -50,6 +51,10 @@ pub struct ReportArgs {
     /// Also write every rollout and its targets to rollouts.safetensors
     #[arg(long)]
     pub dump_rollouts: bool,
+    /// Precision of the matrix products: f32, or bf16 inputs with f32 accumulation (AMX tiles
+    /// where the CPU has them; docs/kernels.md §8)
+    #[arg(long, default_value = "f32")]
+    pub dtype: Precision,
     /// cpu or cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -80,6 +85,7 @@ pub fn run(a: &ReportArgs) -> Result<()> {
             batch: a.batch,
             dump_rollouts: a.dump_rollouts,
             progress: !a.no_progress,
+            precision: a.dtype,
         },
         &device,
     )?;
