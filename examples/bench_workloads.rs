@@ -2,7 +2,9 @@
 //! CPU and prints one JSON object per workload (wall seconds of every repeat and CPU seconds per
 //! repeat, from /proc/self/stat, which other load on the machine does not inflate).
 //!
-//! `cargo run --release --example bench_workloads -- [--reps N] [--only a,b,...]`
+//! `cargo run --release --example bench_workloads -- [--reps N] [--only a,b,...] [--dtype f32|bf16]`
+//! (`--dtype`: the models' matrix-product precision, as `ljepa --dtype`; the fine-tuning step
+//! stays f32.)
 //! Thread count: `RAYON_NUM_THREADS` (candle's CPU ops run on rayon's global pool).
 //! `LJEPA_NO_MALLOPT=1` leaves glibc's allocator settings alone (to measure that lever).
 
@@ -17,6 +19,7 @@ use libero_jepa::eval::rollout::{
     condition_actions, rollout, ActionCondition, ActionStats, Actions, RolloutOptions,
 };
 use libero_jepa::models::cjepa::Cjepa;
+use libero_jepa::models::ops::Precision;
 use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
 use libero_jepa::util::seeded_normal;
 
@@ -63,11 +66,13 @@ fn main() {
     }
     let mut reps = 5usize;
     let mut only: Option<Vec<String>> = None;
+    let mut precision = Precision::F32;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         match a.as_str() {
             "--reps" => reps = args.next().unwrap().parse().unwrap(),
             "--only" => only = Some(args.next().unwrap().split(',').map(String::from).collect()),
+            "--dtype" => precision = args.next().unwrap().parse().unwrap(),
             other => panic!("unknown argument {other}"),
         }
     }
@@ -78,7 +83,8 @@ fn main() {
     let dev = Device::Cpu;
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
 
-    let model = Cjepa::load(&root.join("weights/predictor_demo.safetensors"), &dev).unwrap();
+    let mut model = Cjepa::load(&root.join("weights/predictor_demo.safetensors"), &dev).unwrap();
+    model.set_precision(precision);
     let c = model.cfg.clone();
     let (th, s, n, d) = (c.history, c.tokens_per_frame, c.num_slots, c.slot_dim);
     for b in [1usize, 32, 300] {
@@ -137,7 +143,9 @@ fn main() {
     }
 
     if want("encode_16_frames") {
-        let enc = VideoSaur::load(&root.join("weights/videosaur_demo.safetensors"), &dev).unwrap();
+        let mut enc =
+            VideoSaur::load(&root.join("weights/videosaur_demo.safetensors"), &dev).unwrap();
+        enc.set_precision(precision);
         let (t, sz) = (16, enc.cfg.image_size);
         let frames = seeded_normal(1, &[1, t, 3, sz, sz], &dev).unwrap();
         let noise = seeded_normal(2, &[1, enc.cfg.num_slots, enc.cfg.slot_dim], &dev).unwrap();

@@ -413,17 +413,27 @@ pub fn residual_mlp_inference(
         && fc1.bias().is_some()
         && fc2.bias().is_some();
     let packed = if fused {
-        packs[0].get(fc1.weight()).zip(packs[1].get(fc2.weight()))
+        let f32_packs = packs[0].get(fc1.weight()).zip(packs[1].get(fc2.weight()));
+        let bf16_packs = packs[0]
+            .get_bf16(fc1.weight())
+            .zip(packs[1].get_bf16(fc2.weight()));
+        f32_packs
+            .map(|(a, b)| MlpPacks::F32(a, b))
+            .or(bf16_packs.map(|(a, b)| MlpPacks::Bf16(a, b)))
     } else {
         None
     };
-    let Some((p1, p2)) = packed else {
+    let Some(packed) = packed else {
         let h = layer_norm_inference(x, norm_weight, norm_bias, eps)?;
         let h = packed_linear_inference(&h, fc1, Some(packs[0]), After::Gelu)?;
         return packed_linear_inference(&h, fc2, Some(packs[1]), After::Residual(x));
     };
     let d = *x.dims().last().unwrap_or(&0);
-    if p1.dims().1 != d || p2.dims() != (d, p1.dims().0) {
+    let (dims1, dims2) = match packed {
+        MlpPacks::F32(p1, p2) => (p1.dims(), p2.dims()),
+        MlpPacks::Bf16(p1, p2) => (p1.dims(), p2.dims()),
+    };
+    if dims1.1 != d || dims2 != (d, dims1.0) {
         bail!(
             "mlp: input {:?} does not chain with fc1 {:?} and fc2 {:?}",
             x.shape(),
@@ -452,8 +462,22 @@ pub fn residual_mlp_inference(
         eps: eps as f32,
     };
     let mut out = output_buffer(m * d);
-    gemm::residual_mlp(xs, m, rn, p1, values[2], p2, values[3], &mut out);
+    match packed {
+        MlpPacks::F32(p1, p2) => {
+            gemm::residual_mlp(xs, m, rn, p1, values[2], p2, values[3], &mut out)
+        }
+        MlpPacks::Bf16(p1, p2) => {
+            gemm::residual_mlp_bf16(xs, m, rn, p1, values[2], p2, values[3], &mut out)
+        }
+    }
     Tensor::from_vec(out, x.shape(), x.device())
+}
+
+/// fc1's and fc2's packs for the fused MLP half, at one precision.
+#[derive(Clone, Copy)]
+enum MlpPacks<'a> {
+    F32(&'a gemm::PackedWeight, &'a gemm::PackedWeight),
+    Bf16(&'a gemm::PackedWeightBf16, &'a gemm::PackedWeightBf16),
 }
 
 /// `x·Wᵀ` for x [.., in] and W [out, in] (an nn.Linear without its bias), as one 2-D matmul.

@@ -39,7 +39,9 @@ mod tests;
 #[cfg(target_arch = "x86_64")]
 mod x86;
 
-pub use bf16::{bf16_bits, gemm_wt_bf16, round_bf16, Bf16Kernel, PackedWeightBf16};
+pub use bf16::{
+    bf16_bits, gemm_wt_bf16, residual_mlp_bf16, round_bf16, Bf16Kernel, PackedWeightBf16,
+};
 pub use epilogue::Epilogue;
 pub use fallback::gemm_crate_wt;
 pub use fused::{residual_attention, residual_mlp, wide_head_attention};

@@ -16,9 +16,12 @@
 
 use rayon::prelude::*;
 
+use std::cell::RefCell;
+
 use super::epilogue::finish_row;
 use super::{gemm_wt, Epilogue, PackedWeight, SharedOut, Weights};
 use crate::cpu::{has_amx_bf16, has_avx512, has_avx512_bf16};
+use crate::rows::{layer_norm_rows, RowNorm};
 
 #[cfg(target_arch = "x86_64")]
 mod amx;
@@ -301,6 +304,96 @@ pub fn gemm_wt_bf16(
                     _ => dpbf16::task(xs, rows, w, epilogue, r0, o, p0, p1),
                 }
             }
+        });
+}
+
+thread_local! {
+    /// One thread's LayerNorm rows and hidden activations of [`residual_mlp_bf16`].
+    static MLP_BUFS: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// `x + fc2(GELU(fc1(LN(x))))` over x [M, D], the MLP half of a pre-norm block, with bf16
+/// products: each task takes a block of rows through LayerNorm (f32), fc1 with bias + GELU into
+/// a buffer of its own (at 64 rows × 2048 hidden, 512 KB that stays in L2) and fc2 with bias +
+/// residual straight into the output, so the [M, hidden] activations never reach memory (the
+/// composition of three ops was slower in bf16 than the fused f32 MLP at batch 300). Bit-equal to
+/// `layer_norm_rows` → [`gemm_wt_bf16`] (BiasGelu) → [`gemm_wt_bf16`] (BiasResidual): a row's
+/// products are summed in the same order whatever block it is in, so the block size (chosen
+/// from M and the thread count, for balance) changes no result.
+#[allow(clippy::too_many_arguments)]
+pub fn residual_mlp_bf16(
+    x: &[f32],
+    m: usize,
+    norm: RowNorm,
+    w1: &PackedWeightBf16,
+    b1: &[f32],
+    w2: &PackedWeightBf16,
+    b2: &[f32],
+    out: &mut [f32],
+) {
+    let (hidden, d) = w1.dims();
+    assert_eq!(w2.dims(), (d, hidden), "fc2 does not chain with fc1");
+    assert!(x.len() >= m * d && out.len() >= m * d);
+    assert!(b1.len() == hidden && b2.len() == d && norm.weight.len() == d);
+    if m == 0 || d == 0 {
+        return;
+    }
+    let serial = w1.kernel == w2.kernel && w1.f32_pack.is_none() && hidden > 0;
+    if !serial {
+        // no tile kernel to call per block: the composition it is defined as
+        let mut ln = vec![0f32; m * d];
+        layer_norm_rows(&x[..m * d], d, norm, &mut ln);
+        let mut h = vec![0f32; m * hidden];
+        gemm_wt_bf16(&ln, w1, m, hidden, d, Epilogue::BiasGelu(b1), &mut h);
+        let ep = Epilogue::BiasResidual {
+            bias: b2,
+            residual: x,
+        };
+        gemm_wt_bf16(&h, w2, m, d, hidden, ep, out);
+        return;
+    }
+    // blocks of 16 to 64 rows, at least two per thread when M allows
+    let threads = rayon::current_num_threads();
+    let block = m.div_ceil(2 * threads).div_ceil(16).clamp(1, 4) * 16;
+    let (p1, p2) = match w1.kernel {
+        Bf16Kernel::Amx => (hidden.div_ceil(AMX_NR), d.div_ceil(AMX_NR)),
+        _ => (hidden.div_ceil(DP_NR), d.div_ceil(DP_NR)),
+    };
+    out[..m * d]
+        .par_chunks_mut(block * d)
+        .enumerate()
+        .for_each(|(c, o)| {
+            let r0 = c * block;
+            let rows = o.len() / d;
+            let xs = &x[r0 * d..(r0 + rows) * d];
+            MLP_BUFS.with(|bufs| {
+                let mut bufs = bufs.borrow_mut();
+                let (ln, h) = &mut *bufs;
+                ln.resize(rows * d, 0.0);
+                h.resize(rows * hidden, 0.0);
+                layer_norm_rows(xs, d, norm, ln);
+                let ep2 = Epilogue::BiasResidual {
+                    bias: b2,
+                    residual: xs,
+                };
+                // SAFETY: the kernel is available (checked when packing); each call covers this
+                // block's rows and every panel of its weight, in buffers of those shapes (the
+                // residual's row index is the block's own, 0-based, as `xs` is).
+                #[cfg(target_arch = "x86_64")]
+                unsafe {
+                    let h_ptr = h.as_mut_ptr();
+                    match w1.kernel {
+                        Bf16Kernel::Amx => {
+                            amx::task(ln, rows, w1, Epilogue::BiasGelu(b1), 0, h_ptr, 0, p1);
+                            amx::task(h, rows, w2, ep2, 0, o.as_mut_ptr(), 0, p2);
+                        }
+                        _ => {
+                            dpbf16::task(ln, rows, w1, Epilogue::BiasGelu(b1), 0, h_ptr, 0, p1);
+                            dpbf16::task(h, rows, w2, ep2, 0, o.as_mut_ptr(), 0, p2);
+                        }
+                    }
+                }
+            });
         });
 }
 

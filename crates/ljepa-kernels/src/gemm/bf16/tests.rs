@@ -224,3 +224,49 @@ fn an_empty_k_gives_the_epilogue_of_zeros() {
         }
     }
 }
+
+/// The fused MLP half equals its three parts (LayerNorm rows, fc1 + GELU, fc2 + residual) bit
+/// for bit, for short and tall inputs, on 1 and 3 threads (other block sizes).
+#[test]
+fn fused_mlp_is_bit_equal_to_its_parts() {
+    use crate::rows::{layer_norm_rows, RowNorm};
+    for &(m, d, hidden) in &[(72, 128, 2048), (13, 40, 300), (500, 96, 600)] {
+        let x = values(m * d, 10);
+        let (lw, lb) = (values(d, 11), values(d, 12));
+        let norm = RowNorm {
+            weight: &lw,
+            bias: &lb,
+            eps: 1e-6,
+        };
+        let (w1, b1) = (values(hidden * d, 13), values(hidden, 14));
+        let (w2, b2) = (values(d * hidden, 15), values(d, 16));
+        for kernel in kernels() {
+            let p1 = PackedWeightBf16::for_kernel(kernel, &w1, hidden, d);
+            let p2 = PackedWeightBf16::for_kernel(kernel, &w2, d, hidden);
+            let mut ln = vec![0f32; m * d];
+            layer_norm_rows(&x, d, norm, &mut ln);
+            let mut h = vec![0f32; m * hidden];
+            gemm_wt_bf16(&ln, &p1, m, hidden, d, Epilogue::BiasGelu(&b1), &mut h);
+            let mut want = vec![0f32; m * d];
+            let ep = Epilogue::BiasResidual {
+                bias: &b2,
+                residual: &x,
+            };
+            gemm_wt_bf16(&h, &p2, m, d, hidden, ep, &mut want);
+            for threads in [1, 3] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                let mut got = vec![f32::NAN; m * d];
+                pool.install(|| residual_mlp_bf16(&x, m, norm, &p1, &b1, &p2, &b2, &mut got));
+                assert_eq!(
+                    got,
+                    want,
+                    "{} {m}×{d}×{hidden}, {threads} threads",
+                    kernel.name()
+                );
+            }
+        }
+    }
+}
