@@ -86,6 +86,12 @@ test: build fixtures fixtures-aloe
 bench: build demo-weights
     cargo bench
 
-# same-run speed comparison with the PyTorch reference (see benches/README.md)
+# same-run speed comparison with PyTorch as its users run it (transformers' Dinov2Model with sdpa,
+# the predictor from torch modules), f32 and bf16 autocast against ours in f32 and bf16,
+# interleaved over 3 rounds (see benches/README.md)
 bench-compare threads="2": build demo-weights
-    {{python}} export/bench_compare.py --threads {{threads}} --reps 3
+    {{python}} export/bench_compare.py --threads {{threads}} --reps 3 --rounds 3
+
+# the same against our PyTorch reference modules (rollouts, CEM, the whole encoder, fine-tuning)
+bench-compare-reference threads="2": build demo-weights
+    {{python}} export/bench_compare.py --threads {{threads}} --reps 3 --baseline reference

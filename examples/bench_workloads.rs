@@ -142,6 +142,19 @@ fn main() {
         }
     }
 
+    if want("backbone_16_frames") {
+        // the DINOv2 backbone alone (what bench_compare.py's public baseline runs through
+        // transformers' Dinov2Model)
+        let mut enc =
+            VideoSaur::load(&root.join("weights/videosaur_demo.safetensors"), &dev).unwrap();
+        enc.set_precision(precision);
+        let sz = enc.cfg.image_size;
+        let frames = seeded_normal(1, &[16, 3, sz, sz], &dev).unwrap();
+        measure("backbone_16_frames", 16, "frames/s", reps.min(3), || {
+            enc.backbone_features(&frames).unwrap();
+        });
+    }
+
     if want("encode_16_frames") {
         let mut enc =
             VideoSaur::load(&root.join("weights/videosaur_demo.safetensors"), &dev).unwrap();

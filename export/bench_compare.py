@@ -1,8 +1,20 @@
 #!/usr/bin/env python3
-"""Same-run comparison of the Rust build against the PyTorch reference modules (eager, float32,
-the same thread count), on the issue-6 workloads at full model size, printed as a table.
+"""Same-run comparison of the Rust build against PyTorch (the same thread count), at full model
+size, printed as a table. Two baselines:
 
-    python export/bench_compare.py --threads 2 --reps 3 [--only predictor,rollout] [--json out.json]
+* `--baseline public` (the default, `just bench-compare`): the modules a PyTorch user runs —
+  transformers' `Dinov2Model` with sdpa attention for the backbone, and the C-JEPA predictor
+  built from `nn.MultiheadAttention` (batch_first, called with need_weights=False, its fused
+  fast path), `nn.LayerNorm`, `nn.GELU` and `nn.Linear`, under `inference_mode` — each in
+  float32 and under `torch.autocast("cpu", dtype=torch.bfloat16)` (oneDNN's AMX path), against
+  ours with `--dtype f32` and `--dtype bf16`. The four run interleaved, round by round
+  (`--rounds`), so the shared host's swings hit them alike; each column takes its best round.
+* `--baseline reference`: the reference modules export/cjepa_ref.py and export/videosaur_ref.py
+  (eager float32, written for numerics, slower than the public code), on the issue-6
+  workloads (rollouts, CEM, the whole encoder, the fine-tuning step) as before.
+
+    python export/bench_compare.py --threads 2 --reps 3 [--baseline public|reference] [--rounds 3]
+        [--only predictor,rollout] [--json out.json]
 
 The Rust side is `examples/bench_workloads.rs` (built here with `cargo build --release`); the
 PyTorch side runs the same shapes through export/cjepa_ref.py and export/videosaur_ref.py. Both
@@ -58,6 +70,7 @@ def workloads(pcfg, vcfg):
         w[f"rollout_100x10_{c}"] = (100, "rollouts/s", 100 * rollout_flops(pcfg, pcfg["history"], 10))
     w["cem_300x5_gt"] = (300, "rollouts/s", 300 * rollout_flops(pcfg, 1, 5))
     w["encode_16_frames"] = (16, "frames/s", 16 * dinov2_flops(vcfg["backbone"], vcfg["image_size"]))
+    w["backbone_16_frames"] = (16, "frames/s", 16 * dinov2_flops(vcfg["backbone"], vcfg["image_size"]))
     # a v6e step: two training forwards (positive, contrastive negative) over T_h + T_p frames,
     # each with a backward of twice its matmul FLOPs
     w["finetune_step_b64_v6e"] = (1, "steps/s", 64 * 2 * 3 * predictor_flops(pcfg, pcfg["history"]))
@@ -138,13 +151,94 @@ def run_torch(names, reps, threads):
     return {k: {"wall_s": w, "cpu_s": c} for k, (w, c) in out.items()}
 
 
-def run_rust(names, reps, threads, binary=None):
+PUBLIC = ["backbone_16_frames", "predictor_forward_b1", "predictor_forward_b32", "predictor_forward_b300"]
+
+
+def public_models(pcfg, vcfg):
+    """transformers' Dinov2Model (sdpa) at the demo encoder's backbone shape, and the predictor as
+    C-JEPA builds it (torch modules only), with the demo predictor's weights."""
+    import torch
+    from torch import nn
+    from safetensors.torch import load_file
+    from transformers import Dinov2Config, Dinov2Model
+    bb = vcfg["backbone"]
+    # random weights: speed does not depend on the values
+    cfg = Dinov2Config(hidden_size=bb["hidden_size"], num_hidden_layers=bb["num_layers"],
+                       num_attention_heads=bb["num_heads"], mlp_ratio=bb["mlp_dim"] / bb["hidden_size"],
+                       patch_size=bb["patch_size"], image_size=vcfg["image_size"], attn_implementation="sdpa")
+    dino = Dinov2Model(cfg).eval()
+
+    class Predictor(nn.Module):
+        """C-JEPA's masked-slot predictor at inference: x + MHA(x), x + FFN(LN(x)), final LN."""
+
+        def __init__(self, c):
+            super().__init__()
+            d, t = c["slot_dim"], c["history"] + c["num_preds"]
+            self.tp = c["num_preds"]
+            self.mask_token = nn.Parameter(torch.zeros(1, 1, d))
+            self.time_pos_embed = nn.Parameter(torch.randn(1, t, 1, d))
+            self.id_projector = nn.Linear(d, d)
+            self.layers = nn.ModuleList([nn.ModuleList([
+                nn.MultiheadAttention(d, c["heads"], dropout=c["dropout"], batch_first=True),
+                nn.Sequential(nn.LayerNorm(d, eps=c["ln_eps"]), nn.Linear(d, c["mlp_dim"]), nn.GELU(),
+                              nn.Dropout(c["dropout"]), nn.Linear(c["mlp_dim"], d), nn.Dropout(c["dropout"]))])
+                for _ in range(c["depth"])])
+            self.norm = nn.LayerNorm(d, eps=c["ln_eps"])
+            self.to_out = nn.Linear(d, d)
+
+        def inference(self, x):
+            b, th, s, d = x.shape
+            pe = self.time_pos_embed[:, -(th + self.tp):]                         # [1,T,1,D]
+            anchor = self.id_projector(x[:, :1])                                   # [B,1,S,D]
+            q = self.mask_token.reshape(1, 1, 1, d) + pe[:, th:] + anchor          # [B,T_p,S,D]
+            grid = torch.cat([x + pe[:, :th], q], 1).reshape(b, -1, d)
+            for attn, ff in self.layers:
+                grid = grid + attn(grid, grid, grid, need_weights=False)[0]
+                grid = grid + ff(grid)
+            out = self.to_out(self.norm(grid)).reshape(b, th + self.tp, s, d)
+            return out[:, th:]
+
+    pred = Predictor(pcfg).eval()
+    state = load_file(str(ROOT / "weights/predictor_demo.safetensors"))
+    mine = {}
+    for k, v in state.items():
+        if k.startswith("predictor."):
+            k = k[len("predictor."):].replace("transformer.layers.", "layers.").replace("transformer.norm.", "norm.")
+            mine[k] = v
+    missing = pred.load_state_dict(mine, strict=False)
+    assert not missing.missing_keys, missing.missing_keys
+    return dino, pred
+
+
+def run_torch_public(names, reps, threads, pcfg, vcfg, models, bf16):
+    import contextlib
+    import torch
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    dino, pred = models
+    th, s, d = pcfg["history"], pcfg["tokens_per_frame"], pcfg["slot_dim"]
+    ctx = torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+    out = {}
+    with torch.inference_mode(), ctx:
+        if "backbone_16_frames" in names:
+            frames = torch.randn(16, 3, vcfg["image_size"], vcfg["image_size"])
+            out["backbone_16_frames"] = measure(lambda: dino(pixel_values=frames), min(reps, 3))
+        for b in (1, 32, 300):
+            name = f"predictor_forward_b{b}"
+            if name in names:
+                x = torch.randn(b, th, s, d)
+                out[name] = measure(lambda: pred.inference(x), reps * repeat_factor(b))
+    return {k: {"wall_s": w, "cpu_s": c} for k, (w, c) in out.items()}
+
+
+def run_rust(names, reps, threads, binary=None, dtype="f32"):
     if binary is None:
         subprocess.run(["cargo", "build", "--release", "--quiet", "--example", "bench_workloads"], cwd=ROOT,
                        check=True)
         binary = ROOT / "target/release/examples/bench_workloads"
     env = {**os.environ, "RAYON_NUM_THREADS": str(threads)}
-    res = subprocess.run([str(binary), "--reps", str(reps),
+    extra = [] if dtype == "f32" else ["--dtype", dtype]
+    res = subprocess.run([str(binary), "--reps", str(reps), *extra,
                           "--only", ",".join(names)], cwd=ROOT, env=env, check=True, capture_output=True, text=True)
     out = {}
     for line in res.stdout.splitlines():
@@ -161,6 +255,8 @@ def main():
     ap.add_argument("--json", help="also write the raw numbers here")
     ap.add_argument("--skip-torch", action="store_true")
     ap.add_argument("--rust-bin", help="a prebuilt bench_workloads binary (e.g. of an older commit)")
+    ap.add_argument("--baseline", choices=["public", "reference"], default="public")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the public comparison")
     a = ap.parse_args()
     from safetensors import safe_open
     with safe_open(str(ROOT / "weights/predictor_demo.safetensors"), "np") as f:
@@ -169,6 +265,8 @@ def main():
         vcfg = json.loads(f.metadata()["ljepa.config"])
     wl = workloads(pcfg, vcfg)
     prefixes = [p for p in a.only.split(",") if p]
+    if a.baseline == "public":
+        return public(a, pcfg, vcfg, wl, [k for k in PUBLIC if not prefixes or any(k.startswith(p) for p in prefixes)])
     names = [k for k in wl if not prefixes or any(k.startswith(p) for p in prefixes)]
     rust = run_rust(names, a.reps, a.threads, a.rust_bin)
     torch_r = {} if a.skip_torch else run_torch(names, a.reps, a.threads)
@@ -199,6 +297,41 @@ def main():
               f"{fmt(gf(r))} ({fmt(100 * gf(r) / PEAK)} %) | {fmt(gf(t))} ({fmt(100 * gf(t) / PEAK)} %) |")
     if a.json:
         Path(a.json).write_text(json.dumps({"threads": a.threads, "reps": a.reps, "rust": rust, "torch": torch_r,
+                                            "flops": {k: wl[k][2] for k in names}}, indent=1))
+
+
+def public(a, pcfg, vcfg, wl, names):
+    """The four columns, interleaved by round; each takes its best wall time and its least CPU."""
+    models = None if a.skip_torch else public_models(pcfg, vcfg)
+    cols = ["torch f32", "torch bf16", "ours f32", "ours bf16"]
+    runs = {c: [] for c in cols}
+    for _ in range(a.rounds):
+        if models is not None:
+            runs["torch f32"].append(run_torch_public(names, a.reps, a.threads, pcfg, vcfg, models, False))
+            runs["torch bf16"].append(run_torch_public(names, a.reps, a.threads, pcfg, vcfg, models, True))
+        runs["ours f32"].append(run_rust(names, a.reps, a.threads, a.rust_bin, "f32"))
+        runs["ours bf16"].append(run_rust(names, a.reps, a.threads, a.rust_bin, "bf16"))
+    best = {c: {k: (min(min(r[k]["wall_s"]) for r in runs[c]), min(r[k]["cpu_s"] for r in runs[c]))
+                for k in names if runs[c]} for c in cols}
+    print(f"threads {a.threads}, {a.rounds} interleaved rounds of {a.reps} reps; rate = items / best wall s; "
+          "ratios: ours / PyTorch (>1: we are faster), wall = best-wall rates, CPU = PyTorch CPU-s / ours")
+    print("| workload | unit | torch f32 | torch bf16 | ours f32 | ours bf16 | f32/f32 wall (CPU) "
+          "| bf16/bf16 wall (CPU) | ours bf16 / torch f32 wall (CPU) | ours bf16 GFLOP/s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    fmt = lambda x: "–" if x != x else f"{x:.3g}"  # noqa: E731
+    for k in names:
+        items, unit, flops = wl[k]
+        rate = {c: items / best[c][k][0] if k in best.get(c, {}) else float("nan") for c in cols}
+        cpu = {c: best[c][k][1] if k in best.get(c, {}) else float("nan") for c in cols}
+
+        def ratio(o, t):
+            return f"{fmt(rate[o] / rate[t])} ({fmt(cpu[t] / cpu[o])})"
+        gf = flops * rate["ours bf16"] / items / 1e9
+        print(f"| {k} | {unit} | {fmt(rate['torch f32'])} | {fmt(rate['torch bf16'])} | {fmt(rate['ours f32'])} "
+              f"| {fmt(rate['ours bf16'])} | {ratio('ours f32', 'torch f32')} | {ratio('ours bf16', 'torch bf16')} "
+              f"| {ratio('ours bf16', 'torch f32')} | {fmt(gf)} |")
+    if a.json:
+        Path(a.json).write_text(json.dumps({"threads": a.threads, "reps": a.reps, "rounds": runs,
                                             "flops": {k: wl[k][2] for k in names}}, indent=1))
 
 

@@ -173,7 +173,7 @@ impl WeightPack {
         if self.precision != Precision::F32 || !use_small_gemm() || !packable(w) {
             return None;
         }
-        tied(&self.f32, w, |ws, n, k| gemm::PackedWeight::new(ws, n, k))
+        tied(&self.f32, w, gemm::PackedWeight::new)
     }
 
     /// The bf16 packed copy of `w`, as [`Self::get`]; None also where no bf16 kernel runs.
@@ -181,9 +181,7 @@ impl WeightPack {
         if self.precision != Precision::Bf16 || gemm::Bf16Kernel::best().is_none() || !packable(w) {
             return None;
         }
-        tied(&self.bf16, w, |ws, n, k| {
-            gemm::PackedWeightBf16::new(ws, n, k)
-        })
+        tied(&self.bf16, w, gemm::PackedWeightBf16::new)
     }
 }
 
@@ -229,7 +227,7 @@ pub fn packed_linear_inference(
     if bf16 && !(cpu_f32 && gemm::Bf16Kernel::best().is_some()) {
         return rounded_linear_inference(x, lin, after);
     }
-    if !bf16 && !(cpu_f32 && use_small_gemm()) {
+    if !(bf16 || cpu_f32 && use_small_gemm()) {
         let y = matmul_wt_inference(x, w)?; // gemm crate or candle: no recursion back here
         return finish_unfused(y, lin.bias(), after);
     }

@@ -19,6 +19,22 @@ pub enum Epilogue<'a> {
     },
 }
 
+impl Epilogue<'_> {
+    /// Panics unless the epilogue's operands fit an [M, N] output.
+    pub(crate) fn assert_fits(&self, m: usize, n: usize) {
+        match *self {
+            Epilogue::None => {}
+            Epilogue::Bias(b) | Epilogue::BiasGelu(b) | Epilogue::BiasRelu(b) => {
+                assert_eq!(b.len(), n)
+            }
+            Epilogue::BiasResidual { bias, residual } => {
+                assert_eq!(bias.len(), n);
+                assert!(residual.len() >= m * n);
+            }
+        }
+    }
+}
+
 /// The epilogue of row `r` of the output, columns `c0..c0 + y.len()`, applied in place.
 #[inline(always)]
 pub(crate) fn finish_row(y: &mut [f32], epilogue: Epilogue, n: usize, r: usize, c0: usize) {

@@ -145,40 +145,43 @@ pub fn gemm_wt(
         Weights::Rows(w) => assert!(w.len() >= n * k),
         Weights::Packed(p) => assert_eq!(p.dims(), (n, k), "packed weight of another shape"),
     }
-    match epilogue {
-        Epilogue::None => {}
-        Epilogue::Bias(b) | Epilogue::BiasGelu(b) | Epilogue::BiasRelu(b) => assert_eq!(b.len(), n),
-        Epilogue::BiasResidual { bias, residual } => {
-            assert_eq!(bias.len(), n);
-            assert!(residual.len() >= m * n);
-        }
-    }
+    epilogue.assert_fits(m, n);
     if m == 0 || n == 0 {
         return;
     }
     let panels = n.div_ceil(NR);
     let (row_chunks, chunk_rows) = row_split(m);
-    // Enough tasks for rayon to balance two or more threads, few enough that each packs a
-    // panel for many rows.
+    let dst = SharedOut(out.as_mut_ptr());
+    for_each_task(m, (row_chunks, chunk_rows), panels, |r0, rows, p0, p1| {
+        // SAFETY: AVX-512F checked above; the task's rows r0..r0+rows and columns of panels
+        // p0..p1 are its own; the slices cover the shapes (asserted above).
+        unsafe {
+            #[cfg(target_arch = "x86_64")]
+            x86::task(x, w, n, k, epilogue, dst.ptr(), r0, rows, p0, p1);
+        }
+    });
+}
+
+/// Runs `task(r0, rows, p0, p1)` on rayon's pool for every (row chunk, group of panels): the
+/// chunks as given, the panels grouped so that there are enough tasks for rayon to balance two
+/// or more threads, few enough that each packs (or reads) a panel for many rows.
+pub(crate) fn for_each_task(
+    m: usize,
+    (row_chunks, chunk_rows): (usize, usize),
+    panels: usize,
+    task: impl Fn(usize, usize, usize, usize) + Sync,
+) {
     let want_tasks = 2 * rayon::current_num_threads();
     let panel_groups = want_tasks.div_ceil(row_chunks).clamp(1, panels);
     let group = panels.div_ceil(panel_groups);
     let panel_groups = panels.div_ceil(group);
-    let dst = SharedOut(out.as_mut_ptr());
     (0..row_chunks * panel_groups)
         .into_par_iter()
-        .for_each(|task| {
-            let (rc, pg) = (task / panel_groups, task % panel_groups);
+        .for_each(|t| {
+            let (rc, pg) = (t / panel_groups, t % panel_groups);
             let r0 = rc * chunk_rows;
-            let rows = chunk_rows.min(m - r0);
             let p0 = pg * group;
-            let p1 = (p0 + group).min(panels);
-            // SAFETY: AVX-512F checked above; the task's rows r0..r0+rows and columns of panels
-            // p0..p1 are its own; the slices cover the shapes (asserted above).
-            unsafe {
-                #[cfg(target_arch = "x86_64")]
-                x86::task(x, w, n, k, epilogue, dst.ptr(), r0, rows, p0, p1);
-            }
+            task(r0, chunk_rows.min(m - r0), p0, (p0 + group).min(panels));
         });
 }
 

@@ -19,7 +19,7 @@ use rayon::prelude::*;
 use std::cell::RefCell;
 
 use super::epilogue::finish_row;
-use super::{gemm_wt, Epilogue, PackedWeight, SharedOut, Weights};
+use super::{for_each_task, gemm_wt, Epilogue, PackedWeight, SharedOut, Weights};
 use crate::cpu::{has_amx_bf16, has_avx512, has_avx512_bf16};
 use crate::rows::{layer_norm_rows, RowNorm};
 
@@ -242,14 +242,7 @@ pub fn gemm_wt_bf16(
 ) {
     assert_eq!(w.dims(), (n, k), "packed weight of another shape");
     assert!(x.len() >= m * k && out.len() >= m * n);
-    match epilogue {
-        Epilogue::None => {}
-        Epilogue::Bias(b) | Epilogue::BiasGelu(b) | Epilogue::BiasRelu(b) => assert_eq!(b.len(), n),
-        Epilogue::BiasResidual { bias, residual } => {
-            assert_eq!(bias.len(), n);
-            assert!(residual.len() >= m * n);
-        }
-    }
+    epilogue.assert_fits(m, n);
     if m == 0 || n == 0 {
         return;
     }
@@ -279,32 +272,21 @@ pub fn gemm_wt_bf16(
         m.div_ceil(CHUNK_ROWS)
     };
     let chunk_rows = m.div_ceil(row_chunks);
-    let want_tasks = 2 * rayon::current_num_threads();
-    let panel_groups = want_tasks.div_ceil(row_chunks).clamp(1, panels);
-    let group = panels.div_ceil(panel_groups);
-    let panel_groups = panels.div_ceil(group);
     let dst = SharedOut(out.as_mut_ptr());
-    (0..row_chunks * panel_groups)
-        .into_par_iter()
-        .for_each(|task| {
-            let (rc, pg) = (task / panel_groups, task % panel_groups);
-            let r0 = rc * chunk_rows;
-            let rows = chunk_rows.min(m - r0);
-            let p0 = pg * group;
-            let p1 = (p0 + group).min(panels);
-            let xs = &x[r0 * k..(r0 + rows) * k];
-            // SAFETY: the kernel is available (checked when packing); the task's rows
-            // r0..r0+rows and the columns of panels p0..p1 are its own, and the slices cover
-            // the shapes (asserted above).
-            #[cfg(target_arch = "x86_64")]
-            unsafe {
-                let o = dst.ptr().add(r0 * n);
-                match w.kernel {
-                    Bf16Kernel::Amx => amx::task(xs, rows, w, epilogue, r0, o, p0, p1),
-                    _ => dpbf16::task(xs, rows, w, epilogue, r0, o, p0, p1),
-                }
+    for_each_task(m, (row_chunks, chunk_rows), panels, |r0, rows, p0, p1| {
+        let xs = &x[r0 * k..(r0 + rows) * k];
+        // SAFETY: the kernel is available (checked when packing); the task's rows r0..r0+rows
+        // and the columns of panels p0..p1 are its own, and the slices cover the shapes
+        // (asserted above).
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            let o = dst.ptr().add(r0 * n);
+            match w.kernel {
+                Bf16Kernel::Amx => amx::task(xs, rows, w, epilogue, r0, o, p0, p1),
+                _ => dpbf16::task(xs, rows, w, epilogue, r0, o, p0, p1),
             }
-        });
+        }
+    });
 }
 
 thread_local! {
