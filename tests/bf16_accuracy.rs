@@ -13,7 +13,7 @@ mod common;
 
 /// The bound of one predictor call at any history length (measured 0.9983–0.9999).
 const PRED_MIN_COS: f64 = 0.995;
-/// The bound of a 10-step rollout on the random-weight parity predictor (measured 0.85–0.90,
+/// The bound of a 10-step rollout on the random-weight parity predictor (measured 0.84–0.89,
 /// where f32 is 0.995–0.99998 from float64): ten calls compound the bf16 differences, and the
 /// Hungarian reorder can pick another slot order once predictions move.
 const ROLLOUT_MIN_COS: f64 = 0.8;
