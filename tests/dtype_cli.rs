@@ -32,11 +32,14 @@ fn both(dir: &Path, args: &[&str]) -> [std::path::PathBuf; 2] {
 }
 
 fn close_but_not_equal(paths: &[std::path::PathBuf; 2], tensor: &str) {
-    let [a, b] = paths.each_ref().map(|p| {
-        candle_core::safetensors::load(p, &Device::Cpu).unwrap()[tensor].clone()
-    });
+    let [a, b] = paths
+        .each_ref()
+        .map(|p| candle_core::safetensors::load(p, &Device::Cpu).unwrap()[tensor].clone());
     let err = max_abs_diff(&a, &b);
-    assert!(err > 0.0, "{tensor}: bf16 equals f32 bit for bit: the flag did nothing");
+    assert!(
+        err > 0.0,
+        "{tensor}: bf16 equals f32 bit for bit: the flag did nothing"
+    );
     assert!(err < 0.1, "{tensor}: bf16 differs from f32 by {err}");
 }
 
@@ -89,5 +92,8 @@ fn an_unknown_dtype_is_a_usage_error() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "stderr: {err}");
-    assert!(err.contains("fp16") && err.contains("bf16"), "stderr: {err}");
+    assert!(
+        err.contains("fp16") && err.contains("bf16"),
+        "stderr: {err}"
+    );
 }
