@@ -521,7 +521,7 @@ impl Predictor {
             packed_linear_inference(
                 &first.contiguous()?,
                 &self.id_projector,
-                Some(&self.packs[0]),
+                bf16_only(&self.packs[0]),
                 After::Nothing,
             )?
         } else {
@@ -570,7 +570,7 @@ impl Predictor {
             return packed_linear_inference(
                 &h,
                 &self.to_out,
-                Some(&self.packs[1]),
+                bf16_only(&self.packs[1]),
                 After::Nothing,
             )?
             .reshape((b, t, s, d));
@@ -714,14 +714,22 @@ impl ActionEncoder {
             return self.forward(x);
         }
         match self {
-            Self::Linear(l) => packed_linear_inference(x, l, Some(packs[0]), After::Nothing),
+            Self::Linear(l) => packed_linear_inference(x, l, bf16_only(packs[0]), After::Nothing),
             Self::Mlp { fc1, ln, fc2 } => {
-                let h = packed_linear_inference(x, fc1, Some(packs[0]), After::Nothing)?;
+                let h = packed_linear_inference(x, fc1, bf16_only(packs[0]), After::Nothing)?;
                 let h = gelu_erf_inference(&ln.forward_inference(&h)?)?;
-                packed_linear_inference(&h, fc2, Some(packs[1]), After::Nothing)
+                packed_linear_inference(&h, fc2, bf16_only(packs[1]), After::Nothing)
             }
         }
     }
+}
+
+/// The pack of a Linear outside the blocks (id_projector, to_out, the action and proprio
+/// encoders) only at bf16: in f32 these are packed during every call, as before `--dtype`
+/// existed (caching them made the fine-tuning resume tests' evaluations differ from an
+/// uninterrupted run's; not investigated further, so f32 keeps its old path).
+fn bf16_only(pack: &WeightPack) -> Option<&WeightPack> {
+    (pack.precision() == Precision::Bf16).then_some(pack)
 }
 
 /// A Conv1d with kernel 1 (weight [out,in,1]) is a Linear per time step.
@@ -864,7 +872,7 @@ impl Cjepa {
     /// [`Self::encode_proprio`] for inference: a row's token does not depend on the batch.
     pub fn encode_proprio_inference(&self, proprio: &Tensor) -> Result<Tensor> {
         let enc = self.proprio_encoder_checked(proprio)?;
-        packed_linear_inference(proprio, enc, Some(&self.packs[2]), After::Nothing)
+        packed_linear_inference(proprio, enc, bf16_only(&self.packs[2]), After::Nothing)
     }
 
     fn proprio_encoder_checked(&self, proprio: &Tensor) -> Result<&Linear> {

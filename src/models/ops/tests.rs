@@ -251,7 +251,7 @@ fn packed_weights_are_kept_only_for_weights_that_cannot_change() {
     assert!(max_abs(&run(&lin, &pack), &reference(&w)) < 1e-5);
     let packed = format!("{pack:?}");
     if use_small_gemm() {
-        assert_eq!(packed, "WeightPack(packed)");
+        assert_eq!(packed, "WeightPack(f32, packed)");
     }
     // the same pack given another weight does not serve the old copy
     let other = candle_nn::Linear::new(w2.clone(), Some(b.clone()));
@@ -263,7 +263,7 @@ fn packed_weights_are_kept_only_for_weights_that_cannot_change() {
     assert!(max_abs(&run(&lin, &pack), &reference(&w)) < 1e-5);
     var.set(&w2).unwrap();
     assert!(max_abs(&run(&lin, &pack), &reference(&w2)) < 1e-5);
-    assert_eq!(format!("{pack:?}"), "WeightPack(not packed)");
+    assert_eq!(format!("{pack:?}"), "WeightPack(f32, not packed)");
 }
 
 /// The fused attention half of the predictor's block against the unfused ops (the
