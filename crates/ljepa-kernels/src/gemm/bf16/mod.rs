@@ -1,0 +1,440 @@
+//! `x·Wᵀ` with bf16 inputs and f32 accumulation and output (+ the f32 GEMM's epilogues), for
+//! `--dtype bf16`: on the AMX tiles (`tdpbf16ps`), else with AVX512-BF16 (`vdpbf16ps`), else on
+//! the f32 small GEMM over the bf16-rounded values. All three compute the same thing — every
+//! input rounded to bf16 (round to nearest even, subnormals to zero), products exact in f32,
+//! sums in f32 — and differ only in the order of the f32 sums, so they agree to f32 rounding
+//! (not bit for bit; docs/kernels.md §8).
+//!
+//! The weight is rounded and packed once, into the chosen kernel's layout ([`PackedWeightBf16`]);
+//! the activations are rounded per call, by each task for its own rows (M·K conversions beside
+//! M·N·K products). Which kernel runs is fixed per packed weight, from the CPU alone (never
+//! from the shape), and every output element is summed by one task in one fixed order over
+//! K, so no result depends on the row count, the chunking of the rows or the thread count.
+//!
+//! Files: this one (rounding, the packed weight, the task split), `amx.rs` (the tile kernel,
+//! in `asm!`: the AMX intrinsics are not stable Rust), `dpbf16.rs` (the AVX512-BF16 kernel).
+
+use rayon::prelude::*;
+
+use std::cell::RefCell;
+
+use super::epilogue::finish_row;
+use super::{for_each_task, gemm_wt, Epilogue, PackedWeight, SharedOut, Weights};
+use crate::cpu::{has_amx_bf16, has_avx512, has_avx512_bf16};
+use crate::rows::{layer_norm_rows, RowNorm};
+
+#[cfg(target_arch = "x86_64")]
+mod amx;
+#[cfg(target_arch = "x86_64")]
+mod dpbf16;
+#[cfg(test)]
+mod tests;
+
+/// The bits of `x` rounded to bf16 as `vcvtneps2bf16` rounds (and the tile and `vdpbf16ps`
+/// instructions read): round to nearest, ties to even; a subnormal input becomes a signed zero;
+/// NaN stays a NaN (quieted, sign and top payload kept). So every kernel sees the same inputs,
+/// and the vector conversion of the activations equals this one bit for bit.
+#[inline(always)]
+pub fn bf16_bits(x: f32) -> u16 {
+    let b = x.to_bits();
+    if x.is_nan() {
+        return ((b >> 16) as u16) | 0x0040;
+    }
+    if b & 0x7f80_0000 == 0 {
+        // zero or subnormal
+        return ((b >> 16) & 0x8000) as u16;
+    }
+    (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16
+}
+
+/// `x` rounded to bf16 and widened back to f32 (exactly representable).
+#[inline(always)]
+pub fn round_bf16(x: f32) -> f32 {
+    f32::from_bits((bf16_bits(x) as u32) << 16)
+}
+
+/// Which kernel computes the bf16 products. Chosen per packed weight; see [`Bf16Kernel::best`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Bf16Kernel {
+    /// AMX tiles, `tdpbf16ps`: 16×16 outputs × 32 k per instruction
+    Amx,
+    /// AVX512-BF16, `vdpbf16ps`: 16 outputs × 2 k per instruction
+    Avx512Bf16,
+    /// the f32 small GEMM over bf16-rounded values (a CPU with AVX-512 but without BF16)
+    F32,
+}
+
+impl Bf16Kernel {
+    /// The fastest kernel this CPU runs, or None without AVX-512 (the callers then round the
+    /// inputs themselves and use their f32 fallback).
+    pub fn best() -> Option<Self> {
+        [Self::Amx, Self::Avx512Bf16, Self::F32]
+            .into_iter()
+            .find(|k| k.available())
+    }
+
+    pub fn available(self) -> bool {
+        match self {
+            Self::Amx => has_amx_bf16(),
+            Self::Avx512Bf16 => has_avx512_bf16(),
+            Self::F32 => has_avx512(),
+        }
+    }
+
+    /// As recorded in outputs' metadata and printed by the benches.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Amx => "amx-bf16",
+            Self::Avx512Bf16 => "avx512-bf16",
+            Self::F32 => "f32-on-bf16-values",
+        }
+    }
+}
+
+/// AMX: columns per panel (two 16-column tiles).
+const AMX_NR: usize = 32;
+/// AMX: k per tile step (a tile row is 64 bytes: 32 bf16 of A, or 16 columns × a pair of k of B).
+const AMX_KB: usize = 32;
+/// AVX512-BF16: columns per panel, four 16-lane vectors (as the f32 GEMM).
+const DP_NR: usize = 64;
+
+/// A weight [N, K] rounded to bf16 and laid out for one kernel, 64-byte aligned:
+///
+/// * AMX: K padded to a multiple of 32 and N to 32; per panel of 32 columns, per step of 32 k,
+///   two 1 KB B tiles (columns 0–15, 16–31) in the tile instruction's pair layout,
+///   `tile[p][2j + e] = W[c + j][k + 2p + e]`;
+/// * AVX512-BF16: K padded to even and N to 64; per panel of 64 columns, per pair of k, the 64
+///   columns' pairs (`vdpbf16ps` multiplies lane pairs);
+/// * F32: the f32 small GEMM's own [`PackedWeight`] of the rounded values.
+///
+/// Padding is zeros, whose products add nothing. Costs half an f32 copy of the weight.
+pub struct PackedWeightBf16 {
+    kernel: Bf16Kernel,
+    n: usize,
+    k: usize,
+    /// K as packed (padded)
+    kp: usize,
+    store: Vec<u16>,
+    skip: usize,
+    f32_pack: Option<PackedWeight>,
+}
+
+// SAFETY: read-only once built.
+unsafe impl Sync for PackedWeightBf16 {}
+
+impl PackedWeightBf16 {
+    /// Rounds and packs `w` [N, K] (row-major) for [`Bf16Kernel::best`]. Panics without
+    /// AVX-512 (check that `best()` is Some).
+    pub fn new(w: &[f32], n: usize, k: usize) -> Self {
+        Self::for_kernel(
+            Bf16Kernel::best().expect("bf16 GEMM needs AVX-512"),
+            w,
+            n,
+            k,
+        )
+    }
+
+    /// Packs for a given kernel (tests and benches compare them). Panics if this CPU lacks it.
+    pub fn for_kernel(kernel: Bf16Kernel, w: &[f32], n: usize, k: usize) -> Self {
+        assert!(
+            kernel.available(),
+            "{} is not available here",
+            kernel.name()
+        );
+        assert!(w.len() >= n * k);
+        let (kp, len) = match kernel {
+            Bf16Kernel::Amx => {
+                let kp = k.div_ceil(AMX_KB) * AMX_KB;
+                (kp, n.div_ceil(AMX_NR) * AMX_NR * kp)
+            }
+            Bf16Kernel::Avx512Bf16 => {
+                let kp = k.div_ceil(2) * 2;
+                (kp, n.div_ceil(DP_NR) * DP_NR * kp)
+            }
+            Bf16Kernel::F32 => {
+                let rounded: Vec<f32> = w[..n * k].iter().map(|&v| round_bf16(v)).collect();
+                return Self {
+                    kernel,
+                    n,
+                    k,
+                    kp: k,
+                    store: Vec::new(),
+                    skip: 0,
+                    f32_pack: Some(PackedWeight::new(&rounded, n, k)),
+                };
+            }
+        };
+        let mut store = vec![0u16; len + 32];
+        let skip = store.as_ptr().align_offset(64);
+        let packed = &mut store[skip..skip + len];
+        let at = |c: usize, kk: usize| {
+            if c < n && kk < k {
+                bf16_bits(w[c * k + kk])
+            } else {
+                0
+            }
+        };
+        match kernel {
+            Bf16Kernel::Amx => {
+                // index of (column c, k kk): panel, step, tile, pair row, column, element
+                for (i, v) in packed.iter_mut().enumerate() {
+                    let (panel, rest) = (i / (AMX_NR * kp), i % (AMX_NR * kp));
+                    let (step, rest) = (rest / (AMX_NR * AMX_KB), rest % (AMX_NR * AMX_KB));
+                    let (tile, rest) = (rest / 512, rest % 512);
+                    let (pair, rest) = (rest / 32, rest % 32);
+                    let (j, e) = (rest / 2, rest % 2);
+                    let c = panel * AMX_NR + tile * 16 + j;
+                    *v = at(c, step * AMX_KB + 2 * pair + e);
+                }
+            }
+            Bf16Kernel::Avx512Bf16 => {
+                for (i, v) in packed.iter_mut().enumerate() {
+                    let (panel, rest) = (i / (DP_NR * kp), i % (DP_NR * kp));
+                    let (pair, rest) = (rest / (2 * DP_NR), rest % (2 * DP_NR));
+                    let (j, e) = (rest / 2, rest % 2);
+                    *v = at(panel * DP_NR + j, 2 * pair + e);
+                }
+            }
+            Bf16Kernel::F32 => unreachable!(),
+        }
+        Self {
+            kernel,
+            n,
+            k,
+            kp,
+            store,
+            skip,
+            f32_pack: None,
+        }
+    }
+
+    /// [N, K] of the weight this packs.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.n, self.k)
+    }
+
+    pub fn kernel(&self) -> Bf16Kernel {
+        self.kernel
+    }
+
+    /// The first value of panel `p` (of the kernel's panel width).
+    #[cfg(target_arch = "x86_64")]
+    fn panel(&self, p: usize, nr: usize) -> *const u16 {
+        self.store[self.skip + p * nr * self.kp..].as_ptr()
+    }
+}
+
+/// Rows of x per task when x is tall: 8 blocks of 32 (the AMX kernel's row block) and 42 tiles
+/// of 6 (the AVX512-BF16 kernel's), about 200 KB of bf16 activations at K = 384.
+const CHUNK_ROWS: usize = 256;
+
+/// `out[M, N] = epilogue(bf16(x)[M, K] · bf16(W)[N, K]ᵀ)` in f32, all row-major and
+/// contiguous. Panics if a slice is shorter than its shape or the epilogue's operands do not
+/// fit (as [`gemm_wt`]).
+pub fn gemm_wt_bf16(
+    x: &[f32],
+    w: &PackedWeightBf16,
+    m: usize,
+    n: usize,
+    k: usize,
+    epilogue: Epilogue,
+    out: &mut [f32],
+) {
+    assert_eq!(w.dims(), (n, k), "packed weight of another shape");
+    assert!(x.len() >= m * k && out.len() >= m * n);
+    epilogue.assert_fits(m, n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        // an empty sum (the tile kernel's step loop needs a step; the f32 GEMM writes nothing)
+        for (r, y) in out[..m * n].chunks_exact_mut(n).enumerate() {
+            y.fill(0.0);
+            finish_row(y, epilogue, n, r, 0);
+        }
+        return;
+    }
+    if let Some(p) = &w.f32_pack {
+        // no BF16 instructions: the f32 GEMM on rounded activations (exact products)
+        let xr: Vec<f32> = x[..m * k].iter().map(|&v| round_bf16(v)).collect();
+        gemm_wt(&xr, Weights::Packed(p), m, n, k, epilogue, out);
+        return;
+    }
+    let nr = match w.kernel {
+        Bf16Kernel::Amx => AMX_NR,
+        _ => DP_NR,
+    };
+    let panels = n.div_ceil(nr);
+    // a function of the shape alone: chunking never depends on the thread count
+    let row_chunks = if m <= 2 * CHUNK_ROWS {
+        1
+    } else {
+        m.div_ceil(CHUNK_ROWS)
+    };
+    let chunk_rows = m.div_ceil(row_chunks);
+    let dst = SharedOut(out.as_mut_ptr());
+    for_each_task(m, (row_chunks, chunk_rows), panels, |r0, rows, p0, p1| {
+        let xs = &x[r0 * k..(r0 + rows) * k];
+        // SAFETY: the kernel is available (checked when packing); the task's rows r0..r0+rows
+        // and the columns of panels p0..p1 are its own, and the slices cover the shapes
+        // (asserted above).
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            let o = dst.ptr().add(r0 * n);
+            match w.kernel {
+                Bf16Kernel::Amx => amx::task(xs, rows, w, epilogue, r0, o, p0, p1),
+                _ => dpbf16::task(xs, rows, w, epilogue, r0, o, p0, p1),
+            }
+        }
+    });
+}
+
+thread_local! {
+    /// One thread's LayerNorm rows and hidden activations of [`residual_mlp_bf16`].
+    static MLP_BUFS: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// `x + fc2(GELU(fc1(LN(x))))` over x [M, D], the MLP half of a pre-norm block, with bf16
+/// products: each task takes a block of rows through LayerNorm (f32), fc1 with bias + GELU into
+/// a buffer of its own (at 64 rows × 2048 hidden, 512 KB that stays in L2) and fc2 with bias +
+/// residual straight into the output, so the [M, hidden] activations never reach memory (the
+/// composition of three ops was slower in bf16 than the fused f32 MLP at batch 300). Bit-equal to
+/// `layer_norm_rows` → [`gemm_wt_bf16`] (BiasGelu) → [`gemm_wt_bf16`] (BiasResidual): a row's
+/// products are summed in the same order whatever block it is in, so the block size (chosen
+/// from M and the thread count, for balance) changes no result.
+#[allow(clippy::too_many_arguments)]
+pub fn residual_mlp_bf16(
+    x: &[f32],
+    m: usize,
+    norm: RowNorm,
+    w1: &PackedWeightBf16,
+    b1: &[f32],
+    w2: &PackedWeightBf16,
+    b2: &[f32],
+    out: &mut [f32],
+) {
+    let (hidden, d) = w1.dims();
+    assert_eq!(w2.dims(), (d, hidden), "fc2 does not chain with fc1");
+    assert!(x.len() >= m * d && out.len() >= m * d);
+    assert!(b1.len() == hidden && b2.len() == d && norm.weight.len() == d);
+    if m == 0 || d == 0 {
+        return;
+    }
+    let serial = w1.kernel == w2.kernel && w1.f32_pack.is_none() && hidden > 0;
+    if !serial {
+        // no tile kernel to call per block: the composition it is defined as
+        let mut ln = vec![0f32; m * d];
+        layer_norm_rows(&x[..m * d], d, norm, &mut ln);
+        let mut h = vec![0f32; m * hidden];
+        gemm_wt_bf16(&ln, w1, m, hidden, d, Epilogue::BiasGelu(b1), &mut h);
+        let ep = Epilogue::BiasResidual {
+            bias: b2,
+            residual: x,
+        };
+        gemm_wt_bf16(&h, w2, m, d, hidden, ep, out);
+        return;
+    }
+    // blocks of 16 to 64 rows, at least two per thread when M allows
+    let threads = rayon::current_num_threads();
+    let block = m.div_ceil(2 * threads).div_ceil(16).clamp(1, 4) * 16;
+    let (p1, p2) = match w1.kernel {
+        Bf16Kernel::Amx => (hidden.div_ceil(AMX_NR), d.div_ceil(AMX_NR)),
+        _ => (hidden.div_ceil(DP_NR), d.div_ceil(DP_NR)),
+    };
+    out[..m * d]
+        .par_chunks_mut(block * d)
+        .enumerate()
+        .for_each(|(c, o)| {
+            let r0 = c * block;
+            let rows = o.len() / d;
+            let xs = &x[r0 * d..(r0 + rows) * d];
+            MLP_BUFS.with(|bufs| {
+                let mut bufs = bufs.borrow_mut();
+                let (ln, h) = &mut *bufs;
+                ln.resize(rows * d, 0.0);
+                h.resize(rows * hidden, 0.0);
+                layer_norm_rows(xs, d, norm, ln);
+                let ep2 = Epilogue::BiasResidual {
+                    bias: b2,
+                    residual: xs,
+                };
+                // SAFETY: the kernel is available (checked when packing); each call covers this
+                // block's rows and every panel of its weight, in buffers of those shapes (the
+                // residual's row index is the block's own, 0-based, as `xs` is).
+                #[cfg(target_arch = "x86_64")]
+                unsafe {
+                    let h_ptr = h.as_mut_ptr();
+                    match w1.kernel {
+                        Bf16Kernel::Amx => {
+                            amx::task(ln, rows, w1, Epilogue::BiasGelu(b1), 0, h_ptr, 0, p1);
+                            amx::task(h, rows, w2, ep2, 0, o.as_mut_ptr(), 0, p2);
+                        }
+                        _ => {
+                            dpbf16::task(ln, rows, w1, Epilogue::BiasGelu(b1), 0, h_ptr, 0, p1);
+                            dpbf16::task(h, rows, w2, ep2, 0, o.as_mut_ptr(), 0, p2);
+                        }
+                    }
+                }
+            });
+        });
+}
+
+/// The rows of `x` ([rows, k]) as bf16 in `buf`, [rows_padded, kp] with zero padding, starting
+/// on a 64-byte boundary.
+#[cfg(target_arch = "x86_64")]
+fn round_rows<'a>(
+    x: &[f32],
+    rows: usize,
+    rows_padded: usize,
+    k: usize,
+    kp: usize,
+    buf: &'a mut Vec<u16>,
+) -> &'a mut [u16] {
+    let len = rows_padded * kp;
+    if buf.len() < len + 32 {
+        buf.resize(len + 32, 0);
+    }
+    let skip = buf.as_ptr().align_offset(64);
+    let a = &mut buf[skip..skip + len];
+    for (r, dst) in a.chunks_exact_mut(kp).enumerate() {
+        if r < rows {
+            convert(&x[r * k..(r + 1) * k], &mut dst[..k]);
+            dst[k..].fill(0);
+        } else {
+            dst.fill(0);
+        }
+    }
+    a
+}
+
+/// `dst[i] = bf16_bits(src[i])`, 16 at a time with `vcvtneps2bf16` (the scalar loop was as slow
+/// as a small product: 72 × 2048 activations beside a 72 × 128 × 2048 GEMM on the tiles).
+#[cfg(target_arch = "x86_64")]
+fn convert(src: &[f32], dst: &mut [u16]) {
+    debug_assert_eq!(src.len(), dst.len());
+    let full = src.len() / 16 * 16;
+    if has_avx512_bf16() {
+        // SAFETY: AVX512-BF16 checked; 16 values read and written per step, within the slices.
+        unsafe { convert16(&src[..full], &mut dst[..full]) }
+    } else {
+        for (d, &v) in dst[..full].iter_mut().zip(&src[..full]) {
+            *d = bf16_bits(v);
+        }
+    }
+    for (d, &v) in dst[full..].iter_mut().zip(&src[full..]) {
+        *d = bf16_bits(v);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512vl")]
+unsafe fn convert16(src: &[f32], dst: &mut [u16]) {
+    use std::arch::x86_64::*;
+    for (s, d) in src.chunks_exact(16).zip(dst.chunks_exact_mut(16)) {
+        let v = _mm512_cvtneps_pbh(_mm512_loadu_ps(s.as_ptr()));
+        _mm256_storeu_si256(
+            d.as_mut_ptr() as *mut __m256i,
+            std::mem::transmute::<__m256bh, __m256i>(v),
+        );
+    }
+}
