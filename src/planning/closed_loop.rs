@@ -27,6 +27,7 @@ use serde_json::{json, Value};
 use super::{
     denormalise, plan, shift_warm_start, CemOptions, CostOptions, Goal, PlanCost, PlanHistory,
 };
+use crate::models::ops::Precision;
 use crate::data::preprocess::preprocess_rgb;
 use crate::data::slots::Manifest;
 use crate::data::synth::{self, Scene};
@@ -397,7 +398,8 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
             m.path.display()
         );
     }
-    let cks = load_checkpoints(&o.predictors, &m, device)?;
+    // planning runs the f32 path (no --dtype on the plan commands yet)
+    let cks = load_checkpoints(&o.predictors, &m, device, Precision::F32)?;
     let setups: Vec<Setup> = (0..o.episodes).map(|e| setup(o, e)).collect();
     let total = (o.episodes * (2 + cks.len())) as u64;
     let (bar, _shown) = crate::progress::bar(

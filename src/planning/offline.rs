@@ -22,6 +22,7 @@ use candle_core::{Device, Tensor};
 use serde_json::{json, Value};
 
 use super::{plan, CemOptions, CostOptions, Goal, PlanCost, PlanHistory};
+use crate::models::ops::Precision;
 use crate::data::slots::{read_demo, Manifest};
 use crate::eval::rollout::{condition_actions, ActionCondition, ActionStats, ZeroMode};
 use crate::eval::windows::{
@@ -93,7 +94,8 @@ pub struct OfflineOutput {
 pub fn run(o: &OfflineOptions, device: &Device) -> Result<OfflineOutput> {
     check_options(o)?;
     let m = Manifest::open(&o.slots)?;
-    let cks = load_checkpoints(&o.predictors, &m, device)?;
+    // planning runs the f32 path (no --dtype on the plan commands yet)
+    let cks = load_checkpoints(&o.predictors, &m, device, Precision::F32)?;
     let th = o.history_frames;
     let rows = sequence_rows(o);
     ensure!(
