@@ -27,12 +27,12 @@ use serde_json::{json, Value};
 use super::{
     denormalise, plan, shift_warm_start, CemOptions, CostOptions, Goal, PlanCost, PlanHistory,
 };
-use crate::models::ops::Precision;
 use crate::data::preprocess::preprocess_rgb;
 use crate::data::slots::Manifest;
 use crate::data::synth::{self, Scene};
 use crate::eval::windows::{load_checkpoints, Checkpoint};
 use crate::formats::REPORT_PLAN_CLOSED_LOOP;
+use crate::models::ops::Precision;
 use crate::models::videosaur::VideoSaur;
 use crate::report::stats::{bootstrap_mean, Estimate};
 use crate::util::{seeded_normal, sha256_file, write_bytes_atomic};

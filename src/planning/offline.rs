@@ -22,13 +22,13 @@ use candle_core::{Device, Tensor};
 use serde_json::{json, Value};
 
 use super::{plan, CemOptions, CostOptions, Goal, PlanCost, PlanHistory};
-use crate::models::ops::Precision;
 use crate::data::slots::{read_demo, Manifest};
 use crate::eval::rollout::{condition_actions, ActionCondition, ActionStats, ZeroMode};
 use crate::eval::windows::{
     choose_windows, load_checkpoints, Checkpoint, HistoryActions, Split, Window,
 };
 use crate::formats::REPORT_PLAN_OFFLINE;
+use crate::models::ops::Precision;
 use crate::report::plot::{line_plot_png_with_refs, RefLine, Series};
 use crate::report::stats::{bootstrap_mean, Estimate};
 use crate::util::{write_bytes_atomic, Choice};
