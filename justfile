@@ -76,7 +76,7 @@ fixtures: demo-weights
         rm -rf fixtures/full
         {{python}} export/make_encoder_fixtures.py --size full --out fixtures/full/encoder
         {{python}} export/make_predictor_fixtures.py --size full --out fixtures/full/predictor
-        {{python}} export/make_finetune_fixtures.py --size full --out fixtures/full/finetune --predictor weights/predictor_demo.safetensors
+        {{python}} export/make_finetune_fixtures.py --size full --out fixtures/full/finetune --predictor weights/predictor_demo_untrained.safetensors
         echo "$stamp" > fixtures/full/.stamp
     fi
 

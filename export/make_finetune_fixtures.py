@@ -4,7 +4,7 @@ gradients of every loss configuration (export/finetune_ref.py) for the Rust pari
 
     python export/make_finetune_fixtures.py --size tiny --out fixtures/finetune/tiny
     python export/make_finetune_fixtures.py --size full --out fixtures/full/finetune \
-        --predictor weights/predictor_demo.safetensors
+        --predictor weights/predictor_demo_untrained.safetensors
 
 OUT/predictor.safetensors  tiny: made here (3 slots x 16, the tiny encoder's layout: MLP action
                            encoder 7x4, proprio 8, slot L2 norm, k = 1 random) through

@@ -4,7 +4,7 @@
 //! fed in through `FixedDropout`). Relative L2 error per parameter's gradient ≤ 1e-4 in F64
 //! (measured ~1e-15 on the tiny fixtures, ~1e-13 at full size), plus a looser F32 check. Full-size fixtures:
 //! `python export/make_finetune_fixtures.py --size full --out fixtures/full/finetune
-//! --predictor weights/predictor_demo.safetensors`.
+//! --predictor weights/predictor_demo_untrained.safetensors`.
 
 mod common;
 

@@ -207,15 +207,22 @@ fn the_future_depends_on_the_action() {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let start = Scene::random(3, &mut rng);
     let o = start.objects[0].pos;
-    // Put the gripper just behind object 0 at table height, then push through it (+x) …
+    // Put the gripper just behind object 0 at table height, on the table's inner side (the
+    // gripper is kept 2 cm inside the table's edge), then push through it toward the edge …
+    let side = if o[0] < 0.0 { 1.0 } else { -1.0 };
     let mut pushed = start.clone();
-    pushed.gripper = [o[0] - 0.09, o[1], 0.01];
+    // 1 cm short of contact with the fingers wide open (4 cm apart, as wide as they go), whatever
+    // the object's and the fingers' drawn sizes
+    let mut wide = start.clone();
+    wide.finger = 0.04;
+    let gap = start.objects[0].radius + wide.gripper_radius() + 0.01;
+    pushed.gripper = [o[0] + side * gap, o[1], 0.01];
     let mut idle = pushed.clone();
-    for _ in 0..8 {
-        pushed.step(&[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+    for _ in 0..6 {
+        pushed.step(&[-side, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
         idle.step(&[0.0; 7]);
     }
-    let moved = pushed.objects[0].pos[0] - o[0];
+    let moved = (o[0] - pushed.objects[0].pos[0]) * side;
     assert!(moved > 0.03, "the pushed object moved only {moved} m");
     assert_eq!(idle.objects[0].pos, o, "without contact nothing moves");
     // … the same motion high above the table moves nothing

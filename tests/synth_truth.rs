@@ -141,8 +141,15 @@ fn check_folder(dir: &Path, obs_before_action: bool) {
                 disagreements(&truth.mask_flipped(Flip::Vertical), &stored.rgb, &truth) > 0,
                 "{what}: a flipped mask fits the stored image too"
             );
-            // stored upside down: the wall, background, is in the last rows
-            assert!(truth.mask.slice(s![.., h - 1, ..]).iter().all(|v| *v == 0));
+            // stored upside down: the wall, background, is in the last rows (the raised
+            // fingers, drawn large for the slot encoder, may reach into them now and then)
+            let last = truth.mask.slice(s![.., h - 1, ..]);
+            let bg = last.iter().filter(|v| **v == 0).count();
+            assert!(
+                bg * 10 >= last.len() * 9,
+                "{what}: only {bg} of {} pixels of the last stored row are background",
+                last.len()
+            );
             let mut seen = [0usize; 256];
             truth.mask.iter().for_each(|v| seen[*v as usize] += 1);
             assert!(seen[GRIPPER_ID as usize] > 0, "{what}: gripper never drawn");
