@@ -26,7 +26,8 @@ demo-encoder: build
 # demos than `just demo`'s), score it against persistence, pack it for committing and remake the
 # demo weights (docs/models.md §3.8; resumable: extract and finetune pick up where they stopped)
 demo-predictor: build
-    {{python}} export/make_demo_weights.py --out weights --untrained-predictor
+    # writes the seeded start (predictor_demo_untrained) and leaves predictor_demo the committed one
+    {{python}} export/make_demo_weights.py --out weights
     {{ljepa}} synth --out out/pretrain/libero --tasks 10 --demos 20 --min-steps 64 --max-steps 88 --seed 100
     {{ljepa}} extract --encoder weights/videosaur_demo.safetensors --data out/pretrain/libero --out out/pretrain/slots
     {{ljepa}} finetune --init weights/predictor_demo_untrained.safetensors --slots out/pretrain/slots --out out/pretrain/run --preset v6b {{pretrain_args}} --seed 0 --resume
