@@ -638,7 +638,8 @@ def main(argv=None) -> None:
         pos = centroid_loss(pos_head, slots.flatten(0, 1), slot_target, cfg.grid)
         corr = model.processor.module.corrector
         values = corr.to_v(corr.norm_features(feats))  # [B,T,P,kvq]
-        vpos = F.mse_loss(vpos_head(values), pcode.expand_as(vpos_head(values)))
+        read = vpos_head(values)
+        vpos = F.mse_loss(read, pcode.expand_as(read))
         if a.decoder_only:
             loss = a.w_rec * rec + a.w_dec * mask_dec
         else:
