@@ -6,7 +6,7 @@ mod common;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use libero_jepa::data::synth::Scene;
+use libero_jepa::data::synth::{Scene, FINGER_OPEN};
 
 const SCHEMA_CHECK: &str = r#"
 import sys, glob, json, os
@@ -211,10 +211,10 @@ fn the_future_depends_on_the_action() {
     // gripper is kept 2 cm inside the table's edge), then push through it toward the edge …
     let side = if o[0] < 0.0 { 1.0 } else { -1.0 };
     let mut pushed = start.clone();
-    // 1 cm short of contact with the fingers wide open (4 cm apart, as wide as they go), whatever
-    // the object's and the fingers' drawn sizes
+    // 1 cm short of contact with the fingers wide open, whatever the object's and the fingers'
+    // drawn sizes
     let mut wide = start.clone();
-    wide.finger = 0.04;
+    wide.finger = FINGER_OPEN;
     let gap = start.objects[0].radius + wide.gripper_radius() + 0.01;
     pushed.gripper = [o[0] + side * gap, o[1], 0.01];
     let mut idle = pushed.clone();

@@ -33,7 +33,8 @@ const POS_SCALE: f64 = 0.02;
 const YAW_SCALE: f64 = 0.05;
 /// Finger travel per step towards open (0.04) or closed (0).
 const FINGER_RATE: f64 = 0.008;
-const FINGER_OPEN: f64 = 0.04;
+/// Finger opening (m) when wide open, as far as they go.
+pub const FINGER_OPEN: f64 = 0.04;
 /// Height (m above the table) below which the fingers touch objects.
 const CONTACT_Z: f64 = 0.04;
 /// World z of the table surface (LIBERO's tables sit around 0.9 m).
