@@ -149,3 +149,56 @@ fn request_tile_data() -> bool {
 fn request_tile_data() -> bool {
     false
 }
+
+/// Sets the calling thread's MXCSR to flush subnormal results to zero (FTZ) and to read
+/// subnormal inputs as zero (DAZ). Why: x86 cores take a microcode assist of ~100 cycles on every
+/// SSE/AVX operation that produces or reads a subnormal, and training makes them: softmax
+/// probabilities of far-off tokens (clamped near 1e-38) times small gradients in the attention
+/// backward land below f32's normal range. Values that small change no result at f32 precision;
+/// the assists cost whole multiples of a step's time (docs/kernels.md §9). Affects the calling
+/// thread only: [`flush_subnormals_everywhere`] covers rayon's pool.
+pub fn flush_subnormals_on_this_thread() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        const FTZ: u32 = 1 << 15;
+        const DAZ: u32 = 1 << 6;
+        let mut csr: u32 = 0;
+        // SAFETY: stmxcsr/ldmxcsr read and write the SSE control register of this thread from a
+        // valid u32; only the FTZ and DAZ bits change (SSE2 is baseline on x86-64).
+        unsafe {
+            std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack, preserves_flags));
+            csr |= FTZ | DAZ;
+            std::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack, preserves_flags));
+        }
+    }
+}
+
+/// Whether the calling thread flushes subnormals ([`flush_subnormals_on_this_thread`]).
+pub fn flushes_subnormals() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let mut csr: u32 = 0;
+        // SAFETY: stmxcsr writes the control register into a valid u32.
+        unsafe {
+            std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack, preserves_flags))
+        };
+        csr & (1 << 15) != 0 && csr & (1 << 6) != 0
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Builds rayon's global pool with every worker flushing subnormals, and sets the calling
+/// thread too. Call it first thing in a program (the pool can be built once; if something built
+/// it already, its workers are reached by a broadcast instead).
+pub fn flush_subnormals_everywhere() {
+    flush_subnormals_on_this_thread();
+    let built = rayon::ThreadPoolBuilder::new()
+        .start_handler(|_| flush_subnormals_on_this_thread())
+        .build_global();
+    if built.is_err() {
+        rayon::broadcast(|_| flush_subnormals_on_this_thread());
+    }
+}

@@ -96,6 +96,11 @@ fn main() {
     if std::env::var_os("LJEPA_NO_MALLOPT").is_none() {
         ljepa_kernels::keep_freed_memory();
     }
+    // subnormal operands cost a microcode assist per instruction (2x on fine-tuning steps,
+    // docs/kernels.md §9); LJEPA_KEEP_SUBNORMALS=1 opts out
+    if std::env::var_os("LJEPA_KEEP_SUBNORMALS").is_none() {
+        ljepa_kernels::cpu::flush_subnormals_everywhere();
+    }
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Encode(a) => encode::run(a),
