@@ -3,7 +3,7 @@
 python := ".venv/bin/python"
 ljepa := "target/release/ljepa"
 # the demo predictor's pretraining schedule (docs/models.md §3.8)
-pretrain_args := "--steps 1600 --batch 16 --lr 5e-4 --action-lr 5e-4 --eval-every 400 --keep-every 400"
+pretrain_args := "--steps 3000 --batch 16 --lr 5e-4 --action-lr 5e-4 --eval-every 500 --keep-every 500"
 
 # build the release binary (the one profile used everywhere, tests included)
 build:

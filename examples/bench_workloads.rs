@@ -61,9 +61,7 @@ fn measure(name: &str, items: usize, unit: &str, reps: usize, mut f: impl FnMut(
 }
 
 fn main() {
-    if std::env::var_os("LJEPA_NO_MALLOPT").is_none() {
-        ljepa_kernels::keep_freed_memory();
-    }
+    ljepa_kernels::prepare_process();
     let mut reps = 5usize;
     let mut only: Option<Vec<String>> = None;
     let mut precision = Precision::F32;

@@ -19,9 +19,7 @@ fn cpu_seconds() -> f64 {
 }
 
 fn main() {
-    if std::env::var_os("LJEPA_NO_MALLOPT").is_none() {
-        ljepa_kernels::keep_freed_memory();
-    }
+    ljepa_kernels::prepare_process();
     let args: Vec<usize> = std::env::args()
         .skip(1)
         .map(|a| a.parse().unwrap())

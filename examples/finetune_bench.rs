@@ -14,7 +14,7 @@ mod common;
 use common::BenchStep;
 
 fn main() -> Result<()> {
-    ljepa_kernels::keep_freed_memory();
+    ljepa_kernels::prepare_process();
     let a: Vec<String> = std::env::args().collect();
     let path = a
         .get(1)

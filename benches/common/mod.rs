@@ -29,10 +29,10 @@ use libero_jepa::train::rng::TrainRng;
 use libero_jepa::util::{seeded_normal, Choice};
 
 /// `weights/<file>` of this checkout (the demo weights the benchmarks run on), after
-/// `keep_freed_memory` (as the `ljepa` binary does); panics with the recipe that makes it when
+/// `prepare_process` (as the `ljepa` binary does); panics with the recipe that makes it when
 /// the file is missing.
 pub fn demo_weights(file: &str) -> PathBuf {
-    ljepa_kernels::keep_freed_memory();
+    ljepa_kernels::prepare_process();
     let path = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("weights")
         .join(file);

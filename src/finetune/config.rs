@@ -25,6 +25,7 @@ use super::loss::{LossConfig, PredLoss};
 use crate::eval::rollout::ZeroMode;
 use crate::eval::windows::HistoryActions;
 use crate::models::cjepa::MaskingMode;
+use crate::models::ops::Precision;
 use crate::train::schedule::ScheduleKind;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -95,6 +96,16 @@ pub struct FinetuneConfig {
     /// (the default), so runs made before the option existed still resume.
     #[serde(default, skip_serializing_if = "is_raw")]
     pub eval_zero_mode: ZeroMode,
+    /// Precision of the predictor's matrix products, forward and backward (`--dtype`): f32, or
+    /// bf16 products with f32 accumulation, f32 master weights and optimiser state (the
+    /// evaluations too). Left out of the stored settings when f32, so runs made before the
+    /// option existed still resume.
+    #[serde(default, skip_serializing_if = "is_f32")]
+    pub dtype: Precision,
+}
+
+fn is_f32(p: &Precision) -> bool {
+    *p == Precision::F32
 }
 
 fn is_zero(k: &u64) -> bool {
@@ -141,6 +152,7 @@ pub struct Overrides {
     pub keep_every: Option<u64>,
     pub eval_stride: Option<usize>,
     pub eval_keep_history_actions: bool,
+    pub dtype: Option<Precision>,
 }
 
 pub const BASE_LR: f64 = 2e-4;
@@ -181,6 +193,7 @@ impl FinetuneConfig {
             keep_every: 0,
             eval_stride: None,
             eval_history_actions: HistoryActions::Replace,
+            dtype: Precision::F32,
         };
         if let Some(p) = o.preset {
             c.mask_k = 3;
@@ -242,6 +255,7 @@ impl FinetuneConfig {
             c.eval_history_actions = HistoryActions::Keep;
         }
         c.eval_ema |= o.eval_ema;
+        take!(c.dtype, o.dtype);
         c
     }
 }

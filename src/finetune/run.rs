@@ -259,7 +259,8 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
         .iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
         .collect();
-    let ft = build(tensors, &checked.cfg, &c.loss, DType::F32, device)?;
+    let mut ft = build(tensors, &checked.cfg, &c.loss, DType::F32, device)?;
+    ft.model.set_precision(c.dtype);
     let eval_set = EvalSet::new(
         &checked.m,
         &ft.model,

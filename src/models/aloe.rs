@@ -208,7 +208,7 @@ fn linear_train(
     p: f64,
     exec: Exec,
 ) -> Result<Tensor> {
-    linear_act_train(x, lin, act, keep, p, exec == Exec::Fused)
+    linear_act_train(x, lin, act, keep, p, exec == Exec::Fused, false)
 }
 
 /// A LayerNorm on a differentiable path: the fused kernel, or candle's `layer_norm_slow`

@@ -282,16 +282,19 @@ pub fn sample_mask(cfg: &CjepaConfig, rng: &mut ChaCha8Rng) -> Vec<usize> {
 }
 
 /// An `nn.Linear` for the differentiable forward: [`linear_act_train`] with the fused kernels
-/// wherever they run (CPU, f32/f64), and the exact GELU or no activation.
+/// wherever they run (CPU, f32/f64), and the exact GELU or no activation; its matmul at
+/// `precision` (bf16: mixed-precision fine-tuning, on the Linears the inference path rounds).
 pub(crate) fn linear_train(
     x: &Tensor,
     lin: &Linear,
     gelu_act: bool,
     keep: Option<Vec<u8>>,
     p: f64,
+    precision: Precision,
 ) -> Result<Tensor> {
     let act = if gelu_act { Act::Gelu } else { Act::Identity };
-    linear_act_train(x, lin, act, keep, p, train::supported(x))
+    let bf16 = precision == Precision::Bf16 && x.dtype() == DType::F32;
+    linear_act_train(x, lin, act, keep, p, train::supported(x), bf16)
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -332,11 +335,13 @@ impl SelfAttention {
         let hd = d / self.heads;
         if train::supported(x) {
             // fused: softmax, dropout and the head split/merge in one op with its own backward
-            let qkv = linear_train(x, &self.in_proj, false, None, 0.0)?;
+            // in_proj in f32 at every precision, as in set_precision
+            let qkv = linear_train(x, &self.in_proj, false, None, 0.0, Precision::F32)?;
             let keep = next_keep(&[b, self.heads, n, n], p, drop)?;
             let scale = 1.0 / (hd as f64).sqrt();
             let o = train::attention(&qkv, self.heads, scale, keep, 1.0 / (1.0 - p))?;
-            return linear_train(&o, &self.out_proj, false, None, 0.0);
+            let precision = self.packs[1].precision();
+            return linear_train(&o, &self.out_proj, false, None, 0.0, precision);
         }
         let qkv = self.in_proj.forward(x)?;
         let split = |i: usize| -> Result<Tensor> {
@@ -409,9 +414,9 @@ impl Block {
             let (b, n, _) = x.dims3()?;
             let h = self.ln.forward(&x)?;
             let keep = next_keep(&[b, n, self.fc1.weight().dim(0)?], p, drop)?;
-            let h = linear_train(&h, &self.fc1, true, keep, p)?;
+            let h = linear_train(&h, &self.fc1, true, keep, p, self.packs[0].precision())?;
             let keep = next_keep(&[b, n, self.fc2.weight().dim(0)?], p, drop)?;
-            return x + linear_train(&h, &self.fc2, false, keep, p)?;
+            return x + linear_train(&h, &self.fc2, false, keep, p, self.packs[1].precision())?;
         }
         let h = gelu(&self.fc1.forward(&self.ln.forward(&x)?)?)?;
         let h = dropout(&h, p, drop)?;
@@ -525,7 +530,8 @@ impl Predictor {
                 After::Nothing,
             )?
         } else {
-            linear_train(&first, &self.id_projector, false, None, 0.0)?
+            let precision = self.packs[0].precision();
+            linear_train(&first, &self.id_projector, false, None, 0.0, precision)?
         }; // [B,1,S,D]
         let query = self
             .mask_token
@@ -579,7 +585,8 @@ impl Predictor {
             h = blk.forward(&h, p, &mut drop)?;
         }
         let h = self.norm.forward(&h)?;
-        linear_train(&h, &self.to_out, false, None, 0.0)?.reshape((b, t, s, d))
+        let precision = self.packs[1].precision();
+        linear_train(&h, &self.to_out, false, None, 0.0, precision)?.reshape((b, t, s, d))
     }
 
     /// Inference (docs/cjepa.md §1.5): no masking, dropout off. `x` [B,T',S,D] with 1 ≤ T' ≤ T_h; a

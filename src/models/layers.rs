@@ -40,7 +40,8 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
 /// over all rows and the bias, the activation and the dropout as one op with its own backward
 /// (ops/train), instead of a broadcast add (whose backward is a strided reduction), an activation
 /// and a mask multiply, each a graph node with its own zero-filled gradient. Otherwise candle's
-/// ops.
+/// ops. `bf16`: the matmul (forward and backward) with bf16 inputs and f32 accumulation
+/// (`train::matmul_wt_bf16`, mixed-precision fine-tuning); everything after it stays f32.
 pub(crate) fn linear_act_train(
     x: &Tensor,
     lin: &Linear,
@@ -48,9 +49,17 @@ pub(crate) fn linear_act_train(
     keep: Option<Vec<u8>>,
     p: f64,
     fused: bool,
+    bf16: bool,
 ) -> Result<Tensor> {
+    let product = |x: &Tensor| {
+        if bf16 {
+            train::matmul_wt_bf16(x, lin.weight())
+        } else {
+            matmul_wt(x, lin.weight())
+        }
+    };
     if fused {
-        let y = matmul_wt(x, lin.weight())?;
+        let y = product(x)?;
         let zero;
         let bias = match lin.bias() {
             Some(b) => b,
@@ -61,7 +70,14 @@ pub(crate) fn linear_act_train(
         };
         return train::bias_act_with(&y, bias, act, keep, 1.0 / (1.0 - p));
     }
-    let y = lin.forward(x)?;
+    let y = if bf16 {
+        match lin.bias() {
+            Some(b) => product(x)?.broadcast_add(b)?,
+            None => product(x)?,
+        }
+    } else {
+        lin.forward(x)?
+    };
     let y = match act {
         Act::Identity => y,
         Act::Relu => y.relu()?,

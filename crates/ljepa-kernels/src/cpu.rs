@@ -155,7 +155,7 @@ fn request_tile_data() -> bool {
 /// SSE/AVX operation that produces or reads a subnormal, and training makes them: softmax
 /// probabilities of far-off tokens (clamped near 1e-38) times small gradients in the attention
 /// backward land below f32's normal range. Values that small change no result at f32 precision;
-/// the assists cost whole multiples of a step's time (docs/kernels.md §9). Affects the calling
+/// the assists cost whole multiples of a step's time (docs/kernels.md §6). Affects the calling
 /// thread only: [`flush_subnormals_everywhere`] covers rayon's pool.
 pub fn flush_subnormals_on_this_thread() {
     #[cfg(target_arch = "x86_64")]
@@ -200,5 +200,37 @@ pub fn flush_subnormals_everywhere() {
         .build_global();
     if built.is_err() {
         rayon::broadcast(|_| flush_subnormals_on_this_thread());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn a_flushing_thread_reads_and_makes_no_subnormals() {
+        // a thread of its own: the flag stays with it and leaves the test harness's threads alone
+        std::thread::spawn(|| {
+            let tiny = std::hint::black_box(1e-39f32); // subnormal
+            let normal = std::hint::black_box(f32::MIN_POSITIVE);
+            assert!(!flushes_subnormals());
+            assert_eq!(tiny * 1.0, 1e-39);
+            assert!((normal * 0.5).is_subnormal());
+            flush_subnormals_on_this_thread();
+            assert!(flushes_subnormals());
+            assert_eq!(
+                std::hint::black_box(tiny) * 1.0,
+                0.0,
+                "DAZ: a subnormal input reads as 0"
+            );
+            assert_eq!(
+                std::hint::black_box(normal) * 0.5,
+                0.0,
+                "FTZ: a subnormal result is 0"
+            );
+        })
+        .join()
+        .unwrap();
     }
 }

@@ -33,3 +33,16 @@ pub mod rows;
 pub mod train;
 
 pub use alloc::keep_freed_memory;
+
+/// The process set-up of the programs built on this crate (`ljepa`, the benchmarks, the
+/// examples): glibc's malloc keeps freed memory ([`keep_freed_memory`]; `LJEPA_NO_MALLOPT=1`
+/// opts out) and every thread of rayon's pool and the caller flushes subnormals
+/// ([`cpu::flush_subnormals_everywhere`]; `LJEPA_KEEP_SUBNORMALS=1` opts out). Call it first.
+pub fn prepare_process() {
+    if std::env::var_os("LJEPA_NO_MALLOPT").is_none() {
+        keep_freed_memory();
+    }
+    if std::env::var_os("LJEPA_KEEP_SUBNORMALS").is_none() {
+        cpu::flush_subnormals_everywhere();
+    }
+}

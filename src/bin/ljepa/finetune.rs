@@ -13,6 +13,7 @@ use libero_jepa::finetune::config::{FinetuneConfig, Overrides, Preset};
 use libero_jepa::finetune::loss::PredLoss;
 use libero_jepa::finetune::run::{run as run_finetune, RunInputs};
 use libero_jepa::models::cjepa::MaskingMode;
+use libero_jepa::models::ops::Precision;
 use libero_jepa::train::schedule::ScheduleKind;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -124,6 +125,9 @@ pub struct FinetuneArgs {
     /// Print the resolved settings and exit
     #[arg(long)]
     pub dry_run: bool,
+    /// Precision of the predictor's matrix products, forward and backward: f32, or bf16 inputs with f32 accumulation, f32 master weights and optimiser state (mixed precision; AMX tiles or AVX512-BF16 where the CPU has them) [default: f32]
+    #[arg(long)]
+    pub dtype: Option<Precision>,
     /// cpu or cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -169,6 +173,7 @@ impl FinetuneArgs {
             keep_every: self.keep_every,
             eval_stride: self.eval_stride,
             eval_keep_history_actions: self.eval_keep_history_actions,
+            dtype: self.dtype,
         }
     }
 }

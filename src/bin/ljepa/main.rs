@@ -91,16 +91,10 @@ enum Command {
 
 fn main() {
     logging::init_logging();
-    // candle allocates a fresh buffer per op; keeping freed heap memory avoids a page-fault storm
-    // (-15 to -25 % CPU in extraction and rollouts, benches/README.md). LJEPA_NO_MALLOPT=1 opts out.
-    if std::env::var_os("LJEPA_NO_MALLOPT").is_none() {
-        ljepa_kernels::keep_freed_memory();
-    }
-    // subnormal operands cost a microcode assist per instruction (2x on fine-tuning steps,
-    // docs/kernels.md §9); LJEPA_KEEP_SUBNORMALS=1 opts out
-    if std::env::var_os("LJEPA_KEEP_SUBNORMALS").is_none() {
-        ljepa_kernels::cpu::flush_subnormals_everywhere();
-    }
+    // candle allocates a fresh buffer per op (keeping freed heap memory avoids a page-fault
+    // storm: -15 to -25 % CPU in extraction and rollouts, benches/README.md), and subnormal
+    // operands cost a microcode assist each (7x on a fine-tuning step, docs/kernels.md §6)
+    ljepa_kernels::prepare_process();
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Encode(a) => encode::run(a),

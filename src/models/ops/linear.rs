@@ -88,7 +88,8 @@ pub enum After<'a> {
 /// accumulation and output (`ljepa_kernels::gemm::bf16`). Everything else — LayerNorm
 /// statistics, softmax, the attention products, GELU, the slot-attention normalisation, the
 /// GRU, the Hungarian matching — stays f32 either way (docs/kernels.md §8).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Precision {
     #[default]
     F32,

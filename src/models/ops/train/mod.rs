@@ -437,5 +437,98 @@ pub fn bias_act_with(
     )
 }
 
+// ------------------------------------------------------------------------------------------------
+// Mixed-precision matmul
+
+/// `x·Wᵀ` with bf16 inputs and f32 accumulation for x [M, K] and W [N, K], f32 in and out, with a
+/// backward in the same precision: dx = bf16(g)·bf16(W), dW = bf16(g)ᵀ·bf16(x) — the products
+/// torch's bf16 autocast runs for an `nn.Linear`, with the master weights and every other op
+/// in f32.
+struct MatmulWtBf16;
+
+impl CustomOp2 for MatmulWtBf16 {
+    fn name(&self) -> &'static str {
+        "train-matmul-bf16"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (m, k) = l1.shape().dims2()?;
+        let (n, k2) = l2.shape().dims2()?;
+        if k != k2 {
+            bail!(
+                "train-matmul-bf16: x {:?} and W {:?} do not chain",
+                l1.shape(),
+                l2.shape()
+            );
+        }
+        let (CpuStorage::F32(x), CpuStorage::F32(w)) = (s1, s2) else {
+            bail!("train-matmul-bf16: f32 inputs only (the products round them to bf16)");
+        };
+        let (x, w) = (
+            contiguous(self.name(), x, l1)?,
+            contiguous(self.name(), w, l2)?,
+        );
+        // the weight changes every step: rounded and packed per call, as the inference path
+        // does for a Var
+        let packed = ljepa_kernels::gemm::PackedWeightBf16::new(w, n, k);
+        let mut out = ljepa_kernels::alloc::output_buffer(m * n);
+        let none = ljepa_kernels::gemm::Epilogue::None;
+        ljepa_kernels::gemm::gemm_wt_bf16(x, &packed, m, n, k, none, &mut out);
+        Ok((CpuStorage::F32(out), Shape::from((m, n))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = grad.contiguous()?;
+        // dx [M, K] = g [M, N] · W [N, K] = g · (Wᵀ)ᵀ
+        let dx = g.apply_op2_no_bwd(&w.t()?.contiguous()?, &MatmulWtBf16)?;
+        // dW [N, K] = gᵀ [N, M] · x [M, K] = gᵀ · (xᵀ)ᵀ
+        let dw = g
+            .t()?
+            .contiguous()?
+            .apply_op2_no_bwd(&x.t()?.contiguous()?, &MatmulWtBf16)?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+/// Whether [`matmul_wt_bf16`] runs on `x` here: an f32 CPU tensor on a CPU with a bf16 GEMM of
+/// `ljepa_kernels` (AMX or AVX512-BF16).
+pub fn bf16_supported(x: &Tensor) -> bool {
+    x.device().is_cpu()
+        && x.dtype() == DType::F32
+        && ljepa_kernels::gemm::Bf16Kernel::best().is_some()
+}
+
+/// `x·Wᵀ` for x [.., K] and W [N, K] in mixed precision (bf16 products, f32 accumulation, see
+/// [`MatmulWtBf16`]), differentiable in both. Where [`bf16_supported`] is false, the same
+/// products by candle: x and W rounded to bf16 (its conversion) and multiplied in f32, which
+/// sums the exact products in f32.
+pub fn matmul_wt_bf16(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let k = dims[dims.len() - 1];
+    let rows: usize = dims[..dims.len() - 1].iter().product();
+    let x2 = x.contiguous()?.reshape((rows, k))?;
+    let y = if bf16_supported(x) && w.dtype() == DType::F32 && w.device().is_cpu() {
+        x2.apply_op2(&w.contiguous()?, MatmulWtBf16)?
+    } else {
+        let round = |t: &Tensor| t.to_dtype(DType::BF16)?.to_dtype(t.dtype());
+        round(&x2)?.matmul(&round(w)?.t()?)?
+    };
+    let mut out = dims;
+    *out.last_mut().unwrap() = w.dim(0)?;
+    y.reshape(out)
+}
+
 #[cfg(test)]
 mod tests;

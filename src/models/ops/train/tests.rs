@@ -368,3 +368,56 @@ fn row_reductions_do_not_depend_on_the_thread_count() {
     };
     assert_eq!(run(1), run(3));
 }
+
+/// bf16 rounding of every element (candle's conversion; ties to even like the kernels' for
+/// normal values), in f64 so that the reference products below are exact.
+fn round_bf16_f64(t: &Tensor) -> Tensor {
+    t.to_dtype(DType::BF16)
+        .unwrap()
+        .to_dtype(DType::F64)
+        .unwrap()
+}
+
+#[test]
+fn mixed_precision_matmul_and_its_backward_are_bf16_products_summed_in_f32() {
+    // shapes past the kernels' tiles and tails: 70 rows (2 AMX row blocks + a tail), K 45, N 37
+    let (m, k, n) = (70, 45, 37);
+    let x = Var::from_tensor(&randn(1, &[2, m / 2, k], DType::F32)).unwrap();
+    let w = Var::from_tensor(&randn(2, &[n, k], DType::F32)).unwrap();
+    let g = randn(3, &[2, m / 2, n], DType::F32);
+    let y = matmul_wt_bf16(x.as_tensor(), w.as_tensor()).unwrap();
+    assert_eq!(y.dims(), &[2, m / 2, n]);
+    let grads = (&y * &g).unwrap().sum_all().unwrap().backward().unwrap();
+    let (dx, dw) = (grads.get(&x).unwrap(), grads.get(&w).unwrap());
+    // references: the rounded operands multiplied exactly (f64), and the same unrounded
+    let (xr, wr, gr) = (
+        round_bf16_f64(&x.flatten_to(1).unwrap()),
+        round_bf16_f64(w.as_tensor()),
+        round_bf16_f64(&g.flatten_to(1).unwrap()),
+    );
+    let y_ref = xr.matmul(&wr.t().unwrap()).unwrap();
+    let dx_ref = gr.matmul(&wr).unwrap();
+    let dw_ref = gr.t().unwrap().matmul(&xr).unwrap();
+    let f64_of = |t: &Tensor| t.to_dtype(DType::F64).unwrap();
+    for (got, want, what) in [
+        (y.flatten_to(1).unwrap(), y_ref, "forward"),
+        (dx.flatten_to(1).unwrap(), dx_ref, "dx"),
+        (dw.clone(), dw_ref, "dW"),
+    ] {
+        // f32 sums of exact products: relative error at the f32 level, far below bf16's 2^-9
+        let e = rel(&f64_of(&got), &want);
+        assert!(
+            e < 1e-6,
+            "{what}: relative error {e:e} to the exact sum of rounded products"
+        );
+    }
+    // and the rounding is real: the unrounded f32 product is bf16's distance away
+    let exact = f64_of(&x.flatten_to(1).unwrap())
+        .matmul(&f64_of(w.as_tensor()).t().unwrap())
+        .unwrap();
+    let e = rel(&f64_of(&y.flatten_to(1).unwrap()), &exact);
+    assert!(
+        e > 1e-4 && e < 1e-2,
+        "rounded inputs should differ from f32's by ~2^-9: {e:e}"
+    );
+}
