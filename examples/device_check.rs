@@ -1,0 +1,372 @@
+//! The device check: what a machine with a GPU (and no network, no compiler) runs to show that
+//! the models give the CPU's numbers on it, in f32 and bf16, and how fast. Built here with
+//! `--features cuda`, carried to that machine with the tree, run by `scripts/device-check.sh`.
+//! It also runs with `--device cpu`, which is how it is checked on machines without a GPU.
+//!
+//! 1. **Parity with PyTorch**: the committed tiny fixtures (`fixtures/encoder/tiny`,
+//!    `fixtures/predictor/tiny/<config>`: float64 PyTorch outputs on the same weights and inputs)
+//!    encoded / predicted on the device; the max abs error per stage (f32, held to the tests'
+//!    1e-4 encoder / 1e-5 predictor bounds) and the mean cosine (bf16).
+//! 2. **Full size, device against CPU**: the full-size encoder (DINOv2-S/14 at 196, 7 × 128 slots,
+//!    decoder) and predictor (the LIBERO-JEPA layout) with seeded weights, run on the device and on
+//!    the CPU (the path the parity tests hold to PyTorch); max abs error and mean cosine of slots,
+//!    masks and predictions, in f32 and bf16.
+//! 3. **Throughput** on the device: encode 16 frames, predictor forward at batch 1 / 32 / 300, in
+//!    f32 and bf16 (best of `--reps` after a warm-up, the device synchronised around each call).
+//!
+//! `cargo run --release --example device_check -- [--device cuda:0] [--out device_check.json]
+//! [--reps 5] [--skip-throughput]`. Exit 1 if a parity bound is missed or anything fails.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Shape, Tensor};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::VarBuilder;
+use libero_jepa::device::parse_device;
+use libero_jepa::models::cjepa::{Cjepa, CjepaConfig};
+use libero_jepa::models::ops::Precision;
+use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur, VideoSaurConfig};
+use libero_jepa::util::seeded_normal;
+use serde_json::{json, Value};
+
+const ENCODER_TOL: f64 = 1e-4;
+const PREDICTOR_TOL: f64 = 1e-5;
+/// The full-size configurations of the demo models (weights/README.md).
+const FULL_ENCODER: &str = r#"{"backbone": {"final_layernorm": true, "hidden_size": 384, "layer_norm_eps": 1e-06, "mlp_dim": 1536, "naming": "hf", "num_heads": 6, "num_layers": 12, "patch_size": 14, "pos_interp": "bicubic", "source_grid": 37}, "decoder": {"mlp_dim": 512, "num_blocks": 3, "num_heads": 4, "output_dim": 580, "renderer_dims": [1024, 1024, 1024]}, "feature_mlp_hidden": 768, "image_mean": [0.485, 0.456, 0.406], "image_size": 196, "image_std": [0.229, 0.224, 0.225], "kvq_dim": 128, "ln_eps": 1e-05, "n_iters": 2, "n_iters_first": 3, "num_slots": 7, "predictor_blocks": 1, "predictor_heads": 4, "predictor_mlp_dim": 512, "slot_attention_eps": 1e-08, "slot_dim": 128}"#;
+const FULL_PREDICTOR: &str = r#"{"action_block": 4, "action_dim": 7, "action_encoder": "mlp", "action_mlp_hidden": 128, "depth": 6, "dropout": 0.1, "fac": false, "heads": 16, "history": 5, "ln_eps": 1e-05, "masking": {"fixed_indices": [0, 1, 5], "k": 3, "mode": "random"}, "mlp_dim": 2048, "num_preds": 3, "num_slots": 7, "proprio": true, "proprio_dim": 8, "slot_dim": 128, "slot_l2norm": true, "source_form": "lightning", "token_order": ["objects", "proprio", "action"], "tokens_per_frame": 9}"#;
+
+/// Weights for any module from its tensor names: a name's FNV-1a hash seeds a ChaCha8 normal
+/// draw, scaled by 0.02 (LayerNorm weights 1 + that), so the CPU and the device build the same
+/// model without a weights file.
+struct SeededWeights;
+
+impl SimpleBackend for SeededWeights {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let seed = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+        });
+        let n = seeded_normal(seed, s.dims(), &Device::Cpu).map_err(candle_core::Error::wrap)?;
+        let norm_weight = s.rank() == 1 && name.ends_with("weight");
+        let t = if norm_weight {
+            n.affine(0.02, 1.0)?
+        } else {
+            n.affine(0.02, 0.0)?
+        };
+        t.to_dtype(dtype)?.to_device(dev)
+    }
+
+    fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("seeded weights: `{name}` was asked for without a shape")
+    }
+
+    fn contains_tensor(&self, _: &str) -> bool {
+        true
+    }
+}
+
+fn seeded_vb(dev: &Device) -> VarBuilder<'static> {
+    VarBuilder::from_backend(Box::new(SeededWeights), DType::F32, dev.clone())
+}
+
+fn load(path: &Path) -> Result<HashMap<String, Tensor>> {
+    candle_core::safetensors::load(path, &Device::Cpu)
+        .with_context(|| format!("{}: cannot read the fixture", path.display()))
+}
+
+/// (max abs error, mean cosine over the last axis) of `got` against `want`, in f64 on the CPU.
+fn compare(got: &Tensor, want: &Tensor) -> Result<(f64, f64)> {
+    if got.dims() != want.dims() {
+        bail!("shape {:?}, expected {:?}", got.dims(), want.dims());
+    }
+    let d = *got.dims().last().unwrap_or(&1);
+    let g = got
+        .to_device(&Device::Cpu)?
+        .to_dtype(DType::F64)?
+        .reshape(((), d))?;
+    let w = want
+        .to_device(&Device::Cpu)?
+        .to_dtype(DType::F64)?
+        .reshape(((), d))?;
+    let err = (&g - &w)?
+        .abs()?
+        .flatten_all()?
+        .max(0)?
+        .to_scalar::<f64>()?;
+    let dot = (&g * &w)?.sum(1)?;
+    let norms = (g.sqr()?.sum(1)?.sqrt()? * w.sqr()?.sum(1)?.sqrt()?)?;
+    let cos = (dot / norms.clamp(1e-300, f64::MAX)?)?
+        .mean_all()?
+        .to_scalar::<f64>()?;
+    if !(err.is_finite() && cos.is_finite()) {
+        bail!("non-finite output (max abs error {err}, cosine {cos})");
+    }
+    Ok((err, cos))
+}
+
+fn stage(name: &str, got: &Tensor, want: &Tensor) -> Result<Value> {
+    let (err, cos) = compare(got, want).with_context(|| format!("stage {name}"))?;
+    Ok(json!({"stage": name, "max_abs_err": err, "mean_cos": cos}))
+}
+
+fn encoder_stages(
+    enc: &VideoSaur,
+    frames: &Tensor,
+    noise: &Tensor,
+    dev: &Device,
+) -> Result<Vec<(&'static str, Tensor)>> {
+    let opts = EncodeOptions {
+        decoder: true,
+        keep_backbone_features: true,
+        frame_batch: 4,
+    };
+    let out = enc.encode(&frames.to_device(dev)?, &noise.to_device(dev)?, opts)?;
+    Ok(vec![
+        (
+            "backbone_features",
+            out.backbone_features.context("no backbone features")?,
+        ),
+        ("features", out.features),
+        ("slots", out.slots),
+        ("predicted_slots", out.predicted_slots),
+        ("masks", out.masks),
+        (
+            "decoder_masks",
+            out.decoder_masks.context("no decoder masks")?,
+        ),
+    ])
+}
+
+/// Section 1: the committed tiny fixtures on the device, against PyTorch's float64 outputs.
+fn fixture_parity(root: &Path, dev: &Device, failures: &mut Vec<String>) -> Result<Value> {
+    let mut rows = vec![];
+    let dir = root.join("fixtures/encoder/tiny");
+    let clip = load(&dir.join("clip.safetensors"))?;
+    for naming in ["hf", "timm"] {
+        let expected = load(&dir.join(format!("expected_{naming}.safetensors")))?;
+        for precision in [Precision::F32, Precision::Bf16] {
+            let path = dir.join(format!("encoder_{naming}.safetensors"));
+            let mut enc = VideoSaur::load(&path, dev)?;
+            enc.set_precision(precision);
+            for (name, got) in encoder_stages(&enc, &clip["frames"], &clip["noise"], dev)? {
+                let want = expected
+                    .get(name)
+                    .with_context(|| format!("no `{name}` expected"))?;
+                let mut r = stage(name, &got, want)?;
+                if precision == Precision::F32 && r["max_abs_err"].as_f64() > Some(ENCODER_TOL) {
+                    failures.push(format!("encoder tiny {naming} f32 {name}: {r}"));
+                }
+                r["model"] = json!(format!("encoder tiny {naming}"));
+                r["dtype"] = json!(precision.name());
+                rows.push(r);
+            }
+        }
+    }
+    for config in ["pusht", "clevrer", "libero", "libero_fac"] {
+        let dir = root.join("fixtures/predictor/tiny").join(config);
+        let inputs = load(&dir.join("inputs.safetensors"))?;
+        let expected = load(&dir.join("expected.safetensors"))?;
+        for precision in [Precision::F32, Precision::Bf16] {
+            let mut model = Cjepa::load(&dir.join("predictor.safetensors"), dev)?;
+            model.set_precision(precision);
+            let cfg = model.cfg.clone();
+            let on = |k: &str| inputs.get(k).map(|t| t.to_device(dev)).transpose();
+            let (slots, actions, proprio) = (
+                on("slots")?.context("no slots")?,
+                on("actions")?,
+                on("proprio")?,
+            );
+            let th = cfg.history;
+            // the full history, without FAC's future actions (predict takes them when fac)
+            let n_act = if cfg.fac { th + cfg.num_preds } else { th };
+            let actions = actions.map(|a| a.narrow(1, 0, n_act)).transpose()?;
+            let got = model.predict(
+                &slots.narrow(1, 0, th)?,
+                actions.as_ref(),
+                proprio.map(|p| p.narrow(1, 0, th)).transpose()?.as_ref(),
+            )?;
+            let want = expected
+                .get(&format!("infer_h{th}"))
+                .context("no inference expected")?;
+            let mut r = stage("predict", &got, want)?;
+            if precision == Precision::F32 && r["max_abs_err"].as_f64() > Some(PREDICTOR_TOL) {
+                failures.push(format!("predictor tiny {config} f32: {r}"));
+            }
+            r["model"] = json!(format!("predictor tiny {config}"));
+            r["dtype"] = json!(precision.name());
+            rows.push(r);
+        }
+    }
+    Ok(Value::Array(rows))
+}
+
+/// Section 2: full-size models with seeded weights, the device against the CPU.
+fn full_size_vs_cpu(dev: &Device) -> Result<Value> {
+    let ecfg: VideoSaurConfig = serde_json::from_str(FULL_ENCODER)?;
+    let pcfg: CjepaConfig = serde_json::from_str(FULL_PREDICTOR)?;
+    let sz = ecfg.image_size;
+    let frames = seeded_normal(1, &[1, 4, 3, sz, sz], &Device::Cpu)?;
+    let noise = seeded_normal(2, &[1, ecfg.num_slots, ecfg.slot_dim], &Device::Cpu)?;
+    let (th, s, d) = (pcfg.history, pcfg.tokens_per_frame, pcfg.slot_dim);
+    let tokens = seeded_normal(3, &[32, th, s, d], &Device::Cpu)?;
+    let cpu_enc = VideoSaur::new(&seeded_vb(&Device::Cpu), &ecfg)?;
+    let cpu_pred = Cjepa::new(&seeded_vb(&Device::Cpu), &pcfg)?;
+    let want_enc = encoder_stages(&cpu_enc, &frames, &noise, &Device::Cpu)?;
+    let want_pred = cpu_pred.predictor.forward_inference(&tokens, None)?;
+    let mut rows = vec![];
+    for precision in [Precision::F32, Precision::Bf16] {
+        let mut enc = VideoSaur::new(&seeded_vb(dev), &ecfg)?;
+        enc.set_precision(precision);
+        for ((name, got), (_, want)) in encoder_stages(&enc, &frames, &noise, dev)?
+            .iter()
+            .zip(&want_enc)
+        {
+            let mut r = stage(name, got, want)?;
+            r["model"] = json!("encoder full, against the CPU in f32");
+            r["dtype"] = json!(precision.name());
+            rows.push(r);
+        }
+        let mut pred = Cjepa::new(&seeded_vb(dev), &pcfg)?;
+        pred.set_precision(precision);
+        let got = pred
+            .predictor
+            .forward_inference(&tokens.to_device(dev)?, None)?;
+        let mut r = stage("predictor forward b32", &got, &want_pred)?;
+        r["model"] = json!("predictor full, against the CPU in f32");
+        r["dtype"] = json!(precision.name());
+        rows.push(r);
+    }
+    Ok(Value::Array(rows))
+}
+
+/// Best wall time of `reps` calls after one warm-up, the device synchronised around each.
+fn best_of(dev: &Device, reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    f()?;
+    dev.synchronize()?;
+    let mut best = f64::INFINITY;
+    for _ in 0..reps {
+        let t = Instant::now();
+        f()?;
+        dev.synchronize()?;
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    Ok(best)
+}
+
+/// Section 3: throughput on the device.
+fn throughput(dev: &Device, reps: usize) -> Result<Value> {
+    let ecfg: VideoSaurConfig = serde_json::from_str(FULL_ENCODER)?;
+    let pcfg: CjepaConfig = serde_json::from_str(FULL_PREDICTOR)?;
+    let mut rows = vec![];
+    for precision in [Precision::F32, Precision::Bf16] {
+        let mut enc = VideoSaur::new(&seeded_vb(dev), &ecfg)?;
+        enc.set_precision(precision);
+        let sz = ecfg.image_size;
+        let frames = seeded_normal(1, &[1, 16, 3, sz, sz], &Device::Cpu)?.to_device(dev)?;
+        let noise =
+            seeded_normal(2, &[1, ecfg.num_slots, ecfg.slot_dim], &Device::Cpu)?.to_device(dev)?;
+        let s = best_of(dev, reps, || {
+            enc.encode(&frames, &noise, EncodeOptions::default())?;
+            Ok(())
+        })?;
+        rows.push(json!({"workload": "encode_16_frames", "dtype": precision.name(), "best_s": s, "per_s": 16.0 / s, "unit": "frames/s"}));
+        let mut pred = Cjepa::new(&seeded_vb(dev), &pcfg)?;
+        pred.set_precision(precision);
+        for b in [1usize, 32, 300] {
+            let x = seeded_normal(
+                10,
+                &[b, pcfg.history, pcfg.tokens_per_frame, pcfg.slot_dim],
+                &Device::Cpu,
+            )?
+            .to_device(dev)?;
+            let s = best_of(dev, reps, || {
+                pred.predictor.forward_inference(&x, None)?;
+                Ok(())
+            })?;
+            rows.push(json!({"workload": format!("predictor_forward_b{b}"), "dtype": precision.name(), "best_s": s, "per_s": b as f64 / s, "unit": "windows/s"}));
+        }
+    }
+    Ok(Value::Array(rows))
+}
+
+fn main() {
+    ljepa_kernels::prepare_process();
+    if let Err(e) = run() {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run() -> Result<()> {
+    let (mut device, mut out, mut reps, mut skip_throughput) = (
+        "cuda:0".to_string(),
+        PathBuf::from("device_check.json"),
+        5usize,
+        false,
+    );
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        let mut value = |what: &str| args.next().with_context(|| format!("{what} needs a value"));
+        match a.as_str() {
+            "--device" => device = value("--device")?,
+            "--out" => out = PathBuf::from(value("--out")?),
+            "--reps" => reps = value("--reps")?.parse().context("--reps: not a count")?,
+            "--skip-throughput" => skip_throughput = true,
+            other => bail!("unknown argument {other} (--device, --out, --reps, --skip-throughput)"),
+        }
+    }
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let dev = parse_device(&device)?;
+    let t0 = Instant::now();
+    let mut failures = vec![];
+    let parity = fixture_parity(root, &dev, &mut failures)?;
+    eprintln!(
+        "parity with the fixtures done ({:.1} s)",
+        t0.elapsed().as_secs_f64()
+    );
+    let full = full_size_vs_cpu(&dev)?;
+    eprintln!(
+        "full size against the CPU done ({:.1} s)",
+        t0.elapsed().as_secs_f64()
+    );
+    let speed = if skip_throughput {
+        Value::Null
+    } else {
+        throughput(&dev, reps)?
+    };
+    let summary = json!({
+        "device": device,
+        "bf16_kernel": Precision::Bf16.kernel_name(),
+        "fixture_parity": parity,
+        "full_size_vs_cpu": full,
+        "throughput": speed,
+        "failures": failures,
+        "seconds": t0.elapsed().as_secs_f64(),
+    });
+    let text = serde_json::to_string_pretty(&summary)? + "\n";
+    let tmp = out.with_extension("json.tmp");
+    std::fs::write(&tmp, &text).with_context(|| format!("{}: cannot write", tmp.display()))?;
+    std::fs::rename(&tmp, &out).with_context(|| format!("{}: cannot write", out.display()))?;
+    eprintln!(
+        "{} written ({:.1} s)",
+        out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    if !failures.is_empty() {
+        bail!(
+            "{} parity bound(s) missed: {}",
+            failures.len(),
+            failures.join("; ")
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# The device check, for a machine with one NVIDIA GPU and no network, compiler or cargo: runs the
+# prebuilt `device_check` example (examples/device_check.rs) of a `--features cuda` build that
+# travels with the tree, and leaves its JSON summary (plus the GPU's description and the log) in
+# $OUT (default: ./device-check-out). Nothing is built or downloaded here; the fixtures it reads
+# are the committed tiny ones (fixtures/encoder/tiny, fixtures/predictor/tiny), and the full-size
+# models are made from seeds inside the program. It stops itself after 7 minutes.
+#
+# Build the binary on a machine with cargo (README.md, "CUDA"):
+#   eval "$(bash scripts/cuda-toolchain.sh --env)"
+#   CARGO_TARGET_DIR=target/cuda cargo build --release --features cuda --example device_check
+# which leaves target/cuda/release/examples/device_check (carry that path). At run time the binary
+# needs, from the GPU machine: libcuda.so.1 (the driver), libcublas.so / libcublasLt.so,
+# libcurand.so and libnvrtc.so of the CUDA major version it was built for; the script adds the
+# library folders of NVIDIA's pip packages (as the device image has them) to LD_LIBRARY_PATH.
+#
+#   bash scripts/device-check.sh            # cuda:0, f32 and bf16
+#   DEVICE=cpu bash scripts/device-check.sh # the same checks on the CPU (how it is tested here)
+set -uo pipefail
+cd "$(dirname "$0")/.."
+out="${OUT:-device-check-out}"
+mkdir -p "$out"
+device="${DEVICE:-cuda:0}"
+bin="${DEVICE_CHECK_BIN:-}"
+if [ -z "$bin" ]; then
+    for b in target/cuda/release/examples/device_check target/release/examples/device_check; do
+        if [ -x "$b" ]; then bin=$b; break; fi
+    done
+fi
+if [ -z "$bin" ]; then
+    echo "error: no prebuilt device_check binary (target/cuda/release/examples/device_check); build it as the header says" >&2
+    exit 1
+fi
+if [ "$device" != cpu ]; then
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.csv" 2>&1 || true
+    # the CUDA libraries of NVIDIA's wheels, where the device image keeps them
+    libs=$(python3 - <<'PY' 2>/dev/null
+import glob, os, site
+dirs = set()
+for sp in site.getsitepackages():
+    for so in glob.glob(os.path.join(sp, "nvidia", "**", "lib*.so*"), recursive=True):
+        dirs.add(os.path.dirname(so))
+print(":".join(sorted(dirs)))
+PY
+)
+    export LD_LIBRARY_PATH="${libs}${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+fi
+echo "device check: $bin on $device -> $out/device_check.json"
+timeout 420 "$bin" --device "$device" --out "$out/device_check.json" --reps "${REPS:-5}" 2>&1 | tee "$out/device_check.log"
+rc=${PIPESTATUS[0]}
+if [ "$rc" -eq 124 ]; then
+    echo "error: the device check ran past 7 minutes" >&2
+fi
+exit "$rc"
