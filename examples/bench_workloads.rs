@@ -3,8 +3,8 @@
 //! repeat, from /proc/self/stat, which other load on the machine does not inflate).
 //!
 //! `cargo run --release --example bench_workloads -- [--reps N] [--only a,b,...] [--dtype f32|bf16]`
-//! (`--dtype`: the models' matrix-product precision, as `ljepa --dtype`; the fine-tuning step
-//! stays f32.)
+//! (`--dtype`: the models' matrix-product precision, as `ljepa --dtype`; for the fine-tuning
+//! step, as `finetune --dtype`: mixed precision.)
 //! Thread count: `RAYON_NUM_THREADS` (candle's CPU ops run on rayon's global pool).
 //! `LJEPA_NO_MALLOPT=1` leaves glibc's allocator settings alone (to measure that lever).
 
@@ -169,7 +169,8 @@ fn main() {
     if want("finetune_step_b64_v6e") {
         let mut step =
             common::BenchStep::new(&root.join("weights/predictor_demo.safetensors"), 64, "v6e")
-                .unwrap();
+                .unwrap()
+                .with_precision(precision);
         measure("finetune_step_b64_v6e", 1, "steps/s", reps.min(3), || {
             step.step().unwrap();
         });

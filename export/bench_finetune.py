@@ -7,6 +7,7 @@ as examples/finetune_bench.rs, for the Rust/PyTorch ratio:
 """
 
 import argparse
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -18,7 +19,7 @@ from finetune_ref import losses  # noqa: E402
 from import_finetuned import load_model  # noqa: E402
 
 
-def make_step(predictor, batch=64, variant="v6e"):
+def make_step(predictor, batch=64, variant="v6e", bf16=False):
     """The step as a closure (no arguments; returns (loss, grad norm)), on a fixed random batch."""
     torch.manual_seed(0)
     model, _ = load_model(predictor)
@@ -46,7 +47,12 @@ def make_step(predictor, batch=64, variant="v6e"):
         order = torch.randperm(batch)
         perm = torch.empty(batch, dtype=torch.long)
         perm[order] = torch.roll(order, 1)
-        total, _ = losses(model, inv, slots, actions, proprio, masked, perm, loss_cfg)
+        # bf16 autocast: what a PyTorch user turns on for speed (oneDNN's AMX kernels for the
+        # matmuls, f32 master weights and optimiser), around the forward and the loss only
+        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+        with ctx:
+            total, _ = losses(model, inv, slots, actions, proprio, masked, perm, loss_cfg)
+        total = total.float()
         opt.zero_grad()
         total.backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), float("inf"))
@@ -66,9 +72,10 @@ def main():
     ap.add_argument("--variant", choices=["v6b", "v6e", "v6f"], default="v6e")
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--bf16", action="store_true", help="under torch.autocast(\"cpu\", bfloat16)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    step = make_step(a.predictor, a.batch, a.variant)
+    step = make_step(a.predictor, a.batch, a.variant, a.bf16)
     times = []
     for i in range(a.steps + 1):
         t0 = time.perf_counter()
@@ -78,7 +85,7 @@ def main():
         if i > 0:
             times.append(dt)
     mean = sum(times) / len(times)
-    print(f"torch {a.variant} batch {a.batch}: {1 / mean:.3f} steps/s ({mean:.3f} s/step over {len(times)} steps, "
+    print(f"torch {'bf16 autocast ' if a.bf16 else ''}{a.variant} batch {a.batch}: {1 / mean:.3f} steps/s ({mean:.3f} s/step over {len(times)} steps, "
           f"threads {torch.get_num_threads()}, torch {torch.__version__})")
 
 

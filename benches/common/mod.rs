@@ -118,6 +118,12 @@ impl BenchStep {
         })
     }
 
+    /// The step with its predictor's matmuls at `precision` (`finetune --dtype`).
+    pub fn with_precision(mut self, precision: libero_jepa::models::ops::Precision) -> Self {
+        self.model.model.set_precision(precision);
+        self
+    }
+
     pub fn step(&mut self) -> Result<StepTimes> {
         let t0 = Instant::now();
         let (l, _) = step_losses(&self.model, &self.data, &self.cfg, &self.c, &mut self.rng)?;
