@@ -192,3 +192,21 @@ pub(crate) fn row_split(m: usize) -> (usize, usize) {
     let chunk_rows = m.div_ceil(row_chunks).div_ceil(MR) * MR;
     (m.div_ceil(chunk_rows), chunk_rows)
 }
+
+/// `src` [rows, cols] (row-major) transposed into a fresh [cols, rows], in 16 × 16 blocks (a
+/// block's reads and writes stay in a few cache lines; the training backward's `gᵀ`).
+pub fn transpose(src: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    assert!(src.len() >= rows * cols);
+    const B: usize = 16;
+    let mut out = crate::alloc::output_buffer(rows * cols);
+    for r0 in (0..rows).step_by(B) {
+        for c0 in (0..cols).step_by(B) {
+            for r in r0..(r0 + B).min(rows) {
+                for c in c0..(c0 + B).min(cols) {
+                    out[c * rows + r] = src[r * cols + c];
+                }
+            }
+        }
+    }
+    out
+}

@@ -443,10 +443,19 @@ pub fn bias_act_with(
 /// `x·Wᵀ` with bf16 inputs and f32 accumulation for x [M, K] and W [N, K], f32 in and out, with a
 /// backward in the same precision: dx = bf16(g)·bf16(W), dW = bf16(g)ᵀ·bf16(x) — the products
 /// torch's bf16 autocast runs for an `nn.Linear`, with the master weights and every other op
-/// in f32.
-struct MatmulWtBf16;
+/// in f32. Each product packs its right operand per call (the weight changes every step); the
+/// backward's read W and x transposed while packing, and only gᵀ is copied (a blocked transpose).
+#[derive(Clone, Copy)]
+enum MatmulBf16 {
+    /// (x [M, K], W [N, K]) → x·Wᵀ [M, N]
+    Forward,
+    /// (g [M, N], W [N, K]) → g·W [M, K]
+    GradInput,
+    /// (g [M, N], x [M, K]) → gᵀ·x [N, K]
+    GradWeight,
+}
 
-impl CustomOp2 for MatmulWtBf16 {
+impl CustomOp2 for MatmulBf16 {
     fn name(&self) -> &'static str {
         "train-matmul-bf16"
     }
@@ -458,28 +467,51 @@ impl CustomOp2 for MatmulWtBf16 {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (m, k) = l1.shape().dims2()?;
-        let (n, k2) = l2.shape().dims2()?;
-        if k != k2 {
+        let (r1, c1) = l1.shape().dims2()?;
+        let (r2, c2) = l2.shape().dims2()?;
+        let (CpuStorage::F32(a), CpuStorage::F32(b)) = (s1, s2) else {
+            bail!("train-matmul-bf16: f32 inputs only (the products round them to bf16)");
+        };
+        let (a, b) = (
+            contiguous(self.name(), a, l1)?,
+            contiguous(self.name(), b, l2)?,
+        );
+        let chained = match self {
+            Self::Forward => c1 == c2,
+            Self::GradInput => c1 == r2,
+            Self::GradWeight => r1 == r2,
+        };
+        if !chained {
             bail!(
-                "train-matmul-bf16: x {:?} and W {:?} do not chain",
+                "train-matmul-bf16: operands {:?} and {:?} do not chain",
                 l1.shape(),
                 l2.shape()
             );
         }
-        let (CpuStorage::F32(x), CpuStorage::F32(w)) = (s1, s2) else {
-            bail!("train-matmul-bf16: f32 inputs only (the products round them to bf16)");
+        use ljepa_kernels::gemm::{gemm_wt_bf16, transpose, Epilogue, PackedWeightBf16};
+        // (activations [m, k], packed right operand [n, k])
+        let (rows, m, n, k, packed) = match self {
+            Self::Forward => (None, r1, r2, c1, PackedWeightBf16::new(b, r2, c2)),
+            // g·W = g·(Wᵀ)ᵀ: the right operand is Wᵀ [K, N], read from W
+            Self::GradInput => (
+                None,
+                r1,
+                c2,
+                c1,
+                PackedWeightBf16::new_transposed(b, c2, r2),
+            ),
+            // gᵀ·x = gᵀ·(xᵀ)ᵀ: rows gᵀ [N, M], right operand xᵀ [K, M], read from x
+            Self::GradWeight => (
+                Some(transpose(a, r1, c1)),
+                c1,
+                c2,
+                r1,
+                PackedWeightBf16::new_transposed(b, c2, r1),
+            ),
         };
-        let (x, w) = (
-            contiguous(self.name(), x, l1)?,
-            contiguous(self.name(), w, l2)?,
-        );
-        // the weight changes every step: rounded and packed per call, as the inference path
-        // does for a Var
-        let packed = ljepa_kernels::gemm::PackedWeightBf16::new(w, n, k);
         let mut out = ljepa_kernels::alloc::output_buffer(m * n);
-        let none = ljepa_kernels::gemm::Epilogue::None;
-        ljepa_kernels::gemm::gemm_wt_bf16(x, &packed, m, n, k, none, &mut out);
+        let rows = rows.as_deref().unwrap_or(a);
+        gemm_wt_bf16(rows, &packed, m, n, k, Epilogue::None, &mut out);
         Ok((CpuStorage::F32(out), Shape::from((m, n))))
     }
 
@@ -490,14 +522,12 @@ impl CustomOp2 for MatmulWtBf16 {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        if !matches!(self, Self::Forward) {
+            bail!("train-matmul-bf16: the backward products have no backward of their own");
+        }
         let g = grad.contiguous()?;
-        // dx [M, K] = g [M, N] · W [N, K] = g · (Wᵀ)ᵀ
-        let dx = g.apply_op2_no_bwd(&w.t()?.contiguous()?, &MatmulWtBf16)?;
-        // dW [N, K] = gᵀ [N, M] · x [M, K] = gᵀ · (xᵀ)ᵀ
-        let dw = g
-            .t()?
-            .contiguous()?
-            .apply_op2_no_bwd(&x.t()?.contiguous()?, &MatmulWtBf16)?;
+        let dx = g.apply_op2_no_bwd(w, &Self::GradInput)?;
+        let dw = g.apply_op2_no_bwd(x, &Self::GradWeight)?;
         Ok((Some(dx), Some(dw)))
     }
 }
@@ -511,7 +541,7 @@ pub fn bf16_supported(x: &Tensor) -> bool {
 }
 
 /// `x·Wᵀ` for x [.., K] and W [N, K] in mixed precision (bf16 products, f32 accumulation, see
-/// [`MatmulWtBf16`]), differentiable in both. Where [`bf16_supported`] is false, the same
+/// [`MatmulBf16`]), differentiable in both. Where [`bf16_supported`] is false, the same
 /// products by candle: x and W rounded to bf16 (its conversion) and multiplied in f32, which
 /// sums the exact products in f32.
 pub fn matmul_wt_bf16(x: &Tensor, w: &Tensor) -> Result<Tensor> {
@@ -520,7 +550,7 @@ pub fn matmul_wt_bf16(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     let rows: usize = dims[..dims.len() - 1].iter().product();
     let x2 = x.contiguous()?.reshape((rows, k))?;
     let y = if bf16_supported(x) && w.dtype() == DType::F32 && w.device().is_cpu() {
-        x2.apply_op2(&w.contiguous()?, MatmulWtBf16)?
+        x2.apply_op2(&w.contiguous()?, MatmulBf16::Forward)?
     } else {
         let round = |t: &Tensor| t.to_dtype(DType::BF16)?.to_dtype(t.dtype());
         round(&x2)?.matmul(&round(w)?.t()?)?

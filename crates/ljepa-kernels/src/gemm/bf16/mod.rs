@@ -136,12 +136,35 @@ impl PackedWeightBf16 {
 
     /// Packs for a given kernel (tests and benches compare them). Panics if this CPU lacks it.
     pub fn for_kernel(kernel: Bf16Kernel, w: &[f32], n: usize, k: usize) -> Self {
+        assert!(w.len() >= n * k);
+        Self::pack(kernel, w, n, k, false)
+    }
+
+    /// Rounds and packs the transpose of `wt` [K, N] (row-major), i.e. the weight W = wtᵀ
+    /// [N, K], for [`Bf16Kernel::best`] — the backward's products (dx = g·W packs Wᵀ, dW =
+    /// gᵀ·x packs xᵀ) read their operand this way instead of copying it transposed first.
+    pub fn new_transposed(wt: &[f32], n: usize, k: usize) -> Self {
+        assert!(wt.len() >= n * k);
+        let kernel = Bf16Kernel::best().expect("bf16 GEMM needs AVX-512");
+        Self::pack(kernel, wt, n, k, true)
+    }
+
+    /// The packing itself: W [N, K] is `src` row-major, or its transpose when `transposed`.
+    /// The values are rounded once, 16 at a time ([`convert`]), and then only moved; panels are
+    /// filled in parallel (the training backward packs on every call).
+    fn pack(kernel: Bf16Kernel, src: &[f32], n: usize, k: usize, transposed: bool) -> Self {
+        let w_at = |c: usize, kk: usize| {
+            if transposed {
+                src[kk * n + c]
+            } else {
+                src[c * k + kk]
+            }
+        };
         assert!(
             kernel.available(),
             "{} is not available here",
             kernel.name()
         );
-        assert!(w.len() >= n * k);
         let (kp, len) = match kernel {
             Bf16Kernel::Amx => {
                 let kp = k.div_ceil(AMX_KB) * AMX_KB;
@@ -152,7 +175,10 @@ impl PackedWeightBf16 {
                 (kp, n.div_ceil(DP_NR) * DP_NR * kp)
             }
             Bf16Kernel::F32 => {
-                let rounded: Vec<f32> = w[..n * k].iter().map(|&v| round_bf16(v)).collect();
+                let mut rounded = Vec::with_capacity(n * k);
+                for c in 0..n {
+                    rounded.extend((0..k).map(|kk| round_bf16(w_at(c, kk))));
+                }
                 return Self {
                     kernel,
                     n,
@@ -164,39 +190,69 @@ impl PackedWeightBf16 {
                 };
             }
         };
+        let mut bits = vec![0u16; n * k];
+        #[cfg(target_arch = "x86_64")]
+        convert(&src[..n * k], &mut bits);
+        #[cfg(not(target_arch = "x86_64"))]
+        for (d, &v) in bits.iter_mut().zip(&src[..n * k]) {
+            *d = bf16_bits(v);
+        }
         let mut store = vec![0u16; len + 32];
         let skip = store.as_ptr().align_offset(64);
         let packed = &mut store[skip..skip + len];
-        let at = |c: usize, kk: usize| {
-            if c < n && kk < k {
-                bf16_bits(w[c * k + kk])
-            } else {
-                0
-            }
+        let nr = if kernel == Bf16Kernel::Amx {
+            AMX_NR
+        } else {
+            DP_NR
         };
-        match kernel {
-            Bf16Kernel::Amx => {
-                // index of (column c, k kk): panel, step, tile, pair row, column, element
-                for (i, v) in packed.iter_mut().enumerate() {
-                    let (panel, rest) = (i / (AMX_NR * kp), i % (AMX_NR * kp));
-                    let (step, rest) = (rest / (AMX_NR * AMX_KB), rest % (AMX_NR * AMX_KB));
-                    let (tile, rest) = (rest / 512, rest % 512);
-                    let (pair, rest) = (rest / 32, rest % 32);
-                    let (j, e) = (rest / 2, rest % 2);
-                    let c = panel * AMX_NR + tile * 16 + j;
-                    *v = at(c, step * AMX_KB + 2 * pair + e);
+        // `put(block, c0, cols, k0, ks, stride)`: W[c0 + j][k0 + q] for j < cols, q < ks into
+        // block[(q / 2)·stride + 2j + q % 2] — both kernels' layouts are blocks of k pairs of
+        // columns; the padding stays zero. Reads run along the source's rows either way.
+        let put =
+            |block: &mut [u16], c0: usize, cols: usize, k0: usize, ks: usize, stride: usize| {
+                let at = |q: usize, j: usize| (q >> 1) * stride + 2 * j + (q & 1);
+                if cols == 0 || ks == 0 {
+                    return; // all padding
                 }
-            }
-            Bf16Kernel::Avx512Bf16 => {
-                for (i, v) in packed.iter_mut().enumerate() {
-                    let (panel, rest) = (i / (DP_NR * kp), i % (DP_NR * kp));
-                    let (pair, rest) = (rest / (2 * DP_NR), rest % (2 * DP_NR));
-                    let (j, e) = (rest / 2, rest % 2);
-                    *v = at(panel * DP_NR + j, 2 * pair + e);
+                if transposed {
+                    for q in 0..ks {
+                        let row = &bits[(k0 + q) * n + c0..][..cols];
+                        for (j, &v) in row.iter().enumerate() {
+                            block[at(q, j)] = v;
+                        }
+                    }
+                } else {
+                    for j in 0..cols {
+                        let row = &bits[(c0 + j) * k + k0..][..ks];
+                        for (q, &v) in row.iter().enumerate() {
+                            block[at(q, j)] = v;
+                        }
+                    }
                 }
-            }
-            Bf16Kernel::F32 => unreachable!(),
-        }
+            };
+        // one panel a task
+        packed
+            .par_chunks_mut((nr * kp).max(1)) // K = 0: nothing to fill
+            .enumerate()
+            .for_each(|(panel, out)| {
+                let c0 = panel * nr;
+                if kernel == Bf16Kernel::Amx {
+                    // per step of 32 k, two tiles of 16 columns, each 16 rows of k pairs:
+                    // tile[pair][2j + e] = W[c + j][k + 2·pair + e]
+                    for (step, blocks) in out.chunks_exact_mut(AMX_NR * AMX_KB).enumerate() {
+                        let k0 = step * AMX_KB;
+                        let ks = AMX_KB.min(k.saturating_sub(k0));
+                        for (tile, block) in blocks.chunks_exact_mut(512).enumerate() {
+                            let ct = c0 + tile * 16;
+                            let cols = 16.min(n.saturating_sub(ct));
+                            put(block, ct, cols, k0, ks, 32);
+                        }
+                    }
+                } else {
+                    // per pair of k, the panel's 64 columns' pairs
+                    put(out, c0, nr.min(n.saturating_sub(c0)), 0, k, 2 * DP_NR);
+                }
+            });
         Self {
             kernel,
             n,

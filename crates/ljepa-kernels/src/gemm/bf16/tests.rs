@@ -270,3 +270,30 @@ fn fused_mlp_is_bit_equal_to_its_parts() {
         }
     }
 }
+
+#[test]
+fn a_weight_packed_from_its_transpose_is_the_same_pack() {
+    if Bf16Kernel::best().is_none() {
+        eprintln!("skipped: no bf16 kernel on this CPU");
+        return;
+    }
+    // sizes off the panel and step multiples of both kernels
+    let (n, k, m) = (37, 45, 20);
+    let w = values(n * k, 7);
+    let wt = crate::gemm::transpose(&w, n, k);
+    assert_eq!(wt[3 * n + 5], w[5 * k + 3], "transpose: [c][r] = [r][c]");
+    assert_eq!(
+        crate::gemm::transpose(&wt, k, n),
+        w,
+        "transposing twice gives the input"
+    );
+    let x = values(m * k, 8);
+    let (a, b) = (
+        PackedWeightBf16::new(&w, n, k),
+        PackedWeightBf16::new_transposed(&wt, n, k),
+    );
+    let (mut ya, mut yb) = (vec![0f32; m * n], vec![0f32; m * n]);
+    gemm_wt_bf16(&x, &a, m, n, k, Epilogue::None, &mut ya);
+    gemm_wt_bf16(&x, &b, m, n, k, Epilogue::None, &mut yb);
+    assert_eq!(ya, yb);
+}
