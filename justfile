@@ -31,7 +31,8 @@ demo-predictor: build
     {{ljepa}} synth --out out/pretrain/libero --tasks 10 --demos 20 --min-steps 64 --max-steps 88 --seed 100
     {{ljepa}} extract --encoder weights/videosaur_demo.safetensors --data out/pretrain/libero --out out/pretrain/slots
     {{ljepa}} finetune --init weights/predictor_demo_untrained.safetensors --slots out/pretrain/slots --out out/pretrain/run --preset v6b {{pretrain_args}} --seed 0 --resume
-    {{ljepa}} report --slots out/pretrain/slots --predictor out/pretrain/run/checkpoint.safetensors --horizons 1,3,5,10 --seed 0 --out out/pretrain/report
+    {{ljepa}} report --slots out/pretrain/slots --predictor out/pretrain/run/checkpoint.safetensors --horizons 1,3,5,10 --seed 0 --out out/pretrain/report --dump-rollouts
+    {{python}} export/analyse_persistence.py out/pretrain/report/rollouts.safetensors --checkpoint run --out out/pretrain/report/persistence_split.md
     {{python}} export/pack_demo_predictor.py out/pretrain/run/checkpoint.safetensors --report out/pretrain/report/report.json --out weights/predictor_demo_trained.safetensors
     {{python}} export/make_demo_weights.py --out weights
 
@@ -49,6 +50,12 @@ demo: build demo-weights
     {{ljepa}} figures --slots out/demo/slots --data out/demo/libero --encoder weights/videosaur_demo.safetensors --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --trajectory 0 --seed 0 --out out/demo/figures
     {{ljepa}} aloe train --slots out/demo/slots --out out/demo/aloe --steps 600 --batch 16 --layers 2 --frames 8 --input-dim 8 --heads 4 --ffn-dim 64 --cls-mlp-dim 32 --dropout 0 --eval-every 100 --seed 0 --resume
     {{ljepa}} sweep --slots out/demo/slots --aloe out/demo/aloe/head.safetensors --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --seed 0 --out out/demo/sweep
+
+# (CEM 64 × 8 with 8 elites instead of the public 300 × 30 × 30, which would take ~9 h here)
+# planning with the demo's v6b and v6e checkpoints (after `just demo`): offline on its test slots, and 50 closed-loop episodes in the synthetic world
+demo-plan: build
+    {{ljepa}} plan eval --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/plan_eval
+    {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/closed_loop
 
 # fine-tuning on the demo data, small: the tiny encoder's slots, a tiny predictor, v6b and v6e for
 # 300 steps each, then both in one report with the untrained start (about a minute)
