@@ -39,7 +39,7 @@ demo-predictor: build
 # the main job on the embedded demo data: synthetic LIBERO files -> slots -> fine-tune the demo
 # predictor with v6b and v6e -> Table 1 and Figure 1 (the start and both runs), Figure 2 (one
 # trajectory's masks), a small task-match head on the ground-truth slots and the Figure 3 sweep
-# (25 min on a loaded 2-core host, 42 min CPU; a killed run picks up where it stopped: extract, finetune and
+# (6 min on a quiet 2-core host, 10 min CPU; a killed run picks up where it stopped: extract, finetune and
 # aloe train resume)
 demo: build demo-weights
     {{ljepa}} synth --out out/demo/libero --tasks 5 --demos 14 --min-steps 64 --max-steps 88 --seed 0
