@@ -62,15 +62,18 @@ def main(argv=None):
     tmp = Path(tempfile.mkdtemp(prefix="ljepa-bench-plan-"))
     save_file(hist, str(tmp / "history.safetensors"))
     save_file(goal, str(tmp / "goal.safetensors"))
-    # ours
+    # ours, in f32 and bf16 (`ljepa plan --dtype`)
     env = dict(os.environ, RAYON_NUM_THREADS=str(a.threads))
-    cmd = [a.binary, "plan", "--predictor", a.predictor, "--history", str(tmp / "history.safetensors"),
-           "--goal", str(tmp / "goal.safetensors"), "--samples", str(a.samples), "--iterations", str(a.iterations),
-           "--elites", str(a.elites), "--horizon", str(a.horizon), "--seed", str(a.seed), "--no-progress",
-           "--out", str(tmp / "plan.safetensors")]
-    c0, t0 = child_cpu(), time.perf_counter()
-    subprocess.run(cmd, check=True, env=env, stderr=subprocess.DEVNULL)
-    ours = {"wall_s": time.perf_counter() - t0, "cpu_s": child_cpu() - c0}
+    runs = {}
+    for dtype in ["f32", "bf16"]:
+        cmd = [a.binary, "plan", "--predictor", a.predictor, "--history", str(tmp / "history.safetensors"),
+               "--goal", str(tmp / "goal.safetensors"), "--samples", str(a.samples), "--iterations", str(a.iterations),
+               "--elites", str(a.elites), "--horizon", str(a.horizon), "--seed", str(a.seed), "--no-progress",
+               "--dtype", dtype, "--out", str(tmp / f"plan_{dtype}.safetensors")]
+        c0, t0 = child_cpu(), time.perf_counter()
+        subprocess.run(cmd, check=True, env=env, stderr=subprocess.DEVNULL)
+        runs[dtype] = {"wall_s": time.perf_counter() - t0, "cpu_s": child_cpu() - c0}
+    ours, ours_bf16 = runs["f32"], runs["bf16"]
     # PyTorch reference, the same plan shape (its own noise stream)
     def cost_fn(c):
         with torch.inference_mode():
@@ -81,13 +84,16 @@ def main(argv=None):
     cem(cost_fn, a.horizon, w, a.samples, a.iterations, a.elites, 1.0, seed=a.seed)
     ref = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - p0}
     res = {"predictor": a.predictor, "plan": f"{a.samples}x{a.iterations}xH{a.horizon}", "threads": a.threads,
-           "ljepa": ours, "pytorch": ref, "ratio_wall": ref["wall_s"] / ours["wall_s"],
-           "ratio_cpu": ref["cpu_s"] / ours["cpu_s"], "load_average": os.getloadavg()}
+           "ljepa": ours, "ljepa_bf16": ours_bf16, "pytorch": ref, "ratio_wall": ref["wall_s"] / ours["wall_s"],
+           "ratio_cpu": ref["cpu_s"] / ours["cpu_s"], "ratio_wall_bf16": ref["wall_s"] / ours_bf16["wall_s"],
+           "ratio_cpu_bf16": ref["cpu_s"] / ours_bf16["cpu_s"], "load_average": os.getloadavg()}
     print(f"one plan {res['plan']} on {Path(a.predictor).name}, {a.threads} threads "
           f"(load average {res['load_average'][0]:.2f}: a shared host, compare the ratio)")
-    print(f"| | wall s | CPU s |\n|---|---|---|\n| ljepa | {ours['wall_s']:.1f} | {ours['cpu_s']:.1f} |\n"
-          f"| PyTorch reference | {ref['wall_s']:.1f} | {ref['cpu_s']:.1f} |\n"
-          f"| ratio (PyTorch / ljepa) | {res['ratio_wall']:.2f}x | {res['ratio_cpu']:.2f}x |")
+    print(f"| | wall s | CPU s |\n|---|---|---|\n| ljepa f32 | {ours['wall_s']:.1f} | {ours['cpu_s']:.1f} |\n"
+          f"| ljepa bf16 | {ours_bf16['wall_s']:.1f} | {ours_bf16['cpu_s']:.1f} |\n"
+          f"| PyTorch reference (f32) | {ref['wall_s']:.1f} | {ref['cpu_s']:.1f} |\n"
+          f"| ratio PyTorch / ljepa f32 | {res['ratio_wall']:.2f}x | {res['ratio_cpu']:.2f}x |\n"
+          f"| ratio PyTorch / ljepa bf16 | {res['ratio_wall_bf16']:.2f}x | {res['ratio_cpu_bf16']:.2f}x |")
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
 

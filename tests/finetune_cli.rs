@@ -537,3 +537,52 @@ fn report_takes_run_folders_and_draws_figure1() {
         "{err}"
     );
 }
+
+/// `--dtype bf16`: mixed-precision fine-tuning is recorded in the run's settings (and left out
+/// for f32, so older runs resume), its losses stay close to f32's without being equal (the flag
+/// reaches the products), and a resume with the other dtype is refused.
+#[test]
+fn bf16_fine_tuning_is_recorded_close_to_f32_and_not_mixed_on_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let losses = |name: &str, extra: &[&str]| -> (Vec<f64>, serde_json::Value) {
+        let out = dir.path().join(name);
+        let mut a = base_args(&out);
+        let i = a.iter().position(|s| s == "--steps").unwrap();
+        a[i + 1] = "4".into();
+        run_ok(&with(a, extra));
+        let l = std::fs::read_to_string(out.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"]["total"]
+                    .as_f64()
+                    .unwrap()
+            })
+            .collect();
+        let cfg: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap())
+                .unwrap();
+        (l, cfg)
+    };
+    let (f32_losses, f32_cfg) = losses("f32", &[]);
+    let (bf16_losses, bf16_cfg) = losses("bf16", &["--dtype", "bf16"]);
+    assert!(f32_cfg["finetune"].get("dtype").is_none(), "{f32_cfg}");
+    assert_eq!(bf16_cfg["finetune"]["dtype"], "bf16", "{bf16_cfg}");
+    assert_eq!(f32_losses.len(), bf16_losses.len());
+    assert_ne!(
+        f32_losses, bf16_losses,
+        "bf16 equals f32: the flag did nothing"
+    );
+    for (a, b) in f32_losses.iter().zip(&bf16_losses) {
+        assert!(
+            (a - b).abs() <= 0.05 * a.abs(),
+            "losses {a} (f32) and {b} (bf16)"
+        );
+    }
+    // resuming the bf16 run in f32 changes a setting: refused, naming it
+    let mut a = base_args(&dir.path().join("bf16"));
+    let i = a.iter().position(|s| s == "--steps").unwrap();
+    a[i + 1] = "6".into();
+    let err = run_err(&with(a, &["--resume"]));
+    assert!(err.contains("dtype"), "{err}");
+}
