@@ -24,7 +24,8 @@ demo-encoder: build
 
 # pretrain the demo predictor from its seeded start on synthetic slots of the demo encoder (other
 # demos than `just demo`'s), score it against persistence, pack it for committing and remake the
-# demo weights (docs/models.md §3.8; resumable: extract and finetune pick up where they stopped)
+# demo weights (docs/models.md §3.8; ≈ 40 min on 2 cores, 34 of them training; resumable: extract and
+# finetune pick up where they stopped)
 demo-predictor: build
     # writes the seeded start (predictor_demo_untrained) and leaves predictor_demo the committed one
     {{python}} export/make_demo_weights.py --out weights
