@@ -160,16 +160,10 @@ fn request_tile_data() -> bool {
 pub fn flush_subnormals_on_this_thread() {
     #[cfg(target_arch = "x86_64")]
     {
-        const FTZ: u32 = 1 << 15;
-        const DAZ: u32 = 1 << 6;
-        let mut csr: u32 = 0;
-        // SAFETY: stmxcsr/ldmxcsr read and write the SSE control register of this thread from a
-        // valid u32; only the FTZ and DAZ bits change (SSE2 is baseline on x86-64).
-        unsafe {
-            std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack, preserves_flags));
-            csr |= FTZ | DAZ;
-            std::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack, preserves_flags));
-        }
+        let csr = mxcsr() | MXCSR_FTZ_DAZ;
+        // SAFETY: ldmxcsr loads the SSE control register of this thread from a valid u32 that
+        // differs from its current value in the FTZ and DAZ bits only (SSE2 is baseline).
+        unsafe { std::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack, preserves_flags)) };
     }
 }
 
@@ -177,17 +171,25 @@ pub fn flush_subnormals_on_this_thread() {
 pub fn flushes_subnormals() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        let mut csr: u32 = 0;
-        // SAFETY: stmxcsr writes the control register into a valid u32.
-        unsafe {
-            std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack, preserves_flags))
-        };
-        csr & (1 << 15) != 0 && csr & (1 << 6) != 0
+        mxcsr() & MXCSR_FTZ_DAZ == MXCSR_FTZ_DAZ
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
         false
     }
+}
+
+/// MXCSR's flush-to-zero (bit 15) and denormals-are-zero (bit 6) flags.
+#[cfg(target_arch = "x86_64")]
+const MXCSR_FTZ_DAZ: u32 = (1 << 15) | (1 << 6);
+
+/// The calling thread's MXCSR.
+#[cfg(target_arch = "x86_64")]
+fn mxcsr() -> u32 {
+    let mut csr: u32 = 0;
+    // SAFETY: stmxcsr writes the control register into a valid u32.
+    unsafe { std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack, preserves_flags)) };
+    csr
 }
 
 /// Builds rayon's global pool with every worker flushing subnormals, and sets the calling

@@ -320,6 +320,12 @@ fn finish_unfused(y: Tensor, bias: Option<&Tensor>, after: After) -> Result<Tens
     }
 }
 
+/// `t` rounded to bf16 (candle's conversion: ties to even, subnormals kept) and widened back to
+/// its dtype: the inputs of a product that sums exact bf16 products in f32.
+pub fn bf16_rounded(t: &Tensor) -> Result<Tensor> {
+    t.to_dtype(DType::BF16)?.to_dtype(t.dtype())
+}
+
 /// A bf16 product where no bf16 kernel of ours runs. Off the CPU (the CUDA build): candle's
 /// bf16 matmul, its output widened back to x's dtype. On a CPU without AVX-512: x and W rounded
 /// to bf16 (candle's conversion: ties to even, subnormals kept) and the f32 path, which
@@ -327,9 +333,8 @@ fn finish_unfused(y: Tensor, bias: Option<&Tensor>, after: After) -> Result<Tens
 fn rounded_linear_inference(x: &Tensor, lin: &candle_nn::Linear, after: After) -> Result<Tensor> {
     let w = lin.weight();
     if x.device().is_cpu() {
-        let round = |t: &Tensor| t.to_dtype(DType::BF16)?.to_dtype(t.dtype());
-        let rounded = candle_nn::Linear::new(round(w)?, lin.bias().cloned());
-        return packed_linear_inference(&round(x)?, &rounded, None, after);
+        let rounded = candle_nn::Linear::new(bf16_rounded(w)?, lin.bias().cloned());
+        return packed_linear_inference(&bf16_rounded(x)?, &rounded, None, after);
     }
     let y = matmul_wt(&x.to_dtype(DType::BF16)?, &w.to_dtype(DType::BF16)?)?.to_dtype(x.dtype())?;
     finish_unfused(y, lin.bias(), after)

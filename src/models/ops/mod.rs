@@ -31,8 +31,8 @@ pub use inference::{
     split_heads_bias_inference, wide_head_attention_inference,
 };
 pub use linear::{
-    matmul_wt, matmul_wt_inference, packed_linear_inference, residual_attention_inference,
-    residual_mlp_inference, After, Precision, WeightPack,
+    bf16_rounded, matmul_wt, matmul_wt_inference, packed_linear_inference,
+    residual_attention_inference, residual_mlp_inference, After, Precision, WeightPack,
 };
 
 /// Which matmul the f32 CPU inference paths use: the AVX-512 kernel of `ljepa_kernels::gemm`

@@ -545,16 +545,16 @@ pub fn bf16_supported(x: &Tensor) -> bool {
 /// products by candle: x and W rounded to bf16 (its conversion) and multiplied in f32, which
 /// sums the exact products in f32.
 pub fn matmul_wt_bf16(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    if !(bf16_supported(x) && w.dtype() == DType::F32 && w.device().is_cpu()) {
+        return super::matmul_wt(&super::bf16_rounded(x)?, &super::bf16_rounded(w)?);
+    }
     let dims = x.dims().to_vec();
     let k = dims[dims.len() - 1];
     let rows: usize = dims[..dims.len() - 1].iter().product();
-    let x2 = x.contiguous()?.reshape((rows, k))?;
-    let y = if bf16_supported(x) && w.dtype() == DType::F32 && w.device().is_cpu() {
-        x2.apply_op2(&w.contiguous()?, MatmulBf16::Forward)?
-    } else {
-        let round = |t: &Tensor| t.to_dtype(DType::BF16)?.to_dtype(t.dtype());
-        round(&x2)?.matmul(&round(w)?.t()?)?
-    };
+    let y = x
+        .contiguous()?
+        .reshape((rows, k))?
+        .apply_op2(&w.contiguous()?, MatmulBf16::Forward)?;
     let mut out = dims;
     *out.last_mut().unwrap() = w.dim(0)?;
     y.reshape(out)

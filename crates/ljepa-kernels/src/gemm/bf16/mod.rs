@@ -191,12 +191,7 @@ impl PackedWeightBf16 {
             }
         };
         let mut bits = vec![0u16; n * k];
-        #[cfg(target_arch = "x86_64")]
         convert(&src[..n * k], &mut bits);
-        #[cfg(not(target_arch = "x86_64"))]
-        for (d, &v) in bits.iter_mut().zip(&src[..n * k]) {
-            *d = bf16_bits(v);
-        }
         let mut store = vec![0u16; len + 32];
         let skip = store.as_ptr().align_offset(64);
         let packed = &mut store[skip..skip + len];
@@ -465,19 +460,16 @@ fn round_rows<'a>(
 
 /// `dst[i] = bf16_bits(src[i])`, 16 at a time with `vcvtneps2bf16` (the scalar loop was as slow
 /// as a small product: 72 × 2048 activations beside a 72 × 128 × 2048 GEMM on the tiles).
-#[cfg(target_arch = "x86_64")]
 fn convert(src: &[f32], dst: &mut [u16]) {
     debug_assert_eq!(src.len(), dst.len());
-    let full = src.len() / 16 * 16;
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
     if has_avx512_bf16() {
+        done = src.len() / 16 * 16;
         // SAFETY: AVX512-BF16 checked; 16 values read and written per step, within the slices.
-        unsafe { convert16(&src[..full], &mut dst[..full]) }
-    } else {
-        for (d, &v) in dst[..full].iter_mut().zip(&src[..full]) {
-            *d = bf16_bits(v);
-        }
+        unsafe { convert16(&src[..done], &mut dst[..done]) }
     }
-    for (d, &v) in dst[full..].iter_mut().zip(&src[full..]) {
+    for (d, &v) in dst[done..].iter_mut().zip(&src[done..]) {
         *d = bf16_bits(v);
     }
 }
