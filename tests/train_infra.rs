@@ -609,3 +609,31 @@ fn trainer_checks_its_own_settings_on_resume() {
     assert_eq!(t.optimizer().param_state("w").unwrap().step, 4);
     assert!(t.optimizer().param_state("frozen").is_none());
 }
+
+/// w · 1e20: finite loss, gradient 1e20 per element, whose square overflows f32.
+fn overflowing_loss(ctx: &mut StepCtx) -> anyhow::Result<StepLoss> {
+    let total = (ctx.vars["w"].as_tensor().sum_all()? * 1e20)?;
+    Ok(StepLoss {
+        total,
+        terms: vec![],
+        extra: BTreeMap::new(),
+    })
+}
+
+#[test]
+fn a_gradient_past_adamw_float32_range_stops_the_run_before_its_update() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = tiny_trainer(dir.path(), None, false).unwrap();
+    let before = v32(t.vars()["w"].as_tensor());
+    let e = t.run(overflowing_loss, |_| Ok(())).unwrap_err().to_string();
+    assert!(
+        e.contains("step 1") && e.contains("diverging") && e.contains("--clip"),
+        "{e}"
+    );
+    assert_eq!(t.step(), 0);
+    assert_eq!(
+        v32(t.vars()["w"].as_tensor()),
+        before,
+        "the update was applied"
+    );
+}

@@ -225,6 +225,22 @@ impl Trainer {
                 Some(c) => self.opt.clip_grad_norm(&mut grads, c)?,
                 None => self.opt.grad_norm(&grads)?,
             };
+            // A gradient this large squares past f32's range in AdamW's second moment: that
+            // moment turns infinite, the parameter's update is 0 from then on (m / √∞), and the
+            // run goes on looking healthy while part of the model is frozen. Stop before the
+            // update instead, with the last checkpoint intact.
+            // (Clipped gradients cannot get there.)
+            if !grad_norm.is_finite()
+                || (self.cfg.clip.is_none() && grad_norm >= (f32::MAX as f64).sqrt())
+            {
+                bail!(
+                    "step {}: the gradient norm is {grad_norm:.3e}, beyond what AdamW's float32 \
+                     second moment can hold: the run is diverging (lower --lr, or set --clip); \
+                     the last checkpoint in {} is intact",
+                    s + 1,
+                    self.cfg.run_dir.display()
+                );
+            }
             self.opt.step(&grads)?;
             if let Some(e) = &mut self.ema {
                 e.update(&self.vars)?;
