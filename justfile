@@ -3,7 +3,7 @@
 python := ".venv/bin/python"
 ljepa := "target/release/ljepa"
 # the demo predictor's pretraining schedule (docs/models.md §3.8)
-pretrain_args := "--steps 3000 --batch 16 --lr 5e-4 --action-lr 5e-4 --eval-every 500 --keep-every 500"
+pretrain_args := "--steps 4000 --batch 16 --lr 1.5e-3 --action-lr 1.5e-3 --warmup 200 --clip 1.0 --eval-every 250 --keep-every 500"
 
 # build the release binary (the one profile used everywhere, tests included)
 build:
@@ -24,7 +24,7 @@ demo-encoder: build
 
 # pretrain the demo predictor from its seeded start on synthetic slots of the demo encoder (other
 # demos than `just demo`'s), score it against persistence, pack it for committing and remake the
-# demo weights (docs/models.md §3.8; ≈ 40 min on 2 cores, 34 of them training; resumable: extract and
+# demo weights (docs/models.md §3.8; ≈ 55 min on 2 cores, 47 of them training; resumable: extract and
 # finetune pick up where they stopped)
 demo-predictor: build
     # writes the seeded start (predictor_demo_untrained) and leaves predictor_demo the committed one

@@ -15,7 +15,8 @@ transition block, SlotMixer decoder) are then replaced by the committed tensors 
 weights/videosaur_demo_trained.safetensors, which export/train_demo_encoder.py trained on the
 synthetic tabletop's frames *and its ground-truth masks* (docs/models.md §2.6) — supervision no
 real VideoSAUR checkpoint has. `--untrained` leaves them random (the demo weights before that
-training). The predictor is untrained. Deterministic for a given torch version and seed.
+training). The predictor's seeded start is the public code's initialisation (`fresh_predictor`);
+its pretrained tensors come from weights/predictor_demo_trained.safetensors. Deterministic for a given torch version and seed.
 
     python export/make_demo_weights.py --out weights
 """
@@ -33,7 +34,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import export_predictor  # noqa: E402
 import export_videosaur  # noqa: E402
 from cjepa_ref import CJepaModel, PredictorConfig  # noqa: E402
-from cjepa_ref import randomize_ as randomize_predictor_  # noqa: E402
 from ljepa_format import ExportError, read_trained_tensors, sha256_file  # noqa: E402
 from videosaur_ref import VideoSaurRef, full_config, randomize_  # noqa: E402
 
@@ -45,6 +45,8 @@ TRAINED_KIND = "videosaur_demo_trained_parts"
 PREDICTOR_TRAINED_FILE = ROOT / "weights" / "predictor_demo_trained.safetensors"
 from pack_demo_predictor import TRAINED_KIND as PREDICTOR_TRAINED_KIND  # noqa: E402
 # The parts VideoSAUR trains (docs/videosaur.md §4.2); everything else is the frozen backbone.
+# The demo predictor's time-embedding std at its seeded start (see main()).
+PREDICTOR_PE_STD = 0.02
 TRAINABLE_PREFIXES = ("initializer.", "encoder.module.output_transform.", "processor.", "decoder.")
 
 
@@ -85,6 +87,8 @@ def main(argv=None):
     ap.add_argument("--untrained", action="store_true", help="keep every VideoSAUR part at its seeded random value")
     ap.add_argument("--predictor-trained", type=Path, default=PREDICTOR_TRAINED_FILE,
                     help="the pretrained demo predictor's tensors (default: the committed weights/predictor_demo_trained.safetensors)")
+    ap.add_argument("--predictor-pe-std", type=float, default=PREDICTOR_PE_STD,
+                    help=f"std of the seeded start's time embedding (default {PREDICTOR_PE_STD}; the public code's is 1)")
     ap.add_argument("--untrained-predictor", action="store_true",
                     help="predictor_demo.safetensors = the seeded untrained predictor (as predictor_demo_untrained)")
     a = ap.parse_args(argv)
@@ -111,8 +115,7 @@ def main(argv=None):
     pcfg = PredictorConfig(num_slots=7, slot_dim=128, history=5, num_preds=3, depth=6, heads=16, mlp_dim=2048,
                            action_encoder="mlp", action_dim=7, action_block=4, action_mlp_hidden=128,
                            proprio=True, proprio_dim=8, slot_l2norm=True, mask_k=3, mask_mode="random")
-    pred = CJepaModel(pcfg)
-    randomize_predictor_(pred, a.seed + 1)
+    pred = fresh_predictor(pcfg, a.seed + 1, a.predictor_pe_std)
     # the seeded start of the demo predictor's pretraining (`just demo-predictor`)
     export_demo_predictor(pred, out / "predictor_demo_untrained.safetensors")
     print(f"wrote {out / 'predictor_demo_untrained.safetensors'} (untrained, seed {a.seed + 1})")
@@ -126,6 +129,25 @@ def main(argv=None):
                            "trained_parts": a.predictor_trained.name,
                            "trained_parts_sha256": sha256_file(a.predictor_trained), "training": record})
     print(f"wrote {out / 'predictor_demo.safetensors'} (pretrained: step {record['step']}, {a.predictor_trained.name})")
+
+
+def fresh_predictor(cfg: PredictorConfig, seed: int, pe_std: float) -> CJepaModel:
+    """The demo predictor's seeded start: the initialisation the public code trains from (torch's
+    defaults for nn.Linear, nn.LayerNorm and nn.MultiheadAttention drawn under `seed`, the mask
+    token truncated-normal with std 0.02), except the time embedding's std.
+
+    Not `randomize_` (every weight N(0, 1/fan_in), LayerNorms and biases perturbed): that start is
+    made to expose loading mistakes in fixtures, and trained from it the predictor sits at the
+    dataset's mean slot; nor the public std-1 time embedding, which is sized for VideoSAUR's raw
+    slots (norm ~ 6): with the paper's unit-norm slots it is ~11x every slot, the attention (which
+    has no pre-norm) reads mostly time, and the predictor again learns the mean slot instead of
+    copying and moving the slots (docs/models.md §3.8 measures the three starts)."""
+    torch.manual_seed(seed)
+    pred = CJepaModel(cfg)
+    with torch.no_grad():
+        torch.nn.init.trunc_normal_(pred.predictor.mask_token, std=0.02)
+        pred.predictor.time_pos_embed.mul_(pe_std)
+    return pred
 
 
 def export_demo_predictor(pred: CJepaModel, dst: Path, source_info: dict | None = None) -> None:
