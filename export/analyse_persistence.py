@@ -58,7 +58,8 @@ def split(rollouts, checkpoint, condition, still, horizons):
             g_cos.append(matched_cos(pred[i, k - 1], tgt[i, k - 1]))
         p_cos, g_cos = np.stack(p_cos), np.stack(g_cos)  # [N, S]
         is_still = p_cos >= still
-        mean = lambda a, m: float(a[m].mean()) if m.any() else float("nan")
+        # an empty group has no mean: None (null in the JSON, which has no NaN)
+        mean = lambda a, m: float(a[m].mean()) if m.any() else None
         rows.append({
             "k": k,
             "still_share": float(is_still.mean()),
@@ -77,7 +78,8 @@ def markdown(r):
         "| k | still share | persistence: all / still / moving | predictor: all / still / moving | copy-still |",
         "|---|---|---|---|---|",
     ]
-    f = lambda d: f"{d['all']:.3f} / {d['still']:.3f} / {d['moving']:.3f}"
+    v = lambda x: "–" if x is None else f"{x:.3f}"
+    f = lambda d: f"{v(d['all'])} / {v(d['still'])} / {v(d['moving'])}"
     for h in r["horizons"]:
         lines.append(f"| {h['k']} | {h['still_share']:.2f} | {f(h['persistence'])} | {f(h['predictor'])} | {h['copy_still']:.3f} |")
     return "\n".join(lines) + "\n"

@@ -299,3 +299,70 @@ fn defaults_follow_the_public_rollout_and_are_recorded() {
     assert_eq!(est(&default, "gt"), est(&keep, "gt"));
     assert_ne!(est(&default, "zero"), est(&keep, "zero"));
 }
+
+/// `export/analyse_persistence.py` on the report's own dump: its "all" columns are the report's
+/// persistence and GT means, and each still/moving split averages back to them.
+#[test]
+fn persistence_split_agrees_with_the_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let rep = dir.path().join("rep");
+    let (ok, _, err) = report(&rep, "5", &["--dump-rollouts"]);
+    assert!(ok, "{err}");
+    let split = rep.join("split.md");
+    let out = Command::new(python())
+        .arg(root().join("export/analyse_persistence.py"))
+        .arg(rep.join("rollouts.safetensors"))
+        .args(["--checkpoint", "predictor", "--horizons", "1,3,5", "--out"])
+        .arg(&split)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let read = |p: &Path| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+    };
+    let ours = read(&rep.join("split.json"));
+    let report_json = read(&rep.join("report.json"));
+    let estimate = |k: u64, what: &str| -> f64 {
+        report_json["results"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| r["checkpoint"] == "predictor" && r["horizon"] == k)
+            .unwrap()["estimates"][what]["mean"]
+            .as_f64()
+            .unwrap()
+    };
+    let rows = ours["horizons"].as_array().unwrap();
+    assert_eq!(rows.len(), 3);
+    for row in rows {
+        let k = row["k"].as_u64().unwrap();
+        let share = row["still_share"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&share), "k {k}: share {share}");
+        for (group, what) in [("persistence", "persistence"), ("predictor", "gt")] {
+            let g = &row[group];
+            let all = g["all"].as_f64().unwrap();
+            assert!(
+                (all - estimate(k, what)).abs() < 1e-5,
+                "k {k} {group}: {all} against the report's {}",
+                estimate(k, what)
+            );
+            // a group with no slot is NaN (null in the JSON) and weighs nothing
+            let part = |name: &str, w: f64| g[name].as_f64().map_or(0.0, |v| w * v);
+            let back = part("still", share) + part("moving", 1.0 - share);
+            assert!((back - all).abs() < 1e-5, "k {k} {group}: {back} vs {all}");
+        }
+    }
+    // a checkpoint the dump does not hold is refused with the names it does hold
+    let out = Command::new(python())
+        .arg(root().join("export/analyse_persistence.py"))
+        .arg(rep.join("rollouts.safetensors"))
+        .args(["--checkpoint", "nope"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("predictor"), "{err}");
+}
