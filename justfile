@@ -52,8 +52,8 @@ demo: build demo-weights
     {{ljepa}} aloe train --slots out/demo/slots --out out/demo/aloe --steps 600 --batch 16 --layers 2 --frames 8 --input-dim 8 --heads 4 --ffn-dim 64 --cls-mlp-dim 32 --dropout 0 --eval-every 100 --seed 0 --resume
     {{ljepa}} sweep --slots out/demo/slots --aloe out/demo/aloe/head.safetensors --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --seed 0 --out out/demo/sweep
 
-# (CEM 64 × 8 with 8 elites instead of the public 300 × 30 × 30, which would take ~9 h here)
 # planning with the demo's v6b and v6e checkpoints (after `just demo`): offline on its test slots, and 50 closed-loop episodes in the synthetic world
+# (CEM 64 × 8 with 8 elites instead of the public 300 × 30 × 30, which would take ~9 h here; ≈ 37 min on 2 cores)
 demo-plan: build
     {{ljepa}} plan eval --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/plan_eval
     {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/closed_loop
