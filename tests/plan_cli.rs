@@ -280,4 +280,17 @@ fn closed_loop_is_byte_identical_across_batches_and_threads() {
     assert_eq!(res.len(), 3, "expert, random, one checkpoint");
     // receding 2 blocks of 4 steps in a budget of 24 steps: 3 plans per episode
     assert_eq!(v["outcomes"][2]["plans"][0], 3);
+    // the floor every policy reaches without acting, counted from the episodes' starts
+    let starts = v["outcomes"][0]["episodes"].as_array().unwrap();
+    let tol = v["config"]["tolerance_m"].as_f64().unwrap();
+    let solved = starts
+        .iter()
+        .filter(|e| e["initial_distance"].as_f64().unwrap() < tol)
+        .count();
+    assert_eq!(v["solved_at_start"], solved);
+    let md = std::fs::read_to_string(a.join("closed_loop.md")).unwrap();
+    assert!(
+        md.contains(&format!("{solved} of {} episodes start", starts.len())),
+        "{md}"
+    );
 }

@@ -460,8 +460,16 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
             )
         })
         .collect();
+    // Episodes whose object already lies within the radius count as successes for every policy,
+    // acting or not: the success rates are read against this floor.
+    let solved_at_start = outcomes.first().map_or(0, |(_, v, _)| {
+        v.iter()
+            .filter(|x| x.initial_distance < o.tolerance)
+            .count()
+    });
     let json = json!({
         "report": REPORT_PLAN_CLOSED_LOOP,
+        "solved_at_start": solved_at_start,
         "ljepa_version": env!("CARGO_PKG_VERSION"),
         "config": {
             "episodes": o.episodes, "tasks": o.tasks, "demo_steps": o.demo_steps, "budget": o.budget,
@@ -492,6 +500,10 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
             s.mean, s.lo, s.hi, d.mean, d.lo, d.hi
         ));
     }
+    md.push_str(&format!(
+        "\n{solved_at_start} of {} episodes start with the task's object already within the radius: a success for any policy, acting or not.\n",
+        o.episodes
+    ));
     std::fs::create_dir_all(&o.out)
         .with_context(|| format!("{}: cannot create", o.out.display()))?;
     crate::util::remove_dead_temps(&o.out);
