@@ -44,9 +44,9 @@ TRAINED_FILE = ROOT / "weights" / "videosaur_demo_trained.safetensors"
 TRAINED_KIND = "videosaur_demo_trained_parts"
 PREDICTOR_TRAINED_FILE = ROOT / "weights" / "predictor_demo_trained.safetensors"
 from pack_demo_predictor import TRAINED_KIND as PREDICTOR_TRAINED_KIND  # noqa: E402
-# The parts VideoSAUR trains (docs/videosaur.md §4.2); everything else is the frozen backbone.
-# The demo predictor's time-embedding std at its seeded start (see main()).
+# The demo predictor's time-embedding std at its seeded start (why: fresh_predictor).
 PREDICTOR_PE_STD = 0.02
+# The parts VideoSAUR trains (docs/videosaur.md §4.2); everything else is the frozen backbone.
 TRAINABLE_PREFIXES = ("initializer.", "encoder.module.output_transform.", "processor.", "decoder.")
 
 

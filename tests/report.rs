@@ -308,14 +308,23 @@ fn persistence_split_agrees_with_the_report() {
     let rep = dir.path().join("rep");
     let (ok, _, err) = report(&rep, "5", &["--dump-rollouts"]);
     assert!(ok, "{err}");
+    let analyse = |args: &[&str]| {
+        Command::new(python())
+            .arg(root().join("export/analyse_persistence.py"))
+            .arg(rep.join("rollouts.safetensors"))
+            .args(args)
+            .output()
+            .unwrap()
+    };
     let split = rep.join("split.md");
-    let out = Command::new(python())
-        .arg(root().join("export/analyse_persistence.py"))
-        .arg(rep.join("rollouts.safetensors"))
-        .args(["--checkpoint", "predictor", "--horizons", "1,3,5", "--out"])
-        .arg(&split)
-        .output()
-        .unwrap();
+    let out = analyse(&[
+        "--checkpoint",
+        "predictor",
+        "--horizons",
+        "1,3,5",
+        "--out",
+        split.to_str().unwrap(),
+    ]);
     assert!(
         out.status.success(),
         "{}",
@@ -350,19 +359,14 @@ fn persistence_split_agrees_with_the_report() {
                 "k {k} {group}: {all} against the report's {}",
                 estimate(k, what)
             );
-            // a group with no slot is NaN (null in the JSON) and weighs nothing
+            // a group with no slot has no mean (null in the JSON) and weighs nothing
             let part = |name: &str, w: f64| g[name].as_f64().map_or(0.0, |v| w * v);
             let back = part("still", share) + part("moving", 1.0 - share);
             assert!((back - all).abs() < 1e-5, "k {k} {group}: {back} vs {all}");
         }
     }
     // a checkpoint the dump does not hold is refused with the names it does hold
-    let out = Command::new(python())
-        .arg(root().join("export/analyse_persistence.py"))
-        .arg(rep.join("rollouts.safetensors"))
-        .args(["--checkpoint", "nope"])
-        .output()
-        .unwrap();
+    let out = analyse(&["--checkpoint", "nope"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("predictor"), "{err}");
 }
