@@ -16,6 +16,11 @@ if [ ${#need_apt[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_apt[@]}"
 fi
 
+# torch's Linux wheels from PyPI bring the CUDA libraries (≈ 5 GB installed, ≈ 3 GB downloaded), so
+# the wheels are not kept in pip's cache: a second copy of them once filled a CI machine's disk.
+export PIP_NO_CACHE_DIR=1
+df -h . | tail -1 | awk '{print "setup: " $4 " free on the disk holding the project"}'
+
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
 fi
