@@ -112,7 +112,8 @@ impl Dinov2Layer {
     fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
         let h = self.norm1.forward_inference(x)?;
         let y = packed_linear_inference(&h, &self.qkv, Some(&self.packs[0]), After::Nothing)?;
-        let o = wide_head_attention_inference(&y, &self.qkv_bias, self.num_heads)?;
+        let precision = self.packs[0].precision();
+        let o = wide_head_attention_inference(&y, &self.qkv_bias, self.num_heads, precision)?;
         let x = packed_linear_inference(&o, &self.dense, Some(&self.packs[1]), After::Residual(x))?;
         // exact (erf) GELU, as HF's "gelu"; the layer scale is folded into fc2
         let packs = [&self.packs[2], &self.packs[3]];
@@ -164,9 +165,9 @@ impl Dinov2 {
         &self.cfg
     }
 
-    /// The precision of the inference products of every layer (qkv, dense, fc1, fc2). The patch
-    /// embedding (1 % of a frame's FLOPs), the attention products, LayerNorm, softmax and GELU
-    /// stay f32.
+    /// The precision of the inference products of every layer (qkv, dense, fc1, fc2, and the
+    /// attention's q·kᵀ and p·v). The patch embedding (1 % of a frame's FLOPs), LayerNorm,
+    /// softmax and GELU stay f32.
     pub fn set_precision(&mut self, precision: Precision) {
         for layer in &mut self.layers {
             layer.set_precision(precision);

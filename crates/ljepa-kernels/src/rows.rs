@@ -97,30 +97,33 @@ fn bias_gelu_rows_generic(o: &mut [f32], i: &[f32], bias: &[f32]) {
 }
 simd_dispatch!(bias_gelu_rows => bias_gelu_rows_generic(o: &mut [f32], i: &[f32], bias: &[f32]));
 
-/// Row softmax: max and sum with eight accumulators (vectorised reductions), `exp_f32`.
+/// Row softmax: max and sum with sixteen accumulators (one AVX-512 register: with eight the
+/// compiler kept the exponential at half width, and the backbone's softmax took 8 % of a bf16
+/// encode), `exp_f32`.
 #[inline(always)]
 fn softmax_rows_generic(o: &mut [f32], i: &[f32], n: usize) {
+    const W: usize = 16;
     for (o, x) in o.chunks_exact_mut(n).zip(i.chunks_exact(n)) {
-        let n8 = n / 8 * 8;
-        let mut m8 = [f32::NEG_INFINITY; 8];
-        for c in x[..n8].chunks_exact(8) {
-            for k in 0..8 {
-                m8[k] = if c[k] > m8[k] { c[k] } else { m8[k] };
+        let nw = n / W * W;
+        let mut mw = [f32::NEG_INFINITY; W];
+        for c in x[..nw].chunks_exact(W) {
+            for k in 0..W {
+                mw[k] = if c[k] > mw[k] { c[k] } else { mw[k] };
             }
         }
-        let mut m = m8.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        for &v in &x[n8..] {
+        let mut m = mw.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        for &v in &x[nw..] {
             m = m.max(v);
         }
-        let mut s8 = [0f32; 8];
-        for (oc, xc) in o[..n8].chunks_exact_mut(8).zip(x[..n8].chunks_exact(8)) {
-            for k in 0..8 {
+        let mut sw = [0f32; W];
+        for (oc, xc) in o[..nw].chunks_exact_mut(W).zip(x[..nw].chunks_exact(W)) {
+            for k in 0..W {
                 oc[k] = exp_f32(xc[k] - m);
-                s8[k] += oc[k];
+                sw[k] += oc[k];
             }
         }
-        let mut sum: f32 = s8.iter().sum();
-        for (o, &v) in o[n8..].iter_mut().zip(&x[n8..]) {
+        let mut sum: f32 = sw.iter().sum();
+        for (o, &v) in o[nw..].iter_mut().zip(&x[nw..]) {
             *o = exp_f32(v - m);
             sum += *o;
         }

@@ -9,6 +9,7 @@ use candle_core::{
 use ljepa_kernels::alloc::output_buffer;
 use ljepa_kernels::{attention, gemm, rows};
 
+use super::linear::{bf16_rounded, Precision};
 use super::{cpu_values, storage_values, use_small_gemm};
 
 /// Exact-form GELU (`math::gelu_f32`), f32 CPU.
@@ -365,15 +366,24 @@ pub fn split_heads_bias_inference(y: &Tensor, bias: &Tensor, heads: usize) -> Re
 /// Self-attention for inference from a packed projection `y` [B, L, 3D] *without* its bias and
 /// the bias [3D] to merged heads [B, L, D], logits unscaled (the caller folds the scale into q).
 /// f32 CPU with AVX-512: `gemm::wide_head_attention` (both products on the GEMM's tiles, no
-/// head-split copies); elsewhere the bias-adding head split, candle's matmuls and the
-/// vectorised softmax.
-pub fn wide_head_attention_inference(y: &Tensor, bias: &Tensor, heads: usize) -> Result<Tensor> {
+/// head-split copies), or at bf16 `gemm::wide_head_attention_bf16` (both products with bf16
+/// inputs on the bf16 kernel, softmax f32); elsewhere the bias-adding head split, candle's
+/// matmuls and the vectorised softmax, with q, k, v and the probabilities rounded to bf16 at
+/// bf16 (on CUDA: candle's bf16 matmuls).
+pub fn wide_head_attention_inference(
+    y: &Tensor,
+    bias: &Tensor,
+    heads: usize,
+    precision: Precision,
+) -> Result<Tensor> {
     let (b, l, d3) = y.dims3()?;
-    if y.device().is_cpu()
-        && y.dtype() == DType::F32
-        && bias.dtype() == DType::F32
-        && use_small_gemm()
-    {
+    let bf16 = precision == Precision::Bf16;
+    let kernel = if bf16 {
+        gemm::Bf16Kernel::best().is_some()
+    } else {
+        use_small_gemm()
+    };
+    if y.device().is_cpu() && y.dtype() == DType::F32 && bias.dtype() == DType::F32 && kernel {
         if !d3.is_multiple_of(3 * heads.max(1)) || bias.dims1()? != d3 {
             bail!(
                 "attention: projection {:?} and bias {:?} are not 3 × {heads} heads",
@@ -387,12 +397,29 @@ pub fn wide_head_attention_inference(y: &Tensor, bias: &Tensor, heads: usize) ->
         let op = "wide-head-attention";
         let (ys, bs) = (storage_values(op, &yg, yl)?, storage_values(op, &bg, bl)?);
         let mut out = output_buffer(b * l * d3 / 3);
-        gemm::wide_head_attention(ys, bs, (b, l), heads, &mut out);
+        if bf16 {
+            gemm::wide_head_attention_bf16(ys, bs, (b, l), heads, &mut out);
+        } else {
+            gemm::wide_head_attention(ys, bs, (b, l), heads, &mut out);
+        }
         return Tensor::from_vec(out, (b, l, d3 / 3), y.device());
     }
     let [q, k, v] = split_heads_bias_inference(y, bias, heads)?;
-    let att = softmax_last_dim_inference(&q.matmul(&k.t()?)?)?;
-    att.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d3 / 3))
+    if !bf16 {
+        let att = softmax_last_dim_inference(&q.matmul(&k.t()?)?)?;
+        return att.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d3 / 3));
+    }
+    let product = |a: &Tensor, b: &Tensor| -> Result<Tensor> {
+        if a.device().is_cpu() {
+            bf16_rounded(a)?.matmul(&bf16_rounded(b)?)
+        } else {
+            a.to_dtype(DType::BF16)?
+                .matmul(&b.to_dtype(DType::BF16)?)?
+                .to_dtype(a.dtype())
+        }
+    };
+    let att = softmax_last_dim_inference(&product(&q, &k.t()?.contiguous()?)?)?;
+    product(&att, &v)?.transpose(1, 2)?.reshape((b, l, d3 / 3))
 }
 
 /// `nn.LayerNorm` over the last axis through candle's fused kernel: fast, but it passes no

@@ -357,7 +357,7 @@ fn wide_head_attention_matches_candle() {
         let d = heads * hd;
         let y = crate::util::seeded_normal(50 + l as u64, &[b, l, 3 * d], &dev).unwrap();
         let bias = crate::util::seeded_normal(51, &[3 * d], &dev).unwrap();
-        let got = wide_head_attention_inference(&y, &bias, heads).unwrap();
+        let got = wide_head_attention_inference(&y, &bias, heads, Precision::F32).unwrap();
         let t = y
             .broadcast_add(&bias)
             .unwrap()
@@ -380,6 +380,49 @@ fn wide_head_attention_matches_candle() {
             max_abs(&got, &want) < 2e-5,
             "{b}×{l}×{heads}×{hd}: {}",
             max_abs(&got, &want)
+        );
+    }
+}
+
+/// The bf16 wide-head attention (the bf16 kernel where this CPU has one, else the rounded
+/// composition) against candle's ops on the same roundings: q, k, v and the probabilities to
+/// bf16, products summed in f32. Sum order differs, and a probability within f32 noise of a
+/// bf16 rounding boundary can round the other way (one bf16 step, 2⁻⁸ relative), so the bound is
+/// a few such steps; the f32 attention must miss the same reference by more (the rounding is real).
+#[test]
+fn wide_head_attention_bf16_matches_rounded_candle() {
+    let dev = candle_core::Device::Cpu;
+    let r = |t: &Tensor| bf16_rounded(t).unwrap();
+    for &(b, l, heads, hd) in &[(2, 70, 3, 64), (1, 197, 6, 64), (3, 9, 2, 80)] {
+        let d = heads * hd;
+        let y = crate::util::seeded_normal(60 + l as u64, &[b, l, 3 * d], &dev).unwrap();
+        let bias = crate::util::seeded_normal(61, &[3 * d], &dev).unwrap();
+        let got = wide_head_attention_inference(&y, &bias, heads, Precision::Bf16).unwrap();
+        let f32 = wide_head_attention_inference(&y, &bias, heads, Precision::F32).unwrap();
+        let t = y
+            .broadcast_add(&bias)
+            .unwrap()
+            .reshape((b, l, 3, heads, hd))
+            .unwrap()
+            .permute((2, 0, 3, 1, 4))
+            .unwrap()
+            .contiguous()
+            .unwrap();
+        let (q, k, v) = (t.get(0).unwrap(), t.get(1).unwrap(), t.get(2).unwrap());
+        let logits = r(&q).matmul(&r(&k).t().unwrap()).unwrap();
+        let att = candle_nn::ops::softmax_last_dim(&logits).unwrap();
+        let want = r(&att)
+            .matmul(&r(&v))
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .reshape((b, l, d))
+            .unwrap();
+        let (err, err_f32) = (max_abs(&got, &want), max_abs(&f32, &want));
+        assert!(err < 5e-4, "{b}×{l}×{heads}×{hd}: bf16 kernel off by {err}");
+        assert!(
+            err_f32 > 20.0 * err,
+            "{b}×{l}×{heads}×{hd}: f32 {err_f32} vs bf16 {err}"
         );
     }
 }

@@ -7,6 +7,14 @@
 //! step of 32 k: four tile loads and four `tdpbf16ps` (each 16 × 16 × 32 products), the whole K
 //! in the tiles, so each output is one f32 sum in the instruction's own k order. A 16-row block
 //! (tmm0–1, tmm4) takes a short tail, so 72 rows run as 32 + 32 + 16 rather than 96.
+//!
+//! Each step prefetches the weight's next step (2 KB, contiguous in the packed panels; past a
+//! panel's last step, the next panel's first) into L1. Why: the 32-row activation block stays in
+//! L1 across panels, but the weight streams from L2, and with two weight tile registers nothing
+//! else hides a tile load's L2 latency from the products that wait on it. Measured on one thread
+//! (`examples/amx_probe.rs` of the kernel crate, interleaved runs): the DINOv2 shapes from
+//! 260–300 to 315–360 GFLOP/s. Prefetching the activations too (in a step-contiguous layout)
+//! gained nothing more and slowed the predictor's K = 2048 product.
 
 use std::arch::asm;
 use std::cell::RefCell;
@@ -115,11 +123,43 @@ unsafe fn block32(a: *const u16, lda: usize, b: *const u16, steps: usize, c: *mu
         "tileloadd tmm4, [{a} + {lda}*1]",
         "tileloadd tmm6, [{b} + {ldb}*1]",
         "tdpbf16ps tmm0, tmm4, tmm6",
+        "prefetcht0 [{b} + 2048]",
+        "prefetcht0 [{b} + 2112]",
+        "prefetcht0 [{b} + 2176]",
+        "prefetcht0 [{b} + 2240]",
+        "prefetcht0 [{b} + 2304]",
+        "prefetcht0 [{b} + 2368]",
+        "prefetcht0 [{b} + 2432]",
+        "prefetcht0 [{b} + 2496]",
         "tileloadd tmm7, [{b} + {ldb}*1 + 1024]",
         "tdpbf16ps tmm1, tmm4, tmm7",
+        "prefetcht0 [{b} + 2560]",
+        "prefetcht0 [{b} + 2624]",
+        "prefetcht0 [{b} + 2688]",
+        "prefetcht0 [{b} + 2752]",
+        "prefetcht0 [{b} + 2816]",
+        "prefetcht0 [{b} + 2880]",
+        "prefetcht0 [{b} + 2944]",
+        "prefetcht0 [{b} + 3008]",
         "tileloadd tmm5, [{a2} + {lda}*1]",
         "tdpbf16ps tmm2, tmm5, tmm6",
+        "prefetcht0 [{b} + 3072]",
+        "prefetcht0 [{b} + 3136]",
+        "prefetcht0 [{b} + 3200]",
+        "prefetcht0 [{b} + 3264]",
+        "prefetcht0 [{b} + 3328]",
+        "prefetcht0 [{b} + 3392]",
+        "prefetcht0 [{b} + 3456]",
+        "prefetcht0 [{b} + 3520]",
         "tdpbf16ps tmm3, tmm5, tmm7",
+        "prefetcht0 [{b} + 3584]",
+        "prefetcht0 [{b} + 3648]",
+        "prefetcht0 [{b} + 3712]",
+        "prefetcht0 [{b} + 3776]",
+        "prefetcht0 [{b} + 3840]",
+        "prefetcht0 [{b} + 3904]",
+        "prefetcht0 [{b} + 3968]",
+        "prefetcht0 [{b} + 4032]",
         "add {a}, 64",
         "add {a2}, 64",
         "add {b}, 2048",

@@ -21,7 +21,7 @@ use std::cell::RefCell;
 use super::epilogue::finish_row;
 use super::{for_each_task, gemm_wt, Epilogue, PackedWeight, SharedOut, Weights};
 use crate::cpu::{has_amx_bf16, has_avx512, has_avx512_bf16};
-use crate::rows::{layer_norm_rows, RowNorm};
+use crate::rows::{layer_norm_rows, softmax_rows, RowNorm};
 
 #[cfg(target_arch = "x86_64")]
 mod amx;
@@ -273,6 +273,67 @@ impl PackedWeightBf16 {
     fn panel(&self, p: usize, nr: usize) -> *const u16 {
         self.store[self.skip + p * nr * self.kp..].as_ptr()
     }
+
+    /// An empty AMX pack, to be [`Self::refill_amx`]ed (one per thread, reused per head).
+    fn empty_amx() -> Self {
+        Self {
+            kernel: Bf16Kernel::Amx,
+            n: 0,
+            k: 0,
+            kp: 0,
+            store: Vec::new(),
+            skip: 0,
+            f32_pack: None,
+        }
+    }
+
+    /// Re-packs this AMX weight in place (its storage reused) as W [n, k] from `bits`, bf16
+    /// values already rounded: W row-major, or its transpose [k, n] when `transposed`. The same
+    /// layout as [`Self::pack`] builds, written with whole moves instead of element scatters:
+    /// a tile row of W row-major is 16 columns' k pairs, each pair one u32 of the source row;
+    /// of the transpose, two source rows interleaved. Attention packs k and vᵀ per head this way
+    /// (the general packer's allocations and per-element writes cost as much as the products).
+    fn refill_amx(&mut self, bits: &[u16], n: usize, k: usize, transposed: bool) {
+        debug_assert_eq!(self.kernel, Bf16Kernel::Amx);
+        assert!(bits.len() >= n * k);
+        let kp = k.div_ceil(AMX_KB) * AMX_KB;
+        let len = n.div_ceil(AMX_NR) * AMX_NR * kp;
+        self.store.clear();
+        self.store.resize(len + 32, 0);
+        self.skip = self.store.as_ptr().align_offset(64);
+        (self.n, self.k, self.kp) = (n, k, kp);
+        let packed = &mut self.store[self.skip..self.skip + len];
+        // the tile row of (column c, k pair `pair`): panel, step of 32 k, tile of 16 columns
+        let row_of = |c: usize, pair: usize| {
+            let (p, t) = (c / AMX_NR, (c % AMX_NR) / 16);
+            let (step, r) = (pair / 16, pair % 16);
+            p * AMX_NR * kp + step * AMX_NR * AMX_KB + t * 512 + r * 32
+        };
+        if !transposed {
+            for c in 0..n {
+                let row = &bits[c * k..(c + 1) * k];
+                let j = c % 16;
+                for (pair, two) in row.chunks(2).enumerate() {
+                    let at = row_of(c, pair) + 2 * j;
+                    packed[at] = two[0];
+                    packed[at + 1] = two.get(1).copied().unwrap_or(0);
+                }
+            }
+        } else {
+            for kk in (0..k).step_by(2) {
+                let r0 = &bits[kk * n..(kk + 1) * n];
+                let r1 = (kk + 1 < k).then(|| &bits[(kk + 1) * n..(kk + 2) * n]);
+                for c0 in (0..n).step_by(16) {
+                    let at = row_of(c0, kk / 2);
+                    let dst = &mut packed[at..at + 32];
+                    for j in 0..16.min(n - c0) {
+                        dst[2 * j] = r0[c0 + j];
+                        dst[2 * j + 1] = r1.map_or(0, |r1| r1[c0 + j]);
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// Rows of x per task when x is tall: 8 blocks of 32 (the AMX kernel's row block) and 42 tiles
@@ -337,6 +398,127 @@ pub fn gemm_wt_bf16(
                 _ => dpbf16::task(xs, rows, w, epilogue, r0, o, p0, p1),
             }
         }
+    });
+}
+
+/// `out = epilogue(bf16(x) · bf16(W)ᵀ)` as [`gemm_wt_bf16`] computes it, all on the calling
+/// thread (one task over every row and panel): for products inside a task of their own, such as
+/// one attention head. Same numbers as [`gemm_wt_bf16`]: an output element's sum does not depend
+/// on the task split.
+fn gemm_wt_bf16_here(
+    x: &[f32],
+    w: &PackedWeightBf16,
+    m: usize,
+    epilogue: Epilogue,
+    out: &mut [f32],
+) {
+    let (n, k) = w.dims();
+    if m == 0 || n == 0 || k == 0 || w.f32_pack.is_some() {
+        // the composition's own handling of these (serial enough for their rarity)
+        return gemm_wt_bf16(x, w, m, n, k, epilogue, out);
+    }
+    assert!(x.len() >= m * k && out.len() >= m * n);
+    epilogue.assert_fits(m, n);
+    // SAFETY: the kernel is available (checked when packing); the slices cover the shapes.
+    #[cfg(target_arch = "x86_64")]
+    unsafe {
+        let panels = n.div_ceil(if w.kernel == Bf16Kernel::Amx {
+            AMX_NR
+        } else {
+            DP_NR
+        });
+        match w.kernel {
+            Bf16Kernel::Amx => amx::task(x, m, w, epilogue, 0, out.as_mut_ptr(), 0, panels),
+            _ => dpbf16::task(x, m, w, epilogue, 0, out.as_mut_ptr(), 0, panels),
+        }
+    }
+}
+
+thread_local! {
+    /// One thread's q, k, v [L][hd] (bias added), logits and probabilities [L][L] and head
+    /// output [L][hd], for [`wide_head_attention_bf16`].
+    static HEAD_BUFS: RefCell<[Vec<f32>; 6]> = const {
+        RefCell::new([Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new()])
+    };
+    /// One thread's AMX packs of a head's k and vᵀ and the bf16 bits they are made from.
+    static HEAD_PACKS: RefCell<(PackedWeightBf16, PackedWeightBf16, Vec<u16>)> =
+        RefCell::new((PackedWeightBf16::empty_amx(), PackedWeightBf16::empty_amx(), Vec::new()));
+}
+
+/// Self-attention for wide heads (DINOv2's 64) with bf16 products, as the f32
+/// [`super::wide_head_attention`] takes it: `out` [B, L, D] (heads merged) from the packed
+/// projection `y` [B, L, 3D] without its bias, `bias` [3D], logits not scaled (DINOv2 folds the
+/// scale into q). Both products, q·kᵀ and p·v, take bf16 inputs (q, k, v and the probabilities
+/// rounded) and sum in f32, as torch's bf16 autocast runs its attention; the softmax is f32.
+/// One task per (sample, head): k packed as the first product's weight and vᵀ as the second's,
+/// on the task's own thread. A head's numbers depend only on its own rows.
+pub fn wide_head_attention_bf16(
+    y: &[f32],
+    bias: &[f32],
+    (b, l): (usize, usize),
+    heads: usize,
+    out: &mut [f32],
+) {
+    let kernel = Bf16Kernel::best().expect("bf16 GEMM needs AVX-512");
+    assert!(
+        heads > 0 && bias.len().is_multiple_of(3 * heads),
+        "bias of 3 × heads × head_dim"
+    );
+    let d = bias.len() / 3;
+    let hd = d / heads;
+    assert!(y.len() >= b * l * 3 * d && out.len() >= b * l * d);
+    if b == 0 || l == 0 || d == 0 {
+        return;
+    }
+    let dst = SharedOut(out.as_mut_ptr());
+    (0..b * heads).into_par_iter().for_each(|t| {
+        let (sample, h) = (t / heads, t % heads);
+        let rows = &y[sample * l * 3 * d..(sample + 1) * l * 3 * d];
+        HEAD_BUFS.with(|bufs| {
+            let [q, k, v, logits, probs, o] = &mut *bufs.borrow_mut();
+            for buf in [&mut *q, &mut *k, &mut *v, &mut *o] {
+                buf.resize(l * hd, 0.0);
+            }
+            logits.resize(l * l, 0.0);
+            probs.resize(l * l, 0.0);
+            for (part, buf) in [&mut *q, &mut *k, &mut *v].into_iter().enumerate() {
+                let c0 = part * d + h * hd;
+                let b = &bias[c0..c0 + hd];
+                for (dst, row) in buf.chunks_exact_mut(hd).zip(rows.chunks_exact(3 * d)) {
+                    for ((o, &x), &b) in dst.iter_mut().zip(&row[c0..c0 + hd]).zip(b) {
+                        *o = x + b;
+                    }
+                }
+            }
+            // logits = q·kᵀ: k [L keys, hd] is the weight; p·v = p·(vᵀ)ᵀ: vᵀ [hd, L] is the
+            // weight, packed from v [L, hd] read transposed
+            if kernel == Bf16Kernel::Amx {
+                HEAD_PACKS.with(|packs| {
+                    let (kw, vw, bits) = &mut *packs.borrow_mut();
+                    bits.resize(l * hd, 0);
+                    convert(k, bits);
+                    kw.refill_amx(bits, l, hd, false);
+                    convert(v, bits);
+                    vw.refill_amx(bits, hd, l, true);
+                    gemm_wt_bf16_here(q, kw, l, Epilogue::None, logits);
+                    softmax_rows(probs, logits, l);
+                    gemm_wt_bf16_here(probs, vw, l, Epilogue::None, o);
+                });
+            } else {
+                let kw = PackedWeightBf16::pack(kernel, k, l, hd, false);
+                let vw = PackedWeightBf16::pack(kernel, v, hd, l, true);
+                gemm_wt_bf16_here(q, &kw, l, Epilogue::None, logits);
+                softmax_rows(probs, logits, l);
+                gemm_wt_bf16_here(probs, &vw, l, Epilogue::None, o);
+            }
+            for (r, src) in o.chunks_exact(hd).enumerate() {
+                // SAFETY: this task alone writes head h's columns of sample `sample`
+                let row = unsafe {
+                    std::slice::from_raw_parts_mut(dst.ptr().add((sample * l + r) * d + h * hd), hd)
+                };
+                row.copy_from_slice(src);
+            }
+        });
     });
 }
 

@@ -297,3 +297,59 @@ fn a_weight_packed_from_its_transpose_is_the_same_pack() {
     gemm_wt_bf16(&x, &b, m, n, k, Epilogue::None, &mut yb);
     assert_eq!(ya, yb);
 }
+
+/// The in-place AMX packer (attention's per-head k and vᵀ) writes the general packer's layout,
+/// padding included, for both orientations and shapes off every tile edge; refilling a pack
+/// that held a larger weight leaves nothing of it behind.
+#[test]
+fn amx_refill_matches_the_general_packer() {
+    if !Bf16Kernel::Amx.available() {
+        eprintln!("skipped here: no AMX");
+        return;
+    }
+    let mut reused = PackedWeightBf16::empty_amx();
+    for &(n, k) in &[(197, 64), (64, 197), (5, 3), (33, 31), (1, 1), (48, 96)] {
+        let src = values(n * k, 71 + n as u64);
+        for transposed in [false, true] {
+            let want = PackedWeightBf16::pack(Bf16Kernel::Amx, &src, n, k, transposed);
+            let mut bits = vec![0u16; n * k];
+            convert(&src, &mut bits);
+            reused.refill_amx(&bits, n, k, transposed);
+            assert_eq!((reused.n, reused.k, reused.kp), (want.n, want.k, want.kp));
+            let len = want.store.len() - 32;
+            assert_eq!(
+                reused.store[reused.skip..reused.skip + len],
+                want.store[want.skip..want.skip + len],
+                "{n}×{k}, transposed {transposed}"
+            );
+        }
+    }
+}
+
+/// The bf16 wide-head attention: every head equal to its own computation alone (a sample's
+/// result does not depend on the batch), on 1 and 3 threads bit for bit.
+#[test]
+fn wide_head_attention_bf16_is_batch_and_thread_independent() {
+    if Bf16Kernel::best().is_none() {
+        return;
+    }
+    let (l, heads, hd) = (37, 3, 64);
+    let d = heads * hd;
+    let y = values(4 * l * 3 * d, 81);
+    let bias = values(3 * d, 82);
+    let run = |b: usize, y: &[f32], threads: usize| {
+        let mut out = vec![f32::NAN; b * l * d];
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| wide_head_attention_bf16(y, &bias, (b, l), heads, &mut out));
+        out
+    };
+    let all = run(4, &y, 3);
+    assert_eq!(all, run(4, &y, 1));
+    for s in 0..4 {
+        let alone = run(1, &y[s * l * 3 * d..(s + 1) * l * 3 * d], 2);
+        assert_eq!(alone, all[s * l * d..(s + 1) * l * d], "sample {s}");
+    }
+}
