@@ -99,22 +99,24 @@ simd_dispatch!(bias_gelu_rows => bias_gelu_rows_generic(o: &mut [f32], i: &[f32]
 
 /// Row softmax: max and sum with sixteen accumulators (one AVX-512 register: with eight the
 /// compiler kept the exponential at half width, and the backbone's softmax took 8 % of a bf16
-/// encode), `exp_f32`.
+/// encode), `exp_f32`. A row's last n mod 16 values go through the same 16-lane code, padded
+/// (with −∞ for the max, their exponentials masked out of the sum), not a scalar loop: DINOv2's
+/// rows are 197 long, and the 5-value tail cost a third of the row.
 #[inline(always)]
 fn softmax_rows_generic(o: &mut [f32], i: &[f32], n: usize) {
     const W: usize = 16;
     for (o, x) in o.chunks_exact_mut(n).zip(i.chunks_exact(n)) {
         let nw = n / W * W;
-        let mut mw = [f32::NEG_INFINITY; W];
+        let tail = n - nw;
+        let mut xt = [f32::NEG_INFINITY; W];
+        xt[..tail].copy_from_slice(&x[nw..]);
+        let mut mw = xt;
         for c in x[..nw].chunks_exact(W) {
             for k in 0..W {
                 mw[k] = if c[k] > mw[k] { c[k] } else { mw[k] };
             }
         }
-        let mut m = mw.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        for &v in &x[nw..] {
-            m = m.max(v);
-        }
+        let m = mw.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let mut sw = [0f32; W];
         for (oc, xc) in o[..nw].chunks_exact_mut(W).zip(x[..nw].chunks_exact(W)) {
             for k in 0..W {
@@ -122,11 +124,14 @@ fn softmax_rows_generic(o: &mut [f32], i: &[f32], n: usize) {
                 sw[k] += oc[k];
             }
         }
-        let mut sum: f32 = sw.iter().sum();
-        for (o, &v) in o[nw..].iter_mut().zip(&x[nw..]) {
-            *o = exp_f32(v - m);
-            sum += *o;
+        let mut et = [0f32; W];
+        for k in 0..W {
+            let e = exp_f32(xt[k] - m);
+            et[k] = if k < tail { e } else { 0.0 };
+            sw[k] += et[k];
         }
+        o[nw..].copy_from_slice(&et[..tail]);
+        let sum: f32 = sw.iter().sum();
         let inv = 1.0 / sum;
         for o in o.iter_mut() {
             *o *= inv;

@@ -383,7 +383,10 @@ pub fn gemm_wt_bf16(
     } else {
         m.div_ceil(CHUNK_ROWS)
     };
-    let chunk_rows = m.div_ceil(row_chunks);
+    // whole 32-row blocks per chunk (the AMX kernel pads a chunk's last block: 1,576 rows as
+    // 7 × 226 ran 7 × 240, as 6 × 256 + 40 they run 1,584)
+    let chunk_rows = m.div_ceil(row_chunks).div_ceil(32) * 32;
+    let row_chunks = m.div_ceil(chunk_rows);
     let dst = SharedOut(out.as_mut_ptr());
     for_each_task(m, (row_chunks, chunk_rows), panels, |r0, rows, p0, p1| {
         let xs = &x[r0 * k..(r0 + rows) * k];
@@ -481,11 +484,31 @@ pub fn wide_head_attention_bf16(
             }
             logits.resize(l * l, 0.0);
             probs.resize(l * l, 0.0);
-            for (part, buf) in [&mut *q, &mut *k, &mut *v].into_iter().enumerate() {
-                let c0 = part * d + h * hd;
-                let b = &bias[c0..c0 + hd];
-                for (dst, row) in buf.chunks_exact_mut(hd).zip(rows.chunks_exact(3 * d)) {
-                    for ((o, &x), &b) in dst.iter_mut().zip(&row[c0..c0 + hd]).zip(b) {
+            // row by row, the head's three column chunks of each row together, the rows a few
+            // ahead prefetched: the projection of a thread's frames is larger than L2 by the
+            // time the heads read it, and strided 256-byte reads defeat the hardware prefetcher
+            const AHEAD: usize = 6;
+            for r in 0..l {
+                #[cfg(target_arch = "x86_64")]
+                if r + AHEAD < l {
+                    for part in 0..3 {
+                        let at = (r + AHEAD) * 3 * d + part * d + h * hd;
+                        for line in (0..hd).step_by(16) {
+                            // SAFETY: a prefetch of an address inside `rows`; it reads nothing
+                            unsafe {
+                                use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+                                _mm_prefetch::<_MM_HINT_T0>(
+                                    rows.as_ptr().add(at + line) as *const i8
+                                );
+                            }
+                        }
+                    }
+                }
+                let row = &rows[r * 3 * d..(r + 1) * 3 * d];
+                for (part, buf) in [&mut *q, &mut *k, &mut *v].into_iter().enumerate() {
+                    let c0 = part * d + h * hd;
+                    let dst = &mut buf[r * hd..(r + 1) * hd];
+                    for ((o, &x), &b) in dst.iter_mut().zip(&row[c0..c0 + hd]).zip(&bias[c0..]) {
                         *o = x + b;
                     }
                 }
