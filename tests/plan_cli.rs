@@ -121,6 +121,29 @@ fn plan_eval_is_byte_identical_across_runs_batches_and_threads() {
     // the trace: the CEM mean's cost at each iteration, then the returned plan's
     let w = &v["per_window"]["predictor"][0];
     assert_eq!(w["trace"].as_array().unwrap().len(), 4);
+    assert_eq!(v["config"]["dtype"], "f32");
+
+    // bf16 products: recorded, different numbers, and still independent of --batch / threads
+    let bf16 = |out: &Path, batch: &str| {
+        let mut a = args(out, batch);
+        a.extend(["--dtype".to_string(), "bf16".to_string()]);
+        a
+    };
+    let (d, e) = (dir.path().join("d"), dir.path().join("e"));
+    run(&bf16(&d, "300"), "2");
+    run(&bf16(&e, "5"), "1");
+    let jd = std::fs::read(d.join("plan.json")).unwrap();
+    assert_eq!(
+        jd,
+        std::fs::read(e.join("plan.json")).unwrap(),
+        "--batch / threads changed plan.json under bf16"
+    );
+    let vd: serde_json::Value = serde_json::from_slice(&jd).unwrap();
+    assert_eq!(vd["config"]["dtype"], "bf16");
+    assert_ne!(
+        vd["estimates"]["predictor"]["cost_demo"]["mean"], est["cost_demo"]["mean"],
+        "bf16 products left the demo actions' cost unchanged"
+    );
 }
 
 #[test]

@@ -65,6 +65,9 @@ pub struct ClosedLoopOptions {
     pub progress: bool,
     /// The episode drawn as closed_loop_episode.png.
     pub strip_episode: usize,
+    /// Precision of the matrix products of the encoder and the predictors (the cost, CEM and
+    /// the simulator stay f32).
+    pub dtype: Precision,
 }
 
 pub fn check_options(o: &ClosedLoopOptions) -> Result<()> {
@@ -379,7 +382,8 @@ pub struct ClosedLoopOutput {
 pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
     check_options(o)?;
     let m = Manifest::open(&o.slots)?;
-    let enc = VideoSaur::load(&o.encoder, device)?;
+    let mut enc = VideoSaur::load(&o.encoder, device)?;
+    enc.set_precision(o.dtype);
     let enc_sha = sha256_file(&o.encoder)?;
     ensure!(
         enc.cfg.num_slots == m.num_slots && enc.cfg.slot_dim == m.slot_dim,
@@ -398,8 +402,7 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
             m.path.display()
         );
     }
-    // planning runs the f32 path (no --dtype on the plan commands yet)
-    let cks = load_checkpoints(&o.predictors, &m, device, Precision::F32)?;
+    let cks = load_checkpoints(&o.predictors, &m, device, o.dtype)?;
     let setups: Vec<Setup> = (0..o.episodes).map(|e| setup(o, e)).collect();
     let total = (o.episodes * (2 + cks.len())) as u64;
     let (bar, _shown) = crate::progress::bar(
@@ -474,6 +477,7 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
         "config": {
             "episodes": o.episodes, "tasks": o.tasks, "demo_steps": o.demo_steps, "budget": o.budget,
             "tolerance_m": o.tolerance, "image_size": o.image_size, "receding_blocks": o.receding,
+            "dtype": o.dtype.name(), "matmul_kernel": o.dtype.kernel_name(),
             "cem": o.cem, "cost": o.cost, "seed": o.seed, "bootstrap_resamples": o.bootstrap,
             "episode_seed": "ChaCha8 seeded with (seed + episode) * 0x9E3779B97F4A7C15, stream 0: scene and goal demo, 1: expert noise, 2: random actions",
             "plan_seed": "seed * 31 + episode * 1000 + plan index",

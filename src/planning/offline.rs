@@ -49,6 +49,8 @@ pub struct OfflineOptions {
     pub batch: usize,
     pub out: PathBuf,
     pub progress: bool,
+    /// Precision of the predictors' matrix products (the cost and CEM stay f32).
+    pub dtype: Precision,
 }
 
 /// The conditions scored per window, in this order.
@@ -94,8 +96,7 @@ pub struct OfflineOutput {
 pub fn run(o: &OfflineOptions, device: &Device) -> Result<OfflineOutput> {
     check_options(o)?;
     let m = Manifest::open(&o.slots)?;
-    // planning runs the f32 path (no --dtype on the plan commands yet)
-    let cks = load_checkpoints(&o.predictors, &m, device, Precision::F32)?;
+    let cks = load_checkpoints(&o.predictors, &m, device, o.dtype)?;
     let th = o.history_frames;
     let rows = sequence_rows(o);
     ensure!(
@@ -307,6 +308,7 @@ fn report_json(
             "windows_requested": o.windows, "windows": windows.len(), "history_frames": o.history_frames,
             "sequence_rows": rows, "goal": "frame start + sequence_rows (the state after the sequence's last block)",
             "cem": o.cem, "cost": o.cost, "seed": o.seed, "bootstrap_resamples": o.bootstrap,
+            "dtype": o.dtype.name(), "matmul_kernel": o.dtype.kernel_name(),
             "window_seed": "(seed + 1 + window index) * 0x9E3779B9 (wrapping): the CEM noise and the random actions of that window",
             "random": "raw uniform in [-1, 1] per dim, the gripper (raw index 6 when action_dim = 7) ±1, normalised (docs/protocol.md §3.2)",
             "zero": "raw zeros, normalised",

@@ -8,6 +8,7 @@ use anyhow::Result;
 use clap::Args;
 
 use libero_jepa::device::parse_device;
+use libero_jepa::models::ops::Precision;
 use libero_jepa::planning::offline::{self, OfflineOptions};
 
 use crate::plan_args::{CemArgs, CostArgs, ExecArgs};
@@ -35,6 +36,9 @@ pub struct EvalArgs {
     pub bootstrap: usize,
     #[command(flatten)]
     pub exec: ExecArgs,
+    /// Precision of the matrix products: f32, or bf16 inputs with f32 accumulation (AMX tiles where the CPU has them; docs/kernels.md §8); the cost and CEM stay f32
+    #[arg(long, default_value = "f32")]
+    pub dtype: Precision,
     /// Output folder: plan.md, plan.json, plan_convergence.png
     #[arg(long)]
     pub out: PathBuf,
@@ -53,6 +57,7 @@ pub fn run_eval(a: &EvalArgs) -> Result<()> {
         batch: a.exec.batch,
         out: a.out.clone(),
         progress: !a.exec.no_progress,
+        dtype: a.dtype,
     };
     offline::check_options(&o)?;
     let device = parse_device(&a.exec.device)?;
@@ -111,6 +116,9 @@ pub struct ClosedLoopArgs {
     pub bootstrap: usize,
     #[command(flatten)]
     pub exec: ExecArgs,
+    /// Precision of the matrix products: f32, or bf16 inputs with f32 accumulation (AMX tiles where the CPU has them; docs/kernels.md §8); the cost and CEM stay f32
+    #[arg(long, default_value = "f32")]
+    pub dtype: Precision,
     /// Output folder: closed_loop.md, closed_loop.json, closed_loop_episode.png
     #[arg(long)]
     pub out: PathBuf,
@@ -137,6 +145,7 @@ pub fn run_closed_loop(a: &ClosedLoopArgs) -> Result<()> {
         out: a.out.clone(),
         progress: !a.exec.no_progress,
         strip_episode: a.strip_episode,
+        dtype: a.dtype,
     };
     closed_loop::check_options(&o)?;
     let device = parse_device(&a.exec.device)?;
