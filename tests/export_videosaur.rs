@@ -22,25 +22,21 @@ fn py(script: &str) {
 }
 
 fn export(ckpt: &Path, out: &Path, extra: &[&str]) -> (i32, String, String) {
-    let o = Command::new(python())
-        .arg(root().join("export/export_videosaur.py"))
-        .arg(ckpt)
-        .arg(out)
-        .args([
-            "--image-size",
-            "32",
-            "--num-slots",
-            "3",
-            "--backbone-heads",
-            "2",
-            "--predictor-heads",
-            "2",
-            "--decoder-heads",
-            "2",
-        ])
-        .args(extra)
-        .output()
-        .unwrap();
+    let tiny = [
+        "--image-size",
+        "32",
+        "--num-slots",
+        "3",
+        "--backbone-heads",
+        "2",
+        "--predictor-heads",
+        "2",
+        "--decoder-heads",
+        "2",
+    ];
+    let paths = [ckpt.as_os_str(), out.as_os_str()];
+    let flags = tiny.iter().chain(extra).map(std::ffi::OsStr::new);
+    let o = run_script("export/export_videosaur.py", paths.into_iter().chain(flags));
     (
         o.status.code().unwrap_or(-1),
         String::from_utf8_lossy(&o.stdout).into_owned(),

@@ -5,7 +5,6 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::sync::OnceLock;
 
 use common::*;
@@ -84,11 +83,7 @@ fn numbers_match_numpy_and_json_is_reproducible() {
     ] {
         assert!(a.join(f).exists(), "{f} missing");
     }
-    let out = Command::new(python())
-        .arg(root().join("export/check_report_numpy.py"))
-        .arg(&a)
-        .output()
-        .unwrap();
+    let out = run_script("export/check_report_numpy.py", [&a]);
     let text = String::from_utf8_lossy(&out.stdout);
     eprintln!("{text}");
     assert!(
@@ -309,12 +304,12 @@ fn persistence_split_agrees_with_the_report() {
     let (ok, _, err) = report(&rep, "5", &["--dump-rollouts"]);
     assert!(ok, "{err}");
     let analyse = |args: &[&str]| {
-        Command::new(python())
-            .arg(root().join("export/analyse_persistence.py"))
-            .arg(rep.join("rollouts.safetensors"))
-            .args(args)
-            .output()
-            .unwrap()
+        let rollouts = rep.join("rollouts.safetensors");
+        let rollouts = rollouts.as_os_str();
+        run_script(
+            "export/analyse_persistence.py",
+            std::iter::once(rollouts).chain(args.iter().map(std::ffi::OsStr::new)),
+        )
     };
     let split = rep.join("split.md");
     let out = analyse(&[

@@ -47,6 +47,21 @@ pub fn ljepa_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_ljepa"))
 }
 
+/// Runs the project's Python script `script` (a path under the project root, e.g.
+/// `export/check_report_numpy.py`) with `args` in the set-up's virtual environment and returns
+/// what it printed and its status.
+#[allow(dead_code)] // not every test file runs a script
+pub fn run_script<S: AsRef<std::ffi::OsStr>>(
+    script: &str,
+    args: impl IntoIterator<Item = S>,
+) -> std::process::Output {
+    std::process::Command::new(python())
+        .arg(root().join(script))
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| panic!("{script}: {e}"))
+}
+
 pub fn python() -> PathBuf {
     let p = root().join(".venv/bin/python");
     assert!(
