@@ -58,56 +58,81 @@ pub(super) unsafe fn task(
     p0: usize,
     p1: usize,
 ) {
-    let (n, k, kp) = (w.n, w.k, w.kp);
-    // 32-row blocks, the last one 16 rows when at most 16 remain
-    let full = rows / 32 * 32;
-    let rows_padded = match rows - full {
-        0 => full,
-        1..=16 => full + 16,
-        _ => full + 32,
-    };
+    let (k, kp) = (w.k, w.kp);
+    let rows_padded = padded_rows(rows);
     ROWS.with(|buf| {
         let mut buf = buf.borrow_mut();
         let a = round_rows(x, rows, rows_padded, k, kp, &mut buf);
-        let lda = kp * 2;
-        let steps = kp / AMX_KB;
-        // SAFETY: the configuration is valid for palette 1 on every AMX CPU.
-        asm!("ldtilecfg [{}]", in(reg) CONFIG.0.as_ptr(), options(nostack, readonly));
-        let mut scratch = [0f32; 32 * 32];
-        let mut r = 0;
-        while r < rows_padded {
-            let tall = rows_padded - r >= 32;
-            let live_rows = (rows - r).min(if tall { 32 } else { 16 });
-            let ar = a.as_ptr().add(r * kp);
-            for p in p0..p1 {
-                let c0 = p * AMX_NR;
-                let cols = AMX_NR.min(n - c0);
-                let b = w.panel(p, AMX_NR);
-                // straight into the output when the block is whole, else via the scratch
-                let whole = cols == AMX_NR && live_rows == if tall { 32 } else { 16 };
-                let (c, ldc) = if whole {
-                    (out.add(r * n + c0), n * 4)
-                } else {
-                    (scratch.as_mut_ptr(), AMX_NR * 4)
-                };
-                if tall {
-                    block32(ar, lda, b, steps, c, ldc);
-                } else {
-                    block16(ar, lda, b, steps, c, ldc);
-                }
-                for i in 0..live_rows {
-                    let y = std::slice::from_raw_parts_mut(out.add((r + i) * n + c0), cols);
-                    if !whole {
-                        y.copy_from_slice(&scratch[i * AMX_NR..i * AMX_NR + cols]);
-                    }
-                    finish_row(y, epilogue, n, r0 + r + i, c0);
-                }
-            }
-            r += if tall { 32 } else { 16 };
-        }
-        // back to the init state: nothing of the tiles to save on a context switch
-        asm!("tilerelease", options(nostack, nomem));
+        task_on_rows(a, rows, w, epilogue, r0, out, p0, p1);
     });
+}
+
+/// Rows as the kernel runs them: 32-row blocks, the last one 16 rows when at most 16 remain.
+pub(super) fn padded_rows(rows: usize) -> usize {
+    let full = rows / 32 * 32;
+    match rows - full {
+        0 => full,
+        1..=16 => full + 16,
+        _ => full + 32,
+    }
+}
+
+/// As [`task`] on activations already rounded: `a` holds [`padded_rows`]`(rows)` rows of the
+/// weight's padded K as bf16 (zeros past K and past `rows`), starting on a 64-byte boundary —
+/// for callers that write their bf16 rows directly (attention's q and probabilities).
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn task_on_rows(
+    a: &[u16],
+    rows: usize,
+    w: &PackedWeightBf16,
+    epilogue: Epilogue,
+    r0: usize,
+    out: *mut f32,
+    p0: usize,
+    p1: usize,
+) {
+    let (n, kp) = (w.n, w.kp);
+    let rows_padded = padded_rows(rows);
+    assert!(a.len() >= rows_padded * kp && a.as_ptr().align_offset(64) == 0);
+    let lda = kp * 2;
+    let steps = kp / AMX_KB;
+    // SAFETY: the configuration is valid for palette 1 on every AMX CPU.
+    asm!("ldtilecfg [{}]", in(reg) CONFIG.0.as_ptr(), options(nostack, readonly));
+    let mut scratch = [0f32; 32 * 32];
+    let mut r = 0;
+    while r < rows_padded {
+        let tall = rows_padded - r >= 32;
+        let live_rows = (rows - r).min(if tall { 32 } else { 16 });
+        let ar = a.as_ptr().add(r * kp);
+        for p in p0..p1 {
+            let c0 = p * AMX_NR;
+            let cols = AMX_NR.min(n - c0);
+            let b = w.panel(p, AMX_NR);
+            // straight into the output when the block is whole, else via the scratch
+            let whole = cols == AMX_NR && live_rows == if tall { 32 } else { 16 };
+            let (c, ldc) = if whole {
+                (out.add(r * n + c0), n * 4)
+            } else {
+                (scratch.as_mut_ptr(), AMX_NR * 4)
+            };
+            if tall {
+                block32(ar, lda, b, steps, c, ldc);
+            } else {
+                block16(ar, lda, b, steps, c, ldc);
+            }
+            for i in 0..live_rows {
+                let y = std::slice::from_raw_parts_mut(out.add((r + i) * n + c0), cols);
+                if !whole {
+                    y.copy_from_slice(&scratch[i * AMX_NR..i * AMX_NR + cols]);
+                }
+                finish_row(y, epilogue, n, r0 + r + i, c0);
+            }
+        }
+        r += if tall { 32 } else { 16 };
+    }
+    // back to the init state: nothing of the tiles to save on a context switch
+    asm!("tilerelease", options(nostack, nomem));
 }
 
 /// `c[32 × 32] = a[32 × 32·steps] · b` for one panel: `a` bf16 rows `lda` bytes apart, `b` the

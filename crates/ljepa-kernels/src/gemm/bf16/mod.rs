@@ -524,8 +524,41 @@ pub fn wide_head_attention_bf16(
                     convert(v, bits);
                     vw.refill_amx(bits, hd, l, true);
                     gemm_wt_bf16_here(q, kw, l, Epilogue::None, logits);
-                    softmax_rows(probs, logits, l);
-                    gemm_wt_bf16_here(probs, vw, l, Epilogue::None, o);
+                    // each row's softmax (f32, in L1) rounded straight into the second product's
+                    // bf16 rows: the probabilities never go through memory as f32
+                    #[cfg(target_arch = "x86_64")]
+                    {
+                        let kp = vw.kp;
+                        let rows_padded = amx::padded_rows(l);
+                        bits.resize(rows_padded * kp + 32, 0);
+                        let skip = bits.as_ptr().align_offset(64);
+                        let pa = &mut bits[skip..skip + rows_padded * kp];
+                        let row = &mut probs[..l];
+                        for (r, dst) in pa.chunks_exact_mut(kp).enumerate() {
+                            if r < l {
+                                softmax_rows(row, &logits[r * l..(r + 1) * l], l);
+                                convert(row, &mut dst[..l]);
+                                dst[l..].fill(0);
+                            } else {
+                                dst.fill(0);
+                            }
+                        }
+                        // SAFETY: AMX (the pack's kernel); `pa` holds the padded rows of vᵀ's
+                        // padded K, 64-byte aligned; `o` is [L, hd].
+                        unsafe {
+                            let panels = hd.div_ceil(AMX_NR);
+                            amx::task_on_rows(
+                                pa,
+                                l,
+                                vw,
+                                Epilogue::None,
+                                0,
+                                o.as_mut_ptr(),
+                                0,
+                                panels,
+                            )
+                        };
+                    }
                 });
             } else {
                 let kw = PackedWeightBf16::pack(kernel, k, l, hd, false);
