@@ -443,9 +443,15 @@ thread_local! {
     static HEAD_BUFS: RefCell<[Vec<f32>; 6]> = const {
         RefCell::new([Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new()])
     };
-    /// One thread's AMX packs of a head's k and vᵀ and the bf16 bits they are made from.
-    static HEAD_PACKS: RefCell<(PackedWeightBf16, PackedWeightBf16, Vec<u16>)> =
-        RefCell::new((PackedWeightBf16::empty_amx(), PackedWeightBf16::empty_amx(), Vec::new()));
+    /// One thread's AMX packs of a head's k and vᵀ, the bf16 bits they are made from (then a
+    /// block's probabilities), and q rounded.
+    static HEAD_PACKS: RefCell<(PackedWeightBf16, PackedWeightBf16, Vec<u16>, Vec<u16>)> =
+        RefCell::new((
+            PackedWeightBf16::empty_amx(),
+            PackedWeightBf16::empty_amx(),
+            Vec::new(),
+            Vec::new(),
+        ));
 }
 
 /// Self-attention for wide heads (DINOv2's 64) with bf16 products, as the f32
@@ -482,7 +488,7 @@ pub fn wide_head_attention_bf16(
             for buf in [&mut *q, &mut *k, &mut *v, &mut *o] {
                 buf.resize(l * hd, 0.0);
             }
-            logits.resize(l * l, 0.0);
+            logits.resize(l * l.max(32), 0.0); // the AMX path takes 32 rows at a time
             probs.resize(l * l, 0.0);
             // row by row, the head's three column chunks of each row together, the rows a few
             // ahead prefetched: the projection of a thread's frames is larger than L2 by the
@@ -517,47 +523,66 @@ pub fn wide_head_attention_bf16(
             // weight, packed from v [L, hd] read transposed
             if kernel == Bf16Kernel::Amx {
                 HEAD_PACKS.with(|packs| {
-                    let (kw, vw, bits) = &mut *packs.borrow_mut();
+                    let (kw, vw, bits, qbits) = &mut *packs.borrow_mut();
                     bits.resize(l * hd, 0);
                     convert(k, bits);
                     kw.refill_amx(bits, l, hd, false);
                     convert(v, bits);
                     vw.refill_amx(bits, hd, l, true);
-                    gemm_wt_bf16_here(q, kw, l, Epilogue::None, logits);
-                    // each row's softmax (f32, in L1) rounded straight into the second product's
-                    // bf16 rows: the probabilities never go through memory as f32
+                    // 32 queries at a time (the kernel's row block): their logits [32, L], each
+                    // row's softmax rounded straight into p·v's bf16 rows, then their p·v — the
+                    // logits and probabilities stay in L1 and never pass through memory as f32.
+                    // Bit-equal to the whole-head products: a row's sums do not depend on its block.
                     #[cfg(target_arch = "x86_64")]
                     {
-                        let kp = vw.kp;
+                        let (kq, kv) = (kw.kp, vw.kp);
                         let rows_padded = amx::padded_rows(l);
-                        bits.resize(rows_padded * kp + 32, 0);
+                        qbits.resize(rows_padded * kq + 32, 0);
+                        let qa = round_rows(q, l, rows_padded, hd, kq, qbits);
+                        bits.resize(32 * kv + 32, 0);
                         let skip = bits.as_ptr().align_offset(64);
-                        let pa = &mut bits[skip..skip + rows_padded * kp];
+                        let pa = &mut bits[skip..skip + 32 * kv];
                         let row = &mut probs[..l];
-                        for (r, dst) in pa.chunks_exact_mut(kp).enumerate() {
-                            if r < l {
-                                softmax_rows(row, &logits[r * l..(r + 1) * l], l);
-                                convert(row, &mut dst[..l]);
-                                dst[l..].fill(0);
-                            } else {
-                                dst.fill(0);
+                        let block_logits = &mut logits[..32 * l];
+                        let (pk, pv) = (l.div_ceil(AMX_NR), hd.div_ceil(AMX_NR));
+                        let mut r0 = 0;
+                        while r0 < rows_padded {
+                            let h = if rows_padded - r0 >= 32 { 32 } else { 16 };
+                            let live = h.min(l - r0);
+                            // SAFETY: AMX (the packs' kernel); the row slices hold the block's
+                            // padded rows of each weight's padded K, 64-byte aligned (r0 and the
+                            // padded K are multiples of 16 and 32); the outputs are [live, L] and
+                            // o's rows r0.. of [L, hd].
+                            unsafe {
+                                let qs = &qa[r0 * kq..(r0 + h) * kq];
+                                let lp = block_logits.as_mut_ptr();
+                                amx::task_on_rows(qs, live, kw, Epilogue::None, 0, lp, 0, pk);
                             }
+                            for (i, dst) in pa[..h * kv].chunks_exact_mut(kv).enumerate() {
+                                if i < live {
+                                    softmax_rows(row, &block_logits[i * l..(i + 1) * l], l);
+                                    convert(row, &mut dst[..l]);
+                                    dst[l..].fill(0);
+                                } else {
+                                    dst.fill(0);
+                                }
+                            }
+                            // SAFETY: as above
+                            unsafe {
+                                let op = o.as_mut_ptr().add(r0 * hd);
+                                amx::task_on_rows(
+                                    &pa[..h * kv],
+                                    live,
+                                    vw,
+                                    Epilogue::None,
+                                    0,
+                                    op,
+                                    0,
+                                    pv,
+                                );
+                            }
+                            r0 += h;
                         }
-                        // SAFETY: AMX (the pack's kernel); `pa` holds the padded rows of vᵀ's
-                        // padded K, 64-byte aligned; `o` is [L, hd].
-                        unsafe {
-                            let panels = hd.div_ceil(AMX_NR);
-                            amx::task_on_rows(
-                                pa,
-                                l,
-                                vw,
-                                Epilogue::None,
-                                0,
-                                o.as_mut_ptr(),
-                                0,
-                                panels,
-                            )
-                        };
                     }
                 });
             } else {
