@@ -560,8 +560,9 @@ pub fn wide_head_attention_bf16(
                             }
                             for (i, dst) in pa[..h * kv].chunks_exact_mut(kv).enumerate() {
                                 if i < live {
-                                    softmax_rows(row, &block_logits[i * l..(i + 1) * l], l);
-                                    convert(row, &mut dst[..l]);
+                                    let logits_row = &block_logits[i * l..(i + 1) * l];
+                                    // SAFETY: AMX implies AVX512-BF16 (`has_amx_bf16`)
+                                    unsafe { softmax_to_bf16(logits_row, row, &mut dst[..l]) };
                                     dst[l..].fill(0);
                                 } else {
                                     dst.fill(0);
@@ -734,6 +735,81 @@ fn convert(src: &[f32], dst: &mut [u16]) {
     }
     for (d, &v) in dst[done..].iter_mut().zip(&src[done..]) {
         *d = bf16_bits(v);
+    }
+}
+
+/// One row's softmax rounded to bf16 (`dst`, as [`bf16_bits`] rounds), `tmp` (≥ the row) for
+/// its exponentials: the probabilities of the AMX attention. The same scheme as
+/// `rows::softmax_rows` (max, `math::exp_f32`'s range reduction and polynomial, sum, one
+/// reciprocal), written with AVX-512 FMAs and a masked tail: the autovectorised f32 softmax
+/// (separate multiplies and adds, a dependent chain per value) was 7 % of a bf16 encode. Not
+/// bit-equal to it (FMA rounds once where mul + add rounds twice; the exponentials agree to about
+/// 1e-7 relative), which the bf16 rounding that follows does not see but at its ties.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512vl,fma")]
+unsafe fn softmax_to_bf16(x: &[f32], tmp: &mut [f32], dst: &mut [u16]) {
+    use std::arch::x86_64::*;
+    let n = x.len();
+    assert!(tmp.len() >= n && dst.len() >= n);
+    let mask = |i: usize| -> __mmask16 {
+        let live = (n - i).min(16);
+        if live == 16 {
+            0xFFFF
+        } else {
+            ((1u32 << live) - 1) as u16
+        }
+    };
+    let c = |v: f32| _mm512_set1_ps(v);
+    let mut mx = c(f32::NEG_INFINITY);
+    let mut i = 0;
+    while i < n {
+        let v = _mm512_mask_loadu_ps(c(f32::NEG_INFINITY), mask(i), x.as_ptr().add(i));
+        mx = _mm512_max_ps(mx, v);
+        i += 16;
+    }
+    let m = c(_mm512_reduce_max_ps(mx));
+    const SHIFT: f32 = 12_582_912.0;
+    let mut sum = _mm512_setzero_ps();
+    let mut i = 0;
+    while i < n {
+        let k = mask(i);
+        let v = _mm512_sub_ps(_mm512_maskz_loadu_ps(k, x.as_ptr().add(i)), m);
+        let v = _mm512_min_ps(_mm512_max_ps(v, c(-87.3)), c(88.3));
+        let t = _mm512_fmadd_ps(v, c(std::f32::consts::LOG2_E), c(SHIFT));
+        let nn = _mm512_sub_ps(t, c(SHIFT));
+        let r = _mm512_fnmadd_ps(nn, c(0.693_359_4), v);
+        let r = _mm512_fnmadd_ps(nn, c(-2.121_944_4e-4), r);
+        let mut p = c(1.987_569_1e-4);
+        for coef in [
+            1.398_199_9e-3,
+            8.333_452e-3,
+            4.166_579_6e-2,
+            1.666_666_5e-1,
+            5e-1,
+        ] {
+            p = _mm512_fmadd_ps(p, r, c(coef));
+        }
+        let y = _mm512_fmadd_ps(_mm512_mul_ps(p, r), r, _mm512_add_ps(r, c(1.0)));
+        let bits = _mm512_slli_epi32::<23>(_mm512_add_epi32(
+            _mm512_sub_epi32(
+                _mm512_castps_si512(t),
+                _mm512_set1_epi32(SHIFT.to_bits() as i32),
+            ),
+            _mm512_set1_epi32(127),
+        ));
+        let e = _mm512_maskz_mul_ps(k, y, _mm512_castsi512_ps(bits));
+        sum = _mm512_add_ps(sum, e);
+        _mm512_mask_storeu_ps(tmp.as_mut_ptr().add(i), k, e);
+        i += 16;
+    }
+    let inv = c(1.0 / _mm512_reduce_add_ps(sum));
+    let mut i = 0;
+    while i < n {
+        let k = mask(i);
+        let pr = _mm512_mul_ps(_mm512_maskz_loadu_ps(k, tmp.as_ptr().add(i)), inv);
+        let b = std::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(pr));
+        _mm256_mask_storeu_epi16(dst.as_mut_ptr().add(i) as *mut i16, k, b);
+        i += 16;
     }
 }
 

@@ -353,3 +353,42 @@ fn wide_head_attention_bf16_is_batch_and_thread_independent() {
         assert_eq!(alone, all[s * l * d..(s + 1) * l * d], "sample {s}");
     }
 }
+
+/// The AMX attention's fused softmax → bf16 against the f32 softmax rounded: every probability
+/// within one bf16 step of it (FMA vs mul + add can move a value across a rounding boundary),
+/// most equal, at row lengths off the 16-lane vectors and with large logits.
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn fused_softmax_to_bf16_matches_the_f32_softmax_rounded() {
+    if !has_avx512_bf16() {
+        eprintln!("skipped here: no AVX512-BF16");
+        return;
+    }
+    for &(n, scale) in &[
+        (197usize, 3.0f32),
+        (5, 1.0),
+        (16, 40.0),
+        (33, 0.1),
+        (1, 1.0),
+    ] {
+        let x: Vec<f32> = values(n, 101 + n as u64)
+            .iter()
+            .map(|v| v * scale)
+            .collect();
+        let mut want = vec![0f32; n];
+        crate::rows::softmax_rows(&mut want, &x, n);
+        let (mut tmp, mut got) = (vec![0f32; n], vec![0u16; n]);
+        // SAFETY: AVX512-BF16 checked above (FMA comes with it on every such CPU)
+        unsafe { softmax_to_bf16(&x, &mut tmp, &mut got) };
+        let mut equal = 0;
+        for (g, w) in got.iter().zip(&want) {
+            let (g, w) = (f32::from_bits((*g as u32) << 16), round_bf16(*w));
+            assert!(
+                (g - w).abs() <= w.abs() * 2f32.powi(-7) + 1e-30,
+                "n {n}: {g} vs {w}"
+            );
+            equal += (g == w) as usize;
+        }
+        assert!(equal * 10 >= n * 9, "n {n}: only {equal} equal");
+    }
+}
