@@ -309,6 +309,12 @@ impl PackedWeightBf16 {
             let (step, r) = (pair / 16, pair % 16);
             p * AMX_NR * kp + step * AMX_NR * AMX_KB + t * 512 + r * 32
         };
+        #[cfg(target_arch = "x86_64")]
+        if has_avx512() && (transposed || k % 2 == 0) {
+            // SAFETY: AVX-512 (F, BW) checked; the layout and bounds as the loops below
+            unsafe { refill_amx_avx512(packed, bits, n, k, kp, transposed) };
+            return;
+        }
         if !transposed {
             for c in 0..n {
                 let row = &bits[c * k..(c + 1) * k];
@@ -331,6 +337,76 @@ impl PackedWeightBf16 {
                         dst[2 * j + 1] = r1.map_or(0, |r1| r1[c0 + j]);
                     }
                 }
+            }
+        }
+    }
+}
+
+/// [`PackedWeightBf16::refill_amx`]'s moves in AVX-512: a tile row of W row-major (16 columns'
+/// values of one k pair) is one 32-bit gather across 16 source rows (K even, so a pair is one
+/// aligned u32 of its row); of the transpose, two source rows' 16 values zero-extended and
+/// interleaved as the pairs' low and high halves. Columns past N and k past K stay the zeros
+/// the caller filled.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+unsafe fn refill_amx_avx512(
+    packed: &mut [u16],
+    bits: &[u16],
+    n: usize,
+    k: usize,
+    kp: usize,
+    transposed: bool,
+) {
+    use std::arch::x86_64::*;
+    let tile_row = |c0: usize, pair: usize| {
+        let (p, t) = (c0 / AMX_NR, (c0 % AMX_NR) / 16);
+        let (step, r) = (pair / 16, pair % 16);
+        p * AMX_NR * kp + step * AMX_NR * AMX_KB + t * 512 + r * 32
+    };
+    let lanes = |live: usize| -> __mmask16 {
+        if live >= 16 {
+            0xFFFF
+        } else {
+            ((1u32 << live) - 1) as u16
+        }
+    };
+    if !transposed {
+        let pairs = k / 2;
+        // u32 index of (column j, pair 0) relative to column c0's row
+        let idx = _mm512_mullo_epi32(
+            _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+            _mm512_set1_epi32(pairs as i32),
+        );
+        for c0 in (0..n).step_by(16) {
+            let m = lanes(n - c0);
+            let base = bits.as_ptr().add(c0 * k) as *const i32;
+            for pair in 0..pairs {
+                let v = _mm512_mask_i32gather_epi32::<4>(
+                    _mm512_setzero_si512(),
+                    m,
+                    idx,
+                    base.add(pair) as *const i32,
+                );
+                let at = tile_row(c0, pair);
+                _mm512_storeu_si512(packed.as_mut_ptr().add(at) as *mut __m512i, v);
+            }
+        }
+    } else {
+        for kk in (0..k).step_by(2) {
+            for c0 in (0..n).step_by(16) {
+                let m = lanes(n - c0);
+                let lo = _mm256_maskz_loadu_epi16(m, bits.as_ptr().add(kk * n + c0) as *const i16);
+                let hi = if kk + 1 < k {
+                    _mm256_maskz_loadu_epi16(m, bits.as_ptr().add((kk + 1) * n + c0) as *const i16)
+                } else {
+                    _mm256_setzero_si256()
+                };
+                let v = _mm512_or_si512(
+                    _mm512_cvtepu16_epi32(lo),
+                    _mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(hi)),
+                );
+                let at = tile_row(c0, kk / 2);
+                _mm512_storeu_si512(packed.as_mut_ptr().add(at) as *mut __m512i, v);
             }
         }
     }
@@ -439,19 +515,10 @@ fn gemm_wt_bf16_here(
 
 thread_local! {
     /// One thread's q, k, v [L][hd] (bias added), logits and probabilities [L][L] and head
-    /// output [L][hd], for [`wide_head_attention_bf16`].
+    /// output [L][hd], for [`wide_head_attention_bf16`] off the AMX kernel.
     static HEAD_BUFS: RefCell<[Vec<f32>; 6]> = const {
         RefCell::new([Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new()])
     };
-    /// One thread's AMX packs of a head's k and vᵀ, the bf16 bits they are made from (then a
-    /// block's probabilities), and q rounded.
-    static HEAD_PACKS: RefCell<(PackedWeightBf16, PackedWeightBf16, Vec<u16>, Vec<u16>)> =
-        RefCell::new((
-            PackedWeightBf16::empty_amx(),
-            PackedWeightBf16::empty_amx(),
-            Vec::new(),
-            Vec::new(),
-        ));
 }
 
 /// Self-attention for wide heads (DINOv2's 64) with bf16 products, as the f32
@@ -460,7 +527,7 @@ thread_local! {
 /// scale into q). Both products, q·kᵀ and p·v, take bf16 inputs (q, k, v and the probabilities
 /// rounded) and sum in f32, as torch's bf16 autocast runs its attention; the softmax is f32.
 /// One task per (sample, head): k packed as the first product's weight and vᵀ as the second's,
-/// on the task's own thread. A head's numbers depend only on its own rows.
+/// on the task's own thread (on AMX: `amx_head`). A head's numbers depend only on its own rows.
 pub fn wide_head_attention_bf16(
     y: &[f32],
     bias: &[f32],
@@ -483,34 +550,22 @@ pub fn wide_head_attention_bf16(
     (0..b * heads).into_par_iter().for_each(|t| {
         let (sample, h) = (t / heads, t % heads);
         let rows = &y[sample * l * 3 * d..(sample + 1) * l * 3 * d];
+        // SAFETY: this task alone writes head h's columns of sample `sample`: rows
+        // sample·L.. of `out`, columns h·hd.., row stride D
+        let head_out = unsafe { dst.ptr().add(sample * l * d + h * hd) };
+        #[cfg(target_arch = "x86_64")]
+        if kernel == Bf16Kernel::Amx {
+            // SAFETY: AMX available (the kernel chosen); `head_out` as above
+            return unsafe { amx_head(rows, bias, l, heads, h, head_out) };
+        }
         HEAD_BUFS.with(|bufs| {
             let [q, k, v, logits, probs, o] = &mut *bufs.borrow_mut();
             for buf in [&mut *q, &mut *k, &mut *v, &mut *o] {
                 buf.resize(l * hd, 0.0);
             }
-            logits.resize(l * l.max(32), 0.0); // the AMX path takes 32 rows at a time
+            logits.resize(l * l, 0.0);
             probs.resize(l * l, 0.0);
-            // row by row, the head's three column chunks of each row together, the rows a few
-            // ahead prefetched: the projection of a thread's frames is larger than L2 by the
-            // time the heads read it, and strided 256-byte reads defeat the hardware prefetcher
-            const AHEAD: usize = 6;
-            for r in 0..l {
-                #[cfg(target_arch = "x86_64")]
-                if r + AHEAD < l {
-                    for part in 0..3 {
-                        let at = (r + AHEAD) * 3 * d + part * d + h * hd;
-                        for line in (0..hd).step_by(16) {
-                            // SAFETY: a prefetch of an address inside `rows`; it reads nothing
-                            unsafe {
-                                use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-                                _mm_prefetch::<_MM_HINT_T0>(
-                                    rows.as_ptr().add(at + line) as *const i8
-                                );
-                            }
-                        }
-                    }
-                }
-                let row = &rows[r * 3 * d..(r + 1) * 3 * d];
+            for (r, row) in rows.chunks_exact(3 * d).enumerate() {
                 for (part, buf) in [&mut *q, &mut *k, &mut *v].into_iter().enumerate() {
                     let c0 = part * d + h * hd;
                     let dst = &mut buf[r * hd..(r + 1) * hd];
@@ -521,86 +576,152 @@ pub fn wide_head_attention_bf16(
             }
             // logits = q·kᵀ: k [L keys, hd] is the weight; p·v = p·(vᵀ)ᵀ: vᵀ [hd, L] is the
             // weight, packed from v [L, hd] read transposed
-            if kernel == Bf16Kernel::Amx {
-                HEAD_PACKS.with(|packs| {
-                    let (kw, vw, bits, qbits) = &mut *packs.borrow_mut();
-                    bits.resize(l * hd, 0);
-                    convert(k, bits);
-                    kw.refill_amx(bits, l, hd, false);
-                    convert(v, bits);
-                    vw.refill_amx(bits, hd, l, true);
-                    // 32 queries at a time (the kernel's row block): their logits [32, L], each
-                    // row's softmax rounded straight into p·v's bf16 rows, then their p·v — the
-                    // logits and probabilities stay in L1 and never pass through memory as f32.
-                    // Bit-equal to the whole-head products: a row's sums do not depend on its block.
-                    #[cfg(target_arch = "x86_64")]
-                    {
-                        let (kq, kv) = (kw.kp, vw.kp);
-                        let rows_padded = amx::padded_rows(l);
-                        qbits.resize(rows_padded * kq + 32, 0);
-                        let qa = round_rows(q, l, rows_padded, hd, kq, qbits);
-                        bits.resize(32 * kv + 32, 0);
-                        let skip = bits.as_ptr().align_offset(64);
-                        let pa = &mut bits[skip..skip + 32 * kv];
-                        let row = &mut probs[..l];
-                        let block_logits = &mut logits[..32 * l];
-                        let (pk, pv) = (l.div_ceil(AMX_NR), hd.div_ceil(AMX_NR));
-                        let mut r0 = 0;
-                        while r0 < rows_padded {
-                            let h = if rows_padded - r0 >= 32 { 32 } else { 16 };
-                            let live = h.min(l - r0);
-                            // SAFETY: AMX (the packs' kernel); the row slices hold the block's
-                            // padded rows of each weight's padded K, 64-byte aligned (r0 and the
-                            // padded K are multiples of 16 and 32); the outputs are [live, L] and
-                            // o's rows r0.. of [L, hd].
-                            unsafe {
-                                let qs = &qa[r0 * kq..(r0 + h) * kq];
-                                let lp = block_logits.as_mut_ptr();
-                                amx::task_on_rows(qs, live, kw, Epilogue::None, 0, lp, 0, pk);
-                            }
-                            for (i, dst) in pa[..h * kv].chunks_exact_mut(kv).enumerate() {
-                                if i < live {
-                                    let logits_row = &block_logits[i * l..(i + 1) * l];
-                                    // SAFETY: AMX implies AVX512-BF16 (`has_amx_bf16`)
-                                    unsafe { softmax_to_bf16(logits_row, row, &mut dst[..l]) };
-                                    dst[l..].fill(0);
-                                } else {
-                                    dst.fill(0);
-                                }
-                            }
-                            // SAFETY: as above
-                            unsafe {
-                                let op = o.as_mut_ptr().add(r0 * hd);
-                                amx::task_on_rows(
-                                    &pa[..h * kv],
-                                    live,
-                                    vw,
-                                    Epilogue::None,
-                                    0,
-                                    op,
-                                    0,
-                                    pv,
-                                );
-                            }
-                            r0 += h;
-                        }
-                    }
-                });
-            } else {
-                let kw = PackedWeightBf16::pack(kernel, k, l, hd, false);
-                let vw = PackedWeightBf16::pack(kernel, v, hd, l, true);
-                gemm_wt_bf16_here(q, &kw, l, Epilogue::None, logits);
-                softmax_rows(probs, logits, l);
-                gemm_wt_bf16_here(probs, &vw, l, Epilogue::None, o);
-            }
+            let kw = PackedWeightBf16::pack(kernel, k, l, hd, false);
+            let vw = PackedWeightBf16::pack(kernel, v, hd, l, true);
+            gemm_wt_bf16_here(q, &kw, l, Epilogue::None, logits);
+            softmax_rows(probs, logits, l);
+            gemm_wt_bf16_here(probs, &vw, l, Epilogue::None, o);
             for (r, src) in o.chunks_exact(hd).enumerate() {
-                // SAFETY: this task alone writes head h's columns of sample `sample`
-                let row = unsafe {
-                    std::slice::from_raw_parts_mut(dst.ptr().add((sample * l + r) * d + h * hd), hd)
-                };
-                row.copy_from_slice(src);
+                // SAFETY: see `head_out`
+                unsafe { std::slice::from_raw_parts_mut(head_out.add(r * d), hd) }
+                    .copy_from_slice(src);
             }
         });
+    });
+}
+
+#[cfg(target_arch = "x86_64")]
+thread_local! {
+    /// One thread's buffers for [`amx_head`]: the AMX packs of a head's k and vᵀ, q / k / v
+    /// rounded, a block's logits [32, L], one row's exponentials, a block's probabilities
+    /// rounded, and the head's output [L, hd].
+    static AMX_HEAD: RefCell<AmxHeadBuffers> = RefCell::new(AmxHeadBuffers::default());
+}
+
+#[cfg(target_arch = "x86_64")]
+struct AmxHeadBuffers {
+    kw: PackedWeightBf16,
+    vw: PackedWeightBf16,
+    q: Vec<u16>,
+    k: Vec<u16>,
+    v: Vec<u16>,
+    logits: Vec<f32>,
+    exps: Vec<f32>,
+    probs: Vec<u16>,
+    out: Vec<f32>,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Default for AmxHeadBuffers {
+    fn default() -> Self {
+        Self {
+            kw: PackedWeightBf16::empty_amx(),
+            vw: PackedWeightBf16::empty_amx(),
+            q: Vec::new(),
+            k: Vec::new(),
+            v: Vec::new(),
+            logits: Vec::new(),
+            exps: Vec::new(),
+            probs: Vec::new(),
+            out: Vec::new(),
+        }
+    }
+}
+
+/// One head of [`wide_head_attention_bf16`] on the AMX tiles. q, k and v are gathered from the
+/// projection's rows with the bias added and rounded to bf16 in the same pass (q straight into
+/// the kernel's padded row layout), row by row with the rows ahead prefetched (the projection of
+/// a thread's frames has left L2 by the time its heads read it, and strided 256-byte reads defeat
+/// the hardware prefetcher). k and vᵀ are packed in place ([`PackedWeightBf16::refill_amx`]).
+/// Then 32 queries at a time: their logits [32, L], each row's softmax rounded straight into
+/// p·v's bf16 rows ([`softmax_to_bf16`]), their p·v — logits and probabilities stay in L1. A
+/// row's sums do not depend on its block, so the blocks change no number.
+///
+/// Safety: AMX must be available; `out` must be valid for L rows of hd values, D apart.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512vl,fma")]
+unsafe fn amx_head(rows: &[f32], bias: &[f32], l: usize, heads: usize, h: usize, out: *mut f32) {
+    use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+    let d = bias.len() / 3;
+    let hd = d / heads;
+    AMX_HEAD.with(|bufs| {
+        let bufs = &mut *bufs.borrow_mut();
+        let kq = hd.div_ceil(AMX_KB) * AMX_KB;
+        let kv = l.div_ceil(AMX_KB) * AMX_KB;
+        let rows_padded = amx::padded_rows(l);
+        // q as the kernel's rows ([rows_padded][kq], zero padding, 64-byte aligned)
+        bufs.q.clear();
+        bufs.q.resize(rows_padded * kq + 32, 0);
+        let skip = bufs.q.as_ptr().align_offset(64);
+        let qa = &mut bufs.q[skip..skip + rows_padded * kq];
+        bufs.k.resize(l * hd, 0);
+        bufs.v.resize(l * hd, 0);
+        let mut sum = [0f32; 256];
+        let sum = &mut sum[..hd.min(256)];
+        const AHEAD: usize = 6;
+        for r in 0..l {
+            if r + AHEAD < l {
+                for part in 0..3 {
+                    let at = (r + AHEAD) * 3 * d + part * d + h * hd;
+                    for line in (0..hd).step_by(16) {
+                        _mm_prefetch::<_MM_HINT_T0>(rows.as_ptr().add(at + line) as *const i8);
+                    }
+                }
+            }
+            let row = &rows[r * 3 * d..(r + 1) * 3 * d];
+            let dsts = [
+                &mut qa[r * kq..r * kq + hd],
+                &mut bufs.k[r * hd..(r + 1) * hd],
+                &mut bufs.v[r * hd..(r + 1) * hd],
+            ];
+            for (part, dst) in dsts.into_iter().enumerate() {
+                let c0 = part * d + h * hd;
+                if hd > 256 {
+                    let s: Vec<f32> = (0..hd).map(|c| row[c0 + c] + bias[c0 + c]).collect();
+                    convert(&s, dst);
+                    continue;
+                }
+                for ((o, &x), &b) in sum.iter_mut().zip(&row[c0..c0 + hd]).zip(&bias[c0..]) {
+                    *o = x + b;
+                }
+                convert(sum, dst);
+            }
+        }
+        bufs.kw.refill_amx(&bufs.k, l, hd, false);
+        bufs.vw.refill_amx(&bufs.v, hd, l, true);
+        bufs.logits.resize(32 * l, 0.0);
+        bufs.exps.resize(l, 0.0);
+        bufs.probs.clear();
+        bufs.probs.resize(32 * kv + 32, 0);
+        let skip = bufs.probs.as_ptr().align_offset(64);
+        let pa = &mut bufs.probs[skip..skip + 32 * kv];
+        bufs.out.resize(l * hd, 0.0);
+        let (pk, pv) = (l.div_ceil(AMX_NR), hd.div_ceil(AMX_NR));
+        let mut r0 = 0;
+        while r0 < rows_padded {
+            let bh = if rows_padded - r0 >= 32 { 32 } else { 16 };
+            let live = bh.min(l - r0);
+            // the block's padded rows of each weight's padded K, 64-byte aligned (r0 and the
+            // padded K are multiples of 16 and 32); outputs [live, L] and rows r0.. of [L, hd]
+            let qs = &qa[r0 * kq..(r0 + bh) * kq];
+            let lp = bufs.logits.as_mut_ptr();
+            amx::task_on_rows(qs, live, &bufs.kw, Epilogue::None, 0, lp, 0, pk);
+            for (i, dst) in pa[..bh * kv].chunks_exact_mut(kv).enumerate() {
+                if i < live {
+                    let logits_row = &bufs.logits[i * l..(i + 1) * l];
+                    softmax_to_bf16(logits_row, &mut bufs.exps, &mut dst[..l]);
+                    dst[l..].fill(0);
+                } else {
+                    dst.fill(0);
+                }
+            }
+            let op = bufs.out.as_mut_ptr().add(r0 * hd);
+            amx::task_on_rows(&pa[..bh * kv], live, &bufs.vw, Epilogue::None, 0, op, 0, pv);
+            r0 += bh;
+        }
+        for (r, src) in bufs.out.chunks_exact(hd).enumerate() {
+            std::slice::from_raw_parts_mut(out.add(r * d), hd).copy_from_slice(src);
+        }
     });
 }
 
