@@ -310,7 +310,7 @@ impl PackedWeightBf16 {
             p * AMX_NR * kp + step * AMX_NR * AMX_KB + t * 512 + r * 32
         };
         #[cfg(target_arch = "x86_64")]
-        if has_avx512() && (transposed || k % 2 == 0) {
+        if has_avx512() && (transposed || k.is_multiple_of(2)) {
             // SAFETY: AVX-512 (F, BW) checked; the layout and bounds as the loops below
             unsafe { refill_amx_avx512(packed, bits, n, k, kp, transposed) };
             return;
@@ -385,7 +385,7 @@ unsafe fn refill_amx_avx512(
                     _mm512_setzero_si512(),
                     m,
                     idx,
-                    base.add(pair) as *const i32,
+                    base.add(pair),
                 );
                 let at = tile_row(c0, pair);
                 _mm512_storeu_si512(packed.as_mut_ptr().add(at) as *mut __m512i, v);
