@@ -348,6 +348,36 @@ fn fused_mlp_block_matches_candle() {
     assert!(max_abs(&fused, &want) < 2e-5, "{}", max_abs(&fused, &want));
 }
 
+/// softmax(r(q)·r(k)ᵀ)·r(v) per head through candle's ops, heads merged to [B, L, D], from a
+/// packed projection without its bias: the attention the wide-head kernels compute, with `r`
+/// applied to their product inputs (identity for f32, bf16 rounding for bf16).
+fn attention_reference(
+    y: &Tensor,
+    bias: &Tensor,
+    (b, l, heads, hd): (usize, usize, usize, usize),
+    r: impl Fn(&Tensor) -> Tensor,
+) -> Tensor {
+    let t = y
+        .broadcast_add(bias)
+        .unwrap()
+        .reshape((b, l, 3, heads, hd))
+        .unwrap()
+        .permute((2, 0, 3, 1, 4))
+        .unwrap()
+        .contiguous()
+        .unwrap();
+    let (q, k, v) = (t.get(0).unwrap(), t.get(1).unwrap(), t.get(2).unwrap());
+    let logits = r(&q).matmul(&r(&k).t().unwrap()).unwrap();
+    let att = candle_nn::ops::softmax_last_dim(&logits).unwrap();
+    r(&att)
+        .matmul(&r(&v))
+        .unwrap()
+        .transpose(1, 2)
+        .unwrap()
+        .reshape((b, l, heads * hd))
+        .unwrap()
+}
+
 /// The wide-head attention (DINOv2's head width 64, and 80 for a partial panel of v)
 /// against candle's ops, with sequence lengths off the 64-key panels.
 #[test]
@@ -358,24 +388,7 @@ fn wide_head_attention_matches_candle() {
         let y = crate::util::seeded_normal(50 + l as u64, &[b, l, 3 * d], &dev).unwrap();
         let bias = crate::util::seeded_normal(51, &[3 * d], &dev).unwrap();
         let got = wide_head_attention_inference(&y, &bias, heads, Precision::F32).unwrap();
-        let t = y
-            .broadcast_add(&bias)
-            .unwrap()
-            .reshape((b, l, 3, heads, hd))
-            .unwrap()
-            .permute((2, 0, 3, 1, 4))
-            .unwrap()
-            .contiguous()
-            .unwrap();
-        let (q, k, v) = (t.get(0).unwrap(), t.get(1).unwrap(), t.get(2).unwrap());
-        let att = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t().unwrap()).unwrap()).unwrap();
-        let want = att
-            .matmul(&v)
-            .unwrap()
-            .transpose(1, 2)
-            .unwrap()
-            .reshape((b, l, d))
-            .unwrap();
+        let want = attention_reference(&y, &bias, (b, l, heads, hd), |t| t.clone());
         assert!(
             max_abs(&got, &want) < 2e-5,
             "{b}×{l}×{heads}×{hd}: {}",
@@ -399,25 +412,7 @@ fn wide_head_attention_bf16_matches_rounded_candle() {
         let bias = crate::util::seeded_normal(61, &[3 * d], &dev).unwrap();
         let got = wide_head_attention_inference(&y, &bias, heads, Precision::Bf16).unwrap();
         let f32 = wide_head_attention_inference(&y, &bias, heads, Precision::F32).unwrap();
-        let t = y
-            .broadcast_add(&bias)
-            .unwrap()
-            .reshape((b, l, 3, heads, hd))
-            .unwrap()
-            .permute((2, 0, 3, 1, 4))
-            .unwrap()
-            .contiguous()
-            .unwrap();
-        let (q, k, v) = (t.get(0).unwrap(), t.get(1).unwrap(), t.get(2).unwrap());
-        let logits = r(&q).matmul(&r(&k).t().unwrap()).unwrap();
-        let att = candle_nn::ops::softmax_last_dim(&logits).unwrap();
-        let want = r(&att)
-            .matmul(&r(&v))
-            .unwrap()
-            .transpose(1, 2)
-            .unwrap()
-            .reshape((b, l, d))
-            .unwrap();
+        let want = attention_reference(&y, &bias, (b, l, heads, hd), r);
         let (err, err_f32) = (max_abs(&got, &want), max_abs(&f32, &want));
         assert!(err < 5e-4, "{b}×{l}×{heads}×{hd}: bf16 kernel off by {err}");
         assert!(

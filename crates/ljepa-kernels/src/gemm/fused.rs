@@ -197,6 +197,24 @@ pub fn residual_attention(
     true
 }
 
+/// D of a wide-head attention's operands (`y` [B, L, 3D], `bias` [3D], `out` [B, L, D]), which
+/// it asserts fit together (both precisions' kernels take them alike).
+pub(crate) fn wide_head_width(
+    y: &[f32],
+    bias: &[f32],
+    (b, l): (usize, usize),
+    heads: usize,
+    out: &[f32],
+) -> usize {
+    assert!(
+        heads > 0 && bias.len().is_multiple_of(3 * heads),
+        "bias of 3 × heads × head_dim"
+    );
+    let d = bias.len() / 3;
+    assert!(y.len() >= b * l * 3 * d && out.len() >= b * l * d);
+    d
+}
+
 /// Self-attention for heads too wide for the small-head kernel of `attention` (DINOv2's 64),
 /// both products on the GEMM's tiles: `out` [B, L, D] (heads merged) from the packed projection `y` [B, L, 3D] without
 /// its bias, `bias` [3D]. The logits are not scaled here (DINOv2 folds the scale into q).
@@ -215,12 +233,7 @@ pub fn wide_head_attention(
     out: &mut [f32],
 ) {
     assert!(has_avx512(), "small_gemm needs AVX-512F");
-    assert!(
-        heads > 0 && bias.len().is_multiple_of(3 * heads),
-        "bias of 3 × heads × head_dim"
-    );
-    let d = bias.len() / 3;
-    assert!(y.len() >= b * l * 3 * d && out.len() >= b * l * d);
+    let d = wide_head_width(y, bias, (b, l), heads, out);
     if b == 0 || l == 0 || d == 0 {
         return;
     }

@@ -536,13 +536,8 @@ pub fn wide_head_attention_bf16(
     out: &mut [f32],
 ) {
     let kernel = Bf16Kernel::best().expect("bf16 GEMM needs AVX-512");
-    assert!(
-        heads > 0 && bias.len().is_multiple_of(3 * heads),
-        "bias of 3 × heads × head_dim"
-    );
-    let d = bias.len() / 3;
+    let d = super::fused::wide_head_width(y, bias, (b, l), heads, out);
     let hd = d / heads;
-    assert!(y.len() >= b * l * 3 * d && out.len() >= b * l * d);
     if b == 0 || l == 0 || d == 0 {
         return;
     }
