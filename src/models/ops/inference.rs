@@ -9,7 +9,7 @@ use candle_core::{
 use ljepa_kernels::alloc::output_buffer;
 use ljepa_kernels::{attention, gemm, rows};
 
-use super::linear::{bf16_rounded, Precision};
+use super::precision::{bf16_rounded, Precision};
 use super::{cpu_values, storage_values, use_small_gemm};
 
 /// Exact-form GELU (`math::gelu_f32`), f32 CPU.

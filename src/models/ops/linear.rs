@@ -12,6 +12,7 @@ use super::inference::{
     add_bias_residual_inference, bias_gelu_erf_inference, gelu_erf_inference, layer_norm_inference,
     packed_attention_inference,
 };
+use super::precision::{bf16_rounded, Precision};
 use super::{cpu_values, storage_values, use_small_gemm};
 
 /// The name the storage errors of this file carry.
@@ -82,48 +83,6 @@ pub enum After<'a> {
     Relu,
     /// `residual + ·` (same shape as the output)
     Residual(&'a Tensor),
-}
-
-/// The precision of an inference path's matrix products (`--dtype`): f32, or bf16 inputs with f32
-/// accumulation and output (`ljepa_kernels::gemm::bf16`). Everything else — LayerNorm
-/// statistics, softmax, the attention products, GELU, the slot-attention normalisation, the
-/// GRU, the Hungarian matching — stays f32 either way (docs/kernels.md §8).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Precision {
-    #[default]
-    F32,
-    Bf16,
-}
-
-impl Precision {
-    /// As `--dtype` takes it and outputs record it.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::F32 => "f32",
-            Self::Bf16 => "bf16",
-        }
-    }
-
-    /// The kernel the matrix products run on at this precision here (for outputs' metadata).
-    pub fn kernel_name(self) -> &'static str {
-        match self {
-            Self::F32 if use_small_gemm() => "f32-small-gemm",
-            Self::F32 => "f32-gemm-crate",
-            Self::Bf16 => gemm::Bf16Kernel::best().map_or("bf16-rounded-f32-gemm", |k| k.name()),
-        }
-    }
-}
-
-impl std::str::FromStr for Precision {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "f32" => Ok(Self::F32),
-            "bf16" => Ok(Self::Bf16),
-            other => Err(format!("unknown dtype {other:?} (f32 or bf16)")),
-        }
-    }
 }
 
 /// A packed copy, tied to the id of the weight tensor it was made from.
@@ -318,12 +277,6 @@ fn finish_unfused(y: Tensor, bias: Option<&Tensor>, after: After) -> Result<Tens
         (After::Residual(r), Some(b)) => add_bias_residual_inference(r, &y, b),
         (After::Residual(r), None) => r + y,
     }
-}
-
-/// `t` rounded to bf16 (candle's conversion: ties to even, subnormals kept) and widened back to
-/// its dtype: the inputs of a product that sums exact bf16 products in f32.
-pub fn bf16_rounded(t: &Tensor) -> Result<Tensor> {
-    t.to_dtype(DType::BF16)?.to_dtype(t.dtype())
 }
 
 /// A bf16 product where no bf16 kernel of ours runs. Off the CPU (the CUDA build): candle's

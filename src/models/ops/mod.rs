@@ -19,6 +19,7 @@ use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor, WithDType};
 
 mod inference;
 mod linear;
+mod precision;
 pub mod train;
 
 #[cfg(test)]
@@ -31,9 +32,10 @@ pub use inference::{
     split_heads_bias_inference, wide_head_attention_inference,
 };
 pub use linear::{
-    bf16_rounded, matmul_wt, matmul_wt_inference, packed_linear_inference,
-    residual_attention_inference, residual_mlp_inference, After, Precision, WeightPack,
+    matmul_wt, matmul_wt_inference, packed_linear_inference, residual_attention_inference,
+    residual_mlp_inference, After, WeightPack,
 };
+pub use precision::{bf16_rounded, Precision};
 
 /// Which matmul the f32 CPU inference paths use: the AVX-512 kernel of `ljepa_kernels::gemm`
 /// where the CPU has it, unless `LJEPA_GEMM=crate` asks for the `gemm` crate (to measure the two

@@ -1,0 +1,55 @@
+//! The precision of the inference products (`--dtype`), apart from the ops that take it, so that
+//! the linear layers and the other inference ops both use it without depending on each other.
+
+use candle_core::{DType, Result, Tensor};
+use ljepa_kernels::gemm;
+
+use super::use_small_gemm;
+
+/// The precision of an inference path's matrix products (`--dtype`): f32, or bf16 inputs with f32
+/// accumulation and output (`ljepa_kernels::gemm::bf16`). Everything else — LayerNorm
+/// statistics, softmax, the predictor's attention products, GELU, the slot-attention
+/// normalisation, the GRU, the Hungarian matching — stays f32 either way (docs/kernels.md §8).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    #[default]
+    F32,
+    Bf16,
+}
+
+impl Precision {
+    /// As `--dtype` takes it and outputs record it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::F32 => "f32",
+            Self::Bf16 => "bf16",
+        }
+    }
+
+    /// The kernel the matrix products run on at this precision here (for outputs' metadata).
+    pub fn kernel_name(self) -> &'static str {
+        match self {
+            Self::F32 if use_small_gemm() => "f32-small-gemm",
+            Self::F32 => "f32-gemm-crate",
+            Self::Bf16 => gemm::Bf16Kernel::best().map_or("bf16-rounded-f32-gemm", |k| k.name()),
+        }
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "f32" => Ok(Self::F32),
+            "bf16" => Ok(Self::Bf16),
+            other => Err(format!("unknown dtype {other:?} (f32 or bf16)")),
+        }
+    }
+}
+
+/// `t` rounded to bf16 (candle's conversion: ties to even, subnormals kept) and widened back to
+/// its dtype: the inputs of a product that sums exact bf16 products in f32.
+pub fn bf16_rounded(t: &Tensor) -> Result<Tensor> {
+    t.to_dtype(DType::BF16)?.to_dtype(t.dtype())
+}
