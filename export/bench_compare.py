@@ -300,6 +300,19 @@ def main():
                                             "flops": {k: wl[k][2] for k in names}}, indent=1))
 
 
+def per_round(runs, ours, torch, k):
+    """The median over rounds of the round's ratio (torch's best wall ÷ ours), and the rounds
+    ours was faster in: steadier than best ÷ best, which rewards whichever side caught the host's
+    fastest minute."""
+    pairs = [(t[k], o[k]) for t, o in zip(runs[torch], runs[ours]) if k in t and k in o]
+    if not pairs:
+        return "–"
+    r = sorted(min(t["wall_s"]) / min(o["wall_s"]) for t, o in pairs)
+    mid = len(r) // 2
+    med = r[mid] if len(r) % 2 else (r[mid - 1] + r[mid]) / 2
+    return f"{med:.3g} ({sum(x > 1 for x in r)} of {len(r)})"
+
+
 def public(a, pcfg, vcfg, wl, names):
     """The four columns, interleaved by round; each takes its best wall time and its least CPU."""
     models = None if a.skip_torch else public_models(pcfg, vcfg)
@@ -314,10 +327,12 @@ def public(a, pcfg, vcfg, wl, names):
     best = {c: {k: (min(min(r[k]["wall_s"]) for r in runs[c]), min(r[k]["cpu_s"] for r in runs[c]))
                 for k in names if runs[c]} for c in cols}
     print(f"threads {a.threads}, {a.rounds} interleaved rounds of {a.reps} reps; rate = items / best wall s; "
-          "ratios: ours / PyTorch (>1: we are faster), wall = best-wall rates, CPU = PyTorch CPU-s / ours")
+          "ratios: ours / PyTorch (>1: we are faster), wall = best-wall rates, CPU = PyTorch CPU-s / ours; "
+          "per round = the median over rounds of each round's best-wall ratio, and in how many rounds ours "
+          "was faster (a round's columns ran minutes apart at most, so they share the host's phase)")
     print("| workload | unit | torch f32 | torch bf16 | ours f32 | ours bf16 | f32/f32 wall (CPU) "
-          "| bf16/bf16 wall (CPU) | ours bf16 / torch f32 wall (CPU) | ours bf16 GFLOP/s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| bf16/bf16 wall (CPU) | bf16/bf16 per round | ours bf16 / torch f32 wall (CPU) | ours bf16 GFLOP/s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     fmt = lambda x: "–" if x != x else f"{x:.3g}"  # noqa: E731
     for k in names:
         items, unit, flops = wl[k]
@@ -329,7 +344,7 @@ def public(a, pcfg, vcfg, wl, names):
         gf = flops * rate["ours bf16"] / items / 1e9
         print(f"| {k} | {unit} | {fmt(rate['torch f32'])} | {fmt(rate['torch bf16'])} | {fmt(rate['ours f32'])} "
               f"| {fmt(rate['ours bf16'])} | {ratio('ours f32', 'torch f32')} | {ratio('ours bf16', 'torch bf16')} "
-              f"| {ratio('ours bf16', 'torch f32')} | {fmt(gf)} |")
+              f"| {per_round(runs, 'ours bf16', 'torch bf16', k)} | {ratio('ours bf16', 'torch f32')} | {fmt(gf)} |")
     if a.json:
         Path(a.json).write_text(json.dumps({"threads": a.threads, "reps": a.reps, "rounds": runs,
                                             "flops": {k: wl[k][2] for k in names}}, indent=1))
