@@ -587,8 +587,8 @@ pub fn wide_head_attention_bf16(
 
 #[cfg(target_arch = "x86_64")]
 thread_local! {
-    /// One thread's buffers for [`amx_head`]: the AMX packs of a head's k and vᵀ, q / k / v
-    /// rounded, a block's logits [32, L], one row's exponentials, a block's probabilities
+    /// One thread's buffers for [`amx_head`]: the AMX packs of a head's k and vᵀ, a row before
+    /// rounding, q / k / v rounded, a block's logits [32, L], one row's exponentials, a block's probabilities
     /// rounded, and the head's output [L, hd].
     static AMX_HEAD: RefCell<AmxHeadBuffers> = RefCell::new(AmxHeadBuffers::default());
 }
@@ -597,6 +597,8 @@ thread_local! {
 struct AmxHeadBuffers {
     kw: PackedWeightBf16,
     vw: PackedWeightBf16,
+    /// one row's q, k or v with the bias, before rounding
+    row: Vec<f32>,
     q: Vec<u16>,
     k: Vec<u16>,
     v: Vec<u16>,
@@ -612,6 +614,7 @@ impl Default for AmxHeadBuffers {
         Self {
             kw: PackedWeightBf16::empty_amx(),
             vw: PackedWeightBf16::empty_amx(),
+            row: Vec::new(),
             q: Vec::new(),
             k: Vec::new(),
             v: Vec::new(),
@@ -651,8 +654,7 @@ unsafe fn amx_head(rows: &[f32], bias: &[f32], l: usize, heads: usize, h: usize,
         let qa = &mut bufs.q[skip..skip + rows_padded * kq];
         bufs.k.resize(l * hd, 0);
         bufs.v.resize(l * hd, 0);
-        let mut sum = [0f32; 256];
-        let sum = &mut sum[..hd.min(256)];
+        bufs.row.resize(hd, 0.0);
         const AHEAD: usize = 6;
         for r in 0..l {
             if r + AHEAD < l {
@@ -671,11 +673,7 @@ unsafe fn amx_head(rows: &[f32], bias: &[f32], l: usize, heads: usize, h: usize,
             ];
             for (part, dst) in dsts.into_iter().enumerate() {
                 let c0 = part * d + h * hd;
-                if hd > 256 {
-                    let s: Vec<f32> = (0..hd).map(|c| row[c0 + c] + bias[c0 + c]).collect();
-                    convert(&s, dst);
-                    continue;
-                }
+                let sum = &mut bufs.row;
                 for ((o, &x), &b) in sum.iter_mut().zip(&row[c0..c0 + hd]).zip(&bias[c0..]) {
                     *o = x + b;
                 }
