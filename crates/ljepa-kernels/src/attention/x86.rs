@@ -10,45 +10,7 @@
 
 use std::arch::x86_64::*;
 
-/// e^x for 16 lanes: `math::exp_f32`'s Cephes scheme (range reduction by n·ln2 in two
-/// parts, degree-6 polynomial, 2^n written into the exponent).
-#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
-#[inline]
-unsafe fn exp16(x: __m512) -> __m512 {
-    const SHIFT: f32 = 12_582_912.0;
-    let x = _mm512_min_ps(
-        _mm512_max_ps(x, _mm512_set1_ps(-87.3)),
-        _mm512_set1_ps(88.3),
-    );
-    let shift = _mm512_set1_ps(SHIFT);
-    let t = _mm512_add_ps(
-        _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)),
-        shift,
-    );
-    let n = _mm512_sub_ps(t, shift);
-    let r = _mm512_sub_ps(x, _mm512_mul_ps(n, _mm512_set1_ps(0.693_359_4)));
-    let r = _mm512_sub_ps(r, _mm512_mul_ps(n, _mm512_set1_ps(-2.121_944_4e-4)));
-    let mut p = _mm512_set1_ps(1.987_569_1e-4);
-    for c in [
-        1.398_199_9e-3,
-        8.333_452e-3,
-        4.166_579_6e-2,
-        1.666_666_5e-1,
-        5e-1, /* Cephes: 5.0000001e-1, which is 0.5 in f32 */
-    ] {
-        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
-    }
-    let r2 = _mm512_mul_ps(r, r);
-    let y = _mm512_add_ps(_mm512_fmadd_ps(p, r2, r), _mm512_set1_ps(1.0));
-    let bits = _mm512_slli_epi32::<23>(_mm512_add_epi32(
-        _mm512_sub_epi32(
-            _mm512_castps_si512(t),
-            _mm512_set1_epi32(SHIFT.to_bits() as i32),
-        ),
-        _mm512_set1_epi32(127),
-    ));
-    _mm512_mul_ps(y, _mm512_castsi512_ps(bits))
-}
+use crate::math::exp16;
 
 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
 pub(super) unsafe fn head<const HD: usize>(

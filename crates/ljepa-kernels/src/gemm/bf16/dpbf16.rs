@@ -10,6 +10,7 @@ use std::cell::RefCell;
 use super::super::epilogue::finish_row;
 use super::super::Epilogue;
 use super::{round_rows, PackedWeightBf16, DP_NR};
+use crate::math::tail_mask;
 
 /// Rows per register tile.
 const MR: usize = 6;
@@ -96,14 +97,7 @@ unsafe fn kernel<const R: usize>(
         }
     }
     // columns beyond `cols` are padding: masked out of the stores
-    let masks: [__mmask16; V] = std::array::from_fn(|v| {
-        let live = cols.saturating_sub(16 * v).min(16);
-        if live == 16 {
-            0xFFFF
-        } else {
-            ((1u32 << live) - 1) as u16
-        }
-    });
+    let masks: [__mmask16; V] = std::array::from_fn(|v| tail_mask(cols.saturating_sub(16 * v)));
     for (i, acc) in acc.iter().enumerate() {
         let row = c.add(i * ldc);
         for v in 0..V {

@@ -21,6 +21,9 @@ use std::cell::RefCell;
 use super::epilogue::finish_row;
 use super::{for_each_task, gemm_wt, Epilogue, PackedWeight, SharedOut, Weights};
 use crate::cpu::{has_amx_bf16, has_avx512, has_avx512_bf16};
+#[cfg(target_arch = "x86_64")]
+use crate::math::exp16;
+use crate::math::tail_mask;
 use crate::rows::{layer_norm_rows, softmax_rows, RowNorm};
 
 #[cfg(target_arch = "x86_64")]
@@ -303,12 +306,7 @@ impl PackedWeightBf16 {
         self.skip = self.store.as_ptr().align_offset(64);
         (self.n, self.k, self.kp) = (n, k, kp);
         let packed = &mut self.store[self.skip..self.skip + len];
-        // the tile row of (column c, k pair `pair`): panel, step of 32 k, tile of 16 columns
-        let row_of = |c: usize, pair: usize| {
-            let (p, t) = (c / AMX_NR, (c % AMX_NR) / 16);
-            let (step, r) = (pair / 16, pair % 16);
-            p * AMX_NR * kp + step * AMX_NR * AMX_KB + t * 512 + r * 32
-        };
+        let row_of = |c: usize, pair: usize| amx_tile_row(kp, c, pair);
         #[cfg(target_arch = "x86_64")]
         if has_avx512() && (transposed || k.is_multiple_of(2)) {
             // SAFETY: AVX-512 (F, BW) checked; the layout and bounds as the loops below
@@ -342,6 +340,15 @@ impl PackedWeightBf16 {
     }
 }
 
+/// Where an AMX pack holds the tile row of (column c, k pair `pair`), in u16 from the pack's
+/// start: the column's panel of 32, the pair's step of 32 k (2 tiles of 512), the column's tile
+/// of 16, the pair's row in it. [`PackedWeightBf16::pack`]'s layout.
+fn amx_tile_row(kp: usize, c: usize, pair: usize) -> usize {
+    let (p, t) = (c / AMX_NR, (c % AMX_NR) / 16);
+    let (step, r) = (pair / 16, pair % 16);
+    p * AMX_NR * kp + step * AMX_NR * AMX_KB + t * 512 + r * 32
+}
+
 /// [`PackedWeightBf16::refill_amx`]'s moves in AVX-512: a tile row of W row-major (16 columns'
 /// values of one k pair) is one 32-bit gather across 16 source rows (K even, so a pair is one
 /// aligned u32 of its row); of the transpose, two source rows' 16 values zero-extended and
@@ -358,18 +365,7 @@ unsafe fn refill_amx_avx512(
     transposed: bool,
 ) {
     use std::arch::x86_64::*;
-    let tile_row = |c0: usize, pair: usize| {
-        let (p, t) = (c0 / AMX_NR, (c0 % AMX_NR) / 16);
-        let (step, r) = (pair / 16, pair % 16);
-        p * AMX_NR * kp + step * AMX_NR * AMX_KB + t * 512 + r * 32
-    };
-    let lanes = |live: usize| -> __mmask16 {
-        if live >= 16 {
-            0xFFFF
-        } else {
-            ((1u32 << live) - 1) as u16
-        }
-    };
+    let tile_row = |c0: usize, pair: usize| amx_tile_row(kp, c0, pair);
     if !transposed {
         let pairs = k / 2;
         // u32 index of (column j, pair 0) relative to column c0's row
@@ -378,7 +374,7 @@ unsafe fn refill_amx_avx512(
             _mm512_set1_epi32(pairs as i32),
         );
         for c0 in (0..n).step_by(16) {
-            let m = lanes(n - c0);
+            let m = tail_mask(n - c0);
             let base = bits.as_ptr().add(c0 * k) as *const i32;
             for pair in 0..pairs {
                 let v = _mm512_mask_i32gather_epi32::<4>(
@@ -394,7 +390,7 @@ unsafe fn refill_amx_avx512(
     } else {
         for kk in (0..k).step_by(2) {
             for c0 in (0..n).step_by(16) {
-                let m = lanes(n - c0);
+                let m = tail_mask(n - c0);
                 let lo = _mm256_maskz_loadu_epi16(m, bits.as_ptr().add(kk * n + c0) as *const i16);
                 let hi = if kk + 1 < k {
                     _mm256_maskz_loadu_epi16(m, bits.as_ptr().add((kk + 1) * n + c0) as *const i16)
@@ -480,39 +476,6 @@ pub fn gemm_wt_bf16(
     });
 }
 
-/// `out = epilogue(bf16(x) · bf16(W)ᵀ)` as [`gemm_wt_bf16`] computes it, all on the calling
-/// thread (one task over every row and panel): for products inside a task of their own, such as
-/// one attention head. Same numbers as [`gemm_wt_bf16`]: an output element's sum does not depend
-/// on the task split.
-fn gemm_wt_bf16_here(
-    x: &[f32],
-    w: &PackedWeightBf16,
-    m: usize,
-    epilogue: Epilogue,
-    out: &mut [f32],
-) {
-    let (n, k) = w.dims();
-    if m == 0 || n == 0 || k == 0 || w.f32_pack.is_some() {
-        // the composition's own handling of these (serial enough for their rarity)
-        return gemm_wt_bf16(x, w, m, n, k, epilogue, out);
-    }
-    assert!(x.len() >= m * k && out.len() >= m * n);
-    epilogue.assert_fits(m, n);
-    // SAFETY: the kernel is available (checked when packing); the slices cover the shapes.
-    #[cfg(target_arch = "x86_64")]
-    unsafe {
-        let panels = n.div_ceil(if w.kernel == Bf16Kernel::Amx {
-            AMX_NR
-        } else {
-            DP_NR
-        });
-        match w.kernel {
-            Bf16Kernel::Amx => amx::task(x, m, w, epilogue, 0, out.as_mut_ptr(), 0, panels),
-            _ => dpbf16::task(x, m, w, epilogue, 0, out.as_mut_ptr(), 0, panels),
-        }
-    }
-}
-
 thread_local! {
     /// One thread's q, k, v [L][hd] (bias added), logits and probabilities [L][L] and head
     /// output [L][hd], for [`wide_head_attention_bf16`] off the AMX kernel.
@@ -526,8 +489,9 @@ thread_local! {
 /// projection `y` [B, L, 3D] without its bias, `bias` [3D], logits not scaled (DINOv2 folds the
 /// scale into q). Both products, q·kᵀ and p·v, take bf16 inputs (q, k, v and the probabilities
 /// rounded) and sum in f32, as torch's bf16 autocast runs its attention; the softmax is f32.
-/// One task per (sample, head): k packed as the first product's weight and vᵀ as the second's,
-/// on the task's own thread (on AMX: `amx_head`). A head's numbers depend only on its own rows.
+/// One task per (sample, head): k packed as the first product's weight and vᵀ as the second's
+/// (on AMX: `amx_head`, on the task's own thread; elsewhere the general packer and
+/// [`gemm_wt_bf16`]). A head's numbers depend only on its own rows.
 pub fn wide_head_attention_bf16(
     y: &[f32],
     bias: &[f32],
@@ -573,9 +537,9 @@ pub fn wide_head_attention_bf16(
             // weight, packed from v [L, hd] read transposed
             let kw = PackedWeightBf16::pack(kernel, k, l, hd, false);
             let vw = PackedWeightBf16::pack(kernel, v, hd, l, true);
-            gemm_wt_bf16_here(q, &kw, l, Epilogue::None, logits);
+            gemm_wt_bf16(q, &kw, l, l, hd, Epilogue::None, logits);
             softmax_rows(probs, logits, l);
-            gemm_wt_bf16_here(probs, &vw, l, Epilogue::None, o);
+            gemm_wt_bf16(probs, &vw, l, hd, l, Epilogue::None, o);
             for (r, src) in o.chunks_exact(hd).enumerate() {
                 // SAFETY: see `head_out`
                 unsafe { std::slice::from_raw_parts_mut(head_out.add(r * d), hd) }
@@ -854,76 +818,39 @@ fn convert(src: &[f32], dst: &mut [u16]) {
 
 /// One row's softmax rounded to bf16 (`dst`, as [`bf16_bits`] rounds), `tmp` (≥ the row) for
 /// its exponentials: the probabilities of the AMX attention. The same scheme as
-/// `rows::softmax_rows` (max, `math::exp_f32`'s range reduction and polynomial, sum, one
-/// reciprocal), written with AVX-512 FMAs and a masked tail: the autovectorised f32 softmax
-/// (separate multiplies and adds, a dependent chain per value) was 7 % of a bf16 encode. Not
-/// bit-equal to it (FMA rounds once where mul + add rounds twice; the exponentials agree to about
-/// 1e-7 relative), which the bf16 rounding that follows does not see but at its ties.
+/// `rows::softmax_rows` (max, `math::exp_f32`'s exponential, sum, one reciprocal) in 16-lane
+/// passes with the tail masked, on `math::exp16` (the predictor attention's AVX-512 exponential):
+/// the autovectorised f32 softmax (separate multiplies and adds, a dependent chain per value) was
+/// 7 % of a bf16 encode. Not bit-equal to it (the polynomial's FMAs round once where mul + add
+/// rounds twice; the exponentials agree to about 1e-7 relative), which the bf16 rounding that
+/// follows does not see but at its ties.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bf16,avx512vl,fma")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512vl,avx512dq,avx512bw,avx2,fma")]
 unsafe fn softmax_to_bf16(x: &[f32], tmp: &mut [f32], dst: &mut [u16]) {
     use std::arch::x86_64::*;
     let n = x.len();
     assert!(tmp.len() >= n && dst.len() >= n);
-    let mask = |i: usize| -> __mmask16 {
-        let live = (n - i).min(16);
-        if live == 16 {
-            0xFFFF
-        } else {
-            ((1u32 << live) - 1) as u16
-        }
-    };
-    let c = |v: f32| _mm512_set1_ps(v);
-    let mut mx = c(f32::NEG_INFINITY);
-    let mut i = 0;
-    while i < n {
-        let v = _mm512_mask_loadu_ps(c(f32::NEG_INFINITY), mask(i), x.as_ptr().add(i));
+    let mask = |i: usize| tail_mask(n - i);
+    let mut mx = _mm512_set1_ps(f32::NEG_INFINITY);
+    for i in (0..n).step_by(16) {
+        let v = _mm512_mask_loadu_ps(mx, mask(i), x.as_ptr().add(i));
         mx = _mm512_max_ps(mx, v);
-        i += 16;
     }
-    let m = c(_mm512_reduce_max_ps(mx));
-    const SHIFT: f32 = 12_582_912.0;
+    let m = _mm512_set1_ps(_mm512_reduce_max_ps(mx));
     let mut sum = _mm512_setzero_ps();
-    let mut i = 0;
-    while i < n {
+    for i in (0..n).step_by(16) {
         let k = mask(i);
         let v = _mm512_sub_ps(_mm512_maskz_loadu_ps(k, x.as_ptr().add(i)), m);
-        let v = _mm512_min_ps(_mm512_max_ps(v, c(-87.3)), c(88.3));
-        let t = _mm512_fmadd_ps(v, c(std::f32::consts::LOG2_E), c(SHIFT));
-        let nn = _mm512_sub_ps(t, c(SHIFT));
-        let r = _mm512_fnmadd_ps(nn, c(0.693_359_4), v);
-        let r = _mm512_fnmadd_ps(nn, c(-2.121_944_4e-4), r);
-        let mut p = c(1.987_569_1e-4);
-        for coef in [
-            1.398_199_9e-3,
-            8.333_452e-3,
-            4.166_579_6e-2,
-            1.666_666_5e-1,
-            5e-1,
-        ] {
-            p = _mm512_fmadd_ps(p, r, c(coef));
-        }
-        let y = _mm512_fmadd_ps(_mm512_mul_ps(p, r), r, _mm512_add_ps(r, c(1.0)));
-        let bits = _mm512_slli_epi32::<23>(_mm512_add_epi32(
-            _mm512_sub_epi32(
-                _mm512_castps_si512(t),
-                _mm512_set1_epi32(SHIFT.to_bits() as i32),
-            ),
-            _mm512_set1_epi32(127),
-        ));
-        let e = _mm512_maskz_mul_ps(k, y, _mm512_castsi512_ps(bits));
+        let e = _mm512_maskz_mov_ps(k, exp16(v));
         sum = _mm512_add_ps(sum, e);
         _mm512_mask_storeu_ps(tmp.as_mut_ptr().add(i), k, e);
-        i += 16;
     }
-    let inv = c(1.0 / _mm512_reduce_add_ps(sum));
-    let mut i = 0;
-    while i < n {
+    let inv = _mm512_set1_ps(1.0 / _mm512_reduce_add_ps(sum));
+    for i in (0..n).step_by(16) {
         let k = mask(i);
         let pr = _mm512_mul_ps(_mm512_maskz_loadu_ps(k, tmp.as_ptr().add(i)), inv);
         let b = std::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(pr));
         _mm256_mask_storeu_epi16(dst.as_mut_ptr().add(i) as *mut i16, k, b);
-        i += 16;
     }
 }
 

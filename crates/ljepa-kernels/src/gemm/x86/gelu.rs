@@ -2,6 +2,8 @@
 
 use std::arch::x86_64::*;
 
+use crate::math::tail_mask;
+
 /// `y = gelu_erf(y + b)` 16 lanes at a time: `math::erf_f32`'s rational form with FMAs,
 /// and its division as a reciprocal estimate refined by one Newton step (the division's
 /// latency stalled the epilogue: 4 % of a batch-1 forward). Relative error 1.1e-6 against the
@@ -12,11 +14,7 @@ pub(crate) unsafe fn bias_gelu_row(y: &mut [f32], b: &[f32]) {
     let mut i = 0;
     while i < n {
         let live = (n - i).min(16);
-        let m: __mmask16 = if live == 16 {
-            0xFFFF
-        } else {
-            ((1u32 << live) - 1) as u16
-        };
+        let m: __mmask16 = tail_mask(live);
         let x = _mm512_add_ps(
             _mm512_maskz_loadu_ps(m, y.as_ptr().add(i)),
             _mm512_maskz_loadu_ps(m, b.as_ptr().add(i)),

@@ -5,6 +5,7 @@
 
 use super::epilogue::finish_row;
 use super::{Epilogue, Weights, KC, MR, NR};
+use crate::math::tail_mask;
 
 mod fused;
 pub(crate) mod gelu;
@@ -305,14 +306,7 @@ unsafe fn kernel<const R: usize>(
         kk += 1;
     }
     // columns beyond `cols` are padding: mask them out of loads and stores
-    let masks: [__mmask16; V] = std::array::from_fn(|v| {
-        let live = cols.saturating_sub(16 * v).min(16);
-        if live == 16 {
-            0xFFFF
-        } else {
-            ((1u32 << live) - 1) as u16
-        }
-    });
+    let masks: [__mmask16; V] = std::array::from_fn(|v| tail_mask(cols.saturating_sub(16 * v)));
     for (i, acc) in acc.iter().enumerate() {
         let row = c.add(i * ldc);
         for v in 0..V {
