@@ -17,7 +17,9 @@ if [ ${#need_apt[@]} -gt 0 ]; then
 fi
 
 # torch's Linux wheels from PyPI bring the CUDA libraries (≈ 5 GB installed, ≈ 3 GB downloaded), so
-# the wheels are not kept in pip's cache: a second copy of them once filled a CI machine's disk.
+# the wheels are not kept in pip's cache (a second copy of them once filled a CI machine's disk),
+# and scripts/install_python_deps.py installs them a group at a time, without triton (see there):
+# its peak is 5.0 GB where `pip install -r` took 8.85.
 export PIP_NO_CACHE_DIR=1
 df -h . | tail -1 | awk '{print "setup: " $4 " free on the disk holding the project"}'
 
@@ -25,7 +27,7 @@ if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
 fi
 if ! .venv/bin/python -c "import torch, torchvision, safetensors, numpy, scipy, h5py, transformers, sklearn, six, tqdm" 2>/dev/null || [ ! -x .venv/bin/just ]; then
-  .venv/bin/pip install --quiet --disable-pip-version-check -r export/requirements.txt
+  .venv/bin/python scripts/install_python_deps.py export/requirements.txt
 fi
 # LIBERO's data loader without its training-time dependencies (see the file)
 if ! .venv/bin/python -c "import robomimic.utils.dataset" 2>/dev/null; then

@@ -25,8 +25,7 @@ const CELL: usize = 48;
 fn base() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
-        let base = std::env::temp_dir().join(format!("ljepa-figures-test-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&base);
+        let base = shared_test_dir("slots");
         synth_and_extract_tiny(
             &base,
             &[

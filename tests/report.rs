@@ -13,8 +13,7 @@ use common::*;
 fn slots_dir() -> &'static PathBuf {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
-        let base = std::env::temp_dir().join(format!("ljepa-report-test-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&base);
+        let base = shared_test_dir("slots");
         synth_and_extract_tiny(
             &base,
             &[

@@ -74,7 +74,7 @@ fn train_args<'a>(out: &'a str, steps: &'a str) -> Vec<&'a str> {
 fn head() -> &'static Path {
     static HEAD: OnceLock<PathBuf> = OnceLock::new();
     HEAD.get_or_init(|| {
-        let dir = tempfile::tempdir().unwrap().keep().join("head");
+        let dir = shared_test_dir("head");
         let d = dir.to_str().unwrap().to_string();
         let (ok, _, err) = run_ljepa(&train_args(&d, "40"));
         assert!(ok, "aloe train failed: {err}");

@@ -85,15 +85,33 @@ pub fn run_ljepa(args: &[&str]) -> (bool, String, String) {
     )
 }
 
-/// Tiny slots made once per test binary (in a folder that outlives the tests) and shared by its
-/// tests: `cell` is the binary's own static.
+/// A folder for data that one test binary makes once and shares among its tests (held in a
+/// static). A `TempDir` in a static is never dropped, so its folder would outlive every run: each
+/// full test run once left 1.1 GB behind in the system's temporary folder this way. This folder
+/// is instead under cargo's scratch space for tests (`target/tmp`), named after the binary without
+/// its build hash and emptied when first asked for, so that runs reuse the space.
+pub fn shared_test_dir(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test binary path");
+    let stem = exe.file_stem().unwrap().to_string_lossy().into_owned();
+    let binary = stem.rsplit_once('-').map_or(stem.as_str(), |(b, _)| b);
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("{binary}-{name}"));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("create the shared test folder");
+    dir
+}
+
+/// Tiny slots made once per test binary (in its `shared_test_dir`) and shared by its tests:
+/// `cell` is the binary's own static. The synthetic LIBERO files they came from are removed once
+/// extracted (they hold uncompressed frames, 100–460 MB per binary; these tests read only slots).
 pub fn tiny_slots_once(
     cell: &'static std::sync::OnceLock<PathBuf>,
     synth_args: &[&str],
 ) -> &'static Path {
     cell.get_or_init(|| {
-        let root = tempfile::tempdir().unwrap().keep();
-        synth_and_extract_tiny(&root, synth_args)
+        let base = shared_test_dir("tiny-slots");
+        let slots = synth_and_extract_tiny(&base, synth_args);
+        std::fs::remove_dir_all(base.join("data")).expect("remove the synthetic files");
+        slots
     })
 }
 
