@@ -1,5 +1,6 @@
 //! `ljepa encode`: one clip (or a batch of clips) through the VideoSAUR encoder.
 
+use crate::dtype_arg::DtypeArg;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -11,7 +12,6 @@ use libero_jepa::checkpoint::LjepaFile;
 use libero_jepa::data::clip::Clip;
 use libero_jepa::device::parse_device;
 use libero_jepa::formats::{kind, metadata};
-use libero_jepa::models::ops::Precision;
 use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
 use libero_jepa::util::{save_safetensors, seeded_normal, sha256_file};
 
@@ -38,10 +38,8 @@ pub struct EncodeArgs {
     /// Frames per backbone batch
     #[arg(long, default_value_t = 16)]
     pub frame_batch: usize,
-    /// Precision of the matrix products: f32, or bf16 inputs with f32 accumulation (AMX tiles
-    /// where the CPU has them; docs/kernels.md §8)
-    #[arg(long, default_value = "f32")]
-    pub dtype: Precision,
+    #[command(flatten)]
+    pub precision: DtypeArg,
     /// cpu or cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -52,7 +50,7 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
     let device = parse_device(&args.device)?;
     let file = LjepaFile::open_kind(&args.encoder, kind::VIDEOSAUR_ENCODER, &device)?;
     let mut model = VideoSaur::from_file(&file, &device)?;
-    model.set_precision(args.dtype);
+    model.set_precision(args.precision.dtype);
     let cfg = &model.cfg;
     let clip = Clip::load(
         &args.frames,
@@ -120,8 +118,8 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
         "noise": noise_source,
         "seed": args.seed,
         "decoder": args.decoder,
-        "dtype": args.dtype.name(),
-        "matmul_kernel": args.dtype.kernel_name(),
+        "dtype": args.precision.dtype.name(),
+        "matmul_kernel": args.precision.dtype.kernel_name(),
     });
     let meta = metadata(kind::ENCODED_CLIP, &config);
     save_safetensors(&args.out, &tensors, Some(meta))?;

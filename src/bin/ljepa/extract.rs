@@ -1,5 +1,6 @@
 //! `ljepa extract`: LIBERO task files → slot files + manifest (see `data::extract`).
 
+use crate::dtype_arg::DtypeArg;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -9,7 +10,6 @@ use clap::Args;
 use libero_jepa::data::extract::{report, run as run_job, ExtractOptions, Shard};
 use libero_jepa::data::libero::Flip;
 use libero_jepa::device::parse_device;
-use libero_jepa::models::ops::Precision;
 
 #[derive(Args, Debug, Clone)]
 pub struct ExtractArgs {
@@ -46,10 +46,8 @@ pub struct ExtractArgs {
     /// 0: kept frame f gets actions[f..f+K]; 1: actions[f+1..=f+K] (the ones between obs[f] and obs[f+K] in released files) [default: by file variant, 1 for released files, 0 for OpenVLA re-renders]
     #[arg(long)]
     pub action_offset: Option<usize>,
-    /// Precision of the matrix products: f32, or bf16 inputs with f32 accumulation (AMX tiles
-    /// where the CPU has them; docs/kernels.md §8)
-    #[arg(long, default_value = "f32")]
-    pub dtype: Precision,
+    #[command(flatten)]
+    pub precision: DtypeArg,
     /// Hide the progress bar
     #[arg(long)]
     pub no_progress: bool,
@@ -73,7 +71,7 @@ pub fn run(a: &ExtractArgs) -> Result<()> {
         action_offset: a.action_offset,
         pause_per_demo: Duration::from_millis(a.pause_per_demo_ms),
         progress: !a.no_progress,
-        precision: a.dtype,
+        precision: a.precision.dtype,
     };
     let summary = run_job(&opts)?;
     report(&summary)

@@ -3,6 +3,7 @@
 //! then calls the library.
 
 mod aloe;
+mod dtype_arg;
 mod encode;
 mod extract;
 mod figures;

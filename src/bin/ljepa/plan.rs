@@ -2,13 +2,13 @@
 //! public planning cost of given candidates), `eval` (offline on extracted slots) and
 //! `closed-loop` (in the synthetic world).
 
+use crate::dtype_arg::DtypeArg;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use candle_core::Tensor;
 use clap::{Args, Subcommand};
-use libero_jepa::models::ops::Precision;
 use serde_json::json;
 
 use libero_jepa::data::slots::Manifest;
@@ -91,9 +91,8 @@ pub struct PlanRunArgs {
     pub cost: CostArgs,
     #[command(flatten)]
     pub exec: ExecArgs,
-    /// Precision of the predictor's matrix products: f32, or bf16 inputs with f32 accumulation (AMX tiles where the CPU has them; docs/kernels.md §8); the cost and CEM stay f32
-    #[arg(long, default_value = "f32")]
-    pub dtype: Precision,
+    #[command(flatten)]
+    pub precision: DtypeArg,
     /// Output safetensors: `plan` [H,A] (normalised), `plan_raw` [H,A] (with --slots), `std` [H,A], per-iteration costs [required]
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -232,7 +231,7 @@ fn run_plan(f: &PlanRun) -> Result<()> {
     a.cem.check()?;
     let device = parse_device(&a.exec.device)?;
     let mut model = Cjepa::load(f.predictor, &device)?;
-    model.set_precision(a.dtype);
+    model.set_precision(a.precision.dtype);
     let manifest = a.slots.as_deref().map(Manifest::open).transpose()?;
     if let Some(m) = &manifest {
         m.check_predictor(&model.cfg, f.predictor)?;
@@ -278,7 +277,7 @@ fn run_plan(f: &PlanRun) -> Result<()> {
         "history_file": file_record(f.history)?, "goal_file": file_record(f.goal)?,
         "slots_manifest": manifest.as_ref().map(|m| json!({"file": m.path.display().to_string(), "sha256": m.sha256})),
         "cem": copts, "cost": opts, "schedule": cost.schedule(),
-        "dtype": a.dtype.name(), "matmul_kernel": a.dtype.kernel_name(),
+        "dtype": a.precision.dtype.name(), "matmul_kernel": a.precision.dtype.kernel_name(),
         "plan_cost": p.cost, "plan_slot_cost": p.slot_term, "plan_proprio_cost": p.proprio_term,
     });
     save_safetensors(f.out, &tensors, Some(metadata(kind::PLAN, &config)))?;

@@ -1,6 +1,7 @@
 //! `ljepa plan eval` (offline, on extracted slots) and `ljepa plan closed-loop` (in the
 //! synthetic world): thin layers over `planning::offline` and `planning::closed_loop`.
 
+use crate::dtype_arg::DtypeArg;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -8,7 +9,6 @@ use anyhow::Result;
 use clap::Args;
 
 use libero_jepa::device::parse_device;
-use libero_jepa::models::ops::Precision;
 use libero_jepa::planning::offline::{self, OfflineOptions};
 
 use crate::plan_args::{CemArgs, CostArgs, ExecArgs};
@@ -36,9 +36,8 @@ pub struct EvalArgs {
     pub bootstrap: usize,
     #[command(flatten)]
     pub exec: ExecArgs,
-    /// Precision of the matrix products: f32, or bf16 inputs with f32 accumulation (AMX tiles where the CPU has them; docs/kernels.md §8); the cost and CEM stay f32
-    #[arg(long, default_value = "f32")]
-    pub dtype: Precision,
+    #[command(flatten)]
+    pub precision: DtypeArg,
     /// Output folder: plan.md, plan.json, plan_convergence.png
     #[arg(long)]
     pub out: PathBuf,
@@ -57,7 +56,7 @@ pub fn run_eval(a: &EvalArgs) -> Result<()> {
         batch: a.exec.batch,
         out: a.out.clone(),
         progress: !a.exec.no_progress,
-        dtype: a.dtype,
+        dtype: a.precision.dtype,
     };
     offline::check_options(&o)?;
     let device = parse_device(&a.exec.device)?;
@@ -116,9 +115,8 @@ pub struct ClosedLoopArgs {
     pub bootstrap: usize,
     #[command(flatten)]
     pub exec: ExecArgs,
-    /// Precision of the matrix products: f32, or bf16 inputs with f32 accumulation (AMX tiles where the CPU has them; docs/kernels.md §8); the cost and CEM stay f32
-    #[arg(long, default_value = "f32")]
-    pub dtype: Precision,
+    #[command(flatten)]
+    pub precision: DtypeArg,
     /// Output folder: closed_loop.md, closed_loop.json, closed_loop_episode.png
     #[arg(long)]
     pub out: PathBuf,
@@ -145,7 +143,7 @@ pub fn run_closed_loop(a: &ClosedLoopArgs) -> Result<()> {
         out: a.out.clone(),
         progress: !a.exec.no_progress,
         strip_episode: a.strip_episode,
-        dtype: a.dtype,
+        dtype: a.precision.dtype,
     };
     closed_loop::check_options(&o)?;
     let device = parse_device(&a.exec.device)?;

@@ -1,5 +1,6 @@
 //! `ljepa predict`: one inference call of an exported C-JEPA predictor on given slots.
 
+use crate::dtype_arg::DtypeArg;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -12,7 +13,6 @@ use libero_jepa::checkpoint::LjepaFile;
 use libero_jepa::device::parse_device;
 use libero_jepa::formats::{kind, metadata};
 use libero_jepa::models::cjepa::Cjepa;
-use libero_jepa::models::ops::Precision;
 use libero_jepa::util::{read_input_tensors, save_safetensors, sha256_file};
 
 #[derive(Args, Debug, Clone)]
@@ -28,10 +28,8 @@ pub struct PredictArgs {
     /// Output safetensors: `pred` [B,T_p,S,D], the full predicted token grid
     #[arg(long)]
     pub out: PathBuf,
-    /// Precision of the matrix products: f32, or bf16 inputs with f32 accumulation (AMX tiles
-    /// where the CPU has them; docs/kernels.md §8)
-    #[arg(long, default_value = "f32")]
-    pub dtype: Precision,
+    #[command(flatten)]
+    pub precision: DtypeArg,
     /// cpu or cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -41,7 +39,7 @@ pub fn run(args: &PredictArgs) -> Result<()> {
     let device = parse_device(&args.device)?;
     let file = LjepaFile::open_kind(&args.predictor, kind::CJEPA_PREDICTOR, &device)?;
     let mut model = Cjepa::from_file(&file, &device)?;
-    model.set_precision(args.dtype);
+    model.set_precision(args.precision.dtype);
     let inputs = read_input_tensors(&args.input, &["slots", "actions", "proprio"], &device)?;
     let ip = args.input.display();
     let slots = inputs
@@ -82,8 +80,8 @@ pub fn run(args: &PredictArgs) -> Result<()> {
         "input_sha256": sha256_file(&args.input)?,
         "history": slots.dim(1)?,
         "token_order": model.cfg.token_order,
-        "dtype": args.dtype.name(),
-        "matmul_kernel": args.dtype.kernel_name(),
+        "dtype": args.precision.dtype.name(),
+        "matmul_kernel": args.precision.dtype.kernel_name(),
     });
     let meta = metadata(kind::PREDICTION, &config);
     save_safetensors(&args.out, &[("pred".to_string(), pred.clone())], Some(meta))?;

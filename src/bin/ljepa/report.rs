@@ -1,6 +1,7 @@
 //! `ljepa report`: the action-sensitivity table (GT / Zero / Random, the GT-Zero gap,
 //! persistence) over the test split of an `ljepa extract` output, for one or more predictors.
 
+use crate::dtype_arg::DtypeArg;
 use libero_jepa::eval::rollout::ZeroMode;
 use libero_jepa::eval::windows::HistoryActions;
 use std::path::PathBuf;
@@ -10,7 +11,6 @@ use anyhow::Result;
 use clap::Args;
 
 use libero_jepa::device::parse_device;
-use libero_jepa::models::ops::Precision;
 use libero_jepa::report::action_sensitivity::{run as run_report, ReportOptions};
 
 #[derive(Args, Debug, Clone)]
@@ -51,10 +51,8 @@ pub struct ReportArgs {
     /// Also write every rollout and its targets to rollouts.safetensors
     #[arg(long)]
     pub dump_rollouts: bool,
-    /// Precision of the matrix products: f32, or bf16 inputs with f32 accumulation (AMX tiles
-    /// where the CPU has them; docs/kernels.md §8)
-    #[arg(long, default_value = "f32")]
-    pub dtype: Precision,
+    #[command(flatten)]
+    pub precision: DtypeArg,
     /// cpu or cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -85,7 +83,7 @@ pub fn run(a: &ReportArgs) -> Result<()> {
             batch: a.batch,
             dump_rollouts: a.dump_rollouts,
             progress: !a.no_progress,
-            precision: a.dtype,
+            precision: a.precision.dtype,
         },
         &device,
     )?;

@@ -1,8 +1,8 @@
 //! `ljepa rollout`: predicted slot trajectories for a split of an `ljepa extract` output, under
 //! one action condition (docs/protocol.md §3.1–3.2), written with their ground truth.
 
+use crate::dtype_arg::DtypeArg;
 use libero_jepa::eval::rollout::ZeroMode;
-use libero_jepa::models::ops::Precision;
 use std::path::PathBuf;
 
 use anyhow::{bail, ensure, Result};
@@ -66,10 +66,8 @@ pub struct RolloutArgs {
     /// Trajectories per predictor call
     #[arg(long, default_value_t = 100)]
     pub batch: usize,
-    /// Precision of the matrix products: f32, or bf16 inputs with f32 accumulation (AMX tiles
-    /// where the CPU has them; docs/kernels.md §8)
-    #[arg(long, default_value = "f32")]
-    pub dtype: Precision,
+    #[command(flatten)]
+    pub precision: DtypeArg,
     /// cpu or cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -97,7 +95,13 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
     );
     let device = parse_device(&a.device)?;
     let m = Manifest::open(&a.slots)?;
-    let ck = load_checkpoints(std::slice::from_ref(&a.predictor), &m, &device, a.dtype)?.remove(0);
+    let ck = load_checkpoints(
+        std::slice::from_ref(&a.predictor),
+        &m,
+        &device,
+        a.precision.dtype,
+    )?
+    .remove(0);
     let t_h = ck.model.cfg.history;
     let stride = a.stride.unwrap_or(ck.model.cfg.num_preds);
     ck.check_stride(stride)?;
@@ -143,7 +147,7 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
         "predictor": a.predictor.display().to_string(), "predictor_sha256": ck.sha256, "predictor_config": ck.config,
         "split": a.split, "condition": format!("{:?}", a.condition).to_lowercase(), "steps": a.steps, "stride": stride, "history_actions": history_actions,
         "reorder": !a.no_reorder, "zero_mode": a.zero_mode, "seed": a.seed, "history_frames": t_h,
-        "dtype": a.dtype.name(), "matmul_kernel": a.dtype.kernel_name(),
+        "dtype": a.precision.dtype.name(), "matmul_kernel": a.precision.dtype.kernel_name(),
         "trajectories": windows.iter().map(|w| json!({"file": w.file, "task": w.task, "demo": w.demo, "start": w.start})).collect::<Vec<_>>(),
     });
     let meta = metadata(kind::ROLLOUT, &config);
