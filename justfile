@@ -14,11 +14,13 @@ build:
 demo-weights:
     test weights/videosaur_demo.safetensors -nt weights/videosaur_demo_trained.safetensors -a weights/videosaur_demo.safetensors -nt export/make_demo_weights.py -a weights/predictor_demo.safetensors -nt weights/predictor_demo_trained.safetensors || {{python}} export/make_demo_weights.py --out weights
 
-# retrain the demo encoder's trainable parts on synthetic frames and their true masks, in two stages
-# (about an hour on 2 cores; a killed stage resumes), then remake the demo weights from them (docs/models.md §2.6)
+# retrain the demo encoder's trainable parts on synthetic frames and their true masks, in three stages
+# (about 1.7 hours on 2 cores; a killed stage resumes), then remake the demo weights from them (docs/models.md §2.6)
 demo-encoder: build
     {{python}} export/train_demo_encoder.py --run stage1 --stop-after 2500
     {{python}} export/train_demo_encoder.py --run stage2 --init-from out/demo_encoder/stage1/state.pt --w-pos 5 --w-vpos 10 --dec-lr-mult 3 --steps 1500 --warmup 50 --eval-every 100
+    # three times the training scenes, in a work folder of its own (its synthetic data and feature cache)
+    {{python}} export/train_demo_encoder.py --work out/demo_encoder_240 --run stage3 --train-demos 30 --init-from out/demo_encoder/stage2/state.pt --w-pos 5 --w-vpos 10 --dec-lr-mult 3 --lr 2e-4 --steps 1500 --warmup 50 --eval-every 100
     # the pretrained demo predictor was trained on the old encoder's slots: `just demo-predictor` next
     {{python}} export/make_demo_weights.py --out weights --untrained-predictor
 

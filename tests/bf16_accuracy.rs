@@ -21,6 +21,7 @@ const ROLLOUT_MIN_COS: f64 = 0.8;
 use candle_core::{DType, Device, Tensor};
 use common::*;
 use libero_jepa::data::clip::Clip;
+use libero_jepa::eval::hungarian::{match_slots, permute_slots, SlotCost};
 use libero_jepa::eval::rollout::{rollout, RolloutOptions};
 use libero_jepa::models::cjepa::Cjepa;
 use libero_jepa::models::ops::Precision;
@@ -74,8 +75,20 @@ fn encoders(path: &std::path::Path) -> [VideoSaur; 2] {
     [f32_model, bf16_model]
 }
 
+/// `x` [B,F,N,E] with each frame's slots reordered by `perms` (one per frame, B = 1).
+fn permute_frames(x: &Tensor, perms: &[Vec<usize>]) -> Tensor {
+    let (b, f, n, e) = x.dims4().unwrap();
+    assert_eq!(b, 1);
+    permute_slots(&x.reshape((f, 1, n, e)).unwrap(), perms)
+        .unwrap()
+        .reshape((b, f, n, e))
+        .unwrap()
+}
+
 /// `min_slots`, `min_masks`: the floors of the slot and of the mask rows (the features' is 0.999
-/// throughout).
+/// throughout). With `matched`, bf16's slots (and their predictions and masks) are first put in
+/// the order of f32's, per frame, by a minimum-cost assignment on 1 − cos: the slots are a set,
+/// and where two slots nearly tie for an object bf16 may resolve the tie the other way.
 fn encoder_rows(
     name: &str,
     models: &[VideoSaur; 2],
@@ -83,21 +96,41 @@ fn encoder_rows(
     noise: &Tensor,
     min_slots: f64,
     min_masks: f64,
+    matched: bool,
 ) {
     let opts = EncodeOptions {
         decoder: models[0].has_decoder(),
         keep_backbone_features: true,
         frame_batch: 16,
     };
-    let [a, b] = [0, 1].map(|i| models[i].encode(frames, noise, opts).unwrap());
-    let f = |t: Option<Tensor>| t.unwrap();
+    let [a, mut b] = [0, 1].map(|i| models[i].encode(frames, noise, opts).unwrap());
+    let f = |t: &Option<Tensor>| t.clone().unwrap();
     row(
         &format!("{name} backbone features"),
-        &f(b.backbone_features),
-        &f(a.backbone_features),
+        &f(&b.backbone_features),
+        &f(&a.backbone_features),
         0.999,
     );
     row(&format!("{name} features"), &b.features, &a.features, 0.999);
+    let mut name = name.to_string();
+    if matched {
+        let (_, f, n, d) = a.slots.dims4().unwrap();
+        let flat = |x: &Tensor| x.reshape((f, n, d)).unwrap();
+        let perms = match_slots(&flat(&a.slots), &flat(&b.slots), SlotCost::Cosine).unwrap();
+        let unmatched = compare(&b.slots, &a.slots);
+        eprintln!(
+            "| {:44} | {:10.3e} | {:.6} |",
+            format!("{name} slots, slot order as computed"),
+            unmatched.0,
+            unmatched.1
+        );
+        b.slots = permute_frames(&b.slots, &perms);
+        b.predicted_slots = permute_frames(&b.predicted_slots, &perms);
+        b.masks = permute_frames(&b.masks, &perms);
+        b.decoder_masks = b.decoder_masks.map(|m| permute_frames(&m, &perms));
+        name = format!("{name} (matched)");
+    }
+    let name = name.as_str();
     row(&format!("{name} slots"), &b.slots, &a.slots, min_slots);
     row(
         &format!("{name} predicted slots"),
@@ -124,6 +157,7 @@ fn bf16_encoder_stays_close_to_f32() {
         &clip["noise"],
         0.999,
         0.99,
+        false,
     );
 
     // the demo clip through the demo weights, as `just demo-clip` encodes it
@@ -151,11 +185,13 @@ fn bf16_encoder_stays_close_to_f32() {
         clip.frames.clone()
     };
     // The trained demo encoder (docs/models.md §2.6) turns bf16's feature differences (cosine
-    // 0.999997) into slot differences of cosine ≈ 0.976 over this 16-frame clip, where the
-    // untrained one stayed at 0.999997: its slot attention is sharp enough that small feature
-    // changes move patches between slots, and the scan carries that forward. Below the issue's
-    // 0.999, and the masks follow (0.94 and 0.91; README, bf16 numerics); the floor catches a further loss.
-    encoder_rows("demo clip", &models, &frames, &noise, 0.9, 0.85);
+    // 0.999997) into slot differences over this 16-frame clip, where the untrained one stayed at
+    // 0.999997: its slot attention is sharp enough that small feature changes move patches between
+    // slots, and the scan carries that forward. With the third training stage's encoder two slots
+    // also swap objects from frame 3 on (slot order as computed: mean cosine 0.82), so the rows are
+    // scored after matching (README, bf16 numerics); below the 0.999, and the floor
+    // catches a further loss.
+    encoder_rows("demo clip", &models, &frames, &noise, 0.93, 0.85, true);
 }
 
 #[test]
