@@ -56,10 +56,15 @@ fn compare(got: &Tensor, want: &Tensor) -> (f64, f64) {
     (err, cos / n as f64)
 }
 
+/// One row of the printed table.
+fn print_row(what: &str, err: f64, cos: f64) {
+    eprintln!("| {what:44} | {err:10.3e} | {cos:.6} |");
+}
+
 /// Prints one table row and checks the stage's mean cosine.
 fn row(what: &str, got: &Tensor, want: &Tensor, min_cos: f64) -> (f64, f64) {
     let (err, cos) = compare(got, want);
-    eprintln!("| {what:44} | {err:10.3e} | {cos:.6} |");
+    print_row(what, err, cos);
     assert!(
         cos >= min_cos,
         "{what}: bf16 mean cosine to f32 {cos:.6} < {min_cos}"
@@ -112,24 +117,20 @@ fn encoder_rows(
         0.999,
     );
     row(&format!("{name} features"), &b.features, &a.features, 0.999);
-    let mut name = name.to_string();
-    if matched {
+    let name = if matched {
         let (_, f, n, d) = a.slots.dims4().unwrap();
         let flat = |x: &Tensor| x.reshape((f, n, d)).unwrap();
         let perms = match_slots(&flat(&a.slots), &flat(&b.slots), SlotCost::Cosine).unwrap();
-        let unmatched = compare(&b.slots, &a.slots);
-        eprintln!(
-            "| {:44} | {:10.3e} | {:.6} |",
-            format!("{name} slots, slot order as computed"),
-            unmatched.0,
-            unmatched.1
-        );
+        let (err, cos) = compare(&b.slots, &a.slots);
+        print_row(&format!("{name} slots, slot order as computed"), err, cos);
         b.slots = permute_frames(&b.slots, &perms);
         b.predicted_slots = permute_frames(&b.predicted_slots, &perms);
         b.masks = permute_frames(&b.masks, &perms);
         b.decoder_masks = b.decoder_masks.map(|m| permute_frames(&m, &perms));
-        name = format!("{name} (matched)");
-    }
+        format!("{name} (matched)")
+    } else {
+        name.to_string()
+    };
     let name = name.as_str();
     row(&format!("{name} slots"), &b.slots, &a.slots, min_slots);
     row(
