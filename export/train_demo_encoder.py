@@ -38,6 +38,7 @@ record in its metadata; export/make_demo_weights.py builds the demo encoder from
 from __future__ import annotations
 
 import argparse
+import copy
 import glob
 import json
 import math
@@ -114,6 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--render-patches", type=int, default=64, help="patches per frame in the reconstruction")
     p.add_argument("--eval-every", type=int, default=250)
     p.add_argument("--save-every", type=int, default=100)
+    p.add_argument("--ema", type=float, default=0.0,
+                   help="decay of an exponential moving average of the trained tensors (0: none); when set, "
+                        "the evaluations score it beside the live weights and it is what the run exports")
     p.add_argument("--seed", type=int, default=0, help="seed of batches and slot noise")
     # one: on a shared 2-core host two OpenMP threads stall on each other (measured 6.8 s a step
     # against 0.85 s with one, under another job's load)
@@ -600,14 +604,34 @@ def main(argv=None) -> None:
         step, log, train_secs = st["step"], st["log"], st["train_secs"]
         print(f"resumed at step {step} ({train_secs:.0f} s of training so far)", flush=True)
 
+    # the weight average: why — a decoder mask is an arg-max over slots, and the validation FG-ARI
+    # of the live weights swings by ±0.1 between evaluations 100 steps apart (docs/models.md §2.6)
+    ema_model = copy.deepcopy(model) if a.ema > 0 else None
+    if ema_model is not None and state_path.exists() and "ema" in st:
+        ema_model.load_state_dict(st["ema"], strict=False)
+
+    def ema_update():
+        with torch.no_grad():
+            live = dict(model.named_parameters())
+            for n, p in ema_model.named_parameters():
+                if is_trainable(n):
+                    p.mul_(a.ema).add_(live[n], alpha=1.0 - a.ema)
+
+    def scores() -> dict:
+        row = evaluate(model, val, val_feats, a)
+        if ema_model is not None:
+            row.update({f"{k}_ema": v for k, v in evaluate(ema_model, val, val_feats, a).items() if k != "val_frames"})
+        return row
+
     def save():
-        atomic_torch_save({"config": config, "step": step, "trainable": trainable_state(model),
+        extra = {} if ema_model is None else {"ema": trainable_state(ema_model)}
+        atomic_torch_save({"config": config, "step": step, "trainable": trainable_state(model), **extra,
                            "aux_head": aux_head.state_dict(),
                            "pos_head": pos_head.state_dict(), "vpos_head": vpos_head.state_dict(), "optim": opt.state_dict(), "log": log, "train_secs": train_secs}, state_path)
         atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in log))
 
     if step == 0 and not log:
-        log.append({"step": 0, **evaluate(model, val, val_feats, a)})
+        log.append({"step": 0, **scores()})
         print(json.dumps(log[-1]), flush=True)
     acc = {"loss": 0.0, "rec": 0.0, "mask_dec": 0.0, "mask_sa": 0.0, "dice_dec": 0.0, "aux": 0.0, "purity": 0.0,
            "pos": 0.0, "vpos": 0.0, "n": 0}
@@ -649,6 +673,8 @@ def main(argv=None) -> None:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, a.clip_grad)
         opt.step()
+        if ema_model is not None:
+            ema_update()
         step += 1
         now = time.time()
         train_secs += now - t_last
@@ -660,7 +686,7 @@ def main(argv=None) -> None:
         if step % a.eval_every == 0 or step == a.steps:
             row = {"step": step, **{k: acc[k] / acc["n"] for k in acc if k != "n"},
                    "lr": lr_at(step - 1, a), "train_secs": round(train_secs, 1)}
-            row.update(evaluate(model, val, val_feats, a))
+            row.update(scores())
             log.append(row)
             print(json.dumps(row), flush=True)
             acc = {k: 0.0 for k in acc} | {"n": 0}
@@ -673,8 +699,9 @@ def main(argv=None) -> None:
         return
 
     # the result as make_demo_weights.py will read it: rounded to float16, then scored again
+    exported = model if ema_model is None else ema_model
     tmp_model = demo_videosaur(a.backbone_seed)
-    tmp_model.load_state_dict({k: v.to(torch.float16).to(torch.float32) for k, v in trainable_state(model).items()},
+    tmp_model.load_state_dict({k: v.to(torch.float16).to(torch.float32) for k, v in trainable_state(exported).items()},
                               strict=False)
     final = evaluate(tmp_model, val, val_feats, a)
     record = {
@@ -690,10 +717,11 @@ def main(argv=None) -> None:
                     f"first {a.val_frames} kept frames",
         "train_frames": n_frames, "steps": step, "train_minutes": round(train_secs / 60, 1),
         "feature_minutes": round(feature_secs / 60, 1), "final_float16": final,
-        "curve": [{k: r[k] for k in ("step", "loss", "val_fg_ari") if k in r} for r in log],
+        "exported": "the moving average (--ema)" if ema_model is not None else "the live weights",
+        "curve": [{k: r[k] for k in ("step", "loss", "val_fg_ari", "val_fg_ari_ema") if k in r} for r in log],
         "torch": torch.__version__, "threads": a.threads, "host": platform.machine(),
     }
-    save_trained(model, a.weights_out, record)
+    save_trained(exported, a.weights_out, record)
     atomic_write_text(work / a.run / "result.json", json.dumps(record, indent=1, sort_keys=True))
     print(f"wrote {a.weights_out} ({sha256_file(a.weights_out)[:12]}): validation FG-ARI "
           f"{final['val_fg_ari']:.3f} (float16 weights), {train_secs / 60:.1f} min of training", flush=True)
