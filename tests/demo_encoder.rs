@@ -24,8 +24,8 @@ use ndarray::{s, Array3, Array4};
 
 /// The README's numbers: this test's measurements, printed by it (`-- --nocapture`), of the
 /// decoder's masks (what the issue asked to be scored) and of slot attention's.
-const README_FG_ARI_DECODER: f64 = 0.594;
-const README_FG_ARI_SLOT_ATTENTION: f64 = 0.659;
+const README_FG_ARI_DECODER: f64 = 0.670;
+const README_FG_ARI_SLOT_ATTENTION: f64 = 0.665;
 /// Room for float differences between machines (an arg-max tie flipping a few pixels) — the
 /// measurement itself is deterministic for given weights.
 const TOLERANCE: f64 = 0.02;
@@ -34,7 +34,7 @@ const TOLERANCE: f64 = 0.02;
 const FLOOR_SLOT_ATTENTION: f64 = 0.5;
 /// The same for the decoder's masks (the untrained demo decoder scores about 0.0: every
 /// foreground pixel goes to one slot).
-const FLOOR_DECODER: f64 = 0.45;
+const FLOOR_DECODER: f64 = 0.55;
 
 /// Held-out synthetic demos: seed 1234, never a training or validation seed.
 const HELD_OUT: &[&str] = &[
