@@ -52,22 +52,9 @@ fn pretrained_demo_predictor_beats_persistence_on_unseen_demos() {
         );
     }
     let dir = shared_test_dir("unseen");
-    let (data, slots, out) = (dir.join("libero"), dir.join("slots"), dir.join("report"));
-    let mut args = vec!["synth", "--out", data.to_str().unwrap()];
-    args.extend_from_slice(UNSEEN);
-    let (ok, _, err) = run_ljepa(&args);
-    assert!(ok, "synth failed: {err}");
-    let (ok, _, err) = run_ljepa(&[
-        "extract",
-        "--encoder",
-        encoder.to_str().unwrap(),
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        slots.to_str().unwrap(),
-        "--no-progress",
-    ]);
-    assert!(ok, "extract failed: {err}");
+    let slots = synth_and_extract(&dir, UNSEEN, &encoder);
+    std::fs::remove_dir_all(dir.join("data")).expect("remove the synthetic files");
+    let out = dir.join("report");
     let (ok, _, err) = run_ljepa(&[
         "report",
         "--slots",
@@ -107,5 +94,4 @@ fn pretrained_demo_predictor_beats_persistence_on_unseen_demos() {
         delta.1,
         delta.2
     );
-    let _ = std::fs::remove_dir_all(&data); // uncompressed frames
 }

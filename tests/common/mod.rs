@@ -118,12 +118,17 @@ pub fn tiny_slots_once(
 /// `ljepa synth` then `ljepa extract` with the tiny encoder into `base/{data,slots}`; returns the
 /// slots folder. `synth_args` are the synth options (tasks, demos, lengths, seed).
 pub fn synth_and_extract_tiny(base: &Path, synth_args: &[&str]) -> PathBuf {
+    let enc = fixture_dir("tiny", "encoder").join("encoder_hf.safetensors");
+    synth_and_extract(base, synth_args, &enc)
+}
+
+/// As [`synth_and_extract_tiny`] with the encoder `enc`.
+pub fn synth_and_extract(base: &Path, synth_args: &[&str], enc: &Path) -> PathBuf {
     let (data, slots) = (base.join("data"), base.join("slots"));
     let mut args = vec!["synth", "--out", data.to_str().unwrap()];
     args.extend_from_slice(synth_args);
     let (ok, _, err) = run_ljepa(&args);
     assert!(ok, "synth failed: {err}");
-    let enc = fixture_dir("tiny", "encoder").join("encoder_hf.safetensors");
     let (ok, _, err) = run_ljepa(&[
         "extract",
         "--encoder",
