@@ -610,17 +610,22 @@ def main(argv=None) -> None:
     if ema_model is not None and state_path.exists() and "ema" in st:
         ema_model.load_state_dict(st["ema"], strict=False)
 
+    # (average, live) tensor pairs, paired once: the update runs every step
+    ema_pairs = [] if ema_model is None else [
+        (p, live) for (n, p), live in zip(ema_model.named_parameters(), model.parameters()) if is_trainable(n)]
+
     def ema_update():
         with torch.no_grad():
-            live = dict(model.named_parameters())
-            for n, p in ema_model.named_parameters():
-                if is_trainable(n):
-                    p.mul_(a.ema).add_(live[n], alpha=1.0 - a.ema)
+            for p, live in ema_pairs:
+                p.mul_(a.ema).add_(live, alpha=1.0 - a.ema)
 
-    def scores() -> dict:
+    def scores(average_is_live: bool = False) -> dict:
+        """The validation scores of the live weights and, with --ema, of the average (the same
+        numbers when `average_is_live`: at the start, before any update)."""
         row = evaluate(model, val, val_feats, a)
         if ema_model is not None:
-            row.update({f"{k}_ema": v for k, v in evaluate(ema_model, val, val_feats, a).items() if k != "val_frames"})
+            avg = row if average_is_live else evaluate(ema_model, val, val_feats, a)
+            row |= {f"{k}_ema": v for k, v in avg.items() if k != "val_frames"}
         return row
 
     def save():
@@ -631,7 +636,8 @@ def main(argv=None) -> None:
         atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in log))
 
     if step == 0 and not log:
-        log.append({"step": 0, **scores()})
+        # no update yet, and nothing resumed: the average is a copy of the live weights
+        log.append({"step": 0, **scores(average_is_live=True)})
         print(json.dumps(log[-1]), flush=True)
     acc = {"loss": 0.0, "rec": 0.0, "mask_dec": 0.0, "mask_sa": 0.0, "dice_dec": 0.0, "aux": 0.0, "purity": 0.0,
            "pos": 0.0, "vpos": 0.0, "n": 0}
