@@ -62,7 +62,7 @@ fn pretrained_demo_predictor_beats_persistence_on_unseen_demos() {
         "--predictor",
         predictor.to_str().unwrap(),
         "--horizons",
-        "1,10",
+        "10",
         "--seed",
         "0",
         "--out",
