@@ -27,6 +27,16 @@ const HIDDEN: usize = 1536;
 const HEADS: usize = 6;
 const LAYERS: usize = 12;
 
+/// `println!` that ends the probe quietly when stdout is closed (`… | head`) instead of panicking.
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        if writeln!(std::io::stdout(), $($arg)*).is_err() {
+            std::process::exit(0);
+        }
+    }};
+}
+
 fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
     let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
     (0..n)
@@ -105,19 +115,19 @@ fn layers(frames: usize) {
     let flop = |n: usize, k: usize| 2.0 * (m * n * k * LAYERS) as f64;
     let attention = 4.0 * (frames * HEADS * TOKENS * TOKENS * (D / HEADS) * LAYERS) as f64;
     let total: f64 = best.iter().sum();
-    println!(
+    out!(
         "{frames} frames, {LAYERS} layers: {:.1} ms ({:.1} frames/s)",
         total * 1e3,
         frames as f64 / total
     );
-    println!("  layernorm  {:7.1} ms", best[0] * 1e3);
+    out!("  layernorm  {:7.1} ms", best[0] * 1e3);
     for (name, t, f) in [
         ("qkv", best[1], flop(3 * D, D)),
         ("attention", best[2], attention),
         ("dense", best[3], flop(D, D)),
         ("mlp", best[4], 2.0 * flop(HIDDEN, D)),
     ] {
-        println!(
+        out!(
             "  {name:10} {:7.1} ms {:6.0} GFLOP/s",
             t * 1e3,
             gflops(f, t)
@@ -149,12 +159,12 @@ fn gap(spin_us: u128) {
         }
     }
     let flop = 2.0 * (m * 3 * D * D) as f64;
-    println!(
+    out!(
         "{m} x {} x {D} after {spin_us} us of scalar work (mean of {rounds}):",
         3 * D
     );
     for (i, t) in mean.iter().enumerate() {
-        println!(
+        out!(
             "  call {i:2}: {:7.0} us {:6.0} GFLOP/s",
             t * 1e6,
             gflops(flop, *t)
@@ -215,7 +225,7 @@ fn overlap() {
             }
             best = best.min(clock.elapsed().as_secs_f64() / 2000.0);
         }
-        println!(
+        out!(
             "{:2} tdpbf16ps, {:3} vector load-FMA-stores: {:6.1} ns",
             4 * steps,
             64 * passes,
