@@ -459,11 +459,19 @@ def fg_ari(true_mask: np.ndarray, slot_masks: torch.Tensor) -> float:
     return float(adjusted_rand_score(true_mask[fg], pred[fg]))
 
 
+def all_ari(true_mask: np.ndarray, slot_masks: torch.Tensor) -> float:
+    """ARI over every pixel, the background's included. Why beside FG-ARI: FG-ARI never looks at
+    background pixels, so a mask that spills over its object's border costs it nothing; this one
+    charges the spill (docs/models.md §2.6, the fifth stage)."""
+    from sklearn.metrics import adjusted_rand_score
+    return float(adjusted_rand_score(true_mask.ravel(), slot_masks.argmax(0).numpy().ravel()))
+
+
 @torch.no_grad()
 def evaluate(model, val, val_feats, a) -> dict:
     cfg = model.cfg
     g = torch.Generator().manual_seed(a.seed + 7_000_003)
-    scores, scores_sa = [], []
+    scores, scores_sa, scores_all = [], [], []
     for d, bb in zip(val, val_feats):
         feats = model.encoder.module.output_transform(bb)[None]
         noise = torch.randn(1, cfg.num_slots, cfg.slot_dim, generator=g)
@@ -474,8 +482,9 @@ def evaluate(model, val, val_feats, a) -> dict:
         for t in range(len(d["mask"])):
             scores.append(fg_ari(d["mask"][t], up[t]))
             scores_sa.append(fg_ari(d["mask"][t], up_sa[t]))
+            scores_all.append(all_ari(d["mask"][t], up[t]))
     return {"val_fg_ari": float(np.mean(scores)), "val_fg_ari_slot_attention": float(np.mean(scores_sa)),
-            "val_frames": len(scores)}
+            "val_ari_all": float(np.mean(scores_all)), "val_frames": len(scores)}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -567,9 +576,12 @@ def main(argv=None) -> None:
     init_record = None
     if a.init_from is not None:
         init = torch.load(a.init_from, weights_only=False)
-        model.load_state_dict(init["trainable"], strict=False)
+        # what that stage exported: its moving average when it kept one (--ema), else its weights
+        start = "ema" if "ema" in init else "trainable"
+        model.load_state_dict(init[start], strict=False)
         # what the second stage started from, so the record describes the whole training
         init_record = {"file": str(a.init_from), "sha256": sha256_file(a.init_from), "step": init["step"],
+                       "weights": "the moving average" if start == "ema" else "the live weights",
                        "config": init["config"], "train_secs": init["train_secs"],
                        "curve": [{k: r[k] for k in ("step", "val_fg_ari", "val_fg_ari_slot_attention") if k in r}
                                  for r in init["log"]]}
@@ -639,6 +651,9 @@ def main(argv=None) -> None:
         # no update yet, and nothing resumed: the average is a copy of the live weights
         log.append({"step": 0, **scores(average_is_live=True)})
         print(json.dumps(log[-1]), flush=True)
+        # kept at once, so that a features-only call (--stop-after 0) leaves its evaluation to the
+        # call that trains instead of that call repeating it
+        save()
     acc = {"loss": 0.0, "rec": 0.0, "mask_dec": 0.0, "mask_sa": 0.0, "dice_dec": 0.0, "aux": 0.0, "purity": 0.0,
            "pos": 0.0, "vpos": 0.0, "n": 0}
     t_last = time.time()
@@ -724,7 +739,8 @@ def main(argv=None) -> None:
         "train_frames": n_frames, "steps": step, "train_minutes": round(train_secs / 60, 1),
         "feature_minutes": round(feature_secs / 60, 1), "final_float16": final,
         "exported": "the moving average (--ema)" if ema_model is not None else "the live weights",
-        "curve": [{k: r[k] for k in ("step", "loss", "val_fg_ari", "val_fg_ari_ema") if k in r} for r in log],
+        "curve": [{k: r[k] for k in ("step", "loss", "val_fg_ari", "val_fg_ari_ema", "val_ari_all", "val_ari_all_ema")
+                   if k in r} for r in log],
         "torch": torch.__version__, "threads": a.threads, "host": platform.machine(),
     }
     save_trained(exported, a.weights_out, record)
