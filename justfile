@@ -15,9 +15,10 @@ demo-weights:
     test weights/videosaur_demo.safetensors -nt weights/videosaur_demo_trained.safetensors -a weights/videosaur_demo.safetensors -nt export/make_demo_weights.py -a weights/predictor_demo.safetensors -nt weights/predictor_demo_trained.safetensors || {{python}} export/make_demo_weights.py --out weights
 
 stage4_args := "--work out/demo_encoder_480 --run stage4 --train-demos 60 --init-from out/demo_encoder_240/stage3/state.pt --w-pos 5 --w-vpos 10 --dec-lr-mult 3 --lr 2e-4 --steps 1500 --warmup 50 --eval-every 250 --ema 0.995 --val-tasks 8 --val-demos 3"
+stage5_args := "--work out/demo_encoder_480 --run stage5 --train-demos 60 --init-from out/demo_encoder_480/stage4/state.pt --w-pos 5 --w-vpos 10 --dec-lr-mult 3 --lr 2e-4 --steps 1000 --warmup 50 --eval-every 250 --ema 0.995 --val-tasks 8 --val-demos 3 --bg-weight 0.25"
 
-# retrain the demo encoder's trainable parts on synthetic frames and their true masks, in four stages
-# (about 2.4 hours on 2 cores; a killed stage resumes), then remake the demo weights from them (docs/models.md §2.6)
+# retrain the demo encoder's trainable parts on synthetic frames and their true masks, in five stages
+# (about 2.7 hours on 2 cores; a killed stage resumes), then remake the demo weights from them (docs/models.md §2.6)
 demo-encoder: build
     {{python}} export/train_demo_encoder.py --run stage1 --stop-after 2500
     {{python}} export/train_demo_encoder.py --run stage2 --init-from out/demo_encoder/stage1/state.pt --w-pos 5 --w-vpos 10 --dec-lr-mult 3 --steps 1500 --warmup 50 --eval-every 100
@@ -27,6 +28,9 @@ demo-encoder: build
     # frames; the features on two threads (--stop-after 0 stops once they are cached), training on one
     {{python}} export/train_demo_encoder.py {{stage4_args}} --threads 2 --stop-after 0
     {{python}} export/train_demo_encoder.py {{stage4_args}}
+    # the same scenes (their cached features), learning rates and warm-up, 1,000 steps from stage
+    # 4's average, with the background's share of the mask targets quartered instead of halved
+    {{python}} export/train_demo_encoder.py {{stage5_args}}
     # the pretrained demo predictor was trained on the old encoder's slots: `just demo-predictor` next
     {{python}} export/make_demo_weights.py --out weights --untrained-predictor
 

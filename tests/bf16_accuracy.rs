@@ -190,10 +190,10 @@ fn bf16_encoder_stays_close_to_f32() {
     // 0.999997: its slot attention is sharp enough that small feature changes move patches between
     // slots, and the scan carries that forward. With the third training stage's encoder two slots
     // also swapped objects from frame 3 on (slot order as computed: mean cosine 0.82), so the rows
-    // are scored after matching (README, bf16 numerics); the fourth stage's encoder measures 0.994
-    // (slots) and 0.960 (decoder masks), below the 0.999, and the floors catch a further
-    // loss.
-    encoder_rows("demo clip", &models, &frames, &noise, 0.98, 0.93, true);
+    // are scored after matching (README, bf16 numerics); the fifth stage's encoder measures 0.9976
+    // (slots) and 0.990 (decoder masks; the fourth's 0.994 and 0.960), below the 0.999,
+    // and the floors catch a further loss.
+    encoder_rows("demo clip", &models, &frames, &noise, 0.99, 0.97, true);
 }
 
 #[test]

@@ -18,23 +18,31 @@ use common::*;
 use libero_jepa::checkpoint::read_header;
 use libero_jepa::data::libero::{list_task_files, Flip, TaskFile};
 use libero_jepa::data::truth::{read_truth, truth_path};
-use libero_jepa::eval::ari::{fg_ari, upsample_masks};
+use libero_jepa::eval::ari::{adjusted_rand_index, argmax_slots, fg_ari, upsample_masks};
 use libero_jepa::util::save_safetensors;
 use ndarray::{s, Array3, Array4};
 
 /// The README's numbers: this test's measurements, printed by it (`-- --nocapture`), of the
 /// decoder's masks (what the issue asked to be scored) and of slot attention's.
-const README_FG_ARI_DECODER: f64 = 0.670;
-const README_FG_ARI_SLOT_ATTENTION: f64 = 0.665;
+const README_FG_ARI_DECODER: f64 = 0.711;
+const README_FG_ARI_SLOT_ATTENTION: f64 = 0.777;
+/// The decoder masks' adjusted Rand index over every pixel, the background's included: FG-ARI
+/// never looks at background pixels, so masks that spill over their objects' borders cost it
+/// nothing; this number charges the spill (docs/models.md §2.6, the fifth stage).
+const README_ARI_ALL_DECODER: f64 = 0.703;
 /// Room for float differences between machines (an arg-max tie flipping a few pixels) — the
 /// measurement itself is deterministic for given weights.
 const TOLERANCE: f64 = 0.02;
 /// Below this slot attention does not segment the scene in any useful sense, whatever the README
 /// says (the untrained demo encoder scores about 0.1).
-const FLOOR_SLOT_ATTENTION: f64 = 0.5;
+const FLOOR_SLOT_ATTENTION: f64 = 0.65;
 /// The same for the decoder's masks (the untrained demo decoder scores about 0.0: every
 /// foreground pixel goes to one slot).
-const FLOOR_DECODER: f64 = 0.55;
+const FLOOR_DECODER: f64 = 0.6;
+/// Masks that give every border patch to its object keep the whole-frame ARI well above this (the
+/// targets they learned from score 0.82 on the validation frames); a decoder that buys FG-ARI by
+/// flooding the table with object masks falls below it.
+const FLOOR_ARI_ALL_DECODER: f64 = 0.6;
 
 /// Held-out synthetic demos: seed 1234, never a training or validation seed.
 const HELD_OUT: &[&str] = &[
@@ -74,6 +82,8 @@ fn demo_encoder() -> PathBuf {
 struct Measured {
     decoder: f64,
     slot_attention: f64,
+    /// the decoder masks' ARI over all pixels
+    decoder_all: f64,
     frames: usize,
 }
 
@@ -123,7 +133,8 @@ fn measure(dir: &Path, synth_args: &[&str], frames: usize) -> Measured {
     ]);
     assert!(ok, "encode failed: {err}");
     let encoded = load(&out);
-    let score = |name: &str| -> (f64, usize) {
+    // (mean FG-ARI, mean ARI over all pixels, frames)
+    let score = |name: &str| -> (f64, f64, usize) {
         let masks = &encoded[name];
         let (mb, mt, n, p) = masks.dims4().unwrap();
         assert_eq!((mb, mt), (b, frames), "{name}");
@@ -134,7 +145,7 @@ fn measure(dir: &Path, synth_args: &[&str], frames: usize) -> Measured {
             masks.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
         )
         .unwrap();
-        let mut scores = vec![];
+        let (mut scores, mut all) = (vec![], vec![]);
         for (c, truth) in truths.iter().enumerate() {
             for f in 0..frames {
                 let grid: Array3<f32> = masks
@@ -149,21 +160,27 @@ fn measure(dir: &Path, synth_args: &[&str], frames: usize) -> Measured {
                     "clip {c} frame {f}: no foreground"
                 );
                 scores.push(fg_ari(tm, up.view()).unwrap());
+                let pred = argmax_slots(up.view()).unwrap();
+                let truth_labels: Vec<u8> = tm.iter().copied().collect();
+                let pred_labels: Vec<u32> = pred.iter().copied().collect();
+                all.push(adjusted_rand_index(&truth_labels, &pred_labels).unwrap());
             }
         }
         let mean = scores.iter().sum::<f64>() / scores.len() as f64;
         let worst = scores.iter().cloned().fold(f64::INFINITY, f64::min);
+        let mean_all = all.iter().sum::<f64>() / all.len() as f64;
         eprintln!(
-            "demo encoder {name}: FG-ARI on {} held-out frames ({b} demos x {frames}): mean {mean:.4}, worst frame {worst:.3}",
+            "demo encoder {name}: FG-ARI on {} held-out frames ({b} demos x {frames}): mean {mean:.4}, worst frame {worst:.3}; ARI over all pixels {mean_all:.4}",
             scores.len()
         );
-        (mean, scores.len())
+        (mean, mean_all, scores.len())
     };
-    let (decoder, frames_scored) = score("decoder_masks");
-    let (slot_attention, _) = score("masks");
+    let (decoder, decoder_all, frames_scored) = score("decoder_masks");
+    let (slot_attention, _, _) = score("masks");
     Measured {
         decoder,
         slot_attention,
+        decoder_all,
         frames: frames_scored,
     }
 }
@@ -176,21 +193,26 @@ fn demo_encoder_segments_held_out_demos_as_the_readme_says() {
     // the README quotes the same numbers, to three decimals
     let readme = std::fs::read_to_string(root().join("README.md")).unwrap();
     for (what, got, want) in [
-        ("decoder masks", m.decoder, README_FG_ARI_DECODER),
+        ("decoder masks: FG-ARI", m.decoder, README_FG_ARI_DECODER),
         (
-            "slot-attention masks",
+            "slot-attention masks: FG-ARI",
             m.slot_attention,
             README_FG_ARI_SLOT_ATTENTION,
         ),
+        (
+            "decoder masks: ARI over all pixels",
+            m.decoder_all,
+            README_ARI_ALL_DECODER,
+        ),
     ] {
-        let quoted = format!("{what}: FG-ARI {want:.3}");
+        let quoted = format!("{what} {want:.3}");
         assert!(
             readme.contains(&quoted),
             "README.md does not quote this test's number as `{quoted}`"
         );
         assert!(
             (got - want).abs() <= TOLERANCE,
-            "{what}: FG-ARI {got:.4}, but the README says {want:.3} (± {TOLERANCE})"
+            "{what} {got:.4}, but the README says {want:.3} (± {TOLERANCE})"
         );
     }
     assert!(
@@ -202,6 +224,11 @@ fn demo_encoder_segments_held_out_demos_as_the_readme_says() {
         m.decoder >= FLOOR_DECODER,
         "decoder masks: FG-ARI {:.4} is below the floor {FLOOR_DECODER}",
         m.decoder
+    );
+    assert!(
+        m.decoder_all >= FLOOR_ARI_ALL_DECODER,
+        "decoder masks: ARI over all pixels {:.4} is below the floor {FLOOR_ARI_ALL_DECODER}",
+        m.decoder_all
     );
 }
 
