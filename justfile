@@ -36,7 +36,7 @@ demo-encoder: build
 
 # pretrain the demo predictor from its seeded start on synthetic slots of the demo encoder (other
 # demos than `just demo`'s), score it against persistence, pack it for committing and remake the
-# demo weights (docs/models.md §3.8; ≈ 55 min on 2 cores, 47 of them training; resumable: extract and
+# demo weights (docs/models.md §3.8; ≈ 37 min on a quiet 2-core host, 32 of them training; resumable: extract and
 # finetune pick up where they stopped)
 demo-predictor: build
     # writes the seeded start (predictor_demo_untrained) and leaves predictor_demo the committed one
@@ -65,7 +65,7 @@ demo: build demo-weights
     {{ljepa}} sweep --slots out/demo/slots --aloe out/demo/aloe/head.safetensors --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --seed 0 --out out/demo/sweep
 
 # planning with the demo's v6b and v6e checkpoints (after `just demo`): offline on its test slots, and 50 closed-loop episodes in the synthetic world
-# (CEM 64 × 8 with 8 elites instead of the public 300 × 30 × 30, which would take ~9 h here; ≈ 37 min on 2 cores)
+# (CEM 64 × 8 with 8 elites instead of the public 300 × 30 × 30, which would take ~9 h here; ≈ 23 min on 2 cores, 21 of them the closed loop)
 demo-plan: build
     {{ljepa}} plan eval --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/plan_eval
     {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/closed_loop
