@@ -59,6 +59,24 @@ const HELD_OUT: &[&str] = &[
 ];
 /// Kept frames per demo: 0, 4, …, as `extract` keeps them (frameskip 4).
 const FRAMES: usize = 8;
+/// The larger held-out set: seed 4321 (no encoder training or validation run used it).
+const MORE_HELD_OUT: &[&str] = &[
+    "--tasks",
+    "5",
+    "--demos",
+    "4",
+    "--seed",
+    "4321",
+    "--min-steps",
+    "64",
+    "--max-steps",
+    "88",
+];
+const MORE_FRAMES: usize = 16;
+/// The README's numbers for the larger set, as printed by its test.
+const README_MORE_FG_ARI_DECODER: f64 = 0.844;
+const README_MORE_FG_ARI_SLOT_ATTENTION: f64 = 0.877;
+const README_MORE_ARI_ALL_DECODER: f64 = 0.718;
 const FRAMESKIP: usize = 4;
 
 fn demo_encoder() -> PathBuf {
@@ -185,34 +203,32 @@ fn measure(dir: &Path, synth_args: &[&str], frames: usize) -> Measured {
     }
 }
 
-#[test]
-fn demo_encoder_segments_held_out_demos_as_the_readme_says() {
-    let dir = tempfile::tempdir().unwrap();
-    let m = measure(dir.path(), HELD_OUT, FRAMES);
-    assert_eq!(m.frames, 6 * FRAMES);
-    // the README quotes the same numbers, to three decimals
+/// Checks the README's quotes of `m` (`{prefix}decoder masks: FG-ARI 0.711` and the like) and the
+/// floors.
+fn check(m: &Measured, prefix: &str, readme_values: [f64; 3]) {
     let readme = std::fs::read_to_string(root().join("README.md")).unwrap();
+    let [decoder, slot_attention, decoder_all] = readme_values;
     for (what, got, want) in [
-        ("decoder masks: FG-ARI", m.decoder, README_FG_ARI_DECODER),
+        ("decoder masks: FG-ARI", m.decoder, decoder),
         (
             "slot-attention masks: FG-ARI",
             m.slot_attention,
-            README_FG_ARI_SLOT_ATTENTION,
+            slot_attention,
         ),
         (
             "decoder masks: ARI over all pixels",
             m.decoder_all,
-            README_ARI_ALL_DECODER,
+            decoder_all,
         ),
     ] {
-        let quoted = format!("{what} {want:.3}");
+        let quoted = format!("{prefix}{what} {want:.3}");
         assert!(
             readme.contains(&quoted),
             "README.md does not quote this test's number as `{quoted}`"
         );
         assert!(
             (got - want).abs() <= TOLERANCE,
-            "{what} {got:.4}, but the README says {want:.3} (± {TOLERANCE})"
+            "{prefix}{what} {got:.4}, but the README says {want:.3} (± {TOLERANCE})"
         );
     }
     assert!(
@@ -232,28 +248,39 @@ fn demo_encoder_segments_held_out_demos_as_the_readme_says() {
     );
 }
 
-/// A larger held-out measurement for the README (5 task files × 4 demos × 16 kept frames;
-/// about 2 minutes on 2 cores): `cargo test --release --test demo_encoder -- --ignored --nocapture`.
 #[test]
-#[ignore]
+fn demo_encoder_segments_held_out_demos_as_the_readme_says() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = measure(dir.path(), HELD_OUT, FRAMES);
+    assert_eq!(m.frames, 6 * FRAMES);
+    // the README quotes the same numbers, to three decimals
+    check(
+        &m,
+        "",
+        [
+            README_FG_ARI_DECODER,
+            README_FG_ARI_SLOT_ATTENTION,
+            README_ARI_ALL_DECODER,
+        ],
+    );
+}
+
+/// The larger held-out measurement the README leads with: 5 task files × 4 demos × the first 16
+/// kept frames (320 frames, another unseen seed; about 25 s on 2 cores). The scores rise along a
+/// clip as the scan's slots settle (decoder FG-ARI 0.70 on frame 0, 0.88 from frame 7 on), so this
+/// one, with twice the frames per demo, reads higher than the 8-frame set above.
+#[test]
 fn demo_encoder_on_more_held_out_demos() {
     let dir = tempfile::tempdir().unwrap();
-    let args = [
-        "--tasks",
-        "5",
-        "--demos",
-        "4",
-        "--seed",
-        "4321",
-        "--min-steps",
-        "64",
-        "--max-steps",
-        "88",
-    ];
-    let m = measure(dir.path(), &args, 16);
-    assert!(
-        m.slot_attention >= FLOOR_SLOT_ATTENTION,
-        "slot-attention masks: FG-ARI {:.4} is below the floor {FLOOR_SLOT_ATTENTION}",
-        m.slot_attention
+    let m = measure(dir.path(), MORE_HELD_OUT, MORE_FRAMES);
+    assert_eq!(m.frames, 20 * MORE_FRAMES);
+    check(
+        &m,
+        "on 320 frames, ",
+        [
+            README_MORE_FG_ARI_DECODER,
+            README_MORE_FG_ARI_SLOT_ATTENTION,
+            README_MORE_ARI_ALL_DECODER,
+        ],
     );
 }
