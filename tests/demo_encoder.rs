@@ -45,33 +45,11 @@ const FLOOR_DECODER: f64 = 0.6;
 const FLOOR_ARI_ALL_DECODER: f64 = 0.6;
 
 /// Held-out synthetic demos: seed 1234, never a training or validation seed.
-const HELD_OUT: &[&str] = &[
-    "--tasks",
-    "3",
-    "--demos",
-    "2",
-    "--seed",
-    "1234",
-    "--min-steps",
-    "64",
-    "--max-steps",
-    "88",
-];
+const HELD_OUT: &[&str] = &synth_set("3", "2", "1234");
 /// Kept frames per demo: 0, 4, …, as `extract` keeps them (frameskip 4).
 const FRAMES: usize = 8;
 /// The larger held-out set: seed 4321 (no encoder training or validation run used it).
-const MORE_HELD_OUT: &[&str] = &[
-    "--tasks",
-    "5",
-    "--demos",
-    "4",
-    "--seed",
-    "4321",
-    "--min-steps",
-    "64",
-    "--max-steps",
-    "88",
-];
+const MORE_HELD_OUT: &[&str] = &synth_set("5", "4", "4321");
 const MORE_FRAMES: usize = 16;
 /// The README's numbers for the larger set, as printed by its test.
 const README_MORE_FG_ARI_DECODER: f64 = 0.844;
@@ -267,7 +245,7 @@ fn demo_encoder_segments_held_out_demos_as_the_readme_says() {
 
 /// The larger held-out measurement the README leads with: 5 task files × 4 demos × the first 16
 /// kept frames (320 frames, another unseen seed; about 25 s on 2 cores). The scores rise along a
-/// clip as the scan's slots settle (decoder FG-ARI 0.70 on frame 0, 0.88 from frame 7 on), so this
+/// clip as the scan's slots settle (decoder FG-ARI 0.70 on frame 0, 0.87–0.89 from frame 7 on), so this
 /// one, with twice the frames per demo, reads higher than the 8-frame set above.
 #[test]
 fn demo_encoder_on_more_held_out_demos() {

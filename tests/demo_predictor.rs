@@ -12,18 +12,7 @@ use common::*;
 use serde_json::Value;
 
 /// 10 tasks × 2 demos; the extractor keeps the last ⌈10 %⌉ of each task's demos (one) as test.
-const UNSEEN: &[&str] = &[
-    "--tasks",
-    "10",
-    "--demos",
-    "2",
-    "--seed",
-    "4321",
-    "--min-steps",
-    "64",
-    "--max-steps",
-    "88",
-];
+const UNSEEN: &[&str] = &synth_set("10", "2", "4321");
 
 /// (mean, lo, hi) of one estimate of the report's horizon-`k` row.
 fn estimate(report: &Value, k: u64, what: &str) -> (f64, f64, f64) {

@@ -6,6 +6,23 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 
+/// `ljepa synth` arguments of a set of demos: `tasks` task files × `demos` demos of `seed`, each
+/// 64–88 steps long (the demo encoder's and predictor's training data are made the same way).
+pub const fn synth_set<'a>(tasks: &'a str, demos: &'a str, seed: &'a str) -> [&'a str; 10] {
+    [
+        "--tasks",
+        tasks,
+        "--demos",
+        demos,
+        "--seed",
+        seed,
+        "--min-steps",
+        "64",
+        "--max-steps",
+        "88",
+    ]
+}
+
 pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
