@@ -14,8 +14,10 @@ build:
 demo-weights:
     test weights/videosaur_demo.safetensors -nt weights/videosaur_demo_trained.safetensors -a weights/videosaur_demo.safetensors -nt export/make_demo_weights.py -a weights/predictor_demo.safetensors -nt weights/predictor_demo_trained.safetensors || {{python}} export/make_demo_weights.py --out weights
 
-stage4_args := "--work out/demo_encoder_480 --run stage4 --train-demos 60 --init-from out/demo_encoder_240/stage3/state.pt --w-pos 5 --w-vpos 10 --dec-lr-mult 3 --lr 2e-4 --steps 1500 --warmup 50 --eval-every 250 --ema 0.995 --val-tasks 8 --val-demos 3"
-stage5_args := "--work out/demo_encoder_480 --run stage5 --train-demos 60 --init-from out/demo_encoder_480/stage4/state.pt --w-pos 5 --w-vpos 10 --dec-lr-mult 3 --lr 2e-4 --steps 1000 --warmup 50 --eval-every 250 --ema 0.995 --val-tasks 8 --val-demos 3 --bg-weight 0.25"
+# stages 4 and 5: the 480 demos, their 192 validation frames and the schedule they share
+stage480_args := "--work out/demo_encoder_480 --train-demos 60 --w-pos 5 --w-vpos 10 --dec-lr-mult 3 --lr 2e-4 --warmup 50 --eval-every 250 --ema 0.995 --val-tasks 8 --val-demos 3"
+stage4_args := stage480_args + " --run stage4 --init-from out/demo_encoder_240/stage3/state.pt --steps 1500"
+stage5_args := stage480_args + " --run stage5 --init-from out/demo_encoder_480/stage4/state.pt --steps 1000 --bg-weight 0.25"
 
 # retrain the demo encoder's trainable parts on synthetic frames and their true masks, in five stages
 # (about 2.7 hours on 2 cores; a killed stage resumes), then remake the demo weights from them (docs/models.md §2.6)
