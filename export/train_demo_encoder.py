@@ -535,7 +535,15 @@ def save_trained(model, path: Path, record: dict) -> None:
 
 
 def main(argv=None) -> None:
-    a = build_parser().parse_args(argv)
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    # refused before anything is written (exit 2, with the usage)
+    if not 0.0 <= a.ema < 1.0:
+        parser.error(f"--ema {a.ema}: the average's decay must be in [0, 1) (0: no average)")
+    if not a.bg_weight > 0.0:
+        parser.error(f"--bg-weight {a.bg_weight}: the background's factor must be positive")
+    if a.init_from is not None and not a.init_from.is_file():
+        parser.error(f"--init-from {a.init_from}: no such file (a stage's state.pt)")
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     work = a.work
