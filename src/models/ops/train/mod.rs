@@ -541,12 +541,14 @@ pub fn bf16_supported(x: &Tensor) -> bool {
 }
 
 /// `x·Wᵀ` for x [.., K] and W [N, K] in mixed precision (bf16 products, f32 accumulation, see
-/// [`MatmulBf16`]), differentiable in both. Where [`bf16_supported`] is false, the same
-/// products by candle: x and W rounded to bf16 (its conversion) and multiplied in f32, which
-/// sums the exact products in f32.
+/// [`MatmulBf16`]), differentiable in both. Where [`bf16_supported`] is false (a CPU without
+/// AVX-512, the CUDA build), the same products and gradients by candle's ops: x and W rounded to
+/// bf16 (its conversion) and multiplied in f32, which sums the exact products in f32, and the
+/// incoming gradient rounded before both backward products, as the kernel's backward does.
 pub fn matmul_wt_bf16(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     if !(bf16_supported(x) && w.dtype() == DType::F32 && w.device().is_cpu()) {
-        return super::matmul_wt(&super::bf16_rounded(x)?, &super::bf16_rounded(w)?);
+        let y = super::matmul_wt(&rounded_straight_through(x)?, &rounded_straight_through(w)?)?;
+        return with_gradient_rounded(&y);
     }
     let dims = x.dims().to_vec();
     let k = dims[dims.len() - 1];
@@ -558,6 +560,24 @@ pub fn matmul_wt_bf16(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     let mut out = dims;
     *out.last_mut().unwrap() = w.dim(0)?;
     y.reshape(out)
+}
+
+/// `t` rounded to bf16 in the forward, while its gradient passes unchanged: `t + (r(t) − t)`
+/// with the difference detached. Not `bf16_rounded(t)` alone: candle's cast passes a gradient
+/// back through the bf16 dtype too, which would round dx and dW (the kernel sums them in f32).
+/// The forward is exactly r(t): r(t) − t is exact (the two are within a factor of two), and so
+/// is adding it back.
+fn rounded_straight_through(t: &Tensor) -> Result<Tensor> {
+    t + (super::bf16_rounded(t)? - t)?.detach()
+}
+
+/// `y` unchanged in the forward (`y` detached plus `r(y) − r(y)`, exactly zero for finite y),
+/// with the gradient that reaches it rounded to bf16 on its way back: the bf16 cast inside
+/// r(y) rounds what passes through it (candle's backward of a cast casts the gradient), and the
+/// detached copies pass nothing.
+fn with_gradient_rounded(y: &Tensor) -> Result<Tensor> {
+    let r = super::bf16_rounded(y)?;
+    y.detach() + (&r - r.detach())?
 }
 
 #[cfg(test)]
