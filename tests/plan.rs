@@ -84,6 +84,24 @@ fn cost_for<'a>(
 fn check(name: &str, dtype: DType, tol: f64) {
     let (predictor, t, cases) = plan_fixture(name);
     let model = Cjepa::load_with_dtype(&root().join(&predictor), &Device::Cpu, dtype).unwrap();
+    // PyTorch's own float32 errors (cost, sequence) on this layout: the largest over its cases,
+    // because the amplification belongs to the layout's weights, not to one case. Where a
+    // rollout diverges, one float32 run's error is one draw of it: on PushT a rollout's slots
+    // can come out in another order (sequence error ≈ 1.4, the reorder's matching flipped by
+    // rounding), in PyTorch's float32 run for public_h1 and not for public_h2 on one machine's
+    // fixtures, in ours for both on another CPU.
+    let torch_err = |what: &str| {
+        cases
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(|case| {
+                let f32_run = &t[&format!("{case}/{what}_f32")];
+                max_err(f32_run, &t[&format!("{case}/{what}")])
+            })
+            .fold(0.0, f64::max)
+    };
+    let (torch_cost_err, torch_seq_err) = (torch_err("cost"), torch_err("sequence"));
     for (case, meta) in cases.as_object().unwrap() {
         let cost = cost_for(&model, &t, case, meta, dtype);
         let cands = t[&format!("{case}/candidates")].to_dtype(dtype).unwrap();
@@ -91,8 +109,8 @@ fn check(name: &str, dtype: DType, tol: f64) {
         // Both precisions against the float64 reference. At full size with random weights a
         // rollout amplifies rounding: PyTorch's own float32 run of the same reference differs
         // from its float64 run by up to ~1e-2 on the PushT layout (docs/planning.md §5), so
-        // the float32 bound is 1e-5 or three times PyTorch's own float32 error, whichever is
-        // larger.
+        // the float32 bounds are 1e-5 (1e-4 for the sequence) or three times PyTorch's own
+        // float32 error on the layout, whichever is larger.
         let want = t[&format!("{case}/cost")].to_vec1::<f64>().unwrap();
         let want = Tensor::new(want.as_slice(), &Device::Cpu).unwrap();
         let got = Tensor::new(s.cost.as_slice(), &Device::Cpu).unwrap();
@@ -108,7 +126,10 @@ fn check(name: &str, dtype: DType, tol: f64) {
                 &t[&format!("{case}/sequence")],
             );
             eprintln!("{name:7} {case:15} PyTorch float32 vs float64: cost {torch_c:.3e}, sequence {torch_s:.3e}");
-            (tol.max(3.0 * torch_c), (10.0 * tol).max(3.0 * torch_s))
+            (
+                tol.max(3.0 * torch_cost_err),
+                (10.0 * tol).max(3.0 * torch_seq_err),
+            )
         } else {
             (tol, tol * 10.0)
         };

@@ -4,24 +4,39 @@
 //! Why: profiling the DINOv2 backbone showed ~17 % of the time in libm's scalar `erff` (exact
 //! GELU), and `expf` was 5 % of the encoder's time inside candle's softmax.
 
+/// The coefficients of [`erf_f32`]'s P and Q, highest power first (the vector GELU epilogues
+/// use the same ones).
+pub(crate) const ERF_P: [f32; 7] = [
+    -2.726_142_3e-10,
+    2.770_681_4e-8,
+    -2.101_024e-6,
+    -5.692_506_4e-5,
+    -7.349_906_3e-4,
+    -2.954_600_1e-3,
+    -1.609_603_3e-2,
+];
+pub(crate) const ERF_Q: [f32; 5] = [
+    -1.456_607_2e-5,
+    -2.133_740_6e-4,
+    -1.682_827e-3,
+    -7.373_329_4e-3,
+    -1.426_474e-2,
+];
+
 /// erf(x) ≈ x·P(x²)/Q(x²) on x clamped to [−4, 4] (beyond that erf is ±1 in f32). The rational
 /// form is the classic single-precision one (as in Eigen); max abs error ≈ 4e-7 (a few f32 ulps near ±1), checked in tests.
 #[inline(always)]
 pub fn erf_f32(x: f32) -> f32 {
     let x = x.clamp(-4.0, 4.0);
     let x2 = x * x;
-    let mut p = -2.726_142_3e-10_f32;
-    p = p * x2 + 2.770_681_4e-8;
-    p = p * x2 + -2.101_024e-6;
-    p = p * x2 + -5.692_506_4e-5;
-    p = p * x2 + -7.349_906_3e-4;
-    p = p * x2 + -2.954_600_1e-3;
-    p = p * x2 + -1.609_603_3e-2;
-    let mut q = -1.456_607_2e-5_f32;
-    q = q * x2 + -2.133_740_6e-4;
-    q = q * x2 + -1.682_827e-3;
-    q = q * x2 + -7.373_329_4e-3;
-    q = q * x2 + -1.426_474e-2;
+    let mut p = ERF_P[0];
+    for &k in &ERF_P[1..] {
+        p = p * x2 + k;
+    }
+    let mut q = ERF_Q[0];
+    for &k in &ERF_Q[1..] {
+        q = q * x2 + k;
+    }
     x * p / q
 }
 

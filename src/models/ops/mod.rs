@@ -37,15 +37,22 @@ pub use linear::{
 };
 pub use precision::{bf16_rounded, Precision};
 
-/// Which matmul the f32 CPU inference paths use: the AVX-512 kernel of `ljepa_kernels::gemm`
-/// where the CPU has it, unless `LJEPA_GEMM=crate` asks for the `gemm` crate (to measure the two
-/// against each other).
+/// Which matmul the f32 CPU inference paths use: the small GEMM of `ljepa_kernels::gemm` where
+/// the CPU runs it (AVX-512, or AVX2 + FMA), unless `LJEPA_GEMM=crate` asks for the `gemm` crate
+/// (to measure the two against each other; its numbers depend on the row count, so `--batch`
+/// can change them there).
 fn use_small_gemm() -> bool {
     static USE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *USE.get_or_init(|| {
-        ljepa_kernels::cpu::has_avx512()
+        ljepa_kernels::gemm::small_gemm_available()
             && std::env::var("LJEPA_GEMM").map_or(true, |v| v != "crate")
     })
+}
+
+/// Whether the fused f32 blocks (the MLP and attention halves, wide-head attention) run: the
+/// small GEMM on AVX-512. On AVX2 their parts run one op each, on the same GEMM.
+fn use_fused_blocks() -> bool {
+    use_small_gemm() && ljepa_kernels::cpu::has_avx512()
 }
 
 // ------------------------------------------------------------------------------------------------

@@ -30,7 +30,8 @@ impl Precision {
     /// The kernel the matrix products run on at this precision here (for outputs' metadata).
     pub fn kernel_name(self) -> &'static str {
         match self {
-            Self::F32 if use_small_gemm() => "f32-small-gemm",
+            Self::F32 if use_small_gemm() && ljepa_kernels::cpu::has_avx512() => "f32-small-gemm",
+            Self::F32 if use_small_gemm() => "f32-small-gemm-avx2",
             Self::F32 => "f32-gemm-crate",
             Self::Bf16 => gemm::Bf16Kernel::best().map_or("bf16-rounded-f32-gemm", |k| k.name()),
         }

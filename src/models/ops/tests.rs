@@ -224,9 +224,18 @@ fn matmul_wt_is_a_bias_free_linear() {
     let a = matmul_wt(&x, &w).unwrap();
     let c = matmul_wt_inference(&x, &w).unwrap();
     let b = candle_nn::Linear::new(w, None).forward(&x).unwrap();
-    assert!(max_abs(&a, &b) < 1e-6);
+    // outputs of magnitude up to ~10: a few f32 ulps between two summation orders (FMA chains
+    // against candle's gemm), relative to the largest output
+    let scale = 1.0
+        + b.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+    assert!(max_abs(&a, &b) < 1e-6 * scale);
     assert_eq!(c.dims(), b.dims());
-    assert!(max_abs(&c, &b) < 1e-6);
+    assert!(max_abs(&c, &b) < 1e-6 * scale);
 }
 
 #[test]

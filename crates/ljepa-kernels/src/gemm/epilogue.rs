@@ -47,10 +47,15 @@ pub(crate) fn finish_row(y: &mut [f32], epilogue: Epilogue, n: usize, r: usize, 
             }
         }
         Epilogue::BiasGelu(b) => {
-            // SAFETY: every caller runs only where `has_avx512()` holds (AVX-512F)
+            // SAFETY: every caller runs only where `has_avx512()` or `has_avx2_fma()` holds,
+            // and each kernel is called only where its own check holds
             #[cfg(target_arch = "x86_64")]
             unsafe {
-                super::x86::gelu::bias_gelu_row(y, &b[cols])
+                if crate::cpu::has_avx512() {
+                    super::x86::gelu::bias_gelu_row(y, &b[cols])
+                } else {
+                    super::x86::bias_gelu_row_avx2(y, &b[cols])
+                }
             }
             #[cfg(not(target_arch = "x86_64"))]
             for (y, &b) in y.iter_mut().zip(&b[cols]) {

@@ -1,5 +1,6 @@
-//! f32 `x·Wᵀ` (+ an epilogue) for the inference paths on CPUs with AVX-512, written for the
-//! short activations of a batch-1 rollout (72 rows of 128 features).
+//! f32 `x·Wᵀ` (+ an epilogue) for the inference paths on CPUs with AVX-512 (or AVX2 + FMA, the
+//! same tile on 8 lanes), written for the short activations of a batch-1 rollout (72 rows of
+//! 128 features).
 //!
 //! Why not `gemm`: it packs the right-hand side on every call, and an `nn.Linear` weight
 //! [out, in] is that side *transposed*, so its packing is a strided scalar gather: 26 % of a
@@ -28,7 +29,7 @@
 
 use rayon::prelude::*;
 
-use crate::cpu::has_avx512;
+use crate::cpu::{has_avx2_fma, has_avx512};
 
 pub mod bf16;
 mod epilogue;
@@ -55,6 +56,13 @@ pub(crate) const MR: usize = 6;
 pub(crate) const KC: usize = 256;
 /// Rows per task when x is tall (a batch-32 or batch-300 forward): 32 tiles.
 pub(crate) const MC: usize = 32 * MR;
+
+/// Whether [`gemm_wt`] and [`PackedWeight`] run on this CPU: AVX-512 F/VL/DQ/BW, or AVX2 with
+/// FMA (the same tile order on 8 lanes, the same bits: `x86/avx2.rs`). The fused blocks
+/// (`residual_mlp`, `residual_attention`, `wide_head_attention`) need AVX-512.
+pub fn small_gemm_available() -> bool {
+    has_avx512() || has_avx2_fma()
+}
 
 /// A raw pointer that tasks writing disjoint parts of one buffer may share.
 #[derive(Clone, Copy)]
@@ -85,9 +93,14 @@ pub struct PackedWeight {
 }
 
 impl PackedWeight {
-    /// Packs `w` [N, K] (row-major). Panics without AVX-512 (check [`has_avx512`]).
+    /// Packs `w` [N, K] (row-major). Panics where the small GEMM does not run (check
+    /// [`small_gemm_available`]).
     pub fn new(w: &[f32], n: usize, k: usize) -> Self {
-        assert!(has_avx512(), "small_gemm needs AVX-512F");
+        assert!(
+            small_gemm_available(),
+            "small_gemm needs AVX-512F or AVX2 + FMA"
+        );
+        let wide = has_avx512();
         assert!(w.len() >= n * k);
         let panels = n.div_ceil(NR);
         let mut store = vec![0f32; panels * k * NR + 16];
@@ -101,10 +114,12 @@ impl PackedWeight {
                 .enumerate()
                 .for_each(|(p, bp)| {
                     let c0 = p * NR;
-                    // SAFETY: AVX-512F checked above; w covers [N, K], bp one panel.
+                    // SAFETY: AVX-512F checked above when `wide`; w covers [N, K], bp one panel.
                     #[cfg(target_arch = "x86_64")]
-                    unsafe {
-                        x86::pack_panel(w, k, c0, NR.min(n - c0), bp)
+                    if wide {
+                        unsafe { x86::pack_panel(w, k, c0, NR.min(n - c0), bp) }
+                    } else {
+                        x86::pack_panel_portable(w, k, c0, NR.min(n - c0), bp)
                     }
                 });
         }
@@ -129,8 +144,9 @@ pub enum Weights<'a> {
     Packed(&'a PackedWeight),
 }
 
-/// `out[M, N] = epilogue(x[M, K] · w[N, K]ᵀ)`, all row-major and contiguous. Panics if the CPU
-/// lacks AVX-512 (check [`has_avx512`]) or a slice is shorter than its shape.
+/// `out[M, N] = epilogue(x[M, K] · w[N, K]ᵀ)`, all row-major and contiguous. Panics where the
+/// small GEMM does not run (check [`small_gemm_available`]) or a slice is shorter than its
+/// shape. AVX-512 and AVX2 give the same bits, except for the GELU epilogue (its reciprocal).
 pub fn gemm_wt(
     x: &[f32],
     w: Weights,
@@ -140,7 +156,27 @@ pub fn gemm_wt(
     epilogue: Epilogue,
     out: &mut [f32],
 ) {
-    assert!(has_avx512(), "small_gemm needs AVX-512F");
+    assert!(
+        small_gemm_available(),
+        "small_gemm needs AVX-512F or AVX2 + FMA"
+    );
+    gemm_wt_on(x, w, m, n, k, epilogue, out, has_avx512())
+}
+
+/// [`gemm_wt`] on the AVX-512 tile (`wide`) or the AVX2 one (the tests compare the two where
+/// both run).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_wt_on(
+    x: &[f32],
+    w: Weights,
+    m: usize,
+    n: usize,
+    k: usize,
+    epilogue: Epilogue,
+    out: &mut [f32],
+    wide: bool,
+) {
+    assert!(if wide { has_avx512() } else { has_avx2_fma() });
     assert!(x.len() >= m * k && out.len() >= m * n);
     match w {
         Weights::Rows(w) => assert!(w.len() >= n * k),
@@ -154,11 +190,15 @@ pub fn gemm_wt(
     let (row_chunks, chunk_rows) = row_split(m);
     let dst = SharedOut(out.as_mut_ptr());
     for_each_task(m, (row_chunks, chunk_rows), panels, |r0, rows, p0, p1| {
-        // SAFETY: AVX-512F checked above; the task's rows r0..r0+rows and columns of panels
-        // p0..p1 are its own; the slices cover the shapes (asserted above).
+        // SAFETY: AVX-512F (`wide`) or AVX2 + FMA checked above; the task's rows r0..r0+rows
+        // and columns of panels p0..p1 are its own; the slices cover the shapes (asserted above).
+        #[cfg(target_arch = "x86_64")]
         unsafe {
-            #[cfg(target_arch = "x86_64")]
-            x86::task(x, w, n, k, epilogue, dst.ptr(), r0, rows, p0, p1);
+            if wide {
+                x86::task(x, w, n, k, epilogue, dst.ptr(), r0, rows, p0, p1);
+            } else {
+                x86::task_avx2(x, w, n, k, epilogue, dst.ptr(), r0, rows, p0, p1);
+            }
         }
     });
 }

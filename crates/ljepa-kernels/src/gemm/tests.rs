@@ -2,7 +2,7 @@
 
 use super::epilogue::finish_row;
 use super::*;
-use crate::cpu::has_avx512;
+use crate::cpu::{has_avx2_fma, has_avx512};
 use crate::rng::test_values as values;
 use crate::rows::{layer_norm_rows, RowNorm};
 
@@ -39,8 +39,8 @@ fn transpose16_transposes() {
 
 #[test]
 fn matches_a_float64_reference_for_odd_shapes_and_every_epilogue() {
-    if !has_avx512() {
-        eprintln!("skipped: no AVX-512F");
+    if !small_gemm_available() {
+        eprintln!("skipped: neither AVX-512F nor AVX2 + FMA");
         return;
     }
     // rows below and above one tile and one task chunk, K with a remainder of 16 and above
@@ -146,8 +146,8 @@ fn fused_mlp_is_bit_equal_to_its_two_gemms() {
 
 #[test]
 fn gelu_epilogue_is_as_close_to_the_exact_gelu_as_the_scalar_kernel() {
-    if !has_avx512() {
-        eprintln!("skipped: no AVX-512F");
+    if !small_gemm_available() {
+        eprintln!("skipped: neither AVX-512F nor AVX2 + FMA");
         return;
     }
     // 37 values per row: two full vectors and a masked tail
@@ -165,17 +165,18 @@ fn gelu_epilogue_is_as_close_to_the_exact_gelu_as_the_scalar_kernel() {
             worst_scalar = worst_scalar.max((scalar - want).abs() / (1.0 + want.abs()));
         }
     }
-    // measured: 1.09e-6 here, 1.23e-6 for the scalar kernel (the erf approximation's own)
+    // measured: AVX-512 1.09e-6, AVX2 1.237e-6 (its exact division and FMAs round apart from
+    // the scalar kernel's plain mul-adds), the scalar kernel 1.232e-6 (the erf approximation's own)
     assert!(
-        worst < 1.5e-6 && worst <= worst_scalar,
+        worst < 1.5e-6 && worst <= 1.01 * worst_scalar,
         "max error {worst:e} vs {worst_scalar:e}"
     );
 }
 
 #[test]
 fn result_does_not_depend_on_the_thread_count() {
-    if !has_avx512() {
-        eprintln!("skipped: no AVX-512F");
+    if !small_gemm_available() {
+        eprintln!("skipped: neither AVX-512F nor AVX2 + FMA");
         return;
     }
     let (m, n, k) = (500, 96, 600);
@@ -191,4 +192,55 @@ fn result_does_not_depend_on_the_thread_count() {
         out
     };
     assert_eq!(run(1), run(3));
+}
+
+#[test]
+fn avx2_tile_gives_the_avx512_tiles_bits() {
+    if !(has_avx512() && has_avx2_fma()) {
+        eprintln!("skipped: needs AVX-512F and AVX2 + FMA to compare them");
+        return;
+    }
+    // a partial panel, a K remainder and a second K block, rows past one tile and one chunk
+    for &(m, n, k) in &[(5, 7, 3), (13, 45, 37), (72, 384, 128), (401, 70, 300)] {
+        let x = values(m * k, 11);
+        let w = values(n * k, 12);
+        let b = values(n, 13);
+        let res = values(m * n, 14);
+        let packed = PackedWeight::new(&w, n, k);
+        for ep in [
+            Epilogue::None,
+            Epilogue::Bias(&b),
+            Epilogue::BiasRelu(&b),
+            Epilogue::BiasResidual {
+                bias: &b,
+                residual: &res,
+            },
+        ] {
+            for weights in [Weights::Rows(&w), Weights::Packed(&packed)] {
+                let run = |wide: bool| {
+                    let mut out = vec![f32::NAN; m * n];
+                    gemm_wt_on(&x, weights, m, n, k, ep, &mut out, wide);
+                    out.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+                };
+                assert_eq!(run(true), run(false), "{m}×{n}×{k}");
+            }
+        }
+    }
+}
+
+#[test]
+fn portable_packing_is_the_avx512_packing() {
+    if !has_avx512() {
+        eprintln!("skipped: no AVX-512F");
+        return;
+    }
+    for &(n, k, c0) in &[(64, 37, 0), (100, 300, 64), (7, 16, 0)] {
+        let w = values(n * k, 15);
+        let cols = NR.min(n - c0);
+        let (mut a, mut b) = (vec![f32::NAN; k * NR], vec![f32::NAN; k * NR]);
+        // SAFETY: AVX-512F checked above
+        unsafe { x86::pack_panel(&w, k, c0, cols, &mut a) };
+        x86::pack_panel_portable(&w, k, c0, cols, &mut b);
+        assert_eq!(a, b, "{n}×{k} from column {c0}");
+    }
 }

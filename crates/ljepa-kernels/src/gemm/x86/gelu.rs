@@ -2,7 +2,7 @@
 
 use std::arch::x86_64::*;
 
-use crate::math::tail_mask;
+use crate::math::{tail_mask, ERF_P, ERF_Q};
 
 /// `y = gelu_erf(y + b)` 16 lanes at a time: `math::erf_f32`'s rational form with FMAs,
 /// and its division as a reciprocal estimate refined by one Newton step (the division's
@@ -31,24 +31,12 @@ unsafe fn gelu16(x: __m512) -> __m512 {
     let t = _mm512_mul_ps(x, c(std::f32::consts::FRAC_1_SQRT_2));
     let t = _mm512_min_ps(_mm512_max_ps(t, c(-4.0)), c(4.0));
     let t2 = _mm512_mul_ps(t, t);
-    let mut p = c(-2.726_142_3e-10);
-    for k in [
-        2.770_681_4e-8,
-        -2.101_024e-6,
-        -5.692_506_4e-5,
-        -7.349_906_3e-4,
-        -2.954_600_1e-3,
-        -1.609_603_3e-2,
-    ] {
+    let mut p = c(ERF_P[0]);
+    for &k in &ERF_P[1..] {
         p = _mm512_fmadd_ps(p, t2, c(k));
     }
-    let mut q = c(-1.456_607_2e-5);
-    for k in [
-        -2.133_740_6e-4,
-        -1.682_827e-3,
-        -7.373_329_4e-3,
-        -1.426_474e-2,
-    ] {
+    let mut q = c(ERF_Q[0]);
+    for &k in &ERF_Q[1..] {
         q = _mm512_fmadd_ps(q, t2, c(k));
     }
     // 1/q: a 14-bit estimate, then r·(2 − q·r)

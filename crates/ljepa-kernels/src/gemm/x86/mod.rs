@@ -1,14 +1,17 @@
 //! The x86-64 part of the GEMM: AVX-512 intrinsics for the register tile, the panel packing
 //! (16×16 register transposes) and the prefetching. The fused blocks' tasks are in `fused.rs`, the
-//! GELU epilogue in `gelu.rs`. Every function here requires AVX-512 F (callers check
-//! `cpu::has_avx512()`).
+//! GELU epilogue in `gelu.rs`, the AVX2 + FMA tile and GELU in `avx2.rs`. Every function here
+//! requires AVX-512 F (callers check `cpu::has_avx512()`) unless its name ends in `_avx2` (AVX2
+//! and FMA, `cpu::has_avx2_fma()`) or `_portable`.
 
 use super::epilogue::finish_row;
 use super::{Epilogue, Weights, KC, MR, NR};
 use crate::math::tail_mask;
 
+mod avx2;
 mod fused;
 pub(crate) mod gelu;
+pub(crate) use avx2::bias_gelu_row as bias_gelu_row_avx2;
 pub(crate) use fused::{add_partials, wide_head, AttentionTask, MlpTask};
 
 /// zmm vectors per panel row
@@ -36,6 +39,42 @@ pub(crate) unsafe fn task(
     p0: usize,
     p1: usize,
 ) {
+    task_on::<true>(x, w, n, k, epilogue, out, r0, rows, p0, p1)
+}
+
+/// As [`task`] on AVX2 + FMA (the same bits: `avx2.rs`).
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn task_avx2(
+    x: &[f32],
+    w: Weights,
+    n: usize,
+    k: usize,
+    epilogue: Epilogue,
+    out: *mut f32,
+    r0: usize,
+    rows: usize,
+    p0: usize,
+    p1: usize,
+) {
+    task_on::<false>(x, w, n, k, epilogue, out, r0, rows, p0, p1)
+}
+
+/// The body of [`task`] (`WIDE`: AVX-512) and [`task_avx2`], compiled into each.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn task_on<const WIDE: bool>(
+    x: &[f32],
+    w: Weights,
+    n: usize,
+    k: usize,
+    epilogue: Epilogue,
+    out: *mut f32,
+    r0: usize,
+    rows: usize,
+    p0: usize,
+    p1: usize,
+) {
     PANEL.with(|store| {
         let mut store = store.borrow_mut();
         for p in p0..p1 {
@@ -44,7 +83,11 @@ pub(crate) unsafe fn task(
             let bp = match w {
                 Weights::Rows(w) => {
                     let buf = aligned(&mut store, k * NR);
-                    pack_panel(w, k, c0, cols, buf);
+                    if WIDE {
+                        pack_panel(w, k, c0, cols, buf);
+                    } else {
+                        pack_panel_portable(w, k, c0, cols, buf);
+                    }
                     buf.as_ptr()
                 }
                 Weights::Packed(pw) => pw.panel(p),
@@ -67,7 +110,7 @@ pub(crate) unsafe fn task(
             };
             let a = x.as_ptr().add(r0 * k);
             let c = out.add(r0 * n + c0);
-            panel_product(a, k, rows, bp, k, c, n, false, cols, &mut fetch);
+            panel_product_on::<WIDE>(a, k, rows, bp, k, c, n, false, cols, &mut fetch);
             // the tiles are done for every k: apply the epilogue while they are warm
             for r in r0..r0 + rows {
                 let y = std::slice::from_raw_parts_mut(out.add(r * n + c0), cols);
@@ -105,6 +148,19 @@ pub(crate) unsafe fn pack_panel(w: &[f32], k: usize, c0: usize, cols: usize, bp:
     for kk in full..k {
         for j in 0..NR {
             bp[kk * NR + j] = if j < cols { w[(c0 + j) * k + kk] } else { 0.0 };
+        }
+    }
+}
+
+/// As [`pack_panel`] without AVX-512 (the AVX2 path): `bp[kk·64 + j] = w[(c0 + j)·k + kk]`,
+/// zero past `cols`, in blocks of 8 k so that each weight row is read 32 bytes at a time.
+pub(crate) fn pack_panel_portable(w: &[f32], k: usize, c0: usize, cols: usize, bp: &mut [f32]) {
+    for kb in (0..k).step_by(8) {
+        let kend = (kb + 8).min(k);
+        for j in 0..NR {
+            for kk in kb..kend {
+                bp[kk * NR + j] = if j < cols { w[(c0 + j) * k + kk] } else { 0.0 };
+            }
         }
     }
 }
@@ -216,6 +272,25 @@ pub(crate) unsafe fn panel_product(
     cols: usize,
     fetch: &mut Prefetch,
 ) {
+    panel_product_on::<true>(a, lda, rows, bp, k, c, ldc, accumulate, cols, fetch)
+}
+
+/// The body of [`panel_product`] on the AVX-512 tile (`WIDE`) or the AVX2 one, inlined into
+/// its caller's target features.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn panel_product_on<const WIDE: bool>(
+    a: *const f32,
+    lda: usize,
+    rows: usize,
+    bp: *const f32,
+    k: usize,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+    cols: usize,
+    fetch: &mut Prefetch,
+) {
     let mut kb = 0;
     while kb < k {
         let kc = KC.min(k - kb);
@@ -224,17 +299,12 @@ pub(crate) unsafe fn panel_product(
             fetch.step();
             let tr = MR.min(rows - r);
             let (ar, cr) = (a.add(r * lda + kb), c.add(r * ldc));
-            tile(
-                tr,
-                ar,
-                lda,
-                bp.add(kb * NR),
-                kc,
-                cr,
-                ldc,
-                accumulate || kb > 0,
-                cols,
-            );
+            let (bk, acc) = (bp.add(kb * NR), accumulate || kb > 0);
+            if WIDE {
+                tile(tr, ar, lda, bk, kc, cr, ldc, acc, cols);
+            } else {
+                tile_avx2(tr, ar, lda, bk, kc, cr, ldc, acc, cols);
+            }
             r += tr;
         }
         kb += kc;
@@ -260,6 +330,31 @@ unsafe fn tile(
         ($($r:literal)*) => {
             match rows {
                 $($r => kernel::<$r>(a, lda, bp, kc, c, ldc, accumulate, cols),)*
+                _ => unreachable!("tile of {rows} rows"),
+            }
+        };
+    }
+    go!(1 2 3 4 5 6)
+}
+
+/// As [`tile`] on the AVX2 + FMA kernel.
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile_avx2(
+    rows: usize,
+    a: *const f32,
+    lda: usize,
+    bp: *const f32,
+    kc: usize,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+    cols: usize,
+) {
+    macro_rules! go {
+        ($($r:literal)*) => {
+            match rows {
+                $($r => avx2::kernel::<$r>(a, lda, bp, kc, c, ldc, accumulate, cols),)*
                 _ => unreachable!("tile of {rows} rows"),
             }
         };
