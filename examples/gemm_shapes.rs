@@ -32,13 +32,22 @@ fn main() {
             other => panic!("unknown argument {other}"),
         }
     }
-    if !ljepa_kernels::cpu::has_avx512() {
-        eprintln!("this CPU has no AVX-512: small_gemm does not run here");
+    if !small_gemm::small_gemm_available() {
+        eprintln!("this CPU has neither AVX-512 nor AVX2 + FMA: small_gemm does not run here");
         return;
     }
     let threads = rayon::current_num_threads();
-    let bf16 = Bf16Kernel::best().expect("AVX-512 checked above");
-    println!("threads {threads}, bf16 kernel {}", bf16.name());
+    let tile = if ljepa_kernels::cpu::has_avx512() {
+        "AVX-512"
+    } else {
+        "AVX2 + FMA"
+    };
+    // the bf16 column where this CPU has a bf16 GEMM (AVX-512 at least)
+    let bf16 = Bf16Kernel::best();
+    println!(
+        "threads {threads}, f32 tile {tile}, bf16 kernel {}",
+        bf16.map_or("none", |k| k.name())
+    );
     println!(
         "{:<28} {:>10} {:>10} {:>10} {:>7} {:>10} {:>7}",
         "m × n × k", "small GF/s", "packed", "gemm GF/s", "ratio", "bf16 GF/s", "÷packed"
@@ -87,10 +96,15 @@ fn main() {
         let theirs = best_seconds(reps, || {
             small_gemm::gemm_crate_wt(&x, &w, m, n, k, &mut out)
         });
-        let packed_bf16 = PackedWeightBf16::new(&w, n, k);
-        let ours_bf16 = best_seconds(reps, || {
-            gemm_wt_bf16(&x, &packed_bf16, m, n, k, Epilogue::Bias(&b), &mut out)
-        });
+        let ours_bf16 = match bf16 {
+            Some(_) => {
+                let packed_bf16 = PackedWeightBf16::new(&w, n, k);
+                best_seconds(reps, || {
+                    gemm_wt_bf16(&x, &packed_bf16, m, n, k, Epilogue::Bias(&b), &mut out)
+                })
+            }
+            None => f64::NAN,
+        };
         println!(
             "{:<28} {:>10.1} {:>10.1} {:>10.1} {:>7.2} {:>10.1} {:>7.2}",
             format!("{name} {m}×{n}×{k}"),

@@ -55,7 +55,21 @@ pub(super) unsafe fn kernel<const R: usize>(
             step(&mut acc, kk);
             kk += 1;
         }
-        // lanes past `cols` are padding: masked out of loads and stores
+        // lanes past `cols` are padding: masked out of loads and stores, in a partial strip
+        // only (AMD's Zen cores microcode a masked 256-bit store, many times a plain one)
+        if c0 + 16 <= cols {
+            for (i, acc) in acc.iter().enumerate() {
+                let row = c.add(i * ldc + c0);
+                for v in 0..2 {
+                    let mut y = acc[v];
+                    if accumulate {
+                        y = _mm256_add_ps(y, _mm256_loadu_ps(row.add(8 * v)));
+                    }
+                    _mm256_storeu_ps(row.add(8 * v), y);
+                }
+            }
+            continue;
+        }
         let masks: [__m256i; 2] = std::array::from_fn(|v| {
             let live = cols.saturating_sub(c0 + 8 * v).min(8) as i32;
             _mm256_cmpgt_epi32(_mm256_set1_epi32(live), lane)
