@@ -245,8 +245,9 @@ fn demo_encoder_segments_held_out_demos_as_the_readme_says() {
 
 /// The larger held-out measurement the README leads with: 5 task files × 4 demos × the first 16
 /// kept frames (320 frames, another unseen seed; about 25 s on 2 cores). The scores rise along a
-/// clip as the scan's slots settle (decoder FG-ARI 0.70 on frame 0, 0.87–0.89 from frame 7 on), so this
-/// one, with twice the frames per demo, reads higher than the 8-frame set above.
+/// demo (decoder FG-ARI 0.70 on frame 0, 0.87–0.89 from frame 7 on: the open gripper of the first
+/// frames is the hardest segment, docs/models.md §2.6), so this one, with twice the frames per
+/// demo, reads higher than the 8-frame set above.
 #[test]
 fn demo_encoder_on_more_held_out_demos() {
     let dir = tempfile::tempdir().unwrap();
