@@ -10,7 +10,7 @@ use ljepa_kernels::alloc::output_buffer;
 use ljepa_kernels::{attention, gemm, rows};
 
 use super::precision::{bf16_rounded, Precision};
-use super::{cpu_values, storage_values, use_fused_blocks};
+use super::{cpu_values, storage_values, use_small_gemm};
 
 /// Exact-form GELU (`math::gelu_f32`), f32 CPU.
 struct GeluErf;
@@ -381,7 +381,7 @@ pub fn wide_head_attention_inference(
     let kernel = if bf16 {
         gemm::Bf16Kernel::best().is_some()
     } else {
-        use_fused_blocks()
+        use_small_gemm()
     };
     if y.device().is_cpu() && y.dtype() == DType::F32 && bias.dtype() == DType::F32 && kernel {
         if !d3.is_multiple_of(3 * heads.max(1)) || bias.dims1()? != d3 {

@@ -13,7 +13,7 @@ use super::inference::{
     packed_attention_inference,
 };
 use super::precision::{bf16_rounded, Precision};
-use super::{cpu_values, storage_values, use_fused_blocks, use_small_gemm};
+use super::{cpu_values, storage_values, use_small_gemm};
 
 /// The name the storage errors of this file carry.
 const OP: &str = "small_gemm";
@@ -310,7 +310,6 @@ pub fn residual_attention_inference(
     let x = x.contiguous()?;
     let usable = x.device().is_cpu()
         && x.dtype() == DType::F32
-        && use_fused_blocks()
         && in_proj.bias().is_some()
         && out_proj.bias().is_some();
     let packed = if usable {
@@ -371,9 +370,7 @@ pub fn residual_mlp_inference(
         && fc1.bias().is_some()
         && fc2.bias().is_some();
     let packed = if fused {
-        let f32_packs = use_fused_blocks()
-            .then(|| packs[0].get(fc1.weight()).zip(packs[1].get(fc2.weight())))
-            .flatten();
+        let f32_packs = packs[0].get(fc1.weight()).zip(packs[1].get(fc2.weight()));
         let bf16_packs = packs[0]
             .get_bf16(fc1.weight())
             .zip(packs[1].get_bf16(fc2.weight()));

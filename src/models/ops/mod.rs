@@ -49,12 +49,6 @@ fn use_small_gemm() -> bool {
     })
 }
 
-/// Whether the fused f32 blocks (the MLP and attention halves, wide-head attention) run: the
-/// small GEMM on AVX-512. On AVX2 their parts run one op each, on the same GEMM.
-fn use_fused_blocks() -> bool {
-    use_small_gemm() && ljepa_kernels::cpu::has_avx512()
-}
-
 // ------------------------------------------------------------------------------------------------
 // Storage access: one set for every op here (each op takes contiguous inputs)
 

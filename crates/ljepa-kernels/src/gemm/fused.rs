@@ -4,6 +4,7 @@
 
 use rayon::prelude::*;
 
+use super::small_gemm_available;
 #[cfg(target_arch = "x86_64")]
 use super::x86;
 use super::{row_split, PackedWeight, SharedOut, KC, NR};
@@ -38,7 +39,11 @@ pub fn residual_mlp(
     b2: &[f32],
     out: &mut [f32],
 ) {
-    assert!(has_avx512(), "small_gemm needs AVX-512F");
+    assert!(
+        small_gemm_available(),
+        "small_gemm needs AVX-512F or AVX2 + FMA"
+    );
+    let wide = has_avx512();
     let (hidden, d) = fc1.dims();
     assert_eq!(fc2.dims(), (d, hidden), "fc2 does not chain with fc1");
     assert!(hidden > 0 && b1.len() == hidden && b2.len() == d);
@@ -79,7 +84,7 @@ pub fn residual_mlp(
         let (j0, j1) = if split { (g, g + 1) } else { (0, chunks) };
         // this task's rows of its own output block: a chunk's buffer or `out` itself
         let offset = if split { g * m * d } else { 0 } + r0 * d;
-        // SAFETY: AVX-512F checked above; the task writes rows r0..r0+rows of its own block.
+        // SAFETY: AVX-512F (`wide`) or AVX2 + FMA checked above; the task writes rows r0..r0+rows of its own block.
         #[cfg(target_arch = "x86_64")]
         unsafe {
             let task = x86::MlpTask {
@@ -97,14 +102,23 @@ pub fn residual_mlp(
                 rows,
                 finish: !split,
             };
-            task.run(j0, j1)
+            if wide {
+                task.run(j0, j1)
+            } else {
+                task.run_avx2(j0, j1)
+            }
         }
     });
     if split {
-        // SAFETY: AVX-512F checked above; every block of `partial` was written by its task.
+        // SAFETY: AVX-512F (`wide`) or AVX2 + FMA checked above; every block of `partial` was
+        // written by its task.
         #[cfg(target_arch = "x86_64")]
         unsafe {
-            x86::add_partials(&partial, chunks, m, d, x, b2, out)
+            if wide {
+                x86::add_partials(&partial, chunks, m, d, x, b2, out)
+            } else {
+                x86::add_partials_avx2(&partial, chunks, m, d, x, b2, out)
+            }
         }
     }
 }
@@ -138,7 +152,11 @@ pub fn residual_attention(
     bo: &[f32],
     out: &mut [f32],
 ) -> bool {
-    assert!(has_avx512(), "small_gemm needs AVX-512F");
+    assert!(
+        small_gemm_available(),
+        "small_gemm needs AVX-512F or AVX2 + FMA"
+    );
+    let wide = has_avx512();
     let (d3, d) = qkv.dims();
     assert!(
         d3 == 3 * d && proj.dims() == (d, d),
@@ -168,7 +186,7 @@ pub fn residual_attention(
     (0..b * groups).into_par_iter().for_each(|t| {
         let (sample, g) = (t / groups, t % groups);
         let offset = if split { g * b * l * d } else { 0 } + sample * l * d;
-        // SAFETY: AVX-512F checked above; the task writes its sample's rows of its own block.
+        // SAFETY: AVX-512F (`wide`) or AVX2 + FMA checked above; the task writes its sample's rows of its own block.
         #[cfg(target_arch = "x86_64")]
         unsafe {
             let task = x86::AttentionTask {
@@ -184,14 +202,23 @@ pub fn residual_attention(
                 out: dst.ptr().add(offset),
                 finish: !split,
             };
-            task.run(g, groups)
+            if wide {
+                task.run(g, groups)
+            } else {
+                task.run_avx2(g, groups)
+            }
         }
     });
     if split {
-        // SAFETY: AVX-512F checked above; every block of `partial` was written by its task.
+        // SAFETY: AVX-512F (`wide`) or AVX2 + FMA checked above; every block of `partial` was
+        // written by its task.
         #[cfg(target_arch = "x86_64")]
         unsafe {
-            x86::add_partials(&partial, groups, b * l, d, x, bo, out)
+            if wide {
+                x86::add_partials(&partial, groups, b * l, d, x, bo, out)
+            } else {
+                x86::add_partials_avx2(&partial, groups, b * l, d, x, bo, out)
+            }
         }
     }
     true
@@ -232,7 +259,11 @@ pub fn wide_head_attention(
     heads: usize,
     out: &mut [f32],
 ) {
-    assert!(has_avx512(), "small_gemm needs AVX-512F");
+    assert!(
+        small_gemm_available(),
+        "small_gemm needs AVX-512F or AVX2 + FMA"
+    );
+    let wide = has_avx512();
     let d = wide_head_width(y, bias, (b, l), heads, out);
     if b == 0 || l == 0 || d == 0 {
         return;
@@ -240,11 +271,16 @@ pub fn wide_head_attention(
     let dst = SharedOut(out.as_mut_ptr());
     (0..b * heads).into_par_iter().for_each(|t| {
         let (sample, h) = (t / heads, t % heads);
-        // SAFETY: AVX-512F checked above; the task writes its head's columns of its sample.
+        // SAFETY: AVX-512F (`wide`) or AVX2 + FMA checked above; the task writes its head's columns of its sample.
         #[cfg(target_arch = "x86_64")]
         unsafe {
             let rows = &y[sample * l * 3 * d..(sample + 1) * l * 3 * d];
-            x86::wide_head(rows, bias, l, heads, h, dst.ptr().add(sample * l * d))
+            let o = dst.ptr().add(sample * l * d);
+            if wide {
+                x86::wide_head(rows, bias, l, heads, h, o)
+            } else {
+                x86::wide_head_avx2(rows, bias, l, heads, h, o)
+            }
         }
     });
 }

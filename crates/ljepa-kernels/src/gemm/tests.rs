@@ -91,8 +91,8 @@ fn matches_a_float64_reference_for_odd_shapes_and_every_epilogue() {
 /// and a partial last chunk, on 1 and 3 threads.
 #[test]
 fn fused_mlp_is_bit_equal_to_its_two_gemms() {
-    if !has_avx512() {
-        eprintln!("skipped: no AVX-512F");
+    if !small_gemm_available() {
+        eprintln!("skipped: neither AVX-512F nor AVX2 + FMA");
         return;
     }
     for &(m, d, hidden) in &[

@@ -60,8 +60,8 @@ pub(super) unsafe fn kernel<const R: usize>(
         if c0 + 16 <= cols {
             for (i, acc) in acc.iter().enumerate() {
                 let row = c.add(i * ldc + c0);
-                for v in 0..2 {
-                    let mut y = acc[v];
+                for (v, &a) in acc.iter().enumerate() {
+                    let mut y = a;
                     if accumulate {
                         y = _mm256_add_ps(y, _mm256_loadu_ps(row.add(8 * v)));
                     }
@@ -76,12 +76,12 @@ pub(super) unsafe fn kernel<const R: usize>(
         });
         for (i, acc) in acc.iter().enumerate() {
             let row = c.add(i * ldc + c0);
-            for v in 0..2 {
-                let mut y = acc[v];
+            for (v, (&a, &mask)) in acc.iter().zip(&masks).enumerate() {
+                let mut y = a;
                 if accumulate {
-                    y = _mm256_add_ps(y, _mm256_maskload_ps(row.add(8 * v), masks[v]));
+                    y = _mm256_add_ps(y, _mm256_maskload_ps(row.add(8 * v), mask));
                 }
-                _mm256_maskstore_ps(row.add(8 * v), masks[v], y);
+                _mm256_maskstore_ps(row.add(8 * v), mask, y);
             }
         }
     }

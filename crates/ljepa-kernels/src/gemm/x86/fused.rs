@@ -1,10 +1,11 @@
-//! The tasks of the fused blocks (`gemm::fused`) on the GEMM's tiles, AVX-512: the MLP half,
-//! the attention half, the ordered sum of their partial blocks, and one head of wide-head
-//! attention.
+//! The tasks of the fused blocks (`gemm::fused`) on the GEMM's tiles: the MLP half, the
+//! attention half, the ordered sum of their partial blocks, and one head of wide-head attention.
+//! Each body is compiled twice, for AVX-512 (`WIDE`, the plain names) and for AVX2 + FMA (the
+//! `_avx2` names), on the matching tile and packing (`mod.rs`): the same sums in the same order.
 
 use std::cell::RefCell;
 
-use super::{aligned, pack_panel, panel_product, Prefetch};
+use super::{aligned, pack_panel, pack_panel_portable, panel_product_on, Prefetch};
 use crate::gemm::epilogue::finish_row;
 use crate::gemm::fused::HC;
 use crate::gemm::{Epilogue, PackedWeight, NR};
@@ -40,6 +41,16 @@ pub(crate) struct MlpTask<'a> {
 impl MlpTask<'_> {
     #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
     pub(crate) unsafe fn run(&self, j0: usize, j1: usize) {
+        self.run_on::<true>(j0, j1)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) unsafe fn run_avx2(&self, j0: usize, j1: usize) {
+        self.run_on::<false>(j0, j1)
+    }
+
+    #[inline(always)]
+    unsafe fn run_on<const WIDE: bool>(&self, j0: usize, j1: usize) {
         let (d, hidden, rows, r0) = (self.d, self.hidden, self.rows, self.r0);
         MLP_BUFFERS.with(|bufs| {
             let (ln, h) = &mut *bufs.borrow_mut();
@@ -68,7 +79,7 @@ impl MlpTask<'_> {
                         Prefetch::new(self.fc2.panel(0).add(j * HC * NR), hc * NR * 4, rows, d)
                     };
                     let c = hp.add(q * NR);
-                    panel_product(
+                    panel_product_on::<WIDE>(
                         a.as_ptr(),
                         d,
                         rows,
@@ -103,7 +114,7 @@ impl MlpTask<'_> {
                     };
                     let bp = self.fc2.panel(p2).add(j * HC * NR);
                     let c = self.out.add(p2 * NR);
-                    panel_product(hp, HC, rows, bp, hc, c, d, j > j0, cols, &mut fetch);
+                    panel_product_on::<WIDE>(hp, HC, rows, bp, hc, c, d, j > j0, cols, &mut fetch);
                 }
             }
             if self.finish {
@@ -149,6 +160,16 @@ pub(crate) struct AttentionTask<'a> {
 impl AttentionTask<'_> {
     #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
     pub(crate) unsafe fn run(&self, g: usize, groups: usize) {
+        self.run_on::<true>(g, groups)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) unsafe fn run_avx2(&self, g: usize, groups: usize) {
+        self.run_on::<false>(g, groups)
+    }
+
+    #[inline(always)]
+    unsafe fn run_on<const WIDE: bool>(&self, g: usize, groups: usize) {
         let (l, d) = (self.l, self.d);
         let dg = d / groups;
         let (hd, hg) = (d / self.heads, self.heads / groups);
@@ -165,7 +186,7 @@ impl AttentionTask<'_> {
                     let c0 = part * dg + q * NR;
                     let c = qkv.as_mut_ptr().add(c0);
                     let mut fetch = Prefetch::none();
-                    panel_product(
+                    panel_product_on::<WIDE>(
                         self.x.as_ptr(),
                         d,
                         l,
@@ -202,7 +223,18 @@ impl AttentionTask<'_> {
                 let bp = self.proj.panel(p2).add(g * dg * NR);
                 let c = self.out.add(p2 * NR);
                 let mut fetch = Prefetch::none();
-                panel_product(merged.as_ptr(), dg, l, bp, dg, c, d, false, NR, &mut fetch);
+                panel_product_on::<WIDE>(
+                    merged.as_ptr(),
+                    dg,
+                    l,
+                    bp,
+                    dg,
+                    c,
+                    d,
+                    false,
+                    NR,
+                    &mut fetch,
+                );
             }
             if self.finish {
                 let ep = Epilogue::BiasResidual {
@@ -228,6 +260,34 @@ impl AttentionTask<'_> {
 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
 #[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn add_partials(
+    partial: &[f32],
+    groups: usize,
+    m: usize,
+    d: usize,
+    x: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    add_partials_on(partial, groups, m, d, x, bias, out)
+}
+
+/// As [`add_partials`] on AVX2 + FMA.
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn add_partials_avx2(
+    partial: &[f32],
+    groups: usize,
+    m: usize,
+    d: usize,
+    x: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    add_partials_on(partial, groups, m, d, x, bias, out)
+}
+
+#[inline(always)]
+fn add_partials_on(
     partial: &[f32],
     groups: usize,
     m: usize,
@@ -262,6 +322,31 @@ thread_local! {
 /// head's [L, hd] output at `out` (row stride D), columns h·hd.. .
 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
 pub(crate) unsafe fn wide_head(
+    rows: &[f32],
+    bias: &[f32],
+    l: usize,
+    heads: usize,
+    h: usize,
+    out: *mut f32,
+) {
+    wide_head_on::<true>(rows, bias, l, heads, h, out)
+}
+
+/// As [`wide_head`] on AVX2 + FMA.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn wide_head_avx2(
+    rows: &[f32],
+    bias: &[f32],
+    l: usize,
+    heads: usize,
+    h: usize,
+    out: *mut f32,
+) {
+    wide_head_on::<false>(rows, bias, l, heads, h, out)
+}
+
+#[inline(always)]
+unsafe fn wide_head_on<const WIDE: bool>(
     rows: &[f32],
     bias: &[f32],
     l: usize,
@@ -314,9 +399,13 @@ pub(crate) unsafe fn wide_head(
         // logits [L][L] = q · kᵀ, one panel of 64 keys at a time
         for p in 0..l.div_ceil(NR) {
             let (c0, cols) = (p * NR, NR.min(l - p * NR));
-            pack_panel(k, hd, c0, cols, kp);
+            if WIDE {
+                pack_panel(k, hd, c0, cols, kp);
+            } else {
+                pack_panel_portable(k, hd, c0, cols, kp);
+            }
             let c = logits.as_mut_ptr().add(c0);
-            panel_product(
+            panel_product_on::<WIDE>(
                 q.as_ptr(),
                 hd,
                 l,
@@ -335,7 +424,7 @@ pub(crate) unsafe fn wide_head(
             let (c0, cols) = (p * NR, NR.min(hd - p * NR));
             let bp = vp[p * l * NR..].as_ptr();
             let c = out.add(h * hd + c0);
-            panel_product(probs.as_ptr(), l, l, bp, l, c, d, false, cols, &mut none);
+            panel_product_on::<WIDE>(probs.as_ptr(), l, l, bp, l, c, d, false, cols, &mut none);
         }
     });
 }

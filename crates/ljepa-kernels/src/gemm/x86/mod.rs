@@ -12,7 +12,9 @@ mod avx2;
 mod fused;
 pub(crate) mod gelu;
 pub(crate) use avx2::bias_gelu_row as bias_gelu_row_avx2;
-pub(crate) use fused::{add_partials, wide_head, AttentionTask, MlpTask};
+pub(crate) use fused::{
+    add_partials, add_partials_avx2, wide_head, wide_head_avx2, AttentionTask, MlpTask,
+};
 
 /// zmm vectors per panel row
 const V: usize = NR / 16;
@@ -257,29 +259,11 @@ impl Prefetch {
 /// `c[rows × cols] (+)= a[rows × k] · bp[k × 64]` for one packed panel `bp`, tile by tile,
 /// K in blocks of KC (each block's sum added to the last: the order every caller shares).
 /// `a` and `c` have row strides `lda` and `ldc`; `accumulate` adds the first block to `c`
-/// too.
-#[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn panel_product(
-    a: *const f32,
-    lda: usize,
-    rows: usize,
-    bp: *const f32,
-    k: usize,
-    c: *mut f32,
-    ldc: usize,
-    accumulate: bool,
-    cols: usize,
-    fetch: &mut Prefetch,
-) {
-    panel_product_on::<true>(a, lda, rows, bp, k, c, ldc, accumulate, cols, fetch)
-}
-
-/// The body of [`panel_product`] on the AVX-512 tile (`WIDE`) or the AVX2 one, inlined into
-/// its caller's target features.
+/// too. On the AVX-512 tile (`WIDE`) or the AVX2 one, inlined into its caller's target features
+/// (the callers are `target_feature` functions of one or the other).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn panel_product_on<const WIDE: bool>(
+pub(crate) unsafe fn panel_product_on<const WIDE: bool>(
     a: *const f32,
     lda: usize,
     rows: usize,
