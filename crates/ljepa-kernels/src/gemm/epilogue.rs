@@ -54,7 +54,7 @@ pub(crate) fn finish_row(y: &mut [f32], epilogue: Epilogue, n: usize, r: usize, 
                 if crate::cpu::has_avx512() {
                     super::x86::gelu::bias_gelu_row(y, &b[cols])
                 } else {
-                    super::x86::bias_gelu_row_avx2(y, &b[cols])
+                    super::x86::avx2::bias_gelu_row(y, &b[cols])
                 }
             }
             #[cfg(not(target_arch = "x86_64"))]

@@ -8,10 +8,9 @@ use super::epilogue::finish_row;
 use super::{Epilogue, Weights, KC, MR, NR};
 use crate::math::tail_mask;
 
-mod avx2;
+pub(crate) mod avx2;
 mod fused;
 pub(crate) mod gelu;
-pub(crate) use avx2::bias_gelu_row as bias_gelu_row_avx2;
 pub(crate) use fused::{
     add_partials, add_partials_avx2, wide_head, wide_head_avx2, AttentionTask, MlpTask,
 };
