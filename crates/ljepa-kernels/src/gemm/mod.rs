@@ -114,12 +114,13 @@ impl PackedWeight {
                 .enumerate()
                 .for_each(|(p, bp)| {
                     let c0 = p * NR;
-                    // SAFETY: AVX-512F checked above when `wide`; w covers [N, K], bp one panel.
+                    // SAFETY: AVX-512F checked above when `wide`, else AVX2 + FMA (the
+                    // assert); w covers [N, K], bp one panel.
                     #[cfg(target_arch = "x86_64")]
                     if wide {
                         unsafe { x86::pack_panel(w, k, c0, NR.min(n - c0), bp) }
                     } else {
-                        x86::pack_panel_portable(w, k, c0, NR.min(n - c0), bp)
+                        unsafe { x86::avx2::pack_panel(w, k, c0, NR.min(n - c0), bp) }
                     }
                 });
         }

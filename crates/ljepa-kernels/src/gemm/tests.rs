@@ -244,3 +244,27 @@ fn portable_packing_is_the_avx512_packing() {
         assert_eq!(a, b, "{n}×{k} from column {c0}");
     }
 }
+
+#[test]
+fn avx2_packing_is_the_portable_packing() {
+    if !has_avx2_fma() {
+        eprintln!("skipped: no AVX2 + FMA");
+        return;
+    }
+    // whole panels with and without a K remainder of 8, a partial panel, one past the first
+    for &(n, k, c0) in &[
+        (64, 37, 0),
+        (64, 64, 0),
+        (200, 300, 128),
+        (100, 19, 64),
+        (7, 16, 0),
+    ] {
+        let w = values(n * k, 16);
+        let cols = NR.min(n - c0);
+        let (mut a, mut b) = (vec![f32::NAN; k * NR], vec![f32::NAN; k * NR]);
+        // SAFETY: AVX2 + FMA checked above
+        unsafe { x86::avx2::pack_panel(&w, k, c0, cols, &mut a) };
+        x86::pack_panel_portable(&w, k, c0, cols, &mut b);
+        assert_eq!(a, b, "{n}×{k} from column {c0}");
+    }
+}

@@ -87,6 +87,65 @@ pub(super) unsafe fn kernel<const R: usize>(
     }
 }
 
+/// `bp[kk·64 + j] = w[(c0 + j)·k + kk]` for j < cols, 0 past them: the AVX-512 packing's
+/// layout (`pack_panel`), whole 8 × 8 blocks by register transposes, the rest by the portable
+/// loop. Bit-equal to `pack_panel_portable` (only moves; unit test).
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn pack_panel(w: &[f32], k: usize, c0: usize, cols: usize, bp: &mut [f32]) {
+    if cols < NR {
+        return super::pack_panel_portable(w, k, c0, cols, bp);
+    }
+    assert!(w.len() >= (c0 + NR) * k && bp.len() >= k * NR);
+    let full = k / 8 * 8;
+    for jb in (0..NR).step_by(8) {
+        let src = w.as_ptr().add((c0 + jb) * k);
+        for kb in (0..full).step_by(8) {
+            transpose8(src.add(kb), k, bp.as_mut_ptr().add(kb * NR + jb), NR);
+        }
+    }
+    for kk in full..k {
+        for j in 0..NR {
+            bp[kk * NR + j] = w[(c0 + j) * k + kk];
+        }
+    }
+}
+
+/// `dst[c][r] = src[r][c]` for an 8 × 8 block (row strides `lds`, `ldd`): pairs of rows
+/// interleaved, then groups of four within 128-bit lanes, then the lanes exchanged.
+#[target_feature(enable = "avx2,fma")]
+unsafe fn transpose8(src: *const f32, lds: usize, dst: *mut f32, ldd: usize) {
+    let r: [__m256; 8] = std::array::from_fn(|i| _mm256_loadu_ps(src.add(i * lds)));
+    let t: [__m256; 8] = std::array::from_fn(|i| {
+        let (a, b) = (r[i / 2 * 2], r[i / 2 * 2 + 1]);
+        if i % 2 == 0 {
+            _mm256_unpacklo_ps(a, b)
+        } else {
+            _mm256_unpackhi_ps(a, b)
+        }
+    });
+    // u[c] holds rows 0–3 of columns c (low lane) and c + 4 (high lane), u[4 + c] rows 4–7
+    let u = [
+        _mm256_shuffle_ps::<0x44>(t[0], t[2]),
+        _mm256_shuffle_ps::<0xEE>(t[0], t[2]),
+        _mm256_shuffle_ps::<0x44>(t[1], t[3]),
+        _mm256_shuffle_ps::<0xEE>(t[1], t[3]),
+        _mm256_shuffle_ps::<0x44>(t[4], t[6]),
+        _mm256_shuffle_ps::<0xEE>(t[4], t[6]),
+        _mm256_shuffle_ps::<0x44>(t[5], t[7]),
+        _mm256_shuffle_ps::<0xEE>(t[5], t[7]),
+    ];
+    for c in 0..4 {
+        _mm256_storeu_ps(
+            dst.add(c * ldd),
+            _mm256_permute2f128_ps::<0x20>(u[c], u[4 + c]),
+        );
+        _mm256_storeu_ps(
+            dst.add((c + 4) * ldd),
+            _mm256_permute2f128_ps::<0x31>(u[c], u[4 + c]),
+        );
+    }
+}
+
 /// `y = gelu_erf(y + b)` 8 lanes at a time: the AVX-512 epilogue's rational erf with FMAs
 /// (`gelu.rs`), its reciprocal replaced by a division (AVX2's estimate has 12 bits, not 14, so
 /// one Newton step would leave it less accurate than the AVX-512 one). Not bit-equal to the

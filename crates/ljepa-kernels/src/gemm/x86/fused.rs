@@ -5,7 +5,7 @@
 
 use std::cell::RefCell;
 
-use super::{aligned, pack_panel, pack_panel_portable, panel_product_on, Prefetch};
+use super::{aligned, pack_panel, panel_product_on, Prefetch};
 use crate::gemm::epilogue::finish_row;
 use crate::gemm::fused::HC;
 use crate::gemm::{Epilogue, PackedWeight, NR};
@@ -402,7 +402,7 @@ unsafe fn wide_head_on<const WIDE: bool>(
             if WIDE {
                 pack_panel(k, hd, c0, cols, kp);
             } else {
-                pack_panel_portable(k, hd, c0, cols, kp);
+                super::avx2::pack_panel(k, hd, c0, cols, kp);
             }
             let c = logits.as_mut_ptr().add(c0);
             panel_product_on::<WIDE>(

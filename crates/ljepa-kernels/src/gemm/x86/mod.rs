@@ -87,7 +87,7 @@ unsafe fn task_on<const WIDE: bool>(
                     if WIDE {
                         pack_panel(w, k, c0, cols, buf);
                     } else {
-                        pack_panel_portable(w, k, c0, cols, buf);
+                        avx2::pack_panel(w, k, c0, cols, buf);
                     }
                     buf.as_ptr()
                 }
@@ -153,8 +153,9 @@ pub(crate) unsafe fn pack_panel(w: &[f32], k: usize, c0: usize, cols: usize, bp:
     }
 }
 
-/// As [`pack_panel`] without AVX-512 (the AVX2 path): `bp[kk·64 + j] = w[(c0 + j)·k + kk]`,
-/// zero past `cols`, in blocks of 8 k so that each weight row is read 32 bytes at a time.
+/// As [`pack_panel`] on any CPU: `bp[kk·64 + j] = w[(c0 + j)·k + kk]`, zero past `cols`, in
+/// blocks of 8 k so that each weight row is read 32 bytes at a time (the AVX2 packing's partial
+/// panels, and the reference its tests compare with).
 pub(crate) fn pack_panel_portable(w: &[f32], k: usize, c0: usize, cols: usize, bp: &mut [f32]) {
     for kb in (0..k).step_by(8) {
         let kend = (kb + 8).min(k);
