@@ -1,8 +1,9 @@
 //! The x86-64 part of the GEMM: AVX-512 intrinsics for the register tile, the panel packing
 //! (16×16 register transposes) and the prefetching. The fused blocks' tasks are in `fused.rs`, the
-//! GELU epilogue in `gelu.rs`, the AVX2 + FMA tile and GELU in `avx2.rs`. Every function here
-//! requires AVX-512 F (callers check `cpu::has_avx512()`) unless its name ends in `_avx2` (AVX2
-//! and FMA, `cpu::has_avx2_fma()`) or `_portable`.
+//! GELU epilogue in `gelu.rs`, the AVX2 + FMA tile, packing and GELU in `avx2.rs`. Every function
+//! here requires AVX-512 F (callers check `cpu::has_avx512()`) unless it is in `avx2.rs` or its
+//! name ends in `_avx2` (AVX2 and FMA, `cpu::has_avx2_fma()`), `_portable` (any CPU) or `_on`
+//! (a body generic over the width, inlined into a wrapper of each).
 
 use super::epilogue::finish_row;
 use super::{Epilogue, Weights, KC, MR, NR};
