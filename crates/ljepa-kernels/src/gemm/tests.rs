@@ -229,29 +229,12 @@ fn avx2_tile_gives_the_avx512_tiles_bits() {
 }
 
 #[test]
-fn portable_packing_is_the_avx512_packing() {
-    if !has_avx512() {
-        eprintln!("skipped: no AVX-512F");
+fn every_packing_gives_the_portable_packings_panels() {
+    if !small_gemm_available() {
+        eprintln!("skipped: neither AVX-512F nor AVX2 + FMA");
         return;
     }
-    for &(n, k, c0) in &[(64, 37, 0), (100, 300, 64), (7, 16, 0)] {
-        let w = values(n * k, 15);
-        let cols = NR.min(n - c0);
-        let (mut a, mut b) = (vec![f32::NAN; k * NR], vec![f32::NAN; k * NR]);
-        // SAFETY: AVX-512F checked above
-        unsafe { x86::pack_panel(&w, k, c0, cols, &mut a) };
-        x86::pack_panel_portable(&w, k, c0, cols, &mut b);
-        assert_eq!(a, b, "{n}×{k} from column {c0}");
-    }
-}
-
-#[test]
-fn avx2_packing_is_the_portable_packing() {
-    if !has_avx2_fma() {
-        eprintln!("skipped: no AVX2 + FMA");
-        return;
-    }
-    // whole panels with and without a K remainder of 8, a partial panel, one past the first
+    // whole panels with and without a K remainder of 8 or 16, a partial panel, one past the first
     for &(n, k, c0) in &[
         (64, 37, 0),
         (64, 64, 0),
@@ -261,10 +244,18 @@ fn avx2_packing_is_the_portable_packing() {
     ] {
         let w = values(n * k, 16);
         let cols = NR.min(n - c0);
-        let (mut a, mut b) = (vec![f32::NAN; k * NR], vec![f32::NAN; k * NR]);
-        // SAFETY: AVX2 + FMA checked above
-        unsafe { x86::avx2::pack_panel(&w, k, c0, cols, &mut a) };
-        x86::pack_panel_portable(&w, k, c0, cols, &mut b);
-        assert_eq!(a, b, "{n}×{k} from column {c0}");
+        let mut want = vec![f32::NAN; k * NR];
+        x86::pack_panel_portable(&w, k, c0, cols, &mut want);
+        let mut got = vec![f32::NAN; k * NR];
+        if has_avx2_fma() {
+            // SAFETY: AVX2 + FMA checked
+            unsafe { x86::avx2::pack_panel(&w, k, c0, cols, &mut got) };
+            assert_eq!(got, want, "AVX2: {n}×{k} from column {c0}");
+        }
+        if has_avx512() {
+            // SAFETY: AVX-512F checked
+            unsafe { x86::pack_panel(&w, k, c0, cols, &mut got) };
+            assert_eq!(got, want, "AVX-512: {n}×{k} from column {c0}");
+        }
     }
 }
