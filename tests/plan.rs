@@ -107,19 +107,27 @@ fn check(name: &str, dtype: DType, tol: f64) {
     let (predictor, t, cases) = plan_fixture(name);
     let model = Cjepa::load_with_dtype(&root().join(&predictor), &Device::Cpu, dtype).unwrap();
     // PyTorch's own float32 errors (cost, sequence) on this layout: the largest over its cases,
-    // because the amplification belongs to the layout's weights, not to one case. Where a
-    // rollout diverges, one float32 run's error is one draw of it: on PushT a rollout's slots
-    // can come out in another order (sequence error ≈ 1.4, the reorder's matching flipped by
-    // rounding), in PyTorch's float32 run for public_h1 and not for public_h2 on one machine's
-    // fixtures, in ours for both on another CPU.
+    // because the amplification belongs to the layout's weights, not to one case, and one
+    // float32 run's error is one draw of it. Both sequences, PyTorch's and ours, are measured
+    // with each step's slots matched (`sequence_err`): on PushT a diverged rollout's slots can
+    // come out in another order (≈ 1.4 as computed), in PyTorch's float32 run for public_h1 and
+    // not for public_h2 on one machine's fixtures, in ours for both on another CPU.
     let torch_err = |what: &str| {
         cases
             .as_object()
             .unwrap()
             .keys()
             .map(|case| {
-                let f32_run = &t[&format!("{case}/{what}_f32")];
-                max_err(f32_run, &t[&format!("{case}/{what}")])
+                let (f32_run, f64_run) = (
+                    &t[&format!("{case}/{what}_f32")],
+                    &t[&format!("{case}/{what}")],
+                );
+                // measured as ours is: the sequence with each step's slots matched
+                if what == "sequence" {
+                    sequence_err(f32_run, f64_run)
+                } else {
+                    max_err(f32_run, f64_run)
+                }
             })
             .fold(0.0, f64::max)
     };
@@ -145,7 +153,7 @@ fn check(name: &str, dtype: DType, tol: f64) {
         );
         let (ctol, stol) = if dtype == DType::F32 {
             let torch_c = max_err(&t[&format!("{case}/cost_f32")], &want);
-            let torch_s = max_err(
+            let torch_s = sequence_err(
                 &t[&format!("{case}/sequence_f32")],
                 &t[&format!("{case}/sequence")],
             );

@@ -4,10 +4,9 @@
 
 use rayon::prelude::*;
 
-use super::small_gemm_available;
 #[cfg(target_arch = "x86_64")]
 use super::x86;
-use super::{row_split, PackedWeight, SharedOut, KC, NR};
+use super::{row_split, small_gemm_available, PackedWeight, SharedOut, KC, NR};
 use crate::alloc::output_buffer;
 use crate::cpu::has_avx512;
 use crate::rows::{layer_norm_rows, RowNorm};
@@ -84,7 +83,8 @@ pub fn residual_mlp(
         let (j0, j1) = if split { (g, g + 1) } else { (0, chunks) };
         // this task's rows of its own output block: a chunk's buffer or `out` itself
         let offset = if split { g * m * d } else { 0 } + r0 * d;
-        // SAFETY: AVX-512F (`wide`) or AVX2 + FMA checked above; the task writes rows r0..r0+rows of its own block.
+        // SAFETY: AVX-512F (`wide`) or AVX2 + FMA checked above; the task writes rows
+        // r0..r0+rows of its own block.
         #[cfg(target_arch = "x86_64")]
         unsafe {
             let task = x86::MlpTask {
@@ -186,7 +186,8 @@ pub fn residual_attention(
     (0..b * groups).into_par_iter().for_each(|t| {
         let (sample, g) = (t / groups, t % groups);
         let offset = if split { g * b * l * d } else { 0 } + sample * l * d;
-        // SAFETY: AVX-512F (`wide`) or AVX2 + FMA checked above; the task writes its sample's rows of its own block.
+        // SAFETY: AVX-512F (`wide`) or AVX2 + FMA checked above; the task writes its sample's
+        // rows of its own block.
         #[cfg(target_arch = "x86_64")]
         unsafe {
             let task = x86::AttentionTask {
@@ -271,7 +272,8 @@ pub fn wide_head_attention(
     let dst = SharedOut(out.as_mut_ptr());
     (0..b * heads).into_par_iter().for_each(|t| {
         let (sample, h) = (t / heads, t % heads);
-        // SAFETY: AVX-512F (`wide`) or AVX2 + FMA checked above; the task writes its head's columns of its sample.
+        // SAFETY: AVX-512F (`wide`) or AVX2 + FMA checked above; the task writes its head's
+        // columns of its sample.
         #[cfg(target_arch = "x86_64")]
         unsafe {
             let rows = &y[sample * l * 3 * d..(sample + 1) * l * 3 * d];

@@ -57,9 +57,9 @@ pub(crate) const KC: usize = 256;
 /// Rows per task when x is tall (a batch-32 or batch-300 forward): 32 tiles.
 pub(crate) const MC: usize = 32 * MR;
 
-/// Whether [`gemm_wt`] and [`PackedWeight`] run on this CPU: AVX-512 F/VL/DQ/BW, or AVX2 with
-/// FMA (the same tile order on 8 lanes, the same bits: `x86/avx2.rs`). The fused blocks
-/// (`residual_mlp`, `residual_attention`, `wide_head_attention`) need AVX-512.
+/// Whether [`gemm_wt`], [`PackedWeight`] and the fused blocks built on them (`residual_mlp`,
+/// `residual_attention`, `wide_head_attention`) run on this CPU: AVX-512 F/VL/DQ/BW, or AVX2
+/// with FMA (the same tile order on 8 lanes, the same bits: `x86/avx2.rs`).
 pub fn small_gemm_available() -> bool {
     has_avx512() || has_avx2_fma()
 }
@@ -157,10 +157,6 @@ pub fn gemm_wt(
     epilogue: Epilogue,
     out: &mut [f32],
 ) {
-    assert!(
-        small_gemm_available(),
-        "small_gemm needs AVX-512F or AVX2 + FMA"
-    );
     gemm_wt_on(x, w, m, n, k, epilogue, out, has_avx512())
 }
 
@@ -177,7 +173,10 @@ pub(crate) fn gemm_wt_on(
     out: &mut [f32],
     wide: bool,
 ) {
-    assert!(if wide { has_avx512() } else { has_avx2_fma() });
+    assert!(
+        if wide { has_avx512() } else { has_avx2_fma() },
+        "small_gemm needs AVX-512F or AVX2 + FMA"
+    );
     assert!(x.len() >= m * k && out.len() >= m * n);
     match w {
         Weights::Rows(w) => assert!(w.len() >= n * k),
