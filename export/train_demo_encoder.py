@@ -5,7 +5,7 @@ The backbone is the demo's untrained DINOv2-S/14, rebuilt from its seed by make_
 `demo_videosaur` and frozen; its features are computed once per frame and cached. What VideoSAUR
 trains — initializer, feature MLP, slot attention with its GRU, transition block, SlotMixer
 decoder — is trained here, as videosaur_ref.py's modules (the ones the Rust encoder is checked
-against), from their seeded demo values. The objective (docs/models.md §2.6):
+against), from PyTorch's default initialisation (initial_model). The objective (docs/models.md §2.6):
 
   VideoSAUR's feature reconstruction: MSE between the decoder's channels [0, 384) and the frozen
   backbone's features (docs/videosaur.md §2.1), on a random subset of the patches of each frame
@@ -453,18 +453,19 @@ def upsample_masks(masks: torch.Tensor, grid: int, size: int) -> torch.Tensor:
 def fg_ari(true_mask: np.ndarray, slot_masks: torch.Tensor) -> float:
     """docs/protocol.md §3.5: ARI over the pixels whose true id is not background, predicted label
     = argmax over slots (the first on ties, as torch's and numpy's argmax)."""
+    return fg_and_all_ari(true_mask, slot_masks)[0]
+
+
+def fg_and_all_ari(true_mask: np.ndarray, slot_masks: torch.Tensor) -> tuple[float, float]:
+    """FG-ARI (fg_ari) and the ARI over every pixel, the background's included, from one arg-max.
+    Why the second: FG-ARI never looks at background pixels, so a mask that spills over its
+    object's border costs it nothing; this one charges the spill (docs/models.md §2.6, the fifth
+    stage)."""
     from sklearn.metrics import adjusted_rand_score
     pred = slot_masks.argmax(0).numpy()
     fg = true_mask != 0
-    return float(adjusted_rand_score(true_mask[fg], pred[fg]))
-
-
-def all_ari(true_mask: np.ndarray, slot_masks: torch.Tensor) -> float:
-    """ARI over every pixel, the background's included. Why beside FG-ARI: FG-ARI never looks at
-    background pixels, so a mask that spills over its object's border costs it nothing; this one
-    charges the spill (docs/models.md §2.6, the fifth stage)."""
-    from sklearn.metrics import adjusted_rand_score
-    return float(adjusted_rand_score(true_mask.ravel(), slot_masks.argmax(0).numpy().ravel()))
+    return (float(adjusted_rand_score(true_mask[fg], pred[fg])),
+            float(adjusted_rand_score(true_mask.ravel(), pred.ravel())))
 
 
 @torch.no_grad()
@@ -480,9 +481,10 @@ def evaluate(model, val, val_feats, a) -> dict:
         up = upsample_masks(dm, cfg.grid, d["mask"].shape[-1])
         up_sa = upsample_masks(sa[0], cfg.grid, d["mask"].shape[-1])
         for t in range(len(d["mask"])):
-            scores.append(fg_ari(d["mask"][t], up[t]))
+            fg, whole = fg_and_all_ari(d["mask"][t], up[t])
+            scores.append(fg)
             scores_sa.append(fg_ari(d["mask"][t], up_sa[t]))
-            scores_all.append(all_ari(d["mask"][t], up[t]))
+            scores_all.append(whole)
     return {"val_fg_ari": float(np.mean(scores)), "val_fg_ari_slot_attention": float(np.mean(scores_sa)),
             "val_ari_all": float(np.mean(scores_all)), "val_frames": len(scores)}
 
