@@ -14,31 +14,21 @@ build:
 demo-weights:
     test weights/videosaur_demo.safetensors -nt weights/videosaur_demo_trained.safetensors -a weights/videosaur_demo.safetensors -nt export/make_demo_weights.py -a weights/predictor_demo.safetensors -nt weights/predictor_demo_trained.safetensors || {{python}} export/make_demo_weights.py --out weights
 
-# stages 4 and 5: the 480 demos, their 192 validation frames and the schedule they share
-stage480_args := "--work out/demo_encoder_480 --train-demos 60 --w-pos 5 --w-vpos 10 --dec-lr-mult 3 --lr 2e-4 --warmup 50 --eval-every 250 --ema 0.995 --val-tasks 8 --val-demos 3"
-stage4_args := stage480_args + " --run stage4 --init-from out/demo_encoder_240/stage3/state.pt --steps 1500"
-stage5_args := stage480_args + " --run stage5 --init-from out/demo_encoder_480/stage4/state.pt --steps 1000 --bg-weight 0.25"
+# the demo encoder's training (docs/models.md §2.6): 480 synthetic demos and 192 validation frames,
+# every term of the objective from the first step, one run from PyTorch's default initialisation
+encoder_args := "--work out/demo_encoder --train-demos 60 --val-tasks 8 --val-demos 3 --w-pos 5 --w-vpos 10 --dec-lr-mult 3 --lr 4e-4 --warmup 200 --bg-weight 0.25 --ema 0.995 --eval-every 500 --steps 6000 --threads 2"
 
-# retrain the demo encoder's trainable parts on synthetic frames and their true masks, in five stages
-# (about 2.7 hours on 2 cores; a killed stage resumes), then remake the demo weights from them (docs/models.md §2.6)
+# retrain the demo encoder's trainable parts on synthetic frames and their true masks (71 min on a
+# 2-core host: 13 of data and cached backbone features, 54.5 of training at 0.45-0.67 s a step, the
+# rest evaluations; a killed run resumes from its last saved step), then remake the demo weights
 demo-encoder: build
-    {{python}} export/train_demo_encoder.py --run stage1 --stop-after 2500
-    {{python}} export/train_demo_encoder.py --run stage2 --init-from out/demo_encoder/stage1/state.pt --w-pos 5 --w-vpos 10 --dec-lr-mult 3 --steps 1500 --warmup 50 --eval-every 100
-    # three times the training scenes, in a work folder of its own (its synthetic data and feature cache)
-    {{python}} export/train_demo_encoder.py --work out/demo_encoder_240 --run stage3 --train-demos 30 --init-from out/demo_encoder/stage2/state.pt --w-pos 5 --w-vpos 10 --dec-lr-mult 3 --lr 2e-4 --steps 1500 --warmup 50 --eval-every 100
-    # six times the scenes (480 demos), a moving average of the weights (exported), 192 validation
-    # frames; the features on two threads (--stop-after 0 stops once they are cached), training on one
-    {{python}} export/train_demo_encoder.py {{stage4_args}} --threads 2 --stop-after 0
-    {{python}} export/train_demo_encoder.py {{stage4_args}}
-    # the same scenes (their cached features), learning rates and warm-up, 1,000 steps from stage
-    # 4's average, with the background's share of the mask targets quartered instead of halved
-    {{python}} export/train_demo_encoder.py {{stage5_args}}
+    {{python}} export/train_demo_encoder.py {{encoder_args}}
     # the pretrained demo predictor was trained on the old encoder's slots: `just demo-predictor` next
     {{python}} export/make_demo_weights.py --out weights --untrained-predictor
 
 # pretrain the demo predictor from its seeded start on synthetic slots of the demo encoder (other
 # demos than `just demo`'s), score it against persistence, pack it for committing and remake the
-# demo weights (docs/models.md §3.8; ≈ 37 min on a quiet 2-core host, 32 of them training; resumable: extract and
+# demo weights (docs/models.md §3.8; ≈ 45 min on a 2-core host, 39 of them training; resumable: extract and
 # finetune pick up where they stopped)
 demo-predictor: build
     # writes the seeded start (predictor_demo_untrained) and leaves predictor_demo the committed one

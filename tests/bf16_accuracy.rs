@@ -185,14 +185,14 @@ fn bf16_encoder_stays_close_to_f32() {
     } else {
         clip.frames.clone()
     };
-    // The trained demo encoder (docs/models.md §2.6) turns bf16's feature differences (cosine
-    // 0.999997) into slot differences over this 16-frame clip, where the untrained one stayed at
-    // 0.999997: its slot attention is sharp enough that small feature changes move patches between
-    // slots, and the scan carries that forward. With the third training stage's encoder two slots
+    // The demo encoders of the five training stages (docs/models.md §2.6) turned bf16's feature
+    // differences (cosine 0.999997) into slot differences over this 16-frame clip, where the
+    // untrained one stayed at 0.999997: their slot attention was sharp enough that small feature
+    // changes moved patches between slots, and the scan carried that forward. With the third training stage's encoder two slots
     // also swapped objects from frame 3 on (slot order as computed: mean cosine 0.82), so the rows
-    // are scored after matching (README, bf16 numerics); the fifth stage's encoder measures 0.9976
+    // are scored after matching (README, bf16 numerics); the fifth stage's encoder measured 0.9976
     // (slots) and 0.990 (decoder masks; the fourth's 0.994 and 0.960), below the 0.999,
-    // and the floors catch a further loss.
+    // the one-run encoder 0.999998 and 0.999994 (AVX2 host); the floors catch a loss like theirs.
     encoder_rows("demo clip", &models, &frames, &noise, 0.99, 0.97, true);
 }
 

@@ -24,12 +24,12 @@ use ndarray::{s, Array3, Array4};
 
 /// The README's numbers: this test's measurements, printed by it (`-- --nocapture`), of the
 /// decoder's masks (what the issue asked to be scored) and of slot attention's.
-const README_FG_ARI_DECODER: f64 = 0.711;
-const README_FG_ARI_SLOT_ATTENTION: f64 = 0.777;
+const README_FG_ARI_DECODER: f64 = 0.779;
+const README_FG_ARI_SLOT_ATTENTION: f64 = 0.845;
 /// The decoder masks' adjusted Rand index over every pixel, the background's included: FG-ARI
 /// never looks at background pixels, so masks that spill over their objects' borders cost it
 /// nothing; this number charges the spill (docs/models.md §2.6, the fifth stage).
-const README_ARI_ALL_DECODER: f64 = 0.703;
+const README_ARI_ALL_DECODER: f64 = 0.740;
 /// Room for float differences between machines (an arg-max tie flipping a few pixels) — the
 /// measurement itself is deterministic for given weights.
 const TOLERANCE: f64 = 0.02;
@@ -52,9 +52,9 @@ const FRAMES: usize = 8;
 const MORE_HELD_OUT: &[&str] = &synth_set("5", "4", "4321");
 const MORE_FRAMES: usize = 16;
 /// The README's numbers for the larger set, as printed by its test.
-const README_MORE_FG_ARI_DECODER: f64 = 0.844;
+const README_MORE_FG_ARI_DECODER: f64 = 0.850;
 const README_MORE_FG_ARI_SLOT_ATTENTION: f64 = 0.877;
-const README_MORE_ARI_ALL_DECODER: f64 = 0.718;
+const README_MORE_ARI_ALL_DECODER: f64 = 0.737;
 const FRAMESKIP: usize = 4;
 
 fn demo_encoder() -> PathBuf {
@@ -181,7 +181,7 @@ fn measure(dir: &Path, synth_args: &[&str], frames: usize) -> Measured {
     }
 }
 
-/// Checks the README's quotes of `m` (`{prefix}decoder masks: FG-ARI 0.711` and the like) and the
+/// Checks the README's quotes of `m` (`{prefix}decoder masks: FG-ARI 0.779` and the like) and the
 /// floors.
 fn check(m: &Measured, prefix: &str, readme_values: [f64; 3]) {
     let readme = std::fs::read_to_string(root().join("README.md")).unwrap();
@@ -245,9 +245,8 @@ fn demo_encoder_segments_held_out_demos_as_the_readme_says() {
 
 /// The larger held-out measurement the README leads with: 5 task files × 4 demos × the first 16
 /// kept frames (320 frames, another unseen seed; about 25 s on 2 cores). The scores rise along a
-/// demo (decoder FG-ARI 0.70 on frame 0, 0.87–0.89 from frame 7 on: the open gripper of the first
-/// frames is the hardest segment, docs/models.md §2.6), so this one, with twice the frames per
-/// demo, reads higher than the 8-frame set above.
+/// demo (the open gripper of the first frames is the hardest segment, docs/models.md §2.6), so
+/// this one, with twice the frames per demo, reads higher than the 8-frame set above.
 #[test]
 fn demo_encoder_on_more_held_out_demos() {
     let dir = tempfile::tempdir().unwrap();
