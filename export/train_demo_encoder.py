@@ -453,7 +453,14 @@ def upsample_masks(masks: torch.Tensor, grid: int, size: int) -> torch.Tensor:
 def fg_ari(true_mask: np.ndarray, slot_masks: torch.Tensor) -> float:
     """docs/protocol.md §3.5: ARI over the pixels whose true id is not background, predicted label
     = argmax over slots (the first on ties, as torch's and numpy's argmax)."""
-    return fg_and_all_ari(true_mask, slot_masks)[0]
+    return fg_ari_of_labels(true_mask, slot_masks.argmax(0).numpy())
+
+
+def fg_ari_of_labels(true_mask: np.ndarray, pred: np.ndarray) -> float:
+    """fg_ari on predicted labels already taken."""
+    from sklearn.metrics import adjusted_rand_score
+    fg = true_mask != 0
+    return float(adjusted_rand_score(true_mask[fg], pred[fg]))
 
 
 def fg_and_all_ari(true_mask: np.ndarray, slot_masks: torch.Tensor) -> tuple[float, float]:
@@ -463,9 +470,7 @@ def fg_and_all_ari(true_mask: np.ndarray, slot_masks: torch.Tensor) -> tuple[flo
     stage)."""
     from sklearn.metrics import adjusted_rand_score
     pred = slot_masks.argmax(0).numpy()
-    fg = true_mask != 0
-    return (float(adjusted_rand_score(true_mask[fg], pred[fg])),
-            float(adjusted_rand_score(true_mask.ravel(), pred.ravel())))
+    return fg_ari_of_labels(true_mask, pred), float(adjusted_rand_score(true_mask.ravel(), pred.ravel()))
 
 
 @torch.no_grad()

@@ -112,26 +112,22 @@ fn check(name: &str, dtype: DType, tol: f64) {
     // with each step's slots matched (`sequence_err`): on PushT a diverged rollout's slots can
     // come out in another order (≈ 1.4 as computed), in PyTorch's float32 run for public_h1 and
     // not for public_h2 on one machine's fixtures, in ours for both on another CPU.
-    let torch_err = |what: &str| {
-        cases
-            .as_object()
-            .unwrap()
-            .keys()
-            .map(|case| {
-                let (f32_run, f64_run) = (
-                    &t[&format!("{case}/{what}_f32")],
-                    &t[&format!("{case}/{what}")],
-                );
-                // measured as ours is: the sequence with each step's slots matched
-                if what == "sequence" {
-                    sequence_err(f32_run, f64_run)
-                } else {
-                    max_err(f32_run, f64_run)
-                }
-            })
-            .fold(0.0, f64::max)
-    };
-    let (torch_cost_err, torch_seq_err) = (torch_err("cost"), torch_err("sequence"));
+    let torch_errs: HashMap<&String, (f64, f64)> = cases
+        .as_object()
+        .unwrap()
+        .keys()
+        .map(|case| {
+            let run = |what: &str| &t[&format!("{case}/{what}")];
+            let cost = max_err(run("cost_f32"), run("cost"));
+            // measured as ours is: the sequence with each step's slots matched
+            let sequence = sequence_err(run("sequence_f32"), run("sequence"));
+            (case, (cost, sequence))
+        })
+        .collect();
+    let (torch_cost_err, torch_seq_err) =
+        torch_errs.values().fold((0.0, 0.0), |(c, s), &(tc, ts)| {
+            (f64::max(c, tc), f64::max(s, ts))
+        });
     for (case, meta) in cases.as_object().unwrap() {
         let cost = cost_for(&model, &t, case, meta, dtype);
         let cands = t[&format!("{case}/candidates")].to_dtype(dtype).unwrap();
@@ -152,11 +148,7 @@ fn check(name: &str, dtype: DType, tol: f64) {
             &t[&format!("{case}/sequence")],
         );
         let (ctol, stol) = if dtype == DType::F32 {
-            let torch_c = max_err(&t[&format!("{case}/cost_f32")], &want);
-            let torch_s = sequence_err(
-                &t[&format!("{case}/sequence_f32")],
-                &t[&format!("{case}/sequence")],
-            );
+            let (torch_c, torch_s) = torch_errs[case];
             eprintln!("{name:7} {case:15} PyTorch float32 vs float64: cost {torch_c:.3e}, sequence {torch_s:.3e}");
             (
                 tol.max(5.0 * torch_cost_err),
