@@ -1,8 +1,11 @@
 //! Branch-free erf, e^x and the exact-form GELU in f32, written so that the compiler vectorises
-//! the loops that call them (libm's `erff` and `expf` are scalar calls).
+//! the loops that call them (libm's `erff` and `expf` are scalar calls), and the rounding to
+//! bf16 that every bf16 kernel shares.
 //!
 //! Why: profiling the DINOv2 backbone showed ~17 % of the time in libm's scalar `erff` (exact
 //! GELU), and `expf` was 5 % of the encoder's time inside candle's softmax.
+
+use crate::cpu::simd_dispatch;
 
 /// The coefficients of [`erf_f32`]'s P and Q, highest power first (the vector GELU epilogues
 /// use the same ones).
@@ -124,9 +127,82 @@ pub(crate) unsafe fn exp16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::_
     _mm512_mul_ps(y, _mm512_castsi512_ps(bits))
 }
 
+/// The bits of `x` rounded to bf16 as `vcvtneps2bf16` rounds (and the tile and `vdpbf16ps`
+/// instructions read): round to nearest, ties to even; a subnormal input becomes a signed zero;
+/// NaN stays a NaN (quieted, sign and top payload kept). So every kernel sees the same inputs,
+/// and the vector conversion of the activations equals this one bit for bit.
+#[inline(always)]
+pub fn bf16_bits(x: f32) -> u16 {
+    let b = x.to_bits();
+    if x.is_nan() {
+        return ((b >> 16) as u16) | 0x0040;
+    }
+    if b & 0x7f80_0000 == 0 {
+        // zero or subnormal
+        return ((b >> 16) & 0x8000) as u16;
+    }
+    (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16
+}
+
+/// `x` rounded to bf16 and widened back to f32 (exactly representable).
+#[inline(always)]
+pub fn round_bf16(x: f32) -> f32 {
+    f32::from_bits((bf16_bits(x) as u32) << 16)
+}
+
+// Every value of `v` rounded to bf16 as [`round_bf16`] rounds, element by element (so no result
+// depends on how the rows it is given are split), compiled for the widest vectors here.
+simd_dispatch!(pub(crate) round_bf16_in_place => round_bf16_slice(v: &mut [f32]));
+
+#[inline(always)]
+fn round_bf16_slice(v: &mut [f32]) {
+    for x in v {
+        *x = round_bf16_select(*x);
+    }
+}
+
+/// [`round_bf16`] with selects in place of its early returns, so that the loop over a slice
+/// vectorises (the branches kept it scalar: rounding the activations was ≈ 8 % of a bf16
+/// encode on the f32 tile). The same bits for every input (unit test).
+#[inline(always)]
+fn round_bf16_select(x: f32) -> f32 {
+    let b = x.to_bits();
+    let magnitude = b & 0x7fff_ffff;
+    let nearest_even = b.wrapping_add(0x7fff + ((b >> 16) & 1)) & 0xffff_0000;
+    let quiet_nan = (b | 0x0040_0000) & 0xffff_0000;
+    let signed_zero = b & 0x8000_0000;
+    let r = if magnitude > 0x7f80_0000 {
+        quiet_nan
+    } else if magnitude < 0x0080_0000 {
+        signed_zero
+    } else {
+        nearest_even
+    };
+    f32::from_bits(r)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn slice_rounding_is_the_scalar_rounding() {
+        // every exponent, both signs, mantissas at and around the ties, and the specials
+        let mut v: Vec<f32> = Vec::new();
+        for e in 0..256u32 {
+            for m in [0u32, 1, 0x7fff, 0x8000, 0x8001, 0x1_7fff, 0x1_8000, 0x7f_ffff, 0x40_0000] {
+                for s in [0u32, 1] {
+                    v.push(f32::from_bits(s << 31 | e << 23 | m));
+                }
+            }
+        }
+        v.extend([f32::NAN, -f32::NAN, f32::INFINITY, f32::NEG_INFINITY, f32::MAX, -0.0]);
+        let mut got = v.clone();
+        round_bf16_in_place(&mut got);
+        for (x, y) in v.iter().zip(&got) {
+            assert_eq!(y.to_bits(), round_bf16(*x).to_bits(), "{:#010x}", x.to_bits());
+        }
+    }
 
     /// libm's double-precision erf is the reference (exact to about 1 ulp).
     #[test]

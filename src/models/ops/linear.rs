@@ -280,9 +280,9 @@ fn finish_unfused(y: Tensor, bias: Option<&Tensor>, after: After) -> Result<Tens
 }
 
 /// A bf16 product where no bf16 kernel of ours runs. Off the CPU (the CUDA build): candle's
-/// bf16 matmul, its output widened back to x's dtype. On a CPU without AVX-512: x and W rounded
-/// to bf16 (candle's conversion: ties to even, subnormals kept) and the f32 path, which
-/// computes the same products exactly and sums them in f32.
+/// bf16 matmul, its output widened back to x's dtype. On a CPU with neither AVX-512 nor AVX2 +
+/// FMA: x and W rounded to bf16 (candle's conversion: ties to even, subnormals kept) and the
+/// f32 path, which computes the same products exactly and sums them in f32.
 fn rounded_linear_inference(x: &Tensor, lin: &candle_nn::Linear, after: After) -> Result<Tensor> {
     let w = lin.weight();
     if x.device().is_cpu() {
@@ -312,10 +312,14 @@ pub fn residual_attention_inference(
         && x.dtype() == DType::F32
         && in_proj.bias().is_some()
         && out_proj.bias().is_some();
+    // the in-projection is f32 at either precision; the out-projection's pack is its own
     let packed = if usable {
-        packs[0]
-            .get(in_proj.weight())
-            .zip(packs[1].get(out_proj.weight()))
+        let pq = packs[0].get(in_proj.weight());
+        let po = match packs[1].get(out_proj.weight()) {
+            Some(p) => Some(OutProjection::F32(p)),
+            None => packs[1].get_bf16(out_proj.weight()).map(OutProjection::Bf16),
+        };
+        pq.zip(po)
     } else {
         None
     };
@@ -342,7 +346,15 @@ pub fn residual_attention_inference(
         );
         let mut out = output_buffer(b * l * d);
         let (s, dims) = (scale as f32, (b, l));
-        if gemm::residual_attention(xs, dims, pq, bq, heads, s, po, bo, &mut out) {
+        let fused = match po {
+            OutProjection::F32(po) => {
+                gemm::residual_attention(xs, dims, pq, bq, heads, s, po, bo, &mut out)
+            }
+            OutProjection::Bf16(po) => {
+                gemm::residual_attention_bf16(xs, dims, pq, bq, heads, s, po, bo, &mut out)
+            }
+        };
+        if fused {
             return Tensor::from_vec(out, (b, l, d), x.device());
         }
     }
@@ -428,6 +440,22 @@ pub fn residual_mlp_inference(
         }
     }
     Tensor::from_vec(out, x.shape(), x.device())
+}
+
+/// The out-projection's pack for the fused attention half, at the model's precision.
+#[derive(Clone, Copy)]
+enum OutProjection<'a> {
+    F32(&'a gemm::PackedWeight),
+    Bf16(&'a gemm::PackedWeightBf16),
+}
+
+impl OutProjection<'_> {
+    fn dims(&self) -> (usize, usize) {
+        match self {
+            Self::F32(p) => p.dims(),
+            Self::Bf16(p) => p.dims(),
+        }
+    }
 }
 
 /// fc1's and fc2's packs for the fused MLP half, at one precision.

@@ -9,6 +9,7 @@ use super::x86;
 use super::{row_split, small_gemm_available, PackedWeight, SharedOut, KC, NR};
 use crate::alloc::output_buffer;
 use crate::cpu::has_avx512;
+use crate::math::round_bf16_in_place;
 use crate::rows::{layer_norm_rows, RowNorm};
 
 /// Hidden units per chunk of [`residual_mlp`]: fc2's K block, so the chunks' partial sums add
@@ -38,6 +39,25 @@ pub fn residual_mlp(
     b2: &[f32],
     out: &mut [f32],
 ) {
+    residual_mlp_rounding(x, m, norm, fc1, b1, fc2, b2, out, false)
+}
+
+/// [`residual_mlp`], with `round` the bf16 products of `--dtype bf16` on the f32 tile (the
+/// bf16 kernel `F32`: fc1 and fc2 packed from bf16-rounded weights, and both GEMMs' inputs, the
+/// normalised rows and the hidden activations, rounded to bf16 here): bit-equal to
+/// `layer_norm_rows` then `gemm_wt_bf16` twice on that kernel, as the f32 version is to its parts.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn residual_mlp_rounding(
+    x: &[f32],
+    m: usize,
+    norm: RowNorm,
+    fc1: &PackedWeight,
+    b1: &[f32],
+    fc2: &PackedWeight,
+    b2: &[f32],
+    out: &mut [f32],
+    round: bool,
+) {
     assert!(
         small_gemm_available(),
         "small_gemm needs AVX-512F or AVX2 + FMA"
@@ -60,6 +80,9 @@ pub fn residual_mlp(
     let normed = if split {
         let mut nm = output_buffer(m * d); // written whole by layer_norm_rows
         layer_norm_rows(&x[..m * d], d, norm, &mut nm);
+        if round {
+            round_bf16_in_place(&mut nm);
+        }
         nm
     } else {
         Vec::new()
@@ -101,6 +124,7 @@ pub fn residual_mlp(
                 r0,
                 rows,
                 finish: !split,
+                round,
             };
             if wide {
                 task.run(j0, j1)
@@ -143,6 +167,25 @@ pub fn residual_mlp(
 #[allow(clippy::too_many_arguments)]
 pub fn residual_attention(
     x: &[f32],
+    dims: (usize, usize),
+    qkv: &PackedWeight,
+    bq: &[f32],
+    heads: usize,
+    scale: f32,
+    proj: &PackedWeight,
+    bo: &[f32],
+    out: &mut [f32],
+) -> bool {
+    residual_attention_rounding(x, dims, qkv, bq, heads, scale, proj, bo, out, false)
+}
+
+/// [`residual_attention`], with `round` the bf16 out-projection of `--dtype bf16` on the f32
+/// tile (the bf16 kernel `F32`): `proj` packed from the bf16-rounded weight and the merged
+/// heads rounded to bf16 before it; the in-projection and the heads stay f32, as on the bf16
+/// kernels (docs/kernels.md §8).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn residual_attention_rounding(
+    x: &[f32],
     (b, l): (usize, usize),
     qkv: &PackedWeight,
     bq: &[f32],
@@ -151,6 +194,7 @@ pub fn residual_attention(
     proj: &PackedWeight,
     bo: &[f32],
     out: &mut [f32],
+    round: bool,
 ) -> bool {
     assert!(
         small_gemm_available(),
@@ -202,6 +246,7 @@ pub fn residual_attention(
                 bo,
                 out: dst.ptr().add(offset),
                 finish: !split,
+                round,
             };
             if wide {
                 task.run(g, groups)
@@ -256,9 +301,22 @@ pub(crate) fn wide_head_width(
 pub fn wide_head_attention(
     y: &[f32],
     bias: &[f32],
+    dims: (usize, usize),
+    heads: usize,
+    out: &mut [f32],
+) {
+    wide_head_attention_rounding(y, bias, dims, heads, out, false)
+}
+
+/// [`wide_head_attention`], with `round` the bf16 products of `--dtype bf16` on the f32 tile:
+/// q, k, v (bias added) and the probabilities rounded to bf16 before their products.
+pub(crate) fn wide_head_attention_rounding(
+    y: &[f32],
+    bias: &[f32],
     (b, l): (usize, usize),
     heads: usize,
     out: &mut [f32],
+    round: bool,
 ) {
     assert!(
         small_gemm_available(),
@@ -279,9 +337,9 @@ pub fn wide_head_attention(
             let rows = &y[sample * l * 3 * d..(sample + 1) * l * 3 * d];
             let o = dst.ptr().add(sample * l * d);
             if wide {
-                x86::wide_head(rows, bias, l, heads, h, o)
+                x86::wide_head(rows, bias, l, heads, h, o, round)
             } else {
-                x86::wide_head_avx2(rows, bias, l, heads, h, o)
+                x86::wide_head_avx2(rows, bias, l, heads, h, o, round)
             }
         }
     });

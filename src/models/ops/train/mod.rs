@@ -533,7 +533,7 @@ impl CustomOp2 for MatmulBf16 {
 }
 
 /// Whether [`matmul_wt_bf16`] runs on `x` here: an f32 CPU tensor on a CPU with a bf16 GEMM of
-/// `ljepa_kernels` (AMX or AVX512-BF16).
+/// `ljepa_kernels` (AMX, AVX512-BF16, or the f32 tile on rounded values: AVX-512 or AVX2 + FMA).
 pub fn bf16_supported(x: &Tensor) -> bool {
     x.device().is_cpu()
         && x.dtype() == DType::F32
@@ -542,7 +542,7 @@ pub fn bf16_supported(x: &Tensor) -> bool {
 
 /// `x·Wᵀ` for x [.., K] and W [N, K] in mixed precision (bf16 products, f32 accumulation, see
 /// [`MatmulBf16`]), differentiable in both. Where [`bf16_supported`] is false (a CPU without
-/// AVX-512, the CUDA build), the same products and gradients by candle's ops: x and W rounded to
+/// AVX-512 or AVX2 + FMA, the CUDA build), the same products and gradients by candle's ops: x and W rounded to
 /// bf16 (its conversion) and multiplied in f32, which sums the exact products in f32, and the
 /// incoming gradient rounded before both backward products, as the kernel's backward does.
 pub fn matmul_wt_bf16(x: &Tensor, w: &Tensor) -> Result<Tensor> {

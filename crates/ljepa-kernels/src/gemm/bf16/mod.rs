@@ -1,6 +1,6 @@
 //! `x·Wᵀ` with bf16 inputs and f32 accumulation and output (+ the f32 GEMM's epilogues), for
 //! `--dtype bf16`: on the AMX tiles (`tdpbf16ps`), else with AVX512-BF16 (`vdpbf16ps`), else on
-//! the f32 small GEMM over the bf16-rounded values. All three compute the same thing — every
+//! the f32 small GEMM (AVX-512 or AVX2 + FMA) over the bf16-rounded values. All three compute the same thing — every
 //! input rounded to bf16 (round to nearest even, subnormals to zero), products exact in f32,
 //! sums in f32 — and differ only in the order of the f32 sums, so they agree to f32 rounding
 //! (not bit for bit; docs/kernels.md §8).
@@ -23,7 +23,8 @@ use super::{for_each_task, gemm_wt, Epilogue, PackedWeight, SharedOut, Weights};
 use crate::cpu::{has_amx_bf16, has_avx512, has_avx512_bf16};
 #[cfg(target_arch = "x86_64")]
 use crate::math::exp16;
-use crate::math::tail_mask;
+pub use crate::math::{bf16_bits, round_bf16};
+use crate::math::{round_bf16_in_place, tail_mask};
 use crate::rows::{layer_norm_rows, softmax_rows, RowNorm};
 
 #[cfg(target_arch = "x86_64")]
@@ -33,29 +34,6 @@ mod dpbf16;
 #[cfg(test)]
 mod tests;
 
-/// The bits of `x` rounded to bf16 as `vcvtneps2bf16` rounds (and the tile and `vdpbf16ps`
-/// instructions read): round to nearest, ties to even; a subnormal input becomes a signed zero;
-/// NaN stays a NaN (quieted, sign and top payload kept). So every kernel sees the same inputs,
-/// and the vector conversion of the activations equals this one bit for bit.
-#[inline(always)]
-pub fn bf16_bits(x: f32) -> u16 {
-    let b = x.to_bits();
-    if x.is_nan() {
-        return ((b >> 16) as u16) | 0x0040;
-    }
-    if b & 0x7f80_0000 == 0 {
-        // zero or subnormal
-        return ((b >> 16) & 0x8000) as u16;
-    }
-    (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16
-}
-
-/// `x` rounded to bf16 and widened back to f32 (exactly representable).
-#[inline(always)]
-pub fn round_bf16(x: f32) -> f32 {
-    f32::from_bits((bf16_bits(x) as u32) << 16)
-}
-
 /// Which kernel computes the bf16 products. Chosen per packed weight; see [`Bf16Kernel::best`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Bf16Kernel {
@@ -63,13 +41,15 @@ pub enum Bf16Kernel {
     Amx,
     /// AVX512-BF16, `vdpbf16ps`: 16 outputs × 2 k per instruction
     Avx512Bf16,
-    /// the f32 small GEMM over bf16-rounded values (a CPU with AVX-512 but without BF16)
+    /// the f32 small GEMM over bf16-rounded values (a CPU with AVX-512 but without BF16, or with
+    /// AVX2 + FMA alone): the weight rounded once, the same products, no bf16 instructions
     F32,
 }
 
 impl Bf16Kernel {
-    /// The fastest kernel this CPU runs, or None without AVX-512 (the callers then round the
-    /// inputs themselves and use their f32 fallback).
+    /// The fastest kernel this CPU runs, or None where not even the f32 small GEMM runs
+    /// (neither AVX-512 nor AVX2 + FMA; the callers then round the inputs themselves and use
+    /// their f32 fallback).
     pub fn best() -> Option<Self> {
         [Self::Amx, Self::Avx512Bf16, Self::F32]
             .into_iter()
@@ -80,7 +60,7 @@ impl Bf16Kernel {
         match self {
             Self::Amx => has_amx_bf16(),
             Self::Avx512Bf16 => has_avx512_bf16(),
-            Self::F32 => has_avx512(),
+            Self::F32 => super::small_gemm_available(),
         }
     }
 
@@ -126,11 +106,11 @@ pub struct PackedWeightBf16 {
 unsafe impl Sync for PackedWeightBf16 {}
 
 impl PackedWeightBf16 {
-    /// Rounds and packs `w` [N, K] (row-major) for [`Bf16Kernel::best`]. Panics without
-    /// AVX-512 (check that `best()` is Some).
+    /// Rounds and packs `w` [N, K] (row-major) for [`Bf16Kernel::best`]. Panics where there is
+    /// none (check that `best()` is Some).
     pub fn new(w: &[f32], n: usize, k: usize) -> Self {
         Self::for_kernel(
-            Bf16Kernel::best().expect("bf16 GEMM needs AVX-512"),
+            Bf16Kernel::best().expect("bf16 GEMM needs AVX-512 or AVX2 + FMA"),
             w,
             n,
             k,
@@ -148,7 +128,7 @@ impl PackedWeightBf16 {
     /// gᵀ·x packs xᵀ) read their operand this way instead of copying it transposed first.
     pub fn new_transposed(wt: &[f32], n: usize, k: usize) -> Self {
         assert!(wt.len() >= n * k);
-        let kernel = Bf16Kernel::best().expect("bf16 GEMM needs AVX-512");
+        let kernel = Bf16Kernel::best().expect("bf16 GEMM needs AVX-512 or AVX2 + FMA");
         Self::pack(kernel, wt, n, k, true)
     }
 
@@ -156,13 +136,6 @@ impl PackedWeightBf16 {
     /// The values are rounded once, 16 at a time ([`convert`]), and then only moved; panels are
     /// filled in parallel (the training backward packs on every call).
     fn pack(kernel: Bf16Kernel, src: &[f32], n: usize, k: usize, transposed: bool) -> Self {
-        let w_at = |c: usize, kk: usize| {
-            if transposed {
-                src[kk * n + c]
-            } else {
-                src[c * k + kk]
-            }
-        };
         assert!(
             kernel.available(),
             "{} is not available here",
@@ -178,10 +151,14 @@ impl PackedWeightBf16 {
                 (kp, n.div_ceil(DP_NR) * DP_NR * kp)
             }
             Bf16Kernel::F32 => {
-                let mut rounded = Vec::with_capacity(n * k);
-                for c in 0..n {
-                    rounded.extend((0..k).map(|kk| round_bf16(w_at(c, kk))));
-                }
+                // W [N, K] row-major (the transposed source copied through the blocked
+                // transpose: the training backward packs xᵀ and gᵀ on every call), then rounded
+                let mut rounded = if transposed {
+                    super::transpose(&src[..n * k], k, n)
+                } else {
+                    src[..n * k].to_vec()
+                };
+                round_bf16_in_place(&mut rounded);
                 return Self {
                     kernel,
                     n,
@@ -408,6 +385,10 @@ unsafe fn refill_amx_avx512(
     }
 }
 
+/// Activations per task when the f32 kernel rounds them (16 K values, 64 KB: a task's worth
+/// beside the GEMM without a task per row).
+const ROUND_CHUNK: usize = 1 << 14;
+
 /// Rows of x per task when x is tall: 8 blocks of 32 (the AMX kernel's row block) and 42 tiles
 /// of 6 (the AVX512-BF16 kernel's), about 200 KB of bf16 activations at K = 384.
 const CHUNK_ROWS: usize = 256;
@@ -439,8 +420,15 @@ pub fn gemm_wt_bf16(
         return;
     }
     if let Some(p) = &w.f32_pack {
-        // no BF16 instructions: the f32 GEMM on rounded activations (exact products)
-        let xr: Vec<f32> = x[..m * k].iter().map(|&v| round_bf16(v)).collect();
+        // no BF16 instructions: the f32 GEMM on rounded activations (exact products); the
+        // rounding is element-wise, so how its chunks fall changes nothing
+        let mut xr = vec![0f32; m * k];
+        xr.par_chunks_mut(ROUND_CHUNK)
+            .zip(x[..m * k].par_chunks(ROUND_CHUNK))
+            .for_each(|(dst, src)| {
+                dst.copy_from_slice(src);
+                round_bf16_in_place(dst);
+            });
         gemm_wt(&xr, Weights::Packed(p), m, n, k, epilogue, out);
         return;
     }
@@ -476,6 +464,31 @@ pub fn gemm_wt_bf16(
     });
 }
 
+/// The predictor's attention half (`gemm::residual_attention`) with the out-projection's
+/// products in bf16 and the in-projection and heads in f32, as `--dtype bf16` runs it, fused
+/// where `proj` is packed for the `F32` kernel (no bf16 instructions: the merged heads are
+/// rounded before the f32 tile). Returns false, writing nothing, on the bf16-instruction kernels
+/// (their callers run the three parts) or where the f32 version would (D not a multiple of 64).
+#[allow(clippy::too_many_arguments)]
+pub fn residual_attention_bf16(
+    x: &[f32],
+    dims: (usize, usize),
+    qkv: &PackedWeight,
+    bq: &[f32],
+    heads: usize,
+    scale: f32,
+    proj: &PackedWeightBf16,
+    bo: &[f32],
+    out: &mut [f32],
+) -> bool {
+    match &proj.f32_pack {
+        Some(p) => super::fused::residual_attention_rounding(
+            x, dims, qkv, bq, heads, scale, p, bo, out, true,
+        ),
+        None => false,
+    }
+}
+
 thread_local! {
     /// One thread's q, k, v [L][hd] (bias added), logits and probabilities [L][L] and head
     /// output [L][hd], for [`wide_head_attention_bf16`] off the AMX kernel.
@@ -499,7 +512,11 @@ pub fn wide_head_attention_bf16(
     heads: usize,
     out: &mut [f32],
 ) {
-    let kernel = Bf16Kernel::best().expect("bf16 GEMM needs AVX-512");
+    let kernel = Bf16Kernel::best().expect("bf16 GEMM needs AVX-512 or AVX2 + FMA");
+    if kernel == Bf16Kernel::F32 {
+        // no bf16 instructions: the f32 kernel's heads, rounding both products' inputs
+        return super::fused::wide_head_attention_rounding(y, bias, (b, l), heads, out, true);
+    }
     let d = super::fused::wide_head_width(y, bias, (b, l), heads, out);
     let hd = d / heads;
     if b == 0 || l == 0 || d == 0 {
@@ -712,6 +729,10 @@ pub fn residual_mlp_bf16(
     assert!(b1.len() == hidden && b2.len() == d && norm.weight.len() == d);
     if m == 0 || d == 0 {
         return;
+    }
+    if let (Some(p1), Some(p2)) = (&w1.f32_pack, &w2.f32_pack) {
+        // no bf16 instructions: the fused f32 MLP, rounding both products' inputs
+        return super::fused::residual_mlp_rounding(x, m, norm, p1, b1, p2, b2, out, true);
     }
     let serial = w1.kernel == w2.kernel && w1.f32_pack.is_none() && hidden > 0;
     if !serial {

@@ -9,6 +9,7 @@ use super::{aligned, pack_panel, panel_product_on, Prefetch};
 use crate::gemm::epilogue::finish_row;
 use crate::gemm::fused::HC;
 use crate::gemm::{Epilogue, PackedWeight, NR};
+use crate::math::round_bf16_in_place;
 use crate::rows::{layer_norm_rows, softmax_rows, RowNorm};
 
 thread_local! {
@@ -36,6 +37,10 @@ pub(crate) struct MlpTask<'a> {
     pub rows: usize,
     /// whether this task's chunks are all of them: then add b2 and the residual
     pub finish: bool,
+    /// bf16 products on the f32 tile (`--dtype bf16` without bf16 instructions): round both
+    /// GEMMs' inputs, the normalised rows and the hidden activations, to bf16 (the weights
+    /// come rounded); `normed`, when given, is rounded already
+    pub round: bool,
 }
 
 impl MlpTask<'_> {
@@ -59,6 +64,9 @@ impl MlpTask<'_> {
                 None => {
                     ln.resize(rows * d, 0.0);
                     layer_norm_rows(&self.x[r0 * d..(r0 + rows) * d], d, self.norm, ln);
+                    if self.round {
+                        round_bf16_in_place(ln);
+                    }
                     &ln[..]
                 }
             };
@@ -95,6 +103,9 @@ impl MlpTask<'_> {
                     for r in 0..rows {
                         let y = std::slice::from_raw_parts_mut(c.add(r * HC), cols);
                         finish_row(y, bias, HC, r, q * NR);
+                        if self.round {
+                            round_bf16_in_place(y);
+                        }
                     }
                 }
                 // this chunk's share of fc2: h · fc2[:, chunk]ᵀ, added to the earlier ones
@@ -155,6 +166,9 @@ pub(crate) struct AttentionTask<'a> {
     pub out: *mut f32,
     /// whether the task has every head: then add bo and the residual
     pub finish: bool,
+    /// a bf16 out-projection on the f32 tile: round the merged heads, its input, to bf16 (the
+    /// weight comes rounded)
+    pub round: bool,
 }
 
 impl AttentionTask<'_> {
@@ -217,6 +231,9 @@ impl AttentionTask<'_> {
                         merged[i * dg + h * hd + c] = ot[c * l + i];
                     }
                 }
+            }
+            if self.round {
+                round_bf16_in_place(merged);
             }
             // the group's share of the out-projection: its features' rows of the weight
             for p2 in 0..panels {
@@ -319,7 +336,9 @@ thread_local! {
 }
 
 /// Head `h` of one sample: `rows` [L, 3D] of the projection without its bias; writes the
-/// head's [L, hd] output at `out` (row stride D), columns h·hd.. .
+/// head's [L, hd] output at `out` (row stride D), columns h·hd.. . With `round`, both products'
+/// inputs (q, k, v with the bias, and the probabilities) are rounded to bf16: the bf16 attention
+/// of `--dtype bf16` on the f32 tile.
 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
 pub(crate) unsafe fn wide_head(
     rows: &[f32],
@@ -328,8 +347,9 @@ pub(crate) unsafe fn wide_head(
     heads: usize,
     h: usize,
     out: *mut f32,
+    round: bool,
 ) {
-    wide_head_on::<true>(rows, bias, l, heads, h, out)
+    wide_head_on::<true>(rows, bias, l, heads, h, out, round)
 }
 
 /// As [`wide_head`] on AVX2 + FMA.
@@ -341,8 +361,9 @@ pub(crate) unsafe fn wide_head_avx2(
     heads: usize,
     h: usize,
     out: *mut f32,
+    round: bool,
 ) {
-    wide_head_on::<false>(rows, bias, l, heads, h, out)
+    wide_head_on::<false>(rows, bias, l, heads, h, out, round)
 }
 
 #[inline(always)]
@@ -353,6 +374,7 @@ unsafe fn wide_head_on<const WIDE: bool>(
     heads: usize,
     h: usize,
     out: *mut f32,
+    round: bool,
 ) {
     let d = bias.len() / 3;
     let hd = d / heads;
@@ -369,6 +391,9 @@ unsafe fn wide_head_on<const WIDE: bool>(
         let add = |dst: &mut [f32], src: &[f32], b: &[f32]| {
             for ((o, &x), &b) in dst.iter_mut().zip(src).zip(b) {
                 *o = x + b;
+            }
+            if round {
+                round_bf16_in_place(dst);
             }
         };
         for r in 0..l {
@@ -419,6 +444,9 @@ unsafe fn wide_head_on<const WIDE: bool>(
             );
         }
         softmax_rows(probs, logits, l);
+        if round {
+            round_bf16_in_place(probs);
+        }
         // out [L][hd] = probs · v
         for p in 0..v_panels {
             let (c0, cols) = (p * NR, NR.min(hd - p * NR));
