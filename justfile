@@ -144,3 +144,13 @@ bench-compare threads="2": build demo-weights
 # the same against our PyTorch reference modules (rollouts, CEM, the whole encoder, fine-tuning)
 bench-compare-reference threads="2": build demo-weights
     {{python}} export/bench_compare.py --threads {{threads}} --reps 3 --baseline reference
+
+# the CUDA build of the device check, for a GPU machine with no cargo (README.md, "CUDA"): CUDA
+# 13.0 from NVIDIA's wheels (scripts/cuda-toolchain.sh), PTX for sm_90 (the H100 and H200), then
+# the binary stripped and xz-packed (53 MB → 6 MB) so that it travels with the tree (carry
+# target/cuda/device_check.xz). 40 min cold on 2 cores, most of it nvcc.
+device-check-build:
+    bash scripts/cuda-toolchain.sh > /dev/null
+    eval "$(bash scripts/cuda-toolchain.sh --env)" && CARGO_TARGET_DIR=target/cuda cargo build --release --features cuda --bin ljepa --example device_check
+    strip -o target/cuda/device_check.tmp target/cuda/release/examples/device_check
+    xz -T0 -6 -f target/cuda/device_check.tmp && mv target/cuda/device_check.tmp.xz target/cuda/device_check.xz

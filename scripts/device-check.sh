@@ -6,13 +6,14 @@
 # are the committed tiny ones (fixtures/encoder/tiny, fixtures/predictor/tiny), and the full-size
 # models are made from seeds inside the program. It stops itself after 7 minutes.
 #
-# Build the binary on a machine with cargo (README.md, "CUDA"):
-#   eval "$(bash scripts/cuda-toolchain.sh --env)"
-#   CARGO_TARGET_DIR=target/cuda cargo build --release --features cuda --example device_check
-# which leaves target/cuda/release/examples/device_check (carry that path). At run time the binary
-# needs, from the GPU machine: libcuda.so.1 (the driver), libcublas.so / libcublasLt.so,
-# libcurand.so and libnvrtc.so of the CUDA major version it was built for; the script adds the
-# library folders of NVIDIA's pip packages (as the device image has them) to LD_LIBRARY_PATH.
+# Build the binary on a machine with cargo (README.md, "CUDA"): `just device-check-build`, which
+# leaves target/cuda/release/examples/device_check and its stripped, xz-packed copy
+# target/cuda/device_check.xz (6 MB: carry that path; the 53 MB binary and the tree would not fit
+# the 64 MiB a device call carries). This script unpacks it to a temporary file (xz, or Python's
+# lzma). At run time the binary needs, from the GPU machine: libcuda.so.1 (the driver, CUDA 13.0 or
+# newer), libcudart.so.13, libcublas.so.13 and libcurand.so.10; the script adds the library
+# folders of NVIDIA's pip packages (as the device image has them, beside its PyTorch) to
+# LD_LIBRARY_PATH.
 #
 #   bash scripts/device-check.sh            # cuda:0, f32 and bf16
 #   DEVICE=cpu bash scripts/device-check.sh # the same checks on the CPU (how it is tested here)
@@ -22,13 +23,25 @@ out="${OUT:-device-check-out}"
 mkdir -p "$out"
 device="${DEVICE:-cuda:0}"
 bin="${DEVICE_CHECK_BIN:-}"
-if [ -z "$bin" ]; then
-    for b in target/cuda/release/examples/device_check target/release/examples/device_check; do
-        if [ -x "$b" ]; then bin=$b; break; fi
-    done
+# the CUDA build as built, else its packed copy, else a CPU build (DEVICE=cpu checks)
+if [ -z "$bin" ] && [ -x target/cuda/release/examples/device_check ]; then
+    bin=target/cuda/release/examples/device_check
+fi
+if [ -z "$bin" ] && [ -f target/cuda/device_check.xz ]; then
+    bin=$(mktemp /tmp/device_check.XXXXXX)
+    trap 'rm -f "$bin"' EXIT
+    if command -v xz > /dev/null; then
+        xz -dc target/cuda/device_check.xz > "$bin"
+    else
+        python3 -c 'import lzma, shutil, sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], "wb"))' target/cuda/device_check.xz "$bin"
+    fi || { echo "error: cannot unpack target/cuda/device_check.xz" >&2; exit 1; }
+    chmod +x "$bin"
+fi
+if [ -z "$bin" ] && [ -x target/release/examples/device_check ]; then
+    bin=target/release/examples/device_check
 fi
 if [ -z "$bin" ]; then
-    echo "error: no prebuilt device_check binary (target/cuda/release/examples/device_check); build it as the header says" >&2
+    echo "error: no prebuilt device_check binary (target/cuda/device_check.xz or target/cuda/release/examples/device_check); build it with 'just device-check-build'" >&2
     exit 1
 fi
 if [ "$device" != cpu ]; then

@@ -18,7 +18,17 @@ pub fn parse_device(spec: &str) -> Result<Device> {
         };
         #[cfg(feature = "cuda")]
         {
-            return Ok(Device::new_cuda(ordinal)?);
+            // candle's error names only the driver call; say which device and what to check
+            // (CUDA_ERROR_STUB_LIBRARY: the link-time stand-in of scripts/cuda-toolchain.sh was
+            // loaded, no driver; CUDA_ERROR_NO_DEVICE / INVALID_DEVICE: no such GPU)
+            return Device::new_cuda(ordinal).map_err(|e| {
+                let e = e.to_string();
+                let first = e.lines().next().unwrap_or_default();
+                anyhow::anyhow!(
+                    "--device {spec}: cannot open the GPU ({first}); needs an NVIDIA driver for \
+                     CUDA 13.0 or newer (libcuda.so.1) and a GPU of that ordinal"
+                )
+            });
         }
         #[cfg(not(feature = "cuda"))]
         {
