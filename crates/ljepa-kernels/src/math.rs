@@ -190,17 +190,31 @@ mod tests {
         // every exponent, both signs, mantissas at and around the ties, and the specials
         let mut v: Vec<f32> = Vec::new();
         for e in 0..256u32 {
-            for m in [0u32, 1, 0x7fff, 0x8000, 0x8001, 0x1_7fff, 0x1_8000, 0x7f_ffff, 0x40_0000] {
+            for m in [
+                0u32, 1, 0x7fff, 0x8000, 0x8001, 0x1_7fff, 0x1_8000, 0x7f_ffff, 0x40_0000,
+            ] {
                 for s in [0u32, 1] {
                     v.push(f32::from_bits(s << 31 | e << 23 | m));
                 }
             }
         }
-        v.extend([f32::NAN, -f32::NAN, f32::INFINITY, f32::NEG_INFINITY, f32::MAX, -0.0]);
+        v.extend([
+            f32::NAN,
+            -f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::MAX,
+            -0.0,
+        ]);
         let mut got = v.clone();
         round_bf16_in_place(&mut got);
         for (x, y) in v.iter().zip(&got) {
-            assert_eq!(y.to_bits(), round_bf16(*x).to_bits(), "{:#010x}", x.to_bits());
+            assert_eq!(
+                y.to_bits(),
+                round_bf16(*x).to_bits(),
+                "{:#010x}",
+                x.to_bits()
+            );
         }
     }
 

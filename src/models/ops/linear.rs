@@ -317,7 +317,9 @@ pub fn residual_attention_inference(
         let pq = packs[0].get(in_proj.weight());
         let po = match packs[1].get(out_proj.weight()) {
             Some(p) => Some(OutProjection::F32(p)),
-            None => packs[1].get_bf16(out_proj.weight()).map(OutProjection::Bf16),
+            None => packs[1]
+                .get_bf16(out_proj.weight())
+                .map(OutProjection::Bf16),
         };
         pq.zip(po)
     } else {

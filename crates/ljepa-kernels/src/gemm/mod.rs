@@ -42,8 +42,7 @@ mod x86;
 
 pub use bf16::{
     bf16_bits, gemm_wt_bf16, residual_attention_bf16, residual_mlp_bf16, round_bf16,
-    wide_head_attention_bf16, Bf16Kernel,
-    PackedWeightBf16,
+    wide_head_attention_bf16, Bf16Kernel, PackedWeightBf16,
 };
 pub use epilogue::Epilogue;
 pub use fallback::gemm_crate_wt;
