@@ -253,7 +253,7 @@ fn plan_and_score_are_deterministic_and_batch_independent() {
 }
 
 #[test]
-fn closed_loop_is_byte_identical_across_batches_and_threads() {
+fn closed_loop_is_byte_identical_across_batches_threads_and_a_kill() {
     let dir = tempfile::tempdir().unwrap();
     let enc = fixture_dir("tiny", "encoder").join("encoder_hf.safetensors");
     let args = |out: &Path, batch: &str| -> Vec<String> {
@@ -298,6 +298,30 @@ fn closed_loop_is_byte_identical_across_batches_and_threads() {
     let ja = std::fs::read(a.join("closed_loop.json")).unwrap();
     assert_eq!(ja, std::fs::read(b.join("closed_loop.json")).unwrap());
     assert!(a.join("closed_loop_episode.png").exists() && a.join("closed_loop.md").exists());
+    // killed after its second finished episode, then run again: the same report, the first
+    // two episodes read back (the strip's, episode 0, planned again), the log gone at the end
+    let c = dir.path().join("c");
+    let log = c.join("closed_loop_episodes.jsonl");
+    let killed = Command::new(ljepa_bin())
+        .args(args(&c, "300"))
+        .env("RAYON_NUM_THREADS", "2")
+        .env("LJEPA_CRASH_AT", "appended:closed_loop_episodes.jsonl#2")
+        .output()
+        .unwrap();
+    assert!(!killed.status.success(), "the crash point was not reached");
+    assert!(!c.join("closed_loop.json").exists());
+    let kept = std::fs::read_to_string(&log).unwrap();
+    assert_eq!(kept.lines().count(), 2, "{kept}");
+    let resumed = Command::new(ljepa_bin())
+        .args(args(&c, "300"))
+        .env("RAYON_NUM_THREADS", "2")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&resumed.stderr);
+    assert!(resumed.status.success(), "{err}");
+    assert!(err.contains("resuming, 2 planner episode(s) already finished"), "{err}");
+    assert_eq!(ja, std::fs::read(c.join("closed_loop.json")).unwrap());
+    assert!(!log.exists(), "the episode log outlived the report");
     let v: serde_json::Value = serde_json::from_slice(&ja).unwrap();
     let res = v["results"].as_array().unwrap();
     assert_eq!(res.len(), 3, "expert, random, one checkpoint");

@@ -150,7 +150,7 @@ fn distance(s: &Scene, st: &Setup) -> f64 {
 }
 
 /// An episode's outcome.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Outcome {
     pub success: bool,
     /// The first step at which the object was within tolerance.
@@ -404,6 +404,31 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
     }
     let cks = load_checkpoints(&o.predictors, &m, device, o.dtype)?;
     let setups: Vec<Setup> = (0..o.episodes).map(|e| setup(o, e)).collect();
+    let config = json!({
+        "episodes": o.episodes, "tasks": o.tasks, "demo_steps": o.demo_steps, "budget": o.budget,
+        "tolerance_m": o.tolerance, "image_size": o.image_size, "receding_blocks": o.receding,
+        "dtype": o.dtype.name(), "matmul_kernel": o.dtype.kernel_name(),
+        "cem": o.cem, "cost": o.cost, "seed": o.seed, "bootstrap_resamples": o.bootstrap,
+        "episode_seed": "ChaCha8 seeded with (seed + episode) * 0x9E3779B97F4A7C15, stream 0: scene and goal demo, 1: expert noise, 2: random actions",
+        "plan_seed": "seed * 31 + episode * 1000 + plan index",
+        "slot_init_seed": "seed + episode",
+        "success": "the task's object within tolerance of its position at the end of the goal demo, at any step",
+    });
+    std::fs::create_dir_all(&o.out)
+        .with_context(|| format!("{}: cannot create", o.out.display()))?;
+    crate::util::remove_dead_temps(&o.out);
+    // what a planner's episode depends on: every setting above (not --batch or the threads,
+    // which change no number), the encoder, the slots' manifest and each checkpoint
+    let fingerprint = {
+        let key = json!({
+            "config": config, "encoder_sha256": enc_sha, "manifest_sha256": m.sha256,
+            "checkpoints": cks.iter().map(|c| c.sha256.clone()).collect::<Vec<_>>(),
+        });
+        crate::util::hex(&<sha2::Sha256 as sha2::Digest>::digest(
+            key.to_string().as_bytes(),
+        ))
+    };
+    let mut done = EpisodeLog::open(&o.out.join(EPISODE_LOG), &fingerprint)?;
     let total = (o.episodes * (2 + cks.len())) as u64;
     let (bar, _shown) = crate::progress::bar(
         total,
@@ -431,17 +456,26 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
         for (e, st) in setups.iter().enumerate() {
             bar.set_message(format!("{} episode {e}", c.name));
             let want_strip = ci == 0 && e == o.strip_episode;
-            let (out, n) = run_planner(
-                o,
-                c,
-                &enc,
-                &m,
-                st,
-                e,
-                device,
-                want_strip.then_some(&mut strip),
-            )
-            .with_context(|| format!("{}: episode {e}", c.path.display()))?;
+            // an episode finished before a kill is read back, but for the strip's, whose
+            // frames are not kept (the same episode again gives the same outcome)
+            let (out, n) = match done.get(ci, e).filter(|_| !want_strip) {
+                Some(finished) => finished,
+                None => {
+                    let (out, n) = run_planner(
+                        o,
+                        c,
+                        &enc,
+                        &m,
+                        st,
+                        e,
+                        device,
+                        want_strip.then_some(&mut strip),
+                    )
+                    .with_context(|| format!("{}: episode {e}", c.path.display()))?;
+                    done.append(ci, e, &out, n)?;
+                    (out, n)
+                }
+            };
             v.push(out);
             plans.push(n);
             bar.inc(1);
@@ -474,16 +508,7 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
         "report": REPORT_PLAN_CLOSED_LOOP,
         "solved_at_start": solved_at_start,
         "ljepa_version": env!("CARGO_PKG_VERSION"),
-        "config": {
-            "episodes": o.episodes, "tasks": o.tasks, "demo_steps": o.demo_steps, "budget": o.budget,
-            "tolerance_m": o.tolerance, "image_size": o.image_size, "receding_blocks": o.receding,
-            "dtype": o.dtype.name(), "matmul_kernel": o.dtype.kernel_name(),
-            "cem": o.cem, "cost": o.cost, "seed": o.seed, "bootstrap_resamples": o.bootstrap,
-            "episode_seed": "ChaCha8 seeded with (seed + episode) * 0x9E3779B97F4A7C15, stream 0: scene and goal demo, 1: expert noise, 2: random actions",
-            "plan_seed": "seed * 31 + episode * 1000 + plan index",
-            "slot_init_seed": "seed + episode",
-            "success": "the task's object within tolerance of its position at the end of the goal demo, at any step",
-        },
+        "config": config,
         "inputs": {
             "encoder": {"file": o.encoder.display().to_string(), "sha256": enc_sha, "config": enc.cfg},
             "slots_dir": m.dir.display().to_string(), "manifest_sha256": m.sha256,
@@ -508,9 +533,6 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
         "\n{solved_at_start} of {} episodes start with the task's object already within the radius: a success for any policy, acting or not.\n",
         o.episodes
     ));
-    std::fs::create_dir_all(&o.out)
-        .with_context(|| format!("{}: cannot create", o.out.display()))?;
-    crate::util::remove_dead_temps(&o.out);
     let mut text = serde_json::to_string_pretty(&json)?;
     text.push('\n');
     write_bytes_atomic(&o.out.join("closed_loop.json"), text.as_bytes())?;
@@ -521,7 +543,106 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
         &setups[o.strip_episode],
         o.image_size,
     )?;
+    // the report holds every outcome now; a later run starts afresh (a new binary may plan
+    // differently)
+    done.remove()?;
     Ok(ClosedLoopOutput { json, markdown: md })
+}
+
+/// The file in the output folder that keeps each finished planner episode until the report is
+/// written, so that a killed run resumes where it stopped (50 episodes × 2 checkpoints take
+/// ≈ 45 min on 2 cores).
+pub const EPISODE_LOG: &str = "closed_loop_episodes.jsonl";
+
+/// Finished planner episodes, one JSON line each — `{"fingerprint", "checkpoint", "episode",
+/// "outcome", "plans"}` — appended whole as each finishes. On opening, lines of another
+/// fingerprint (other settings, encoder, slots or checkpoints) are dropped and the file is
+/// started again; a torn last line (a kill during the write) is ignored and cut off.
+struct EpisodeLog {
+    path: PathBuf,
+    fingerprint: String,
+    finished: std::collections::HashMap<(usize, usize), (Outcome, usize)>,
+    file: std::fs::File,
+}
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct EpisodeLine {
+    fingerprint: String,
+    checkpoint: usize,
+    episode: usize,
+    outcome: Outcome,
+    plans: usize,
+}
+
+impl EpisodeLog {
+    fn open(path: &Path, fingerprint: &str) -> Result<Self> {
+        let mut finished = std::collections::HashMap::new();
+        let mut kept = String::new();
+        if let Ok(text) = std::fs::read_to_string(path) {
+            for line in text.split_inclusive('\n').filter(|l| l.ends_with('\n')) {
+                let Ok(l) = serde_json::from_str::<EpisodeLine>(line) else {
+                    continue;
+                };
+                if l.fingerprint == fingerprint {
+                    finished.insert((l.checkpoint, l.episode), (l.outcome, l.plans));
+                    kept.push_str(line);
+                }
+            }
+        }
+        if !finished.is_empty() {
+            tracing::info!(
+                "{}: resuming, {} planner episode(s) already finished",
+                path.display(),
+                finished.len()
+            );
+        }
+        // rewrite what is kept (whole lines of this fingerprint), then append to it
+        write_bytes_atomic(path, kept.as_bytes())?;
+        let file = std::fs::OpenOptions::new()
+            .append(true)
+            .open(path)
+            .with_context(|| format!("{}: cannot open for appending", path.display()))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            fingerprint: fingerprint.to_string(),
+            finished,
+            file,
+        })
+    }
+
+    fn get(&self, checkpoint: usize, episode: usize) -> Option<(Outcome, usize)> {
+        self.finished.get(&(checkpoint, episode)).cloned()
+    }
+
+    fn append(
+        &mut self,
+        checkpoint: usize,
+        episode: usize,
+        out: &Outcome,
+        plans: usize,
+    ) -> Result<()> {
+        use std::io::Write;
+        let line = EpisodeLine {
+            fingerprint: self.fingerprint.clone(),
+            checkpoint,
+            episode,
+            outcome: out.clone(),
+            plans,
+        };
+        let mut text = serde_json::to_string(&line)?;
+        text.push('\n');
+        self.file
+            .write_all(text.as_bytes())
+            .and_then(|_| self.file.sync_data())
+            .with_context(|| format!("{}: cannot append", self.path.display()))?;
+        crate::util::crash_point(&format!("appended:{EPISODE_LOG}"));
+        Ok(())
+    }
+
+    fn remove(self) -> Result<()> {
+        std::fs::remove_file(&self.path)
+            .with_context(|| format!("{}: cannot remove", self.path.display()))
+    }
 }
 
 /// closed_loop_episode.png: the frame at each plan of one episode with the planned gripper path
