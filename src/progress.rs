@@ -19,7 +19,9 @@ static SHOWN: Mutex<Option<(u64, ProgressBar)>> = Mutex::new(None);
 static NEXT_GUARD: AtomicU64 = AtomicU64::new(0);
 
 /// A bar of `len` steps drawn to stderr in `template` (indicatif's syntax), or a hidden one
-/// when `visible` is false (`--no-progress`, tests), shown until the guard is dropped.
+/// when `visible` is false (`--no-progress`, tests), shown until the guard is dropped. Where
+/// stderr is not a terminal (a batch job writing a log file) indicatif draws nothing, so a
+/// visible bar logs its position instead, once a minute ([`log_position_every`]).
 pub fn bar(len: u64, template: &str, visible: bool) -> (ProgressBar, Shown) {
     let bar = if visible {
         ProgressBar::with_draw_target(Some(len), ProgressDrawTarget::stderr())
@@ -29,8 +31,47 @@ pub fn bar(len: u64, template: &str, visible: bool) -> (ProgressBar, Shown) {
     bar.set_style(
         ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
+    if visible && !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        log_position_every(&bar, log_interval());
+    }
     let shown = Shown::new(&bar);
     (bar, shown)
+}
+
+/// How often a bar that cannot be drawn logs its position: `LJEPA_PROGRESS_EVERY` seconds
+/// (tests use a fraction), else 60.
+fn log_interval() -> std::time::Duration {
+    let secs = std::env::var("LJEPA_PROGRESS_EVERY")
+        .ok()
+        .and_then(|v| v.parse::<f64>().ok())
+        .filter(|s| s.is_finite() && *s > 0.0)
+        .unwrap_or(60.0);
+    std::time::Duration::from_secs_f64(secs)
+}
+
+/// Logs `progress: pos/len (percent) message` for `bar` every `every` from a thread of its own,
+/// until the bar finishes or is dropped (the thread holds only a weak reference).
+pub fn log_position_every(bar: &ProgressBar, every: std::time::Duration) {
+    let weak = bar.downgrade();
+    let started = std::time::Instant::now();
+    std::thread::spawn(move || loop {
+        std::thread::sleep(every);
+        let Some(b) = weak.upgrade() else { return };
+        if b.is_finished() {
+            return;
+        }
+        let (pos, len) = (b.position(), b.length().unwrap_or(0));
+        let percent = if len > 0 {
+            100.0 * pos as f64 / len as f64
+        } else {
+            0.0
+        };
+        tracing::info!(
+            "progress: {pos}/{len} ({percent:.0} %) after {:.0} s {}",
+            started.elapsed().as_secs_f64(),
+            b.message()
+        );
+    });
 }
 
 /// While alive, log lines are written around `bar`; dropping it (or the bar finishing)

@@ -312,14 +312,24 @@ fn closed_loop_is_byte_identical_across_batches_threads_and_a_kill() {
     assert!(!c.join("closed_loop.json").exists());
     let kept = std::fs::read_to_string(&log).unwrap();
     assert_eq!(kept.lines().count(), 2, "{kept}");
+    // with its bar shown on a stderr that is not a terminal: the bar's position is logged
+    let shown: Vec<String> = args(&c, "300")
+        .into_iter()
+        .filter(|a| a != "--no-progress")
+        .collect();
     let resumed = Command::new(ljepa_bin())
-        .args(args(&c, "300"))
+        .args(shown)
         .env("RAYON_NUM_THREADS", "2")
+        .env("LJEPA_PROGRESS_EVERY", "0.02")
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&resumed.stderr);
     assert!(resumed.status.success(), "{err}");
-    assert!(err.contains("resuming, 2 planner episode(s) already finished"), "{err}");
+    assert!(
+        err.contains("resuming, 2 planner episode(s) already finished"),
+        "{err}"
+    );
+    assert!(err.contains("progress: "), "{err}");
     assert_eq!(ja, std::fs::read(c.join("closed_loop.json")).unwrap());
     assert!(!log.exists(), "the episode log outlived the report");
     let v: serde_json::Value = serde_json::from_slice(&ja).unwrap();
