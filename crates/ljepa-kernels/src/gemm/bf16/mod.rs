@@ -1,9 +1,9 @@
 //! `x·Wᵀ` with bf16 inputs and f32 accumulation and output (+ the f32 GEMM's epilogues), for
 //! `--dtype bf16`: on the AMX tiles (`tdpbf16ps`), else with AVX512-BF16 (`vdpbf16ps`), else on
-//! the f32 small GEMM (AVX-512 or AVX2 + FMA) over the bf16-rounded values. All three compute the same thing — every
-//! input rounded to bf16 (round to nearest even, subnormals to zero), products exact in f32,
-//! sums in f32 — and differ only in the order of the f32 sums, so they agree to f32 rounding
-//! (not bit for bit; docs/kernels.md §8).
+//! the f32 small GEMM (AVX-512 or AVX2 + FMA) over the bf16-rounded values. All three compute
+//! the same thing — every input rounded to bf16 (round to nearest even, subnormals to zero),
+//! products exact in f32, sums in f32 — and differ only in the order of the f32 sums, so they
+//! agree to f32 rounding (not bit for bit; docs/kernels.md §8).
 //!
 //! The weight is rounded and packed once, into the chosen kernel's layout ([`PackedWeightBf16`]);
 //! the activations are rounded per call, by each task for its own rows (M·K conversions beside
