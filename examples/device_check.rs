@@ -15,13 +15,16 @@
 //!    f32 and bf16 (best of `--reps` after a warm-up, the device synchronised around each call).
 //!
 //! `cargo run --release --example device_check -- [--device cuda:0] [--out device_check.json]
-//! [--reps 5] [--skip-throughput]`. Exit 1 if a parity bound is missed or anything fails.
+//! [--reps 5] [--skip-throughput] [--root DIR]`. The fixtures are read under `--root` (default:
+//! the current directory, which `scripts/device-check.sh` makes the tree's root) — not under the
+//! build machine's source path, which a carried binary would otherwise look in. Exit 1 if a
+//! parity bound is missed or anything fails.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
@@ -313,6 +316,7 @@ fn run() -> Result<()> {
         5usize,
         false,
     );
+    let mut root = PathBuf::from(".");
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut value = |what: &str| args.next().with_context(|| format!("{what} needs a value"));
@@ -321,14 +325,22 @@ fn run() -> Result<()> {
             "--out" => out = PathBuf::from(value("--out")?),
             "--reps" => reps = value("--reps")?.parse().context("--reps: not a count")?,
             "--skip-throughput" => skip_throughput = true,
-            other => bail!("unknown argument {other} (--device, --out, --reps, --skip-throughput)"),
+            "--root" => root = PathBuf::from(value("--root")?),
+            other => bail!(
+                "unknown argument {other} (--device, --out, --reps, --skip-throughput, --root)"
+            ),
         }
     }
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let fixtures = root.join("fixtures");
+    ensure!(
+        fixtures.is_dir(),
+        "{}: no fixtures folder (run from the tree's root, or give --root)",
+        fixtures.display()
+    );
     let dev = parse_device(&device)?;
     let t0 = Instant::now();
     let mut failures = vec![];
-    let parity = fixture_parity(root, &dev, &mut failures)?;
+    let parity = fixture_parity(&root, &dev, &mut failures)?;
     eprintln!(
         "parity with the fixtures done ({:.1} s)",
         t0.elapsed().as_secs_f64()

@@ -17,6 +17,8 @@
 #
 #   bash scripts/device-check.sh            # cuda:0, f32 and bf16
 #   DEVICE=cpu bash scripts/device-check.sh # the same checks on the CPU (how it is tested here)
+#   SKIP_THROUGHPUT=1, REPS=N, DEVICE_CHECK_BIN=path, OUT=dir: leave out the speed runs, best of N,
+#   another binary, another output folder (tests/device_check_script.rs uses them)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out="${OUT:-device-check-out}"
@@ -59,7 +61,9 @@ PY
     export LD_LIBRARY_PATH="${libs}${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 fi
 echo "device check: $bin on $device -> $out/device_check.json"
-timeout 420 "$bin" --device "$device" --out "$out/device_check.json" --reps "${REPS:-5}" 2>&1 | tee "$out/device_check.log"
+extra=()
+if [ -n "${SKIP_THROUGHPUT:-}" ]; then extra+=(--skip-throughput); fi
+timeout 420 "$bin" --device "$device" --out "$out/device_check.json" --reps "${REPS:-5}" --root "$PWD" "${extra[@]}" 2>&1 | tee "$out/device_check.log"
 rc=${PIPESTATUS[0]}
 if [ "$rc" -eq 124 ]; then
     echo "error: the device check ran past 7 minutes" >&2

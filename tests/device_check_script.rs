@@ -1,0 +1,80 @@
+//! `scripts/device-check.sh` on the CPU with the CPU build of `examples/device_check.rs` (what a
+//! GPU machine runs with the CUDA build): it exits 0 and writes its summary with every parity
+//! bound met; the program reads the fixtures under the tree it is run in (`--root`), not under
+//! the path it was built at, which a carried binary would not find.
+
+mod common;
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use common::*;
+
+fn device_check_bin() -> PathBuf {
+    // cargo test builds the examples beside the binaries
+    let bin = ljepa_bin();
+    let dir = bin.parent().expect("binary folder");
+    dir.join("examples").join("device_check")
+}
+
+#[test]
+fn the_device_check_script_passes_on_the_cpu() {
+    let bin = device_check_bin();
+    assert!(bin.exists(), "{}: not built", bin.display());
+    let out = tempfile::tempdir().unwrap();
+    let run = Command::new("bash")
+        .arg(root().join("scripts/device-check.sh"))
+        .env("DEVICE", "cpu")
+        .env("DEVICE_CHECK_BIN", &bin)
+        .env("SKIP_THROUGHPUT", "1")
+        .env("OUT", out.path())
+        .env("RAYON_NUM_THREADS", "2")
+        .output()
+        .unwrap();
+    let log =
+        String::from_utf8_lossy(&run.stderr).into_owned() + &String::from_utf8_lossy(&run.stdout);
+    assert!(run.status.success(), "{log}");
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.path().join("device_check.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["device"], "cpu");
+    assert_eq!(
+        summary["failures"].as_array().unwrap().len(),
+        0,
+        "{summary}"
+    );
+    // every committed fixture model in both precisions, and the full-size models
+    let parity = summary["fixture_parity"].as_array().unwrap();
+    for model in [
+        "encoder tiny hf",
+        "encoder tiny timm",
+        "predictor tiny libero",
+    ] {
+        for dtype in ["f32", "bf16"] {
+            assert!(
+                parity
+                    .iter()
+                    .any(|r| r["model"] == model && r["dtype"] == dtype),
+                "{model} {dtype} missing: {summary}"
+            );
+        }
+    }
+    assert!(!summary["full_size_vs_cpu"].as_array().unwrap().is_empty());
+    assert!(out.path().join("device_check.log").exists());
+}
+
+#[test]
+fn the_device_check_reads_the_fixtures_of_the_tree_it_runs_in() {
+    let empty = tempfile::tempdir().unwrap();
+    let run = Command::new(device_check_bin())
+        .args(["--device", "cpu", "--skip-throughput", "--root"])
+        .arg(empty.path())
+        .arg("--out")
+        .arg(empty.path().join("x.json"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(run.status.code(), Some(1), "{err}");
+    assert!(err.contains("no fixtures folder"), "{err}");
+    assert!(!empty.path().join("x.json").exists());
+}
