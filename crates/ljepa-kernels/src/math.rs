@@ -133,39 +133,14 @@ pub(crate) unsafe fn exp16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::_
 /// and the vector conversion of the activations equals this one bit for bit.
 #[inline(always)]
 pub fn bf16_bits(x: f32) -> u16 {
-    let b = x.to_bits();
-    if x.is_nan() {
-        return ((b >> 16) as u16) | 0x0040;
-    }
-    if b & 0x7f80_0000 == 0 {
-        // zero or subnormal
-        return ((b >> 16) & 0x8000) as u16;
-    }
-    (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16
+    (round_bf16(x).to_bits() >> 16) as u16
 }
 
-/// `x` rounded to bf16 and widened back to f32 (exactly representable).
+/// `x` rounded to bf16 as [`bf16_bits`] says, widened back to f32 (exactly representable).
+/// Written with selects rather than early returns, so that a loop over a slice vectorises (in
+/// the branchy form the rounding of the activations was ≈ 8 % of a bf16 encode on the f32 tile).
 #[inline(always)]
 pub fn round_bf16(x: f32) -> f32 {
-    f32::from_bits((bf16_bits(x) as u32) << 16)
-}
-
-// Every value of `v` rounded to bf16 as [`round_bf16`] rounds, element by element (so no result
-// depends on how the rows it is given are split), compiled for the widest vectors here.
-simd_dispatch!(pub(crate) round_bf16_in_place => round_bf16_slice(v: &mut [f32]));
-
-#[inline(always)]
-fn round_bf16_slice(v: &mut [f32]) {
-    for x in v {
-        *x = round_bf16_select(*x);
-    }
-}
-
-/// [`round_bf16`] with selects in place of its early returns, so that the loop over a slice
-/// vectorises (the branches kept it scalar: rounding the activations was ≈ 8 % of a bf16
-/// encode on the f32 tile). The same bits for every input (unit test).
-#[inline(always)]
-fn round_bf16_select(x: f32) -> f32 {
     let b = x.to_bits();
     let magnitude = b & 0x7fff_ffff;
     let nearest_even = b.wrapping_add(0x7fff + ((b >> 16) & 1)) & 0xffff_0000;
@@ -179,6 +154,17 @@ fn round_bf16_select(x: f32) -> f32 {
         nearest_even
     };
     f32::from_bits(r)
+}
+
+// Every value of `v` rounded to bf16 as [`round_bf16`] rounds, element by element (so no result
+// depends on how the rows it is given are split), compiled for the widest vectors here.
+simd_dispatch!(pub(crate) round_bf16_in_place => round_bf16_slice(v: &mut [f32]));
+
+#[inline(always)]
+fn round_bf16_slice(v: &mut [f32]) {
+    for x in v {
+        *x = round_bf16(*x);
+    }
 }
 
 #[cfg(test)]

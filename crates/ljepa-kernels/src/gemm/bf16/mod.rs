@@ -734,7 +734,8 @@ pub fn residual_mlp_bf16(
         // no bf16 instructions: the fused f32 MLP, rounding both products' inputs
         return super::fused::residual_mlp_rounding(x, m, norm, p1, b1, p2, b2, out, true);
     }
-    let serial = w1.kernel == w2.kernel && w1.f32_pack.is_none() && hidden > 0;
+    // (both on the f32 tile returned above)
+    let serial = w1.kernel == w2.kernel && hidden > 0;
     if !serial {
         // no tile kernel to call per block: the composition it is defined as
         let mut ln = vec![0f32; m * d];
