@@ -357,7 +357,8 @@ fn run() -> Result<()> {
     };
     let summary = json!({
         "device": device,
-        "bf16_kernel": Precision::Bf16.kernel_name(),
+        "f32_kernel": Precision::F32.kernel_name(&dev),
+        "bf16_kernel": Precision::Bf16.kernel_name(&dev),
         "fixture_parity": parity,
         "full_size_vs_cpu": full,
         "throughput": speed,

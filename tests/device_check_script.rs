@@ -1,7 +1,9 @@
 //! `scripts/device-check.sh` on the CPU with the CPU build of `examples/device_check.rs` (what a
 //! GPU machine runs with the CUDA build): it exits 0 and writes its summary with every parity
 //! bound met; the program reads the fixtures under the tree it is run in (`--root`), not under
-//! the path it was built at, which a carried binary would not find.
+//! the path it was built at, which a carried binary would not find. With `LJEPA_KERNELS=candle`
+//! the same checks run candle's own ops on the CPU — the ops a GPU runs — and meet the same
+//! bounds against the PyTorch fixtures.
 
 mod common;
 
@@ -77,4 +79,42 @@ fn the_device_check_reads_the_fixtures_of_the_tree_it_runs_in() {
     assert_eq!(run.status.code(), Some(1), "{err}");
     assert!(err.contains("no fixtures folder"), "{err}");
     assert!(!empty.path().join("x.json").exists());
+}
+
+#[test]
+fn candles_ops_the_gpus_path_meet_the_fixtures_bounds_on_the_cpu() {
+    let out = tempfile::tempdir().unwrap();
+    let json = out.path().join("candle.json");
+    let run = Command::new(device_check_bin())
+        .args(["--device", "cpu", "--skip-throughput", "--root"])
+        .arg(root())
+        .arg("--out")
+        .arg(&json)
+        .env("LJEPA_KERNELS", "candle")
+        .env("RAYON_NUM_THREADS", "2")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{err}");
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    // the summary says which path ran: candle's matmul in both precisions, none of our kernels
+    assert_eq!(summary["f32_kernel"], "candle-cpu-f32", "{summary}");
+    assert_eq!(summary["bf16_kernel"], "candle-cpu-bf16", "{summary}");
+    assert_eq!(
+        summary["failures"].as_array().unwrap().len(),
+        0,
+        "{summary}"
+    );
+    let parity = summary["fixture_parity"].as_array().unwrap();
+    let bf16_cos = parity
+        .iter()
+        .filter(|r| r["dtype"] == "bf16")
+        .map(|r| r["mean_cos"].as_f64().unwrap())
+        .fold(1.0f64, f64::min);
+    assert!(parity.iter().any(|r| r["dtype"] == "bf16"), "{summary}");
+    assert!(
+        bf16_cos > 0.999,
+        "bf16 through candle's ops: mean cosine {bf16_cos}"
+    );
 }

@@ -524,7 +524,11 @@ impl Job<'_> {
             vlen_str_attr(&f, "flip", &self.key.flip)?;
             scalar_attr::<u64>(&f, "seed", self.key.seed)?;
             vlen_str_attr(&f, "dtype", &self.key.dtype)?;
-            vlen_str_attr(&f, "matmul_kernel", self.opts.precision.kernel_name())?;
+            vlen_str_attr(
+                &f,
+                "matmul_kernel",
+                &self.opts.precision.kernel_name(&self.opts.device),
+            )?;
             vlen_str_attr(&f, "source_file", rel)?;
             vlen_str_attr(&f, "source_sha256", source_sha)?;
             vlen_str_attr(

@@ -45,7 +45,7 @@ use serde::{Deserialize, Serialize};
 use super::layers::{linear, linear_act_train, next_keep, DropoutSource, LayerNorm};
 use super::ops::train::{self, Act};
 use super::ops::{
-    key_padding_bias, layer_norm_inference, packed_attention_masked_inference,
+    kernels_run_on, key_padding_bias, layer_norm_inference, packed_attention_masked_inference,
     packed_linear_inference, After, WeightPack,
 };
 use super::{bail, ensure};
@@ -731,7 +731,7 @@ impl Aloe {
     /// The differentiable path for the model's device and dtype: the fused training kernels on
     /// the CPU (f32, f64), candle's ops elsewhere.
     fn differentiable(&self, slots: &Tensor) -> Exec {
-        if slots.device().is_cpu() && matches!(self.dtype, DType::F32 | DType::F64) {
+        if kernels_run_on(slots.device()) && matches!(self.dtype, DType::F32 | DType::F64) {
             Exec::Fused
         } else {
             Exec::Composed
@@ -741,7 +741,7 @@ impl Aloe {
     /// The inference kernels run on f32 CPU tensors; F64 (the parity dtype) keeps the
     /// differentiable path.
     fn inference(&self, slots: &Tensor) -> Exec {
-        if self.dtype == DType::F32 && slots.device().is_cpu() {
+        if self.dtype == DType::F32 && kernels_run_on(slots.device()) {
             Exec::Inference
         } else {
             self.differentiable(slots)

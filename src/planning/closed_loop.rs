@@ -407,7 +407,7 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
     let config = json!({
         "episodes": o.episodes, "tasks": o.tasks, "demo_steps": o.demo_steps, "budget": o.budget,
         "tolerance_m": o.tolerance, "image_size": o.image_size, "receding_blocks": o.receding,
-        "dtype": o.dtype.name(), "matmul_kernel": o.dtype.kernel_name(),
+        "dtype": o.dtype.name(), "matmul_kernel": o.dtype.kernel_name(device),
         "cem": o.cem, "cost": o.cost, "seed": o.seed, "bootstrap_resamples": o.bootstrap,
         "episode_seed": "ChaCha8 seeded with (seed + episode) * 0x9E3779B97F4A7C15, stream 0: scene and goal demo, 1: expert noise, 2: random actions",
         "plan_seed": "seed * 31 + episode * 1000 + plan index",

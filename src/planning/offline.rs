@@ -183,7 +183,7 @@ pub fn run(o: &OfflineOptions, device: &Device) -> Result<OfflineOutput> {
         }
         est.insert(c.name.clone(), e);
     }
-    let json = report_json(o, &m, &cks, &windows, &results, &est, rows);
+    let json = report_json(o, &m, &cks, &windows, &results, &est, device);
     let md = markdown(o, &cks, &est, windows.len());
     std::fs::create_dir_all(&o.out)
         .with_context(|| format!("{}: cannot create", o.out.display()))?;
@@ -299,8 +299,9 @@ fn report_json(
     windows: &[Window],
     results: &BTreeMap<String, Vec<WindowResult>>,
     est: &BTreeMap<String, BTreeMap<String, Estimate>>,
-    rows: usize,
+    device: &Device,
 ) -> Value {
+    let rows = sequence_rows(o);
     json!({
         "report": REPORT_PLAN_OFFLINE,
         "ljepa_version": env!("CARGO_PKG_VERSION"),
@@ -308,7 +309,7 @@ fn report_json(
             "windows_requested": o.windows, "windows": windows.len(), "history_frames": o.history_frames,
             "sequence_rows": rows, "goal": "frame start + sequence_rows (the state after the sequence's last block)",
             "cem": o.cem, "cost": o.cost, "seed": o.seed, "bootstrap_resamples": o.bootstrap,
-            "dtype": o.dtype.name(), "matmul_kernel": o.dtype.kernel_name(),
+            "dtype": o.dtype.name(), "matmul_kernel": o.dtype.kernel_name(device),
             "window_seed": "(seed + 1 + window index) * 0x9E3779B9 (wrapping): the CEM noise and the random actions of that window",
             "random": "raw uniform in [-1, 1] per dim, the gripper (raw index 6 when action_dim = 7) ±1, normalised (docs/protocol.md §3.2)",
             "zero": "raw zeros, normalised",

@@ -92,7 +92,7 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
     let s = score(opts, &l)?;
     let (results, md_rows) = aggregate(opts, &l.cks, &s);
     let md = markdown(opts, &l, &md_rows);
-    let json = report_json(opts, &l, &s, results);
+    let json = report_json(opts, &l, &s, results, device);
     write_outputs(opts, &l.cks, &json, &md, &s.dumps)?;
     Ok(ReportOutput { json, markdown: md })
 }
@@ -334,7 +334,13 @@ fn markdown(opts: &ReportOptions, l: &Loaded, md_rows: &[String]) -> String {
 }
 
 /// report.json: the settings, the inputs, the estimates and every per-trajectory score.
-fn report_json(opts: &ReportOptions, l: &Loaded, s: &Scores, results: Vec<Value>) -> Value {
+fn report_json(
+    opts: &ReportOptions,
+    l: &Loaded,
+    s: &Scores,
+    results: Vec<Value>,
+    device: &Device,
+) -> Value {
     let (m, cks, windows, b, t_h) = (&l.m, &l.cks, &l.windows, l.windows.len(), l.t_h);
     let (pers_vals, values) = (&s.persistence, &s.values);
     json!({
@@ -345,7 +351,7 @@ fn report_json(opts: &ReportOptions, l: &Loaded, s: &Scores, results: Vec<Value>
             "seed": opts.seed, "stride": opts.stride.map_or(json!("t_p"), |s| json!(s)), "reorder": opts.reorder,
             "history_actions": opts.history_actions, "bootstrap_resamples": opts.bootstrap,
             "history_frames": t_h, "conditions": CONDITIONS, "zero_mode": opts.zero_mode,
-            "dtype": opts.precision.name(), "matmul_kernel": opts.precision.kernel_name(),
+            "dtype": opts.precision.name(), "matmul_kernel": opts.precision.kernel_name(device),
             "condition_seeds": {"random": opts.seed.wrapping_add(1), "shuffled": opts.seed.wrapping_add(2)},
             "metric": "cos@k, mean over slots after Hungarian matching on 1 - cos",
             "bootstrap": "percentile, SplitMix64 stream seeded with seed*1000003 + tag (see src/report/stats.rs)",

@@ -119,7 +119,7 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
         "seed": args.seed,
         "decoder": args.decoder,
         "dtype": args.precision.dtype.name(),
-        "matmul_kernel": args.precision.dtype.kernel_name(),
+        "matmul_kernel": args.precision.dtype.kernel_name(&device),
     });
     let meta = metadata(kind::ENCODED_CLIP, &config);
     save_safetensors(&args.out, &tensors, Some(meta))?;

@@ -277,7 +277,7 @@ fn run_plan(f: &PlanRun) -> Result<()> {
         "history_file": file_record(f.history)?, "goal_file": file_record(f.goal)?,
         "slots_manifest": manifest.as_ref().map(|m| json!({"file": m.path.display().to_string(), "sha256": m.sha256})),
         "cem": copts, "cost": opts, "schedule": cost.schedule(),
-        "dtype": a.precision.dtype.name(), "matmul_kernel": a.precision.dtype.kernel_name(),
+        "dtype": a.precision.dtype.name(), "matmul_kernel": a.precision.dtype.kernel_name(&device),
         "plan_cost": p.cost, "plan_slot_cost": p.slot_term, "plan_proprio_cost": p.proprio_term,
     });
     save_safetensors(f.out, &tensors, Some(metadata(kind::PLAN, &config)))?;

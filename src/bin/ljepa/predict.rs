@@ -81,7 +81,7 @@ pub fn run(args: &PredictArgs) -> Result<()> {
         "history": slots.dim(1)?,
         "token_order": model.cfg.token_order,
         "dtype": args.precision.dtype.name(),
-        "matmul_kernel": args.precision.dtype.kernel_name(),
+        "matmul_kernel": args.precision.dtype.kernel_name(&device),
     });
     let meta = metadata(kind::PREDICTION, &config);
     save_safetensors(&args.out, &[("pred".to_string(), pred.clone())], Some(meta))?;

@@ -147,7 +147,7 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
         "predictor": a.predictor.display().to_string(), "predictor_sha256": ck.sha256, "predictor_config": ck.config,
         "split": a.split, "condition": format!("{:?}", a.condition).to_lowercase(), "steps": a.steps, "stride": stride, "history_actions": history_actions,
         "reorder": !a.no_reorder, "zero_mode": a.zero_mode, "seed": a.seed, "history_frames": t_h,
-        "dtype": a.precision.dtype.name(), "matmul_kernel": a.precision.dtype.kernel_name(),
+        "dtype": a.precision.dtype.name(), "matmul_kernel": a.precision.dtype.kernel_name(&device),
         "trajectories": windows.iter().map(|w| json!({"file": w.file, "task": w.task, "demo": w.demo, "start": w.start})).collect::<Vec<_>>(),
     });
     let meta = metadata(kind::ROLLOUT, &config);

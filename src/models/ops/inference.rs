@@ -10,7 +10,7 @@ use ljepa_kernels::alloc::output_buffer;
 use ljepa_kernels::{attention, gemm, rows};
 
 use super::precision::{bf16_rounded, Precision};
-use super::{cpu_values, storage_values, use_small_gemm};
+use super::{cpu_values, kernels_run_on, storage_values, use_small_gemm};
 
 /// Exact-form GELU (`math::gelu_f32`), f32 CPU.
 struct GeluErf;
@@ -31,7 +31,7 @@ impl CustomOp1 for GeluErf {
 /// Exact-form GELU 0.5·x·(1 + erf(x/√2)). Inference only (no backward): f32 CPU tensors take the
 /// fused kernel, anything else candle's `gelu_erf`.
 pub fn gelu_erf_inference(x: &Tensor) -> Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == DType::F32 {
+    if kernels_run_on(x.device()) && x.dtype() == DType::F32 {
         x.contiguous()?.apply_op1_no_bwd(&GeluErf)
     } else {
         x.gelu_erf()
@@ -71,7 +71,7 @@ impl CustomOp2 for BiasGelu {
 /// `gelu_erf(x + bias)` over the last axis, inference only. F32 CPU takes the fused kernel, the
 /// rest candle's ops.
 pub fn bias_gelu_erf_inference(x: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == DType::F32 && bias.dtype() == DType::F32 {
+    if kernels_run_on(x.device()) && x.dtype() == DType::F32 && bias.dtype() == DType::F32 {
         x.contiguous()?
             .apply_op2_no_bwd(&bias.contiguous()?, &BiasGelu)
     } else {
@@ -122,7 +122,7 @@ pub fn packed_attention_reference(qkv: &Tensor, heads: usize, scale: f64) -> Res
 /// `scale`. Inference only: F32 CPU runs the fused kernel, anything else
 /// [`packed_attention_reference`].
 pub fn packed_attention_inference(qkv: &Tensor, heads: usize, scale: f64) -> Result<Tensor> {
-    if qkv.device().is_cpu() && qkv.dtype() == DType::F32 {
+    if kernels_run_on(qkv.device()) && qkv.dtype() == DType::F32 {
         qkv.contiguous()?.apply_op1_no_bwd(&PackedAttention {
             heads,
             scale: scale as f32,
@@ -228,7 +228,7 @@ pub fn packed_attention_masked_inference(
     scale: f64,
     key_keep: &[u8],
 ) -> Result<Tensor> {
-    if qkv.device().is_cpu() && qkv.dtype() == DType::F32 {
+    if kernels_run_on(qkv.device()) && qkv.dtype() == DType::F32 {
         qkv.contiguous()?.apply_op1_no_bwd(&PackedAttentionMasked {
             heads,
             scale: scale as f32,
@@ -262,7 +262,7 @@ impl CustomOp1 for SoftmaxLastDim {
 /// Softmax over the last axis (inference only): f32 CPU through the vectorised kernel (candle's
 /// `softmax_last_dim` calls scalar `expf`: 8 % of the encoder's time), else candle's op.
 pub fn softmax_last_dim_inference(x: &Tensor) -> Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == DType::F32 {
+    if kernels_run_on(x.device()) && x.dtype() == DType::F32 {
         x.contiguous()?.apply_op1_no_bwd(&SoftmaxLastDim)
     } else {
         candle_nn::ops::softmax_last_dim(x)
@@ -309,7 +309,7 @@ impl CustomOp3 for AddBiasResidual {
 /// `x + (y + bias)` (a residual around an `nn.Linear` whose matmul gave `y`), one pass instead of
 /// candle's two broadcast adds. Inference only; f32 CPU fused, else candle's ops.
 pub fn add_bias_residual_inference(x: &Tensor, y: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == DType::F32 && y.dtype() == DType::F32 {
+    if kernels_run_on(x.device()) && x.dtype() == DType::F32 && y.dtype() == DType::F32 {
         x.contiguous()?
             .apply_op3_no_bwd(&y.contiguous()?, &bias.contiguous()?, &AddBiasResidual)
     } else {
@@ -351,7 +351,7 @@ impl CustomOp2 for SplitHeadsBias {
 /// CPU fused, else candle's ops.
 pub fn split_heads_bias_inference(y: &Tensor, bias: &Tensor, heads: usize) -> Result<[Tensor; 3]> {
     let (m, n, d3) = y.dims3()?;
-    let t = if y.device().is_cpu() && y.dtype() == DType::F32 {
+    let t = if kernels_run_on(y.device()) && y.dtype() == DType::F32 {
         y.contiguous()?
             .apply_op2_no_bwd(&bias.contiguous()?, &SplitHeadsBias { heads })?
     } else {
@@ -383,7 +383,8 @@ pub fn wide_head_attention_inference(
     } else {
         use_small_gemm()
     };
-    if y.device().is_cpu() && y.dtype() == DType::F32 && bias.dtype() == DType::F32 && kernel {
+    if kernels_run_on(y.device()) && y.dtype() == DType::F32 && bias.dtype() == DType::F32 && kernel
+    {
         if !d3.is_multiple_of(3 * heads.max(1)) || bias.dims1()? != d3 {
             bail!(
                 "attention: projection {:?} and bias {:?} are not 3 × {heads} heads",
@@ -410,7 +411,7 @@ pub fn wide_head_attention_inference(
         return att.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d3 / 3));
     }
     let product = |a: &Tensor, b: &Tensor| -> Result<Tensor> {
-        if a.device().is_cpu() {
+        if kernels_run_on(a.device()) {
             bf16_rounded(a)?.matmul(&bf16_rounded(b)?)
         } else {
             a.to_dtype(DType::BF16)?

@@ -13,7 +13,7 @@ use super::inference::{
     packed_attention_inference,
 };
 use super::precision::{bf16_rounded, Precision};
-use super::{cpu_values, storage_values, use_small_gemm};
+use super::{cpu_values, kernels_run_on, storage_values, use_small_gemm};
 
 /// The name the storage errors of this file carry.
 const OP: &str = "small_gemm";
@@ -54,7 +54,7 @@ impl CustomOp2 for GemmWt {
 /// [`matmul_wt`] for inference: f32 CPU through the small GEMM on AVX-512, else [`GemmWt`] (no zero
 /// fill); off the CPU or off f32, candle's matmul.
 pub fn matmul_wt_inference(x: &Tensor, w: &Tensor) -> Result<Tensor> {
-    if !(x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32) {
+    if !(kernels_run_on(x.device()) && x.dtype() == DType::F32 && w.dtype() == DType::F32) {
         return matmul_wt(x, w);
     }
     if use_small_gemm() {
@@ -101,13 +101,17 @@ pub struct WeightPack {
     precision: Precision,
     f32: Tied<gemm::PackedWeight>,
     bf16: Tied<gemm::PackedWeightBf16>,
+    /// Where no kernel of ours runs (the GPU): the weight cast to bf16 once, for candle's bf16
+    /// matmul, instead of on every call.
+    cast_bf16: Tied<Tensor>,
 }
 
 impl std::fmt::Debug for WeightPack {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let state = match (self.f32.get(), self.bf16.get()) {
-            (None, None) => "not packed",
-            (Some(Some(_)), _) | (_, Some(Some(_))) => "packed",
+        let state = match (self.f32.get(), self.bf16.get(), self.cast_bf16.get()) {
+            (None, None, None) => "not packed",
+            (Some(Some(_)), _, _) | (_, Some(Some(_)), _) => "packed",
+            (_, _, Some(Some(_))) => "cast to bf16",
             _ => "not packable",
         };
         write!(f, "WeightPack({}, {state})", self.precision.name())
@@ -143,11 +147,20 @@ impl WeightPack {
         }
         tied(&self.bf16, w, gemm::PackedWeightBf16::new)
     }
+
+    /// `w` cast to bf16 on its device, made on the first call, for candle's bf16 matmul where
+    /// the kernels do not run; None for f32 products, on the kernels' CPU, or for a `Var`.
+    fn get_cast_bf16(&self, w: &Tensor) -> Option<Tensor> {
+        if self.precision != Precision::Bf16 || w.is_variable() || kernels_run_on(w.device()) {
+            return None;
+        }
+        tied_with(&self.cast_bf16, w, |w| w.to_dtype(DType::BF16).ok()).cloned()
+    }
 }
 
 /// A weight that may be packed once: f32, on the CPU, not a `Var`.
 fn packable(w: &Tensor) -> bool {
-    !w.is_variable() && w.device().is_cpu() && w.dtype() == DType::F32
+    !w.is_variable() && kernels_run_on(w.device()) && w.dtype() == DType::F32
 }
 
 /// The copy in `cell`, packed from `w` by `pack` on the first call; None if `w` is not the
@@ -157,13 +170,23 @@ fn tied<'a, P>(
     w: &Tensor,
     pack: impl FnOnce(&[f32], usize, usize) -> P,
 ) -> Option<&'a P> {
-    let entry = cell.get_or_init(|| {
+    tied_with(cell, w, |w| {
         let (n, k) = w.dims2().ok()?;
         let values = w.contiguous().ok()?;
         let (g, l) = values.storage_and_layout();
         let ws = storage_values(OP, &g, l).ok()?;
-        Some((w.id(), pack(ws, n, k)))
-    });
+        Some(pack(ws, n, k))
+    })
+}
+
+/// The copy in `cell`, made from `w` by `make` on the first call (None: it cannot be made);
+/// None if `w` is not the tensor it was made from.
+fn tied_with<'a, P>(
+    cell: &'a Tied<P>,
+    w: &Tensor,
+    make: impl FnOnce(&Tensor) -> Option<P>,
+) -> Option<&'a P> {
+    let entry = cell.get_or_init(|| Some((w.id(), make(w)?)));
     match entry {
         Some((id, packed)) if *id == w.id() => Some(packed),
         _ => None,
@@ -182,10 +205,11 @@ pub fn packed_linear_inference(
     after: After,
 ) -> Result<Tensor> {
     let w = lin.weight();
-    let cpu_f32 = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32;
-    let bf16 = pack.is_some_and(|p| p.precision() == Precision::Bf16);
-    if bf16 && !(cpu_f32 && gemm::Bf16Kernel::best().is_some()) {
-        return rounded_linear_inference(x, lin, after);
+    let cpu_f32 = kernels_run_on(x.device()) && x.dtype() == DType::F32 && w.dtype() == DType::F32;
+    let bf16_pack = pack.filter(|p| p.precision() == Precision::Bf16);
+    let bf16 = bf16_pack.is_some();
+    if let Some(p) = bf16_pack.filter(|_| !(cpu_f32 && gemm::Bf16Kernel::best().is_some())) {
+        return rounded_linear_inference(x, lin, p, after);
     }
     if !(bf16 || cpu_f32 && use_small_gemm()) {
         let y = matmul_wt_inference(x, w)?; // gemm crate or candle: no recursion back here
@@ -279,17 +303,28 @@ fn finish_unfused(y: Tensor, bias: Option<&Tensor>, after: After) -> Result<Tens
     }
 }
 
-/// A bf16 product where no bf16 kernel of ours runs. Off the CPU (the CUDA build): candle's
-/// bf16 matmul, its output widened back to x's dtype. On a CPU with neither AVX-512 nor AVX2 +
-/// FMA: x and W rounded to bf16 (candle's conversion: ties to even, subnormals kept) and the
-/// f32 path, which computes the same products exactly and sums them in f32.
-fn rounded_linear_inference(x: &Tensor, lin: &candle_nn::Linear, after: After) -> Result<Tensor> {
+/// A bf16 product where no bf16 kernel of ours runs. Where the kernels do not run (the CUDA
+/// build's GPU, or `LJEPA_KERNELS=candle`): candle's bf16 matmul on the weight cast once (the
+/// pack's copy; a `Var` is cast per call), its output widened back to x's dtype. On a CPU with
+/// neither AVX-512 nor AVX2 + FMA: x and W rounded to bf16 (candle's conversion: ties to even,
+/// subnormals kept) and the f32 path, which computes the same products exactly and sums them in
+/// f32.
+fn rounded_linear_inference(
+    x: &Tensor,
+    lin: &candle_nn::Linear,
+    pack: &WeightPack,
+    after: After,
+) -> Result<Tensor> {
     let w = lin.weight();
-    if x.device().is_cpu() {
+    if kernels_run_on(x.device()) {
         let rounded = candle_nn::Linear::new(bf16_rounded(w)?, lin.bias().cloned());
         return packed_linear_inference(&bf16_rounded(x)?, &rounded, None, after);
     }
-    let y = matmul_wt(&x.to_dtype(DType::BF16)?, &w.to_dtype(DType::BF16)?)?.to_dtype(x.dtype())?;
+    let w16 = match pack.get_cast_bf16(w) {
+        Some(w16) => w16,
+        None => w.to_dtype(DType::BF16)?,
+    };
+    let y = matmul_wt(&x.to_dtype(DType::BF16)?, &w16)?.to_dtype(x.dtype())?;
     finish_unfused(y, lin.bias(), after)
 }
 
@@ -308,7 +343,7 @@ pub fn residual_attention_inference(
 ) -> Result<Tensor> {
     let (b, l, d) = x.dims3()?;
     let x = x.contiguous()?;
-    let usable = x.device().is_cpu()
+    let usable = kernels_run_on(x.device())
         && x.dtype() == DType::F32
         && in_proj.bias().is_some()
         && out_proj.bias().is_some();
@@ -378,7 +413,7 @@ pub fn residual_mlp_inference(
     fc2: &candle_nn::Linear,
     packs: [&WeightPack; 2],
 ) -> Result<Tensor> {
-    let fused = x.device().is_cpu()
+    let fused = kernels_run_on(x.device())
         && x.dtype() == DType::F32
         && norm_weight.dtype() == DType::F32
         && fc1.bias().is_some()

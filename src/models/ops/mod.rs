@@ -12,10 +12,12 @@
 //! Every op runs its kernel on f32 (training: f32 and f64) CPU tensors and falls back to
 //! candle's own ops on other devices and dtypes (the CUDA build). `LJEPA_GEMM=crate` switches
 //! the inference matmuls from the small AVX-512 GEMM to the `gemm` crate (to measure the two
-//! against each other). Imports run downward only: the kernels below, the layers and models
+//! against each other); `LJEPA_KERNELS=candle` turns every kernel off and runs candle's ops on
+//! the CPU too — the ops the CUDA build runs on a GPU, so that path can be held to the fixtures
+//! on a machine without one ([`kernels_run_on`]). Imports run downward only: the kernels below, the layers and models
 //! above (docs/kernels.md).
 
-use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor, WithDType};
+use candle_core::{bail, CpuStorage, Device, Layout, Result, Storage, Tensor, WithDType};
 
 mod inference;
 mod linear;
@@ -36,6 +38,17 @@ pub use linear::{
     residual_mlp_inference, After, WeightPack,
 };
 pub use precision::{bf16_rounded, Precision};
+
+/// Whether the kernels of `ljepa_kernels` run on tensors on `dev`: on the CPU, unless
+/// `LJEPA_KERNELS=candle` asks for candle's own ops there as well. Those are the ops every other
+/// device runs (the GPU's bf16 products included), so with it a CPU-only machine checks the path
+/// the CUDA build takes. Its numbers are candle's: the `gemm` crate's sums depend on the row
+/// count, so `--batch` may change the last bits there (as on a GPU).
+pub fn kernels_run_on(dev: &Device) -> bool {
+    static OFF: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    dev.is_cpu()
+        && !*OFF.get_or_init(|| std::env::var("LJEPA_KERNELS").is_ok_and(|v| v == "candle"))
+}
 
 /// Which matmul the f32 CPU inference paths use: the small GEMM of `ljepa_kernels::gemm` where
 /// the CPU runs it (AVX-512, or AVX2 + FMA), unless `LJEPA_GEMM=crate` asks for the `gemm` crate

@@ -1,10 +1,10 @@
 //! The precision of the inference products (`--dtype`), apart from the ops that take it, so that
 //! the linear layers and the other inference ops both use it without depending on each other.
 
-use candle_core::{DType, Result, Tensor};
+use candle_core::{DType, Device, Result, Tensor};
 use ljepa_kernels::gemm;
 
-use super::use_small_gemm;
+use super::{kernels_run_on, use_small_gemm};
 
 /// The precision of an inference path's matrix products (`--dtype`): f32, or bf16 inputs with f32
 /// accumulation and output (`ljepa_kernels::gemm::bf16`). Everything else — LayerNorm
@@ -27,14 +27,24 @@ impl Precision {
         }
     }
 
-    /// The kernel the matrix products run on at this precision here (for outputs' metadata).
-    pub fn kernel_name(self) -> &'static str {
+    /// The kernel the matrix products on `dev` run on at this precision (for outputs' metadata):
+    /// one of ours on the CPU, else candle's matmul on that device (`candle-cuda-bf16`, …).
+    pub fn kernel_name(self, dev: &Device) -> String {
+        if !kernels_run_on(dev) {
+            let place = match dev {
+                Device::Cpu => "cpu",
+                Device::Cuda(_) => "cuda",
+                Device::Metal(_) => "metal",
+            };
+            return format!("candle-{place}-{}", self.name());
+        }
         match self {
             Self::F32 if use_small_gemm() && ljepa_kernels::cpu::has_avx512() => "f32-small-gemm",
             Self::F32 if use_small_gemm() => "f32-small-gemm-avx2",
             Self::F32 => "f32-gemm-crate",
             Self::Bf16 => gemm::Bf16Kernel::best().map_or("bf16-rounded-f32-gemm", |k| k.name()),
         }
+        .to_string()
     }
 }
 

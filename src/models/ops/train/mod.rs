@@ -38,14 +38,14 @@ use ljepa_kernels::train::{self, Real};
 /// The activation of [`bias_act_with`]: identity, exact GELU or ReLU.
 pub use ljepa_kernels::train::Act;
 
-use super::{contiguous, with_values};
+use super::{contiguous, kernels_run_on, with_values};
 
 const OP_LN: &str = "train-layer-norm";
 const OP_BA: &str = "train-bias-act";
 
 /// Whether `t` can use the fused training kernels (CPU, f32 or f64).
 pub fn supported(t: &Tensor) -> bool {
-    t.device().is_cpu() && matches!(t.dtype(), DType::F32 | DType::F64)
+    kernels_run_on(t.device()) && matches!(t.dtype(), DType::F32 | DType::F64)
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -535,7 +535,7 @@ impl CustomOp2 for MatmulBf16 {
 /// Whether [`matmul_wt_bf16`] runs on `x` here: an f32 CPU tensor on a CPU with a bf16 GEMM of
 /// `ljepa_kernels` (AMX, AVX512-BF16, or the f32 tile on rounded values: AVX-512 or AVX2 + FMA).
 pub fn bf16_supported(x: &Tensor) -> bool {
-    x.device().is_cpu()
+    kernels_run_on(x.device())
         && x.dtype() == DType::F32
         && ljepa_kernels::gemm::Bf16Kernel::best().is_some()
 }
@@ -546,7 +546,7 @@ pub fn bf16_supported(x: &Tensor) -> bool {
 /// bf16 (its conversion) and multiplied in f32, which sums the exact products in f32, and the
 /// incoming gradient rounded before both backward products, as the kernel's backward does.
 pub fn matmul_wt_bf16(x: &Tensor, w: &Tensor) -> Result<Tensor> {
-    if !(bf16_supported(x) && w.dtype() == DType::F32 && w.device().is_cpu()) {
+    if !(bf16_supported(x) && w.dtype() == DType::F32 && kernels_run_on(w.device())) {
         let y = super::matmul_wt(&rounded_straight_through(x)?, &rounded_straight_through(w)?)?;
         return with_gradient_rounded(&y);
     }
