@@ -540,32 +540,54 @@ fn report_takes_run_folders_and_draws_figure1() {
 
 /// `--dtype bf16`: mixed-precision fine-tuning is recorded in the run's settings (and left out
 /// for f32, so older runs resume), its losses stay close to f32's without being equal (the flag
-/// reaches the products), and a resume with the other dtype is refused.
+/// reaches the products), and a resume with the other dtype is refused. Through candle's ops
+/// (`LJEPA_KERNELS=candle`: the path a GPU takes) the bf16 run gives the kernels' bf16 losses,
+/// not f32's: every product of that path is mixed precision too (its predictor blocks once ran
+/// theirs in f32 there).
 #[test]
 fn bf16_fine_tuning_is_recorded_close_to_f32_and_not_mixed_on_resume() {
     let dir = tempfile::tempdir().unwrap();
-    let losses = |name: &str, extra: &[&str]| -> (Vec<f64>, serde_json::Value) {
-        let out = dir.path().join(name);
-        let mut a = base_args(&out);
-        let i = a.iter().position(|s| s == "--steps").unwrap();
-        a[i + 1] = "4".into();
-        run_ok(&with(a, extra));
-        let l = std::fs::read_to_string(out.join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .map(|l| {
-                serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"]["total"]
-                    .as_f64()
-                    .unwrap()
-            })
-            .collect();
-        let cfg: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap())
+    let losses_with =
+        |name: &str, extra: &[&str], env: &[(&str, &str)]| -> (Vec<f64>, serde_json::Value) {
+            let out = dir.path().join(name);
+            let mut a = base_args(&out);
+            let i = a.iter().position(|s| s == "--steps").unwrap();
+            a[i + 1] = "4".into();
+            let run = std::process::Command::new(ljepa_bin())
+                .args(with(a, extra))
+                .envs(env.iter().copied())
+                .output()
                 .unwrap();
-        (l, cfg)
-    };
+            assert!(
+                run.status.success(),
+                "{name}: {}",
+                String::from_utf8_lossy(&run.stderr)
+            );
+            let l = std::fs::read_to_string(out.join("metrics.jsonl"))
+                .unwrap()
+                .lines()
+                .map(|l| {
+                    serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"]["total"]
+                        .as_f64()
+                        .unwrap()
+                })
+                .collect();
+            let cfg: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap())
+                    .unwrap();
+            (l, cfg)
+        };
+    let losses = |name: &str, extra: &[&str]| losses_with(name, extra, &[]);
     let (f32_losses, f32_cfg) = losses("f32", &[]);
     let (bf16_losses, bf16_cfg) = losses("bf16", &["--dtype", "bf16"]);
+    let candle = [("LJEPA_KERNELS", "candle")];
+    let (candle_losses, _) = losses_with("bf16_candle", &["--dtype", "bf16"], &candle);
+    // the first step's loss is before any update: the same products, summed in another order
+    let (k, c, f) = (bf16_losses[0], candle_losses[0], f32_losses[0]);
+    assert!(
+        (k - c).abs() <= 1e-6 * k.abs() && (k - f).abs() > 100.0 * (k - c).abs(),
+        "first loss: kernels bf16 {k}, candle's ops bf16 {c}, f32 {f}"
+    );
     assert!(f32_cfg["finetune"].get("dtype").is_none(), "{f32_cfg}");
     assert_eq!(bf16_cfg["finetune"]["dtype"], "bf16", "{bf16_cfg}");
     assert_eq!(f32_losses.len(), bf16_losses.len());

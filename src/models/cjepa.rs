@@ -343,7 +343,9 @@ impl SelfAttention {
             let precision = self.packs[1].precision();
             return linear_train(&o, &self.out_proj, false, None, 0.0, precision);
         }
-        let qkv = self.in_proj.forward(x)?;
+        // candle's ops (the GPU's path), with the products at the fused path's precisions:
+        // in_proj f32, out_proj at its pack's (bf16 under mixed precision)
+        let qkv = linear_train(x, &self.in_proj, false, None, 0.0, Precision::F32)?;
         let split = |i: usize| -> Result<Tensor> {
             qkv.narrow(D::Minus1, i * d, d)?
                 .reshape((b, n, self.heads, hd))?
@@ -356,7 +358,8 @@ impl SelfAttention {
         let att = candle_nn::ops::softmax(&q.matmul(&k.t()?)?, D::Minus1)?;
         let att = dropout(&att, p, drop)?;
         let o = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))?;
-        self.out_proj.forward(&o)
+        let precision = self.packs[1].precision();
+        linear_train(&o, &self.out_proj, false, None, 0.0, precision)
     }
 
     /// `x + self.forward(x)` without dropout and without a backward, through the fused attention
@@ -418,9 +421,11 @@ impl Block {
             let keep = next_keep(&[b, n, self.fc2.weight().dim(0)?], p, drop)?;
             return x + linear_train(&h, &self.fc2, false, keep, p, self.packs[1].precision())?;
         }
-        let h = gelu(&self.fc1.forward(&self.ln.forward(&x)?)?)?;
+        // candle's ops, the products at the packs' precisions as on the fused path
+        let (p1, p2) = (self.packs[0].precision(), self.packs[1].precision());
+        let h = linear_train(&self.ln.forward(&x)?, &self.fc1, true, None, 0.0, p1)?;
         let h = dropout(&h, p, drop)?;
-        let h = dropout(&self.fc2.forward(&h)?, p, drop)?;
+        let h = dropout(&linear_train(&h, &self.fc2, false, None, 0.0, p2)?, p, drop)?;
         x + h
     }
 
