@@ -7,11 +7,15 @@
 //!    `fixtures/predictor/tiny/<config>`: float64 PyTorch outputs on the same weights and inputs)
 //!    encoded / predicted on the device; the max abs error per stage (f32, held to the tests'
 //!    1e-4 encoder / 1e-5 predictor bounds) and the mean cosine (bf16).
-//! 2. **Full size, device against CPU**: the full-size encoder (DINOv2-S/14 at 196, 7 × 128 slots,
+//! 2. **Fine-tuning gradients**: every loss configuration of `fixtures/finetune/tiny` (H-MSE,
+//!    MSE, contrastive, inverse dynamics, FAC, no masking; dropout off and on) — loss terms and
+//!    each parameter's gradient against PyTorch's float64 autograd, f32 within 1e-3 relative,
+//!    bf16 mixed precision with every gradient's cosine ≥ 0.999.
+//! 3. **Full size, device against CPU**: the full-size encoder (DINOv2-S/14 at 196, 7 × 128 slots,
 //!    decoder) and predictor (the LIBERO-JEPA layout) with seeded weights, run on the device and on
 //!    the CPU (the path the parity tests hold to PyTorch); max abs error and mean cosine of slots,
 //!    masks and predictions, in f32 and bf16.
-//! 3. **Throughput** on the device: encode 16 frames, predictor forward at batch 1 / 32 / 300, in
+//! 4. **Throughput** on the device: encode 16 frames, predictor forward at batch 1 / 32 / 300, in
 //!    f32 and bf16 (best of `--reps` after a warm-up, the device synchronised around each call).
 //!
 //! `cargo run --release --example device_check -- [--device cuda:0] [--out device_check.json]
@@ -35,8 +39,17 @@ use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur, VideoSaurConfig};
 use libero_jepa::util::seeded_normal;
 use serde_json::{json, Value};
 
+#[path = "../tests/common/finetune_parity.rs"]
+mod finetune_parity;
+
 const ENCODER_TOL: f64 = 1e-4;
 const PREDICTOR_TOL: f64 = 1e-5;
+/// The fine-tuning gradients' bound in f32 (relative, per loss term and per gradient), as
+/// `tests/finetune_grads.rs` holds the CPU to.
+const FINETUNE_F32_TOL: f64 = 1e-3;
+/// The smallest gradient cosine to torch's float64 one that bf16 mixed precision may give (the
+/// CPU gives 0.99994 or more, with its kernels and through candle's ops).
+const FINETUNE_BF16_MIN_COS: f64 = 0.999;
 /// The full-size configurations of the demo models (weights/README.md).
 const FULL_ENCODER: &str = r#"{"backbone": {"final_layernorm": true, "hidden_size": 384, "layer_norm_eps": 1e-06, "mlp_dim": 1536, "naming": "hf", "num_heads": 6, "num_layers": 12, "patch_size": 14, "pos_interp": "bicubic", "source_grid": 37}, "decoder": {"mlp_dim": 512, "num_blocks": 3, "num_heads": 4, "output_dim": 580, "renderer_dims": [1024, 1024, 1024]}, "feature_mlp_hidden": 768, "image_mean": [0.485, 0.456, 0.406], "image_size": 196, "image_std": [0.229, 0.224, 0.225], "kvq_dim": 128, "ln_eps": 1e-05, "n_iters": 2, "n_iters_first": 3, "num_slots": 7, "predictor_blocks": 1, "predictor_heads": 4, "predictor_mlp_dim": 512, "slot_attention_eps": 1e-08, "slot_dim": 128}"#;
 const FULL_PREDICTOR: &str = r#"{"action_block": 4, "action_dim": 7, "action_encoder": "mlp", "action_mlp_hidden": 128, "depth": 6, "dropout": 0.1, "fac": false, "heads": 16, "history": 5, "ln_eps": 1e-05, "masking": {"fixed_indices": [0, 1, 5], "k": 3, "mode": "random"}, "mlp_dim": 2048, "num_preds": 3, "num_slots": 7, "proprio": true, "proprio_dim": 8, "slot_dim": 128, "slot_l2norm": true, "source_form": "lightning", "token_order": ["objects", "proprio", "action"], "tokens_per_frame": 9}"#;
@@ -213,6 +226,47 @@ fn fixture_parity(root: &Path, dev: &Device, failures: &mut Vec<String>) -> Resu
 }
 
 /// Section 2: full-size models with seeded weights, the device against the CPU.
+/// Fine-tuning on the device: every loss configuration of the committed PyTorch gradient
+/// fixtures (`fixtures/finetune/tiny`, float64 autograd), dropout off and on — the losses'
+/// backward through the ops this device runs (on a GPU: candle's, whose gradients the CPU's
+/// fused kernels never rely on). f32 is held to the CPU tests' bound; bf16 (mixed precision,
+/// `finetune --dtype bf16`) to a smallest gradient cosine of [`FINETUNE_BF16_MIN_COS`].
+fn finetune_gradients(root: &Path, dev: &Device, failures: &mut Vec<String>) -> Result<Value> {
+    let dir = root.join("fixtures/finetune/tiny");
+    let mut rows = vec![];
+    for name in finetune_parity::CONFIGS {
+        for dropout in [false, true] {
+            for precision in [Precision::F32, Precision::Bf16] {
+                let p = finetune_parity::finetune_grad_parity(
+                    &dir,
+                    name,
+                    dev,
+                    DType::F32,
+                    precision,
+                    dropout,
+                )
+                .with_context(|| format!("fine-tuning gradients, {name}"))?;
+                let (worst_param, worst) = p.worst_grad();
+                let r = json!({
+                    "config": name, "dropout": dropout, "dtype": precision.name(),
+                    "gradients": p.grads.len(), "worst_loss_rel_err": p.worst_loss(),
+                    "worst_grad_rel_err": worst, "worst_grad": worst_param,
+                    "min_grad_cos": p.min_cosine(),
+                });
+                let missed = match precision {
+                    Precision::F32 => worst.max(p.worst_loss()) > FINETUNE_F32_TOL,
+                    Precision::Bf16 => p.min_cosine() < FINETUNE_BF16_MIN_COS,
+                };
+                if missed {
+                    failures.push(format!("fine-tuning gradients: {r}"));
+                }
+                rows.push(r);
+            }
+        }
+    }
+    Ok(Value::Array(rows))
+}
+
 fn full_size_vs_cpu(dev: &Device) -> Result<Value> {
     let ecfg: VideoSaurConfig = serde_json::from_str(FULL_ENCODER)?;
     let pcfg: CjepaConfig = serde_json::from_str(FULL_PREDICTOR)?;
@@ -345,6 +399,11 @@ fn run() -> Result<()> {
         "parity with the fixtures done ({:.1} s)",
         t0.elapsed().as_secs_f64()
     );
+    let grads = finetune_gradients(&root, &dev, &mut failures)?;
+    eprintln!(
+        "fine-tuning gradients done ({:.1} s)",
+        t0.elapsed().as_secs_f64()
+    );
     let full = full_size_vs_cpu(&dev)?;
     eprintln!(
         "full size against the CPU done ({:.1} s)",
@@ -360,6 +419,7 @@ fn run() -> Result<()> {
         "f32_kernel": Precision::F32.kernel_name(&dev),
         "bf16_kernel": Precision::Bf16.kernel_name(&dev),
         "fixture_parity": parity,
+        "finetune_gradients": grads,
         "full_size_vs_cpu": full,
         "throughput": speed,
         "failures": failures,

@@ -3,8 +3,9 @@
 # prebuilt `device_check` example (examples/device_check.rs) of a `--features cuda` build that
 # travels with the tree, and leaves its JSON summary (plus the GPU's description and the log) in
 # $OUT (default: ./device-check-out). Nothing is built or downloaded here; the fixtures it reads
-# are the committed tiny ones (fixtures/encoder/tiny, fixtures/predictor/tiny), and the full-size
-# models are made from seeds inside the program. It stops itself after 7 minutes.
+# are the committed tiny ones (fixtures/encoder/tiny, fixtures/predictor/tiny and, for the
+# fine-tuning gradients, fixtures/finetune/tiny), and the full-size models are made from seeds
+# inside the program. It stops itself after 7 minutes.
 #
 # Build the binary on a machine with cargo (README.md, "CUDA"): `just device-check-build`, which
 # leaves target/cuda/release/examples/device_check and its stripped, xz-packed copy

@@ -117,4 +117,12 @@ fn candles_ops_the_gpus_path_meet_the_fixtures_bounds_on_the_cpu() {
         bf16_cos > 0.999,
         "bf16 through candle's ops: mean cosine {bf16_cos}"
     );
+    // fine-tuning's backward through candle's ops: 6 loss configurations × dropout off / on ×
+    // f32 / bf16, every one within its bound (a miss would be in `failures`)
+    let grads = summary["finetune_gradients"].as_array().unwrap();
+    assert_eq!(grads.len(), 24, "{summary}");
+    assert!(
+        grads.iter().all(|r| r["gradients"].as_u64() > Some(10)),
+        "{summary}"
+    );
 }
