@@ -158,6 +158,16 @@ impl WeightPack {
     }
 }
 
+impl WeightPack {
+    /// The packed copy of `w` at this pack's precision ([`Self::get`] or [`Self::get_bf16`]).
+    fn packed(&self, w: &Tensor) -> Option<Packed<'_>> {
+        match self.precision {
+            Precision::F32 => self.get(w).map(Packed::F32),
+            Precision::Bf16 => self.get_bf16(w).map(Packed::Bf16),
+        }
+    }
+}
+
 /// A weight that may be packed once: f32, on the CPU, not a `Var`.
 fn packable(w: &Tensor) -> bool {
     !w.is_variable() && kernels_run_on(w.device()) && w.dtype() == DType::F32
@@ -350,13 +360,7 @@ pub fn residual_attention_inference(
     // the in-projection is f32 at either precision; the out-projection's pack is its own
     let packed = if usable {
         let pq = packs[0].get(in_proj.weight());
-        let po = match packs[1].get(out_proj.weight()) {
-            Some(p) => Some(OutProjection::F32(p)),
-            None => packs[1]
-                .get_bf16(out_proj.weight())
-                .map(OutProjection::Bf16),
-        };
-        pq.zip(po)
+        pq.zip(packs[1].packed(out_proj.weight()))
     } else {
         None
     };
@@ -384,10 +388,10 @@ pub fn residual_attention_inference(
         let mut out = output_buffer(b * l * d);
         let (s, dims) = (scale as f32, (b, l));
         let fused = match po {
-            OutProjection::F32(po) => {
+            Packed::F32(po) => {
                 gemm::residual_attention(xs, dims, pq, bq, heads, s, po, bo, &mut out)
             }
-            OutProjection::Bf16(po) => {
+            Packed::Bf16(po) => {
                 gemm::residual_attention_bf16(xs, dims, pq, bq, heads, s, po, bo, &mut out)
             }
         };
@@ -419,13 +423,12 @@ pub fn residual_mlp_inference(
         && fc1.bias().is_some()
         && fc2.bias().is_some();
     let packed = if fused {
-        let f32_packs = packs[0].get(fc1.weight()).zip(packs[1].get(fc2.weight()));
-        let bf16_packs = packs[0]
-            .get_bf16(fc1.weight())
-            .zip(packs[1].get_bf16(fc2.weight()));
-        f32_packs
-            .map(|(a, b)| MlpPacks::F32(a, b))
-            .or(bf16_packs.map(|(a, b)| MlpPacks::Bf16(a, b)))
+        // fused at one precision; packs of two (never made by the models) take the ops
+        match (packs[0].packed(fc1.weight()), packs[1].packed(fc2.weight())) {
+            (Some(Packed::F32(a)), Some(Packed::F32(b))) => Some(MlpPacks::F32(a, b)),
+            (Some(Packed::Bf16(a)), Some(Packed::Bf16(b))) => Some(MlpPacks::Bf16(a, b)),
+            _ => None,
+        }
     } else {
         None
     };
@@ -479,14 +482,15 @@ pub fn residual_mlp_inference(
     Tensor::from_vec(out, x.shape(), x.device())
 }
 
-/// The out-projection's pack for the fused attention half, at the model's precision.
+/// One weight's packed copy at its pack's precision, for the fused kernels that take either
+/// (the attention half's out-projection, the MLP half's fc1 and fc2).
 #[derive(Clone, Copy)]
-enum OutProjection<'a> {
+enum Packed<'a> {
     F32(&'a gemm::PackedWeight),
     Bf16(&'a gemm::PackedWeightBf16),
 }
 
-impl OutProjection<'_> {
+impl Packed<'_> {
     fn dims(&self) -> (usize, usize) {
         match self {
             Self::F32(p) => p.dims(),

@@ -65,8 +65,14 @@ fn use_small_gemm() -> bool {
 // ------------------------------------------------------------------------------------------------
 // Storage access: one set for every op here (each op takes contiguous inputs)
 
-/// The values of a contiguous input `v` with layout `l` of the op `op`.
+/// The values of a contiguous input `v` with layout `l` of the op `op`. Every op of this module
+/// reads its inputs through here, so with `LJEPA_KERNELS=candle` one that was reached all the
+/// same fails, as it would on a GPU (where candle has no version of it), instead of quietly
+/// running on the CPU and making that route's checks pass for a path a GPU cannot take.
 fn contiguous<'a, T>(op: &str, v: &'a [T], l: &Layout) -> Result<&'a [T]> {
+    if !kernels_run_on(&Device::Cpu) {
+        bail!("{op}: a kernel of ljepa_kernels was reached with LJEPA_KERNELS=candle (a GPU has none)")
+    }
     match l.contiguous_offsets() {
         Some((start, end)) => Ok(&v[start..end]),
         None => bail!("{op}: contiguous inputs only"),
