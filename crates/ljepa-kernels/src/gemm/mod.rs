@@ -127,6 +127,41 @@ impl PackedWeight {
         Self { n, k, store, skip }
     }
 
+    /// Packs W = wtᵀ [N, K] from its transpose `wt` [K, N] (row-major): the right operands of
+    /// the training backward (Wᵀ for dx = g·W, xᵀ for dW = gᵀ·x), read as they lie. A panel's row
+    /// kk is `wt`'s row kk over the panel's 64 columns, so this is a copy of contiguous runs,
+    /// where packing W itself transposes (and copying wt transposed first, then packing that,
+    /// transposed twice). The same store as `new(W)`, value for value (unit test).
+    pub fn from_transposed(wt: &[f32], n: usize, k: usize) -> Self {
+        assert!(
+            small_gemm_available(),
+            "small_gemm needs AVX-512F or AVX2 + FMA"
+        );
+        assert!(wt.len() >= n * k);
+        let panels = n.div_ceil(NR);
+        let mut store = vec![0f32; panels * k * NR + 16];
+        let skip = store.as_ptr().align_offset(64);
+        if k > 0 {
+            // sequential, as in `new`
+            for (p, bp) in store[skip..skip + panels * k * NR]
+                .chunks_mut(k * NR)
+                .enumerate()
+            {
+                let (c0, cols) = (p * NR, NR.min(n - p * NR));
+                for (kk, dst) in bp.chunks_exact_mut(NR).enumerate() {
+                    dst[..cols].copy_from_slice(&wt[kk * n + c0..kk * n + c0 + cols]);
+                }
+            }
+        }
+        Self { n, k, store, skip }
+    }
+
+    /// Every packed value rounded to bf16 (ties to even; the zero padding stays zero): the f32
+    /// tile's operand for bf16 products, rounded after packing rather than copied to round.
+    pub(crate) fn round_bf16(&mut self) {
+        crate::math::round_bf16_in_place(&mut self.store);
+    }
+
     /// [N, K] of the weight this packs.
     pub fn dims(&self) -> (usize, usize) {
         (self.n, self.k)
@@ -234,12 +269,26 @@ pub(crate) fn row_split(m: usize) -> (usize, usize) {
     (m.div_ceil(chunk_rows), chunk_rows)
 }
 
-/// `src` [rows, cols] (row-major) transposed into a fresh [cols, rows], in 16 × 16 blocks (a
-/// block's reads and writes stay in a few cache lines; the training backward's `gᵀ`).
+/// `src` [rows, cols] (row-major) transposed into a fresh [cols, rows] (the training
+/// backward's `gᵀ`): with AVX2, 8 × 8 register transposes (`x86::avx2::transpose`: 12 % of a
+/// bf16 fine-tuning step on the f32 tile went to the scalar loop); else in 16 × 16 blocks, whose
+/// reads and writes stay in a few cache lines. Only moves: both give the same values.
 pub fn transpose(src: &[f32], rows: usize, cols: usize) -> Vec<f32> {
     assert!(src.len() >= rows * cols);
-    const B: usize = 16;
     let mut out = crate::alloc::output_buffer(rows * cols);
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::has_avx2_fma() {
+        // SAFETY: AVX2 + FMA checked; the sizes are asserted inside
+        unsafe { x86::avx2::transpose(src, rows, cols, &mut out) };
+        return out;
+    }
+    transpose_portable(src, rows, cols, &mut out);
+    out
+}
+
+/// [`transpose`] without SIMD, into `out` (written whole).
+pub(crate) fn transpose_portable(src: &[f32], rows: usize, cols: usize, out: &mut [f32]) {
+    const B: usize = 16;
     for r0 in (0..rows).step_by(B) {
         for c0 in (0..cols).step_by(B) {
             for r in r0..(r0 + B).min(rows) {
@@ -249,5 +298,4 @@ pub fn transpose(src: &[f32], rows: usize, cols: usize) -> Vec<f32> {
             }
         }
     }
-    out
 }

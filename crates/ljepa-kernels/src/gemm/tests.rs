@@ -259,3 +259,49 @@ fn every_packing_gives_the_portable_packings_panels() {
         }
     }
 }
+
+#[test]
+fn a_pack_from_the_transpose_is_the_pack_of_the_weight() {
+    if !small_gemm_available() {
+        eprintln!("skipped: no AVX-512F or AVX2 + FMA");
+        return;
+    }
+    // a partial last panel, a single panel, one reduction step, nothing to reduce
+    for (n, k) in [(130, 45), (64, 8), (3, 1), (70, 0)] {
+        let w = values(n * k, 11);
+        let wt = transpose(&w, n, k);
+        let (a, b) = (
+            PackedWeight::new(&w, n, k),
+            PackedWeight::from_transposed(&wt, n, k),
+        );
+        assert_eq!(b.dims(), (n, k));
+        let len = n.div_ceil(NR) * k * NR;
+        assert_eq!(
+            a.store[a.skip..a.skip + len],
+            b.store[b.skip..b.skip + len],
+            "[{n}, {k}]"
+        );
+        assert_eq!(b.panel(0) as usize % 64, 0, "panels 64-byte aligned");
+    }
+}
+
+#[test]
+fn the_simd_transpose_moves_what_the_portable_one_does() {
+    // whole 8 × 8 blocks, ragged edges on either side, a single row or column, nothing
+    for (rows, cols) in [(16, 24), (21, 13), (7, 9), (1, 17), (17, 1), (0, 5)] {
+        let src = values(rows * cols, 5);
+        let mut want = vec![f32::NAN; rows * cols];
+        transpose_portable(&src, rows, cols, &mut want);
+        for r in 0..rows {
+            for c in 0..cols {
+                assert_eq!(want[c * rows + r], src[r * cols + c]);
+            }
+        }
+        let got = transpose(&src, rows, cols);
+        assert_eq!(
+            got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            "[{rows}, {cols}]"
+        );
+    }
+}

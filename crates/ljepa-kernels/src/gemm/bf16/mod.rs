@@ -151,14 +151,14 @@ impl PackedWeightBf16 {
                 (kp, n.div_ceil(DP_NR) * DP_NR * kp)
             }
             Bf16Kernel::F32 => {
-                // W [N, K] row-major (the transposed source copied through the blocked
-                // transpose: the training backward packs xᵀ and gᵀ on every call), then rounded
-                let mut rounded = if transposed {
-                    super::transpose(&src[..n * k], k, n)
+                // the f32 pack of W (read from its transpose as it lies: the training backward
+                // packs Wᵀ and xᵀ on every call), rounded in place
+                let mut packed = if transposed {
+                    PackedWeight::from_transposed(&src[..n * k], n, k)
                 } else {
-                    src[..n * k].to_vec()
+                    PackedWeight::new(&src[..n * k], n, k)
                 };
-                round_bf16_in_place(&mut rounded);
+                packed.round_bf16();
                 return Self {
                     kernel,
                     n,
@@ -166,7 +166,7 @@ impl PackedWeightBf16 {
                     kp: k,
                     store: Vec::new(),
                     skip: 0,
-                    f32_pack: Some(PackedWeight::new(&rounded, n, k)),
+                    f32_pack: Some(packed),
                 };
             }
         };
@@ -421,8 +421,9 @@ pub fn gemm_wt_bf16(
     }
     if let Some(p) = &w.f32_pack {
         // no BF16 instructions: the f32 GEMM on rounded activations (exact products); the
-        // rounding is element-wise, so how its chunks fall changes nothing
-        let mut xr = vec![0f32; m * k];
+        // rounding is element-wise, so how its chunks fall changes nothing (every chunk is
+        // written whole: no zero fill first)
+        let mut xr = crate::alloc::output_buffer(m * k);
         xr.par_chunks_mut(ROUND_CHUNK)
             .zip(x[..m * k].par_chunks(ROUND_CHUNK))
             .for_each(|(dst, src)| {

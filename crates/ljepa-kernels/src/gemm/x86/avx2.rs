@@ -110,6 +110,36 @@ pub(crate) unsafe fn pack_panel(w: &[f32], k: usize, c0: usize, cols: usize, bp:
     }
 }
 
+/// `out[c][r] = src[r][c]` for src [rows, cols]: whole 8 × 8 blocks by [`transpose8`] (along
+/// 8 source rows at a time, so the reads stream and the 8 output rows' lines are reused by the
+/// next block), the edges by the portable loop. Only moves: the same values as the portable
+/// transpose (unit test).
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn transpose(src: &[f32], rows: usize, cols: usize, out: &mut [f32]) {
+    assert!(src.len() >= rows * cols && out.len() >= rows * cols);
+    let (full_r, full_c) = (rows / 8 * 8, cols / 8 * 8);
+    for r0 in (0..full_r).step_by(8) {
+        for c0 in (0..full_c).step_by(8) {
+            transpose8(
+                src.as_ptr().add(r0 * cols + c0),
+                cols,
+                out.as_mut_ptr().add(c0 * rows + r0),
+                rows,
+            );
+        }
+        for r in r0..r0 + 8 {
+            for c in full_c..cols {
+                out[c * rows + r] = src[r * cols + c];
+            }
+        }
+    }
+    for r in full_r..rows {
+        for c in 0..cols {
+            out[c * rows + r] = src[r * cols + c];
+        }
+    }
+}
+
 /// `dst[c][r] = src[r][c]` for an 8 × 8 block (row strides `lds`, `ldd`): pairs of rows
 /// interleaved, then groups of four within 128-bit lanes, then the lanes exchanged.
 #[target_feature(enable = "avx2,fma")]
