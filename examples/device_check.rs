@@ -48,7 +48,7 @@ const PREDICTOR_TOL: f64 = 1e-5;
 /// `tests/finetune_grads.rs` holds the CPU to.
 const FINETUNE_F32_TOL: f64 = 1e-3;
 /// The smallest gradient cosine to torch's float64 one that bf16 mixed precision may give (the
-/// CPU gives 0.99994 or more, with its kernels and through candle's ops).
+/// CPU gives 0.99992 or more, with its kernels and through candle's ops).
 const FINETUNE_BF16_MIN_COS: f64 = 0.999;
 /// The full-size configurations of the demo models (weights/README.md).
 const FULL_ENCODER: &str = r#"{"backbone": {"final_layernorm": true, "hidden_size": 384, "layer_norm_eps": 1e-06, "mlp_dim": 1536, "naming": "hf", "num_heads": 6, "num_layers": 12, "patch_size": 14, "pos_interp": "bicubic", "source_grid": 37}, "decoder": {"mlp_dim": 512, "num_blocks": 3, "num_heads": 4, "output_dim": 580, "renderer_dims": [1024, 1024, 1024]}, "feature_mlp_hidden": 768, "image_mean": [0.485, 0.456, 0.406], "image_size": 196, "image_std": [0.229, 0.224, 0.225], "kvq_dim": 128, "ln_eps": 1e-05, "n_iters": 2, "n_iters_first": 3, "num_slots": 7, "predictor_blocks": 1, "predictor_heads": 4, "predictor_mlp_dim": 512, "slot_attention_eps": 1e-08, "slot_dim": 128}"#;

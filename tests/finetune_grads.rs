@@ -66,3 +66,37 @@ fn full_size_finetune_gradients_match_pytorch() {
         }
     }
 }
+
+/// Under `--dtype bf16` the action and proprio encoders train with the products their bf16
+/// inference computes (they trained in f32 before, while inference rounded them): the training
+/// path's tokens equal the inference path's at bf16 and differ from f32's.
+#[test]
+fn bf16_training_rounds_the_encoders_as_bf16_inference_does() {
+    let dev = Device::Cpu;
+    let path = root().join("fixtures/finetune/tiny/predictor.safetensors");
+    let mut m = libero_jepa::models::cjepa::Cjepa::load(&path, &dev).unwrap();
+    let cfg = m.cfg.clone();
+    assert!(cfg.proprio, "the fixture predictor has a proprio token");
+    let seeded = |seed, dims: &[usize]| libero_jepa::util::seeded_normal(seed, dims, &dev).unwrap();
+    let a = seeded(1, &[2, 3, cfg.action_width()]);
+    let p = seeded(2, &[2, 3, cfg.proprio_dim]);
+    let f32_tokens = [m.encode_actions(&a).unwrap(), m.encode_proprio(&p).unwrap()];
+    m.set_precision(Precision::Bf16);
+    let train = [m.encode_actions(&a).unwrap(), m.encode_proprio(&p).unwrap()];
+    let inference = [
+        m.encode_actions_inference(&a).unwrap(),
+        m.encode_proprio_inference(&p).unwrap(),
+    ];
+    for (i, what) in ["actions", "proprio"].iter().enumerate() {
+        let same = max_abs_diff(&train[i], &inference[i]);
+        let apart = max_abs_diff(&train[i], &f32_tokens[i]);
+        assert!(
+            same <= 1e-6,
+            "{what}: bf16 training vs inference differ by {same}"
+        );
+        assert!(
+            apart > 1e-4,
+            "{what}: bf16 training equals f32 ({apart}): not rounded"
+        );
+    }
+}

@@ -715,6 +715,24 @@ impl Module for ActionEncoder {
 }
 
 impl ActionEncoder {
+    /// The training path at the products' precisions (fc1 or the one Linear, fc2): f32 is
+    /// candle's `Linear` as it always was (so f32 fine-tuning keeps its numbers), bf16 the
+    /// mixed-precision matmul, as the predictor's other Linears train.
+    fn forward_train(&self, x: &Tensor, precisions: [Precision; 2]) -> Result<Tensor> {
+        let bf16 = |p: Precision| p == Precision::Bf16;
+        match self {
+            Self::Linear(l) if bf16(precisions[0]) => {
+                linear_train(x, l, false, None, 0.0, Precision::Bf16)
+            }
+            Self::Mlp { fc1, ln, fc2 } if precisions.into_iter().any(bf16) => {
+                let h = linear_train(x, fc1, false, None, 0.0, precisions[0])?;
+                let h = gelu(&ln.forward(&h)?)?;
+                linear_train(&h, fc2, false, None, 0.0, precisions[1])
+            }
+            _ => self.forward(x),
+        }
+    }
+
     /// The inference path (rollouts, `predict`): the Linears through the packed inference GEMM,
     /// whose result for a row does not depend on how many rows go in together. candle's matmul
     /// gave other last bits for a trajectory encoded in a chunk of 4 than in a chunk of 9, so
@@ -850,9 +868,14 @@ impl Cjepa {
     }
 
     /// Encodes normalised stacked actions [B,T,A] into action tokens [B,T,D] (differentiable:
-    /// the training path).
+    /// the training path), its products at the precision its inference rounds them (bf16 under
+    /// `set_precision(Bf16)`, as the rest of the predictor's Linears).
     pub fn encode_actions(&self, actions: &Tensor) -> Result<Tensor> {
-        self.action_encoder_checked(actions)?.forward(actions)
+        let enc = self.action_encoder_checked(actions)?;
+        enc.forward_train(
+            actions,
+            [self.packs[0].precision(), self.packs[1].precision()],
+        )
     }
 
     /// [`Self::encode_actions`] for inference: a row's tokens do not depend on the batch.
@@ -876,9 +899,14 @@ impl Cjepa {
         Ok(enc)
     }
 
-    /// Encodes normalised proprio [B,T,P] into proprio tokens [B,T,D] (differentiable).
+    /// Encodes normalised proprio [B,T,P] into proprio tokens [B,T,D] (differentiable; bf16
+    /// products under `set_precision(Bf16)`, as its inference).
     pub fn encode_proprio(&self, proprio: &Tensor) -> Result<Tensor> {
-        self.proprio_encoder_checked(proprio)?.forward(proprio)
+        let enc = self.proprio_encoder_checked(proprio)?;
+        match self.packs[2].precision() {
+            Precision::F32 => enc.forward(proprio),
+            Precision::Bf16 => linear_train(proprio, enc, false, None, 0.0, Precision::Bf16),
+        }
     }
 
     /// [`Self::encode_proprio`] for inference: a row's token does not depend on the batch.
