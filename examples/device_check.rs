@@ -15,7 +15,8 @@
 //!    decoder) and predictor (the LIBERO-JEPA layout) with seeded weights, run on the device and on
 //!    the CPU (the path the parity tests hold to PyTorch); max abs error and mean cosine of slots,
 //!    masks and predictions, in f32 and bf16.
-//! 4. **Throughput** on the device: encode 16 frames, predictor forward at batch 1 / 32 / 300, in
+//! 4. **Throughput** on the device: encode 16 frames, predictor forward at batch 1 / 32 / 300, a
+//!    v6e fine-tuning step at batch 64 (`benches/common`'s step, seeded full-size weights), in
 //!    f32 and bf16 (best of `--reps` after a warm-up, the device synchronised around each call).
 //!
 //! `cargo run --release --example device_check -- [--device cuda:0] [--out device_check.json]
@@ -32,7 +33,9 @@ use anyhow::{bail, ensure, Context, Result};
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
+use libero_jepa::checkpoint::LjepaFile;
 use libero_jepa::device::parse_device;
+use libero_jepa::formats::{kind, FORMAT_VERSION};
 use libero_jepa::models::cjepa::{Cjepa, CjepaConfig};
 use libero_jepa::models::ops::Precision;
 use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur, VideoSaurConfig};
@@ -41,6 +44,9 @@ use serde_json::{json, Value};
 
 #[path = "../tests/common/finetune_parity.rs"]
 mod finetune_parity;
+// the fine-tuning step `cargo bench --bench finetune` and `bench_workloads` time
+#[path = "../benches/common/mod.rs"]
+mod bench_common;
 
 const ENCODER_TOL: f64 = 1e-4;
 const PREDICTOR_TOL: f64 = 1e-5;
@@ -88,6 +94,59 @@ impl SimpleBackend for SeededWeights {
     fn contains_tensor(&self, _: &str) -> bool {
         true
     }
+}
+
+/// The seeded weights, each tensor also kept by name: what a model asked for, as a file holds it.
+struct Recorded(std::sync::Arc<std::sync::Mutex<HashMap<String, Tensor>>>);
+
+impl SimpleBackend for Recorded {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        init: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let t = SeededWeights.get(s, name, init, dtype, dev)?;
+        self.0
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("seeded weights: a poisoned lock".into()))?
+            .insert(name.to_string(), t.clone());
+        Ok(t)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        SeededWeights.get_unchecked(name, dtype, dev)
+    }
+
+    fn contains_tensor(&self, _: &str) -> bool {
+        true
+    }
+}
+
+/// The full-size predictor with seeded weights on `dev` as a loaded predictor file (the
+/// fine-tuning step takes its initial weights from one): every tensor the model asks for.
+fn seeded_predictor_file(dev: &Device) -> Result<LjepaFile> {
+    let cfg: CjepaConfig = serde_json::from_str(FULL_PREDICTOR)?;
+    let kept = std::sync::Arc::new(std::sync::Mutex::new(HashMap::new()));
+    let vb = VarBuilder::from_backend(Box::new(Recorded(kept.clone())), DType::F32, dev.clone());
+    Cjepa::new(&vb, &cfg)?;
+    drop(vb);
+    let tensors = std::mem::take(
+        &mut *kept
+            .lock()
+            .map_err(|_| anyhow::anyhow!("seeded weights: a poisoned lock"))?,
+    );
+    Ok(LjepaFile {
+        path: PathBuf::from("<the seeded full-size predictor>"),
+        kind: kind::CJEPA_PREDICTOR.to_string(),
+        format_version: FORMAT_VERSION,
+        config: serde_json::from_str(FULL_PREDICTOR)?,
+        source: None,
+        metadata: HashMap::new(),
+        tensors: std::sync::Arc::new(tensors),
+    })
 }
 
 fn seeded_vb(dev: &Device) -> VarBuilder<'static> {
@@ -351,6 +410,17 @@ fn throughput(dev: &Device, reps: usize) -> Result<Value> {
             })?;
             rows.push(json!({"workload": format!("predictor_forward_b{b}"), "dtype": precision.name(), "best_s": s, "per_s": b as f64 / s, "unit": "windows/s"}));
         }
+        // one fine-tuning step as the benchmarks take it (v6e: losses with dropout, the
+        // contrastive negative, backward, clipping, AdamW, EMA), batch 64, from the seeded
+        // full-size predictor; best of at most 3 (a step is seconds on a CPU)
+        let file = seeded_predictor_file(dev)?;
+        let mut step =
+            bench_common::BenchStep::from_file(&file, 64, "v6e", dev)?.with_precision(precision);
+        let s = best_of(dev, reps.min(3), || {
+            step.step()?;
+            Ok(())
+        })?;
+        rows.push(json!({"workload": "finetune_step_b64_v6e", "dtype": precision.name(), "best_s": s, "per_s": 1.0 / s, "unit": "steps/s"}));
     }
     Ok(Value::Array(rows))
 }

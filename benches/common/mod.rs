@@ -70,12 +70,17 @@ pub struct BenchStep {
 impl BenchStep {
     /// `variant`: the preset v6b (H-MSE), v6e (+ contrastive) or v6f (+ inverse dynamics).
     pub fn new(predictor: &Path, batch: usize, variant: &str) -> Result<Self> {
-        let dev = Device::Cpu;
+        let file = LjepaFile::open_kind(predictor, kind::CJEPA_PREDICTOR, &Device::Cpu)?;
+        Self::from_file(&file, batch, variant, &Device::Cpu)
+    }
+
+    /// The step on `dev` from a predictor already loaded (the device check's seeded one).
+    pub fn from_file(file: &LjepaFile, batch: usize, variant: &str, dev: &Device) -> Result<Self> {
+        let dev = dev.clone();
         let preset = match Preset::from_name(variant) {
             Some(p @ (Preset::V6b | Preset::V6e | Preset::V6f)) => p,
             _ => bail!("unknown variant {variant}: v6b, v6e or v6f"),
         };
-        let file = LjepaFile::open_kind(predictor, kind::CJEPA_PREDICTOR, &dev)?;
         let base: CjepaConfig = file.parse_config()?;
         let c = FinetuneConfig::resolve(
             &Overrides {
@@ -86,8 +91,8 @@ impl BenchStep {
             (base.masking.k, base.masking.mode),
             base.fac,
         );
-        let cfg = training_model_config(&base, &c, &predictor.display().to_string())?;
-        let vars = initial_vars(&file, &cfg, &c, &dev)?;
+        let cfg = training_model_config(&base, &c, &file.path.display().to_string())?;
+        let vars = initial_vars(file, &cfg, &c, &dev)?;
         let tensors: HashMap<String, Tensor> = vars
             .iter()
             .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
