@@ -96,35 +96,18 @@ impl PackedWeight {
     /// Packs `w` [N, K] (row-major). Panics where the small GEMM does not run (check
     /// [`small_gemm_available`]).
     pub fn new(w: &[f32], n: usize, k: usize) -> Self {
-        assert!(
-            small_gemm_available(),
-            "small_gemm needs AVX-512F or AVX2 + FMA"
-        );
-        let wide = has_avx512();
         assert!(w.len() >= n * k);
-        let panels = n.div_ceil(NR);
-        let mut store = vec![0f32; panels * k * NR + 16];
-        let skip = store.as_ptr().align_offset(64);
-        if k > 0 {
-            // Sequential on purpose: this runs inside a OnceLock's init, and a rayon join here
-            // would let this thread steal other work meanwhile, which could be a forward
-            // asking for the same OnceLock (a re-entrant init). It runs once per weight.
-            store[skip..skip + panels * k * NR]
-                .chunks_mut(k * NR)
-                .enumerate()
-                .for_each(|(p, bp)| {
-                    let c0 = p * NR;
-                    // SAFETY: AVX-512F checked above when `wide`, else AVX2 + FMA (the
-                    // assert); w covers [N, K], bp one panel.
-                    #[cfg(target_arch = "x86_64")]
-                    if wide {
-                        unsafe { x86::pack_panel(w, k, c0, NR.min(n - c0), bp) }
-                    } else {
-                        unsafe { x86::avx2::pack_panel(w, k, c0, NR.min(n - c0), bp) }
-                    }
-                });
-        }
-        Self { n, k, store, skip }
+        let wide = has_avx512();
+        Self::with_panels(n, k, |c0, cols, bp| {
+            // SAFETY: AVX-512F checked when `wide`, else AVX2 + FMA (asserted in with_panels);
+            // w covers [N, K], bp one panel.
+            #[cfg(target_arch = "x86_64")]
+            if wide {
+                unsafe { x86::pack_panel(w, k, c0, cols, bp) }
+            } else {
+                unsafe { x86::avx2::pack_panel(w, k, c0, cols, bp) }
+            }
+        })
     }
 
     /// Packs W = wtᵀ [N, K] from its transpose `wt` [K, N] (row-major): the right operands of
@@ -133,24 +116,35 @@ impl PackedWeight {
     /// where packing W itself transposes (and copying wt transposed first, then packing that,
     /// transposed twice). The same store as `new(W)`, value for value (unit test).
     pub fn from_transposed(wt: &[f32], n: usize, k: usize) -> Self {
+        assert!(wt.len() >= n * k);
+        Self::with_panels(n, k, |c0, cols, bp| {
+            for (kk, dst) in bp.chunks_exact_mut(NR).enumerate() {
+                dst[..cols].copy_from_slice(&wt[kk * n + c0..kk * n + c0 + cols]);
+            }
+        })
+    }
+
+    /// The zeroed, 64-byte aligned store of [N, K]'s panels, each [K][64] filled by
+    /// `fill(c0, cols, panel)` for the weight's rows c0..c0 + cols. Panics where the small GEMM
+    /// does not run.
+    fn with_panels(n: usize, k: usize, mut fill: impl FnMut(usize, usize, &mut [f32])) -> Self {
         assert!(
             small_gemm_available(),
             "small_gemm needs AVX-512F or AVX2 + FMA"
         );
-        assert!(wt.len() >= n * k);
         let panels = n.div_ceil(NR);
         let mut store = vec![0f32; panels * k * NR + 16];
         let skip = store.as_ptr().align_offset(64);
         if k > 0 {
-            // sequential, as in `new`
+            // Sequential on purpose: this runs inside a OnceLock's init, and a rayon join here
+            // would let this thread steal other work meanwhile, which could be a forward
+            // asking for the same OnceLock (a re-entrant init). It runs once per weight.
             for (p, bp) in store[skip..skip + panels * k * NR]
                 .chunks_mut(k * NR)
                 .enumerate()
             {
-                let (c0, cols) = (p * NR, NR.min(n - p * NR));
-                for (kk, dst) in bp.chunks_exact_mut(NR).enumerate() {
-                    dst[..cols].copy_from_slice(&wt[kk * n + c0..kk * n + c0 + cols]);
-                }
+                let c0 = p * NR;
+                fill(c0, NR.min(n - c0), bp);
             }
         }
         Self { n, k, store, skip }

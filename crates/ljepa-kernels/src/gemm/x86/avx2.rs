@@ -112,8 +112,8 @@ pub(crate) unsafe fn pack_panel(w: &[f32], k: usize, c0: usize, cols: usize, bp:
 
 /// `out[c][r] = src[r][c]` for src [rows, cols]: whole 8 × 8 blocks by [`transpose8`] (along
 /// 8 source rows at a time, so the reads stream and the 8 output rows' lines are reused by the
-/// next block), the edges by the portable loop. Only moves: the same values as the portable
-/// transpose (unit test).
+/// next block), the ragged edges element by element. Only moves: the same values as the
+/// portable transpose (unit test).
 #[target_feature(enable = "avx2,fma")]
 pub(crate) unsafe fn transpose(src: &[f32], rows: usize, cols: usize, out: &mut [f32]) {
     assert!(src.len() >= rows * cols && out.len() >= rows * cols);
