@@ -715,21 +715,17 @@ impl Module for ActionEncoder {
 }
 
 impl ActionEncoder {
-    /// The training path at the products' precisions (fc1 or the one Linear, fc2): f32 is
-    /// candle's `Linear` as it always was (so f32 fine-tuning keeps its numbers), bf16 the
-    /// mixed-precision matmul, as the predictor's other Linears train.
-    fn forward_train(&self, x: &Tensor, precisions: [Precision; 2]) -> Result<Tensor> {
-        let bf16 = |p: Precision| p == Precision::Bf16;
-        match self {
-            Self::Linear(l) if bf16(precisions[0]) => {
-                linear_train(x, l, false, None, 0.0, Precision::Bf16)
+    /// The training path at `precision`: f32 is candle's `Linear` as it always was (so f32
+    /// fine-tuning keeps its numbers), bf16 the mixed-precision matmul, as the predictor's other
+    /// Linears train.
+    fn forward_train(&self, x: &Tensor, precision: Precision) -> Result<Tensor> {
+        let bf16 = |x: &Tensor, l: &Linear| linear_train(x, l, false, None, 0.0, Precision::Bf16);
+        match (precision, self) {
+            (Precision::F32, _) => self.forward(x),
+            (Precision::Bf16, Self::Linear(l)) => bf16(x, l),
+            (Precision::Bf16, Self::Mlp { fc1, ln, fc2 }) => {
+                bf16(&gelu(&ln.forward(&bf16(x, fc1)?)?)?, fc2)
             }
-            Self::Mlp { fc1, ln, fc2 } if precisions.into_iter().any(bf16) => {
-                let h = linear_train(x, fc1, false, None, 0.0, precisions[0])?;
-                let h = gelu(&ln.forward(&h)?)?;
-                linear_train(&h, fc2, false, None, 0.0, precisions[1])
-            }
-            _ => self.forward(x),
         }
     }
 
@@ -872,10 +868,7 @@ impl Cjepa {
     /// `set_precision(Bf16)`, as the rest of the predictor's Linears).
     pub fn encode_actions(&self, actions: &Tensor) -> Result<Tensor> {
         let enc = self.action_encoder_checked(actions)?;
-        enc.forward_train(
-            actions,
-            [self.packs[0].precision(), self.packs[1].precision()],
-        )
+        enc.forward_train(actions, self.packs[0].precision())
     }
 
     /// [`Self::encode_actions`] for inference: a row's tokens do not depend on the batch.

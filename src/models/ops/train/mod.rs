@@ -542,9 +542,10 @@ pub fn bf16_supported(x: &Tensor) -> bool {
 
 /// `x·Wᵀ` for x [.., K] and W [N, K] in mixed precision (bf16 products, f32 accumulation, see
 /// [`MatmulBf16`]), differentiable in both. Where [`bf16_supported`] is false (a CPU without
-/// AVX-512 or AVX2 + FMA, the CUDA build), the same products and gradients by candle's ops: x and W rounded to
-/// bf16 (its conversion) and multiplied in f32, which sums the exact products in f32, and the
-/// incoming gradient rounded before both backward products, as the kernel's backward does.
+/// AVX-512 or AVX2 + FMA, the CUDA build, `LJEPA_KERNELS=candle`), the same products and
+/// gradients by candle's ops: x and W rounded to bf16 (its conversion) and multiplied in f32,
+/// which sums the exact products in f32, and the incoming gradient rounded before both
+/// backward products, as the kernel's backward does.
 pub fn matmul_wt_bf16(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     if !(bf16_supported(x) && w.dtype() == DType::F32 && kernels_run_on(w.device())) {
         let y = super::matmul_wt(&rounded_straight_through(x)?, &rounded_straight_through(w)?)?;
