@@ -541,9 +541,10 @@ fn report_takes_run_folders_and_draws_figure1() {
 /// `--dtype bf16`: mixed-precision fine-tuning is recorded in the run's settings (and left out
 /// for f32, so older runs resume), its losses stay close to f32's without being equal (the flag
 /// reaches the products), and a resume with the other dtype is refused. Through candle's ops
-/// (`LJEPA_KERNELS=candle`: the path a GPU takes) the bf16 run gives the kernels' bf16 losses,
-/// not f32's: every product of that path is mixed precision too (its predictor blocks once ran
-/// theirs in f32 there).
+/// (`LJEPA_KERNELS=candle`: the path a GPU takes) the bf16 run's first loss is near the kernels'
+/// bf16 one and far from f32's: every product of that path is candle's bf16 matmul (its
+/// predictor blocks once ran theirs in f32 there, and later f32 products of rounded inputs);
+/// near, not equal, because that matmul rounds its outputs to bf16 and the kernels do not.
 #[test]
 fn bf16_fine_tuning_is_recorded_close_to_f32_and_not_mixed_on_resume() {
     let dir = tempfile::tempdir().unwrap();
@@ -582,10 +583,11 @@ fn bf16_fine_tuning_is_recorded_close_to_f32_and_not_mixed_on_resume() {
     let (bf16_losses, bf16_cfg) = losses("bf16", &["--dtype", "bf16"]);
     let candle = [("LJEPA_KERNELS", "candle")];
     let (candle_losses, _) = losses_with("bf16_candle", &["--dtype", "bf16"], &candle);
-    // the first step's loss is before any update: the same products, summed in another order
+    // the first step's loss is before any update: the same rounded inputs to every product
+    // (measured: kernels 4.7e-5 relative from candle's bf16, f32 ten times as far)
     let (k, c, f) = (bf16_losses[0], candle_losses[0], f32_losses[0]);
     assert!(
-        (k - c).abs() <= 1e-6 * k.abs() && (k - f).abs() > 100.0 * (k - c).abs(),
+        (k - c).abs() <= 2e-4 * k.abs() && (c - f).abs() > 4.0 * (k - c).abs(),
         "first loss: kernels bf16 {k}, candle's ops bf16 {c}, f32 {f}"
     );
     assert!(f32_cfg["finetune"].get("dtype").is_none(), "{f32_cfg}");

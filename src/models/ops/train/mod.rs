@@ -541,13 +541,21 @@ pub fn bf16_supported(x: &Tensor) -> bool {
 }
 
 /// `x·Wᵀ` for x [.., K] and W [N, K] in mixed precision (bf16 products, f32 accumulation, see
-/// [`MatmulBf16`]), differentiable in both. Where [`bf16_supported`] is false (a CPU without
-/// AVX-512 or AVX2 + FMA, the CUDA build, `LJEPA_KERNELS=candle`), the same products and
-/// gradients by candle's ops: x and W rounded to bf16 (its conversion) and multiplied in f32,
-/// which sums the exact products in f32, and the incoming gradient rounded before both
-/// backward products, as the kernel's backward does.
+/// [`MatmulBf16`]), differentiable in both. Where our kernels do not run (the CUDA build's GPU,
+/// `LJEPA_KERNELS=candle`): candle's bf16 matmul on x and W cast to bf16, as bf16 inference
+/// there and torch's autocast compute it — its output, and the gradients it passes back to x
+/// and W, are rounded to bf16 before they are widened to f32 (candle's backward of a cast
+/// casts the gradient), where the kernel keeps f32 sums; that is what gives a GPU its bf16
+/// matmul speed. On a CPU with the kernels but no bf16 GEMM (neither AVX-512 nor AVX2 + FMA):
+/// the kernel's products and gradients by candle's f32 ops, x and W rounded to bf16 and
+/// multiplied in f32 (which sums the exact products in f32), and the incoming gradient rounded
+/// before both backward products, as the kernel's backward does.
 pub fn matmul_wt_bf16(x: &Tensor, w: &Tensor) -> Result<Tensor> {
-    if !(bf16_supported(x) && w.dtype() == DType::F32 && kernels_run_on(w.device())) {
+    if !(kernels_run_on(x.device()) && kernels_run_on(w.device())) {
+        let y = super::matmul_wt(&x.to_dtype(DType::BF16)?, &w.to_dtype(DType::BF16)?)?;
+        return y.to_dtype(x.dtype());
+    }
+    if !(bf16_supported(x) && w.dtype() == DType::F32) {
         let y = super::matmul_wt(&rounded_straight_through(x)?, &rounded_straight_through(w)?)?;
         return with_gradient_rounded(&y);
     }
