@@ -4,17 +4,13 @@
 
 use rayon::prelude::*;
 
+use super::panels::{row_split, small_gemm_available, PackedWeight, SharedOut, HC, NR};
 #[cfg(target_arch = "x86_64")]
 use super::x86;
-use super::{row_split, small_gemm_available, PackedWeight, SharedOut, KC, NR};
 use crate::alloc::output_buffer;
 use crate::cpu::has_avx512;
 use crate::math::round_bf16_in_place;
 use crate::rows::{layer_norm_rows, RowNorm};
-
-/// Hidden units per chunk of [`residual_mlp`]: fc2's K block, so the chunks' partial sums add
-/// in the order `gemm_wt` adds its K blocks and the fused MLP is bit-equal to the two GEMMs.
-pub(crate) const HC: usize = KC;
 
 /// The MLP half of a pre-norm transformer block for inference, in one parallel pass:
 /// `out = x + (fc2(gelu(fc1(LN(x)) + b1)) + b2)`, x and out [M, D], fc1 [H, D], fc2 [D, H].

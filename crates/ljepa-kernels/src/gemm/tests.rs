@@ -1,6 +1,9 @@
 //! The GEMM, its epilogues and the fused MLP against float64 references and against each other.
 
 use super::epilogue::finish_row;
+use super::panels::x86::{pack_panel, pack_panel_avx2, pack_panel_portable, transpose16_for_test};
+use super::panels::{transpose_portable, NR};
+use super::tile::gemm_wt_on;
 use super::*;
 use crate::cpu::{has_avx2_fma, has_avx512};
 use crate::rng::test_values as values;
@@ -29,7 +32,7 @@ fn transpose16_transposes() {
     }
     let src: Vec<f32> = (0..16 * 20).map(|i| i as f32).collect();
     let mut dst = vec![-1f32; 16 * 40];
-    x86::transpose16_for_test(&src[3..], 20, &mut dst, 40);
+    transpose16_for_test(&src[3..], 20, &mut dst, 40);
     for r in 0..16 {
         for c in 0..16 {
             assert_eq!(dst[c * 40 + r], src[3 + r * 20 + c], "row {r} col {c}");
@@ -245,16 +248,16 @@ fn every_packing_gives_the_portable_packings_panels() {
         let w = values(n * k, 16);
         let cols = NR.min(n - c0);
         let mut want = vec![f32::NAN; k * NR];
-        x86::pack_panel_portable(&w, k, c0, cols, &mut want);
+        pack_panel_portable(&w, k, c0, cols, &mut want);
         let mut got = vec![f32::NAN; k * NR];
         if has_avx2_fma() {
             // SAFETY: AVX2 + FMA checked
-            unsafe { x86::avx2::pack_panel(&w, k, c0, cols, &mut got) };
+            unsafe { pack_panel_avx2(&w, k, c0, cols, &mut got) };
             assert_eq!(got, want, "AVX2: {n}×{k} from column {c0}");
         }
         if has_avx512() {
             // SAFETY: AVX-512F checked
-            unsafe { x86::pack_panel(&w, k, c0, cols, &mut got) };
+            unsafe { pack_panel(&w, k, c0, cols, &mut got) };
             assert_eq!(got, want, "AVX-512: {n}×{k} from column {c0}");
         }
     }
@@ -275,12 +278,8 @@ fn a_pack_from_the_transpose_is_the_pack_of_the_weight() {
             PackedWeight::from_transposed(&wt, n, k),
         );
         assert_eq!(b.dims(), (n, k));
-        let len = n.div_ceil(NR) * k * NR;
-        assert_eq!(
-            a.store[a.skip..a.skip + len],
-            b.store[b.skip..b.skip + len],
-            "[{n}, {k}]"
-        );
+        assert_eq!(a.panels().len(), n.div_ceil(NR) * k * NR);
+        assert_eq!(a.panels(), b.panels(), "[{n}, {k}]");
         assert_eq!(b.panel(0) as usize % 64, 0, "panels 64-byte aligned");
     }
 }

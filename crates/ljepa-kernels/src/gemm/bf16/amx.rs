@@ -19,9 +19,8 @@
 use std::arch::asm;
 use std::cell::RefCell;
 
-use super::super::epilogue::finish_row;
-use super::super::Epilogue;
 use super::{round_rows, PackedWeightBf16, AMX_KB, AMX_NR};
+use crate::gemm::epilogue::{finish_row, Epilogue};
 
 thread_local! {
     /// One thread's activations rounded to bf16, [rows][kp].

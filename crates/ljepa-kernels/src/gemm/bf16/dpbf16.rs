@@ -7,9 +7,8 @@
 use std::arch::x86_64::*;
 use std::cell::RefCell;
 
-use super::super::epilogue::finish_row;
-use super::super::Epilogue;
 use super::{round_rows, PackedWeightBf16, DP_NR};
+use crate::gemm::epilogue::{finish_row, Epilogue};
 use crate::math::tail_mask;
 
 /// Rows per register tile.

@@ -18,8 +18,9 @@ use rayon::prelude::*;
 
 use std::cell::RefCell;
 
-use super::epilogue::finish_row;
-use super::{for_each_task, gemm_wt, Epilogue, PackedWeight, SharedOut, Weights};
+use super::epilogue::{finish_row, Epilogue};
+use super::panels::{for_each_task, PackedWeight, SharedOut, Weights};
+use super::tile::gemm_wt;
 use crate::cpu::{has_amx_bf16, has_avx512, has_avx512_bf16};
 #[cfg(target_arch = "x86_64")]
 use crate::math::exp16;
@@ -60,7 +61,7 @@ impl Bf16Kernel {
         match self {
             Self::Amx => has_amx_bf16(),
             Self::Avx512Bf16 => has_avx512_bf16(),
-            Self::F32 => super::small_gemm_available(),
+            Self::F32 => super::panels::small_gemm_available(),
         }
     }
 

@@ -5,10 +5,10 @@
 
 use std::cell::RefCell;
 
-use super::{aligned, pack_panel, panel_product_on, Prefetch};
-use crate::gemm::epilogue::finish_row;
-use crate::gemm::fused::HC;
-use crate::gemm::{Epilogue, PackedWeight, NR};
+use super::{aligned, panel_product_on, Prefetch};
+use crate::gemm::epilogue::{finish_row, Epilogue};
+use crate::gemm::panels::x86::{pack_panel, pack_panel_avx2};
+use crate::gemm::panels::{PackedWeight, HC, NR};
 use crate::math::round_bf16_in_place;
 use crate::rows::{layer_norm_rows, softmax_rows, RowNorm};
 
@@ -427,7 +427,7 @@ unsafe fn wide_head_on<const WIDE: bool>(
             if WIDE {
                 pack_panel(k, hd, c0, cols, kp);
             } else {
-                super::avx2::pack_panel(k, hd, c0, cols, kp);
+                pack_panel_avx2(k, hd, c0, cols, kp);
             }
             let c = logits.as_mut_ptr().add(c0);
             panel_product_on::<WIDE>(

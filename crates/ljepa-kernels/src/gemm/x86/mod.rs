@@ -1,17 +1,17 @@
-//! The x86-64 part of the GEMM: AVX-512 intrinsics for the register tile, the panel packing
-//! (16×16 register transposes) and the prefetching. The fused blocks' tasks are in `fused.rs`, the
-//! GELU epilogue in `gelu.rs`, the AVX2 + FMA tile, packing and GELU in `avx2.rs`. Every function
+//! The x86-64 part of the GEMM: AVX-512 intrinsics for the register tile and the prefetching
+//! (the panel packing is `panels/x86.rs`, the GELU epilogue `epilogue/x86.rs`). The fused blocks'
+//! tasks are in `fused.rs`, the AVX2 + FMA tile in `avx2.rs`. Every function
 //! here requires AVX-512 F (callers check `cpu::has_avx512()`) unless it is in `avx2.rs` or its
 //! name ends in `_avx2` (AVX2 and FMA, `cpu::has_avx2_fma()`), `_portable` (any CPU) or `_on`
 //! (a body generic over the width, inlined into a wrapper of each).
 
-use super::epilogue::finish_row;
-use super::{Epilogue, Weights, KC, MR, NR};
+use super::epilogue::{finish_row, Epilogue};
+use super::panels::x86::{pack_panel, pack_panel_avx2};
+use super::panels::{Weights, KC, MR, NR};
 use crate::math::tail_mask;
 
 pub(crate) mod avx2;
 mod fused;
-pub(crate) mod gelu;
 pub(crate) use fused::{
     add_partials, add_partials_avx2, wide_head, wide_head_avx2, AttentionTask, MlpTask,
 };
@@ -88,7 +88,7 @@ unsafe fn task_on<const WIDE: bool>(
                     if WIDE {
                         pack_panel(w, k, c0, cols, buf);
                     } else {
-                        avx2::pack_panel(w, k, c0, cols, buf);
+                        pack_panel_avx2(w, k, c0, cols, buf);
                     }
                     buf.as_ptr()
                 }
@@ -120,89 +120,6 @@ unsafe fn task_on<const WIDE: bool>(
             }
         }
     });
-}
-
-/// `bp[kk·64 + j] = w[(c0 + j)·k + kk]` for j < cols, 0 for cols ≤ j < 64.
-#[target_feature(enable = "avx512f")]
-pub(crate) unsafe fn pack_panel(w: &[f32], k: usize, c0: usize, cols: usize, bp: &mut [f32]) {
-    let full = k / 16 * 16;
-    if cols == NR {
-        for jb in (0..NR).step_by(16) {
-            let src = w.as_ptr().add((c0 + jb) * k);
-            for kb in (0..full).step_by(16) {
-                // the 16 rows are 16 short streams the hardware does not prefetch: ask for
-                // each row's line four blocks ahead
-                if kb + 64 < k {
-                    for r in 0..16 {
-                        _mm_prefetch::<_MM_HINT_T0>(src.add(r * k + kb + 64) as *const i8);
-                    }
-                }
-                transpose16(src.add(kb), k, bp.as_mut_ptr().add(kb * NR + jb), NR);
-            }
-        }
-    } else {
-        for kk in 0..full {
-            for j in 0..NR {
-                bp[kk * NR + j] = if j < cols { w[(c0 + j) * k + kk] } else { 0.0 };
-            }
-        }
-    }
-    for kk in full..k {
-        for j in 0..NR {
-            bp[kk * NR + j] = if j < cols { w[(c0 + j) * k + kk] } else { 0.0 };
-        }
-    }
-}
-
-/// As [`pack_panel`] on any CPU: `bp[kk·64 + j] = w[(c0 + j)·k + kk]`, zero past `cols`, in
-/// blocks of 8 k so that each weight row is read 32 bytes at a time (the AVX2 packing's partial
-/// panels, and the reference its tests compare with).
-pub(crate) fn pack_panel_portable(w: &[f32], k: usize, c0: usize, cols: usize, bp: &mut [f32]) {
-    for kb in (0..k).step_by(8) {
-        let kend = (kb + 8).min(k);
-        for j in 0..NR {
-            for kk in kb..kend {
-                bp[kk * NR + j] = if j < cols { w[(c0 + j) * k + kk] } else { 0.0 };
-            }
-        }
-    }
-}
-
-/// Writes the transpose of the 16×16 block at `src` (row stride `lds`) to `dst` (row stride
-/// `ldd`): dst[c][r] = src[r][c]. Three shuffle stages: pairs of rows within 128-bit lanes,
-/// groups of four rows within lanes, then lanes across registers.
-#[target_feature(enable = "avx512f")]
-unsafe fn transpose16(src: *const f32, lds: usize, dst: *mut f32, ldd: usize) {
-    let r: [__m512; 16] = std::array::from_fn(|i| _mm512_loadu_ps(src.add(i * lds)));
-    let mut t = [_mm512_setzero_ps(); 16];
-    for i in 0..8 {
-        t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
-        t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
-    }
-    // u[4g + p], p = 0..3: rows 4g..4g+3 at the lane-local column p
-    let mut u = [_mm512_setzero_ps(); 16];
-    for g in 0..4 {
-        let (a, b, c, d) = (t[4 * g], t[4 * g + 1], t[4 * g + 2], t[4 * g + 3]);
-        u[4 * g] = _mm512_shuffle_ps::<0x44>(a, c);
-        u[4 * g + 1] = _mm512_shuffle_ps::<0xEE>(a, c);
-        u[4 * g + 2] = _mm512_shuffle_ps::<0x44>(b, d);
-        u[4 * g + 3] = _mm512_shuffle_ps::<0xEE>(b, d);
-    }
-    for p in 0..4 {
-        let (a, b, c, d) = (u[p], u[4 + p], u[8 + p], u[12 + p]);
-        let v0 = _mm512_shuffle_f32x4::<0x88>(a, b);
-        let v1 = _mm512_shuffle_f32x4::<0xDD>(a, b);
-        let v2 = _mm512_shuffle_f32x4::<0x88>(c, d);
-        let v3 = _mm512_shuffle_f32x4::<0xDD>(c, d);
-        // output column 4·lane + p
-        _mm512_storeu_ps(dst.add(p * ldd), _mm512_shuffle_f32x4::<0x88>(v0, v2));
-        _mm512_storeu_ps(dst.add((4 + p) * ldd), _mm512_shuffle_f32x4::<0x88>(v1, v3));
-        _mm512_storeu_ps(dst.add((8 + p) * ldd), _mm512_shuffle_f32x4::<0xDD>(v0, v2));
-        _mm512_storeu_ps(
-            dst.add((12 + p) * ldd),
-            _mm512_shuffle_f32x4::<0xDD>(v1, v3),
-        );
-    }
 }
 
 /// `len` values of `buf` (grown as needed) starting on a 64-byte boundary: the kernel's
@@ -397,11 +314,4 @@ unsafe fn kernel<const R: usize>(
             _mm512_mask_storeu_ps(row.add(16 * v), masks[v], y);
         }
     }
-}
-
-#[cfg(test)]
-pub(crate) fn transpose16_for_test(src: &[f32], lds: usize, dst: &mut [f32], ldd: usize) {
-    assert!(src.len() >= 15 * lds + 16 && dst.len() >= 15 * ldd + 16);
-    // SAFETY: the test runs only where AVX-512F is available; the slices cover the blocks.
-    unsafe { transpose16(src.as_ptr(), lds, dst.as_mut_ptr(), ldd) }
 }

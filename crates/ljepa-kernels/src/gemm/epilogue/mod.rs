@@ -1,5 +1,8 @@
 //! The epilogues of the GEMM: what is applied to each output row while its tile is in cache
-//! (instead of a second pass over the output).
+//! (instead of a second pass over the output). The GELU's vector kernels are in `x86.rs`.
+
+#[cfg(target_arch = "x86_64")]
+mod x86;
 
 /// What is applied to each output row `y` (the N values of x_r·Wᵀ) before it is stored.
 #[derive(Clone, Copy)]
@@ -52,9 +55,9 @@ pub(crate) fn finish_row(y: &mut [f32], epilogue: Epilogue, n: usize, r: usize, 
             #[cfg(target_arch = "x86_64")]
             unsafe {
                 if crate::cpu::has_avx512() {
-                    super::x86::gelu::bias_gelu_row(y, &b[cols])
+                    x86::bias_gelu_row(y, &b[cols])
                 } else {
-                    super::x86::avx2::bias_gelu_row(y, &b[cols])
+                    x86::bias_gelu_row_avx2(y, &b[cols])
                 }
             }
             #[cfg(not(target_arch = "x86_64"))]
