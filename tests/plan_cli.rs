@@ -350,4 +350,40 @@ fn closed_loop_is_byte_identical_across_batches_threads_and_a_kill() {
         md.contains(&format!("{solved} of {} episodes start", starts.len())),
         "{md}"
     );
+    assert_eq!(v["config"]["goal"], "the demo's final frame, encoded once");
+    // `--subgoals`: each plan aims at the demo's frame one horizon ahead; recorded, the same
+    // for every batch and thread count, and planned otherwise than toward the final frame
+    // alone (the baselines, which plan nothing, are unchanged)
+    let subgoal_args = |out: &Path, batch: &str| {
+        let mut v = args(out, batch);
+        v.push("--subgoals".into());
+        v
+    };
+    let (sa, sb) = (dir.path().join("sa"), dir.path().join("sb"));
+    run(&subgoal_args(&sa, "300"), "2");
+    run(&subgoal_args(&sb, "5"), "1");
+    let js = std::fs::read(sa.join("closed_loop.json")).unwrap();
+    assert_eq!(js, std::fs::read(sb.join("closed_loop.json")).unwrap());
+    let w: serde_json::Value = serde_json::from_slice(&js).unwrap();
+    assert!(
+        w["config"]["goal"]
+            .as_str()
+            .unwrap()
+            .starts_with("subgoals"),
+        "{}",
+        w["config"]
+    );
+    assert!(std::fs::read_to_string(sa.join("closed_loop.md"))
+        .unwrap()
+        .contains("(subgoals)"));
+    for policy in [0, 1] {
+        assert_eq!(w["outcomes"][policy], v["outcomes"][policy]);
+    }
+    // (the tiny fixture's planner moves no object, so its outcomes do not tell the goals
+    // apart; the strip draws the planned and executed gripper paths, which do)
+    assert_ne!(
+        std::fs::read(sa.join("closed_loop_episode.png")).unwrap(),
+        std::fs::read(a.join("closed_loop_episode.png")).unwrap(),
+        "--subgoals planned as the final goal does"
+    );
 }

@@ -12,8 +12,12 @@
 //! initial slots, so slot attention is initialised from the previous frame's slots), and plans
 //! with CEM from the current frame (T_h = 1, the public `history_size`). The goal is encoded once,
 //! at the first plan, with slot attention initialised from the current slots (C-JEPA's
-//! `prev_slot`, docs/cjepa.md §5.3). The first `receding` blocks of each plan are executed in raw
-//! units (the manifest's statistics), then the plan is warm-started for the next one.
+//! `prev_slot`, docs/cjepa.md §5.3). With `subgoals` the goal of each plan is instead the demo's
+//! frame one horizon ahead of the current step (the final frame once that lies past the demo's
+//! end), encoded at that plan the same way: a goal the plan's horizon can reach, where the final
+//! frame may lie beyond a detour that a short horizon does not see. The first `receding` blocks
+//! of each plan are executed in raw units (the manifest's statistics), then the plan is
+//! warm-started for the next one.
 //! Baselines: the scripted expert (closed loop on the true state) and seeded random actions.
 
 use std::path::{Path, PathBuf};
@@ -68,6 +72,9 @@ pub struct ClosedLoopOptions {
     /// Precision of the matrix products of the encoder and the predictors (the cost, CEM and
     /// the simulator stay f32).
     pub dtype: Precision,
+    /// Plan toward the demo's frame one horizon ahead of the current step instead of its final
+    /// frame (success is still judged at the final position).
+    pub subgoals: bool,
 }
 
 pub fn check_options(o: &ClosedLoopOptions) -> Result<()> {
@@ -114,6 +121,8 @@ struct Setup {
     goal_pos: [f64; 2],
     goal_image: Vec<u8>,
     goal_proprio: [f64; 8],
+    /// The demo's scene after each of its steps (0 = the start), kept for `subgoals` only.
+    demo: Vec<Scene>,
 }
 
 fn episode_rng(seed: u64, e: usize, stream: u64) -> ChaCha8Rng {
@@ -130,9 +139,16 @@ fn setup(o: &ClosedLoopOptions, e: usize) -> Setup {
     let mut rng = episode_rng(o.seed, e, 0);
     let (scene, mut expert) = synth::task_setup(task, &mut rng);
     let mut g = scene.clone();
+    let mut demo = vec![];
     for _ in 0..o.demo_steps {
+        if o.subgoals {
+            demo.push(g.clone());
+        }
         let a = expert.act(&g, &mut rng);
         g.step(&a);
+    }
+    if o.subgoals {
+        demo.push(g.clone());
     }
     Setup {
         task,
@@ -141,7 +157,23 @@ fn setup(o: &ClosedLoopOptions, e: usize) -> Setup {
         goal_image: g.render_agentview(o.image_size),
         goal_proprio: synth::proprio(&g),
         scene,
+        demo,
     }
+}
+
+/// The goal image and proprio of the plan made at step `t`: the demo's final frame, or with
+/// `subgoals` its frame `horizon_steps` after `t` (the final one past the demo's end).
+fn goal_at(
+    o: &ClosedLoopOptions,
+    st: &Setup,
+    t: usize,
+    horizon_steps: usize,
+) -> (Vec<u8>, [f64; 8]) {
+    if !o.subgoals {
+        return (st.goal_image.clone(), st.goal_proprio);
+    }
+    let g = &st.demo[(t + horizon_steps).min(st.demo.len() - 1)];
+    (g.render_agentview(o.image_size), synth::proprio(g))
 }
 
 fn distance(s: &Scene, st: &Setup) -> f64 {
@@ -276,7 +308,10 @@ fn run_planner(
         let raw = Tensor::from_vec(p.iter().map(|&x| x as f32).collect::<Vec<_>>(), 8, device)?;
         m.proprio_stats.normalise(&raw)
     };
-    let goal_features = obs.features_of(&st.goal_image)?;
+    // (the final goal's features are computed once; a subgoal's at the plan that uses it)
+    let final_goal_features = (!o.subgoals)
+        .then(|| obs.features_of(&st.goal_image))
+        .transpose()?;
     let mut goal_slots: Option<Tensor> = None;
     let mut s = st.scene.clone();
     let initial_distance = distance(&s, st);
@@ -285,12 +320,14 @@ fn run_planner(
     let mut warm: Option<Vec<f32>> = None;
     while t < o.budget {
         let cur = obs.current(&slots0)?;
-        if goal_slots.is_none() {
+        let (goal_image, goal_proprio) = goal_at(o, st, t, h * block);
+        if goal_slots.is_none() || o.subgoals {
+            let features = match &final_goal_features {
+                Some(f) => f.clone(),
+                None => obs.features_of(&goal_image)?,
+            };
             // the goal's slot attention starts from the current slots (C-JEPA's prev_slot)
-            let (g, _, _) = enc.scan(
-                &cur.unsqueeze(0)?,
-                &goal_features.unsqueeze(0)?.unsqueeze(0)?,
-            )?;
+            let (g, _, _) = enc.scan(&cur.unsqueeze(0)?, &features.unsqueeze(0)?.unsqueeze(0)?)?;
             goal_slots = Some(g.get(0)?.get(0)?);
         }
         let history = PlanHistory {
@@ -305,7 +342,7 @@ fn run_planner(
             slots: goal_slots.clone().expect("set above"),
             proprio: cfg
                 .proprio
-                .then(|| norm_proprio(st.goal_proprio))
+                .then(|| norm_proprio(goal_proprio))
                 .transpose()?,
         };
         let cost = PlanCost::new(&c.model, &history, &goal, h, o.cost)?;
@@ -413,6 +450,11 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
         "plan_seed": "seed * 31 + episode * 1000 + plan index",
         "slot_init_seed": "seed + episode",
         "success": "the task's object within tolerance of its position at the end of the goal demo, at any step",
+        "goal": if o.subgoals {
+            "subgoals: each plan's goal is the demo's frame one horizon (horizon x action_block steps) after the current step, its final frame past the end"
+        } else {
+            "the demo's final frame, encoded once"
+        },
     });
     std::fs::create_dir_all(&o.out)
         .with_context(|| format!("{}: cannot create", o.out.display()))?;
@@ -520,8 +562,9 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
         "outcomes": outcomes.iter().map(|(n, v, p)| json!({"policy": n, "episodes": v, "plans": p})).collect::<Vec<_>>(),
     });
     let mut md = format!(
-        "# Closed-loop planning in the synthetic world\n\n{} episodes over {} tasks, budget {} steps, success radius {} m; CEM {} × {}, {} elites, horizon {}, {} block(s) executed per plan. Means with 95 % bootstrap intervals.\n\n| policy | success rate | final distance (m) |\n|---|---|---|\n",
-        o.episodes, o.tasks, o.budget, o.tolerance, o.cem.samples, o.cem.iterations, o.cem.elites, o.cem.horizon, o.receding
+        "# Closed-loop planning in the synthetic world\n\n{} episodes over {} tasks, budget {} steps, success radius {} m; CEM {} × {}, {} elites, horizon {}, {} block(s) executed per plan; goal: {}. Means with 95 % bootstrap intervals.\n\n| policy | success rate | final distance (m) |\n|---|---|---|\n",
+        o.episodes, o.tasks, o.budget, o.tolerance, o.cem.samples, o.cem.iterations, o.cem.elites, o.cem.horizon, o.receding,
+        if o.subgoals { "the demo's frame one horizon ahead (subgoals)" } else { "the demo's final frame" }
     );
     for (n, s, d) in &est {
         md.push_str(&format!(

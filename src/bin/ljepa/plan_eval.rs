@@ -106,6 +106,10 @@ pub struct ClosedLoopArgs {
     /// The episode drawn as closed_loop_episode.png
     #[arg(long, default_value_t = 0)]
     pub strip_episode: usize,
+    /// Plan each time toward the demo's frame one horizon ahead of the current step (a subgoal
+    /// the horizon can reach) instead of its final frame; success is still the final position
+    #[arg(long)]
+    pub subgoals: bool,
     #[command(flatten)]
     pub cem: CemArgs,
     #[command(flatten)]
@@ -144,6 +148,7 @@ pub fn run_closed_loop(a: &ClosedLoopArgs) -> Result<()> {
         progress: !a.exec.no_progress,
         strip_episode: a.strip_episode,
         dtype: a.precision.dtype,
+        subgoals: a.subgoals,
     };
     closed_loop::check_options(&o)?;
     let device = parse_device(&a.exec.device)?;
