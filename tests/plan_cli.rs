@@ -350,6 +350,21 @@ fn closed_loop_is_byte_identical_across_batches_threads_and_a_kill() {
         md.contains(&format!("{solved} of {} episodes start", starts.len())),
         "{md}"
     );
+    // "brought closer": episodes whose object ends over 5 mm nearer its goal than it started
+    for (p, r) in res.iter().enumerate() {
+        let closer = v["outcomes"][p]["episodes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|e| {
+                e["final_distance"].as_f64().unwrap()
+                    < e["initial_distance"].as_f64().unwrap() - 0.005
+            })
+            .count();
+        assert_eq!(r["closer_episodes"], closer, "{r}");
+        let row = format!("| {} of {} |", closer, starts.len());
+        assert!(md.contains(&row), "{md}");
+    }
     assert_eq!(v["config"]["goal"], "the demo's final frame, encoded once");
     // `--subgoals`: each plan aims at the demo's frame one horizon ahead; recorded, the same
     // for every batch and thread count, and planned otherwise than toward the final frame
