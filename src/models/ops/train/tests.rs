@@ -378,8 +378,13 @@ fn round_bf16_f64(t: &Tensor) -> Tensor {
         .unwrap()
 }
 
+/// With our kernels: the forward and both gradients are the exact products of bf16-rounded
+/// operands summed in f32. Off them (`LJEPA_KERNELS=candle`, a GPU's route): candle's bf16
+/// matmul, whose outputs (and so the gradients it passes back) are rounded to bf16 — every value
+/// a bf16 value, within bf16's rounding of those exact sums.
 #[test]
-fn mixed_precision_matmul_and_its_backward_are_bf16_products_summed_in_f32() {
+fn mixed_precision_matmul_and_its_backward_multiply_bf16_operands() {
+    let on_kernels = kernels_run_on(&Device::Cpu);
     // shapes past the kernels' tiles and tails: 70 rows (2 AMX row blocks + a tail), K 45, N 37
     let (m, k, n) = (70, 45, 37);
     let x = Var::from_tensor(&randn(1, &[2, m / 2, k], DType::F32)).unwrap();
@@ -404,12 +409,26 @@ fn mixed_precision_matmul_and_its_backward_are_bf16_products_summed_in_f32() {
         (dx.flatten_to(1).unwrap(), dx_ref, "dx"),
         (dw.clone(), dw_ref, "dW"),
     ] {
-        // f32 sums of exact products: relative error at the f32 level, far below bf16's 2^-9
         let e = rel(&f64_of(&got), &want);
-        assert!(
-            e < 1e-6,
-            "{what}: relative error {e:e} to the exact sum of rounded products"
-        );
+        if on_kernels {
+            // f32 sums of exact products: relative error at the f32 level, far below bf16's 2^-9
+            assert!(
+                e < 1e-6,
+                "{what}: relative error {e:e} to the exact sum of rounded products"
+            );
+        } else {
+            let rounded = crate::models::ops::bf16_rounded(&got).unwrap();
+            let off = (&got - &rounded).unwrap().abs().unwrap().max_all().unwrap();
+            assert_eq!(
+                off.to_scalar::<f32>().unwrap(),
+                0.0,
+                "{what}: not bf16 values"
+            );
+            assert!(
+                e < 4e-3,
+                "{what}: relative error {e:e} to the exact sum of rounded products"
+            );
+        }
     }
     // and the rounding is real: the unrounded f32 product is bf16's distance away
     let exact = f64_of(&x.flatten_to(1).unwrap())
