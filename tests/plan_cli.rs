@@ -350,19 +350,24 @@ fn closed_loop_is_byte_identical_across_batches_threads_and_a_kill() {
         md.contains(&format!("{solved} of {} episodes start", starts.len())),
         "{md}"
     );
-    // "brought closer": episodes whose object ends over 5 mm nearer its goal than it started
+    // "brought closer" / "pushed away": episodes whose object ends over 5 mm nearer its goal /
+    // farther from it than it started
     for (p, r) in res.iter().enumerate() {
-        let closer = v["outcomes"][p]["episodes"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .filter(|e| {
-                e["final_distance"].as_f64().unwrap()
-                    < e["initial_distance"].as_f64().unwrap() - 0.005
-            })
-            .count();
+        let count = |sign: f64| {
+            v["outcomes"][p]["episodes"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter(|e| {
+                    let (a, b) = (e["initial_distance"].as_f64(), e["final_distance"].as_f64());
+                    sign * (a.unwrap() - b.unwrap()) > 0.005
+                })
+                .count()
+        };
+        let (closer, farther) = (count(1.0), count(-1.0));
         assert_eq!(r["closer_episodes"], closer, "{r}");
-        let row = format!("| {} of {} |", closer, starts.len());
+        assert_eq!(r["farther_episodes"], farther, "{r}");
+        let row = format!("| {} of {} | {} |", closer, starts.len(), farther);
         assert!(md.contains(&row), "{md}");
     }
     assert_eq!(v["config"]["goal"], "the demo's final frame, encoded once");

@@ -177,7 +177,8 @@ fn goal_at(
 }
 
 /// How much nearer its goal the task's object must end than it started for an episode to count
-/// as brought closer (m): above the few millimetres a gripper brushing past leaves.
+/// as brought closer (m), or farther to count as pushed away: above the few millimetres a
+/// gripper brushing past leaves.
 pub const CLOSER_BY: f64 = 0.005;
 
 fn distance(s: &Scene, st: &Setup) -> f64 {
@@ -530,21 +531,22 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
     }
     bar.finish_and_clear();
     let bseed = |tag: u64| o.seed.wrapping_mul(1_000_003).wrapping_add(tag);
-    let est: Vec<(String, Estimate, Estimate, usize)> = outcomes
+    let est: Vec<(String, Estimate, Estimate, [usize; 2])> = outcomes
         .iter()
         .enumerate()
         .map(|(i, (name, v, _))| {
             let s: Vec<f64> = v.iter().map(|x| x.success as u8 as f64).collect();
             let d: Vec<f64> = v.iter().map(|x| x.final_distance).collect();
-            let closer = v
-                .iter()
-                .filter(|x| x.final_distance < x.initial_distance - CLOSER_BY)
-                .count();
+            let moved = |sign: f64| {
+                v.iter()
+                    .filter(|x| sign * (x.initial_distance - x.final_distance) > CLOSER_BY)
+                    .count()
+            };
             (
                 name.clone(),
                 bootstrap_mean(&s, o.bootstrap, bseed(2 * i as u64)),
                 bootstrap_mean(&d, o.bootstrap, bseed(2 * i as u64 + 1)),
-                closer,
+                [moved(1.0), moved(-1.0)],
             )
         })
         .collect();
@@ -567,23 +569,23 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
         },
         "checkpoints": cks.iter().map(|c| json!({"name": c.name, "file": c.path.display().to_string(), "sha256": c.sha256, "step": c.step, "config": c.config})).collect::<Vec<_>>(),
         "episodes": setups.iter().map(|s| json!({"task": s.task, "target": s.target, "goal_pos": s.goal_pos})).collect::<Vec<_>>(),
-        "results": est.iter().map(|(n, s, d, c)| json!({"policy": n, "success_rate": s, "final_distance_m": d, "closer_episodes": c})).collect::<Vec<_>>(),
+        "results": est.iter().map(|(n, s, d, c)| json!({"policy": n, "success_rate": s, "final_distance_m": d, "closer_episodes": c[0], "farther_episodes": c[1]})).collect::<Vec<_>>(),
         "closer_by_m": CLOSER_BY,
         "outcomes": outcomes.iter().map(|(n, v, p)| json!({"policy": n, "episodes": v, "plans": p})).collect::<Vec<_>>(),
     });
     let mut md = format!(
-        "# Closed-loop planning in the synthetic world\n\n{} episodes over {} tasks, budget {} steps, success radius {} m; CEM {} × {}, {} elites, horizon {}, {} block(s) executed per plan; goal: {}. Means with 95 % bootstrap intervals.\n\n| policy | success rate | final distance (m) | brought closer |\n|---|---|---|---|\n",
+        "# Closed-loop planning in the synthetic world\n\n{} episodes over {} tasks, budget {} steps, success radius {} m; CEM {} × {}, {} elites, horizon {}, {} block(s) executed per plan; goal: {}. Means with 95 % bootstrap intervals.\n\n| policy | success rate | final distance (m) | brought closer | pushed away |\n|---|---|---|---|---|\n",
         o.episodes, o.tasks, o.budget, o.tolerance, o.cem.samples, o.cem.iterations, o.cem.elites, o.cem.horizon, o.receding,
         if o.subgoals { "the demo's frame one horizon ahead (subgoals)" } else { "the demo's final frame" }
     );
     for (n, s, d, c) in &est {
         md.push_str(&format!(
-            "| {n} | {:.3} [{:.3}, {:.3}] | {:.4} [{:.4}, {:.4}] | {c} of {} |\n",
-            s.mean, s.lo, s.hi, d.mean, d.lo, d.hi, o.episodes
+            "| {n} | {:.3} [{:.3}, {:.3}] | {:.4} [{:.4}, {:.4}] | {} of {} | {} |\n",
+            s.mean, s.lo, s.hi, d.mean, d.lo, d.hi, c[0], o.episodes, c[1]
         ));
     }
     md.push_str(&format!(
-        "\n{solved_at_start} of {} episodes start with the task's object already within the radius: a success for any policy, acting or not. Brought closer: the object ends more than {} mm nearer its goal than it started.\n",
+        "\n{solved_at_start} of {} episodes start with the task's object already within the radius: a success for any policy, acting or not. Brought closer (pushed away): the object ends more than {} mm nearer its goal (farther from it) than it started.\n",
         o.episodes,
         CLOSER_BY * 1e3
     ));
