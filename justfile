@@ -62,6 +62,7 @@ demo: build demo-weights
 demo-plan: build
     {{ljepa}} plan eval --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/plan_eval
     {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/closed_loop
+    {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --samples 64 --iterations 8 --elites 8 --seed 0 --subgoals --out out/demo/closed_loop_subgoals
 
 # fine-tuning on the demo data, small: the tiny encoder's slots, a tiny predictor, v6b and v6e for
 # 300 steps each, then both in one report with the untrained start (about a minute)
