@@ -58,7 +58,7 @@ demo: build demo-weights
 
 # planning with the demo's v6b and v6e checkpoints (after `just demo`): offline on its test slots, and 50 closed-loop episodes in the synthetic world
 # (CEM 64 × 8 with 8 elites instead of the public 300 × 30 × 30, which would take ~9 h here; ≈ 23 min on a 2-core AMX host, 21 of them the closed loop; the closed loop
-# took 52 min on the AVX2 host with the cores shared, and resumes if killed)
+# took 52 min on the AVX2 host with the cores shared, and resumes if killed; then the same with --subgoals, 64 min there)
 demo-plan: build
     {{ljepa}} plan eval --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/plan_eval
     {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/closed_loop
