@@ -161,21 +161,6 @@ fn setup(o: &ClosedLoopOptions, e: usize) -> Setup {
     }
 }
 
-/// The goal image and proprio of the plan made at step `t`: the demo's final frame, or with
-/// `subgoals` its frame `horizon_steps` after `t` (the final one past the demo's end).
-fn goal_at(
-    o: &ClosedLoopOptions,
-    st: &Setup,
-    t: usize,
-    horizon_steps: usize,
-) -> (Vec<u8>, [f64; 8]) {
-    if !o.subgoals {
-        return (st.goal_image.clone(), st.goal_proprio);
-    }
-    let g = &st.demo[(t + horizon_steps).min(st.demo.len() - 1)];
-    (g.render_agentview(o.image_size), synth::proprio(g))
-}
-
 /// How much nearer its goal the task's object must end than it started for an episode to count
 /// as brought closer (m), or farther to count as pushed away: above the few millimetres a
 /// gripper brushing past leaves.
@@ -313,10 +298,6 @@ fn run_planner(
         let raw = Tensor::from_vec(p.iter().map(|&x| x as f32).collect::<Vec<_>>(), 8, device)?;
         m.proprio_stats.normalise(&raw)
     };
-    // (the final goal's features are computed once; a subgoal's at the plan that uses it)
-    let final_goal_features = (!o.subgoals)
-        .then(|| obs.features_of(&st.goal_image))
-        .transpose()?;
     let mut goal_slots: Option<Tensor> = None;
     let mut s = st.scene.clone();
     let initial_distance = distance(&s, st);
@@ -325,11 +306,15 @@ fn run_planner(
     let mut warm: Option<Vec<f32>> = None;
     while t < o.budget {
         let cur = obs.current(&slots0)?;
-        let (goal_image, goal_proprio) = goal_at(o, st, t, h * block);
-        if goal_slots.is_none() || o.subgoals {
-            let features = match &final_goal_features {
-                Some(f) => f.clone(),
-                None => obs.features_of(&goal_image)?,
+        // with subgoals, the demo's scene one horizon after step t (its last past the end)
+        let subgoal = o
+            .subgoals
+            .then(|| &st.demo[(t + h * block).min(st.demo.len() - 1)]);
+        // the final frame is encoded at the first plan, a subgoal at every plan
+        if goal_slots.is_none() || subgoal.is_some() {
+            let features = match subgoal {
+                Some(g) => obs.features_of(&g.render_agentview(o.image_size))?,
+                None => obs.features_of(&st.goal_image)?,
             };
             // the goal's slot attention starts from the current slots (C-JEPA's prev_slot)
             let (g, _, _) = enc.scan(&cur.unsqueeze(0)?, &features.unsqueeze(0)?.unsqueeze(0)?)?;
@@ -347,7 +332,7 @@ fn run_planner(
             slots: goal_slots.clone().expect("set above"),
             proprio: cfg
                 .proprio
-                .then(|| norm_proprio(goal_proprio))
+                .then(|| norm_proprio(subgoal.map_or(st.goal_proprio, synth::proprio)))
                 .transpose()?,
         };
         let cost = PlanCost::new(&c.model, &history, &goal, h, o.cost)?;

@@ -8,8 +8,9 @@ use super::x86;
 use crate::cpu::{has_avx2_fma, has_avx512};
 
 /// `out[M, N] = epilogue(x[M, K] · w[N, K]ᵀ)`, all row-major and contiguous. Panics where the
-/// small GEMM does not run (check [`small_gemm_available`](super::small_gemm_available)) or a slice is shorter than its
-/// shape. AVX-512 and AVX2 give the same bits, except for the GELU epilogue (its reciprocal).
+/// small GEMM does not run (check [`small_gemm_available`](super::small_gemm_available)) or a
+/// slice is shorter than its shape. AVX-512 and AVX2 give the same bits, except for the GELU
+/// epilogue (its reciprocal).
 pub fn gemm_wt(
     x: &[f32],
     w: Weights,
