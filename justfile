@@ -132,6 +132,15 @@ fixtures-tiny:
 # the whole test suite
 test: build fixtures fixtures-aloe fixtures-plan
     cargo test --release --workspace
+    {{just_executable()}} isa-emulation
+
+# the kernels' AVX-512 and AVX512-BF16 code run inside an emulated CPU (Bochs, as a Sapphire
+# Rapids without AMX) and compared, case by case, with this CPU's own (docs/kernels.md §9);
+# ~10 s, the summary in out/isa_emulation.json
+isa-emulation:
+    cargo build --release -p ljepa-isa-check
+    mkdir -p out
+    timeout 900 {{python}} scripts/isa_emulation.py --json out/isa_emulation.json
 
 # throughput benchmarks (criterion; needs the demo weights)
 bench: build demo-weights

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Installs what libero-jepa needs on a fresh Debian machine of this project's kind, then builds it:
 # the HDF5 C library, a Python virtual environment at .venv (torch + the export/ packages + `just`,
-# and LIBERO's loader robomimic 0.2.0 without its dependencies),
+# and, without their dependencies, LIBERO's loader robomimic 0.2.0 and the Bochs emulator library),
 # and the release build of the `ljepa` binary. Safe to run again: finished steps are skipped quickly.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -29,8 +29,9 @@ fi
 if ! .venv/bin/python -c "import torch, torchvision, safetensors, numpy, scipy, h5py, transformers, sklearn, six, tqdm" 2>/dev/null || [ ! -x .venv/bin/just ]; then
   .venv/bin/python scripts/install_python_deps.py export/requirements.txt
 fi
-# LIBERO's data loader without its training-time dependencies (see the file)
-if ! .venv/bin/python -c "import robomimic.utils.dataset" 2>/dev/null; then
+# LIBERO's data loader without its training-time dependencies, and the Bochs emulator library
+# (see the file; bochscpu is looked up, not imported: it needs a shim on glibc < 2.38)
+if ! .venv/bin/python -c "import importlib.util as u, robomimic.utils.dataset; assert u.find_spec('bochscpu')" 2>/dev/null; then
   .venv/bin/pip install --quiet --disable-pip-version-check --no-deps -r export/requirements-nodeps.txt
 fi
 

@@ -1,0 +1,692 @@
+#!/usr/bin/env python3
+"""Run the kernel crate's AVX-512 and AVX512-BF16 code on a CPU that lacks them, in Bochs.
+
+Why: the kernels dispatch at run time (AVX-512 / AVX2 + FMA / portable; for bf16, AMX /
+AVX512-BF16 / f32 on bf16 values), and only the variant this CPU takes is exercised by the tests.
+This script runs the cases of `crates/ljepa-isa-check` (a C ABI over the kernels) twice on the
+same inputs:
+
+1. natively, in a child process (whatever this CPU takes, plus each case's float64 reference);
+2. inside the Bochs CPU emulator (the `bochscpu-python` wheel from PyPI) configured as a
+   Sapphire Rapids: AVX-512 F/VL/DQ/BW and AVX512-BF16. Bochs as built there has no AMX, so the
+   AMX kernel is not covered; nothing else on a CPU without it runs that code either.
+
+and compares them with each case's contract (bit for bit, or within a stated tolerance, and
+against the reference).
+
+How the emulation runs code of this process: the guest's page tables map every readable page of
+this process at its own address, backed by the process's own memory (Bochs reads and writes host
+memory through `page_insert`), so the guest sees the library, its heap and its thread-local
+storage exactly as they are. The guest runs as the single worker of a one-thread rayon pool (the
+library starts it and calls back into this script on it): its FS base is that worker's, so
+rayon's parallel loops find their worker and run inline. The guest's system calls (the
+allocator's brk / mmap / mprotect, writes to stderr) stop the emulation, run here for real, and
+the page tables follow the address space again. The library's own feature detection runs in the
+guest (CPUID answers as the emulated CPU), which is why the native runs happen in another process:
+std caches the answer in the library's memory, shared with the guest.
+
+Usage: python scripts/isa_emulation.py [--lib target/release/libljepa_isa_check.so] [--json F]
+Exit status 0 when every case meets its contract, 1 otherwise (2 for usage).
+"""
+
+import argparse
+import ctypes
+import hashlib
+import importlib.metadata
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+PAGE = 4096
+# The stub the guest returns to: `mov rdi, rax; mov eax, DONE; syscall; jmp $`.
+DONE = 0x7FFF_FFFF
+STUB = bytes([0x48, 0x89, 0xC7, 0xB8]) + DONE.to_bytes(4, "little") + bytes([0x0F, 0x05, 0xEB, 0xFE])
+# Where SYSCALL lands (LSTAR): `jmp $`, so that whatever runs between the hook's stop and the
+# emulator's return is a loop in place.
+SPIN = bytes([0xEB, 0xFE])
+# Bochs's CPU models, in the order of its cpudb (bochscpu's `cpu.model` parameter).
+SAPPHIRE_RAPIDS = 30
+# x86-64 system calls the guest may make, forwarded to the host as they are.
+SYS = {
+    1: "write",
+    9: "mmap",
+    10: "mprotect",
+    11: "munmap",
+    12: "brk",
+    24: "sched_yield",
+    25: "mremap",
+    28: "madvise",
+    39: "getpid",
+    186: "gettid",
+    202: "futex",
+    228: "clock_gettime",
+    318: "getrandom",
+}
+# ... those after which the address space must be read again
+MEMORY_SYSCALLS = {9, 10, 11, 12, 25}
+MXCSR_FLUSHING = 0x1F80 | (1 << 15) | (1 << 6)  # masked exceptions + FTZ + DAZ, as ljepa's threads
+
+
+def load_library(path):
+    lib = ctypes.CDLL(path)
+    lib.ljepa_isa_features.restype = ctypes.c_uint32
+    lib.ljepa_isa_case_count.restype = ctypes.c_uint32
+    lib.ljepa_isa_case_name.restype = ctypes.c_size_t
+    lib.ljepa_isa_case_name.argtypes = [ctypes.c_uint32, ctypes.c_char_p, ctypes.c_size_t]
+    lib.ljepa_isa_case_tolerance.restype = ctypes.c_double
+    lib.ljepa_isa_case_tolerance.argtypes = [ctypes.c_uint32]
+    lib.ljepa_isa_case_reference_tolerance.restype = ctypes.c_double
+    lib.ljepa_isa_case_reference_tolerance.argtypes = [ctypes.c_uint32]
+    lib.ljepa_isa_case_run.restype = ctypes.c_int64
+    lib.ljepa_isa_case_run.argtypes = [ctypes.c_uint32, ctypes.c_uint32, ctypes.c_void_p, ctypes.c_size_t]
+    lib.ljepa_isa_park_worker.restype = ctypes.c_void_p
+    lib.ljepa_isa_park_worker.argtypes = [ctypes.c_void_p]
+    lib.ljepa_isa_release_worker.argtypes = [ctypes.c_void_p]
+    return lib
+
+
+def describe(features):
+    names = ["avx2+fma", "avx512", "avx512-bf16", "amx-bf16"]
+    have = [n for i, n in enumerate(names) if features >> i & 1]
+    best = ["none", "f32-on-bf16-values", "avx512-bf16", "amx-bf16"][features >> 8 & 0xFF]
+    return {"features": have, "bf16_kernel": best}
+
+
+def cases(lib):
+    out = []
+    for i in range(lib.ljepa_isa_case_count()):
+        buf = ctypes.create_string_buffer(256)
+        n = lib.ljepa_isa_case_name(i, buf, 256)
+        out.append(
+            {
+                "name": buf.raw[:n].decode(),
+                "tolerance": lib.ljepa_isa_case_tolerance(i),
+                "reference_tolerance": lib.ljepa_isa_case_reference_tolerance(i),
+            }
+        )
+    return out
+
+
+CAPACITY = 1 << 22
+
+
+def native(lib_path, out_path):
+    """The child: every case and reference on this CPU, into an .npz."""
+    lib = load_library(lib_path)
+    arrays = {"features": np.array([lib.ljepa_isa_features()], dtype=np.uint32)}
+    buf = np.empty(CAPACITY, dtype=np.float32)
+    for i, case in enumerate(cases(lib)):
+        for ref in (0, 1) if case["reference_tolerance"] >= 0 else (0,):
+            n = lib.ljepa_isa_case_run(i, ref, buf.ctypes.data, CAPACITY)
+            if n < 0 or n > CAPACITY:
+                raise SystemExit(f"native case {i} ({case['name']}): returned {n}")
+            arrays[f"{'ref' if ref else 'out'}{i}"] = buf[:n].copy()
+    tmp = out_path + ".part.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, out_path)
+
+
+# set from the command line (main)
+OPTIONS = {"verbose": False, "trace": 0, "cases": None, "workarounds": True}
+
+
+def debug(msg):
+    if OPTIONS["verbose"]:
+        print(f"[isa_emulation {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def where(addr):
+    """The file and offset an address of this process maps (for messages)."""
+    with open("/proc/self/maps") as f:
+        for line in f:
+            fields = line.split()
+            lo, hi = (int(x, 16) for x in fields[0].split("-"))
+            if lo <= addr < hi:
+                name = fields[5] if len(fields) > 5 else "anonymous"
+                return f"{name}+{addr - lo + int(fields[2], 16):#x}"
+    return "unmapped"
+
+
+class GuestFault(Exception):
+    pass
+
+
+class Guest:
+    """One emulated x86-64 CPU in 64-bit user mode over this process's address space."""
+
+    def __init__(self, bochscpu, fs_base):
+        self.b = bochscpu
+        self.mem = bochscpu.memory
+        self.fs_base = fs_base
+        self.libc = ctypes.CDLL(None, use_errno=True)
+        self.libc.syscall.restype = ctypes.c_long
+        self.libc.syscall.argtypes = [ctypes.c_long] * 7
+        self.sess = bochscpu.Session()
+        self.fault = None
+        self.sess.missing_page_handler = self._missing_page
+        self.next_gpa = 0x1_0000_0000
+        self.tables = {}  # (level, va >> shift) -> host address of the table page
+        self.mapped = {}  # page address -> (gpa, writable)
+        self.pml4, self.pml4_gpa = self._table_page()
+        # the return stub, SYSCALL's landing and the guest's stack: plain host memory, mapped
+        # like the rest
+        self.code = np.zeros(PAGE, dtype=np.uint8)
+        self.code[: len(STUB)] = np.frombuffer(STUB, dtype=np.uint8)
+        self.code[64 : 64 + len(SPIN)] = np.frombuffer(SPIN, dtype=np.uint8)
+        self.stack = np.zeros(8 << 20, dtype=np.uint8)
+        self.syscalls = {}
+        self.emulated_gathers = 0
+        self.emulate_gathers = True
+        self.sync()
+        self.hook = bochscpu.Hook()
+        self.hook.far_branch = self._far_branch
+        self.hook.exception = self._exception
+        self.recent = None
+        if OPTIONS["trace"]:
+            # the last instructions before a stop, for debugging this harness (slow)
+            import collections
+
+            self.recent = collections.deque(maxlen=OPTIONS["trace"])
+            self.hook.before_execution = lambda sess, cpu, insn: self.recent.append(sess.cpu.state.rip)
+        self.stop = None
+
+    # -- memory ---------------------------------------------------------------------------
+
+    def _missing_page(self, gpa):
+        # every gpa the tables name is inserted; a miss is a bug here, not in the guest
+        self.fault = f"Bochs asked for unmapped guest-physical page {gpa:#x}"
+        self.mem.page_insert(gpa, self.mem.allocate_host_page())
+        self.sess.stop()
+
+    def _gpa(self):
+        g = self.next_gpa
+        self.next_gpa += PAGE
+        return g
+
+    def _table_page(self):
+        hva = self.mem.allocate_host_page()
+        ctypes.memset(hva, 0, PAGE)
+        gpa = self._gpa()
+        self.mem.page_insert(gpa, hva)
+        return hva, gpa
+
+    def _entry(self, va):
+        """The address of the page-table entry for `va`, making the tables on the way."""
+        table = self.pml4
+        for level, shift in ((4, 39), (3, 30), (2, 21)):
+            slot = table + ((va >> shift) & 511) * 8
+            key = (level, va >> shift)
+            if key not in self.tables:
+                hva, gpa = self._table_page()
+                self.tables[key] = hva
+                ctypes.c_uint64.from_address(slot).value = gpa | 0b111  # present, writable, user
+            table = self.tables[key]
+        return table + ((va >> 12) & 511) * 8
+
+    def sync(self):
+        """Map every readable page of this process at its own address (writable where it is)."""
+        want = {}
+        with open("/proc/self/maps") as f:
+            for line in f:
+                fields = line.split()
+                lo, hi = (int(x, 16) for x in fields[0].split("-"))
+                perms = fields[1]
+                if perms[0] != "r" or hi > 1 << 47:  # unreadable, or [vsyscall]
+                    continue
+                writable = perms[1] == "w"
+                for va in range(lo, hi, PAGE):
+                    want[va] = writable
+        for va in [v for v in self.mapped if v not in want]:
+            gpa, _ = self.mapped.pop(va)
+            ctypes.c_uint64.from_address(self._entry(va)).value = 0
+            self.mem.page_remove(gpa)
+        for va, writable in want.items():
+            have = self.mapped.get(va)
+            if have is not None and have[1] == writable:
+                continue
+            gpa = have[0] if have else self._gpa()
+            if not have:
+                self.mem.page_insert(gpa, va)
+            self.mapped[va] = (gpa, writable)
+            ctypes.c_uint64.from_address(self._entry(va)).value = gpa | 0b101 | (writable << 1)
+
+    # -- hooks ------------------------------------------------------------------------------
+
+    def _far_branch(self, sess, cpu, what, prev_cs, prev_rip, new_cs, new_rip):
+        self.stop = "syscall"
+        sess.stop()
+
+    def _exception(self, sess, cpu, vector, error_code):
+        self.stop = f"exception {vector} (error code {error_code:#x})"
+        sess.stop()
+
+    # -- running ------------------------------------------------------------------------------
+
+    def _segment(self, selector, attr, base=0):
+        s = self.b.Segment()
+        s.present, s.selector, s.base, s.limit, s.attr = True, selector, base, 0xFFFF_FFFF, attr
+        return s
+
+    def _user_state(self, st):
+        st.cs = self._segment(0x33, 0x22FB)  # 64-bit code, DPL 3
+        data = self._segment(0x2B, 0xCF3)
+        st.ss = st.ds = st.es = st.gs = data
+        st.fs = self._segment(0x2B, 0xCF3, self.fs_base)
+        return st
+
+    def call(self, fn, *args):
+        """Calls the C function at `fn` with up to six integer arguments; returns rax."""
+        st = self.b.State()
+        self.b.cpu.set_long_mode(st)
+        cr4 = self.b.cpu.ControlRegister(st.cr4)
+        cr4.OSFXSR = cr4.OSXMMEXCPT = cr4.OSXSAVE = True
+        st.cr4 = int(cr4)
+        st.xcr0 = 0xE7  # x87, SSE, AVX, AVX-512 opmask / ZMM_Hi256 / Hi16_ZMM
+        st.cr3 = self.pml4_gpa
+        st.mxcsr = MXCSR_FLUSHING
+        st.fpcw = 0x37F
+        st.star = (0x10 << 32) | (0x23 << 48)
+        st.lstar = self.code.ctypes.data + 64
+        st.sfmask = 0
+        st.rflags = 0x202
+        top = (self.stack.ctypes.data + len(self.stack) - 64) & ~0xF
+        ctypes.c_uint64.from_address(top - 8).value = self.code.ctypes.data
+        st.rsp = top - 8  # as after a `call`: rsp + 8 is 16-byte aligned
+        st.rip = fn
+        for reg, value in zip(("rdi", "rsi", "rdx", "rcx", "r8", "r9"), args):
+            setattr(st, reg, value)
+        self.sess.cpu.state = self._user_state(st)
+        while True:
+            self.stop = None
+            self.sess.run([self.hook])
+            st = self.sess.cpu.state
+            if self.fault:
+                raise GuestFault(self.fault)
+            if self.stop == "exception 6 (error code 0x0)" and self.emulate_gathers and self._gather_with_high_index(st):
+                continue
+            if self.stop != "syscall":
+                if self.recent:
+                    debug("last instructions: " + ", ".join(where(r) for r in self.recent))
+                raise GuestFault(f"guest stopped at rip {st.rip:#x} ({where(st.rip)}): {self.stop}")
+            nr = st.rax
+            if nr == DONE:
+                return st.rdi
+            st.rax = self.syscall(nr, st.rdi, st.rsi, st.rdx, st.r10, st.r8, st.r9) & (2**64 - 1)
+            st.rip, st.rflags = st.rcx, st.r11
+            self.sess.cpu.state = self._user_state(st)
+
+    GPRS = ("rax", "rcx", "rdx", "rbx", "rsp", "rbp", "rsi", "rdi") + tuple(f"r{i}" for i in range(8, 16))
+
+    def _gather_with_high_index(self, st):
+        """Bochs raises #UD on an EVEX gather whose vector index is zmm16–31 (EVEX.V' clear),
+        which the SDM defines and the CPUs run. This runs the one form the kernels' compiled
+        code has, `vgatherqps xmm/ymm{k1}, [base + vindex*scale (+ disp)]` right after
+        `kxnorb k1, k0, k0` (all lanes), and steps over it; anything else stays a fault. (When
+        the hook stops the CPU, its rip may already point past the faulting instruction: the
+        gather is looked for at rip and ending at rip.)"""
+        for start in (st.rip, st.rip - 7, st.rip - 8, st.rip - 11):
+            gather = self._decode_gather(start)
+            if gather and (start == st.rip or start + gather["length"] == st.rip):
+                break
+        else:
+            return False
+        zmm = st.zmm
+        addr = getattr(st, self.GPRS[gather["base"]]) + gather["disp"]
+        idx = [q - 2**64 if q >= 2**63 else q for q in zmm[gather["index"]].q[: gather["lanes"]]]
+        vals = [ctypes.c_uint32.from_address(addr + i * gather["scale"]).value for i in idx]
+        words = vals + [0] * (16 - gather["lanes"])  # EVEX zeroes the destination above its width
+        z = zmm[gather["dst"]]
+        z.q = [words[2 * j] | words[2 * j + 1] << 32 for j in range(8)]
+        zmm[gather["dst"]] = z
+        st.zmm = zmm
+        st.rip = start + gather["length"]
+        self.sess.cpu.state = self._user_state(st)
+        self.emulated_gathers += 1
+        return True
+
+    @staticmethod
+    def _decode_gather(at):
+        code = ctypes.string_at(at, 11)
+        before = ctypes.string_at(at - 8, 8)
+        p0, p1, p2, op, modrm = code[1], code[2], code[3], code[4], code[5]
+        if not (
+            code[0] == 0x62 and p0 & 3 == 2 and p1 & 0x83 == 0x01 and op == 0x93 and p2 & 7 == 1
+            and not p2 & 0x80 and modrm & 7 == 4 and not p2 & 0x08
+            and bytes([0xC5, 0xFD, 0x46, 0xC8]) in before
+        ):
+            return None
+        sib, mod = code[6], modrm >> 6
+        lanes = {2: 8, 1: 4}.get(p2 >> 5 & 3)
+        if lanes is None or mod == 3 or (sib & 7 == 5 and mod == 0):
+            return None
+        disp, length = 0, 7
+        if mod == 1:
+            disp, length = ctypes.c_int8(code[7]).value * 4, 8  # disp8 × N, N = 4 (one dword)
+        elif mod == 2:
+            disp, length = int.from_bytes(code[7:11], "little", signed=True), 11
+        return {
+            "index": (sib >> 3 & 7) | (0 if p0 & 0x40 else 8) | 16,
+            "base": (sib & 7) | (0 if p0 & 0x20 else 8),
+            "dst": (modrm >> 3 & 7) | (0 if p0 & 0x80 else 8) | (0 if p0 & 0x10 else 16),
+            "scale": 1 << (sib >> 6),
+            "lanes": lanes,
+            "disp": disp,
+            "length": length,
+        }
+
+    def syscall(self, nr, *args):
+        name = SYS.get(nr)
+        if name is None:
+            raise GuestFault(f"the guest made system call {nr}, which this harness does not forward")
+        if name == "futex" and args[1] & 0x7F not in (1, 129):  # only FUTEX_WAKE (private or not)
+            raise GuestFault("the guest waits on a futex: nothing would wake it")
+        if name == "write" and args[0] not in (1, 2):
+            raise GuestFault(f"the guest writes to fd {args[0]}")
+        self.syscalls[name] = self.syscalls.get(name, 0) + 1
+        ret = self.libc.syscall(nr, *[ctypes.c_long(a if a < 2**63 else a - 2**64) for a in args], 0)
+        if ret == -1:
+            ret = -ctypes.get_errno()
+        if nr in MEMORY_SYSCALLS:
+            self.sync()
+        return ret
+
+
+# Probes of Bochs's displacement scale (disp8·N) for the two bf16 instructions whose memory form
+# the kernels' compiled code uses: each reads [rsi + 1·N] and reports which dword it got.
+# vmovups zmm4, [rdi]; vpxorq zmm0, zmm0, zmm0; vdpbf16ps zmm0, zmm4, [rsi + 1·N];
+# vmovups [rdx], zmm0; vzeroupper; ret
+DPBF16_PROBE = bytes.fromhex("62f17c48102762f1fd48efc062f25e4852460162f17c481102c5f877c3")
+# vcvtneps2bf16 ymm0, [rsi + 1·N]; vmovups [rdx], ymm0; vzeroupper; ret
+CVTNEPS2BF16_PROBE = bytes.fromhex("62f27e48724601c5fc1102c5f877c3")
+# The SDM's N for both, 512-bit and not broadcast (tuple type Full): 64 bytes.
+FULL_N = 64
+
+
+def fresh_code(code, keep):
+    """`code` on a page of its own that no guest has run before (Bochs caches decoded
+    instructions by physical page and does not see the host rewrite one)."""
+    page = np.zeros(3 * PAGE, dtype=np.uint8)
+    keep.append(page)
+    addr = (page.ctypes.data + PAGE - 1) & ~(PAGE - 1)
+    ctypes.memmove(addr, code, len(code))
+    return addr
+
+
+def bochs_disp8_scales(guest):
+    """{mnemonic: N} as this Bochs decodes vdpbf16ps and vcvtneps2bf16 memory operands."""
+    keep = []
+    bf16 = lambda v: (np.asarray(v, np.float32).view(np.uint32) >> 16).astype(np.uint16)  # noqa: E731
+    # vdpbf16ps: lane i gets x.bf16[2i]·m.bf16[2i] (+ the odd pair, zero here); x's even halves
+    # are 1, and dword j of m holds j in its even half
+    x = np.zeros(32, np.uint16)
+    x[0::2] = bf16(np.ones(16))
+    m = np.zeros(1024, np.uint16)
+    m[0::2] = bf16(np.arange(512))
+    out = np.zeros(16, np.float32)
+    code = fresh_code(DPBF16_PROBE, keep)
+    guest.sync()  # the new pages
+    guest.call(code, x.ctypes.data, m.ctypes.data, out.ctypes.data)
+    dp = int(out[0]) * 4
+    # vcvtneps2bf16: lane 0 is the rounded f32 at [rsi + N]; dword j holds j
+    f = np.arange(512, dtype=np.float32)
+    half = np.zeros(16, np.uint16)
+    code = fresh_code(CVTNEPS2BF16_PROBE, keep)
+    guest.sync()
+    guest.call(code, 0, f.ctypes.data, half.ctypes.data)
+    cvt = int((half[:1].astype(np.uint32) << 16).view(np.float32)[0]) * 4
+    return {"vdpbf16ps": dp, "vcvtneps2bf16": cvt}
+
+
+def patch_disp8(lib_path, scales):
+    """Rewrites, in this process's copy of the library's code, each compressed displacement
+    (disp8·N) of the instructions whose N Bochs gets wrong, so that Bochs's N gives the address
+    the SDM's gives: disp8' = disp8 · 64 / N_bochs. Returns the number patched; raises where a
+    displacement cannot be expressed. Only this process's mapping changes (a private copy), and
+    this process never runs that code natively (the native runs are another process)."""
+    wrong = {k: v for k, v in scales.items() if v != FULL_N}
+    if not wrong:
+        return 0
+    if any(v <= 0 or FULL_N % v for v in wrong.values()):
+        raise GuestFault(f"Bochs's displacement scales {wrong} are not divisors of 64")
+    base = None
+    with open("/proc/self/maps") as f:
+        for line in f:
+            fields = line.split()
+            if len(fields) > 5 and os.path.realpath(fields[5]) == os.path.realpath(lib_path) and int(fields[2], 16) == 0:
+                base = int(fields[0].split("-")[0], 16)
+                break
+    if base is None:
+        raise GuestFault(f"{lib_path} is not mapped in this process")
+    listing = subprocess.run(["objdump", "-d", "-w", lib_path], check=True, capture_output=True, text=True).stdout
+    patched = 0
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.mprotect.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    for line in listing.splitlines():
+        parts = line.split("\t")
+        if len(parts) < 3 or not any(parts[2].startswith(m + " ") for m in wrong):
+            continue
+        mnemonic = parts[2].split()[0]
+        raw = bytes.fromhex(parts[1].replace(" ", ""))
+        modrm = raw[5]
+        if raw[0] != 0x62 or modrm >> 6 != 1 or raw[3] & 0x10:  # not EVEX disp8, or broadcast
+            continue
+        at = 7 if modrm & 7 == 4 else 6
+        disp8 = ctypes.c_int8(raw[at]).value
+        new = disp8 * FULL_N // wrong[mnemonic]
+        if not -128 <= new <= 127:
+            raise GuestFault(f"{mnemonic} at {parts[0]} has a displacement Bochs cannot be given")
+        addr = base + int(parts[0].strip().rstrip(":"), 16) + at
+        page = addr & ~(PAGE - 1)
+        if libc.mprotect(page, 2 * PAGE, 7) != 0:
+            raise GuestFault(f"mprotect of the library's code failed (errno {ctypes.get_errno()})")
+        ctypes.c_int8.from_address(addr).value = new
+        libc.mprotect(page, 2 * PAGE, 5)
+        patched += 1
+    return patched
+
+
+def shim_library(workdir):
+    """The wheel's library names two C23 glibc symbols (glibc ≥ 2.38) whose older forms behave
+    the same for its uses; older glibc (Debian 12: 2.36) gets them from this shim."""
+    src = os.path.join(workdir, "isoc23_shim.c")
+    so = os.path.join(workdir, "isoc23_shim.so")
+    with open(src, "w") as f:
+        f.write(
+            "#include <stdarg.h>\n#include <stdio.h>\n#include <stdlib.h>\n"
+            "unsigned long long __isoc23_strtoull(const char *s, char **e, int b)"
+            " { return strtoull(s, e, b); }\n"
+            "int __isoc23_sscanf(const char *s, const char *f, ...)"
+            " { va_list a; va_start(a, f); int r = vsscanf(s, f, a); va_end(a); return r; }\n"
+        )
+    subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-o", so, src], check=True)
+    return so
+
+
+def import_bochscpu(workdir):
+    ctypes.CDLL(shim_library(workdir), mode=ctypes.RTLD_GLOBAL)
+    import bochscpu
+    import bochscpu.cpu
+    import bochscpu.memory
+
+    # the CPU model is a Bochs parameter, read when the first CPU is made
+    core = ctypes.CDLL(bochscpu._bochscpu.__file__)
+    core.sim_get_param_enum.restype = ctypes.c_void_p
+    core.sim_get_param_enum.argtypes = [ctypes.c_char_p]
+    param = core.sim_get_param_enum(b"cpu.model")
+    if not param:
+        raise SystemExit("bochscpu: no cpu.model parameter")
+    set_enum = core._ZN15bx_param_enum_c3setEl
+    set_enum.argtypes = [ctypes.c_void_p, ctypes.c_long]
+    set_enum(param, SAPPHIRE_RAPIDS)
+    return bochscpu
+
+
+def emulated(lib, lib_path, bochscpu, table):
+    """Every case inside the emulator, as the parked worker of a one-thread pool."""
+    results = {"outputs": {}, "times": {}, "error": None}
+    addr = lambda f: ctypes.cast(f, ctypes.c_void_p).value  # noqa: E731
+    buf = np.empty(CAPACITY, dtype=np.float32)
+    fs = ctypes.c_uint64()
+    worker = lib.ljepa_isa_park_worker(ctypes.byref(fs))
+    if not worker:
+        raise SystemExit("the library could not start its one-thread pool")
+    try:
+        debug(f"worker fs base {fs.value:#x}")
+        t0 = time.time()
+        guest = Guest(bochscpu, fs.value)
+        results["pages"] = len(guest.mapped)
+        results["setup_s"] = time.time() - t0
+        debug(f"guest ready: {len(guest.mapped)} pages")
+        results["bochs_disp8_scales"] = bochs_disp8_scales(guest)
+        if not OPTIONS["workarounds"]:
+            results["patched_displacements"] = 0
+            guest.emulate_gathers = False
+        else:
+            results["patched_displacements"] = patch_disp8(lib_path, results["bochs_disp8_scales"])
+        debug(f"disp8 scales {results['bochs_disp8_scales']}, patched {results['patched_displacements']}")
+        results["features"] = guest.call(addr(lib.ljepa_isa_features))
+        for i in range(len(table)):
+            if OPTIONS["cases"] is not None and i not in OPTIONS["cases"]:
+                continue
+            t0 = time.time()
+            n = ctypes.c_int64(guest.call(addr(lib.ljepa_isa_case_run), i, 0, buf.ctypes.data, CAPACITY)).value
+            results["times"][i] = time.time() - t0
+            if n < 0 or n > CAPACITY:
+                raise GuestFault(f"case {i} ({table[i]['name']}) returned {n} in the guest")
+            results["outputs"][i] = buf[:n].copy()
+        results["syscalls"] = guest.syscalls
+        results["emulated_gathers"] = guest.emulated_gathers
+    except GuestFault as e:
+        # The worker is left parked: the guest may have left jobs in its rayon deque or a lock
+        # taken, which the worker would meet natively (and its AVX-512 code would not run).
+        # The process exits without releasing it.
+        results["error"] = str(e)
+        return results
+    lib.ljepa_isa_release_worker(worker)
+    return results
+
+
+def compare(got, want, tol):
+    """(passed, worst |got − want| / (1 + max |want|), share of bit-equal values)."""
+    if got.shape != want.shape:
+        return False, float("inf"), 0.0
+    g, w = got.astype(np.float64), want.astype(np.float64)
+    both_nan = np.isnan(g) & np.isnan(w)
+    diff = np.where(both_nan, 0.0, np.abs(g - w))
+    worst = float(np.nanmax(diff, initial=0.0) / (1.0 + np.nanmax(np.abs(w), initial=0.0)))
+    if np.isnan(diff).any():
+        worst = float("inf")
+    same = float(np.mean(got.view(np.uint32) == want.view(np.uint32))) if got.size else 1.0
+    passed = same == 1.0 if tol == 0 else worst <= tol
+    return passed, worst, same
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--lib", default="target/release/libljepa_isa_check.so")
+    ap.add_argument("--json", help="write the summary here")
+    ap.add_argument("--cases", help="comma-separated case numbers to run (default: all)")
+    ap.add_argument("--no-workarounds", action="store_true", help="run without the two Bochs workarounds (shows its bugs)")
+    ap.add_argument("--trace", type=int, default=0, metavar="N", help="on a fault, print the last N instructions (slow)")
+    ap.add_argument("--verbose", action="store_true")
+    ap.add_argument("--native", metavar="NPZ", help=argparse.SUPPRESS)  # the child's mode
+    args = ap.parse_args()
+    try:
+        cases_wanted = None if args.cases is None else {int(c) for c in args.cases.split(",")}
+    except ValueError:
+        ap.error(f"--cases {args.cases!r}: expected numbers separated by commas")
+    OPTIONS.update(verbose=args.verbose, trace=args.trace, cases=cases_wanted, workarounds=not args.no_workarounds)
+    lib_path = os.path.abspath(args.lib)
+    if not os.path.exists(lib_path):
+        ap.exit(2, f"{args.lib}: no such library (cargo build --release -p ljepa-isa-check)\n")
+    if args.native:
+        native(lib_path, args.native)
+        return 0
+    with tempfile.TemporaryDirectory() as work:
+        npz = os.path.join(work, "native.npz")
+        subprocess.run([sys.executable, os.path.abspath(__file__), "--lib", lib_path, "--native", npz], check=True)
+        ref = np.load(npz)
+        bochscpu = import_bochscpu(work)
+        lib = load_library(lib_path)
+        table = cases(lib)
+        t0 = time.time()
+        emu = emulated(lib, lib_path, bochscpu, table)
+        wall = time.time() - t0
+    native_features = describe(int(ref["features"][0]))
+    with open(lib_path, "rb") as f:
+        lib_sha = hashlib.sha256(f.read()).hexdigest()
+    summary = {
+        "library": lib_path,
+        "library_sha256": lib_sha,
+        "bochscpu_python": importlib.metadata.version("bochscpu-python"),
+        "cases_selected": None if OPTIONS["cases"] is None else sorted(OPTIONS["cases"]),
+        "workarounds": OPTIONS["workarounds"],
+        "native": native_features,
+        "emulated": describe(emu.get("features", 0)),
+        "emulator": "bochscpu-python, Bochs cpu model sapphire_rapids (no AMX)",
+        "pages_mapped": emu.get("pages"),
+        "guest_syscalls": emu.get("syscalls"),
+        "bochs_disp8_scales": emu.get("bochs_disp8_scales"),
+        "patched_displacements": emu.get("patched_displacements"),
+        "emulated_gathers": emu.get("emulated_gathers"),
+        "wall_s": round(wall, 1),
+        "cases": [],
+        "error": emu["error"],
+    }
+    ok = emu["error"] is None
+    want = describe(0b0111 | 2 << 8)
+    if ok and summary["emulated"] != want:
+        summary["error"] = f"the emulated CPU reports {summary['emulated']}, expected {want}"
+        ok = False
+    print(f"native:   {native_features['features']}, bf16 kernel {native_features['bf16_kernel']}")
+    print(f"emulated: {summary['emulated']['features']}, bf16 kernel {summary['emulated']['bf16_kernel']}")
+    for i, case in enumerate(table):
+        row = {"name": case["name"], "tolerance": case["tolerance"]}
+        got = emu["outputs"].get(i)
+        if got is None:
+            row["passed"] = OPTIONS["cases"] is not None and i not in OPTIONS["cases"] and emu["error"] is None
+            row["run"] = False
+            summary["cases"].append(row)
+            ok &= row["passed"]
+            print(f"{'skip' if row['passed'] else 'FAIL'} {case['name']}: not run")
+            continue
+        else:
+            passed, worst, same = compare(got, ref[f"out{i}"], case["tolerance"])
+            row.update(values=int(got.size), worst_vs_native=worst, bit_equal_share=same, passed=passed)
+            row["emulated_s"] = round(emu["times"][i], 2)
+            if case["reference_tolerance"] >= 0:
+                rp, rworst, _ = compare(got, ref[f"ref{i}"], case["reference_tolerance"])
+                row.update(worst_vs_reference=rworst, reference_tolerance=case["reference_tolerance"])
+                row["passed"] = passed and rp
+        ok &= row["passed"]
+        summary["cases"].append(row)
+        contract = "bit-equal" if case["tolerance"] == 0 else f"within {case['tolerance']:g}"
+        detail = (
+            f"{row.get('bit_equal_share', 0) * 100:6.2f} % bit-equal, worst {row.get('worst_vs_native', float('nan')):.2e}"
+            + (f", vs f64 {row['worst_vs_reference']:.2e}" if "worst_vs_reference" in row else "")
+        )
+        print(f"{'ok  ' if row['passed'] else 'FAIL'} {case['name']}: {detail} (contract: {contract})")
+    summary["passed"] = bool(ok)
+    if summary["error"]:
+        print(f"error: {summary['error']}", file=sys.stderr)
+    if args.json:
+        tmp = args.json + ".part"
+        with open(tmp, "w") as f:
+            json.dump(summary, f, indent=2)
+        os.replace(tmp, args.json)
+    print(f"{'passed' if ok else 'FAILED'} ({wall:.1f} s in the emulator)")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    status = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    # no interpreter teardown: the Bochs bindings report their objects as leaked at exit, and a
+    # worker left parked after a fault must not be woken
+    os._exit(status)
