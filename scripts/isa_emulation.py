@@ -53,7 +53,17 @@ SPIN = bytes([0xEB, 0xFE])
 SAPPHIRE_RAPIDS = 30
 # x86-64 system calls the guest may make, forwarded to the host as they are.
 SYS = {
+    0: "read",
     1: "write",
+    3: "close",
+    5: "fstat",
+    8: "lseek",
+    17: "pread64",
+    257: "openat",
+    262: "newfstatat",
+    332: "statx",
+    204: "sched_getaffinity",
+    217: "getdents64",
     9: "mmap",
     10: "mprotect",
     11: "munmap",
@@ -82,6 +92,8 @@ def load_library(path):
     lib.ljepa_isa_case_tolerance.argtypes = [ctypes.c_uint32]
     lib.ljepa_isa_case_reference_tolerance.restype = ctypes.c_double
     lib.ljepa_isa_case_reference_tolerance.argtypes = [ctypes.c_uint32]
+    lib.ljepa_isa_case_slow.restype = ctypes.c_int32
+    lib.ljepa_isa_case_slow.argtypes = [ctypes.c_uint32]
     lib.ljepa_isa_case_run.restype = ctypes.c_int64
     lib.ljepa_isa_case_run.argtypes = [ctypes.c_uint32, ctypes.c_uint32, ctypes.c_void_p, ctypes.c_size_t]
     lib.ljepa_isa_park_worker.restype = ctypes.c_void_p
@@ -107,6 +119,7 @@ def cases(lib):
                 "name": buf.raw[:n].decode(),
                 "tolerance": lib.ljepa_isa_case_tolerance(i),
                 "reference_tolerance": lib.ljepa_isa_case_reference_tolerance(i),
+                "slow": lib.ljepa_isa_case_slow(i) == 1,
             }
         )
     return out
@@ -320,13 +333,30 @@ class Guest:
             st.rip, st.rflags = st.rcx, st.r11
             self.sess.cpu.state = self._user_state(st)
 
+    def _stack_hint(self):
+        """Prints the code addresses on the guest's stack (file + offset: give them to
+        `addr2line` after adding the segment's address), the likely callers of a fault."""
+        rsp, seen = self.sess.cpu.state.rsp, []
+        for i in range(4096):
+            if (rsp + 8 * i) & ~(PAGE - 1) not in self.mapped:
+                break
+            value = ctypes.c_uint64.from_address(rsp + 8 * i).value
+            page = self.mapped.get(value & ~(PAGE - 1))
+            if page is not None and not page[1]:  # read-only pages: code (and constants)
+                w = where(value)
+                if w not in seen:
+                    seen.append(w)
+            if len(seen) >= 16:
+                break
+        debug("code addresses on the guest stack: " + ", ".join(seen))
+
     GPRS = ("rax", "rcx", "rdx", "rbx", "rsp", "rbp", "rsi", "rdi") + tuple(f"r{i}" for i in range(8, 16))
 
     def _gather_with_high_index(self, st):
         """Bochs raises #UD on an EVEX gather whose vector index is zmm16–31 (EVEX.V' clear),
         which the SDM defines and the CPUs run. This runs the one form the kernels' compiled
-        code has, `vgatherqps xmm/ymm{k1}, [base + vindex*scale (+ disp)]` right after
-        `kxnorb k1, k0, k0` (all lanes), and steps over it; anything else stays a fault. (When
+        code has, `vgatherqps xmm/ymm{k1}, [base + vindex*scale (+ disp)]` shortly after
+        `kxnorb` or `kxnorw k1, k0, k0` (all lanes), and steps over it; anything else stays a fault. (When
         the hook stops the CPU, its rip may already point past the faulting instruction: the
         gather is looked for at rip and ending at rip.)"""
         for start in (st.rip, st.rip - 7, st.rip - 8, st.rip - 11):
@@ -352,12 +382,12 @@ class Guest:
     @staticmethod
     def _decode_gather(at):
         code = ctypes.string_at(at, 11)
-        before = ctypes.string_at(at - 8, 8)
+        before = ctypes.string_at(at - 16, 16)
         p0, p1, p2, op, modrm = code[1], code[2], code[3], code[4], code[5]
         if not (
             code[0] == 0x62 and p0 & 3 == 2 and p1 & 0x83 == 0x01 and op == 0x93 and p2 & 7 == 1
             and not p2 & 0x80 and modrm & 7 == 4 and not p2 & 0x08
-            and bytes([0xC5, 0xFD, 0x46, 0xC8]) in before
+            and (bytes([0xC5, 0xFD, 0x46, 0xC8]) in before or bytes([0xC5, 0xFC, 0x46, 0xC8]) in before)
         ):
             return None
         sib, mod = code[6], modrm >> 6
@@ -382,11 +412,15 @@ class Guest:
     def syscall(self, nr, *args):
         name = SYS.get(nr)
         if name is None:
+            if OPTIONS["verbose"]:
+                self._stack_hint()
             raise GuestFault(f"the guest made system call {nr}, which this harness does not forward")
         if name == "futex" and args[1] & 0x7F not in (1, 129):  # only FUTEX_WAKE (private or not)
             raise GuestFault("the guest waits on a futex: nothing would wake it")
         if name == "write" and args[0] not in (1, 2):
             raise GuestFault(f"the guest writes to fd {args[0]}")
+        if name == "openat" and args[2] & 3 != 0:  # O_RDONLY only: the cases read fixtures
+            raise GuestFault(f"the guest opens {ctypes.string_at(args[1]).decode(errors='replace')} for writing")
         self.syscalls[name] = self.syscalls.get(name, 0) + 1
         ret = self.libc.syscall(nr, *[ctypes.c_long(a if a < 2**63 else a - 2**64) for a in args], 0)
         if ret == -1:
@@ -526,6 +560,13 @@ def import_bochscpu(workdir):
     return bochscpu
 
 
+def selected(i, case):
+    """Whether case i runs: the ones asked for, else every case but the slow ones (or all)."""
+    if OPTIONS["cases"] is not None:
+        return i in OPTIONS["cases"]
+    return OPTIONS.get("all") or not case["slow"]
+
+
 def emulated(lib, lib_path, bochscpu, table):
     """Every case inside the emulator, as the parked worker of a one-thread pool."""
     results = {"outputs": {}, "times": {}, "error": None}
@@ -551,7 +592,7 @@ def emulated(lib, lib_path, bochscpu, table):
         debug(f"disp8 scales {results['bochs_disp8_scales']}, patched {results['patched_displacements']}")
         results["features"] = guest.call(addr(lib.ljepa_isa_features))
         for i in range(len(table)):
-            if OPTIONS["cases"] is not None and i not in OPTIONS["cases"]:
+            if not selected(i, table[i]):
                 continue
             t0 = time.time()
             n = ctypes.c_int64(guest.call(addr(lib.ljepa_isa_case_run), i, 0, buf.ctypes.data, CAPACITY)).value
@@ -590,7 +631,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--lib", default="target/release/libljepa_isa_check.so")
     ap.add_argument("--json", help="write the summary here")
-    ap.add_argument("--cases", help="comma-separated case numbers to run (default: all)")
+    ap.add_argument("--cases", help="comma-separated case numbers to run (default: all but the slow ones)")
+    ap.add_argument("--all", action="store_true", help="run the slow cases too (full-size encoder: ~3 min each)")
     ap.add_argument("--no-workarounds", action="store_true", help="run without the two Bochs workarounds (shows its bugs)")
     ap.add_argument("--trace", type=int, default=0, metavar="N", help="on a fault, print the last N instructions (slow)")
     ap.add_argument("--verbose", action="store_true")
@@ -601,12 +643,17 @@ def main():
     except ValueError:
         ap.error(f"--cases {args.cases!r}: expected numbers separated by commas")
     OPTIONS.update(verbose=args.verbose, trace=args.trace, cases=cases_wanted, workarounds=not args.no_workarounds)
+    OPTIONS["all"] = args.all
     lib_path = os.path.abspath(args.lib)
     if not os.path.exists(lib_path):
         ap.exit(2, f"{args.lib}: no such library (cargo build --release -p ljepa-isa-check)\n")
     if args.native:
         native(lib_path, args.native)
         return 0
+    # candle's element-wise ops hand large tensors to a pool of its own threads, which the guest
+    # cannot start: with one thread it has none (candle_core::utils::barrier_pool). Set before the
+    # child starts, so both sides run alike; the guest reads this process's environment.
+    os.environ["CANDLE_NUM_THREADS"] = "1"
     with tempfile.TemporaryDirectory() as work:
         npz = os.path.join(work, "native.npz")
         subprocess.run([sys.executable, os.path.abspath(__file__), "--lib", lib_path, "--native", npz], check=True)
@@ -625,6 +672,7 @@ def main():
         "library_sha256": lib_sha,
         "bochscpu_python": importlib.metadata.version("bochscpu-python"),
         "cases_selected": None if OPTIONS["cases"] is None else sorted(OPTIONS["cases"]),
+        "slow_cases_run": bool(OPTIONS.get("all")),
         "workarounds": OPTIONS["workarounds"],
         "native": native_features,
         "emulated": describe(emu.get("features", 0)),
@@ -649,7 +697,7 @@ def main():
         row = {"name": case["name"], "tolerance": case["tolerance"]}
         got = emu["outputs"].get(i)
         if got is None:
-            row["passed"] = OPTIONS["cases"] is not None and i not in OPTIONS["cases"] and emu["error"] is None
+            row["passed"] = not selected(i, case) and emu["error"] is None
             row["run"] = False
             summary["cases"].append(row)
             ok &= row["passed"]

@@ -13,7 +13,7 @@
 //! The ABI (all functions `extern "C"`, no panics cross it):
 //! * `ljepa_isa_features()`: which kernels this CPU runs (bits, see [`features`]);
 //! * `ljepa_isa_case_count()`, `ljepa_isa_case_name(i, buf, cap)`, `ljepa_isa_case_tolerance(i)`,
-//!   `ljepa_isa_case_reference_tolerance(i)`;
+//!   `ljepa_isa_case_reference_tolerance(i)`, `ljepa_isa_case_slow(i)`;
 //! * `ljepa_isa_case_run(i, reference, out, cap)`: the case's output (or its float64 reference)
 //!   into `out`, returning its length (more than `cap`: nothing written), −1 on a panic, −2 for
 //!   an unknown case or a case without a reference;
@@ -23,6 +23,9 @@
 
 use std::panic::catch_unwind;
 
+mod models;
+
+use libero_jepa::models::ops::Precision;
 use ljepa_kernels::attention::{packed_attention, packed_attention_masked};
 use ljepa_kernels::cpu::{
     flush_subnormals_on_this_thread, has_amx_bf16, has_avx2_fma, has_avx512, has_avx512_bf16,
@@ -59,6 +62,8 @@ struct Case {
     /// the float64 reference and the tolerance against it (same measure), where there is one
     reference: Option<(Output, f64)>,
     run: Output,
+    /// minutes in the emulator rather than seconds: run on request (`--all`)
+    slow: bool,
 }
 
 /// `len` values in [-1, 1): SplitMix64's stream at `seed`, top 24 bits.
@@ -418,90 +423,236 @@ const SMALL_HEAD: f64 = 2e-6;
 /// difference of the f32 sum before it (a wrong kernel is off by O(1)).
 const BF16_BLOCK: f64 = 1e-3;
 
+/// Whole models in f32, emulated against native: the GELU and small-head differences above,
+/// through a few layers.
+const MODEL_F32: f64 = 1e-5;
+/// Whole models in bf16, emulated (AVX512-BF16) against native (the f32 kernel on bf16
+/// values): sums in another order, so some intermediate roundings to bf16 flip.
+const MODEL_BF16: f64 = 2e-2;
+/// Against PyTorch's float64 outputs: the parity tests' bounds (tests/encoder_parity.rs,
+/// tests/predictor_parity.rs), and for bf16 what 8-bit inputs to every product allow.
+const ENCODER_REF: f64 = 1e-4;
+const PREDICTOR_REF: f64 = 1e-5;
+/// Full size with random weights: PyTorch's own float32 forward is 5e-5 from its float64 one
+/// (tests/predictor_parity.rs, F32_FULL_TOL).
+const PREDICTOR_FULL_REF: f64 = 3e-4;
+const MODEL_BF16_REF: f64 = 5e-2;
+
 static CASES: &[Case] = &[
     Case {
         name: "gemm_f32: 5 shapes x rows/packed x none, bias, bias+ReLU, bias+residual",
         expect: Expect::Bits,
         reference: None,
         run: || gemm_f32_epilogues(false),
+        slow: false,
     },
     Case {
         name: "gemm_f32: 5 shapes x rows/packed x bias+GELU",
         expect: Expect::Close(GELU),
         reference: None,
         run: || gemm_f32_epilogues(true),
+        slow: false,
     },
     Case {
         name: "gemm_f32: plain products",
         expect: Expect::Bits,
         reference: Some((gemm_f32_reference, F32_SUM)),
         run: gemm_f32_plain,
+        slow: false,
     },
     Case {
         name: "gemm_bf16 on the f32 kernel (bf16 values on the f32 tile): plain products",
         expect: Expect::Bits,
         reference: Some((gemm_bf16_reference, F32_SUM)),
         run: || gemm_bf16_on(Bf16Kernel::F32, false),
+        slow: false,
     },
     Case {
         name: "gemm_bf16 on the best kernel: plain and bias+GELU",
         expect: Expect::Close(F32_SUM),
         reference: None,
         run: || gemm_bf16_on(best_bf16(), true),
+        slow: false,
     },
     Case {
         name: "gemm_bf16 on the best kernel: plain products",
         expect: Expect::Close(F32_SUM),
         reference: Some((gemm_bf16_reference, F32_SUM)),
         run: gemm_bf16_best_plain,
+        slow: false,
     },
     Case {
         name: "residual_mlp f32 (fused LayerNorm, fc1 + GELU, fc2 + residual)",
         expect: Expect::Close(GELU),
         reference: None,
         run: residual_mlp_f32,
+        slow: false,
     },
     Case {
         name: "residual_mlp_bf16 on the best kernel",
         expect: Expect::Close(BF16_BLOCK),
         reference: None,
         run: residual_mlp_bf16_best,
+        slow: false,
     },
     Case {
         name: "residual_attention f32 (fused in-projection, heads, out-projection)",
         expect: Expect::Close(SMALL_HEAD),
         reference: None,
         run: residual_attention_f32,
+        slow: false,
     },
     Case {
         name: "wide_head_attention f32 (64-wide heads)",
         expect: Expect::Bits,
         reference: None,
         run: wide_head_f32,
+        slow: false,
     },
     Case {
         name: "wide_head_attention_bf16 on the best kernel",
         expect: Expect::Close(BF16_BLOCK),
         reference: None,
         run: wide_head_bf16_best,
+        slow: false,
     },
     Case {
         name: "packed_attention, plain and key-masked (16-wide heads)",
         expect: Expect::Close(SMALL_HEAD),
         reference: None,
         run: packed_attention_both,
+        slow: false,
     },
     Case {
         name: "row kernels (GELU, softmax, LayerNorm, bias + residual, head split, transpose)",
         expect: Expect::Bits,
         reference: None,
         run: row_kernels,
+        slow: false,
     },
     Case {
         name: "training kernels f32 (attention, LayerNorm, bias + act; forward and backward)",
         expect: Expect::Bits,
         reference: None,
         run: train_kernels,
+        slow: false,
+    },
+    Case {
+        name: "encoder tiny hf f32: every stage (backbone to decoder masks)",
+        expect: Expect::Close(MODEL_F32),
+        reference: Some((
+            || models::encoder_expected("tiny", "hf", false),
+            ENCODER_REF,
+        )),
+        run: || models::encoder("tiny", "hf", Precision::F32, false),
+        slow: false,
+    },
+    Case {
+        name: "encoder tiny timm f32: every stage",
+        expect: Expect::Close(MODEL_F32),
+        reference: Some((
+            || models::encoder_expected("tiny", "timm", false),
+            ENCODER_REF,
+        )),
+        run: || models::encoder("tiny", "timm", Precision::F32, false),
+        slow: false,
+    },
+    Case {
+        name: "encoder tiny hf bf16: every stage",
+        expect: Expect::Close(MODEL_BF16),
+        reference: Some((
+            || models::encoder_expected("tiny", "hf", false),
+            MODEL_BF16_REF,
+        )),
+        run: || models::encoder("tiny", "hf", Precision::Bf16, false),
+        slow: false,
+    },
+    Case {
+        name: "predictor tiny pusht f32",
+        expect: Expect::Close(MODEL_F32),
+        reference: Some((
+            || models::predictor_expected("tiny", "pusht"),
+            PREDICTOR_REF,
+        )),
+        run: || models::predictor("tiny", "pusht", Precision::F32),
+        slow: false,
+    },
+    Case {
+        name: "predictor tiny clevrer f32",
+        expect: Expect::Close(MODEL_F32),
+        reference: Some((
+            || models::predictor_expected("tiny", "clevrer"),
+            PREDICTOR_REF,
+        )),
+        run: || models::predictor("tiny", "clevrer", Precision::F32),
+        slow: false,
+    },
+    Case {
+        name: "predictor tiny libero f32",
+        expect: Expect::Close(MODEL_F32),
+        reference: Some((
+            || models::predictor_expected("tiny", "libero"),
+            PREDICTOR_REF,
+        )),
+        run: || models::predictor("tiny", "libero", Precision::F32),
+        slow: false,
+    },
+    Case {
+        name: "predictor tiny libero_fac f32",
+        expect: Expect::Close(MODEL_F32),
+        reference: Some((
+            || models::predictor_expected("tiny", "libero_fac"),
+            PREDICTOR_REF,
+        )),
+        run: || models::predictor("tiny", "libero_fac", Precision::F32),
+        slow: false,
+    },
+    Case {
+        name: "predictor tiny libero bf16",
+        expect: Expect::Close(MODEL_BF16),
+        reference: Some((
+            || models::predictor_expected("tiny", "libero"),
+            MODEL_BF16_REF,
+        )),
+        run: || models::predictor("tiny", "libero", Precision::Bf16),
+        slow: false,
+    },
+    Case {
+        name: "predictor full libero f32 (fixtures/full, made by just fixtures)",
+        expect: Expect::Close(MODEL_F32),
+        reference: Some((
+            || models::predictor_expected("full", "libero"),
+            PREDICTOR_FULL_REF,
+        )),
+        run: || models::predictor("full", "libero", Precision::F32),
+        slow: false,
+    },
+    Case {
+        name: "predictor full libero bf16",
+        expect: Expect::Close(MODEL_BF16),
+        reference: Some((
+            || models::predictor_expected("full", "libero"),
+            MODEL_BF16_REF,
+        )),
+        run: || models::predictor("full", "libero", Precision::Bf16),
+        slow: false,
+    },
+    Case {
+        name: "encoder full hf f32, first frame: every stage (fixtures/full)",
+        expect: Expect::Close(MODEL_F32),
+        reference: Some((|| models::encoder_expected("full", "hf", true), ENCODER_REF)),
+        run: || models::encoder("full", "hf", Precision::F32, true),
+        slow: true,
+    },
+    Case {
+        name: "encoder full hf bf16, first frame: every stage",
+        expect: Expect::Close(MODEL_BF16),
+        reference: Some((
+            || models::encoder_expected("full", "hf", true),
+            MODEL_BF16_REF,
+        )),
+        run: || models::encoder("full", "hf", Precision::Bf16, true),
+        slow: true,
     },
 ];
 
@@ -555,6 +706,13 @@ pub extern "C" fn ljepa_isa_case_tolerance(case: u32) -> f64 {
         Some(Expect::Close(t)) => t,
         None => -1.0,
     }
+}
+
+/// 1 for a case that takes minutes in the emulator (run on request), 0 otherwise, −1 for an
+/// unknown case.
+#[no_mangle]
+pub extern "C" fn ljepa_isa_case_slow(case: u32) -> i32 {
+    CASES.get(case as usize).map_or(-1, |c| c.slow as i32)
 }
 
 /// The tolerance against the case's float64 reference; −1 where it has none.

@@ -1,0 +1,151 @@
+//! The model cases: the parity fixtures (PyTorch float64 outputs on the same weights and inputs:
+//! `fixtures/encoder/tiny`, `fixtures/predictor/tiny/<config>`, committed; `fixtures/full/…`, made
+//! by `just fixtures`) through the encoder's stages and the predictor, as `ljepa` runs them (the fused inference paths over the kernels,
+//! f32 and bf16). Each output is the stages' tensors flattened and concatenated; its reference is
+//! the fixture's expected tensors in the same order.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use libero_jepa::models::cjepa::Cjepa;
+use libero_jepa::models::ops::Precision;
+use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
+
+/// The workspace root, where the fixtures are (this crate is built in the tree).
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn load(path: &Path) -> HashMap<String, Tensor> {
+    candle_core::safetensors::load(path, &Device::Cpu)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+fn flat(tensors: &[&Tensor]) -> Vec<f32> {
+    let mut all = Vec::new();
+    for t in tensors {
+        let v = t
+            .to_dtype(DType::F32)
+            .and_then(|t| t.flatten_all())
+            .and_then(|t| t.to_vec1::<f32>())
+            .expect("a tensor the harness can read");
+        all.extend(v);
+    }
+    all
+}
+
+/// The encoder's stages, in the order of [`encoder_expected`].
+const STAGES: [&str; 6] = [
+    "backbone_features",
+    "features",
+    "slots",
+    "predicted_slots",
+    "masks",
+    "decoder_masks",
+];
+
+/// The fixtures of a model at a size ("tiny" or "full").
+fn fixture_dir(size: &str, model: &str) -> PathBuf {
+    match size {
+        "tiny" => root().join("fixtures").join(model).join("tiny"),
+        _ => root().join("fixtures/full").join(model),
+    }
+}
+
+/// The first `frames` frames of the first `samples` samples of a [B, T, …] tensor ([B, …] with
+/// `frames` None).
+fn head(t: &Tensor, samples: usize, frames: Option<usize>) -> Tensor {
+    let t = t.narrow(0, 0, samples).expect("enough samples");
+    match frames {
+        Some(f) => t.narrow(1, 0, f).expect("enough frames"),
+        None => t,
+    }
+}
+
+/// The encoder (`naming`: "hf" or "timm") of a size on its fixture's clip, at a precision; with
+/// `first`, on the first frame of the first sample alone (the slot recurrence runs forward in
+/// time, so its outputs are those of the whole clip's first frame: an emulated full-size
+/// backbone costs ~30 s a frame).
+pub fn encoder(size: &str, naming: &str, precision: Precision, first: bool) -> Vec<f32> {
+    let dir = fixture_dir(size, "encoder");
+    let mut clip = load(&dir.join("clip.safetensors"));
+    if first {
+        clip.insert("frames".into(), head(&clip["frames"], 1, Some(1)));
+        clip.insert("noise".into(), head(&clip["noise"], 1, None));
+    }
+    let mut enc = VideoSaur::load(
+        &dir.join(format!("encoder_{naming}.safetensors")),
+        &Device::Cpu,
+    )
+    .expect("the tiny encoder");
+    enc.set_precision(precision);
+    let opts = EncodeOptions {
+        decoder: true,
+        keep_backbone_features: true,
+        frame_batch: 4,
+    };
+    let out = enc
+        .encode(&clip["frames"], &clip["noise"], opts)
+        .expect("encode");
+    let backbone = out.backbone_features.expect("backbone features");
+    let decoder = out.decoder_masks.expect("decoder masks");
+    flat(&[
+        &backbone,
+        &out.features,
+        &out.slots,
+        &out.predicted_slots,
+        &out.masks,
+        &decoder,
+    ])
+}
+
+pub fn encoder_expected(size: &str, naming: &str, first: bool) -> Vec<f32> {
+    let dir = fixture_dir(size, "encoder");
+    let expected = load(&dir.join(format!("expected_{naming}.safetensors")));
+    let parts: Vec<Tensor> = STAGES
+        .iter()
+        .map(|s| {
+            let t = &expected[*s];
+            if first {
+                head(t, 1, Some(1))
+            } else {
+                t.clone()
+            }
+        })
+        .collect();
+    flat(&parts.iter().collect::<Vec<_>>())
+}
+
+/// A predictor's inference over its full history (`infer_h{T_h}` of the fixture).
+pub fn predictor(size: &str, config: &str, precision: Precision) -> Vec<f32> {
+    let dir = fixture_dir(size, "predictor").join(config);
+    let inputs = load(&dir.join("inputs.safetensors"));
+    let mut model =
+        Cjepa::load(&dir.join("predictor.safetensors"), &Device::Cpu).expect("the predictor");
+    model.set_precision(precision);
+    let cfg = model.cfg.clone();
+    let th = cfg.history;
+    // the full history, without FAC's future actions (predict takes them when fac)
+    let n_act = if cfg.fac { th + cfg.num_preds } else { th };
+    let actions = inputs
+        .get("actions")
+        .map(|a| a.narrow(1, 0, n_act).unwrap());
+    let proprio = inputs.get("proprio").map(|p| p.narrow(1, 0, th).unwrap());
+    let got = model
+        .predict(
+            &inputs["slots"].narrow(1, 0, th).unwrap(),
+            actions.as_ref(),
+            proprio.as_ref(),
+        )
+        .expect("predict");
+    flat(&[&got])
+}
+
+pub fn predictor_expected(size: &str, config: &str) -> Vec<f32> {
+    let dir = fixture_dir(size, "predictor").join(config);
+    let model =
+        Cjepa::load(&dir.join("predictor.safetensors"), &Device::Cpu).expect("the predictor");
+    let expected = load(&dir.join("expected.safetensors"));
+    flat(&[&expected[&format!("infer_h{}", model.cfg.history)]])
+}
