@@ -25,8 +25,14 @@ the page tables follow the address space again. The library's own feature detect
 guest (CPUID answers as the emulated CPU), which is why the native runs happen in another process:
 std caches the answer in the library's memory, shared with the guest.
 
+Two bugs of that Bochs are worked around (docs/kernels.md §9): the compressed displacement of
+`vdpbf16ps` (probed, then rewritten in this process's copy of the library), and #UD on gathers
+whose vector index is zmm16–31 (that instruction is executed here).
+
 Usage: python scripts/isa_emulation.py [--lib target/release/libljepa_isa_check.so] [--json F]
-Exit status 0 when every case meets its contract, 1 otherwise (2 for usage).
+       [--all] [--cases 0,3] [--no-workarounds] [--verbose] [--trace N]
+Exit status 0 when every case meets its contract, 1 otherwise (2 for usage). Needs gcc (the
+glibc shim below) and objdump (finding the displacements).
 """
 
 import argparse
@@ -354,7 +360,7 @@ class Guest:
 
     def _gather_with_high_index(self, st):
         """Bochs raises #UD on an EVEX gather whose vector index is zmm16–31 (EVEX.V' clear),
-        which the SDM defines and the CPUs run. This runs the one form the kernels' compiled
+        which the instruction set defines and the CPUs run. This runs the one form the kernels' compiled
         code has, `vgatherqps xmm/ymm{k1}, [base + vindex*scale (+ disp)]` shortly after
         `kxnorb` or `kxnorw k1, k0, k0` (all lanes), and steps over it; anything else stays a fault. (When
         the hook stops the CPU, its rip may already point past the faulting instruction: the
@@ -437,7 +443,7 @@ class Guest:
 DPBF16_PROBE = bytes.fromhex("62f17c48102762f1fd48efc062f25e4852460162f17c481102c5f877c3")
 # vcvtneps2bf16 ymm0, [rsi + 1·N]; vmovups [rdx], ymm0; vzeroupper; ret
 CVTNEPS2BF16_PROBE = bytes.fromhex("62f27e48724601c5fc1102c5f877c3")
-# The SDM's N for both, 512-bit and not broadcast (tuple type Full): 64 bytes.
+# The defined N for both, 512-bit and not broadcast (tuple type Full): 64 bytes.
 FULL_N = 64
 
 
@@ -479,7 +485,7 @@ def bochs_disp8_scales(guest):
 def patch_disp8(lib_path, scales):
     """Rewrites, in this process's copy of the library's code, each compressed displacement
     (disp8·N) of the instructions whose N Bochs gets wrong, so that Bochs's N gives the address
-    the SDM's gives: disp8' = disp8 · 64 / N_bochs. Returns the number patched; raises where a
+    the defined N gives: disp8' = disp8 · 64 / N_bochs. Returns the number patched; raises where a
     displacement cannot be expressed. Only this process's mapping changes (a private copy), and
     this process never runs that code natively (the native runs are another process)."""
     wrong = {k: v for k, v in scales.items() if v != FULL_N}
