@@ -437,6 +437,10 @@ const PREDICTOR_REF: f64 = 1e-5;
 /// (tests/predictor_parity.rs, F32_FULL_TOL).
 const PREDICTOR_FULL_REF: f64 = 3e-4;
 const MODEL_BF16_REF: f64 = 5e-2;
+/// Fine-tuning against PyTorch's float64 autograd: tests/finetune_grads.rs's bounds (f32: every
+/// loss term and gradient within 1e-3 relative; bf16: every gradient cosine ≥ 0.999).
+const FINETUNE_F32: f64 = 1e-3;
+const FINETUNE_BF16: f64 = 1e-3;
 
 static CASES: &[Case] = &[
     Case {
@@ -635,6 +639,21 @@ static CASES: &[Case] = &[
             MODEL_BF16_REF,
         )),
         run: || models::predictor("full", "libero", Precision::Bf16),
+        slow: false,
+    },
+    Case {
+        name:
+            "fine-tuning gradients f32, 6 losses x dropout off/on: worst relative errors to PyTorch",
+        expect: Expect::Close(FINETUNE_F32),
+        reference: Some((|| models::finetune_bound(Precision::F32), FINETUNE_F32)),
+        run: || models::finetune(Precision::F32),
+        slow: false,
+    },
+    Case {
+        name: "fine-tuning gradients bf16 (mixed precision): 1 - smallest gradient cosine",
+        expect: Expect::Close(FINETUNE_BF16),
+        reference: Some((|| models::finetune_bound(Precision::Bf16), FINETUNE_BF16)),
+        run: || models::finetune(Precision::Bf16),
         slow: false,
     },
     Case {

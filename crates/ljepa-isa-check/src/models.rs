@@ -8,6 +8,11 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
+
+// The fine-tuning gradient parity of the tests and the device check, on the committed PyTorch
+// fixtures (float64 autograd).
+#[path = "../../../tests/common/finetune_parity.rs"]
+mod finetune_parity;
 use libero_jepa::models::cjepa::Cjepa;
 use libero_jepa::models::ops::Precision;
 use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
@@ -148,4 +153,37 @@ pub fn predictor_expected(size: &str, config: &str) -> Vec<f32> {
         Cjepa::load(&dir.join("predictor.safetensors"), &Device::Cpu).expect("the predictor");
     let expected = load(&dir.join("expected.safetensors"));
     flat(&[&expected[&format!("infer_h{}", model.cfg.history)]])
+}
+
+/// Every loss configuration of `fixtures/finetune/tiny`, dropout off and on, at a precision:
+/// the worst relative error of a loss term and of a gradient to PyTorch's (f32), or one minus
+/// the smallest gradient cosine (bf16), per configuration — numbers that the reference (zeros)
+/// bounds at the tests' limits.
+pub fn finetune(precision: Precision) -> Vec<f32> {
+    let dir = root().join("fixtures/finetune/tiny");
+    let mut out = Vec::new();
+    for name in finetune_parity::CONFIGS {
+        for dropout in [false, true] {
+            let p = finetune_parity::finetune_grad_parity(
+                &dir,
+                name,
+                &Device::Cpu,
+                DType::F32,
+                precision,
+                dropout,
+            )
+            .unwrap_or_else(|e| panic!("fine-tuning gradients, {name}: {e:#}"));
+            match precision {
+                Precision::F32 => out.extend([p.worst_loss() as f32, p.worst_grad().1 as f32]),
+                Precision::Bf16 => out.push((1.0 - p.min_cosine()) as f32),
+            }
+        }
+    }
+    out
+}
+
+/// The bound of [`finetune`]'s numbers: zeros, as many.
+pub fn finetune_bound(precision: Precision) -> Vec<f32> {
+    let per = if precision == Precision::F32 { 2 } else { 1 };
+    vec![0.0; finetune_parity::CONFIGS.len() * 2 * per]
 }
