@@ -657,6 +657,20 @@ static CASES: &[Case] = &[
         slow: false,
     },
     Case {
+        name: "batching: tiny libero predictors f32 and bf16, 5 samples at once minus each alone (all 0)",
+        expect: Expect::Bits,
+        reference: Some((|| models::zeros_like(tiny_predictor_batching), 0.0)),
+        run: tiny_predictor_batching,
+        slow: false,
+    },
+    Case {
+        name: "batching: tiny encoder hf f32 and bf16, 1 and 3 frames at a time minus 4 (all 0)",
+        expect: Expect::Bits,
+        reference: Some((|| models::zeros_like(encoder_batching), 0.0)),
+        run: encoder_batching,
+        slow: false,
+    },
+    Case {
         name: "encoder full hf f32, first frame: every stage (fixtures/full)",
         expect: Expect::Close(MODEL_F32),
         reference: Some((|| models::encoder_expected("full", "hf", true), ENCODER_REF)),
@@ -673,7 +687,45 @@ static CASES: &[Case] = &[
         run: || models::encoder("full", "hf", Precision::Bf16, true),
         slow: true,
     },
+    Case {
+        name: "batching: full libero predictor f32, 5 samples at once minus each alone (all 0)",
+        expect: Expect::Bits,
+        reference: Some((|| models::zeros_like(predictor_batching_f32), 0.0)),
+        run: predictor_batching_f32,
+        slow: true,
+    },
+    Case {
+        name: "batching: full libero predictor bf16, 5 samples at once minus each alone (all 0)",
+        expect: Expect::Bits,
+        reference: Some((|| models::zeros_like(predictor_batching_bf16), 0.0)),
+        run: predictor_batching_bf16,
+        slow: true,
+    },
 ];
+
+fn predictor_batching_f32() -> Vec<f32> {
+    models::predictor_batching("full", "libero", Precision::F32)
+}
+
+fn predictor_batching_bf16() -> Vec<f32> {
+    models::predictor_batching("full", "libero", Precision::Bf16)
+}
+
+fn tiny_predictor_batching() -> Vec<f32> {
+    let mut all = Vec::new();
+    for config in ["libero", "libero_fac"] {
+        for precision in [Precision::F32, Precision::Bf16] {
+            all.extend(models::predictor_batching("tiny", config, precision));
+        }
+    }
+    all
+}
+
+fn encoder_batching() -> Vec<f32> {
+    let mut all = models::encoder_batching("tiny", "hf", Precision::F32);
+    all.extend(models::encoder_batching("tiny", "hf", Precision::Bf16));
+    all
+}
 
 /// Bits of [`ljepa_isa_features`]: 1 AVX2 + FMA, 2 AVX-512 (F/VL/DQ/BW), 4 AVX512-BF16,
 /// 8 AMX-BF16 usable; bits 8–15 the best bf16 kernel (0 none, 1 f32, 2 AVX512-BF16, 3 AMX).

@@ -147,6 +147,88 @@ pub fn predictor(size: &str, config: &str, precision: Precision) -> Vec<f32> {
     flat(&[&got])
 }
 
+/// `--batch` must change no number: the fixture's samples repeated into a batch of five, each
+/// prediction minus that sample's own prediction alone (all zeros when rows do not depend on
+/// their batch).
+pub fn predictor_batching(size: &str, config: &str, precision: Precision) -> Vec<f32> {
+    let dir = fixture_dir(size, "predictor").join(config);
+    let inputs = load(&dir.join("inputs.safetensors"));
+    let mut model =
+        Cjepa::load(&dir.join("predictor.safetensors"), &Device::Cpu).expect("the predictor");
+    model.set_precision(precision);
+    let cfg = model.cfg.clone();
+    let th = cfg.history;
+    let n_act = if cfg.fac { th + cfg.num_preds } else { th };
+    let b = inputs["slots"].dim(0).expect("slots [B, T, N, D]");
+    let order: Vec<usize> = (0..5).map(|i| i % b).collect();
+    let pick = |t: &Tensor, len: usize, rows: &[usize]| {
+        let parts: Vec<Tensor> = rows
+            .iter()
+            .map(|&i| t.narrow(0, i, 1).unwrap().narrow(1, 0, len).unwrap())
+            .collect();
+        Tensor::cat(&parts, 0).unwrap()
+    };
+    let run = |rows: &[usize]| {
+        let actions = inputs.get("actions").map(|a| pick(a, n_act, rows));
+        let proprio = inputs.get("proprio").map(|p| pick(p, th, rows));
+        model
+            .predict(
+                &pick(&inputs["slots"], th, rows),
+                actions.as_ref(),
+                proprio.as_ref(),
+            )
+            .expect("predict")
+    };
+    let batched = run(&order);
+    let alone: Vec<Tensor> = order.iter().map(|&i| run(&[i])).collect();
+    let alone = Tensor::cat(&alone, 0).unwrap();
+    flat(&[&(batched - alone).unwrap()])
+}
+
+/// As [`predictor_batching`] for the encoder: the clip through the backbone 1, 3 and 4 frames
+/// at a time (`EncodeOptions::frame_batch`), every stage minus the 4-at-a-time stage.
+pub fn encoder_batching(size: &str, naming: &str, precision: Precision) -> Vec<f32> {
+    let dir = fixture_dir(size, "encoder");
+    let clip = load(&dir.join("clip.safetensors"));
+    let mut enc = VideoSaur::load(
+        &dir.join(format!("encoder_{naming}.safetensors")),
+        &Device::Cpu,
+    )
+    .expect("the encoder");
+    enc.set_precision(precision);
+    let stages = |frame_batch: usize| {
+        let opts = EncodeOptions {
+            decoder: true,
+            keep_backbone_features: true,
+            frame_batch,
+        };
+        let out = enc
+            .encode(&clip["frames"], &clip["noise"], opts)
+            .expect("encode");
+        vec![
+            out.backbone_features.expect("backbone features"),
+            out.features,
+            out.slots,
+            out.predicted_slots,
+            out.masks,
+            out.decoder_masks.expect("decoder masks"),
+        ]
+    };
+    let base = stages(4);
+    let mut diffs = Vec::new();
+    for fb in [1, 3] {
+        for (a, b) in stages(fb).iter().zip(&base) {
+            diffs.push((a - b).unwrap());
+        }
+    }
+    flat(&diffs.iter().collect::<Vec<_>>())
+}
+
+/// The bound of a batching case: zeros, as many as it has numbers.
+pub fn zeros_like(f: fn() -> Vec<f32>) -> Vec<f32> {
+    vec![0.0; f().len()]
+}
+
 pub fn predictor_expected(size: &str, config: &str) -> Vec<f32> {
     let dir = fixture_dir(size, "predictor").join(config);
     let model =
