@@ -502,7 +502,10 @@ def patch_disp8(lib_path, scales):
                 break
     if base is None:
         raise GuestFault(f"{lib_path} is not mapped in this process")
-    listing = subprocess.run(["objdump", "-d", "-w", lib_path], check=True, capture_output=True, text=True).stdout
+    try:
+        listing = subprocess.run(["objdump", "-d", "-w", lib_path], check=True, capture_output=True, text=True).stdout
+    except (OSError, subprocess.CalledProcessError) as e:
+        raise GuestFault(f"objdump could not list {lib_path}: {e}")
     patched = 0
     libc = ctypes.CDLL(None, use_errno=True)
     libc.mprotect.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
@@ -548,10 +551,16 @@ def shim_library(workdir):
 
 
 def import_bochscpu(workdir):
-    ctypes.CDLL(shim_library(workdir), mode=ctypes.RTLD_GLOBAL)
-    import bochscpu
-    import bochscpu.cpu
-    import bochscpu.memory
+    try:
+        ctypes.CDLL(shim_library(workdir), mode=ctypes.RTLD_GLOBAL)
+    except (OSError, subprocess.CalledProcessError) as e:
+        raise SystemExit(f"isa_emulation: cannot build the glibc shim with gcc: {e}")
+    try:
+        import bochscpu
+        import bochscpu.cpu
+        import bochscpu.memory
+    except ImportError as e:
+        raise SystemExit(f"isa_emulation: cannot load bochscpu ({e}); bash scripts/setup.sh installs it")
 
     # the CPU model is a Bochs parameter, read when the first CPU is made
     core = ctypes.CDLL(bochscpu._bochscpu.__file__)
@@ -667,6 +676,9 @@ def main():
         bochscpu = import_bochscpu(work)
         lib = load_library(lib_path)
         table = cases(lib)
+        unknown = sorted(c for c in OPTIONS["cases"] or () if not 0 <= c < len(table))
+        if unknown:
+            ap.exit(2, f"--cases: no case {unknown} (there are {len(table)}: 0–{len(table) - 1})\n")
         t0 = time.time()
         emu = emulated(lib, lib_path, bochscpu, table)
         wall = time.time() - t0
