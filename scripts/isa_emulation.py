@@ -3,7 +3,7 @@
 
 Why: the kernels dispatch at run time (AVX-512 / AVX2 + FMA / portable; for bf16, AMX /
 AVX512-BF16 / f32 on bf16 values), and only the variant this CPU takes is exercised by the tests.
-This script runs the cases of `crates/ljepa-isa-check` (a C ABI over the kernels) twice on the
+This script runs the cases of `tools/ljepa-isa-check` (a C ABI over the kernels) twice on the
 same inputs:
 
 1. natively, in a child process (whatever this CPU takes, plus each case's float64 reference);

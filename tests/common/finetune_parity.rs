@@ -2,7 +2,7 @@
 //! float64 autograd) computed on a device in a dtype and a precision: the loss terms and every
 //! parameter's gradient against torch's, as relative errors. Shared by `tests/finetune_grads.rs`
 //! (which holds them to bounds), `examples/device_check.rs` (which reports them for a GPU) and
-//! `crates/ljepa-isa-check` (which runs them in an emulated AVX-512 CPU): included by `#[path]`,
+//! `tools/ljepa-isa-check` (which runs them in an emulated AVX-512 CPU): included by `#[path]`,
 //! so it takes `anyhow` errors instead of asserting.
 
 #![allow(dead_code)] // each includer uses a part
