@@ -1,6 +1,8 @@
-//! The kernel crate's ISA-dispatched kernels as numbered cases behind a C ABI, for
-//! `scripts/isa_emulation.py`. Why: the AVX-512 and AVX512-BF16 variants compile on every x86
-//! host but only run where the CPU has them, and the hosts this project is built on often do not.
+//! The kernel crate's ISA-dispatched kernels, and the models, fine-tuning and batching on the
+//! parity fixtures (`models.rs`), as numbered cases behind a C ABI, for
+//! `scripts/isa_emulation.py` (docs/kernels.md §9). Why: the AVX-512 and AVX512-BF16 variants
+//! compile on every x86 host but only run where the CPU has them, and the hosts this project is
+//! built on often do not.
 //! The script runs every case twice on the same inputs: natively (whatever this CPU takes,
 //! usually AVX2 + FMA) and inside Bochs's emulated Sapphire Rapids CPU (AVX-512 F/VL/DQ/BW,
 //! AVX512-BF16; Bochs has no AMX), then compares the outputs with each case's contract: bit for
