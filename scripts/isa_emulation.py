@@ -274,6 +274,24 @@ class Guest:
             self.mapped[va] = (gpa, writable)
             ctypes.c_uint64.from_address(self._entry(va)).value = gpa | 0b101 | (writable << 1)
 
+    def set_pages(self, pages, prot):
+        """Pages whose protection is now `prot` (PROT_READ 1, PROT_WRITE 2): mapped when
+        readable, writable when writable, unmapped otherwise."""
+        for va in pages:
+            have = self.mapped.get(va)
+            if not prot & 1:
+                if have is not None:
+                    del self.mapped[va]
+                    ctypes.c_uint64.from_address(self._entry(va)).value = 0
+                    self.mem.page_remove(have[0])
+                continue
+            writable = bool(prot & 2)
+            gpa = have[0] if have else self._gpa()
+            if not have:
+                self.mem.page_insert(gpa, va)
+            self.mapped[va] = (gpa, writable)
+            ctypes.c_uint64.from_address(self._entry(va)).value = gpa | 0b101 | (writable << 1)
+
     # -- hooks ------------------------------------------------------------------------------
 
     def _far_branch(self, sess, cpu, what, prev_cs, prev_rip, new_cs, new_rip):
@@ -431,7 +449,12 @@ class Guest:
         ret = self.libc.syscall(nr, *[ctypes.c_long(a if a < 2**63 else a - 2**64) for a in args], 0)
         if ret == -1:
             ret = -ctypes.get_errno()
-        if nr in MEMORY_SYSCALLS:
+        if nr == 10 and ret == 0:
+            # mprotect: exactly these pages change (the allocator growing an arena), so they
+            # alone are updated instead of reading the whole address space again
+            lo, length, prot = args[0], args[1], args[2]
+            self.set_pages(range(lo & ~(PAGE - 1), lo + length, PAGE), prot)
+        elif nr in MEMORY_SYSCALLS:
             self.sync()
         return ret
 
