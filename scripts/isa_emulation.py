@@ -692,7 +692,9 @@ def main():
     # cannot start: with one thread it has none (candle_core::utils::barrier_pool). Set before the
     # child starts, so both sides run alike; the guest reads this process's environment.
     os.environ["CANDLE_NUM_THREADS"] = "1"
-    with tempfile.TemporaryDirectory() as work:
+    # the shim and the native outputs go under the build's target folder (next to the library),
+    # not /tmp: a run killed by a timeout leaves them where `cargo clean` finds them
+    with tempfile.TemporaryDirectory(prefix="isa-emulation-", dir=os.path.dirname(os.path.dirname(lib_path))) as work:
         npz = os.path.join(work, "native.npz")
         subprocess.run([sys.executable, os.path.abspath(__file__), "--lib", lib_path, "--native", npz], check=True)
         ref = np.load(npz)
