@@ -200,6 +200,41 @@ fn gemm_bf16_best_plain() -> Vec<f32> {
     all
 }
 
+/// The products of mixed-precision fine-tuning at the predictor's widths, on the best kernel:
+/// the forward x·Wᵀ (W packed as it lies), and the backward's g·W and gᵀ·x, whose right
+/// operands are packed from the transpose as it lies (`PackedWeightBf16::new_transposed`).
+/// Shapes: 72 rows (a window), D = 128, hidden 512.
+fn training_products_bf16() -> Vec<f32> {
+    let mut all = Vec::new();
+    for (t, (m, n, k)) in TRAINING_SHAPES.into_iter().enumerate() {
+        let t = t as u64 * 10 + 700;
+        let x = values(m * k, t + 1);
+        // the right operand W [n, k] given as its transpose [k, n]
+        let wt = values(k * n, t + 2);
+        let packed = PackedWeightBf16::new_transposed(&wt, n, k);
+        let mut out = vec![f32::NAN; m * n];
+        gemm_wt_bf16(&x, &packed, m, n, k, Epilogue::None, &mut out);
+        all.extend(out);
+    }
+    all
+}
+
+fn training_products_reference() -> Vec<f32> {
+    let mut all = Vec::new();
+    for (t, (m, n, k)) in TRAINING_SHAPES.into_iter().enumerate() {
+        let t = t as u64 * 10 + 700;
+        let x: Vec<f32> = values(m * k, t + 1).into_iter().map(round_bf16).collect();
+        let wt: Vec<f32> = values(k * n, t + 2).into_iter().map(round_bf16).collect();
+        let w: Vec<f32> = (0..n * k).map(|i| wt[(i % k) * n + i / k]).collect();
+        all.extend(reference_product(&x, &w, (m, n, k)));
+    }
+    all
+}
+
+/// (m, n, k) of fc1's forward, its dx = g·W (K = hidden) and its dW = gᵀ·x (K = the rows).
+const TRAINING_SHAPES: [(usize, usize, usize); 3] =
+    [(72, 512, 128), (72, 128, 512), (512, 128, 72)];
+
 fn gemm_bf16_reference() -> Vec<f32> {
     let mut all = Vec::new();
     for (s, &(m, n, k)) in SHAPES.iter().enumerate() {
@@ -485,6 +520,13 @@ static CASES: &[Case] = &[
         expect: Expect::Close(F32_SUM),
         reference: Some((gemm_bf16_reference, F32_SUM)),
         run: gemm_bf16_best_plain,
+        slow: false,
+    },
+    Case {
+        name: "gemm_bf16 on the best kernel: fine-tuning's products at full width, transposed packs",
+        expect: Expect::Close(F32_SUM),
+        reference: Some((training_products_reference, F32_SUM)),
+        run: training_products_bf16,
         slow: false,
     },
     Case {
