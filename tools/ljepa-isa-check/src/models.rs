@@ -122,17 +122,40 @@ pub fn encoder_expected(size: &str, naming: &str, first: bool) -> Vec<f32> {
     flat(&parts.iter().collect::<Vec<_>>())
 }
 
-/// A predictor's inference over its full history (`infer_h{T_h}` of the fixture).
-pub fn predictor(size: &str, config: &str, precision: Precision) -> Vec<f32> {
+/// A fixture's predictor at a precision, its inputs, and how many history steps of slots and
+/// proprio (`th`) and of actions (`n_act`: FAC's future actions too) `predict` takes.
+struct PredictorFixture {
+    model: Cjepa,
+    inputs: HashMap<String, Tensor>,
+    th: usize,
+    n_act: usize,
+}
+
+fn predictor_fixture(size: &str, config: &str, precision: Precision) -> PredictorFixture {
     let dir = fixture_dir(size, "predictor").join(config);
     let inputs = load(&dir.join("inputs.safetensors"));
     let mut model =
         Cjepa::load(&dir.join("predictor.safetensors"), &Device::Cpu).expect("the predictor");
     model.set_precision(precision);
-    let cfg = model.cfg.clone();
-    let th = cfg.history;
+    let th = model.cfg.history;
     // the full history, without FAC's future actions (predict takes them when fac)
-    let n_act = if cfg.fac { th + cfg.num_preds } else { th };
+    let n_act = if model.cfg.fac {
+        th + model.cfg.num_preds
+    } else {
+        th
+    };
+    PredictorFixture {
+        model,
+        inputs,
+        th,
+        n_act,
+    }
+}
+
+/// A predictor's inference over its full history (`infer_h{T_h}` of the fixture).
+pub fn predictor(size: &str, config: &str, precision: Precision) -> Vec<f32> {
+    let f = predictor_fixture(size, config, precision);
+    let (model, inputs, th, n_act) = (&f.model, &f.inputs, f.th, f.n_act);
     let actions = inputs
         .get("actions")
         .map(|a| a.narrow(1, 0, n_act).unwrap());
@@ -151,14 +174,8 @@ pub fn predictor(size: &str, config: &str, precision: Precision) -> Vec<f32> {
 /// prediction minus that sample's own prediction alone (all zeros when rows do not depend on
 /// their batch).
 pub fn predictor_batching(size: &str, config: &str, precision: Precision) -> Vec<f32> {
-    let dir = fixture_dir(size, "predictor").join(config);
-    let inputs = load(&dir.join("inputs.safetensors"));
-    let mut model =
-        Cjepa::load(&dir.join("predictor.safetensors"), &Device::Cpu).expect("the predictor");
-    model.set_precision(precision);
-    let cfg = model.cfg.clone();
-    let th = cfg.history;
-    let n_act = if cfg.fac { th + cfg.num_preds } else { th };
+    let f = predictor_fixture(size, config, precision);
+    let (model, inputs, th, n_act) = (&f.model, &f.inputs, f.th, f.n_act);
     let b = inputs["slots"].dim(0).expect("slots [B, T, N, D]");
     let order: Vec<usize> = (0..5).map(|i| i % b).collect();
     let pick = |t: &Tensor, len: usize, rows: &[usize]| {
