@@ -142,6 +142,9 @@ def native(lib_path, out_path):
     for i, case in enumerate(cases(lib)):
         for ref in (0, 1) if case["reference_tolerance"] >= 0 else (0,):
             n = lib.ljepa_isa_case_run(i, ref, buf.ctypes.data, CAPACITY)
+            if ref and n == -3:  # a reference of zeros, as many as the output
+                arrays[f"ref{i}"] = np.zeros_like(arrays[f"out{i}"])
+                continue
             if n < 0 or n > CAPACITY:
                 raise SystemExit(f"native case {i} ({case['name']}): returned {n}")
             arrays[f"{'ref' if ref else 'out'}{i}"] = buf[:n].copy()

@@ -18,7 +18,8 @@
 //!   `ljepa_isa_case_reference_tolerance(i)`, `ljepa_isa_case_slow(i)`;
 //! * `ljepa_isa_case_run(i, reference, out, cap)`: the case's output (or its float64 reference)
 //!   into `out`, returning its length (more than `cap`: nothing written), −1 on a panic, −2 for
-//!   an unknown case or a case without a reference;
+//!   an unknown case or a case without a reference, −3 for a reference of zeros (as many as the
+//!   output);
 //! * `ljepa_isa_park_worker(fs_out)` / `ljepa_isa_release_worker(handle)`: a one-thread rayon
 //!   pool whose worker waits inside a job, and its FS base, so that emulated code can run as that
 //!   worker ([`ParkedWorker`]).
@@ -58,11 +59,20 @@ enum Expect {
 /// A case's computation: its output, concatenated into one vector.
 type Output = fn() -> Vec<f32>;
 
+/// What a case's output is held to besides the native output, with its tolerance (the measure
+/// of [`Expect::Close`]).
+#[derive(Clone, Copy)]
+enum Reference {
+    /// a float64 computation of the same thing, run natively only
+    Computed(Output, f64),
+    /// zeros, as many as the output has: the case's numbers are differences or errors
+    Zeros(f64),
+}
+
 struct Case {
     name: &'static str,
     expect: Expect,
-    /// the float64 reference and the tolerance against it (same measure), where there is one
-    reference: Option<(Output, f64)>,
+    reference: Option<Reference>,
     run: Output,
     /// minutes in the emulator rather than seconds: run on request (`--all`)
     slow: bool,
@@ -98,38 +108,59 @@ fn reference_product(x: &[f32], w: &[f32], (m, n, k): (usize, usize, usize)) -> 
     out
 }
 
+/// The operands of one GEMM shape: x [m, k], w [n, k], a bias [n] and a residual [m, n].
+struct Operands {
+    m: usize,
+    n: usize,
+    k: usize,
+    x: Vec<f32>,
+    w: Vec<f32>,
+    b: Vec<f32>,
+    res: Vec<f32>,
+}
+
+/// The operands of every shape of [`SHAPES`], seeded by the shape's place in it.
+fn operands() -> impl Iterator<Item = Operands> {
+    SHAPES.iter().enumerate().map(|(s, &(m, n, k))| {
+        let s = s as u64 * 10;
+        Operands {
+            m,
+            n,
+            k,
+            x: values(m * k, s + 1),
+            w: values(n * k, s + 2),
+            b: values(n, s + 3),
+            res: values(m * n, s + 4),
+        }
+    })
+}
+
 /// Every shape × weights given as rows and packed × the epilogues that are exact in every
 /// variant (none, bias, bias + ReLU, bias + residual), or × the bias + GELU alone (`gelu`:
 /// its vector forms use a reciprocal estimate, AVX-512's `rcp14` and AVX2's `rcp`, refined by one
 /// Newton step, so their last bits differ by design; gemm/epilogue/x86.rs).
 fn gemm_f32_epilogues(gelu: bool) -> Vec<f32> {
     let mut all = Vec::new();
-    for (s, &(m, n, k)) in SHAPES.iter().enumerate() {
-        let s = s as u64 * 10;
-        let (x, w, b, res) = (
-            values(m * k, s + 1),
-            values(n * k, s + 2),
-            values(n, s + 3),
-            values(m * n, s + 4),
-        );
-        let packed = PackedWeight::new(&w, n, k);
+    for o in operands() {
+        let (m, n, k) = (o.m, o.n, o.k);
+        let packed = PackedWeight::new(&o.w, n, k);
         let epilogues = if gelu {
-            vec![Epilogue::BiasGelu(&b)]
+            vec![Epilogue::BiasGelu(&o.b)]
         } else {
             vec![
                 Epilogue::None,
-                Epilogue::Bias(&b),
-                Epilogue::BiasRelu(&b),
+                Epilogue::Bias(&o.b),
+                Epilogue::BiasRelu(&o.b),
                 Epilogue::BiasResidual {
-                    bias: &b,
-                    residual: &res,
+                    bias: &o.b,
+                    residual: &o.res,
                 },
             ]
         };
         for ep in epilogues {
-            for weights in [Weights::Rows(&w), Weights::Packed(&packed)] {
+            for weights in [Weights::Rows(&o.w), Weights::Packed(&packed)] {
                 let mut out = vec![f32::NAN; m * n];
-                gemm_wt(&x, weights, m, n, k, ep, &mut out);
+                gemm_wt(&o.x, weights, m, n, k, ep, &mut out);
                 all.extend(out);
             }
         }
@@ -137,25 +168,37 @@ fn gemm_f32_epilogues(gelu: bool) -> Vec<f32> {
     all
 }
 
-/// The plain products of [`gemm_f32`]'s shapes, alone (the reference's counterpart).
+/// The plain products of [`SHAPES`], alone (the reference's counterpart).
 fn gemm_f32_plain() -> Vec<f32> {
     let mut all = Vec::new();
-    for (s, &(m, n, k)) in SHAPES.iter().enumerate() {
-        let s = s as u64 * 10;
-        let (x, w) = (values(m * k, s + 1), values(n * k, s + 2));
-        let mut out = vec![f32::NAN; m * n];
-        gemm_wt(&x, Weights::Rows(&w), m, n, k, Epilogue::None, &mut out);
+    for o in operands() {
+        let mut out = vec![f32::NAN; o.m * o.n];
+        gemm_wt(
+            &o.x,
+            Weights::Rows(&o.w),
+            o.m,
+            o.n,
+            o.k,
+            Epilogue::None,
+            &mut out,
+        );
         all.extend(out);
     }
     all
 }
 
-fn gemm_f32_reference() -> Vec<f32> {
+/// The float64 products of [`SHAPES`], of the inputs as they are or (`bf16`) rounded to bf16.
+fn products_reference(bf16: bool) -> Vec<f32> {
+    let round = |v: Vec<f32>| -> Vec<f32> {
+        if bf16 {
+            v.into_iter().map(round_bf16).collect()
+        } else {
+            v
+        }
+    };
     let mut all = Vec::new();
-    for (s, &(m, n, k)) in SHAPES.iter().enumerate() {
-        let s = s as u64 * 10;
-        let (x, w) = (values(m * k, s + 1), values(n * k, s + 2));
-        all.extend(reference_product(&x, &w, (m, n, k)));
+    for o in operands() {
+        all.extend(reference_product(&round(o.x), &round(o.w), (o.m, o.n, o.k)));
     }
     all
 }
@@ -164,18 +207,17 @@ fn gemm_f32_reference() -> Vec<f32> {
 /// with `gelu` false, the plain products alone).
 fn gemm_bf16_on(kernel: Bf16Kernel, gelu: bool) -> Vec<f32> {
     let mut all = Vec::new();
-    for (s, &(m, n, k)) in SHAPES.iter().enumerate() {
-        let s = s as u64 * 10;
-        let (x, w, b) = (values(m * k, s + 1), values(n * k, s + 2), values(n, s + 3));
-        let packed = PackedWeightBf16::for_kernel(kernel, &w, n, k);
+    for o in operands() {
+        let (m, n, k) = (o.m, o.n, o.k);
+        let packed = PackedWeightBf16::for_kernel(kernel, &o.w, n, k);
         let epilogues = if gelu {
-            vec![Epilogue::None, Epilogue::BiasGelu(&b)]
+            vec![Epilogue::None, Epilogue::BiasGelu(&o.b)]
         } else {
             vec![Epilogue::None]
         };
         for ep in epilogues {
             let mut out = vec![f32::NAN; m * n];
-            gemm_wt_bf16(&x, &packed, m, n, k, ep, &mut out);
+            gemm_wt_bf16(&o.x, &packed, m, n, k, ep, &mut out);
             all.extend(out);
         }
     }
@@ -184,20 +226,6 @@ fn gemm_bf16_on(kernel: Bf16Kernel, gelu: bool) -> Vec<f32> {
 
 fn best_bf16() -> Bf16Kernel {
     Bf16Kernel::best().expect("no bf16 kernel on this CPU")
-}
-
-/// The plain bf16 products on the best kernel (the reference's counterpart).
-fn gemm_bf16_best_plain() -> Vec<f32> {
-    let mut all = Vec::new();
-    for (s, &(m, n, k)) in SHAPES.iter().enumerate() {
-        let s = s as u64 * 10;
-        let (x, w) = (values(m * k, s + 1), values(n * k, s + 2));
-        let packed = PackedWeightBf16::for_kernel(best_bf16(), &w, n, k);
-        let mut out = vec![f32::NAN; m * n];
-        gemm_wt_bf16(&x, &packed, m, n, k, Epilogue::None, &mut out);
-        all.extend(out);
-    }
-    all
 }
 
 /// The products of mixed-precision fine-tuning at the predictor's widths, on the best kernel:
@@ -235,17 +263,6 @@ fn training_products_reference() -> Vec<f32> {
 const TRAINING_SHAPES: [(usize, usize, usize); 3] =
     [(72, 512, 128), (72, 128, 512), (512, 128, 72)];
 
-fn gemm_bf16_reference() -> Vec<f32> {
-    let mut all = Vec::new();
-    for (s, &(m, n, k)) in SHAPES.iter().enumerate() {
-        let s = s as u64 * 10;
-        let x: Vec<f32> = values(m * k, s + 1).into_iter().map(round_bf16).collect();
-        let w: Vec<f32> = values(n * k, s + 2).into_iter().map(round_bf16).collect();
-        all.extend(reference_product(&x, &w, (m, n, k)));
-    }
-    all
-}
-
 struct Block {
     m: usize,
     d: usize,
@@ -257,6 +274,16 @@ struct Block {
     b1: Vec<f32>,
     w2: Vec<f32>,
     b2: Vec<f32>,
+}
+
+impl Block {
+    fn norm(&self) -> RowNorm<'_> {
+        RowNorm {
+            weight: &self.ln_w,
+            bias: &self.ln_b,
+            eps: 1e-5,
+        }
+    }
 }
 
 /// A pre-norm MLP half at the predictor's width (128, hidden 512), 72 rows (a batch-1 window).
@@ -278,11 +305,7 @@ fn mlp_block() -> Block {
 
 fn residual_mlp_f32() -> Vec<f32> {
     let c = mlp_block();
-    let norm = RowNorm {
-        weight: &c.ln_w,
-        bias: &c.ln_b,
-        eps: 1e-5,
-    };
+    let norm = c.norm();
     let (p1, p2) = (
         PackedWeight::new(&c.w1, c.hidden, c.d),
         PackedWeight::new(&c.w2, c.d, c.hidden),
@@ -294,11 +317,7 @@ fn residual_mlp_f32() -> Vec<f32> {
 
 fn residual_mlp_bf16_best() -> Vec<f32> {
     let c = mlp_block();
-    let norm = RowNorm {
-        weight: &c.ln_w,
-        bias: &c.ln_b,
-        eps: 1e-5,
-    };
+    let norm = c.norm();
     let (p1, p2) = (
         PackedWeightBf16::for_kernel(best_bf16(), &c.w1, c.hidden, c.d),
         PackedWeightBf16::for_kernel(best_bf16(), &c.w2, c.d, c.hidden),
@@ -497,14 +516,14 @@ static CASES: &[Case] = &[
     Case {
         name: "gemm_f32: plain products",
         expect: Expect::Bits,
-        reference: Some((gemm_f32_reference, F32_SUM)),
+        reference: Some(Reference::Computed(|| products_reference(false), F32_SUM)),
         run: gemm_f32_plain,
         slow: false,
     },
     Case {
         name: "gemm_bf16 on the f32 kernel (bf16 values on the f32 tile): plain products",
         expect: Expect::Bits,
-        reference: Some((gemm_bf16_reference, F32_SUM)),
+        reference: Some(Reference::Computed(|| products_reference(true), F32_SUM)),
         run: || gemm_bf16_on(Bf16Kernel::F32, false),
         slow: false,
     },
@@ -518,14 +537,14 @@ static CASES: &[Case] = &[
     Case {
         name: "gemm_bf16 on the best kernel: plain products",
         expect: Expect::Close(F32_SUM),
-        reference: Some((gemm_bf16_reference, F32_SUM)),
-        run: gemm_bf16_best_plain,
+        reference: Some(Reference::Computed(|| products_reference(true), F32_SUM)),
+        run: || gemm_bf16_on(best_bf16(), false),
         slow: false,
     },
     Case {
         name: "gemm_bf16 on the best kernel: fine-tuning's products at full width, transposed packs",
         expect: Expect::Close(F32_SUM),
-        reference: Some((training_products_reference, F32_SUM)),
+        reference: Some(Reference::Computed(training_products_reference, F32_SUM)),
         run: training_products_bf16,
         slow: false,
     },
@@ -588,100 +607,70 @@ static CASES: &[Case] = &[
     Case {
         name: "encoder tiny hf f32: every stage (backbone to decoder masks)",
         expect: Expect::Close(MODEL_F32),
-        reference: Some((
-            || models::encoder_expected("tiny", "hf", false),
-            ENCODER_REF,
-        )),
+        reference: Some(Reference::Computed(|| models::encoder_expected("tiny", "hf", false), ENCODER_REF)),
         run: || models::encoder("tiny", "hf", Precision::F32, false),
         slow: false,
     },
     Case {
         name: "encoder tiny timm f32: every stage",
         expect: Expect::Close(MODEL_F32),
-        reference: Some((
-            || models::encoder_expected("tiny", "timm", false),
-            ENCODER_REF,
-        )),
+        reference: Some(Reference::Computed(|| models::encoder_expected("tiny", "timm", false), ENCODER_REF)),
         run: || models::encoder("tiny", "timm", Precision::F32, false),
         slow: false,
     },
     Case {
         name: "encoder tiny hf bf16: every stage",
         expect: Expect::Close(MODEL_BF16),
-        reference: Some((
-            || models::encoder_expected("tiny", "hf", false),
-            MODEL_BF16_REF,
-        )),
+        reference: Some(Reference::Computed(|| models::encoder_expected("tiny", "hf", false), MODEL_BF16_REF)),
         run: || models::encoder("tiny", "hf", Precision::Bf16, false),
         slow: false,
     },
     Case {
         name: "predictor tiny pusht f32",
         expect: Expect::Close(MODEL_F32),
-        reference: Some((
-            || models::predictor_expected("tiny", "pusht"),
-            PREDICTOR_REF,
-        )),
+        reference: Some(Reference::Computed(|| models::predictor_expected("tiny", "pusht"), PREDICTOR_REF)),
         run: || models::predictor("tiny", "pusht", Precision::F32),
         slow: false,
     },
     Case {
         name: "predictor tiny clevrer f32",
         expect: Expect::Close(MODEL_F32),
-        reference: Some((
-            || models::predictor_expected("tiny", "clevrer"),
-            PREDICTOR_REF,
-        )),
+        reference: Some(Reference::Computed(|| models::predictor_expected("tiny", "clevrer"), PREDICTOR_REF)),
         run: || models::predictor("tiny", "clevrer", Precision::F32),
         slow: false,
     },
     Case {
         name: "predictor tiny libero f32",
         expect: Expect::Close(MODEL_F32),
-        reference: Some((
-            || models::predictor_expected("tiny", "libero"),
-            PREDICTOR_REF,
-        )),
+        reference: Some(Reference::Computed(|| models::predictor_expected("tiny", "libero"), PREDICTOR_REF)),
         run: || models::predictor("tiny", "libero", Precision::F32),
         slow: false,
     },
     Case {
         name: "predictor tiny libero_fac f32",
         expect: Expect::Close(MODEL_F32),
-        reference: Some((
-            || models::predictor_expected("tiny", "libero_fac"),
-            PREDICTOR_REF,
-        )),
+        reference: Some(Reference::Computed(|| models::predictor_expected("tiny", "libero_fac"), PREDICTOR_REF)),
         run: || models::predictor("tiny", "libero_fac", Precision::F32),
         slow: false,
     },
     Case {
         name: "predictor tiny libero bf16",
         expect: Expect::Close(MODEL_BF16),
-        reference: Some((
-            || models::predictor_expected("tiny", "libero"),
-            MODEL_BF16_REF,
-        )),
+        reference: Some(Reference::Computed(|| models::predictor_expected("tiny", "libero"), MODEL_BF16_REF)),
         run: || models::predictor("tiny", "libero", Precision::Bf16),
         slow: false,
     },
     Case {
         name: "predictor full libero f32 (fixtures/full, made by just fixtures)",
         expect: Expect::Close(MODEL_F32),
-        reference: Some((
-            || models::predictor_expected("full", "libero"),
-            PREDICTOR_FULL_REF,
-        )),
+        reference: Some(Reference::Computed(|| models::predictor_expected("full", "libero"), PREDICTOR_FULL_REF)),
         run: || models::predictor("full", "libero", Precision::F32),
         slow: false,
     },
     Case {
         name: "predictor full libero bf16",
         expect: Expect::Close(MODEL_BF16),
-        reference: Some((
-            || models::predictor_expected("full", "libero"),
-            MODEL_BF16_REF,
-        )),
+        reference: Some(Reference::Computed(|| models::predictor_expected("full", "libero"), MODEL_BF16_REF)),
         run: || models::predictor("full", "libero", Precision::Bf16),
         slow: false,
     },
@@ -689,71 +678,60 @@ static CASES: &[Case] = &[
         name:
             "fine-tuning gradients f32, 6 losses x dropout off/on: worst relative errors to PyTorch",
         expect: Expect::Close(FINETUNE_F32),
-        reference: Some((|| models::finetune_bound(Precision::F32), FINETUNE_F32)),
+        reference: Some(Reference::Zeros(FINETUNE_F32)),
         run: || models::finetune(Precision::F32),
         slow: false,
     },
     Case {
         name: "fine-tuning gradients bf16 (mixed precision): 1 - smallest gradient cosine",
         expect: Expect::Close(FINETUNE_BF16),
-        reference: Some((|| models::finetune_bound(Precision::Bf16), FINETUNE_BF16)),
+        reference: Some(Reference::Zeros(FINETUNE_BF16)),
         run: || models::finetune(Precision::Bf16),
         slow: false,
     },
     Case {
         name: "batching: tiny libero predictors f32 and bf16, 5 samples at once minus each alone (all 0)",
         expect: Expect::Bits,
-        reference: Some((|| models::zeros_like(tiny_predictor_batching), 0.0)),
+        reference: Some(Reference::Zeros(0.0)),
         run: tiny_predictor_batching,
         slow: false,
     },
     Case {
         name: "batching: tiny encoder hf f32 and bf16, 1 and 3 frames at a time minus 4 (all 0)",
         expect: Expect::Bits,
-        reference: Some((|| models::zeros_like(encoder_batching), 0.0)),
+        reference: Some(Reference::Zeros(0.0)),
         run: encoder_batching,
         slow: false,
     },
     Case {
         name: "encoder full hf f32, first frame: every stage (fixtures/full)",
         expect: Expect::Close(MODEL_F32),
-        reference: Some((|| models::encoder_expected("full", "hf", true), ENCODER_REF)),
+        reference: Some(Reference::Computed(|| models::encoder_expected("full", "hf", true), ENCODER_REF)),
         run: || models::encoder("full", "hf", Precision::F32, true),
         slow: true,
     },
     Case {
         name: "encoder full hf bf16, first frame: every stage",
         expect: Expect::Close(MODEL_BF16),
-        reference: Some((
-            || models::encoder_expected("full", "hf", true),
-            MODEL_BF16_REF,
-        )),
+        reference: Some(Reference::Computed(|| models::encoder_expected("full", "hf", true), MODEL_BF16_REF)),
         run: || models::encoder("full", "hf", Precision::Bf16, true),
         slow: true,
     },
     Case {
         name: "batching: full libero predictor f32, 5 samples at once minus each alone (all 0)",
         expect: Expect::Bits,
-        reference: Some((|| models::zeros_like(predictor_batching_f32), 0.0)),
-        run: predictor_batching_f32,
+        reference: Some(Reference::Zeros(0.0)),
+        run: || models::predictor_batching("full", "libero", Precision::F32),
         slow: true,
     },
     Case {
         name: "batching: full libero predictor bf16, 5 samples at once minus each alone (all 0)",
         expect: Expect::Bits,
-        reference: Some((|| models::zeros_like(predictor_batching_bf16), 0.0)),
-        run: predictor_batching_bf16,
+        reference: Some(Reference::Zeros(0.0)),
+        run: || models::predictor_batching("full", "libero", Precision::Bf16),
         slow: true,
     },
 ];
-
-fn predictor_batching_f32() -> Vec<f32> {
-    models::predictor_batching("full", "libero", Precision::F32)
-}
-
-fn predictor_batching_bf16() -> Vec<f32> {
-    models::predictor_batching("full", "libero", Precision::Bf16)
-}
 
 fn tiny_predictor_batching() -> Vec<f32> {
     let mut all = Vec::new();
@@ -830,17 +808,19 @@ pub extern "C" fn ljepa_isa_case_slow(case: u32) -> i32 {
     CASES.get(case as usize).map_or(-1, |c| c.slow as i32)
 }
 
-/// The tolerance against the case's float64 reference; −1 where it has none.
+/// The tolerance against the case's reference; −1 where it has none.
 #[no_mangle]
 pub extern "C" fn ljepa_isa_case_reference_tolerance(case: u32) -> f64 {
     match CASES.get(case as usize).and_then(|c| c.reference) {
-        Some((_, t)) => t,
+        Some(Reference::Computed(_, t) | Reference::Zeros(t)) => t,
         None => -1.0,
     }
 }
 
 /// Runs a case (or, with `reference` ≠ 0, its float64 reference) and copies the output into
-/// `out` when it fits; returns the output's length, −1 if it panicked, −2 for no such case.
+/// `out` when it fits; returns the output's length, −1 if it panicked, −2 for no such case (or
+/// no reference), −3 where the reference is zeros as many as the output (nothing is run: the
+/// caller has the output's length).
 ///
 /// # Safety
 /// `out` must be valid for `cap` f32 writes.
@@ -856,7 +836,8 @@ pub unsafe extern "C" fn ljepa_isa_case_run(
     };
     let run = if reference != 0 {
         match c.reference {
-            Some((r, _)) => r,
+            Some(Reference::Computed(r, _)) => r,
+            Some(Reference::Zeros(_)) => return -3,
             None => return -2,
         }
     } else {
@@ -959,8 +940,11 @@ mod tests {
                 "{}",
                 c.name
             );
-            if let Some((reference, tol)) = c.reference {
-                let want = reference();
+            if let Some(r) = c.reference {
+                let (want, tol) = match r {
+                    Reference::Computed(reference, tol) => (reference(), tol),
+                    Reference::Zeros(tol) => (vec![0.0; got.len()], tol),
+                };
                 assert_eq!(want.len(), got.len(), "case {i}");
                 let scale = want.iter().fold(0f64, |a, v| a.max(v.abs() as f64));
                 let worst = got

@@ -1,8 +1,9 @@
 //! The model cases: the parity fixtures (PyTorch float64 outputs on the same weights and inputs:
 //! `fixtures/encoder/tiny`, `fixtures/predictor/tiny/<config>`, committed; `fixtures/full/…`, made
-//! by `just fixtures`) through the encoder's stages and the predictor, as `ljepa` runs them (the fused inference paths over the kernels,
-//! f32 and bf16). Each output is the stages' tensors flattened and concatenated; its reference is
-//! the fixture's expected tensors in the same order.
+//! by `just fixtures`) through the encoder's stages and the predictor, as `ljepa` runs them (the
+//! fused inference paths over the kernels, f32 and bf16), and fine-tuning's gradients. Each
+//! output is the stages' tensors flattened and concatenated; its reference is the fixture's
+//! expected tensors in the same order.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -68,41 +69,55 @@ fn head(t: &Tensor, samples: usize, frames: Option<usize>) -> Tensor {
     }
 }
 
-/// The encoder (`naming`: "hf" or "timm") of a size on its fixture's clip, at a precision; with
-/// `first`, on the first frame of the first sample alone (the slot recurrence runs forward in
-/// time, so its outputs are those of the whole clip's first frame: an emulated full-size
-/// backbone costs ~30 s a frame).
-pub fn encoder(size: &str, naming: &str, precision: Precision, first: bool) -> Vec<f32> {
+/// The fixture's encoder (`naming`: "hf" or "timm") of a size at a precision, and its clip.
+fn encoder_fixture(
+    size: &str,
+    naming: &str,
+    precision: Precision,
+) -> (VideoSaur, HashMap<String, Tensor>) {
     let dir = fixture_dir(size, "encoder");
-    let mut clip = load(&dir.join("clip.safetensors"));
-    if first {
-        clip.insert("frames".into(), head(&clip["frames"], 1, Some(1)));
-        clip.insert("noise".into(), head(&clip["noise"], 1, None));
-    }
-    let mut enc = VideoSaur::load(
-        &dir.join(format!("encoder_{naming}.safetensors")),
-        &Device::Cpu,
-    )
-    .expect("the tiny encoder");
+    let clip = load(&dir.join("clip.safetensors"));
+    let path = dir.join(format!("encoder_{naming}.safetensors"));
+    let mut enc =
+        VideoSaur::load(&path, &Device::Cpu).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     enc.set_precision(precision);
+    (enc, clip)
+}
+
+/// Every stage of encoding `frames`, `frame_batch` frames through the backbone at a time, in the
+/// order of [`STAGES`].
+fn stages(enc: &VideoSaur, frames: &Tensor, noise: &Tensor, frame_batch: usize) -> Vec<Tensor> {
     let opts = EncodeOptions {
         decoder: true,
         keep_backbone_features: true,
-        frame_batch: 4,
+        frame_batch,
     };
-    let out = enc
-        .encode(&clip["frames"], &clip["noise"], opts)
-        .expect("encode");
-    let backbone = out.backbone_features.expect("backbone features");
-    let decoder = out.decoder_masks.expect("decoder masks");
-    flat(&[
-        &backbone,
-        &out.features,
-        &out.slots,
-        &out.predicted_slots,
-        &out.masks,
-        &decoder,
-    ])
+    let out = enc.encode(frames, noise, opts).expect("encode");
+    vec![
+        out.backbone_features.expect("backbone features"),
+        out.features,
+        out.slots,
+        out.predicted_slots,
+        out.masks,
+        out.decoder_masks.expect("decoder masks"),
+    ]
+}
+
+/// The encoder (`naming`: "hf" or "timm") of a size on its fixture's clip, at a precision; with
+/// `first`, on the first frame of the first sample alone (the slot recurrence runs forward in
+/// time, so its outputs are those of the whole clip's first frame: an emulated full-size
+/// backbone takes about 3 minutes a frame).
+pub fn encoder(size: &str, naming: &str, precision: Precision, first: bool) -> Vec<f32> {
+    let (enc, clip) = encoder_fixture(size, naming, precision);
+    let (frames, noise) = if first {
+        (
+            head(&clip["frames"], 1, Some(1)),
+            head(&clip["noise"], 1, None),
+        )
+    } else {
+        (clip["frames"].clone(), clip["noise"].clone())
+    };
+    flat(&stages(&enc, &frames, &noise, 4).iter().collect::<Vec<_>>())
 }
 
 pub fn encoder_expected(size: &str, naming: &str, first: bool) -> Vec<f32> {
@@ -152,22 +167,38 @@ fn predictor_fixture(size: &str, config: &str, precision: Precision) -> Predicto
     }
 }
 
+impl PredictorFixture {
+    /// The predictions for the fixture's samples `rows` (in that order, repeats allowed) over
+    /// the full history.
+    fn predict(&self, rows: &[usize]) -> Tensor {
+        let pick = |t: &Tensor, len: usize| {
+            let parts: Vec<Tensor> = rows
+                .iter()
+                .map(|&i| t.narrow(0, i, 1).unwrap().narrow(1, 0, len).unwrap())
+                .collect();
+            Tensor::cat(&parts, 0).unwrap()
+        };
+        let actions = self.inputs.get("actions").map(|a| pick(a, self.n_act));
+        let proprio = self.inputs.get("proprio").map(|p| pick(p, self.th));
+        self.model
+            .predict(
+                &pick(&self.inputs["slots"], self.th),
+                actions.as_ref(),
+                proprio.as_ref(),
+            )
+            .expect("predict")
+    }
+
+    fn samples(&self) -> usize {
+        self.inputs["slots"].dim(0).expect("slots [B, T, N, D]")
+    }
+}
+
 /// A predictor's inference over its full history (`infer_h{T_h}` of the fixture).
 pub fn predictor(size: &str, config: &str, precision: Precision) -> Vec<f32> {
     let f = predictor_fixture(size, config, precision);
-    let (model, inputs, th, n_act) = (&f.model, &f.inputs, f.th, f.n_act);
-    let actions = inputs
-        .get("actions")
-        .map(|a| a.narrow(1, 0, n_act).unwrap());
-    let proprio = inputs.get("proprio").map(|p| p.narrow(1, 0, th).unwrap());
-    let got = model
-        .predict(
-            &inputs["slots"].narrow(1, 0, th).unwrap(),
-            actions.as_ref(),
-            proprio.as_ref(),
-        )
-        .expect("predict");
-    flat(&[&got])
+    let all: Vec<usize> = (0..f.samples()).collect();
+    flat(&[&f.predict(&all)])
 }
 
 /// `--batch` must change no number: the fixture's samples repeated into a batch of five, each
@@ -175,29 +206,9 @@ pub fn predictor(size: &str, config: &str, precision: Precision) -> Vec<f32> {
 /// their batch).
 pub fn predictor_batching(size: &str, config: &str, precision: Precision) -> Vec<f32> {
     let f = predictor_fixture(size, config, precision);
-    let (model, inputs, th, n_act) = (&f.model, &f.inputs, f.th, f.n_act);
-    let b = inputs["slots"].dim(0).expect("slots [B, T, N, D]");
-    let order: Vec<usize> = (0..5).map(|i| i % b).collect();
-    let pick = |t: &Tensor, len: usize, rows: &[usize]| {
-        let parts: Vec<Tensor> = rows
-            .iter()
-            .map(|&i| t.narrow(0, i, 1).unwrap().narrow(1, 0, len).unwrap())
-            .collect();
-        Tensor::cat(&parts, 0).unwrap()
-    };
-    let run = |rows: &[usize]| {
-        let actions = inputs.get("actions").map(|a| pick(a, n_act, rows));
-        let proprio = inputs.get("proprio").map(|p| pick(p, th, rows));
-        model
-            .predict(
-                &pick(&inputs["slots"], th, rows),
-                actions.as_ref(),
-                proprio.as_ref(),
-            )
-            .expect("predict")
-    };
-    let batched = run(&order);
-    let alone: Vec<Tensor> = order.iter().map(|&i| run(&[i])).collect();
+    let order: Vec<usize> = (0..5).map(|i| i % f.samples()).collect();
+    let batched = f.predict(&order);
+    let alone: Vec<Tensor> = order.iter().map(|&i| f.predict(&[i])).collect();
     let alone = Tensor::cat(&alone, 0).unwrap();
     flat(&[&(batched - alone).unwrap()])
 }
@@ -205,45 +216,18 @@ pub fn predictor_batching(size: &str, config: &str, precision: Precision) -> Vec
 /// As [`predictor_batching`] for the encoder: the clip through the backbone 1, 3 and 4 frames
 /// at a time (`EncodeOptions::frame_batch`), every stage minus the 4-at-a-time stage.
 pub fn encoder_batching(size: &str, naming: &str, precision: Precision) -> Vec<f32> {
-    let dir = fixture_dir(size, "encoder");
-    let clip = load(&dir.join("clip.safetensors"));
-    let mut enc = VideoSaur::load(
-        &dir.join(format!("encoder_{naming}.safetensors")),
-        &Device::Cpu,
-    )
-    .expect("the encoder");
-    enc.set_precision(precision);
-    let stages = |frame_batch: usize| {
-        let opts = EncodeOptions {
-            decoder: true,
-            keep_backbone_features: true,
-            frame_batch,
-        };
-        let out = enc
-            .encode(&clip["frames"], &clip["noise"], opts)
-            .expect("encode");
-        vec![
-            out.backbone_features.expect("backbone features"),
-            out.features,
-            out.slots,
-            out.predicted_slots,
-            out.masks,
-            out.decoder_masks.expect("decoder masks"),
-        ]
-    };
-    let base = stages(4);
+    let (enc, clip) = encoder_fixture(size, naming, precision);
+    let base = stages(&enc, &clip["frames"], &clip["noise"], 4);
     let mut diffs = Vec::new();
     for fb in [1, 3] {
-        for (a, b) in stages(fb).iter().zip(&base) {
+        for (a, b) in stages(&enc, &clip["frames"], &clip["noise"], fb)
+            .iter()
+            .zip(&base)
+        {
             diffs.push((a - b).unwrap());
         }
     }
     flat(&diffs.iter().collect::<Vec<_>>())
-}
-
-/// The bound of a batching case: zeros, as many as it has numbers.
-pub fn zeros_like(f: fn() -> Vec<f32>) -> Vec<f32> {
-    vec![0.0; f().len()]
 }
 
 pub fn predictor_expected(size: &str, config: &str) -> Vec<f32> {
@@ -256,7 +240,7 @@ pub fn predictor_expected(size: &str, config: &str) -> Vec<f32> {
 
 /// Every loss configuration of `fixtures/finetune/tiny`, dropout off and on, at a precision:
 /// the worst relative error of a loss term and of a gradient to PyTorch's (f32), or one minus
-/// the smallest gradient cosine (bf16), per configuration — numbers that the reference (zeros)
+/// the smallest gradient cosine (bf16), per configuration — numbers that a reference of zeros
 /// bounds at the tests' limits.
 pub fn finetune(precision: Precision) -> Vec<f32> {
     let dir = root().join("fixtures/finetune/tiny");
@@ -279,10 +263,4 @@ pub fn finetune(precision: Precision) -> Vec<f32> {
         }
     }
     out
-}
-
-/// The bound of [`finetune`]'s numbers: zeros, as many.
-pub fn finetune_bound(precision: Precision) -> Vec<f32> {
-    let per = if precision == Precision::F32 { 2 } else { 1 };
-    vec![0.0; finetune_parity::CONFIGS.len() * 2 * per]
 }
