@@ -64,27 +64,27 @@ SYS = {
     3: "close",
     5: "fstat",
     8: "lseek",
-    17: "pread64",
-    257: "openat",
-    262: "newfstatat",
-    332: "statx",
-    204: "sched_getaffinity",
-    217: "getdents64",
     9: "mmap",
     10: "mprotect",
     11: "munmap",
     12: "brk",
+    17: "pread64",
     24: "sched_yield",
     25: "mremap",
     28: "madvise",
     39: "getpid",
     186: "gettid",
     202: "futex",
+    204: "sched_getaffinity",
+    217: "getdents64",
     228: "clock_gettime",
+    257: "openat",
+    262: "newfstatat",
     318: "getrandom",
+    332: "statx",
 }
-# ... those after which the address space must be read again
-MEMORY_SYSCALLS = {9, 10, 11, 12, 25}
+# ... those after which the address space must be read again (mprotect updates its own pages)
+MEMORY_SYSCALLS = {9, 11, 12, 25}
 MXCSR_FLUSHING = 0x1F80 | (1 << 15) | (1 << 6)  # masked exceptions + FTZ + DAZ, as ljepa's threads
 
 
@@ -162,15 +162,20 @@ def debug(msg):
         print(f"[isa_emulation {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-def where(addr):
-    """The file and offset an address of this process maps (for messages)."""
+def process_maps():
+    """This process's mappings: (start, end, permissions, file offset, file or "anonymous")."""
     with open("/proc/self/maps") as f:
         for line in f:
             fields = line.split()
             lo, hi = (int(x, 16) for x in fields[0].split("-"))
-            if lo <= addr < hi:
-                name = fields[5] if len(fields) > 5 else "anonymous"
-                return f"{name}+{addr - lo + int(fields[2], 16):#x}"
+            yield lo, hi, fields[1], int(fields[2], 16), fields[5] if len(fields) > 5 else "anonymous"
+
+
+def where(addr):
+    """The file and offset an address of this process maps (for messages)."""
+    for lo, hi, _, offset, name in process_maps():
+        if lo <= addr < hi:
+            return f"{name}+{addr - lo + offset:#x}"
     return "unmapped"
 
 
@@ -250,50 +255,44 @@ class Guest:
             table = self.tables[key]
         return table + ((va >> 12) & 511) * 8
 
+    def _map(self, va, writable):
+        """The host page at `va` at its own address in the guest (user, read, write if asked)."""
+        have = self.mapped.get(va)
+        if have is not None and have[1] == writable:
+            return
+        gpa = have[0] if have else self._gpa()
+        if not have:
+            self.mem.page_insert(gpa, va)
+        self.mapped[va] = (gpa, writable)
+        ctypes.c_uint64.from_address(self._entry(va)).value = gpa | 0b101 | (writable << 1)
+
+    def _unmap(self, va):
+        have = self.mapped.pop(va, None)
+        if have is not None:
+            ctypes.c_uint64.from_address(self._entry(va)).value = 0
+            self.mem.page_remove(have[0])
+
     def sync(self):
         """Map every readable page of this process at its own address (writable where it is)."""
         want = {}
-        with open("/proc/self/maps") as f:
-            for line in f:
-                fields = line.split()
-                lo, hi = (int(x, 16) for x in fields[0].split("-"))
-                perms = fields[1]
-                if perms[0] != "r" or hi > 1 << 47:  # unreadable, or [vsyscall]
-                    continue
-                writable = perms[1] == "w"
-                for va in range(lo, hi, PAGE):
-                    want[va] = writable
-        for va in [v for v in self.mapped if v not in want]:
-            gpa, _ = self.mapped.pop(va)
-            ctypes.c_uint64.from_address(self._entry(va)).value = 0
-            self.mem.page_remove(gpa)
-        for va, writable in want.items():
-            have = self.mapped.get(va)
-            if have is not None and have[1] == writable:
+        for lo, hi, perms, _, _ in process_maps():
+            if perms[0] != "r" or hi > 1 << 47:  # unreadable, or [vsyscall]
                 continue
-            gpa = have[0] if have else self._gpa()
-            if not have:
-                self.mem.page_insert(gpa, va)
-            self.mapped[va] = (gpa, writable)
-            ctypes.c_uint64.from_address(self._entry(va)).value = gpa | 0b101 | (writable << 1)
+            for va in range(lo, hi, PAGE):
+                want[va] = perms[1] == "w"
+        for va in [v for v in self.mapped if v not in want]:
+            self._unmap(va)
+        for va, writable in want.items():
+            self._map(va, writable)
 
     def set_pages(self, pages, prot):
         """Pages whose protection is now `prot` (PROT_READ 1, PROT_WRITE 2): mapped when
         readable, writable when writable, unmapped otherwise."""
         for va in pages:
-            have = self.mapped.get(va)
-            if not prot & 1:
-                if have is not None:
-                    del self.mapped[va]
-                    ctypes.c_uint64.from_address(self._entry(va)).value = 0
-                    self.mem.page_remove(have[0])
-                continue
-            writable = bool(prot & 2)
-            gpa = have[0] if have else self._gpa()
-            if not have:
-                self.mem.page_insert(gpa, va)
-            self.mapped[va] = (gpa, writable)
-            ctypes.c_uint64.from_address(self._entry(va)).value = gpa | 0b101 | (writable << 1)
+            if prot & 1:
+                self._map(va, bool(prot & 2))
+            else:
+                self._unmap(va)
 
     # -- hooks ------------------------------------------------------------------------------
 
@@ -519,13 +518,8 @@ def patch_disp8(lib_path, scales):
         return 0
     if any(v <= 0 or FULL_N % v for v in wrong.values()):
         raise GuestFault(f"Bochs's displacement scales {wrong} are not divisors of 64")
-    base = None
-    with open("/proc/self/maps") as f:
-        for line in f:
-            fields = line.split()
-            if len(fields) > 5 and os.path.realpath(fields[5]) == os.path.realpath(lib_path) and int(fields[2], 16) == 0:
-                base = int(fields[0].split("-")[0], 16)
-                break
+    real = os.path.realpath(lib_path)
+    base = next((lo for lo, _, _, offset, name in process_maps() if offset == 0 and os.path.realpath(name) == real), None)
     if base is None:
         raise GuestFault(f"{lib_path} is not mapped in this process")
     try:
@@ -691,6 +685,15 @@ def main():
     if args.native:
         native(lib_path, args.native)
         return 0
+    if args.json and not os.path.isdir(os.path.dirname(os.path.abspath(args.json))):
+        ap.exit(2, f"--json {args.json}: no such folder\n")
+    # the case table (names, contracts): reading it runs no kernel, so the library's feature
+    # detection stays untouched in this process until the guest runs it
+    lib = load_library(lib_path)
+    table = cases(lib)
+    unknown = sorted(c for c in OPTIONS["cases"] or () if not 0 <= c < len(table))
+    if unknown:
+        ap.exit(2, f"--cases: no case {unknown} (there are {len(table)}: 0–{len(table) - 1})\n")
     # candle's element-wise ops hand large tensors to a pool of its own threads, which the guest
     # cannot start: with one thread it has none (candle_core::utils::barrier_pool). Set before the
     # child starts, so both sides run alike; the guest reads this process's environment.
@@ -702,11 +705,6 @@ def main():
         subprocess.run([sys.executable, os.path.abspath(__file__), "--lib", lib_path, "--native", npz], check=True)
         ref = np.load(npz)
         bochscpu = import_bochscpu(work)
-        lib = load_library(lib_path)
-        table = cases(lib)
-        unknown = sorted(c for c in OPTIONS["cases"] or () if not 0 <= c < len(table))
-        if unknown:
-            ap.exit(2, f"--cases: no case {unknown} (there are {len(table)}: 0–{len(table) - 1})\n")
         t0 = time.time()
         emu = emulated(lib, lib_path, bochscpu, table)
         wall = time.time() - t0
@@ -749,20 +747,19 @@ def main():
             ok &= row["passed"]
             print(f"{'skip' if row['passed'] else 'FAIL'} {case['name']}: not run")
             continue
-        else:
-            passed, worst, same = compare(got, ref[f"out{i}"], case["tolerance"])
-            row.update(values=int(got.size), worst_vs_native=worst, bit_equal_share=same, passed=passed)
-            row["emulated_s"] = round(emu["times"][i], 2)
-            if case["reference_tolerance"] >= 0:
-                rp, rworst, _ = compare(got, ref[f"ref{i}"], case["reference_tolerance"])
-                row.update(worst_vs_reference=rworst, reference_tolerance=case["reference_tolerance"])
-                row["passed"] = passed and rp
+        passed, worst, same = compare(got, ref[f"out{i}"], case["tolerance"])
+        row.update(values=int(got.size), worst_vs_native=worst, bit_equal_share=same, passed=passed)
+        row["emulated_s"] = round(emu["times"][i], 2)
+        if case["reference_tolerance"] >= 0:
+            rp, rworst, _ = compare(got, ref[f"ref{i}"], case["reference_tolerance"])
+            row.update(worst_vs_reference=rworst, reference_tolerance=case["reference_tolerance"])
+            row["passed"] = passed and rp
         ok &= row["passed"]
         summary["cases"].append(row)
         contract = "bit-equal" if case["tolerance"] == 0 else f"within {case['tolerance']:g}"
         detail = (
             f"{row.get('bit_equal_share', 0) * 100:6.2f} % bit-equal, worst {row.get('worst_vs_native', float('nan')):.2e}"
-            + (f", vs f64 {row['worst_vs_reference']:.2e}" if "worst_vs_reference" in row else "")
+            + (f", vs reference {row['worst_vs_reference']:.2e}" if "worst_vs_reference" in row else "")
         )
         print(f"{'ok  ' if row['passed'] else 'FAIL'} {case['name']}: {detail} (contract: {contract})")
     summary["passed"] = bool(ok)
