@@ -136,7 +136,8 @@ test: build fixtures fixtures-aloe fixtures-plan
 
 # the kernels' AVX-512 and AVX512-BF16 code run inside an emulated CPU (Bochs, as a Sapphire
 # Rapids without AMX) and compared, case by case, with this CPU's own (docs/kernels.md §9);
-# ~1.5 min (--all adds the full-size encoder, ~6 min), the summary in out/isa_emulation.json
+# ~1.5 min (--all adds the full-size encoder and predictor batching, ~8 min), the summary in
+# out/isa_emulation.json
 isa-emulation:
     cargo build --release -p ljepa-isa-check
     mkdir -p out
