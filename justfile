@@ -135,13 +135,15 @@ test: build fixtures fixtures-aloe fixtures-plan
     {{just_executable()}} isa-emulation
 
 # the kernels' AVX-512 and AVX512-BF16 code run inside an emulated CPU (Bochs, as a Sapphire
-# Rapids without AMX) and compared, case by case, with this CPU's own (docs/kernels.md §9);
-# ~1.5 min (--all adds the full-size encoder and predictor batching, ~8 min), the summary in
-# out/isa_emulation.json
+# Rapids) and compared, case by case, with this CPU's own; then the bf16 cases again with the
+# AMX tiles emulated by the script (docs/kernels.md §9). ~1.2 + 0.5 min (--all adds the
+# full-size encoder and predictor batching, ~8 min); summaries in out/isa_emulation.json and
+# out/isa_emulation_amx.json
 isa-emulation:
     cargo build --release -p ljepa-isa-check
     mkdir -p out
     timeout 900 {{python}} scripts/isa_emulation.py --json out/isa_emulation.json
+    timeout 900 {{python}} scripts/isa_emulation.py --amx --json out/isa_emulation_amx.json
 
 # throughput benchmarks (criterion; needs the demo weights)
 bench: build demo-weights

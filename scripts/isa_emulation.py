@@ -8,8 +8,9 @@ same inputs:
 
 1. natively, in a child process (whatever this CPU takes, plus each case's float64 reference);
 2. inside the Bochs CPU emulator (the `bochscpu-python` wheel from PyPI) configured as a
-   Sapphire Rapids: AVX-512 F/VL/DQ/BW and AVX512-BF16. Bochs as built there has no AMX, so the
-   AMX kernel is not covered; nothing else on a CPU without it runs that code either.
+   Sapphire Rapids: AVX-512 F/VL/DQ/BW and AVX512-BF16. Bochs as built there has no AMX; with
+   `--amx` the guest has the tiles anyway, executed by this script (the "AMX" section below,
+   scripts/amx_tiles.c), and the cases on the best bf16 kernel run on the AMX kernel.
 
 and compares them with each case's contract (bit for bit, or within a stated tolerance, and
 against the reference).
@@ -30,9 +31,9 @@ Two bugs of that Bochs are worked around (docs/kernels.md §9): the compressed d
 whose vector index is zmm16–31 (that instruction is executed here).
 
 Usage: python scripts/isa_emulation.py [--lib target/release/libljepa_isa_check.so] [--json F]
-       [--all] [--cases 0,3] [--no-workarounds] [--verbose] [--trace N]
+       [--amx] [--all] [--cases 0,3] [--no-workarounds] [--verbose] [--trace N]
 Exit status 0 when every case meets its contract, 1 otherwise (2 for usage). Needs gcc (the
-glibc shim below) and objdump (finding the displacements).
+glibc shim below, the tile unit) and objdump (finding the displacements, CPUID and XGETBV).
 """
 
 import argparse
@@ -83,6 +84,8 @@ SYS = {
     318: "getrandom",
     332: "statx",
 }
+# arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA): answered here under --amx, not forwarded
+ARCH_PRCTL, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA = 158, 0x1023, 18
 # ... those after which the address space must be read again (mprotect updates its own pages)
 MEMORY_SYSCALLS = {9, 11, 12, 25}
 MXCSR_FLUSHING = 0x1F80 | (1 << 15) | (1 << 6)  # masked exceptions + FTZ + DAZ, as ljepa's threads
@@ -100,6 +103,8 @@ def load_library(path):
     lib.ljepa_isa_case_reference_tolerance.argtypes = [ctypes.c_uint32]
     lib.ljepa_isa_case_slow.restype = ctypes.c_int32
     lib.ljepa_isa_case_slow.argtypes = [ctypes.c_uint32]
+    lib.ljepa_isa_case_bf16.restype = ctypes.c_int32
+    lib.ljepa_isa_case_bf16.argtypes = [ctypes.c_uint32]
     lib.ljepa_isa_case_run.restype = ctypes.c_int64
     lib.ljepa_isa_case_run.argtypes = [ctypes.c_uint32, ctypes.c_uint32, ctypes.c_void_p, ctypes.c_size_t]
     lib.ljepa_isa_park_worker.restype = ctypes.c_void_p
@@ -126,6 +131,7 @@ def cases(lib):
                 "tolerance": lib.ljepa_isa_case_tolerance(i),
                 "reference_tolerance": lib.ljepa_isa_case_reference_tolerance(i),
                 "slow": lib.ljepa_isa_case_slow(i) == 1,
+                "bf16": lib.ljepa_isa_case_bf16(i) == 1,
             }
         )
     return out
@@ -135,11 +141,13 @@ CAPACITY = 1 << 22
 
 
 def native(lib_path, out_path):
-    """The child: every case and reference on this CPU, into an .npz."""
+    """The child: the selected cases and their references on this CPU, into an .npz."""
     lib = load_library(lib_path)
     arrays = {"features": np.array([lib.ljepa_isa_features()], dtype=np.uint32)}
     buf = np.empty(CAPACITY, dtype=np.float32)
     for i, case in enumerate(cases(lib)):
+        if not selected(i, case):
+            continue
         for ref in (0, 1) if case["reference_tolerance"] >= 0 else (0,):
             n = lib.ljepa_isa_case_run(i, ref, buf.ctypes.data, CAPACITY)
             if ref and n == -3:  # a reference of zeros, as many as the output
@@ -154,7 +162,7 @@ def native(lib_path, out_path):
 
 
 # set from the command line (main)
-OPTIONS = {"verbose": False, "trace": 0, "cases": None, "workarounds": True}
+OPTIONS = {"verbose": False, "trace": 0, "cases": None, "workarounds": True, "all": False, "amx": False}
 
 
 def debug(msg):
@@ -209,6 +217,7 @@ class Guest:
         self.syscalls = {}
         self.emulated_gathers = 0
         self.emulate_gathers = True
+        self.tiles = None  # a TileUnit when the guest has AMX (--amx)
         self.sync()
         self.hook = bochscpu.Hook()
         self.hook.far_branch = self._far_branch
@@ -318,8 +327,10 @@ class Guest:
         st.fs = self._segment(0x2B, 0xCF3, self.fs_base)
         return st
 
-    def call(self, fn, *args):
-        """Calls the C function at `fn` with up to six integer arguments; returns rax."""
+    def call(self, fn, *args, stack_top=None):
+        """Calls the C function at `fn` with up to six integer arguments; returns rax. The
+        stack starts at the top of the guest's own unless `stack_top` says where (a call made
+        while another is stopped: below that one's frames)."""
         st = self.b.State()
         self.b.cpu.set_long_mode(st)
         cr4 = self.b.cpu.ControlRegister(st.cr4)
@@ -333,7 +344,7 @@ class Guest:
         st.lstar = self.code.ctypes.data + 64
         st.sfmask = 0
         st.rflags = 0x202
-        top = (self.stack.ctypes.data + len(self.stack) - 64) & ~0xF
+        top = (stack_top or self.stack.ctypes.data + len(self.stack) - 64) & ~0xF
         ctypes.c_uint64.from_address(top - 8).value = self.code.ctypes.data
         st.rsp = top - 8  # as after a `call`: rsp + 8 is 16-byte aligned
         st.rip = fn
@@ -346,12 +357,19 @@ class Guest:
             st = self.sess.cpu.state
             if self.fault:
                 raise GuestFault(self.fault)
-            if self.stop == "exception 6 (error code 0x0)" and self.emulate_gathers and self._gather_with_high_index(st):
-                continue
+            if self.stop == "exception 6 (error code 0x0)":
+                if self.tiles is not None and self.tiles.step(st):
+                    continue
+                if self.emulate_gathers and self._gather_with_high_index(st):
+                    continue
             if self.stop != "syscall":
                 if self.recent:
                     debug("last instructions: " + ", ".join(where(r) for r in self.recent))
-                raise GuestFault(f"guest stopped at rip {st.rip:#x} ({where(st.rip)}): {self.stop}")
+                detail = ""
+                if self.stop.startswith("exception 14"):  # a page fault: where, and what the tables say
+                    page = st.cr2 & ~(PAGE - 1)
+                    detail = f"; address {st.cr2:#x} ({where(st.cr2)}), page {'mapped' if page in self.mapped else 'not mapped'}"
+                raise GuestFault(f"guest stopped at rip {st.rip:#x} ({where(st.rip)}): {self.stop}{detail}")
             nr = st.rax
             if nr == DONE:
                 return st.rdi
@@ -436,6 +454,11 @@ class Guest:
         }
 
     def syscall(self, nr, *args):
+        if nr == ARCH_PRCTL and self.tiles is not None and args[:2] == (ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA):
+            # the kernels ask Linux for the tile data once; the emulated CPU's "kernel" grants it
+            key = "arch_prctl (tile data; answered here)"
+            self.syscalls[key] = self.syscalls.get(key, 0) + 1
+            return 0
         name = SYS.get(nr)
         if name is None:
             if OPTIONS["verbose"]:
@@ -472,11 +495,18 @@ CVTNEPS2BF16_PROBE = bytes.fromhex("62f27e48724601c5fc1102c5f877c3")
 FULL_N = 64
 
 
-def fresh_code(code, keep):
+# Every page fresh_code made, kept for the life of the process: were one freed, the allocator
+# could hand its memory to the next one, whose code Bochs would then run as the old one's
+# (its cache of decoded instructions is keyed by the physical page, which the page tables keep).
+# Seen: the XGETBV probe ran as the displacement probe, on a heap layout that reused its page.
+CODE_PAGES = []
+
+
+def fresh_code(code):
     """`code` on a page of its own that no guest has run before (Bochs caches decoded
     instructions by physical page and does not see the host rewrite one)."""
     page = np.zeros(3 * PAGE, dtype=np.uint8)
-    keep.append(page)
+    CODE_PAGES.append(page)
     addr = (page.ctypes.data + PAGE - 1) & ~(PAGE - 1)
     ctypes.memmove(addr, code, len(code))
     return addr
@@ -484,7 +514,6 @@ def fresh_code(code, keep):
 
 def bochs_disp8_scales(guest):
     """{mnemonic: N} as this Bochs decodes vdpbf16ps and vcvtneps2bf16 memory operands."""
-    keep = []
     bf16 = lambda v: (np.asarray(v, np.float32).view(np.uint32) >> 16).astype(np.uint16)  # noqa: E731
     # vdpbf16ps: lane i gets x.bf16[2i]·m.bf16[2i] (+ the odd pair, zero here); x's even halves
     # are 1, and dword j of m holds j in its even half
@@ -493,18 +522,51 @@ def bochs_disp8_scales(guest):
     m = np.zeros(1024, np.uint16)
     m[0::2] = bf16(np.arange(512))
     out = np.zeros(16, np.float32)
-    code = fresh_code(DPBF16_PROBE, keep)
+    code = fresh_code(DPBF16_PROBE)
     guest.sync()  # the new pages
     guest.call(code, x.ctypes.data, m.ctypes.data, out.ctypes.data)
     dp = int(out[0]) * 4
     # vcvtneps2bf16: lane 0 is the rounded f32 at [rsi + N]; dword j holds j
     f = np.arange(512, dtype=np.float32)
     half = np.zeros(16, np.uint16)
-    code = fresh_code(CVTNEPS2BF16_PROBE, keep)
+    code = fresh_code(CVTNEPS2BF16_PROBE)
     guest.sync()
     guest.call(code, 0, f.ctypes.data, half.ctypes.data)
     cvt = int((half[:1].astype(np.uint32) << 16).view(np.float32)[0]) * 4
     return {"vdpbf16ps": dp, "vcvtneps2bf16": cvt}
+
+
+def library_code(lib_path):
+    """(where the library is mapped in this process, its `objdump -d` listing as lines)."""
+    real = os.path.realpath(lib_path)
+    base = next((lo for lo, _, _, offset, name in process_maps() if offset == 0 and os.path.realpath(name) == real), None)
+    if base is None:
+        raise GuestFault(f"{lib_path} is not mapped in this process")
+    try:
+        listing = subprocess.run(["objdump", "-d", "-w", lib_path], check=True, capture_output=True, text=True).stdout
+    except (OSError, subprocess.CalledProcessError) as e:
+        raise GuestFault(f"objdump could not list {lib_path}: {e}")
+    return base, listing.splitlines()
+
+
+def listed_instructions(listing, mnemonics):
+    """(offset, raw bytes, mnemonic) of each instruction of the listing with one of `mnemonics`."""
+    for line in listing:
+        parts = line.split("\t")
+        if len(parts) < 3 or parts[2].split(" ")[0] not in mnemonics:
+            continue
+        yield int(parts[0].strip().rstrip(":"), 16), bytes.fromhex(parts[1].replace(" ", "")), parts[2].split(" ")[0]
+
+
+def write_code(addr, data):
+    """Writes `data` over this process's (private) copy of code at `addr`."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.mprotect.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    page = addr & ~(PAGE - 1)
+    if libc.mprotect(page, 2 * PAGE, 7) != 0:
+        raise GuestFault(f"mprotect of the library's code failed (errno {ctypes.get_errno()})")
+    ctypes.memmove(addr, data, len(data))
+    libc.mprotect(page, 2 * PAGE, 5)
 
 
 def patch_disp8(lib_path, scales):
@@ -518,39 +580,277 @@ def patch_disp8(lib_path, scales):
         return 0
     if any(v <= 0 or FULL_N % v for v in wrong.values()):
         raise GuestFault(f"Bochs's displacement scales {wrong} are not divisors of 64")
-    real = os.path.realpath(lib_path)
-    base = next((lo for lo, _, _, offset, name in process_maps() if offset == 0 and os.path.realpath(name) == real), None)
-    if base is None:
-        raise GuestFault(f"{lib_path} is not mapped in this process")
-    try:
-        listing = subprocess.run(["objdump", "-d", "-w", lib_path], check=True, capture_output=True, text=True).stdout
-    except (OSError, subprocess.CalledProcessError) as e:
-        raise GuestFault(f"objdump could not list {lib_path}: {e}")
+    base, listing = library_code(lib_path)
     patched = 0
-    libc = ctypes.CDLL(None, use_errno=True)
-    libc.mprotect.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
-    for line in listing.splitlines():
-        parts = line.split("\t")
-        if len(parts) < 3 or not any(parts[2].startswith(m + " ") for m in wrong):
-            continue
-        mnemonic = parts[2].split()[0]
-        raw = bytes.fromhex(parts[1].replace(" ", ""))
+    for offset, raw, mnemonic in listed_instructions(listing, wrong):
         modrm = raw[5]
         if raw[0] != 0x62 or modrm >> 6 != 1 or raw[3] & 0x10:  # not EVEX disp8, or broadcast
             continue
         at = 7 if modrm & 7 == 4 else 6
-        disp8 = ctypes.c_int8(raw[at]).value
-        new = disp8 * FULL_N // wrong[mnemonic]
+        new = ctypes.c_int8(raw[at]).value * FULL_N // wrong[mnemonic]
         if not -128 <= new <= 127:
-            raise GuestFault(f"{mnemonic} at {parts[0]} has a displacement Bochs cannot be given")
-        addr = base + int(parts[0].strip().rstrip(":"), 16) + at
-        page = addr & ~(PAGE - 1)
-        if libc.mprotect(page, 2 * PAGE, 7) != 0:
-            raise GuestFault(f"mprotect of the library's code failed (errno {ctypes.get_errno()})")
-        ctypes.c_int8.from_address(addr).value = new
-        libc.mprotect(page, 2 * PAGE, 5)
+            raise GuestFault(f"{mnemonic} at {offset:#x} has a displacement Bochs cannot be given")
+        write_code(base + offset + at, new.to_bytes(1, "little", signed=True))
         patched += 1
     return patched
+
+
+# -- AMX (--amx) -------------------------------------------------------------------------------
+#
+# This Bochs has no AMX: its CPUID says so and each tile instruction raises #UD. Under --amx the
+# guest gets the tiles anyway: CPUID leaf 7 reports AMX-TILE and AMX-BF16 (and leaves 0xD, 0x1D,
+# 0x1E the tile state and palette), XGETBV reports the tile state enabled in XCR0, the kernels'
+# arch_prctl for the tile data is granted, and each tile instruction is executed by TileUnit
+# (scripts/amx_tiles.c holds the tile registers and the arithmetic). CPUID and XGETBV cannot be
+# hooked in Bochs, so the library's copies of them in this process are rewritten to UD2 and
+# answered by running the real instruction in the guest, then adding the AMX bits.
+
+UD2 = b"\x0f\x0b"
+# (probe code: rdi = leaf / register, rsi = subleaf, rdx = out) -> out[0..4] = eax, ebx, ecx, edx
+# mov r10, rdx; mov eax, edi; mov ecx, esi; push rbx; cpuid; mov [r10], eax; mov [r10+4], ebx;
+# mov [r10+8], ecx; mov [r10+12], edx; pop rbx; ret
+CPUID_PROBE = bytes.fromhex("4989d2" "89f8" "89f1" "53" "0fa2" "418902" "41895a04" "41894a08" "4189520c" "5b" "c3")
+# mov r10, rdx; mov ecx, edi; xgetbv; mov [r10], eax; mov [r10+4], edx; ret
+XGETBV_PROBE = bytes.fromhex("4989d2" "89f9" "0f01d0" "418902" "41895204" "c3")
+XTILE_STATE = 0b11 << 17  # XCR0 bits 17 (XTILECFG) and 18 (XTILEDATA)
+
+
+def patch_feature_queries(lib_path):
+    """Rewrites every CPUID and XGETBV of this process's copy of the library to UD2 (XGETBV's
+    third byte a NOP); returns {address: (mnemonic, length)}."""
+    base, listing = library_code(lib_path)
+    queries = {}
+    for offset, raw, mnemonic in listed_instructions(listing, ("cpuid", "xgetbv")):
+        if raw not in (b"\x0f\xa2", b"\x0f\x01\xd0"):
+            raise GuestFault(f"{mnemonic} at {offset:#x} is encoded as {raw.hex()}, not as expected")
+        write_code(base + offset, UD2 + b"\x90" * (len(raw) - 2))
+        queries[base + offset] = (mnemonic, len(raw))
+    return queries
+
+
+def tile_library(workdir):
+    """scripts/amx_tiles.c, built into `workdir`."""
+    src = os.path.join(os.path.dirname(os.path.abspath(__file__)), "amx_tiles.c")
+    so = os.path.join(workdir, "amx_tiles.so")
+    subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-ffp-contract=off", "-o", so, src], check=True)
+    lib = ctypes.CDLL(so)
+    for name in ("amx_tilerelease",):
+        getattr(lib, name).argtypes = []
+    for name in ("amx_ldtilecfg", "amx_sttilecfg"):
+        getattr(lib, name).argtypes = [ctypes.c_void_p]
+    for name in ("amx_geometry", "amx_tilezero"):
+        getattr(lib, name).argtypes = [ctypes.c_int]
+    for name in ("amx_tileloadd", "amx_tilestored"):
+        getattr(lib, name).argtypes = [ctypes.c_int, ctypes.c_uint64, ctypes.c_int64]
+    lib.amx_tdpbf16ps.argtypes = [ctypes.c_int] * 3
+    return lib
+
+
+def memory_operand(code, i, rex_x, rex_b):
+    """The memory operand whose ModRM byte is code[i] (64-bit addressing): (base register
+    number, None or "rip"; index register number or None; scale; displacement; bytes from i;
+    whether it has a SIB byte)."""
+    modrm = code[i]
+    mod, rm = modrm >> 6, modrm & 7
+    n, base, index, scale = 1, None, None, 1
+    disp_len = {0: 0, 1: 1, 2: 4}[mod]
+    if rm == 4:
+        sib = code[i + 1]
+        n += 1
+        scale = 1 << (sib >> 6)
+        idx = (sib >> 3 & 7) | rex_x << 3
+        index = None if idx == 4 else idx
+        if sib & 7 == 5 and mod == 0:
+            disp_len = 4  # no base
+        else:
+            base = (sib & 7) | rex_b << 3
+    elif rm == 5 and mod == 0:
+        base, disp_len = "rip", 4
+    else:
+        base = rm | rex_b << 3
+    disp = int.from_bytes(code[i + n : i + n + disp_len], "little", signed=True)
+    return base, index, scale, disp, n + disp_len, rm == 4
+
+
+class TileUnit:
+    """The AMX-TILE / AMX-BF16 instructions of the guest, executed here on #UD.
+
+    A tile instruction is recognised by its encoding (VEX.128.0F38.W0 49 / 4B / 5C, as the
+    manual lists them); anything else that raises #UD stays a fault. Its memory rows are checked
+    against the guest's page tables first (a row on an unmapped page is a fault, as on a CPU),
+    then amx_tiles.c does the rest on this process's memory — the guest's, at the same addresses.
+    After one, the instructions that follow are run here too while they are tile instructions or
+    prefetches (no-ops for the result), so that a kernel's run of tile loads and products
+    between two pointer increments costs one stop of the emulator."""
+
+    def __init__(self, guest, lib, queries):
+        self.guest, self.lib, self.queries = guest, lib, queries
+        self.decoded, self.prefetches, self.starts = {}, {}, {}
+        self.counts = {}
+        self.answers = {}  # (mnemonic, eax, ecx) -> Bochs's answer
+        self.probes = {"cpuid": fresh_code(CPUID_PROBE), "xgetbv": fresh_code(XGETBV_PROBE)}
+        guest.sync()
+
+    def _code(self, at, n=16):
+        """n bytes of guest code at `at` (fewer where the next page is not mapped)."""
+        if (at + n - 1) & ~(PAGE - 1) not in self.guest.mapped:
+            n = PAGE - (at & (PAGE - 1))
+        return ctypes.string_at(at, n) if at & ~(PAGE - 1) in self.guest.mapped else b""
+
+    def decode(self, at):
+        """(mnemonic, length, operands) of the tile instruction at `at`, or None."""
+        if at in self.decoded:
+            return self.decoded[at]
+        code = self._code(at)
+        insn = None
+        if len(code) >= 5 and code[0] == 0xC4 and code[1] & 0x1F == 2 and not code[2] & 0x84:
+            r, x, b = (not code[1] & bit for bit in (0x80, 0x40, 0x20))
+            vvvv, pp, op, modrm = (~code[2] >> 3) & 0xF, code[2] & 3, code[3], code[4]
+            mod, reg, rm = modrm >> 6, modrm >> 3 & 7, modrm & 7
+            if not r:  # tmm8–15 do not exist
+                if op == 0x49 and vvvv == 0:
+                    if pp == 0 and modrm == 0xC0:
+                        insn = ("tilerelease", 5, ())
+                    elif pp == 3 and mod == 3 and rm == 0:
+                        insn = ("tilezero", 5, (reg,))
+                    elif pp in (0, 1) and mod != 3 and reg == 0:
+                        mem = memory_operand(code, 4, x, b)
+                        insn = ("ldtilecfg" if pp == 0 else "sttilecfg", 4 + mem[4], mem)
+                elif op == 0x4B and vvvv == 0 and mod != 3 and pp in (1, 2, 3):
+                    mem = memory_operand(code, 4, x, b)
+                    if mem[5]:  # the tile forms need a SIB byte: its index is the row stride
+                        name = {3: "tileloadd", 1: "tileloaddt1", 2: "tilestored"}[pp]
+                        insn = (name, 4 + mem[4], (reg, mem))
+                elif op == 0x5C and pp == 2 and mod == 3 and not b and vvvv < 8:
+                    insn = ("tdpbf16ps", 5, (reg, rm, vvvv))  # dst, src1 (rows x k), src2 (k x cols)
+        self.decoded[at] = insn
+        return insn
+
+    def prefetch(self, at):
+        """The length of the PREFETCHh at `at` (optionally REX-prefixed), or 0."""
+        if at not in self.prefetches:
+            code, n = self._code(at), 0
+            i = 1 if code and 0x40 <= code[0] <= 0x4F else 0
+            if len(code) >= i + 3 and code[i] == 0x0F and code[i + 1] == 0x18:
+                modrm = code[i + 2]
+                if modrm >> 6 != 3 and modrm >> 3 & 7 <= 3:
+                    n = i + 2 + memory_operand(code, i + 2, 0, 0)[4]
+            self.prefetches[at] = n
+        return self.prefetches[at]
+
+    def _gpr(self, st, reg):
+        return getattr(st, Guest.GPRS[reg])
+
+    def _address(self, st, mem, next_rip):
+        base, index, scale, disp = mem[:4]
+        a = next_rip if base == "rip" else (0 if base is None else self._gpr(st, base))
+        if index is not None:
+            a += self._gpr(st, index) * scale
+        return (a + disp) & (2**64 - 1)
+
+    def _rows(self, at, name, start, stride, rows, colsb, write):
+        """Faults unless every byte of `rows` rows of `colsb` bytes, `stride` apart, is mapped
+        (and writable when written)."""
+        mapped, last = self.guest.mapped, None
+        for r in range(rows):
+            row = (start + r * stride) & (2**64 - 1)
+            for page in (row & ~(PAGE - 1), (row + colsb - 1) & ~(PAGE - 1)):
+                if page != last:
+                    have = mapped.get(page)
+                    if have is None or (write and not have[1]):
+                        raise GuestFault(f"{name} at {where(at)}: row {r} at {row:#x} is not {'writable' if write else 'mapped'} (#PF on a CPU)")
+                    last = page
+
+    def _execute(self, at, insn, st):
+        name, length, ops = insn
+        lib = self.lib
+        if name == "tdpbf16ps":
+            rc = lib.amx_tdpbf16ps(*ops)
+        elif name == "tilezero":
+            rc = lib.amx_tilezero(ops[0])
+        elif name == "tilerelease":
+            rc = lib.amx_tilerelease()
+        elif name in ("ldtilecfg", "sttilecfg"):
+            addr = self._address(st, ops, at + length)
+            self._rows(at, name, addr, 0, 1, 64, name == "sttilecfg")
+            rc = (lib.amx_ldtilecfg if name == "ldtilecfg" else lib.amx_sttilecfg)(addr)
+        else:
+            t, mem = ops
+            base, index, scale, disp = mem[:4]
+            start = self._address(st, (base, None, 1, disp), at + length)
+            stride = 0 if index is None else self._gpr(st, index) * scale
+            stride = (stride + 2**63) % 2**64 - 2**63  # the index register, signed
+            geometry = lib.amx_geometry(t)
+            rc = 6
+            if geometry >= 0:
+                self._rows(at, name, start, stride, geometry >> 8, geometry & 0xFF, name == "tilestored")
+                rc = (lib.amx_tilestored if name == "tilestored" else lib.amx_tileloadd)(t, start, stride)
+        if rc:
+            cause = {6: "#UD", 13: "#GP"}.get(rc, rc)
+            raise GuestFault(f"{name} at {where(at)} raises {cause} on a CPU with AMX (tile configuration or operands invalid)")
+        self.counts[name] = self.counts.get(name, 0) + 1
+
+    def _answer(self, at, mnemonic, length, st):
+        """A rewritten CPUID or XGETBV: the guest's own answer (the real instruction, run in the
+        guest below the stopped one's stack), with the tiles added."""
+        eax, ecx = st.rax & 0xFFFF_FFFF, st.rcx & 0xFFFF_FFFF
+        key = (mnemonic, eax, ecx)
+        if key not in self.answers:
+            out = np.zeros(4, np.uint32)
+            args = (eax, ecx) if mnemonic == "cpuid" else (ecx, 0)
+            self.guest.call(self.probes[mnemonic], *args, out.ctypes.data, stack_top=st.rsp - 4096)
+            a, b, c, d = (int(v) for v in out)
+            if mnemonic == "xgetbv":
+                if ecx == 0:
+                    a |= XTILE_STATE
+            elif eax == 7 and ecx == 0:
+                d |= 1 << 22 | 1 << 24  # AMX-BF16, AMX-TILE
+            elif eax == 0xD and ecx == 0:
+                a |= XTILE_STATE  # XCR0 bits the CPU supports
+            elif eax == 0x1D:
+                # the palette table: palette 1 has 8 KB of tiles, 8 of 1 KB, rows of 64 bytes,
+                # at most 16 rows
+                a, b, c, d = (1, 0, 0, 0) if ecx == 0 else (8192 | 1024 << 16, 64 | 8 << 16, 16, 0) if ecx == 1 else (0, 0, 0, 0)
+            elif eax == 0x1E and ecx == 0:
+                a, b, c, d = 0, 16 | 64 << 8, 0, 0  # TMUL: at most K = 16 rows, N = 64 bytes
+            self.answers[key] = (a, b, c, d)
+        a, b, c, d = self.answers[key]
+        if mnemonic == "cpuid":
+            st.rax, st.rbx, st.rcx, st.rdx = a, b, c, d
+        else:
+            st.rax, st.rdx = a, b
+        st.rip = at + length
+        self.counts[mnemonic] = self.counts.get(mnemonic, 0) + 1
+
+    def step(self, st):
+        """Handles the guest's #UD if it is ours (a tile instruction, or a rewritten CPUID /
+        XGETBV) and resumes the guest past it; False otherwise. Bochs reports the #UD with rip
+        past the instruction (measured: its hook runs before the fault restores rip), so the
+        instruction is the one that ends at rip."""
+        rip = st.rip
+        query = self.queries.get(rip - 2)
+        if query is not None:
+            self._answer(rip - 2, *query, st)
+            self.guest.sess.cpu.state = self.guest._user_state(st)
+            return True
+        if rip not in self.starts:
+            found = [at for at in range(rip - 10, rip - 4) if (d := self.decode(at)) and at + d[1] == rip]
+            self.starts[rip] = found[0] if len(found) == 1 else None
+        at = self.starts[rip]
+        if at is None:
+            return False
+        insn = self.decode(at)
+        while insn is not None:
+            self._execute(at, insn, st)
+            at += insn[1]
+            while n := self.prefetch(at):
+                at += n
+                self.counts["prefetch (skipped)"] = self.counts.get("prefetch (skipped)", 0) + 1
+            insn = self.decode(at)
+        st.rip = at
+        self.guest.sess.cpu.state = self.guest._user_state(st)
+        return True
+
 
 
 def shim_library(workdir):
@@ -596,14 +896,16 @@ def import_bochscpu(workdir):
 
 
 def selected(i, case):
-    """Whether case i runs: the ones asked for, else every case but the slow ones (or all)."""
+    """Whether case i runs: the ones asked for, else every case but the slow ones (or all);
+    under --amx only those on the best bf16 kernel (the others run no tile code)."""
     if OPTIONS["cases"] is not None:
         return i in OPTIONS["cases"]
-    return OPTIONS.get("all") or not case["slow"]
+    return (OPTIONS["all"] or not case["slow"]) and (case["bf16"] or not OPTIONS["amx"])
 
 
-def emulated(lib, lib_path, bochscpu, table):
-    """Every case inside the emulator, as the parked worker of a one-thread pool."""
+def emulated(lib, lib_path, bochscpu, table, tiles):
+    """Every case inside the emulator, as the parked worker of a one-thread pool; with the AMX
+    tiles when `tiles` (amx_tiles.c, loaded) is given."""
     results = {"outputs": {}, "times": {}, "error": None}
     addr = lambda f: ctypes.cast(f, ctypes.c_void_p).value  # noqa: E731
     buf = np.empty(CAPACITY, dtype=np.float32)
@@ -625,6 +927,10 @@ def emulated(lib, lib_path, bochscpu, table):
         else:
             results["patched_displacements"] = patch_disp8(lib_path, results["bochs_disp8_scales"])
         debug(f"disp8 scales {results['bochs_disp8_scales']}, patched {results['patched_displacements']}")
+        if tiles is not None:
+            queries = patch_feature_queries(lib_path)
+            results["rewritten_feature_queries"] = len(queries)
+            guest.tiles = TileUnit(guest, tiles, queries)
         results["features"] = guest.call(addr(lib.ljepa_isa_features))
         for i in range(len(table)):
             if not selected(i, table[i]):
@@ -637,6 +943,8 @@ def emulated(lib, lib_path, bochscpu, table):
             results["outputs"][i] = buf[:n].copy()
         results["syscalls"] = guest.syscalls
         results["emulated_gathers"] = guest.emulated_gathers
+        if guest.tiles is not None:
+            results["tile_unit"] = dict(sorted(guest.tiles.counts.items()))
     except GuestFault as e:
         # The worker is left parked: the guest may have left jobs in its rayon deque or a lock
         # taken, which the worker would meet natively (and its AVX-512 code would not run).
@@ -669,6 +977,11 @@ def main():
     ap.add_argument("--cases", help="comma-separated case numbers to run (default: all but the slow ones)")
     ap.add_argument("--all", action="store_true", help="run the slow cases too (full-size encoder: ~3 min each)")
     ap.add_argument("--no-workarounds", action="store_true", help="run without the two Bochs workarounds (shows its bugs)")
+    ap.add_argument(
+        "--amx",
+        action="store_true",
+        help="give the guest AMX-TILE and AMX-BF16, executed by this script (scripts/amx_tiles.c); runs the bf16 cases",
+    )
     ap.add_argument("--trace", type=int, default=0, metavar="N", help="on a fault, print the last N instructions (slow)")
     ap.add_argument("--verbose", action="store_true")
     ap.add_argument("--native", metavar="NPZ", help=argparse.SUPPRESS)  # the child's mode
@@ -678,7 +991,7 @@ def main():
     except ValueError:
         ap.error(f"--cases {args.cases!r}: expected numbers separated by commas")
     OPTIONS.update(verbose=args.verbose, trace=args.trace, cases=cases_wanted, workarounds=not args.no_workarounds)
-    OPTIONS["all"] = args.all
+    OPTIONS.update(all=args.all, amx=args.amx)
     lib_path = os.path.abspath(args.lib)
     if not os.path.exists(lib_path):
         ap.exit(2, f"{args.lib}: no such library (cargo build --release -p ljepa-isa-check)\n")
@@ -702,11 +1015,18 @@ def main():
     # not /tmp: a run killed by a timeout leaves them where `cargo clean` finds them
     with tempfile.TemporaryDirectory(prefix="isa-emulation-", dir=os.path.dirname(os.path.dirname(lib_path))) as work:
         npz = os.path.join(work, "native.npz")
-        subprocess.run([sys.executable, os.path.abspath(__file__), "--lib", lib_path, "--native", npz], check=True)
+        # the child runs the same selection (the options that choose it, passed on)
+        child = [sys.executable, os.path.abspath(__file__), "--lib", lib_path, "--native", npz]
+        child += (["--cases", args.cases] if args.cases is not None else []) + ["--all"] * args.all + ["--amx"] * args.amx
+        subprocess.run(child, check=True)
         ref = np.load(npz)
         bochscpu = import_bochscpu(work)
+        try:
+            tiles = tile_library(work) if args.amx else None
+        except (OSError, subprocess.CalledProcessError) as e:
+            raise SystemExit(f"isa_emulation: cannot build scripts/amx_tiles.c with gcc: {e}")
         t0 = time.time()
-        emu = emulated(lib, lib_path, bochscpu, table)
+        emu = emulated(lib, lib_path, bochscpu, table, tiles)
         wall = time.time() - t0
     native_features = describe(int(ref["features"][0]))
     with open(lib_path, "rb") as f:
@@ -720,18 +1040,21 @@ def main():
         "workarounds": OPTIONS["workarounds"],
         "native": native_features,
         "emulated": describe(emu.get("features", 0)),
-        "emulator": "bochscpu-python, Bochs cpu model sapphire_rapids (no AMX)",
+        "emulator": "bochscpu-python, Bochs cpu model sapphire_rapids"
+        + (", AMX-TILE / AMX-BF16 executed by scripts/amx_tiles.c" if args.amx else " (no AMX)"),
         "pages_mapped": emu.get("pages"),
         "guest_syscalls": emu.get("syscalls"),
         "bochs_disp8_scales": emu.get("bochs_disp8_scales"),
         "patched_displacements": emu.get("patched_displacements"),
         "emulated_gathers": emu.get("emulated_gathers"),
+        "rewritten_feature_queries": emu.get("rewritten_feature_queries"),
+        "tile_unit": emu.get("tile_unit"),
         "wall_s": round(wall, 1),
         "cases": [],
         "error": emu["error"],
     }
     ok = emu["error"] is None
-    want = describe(0b0111 | 2 << 8)
+    want = describe(0b1111 | 3 << 8) if args.amx else describe(0b0111 | 2 << 8)
     if ok and summary["emulated"] != want:
         summary["error"] = f"the emulated CPU reports {summary['emulated']}, expected {want}"
         ok = False

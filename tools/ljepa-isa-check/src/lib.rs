@@ -5,17 +5,19 @@
 //! built on often do not.
 //! The script runs every case twice on the same inputs: natively (whatever this CPU takes,
 //! usually AVX2 + FMA) and inside Bochs's emulated Sapphire Rapids CPU (AVX-512 F/VL/DQ/BW,
-//! AVX512-BF16; Bochs has no AMX), then compares the outputs with each case's contract: bit for
-//! bit where the kernel crate promises that every variant gives the same bits, within a stated
-//! tolerance where the variants sum in another order, and against a float64 reference where a
-//! case has one (computed natively only: it is plain scalar code).
+//! AVX512-BF16), then compares the outputs with each case's contract: bit for bit where the
+//! kernel crate promises that every variant gives the same bits, within a stated tolerance
+//! where the variants sum in another order, and against a float64 reference where a case has
+//! one (computed natively only: it is plain scalar code). Bochs has no AMX: with `--amx` the
+//! script executes the tile instructions itself, and the cases marked `bf16` run again, on the
+//! AMX kernel.
 //!
 //! Nothing here is part of the product: no crate of the product depends on this one.
 //!
 //! The ABI (all functions `extern "C"`, no panics cross it):
 //! * `ljepa_isa_features()`: which kernels this CPU runs (bits, see [`features`]);
 //! * `ljepa_isa_case_count()`, `ljepa_isa_case_name(i, buf, cap)`, `ljepa_isa_case_tolerance(i)`,
-//!   `ljepa_isa_case_reference_tolerance(i)`, `ljepa_isa_case_slow(i)`;
+//!   `ljepa_isa_case_reference_tolerance(i)`, `ljepa_isa_case_slow(i)`, `ljepa_isa_case_bf16(i)`;
 //! * `ljepa_isa_case_run(i, reference, out, cap)`: the case's output (or its float64 reference)
 //!   into `out`, returning its length (more than `cap`: nothing written), −1 on a panic, −2 for
 //!   an unknown case or a case without a reference, −3 for a reference of zeros (as many as the
@@ -74,6 +76,8 @@ struct Case {
     expect: Expect,
     reference: Option<Reference>,
     run: Output,
+    /// runs the best bf16 kernel (so it runs again with the AMX tiles emulated, `--amx`)
+    bf16: bool,
     /// minutes in the emulator rather than seconds: run on request (`--all`)
     slow: bool,
 }
@@ -504,6 +508,7 @@ static CASES: &[Case] = &[
         expect: Expect::Bits,
         reference: None,
         run: || gemm_f32_epilogues(false),
+        bf16: false,
         slow: false,
     },
     Case {
@@ -511,6 +516,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(GELU),
         reference: None,
         run: || gemm_f32_epilogues(true),
+        bf16: false,
         slow: false,
     },
     Case {
@@ -518,6 +524,7 @@ static CASES: &[Case] = &[
         expect: Expect::Bits,
         reference: Some(Reference::Computed(|| products_reference(false), F32_SUM)),
         run: gemm_f32_plain,
+        bf16: false,
         slow: false,
     },
     Case {
@@ -525,6 +532,7 @@ static CASES: &[Case] = &[
         expect: Expect::Bits,
         reference: Some(Reference::Computed(|| products_reference(true), F32_SUM)),
         run: || gemm_bf16_on(Bf16Kernel::F32, false),
+        bf16: false,
         slow: false,
     },
     Case {
@@ -532,6 +540,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(F32_SUM),
         reference: None,
         run: || gemm_bf16_on(best_bf16(), true),
+        bf16: true,
         slow: false,
     },
     Case {
@@ -539,6 +548,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(F32_SUM),
         reference: Some(Reference::Computed(|| products_reference(true), F32_SUM)),
         run: || gemm_bf16_on(best_bf16(), false),
+        bf16: true,
         slow: false,
     },
     Case {
@@ -546,6 +556,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(F32_SUM),
         reference: Some(Reference::Computed(training_products_reference, F32_SUM)),
         run: training_products_bf16,
+        bf16: true,
         slow: false,
     },
     Case {
@@ -553,6 +564,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(GELU),
         reference: None,
         run: residual_mlp_f32,
+        bf16: false,
         slow: false,
     },
     Case {
@@ -560,6 +572,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(BF16_BLOCK),
         reference: None,
         run: residual_mlp_bf16_best,
+        bf16: true,
         slow: false,
     },
     Case {
@@ -567,6 +580,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(SMALL_HEAD),
         reference: None,
         run: residual_attention_f32,
+        bf16: false,
         slow: false,
     },
     Case {
@@ -574,6 +588,7 @@ static CASES: &[Case] = &[
         expect: Expect::Bits,
         reference: None,
         run: wide_head_f32,
+        bf16: false,
         slow: false,
     },
     Case {
@@ -581,6 +596,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(BF16_BLOCK),
         reference: None,
         run: wide_head_bf16_best,
+        bf16: true,
         slow: false,
     },
     Case {
@@ -588,6 +604,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(SMALL_HEAD),
         reference: None,
         run: packed_attention_both,
+        bf16: false,
         slow: false,
     },
     Case {
@@ -595,6 +612,7 @@ static CASES: &[Case] = &[
         expect: Expect::Bits,
         reference: None,
         run: row_kernels,
+        bf16: false,
         slow: false,
     },
     Case {
@@ -602,6 +620,7 @@ static CASES: &[Case] = &[
         expect: Expect::Bits,
         reference: None,
         run: train_kernels,
+        bf16: false,
         slow: false,
     },
     Case {
@@ -609,6 +628,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(MODEL_F32),
         reference: Some(Reference::Computed(|| models::encoder_expected("tiny", "hf", false), ENCODER_REF)),
         run: || models::encoder("tiny", "hf", Precision::F32, false),
+        bf16: false,
         slow: false,
     },
     Case {
@@ -616,6 +636,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(MODEL_F32),
         reference: Some(Reference::Computed(|| models::encoder_expected("tiny", "timm", false), ENCODER_REF)),
         run: || models::encoder("tiny", "timm", Precision::F32, false),
+        bf16: false,
         slow: false,
     },
     Case {
@@ -623,6 +644,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(MODEL_BF16),
         reference: Some(Reference::Computed(|| models::encoder_expected("tiny", "hf", false), MODEL_BF16_REF)),
         run: || models::encoder("tiny", "hf", Precision::Bf16, false),
+        bf16: true,
         slow: false,
     },
     Case {
@@ -630,6 +652,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(MODEL_F32),
         reference: Some(Reference::Computed(|| models::predictor_expected("tiny", "pusht"), PREDICTOR_REF)),
         run: || models::predictor("tiny", "pusht", Precision::F32),
+        bf16: false,
         slow: false,
     },
     Case {
@@ -637,6 +660,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(MODEL_F32),
         reference: Some(Reference::Computed(|| models::predictor_expected("tiny", "clevrer"), PREDICTOR_REF)),
         run: || models::predictor("tiny", "clevrer", Precision::F32),
+        bf16: false,
         slow: false,
     },
     Case {
@@ -644,6 +668,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(MODEL_F32),
         reference: Some(Reference::Computed(|| models::predictor_expected("tiny", "libero"), PREDICTOR_REF)),
         run: || models::predictor("tiny", "libero", Precision::F32),
+        bf16: false,
         slow: false,
     },
     Case {
@@ -651,6 +676,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(MODEL_F32),
         reference: Some(Reference::Computed(|| models::predictor_expected("tiny", "libero_fac"), PREDICTOR_REF)),
         run: || models::predictor("tiny", "libero_fac", Precision::F32),
+        bf16: false,
         slow: false,
     },
     Case {
@@ -658,6 +684,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(MODEL_BF16),
         reference: Some(Reference::Computed(|| models::predictor_expected("tiny", "libero"), MODEL_BF16_REF)),
         run: || models::predictor("tiny", "libero", Precision::Bf16),
+        bf16: true,
         slow: false,
     },
     Case {
@@ -665,6 +692,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(MODEL_F32),
         reference: Some(Reference::Computed(|| models::predictor_expected("full", "libero"), PREDICTOR_FULL_REF)),
         run: || models::predictor("full", "libero", Precision::F32),
+        bf16: false,
         slow: false,
     },
     Case {
@@ -672,6 +700,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(MODEL_BF16),
         reference: Some(Reference::Computed(|| models::predictor_expected("full", "libero"), MODEL_BF16_REF)),
         run: || models::predictor("full", "libero", Precision::Bf16),
+        bf16: true,
         slow: false,
     },
     Case {
@@ -680,6 +709,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(FINETUNE_F32),
         reference: Some(Reference::Zeros(FINETUNE_F32)),
         run: || models::finetune(Precision::F32),
+        bf16: false,
         slow: false,
     },
     Case {
@@ -687,6 +717,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(FINETUNE_BF16),
         reference: Some(Reference::Zeros(FINETUNE_BF16)),
         run: || models::finetune(Precision::Bf16),
+        bf16: true,
         slow: false,
     },
     Case {
@@ -694,6 +725,7 @@ static CASES: &[Case] = &[
         expect: Expect::Bits,
         reference: Some(Reference::Zeros(0.0)),
         run: tiny_predictor_batching,
+        bf16: true,
         slow: false,
     },
     Case {
@@ -701,6 +733,7 @@ static CASES: &[Case] = &[
         expect: Expect::Bits,
         reference: Some(Reference::Zeros(0.0)),
         run: encoder_batching,
+        bf16: true,
         slow: false,
     },
     Case {
@@ -708,6 +741,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(MODEL_F32),
         reference: Some(Reference::Computed(|| models::encoder_expected("full", "hf", true), ENCODER_REF)),
         run: || models::encoder("full", "hf", Precision::F32, true),
+        bf16: false,
         slow: true,
     },
     Case {
@@ -715,6 +749,7 @@ static CASES: &[Case] = &[
         expect: Expect::Close(MODEL_BF16),
         reference: Some(Reference::Computed(|| models::encoder_expected("full", "hf", true), MODEL_BF16_REF)),
         run: || models::encoder("full", "hf", Precision::Bf16, true),
+        bf16: true,
         slow: true,
     },
     Case {
@@ -722,6 +757,7 @@ static CASES: &[Case] = &[
         expect: Expect::Bits,
         reference: Some(Reference::Zeros(0.0)),
         run: || models::predictor_batching("full", "libero", Precision::F32),
+        bf16: false,
         slow: true,
     },
     Case {
@@ -729,6 +765,7 @@ static CASES: &[Case] = &[
         expect: Expect::Bits,
         reference: Some(Reference::Zeros(0.0)),
         run: || models::predictor_batching("full", "libero", Precision::Bf16),
+        bf16: true,
         slow: true,
     },
 ];
@@ -806,6 +843,13 @@ pub extern "C" fn ljepa_isa_case_tolerance(case: u32) -> f64 {
 #[no_mangle]
 pub extern "C" fn ljepa_isa_case_slow(case: u32) -> i32 {
     CASES.get(case as usize).map_or(-1, |c| c.slow as i32)
+}
+
+/// 1 for a case that runs the best bf16 kernel (whichever the CPU has: AMX, AVX512-BF16 or the
+/// f32 tile), 0 otherwise, −1 for an unknown case.
+#[no_mangle]
+pub extern "C" fn ljepa_isa_case_bf16(case: u32) -> i32 {
+    CASES.get(case as usize).map_or(-1, |c| c.bf16 as i32)
 }
 
 /// The tolerance against the case's reference; −1 where it has none.
