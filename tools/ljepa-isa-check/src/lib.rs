@@ -350,25 +350,38 @@ fn residual_attention_f32() -> Vec<f32> {
     out
 }
 
-/// DINOv2's wide heads (64) on a short sequence: 2 images of 21 tokens, 128 wide, 2 heads.
-fn wide_head_input() -> (Vec<f32>, Vec<f32>, (usize, usize), usize, usize) {
-    let (b, l, d, heads) = (2, 21, 128, 2);
+/// DINOv2's wide heads (64): 2 images of `l` tokens, 128 wide, 2 heads.
+fn wide_head_input(l: usize) -> (Vec<f32>, Vec<f32>, (usize, usize), usize, usize) {
+    let (b, d, heads) = (2, 128, 2);
     let y: Vec<f32> = values(b * l * 3 * d, 301).iter().map(|v| v * 2.0).collect();
     (y, values(3 * d, 302), (b, l), heads, d)
 }
 
+/// The sequence lengths of the wide-head cases: odd (as DINOv2's 197 and 257 tokens) and even
+/// (k = l of p·v then ends on a whole pair, and on AMX its 40 rows run as a 32-row block and a
+/// 16-row tail, its K in two steps).
+const WIDE_HEAD_LENGTHS: [usize; 2] = [21, 40];
+
 fn wide_head_f32() -> Vec<f32> {
-    let (y, bias, (b, l), heads, d) = wide_head_input();
-    let mut out = vec![f32::NAN; b * l * d];
-    wide_head_attention(&y, &bias, (b, l), heads, &mut out);
-    out
+    let mut all = Vec::new();
+    for l in WIDE_HEAD_LENGTHS {
+        let (y, bias, (b, l), heads, d) = wide_head_input(l);
+        let mut out = vec![f32::NAN; b * l * d];
+        wide_head_attention(&y, &bias, (b, l), heads, &mut out);
+        all.extend(out);
+    }
+    all
 }
 
 fn wide_head_bf16_best() -> Vec<f32> {
-    let (y, bias, (b, l), heads, d) = wide_head_input();
-    let mut out = vec![f32::NAN; b * l * d];
-    wide_head_attention_bf16(&y, &bias, (b, l), heads, &mut out);
-    out
+    let mut all = Vec::new();
+    for l in WIDE_HEAD_LENGTHS {
+        let (y, bias, (b, l), heads, d) = wide_head_input(l);
+        let mut out = vec![f32::NAN; b * l * d];
+        wide_head_attention_bf16(&y, &bias, (b, l), heads, &mut out);
+        all.extend(out);
+    }
+    all
 }
 
 /// Small heads (the slot attention's and the predictor's 16): plain, and with keys masked.
