@@ -646,6 +646,103 @@ def tile_library(workdir):
     return lib
 
 
+def tile_self_check(lib):
+    """amx_tiles.c against a numpy statement of the same semantics, and its faults, before any
+    case runs: TDPBF16PS on tiles of odd shapes (13 rows, 10 k pairs, 12 columns) must give the
+    same bits as the manual's loop written here — among its outputs two whose sums turn
+    subnormal, after an even and after an odd product (flushed: FTZ), and one whose only product
+    has a subnormal factor (read as zero: DAZ); stores
+    must honour the stride and touch only the configured bytes; a configuration must zero the
+    tiles; an invalid one must raise #GP, and unchainable or repeated operands #UD. Returns what
+    failed (empty: all held)."""
+    failed = []
+    rng = np.random.default_rng(7)
+    tiny = np.float32(1.17549435e-38)
+
+    def bf16(x):
+        return (np.asarray(x, np.float32).view(np.uint32) >> 16).astype(np.uint16)
+
+    def f32_of(h):
+        bits = h.astype(np.uint32) << 16
+        bits = np.where(bits & 0x7F800000 == 0, bits & 0x80000000, bits)  # DAZ
+        return bits.view(np.float32)
+
+    def flush(x):
+        return np.where(np.abs(x) < tiny, np.copysign(np.float32(0), x), x).astype(np.float32)
+
+    m, pairs, n = 13, 10, 12
+    a = bf16(rng.standard_normal((m, 2 * pairs)))
+    b = bf16(rng.standard_normal((pairs, 2 * n)))
+    c = (rng.standard_normal((m, n)) * 4).astype(np.float32)
+    # in the last k pair (an earlier subnormal would be flushed by the next add anyway):
+    # row 3, column 5: 0 + 2^-120 − 2^-120·(1 − 2^-8) = 2^-128 after the odd product (FTZ: 0);
+    # row 5, column 8: 2^-120 − 2^-120·(1 − 2^-8) after the even one, then + 2^-126 (FTZ: 2^-126,
+    # else 1.25·2^-126)
+    top = 2 * pairs - 2
+    a[3], c[3], a[5], c[5] = 0, 0, 0, 0
+    a[3, top:] = bf16([2.0**-60, -(2.0**-60)])
+    b[pairs - 1, 10:12] = bf16([2.0**-60, 2.0**-60 * (1 - 2.0**-8)])
+    c[5, 8] = 2.0**-120
+    a[5, top:] = bf16([-(2.0**-60), 2.0**-63])
+    b[pairs - 1, 16:18] = bf16([2.0**-60 * (1 - 2.0**-8), 2.0**-63])
+    # row 4, column 7: the subnormal 2^-127 times 2^100 (DAZ: 0, else 2^-27)
+    a[4], c[4] = 0, 0
+    a[4, 0] = 0x0040
+    b[0, 14] = bf16(2.0**100)
+    want = flush(c)
+    for k in range(pairs):
+        for half in (0, 1):
+            want = flush(want + f32_of(a[:, 2 * k + half])[:, None] * f32_of(b[k, half::2])[None, :])
+    if want[3, 5] != 0 or want[4, 7] != 0 or want[5, 8] != np.float32(2.0**-126):
+        failed.append("the self check's subnormal cases are not where it means them")
+    cfg = np.zeros(64, np.uint8)
+    cfg[0] = 1
+    for t, (rows, colsb) in enumerate([(m, 4 * n), (m, 4 * pairs), (pairs, 4 * n)]):
+        cfg[16 + 2 * t], cfg[48 + t] = colsb, rows
+    stride = 96  # bytes between rows in memory, more than any row
+    mem = np.full((3, 16, stride), 0xAB, np.uint8)
+    for t, x in enumerate((c.view(np.uint8), a.view(np.uint8), b.view(np.uint8))):
+        mem[t, : x.shape[0], : x.shape[1]] = x
+    out = np.full((16, stride), 0xCD, np.uint8)
+    rc = [lib.amx_ldtilecfg(cfg.ctypes.data)]
+    rc += [lib.amx_tileloadd(t, mem[t].ctypes.data, stride) for t in range(3)]
+    rc += [lib.amx_tdpbf16ps(0, 1, 2), lib.amx_tilestored(0, out.ctypes.data, stride)]
+    got = out[:m, : 4 * n].copy().view(np.float32)
+    differ = int(np.sum(got.view(np.uint32) != want.view(np.uint32)))
+    if any(rc) or differ:
+        failed.append(f"tdpbf16ps: return codes {rc}, {differ} of {want.size} values differ from the manual's loop")
+    if (out[:m, 4 * n :] != 0xCD).any() or (out[m:] != 0xCD).any():
+        failed.append("tilestored wrote past the configured rows or bytes")
+    # a configuration zeroes the tiles: tile 3 (16 x 64) loaded, configured again, stored
+    square = np.zeros(64, np.uint8)
+    square[0] = 1
+    square[16:32:2], square[48:56] = 64, 16  # all 8 tiles 16 rows x 64 bytes
+    full = np.full((16, 64), 0xEE, np.uint8)
+    lib.amx_ldtilecfg(square.ctypes.data)
+    lib.amx_tileloadd(3, full.ctypes.data, 64)
+    lib.amx_ldtilecfg(square.ctypes.data)
+    lib.amx_tilestored(3, full.ctypes.data, 64)
+    if (full != 0).any():
+        failed.append("a tile is not zero after a new configuration")
+    checks = [
+        ("tdpbf16ps with dst = src1", lib.amx_tdpbf16ps(0, 0, 2), 6),
+        ("tdpbf16ps with src1 = src2", lib.amx_tdpbf16ps(0, 1, 1), 6),
+    ]
+    lib.amx_ldtilecfg(cfg.ctypes.data)
+    checks += [
+        ("tdpbf16ps whose src2 rows differ from src1's k pairs", lib.amx_tdpbf16ps(0, 2, 1), 6),
+        ("tileloadd of an unconfigured tile", lib.amx_tileloadd(5, mem[0].ctypes.data, stride), 6),
+    ]
+    for what, byte, value in (("palette 2", 0, 2), ("a reserved byte", 5, 1), ("17 rows", 48, 17), ("a tile beyond 8", 48 + 8, 1), ("rows without bytes", 48 + 6, 1)):
+        bad = cfg.copy()
+        bad[byte] = value
+        checks.append((f"ldtilecfg with {what}", lib.amx_ldtilecfg(bad.ctypes.data), 13))
+    lib.amx_tilerelease()
+    checks.append(("tilezero after tilerelease", lib.amx_tilezero(0), 6))
+    failed += [f"{what}: returned {got}, expected {want}" for what, got, want in checks if got != want]
+    return failed
+
+
 def memory_operand(code, i, rex_x, rex_b):
     """The memory operand whose ModRM byte is code[i] (64-bit addressing): (base register
     number, None or "rip"; index register number or None; scale; displacement; bytes from i;
@@ -1025,6 +1122,9 @@ def main():
             tiles = tile_library(work) if args.amx else None
         except (OSError, subprocess.CalledProcessError) as e:
             raise SystemExit(f"isa_emulation: cannot build scripts/amx_tiles.c with gcc: {e}")
+        tile_check = tile_self_check(tiles) if tiles is not None else []
+        if tile_check:
+            raise SystemExit("isa_emulation: the tile unit (scripts/amx_tiles.c) fails its own check:\n  " + "\n  ".join(tile_check))
         t0 = time.time()
         emu = emulated(lib, lib_path, bochscpu, table, tiles)
         wall = time.time() - t0
@@ -1049,6 +1149,7 @@ def main():
         "emulated_gathers": emu.get("emulated_gathers"),
         "rewritten_feature_queries": emu.get("rewritten_feature_queries"),
         "tile_unit": emu.get("tile_unit"),
+        "tile_unit_self_check": "passed" if args.amx else None,
         "wall_s": round(wall, 1),
         "cases": [],
         "error": emu["error"],
