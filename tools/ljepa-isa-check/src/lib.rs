@@ -331,6 +331,83 @@ fn residual_mlp_bf16_best() -> Vec<f32> {
     out
 }
 
+/// 1 where two outputs differ in any bit, else 0.
+fn bits_differ(got: &[f32], want: &[f32]) -> Vec<f32> {
+    assert_eq!(got.len(), want.len());
+    got.iter()
+        .zip(want)
+        .map(|(g, w)| (g.to_bits() != w.to_bits()) as u8 as f32)
+        .collect()
+}
+
+/// The bf16 GEMM's own contracts (the kernel crate's unit tests, gemm/bf16/tests.rs, which run
+/// only the kernels of the CPU they run on), on the best kernel, as 1 per output value that
+/// breaks one: rows computed in any slice of the whole (other block, tail and task boundaries,
+/// the tall split into chunks included) equal the whole's; an empty K gives the epilogue of
+/// zeros; the fused MLP half equals its three parts; a weight packed from its transpose gives
+/// the same products. (Not the thread counts: the emulated CPU runs one thread.)
+fn bf16_kernel_contracts() -> Vec<f32> {
+    let kernel = best_bf16();
+    let mut all = Vec::new();
+    let (m, n, k) = (1100, 96, 200);
+    let (x, w) = (values(m * k, 801), values(n * k, 802));
+    let packed = PackedWeightBf16::for_kernel(kernel, &w, n, k);
+    let rows = |r0: usize, count: usize| {
+        let mut out = vec![f32::NAN; count * n];
+        let xs = &x[r0 * k..(r0 + count) * k];
+        gemm_wt_bf16(xs, &packed, count, n, k, Epilogue::None, &mut out);
+        out
+    };
+    let whole = rows(0, m);
+    for (r0, count) in [(0, 1), (5, 1), (3, 70), (31, 17), (40, 16), (500, 600), (999, 101)] {
+        all.extend(bits_differ(&rows(r0, count), &whole[r0 * n..(r0 + count) * n]));
+    }
+    let b = values(40, 803);
+    let empty = PackedWeightBf16::for_kernel(kernel, &[], 40, 0);
+    let mut out = vec![f32::NAN; 3 * 40];
+    gemm_wt_bf16(&[], &empty, 3, 40, 0, Epilogue::Bias(&b), &mut out);
+    all.extend(bits_differ(&out, &b.repeat(3)));
+    for (m, d, hidden) in [(72, 128, 2048), (13, 40, 300)] {
+        let x = values(m * d, 810);
+        let (lw, lb) = (values(d, 811), values(d, 812));
+        let norm = RowNorm {
+            weight: &lw,
+            bias: &lb,
+            eps: 1e-6,
+        };
+        let (w1, b1) = (values(hidden * d, 813), values(hidden, 814));
+        let (w2, b2) = (values(d * hidden, 815), values(d, 816));
+        let p1 = PackedWeightBf16::for_kernel(kernel, &w1, hidden, d);
+        let p2 = PackedWeightBf16::for_kernel(kernel, &w2, d, hidden);
+        let mut ln = vec![0f32; m * d];
+        layer_norm_rows(&x, d, norm, &mut ln);
+        let mut h = vec![0f32; m * hidden];
+        gemm_wt_bf16(&ln, &p1, m, hidden, d, Epilogue::BiasGelu(&b1), &mut h);
+        let mut parts = vec![0f32; m * d];
+        let ep = Epilogue::BiasResidual {
+            bias: &b2,
+            residual: &x,
+        };
+        gemm_wt_bf16(&h, &p2, m, d, hidden, ep, &mut parts);
+        let mut fused = vec![f32::NAN; m * d];
+        residual_mlp_bf16(&x, m, norm, &p1, &b1, &p2, &b2, &mut fused);
+        all.extend(bits_differ(&fused, &parts));
+    }
+    // sizes off the panel and step multiples of every kernel
+    let (n, k, m) = (37, 45, 20);
+    let w = values(n * k, 820);
+    let x = values(m * k, 821);
+    let (a, b) = (
+        PackedWeightBf16::new(&w, n, k),
+        PackedWeightBf16::new_transposed(&transpose(&w, n, k), n, k),
+    );
+    let (mut ya, mut yb) = (vec![0f32; m * n], vec![0f32; m * n]);
+    gemm_wt_bf16(&x, &a, m, n, k, Epilogue::None, &mut ya);
+    gemm_wt_bf16(&x, &b, m, n, k, Epilogue::None, &mut yb);
+    all.extend(bits_differ(&ya, &yb));
+    all
+}
+
 /// The attention half at the predictor's width: 2 windows of 36 tokens, 128 wide, 8 heads of 16.
 fn residual_attention_f32() -> Vec<f32> {
     let (b, l, d, heads) = (2, 36, 128, 8);
@@ -569,6 +646,14 @@ static CASES: &[Case] = &[
         expect: Expect::Close(F32_SUM),
         reference: Some(Reference::Computed(training_products_reference, F32_SUM)),
         run: training_products_bf16,
+        bf16: true,
+        slow: false,
+    },
+    Case {
+        name: "gemm_bf16's own contracts on the best kernel: row slices, empty K, fused MLP = parts, pack from the transpose (1 where broken)",
+        expect: Expect::Bits,
+        reference: Some(Reference::Zeros(0.0)),
+        run: bf16_kernel_contracts,
         bf16: true,
         slow: false,
     },
