@@ -74,6 +74,7 @@ SYS = {
     25: "mremap",
     28: "madvise",
     39: "getpid",
+    79: "getcwd",
     186: "gettid",
     202: "futex",
     204: "sched_getaffinity",
