@@ -359,8 +359,19 @@ fn bf16_kernel_contracts() -> Vec<f32> {
         out
     };
     let whole = rows(0, m);
-    for (r0, count) in [(0, 1), (5, 1), (3, 70), (31, 17), (40, 16), (500, 600), (999, 101)] {
-        all.extend(bits_differ(&rows(r0, count), &whole[r0 * n..(r0 + count) * n]));
+    // (first row, rows): single rows, a 16-row tail, a block boundary, the tall split's chunks
+    let slices = [
+        (0, 1),
+        (5, 1),
+        (3, 70),
+        (31, 17),
+        (40, 16),
+        (500, 600),
+        (999, 101),
+    ];
+    for (r0, count) in slices {
+        let part = &whole[r0 * n..(r0 + count) * n];
+        all.extend(bits_differ(&rows(r0, count), part));
     }
     let b = values(40, 803);
     let empty = PackedWeightBf16::for_kernel(kernel, &[], 40, 0);
@@ -439,23 +450,13 @@ fn wide_head_input(l: usize) -> (Vec<f32>, Vec<f32>, (usize, usize), usize, usiz
 /// 16-row tail, its K in two steps).
 const WIDE_HEAD_LENGTHS: [usize; 2] = [21, 40];
 
-fn wide_head_f32() -> Vec<f32> {
+/// A wide-head attention kernel's outputs at every length of [`WIDE_HEAD_LENGTHS`].
+fn wide_heads(attention: fn(&[f32], &[f32], (usize, usize), usize, &mut [f32])) -> Vec<f32> {
     let mut all = Vec::new();
     for l in WIDE_HEAD_LENGTHS {
         let (y, bias, (b, l), heads, d) = wide_head_input(l);
         let mut out = vec![f32::NAN; b * l * d];
-        wide_head_attention(&y, &bias, (b, l), heads, &mut out);
-        all.extend(out);
-    }
-    all
-}
-
-fn wide_head_bf16_best() -> Vec<f32> {
-    let mut all = Vec::new();
-    for l in WIDE_HEAD_LENGTHS {
-        let (y, bias, (b, l), heads, d) = wide_head_input(l);
-        let mut out = vec![f32::NAN; b * l * d];
-        wide_head_attention_bf16(&y, &bias, (b, l), heads, &mut out);
+        attention(&y, &bias, (b, l), heads, &mut out);
         all.extend(out);
     }
     all
@@ -685,7 +686,7 @@ static CASES: &[Case] = &[
         name: "wide_head_attention f32 (64-wide heads)",
         expect: Expect::Bits,
         reference: None,
-        run: wide_head_f32,
+        run: || wide_heads(wide_head_attention),
         bf16: false,
         slow: false,
     },
@@ -693,7 +694,7 @@ static CASES: &[Case] = &[
         name: "wide_head_attention_bf16 on the best kernel",
         expect: Expect::Close(BF16_BLOCK),
         reference: None,
-        run: wide_head_bf16_best,
+        run: || wide_heads(wide_head_attention_bf16),
         bf16: true,
         slow: false,
     },
