@@ -450,8 +450,12 @@ fn wide_head_input(l: usize) -> (Vec<f32>, Vec<f32>, (usize, usize), usize, usiz
 /// 16-row tail, its K in two steps).
 const WIDE_HEAD_LENGTHS: [usize; 2] = [21, 40];
 
+/// `wide_head_attention` or `wide_head_attention_bf16`: (qkv rows, bias, (images, tokens),
+/// heads, out).
+type WideHeadAttention = fn(&[f32], &[f32], (usize, usize), usize, &mut [f32]);
+
 /// A wide-head attention kernel's outputs at every length of [`WIDE_HEAD_LENGTHS`].
-fn wide_heads(attention: fn(&[f32], &[f32], (usize, usize), usize, &mut [f32])) -> Vec<f32> {
+fn wide_heads(attention: WideHeadAttention) -> Vec<f32> {
     let mut all = Vec::new();
     for l in WIDE_HEAD_LENGTHS {
         let (y, bias, (b, l), heads, d) = wide_head_input(l);
