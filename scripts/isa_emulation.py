@@ -635,8 +635,7 @@ def tile_library(workdir):
     so = os.path.join(workdir, "amx_tiles.so")
     subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-ffp-contract=off", "-o", so, src], check=True)
     lib = ctypes.CDLL(so)
-    for name in ("amx_tilerelease",):
-        getattr(lib, name).argtypes = []
+    lib.amx_tilerelease.argtypes = []
     for name in ("amx_ldtilecfg", "amx_sttilecfg"):
         getattr(lib, name).argtypes = [ctypes.c_void_p]
     for name in ("amx_geometry", "amx_tilezero"):
