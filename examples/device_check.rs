@@ -15,7 +15,11 @@
 //!    decoder) and predictor (the LIBERO-JEPA layout) with seeded weights, run on the device and on
 //!    the CPU (the path the parity tests hold to PyTorch); max abs error and mean cosine of slots,
 //!    masks and predictions, in f32 and bf16.
-//! 4. **Throughput** on the device: encode 16 frames, predictor forward at batch 1 / 32 / 300, a
+//! 4. **Batching**: the full-size predictor's windows at once against alone and inside larger
+//!    batches, the tiny fixture predictor's samples, the full-size encoder's frames 1 / 3 / 4 at
+//!    a time — max abs differences, a failure where the CPU's kernels promise 0, measured and
+//!    reported elsewhere (cuBLAS, candle's matmul: kernels chosen by shape).
+//! 5. **Throughput** on the device: encode 16 frames, predictor forward at batch 1 / 32 / 300, a
 //!    v6e fine-tuning step at batch 64 (`benches/common`'s step, seeded full-size weights), in
 //!    f32 and bf16 (best of `--reps` after a warm-up, the device synchronised around each call).
 //!
@@ -199,10 +203,21 @@ fn encoder_stages(
     noise: &Tensor,
     dev: &Device,
 ) -> Result<Vec<(&'static str, Tensor)>> {
+    encoder_stages_by(enc, frames, noise, dev, 4)
+}
+
+/// As [`encoder_stages`], `frame_batch` frames through the backbone at a time.
+fn encoder_stages_by(
+    enc: &VideoSaur,
+    frames: &Tensor,
+    noise: &Tensor,
+    dev: &Device,
+    frame_batch: usize,
+) -> Result<Vec<(&'static str, Tensor)>> {
     let opts = EncodeOptions {
         decoder: true,
         keep_backbone_features: true,
-        frame_batch: 4,
+        frame_batch,
     };
     let out = enc.encode(&frames.to_device(dev)?, &noise.to_device(dev)?, opts)?;
     Ok(vec![
@@ -284,8 +299,7 @@ fn fixture_parity(root: &Path, dev: &Device, failures: &mut Vec<String>) -> Resu
     Ok(Value::Array(rows))
 }
 
-/// Section 2: full-size models with seeded weights, the device against the CPU.
-/// Fine-tuning on the device: every loss configuration of the committed PyTorch gradient
+/// Section 2: fine-tuning on the device: every loss configuration of the committed PyTorch gradient
 /// fixtures (`fixtures/finetune/tiny`, float64 autograd), dropout off and on — the losses'
 /// backward through the ops this device runs (on a GPU: candle's, whose gradients the CPU's
 /// fused kernels never rely on). f32 is held to the CPU tests' bound; bf16 (mixed precision,
@@ -326,6 +340,7 @@ fn finetune_gradients(root: &Path, dev: &Device, failures: &mut Vec<String>) -> 
     Ok(Value::Array(rows))
 }
 
+/// Section 3: full-size models with seeded weights, the device against the CPU.
 fn full_size_vs_cpu(dev: &Device) -> Result<Value> {
     let ecfg: VideoSaurConfig = serde_json::from_str(FULL_ENCODER)?;
     let pcfg: CjepaConfig = serde_json::from_str(FULL_PREDICTOR)?;
@@ -364,6 +379,121 @@ fn full_size_vs_cpu(dev: &Device) -> Result<Value> {
     Ok(Value::Array(rows))
 }
 
+/// The largest |a − b| of two outputs, computed on the CPU in f64 (0 exactly when bit-equal up
+/// to the sign of zero).
+fn max_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
+    Ok(compare(a, b)?.0)
+}
+
+/// Section 4: whether a sample's numbers depend on the batch it is computed in, on the device.
+/// The full-size predictor (seeded weights): 5 windows at once against each alone, and as the
+/// first 5 of 32 and the first 32 of 300 (the throughput workloads' batches); the tiny libero
+/// fixture predictor: its samples at once against each alone; the full-size encoder: every stage
+/// with 1 and 3 frames through the backbone at a time against 4. The CPU's own kernels promise
+/// exactly 0 (docs/kernels.md §5), so there a difference is a failure; elsewhere (a GPU's
+/// cuBLAS, candle's CPU matmul under `LJEPA_KERNELS=candle`) the differences are measured and
+/// reported — the first GPU run says whether `--batch` moves numbers there, and by how much.
+fn batching(root: &Path, dev: &Device, failures: &mut Vec<String>) -> Result<Value> {
+    let ecfg: VideoSaurConfig = serde_json::from_str(FULL_ENCODER)?;
+    let pcfg: CjepaConfig = serde_json::from_str(FULL_PREDICTOR)?;
+    let (th, s, d) = (pcfg.history, pcfg.tokens_per_frame, pcfg.slot_dim);
+    let tokens = seeded_normal(4, &[300, th, s, d], &Device::Cpu)?.to_device(dev)?;
+    let sz = ecfg.image_size;
+    let frames = seeded_normal(5, &[1, 4, 3, sz, sz], &Device::Cpu)?;
+    let noise = seeded_normal(6, &[1, ecfg.num_slots, ecfg.slot_dim], &Device::Cpu)?;
+    let tiny = root.join("fixtures/predictor/tiny/libero");
+    let tiny_inputs = load(&tiny.join("inputs.safetensors"))?;
+    let mut rows = vec![];
+    for precision in [Precision::F32, Precision::Bf16] {
+        let kernel = precision.kernel_name(dev);
+        // the routes of docs/kernels.md §5's promise: our GEMMs, not the gemm crate's
+        let promised = libero_jepa::models::ops::kernels_run_on(dev)
+            && !matches!(kernel.as_str(), "f32-gemm-crate" | "bf16-rounded-f32-gemm");
+        let mut diffs: Vec<(String, f64)> = vec![];
+        let mut pred = Cjepa::new(&seeded_vb(dev), &pcfg)?;
+        pred.set_precision(precision);
+        let run = |b: usize| {
+            pred.predictor
+                .forward_inference(&tokens.narrow(0, 0, b)?, None)
+        };
+        let (b300, b32, b5) = (run(300)?, run(32)?, run(5)?);
+        let alone = (0..5)
+            .map(|i| {
+                pred.predictor
+                    .forward_inference(&tokens.narrow(0, i, 1)?, None)
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        diffs.push((
+            "predictor full: 5 at once vs each alone".into(),
+            max_diff(&b5, &Tensor::cat(&alone, 0)?)?,
+        ));
+        diffs.push((
+            "predictor full: first 5 of 32 vs 5".into(),
+            max_diff(&b32.narrow(0, 0, 5)?, &b5)?,
+        ));
+        diffs.push((
+            "predictor full: first 32 of 300 vs 32".into(),
+            max_diff(&b300.narrow(0, 0, 32)?, &b32)?,
+        ));
+        let mut small = Cjepa::load(&tiny.join("predictor.safetensors"), dev)?;
+        small.set_precision(precision);
+        let h = small.cfg.history;
+        let on = |k: &str, n: usize| -> Result<Option<Tensor>> {
+            let t = tiny_inputs.get(k).map(|t| t.narrow(1, 0, n)).transpose()?;
+            Ok(t.map(|t| t.to_device(dev)).transpose()?)
+        };
+        // 5 windows, the fixture's samples in turn (as the emulation's batching case takes them)
+        let n = tiny_inputs
+            .get("slots")
+            .context("tiny libero: no slots")?
+            .dim(0)?;
+        let order = Tensor::new((0..5).map(|i| (i % n) as u32).collect::<Vec<_>>(), dev)?;
+        let pick = |t: Option<Tensor>| {
+            t.map(|t| t.contiguous()?.index_select(&order, 0))
+                .transpose()
+        };
+        let slots = pick(on("slots", h)?)?.context("tiny libero: no slots")?;
+        let (actions, proprio) = (pick(on("actions", h)?)?, pick(on("proprio", h)?)?);
+        let all = small.predict(&slots, actions.as_ref(), proprio.as_ref())?;
+        let one = |t: &Option<Tensor>, i: usize| t.as_ref().map(|t| t.narrow(0, i, 1)).transpose();
+        let each = (0..5)
+            .map(|i| {
+                let (a, p) = (one(&actions, i)?, one(&proprio, i)?);
+                Ok(small.predict(&slots.narrow(0, i, 1)?, a.as_ref(), p.as_ref())?)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        diffs.push((
+            "predictor tiny libero: 5 at once vs each alone".into(),
+            max_diff(&all, &Tensor::cat(&each, 0)?)?,
+        ));
+        let mut enc = VideoSaur::new(&seeded_vb(dev), &ecfg)?;
+        enc.set_precision(precision);
+        let four = encoder_stages_by(&enc, &frames, &noise, dev, 4)?;
+        for fb in [1, 3] {
+            let other = encoder_stages_by(&enc, &frames, &noise, dev, fb)?;
+            let worst = other
+                .iter()
+                .zip(&four)
+                .map(|((_, a), (_, b))| max_diff(a, b))
+                .collect::<Result<Vec<_>>>()?
+                .into_iter()
+                .fold(0.0, f64::max);
+            diffs.push((
+                format!("encoder full: {fb} frame(s) at a time vs 4, every stage"),
+                worst,
+            ));
+        }
+        for (what, diff) in diffs {
+            let r = json!({"comparison": what, "dtype": precision.name(), "kernel": kernel, "max_abs_diff": diff, "promised_zero": promised});
+            if promised && diff != 0.0 {
+                failures.push(format!("batching: {r}"));
+            }
+            rows.push(r);
+        }
+    }
+    Ok(Value::Array(rows))
+}
+
 /// Best wall time of `reps` calls after one warm-up, the device synchronised around each.
 fn best_of(dev: &Device, reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     f()?;
@@ -378,7 +508,7 @@ fn best_of(dev: &Device, reps: usize, mut f: impl FnMut() -> Result<()>) -> Resu
     Ok(best)
 }
 
-/// Section 3: throughput on the device.
+/// Section 5: throughput on the device.
 fn throughput(dev: &Device, reps: usize) -> Result<Value> {
     let ecfg: VideoSaurConfig = serde_json::from_str(FULL_ENCODER)?;
     let pcfg: CjepaConfig = serde_json::from_str(FULL_PREDICTOR)?;
@@ -479,6 +609,8 @@ fn run() -> Result<()> {
         "full size against the CPU done ({:.1} s)",
         t0.elapsed().as_secs_f64()
     );
+    let batch = batching(&root, &dev, &mut failures)?;
+    eprintln!("batching done ({:.1} s)", t0.elapsed().as_secs_f64());
     let speed = if skip_throughput {
         Value::Null
     } else {
@@ -491,6 +623,7 @@ fn run() -> Result<()> {
         "fixture_parity": parity,
         "finetune_gradients": grads,
         "full_size_vs_cpu": full,
+        "batching": batch,
         "throughput": speed,
         "failures": failures,
         "seconds": t0.elapsed().as_secs_f64(),

@@ -5,7 +5,8 @@
 # $OUT (default: ./device-check-out). Nothing is built or downloaded here; the fixtures it reads
 # are the committed tiny ones (fixtures/encoder/tiny, fixtures/predictor/tiny and, for the
 # fine-tuning gradients, fixtures/finetune/tiny), and the full-size models are made from seeds
-# inside the program. It stops itself after 7 minutes.
+# inside the program; besides parity it measures whether a sample's numbers depend on its batch
+# on the device (the summary's "batching"). It stops itself after 7 minutes.
 #
 # Build the binary on a machine with cargo (README.md, "CUDA"): `just device-check-build`, which
 # leaves target/cuda/release/examples/device_check and its stripped, xz-packed copy

@@ -3,7 +3,8 @@
 //! bound met; the program reads the fixtures under the tree it is run in (`--root`), not under
 //! the path it was built at, which a carried binary would not find. With `LJEPA_KERNELS=candle`
 //! the same checks run candle's own ops on the CPU — the ops a GPU runs — and meet the same
-//! bounds against the PyTorch fixtures.
+//! bounds against the PyTorch fixtures. The batching section holds our kernels to exactly 0 and
+//! reports candle's differences.
 
 mod common;
 
@@ -62,6 +63,14 @@ fn the_device_check_script_passes_on_the_cpu() {
         }
     }
     assert!(!summary["full_size_vs_cpu"].as_array().unwrap().is_empty());
+    // batching on our kernels: every comparison made, in both precisions, and exactly 0 (a
+    // difference would also be in `failures`)
+    let batching = summary["batching"].as_array().unwrap();
+    assert_eq!(batching.len(), 12, "{summary}");
+    for r in batching {
+        assert_eq!(r["promised_zero"], true, "{r}");
+        assert_eq!(r["max_abs_diff"].as_f64(), Some(0.0), "{r}");
+    }
     assert!(out.path().join("device_check.log").exists());
 }
 
@@ -123,6 +132,16 @@ fn candles_ops_the_gpus_path_meet_the_fixtures_bounds_on_the_cpu() {
     assert_eq!(grads.len(), 24, "{summary}");
     assert!(
         grads.iter().all(|r| r["gradients"].as_u64() > Some(10)),
+        "{summary}"
+    );
+    // batching off our kernels: measured and reported, not promised (candle's matmul picks its
+    // kernels by shape, as cuBLAS does)
+    let batching = summary["batching"].as_array().unwrap();
+    assert_eq!(batching.len(), 12, "{summary}");
+    assert!(
+        batching
+            .iter()
+            .all(|r| r["promised_zero"] == false && r["max_abs_diff"].as_f64().is_some()),
         "{summary}"
     );
 }
