@@ -388,7 +388,8 @@ fn max_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
 /// Section 4: whether a sample's numbers depend on the batch it is computed in, on the device.
 /// The full-size predictor (seeded weights): 5 windows at once against each alone, and as the
 /// first 5 of 32 and the first 32 of 300 (the throughput workloads' batches); the tiny libero
-/// fixture predictor: its samples at once against each alone; the full-size encoder: every stage
+/// fixture predictor: 5 windows (its samples in turn) at once against each alone; the full-size
+/// encoder: every stage
 /// with 1 and 3 frames through the backbone at a time against 4. The CPU's own kernels promise
 /// exactly 0 (docs/kernels.md §5), so there a difference is a failure; elsewhere (a GPU's
 /// cuBLAS, candle's CPU matmul under `LJEPA_KERNELS=candle`) the differences are measured and
