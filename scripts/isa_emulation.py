@@ -629,10 +629,35 @@ def patch_feature_queries(lib_path):
     return queries
 
 
-def tile_library(workdir):
-    """scripts/amx_tiles.c, built into `workdir`."""
-    src = os.path.join(os.path.dirname(os.path.abspath(__file__)), "amx_tiles.c")
-    so = os.path.join(workdir, "amx_tiles.so")
+TILE_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "amx_tiles.c")
+
+# Slips in amx_tiles.c that the tile unit's self check must catch, each (what, text, its
+# replacement); the text must occur once in the source (else this list is out of date).
+TILE_SLIPS = [
+    ("the odd sum not flushed", "acc[n] = flush(s + a1 * from_bf16(brow[2 * n + 1]));", "acc[n] = s + a1 * from_bf16(brow[2 * n + 1]);"),
+    ("the even sum not flushed", "float s = flush(acc[n] + a0 * from_bf16(brow[2 * n]));", "float s = acc[n] + a0 * from_bf16(brow[2 * n]);"),
+    (
+        "the odd product before the even one",
+        "float s = flush(acc[n] + a0 * from_bf16(brow[2 * n]));\n                acc[n] = flush(s + a1 * from_bf16(brow[2 * n + 1]));",
+        "float s = flush(acc[n] + a1 * from_bf16(brow[2 * n + 1]));\n                acc[n] = flush(s + a0 * from_bf16(brow[2 * n]));",
+    ),
+    ("subnormal inputs read as they are", "    if ((bits & 0x7F800000u) == 0)\n        bits &= 0x80000000u;\n", ""),
+    ("a register allowed twice", "|| d == a || d == b || a == b)", ")"),
+    ("a configuration that keeps the tiles", "    memset(&unit, 0, sizeof unit);\n    memcpy(unit.config, m, 64);", "    memcpy(unit.config, m, 64);"),
+    ("a reserved byte accepted", "            return GP; /* reserved bytes */", "            ; /* reserved bytes */"),
+    ("rows without bytes accepted", "|| (r == 0) != (c == 0))", ")"),
+    ("whole rows stored", "unit.data[t][r], unit.colsb[t]);\n    unit.start_row = 0;\n    return 0;\n}\n\n/* bf16", "unit.data[t][r], 64);\n    unit.start_row = 0;\n    return 0;\n}\n\n/* bf16"),
+]
+
+
+def tile_library(workdir, source=None, name="amx_tiles"):
+    """scripts/amx_tiles.c (or `source`, a variant of it), built into `workdir` as `name`.so."""
+    src = TILE_SOURCE
+    if source is not None:
+        src = os.path.join(workdir, name + ".c")
+        with open(src, "w") as f:
+            f.write(source)
+    so = os.path.join(workdir, name + ".so")
     subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-ffp-contract=off", "-o", so, src], check=True)
     lib = ctypes.CDLL(so)
     lib.amx_tilerelease.argtypes = []
@@ -741,6 +766,21 @@ def tile_self_check(lib):
     checks.append(("tilezero after tilerelease", lib.amx_tilezero(0), 6))
     failed += [f"{what}: returned {got}, expected {want}" for what, got, want in checks if got != want]
     return failed
+
+
+def tile_slips_missed(workdir):
+    """Each of TILE_SLIPS built into its own library and put through tile_self_check; returns
+    what went wrong (a slip the check let through, or a slip no longer in the source)."""
+    with open(TILE_SOURCE) as f:
+        source = f.read()
+    missed = []
+    for i, (what, text, replacement) in enumerate(TILE_SLIPS):
+        if source.count(text) != 1:
+            missed.append(f"slip {what!r}: its text is not in amx_tiles.c once (the list is out of date)")
+            continue
+        if not tile_self_check(tile_library(workdir, source.replace(text, replacement), f"amx_tiles_slip{i}")):
+            missed.append(f"slip {what!r} passes the self check")
+    return missed
 
 
 def memory_operand(code, i, rex_x, rex_b):
@@ -1122,7 +1162,8 @@ def main():
             tiles = tile_library(work) if args.amx else None
         except (OSError, subprocess.CalledProcessError) as e:
             raise SystemExit(f"isa_emulation: cannot build scripts/amx_tiles.c with gcc: {e}")
-        tile_check = tile_self_check(tiles) if tiles is not None else []
+        # the tile unit against its statement in numpy; then that the check catches known slips
+        tile_check = (tile_self_check(tiles) + tile_slips_missed(work)) if tiles is not None else []
         if tile_check:
             raise SystemExit("isa_emulation: the tile unit (scripts/amx_tiles.c) fails its own check:\n  " + "\n  ".join(tile_check))
         t0 = time.time()
@@ -1149,7 +1190,7 @@ def main():
         "emulated_gathers": emu.get("emulated_gathers"),
         "rewritten_feature_queries": emu.get("rewritten_feature_queries"),
         "tile_unit": emu.get("tile_unit"),
-        "tile_unit_self_check": "passed" if args.amx else None,
+        "tile_unit_self_check": f"passed; each of {len(TILE_SLIPS)} slips in amx_tiles.c fails it" if args.amx else None,
         "wall_s": round(wall, 1),
         "cases": [],
         "error": emu["error"],
