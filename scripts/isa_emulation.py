@@ -38,6 +38,7 @@ glibc shim below, the tile unit) and objdump (finding the displacements, CPUID a
 
 import argparse
 import ctypes
+import functools
 import hashlib
 import importlib.metadata
 import json
@@ -437,21 +438,23 @@ class Guest:
             return None
         sib, mod = code[6], modrm >> 6
         lanes = {2: 8, 1: 4}.get(p2 >> 5 & 3)
-        if lanes is None or mod == 3 or (sib & 7 == 5 and mod == 0):
+        if lanes is None or mod == 3:
             return None
-        disp, length = 0, 7
+        # the SIB's base, scale and displacement as any memory operand's (EVEX.B̄ extends the
+        # base); its index is a vector register, put together below
+        base, _, scale, disp, n, _ = memory_operand(code, 5, 0, 0 if p0 & 0x20 else 1)
+        if base is None:
+            return None
         if mod == 1:
-            disp, length = ctypes.c_int8(code[7]).value * 4, 8  # disp8 × N, N = 4 (one dword)
-        elif mod == 2:
-            disp, length = int.from_bytes(code[7:11], "little", signed=True), 11
+            disp *= 4  # disp8 × N, N = 4 (one dword)
         return {
             "index": (sib >> 3 & 7) | (0 if p0 & 0x40 else 8) | 16,
-            "base": (sib & 7) | (0 if p0 & 0x20 else 8),
+            "base": base,
             "dst": (modrm >> 3 & 7) | (0 if p0 & 0x80 else 8) | (0 if p0 & 0x10 else 16),
-            "scale": 1 << (sib >> 6),
+            "scale": scale,
             "lanes": lanes,
             "disp": disp,
-            "length": length,
+            "length": 5 + n,
         }
 
     def syscall(self, nr, *args):
@@ -537,8 +540,10 @@ def bochs_disp8_scales(guest):
     return {"vdpbf16ps": dp, "vcvtneps2bf16": cvt}
 
 
+@functools.lru_cache(maxsize=None)
 def library_code(lib_path):
-    """(where the library is mapped in this process, its `objdump -d` listing as lines)."""
+    """(where the library is mapped in this process, its `objdump -d` listing as lines); read
+    once per process (2.5 s of objdump), for the displacement patch and the CPUID rewrite alike."""
     real = os.path.realpath(lib_path)
     base = next((lo for lo, _, _, offset, name in process_maps() if offset == 0 and os.path.realpath(name) == real), None)
     if base is None:
@@ -1177,7 +1182,7 @@ def main():
         "library_sha256": lib_sha,
         "bochscpu_python": importlib.metadata.version("bochscpu-python"),
         "cases_selected": None if OPTIONS["cases"] is None else sorted(OPTIONS["cases"]),
-        "slow_cases_run": bool(OPTIONS.get("all")),
+        "slow_cases_run": OPTIONS["all"],
         "workarounds": OPTIONS["workarounds"],
         "native": native_features,
         "emulated": describe(emu.get("features", 0)),
