@@ -407,22 +407,18 @@ fn batching(root: &Path, dev: &Device, failures: &mut Vec<String>) -> Result<Val
     let mut rows = vec![];
     for precision in [Precision::F32, Precision::Bf16] {
         let kernel = precision.kernel_name(dev);
-        // the routes of docs/kernels.md §5's promise: our GEMMs, not the gemm crate's
-        let promised = libero_jepa::models::ops::kernels_run_on(dev)
-            && !matches!(kernel.as_str(), "f32-gemm-crate" | "bf16-rounded-f32-gemm");
+        let promised = precision.batch_independent_on(dev);
         let mut diffs: Vec<(String, f64)> = vec![];
         let mut pred = Cjepa::new(&seeded_vb(dev), &pcfg)?;
         pred.set_precision(precision);
-        let run = |b: usize| {
+        // windows first..first + count of the 300, predicted together
+        let run = |first: usize, count: usize| {
             pred.predictor
-                .forward_inference(&tokens.narrow(0, 0, b)?, None)
+                .forward_inference(&tokens.narrow(0, first, count)?, None)
         };
-        let (b300, b32, b5) = (run(300)?, run(32)?, run(5)?);
+        let (b300, b32, b5) = (run(0, 300)?, run(0, 32)?, run(0, 5)?);
         let alone = (0..5)
-            .map(|i| {
-                pred.predictor
-                    .forward_inference(&tokens.narrow(0, i, 1)?, None)
-            })
+            .map(|i| run(i, 1))
             .collect::<candle_core::Result<Vec<_>>>()?;
         diffs.push((
             "predictor full: 5 at once vs each alone".into(),

@@ -48,6 +48,20 @@ impl Precision {
     }
 }
 
+impl Precision {
+    /// Whether a sample's products on `dev` at this precision are the same whatever the batch it
+    /// runs in (docs/kernels.md §5): on our GEMMs (the small f32 GEMM, a bf16 kernel), not where
+    /// [`Self::kernel_name`] names the gemm crate or candle's matmul, whose kernels depend on
+    /// the row count.
+    pub fn batch_independent_on(self, dev: &Device) -> bool {
+        kernels_run_on(dev)
+            && match self {
+                Self::F32 => use_small_gemm(),
+                Self::Bf16 => gemm::Bf16Kernel::best().is_some(),
+            }
+    }
+}
+
 impl std::str::FromStr for Precision {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
