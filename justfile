@@ -132,7 +132,16 @@ fixtures-tiny:
 # the whole test suite
 test: build fixtures fixtures-aloe fixtures-plan
     cargo test --release --workspace
+    {{just_executable()}} test-gpu-route
     {{just_executable()}} isa-emulation
+
+# the tests that hold numbers to be the same for every --batch and thread count, again through
+# candle's ops (LJEPA_KERNELS=candle: the route a GPU takes, its products in blocks of one shape,
+# docs/kernels.md §5); ~2.5 min. The device check runs that way inside the suite above.
+test-gpu-route: build fixtures fixtures-aloe fixtures-plan
+    LJEPA_KERNELS=candle cargo test --release --test eval_invariants --test figures_cli --test plan_cli --test task_match -- batch thread reports
+    LJEPA_KERNELS=candle cargo test --release --test aloe_parity -- inference_logits_do_not_depend_on_batch_or_threads
+    LJEPA_KERNELS=candle cargo test --release --test plan -- public_cost_matches_pytorch_full_size_f32
 
 # the kernels' AVX-512 and AVX512-BF16 code run inside an emulated CPU (Bochs, as a Sapphire
 # Rapids) and compared, case by case, with this CPU's own; then the bf16 cases again with the

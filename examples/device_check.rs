@@ -17,11 +17,15 @@
 //!    masks and predictions, in f32 and bf16.
 //! 4. **Batching**: the full-size predictor's windows at once against alone and inside larger
 //!    batches, the tiny fixture predictor's samples, the full-size encoder's frames 1 / 3 / 4 at
-//!    a time — max abs differences, a failure where the CPU's kernels promise 0, measured and
-//!    reported elsewhere (cuBLAS, candle's matmul: kernels chosen by shape).
+//!    a time — max abs differences; a failure wherever 0 is promised: on the CPU's kernels, and
+//!    on candle's matmul (cuBLAS on a GPU), whose products run in blocks of one shape because it
+//!    chooses its kernels by shape.
 //! 5. **Throughput** on the device: encode 16 frames, predictor forward at batch 1 / 32 / 300, a
 //!    v6e fine-tuning step at batch 64 (`benches/common`'s step, seeded full-size weights), in
-//!    f32 and bf16 (best of `--reps` after a warm-up, the device synchronised around each call).
+//!    f32 and bf16 (best of `--reps` after a warm-up, the device synchronised around each call);
+//!    and what the fixed-shape blocks of section 4 cost: one product at the workloads' sizes as
+//!    one candle matmul against in blocks, and how far one call's rows move from the same rows
+//!    alone (`block_cost`).
 //!
 //! `cargo run --release --example device_check -- [--device cuda:0] [--out device_check.json]
 //! [--reps 5] [--skip-throughput] [--root DIR]`. The fixtures are read under `--root` (default:
@@ -41,7 +45,7 @@ use libero_jepa::checkpoint::LjepaFile;
 use libero_jepa::device::parse_device;
 use libero_jepa::formats::{kind, FORMAT_VERSION};
 use libero_jepa::models::cjepa::{Cjepa, CjepaConfig};
-use libero_jepa::models::ops::Precision;
+use libero_jepa::models::ops::{fixed_shape, Precision};
 use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur, VideoSaurConfig};
 use libero_jepa::util::seeded_normal;
 use serde_json::{json, Value};
@@ -390,10 +394,11 @@ fn max_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
 /// first 5 of 32 and the first 32 of 300 (the throughput workloads' batches); the tiny libero
 /// fixture predictor: 5 windows (its samples in turn) at once against each alone; the full-size
 /// encoder: every stage
-/// with 1 and 3 frames through the backbone at a time against 4. The CPU's own kernels promise
-/// exactly 0 (docs/kernels.md §5), so there a difference is a failure; elsewhere (a GPU's
-/// cuBLAS, candle's CPU matmul under `LJEPA_KERNELS=candle`) the differences are measured and
-/// reported — the first GPU run says whether `--batch` moves numbers there, and by how much.
+/// with 1 and 3 frames through the backbone at a time against 4. Where
+/// `Precision::batch_independent_on` promises exactly 0 — the CPU's own kernels
+/// (docs/kernels.md §5), and candle's matmul off them (a GPU's cuBLAS, the CPU under
+/// `LJEPA_KERNELS=candle`), which runs in blocks of one shape — a difference is a failure;
+/// elsewhere (the gemm crate, `LJEPA_GEMM=crate`) it is measured and reported.
 fn batching(root: &Path, dev: &Device, failures: &mut Vec<String>) -> Result<Value> {
     let ecfg: VideoSaurConfig = serde_json::from_str(FULL_ENCODER)?;
     let pcfg: CjepaConfig = serde_json::from_str(FULL_PREDICTOR)?;
@@ -548,8 +553,47 @@ fn throughput(dev: &Device, reps: usize) -> Result<Value> {
             Ok(())
         })?;
         rows.push(json!({"workload": "finetune_step_b64_v6e", "dtype": precision.name(), "best_s": s, "per_s": 1.0 / s, "unit": "steps/s"}));
+        rows.extend(block_cost(dev, reps, precision)?);
     }
     Ok(Value::Array(rows))
+}
+
+/// What the fixed-shape blocks cost and what they buy, one product at the sizes of the workloads
+/// above (the predictor's fc1 at batch 1 / 32 / 300: 45 rows a window, 128 → 2048; the
+/// encoder's MLP fc1 over 16 frames: 197 tokens a frame, 384 → 1536): candle's matmul as one
+/// call against [`fixed_shape::matmul`]'s blocks (best of `reps`), and how far the first 45 rows
+/// of the one call move from the same rows computed alone (nothing of ours in between: the
+/// batch dependence the blocks remove, 0 where the device's kernels do not have one). Off the
+/// kernels only; on the kernels' CPU both are candle's one call.
+fn block_cost(dev: &Device, reps: usize, precision: Precision) -> Result<Vec<Value>> {
+    let dtype = match precision {
+        Precision::F32 => DType::F32,
+        Precision::Bf16 => DType::BF16,
+    };
+    let mut rows = vec![];
+    for (what, m, k, n) in [
+        ("predictor fc1, batch 1", 45, 128, 2048),
+        ("predictor fc1, batch 32", 45 * 32, 128, 2048),
+        ("predictor fc1, batch 300", 45 * 300, 128, 2048),
+        ("encoder fc1, 16 frames", 197 * 16, 384, 1536),
+    ] {
+        let x = seeded_normal(20, &[m, k], &Device::Cpu)?
+            .to_device(dev)?
+            .to_dtype(dtype)?;
+        let w = seeded_normal(21, &[n, k], &Device::Cpu)?
+            .to_device(dev)?
+            .to_dtype(dtype)?;
+        let wt = w.t()?;
+        let one = best_of(dev, reps, || Ok(x.matmul(&wt).map(drop)?))?;
+        let blocks = best_of(dev, reps, || Ok(fixed_shape::matmul(&x, &wt).map(drop)?))?;
+        let head = x.narrow(0, 0, 45)?;
+        let moved = max_diff(
+            &x.matmul(&wt)?.narrow(0, 0, 45)?.to_dtype(DType::F32)?,
+            &head.matmul(&wt)?.to_dtype(DType::F32)?,
+        )?;
+        rows.push(json!({"workload": format!("product blocks: {what}"), "dtype": precision.name(), "rows": m, "one_call_s": one, "blocks_s": blocks, "blocks_over_one_call": blocks / one, "one_call_rows_moved_vs_alone": moved}));
+    }
+    Ok(rows)
 }
 
 fn main() {

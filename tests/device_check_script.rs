@@ -3,8 +3,8 @@
 //! bound met; the program reads the fixtures under the tree it is run in (`--root`), not under
 //! the path it was built at, which a carried binary would not find. With `LJEPA_KERNELS=candle`
 //! the same checks run candle's own ops on the CPU — the ops a GPU runs — and meet the same
-//! bounds against the PyTorch fixtures. The batching section holds our kernels to exactly 0 and
-//! reports candle's differences.
+//! bounds against the PyTorch fixtures. The batching section holds both routes to exactly 0:
+//! our kernels, and candle's matmul in blocks of one shape.
 
 mod common;
 
@@ -134,14 +134,12 @@ fn candles_ops_the_gpus_path_meet_the_fixtures_bounds_on_the_cpu() {
         grads.iter().all(|r| r["gradients"].as_u64() > Some(10)),
         "{summary}"
     );
-    // batching off our kernels: measured and reported, not promised (candle's matmul picks its
-    // kernels by shape, as cuBLAS does)
+    // batching off our kernels: candle's matmul picks its kernels by shape, as cuBLAS does, so
+    // its products run in blocks of one shape (ops::fixed_shape) and are held to exactly 0 too
     let batching = summary["batching"].as_array().unwrap();
     assert_eq!(batching.len(), 12, "{summary}");
-    assert!(
-        batching
-            .iter()
-            .all(|r| r["promised_zero"] == false && r["max_abs_diff"].as_f64().is_some()),
-        "{summary}"
-    );
+    for r in batching {
+        assert_eq!(r["promised_zero"], true, "{r}");
+        assert_eq!(r["max_abs_diff"].as_f64(), Some(0.0), "{r}");
+    }
 }

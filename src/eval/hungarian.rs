@@ -9,6 +9,8 @@ use anyhow::{bail, ensure, Result};
 use candle_core::{DType, Tensor, D};
 use ndarray::Array2;
 
+use crate::models::ops::fixed_shape;
+
 /// Minimum-cost assignment of a `rows × cols` row-major cost matrix. Returns `min(rows, cols)`
 /// pairs `(row, col)` sorted by row, like scipy's `linear_sum_assignment`.
 pub fn linear_sum_assignment(
@@ -86,7 +88,7 @@ pub fn slot_cost(a: &Tensor, b: &Tensor, kind: SlotCost) -> Result<Tensor> {
                 let n = x.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.maximum(1e-8)?;
                 x.broadcast_div(&n)
             };
-            let cos = unit(a)?.matmul(&unit(b)?.t()?)?;
+            let cos = fixed_shape::matmul(&unit(a)?, &unit(b)?.t()?)?;
             (1.0 - cos)?
         }
     })

@@ -35,11 +35,12 @@ use std::collections::HashMap;
 
 use anyhow::{ensure, Context, Result};
 use candle_core::{DType, Device, Tensor, D};
-use candle_nn::{Linear, Module, VarBuilder};
+use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::eval::hungarian::{match_slots, permute_slots, SlotCost};
 use crate::models::cjepa::{gelu, Cjepa, DropoutSource};
+use crate::models::ops::fixed_shape;
 
 /// Tensor-name prefix of the inverse-dynamics head inside a checkpoint (ignored by the predictor
 /// loaders; `export/import_finetuned.py` writes it to its own file).
@@ -137,7 +138,8 @@ impl InverseDynamics {
 
     pub fn forward(&self, z_t: &Tensor, z_next: &Tensor) -> Result<Tensor> {
         let x = Tensor::cat(&[z_t, &(z_next - z_t)?], D::Minus1)?;
-        Ok(self.fc2.forward(&gelu(&self.fc1.forward(&x)?)?)?)
+        let h = gelu(&fixed_shape::linear(&x, &self.fc1)?)?;
+        Ok(fixed_shape::linear(&h, &self.fc2)?)
     }
 }
 

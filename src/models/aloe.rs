@@ -43,6 +43,7 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, linear_act_train, next_keep, DropoutSource, LayerNorm};
+use super::ops::fixed_shape;
 use super::ops::train::{self, Act};
 use super::ops::{
     kernels_run_on, key_padding_bias, layer_norm_inference, packed_attention_masked_inference,
@@ -292,7 +293,7 @@ impl EncoderLayer {
             let (k, v) = (split(1)?, split(2)?);
             // PAD keys: −inf logits (torch's key_padding_mask), probability exactly 0
             let bias = key_padding_bias(key_keep, (b, l), x.dtype(), x.device())?;
-            let logits = q.matmul(&k.t()?)?.broadcast_add(&bias)?;
+            let logits = fixed_shape::matmul(&q, &k.t()?)?.broadcast_add(&bias)?;
             let att = candle_nn::ops::softmax(&logits, D::Minus1)?;
             let att = match keep {
                 Some(k) => {
@@ -303,7 +304,9 @@ impl EncoderLayer {
                 }
                 None => att,
             };
-            att.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d))?
+            fixed_shape::matmul(&att, &v)?
+                .transpose(1, 2)?
+                .reshape((b, l, d))?
         };
         let keep = next_keep(&[b, l, d], p, drop)?;
         let x = (x + linear_train(&o, &self.out_proj, Act::Identity, keep, p, exec)?)?;

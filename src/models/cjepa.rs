@@ -30,6 +30,7 @@ pub use super::layers::gelu;
 /// the fine-tuning code has always found them.
 pub use super::layers::{draw_keep_mask, DropoutSource, FixedDropout, SeededDropout};
 use super::layers::{dropout, linear, linear_act_train, next_keep, LayerNorm};
+use super::ops::fixed_shape;
 use super::ops::train::{self, Act};
 use super::ops::{
     packed_linear_inference, residual_attention_inference, residual_mlp_inference, After,
@@ -355,9 +356,11 @@ impl SelfAttention {
         // torch scales q by 1/sqrt(head_dim) before the product
         let q = (split(0)? * (1.0 / (hd as f64).sqrt()))?;
         let (k, v) = (split(1)?, split(2)?);
-        let att = candle_nn::ops::softmax(&q.matmul(&k.t()?)?, D::Minus1)?;
+        let att = candle_nn::ops::softmax(&fixed_shape::matmul(&q, &k.t()?)?, D::Minus1)?;
         let att = dropout(&att, p, drop)?;
-        let o = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))?;
+        let o = fixed_shape::matmul(&att, &v)?
+            .transpose(1, 2)?
+            .reshape((b, n, d))?;
         let precision = self.packs[1].precision();
         linear_train(&o, &self.out_proj, false, None, 0.0, precision)
     }
@@ -708,8 +711,11 @@ impl ActionEncoder {
 impl Module for ActionEncoder {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match self {
-            Self::Linear(l) => l.forward(x),
-            Self::Mlp { fc1, ln, fc2 } => fc2.forward(&gelu(&ln.forward(&fc1.forward(x)?)?)?),
+            Self::Linear(l) => fixed_shape::linear(x, l),
+            Self::Mlp { fc1, ln, fc2 } => {
+                let h = gelu(&ln.forward(&fixed_shape::linear(x, fc1)?)?)?;
+                fixed_shape::linear(&h, fc2)
+            }
         }
     }
 }
@@ -897,7 +903,7 @@ impl Cjepa {
     pub fn encode_proprio(&self, proprio: &Tensor) -> Result<Tensor> {
         let enc = self.proprio_encoder_checked(proprio)?;
         match self.packs[2].precision() {
-            Precision::F32 => enc.forward(proprio),
+            Precision::F32 => fixed_shape::linear(proprio, enc),
             Precision::Bf16 => linear_train(proprio, enc, false, None, 0.0, Precision::Bf16),
         }
     }

@@ -10,6 +10,7 @@ use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::layers::{linear, LayerNorm};
+use super::ops::fixed_shape;
 use super::ops::{
     packed_linear_inference, residual_mlp_inference, wide_head_attention_inference, After,
     Precision, WeightPack,
@@ -231,8 +232,7 @@ impl Dinov2 {
             .reshape(vec![m, 3, g, p, g, p])?
             .permute(vec![0, 2, 4, 1, 3, 5])?
             .reshape((m * g * g, 3 * p * p))?;
-        let x = patches
-            .matmul(&self.patch_weight)?
+        let x = fixed_shape::matmul(&patches, &self.patch_weight)?
             .broadcast_add(&self.patch_bias)?
             .reshape((m, g * g, h))?;
         let cls = self.cls_token.broadcast_as((m, 1, h))?;

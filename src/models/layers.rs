@@ -5,13 +5,13 @@
 use std::collections::VecDeque;
 
 use candle_core::{Device, Result, Tensor};
-use candle_nn::{Linear, Module, VarBuilder};
+use candle_nn::{Linear, VarBuilder};
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::ops::layer_norm_inference;
-use super::ops::matmul_wt;
 use super::ops::train::{self, Act};
+use super::ops::{fixed_shape, matmul_wt};
 
 /// `nn.Linear`: weight [out, in], optional bias.
 pub fn linear(vb: &VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
@@ -76,7 +76,7 @@ pub(crate) fn linear_act_train(
             None => product(x)?,
         }
     } else {
-        lin.forward(x)?
+        fixed_shape::linear(x, lin)?
     };
     let y = match act {
         Act::Identity => y,

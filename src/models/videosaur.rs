@@ -14,11 +14,12 @@ use std::path::Path;
 
 use anyhow::Context;
 use candle_core::{Device, Result, Tensor, D};
-use candle_nn::{Linear, Module, VarBuilder};
+use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::dinov2::{Dinov2, Dinov2Config};
 use super::layers::{linear, LayerNorm};
+use super::ops::fixed_shape;
 use super::{bail, ensure};
 use crate::checkpoint::LjepaFile;
 use crate::formats::kind;
@@ -137,8 +138,8 @@ impl FeatureMlp {
     }
 
     fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2
-            .forward(&self.fc1.forward(&self.norm.forward_inference(x)?)?.relu()?)
+        let h = fixed_shape::linear(&self.norm.forward_inference(x)?, &self.fc1)?.relu()?;
+        fixed_shape::linear(&h, &self.fc2)
     }
 }
 
@@ -194,21 +195,27 @@ impl PackedQkvAttention {
         let (b, nq, d) = x.dims3()?;
         let (q, k, v) = match memory {
             None => {
-                let qkv = self.qkv.forward(x)?;
+                let qkv = fixed_shape::linear(x, &self.qkv)?;
                 (
                     qkv.narrow(D::Minus1, 0, d)?,
                     qkv.narrow(D::Minus1, d, d)?,
                     qkv.narrow(D::Minus1, 2 * d, d)?,
                 )
             }
-            Some(m) => (self.q.forward(x)?, self.k.forward(m)?, self.v.forward(m)?),
+            Some(m) => (
+                fixed_shape::linear(x, &self.q)?,
+                fixed_shape::linear(m, &self.k)?,
+                fixed_shape::linear(m, &self.v)?,
+            ),
         };
         let hd = d / self.heads;
         let q = (self.split_heads(&q)? * (hd as f64).sqrt())?;
         let (k, v) = (self.split_heads(&k)?, self.split_heads(&v)?);
-        let att = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?;
-        let o = att.matmul(&v)?.transpose(1, 2)?.reshape((b, nq, d))?;
-        self.out_proj.forward(&o)
+        let att = candle_nn::ops::softmax_last_dim(&fixed_shape::matmul(&q, &k.t()?)?)?;
+        let o = fixed_shape::matmul(&att, &v)?
+            .transpose(1, 2)?
+            .reshape((b, nq, d))?;
+        fixed_shape::linear(&o, &self.out_proj)
     }
 }
 
@@ -238,12 +245,8 @@ impl VideoSaurBlock {
         let x = (x + self
             .self_attn
             .forward_inference(&self.norm1.forward_inference(x)?, memory)?)?;
-        let h = self.linear2.forward(
-            &self
-                .linear1
-                .forward(&self.norm2.forward_inference(&x)?)?
-                .relu()?,
-        )?;
+        let h = fixed_shape::linear(&self.norm2.forward_inference(&x)?, &self.linear1)?.relu()?;
+        let h = fixed_shape::linear(&h, &self.linear2)?;
         x + h
     }
 }
@@ -305,8 +308,8 @@ impl GruCell {
 
     fn forward(&self, x: &Tensor, h: &Tensor) -> Result<Tensor> {
         let d = self.hidden;
-        let gi = self.ih.forward(x)?;
-        let gh = self.hh.forward(h)?;
+        let gi = fixed_shape::linear(x, &self.ih)?;
+        let gh = fixed_shape::linear(h, &self.hh)?;
         let part = |t: &Tensor, i: usize| t.narrow(D::Minus1, i * d, d);
         let r = candle_nn::ops::sigmoid(&(part(&gi, 0)? + part(&gh, 0)?)?)?;
         let z = candle_nn::ops::sigmoid(&(part(&gi, 1)? + part(&gh, 1)?)?)?;
@@ -352,18 +355,18 @@ impl SlotAttention {
     ) -> Result<(Tensor, Tensor)> {
         let (b, n, d) = slots.dims3()?;
         let f = self.norm_features.forward_inference(features)?;
-        let k = (self.to_k.forward(&f)? * self.scale)?;
-        let v = self.to_v.forward(&f)?;
+        let k = (fixed_shape::linear(&f, &self.to_k)? * self.scale)?;
+        let v = fixed_shape::linear(&f, &self.to_v)?;
         let mut slots = slots.clone();
         let mut masks_t = None;
         for _ in 0..n_iters {
             let s_hat = self.norm_slots.forward_inference(&slots)?;
-            let q = self.to_q.forward(&s_hat)?;
+            let q = fixed_shape::linear(&s_hat, &self.to_q)?;
             // logits laid out [B,P,N] so that the softmax over *slots* runs on the last axis
-            let a_t = candle_nn::ops::softmax_last_dim(&k.matmul(&q.t()?)?)?;
+            let a_t = candle_nn::ops::softmax_last_dim(&fixed_shape::matmul(&k, &q.t()?)?)?;
             let a_eps = (&a_t + self.eps)?;
             let weights = a_eps.broadcast_div(&a_eps.sum_keepdim(1)?)?; // weighted mean over inputs
-            let updates = weights.t()?.matmul(&v)?;
+            let updates = fixed_shape::matmul(&weights.t()?, &v)?;
             // the GRU's hidden state is the *normed* slots Ŝ, not the previous slots (docs/videosaur.md §0.4)
             slots = self
                 .gru
@@ -435,9 +438,13 @@ impl SlotMixerDecoder {
         let mem = self.norm_memory.forward_inference(slots)?;
         // cross-attention only: positions attend to the normed slots
         let x = self.allocator.forward_inference(&pos, Some(&mem))?;
-        let q = (self.to_q.forward(&self.norm_q.forward_inference(&x)?)? * self.scale)?;
-        let k = self.to_k.forward(&self.norm_k.forward_inference(slots)?)?; // raw slots through norm_k, not mem
-        Ok((candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?, pos))
+        let q =
+            (fixed_shape::linear(&self.norm_q.forward_inference(&x)?, &self.to_q)? * self.scale)?;
+        let k = fixed_shape::linear(&self.norm_k.forward_inference(slots)?, &self.to_k)?; // raw slots through norm_k, not mem
+        Ok((
+            candle_nn::ops::softmax_last_dim(&fixed_shape::matmul(&q, &k.t()?)?)?,
+            pos,
+        ))
     }
 
     /// slots [M,N,D] -> masks [M,N,P]; per patch they sum to 1 over the slots.
@@ -448,11 +455,11 @@ impl SlotMixerDecoder {
     /// slots [M,N,D] -> reconstruction [M,P,output_dim] (DINOv2 features, then similarity logits).
     fn reconstruct(&self, slots: &Tensor) -> Result<Tensor> {
         let (alpha, pos) = self.alpha(slots)?;
-        let mut x = (alpha.matmul(slots)? + pos)?; // mixes the *raw* slots
+        let mut x = (fixed_shape::matmul(&alpha, slots)? + pos)?; // mixes the *raw* slots
         for l in &self.renderer {
-            x = l.forward(&x)?.relu()?; // ReLU after every renderer layer, the last one included
+            x = fixed_shape::linear(&x, l)?.relu()?; // ReLU after every renderer layer, the last one included
         }
-        self.output_transform.forward(&x)
+        fixed_shape::linear(&x, &self.output_transform)
     }
 }
 

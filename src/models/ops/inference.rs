@@ -9,6 +9,7 @@ use candle_core::{
 use ljepa_kernels::alloc::output_buffer;
 use ljepa_kernels::{attention, gemm, rows};
 
+use super::fixed_shape;
 use super::precision::{bf16_rounded, Precision};
 use super::{cpu_values, kernels_run_on, storage_values, use_small_gemm};
 
@@ -114,8 +115,10 @@ pub fn packed_attention_reference(qkv: &Tensor, heads: usize, scale: f64) -> Res
     let q = (qkv.get(0)?.contiguous()? * scale)?;
     let k = qkv.get(1)?.contiguous()?;
     let v = qkv.get(2)?.contiguous()?;
-    let att = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?;
-    att.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d))
+    let att = candle_nn::ops::softmax_last_dim(&fixed_shape::matmul(&q, &k.t()?)?)?;
+    fixed_shape::matmul(&att, &v)?
+        .transpose(1, 2)?
+        .reshape((b, l, d))
 }
 
 /// Self-attention from a packed `qkv` [B,L,3D] to merged heads [B,L,D], logits scaled by
@@ -199,8 +202,11 @@ pub fn packed_attention_masked_reference(
     let k = qkv.get(1)?.contiguous()?;
     let v = qkv.get(2)?.contiguous()?;
     let bias = key_padding_bias(key_keep, (b, l), q.dtype(), q.device())?;
-    let att = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?.broadcast_add(&bias)?)?;
-    att.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d))
+    let att =
+        candle_nn::ops::softmax_last_dim(&fixed_shape::matmul(&q, &k.t()?)?.broadcast_add(&bias)?)?;
+    fixed_shape::matmul(&att, &v)?
+        .transpose(1, 2)?
+        .reshape((b, l, d))
 }
 
 /// The additive logit bias [B, 1, 1, L] of a key-padding mask: 0 for kept keys, −inf for ignored
@@ -407,15 +413,16 @@ pub fn wide_head_attention_inference(
     }
     let [q, k, v] = split_heads_bias_inference(y, bias, heads)?;
     if !bf16 {
-        let att = softmax_last_dim_inference(&q.matmul(&k.t()?)?)?;
-        return att.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d3 / 3));
+        let att = softmax_last_dim_inference(&fixed_shape::matmul(&q, &k.t()?)?)?;
+        return fixed_shape::matmul(&att, &v)?
+            .transpose(1, 2)?
+            .reshape((b, l, d3 / 3));
     }
     let product = |a: &Tensor, b: &Tensor| -> Result<Tensor> {
         if kernels_run_on(a.device()) {
             bf16_rounded(a)?.matmul(&bf16_rounded(b)?)
         } else {
-            a.to_dtype(DType::BF16)?
-                .matmul(&b.to_dtype(DType::BF16)?)?
+            fixed_shape::matmul(&a.to_dtype(DType::BF16)?, &b.to_dtype(DType::BF16)?)?
                 .to_dtype(a.dtype())
         }
     };

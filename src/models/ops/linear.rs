@@ -8,6 +8,7 @@ use ljepa_kernels::alloc::output_buffer;
 use ljepa_kernels::gemm::{self, Epilogue, Weights};
 use ljepa_kernels::rows::RowNorm;
 
+use super::fixed_shape;
 use super::inference::{
     add_bias_residual_inference, bias_gelu_erf_inference, gelu_erf_inference, layer_norm_inference,
     packed_attention_inference,
@@ -506,12 +507,13 @@ enum MlpPacks<'a> {
     Bf16(&'a gemm::PackedWeightBf16, &'a gemm::PackedWeightBf16),
 }
 
-/// `x·Wᵀ` for x [.., in] and W [out, in] (an nn.Linear without its bias), as one 2-D matmul.
+/// `x·Wᵀ` for x [.., in] and W [out, in] (an nn.Linear without its bias), as one 2-D matmul
+/// (off the kernels' CPU in row blocks of one shape: [`fixed_shape::matmul`]).
 pub fn matmul_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     let dims = x.dims().to_vec();
     let k = dims[dims.len() - 1];
     let rows: usize = dims[..dims.len() - 1].iter().product();
-    let y = x.contiguous()?.reshape((rows, k))?.matmul(&w.t()?)?;
+    let y = fixed_shape::matmul(&x.contiguous()?.reshape((rows, k))?, &w.t()?)?;
     let mut out = dims;
     *out.last_mut().unwrap() = w.dim(0)?;
     y.reshape(out)

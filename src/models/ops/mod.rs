@@ -5,6 +5,8 @@
 //! * `inference.rs`: element-wise and attention ops without a backward (GELU, bias + GELU,
 //!   softmax, bias + residual, the head split, packed (optionally key-masked) and wide-head
 //!   attention);
+//! * `fixed_shape.rs`: candle's matmul in blocks of one shape, where it runs (a GPU), so that
+//!   a sample's numbers do not depend on its batch;
 //! * `linear.rs`: `x·Wᵀ` with its epilogues, the weight packs ([`WeightPack`]), and the fused
 //!   MLP and attention halves of a block;
 //! * `train.rs`: the training ops, each with its backward.
@@ -19,6 +21,7 @@
 
 use candle_core::{bail, CpuStorage, Device, Layout, Result, Storage, Tensor, WithDType};
 
+pub mod fixed_shape;
 mod inference;
 mod linear;
 mod precision;
@@ -42,8 +45,8 @@ pub use precision::{bf16_rounded, Precision};
 /// Whether the kernels of `ljepa_kernels` run on tensors on `dev`: on the CPU, unless
 /// `LJEPA_KERNELS=candle` asks for candle's own ops there as well. Those are the ops every other
 /// device runs (the GPU's bf16 products included), so with it a CPU-only machine checks the path
-/// the CUDA build takes. Its numbers are candle's: the `gemm` crate's sums depend on the row
-/// count, so `--batch` may change the last bits there (as on a GPU).
+/// the CUDA build takes. Its numbers are candle's, its products in blocks of one shape
+/// ([`fixed_shape`]) so that they do not depend on the batch there either.
 pub fn kernels_run_on(dev: &Device) -> bool {
     static OFF: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     dev.is_cpu()

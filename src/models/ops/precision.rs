@@ -50,12 +50,13 @@ impl Precision {
 
 impl Precision {
     /// Whether a sample's products on `dev` at this precision are the same whatever the batch it
-    /// runs in (docs/kernels.md §5): on our GEMMs (the small f32 GEMM, a bf16 kernel), not where
-    /// [`Self::kernel_name`] names the gemm crate or candle's matmul, whose kernels depend on
-    /// the row count.
+    /// runs in (docs/kernels.md §5): on our GEMMs (the small f32 GEMM, a bf16 kernel), and off
+    /// the kernels (a GPU, `LJEPA_KERNELS=candle`), where candle's matmul runs in blocks of one
+    /// shape ([`super::fixed_shape`]); not where [`Self::kernel_name`] names the gemm crate on
+    /// the kernels' CPU (`LJEPA_GEMM=crate`, or no AVX2), whose blocking follows the row count.
     pub fn batch_independent_on(self, dev: &Device) -> bool {
-        kernels_run_on(dev)
-            && match self {
+        !kernels_run_on(dev)
+            || match self {
                 Self::F32 => use_small_gemm(),
                 Self::Bf16 => gemm::Bf16Kernel::best().is_some(),
             }
