@@ -18,9 +18,10 @@ use candle_core::{Result, Tensor};
 
 use super::kernels_run_on;
 
-/// Rows per block of a 2-D product off the kernels. Large enough that a GPU's product stays
-/// one launch for a frame's tokens or a batch-32 predictor window set, small enough that the
-/// padding of a single sample costs little there.
+/// Rows per block of a 2-D product off the kernels: two frames' tokens (197 each) or eleven
+/// predictor windows (45 rows each) per launch, and a single window padded 11-fold. Chosen, not
+/// tuned: what a block costs on a GPU against one call is what the device check's `block_cost`
+/// measures (on this CPU through candle's ops: README, "The GPU's ops, checked on the CPU").
 pub const ROW_BLOCK: usize = 512;
 
 /// Matrices per block of a batched product off the kernels (along its first dimension: the
@@ -35,6 +36,11 @@ pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     if kernels_run_on(a.device()) {
         return a.matmul(b);
     }
+    in_blocks(a, b)
+}
+
+/// [`matmul`]'s blocks, on any device.
+pub(super) fn in_blocks(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     let block = if a.rank() == 2 {
         ROW_BLOCK
     } else {

@@ -430,3 +430,62 @@ fn wide_head_attention_bf16_matches_rounded_candle() {
         );
     }
 }
+
+/// The fixed-shape blocks of the GPU's route: the same product as one candle matmul (to f32
+/// rounding: the `gemm` crate's blocking differs between one call and 512-row ones), the shape
+/// of an empty input kept, and a row's or a sample's result bit-equal wherever it sits and
+/// however many go in together — the property they exist for; gradients pass through them.
+#[test]
+fn fixed_shape_blocks_are_the_product_and_do_not_depend_on_the_batch() {
+    use super::fixed_shape::{in_blocks, BATCH_BLOCK, ROW_BLOCK};
+    let dev = candle_core::Device::Cpu;
+    let x = crate::util::seeded_normal(70, &[2 * ROW_BLOCK + 37, 48], &dev).unwrap();
+    let w = crate::util::seeded_normal(71, &[40, 48], &dev).unwrap();
+    let all = in_blocks(&x, &w.t().unwrap()).unwrap();
+    let plain = x.matmul(&w.t().unwrap()).unwrap();
+    assert_eq!(all.dims(), plain.dims());
+    assert!(max_abs(&all, &plain) < 1e-5, "{}", max_abs(&all, &plain));
+    for (first, count) in [(0, 1), (3, 45), (ROW_BLOCK - 2, 5), (2 * ROW_BLOCK, 37)] {
+        let part = in_blocks(&x.narrow(0, first, count).unwrap(), &w.t().unwrap()).unwrap();
+        let within = all.narrow(0, first, count).unwrap();
+        assert_eq!(max_abs(&part, &within), 0.0, "rows {first}..+{count}");
+    }
+    let empty = in_blocks(&x.narrow(0, 0, 0).unwrap(), &w.t().unwrap()).unwrap();
+    assert_eq!(empty.dims(), &[0, 40]);
+    // batched: [G, H, L, D] · [G, H, D, L], cut along G (with a transposed view, as attention's
+    // q·kᵀ takes it)
+    let g = BATCH_BLOCK + 3;
+    let q = crate::util::seeded_normal(72, &[g, 2, 9, 16], &dev).unwrap();
+    let k = crate::util::seeded_normal(73, &[g, 2, 9, 16], &dev).unwrap();
+    let kt = k.t().unwrap();
+    let att = in_blocks(&q, &kt).unwrap();
+    assert_eq!(att.dims(), &[g, 2, 9, 9]);
+    assert!(max_abs(&att, &q.matmul(&kt).unwrap()) < 1e-5);
+    for (first, count) in [(0, 1), (BATCH_BLOCK - 1, 4)] {
+        let narrow = |t: &Tensor| t.narrow(0, first, count).unwrap();
+        let part = in_blocks(&narrow(&q), &narrow(&kt)).unwrap();
+        assert_eq!(
+            max_abs(&part, &narrow(&att)),
+            0.0,
+            "samples {first}..+{count}"
+        );
+    }
+    // the gradient of a sum of the product: x's is the row sums of W's columns, W's x's
+    let xv = candle_core::Var::from_tensor(&x.narrow(0, 0, 70).unwrap()).unwrap();
+    let wv = candle_core::Var::from_tensor(&w).unwrap();
+    let grads = in_blocks(xv.as_tensor(), &wv.as_tensor().t().unwrap())
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let (gx, gw) = (grads.get(&xv).unwrap(), grads.get(&wv).unwrap());
+    let want_gx = w.sum_keepdim(0).unwrap().broadcast_as((70, 48)).unwrap();
+    let want_gw = xv
+        .as_tensor()
+        .sum_keepdim(0)
+        .unwrap()
+        .broadcast_as((40, 48))
+        .unwrap();
+    assert!(max_abs(gx, &want_gx) < 1e-4 && max_abs(gw, &want_gw) < 1e-4);
+}
