@@ -51,29 +51,27 @@ pub(super) fn in_blocks(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     // layout (a transposed view and a copy of it would take different kernels); a shared 2-D b
     // is the same for every block as it is (a weight's transpose stays a view)
     let a = a.contiguous()?;
-    let blocks = n.div_ceil(block).max(1);
-    let padded = blocks * block;
-    let pad = |t: Tensor| {
-        if padded > n {
-            t.pad_with_zeros(0, 0, padded - n)
-        } else {
-            Ok(t)
-        }
-    };
-    let a = pad(a)?;
-    // a 2-D b is the weight every block shares; a batched one is cut as a is
     let b = if b.rank() == 2 {
         b.clone()
     } else {
-        pad(b.contiguous()?)?
+        b.contiguous()?
     };
-    let out = (0..blocks)
+    let shared = b.rank() == 2;
+    // block i of t: a view where it is whole, a zero-padded copy of the rest at the end (only
+    // the tail is copied)
+    let cut = |t: &Tensor, i: usize| -> Result<Tensor> {
+        let len = block.min(n - i * block);
+        let part = t.narrow(0, i * block, len)?;
+        if len == block {
+            Ok(part)
+        } else {
+            part.pad_with_zeros(0, 0, block - len)
+        }
+    };
+    let out = (0..n.div_ceil(block).max(1))
         .map(|i| {
-            let bi = match b.rank() {
-                2 => b.clone(),
-                _ => b.narrow(0, i * block, block)?,
-            };
-            a.narrow(0, i * block, block)?.matmul(&bi)
+            let bi = if shared { b.clone() } else { cut(&b, i)? };
+            cut(&a, i)?.matmul(&bi)
         })
         .collect::<Result<Vec<_>>>()?;
     Tensor::cat(&out, 0)?.narrow(0, 0, n)
