@@ -168,12 +168,15 @@ bench-compare threads="2": build demo-weights
 bench-compare-reference threads="2": build demo-weights
     {{python}} export/bench_compare.py --threads {{threads}} --reps 3 --baseline reference
 
-# the CUDA build of the device check, for a GPU machine with no cargo (README.md, "CUDA"): CUDA
-# 13.0 from NVIDIA's wheels (scripts/cuda-toolchain.sh), PTX for sm_90 (the H100 and H200), then
-# the binary stripped and xz-packed (53 MB → 6 MB) so that it travels with the tree (carry
-# target/cuda/device_check.xz). 40 min cold on 2 cores, most of it nvcc.
+# the CUDA build of the device check and of ljepa, for a GPU machine with no cargo (README.md,
+# "CUDA"): CUDA 13.0 from NVIDIA's wheels (scripts/cuda-toolchain.sh), PTX for sm_90 (the H100
+# and H200), HDF5 built in (`hdf5-static`: the GPU machine has no libhdf5), then both binaries
+# stripped and xz-packed so that they travel with the tree (carry target/cuda/device_check.xz
+# and target/cuda/ljepa.xz). 45 min cold on 2 cores, most of it nvcc.
 device-check-build:
     bash scripts/cuda-toolchain.sh > /dev/null
-    eval "$(bash scripts/cuda-toolchain.sh --env)" && CARGO_TARGET_DIR=target/cuda cargo build --release --features cuda --bin ljepa --example device_check
+    eval "$(bash scripts/cuda-toolchain.sh --env)" && CARGO_TARGET_DIR=target/cuda cargo build --release --features cuda,hdf5-static --bin ljepa --example device_check
     strip -o target/cuda/device_check.tmp target/cuda/release/examples/device_check
     xz -T0 -6 -f target/cuda/device_check.tmp && mv target/cuda/device_check.tmp.xz target/cuda/device_check.xz
+    strip -o target/cuda/ljepa.tmp target/cuda/release/ljepa
+    xz -T0 -6 -f target/cuda/ljepa.tmp && mv target/cuda/ljepa.tmp.xz target/cuda/ljepa.xz

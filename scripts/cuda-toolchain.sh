@@ -3,7 +3,8 @@
 # from NVIDIA's PyPI wheels, in .venv-cuda: nvcc, the runtime headers and CCCL (to compile
 # candle's kernels to PTX), and, for the final link, the CUDA runtime, cuBLAS, cuBLASLt, cuRAND and
 # NVRTC (the real libraries) plus a generated stand-in for the driver's libcuda.so.1, which no wheel carries.
-# Prints the environment to export.
+# Also cmake, for the HDF5 that the CUDA build links in (the `hdf5-static` feature). Prints the
+# environment to export.
 #
 #   bash scripts/cuda-toolchain.sh && eval "$(bash scripts/cuda-toolchain.sh --env)"
 #   CARGO_TARGET_DIR=target/cuda cargo build --release --features cuda
@@ -32,7 +33,8 @@ if [ "${1:-}" != "--env" ]; then
     "$venv/bin/pip" install -q \
         "nvidia-cuda-nvcc==13.0.88" "nvidia-nvvm==13.0.88" "nvidia-cuda-crt==13.0.88" \
         "nvidia-cuda-runtime==13.0.96" "nvidia-cuda-cccl==13.0.85" \
-        "nvidia-cublas==13.0.2.14" "nvidia-curand==10.4.0.35" "nvidia-cuda-nvrtc==13.0.88"
+        "nvidia-cublas==13.0.2.14" "nvidia-curand==10.4.0.35" "nvidia-cuda-nvrtc==13.0.88" \
+        "cmake==4.5.1"
     chmod +x "$root"/bin/* 2>/dev/null || true
     # the linker asks for the unversioned names (-lcublas); the wheels carry only the sonames
     for lib in cudart cublas cublasLt curand nvrtc; do
@@ -56,7 +58,9 @@ if [ "${1:-}" != "--env" ]; then
 fi
 # cudarc reads CUDA_HOME for the link search (lib/ and lib/stubs/); the version is given rather
 # than asked of nvcc; the PTX is built for the H100s and H200s (sm_90) unless told otherwise.
+# CMAKE: the cmake of the same venv, which the `hdf5-static` feature's build of HDF5 runs.
 cat <<ENV
 export PATH="$root/bin:\$PATH" CUDA_HOME="$root" CUDA_PATH="$root" CUDA_ROOT="$root"
 export CUDARC_CUDA_VERSION=13000 CUDA_COMPUTE_CAP=\${CUDA_COMPUTE_CAP:-90}
+export CMAKE="$(cd "$venv" && pwd)/bin/cmake"
 ENV
