@@ -26,9 +26,14 @@
 //!    and what the fixed-shape blocks of section 4 cost: one product at the workloads' sizes as
 //!    one candle matmul against in blocks, and how far one call's rows move from the same rows
 //!    alone (`block_cost`).
+//! 6. **The CLI on the device** (with `--cli-slots DIR`, which `scripts/device-check.sh` fills by
+//!    running the carried `ljepa`: `synth`, then `extract` with the tiny fixture encoder on the
+//!    device in f32 and bf16 and on the CPU): the slots the device's runs wrote against the
+//!    CPU's, demo by demo — max abs difference and mean cosine; a failure past the tests'
+//!    encoder bound (1e-4) in f32 or below 0.999 mean cosine in bf16.
 //!
 //! `cargo run --release --example device_check -- [--device cuda:0] [--out device_check.json]
-//! [--reps 5] [--skip-throughput] [--root DIR]`. The fixtures are read under `--root` (default:
+//! [--reps 5] [--skip-throughput] [--root DIR] [--cli-slots DIR]`. The fixtures are read under `--root` (default:
 //! the current directory, which `scripts/device-check.sh` makes the tree's root) — not under the
 //! build machine's source path, which a carried binary would otherwise look in. Exit 1 if a
 //! parity bound is missed or anything fails.
@@ -42,6 +47,7 @@ use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
 use libero_jepa::checkpoint::LjepaFile;
+use libero_jepa::data::slots::{read_demo, Manifest};
 use libero_jepa::device::parse_device;
 use libero_jepa::formats::{kind, FORMAT_VERSION};
 use libero_jepa::models::cjepa::{Cjepa, CjepaConfig};
@@ -596,6 +602,51 @@ fn block_cost(dev: &Device, reps: usize, precision: Precision) -> Result<Vec<Val
     Ok(rows)
 }
 
+/// Section 6: the slots `ljepa extract` wrote on the device (`dir/slots_f32`, `dir/slots_bf16`)
+/// against its CPU run's (`dir/slots_cpu`), every demo of every task.
+fn cli_extract(dir: &Path, failures: &mut Vec<String>) -> Result<Value> {
+    let cpu = Manifest::open(&dir.join("slots_cpu"))?;
+    let mut rows = vec![];
+    for (dtype, bound) in [("f32", 1e-4), ("bf16", 0.999)] {
+        let other = Manifest::open(&dir.join(format!("slots_{dtype}")))?;
+        ensure!(
+            other.tasks.len() == cpu.tasks.len(),
+            "slots_{dtype}: {} tasks, the CPU's run {}",
+            other.tasks.len(),
+            cpu.tasks.len()
+        );
+        let (mut worst, mut cos_sum, mut demos) = (0f64, 0f64, 0usize);
+        for (want, got) in cpu.tasks.iter().zip(&other.tasks) {
+            ensure!(
+                want.file == got.file,
+                "slots_{dtype}: {} where the CPU's run has {}",
+                got.file,
+                want.file
+            );
+            for &(demo, _) in &want.frames {
+                let a = read_demo(&cpu, want, demo, &Device::Cpu)?.slots;
+                let b = read_demo(&other, got, demo, &Device::Cpu)?.slots;
+                let (err, cos) =
+                    compare(&b, &a).with_context(|| format!("{} demo {demo}", got.file))?;
+                (worst, cos_sum, demos) = (worst.max(err), cos_sum + cos, demos + 1);
+            }
+        }
+        ensure!(demos > 0, "slots_cpu: no demos");
+        let mean_cos = cos_sum / demos as f64;
+        let r =
+            json!({"dtype": dtype, "demos": demos, "max_abs_diff": worst, "mean_cos": mean_cos});
+        let missed = match dtype {
+            "f32" => worst > bound,
+            _ => mean_cos < bound,
+        };
+        if missed {
+            failures.push(format!("cli extract: {r}"));
+        }
+        rows.push(r);
+    }
+    Ok(Value::Array(rows))
+}
+
 fn main() {
     ljepa_kernels::prepare_process();
     if let Err(e) = run() {
@@ -612,6 +663,7 @@ fn run() -> Result<()> {
         false,
     );
     let mut root = PathBuf::from(".");
+    let mut cli_slots: Option<PathBuf> = None;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut value = |what: &str| args.next().with_context(|| format!("{what} needs a value"));
@@ -621,8 +673,9 @@ fn run() -> Result<()> {
             "--reps" => reps = value("--reps")?.parse().context("--reps: not a count")?,
             "--skip-throughput" => skip_throughput = true,
             "--root" => root = PathBuf::from(value("--root")?),
+            "--cli-slots" => cli_slots = Some(PathBuf::from(value("--cli-slots")?)),
             other => bail!(
-                "unknown argument {other} (--device, --out, --reps, --skip-throughput, --root)"
+                "unknown argument {other} (--device, --out, --reps, --skip-throughput, --root, --cli-slots)"
             ),
         }
     }
@@ -657,6 +710,10 @@ fn run() -> Result<()> {
     } else {
         throughput(&dev, reps)?
     };
+    let cli = match &cli_slots {
+        Some(dir) => cli_extract(dir, &mut failures)?,
+        None => Value::Null,
+    };
     let summary = json!({
         "device": device,
         "f32_kernel": Precision::F32.kernel_name(&dev),
@@ -666,6 +723,7 @@ fn run() -> Result<()> {
         "full_size_vs_cpu": full,
         "batching": batch,
         "throughput": speed,
+        "cli_extract": cli,
         "failures": failures,
         "seconds": t0.elapsed().as_secs_f64(),
     });

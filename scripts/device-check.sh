@@ -6,7 +6,9 @@
 # are the committed tiny ones (fixtures/encoder/tiny, fixtures/predictor/tiny and, for the
 # fine-tuning gradients, fixtures/finetune/tiny), and the full-size models are made from seeds
 # inside the program; besides parity it measures whether a sample's numbers depend on its batch
-# on the device (the summary's "batching"). It stops itself after 7 minutes.
+# on the device (the summary's "batching"), and, where the packed `ljepa` travelled too
+# (target/cuda/ljepa.xz), runs the CLI there: synth, then extract on the device against the CPU
+# (the summary's "cli_extract"). It stops itself after 7 minutes.
 #
 # Build the binary on a machine with cargo (README.md, "CUDA"): `just device-check-build`, which
 # leaves target/cuda/release/examples/device_check and its stripped, xz-packed copy
@@ -19,10 +21,13 @@
 #
 #   bash scripts/device-check.sh            # cuda:0, f32 and bf16
 #   DEVICE=cpu bash scripts/device-check.sh # the same checks on the CPU (how it is tested here)
-#   SKIP_THROUGHPUT=1, REPS=N, DEVICE_CHECK_BIN=path, OUT=dir: leave out the speed runs, best of N,
-#   another binary, another output folder (tests/device_check_script.rs uses them)
+#   SKIP_THROUGHPUT=1, REPS=N, DEVICE_CHECK_BIN=path, LJEPA_BIN=path, OUT=dir: leave out the speed
+#   runs, best of N, another device check or ljepa binary, another output folder
+#   (tests/device_check_script.rs uses them)
 set -uo pipefail
 cd "$(dirname "$0")/.."
+unpacked="" work=""
+trap 'rm -rf ${work:+"$work"} ${unpacked:+"$unpacked"}' EXIT
 out="${OUT:-device-check-out}"
 mkdir -p "$out"
 device="${DEVICE:-cuda:0}"
@@ -33,7 +38,7 @@ if [ -z "$bin" ] && [ -x target/cuda/release/examples/device_check ]; then
 fi
 if [ -z "$bin" ] && [ -f target/cuda/device_check.xz ]; then
     bin=$(mktemp /tmp/device_check.XXXXXX)
-    trap 'rm -f "$bin"' EXIT
+    unpacked="$bin"
     if command -v xz > /dev/null; then
         xz -dc target/cuda/device_check.xz > "$bin"
     else
@@ -65,9 +70,48 @@ fi
 echo "device check: $bin on $device -> $out/device_check.json"
 extra=()
 if [ -n "${SKIP_THROUGHPUT:-}" ]; then extra+=(--skip-throughput); fi
+# the CLI on the device (the summary's "cli_extract"): the carried ljepa (LJEPA_BIN, else the
+# CUDA build as built, else its packed copy target/cuda/ljepa.xz) synthesises one task of 2
+# demos and extracts its slots with the tiny fixture encoder on the device in f32 and bf16 and
+# on the CPU; the device check compares them. Left out, with a note, where no ljepa travelled.
+cli="${LJEPA_BIN:-}"
+if [ -z "$cli" ] && [ -x target/cuda/release/ljepa ]; then
+    cli=target/cuda/release/ljepa
+fi
+work=$(mktemp -d /tmp/device_check_cli.XXXXXX)
+if [ -z "$cli" ] && [ -f target/cuda/ljepa.xz ]; then
+    cli="$work/ljepa"
+    if command -v xz > /dev/null; then
+        xz -dc target/cuda/ljepa.xz > "$cli"
+    else
+        python3 -c 'import lzma, shutil, sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], "wb"))' target/cuda/ljepa.xz "$cli"
+    fi || { echo "error: cannot unpack target/cuda/ljepa.xz" >&2; exit 1; }
+    chmod +x "$cli"
+fi
+cli_rc=0
+if [ -n "$cli" ]; then
+    enc=fixtures/encoder/tiny/encoder_hf.safetensors
+    {
+        "$cli" synth --out "$work/libero" --tasks 1 --demos 2 --min-steps 16 --max-steps 20 --seed 0 &&
+        "$cli" extract --device "$device" --dtype f32 --encoder "$enc" --data "$work/libero" --out "$work/slots_f32" &&
+        "$cli" extract --device "$device" --dtype bf16 --encoder "$enc" --data "$work/libero" --out "$work/slots_bf16" &&
+        "$cli" extract --device cpu --encoder "$enc" --data "$work/libero" --out "$work/slots_cpu"
+    } > "$out/cli.log" 2>&1 || cli_rc=$?
+    if [ "$cli_rc" -eq 0 ]; then
+        extra+=(--cli-slots "$work")
+    else
+        echo "error: ljepa on $device failed (exit $cli_rc; $out/cli.log):" >&2
+        tail -n 5 "$out/cli.log" >&2
+    fi
+else
+    echo "note: no ljepa binary travelled (target/cuda/ljepa.xz): the CLI section is left out" >&2
+fi
 timeout 420 "$bin" --device "$device" --out "$out/device_check.json" --reps "${REPS:-5}" --root "$PWD" "${extra[@]}" 2>&1 | tee "$out/device_check.log"
 rc=${PIPESTATUS[0]}
 if [ "$rc" -eq 124 ]; then
     echo "error: the device check ran past 7 minutes" >&2
+fi
+if [ "$rc" -eq 0 ] && [ "$cli_rc" -ne 0 ]; then
+    rc=1
 fi
 exit "$rc"

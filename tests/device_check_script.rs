@@ -29,6 +29,7 @@ fn the_device_check_script_passes_on_the_cpu() {
         .arg(root().join("scripts/device-check.sh"))
         .env("DEVICE", "cpu")
         .env("DEVICE_CHECK_BIN", &bin)
+        .env("LJEPA_BIN", ljepa_bin())
         .env("SKIP_THROUGHPUT", "1")
         .env("OUT", out.path())
         .env("RAYON_NUM_THREADS", "2")
@@ -72,6 +73,17 @@ fn the_device_check_script_passes_on_the_cpu() {
         assert_eq!(r["max_abs_diff"].as_f64(), Some(0.0), "{r}");
     }
     assert!(out.path().join("device_check.log").exists());
+    // the CLI run: extraction on the "device" (the CPU here) in f32 is the CPU's own, bit for
+    // bit; bf16 within its bound (a miss would be in `failures`)
+    let cli = summary["cli_extract"]
+        .as_array()
+        .expect("cli_extract section");
+    assert_eq!(cli.len(), 2, "{summary}");
+    assert_eq!(cli[0]["dtype"], "f32");
+    assert_eq!(cli[0]["max_abs_diff"].as_f64(), Some(0.0), "{summary}");
+    assert_eq!(cli[0]["demos"], 2);
+    assert!(cli[1]["mean_cos"].as_f64().unwrap() > 0.999, "{summary}");
+    assert!(out.path().join("cli.log").exists());
 }
 
 #[test]
