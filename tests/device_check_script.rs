@@ -120,8 +120,14 @@ fn candles_ops_the_gpus_path_meet_the_fixtures_bounds_on_the_cpu() {
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     // the summary says which path ran: candle's matmul in both precisions, none of our kernels
-    assert_eq!(summary["f32_kernel"], "candle-cpu-f32", "{summary}");
-    assert_eq!(summary["bf16_kernel"], "candle-cpu-bf16", "{summary}");
+    assert_eq!(
+        summary["f32_kernel"], "candle-cpu-f32-blocks512x16",
+        "{summary}"
+    );
+    assert_eq!(
+        summary["bf16_kernel"], "candle-cpu-bf16-blocks512x16",
+        "{summary}"
+    );
     assert_eq!(
         summary["failures"].as_array().unwrap().len(),
         0,

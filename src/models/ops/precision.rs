@@ -28,7 +28,9 @@ impl Precision {
     }
 
     /// The kernel the matrix products on `dev` run on at this precision (for outputs' metadata):
-    /// one of ours on the CPU, else candle's matmul on that device (`candle-cuda-bf16`, …).
+    /// one of ours on the CPU, else candle's matmul on that device with the shape of its blocks
+    /// (`candle-cuda-bf16-blocks512x16`: rows of a 2-D product, matrices of a batched one, which
+    /// the numbers there depend on; [`super::fixed_shape`]).
     pub fn kernel_name(self, dev: &Device) -> String {
         if !kernels_run_on(dev) {
             let place = match dev {
@@ -36,7 +38,11 @@ impl Precision {
                 Device::Cuda(_) => "cuda",
                 Device::Metal(_) => "metal",
             };
-            return format!("candle-{place}-{}", self.name());
+            let (rows, matrices) = (
+                super::fixed_shape::ROW_BLOCK,
+                super::fixed_shape::BATCH_BLOCK,
+            );
+            return format!("candle-{place}-{}-blocks{rows}x{matrices}", self.name());
         }
         match self {
             Self::F32 if use_small_gemm() && ljepa_kernels::cpu::has_avx512() => "f32-small-gemm",
