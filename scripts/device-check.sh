@@ -12,8 +12,8 @@
 #
 # Build the binary on a machine with cargo (README.md, "CUDA"): `just device-check-build`, which
 # leaves target/cuda/release/examples/device_check and its stripped, xz-packed copy
-# target/cuda/device_check.xz (6 MB: carry that path; the 53 MB binary and the tree would not fit
-# the 64 MiB a device call carries). This script unpacks it to a temporary file (xz, or Python's
+# target/cuda/device_check.xz (7.8 MB: carry that path, and target/cuda/ljepa.xz, 9.5 MB, for the
+# CLI section; the 64 MB binaries and the tree would not fit the 64 MiB a device call carries). This script unpacks it to a temporary file (xz, or Python's
 # lzma). At run time the binary needs, from the GPU machine: libcuda.so.1 (the driver, CUDA 13.0 or
 # newer), libcudart.so.13, libcublas.so.13 and libcurand.so.10; the script adds the library
 # folders of NVIDIA's pip packages (as the device image has them, beside its PyTorch) to
