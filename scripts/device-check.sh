@@ -13,8 +13,8 @@
 # Build the binary on a machine with cargo (README.md, "CUDA"): `just device-check-build`, which
 # leaves target/cuda/release/examples/device_check and its stripped, xz-packed copy
 # target/cuda/device_check.xz (7.8 MB: carry that path, and target/cuda/ljepa.xz, 9.5 MB, for the
-# CLI section; the 64 MB binaries and the tree would not fit the 64 MiB a device call carries). This script unpacks it to a temporary file (xz, or Python's
-# lzma). At run time the binary needs, from the GPU machine: libcuda.so.1 (the driver, CUDA 13.0 or
+# CLI section; the 64 MB binaries and the tree would not fit the 64 MiB a device call carries).
+# This script unpacks them to a temporary folder (xz, or Python's lzma). At run time the binary needs, from the GPU machine: libcuda.so.1 (the driver, CUDA 13.0 or
 # newer), libcudart.so.13, libcublas.so.13 and libcurand.so.10; the script adds the library
 # folders of NVIDIA's pip packages (as the device image has them, beside its PyTorch) to
 # LD_LIBRARY_PATH.
@@ -26,8 +26,18 @@
 #   (tests/device_check_script.rs uses them)
 set -uo pipefail
 cd "$(dirname "$0")/.."
-unpacked="" work=""
-trap 'rm -rf ${work:+"$work"} ${unpacked:+"$unpacked"}' EXIT
+# the unpacked binaries and the CLI section's files
+work=$(mktemp -d /tmp/device_check.XXXXXX)
+trap 'rm -rf "$work"' EXIT
+# unpack PACK DEST: an xz-packed binary (xz, or Python's lzma where no xz is), made executable
+unpack() {
+    if command -v xz > /dev/null; then
+        xz -dc "$1" > "$2"
+    else
+        python3 -c 'import lzma, shutil, sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], "wb"))' "$1" "$2"
+    fi || { echo "error: cannot unpack $1" >&2; exit 1; }
+    chmod +x "$2"
+}
 out="${OUT:-device-check-out}"
 mkdir -p "$out"
 device="${DEVICE:-cuda:0}"
@@ -37,14 +47,8 @@ if [ -z "$bin" ] && [ -x target/cuda/release/examples/device_check ]; then
     bin=target/cuda/release/examples/device_check
 fi
 if [ -z "$bin" ] && [ -f target/cuda/device_check.xz ]; then
-    bin=$(mktemp /tmp/device_check.XXXXXX)
-    unpacked="$bin"
-    if command -v xz > /dev/null; then
-        xz -dc target/cuda/device_check.xz > "$bin"
-    else
-        python3 -c 'import lzma, shutil, sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], "wb"))' target/cuda/device_check.xz "$bin"
-    fi || { echo "error: cannot unpack target/cuda/device_check.xz" >&2; exit 1; }
-    chmod +x "$bin"
+    bin="$work/device_check"
+    unpack target/cuda/device_check.xz "$bin"
 fi
 if [ -z "$bin" ] && [ -x target/release/examples/device_check ]; then
     bin=target/release/examples/device_check
@@ -78,15 +82,9 @@ cli="${LJEPA_BIN:-}"
 if [ -z "$cli" ] && [ -x target/cuda/release/ljepa ]; then
     cli=target/cuda/release/ljepa
 fi
-work=$(mktemp -d /tmp/device_check_cli.XXXXXX)
 if [ -z "$cli" ] && [ -f target/cuda/ljepa.xz ]; then
     cli="$work/ljepa"
-    if command -v xz > /dev/null; then
-        xz -dc target/cuda/ljepa.xz > "$cli"
-    else
-        python3 -c 'import lzma, shutil, sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], "wb"))' target/cuda/ljepa.xz "$cli"
-    fi || { echo "error: cannot unpack target/cuda/ljepa.xz" >&2; exit 1; }
-    chmod +x "$cli"
+    unpack target/cuda/ljepa.xz "$cli"
 fi
 cli_rc=0
 if [ -n "$cli" ]; then
