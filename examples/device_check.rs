@@ -33,9 +33,10 @@
 //!    encoder bound (1e-4) in f32 or below 0.999 mean cosine in bf16.
 //!
 //! `cargo run --release --example device_check -- [--device cuda:0] [--out device_check.json]
-//! [--reps 5] [--skip-throughput] [--root DIR] [--cli-slots DIR]`. The fixtures are read under `--root` (default:
-//! the current directory, which `scripts/device-check.sh` makes the tree's root) — not under the
-//! build machine's source path, which a carried binary would otherwise look in. Exit 1 if a
+//! [--reps 5] [--skip-throughput] [--root DIR] [--cli-slots DIR]`. The fixtures are read under
+//! `--root` (default: the current directory, which `scripts/device-check.sh` makes the tree's
+//! root) — not under the build machine's source path, which a carried binary would otherwise
+//! look in. Exit 1 if a
 //! parity bound is missed or anything fails.
 
 use std::collections::HashMap;
@@ -399,8 +400,7 @@ fn max_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
 /// The full-size predictor (seeded weights): 5 windows at once against each alone, and as the
 /// first 5 of 32 and the first 32 of 300 (the throughput workloads' batches); the tiny libero
 /// fixture predictor: 5 windows (its samples in turn) at once against each alone; the full-size
-/// encoder: every stage
-/// with 1 and 3 frames through the backbone at a time against 4. Where
+/// encoder: every stage with 1 and 3 frames through the backbone at a time against 4. Where
 /// `Precision::batch_independent_on` promises exactly 0 — the CPU's own kernels
 /// (docs/kernels.md §5), and candle's matmul off them (a GPU's cuBLAS, the CPU under
 /// `LJEPA_KERNELS=candle`), which runs in blocks of one shape — a difference is a failure;

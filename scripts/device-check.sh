@@ -14,10 +14,10 @@
 # leaves target/cuda/release/examples/device_check and its stripped, xz-packed copy
 # target/cuda/device_check.xz (7.8 MB: carry that path, and target/cuda/ljepa.xz, 9.5 MB, for the
 # CLI section; the 64 MB binaries and the tree would not fit the 64 MiB a device call carries).
-# This script unpacks them to a temporary folder (xz, or Python's lzma). At run time the binary needs, from the GPU machine: libcuda.so.1 (the driver, CUDA 13.0 or
-# newer), libcudart.so.13, libcublas.so.13 and libcurand.so.10; the script adds the library
-# folders of NVIDIA's pip packages (as the device image has them, beside its PyTorch) to
-# LD_LIBRARY_PATH.
+# This script unpacks them to a temporary folder (xz, or Python's lzma). At run time the
+# binaries need, from the GPU machine: libcuda.so.1 (the driver, CUDA 13.0 or newer),
+# libcudart.so.13, libcublas.so.13 and libcurand.so.10; the script adds the library folders of
+# NVIDIA's pip packages (as the device image has them, beside its PyTorch) to LD_LIBRARY_PATH.
 #
 #   bash scripts/device-check.sh            # cuda:0, f32 and bf16
 #   DEVICE=cpu bash scripts/device-check.sh # the same checks on the CPU (how it is tested here)

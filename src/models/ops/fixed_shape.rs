@@ -9,9 +9,10 @@
 //! 512-row product bit-equal to the same row at the top of another, docs/kernels.md §5), so
 //! here every product is cut into blocks of one fixed size — [`ROW_BLOCK`] rows of a 2-D
 //! product, [`BATCH_BLOCK`] matrices of a batched one — the last block padded with zeros, each
-//! block one candle matmul, the pieces put back together and the padding dropped. On the CPU kernels of `ljepa_kernels`
-//! this module is not used: their sums do not depend on the row count (docs/kernels.md §5), and
-//! the products that still go to candle there keep candle's one call.
+//! block one candle matmul, the pieces put back together and the padding dropped. On the CPU
+//! kernels of `ljepa_kernels` this module is not used: their sums do not depend on the row
+//! count (docs/kernels.md §5), and the products that still go to candle there keep candle's one
+//! call.
 
 use candle_core::{Result, Tensor};
 

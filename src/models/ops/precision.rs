@@ -52,9 +52,7 @@ impl Precision {
         }
         .to_string()
     }
-}
 
-impl Precision {
     /// Whether a sample's products on `dev` at this precision are the same whatever the batch it
     /// runs in (docs/kernels.md §5): on our GEMMs (the small f32 GEMM, a bf16 kernel), and off
     /// the kernels (a GPU, `LJEPA_KERNELS=candle`), where candle's matmul runs in blocks of one
