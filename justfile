@@ -133,6 +133,7 @@ fixtures-tiny:
 test: build fixtures fixtures-aloe fixtures-plan
     cargo test --release --workspace
     {{just_executable()}} test-gpu-route
+    {{just_executable()}} test-gemm-crate
     {{just_executable()}} isa-emulation
 
 # the tests that hold numbers to be the same for every --batch and thread count, again through
@@ -142,6 +143,12 @@ test-gpu-route: build fixtures fixtures-aloe fixtures-plan
     LJEPA_KERNELS=candle cargo test --release --test eval_invariants --test figures_cli --test plan_cli --test task_match -- batch thread reports
     LJEPA_KERNELS=candle cargo test --release --test aloe_parity -- inference_logits_do_not_depend_on_batch_or_threads
     LJEPA_KERNELS=candle cargo test --release --test plan -- public_cost_matches_pytorch_full_size_f32
+
+# the same tests with the `gemm` crate for the inference Linears (LJEPA_GEMM=crate: what a CPU
+# without AVX2 runs), whose calls run in blocks of one row count (docs/kernels.md §5); ~1 min
+test-gemm-crate: build fixtures fixtures-aloe fixtures-plan
+    LJEPA_GEMM=crate cargo test --release --test eval_invariants --test figures_cli --test plan_cli --test task_match -- batch thread reports
+    LJEPA_GEMM=crate cargo test --release --test aloe_parity -- inference_logits_do_not_depend_on_batch_or_threads
 
 # the kernels' AVX-512 and AVX512-BF16 code run inside an emulated CPU (Bochs, as a Sapphire
 # Rapids) and compared, case by case, with this CPU's own; then the bf16 cases again with the

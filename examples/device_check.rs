@@ -17,7 +17,7 @@
 //!    masks and predictions, in f32 and bf16.
 //! 4. **Batching**: the full-size predictor's windows at once against alone and inside larger
 //!    batches, the tiny fixture predictor's samples, the full-size encoder's frames 1 / 3 / 4 at
-//!    a time — max abs differences; a failure wherever 0 is promised: on the CPU's kernels, and
+//!    a time — max abs differences, each a failure unless exactly 0: on the CPU's kernels, and
 //!    on candle's matmul (cuBLAS on a GPU), whose products run in blocks of one shape because it
 //!    chooses its kernels by shape.
 //! 5. **Throughput** on the device: encode 16 frames, predictor forward at batch 1 / 32 / 300, a
@@ -400,11 +400,11 @@ fn max_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
 /// The full-size predictor (seeded weights): 5 windows at once against each alone, and as the
 /// first 5 of 32 and the first 32 of 300 (the throughput workloads' batches); the tiny libero
 /// fixture predictor: 5 windows (its samples in turn) at once against each alone; the full-size
-/// encoder: every stage with 1 and 3 frames through the backbone at a time against 4. Where
-/// `Precision::batch_independent_on` promises exactly 0 — the CPU's own kernels
-/// (docs/kernels.md §5), and candle's matmul off them (a GPU's cuBLAS, the CPU under
-/// `LJEPA_KERNELS=candle`), which runs in blocks of one shape — a difference is a failure;
-/// elsewhere (the gemm crate, `LJEPA_GEMM=crate`) it is measured and reported.
+/// encoder: every stage with 1 and 3 frames through the backbone at a time against 4. Every
+/// difference is a failure: the CPU's own kernels do not depend on the row count
+/// (docs/kernels.md §5), and the products that go to a GEMM which does — candle's matmul off
+/// them (a GPU's cuBLAS, the CPU under `LJEPA_KERNELS=candle`), the `gemm` crate on them
+/// (`LJEPA_GEMM=crate`) — run in blocks of one shape.
 fn batching(root: &Path, dev: &Device, failures: &mut Vec<String>) -> Result<Value> {
     let ecfg: VideoSaurConfig = serde_json::from_str(FULL_ENCODER)?;
     let pcfg: CjepaConfig = serde_json::from_str(FULL_PREDICTOR)?;
@@ -418,7 +418,6 @@ fn batching(root: &Path, dev: &Device, failures: &mut Vec<String>) -> Result<Val
     let mut rows = vec![];
     for precision in [Precision::F32, Precision::Bf16] {
         let kernel = precision.kernel_name(dev);
-        let promised = precision.batch_independent_on(dev);
         let mut diffs: Vec<(String, f64)> = vec![];
         let mut pred = Cjepa::new(&seeded_vb(dev), &pcfg)?;
         pred.set_precision(precision);
@@ -492,8 +491,8 @@ fn batching(root: &Path, dev: &Device, failures: &mut Vec<String>) -> Result<Val
             ));
         }
         for (what, diff) in diffs {
-            let r = json!({"comparison": what, "dtype": precision.name(), "kernel": kernel, "max_abs_diff": diff, "promised_zero": promised});
-            if promised && diff != 0.0 {
+            let r = json!({"comparison": what, "dtype": precision.name(), "kernel": kernel, "max_abs_diff": diff});
+            if diff != 0.0 {
                 failures.push(format!("batching: {r}"));
             }
             rows.push(r);

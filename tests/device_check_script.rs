@@ -69,7 +69,6 @@ fn the_device_check_script_passes_on_the_cpu() {
     let batching = summary["batching"].as_array().unwrap();
     assert_eq!(batching.len(), 12, "{summary}");
     for r in batching {
-        assert_eq!(r["promised_zero"], true, "{r}");
         assert_eq!(r["max_abs_diff"].as_f64(), Some(0.0), "{r}");
     }
     assert!(out.path().join("device_check.log").exists());
@@ -157,7 +156,6 @@ fn candles_ops_the_gpus_path_meet_the_fixtures_bounds_on_the_cpu() {
     let batching = summary["batching"].as_array().unwrap();
     assert_eq!(batching.len(), 12, "{summary}");
     for r in batching {
-        assert_eq!(r["promised_zero"], true, "{r}");
         assert_eq!(r["max_abs_diff"].as_f64(), Some(0.0), "{r}");
     }
 }

@@ -47,23 +47,14 @@ impl Precision {
         match self {
             Self::F32 if use_small_gemm() && ljepa_kernels::cpu::has_avx512() => "f32-small-gemm",
             Self::F32 if use_small_gemm() => "f32-small-gemm-avx2",
-            Self::F32 => "f32-gemm-crate",
+            // the gemm crate in tiles of one shape (its sums follow the shape)
+            Self::F32 => {
+                let (rows, cols) = (gemm::GEMM_CRATE_ROW_BLOCK, gemm::GEMM_CRATE_COL_BLOCK);
+                return format!("f32-gemm-crate-tiles{rows}x{cols}");
+            }
             Self::Bf16 => gemm::Bf16Kernel::best().map_or("bf16-rounded-f32-gemm", |k| k.name()),
         }
         .to_string()
-    }
-
-    /// Whether a sample's products on `dev` at this precision are the same whatever the batch it
-    /// runs in (docs/kernels.md §5): on our GEMMs (the small f32 GEMM, a bf16 kernel), and off
-    /// the kernels (a GPU, `LJEPA_KERNELS=candle`), where candle's matmul runs in blocks of one
-    /// shape ([`super::fixed_shape`]); not where [`Self::kernel_name`] names the gemm crate on
-    /// the kernels' CPU (`LJEPA_GEMM=crate`, or no AVX2), whose blocking follows the row count.
-    pub fn batch_independent_on(self, dev: &Device) -> bool {
-        !kernels_run_on(dev)
-            || match self {
-                Self::F32 => use_small_gemm(),
-                Self::Bf16 => gemm::Bf16Kernel::best().is_some(),
-            }
     }
 }
 

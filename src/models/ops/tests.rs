@@ -489,3 +489,47 @@ fn fixed_shape_blocks_are_the_product_and_do_not_depend_on_the_batch() {
         .unwrap();
     assert!(max_abs(gx, &want_gx) < 1e-4 && max_abs(gw, &want_gw) < 1e-4);
 }
+
+/// Every matrix product of the models, the evaluation, training and planning goes through this
+/// module (`fixed_shape::matmul`, `matmul_wt`, the kernels), so that off the kernels it runs in
+/// blocks of one shape: a candle `matmul` written anywhere else would run in one call there,
+/// and a sample's numbers on a GPU would follow `--batch` again (docs/kernels.md §5). Comments
+/// and this folder are skipped.
+#[test]
+fn no_matmul_outside_the_ops() {
+    fn rust_files(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                rust_files(&path, out);
+            } else if path.extension().is_some_and(|e| e == "rs") {
+                out.push(path);
+            }
+        }
+    }
+    let src = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let ops = src.join("models").join("ops");
+    let mut files = vec![];
+    rust_files(&src, &mut files);
+    assert!(
+        files.len() > 20,
+        "{} files under {}",
+        files.len(),
+        src.display()
+    );
+    let mut found = vec![];
+    for file in files.iter().filter(|f| !f.starts_with(&ops)) {
+        let text = std::fs::read_to_string(file).unwrap();
+        for (i, line) in text.lines().enumerate() {
+            let code = line.split("//").next().unwrap_or("");
+            if code.contains(".matmul(") || code.contains("broadcast_matmul(") {
+                found.push(format!("{}:{}: {}", file.display(), i + 1, line.trim()));
+            }
+        }
+    }
+    assert!(
+        found.is_empty(),
+        "candle matmul outside models/ops:\n{}",
+        found.join("\n")
+    );
+}

@@ -45,7 +45,7 @@ pub use bf16::{
     wide_head_attention_bf16, Bf16Kernel, PackedWeightBf16,
 };
 pub use epilogue::Epilogue;
-pub use fallback::gemm_crate_wt;
+pub use fallback::{gemm_crate_wt, GEMM_CRATE_COL_BLOCK, GEMM_CRATE_ROW_BLOCK};
 pub use fused::{residual_attention, residual_mlp, wide_head_attention};
 pub use panels::{small_gemm_available, transpose, PackedWeight, Weights};
 pub use tile::gemm_wt;

@@ -304,3 +304,52 @@ fn the_simd_transpose_moves_what_the_portable_one_does() {
         );
     }
 }
+
+#[test]
+fn gemm_crate_sums_do_not_depend_on_the_shape_position_or_threads() {
+    // shapes of the predictor's and DINOv2-S's products; without the fixed blocks a 1-row
+    // product gives other bits than a larger one (docs/kernels.md §5)
+    for (n, k) in [(128, 128), (512, 128), (1536, 384), (384, 1536)] {
+        let rows = 200;
+        let x = values(rows * k, 7);
+        let w = values(n * k, 8);
+        let run = |from: usize, m: usize, threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let mut out = vec![f32::NAN; m * n];
+            pool.install(|| gemm_crate_wt(&x[from * k..(from + m) * k], &w, m, n, k, &mut out));
+            out
+        };
+        let all = run(0, rows, 2);
+        let want = reference(&x, &w, rows, n, k, Epilogue::None);
+        for (i, (a, b)) in all.iter().zip(&want).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                "{n}×{k} element {i}: {a} vs {b}"
+            );
+        }
+        // rows alone, and in runs that start and end inside other blocks, on 1 and 3 threads
+        for (from, m, threads) in [(0, 1, 1), (17, 1, 2), (63, 2, 1), (5, 70, 3), (64, 136, 1)] {
+            let part = run(from, m, threads);
+            assert!(
+                part == all[from * n..(from + m) * n],
+                "{n}×{k}: rows {from}..{} on {threads} thread(s) differ from the same rows in 200",
+                from + m
+            );
+        }
+        // output columns from a part of W: the same as those columns of the whole product
+        for (c0, nc) in [(0, 1), (3, 100), (n / 2 - 1, n / 2 + 1)] {
+            let mut part = vec![f32::NAN; rows * nc];
+            gemm_crate_wt(&x, &w[c0 * k..(c0 + nc) * k], rows, nc, k, &mut part);
+            for r in 0..rows {
+                assert!(
+                    part[r * nc..(r + 1) * nc] == all[r * n + c0..r * n + c0 + nc],
+                    "{n}×{k}: columns {c0}..{} of row {r} differ from the whole product's",
+                    c0 + nc
+                );
+            }
+        }
+    }
+}
