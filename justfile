@@ -152,14 +152,16 @@ test-gemm-crate: build fixtures fixtures-aloe fixtures-plan
 
 # the kernels' AVX-512 and AVX512-BF16 code run inside an emulated CPU (Bochs, as a Sapphire
 # Rapids) and compared, case by case, with this CPU's own; then the bf16 cases again with the
-# AMX tiles emulated by the script (docs/kernels.md §9). ~1.2 + 0.5 min (--all adds the
-# full-size encoder and predictor batching, ~8 min); summaries in out/isa_emulation.json and
-# out/isa_emulation_amx.json
+# AMX tiles emulated by the script; then the models, fine-tuning and batching on an emulated
+# Sandy Bridge, where none of the SIMD variants runs (docs/kernels.md §9). ~1.2 + 0.5 + 4 min
+# (--all adds the full-size encoder and predictor batching); summaries in
+# out/isa_emulation.json, out/isa_emulation_amx.json and out/isa_emulation_baseline.json
 isa-emulation:
     cargo build --release -p ljepa-isa-check
     mkdir -p out
     timeout 900 {{python}} scripts/isa_emulation.py --json out/isa_emulation.json
     timeout 900 {{python}} scripts/isa_emulation.py --amx --json out/isa_emulation_amx.json
+    timeout 900 {{python}} scripts/isa_emulation.py --baseline --json out/isa_emulation_baseline.json
 
 # throughput benchmarks (criterion; needs the demo weights)
 bench: build demo-weights

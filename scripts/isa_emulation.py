@@ -10,7 +10,11 @@ same inputs:
 2. inside the Bochs CPU emulator (the `bochscpu-python` wheel from PyPI) configured as a
    Sapphire Rapids: AVX-512 F/VL/DQ/BW and AVX512-BF16. Bochs as built there has no AMX; with
    `--amx` the guest has the tiles anyway, executed by this script (the "AMX" section below,
-   scripts/amx_tiles.c), and the cases on the best bf16 kernel run on the AMX kernel.
+   scripts/amx_tiles.c), and the cases on the best bf16 kernel run on the AMX kernel. With
+   `--baseline` it is a Sandy Bridge instead (AVX, neither AVX2 nor FMA nor AVX-512): the
+   route of a CPU on which none of the kernels' SIMD variants runs — the `gemm` crate in its
+   tiles of one shape, the portable element-wise kernels — for the cases that reach the
+   kernels only through their run-time dispatch (the models, fine-tuning, batching).
 
 and compares them with each case's contract (bit for bit, or within a stated tolerance, and
 against the reference).
@@ -31,7 +35,7 @@ Two bugs of that Bochs are worked around (docs/kernels.md §9): the compressed d
 whose vector index is zmm16–31 (that instruction is executed here).
 
 Usage: python scripts/isa_emulation.py [--lib target/release/libljepa_isa_check.so] [--json F]
-       [--amx] [--all] [--cases 0,3] [--no-workarounds] [--verbose] [--trace N]
+       [--amx | --baseline] [--all] [--cases 0,3] [--no-workarounds] [--verbose] [--trace N]
 Exit status 0 when every case meets its contract, 1 otherwise (2 for usage). Needs gcc (the
 glibc shim below, the tile unit) and objdump (finding the displacements, CPUID and XGETBV).
 """
@@ -59,6 +63,14 @@ STUB = bytes([0x48, 0x89, 0xC7, 0xB8]) + DONE.to_bytes(4, "little") + bytes([0x0
 SPIN = bytes([0xEB, 0xFE])
 # Bochs's CPU models, in the order of its cpudb (bochscpu's `cpu.model` parameter).
 SAPPHIRE_RAPIDS = 30
+SANDY_BRIDGE = 17  # corei7_sandy_bridge_2600k: AVX, no FMA, no AVX2 (--baseline)
+# XCR0 the guest runs with: x87, SSE, AVX, and on the Sapphire Rapids the AVX-512 opmask /
+# ZMM_Hi256 / Hi16_ZMM state
+XCR0_AVX512, XCR0_AVX = 0xE7, 0x7
+# glibc picks its string functions (memcpy, memset, strlen) once, natively, for this host's
+# CPU; under --baseline the guest calls them too, so the process runs with the AVX2 / FMA / BMI2
+# variants turned off (the SSE2 and AVX ones remain, which a Sandy Bridge has)
+BASELINE_TUNABLES = "glibc.cpu.hwcaps=-AVX2,-AVX_Fast_Unaligned_Load,-FMA,-BMI2"
 # x86-64 system calls the guest may make, forwarded to the host as they are.
 SYS = {
     0: "read",
@@ -107,6 +119,8 @@ def load_library(path):
     lib.ljepa_isa_case_slow.argtypes = [ctypes.c_uint32]
     lib.ljepa_isa_case_bf16.restype = ctypes.c_int32
     lib.ljepa_isa_case_bf16.argtypes = [ctypes.c_uint32]
+    lib.ljepa_isa_case_dispatched.restype = ctypes.c_int32
+    lib.ljepa_isa_case_dispatched.argtypes = [ctypes.c_uint32]
     lib.ljepa_isa_case_run.restype = ctypes.c_int64
     lib.ljepa_isa_case_run.argtypes = [ctypes.c_uint32, ctypes.c_uint32, ctypes.c_void_p, ctypes.c_size_t]
     lib.ljepa_isa_park_worker.restype = ctypes.c_void_p
@@ -134,6 +148,7 @@ def cases(lib):
                 "reference_tolerance": lib.ljepa_isa_case_reference_tolerance(i),
                 "slow": lib.ljepa_isa_case_slow(i) == 1,
                 "bf16": lib.ljepa_isa_case_bf16(i) == 1,
+                "dispatched": lib.ljepa_isa_case_dispatched(i) == 1,
             }
         )
     return out
@@ -164,7 +179,7 @@ def native(lib_path, out_path):
 
 
 # set from the command line (main)
-OPTIONS = {"verbose": False, "trace": 0, "cases": None, "workarounds": True, "all": False, "amx": False}
+OPTIONS = {"verbose": False, "trace": 0, "cases": None, "workarounds": True, "all": False, "amx": False, "baseline": False}
 
 
 def debug(msg):
@@ -338,7 +353,7 @@ class Guest:
         cr4 = self.b.cpu.ControlRegister(st.cr4)
         cr4.OSFXSR = cr4.OSXMMEXCPT = cr4.OSXSAVE = True
         st.cr4 = int(cr4)
-        st.xcr0 = 0xE7  # x87, SSE, AVX, AVX-512 opmask / ZMM_Hi256 / Hi16_ZMM
+        st.xcr0 = XCR0_AVX if OPTIONS["baseline"] else XCR0_AVX512
         st.cr3 = self.pml4_gpa
         st.mxcsr = MXCSR_FLUSHING
         st.fpcw = 0x37F
@@ -1033,16 +1048,21 @@ def import_bochscpu(workdir):
         raise SystemExit("bochscpu: no cpu.model parameter")
     set_enum = core._ZN15bx_param_enum_c3setEl
     set_enum.argtypes = [ctypes.c_void_p, ctypes.c_long]
-    set_enum(param, SAPPHIRE_RAPIDS)
+    set_enum(param, SANDY_BRIDGE if OPTIONS["baseline"] else SAPPHIRE_RAPIDS)
     return bochscpu
 
 
 def selected(i, case):
     """Whether case i runs: the ones asked for, else every case but the slow ones (or all);
-    under --amx only those on the best bf16 kernel (the others run no tile code)."""
+    under --amx only those on the best bf16 kernel (the others run no tile code), under
+    --baseline only those that take the run-time dispatch (the others call a SIMD variant)."""
     if OPTIONS["cases"] is not None:
         return i in OPTIONS["cases"]
-    return (OPTIONS["all"] or not case["slow"]) and (case["bf16"] or not OPTIONS["amx"])
+    return (
+        (OPTIONS["all"] or not case["slow"])
+        and (case["bf16"] or not OPTIONS["amx"])
+        and (case["dispatched"] or not OPTIONS["baseline"])
+    )
 
 
 def emulated(lib, lib_path, bochscpu, table, tiles):
@@ -1062,8 +1082,9 @@ def emulated(lib, lib_path, bochscpu, table, tiles):
         results["pages"] = len(guest.mapped)
         results["setup_s"] = time.time() - t0
         debug(f"guest ready: {len(guest.mapped)} pages")
-        results["bochs_disp8_scales"] = bochs_disp8_scales(guest)
-        if not OPTIONS["workarounds"]:
+        # the two workarounds are for AVX-512 instructions, which a baseline guest has none of
+        results["bochs_disp8_scales"] = None if OPTIONS["baseline"] else bochs_disp8_scales(guest)
+        if not OPTIONS["workarounds"] or OPTIONS["baseline"]:
             results["patched_displacements"] = 0
             guest.emulate_gathers = False
         else:
@@ -1124,6 +1145,11 @@ def main():
         action="store_true",
         help="give the guest AMX-TILE and AMX-BF16, executed by this script (scripts/amx_tiles.c); runs the bf16 cases",
     )
+    ap.add_argument(
+        "--baseline",
+        action="store_true",
+        help="emulate a Sandy Bridge (neither AVX2 + FMA nor AVX-512) instead; runs the cases that take the run-time dispatch",
+    )
     ap.add_argument("--trace", type=int, default=0, metavar="N", help="on a fault, print the last N instructions (slow)")
     ap.add_argument("--verbose", action="store_true")
     ap.add_argument("--native", metavar="NPZ", help=argparse.SUPPRESS)  # the child's mode
@@ -1133,7 +1159,14 @@ def main():
     except ValueError:
         ap.error(f"--cases {args.cases!r}: expected numbers separated by commas")
     OPTIONS.update(verbose=args.verbose, trace=args.trace, cases=cases_wanted, workarounds=not args.no_workarounds)
-    OPTIONS.update(all=args.all, amx=args.amx)
+    if args.amx and args.baseline:
+        ap.error("--amx and --baseline: one emulated CPU at a time")
+    OPTIONS.update(all=args.all, amx=args.amx, baseline=args.baseline)
+    if args.baseline and os.environ.get("GLIBC_TUNABLES") != BASELINE_TUNABLES:
+        # glibc reads its tunables at start: run again with them (the native child inherits them)
+        env = dict(os.environ, GLIBC_TUNABLES=BASELINE_TUNABLES)
+        sys.stdout.flush()
+        os.execve(sys.executable, [sys.executable, os.path.abspath(__file__)] + sys.argv[1:], env)
     lib_path = os.path.abspath(args.lib)
     if not os.path.exists(lib_path):
         ap.exit(2, f"{args.lib}: no such library (cargo build --release -p ljepa-isa-check)\n")
@@ -1160,6 +1193,7 @@ def main():
         # the child runs the same selection (the options that choose it, passed on)
         child = [sys.executable, os.path.abspath(__file__), "--lib", lib_path, "--native", npz]
         child += (["--cases", args.cases] if args.cases is not None else []) + ["--all"] * args.all + ["--amx"] * args.amx
+        child += ["--baseline"] * args.baseline
         subprocess.run(child, check=True)
         ref = np.load(npz)
         bochscpu = import_bochscpu(work)
@@ -1186,8 +1220,9 @@ def main():
         "workarounds": OPTIONS["workarounds"],
         "native": native_features,
         "emulated": describe(emu.get("features", 0)),
-        "emulator": "bochscpu-python, Bochs cpu model sapphire_rapids"
-        + (", AMX-TILE / AMX-BF16 executed by scripts/amx_tiles.c" if args.amx else " (no AMX)"),
+        "emulator": "bochscpu-python, Bochs cpu model "
+        + ("corei7_sandy_bridge_2600k (AVX; no FMA, AVX2 or AVX-512)" if args.baseline else "sapphire_rapids")
+        + (", AMX-TILE / AMX-BF16 executed by scripts/amx_tiles.c" if args.amx else "" if args.baseline else " (no AMX)"),
         "pages_mapped": emu.get("pages"),
         "guest_syscalls": emu.get("syscalls"),
         "bochs_disp8_scales": emu.get("bochs_disp8_scales"),
@@ -1201,7 +1236,7 @@ def main():
         "error": emu["error"],
     }
     ok = emu["error"] is None
-    want = describe(0b1111 | 3 << 8) if args.amx else describe(0b0111 | 2 << 8)
+    want = describe(0) if args.baseline else describe(0b1111 | 3 << 8) if args.amx else describe(0b0111 | 2 << 8)
     if ok and summary["emulated"] != want:
         summary["error"] = f"the emulated CPU reports {summary['emulated']}, expected {want}"
         ok = False

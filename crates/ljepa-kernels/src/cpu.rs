@@ -67,6 +67,68 @@ macro_rules! simd_dispatch {
 }
 pub(crate) use simd_dispatch;
 
+/// Whether the `gemm` crate (0.19) can run its matrix products on this CPU, or why not. It is
+/// candle's CPU matmul and this crate's fallback (`gemm::fallback`), and it picks its kernel from
+/// one feature bit — its FMA kernel where FMA is detected, its AVX-512 one where AVX-512F is —
+/// and then asks `pulp` for that kernel's whole level (x86-64-v3: AVX2, BMI1, BMI2, LZCNT,
+/// FMA, ...; v4: also AVX-512 F, BW, CD, DQ, VL), unwrapping the answer: on a CPU with FMA but
+/// not AVX2 (AMD's Piledriver and Steamroller cores, or Bochs's Ivy Bridge model, where
+/// `scripts/isa_emulation.py` met it) its first product panics. The command line checks this
+/// first and says so instead.
+pub fn gemm_crate_runs_here() -> Result<(), String> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::is_x86_feature_detected as has;
+        let detected = |f: &str| match f {
+            "fma" => has!("fma"),
+            "avx2" => has!("avx2"),
+            "bmi1" => has!("bmi1"),
+            "bmi2" => has!("bmi2"),
+            "lzcnt" => has!("lzcnt"),
+            "popcnt" => has!("popcnt"),
+            "avx" => has!("avx"),
+            "sse4.2" => has!("sse4.2"),
+            "avx512f" => has!("avx512f"),
+            "avx512bw" => has!("avx512bw"),
+            "avx512cd" => has!("avx512cd"),
+            "avx512dq" => has!("avx512dq"),
+            "avx512vl" => has!("avx512vl"),
+            _ => false,
+        };
+        gemm_crate_runs_with(detected)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        Ok(())
+    }
+}
+
+/// [`gemm_crate_runs_here`] for a CPU with the features `has` names.
+fn gemm_crate_runs_with(has: impl Fn(&str) -> bool) -> Result<(), String> {
+    const V3: [&str; 8] = [
+        "sse4.2", "popcnt", "avx", "avx2", "bmi1", "bmi2", "fma", "lzcnt",
+    ];
+    const V4: [&str; 5] = ["avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"];
+    let missing = |level: &[&'static str]| -> Vec<&'static str> {
+        level.iter().copied().filter(|f| !has(f)).collect()
+    };
+    let (v3, v4) = (missing(&V3), missing(&V4));
+    let why = |bit: &str, lacks: &[&str]| {
+        format!(
+            "this CPU has {bit} but not {}: the `gemm` crate, which candle's CPU matrix products run on, \
+             takes its {bit} kernels from that bit alone and panics without the rest of their level",
+            lacks.join(", ")
+        )
+    };
+    if has("avx512f") && !(v4.is_empty() && v3.is_empty()) {
+        return Err(why("AVX-512F", &[v4, v3].concat()));
+    }
+    if has("fma") && !v3.is_empty() {
+        return Err(why("FMA", &v3));
+    }
+    Ok(())
+}
+
 /// Whether this CPU has AVX512-BF16 (`vdpbf16ps`) beside the AVX-512 set of [`has_avx512`]:
 /// the middle kernel of the bf16 GEMM (`gemm::bf16`).
 #[inline]
@@ -208,6 +270,44 @@ pub fn flush_subnormals_everywhere() {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_gemm_crate_check_names_the_cpus_it_panics_on() {
+        fn cpu<'a>(features: &'a [&'a str]) -> impl Fn(&str) -> bool + 'a {
+            move |f| features.contains(&f)
+        }
+        let v3 = [
+            "sse4.2", "popcnt", "avx", "avx2", "bmi1", "bmi2", "fma", "lzcnt",
+        ];
+        assert_eq!(gemm_crate_runs_with(cpu(&[])), Ok(()), "baseline x86-64");
+        assert_eq!(
+            gemm_crate_runs_with(cpu(&["sse4.2", "popcnt", "avx"])),
+            Ok(()),
+            "Sandy Bridge"
+        );
+        assert_eq!(gemm_crate_runs_with(cpu(&v3)), Ok(()), "Haswell");
+        // Piledriver: AVX and FMA3, BMI1, LZCNT, no AVX2 or BMI2
+        let piledriver = cpu(&["sse4.2", "popcnt", "avx", "fma", "bmi1", "lzcnt"]);
+        let err = gemm_crate_runs_with(piledriver).unwrap_err();
+        assert!(err.contains("has FMA but not avx2, bmi2"), "{err}");
+        let skylake_x = [
+            "sse4.2", "popcnt", "avx", "avx2", "bmi1", "bmi2", "fma", "lzcnt", "avx512f",
+            "avx512bw", "avx512cd", "avx512dq", "avx512vl",
+        ];
+        assert_eq!(gemm_crate_runs_with(cpu(&skylake_x)), Ok(()), "Skylake-X");
+        // Knights Landing: AVX-512 F and CD without BW, DQ and VL
+        let knl = cpu(&[
+            "sse4.2", "popcnt", "avx", "avx2", "bmi1", "bmi2", "fma", "lzcnt", "avx512f",
+            "avx512cd",
+        ]);
+        let err = gemm_crate_runs_with(knl).unwrap_err();
+        assert!(
+            err.contains("has AVX-512F but not avx512bw, avx512dq, avx512vl"),
+            "{err}"
+        );
+        // this machine: the suite runs here, so the gemm crate does
+        assert_eq!(gemm_crate_runs_here(), Ok(()));
+    }
 
     #[test]
     #[cfg(target_arch = "x86_64")]

@@ -97,6 +97,13 @@ fn main() {
     // operands cost a microcode assist each (7x on a fine-tuning step, docs/kernels.md §6)
     ljepa_kernels::prepare_process();
     let cli = Cli::parse();
+    // every command but these two runs matrix products, which would panic inside the gemm crate
+    // on the CPUs this names (docs/kernels.md §6)
+    let computes = !matches!(cli.command, Command::Inspect(_) | Command::Synth(_));
+    if let (true, Err(why)) = (computes, ljepa_kernels::cpu::gemm_crate_runs_here()) {
+        eprintln!("error: {why}");
+        std::process::exit(1);
+    }
     let result = match &cli.command {
         Command::Encode(a) => encode::run(a),
         Command::Inspect(a) => inspect::run(a),

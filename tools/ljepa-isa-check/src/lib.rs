@@ -17,7 +17,8 @@
 //! The ABI (all functions `extern "C"`, no panics cross it):
 //! * `ljepa_isa_features()`: which kernels this CPU runs (bits, see [`features`]);
 //! * `ljepa_isa_case_count()`, `ljepa_isa_case_name(i, buf, cap)`, `ljepa_isa_case_tolerance(i)`,
-//!   `ljepa_isa_case_reference_tolerance(i)`, `ljepa_isa_case_slow(i)`, `ljepa_isa_case_bf16(i)`;
+//!   `ljepa_isa_case_reference_tolerance(i)`, `ljepa_isa_case_slow(i)`, `ljepa_isa_case_bf16(i)`,
+//!   `ljepa_isa_case_dispatched(i)`;
 //! * `ljepa_isa_case_run(i, reference, out, cap)`: the case's output (or its float64 reference)
 //!   into `out`, returning its length (more than `cap`: nothing written), −1 on a panic, −2 for
 //!   an unknown case or a case without a reference, −3 for a reference of zeros (as many as the
@@ -80,6 +81,11 @@ struct Case {
     bf16: bool,
     /// minutes in the emulator rather than seconds: run on request (`--all`)
     slow: bool,
+    /// reaches the kernels only through their run-time dispatch (the models, fine-tuning,
+    /// batching, the kernels without variants), so it runs on any x86-64 CPU: the `--baseline`
+    /// pass runs it on one with neither AVX-512 nor AVX2 + FMA; the other cases call one
+    /// variant directly
+    dispatched: bool,
 }
 
 /// `len` values in [-1, 1): SplitMix64's stream at `seed`, top 24 bits.
@@ -605,6 +611,7 @@ static CASES: &[Case] = &[
         run: || gemm_f32_epilogues(false),
         bf16: false,
         slow: false,
+        dispatched: false,
     },
     Case {
         name: "gemm_f32: 5 shapes x rows/packed x bias+GELU",
@@ -613,6 +620,7 @@ static CASES: &[Case] = &[
         run: || gemm_f32_epilogues(true),
         bf16: false,
         slow: false,
+        dispatched: false,
     },
     Case {
         name: "gemm_f32: plain products",
@@ -621,6 +629,7 @@ static CASES: &[Case] = &[
         run: gemm_f32_plain,
         bf16: false,
         slow: false,
+        dispatched: false,
     },
     Case {
         name: "gemm_bf16 on the f32 kernel (bf16 values on the f32 tile): plain products",
@@ -629,6 +638,7 @@ static CASES: &[Case] = &[
         run: || gemm_bf16_on(Bf16Kernel::F32, false),
         bf16: false,
         slow: false,
+        dispatched: false,
     },
     Case {
         name: "gemm_bf16 on the best kernel: plain and bias+GELU",
@@ -637,6 +647,7 @@ static CASES: &[Case] = &[
         run: || gemm_bf16_on(best_bf16(), true),
         bf16: true,
         slow: false,
+        dispatched: false,
     },
     Case {
         name: "gemm_bf16 on the best kernel: plain products",
@@ -645,6 +656,7 @@ static CASES: &[Case] = &[
         run: || gemm_bf16_on(best_bf16(), false),
         bf16: true,
         slow: false,
+        dispatched: false,
     },
     Case {
         name: "gemm_bf16 on the best kernel: fine-tuning's products at full width, transposed packs",
@@ -653,6 +665,7 @@ static CASES: &[Case] = &[
         run: training_products_bf16,
         bf16: true,
         slow: false,
+        dispatched: false,
     },
     Case {
         name: "gemm_bf16's own contracts on the best kernel: row slices, empty K, fused MLP = parts, pack from the transpose (1 where broken)",
@@ -661,6 +674,7 @@ static CASES: &[Case] = &[
         run: bf16_kernel_contracts,
         bf16: true,
         slow: false,
+        dispatched: false,
     },
     Case {
         name: "residual_mlp f32 (fused LayerNorm, fc1 + GELU, fc2 + residual)",
@@ -669,6 +683,7 @@ static CASES: &[Case] = &[
         run: residual_mlp_f32,
         bf16: false,
         slow: false,
+        dispatched: false,
     },
     Case {
         name: "residual_mlp_bf16 on the best kernel",
@@ -677,6 +692,7 @@ static CASES: &[Case] = &[
         run: residual_mlp_bf16_best,
         bf16: true,
         slow: false,
+        dispatched: false,
     },
     Case {
         name: "residual_attention f32 (fused in-projection, heads, out-projection)",
@@ -685,6 +701,7 @@ static CASES: &[Case] = &[
         run: residual_attention_f32,
         bf16: false,
         slow: false,
+        dispatched: false,
     },
     Case {
         name: "wide_head_attention f32 (64-wide heads)",
@@ -693,6 +710,7 @@ static CASES: &[Case] = &[
         run: || wide_heads(wide_head_attention),
         bf16: false,
         slow: false,
+        dispatched: false,
     },
     Case {
         name: "wide_head_attention_bf16 on the best kernel",
@@ -701,6 +719,7 @@ static CASES: &[Case] = &[
         run: || wide_heads(wide_head_attention_bf16),
         bf16: true,
         slow: false,
+        dispatched: false,
     },
     Case {
         name: "packed_attention, plain and key-masked (16-wide heads)",
@@ -709,6 +728,7 @@ static CASES: &[Case] = &[
         run: packed_attention_both,
         bf16: false,
         slow: false,
+        dispatched: true,
     },
     Case {
         name: "row kernels (GELU, softmax, LayerNorm, bias + residual, head split, transpose)",
@@ -717,6 +737,7 @@ static CASES: &[Case] = &[
         run: row_kernels,
         bf16: false,
         slow: false,
+        dispatched: true,
     },
     Case {
         name: "training kernels f32 (attention, LayerNorm, bias + act; forward and backward)",
@@ -725,6 +746,7 @@ static CASES: &[Case] = &[
         run: train_kernels,
         bf16: false,
         slow: false,
+        dispatched: true,
     },
     Case {
         name: "encoder tiny hf f32: every stage (backbone to decoder masks)",
@@ -733,6 +755,7 @@ static CASES: &[Case] = &[
         run: || models::encoder("tiny", "hf", Precision::F32, false),
         bf16: false,
         slow: false,
+        dispatched: true,
     },
     Case {
         name: "encoder tiny timm f32: every stage",
@@ -741,6 +764,7 @@ static CASES: &[Case] = &[
         run: || models::encoder("tiny", "timm", Precision::F32, false),
         bf16: false,
         slow: false,
+        dispatched: true,
     },
     Case {
         name: "encoder tiny hf bf16: every stage",
@@ -749,6 +773,7 @@ static CASES: &[Case] = &[
         run: || models::encoder("tiny", "hf", Precision::Bf16, false),
         bf16: true,
         slow: false,
+        dispatched: true,
     },
     Case {
         name: "predictor tiny pusht f32",
@@ -757,6 +782,7 @@ static CASES: &[Case] = &[
         run: || models::predictor("tiny", "pusht", Precision::F32),
         bf16: false,
         slow: false,
+        dispatched: true,
     },
     Case {
         name: "predictor tiny clevrer f32",
@@ -765,6 +791,7 @@ static CASES: &[Case] = &[
         run: || models::predictor("tiny", "clevrer", Precision::F32),
         bf16: false,
         slow: false,
+        dispatched: true,
     },
     Case {
         name: "predictor tiny libero f32",
@@ -773,6 +800,7 @@ static CASES: &[Case] = &[
         run: || models::predictor("tiny", "libero", Precision::F32),
         bf16: false,
         slow: false,
+        dispatched: true,
     },
     Case {
         name: "predictor tiny libero_fac f32",
@@ -781,6 +809,7 @@ static CASES: &[Case] = &[
         run: || models::predictor("tiny", "libero_fac", Precision::F32),
         bf16: false,
         slow: false,
+        dispatched: true,
     },
     Case {
         name: "predictor tiny libero bf16",
@@ -789,6 +818,7 @@ static CASES: &[Case] = &[
         run: || models::predictor("tiny", "libero", Precision::Bf16),
         bf16: true,
         slow: false,
+        dispatched: true,
     },
     Case {
         name: "predictor full libero f32 (fixtures/full, made by just fixtures)",
@@ -797,6 +827,7 @@ static CASES: &[Case] = &[
         run: || models::predictor("full", "libero", Precision::F32),
         bf16: false,
         slow: false,
+        dispatched: true,
     },
     Case {
         name: "predictor full libero bf16",
@@ -805,6 +836,7 @@ static CASES: &[Case] = &[
         run: || models::predictor("full", "libero", Precision::Bf16),
         bf16: true,
         slow: false,
+        dispatched: true,
     },
     Case {
         name:
@@ -814,6 +846,7 @@ static CASES: &[Case] = &[
         run: || models::finetune(Precision::F32),
         bf16: false,
         slow: false,
+        dispatched: true,
     },
     Case {
         name: "fine-tuning gradients bf16 (mixed precision): 1 - smallest gradient cosine",
@@ -822,6 +855,7 @@ static CASES: &[Case] = &[
         run: || models::finetune(Precision::Bf16),
         bf16: true,
         slow: false,
+        dispatched: true,
     },
     Case {
         name: "batching: tiny libero predictors f32 and bf16, 5 samples at once minus each alone (all 0)",
@@ -830,6 +864,7 @@ static CASES: &[Case] = &[
         run: tiny_predictor_batching,
         bf16: true,
         slow: false,
+        dispatched: true,
     },
     Case {
         name: "batching: tiny encoder hf f32 and bf16, 1 and 3 frames at a time minus 4 (all 0)",
@@ -838,6 +873,7 @@ static CASES: &[Case] = &[
         run: encoder_batching,
         bf16: true,
         slow: false,
+        dispatched: true,
     },
     Case {
         name: "encoder full hf f32, first frame: every stage (fixtures/full)",
@@ -846,6 +882,7 @@ static CASES: &[Case] = &[
         run: || models::encoder("full", "hf", Precision::F32, true),
         bf16: false,
         slow: true,
+        dispatched: true,
     },
     Case {
         name: "encoder full hf bf16, first frame: every stage",
@@ -854,6 +891,7 @@ static CASES: &[Case] = &[
         run: || models::encoder("full", "hf", Precision::Bf16, true),
         bf16: true,
         slow: true,
+        dispatched: true,
     },
     Case {
         name: "batching: full libero predictor f32, 5 samples at once minus each alone (all 0)",
@@ -862,6 +900,7 @@ static CASES: &[Case] = &[
         run: || models::predictor_batching("full", "libero", Precision::F32),
         bf16: false,
         slow: true,
+        dispatched: true,
     },
     Case {
         name: "batching: full libero predictor bf16, 5 samples at once minus each alone (all 0)",
@@ -870,6 +909,7 @@ static CASES: &[Case] = &[
         run: || models::predictor_batching("full", "libero", Precision::Bf16),
         bf16: true,
         slow: true,
+        dispatched: true,
     },
 ];
 
@@ -946,6 +986,13 @@ pub extern "C" fn ljepa_isa_case_tolerance(case: u32) -> f64 {
 #[no_mangle]
 pub extern "C" fn ljepa_isa_case_slow(case: u32) -> i32 {
     CASES.get(case as usize).map_or(-1, |c| c.slow as i32)
+}
+
+/// 1 for a case that reaches the kernels only through their run-time dispatch (so it runs on a
+/// CPU without AVX2 + FMA too), 0 for one that calls a variant directly, −1 for an unknown case.
+#[no_mangle]
+pub extern "C" fn ljepa_isa_case_dispatched(case: u32) -> i32 {
+    CASES.get(case as usize).map_or(-1, |c| c.dispatched as i32)
 }
 
 /// 1 for a case that runs the best bf16 kernel (whichever the CPU has: AMX, AVX512-BF16 or the
