@@ -1,4 +1,4 @@
-//! The one CPU-feature check of the crate and the one dispatch macro built on it.
+//! The crate's CPU-feature checks and the one dispatch macro built on them.
 //!
 //! The crate is compiled for baseline x86-64 (SSE2), so the compiler vectorises the portable
 //! loops 4 lanes wide; `simd_dispatch!` compiles a kernel twice more, with AVX-512 and with
