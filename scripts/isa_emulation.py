@@ -1217,7 +1217,7 @@ def main():
         "bochscpu_python": importlib.metadata.version("bochscpu-python"),
         "cases_selected": None if OPTIONS["cases"] is None else sorted(OPTIONS["cases"]),
         "slow_cases_run": OPTIONS["all"],
-        "workarounds": OPTIONS["workarounds"],
+        "workarounds": OPTIONS["workarounds"] and not args.baseline,  # AVX-512 ones: none under --baseline
         "native": native_features,
         "emulated": describe(emu.get("features", 0)),
         "emulator": "bochscpu-python, Bochs cpu model "
