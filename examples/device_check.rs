@@ -36,8 +36,7 @@
 //! [--reps 5] [--skip-throughput] [--root DIR] [--cli-slots DIR]`. The fixtures are read under
 //! `--root` (default: the current directory, which `scripts/device-check.sh` makes the tree's
 //! root) — not under the build machine's source path, which a carried binary would otherwise
-//! look in. Exit 1 if a
-//! parity bound is missed or anything fails.
+//! look in. Exit 1 if a parity bound is missed or anything fails.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

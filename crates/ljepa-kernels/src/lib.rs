@@ -5,7 +5,7 @@
 //!
 //! The modules import downward only, in this order (each uses only those above it):
 //!
-//! * [`cpu`]: the one CPU-feature check and the one dispatch macro (`simd_dispatch!`);
+//! * [`cpu`]: the CPU-feature checks and the one dispatch macro (`simd_dispatch!`);
 //! * [`alloc`]: output buffers that are not zero-filled, and the allocator set-up
 //!   ([`keep_freed_memory`]);
 //! * [`math`]: branch-free erf, exp and GELU that the compiler vectorises;
@@ -33,6 +33,16 @@ pub mod rows;
 pub mod train;
 
 pub use alloc::keep_freed_memory;
+
+/// `f` on a pool of its own with `threads` threads: the kernel tests' thread-count comparisons.
+#[cfg(test)]
+pub(crate) fn on_threads<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap()
+        .install(f)
+}
 
 /// The process set-up of the programs built on this crate (`ljepa`, the benchmarks, the
 /// examples): glibc's malloc keeps freed memory ([`keep_freed_memory`]; `LJEPA_NO_MALLOPT=1`

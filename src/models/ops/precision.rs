@@ -45,19 +45,20 @@ impl Precision {
             return format!("candle-{place}-{}-blocks{rows}x{matrices}", self.name());
         }
         // the gemm crate, where it runs, in tiles of one shape (its sums follow the shape)
-        let tiles = format!(
-            "gemm-crate-tiles{}x{}",
-            gemm::GEMM_CRATE_ROW_BLOCK,
-            gemm::GEMM_CRATE_COL_BLOCK
-        );
+        let tiles = || {
+            let (rows, cols) = (gemm::GEMM_CRATE_ROW_BLOCK, gemm::GEMM_CRATE_COL_BLOCK);
+            format!("gemm-crate-tiles{rows}x{cols}")
+        };
         match self {
             Self::F32 if use_small_gemm() && ljepa_kernels::cpu::has_avx512() => {
                 "f32-small-gemm".into()
             }
             Self::F32 if use_small_gemm() => "f32-small-gemm-avx2".into(),
-            Self::F32 => format!("f32-{tiles}"),
-            Self::Bf16 => gemm::Bf16Kernel::best()
-                .map_or_else(|| format!("bf16-rounded-f32-{tiles}"), |k| k.name().into()),
+            Self::F32 => format!("f32-{}", tiles()),
+            Self::Bf16 => gemm::Bf16Kernel::best().map_or_else(
+                || format!("bf16-rounded-f32-{}", tiles()),
+                |k| k.name().into(),
+            ),
         }
     }
 }

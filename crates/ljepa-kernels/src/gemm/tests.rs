@@ -6,6 +6,7 @@ use super::panels::{transpose_portable, NR};
 use super::tile::gemm_wt_on;
 use super::*;
 use crate::cpu::{has_avx2_fma, has_avx512};
+use crate::on_threads;
 use crate::rng::test_values as values;
 use crate::rows::{layer_norm_rows, RowNorm};
 
@@ -136,12 +137,10 @@ fn fused_mlp_is_bit_equal_to_its_two_gemms() {
         };
         gemm_wt(&h, Weights::Packed(&p2), m, d, hidden, ep, &mut want);
         for threads in [1, 3] {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
             let mut got = vec![f32::NAN; m * d];
-            pool.install(|| residual_mlp(&x, m, norm, &p1, &b1, &p2, &b2, &mut got));
+            on_threads(threads, || {
+                residual_mlp(&x, m, norm, &p1, &b1, &p2, &b2, &mut got)
+            });
             assert_eq!(got, want, "{m}×{d}×{hidden} on {threads} threads");
         }
     }
@@ -186,12 +185,10 @@ fn result_does_not_depend_on_the_thread_count() {
     let x = values(m * k, 5);
     let w = values(n * k, 6);
     let run = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap();
         let mut out = vec![0f32; m * n];
-        pool.install(|| gemm_wt(&x, Weights::Rows(&w), m, n, k, Epilogue::None, &mut out));
+        on_threads(threads, || {
+            gemm_wt(&x, Weights::Rows(&w), m, n, k, Epilogue::None, &mut out)
+        });
         out
     };
     assert_eq!(run(1), run(3));
@@ -314,12 +311,10 @@ fn gemm_crate_sums_do_not_depend_on_the_shape_position_or_threads() {
         let x = values(rows * k, 7);
         let w = values(n * k, 8);
         let run = |from: usize, m: usize, threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
             let mut out = vec![f32::NAN; m * n];
-            pool.install(|| gemm_crate_wt(&x[from * k..(from + m) * k], &w, m, n, k, &mut out));
+            on_threads(threads, || {
+                gemm_crate_wt(&x[from * k..(from + m) * k], &w, m, n, k, &mut out)
+            });
             out
         };
         let all = run(0, rows, 2);

@@ -2,6 +2,7 @@
 //! each other, and its results against the row count, the row chunking and the thread count.
 
 use super::*;
+use crate::on_threads;
 use crate::rng::test_values as values;
 
 /// Every kernel this CPU runs (the tests skip the others).
@@ -180,12 +181,8 @@ fn results_do_not_depend_on_rows_chunking_or_threads() {
     for kernel in kernels() {
         let packed = PackedWeightBf16::for_kernel(kernel, &w, n, k);
         let go = |threads: usize, r0: usize, rows: usize| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
             let mut out = vec![f32::NAN; rows * n];
-            pool.install(|| {
+            on_threads(threads, || {
                 gemm_wt_bf16(
                     &x[r0 * k..(r0 + rows) * k],
                     &packed,
@@ -254,12 +251,10 @@ fn fused_mlp_is_bit_equal_to_its_parts() {
             };
             gemm_wt_bf16(&h, &p2, m, d, hidden, ep, &mut want);
             for threads in [1, 3] {
-                let pool = rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads)
-                    .build()
-                    .unwrap();
                 let mut got = vec![f32::NAN; m * d];
-                pool.install(|| residual_mlp_bf16(&x, m, norm, &p1, &b1, &p2, &b2, &mut got));
+                on_threads(threads, || {
+                    residual_mlp_bf16(&x, m, norm, &p1, &b1, &p2, &b2, &mut got)
+                });
                 assert_eq!(
                     got,
                     want,
@@ -339,11 +334,9 @@ fn wide_head_attention_bf16_is_batch_and_thread_independent() {
     let bias = values(3 * d, 82);
     let run = |b: usize, y: &[f32], threads: usize| {
         let mut out = vec![f32::NAN; b * l * d];
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap()
-            .install(|| wide_head_attention_bf16(y, &bias, (b, l), heads, &mut out));
+        on_threads(threads, || {
+            wide_head_attention_bf16(y, &bias, (b, l), heads, &mut out)
+        });
         out
     };
     let all = run(4, &y, 3);
