@@ -1,7 +1,8 @@
 //! libero-jepa: run and fine-tune object-centric JEPA world models (a frozen VideoSAUR slot
 //! encoder over DINOv2, and a C-JEPA-style action-conditioned predictor) on candle.
 //!
-//! One module per concern: `checkpoint` (the exported file format), `formats`
+//! One module per concern: `checkpoint` (the exported file format), `error` (the kinds of
+//! failure the boundaries map), `formats`
 //! (every file kind, format version and metadata key), `models`, `data`,
 //! `eval`, `planning` (the C-JEPA planning cost, CEM, offline and closed-loop evaluation),
 //! `report`, `finetune`, `train`, `task_match` (the ALOE head and the horizon sweep). The `ljepa` binary (src/bin/ljepa/) owns the command line.
@@ -14,6 +15,7 @@
 pub mod checkpoint;
 pub mod data;
 pub mod device;
+pub mod error;
 pub mod eval;
 pub mod finetune;
 pub mod formats;

@@ -327,6 +327,28 @@ pub enum ActionCondition {
     Shuffled { seed: u64 },
 }
 
+impl ActionCondition {
+    /// The conditions' names, as `ljepa rollout --condition` and the Python package take them.
+    pub const NAMES: [&'static str; 4] = ["gt", "zero", "random", "shuffled"];
+
+    /// The condition a name gives, with the seeds `ljepa rollout` derives from its `--seed`:
+    /// the random actions draw from seed + 1, the derangement from seed + 2 (the window choice
+    /// takes the seed itself, so the three streams differ). None for an unknown name.
+    pub fn named(name: &str, zero_mode: ZeroMode, seed: u64) -> Option<Self> {
+        Some(match name {
+            "gt" => Self::Gt,
+            "zero" => Self::Zero(zero_mode),
+            "random" => Self::Random {
+                seed: seed.wrapping_add(1),
+            },
+            "shuffled" => Self::Shuffled {
+                seed: seed.wrapping_add(2),
+            },
+            _ => return None,
+        })
+    }
+}
+
 /// What the Zero condition zeroes. `Raw` (the default): raw zeros — no motion, gripper 0 —
 /// then normalised, so the model sees −mean/std. `Normalised`: zeros in normalised space, i.e.
 /// the mean training action, which is what a PyTorch script zeroing the model's (already

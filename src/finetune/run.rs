@@ -54,6 +54,22 @@ pub struct RunInputs {
     /// Test hook: after this step (its checkpoint and evaluation), mark OUT/.waiting and block.
     pub wait_at_step: Option<u64>,
     pub progress: bool,
+    /// Called after every optimiser step (and its evaluation, on an evaluation step) with where
+    /// the run stands; an error it returns stops the run there, as a kill would (the last
+    /// checkpoint stays, `resume` continues from it). The Python package's progress callback.
+    pub on_step: Option<StepObserver>,
+}
+
+/// [`RunInputs::on_step`]'s callback.
+pub type StepObserver = std::sync::Arc<dyn Fn(&StepProgress) -> Result<()> + Send + Sync>;
+
+/// What [`RunInputs::on_step`] is told after a step.
+#[derive(Debug, Clone)]
+pub struct StepProgress {
+    pub step: u64,
+    pub steps: u64,
+    /// The evaluation made at this step, on an evaluation step.
+    pub eval: Option<EvalResult>,
 }
 
 /// Dropout keep masks from the trainer's stream.
@@ -507,7 +523,11 @@ impl<'a> EvalLog<'a> {
         }
     }
 
-    fn evaluate(&mut self, step: u64, ema: Option<&BTreeMap<String, Tensor>>) -> Result<()> {
+    fn evaluate(
+        &mut self,
+        step: u64,
+        ema: Option<&BTreeMap<String, Tensor>>,
+    ) -> Result<EvalResult> {
         let em = self.eval_model(ema)?;
         let r = self
             .set
@@ -533,7 +553,8 @@ impl<'a> EvalLog<'a> {
             step,
             extra,
             ..Default::default()
-        })
+        })?;
+        Ok(r)
     }
 }
 
@@ -581,6 +602,7 @@ fn train_loop(
     let ck_path = trainer.checkpoint_path();
     trainer.run(loss_fn, |step| {
         bar.set_position(step);
+        let mut eval = None;
         if eval_log.is_eval_step(step) {
             let ema = if c.eval_ema {
                 let f = LjepaFile::open_kind(&ck_path, kind::CJEPA_PREDICTOR, device)?;
@@ -594,7 +616,14 @@ fn train_loop(
             } else {
                 None
             };
-            eval_log.evaluate(step, ema.as_ref())?;
+            eval = Some(eval_log.evaluate(step, ema.as_ref())?);
+        }
+        if let Some(f) = &inp.on_step {
+            f(&StepProgress {
+                step,
+                steps: c.steps,
+                eval,
+            })?;
         }
         if wait == Some(step) {
             write_bytes_atomic(&out.join(".waiting"), step.to_string().as_bytes())?;

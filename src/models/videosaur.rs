@@ -480,6 +480,17 @@ pub struct EncoderOutput {
     pub decoder_masks: Option<Tensor>,
 }
 
+/// One frame of the scan ([`VideoSaur::scan_step`]), shapes for B frames.
+#[derive(Debug, Clone)]
+pub struct ScanStep {
+    /// [B,N,D]: the corrected slots of this frame.
+    pub slots: Tensor,
+    /// [B,N,D]: the transition predictor's output, the next frame's initialisation.
+    pub predicted_slots: Tensor,
+    /// [B,N,P]: slot-attention masks of the last iteration.
+    pub masks: Tensor,
+}
+
 #[derive(Debug, Clone, Copy)]
 pub struct EncodeOptions {
     pub decoder: bool,
@@ -596,27 +607,36 @@ impl VideoSaur {
         let (mut states, mut preds, mut masks) = (vec![], vec![], vec![]);
         let mut s = slots0.clone();
         for i in 0..t {
-            let iters = if i == 0 {
-                self.cfg.n_iters_first
-            } else {
-                self.cfg.n_iters
-            };
-            let (s_t, m_t) = self.corrector.forward_inference(
-                &s,
-                &features.get_on_dim(1, i)?.contiguous()?,
-                iters,
-            )?;
-            let p_t = self.predictor.forward_inference(&s_t, None)?;
-            states.push(s_t);
-            masks.push(m_t);
-            preds.push(p_t.clone());
-            s = p_t;
+            let step = self.scan_step(&s, &features.get_on_dim(1, i)?.contiguous()?, i == 0)?;
+            states.push(step.slots);
+            masks.push(step.masks);
+            preds.push(step.predicted_slots.clone());
+            s = step.predicted_slots;
         }
         Ok((
             Tensor::stack(&states, 1)?,
             Tensor::stack(&preds, 1)?,
             Tensor::stack(&masks, 1)?,
         ))
+    }
+
+    /// One frame of [`scan`](Self::scan): slot attention from `init` [B,N,D] over the frame's
+    /// `features` [B,P,D] (`n_iters_first` iterations on a scan's first frame, else `n_iters`),
+    /// then the transition predictor, whose output initialises the next frame. A control loop
+    /// that calls this frame by frame computes exactly what `scan` computes over the clip.
+    pub fn scan_step(&self, init: &Tensor, features: &Tensor, first: bool) -> Result<ScanStep> {
+        let iters = if first {
+            self.cfg.n_iters_first
+        } else {
+            self.cfg.n_iters
+        };
+        let (slots, masks) = self.corrector.forward_inference(init, features, iters)?;
+        let predicted_slots = self.predictor.forward_inference(&slots, None)?;
+        Ok(ScanStep {
+            slots,
+            predicted_slots,
+            masks,
+        })
     }
 
     /// SlotMixer masks for slots [M,N,D] -> [M,N,P].

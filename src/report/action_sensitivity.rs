@@ -33,7 +33,9 @@ pub struct ReportOptions {
     pub horizons: Vec<usize>,
     pub trajectories: usize,
     pub seed: u64,
-    pub out: PathBuf,
+    /// The output folder (report.json, report.md, the plots); None: nothing is written, the
+    /// report is only returned (the Python package's `report` without `out`).
+    pub out: Option<PathBuf>,
     /// Predicted frames appended per predictor call; None: each predictor's T_p (the public
     /// code's rollout appends every frame of a call).
     pub stride: Option<usize>,
@@ -93,7 +95,9 @@ pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
     let (results, md_rows) = aggregate(opts, &l.cks, &s);
     let md = markdown(opts, &l, &md_rows);
     let json = report_json(opts, &l, &s, results, device);
-    write_outputs(opts, &l.cks, &json, &md, &s.dumps)?;
+    if let Some(out) = &opts.out {
+        write_outputs(out, opts, &l.cks, &json, &md, &s.dumps)?;
+    }
     Ok(ReportOutput { json, markdown: md })
 }
 
@@ -371,21 +375,22 @@ fn report_json(
 
 /// The output folder: report.json, report.md, the plots, and the rollouts when asked.
 fn write_outputs(
+    out: &Path,
     opts: &ReportOptions,
     cks: &[Checkpoint],
     json: &Value,
     md: &str,
     dumps: &[(String, Tensor)],
 ) -> Result<()> {
-    std::fs::create_dir_all(&opts.out)
-        .with_context(|| format!("{}: cannot create", opts.out.display()))?;
-    crate::util::remove_dead_temps(&opts.out);
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("{}: cannot create", out.display()))?;
+    crate::util::remove_dead_temps(out);
     let mut text = serde_json::to_string_pretty(json)?;
     text.push('\n');
-    write_bytes_atomic(&opts.out.join("report.json"), text.as_bytes())?;
-    write_bytes_atomic(&opts.out.join("report.md"), md.as_bytes())?;
+    write_bytes_atomic(&out.join("report.json"), text.as_bytes())?;
+    write_bytes_atomic(&out.join("report.md"), md.as_bytes())?;
     draw_plots(
-        &opts.out,
+        out,
         json,
         &cks.iter()
             .map(|c| (c.name.clone(), c.step))
@@ -393,9 +398,9 @@ fn write_outputs(
         &opts.horizons,
         several_runs(cks),
     )?;
-    draw_figure1(&opts.out, json, cks, &opts.horizons)?;
+    draw_figure1(out, json, cks, &opts.horizons)?;
     if opts.dump_rollouts {
-        save_safetensors(&opts.out.join("rollouts.safetensors"), dumps, None)?;
+        save_safetensors(&out.join("rollouts.safetensors"), dumps, None)?;
     }
     Ok(())
 }

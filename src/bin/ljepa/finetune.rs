@@ -206,6 +206,7 @@ pub fn run(a: &FinetuneArgs) -> Result<()> {
             resume: a.resume,
             wait_at_step: a.wait_at_step,
             progress: !a.no_progress,
+            on_step: None,
         },
         &cfg,
         &device,

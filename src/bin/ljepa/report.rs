@@ -74,7 +74,7 @@ pub fn run(a: &ReportArgs) -> Result<()> {
             horizons: a.horizons.clone(),
             trajectories: a.trajectories,
             seed: a.seed,
-            out: a.out.clone(),
+            out: Some(a.out.clone()),
             stride: a.stride,
             history_actions: HistoryActions::keeping(a.keep_history_actions),
             reorder: !a.no_reorder,

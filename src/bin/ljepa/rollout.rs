@@ -131,16 +131,9 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
         "the shuffled condition needs at least two trajectories"
     );
     let batch = load_windows(&m, &windows, t_h, a.steps, rows, &device)?;
-    let cond = match a.condition {
-        Condition::Gt => ActionCondition::Gt,
-        Condition::Zero => ActionCondition::Zero(a.zero_mode),
-        Condition::Random => ActionCondition::Random {
-            seed: a.seed.wrapping_add(1),
-        },
-        Condition::Shuffled => ActionCondition::Shuffled {
-            seed: a.seed.wrapping_add(2),
-        },
-    };
+    let name = format!("{:?}", a.condition).to_lowercase();
+    let cond = ActionCondition::named(&name, a.zero_mode, a.seed)
+        .ok_or_else(|| anyhow::anyhow!("--condition {name}: unknown"))?;
     let pred = rollout_condition(&ck.model, &batch, t_h, cond, history_actions, &ro, a.batch)?;
     let config = json!({
         "slots_dir": a.slots.display().to_string(), "manifest_sha256": m.sha256,
