@@ -10,15 +10,19 @@ from ._errors import DtypeError, Error, FileAccessError, InputError, NotFoundErr
 from ._native import (
     Encoder,
     EncoderStream,
+    LiberoFile,
     Planner,
     Predictor,
     SlotFolder,
+    demo_seed,
     finetune,
     get_num_threads,
     kernel_name,
     report,
     set_num_threads,
 )
+
+from . import libero  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -29,13 +33,16 @@ __all__ = [
     "Error",
     "FileAccessError",
     "InputError",
+    "LiberoFile",
     "NotFoundError",
     "Planner",
     "Predictor",
     "SlotFolder",
+    "demo_seed",
     "finetune",
     "get_num_threads",
     "kernel_name",
+    "libero",
     "report",
     "set_num_threads",
 ]

@@ -280,3 +280,38 @@ def set_num_threads(threads: int) -> None:
 def get_num_threads() -> int: ...
 def kernel_name(dtype: str = "f32") -> str:
     """The matrix-product kernel a dtype runs on this CPU."""
+
+class LiberoFile:
+    """A LIBERO task file (released, OpenVLA no-noops, or ``ljepa synth``'s), opened and checked
+    as ``ljepa extract`` opens it."""
+
+    def __init__(self, path: _Path) -> None: ...
+    @property
+    def path(self) -> str: ...
+    @property
+    def task(self) -> str: ...
+    @property
+    def language(self) -> str: ...
+    @property
+    def variant(self) -> str:
+        """"released" or "derived" (OpenVLA-style regenerated files)."""
+    @property
+    def image_hw(self) -> Tuple[int, int]: ...
+    @property
+    def demos(self) -> List[Dict[str, Any]]:
+        """[{index, key, steps}] in number order."""
+    def __len__(self) -> int: ...
+    def read(
+        self,
+        demo: int,
+        frameskip: int = 4,
+        flip: str = "none",
+        action_offset: Optional[int] = None,
+    ) -> Dict[str, Any]:
+        """Demo number ``demo`` with ``extract``'s alignment: ``rgb`` ``uint8 [T',H,W,3]`` of the
+        kept frames (flip "none": as stored, which ``Encoder``'s default flip expects),
+        ``frames`` (their raw indices), raw ``actions`` ``float64 [T,7]`` and ``proprio``
+        ``[T,8]``, ``steps``."""
+
+def demo_seed(seed: int, file_name: str, demo: int) -> int:
+    """The slot-initialisation seed ``ljepa extract --seed seed`` gives a demo."""

@@ -21,7 +21,8 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
 use libero_jepa::checkpoint::LjepaFile;
-use libero_jepa::data::libero::{apply_flip, Flip};
+use libero_jepa::data::extract::{action_offset_for, kept_frames};
+use libero_jepa::data::libero::{apply_flip, Flip, TaskFile, Variant};
 use libero_jepa::data::preprocess::preprocess_rgb;
 use libero_jepa::data::slots::{read_demo, Manifest, Stats};
 use libero_jepa::device::parse_device;
@@ -700,7 +701,7 @@ impl Predictor {
                         "actions: shape {ad:?}, expected [{b},≥{rows},{}] (normalised stacked actions from the first history frame)",
                         c.action_width()
                     );
-                    a.narrow(1, 0, rows)?
+                    a.narrow(1, 0, rows)?.contiguous()?
                 }
                 (true, None) => anyhow::bail!("actions: this predictor takes actions; give [B,{rows},{}]", c.action_width()),
                 (false, _) => Tensor::zeros((b, rows, 0), DType::F32, &dev)?,
@@ -1127,6 +1128,126 @@ impl SlotFolder {
     }
 }
 
+/// A LIBERO task file (the released HDF5, OpenVLA's no-noops files, or `ljepa synth`'s), opened
+/// and checked as `ljepa extract` opens it.
+#[pyclass(module = "ljepa._native", frozen)]
+struct LiberoFile {
+    f: TaskFile,
+}
+
+#[pymethods]
+impl LiberoFile {
+    #[new]
+    fn new(py: Python<'_>, path: PathBuf) -> PyResult<Self> {
+        compute(py, move || Ok(Self { f: TaskFile::open(&path)? }))
+    }
+
+    #[getter]
+    fn path(&self) -> PathBuf {
+        self.f.path.clone()
+    }
+
+    #[getter]
+    fn task(&self) -> &str {
+        &self.f.task_name
+    }
+
+    /// The instruction as LIBERO derives it from the file name.
+    #[getter]
+    fn language(&self) -> &str {
+        &self.f.language
+    }
+
+    /// "released" (LIBERO's files) or "derived" (OpenVLA-style regenerated files).
+    #[getter]
+    fn variant(&self) -> &'static str {
+        match self.f.variant {
+            Variant::Released => "released",
+            Variant::Derived => "derived",
+        }
+    }
+
+    /// (H, W) of `obs/agentview_rgb`.
+    #[getter]
+    fn image_hw(&self) -> (usize, usize) {
+        self.f.image_hw
+    }
+
+    /// The demos in number order: [{index, key, steps}].
+    #[getter]
+    fn demos<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
+        let l = PyList::empty(py);
+        for d in &self.f.demos {
+            let e = PyDict::new(py);
+            e.set_item("index", d.index)?;
+            e.set_item("key", &d.key)?;
+            e.set_item("steps", d.len)?;
+            l.append(e)?;
+        }
+        Ok(l)
+    }
+
+    fn __len__(&self) -> usize {
+        self.f.demos.len()
+    }
+
+    /// Demo `demo` (its number, `demo_<n>`) with `ljepa extract`'s alignment: the kept frames
+    /// (every `frameskip`-th that has a full block of actions after it, `action_offset` steps
+    /// of lag: 1 for the released files, 0 for derived ones, unless given), their `rgb`
+    /// [T',H,W,3] u8 flipped as asked ("none": as stored, upside down, which `Encoder`'s default
+    /// flip expects), their raw `frames` indices, and every step's raw `actions` [T,7] and
+    /// `proprio` [T,8] (float64).
+    #[pyo3(signature = (demo, frameskip = 4, flip = "none", action_offset = None))]
+    fn read<'py>(
+        &self,
+        py: Python<'py>,
+        demo: usize,
+        frameskip: usize,
+        flip: &str,
+        action_offset: Option<usize>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let flip: Flip = choice(flip, "flip").map_err(|e| py_err(py, e))?;
+        let d = compute(py, || {
+            ensure!(frameskip >= 1, "frameskip must be at least 1");
+            let info = self
+                .f
+                .demos
+                .iter()
+                .find(|d| d.index == demo)
+                .with_context(|| format!("{}: no demo_{demo}", self.f.path.display()))?;
+            let o = action_offset_for(action_offset, self.f.variant);
+            let frames = kept_frames(info.len, frameskip, o);
+            ensure!(
+                !frames.is_empty(),
+                "{}: demo_{demo}: {} steps is too short for frameskip {frameskip} (action offset {o})",
+                self.f.path.display(),
+                info.len
+            );
+            Ok(self.f.read_demo(info, &frames, flip)?)
+        })?;
+        let (h, w) = d.hw;
+        let dict = PyDict::new(py);
+        let rgb = PyArray1::from_vec(py, d.rgb).reshape(vec![d.frames.len(), h, w, 3])?;
+        dict.set_item("rgb", rgb)?;
+        dict.set_item("frames", d.frames.clone())?;
+        let rows = |v: Vec<f64>, width: usize| -> PyResult<Bound<'py, PyAny>> {
+            let n = v.len() / width.max(1);
+            Ok(PyArray1::from_vec(py, v).reshape(vec![n, width])?.into_any())
+        };
+        dict.set_item("actions", rows(d.actions, 7)?)?;
+        dict.set_item("proprio", rows(d.proprio, 8)?)?;
+        dict.set_item("steps", d.len)?;
+        Ok(dict.into_any())
+    }
+}
+
+/// The slot-initialisation seed `ljepa extract --seed seed` gives demo `demo` of the task file
+/// named `file_name` (so a stream started with it reproduces the extracted slots).
+#[pyfunction]
+fn demo_seed(seed: u64, file_name: &str, demo: usize) -> u64 {
+    libero_jepa::data::extract::demo_seed(seed, file_name, demo)
+}
+
 // ------------------------------------------------------------------------------------------------
 // The report and fine-tuning
 
@@ -1370,6 +1491,8 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Predictor>()?;
     m.add_class::<Planner>()?;
     m.add_class::<SlotFolder>()?;
+    m.add_class::<LiberoFile>()?;
+    m.add_function(wrap_pyfunction!(demo_seed, m)?)?;
     m.add_function(wrap_pyfunction!(report, m)?)?;
     m.add_function(wrap_pyfunction!(finetune, m)?)?;
     m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
