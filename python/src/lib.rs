@@ -118,14 +118,16 @@ fn f32_tensor(obj: &Bound<'_, PyAny>, what: &str, device: &Device) -> PyResult<T
     let arr = obj.cast::<PyArrayDyn<f32>>().map_err(|_| py_err(py, wrong_type(obj, what, "float32")))?;
     let ro = arr.readonly();
     let shape = ro.shape().to_vec();
-    let t = match ro.as_slice() {
-        Ok(s) => {
+    // as_slice also takes a Fortran-ordered array (in its memory order): only C order is read
+    // as it lies
+    let t = match ro.as_slice().ok().filter(|_| arr.is_c_contiguous()) {
+        Some(s) => {
             if let Some(i) = s.iter().position(|x| !x.is_finite()) {
                 return Err(py_err(py, anyhow!("{what}: holds a non-finite value ({} at flat index {i})", s[i])));
             }
             Tensor::from_slice(s, shape.as_slice(), device)
         }
-        Err(_) => {
+        None => {
             let v: Vec<f32> = ro.as_array().iter().copied().collect();
             if let Some(i) = v.iter().position(|x| !x.is_finite()) {
                 return Err(py_err(py, anyhow!("{what}: holds a non-finite value ({} at flat index {i})", v[i])));
@@ -142,9 +144,9 @@ fn u8_array(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<(Vec<usize>, Vec<u8>
     let arr = obj.cast::<PyArrayDyn<u8>>().map_err(|_| py_err(py, wrong_type(obj, what, "uint8")))?;
     let ro = arr.readonly();
     let shape = ro.shape().to_vec();
-    let v = match ro.as_slice() {
-        Ok(s) => s.to_vec(),
-        Err(_) => ro.as_array().iter().copied().collect(),
+    let v = match ro.as_slice().ok().filter(|_| arr.is_c_contiguous()) {
+        Some(s) => s.to_vec(),
+        None => ro.as_array().iter().copied().collect(),
     };
     Ok((shape, v))
 }
