@@ -132,6 +132,7 @@ fixtures-tiny:
 # the whole test suite
 test: build fixtures fixtures-aloe fixtures-plan
     cargo test --release --workspace
+    {{just_executable()}} test-python
     {{just_executable()}} test-gpu-route
     {{just_executable()}} test-gemm-crate
     {{just_executable()}} isa-emulation
@@ -149,6 +150,17 @@ test-gpu-route: build fixtures fixtures-aloe fixtures-plan
 test-gemm-crate: build fixtures fixtures-aloe fixtures-plan
     LJEPA_GEMM=crate cargo test --release --test eval_invariants --test figures_cli --test plan_cli --test task_match -- batch thread reports
     LJEPA_GEMM=crate cargo test --release --test aloe_parity -- inference_logits_do_not_depend_on_batch_or_threads
+
+# the Python package: rebuilt into .venv from this checkout, then its pytest suite (python/tests:
+# parity with the CLI, the boundary's errors, the GIL, the caller's float state; ~1 min)
+test-python: build
+    VIRTUAL_ENV="$PWD/.venv" .venv/bin/maturin develop --release --quiet
+    cd python/tests && ../../.venv/bin/python -m pytest -q -p no:cacheprovider
+
+# a wheel of the Python package (abi3: one wheel for CPython ≥ 3.9) in target/wheels;
+# `just wheel --features cuda` builds the CUDA one (needs the CUDA toolchain, as device-check-build)
+wheel *args:
+    .venv/bin/maturin build --release --out target/wheels {{args}}
 
 # the kernels' AVX-512 and AVX512-BF16 code run inside an emulated CPU (Bochs, as a Sapphire
 # Rapids) and compared, case by case, with this CPU's own; then the bf16 cases again with the

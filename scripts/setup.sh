@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs what libero-jepa needs on a fresh Debian machine of this project's kind, then builds it:
 # the HDF5 C library, a Python virtual environment at .venv (torch + the export/ packages + `just`,
+# the Python package `ljepa` built from python/,
 # and, without their dependencies, LIBERO's loader robomimic 0.2.0 and the Bochs emulator library),
 # and the release build of the `ljepa` binary. Safe to run again: finished steps are skipped quickly.
 set -euo pipefail
@@ -26,7 +27,7 @@ df -h . | tail -1 | awk '{print "setup: " $4 " free on the disk holding the proj
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
 fi
-if ! .venv/bin/python -c "import torch, torchvision, safetensors, numpy, scipy, h5py, transformers, sklearn, six, tqdm" 2>/dev/null || [ ! -x .venv/bin/just ]; then
+if ! .venv/bin/python -c "import torch, torchvision, safetensors, numpy, scipy, h5py, transformers, sklearn, six, tqdm, maturin, pytest, gymnasium" 2>/dev/null || [ ! -x .venv/bin/just ] || [ ! -x .venv/bin/patchelf ]; then
   .venv/bin/python scripts/install_python_deps.py export/requirements.txt
 fi
 # LIBERO's data loader without its training-time dependencies, and the Bochs emulator library
@@ -36,4 +37,7 @@ if ! .venv/bin/python -c "import importlib.util as u, robomimic.utils.dataset; a
 fi
 
 cargo build --release --quiet
-echo "setup done: .venv ready, target/release/ljepa built"
+# the Python package `ljepa` into .venv, built from this checkout (editable: python/ljepa is the
+# package; maturin builds python/Cargo.toml into the same target/ as the binary)
+VIRTUAL_ENV="$PWD/.venv" .venv/bin/maturin develop --release --quiet
+echo "setup done: .venv ready, target/release/ljepa built, \`import ljepa\` installed"

@@ -66,10 +66,16 @@ fn build_pool(threads: usize) -> Result<rayon::ThreadPool> {
 }
 
 fn pool() -> Result<Arc<rayon::ThreadPool>> {
-    if let Some(p) = POOL.read().map_err(|_| anyhow!("thread pool lock poisoned"))?.as_ref() {
+    if let Some(p) = POOL
+        .read()
+        .map_err(|_| anyhow!("thread pool lock poisoned"))?
+        .as_ref()
+    {
         return Ok(p.clone());
     }
-    let mut w = POOL.write().map_err(|_| anyhow!("thread pool lock poisoned"))?;
+    let mut w = POOL
+        .write()
+        .map_err(|_| anyhow!("thread pool lock poisoned"))?;
     if w.is_none() {
         *w = Some(Arc::new(build_pool(0)?));
     }
@@ -115,7 +121,9 @@ fn compute<R: Send>(py: Python<'_>, f: impl FnOnce() -> Result<R> + Send) -> PyR
 /// order). Another dtype is a `DtypeError`, NaN or ±inf an `InputError`, both naming `what`.
 fn f32_tensor(obj: &Bound<'_, PyAny>, what: &str, device: &Device) -> PyResult<Tensor> {
     let py = obj.py();
-    let arr = obj.cast::<PyArrayDyn<f32>>().map_err(|_| py_err(py, wrong_type(obj, what, "float32")))?;
+    let arr = obj
+        .cast::<PyArrayDyn<f32>>()
+        .map_err(|_| py_err(py, wrong_type(obj, what, "float32")))?;
     let ro = arr.readonly();
     let shape = ro.shape().to_vec();
     // as_slice also takes a Fortran-ordered array (in its memory order): only C order is read
@@ -123,14 +131,26 @@ fn f32_tensor(obj: &Bound<'_, PyAny>, what: &str, device: &Device) -> PyResult<T
     let t = match ro.as_slice().ok().filter(|_| arr.is_c_contiguous()) {
         Some(s) => {
             if let Some(i) = s.iter().position(|x| !x.is_finite()) {
-                return Err(py_err(py, anyhow!("{what}: holds a non-finite value ({} at flat index {i})", s[i])));
+                return Err(py_err(
+                    py,
+                    anyhow!(
+                        "{what}: holds a non-finite value ({} at flat index {i})",
+                        s[i]
+                    ),
+                ));
             }
             Tensor::from_slice(s, shape.as_slice(), device)
         }
         None => {
             let v: Vec<f32> = ro.as_array().iter().copied().collect();
             if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-                return Err(py_err(py, anyhow!("{what}: holds a non-finite value ({} at flat index {i})", v[i])));
+                return Err(py_err(
+                    py,
+                    anyhow!(
+                        "{what}: holds a non-finite value ({} at flat index {i})",
+                        v[i]
+                    ),
+                ));
             }
             Tensor::from_vec(v, shape.as_slice(), device)
         }
@@ -141,7 +161,9 @@ fn f32_tensor(obj: &Bound<'_, PyAny>, what: &str, device: &Device) -> PyResult<T
 /// A uint8 numpy array's bytes and shape (one copy).
 fn u8_array(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<(Vec<usize>, Vec<u8>)> {
     let py = obj.py();
-    let arr = obj.cast::<PyArrayDyn<u8>>().map_err(|_| py_err(py, wrong_type(obj, what, "uint8")))?;
+    let arr = obj
+        .cast::<PyArrayDyn<u8>>()
+        .map_err(|_| py_err(py, wrong_type(obj, what, "uint8")))?;
     let ro = arr.readonly();
     let shape = ro.shape().to_vec();
     let v = match ro.as_slice().ok().filter(|_| arr.is_c_contiguous()) {
@@ -153,10 +175,16 @@ fn u8_array(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<(Vec<usize>, Vec<u8>
 
 fn wrong_type(obj: &Bound<'_, PyAny>, what: &str, want: &str) -> anyhow::Error {
     let got = match obj.getattr("dtype") {
-        Ok(d) => format!("an array of dtype {}", d.str().map(|s| s.to_string()).unwrap_or_default()),
+        Ok(d) => format!(
+            "an array of dtype {}",
+            d.str().map(|s| s.to_string()).unwrap_or_default()
+        ),
         Err(_) => format!(
             "a {}",
-            obj.get_type().name().map(|s| s.to_string()).unwrap_or_default()
+            obj.get_type()
+                .name()
+                .map(|s| s.to_string())
+                .unwrap_or_default()
         ),
     };
     anyhow::Error::new(WrongType(format!(
@@ -164,7 +192,11 @@ fn wrong_type(obj: &Bound<'_, PyAny>, what: &str, want: &str) -> anyhow::Error {
     )))
 }
 
-fn optional_f32(obj: Option<&Bound<'_, PyAny>>, what: &str, device: &Device) -> PyResult<Option<Tensor>> {
+fn optional_f32(
+    obj: Option<&Bound<'_, PyAny>>,
+    what: &str,
+    device: &Device,
+) -> PyResult<Option<Tensor>> {
     match obj {
         Some(o) if !o.is_none() => Ok(Some(f32_tensor(o, what, device)?)),
         _ => Ok(None),
@@ -234,7 +266,9 @@ fn frames_tensor(enc: &VideoSaur, shape: &[usize], mut rgb: Vec<u8>, flip: Flip)
     let (b, t, h, w) = match shape {
         [t, h, w, 3] => (1, *t, *h, *w),
         [b, t, h, w, 3] => (*b, *t, *h, *w),
-        _ => anyhow::bail!("frames: shape {shape:?}, expected [T,H,W,3] or [B,T,H,W,3] uint8 (RGB)"),
+        _ => {
+            anyhow::bail!("frames: shape {shape:?}, expected [T,H,W,3] or [B,T,H,W,3] uint8 (RGB)")
+        }
     };
     ensure!(
         b > 0 && t > 0 && h > 0 && w > 0,
@@ -242,19 +276,38 @@ fn frames_tensor(enc: &VideoSaur, shape: &[usize], mut rgb: Vec<u8>, flip: Flip)
     );
     apply_flip(&mut rgb, (b * t, h, w), flip);
     let c = &enc.cfg;
-    let f = preprocess_rgb(&rgb, (b * t, h, w), c.image_size, c.image_mean, c.image_std, enc.device())?;
+    let f = preprocess_rgb(
+        &rgb,
+        (b * t, h, w),
+        c.image_size,
+        c.image_mean,
+        c.image_std,
+        enc.device(),
+    )?;
     Ok(f.reshape((b, t, 3, c.image_size, c.image_size))?)
 }
 
 /// One frame [H,W,3] u8 as the frame's slot-attention features [1,P,D].
-fn frame_features(enc: &VideoSaur, shape: &[usize], mut rgb: Vec<u8>, flip: Flip) -> Result<Tensor> {
+fn frame_features(
+    enc: &VideoSaur,
+    shape: &[usize],
+    mut rgb: Vec<u8>,
+    flip: Flip,
+) -> Result<Tensor> {
     let (h, w) = match shape {
         [h, w, 3] if *h > 0 && *w > 0 => (*h, *w),
         _ => anyhow::bail!("frame: shape {shape:?}, expected [H,W,3] uint8 (RGB)"),
     };
     apply_flip(&mut rgb, (1, h, w), flip);
     let c = &enc.cfg;
-    let f = preprocess_rgb(&rgb, (1, h, w), c.image_size, c.image_mean, c.image_std, enc.device())?;
+    let f = preprocess_rgb(
+        &rgb,
+        (1, h, w),
+        c.image_size,
+        c.image_mean,
+        c.image_std,
+        enc.device(),
+    )?;
     Ok(enc.features(&enc.backbone_features(&f)?)?)
 }
 
@@ -359,7 +412,8 @@ impl Encoder {
                     frame_batch,
                 },
             )?;
-            let squeeze = |t: Tensor| -> Result<Host> { Host::of(&if single { t.squeeze(0)? } else { t }) };
+            let squeeze =
+                |t: Tensor| -> Result<Host> { Host::of(&if single { t.squeeze(0)? } else { t }) };
             Ok((
                 squeeze(o.slots)?,
                 masks.then(|| squeeze(o.masks)).transpose()?,
@@ -388,7 +442,11 @@ impl Encoder {
         let model = self.model.clone();
         let init = compute(py, move || {
             let c = &model.cfg;
-            Ok(model.initial_slots(&seeded_normal(seed, &[1, c.num_slots, c.slot_dim], model.device())?)?)
+            Ok(model.initial_slots(&seeded_normal(
+                seed,
+                &[1, c.num_slots, c.slot_dim],
+                model.device(),
+            )?)?)
         })?;
         Ok(EncoderStream {
             model: self.model.clone(),
@@ -420,7 +478,9 @@ struct EncoderStream {
 
 impl EncoderStream {
     fn lock(&self) -> Result<std::sync::MutexGuard<'_, StreamState>> {
-        self.state.lock().map_err(|_| anyhow!("the stream's state was poisoned by an earlier failure"))
+        self.state
+            .lock()
+            .map_err(|_| anyhow!("the stream's state was poisoned by an earlier failure"))
     }
 }
 
@@ -434,7 +494,12 @@ impl EncoderStream {
 
     /// Encodes the next frame [H,W,3] u8: its slots [N,D] (and masks [N,P] when asked).
     #[pyo3(signature = (frame, masks = false))]
-    fn step<'py>(&self, py: Python<'py>, frame: &Bound<'py, PyAny>, masks: bool) -> PyResult<Bound<'py, PyAny>> {
+    fn step<'py>(
+        &self,
+        py: Python<'py>,
+        frame: &Bound<'py, PyAny>,
+        masks: bool,
+    ) -> PyResult<Bound<'py, PyAny>> {
         let (shape, rgb) = u8_array(frame, "frame")?;
         let out = compute(py, || {
             let mut st = self.lock()?;
@@ -461,14 +526,17 @@ impl EncoderStream {
     /// Encodes a goal frame [H,W,3] u8 with slot attention initialised from the current slots
     /// (C-JEPA's `prev_slot`, as `ljepa plan closed-loop` encodes its goal): slots [N,D]. The
     /// stream's state is unchanged.
-    fn encode_goal<'py>(&self, py: Python<'py>, frame: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+    fn encode_goal<'py>(
+        &self,
+        py: Python<'py>,
+        frame: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
         let (shape, rgb) = u8_array(frame, "frame")?;
         let out = compute(py, || {
             let st = self.lock()?;
-            let cur = st
-                .current
-                .as_ref()
-                .context("encode_goal: step() the current frame first (the goal starts from its slots)")?;
+            let cur = st.current.as_ref().context(
+                "encode_goal: step() the current frame first (the goal starts from its slots)",
+            )?;
             let f = frame_features(&self.model, &shape, rgb, self.flip)?;
             let s = self.model.scan_step(cur, &f, true)?;
             Host::of(&s.slots.squeeze(0)?)
@@ -503,7 +571,11 @@ fn load_predictor(path: &Path, dtype: &str, device: &str) -> Result<Predictor> {
 
 /// `t` with a batch axis when it is missing (rank `rank - 1`).
 fn batched(t: Tensor, rank: usize) -> Result<Tensor> {
-    Ok(if t.rank() + 1 == rank { t.unsqueeze(0)? } else { t })
+    Ok(if t.rank() + 1 == rank {
+        t.unsqueeze(0)?
+    } else {
+        t
+    })
 }
 
 fn stats_arg(obj: Option<&Bound<'_, PyAny>>) -> PyResult<Option<ActionStats>> {
@@ -521,7 +593,8 @@ fn stats_arg(obj: Option<&Bound<'_, PyAny>>) -> PyResult<Option<ActionStats>> {
         py_err(
             o.py(),
             anyhow::Error::new(WrongType(
-                "action_stats: expected a SlotFolder or a (mean, std) pair of float sequences".into(),
+                "action_stats: expected a SlotFolder or a (mean, std) pair of float sequences"
+                    .into(),
             )),
         )
     })?;
@@ -628,7 +701,8 @@ impl Predictor {
             let unbatched = slots.rank() == 3;
             let slots = batched(slots, 4)?;
             let fix = |t: Option<Tensor>| -> Result<Option<Tensor>> {
-                t.map(|t| if unbatched { batched(t, 3) } else { Ok(t) }).transpose()
+                t.map(|t| if unbatched { batched(t, 3) } else { Ok(t) })
+                    .transpose()
             };
             let (actions, proprio) = (fix(actions)?, fix(proprio)?);
             let pred = model.predict(&slots, actions.as_ref(), proprio.as_ref())?;
@@ -670,7 +744,10 @@ impl Predictor {
         let cond = ActionCondition::named(condition, zero_mode, seed).ok_or_else(|| {
             py_err(
                 py,
-                anyhow!("condition {condition:?}: not one of {}", ActionCondition::NAMES.join(", ")),
+                anyhow!(
+                    "condition {condition:?}: not one of {}",
+                    ActionCondition::NAMES.join(", ")
+                ),
             )
         })?;
         let model = self.model.clone();
@@ -687,13 +764,21 @@ impl Predictor {
             );
             let hd = history.dims().to_vec();
             ensure!(
-                hd.len() == 4 && hd[2] == c.num_slots && hd[3] == c.slot_dim && hd[1] >= 1 && hd[0] >= 1,
+                hd.len() == 4
+                    && hd[2] == c.num_slots
+                    && hd[3] == c.slot_dim
+                    && hd[1] >= 1
+                    && hd[0] >= 1,
                 "history: shape {hd:?}, expected [B,T_h,{},{}] (the predictor's slots)",
                 c.num_slots,
                 c.slot_dim
             );
             let (b, t_h) = (hd[0], hd[1]);
-            let ro = RolloutOptions { steps, stride, reorder };
+            let ro = RolloutOptions {
+                steps,
+                stride,
+                reorder,
+            };
             let rows = required_action_rows(&model, t_h, &ro).max(t_h);
             let actions = match (c.has_action(), actions) {
                 (true, Some(a)) => {
@@ -705,7 +790,10 @@ impl Predictor {
                     );
                     a.narrow(1, 0, rows)?.contiguous()?
                 }
-                (true, None) => anyhow::bail!("actions: this predictor takes actions; give [B,{rows},{}]", c.action_width()),
+                (true, None) => anyhow::bail!(
+                    "actions: this predictor takes actions; give [B,{rows},{}]",
+                    c.action_width()
+                ),
                 (false, _) => Tensor::zeros((b, rows, 0), DType::F32, &dev)?,
             };
             let proprio = match (c.proprio, proprio) {
@@ -718,10 +806,16 @@ impl Predictor {
                     );
                     p
                 }
-                (true, None) => anyhow::bail!("proprio: this predictor takes proprio; give [B,{t_h},{}]", c.proprio_dim),
+                (true, None) => anyhow::bail!(
+                    "proprio: this predictor takes proprio; give [B,{t_h},{}]",
+                    c.proprio_dim
+                ),
                 (false, _) => Tensor::zeros((b, t_h, 0), DType::F32, &dev)?,
             };
-            let needs_stats = matches!(cond, ActionCondition::Zero(ZeroMode::Raw) | ActionCondition::Random { .. });
+            let needs_stats = matches!(
+                cond,
+                ActionCondition::Zero(ZeroMode::Raw) | ActionCondition::Random { .. }
+            );
             let width = if c.has_action() { c.action_width() } else { 0 };
             let action_stats = match stats {
                 Some(s) => s,
@@ -743,7 +837,9 @@ impl Predictor {
                 action_stats,
             };
             let scope = HistoryActions::keeping(keep_history_actions);
-            Host::of(&rollout_condition(&model, &win, t_h, cond, scope, &ro, batch)?)
+            Host::of(&rollout_condition(
+                &model, &win, t_h, cond, scope, &ro, batch,
+            )?)
         })?;
         out.numpy(py)
     }
@@ -751,7 +847,12 @@ impl Predictor {
     /// The action rows `rollout` reads for `steps` frames from `history` frames:
     /// max(T_h, the rows its calls consume).
     #[pyo3(signature = (steps, history = None, stride = None))]
-    fn required_action_rows(&self, steps: usize, history: Option<usize>, stride: Option<usize>) -> usize {
+    fn required_action_rows(
+        &self,
+        steps: usize,
+        history: Option<usize>,
+        stride: Option<usize>,
+    ) -> usize {
         let t_h = history.unwrap_or(self.model.cfg.history);
         let ro = RolloutOptions {
             steps,
@@ -829,7 +930,10 @@ impl Planner {
         let e = |e| py_err(py, e);
         let c = &predictor.model.cfg;
         if !c.has_action() {
-            return Err(e(anyhow!("{}: this predictor takes no actions; there is nothing to plan", predictor.path.display())));
+            return Err(e(anyhow!(
+                "{}: this predictor takes no actions; there is nothing to plan",
+                predictor.path.display()
+            )));
         }
         let cem = CemOptions {
             samples,
@@ -851,7 +955,10 @@ impl Planner {
             proprio_weight,
             reorder,
         };
-        let stats = stats_arg(action_stats)?.map(|s| Stats { mean: s.mean, std: s.std });
+        let stats = stats_arg(action_stats)?.map(|s| Stats {
+            mean: s.mean,
+            std: s.std,
+        });
         if let Some(s) = &stats {
             if s.mean.len() != c.action_width() || s.std.len() != c.action_width() {
                 return Err(e(anyhow!(
@@ -889,9 +996,22 @@ impl Planner {
         init_mean: Option<Vec<f32>>,
     ) -> PyResult<Bound<'py, PyAny>> {
         let dev = self.model.device().clone();
-        let inp = plan_inputs(&dev, history, goal, history_actions, history_proprio, goal_proprio)?;
+        let inp = plan_inputs(
+            &dev,
+            history,
+            goal,
+            history_actions,
+            history_proprio,
+            goal_proprio,
+        )?;
         let p = compute(py, || {
-            let cost = PlanCost::new(&self.model, &inp.history, &inp.goal, self.cem.horizon, self.cost)?;
+            let cost = PlanCost::new(
+                &self.model,
+                &inp.history,
+                &inp.goal,
+                self.cem.horizon,
+                self.cost,
+            )?;
             if let Some(m) = &init_mean {
                 ensure!(
                     m.len() == self.cem.horizon * self.cem.width,
@@ -902,22 +1022,33 @@ impl Planner {
                 );
             }
             let p = planning::plan(&cost, &self.cem, init_mean.as_deref(), self.batch, false)?;
-            let raw = self.stats.as_ref().map(|s| denormalise(&p.cem.mean, s)).transpose()?;
+            let raw = self
+                .stats
+                .as_ref()
+                .map(|s| denormalise(&p.cem.mean, s))
+                .transpose()?;
             Ok((p, raw))
         })?;
         let (plan, raw) = p;
         let (h, w) = (self.cem.horizon, self.cem.width);
         let d = PyDict::new(py);
-        d.set_item("plan", Host::of_vec(plan.cem.mean.clone(), vec![h, w]).numpy(py)?)?;
+        d.set_item(
+            "plan",
+            Host::of_vec(plan.cem.mean.clone(), vec![h, w]).numpy(py)?,
+        )?;
         if let Some(r) = raw {
             d.set_item("plan_raw", Host::of_vec(r, vec![h, w]).numpy(py)?)?;
         }
-        d.set_item("std", Host::of_vec(plan.cem.std.clone(), vec![h, w]).numpy(py)?)?;
+        d.set_item(
+            "std",
+            Host::of_vec(plan.cem.std.clone(), vec![h, w]).numpy(py)?,
+        )?;
         d.set_item("cost", plan.cost)?;
         d.set_item("slot_cost", plan.slot_term)?;
         d.set_item("proprio_cost", plan.proprio_term)?;
         let it = &plan.cem.iterations;
-        let col = |f: fn(&planning::CemIteration) -> f64| -> Vec<f64> { it.iter().map(f).collect() };
+        let col =
+            |f: fn(&planning::CemIteration) -> f64| -> Vec<f64> { it.iter().map(f).collect() };
         d.set_item("iteration_mean_cost", col(|i| i.mean_cost))?;
         d.set_item("iteration_best_cost", col(|i| i.best_cost))?;
         d.set_item("iteration_elite_cost", col(|i| i.elite_cost))?;
@@ -941,7 +1072,14 @@ impl Planner {
         predicted: bool,
     ) -> PyResult<Bound<'py, PyAny>> {
         let dev = self.model.device().clone();
-        let inp = plan_inputs(&dev, history, goal, history_actions, history_proprio, goal_proprio)?;
+        let inp = plan_inputs(
+            &dev,
+            history,
+            goal,
+            history_actions,
+            history_proprio,
+            goal_proprio,
+        )?;
         let cands = f32_tensor(candidates, "candidates", &dev)?;
         let s = compute(py, || {
             let cd = cands.dims();
@@ -1031,7 +1169,11 @@ impl SlotFolder {
         let task = &self.m.tasks[ti];
         let arrays = compute(py, || {
             let d = read_demo(&self.m, task, demo, &Device::Cpu)?;
-            Ok((Host::of(&d.slots)?, Host::of(&d.actions)?, Host::of(&d.proprio)?))
+            Ok((
+                Host::of(&d.slots)?,
+                Host::of(&d.actions)?,
+                Host::of(&d.proprio)?,
+            ))
         })?;
         let d = PyDict::new(py);
         d.set_item("slots", arrays.0.numpy(py)?)?;
@@ -1055,7 +1197,10 @@ impl SlotFolder {
 
     /// The training split's action statistics (mean, std) of the stacked actions.
     #[getter]
-    fn action_stats<'py>(&self, py: Python<'py>) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    fn action_stats<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
         let s = &self.m.action_stats;
         Ok((
             Host::of_vec(s.mean.clone(), vec![s.mean.len()]).numpy(py)?,
@@ -1065,7 +1210,10 @@ impl SlotFolder {
 
     /// The training split's proprio statistics (mean, std).
     #[getter]
-    fn proprio_stats<'py>(&self, py: Python<'py>) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    fn proprio_stats<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
         let s = &self.m.proprio_stats;
         Ok((
             Host::of_vec(s.mean.clone(), vec![s.mean.len()]).numpy(py)?,
@@ -1094,7 +1242,10 @@ impl SlotFolder {
     ) -> PyResult<Bound<'py, PyAny>> {
         let split: Split = choice(split, "split").map_err(|e| py_err(py, e))?;
         let out = compute(py, || {
-            ensure!(history >= 1 && future >= 1, "history and future must be at least 1");
+            ensure!(
+                history >= 1 && future >= 1,
+                "history and future must be at least 1"
+            );
             let need = history + future;
             let ws = choose_windows(&self.m, split, need, n.unwrap_or(usize::MAX), seed);
             ensure!(
@@ -1141,7 +1292,11 @@ struct LiberoFile {
 impl LiberoFile {
     #[new]
     fn new(py: Python<'_>, path: PathBuf) -> PyResult<Self> {
-        compute(py, move || Ok(Self { f: TaskFile::open(&path)? }))
+        compute(py, move || {
+            Ok(Self {
+                f: TaskFile::open(&path)?,
+            })
+        })
     }
 
     #[getter]
@@ -1225,7 +1380,7 @@ impl LiberoFile {
                 self.f.path.display(),
                 info.len
             );
-            Ok(self.f.read_demo(info, &frames, flip)?)
+            self.f.read_demo(info, &frames, flip)
         })?;
         let (h, w) = d.hw;
         let dict = PyDict::new(py);
@@ -1234,7 +1389,9 @@ impl LiberoFile {
         dict.set_item("frames", d.frames.clone())?;
         let rows = |v: Vec<f64>, width: usize| -> PyResult<Bound<'py, PyAny>> {
             let n = v.len() / width.max(1);
-            Ok(PyArray1::from_vec(py, v).reshape(vec![n, width])?.into_any())
+            Ok(PyArray1::from_vec(py, v)
+                .reshape(vec![n, width])?
+                .into_any())
         };
         dict.set_item("actions", rows(d.actions, 7)?)?;
         dict.set_item("proprio", rows(d.proprio, 8)?)?;
@@ -1359,8 +1516,14 @@ fn finetune<'py>(
 ) -> PyResult<Bound<'py, PyAny>> {
     let e = |e| py_err(py, e);
     let overrides = Overrides {
-        preset: preset.map(|p| choice::<Preset>(p, "preset")).transpose().map_err(e)?,
-        pred_loss: pred_loss.map(|p| choice::<PredLoss>(p, "pred_loss")).transpose().map_err(e)?,
+        preset: preset
+            .map(|p| choice::<Preset>(p, "preset"))
+            .transpose()
+            .map_err(e)?,
+        pred_loss: pred_loss
+            .map(|p| choice::<PredLoss>(p, "pred_loss"))
+            .transpose()
+            .map_err(e)?,
         contrastive,
         margin,
         inverse_dynamics,
@@ -1375,7 +1538,10 @@ fn finetune<'py>(
         batch,
         seed,
         ema,
-        schedule: schedule.map(|s| choice::<ScheduleKind>(s, "schedule")).transpose().map_err(e)?,
+        schedule: schedule
+            .map(|s| choice::<ScheduleKind>(s, "schedule"))
+            .transpose()
+            .map_err(e)?,
         warmup,
         clip,
         eval_every,
@@ -1383,7 +1549,10 @@ fn finetune<'py>(
         eval_trajectories,
         eval_seed,
         eval_ema,
-        eval_zero_mode: eval_zero_mode.map(|z| choice::<ZeroMode>(z, "eval_zero_mode")).transpose().map_err(e)?,
+        eval_zero_mode: eval_zero_mode
+            .map(|z| choice::<ZeroMode>(z, "eval_zero_mode"))
+            .transpose()
+            .map_err(e)?,
         keep_every,
         eval_stride,
         eval_keep_history_actions,
@@ -1426,7 +1595,8 @@ fn finetune<'py>(
         let file = LjepaFile::open_kind(&init, file_kind::CJEPA_PREDICTOR, &device)?;
         let base: CjepaConfig = file.parse_config()?;
         drop(file);
-        let cfg = FinetuneConfig::resolve(&overrides, (base.masking.k, base.masking.mode), base.fac);
+        let cfg =
+            FinetuneConfig::resolve(&overrides, (base.masking.k, base.masking.mode), base.fac);
         libero_jepa::finetune::run::check_settings(&cfg)?;
         let evals = run_finetune(
             &RunInputs {
@@ -1463,7 +1633,9 @@ fn finetune<'py>(
 #[pyfunction]
 fn set_num_threads(py: Python<'_>, threads: usize) -> PyResult<()> {
     let p = build_pool(threads).map_err(|e| py_err(py, e))?;
-    let mut w = POOL.write().map_err(|_| py_err(py, anyhow!("thread pool lock poisoned")))?;
+    let mut w = POOL
+        .write()
+        .map_err(|_| py_err(py, anyhow!("thread pool lock poisoned")))?;
     *w = Some(Arc::new(p));
     Ok(())
 }
@@ -1478,7 +1650,9 @@ fn get_num_threads(py: Python<'_>) -> PyResult<usize> {
 #[pyfunction]
 #[pyo3(signature = (dtype = "f32"))]
 fn kernel_name(py: Python<'_>, dtype: &str) -> PyResult<String> {
-    Ok(precision(dtype).map_err(|e| py_err(py, e))?.kernel_name(&Device::Cpu))
+    Ok(precision(dtype)
+        .map_err(|e| py_err(py, e))?
+        .kernel_name(&Device::Cpu))
 }
 
 #[pymodule]

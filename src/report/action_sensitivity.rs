@@ -382,8 +382,7 @@ fn write_outputs(
     md: &str,
     dumps: &[(String, Tensor)],
 ) -> Result<()> {
-    std::fs::create_dir_all(out)
-        .with_context(|| format!("{}: cannot create", out.display()))?;
+    std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
     crate::util::remove_dead_temps(out);
     let mut text = serde_json::to_string_pretty(json)?;
     text.push('\n');
