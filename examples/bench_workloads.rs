@@ -18,7 +18,10 @@ use candle_core::Device;
 use libero_jepa::eval::rollout::{
     condition_actions, rollout, ActionCondition, ActionStats, Actions, RolloutOptions,
 };
+use libero_jepa::data::libero::{apply_flip, Flip};
+use libero_jepa::data::preprocess::preprocess_rgb;
 use libero_jepa::models::cjepa::Cjepa;
+use libero_jepa::planning::{self, CemOptions, CostOptions, Goal, PlanCost, PlanHistory};
 use libero_jepa::models::ops::Precision;
 use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
 use libero_jepa::util::seeded_normal;
@@ -163,6 +166,65 @@ fn main() {
         measure("encode_16_frames", t, "frames/s", reps.min(3), || {
             enc.encode(&frames, &noise, EncodeOptions::default())
                 .unwrap();
+        });
+    }
+
+    // the library calls the Python package makes (benches/python_boundary.py times the same
+    // work through `import ljepa` and prints the ratio): `Cjepa::predict` on slots, actions and
+    // proprio; a 16-frame clip from uint8 RGB (flip, preprocessing, encode); one CEM plan
+    for b in [1usize, 32] {
+        let name = format!("predict_b{b}");
+        if !want(&name) {
+            continue;
+        }
+        let slots = seeded_normal(30, &[b, th, n, d], &dev).unwrap();
+        let acts = seeded_normal(31, &[b, th, c.action_width()], &dev).unwrap();
+        let prop = seeded_normal(32, &[b, th, c.proprio_dim], &dev).unwrap();
+        let r = if b == 1 { reps * 30 } else { reps };
+        measure(&name, b, "calls/s", r, || {
+            model.predict(&slots, Some(&acts), Some(&prop)).unwrap();
+        });
+    }
+    if want("encode_rgb_16_frames") {
+        let mut enc =
+            VideoSaur::load(&root.join("weights/videosaur_demo.safetensors"), &dev).unwrap();
+        enc.set_precision(precision);
+        let (t, side) = (16usize, 128usize);
+        let rgb: Vec<u8> = (0..t * side * side * 3).map(|i| (i * 7919 % 251) as u8).collect();
+        let cfg = enc.cfg.clone();
+        measure("encode_rgb_16_frames", t, "frames/s", reps.min(3), || {
+            let mut x = rgb.clone();
+            apply_flip(&mut x, (t, side, side), Flip::Vertical);
+            let f = preprocess_rgb(&x, (t, side, side), cfg.image_size, cfg.image_mean, cfg.image_std, &dev)
+                .unwrap()
+                .reshape((1, t, 3, cfg.image_size, cfg.image_size))
+                .unwrap();
+            let noise = seeded_normal(0, &[1, cfg.num_slots, cfg.slot_dim], &dev).unwrap();
+            enc.encode(&f, &noise, EncodeOptions::default()).unwrap();
+        });
+    }
+    if want("plan_cem_64x4") {
+        let history = PlanHistory {
+            slots: seeded_normal(40, &[1, n, d], &dev).unwrap(),
+            actions: None,
+            proprio: Some(seeded_normal(41, &[1, c.proprio_dim], &dev).unwrap()),
+        };
+        let goal = Goal {
+            slots: seeded_normal(42, &[n, d], &dev).unwrap(),
+            proprio: Some(seeded_normal(43, &[c.proprio_dim], &dev).unwrap()),
+        };
+        let opts = CemOptions {
+            samples: 64,
+            iterations: 4,
+            elites: 8,
+            horizon: 5,
+            width: c.action_width(),
+            init_std: 1.0,
+            seed: 0,
+        };
+        measure("plan_cem_64x4", 1, "plans/s", reps.min(3), || {
+            let cost = PlanCost::new(&model, &history, &goal, 5, CostOptions::default()).unwrap();
+            planning::plan(&cost, &opts, None, 300, false).unwrap();
         });
     }
 
