@@ -113,16 +113,23 @@ pub fn check_options(o: &ClosedLoopOptions) -> Result<()> {
     .check()
 }
 
-/// One episode's start, expert and goal.
-struct Setup {
-    task: usize,
-    scene: Scene,
-    target: usize,
-    goal_pos: [f64; 2],
-    goal_image: Vec<u8>,
-    goal_proprio: [f64; 8],
+/// One episode's start, expert and goal: what `plan closed-loop` draws for episode `e` of a
+/// seed ([`episode_setup`]), and what the Python package's gymnasium environment resets to.
+#[derive(Debug, Clone)]
+pub struct EpisodeSetup {
+    /// `synth`'s task index.
+    pub task: usize,
+    /// The initial scene.
+    pub scene: Scene,
+    /// The object the task pushes.
+    pub target: usize,
+    /// Where the expert's demo left it: the goal state.
+    pub goal_pos: [f64; 2],
+    /// The demo's final frame (upright, `image_size` square).
+    pub goal_image: Vec<u8>,
+    pub goal_proprio: [f64; 8],
     /// The demo's scene after each of its steps (0 = the start), kept for `subgoals` only.
-    demo: Vec<Scene>,
+    pub demo: Vec<Scene>,
 }
 
 fn episode_rng(seed: u64, e: usize, stream: u64) -> ChaCha8Rng {
@@ -134,31 +141,45 @@ fn episode_rng(seed: u64, e: usize, stream: u64) -> ChaCha8Rng {
     r
 }
 
-fn setup(o: &ClosedLoopOptions, e: usize) -> Setup {
-    let task = e % o.tasks;
-    let mut rng = episode_rng(o.seed, e, 0);
+/// Episode `e` of `seed`: task `e mod tasks`, its initial scene as `synth` draws a demo's, and
+/// the goal the scripted expert reaches in `demo_steps` steps (`keep_demo`: with every scene
+/// of that demo).
+pub fn episode_setup(
+    seed: u64,
+    e: usize,
+    tasks: usize,
+    demo_steps: usize,
+    image_size: usize,
+    keep_demo: bool,
+) -> EpisodeSetup {
+    let task = e % tasks.max(1);
+    let mut rng = episode_rng(seed, e, 0);
     let (scene, mut expert) = synth::task_setup(task, &mut rng);
     let mut g = scene.clone();
     let mut demo = vec![];
-    for _ in 0..o.demo_steps {
-        if o.subgoals {
+    for _ in 0..demo_steps {
+        if keep_demo {
             demo.push(g.clone());
         }
         let a = expert.act(&g, &mut rng);
         g.step(&a);
     }
-    if o.subgoals {
+    if keep_demo {
         demo.push(g.clone());
     }
-    Setup {
+    EpisodeSetup {
         task,
         target: expert.target,
         goal_pos: g.objects[expert.target].pos,
-        goal_image: g.render_agentview(o.image_size),
+        goal_image: g.render_agentview(image_size),
         goal_proprio: synth::proprio(&g),
         scene,
         demo,
     }
+}
+
+fn setup(o: &ClosedLoopOptions, e: usize) -> EpisodeSetup {
+    episode_setup(o.seed, e, o.tasks, o.demo_steps, o.image_size, o.subgoals)
 }
 
 /// How much nearer its goal the task's object must end than it started for an episode to count
@@ -166,7 +187,9 @@ fn setup(o: &ClosedLoopOptions, e: usize) -> Setup {
 /// gripper brushing past leaves.
 pub const CLOSER_BY: f64 = 0.005;
 
-fn distance(s: &Scene, st: &Setup) -> f64 {
+/// How far the task's object in `s` lies from its goal position (m); success is below the
+/// tolerance.
+pub fn distance(s: &Scene, st: &EpisodeSetup) -> f64 {
     let p = s.objects[st.target].pos;
     (p[0] - st.goal_pos[0]).hypot(p[1] - st.goal_pos[1])
 }
@@ -184,7 +207,7 @@ pub struct Outcome {
 /// Steps `act` in the scene for the budget, checking success after every step.
 fn run_policy(
     o: &ClosedLoopOptions,
-    st: &Setup,
+    st: &EpisodeSetup,
     mut act: impl FnMut(&Scene) -> [f64; 7],
 ) -> Outcome {
     let mut s = st.scene.clone();
@@ -268,7 +291,7 @@ fn run_planner(
     c: &Checkpoint,
     enc: &VideoSaur,
     m: &Manifest,
-    st: &Setup,
+    st: &EpisodeSetup,
     e: usize,
     device: &Device,
     mut strip: Option<&mut Vec<StripFrame>>,
@@ -430,7 +453,7 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
         );
     }
     let cks = load_checkpoints(&o.predictors, &m, device, o.dtype)?;
-    let setups: Vec<Setup> = (0..o.episodes).map(|e| setup(o, e)).collect();
+    let setups: Vec<EpisodeSetup> = (0..o.episodes).map(|e| setup(o, e)).collect();
     let config = json!({
         "episodes": o.episodes, "tasks": o.tasks, "demo_steps": o.demo_steps, "budget": o.budget,
         "tolerance_m": o.tolerance, "image_size": o.image_size, "receding_blocks": o.receding,
@@ -688,7 +711,7 @@ impl EpisodeLog {
 
 /// closed_loop_episode.png: the frame at each plan of one episode with the planned gripper path
 /// (blue) and the executed one (red), then the goal image.
-fn draw_strip(path: &Path, frames: &[StripFrame], st: &Setup, size: usize) -> Result<()> {
+fn draw_strip(path: &Path, frames: &[StripFrame], st: &EpisodeSetup, size: usize) -> Result<()> {
     use plotters::prelude::*;
     crate::report::plot::register_font();
     let pad = 4usize;
