@@ -258,8 +258,15 @@ fn mxcsr() -> u32 {
 /// thread too. Call it first thing in a program (the pool can be built once; if something built
 /// it already, its workers are reached by a broadcast instead).
 pub fn flush_subnormals_everywhere() {
+    flush_subnormals_everywhere_on(0);
+}
+
+/// [`flush_subnormals_everywhere`] with a global pool of `threads` workers (0: rayon's own
+/// choice, `RAYON_NUM_THREADS` or one per CPU). A pool built already keeps its size.
+pub fn flush_subnormals_everywhere_on(threads: usize) {
     flush_subnormals_on_this_thread();
     let built = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
         .start_handler(|_| flush_subnormals_on_this_thread())
         .build_global();
     if built.is_err() {

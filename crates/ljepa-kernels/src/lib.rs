@@ -49,10 +49,22 @@ pub(crate) fn on_threads<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) 
 /// opts out) and every thread of rayon's pool and the caller flushes subnormals
 /// ([`cpu::flush_subnormals_everywhere`]; `LJEPA_KEEP_SUBNORMALS=1` opts out). Call it first.
 pub fn prepare_process() {
+    prepare_process_on(0);
+}
+
+/// [`prepare_process`] with rayon's global pool built once, with `threads` workers (0: rayon's
+/// own choice, `RAYON_NUM_THREADS` or one per CPU; `ljepa --threads`), flushing subnormals
+/// unless `LJEPA_KEEP_SUBNORMALS=1` says otherwise.
+pub fn prepare_process_on(threads: usize) {
     if std::env::var_os("LJEPA_NO_MALLOPT").is_none() {
         keep_freed_memory();
     }
     if std::env::var_os("LJEPA_KEEP_SUBNORMALS").is_none() {
-        cpu::flush_subnormals_everywhere();
+        cpu::flush_subnormals_everywhere_on(threads);
+    } else if threads > 0 {
+        // an error means the pool was built already: it keeps its size
+        let _ = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build_global();
     }
 }
