@@ -5,7 +5,8 @@ ljepa := "target/release/ljepa"
 # the demo predictor's pretraining schedule (docs/models.md §3.8)
 pretrain_args := "--steps 4000 --batch 16 --lr 1.5e-3 --action-lr 1.5e-3 --warmup 200 --clip 1.0 --eval-every 250 --keep-every 500"
 
-# build the release binary (the one profile used everywhere, tests included)
+# build the release binary (the one profile used everywhere, tests included; test builds add the
+# `crash-points` feature through Cargo.toml's dev-dependency, this one never has it)
 build:
     cargo build --release
 
@@ -77,7 +78,7 @@ demo-finetune: build
 # encode the shipped 16-frame clip (the encoder alone)
 demo-clip: build demo-weights
     mkdir -p out/demo
-    {{ljepa}} encode --encoder weights/videosaur_demo.safetensors --frames demo/clip_rgb.safetensors --out out/demo/clip_slots.safetensors --seed 0 --decoder
+    {{ljepa}} encode --encoder weights/videosaur_demo.safetensors --input demo/clip_rgb.safetensors --out out/demo/clip_slots.safetensors --seed 0 --decoder
     {{ljepa}} inspect out/demo/clip_slots.safetensors
 
 # full-size parity fixtures (too large for git), remade when the scripts that make them change
@@ -129,13 +130,21 @@ fixtures-tiny:
     {{python}} export/make_finetune_fixtures.py --size tiny --out fixtures/finetune/tiny
     {{python}} export/make_aloe_fixtures.py --size tiny --out fixtures/aloe/tiny
 
-# the whole test suite
+# the whole test suite. Its builds have the `crash-points` feature (the resume tests crash the
+# binary at them), so the library is compiled once more than for `build`; the last step puts the
+# product's binary back in target/release and checks that it has no crash points.
 test: build fixtures fixtures-aloe fixtures-plan
     cargo test --release --workspace
     {{just_executable()}} test-python
     {{just_executable()}} test-gpu-route
     {{just_executable()}} test-gemm-crate
     {{just_executable()}} isa-emulation
+    {{just_executable()}} test-no-crash-points
+
+# the product's binary (`cargo build --release`, put back in target/release after `cargo test` left
+# its own there) holds no crash point: not even the name of the variable that arms them
+test-no-crash-points: build
+    if grep -q LJEPA_CRASH_AT {{ljepa}}; then echo "{{ljepa}} has crash points: the crash-points feature reached the product build" >&2; exit 1; fi
 
 # the tests that hold numbers to be the same for every --batch and thread count, again through
 # candle's ops (LJEPA_KERNELS=candle: the route a GPU takes, its products in blocks of one shape,
@@ -196,7 +205,10 @@ bench-compare-reference threads="2": build demo-weights
 # and target/cuda/ljepa.xz). 45 min cold on 2 cores, most of it nvcc.
 device-check-build:
     bash scripts/cuda-toolchain.sh > /dev/null
-    eval "$(bash scripts/cuda-toolchain.sh --env)" && CARGO_TARGET_DIR=target/cuda cargo build --release --features cuda,hdf5-static --bin ljepa --example device_check
+    # two builds: with the example in the same one, the binary would get the example's
+    # `crash-points` feature (Cargo.toml's dev-dependency)
+    eval "$(bash scripts/cuda-toolchain.sh --env)" && CARGO_TARGET_DIR=target/cuda cargo build --release --features cuda,hdf5-static --example device_check
+    eval "$(bash scripts/cuda-toolchain.sh --env)" && CARGO_TARGET_DIR=target/cuda cargo build --release --features cuda,hdf5-static --bin ljepa
     strip -o target/cuda/device_check.tmp target/cuda/release/examples/device_check
     xz -T0 -6 -f target/cuda/device_check.tmp && mv target/cuda/device_check.tmp.xz target/cuda/device_check.xz
     strip -o target/cuda/ljepa.tmp target/cuda/release/ljepa

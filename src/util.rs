@@ -31,12 +31,14 @@ pub trait Choice: Sized + Copy + PartialEq + 'static {
 
 /// The armed crash points (`LJEPA_CRASH_AT`, `LJEPA_CRASH_LOG`), read once; None when neither
 /// variable is set.
+#[cfg(feature = "crash-points")]
 struct CrashPoints {
     at: Option<(String, usize)>,
     log: Option<PathBuf>,
     seen: std::sync::Mutex<HashMap<String, usize>>,
 }
 
+#[cfg(feature = "crash-points")]
 fn crash_points() -> Option<&'static CrashPoints> {
     static ARMED: std::sync::OnceLock<Option<CrashPoints>> = std::sync::OnceLock::new();
     ARMED
@@ -55,13 +57,17 @@ fn crash_points() -> Option<&'static CrashPoints> {
         .as_ref()
 }
 
-/// Fault injection for the resume tests (tests/finetune_resume.rs, tests/libero_extract.rs).
-/// Every place where a resumable job makes progress durable calls this with a stable name
-/// (`write:<file>` before a temporary is renamed into place, `renamed:<file>` after, …). With
-/// `LJEPA_CRASH_AT=<name>#<n>` the process aborts the n-th time it reaches `<name>` — no
-/// destructors, no flushing, as under `kill -9`; with `LJEPA_CRASH_LOG=<file>` every point
-/// reached is appended to that file, so a test can enumerate them and crash at each. Without
-/// either variable it costs one cached environment lookup.
+/// Fault injection for the resume tests (tests/finetune_resume.rs, tests/libero_extract.rs,
+/// tests/task_match.rs, tests/plan_cli.rs), compiled only with the `crash-points` feature, which
+/// only test builds turn on (Cargo.toml: the package's dev-dependency on itself); the product's
+/// `cargo build --release` has none and reads neither variable. Every place where a resumable
+/// job makes progress durable calls this with a stable name (`write:<file>` before a temporary
+/// is renamed into place, `renamed:<file>` after, …). With `LJEPA_CRASH_AT=<name>#<n>` the
+/// process aborts the n-th time it reaches `<name>` — no destructors, no flushing, as under
+/// `kill -9`; with `LJEPA_CRASH_LOG=<file>` every point reached is appended to that file, so a
+/// test can enumerate them and crash at each. Without either variable it costs one cached
+/// environment lookup.
+#[cfg(feature = "crash-points")]
 pub fn crash_point(name: &str) {
     let Some(a) = crash_points() else { return };
     let Ok(mut seen) = a.seen.lock() else { return };
@@ -77,10 +83,23 @@ pub fn crash_point(name: &str) {
     }
 }
 
+/// Without the `crash-points` feature (the product's build): nothing.
+#[cfg(not(feature = "crash-points"))]
+#[inline(always)]
+pub fn crash_point(_name: &str) {}
+
 /// Whether a crash point is armed: writers that could leave a torn record split their write in
 /// two only then.
+#[cfg(feature = "crash-points")]
 pub fn crash_points_armed() -> bool {
     crash_points().is_some()
+}
+
+/// Without the `crash-points` feature: never.
+#[cfg(not(feature = "crash-points"))]
+#[inline(always)]
+pub fn crash_points_armed() -> bool {
+    false
 }
 
 pub fn file_label(path: &Path) -> String {

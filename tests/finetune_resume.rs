@@ -100,6 +100,7 @@ fn folder(dir: &Path) -> BTreeMap<String, Vec<u8>> {
 
 #[test]
 fn crashed_at_every_durable_point_then_resumed_ends_byte_identical() {
+    crash_points_bin();
     let dir = tempfile::tempdir().unwrap();
     let full = dir.path().join("full");
     let log = dir.path().join("points.log");

@@ -593,6 +593,7 @@ fn openvla_re_renders_extract_with_their_demo_numbers() {
 /// used to panic (every demo cached, so the encoder was never loaded).
 #[test]
 fn crashed_at_every_durable_point_then_rerun_ends_identical() {
+    let crashing = common::crash_points_bin();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
     let (ok, _, err) = common::run_ljepa(&[
@@ -613,7 +614,7 @@ fn crashed_at_every_durable_point_then_rerun_ends_identical() {
     assert!(ok, "{err}");
     let reference = dir.path().join("reference");
     let log = dir.path().join("points.log");
-    let o = Command::new(common::ljepa_bin())
+    let o = Command::new(&crashing)
         .args(extract_args(&data, &reference, &[]))
         .env("LJEPA_CRASH_LOG", &log)
         .output()
@@ -636,7 +637,7 @@ fn crashed_at_every_durable_point_then_rerun_ends_identical() {
     );
     for point in &points {
         let out = dir.path().join("out");
-        let o = Command::new(common::ljepa_bin())
+        let o = Command::new(&crashing)
             .args(extract_args(&data, &out, &[]))
             .env("LJEPA_CRASH_AT", point)
             .output()

@@ -254,6 +254,7 @@ fn plan_and_score_are_deterministic_and_batch_independent() {
 
 #[test]
 fn closed_loop_is_byte_identical_across_batches_threads_and_a_kill() {
+    let crashing = crash_points_bin();
     let dir = tempfile::tempdir().unwrap();
     let enc = fixture_dir("tiny", "encoder").join("encoder_hf.safetensors");
     let args = |out: &Path, batch: &str| -> Vec<String> {
@@ -302,7 +303,7 @@ fn closed_loop_is_byte_identical_across_batches_threads_and_a_kill() {
     // two episodes read back (the strip's, episode 0, planned again), the log gone at the end
     let c = dir.path().join("c");
     let log = c.join("closed_loop_episodes.jsonl");
-    let killed = Command::new(ljepa_bin())
+    let killed = Command::new(&crashing)
         .args(args(&c, "300"))
         .env("RAYON_NUM_THREADS", "2")
         .env("LJEPA_CRASH_AT", "appended:closed_loop_episodes.jsonl#2")

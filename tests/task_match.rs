@@ -116,6 +116,7 @@ fn aloe_train_learns_and_records_its_settings() {
 
 #[test]
 fn aloe_train_resumes_exactly_after_a_kill() {
+    let crashing = crash_points_bin();
     let dir = tempfile::tempdir().unwrap();
     let a = dir.path().join("a");
     let a_s = a.to_str().unwrap();
@@ -145,7 +146,7 @@ fn aloe_train_resumes_exactly_after_a_kill() {
     {
         let b = dir.path().join(format!("b{k}"));
         let b_s = b.to_str().unwrap();
-        let o = Command::new(ljepa_bin())
+        let o = Command::new(&crashing)
             .args(args(b_s))
             .env("LJEPA_CRASH_AT", point)
             .output()

@@ -64,6 +64,21 @@ pub fn ljepa_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_ljepa"))
 }
 
+/// The `ljepa` binary for a test that crashes it at a crash point (`LJEPA_CRASH_AT`,
+/// `LJEPA_CRASH_LOG`): the one this test build made, which has them when the build has the
+/// `crash-points` feature — every test build, through Cargo.toml's dev-dependency on the package
+/// itself. Fails, saying so, when the feature is off (the product's binary has no crash points).
+pub fn crash_points_bin() -> PathBuf {
+    assert!(
+        cfg!(feature = "crash-points"),
+        "this test crashes ljepa at its crash points, which only a build with the `crash-points` \
+         feature has: Cargo.toml's dev-dependency of libero-jepa on itself turns it on for every \
+         test build (`cargo test --release`, `just test`); run `cargo test --release --features \
+         crash-points` if it was removed"
+    );
+    ljepa_bin()
+}
+
 /// Runs the project's Python script `script` (a path under the project root, e.g.
 /// `export/check_report_numpy.py`) with `args` in the set-up's virtual environment and returns
 /// what it printed and its status.
