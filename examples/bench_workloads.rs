@@ -15,15 +15,15 @@ use std::path::Path;
 use std::time::Instant;
 
 use candle_core::Device;
+use libero_jepa::data::libero::{apply_flip, Flip};
+use libero_jepa::data::preprocess::preprocess_rgb;
 use libero_jepa::eval::rollout::{
     condition_actions, rollout, ActionCondition, ActionStats, Actions, RolloutOptions,
 };
-use libero_jepa::data::libero::{apply_flip, Flip};
-use libero_jepa::data::preprocess::preprocess_rgb;
 use libero_jepa::models::cjepa::Cjepa;
-use libero_jepa::planning::{self, CemOptions, CostOptions, Goal, PlanCost, PlanHistory};
 use libero_jepa::models::ops::Precision;
 use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
+use libero_jepa::planning::{self, CemOptions, CostOptions, Goal, PlanCost, PlanHistory};
 use libero_jepa::util::seeded_normal;
 
 /// (workload, trajectories, history frames, predicted frames, conditions)
@@ -190,15 +190,24 @@ fn main() {
             VideoSaur::load(&root.join("weights/videosaur_demo.safetensors"), &dev).unwrap();
         enc.set_precision(precision);
         let (t, side) = (16usize, 128usize);
-        let rgb: Vec<u8> = (0..t * side * side * 3).map(|i| (i * 7919 % 251) as u8).collect();
+        let rgb: Vec<u8> = (0..t * side * side * 3)
+            .map(|i| (i * 7919 % 251) as u8)
+            .collect();
         let cfg = enc.cfg.clone();
         measure("encode_rgb_16_frames", t, "frames/s", reps.min(3), || {
             let mut x = rgb.clone();
             apply_flip(&mut x, (t, side, side), Flip::Vertical);
-            let f = preprocess_rgb(&x, (t, side, side), cfg.image_size, cfg.image_mean, cfg.image_std, &dev)
-                .unwrap()
-                .reshape((1, t, 3, cfg.image_size, cfg.image_size))
-                .unwrap();
+            let f = preprocess_rgb(
+                &x,
+                (t, side, side),
+                cfg.image_size,
+                cfg.image_mean,
+                cfg.image_std,
+                &dev,
+            )
+            .unwrap()
+            .reshape((1, t, 3, cfg.image_size, cfg.image_size))
+            .unwrap();
             let noise = seeded_normal(0, &[1, cfg.num_slots, cfg.slot_dim], &dev).unwrap();
             enc.encode(&f, &noise, EncodeOptions::default()).unwrap();
         });

@@ -71,7 +71,7 @@ def main(argv=None) -> None:
         demos = read_demos(tmp / "libero", 4, a.frames)
         rgb = torch.from_numpy(np.stack([d["rgb"] for d in demos]))  # [B,T,H,W,3]
         save_file({"rgb": rgb.contiguous()}, str(tmp / "clip.safetensors"))
-        subprocess.run([str(a.ljepa), "encode", "--encoder", str(a.encoder), "--frames", str(tmp / "clip.safetensors"),
+        subprocess.run([str(a.ljepa), "encode", "--encoder", str(a.encoder), "--input", str(tmp / "clip.safetensors"),
                         "--out", str(tmp / "enc.safetensors"), "--seed", "0", "--decoder"], check=True,
                        stderr=subprocess.DEVNULL)
         enc = load_file(str(tmp / "enc.safetensors"))

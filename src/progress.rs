@@ -39,14 +39,17 @@ pub fn bar(len: u64, template: &str, visible: bool) -> (ProgressBar, Shown) {
 }
 
 /// How often a bar that cannot be drawn logs its position: `LJEPA_PROGRESS_EVERY` seconds
-/// (tests use a fraction), else 60.
+/// (tests use a fraction), else 60; read once per process.
 fn log_interval() -> std::time::Duration {
-    let secs = std::env::var("LJEPA_PROGRESS_EVERY")
-        .ok()
-        .and_then(|v| v.parse::<f64>().ok())
-        .filter(|s| s.is_finite() && *s > 0.0)
-        .unwrap_or(60.0);
-    std::time::Duration::from_secs_f64(secs)
+    static EVERY: std::sync::OnceLock<std::time::Duration> = std::sync::OnceLock::new();
+    *EVERY.get_or_init(|| {
+        let secs = std::env::var("LJEPA_PROGRESS_EVERY")
+            .ok()
+            .and_then(|v| v.parse::<f64>().ok())
+            .filter(|s| s.is_finite() && *s > 0.0)
+            .unwrap_or(60.0);
+        std::time::Duration::from_secs_f64(secs)
+    })
 }
 
 /// Logs `progress: pos/len (percent) message` for `bar` every `every` from a thread of its own,

@@ -643,7 +643,7 @@ impl Case {
     }
 
     fn encode_to(&self, enc: &Path, frames: &Path, out: &Path, extra: &[&str]) -> Vec<String> {
-        let mut v = argv!["encode", "--encoder", enc, "--frames", frames, "--out", out];
+        let mut v = argv!["encode", "--encoder", enc, "--input", frames, "--out", out];
         v.extend(extra.iter().map(s));
         v
     }
@@ -1194,8 +1194,8 @@ hostile_cases! { c;
         c.rollout(&c.slots, &c.bad.a_folder, &[]), s(&c.bad.a_folder)),
     rollout_predictor_of_another_layout => ("rollout", "a predictor of another layout",
         c.rollout(&c.slots, &c.other_layout, &[]), s(&c.other_layout)),
-    rollout_steps_0 => ("rollout", "--steps 0",
-        c.rollout(&c.slots, &c.predictor, &["--steps", "0"]), "--steps"),
+    rollout_predict_frames_0 => ("rollout", "--predict-frames 0",
+        c.rollout(&c.slots, &c.predictor, &["--predict-frames", "0"]), "--predict-frames"),
     rollout_trajectories_0 => ("rollout", "--trajectories 0",
         c.rollout(&c.slots, &c.predictor, &["--trajectories", "0"]), "--trajectories"),
     rollout_shuffled_condition_trajectories_1 => ("rollout", "--condition shuffled --trajectories 1",
@@ -1207,8 +1207,8 @@ hostile_cases! { c;
         c.rollout(&c.slots, &c.predictor, &["--stride", "0"]), "--stride"),
     rollout_stride_99 => ("rollout", "--stride 99",
         c.rollout(&c.slots, &c.predictor, &["--stride", "99"]), "--stride"),
-    rollout_steps_100000 => ("rollout", "--steps 100000",
-        c.rollout(&c.slots, &c.predictor, &["--steps", "100000"]), "frames"),
+    rollout_predict_frames_100000 => ("rollout", "--predict-frames 100000",
+        c.rollout(&c.slots, &c.predictor, &["--predict-frames", "100000"]), "frames"),
     rollout_split_bogus => ("rollout", "--split bogus",
         c.rollout(&c.slots, &c.predictor, &["--split", "bogus"]), "--split"),
     rollout_condition_bogus => ("rollout", "--condition bogus",

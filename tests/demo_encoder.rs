@@ -119,7 +119,7 @@ fn measure(dir: &Path, synth_args: &[&str], frames: usize) -> Measured {
         "encode",
         "--encoder",
         encoder.to_str().unwrap(),
-        "--frames",
+        "--input",
         clip.to_str().unwrap(),
         "--out",
         out.to_str().unwrap(),

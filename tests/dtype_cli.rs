@@ -53,7 +53,7 @@ fn encode_and_predict_record_the_dtype() {
             "encode",
             "--encoder",
             enc.join("encoder_hf.safetensors").to_str().unwrap(),
-            "--frames",
+            "--input",
             enc.join("clip.safetensors").to_str().unwrap(),
         ],
     );

@@ -43,7 +43,7 @@ fn encode(encoder: &Path, clip: &Path, out: &Path, extra: &[&str]) -> (bool, Str
         "encode",
         "--encoder",
         encoder.to_str().unwrap(),
-        "--frames",
+        "--input",
         clip.to_str().unwrap(),
         "--out",
         out.to_str().unwrap(),

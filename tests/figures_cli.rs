@@ -424,7 +424,7 @@ fn ground_truth_masks_equal_encode_decoder_masks() {
         "encode",
         "--encoder",
         &e,
-        "--frames",
+        "--input",
         clip.to_str().unwrap(),
         "--out",
         enc_out.to_str().unwrap(),

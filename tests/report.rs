@@ -209,7 +209,7 @@ fn rollout_command_agrees_with_the_report() {
         slots_dir().to_str().unwrap(),
         "--predictor",
         &p,
-        "--steps",
+        "--predict-frames",
         "5",
         "--trajectories",
         "20",

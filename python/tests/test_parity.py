@@ -19,7 +19,7 @@ def clip(t=5, size=48, seed=0):
 def test_encode_is_the_cli_encode(tmp_path, dtype):
     rgb = clip()
     save(tmp_path / "clip.safetensors", {"rgb": rgb})
-    cli("encode", "--encoder", TINY_ENCODER, "--frames", tmp_path / "clip.safetensors",
+    cli("encode", "--encoder", TINY_ENCODER, "--input", tmp_path / "clip.safetensors",
         "--out", tmp_path / "out.safetensors", "--seed", 3, "--dtype", dtype, "--decoder")
     want = load(tmp_path / "out.safetensors")
     enc = ljepa.Encoder.load(TINY_ENCODER, dtype=dtype)
@@ -109,7 +109,7 @@ def test_predict_is_the_cli_predict(tmp_path, data, dtype):
 def test_rollout_is_the_cli_rollout(tmp_path, data, condition):
     steps, seed = 4, 11
     cli("rollout", "--slots", data["slots"], "--predictor", TINY_PREDICTOR, "--condition",
-        condition, "--steps", steps, "--seed", seed, "--out", tmp_path / "r.safetensors")
+        condition, "--predict-frames", steps, "--seed", seed, "--out", tmp_path / "r.safetensors")
     want = load(tmp_path / "r.safetensors")
     folder = ljepa.SlotFolder(data["slots"])
     p = ljepa.Predictor.load(TINY_PREDICTOR)

@@ -305,6 +305,22 @@ pub fn rollout_condition(
     ro: &RolloutOptions,
     chunk: usize,
 ) -> Result<Tensor> {
+    rollout_condition_with(model, batch, t_h, cond, scope, ro, chunk, &mut |_| {})
+}
+
+/// [`rollout_condition`], calling `done(n)` after each predictor chunk of `n` windows (a progress
+/// bar; it sees counts only, so it changes nothing else).
+#[allow(clippy::too_many_arguments)]
+pub fn rollout_condition_with(
+    model: &Cjepa,
+    batch: &Batch,
+    t_h: usize,
+    cond: ActionCondition,
+    scope: HistoryActions,
+    ro: &RolloutOptions,
+    chunk: usize,
+    done: &mut dyn FnMut(usize),
+) -> Result<Tensor> {
     ensure!(chunk >= 1, "the rollout batch must be at least 1");
     let mcfg = &model.cfg;
     let b = batch.history.dim(0)?;
@@ -330,6 +346,7 @@ pub fn rollout_condition(
             ro,
         )?;
         preds.push(out.slots);
+        done(len);
     }
     Ok(Tensor::cat(&preds, 0)?)
 }

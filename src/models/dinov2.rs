@@ -133,6 +133,12 @@ pub struct Dinov2 {
     grid: usize,
 }
 
+/// Whether `LJEPA_NO_FRAME_SPLIT` is set (a measuring switch, docs/kernels.md): read once.
+fn frame_split_off() -> bool {
+    static OFF: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *OFF.get_or_init(|| std::env::var_os("LJEPA_NO_FRAME_SPLIT").is_some())
+}
+
 impl Dinov2 {
     /// `vb` points at `encoder.module.backbone`.
     pub fn new(vb: &VarBuilder, cfg: &Dinov2Config, image_size: usize) -> Result<Self> {
@@ -182,15 +188,12 @@ impl Dinov2 {
     /// threads keeps only ~1.15 of 2 cores busy (GEMM splits its blocks but every element-wise
     /// op, LayerNorm and softmax ends in a barrier, and candle's small ops do not split at all),
     /// whereas independent frames need no synchronisation. Per-frame numbers are unchanged: each
-    /// frame's computation does not depend on which others share its batch.
+    /// frame's computation does not depend on which others share its batch. `LJEPA_NO_FRAME_SPLIT`
+    /// (read once per process) runs them as one batch on the whole pool (docs/kernels.md).
     pub fn forward_inference(&self, frames: &Tensor) -> Result<Tensor> {
         let m = frames.dim(0)?;
         let threads = rayon::current_num_threads();
-        if !frames.device().is_cpu()
-            || threads < 2
-            || m < 2
-            || std::env::var_os("LJEPA_NO_FRAME_SPLIT").is_some()
-        {
+        if !frames.device().is_cpu() || threads < 2 || m < 2 || frame_split_off() {
             return self.forward_inference_batch(frames);
         }
         let groups = threads.min(m);

@@ -491,6 +491,17 @@ pub struct ScanStep {
     pub masks: Tensor,
 }
 
+/// A finished piece of [`VideoSaur::encode_observed`]'s work.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EncodeStage {
+    /// This many more frames went through the backbone.
+    Backbone(usize),
+    /// This many more time steps of the slot-attention scan (over every clip at once).
+    SlotAttention(usize),
+    /// The decoder's masks, for every frame at once.
+    Decoder,
+}
+
 #[derive(Debug, Clone, Copy)]
 pub struct EncodeOptions {
     pub decoder: bool,
@@ -603,6 +614,17 @@ impl VideoSaur {
     /// The scan over time (docs/videosaur.md §3.8). `slots0` [B,N,D], `features` [B,T,P,D] ->
     /// (slots, predicted slots, masks). The first frame of every scan gets `n_iters_first`.
     pub fn scan(&self, slots0: &Tensor, features: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        self.scan_observed(slots0, features, &mut |_| {})
+    }
+
+    /// [`scan`](Self::scan), calling `on_step(EncodeStage::SlotAttention(1))` after each frame
+    /// (a progress bar; it sees counts only).
+    fn scan_observed(
+        &self,
+        slots0: &Tensor,
+        features: &Tensor,
+        on_step: &mut dyn FnMut(EncodeStage),
+    ) -> Result<(Tensor, Tensor, Tensor)> {
         let t = features.dim(1)?;
         let (mut states, mut preds, mut masks) = (vec![], vec![], vec![]);
         let mut s = slots0.clone();
@@ -612,6 +634,7 @@ impl VideoSaur {
             masks.push(step.masks);
             preds.push(step.predicted_slots.clone());
             s = step.predicted_slots;
+            on_step(EncodeStage::SlotAttention(1));
         }
         Ok((
             Tensor::stack(&states, 1)?,
@@ -682,6 +705,19 @@ impl VideoSaur {
         noise: &Tensor,
         opts: EncodeOptions,
     ) -> Result<EncoderOutput> {
+        self.encode_observed(frames, noise, opts, &mut |_| {})
+    }
+
+    /// [`encode`](Self::encode), reporting each finished piece of work to `on_progress` (a
+    /// progress bar): B·T frames through the backbone, T time steps of slot attention, then the
+    /// decoder. The observer sees counts only, so the numbers are those of `encode`.
+    pub fn encode_observed(
+        &self,
+        frames: &Tensor,
+        noise: &Tensor,
+        opts: EncodeOptions,
+        on_progress: &mut dyn FnMut(EncodeStage),
+    ) -> Result<EncoderOutput> {
         self.check_inputs(frames, noise)?;
         let (b, t) = (frames.dim(0)?, frames.dim(1)?);
         let flat = frames.flatten_to(1)?;
@@ -695,6 +731,7 @@ impl VideoSaur {
             if opts.keep_backbone_features {
                 bbs.push(bb);
             }
+            on_progress(EncodeStage::Backbone(len));
         }
         let p = self.cfg.n_patches();
         let features = Tensor::cat(&feats, 0)?.reshape((b, t, p, self.cfg.slot_dim))?;
@@ -704,13 +741,15 @@ impl VideoSaur {
             None
         };
         let slots0 = self.initial_slots(noise)?;
-        let (slots, predicted_slots, masks) = self.scan(&slots0, &features)?;
+        let (slots, predicted_slots, masks) =
+            self.scan_observed(&slots0, &features, on_progress)?;
         let decoder_masks = if opts.decoder {
             let n = slots.dim(2)?;
-            Some(
-                self.decoder_masks(&slots.flatten_to(1)?)?
-                    .reshape((b, t, n, p))?,
-            )
+            let d = self
+                .decoder_masks(&slots.flatten_to(1)?)?
+                .reshape((b, t, n, p))?;
+            on_progress(EncodeStage::Decoder);
+            Some(d)
         } else {
             None
         };

@@ -160,6 +160,11 @@ pub struct FiguresOptions {
     /// Side of a grid cell in pixels; None: the encoder's input size.
     pub cell_size: Option<usize>,
     pub out: PathBuf,
+    /// Precision of the predictors' matrix products (`--dtype`). The encoder runs only its
+    /// SlotMixer decoder here, which stays f32 at either precision (docs/kernels.md §8).
+    pub precision: Precision,
+    /// Show a progress bar over the rollouts and the decoding.
+    pub progress: bool,
 }
 
 pub struct FiguresOutput {
@@ -230,16 +235,25 @@ struct Rolled {
 pub fn run(opts: &FiguresOptions, device: &Device) -> Result<FiguresOutput> {
     check_options(opts)?;
     let l = load(opts, device)?;
-    let r = roll_out(opts, &l, device)?;
+    // one step per checkpoint's rollout, then the decoding, then the drawing
+    let (bar, _shown) = crate::progress::bar(
+        (l.cks.len() + 2) as u64,
+        "{bar:40} {pos}/{len} {msg} {elapsed}",
+        opts.progress,
+    );
+    let r = roll_out(opts, &l, device, &bar)?;
     let grid = cells(opts, &l.cks, &r)?;
     let flat: Vec<Tensor> = grid.iter().flatten().map(|c| c.slots.clone()).collect();
     let slots = Tensor::stack(&flat, 0)?;
+    bar.set_message(format!("decoding {} cells", flat.len()));
     let masks = l
         .encoder
         .decoder_masks(&slots)
         .with_context(|| format!("{}: decoding failed", opts.encoder.display()))?
         .to_dtype(DType::F32)?;
+    bar.inc(1);
     tracing::info!(cells = flat.len(), "slots decoded");
+    bar.set_message("drawing");
     let (n, p) = (masks.dim(1)?, masks.dim(2)?);
     let g = l.encoder.cfg.grid();
     ensure!(
@@ -257,7 +271,9 @@ pub fn run(opts: &FiguresOptions, device: &Device) -> Result<FiguresOutput> {
         .chain(std::iter::once("persistence".to_string()))
         .collect();
     let drawn = draw(opts, &l, &frames, &labels, &grid, &row_names)?;
-    let json = figures_json(opts, &l, &grid, &row_names, &drawn);
+    bar.inc(1);
+    bar.finish_and_clear();
+    let json = figures_json(opts, &l, &grid, &row_names, &drawn, device);
 
     // the masks file: everything the picture is drawn from, in the grid's order
     let (rows, cols, cell) = (grid.len(), opts.horizons.len(), l.cell);
@@ -301,7 +317,7 @@ pub fn run(opts: &FiguresOptions, device: &Device) -> Result<FiguresOutput> {
 fn load(opts: &FiguresOptions, device: &Device) -> Result<Loaded> {
     let m = Manifest::open(&opts.slots)?;
     let (encoder, encoder_file, encoder_sha256) = open_encoder(opts, &m, device)?;
-    let cks = load_checkpoints(&opts.predictors, &m, device, Precision::F32)?;
+    let cks = load_checkpoints(&opts.predictors, &m, device, opts.precision)?;
     let ros = rollout_options(opts, &cks)?;
     let t_h = cks.iter().map(|c| c.model.cfg.history).max().unwrap_or(1);
     let k_max = *opts.horizons.iter().max().unwrap_or(&1);
@@ -342,7 +358,12 @@ fn load(opts: &FiguresOptions, device: &Device) -> Result<Loaded> {
 
 /// Rolls every checkpoint out from the window's history (the rollout engine of
 /// docs/protocol.md §3.1 through `report`'s own `rollout_condition`).
-fn roll_out(opts: &FiguresOptions, l: &Loaded, device: &Device) -> Result<Rolled> {
+fn roll_out(
+    opts: &FiguresOptions,
+    l: &Loaded,
+    device: &Device,
+    bar: &indicatif::ProgressBar,
+) -> Result<Rolled> {
     // Only the random and shuffled conditions depend on the other windows (draws in set order,
     // partners); ground truth and zero actions are a function of this window alone.
     let (set, idx) = match opts.condition {
@@ -353,6 +374,7 @@ fn roll_out(opts: &FiguresOptions, l: &Loaded, device: &Device) -> Result<Rolled
     let cond = opts.condition.action_condition(opts.seed, opts.zero_mode);
     let mut preds = vec![];
     for (ck, ro) in l.cks.iter().zip(&l.ros) {
+        bar.set_message(format!("rolling out {}", ck.name));
         let p = rollout_condition(
             &ck.model,
             &batch,
@@ -364,6 +386,7 @@ fn roll_out(opts: &FiguresOptions, l: &Loaded, device: &Device) -> Result<Rolled
         )
         .with_context(|| format!("{}: rollout failed", ck.path.display()))?;
         preds.push(p.get(idx)?);
+        bar.inc(1);
         tracing::info!(checkpoint = %ck.name, steps = l.k_max, stride = ro.stride, "rolled out");
     }
     Ok(Rolled {
@@ -963,6 +986,7 @@ fn figures_json(
     grid: &[Vec<Cell>],
     row_names: &[String],
     drawn: &Drawn,
+    device: &Device,
 ) -> Value {
     let (m, cks, ros, w, src, t_h) = (&l.m, &l.cks, &l.ros, &l.w, &l.src, l.t_h);
     let history: Vec<usize> = (w.start..w.start + t_h).collect();
@@ -987,6 +1011,7 @@ fn figures_json(
             "condition": opts.condition, "zero_mode": opts.zero_mode,
             "condition_seeds": {"random": opts.seed.wrapping_add(1), "shuffled": opts.seed.wrapping_add(2)},
             "history_frames": t_h, "cell_size": l.cell,
+            "dtype": opts.precision.name(), "matmul_kernel": opts.precision.kernel_name(device),
             "slot_order": "slot i of every cell is the slot Hungarian-matched (1 - cos) to slot i of the last history frame; permutation[i] is its index in the set as extracted or predicted",
             "norm_restoration": "predictors with slot_l2norm: each predicted slot rescaled to the norm of its matched slot in the last history frame before decoding",
             "masks": "SlotMixer decoder masks [N, grid*grid], bilinear (align_corners=False) to the cell, argmax over slots",

@@ -57,6 +57,9 @@ pub struct SweepOptions {
     /// Also write every head input to `sweep_inputs.safetensors` (for independent checks).
     pub dump: bool,
     pub progress: bool,
+    /// Precision of the predictors' matrix products (`--dtype`); the head runs in f32 either way
+    /// (it has no bf16 path).
+    pub precision: Precision,
 }
 
 pub struct SweepOutput {
@@ -119,7 +122,7 @@ pub fn run(o: &SweepOptions, device: &Device) -> Result<SweepOutput> {
     let m = Manifest::open(&o.slots)?;
     let head = TaskHead::load(&o.aloe, device)?;
     head.check_slots(&m)?;
-    let cks = load_checkpoints(&o.predictors, &m, device, Precision::F32)?;
+    let cks = load_checkpoints(&o.predictors, &m, device, o.precision)?;
     for c in &cks {
         if let Some(s) = o.stride {
             c.check_stride(s)?;
@@ -357,6 +360,7 @@ fn sweep_json(
             "seed": o.seed, "choice_seed": o.seed.wrapping_add(1), "bootstrap_resamples": o.bootstrap,
             "stride": o.stride.map_or(json!("t_p"), |s| json!(s)), "reorder": o.reorder,
             "history_actions": o.history_actions, "condition": "gt", "choices": CHOICES,
+            "dtype": o.precision.name(), "matmul_kernel": o.precision.kernel_name(cks.first().map_or(&Device::Cpu, |c| c.model.device())), "head_dtype": "f32",
             "observed_frames": "round(f * T), half away from zero; the rollout starts from the last T_h of them",
             "resampling": "frames round(n (T - 1) / (F - 1)), n < F (src/task_match/benchmark.rs)",
             "answer": "arg-max logit; a tie with a distractor counts as wrong",

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
+use candle_core::Tensor;
 use clap::Args;
 use serde_json::json;
 
@@ -12,7 +13,7 @@ use libero_jepa::checkpoint::LjepaFile;
 use libero_jepa::data::clip::Clip;
 use libero_jepa::device::parse_device;
 use libero_jepa::formats::{kind, metadata};
-use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
+use libero_jepa::models::videosaur::{EncodeOptions, EncodeStage, EncoderOutput, VideoSaur};
 use libero_jepa::util::{save_safetensors, seeded_normal, sha256_file};
 
 #[derive(Args, Debug, Clone)]
@@ -20,9 +21,9 @@ pub struct EncodeArgs {
     /// Exported encoder (export/export_videosaur.py)
     #[arg(long)]
     pub encoder: PathBuf,
-    /// Clip: `frames` f32 [T,3,S,S] (normalised) or `rgb` u8 [T,H,W,3]; optional `noise` [N,D]
+    /// Clip safetensors: `frames` f32 [T,3,S,S] (normalised) or `rgb` u8 [T,H,W,3]; optional `noise` [N,D] (a leading batch axis B for several clips)
     #[arg(long)]
-    pub frames: PathBuf,
+    pub input: PathBuf,
     /// Output safetensors: slots, predicted_slots, masks [, decoder_masks]
     #[arg(long)]
     pub out: PathBuf,
@@ -43,6 +44,9 @@ pub struct EncodeArgs {
     /// cpu or cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Hide the progress bar
+    #[arg(long)]
+    pub no_progress: bool,
 }
 
 pub fn run(args: &EncodeArgs) -> Result<()> {
@@ -53,14 +57,14 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
     model.set_precision(args.precision.dtype);
     let cfg = &model.cfg;
     let clip = Clip::load(
-        &args.frames,
+        &args.input,
         cfg.image_size,
         cfg.slot_dim,
         cfg.image_mean,
         cfg.image_std,
         &device,
     )?;
-    let single = clip.frames.dims().len() == 5 && args_single_clip(&args.frames)?;
+    let single = clip.frames.dims().len() == 5 && args_single_clip(&args.input)?;
     let (b, t) = (clip.frames.dim(0)?, clip.frames.dim(1)?);
     let (noise, noise_source) = match &clip.noise {
         Some(n) => (n.clone(), "clip".to_string()),
@@ -76,17 +80,18 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
         );
     }
     let start = Instant::now();
-    let out = model
-        .encode(
-            &clip.frames,
-            &noise,
-            EncodeOptions {
-                decoder: args.decoder,
-                keep_backbone_features: args.backbone_features,
-                frame_batch: args.frame_batch,
-            },
-        )
-        .with_context(|| format!("{}: cannot encode", args.frames.display()))?;
+    let out = encode_with_bar(
+        &model,
+        &clip.frames,
+        &noise,
+        EncodeOptions {
+            decoder: args.decoder,
+            keep_backbone_features: args.backbone_features,
+            frame_batch: args.frame_batch,
+        },
+        !args.no_progress,
+    )
+    .with_context(|| format!("{}: cannot encode", args.input.display()))?;
     let secs = start.elapsed().as_secs_f64();
     tracing::info!(
         clips = b,
@@ -95,9 +100,7 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
         fps = (b * t) as f64 / secs,
         "encoded"
     );
-    let squeeze = |x: candle_core::Tensor| -> Result<candle_core::Tensor> {
-        Ok(if single { x.squeeze(0)? } else { x })
-    };
+    let squeeze = |x: Tensor| -> Result<Tensor> { Ok(if single { x.squeeze(0)? } else { x }) };
     let mut tensors = vec![
         ("slots".to_string(), squeeze(out.slots)?),
         ("predicted_slots".to_string(), squeeze(out.predicted_slots)?),
@@ -113,8 +116,8 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
         "encoder": file.config,
         "encoder_file": args.encoder.display().to_string(),
         "encoder_sha256": sha256_file(&args.encoder)?,
-        "clip_file": args.frames.display().to_string(),
-        "clip_sha256": sha256_file(&args.frames)?,
+        "clip_file": args.input.display().to_string(),
+        "clip_sha256": sha256_file(&args.input)?,
         "noise": noise_source,
         "seed": args.seed,
         "decoder": args.decoder,
@@ -129,6 +132,35 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
         (b * t) as f64 / secs
     );
     Ok(())
+}
+
+/// [`VideoSaur::encode`] with a bar over its work: each frame through the backbone, each time
+/// step of the slot-attention scan, then the decoder (the library's observed encode: the same
+/// calls, so the same bits).
+fn encode_with_bar(
+    model: &VideoSaur,
+    frames: &Tensor,
+    noise: &Tensor,
+    opts: EncodeOptions,
+    progress: bool,
+) -> Result<EncoderOutput> {
+    let (b, t) = (frames.dim(0)?, frames.dim(1)?);
+    let (bar, _shown) = libero_jepa::progress::bar(
+        (b * t + t + usize::from(opts.decoder)) as u64,
+        "{bar:40} {pos}/{len} {msg} {elapsed} eta {eta}",
+        progress,
+    );
+    bar.set_message("frames through the backbone");
+    let out = model.encode_observed(frames, noise, opts, &mut |stage| match stage {
+        EncodeStage::Backbone(n) => bar.inc(n as u64),
+        EncodeStage::SlotAttention(n) => {
+            bar.set_message("time steps of slot attention");
+            bar.inc(n as u64)
+        }
+        EncodeStage::Decoder => bar.inc(1),
+    })?;
+    bar.finish_and_clear();
+    Ok(out)
 }
 
 /// A clip file without a batch axis gets outputs without one.

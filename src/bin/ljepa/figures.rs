@@ -2,6 +2,7 @@
 //! (docs/figures.md): the frames, the ground-truth slots' masks, each predictor's rolled-out
 //! slots decoded into masks, and persistence, at each horizon, as one PNG grid.
 
+use crate::dtype_arg::DtypeArg;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -14,6 +15,7 @@ use libero_jepa::eval::windows::{HistoryActions, Split};
 use libero_jepa::report::figures::{run as run_figures, Condition, FiguresOptions};
 
 #[derive(Args, Debug, Clone)]
+#[command(mut_arg("dtype", |a| a.help("Precision of the predictors' matrix products: f32, or bf16 inputs with f32 accumulation (docs/kernels.md §8); the encoder's SlotMixer decoder, which draws the masks, stays f32")))]
 pub struct FiguresArgs {
     /// Output folder of `ljepa extract` (holds manifest.json)
     #[arg(long)]
@@ -60,9 +62,14 @@ pub struct FiguresArgs {
     /// Side of a grid cell in pixels [default: the encoder's input size]
     #[arg(long)]
     pub cell_size: Option<usize>,
+    #[command(flatten)]
+    pub precision: DtypeArg,
     /// cpu or cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Hide the progress bar
+    #[arg(long)]
+    pub no_progress: bool,
     /// Output folder: figure2.png, figures.json, figure2_masks.safetensors
     #[arg(long)]
     pub out: PathBuf,
@@ -89,6 +96,8 @@ pub fn run(a: &FiguresArgs) -> Result<()> {
             zero_mode: a.zero_mode,
             cell_size: a.cell_size,
             out: a.out.clone(),
+            precision: a.precision.dtype,
+            progress: !a.no_progress,
         },
         &device,
     )?;

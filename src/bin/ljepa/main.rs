@@ -8,6 +8,7 @@ mod encode;
 mod extract;
 mod figures;
 mod finetune;
+mod help_markdown;
 mod inspect;
 mod logging;
 mod plan;
@@ -42,7 +43,10 @@ use synth::SynthArgs;
     version,
     about = "Object-centric JEPA world models for robot manipulation, on candle"
 )]
-struct Cli {
+pub(crate) struct Cli {
+    /// Worker threads of the compute pool (0: rayon's choice, RAYON_NUM_THREADS or one per CPU); speed only, no number depends on it
+    #[arg(long, global = true, value_name = "N")]
+    threads: Option<usize>,
     #[command(subcommand)]
     command: Command,
 }
@@ -88,18 +92,25 @@ enum Command {
     /// Planning in slot space: CEM toward a goal (`plan`), the planning cost of given candidates (`plan score`), offline evaluation (`plan eval`), the synthetic closed loop (`plan closed-loop`)
     #[command(allow_negative_numbers = true)]
     Plan(plan::PlanArgs),
+    /// Print docs/cli.md's table of every command's flags (or rewrite it in a file)
+    #[command(hide = true)]
+    HelpMarkdown(help_markdown::HelpMarkdownArgs),
 }
 
 fn main() {
     logging::init_logging();
+    let cli = Cli::parse();
     // candle allocates a fresh buffer per op (keeping freed heap memory avoids a page-fault
     // storm: -15 to -25 % CPU in extraction and rollouts, benches/README.md), and subnormal
-    // operands cost a microcode assist each (7x on a fine-tuning step, docs/kernels.md §6)
-    ljepa_kernels::prepare_process();
-    let cli = Cli::parse();
-    // every command but these two runs matrix products, which would panic inside the gemm crate
+    // operands cost a microcode assist each (7x on a fine-tuning step, docs/kernels.md §6); the
+    // compute pool is built here, once, with --threads workers (parsing uses no thread of it)
+    ljepa_kernels::prepare_process_on(cli.threads.unwrap_or(0));
+    // every command but these runs matrix products, which would panic inside the gemm crate
     // on the CPUs this names (docs/kernels.md §6)
-    let computes = !matches!(cli.command, Command::Inspect(_) | Command::Synth(_));
+    let computes = !matches!(
+        cli.command,
+        Command::Inspect(_) | Command::Synth(_) | Command::HelpMarkdown(_)
+    );
     if let (true, Err(why)) = (computes, ljepa_kernels::cpu::gemm_crate_runs_here()) {
         eprintln!("error: {why}");
         std::process::exit(1);
@@ -117,6 +128,7 @@ fn main() {
         Command::Aloe(a) => aloe::run(a),
         Command::Sweep(a) => sweep::run(a),
         Command::Plan(a) => plan::run(a),
+        Command::HelpMarkdown(a) => help_markdown::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -63,6 +63,8 @@ pub struct ScoreArgs {
     /// Candidates per predictor call (speed only)
     #[arg(long, default_value_t = 300)]
     pub batch: usize,
+    #[command(flatten)]
+    pub precision: DtypeArg,
     /// cpu or cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -136,7 +138,8 @@ fn load_cost<'a>(
 fn score(a: &ScoreArgs) -> Result<()> {
     anyhow::ensure!(a.batch >= 1, "--batch must be at least 1");
     let device = parse_device(&a.device)?;
-    let model = Cjepa::load(&a.predictor, &device)?;
+    let mut model = Cjepa::load(&a.predictor, &device)?;
+    model.set_precision(a.precision.dtype);
     let cands = read_candidates(&a.candidates, &device)?;
     anyhow::ensure!(
         cands.rank() == 3 && cands.dim(0)? >= 1 && cands.dim(1)? >= 1,
@@ -175,6 +178,7 @@ fn score(a: &ScoreArgs) -> Result<()> {
         "candidates_file": file_record(&a.candidates)?, "cost": opts,
         "history_frames": cost.history_frames(), "horizon": horizon,
         "schedule": cost.schedule(), "sequence_frames": cost.sequence_frames(),
+        "dtype": a.precision.dtype.name(), "matmul_kernel": a.precision.dtype.kernel_name(&device),
     });
     save_safetensors(
         &a.out,

@@ -33,6 +33,9 @@ pub struct PredictArgs {
     /// cpu or cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Hide the progress spinner (predict is one predictor call: the spinner shows it running and for how long, not how far it is)
+    #[arg(long)]
+    pub no_progress: bool,
 }
 
 pub fn run(args: &PredictArgs) -> Result<()> {
@@ -57,6 +60,14 @@ pub fn run(args: &PredictArgs) -> Result<()> {
     let actions = inputs.get("actions").map(|t| batch(t, 3)).transpose()?;
     let proprio = inputs.get("proprio").map(|t| batch(t, 3)).transpose()?;
     let start = Instant::now();
+    // one call, whose progress cannot be seen from here: a spinner and the time spent
+    let (bar, _shown) = libero_jepa::progress::bar(
+        1,
+        "{spinner} one predictor call over {msg}: {elapsed}",
+        !args.no_progress,
+    );
+    bar.set_message(format!("{} window(s)", slots.dim(0)?));
+    bar.enable_steady_tick(std::time::Duration::from_millis(120));
     let pred = model
         .predict(&slots, actions.as_ref(), proprio.as_ref())
         .with_context(|| {
@@ -65,6 +76,8 @@ pub fn run(args: &PredictArgs) -> Result<()> {
                 args.predictor.display()
             )
         })?;
+    bar.inc(1);
+    bar.finish_and_clear();
     tracing::info!(
         batch = slots.dim(0)?,
         history = slots.dim(1)?,

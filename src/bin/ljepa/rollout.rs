@@ -15,7 +15,7 @@ use libero_jepa::eval::rollout::{
     persistence, required_action_rows, ActionCondition, RolloutOptions,
 };
 use libero_jepa::eval::windows::{
-    choose_windows, load_checkpoints, load_windows, rollout_condition, HistoryActions, Split,
+    choose_windows, load_checkpoints, load_windows, rollout_condition_with, HistoryActions, Split,
 };
 use libero_jepa::formats::{kind, metadata};
 use libero_jepa::util::save_safetensors;
@@ -42,9 +42,9 @@ pub struct RolloutArgs {
     /// Action condition of the predicted steps
     #[arg(long, value_enum, default_value = "gt")]
     pub condition: Condition,
-    /// Frames to predict
+    /// Frames to predict (the rollout horizon k)
     #[arg(long, default_value_t = 10)]
-    pub steps: usize,
+    pub predict_frames: usize,
     /// Predicted frames appended per predictor call, 1..=T_p [default: T_p, every frame of a call, as the public code's rollout]
     #[arg(long)]
     pub stride: Option<usize>,
@@ -71,13 +71,16 @@ pub struct RolloutArgs {
     /// cpu or cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Hide the progress bar
+    #[arg(long)]
+    pub no_progress: bool,
     /// Output safetensors: pred, targets, history, persistence [B,…]
     #[arg(long)]
     pub out: PathBuf,
 }
 
 pub fn run(a: &RolloutArgs) -> Result<()> {
-    ensure!(a.steps >= 1, "--steps must be at least 1");
+    ensure!(a.predict_frames >= 1, "--predict-frames must be at least 1");
     ensure!(a.batch >= 1, "--batch must be at least 1");
     ensure!(a.stride != Some(0), "--stride must be at least 1");
     match (a.trajectories, a.condition) {
@@ -107,12 +110,12 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
     ck.check_stride(stride)?;
     let history_actions = HistoryActions::keeping(a.keep_history_actions);
     let ro = RolloutOptions {
-        steps: a.steps,
+        steps: a.predict_frames,
         stride,
         reorder: !a.no_reorder,
     };
     let rows = required_action_rows(&ck.model, t_h, &ro).max(t_h);
-    let need = (t_h + a.steps).max(rows);
+    let need = (t_h + a.predict_frames).max(rows);
     let windows = choose_windows(
         &m,
         a.split,
@@ -130,15 +133,30 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
         a.condition != Condition::Shuffled || windows.len() >= 2,
         "the shuffled condition needs at least two trajectories"
     );
-    let batch = load_windows(&m, &windows, t_h, a.steps, rows, &device)?;
+    let batch = load_windows(&m, &windows, t_h, a.predict_frames, rows, &device)?;
     let name = format!("{:?}", a.condition).to_lowercase();
     let cond = ActionCondition::named(&name, a.zero_mode, a.seed)
         .ok_or_else(|| anyhow::anyhow!("--condition {name}: unknown"))?;
-    let pred = rollout_condition(&ck.model, &batch, t_h, cond, history_actions, &ro, a.batch)?;
+    let (bar, _shown) = libero_jepa::progress::bar(
+        windows.len() as u64,
+        "{bar:40} {pos}/{len} trajectories {elapsed} eta {eta}",
+        !a.no_progress,
+    );
+    let pred = rollout_condition_with(
+        &ck.model,
+        &batch,
+        t_h,
+        cond,
+        history_actions,
+        &ro,
+        a.batch,
+        &mut |n| bar.inc(n as u64),
+    )?;
+    bar.finish_and_clear();
     let config = json!({
         "slots_dir": a.slots.display().to_string(), "manifest_sha256": m.sha256,
         "predictor": a.predictor.display().to_string(), "predictor_sha256": ck.sha256, "predictor_config": ck.config,
-        "split": a.split, "condition": format!("{:?}", a.condition).to_lowercase(), "steps": a.steps, "stride": stride, "history_actions": history_actions,
+        "split": a.split, "condition": format!("{:?}", a.condition).to_lowercase(), "steps": a.predict_frames, "stride": stride, "history_actions": history_actions,
         "reorder": !a.no_reorder, "zero_mode": a.zero_mode, "seed": a.seed, "history_frames": t_h,
         "dtype": a.precision.dtype.name(), "matmul_kernel": a.precision.dtype.kernel_name(&device),
         "trajectories": windows.iter().map(|w| json!({"file": w.file, "task": w.task, "demo": w.demo, "start": w.start})).collect::<Vec<_>>(),
@@ -150,7 +168,7 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
         ("history".to_string(), batch.history.clone()),
         (
             "persistence".to_string(),
-            persistence(&batch.history, a.steps)?,
+            persistence(&batch.history, a.predict_frames)?,
         ),
     ];
     save_safetensors(&a.out, &tensors, Some(meta))?;
@@ -158,7 +176,7 @@ pub fn run(a: &RolloutArgs) -> Result<()> {
         "wrote {}: {} trajectories x {} predicted frames ({:?} actions)",
         a.out.display(),
         windows.len(),
-        a.steps,
+        a.predict_frames,
         a.condition
     );
     Ok(())

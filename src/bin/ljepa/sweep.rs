@@ -1,6 +1,7 @@
 //! `ljepa sweep`: the horizon sweep (the paper's Figure 3) — task-match accuracy of a frozen
 //! ALOE head on test trajectories whose last (1 − f) is predicted, for each observed fraction f.
 
+use crate::dtype_arg::DtypeArg;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -12,6 +13,7 @@ use libero_jepa::eval::windows::HistoryActions;
 use libero_jepa::task_match::sweep::{check_options, run as run_sweep, SweepOptions};
 
 #[derive(Args, Debug, Clone)]
+#[command(mut_arg("dtype", |a| a.help("Precision of the predictors' matrix products: f32, or bf16 inputs with f32 accumulation (docs/kernels.md §8); the ALOE head has no bf16 path and reads the mixed trajectories in f32 either way")))]
 pub struct SweepArgs {
     /// Output folder of `ljepa extract` (holds manifest.json)
     #[arg(long)]
@@ -49,6 +51,8 @@ pub struct SweepArgs {
     /// Also write every head input to sweep_inputs.safetensors
     #[arg(long)]
     pub dump: bool,
+    #[command(flatten)]
+    pub precision: DtypeArg,
     /// cpu or cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -76,6 +80,7 @@ pub fn run(a: &SweepArgs) -> Result<()> {
         out: a.out.clone(),
         dump: a.dump,
         progress: !a.no_progress,
+        precision: a.precision.dtype,
     };
     check_options(&opts)?;
     let device = parse_device(&a.device)?;
