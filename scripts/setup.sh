@@ -39,5 +39,5 @@ fi
 cargo build --release --quiet
 # the Python package `ljepa` into .venv, built from this checkout (editable: python/ljepa is the
 # package; maturin builds python/Cargo.toml into the same target/ as the binary)
-VIRTUAL_ENV="$PWD/.venv" .venv/bin/maturin develop --release --quiet
+PATH="$PWD/.venv/bin:$PATH" VIRTUAL_ENV="$PWD/.venv" .venv/bin/maturin develop --release --quiet
 echo "setup done: .venv ready, target/release/ljepa built, \`import ljepa\` installed"

@@ -164,11 +164,13 @@ class Planner:
         history_proprio: Optional[_F32] = None,
         goal_proprio: Optional[_F32] = None,
         init_mean: Optional[Sequence[float]] = None,
+        seed: Optional[int] = None,
     ) -> Dict[str, Any]:
         """As ``ljepa plan``: history slots ``[T_h,N,D]`` (+ normalised ``[T_h,A]`` actions,
         ``[T_h,P]`` proprio), goal slots ``[N,D]`` (+ ``[P]`` proprio). Returns ``plan``
         ``[H,A]`` (normalised), ``plan_raw`` (raw units, with action_stats), ``std``, ``cost``,
-        ``slot_cost``, ``proprio_cost`` and per-iteration ``iteration_*_cost`` lists."""
+        ``slot_cost``, ``proprio_cost`` and per-iteration ``iteration_*_cost`` lists. ``seed``
+        overrides the planner's CEM seed for this call (a closed loop seeds each plan)."""
     def cost(
         self,
         history: _F32,
@@ -315,3 +317,33 @@ class LiberoFile:
 
 def demo_seed(seed: int, file_name: str, demo: int) -> int:
     """The slot-initialisation seed ``ljepa extract --seed seed`` gives a demo."""
+
+class SynthEpisode:
+    """One episode of ``ljepa synth``'s tabletop world, drawn as ``ljepa plan closed-loop --seed
+    seed`` draws its episode ``episode``: task ``episode % tasks``, its initial scene, and the goal
+    the scripted expert reaches in ``demo_steps`` steps. ``ljepa.env.TabletopEnv`` wraps it."""
+
+    def __init__(
+        self, seed: int = 0, episode: int = 0, tasks: int = 5, demo_steps: int = 80,
+        image_size: int = 128,
+    ) -> None: ...
+    @property
+    def task(self) -> int: ...
+    @property
+    def steps(self) -> int: ...
+    @property
+    def initial_distance(self) -> float:
+        """The task's object's distance to its goal position at the start (m)."""
+    @property
+    def goal_proprio(self) -> List[float]:
+        """The goal state's proprio [8], raw."""
+    def step(self, action: Sequence[float]) -> None:
+        """One raw action [7] (Δx, Δy, Δz, rotation (3), gripper), each clamped to [-1, 1]."""
+    def distance(self) -> float:
+        """The task's object's distance to its goal position now (m)."""
+    def render(self, stored: bool = False) -> _U8:
+        """The agent view ``uint8 [S,S,3]``: upright, or in LIBERO's stored row order."""
+    def goal_image(self, stored: bool = False) -> _U8:
+        """The goal frame (the expert demo's last), upright or stored."""
+    def proprio(self) -> List[float]:
+        """The robot's proprio [8], raw: end-effector position, axis-angle, two finger joints."""

@@ -25,6 +25,7 @@ use libero_jepa::data::extract::{action_offset_for, kept_frames};
 use libero_jepa::data::libero::{apply_flip, Flip, TaskFile, Variant};
 use libero_jepa::data::preprocess::preprocess_rgb;
 use libero_jepa::data::slots::{read_demo, Manifest, Stats};
+use libero_jepa::data::synth::{self, Scene};
 use libero_jepa::device::parse_device;
 use libero_jepa::error::{kind, ErrorKind, WrongType};
 use libero_jepa::eval::rollout::{
@@ -40,6 +41,7 @@ use libero_jepa::formats::kind as file_kind;
 use libero_jepa::models::cjepa::{Cjepa, CjepaConfig, MaskingMode};
 use libero_jepa::models::ops::Precision;
 use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
+use libero_jepa::planning::closed_loop::{distance, episode_setup, EpisodeSetup};
 use libero_jepa::planning::{
     self, denormalise, CemOptions, CostFrame, CostOptions, Distance, Goal, PlanCost, PlanHistory,
 };
@@ -983,7 +985,7 @@ impl Planner {
     /// goal slots [N,D] (and `goal_proprio` [P]). Returns a dict: `plan` [H,A] (normalised),
     /// `plan_raw` [H,A] (raw units, with action_stats), `std` [H,A], `cost`, `slot_cost`,
     /// `proprio_cost` (of the plan), and the per-iteration mean / best / elite costs.
-    #[pyo3(signature = (history, goal, history_actions = None, history_proprio = None, goal_proprio = None, init_mean = None))]
+    #[pyo3(signature = (history, goal, history_actions = None, history_proprio = None, goal_proprio = None, init_mean = None, seed = None))]
     #[allow(clippy::too_many_arguments)]
     fn plan<'py>(
         &self,
@@ -994,6 +996,7 @@ impl Planner {
         history_proprio: Option<&Bound<'py, PyAny>>,
         goal_proprio: Option<&Bound<'py, PyAny>>,
         init_mean: Option<Vec<f32>>,
+        seed: Option<u64>,
     ) -> PyResult<Bound<'py, PyAny>> {
         let dev = self.model.device().clone();
         let inp = plan_inputs(
@@ -1021,7 +1024,11 @@ impl Planner {
                     self.cem.width
                 );
             }
-            let p = planning::plan(&cost, &self.cem, init_mean.as_deref(), self.batch, false)?;
+            let cem = CemOptions {
+                seed: seed.unwrap_or(self.cem.seed),
+                ..self.cem.clone()
+            };
+            let p = planning::plan(&cost, &cem, init_mean.as_deref(), self.batch, false)?;
             let raw = self
                 .stats
                 .as_ref()
@@ -1408,6 +1415,152 @@ fn demo_seed(seed: u64, file_name: &str, demo: usize) -> u64 {
 }
 
 // ------------------------------------------------------------------------------------------------
+// The synthetic world
+
+/// One episode of `ljepa synth`'s tabletop world, drawn as `ljepa plan closed-loop --seed seed`
+/// draws its episode `episode` (task `episode mod tasks`, its initial scene, and the goal the
+/// scripted expert reaches in `demo_steps` steps). The gymnasium environment
+/// `ljepa/Tabletop-v0` (ljepa.env) is built on it.
+#[pyclass(module = "ljepa._native")]
+struct SynthEpisode {
+    setup: EpisodeSetup,
+    scene: Scene,
+    image_size: usize,
+    steps: usize,
+}
+
+fn upright_to_stored(mut rgb: Vec<u8>, size: usize) -> Vec<u8> {
+    // LIBERO's files and environments give images in OpenGL row order (upside down)
+    apply_flip(&mut rgb, (1, size, size), Flip::Vertical);
+    rgb
+}
+
+fn image<'py>(py: Python<'py>, rgb: Vec<u8>, size: usize) -> PyResult<Bound<'py, PyAny>> {
+    Ok(PyArray1::from_vec(py, rgb)
+        .reshape(vec![size, size, 3])?
+        .into_any())
+}
+
+#[pymethods]
+impl SynthEpisode {
+    #[new]
+    #[pyo3(signature = (seed = 0, episode = 0, tasks = 5, demo_steps = 80, image_size = 128))]
+    fn new(
+        py: Python<'_>,
+        seed: u64,
+        episode: usize,
+        tasks: usize,
+        demo_steps: usize,
+        image_size: usize,
+    ) -> PyResult<Self> {
+        let e = |e| py_err(py, e);
+        if tasks == 0 || demo_steps == 0 {
+            return Err(e(anyhow!("tasks and demo_steps must be at least 1")));
+        }
+        if !(synth::MIN_IMAGE_SIZE..=synth::MAX_IMAGE_SIZE).contains(&image_size) {
+            return Err(e(anyhow!(
+                "image_size must be in {}..={}",
+                synth::MIN_IMAGE_SIZE,
+                synth::MAX_IMAGE_SIZE
+            )));
+        }
+        let setup = compute(py, move || {
+            Ok(episode_setup(
+                seed, episode, tasks, demo_steps, image_size, false,
+            ))
+        })?;
+        Ok(Self {
+            scene: setup.scene.clone(),
+            setup,
+            image_size,
+            steps: 0,
+        })
+    }
+
+    /// `synth`'s task index of this episode.
+    #[getter]
+    fn task(&self) -> usize {
+        self.setup.task
+    }
+
+    /// Steps taken since the start.
+    #[getter]
+    fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// Applies one raw action [7]: Δx, Δy, Δz, rotation (3), gripper; each clamped to [-1, 1]
+    /// by the world, as `plan closed-loop` executes a plan's rows.
+    fn step(&mut self, py: Python<'_>, action: Vec<f64>) -> PyResult<()> {
+        if action.len() != 7 {
+            return Err(py_err(
+                py,
+                anyhow!("action: {} values, the world takes 7", action.len()),
+            ));
+        }
+        if let Some(i) = action.iter().position(|x| !x.is_finite()) {
+            return Err(py_err(
+                py,
+                anyhow!(
+                    "action: holds a non-finite value ({} at index {i})",
+                    action[i]
+                ),
+            ));
+        }
+        let a: [f64; 7] = std::array::from_fn(|i| action[i]);
+        self.scene.step(&a);
+        self.steps += 1;
+        Ok(())
+    }
+
+    /// The distance (m) of the task's object to its goal position.
+    fn distance(&self) -> f64 {
+        distance(&self.scene, &self.setup)
+    }
+
+    /// The initial distance (m).
+    #[getter]
+    fn initial_distance(&self) -> f64 {
+        distance(&self.setup.scene, &self.setup)
+    }
+
+    /// The agent view [S,S,3] u8: upright, or (stored=True) in LIBERO's stored row order.
+    #[pyo3(signature = (stored = false))]
+    fn render<'py>(&self, py: Python<'py>, stored: bool) -> PyResult<Bound<'py, PyAny>> {
+        let rgb = self.scene.render_agentview(self.image_size);
+        let rgb = if stored {
+            upright_to_stored(rgb, self.image_size)
+        } else {
+            rgb
+        };
+        image(py, rgb, self.image_size)
+    }
+
+    /// The goal frame (the expert demo's last) [S,S,3] u8, upright or stored.
+    #[pyo3(signature = (stored = false))]
+    fn goal_image<'py>(&self, py: Python<'py>, stored: bool) -> PyResult<Bound<'py, PyAny>> {
+        let rgb = self.setup.goal_image.clone();
+        let rgb = if stored {
+            upright_to_stored(rgb, self.image_size)
+        } else {
+            rgb
+        };
+        image(py, rgb, self.image_size)
+    }
+
+    /// The robot's proprio [8]: end-effector position (3), orientation (3), gripper (2), raw.
+    fn proprio(&self) -> Vec<f64> {
+        synth::proprio(&self.scene).to_vec()
+    }
+
+    /// The goal state's proprio [8], raw.
+    #[getter]
+    fn goal_proprio(&self) -> Vec<f64> {
+        self.setup.goal_proprio.to_vec()
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
 // The report and fine-tuning
 
 /// The action-sensitivity report as `ljepa report` computes it, returned as report.json's dict;
@@ -1668,6 +1821,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Planner>()?;
     m.add_class::<SlotFolder>()?;
     m.add_class::<LiberoFile>()?;
+    m.add_class::<SynthEpisode>()?;
     m.add_function(wrap_pyfunction!(demo_seed, m)?)?;
     m.add_function(wrap_pyfunction!(report, m)?)?;
     m.add_function(wrap_pyfunction!(finetune, m)?)?;

@@ -1,0 +1,89 @@
+"""The gymnasium environment ``ljepa/Tabletop-v0`` and the closed loop written in Python on it
+(examples/closed_loop.py): gymnasium's own checker, reproducible episodes, the CLI's episodes, and
+the example's outcomes equal to ``ljepa plan closed-loop``'s for the same models and seeds."""
+
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+
+gym = pytest.importorskip("gymnasium")
+
+import ljepa  # noqa: E402
+import ljepa.env  # noqa: E402,F401  (registers the id)
+from conftest import ROOT, TINY_ENCODER, cli  # noqa: E402
+
+TINY_PLAN_PREDICTOR = ROOT / "fixtures" / "report" / "tiny" / "predictor.safetensors"
+
+
+def example():
+    spec = importlib.util.spec_from_file_location("closed_loop", ROOT / "examples" / "closed_loop.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_gymnasium_env_checker_passes():
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make("ljepa/Tabletop-v0", image_size=64)
+    check_env(env.unwrapped)
+
+
+def test_an_episode_is_a_function_of_its_seed_and_index():
+    env = gym.make("ljepa/Tabletop-v0", image_size=64)
+    a, ia = env.reset(seed=7, options={"episode": 3})
+    b, ib = env.reset(seed=7, options={"episode": 3})
+    c, _ = env.reset(seed=7, options={"episode": 4})
+    assert ia == ib and ia["task"] == 3 % 5
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    assert not np.array_equal(a["rgb"], c["rgb"])
+    act = np.array([0.5, -0.2, 0.0, 0.0, 0.0, 0.0, 1.0], np.float32)
+    env.reset(seed=7, options={"episode": 3})
+    o1 = [env.step(act)[0]["proprio"] for _ in range(3)]
+    env.reset(seed=7, options={"episode": 3})
+    o2 = [env.step(act)[0]["proprio"] for _ in range(3)]
+    assert all(np.array_equal(x, y) for x, y in zip(o1, o2))
+    # the gripper moved, the goal did not
+    assert not np.array_equal(o1[0], a["proprio"])
+
+
+def test_bad_reset_options_and_step_before_reset_are_python_errors():
+    env = ljepa.env.TabletopEnv(image_size=64)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(7))
+    with pytest.raises(ValueError, match="unknown reset options"):
+        env.reset(seed=0, options={"episodes": 2})
+    env.reset(seed=0)
+    with pytest.raises(ValueError):
+        env.step(np.zeros(3))
+
+
+def test_the_closed_loop_in_python_is_the_clis(data, tmp_path):
+    """examples/closed_loop.py on the env, and `ljepa plan closed-loop`, on the same tiny models:
+    every episode's initial distance, success step, and (where it ran its whole budget) final
+    distance are the same numbers."""
+    settings = dict(episodes=6, seed=2, samples=16, iterations=2, elites=4, horizon=3, receding=2,
+                    tasks=5, demo_steps=40, budget=80, tolerance=0.045, image_size=64)
+    out = tmp_path / "cl"
+    args = ["plan", "closed-loop", "--encoder", TINY_ENCODER, "--slots", data["slots"],
+            "--predictor", TINY_PLAN_PREDICTOR, "--no-progress", "--out", out]
+    for k, v in settings.items():
+        args += [f"--{k.replace('_', '-')}", v]
+    cli(*args)
+    report = json.loads((out / "closed_loop.json").read_text())
+    (cli_run,) = [o for o in report["outcomes"] if o["policy"] == "predictor"]
+    py_run = example().run(TINY_ENCODER, TINY_PLAN_PREDICTOR, data["slots"], **settings)
+    assert len(py_run) == len(cli_run["episodes"]) == settings["episodes"]
+    env = ljepa.env.TabletopEnv(tasks=5, demo_steps=40, image_size=64)
+    for e, (p, c) in enumerate(zip(py_run, cli_run["episodes"])):
+        _, info = env.reset(seed=settings["seed"], options={"episode": e})
+        assert info["distance"] == c["initial_distance"], e
+        assert (p["success"], p["success_step"]) == (c["success"], c["success_step"]), e
+        if not c["success"]:
+            # the example stops at success, the CLI runs on: compare where both used the budget
+            assert p["final_distance"] == c["final_distance"], e
+    # the comparison is not vacuous: some episode acted and moved the object
+    assert any(c["final_distance"] != c["initial_distance"] for c in cli_run["episodes"])
