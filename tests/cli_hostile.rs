@@ -690,10 +690,11 @@ impl Case {
             p,
             "--out",
             self.o("r"),
-            "--no-progress",
-            "--horizons",
-            "1,3"
+            "--no-progress"
         ];
+        if !extra.contains(&"--horizons") {
+            v.extend(argv!["--horizons", "1,3"]);
+        }
         v.extend(extra.iter().map(s));
         v
     }
@@ -708,8 +709,8 @@ impl Case {
             "--out",
             self.o("ro.safetensors")
         ];
-        if !extra.contains(&"--steps") {
-            v.extend(argv!["--steps", "3"]);
+        if !extra.contains(&"--predict-frames") {
+            v.extend(argv!["--predict-frames", "3"]);
         }
         v.extend(extra.iter().map(s));
         v

@@ -579,10 +579,6 @@ fn bad_inputs_are_refused_with_a_message_naming_the_problem() {
             ],
         ),
         (
-            common(&e, &l2, "0", &dat, &["--horizons", "3,1,3"]),
-            vec!["--horizons lists 3 twice"],
-        ),
-        (
             common(&timm, &l2, "0", &dat, &[]),
             vec![
                 "encoder_timm.safetensors",
@@ -605,6 +601,11 @@ fn bad_inputs_are_refused_with_a_message_naming_the_problem() {
             vec!["--cell-size 4"],
         ),
     ];
+    // a list of horizons is checked where it is parsed: a usage error (exit 2)
+    let twice = common(&e, &l2, "0", &dat, &["--horizons", "3,1,3"]);
+    let (code, err) = run(&twice.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(code, Some(2), "--horizons 3,1,3: exit code; stderr: {err}");
+    assert!(err.contains("--horizons lists 3 twice"), "{err}");
     for (args, needles) in cases {
         let a: Vec<&str> = args.iter().map(String::as_str).collect();
         let (code, err) = run(&a);

@@ -20,6 +20,7 @@ use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
+use libero_jepa::eval::horizons::Horizons;
 use libero_jepa::checkpoint::LjepaFile;
 use libero_jepa::data::extract::{action_offset_for, kept_frames};
 use libero_jepa::data::libero::{apply_flip, Flip, TaskFile, Variant};
@@ -1588,6 +1589,8 @@ fn report<'py>(
     progress: bool,
 ) -> PyResult<Bound<'py, PyAny>> {
     let e = |e| py_err(py, e);
+    // checked here, once, as the CLI checks --horizons where it parses it
+    let horizons = Horizons::new(horizons).map_err(|h| e(anyhow::Error::new(h)))?;
     let opts = ReportOptions {
         slots,
         predictors,

@@ -13,6 +13,7 @@ use serde_json::{json, Value};
 use super::plot::{line_plot_png, Series};
 use super::stats::{bootstrap_mean, Estimate};
 use crate::data::slots::Manifest;
+use crate::eval::horizons::Horizons;
 use crate::eval::rollout::{
     persistence, required_action_rows, ActionCondition, RolloutOptions, ZeroMode,
 };
@@ -30,7 +31,7 @@ pub const CONDITIONS: [&str; 4] = ["gt", "zero", "random", "shuffled"];
 pub struct ReportOptions {
     pub slots: PathBuf,
     pub predictors: Vec<PathBuf>,
-    pub horizons: Vec<usize>,
+    pub horizons: Horizons,
     pub trajectories: usize,
     pub seed: u64,
     /// The output folder (report.json, report.md, the plots); None: nothing is written, the
@@ -113,10 +114,6 @@ fn check_options(opts: &ReportOptions) -> Result<()> {
     );
     ensure!(opts.batch >= 1, "--batch must be at least 1");
     ensure!(opts.stride != Some(0), "--stride must be at least 1");
-    ensure!(
-        !opts.horizons.is_empty() && opts.horizons.iter().all(|&k| k >= 1),
-        "horizons must be ≥ 1"
-    );
     Ok(())
 }
 
@@ -130,7 +127,7 @@ fn load(opts: &ReportOptions, device: &Device) -> Result<Loaded> {
             c.check_stride(s)?;
         }
     }
-    let k_max = *opts.horizons.iter().max().unwrap();
+    let k_max = opts.horizons.max();
     let t_h = cks.iter().map(|c| c.model.cfg.history).max().unwrap();
     let ros: Vec<RolloutOptions> = cks
         .iter()
@@ -394,10 +391,10 @@ fn write_outputs(
         &cks.iter()
             .map(|c| (c.name.clone(), c.step))
             .collect::<Vec<_>>(),
-        &opts.horizons,
+        opts.horizons.as_slice(),
         several_runs(cks),
     )?;
-    draw_figure1(out, json, cks, &opts.horizons)?;
+    draw_figure1(out, json, cks, opts.horizons.as_slice())?;
     if opts.dump_rollouts {
         save_safetensors(&out.join("rollouts.safetensors"), dumps, None)?;
     }

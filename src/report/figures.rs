@@ -24,6 +24,7 @@ use crate::data::libero::{read_string_attr, Flip, TaskFile};
 use crate::data::preprocess::preprocess_rgb_frame;
 use crate::data::slots::Manifest;
 use crate::eval::ari::bilinear_taps;
+use crate::eval::horizons::Horizons;
 use crate::eval::hungarian::{match_slots, permute_slots, SlotCost};
 use crate::eval::rollout::{required_action_rows, ActionCondition, RolloutOptions, ZeroMode};
 use crate::eval::windows::{
@@ -149,7 +150,7 @@ pub struct FiguresOptions {
     /// Size of that list (`report --trajectories`).
     pub trajectories: usize,
     pub split: Split,
-    pub horizons: Vec<usize>,
+    pub horizons: Horizons,
     pub seed: u64,
     /// None: each predictor's T_p, as `report`.
     pub stride: Option<usize>,
@@ -320,7 +321,7 @@ fn load(opts: &FiguresOptions, device: &Device) -> Result<Loaded> {
     let cks = load_checkpoints(&opts.predictors, &m, device, opts.precision)?;
     let ros = rollout_options(opts, &cks)?;
     let t_h = cks.iter().map(|c| c.model.cfg.history).max().unwrap_or(1);
-    let k_max = *opts.horizons.iter().max().unwrap_or(&1);
+    let k_max = opts.horizons.max();
     // the window length exactly as `report` computes it, so the window list is the report's
     let rows = cks
         .iter()
@@ -404,16 +405,6 @@ fn short(hash: &str) -> String {
 /// The options that need no input to be checked.
 fn check_options(opts: &FiguresOptions) -> Result<()> {
     ensure!(!opts.predictors.is_empty(), "give at least one --predictor");
-    ensure!(
-        !opts.horizons.is_empty() && opts.horizons.iter().all(|&k| k >= 1),
-        "--horizons must be ≥ 1"
-    );
-    for (i, k) in opts.horizons.iter().enumerate() {
-        ensure!(
-            !opts.horizons[..i].contains(k),
-            "--horizons lists {k} twice"
-        );
-    }
     ensure!(opts.trajectories >= 1, "--trajectories must be at least 1");
     ensure!(opts.stride != Some(0), "--stride must be at least 1");
     ensure!(
@@ -472,7 +463,7 @@ fn open_encoder(
 }
 
 fn rollout_options(opts: &FiguresOptions, cks: &[Checkpoint]) -> Result<Vec<RolloutOptions>> {
-    let k_max = *opts.horizons.iter().max().unwrap_or(&1);
+    let k_max = opts.horizons.max();
     cks.iter()
         .map(|c| {
             let stride = opts.stride.unwrap_or(c.model.cfg.num_preds);

@@ -4,6 +4,8 @@
 
 use crate::dtype_arg::DtypeArg;
 use std::path::PathBuf;
+
+use libero_jepa::eval::horizons::Horizons;
 use std::time::Instant;
 
 use anyhow::Result;
@@ -38,9 +40,9 @@ pub struct FiguresArgs {
     /// Which demos the list is drawn from
     #[arg(long, value_parser = crate::choice::<Split>(), default_value = "test")]
     pub split: Split,
-    /// Horizons k (predicted frames): one column each
-    #[arg(long, value_delimiter = ',', default_value = "1,3,5,10")]
-    pub horizons: Vec<usize>,
+    /// Horizons k (predicted frames), one column each: comma-separated, each ≥ 1, none twice
+    #[arg(long, default_value = "1,3,5,10")]
+    pub horizons: Horizons,
     /// Seed of the trajectory/start choice (and of the random and shuffled actions), as report's
     #[arg(long, default_value_t = 0)]
     pub seed: u64,

@@ -5,6 +5,8 @@ use crate::dtype_arg::DtypeArg;
 use libero_jepa::eval::rollout::ZeroMode;
 use libero_jepa::eval::windows::HistoryActions;
 use std::path::PathBuf;
+
+use libero_jepa::eval::horizons::Horizons;
 use std::time::Instant;
 
 use anyhow::Result;
@@ -21,9 +23,9 @@ pub struct ReportArgs {
     /// Exported or fine-tuned predictor, or a fine-tuning run folder (every checkpoint it kept, `finetune --keep-every`, in step order: one line of figure1.png); repeat for several (one table row per checkpoint)
     #[arg(long = "predictor", required = true)]
     pub predictors: Vec<PathBuf>,
-    /// Horizons k (predicted frames) to score
-    #[arg(long, value_delimiter = ',', default_value = "1,3,5,10")]
-    pub horizons: Vec<usize>,
+    /// Horizons k (predicted frames) to score: comma-separated, each ≥ 1, none twice
+    #[arg(long, default_value = "1,3,5,10")]
+    pub horizons: Horizons,
     /// Test trajectories to draw (seeded)
     #[arg(long, default_value_t = 100)]
     pub trajectories: usize,
