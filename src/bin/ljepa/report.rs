@@ -67,28 +67,26 @@ pub struct ReportArgs {
 }
 
 pub fn run(a: &ReportArgs) -> Result<()> {
-    let device = parse_device(&a.device)?;
     let t0 = Instant::now();
-    let out = run_report(
-        &ReportOptions {
-            slots: a.slots.clone(),
-            predictors: a.predictors.clone(),
-            horizons: a.horizons.clone(),
-            trajectories: a.trajectories,
-            seed: a.seed,
-            out: Some(a.out.clone()),
-            stride: a.stride,
-            history_actions: HistoryActions::keeping(a.keep_history_actions),
-            reorder: !a.no_reorder,
-            zero_mode: a.zero_mode,
-            bootstrap: a.bootstrap,
-            batch: a.batch,
-            dump_rollouts: a.dump_rollouts,
-            progress: !a.no_progress,
-            precision: a.precision.dtype,
-        },
-        &device,
-    )?;
+    let opts = ReportOptions {
+        slots: a.slots.clone(),
+        predictors: a.predictors.clone(),
+        horizons: a.horizons.clone(),
+        trajectories: a.trajectories,
+        seed: a.seed,
+        out: Some(a.out.clone()),
+        stride: a.stride,
+        history_actions: HistoryActions::keeping(a.keep_history_actions),
+        reorder: !a.no_reorder,
+        zero_mode: a.zero_mode,
+        bootstrap: a.bootstrap,
+        batch: a.batch,
+        dump_rollouts: a.dump_rollouts,
+        progress: !a.no_progress,
+        precision: a.precision.dtype,
+    };
+    let device = parse_device(&a.device)?;
+    let out = run_report(&opts, &device)?;
     print!("{}", out.markdown);
     eprintln!(
         "report written to {} in {:.1} s",
