@@ -57,13 +57,12 @@ demo: build demo-weights
     {{ljepa}} aloe train --slots out/demo/slots --out out/demo/aloe --steps 600 --batch 16 --layers 2 --frames 8 --input-dim 8 --heads 4 --ffn-dim 64 --cls-mlp-dim 32 --dropout 0 --eval-every 100 --seed 0 --resume
     {{ljepa}} sweep --slots out/demo/slots --aloe out/demo/aloe/head.safetensors --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --seed 0 --out out/demo/sweep
 
-# planning with the demo's v6b and v6e checkpoints (after `just demo`): offline on its test slots, and 50 closed-loop episodes in the synthetic world
-# (CEM 64 × 8 with 8 elites instead of the public 300 × 30 × 30, which would take ~9 h here; ≈ 23 min on a 2-core AMX host, 21 of them the closed loop; the closed loop
-# took 52 min on the AVX2 host with the cores shared, and resumes if killed; then the same with --subgoals, 64 min there)
+# planning with the demo's v6b and v6e checkpoints (after `just demo`): offline on its test slots, and the closed-loop ladder in the
+# synthetic world under the public evaluate-from-dataset protocol (docs/planning.md §4): one seed, 50 episodes; the true-state rung at
+# the public CEM 300 × 30 × 30, the world models at 64 × 8 × 8 (the public size costs ≈ 80 s per plan on a 2-core host); resumes if killed
 demo-plan: build
     {{ljepa}} plan eval --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/plan_eval
-    {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/closed_loop
-    {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --samples 64 --iterations 8 --elites 8 --seed 0 --subgoals --out out/demo/closed_loop_subgoals
+    {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --seeds 0 --samples 64 --iterations 8 --elites 8 --sim-samples 300 --sim-iterations 30 --sim-elites 30 --out out/demo/closed_loop
 
 # fine-tuning on the demo data, small: the tiny encoder's slots, a tiny predictor, v6b and v6e for
 # 300 steps each, then both in one report with the untrained start (about a minute)

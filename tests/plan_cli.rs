@@ -252,55 +252,92 @@ fn plan_and_score_are_deterministic_and_batch_independent() {
     assert_eq!(p["plan_raw"].dims(), &[5, c.action_width()]);
 }
 
+fn closed_loop_args(out: &Path, batch: &str, extra: &[&str]) -> Vec<String> {
+    let enc = fixture_dir("tiny", "encoder").join("encoder_hf.safetensors");
+    let mut v: Vec<String> = [
+        "plan",
+        "closed-loop",
+        "--encoder",
+        &s(&enc),
+        "--slots",
+        &s(slots()),
+        "--predictor",
+        &s(&predictor()),
+        "--episodes",
+        "2",
+        "--seeds",
+        "0,1",
+        "--eval-budget",
+        "24",
+        "--samples",
+        "16",
+        "--iterations",
+        "2",
+        "--elites",
+        "4",
+        "--sim-samples",
+        "32",
+        "--sim-iterations",
+        "3",
+        "--sim-elites",
+        "4",
+        "--horizon",
+        "3",
+        "--receding",
+        "2",
+        "--no-progress",
+        "--batch",
+        batch,
+        "--out",
+        &s(out),
+    ]
+    .iter()
+    .map(|x| x.to_string())
+    .collect();
+    // an extra flag already given takes its new value in place (clap refuses repeats)
+    let mut i = 0;
+    while i < extra.len() {
+        let has_value = extra.get(i + 1).is_some_and(|x| !x.starts_with("--"));
+        match v.iter().position(|a| a == extra[i]) {
+            Some(p) if has_value => v[p + 1] = extra[i + 1].to_string(),
+            _ => {
+                v.push(extra[i].to_string());
+                if has_value {
+                    v.push(extra[i + 1].to_string());
+                }
+            }
+        }
+        i += 1 + has_value as usize;
+    }
+    v
+}
+
+fn json_of(dir: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(dir.join("closed_loop.json")).unwrap()).unwrap()
+}
+
+/// The 95 % Wilson score interval, written out here apart from the library's.
+fn wilson(k: f64, n: f64) -> (f64, f64) {
+    let z = 1.959963984540054f64;
+    let p = k / n;
+    let c = (p + z * z / (2.0 * n)) / (1.0 + z * z / n);
+    let h = z / (1.0 + z * z / n) * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt();
+    ((c - h).max(0.0), (c + h).min(1.0))
+}
+
 #[test]
 fn closed_loop_is_byte_identical_across_batches_threads_and_a_kill() {
     let crashing = crash_points_bin();
     let dir = tempfile::tempdir().unwrap();
-    let enc = fixture_dir("tiny", "encoder").join("encoder_hf.safetensors");
-    let args = |out: &Path, batch: &str| -> Vec<String> {
-        [
-            "plan",
-            "closed-loop",
-            "--encoder",
-            &s(&enc),
-            "--slots",
-            &s(slots()),
-            "--predictor",
-            &s(&predictor()),
-            "--episodes",
-            "3",
-            "--budget",
-            "24",
-            "--demo-steps",
-            "40",
-            "--samples",
-            "16",
-            "--iterations",
-            "2",
-            "--elites",
-            "4",
-            "--horizon",
-            "3",
-            "--receding",
-            "2",
-            "--no-progress",
-            "--batch",
-            batch,
-            "--out",
-            &s(out),
-        ]
-        .iter()
-        .map(|x| x.to_string())
-        .collect()
-    };
+    let args = |out: &Path, batch: &str| closed_loop_args(out, batch, &[]);
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     run(&args(&a, "300"), "2");
     run(&args(&b, "5"), "1");
     let ja = std::fs::read(a.join("closed_loop.json")).unwrap();
     assert_eq!(ja, std::fs::read(b.join("closed_loop.json")).unwrap());
     assert!(a.join("closed_loop_episode.png").exists() && a.join("closed_loop.md").exists());
-    // killed after its second finished episode, then run again: the same report, the first
-    // two episodes read back (the strip's, episode 0, planned again), the log gone at the end
+    // killed after its second finished planner episode, then run again: the same report, the
+    // first two episodes read back (the strip's planned again), the log gone at the end
     let c = dir.path().join("c");
     let log = c.join("closed_loop_episodes.jsonl");
     let killed = Command::new(&crashing)
@@ -334,77 +371,243 @@ fn closed_loop_is_byte_identical_across_batches_threads_and_a_kill() {
     assert_eq!(ja, std::fs::read(c.join("closed_loop.json")).unwrap());
     assert!(!log.exists(), "the episode log outlived the report");
     let v: serde_json::Value = serde_json::from_slice(&ja).unwrap();
+    assert_eq!(v["config"]["protocol"], "dataset");
+    assert_eq!(v["config"]["seeds"], serde_json::json!([0, 1]));
     let res = v["results"].as_array().unwrap();
-    assert_eq!(res.len(), 3, "expert, random, one checkpoint");
+    let names: Vec<&str> = res.iter().map(|r| r["policy"].as_str().unwrap()).collect();
+    assert_eq!(
+        names,
+        [
+            "expert replay",
+            "random actions",
+            "true simulator, true-state cost",
+            "predictor"
+        ]
+    );
     // receding 2 blocks of 4 steps in a budget of 24 steps: 3 plans per episode
+    assert_eq!(v["outcomes"][3]["plans"][0], 3);
     assert_eq!(v["outcomes"][2]["plans"][0], 3);
-    // the floor every policy reaches without acting, counted from the episodes' starts
-    let starts = v["outcomes"][0]["episodes"].as_array().unwrap();
+    // no episode starts solved (redrawn), and the redraws are the episodes' own
     let tol = v["config"]["tolerance_m"].as_f64().unwrap();
-    let solved = starts
-        .iter()
-        .filter(|e| e["initial_distance"].as_f64().unwrap() < tol)
-        .count();
-    assert_eq!(v["solved_at_start"], solved);
+    assert_eq!(v["solved_at_start"], 0);
+    for o in v["outcomes"].as_array().unwrap() {
+        for e in o["episodes"].as_array().unwrap() {
+            assert!(e["initial_distance"].as_f64().unwrap() >= tol, "{e}");
+        }
+    }
+    let eps = v["episodes"].as_array().unwrap();
+    assert_eq!(eps.len(), 4);
+    let redraws: u64 = eps.iter().map(|e| e["redraws"].as_u64().unwrap()).sum();
+    assert_eq!(v["redraws"], redraws);
+    for e in eps {
+        // a start with goal_offset (25) steps of its demo after it
+        assert!(e["start_step"].as_u64().unwrap() + 25 <= e["demo_steps"].as_u64().unwrap());
+    }
     let md = std::fs::read_to_string(a.join("closed_loop.md")).unwrap();
     assert!(
-        md.contains(&format!("{solved} of {} episodes start", starts.len())),
+        md.contains(&format!(
+            "0 of 4 episodes start with the task's object already within the radius; {redraws} draws were rejected"
+        )),
         "{md}"
     );
-    // "brought closer" / "pushed away": episodes whose object ends over 5 mm nearer its goal /
-    // farther from it than it started
+    // every row: Wilson intervals, "brought closer" / "pushed away" counted from its outcomes
     for (p, r) in res.iter().enumerate() {
+        let eps = v["outcomes"][p]["episodes"].as_array().unwrap();
         let count = |sign: f64| {
-            v["outcomes"][p]["episodes"]
-                .as_array()
-                .unwrap()
-                .iter()
+            eps.iter()
                 .filter(|e| {
                     let (a, b) = (e["initial_distance"].as_f64(), e["final_distance"].as_f64());
                     sign * (a.unwrap() - b.unwrap()) > 0.005
                 })
                 .count()
         };
+        let k = eps.iter().filter(|e| e["success"] == true).count();
+        assert_eq!(r["successes"], k, "{r}");
+        let (lo, hi) = wilson(k as f64, eps.len() as f64);
+        let sr = &r["success_rate"];
+        assert!((sr["lo"].as_f64().unwrap() - lo).abs() < 1e-12, "{r}");
+        assert!((sr["hi"].as_f64().unwrap() - hi).abs() < 1e-12, "{r}");
         let (closer, farther) = (count(1.0), count(-1.0));
         assert_eq!(r["closer_episodes"], closer, "{r}");
         assert_eq!(r["farther_episodes"], farther, "{r}");
-        let row = format!("| {} of {} | {} |", closer, starts.len(), farther);
+        let row = format!("| {} of {} | {} |", closer, eps.len(), farther);
         assert!(md.contains(&row), "{md}");
     }
-    assert_eq!(v["config"]["goal"], "the demo's final frame, encoded once");
-    // `--subgoals`: each plan aims at the demo's frame one horizon ahead; recorded, the same
-    // for every batch and thread count, and planned otherwise than toward the final frame
-    // alone (the baselines, which plan nothing, are unchanged)
-    let subgoal_args = |out: &Path, batch: &str| {
-        let mut v = args(out, batch);
-        v.push("--subgoals".into());
-        v
-    };
-    let (sa, sb) = (dir.path().join("sa"), dir.path().join("sb"));
-    run(&subgoal_args(&sa, "300"), "2");
-    run(&subgoal_args(&sb, "5"), "1");
-    let js = std::fs::read(sa.join("closed_loop.json")).unwrap();
-    assert_eq!(js, std::fs::read(sb.join("closed_loop.json")).unwrap());
-    let w: serde_json::Value = serde_json::from_slice(&js).unwrap();
-    assert!(
-        w["config"]["goal"]
-            .as_str()
-            .unwrap()
-            .starts_with("subgoals"),
-        "{}",
-        w["config"]
-    );
-    assert!(std::fs::read_to_string(sa.join("closed_loop.md"))
-        .unwrap()
-        .contains("(subgoals)"));
-    for policy in [0, 1] {
-        assert_eq!(w["outcomes"][policy], v["outcomes"][policy]);
+    // paired comparisons: each planning row against random actions, on the same episodes
+    let paired = v["paired"].as_array().unwrap();
+    assert_eq!(paired.len(), 2, "{paired:?}");
+    for (pr, row) in paired.iter().zip([2, 3]) {
+        assert_eq!(pr["a"], names[row]);
+        assert_eq!(pr["b"], "random actions");
+        let (x, y) = (
+            &v["outcomes"][row]["episodes"],
+            &v["outcomes"][1]["episodes"],
+        );
+        let diff: f64 = (0..4)
+            .map(|i| {
+                (x[i]["success"] == true) as u8 as f64 - (y[i]["success"] == true) as u8 as f64
+            })
+            .sum::<f64>()
+            / 4.0;
+        let d = &pr["success_difference"];
+        assert!((d["mean"].as_f64().unwrap() - diff).abs() < 1e-12, "{pr}");
+        assert!(d["lo"].as_f64().unwrap() <= diff && diff <= d["hi"].as_f64().unwrap());
     }
-    // (the tiny fixture's planner moves no object, so its outcomes do not tell the goals
-    // apart; the strip draws the planned and executed gripper paths, which do)
-    assert_ne!(
-        std::fs::read(sa.join("closed_loop_episode.png")).unwrap(),
-        std::fs::read(a.join("closed_loop_episode.png")).unwrap(),
-        "--subgoals planned as the final goal does"
+}
+
+#[test]
+fn closed_loop_true_state_rung_succeeds_without_a_network() {
+    // rung (a) alone: CEM rolling the simulator, the object's distance to its goal as the cost
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("a");
+    let args: Vec<String> = [
+        "plan",
+        "closed-loop",
+        "--slots",
+        &s(slots()),
+        "--episodes",
+        "6",
+        "--seeds",
+        "0",
+        "--sim-samples",
+        "64",
+        "--sim-iterations",
+        "6",
+        "--sim-elites",
+        "8",
+        "--eval-budget",
+        "24",
+        "--horizon",
+        "3",
+        "--receding",
+        "2",
+        "--no-progress",
+        "--out",
+        &s(&out),
+    ]
+    .iter()
+    .map(|x| x.to_string())
+    .collect();
+    run(&args, "2");
+    let v = json_of(&out);
+    let res = v["results"].as_array().unwrap();
+    assert_eq!(res.len(), 3, "expert replay, random actions, rung (a)");
+    assert_eq!(res[2]["rung"], "a");
+    let k = res[2]["successes"].as_u64().unwrap();
+    assert!(k >= 4, "rung (a) succeeded in {k} of 6: {}", res[2]);
+    // and beats random actions on the same episodes
+    assert!(k > res[1]["successes"].as_u64().unwrap(), "{res:?}");
+    // expert replay: the demo's own actions reach its goal state at goal_offset
+    assert_eq!(res[0]["successes"], 6, "{}", res[0]);
+    assert!(v["inputs"]["encoder"].is_null());
+    // the unbounded public planner executes raw actions beyond the world's [-1, 1] here
+    let max_abs = |v: &serde_json::Value| {
+        v["outcomes"][2]["episodes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["max_abs_action"].as_f64().unwrap())
+            .fold(0.0f64, f64::max)
+    };
+    assert!(max_abs(&v) > 1.0, "{}", max_abs(&v));
+    // --action-bounds: every executed action within [-1, 1], recorded in the config
+    let bounded = dir.path().join("b");
+    let mut b = args.clone();
+    b.pop();
+    b.extend([s(&bounded), "--action-bounds".into()]);
+    run(&b, "2");
+    let w = json_of(&bounded);
+    assert!(max_abs(&w) <= 1.0 + 1e-5, "{}", max_abs(&w));
+    assert_eq!(
+        w["config"]["action_bounds"]["lo"].as_array().unwrap().len(),
+        28
     );
+    assert!(v["config"]["action_bounds"].is_null());
+    // --block-action: 7 searched values per block, recorded
+    let blocky = dir.path().join("c");
+    let mut c = args.clone();
+    c.pop();
+    c.extend([s(&blocky), "--block-action".into()]);
+    run(&c, "2");
+    let x = json_of(&blocky);
+    assert_eq!(x["config"]["block_action"], true);
+    assert_eq!(x["config"]["true_state_cem"]["width"], 7);
+    assert_eq!(v["config"]["true_state_cem"]["width"], 28);
+}
+
+#[test]
+fn closed_loop_expert_final_protocol_is_kept() {
+    // the earlier set-up (the Python environment's episodes): no redraw, the scripted expert
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("a");
+    let mut args = closed_loop_args(
+        &out,
+        "300",
+        &[
+            "--protocol",
+            "expert-final",
+            "--demo-steps",
+            "40",
+            "--no-true-state",
+        ],
+    );
+    // one seed, as the Python parity test runs it
+    let i = args.iter().position(|a| a == "--seeds").unwrap();
+    args[i + 1] = "2".into();
+    run(&args, "2");
+    let v = json_of(&out);
+    assert_eq!(v["config"]["protocol"], "expert-final");
+    assert_eq!(v["redraws"], 0);
+    let names: Vec<&str> = v["results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["policy"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["scripted expert", "random actions", "predictor"]);
+}
+
+#[test]
+fn closed_loop_refuses_bad_settings() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("x");
+    let cases: &[(&str, &[&str], &str)] = &[
+        (
+            "goal offset longer than every demo",
+            &["--goal-offset", "100", "--demo-max-steps", "88"],
+            "--goal-offset 100 is longer than every held-out demo",
+        ),
+        (
+            "horizon x block past the budget",
+            &["--eval-budget", "8"],
+            "longer than --eval-budget 8",
+        ),
+        ("a repeated seed", &["--seeds", "3,3"], "repeats a seed"),
+        (
+            "nothing to plan with",
+            &["--no-true-state"],
+            "nothing to plan with",
+        ),
+    ];
+    for (name, extra, want) in cases {
+        let mut args = closed_loop_args(&out, "300", extra);
+        if *name == "nothing to plan with" {
+            // no predictor either
+            let i = args.iter().position(|a| a == "--predictor").unwrap();
+            args.drain(i..i + 2);
+        }
+        let o = Command::new(ljepa_bin()).args(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{name}: {err}");
+        assert!(err.contains(want), "{name}: {err}");
+        assert!(!err.contains("panicked"), "{name}: {err}");
+    }
+    // a predictor without the encoder its frames need
+    let mut args = closed_loop_args(&out, "300", &[]);
+    let i = args.iter().position(|a| a == "--encoder").unwrap();
+    args.drain(i..i + 2);
+    let o = Command::new(ljepa_bin()).args(&args).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("--predictor needs --encoder"), "{err}");
 }

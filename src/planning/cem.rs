@@ -87,9 +87,36 @@ pub struct CemResult {
 pub fn cem(
     opts: &CemOptions,
     init_mean: Option<&[f32]>,
+    cost: impl FnMut(&[f32]) -> Result<Vec<f64>>,
+) -> Result<CemResult> {
+    cem_bounded(opts, init_mean, None, cost)
+}
+
+/// [`cem`] with optional box bounds `(lo, hi)`, one pair per value of a block (`width` each):
+/// every drawn candidate is clipped into the box before it is scored (the mean of clipped
+/// elites stays inside it, so candidate 0 does too). `None` is the public solver, unchanged.
+pub fn cem_bounded(
+    opts: &CemOptions,
+    init_mean: Option<&[f32]>,
+    bounds: Option<(&[f32], &[f32])>,
     mut cost: impl FnMut(&[f32]) -> Result<Vec<f64>>,
 ) -> Result<CemResult> {
     opts.check()?;
+    if let Some((lo, hi)) = bounds {
+        ensure!(
+            lo.len() == opts.width && hi.len() == opts.width,
+            "the action bounds have {} / {} values, a block {}",
+            lo.len(),
+            hi.len(),
+            opts.width
+        );
+        ensure!(
+            lo.iter()
+                .zip(hi)
+                .all(|(a, b)| a.is_finite() && b.is_finite() && a <= b),
+            "the action bounds must be finite with lo <= hi"
+        );
+    }
     let m = opts.values();
     let mut mean = match init_mean {
         Some(v) => {
@@ -102,6 +129,11 @@ pub fn cem(
         }
         None => vec![0.0f32; m],
     };
+    if let Some((lo, hi)) = bounds {
+        for (j, v) in mean.iter_mut().enumerate() {
+            *v = v.clamp(lo[j % opts.width], hi[j % opts.width]);
+        }
+    }
     let mut std = vec![opts.init_std as f32; m];
     let mut log = Vec::with_capacity(opts.iterations);
     let mut cands = vec![0.0f32; opts.samples * m];
@@ -112,6 +144,12 @@ pub fn cem(
             let z: f32 = StandardNormal.sample(&mut rng);
             // torch: randn(...) * var + mean, in float32
             *c = z * std[j % m] + mean[j % m];
+        }
+        if let Some((lo, hi)) = bounds {
+            for (j, c) in cands.iter_mut().enumerate() {
+                let k = j % opts.width;
+                *c = c.clamp(lo[k], hi[k]);
+            }
         }
         // candidate 0 is the mean itself (the public solver overwrites it after drawing)
         cands[..m].copy_from_slice(&mean);
@@ -191,6 +229,36 @@ mod tests {
         );
         assert_eq!(shift_warm_start(&m, 2, 3), vec![0.0; 6]);
         assert_eq!(shift_warm_start(&m, 2, 0), m.to_vec());
+    }
+
+    #[test]
+    fn bounded_candidates_stay_in_the_box_and_unbounded_is_cem() {
+        // a cost that pulls every value to 5: unbounded CEM goes past the box, bounded CEM
+        // scores only candidates inside it and ends at its edge
+        let pull = |c: &[f32]| -> Result<Vec<f64>> {
+            Ok(c.chunks(6)
+                .map(|v| v.iter().map(|&x| (x as f64 - 5.0).powi(2)).sum())
+                .collect())
+        };
+        let (lo, hi) = ([-1.0f32, -0.5], [1.0f32, 0.25]);
+        let mut seen_outside = false;
+        let b = cem_bounded(&opts(3), None, Some((&lo, &hi)), |c| {
+            for (j, &x) in c.iter().enumerate() {
+                seen_outside |= x < lo[j % 2] || x > hi[j % 2];
+            }
+            pull(c)
+        })
+        .unwrap();
+        assert!(!seen_outside, "a candidate outside the bounds was scored");
+        for (j, &x) in b.mean.iter().enumerate() {
+            assert!((x - hi[j % 2]).abs() < 1e-3, "value {j}: {x}");
+        }
+        let u = cem(&opts(3), None, pull).unwrap();
+        assert!(u.mean.iter().all(|&x| x > 1.5), "{:?}", u.mean);
+        assert_eq!(u, cem_bounded(&opts(3), None, None, pull).unwrap());
+        // bounds of the wrong width or crossed are refused
+        assert!(cem_bounded(&opts(3), None, Some((&lo[..1], &hi[..1])), pull).is_err());
+        assert!(cem_bounded(&opts(3), None, Some((&hi, &lo)), pull).is_err());
     }
 
     #[test]

@@ -1,38 +1,42 @@
 //! Closed-loop planning in the synthetic world (docs/planning.md §4): the simulator of
-//! `data::synth` (scene, step, render) driven by render → encode → plan → act.
+//! `data::synth` (scene, step, render) driven by plan → act, with the evaluation protocol of
+//! the public code (C-JEPA's `src/plan/run.py` over stable-worldmodel's
+//! `World.evaluate_from_dataset`, docs/cjepa.md §5) as the default.
 //!
-//! Episode e draws task `e mod tasks` and its initial scene as `synth` draws a demo's
-//! (`synth::task_setup`, ChaCha8 stream e of the seed); the scripted expert pushes a copy for
-//! `demo_steps` steps, and that demo's final frame is the goal image; the task's object at its
-//! final position is the goal state. Success = the task's object within `tolerance` metres of
-//! that position at any step of the budget (the public evaluation checks success at every step).
+//! **Protocol `dataset`** (default): episode e of seed S is drawn from a held-out expert demo
+//! ([`dataset_episode`]): a demo of task `e mod tasks` simulated as `synth` simulates one, but
+//! from ChaCha8 streams that `synth` never uses (it draws every demo from stream 0; these are
+//! [`HELD_OUT_STREAM`] + attempt), so no episode's demo can be a training demo; a seeded start
+//! step s with at least `goal_offset` steps after it; the simulator set to the demo's scene at
+//! s; the goal = the demo's scene and frame at s + `goal_offset`. A draw whose task object
+//! already lies within the tolerance of its goal position is drawn again (a fresh demo and
+//! start), and the redraws are counted. Success = the task's object within `tolerance` of the
+//! goal scene's position at any step of the budget.
 //!
-//! The planner observes a frame every block (`action_block` steps, the extraction's frameskip),
-//! encodes the episode's frames as `extract` encodes a demo (one slot-attention scan from seeded
-//! initial slots, so slot attention is initialised from the previous frame's slots), and plans
-//! with CEM from the current frame (T_h = 1, the public `history_size`). The goal is encoded once,
-//! at the first plan, with slot attention initialised from the current slots (C-JEPA's
-//! `prev_slot`, docs/cjepa.md §5.3). With `subgoals` the goal of each plan is instead the demo's
-//! frame one horizon ahead of the current step (the final frame once that lies past the demo's
-//! end), encoded at that plan the same way: a goal the plan's horizon can reach, where the final
-//! frame may lie beyond a detour that a short horizon does not see. The first `receding` blocks
-//! of each plan are executed in raw units (the manifest's statistics), then the plan is
-//! warm-started for the next one.
-//! Baselines: the scripted expert (closed loop on the true state) and seeded random actions.
+//! **Protocol `expert-final`**: the earlier set-up, kept for the Python package's environment
+//! ([`episode_setup`]): the scene as `synth` draws a demo's start, the goal the scripted expert
+//! reaches in `demo_steps` steps; episodes solved at the start are counted, not redrawn.
+//!
+//! Rows of the report (the ladder): the expert (the demo's own actions from s, or the scripted
+//! expert), seeded random actions, **rung (a)** CEM rolling copies of the simulator itself and
+//! scoring the task object's distance to its goal (no network), and **rung (c)** one row per
+//! world-model checkpoint: the frames encoded as `extract` encodes a demo (one slot-attention
+//! scan from seeded initial slots), the goal encoded once with slot attention initialised from
+//! the current slots (C-JEPA's `prev_slot`), CEM on the public slot cost. The first `receding`
+//! blocks of each plan are executed in raw units (the manifest's statistics).
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{ensure, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use serde_json::{json, Value};
 
-use super::{
-    denormalise, plan, shift_warm_start, CemOptions, CostOptions, Goal, PlanCost, PlanHistory,
-};
+use super::{cem_bounded, shift_warm_start, CemOptions, CostOptions, Goal, PlanCost, PlanHistory};
 use crate::data::preprocess::preprocess_rgb;
-use crate::data::slots::Manifest;
+use crate::data::slots::{Manifest, Stats};
 use crate::data::synth::{self, Scene};
 use crate::eval::windows::{load_checkpoints, Checkpoint};
 use crate::formats::REPORT_PLAN_CLOSED_LOOP;
@@ -41,18 +45,46 @@ use crate::models::videosaur::VideoSaur;
 use crate::report::stats::{bootstrap_mean, Estimate};
 use crate::util::{seeded_normal, sha256_file, write_bytes_atomic};
 
+/// How episodes are drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub enum Protocol {
+    /// The public evaluate-from-dataset protocol on held-out demos (the default).
+    Dataset,
+    /// The start of a `synth` demo, the goal the scripted expert's final frame.
+    ExpertFinal,
+}
+
+impl crate::util::Choice for Protocol {
+    const CHOICES: &'static [(&'static str, Self)] = &[
+        ("dataset", Self::Dataset),
+        ("expert-final", Self::ExpertFinal),
+    ];
+}
+
 #[derive(Debug, Clone)]
 pub struct ClosedLoopOptions {
-    pub encoder: PathBuf,
+    pub protocol: Protocol,
+    /// The slot encoder; needed when a predictor is given.
+    pub encoder: Option<PathBuf>,
+    /// World-model checkpoints (rung c), none for the simulator's rungs and baselines alone.
     pub predictors: Vec<PathBuf>,
-    /// The slots folder the predictors were trained on: action and proprio statistics.
+    /// The slots folder the predictors were trained on: action and proprio statistics, and the
+    /// action block (its frameskip).
     pub slots: PathBuf,
+    /// Episodes per seed.
     pub episodes: usize,
+    /// The evaluation seeds (public: 0, 1, 2); each draws its own episodes.
+    pub seeds: Vec<u64>,
     /// Tasks drawn from (`synth`'s task indices 0..tasks).
     pub tasks: usize,
-    /// Steps of the expert demo whose final frame is the goal.
+    /// `dataset`: steps from the start state to the goal state in the demo (public: 25).
+    pub goal_offset: usize,
+    /// `dataset`: the held-out demos' length range (steps), as `synth --min-steps/--max-steps`.
+    pub demo_min_steps: usize,
+    pub demo_max_steps: usize,
+    /// `expert-final`: steps of the expert demo whose final frame is the goal.
     pub demo_steps: usize,
-    /// Environment steps per episode.
+    /// Environment steps per episode (public `eval_budget`: 50).
     pub budget: usize,
     /// Success radius (m) around the goal position of the task's object.
     pub tolerance: f64,
@@ -60,29 +92,65 @@ pub struct ClosedLoopOptions {
     pub image_size: usize,
     /// Blocks executed per plan (public: the horizon).
     pub receding: usize,
+    /// The world model's CEM (its `width` is set from the model).
     pub cem: CemOptions,
+    /// Rung (a): CEM on the simulator with the true-state cost (None: not run).
+    pub true_state: Option<CemOptions>,
+    /// Sample and clip within the action space [−1, 1] in normalised units.
+    pub action_bounds: bool,
+    /// One action per block, repeated for the block's steps (7 values per block).
+    pub block_action: bool,
     pub cost: CostOptions,
-    pub seed: u64,
     pub bootstrap: usize,
     pub batch: usize,
     pub out: PathBuf,
     pub progress: bool,
-    /// The episode drawn as closed_loop_episode.png.
+    /// The episode (index over all seeds) drawn as closed_loop_episode.png.
     pub strip_episode: usize,
     /// Precision of the matrix products of the encoder and the predictors (the cost, CEM and
     /// the simulator stay f32).
     pub dtype: Precision,
-    /// Plan toward the demo's frame one horizon ahead of the current step instead of its final
-    /// frame (success is still judged at the final position).
-    pub subgoals: bool,
 }
 
 pub fn check_options(o: &ClosedLoopOptions) -> Result<()> {
-    ensure!(!o.predictors.is_empty(), "give at least one --predictor");
+    ensure!(
+        !o.predictors.is_empty() || o.true_state.is_some(),
+        "nothing to plan with: give a --predictor, or leave out --no-true-state"
+    );
+    ensure!(
+        o.predictors.is_empty() || o.encoder.is_some(),
+        "--predictor needs --encoder (the frames are encoded into slots)"
+    );
     ensure!(o.episodes >= 1, "--episodes must be at least 1");
+    ensure!(!o.seeds.is_empty(), "--seeds: give at least one seed");
+    let mut seen = o.seeds.clone();
+    seen.sort_unstable();
+    seen.dedup();
+    ensure!(
+        seen.len() == o.seeds.len(),
+        "--seeds {:?} repeats a seed (its episodes would count twice)",
+        o.seeds
+    );
     ensure!(o.tasks >= 1, "--tasks must be at least 1");
-    ensure!(o.demo_steps >= 1, "--demo-steps must be at least 1");
-    ensure!(o.budget >= 1, "--budget must be at least 1");
+    ensure!(o.budget >= 1, "--eval-budget must be at least 1");
+    match o.protocol {
+        Protocol::Dataset => {
+            ensure!(o.goal_offset >= 1, "--goal-offset must be at least 1");
+            ensure!(
+                o.demo_min_steps >= 1 && o.demo_max_steps >= o.demo_min_steps,
+                "need 1 <= --demo-min-steps <= --demo-max-steps"
+            );
+            ensure!(
+                o.goal_offset <= o.demo_max_steps,
+                "--goal-offset {} is longer than every held-out demo (--demo-max-steps {}): no start step has a goal that far ahead",
+                o.goal_offset,
+                o.demo_max_steps
+            );
+        }
+        Protocol::ExpertFinal => {
+            ensure!(o.demo_steps >= 1, "--demo-steps must be at least 1")
+        }
+    }
     ensure!(
         o.tolerance.is_finite() && o.tolerance > 0.0,
         "--tolerance must be positive"
@@ -101,11 +169,23 @@ pub fn check_options(o: &ClosedLoopOptions) -> Result<()> {
     ensure!(o.bootstrap >= 1, "--bootstrap must be at least 1");
     ensure!(o.batch >= 1, "--batch must be at least 1");
     ensure!(
-        o.strip_episode < o.episodes,
-        "--strip-episode {} is not below --episodes {}",
+        o.strip_episode < o.episodes * o.seeds.len(),
+        "--strip-episode {} is not below the {} episodes (--episodes × seeds)",
         o.strip_episode,
-        o.episodes
+        o.episodes * o.seeds.len()
     );
+    if let Some(t) = &o.true_state {
+        ensure!(
+            t.horizon == o.cem.horizon,
+            "the true-state CEM plans the same horizon"
+        );
+        CemOptions {
+            width: 1,
+            ..t.clone()
+        }
+        .check()
+        .context("the true-state CEM (--sim-samples, --sim-iterations, --sim-elites)")?;
+    }
     CemOptions {
         width: 1,
         ..o.cem.clone()
@@ -128,7 +208,7 @@ pub struct EpisodeSetup {
     /// The demo's final frame (upright, `image_size` square).
     pub goal_image: Vec<u8>,
     pub goal_proprio: [f64; 8],
-    /// The demo's scene after each of its steps (0 = the start), kept for `subgoals` only.
+    /// The demo's scene after each of its steps (0 = the start), when asked for (`keep_demo`).
     pub demo: Vec<Scene>,
 }
 
@@ -178,10 +258,6 @@ pub fn episode_setup(
     }
 }
 
-fn setup(o: &ClosedLoopOptions, e: usize) -> EpisodeSetup {
-    episode_setup(o.seed, e, o.tasks, o.demo_steps, o.image_size, o.subgoals)
-}
-
 /// How much nearer its goal the task's object must end than it started for an episode to count
 /// as brought closer (m), or farther to count as pushed away: above the few millimetres a
 /// gripper brushing past leaves.
@@ -194,6 +270,142 @@ pub fn distance(s: &Scene, st: &EpisodeSetup) -> f64 {
     (p[0] - st.goal_pos[0]).hypot(p[1] - st.goal_pos[1])
 }
 
+/// The first ChaCha8 stream of the held-out demos. `synth` draws every training demo from
+/// stream 0 of its seeds (`ChaCha8Rng::seed_from_u64`, no stream set) and the `expert-final`
+/// episodes use streams 0 … 2: a demo drawn from a stream at or above this one is another
+/// keystream, so it cannot coincide with any demo `synth` writes, whatever the seeds.
+pub const HELD_OUT_STREAM: u64 = 0x6865_6c64_6f75_7400; // "heldout\0"
+
+/// Draws given up on for one episode: a task whose object never moves `tolerance` within
+/// `goal_offset` steps of any demo is refused rather than looped on.
+pub const MAX_REDRAWS: usize = 1000;
+
+fn held_out_rng(seed: u64, e: usize, attempt: usize) -> ChaCha8Rng {
+    let mut r = ChaCha8Rng::seed_from_u64(
+        seed.wrapping_add(e as u64)
+            .wrapping_mul(0x9E37_79B9_7F4A_7C15),
+    );
+    r.set_stream(HELD_OUT_STREAM + attempt as u64);
+    r
+}
+
+/// One episode of the `dataset` protocol (or of `expert-final`, where only `setup` is set).
+#[derive(Debug, Clone)]
+pub struct ProtocolEpisode {
+    pub seed: u64,
+    /// The episode's index within its seed.
+    pub index: usize,
+    /// Start scene, target object, goal state and image (`setup.demo` is empty).
+    pub setup: EpisodeSetup,
+    /// The held-out demo's length, and the start step in it.
+    pub demo_steps: usize,
+    pub start_step: usize,
+    /// Draws rejected because they started solved (each a fresh demo and start).
+    pub redraws: usize,
+    /// The demo's own actions from the start step; past the demo's end, no motion with the
+    /// gripper held (the expert-replay row).
+    pub replay: Vec<[f64; 7]>,
+}
+
+/// Episode `e` of `seed` under the `dataset` protocol: task `e mod tasks`; attempt k draws a
+/// demo from [`held_out_rng`] (its length uniform in `min_steps..=max_steps`, then the scene
+/// and the expert's steps as `synth::simulate_demo` draws them) and a start step s uniform in
+/// `0..=len − goal_offset`; the goal is the demo's scene at s + `goal_offset`. An attempt whose
+/// object starts within `tolerance` of the goal position is redrawn.
+#[allow(clippy::too_many_arguments)]
+pub fn dataset_episode(
+    seed: u64,
+    e: usize,
+    tasks: usize,
+    goal_offset: usize,
+    min_steps: usize,
+    max_steps: usize,
+    tolerance: f64,
+    image_size: usize,
+    budget: usize,
+) -> Result<ProtocolEpisode> {
+    ensure!(
+        goal_offset <= max_steps && min_steps <= max_steps,
+        "goal offset {goal_offset} is longer than every demo (at most {max_steps} steps)"
+    );
+    let task = e % tasks.max(1);
+    for attempt in 0..MAX_REDRAWS {
+        let mut rng = held_out_rng(seed, e, attempt);
+        let len = rng.random_range(min_steps.max(goal_offset)..=max_steps);
+        let (scene, mut expert) = synth::task_setup(task, &mut rng);
+        let mut scenes = vec![scene];
+        let mut actions = vec![];
+        for _ in 0..len {
+            let g = scenes.last().expect("the start");
+            let a = expert.act(g, &mut rng);
+            let mut n = g.clone();
+            n.step(&a);
+            scenes.push(n);
+            actions.push(a);
+        }
+        let s = rng.random_range(0..=len - goal_offset);
+        let goal = &scenes[s + goal_offset];
+        let setup = EpisodeSetup {
+            task,
+            scene: scenes[s].clone(),
+            target: expert.target,
+            goal_pos: goal.objects[expert.target].pos,
+            goal_image: goal.render_agentview(image_size),
+            goal_proprio: synth::proprio(goal),
+            demo: vec![],
+        };
+        if distance(&setup.scene, &setup) < tolerance {
+            continue;
+        }
+        let hold = actions.last().map_or(-1.0, |a| a[6]);
+        let replay = (0..budget)
+            .map(|k| {
+                actions
+                    .get(s + k)
+                    .copied()
+                    .unwrap_or([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, hold])
+            })
+            .collect();
+        return Ok(ProtocolEpisode {
+            seed,
+            index: e,
+            setup,
+            demo_steps: len,
+            start_step: s,
+            redraws: attempt,
+            replay,
+        });
+    }
+    bail!(
+        "seed {seed} episode {e} (task {task}): {MAX_REDRAWS} draws all started within {tolerance} m of their goal (is --goal-offset too short for the object to move?)"
+    )
+}
+
+fn draw_episode(o: &ClosedLoopOptions, seed: u64, e: usize) -> Result<ProtocolEpisode> {
+    match o.protocol {
+        Protocol::Dataset => dataset_episode(
+            seed,
+            e,
+            o.tasks,
+            o.goal_offset,
+            o.demo_min_steps,
+            o.demo_max_steps,
+            o.tolerance,
+            o.image_size,
+            o.budget,
+        ),
+        Protocol::ExpertFinal => Ok(ProtocolEpisode {
+            seed,
+            index: e,
+            setup: episode_setup(seed, e, o.tasks, o.demo_steps, o.image_size, false),
+            demo_steps: o.demo_steps,
+            start_step: 0,
+            redraws: 0,
+            replay: vec![],
+        }),
+    }
+}
+
 /// An episode's outcome.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Outcome {
@@ -202,19 +414,23 @@ pub struct Outcome {
     pub success_step: Option<usize>,
     pub final_distance: f64,
     pub initial_distance: f64,
+    /// The largest |value| of any executed raw action (the world clamps to 1).
+    #[serde(default)]
+    pub max_abs_action: f64,
 }
 
 /// Steps `act` in the scene for the budget, checking success after every step.
 fn run_policy(
     o: &ClosedLoopOptions,
     st: &EpisodeSetup,
-    mut act: impl FnMut(&Scene) -> [f64; 7],
+    mut act: impl FnMut(usize, &Scene) -> [f64; 7],
 ) -> Outcome {
     let mut s = st.scene.clone();
     let initial_distance = distance(&s, st);
-    let mut success_step = None;
+    let (mut success_step, mut max_abs) = (None, 0.0f64);
     for t in 0..o.budget {
-        let a = act(&s);
+        let a = act(t, &s);
+        max_abs = a.iter().fold(max_abs, |m, v| m.max(v.abs()));
         s.step(&a);
         if success_step.is_none() && distance(&s, st) < o.tolerance {
             success_step = Some(t + 1);
@@ -225,6 +441,7 @@ fn run_policy(
         success_step,
         final_distance: distance(&s, st),
         initial_distance,
+        max_abs_action: max_abs,
     }
 }
 
@@ -236,6 +453,92 @@ fn random_action(rng: &mut ChaCha8Rng) -> [f64; 7] {
     }
     a[6] = if rng.random::<bool>() { 1.0 } else { -1.0 };
     a
+}
+
+/// The space CEM searches and how a point of it becomes the normalised stacked actions that
+/// the cost and the simulator take: `width` values per block, either the stacked block itself
+/// (7 × block, the public code) or, with one action per block, 7 values in the normalised units
+/// of the block's first step, repeated for its steps in raw units.
+pub struct SearchSpace {
+    pub block: usize,
+    pub horizon: usize,
+    pub block_action: bool,
+    /// The manifest's stacked action statistics (7 × block values).
+    pub stats: Stats,
+    /// `(lo, hi)` per searched value of a block: the action space [−1, 1] normalised.
+    pub bounds: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+impl SearchSpace {
+    pub fn new(
+        stats: &Stats,
+        block: usize,
+        horizon: usize,
+        block_action: bool,
+        bounded: bool,
+    ) -> Result<Self> {
+        ensure!(
+            stats.mean.len() == 7 * block,
+            "the action statistics have {} values, 7 × block {block} expected",
+            stats.mean.len()
+        );
+        let w = if block_action { 7 } else { 7 * block };
+        let bounds = bounded.then(|| {
+            let f = |x: f32| -> Vec<f32> {
+                (0..w).map(|j| (x - stats.mean[j]) / stats.std[j]).collect()
+            };
+            (f(-1.0), f(1.0))
+        });
+        Ok(Self {
+            block,
+            horizon,
+            block_action,
+            stats: stats.clone(),
+            bounds,
+        })
+    }
+
+    /// Values CEM searches per block.
+    pub fn width(&self) -> usize {
+        if self.block_action {
+            7
+        } else {
+            7 * self.block
+        }
+    }
+
+    /// One searched point [horizon × width] as normalised stacked blocks [horizon × 7·block].
+    pub fn expand(&self, v: &[f32]) -> Vec<f32> {
+        if !self.block_action {
+            return v.to_vec();
+        }
+        let (m, s) = (&self.stats.mean, &self.stats.std);
+        let mut out = Vec::with_capacity(self.horizon * 7 * self.block);
+        for b in v.chunks(7) {
+            for k in 0..self.block {
+                for (i, &x) in b.iter().enumerate() {
+                    let raw = x * s[i] + m[i];
+                    out.push((raw - m[k * 7 + i]) / s[k * 7 + i]);
+                }
+            }
+        }
+        out
+    }
+
+    /// One searched point as raw per-step actions [horizon × block × 7].
+    pub fn raw(&self, v: &[f32]) -> Vec<[f64; 7]> {
+        let w = 7 * self.block;
+        let n = self.expand(v);
+        n.chunks(7)
+            .enumerate()
+            .map(|(r, row)| {
+                std::array::from_fn(|i| {
+                    let j = (r * 7 + i) % w;
+                    (row[i] * self.stats.std[j] + self.stats.mean[j]) as f64
+                })
+            })
+            .collect()
+    }
 }
 
 /// The encoder side of the planner: features per observed frame, the scan over them.
@@ -285,99 +588,166 @@ struct StripFrame {
     executed: Vec<(f64, f64)>,
 }
 
-#[allow(clippy::too_many_arguments)]
-fn run_planner(
-    o: &ClosedLoopOptions,
-    c: &Checkpoint,
-    enc: &VideoSaur,
-    m: &Manifest,
-    st: &EpisodeSetup,
-    e: usize,
-    device: &Device,
-    mut strip: Option<&mut Vec<StripFrame>>,
-) -> Result<(Outcome, usize)> {
-    let cfg = &c.model.cfg;
-    let (block, adim) = (cfg.action_block, cfg.action_dim);
-    ensure!(
-        adim == 7,
-        "{}: the synthetic world takes 7-dim actions, the predictor {adim}",
-        c.path.display()
-    );
-    let width = cfg.action_width();
-    let h = o.cem.horizon;
-    let mut obs = Observer {
-        enc,
-        size: o.image_size,
-        device: device.clone(),
-        features: vec![],
-    };
-    let noise = seeded_normal(
-        o.seed.wrapping_add(e as u64),
-        &[1, enc.cfg.num_slots, enc.cfg.slot_dim],
-        device,
-    )?;
-    let slots0 = enc.initial_slots(&noise)?;
-    let norm_proprio = |p: [f64; 8]| -> Result<Tensor> {
-        let raw = Tensor::from_vec(p.iter().map(|&x| x as f32).collect::<Vec<_>>(), 8, device)?;
-        m.proprio_stats.normalise(&raw)
-    };
-    let mut goal_slots: Option<Tensor> = None;
-    let mut s = st.scene.clone();
-    let initial_distance = distance(&s, st);
-    obs.observe(&s)?;
-    let (mut t, mut plans, mut success_step) = (0usize, 0usize, None);
-    let mut warm: Option<Vec<f32>> = None;
-    while t < o.budget {
-        let cur = obs.current(&slots0)?;
-        // with subgoals, the demo's scene one horizon after step t (its last past the end)
-        let subgoal = o
-            .subgoals
-            .then(|| &st.demo[(t + h * block).min(st.demo.len() - 1)]);
-        // the final frame is encoded at the first plan, a subgoal at every plan
-        if goal_slots.is_none() || subgoal.is_some() {
-            let features = match subgoal {
-                Some(g) => obs.features_of(&g.render_agentview(o.image_size))?,
-                None => obs.features_of(&st.goal_image)?,
-            };
-            // the goal's slot attention starts from the current slots (C-JEPA's prev_slot)
-            let (g, _, _) = enc.scan(&cur.unsqueeze(0)?, &features.unsqueeze(0)?.unsqueeze(0)?)?;
-            goal_slots = Some(g.get(0)?.get(0)?);
+/// One planning row's per-episode state: told each observed scene, asked for a plan (the
+/// searched CEM mean) from the current one.
+trait EpisodePlanner {
+    fn observe(&mut self, s: &Scene) -> Result<()>;
+    fn plan(
+        &mut self,
+        s: &Scene,
+        x: &SearchSpace,
+        cem: &CemOptions,
+        warm: Option<&[f32]>,
+    ) -> Result<Vec<f32>>;
+}
+
+/// Rung (a): CEM rolls copies of the simulator and scores the task object's distance to its
+/// goal after the whole sequence.
+struct TrueState<'a> {
+    st: &'a EpisodeSetup,
+}
+
+impl EpisodePlanner for TrueState<'_> {
+    fn observe(&mut self, _: &Scene) -> Result<()> {
+        Ok(())
+    }
+
+    fn plan(
+        &mut self,
+        s: &Scene,
+        x: &SearchSpace,
+        cem: &CemOptions,
+        warm: Option<&[f32]>,
+    ) -> Result<Vec<f32>> {
+        let m = cem.horizon * cem.width;
+        let bounds = x.bounds.as_ref().map(|(l, h)| (l.as_slice(), h.as_slice()));
+        let r = cem_bounded(cem, warm, bounds, |c| {
+            Ok(c.par_chunks(m)
+                .map(|v| {
+                    let mut g = s.clone();
+                    for a in x.raw(v) {
+                        g.step(&a);
+                    }
+                    distance(&g, self.st)
+                })
+                .collect())
+        })?;
+        Ok(r.mean)
+    }
+}
+
+/// Rung (c): the world model on the public slot cost.
+struct WorldModel<'a> {
+    c: &'a Checkpoint,
+    m: &'a Manifest,
+    st: &'a EpisodeSetup,
+    obs: Observer<'a>,
+    slots0: Tensor,
+    goal_slots: Option<Tensor>,
+    cost: CostOptions,
+    batch: usize,
+}
+
+impl WorldModel<'_> {
+    fn norm_proprio(&self, p: [f64; 8]) -> Result<Tensor> {
+        let raw = Tensor::from_vec(
+            p.iter().map(|&x| x as f32).collect::<Vec<_>>(),
+            8,
+            &self.obs.device,
+        )?;
+        self.m.proprio_stats.normalise(&raw)
+    }
+}
+
+impl EpisodePlanner for WorldModel<'_> {
+    fn observe(&mut self, s: &Scene) -> Result<()> {
+        self.obs.observe(s)
+    }
+
+    fn plan(
+        &mut self,
+        s: &Scene,
+        x: &SearchSpace,
+        cem: &CemOptions,
+        warm: Option<&[f32]>,
+    ) -> Result<Vec<f32>> {
+        let cfg = &self.c.model.cfg;
+        let cur = self.obs.current(&self.slots0)?;
+        if self.goal_slots.is_none() {
+            // encoded once, its slot attention started from the current slots (prev_slot)
+            let f = self.obs.features_of(&self.st.goal_image)?;
+            let enc = self.obs.enc;
+            let (g, _, _) = enc.scan(&cur.unsqueeze(0)?, &f.unsqueeze(0)?.unsqueeze(0)?)?;
+            self.goal_slots = Some(g.get(0)?.get(0)?);
         }
         let history = PlanHistory {
             slots: cur.unsqueeze(0)?,
             actions: None,
             proprio: cfg
                 .proprio
-                .then(|| -> Result<Tensor> { Ok(norm_proprio(synth::proprio(&s))?.unsqueeze(0)?) })
+                .then(|| -> Result<Tensor> {
+                    Ok(self.norm_proprio(synth::proprio(s))?.unsqueeze(0)?)
+                })
                 .transpose()?,
         };
         let goal = Goal {
-            slots: goal_slots.clone().expect("set above"),
+            slots: self.goal_slots.clone().expect("set above"),
             proprio: cfg
                 .proprio
-                .then(|| norm_proprio(subgoal.map_or(st.goal_proprio, synth::proprio)))
+                .then(|| self.norm_proprio(self.st.goal_proprio))
                 .transpose()?,
         };
-        let cost = PlanCost::new(&c.model, &history, &goal, h, o.cost)?;
+        let cost = PlanCost::new(&self.c.model, &history, &goal, cem.horizon, self.cost)?;
+        let (m, full) = (cem.horizon * cem.width, cfg.action_width());
+        let device = self.obs.device.clone();
+        let bounds = x.bounds.as_ref().map(|(l, h)| (l.as_slice(), h.as_slice()));
+        let r = cem_bounded(cem, warm, bounds, |c| {
+            let k = c.len() / m;
+            let v: Vec<f32> = c.chunks(m).flat_map(|p| x.expand(p)).collect();
+            let t = Tensor::from_vec(v, (k, cem.horizon, full), &device)?;
+            Ok(cost.score(&t, self.batch, false)?.cost)
+        })?;
+        Ok(r.mean)
+    }
+}
+
+/// The plan seed of plan `p` of episode `e` of `seed` (the same for every planning row).
+fn plan_seed(seed: u64, e: usize, p: usize) -> u64 {
+    seed.wrapping_mul(31).wrapping_add((e * 1000 + p) as u64)
+}
+
+/// Runs one episode under a planner: plan, execute `receding` blocks, observe after each,
+/// replan (warm-started) until the budget is spent.
+fn run_planned(
+    o: &ClosedLoopOptions,
+    x: &SearchSpace,
+    cem: &CemOptions,
+    ep: &ProtocolEpisode,
+    planner: &mut dyn EpisodePlanner,
+    mut strip: Option<&mut Vec<StripFrame>>,
+) -> Result<(Outcome, usize)> {
+    let st = &ep.setup;
+    let mut s = st.scene.clone();
+    let initial_distance = distance(&s, st);
+    planner.observe(&s)?;
+    let (mut t, mut plans, mut success_step, mut max_abs) = (0usize, 0usize, None, 0.0f64);
+    let mut warm: Option<Vec<f32>> = None;
+    while t < o.budget {
         let copts = CemOptions {
-            width,
-            seed: o
-                .seed
-                .wrapping_mul(31)
-                .wrapping_add((e * 1000 + plans) as u64),
-            ..o.cem.clone()
+            seed: plan_seed(ep.seed, ep.index, plans),
+            ..cem.clone()
         };
-        let p = plan(&cost, &copts, warm.as_deref(), o.batch, false)?;
+        let mean = planner.plan(&s, x, &copts, warm.as_deref())?;
         plans += 1;
-        let raw = denormalise(&p.cem.mean, &m.action_stats)?;
+        let raw = x.raw(&mean);
         let mut frame = strip.as_ref().map(|_| {
             // the planned gripper path: the raw translations integrated as the simulator does
-            let (mut x, mut y) = (s.gripper[0], s.gripper[1]);
-            let mut pts = vec![synth::agentview_pixel(x, y, s.gripper[2], o.image_size)];
-            for st_ in raw.chunks(adim) {
-                x += synth::ACTION_POS_SCALE * (st_[0] as f64).clamp(-1.0, 1.0);
-                y += synth::ACTION_POS_SCALE * (st_[1] as f64).clamp(-1.0, 1.0);
-                pts.push(synth::agentview_pixel(x, y, s.gripper[2], o.image_size));
+            let (mut gx, mut gy) = (s.gripper[0], s.gripper[1]);
+            let mut pts = vec![synth::agentview_pixel(gx, gy, s.gripper[2], o.image_size)];
+            for a in &raw {
+                gx += synth::ACTION_POS_SCALE * a[0].clamp(-1.0, 1.0);
+                gy += synth::ACTION_POS_SCALE * a[1].clamp(-1.0, 1.0);
+                pts.push(synth::agentview_pixel(gx, gy, s.gripper[2], o.image_size));
             }
             StripFrame {
                 image: s.render_agentview(o.image_size),
@@ -386,12 +756,12 @@ fn run_planner(
             }
         });
         'blocks: for b in 0..o.receding {
-            for k in 0..block {
+            for k in 0..x.block {
                 if t >= o.budget {
                     break 'blocks;
                 }
-                let row = &raw[(b * block + k) * adim..(b * block + k + 1) * adim];
-                let a: [f64; 7] = std::array::from_fn(|i| row[i] as f64);
+                let a = raw[b * x.block + k];
+                max_abs = a.iter().fold(max_abs, |m, v| m.max(v.abs()));
                 s.step(&a);
                 t += 1;
                 if let Some(f) = frame.as_mut() {
@@ -406,12 +776,12 @@ fn run_planner(
                     success_step = Some(t);
                 }
             }
-            obs.observe(&s)?;
+            planner.observe(&s)?;
         }
         if let (Some(f), Some(v)) = (frame, strip.as_mut()) {
             v.push(f);
         }
-        warm = Some(shift_warm_start(&p.cem.mean, width, o.receding));
+        warm = Some(shift_warm_start(&mean, cem.width, o.receding));
     }
     Ok((
         Outcome {
@@ -419,9 +789,23 @@ fn run_planner(
             success_step,
             final_distance: distance(&s, st),
             initial_distance,
+            max_abs_action: max_abs,
         },
         plans,
     ))
+}
+
+/// The 95 % Wilson score interval of `k` successes in `n` trials.
+pub fn wilson(k: usize, n: usize) -> (f64, f64) {
+    if n == 0 {
+        return (f64::NAN, f64::NAN);
+    }
+    let (z, nf) = (1.959_963_984_540_054f64, n as f64);
+    let p = k as f64 / nf;
+    let d = 1.0 + z * z / nf;
+    let c = (p + z * z / (2.0 * nf)) / d;
+    let h = z * (p * (1.0 - p) / nf + z * z / (4.0 * nf * nf)).sqrt() / d;
+    ((c - h).max(0.0), (c + h).min(1.0))
 }
 
 pub struct ClosedLoopOutput {
@@ -429,44 +813,139 @@ pub struct ClosedLoopOutput {
     pub markdown: String,
 }
 
+/// A row of the report: its name, the rung it stands for, and how it acts.
+enum Row<'a> {
+    Expert,
+    Random,
+    TrueState,
+    Model(&'a Checkpoint),
+}
+
+impl Row<'_> {
+    fn name(&self, protocol: Protocol) -> String {
+        match (self, protocol) {
+            (Row::Expert, Protocol::Dataset) => "expert replay".into(),
+            (Row::Expert, Protocol::ExpertFinal) => "scripted expert".into(),
+            (Row::Random, _) => "random actions".into(),
+            (Row::TrueState, _) => "true simulator, true-state cost".into(),
+            (Row::Model(c), _) => c.name.clone(),
+        }
+    }
+
+    fn rung(&self) -> &'static str {
+        match self {
+            Row::Expert | Row::Random => "baseline",
+            Row::TrueState => "a",
+            Row::Model(_) => "c",
+        }
+    }
+}
+
 pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
     check_options(o)?;
     let m = Manifest::open(&o.slots)?;
-    let mut enc = VideoSaur::load(&o.encoder, device)?;
-    enc.set_precision(o.dtype);
-    let enc_sha = sha256_file(&o.encoder)?;
+    let block = m
+        .raw
+        .get("frameskip")
+        .and_then(Value::as_u64)
+        .map_or(m.action_dim / 7, |v| v as usize);
     ensure!(
-        enc.cfg.num_slots == m.num_slots && enc.cfg.slot_dim == m.slot_dim,
-        "{}: the encoder makes {} slots of {}, {} holds {} of {}",
-        o.encoder.display(),
-        enc.cfg.num_slots,
-        enc.cfg.slot_dim,
+        block >= 1 && m.action_dim == 7 * block,
+        "{}: the synthetic world takes 7-dim actions; the manifest's stacked actions have {} values (frameskip {block})",
         m.path.display(),
-        m.num_slots,
-        m.slot_dim
+        m.action_dim
     );
-    if m.raw.get("encoder_sha256").and_then(Value::as_str) != Some(enc_sha.as_str()) {
-        tracing::warn!(
-            "{}: not the encoder {} was extracted with; the predictors see slots of another encoder",
-            o.encoder.display(),
-            m.path.display()
+    let h = o.cem.horizon;
+    ensure!(
+        h * block <= o.budget,
+        "--horizon {h} blocks × action block {block} = {} steps is longer than --eval-budget {} (the public code asserts horizon × action block <= budget)",
+        h * block,
+        o.budget
+    );
+    let x = SearchSpace::new(&m.action_stats, block, h, o.block_action, o.action_bounds)
+        .with_context(|| m.path.display().to_string())?;
+    let enc = match &o.encoder {
+        Some(p) if !o.predictors.is_empty() => {
+            let mut enc = VideoSaur::load(p, device)?;
+            enc.set_precision(o.dtype);
+            let sha = sha256_file(p)?;
+            ensure!(
+                enc.cfg.num_slots == m.num_slots && enc.cfg.slot_dim == m.slot_dim,
+                "{}: the encoder makes {} slots of {}, {} holds {} of {}",
+                p.display(),
+                enc.cfg.num_slots,
+                enc.cfg.slot_dim,
+                m.path.display(),
+                m.num_slots,
+                m.slot_dim
+            );
+            if m.raw.get("encoder_sha256").and_then(Value::as_str) != Some(sha.as_str()) {
+                tracing::warn!(
+                    "{}: not the encoder {} was extracted with; the predictors see slots of another encoder",
+                    p.display(),
+                    m.path.display()
+                );
+            }
+            Some((enc, sha))
+        }
+        _ => None,
+    };
+    let cks = load_checkpoints(&o.predictors, &m, device, o.dtype)?;
+    for c in &cks {
+        ensure!(
+            c.model.cfg.action_dim == 7 && c.model.cfg.action_block == block,
+            "{}: the synthetic world takes 7-dim actions in blocks of {block} (the manifest's frameskip), the predictor {} in blocks of {}",
+            c.path.display(),
+            c.model.cfg.action_dim,
+            c.model.cfg.action_block
         );
     }
-    let cks = load_checkpoints(&o.predictors, &m, device, o.dtype)?;
-    let setups: Vec<EpisodeSetup> = (0..o.episodes).map(|e| setup(o, e)).collect();
+    let mut episodes = vec![];
+    for &seed in &o.seeds {
+        for e in 0..o.episodes {
+            episodes.push(draw_episode(o, seed, e)?);
+        }
+    }
+    let redraws: usize = episodes.iter().map(|e| e.redraws).sum();
+    let cem_model = CemOptions {
+        width: x.width(),
+        ..o.cem.clone()
+    };
+    let cem_true = o.true_state.as_ref().map(|t| CemOptions {
+        width: x.width(),
+        ..t.clone()
+    });
     let config = json!({
-        "episodes": o.episodes, "tasks": o.tasks, "demo_steps": o.demo_steps, "budget": o.budget,
+        "protocol": match o.protocol { Protocol::Dataset => "dataset", Protocol::ExpertFinal => "expert-final" },
+        "episodes_per_seed": o.episodes, "seeds": o.seeds, "tasks": o.tasks,
+        "goal_offset": (o.protocol == Protocol::Dataset).then_some(o.goal_offset),
+        "demo_steps": match o.protocol {
+            Protocol::Dataset => json!([o.demo_min_steps, o.demo_max_steps]),
+            Protocol::ExpertFinal => json!(o.demo_steps),
+        },
+        "eval_budget": o.budget, "action_block": block, "history_frames": 1,
         "tolerance_m": o.tolerance, "image_size": o.image_size, "receding_blocks": o.receding,
         "dtype": o.dtype.name(), "matmul_kernel": o.dtype.kernel_name(device),
-        "cem": o.cem, "cost": o.cost, "seed": o.seed, "bootstrap_resamples": o.bootstrap,
-        "episode_seed": "ChaCha8 seeded with (seed + episode) * 0x9E3779B97F4A7C15, stream 0: scene and goal demo, 1: expert noise, 2: random actions",
+        "cem": cem_model, "true_state_cem": cem_true, "cost": o.cost,
+        "action_bounds": o.action_bounds.then(|| json!({
+            "space": "raw [-1, 1] (the world's actuator range, which every training action lies in) in normalised units",
+            "lo": x.bounds.as_ref().map(|b| b.0.clone()), "hi": x.bounds.as_ref().map(|b| b.1.clone()),
+        })),
+        "block_action": o.block_action,
+        "bootstrap_resamples": o.bootstrap,
+        "episode_seed": match o.protocol {
+            Protocol::Dataset => format!("held-out demo: ChaCha8 seeded with (seed + episode) * 0x9E3779B97F4A7C15, stream {HELD_OUT_STREAM:#x} + attempt (synth draws every demo from stream 0): the demo's length, scene and expert noise, then the start step; an attempt that starts solved is redrawn; random actions: stream 2"),
+            Protocol::ExpertFinal => "ChaCha8 seeded with (seed + episode) * 0x9E3779B97F4A7C15, stream 0: scene and goal demo, 1: expert noise, 2: random actions".to_string(),
+        },
         "plan_seed": "seed * 31 + episode * 1000 + plan index",
         "slot_init_seed": "seed + episode",
-        "success": "the task's object within tolerance of its position at the end of the goal demo, at any step",
-        "goal": if o.subgoals {
-            "subgoals: each plan's goal is the demo's frame one horizon (horizon x action_block steps) after the current step, its final frame past the end"
-        } else {
-            "the demo's final frame, encoded once"
+        "success": match o.protocol {
+            Protocol::Dataset => "the task's object within tolerance of its position in the demo's scene at start + goal_offset, at any step",
+            Protocol::ExpertFinal => "the task's object within tolerance of its position at the end of the goal demo, at any step",
+        },
+        "goal": match o.protocol {
+            Protocol::Dataset => "the demo's frame and state goal_offset steps after the start, encoded once",
+            Protocol::ExpertFinal => "the demo's final frame, encoded once",
         },
     });
     std::fs::create_dir_all(&o.out)
@@ -474,6 +953,7 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
     crate::util::remove_dead_temps(&o.out);
     // what a planner's episode depends on: every setting above (not --batch or the threads,
     // which change no number), the encoder, the slots' manifest and each checkpoint
+    let enc_sha = enc.as_ref().map(|(_, s)| s.clone());
     let fingerprint = {
         let key = json!({
             "config": config, "encoder_sha256": enc_sha, "manifest_sha256": m.sha256,
@@ -484,117 +964,267 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
         ))
     };
     let mut done = EpisodeLog::open(&o.out.join(EPISODE_LOG), &fingerprint)?;
-    let total = (o.episodes * (2 + cks.len())) as u64;
+    let mut rows = vec![Row::Expert, Row::Random];
+    if o.true_state.is_some() {
+        rows.push(Row::TrueState);
+    }
+    rows.extend(cks.iter().map(Row::Model));
+    let n = episodes.len();
     let (bar, _shown) = crate::progress::bar(
-        total,
+        (n * rows.len()) as u64,
         "{bar:40} {pos}/{len} episodes {eta} {msg}",
         o.progress,
     );
-    let mut outcomes: Vec<(String, Vec<Outcome>, Vec<usize>)> = vec![];
-    let mut expert = vec![];
-    let mut random = vec![];
-    for (e, st) in setups.iter().enumerate() {
-        // the expert restarts from the same scene with its own noise stream
-        let mut rng = episode_rng(o.seed, e, 0);
-        let (_, mut pol) = synth::task_setup(st.task, &mut rng);
-        let mut noise = episode_rng(o.seed, e, 1);
-        expert.push(run_policy(o, st, |s| pol.act(s, &mut noise)));
-        let mut rr = episode_rng(o.seed, e, 2);
-        random.push(run_policy(o, st, |_| random_action(&mut rr)));
-        bar.inc(2);
-    }
-    outcomes.push(("scripted expert".into(), expert, vec![]));
-    outcomes.push(("random actions".into(), random, vec![]));
+    // the strip: the first checkpoint's episode, or the true-state rung's without one
+    let strip_row = rows
+        .iter()
+        .position(|r| matches!(r, Row::Model(_)))
+        .or_else(|| rows.iter().position(|r| matches!(r, Row::TrueState)));
+    let mut outcomes: Vec<(Vec<Outcome>, Vec<usize>)> = vec![];
     let mut strip = vec![];
-    for (ci, c) in cks.iter().enumerate() {
+    for (ri, row) in rows.iter().enumerate() {
         let (mut v, mut plans) = (vec![], vec![]);
-        for (e, st) in setups.iter().enumerate() {
-            bar.set_message(format!("{} episode {e}", c.name));
-            let want_strip = ci == 0 && e == o.strip_episode;
-            // an episode finished before a kill is read back, but for the strip's, whose
-            // frames are not kept (the same episode again gives the same outcome)
-            let (out, n) = match done.get(ci, e).filter(|_| !want_strip) {
-                Some(finished) => finished,
-                None => {
-                    let (out, n) = run_planner(
-                        o,
-                        c,
-                        &enc,
-                        &m,
-                        st,
-                        e,
-                        device,
-                        want_strip.then_some(&mut strip),
-                    )
-                    .with_context(|| format!("{}: episode {e}", c.path.display()))?;
-                    done.append(ci, e, &out, n)?;
-                    (out, n)
+        for (i, ep) in episodes.iter().enumerate() {
+            let st = &ep.setup;
+            bar.set_message(format!("{} episode {i}", row.name(o.protocol)));
+            match row {
+                Row::Expert => match o.protocol {
+                    Protocol::Dataset => v.push(run_policy(o, st, |t, _| ep.replay[t])),
+                    Protocol::ExpertFinal => {
+                        // the expert restarts from the same scene with its own noise stream
+                        let mut rng = episode_rng(ep.seed, ep.index, 0);
+                        let (_, mut pol) = synth::task_setup(st.task, &mut rng);
+                        let mut noise = episode_rng(ep.seed, ep.index, 1);
+                        v.push(run_policy(o, st, |_, s| pol.act(s, &mut noise)));
+                    }
+                },
+                Row::Random => {
+                    let mut rr = episode_rng(ep.seed, ep.index, 2);
+                    v.push(run_policy(o, st, |_, _| random_action(&mut rr)));
                 }
-            };
-            v.push(out);
-            plans.push(n);
+                Row::TrueState | Row::Model(_) => {
+                    let want_strip = Some(ri) == strip_row && i == o.strip_episode;
+                    // an episode finished before a kill is read back, but for the strip's,
+                    // whose frames are not kept (the same episode again gives the same outcome)
+                    let (out, k) = match done.get(ri, i).filter(|_| !want_strip) {
+                        Some(finished) => finished,
+                        None => {
+                            let sink = want_strip.then_some(&mut strip);
+                            let res = match row {
+                                Row::Model(c) => {
+                                    let (enc, _) = enc.as_ref().expect("checked: an encoder");
+                                    let noise = seeded_normal(
+                                        ep.seed.wrapping_add(ep.index as u64),
+                                        &[1, enc.cfg.num_slots, enc.cfg.slot_dim],
+                                        device,
+                                    )?;
+                                    let mut p = WorldModel {
+                                        c,
+                                        m: &m,
+                                        st,
+                                        obs: Observer {
+                                            enc,
+                                            size: o.image_size,
+                                            device: device.clone(),
+                                            features: vec![],
+                                        },
+                                        slots0: enc.initial_slots(&noise)?,
+                                        goal_slots: None,
+                                        cost: o.cost,
+                                        batch: o.batch,
+                                    };
+                                    run_planned(o, &x, &cem_model, ep, &mut p, sink).with_context(
+                                        || format!("{}: episode {i}", c.path.display()),
+                                    )?
+                                }
+                                _ => {
+                                    let mut p = TrueState { st };
+                                    let c = cem_true.as_ref().expect("the rung is on");
+                                    run_planned(o, &x, c, ep, &mut p, sink)
+                                        .with_context(|| format!("true-state rung: episode {i}"))?
+                                }
+                            };
+                            done.append(ri, i, &res.0, res.1)?;
+                            res
+                        }
+                    };
+                    v.push(out);
+                    plans.push(k);
+                }
+            }
             bar.inc(1);
         }
-        outcomes.push((c.name.clone(), v, plans));
+        outcomes.push((v, plans));
     }
     bar.finish_and_clear();
-    let bseed = |tag: u64| o.seed.wrapping_mul(1_000_003).wrapping_add(tag);
-    let est: Vec<(String, Estimate, Estimate, [usize; 2])> = outcomes
+    let names: Vec<String> = rows.iter().map(|r| r.name(o.protocol)).collect();
+    let bseed = |tag: u64| o.seeds[0].wrapping_mul(1_000_003).wrapping_add(tag);
+    // Episodes whose object already lies within the radius count as successes for every
+    // policy; the dataset protocol redraws them, so there it is 0 by construction.
+    let solved_at_start = episodes
+        .iter()
+        .filter(|e| distance(&e.setup.scene, &e.setup) < o.tolerance)
+        .count();
+    let results: Vec<Value> = outcomes
         .iter()
         .enumerate()
-        .map(|(i, (name, v, _))| {
-            let s: Vec<f64> = v.iter().map(|x| x.success as u8 as f64).collect();
+        .map(|(i, (v, _))| {
+            let k = v.iter().filter(|x| x.success).count();
+            let (lo, hi) = wilson(k, v.len());
             let d: Vec<f64> = v.iter().map(|x| x.final_distance).collect();
             let moved = |sign: f64| {
                 v.iter()
                     .filter(|x| sign * (x.initial_distance - x.final_distance) > CLOSER_BY)
                     .count()
             };
+            let per_seed: Vec<Value> = o
+                .seeds
+                .iter()
+                .enumerate()
+                .map(|(si, &seed)| {
+                    let part = &v[si * o.episodes..(si + 1) * o.episodes];
+                    let k = part.iter().filter(|x| x.success).count();
+                    json!({"seed": seed, "successes": k, "success_rate": k as f64 / o.episodes as f64})
+                })
+                .collect();
+            json!({
+                "policy": names[i], "rung": rows[i].rung(),
+                "successes": k, "episodes": v.len(),
+                "success_rate": {"mean": k as f64 / v.len() as f64, "lo": lo, "hi": hi, "interval": "95 % Wilson score"},
+                "final_distance_m": bootstrap_mean(&d, o.bootstrap, bseed(i as u64)),
+                "closer_episodes": moved(1.0), "farther_episodes": moved(-1.0),
+                "per_seed": per_seed,
+            })
+        })
+        .collect();
+    // paired comparisons over the same episodes: every planning row against random actions,
+    // and every pair of checkpoints (the difference in success, a paired bootstrap interval)
+    let mut pairs: Vec<(usize, usize)> = vec![];
+    for (i, r) in rows.iter().enumerate() {
+        if matches!(r, Row::TrueState | Row::Model(_)) {
+            pairs.push((i, 1));
+        }
+    }
+    let models: Vec<usize> = (0..rows.len())
+        .filter(|&i| matches!(rows[i], Row::Model(_)))
+        .collect();
+    for (a, &i) in models.iter().enumerate() {
+        for &j in &models[a + 1..] {
+            pairs.push((j, i));
+        }
+    }
+    let paired: Vec<(usize, usize, Estimate, usize, usize)> = pairs
+        .iter()
+        .enumerate()
+        .map(|(pi, &(i, j))| {
+            let (a, b) = (&outcomes[i].0, &outcomes[j].0);
+            let diff: Vec<f64> = a
+                .iter()
+                .zip(b)
+                .map(|(x, y)| x.success as u8 as f64 - y.success as u8 as f64)
+                .collect();
+            let only = |p: &[Outcome], q: &[Outcome]| {
+                p.iter()
+                    .zip(q)
+                    .filter(|(x, y)| x.success && !y.success)
+                    .count()
+            };
             (
-                name.clone(),
-                bootstrap_mean(&s, o.bootstrap, bseed(2 * i as u64)),
-                bootstrap_mean(&d, o.bootstrap, bseed(2 * i as u64 + 1)),
-                [moved(1.0), moved(-1.0)],
+                i,
+                j,
+                bootstrap_mean(&diff, o.bootstrap, bseed(1000 + pi as u64)),
+                only(a, b),
+                only(b, a),
             )
         })
         .collect();
-    // Episodes whose object already lies within the radius count as successes for every policy,
-    // acting or not: the success rates are read against this floor.
-    let solved_at_start = outcomes.first().map_or(0, |(_, v, _)| {
-        v.iter()
-            .filter(|x| x.initial_distance < o.tolerance)
-            .count()
-    });
     let json = json!({
         "report": REPORT_PLAN_CLOSED_LOOP,
         "solved_at_start": solved_at_start,
+        "redraws": redraws,
         "ljepa_version": env!("CARGO_PKG_VERSION"),
         "config": config,
         "inputs": {
-            "encoder": {"file": o.encoder.display().to_string(), "sha256": enc_sha, "config": enc.cfg},
+            "encoder": enc.as_ref().map(|(e, s)| json!({"file": o.encoder.as_ref().map(|p| p.display().to_string()), "sha256": s, "config": e.cfg})),
             "slots_dir": m.dir.display().to_string(), "manifest_sha256": m.sha256,
             "manifest_encoder_sha256": m.raw.get("encoder_sha256"),
         },
         "checkpoints": cks.iter().map(|c| json!({"name": c.name, "file": c.path.display().to_string(), "sha256": c.sha256, "step": c.step, "config": c.config})).collect::<Vec<_>>(),
-        "episodes": setups.iter().map(|s| json!({"task": s.task, "target": s.target, "goal_pos": s.goal_pos})).collect::<Vec<_>>(),
-        "results": est.iter().map(|(n, s, d, c)| json!({"policy": n, "success_rate": s, "final_distance_m": d, "closer_episodes": c[0], "farther_episodes": c[1]})).collect::<Vec<_>>(),
+        "episodes": episodes.iter().map(|e| json!({
+            "seed": e.seed, "episode": e.index, "task": e.setup.task, "target": e.setup.target,
+            "demo_steps": e.demo_steps, "start_step": e.start_step, "redraws": e.redraws,
+            "goal_pos": e.setup.goal_pos,
+        })).collect::<Vec<_>>(),
+        "results": results,
+        "paired": paired.iter().map(|(i, j, d, a, b)| json!({
+            "a": names[*i], "b": names[*j], "success_difference": d,
+            "interval": "95 % paired percentile bootstrap over episodes", "a_only": a, "b_only": b,
+        })).collect::<Vec<_>>(),
         "closer_by_m": CLOSER_BY,
-        "outcomes": outcomes.iter().map(|(n, v, p)| json!({"policy": n, "episodes": v, "plans": p})).collect::<Vec<_>>(),
+        "outcomes": outcomes.iter().enumerate().map(|(i, (v, p))| json!({"policy": names[i], "episodes": v, "plans": p})).collect::<Vec<_>>(),
     });
+    let cem_text =
+        |c: &CemOptions| format!("{} × {}, {} elites", c.samples, c.iterations, c.elites);
     let mut md = format!(
-        "# Closed-loop planning in the synthetic world\n\n{} episodes over {} tasks, budget {} steps, success radius {} m; CEM {} × {}, {} elites, horizon {}, {} block(s) executed per plan; goal: {}. Means with 95 % bootstrap intervals.\n\n| policy | success rate | final distance (m) | brought closer | pushed away |\n|---|---|---|---|---|\n",
-        o.episodes, o.tasks, o.budget, o.tolerance, o.cem.samples, o.cem.iterations, o.cem.elites, o.cem.horizon, o.receding,
-        if o.subgoals { "the demo's frame one horizon ahead (subgoals)" } else { "the demo's final frame" }
+        "# Closed-loop planning in the synthetic world\n\nProtocol `{}`: {} episodes per seed, seeds {:?}, {} tasks; {}; eval budget {} steps, success radius {} m; horizon {} blocks of {} steps, {} block(s) executed per plan; world-model CEM {}{}; action bounds {}, one action per block {}. Success with 95 % Wilson intervals.\n\n| row | rung | success | successes | brought closer | pushed away | final distance (m) | per seed |\n|---|---|---|---|---|---|---|---|\n",
+        config["protocol"].as_str().unwrap_or_default(),
+        o.episodes,
+        o.seeds,
+        o.tasks,
+        match o.protocol {
+            Protocol::Dataset => format!("goal {} steps after a start in a held-out demo of {}–{} steps", o.goal_offset, o.demo_min_steps, o.demo_max_steps),
+            Protocol::ExpertFinal => format!("goal the scripted expert's frame after {} steps", o.demo_steps),
+        },
+        o.budget,
+        o.tolerance,
+        h,
+        block,
+        o.receding,
+        cem_text(&cem_model),
+        cem_true.as_ref().map_or(String::new(), |c| format!(", true-state CEM {}", cem_text(c))),
+        if o.action_bounds { "on" } else { "off" },
+        if o.block_action { "on" } else { "off" },
     );
-    for (n, s, d, c) in &est {
+    for (i, r) in results.iter().enumerate() {
+        let s = &r["success_rate"];
+        let d = &r["final_distance_m"];
+        let per: Vec<String> = r["per_seed"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .map(|p| format!("{:.2}", p["success_rate"].as_f64().unwrap_or(f64::NAN)))
+                    .collect()
+            })
+            .unwrap_or_default();
         md.push_str(&format!(
-            "| {n} | {:.3} [{:.3}, {:.3}] | {:.4} [{:.4}, {:.4}] | {} of {} | {} |\n",
-            s.mean, s.lo, s.hi, d.mean, d.lo, d.hi, c[0], o.episodes, c[1]
+            "| {} | {} | {:.3} [{:.3}, {:.3}] | {} of {} | {} of {} | {} | {:.4} [{:.4}, {:.4}] | {} |\n",
+            names[i],
+            rows[i].rung(),
+            s["mean"].as_f64().unwrap_or(f64::NAN),
+            s["lo"].as_f64().unwrap_or(f64::NAN),
+            s["hi"].as_f64().unwrap_or(f64::NAN),
+            r["successes"],
+            n,
+            r["closer_episodes"],
+            n,
+            r["farther_episodes"],
+            d["mean"].as_f64().unwrap_or(f64::NAN),
+            d["lo"].as_f64().unwrap_or(f64::NAN),
+            d["hi"].as_f64().unwrap_or(f64::NAN),
+            per.join(" / "),
         ));
     }
+    if !paired.is_empty() {
+        md.push_str("\nPaired over the same episodes (success of a − success of b, 95 % paired bootstrap):\n\n| a | b | difference | a only | b only |\n|---|---|---|---|---|\n");
+        for (i, j, d, a, b) in &paired {
+            md.push_str(&format!(
+                "| {} | {} | {:+.3} [{:+.3}, {:+.3}] | {a} | {b} |\n",
+                names[*i], names[*j], d.mean, d.lo, d.hi
+            ));
+        }
+    }
     md.push_str(&format!(
-        "\n{solved_at_start} of {} episodes start with the task's object already within the radius: a success for any policy, acting or not. Brought closer (pushed away): the object ends more than {} mm nearer its goal (farther from it) than it started.\n",
-        o.episodes,
+        "\n{solved_at_start} of {n} episodes start with the task's object already within the radius; {redraws} draws were rejected for starting solved and drawn again. Brought closer (pushed away): the object ends more than {} mm nearer its goal (farther from it) than it started.\n",
         CLOSER_BY * 1e3
     ));
     let mut text = serde_json::to_string_pretty(&json)?;
@@ -604,7 +1234,7 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
     draw_strip(
         &o.out.join("closed_loop_episode.png"),
         &strip,
-        &setups[o.strip_episode],
+        &episodes[o.strip_episode].setup,
         o.image_size,
     )?;
     // the report holds every outcome now; a later run starts afresh (a new binary may plan
@@ -760,4 +1390,105 @@ fn draw_strip(path: &Path, frames: &[StripFrame], st: &EpisodeSetup, size: usize
     res.with_context(|| format!("{}: cannot draw", path.display()))?;
     std::fs::rename(&tmp, path)
         .with_context(|| format!("{}: cannot rename into place", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dataset_episodes_respect_the_offset_start_unsolved_and_are_seeded() {
+        let (off, tol) = (25, 0.03);
+        let mut redrawn = 0;
+        for e in 0..12 {
+            let ep = dataset_episode(0, e, 5, off, 64, 88, tol, 32, 50).unwrap();
+            assert_eq!(ep.setup.task, e % 5);
+            assert!((64..=88).contains(&ep.demo_steps));
+            assert!(ep.start_step + off <= ep.demo_steps, "episode {e}");
+            assert!(
+                distance(&ep.setup.scene, &ep.setup) >= tol,
+                "episode {e} starts solved"
+            );
+            // the goal is the demo's state goal_offset steps on: the demo's own actions from
+            // the start reach it exactly
+            let mut s = ep.setup.scene.clone();
+            for a in &ep.replay[..off] {
+                s.step(a);
+            }
+            assert_eq!(
+                s.objects[ep.setup.target].pos, ep.setup.goal_pos,
+                "episode {e}"
+            );
+            assert_eq!(ep.setup.goal_image, s.render_agentview(32));
+            assert_eq!(ep.replay.len(), 50);
+            redrawn += ep.redraws;
+            // seeded: the same draw again, another seed another draw
+            let again = dataset_episode(0, e, 5, off, 64, 88, tol, 32, 50).unwrap();
+            assert_eq!(
+                (again.start_step, again.redraws, again.setup.goal_pos),
+                (ep.start_step, ep.redraws, ep.setup.goal_pos)
+            );
+            let other = dataset_episode(1, e, 5, off, 64, 88, tol, 32, 50).unwrap();
+            assert_ne!(other.setup.goal_pos, ep.setup.goal_pos);
+        }
+        // some draws start solved (the expert's approach moves nothing): redrawn, not counted
+        assert!(redrawn > 0);
+        assert!(dataset_episode(0, 0, 5, 89, 64, 88, tol, 32, 50).is_err());
+    }
+
+    #[test]
+    fn held_out_demos_are_not_synths() {
+        // synth draws a demo from stream 0 of its seed; the held-out stream of the same seed
+        // gives another scene
+        let seed = 0u64.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        let mut train = ChaCha8Rng::seed_from_u64(seed);
+        let mut held = held_out_rng(0, 0, 0);
+        assert_eq!(held.get_stream(), HELD_OUT_STREAM);
+        assert_ne!(train.random::<u64>(), held.random::<u64>());
+        assert!(HELD_OUT_STREAM > 2);
+    }
+
+    #[test]
+    fn one_action_per_block_repeats_the_raw_action_and_bounds_are_the_action_space() {
+        // two steps per block with different statistics per step
+        let stats = Stats {
+            mean: (0..14).map(|j| 0.1 * j as f32).collect(),
+            std: (0..14).map(|j| 0.5 + 0.1 * j as f32).collect(),
+        };
+        let x = SearchSpace::new(&stats, 2, 1, true, true).unwrap();
+        assert_eq!(x.width(), 7);
+        let v = [1.0f32, -1.0, 0.5, 0.0, 2.0, -0.5, 0.25];
+        let raw = x.raw(&v);
+        assert_eq!(raw.len(), 2);
+        for i in 0..7 {
+            // raw = v · std_i + mean_i of the block's first step, on both steps
+            let want = (v[i] * stats.std[i] + stats.mean[i]) as f64;
+            assert!((raw[0][i] - want).abs() < 1e-6, "{i}");
+            assert!((raw[1][i] - want).abs() < 1e-5, "{i}");
+        }
+        let (lo, hi) = x.bounds.as_ref().unwrap();
+        assert!((lo[1] - (-1.0 - 0.1) / 0.6).abs() < 1e-6);
+        assert!((hi[1] - (1.0 - 0.1) / 0.6).abs() < 1e-6);
+        // every step: the identity
+        let y = SearchSpace::new(&stats, 2, 1, false, false).unwrap();
+        assert_eq!(y.width(), 14);
+        let w: Vec<f32> = (0..14).map(|j| j as f32 * 0.3 - 2.0).collect();
+        assert_eq!(y.expand(&w), w);
+        assert!(y.bounds.is_none());
+        assert!(SearchSpace::new(&stats, 3, 1, false, false).is_err());
+    }
+
+    #[test]
+    fn wilson_matches_hand_computed_intervals() {
+        // 5 of 10: 0.5 ± 1.96·sqrt(0.025 + 0.0096)/1.384 around 0.5
+        let (lo, hi) = wilson(5, 10);
+        assert!(
+            (lo - 0.236_593).abs() < 1e-5 && (hi - 0.763_407).abs() < 1e-5,
+            "{lo} {hi}"
+        );
+        let (lo, hi) = wilson(0, 10);
+        assert!(lo == 0.0 && (hi - 0.277_533).abs() < 1e-5, "{hi}");
+        let (lo, hi) = wilson(10, 10);
+        assert!((lo - 0.722_467).abs() < 1e-5 && (hi - 1.0).abs() < 1e-12, "{lo} {hi}");
+    }
 }

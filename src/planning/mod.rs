@@ -12,7 +12,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 
-pub use cem::{cem, shift_warm_start, CemIteration, CemOptions, CemResult};
+pub use cem::{cem, cem_bounded, shift_warm_start, CemIteration, CemOptions, CemResult};
 pub use cost::{CostFrame, CostOptions, Distance, Goal, PlanCost, PlanHistory, Scores};
 
 use crate::util::read_input_tensors;

@@ -9,7 +9,9 @@ use anyhow::Result;
 use clap::Args;
 
 use libero_jepa::device::parse_device;
+use libero_jepa::planning::closed_loop::Protocol;
 use libero_jepa::planning::offline::{self, OfflineOptions};
+use libero_jepa::planning::CemOptions;
 
 use crate::plan_args::{CemArgs, CostArgs, ExecArgs};
 
@@ -73,27 +75,42 @@ pub fn run_eval(a: &EvalArgs) -> Result<()> {
 
 #[derive(Args, Debug, Clone)]
 pub struct ClosedLoopArgs {
-    /// The slot encoder (the demo encoder, or the one the slots were extracted with)
+    /// How episodes are drawn: dataset (the public evaluate-from-dataset protocol: a start and a goal goal-offset steps later in a held-out expert demo) or expert-final (a demo's start, the scripted expert's final frame as the goal; episodes solved at the start are counted, not redrawn)
+    #[arg(long, value_parser = crate::choice::<Protocol>(), default_value = "dataset")]
+    pub protocol: Protocol,
+    /// The slot encoder (the demo encoder, or the one the slots were extracted with); needed with --predictor
     #[arg(long)]
-    pub encoder: PathBuf,
-    /// Exported or fine-tuned predictor, or a fine-tuning run folder; repeat to compare checkpoints
-    #[arg(long = "predictor", required = true)]
+    pub encoder: Option<PathBuf>,
+    /// Exported or fine-tuned predictor, or a fine-tuning run folder: one world-model row each (rung c); repeat to compare checkpoints
+    #[arg(long = "predictor")]
     pub predictors: Vec<PathBuf>,
-    /// Output folder of `ljepa extract` the predictors were trained on (action and proprio statistics)
+    /// Output folder of `ljepa extract` the predictors were trained on (action and proprio statistics, the action block)
     #[arg(long)]
     pub slots: PathBuf,
-    /// Episodes (each a seeded task and initial scene)
+    /// Episodes per seed
     #[arg(long, default_value_t = 50)]
     pub episodes: usize,
+    /// Evaluation seeds, comma-separated; each draws its own episodes (public: 0,1,2)
+    #[arg(long, alias = "seed", value_delimiter = ',', default_value = "0,1,2")]
+    pub seeds: Vec<u64>,
     /// Tasks the episodes cycle through (synth's task indices 0..tasks)
     #[arg(long, default_value_t = 5)]
     pub tasks: usize,
-    /// Steps of the scripted demo whose final frame is the goal
+    /// dataset: steps from the start state to the goal state in the demo (public: 25)
+    #[arg(long, default_value_t = 25)]
+    pub goal_offset: usize,
+    /// dataset: the held-out demos' shortest length in steps (as `synth --min-steps` in `just demo`)
+    #[arg(long, default_value_t = 64)]
+    pub demo_min_steps: usize,
+    /// dataset: the held-out demos' longest length in steps
+    #[arg(long, default_value_t = 88)]
+    pub demo_max_steps: usize,
+    /// expert-final: steps of the scripted demo whose final frame is the goal
     #[arg(long, default_value_t = 80)]
     pub demo_steps: usize,
-    /// Environment steps per episode
-    #[arg(long, default_value_t = 80)]
-    pub budget: usize,
+    /// Environment steps per episode (public eval_budget: 50)
+    #[arg(long, alias = "budget", default_value_t = 50)]
+    pub eval_budget: usize,
     /// Success radius around the goal position of the task's object (m)
     #[arg(long, default_value_t = 0.03)]
     pub tolerance: f64,
@@ -103,18 +120,45 @@ pub struct ClosedLoopArgs {
     /// Blocks executed per plan before replanning [default: the horizon, as the public code]
     #[arg(long)]
     pub receding: Option<usize>,
-    /// The episode drawn as closed_loop_episode.png
+    /// The episode (index over all seeds' episodes) drawn as closed_loop_episode.png
     #[arg(long, default_value_t = 0)]
     pub strip_episode: usize,
-    /// Plan each time toward the demo's frame one horizon ahead of the current step (a subgoal
-    /// the horizon can reach) instead of its final frame; success is still the final position
+    /// Candidates per CEM iteration of the world model
+    #[arg(long, default_value_t = 300)]
+    pub samples: usize,
+    /// CEM iterations of the world model
+    #[arg(long, default_value_t = 30)]
+    pub iterations: usize,
+    /// Elites kept per iteration (their mean and unbiased std are the next distribution)
+    #[arg(long, default_value_t = 30)]
+    pub elites: usize,
+    /// Blocks per plan (each block is one stacked action row)
+    #[arg(long, default_value_t = 5)]
+    pub horizon: usize,
+    /// The initial standard deviation (the public code's "var_scale", used as a std)
+    #[arg(long, default_value_t = 1.0)]
+    pub init_std: f64,
+    /// Candidates per CEM iteration of the true-state rung [default: --samples]
     #[arg(long)]
-    pub subgoals: bool,
-    #[command(flatten)]
-    pub cem: CemArgs,
+    pub sim_samples: Option<usize>,
+    /// CEM iterations of the true-state rung [default: --iterations]
+    #[arg(long)]
+    pub sim_iterations: Option<usize>,
+    /// Elites of the true-state rung [default: --elites]
+    #[arg(long)]
+    pub sim_elites: Option<usize>,
+    /// Leave out the true-state rung (CEM on copies of the simulator, the object's distance to its goal as the cost)
+    #[arg(long)]
+    pub no_true_state: bool,
+    /// Sample and clip CEM's candidates within the action space [-1, 1] in normalised units [default: unbounded, as the public code]
+    #[arg(long)]
+    pub action_bounds: bool,
+    /// One action per block, repeated for the block's steps: 7 values per block instead of 7 × block [default: every step, as the public code]
+    #[arg(long)]
+    pub block_action: bool,
     #[command(flatten)]
     pub cost: CostArgs,
-    /// Bootstrap resamples for the 95 % intervals
+    /// Bootstrap resamples for the 95 % intervals (final distances, paired differences)
     #[arg(long, default_value_t = 1000)]
     pub bootstrap: usize,
     #[command(flatten)]
@@ -128,27 +172,47 @@ pub struct ClosedLoopArgs {
 
 pub fn run_closed_loop(a: &ClosedLoopArgs) -> Result<()> {
     use libero_jepa::planning::closed_loop::{self, ClosedLoopOptions};
+    let cem = CemOptions {
+        samples: a.samples,
+        iterations: a.iterations,
+        elites: a.elites,
+        horizon: a.horizon,
+        width: 1,
+        init_std: a.init_std,
+        seed: 0,
+    };
     let o = ClosedLoopOptions {
+        protocol: a.protocol,
         encoder: a.encoder.clone(),
         predictors: a.predictors.clone(),
         slots: a.slots.clone(),
         episodes: a.episodes,
+        seeds: a.seeds.clone(),
         tasks: a.tasks,
+        goal_offset: a.goal_offset,
+        demo_min_steps: a.demo_min_steps,
+        demo_max_steps: a.demo_max_steps,
         demo_steps: a.demo_steps,
-        budget: a.budget,
+        budget: a.eval_budget,
         tolerance: a.tolerance,
         image_size: a.image_size,
-        receding: a.receding.unwrap_or(a.cem.horizon),
-        cem: a.cem.options(1),
+        receding: a.receding.unwrap_or(a.horizon),
+        true_state: (!a.no_true_state).then(|| CemOptions {
+            samples: a.sim_samples.unwrap_or(a.samples),
+            iterations: a.sim_iterations.unwrap_or(a.iterations),
+            elites: a.sim_elites.unwrap_or(a.elites),
+            ..cem.clone()
+        }),
+        cem,
+        action_bounds: a.action_bounds,
+        block_action: a.block_action,
         cost: a.cost.options(),
-        seed: a.cem.seed,
         bootstrap: a.bootstrap,
         batch: a.exec.batch,
         out: a.out.clone(),
         progress: !a.exec.no_progress,
         strip_episode: a.strip_episode,
         dtype: a.precision.dtype,
-        subgoals: a.subgoals,
     };
     closed_loop::check_options(&o)?;
     let device = parse_device(&a.exec.device)?;
