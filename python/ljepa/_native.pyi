@@ -318,6 +318,17 @@ class LiberoFile:
 def demo_seed(seed: int, file_name: str, demo: int) -> int:
     """The slot-initialisation seed ``ljepa extract --seed seed`` gives a demo."""
 
+def write_robomimic(
+    slots: _Path, data: _Path, out: _Path, key: str = "slots", force: bool = False
+) -> List[str]:
+    """Writes the extraction folder ``slots`` as ``data/demo_<i>/obs/<key>`` of a sidecar of each
+    LIBERO task file under ``data`` (a folder, or one task file), in ``out`` (as ``ljepa
+    robomimic``). The sidecar links every dataset of the task file (HDF5 external links); the
+    slots are float32 ``[T, N*D]``, one row per raw step: step t holds the slots of kept frame
+    ``K * (t // K)`` (clamped to the last kept frame), recorded in ``data/demo_<i>/<key>_frame_index``.
+    Refuses (``InputError``) slots and data that do not match, and existing outputs unless
+    ``force``. Returns the written paths."""
+
 class SynthEpisode:
     """One episode of ``ljepa synth``'s tabletop world, drawn as ``ljepa plan closed-loop --seed
     seed`` draws its episode ``episode``: task ``episode % tasks``, its initial scene, and the goal

@@ -1415,6 +1415,36 @@ fn demo_seed(seed: u64, file_name: &str, demo: usize) -> u64 {
     libero_jepa::data::extract::demo_seed(seed, file_name, demo)
 }
 
+/// Writes the slots of the extraction folder `slots` as `data/demo_<i>/obs/<key>` of a sidecar
+/// of each LIBERO task file under `data` (or of the one task file `data`), in `out` — what
+/// `ljepa robomimic` writes: datasets linked to the task file's (HDF5 external links), slots
+/// float32 [T, N*D] with one row per raw step (step t holds kept frame K*floor(t/K)'s slots).
+/// Returns the written paths.
+#[pyfunction]
+#[pyo3(signature = (slots, data, out, key = "slots", force = false))]
+fn write_robomimic(
+    py: Python<'_>,
+    slots: PathBuf,
+    data: PathBuf,
+    out: PathBuf,
+    key: &str,
+    force: bool,
+) -> PyResult<Vec<String>> {
+    let opts = libero_jepa::data::robomimic::RobomimicOptions {
+        slots,
+        data,
+        out,
+        key: key.to_string(),
+        force,
+    };
+    compute(py, move || {
+        Ok(libero_jepa::data::robomimic::write_robomimic(&opts)?
+            .into_iter()
+            .map(|w| w.path.to_string_lossy().into_owned())
+            .collect())
+    })
+}
+
 // ------------------------------------------------------------------------------------------------
 // The synthetic world
 
@@ -1826,6 +1856,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<LiberoFile>()?;
     m.add_class::<SynthEpisode>()?;
     m.add_function(wrap_pyfunction!(demo_seed, m)?)?;
+    m.add_function(wrap_pyfunction!(write_robomimic, m)?)?;
     m.add_function(wrap_pyfunction!(report, m)?)?;
     m.add_function(wrap_pyfunction!(finetune, m)?)?;
     m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;

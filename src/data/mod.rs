@@ -1,5 +1,6 @@
 //! Inputs: LIBERO demo files (reader, synthetic writer and its ground-truth side files, `truth`),
-//! the extraction job and the reader of its output folder (`slots`), clips, preprocessing.
+//! the extraction job and the reader of its output folder (`slots`), the robomimic sidecars of
+//! extracted slots (`robomimic`), clips, preprocessing.
 
 pub mod clip;
 pub mod extract;
@@ -7,6 +8,7 @@ pub mod h5;
 pub mod libero;
 pub mod lock;
 pub mod preprocess;
+pub mod robomimic;
 pub mod slots;
 pub mod synth;
 pub mod truth;

@@ -16,6 +16,7 @@ mod plan_args;
 mod plan_eval;
 mod predict;
 mod report;
+mod robomimic;
 mod rollout;
 mod sweep;
 mod synth;
@@ -69,6 +70,8 @@ enum Command {
     /// Encode every demo of a LIBERO data folder into slot files (resumable, shardable)
     #[command(allow_negative_numbers = true)]
     Extract(ExtractArgs),
+    /// Write extracted slots as an obs/<key> robomimic reads, in external-link sidecars of the LIBERO files
+    Robomimic(robomimic::RobomimicArgs),
     /// Predict the next frames' tokens with an exported C-JEPA predictor
     #[command(allow_negative_numbers = true)]
     Predict(PredictArgs),
@@ -109,7 +112,7 @@ fn main() {
     // on the CPUs this names (docs/kernels.md §6)
     let computes = !matches!(
         cli.command,
-        Command::Inspect(_) | Command::Synth(_) | Command::HelpMarkdown(_)
+        Command::Inspect(_) | Command::Synth(_) | Command::Robomimic(_) | Command::HelpMarkdown(_)
     );
     if let (true, Err(why)) = (computes, ljepa_kernels::cpu::gemm_crate_runs_here()) {
         eprintln!("error: {why}");
@@ -120,6 +123,7 @@ fn main() {
         Command::Inspect(a) => inspect::run(a),
         Command::Synth(a) => synth::run(a),
         Command::Extract(a) => extract::run(a),
+        Command::Robomimic(a) => robomimic::run(a),
         Command::Predict(a) => predict::run(a),
         Command::Report(a) => report::run(a),
         Command::Rollout(a) => rollout::run(a),
