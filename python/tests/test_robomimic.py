@@ -136,3 +136,25 @@ def test_refusals(data, sidecars, tmp_path):
     assert paths == [str(tmp_path / "one" / t["output_file"])]
     # force replaces
     assert ljepa.libero.write_robomimic(data["slots"], data["libero"], out, force=True)
+
+
+def test_normalisation_statistics_and_swmr(data, sidecars):
+    """robomimic's own z-scoring of low-dim keys (hdf5_normalize_obs; its 0.2.0 normaliser takes
+    seq_length 1 only, for the file's own keys too) over the slots, opened as robomimic's training
+    opens files (SWMR)."""
+    out, _ = sidecars
+    t = manifest(data["slots"])["tasks"][0]
+    path = out / t["output_file"]
+    ObsUtils.initialize_obs_utils_with_obs_specs({"obs": OBS})
+    ds = SequenceDataset(hdf5_path=str(path), obs_keys=["slots"], dataset_keys=["actions"],
+                         load_next_obs=False, seq_length=1, hdf5_use_swmr=True,
+                         hdf5_normalize_obs=True, hdf5_cache_mode="low_dim")
+    with h5py.File(path, "r") as f:
+        rows = np.concatenate([f["data"][g]["obs/slots"][()] for g in f["data"]]).astype(np.float64)
+    stats = ds.get_obs_normalization_stats()["slots"]
+    np.testing.assert_allclose(stats["mean"][0], rows.mean(0), rtol=1e-5, atol=1e-6)
+    with h5py.File(path, "r") as f:
+        first = sorted(f["data"], key=lambda s: int(s[5:]))[0]
+        x = f["data"][first]["obs/slots"][0]
+    np.testing.assert_allclose(ds[0]["obs"]["slots"][0], (x - stats["mean"][0]) / stats["std"][0], rtol=1e-5, atol=1e-5)
+    del ds
