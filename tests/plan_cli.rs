@@ -611,3 +611,153 @@ fn closed_loop_refuses_bad_settings() {
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert!(err.contains("--predictor needs --encoder"), "{err}");
 }
+
+/// Matched pairs by brute force over permutations (the slot counts here are tiny): the
+/// permutation minimising the summed squared L2 from goal slot i to predicted slot perm[i].
+fn best_permutation(goal: &[Vec<f32>], pred: &[Vec<f32>]) -> Vec<usize> {
+    fn perms(n: usize) -> Vec<Vec<usize>> {
+        if n == 1 {
+            return vec![vec![0]];
+        }
+        let mut out = vec![];
+        for p in perms(n - 1) {
+            for i in 0..n {
+                let mut q = p.clone();
+                q.insert(i, n - 1);
+                out.push(q);
+            }
+        }
+        out
+    }
+    let sq = |a: &[f32], b: &[f32]| -> f64 {
+        a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum()
+    };
+    perms(goal.len())
+        .into_iter()
+        .min_by(|p, q| {
+            let c = |p: &Vec<usize>| -> f64 {
+                p.iter()
+                    .enumerate()
+                    .map(|(i, &j)| sq(&goal[i], &pred[j]))
+                    .sum()
+            };
+            c(p).total_cmp(&c(q))
+        })
+        .unwrap()
+}
+
+#[test]
+fn l1_matched_energy_and_slot_weights_match_hand_computed_costs() {
+    use candle_core::{Device, Tensor};
+    use libero_jepa::models::cjepa::Cjepa;
+    use libero_jepa::planning::{CostOptions, Distance, Goal, PlanCost, PlanHistory};
+    let model = Cjepa::load(&predictor(), &Device::Cpu).unwrap();
+    let c = model.cfg.clone();
+    let (n, d) = (c.num_slots, c.slot_dim);
+    // unit-norm slots, so that a model's input L2 normalisation leaves them as they are
+    let unit = |seed: usize, rows: usize| -> Vec<f32> {
+        let mut v: Vec<f32> = (0..rows * d)
+            .map(|i| (((i + 7 * seed) * 2654435761usize) % 1000) as f32 / 500.0 - 1.0)
+            .collect();
+        for r in v.chunks_mut(d) {
+            let norm = r.iter().map(|x| x * x).sum::<f32>().sqrt();
+            r.iter_mut().for_each(|x| *x /= norm);
+        }
+        v
+    };
+    let dev = Device::Cpu;
+    let history = PlanHistory {
+        slots: Tensor::from_vec(unit(1, n), (1, n, d), &dev).unwrap(),
+        actions: None,
+        proprio: c.proprio.then(|| {
+            Tensor::from_vec(vec![0.1f32; c.proprio_dim], (1, c.proprio_dim), &dev).unwrap()
+        }),
+    };
+    let goal_v = unit(2, n);
+    let goal = Goal {
+        slots: Tensor::from_vec(goal_v.clone(), (n, d), &dev).unwrap(),
+        proprio: None,
+    };
+    let (k, h, a) = (3, 2, c.action_width());
+    let cands = Tensor::from_vec(
+        (0..k * h * a)
+            .map(|i| ((i * 37) % 11) as f32 / 5.0 - 1.0)
+            .collect::<Vec<_>>(),
+        (k, h, a),
+        &dev,
+    )
+    .unwrap();
+    let opts = |distance| CostOptions {
+        distance,
+        proprio_weight: 0.0,
+        ..CostOptions::default()
+    };
+    let goal_rows: Vec<Vec<f32>> = goal_v.chunks(d).map(|r| r.to_vec()).collect();
+    let mse = PlanCost::new(&model, &history, &goal, h, opts(Distance::Mse)).unwrap();
+    let s = mse.score(&cands, 2, true).unwrap();
+    let pred = s.predicted.unwrap();
+    let frames = pred.dim(1).unwrap();
+    let l1 = PlanCost::new(&model, &history, &goal, h, opts(Distance::L1Matched)).unwrap();
+    let sl1 = l1.score(&cands, 3, false).unwrap();
+    let w: Vec<f64> = (0..n).map(|i| [2.0, 0.0, 0.5][i % 3]).collect();
+    let weighted = PlanCost::new(&model, &history, &goal, h, opts(Distance::Mse))
+        .unwrap()
+        .with_slot_weights(w.clone())
+        .unwrap();
+    let sw = weighted.score(&cands, 1, false).unwrap();
+    let ones = PlanCost::new(&model, &history, &goal, h, opts(Distance::Mse))
+        .unwrap()
+        .with_slot_weights(vec![1.0; n])
+        .unwrap();
+    assert_eq!(
+        ones.score(&cands, 3, false).unwrap().cost,
+        s.cost,
+        "weights of 1 changed the public cost"
+    );
+    for ki in 0..k {
+        let last: Vec<Vec<f32>> = (0..n)
+            .map(|j| {
+                pred.get(ki)
+                    .unwrap()
+                    .get(frames - 1)
+                    .unwrap()
+                    .get(j)
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            })
+            .collect();
+        let p = best_permutation(&goal_rows, &last);
+        let pair = |i: usize, f: &dyn Fn(f32) -> f64| -> f64 {
+            goal_rows[i]
+                .iter()
+                .zip(&last[p[i]])
+                .map(|(x, y)| f(x - y))
+                .sum()
+        };
+        let nd = (n * d) as f64;
+        let want_mse: f64 = (0..n)
+            .map(|i| pair(i, &|x| (x as f64).powi(2)))
+            .sum::<f64>()
+            / nd;
+        let want_l1: f64 = (0..n).map(|i| pair(i, &|x| (x as f64).abs())).sum::<f64>() / nd;
+        let want_w: f64 = (0..n)
+            .map(|i| w[i] * pair(i, &|x| (x as f64).powi(2)))
+            .sum::<f64>()
+            / nd;
+        let close = |got: f64, want: f64, what: &str| {
+            assert!(
+                (got - want).abs() <= 1e-5 * want.abs().max(1e-3),
+                "{what} candidate {ki}: {got} vs {want}"
+            );
+        };
+        close(s.slot_term[ki], want_mse, "mse");
+        close(sl1.slot_term[ki], want_l1, "l1-matched");
+        close(sw.slot_term[ki], want_w, "weighted mse");
+    }
+    // weights need matched pairs: not with the pooled L1
+    let pooled = PlanCost::new(&model, &history, &goal, h, opts(Distance::L1Pooled)).unwrap();
+    assert!(pooled.with_slot_weights(vec![1.0; n]).is_err());
+    let m2 = PlanCost::new(&model, &history, &goal, h, opts(Distance::Mse)).unwrap();
+    assert!(m2.with_slot_weights(vec![1.0; n + 1]).is_err());
+}

@@ -100,6 +100,10 @@ pub struct ClosedLoopOptions {
     pub action_bounds: bool,
     /// One action per block, repeated for the block's steps (7 values per block).
     pub block_action: bool,
+    /// Per-term weights of the slot cost (object slots, the gripper's slot); the gripper's
+    /// slot is the goal slot whose decoder mask holds the most of the patch under the goal
+    /// scene's gripper. None: every slot weighs 1 (the public cost).
+    pub slot_weights: Option<SlotWeights>,
     pub cost: CostOptions,
     pub bootstrap: usize,
     pub batch: usize,
@@ -112,7 +116,26 @@ pub struct ClosedLoopOptions {
     pub dtype: Precision,
 }
 
+/// The slot term's weights: the object slots' and the gripper's slot's.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct SlotWeights {
+    pub object: f64,
+    pub gripper: f64,
+}
+
 pub fn check_options(o: &ClosedLoopOptions) -> Result<()> {
+    if let Some(w) = o.slot_weights {
+        ensure!(
+            [w.object, w.gripper]
+                .iter()
+                .all(|x| x.is_finite() && *x >= 0.0),
+            "--object-weight and --gripper-weight must be finite and non-negative"
+        );
+        ensure!(
+            o.cost.distance != super::Distance::L1Pooled,
+            "--object-weight / --gripper-weight weigh matched slot pairs; --distance l1-pooled pools the slots (use l1-matched)"
+        );
+    }
     ensure!(
         !o.predictors.is_empty() || o.true_state.is_some(),
         "nothing to plan with: give a --predictor, or leave out --no-true-state"
@@ -307,6 +330,16 @@ pub struct ProtocolEpisode {
     pub replay: Vec<[f64; 7]>,
 }
 
+impl ProtocolEpisode {
+    /// The goal scene's gripper (x, y, fingertip height), from its proprio.
+    pub fn goal_gripper(&self) -> [f64; 3] {
+        let s = &self.setup.scene;
+        let table_z = s.ee_pos()[2] - s.gripper[2];
+        let p = self.setup.goal_proprio;
+        [p[0], p[1], p[2] - table_z]
+    }
+}
+
 /// Episode `e` of `seed` under the `dataset` protocol: task `e mod tasks`; attempt k draws a
 /// demo from [`held_out_rng`] (its length uniform in `min_steps..=max_steps`, then the scene
 /// and the expert's steps as `synth::simulate_demo` draws them) and a start step s uniform in
@@ -417,6 +450,9 @@ pub struct Outcome {
     /// The largest |value| of any executed raw action (the world clamps to 1).
     #[serde(default)]
     pub max_abs_action: f64,
+    /// With slot weights: the goal slot identified as the gripper's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gripper_slot: Option<usize>,
 }
 
 /// Steps `act` in the scene for the budget, checking success after every step.
@@ -442,6 +478,7 @@ fn run_policy(
         final_distance: distance(&s, st),
         initial_distance,
         max_abs_action: max_abs,
+        gripper_slot: None,
     }
 }
 
@@ -599,6 +636,11 @@ trait EpisodePlanner {
         cem: &CemOptions,
         warm: Option<&[f32]>,
     ) -> Result<Vec<f32>>;
+
+    /// The goal slot taken for the gripper's, when the cost weighs it apart.
+    fn gripper_slot(&self) -> Option<usize> {
+        None
+    }
 }
 
 /// Rung (a): CEM rolls copies of the simulator and scores the task object's distance to its
@@ -646,6 +688,10 @@ struct WorldModel<'a> {
     goal_slots: Option<Tensor>,
     cost: CostOptions,
     batch: usize,
+    weights: Option<SlotWeights>,
+    /// The goal's gripper and the slot found under it.
+    goal_gripper: [f64; 3],
+    gripper_slot: Option<usize>,
 }
 
 impl WorldModel<'_> {
@@ -664,6 +710,10 @@ impl EpisodePlanner for WorldModel<'_> {
         self.obs.observe(s)
     }
 
+    fn gripper_slot(&self) -> Option<usize> {
+        self.gripper_slot
+    }
+
     fn plan(
         &mut self,
         s: &Scene,
@@ -678,7 +728,11 @@ impl EpisodePlanner for WorldModel<'_> {
             let f = self.obs.features_of(&self.st.goal_image)?;
             let enc = self.obs.enc;
             let (g, _, _) = enc.scan(&cur.unsqueeze(0)?, &f.unsqueeze(0)?.unsqueeze(0)?)?;
-            self.goal_slots = Some(g.get(0)?.get(0)?);
+            let g = g.get(0)?.get(0)?;
+            if self.weights.is_some() {
+                self.gripper_slot = Some(gripper_slot(enc, &g, self.goal_gripper, self.obs.size)?);
+            }
+            self.goal_slots = Some(g);
         }
         let history = PlanHistory {
             slots: cur.unsqueeze(0)?,
@@ -697,7 +751,15 @@ impl EpisodePlanner for WorldModel<'_> {
                 .then(|| self.norm_proprio(self.st.goal_proprio))
                 .transpose()?,
         };
-        let cost = PlanCost::new(&self.c.model, &history, &goal, cem.horizon, self.cost)?;
+        let mut cost = PlanCost::new(&self.c.model, &history, &goal, cem.horizon, self.cost)?;
+        if let (Some(w), Some(gs)) = (self.weights, self.gripper_slot) {
+            let n = cfg.num_slots;
+            cost = cost.with_slot_weights(
+                (0..n)
+                    .map(|i| if i == gs { w.gripper } else { w.object })
+                    .collect(),
+            )?;
+        }
         let (m, full) = (cem.horizon * cem.width, cfg.action_width());
         let device = self.obs.device.clone();
         let bounds = x.bounds.as_ref().map(|(l, h)| (l.as_slice(), h.as_slice()));
@@ -709,6 +771,39 @@ impl EpisodePlanner for WorldModel<'_> {
         })?;
         Ok(r.mean)
     }
+}
+
+/// The gripper's slot among `slots` [N,D] of a frame whose gripper is at `gripper` (x, y,
+/// fingertip height): the slot whose SlotMixer decoder mask is largest on the patch under the
+/// gripper's rendered position (the renderer's own projection, in an image of side `size`).
+pub fn gripper_slot(
+    enc: &VideoSaur,
+    slots: &Tensor,
+    gripper: [f64; 3],
+    size: usize,
+) -> Result<usize> {
+    ensure!(
+        enc.has_decoder(),
+        "the gripper's slot is found from the decoder's masks; this encoder has no decoder"
+    );
+    let masks = enc.decoder_masks(&slots.unsqueeze(0)?)?.get(0)?; // [N,P]
+    let (n, p) = masks.dims2()?;
+    let grid = (p as f64).sqrt().round() as usize;
+    ensure!(
+        grid * grid == p,
+        "the decoder's {p} patches are not a square grid"
+    );
+    let (u, v) = synth::agentview_pixel(gripper[0], gripper[1], gripper[2], size);
+    let cell = |x: f64| ((x / size as f64 * grid as f64).floor().max(0.0) as usize).min(grid - 1);
+    let patch = cell(v) * grid + cell(u);
+    let col = masks
+        .narrow(1, patch, 1)?
+        .squeeze(1)?
+        .to_dtype(candle_core::DType::F32)?
+        .to_vec1::<f32>()?;
+    Ok((0..n)
+        .max_by(|&a, &b| col[a].total_cmp(&col[b]).then(b.cmp(&a)))
+        .expect("at least one slot"))
 }
 
 /// The plan seed of plan `p` of episode `e` of `seed` (the same for every planning row).
@@ -790,6 +885,7 @@ fn run_planned(
             final_distance: distance(&s, st),
             initial_distance,
             max_abs_action: max_abs,
+            gripper_slot: planner.gripper_slot(),
         },
         plans,
     ))
@@ -932,6 +1028,10 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
             "lo": x.bounds.as_ref().map(|b| b.0.clone()), "hi": x.bounds.as_ref().map(|b| b.1.clone()),
         })),
         "block_action": o.block_action,
+        "slot_weights": o.slot_weights.map(|w| json!({
+            "object": w.object, "gripper": w.gripper,
+            "gripper_slot": "the goal slot whose decoder mask is largest on the patch under the goal scene's gripper, found at each episode's goal",
+        })),
         "bootstrap_resamples": o.bootstrap,
         "episode_seed": match o.protocol {
             Protocol::Dataset => format!("held-out demo: ChaCha8 seeded with (seed + episode) * 0x9E3779B97F4A7C15, stream {HELD_OUT_STREAM:#x} + attempt (synth draws every demo from stream 0): the demo's length, scene and expert noise, then the start step; an attempt that starts solved is redrawn; random actions: stream 2"),
@@ -1032,6 +1132,9 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
                                         goal_slots: None,
                                         cost: o.cost,
                                         batch: o.batch,
+                                        weights: o.slot_weights,
+                                        goal_gripper: ep.goal_gripper(),
+                                        gripper_slot: None,
                                     };
                                     run_planned(o, &x, &cem_model, ep, &mut p, sink).with_context(
                                         || format!("{}: episode {i}", c.path.display()),
@@ -1489,6 +1592,9 @@ mod tests {
         let (lo, hi) = wilson(0, 10);
         assert!(lo == 0.0 && (hi - 0.277_533).abs() < 1e-5, "{hi}");
         let (lo, hi) = wilson(10, 10);
-        assert!((lo - 0.722_467).abs() < 1e-5 && (hi - 1.0).abs() < 1e-12, "{lo} {hi}");
+        assert!(
+            (lo - 0.722_467).abs() < 1e-5 && (hi - 1.0).abs() < 1e-12,
+            "{lo} {hi}"
+        );
     }
 }

@@ -58,6 +58,10 @@ pub enum Distance {
     /// V-JEPA 2-AC's energy: the mean absolute difference over D of the object slots
     /// mean-pooled over N (no matching needed); proprio: the mean absolute difference.
     L1Pooled,
+    /// V-JEPA 2-AC's L1 energy on the public matching: the slots matched as for `mse`
+    /// (squared-L2 Hungarian), then the element mean of the matched absolute differences over
+    /// (N, D); proprio: the mean absolute difference.
+    L1Matched,
 }
 
 impl Choice for Distance {
@@ -65,6 +69,7 @@ impl Choice for Distance {
         ("mse", Self::Mse),
         ("cosine", Self::Cosine),
         ("l1-pooled", Self::L1Pooled),
+        ("l1-matched", Self::L1Matched),
     ];
 }
 
@@ -131,6 +136,8 @@ pub struct PlanCost<'a> {
     /// The goal proprio through the model's proprio encoder, [1,D].
     goal_proprio: Option<Tensor>,
     horizon: usize,
+    /// Per goal slot, the weight of its matched pair in the slot term (None: all 1).
+    slot_weights: Option<Vec<f64>>,
 }
 
 impl<'a> PlanCost<'a> {
@@ -274,7 +281,30 @@ impl<'a> PlanCost<'a> {
             goal_slots,
             goal_proprio,
             horizon,
+            slot_weights: None,
         })
+    }
+
+    /// Weighs the slot term's matched pairs by their goal slot: `weights[i]` for the pair of
+    /// goal slot i (the public cost: all 1, the same numbers). Not with `l1-pooled`, which
+    /// matches no pairs.
+    pub fn with_slot_weights(mut self, weights: Vec<f64>) -> Result<Self> {
+        let n = self.model.cfg.num_slots;
+        ensure!(
+            weights.len() == n,
+            "{} slot weights for {n} slots",
+            weights.len()
+        );
+        ensure!(
+            weights.iter().all(|w| w.is_finite() && *w >= 0.0),
+            "slot weights must be finite and non-negative: {weights:?}"
+        );
+        ensure!(
+            self.opts.distance != Distance::L1Pooled,
+            "per-slot weights need matched pairs; l1-pooled pools the slots (use l1-matched)"
+        );
+        self.slot_weights = Some(weights);
+        Ok(self)
     }
 
     pub fn horizon(&self) -> usize {
@@ -403,7 +433,7 @@ impl<'a> PlanCost<'a> {
         let (k, n, d) = pred.dims3()?;
         let goal = self.goal_slots.broadcast_as((k, n, d))?.contiguous()?;
         let kind = match self.opts.distance {
-            Distance::Mse => SlotCost::SquaredL2,
+            Distance::Mse | Distance::L1Matched => SlotCost::SquaredL2,
             Distance::Cosine => SlotCost::Cosine,
             Distance::L1Pooled => {
                 let pooled = |t: &Tensor| t.mean(1);
@@ -415,12 +445,30 @@ impl<'a> PlanCost<'a> {
         let cost = slot_cost(&goal, pred, kind)?
             .to_dtype(DType::F64)?
             .to_vec3::<f64>()?;
+        // l1-matched: the pairs matched on squared L2, each scored by its summed |difference|
+        let l1 = match self.opts.distance {
+            Distance::L1Matched => Some(
+                goal.unsqueeze(2)?
+                    .broadcast_sub(&pred.unsqueeze(1)?)?
+                    .abs()?
+                    .sum(D::Minus1)?
+                    .to_dtype(DType::F64)?
+                    .to_vec3::<f64>()?,
+            ),
+            _ => None,
+        };
+        let w = |r: usize| self.slot_weights.as_ref().map_or(1.0, |w| w[r]);
         cost.iter()
-            .map(|c| {
+            .enumerate()
+            .map(|(ci, c)| {
                 let flat: Vec<f64> = c.iter().flatten().copied().collect();
                 let pairs = linear_sum_assignment(&flat, n, n)?;
-                let total: f64 = pairs.iter().map(|&(r, col)| flat[r * n + col]).sum();
-                // MSE: the element mean over the matched (N, D) pairs; cosine: the mean over N
+                let total: f64 = match &l1 {
+                    Some(l1) => pairs.iter().map(|&(r, col)| w(r) * l1[ci][r][col]).sum(),
+                    None => pairs.iter().map(|&(r, col)| w(r) * flat[r * n + col]).sum(),
+                };
+                // MSE and L1: the element mean over the matched (N, D) pairs; cosine: the mean
+                // over N
                 Ok(match kind {
                     SlotCost::SquaredL2 => total / (n * d) as f64,
                     SlotCost::Cosine => total / n as f64,
@@ -436,7 +484,7 @@ fn vector_distance(a: &Tensor, b: &Tensor, kind: Distance) -> Result<Vec<f64>> {
     let b = b.to_dtype(DType::F64)?.broadcast_as(a.dims())?;
     let v = match kind {
         Distance::Mse => (&a - &b)?.sqr()?.mean(D::Minus1)?,
-        Distance::L1Pooled => (&a - &b)?.abs()?.mean(D::Minus1)?,
+        Distance::L1Pooled | Distance::L1Matched => (&a - &b)?.abs()?.mean(D::Minus1)?,
         Distance::Cosine => {
             let norm = |x: &Tensor| -> candle_core::Result<Tensor> {
                 x.sqr()?.sum(D::Minus1)?.sqrt()?.maximum(1e-8)

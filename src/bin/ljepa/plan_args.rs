@@ -17,7 +17,7 @@ pub struct CostArgs {
     /// Which frame the cost reads: the extra action-free prediction after the last block (extra, the public code) or the last appended frame (last-action)
     #[arg(long, value_parser = crate::choice::<CostFrame>(), default_value = "extra")]
     pub cost_frame: CostFrame,
-    /// Distance to the goal: Hungarian-matched element-mean squared error (mse, the public code), matched 1 − cos (cosine), or V-JEPA 2-AC's L1 on mean-pooled slots (l1-pooled)
+    /// Distance to the goal: Hungarian-matched element-mean squared error (mse, the public code), matched 1 − cos (cosine), V-JEPA 2-AC's L1 on mean-pooled slots (l1-pooled), or its L1 on the mse matching's pairs (l1-matched)
     #[arg(long, value_parser = crate::choice::<Distance>(), default_value = "mse")]
     pub distance: Distance,
     /// Weight of the proprio term (public: 1)

@@ -156,6 +156,12 @@ pub struct ClosedLoopArgs {
     /// One action per block, repeated for the block's steps: 7 values per block instead of 7 × block [default: every step, as the public code]
     #[arg(long)]
     pub block_action: bool,
+    /// Weight of the object slots' matched pairs in the slot cost (with --gripper-weight; the gripper's slot found from the decoder's masks at the goal) [default: every slot 1, as the public code]
+    #[arg(long, requires = "gripper_weight")]
+    pub object_weight: Option<f64>,
+    /// Weight of the gripper's slot in the slot cost: the goal slot whose decoder mask covers the gripper's rendered position [default: as the object slots]
+    #[arg(long)]
+    pub gripper_weight: Option<f64>,
     #[command(flatten)]
     pub cost: CostArgs,
     /// Bootstrap resamples for the 95 % intervals (final distances, paired differences)
@@ -206,6 +212,10 @@ pub fn run_closed_loop(a: &ClosedLoopArgs) -> Result<()> {
         cem,
         action_bounds: a.action_bounds,
         block_action: a.block_action,
+        slot_weights: a.gripper_weight.map(|g| closed_loop::SlotWeights {
+            object: a.object_weight.unwrap_or(1.0),
+            gripper: g,
+        }),
         cost: a.cost.options(),
         bootstrap: a.bootstrap,
         batch: a.exec.batch,
