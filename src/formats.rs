@@ -11,7 +11,7 @@ use std::collections::HashMap;
 /// same); a reader refuses a newer one.
 pub const FORMAT_VERSION: u32 = 1;
 /// `format_version` of the slot files and of their manifest (`ljepa extract`).
-pub const SLOTS_FORMAT_VERSION: u32 = 1;
+pub(crate) const SLOTS_FORMAT_VERSION: u32 = 1;
 /// `version` inside `ljepa.train`, the training state of a fine-tuning checkpoint.
 pub const TRAIN_META_VERSION: u32 = 1;
 
@@ -24,9 +24,9 @@ pub const KEY_SOURCE: &str = "ljepa.source";
 pub const KEY_TRAIN: &str = "ljepa.train";
 /// The task-match settings of an ALOE head trained by `aloe train` (JSON: question, choices,
 /// the instruction pool).
-pub const KEY_TASK_MATCH: &str = "ljepa.task_match";
+pub(crate) const KEY_TASK_MATCH: &str = "ljepa.task_match";
 /// The settings hash of one demo's slot cache (`ljepa extract`'s `.partial/`).
-pub const KEY_CACHE: &str = "ljepa.cache_key";
+pub(crate) const KEY_CACHE: &str = "ljepa.cache_key";
 
 /// What a safetensors file holds (`ljepa.kind`).
 pub mod kind {
@@ -50,21 +50,21 @@ pub mod kind {
 }
 
 /// `format` attribute of a slot file (one per task file, `ljepa extract`).
-pub const SLOTS_FORMAT: &str = "ljepa-slots";
+pub(crate) const SLOTS_FORMAT: &str = "ljepa-slots";
 /// `format` of a slot folder's manifest.
-pub const MANIFEST_FORMAT: &str = "ljepa-slots-manifest";
+pub(crate) const MANIFEST_FORMAT: &str = "ljepa-slots-manifest";
 /// The manifest's file name in a slot folder.
-pub const MANIFEST_NAME: &str = "manifest.json";
+pub(crate) const MANIFEST_NAME: &str = "manifest.json";
 /// Folder of a slot folder that holds the per-demo caches and locks of unfinished tasks.
-pub const PARTIAL_DIR: &str = ".partial";
+pub(crate) const PARTIAL_DIR: &str = ".partial";
 /// `report` field of the action-sensitivity report's report.json.
-pub const REPORT_ACTION_SENSITIVITY: &str = "action_sensitivity";
+pub(crate) const REPORT_ACTION_SENSITIVITY: &str = "action_sensitivity";
 /// `report` field of the horizon sweep's sweep.json.
-pub const REPORT_HORIZON_SWEEP: &str = "horizon_sweep";
+pub(crate) const REPORT_HORIZON_SWEEP: &str = "horizon_sweep";
 /// `report` field of the offline planning evaluation's plan.json.
-pub const REPORT_PLAN_OFFLINE: &str = "plan_offline";
+pub(crate) const REPORT_PLAN_OFFLINE: &str = "plan_offline";
 /// `report` field of the closed-loop planning report's closed_loop.json.
-pub const REPORT_PLAN_CLOSED_LOOP: &str = "plan_closed_loop";
+pub(crate) const REPORT_PLAN_CLOSED_LOOP: &str = "plan_closed_loop";
 
 /// The `ljepa.kind`, `ljepa.format_version` and `ljepa.config` metadata of a file this crate
 /// writes (the config as compact JSON).
@@ -79,6 +79,6 @@ pub fn metadata(kind: &str, config: &serde_json::Value) -> HashMap<String, Strin
 /// `format` attribute of the ground-truth side file `ljepa synth` writes beside each task file
 /// (docs/formats.md §8), its version (stored as an HDF5 `i64`, like the slot files'), and the
 /// suffix that replaces `.hdf5` in the task file's name to give the side file's.
-pub const TRUTH_FORMAT: &str = "ljepa-synth-truth";
-pub const TRUTH_FORMAT_VERSION: u32 = 1;
-pub const TRUTH_SUFFIX: &str = ".truth.h5";
+pub(crate) const TRUTH_FORMAT: &str = "ljepa-synth-truth";
+pub(crate) const TRUTH_FORMAT_VERSION: u32 = 1;
+pub(crate) const TRUTH_SUFFIX: &str = ".truth.h5";

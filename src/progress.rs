@@ -54,7 +54,7 @@ fn log_interval() -> std::time::Duration {
 
 /// Logs `progress: pos/len (percent) message` for `bar` every `every` from a thread of its own,
 /// until the bar finishes or is dropped (the thread holds only a weak reference).
-pub fn log_position_every(bar: &ProgressBar, every: std::time::Duration) {
+pub(crate) fn log_position_every(bar: &ProgressBar, every: std::time::Duration) {
     let weak = bar.downgrade();
     let started = std::time::Instant::now();
     std::thread::spawn(move || loop {

@@ -68,7 +68,7 @@ fn crash_points() -> Option<&'static CrashPoints> {
 /// test can enumerate them and crash at each. Without either variable it costs one cached
 /// environment lookup.
 #[cfg(feature = "crash-points")]
-pub fn crash_point(name: &str) {
+pub(crate) fn crash_point(name: &str) {
     let Some(a) = crash_points() else { return };
     let Ok(mut seen) = a.seen.lock() else { return };
     let n = seen.entry(name.to_string()).or_insert(0);
@@ -86,30 +86,30 @@ pub fn crash_point(name: &str) {
 /// Without the `crash-points` feature (the product's build): nothing.
 #[cfg(not(feature = "crash-points"))]
 #[inline(always)]
-pub fn crash_point(_name: &str) {}
+pub(crate) fn crash_point(_name: &str) {}
 
 /// Whether a crash point is armed: writers that could leave a torn record split their write in
 /// two only then.
 #[cfg(feature = "crash-points")]
-pub fn crash_points_armed() -> bool {
+pub(crate) fn crash_points_armed() -> bool {
     crash_points().is_some()
 }
 
 /// Without the `crash-points` feature: never.
 #[cfg(not(feature = "crash-points"))]
 #[inline(always)]
-pub fn crash_points_armed() -> bool {
+pub(crate) fn crash_points_armed() -> bool {
     false
 }
 
-pub fn file_label(path: &Path) -> String {
+pub(crate) fn file_label(path: &Path) -> String {
     path.file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default()
 }
 
 /// This machine's name (temporaries and locks of shards on several machines carry it).
-pub fn hostname() -> String {
+pub(crate) fn hostname() -> String {
     fs::read_to_string("/proc/sys/kernel/hostname")
         .ok()
         .map(|s| s.trim().to_string())
@@ -144,7 +144,7 @@ pub fn hex(bytes: &[u8]) -> String {
 /// writing the same file share one temporary name; the host tells apart the shards of one
 /// extraction on several machines, which write into one folder). [`remove_dead_temps`] reads
 /// the name back.
-pub fn temp_path(path: &Path) -> PathBuf {
+pub(crate) fn temp_path(path: &Path) -> PathBuf {
     static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let name = path
@@ -161,7 +161,7 @@ pub fn temp_path(path: &Path) -> PathBuf {
 /// Writes through `write` into a temporary file, fsyncs it, then renames it over `path`:
 /// a reader never sees a half-written file, and a failed or killed writer leaves nothing at
 /// `path` (a killed one, only a `.tmp`). Errors name `path`, not the hidden temporary.
-pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+pub(crate) fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let p = path.display();
     if let Some(dir) = path.parent() {
         if !dir.as_os_str().is_empty() {
@@ -200,7 +200,7 @@ pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Res
 /// machine, those whose process no longer exists; from another machine, those older than an
 /// hour. Live writers' files stay, so two jobs writing into one folder (shards building the
 /// manifest at the same moment, say) never delete each other's.
-pub fn remove_dead_temps(dir: &Path) {
+pub(crate) fn remove_dead_temps(dir: &Path) {
     let Ok(rd) = fs::read_dir(dir) else { return };
     let host = hostname();
     for e in rd.flatten() {
@@ -233,7 +233,7 @@ pub fn remove_dead_temps(dir: &Path) {
     }
 }
 
-pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+pub(crate) fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     write_atomic(path, |tmp| {
         let mut f = fs::File::create(tmp)?;
         f.write_all(bytes)?;
@@ -330,7 +330,7 @@ pub fn seeded_normal(seed: u64, shape: &[usize], device: &Device) -> Result<Tens
 }
 
 /// Fails when a tensor holds NaN or infinite values; `what` names it in the message.
-pub fn check_finite(t: &Tensor, what: &str) -> Result<()> {
+pub(crate) fn check_finite(t: &Tensor, what: &str) -> Result<()> {
     let v = t
         .to_dtype(candle_core::DType::F32)?
         .flatten_all()?
@@ -351,7 +351,7 @@ pub fn check_finite(t: &Tensor, what: &str) -> Result<()> {
 /// a futex until it is done, then has to be woken: tens of µs on a VM, for each of the ~40
 /// parallel ops of a batch-1 predictor forward. On a worker the same ops are work-stealing
 /// joins: the calling worker takes a share itself and nobody sleeps between ops.
-pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+pub(crate) fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     if rayon::current_thread_index().is_some() {
         return f();
     }
@@ -370,7 +370,7 @@ pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
 /// apart, so most of them waited for a wake-up (measured, 2 threads: best-of-30 forward 3.65 →
 /// 3.12 ms, median of those 4.11 → 3.42 ms, for 8.0 → 11.8 CPU-ms of which the rest is
 /// spinning). PyTorch's OpenMP threads spin between ops the same way.
-pub fn on_pool_hot<R: Send>(awake: usize, f: impl FnOnce() -> R + Send) -> R {
+pub(crate) fn on_pool_hot<R: Send>(awake: usize, f: impl FnOnce() -> R + Send) -> R {
     use std::sync::atomic::{AtomicBool, Ordering};
     if rayon::current_thread_index().is_some() {
         return f();

@@ -14,7 +14,7 @@ use ndarray::{Array3, ArrayView2, ArrayView3, ArrayView4, Axis};
 
 /// The true label that FG-ARI leaves out (the ground-truth side files' background id,
 /// docs/formats.md §8).
-pub const BACKGROUND: u8 = 0;
+pub(crate) const BACKGROUND: u8 = 0;
 
 /// The sums of squares the index is made of: over the contingency table's cells, its row sums
 /// (true clusters) and its column sums (predicted clusters), and the number of points.
@@ -102,7 +102,7 @@ where
 
 /// Bilinear taps (align_corners=False, no antialias) from `g` source pixels to `out`
 /// (docs/videosaur.md §3.9): per output pixel (first tap, second tap, weight of the second).
-pub fn bilinear_taps(g: usize, out: usize) -> Vec<(usize, usize, f32)> {
+pub(crate) fn bilinear_taps(g: usize, out: usize) -> Vec<(usize, usize, f32)> {
     (0..out)
         .map(|i| {
             let x = ((i as f64 + 0.5) * g as f64 / out as f64 - 0.5).max(0.0);

@@ -127,7 +127,7 @@ pub fn rollout(
 /// `steps` into `stride`-sized chunks; the planning rollout (crate::planning) appends
 /// `min(T_p, remaining)` per call and then makes one more call that keeps one frame, as the
 /// public code's `CausalWM_AP.rollout` does (docs/cjepa.md §2.1).
-pub fn rollout_chunks(
+pub(crate) fn rollout_chunks(
     model: &Cjepa,
     history_slots: &Tensor,
     actions: Option<Actions>,
@@ -441,12 +441,3 @@ pub fn condition_actions(
     )?)
 }
 
-/// Helper for callers holding F64 tensors from elsewhere: the rollout runs in the model's dtype.
-pub fn to_model_dtype(model: &Cjepa, t: &Tensor) -> Result<Tensor> {
-    let dt = model.predictor.mask_token.dtype();
-    Ok(if t.dtype() == dt {
-        t.clone()
-    } else {
-        t.to_dtype(dt)?
-    })
-}

@@ -88,7 +88,7 @@ fn checkpoint_step(file: &LjepaFile) -> Option<u64> {
 /// The checkpoints of a fine-tuning run folder, in step order: every kept one
 /// (`checkpoint-step-*.safetensors`, `finetune --keep-every`), and the latest
 /// (`checkpoint.safetensors`) when it is not also kept.
-pub fn run_checkpoints(dir: &Path) -> Result<Vec<PathBuf>> {
+pub(crate) fn run_checkpoints(dir: &Path) -> Result<Vec<PathBuf>> {
     let rd = std::fs::read_dir(dir).with_context(|| format!("{}: cannot read", dir.display()))?;
     let mut kept: Vec<PathBuf> = rd
         .flatten()
@@ -215,7 +215,7 @@ pub fn choose_windows(m: &Manifest, split: Split, need: usize, n: usize, seed: u
 }
 
 /// Per-trajectory cos@k after Hungarian matching on 1 − cos: target [B,N,D], prediction [B,N,D].
-pub fn matched_cosine(target: &Tensor, pred: &Tensor) -> Result<Vec<f64>> {
+pub(crate) fn matched_cosine(target: &Tensor, pred: &Tensor) -> Result<Vec<f64>> {
     let cost = slot_cost(target, pred, SlotCost::Cosine)?
         .to_dtype(DType::F64)?
         .to_vec3::<f64>()?;
@@ -259,7 +259,7 @@ impl HistoryActions {
 /// The normalised action rows of every window under `cond`, as the model's window sees them
 /// (the last `min(T_h(model), t_h)` history frames on): [B,rows,A]. Drawn once for the whole
 /// window set, so a window's actions do not depend on how the set is later cut into chunks.
-pub fn condition_rows(
+pub(crate) fn condition_rows(
     model: &Cjepa,
     batch: &Batch,
     t_h: usize,

@@ -155,8 +155,8 @@ pub struct Overrides {
     pub dtype: Option<Precision>,
 }
 
-pub const BASE_LR: f64 = 2e-4;
-pub const ACTION_LR: f64 = 1e-3;
+pub(crate) const BASE_LR: f64 = 2e-4;
+pub(crate) const ACTION_LR: f64 = 1e-3;
 
 impl FinetuneConfig {
     /// Resolves the run's settings: command line over preset over defaults. `init_mask` and

@@ -19,7 +19,7 @@ use crate::models::cjepa::Cjepa;
 use crate::report::plot::{line_plot_png, Series};
 use crate::report::stats::{bootstrap_mean, Estimate};
 
-pub struct EvalSet {
+pub(crate) struct EvalSet {
     batch: Batch,
     pub trajectories: usize,
     pub horizon: usize,
@@ -31,7 +31,7 @@ pub struct EvalSet {
 /// What the evaluation runs: the horizon, how many windows from which seed, and the rollout's
 /// settings (stride, None = T_p; the Zero condition; which action tokens a condition replaces).
 #[derive(Debug, Clone)]
-pub struct EvalSpec {
+pub(crate) struct EvalSpec {
     pub horizon: usize,
     pub trajectories: usize,
     pub seed: u64,
@@ -124,7 +124,7 @@ impl EvalSet {
 }
 
 /// The Figure 1 curve of one run: Δ (GT − Zero) at horizon k against the training step.
-pub fn plot_delta(path: &Path, label: &str, points: &[(u64, EvalResult)]) -> Result<()> {
+pub(crate) fn plot_delta(path: &Path, label: &str, points: &[(u64, EvalResult)]) -> Result<()> {
     let k = points.first().map(|p| p.1.horizon).unwrap_or(10);
     line_plot_png(
         path,

@@ -44,7 +44,7 @@ use crate::models::ops::fixed_shape;
 
 /// Tensor-name prefix of the inverse-dynamics head inside a checkpoint (ignored by the predictor
 /// loaders; `export/import_finetuned.py` writes it to its own file).
-pub const INV_PREFIX: &str = "inverse_dynamics";
+pub(crate) const INV_PREFIX: &str = "inverse_dynamics";
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

@@ -42,9 +42,9 @@ use crate::train::schedule::Schedule;
 use crate::train::trainer::{StepCtx, StepLoss, Trainer, TrainerConfig};
 use crate::util::{sha256_file, write_bytes_atomic};
 
-pub const EVAL_FILE: &str = "eval.jsonl";
-pub const PLOT_FILE: &str = "delta_vs_step.png";
-pub const CONFIG_FILE: &str = "config.json";
+pub(crate) const EVAL_FILE: &str = "eval.jsonl";
+pub(crate) const PLOT_FILE: &str = "delta_vs_step.png";
+pub(crate) const CONFIG_FILE: &str = "config.json";
 
 pub struct RunInputs {
     pub init: PathBuf,

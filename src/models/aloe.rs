@@ -56,10 +56,10 @@ use crate::formats::{kind, KEY_TRAIN};
 /// The word of id 0, the padding id (SlotFormer's vocabulary file calls it `PAD`).
 pub const PAD_WORD: &str = "<pad>";
 /// The padding id: masked as an attention key.
-pub const PAD_ID: u32 = 0;
+pub(crate) const PAD_ID: u32 = 0;
 
 /// The five fixed flags (non-trainable Parameters in SlotFormer) and their values.
-pub const FLAGS: [(&str, [f32; 2]); 5] = [
+pub(crate) const FLAGS: [(&str, [f32; 2]); 5] = [
     ("text_token", [1.0, 0.0]),
     ("vision_token", [0.0, 1.0]),
     ("cls_token", [0.0, 1.0]),
@@ -109,22 +109,22 @@ impl AloeConfig {
     }
 
     /// Width of a token before its input projection, and of one attention head: input_dim + 2.
-    pub fn token_width(&self) -> usize {
+    pub(crate) fn token_width(&self) -> usize {
         self.input_dim + 2
     }
 
     /// Width of a word embedding: input_dim − 2 (two flags of two values make a token).
-    pub fn embed_dim(&self) -> usize {
+    pub(crate) fn embed_dim(&self) -> usize {
         self.input_dim.saturating_sub(2)
     }
 
     /// Q + C: the text tokens of a multiple-choice sample (and of a descriptive one).
-    pub fn text_len(&self) -> usize {
+    pub(crate) fn text_len(&self) -> usize {
         self.question_len + self.choice_len
     }
 
     /// F · N slot tokens.
-    pub fn vision_len(&self) -> usize {
+    pub(crate) fn vision_len(&self) -> usize {
         self.frames * self.num_slots
     }
 
@@ -133,7 +133,7 @@ impl AloeConfig {
         1 + self.vision_len() + self.text_len()
     }
 
-    pub fn validate(&self) -> Result<()> {
+    pub(crate) fn validate(&self) -> Result<()> {
         for (name, v) in [
             ("slot_dim", self.slot_dim),
             ("num_slots", self.num_slots),
@@ -520,7 +520,7 @@ impl Aloe {
 
     /// Every tensor of a head with this configuration and its shape, in the order of SlotFormer's
     /// state_dict, under the module's own names (no `transformer_model.` prefix).
-    pub fn tensor_shapes(cfg: &AloeConfig) -> Vec<(String, Vec<usize>)> {
+    pub(crate) fn tensor_shapes(cfg: &AloeConfig) -> Vec<(String, Vec<usize>)> {
         let (d, f, h) = (cfg.d_model(), cfg.ffn_dim, cfg.cls_mlp_dim);
         let mut v: Vec<(String, Vec<usize>)> = FLAGS
             .iter()

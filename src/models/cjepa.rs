@@ -126,16 +126,11 @@ impl CjepaConfig {
     }
 
     /// Token index of the proprio token, if any.
-    pub fn proprio_index(&self) -> Option<usize> {
+    pub(crate) fn proprio_index(&self) -> Option<usize> {
         self.proprio.then_some(self.num_slots)
     }
 
-    /// Token index of the action token, if any (always the last one).
-    pub fn action_index(&self) -> Option<usize> {
-        self.has_action().then_some(self.tokens_per_frame - 1)
-    }
-
-    pub fn expected_token_order(&self) -> Vec<String> {
+    pub(crate) fn expected_token_order(&self) -> Vec<String> {
         let mut v = vec!["objects".to_string()];
         if self.proprio {
             v.push("proprio".into());
@@ -146,7 +141,7 @@ impl CjepaConfig {
         v
     }
 
-    pub fn validate(&self) -> Result<()> {
+    pub(crate) fn validate(&self) -> Result<()> {
         let d = self.slot_dim;
         ensure!(
             self.num_slots > 0 && d > 0,
@@ -228,7 +223,7 @@ impl CjepaConfig {
     }
 
     /// The masked object slots of fixed mode.
-    pub fn fixed_mask(&self) -> Option<Vec<usize>> {
+    pub(crate) fn fixed_mask(&self) -> Option<Vec<usize>> {
         self.masking
             .fixed_indices
             .clone()
@@ -306,7 +301,7 @@ pub(crate) fn linear_train(
 /// chunks of the feature axis (16 heads × 8 dims at D = 128: `dim_head` of the public config is
 /// never used).
 #[derive(Clone, Debug)]
-pub struct SelfAttention {
+pub(crate) struct SelfAttention {
     in_proj: Linear,
     out_proj: Linear,
     heads: usize,
@@ -377,7 +372,7 @@ impl SelfAttention {
         self.packs = [WeightPack::new(Precision::F32), WeightPack::new(precision)];
     }
 
-    pub fn forward_inference_residual(&self, x: &Tensor) -> Result<Tensor> {
+    pub(crate) fn forward_inference_residual(&self, x: &Tensor) -> Result<Tensor> {
         let d = x.dim(D::Minus1)?;
         let scale = 1.0 / ((d / self.heads) as f64).sqrt();
         let packs = [&self.packs[0], &self.packs[1]];
@@ -929,7 +924,7 @@ impl Cjepa {
 
     /// Object slots as the predictor sees them (L2-normalised over D when `slot_l2norm`,
     /// F.normalize's eps 1e-12).
-    pub fn prepare_slots(&self, slots: &Tensor) -> Result<Tensor> {
+    pub(crate) fn prepare_slots(&self, slots: &Tensor) -> Result<Tensor> {
         if !self.cfg.slot_l2norm {
             return Ok(slots.clone());
         }
@@ -954,7 +949,7 @@ impl Cjepa {
 
     /// [`Self::tokens`] for inference (`predict`, rollouts), with the actions either normalised
     /// rows or already-encoded action tokens [B,T,D] (a rollout encodes every row once).
-    pub fn tokens_inference(
+    pub(crate) fn tokens_inference(
         &self,
         slots: &Tensor,
         actions: Option<TokenActions>,
@@ -1090,7 +1085,7 @@ impl Cjepa {
 /// Tensors a fine-tuning checkpoint (`ljepa.train` in its metadata) holds beside the model's:
 /// EMA weights, optimiser moments and the inverse-dynamics head. The predictor loaders skip
 /// them, so `predict`, `report` and rollouts read a training checkpoint as an export.
-pub fn is_training_side_tensor(file: &LjepaFile, name: &str) -> bool {
+pub(crate) fn is_training_side_tensor(file: &LjepaFile, name: &str) -> bool {
     file.metadata.contains_key(KEY_TRAIN)
         && ["ema.", "optim.", "inverse_dynamics."]
             .iter()
@@ -1098,7 +1093,7 @@ pub fn is_training_side_tensor(file: &LjepaFile, name: &str) -> bool {
 }
 
 /// Every tensor name a file with this configuration holds.
-pub fn expected_tensor_names(cfg: &CjepaConfig) -> Vec<String> {
+pub(crate) fn expected_tensor_names(cfg: &CjepaConfig) -> Vec<String> {
     let mut v: Vec<String> = [
         "mask_token",
         "time_pos_embed",

@@ -122,7 +122,7 @@ impl Dinov2Layer {
     }
 }
 
-pub struct Dinov2 {
+pub(crate) struct Dinov2 {
     cfg: Dinov2Config,
     patch_weight: Tensor,
     patch_bias: Tensor,
@@ -166,10 +166,6 @@ impl Dinov2 {
             layernorm,
             grid,
         })
-    }
-
-    pub fn config(&self) -> &Dinov2Config {
-        &self.cfg
     }
 
     /// The precision of the inference products of every layer (qkv, dense, fc1, fc2, and the

@@ -14,7 +14,7 @@ use super::ops::train::{self, Act};
 use super::ops::{fixed_shape, matmul_wt};
 
 /// `nn.Linear`: weight [out, in], optional bias.
-pub fn linear(vb: &VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
+pub(crate) fn linear(vb: &VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
     let w = vb.get((out_dim, in_dim), "weight")?;
     let b = if bias {
         Some(vb.get(out_dim, "bias")?)

@@ -60,7 +60,7 @@ impl VideoSaurConfig {
         self.image_size / self.backbone.patch_size
     }
 
-    pub fn n_patches(&self) -> usize {
+    pub(crate) fn n_patches(&self) -> usize {
         self.grid() * self.grid()
     }
 
@@ -679,7 +679,7 @@ impl VideoSaur {
     }
 
     /// Checks that `frames` is [B,T,3,S,S] and `noise` [B,N,D] for this encoder.
-    pub fn check_inputs(&self, frames: &Tensor, noise: &Tensor) -> Result<()> {
+    pub(crate) fn check_inputs(&self, frames: &Tensor, noise: &Tensor) -> Result<()> {
         let c = &self.cfg;
         let fd = frames.dims();
         ensure!(

@@ -25,7 +25,7 @@ use crate::formats::REPORT_ACTION_SENSITIVITY;
 use crate::models::ops::Precision;
 use crate::util::{save_safetensors, write_bytes_atomic};
 
-pub const CONDITIONS: [&str; 4] = ["gt", "zero", "random", "shuffled"];
+pub(crate) const CONDITIONS: [&str; 4] = ["gt", "zero", "random", "shuffled"];
 
 #[derive(Debug, Clone)]
 pub struct ReportOptions {

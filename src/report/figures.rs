@@ -37,12 +37,12 @@ use crate::models::videosaur::VideoSaur;
 use crate::util::{save_safetensors, sha256_file, write_bytes_atomic, Choice};
 
 /// `report` field of figures.json.
-pub const REPORT_FIGURES: &str = "qualitative_rollouts";
+pub(crate) const REPORT_FIGURES: &str = "qualitative_rollouts";
 /// `ljepa.kind` of the masks file.
-pub const MASKS_KIND: &str = "figure2_masks";
-pub const PNG_FILE: &str = "figure2.png";
-pub const JSON_FILE: &str = "figures.json";
-pub const MASKS_FILE: &str = "figure2_masks.safetensors";
+pub(crate) const MASKS_KIND: &str = "figure2_masks";
+pub(crate) const PNG_FILE: &str = "figure2.png";
+pub(crate) const JSON_FILE: &str = "figures.json";
+pub(crate) const MASKS_FILE: &str = "figure2_masks.safetensors";
 
 /// Slot colours (matplotlib's tab10), slot i taking colour i mod 10.
 pub const PALETTE: [[u8; 3]; 10] = [
@@ -74,7 +74,7 @@ pub mod layout {
     /// Two text lines above each column: the horizon, then the frame it shows.
     pub const HEADER_HEIGHT: usize = 36;
     pub const LINE_HEIGHT: usize = 17;
-    pub const FONT_PX: f64 = 13.0;
+    pub(crate) const FONT_PX: f64 = 13.0;
 
     /// (width, height) of the PNG.
     pub fn image_size(

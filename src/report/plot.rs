@@ -20,20 +20,20 @@ pub(crate) fn register_font() {
     });
 }
 
-pub struct Series {
+pub(crate) struct Series {
     pub label: String,
     pub points: Vec<(f64, Estimate)>,
 }
 
 /// A dashed horizontal reference line, in the legend when it has a label.
-pub struct RefLine {
+pub(crate) struct RefLine {
     pub label: Option<String>,
     pub y: f64,
 }
 
 /// Draws one line per series (mean, with the interval as error bars) and a dashed zero line,
 /// written to a temporary file and renamed into place.
-pub fn line_plot_png(
+pub(crate) fn line_plot_png(
     path: &Path,
     title: &str,
     x_label: &str,
@@ -48,7 +48,7 @@ pub fn line_plot_png(
 }
 
 /// [`line_plot_png`] with other reference lines than zero (an upper bound, chance).
-pub fn line_plot_png_with_refs(
+pub(crate) fn line_plot_png_with_refs(
     path: &Path,
     title: &str,
     x_label: &str,

@@ -18,7 +18,7 @@ pub struct Estimate {
 }
 
 /// numpy.percentile's default (linear interpolation between closest ranks) on sorted data.
-pub fn percentile_sorted(sorted: &[f64], q: f64) -> f64 {
+pub(crate) fn percentile_sorted(sorted: &[f64], q: f64) -> f64 {
     let pos = q / 100.0 * (sorted.len() - 1) as f64;
     let (i, frac) = (pos.floor() as usize, pos - pos.floor());
     if i + 1 < sorted.len() {
@@ -34,7 +34,7 @@ pub fn mean(v: &[f64]) -> f64 {
 
 /// Mean of `values` with a 95 % percentile-bootstrap interval from `resamples` resamples.
 /// Resample r draws n indices `rng.below(n)` in order; its mean is their average.
-pub fn bootstrap_mean(values: &[f64], resamples: usize, seed: u64) -> Estimate {
+pub(crate) fn bootstrap_mean(values: &[f64], resamples: usize, seed: u64) -> Estimate {
     let n = values.len();
     // no values or no resamples: no interval (callers validate `--bootstrap` >= 1)
     if n == 0 || resamples == 0 {

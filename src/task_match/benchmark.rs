@@ -35,7 +35,7 @@ pub const CHOICES: usize = 4;
 pub const DEFAULT_QUESTION: &str = "which task does the robot perform";
 
 /// SlotFormer's tokenisation (docs/cjepa.md §4.6): lower case, "?" removed, split on white space.
-pub fn tokenize(text: &str) -> Vec<String> {
+pub(crate) fn tokenize(text: &str) -> Vec<String> {
     text.to_lowercase()
         .replace('?', "")
         .split_whitespace()
@@ -60,7 +60,7 @@ impl Vocab {
     }
 
     /// A head's saved vocabulary: PAD first, no word twice.
-    pub fn from_words(words: Vec<String>) -> Result<Self> {
+    pub(crate) fn from_words(words: Vec<String>) -> Result<Self> {
         ensure!(
             words.first().map(String::as_str) == Some(PAD),
             "the vocabulary must start with {PAD:?} (id 0)"
@@ -171,7 +171,7 @@ pub fn trajectories(m: &Manifest, split: Split) -> Result<Vec<Trajectory>> {
 
 /// The distinct instructions of the tasks in `m`, sorted; at least [`CHOICES`] of them, or an
 /// error naming the manifest (every question needs three distractors that differ from it).
-pub fn instruction_pool(m: &Manifest) -> Result<Vec<String>> {
+pub(crate) fn instruction_pool(m: &Manifest) -> Result<Vec<String>> {
     let set: BTreeSet<String> = m.tasks.iter().map(|t| t.language.clone()).collect();
     let pool: Vec<String> = set.into_iter().filter(|s| !s.trim().is_empty()).collect();
     ensure!(
@@ -192,7 +192,7 @@ pub struct Choices {
 
 /// The answer and three distractors drawn from `pool` (distinct texts other than the answer's),
 /// in a drawn order.
-pub fn draw_choices(answer: &str, pool: &[String], rng: &mut impl Rng) -> Result<Choices> {
+pub(crate) fn draw_choices(answer: &str, pool: &[String], rng: &mut impl Rng) -> Result<Choices> {
     let mut others: Vec<&String> = pool.iter().filter(|p| p.as_str() != answer).collect();
     others.sort();
     others.dedup();
@@ -214,7 +214,7 @@ pub fn draw_choices(answer: &str, pool: &[String], rng: &mut impl Rng) -> Result
 }
 
 /// The frames a trajectory of `t` frames is resampled to for a head of `frames` frames.
-pub fn resample(t: usize, frames: usize) -> Vec<usize> {
+pub(crate) fn resample(t: usize, frames: usize) -> Vec<usize> {
     if t == 0 || frames == 0 {
         return vec![];
     }
@@ -228,7 +228,7 @@ pub fn resample(t: usize, frames: usize) -> Vec<usize> {
 }
 
 /// Right iff the answer's logit is strictly above every distractor's.
-pub fn is_correct(logits: &[f32], answer: usize) -> bool {
+pub(crate) fn is_correct(logits: &[f32], answer: usize) -> bool {
     logits
         .iter()
         .enumerate()
@@ -237,7 +237,7 @@ pub fn is_correct(logits: &[f32], answer: usize) -> bool {
 
 /// Token ids of every (trajectory, choice) sequence, trajectory-major: question [B·4, Q] and
 /// choice [B·4, C] as u32 tensors.
-pub fn text_ids(
+pub(crate) fn text_ids(
     vocab: &Vocab,
     question: &str,
     question_len: usize,
@@ -261,7 +261,7 @@ pub fn text_ids(
 }
 
 /// Slots [T,N,D] resampled to [F,N,D] (see the module's note).
-pub fn resample_slots(slots: &Tensor, frames: usize) -> Result<Tensor> {
+pub(crate) fn resample_slots(slots: &Tensor, frames: usize) -> Result<Tensor> {
     let t = slots.dim(0)?;
     ensure!(t > 0, "a trajectory without frames");
     let idx: Vec<u32> = resample(t, frames).into_iter().map(|i| i as u32).collect();
@@ -270,7 +270,7 @@ pub fn resample_slots(slots: &Tensor, frames: usize) -> Result<Tensor> {
 }
 
 /// Each trajectory's slots repeated once per choice: [B,F,N,D] → [B·4,F,N,D].
-pub fn repeat_per_choice(slots: &Tensor) -> Result<Tensor> {
+pub(crate) fn repeat_per_choice(slots: &Tensor) -> Result<Tensor> {
     let (b, f, n, d) = slots.dims4()?;
     Ok(slots
         .unsqueeze(1)?

@@ -15,7 +15,7 @@ use crate::formats::{kind, metadata, KEY_SOURCE, KEY_TASK_MATCH};
 use crate::models::aloe::{Aloe, AloeConfig};
 use crate::util::{save_safetensors, sha256_file};
 
-pub struct TaskHead {
+pub(crate) struct TaskHead {
     pub model: Aloe,
     pub spec: TaskMatchSpec,
     pub vocab: Vocab,
@@ -57,7 +57,7 @@ impl TaskHead {
     }
 
     /// The slots of `m` fit the head (N slots of D values).
-    pub fn check_slots(&self, m: &Manifest) -> Result<()> {
+    pub(crate) fn check_slots(&self, m: &Manifest) -> Result<()> {
         check_head_fits(&self.model.cfg, &self.path, m)
     }
 
@@ -103,7 +103,7 @@ impl TaskHead {
 
 /// The head of configuration `cfg` (from the file `path`) reads the slots of `m`: N slots of D
 /// values per frame.
-pub fn check_head_fits(cfg: &AloeConfig, path: &Path, m: &Manifest) -> Result<()> {
+pub(crate) fn check_head_fits(cfg: &AloeConfig, path: &Path, m: &Manifest) -> Result<()> {
     ensure!(
         cfg.num_slots == m.num_slots && cfg.slot_dim == m.slot_dim,
         "{}: the head reads {} slots of {} values per frame, but {} holds {} slots of {}",

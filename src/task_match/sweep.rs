@@ -68,7 +68,7 @@ pub struct SweepOutput {
 }
 
 /// Observed frames of a `t`-frame trajectory at fraction `f` (round half away from zero).
-pub fn observed_frames(t: usize, f: f64) -> usize {
+pub(crate) fn observed_frames(t: usize, f: f64) -> usize {
     ((f * t as f64).round() as usize).min(t)
 }
 

@@ -44,8 +44,8 @@ use crate::train::trainer::{StepCtx, StepLoss, Trainer, TrainerConfig};
 use crate::util::{sha256_file, write_bytes_atomic};
 
 pub const HEAD_FILE: &str = "head.safetensors";
-pub const EVAL_FILE: &str = "eval.jsonl";
-pub const CONFIG_FILE: &str = "config.json";
+pub(crate) const EVAL_FILE: &str = "eval.jsonl";
+pub(crate) const CONFIG_FILE: &str = "config.json";
 
 /// The architecture of a head trained from scratch (the rest of its [`AloeConfig`] comes from
 /// the slots and the instructions).
@@ -102,7 +102,7 @@ pub struct AloeTrainConfig {
 }
 
 impl AloeTrainConfig {
-    pub fn warmup_steps(&self) -> u64 {
+    pub(crate) fn warmup_steps(&self) -> u64 {
         self.warmup.unwrap_or(self.steps / 10)
     }
 }
@@ -206,7 +206,7 @@ impl TrajectorySet {
 
 /// The seeded choices of every trajectory of an evaluation set (one ChaCha8 stream over the
 /// trajectories in order).
-pub fn fixed_choices(trajs: &[Trajectory], pool: &[String], seed: u64) -> Result<Vec<Choices>> {
+pub(crate) fn fixed_choices(trajs: &[Trajectory], pool: &[String], seed: u64) -> Result<Vec<Choices>> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     trajs
         .iter()

@@ -25,7 +25,7 @@ use super::rng::RngState;
 use crate::checkpoint::LjepaFile;
 use crate::formats::{metadata, KEY_SOURCE, KEY_TRAIN, TRAIN_META_VERSION};
 
-pub const OPTIM_PREFIX: &str = "optim.";
+pub(crate) const OPTIM_PREFIX: &str = "optim.";
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainMeta {

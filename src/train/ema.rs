@@ -11,7 +11,7 @@ use candle_core::{Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 /// Checkpoint tensor-name prefix of the EMA weights.
-pub const EMA_PREFIX: &str = "ema.";
+pub(crate) const EMA_PREFIX: &str = "ema.";
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EmaMeta {

@@ -143,7 +143,7 @@ fn summary(rec: &StepRecord) -> String {
 
 /// The `extra.eval` of every line of an evaluation log (`eval.jsonl`), by step; an absent file
 /// is an empty log. Each caller names the evaluation type it wrote.
-pub fn read_evals<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<(u64, T)>> {
+pub(crate) fn read_evals<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<(u64, T)>> {
     let p = path.display();
     let text = match std::fs::read_to_string(path) {
         Ok(t) => t,

@@ -114,7 +114,7 @@ pub struct OptimMeta {
 }
 
 /// The checkpoint tensor names of a parameter's moments.
-pub fn moment_names(group: &str, param: &str) -> (String, String) {
+pub(crate) fn moment_names(group: &str, param: &str) -> (String, String) {
     (
         format!("optim.{group}.{param}.exp_avg"),
         format!("optim.{group}.{param}.exp_avg_sq"),

@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-pub const ALGORITHM: &str = "chacha8";
+pub(crate) const ALGORITHM: &str = "chacha8";
 
 /// A uniform permutation of `0..n` (Fisher–Yates).
 pub fn permutation(n: usize, rng: &mut impl Rng) -> Vec<usize> {
@@ -250,4 +250,4 @@ pub fn epoch_batch(seed: u64, step: u64, n: usize, batch: usize) -> Result<Vec<u
 }
 
 /// First stream of the per-epoch data shuffles; stream 0 is the training stream itself.
-pub const STREAM_DATA: u64 = 1 << 32;
+pub(crate) const STREAM_DATA: u64 = 1 << 32;

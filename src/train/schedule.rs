@@ -39,7 +39,7 @@ impl crate::util::Choice for ScheduleKind {
 }
 
 /// The `warmup-cosine` schedule's lowest factor (SlotFormer's min lr = lr / 100).
-pub const WARMUP_COSINE_FLOOR: f64 = 0.01;
+pub(crate) const WARMUP_COSINE_FLOOR: f64 = 0.01;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Schedule {

@@ -26,10 +26,10 @@ use super::rng::TrainRng;
 use super::schedule::Schedule;
 use crate::formats::TRAIN_META_VERSION;
 
-pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
-pub const METRICS_FILE: &str = "metrics.jsonl";
+pub(crate) const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
+pub(crate) const METRICS_FILE: &str = "metrics.jsonl";
 /// Name of the training RNG stream in `ljepa.train.rng`.
-pub const RNG_TRAIN: &str = "train";
+pub(crate) const RNG_TRAIN: &str = "train";
 
 #[derive(Debug, Clone)]
 pub struct TrainerConfig {
@@ -62,12 +62,12 @@ pub struct TrainerConfig {
 
 /// `RUN/checkpoint-step-<step, 8 digits>.safetensors`: a kept checkpoint (`--keep-every`), named
 /// so that the files sort in step order.
-pub fn kept_checkpoint_path(run_dir: &Path, step: u64) -> PathBuf {
+pub(crate) fn kept_checkpoint_path(run_dir: &Path, step: u64) -> PathBuf {
     run_dir.join(format!("{KEPT_CHECKPOINT_PREFIX}{step:08}.safetensors"))
 }
 
 /// The file-name prefix of a kept checkpoint.
-pub const KEPT_CHECKPOINT_PREFIX: &str = "checkpoint-step-";
+pub(crate) const KEPT_CHECKPOINT_PREFIX: &str = "checkpoint-step-";
 
 /// What the loss closure returns.
 pub struct StepLoss {
@@ -181,12 +181,12 @@ impl Trainer {
         self.ema.as_ref()
     }
 
-    pub fn checkpoint_path(&self) -> PathBuf {
+    pub(crate) fn checkpoint_path(&self) -> PathBuf {
         self.cfg.run_dir.join(CHECKPOINT_FILE)
     }
 
     /// Where `--keep-every` keeps the checkpoint of `step`.
-    pub fn kept_checkpoint_path(&self, step: u64) -> PathBuf {
+    pub(crate) fn kept_checkpoint_path(&self, step: u64) -> PathBuf {
         kept_checkpoint_path(&self.cfg.run_dir, step)
     }
 

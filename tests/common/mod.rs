@@ -69,13 +69,14 @@ pub fn ljepa_bin() -> PathBuf {
 /// `crash-points` feature — every test build, through Cargo.toml's dev-dependency on the package
 /// itself. Fails, saying so, when the feature is off (the product's binary has no crash points).
 pub fn crash_points_bin() -> PathBuf {
-    assert!(
-        cfg!(feature = "crash-points"),
+    if !cfg!(feature = "crash-points") {
+        panic!(
         "this test crashes ljepa at its crash points, which only a build with the `crash-points` \
          feature has: Cargo.toml's dev-dependency of libero-jepa on itself turns it on for every \
          test build (`cargo test --release`, `just test`); run `cargo test --release --features \
          crash-points` if it was removed"
-    );
+        );
+    }
     ljepa_bin()
 }
 

@@ -22,11 +22,11 @@ use super::kernels_run_on;
 /// predictor windows (45 rows each) per launch, and a single window padded 11-fold. Chosen, not
 /// tuned: what a block costs on a GPU against one call is what the device check's `block_cost`
 /// measures (on this CPU through candle's ops: README, "The GPU's ops, checked on the CPU").
-pub const ROW_BLOCK: usize = 512;
+pub(crate) const ROW_BLOCK: usize = 512;
 
 /// Matrices per block of a batched product off the kernels (along its first dimension: the
 /// samples of an attention product, each with all of its heads).
-pub const BATCH_BLOCK: usize = 16;
+pub(crate) const BATCH_BLOCK: usize = 16;
 
 /// `a · b` as candle's matmul computes it, except off the kernels of `ljepa_kernels` (see the
 /// module note), where it runs in blocks of one fixed shape: a 2-D `a` [M, K] with a 2-D `b`
@@ -79,7 +79,7 @@ pub(super) fn in_blocks(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 
 /// `x·Wᵀ + b` for an `nn.Linear` (weight [out, in]) and x [.., in]: candle's `Linear` on the
 /// kernels' CPU (its numbers unchanged), elsewhere [`super::matmul_wt`]'s fixed-shape blocks.
-pub fn linear(x: &Tensor, lin: &candle_nn::Linear) -> Result<Tensor> {
+pub(crate) fn linear(x: &Tensor, lin: &candle_nn::Linear) -> Result<Tensor> {
     use candle_nn::Module;
     if kernels_run_on(x.device()) {
         return lin.forward(x);

@@ -47,7 +47,7 @@ pub use precision::{bf16_rounded, Precision};
 /// device runs (the GPU's bf16 products included), so with it a CPU-only machine checks the path
 /// the CUDA build takes. Its numbers are candle's, its products in blocks of one shape
 /// ([`fixed_shape`]) so that they do not depend on the batch there either.
-pub fn kernels_run_on(dev: &Device) -> bool {
+pub(crate) fn kernels_run_on(dev: &Device) -> bool {
     static OFF: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     dev.is_cpu()
         && !*OFF.get_or_init(|| std::env::var("LJEPA_KERNELS").is_ok_and(|v| v == "candle"))

@@ -14,7 +14,7 @@
 //!   identity, which holds with dropout because O is the output after it).
 //! * `layer_norm`: LayerNorm over the last axis with weight and bias (candle's fused LN has no
 //!   backward at all; `layer_norm_slow` is seven ops).
-//! * `bias_act`: `act(x + bias) · keep/(1−p)` for an `nn.Linear` whose matmul ran as one 2-D GEMM:
+//! * `bias_act_with`: `act(x + bias) · keep/(1−p)` for an `nn.Linear` whose matmul ran as one 2-D GEMM:
 //!   the bias add, the activation (identity, exact GELU or ReLU) and the dropout that follows it
 //!   in one sweep.
 //!
@@ -44,7 +44,7 @@ const OP_LN: &str = "train-layer-norm";
 const OP_BA: &str = "train-bias-act";
 
 /// Whether `t` can use the fused training kernels (CPU, f32 or f64).
-pub fn supported(t: &Tensor) -> bool {
+pub(crate) fn supported(t: &Tensor) -> bool {
     kernels_run_on(t.device()) && matches!(t.dtype(), DType::F32 | DType::F64)
 }
 
@@ -179,7 +179,7 @@ pub fn attention(
 /// [`attention`] with a key-padding mask `key_keep` [B, L] (flat; 0 = the key is ignored by every
 /// query of its sample, torch's `key_padding_mask` = True): an ignored key gets probability
 /// exactly 0, and its k and v rows a zero gradient. Every sample must keep at least one key.
-pub fn attention_masked(
+pub(crate) fn attention_masked(
     qkv: &Tensor,
     heads: usize,
     scale: f64,
@@ -293,7 +293,7 @@ impl CustomOp3 for LayerNormOp {
 
 /// `nn.LayerNorm` over the last axis (biased variance, eps inside the root), differentiable in
 /// the input, the weight and the bias.
-pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+pub(crate) fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
     x.contiguous()?.apply_op3(
         &weight.contiguous()?,
         &bias.contiguous()?,
@@ -405,22 +405,10 @@ impl CustomOp2 for BiasAct {
 }
 
 /// `act(x + bias)`, then dropout with one keep value per element (`keep`, scaled by
-/// `drop_scale`), over the last axis of `x` [.., M] with `bias` [M]; `gelu` picks the exact
-/// (erf) GELU, otherwise the identity. Differentiable in `x` and `bias`.
-pub fn bias_act(
-    x: &Tensor,
-    bias: &Tensor,
-    gelu: bool,
-    keep: Option<Vec<u8>>,
-    drop_scale: f64,
-) -> Result<Tensor> {
-    let act = if gelu { Act::Gelu } else { Act::Identity };
-    bias_act_with(x, bias, act, keep, drop_scale)
-}
-
-/// [`bias_act`] with any [`Act`] (ReLU included; its gradient passes where `x + bias` > 0, as
-/// torch's `threshold_backward` on the output).
-pub fn bias_act_with(
+/// `drop_scale`), over the last axis of `x` [.., M] with `bias` [M], for any [`Act`] (exact
+/// GELU, identity, ReLU: its gradient passes where `x + bias` > 0, as torch's
+/// `threshold_backward` on the output). Differentiable in `x` and `bias`.
+pub(crate) fn bias_act_with(
     x: &Tensor,
     bias: &Tensor,
     act: Act,
@@ -534,7 +522,7 @@ impl CustomOp2 for MatmulBf16 {
 
 /// Whether [`matmul_wt_bf16`] runs on `x` here: an f32 CPU tensor on a CPU with a bf16 GEMM of
 /// `ljepa_kernels` (AMX, AVX512-BF16, or the f32 tile on rounded values: AVX-512 or AVX2 + FMA).
-pub fn bf16_supported(x: &Tensor) -> bool {
+pub(crate) fn bf16_supported(x: &Tensor) -> bool {
     kernels_run_on(x.device())
         && x.dtype() == DType::F32
         && ljepa_kernels::gemm::Bf16Kernel::best().is_some()
@@ -550,7 +538,7 @@ pub fn bf16_supported(x: &Tensor) -> bool {
 /// the kernel's products and gradients by candle's f32 ops, x and W rounded to bf16 and
 /// multiplied in f32 (which sums the exact products in f32), and the incoming gradient rounded
 /// before both backward products, as the kernel's backward does.
-pub fn matmul_wt_bf16(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+pub(crate) fn matmul_wt_bf16(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     if !(kernels_run_on(x.device()) && kernels_run_on(w.device())) {
         let y = super::matmul_wt(&x.to_dtype(DType::BF16)?, &w.to_dtype(DType::BF16)?)?;
         return y.to_dtype(x.dtype());

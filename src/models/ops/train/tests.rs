@@ -10,6 +10,18 @@ fn randn(seed: u64, shape: &[usize], dtype: DType) -> Tensor {
         .unwrap()
 }
 
+/// `bias_act_with` with the exact GELU (`gelu`) or the identity.
+fn bias_act(
+    x: &Tensor,
+    bias: &Tensor,
+    gelu: bool,
+    keep: Option<Vec<u8>>,
+    scale: f64,
+) -> Result<Tensor> {
+    let act = if gelu { Act::Gelu } else { Act::Identity };
+    bias_act_with(x, bias, act, keep, scale)
+}
+
 fn keep_mask(seed: u64, n: usize) -> Vec<u8> {
     use rand::{Rng, SeedableRng};
     let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
