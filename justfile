@@ -62,7 +62,12 @@ demo: build demo-weights
 # the public CEM 300 × 30 × 30, the world models at 64 × 8 × 8 (the public size costs ≈ 80 s per plan on a 2-core host); resumes if killed
 demo-plan: build
     {{ljepa}} plan eval --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/plan_eval
-    {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --seeds 0 --samples 64 --iterations 8 --elites 8 --sim-samples 300 --sim-iterations 30 --sim-elites 30 --out out/demo/closed_loop
+    {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --seeds 0 --samples 64 --iterations 8 --elites 8 --sim-samples 300 --sim-iterations 30 --sim-elites 30 --slot-sim --out out/demo/closed_loop
+
+# the ladder at the public size (after `just demo`): three seeds × 50 episodes, every CEM 300 × 30 × 30 but rung (b)'s (64 × 8 × 8);
+# on a 2-core host the world-model rows take ≈ 80 s per plan (≈ 30 h for three checkpoints): meant for a CUDA host (--device cuda:0); resumes if killed
+plan-study device="cpu": build
+    {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --slot-sim --slot-sim-samples 64 --slot-sim-iterations 8 --slot-sim-elites 8 --device {{device}} --out out/demo/plan_study
 
 # fine-tuning on the demo data, small: the tiny encoder's slots, a tiny predictor, v6b and v6e for
 # 300 steps each, then both in one report with the untrained start (about a minute)

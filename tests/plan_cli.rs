@@ -281,6 +281,13 @@ fn closed_loop_args(out: &Path, batch: &str, extra: &[&str]) -> Vec<String> {
         "3",
         "--sim-elites",
         "4",
+        "--slot-sim",
+        "--slot-sim-samples",
+        "8",
+        "--slot-sim-iterations",
+        "2",
+        "--slot-sim-elites",
+        "4",
         "--horizon",
         "3",
         "--receding",
@@ -381,12 +388,15 @@ fn closed_loop_is_byte_identical_across_batches_threads_and_a_kill() {
             "expert replay",
             "random actions",
             "true simulator, true-state cost",
+            "true simulator, slot cost",
             "predictor"
         ]
     );
     // receding 2 blocks of 4 steps in a budget of 24 steps: 3 plans per episode
-    assert_eq!(v["outcomes"][3]["plans"][0], 3);
-    assert_eq!(v["outcomes"][2]["plans"][0], 3);
+    for row in 2..5 {
+        assert_eq!(v["outcomes"][row]["plans"][0], 3, "row {row}");
+    }
+    assert_eq!(v["config"]["slot_sim_cem"]["samples"], 8);
     // no episode starts solved (redrawn), and the redraws are the episodes' own
     let tol = v["config"]["tolerance_m"].as_f64().unwrap();
     assert_eq!(v["solved_at_start"], 0);
@@ -435,8 +445,8 @@ fn closed_loop_is_byte_identical_across_batches_threads_and_a_kill() {
     }
     // paired comparisons: each planning row against random actions, on the same episodes
     let paired = v["paired"].as_array().unwrap();
-    assert_eq!(paired.len(), 2, "{paired:?}");
-    for (pr, row) in paired.iter().zip([2, 3]) {
+    assert_eq!(paired.len(), 3, "{paired:?}");
+    for (pr, row) in paired.iter().zip([2, 3, 4]) {
         assert_eq!(pr["a"], names[row]);
         assert_eq!(pr["b"], "random actions");
         let (x, y) = (
@@ -551,6 +561,7 @@ fn closed_loop_expert_final_protocol_is_kept() {
             "--no-true-state",
         ],
     );
+    args.retain(|a| a != "--slot-sim");
     // one seed, as the Python parity test runs it
     let i = args.iter().position(|a| a == "--seeds").unwrap();
     args[i + 1] = "2".into();
@@ -592,9 +603,10 @@ fn closed_loop_refuses_bad_settings() {
     for (name, extra, want) in cases {
         let mut args = closed_loop_args(&out, "300", extra);
         if *name == "nothing to plan with" {
-            // no predictor either
+            // no predictor and no slot-sim rung either
             let i = args.iter().position(|a| a == "--predictor").unwrap();
             args.drain(i..i + 2);
+            args.retain(|a| a != "--slot-sim");
         }
         let o = Command::new(ljepa_bin()).args(&args).output().unwrap();
         let err = String::from_utf8_lossy(&o.stderr);

@@ -96,6 +96,9 @@ pub struct ClosedLoopOptions {
     pub cem: CemOptions,
     /// Rung (a): CEM on the simulator with the true-state cost (None: not run).
     pub true_state: Option<CemOptions>,
+    /// Rung (b): CEM on the simulator, its rendered futures encoded and scored with the slot
+    /// cost (None: not run; it needs the encoder).
+    pub slot_sim: Option<CemOptions>,
     /// Sample and clip within the action space [−1, 1] in normalised units.
     pub action_bounds: bool,
     /// One action per block, repeated for the block's steps (7 values per block).
@@ -137,7 +140,7 @@ pub fn check_options(o: &ClosedLoopOptions) -> Result<()> {
         );
     }
     ensure!(
-        !o.predictors.is_empty() || o.true_state.is_some(),
+        !o.predictors.is_empty() || o.true_state.is_some() || o.slot_sim.is_some(),
         "nothing to plan with: give a --predictor, or leave out --no-true-state"
     );
     ensure!(
@@ -202,6 +205,24 @@ pub fn check_options(o: &ClosedLoopOptions) -> Result<()> {
             t.horizon == o.cem.horizon,
             "the true-state CEM plans the same horizon"
         );
+    }
+    if let Some(t) = &o.slot_sim {
+        ensure!(
+            o.encoder.is_some(),
+            "--slot-sim needs --encoder (the simulator's futures are encoded into slots)"
+        );
+        ensure!(
+            t.horizon == o.cem.horizon,
+            "the slot-sim CEM plans the same horizon"
+        );
+        CemOptions {
+            width: 1,
+            ..t.clone()
+        }
+        .check()
+        .context(
+            "the slot-sim CEM (--slot-sim-samples, --slot-sim-iterations, --slot-sim-elites)",
+        )?;
         CemOptions {
             width: 1,
             ..t.clone()
@@ -678,6 +699,95 @@ impl EpisodePlanner for TrueState<'_> {
     }
 }
 
+/// Candidates rung (b) encodes per call: fixed, so that no number depends on `--batch` (the
+/// encoder's kernels are not batch-invariant to the bit).
+pub const SLOT_SIM_CHUNK: usize = 8;
+
+/// Rung (b): CEM rolls copies of the simulator, renders the scene after the whole sequence,
+/// encodes it (slot attention initialised from the current slots, as the goal) and scores the
+/// public slot term against the goal's slots (Hungarian-matched element-mean squared error;
+/// no proprio term, which needs a model's proprio encoder).
+struct SlotSim<'a> {
+    st: &'a EpisodeSetup,
+    obs: Observer<'a>,
+    slots0: Tensor,
+    goal_slots: Option<Tensor>,
+}
+
+impl EpisodePlanner for SlotSim<'_> {
+    fn observe(&mut self, s: &Scene) -> Result<()> {
+        self.obs.observe(s)
+    }
+
+    fn plan(
+        &mut self,
+        s: &Scene,
+        x: &SearchSpace,
+        cem: &CemOptions,
+        warm: Option<&[f32]>,
+    ) -> Result<Vec<f32>> {
+        use crate::eval::hungarian::{linear_sum_assignment, slot_cost, SlotCost};
+        let enc = self.obs.enc;
+        let cur = self.obs.current(&self.slots0)?;
+        let encode_from = |init: &Tensor, rgbs: &[Vec<u8>]| -> Result<Tensor> {
+            let c = &enc.cfg;
+            let k = rgbs.len();
+            let flat: Vec<u8> = rgbs.concat();
+            let f = preprocess_rgb(
+                &flat,
+                (k, self.obs.size, self.obs.size),
+                c.image_size,
+                c.image_mean,
+                c.image_std,
+                &self.obs.device,
+            )?;
+            let feats = enc.features(&enc.backbone_features(&f)?)?; // [K,P,D]
+            let (n, d) = init.dims2()?;
+            let init = init.unsqueeze(0)?.broadcast_as((k, n, d))?.contiguous()?;
+            let (slots, _, _) = enc.scan(&init, &feats.unsqueeze(1)?)?;
+            Ok(slots.squeeze(1)?) // [K,N,D]
+        };
+        if self.goal_slots.is_none() {
+            self.goal_slots = Some(encode_from(
+                &cur,
+                std::slice::from_ref(&self.st.goal_image),
+            )?);
+        }
+        let goal = self.goal_slots.clone().expect("set above"); // [1,N,D]
+        let m = cem.horizon * cem.width;
+        let bounds = x.bounds.as_ref().map(|(l, h)| (l.as_slice(), h.as_slice()));
+        let r = cem_bounded(cem, warm, bounds, |c| {
+            let frames: Vec<Vec<u8>> = c
+                .par_chunks(m)
+                .map(|v| {
+                    let mut g = s.clone();
+                    for a in x.raw(v) {
+                        g.step(&a);
+                    }
+                    g.render_agentview(self.obs.size)
+                })
+                .collect();
+            let mut costs = Vec::with_capacity(frames.len());
+            for chunk in frames.chunks(SLOT_SIM_CHUNK) {
+                let pred = encode_from(&cur, chunk)?;
+                let (k, n, d) = pred.dims3()?;
+                let g = goal.broadcast_as((k, n, d))?.contiguous()?;
+                let cm = slot_cost(&g, &pred, SlotCost::SquaredL2)?
+                    .to_dtype(candle_core::DType::F64)?
+                    .to_vec3::<f64>()?;
+                for mat in cm {
+                    let flat: Vec<f64> = mat.iter().flatten().copied().collect();
+                    let pairs = linear_sum_assignment(&flat, n, n)?;
+                    let total: f64 = pairs.iter().map(|&(r, col)| flat[r * n + col]).sum();
+                    costs.push(total / (n * d) as f64);
+                }
+            }
+            Ok(costs)
+        })?;
+        Ok(r.mean)
+    }
+}
+
 /// Rung (c): the world model on the public slot cost.
 struct WorldModel<'a> {
     c: &'a Checkpoint,
@@ -914,6 +1024,7 @@ enum Row<'a> {
     Expert,
     Random,
     TrueState,
+    SlotSim,
     Model(&'a Checkpoint),
 }
 
@@ -924,6 +1035,7 @@ impl Row<'_> {
             (Row::Expert, Protocol::ExpertFinal) => "scripted expert".into(),
             (Row::Random, _) => "random actions".into(),
             (Row::TrueState, _) => "true simulator, true-state cost".into(),
+            (Row::SlotSim, _) => "true simulator, slot cost".into(),
             (Row::Model(c), _) => c.name.clone(),
         }
     }
@@ -932,6 +1044,7 @@ impl Row<'_> {
         match self {
             Row::Expert | Row::Random => "baseline",
             Row::TrueState => "a",
+            Row::SlotSim => "b",
             Row::Model(_) => "c",
         }
     }
@@ -961,7 +1074,7 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
     let x = SearchSpace::new(&m.action_stats, block, h, o.block_action, o.action_bounds)
         .with_context(|| m.path.display().to_string())?;
     let enc = match &o.encoder {
-        Some(p) if !o.predictors.is_empty() => {
+        Some(p) if !o.predictors.is_empty() || o.slot_sim.is_some() => {
             let mut enc = VideoSaur::load(p, device)?;
             enc.set_precision(o.dtype);
             let sha = sha256_file(p)?;
@@ -1011,6 +1124,10 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
         width: x.width(),
         ..t.clone()
     });
+    let cem_slot_sim = o.slot_sim.as_ref().map(|t| CemOptions {
+        width: x.width(),
+        ..t.clone()
+    });
     let config = json!({
         "protocol": match o.protocol { Protocol::Dataset => "dataset", Protocol::ExpertFinal => "expert-final" },
         "episodes_per_seed": o.episodes, "seeds": o.seeds, "tasks": o.tasks,
@@ -1023,6 +1140,9 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
         "tolerance_m": o.tolerance, "image_size": o.image_size, "receding_blocks": o.receding,
         "dtype": o.dtype.name(), "matmul_kernel": o.dtype.kernel_name(device),
         "cem": cem_model, "true_state_cem": cem_true, "cost": o.cost,
+        "slot_sim_cem": cem_slot_sim,
+        "slot_sim_cost": o.slot_sim.is_some().then_some("the rendered scene after the sequence encoded with slot attention from the current slots; Hungarian-matched element-mean squared error to the goal slots, no proprio term"),
+        "slot_sim_encode_chunk": o.slot_sim.is_some().then_some(SLOT_SIM_CHUNK),
         "action_bounds": o.action_bounds.then(|| json!({
             "space": "raw [-1, 1] (the world's actuator range, which every training action lies in) in normalised units",
             "lo": x.bounds.as_ref().map(|b| b.0.clone()), "hi": x.bounds.as_ref().map(|b| b.1.clone()),
@@ -1068,6 +1188,9 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
     if o.true_state.is_some() {
         rows.push(Row::TrueState);
     }
+    if o.slot_sim.is_some() {
+        rows.push(Row::SlotSim);
+    }
     rows.extend(cks.iter().map(Row::Model));
     let n = episodes.len();
     let (bar, _shown) = crate::progress::bar(
@@ -1102,7 +1225,7 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
                     let mut rr = episode_rng(ep.seed, ep.index, 2);
                     v.push(run_policy(o, st, |_, _| random_action(&mut rr)));
                 }
-                Row::TrueState | Row::Model(_) => {
+                Row::TrueState | Row::SlotSim | Row::Model(_) => {
                     let want_strip = Some(ri) == strip_row && i == o.strip_episode;
                     // an episode finished before a kill is read back, but for the strip's,
                     // whose frames are not kept (the same episode again gives the same outcome)
@@ -1139,6 +1262,28 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
                                     run_planned(o, &x, &cem_model, ep, &mut p, sink).with_context(
                                         || format!("{}: episode {i}", c.path.display()),
                                     )?
+                                }
+                                Row::SlotSim => {
+                                    let (enc, _) = enc.as_ref().expect("checked: an encoder");
+                                    let noise = seeded_normal(
+                                        ep.seed.wrapping_add(ep.index as u64),
+                                        &[1, enc.cfg.num_slots, enc.cfg.slot_dim],
+                                        device,
+                                    )?;
+                                    let mut p = SlotSim {
+                                        st,
+                                        obs: Observer {
+                                            enc,
+                                            size: o.image_size,
+                                            device: device.clone(),
+                                            features: vec![],
+                                        },
+                                        slots0: enc.initial_slots(&noise)?,
+                                        goal_slots: None,
+                                    };
+                                    let c = cem_slot_sim.as_ref().expect("the rung is on");
+                                    run_planned(o, &x, c, ep, &mut p, sink)
+                                        .with_context(|| format!("slot-sim rung: episode {i}"))?
                                 }
                                 _ => {
                                     let mut p = TrueState { st };
@@ -1204,7 +1349,7 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
     // and every pair of checkpoints (the difference in success, a paired bootstrap interval)
     let mut pairs: Vec<(usize, usize)> = vec![];
     for (i, r) in rows.iter().enumerate() {
-        if matches!(r, Row::TrueState | Row::Model(_)) {
+        if matches!(r, Row::TrueState | Row::SlotSim | Row::Model(_)) {
             pairs.push((i, 1));
         }
     }
@@ -1284,7 +1429,8 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
         block,
         o.receding,
         cem_text(&cem_model),
-        cem_true.as_ref().map_or(String::new(), |c| format!(", true-state CEM {}", cem_text(c))),
+        cem_true.as_ref().map_or(String::new(), |c| format!(", true-state CEM {}", cem_text(c)))
+            + &cem_slot_sim.as_ref().map_or(String::new(), |c| format!(", slot-sim CEM {}", cem_text(c))),
         if o.action_bounds { "on" } else { "off" },
         if o.block_action { "on" } else { "off" },
     );

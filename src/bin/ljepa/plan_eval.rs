@@ -147,6 +147,18 @@ pub struct ClosedLoopArgs {
     /// Elites of the true-state rung [default: --elites]
     #[arg(long)]
     pub sim_elites: Option<usize>,
+    /// Run rung (b): CEM on the simulator, its rendered futures encoded by --encoder and scored with the slot cost (no proprio term); slow, hence off by default
+    #[arg(long)]
+    pub slot_sim: bool,
+    /// Candidates per CEM iteration of rung (b)
+    #[arg(long, default_value_t = 32)]
+    pub slot_sim_samples: usize,
+    /// CEM iterations of rung (b)
+    #[arg(long, default_value_t = 4)]
+    pub slot_sim_iterations: usize,
+    /// Elites of rung (b)
+    #[arg(long, default_value_t = 6)]
+    pub slot_sim_elites: usize,
     /// Leave out the true-state rung (CEM on copies of the simulator, the object's distance to its goal as the cost)
     #[arg(long)]
     pub no_true_state: bool,
@@ -207,6 +219,12 @@ pub fn run_closed_loop(a: &ClosedLoopArgs) -> Result<()> {
             samples: a.sim_samples.unwrap_or(a.samples),
             iterations: a.sim_iterations.unwrap_or(a.iterations),
             elites: a.sim_elites.unwrap_or(a.elites),
+            ..cem.clone()
+        }),
+        slot_sim: a.slot_sim.then(|| CemOptions {
+            samples: a.slot_sim_samples,
+            iterations: a.slot_sim_iterations,
+            elites: a.slot_sim_elites,
             ..cem.clone()
         }),
         cem,
