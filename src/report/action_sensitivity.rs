@@ -440,9 +440,9 @@ fn draw_figure1(out: &Path, json: &Value, cks: &[Checkpoint], horizons: &[usize]
         .collect();
     line_plot_png(
         &out.join("figure1.png"),
-        &format!("GT - Zero gap at k = {k} during fine-tuning"),
-        "training step",
-        &format!("delta cos@{k} (GT - Zero)"),
+        &format!("Action sensitivity at k = {k} during fine-tuning"),
+        "fine-tuning step (optimiser updates)",
+        &format!("Δ cos@{k} = cos(GT actions) − cos(zero actions)"),
         &series,
     )
 }
@@ -475,9 +475,9 @@ fn draw_plots(
         .collect();
     line_plot_png(
         &out.join("delta_vs_horizon.png"),
-        "GT - Zero gap against horizon",
+        "Action sensitivity against horizon",
         "horizon k (predicted frames)",
-        "delta cos@k (GT - Zero)",
+        "Δ cos@k = cos(GT actions) − cos(zero actions)",
         &by_k,
     )?;
     let steps: Vec<u64> = cks.iter().filter_map(|c| c.1).collect();
@@ -499,9 +499,9 @@ fn draw_plots(
             .collect();
         line_plot_png(
             &out.join("delta_vs_step.png"),
-            "GT - Zero gap during training",
-            "training step",
-            "delta cos@k (GT - Zero)",
+            "Action sensitivity during training",
+            "training step (optimiser updates)",
+            "Δ cos@k = cos(GT actions) − cos(zero actions)",
             &by_step,
         )?;
     }

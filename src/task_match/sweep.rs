@@ -464,19 +464,19 @@ fn figure3(
         .collect();
     let refs = [
         RefLine {
-            label: Some(format!("ground-truth slots ({:.1})", 100.0 * gt.mean)),
+            label: Some(format!("ground-truth slots ({:.1} %)", 100.0 * gt.mean)),
             y: 100.0 * gt.mean,
         },
         RefLine {
-            label: Some("chance (25.0)".to_string()),
+            label: Some("chance (25.0 %)".to_string()),
             y: 25.0,
         },
     ];
     line_plot_png_with_refs(
         &o.out.join("figure3.png"),
         "Task-match accuracy against prediction horizon",
-        "% of the trajectory predicted",
-        "task-match accuracy (%)",
+        "trajectory predicted (% of its frames)",
+        "task-match accuracy (% of test trajectories)",
         &series,
         &refs,
     )
