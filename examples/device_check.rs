@@ -46,7 +46,7 @@ use anyhow::{bail, ensure, Context, Result};
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
-use libero_jepa::checkpoint::LjepaFile;
+use libero_jepa::io::LjepaFile;
 use libero_jepa::data::slots::{read_demo, Manifest};
 use libero_jepa::device::parse_device;
 use libero_jepa::formats::{kind, FORMAT_VERSION};

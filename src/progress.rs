@@ -21,7 +21,7 @@ static NEXT_GUARD: AtomicU64 = AtomicU64::new(0);
 /// A bar of `len` steps drawn to stderr in `template` (indicatif's syntax), or a hidden one
 /// when `visible` is false (`--no-progress`, tests), shown until the guard is dropped. Where
 /// stderr is not a terminal (a batch job writing a log file) indicatif draws nothing, so a
-/// visible bar logs its position instead, once a minute ([`log_position_every`]).
+/// visible bar logs its position instead, once a minute (`log_position_every`).
 pub fn bar(len: u64, template: &str, visible: bool) -> (ProgressBar, Shown) {
     let bar = if visible {
         ProgressBar::with_draw_target(Some(len), ProgressDrawTarget::stderr())

@@ -298,7 +298,7 @@ fn make_fixture() -> Fixture {
         path
     };
     let cfg: libero_jepa::models::cjepa::CjepaConfig =
-        libero_jepa::checkpoint::LjepaFile::open(&predictor, &dev)
+        libero_jepa::io::LjepaFile::open(&predictor, &dev)
             .unwrap()
             .parse_config()
             .unwrap();

@@ -8,7 +8,7 @@ use std::path::Path;
 
 use candle_core::Device;
 use common::*;
-use libero_jepa::checkpoint::read_header;
+use libero_jepa::io::read_header;
 use libero_jepa::formats::KEY_CONFIG;
 
 fn config_of(path: &Path) -> serde_json::Value {

@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use common::*;
-use libero_jepa::checkpoint::read_header;
-use libero_jepa::util::save_safetensors;
+use libero_jepa::io::read_header;
+use libero_jepa::io::save_safetensors;
 
 fn tiny() -> PathBuf {
     fixture_dir("tiny", "encoder")

@@ -269,7 +269,7 @@ fn task_files_of_one_name_in_two_folders_are_two_tasks() {
         ],
         "2",
     );
-    let (meta, _) = libero_jepa::checkpoint::read_header(&out).unwrap();
+    let (meta, _) = libero_jepa::io::read_header(&out).unwrap();
     let cfg: serde_json::Value = serde_json::from_str(&meta["ljepa.config"]).unwrap();
     let windows = cfg["trajectories"].as_array().unwrap();
     let files: std::collections::BTreeSet<&str> = windows

@@ -13,7 +13,7 @@ use std::sync::OnceLock;
 
 use candle_core::{DType, Device, Tensor};
 use common::*;
-use libero_jepa::checkpoint::{read_header, LjepaFile};
+use libero_jepa::io::{read_header, LjepaFile};
 use libero_jepa::models::cjepa::Cjepa;
 
 /// Tiny slots, made once per test binary.
@@ -355,7 +355,7 @@ fn finetuned_checkpoint_reads_as_a_predictor_and_round_trips_to_pytorch() {
         ("proprio".to_string(), g(3, &[2, th, c.proprio_dim])),
     ];
     let inp_path = dir.path().join("inputs.safetensors");
-    libero_jepa::util::save_safetensors(&inp_path, &inputs, None).unwrap();
+    libero_jepa::io::save_safetensors(&inp_path, &inputs, None).unwrap();
     let predict = |m: &Cjepa| {
         m.predict(&inputs[0].1, Some(&inputs[1].1), Some(&inputs[2].1))
             .unwrap()

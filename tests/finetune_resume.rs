@@ -128,7 +128,7 @@ fn crashed_at_every_durable_point_then_resumed_ends_byte_identical() {
     assert!(want["checkpoint-step-00000012.safetensors"] == want["checkpoint.safetensors"]);
     for step in [4u64, 8] {
         let p = full.join(format!("checkpoint-step-{step:08}.safetensors"));
-        let (meta, _) = libero_jepa::checkpoint::read_header(&p).unwrap();
+        let (meta, _) = libero_jepa::io::read_header(&p).unwrap();
         let train: serde_json::Value = serde_json::from_str(&meta["ljepa.train"]).unwrap();
         assert_eq!(train["step"], step, "{}", p.display());
     }

@@ -158,7 +158,7 @@ fn plan_and_score_are_deterministic_and_batch_independent() {
     let save = |p: &Path, v: Vec<(&str, candle_core::Tensor)>| {
         let v: Vec<(String, candle_core::Tensor)> =
             v.into_iter().map(|(k, t)| (k.to_string(), t)).collect();
-        libero_jepa::util::save_safetensors(p, &v, None).unwrap();
+        libero_jepa::io::save_safetensors(p, &v, None).unwrap();
     };
     let (h, g, k) = (
         d.join("h.safetensors"),

@@ -10,7 +10,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarBuilder;
 use common::*;
-use libero_jepa::checkpoint::LjepaFile;
+use libero_jepa::io::LjepaFile;
 use libero_jepa::models::cjepa::{
     fixed_mask_indices, sample_mask, Cjepa, CjepaConfig, DropoutSource, MaskingMode, SeededDropout,
 };
@@ -26,7 +26,7 @@ fn write(path: &Path, tensors: &[(&str, Tensor)]) {
         .iter()
         .map(|(k, t)| (k.to_string(), t.clone()))
         .collect();
-    libero_jepa::util::save_safetensors(path, &v, None).unwrap();
+    libero_jepa::io::save_safetensors(path, &v, None).unwrap();
 }
 
 fn predict_err(name: &str, tensors: &[(&str, Tensor)]) -> String {
@@ -98,7 +98,7 @@ fn predict_cli_matches_pytorch() {
             e <= 1e-5,
             "{name}: ljepa predict differs from PyTorch by {e}"
         );
-        let (meta, _) = libero_jepa::checkpoint::read_header(&out).unwrap();
+        let (meta, _) = libero_jepa::io::read_header(&out).unwrap();
         assert_eq!(meta["ljepa.kind"], "prediction");
         assert!(meta["ljepa.config"].contains("predictor_sha256"));
     }
@@ -201,7 +201,7 @@ fn predictor_files_are_checked() {
     );
     // a tensor missing, a tensor the layout does not account for, a config whose layout lies
     let src = tiny("libero").join("predictor.safetensors");
-    let (meta, _) = libero_jepa::checkpoint::read_header(&src).unwrap();
+    let (meta, _) = libero_jepa::io::read_header(&src).unwrap();
     let file = LjepaFile::open(&src, &dev).unwrap();
     let rewrite =
         |name: &str, edit: &dyn Fn(&mut HashMap<String, Tensor>, &mut serde_json::Value)| {
@@ -212,7 +212,7 @@ fn predictor_files_are_checked() {
             m.insert("ljepa.config".into(), cfg.to_string());
             let path = tmp.path().join(name);
             let v: Vec<(String, Tensor)> = t.into_iter().collect();
-            libero_jepa::util::save_safetensors(&path, &v, Some(m)).unwrap();
+            libero_jepa::io::save_safetensors(&path, &v, Some(m)).unwrap();
             format!("{:#}", Cjepa::load(&path, &dev).unwrap_err())
         };
     let e = rewrite("missing.safetensors", &|t, _| {

@@ -208,7 +208,7 @@ fn full_size_libero_fac_matches_pytorch() {
 fn check_grads(size: &str, name: &str, dtype: DType, tol: f64) {
     use candle_core::Var;
     use candle_nn::VarBuilder;
-    use libero_jepa::checkpoint::LjepaFile;
+    use libero_jepa::io::LjepaFile;
     use libero_jepa::models::cjepa::CjepaConfig;
     let dev = Device::Cpu;
     let dir = fixture_dir(size, "predictor").join(name);

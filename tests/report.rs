@@ -222,7 +222,7 @@ fn rollout_command_agrees_with_the_report() {
     let (got, dump) = (load(&out), load(&rep.join("rollouts.safetensors")));
     assert_eq!(max_abs_diff(&got["pred"], &dump["predictor/gt"]), 0.0);
     assert_eq!(max_abs_diff(&got["targets"], &dump["targets"]), 0.0);
-    let (meta, _) = libero_jepa::checkpoint::read_header(&out).unwrap();
+    let (meta, _) = libero_jepa::io::read_header(&out).unwrap();
     assert_eq!(meta["ljepa.kind"], "rollout");
 }
 
@@ -271,7 +271,7 @@ fn defaults_follow_the_public_rollout_and_are_recorded() {
     };
     let default = run("default", &[]);
     let t_p = {
-        let f = libero_jepa::checkpoint::LjepaFile::open(
+        let f = libero_jepa::io::LjepaFile::open(
             Path::new(&predictor("predictor")),
             &candle_core::Device::Cpu,
         )

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 use common::{run_ljepa, synth_and_extract_tiny};
 use libero_jepa::data::robomimic::hold_frame;
-use libero_jepa::util::sha256_file;
+use libero_jepa::io::sha256_file;
 use serde_json::Value;
 
 const SYNTH: [&str; 10] = [

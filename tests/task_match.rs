@@ -104,7 +104,7 @@ fn aloe_train_learns_and_records_its_settings() {
     assert_eq!(steps, vec![0, 10, 20, 30, 40]);
     assert_eq!(evals[0]["extra"]["eval"]["n"], 5);
     // the head file carries the task-match settings and the vocabulary of the instructions
-    let (meta, _) = libero_jepa::checkpoint::read_header(head()).unwrap();
+    let (meta, _) = libero_jepa::io::read_header(head()).unwrap();
     let spec: serde_json::Value = serde_json::from_str(&meta["ljepa.task_match"]).unwrap();
     assert_eq!(spec["choices"], 4);
     assert_eq!(spec["instructions"].as_array().unwrap().len(), 5);
@@ -131,7 +131,7 @@ fn aloe_train_resumes_exactly_after_a_kill() {
     };
     let run = |v: &[String]| run_ljepa(&v.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(run(&args(a_s)).0);
-    let (meta, _) = libero_jepa::checkpoint::read_header(&a.join("head.safetensors")).unwrap();
+    let (meta, _) = libero_jepa::io::read_header(&a.join("head.safetensors")).unwrap();
     let source: serde_json::Value = serde_json::from_str(&meta["ljepa.source"]).unwrap();
     assert_eq!(source["ema"], true);
     // killed right after the step-10 checkpoint (the second: step 0's is the first), between

@@ -6,7 +6,7 @@ mod common;
 use std::collections::{BTreeMap, HashMap};
 
 use candle_core::{DType, Device, Tensor, Var};
-use libero_jepa::checkpoint::LjepaFile;
+use libero_jepa::io::LjepaFile;
 use libero_jepa::formats::{kind, TRAIN_META_VERSION};
 use libero_jepa::train::checkpoint::{self as tck, LoopSettings, TrainCheckpoint, TrainMeta};
 use libero_jepa::train::ema::Ema;
@@ -501,7 +501,7 @@ fn bad_training_checkpoints_are_refused_with_the_file_named() {
         ("ljepa.format_version".to_string(), "1".to_string()),
         ("ljepa.config".to_string(), "{}".to_string()),
     ];
-    libero_jepa::util::save_safetensors(&path, &t, Some(meta.into_iter().collect())).unwrap();
+    libero_jepa::io::save_safetensors(&path, &t, Some(meta.into_iter().collect())).unwrap();
     let e = tck::read(&path, kind::CJEPA_PREDICTOR, &dev)
         .unwrap_err()
         .to_string();

@@ -8,7 +8,7 @@ use std::collections::{BTreeMap, HashMap};
 
 use candle_core::{Device, Tensor, Var};
 use common::*;
-use libero_jepa::checkpoint::read_header;
+use libero_jepa::io::read_header;
 use libero_jepa::train::optim::{clip_grad_norm, grad_norm, AdamW, ParamGroup};
 use libero_jepa::train::schedule::{Schedule, ScheduleKind};
 

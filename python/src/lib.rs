@@ -21,7 +21,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
 use libero_jepa::eval::horizons::Horizons;
-use libero_jepa::checkpoint::LjepaFile;
+use libero_jepa::io::LjepaFile;
 use libero_jepa::data::extract::{action_offset_for, kept_frames};
 use libero_jepa::data::libero::{apply_flip, Flip, TaskFile, Variant};
 use libero_jepa::data::preprocess::preprocess_rgb;

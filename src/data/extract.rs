@@ -34,16 +34,15 @@ use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{list_task_files, read_int_attr, read_string_attr, Flip, TaskFile, Variant};
 use super::lock::{Acquired, TaskLock};
 use super::preprocess::preprocess_rgb;
-use crate::checkpoint::LjepaFile;
+use crate::io::LjepaFile;
 use crate::formats::{
     kind, KEY_CACHE, MANIFEST_FORMAT, MANIFEST_NAME, PARTIAL_DIR, SLOTS_FORMAT,
     SLOTS_FORMAT_VERSION,
 };
 use crate::models::ops::Precision;
 use crate::models::videosaur::{VideoSaur, VideoSaurConfig};
-use crate::util::{
-    crash_point, remove_dead_temps, seeded_normal, sha256_file, write_atomic, write_bytes_atomic,
-};
+use crate::util::seeded_normal;
+use crate::io::{crash_point, remove_dead_temps, sha256_file, write_atomic, write_bytes_atomic};
 
 /// Fraction of each task's demos (the last ones by number) held out as the test split.
 pub const TEST_FRACTION: f64 = 0.1;
@@ -448,7 +447,7 @@ impl Job<'_> {
                     let tw = Instant::now();
                     let (n_slots, d_slot) = self.slot_shape;
                     let t = Tensor::from_slice(&s, (frames.len(), n_slots, d_slot), &Device::Cpu)?;
-                    crate::util::save_safetensors(
+                    crate::io::save_safetensors(
                         &cache,
                         &[("slots".to_string(), t)],
                         Some(HashMap::from([(KEY_CACHE.to_string(), cache_key.clone())])),

@@ -84,7 +84,7 @@ impl TaskLock {
                 file,
                 "pid {} on host {}",
                 std::process::id(),
-                crate::util::hostname()
+                crate::io::hostname()
             )?;
             file.flush()?;
             return Ok(Acquired::Mine(TaskLock {

@@ -33,7 +33,7 @@ use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{read_int_attr, read_string_attr, TaskFile};
 use super::slots::{Manifest, TaskEntry};
 use crate::formats::SLOTS_FORMAT;
-use crate::util::{sha256_file, write_atomic};
+use crate::io::{sha256_file, write_atomic};
 use hdf5::plist::ObjectCopy;
 
 /// `format` root attribute of a sidecar.

@@ -23,7 +23,7 @@ use rand_distr::{Distribution, Normal};
 use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{task_table, TaskInfo};
 use super::truth::{truth_path, write_truth_file, ObjectShape, TruthDemo, TruthObject};
-use crate::util::write_atomic;
+use crate::io::write_atomic;
 
 /// Half-extent of the table (m); the gripper and objects stay inside it.
 const TABLE: f64 = 0.3;

@@ -19,7 +19,7 @@ use ndarray::{s, Array1, Array2, Array3};
 use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{read_int_attr, read_string_attr, Flip};
 use crate::formats::{TRUTH_FORMAT, TRUTH_FORMAT_VERSION, TRUTH_SUFFIX};
-use crate::util::{sha256_file, write_atomic};
+use crate::io::{sha256_file, write_atomic};
 
 /// Ground-truth mask ids (docs/formats.md §8): what is not an object or the gripper, …
 pub const BACKGROUND_ID: u8 = 0;

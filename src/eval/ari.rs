@@ -152,7 +152,7 @@ pub fn argmax_slots(masks: ArrayView3<f32>) -> Result<ndarray::Array2<u32>> {
 }
 
 /// FG-ARI of one frame: the adjusted Rand index between `true_mask` [H, W] and the arg-max of
-/// `slot_masks` [N, H, W] over the pixels whose true label is not [`BACKGROUND`]. A frame with
+/// `slot_masks` [N, H, W] over the pixels whose true label is not `BACKGROUND`. A frame with
 /// no foreground pixel scores 1.0 (scikit-learn's value for two empty labelings).
 pub fn fg_ari(true_mask: ArrayView2<u8>, slot_masks: ArrayView3<f32>) -> Result<f64> {
     let (n, h, w) = slot_masks.dim();

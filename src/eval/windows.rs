@@ -20,13 +20,13 @@ use super::hungarian::{linear_sum_assignment, slot_cost, SlotCost};
 use super::rollout::{
     condition_actions, rollout, ActionCondition, ActionStats, Actions, RolloutOptions,
 };
-use crate::checkpoint::LjepaFile;
+use crate::io::LjepaFile;
 use crate::data::slots::{read_demo, Manifest};
 use crate::formats::{kind, KEY_SOURCE, KEY_TRAIN};
 use crate::models::cjepa::Cjepa;
 use crate::models::ops::Precision;
 use crate::train::trainer::{kept_checkpoint_path, CHECKPOINT_FILE, KEPT_CHECKPOINT_PREFIX};
-use crate::util::sha256_file;
+use crate::io::sha256_file;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -103,7 +103,7 @@ pub(crate) fn run_checkpoints(dir: &Path) -> Result<Vec<PathBuf>> {
     let latest = dir.join(CHECKPOINT_FILE);
     if latest.exists() {
         // the latest is also kept when its step's kept file exists (the trainer writes both)
-        let (meta, _) = crate::checkpoint::read_header(&latest)?;
+        let (meta, _) = crate::io::read_header(&latest)?;
         let step = meta
             .get(KEY_TRAIN)
             .and_then(|t| serde_json::from_str::<Value>(t).ok())

@@ -28,7 +28,7 @@ use super::config::FinetuneConfig;
 use super::data::Windows;
 use super::eval::{plot_delta, EvalResult, EvalSet, EvalSpec};
 use super::loss::{build, Batch, Draws, FinetuneModel, InverseDynamics, Losses, INV_PREFIX};
-use crate::checkpoint::LjepaFile;
+use crate::io::LjepaFile;
 use crate::data::slots::Manifest;
 use crate::formats::kind;
 use crate::models::cjepa::{
@@ -40,7 +40,7 @@ use crate::train::optim::ParamGroup;
 use crate::train::rng::{epoch_batch, TrainRng};
 use crate::train::schedule::Schedule;
 use crate::train::trainer::{StepCtx, StepLoss, Trainer, TrainerConfig};
-use crate::util::{sha256_file, write_bytes_atomic};
+use crate::io::{sha256_file, write_bytes_atomic};
 
 pub(crate) const EVAL_FILE: &str = "eval.jsonl";
 pub(crate) const PLOT_FILE: &str = "delta_vs_step.png";
@@ -294,7 +294,7 @@ pub fn run(inp: &RunInputs, c: &FinetuneConfig, device: &Device) -> Result<Vec<(
     let groups = param_groups(&names, c);
     let tcfg = trainer_config(inp, c, &checked, names)?;
     let mut trainer = Trainer::new(tcfg, vars, groups)?;
-    crate::util::remove_dead_temps(&inp.out);
+    crate::io::remove_dead_temps(&inp.out);
     write_config(&inp.out, c, &checked.cfg)?;
 
     let mut eval_log = EvalLog::open(

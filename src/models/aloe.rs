@@ -32,9 +32,7 @@
 //! (sample, head)), whose results do not depend on the batch or the thread count.
 
 use std::collections::HashMap;
-use std::path::Path;
 
-use anyhow::Context;
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 use rand::{Rng, SeedableRng};
@@ -50,8 +48,6 @@ use super::ops::{
     packed_linear_inference, After, WeightPack,
 };
 use super::{bail, ensure};
-use crate::checkpoint::LjepaFile;
-use crate::formats::{kind, KEY_TRAIN};
 
 /// The word of id 0, the padding id (SlotFormer's vocabulary file calls it `PAD`).
 pub const PAD_WORD: &str = "<pad>";
@@ -133,7 +129,7 @@ impl AloeConfig {
         1 + self.vision_len() + self.text_len()
     }
 
-    pub(crate) fn validate(&self) -> Result<()> {
+    pub fn validate(&self) -> Result<()> {
         for (name, v) in [
             ("slot_dim", self.slot_dim),
             ("num_slots", self.num_slots),
@@ -442,82 +438,6 @@ impl Aloe {
         })
     }
 
-    /// A head from an `aloe_head` file: the configuration is validated, and the file must hold
-    /// exactly the tensors of [`Self::tensor_shapes`], each of its shape (a fine-tuning
-    /// checkpoint's `ema.*` / `optim.*` are skipped when it carries `ljepa.train`).
-    pub fn from_file(file: &LjepaFile, device: &Device) -> anyhow::Result<Self> {
-        Self::from_file_with_dtype(file, device, DType::F32)
-    }
-
-    /// [`Self::from_file`] with the weights in `dtype` (F64 for parity checks against the float64
-    /// PyTorch reference; the stored float32 values are exact in F64).
-    pub fn from_file_with_dtype(
-        file: &LjepaFile,
-        device: &Device,
-        dtype: DType,
-    ) -> anyhow::Result<Self> {
-        let p = file.path.display();
-        anyhow::ensure!(
-            file.kind == kind::ALOE_HEAD,
-            "{p}: holds a `{}`, but an `{}` is needed here",
-            file.kind,
-            kind::ALOE_HEAD
-        );
-        let cfg: AloeConfig = file.parse_config()?;
-        cfg.validate()
-            .with_context(|| format!("{p}: inconsistent ALOE configuration"))?;
-        let want = Self::tensor_shapes(&cfg);
-        let training = file.metadata.contains_key(KEY_TRAIN);
-        let mut missing = vec![];
-        let mut wrong = vec![];
-        for (name, shape) in &want {
-            match file.tensors.get(name) {
-                None => missing.push(name.clone()),
-                Some(t) if t.dims() != shape.as_slice() => {
-                    wrong.push(format!("`{name}` is {:?}, expected {shape:?}", t.dims()))
-                }
-                Some(_) => {}
-            }
-        }
-        let known: std::collections::HashSet<&str> = want.iter().map(|(n, _)| n.as_str()).collect();
-        let mut extra: Vec<&String> = file
-            .tensors
-            .keys()
-            .filter(|k| !known.contains(k.as_str()))
-            .filter(|k| !(training && (k.starts_with("ema.") || k.starts_with("optim."))))
-            .collect();
-        extra.sort();
-        let (d, l) = (cfg.d_model(), cfg.seq_len());
-        let layout = format!(
-            "{} layers, d_model {d} = ({} + 2) × {} heads, {l} positions = 1 + {}×{} slots + {} + {} words, vocab {}, answers {}",
-            cfg.layers, cfg.input_dim, cfg.heads, cfg.frames, cfg.num_slots,
-            cfg.question_len, cfg.choice_len, cfg.vocab.len(), cfg.answer_vocab
-        );
-        if !missing.is_empty() {
-            missing.sort();
-            anyhow::bail!("{p}: tensors missing for its configuration ({layout}): {missing:?}");
-        }
-        if !wrong.is_empty() {
-            wrong.sort();
-            anyhow::bail!(
-                "{p}: tensors of the wrong shape for its configuration ({layout}): {}",
-                wrong.join("; ")
-            );
-        }
-        if !extra.is_empty() {
-            anyhow::bail!(
-                "{p}: holds tensors its configuration does not account for ({layout}): {extra:?}"
-            );
-        }
-        Self::new(&file.var_builder(device).set_dtype(dtype), &cfg)
-            .with_context(|| format!("{p}: cannot build the ALOE head"))
-    }
-
-    pub fn load(path: &Path, device: &Device) -> anyhow::Result<Self> {
-        let file = LjepaFile::open_kind(path, kind::ALOE_HEAD, device)?;
-        Self::from_file(&file, device)
-    }
-
     /// Every tensor of a head with this configuration and its shape, in the order of SlotFormer's
     /// state_dict, under the module's own names (no `transformer_model.` prefix).
     pub(crate) fn tensor_shapes(cfg: &AloeConfig) -> Vec<(String, Vec<usize>)> {
@@ -571,7 +491,7 @@ impl Aloe {
         v
     }
 
-    /// The trained tensors: all of [`Self::tensor_shapes`] but the five fixed flags.
+    /// The trained tensors: all of `Self::tensor_shapes` but the five fixed flags.
     pub fn trainable_names(cfg: &AloeConfig) -> Vec<String> {
         Self::tensor_shapes(cfg)
             .into_iter()

@@ -16,9 +16,7 @@
 //! the whole model (with its file loading) are one model's parts that change together; the
 //! kernels they run are in `ops` and `ljepa_kernels`.
 
-use std::path::Path;
 
-use anyhow::Context;
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{Linear, Module, VarBuilder};
 use rand::Rng;
@@ -37,8 +35,6 @@ use super::ops::{
     Precision, WeightPack,
 };
 use super::{bail, ensure};
-use crate::checkpoint::LjepaFile;
-use crate::formats::{kind, KEY_TRAIN};
 
 // ------------------------------------------------------------------------------------------------
 // Configuration
@@ -141,7 +137,7 @@ impl CjepaConfig {
         v
     }
 
-    pub(crate) fn validate(&self) -> Result<()> {
+    pub fn validate(&self) -> Result<()> {
         let d = self.slot_dim;
         ensure!(
             self.num_slots > 0 && d > 0,
@@ -817,49 +813,6 @@ impl Cjepa {
         self.predictor.precision()
     }
 
-    pub fn load(path: &Path, device: &Device) -> anyhow::Result<Self> {
-        Self::load_with_dtype(path, device, DType::F32)
-    }
-
-    /// Loads with the weights in `dtype`: F32 normally; F64 for parity and gradient checks
-    /// against the float64 PyTorch reference (the file stores float32 values, exact in F64).
-    pub fn load_with_dtype(path: &Path, device: &Device, dtype: DType) -> anyhow::Result<Self> {
-        let file = LjepaFile::open_kind(path, kind::CJEPA_PREDICTOR, device)?;
-        Self::from_file_with_dtype(&file, device, dtype)
-    }
-
-    pub fn from_file(file: &LjepaFile, device: &Device) -> anyhow::Result<Self> {
-        Self::from_file_with_dtype(file, device, DType::F32)
-    }
-
-    pub fn from_file_with_dtype(
-        file: &LjepaFile,
-        device: &Device,
-        dtype: DType,
-    ) -> anyhow::Result<Self> {
-        let cfg: CjepaConfig = file.parse_config()?;
-        let p = file.path.display();
-        cfg.validate()
-            .with_context(|| format!("{p}: inconsistent predictor configuration"))?;
-        let known = expected_tensor_names(&cfg);
-        let mut extra: Vec<&String> = file
-            .tensors
-            .keys()
-            .filter(|k| !known.contains(*k))
-            .filter(|k| !is_training_side_tensor(file, k))
-            .collect();
-        extra.sort();
-        if !extra.is_empty() {
-            anyhow::bail!(
-                "{p}: holds tensors the configuration does not account for (token layout {:?}): {:?}",
-                cfg.token_order,
-                extra
-            );
-        }
-        Self::new(&file.var_builder(device).set_dtype(dtype), &cfg)
-            .with_context(|| format!("{p}: cannot build the predictor"))
-    }
-
     pub fn device(&self) -> &Device {
         &self.device
     }
@@ -1080,16 +1033,6 @@ impl Cjepa {
             self.tokens_inference(slots, hist_actions.as_ref().map(TokenActions::Raw), proprio)?;
         self.predictor.forward_inference(&tokens, future.as_ref())
     }
-}
-
-/// Tensors a fine-tuning checkpoint (`ljepa.train` in its metadata) holds beside the model's:
-/// EMA weights, optimiser moments and the inverse-dynamics head. The predictor loaders skip
-/// them, so `predict`, `report` and rollouts read a training checkpoint as an export.
-pub(crate) fn is_training_side_tensor(file: &LjepaFile, name: &str) -> bool {
-    file.metadata.contains_key(KEY_TRAIN)
-        && ["ema.", "optim.", "inverse_dynamics."]
-            .iter()
-            .any(|p| name.starts_with(p))
 }
 
 /// Every tensor name a file with this configuration holds.

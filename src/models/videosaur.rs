@@ -10,9 +10,7 @@
 //! VideoSAUR's own transformer blocks (used by no other model) beside the slot attention, the
 //! decoder and the whole encoder.
 
-use std::path::Path;
 
-use anyhow::Context;
 use candle_core::{Device, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
@@ -21,8 +19,6 @@ use super::dinov2::{Dinov2, Dinov2Config};
 use super::layers::{linear, LayerNorm};
 use super::ops::fixed_shape;
 use super::{bail, ensure};
-use crate::checkpoint::LjepaFile;
-use crate::formats::kind;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct DecoderConfig {
@@ -64,7 +60,9 @@ impl VideoSaurConfig {
         self.grid() * self.grid()
     }
 
-    fn validate(&self) -> Result<()> {
+    /// Checks that the sizes fit together (the backbone, the slots, the decoder): a file's
+    /// configuration is checked before any tensor is read.
+    pub fn validate(&self) -> Result<()> {
         let b = &self.backbone;
         ensure!(
             b.patch_size > 0 && self.image_size.is_multiple_of(b.patch_size),
@@ -561,19 +559,6 @@ impl VideoSaur {
             device: vb.device().clone(),
             precision: Default::default(),
         })
-    }
-
-    /// Loads an exported encoder (`export/export_videosaur.py`).
-    pub fn load(path: &Path, device: &Device) -> anyhow::Result<Self> {
-        let file = LjepaFile::open_kind(path, kind::VIDEOSAUR_ENCODER, device)?;
-        Self::from_file(&file, device)
-    }
-
-    pub fn from_file(file: &LjepaFile, device: &Device) -> anyhow::Result<Self> {
-        let cfg: VideoSaurConfig = file.parse_config()?;
-        cfg.validate()
-            .with_context(|| format!("{}: invalid encoder configuration", file.path.display()))?;
-        Ok(Self::new(&file.var_builder(device), &cfg)?)
     }
 
     pub fn device(&self) -> &Device {

@@ -43,7 +43,8 @@ use crate::formats::REPORT_PLAN_CLOSED_LOOP;
 use crate::models::ops::Precision;
 use crate::models::videosaur::VideoSaur;
 use crate::report::stats::{bootstrap_mean, Estimate};
-use crate::util::{seeded_normal, sha256_file, write_bytes_atomic};
+use crate::util::seeded_normal;
+use crate::io::{sha256_file, write_bytes_atomic};
 
 /// How episodes are drawn.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -1170,7 +1171,7 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
     });
     std::fs::create_dir_all(&o.out)
         .with_context(|| format!("{}: cannot create", o.out.display()))?;
-    crate::util::remove_dead_temps(&o.out);
+    crate::io::remove_dead_temps(&o.out);
     // what a planner's episode depends on: every setting above (not --batch or the threads,
     // which change no number), the encoder, the slots' manifest and each checkpoint
     let enc_sha = enc.as_ref().map(|(_, s)| s.clone());
@@ -1179,7 +1180,7 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
             "config": config, "encoder_sha256": enc_sha, "manifest_sha256": m.sha256,
             "checkpoints": cks.iter().map(|c| c.sha256.clone()).collect::<Vec<_>>(),
         });
-        crate::util::hex(&<sha2::Sha256 as sha2::Digest>::digest(
+        crate::io::hex(&<sha2::Sha256 as sha2::Digest>::digest(
             key.to_string().as_bytes(),
         ))
     };
@@ -1578,7 +1579,7 @@ impl EpisodeLog {
             .write_all(text.as_bytes())
             .and_then(|_| self.file.sync_data())
             .with_context(|| format!("{}: cannot append", self.path.display()))?;
-        crate::util::crash_point(&format!("appended:{EPISODE_LOG}"));
+        crate::io::crash_point(&format!("appended:{EPISODE_LOG}"));
         Ok(())
     }
 
@@ -1599,7 +1600,7 @@ fn draw_strip(path: &Path, frames: &[StripFrame], st: &EpisodeSetup, size: usize
         (n * (size + pad) + pad) as u32,
         (size + 2 * pad + 16) as u32,
     );
-    let tmp = crate::util::temp_path(path).with_extension("png");
+    let tmp = crate::io::temp_path(path).with_extension("png");
     let res = (|| -> Result<()> {
         let root = BitMapBackend::new(&tmp, (w, h)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;

@@ -15,7 +15,7 @@ use candle_core::{Device, Tensor};
 pub use cem::{cem, cem_bounded, shift_warm_start, CemIteration, CemOptions, CemResult};
 pub use cost::{CostFrame, CostOptions, Distance, Goal, PlanCost, PlanHistory, Scores};
 
-use crate::util::read_input_tensors;
+use crate::io::read_input_tensors;
 
 /// `--history`: `slots` [T_h,N,D], and `actions` [T_h,A] and `proprio` [T_h,P] (normalised)
 /// when the model has those tokens.

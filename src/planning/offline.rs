@@ -31,7 +31,8 @@ use crate::formats::REPORT_PLAN_OFFLINE;
 use crate::models::ops::Precision;
 use crate::report::plot::{line_plot_png_with_refs, RefLine, Series};
 use crate::report::stats::{bootstrap_mean, Estimate};
-use crate::util::{write_bytes_atomic, Choice};
+use crate::util::Choice;
+use crate::io::write_bytes_atomic;
 
 #[derive(Debug, Clone)]
 pub struct OfflineOptions {
@@ -187,7 +188,7 @@ pub fn run(o: &OfflineOptions, device: &Device) -> Result<OfflineOutput> {
     let md = markdown(o, &cks, &est, windows.len());
     std::fs::create_dir_all(&o.out)
         .with_context(|| format!("{}: cannot create", o.out.display()))?;
-    crate::util::remove_dead_temps(&o.out);
+    crate::io::remove_dead_temps(&o.out);
     let mut text = serde_json::to_string_pretty(&json)?;
     text.push('\n');
     write_bytes_atomic(&o.out.join("plan.json"), text.as_bytes())?;

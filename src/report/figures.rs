@@ -19,7 +19,7 @@ use candle_core::{DType, Device, Tensor, D};
 use plotters::prelude::*;
 use serde_json::{json, Value};
 
-use crate::checkpoint::LjepaFile;
+use crate::io::LjepaFile;
 use crate::data::libero::{read_string_attr, Flip, TaskFile};
 use crate::data::preprocess::preprocess_rgb_frame;
 use crate::data::slots::Manifest;
@@ -34,7 +34,8 @@ use crate::eval::windows::{
 use crate::formats::{kind, metadata};
 use crate::models::ops::Precision;
 use crate::models::videosaur::VideoSaur;
-use crate::util::{save_safetensors, sha256_file, write_bytes_atomic, Choice};
+use crate::util::Choice;
+use crate::io::{save_safetensors, sha256_file, write_bytes_atomic};
 
 /// `report` field of figures.json.
 pub(crate) const REPORT_FIGURES: &str = "qualitative_rollouts";
@@ -295,7 +296,7 @@ pub fn run(opts: &FiguresOptions, device: &Device) -> Result<FiguresOutput> {
     ];
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("{}: cannot create", opts.out.display()))?;
-    crate::util::remove_dead_temps(&opts.out);
+    crate::io::remove_dead_temps(&opts.out);
     save_safetensors(
         &opts.out.join(MASKS_FILE),
         &tensors,
@@ -458,7 +459,7 @@ fn open_encoder(
             short(want)
         );
     }
-    let label = crate::util::file_label(&opts.encoder);
+    let label = crate::io::file_label(&opts.encoder);
     Ok((enc, label, sha))
 }
 

@@ -30,7 +30,7 @@ use super::benchmark::{
     tokenize, trajectories, Choices, TaskMatchSpec, Trajectory, Vocab, CHOICES,
 };
 use super::head::{check_head_fits, write_head};
-use crate::checkpoint::LjepaFile;
+use crate::io::LjepaFile;
 use crate::data::slots::{read_demo, Manifest};
 use crate::eval::windows::Split;
 use crate::formats::kind;
@@ -41,7 +41,7 @@ use crate::train::optim::ParamGroup;
 use crate::train::rng::{epoch_batch, TrainRng};
 use crate::train::schedule::{Schedule, ScheduleKind};
 use crate::train::trainer::{StepCtx, StepLoss, Trainer, TrainerConfig};
-use crate::util::{sha256_file, write_bytes_atomic};
+use crate::io::{sha256_file, write_bytes_atomic};
 
 pub const HEAD_FILE: &str = "head.safetensors";
 pub(crate) const EVAL_FILE: &str = "eval.jsonl";
@@ -472,7 +472,7 @@ pub fn run(
         resume: inp.resume,
     };
     let mut trainer = Trainer::new(tcfg, vars, groups)?;
-    crate::util::remove_dead_temps(&inp.out);
+    crate::io::remove_dead_temps(&inp.out);
     let mut cfg_text =
         serde_json::to_string_pretty(&json!({"aloe_train": c, "model": cfg, "task_match": spec}))?;
     cfg_text.push('\n');

@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use super::ema::{EmaMeta, EMA_PREFIX};
 use super::optim::OptimMeta;
 use super::rng::RngState;
-use crate::checkpoint::LjepaFile;
+use crate::io::LjepaFile;
 use crate::formats::{metadata, KEY_SOURCE, KEY_TRAIN, TRAIN_META_VERSION};
 
 pub(crate) const OPTIM_PREFIX: &str = "optim.";
@@ -130,7 +130,7 @@ pub fn write(path: &Path, ck: &TrainCheckpoint) -> Result<()> {
         meta.insert(KEY_SOURCE.to_string(), serde_json::to_string(s)?);
     }
     meta.insert(KEY_TRAIN.to_string(), serde_json::to_string(&ck.meta)?);
-    crate::util::save_safetensors(path, &tensors, Some(meta))
+    crate::io::save_safetensors(path, &tensors, Some(meta))
         .with_context(|| format!("{p}: cannot write the training checkpoint"))
 }
 

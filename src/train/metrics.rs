@@ -36,7 +36,7 @@ pub struct MetricsWriter {
 impl MetricsWriter {
     /// Starts a fresh file (an existing one is emptied).
     pub fn create(path: &Path) -> Result<Self> {
-        crate::util::write_bytes_atomic(path, b"")?;
+        crate::io::write_bytes_atomic(path, b"")?;
         Self::append(path)
     }
 
@@ -77,7 +77,7 @@ impl MetricsWriter {
                 "{p}: the last kept metrics line is step {last}, but the run resumes at step {step}"
             );
         }
-        crate::util::write_bytes_atomic(path, kept.as_bytes())?;
+        crate::io::write_bytes_atomic(path, kept.as_bytes())?;
         Self::append(path)
     }
 
@@ -103,12 +103,12 @@ impl MetricsWriter {
         // One write call per line, so that a kill leaves at most one torn line (the resume
         // tests make that torn line on purpose: half a line, then a crash point).
         let mut rest = line.as_bytes();
-        if crate::util::crash_points_armed() {
+        if crate::io::crash_points_armed() {
             let (head, tail) = rest.split_at(rest.len() / 2);
             self.file.write_all(head).and_then(|_| self.file.flush())?;
-            crate::util::crash_point(&format!(
+            crate::io::crash_point(&format!(
                 "torn-line:{}",
-                crate::util::file_label(&self.path)
+                crate::io::file_label(&self.path)
             ));
             rest = tail;
         }
@@ -116,7 +116,7 @@ impl MetricsWriter {
             .write_all(rest)
             .and_then(|_| self.file.flush())
             .with_context(|| format!("{}: cannot write", self.path.display()))?;
-        crate::util::crash_point(&format!("line:{}", crate::util::file_label(&self.path)));
+        crate::io::crash_point(&format!("line:{}", crate::io::file_label(&self.path)));
         tracing::info!(target: "train", step = rec.step, "{}", summary(rec));
         Ok(())
     }

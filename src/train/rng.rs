@@ -78,7 +78,7 @@ impl TrainRng {
     pub fn state(&self) -> RngState {
         RngState {
             algorithm: ALGORITHM.to_string(),
-            seed: crate::util::hex(&self.inner.get_seed()),
+            seed: crate::io::hex(&self.inner.get_seed()),
             stream: self.inner.get_stream(),
             word_pos: self.inner.get_word_pos().to_string(),
         }

@@ -9,12 +9,13 @@ use candle_core::Tensor;
 use clap::Args;
 use serde_json::json;
 
-use libero_jepa::checkpoint::LjepaFile;
+use libero_jepa::io::LjepaFile;
 use libero_jepa::data::clip::Clip;
 use libero_jepa::device::parse_device;
 use libero_jepa::formats::{kind, metadata};
 use libero_jepa::models::videosaur::{EncodeOptions, EncodeStage, EncoderOutput, VideoSaur};
-use libero_jepa::util::{save_safetensors, seeded_normal, sha256_file};
+use libero_jepa::util::seeded_normal;
+use libero_jepa::io::{save_safetensors, sha256_file};
 
 #[derive(Args, Debug, Clone)]
 pub struct EncodeArgs {
@@ -165,7 +166,7 @@ fn encode_with_bar(
 
 /// A clip file without a batch axis gets outputs without one.
 fn args_single_clip(path: &std::path::Path) -> Result<bool> {
-    let (_, table) = libero_jepa::checkpoint::read_header(path)?;
+    let (_, table) = libero_jepa::io::read_header(path)?;
     Ok(table
         .get("frames")
         .or_else(|| table.get("rgb"))

@@ -116,7 +116,7 @@ pub struct FinetuneArgs {
     /// The evaluation's Zero condition keeps the history's own action tokens [default: it replaces them all]
     #[arg(long)]
     pub eval_keep_history_actions: bool,
-    /// Also keep the checkpoint of every K-th step, as checkpoint-step-<step>.safetensors (the latest is still checkpoint.safetensors) [default: none]
+    /// Also keep the checkpoint of every K-th step, as `checkpoint-step-<step>.safetensors` (the latest is still `checkpoint.safetensors`) [default: none]
     #[arg(long, value_name = "K")]
     pub keep_every: Option<u64>,
     /// Continue the run in --out from its checkpoint
@@ -180,7 +180,7 @@ impl FinetuneArgs {
 
 pub fn run(a: &FinetuneArgs) -> Result<()> {
     let device = parse_device(&a.device)?;
-    let file = libero_jepa::checkpoint::LjepaFile::open_kind(
+    let file = libero_jepa::io::LjepaFile::open_kind(
         &a.init,
         libero_jepa::formats::kind::CJEPA_PREDICTOR,
         &device,

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 use clap::Args;
 
-use libero_jepa::checkpoint::read_header;
+use libero_jepa::io::read_header;
 use libero_jepa::formats::{KEY_CONFIG, KEY_KIND, KEY_SOURCE, KEY_VERSION};
 
 #[derive(Args, Debug, Clone)]

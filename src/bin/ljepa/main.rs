@@ -2,6 +2,9 @@
 //! argument structs, one file per subcommand); each subcommand parses and validates its options,
 //! then calls the library.
 
+// Flag help is written with shapes like `[B,N,D]`, which rustdoc would read as links.
+#![allow(rustdoc::broken_intra_doc_links)]
+
 mod aloe;
 mod dtype_arg;
 mod encode;
@@ -70,7 +73,7 @@ enum Command {
     /// Encode every demo of a LIBERO data folder into slot files (resumable, shardable)
     #[command(allow_negative_numbers = true)]
     Extract(ExtractArgs),
-    /// Write extracted slots as an obs/<key> robomimic reads, in external-link sidecars of the LIBERO files
+    /// Write extracted slots as an `obs/<key>` robomimic reads, in external-link sidecars of the LIBERO files
     Robomimic(robomimic::RobomimicArgs),
     /// Predict the next frames' tokens with an exported C-JEPA predictor
     #[command(allow_negative_numbers = true)]

@@ -20,7 +20,7 @@ use libero_jepa::planning::{
 };
 
 use crate::plan_args::{CemArgs, CostArgs, ExecArgs};
-use libero_jepa::util::{save_safetensors, sha256_file};
+use libero_jepa::io::{save_safetensors, sha256_file};
 
 #[derive(Args, Debug, Clone)]
 #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]

@@ -18,7 +18,7 @@ use libero_jepa::eval::windows::{
     choose_windows, load_checkpoints, load_windows, rollout_condition_with, HistoryActions, Split,
 };
 use libero_jepa::formats::{kind, metadata};
-use libero_jepa::util::save_safetensors;
+use libero_jepa::io::save_safetensors;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Condition {

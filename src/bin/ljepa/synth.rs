@@ -10,8 +10,8 @@ use libero_jepa::data::synth::{write_dataset, SynthOptions, SynthVariant};
 
 #[derive(Args, Debug, Clone)]
 pub struct SynthArgs {
-    /// Output folder (files go to <suite>/<TASK>_demo.hdf5, as released; the ground truth of each
-    /// to <suite>/<TASK>_demo.truth.h5 beside it)
+    /// Output folder (files go to `<suite>/<TASK>_demo.hdf5`, as released; the ground truth of each
+    /// to `<suite>/<TASK>_demo.truth.h5` beside it)
     #[arg(long)]
     pub out: PathBuf,
     /// Number of task files
@@ -37,7 +37,7 @@ pub struct SynthArgs {
     /// released: the published schema; openvla: an OpenVLA no_noops re-render
     #[arg(long, value_parser = crate::choice::<SynthVariant>(), default_value = "released")]
     pub variant: SynthVariant,
-    /// Write only the task files: no ground-truth side file <TASK>_demo.truth.h5 beside each
+    /// Write only the task files: no ground-truth side file `<TASK>_demo.truth.h5` beside each
     /// (one left there by an earlier run is removed, as it would describe the old task file)
     #[arg(long)]
     pub no_truth: bool,

@@ -7,8 +7,8 @@
 //! bits. Within one shape and one layout the order is the same for every row, whatever its
 //! position and whatever the other rows hold (measured on the `gemm` crate: every row of a
 //! 512-row product bit-equal to the same row at the top of another, docs/kernels.md §5), so
-//! here every product is cut into blocks of one fixed size — [`ROW_BLOCK`] rows of a 2-D
-//! product, [`BATCH_BLOCK`] matrices of a batched one — the last block padded with zeros, each
+//! here every product is cut into blocks of one fixed size — `ROW_BLOCK` rows of a 2-D
+//! product, `BATCH_BLOCK` matrices of a batched one — the last block padded with zeros, each
 //! block one candle matmul, the pieces put back together and the padding dropped. On the CPU
 //! kernels of `ljepa_kernels` this module is not used: their sums do not depend on the row
 //! count (docs/kernels.md §5), and the products that still go to candle there keep candle's one
@@ -30,8 +30,8 @@ pub(crate) const BATCH_BLOCK: usize = 16;
 
 /// `a · b` as candle's matmul computes it, except off the kernels of `ljepa_kernels` (see the
 /// module note), where it runs in blocks of one fixed shape: a 2-D `a` [M, K] with a 2-D `b`
-/// [K, N] in blocks of [`ROW_BLOCK`] rows of `a`; batched operands [G, .., M, K] · [G, .., K,
-/// N] in blocks of [`BATCH_BLOCK`] along G. Differentiable (narrow, zero padding and cat are).
+/// [K, N] in blocks of `ROW_BLOCK` rows of `a`; batched operands [G, .., M, K] · [G, .., K,
+/// N] in blocks of `BATCH_BLOCK` along G. Differentiable (narrow, zero padding and cat are).
 pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     if kernels_run_on(a.device()) {
         return a.matmul(b);

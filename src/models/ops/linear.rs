@@ -52,7 +52,7 @@ impl CustomOp2 for GemmWt {
     }
 }
 
-/// [`matmul_wt`] for inference: f32 CPU through the small GEMM on AVX-512, else [`GemmWt`] (no zero
+/// [`matmul_wt`] for inference: f32 CPU through the small GEMM on AVX-512, else `GemmWt` (no zero
 /// fill); off the CPU or off f32, candle's matmul.
 pub fn matmul_wt_inference(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     if !(kernels_run_on(x.device()) && x.dtype() == DType::F32 && w.dtype() == DType::F32) {

@@ -16,7 +16,7 @@
 //! the inference matmuls from the small AVX-512 GEMM to the `gemm` crate (to measure the two
 //! against each other); `LJEPA_KERNELS=candle` turns every kernel off and runs candle's ops on
 //! the CPU too — the ops the CUDA build runs on a GPU, so that path can be held to the fixtures
-//! on a machine without one ([`kernels_run_on`]). Imports run downward only: the kernels below,
+//! on a machine without one (`kernels_run_on`). Imports run downward only: the kernels below,
 //! the layers and models above (docs/kernels.md).
 
 use candle_core::{bail, CpuStorage, Device, Layout, Result, Storage, Tensor, WithDType};

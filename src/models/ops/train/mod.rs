@@ -35,7 +35,7 @@ use candle_core::{
 };
 use ljepa_kernels::train::{self, Real};
 
-/// The activation of [`bias_act_with`]: identity, exact GELU or ReLU.
+/// The activation of `bias_act_with`: identity, exact GELU or ReLU.
 pub use ljepa_kernels::train::Act;
 
 use super::{contiguous, kernels_run_on, with_values};

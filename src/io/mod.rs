@@ -1,0 +1,18 @@
+//! The I/O layer: every file the toolkit reads or writes goes through here — the exported model
+//! files and the models built from them, safetensors outputs and inputs, atomic
+//! temporary-then-rename writes, input hashes, and the crash points of the resume tests. The
+//! models (`models::*`) are built from `(cfg, vb)` and never import this module.
+
+mod atomic;
+mod crash;
+pub mod exported;
+mod hash;
+mod models;
+mod safetensors;
+
+pub(crate) use atomic::{hostname, remove_dead_temps, temp_path, write_atomic, write_bytes_atomic};
+pub(crate) use crash::{crash_point, crash_points_armed};
+pub use exported::{read_header, LjepaFile, TensorEntry};
+pub use hash::{hex, sha256_file};
+pub(crate) use hash::file_label;
+pub use safetensors::{read_input_tensors, save_safetensors};
