@@ -68,10 +68,13 @@ def test_the_closed_loop_in_python_is_the_clis(data, tmp_path):
     settings = dict(episodes=6, seed=2, samples=16, iterations=2, elites=4, horizon=3, receding=2,
                     tasks=5, demo_steps=40, budget=80, tolerance=0.045, image_size=64)
     out = tmp_path / "cl"
-    args = ["plan", "closed-loop", "--encoder", TINY_ENCODER, "--slots", data["slots"],
+    # the environment's episodes are the CLI's expert-final protocol (docs/planning.md §4.1)
+    args = ["plan", "closed-loop", "--protocol", "expert-final", "--no-true-state",
+            "--encoder", TINY_ENCODER, "--slots", data["slots"],
             "--predictor", TINY_PLAN_PREDICTOR, "--no-progress", "--out", out]
+    flag = {"seed": "seeds", "budget": "eval-budget"}
     for k, v in settings.items():
-        args += [f"--{k.replace('_', '-')}", v]
+        args += [f"--{flag.get(k, k.replace('_', '-'))}", v]
     cli(*args)
     report = json.loads((out / "closed_loop.json").read_text())
     (cli_run,) = [o for o in report["outcomes"] if o["policy"] == "predictor"]
