@@ -59,10 +59,12 @@ demo: build demo-weights
 
 # planning with the demo's v6b and v6e checkpoints (after `just demo`): offline on its test slots, and the closed-loop ladder in the
 # synthetic world under the public evaluate-from-dataset protocol (docs/planning.md §4): one seed, 50 episodes; the true-state rung at
-# the public CEM 300 × 30 × 30, the world models at 64 × 8 × 8 (the public size costs ≈ 80 s per plan on a 2-core host); resumes if killed
+# the public CEM 300 × 30 × 30, the world models at 64 × 8 × 8 (the public size costs ≈ 80 s per plan on a 2-core host); one world-model
+# episode took 12.5 s on this 2-core AMD EPYC host, so ≈ 35 min for the three rows (not yet timed whole); rung (b) is left to plan-study
+# (≈ 85 s per episode at its small CEM with the cores shared); resumes if killed
 demo-plan: build
     {{ljepa}} plan eval --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/plan_eval
-    {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --seeds 0 --samples 64 --iterations 8 --elites 8 --sim-samples 300 --sim-iterations 30 --sim-elites 30 --slot-sim --out out/demo/closed_loop
+    {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --seeds 0 --samples 64 --iterations 8 --elites 8 --sim-samples 300 --sim-iterations 30 --sim-elites 30 --out out/demo/closed_loop
 
 # the ladder at the public size (after `just demo`): three seeds × 50 episodes, every CEM 300 × 30 × 30 but rung (b)'s (64 × 8 × 8);
 # on a 2-core host the world-model rows take ≈ 80 s per plan (≈ 30 h for three checkpoints): meant for a CUDA host (--device cuda:0); resumes if killed
