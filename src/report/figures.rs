@@ -76,6 +76,12 @@ pub mod layout {
     pub const HEADER_HEIGHT: usize = 36;
     pub const LINE_HEIGHT: usize = 17;
     pub(crate) const FONT_PX: f64 = 13.0;
+    /// The row labels' text, larger than the caption's: they name what each row shows.
+    pub(crate) const ROW_FONT_PX: f64 = 16.0;
+    pub(crate) const ROW_LINE_HEIGHT: usize = 20;
+    /// Each column's `k = …` header, the largest text: the first line of the header.
+    pub(crate) const HEADER_FONT_PX: f64 = 19.0;
+    pub(crate) const HEADER_LINE_HEIGHT: usize = 20;
 
     /// (width, height) of the PNG.
     pub fn image_size(
@@ -891,38 +897,71 @@ fn draw(
             text(l, MARGIN, MARGIN + i * LINE_HEIGHT)?;
         }
         let header_top = MARGIN + lines.len() * LINE_HEIGHT;
+        let big = |px: f64| {
+            TextStyle::from(FontDesc::new(FontFamily::SansSerif, px, FontStyle::Normal))
+                .color(&BLACK)
+        };
+        let (header_style, row_style) = (big(HEADER_FONT_PX), big(ROW_FONT_PX));
         for (c, (&k, &f)) in opts.horizons.iter().zip(kept).enumerate() {
             let (x, _) = cell_origin(0, c);
-            text(&format!("k = {k}"), x, header_top + 1)?;
+            root.draw_text(
+                &format!("k = {k}"),
+                &header_style,
+                (x as i32, header_top as i32),
+            )
+            .map_err(|e| err(&e))?;
             text(
                 &format!("frame {f} (raw {})", src.frame_index[f]),
                 x,
-                header_top + 1 + LINE_HEIGHT,
+                header_top + HEADER_LINE_HEIGHT,
             )?;
         }
-        let mut labels_of_rows = vec![vec![format!("frame ({})", src.flip)]];
+        let row_font = FontDesc::new(FontFamily::SansSerif, ROW_FONT_PX, FontStyle::Normal);
+        // each row's label: its name in the row font, then its cosines per column in the
+        // caption's (a line as wide as four columns' values), as many lines as fit in a cell
+        let name_lines = |n: &str| -> Vec<(String, bool)> {
+            wrap(n, &row_font, LABEL_WIDTH - 6)
+                .into_iter()
+                .map(|l| (l, true))
+                .collect()
+        };
+        let mut labels_of_rows = vec![name_lines(&format!("frame ({})", src.flip))];
         for (name, row) in row_names.iter().zip(grid) {
-            let mut l = wrap(name, &font, LABEL_WIDTH - 6);
+            let mut l = name_lines(name);
             if row.iter().any(|c| c.cosine.is_some()) {
                 let v: Vec<String> = row
                     .iter()
                     .map(|c| c.cosine.map_or("-".into(), |x| format!("{x:.2}")))
                     .collect();
-                l.extend(wrap(
-                    &format!("cos {}", v.join(" ")),
-                    &font,
-                    LABEL_WIDTH - 6,
-                ));
+                l.extend(
+                    wrap(&format!("cos {}", v.join(" ")), &font, LABEL_WIDTH - 6)
+                        .into_iter()
+                        .map(|l| (l, false)),
+                );
             }
             labels_of_rows.push(l);
         }
-        let fit = (cell / LINE_HEIGHT).max(1);
+        let line_h = |big: bool| if big { ROW_LINE_HEIGHT } else { LINE_HEIGHT };
         for (r, l) in labels_of_rows.iter().enumerate() {
             let (_, y) = cell_origin(r, 0);
-            let shown = &l[..l.len().min(fit)];
-            let top = y + cell.saturating_sub(shown.len() * LINE_HEIGHT) / 2;
-            for (i, s) in shown.iter().enumerate() {
-                text(s, MARGIN, top + i * LINE_HEIGHT)?;
+            let mut shown = 0;
+            let mut used = 0;
+            for (_, big) in l {
+                if used + line_h(*big) > cell && shown > 0 {
+                    break;
+                }
+                used += line_h(*big);
+                shown += 1;
+            }
+            let mut top = y + cell.saturating_sub(used) / 2;
+            for (s, big) in &l[..shown] {
+                if *big {
+                    root.draw_text(s, &row_style, (MARGIN as i32, top as i32))
+                        .map_err(|e| err(&e))?;
+                } else {
+                    text(s, MARGIN, top)?;
+                }
+                top += line_h(*big);
             }
         }
         root.present().map_err(|e| err(&e))?;

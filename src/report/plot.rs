@@ -318,12 +318,18 @@ pub(crate) fn line_plot_png_with_refs(
     }
     let pad = ((y1 - y0) * 0.1).max(1e-4);
     (y0, y1) = (y0 - pad, y1 + pad);
-    let xpad = (x1 - x0) * 0.05;
+    let xpad = (x1 - x0) * 0.07;
     let ticks = axis_ticks(&xs, x0 - xpad, x1 + xpad, integer, 10);
     let y_ticks = axis_ticks(&[], y0, y1, false, 8);
     // series at the same x sit a little apart, so their interval bars do not cover each other
     let n = series.len();
-    let dodge = |i: usize| (i as f64 - (n as f64 - 1.0) / 2.0) * 0.012 * (x1 - x0);
+    // (1.5 % of the range apart, all of them within 8 % of it)
+    let gap = if n > 1 {
+        0.015f64.min(0.08 / (n - 1) as f64)
+    } else {
+        0.0
+    };
+    let dodge = |i: usize| (i as f64 - (n as f64 - 1.0) / 2.0) * gap * (x1 - x0);
     let tmp = crate::util::temp_path(path).with_extension("png");
     {
         let root = BitMapBackend::new(&tmp, SIZE).into_drawing_area();
