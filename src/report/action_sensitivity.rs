@@ -22,8 +22,8 @@ use crate::eval::windows::{
     Checkpoint, HistoryActions, Split, Window,
 };
 use crate::formats::REPORT_ACTION_SENSITIVITY;
+use crate::io::{save_safetensors, write_bytes_atomic};
 use crate::models::ops::Precision;
-use crate::util::{save_safetensors, write_bytes_atomic};
 
 pub(crate) const CONDITIONS: [&str; 4] = ["gt", "zero", "random", "shuffled"];
 
@@ -380,7 +380,7 @@ fn write_outputs(
     dumps: &[(String, Tensor)],
 ) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
-    crate::util::remove_dead_temps(out);
+    crate::io::remove_dead_temps(out);
     let mut text = serde_json::to_string_pretty(json)?;
     text.push('\n');
     write_bytes_atomic(&out.join("report.json"), text.as_bytes())?;

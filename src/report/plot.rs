@@ -330,7 +330,7 @@ pub(crate) fn line_plot_png_with_refs(
         0.0
     };
     let dodge = |i: usize| (i as f64 - (n as f64 - 1.0) / 2.0) * gap * (x1 - x0);
-    let tmp = crate::util::temp_path(path).with_extension("png");
+    let tmp = crate::io::temp_path(path).with_extension("png");
     {
         let root = BitMapBackend::new(&tmp, SIZE).into_drawing_area();
         let err = |e: &dyn std::fmt::Display| anyhow!("{}: cannot draw ({e})", path.display());

@@ -32,10 +32,10 @@ use crate::eval::windows::{
     load_checkpoints, load_windows, rollout_condition, Checkpoint, HistoryActions, Split, Window,
 };
 use crate::formats::REPORT_HORIZON_SWEEP;
+use crate::io::{save_safetensors, write_bytes_atomic};
 use crate::models::ops::Precision;
 use crate::report::plot::{line_plot_png_with_refs, RefLine, Series};
 use crate::report::stats::{bootstrap_mean, Estimate};
-use crate::util::{save_safetensors, write_bytes_atomic};
 
 #[derive(Debug, Clone)]
 pub struct SweepOptions {
@@ -233,7 +233,7 @@ pub fn run(o: &SweepOptions, device: &Device) -> Result<SweepOutput> {
     let md = markdown(o, &cks, &est, gt_est, trajs.len());
     std::fs::create_dir_all(&o.out)
         .with_context(|| format!("{}: cannot create", o.out.display()))?;
-    crate::util::remove_dead_temps(&o.out);
+    crate::io::remove_dead_temps(&o.out);
     let mut text = serde_json::to_string_pretty(&json)?;
     text.push('\n');
     write_bytes_atomic(&o.out.join("sweep.json"), text.as_bytes())?;
