@@ -40,11 +40,11 @@ use crate::data::slots::{Manifest, Stats};
 use crate::data::synth::{self, Scene};
 use crate::eval::windows::{load_checkpoints, Checkpoint};
 use crate::formats::REPORT_PLAN_CLOSED_LOOP;
+use crate::io::{sha256_file, write_bytes_atomic};
 use crate::models::ops::Precision;
 use crate::models::videosaur::VideoSaur;
 use crate::report::stats::{bootstrap_mean, Estimate};
 use crate::util::seeded_normal;
-use crate::io::{sha256_file, write_bytes_atomic};
 
 /// How episodes are drawn.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -320,6 +320,8 @@ pub fn distance(s: &Scene, st: &EpisodeSetup) -> f64 {
 /// episodes use streams 0 … 2: a demo drawn from a stream at or above this one is another
 /// keystream, so it cannot coincide with any demo `synth` writes, whatever the seeds.
 pub const HELD_OUT_STREAM: u64 = 0x6865_6c64_6f75_7400; // "heldout\0"
+                                                        // above the expert-final episodes' streams 0 … 2 (and synth's 0), checked when compiling
+const _: () = assert!(HELD_OUT_STREAM > 2);
 
 /// Draws given up on for one episode: a task whose object never moves `tolerance` within
 /// `goal_offset` steps of any demo is refused rather than looped on.
@@ -1695,7 +1697,6 @@ mod tests {
         let mut held = held_out_rng(0, 0, 0);
         assert_eq!(held.get_stream(), HELD_OUT_STREAM);
         assert_ne!(train.random::<u64>(), held.random::<u64>());
-        assert!(HELD_OUT_STREAM > 2);
     }
 
     #[test]
