@@ -30,15 +30,17 @@ def test_encode_is_the_cli_encode(tmp_path, dtype):
         assert np.array_equal(got[k], want[k]), f"{k}: max |diff| {np.abs(got[k] - want[k]).max()}"
 
 
-@pytest.mark.xfail(strict=True, reason="known, not fixed: a clip's slots in a batch of two clips "
-                   "differ from the clip alone by ~4e-6 (the library's scan over B > 1; `ljepa "
-                   "extract` and the stream always scan one clip)")
 def test_encode_batch_of_clips_is_each_clip_alone():
     enc = ljepa.Encoder.load(TINY_ENCODER)
     a, b = clip(seed=1), clip(seed=2)
     both = enc.encode(np.stack([a, b]), seed=7, frame_batch=3)
     # a batch of B clips draws noise [B,N,D] from one seed: clip 0 is the clip alone
     assert np.array_equal(both[0], enc.encode(a, seed=7, frame_batch=16))
+    # the masks too, the decoder's included
+    kw = dict(seed=7, masks=True, decoder_masks=True)
+    batched, alone = enc.encode(np.stack([a, b]), **kw), enc.encode(a, **kw)
+    for k in alone:
+        assert np.array_equal(batched[k][0], alone[k]), k
 
 
 def test_stream_is_extract(data):

@@ -10,7 +10,6 @@
 //! VideoSAUR's own transformer blocks (used by no other model) beside the slot attention, the
 //! decoder and the whole encoder.
 
-
 use candle_core::{Device, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
@@ -494,7 +493,8 @@ pub struct ScanStep {
 pub enum EncodeStage {
     /// This many more frames went through the backbone.
     Backbone(usize),
-    /// This many more time steps of the slot-attention scan (over every clip at once).
+    /// This many more time steps of one clip's slot-attention scan (the clips are scanned one
+    /// after the other).
     SlotAttention(usize),
     /// The decoder's masks, for every frame at once.
     Decoder,
@@ -694,8 +694,8 @@ impl VideoSaur {
     }
 
     /// [`encode`](Self::encode), reporting each finished piece of work to `on_progress` (a
-    /// progress bar): B·T frames through the backbone, T time steps of slot attention, then the
-    /// decoder. The observer sees counts only, so the numbers are those of `encode`.
+    /// progress bar): B·T frames through the backbone, B·T time steps of slot attention (each
+    /// clip's scan alone, so a clip's slots do not depend on the others), then the decoder. The observer sees counts only, so the numbers are those of `encode`.
     pub fn encode_observed(
         &self,
         frames: &Tensor,
@@ -726,13 +726,33 @@ impl VideoSaur {
             None
         };
         let slots0 = self.initial_slots(noise)?;
-        let (slots, predicted_slots, masks) =
-            self.scan_observed(&slots0, &features, on_progress)?;
+        // each clip's scan alone: slot attention's reductions over a batch of clips need not
+        // give a clip the bits it gets alone (measured: ~4e-6 in a batch of two), and a clip's
+        // slots must not depend on the clips it was passed with
+        let (mut slots, mut predicted_slots, mut masks) = (vec![], vec![], vec![]);
+        for i in 0..b {
+            let (s, p, m) = self.scan_observed(
+                &slots0.narrow(0, i, 1)?,
+                &features.narrow(0, i, 1)?,
+                on_progress,
+            )?;
+            slots.push(s);
+            predicted_slots.push(p);
+            masks.push(m);
+        }
+        let (slots, predicted_slots, masks) = (
+            Tensor::cat(&slots, 0)?,
+            Tensor::cat(&predicted_slots, 0)?,
+            Tensor::cat(&masks, 0)?,
+        );
         let decoder_masks = if opts.decoder {
+            // each clip alone as well: the SlotMixer decoder's rows are not invariant to how
+            // many frames share a call (measured ~3e-8 between a clip alone and in a batch)
             let n = slots.dim(2)?;
-            let d = self
-                .decoder_masks(&slots.flatten_to(1)?)?
-                .reshape((b, t, n, p))?;
+            let per_clip = (0..b)
+                .map(|i| self.decoder_masks(&slots.get(i)?))
+                .collect::<Result<Vec<_>>>()?;
+            let d = Tensor::stack(&per_clip, 0)?.reshape((b, t, n, p))?;
             on_progress(EncodeStage::Decoder);
             Some(d)
         } else {

@@ -9,13 +9,13 @@ use candle_core::Tensor;
 use clap::Args;
 use serde_json::json;
 
-use libero_jepa::io::LjepaFile;
 use libero_jepa::data::clip::Clip;
 use libero_jepa::device::parse_device;
 use libero_jepa::formats::{kind, metadata};
+use libero_jepa::io::LjepaFile;
+use libero_jepa::io::{save_safetensors, sha256_file};
 use libero_jepa::models::videosaur::{EncodeOptions, EncodeStage, EncoderOutput, VideoSaur};
 use libero_jepa::util::seeded_normal;
-use libero_jepa::io::{save_safetensors, sha256_file};
 
 #[derive(Args, Debug, Clone)]
 pub struct EncodeArgs {
@@ -147,7 +147,7 @@ fn encode_with_bar(
 ) -> Result<EncoderOutput> {
     let (b, t) = (frames.dim(0)?, frames.dim(1)?);
     let (bar, _shown) = libero_jepa::progress::bar(
-        (b * t + t + usize::from(opts.decoder)) as u64,
+        (2 * b * t + usize::from(opts.decoder)) as u64,
         "{bar:40} {pos}/{len} {msg} {elapsed} eta {eta}",
         progress,
     );
