@@ -610,7 +610,29 @@ struct Observer<'a> {
     features: Vec<Tensor>,
 }
 
-impl Observer<'_> {
+impl<'a> Observer<'a> {
+    /// An observer of an episode's frames and the initial slots of its scan, seeded as
+    /// `extract` seeds a demo's (the episode's seed plus its index).
+    fn for_episode(
+        enc: &'a VideoSaur,
+        size: usize,
+        ep: &ProtocolEpisode,
+        device: &Device,
+    ) -> Result<(Self, Tensor)> {
+        let noise = seeded_normal(
+            ep.seed.wrapping_add(ep.index as u64),
+            &[1, enc.cfg.num_slots, enc.cfg.slot_dim],
+            device,
+        )?;
+        let obs = Observer {
+            enc,
+            size,
+            device: device.clone(),
+            features: vec![],
+        };
+        Ok((obs, enc.initial_slots(&noise)?))
+    }
+
     fn features_of(&self, rgb: &[u8]) -> Result<Tensor> {
         let c = &self.enc.cfg;
         let f = preprocess_rgb(
@@ -1239,22 +1261,14 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
                             let res = match row {
                                 Row::Model(c) => {
                                     let (enc, _) = enc.as_ref().expect("checked: an encoder");
-                                    let noise = seeded_normal(
-                                        ep.seed.wrapping_add(ep.index as u64),
-                                        &[1, enc.cfg.num_slots, enc.cfg.slot_dim],
-                                        device,
-                                    )?;
+                                    let (obs, slots0) =
+                                        Observer::for_episode(enc, o.image_size, ep, device)?;
                                     let mut p = WorldModel {
                                         c,
                                         m: &m,
                                         st,
-                                        obs: Observer {
-                                            enc,
-                                            size: o.image_size,
-                                            device: device.clone(),
-                                            features: vec![],
-                                        },
-                                        slots0: enc.initial_slots(&noise)?,
+                                        obs,
+                                        slots0,
                                         goal_slots: None,
                                         cost: o.cost,
                                         batch: o.batch,
@@ -1268,20 +1282,12 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
                                 }
                                 Row::SlotSim => {
                                     let (enc, _) = enc.as_ref().expect("checked: an encoder");
-                                    let noise = seeded_normal(
-                                        ep.seed.wrapping_add(ep.index as u64),
-                                        &[1, enc.cfg.num_slots, enc.cfg.slot_dim],
-                                        device,
-                                    )?;
+                                    let (obs, slots0) =
+                                        Observer::for_episode(enc, o.image_size, ep, device)?;
                                     let mut p = SlotSim {
                                         st,
-                                        obs: Observer {
-                                            enc,
-                                            size: o.image_size,
-                                            device: device.clone(),
-                                            features: vec![],
-                                        },
-                                        slots0: enc.initial_slots(&noise)?,
+                                        obs,
+                                        slots0,
                                         goal_slots: None,
                                     };
                                     let c = cem_slot_sim.as_ref().expect("the rung is on");
