@@ -1,5 +1,6 @@
-"""`ljepa plan closed-loop` in Python: the gymnasium environment ``ljepa/Tabletop-v0`` driven by
-``ljepa.Encoder`` (streaming) and ``ljepa.Planner``, step for step as the CLI runs its planner.
+"""`ljepa plan closed-loop --protocol expert-final` in Python: the gymnasium environment
+``ljepa/Tabletop-v0`` driven by ``ljepa.Encoder`` (streaming) and ``ljepa.Planner``, step for
+step as the CLI runs its planner.
 Its per-episode successes are the CLI's for the same models, seeds and CEM size.
 
     .venv/bin/python examples/closed_loop.py --encoder weights/videosaur_demo.safetensors \\

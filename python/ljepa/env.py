@@ -1,6 +1,7 @@
 """The synthetic tabletop world of ``ljepa synth`` as a gymnasium environment, ``ljepa/Tabletop-v0``.
 
-An episode is what ``ljepa plan closed-loop --seed S`` calls its episode ``e``:
+An episode is what ``ljepa plan closed-loop --protocol expert-final --seeds S`` calls its
+episode ``e``:
 ``env.reset(seed=S, options={"episode": e})`` draws task ``e mod tasks``, its initial scene, and
 the goal that the scripted expert reaches in ``demo_steps`` steps. Success is the task's object
 within ``tolerance`` metres of its goal position, checked after every step as the CLI checks it.

@@ -1448,8 +1448,8 @@ fn write_robomimic(
 // ------------------------------------------------------------------------------------------------
 // The synthetic world
 
-/// One episode of `ljepa synth`'s tabletop world, drawn as `ljepa plan closed-loop --seed seed`
-/// draws its episode `episode` (task `episode mod tasks`, its initial scene, and the goal the
+/// One episode of `ljepa synth`'s tabletop world, drawn as `ljepa plan closed-loop --protocol
+/// expert-final --seeds seed` draws its episode `episode` (task `episode mod tasks`, its initial scene, and the goal the
 /// scripted expert reaches in `demo_steps` steps). The gymnasium environment
 /// `ljepa/Tabletop-v0` (ljepa.env) is built on it.
 #[pyclass(module = "ljepa._native")]
