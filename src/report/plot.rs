@@ -55,8 +55,12 @@ const PALETTE: [RGBColor; 6] = [
     RGBColor(204, 121, 167),
 ];
 
-/// Dash patterns (on, off) in pixels; `None` is a solid line.
-const DASHES: [Option<(u32, u32)>; 4] = [None, Some((18, 9)), Some((6, 6)), Some((2, 6))];
+/// A dash pattern: lengths in pixels, drawn and skipped in turn.
+type Dash = &'static [u32];
+
+/// The series' dash patterns; `None` is a solid line. No series is dash-dotted: that is the
+/// first reference line's.
+const DASHES: [Option<Dash>; 4] = [None, Some(&[18, 9]), Some(&[6, 6]), Some(&[2, 6])];
 
 #[derive(Clone, Copy)]
 enum Marker {
@@ -82,7 +86,7 @@ const MARKERS: [Marker; 6] = [
 #[derive(Clone, Copy)]
 struct Look {
     color: RGBColor,
-    dash: Option<(u32, u32)>,
+    dash: Option<Dash>,
     marker: Marker,
     /// Open markers are filled white, so they stay visible over the line.
     open: bool,
@@ -97,12 +101,12 @@ fn look(i: usize) -> Look {
     }
 }
 
-/// Reference lines: mid and dark grey, dashed and dash-dotted, thinner than the series.
-fn ref_look(i: usize) -> (RGBColor, (u32, u32)) {
+/// Reference lines: mid grey dash-dotted, then dark grey dotted, thinner than the series.
+fn ref_look(i: usize) -> (RGBColor, Dash) {
     if i % 2 == 0 {
-        (RGBColor(110, 110, 110), (12, 8))
+        (RGBColor(120, 120, 120), &[16, 5, 3, 5])
     } else {
-        (RGBColor(60, 60, 60), (4, 5))
+        (RGBColor(60, 60, 60), &[4, 5])
     }
 }
 
@@ -167,22 +171,21 @@ fn draw_marker<DB: DrawingBackend>(
     }
 }
 
-/// A polyline in backend pixels, solid or with the dash pattern (on, off) running on across
-/// its vertices.
+/// A polyline in backend pixels, solid or with the dash pattern running on across its
+/// vertices.
 fn draw_path<DB: DrawingBackend>(
     area: &DrawingArea<DB, Shift>,
     pts: &[(i32, i32)],
     color: RGBColor,
     width: u32,
-    dash: Option<(u32, u32)>,
+    dash: Option<Dash>,
 ) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
     let style = color.stroke_width(width);
-    let Some((on, off)) = dash else {
+    let Some(dash) = dash else {
         return area.draw(&PathElement::new(pts.to_vec(), style));
     };
-    let (on, off) = (on as f64, off as f64);
-    // distance into the current period of the pattern
-    let mut phase = 0.0f64;
+    // the pattern's piece and how far into it the path has gone
+    let (mut piece, mut into) = (0usize, 0.0f64);
     for w in pts.windows(2) {
         let (a, b) = (
             (w[0].0 as f64, w[0].1 as f64),
@@ -198,16 +201,15 @@ fn draw_path<DB: DrawingBackend>(
         };
         let mut t = 0.0;
         while t < len {
-            let (step, drawn) = if phase < on {
-                (on - phase, true)
-            } else {
-                (on + off - phase, false)
-            };
-            let end = (t + step).min(len);
-            if drawn {
+            let size = dash[piece] as f64;
+            let end = (t + size - into).min(len);
+            if piece % 2 == 0 {
                 area.draw(&PathElement::new(vec![at(t), at(end)], style))?;
             }
-            phase = (phase + end - t) % (on + off);
+            into += end - t;
+            if into >= size {
+                (piece, into) = ((piece + 1) % dash.len(), 0.0);
+            }
             t = end;
         }
     }
@@ -345,7 +347,7 @@ pub(crate) fn line_plot_png_with_refs(
             .map_err(|e| err(&e))?;
         // the legend: one entry per labelled reference line and per series, in a column right
         // of the plotting area, as wide as its longest label
-        let mut entries: Vec<(String, Option<Look>, Option<(RGBColor, (u32, u32))>)> = vec![];
+        let mut entries: Vec<(String, Option<Look>, Option<(RGBColor, Dash)>)> = vec![];
         for s in series.iter().enumerate() {
             entries.push((s.1.label.clone(), Some(look(s.0)), None));
         }
