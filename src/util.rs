@@ -24,7 +24,6 @@ pub trait Choice: Sized + Copy + PartialEq + 'static {
     }
 }
 
-
 /// Standard-normal values from a seeded ChaCha8 stream. candle's CPU RNG cannot be seeded
 /// (docs/candle.md §0.5), so every random tensor of the toolkit comes from here.
 pub fn seeded_normal(seed: u64, shape: &[usize], device: &Device) -> Result<Tensor> {
@@ -131,5 +130,4 @@ mod tests {
             .unwrap();
         assert_eq!(one.install(|| on_pool_hot(8, sums)), want);
     }
-
 }

@@ -17,8 +17,8 @@ use std::process::Command;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarBuilder;
 use common::*;
-use libero_jepa::io::LjepaFile;
 use libero_jepa::formats::{self, kind};
+use libero_jepa::io::LjepaFile;
 use libero_jepa::models::aloe::{Aloe, AloeConfig, PAD_WORD};
 use libero_jepa::models::cjepa::{FixedDropout, SeededDropout};
 

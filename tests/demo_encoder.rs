@@ -15,10 +15,10 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 use common::*;
-use libero_jepa::io::read_header;
 use libero_jepa::data::libero::{list_task_files, Flip, TaskFile};
 use libero_jepa::data::truth::{read_truth, truth_path};
 use libero_jepa::eval::ari::{adjusted_rand_index, argmax_slots, fg_ari, upsample_masks};
+use libero_jepa::io::read_header;
 use libero_jepa::io::save_safetensors;
 use ndarray::{s, Array3, Array4};
 

@@ -8,8 +8,8 @@ use std::path::Path;
 
 use candle_core::Device;
 use common::*;
-use libero_jepa::io::read_header;
 use libero_jepa::formats::KEY_CONFIG;
+use libero_jepa::io::read_header;
 
 fn config_of(path: &Path) -> serde_json::Value {
     let (meta, _) = read_header(path).unwrap();

@@ -13,9 +13,9 @@ use std::sync::OnceLock;
 use candle_core::{Device, Tensor};
 use common::*;
 use libero_jepa::io::read_header;
+use libero_jepa::io::save_safetensors;
 use libero_jepa::report::figures::layout;
 use libero_jepa::util::seeded_normal;
-use libero_jepa::io::save_safetensors;
 use serde_json::Value;
 
 const HORIZONS: &str = "1,3,5";

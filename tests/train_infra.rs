@@ -6,8 +6,8 @@ mod common;
 use std::collections::{BTreeMap, HashMap};
 
 use candle_core::{DType, Device, Tensor, Var};
-use libero_jepa::io::LjepaFile;
 use libero_jepa::formats::{kind, TRAIN_META_VERSION};
+use libero_jepa::io::LjepaFile;
 use libero_jepa::train::checkpoint::{self as tck, LoopSettings, TrainCheckpoint, TrainMeta};
 use libero_jepa::train::ema::Ema;
 use libero_jepa::train::metrics::{MetricsWriter, StepRecord};

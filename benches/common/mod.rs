@@ -17,11 +17,11 @@ use std::time::Instant;
 use anyhow::{bail, Result};
 use candle_core::{DType, Device, Tensor, Var};
 
-use libero_jepa::io::LjepaFile;
 use libero_jepa::finetune::config::{FinetuneConfig, Overrides, Preset};
 use libero_jepa::finetune::loss::{build, Batch, FinetuneModel};
 use libero_jepa::finetune::run::{initial_vars, param_groups, step_losses, training_model_config};
 use libero_jepa::formats::kind;
+use libero_jepa::io::LjepaFile;
 use libero_jepa::models::cjepa::CjepaConfig;
 use libero_jepa::train::ema::Ema;
 use libero_jepa::train::optim::AdamW;

@@ -20,8 +20,6 @@ use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
-use libero_jepa::eval::horizons::Horizons;
-use libero_jepa::io::LjepaFile;
 use libero_jepa::data::extract::{action_offset_for, kept_frames};
 use libero_jepa::data::libero::{apply_flip, Flip, TaskFile, Variant};
 use libero_jepa::data::preprocess::preprocess_rgb;
@@ -29,6 +27,7 @@ use libero_jepa::data::slots::{read_demo, Manifest, Stats};
 use libero_jepa::data::synth::{self, Scene};
 use libero_jepa::device::parse_device;
 use libero_jepa::error::{kind, ErrorKind, WrongType};
+use libero_jepa::eval::horizons::Horizons;
 use libero_jepa::eval::rollout::{
     required_action_rows, ActionCondition, ActionStats, RolloutOptions, ZeroMode,
 };
@@ -39,6 +38,7 @@ use libero_jepa::finetune::config::{FinetuneConfig, Overrides, Preset};
 use libero_jepa::finetune::loss::PredLoss;
 use libero_jepa::finetune::run::{run as run_finetune, RunInputs, StepProgress};
 use libero_jepa::formats::kind as file_kind;
+use libero_jepa::io::LjepaFile;
 use libero_jepa::models::cjepa::{Cjepa, CjepaConfig, MaskingMode};
 use libero_jepa::models::ops::Precision;
 use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};

@@ -34,15 +34,15 @@ use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{list_task_files, read_int_attr, read_string_attr, Flip, TaskFile, Variant};
 use super::lock::{Acquired, TaskLock};
 use super::preprocess::preprocess_rgb;
-use crate::io::LjepaFile;
 use crate::formats::{
     kind, KEY_CACHE, MANIFEST_FORMAT, MANIFEST_NAME, PARTIAL_DIR, SLOTS_FORMAT,
     SLOTS_FORMAT_VERSION,
 };
+use crate::io::LjepaFile;
+use crate::io::{crash_point, remove_dead_temps, sha256_file, write_atomic, write_bytes_atomic};
 use crate::models::ops::Precision;
 use crate::models::videosaur::{VideoSaur, VideoSaurConfig};
 use crate::util::seeded_normal;
-use crate::io::{crash_point, remove_dead_temps, sha256_file, write_atomic, write_bytes_atomic};
 
 /// Fraction of each task's demos (the last ones by number) held out as the test split.
 pub const TEST_FRACTION: f64 = 0.1;

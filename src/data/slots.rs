@@ -12,8 +12,8 @@ use candle_core::{Device, Tensor};
 use serde_json::Value;
 
 use crate::formats::{MANIFEST_FORMAT, MANIFEST_NAME};
-use crate::models::cjepa::CjepaConfig;
 use crate::io::sha256_file;
+use crate::models::cjepa::CjepaConfig;
 
 /// Per-dimension z-score statistics. Dimensions whose std is below `STD_FLOOR` (constant over the
 /// training split, e.g. an unused rotation axis) are left unscaled (std taken as 1), so that

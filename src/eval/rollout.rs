@@ -440,4 +440,3 @@ pub fn condition_actions(
         1,
     )?)
 }
-

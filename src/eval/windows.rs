@@ -20,13 +20,13 @@ use super::hungarian::{linear_sum_assignment, slot_cost, SlotCost};
 use super::rollout::{
     condition_actions, rollout, ActionCondition, ActionStats, Actions, RolloutOptions,
 };
-use crate::io::LjepaFile;
 use crate::data::slots::{read_demo, Manifest};
 use crate::formats::{kind, KEY_SOURCE, KEY_TRAIN};
+use crate::io::sha256_file;
+use crate::io::LjepaFile;
 use crate::models::cjepa::Cjepa;
 use crate::models::ops::Precision;
 use crate::train::trainer::{kept_checkpoint_path, CHECKPOINT_FILE, KEPT_CHECKPOINT_PREFIX};
-use crate::io::sha256_file;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "lowercase")]

@@ -28,9 +28,10 @@ use super::config::FinetuneConfig;
 use super::data::Windows;
 use super::eval::{plot_delta, EvalResult, EvalSet, EvalSpec};
 use super::loss::{build, Batch, Draws, FinetuneModel, InverseDynamics, Losses, INV_PREFIX};
-use crate::io::LjepaFile;
 use crate::data::slots::Manifest;
 use crate::formats::kind;
+use crate::io::LjepaFile;
+use crate::io::{sha256_file, write_bytes_atomic};
 use crate::models::cjepa::{
     draw_keep_mask, expected_tensor_names, fixed_mask_indices, Cjepa, CjepaConfig, DropoutSource,
     MaskingConfig, MaskingMode,
@@ -40,7 +41,6 @@ use crate::train::optim::ParamGroup;
 use crate::train::rng::{epoch_batch, TrainRng};
 use crate::train::schedule::Schedule;
 use crate::train::trainer::{StepCtx, StepLoss, Trainer, TrainerConfig};
-use crate::io::{sha256_file, write_bytes_atomic};
 
 pub(crate) const EVAL_FILE: &str = "eval.jsonl";
 pub(crate) const PLOT_FILE: &str = "delta_vs_step.png";

@@ -20,7 +20,6 @@ pub(crate) fn hostname() -> String {
         .unwrap_or_else(|| "host".into())
 }
 
-
 /// A temporary sibling of `path` (same folder, so the final rename is atomic), unique to this
 /// machine, process and call: `.<name>.<pid>@<host>.<n>.tmp` (the pid alone let two threads
 /// writing the same file share one temporary name; the host tells apart the shards of one
@@ -122,7 +121,6 @@ pub(crate) fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         Ok(())
     })
 }
-
 
 #[cfg(test)]
 mod tests {

@@ -16,7 +16,6 @@
 //! the whole model (with its file loading) are one model's parts that change together; the
 //! kernels they run are in `ops` and `ljepa_kernels`.
 
-
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{Linear, Module, VarBuilder};
 use rand::Rng;

@@ -28,11 +28,11 @@ use crate::eval::windows::{
     choose_windows, load_checkpoints, Checkpoint, HistoryActions, Split, Window,
 };
 use crate::formats::REPORT_PLAN_OFFLINE;
+use crate::io::write_bytes_atomic;
 use crate::models::ops::Precision;
 use crate::report::plot::{line_plot_png_with_refs, RefLine, Series};
 use crate::report::stats::{bootstrap_mean, Estimate};
 use crate::util::Choice;
-use crate::io::write_bytes_atomic;
 
 #[derive(Debug, Clone)]
 pub struct OfflineOptions {

@@ -19,7 +19,6 @@ use candle_core::{DType, Device, Tensor, D};
 use plotters::prelude::*;
 use serde_json::{json, Value};
 
-use crate::io::LjepaFile;
 use crate::data::libero::{read_string_attr, Flip, TaskFile};
 use crate::data::preprocess::preprocess_rgb_frame;
 use crate::data::slots::Manifest;
@@ -32,10 +31,11 @@ use crate::eval::windows::{
     HistoryActions, Split, Window,
 };
 use crate::formats::{kind, metadata};
+use crate::io::LjepaFile;
+use crate::io::{save_safetensors, sha256_file, write_bytes_atomic};
 use crate::models::ops::Precision;
 use crate::models::videosaur::VideoSaur;
 use crate::util::Choice;
-use crate::io::{save_safetensors, sha256_file, write_bytes_atomic};
 
 /// `report` field of figures.json.
 pub(crate) const REPORT_FIGURES: &str = "qualitative_rollouts";

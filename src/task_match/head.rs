@@ -9,11 +9,11 @@ use candle_core::{Device, Tensor};
 use serde_json::Value;
 
 use super::benchmark::{repeat_per_choice, text_ids, Choices, TaskMatchSpec, Vocab, CHOICES};
-use crate::io::LjepaFile;
 use crate::data::slots::Manifest;
 use crate::formats::{kind, metadata, KEY_SOURCE, KEY_TASK_MATCH};
-use crate::models::aloe::{Aloe, AloeConfig};
+use crate::io::LjepaFile;
 use crate::io::{save_safetensors, sha256_file};
+use crate::models::aloe::{Aloe, AloeConfig};
 
 pub(crate) struct TaskHead {
     pub model: Aloe,

@@ -30,10 +30,11 @@ use super::benchmark::{
     tokenize, trajectories, Choices, TaskMatchSpec, Trajectory, Vocab, CHOICES,
 };
 use super::head::{check_head_fits, write_head};
-use crate::io::LjepaFile;
 use crate::data::slots::{read_demo, Manifest};
 use crate::eval::windows::Split;
 use crate::formats::kind;
+use crate::io::LjepaFile;
+use crate::io::{sha256_file, write_bytes_atomic};
 use crate::models::aloe::{Aloe, AloeConfig};
 use crate::models::cjepa::{draw_keep_mask, DropoutSource};
 use crate::train::metrics::{read_evals, MetricsWriter, StepRecord};
@@ -41,7 +42,6 @@ use crate::train::optim::ParamGroup;
 use crate::train::rng::{epoch_batch, TrainRng};
 use crate::train::schedule::{Schedule, ScheduleKind};
 use crate::train::trainer::{StepCtx, StepLoss, Trainer, TrainerConfig};
-use crate::io::{sha256_file, write_bytes_atomic};
 
 pub const HEAD_FILE: &str = "head.safetensors";
 pub(crate) const EVAL_FILE: &str = "eval.jsonl";
@@ -206,7 +206,11 @@ impl TrajectorySet {
 
 /// The seeded choices of every trajectory of an evaluation set (one ChaCha8 stream over the
 /// trajectories in order).
-pub(crate) fn fixed_choices(trajs: &[Trajectory], pool: &[String], seed: u64) -> Result<Vec<Choices>> {
+pub(crate) fn fixed_choices(
+    trajs: &[Trajectory],
+    pool: &[String],
+    seed: u64,
+) -> Result<Vec<Choices>> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     trajs
         .iter()

@@ -22,8 +22,8 @@ use serde::{Deserialize, Serialize};
 use super::ema::{EmaMeta, EMA_PREFIX};
 use super::optim::OptimMeta;
 use super::rng::RngState;
-use crate::io::LjepaFile;
 use crate::formats::{metadata, KEY_SOURCE, KEY_TRAIN, TRAIN_META_VERSION};
+use crate::io::LjepaFile;
 
 pub(crate) const OPTIM_PREFIX: &str = "optim.";
 

@@ -106,10 +106,7 @@ impl MetricsWriter {
         if crate::io::crash_points_armed() {
             let (head, tail) = rest.split_at(rest.len() / 2);
             self.file.write_all(head).and_then(|_| self.file.flush())?;
-            crate::io::crash_point(&format!(
-                "torn-line:{}",
-                crate::io::file_label(&self.path)
-            ));
+            crate::io::crash_point(&format!("torn-line:{}", crate::io::file_label(&self.path)));
             rest = tail;
         }
         self.file

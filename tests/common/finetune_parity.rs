@@ -12,8 +12,8 @@ use std::path::Path;
 
 use anyhow::{ensure, Context, Result};
 use candle_core::{DType, Device, Tensor, Var};
-use libero_jepa::io::LjepaFile;
 use libero_jepa::finetune::loss::{build, Batch, Draws, LossConfig, PredLoss};
+use libero_jepa::io::LjepaFile;
 use libero_jepa::models::cjepa::{CjepaConfig, DropoutSource, FixedDropout};
 use libero_jepa::models::ops::Precision;
 

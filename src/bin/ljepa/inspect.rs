@@ -5,8 +5,8 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 use clap::Args;
 
-use libero_jepa::io::read_header;
 use libero_jepa::formats::{KEY_CONFIG, KEY_KIND, KEY_SOURCE, KEY_VERSION};
+use libero_jepa::io::read_header;
 
 #[derive(Args, Debug, Clone)]
 pub struct InspectArgs {

@@ -9,11 +9,11 @@ use candle_core::Tensor;
 use clap::Args;
 use serde_json::json;
 
-use libero_jepa::io::LjepaFile;
 use libero_jepa::device::parse_device;
 use libero_jepa::formats::{kind, metadata};
-use libero_jepa::models::cjepa::Cjepa;
+use libero_jepa::io::LjepaFile;
 use libero_jepa::io::{read_input_tensors, save_safetensors, sha256_file};
+use libero_jepa::models::cjepa::Cjepa;
 
 #[derive(Args, Debug, Clone)]
 pub struct PredictArgs {
