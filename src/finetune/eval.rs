@@ -128,9 +128,9 @@ pub(crate) fn plot_delta(path: &Path, label: &str, points: &[(u64, EvalResult)])
     let k = points.first().map(|p| p.1.horizon).unwrap_or(10);
     line_plot_png(
         path,
-        &format!("GT - Zero gap at k = {k} during fine-tuning"),
-        "training step",
-        &format!("delta cos@{k} (GT - Zero)"),
+        &format!("Action sensitivity at k = {k} during fine-tuning"),
+        "fine-tuning step (optimiser updates)",
+        &format!("Δ cos@{k} = cos(GT actions) − cos(zero actions)"),
         &[Series {
             label: label.to_string(),
             points: points.iter().map(|(s, r)| (*s as f64, r.delta)).collect(),
