@@ -201,14 +201,19 @@ fn draw_path<DB: DrawingBackend>(
         };
         let mut t = 0.0;
         while t < len {
-            let size = dash[piece] as f64;
-            let end = (t + size - into).min(len);
-            if piece % 2 == 0 {
+            let rest = dash[piece] as f64 - into;
+            let end = (t + rest).min(len);
+            if piece % 2 == 0 && end > t {
                 area.draw(&PathElement::new(vec![at(t), at(end)], style))?;
             }
-            into += end - t;
-            if into >= size {
+            // Either the piece ends on this segment (the next piece starts there) or the segment
+            // ends inside the piece. Deciding it by comparing positions, not by accumulating
+            // `into` up to the piece's size, means rounding can never leave a sliver of a piece
+            // that no step gets past (that looped forever).
+            if t + rest <= len {
                 (piece, into) = ((piece + 1) % dash.len(), 0.0);
+            } else {
+                into += len - t;
             }
             t = end;
         }
