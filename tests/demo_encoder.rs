@@ -183,8 +183,13 @@ fn measure(dir: &Path, synth_args: &[&str], frames: usize) -> Measured {
 
 /// Checks the README's quotes of `m` (`{prefix}decoder masks: FG-ARI 0.779` and the like) and the
 /// floors.
-fn check(m: &Measured, prefix: &str, readme_values: [f64; 3]) {
-    let readme = std::fs::read_to_string(root().join("README.md")).unwrap();
+fn check(m: &Measured, row: &str, readme_values: [f64; 3]) {
+    // docs/results.md §2 quotes the numbers, one table row per set of held-out demos
+    let results = std::fs::read_to_string(root().join("docs/results.md")).unwrap();
+    let line = results
+        .lines()
+        .find(|l| l.starts_with('|') && l.contains(row))
+        .unwrap_or_else(|| panic!("docs/results.md has no table row for `{row}`"));
     let [decoder, slot_attention, decoder_all] = readme_values;
     for (what, got, want) in [
         ("decoder masks: FG-ARI", m.decoder, decoder),
@@ -199,14 +204,14 @@ fn check(m: &Measured, prefix: &str, readme_values: [f64; 3]) {
             decoder_all,
         ),
     ] {
-        let quoted = format!("{prefix}{what} {want:.3}");
+        let quoted = format!("| {want:.3} ");
         assert!(
-            readme.contains(&quoted),
-            "README.md does not quote this test's number as `{quoted}`"
+            format!("{line} ").contains(&quoted),
+            "docs/results.md's row `{row}` does not quote {what} as {want:.3}: {line}"
         );
         assert!(
             (got - want).abs() <= TOLERANCE,
-            "{prefix}{what} {got:.4}, but the README says {want:.3} (± {TOLERANCE})"
+            "{row}, {what} {got:.4}, but docs/results.md says {want:.3} (± {TOLERANCE})"
         );
     }
     assert!(
@@ -234,7 +239,7 @@ fn demo_encoder_segments_held_out_demos_as_the_readme_says() {
     // the README quotes the same numbers, to three decimals
     check(
         &m,
-        "",
+        "seed 1234, 6 demos",
         [
             README_FG_ARI_DECODER,
             README_FG_ARI_SLOT_ATTENTION,
@@ -254,7 +259,7 @@ fn demo_encoder_on_more_held_out_demos() {
     assert_eq!(m.frames, 20 * MORE_FRAMES);
     check(
         &m,
-        "on 320 frames, ",
+        "seed 4321, 20 demos",
         [
             README_MORE_FG_ARI_DECODER,
             README_MORE_FG_ARI_SLOT_ATTENTION,
