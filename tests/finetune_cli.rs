@@ -323,6 +323,16 @@ fn presets_resolve_to_the_paper_recipes() {
         ),
         (Some(0.0), Some(2e-4))
     );
+    // the ablation: v6b's recipe at v6e's action-encoder lr, without the contrastive term
+    let ablation = resolved("v6b-lr5");
+    assert_eq!(
+        (
+            ablation["loss"]["contrastive"].as_f64(),
+            ablation["action_lr"].as_f64(),
+            ablation["lr"].as_f64()
+        ),
+        (Some(0.0), Some(1e-3), Some(2e-4))
+    );
     assert_eq!(resolved("v6d")["fac"], true);
     assert_eq!(resolved("v6f")["loss"]["inverse_dynamics"], 0.05);
     assert_eq!(resolved("oc-jepa")["mask_k"], 0);

@@ -10,7 +10,12 @@
 //! | v6b     | k=3 random | hmse   | –                         | no  | 2e-4      |
 //! | v6d     | k=3 random | hmse   | –                         | yes | 2e-4      |
 //! | v6e     | k=3 random | hmse   | contrastive λ 0.1, m 0.5  | no  | 1e-3      |
+//! | v6b-lr5 | k=3 random | hmse   | –                         | no  | 1e-3      |
 //! | v6f     | k=3 random | hmse   | inverse dynamics λ 0.05   | no  | 2e-4      |
+//!
+//! `v6b-lr5` is not one of the paper's variants but its missing ablation: v6e changes two things
+//! at once (the contrastive term and the 5× action-encoder lr), so v6b with v6e's action-encoder
+//! lr and without the contrastive term tells which of the two a difference comes from.
 //!
 //! All: base lr 2e-4, AdamW weight decay 0.01, EMA 0.996, cosine schedule without warmup or
 //! clipping (C-JEPA's CosineAnnealingLR, docs/cjepa.md §3.4), batch 64. Where the paper is loose:
@@ -39,6 +44,9 @@ pub enum Preset {
     V6d,
     /// Hungarian MSE + the contrastive action loss, action encoder at 5× lr (the paper's method)
     V6e,
+    /// v6b with v6e's 5× action-encoder lr and no contrastive term: the ablation that separates
+    /// v6e's two changes
+    V6bLr5,
     /// Hungarian MSE + inverse dynamics
     V6f,
 }
@@ -49,6 +57,7 @@ impl crate::util::Choice for Preset {
         ("v6b", Self::V6b),
         ("v6d", Self::V6d),
         ("v6e", Self::V6e),
+        ("v6b-lr5", Self::V6bLr5),
         ("v6f", Self::V6f),
     ];
 }
@@ -209,6 +218,7 @@ impl FinetuneConfig {
                     c.loss.margin = 0.5;
                     c.action_lr = ACTION_LR;
                 }
+                Preset::V6bLr5 => c.action_lr = ACTION_LR,
                 Preset::V6f => c.loss.inverse_dynamics = 0.05,
             }
         }
@@ -257,5 +267,77 @@ impl FinetuneConfig {
         c.eval_ema |= o.eval_ema;
         take!(c.dtype, o.dtype);
         c
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::Value;
+
+    /// The dotted paths of every leaf where `a` and `b` differ (a key present on one side only
+    /// counts as a difference).
+    fn differing_fields(a: &Value, b: &Value, path: &str, out: &mut Vec<String>) {
+        match (a, b) {
+            (Value::Object(x), Value::Object(y)) => {
+                let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+                for k in keys {
+                    let sub = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                    match (x.get(k), y.get(k)) {
+                        (Some(u), Some(v)) => differing_fields(u, v, &sub, out),
+                        _ => out.push(sub),
+                    }
+                }
+            }
+            _ if a != b => out.push(path.to_string()),
+            _ => {}
+        }
+    }
+
+    fn resolved(preset: Preset, init_mask: (usize, MaskingMode), init_fac: bool) -> Value {
+        let o = Overrides {
+            preset: Some(preset),
+            ..Overrides::default()
+        };
+        serde_json::to_value(FinetuneConfig::resolve(&o, init_mask, init_fac)).unwrap()
+    }
+
+    fn diff(a: &Value, b: &Value) -> Vec<String> {
+        let mut out = vec![];
+        differing_fields(a, b, "", &mut out);
+        out
+    }
+
+    #[test]
+    fn the_ablation_is_v6b_with_the_5x_action_encoder_lr_and_nothing_else() {
+        // over init files that disagree with the presets on masking and FAC, so that a preset
+        // leaving either to the init file would show up as a difference
+        for (init_mask, init_fac) in [
+            ((1, MaskingMode::Fixed), false),
+            ((0, MaskingMode::Random), true),
+        ] {
+            let v6b = resolved(Preset::V6b, init_mask, init_fac);
+            let ablation = resolved(Preset::V6bLr5, init_mask, init_fac);
+            let v6e = resolved(Preset::V6e, init_mask, init_fac);
+            // the whole stored config, every field: only the preset's name and the action lr
+            assert_eq!(diff(&v6b, &ablation), ["action_lr", "preset"]);
+            assert_eq!(ablation["preset"], "v6b-lr5");
+            let (base, fast) = (v6b["action_lr"].as_f64(), ablation["action_lr"].as_f64());
+            assert_eq!(base, Some(BASE_LR));
+            assert_eq!(fast, Some(5.0 * BASE_LR), "5x the base lr, v6e's multiplier");
+            // and v6e is the ablation plus the contrastive term: its lr is the same
+            assert_eq!(diff(&ablation, &v6e), ["loss.contrastive", "preset"]);
+            assert_eq!(v6e["action_lr"], ablation["action_lr"]);
+        }
+    }
+
+    #[test]
+    fn the_field_comparison_sees_a_nested_difference() {
+        let v6b = resolved(Preset::V6b, (1, MaskingMode::Fixed), false);
+        let mut changed = v6b.clone();
+        changed["loss"]["margin"] = Value::from(0.25);
+        changed["eval_stride"] = Value::from(2);
+        assert_eq!(diff(&v6b, &changed), ["eval_stride", "loss.margin"]);
+        assert!(diff(&v6b, &v6b).is_empty());
     }
 }

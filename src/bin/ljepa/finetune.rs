@@ -35,7 +35,7 @@ pub struct FinetuneArgs {
     /// Run folder: checkpoint.safetensors, metrics.jsonl, eval.jsonl, delta_vs_step.png
     #[arg(long)]
     pub out: PathBuf,
-    /// The paper's variants: oc-jepa, v6b (H-MSE), v6d (FAC), v6e (contrastive), v6f (inverse dynamics); options given here override it
+    /// The paper's variants: oc-jepa, v6b (H-MSE), v6d (FAC), v6e (contrastive), v6f (inverse dynamics); and v6b-lr5, the ablation (v6b with v6e's 5× action-encoder lr, no contrastive term); options given here override it
     #[arg(long, value_parser = crate::choice::<Preset>())]
     pub preset: Option<Preset>,
     /// Future-slot loss: hmse (Hungarian-matched, Σ over D) or mse (element mean) [default: hmse]
