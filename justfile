@@ -13,7 +13,7 @@ build:
 # full-size demo weights, made through our own export path: the seeded backbone plus the committed
 # trained encoder parts, and the committed pretrained predictor (remade when older than those)
 demo-weights:
-    test weights/videosaur_demo.safetensors -nt weights/videosaur_demo_trained.safetensors -a weights/videosaur_demo.safetensors -nt export/make_demo_weights.py -a weights/predictor_demo.safetensors -nt weights/predictor_demo_trained.safetensors || {{python}} export/make_demo_weights.py --out weights
+    test weights/videosaur_demo.safetensors -nt weights/videosaur_demo_trained.safetensors -a weights/videosaur_demo.safetensors -nt demo/make_demo_weights.py -a weights/predictor_demo.safetensors -nt weights/predictor_demo_trained.safetensors || {{python}} demo/make_demo_weights.py --out weights
 
 # the demo encoder's training (docs/models.md §2.6): 480 synthetic demos and 192 validation frames,
 # every term of the objective from the first step, one run from PyTorch's default initialisation
@@ -23,9 +23,9 @@ encoder_args := "--work out/demo_encoder --train-demos 60 --val-tasks 8 --val-de
 # 2-core host: 13 of data and cached backbone features, 54.5 of training at 0.45-0.67 s a step, the
 # rest evaluations; a killed run resumes from its last saved step), then remake the demo weights
 demo-encoder: build
-    {{python}} export/train_demo_encoder.py {{encoder_args}}
+    {{python}} demo/train_demo_encoder.py {{encoder_args}}
     # the pretrained demo predictor was trained on the old encoder's slots: `just demo-predictor` next
-    {{python}} export/make_demo_weights.py --out weights --untrained-predictor
+    {{python}} demo/make_demo_weights.py --out weights --untrained-predictor
 
 # pretrain the demo predictor from its seeded start on synthetic slots of the demo encoder (other
 # demos than `just demo`'s), score it against persistence, pack it for committing and remake the
@@ -33,14 +33,14 @@ demo-encoder: build
 # finetune pick up where they stopped)
 demo-predictor: build
     # writes the seeded start (predictor_demo_untrained) and leaves predictor_demo the committed one
-    {{python}} export/make_demo_weights.py --out weights
+    {{python}} demo/make_demo_weights.py --out weights
     {{ljepa}} synth --out out/pretrain/libero --tasks 10 --demos 20 --min-steps 64 --max-steps 88 --seed 100
     {{ljepa}} extract --encoder weights/videosaur_demo.safetensors --data out/pretrain/libero --out out/pretrain/slots
     {{ljepa}} finetune --init weights/predictor_demo_untrained.safetensors --slots out/pretrain/slots --out out/pretrain/run --preset v6b {{pretrain_args}} --seed 0 --resume
     {{ljepa}} report --slots out/pretrain/slots --predictor out/pretrain/run/checkpoint.safetensors --horizons 1,3,5,10 --seed 0 --out out/pretrain/report --dump-rollouts
-    {{python}} export/analyse_persistence.py out/pretrain/report/rollouts.safetensors --checkpoint run --out out/pretrain/report/persistence_split.md
-    {{python}} export/pack_demo_predictor.py out/pretrain/run/checkpoint.safetensors --report out/pretrain/report/report.json --out weights/predictor_demo_trained.safetensors
-    {{python}} export/make_demo_weights.py --out weights
+    {{python}} demo/analyse_persistence.py out/pretrain/report/rollouts.safetensors --checkpoint run --out out/pretrain/report/persistence_split.md
+    {{python}} demo/pack_demo_predictor.py out/pretrain/run/checkpoint.safetensors --report out/pretrain/report/report.json --out weights/predictor_demo_trained.safetensors
+    {{python}} demo/make_demo_weights.py --out weights
 
 # the main job on the embedded demo data: synthetic LIBERO files -> slots -> fine-tune the demo
 # predictor with v6b and v6e -> Table 1 and Figure 1 (the start and both runs), Figure 2 (one
@@ -91,14 +91,15 @@ demo-clip: build demo-weights
 fixtures: demo-weights
     #!/usr/bin/env bash
     set -euo pipefail
-    # the ALOE scripts make their own fixtures (fixtures-aloe), so they do not remake these
-    # (nor the planning scripts, fixtures-plan)
-    stamp=$(ls export/*.py | grep -v '/[a-z_]*\(aloe\|plan\)[a-z_]*\.py$' | xargs cat | sha256sum | cut -c1-16)
+    # over the exporters, the references and fixture makers, and the maker of the demo predictor's
+    # seeded start (the full finetune fixtures copy it); the ALOE scripts make their own fixtures
+    # (fixtures-aloe), so they do not remake these (nor the planning scripts, fixtures-plan)
+    stamp=$(ls export/*.py tests/reference/*.py demo/make_demo_weights.py | grep -v '/[a-z_]*\(aloe\|plan\)[a-z_]*\.py$' | xargs cat | sha256sum | cut -c1-16)
     if [ "$(cat fixtures/full/.stamp 2>/dev/null)" != "$stamp" ]; then
         rm -rf fixtures/full
-        {{python}} export/make_encoder_fixtures.py --size full --out fixtures/full/encoder
-        {{python}} export/make_predictor_fixtures.py --size full --out fixtures/full/predictor
-        {{python}} export/make_finetune_fixtures.py --size full --out fixtures/full/finetune --predictor weights/predictor_demo_untrained.safetensors
+        {{python}} tests/reference/make_encoder_fixtures.py --size full --out fixtures/full/encoder
+        {{python}} tests/reference/make_predictor_fixtures.py --size full --out fixtures/full/predictor
+        {{python}} tests/reference/make_finetune_fixtures.py --size full --out fixtures/full/finetune --predictor weights/predictor_demo_untrained.safetensors
         echo "$stamp" > fixtures/full/.stamp
     fi
 
@@ -107,10 +108,10 @@ fixtures: demo-weights
 fixtures-plan: fixtures
     #!/usr/bin/env bash
     set -euo pipefail
-    stamp=$(cat export/cjepa_ref.py export/import_finetuned.py export/plan_ref.py export/make_plan_fixtures.py | sha256sum | cut -c1-16)
+    stamp=$(cat tests/reference/cjepa_ref.py export/import_finetuned.py tests/reference/plan_ref.py tests/reference/make_plan_fixtures.py | sha256sum | cut -c1-16)
     if [ "$(cat fixtures/full_plan/.stamp 2>/dev/null)" != "$stamp" ]; then
         rm -rf fixtures/full_plan
-        {{python}} export/make_plan_fixtures.py --out fixtures/full_plan
+        {{python}} tests/reference/make_plan_fixtures.py --out fixtures/full_plan
         echo "$stamp" > fixtures/full_plan/.stamp
     fi
 
@@ -118,23 +119,23 @@ fixtures-plan: fixtures
 fixtures-aloe:
     #!/usr/bin/env bash
     set -euo pipefail
-    stamp=$(cat export/ljepa_format.py export/aloe_ref.py export/export_aloe.py export/make_aloe_fixtures.py | sha256sum | cut -c1-16)
+    stamp=$(cat export/ljepa_format.py tests/reference/aloe_ref.py export/export_aloe.py tests/reference/make_aloe_fixtures.py | sha256sum | cut -c1-16)
     if [ "$(cat fixtures/full_aloe/.stamp 2>/dev/null)" != "$stamp" ]; then
         rm -rf fixtures/full_aloe
-        {{python}} export/make_aloe_fixtures.py --size full --out fixtures/full_aloe
+        {{python}} tests/reference/make_aloe_fixtures.py --size full --out fixtures/full_aloe
         echo "$stamp" > fixtures/full_aloe/.stamp
     fi
 
 # the committed tiny fixtures (rerun after changing a reference module or exporter; commit the result)
 fixtures-tiny:
-    {{python}} export/make_encoder_fixtures.py --size tiny --out fixtures/encoder/tiny
-    {{python}} export/make_predictor_fixtures.py --size tiny --out fixtures/predictor/tiny
-    {{python}} export/make_hungarian_fixtures.py --out fixtures/hungarian/cases.json
-    {{python}} export/make_ari_fixtures.py --out fixtures/ari/cases.json
-    {{python}} export/make_optim_fixtures.py --out fixtures/train/tiny
-    {{python}} export/make_report_fixtures.py --out fixtures/report/tiny
-    {{python}} export/make_finetune_fixtures.py --size tiny --out fixtures/finetune/tiny
-    {{python}} export/make_aloe_fixtures.py --size tiny --out fixtures/aloe/tiny
+    {{python}} tests/reference/make_encoder_fixtures.py --size tiny --out fixtures/encoder/tiny
+    {{python}} tests/reference/make_predictor_fixtures.py --size tiny --out fixtures/predictor/tiny
+    {{python}} tests/reference/make_hungarian_fixtures.py --out fixtures/hungarian/cases.json
+    {{python}} tests/reference/make_ari_fixtures.py --out fixtures/ari/cases.json
+    {{python}} tests/reference/make_optim_fixtures.py --out fixtures/train/tiny
+    {{python}} tests/reference/make_report_fixtures.py --out fixtures/report/tiny
+    {{python}} tests/reference/make_finetune_fixtures.py --size tiny --out fixtures/finetune/tiny
+    {{python}} tests/reference/make_aloe_fixtures.py --size tiny --out fixtures/aloe/tiny
 
 # the whole test suite. Its builds have the `crash-points` feature (the resume tests crash the
 # binary at them), so the library is compiled once more than for `build`; the last step puts the
@@ -201,11 +202,11 @@ bench: build demo-weights
 # the predictor from torch modules), f32 and bf16 autocast against ours in f32 and bf16,
 # interleaved over 3 rounds (see benches/README.md)
 bench-compare threads="2": build demo-weights
-    {{python}} export/bench_compare.py --threads {{threads}} --reps 3 --rounds 3
+    {{python}} benches/bench_compare.py --threads {{threads}} --reps 3 --rounds 3
 
 # the same against our PyTorch reference modules (rollouts, CEM, the whole encoder, fine-tuning)
 bench-compare-reference threads="2": build demo-weights
-    {{python}} export/bench_compare.py --threads {{threads}} --reps 3 --baseline reference
+    {{python}} benches/bench_compare.py --threads {{threads}} --reps 3 --baseline reference
 
 # the CUDA build of the device check and of ljepa, for a GPU machine with no cargo (README.md,
 # "CUDA"): CUDA 13.0 from NVIDIA's wheels (scripts/cuda-toolchain.sh), PTX for sm_90 (the H100

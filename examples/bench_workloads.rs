@@ -1,4 +1,4 @@
-//! The Rust side of `export/bench_compare.py`: runs the issue-6 workloads at full model size on
+//! The Rust side of `benches/bench_compare.py`: runs the issue-6 workloads at full model size on
 //! CPU and prints one JSON object per workload (wall seconds of every repeat and CPU seconds per
 //! repeat, from /proc/self/stat, which other load on the machine does not inflate).
 //!

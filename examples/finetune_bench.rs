@@ -1,5 +1,5 @@
 //! Fine-tuning steps/s at a given size and batch, for the comparison with PyTorch
-//! (export/bench_finetune.py runs the same step on the same predictor with torch).
+//! (benches/bench_finetune.py runs the same step on the same predictor with torch).
 //!
 //!     RAYON_NUM_THREADS=2 cargo run --release --example finetune_bench -- \
 //!         weights/predictor_demo.safetensors 64 v6e 5 [f32|bf16]

@@ -24,7 +24,7 @@ The vocabulary file (--vocab) is JSON in any of three forms: a list of words (in
 0 must be the PAD word (SlotFormer spells it "PAD"); it is stored as "<pad>".
 
 --to-torch writes the file's tensors back as SlotFormer's checkpoint form, {"state_dict":
-{"transformer_model." + name: tensor}}, loaded into the reference module (export/aloe_ref.py)
+{"transformer_model." + name: tensor}}, loaded into the reference module (tests/reference/aloe_ref.py)
 with strict=True first; --check also runs that module (float64, eval) on INPUTS (slots,
 question, choice, text) and writes its mc_logits (and answer_logits) to OUT.
 """
@@ -39,7 +39,9 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[1]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("export", "tests/reference",)]
 from aloe_ref import FLAG_VALUES, PAD_WORD, PREFIX, AloeConfig, AloeWrapper  # noqa: E402
 from ljepa_format import ExportError, key_report, load_torch_checkpoint, run_exporter, save_ljepa, sha256_file  # noqa: E402
 

@@ -30,7 +30,9 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[1]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("export", "tests/reference",)]
 from cjepa_ref import fixed_mask_indices  # noqa: E402
 from ljepa_format import ExportError, key_report, run_exporter, save_ljepa, sha256_file, with_source_info  # noqa: E402
 

@@ -24,7 +24,9 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[1]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("export", "tests/reference",)]
 from ljepa_format import (ExportError, key_report, load_torch_checkpoint, run_exporter, save_ljepa,  # noqa: E402
                           sha256_file, state_dict_of, with_source_info)
 from videosaur_ref import resample_pos_table  # noqa: E402

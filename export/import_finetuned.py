@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Back to PyTorch: a libero-jepa predictor file (an export, or an `ljepa finetune` checkpoint)
-as a state_dict that the C-JEPA module (export/cjepa_ref.py `CJepaModel`, the public code's
+as a state_dict that the C-JEPA module (tests/reference/cjepa_ref.py `CJepaModel`, the public code's
 module tree and key names) loads with strict=True.
 
     python export/import_finetuned.py RUN/checkpoint.safetensors model.pt [--ema] [--inverse-dynamics inv.pt]
@@ -27,7 +27,9 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[1]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("tests/reference",)]
 from cjepa_ref import CJepaModel, PredictorConfig  # noqa: E402
 
 KIND = "cjepa_predictor"

@@ -1,5 +1,5 @@
-//! The ALOE head (src/models/aloe.rs) against the float64 PyTorch reference (export/aloe_ref.py)
-//! on the same weights and inputs (fixtures from export/make_aloe_fixtures.py: tiny ones
+//! The ALOE head (src/models/aloe.rs) against the float64 PyTorch reference (tests/reference/aloe_ref.py)
+//! on the same weights and inputs (fixtures from tests/reference/make_aloe_fixtures.py: tiny ones
 //! committed in fixtures/aloe/tiny, the paper-size one made by `just fixtures-aloe` into
 //! fixtures/full_aloe, gitignored), its batch and thread invariance, the export round trip in
 //! both directions, and the refusals of bad inputs and files.

@@ -1,7 +1,7 @@
 //! How well the demo encoder segments the synthetic scene: FG-ARI (docs/protocol.md §3.5) of the
 //! SlotMixer decoder masks and of slot attention's masks of weights/videosaur_demo.safetensors,
 //! through `ljepa encode --decoder`, against the ground-truth side files' masks of held-out demos
-//! (a synth seed that export/train_demo_encoder.py never used: it trains on seed 0 and validates
+//! (a synth seed that demo/train_demo_encoder.py never used: it trains on seed 0 and validates
 //! on seed 1). The masks are upsampled from the 14 × 14 patches to the 128-px frames as
 //! docs/videosaur.md §3.9 says (`eval::ari::upsample_masks`), the true masks turned upright as the
 //! frames are.
@@ -61,7 +61,7 @@ fn demo_encoder() -> PathBuf {
     let p = root().join("weights/videosaur_demo.safetensors");
     assert!(
         p.exists(),
-        "{} is missing: run `just demo-weights` (export/make_demo_weights.py)",
+        "{} is missing: run `just demo-weights` (demo/make_demo_weights.py)",
         p.display()
     );
     let (meta, _) = read_header(&p).unwrap();
@@ -69,7 +69,7 @@ fn demo_encoder() -> PathBuf {
     assert!(
         source.contains("trained_parts"),
         "{} holds the untrained demo encoder (made with --untrained or before the trained \
-         parts existed): remake it with `.venv/bin/python export/make_demo_weights.py --out weights`",
+         parts existed): remake it with `.venv/bin/python demo/make_demo_weights.py --out weights`",
         p.display()
     );
     p

@@ -1,5 +1,5 @@
 //! VideoSAUR encoder: Rust against the PyTorch reference, stage by stage, on the same weights and
-//! inputs (fixtures from export/make_encoder_fixtures.py; the reference runs in float64).
+//! inputs (fixtures from tests/reference/make_encoder_fixtures.py; the reference runs in float64).
 
 mod common;
 

@@ -1,5 +1,5 @@
 //! FG-ARI against scikit-learn's `adjusted_rand_score` (fixtures/ari/cases.json, made by
-//! export/make_ari_fixtures.py): labelings of every size and the degenerate cases, single frames
+//! tests/reference/make_ari_fixtures.py): labelings of every size and the degenerate cases, single frames
 //! with per-slot masks (arg-max, ties, background left out), and the mean over frames.
 
 mod common;
@@ -15,7 +15,7 @@ const TOL: f64 = 1e-12;
 fn fixture() -> Value {
     let path = common::root().join("fixtures/ari/cases.json");
     let text = std::fs::read_to_string(&path)
-        .unwrap_or_else(|e| panic!("{}: {e}; run export/make_ari_fixtures.py", path.display()));
+        .unwrap_or_else(|e| panic!("{}: {e}; run tests/reference/make_ari_fixtures.py", path.display()));
     serde_json::from_str(&text).unwrap()
 }
 

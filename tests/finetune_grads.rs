@@ -1,9 +1,9 @@
-//! Gradient parity of the fine-tuning losses with PyTorch (export/finetune_ref.py, float64
+//! Gradient parity of the fine-tuning losses with PyTorch (tests/reference/finetune_ref.py, float64
 //! autograd), one batch per loss configuration: H-MSE, MSE, contrastive, inverse dynamics, FAC,
 //! no masking (OC-JEPA), each with dropout off (eval numerics) and on (the fixture's keep masks,
 //! fed in through `FixedDropout`). Relative L2 error per parameter's gradient ≤ 1e-4 in F64
 //! (measured ~1e-15 on the tiny fixtures, ~1e-13 at full size), plus a looser F32 check. Full-size fixtures:
-//! `python export/make_finetune_fixtures.py --size full --out fixtures/full/finetune
+//! `python tests/reference/make_finetune_fixtures.py --size full --out fixtures/full/finetune
 //! --predictor weights/predictor_demo_untrained.safetensors`.
 
 mod common;

@@ -1,5 +1,5 @@
 //! Assignment against scipy's `linear_sum_assignment` (fixtures/hungarian/cases.json, made by
-//! export/make_hungarian_fixtures.py) and slot matching on tensors.
+//! tests/reference/make_hungarian_fixtures.py) and slot matching on tensors.
 
 mod common;
 
@@ -13,7 +13,7 @@ fn cases() -> Vec<serde_json::Value> {
     let path = root().join("fixtures/hungarian/cases.json");
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| {
         panic!(
-            "{}: {e}; run export/make_hungarian_fixtures.py",
+            "{}: {e}; run tests/reference/make_hungarian_fixtures.py",
             path.display()
         )
     });

@@ -1,5 +1,5 @@
 //! The planning cost against the float64 PyTorch reference of the public rollout + cost
-//! (export/plan_ref.py, fixtures from export/make_plan_fixtures.py at full predictor size), CEM's
+//! (tests/reference/plan_ref.py, fixtures from tests/reference/make_plan_fixtures.py at full predictor size), CEM's
 //! semantics on a toy quadratic, determinism, and batch independence.
 
 mod common;
@@ -202,7 +202,7 @@ fn toy(seed: u64) -> CemOptions {
     }
 }
 
-fn quadratic(target: &[f32]) -> impl Fn(&[f32]) -> anyhow::Result<Vec<f64>> + '_ {
+fn quadratic(target: &[f32]) -> impl Fn(&[f32]) -> libero_jepa::error::Result<Vec<f64>> + '_ {
     move |c: &[f32]| {
         Ok(c.chunks(target.len())
             .map(|x| {

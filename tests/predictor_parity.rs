@@ -1,5 +1,5 @@
 //! C-JEPA predictor: Rust against the float64 PyTorch reference on the same weights and inputs
-//! (fixtures from export/make_predictor_fixtures.py), for every history length 1..=T_h, the
+//! (fixtures from tests/reference/make_predictor_fixtures.py), for every history length 1..=T_h, the
 //! masked training forward without and with dropout, and each LIBERO-JEPA option.
 //!
 //! Two precisions: the F64 path against the float64 reference checks the implementation itself

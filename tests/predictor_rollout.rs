@@ -1,4 +1,4 @@
-//! Rollout engine against the float64 PyTorch reference rollout (export/cjepa_ref.py `rollout`,
+//! Rollout engine against the float64 PyTorch reference rollout (tests/reference/cjepa_ref.py `rollout`,
 //! scipy matching), action conditions, persistence, and the engine's input checks.
 
 mod common;

@@ -1,5 +1,5 @@
 //! The rgb path of `encode` against torchvision's antialiased bilinear resize + ImageNet
-//! normalisation (fixtures from export/make_encoder_fixtures.py).
+//! normalisation (fixtures from tests/reference/make_encoder_fixtures.py).
 
 mod common;
 

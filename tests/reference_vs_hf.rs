@@ -6,7 +6,7 @@ mod common;
 #[test]
 fn reference_backbone_equals_transformers_dinov2() {
     let out = std::process::Command::new(common::python())
-        .arg(common::root().join("export/check_reference_vs_hf.py"))
+        .arg(common::root().join("tests/reference/check_reference_vs_hf.py"))
         .output()
         .unwrap();
     let text = format!(

@@ -82,7 +82,7 @@ fn numbers_match_numpy_and_json_is_reproducible() {
     ] {
         assert!(a.join(f).exists(), "{f} missing");
     }
-    let out = run_script("export/check_report_numpy.py", [&a]);
+    let out = run_script("tests/reference/check_report_numpy.py", [&a]);
     let text = String::from_utf8_lossy(&out.stdout);
     eprintln!("{text}");
     assert!(
@@ -294,7 +294,7 @@ fn defaults_follow_the_public_rollout_and_are_recorded() {
     assert_ne!(est(&default, "zero"), est(&keep, "zero"));
 }
 
-/// `export/analyse_persistence.py` on the report's own dump: its "all" columns are the report's
+/// `demo/analyse_persistence.py` on the report's own dump: its "all" columns are the report's
 /// persistence and GT means, and each still/moving split averages back to them.
 #[test]
 fn persistence_split_agrees_with_the_report() {
@@ -306,7 +306,7 @@ fn persistence_split_agrees_with_the_report() {
         let rollouts = rep.join("rollouts.safetensors");
         let rollouts = rollouts.as_os_str();
         run_script(
-            "export/analyse_persistence.py",
+            "demo/analyse_persistence.py",
             std::iter::once(rollouts).chain(args.iter().map(std::ffi::OsStr::new)),
         )
     };

@@ -518,7 +518,7 @@ fn libero_loader_reads_the_task_files_beside_their_side_files() {
     );
     assert_eq!(side_files(&data).len(), 3);
     let o = std::process::Command::new(&py)
-        .arg(common::root().join("export/check_robomimic_loader.py"))
+        .arg(common::root().join("tests/reference/check_robomimic_loader.py"))
         .arg(&data)
         .output()
         .unwrap();

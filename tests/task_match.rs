@@ -229,7 +229,7 @@ fn sweep_is_byte_identical_whatever_the_batch_and_agrees_with_numpy() {
         assert_eq!(ch.iter().filter(|c| **c == t["instruction"]).count(), 1);
     }
     let out = run_script(
-        "export/check_sweep_numpy.py",
+        "tests/reference/check_sweep_numpy.py",
         [a.as_os_str(), slots_dir().as_os_str()],
     );
     let text = String::from_utf8_lossy(&out.stdout);

@@ -1,6 +1,6 @@
 //! AdamW (two groups, a parameter without gradient at one step, lr changed between steps),
 //! gradient clipping and the lr schedules, against numbers PyTorch produced
-//! (`export/make_optim_fixtures.py`, committed under fixtures/train/tiny).
+//! (`tests/reference/make_optim_fixtures.py`, committed under fixtures/train/tiny).
 
 mod common;
 

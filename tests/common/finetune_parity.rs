@@ -1,4 +1,4 @@
-//! One fine-tuning loss configuration of the committed PyTorch fixtures (export/finetune_ref.py,
+//! One fine-tuning loss configuration of the committed PyTorch fixtures (tests/reference/finetune_ref.py,
 //! float64 autograd) computed on a device in a dtype and a precision: the loss terms and every
 //! parameter's gradient against torch's, as relative errors. Shared by `tests/finetune_grads.rs`
 //! (which holds them to bounds), `examples/device_check.rs` (which reports them for a GPU) and

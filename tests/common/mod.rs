@@ -81,7 +81,7 @@ pub fn crash_points_bin() -> PathBuf {
 }
 
 /// Runs the project's Python script `script` (a path under the project root, e.g.
-/// `export/check_report_numpy.py`) with `args` in the set-up's virtual environment and returns
+/// `tests/reference/check_report_numpy.py`) with `args` in the set-up's virtual environment and returns
 /// what it printed and its status.
 #[allow(dead_code)] // not every test file runs a script
 pub fn run_script<S: AsRef<std::ffi::OsStr>>(

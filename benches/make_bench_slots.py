@@ -6,7 +6,7 @@ attribute, and a manifest with the split, training-split statistics and each tas
 (a distinct LIBERO instruction per task, from src/data/libero_tasks.tsv, for the task-match
 benchmark). Values are random; only the timing means anything.
 
-    python export/make_bench_slots.py --out /tmp/bench-slots [--tasks 10] [--demos 100] [--frames 30]
+    python benches/make_bench_slots.py --out /tmp/bench-slots [--tasks 10] [--demos 100] [--frames 30]
 """
 
 import argparse

@@ -6,7 +6,7 @@ scipy's linear_sum_assignment, the mean matched cosine. Means and 95 % percentil
 intervals use the same SplitMix64 resampling stream as src/report/stats.rs, reimplemented here
 with Python integers. Exits non-zero (and prints the worst difference) when anything differs.
 
-    python export/check_report_numpy.py OUT_DIR
+    python tests/reference/check_report_numpy.py OUT_DIR
 """
 
 import json

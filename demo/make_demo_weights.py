@@ -12,13 +12,13 @@ Every parameter first gets a seeded random value (`randomize_`, in parameter ord
 VideoSAUR's frozen DINOv2 backbone keeps that value: it is untrained, rebuilt from its seed, never
 stored. The parts VideoSAUR trains (initializer, feature MLP, slot attention with its GRU,
 transition block, SlotMixer decoder) are then replaced by the committed tensors of
-weights/videosaur_demo_trained.safetensors, which export/train_demo_encoder.py trained on the
+weights/videosaur_demo_trained.safetensors, which demo/train_demo_encoder.py trained on the
 synthetic tabletop's frames *and its ground-truth masks* (docs/models.md §2.6) — supervision no
 real VideoSAUR checkpoint has. `--untrained` leaves them random (the demo weights before that
 training). The predictor's seeded start is the public code's initialisation (`fresh_predictor`);
 its pretrained tensors come from weights/predictor_demo_trained.safetensors. Deterministic for a given torch version and seed.
 
-    python export/make_demo_weights.py --out weights
+    python demo/make_demo_weights.py --out weights
 """
 
 from __future__ import annotations
@@ -30,14 +30,15 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[1]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("demo", "export", "tests/reference",)]
 import export_predictor  # noqa: E402
 import export_videosaur  # noqa: E402
 from cjepa_ref import CJepaModel, PredictorConfig  # noqa: E402
 from ljepa_format import ExportError, read_trained_tensors, sha256_file  # noqa: E402
 from videosaur_ref import VideoSaurRef, full_config, randomize_  # noqa: E402
 
-ROOT = Path(__file__).resolve().parent.parent
 DEMO_SEED = 2026
 TRAINED_FILE = ROOT / "weights" / "videosaur_demo_trained.safetensors"
 # What the trained-parts file says it is (its safetensors metadata).
@@ -101,7 +102,7 @@ def main(argv=None):
     else:
         record = load_trained_parts(model, a.trained, a.seed)
         note = (f"demo weights: DINOv2 backbone untrained from seed {a.seed}; the trainable parts trained by "
-                f"export/train_demo_encoder.py with the synthetic scene's ground-truth masks")
+                f"demo/train_demo_encoder.py with the synthetic scene's ground-truth masks")
         source_info = {"demo": note, "trained_parts": a.trained.name,
                        "trained_parts_sha256": sha256_file(a.trained), "training": record}
     with tempfile.TemporaryDirectory() as tmp:
@@ -162,7 +163,7 @@ def export_demo_predictor(pred: CJepaModel, dst: Path, source_info: dict | None 
 
 
 def load_trained_predictor(pred: CJepaModel, path: Path) -> dict:
-    """Copies the packed demo-predictor tensors of `path` (export/pack_demo_predictor.py) into
+    """Copies the packed demo-predictor tensors of `path` (demo/pack_demo_predictor.py) into
     `pred` (strict: every tensor, nothing else, shapes checked) and returns the training record."""
     tensors, record = read_trained_tensors(path, PREDICTOR_TRAINED_KIND, pred.state_dict(), "demo predictor",
                                            "they are committed; `just demo-predictor` retrains them, "

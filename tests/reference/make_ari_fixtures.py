@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Adjusted Rand index cases scored by scikit-learn's adjusted_rand_score, for tests/eval_ari.rs.
 
-    python export/make_ari_fixtures.py --out fixtures/ari/cases.json
+    python tests/reference/make_ari_fixtures.py --out fixtures/ari/cases.json
 
 Three kinds of case:
 - "ari": two labelings and adjusted_rand_score(labels_true, labels_pred): random ones of many

@@ -10,7 +10,7 @@ ground-truth segments of the side file
 (docs/formats.md §8; background left uncoloured). Each mask cell is labelled with that frame's
 FG-ARI (docs/protocol.md §3.5).
 
-    python export/plot_demo_encoder_masks.py --out docs/img/demo_encoder_masks.png
+    python demo/plot_demo_encoder_masks.py --out docs/img/demo_encoder_masks.png
 """
 
 from __future__ import annotations
@@ -26,10 +26,11 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[1]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("demo",)]
 from train_demo_encoder import fg_ari, read_demos, upsample_masks  # noqa: E402
 
-ROOT = Path(__file__).resolve().parent.parent
 SLOT_COLOURS = np.array([[230, 25, 75], [60, 180, 75], [0, 130, 200], [255, 225, 25], [245, 130, 48],
                          [145, 30, 180], [70, 240, 240]], dtype=np.float32)
 TRUE_COLOURS = {255: [255, 255, 255]}  # the gripper; objects take SLOT_COLOURS by id

@@ -5,7 +5,7 @@
   predictor_d32.safetensors    slots of another encoder (D = 32)              -> must be refused
   predictor_block5.safetensors action token of 7x5 (frameskip 5, not 4)       -> must be refused
 
-    python export/make_report_fixtures.py --out fixtures/report/tiny
+    python tests/reference/make_report_fixtures.py --out fixtures/report/tiny
 """
 
 import argparse
@@ -15,7 +15,9 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[2]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("tests/reference", "export",)]
 import export_predictor  # noqa: E402
 from cjepa_ref import CJepaModel, PredictorConfig, randomize_  # noqa: E402
 

@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
-"""Fine-tuning steps/s of the PyTorch reference (export/finetune_ref.py on the C-JEPA module,
+"""Fine-tuning steps/s of the PyTorch reference (tests/reference/finetune_ref.py on the C-JEPA module,
 stock torch modules with dropout on, torch.optim.AdamW with two groups, an EMA), the same step
 as examples/finetune_bench.rs, for the Rust/PyTorch ratio:
 
-    python export/bench_finetune.py weights/predictor_demo.safetensors --batch 64 --variant v6e --threads 2
+    python benches/bench_finetune.py weights/predictor_demo.safetensors --batch 64 --variant v6e --threads 2
 """
 
 import argparse
@@ -14,7 +14,9 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[1]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("export", "tests/reference",)]
 from finetune_ref import losses  # noqa: E402
 from import_finetuned import load_model  # noqa: E402
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Make the training-infrastructure parity fixtures with PyTorch.
 
-    python export/make_optim_fixtures.py --out fixtures/train/tiny
+    python tests/reference/make_optim_fixtures.py --out fixtures/train/tiny
 
 Writes OUT/optim.safetensors (all numbers come from torch, CPU, float32 unless noted):
   adamw.init.<p>            parameters before the first step

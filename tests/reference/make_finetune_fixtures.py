@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """Fixtures of `ljepa finetune`: a tiny predictor for the tiny encoder's slots, and float64
-gradients of every loss configuration (export/finetune_ref.py) for the Rust parity test.
+gradients of every loss configuration (tests/reference/finetune_ref.py) for the Rust parity test.
 
-    python export/make_finetune_fixtures.py --size tiny --out fixtures/finetune/tiny
-    python export/make_finetune_fixtures.py --size full --out fixtures/full/finetune \
+    python tests/reference/make_finetune_fixtures.py --size tiny --out fixtures/finetune/tiny
+    python tests/reference/make_finetune_fixtures.py --size full --out fixtures/full/finetune \
         --predictor weights/predictor_demo_untrained.safetensors
 
 OUT/predictor.safetensors  tiny: made here (3 slots x 16, the tiny encoder's layout: MLP action
@@ -31,8 +31,9 @@ import torch
 from safetensors.torch import save_file
 from scipy.optimize import linear_sum_assignment
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
+ROOT = Path(__file__).resolve().parents[2]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("tests/reference", "export",)]
 import export_predictor  # noqa: E402
 from cjepa_ref import CJepaModel, PredictorConfig, assignment_gap, randomize_  # noqa: E402
 from finetune_ref import losses  # noqa: E402

@@ -10,19 +10,22 @@ their 95 % percentile-bootstrap intervals with the SplitMix64 stream of src/repo
 (reused from check_report_numpy.py). With torch present, the logits themselves are recomputed
 with the PyTorch reference of SlotFormer's ALOE (aloe_ref.py, in float64) on the dumped inputs.
 
-    python export/check_sweep_numpy.py OUT_DIR SLOTS_DIR
+    python tests/reference/check_sweep_numpy.py OUT_DIR SLOTS_DIR
 """
 
 import json
 import math
 import os
 import sys
+from pathlib import Path
 
 import h5py
 import numpy as np
 from safetensors.numpy import load_file
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+ROOT = Path(__file__).resolve().parents[2]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("tests/reference", "export",)]
 from check_report_numpy import bootstrap  # noqa: E402
 
 CHOICES = 4

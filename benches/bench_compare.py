@@ -9,15 +9,15 @@ size, printed as a table. Two baselines:
   float32 and under `torch.autocast("cpu", dtype=torch.bfloat16)` (oneDNN's AMX path), against
   ours with `--dtype f32` and `--dtype bf16`. The four run interleaved, round by round
   (`--rounds`), so the shared host's swings hit them alike; each column takes its best round.
-* `--baseline reference`: the reference modules export/cjepa_ref.py and export/videosaur_ref.py
+* `--baseline reference`: the reference modules tests/reference/cjepa_ref.py and tests/reference/videosaur_ref.py
   (eager float32, written for numerics, slower than the public code), on the issue-6
   workloads (rollouts, CEM, the whole encoder, the fine-tuning step) as before.
 
-    python export/bench_compare.py --threads 2 --reps 3 [--baseline public|reference] [--rounds 3]
+    python benches/bench_compare.py --threads 2 --reps 3 [--baseline public|reference] [--rounds 3]
         [--only predictor,rollout] [--json out.json]
 
 The Rust side is `examples/bench_workloads.rs` (built here with `cargo build --release`); the
-PyTorch side runs the same shapes through export/cjepa_ref.py and export/videosaur_ref.py. Both
+PyTorch side runs the same shapes through tests/reference/cjepa_ref.py and tests/reference/videosaur_ref.py. Both
 report the best (and the median) wall time of `reps` timed repeats after one warm-up (batch 1:
 30 × reps), and CPU seconds per repeat (process CPU time: the number to trust when other work
 shares the machine). Inputs are seeded
@@ -37,8 +37,9 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "export"))
+ROOT = Path(__file__).resolve().parents[1]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("benches", "export", "tests/reference",)]
 PEAK = 300.0
 
 

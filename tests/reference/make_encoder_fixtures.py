@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Make VideoSAUR parity fixtures: random weights -> checkpoint -> our export -> reference outputs.
 
-    python export/make_encoder_fixtures.py --size tiny --out fixtures/encoder/tiny
-    python export/make_encoder_fixtures.py --size full --out fixtures/full/encoder
+    python tests/reference/make_encoder_fixtures.py --size tiny --out fixtures/encoder/tiny
+    python tests/reference/make_encoder_fixtures.py --size full --out fixtures/full/encoder
 
 Writes, in OUT:
   videosaur_hf.ckpt / videosaur_timm.pt   the source checkpoints (Lightning dict; bare timm state_dict)
@@ -22,7 +22,9 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[2]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("tests/reference", "export",)]
 import export_videosaur  # noqa: E402
 from videosaur_ref import VideoSaurRef, full_config, randomize_, tiny_config  # noqa: E402
 from safetensors.torch import save_file  # noqa: E402

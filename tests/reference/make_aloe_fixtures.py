@@ -2,8 +2,8 @@
 """Make ALOE head parity fixtures: random weights -> SlotFormer's checkpoint form -> our export ->
 reference outputs computed in float64.
 
-    python export/make_aloe_fixtures.py --size tiny --out fixtures/aloe/tiny
-    python export/make_aloe_fixtures.py --size full --out fixtures/full_aloe
+    python tests/reference/make_aloe_fixtures.py --size tiny --out fixtures/aloe/tiny
+    python tests/reference/make_aloe_fixtures.py --size full --out fixtures/full_aloe
 
 One folder per configuration (OUT/<name>/):
   tiny:  mc_answer   both heads, vocabulary in SlotFormer's {"q_vocab": {word: id}} form
@@ -36,8 +36,9 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import save_file
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
+ROOT = Path(__file__).resolve().parents[2]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("tests/reference", "export",)]
 import export_aloe  # noqa: E402
 from aloe_ref import PAD_WORD, PREFIX, AloeConfig, AloeWrapper, mask_shapes, randomize_  # noqa: E402
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Random assignment problems solved by scipy's linear_sum_assignment, for tests/hungarian.rs.
 
-    python export/make_hungarian_fixtures.py --out fixtures/hungarian/cases.json
+    python tests/reference/make_hungarian_fixtures.py --out fixtures/hungarian/cases.json
 """
 
 from __future__ import annotations

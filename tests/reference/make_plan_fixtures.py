@@ -1,8 +1,8 @@
 """Fixtures of the planning cost (docs/planning.md §5): for full-size predictors, random
-histories, goals and candidate sequences, and what export/plan_ref.py computes for them in
+histories, goals and candidate sequences, and what tests/reference/plan_ref.py computes for them in
 float64 (the sequence and the cost), for every rollout variant the Rust side offers.
 
-    python export/make_plan_fixtures.py --out fixtures/full_plan [--predictor NAME=PATH ...]
+    python tests/reference/make_plan_fixtures.py --out fixtures/full_plan [--predictor NAME=PATH ...]
 """
 
 from __future__ import annotations
@@ -16,11 +16,12 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[2]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("tests/reference", "export",)]
 from import_finetuned import load_model  # noqa: E402
 from plan_ref import plan_cost  # noqa: E402
 
-ROOT = Path(__file__).resolve().parent.parent
 DEFAULT = {
     "pusht": ROOT / "fixtures/full/predictor/pusht/predictor.safetensors",
     "libero": ROOT / "fixtures/full/predictor/libero/predictor.safetensors",

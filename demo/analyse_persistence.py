@@ -10,7 +10,7 @@ slots are matched to the ground truth the same way, and each group's mean cosine
 for both, with the share of still slots and the cos@k a predictor would reach by copying the
 still slots and predicting the moving ones as well as this one does ("copy-still").
 
-    python export/analyse_persistence.py out/pretrain/report/rollouts.safetensors \
+    python demo/analyse_persistence.py out/pretrain/report/rollouts.safetensors \
         --checkpoint checkpoint --out out/pretrain/report/persistence_split.md
 """
 

@@ -1,10 +1,10 @@
 #!/usr/bin/env python3
 """The demo predictor's trained tensors, for committing: the live weights of an `ljepa finetune`
 checkpoint (the weights `report` scores) in float16, with the run's record in the metadata.
-export/make_demo_weights.py widens them back and exports weights/predictor_demo.safetensors
+demo/make_demo_weights.py widens them back and exports weights/predictor_demo.safetensors
 from them, so that the "pretrained checkpoint" of the demo is made like every other export.
 
-    python export/pack_demo_predictor.py RUN/checkpoint.safetensors \
+    python demo/pack_demo_predictor.py RUN/checkpoint.safetensors \
         --report REPORT/report.json --out weights/predictor_demo_trained.safetensors
 
 (`just demo-predictor` runs the whole pretraining; docs/models.md §3.8.)
@@ -19,7 +19,9 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[1]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("export", "tests/reference",)]
 from import_finetuned import read  # noqa: E402
 from ljepa_format import ExportError, atomic_save_file, sha256_file  # noqa: E402
 

@@ -30,9 +30,9 @@ The run lives in --work (data, feature cache, state.pt, log.jsonl); state.pt is 
 every --save-every steps and a rerun of the same command continues from it (batches and noise are
 drawn from generators seeded by (seed, step), so a resumed run draws what an uninterrupted one
 would). The result, the trained tensors in float16, goes to --weights-out with the training
-record in its metadata; export/make_demo_weights.py builds the demo encoder from it.
+record in its metadata; demo/make_demo_weights.py builds the demo encoder from it.
 
-    python export/train_demo_encoder.py            # (`just demo-encoder`)
+    python demo/train_demo_encoder.py            # (`just demo-encoder`)
 """
 
 from __future__ import annotations
@@ -55,13 +55,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[1]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("demo", "export", "tests/reference",)]
 from ljepa_format import atomic_save_file, sha256_file  # noqa: E402
 from make_demo_weights import (DEMO_SEED, TRAINED_FILE, TRAINED_KIND, demo_videosaur, is_trainable,  # noqa: E402
                                trainable_state)
 from videosaur_ref import IMAGENET_MEAN, IMAGENET_STD, VideoSaurRef, full_config  # noqa: E402
 
-ROOT = Path(__file__).resolve().parent.parent
 GRIPPER_ID = 255  # docs/formats.md §8
 MAX_SEGMENTS = 6  # background + up to 4 objects + the gripper (src/data/synth.rs: 2..4 objects per task)
 

@@ -1,8 +1,8 @@
 """Times one CEM plan (default 300 samples x 30 iterations x horizon 5, the public setting) through
-`ljepa plan` and through the PyTorch reference of the public cost (export/plan_ref.py) in the same
+`ljepa plan` and through the PyTorch reference of the public cost (tests/reference/plan_ref.py) in the same
 run, and prints wall and CPU seconds of each and their ratio (docs/planning.md §6).
 
-    python export/bench_plan.py [--predictor weights/predictor_demo.safetensors] [--threads 2]
+    python benches/bench_plan.py [--predictor weights/predictor_demo.safetensors] [--threads 2]
 
 The host this project runs on is a shared 2-vCPU VM: compare the ratio of one run, not absolute
 times across runs.
@@ -23,11 +23,12 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[1]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("export", "tests/reference",)]
 from import_finetuned import load_model  # noqa: E402
 from plan_ref import cem, plan_cost  # noqa: E402
 
-ROOT = Path(__file__).resolve().parent.parent
 
 
 def child_cpu():

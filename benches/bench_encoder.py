@@ -2,7 +2,7 @@
 """Encode the same clip through the PyTorch reference (eager, float32) and report frames/s, so the
 Rust number can be compared on the same machine and thread count.
 
-    python export/bench_encoder.py --encoder weights/videosaur_demo.safetensors --clip demo/clip_rgb.safetensors --threads 2
+    python benches/bench_encoder.py --encoder weights/videosaur_demo.safetensors --clip demo/clip_rgb.safetensors --threads 2
 """
 
 import argparse
@@ -15,7 +15,9 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[1]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("tests/reference",)]
 from videosaur_ref import BackboneConfig, DecoderConfig, VideoSaurConfig, VideoSaurRef  # noqa: E402
 
 

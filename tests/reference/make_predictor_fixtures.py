@@ -2,8 +2,8 @@
 """Make C-JEPA predictor parity fixtures: random weights -> checkpoints in each public form -> our
 export -> reference outputs computed in float64.
 
-    python export/make_predictor_fixtures.py --size tiny --out fixtures/predictor/tiny
-    python export/make_predictor_fixtures.py --size full --out fixtures/full/predictor
+    python tests/reference/make_predictor_fixtures.py --size tiny --out fixtures/predictor/tiny
+    python tests/reference/make_predictor_fixtures.py --size full --out fixtures/full/predictor
 
 One folder per configuration (OUT/<name>/):
   pusht        C-JEPA PushT AP layout (linear encoders, proprio, k=1 fixed), from a whole pickled
@@ -32,8 +32,9 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
+ROOT = Path(__file__).resolve().parents[2]
+# the folders of the project's scripts that this one imports (docs/README.md, "Python scripts")
+sys.path[:0] = [str(ROOT / d) for d in ("tests/reference", "export",)]
 import export_predictor  # noqa: E402
 from cjepa_ref import CJepaModel, PredictorConfig, fixed_mask_indices, randomize_, rollout  # noqa: E402
 

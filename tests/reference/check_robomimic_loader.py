@@ -7,7 +7,7 @@ against the file (read with h5py). Run by tests/synth_truth.rs, with the ground-
 (`*_demo.truth.h5`) in the folder: it also checks that LIBERO's own file listings (`*.hdf5`, and
 the `*hdf5` of its `scripts/check_dataset_integrity.py`) see only the task files.
 
-    .venv/bin/python export/check_robomimic_loader.py DIR
+    .venv/bin/python tests/reference/check_robomimic_loader.py DIR
 
 robomimic 0.2.0 is installed without its dependencies (scripts/setup.sh): of them this path
 needs only h5py, numpy, torch and tqdm, plus six (imported by robomimic.config).
