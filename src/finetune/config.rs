@@ -282,7 +282,11 @@ mod tests {
             (Value::Object(x), Value::Object(y)) => {
                 let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
                 for k in keys {
-                    let sub = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                    let sub = if path.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{path}.{k}")
+                    };
                     match (x.get(k), y.get(k)) {
                         (Some(u), Some(v)) => differing_fields(u, v, &sub, out),
                         _ => out.push(sub),
@@ -324,7 +328,11 @@ mod tests {
             assert_eq!(ablation["preset"], "v6b-lr5");
             let (base, fast) = (v6b["action_lr"].as_f64(), ablation["action_lr"].as_f64());
             assert_eq!(base, Some(BASE_LR));
-            assert_eq!(fast, Some(5.0 * BASE_LR), "5x the base lr, v6e's multiplier");
+            assert_eq!(
+                fast,
+                Some(5.0 * BASE_LR),
+                "5x the base lr, v6e's multiplier"
+            );
             // and v6e is the ablation plus the contrastive term: its lr is the same
             assert_eq!(diff(&ablation, &v6e), ["loss.contrastive", "preset"]);
             assert_eq!(v6e["action_lr"], ablation["action_lr"]);
