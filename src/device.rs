@@ -1,6 +1,6 @@
 //! `--device cpu|cuda:N`.
 
-use anyhow::{bail, Result};
+use crate::error::{bail, Result};
 use candle_core::Device;
 
 pub fn parse_device(spec: &str) -> Result<Device> {
@@ -12,7 +12,7 @@ pub fn parse_device(spec: &str) -> Result<Device> {
         let ordinal: usize = match rest.strip_prefix(':') {
             Some(n) => n
                 .parse()
-                .map_err(|_| anyhow::anyhow!("--device {spec}: expected cuda:N"))?,
+                .map_err(|_| crate::error::err!("--device {spec}: expected cuda:N"))?,
             None if rest.is_empty() => 0,
             None => bail!("--device {spec}: expected cpu or cuda:N"),
         };
@@ -24,7 +24,7 @@ pub fn parse_device(spec: &str) -> Result<Device> {
             return Device::new_cuda(ordinal).map_err(|e| {
                 let e = e.to_string();
                 let first = e.lines().next().unwrap_or_default();
-                anyhow::anyhow!(
+                crate::error::err!(
                     "--device {spec}: cannot open the GPU ({first}); needs an NVIDIA driver for \
                      CUDA 13.0 or newer (libcuda.so.1) and a GPU of that ordinal"
                 )

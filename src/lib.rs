@@ -4,16 +4,15 @@
 //! Encode a clip into slots, predict the next frames under actions, and plan toward a goal:
 //!
 //! ```no_run
-//! # fn main() -> anyhow::Result<()> {
+//! # fn main() -> libero_jepa::error::Result<()> {
 //! use candle_core::{Device, Tensor};
-//! use libero_jepa::models::{cjepa::Cjepa, videosaur::{EncodeOptions, VideoSaur}};
-//! use libero_jepa::planning::{plan, CemOptions, CostOptions, Goal, PlanCost, PlanHistory};
+//! use libero_jepa::{plan, CemOptions, Cjepa, CostOptions, EncodeOptions, Goal, PlanCost, PlanHistory, VideoSaur};
 //! let dev = Device::Cpu;
 //! let enc = VideoSaur::load("weights/videosaur_demo_trained.safetensors".as_ref(), &dev)?;
 //! let pred = Cjepa::load("weights/predictor_demo_trained.safetensors".as_ref(), &dev)?;
 //! let s = enc.cfg.image_size;
 //! let frames = Tensor::zeros((1, 4, 3, s, s), candle_core::DType::F32, &dev)?; // [B,T,3,S,S], normalised
-//! let noise = libero_jepa::util::seeded_normal(0, &[1, enc.cfg.num_slots, enc.cfg.slot_dim], &dev)?;
+//! let noise = libero_jepa::seeded_normal(0, &[1, enc.cfg.num_slots, enc.cfg.slot_dim], &dev)?;
 //! let slots = enc.encode(&frames, &noise, EncodeOptions::default())?.slots; // [B,T,N,D]
 //! let actions = Tensor::zeros((1, 4, pred.cfg.action_width()), candle_core::DType::F32, &dev)?;
 //! let proprio = Tensor::zeros((1, 4, pred.cfg.proprio_dim), candle_core::DType::F32, &dev)?;
@@ -27,8 +26,8 @@
 //! ```
 //!
 //! One module per concern, from the bottom up: `formats` (every file kind, format version and
-//! metadata key), `error` (the kinds of failure the boundaries map to exit codes and Python
-//! exceptions), `models` (built from `(cfg, vb)`, no file I/O), `io` (every exported file and
+//! metadata key), `error` (the library's typed error, whose variants the boundaries map to exit
+//! codes and Python exceptions), `models` (built from `(cfg, vb)`, no file I/O), `io` (every exported file and
 //! the models built from it, safetensors in and out, atomic writes, input hashes), `data` (LIBERO
 //! and the synthetic world, extraction, slot folders), `train`, `eval` (matching, rollouts,
 //! FG-ARI), `report`, `finetune`, `task_match` (the ALOE head and the horizon sweep),
@@ -56,3 +55,15 @@ pub mod report;
 pub mod task_match;
 pub mod train;
 pub mod util;
+
+// The surface most callers need, at the crate's root (as candle-nn's lib.rs re-exports its
+// layers); the modules hold the rest.
+pub use error::{Error, ErrorKind, Result};
+pub use eval::horizons::Horizons;
+pub use eval::rollout::{rollout, ActionCondition, RolloutOptions, RolloutOutput};
+pub use io::LjepaFile;
+pub use models::aloe::{Aloe, AloeConfig};
+pub use models::cjepa::{Cjepa, CjepaConfig};
+pub use models::videosaur::{EncodeOptions, EncoderOutput, VideoSaur, VideoSaurConfig};
+pub use planning::{plan, CemOptions, CostOptions, Goal, Plan, PlanCost, PlanHistory};
+pub use util::seeded_normal;

@@ -1,7 +1,7 @@
 //! Small helpers shared by every module: named choices, seeded randomness, finiteness checks and
 //! running work on rayon's pool. (Files, hashes and atomic writes are the I/O layer's: `io`.)
 
-use anyhow::Result;
+use crate::error::Result;
 use candle_core::{Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -40,7 +40,7 @@ pub(crate) fn check_finite(t: &Tensor, what: &str) -> Result<()> {
         .flatten_all()?
         .to_vec1::<f32>()?;
     if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-        anyhow::bail!(
+        crate::error::bail!(
             "{what}: holds a non-finite value ({} at flat index {i})",
             v[i]
         );

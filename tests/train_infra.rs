@@ -526,7 +526,7 @@ fn bad_training_checkpoints_are_refused_with_the_file_named() {
         .contains("reserved"));
 }
 
-fn tiny_trainer(dir: &std::path::Path, clip: Option<f64>, resume: bool) -> anyhow::Result<Trainer> {
+fn tiny_trainer(dir: &std::path::Path, clip: Option<f64>, resume: bool) -> libero_jepa::error::Result<Trainer> {
     let dev = Device::Cpu;
     let vars: BTreeMap<String, Var> = [
         (
@@ -560,7 +560,7 @@ fn tiny_trainer(dir: &std::path::Path, clip: Option<f64>, resume: bool) -> anyho
     Trainer::new(cfg, vars, vec![ParamGroup::new("g", 0.1, vec!["w".into()])])
 }
 
-fn tiny_loss(ctx: &mut StepCtx) -> anyhow::Result<StepLoss> {
+fn tiny_loss(ctx: &mut StepCtx) -> libero_jepa::error::Result<StepLoss> {
     let noise = ctx.rng.normal(&[4], &Device::Cpu)?;
     let total = ctx.vars["w"]
         .as_tensor()
@@ -580,7 +580,7 @@ fn trainer_checks_its_own_settings_on_resume() {
     let mut t = tiny_trainer(dir.path(), Some(1.0), false).unwrap();
     t.run(tiny_loss, |s| {
         if s == 2 {
-            anyhow::bail!("stop")
+            libero_jepa::bail!("stop")
         } else {
             Ok(())
         }
@@ -611,7 +611,7 @@ fn trainer_checks_its_own_settings_on_resume() {
 }
 
 /// w · 1e20: finite loss, gradient 1e20 per element, whose square overflows f32.
-fn overflowing_loss(ctx: &mut StepCtx) -> anyhow::Result<StepLoss> {
+fn overflowing_loss(ctx: &mut StepCtx) -> libero_jepa::error::Result<StepLoss> {
     let total = (ctx.vars["w"].as_tensor().sum_all()? * 1e20)?;
     Ok(StepLoss {
         total,

@@ -14,7 +14,8 @@
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, RwLock};
 
-use anyhow::{anyhow, ensure, Context, Result};
+use libero_jepa::error::{Context, Error, ErrorKind, Result};
+use libero_jepa::{bail, ensure, err};
 use candle_core::{DType, Device, Tensor};
 use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::prelude::*;
@@ -26,7 +27,6 @@ use libero_jepa::data::preprocess::preprocess_rgb;
 use libero_jepa::data::slots::{read_demo, Manifest, Stats};
 use libero_jepa::data::synth::{self, Scene};
 use libero_jepa::device::parse_device;
-use libero_jepa::error::{kind, ErrorKind, WrongType};
 use libero_jepa::eval::horizons::Horizons;
 use libero_jepa::eval::rollout::{
     required_action_rows, ActionCondition, ActionStats, RolloutOptions, ZeroMode,
@@ -65,20 +65,20 @@ fn build_pool(threads: usize) -> Result<rayon::ThreadPool> {
         // state on these gives the same bits, and only these threads ever compute
         .start_handler(|_| ljepa_kernels::cpu::flush_subnormals_on_this_thread())
         .build()
-        .map_err(|e| anyhow!("cannot start the thread pool: {e}"))
+        .map_err(|e| err!("cannot start the thread pool: {e}"))
 }
 
 fn pool() -> Result<Arc<rayon::ThreadPool>> {
     if let Some(p) = POOL
         .read()
-        .map_err(|_| anyhow!("thread pool lock poisoned"))?
+        .map_err(|_| err!("thread pool lock poisoned"))?
         .as_ref()
     {
         return Ok(p.clone());
     }
     let mut w = POOL
         .write()
-        .map_err(|_| anyhow!("thread pool lock poisoned"))?;
+        .map_err(|_| err!("thread pool lock poisoned"))?;
     if w.is_none() {
         *w = Some(Arc::new(build_pool(0)?));
     }
@@ -86,8 +86,8 @@ fn pool() -> Result<Arc<rayon::ThreadPool>> {
 }
 
 /// The Python exception for a library error: the class from its kind, the CLI's message.
-fn py_err(py: Python<'_>, e: anyhow::Error) -> PyErr {
-    let class = match kind(&e) {
+fn py_err(py: Python<'_>, e: Error) -> PyErr {
+    let class = match e.kind() {
         ErrorKind::NotFound => "NotFoundError",
         ErrorKind::Io => "FileAccessError",
         ErrorKind::WrongType => "DtypeError",
@@ -113,7 +113,7 @@ fn compute<R: Send>(py: Python<'_>, f: impl FnOnce() -> Result<R> + Send) -> PyR
                     .map(String::as_str)
                     .or_else(|| p.downcast_ref::<&str>().copied())
                     .unwrap_or("a panic");
-                Err(anyhow!("internal error (please report it): {what}"))
+                Err(err!("internal error (please report it): {what}"))
             })
         })
     });
@@ -136,7 +136,7 @@ fn f32_tensor(obj: &Bound<'_, PyAny>, what: &str, device: &Device) -> PyResult<T
             if let Some(i) = s.iter().position(|x| !x.is_finite()) {
                 return Err(py_err(
                     py,
-                    anyhow!(
+                    err!(
                         "{what}: holds a non-finite value ({} at flat index {i})",
                         s[i]
                     ),
@@ -149,7 +149,7 @@ fn f32_tensor(obj: &Bound<'_, PyAny>, what: &str, device: &Device) -> PyResult<T
             if let Some(i) = v.iter().position(|x| !x.is_finite()) {
                 return Err(py_err(
                     py,
-                    anyhow!(
+                    err!(
                         "{what}: holds a non-finite value ({} at flat index {i})",
                         v[i]
                     ),
@@ -176,7 +176,7 @@ fn u8_array(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<(Vec<usize>, Vec<u8>
     Ok((shape, v))
 }
 
-fn wrong_type(obj: &Bound<'_, PyAny>, what: &str, want: &str) -> anyhow::Error {
+fn wrong_type(obj: &Bound<'_, PyAny>, what: &str, want: &str) -> Error {
     let got = match obj.getattr("dtype") {
         Ok(d) => format!(
             "an array of dtype {}",
@@ -190,9 +190,9 @@ fn wrong_type(obj: &Bound<'_, PyAny>, what: &str, want: &str) -> anyhow::Error {
                 .unwrap_or_default()
         ),
     };
-    anyhow::Error::new(WrongType(format!(
+    Error::wrong_type(format!(
         "{what}: got {got}, expected a numpy array of dtype {want} (convert with .astype(numpy.{want}))"
-    )))
+    ))
 }
 
 fn optional_f32(
@@ -235,17 +235,17 @@ impl Host {
 fn choice<T: Choice>(name: &str, what: &str) -> Result<T> {
     T::from_name(name).ok_or_else(|| {
         let names: Vec<&str> = T::CHOICES.iter().map(|c| c.0).collect();
-        anyhow!("{what} {name:?}: not one of {}", names.join(", "))
+        err!("{what} {name:?}: not one of {}", names.join(", "))
     })
 }
 
 fn precision(name: &str) -> Result<Precision> {
-    name.parse::<Precision>().map_err(|e| anyhow!("dtype: {e}"))
+    name.parse::<Precision>().map_err(|e| err!("dtype: {e}"))
 }
 
 /// The `gemm` crate (candle's CPU matmul) panics on some CPUs; refuse them as `ljepa` does.
 fn cpu_runs_models() -> Result<()> {
-    ljepa_kernels::cpu::gemm_crate_runs_here().map_err(|why| anyhow!("{why}"))
+    ljepa_kernels::cpu::gemm_crate_runs_here().map_err(|why| err!("{why}"))
 }
 
 fn json_to_py<'py>(py: Python<'py>, v: &serde_json::Value) -> PyResult<Bound<'py, PyAny>> {
@@ -270,7 +270,7 @@ fn frames_tensor(enc: &VideoSaur, shape: &[usize], mut rgb: Vec<u8>, flip: Flip)
         [t, h, w, 3] => (1, *t, *h, *w),
         [b, t, h, w, 3] => (*b, *t, *h, *w),
         _ => {
-            anyhow::bail!("frames: shape {shape:?}, expected [T,H,W,3] or [B,T,H,W,3] uint8 (RGB)")
+            bail!("frames: shape {shape:?}, expected [T,H,W,3] or [B,T,H,W,3] uint8 (RGB)")
         }
     };
     ensure!(
@@ -299,7 +299,7 @@ fn frame_features(
 ) -> Result<Tensor> {
     let (h, w) = match shape {
         [h, w, 3] if *h > 0 && *w > 0 => (*h, *w),
-        _ => anyhow::bail!("frame: shape {shape:?}, expected [H,W,3] uint8 (RGB)"),
+        _ => bail!("frame: shape {shape:?}, expected [H,W,3] uint8 (RGB)"),
     };
     apply_flip(&mut rgb, (1, h, w), flip);
     let c = &enc.cfg;
@@ -483,7 +483,7 @@ impl EncoderStream {
     fn lock(&self) -> Result<std::sync::MutexGuard<'_, StreamState>> {
         self.state
             .lock()
-            .map_err(|_| anyhow!("the stream's state was poisoned by an earlier failure"))
+            .map_err(|_| err!("the stream's state was poisoned by an earlier failure"))
     }
 }
 
@@ -595,10 +595,9 @@ fn stats_arg(obj: Option<&Bound<'_, PyAny>>) -> PyResult<Option<ActionStats>> {
     let (mean, std): (Vec<f32>, Vec<f32>) = o.extract().map_err(|_| {
         py_err(
             o.py(),
-            anyhow::Error::new(WrongType(
-                "action_stats: expected a SlotFolder or a (mean, std) pair of float sequences"
-                    .into(),
-            )),
+            Error::wrong_type(
+                "action_stats: expected a SlotFolder or a (mean, std) pair of float sequences",
+            ),
         )
     })?;
     Ok(Some(ActionStats { mean, std }))
@@ -747,7 +746,7 @@ impl Predictor {
         let cond = ActionCondition::named(condition, zero_mode, seed).ok_or_else(|| {
             py_err(
                 py,
-                anyhow!(
+                err!(
                     "condition {condition:?}: not one of {}",
                     ActionCondition::NAMES.join(", ")
                 ),
@@ -793,7 +792,7 @@ impl Predictor {
                     );
                     a.narrow(1, 0, rows)?.contiguous()?
                 }
-                (true, None) => anyhow::bail!(
+                (true, None) => bail!(
                     "actions: this predictor takes actions; give [B,{rows},{}]",
                     c.action_width()
                 ),
@@ -809,7 +808,7 @@ impl Predictor {
                     );
                     p
                 }
-                (true, None) => anyhow::bail!(
+                (true, None) => bail!(
                     "proprio: this predictor takes proprio; give [B,{t_h},{}]",
                     c.proprio_dim
                 ),
@@ -822,7 +821,7 @@ impl Predictor {
             let width = if c.has_action() { c.action_width() } else { 0 };
             let action_stats = match stats {
                 Some(s) => s,
-                None if needs_stats && c.has_action() => anyhow::bail!(
+                None if needs_stats && c.has_action() => bail!(
                     "action_stats: the {condition:?} condition draws raw actions and needs the training actions' statistics (a SlotFolder or (mean, std))"
                 ),
                 // unused by these conditions: statistics that normalise to the identity
@@ -933,7 +932,7 @@ impl Planner {
         let e = |e| py_err(py, e);
         let c = &predictor.model.cfg;
         if !c.has_action() {
-            return Err(e(anyhow!(
+            return Err(e(err!(
                 "{}: this predictor takes no actions; there is nothing to plan",
                 predictor.path.display()
             )));
@@ -949,7 +948,7 @@ impl Planner {
         };
         cem.check().map_err(e)?;
         if batch == 0 {
-            return Err(e(anyhow!("batch must be at least 1")));
+            return Err(e(err!("batch must be at least 1")));
         }
         let cost = CostOptions {
             history_actions: HistoryActions::keeping(keep_history_actions),
@@ -964,7 +963,7 @@ impl Planner {
         });
         if let Some(s) = &stats {
             if s.mean.len() != c.action_width() || s.std.len() != c.action_width() {
-                return Err(e(anyhow!(
+                return Err(e(err!(
                     "action_stats: {} / {} dims, the predictor's stacked actions {}",
                     s.mean.len(),
                     s.std.len(),
@@ -1486,10 +1485,10 @@ impl SynthEpisode {
     ) -> PyResult<Self> {
         let e = |e| py_err(py, e);
         if tasks == 0 || demo_steps == 0 {
-            return Err(e(anyhow!("tasks and demo_steps must be at least 1")));
+            return Err(e(err!("tasks and demo_steps must be at least 1")));
         }
         if !(synth::MIN_IMAGE_SIZE..=synth::MAX_IMAGE_SIZE).contains(&image_size) {
-            return Err(e(anyhow!(
+            return Err(e(err!(
                 "image_size must be in {}..={}",
                 synth::MIN_IMAGE_SIZE,
                 synth::MAX_IMAGE_SIZE
@@ -1526,13 +1525,13 @@ impl SynthEpisode {
         if action.len() != 7 {
             return Err(py_err(
                 py,
-                anyhow!("action: {} values, the world takes 7", action.len()),
+                err!("action: {} values, the world takes 7", action.len()),
             ));
         }
         if let Some(i) = action.iter().position(|x| !x.is_finite()) {
             return Err(py_err(
                 py,
-                anyhow!(
+                err!(
                     "action: holds a non-finite value ({} at index {i})",
                     action[i]
                 ),
@@ -1620,7 +1619,7 @@ fn report<'py>(
 ) -> PyResult<Bound<'py, PyAny>> {
     let e = |e| py_err(py, e);
     // checked here, once, as the CLI checks --horizons where it parses it
-    let horizons = Horizons::new(horizons).map_err(|h| e(anyhow::Error::new(h)))?;
+    let horizons = Horizons::new(horizons).map_err(|h| e(h.into()))?;
     let opts = ReportOptions {
         slots,
         predictors,
@@ -1650,7 +1649,7 @@ fn parse_mask_mode(name: &str) -> Result<MaskingMode> {
     match name {
         "random" => Ok(MaskingMode::Random),
         "fixed" => Ok(MaskingMode::Fixed),
-        other => anyhow::bail!("mask_mode {other:?}: not one of random, fixed"),
+        other => bail!("mask_mode {other:?}: not one of random, fixed"),
     }
 }
 
@@ -1768,7 +1767,7 @@ fn finetune<'py>(
                     if let Ok(mut r) = raised.lock() {
                         *r = Some(err);
                     }
-                    anyhow!("stopped by the callback at step {}", p.step)
+                    err!("stopped by the callback at step {}", p.step)
                 })
             })
         });
@@ -1821,7 +1820,7 @@ fn set_num_threads(py: Python<'_>, threads: usize) -> PyResult<()> {
     let p = build_pool(threads).map_err(|e| py_err(py, e))?;
     let mut w = POOL
         .write()
-        .map_err(|_| py_err(py, anyhow!("thread pool lock poisoned")))?;
+        .map_err(|_| py_err(py, err!("thread pool lock poisoned")))?;
     *w = Some(Arc::new(p));
     Ok(())
 }

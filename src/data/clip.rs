@@ -5,7 +5,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use anyhow::{bail, ensure, Context, Result};
+use crate::error::{bail, ensure, Context, Result};
 use candle_core::{DType, Device, Tensor};
 
 use super::preprocess::preprocess_rgb;
@@ -21,7 +21,7 @@ pub struct Clip {
 fn load_raw(path: &Path) -> Result<HashMap<String, Tensor>> {
     let bytes = std::fs::read(path).with_context(|| format!("{}: cannot read", path.display()))?;
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| {
-        anyhow::anyhow!(
+        crate::error::err!(
             "{}: not a valid safetensors file ({e}); is it truncated?",
             path.display()
         )

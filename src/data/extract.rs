@@ -22,7 +22,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use anyhow::{anyhow, bail, ensure, Context, Result};
+use crate::error::{err, bail, ensure, Context, Result};
 use candle_core::{Device, Tensor};
 use indicatif::ProgressBar;
 use ndarray::{Array1, Array2, Array3};
@@ -61,19 +61,19 @@ impl Default for Shard {
 }
 
 impl std::str::FromStr for Shard {
-    type Err = anyhow::Error;
+    type Err = crate::error::Error;
     fn from_str(s: &str) -> Result<Self> {
         let (i, n) = s
             .split_once('/')
-            .ok_or_else(|| anyhow!("--shard {s}: expected I/N (0-based I, e.g. 0/4)"))?;
+            .ok_or_else(|| err!("--shard {s}: expected I/N (0-based I, e.g. 0/4)"))?;
         let index: usize = i
             .trim()
             .parse()
-            .map_err(|_| anyhow!("--shard {s}: I is not a number"))?;
+            .map_err(|_| err!("--shard {s}: I is not a number"))?;
         let count: usize = n
             .trim()
             .parse()
-            .map_err(|_| anyhow!("--shard {s}: N is not a number"))?;
+            .map_err(|_| err!("--shard {s}: N is not a number"))?;
         ensure!(count > 0 && index < count, "--shard {s}: need 0 <= I < N");
         Ok(Self { index, count })
     }
@@ -320,7 +320,7 @@ impl Job<'_> {
         }
         self.model
             .as_ref()
-            .ok_or_else(|| anyhow!("{}: the encoder did not load", self.opts.encoder.display()))
+            .ok_or_else(|| err!("{}: the encoder did not load", self.opts.encoder.display()))
     }
 
     /// The per-demo cache key: the job key plus what could change the numerics (batch, device).
@@ -361,7 +361,7 @@ impl Job<'_> {
         let model = self
             .model
             .as_ref()
-            .ok_or_else(|| anyhow!("{}: the encoder did not load", self.opts.encoder.display()))?;
+            .ok_or_else(|| err!("{}: the encoder did not load", self.opts.encoder.display()))?;
         let mut feats = vec![];
         for start in (0..n).step_by(batch) {
             let len = batch.min(n - start);
@@ -1086,7 +1086,7 @@ pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) 
             "demos": demos,
         }));
     }
-    let (enc_cfg, enc_name, n_slots, d_slot) = first.ok_or_else(|| anyhow!("no task outputs"))?;
+    let (enc_cfg, enc_name, n_slots, d_slot) = first.ok_or_else(|| err!("no task outputs"))?;
     let manifest = json!({
         "format": MANIFEST_FORMAT,
         "format_version": SLOTS_FORMAT_VERSION,

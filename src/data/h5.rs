@@ -1,6 +1,6 @@
 //! Small HDF5 writing helpers shared by the synthetic-data writer and the extraction job.
 
-use anyhow::{anyhow, Result};
+use crate::error::{err, Result};
 use hdf5::types::VarLenUnicode;
 use hdf5::H5Type;
 
@@ -17,7 +17,7 @@ pub fn scalar_attr<T: H5Type>(loc: &hdf5::Location, name: &str, v: T) -> Result<
 pub fn vlen_str_attr(loc: &hdf5::Location, name: &str, value: &str) -> Result<()> {
     let v: VarLenUnicode = value
         .parse()
-        .map_err(|e| anyhow!("attribute {name}: {e}"))?;
+        .map_err(|e| err!("attribute {name}: {e}"))?;
     loc.new_attr::<VarLenUnicode>()
         .shape(())
         .create(name)?

@@ -9,7 +9,7 @@
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use anyhow::{anyhow, bail, ensure, Context, Result};
+use crate::error::{err, bail, ensure, Context, Result};
 use hdf5::types::{
     FixedAscii, FixedUnicode, FloatSize, IntSize, TypeDescriptor, VarLenAscii, VarLenUnicode,
 };
@@ -109,10 +109,10 @@ pub fn task_name_from_path(path: &Path) -> Result<String> {
     let name = path
         .file_name()
         .and_then(|n| n.to_str())
-        .ok_or_else(|| anyhow!("{}: file name is not UTF-8", path.display()))?;
+        .ok_or_else(|| err!("{}: file name is not UTF-8", path.display()))?;
     let stem = name
         .strip_suffix(".hdf5")
-        .ok_or_else(|| anyhow!("{}: expected a .hdf5 file", path.display()))?;
+        .ok_or_else(|| err!("{}: expected a .hdf5 file", path.display()))?;
     // Released names end with `_demo`; keep other stems (third-party re-saves) as they are.
     Ok(stem.strip_suffix("_demo").unwrap_or(stem).to_string())
 }
@@ -247,11 +247,11 @@ impl TaskFile {
         let p = path.display().to_string();
         let task_name = task_name_from_path(path)?;
         let file = hdf5::File::open(path).map_err(|e| {
-            anyhow!("{p}: cannot open as HDF5 ({e}); is the file truncated or still downloading?")
+            err!("{p}: cannot open as HDF5 ({e}); is the file truncated or still downloading?")
         })?;
         let data = file
             .group("data")
-            .map_err(|_| anyhow!("{p}: no `data` group (not a LIBERO demo file)"))?;
+            .map_err(|_| err!("{p}: no `data` group (not a LIBERO demo file)"))?;
         let variant = if data.attr("num_demos").is_ok() {
             Variant::Released
         } else {
@@ -284,7 +284,7 @@ impl TaskFile {
                 .strip_prefix("demo_")
                 .and_then(|n| n.parse::<usize>().ok())
                 .ok_or_else(|| {
-                    anyhow!("{p}: data/{key}: unexpected member (expected demo_<number>)")
+                    err!("{p}: data/{key}: unexpected member (expected demo_<number>)")
                 })?;
             demos.push((index, key));
         }
@@ -429,13 +429,13 @@ fn read_proprio(g: &hdf5::Group, t: usize) -> Result<Vec<f64>> {
 
 /// Checks one demo group; returns (T, (H, W)).
 fn validate_demo(data: &hdf5::Group, key: &str) -> Result<(usize, (usize, usize))> {
-    let g = data.group(key).map_err(|_| anyhow!("is not a group"))?;
+    let g = data.group(key).map_err(|_| err!("is not a group"))?;
     let dataset = |name: &str| -> Result<hdf5::Dataset> {
         if !g.link_exists(name.split('/').next().unwrap()) || !g.link_exists(name) {
             bail!("missing dataset `{name}`");
         }
         g.dataset(name)
-            .map_err(|e| anyhow!("`{name}` cannot be opened ({e})"))
+            .map_err(|e| err!("`{name}` cannot be opened ({e})"))
     };
     let actions = dataset("actions")?;
     let ashape = actions.shape();
@@ -482,7 +482,7 @@ fn validate_demo(data: &hdf5::Group, key: &str) -> Result<(usize, (usize, usize)
         );
         Ok(())
     };
-    let obs = g.group("obs").map_err(|_| anyhow!("missing group `obs`"))?;
+    let obs = g.group("obs").map_err(|_| err!("missing group `obs`"))?;
     if obs.link_exists("ee_pos") || !obs.link_exists("ee_states") {
         check_2d("obs/ee_pos", 3)?;
         check_2d("obs/ee_ori", 3)?;

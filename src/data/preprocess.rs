@@ -2,7 +2,7 @@
 //! [0, 1] → antialiased bilinear resize (torchvision `Resize` on tensors, i.e. PyTorch's
 //! `_upsample_bilinear2d_aa`) → ImageNet normalisation.
 
-use anyhow::{ensure, Result};
+use crate::error::{ensure, Result};
 use candle_core::{Device, Tensor};
 use rayon::prelude::*;
 

@@ -24,7 +24,7 @@
 use std::fs;
 use std::path::{Component, Path, PathBuf};
 
-use anyhow::{bail, ensure, Context, Result};
+use crate::error::{bail, ensure, Context, Result};
 use ndarray::{Array1, Array2};
 use serde_json::Value;
 

@@ -13,7 +13,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{ensure, Context, Result};
+use crate::error::{ensure, Context, Result};
 use hdf5::types::{FixedAscii, TypeDescriptor};
 use ndarray::{Array1, Array2, Array3, Array4};
 use rand::{Rng, SeedableRng};
@@ -673,6 +673,15 @@ pub fn pick_tasks(n: usize, seed: u64) -> Vec<TaskInfo> {
         .collect()
 }
 
+/// The seed of the random stream from which `synth --seed seed` draws every demo of `task`'s file,
+/// in order: demo i is a function of this stream's prefix (and of the steps range and the task's
+/// position in the call), whatever `--demos` is. Two calls whose files share a stream write the
+/// same demos, so the split manifest (`data::splits`) refuses roles that share one.
+pub fn task_stream_seed(seed: u64, task: &TaskInfo) -> u64 {
+    seed.wrapping_mul(1_000_003)
+        .wrapping_add(task.idx as u64 + 1000 * (task.suite == "libero_90") as u64)
+}
+
 /// Writes the synthetic data set under `out` (`<suite>/<TASK>_demo.hdf5`); returns the files.
 pub fn write_dataset(out: &Path, opts: &SynthOptions) -> Result<Vec<PathBuf>> {
     ensure!(
@@ -700,11 +709,7 @@ pub fn write_dataset(out: &Path, opts: &SynthOptions) -> Result<Vec<PathBuf>> {
     );
     let mut files = vec![];
     for (ti, task) in pick_tasks(opts.tasks, opts.seed).iter().enumerate() {
-        let mut rng = ChaCha8Rng::seed_from_u64(
-            opts.seed
-                .wrapping_mul(1_000_003)
-                .wrapping_add(task.idx as u64 + 1000 * (task.suite == "libero_90") as u64),
-        );
+        let mut rng = ChaCha8Rng::seed_from_u64(task_stream_seed(opts.seed, task));
         let mut demos = vec![];
         for i in 0..opts.demos {
             // OpenVLA re-renders drop demos whose replay failed: leave gaps (every 4th, not demo_0)

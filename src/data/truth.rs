@@ -12,7 +12,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{anyhow, bail, ensure, Context, Result};
+use crate::error::{err, bail, ensure, Context, Result};
 use hdf5::types::{IntSize, TypeDescriptor};
 use ndarray::{s, Array1, Array2, Array3};
 
@@ -120,10 +120,10 @@ pub fn truth_path(task_file: &Path) -> Result<PathBuf> {
     let name = task_file
         .file_name()
         .and_then(|n| n.to_str())
-        .ok_or_else(|| anyhow!("{}: file name is not UTF-8", task_file.display()))?;
+        .ok_or_else(|| err!("{}: file name is not UTF-8", task_file.display()))?;
     let stem = name
         .strip_suffix(".hdf5")
-        .ok_or_else(|| anyhow!("{}: expected a .hdf5 task file", task_file.display()))?;
+        .ok_or_else(|| err!("{}: expected a .hdf5 task file", task_file.display()))?;
     Ok(task_file.with_file_name(format!("{stem}{TRUTH_SUFFIX}")))
 }
 
@@ -134,7 +134,7 @@ pub fn write_truth_file(path: &Path, task_file: &Path, demos: &[&TruthDemo]) -> 
     let task_name = task_file
         .file_name()
         .and_then(|n| n.to_str())
-        .ok_or_else(|| anyhow!("{}: file name is not UTF-8", task_file.display()))?;
+        .ok_or_else(|| err!("{}: file name is not UTF-8", task_file.display()))?;
     let task_sha = sha256_file(task_file)?;
     write_atomic(path, |tmp| {
         let f =
@@ -233,9 +233,9 @@ impl TruthFile {
             "{p}: no such ground-truth side file (`ljepa synth` writes one beside each task file unless --no-truth)"
         );
         let f = hdf5::File::open(path)
-            .map_err(|e| anyhow!("{p}: cannot open as HDF5 ({e}); is the file truncated?"))?;
+            .map_err(|e| err!("{p}: cannot open as HDF5 ({e}); is the file truncated?"))?;
         let format = read_string_attr(&f, "format").map_err(|_| {
-            anyhow!(
+            err!(
                 "{p}: not a ground-truth side file (no `format` attribute; a LIBERO task file?)"
             )
         })?;
@@ -257,19 +257,19 @@ impl TruthFile {
         );
         let id = |name: &str| -> Result<u8> {
             let v = read_int_attr(&f, name).with_context(|| p.clone())?;
-            u8::try_from(v).map_err(|_| anyhow!("{p}: attribute {name} = {v} is not a u8 id"))
+            u8::try_from(v).map_err(|_| err!("{p}: attribute {name} = {v} is not a u8 id"))
         };
         let (background_id, gripper_id) = (id("background_id")?, id("gripper_id")?);
         let data = f
             .group("data")
-            .map_err(|_| anyhow!("{p}: no `data` group"))?;
+            .map_err(|_| err!("{p}: no `data` group"))?;
         let mut demos = data
             .member_names()?
             .iter()
             .map(|k| {
                 k.strip_prefix("demo_")
                     .and_then(|n| n.parse::<usize>().ok())
-                    .ok_or_else(|| anyhow!("{p}: data/{k}: expected demo_<number>"))
+                    .ok_or_else(|| err!("{p}: data/{k}: expected demo_<number>"))
             })
             .collect::<Result<Vec<_>>>()?;
         // HDF5 lists demo_10 before demo_2
@@ -334,7 +334,7 @@ fn read_demo_group(g: &hdf5::Group, index: usize, bg: u8, gripper: u8) -> Result
             "missing dataset `{name}`"
         );
         g.dataset(name)
-            .map_err(|e| anyhow!("`{name}` cannot be opened ({e})"))
+            .map_err(|e| err!("`{name}` cannot be opened ({e})"))
     };
     let u8_dataset = |name: &str| -> Result<hdf5::Dataset> {
         let d = dataset(name)?;
@@ -389,7 +389,7 @@ fn read_demo_group(g: &hdf5::Group, index: usize, bg: u8, gripper: u8) -> Result
     let objects = (0..k)
         .map(|i| {
             let shape = ObjectShape::from_code(shapes[i])
-                .ok_or_else(|| anyhow!("objects/shape[{i}] = {}: unknown code", shapes[i]))?;
+                .ok_or_else(|| err!("objects/shape[{i}] = {}: unknown code", shapes[i]))?;
             ensure!(
                 ids[i] != bg && ids[i] != gripper,
                 "objects/id[{i}] = {} is the background's or the gripper's id",

@@ -9,7 +9,7 @@
 //! tests/eval_ari.rs holds it to scikit-learn's values (fixtures/ari/cases.json, made by
 //! export/make_ari_fixtures.py) to 1e-12.
 
-use anyhow::{bail, ensure, Result};
+use crate::error::{bail, ensure, Result};
 use ndarray::{Array3, ArrayView2, ArrayView3, ArrayView4, Axis};
 
 /// The true label that FG-ARI leaves out (the ground-truth side files' background id,

@@ -38,6 +38,12 @@ impl fmt::Display for HorizonsError {
 
 impl std::error::Error for HorizonsError {}
 
+impl From<HorizonsError> for crate::error::Error {
+    fn from(e: HorizonsError) -> Self {
+        crate::error::Error::invalid(e)
+    }
+}
+
 impl Horizons {
     pub fn new(ks: Vec<usize>) -> Result<Self, HorizonsError> {
         if ks.is_empty() {

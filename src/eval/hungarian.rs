@@ -5,7 +5,7 @@
 //! uses squared-L2 cost over D (C-JEPA's rollout reordering, docs/cjepa.md §2.1) or 1 − cos (the
 //! cos@k metric, docs/protocol.md §3.3).
 
-use anyhow::{bail, ensure, Result};
+use crate::error::{bail, ensure, Result};
 use candle_core::{DType, Tensor, D};
 use ndarray::Array2;
 
@@ -43,7 +43,7 @@ pub fn linear_sum_assignment(
             m[(r, c)] = cost[r * cols + c];
         }
     }
-    let (row_to_col, _) = lapjv::lapjv(&m).map_err(|e| anyhow::anyhow!("lapjv failed: {e}"))?;
+    let (row_to_col, _) = lapjv::lapjv(&m).map_err(|e| crate::error::err!("lapjv failed: {e}"))?;
     Ok((0..rows)
         .filter_map(|r| {
             let c = row_to_col[r];

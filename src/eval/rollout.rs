@@ -13,7 +13,7 @@
 //! that step (the predicted proprio token is kept as predicted), and the oldest frames leave the
 //! window.
 
-use anyhow::{bail, ensure, Context, Result};
+use crate::error::{bail, ensure, Context, Result};
 use candle_core::Tensor;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

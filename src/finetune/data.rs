@@ -6,7 +6,7 @@
 //! windows `epoch_batch(seed, step, …)` picks, so the order is a seeded per-epoch shuffle that a
 //! resumed run recomputes without saved loader state.
 
-use anyhow::{ensure, Context, Result};
+use crate::error::{ensure, Context, Result};
 use candle_core::{DType, Device, Tensor};
 
 use super::loss::Batch;

@@ -6,7 +6,7 @@
 
 use std::path::Path;
 
-use anyhow::{ensure, Result};
+use crate::error::{ensure, Result};
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 

@@ -5,7 +5,7 @@ use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use crate::error::{Context, Result};
 
 use super::crash::crash_point;
 use super::hash::file_label;
@@ -54,7 +54,7 @@ pub(crate) fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>)
     let label = file_label(path);
     let result = write(&tmp)
         .and_then(|_| Ok(fs::File::open(&tmp)?.sync_all()?))
-        .map_err(|e| anyhow::anyhow!("{p}: cannot write ({e:#})"))
+        .map_err(|e| crate::error::err!("{p}: cannot write ({e:#})"))
         .and_then(|_| {
             crash_point(&format!("write:{label}"));
             fs::rename(&tmp, path).with_context(|| format!("{p}: cannot rename into place"))

@@ -8,7 +8,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use anyhow::{bail, Context, Result};
+use crate::error::{bail, Context, Result};
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
@@ -29,7 +29,7 @@ pub fn read_header(
 ) -> Result<(HashMap<String, String>, BTreeMap<String, TensorEntry>)> {
     let bytes = std::fs::read(path).with_context(|| format!("{}: cannot read", path.display()))?;
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| {
-        anyhow::anyhow!(
+        crate::error::err!(
             "{}: not a valid safetensors file ({e}); is it truncated?",
             path.display()
         )
@@ -68,10 +68,10 @@ impl LjepaFile {
         let p = path.display();
         let bytes = std::fs::read(path).with_context(|| format!("{p}: cannot read"))?;
         let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| {
-            anyhow::anyhow!("{p}: not a valid safetensors file ({e}); is it truncated?")
+            crate::error::err!("{p}: not a valid safetensors file ({e}); is it truncated?")
         })?;
         let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
-            .map_err(|e| anyhow::anyhow!("{p}: not a valid safetensors file ({e})"))?;
+            .map_err(|e| crate::error::err!("{p}: not a valid safetensors file ({e})"))?;
         let metadata = header.metadata().clone().unwrap_or_default();
         let kind = metadata.get(KEY_KIND).cloned().with_context(|| {
             format!("{p}: not a libero-jepa file (no `{KEY_KIND}` in its metadata); export it with export/")

@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use anyhow::Context;
+use crate::error::Context;
 use candle_core::{DType, Device};
 
 use super::exported::LjepaFile;
@@ -16,12 +16,12 @@ use crate::models::videosaur::{VideoSaur, VideoSaurConfig};
 
 impl VideoSaur {
     /// Loads an exported encoder (`export/export_videosaur.py`).
-    pub fn load(path: &Path, device: &Device) -> anyhow::Result<Self> {
+    pub fn load(path: &Path, device: &Device) -> crate::error::Result<Self> {
         let file = LjepaFile::open_kind(path, kind::VIDEOSAUR_ENCODER, device)?;
         Self::from_file(&file, device)
     }
 
-    pub fn from_file(file: &LjepaFile, device: &Device) -> anyhow::Result<Self> {
+    pub fn from_file(file: &LjepaFile, device: &Device) -> crate::error::Result<Self> {
         let cfg: VideoSaurConfig = file.parse_config()?;
         cfg.validate()
             .with_context(|| format!("{}: invalid encoder configuration", file.path.display()))?;
@@ -30,18 +30,18 @@ impl VideoSaur {
 }
 
 impl Cjepa {
-    pub fn load(path: &Path, device: &Device) -> anyhow::Result<Self> {
+    pub fn load(path: &Path, device: &Device) -> crate::error::Result<Self> {
         Self::load_with_dtype(path, device, DType::F32)
     }
 
     /// Loads with the weights in `dtype`: F32 normally; F64 for parity and gradient checks
     /// against the float64 PyTorch reference (the file stores float32 values, exact in F64).
-    pub fn load_with_dtype(path: &Path, device: &Device, dtype: DType) -> anyhow::Result<Self> {
+    pub fn load_with_dtype(path: &Path, device: &Device, dtype: DType) -> crate::error::Result<Self> {
         let file = LjepaFile::open_kind(path, kind::CJEPA_PREDICTOR, device)?;
         Self::from_file_with_dtype(&file, device, dtype)
     }
 
-    pub fn from_file(file: &LjepaFile, device: &Device) -> anyhow::Result<Self> {
+    pub fn from_file(file: &LjepaFile, device: &Device) -> crate::error::Result<Self> {
         Self::from_file_with_dtype(file, device, DType::F32)
     }
 
@@ -49,7 +49,7 @@ impl Cjepa {
         file: &LjepaFile,
         device: &Device,
         dtype: DType,
-    ) -> anyhow::Result<Self> {
+    ) -> crate::error::Result<Self> {
         let cfg: CjepaConfig = file.parse_config()?;
         let p = file.path.display();
         cfg.validate()
@@ -63,7 +63,7 @@ impl Cjepa {
             .collect();
         extra.sort();
         if !extra.is_empty() {
-            anyhow::bail!(
+            crate::error::bail!(
                 "{p}: holds tensors the configuration does not account for (token layout {:?}): {:?}",
                 cfg.token_order,
                 extra
@@ -78,7 +78,7 @@ impl Aloe {
     /// A head from an `aloe_head` file: the configuration is validated, and the file must hold
     /// exactly the tensors of `Self::tensor_shapes`, each of its shape (a fine-tuning
     /// checkpoint's `ema.*` / `optim.*` are skipped when it carries `ljepa.train`).
-    pub fn from_file(file: &LjepaFile, device: &Device) -> anyhow::Result<Self> {
+    pub fn from_file(file: &LjepaFile, device: &Device) -> crate::error::Result<Self> {
         Self::from_file_with_dtype(file, device, DType::F32)
     }
 
@@ -88,9 +88,9 @@ impl Aloe {
         file: &LjepaFile,
         device: &Device,
         dtype: DType,
-    ) -> anyhow::Result<Self> {
+    ) -> crate::error::Result<Self> {
         let p = file.path.display();
-        anyhow::ensure!(
+        crate::error::ensure!(
             file.kind == kind::ALOE_HEAD,
             "{p}: holds a `{}`, but an `{}` is needed here",
             file.kind,
@@ -128,17 +128,17 @@ impl Aloe {
         );
         if !missing.is_empty() {
             missing.sort();
-            anyhow::bail!("{p}: tensors missing for its configuration ({layout}): {missing:?}");
+            crate::error::bail!("{p}: tensors missing for its configuration ({layout}): {missing:?}");
         }
         if !wrong.is_empty() {
             wrong.sort();
-            anyhow::bail!(
+            crate::error::bail!(
                 "{p}: tensors of the wrong shape for its configuration ({layout}): {}",
                 wrong.join("; ")
             );
         }
         if !extra.is_empty() {
-            anyhow::bail!(
+            crate::error::bail!(
                 "{p}: holds tensors its configuration does not account for ({layout}): {extra:?}"
             );
         }
@@ -146,7 +146,7 @@ impl Aloe {
             .with_context(|| format!("{p}: cannot build the ALOE head"))
     }
 
-    pub fn load(path: &Path, device: &Device) -> anyhow::Result<Self> {
+    pub fn load(path: &Path, device: &Device) -> crate::error::Result<Self> {
         let file = LjepaFile::open_kind(path, kind::ALOE_HEAD, device)?;
         Self::from_file(&file, device)
     }

@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::fs;
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use crate::error::{Context, Result};
 use candle_core::{Device, Tensor};
 
 use super::atomic::write_bytes_atomic;
@@ -49,7 +49,7 @@ fn with_sorted_header(mut bytes: Vec<u8>) -> Result<Vec<u8>> {
         })
         .collect::<Result<_>>()?;
     let mut text = serde_json::to_vec(&sorted)?;
-    anyhow::ensure!(text.len() <= n, "the sorted header grew");
+    crate::error::ensure!(text.len() <= n, "the sorted header grew");
     text.resize(n, b' ');
     bytes[8..8 + n].copy_from_slice(&text);
     Ok(bytes)
@@ -67,7 +67,7 @@ pub fn read_input_tensors(
     let p = path.display();
     let bytes = fs::read(path).with_context(|| format!("{p}: cannot read"))?;
     let st = safetensors::SafeTensors::deserialize(&bytes)
-        .map_err(|e| anyhow::anyhow!("{p}: not a valid safetensors file ({e})"))?;
+        .map_err(|e| crate::error::err!("{p}: not a valid safetensors file ({e})"))?;
     let mut out = HashMap::new();
     for (name, view) in st.tensors() {
         if !names.contains(&name.as_str()) {
@@ -80,7 +80,7 @@ pub fn read_input_tensors(
         let dtype = match view.dtype() {
             safetensors::Dtype::F32 => DType::F32,
             safetensors::Dtype::F64 => DType::F64,
-            d => anyhow::bail!("{p}: tensor `{name}` has dtype {d:?}, expected F32"),
+            d => crate::error::bail!("{p}: tensor `{name}` has dtype {d:?}, expected F32"),
         };
         let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)?
             .to_dtype(DType::F32)?;

@@ -14,7 +14,8 @@ pub mod ops;
 pub mod videosaur;
 
 /// `return Err(candle_core::Error::Msg(format!(..)))`: how the models refuse their inputs, in
-/// candle's error type (the models' one; `anyhow` stays at the edges, loading files included).
+/// candle's error type (the models' one; the library's [`crate::error::Error`] at the edges,
+/// loading files included).
 /// Unlike `candle_core::bail!` it records no backtrace, so a message reads the same whatever
 /// `RUST_BACKTRACE` says.
 macro_rules! bail {

@@ -14,7 +14,7 @@
 //! candidates at once, so they do not depend on how the cost function batches its work.
 //! Ties in cost are broken by candidate index (torch.topk leaves their order unspecified).
 
-use anyhow::{ensure, Result};
+use crate::error::{ensure, Result};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -161,7 +161,7 @@ pub fn cem_bounded(
             opts.samples
         );
         if let Some(i) = costs.iter().position(|c| !c.is_finite()) {
-            anyhow::bail!(
+            crate::error::bail!(
                 "iteration {it}: candidate {i} has a non-finite cost {}",
                 costs[i]
             );

@@ -27,7 +27,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, ensure, Context, Result};
+use crate::error::{bail, ensure, Context, Result};
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -1611,14 +1611,14 @@ fn draw_strip(path: &Path, frames: &[StripFrame], st: &EpisodeSetup, size: usize
     let tmp = crate::io::temp_path(path).with_extension("png");
     let res = (|| -> Result<()> {
         let root = BitMapBackend::new(&tmp, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
+        root.fill(&WHITE).map_err(|e| crate::error::err!("{e}"))?;
         let panel = |i: usize, img: &[u8], label: &str| -> Result<(i32, i32)> {
             let (x0, y0) = ((pad + i * (size + pad)) as i32, pad as i32);
             for v in 0..size {
                 for u in 0..size {
                     let p = &img[(v * size + u) * 3..(v * size + u) * 3 + 3];
                     root.draw_pixel((x0 + u as i32, y0 + v as i32), &RGBColor(p[0], p[1], p[2]))
-                        .map_err(|e| anyhow::anyhow!("{e}"))?;
+                        .map_err(|e| crate::error::err!("{e}"))?;
                 }
             }
             root.draw(&Text::new(
@@ -1626,7 +1626,7 @@ fn draw_strip(path: &Path, frames: &[StripFrame], st: &EpisodeSetup, size: usize
                 (x0, y0 + size as i32 + 2),
                 ("sans-serif", 12).into_font(),
             ))
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
+            .map_err(|e| crate::error::err!("{e}"))?;
             Ok((x0, y0))
         };
         for (i, f) in frames.iter().enumerate() {
@@ -1637,12 +1637,12 @@ fn draw_strip(path: &Path, frames: &[StripFrame], st: &EpisodeSetup, size: usize
                     .collect()
             };
             root.draw(&PathElement::new(pts(&f.planned), BLUE.stroke_width(1)))
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
+                .map_err(|e| crate::error::err!("{e}"))?;
             root.draw(&PathElement::new(pts(&f.executed), RED.stroke_width(2)))
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
+                .map_err(|e| crate::error::err!("{e}"))?;
         }
         panel(frames.len(), &st.goal_image, "goal")?;
-        root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
+        root.present().map_err(|e| crate::error::err!("{e}"))?;
         Ok(())
     })();
     res.with_context(|| format!("{}: cannot draw", path.display()))?;

@@ -16,7 +16,7 @@
 //! the per-candidate Hungarian matching do not depend on the batch), so `batch` changes the
 //! speed only.
 
-use anyhow::{bail, ensure, Context, Result};
+use crate::error::{bail, ensure, Context, Result};
 use candle_core::{DType, Tensor, D};
 use serde::{Deserialize, Serialize};
 

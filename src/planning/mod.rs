@@ -9,7 +9,7 @@ pub mod offline;
 
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use crate::error::{Context, Result};
 use candle_core::{Device, Tensor};
 
 pub use cem::{cem, cem_bounded, shift_warm_start, CemIteration, CemOptions, CemResult};
@@ -68,7 +68,7 @@ pub fn plan(
     batch: usize,
     progress: bool,
 ) -> Result<Plan> {
-    anyhow::ensure!(
+    crate::error::ensure!(
         opts.horizon == cost.horizon() && opts.width == cost.model.cfg.action_width(),
         "the CEM shape {} × {} differs from the cost's {} × {}",
         opts.horizon,
@@ -107,7 +107,7 @@ pub fn plan(
 /// Normalised stacked action rows back to raw units: value · std + mean per stacked dimension.
 pub fn denormalise(norm: &[f32], stats: &crate::data::slots::Stats) -> Result<Vec<f32>> {
     let w = stats.mean.len();
-    anyhow::ensure!(
+    crate::error::ensure!(
         w > 0 && norm.len().is_multiple_of(w),
         "{} plan values are not rows of the statistics' {w} dims",
         norm.len()

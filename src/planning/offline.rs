@@ -17,7 +17,7 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use anyhow::{ensure, Context, Result};
+use crate::error::{ensure, Context, Result};
 use candle_core::{Device, Tensor};
 use serde_json::{json, Value};
 

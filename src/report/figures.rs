@@ -14,7 +14,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{anyhow, bail, ensure, Context, Result};
+use crate::error::{err, bail, ensure, Context, Result};
 use candle_core::{DType, Device, Tensor, D};
 use plotters::prelude::*;
 use serde_json::{json, Value};
@@ -887,7 +887,7 @@ fn draw(
     {
         let root =
             BitMapBackend::with_buffer(&mut buf, (width as u32, height as u32)).into_drawing_area();
-        let err = |e: &dyn std::fmt::Display| anyhow!("{PNG_FILE}: cannot draw text ({e})");
+        let err = |e: &dyn std::fmt::Display| err!("{PNG_FILE}: cannot draw text ({e})");
         let style = TextStyle::from(font.clone()).color(&BLACK);
         let text = |s: &str, x: usize, y: usize| {
             root.draw_text(s, &style, (x as i32, y as i32))
@@ -973,11 +973,11 @@ fn draw(
         enc.set_depth(png::BitDepth::Eight);
         let mut wr = enc
             .write_header()
-            .map_err(|e| anyhow!("{PNG_FILE}: cannot encode ({e})"))?;
+            .map_err(|e| err!("{PNG_FILE}: cannot encode ({e})"))?;
         wr.write_image_data(&buf)
-            .map_err(|e| anyhow!("{PNG_FILE}: cannot encode ({e})"))?;
+            .map_err(|e| err!("{PNG_FILE}: cannot encode ({e})"))?;
         wr.finish()
-            .map_err(|e| anyhow!("{PNG_FILE}: cannot encode ({e})"))?;
+            .map_err(|e| err!("{PNG_FILE}: cannot encode ({e})"))?;
     }
     Ok(Drawn {
         png,

@@ -7,7 +7,7 @@
 use std::path::Path;
 use std::sync::Once;
 
-use anyhow::{anyhow, Result};
+use crate::error::{err, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
@@ -306,7 +306,7 @@ pub(crate) fn line_plot_png_with_refs(
         .filter(|(_, e)| e.mean.is_finite())
         .collect();
     if all.is_empty() {
-        return Err(anyhow!("{}: nothing to plot", path.display()));
+        return Err(err!("{}: nothing to plot", path.display()));
     }
     let xs: Vec<f64> = all.iter().map(|(x, _)| *x).collect();
     let integer = xs.iter().all(|x| x.fract() == 0.0);
@@ -340,7 +340,7 @@ pub(crate) fn line_plot_png_with_refs(
     let tmp = crate::io::temp_path(path).with_extension("png");
     {
         let root = BitMapBackend::new(&tmp, SIZE).into_drawing_area();
-        let err = |e: &dyn std::fmt::Display| anyhow!("{}: cannot draw ({e})", path.display());
+        let err = |e: &dyn std::fmt::Display| err!("{}: cannot draw ({e})", path.display());
         root.fill(&WHITE).map_err(|e| err(&e))?;
         // the whole image, for marks placed in absolute pixels
         let full = root.clone();
@@ -502,7 +502,7 @@ pub(crate) fn line_plot_png_with_refs(
         root.present().map_err(|e| err(&e))?;
     }
     std::fs::rename(&tmp, path)
-        .map_err(|e| anyhow!("{}: cannot rename into place ({e})", path.display()))
+        .map_err(|e| err!("{}: cannot rename into place ({e})", path.display()))
 }
 
 #[cfg(test)]

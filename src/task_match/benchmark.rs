@@ -18,7 +18,7 @@
 
 use std::collections::{BTreeSet, HashMap};
 
-use anyhow::{bail, ensure, Context, Result};
+use crate::error::{bail, ensure, Context, Result};
 use candle_core::{Device, Tensor};
 use rand::seq::IndexedRandom;
 use rand::Rng;

@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{ensure, Context, Result};
+use crate::error::{ensure, Context, Result};
 use candle_core::{Device, Tensor};
 use serde_json::Value;
 

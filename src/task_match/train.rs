@@ -17,7 +17,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
-use anyhow::{ensure, Context, Result};
+use crate::error::{ensure, Context, Result};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarBuilder;
 use rand::SeedableRng;
@@ -349,7 +349,7 @@ fn head_config(
                 .words()
                 .to_vec(),
         },
-        (None, None) => anyhow::bail!("a fresh head needs its shape (the run's `head` settings)"),
+        (None, None) => crate::error::bail!("a fresh head needs its shape (the run's `head` settings)"),
     };
     cfg.validate()?;
     Ok(cfg)

@@ -6,7 +6,7 @@
 //! (seed, stream, word position), so saving those three and seeking back restores the stream
 //! exactly, buffered words included.
 
-use anyhow::{bail, Context, Result};
+use crate::error::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

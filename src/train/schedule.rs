@@ -19,7 +19,7 @@
 //!   floor, `f + (1 − f) (1 + cos(π (t − W) / (T − W))) / 2`. Unlike the two above, step 0 runs
 //!   at the floor, as that scheduler's first step does.
 
-use anyhow::{bail, Result};
+use crate::error::{bail, Result};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

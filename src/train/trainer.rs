@@ -15,7 +15,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use crate::error::{bail, Context, Result};
 use candle_core::{Device, Tensor, Var};
 
 use super::checkpoint::{self as ckpt, LoopSettings, TrainCheckpoint, TrainMeta};

@@ -74,5 +74,5 @@ pub fn run(a: &ExtractArgs) -> Result<()> {
         precision: a.precision.dtype,
     };
     let summary = run_job(&opts)?;
-    report(&summary)
+    Ok(report(&summary)?)
 }

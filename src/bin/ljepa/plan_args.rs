@@ -92,6 +92,6 @@ impl CemArgs {
 
     /// The options checked before any model is read (the width is checked later).
     pub fn check(&self) -> Result<()> {
-        self.options(1).check()
+        Ok(self.options(1).check()?)
     }
 }
