@@ -301,7 +301,7 @@ fn refusals_name_the_file() {
     {
         let f = hdf5::File::open_rw(skip.join(&rel)).unwrap();
         f.delete_attr("frameskip").unwrap();
-        libero_jepa::data::h5::scalar_attr::<i64>(&f, "frameskip", 2).unwrap();
+        libero_jepa::io::h5::scalar_attr::<i64>(&f, "frameskip", 2).unwrap();
     }
     refused(export(&skip, &data, &fresh, &[]), "but frameskip 2 keeps");
     assert!(!fresh.exists(), "a refused run wrote something");

@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use sha2::{Digest, Sha256};
 
-use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
+use crate::io::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{list_task_files, read_int_attr, read_string_attr, Flip, TaskFile, Variant};
 use super::lock::{Acquired, TaskLock};
 use super::preprocess::preprocess_rgb;

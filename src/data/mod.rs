@@ -4,7 +4,6 @@
 
 pub mod clip;
 pub mod extract;
-pub mod h5;
 pub mod libero;
 pub mod lock;
 pub mod preprocess;

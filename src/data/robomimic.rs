@@ -29,7 +29,7 @@ use ndarray::{Array1, Array2};
 use serde_json::Value;
 
 use super::extract::kept_frames;
-use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
+use crate::io::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{read_int_attr, read_string_attr, TaskFile};
 use super::slots::{Manifest, TaskEntry};
 use crate::formats::SLOTS_FORMAT;

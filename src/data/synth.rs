@@ -20,7 +20,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
+use crate::io::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{task_table, TaskInfo};
 use super::truth::{truth_path, write_truth_file, ObjectShape, TruthDemo, TruthObject};
 use crate::io::write_atomic;

@@ -16,7 +16,7 @@ use crate::error::{err, bail, ensure, Context, Result};
 use hdf5::types::{IntSize, TypeDescriptor};
 use ndarray::{s, Array1, Array2, Array3};
 
-use super::h5::{scalar_attr, untimed_group, vlen_str_attr};
+use crate::io::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{read_int_attr, read_string_attr, Flip};
 use crate::formats::{TRUTH_FORMAT, TRUTH_FORMAT_VERSION, TRUTH_SUFFIX};
 use crate::io::{sha256_file, write_atomic};

@@ -1,11 +1,13 @@
 //! The I/O layer: every file the toolkit reads or writes goes through here — the exported model
 //! files and the models built from them, safetensors outputs and inputs, atomic
-//! temporary-then-rename writes, input hashes, and the crash points of the resume tests. The
+//! temporary-then-rename writes, input hashes, the HDF5 attribute helpers the dataset writers share
+//! (`h5`; the LIBERO and slot-folder formats themselves are `data`'s), and the crash points of the resume tests. The
 //! models (`models::*`) are built from `(cfg, vb)` and never import this module.
 
 mod atomic;
 mod crash;
 pub mod exported;
+pub mod h5;
 mod hash;
 mod models;
 mod safetensors;

@@ -1,4 +1,5 @@
-//! Small HDF5 writing helpers shared by the synthetic-data writer and the extraction job.
+//! Small HDF5 writing helpers shared by the synthetic-data writer, its ground-truth side files,
+//! the extraction job and the robomimic sidecars.
 
 use crate::error::{err, Result};
 use hdf5::types::VarLenUnicode;
