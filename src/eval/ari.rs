@@ -7,7 +7,7 @@
 //! the end, and the same special case (no pair split one way but joined the other — which covers
 //! empty inputs, one cluster on both sides and every point alone on both sides — gives 1.0).
 //! tests/eval_ari.rs holds it to scikit-learn's values (fixtures/ari/cases.json, made by
-//! export/make_ari_fixtures.py) to 1e-12.
+//! tests/reference/make_ari_fixtures.py) to 1e-12.
 
 use crate::error::{bail, ensure, Result};
 use ndarray::{Array3, ArrayView2, ArrayView3, ArrayView4, Axis};
