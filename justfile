@@ -173,10 +173,22 @@ test-python: build
     VIRTUAL_ENV="$PWD/.venv" .venv/bin/maturin develop --release --quiet
     cd python/tests && ../../.venv/bin/python -m pytest -q -p no:cacheprovider
 
-# a wheel of the Python package (abi3: one wheel for CPython ≥ 3.9) in target/wheels;
-# `just wheel --features cuda` builds the CUDA one (needs the CUDA toolchain, as device-check-build)
+# a wheel of the Python package (abi3: one wheel for CPython ≥ 3.9) in target/wheels, the
+# system's libhdf5 and its dependencies copied in by maturin's auditwheel repair (patchelf, from
+# .venv/bin, which must be on PATH for it)
 wheel *args:
-    .venv/bin/maturin build --release --out target/wheels {{args}}
+    PATH="$PWD/.venv/bin:$PATH" .venv/bin/maturin build --release --out target/wheels {{args}}
+
+# the CUDA wheel (`--features cuda`) in target/wheels-cuda, built with the CUDA 13.0 toolchain of
+# scripts/cuda-toolchain.sh in target/cuda (23 min cold on 2 cores, at low priority beside other
+# work). No repair: the CUDA libraries it links (libcuda.so.1, libcudart.so.13, libcublas.so.13,
+# libcurand.so.10) must be the GPU machine's own — repairing would copy in the driver stand-in
+# that this build links against, which answers every call with CUDA_ERROR_STUB_LIBRARY — so the
+# wheel needs a CUDA 13 runtime and cuBLAS there (the toolkit, or pip's nvidia-cuda-runtime and
+# nvidia-cublas), and libhdf5.
+wheel-cuda:
+    bash scripts/cuda-toolchain.sh > /dev/null
+    eval "$(bash scripts/cuda-toolchain.sh --env)" && CARGO_TARGET_DIR=target/cuda .venv/bin/maturin build --release --features cuda --auditwheel warn --out target/wheels-cuda
 
 # the kernels' AVX-512 and AVX512-BF16 code run inside an emulated CPU (Bochs, as a Sapphire
 # Rapids) and compared, case by case, with this CPU's own; then the bf16 cases again with the
@@ -189,10 +201,8 @@ isa-emulation:
     mkdir -p out
     timeout 900 {{python}} scripts/isa_emulation.py --json out/isa_emulation.json
     timeout 900 {{python}} scripts/isa_emulation.py --amx --json out/isa_emulation_amx.json
-    # the baseline pass: where the emulator stops inside the host's libc (not in the toolkit's
-    # code; seen on an AMD EPYC guest with AVX-512, whose glibc runs an AVX string routine that
-    # the emulated baseline CPU rejects), it says so and is skipped; any other failure fails
-    out=$(timeout 900 {{python}} scripts/isa_emulation.py --baseline --json out/isa_emulation_baseline.json 2>&1); rc=$?; echo "$out"; if [ $rc -ne 0 ]; then if echo "$out" | grep -q "guest stopped at rip .*libc\.so"; then echo "isa-emulation --baseline: skipped, the emulator stopped inside this host's libc"; else exit $rc; fi; fi
+    # the baseline pass skips itself, saying so, where the emulator stops inside the host's libc (scripts/isa_emulation.py)
+    timeout 900 {{python}} scripts/isa_emulation.py --baseline --json out/isa_emulation_baseline.json
 
 # throughput benchmarks (criterion; needs the demo weights)
 bench: build demo-weights
