@@ -57,6 +57,12 @@ pub(crate) const MANIFEST_FORMAT: &str = "ljepa-slots-manifest";
 pub(crate) const MANIFEST_NAME: &str = "manifest.json";
 /// Folder of a slot folder that holds the per-demo caches and locks of unfinished tasks.
 pub(crate) const PARTIAL_DIR: &str = ".partial";
+/// `format` of a study's split manifest (`data::splits`).
+pub const SPLITS_FORMAT: &str = "ljepa-splits";
+/// `format_version` of a split manifest; a reader refuses another.
+pub const SPLITS_FORMAT_VERSION: u32 = 1;
+/// The split manifest's file name in a study folder.
+pub const SPLITS_NAME: &str = "splits.json";
 /// `report` field of the action-sensitivity report's report.json.
 pub(crate) const REPORT_ACTION_SENSITIVITY: &str = "action_sensitivity";
 /// `report` field of the horizon sweep's sweep.json.

@@ -30,6 +30,12 @@ pub fn sha256_file(path: &Path) -> Result<String> {
     Ok(hex(&h.finalize()))
 }
 
+/// SHA-256 of bytes held in memory: the fingerprint of one frame or one action sequence, by which
+/// the split manifest's leak check (`data::splits`) recognises a demo in two roles.
+pub fn sha256_bytes(bytes: &[u8]) -> [u8; 32] {
+    Sha256::digest(bytes).into()
+}
+
 pub fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }

@@ -16,5 +16,5 @@ pub(crate) use atomic::{hostname, remove_dead_temps, temp_path, write_atomic, wr
 pub(crate) use crash::{crash_point, crash_points_armed};
 pub use exported::{read_header, LjepaFile, TensorEntry};
 pub(crate) use hash::file_label;
-pub use hash::{hex, sha256_file};
+pub use hash::{hex, sha256_bytes, sha256_file};
 pub use safetensors::{read_input_tensors, save_safetensors};

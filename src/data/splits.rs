@@ -1,0 +1,719 @@
+//! The split manifest (`splits.json`): which synthetic demos serve which role of a study — the
+//! encoder's training, the predictor's pretraining, fine-tuning, the ALOE head's training and the
+//! test — disjoint by construction, and the check that the demos written for them are.
+//!
+//! **Why by stream.** `ljepa synth --seed S` draws every demo of a task file, in order, from one
+//! random stream ([`task_stream_seed`]): demo i depends only on that stream's prefix, so two calls
+//! whose files share a stream write the same first demos whatever their `--demos` (the demo job's
+//! test file and the demo encoder's training file were the same frames for that reason: seed 0,
+//! task 0 at the same position). A set here is one whole `synth` call, owned by one role, and
+//! [`SplitManifest::validate`] refuses a manifest in which two roles' sets draw a task file from
+//! the same stream. Different streams give different scenes (every position is a continuous random
+//! draw), which [`SplitManifest::find_leaks`] checks on the files themselves: it hashes every
+//! stored agent-view frame and every demo's action sequence of the test sets and looks for them in
+//! every training set.
+//!
+//! **The committed demo weights.** Their data are sets of the manifest
+//! ([`committed_demo_sets`]): the demo encoder's training and validation calls, as its weights
+//! record them (`weights/videosaur_demo_trained.safetensors`, `ljepa.training`), and the demo
+//! predictor's pretraining call (`just demo-predictor`). A study's own sets ([`StudySplits`]) take
+//! seeds whose streams none of those use.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::libero::{list_task_files, task_table, Flip, TaskFile};
+use super::synth::{pick_tasks, task_stream_seed, write_dataset, SynthOptions};
+use crate::error::{bail, ensure, Context, Result};
+pub use crate::formats::{SPLITS_FORMAT, SPLITS_FORMAT_VERSION, SPLITS_NAME};
+use crate::io::{sha256_bytes, write_bytes_atomic};
+
+/// What a set of demos is used for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Role {
+    /// Trained (or validated) the slot encoder.
+    Encoder,
+    /// Pretrained the predictor that fine-tuning starts from.
+    Predictor,
+    /// Fine-tunes the recipes.
+    Finetune,
+    /// Trains the ALOE task-match head.
+    Aloe,
+    /// Evaluated: never trains anything.
+    Test,
+}
+
+impl Role {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Encoder => "encoder",
+            Role::Predictor => "predictor",
+            Role::Finetune => "finetune",
+            Role::Aloe => "aloe",
+            Role::Test => "test",
+        }
+    }
+}
+
+/// One `ljepa synth` call of the released schema: every option that decides which demos it writes
+/// (the image side is synth's default, 128, and the variant `released`).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SynthCall {
+    pub seed: u64,
+    pub tasks: usize,
+    pub demos: usize,
+    pub min_steps: usize,
+    pub max_steps: usize,
+}
+
+impl SynthCall {
+    /// The options `data::synth::write_dataset` takes for this call.
+    pub fn options(&self, truth: bool) -> SynthOptions {
+        SynthOptions {
+            tasks: self.tasks,
+            demos: self.demos,
+            seed: self.seed,
+            min_steps: self.min_steps,
+            max_steps: self.max_steps,
+            truth,
+            ..SynthOptions::default()
+        }
+    }
+
+    /// The command line that writes this call's files into `out`.
+    pub fn command_line(&self, out: &str) -> String {
+        format!(
+            "ljepa synth --out {out} --tasks {} --demos {} --seed {} --min-steps {} --max-steps {}",
+            self.tasks, self.demos, self.seed, self.min_steps, self.max_steps
+        )
+    }
+
+    /// The task files it writes (relative to its output folder), each with its stream.
+    pub fn streams(&self) -> Vec<Stream> {
+        pick_tasks(self.tasks, self.seed)
+            .iter()
+            .map(|t| Stream {
+                file: format!("{}/{}_demo.hdf5", t.suite, t.task_name),
+                seed: task_stream_seed(self.seed, t),
+            })
+            .collect()
+    }
+
+    fn check(&self) -> Result<()> {
+        let known = task_table().len();
+        ensure!(
+            (1..=known).contains(&self.tasks) && self.demos >= 1,
+            "needs 1 to {known} tasks and at least one demo (has {} tasks, {} demos)",
+            self.tasks,
+            self.demos
+        );
+        ensure!(
+            self.min_steps >= 1 && self.max_steps >= self.min_steps,
+            "needs 1 <= min_steps <= max_steps (has {} and {})",
+            self.min_steps,
+            self.max_steps
+        );
+        Ok(())
+    }
+}
+
+/// A task file of a set and the seed of the random stream its demos are drawn from.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Stream {
+    pub file: String,
+    pub seed: u64,
+}
+
+/// One set of demos: a whole `synth` call, written to the study folder's `<name>/`, with one role.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DemoSet {
+    /// Its folder under the study folder; letters, digits, `-` and `_`.
+    pub name: String,
+    pub role: Role,
+    pub synth: SynthCall,
+    /// Where the set's definition comes from (a weight file's record, a recipe, the study).
+    pub source: String,
+    /// What `synth` derives from the call, written for the reader and checked on reading.
+    pub streams: Vec<Stream>,
+}
+
+impl DemoSet {
+    pub fn new(name: &str, role: Role, synth: SynthCall, source: &str) -> Self {
+        Self {
+            name: name.to_string(),
+            role,
+            streams: synth.streams(),
+            synth,
+            source: source.to_string(),
+        }
+    }
+
+    fn describe(&self) -> String {
+        format!(
+            "the {} set `{}` ({})",
+            self.role.as_str(),
+            self.name,
+            self.synth.command_line(&self.name)
+        )
+    }
+}
+
+/// The demo encoder's and the demo predictor's data, the roles they played, and where that is
+/// recorded. `tests/study_splits.rs` checks these against the committed weights' records and the
+/// justfile, so a retrained weight file with other data fails there.
+pub fn committed_demo_sets() -> Vec<DemoSet> {
+    let call = |seed, tasks, demos| SynthCall {
+        seed,
+        tasks,
+        demos,
+        min_steps: 64,
+        max_steps: 88,
+    };
+    vec![
+        DemoSet::new(
+            "encoder-train",
+            Role::Encoder,
+            call(0, 8, 60),
+            "weights/videosaur_demo_trained.safetensors: ljepa.training.train_data (demo/train_demo_encoder.py, just demo-encoder)",
+        ),
+        // scored during the encoder's training, not trained on; the encoder's all the same, so
+        // that nothing its development saw is tested
+        DemoSet::new(
+            "encoder-val",
+            Role::Encoder,
+            call(1, 8, 3),
+            "weights/videosaur_demo_trained.safetensors: ljepa.training.val_data (demo/train_demo_encoder.py passes its --min-steps and --max-steps to both calls)",
+        ),
+        // the whole call: its test split scored the pretraining
+        DemoSet::new(
+            "predictor-pretrain",
+            Role::Predictor,
+            call(100, 10, 20),
+            "justfile: demo-predictor (weights/predictor_demo_trained.safetensors)",
+        ),
+    ]
+}
+
+/// A study's own sets, beside the committed weights' ([`committed_demo_sets`]).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StudySplits {
+    /// Task files per set: the same tasks in every set
+    pub tasks: usize,
+    pub finetune_demos: usize,
+    pub aloe_demos: usize,
+    pub test_demos: usize,
+    /// Seed of the fine-tuning set; the ALOE set takes seed + 100 and the test set seed + 200.
+    /// `synth` picks its tasks by the seed modulo the 100 tasks it knows, so seeds 100 apart
+    /// give the same tasks at the same positions, drawn from other streams.
+    pub seed: u64,
+    pub min_steps: usize,
+    pub max_steps: usize,
+}
+
+impl Default for StudySplits {
+    /// 10 tasks (those the demo predictor was pretrained on, from other streams): 200 fine-tuning
+    /// demos, 100 for the ALOE head, 100 test demos; seeds 200, 300 and 400.
+    fn default() -> Self {
+        Self {
+            tasks: 10,
+            finetune_demos: 20,
+            aloe_demos: 10,
+            test_demos: 10,
+            seed: 200,
+            min_steps: 64,
+            max_steps: 88,
+        }
+    }
+}
+
+/// One demo of a set: the set, its task file (relative to the set's folder) and the demo number.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+pub struct DemoRef {
+    pub set: String,
+    pub file: String,
+    pub demo: usize,
+}
+
+impl std::fmt::Display for DemoRef {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{} demo_{}", self.set, self.file, self.demo)
+    }
+}
+
+/// What identifies one demo's content: SHA-256 of each stored agent-view frame (the encoder's
+/// input, as stored) and of its whole action sequence (f64, little-endian).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DemoFingerprint {
+    pub demo: DemoRef,
+    pub frames: Vec<[u8; 32]>,
+    pub actions: [u8; 32],
+}
+
+/// Every demo of one task file, fingerprinted; `set` and `file` name it in the result.
+pub fn fingerprint_task_file(path: &Path, set: &str, file: &str) -> Result<Vec<DemoFingerprint>> {
+    let task = TaskFile::open(path)?;
+    let (h, w) = task.image_hw;
+    let mut out = vec![];
+    for info in &task.demos {
+        let all: Vec<usize> = (0..info.len).collect();
+        let demo = task.read_demo(info, &all, Flip::None)?;
+        let actions: Vec<u8> = demo.actions.iter().flat_map(|a| a.to_le_bytes()).collect();
+        out.push(DemoFingerprint {
+            demo: DemoRef {
+                set: set.to_string(),
+                file: file.to_string(),
+                demo: info.index,
+            },
+            frames: demo.rgb.chunks(h * w * 3).map(sha256_bytes).collect(),
+            actions: sha256_bytes(&actions),
+        });
+    }
+    Ok(out)
+}
+
+/// A test demo found in a training set.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct Leak {
+    pub test: DemoRef,
+    pub training: DemoRef,
+    pub role: Role,
+    /// How many of the test demo's frames the training demo holds.
+    pub shared_frames: usize,
+    pub frames: usize,
+    /// The same action sequence.
+    pub same_actions: bool,
+}
+
+/// What [`SplitManifest::find_leaks`] looked at and found.
+#[derive(Debug, Clone, Serialize)]
+pub struct LeakReport {
+    pub test_demos: usize,
+    pub test_frames: usize,
+    /// Demos and frames of the training sets, by role.
+    pub training_demos: BTreeMap<Role, usize>,
+    pub training_frames: BTreeMap<Role, usize>,
+    pub leaks: Vec<Leak>,
+}
+
+impl LeakReport {
+    /// An error listing the leaks (the first ten), if there are any.
+    pub fn ensure_clean(&self) -> Result<()> {
+        if self.leaks.is_empty() {
+            return Ok(());
+        }
+        let list: Vec<String> = self
+            .leaks
+            .iter()
+            .take(10)
+            .map(|l| {
+                format!(
+                    "{} is in the {} set as {} ({} of its {} frames{})",
+                    l.test,
+                    l.role.as_str(),
+                    l.training,
+                    l.shared_frames,
+                    l.frames,
+                    if l.same_actions {
+                        ", the same actions"
+                    } else {
+                        ""
+                    }
+                )
+            })
+            .collect();
+        bail!(
+            "{} test demo(s) appear in training data: {}",
+            self.leaks.len(),
+            list.join("; ")
+        )
+    }
+}
+
+fn write_set(set: &DemoSet, dir: &Path, truth: bool) -> Result<()> {
+    write_dataset(dir, &set.synth.options(truth))
+        .with_context(|| format!("writing {}", set.describe()))?;
+    Ok(())
+}
+
+/// The split manifest of a study ([module docs](self)).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SplitManifest {
+    pub format: String,
+    pub format_version: u32,
+    pub sets: Vec<DemoSet>,
+}
+
+impl SplitManifest {
+    /// A manifest of `sets`, validated.
+    pub fn new(sets: Vec<DemoSet>) -> Result<Self> {
+        let m = Self {
+            format: SPLITS_FORMAT.to_string(),
+            format_version: SPLITS_FORMAT_VERSION,
+            sets,
+        };
+        m.validate()?;
+        Ok(m)
+    }
+
+    /// The committed demo weights' sets and a study's fine-tuning, ALOE and test sets.
+    pub fn study(s: &StudySplits) -> Result<Self> {
+        let call = |seed, demos| SynthCall {
+            seed,
+            tasks: s.tasks,
+            demos,
+            min_steps: s.min_steps,
+            max_steps: s.max_steps,
+        };
+        let offset = |k: u64| {
+            s.seed
+                .checked_add(k)
+                .with_context(|| format!("study seed {}: too large", s.seed))
+        };
+        let mut sets = committed_demo_sets();
+        sets.extend([
+            DemoSet::new(
+                "finetune",
+                Role::Finetune,
+                call(s.seed, s.finetune_demos),
+                "study: fine-tuning",
+            ),
+            DemoSet::new(
+                "aloe",
+                Role::Aloe,
+                call(offset(100)?, s.aloe_demos),
+                "study: the ALOE head's training",
+            ),
+            DemoSet::new(
+                "test",
+                Role::Test,
+                call(offset(200)?, s.test_demos),
+                "study: test",
+            ),
+        ]);
+        Self::new(sets)
+    }
+
+    /// The same sets, each cut to its first `demos` demos (at most): the same streams, so the
+    /// same first demos — a quick check of a manifest on part of its data.
+    pub fn first_demos(&self, demos: usize) -> Result<Self> {
+        let mut m = self.clone();
+        for set in &mut m.sets {
+            set.synth.demos = set.synth.demos.min(demos);
+        }
+        m.validate()?;
+        Ok(m)
+    }
+
+    pub fn sets_of(&self, role: Role) -> impl Iterator<Item = &DemoSet> {
+        self.sets.iter().filter(move |s| s.role == role)
+    }
+
+    /// Checks the manifest: its format; every set's name (a folder name, used once), call and
+    /// derived streams; at least one test set; and that no two sets of different roles draw a
+    /// task file from the same stream.
+    pub fn validate(&self) -> Result<()> {
+        ensure!(
+            self.format == SPLITS_FORMAT,
+            "format is {:?}, not {SPLITS_FORMAT:?}",
+            self.format
+        );
+        ensure!(
+            self.format_version == SPLITS_FORMAT_VERSION,
+            "format_version {} (this build reads {SPLITS_FORMAT_VERSION})",
+            self.format_version
+        );
+        let mut names = std::collections::HashSet::new();
+        for set in &self.sets {
+            ensure!(
+                !set.name.is_empty()
+                    && set
+                        .name
+                        .chars()
+                        .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_'),
+                "set name {:?}: a folder name of letters, digits, - and _",
+                set.name
+            );
+            ensure!(
+                names.insert(set.name.as_str()),
+                "set `{}` is listed twice",
+                set.name
+            );
+            set.synth
+                .check()
+                .with_context(|| format!("set `{}`", set.name))?;
+            ensure!(
+                set.streams == set.synth.streams(),
+                "set `{}`: its streams are not those of its synth call (edited by hand?)",
+                set.name
+            );
+        }
+        ensure!(self.sets_of(Role::Test).next().is_some(), "no test set");
+        // every stream, with the first set that draws from it
+        let mut owner: HashMap<u64, (&DemoSet, &Stream)> = HashMap::new();
+        for set in &self.sets {
+            for stream in &set.streams {
+                match owner.get(&stream.seed) {
+                    Some((other, other_stream)) if other.role != set.role => bail!(
+                        "{} and {} draw from the same synthetic stream (seed {}: {} and {}), so their demos would be the same: give one of them another seed",
+                        other.describe(),
+                        set.describe(),
+                        stream.seed,
+                        other_stream.file,
+                        stream.file
+                    ),
+                    Some(_) => {}
+                    None => {
+                        owner.insert(stream.seed, (set, stream));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Reads and validates `path`.
+    pub fn read(path: &Path) -> Result<Self> {
+        let p = path.display();
+        let text = std::fs::read_to_string(path).with_context(|| format!("{p}: cannot read"))?;
+        let m: Self =
+            serde_json::from_str(&text).with_context(|| format!("{p}: not a split manifest"))?;
+        m.validate().with_context(|| p.to_string())?;
+        Ok(m)
+    }
+
+    /// Writes the manifest to `path` (atomically).
+    pub fn write(&self, path: &Path) -> Result<()> {
+        let mut text = serde_json::to_string_pretty(self)
+            .with_context(|| format!("{}: cannot serialise", path.display()))?;
+        text.push('\n');
+        write_bytes_atomic(path, text.as_bytes())
+    }
+
+    /// Writes the demos of every set with one of `roles` under `root`
+    /// (`<root>/<name>/<suite>/<TASK>_demo.hdf5`), with or without the ground-truth side files.
+    /// A study writes its own sets; the committed weights' sets are only needed by
+    /// [`find_leaks`](Self::find_leaks), which writes what is missing for the time it needs it.
+    pub fn write_data(&self, root: &Path, roles: &[Role], truth: bool) -> Result<()> {
+        for set in self.sets.iter().filter(|s| roles.contains(&s.role)) {
+            write_set(set, &root.join(&set.name), truth)?;
+        }
+        Ok(())
+    }
+
+    /// Fingerprints every demo of `set` as written under `<root>/<name>`; a set whose folder is
+    /// not there is written to `<root>/.scratch-<name>`, fingerprinted and removed. A folder that
+    /// is there must hold exactly the set's task files (an earlier study's folder is refused);
+    /// their demos are read as they are, however many there are, so that a demo copied into a
+    /// folder by hand is checked like the others.
+    fn fingerprint_set(set: &DemoSet, root: &Path) -> Result<Vec<DemoFingerprint>> {
+        let present = root.join(&set.name);
+        let (dir, scratch) = if present.exists() {
+            (present, false)
+        } else {
+            let dir = root.join(format!(".scratch-{}", set.name));
+            if dir.exists() {
+                std::fs::remove_dir_all(&dir).with_context(|| {
+                    format!(
+                        "{}: cannot remove an earlier check's scratch",
+                        dir.display()
+                    )
+                })?;
+            }
+            write_set(set, &dir, false)?;
+            (dir, true)
+        };
+        let fingerprints = (|| -> Result<Vec<DemoFingerprint>> {
+            let mut files = vec![];
+            for path in list_task_files(&dir)? {
+                let rel = path
+                    .strip_prefix(&dir)
+                    .map(|r| r.to_string_lossy().replace('\\', "/"))
+                    .unwrap_or_default();
+                files.push((rel, path));
+            }
+            let expected: Vec<&str> = set.streams.iter().map(|s| s.file.as_str()).collect();
+            let mut found: Vec<&str> = files.iter().map(|(r, _)| r.as_str()).collect();
+            let mut sorted = expected.clone();
+            sorted.sort();
+            found.sort();
+            ensure!(
+                found == sorted,
+                "{}: holds the task files {found:?}, {} writes {sorted:?}",
+                dir.display(),
+                set.describe()
+            );
+            let mut out = vec![];
+            for (rel, path) in &files {
+                out.extend(fingerprint_task_file(path, &set.name, rel)?);
+            }
+            Ok(out)
+        })();
+        if scratch {
+            std::fs::remove_dir_all(&dir)
+                .with_context(|| format!("{}: cannot remove the scratch folder", dir.display()))?;
+        }
+        fingerprints
+    }
+
+    /// Hashes every stored frame and every action sequence of the test sets' demos under `root`
+    /// and looks for each in every training set (encoder, predictor, fine-tuning, ALOE): a test
+    /// demo counts as leaked when a training demo holds any of its frames or its action sequence.
+    /// Sets whose folders are missing are synthesised one at a time into a scratch folder
+    /// (`.scratch-<name>`) and removed after. It reads the files, not the manifest's promise:
+    /// it runs on a manifest that [`validate`](Self::validate) refuses as well.
+    pub fn find_leaks(&self, root: &Path) -> Result<LeakReport> {
+        let mut test = vec![];
+        for set in self.sets_of(Role::Test) {
+            test.extend(Self::fingerprint_set(set, root)?);
+        }
+        // what to look for: every test frame and action sequence, with the demos that hold it
+        let mut by_frame: HashMap<[u8; 32], Vec<usize>> = HashMap::new();
+        let mut by_actions: HashMap<[u8; 32], Vec<usize>> = HashMap::new();
+        for (i, d) in test.iter().enumerate() {
+            for f in &d.frames {
+                by_frame.entry(*f).or_default().push(i);
+            }
+            by_actions.entry(d.actions).or_default().push(i);
+        }
+        let mut report = LeakReport {
+            test_demos: test.len(),
+            test_frames: test.iter().map(|d| d.frames.len()).sum(),
+            training_demos: BTreeMap::new(),
+            training_frames: BTreeMap::new(),
+            leaks: vec![],
+        };
+        for set in self.sets.iter().filter(|s| s.role != Role::Test) {
+            let training = Self::fingerprint_set(set, root)?;
+            *report.training_demos.entry(set.role).or_default() += training.len();
+            *report.training_frames.entry(set.role).or_default() +=
+                training.iter().map(|d| d.frames.len()).sum::<usize>();
+            for t in &training {
+                // per test demo: how many of its frames this training demo holds
+                let mut hits: BTreeMap<usize, (std::collections::HashSet<[u8; 32]>, bool)> =
+                    BTreeMap::new();
+                for f in &t.frames {
+                    for &i in by_frame.get(f).into_iter().flatten() {
+                        hits.entry(i).or_default().0.insert(*f);
+                    }
+                }
+                for &i in by_actions.get(&t.actions).into_iter().flatten() {
+                    hits.entry(i).or_default().1 = true;
+                }
+                for (i, (frames, same_actions)) in hits {
+                    let shared = test[i]
+                        .frames
+                        .iter()
+                        .filter(|f| frames.contains(*f))
+                        .count();
+                    report.leaks.push(Leak {
+                        test: test[i].demo.clone(),
+                        training: t.demo.clone(),
+                        role: set.role,
+                        shared_frames: shared,
+                        frames: test[i].frames.len(),
+                        same_actions,
+                    });
+                }
+            }
+        }
+        report
+            .leaks
+            .sort_by(|a, b| (&a.test, &a.training).cmp(&(&b.test, &b.training)));
+        Ok(report)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn study() -> SplitManifest {
+        SplitManifest::study(&StudySplits::default()).unwrap()
+    }
+
+    #[test]
+    fn the_default_study_is_disjoint_and_has_every_role() {
+        let m = study();
+        for role in [
+            Role::Encoder,
+            Role::Predictor,
+            Role::Finetune,
+            Role::Aloe,
+            Role::Test,
+        ] {
+            assert!(m.sets_of(role).next().is_some(), "{role:?}");
+        }
+        let test: Vec<&DemoSet> = m.sets_of(Role::Test).collect();
+        assert_eq!(test[0].synth.tasks * test[0].synth.demos, 100);
+        // the study's sets have the demo predictor's tasks, from other streams
+        let predictor = &m.sets_of(Role::Predictor).next().unwrap().streams;
+        for role in [Role::Finetune, Role::Aloe, Role::Test] {
+            let s = &m.sets_of(role).next().unwrap().streams;
+            let files = |v: &[Stream]| v.iter().map(|s| s.file.clone()).collect::<Vec<_>>();
+            assert_eq!(files(s), files(predictor), "{role:?}");
+            assert!(s.iter().all(|x| predictor.iter().all(|p| p.seed != x.seed)));
+        }
+    }
+
+    #[test]
+    fn the_demo_jobs_data_as_a_test_set_is_refused() {
+        // `just demo`'s call (seed 0, 5 tasks) shares task 0's stream with the encoder's training
+        let mut sets = committed_demo_sets();
+        let demo_job = SynthCall {
+            seed: 0,
+            tasks: 5,
+            demos: 14,
+            min_steps: 64,
+            max_steps: 88,
+        };
+        sets.push(DemoSet::new("test", Role::Test, demo_job, "just demo"));
+        let e = SplitManifest::new(sets).unwrap_err().to_string();
+        assert!(e.contains("the encoder set `encoder-train`"), "{e}");
+        assert!(e.contains("the test set `test`"), "{e}");
+        assert!(e.contains("same synthetic stream"), "{e}");
+        // a study whose fine-tuning seed is the demo predictor's pretraining seed
+        let s = StudySplits {
+            seed: 100,
+            ..StudySplits::default()
+        };
+        let e = SplitManifest::study(&s).unwrap_err().to_string();
+        assert!(e.contains("the predictor set `predictor-pretrain`"), "{e}");
+        assert!(e.contains("the finetune set `finetune`"), "{e}");
+    }
+
+    #[test]
+    fn a_hand_edited_manifest_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(SPLITS_NAME);
+        let m = study();
+        m.write(&path).unwrap();
+        assert_eq!(SplitManifest::read(&path).unwrap(), m);
+        let text = std::fs::read_to_string(&path).unwrap();
+        // the test set's seed moved onto the fine-tuning set's streams, its streams left alone
+        let edited = text.replacen("\"seed\": 400", "\"seed\": 200", 1);
+        assert_ne!(edited, text);
+        std::fs::write(&path, &edited).unwrap();
+        let e = format!("{:#}", SplitManifest::read(&path).unwrap_err());
+        assert!(e.contains("edited by hand"), "{e}");
+        assert!(e.contains(&path.display().to_string()), "{e}");
+        // the streams edited too: then the stream check speaks
+        let mut moved = m.clone();
+        let test = moved
+            .sets
+            .iter_mut()
+            .find(|s| s.role == Role::Test)
+            .unwrap();
+        test.synth.seed = 200;
+        test.streams = test.synth.streams();
+        moved.write(&path).unwrap();
+        let e = format!("{:#}", SplitManifest::read(&path).unwrap_err());
+        assert!(e.contains("same synthetic stream"), "{e}");
+    }
+}
