@@ -58,7 +58,10 @@ pub struct Message {
 
 impl Message {
     fn new(cause: String) -> Self {
-        Message { cause, contexts: Vec::new() }
+        Message {
+            cause,
+            contexts: Vec::new(),
+        }
     }
     /// The innermost cause, without the contexts around it.
     pub fn cause(&self) -> &str {
@@ -317,7 +320,10 @@ mod tests {
         );
         assert_eq!(e.message().cause(), "tensor x has shape [2]");
         let none: Option<u8> = None;
-        assert_eq!(none.context("no frames").unwrap_err().to_string(), "no frames");
+        assert_eq!(
+            none.context("no frames").unwrap_err().to_string(),
+            "no frames"
+        );
     }
 
     #[test]

@@ -14,8 +14,12 @@ const TOL: f64 = 1e-12;
 
 fn fixture() -> Value {
     let path = common::root().join("fixtures/ari/cases.json");
-    let text = std::fs::read_to_string(&path)
-        .unwrap_or_else(|e| panic!("{}: {e}; run tests/reference/make_ari_fixtures.py", path.display()));
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| {
+        panic!(
+            "{}: {e}; run tests/reference/make_ari_fixtures.py",
+            path.display()
+        )
+    });
     serde_json::from_str(&text).unwrap()
 }
 

@@ -526,7 +526,11 @@ fn bad_training_checkpoints_are_refused_with_the_file_named() {
         .contains("reserved"));
 }
 
-fn tiny_trainer(dir: &std::path::Path, clip: Option<f64>, resume: bool) -> libero_jepa::error::Result<Trainer> {
+fn tiny_trainer(
+    dir: &std::path::Path,
+    clip: Option<f64>,
+    resume: bool,
+) -> libero_jepa::error::Result<Trainer> {
     let dev = Device::Cpu;
     let vars: BTreeMap<String, Var> = [
         (

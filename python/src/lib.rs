@@ -14,9 +14,9 @@
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, RwLock};
 
+use candle_core::{DType, Device, Tensor};
 use libero_jepa::error::{Context, Error, ErrorKind, Result};
 use libero_jepa::{bail, ensure, err};
-use candle_core::{DType, Device, Tensor};
 use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};

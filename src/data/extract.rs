@@ -22,7 +22,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use crate::error::{err, bail, ensure, Context, Result};
+use crate::error::{bail, ensure, err, Context, Result};
 use candle_core::{Device, Tensor};
 use indicatif::ProgressBar;
 use ndarray::{Array1, Array2, Array3};
@@ -30,7 +30,6 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use sha2::{Digest, Sha256};
 
-use crate::io::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{list_task_files, read_int_attr, read_string_attr, Flip, TaskFile, Variant};
 use super::lock::{Acquired, TaskLock};
 use super::preprocess::preprocess_rgb;
@@ -38,6 +37,7 @@ use crate::formats::{
     kind, KEY_CACHE, MANIFEST_FORMAT, MANIFEST_NAME, PARTIAL_DIR, SLOTS_FORMAT,
     SLOTS_FORMAT_VERSION,
 };
+use crate::io::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use crate::io::LjepaFile;
 use crate::io::{crash_point, remove_dead_temps, sha256_file, write_atomic, write_bytes_atomic};
 use crate::models::ops::Precision;

@@ -29,10 +29,10 @@ use ndarray::{Array1, Array2};
 use serde_json::Value;
 
 use super::extract::kept_frames;
-use crate::io::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{read_int_attr, read_string_attr, TaskFile};
 use super::slots::{Manifest, TaskEntry};
 use crate::formats::SLOTS_FORMAT;
+use crate::io::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use crate::io::{sha256_file, write_atomic};
 use hdf5::plist::ObjectCopy;
 

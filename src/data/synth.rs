@@ -20,9 +20,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use crate::io::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{task_table, TaskInfo};
 use super::truth::{truth_path, write_truth_file, ObjectShape, TruthDemo, TruthObject};
+use crate::io::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use crate::io::write_atomic;
 
 /// Half-extent of the table (m); the gripper and objects stay inside it.

@@ -12,13 +12,13 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::error::{err, bail, ensure, Context, Result};
+use crate::error::{bail, ensure, err, Context, Result};
 use hdf5::types::{IntSize, TypeDescriptor};
 use ndarray::{s, Array1, Array2, Array3};
 
-use crate::io::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use super::libero::{read_int_attr, read_string_attr, Flip};
 use crate::formats::{TRUTH_FORMAT, TRUTH_FORMAT_VERSION, TRUTH_SUFFIX};
+use crate::io::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use crate::io::{sha256_file, write_atomic};
 
 /// Ground-truth mask ids (docs/formats.md §8): what is not an object or the gripper, …
@@ -235,9 +235,7 @@ impl TruthFile {
         let f = hdf5::File::open(path)
             .map_err(|e| err!("{p}: cannot open as HDF5 ({e}); is the file truncated?"))?;
         let format = read_string_attr(&f, "format").map_err(|_| {
-            err!(
-                "{p}: not a ground-truth side file (no `format` attribute; a LIBERO task file?)"
-            )
+            err!("{p}: not a ground-truth side file (no `format` attribute; a LIBERO task file?)")
         })?;
         ensure!(
             format == TRUTH_FORMAT,
@@ -260,9 +258,7 @@ impl TruthFile {
             u8::try_from(v).map_err(|_| err!("{p}: attribute {name} = {v} is not a u8 id"))
         };
         let (background_id, gripper_id) = (id("background_id")?, id("gripper_id")?);
-        let data = f
-            .group("data")
-            .map_err(|_| err!("{p}: no `data` group"))?;
+        let data = f.group("data").map_err(|_| err!("{p}: no `data` group"))?;
         let mut demos = data
             .member_names()?
             .iter()

@@ -16,9 +16,7 @@ pub fn scalar_attr<T: H5Type>(loc: &hdf5::Location, name: &str, v: T) -> Result<
 
 /// A scalar variable-length UTF-8 string attribute (what h5py writes for a Python `str`).
 pub fn vlen_str_attr(loc: &hdf5::Location, name: &str, value: &str) -> Result<()> {
-    let v: VarLenUnicode = value
-        .parse()
-        .map_err(|e| err!("attribute {name}: {e}"))?;
+    let v: VarLenUnicode = value.parse().map_err(|e| err!("attribute {name}: {e}"))?;
     loc.new_attr::<VarLenUnicode>()
         .shape(())
         .create(name)?

@@ -36,7 +36,11 @@ impl Cjepa {
 
     /// Loads with the weights in `dtype`: F32 normally; F64 for parity and gradient checks
     /// against the float64 PyTorch reference (the file stores float32 values, exact in F64).
-    pub fn load_with_dtype(path: &Path, device: &Device, dtype: DType) -> crate::error::Result<Self> {
+    pub fn load_with_dtype(
+        path: &Path,
+        device: &Device,
+        dtype: DType,
+    ) -> crate::error::Result<Self> {
         let file = LjepaFile::open_kind(path, kind::CJEPA_PREDICTOR, device)?;
         Self::from_file_with_dtype(&file, device, dtype)
     }
@@ -128,7 +132,9 @@ impl Aloe {
         );
         if !missing.is_empty() {
             missing.sort();
-            crate::error::bail!("{p}: tensors missing for its configuration ({layout}): {missing:?}");
+            crate::error::bail!(
+                "{p}: tensors missing for its configuration ({layout}): {missing:?}"
+            );
         }
         if !wrong.is_empty() {
             wrong.sort();

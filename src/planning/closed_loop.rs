@@ -365,7 +365,7 @@ impl ProtocolEpisode {
 }
 
 /// Episode `e` of `seed` under the `dataset` protocol: task `e mod tasks`; attempt k draws a
-/// demo from [`held_out_rng`] (its length uniform in `min_steps..=max_steps`, then the scene
+/// demo from `held_out_rng` (its length uniform in `min_steps..=max_steps`, then the scene
 /// and the expert's steps as `synth::simulate_demo` draws them) and a start step s uniform in
 /// `0..=len − goal_offset`; the goal is the demo's scene at s + `goal_offset`. An attempt whose
 /// object starts within `tolerance` of the goal position is redrawn.

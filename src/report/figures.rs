@@ -14,7 +14,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::error::{err, bail, ensure, Context, Result};
+use crate::error::{bail, ensure, err, Context, Result};
 use candle_core::{DType, Device, Tensor, D};
 use plotters::prelude::*;
 use serde_json::{json, Value};

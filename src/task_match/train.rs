@@ -349,7 +349,9 @@ fn head_config(
                 .words()
                 .to_vec(),
         },
-        (None, None) => crate::error::bail!("a fresh head needs its shape (the run's `head` settings)"),
+        (None, None) => {
+            crate::error::bail!("a fresh head needs its shape (the run's `head` settings)")
+        }
     };
     cfg.validate()?;
     Ok(cfg)
