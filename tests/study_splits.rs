@@ -245,3 +245,27 @@ fn the_demo_jobs_test_file_is_found_in_the_encoders_training_data() {
     );
     assert!(report.leaks.iter().all(|l| l.shared_frames == l.frames));
 }
+
+/// The default study's manifest on all of its data: the committed weights' sets at full size
+/// (704 demos, written to scratch one set at a time, 3.4 GB at most) and the study's 400 demos.
+/// 106 s on the 2-core host: `cargo test --release --test study_splits -- --ignored`.
+#[test]
+#[ignore]
+fn the_default_study_is_clean_at_full_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = SplitManifest::study(&StudySplits::default()).unwrap();
+    m.write_data(dir.path(), &[Role::Finetune, Role::Aloe, Role::Test], false)
+        .unwrap();
+    let report = m.find_leaks(dir.path()).unwrap();
+    eprintln!(
+        "test: {} demos, {} frames; training demos {:?}, frames {:?}",
+        report.test_demos, report.test_frames, report.training_demos, report.training_frames
+    );
+    report.ensure_clean().unwrap();
+    assert_eq!(report.test_demos, 100);
+    let demos = |r: Role| report.training_demos.get(&r).copied();
+    assert_eq!(
+        [Role::Encoder, Role::Predictor, Role::Finetune, Role::Aloe].map(demos),
+        [Some(8 * 60 + 8 * 3), Some(10 * 20), Some(200), Some(100)]
+    );
+}
