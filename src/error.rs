@@ -281,7 +281,10 @@ macro_rules! bail {
 #[macro_export]
 macro_rules! ensure {
     ($cond:expr, $($arg:tt)+) => {
-        if !$cond {
+        // `if cond {} else`, not `if !cond`: clippy reads a negated float comparison at the
+        // call site as a hard-to-read one
+        if $cond {
+        } else {
             $crate::error::bail!($($arg)+)
         }
     };

@@ -101,9 +101,12 @@ fn look(i: usize) -> Look {
     }
 }
 
+/// A legend's entry: its label, and the look of the series or of the reference line it names.
+type LegendEntry = (String, Option<Look>, Option<(RGBColor, Dash)>);
+
 /// Reference lines: mid grey dash-dotted, then dark grey dotted, thinner than the series.
 fn ref_look(i: usize) -> (RGBColor, Dash) {
-    if i % 2 == 0 {
+    if i.is_multiple_of(2) {
         (RGBColor(120, 120, 120), &[16, 5, 3, 5])
     } else {
         (RGBColor(60, 60, 60), &[4, 5])
@@ -352,7 +355,7 @@ pub(crate) fn line_plot_png_with_refs(
             .map_err(|e| err(&e))?;
         // the legend: one entry per labelled reference line and per series, in a column right
         // of the plotting area, as wide as its longest label
-        let mut entries: Vec<(String, Option<Look>, Option<(RGBColor, Dash)>)> = vec![];
+        let mut entries: Vec<LegendEntry> = vec![];
         for s in series.iter().enumerate() {
             entries.push((s.1.label.clone(), Some(look(s.0)), None));
         }

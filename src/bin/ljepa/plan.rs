@@ -41,7 +41,8 @@ pub enum PlanCommand {
     Eval(crate::plan_eval::EvalArgs),
     /// Closed loop in the synthetic world: render, encode, plan, act
     #[command(allow_negative_numbers = true)]
-    ClosedLoop(crate::plan_eval::ClosedLoopArgs),
+    // boxed: its flags make it ten times the size of the other variants
+    ClosedLoop(Box<crate::plan_eval::ClosedLoopArgs>),
 }
 
 #[derive(Args, Debug, Clone)]
