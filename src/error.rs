@@ -8,7 +8,8 @@
 //! like any other `std::error::Error`.
 //!
 //! The idioms are anyhow's, so the code reads the same: [`Context`] adds a layer of context to a
-//! `Result` or an `Option`, and `bail!` / `ensure!` / `err!` (exported at the crate's root, for the binary and the Python crate too) raise an
+//! `Result` or an `Option`, and `bail!` / `ensure!` / `err!` (crate-internal macros; another crate builds the same with
+//! [`Error::invalid`]) raise an
 //! [`ErrorKind::InvalidInput`] error from a format string.
 
 use std::error::Error as StdError;
@@ -262,7 +263,6 @@ impl<T> Context<T> for Option<T> {
 }
 
 /// An [`ErrorKind::InvalidInput`] [`Error`] from a format string.
-#[macro_export]
 macro_rules! err {
     ($($arg:tt)+) => {
         $crate::error::Error::invalid(format!($($arg)+))
@@ -270,7 +270,6 @@ macro_rules! err {
 }
 
 /// `return Err(err!(..))`.
-#[macro_export]
 macro_rules! bail {
     ($($arg:tt)+) => {
         return Err($crate::error::err!($($arg)+).into())
@@ -278,7 +277,6 @@ macro_rules! bail {
 }
 
 /// [`bail!`] unless `cond` holds.
-#[macro_export]
 macro_rules! ensure {
     ($cond:expr, $($arg:tt)+) => {
         // `if cond {} else`, not `if !cond`: clippy reads a negated float comparison at the
@@ -289,7 +287,7 @@ macro_rules! ensure {
         }
     };
 }
-pub use crate::{bail, ensure, err};
+pub(crate) use {bail, ensure, err};
 
 #[cfg(test)]
 mod tests {

@@ -8,7 +8,7 @@
 //! - the pool's threads flush subnormals as the `ljepa` binary's do (the same bits), and nothing
 //!   runs on the caller's thread, whose floating-point state (MXCSR) is left as it was;
 //! - every failure is a Python exception of `ljepa._errors` carrying the CLI's message, its class
-//!   chosen by `libero_jepa::error::kind` (never a panic across the boundary).
+//!   chosen by the library error's variant (`Error::kind`; never a panic across the boundary).
 
 // pyo3's #[pymethods] expand to `unsafe` glue; this file writes none itself
 use std::path::{Path, PathBuf};
@@ -16,10 +16,30 @@ use std::sync::{Arc, Mutex, RwLock};
 
 use candle_core::{DType, Device, Tensor};
 use libero_jepa::error::{Context, Error, ErrorKind, Result};
-use libero_jepa::{bail, ensure, err};
 use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
+
+/// The library's idioms for an [`ErrorKind::InvalidInput`] error from a format string (its own
+/// `err!`, `bail!` and `ensure!` are crate-internal).
+macro_rules! err {
+    ($($arg:tt)+) => {
+        Error::invalid(format!($($arg)+))
+    };
+}
+macro_rules! bail {
+    ($($arg:tt)+) => {
+        return Err(err!($($arg)+).into())
+    };
+}
+macro_rules! ensure {
+    ($cond:expr, $($arg:tt)+) => {
+        if $cond {
+        } else {
+            bail!($($arg)+)
+        }
+    };
+}
 
 use libero_jepa::data::extract::{action_offset_for, kept_frames};
 use libero_jepa::data::libero::{apply_flip, Flip, TaskFile, Variant};
