@@ -47,6 +47,55 @@ use crate::util::seeded_normal;
 /// Fraction of each task's demos (the last ones by number) held out as the test split.
 pub const TEST_FRACTION: f64 = 0.1;
 
+/// Which split an extraction's demos go to (`--split-role`). `Both`, the default, holds out the
+/// last [`TEST_FRACTION`] of each task's demos as test ([`test_count`]); a study extracts each
+/// set of its split manifest (`data::splits`) as a whole: its fine-tuning set as `Train`, its
+/// test set as `Test`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SplitRole {
+    /// Per task, the last ⌈10 %⌉ of the demos are test, the others train.
+    #[default]
+    Both,
+    /// Every demo is train.
+    Train,
+    /// Every demo is test (the training statistics are then the test demos' own, see
+    /// [`build_manifest`]).
+    Test,
+}
+
+impl crate::util::Choice for SplitRole {
+    const CHOICES: &'static [(&'static str, Self)] = &[
+        ("both", Self::Both),
+        ("train", Self::Train),
+        ("test", Self::Test),
+    ];
+}
+
+impl SplitRole {
+    fn is_both(&self) -> bool {
+        *self == Self::Both
+    }
+
+    /// Test demos among `n` demos of a task (the last ones by number).
+    pub fn test_count(self, n: usize) -> usize {
+        match self {
+            Self::Both => test_count(n),
+            Self::Train => 0,
+            Self::Test => n,
+        }
+    }
+
+    /// The manifest's `split_rule`.
+    fn rule(self) -> String {
+        match self {
+            Self::Both => format!("per task, the last ceil({TEST_FRACTION} x demos) demos by demo number are test (at least one demo stays in train)"),
+            Self::Train => "every demo is train (--split-role train)".to_string(),
+            Self::Test => "every demo is test (--split-role test)".to_string(),
+        }
+    }
+}
+
 /// `--shard I/N`: this run handles task files number I, I+N, I+2N, … of the sorted listing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Shard {
@@ -113,6 +162,8 @@ pub struct ExtractOptions {
     pub progress: bool,
     /// Precision of the backbone's matrix products (`--dtype`).
     pub precision: Precision,
+    /// Which split the demos go to (`--split-role`; default: the per-task test fraction).
+    pub split_role: SplitRole,
 }
 
 /// Everything an output depends on besides its inputs; stored in each output and checked on
@@ -128,6 +179,10 @@ pub struct JobKey {
     /// `--dtype` of the backbone's products: f32 or bf16 slots never mix in one folder.
     #[serde(default = "f32_name")]
     pub dtype: String,
+    /// `--split-role`: left out of the key's text (and of the outputs) when it is the default,
+    /// so that default outputs and per-demo caches are those of builds before the option.
+    #[serde(default, skip_serializing_if = "SplitRole::is_both")]
+    pub split_role: SplitRole,
 }
 
 /// What outputs written before `--dtype` existed were computed in.
@@ -275,6 +330,16 @@ pub fn read_job_key(path: &Path) -> Result<JobKey> {
         seed: f.attr("seed")?.read_scalar::<u64>()?,
         // files written before --dtype existed are f32
         dtype: read_string_attr(&f, "dtype").unwrap_or_else(|_| f32_name()),
+        // files of the default role (and those written before the option) have no attribute
+        split_role: match read_string_attr(&f, "split_role") {
+            Err(_) => SplitRole::Both,
+            Ok(s) => <SplitRole as crate::util::Choice>::from_name(&s).with_context(|| {
+                format!(
+                    "{}: split_role {s:?} is not both, train or test",
+                    path.display()
+                )
+            })?,
+        },
     })
 }
 
@@ -523,6 +588,13 @@ impl Job<'_> {
             vlen_str_attr(&f, "flip", &self.key.flip)?;
             scalar_attr::<u64>(&f, "seed", self.key.seed)?;
             vlen_str_attr(&f, "dtype", &self.key.dtype)?;
+            if !self.key.split_role.is_both() {
+                vlen_str_attr(
+                    &f,
+                    "split_role",
+                    crate::util::Choice::name(self.key.split_role),
+                )?;
+            }
             vlen_str_attr(
                 &f,
                 "matmul_kernel",
@@ -559,7 +631,7 @@ impl Job<'_> {
                     "total",
                     demos.iter().map(|d| d.frames.len() as i64).sum(),
                 )?;
-                let n_test = test_count(demos.len());
+                let n_test = self.key.split_role.test_count(demos.len());
                 for (i, d) in demos.iter().enumerate() {
                     let t = d.frames.len();
                     let g = untimed_group(&data, &d.key)?;
@@ -745,6 +817,7 @@ fn run_in(
         flip: opts.flip.to_string(),
         seed: opts.seed,
         dtype: opts.precision.name().into(),
+        split_role: opts.split_role,
     };
     let mine = shard_indices(files.len(), opts.shard);
     let mut summary = Summary {
@@ -1016,6 +1089,10 @@ pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) 
     let (mut n_demos, mut n_train, mut n_frames, mut n_train_frames) =
         (0usize, 0usize, 0usize, 0usize);
     let mut first: Option<(serde_json::Value, String, i64, i64)> = None;
+    let stats_split = match key.split_role {
+        SplitRole::Test => "test",
+        SplitRole::Both | SplitRole::Train => "train",
+    };
     for p in files {
         let rel = rel_string(data, p);
         let op = output_path(data, out, p);
@@ -1057,12 +1134,16 @@ pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) 
             if split == "train" {
                 train.push(*idx);
                 n_train_frames += frames;
+            } else {
+                test.push(*idx);
+            }
+            // the statistics of the training demos; a test-only folder has none, and takes
+            // its own test demos' (recorded as such in `stats.split`)
+            if split == stats_split {
                 let a: Vec<f32> = d.dataset("actions")?.read_raw()?;
                 let q: Vec<f32> = d.dataset("proprio")?.read_raw()?;
                 act.add(&a, 7 * key.frameskip);
                 pro.add(&q, 8);
-            } else {
-                test.push(*idx);
             }
         }
         n_demos += names.len();
@@ -1087,7 +1168,7 @@ pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) 
         }));
     }
     let (enc_cfg, enc_name, n_slots, d_slot) = first.ok_or_else(|| err!("no task outputs"))?;
-    let manifest = json!({
+    let mut manifest = json!({
         "format": MANIFEST_FORMAT,
         "format_version": SLOTS_FORMAT_VERSION,
         "ljepa_version": env!("CARGO_PKG_VERSION"),
@@ -1104,12 +1185,16 @@ pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) 
         "action_dim": 7 * key.frameskip,
         "proprio_dim": 8,
         "proprio_layout": "ee_pos(3) | ee_ori axis-angle(3) | gripper_states(2)",
-        "split_rule": format!("per task, the last ceil({TEST_FRACTION} x demos) demos by demo number are test (at least one demo stays in train)"),
+        "split_rule": key.split_role.rule(),
         "tasks": tasks,
         "totals": {"tasks": files.len(), "demos": n_demos, "train_demos": n_train,
                    "test_demos": n_demos - n_train, "frames": n_frames, "train_frames": n_train_frames},
-        "stats": {"split": "train", "action": act.to_json(), "proprio": pro.to_json()},
+        "stats": {"split": stats_split, "action": act.to_json(), "proprio": pro.to_json()},
     });
+    // recorded when it is not the default, so that a default manifest is that of earlier builds
+    if !key.split_role.is_both() {
+        manifest["split_role"] = json!(crate::util::Choice::name(key.split_role));
+    }
     let path = out.join(MANIFEST_NAME);
     let mut text = serde_json::to_string_pretty(&manifest)?;
     text.push('\n');

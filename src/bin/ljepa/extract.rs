@@ -7,7 +7,7 @@ use std::time::Duration;
 use anyhow::Result;
 use clap::Args;
 
-use libero_jepa::data::extract::{report, run as run_job, ExtractOptions, Shard};
+use libero_jepa::data::extract::{report, run as run_job, ExtractOptions, Shard, SplitRole};
 use libero_jepa::data::libero::Flip;
 use libero_jepa::device::parse_device;
 
@@ -48,6 +48,9 @@ pub struct ExtractArgs {
     pub action_offset: Option<usize>,
     #[command(flatten)]
     pub precision: DtypeArg,
+    /// Which split the demos go to: both (per task, the last 10 % of the demos are test), train (every demo; a study's fine-tuning set) or test (every demo; a study's test set, whose normalisation statistics are then its own); recorded in manifest.json when not both
+    #[arg(long, value_parser = crate::choice::<SplitRole>(), default_value = "both")]
+    pub split_role: SplitRole,
     /// Hide the progress bar
     #[arg(long)]
     pub no_progress: bool,
@@ -72,6 +75,7 @@ pub fn run(a: &ExtractArgs) -> Result<()> {
         pause_per_demo: Duration::from_millis(a.pause_per_demo_ms),
         progress: !a.no_progress,
         precision: a.precision.dtype,
+        split_role: a.split_role,
     };
     let summary = run_job(&opts)?;
     Ok(report(&summary)?)
