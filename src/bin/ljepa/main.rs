@@ -21,6 +21,7 @@ mod predict;
 mod report;
 mod robomimic;
 mod rollout;
+mod study;
 mod sweep;
 mod synth;
 
@@ -98,6 +99,8 @@ enum Command {
     /// Planning in slot space: CEM toward a goal (`plan`), the planning cost of given candidates (`plan score`), offline evaluation (`plan eval`), the synthetic closed loop (`plan closed-loop`)
     #[command(allow_negative_numbers = true)]
     Plan(plan::PlanArgs),
+    /// A study's data: the split manifest and its sets' demos (`study splits`), the leak check (`study check-leaks`)
+    Study(study::StudyArgs),
     /// Print docs/cli.md's table of every command's flags (or rewrite it in a file)
     #[command(hide = true)]
     HelpMarkdown(help_markdown::HelpMarkdownArgs),
@@ -115,7 +118,11 @@ fn main() {
     // on the CPUs this names (docs/kernels.md §6)
     let computes = !matches!(
         cli.command,
-        Command::Inspect(_) | Command::Synth(_) | Command::Robomimic(_) | Command::HelpMarkdown(_)
+        Command::Inspect(_)
+            | Command::Synth(_)
+            | Command::Study(_)
+            | Command::Robomimic(_)
+            | Command::HelpMarkdown(_)
     );
     if let (true, Err(why)) = (computes, ljepa_kernels::cpu::gemm_crate_runs_here()) {
         eprintln!("error: {why}");
@@ -135,6 +142,7 @@ fn main() {
         Command::Aloe(a) => aloe::run(a),
         Command::Sweep(a) => sweep::run(a),
         Command::Plan(a) => plan::run(a),
+        Command::Study(a) => study::run(a),
         Command::HelpMarkdown(a) => help_markdown::run(a),
     };
     if let Err(e) = result {

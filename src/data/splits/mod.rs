@@ -31,7 +31,9 @@ pub use crate::formats::{SPLITS_FORMAT, SPLITS_FORMAT_VERSION, SPLITS_NAME};
 use crate::io::write_bytes_atomic;
 
 mod leaks;
+mod study;
 pub use leaks::{fingerprint_task_file, DemoFingerprint, DemoRef, Leak, LeakReport};
+pub use study::{SetWritten, SET_RECORD};
 
 /// What a set of demos is used for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
