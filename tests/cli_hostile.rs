@@ -216,6 +216,11 @@ struct Fixture {
     cands_empty: PathBuf,
     hist_long: PathBuf,
     hist_nan: PathBuf,
+
+    /// Study folders (`ljepa study`): a `splits.json` that is not JSON, one of another format
+    /// version.
+    corrupt_study: PathBuf,
+    other_version_study: PathBuf,
 }
 
 /// The shared fixture, made by the first case to ask for it; a set-up that failed fails every
@@ -479,6 +484,25 @@ fn make_fixture() -> Fixture {
         )
     };
 
+    let study_dir = |name: &str, text: &str| -> PathBuf {
+        let dir = inp.join(name);
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("splits.json"), text).unwrap();
+        dir
+    };
+    let splits = {
+        use libero_jepa::data::splits::{SplitManifest, StudySplits};
+        let m = SplitManifest::study(&StudySplits::default()).unwrap();
+        let mut v = serde_json::to_value(&m).unwrap();
+        v["format_version"] = serde_json::json!(99);
+        serde_json::to_string_pretty(&v).unwrap()
+    };
+    let corrupt_study = study_dir(
+        "corrupt_study",
+        "{\"format\": \"ljepa-splits\", \"sets\": [",
+    );
+    let other_version_study = study_dir("other_version_study", &splits);
+
     Fixture {
         made: listing(&base, Some(&outs)),
         proc_out: "/proc/ljepa-test/out".to_string(),
@@ -531,6 +555,8 @@ fn make_fixture() -> Fixture {
         cands_empty,
         hist_long,
         hist_nan,
+        corrupt_study,
+        other_version_study,
     }
 }
 
@@ -842,6 +868,27 @@ impl Case {
         v
     }
 
+    fn study_splits(&self, out: &Path, extra: &[&str]) -> Vec<String> {
+        let mut v = argv![
+            "study",
+            "splits",
+            "--out",
+            out,
+            "--tasks",
+            "1",
+            "--first-demos",
+            "1",
+            "--min-steps",
+            "8",
+            "--max-steps",
+            "8",
+            "--no-truth",
+            "--no-progress"
+        ];
+        v.extend(extra.iter().map(s));
+        v
+    }
+
     fn closed_loop(&self, extra: &[&str]) -> Vec<String> {
         let mut v = argv![
             "plan",
@@ -1039,6 +1086,8 @@ hostile_cases! { c;
         c.extract(&c.encoder, &c.data, &["--frameskip", "1000"]), "frameskip 1000"),
     extract_batch_0 => ("extract", "--batch 0",
         c.extract(&c.encoder, &c.data, &["--batch", "0"]), "--batch"),
+    extract_split_role_bogus => ("extract", "--split-role bogus",
+        c.extract(&c.encoder, &c.data, &["--split-role", "bogus"]), "--split-role"),
     extract_shard_3_of_2 => ("extract", "--shard 3/2",
         c.extract(&c.encoder, &c.data, &["--shard", "3/2"]), "--shard"),
     extract_shard_not_a_fraction => ("extract", "--shard x",
@@ -1595,6 +1644,48 @@ hostile_cases! { c;
         with_opt(c.closed_loop(&[]), "--encoder", &c.bad.bad_json), s(&c.bad.bad_json)),
     plan_closed_loop_folder_as_encoder_file => ("plan closed-loop", "encoder: a folder",
         with_opt(c.closed_loop(&[]), "--encoder", &c.bad.a_folder), s(&c.bad.a_folder)),
+
+    // ---- study
+    study_splits_out_parent_missing => ("study splits", "--out's parent missing",
+        c.study_splits(&c.nope.join("study"), &[]), s(&c.nope)),
+    study_splits_out_under_proc => ("study splits", "--out under /proc",
+        c.study_splits(Path::new(&c.proc_out), &[]), "/proc/ljepa-test"),
+    study_splits_out_is_a_file => ("study splits", "--out a file",
+        c.study_splits(&c.good_clip, &[]), s(&c.good_clip)),
+    study_splits_resume_from_corrupt_manifest => ("study splits", "--out holds a corrupt splits.json",
+        c.study_splits(&c.corrupt_study, &[]), s(c.corrupt_study.join("splits.json"))),
+    study_splits_resume_from_other_format_version => ("study splits",
+        "--out holds a splits.json of another format version",
+        c.study_splits(&c.other_version_study, &[]), "format_version 99"),
+    study_splits_tasks_0 => ("study splits", "--tasks 0",
+        c.study_splits(&c.o("st"), &["--tasks", "0"]), "--tasks"),
+    study_splits_tasks_101 => ("study splits", "--tasks 101",
+        c.study_splits(&c.o("st"), &["--tasks", "101"]), "--tasks"),
+    study_splits_test_demos_0 => ("study splits", "--test-demos 0",
+        c.study_splits(&c.o("st"), &["--test-demos", "0"]), "--test-demos"),
+    study_splits_first_demos_0 => ("study splits", "--first-demos 0",
+        c.study_splits(&c.o("st"), &["--first-demos", "0"]), "--first-demos"),
+    study_splits_max_steps_below_min_steps => ("study splits", "--max-steps below --min-steps",
+        c.study_splits(&c.o("st"), &["--max-steps", "4"]), "--max-steps"),
+    study_splits_seed_on_a_committed_stream => ("study splits",
+        "--seed 100: the fine-tuning set on the demo predictor's streams",
+        c.study_splits(&c.o("st"), &["--seed", "100"]), "--seed 100"),
+    study_splits_seed_overflows => ("study splits", "--seed u64::MAX (seed + 200 overflows)",
+        c.study_splits(&c.o("st"), &["--seed", "18446744073709551615"]), "too large"),
+    study_check_leaks_missing_manifest => ("study check-leaks", "--splits missing",
+        argv!["study", "check-leaks", "--splits", &c.bad.missing], s(&c.bad.missing)),
+    study_check_leaks_folder_as_manifest => ("study check-leaks", "--splits a folder",
+        argv!["study", "check-leaks", "--splits", &c.bad.a_folder], s(&c.bad.a_folder)),
+    study_check_leaks_corrupt_manifest => ("study check-leaks", "a corrupt splits.json",
+        argv!["study", "check-leaks", "--splits", c.corrupt_study.join("splits.json")],
+        s(c.corrupt_study.join("splits.json"))),
+    study_check_leaks_other_format_version => ("study check-leaks",
+        "a splits.json of another format version",
+        argv!["study", "check-leaks", "--splits", c.other_version_study.join("splits.json")],
+        "format_version 99"),
+    study_check_leaks_not_a_manifest => ("study check-leaks", "a slots manifest as --splits",
+        argv!["study", "check-leaks", "--splits", c.slots.join("manifest.json")],
+        s(c.slots.join("manifest.json"))),
 
     // ---- no subcommand
     no_subcommand => ("(none)", "no subcommand", vec![], "Usage"),
