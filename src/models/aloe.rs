@@ -66,6 +66,8 @@ pub(crate) const FLAGS: [(&str, [f32; 2]); 5] = [
 // ------------------------------------------------------------------------------------------------
 // Configuration
 
+/// The ALOE head's hyperparameters, as the `ljepa.config` metadata of an `aloe_head` file holds
+/// them (docs/formats.md §2.3; CLEVRER values in the field comments).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AloeConfig {
     /// Slot width D (128 in SlotFormer's CLEVRER configuration).
@@ -77,17 +79,25 @@ pub struct AloeConfig {
     /// SlotFormer's `input_dim` (16): word embeddings are `input_dim − 2` wide, tokens
     /// `input_dim + 2`, and d_model = (input_dim + 2) · heads.
     pub input_dim: usize,
+    /// Attention heads (8): d_model / (input_dim + 2), so each head is one token width (18) wide.
     pub heads: usize,
+    /// Pre-LN encoder layers (12).
     pub layers: usize,
+    /// Hidden width of each layer's feed-forward block (512).
     pub ffn_dim: usize,
+    /// Hidden width of the two answer MLPs on the CLS output (128).
     pub cls_mlp_dim: usize,
     /// Question tokens Q (20) and choice tokens C (12) of a multiple-choice text.
     pub question_len: usize,
+    /// Choice tokens C (12) of a multiple-choice text; the question's Q tokens come first.
     pub choice_len: usize,
     /// Outputs of `cls_answer_mlp` (22); 0 = the file has no `cls_answer_mlp` (a head trained
     /// for multiple choice only).
     pub answer_vocab: usize,
+    /// Dropout probability at torch's four sites per layer (0.1); only the differentiable path
+    /// applies it.
     pub dropout: f64,
+    /// LayerNorm ε of every pre-LN layer (1e-5).
     pub ln_eps: f64,
     /// Ours, not SlotFormer's: L2-normalise each input slot over D first (F.normalize, eps
     /// 1e-12), so ground-truth slots and a normalising predictor's outputs reach the head in one
@@ -129,6 +139,8 @@ impl AloeConfig {
         1 + self.vision_len() + self.text_len()
     }
 
+    /// Checks the sizes (positive; input_dim ≥ 3), dropout in [0,1), ln_eps, and the vocabulary
+    /// (`vocab[0]` the PAD word, no empty or repeated word); errors name the field.
     pub fn validate(&self) -> Result<()> {
         for (name, v) in [
             ("slot_dim", self.slot_dim),
@@ -378,6 +390,7 @@ enum TextKind {
 /// What an `aloe_head` file holds.
 #[derive(Clone, Debug)]
 pub struct Aloe {
+    /// The configuration the head was built from.
     pub cfg: AloeConfig,
     /// The five flags [2] in [`FLAGS`] order (used as stored; never trained).
     flags: [Tensor; 5],
@@ -398,6 +411,8 @@ pub struct Aloe {
 }
 
 impl Aloe {
+    /// Builds the head from `cfg` (validated first) with SlotFormer's state_dict keys under `vb`
+    /// (without the `transformer_model.` prefix).
     pub fn new(vb: &VarBuilder, cfg: &AloeConfig) -> Result<Self> {
         cfg.validate()?;
         let d = cfg.d_model();

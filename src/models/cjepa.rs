@@ -38,6 +38,8 @@ use super::{bail, ensure};
 // ------------------------------------------------------------------------------------------------
 // Configuration
 
+/// How the predictor's action token is made from the stacked actions (`action_encoder` in the
+/// config).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum ActionEncoderKind {
@@ -49,6 +51,7 @@ pub enum ActionEncoderKind {
     Mlp,
 }
 
+/// How the masked object slots of a training forward are chosen.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum MaskingMode {
@@ -58,10 +61,13 @@ pub enum MaskingMode {
     Random,
 }
 
+/// Masking of the training forward (docs/cjepa.md §1.4): how many object slots are hidden at t =
+/// 1..T_h-1 and how they are drawn.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct MaskingConfig {
     /// Masked object slots per training forward.
     pub k: usize,
+    /// Fixed (C-JEPA's seed-42 draw, the same slots every batch) or fresh per batch.
     pub mode: MaskingMode,
     /// The fixed-mode indices as the exporter computed them with numpy; checked against
     /// [`fixed_mask_indices`].
@@ -69,6 +75,8 @@ pub struct MaskingConfig {
     pub fixed_indices: Option<Vec<usize>>,
 }
 
+/// The predictor's hyperparameters, as the `ljepa.config` metadata of a `cjepa_predictor` file
+/// holds them (docs/formats.md).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct CjepaConfig {
     /// Object slots N per frame.
@@ -81,32 +89,50 @@ pub struct CjepaConfig {
     pub token_order: Vec<String>,
     /// History frames T_h and predicted frames T_p of the time table (T = T_h + T_p rows).
     pub history: usize,
+    /// Predicted frames T_p per forward (public PushT config: 1; CLEVRER: 10).
     pub num_preds: usize,
+    /// Transformer blocks (public config: 6).
     pub depth: usize,
+    /// Attention heads; they split D, so D = 128 with 16 heads gives 8-dim heads (docs/cjepa.md
+    /// §1.2).
     pub heads: usize,
+    /// Hidden width of each block's MLP (public config: 2048).
     pub mlp_dim: usize,
+    /// Dropout probability on the attention weights and the MLP outputs (public: 0.1); only the
+    /// training forward applies it.
     pub dropout: f64,
+    /// LayerNorm ε of the blocks, the final norm and the MLP action encoder (1e-5).
     pub ln_eps: f64,
+    /// Which action encoder, if any, makes the action token.
     pub action_encoder: ActionEncoderKind,
     /// Raw action width and the number stacked per step (frameskip): input = dim × block.
     pub action_dim: usize,
+    /// Actions stacked per row (the frameskip, public PushT: 5); see `action_dim`.
     pub action_block: usize,
+    /// Hidden width H of the `mlp` action encoder; 0 for the other kinds.
     #[serde(default)]
     pub action_mlp_hidden: usize,
+    /// Whether a proprio token, encoded by a Conv1d(k=1), follows the object slots.
     pub proprio: bool,
+    /// Raw proprio width P, the proprio encoder's input (PushT: 4).
     pub proprio_dim: usize,
     /// Future action conditioning: future action tokens carry encoded actions instead of queries.
     pub fac: bool,
     /// L2-normalise object slots before the predictor.
     pub slot_l2norm: bool,
+    /// The training forward's masking; a fine-tuning checkpoint stores the run's.
     pub masking: MaskingConfig,
+    /// Where the weights came from: `lightning`, `state_dict` or `pickled_module`, with
+    /// `+separate_encoders` when the encoders came from their own files.
     #[serde(default)]
     pub source_form: Option<String>,
+    /// SHA-256 of the source checkpoint the file was converted from.
     #[serde(default)]
     pub source_sha256: Option<String>,
 }
 
 impl CjepaConfig {
+    /// Whether frames carry an action token (any encoder kind but `none`).
     pub fn has_action(&self) -> bool {
         self.action_encoder != ActionEncoderKind::None
     }
@@ -116,6 +142,7 @@ impl CjepaConfig {
         self.action_dim * self.action_block
     }
 
+    /// Rows T = T_h + T_p of the time table: the frames of a training grid.
     pub fn total_frames(&self) -> usize {
         self.history + self.num_preds
     }
@@ -136,6 +163,8 @@ impl CjepaConfig {
         v
     }
 
+    /// Checks the fields against each other (positive sizes, heads divide D, dropout in [0,1), S
+    /// and the token order match the token groups, FAC only with an action token, k ≤ N).
     pub fn validate(&self) -> Result<()> {
         let d = self.slot_dim;
         ensure!(
@@ -388,6 +417,8 @@ pub struct Block {
 }
 
 impl Block {
+    /// Loads one block from the PyTorch layout: `0` the attention, `1.0` the LayerNorm, `1.1`/`1.4`
+    /// the MLP's Linears.
     pub fn new(vb: &VarBuilder, cfg: &CjepaConfig) -> Result<Self> {
         let (d, m) = (cfg.slot_dim, cfg.mlp_dim);
         Ok(Self {
@@ -399,6 +430,8 @@ impl Block {
         })
     }
 
+    /// Differentiable forward of [B,L,D] tokens: x + attn(x), then x + MLP(LN(x)) (no pre-norm
+    /// before the attention), with dropout `p` from `drop`.
     pub fn forward(
         &self,
         x: &Tensor,
@@ -422,14 +455,14 @@ impl Block {
         x + h
     }
 
-    /// Inference only (no dropout, no backward): fused LayerNorm, fused attention, and fc1's
-    /// bias folded into the GELU kernel. `forward` stays the differentiable reference.
     /// New packs at `precision` for the inference products.
     pub fn set_precision(&mut self, precision: Precision) {
         self.attn.set_precision(precision);
         self.packs = std::array::from_fn(|_| WeightPack::new(precision));
     }
 
+    /// Inference only (no dropout, no backward): fused LayerNorm, fused attention, and fc1's
+    /// bias folded into the GELU kernel. `forward` stays the differentiable reference.
     pub fn forward_inference(&self, x: &Tensor) -> Result<Tensor> {
         let x = self.attn.forward_inference_residual(&x.contiguous()?)?;
         let packs = [&self.packs[0], &self.packs[1]];
@@ -443,20 +476,27 @@ impl Block {
 /// `MaskedSlotPredictor` / `MaskedSlot_AP_Predictor` (the AP variant adds no parameters).
 #[derive(Clone, Debug)]
 pub struct Predictor {
+    /// The configuration the predictor was built from.
     pub cfg: CjepaConfig,
     /// [1,1,D]
     pub mask_token: Tensor,
     /// [1,T,1,D]: time only, broadcast over the tokens of a frame.
     pub time_pos_embed: Tensor,
+    /// Linear D→D giving each token's identity anchor from its frame-0 value.
     pub id_projector: Linear,
+    /// The `depth` transformer blocks.
     pub blocks: Vec<Block>,
+    /// Final LayerNorm after the blocks (`transformer.norm`).
     pub norm: LayerNorm,
+    /// Linear D→D output projection.
     pub to_out: Linear,
     /// id_projector's and to_out's weights packed for the inference GEMM
     packs: [WeightPack; 2],
 }
 
 impl Predictor {
+    /// Loads the predictor's tensors (`mask_token`, `time_pos_embed`, `id_projector`,
+    /// `transformer.layers.*`, `transformer.norm`, `to_out`) under `vb`.
     pub fn new(vb: &VarBuilder, cfg: &CjepaConfig) -> Result<Self> {
         let d = cfg.slot_dim;
         let tv = vb.pp("transformer");
@@ -483,6 +523,7 @@ impl Predictor {
         self.packs = std::array::from_fn(|_| WeightPack::new(precision));
     }
 
+    /// The precision of the inference path's matrix products (set by `set_precision`).
     pub fn precision(&self) -> Precision {
         self.packs[0].precision()
     }
@@ -672,15 +713,21 @@ impl Predictor {
 /// LIBERO-JEPA MLP (`0` Linear, `1` LayerNorm, GELU, `3` Linear).
 #[derive(Clone, Debug)]
 pub enum ActionEncoder {
+    /// C-JEPA's Conv1d(k=1): one Linear A→D per time step.
     Linear(Linear),
+    /// LIBERO-JEPA's Linear A→H → LayerNorm → GELU → Linear H→D.
     Mlp {
+        /// Linear A→H (`0`).
         fc1: Linear,
+        /// LayerNorm over H (`1`).
         ln: LayerNorm,
+        /// Linear H→D (`3`).
         fc2: Linear,
     },
 }
 
 impl ActionEncoder {
+    /// The encoder the config's `action_encoder` names, loaded under `vb`; None for `none`.
     pub fn new(vb: &VarBuilder, cfg: &CjepaConfig) -> Result<Option<Self>> {
         let (a, d) = (cfg.action_width(), cfg.slot_dim);
         Ok(match cfg.action_encoder {
@@ -764,16 +811,22 @@ fn conv1x1(vb: &VarBuilder, in_dim: usize, out_dim: usize) -> Result<Linear> {
 /// tokens [B,T,D] already encoded.
 #[derive(Debug, Clone, Copy)]
 pub enum TokenActions<'a> {
+    /// Normalised stacked action rows [B,T,A], encoded by the model's action encoder.
     Raw(&'a Tensor),
+    /// Action tokens [B,T,D], already encoded.
     Encoded(&'a Tensor),
 }
 
 /// Predictor + encoders: what a `cjepa_predictor` file holds.
 #[derive(Clone, Debug)]
 pub struct Cjepa {
+    /// The configuration the model was built from.
     pub cfg: CjepaConfig,
+    /// The masked slot predictor.
     pub predictor: Predictor,
+    /// Encodes stacked actions [B,T,A] into action tokens [B,T,D]; None without an action token.
     pub action_encoder: Option<ActionEncoder>,
+    /// Conv1d(k=1) proprio encoder P→D; None without a proprio token.
     pub proprio_encoder: Option<Linear>,
     device: Device,
     /// the action encoder's (up to two) and the proprio encoder's weights packed for inference
@@ -781,6 +834,8 @@ pub struct Cjepa {
 }
 
 impl Cjepa {
+    /// Builds the model from `cfg` (validated first) with its tensors under `vb`: `predictor`,
+    /// `action_encoder`, `proprio_encoder.patch_embed`.
     pub fn new(vb: &VarBuilder, cfg: &CjepaConfig) -> Result<Self> {
         cfg.validate()?;
         Ok(Self {
@@ -808,10 +863,12 @@ impl Cjepa {
         self.packs = std::array::from_fn(|_| WeightPack::new(precision));
     }
 
+    /// The precision of the inference path's matrix products (`--dtype`).
     pub fn precision(&self) -> Precision {
         self.predictor.precision()
     }
 
+    /// The device the model's tensors live on.
     pub fn device(&self) -> &Device {
         &self.device
     }

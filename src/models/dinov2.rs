@@ -16,15 +16,23 @@ use super::ops::{
     Precision, WeightPack,
 };
 
+/// The DINOv2 backbone's sizes and checkpoint conventions (`backbone` in a `videosaur` file's
+/// config; DINOv2-S values in docs/formats.md §2.1).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Dinov2Config {
+    /// Token width C (384).
     pub hidden_size: usize,
+    /// Transformer layers (12).
     pub num_layers: usize,
+    /// Attention heads (6, so 64 dims each).
     pub num_heads: usize,
+    /// Hidden width of each layer's MLP (1536).
     pub mlp_dim: usize,
+    /// Patch side in pixels (14); a 196 px frame gives a 14×14 grid.
     pub patch_size: usize,
     /// Side of the grid the checkpoint's position table was trained for (37 for 518 px).
     pub source_grid: usize,
+    /// ε of the backbone's LayerNorms (1e-6, unlike VideoSAUR's 1e-5).
     pub layer_norm_eps: f64,
     /// `hf` (transformers-4.x names) or `timm`; the export always stores HF names.
     pub naming: String,

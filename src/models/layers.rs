@@ -97,12 +97,16 @@ pub(crate) fn linear_act_train(
 /// `nn.LayerNorm` with an explicit eps (DINOv2 uses 1e-6, VideoSAUR and C-JEPA 1e-5).
 #[derive(Clone, Debug)]
 pub struct LayerNorm {
+    /// Scale γ [dim].
     pub weight: Tensor,
+    /// Shift β [dim].
     pub bias: Tensor,
+    /// ε added to the variance before the square root.
     pub eps: f64,
 }
 
 impl LayerNorm {
+    /// Loads `weight` and `bias` [dim] under `vb`.
     pub fn new(vb: &VarBuilder, dim: usize, eps: f64) -> Result<Self> {
         Ok(Self {
             weight: vb.get(dim, "weight")?,
@@ -143,6 +147,7 @@ impl LayerNorm {
 /// the attention output [B,L,D], the FFN hidden [B,L,ffn] and the FFN output [B,L,D]
 /// (`nn.TransformerEncoderLayer`'s order).
 pub trait DropoutSource {
+    /// 0/1 keep mask of `shape` (1 = keep, with probability 1 − p) on `device`, not yet scaled.
     fn keep_mask(&mut self, shape: &[usize], p: f64, device: &Device) -> Result<Tensor>;
 
     /// The same mask as flat values (row-major), for the fused training kernels.
@@ -159,10 +164,12 @@ pub trait DropoutSource {
 /// stream is public so a trainer can checkpoint and restore it (`get_word_pos`/`set_word_pos`).
 #[derive(Debug, Clone)]
 pub struct SeededDropout {
+    /// The stream the masks are drawn from, one 64-bit word per mask.
     pub rng: ChaCha8Rng,
 }
 
 impl SeededDropout {
+    /// A stream seeded with `seed`.
     pub fn new(seed: u64) -> Self {
         Self {
             rng: ChaCha8Rng::seed_from_u64(seed),
@@ -194,6 +201,8 @@ pub fn draw_keep_mask(rng: &mut ChaCha8Rng, n: usize, p: f64) -> Vec<u8> {
 /// Given 0/1 keep masks, used in order (parity tests against PyTorch with the same masks).
 #[derive(Debug, Clone, Default)]
 pub struct FixedDropout {
+    /// The masks still to hand out, front first; each request takes the next one (its shape must
+    /// match).
     pub masks: VecDeque<Tensor>,
 }
 

@@ -19,38 +19,63 @@ use super::layers::{linear, LayerNorm};
 use super::ops::fixed_shape;
 use super::{bail, ensure};
 
+/// The SlotMixer decoder's sizes (`decoder` in the config; LIBERO-JEPA values in docs/formats.md
+/// §2.1).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct DecoderConfig {
+    /// Allocator transformer blocks (3).
     pub num_blocks: usize,
+    /// Allocator attention heads (4).
     pub num_heads: usize,
+    /// Hidden width of the allocator blocks' MLP (512).
     pub mlp_dim: usize,
+    /// Hidden widths of the ReLU renderer MLP after the slot mix ([1024, 1024, 1024]).
     pub renderer_dims: Vec<usize>,
+    /// Channels of the reconstruction per patch (580 = 384 DINOv2 features + 196 next-frame
+    /// key-similarity logits, the latter used only in training).
     pub output_dim: usize,
 }
 
+/// The encoder's hyperparameters, as the `ljepa.config` metadata of a `videosaur` file holds them
+/// (docs/formats.md §2.1).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct VideoSaurConfig {
+    /// Input side in pixels (196); frames are resized to this square before the backbone.
     pub image_size: usize,
+    /// The DINOv2 backbone's sizes and checkpoint conventions.
     pub backbone: Dinov2Config,
+    /// Hidden width of the feature MLP from backbone features to slot-attention inputs (768).
     pub feature_mlp_hidden: usize,
+    /// Slot width D (128).
     pub slot_dim: usize,
+    /// Slots per frame N (7); not stored in the weights, so `--num-slots` may change it.
     pub num_slots: usize,
+    /// Slot attention's key/value/query projection width (128).
     pub kvq_dim: usize,
     /// Slot-attention iterations per frame, and on the first frame of a scan.
     pub n_iters: usize,
+    /// Iterations on the first frame of a scan (3), where the slots start from the random init.
     pub n_iters_first: usize,
+    /// ε added to the attention weights before they are normalised over the patches (1e-8).
     pub slot_attention_eps: f64,
     /// eps of every VideoSAUR LayerNorm (the backbone has its own).
     pub ln_eps: f64,
+    /// Blocks of the transition transformer that carries slots to the next frame (1).
     pub predictor_blocks: usize,
+    /// Attention heads of the transition transformer (4).
     pub predictor_heads: usize,
+    /// Hidden width of the transition transformer's MLP (512).
     pub predictor_mlp_dim: usize,
+    /// The SlotMixer decoder's sizes; None when the file has no decoder (no masks then).
     pub decoder: Option<DecoderConfig>,
+    /// Per-channel RGB mean subtracted from frames in [0,1] (ImageNet: [0.485, 0.456, 0.406]).
     pub image_mean: [f32; 3],
+    /// Per-channel RGB std dividing frames after the mean (ImageNet: [0.229, 0.224, 0.225]).
     pub image_std: [f32; 3],
 }
 
 impl VideoSaurConfig {
+    /// Patches per side: `image_size / patch_size` (196 / 14 = 14).
     pub fn grid(&self) -> usize {
         self.image_size / self.backbone.patch_size
     }
@@ -500,9 +525,12 @@ pub enum EncodeStage {
     Decoder,
 }
 
+/// What `VideoSaur::encode` computes besides the slots.
 #[derive(Debug, Clone, Copy)]
 pub struct EncodeOptions {
+    /// Also run the SlotMixer decoder for per-patch masks [B,T,N,P] (needs a file with a decoder).
     pub decoder: bool,
+    /// Also return the backbone features [B,T,P,C] (large: 384 floats per patch).
     pub keep_backbone_features: bool,
     /// How many frames go through the backbone at once (bounds memory).
     pub frame_batch: usize,
@@ -518,7 +546,10 @@ impl Default for EncodeOptions {
     }
 }
 
+/// The frozen VideoSAUR encoder: DINOv2, feature MLP, slot attention with its GRU, the transition
+/// transformer and the optional decoder, inference only.
 pub struct VideoSaur {
+    /// The configuration the encoder was built from.
     pub cfg: VideoSaurConfig,
     backbone: Dinov2,
     feature_mlp: FeatureMlp,
@@ -531,6 +562,8 @@ pub struct VideoSaur {
 }
 
 impl VideoSaur {
+    /// Loads the encoder from the checkpoint's state_dict layout (`encoder.module.*`,
+    /// `processor.module.*`, `initializer.*`, `decoder.module.*`) under `vb`.
     pub fn new(vb: &VarBuilder, cfg: &VideoSaurConfig) -> Result<Self> {
         let enc = vb.pp("encoder").pp("module");
         let proc = vb.pp("processor").pp("module");
@@ -561,6 +594,7 @@ impl VideoSaur {
         })
     }
 
+    /// The device the encoder's tensors live on.
     pub fn device(&self) -> &Device {
         &self.device
     }
@@ -573,10 +607,12 @@ impl VideoSaur {
         self.precision = precision;
     }
 
+    /// The backbone's matrix-product precision (`set_precision`).
     pub fn precision(&self) -> super::ops::Precision {
         self.precision
     }
 
+    /// Whether the file had a SlotMixer decoder, so `EncodeOptions::decoder` can give masks.
     pub fn has_decoder(&self) -> bool {
         self.decoder.is_some()
     }

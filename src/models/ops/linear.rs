@@ -77,6 +77,7 @@ pub fn matmul_wt_inference(x: &Tensor, w: &Tensor) -> Result<Tensor> {
 /// What [`packed_linear_inference`] does after the matmul and the bias.
 #[derive(Clone, Copy)]
 pub enum After<'a> {
+    /// Just the product plus bias.
     Nothing,
     /// erf GELU
     Gelu,
@@ -128,6 +129,7 @@ impl WeightPack {
         }
     }
 
+    /// The precision this pack's products run at.
     pub fn precision(&self) -> Precision {
         self.precision
     }

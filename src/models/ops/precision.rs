@@ -13,8 +13,10 @@ use super::{kernels_run_on, use_small_gemm};
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
+    /// f32 inputs and accumulation (the default, and the reference numerics).
     #[default]
     F32,
+    /// bf16-rounded inputs, f32 accumulation and output.
     Bf16,
 }
 
