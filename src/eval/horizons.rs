@@ -16,9 +16,13 @@ pub struct Horizons(Vec<usize>);
 /// Why a list of horizons was refused (the message names the flag: `--horizons`).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum HorizonsError {
+    /// The list was empty.
     Empty,
+    /// A horizon was 0 (a horizon counts predicted frames, so it starts at 1).
     Zero,
+    /// This horizon was listed more than once.
     Twice(usize),
+    /// This entry of a comma-separated list is not a whole number.
     NotANumber(String),
 }
 
@@ -45,6 +49,7 @@ impl From<HorizonsError> for crate::error::Error {
 }
 
 impl Horizons {
+    /// Checks `ks` (non-empty, each ≥ 1, none twice) and keeps its order.
     pub fn new(ks: Vec<usize>) -> Result<Self, HorizonsError> {
         if ks.is_empty() {
             return Err(HorizonsError::Empty);
@@ -63,14 +68,17 @@ impl Horizons {
         *self.0.iter().max().expect("never empty")
     }
 
+    /// The horizons in the order given.
     pub fn as_slice(&self) -> &[usize] {
         &self.0
     }
 
+    /// Iterates the horizons in the order given.
     pub fn iter(&self) -> std::slice::Iter<'_, usize> {
         self.0.iter()
     }
 
+    /// How many horizons (≥ 1).
     pub fn len(&self) -> usize {
         self.0.len()
     }

@@ -25,6 +25,8 @@ use crate::train::rng::derangement;
 /// Actions as normalised stacked rows [B,K,A] (encoded here) or already-encoded tokens [B,K,D].
 pub use crate::models::cjepa::TokenActions as Actions;
 
+/// How [`rollout`] runs: how many frames, how many per predictor call, and whether predicted slots
+/// are reordered.
 #[derive(Debug, Clone)]
 pub struct RolloutOptions {
     /// Frames to predict (k).
@@ -45,6 +47,7 @@ impl Default for RolloutOptions {
     }
 }
 
+/// What [`rollout`] returns: the predicted frames and the whole sequence it fed back.
 #[derive(Debug, Clone)]
 pub struct RolloutOutput {
     /// Predicted object slots [B,k,N,D] (frames T_h .. T_h+k-1), as the predictor output them
@@ -284,7 +287,9 @@ pub fn persistence(history_slots: &Tensor, steps: usize) -> Result<Tensor> {
 /// Per-dimension statistics of the stacked actions (training split), for normalising raw actions.
 #[derive(Debug, Clone)]
 pub struct ActionStats {
+    /// Mean of each stacked action dimension [A].
     pub mean: Vec<f32>,
+    /// Standard deviation of each stacked action dimension [A]; must be positive.
     pub std: Vec<f32>,
 }
 
@@ -315,6 +320,8 @@ impl ActionStats {
     }
 }
 
+/// Which actions condition a rollout (docs/protocol.md §3.2): the demo's own, none, random or
+/// another demo's; the gap between them measures how much the predictor uses actions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ActionCondition {
     /// The demo's own actions.
@@ -322,9 +329,15 @@ pub enum ActionCondition {
     /// No action: raw zeros (no motion, gripper 0) normalised, or zeros in normalised space.
     Zero(ZeroMode),
     /// Raw uniform in [−1, 1] per dimension, the gripper dimension ±1, seeded, normalised.
-    Random { seed: u64 },
+    Random {
+        /// Seed of the random actions' stream (`named` uses `--seed` + 1).
+        seed: u64,
+    },
     /// Another trajectory's actions: a seeded derangement of the batch.
-    Shuffled { seed: u64 },
+    Shuffled {
+        /// Seed of the derangement's stream (`named` uses `--seed` + 2).
+        seed: u64,
+    },
 }
 
 impl ActionCondition {
@@ -356,8 +369,10 @@ impl ActionCondition {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ZeroMode {
+    /// Raw zeros (no motion, gripper 0), then normalised: the model sees −mean/std.
     #[default]
     Raw,
+    /// Zeros in normalised space: the mean training action.
     Normalised,
 }
 

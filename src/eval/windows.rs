@@ -28,10 +28,13 @@ use crate::models::cjepa::Cjepa;
 use crate::models::ops::Precision;
 use crate::train::trainer::{kept_checkpoint_path, CHECKPOINT_FILE, KEPT_CHECKPOINT_PREFIX};
 
+/// Which demos of the slots folder's split the windows are drawn from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Split {
+    /// The training demos.
     Train,
+    /// The held-out test demos (the report's default).
     Test,
 }
 
@@ -44,20 +47,33 @@ impl crate::util::Choice for Split {
 /// task's output file relative to the slots folder) identifies the task; `task` is its name.
 #[derive(Debug, Clone)]
 pub struct Window {
+    /// The task's output file, relative to the slots folder; identifies the task.
     pub file: String,
+    /// The task's name, for tables and figures.
     pub task: String,
+    /// The demo's index within the task's file.
     pub demo: usize,
+    /// First history frame (in the slots' frame index).
     pub start: usize,
 }
 
+/// One predictor to score: the loaded model with where it came from, as a report lists it.
 pub struct Checkpoint {
+    /// Its label in tables: the file stem, the run folder's name for `checkpoint.safetensors`,
+    /// `run@step` for a run's checkpoints, with `#i` appended when two would clash.
     pub name: String,
     /// The fine-tuning run folder it was taken from, when `--predictor` named a folder.
     pub run: Option<String>,
+    /// The file the predictor was loaded from.
     pub path: PathBuf,
+    /// SHA-256 of that file, recorded in reports.
     pub sha256: String,
+    /// Training step, from `ljepa.train` (fine-tuned) or the source's `global_step`/`step`; None
+    /// when the file says none.
     pub step: Option<u64>,
+    /// The predictor, at the evaluation's precision, checked against the slots folder.
     pub model: Cjepa,
+    /// The file's `ljepa.config` as stored, for the report's records.
     pub config: Value,
 }
 
@@ -240,8 +256,11 @@ pub(crate) fn matched_cosine(target: &Tensor, pred: &Tensor) -> Result<Vec<f64>>
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum HistoryActions {
+    /// Every action token takes the condition's actions, the history's included (the public code).
     #[default]
     Replace,
+    /// The history keeps the demo's actions; only the last history frame's token and the appended
+    /// frames' tokens take the condition's.
     Keep,
 }
 
@@ -351,11 +370,17 @@ pub fn rollout_condition_with(
     Ok(Tensor::cat(&preds, 0)?)
 }
 
+/// The stacked tensors of a set of windows (see [`load_windows`]).
 pub struct Batch {
+    /// History object slots [B,T_h,N,D].
     pub history: Tensor,
+    /// Normalised stacked actions [B,rows,A] from the window start.
     pub actions: Tensor,
+    /// Normalised proprio [B,T_h,P] from the window start.
     pub proprio: Tensor,
+    /// Target object slots [B,K,N,D], the K frames after the history.
     pub targets: Tensor,
+    /// The training split's action statistics, to normalise a condition's raw actions.
     pub action_stats: ActionStats,
 }
 
