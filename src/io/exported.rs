@@ -19,7 +19,9 @@ use crate::formats::{FORMAT_VERSION, KEY_CONFIG, KEY_KIND, KEY_SOURCE, KEY_VERSI
 /// Shape and dtype of one stored tensor, read from the header without loading data.
 #[derive(Debug, Clone)]
 pub struct TensorEntry {
+    /// The safetensors dtype as its Debug name (`F32`, `BF16`, …).
     pub dtype: String,
+    /// Dimensions, outermost first.
     pub shape: Vec<usize>,
 }
 
@@ -53,12 +55,22 @@ pub fn read_header(
 /// A loaded libero-jepa file.
 #[derive(Clone)]
 pub struct LjepaFile {
+    /// Where the file was opened from (messages name it).
     pub path: PathBuf,
+    /// `ljepa.kind`: what the file holds (`videosaur_encoder`, `cjepa_predictor`, `aloe_head`, …;
+    /// `formats::kind`).
     pub kind: String,
+    /// `ljepa.format_version`; a file newer than this build's `FORMAT_VERSION` is refused.
     pub format_version: u32,
+    /// `ljepa.config`, parsed JSON: the model's configuration (see [`Self::parse_config`]).
     pub config: serde_json::Value,
+    /// `ljepa.source`, parsed JSON when present and valid: where the model came from
+    /// (docs/formats.md §2).
     pub source: Option<serde_json::Value>,
+    /// The whole safetensors metadata, string to string, `ljepa.*` keys included.
     pub metadata: HashMap<String, String>,
+    /// Every tensor by its stored name (the PyTorch module path), float32, on the device given to
+    /// `open`; shared, so clones are cheap.
     pub tensors: Arc<HashMap<String, Tensor>>,
 }
 
@@ -129,6 +141,8 @@ impl LjepaFile {
         Ok(f)
     }
 
+    /// Deserialises `ljepa.config` into `T` (e.g. a `CjepaConfig`); the error names the file and
+    /// its kind.
     pub fn parse_config<T: DeserializeOwned>(&self) -> Result<T> {
         serde_json::from_value(self.config.clone()).with_context(|| {
             format!(

@@ -21,6 +21,8 @@ impl VideoSaur {
         Self::from_file(&file, device)
     }
 
+    /// The encoder from an already opened file: its `ljepa.config` parsed and validated, then built
+    /// from its tensors (the kind is not checked here; `load` checks it).
     pub fn from_file(file: &LjepaFile, device: &Device) -> crate::error::Result<Self> {
         let cfg: VideoSaurConfig = file.parse_config()?;
         cfg.validate()
@@ -30,6 +32,8 @@ impl VideoSaur {
 }
 
 impl Cjepa {
+    /// Loads an exported predictor (`export/export_predictor.py`, or a fine-tuning checkpoint) in
+    /// f32.
     pub fn load(path: &Path, device: &Device) -> crate::error::Result<Self> {
         Self::load_with_dtype(path, device, DType::F32)
     }
@@ -45,10 +49,13 @@ impl Cjepa {
         Self::from_file_with_dtype(&file, device, dtype)
     }
 
+    /// [`Self::from_file_with_dtype`] in f32.
     pub fn from_file(file: &LjepaFile, device: &Device) -> crate::error::Result<Self> {
         Self::from_file_with_dtype(file, device, DType::F32)
     }
 
+    /// The predictor from an opened file with the weights in `dtype`: the configuration validated,
+    /// and every tensor accounted for by it (a checkpoint's training-side tensors are skipped).
     pub fn from_file_with_dtype(
         file: &LjepaFile,
         device: &Device,
@@ -152,6 +159,8 @@ impl Aloe {
             .with_context(|| format!("{p}: cannot build the ALOE head"))
     }
 
+    /// Loads an exported ALOE head (`export/export_aloe.py`, or `RUN/head.safetensors` of `ljepa
+    /// aloe train`) in f32.
     pub fn load(path: &Path, device: &Device) -> crate::error::Result<Self> {
         let file = LjepaFile::open_kind(path, kind::ALOE_HEAD, device)?;
         Self::from_file(&file, device)
