@@ -20,6 +20,8 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
+/// The cross-entropy method's sizes (docs/planning.md; the public planner's values in the field
+/// comments).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CemOptions {
     /// Candidates per iteration (public: 300).
@@ -34,10 +36,13 @@ pub struct CemOptions {
     pub width: usize,
     /// The initial standard deviation ("var_scale", public: 1.0).
     pub init_std: f64,
+    /// Seed of the ChaCha8 stream the candidates' normals come from (iteration i uses stream i).
     pub seed: u64,
 }
 
 impl CemOptions {
+    /// Refuses sizes CEM cannot run with (fewer than 2 samples or elites, elites > samples, zero
+    /// horizon or width, a non-positive std); messages name the CLI flags.
     pub fn check(&self) -> Result<()> {
         ensure!(self.samples >= 2, "--samples must be at least 2");
         ensure!(self.iterations >= 1, "--iterations must be at least 1");
@@ -73,12 +78,14 @@ pub struct CemIteration {
     pub std_mean: f64,
 }
 
+/// What [`cem`] returns: the final distribution and a record per iteration.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CemResult {
     /// The final mean, [horizon × width] row-major: the plan.
     pub mean: Vec<f32>,
     /// The final standard deviation.
     pub std: Vec<f32>,
+    /// One record per iteration, in order.
     pub iterations: Vec<CemIteration>,
 }
 

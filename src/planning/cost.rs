@@ -73,13 +73,17 @@ impl Choice for Distance {
     ];
 }
 
+/// How candidates are scored: the history actions, the cost frame, the distance, the proprio weight
+/// and the reordering (the defaults are the public code's).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct CostOptions {
     /// Replace (the public code): the sequence's first T_h rows overwrite the history's
     /// action tokens. Keep: the history's own past rows stay, the candidate starts at the last
     /// history frame's token.
     pub history_actions: HistoryActions,
+    /// Which predicted frame is compared with the goal (public: the extra, action-free prediction).
     pub cost_frame: CostFrame,
+    /// How that frame is compared with the goal (public: matched squared L2).
     pub distance: Distance,
     /// Weight of the proprio term (the public code: 1).
     pub proprio_weight: f64,
@@ -104,23 +108,32 @@ impl Default for CostOptions {
 /// normalised proprio [T_h,P] when the model has a proprio token.
 #[derive(Debug, Clone)]
 pub struct PlanHistory {
+    /// Object slots [T_h,N,D] of the observed frames.
     pub slots: Tensor,
+    /// Normalised stacked actions [rows,A] of the history (needed by Keep only).
     pub actions: Option<Tensor>,
+    /// Normalised proprio [T_h,P]; needed when the model has a proprio token.
     pub proprio: Option<Tensor>,
 }
 
 /// The goal: object slots [N,D] and normalised proprio [P] (when the model has a proprio token).
 #[derive(Debug, Clone)]
 pub struct Goal {
+    /// The goal's object slots [N,D], matched to the predicted slots.
     pub slots: Tensor,
+    /// The goal's normalised proprio [P]; None skips the proprio term.
     pub proprio: Option<Tensor>,
 }
 
 /// Per-candidate costs (f64) with their two terms.
 #[derive(Debug, Clone)]
 pub struct Scores {
+    /// Per candidate: slot_term + proprio_weight · proprio_term.
     pub cost: Vec<f64>,
+    /// Per candidate: the distance between the cost frame's object slots and the goal's.
     pub slot_term: Vec<f64>,
+    /// Per candidate: the distance between the predicted proprio token and the encoded goal proprio
+    /// (0 without one).
     pub proprio_term: Vec<f64>,
     /// The rolled-out sequences [K, frames, S, D] (when asked for).
     pub predicted: Option<Tensor>,
@@ -128,7 +141,9 @@ pub struct Scores {
 
 /// A model, a history and a goal, checked and prepared once; scores candidate batches.
 pub struct PlanCost<'a> {
+    /// The predictor the candidates are rolled out through.
     pub model: &'a Cjepa,
+    /// How the candidates are scored.
     pub opts: CostOptions,
     history: PlanHistory,
     /// The goal's object slots as the model sees its inputs, [1,N,D].
@@ -307,6 +322,7 @@ impl<'a> PlanCost<'a> {
         Ok(self)
     }
 
+    /// Blocks H per candidate this cost takes.
     pub fn horizon(&self) -> usize {
         self.horizon
     }

@@ -51,11 +51,14 @@ pub fn read_candidates(path: &Path, device: &Device) -> Result<Tensor> {
 /// A CEM plan with the cost of its final mean.
 #[derive(Debug, Clone)]
 pub struct Plan {
+    /// The CEM run: the plan (its final mean), the final std and the per-iteration record.
     pub cem: CemResult,
     /// The planning cost of the returned plan (the final mean), scored once more after CEM:
     /// the public planner does not score it, so this changes nothing about the plan.
     pub cost: f64,
+    /// The slot part of `cost`.
     pub slot_term: f64,
+    /// The proprio part of `cost`, before its weight.
     pub proprio_term: f64,
 }
 
