@@ -33,6 +33,8 @@ use crate::models::cjepa::MaskingMode;
 use crate::models::ops::Precision;
 use crate::train::schedule::ScheduleKind;
 
+/// The paper's named recipes (`--preset`), plus the v6b-lr5 ablation; the table in this module's
+/// docs lists what each sets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Preset {
@@ -66,26 +68,47 @@ impl crate::util::Choice for Preset {
 /// and a resume must match it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FinetuneConfig {
+    /// The preset the run was resolved from; None: the defaults and the options alone.
     pub preset: Option<Preset>,
+    /// The loss: prediction term and the optional contrastive and inverse-dynamics terms with their
+    /// weights.
     pub loss: LossConfig,
+    /// Future action conditioning: the future frames' action tokens carry encoded actions (v6d).
     pub fac: bool,
+    /// Object slots masked per training forward (presets: 3 of 7; oc-jepa: 0; default: the init
+    /// file's).
     pub mask_k: usize,
+    /// How the masked slots are drawn: a fresh set per batch (presets) or the fixed C-JEPA set.
     pub mask_mode: MaskingMode,
+    /// Base learning rate of the predictor (and proprio encoder) under AdamW (2e-4).
     pub lr: f64,
+    /// Learning rate of the action encoder (presets: 2e-4; v6e and v6b-lr5: 1e-3, the 5×
+    /// multiplier).
     pub action_lr: f64,
+    /// AdamW's decoupled weight decay (0.01).
     pub weight_decay: f64,
+    /// Optimiser steps of the whole run.
     pub steps: u64,
+    /// Training windows per step (64).
     pub batch: usize,
+    /// Seed of the run's streams: window sampling, masking and dropout.
     pub seed: u64,
     /// EMA decay; None: no EMA.
     pub ema: Option<f64>,
+    /// Learning-rate schedule over the steps (cosine, as C-JEPA's CosineAnnealingLR).
     pub schedule: ScheduleKind,
+    /// Linear warm-up steps before the schedule (0); must be fewer than `steps`.
     pub warmup: u64,
+    /// Max global gradient norm (`--clip`); None: no clipping.
     pub clip: Option<f64>,
     /// Evaluate and checkpoint every this many steps (and at the end).
     pub eval_every: u64,
+    /// Rollout length k of the evaluation's cos@k (10 frames).
     pub eval_horizon: usize,
+    /// Most test windows the evaluation scores (32); fewer when the split has fewer long enough.
     pub eval_trajectories: usize,
+    /// Seed of the evaluation's window choice, so every evaluation of a run scores the same
+    /// windows.
     pub eval_seed: u64,
     /// Evaluate the EMA weights instead of the live ones.
     pub eval_ema: bool,
@@ -132,35 +155,63 @@ fn is_raw(z: &ZeroMode) -> bool {
 /// What the command line gave; `None` = take the preset's (or the default) value.
 #[derive(Debug, Clone, Default)]
 pub struct Overrides {
+    /// `--preset`.
     pub preset: Option<Preset>,
+    /// `--pred-loss`: the prediction term.
     pub pred_loss: Option<PredLoss>,
+    /// `--contrastive`: weight λ of the contrastive action term.
     pub contrastive: Option<f64>,
+    /// `--margin`: margin m of the contrastive term.
     pub margin: Option<f64>,
+    /// `--inverse-dynamics`: weight of the inverse-dynamics term.
     pub inverse_dynamics: Option<f64>,
+    /// `--inv-hidden`: hidden width of the inverse-dynamics head.
     pub inv_hidden: Option<usize>,
+    /// `--fac`: turns future action conditioning on (it cannot turn off the init file's).
     pub fac: bool,
+    /// `--mask`: masked object slots k.
     pub mask: Option<usize>,
+    /// `--mask-mode`: fixed or random masking.
     pub mask_mode: Option<MaskingMode>,
+    /// `--lr`: base learning rate.
     pub lr: Option<f64>,
+    /// `--action-lr`: the action encoder's learning rate.
     pub action_lr: Option<f64>,
+    /// `--weight-decay`.
     pub weight_decay: Option<f64>,
+    /// `--steps`.
     pub steps: Option<u64>,
+    /// `--batch`: training windows per step.
     pub batch: Option<usize>,
+    /// `--seed`.
     pub seed: Option<u64>,
     /// 0 turns the EMA off.
     pub ema: Option<f64>,
+    /// `--schedule`.
     pub schedule: Option<ScheduleKind>,
+    /// `--warmup`: warm-up steps.
     pub warmup: Option<u64>,
+    /// `--clip`: max global gradient norm.
     pub clip: Option<f64>,
+    /// `--eval-every`: steps between evaluations and checkpoints.
     pub eval_every: Option<u64>,
+    /// `--eval-horizon`: rollout length k of the evaluation.
     pub eval_horizon: Option<usize>,
+    /// `--eval-trajectories`: most test windows per evaluation.
     pub eval_trajectories: Option<usize>,
+    /// `--eval-seed`: seed of the evaluation's window choice.
     pub eval_seed: Option<u64>,
+    /// `--eval-ema`: evaluate the EMA weights.
     pub eval_ema: bool,
+    /// `--eval-zero-mode`: what the evaluation's Zero condition zeroes.
     pub eval_zero_mode: Option<ZeroMode>,
+    /// `--keep-every`: keep every this many steps' checkpoint.
     pub keep_every: Option<u64>,
+    /// `--eval-stride`: frames appended per rollout call in the evaluation.
     pub eval_stride: Option<usize>,
+    /// `--eval-keep-history-actions`: conditions replace only the non-history action tokens.
     pub eval_keep_history_actions: bool,
+    /// `--dtype`: precision of the predictor's matrix products.
     pub dtype: Option<Precision>,
 }
 

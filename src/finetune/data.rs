@@ -19,11 +19,14 @@ struct Demo {
     proprio: Tensor,
 }
 
+/// Every training window of the slots folder's training split, with the demos' slots and normalised
+/// actions and proprio held in memory.
 pub struct Windows {
     demos: Vec<Demo>,
     /// (demo index into `demos`, first frame)
     index: Vec<(usize, usize)>,
     frames: usize,
+    /// Training demos that gave at least one window (shorter demos are skipped with a warning).
     pub train_demos: usize,
 }
 
@@ -71,10 +74,12 @@ impl Windows {
         })
     }
 
+    /// How many windows (each demo of t frames gives t − frames + 1).
     pub fn len(&self) -> usize {
         self.index.len()
     }
 
+    /// Never true after `load` (it refuses a split with no window); for clippy's `len` convention.
     pub fn is_empty(&self) -> bool {
         self.index.is_empty()
     }

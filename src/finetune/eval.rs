@@ -40,12 +40,17 @@ pub(crate) struct EvalSpec {
     pub history_actions: HistoryActions,
 }
 
+/// One evaluation during fine-tuning: the GT-Zero gap of cos@k on the run's fixed test windows (a
+/// line of `eval.jsonl`).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct EvalResult {
+    /// Rollout length k of cos@k.
     pub horizon: usize,
+    /// Test windows scored (at most `eval_trajectories`).
     pub trajectories: usize,
     /// Mean cos@k under the ground-truth actions.
     pub gt_cos: f64,
+    /// Mean cos@k under the Zero condition (no action).
     pub zero_cos: f64,
     /// GT − Zero, mean over trajectories with a 95 % bootstrap interval.
     pub delta: Estimate,

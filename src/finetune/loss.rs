@@ -46,6 +46,7 @@ use crate::models::ops::fixed_shape;
 /// loaders; `export/import_finetuned.py` writes it to its own file).
 pub(crate) const INV_PREFIX: &str = "inverse_dynamics";
 
+/// How the prediction term compares predicted and target object slots (`--pred-loss`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum PredLoss {
@@ -62,9 +63,12 @@ impl crate::util::Choice for PredLoss {
 /// The weights and settings of the loss terms.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LossConfig {
+    /// How the prediction term compares slots (H-MSE by default).
     pub pred_loss: PredLoss,
     /// λ_c (0: off).
     pub contrastive: f64,
+    /// Margin m of the contrastive hinge: predictions under the true and the deranged actions are
+    /// pushed at least this far apart (0.5).
     pub margin: f64,
     /// λ_i (0: off).
     pub inverse_dynamics: f64,
@@ -92,6 +96,8 @@ pub struct InverseDynamics {
 }
 
 impl InverseDynamics {
+    /// The head under `vb` at `inverse_dynamics.*`: Linear 2·dim → hidden, GELU, Linear hidden →
+    /// action.
     pub fn new(vb: &VarBuilder, dim: usize, hidden: usize, action: usize) -> Result<Self> {
         let vb = vb.pp(INV_PREFIX);
         Ok(Self {
@@ -136,6 +142,8 @@ impl InverseDynamics {
         Ok(out)
     }
 
+    /// Predicts the action between two states: g([z_t, z_next − z_t]), inputs [...,dim] each,
+    /// output [...,action].
     pub fn forward(&self, z_t: &Tensor, z_next: &Tensor) -> Result<Tensor> {
         let x = Tensor::cat(&[z_t, &(z_next - z_t)?], D::Minus1)?;
         let h = gelu(&fixed_shape::linear(&x, &self.fc1)?)?;
@@ -145,8 +153,11 @@ impl InverseDynamics {
 
 /// The model being fine-tuned: predictor + encoders, and the inverse-dynamics head when used.
 pub struct FinetuneModel {
+    /// The predictor with its action and proprio encoders.
     pub model: Cjepa,
+    /// The inverse-dynamics head; None when its weight is 0.
     pub inv: Option<InverseDynamics>,
+    /// The loss terms' weights and settings.
     pub loss: LossConfig,
 }
 
@@ -162,6 +173,7 @@ pub struct Draws<'a> {
 
 /// The loss terms (scalars in the model's dtype) and their weighted sum.
 pub struct Losses {
+    /// The weighted sum of the terms that are on: what the step backpropagates.
     pub total: Tensor,
     /// Unweighted terms by name: pred, hist, proprio, contrast, inv (those that are on).
     pub terms: Vec<(String, Tensor)>,
@@ -172,6 +184,8 @@ pub struct Losses {
 }
 
 impl FinetuneModel {
+    /// Wraps `model` for fine-tuning with `loss`; the inverse-dynamics head (when its weight is on)
+    /// is loaded from `vb`, and needs an action token.
     pub fn new(vb: &VarBuilder, model: Cjepa, loss: LossConfig) -> Result<Self> {
         let c = &model.cfg;
         let inv = if loss.inverse_dynamics > 0.0 {

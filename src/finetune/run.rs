@@ -46,13 +46,22 @@ pub(crate) const EVAL_FILE: &str = "eval.jsonl";
 pub(crate) const PLOT_FILE: &str = "delta_vs_step.png";
 pub(crate) const CONFIG_FILE: &str = "config.json";
 
+/// Where a fine-tuning run reads from and writes to, and how it reports; the settings are a
+/// separate `FinetuneConfig`.
 pub struct RunInputs {
+    /// The `cjepa_predictor` file the run starts from (`--init`).
     pub init: PathBuf,
+    /// The slots folder whose training split the run trains on and whose test split it evaluates
+    /// on.
     pub slots: PathBuf,
+    /// The run folder: checkpoints, `config.json`, `eval.jsonl` and the delta-vs-step plot.
     pub out: PathBuf,
+    /// Continue from the run folder's checkpoint (its settings must match), reproducing an
+    /// uninterrupted run bit for bit.
     pub resume: bool,
     /// Test hook: after this step (its checkpoint and evaluation), mark OUT/.waiting and block.
     pub wait_at_step: Option<u64>,
+    /// Show a progress bar over the steps.
     pub progress: bool,
     /// Called after every optimiser step (and its evaluation, on an evaluation step) with where
     /// the run stands; an error it returns stops the run there, as a kill would (the last
@@ -66,7 +75,9 @@ pub type StepObserver = std::sync::Arc<dyn Fn(&StepProgress) -> Result<()> + Sen
 /// What [`RunInputs::on_step`] is told after a step.
 #[derive(Debug, Clone)]
 pub struct StepProgress {
+    /// Optimiser steps done, this one included.
     pub step: u64,
+    /// The run's total steps.
     pub steps: u64,
     /// The evaluation made at this step, on an evaluation step.
     pub eval: Option<EvalResult>,
