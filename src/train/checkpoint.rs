@@ -27,16 +27,23 @@ use crate::io::LjepaFile;
 
 pub(crate) const OPTIM_PREFIX: &str = "optim.";
 
+/// The `ljepa.train` metadata of a training checkpoint: where the run stands and everything a
+/// resume must restore or match.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainMeta {
+    /// Version of this metadata's layout (`TRAIN_META_VERSION`).
     pub version: u32,
     /// Optimiser steps done.
     pub step: u64,
+    /// The run's total optimiser steps.
     pub total_steps: u64,
+    /// The run's seed.
     pub seed: u64,
     /// Every RNG stream the run draws from, by name, at its position after `step` steps.
     pub rng: BTreeMap<String, RngState>,
+    /// The optimiser's non-tensor state: group settings and per-parameter step counts.
     pub optim: OptimMeta,
+    /// The EMA's decay and weight names; None: the run keeps no EMA.
     pub ema: Option<EmaMeta>,
     /// Normalisation statistics of the training data (whatever the caller computed).
     pub data_stats: serde_json::Value,
@@ -52,22 +59,31 @@ pub struct TrainMeta {
 /// The loop options that change the numbers of a run (the checkpoint interval does not).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LoopSettings {
+    /// The learning-rate schedule (kind, total steps, warm-up).
     pub schedule: super::schedule::Schedule,
+    /// Max global gradient norm; None: no clipping.
     pub clip: Option<f64>,
     /// Base learning rate of every group (the saved group lr is the scheduled one).
     pub base_lr: BTreeMap<String, f64>,
 }
 
+/// A training checkpoint as read back: the model file's parts plus the EMA, the optimiser state and
+/// the training metadata.
 #[derive(Debug, Clone)]
 pub struct TrainCheckpoint {
+    /// `ljepa.kind` of the model the weights make up (e.g. `cjepa_predictor`).
     pub kind: String,
+    /// The model's `ljepa.config`.
     pub config: serde_json::Value,
+    /// The model's `ljepa.source`, when the file has one.
     pub source: Option<serde_json::Value>,
+    /// The live weights by tensor name.
     pub weights: BTreeMap<String, Tensor>,
     /// EMA weights under the live names (without the `ema.` prefix).
     pub ema: BTreeMap<String, Tensor>,
     /// Optimiser tensors under their full names (`optim.<group>.<param>.exp_avg`).
     pub optim: HashMap<String, Tensor>,
+    /// The `ljepa.train` metadata.
     pub meta: TrainMeta,
 }
 

@@ -13,12 +13,16 @@ use serde::{Deserialize, Serialize};
 /// Checkpoint tensor-name prefix of the EMA weights.
 pub(crate) const EMA_PREFIX: &str = "ema.";
 
+/// The EMA's non-tensor state, stored in the checkpoint's `ljepa.train`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EmaMeta {
+    /// The decay d of `ema = d·ema + (1 − d)·live`.
     pub decay: f64,
+    /// The names of the averaged weights (the `ema.*` tensors without the prefix).
     pub names: Vec<String>,
 }
 
+/// The shadow copy of named weights, updated after every optimiser step (`update`).
 pub struct Ema {
     decay: f64,
     shadow: BTreeMap<String, Tensor>,
@@ -41,14 +45,17 @@ impl Ema {
         Ok(Self { decay, shadow })
     }
 
+    /// The decay d of `ema = d·ema + (1 − d)·live`.
     pub fn decay(&self) -> f64 {
         self.decay
     }
 
+    /// The shadow weights by name (detached, no gradient).
     pub fn tensors(&self) -> &BTreeMap<String, Tensor> {
         &self.shadow
     }
 
+    /// The decay and the weight names, for the checkpoint's metadata.
     pub fn meta(&self) -> EmaMeta {
         EmaMeta {
             decay: self.decay,
@@ -56,6 +63,7 @@ impl Ema {
         }
     }
 
+    /// One EMA step from the live weights: `ema = d·ema + (1 − d)·live` for every shadowed name.
     pub fn update(&mut self, live: &BTreeMap<String, Var>) -> Result<()> {
         let d = self.decay;
         for (n, e) in self.shadow.iter_mut() {

@@ -15,8 +15,10 @@ use std::path::{Path, PathBuf};
 use crate::error::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
+/// One line of the metrics file (see the module docs).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 pub struct StepRecord {
+    /// Optimiser steps done, 1 for the first.
     pub step: u64,
     /// Every loss term by name (and `total`).
     pub loss: BTreeMap<String, f64>,
@@ -24,10 +26,13 @@ pub struct StepRecord {
     pub lr: BTreeMap<String, f64>,
     /// Global gradient L2 norm before clipping.
     pub grad_norm: Option<f64>,
+    /// Whatever else the caller records at this step (e.g. `hinge_active`); left out of the line
+    /// when empty.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub extra: BTreeMap<String, serde_json::Value>,
 }
 
+/// Appends `StepRecord`s to a JSON-lines file, one flushed line per step.
 pub struct MetricsWriter {
     path: PathBuf,
     file: File,
@@ -92,6 +97,7 @@ impl MetricsWriter {
         })
     }
 
+    /// The file the records go to.
     pub fn path(&self) -> &Path {
         &self.path
     }

@@ -29,9 +29,13 @@ use serde::{Deserialize, Serialize};
 pub struct ParamGroup {
     /// Names the group in checkpoints (`optim.<group>.<param>.exp_avg`) and in the metrics.
     pub name: String,
+    /// Learning rate; a schedule overwrites it before every step (`AdamW::set_lr`).
     pub lr: f64,
+    /// Decoupled weight decay: `p *= 1 − lr·wd` before the Adam step (torch's AdamW).
     pub weight_decay: f64,
+    /// Adam's β1, β2: decay of the first and second moment averages (0.9, 0.999).
     pub betas: (f64, f64),
+    /// ε added to the bias-corrected √v in the update's denominator (1e-8).
     pub eps: f64,
     /// The parameter names (keys of the `vars` map given to [`AdamW::new`]).
     pub params: Vec<String>,
@@ -50,16 +54,19 @@ impl ParamGroup {
         }
     }
 
+    /// The same group with weight decay `wd`.
     pub fn with_weight_decay(mut self, wd: f64) -> Self {
         self.weight_decay = wd;
         self
     }
 
+    /// The same group with betas (`b1`, `b2`).
     pub fn with_betas(mut self, b1: f64, b2: f64) -> Self {
         self.betas = (b1, b2);
         self
     }
 
+    /// The same group with ε `eps`.
     pub fn with_eps(mut self, eps: f64) -> Self {
         self.eps = eps;
         self
@@ -99,8 +106,11 @@ impl ParamGroup {
 /// The per-parameter Adam state (torch's `optimizer.state[p]`).
 #[derive(Debug, Clone)]
 pub struct ParamState {
+    /// Steps this parameter has taken (for the bias corrections).
     pub step: u64,
+    /// First moment m, the gradients' running average, shaped as the parameter.
     pub exp_avg: Tensor,
+    /// Second moment v, the squared gradients' running average, shaped as the parameter.
     pub exp_avg_sq: Tensor,
 }
 
@@ -108,6 +118,7 @@ pub struct ParamState {
 /// It travels as JSON in the checkpoint's `ljepa.train` metadata.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct OptimMeta {
+    /// Every group's settings, lr included.
     pub groups: Vec<ParamGroup>,
     /// Step count of every parameter that has state (a parameter never stepped has none).
     pub steps: BTreeMap<String, u64>,
@@ -121,6 +132,8 @@ pub(crate) fn moment_names(group: &str, param: &str) -> (String, String) {
     )
 }
 
+/// torch's AdamW over named candle `Var`s in parameter groups, with state that a checkpoint saves
+/// and a resume restores.
 pub struct AdamW {
     groups: Vec<ParamGroup>,
     /// `vars[g][i]` is the Var of `groups[g].params[i]`.
@@ -159,10 +172,12 @@ impl AdamW {
         })
     }
 
+    /// The parameter groups, in the order given.
     pub fn groups(&self) -> &[ParamGroup] {
         &self.groups
     }
 
+    /// The current learning rate of `group`; None for an unknown name.
     pub fn lr(&self, group: &str) -> Option<f64> {
         self.groups.iter().find(|g| g.name == group).map(|g| g.lr)
     }
@@ -186,6 +201,7 @@ impl AdamW {
         self.vars.iter().flatten()
     }
 
+    /// The Adam state of parameter `name`; None before its first step.
     pub fn param_state(&self, name: &str) -> Option<&ParamState> {
         self.state.get(name)
     }

@@ -48,19 +48,24 @@ pub fn derangement(n: usize, rng: &mut impl Rng) -> Result<Vec<usize>> {
 /// position is a decimal string so that no JSON reader rounds it through a double.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct RngState {
+    /// The generator's name (`chacha8`); a state for another is refused.
     pub algorithm: String,
     /// The 32-byte ChaCha key, hex.
     pub seed: String,
+    /// The ChaCha stream number (see `for_stream`).
     pub stream: u64,
+    /// The 128-bit word position within the stream, as a decimal string.
     pub word_pos: String,
 }
 
+/// A run's seeded random stream (ChaCha8), whose position a checkpoint saves and a resume restores.
 #[derive(Clone, Debug)]
 pub struct TrainRng {
     inner: ChaCha8Rng,
 }
 
 impl TrainRng {
+    /// Stream 0 of `seed`.
     pub fn from_seed(seed: u64) -> Self {
         Self {
             inner: ChaCha8Rng::seed_from_u64(seed),
@@ -75,6 +80,7 @@ impl TrainRng {
         Self { inner }
     }
 
+    /// The stream's seed, stream number and position, for the checkpoint.
     pub fn state(&self) -> RngState {
         RngState {
             algorithm: ALGORITHM.to_string(),
@@ -84,6 +90,8 @@ impl TrainRng {
         }
     }
 
+    /// The stream at a checkpointed position; refuses another algorithm or a malformed seed or
+    /// position.
     pub fn from_state(s: &RngState) -> Result<Self> {
         if s.algorithm != ALGORITHM {
             bail!(

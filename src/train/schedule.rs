@@ -22,11 +22,16 @@
 use crate::error::{bail, Result};
 use serde::{Deserialize, Serialize};
 
+/// The shape of a learning-rate schedule (`--schedule`; the module docs give each formula).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum ScheduleKind {
+    /// Factor 1 after any warm-up.
     Constant,
+    /// torch's `CosineAnnealingLR` down to 0 (C-JEPA), after an optional linear warm-up.
     Cosine,
+    /// SlotFormer's ALOE schedule: linear from 1/100 of the base lr over the warm-up, then a cosine
+    /// back to that floor.
     WarmupCosine,
 }
 
@@ -41,14 +46,19 @@ impl crate::util::Choice for ScheduleKind {
 /// The `warmup-cosine` schedule's lowest factor (SlotFormer's min lr = lr / 100).
 pub(crate) const WARMUP_COSINE_FLOOR: f64 = 0.01;
 
+/// A schedule over a run: the factor of the base lr at each step.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Schedule {
+    /// Which formula.
     pub kind: ScheduleKind,
+    /// Steps T of the whole run; the cosine reaches its end at T.
     pub total_steps: u64,
+    /// Warm-up steps W (0: none).
     pub warmup: u64,
 }
 
 impl Schedule {
+    /// Checks the run has steps and a cosine's warm-up is shorter than the run.
     pub fn new(kind: ScheduleKind, total_steps: u64, warmup: u64) -> Result<Self> {
         if total_steps == 0 {
             bail!("schedule: the number of steps must be > 0");
@@ -88,6 +98,7 @@ impl Schedule {
         }
     }
 
+    /// The learning rate of 0-based step `step`: `base · factor(step)`.
     pub fn lr(&self, base: f64, step: u64) -> f64 {
         base * self.factor(step)
     }

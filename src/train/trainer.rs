@@ -31,12 +31,17 @@ pub(crate) const METRICS_FILE: &str = "metrics.jsonl";
 /// Name of the training RNG stream in `ljepa.train.rng`.
 pub(crate) const RNG_TRAIN: &str = "train";
 
+/// The settings of a `Trainer`: the run folder, the loop's options, and what the checkpoint
+/// records.
 #[derive(Debug, Clone)]
 pub struct TrainerConfig {
     /// Run folder: `checkpoint.safetensors` and `metrics.jsonl` live there.
     pub run_dir: PathBuf,
+    /// Optimiser steps of the whole run.
     pub total_steps: u64,
+    /// Seed of the training stream (`rng` of the loss closure).
     pub seed: u64,
+    /// The learning-rate schedule, applied to every group's base lr.
     pub schedule: Schedule,
     /// Max global gradient norm (`--clip`); `None`: no clipping.
     pub clip: Option<f64>,
@@ -51,10 +56,13 @@ pub struct TrainerConfig {
     pub kind: String,
     /// `ljepa.config`: the model configuration, as the model's export writes it.
     pub model_config: serde_json::Value,
+    /// `ljepa.source` of the checkpoint: where the initial model came from.
     pub source: Option<serde_json::Value>,
     /// Every training option; a resume refuses a checkpoint whose options differ.
     pub train_config: serde_json::Value,
+    /// Normalisation statistics of the training data, recorded (and matched on resume).
     pub data_stats: serde_json::Value,
+    /// SHA-256 of every input file, by role; a resume refuses different inputs.
     pub inputs: BTreeMap<String, String>,
     /// Continue from `run_dir/checkpoint.safetensors` when it exists.
     pub resume: bool,
@@ -75,6 +83,7 @@ pub struct StepLoss {
     pub total: Tensor,
     /// Named terms to log (their values only; `total` is logged as well).
     pub terms: Vec<(String, f64)>,
+    /// Anything else to record in this step's metrics line.
     pub extra: BTreeMap<String, serde_json::Value>,
 }
 
@@ -82,10 +91,15 @@ pub struct StepLoss {
 pub struct StepCtx<'a> {
     /// 0-based index of this step.
     pub step: u64,
+    /// The live weights by name; the closure builds its forward from them.
     pub vars: &'a BTreeMap<String, Var>,
+    /// The training stream, for the step's random draws (masks, derangements, dropout),
+    /// checkpointed with the run.
     pub rng: &'a mut TrainRng,
 }
 
+/// The training loop: AdamW, schedule, clipping, EMA, RNG, metrics and checkpoints around a
+/// caller's loss closure, resumable bit for bit (module docs).
 pub struct Trainer {
     cfg: TrainerConfig,
     vars: BTreeMap<String, Var>,
@@ -165,18 +179,22 @@ impl Trainer {
         Ok(t)
     }
 
+    /// Optimiser steps done so far (restored on resume).
     pub fn step(&self) -> u64 {
         self.step
     }
 
+    /// The live weights by name.
     pub fn vars(&self) -> &BTreeMap<String, Var> {
         &self.vars
     }
 
+    /// The optimiser, with its groups and state.
     pub fn optimizer(&self) -> &AdamW {
         &self.opt
     }
 
+    /// The EMA of the configured weights; None without one.
     pub fn ema(&self) -> Option<&Ema> {
         self.ema.as_ref()
     }
