@@ -27,12 +27,19 @@ use crate::models::ops::Precision;
 
 pub(crate) const CONDITIONS: [&str; 4] = ["gt", "zero", "random", "shuffled"];
 
+/// The inputs and settings of the action-sensitivity report (`ljepa report`; docs/protocol.md
+/// §3.3).
 #[derive(Debug, Clone)]
 pub struct ReportOptions {
+    /// The slots folder whose test split is scored.
     pub slots: PathBuf,
+    /// The predictor files (or fine-tuning run folders, each of whose checkpoints is scored).
     pub predictors: Vec<PathBuf>,
+    /// The horizons k at which cos@k is reported, in column order.
     pub horizons: Horizons,
+    /// Test windows scored (at least 2: the shuffled condition pairs each with another).
     pub trajectories: usize,
+    /// Seed of the window choice; the random and shuffled conditions draw from seed + 1 and + 2.
     pub seed: u64,
     /// The output folder (report.json, report.md, the plots); None: nothing is written, the
     /// report is only returned (the Python package's `report` without `out`).
@@ -40,12 +47,16 @@ pub struct ReportOptions {
     /// Predicted frames appended per predictor call; None: each predictor's T_p (the public
     /// code's rollout appends every frame of a call).
     pub stride: Option<usize>,
+    /// Hungarian-reorder appended frames to the window's last frame before feeding them back (the
+    /// public code: yes).
     pub reorder: bool,
     /// Which action tokens a condition replaces (the history's too, by default).
     pub history_actions: HistoryActions,
     /// What the Zero condition zeroes (raw actions, the default, or normalised ones).
     pub zero_mode: ZeroMode,
+    /// Bootstrap resamples of each 95 % interval.
     pub bootstrap: usize,
+    /// Windows per rollout call; the numbers do not depend on it.
     pub batch: usize,
     /// Also write every rollout and target to `rollouts.safetensors` (for independent checks).
     pub dump_rollouts: bool,
@@ -59,8 +70,11 @@ fn fmt_est(e: &Estimate) -> String {
     format!("{:.3} [{:.3}, {:.3}]", e.mean, e.lo, e.hi)
 }
 
+/// The report as returned (and, with `out`, written).
 pub struct ReportOutput {
+    /// `report.json`: settings, inputs with their hashes, per-trajectory and aggregated cos@k.
     pub json: Value,
+    /// `report.md`: the table of means with their 95 % intervals.
     pub markdown: String,
 }
 
@@ -89,6 +103,8 @@ struct Scores {
     dumps: Vec<(String, Tensor)>,
 }
 
+/// Runs the report: loads the slots and the predictors, rolls every window out under every
+/// condition, scores cos@k and the persistence baseline, writes the outputs when `out` is set.
 pub fn run(opts: &ReportOptions, device: &Device) -> Result<ReportOutput> {
     check_options(opts)?;
     let l = load(opts, device)?;

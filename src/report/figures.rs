@@ -69,11 +69,15 @@ const BOUNDARY: [u8; 3] = [20, 20, 20];
 /// `2·MARGIN + lines·LINE_HEIGHT + HEADER_HEIGHT + R·cell + (R−1)·GAP` high, for C horizons, R
 /// rows (frame, ground truth, one per checkpoint, persistence) and the caption's wrapped lines.
 pub mod layout {
+    /// Blank border around the whole image, px.
     pub const MARGIN: usize = 8;
+    /// Width of the row-label column at the left, px.
     pub const LABEL_WIDTH: usize = 150;
+    /// Space between neighbouring cells, px.
     pub const GAP: usize = 4;
     /// Two text lines above each column: the horizon, then the frame it shows.
     pub const HEADER_HEIGHT: usize = 36;
+    /// Height of one wrapped caption line, px.
     pub const LINE_HEIGHT: usize = 17;
     pub(crate) const FONT_PX: f64 = 13.0;
     /// The row labels' text, larger than the caption's: they name what each row shows.
@@ -105,9 +109,13 @@ pub mod layout {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Condition {
+    /// The demo's own actions.
     Gt,
+    /// No action (what is zeroed: `FiguresOptions::zero_mode`).
     Zero,
+    /// Seeded random actions (the report's seed + 1).
     Random,
+    /// Another trajectory's actions: the report's seeded derangement (seed + 2).
     Shuffled,
 }
 
@@ -145,10 +153,16 @@ impl Condition {
     }
 }
 
+/// The inputs and settings of Figure 2 (`ljepa figures`); the window settings must be the report's
+/// for the trajectory to be the report's.
 #[derive(Debug, Clone)]
 pub struct FiguresOptions {
+    /// The slots folder `extract` wrote (its manifest, ground-truth slots and statistics).
     pub slots: PathBuf,
+    /// The `videosaur_encoder` file with a SlotMixer decoder: it decodes every cell's slots into
+    /// masks.
     pub encoder: PathBuf,
+    /// The predictors whose rollouts make one row each.
     pub predictors: Vec<PathBuf>,
     /// The LIBERO folder `extract` read (the manifest names each task's file relative to it).
     pub data: PathBuf,
@@ -156,17 +170,25 @@ pub struct FiguresOptions {
     pub trajectory: usize,
     /// Size of that list (`report --trajectories`).
     pub trajectories: usize,
+    /// Which split the window list is drawn from (`report` scores the test split).
     pub split: Split,
+    /// The columns: predicted frames k shown, in order.
     pub horizons: Horizons,
+    /// Seed of the window choice and of the conditions' draws, as `report --seed`.
     pub seed: u64,
     /// None: each predictor's T_p, as `report`.
     pub stride: Option<usize>,
+    /// Which action tokens the condition replaces, as in `report`.
     pub history_actions: HistoryActions,
+    /// Hungarian-reorder the appended frames before feeding them back, as in `report`.
     pub reorder: bool,
+    /// The actions the rollouts run under.
     pub condition: Condition,
+    /// What the Zero condition zeroes.
     pub zero_mode: ZeroMode,
     /// Side of a grid cell in pixels; None: the encoder's input size.
     pub cell_size: Option<usize>,
+    /// Output folder: `figure2.png`, `figures.json` and the masks' safetensors file.
     pub out: PathBuf,
     /// Precision of the predictors' matrix products (`--dtype`). The encoder runs only its
     /// SlotMixer decoder here, which stays f32 at either precision (docs/kernels.md §8).
@@ -175,9 +197,14 @@ pub struct FiguresOptions {
     pub progress: bool,
 }
 
+/// What `run` wrote, returned too.
 pub struct FiguresOutput {
+    /// The `figures.json` document: settings, inputs and hashes, the trajectory, each cell's
+    /// matched cosine.
     pub json: Value,
+    /// Path of the written `figure2.png`.
     pub png: PathBuf,
+    /// (width, height) of the PNG in pixels.
     pub size: (usize, usize),
 }
 
@@ -240,6 +267,7 @@ struct Rolled {
     preds: Vec<Tensor>,
 }
 
+/// Draws Figure 2 for `opts` and writes it to `opts.out`; the PNG, its JSON and the masks.
 pub fn run(opts: &FiguresOptions, device: &Device) -> Result<FiguresOutput> {
     check_options(opts)?;
     let l = load(opts, device)?;

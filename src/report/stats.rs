@@ -12,12 +12,16 @@ use crate::error::{ensure, Result};
 // the resampling stream (shared with the dropout masks)
 use ljepa_kernels::rng::SplitMix64;
 
+/// A mean with its 95 % percentile-bootstrap interval (`bootstrap_mean`).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
 pub struct Estimate {
+    /// Mean of the values themselves (not of the resampled means).
     pub mean: f64,
     /// 2.5th and 97.5th percentiles of the bootstrap means
     pub lo: f64,
+    /// Upper end of the interval (97.5th percentile of the bootstrap means).
     pub hi: f64,
+    /// Values the mean is over (e.g. trajectories).
     pub n: usize,
 }
 
@@ -32,6 +36,7 @@ pub(crate) fn percentile_sorted(sorted: &[f64], q: f64) -> f64 {
     }
 }
 
+/// Arithmetic mean; NaN for an empty slice.
 pub fn mean(v: &[f64]) -> f64 {
     v.iter().sum::<f64>() / v.len() as f64
 }
@@ -70,11 +75,15 @@ pub struct PairedDifference {
     pub mean: f64,
     /// 2.5th and 97.5th percentiles of the resampled differences
     pub lo: f64,
+    /// Upper end of the interval (97.5th percentile of the resampled differences).
     pub hi: f64,
     /// trajectories, the pairing unit
     pub trajectories: usize,
+    /// Seeds (runs) S_a of condition a.
     pub seeds_a: usize,
+    /// Seeds (runs) S_b of condition b.
     pub seeds_b: usize,
+    /// Bootstrap resamples of the interval.
     pub resamples: usize,
 }
 
