@@ -74,14 +74,17 @@ impl Vocab {
         Ok(Self { words, ids })
     }
 
+    /// Every word by id; `words()[0]` is PAD.
     pub fn words(&self) -> &[String] {
         &self.words
     }
 
+    /// Words in the vocabulary, PAD included.
     pub fn len(&self) -> usize {
         self.words.len()
     }
 
+    /// Never true for a built vocabulary (PAD is always there); for clippy's `len` convention.
     pub fn is_empty(&self) -> bool {
         self.words.is_empty()
     }
@@ -122,10 +125,13 @@ pub struct TaskMatchSpec {
 pub struct Trajectory {
     /// The task's output file relative to the slots folder (its identity).
     pub file: String,
+    /// The task's name.
     pub task: String,
+    /// The demo's index within the task's file.
     pub demo: usize,
     /// Kept frames (slots rows).
     pub frames: usize,
+    /// The task's language instruction: the right answer among the choices.
     pub instruction: String,
 }
 
@@ -186,7 +192,9 @@ pub(crate) fn instruction_pool(m: &Manifest) -> Result<Vec<String>> {
 /// The four choices of one trajectory and the position of the answer.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Choices {
+    /// The four instructions in drawn order.
     pub texts: Vec<String>,
+    /// Index of the right instruction in `texts`.
     pub answer: usize,
 }
 

@@ -37,33 +37,50 @@ use crate::models::ops::Precision;
 use crate::report::plot::{line_plot_png_with_refs, RefLine, Series};
 use crate::report::stats::{bootstrap_mean, Estimate};
 
+/// The inputs and settings of the horizon sweep (`ljepa aloe sweep`; docs/protocol.md §3.4).
 #[derive(Debug, Clone)]
 pub struct SweepOptions {
+    /// The slots folder whose test split is swept.
     pub slots: PathBuf,
+    /// The frozen task-match head (an `aloe_head` file trained by `ljepa aloe train`).
     pub aloe: PathBuf,
+    /// The predictors that roll out the unobserved frames.
     pub predictors: Vec<PathBuf>,
     /// Observed fractions, each in (0, 1).
     pub fractions: Vec<f64>,
+    /// Most test trajectories, a seeded choice (all of them when the split has fewer).
     pub trajectories: usize,
+    /// Seed of the trajectory choice; the choices' order draws from seed + 1, the bootstrap from
+    /// seed · 1000003 + tag.
     pub seed: u64,
+    /// Bootstrap resamples of each 95 % interval.
     pub bootstrap: usize,
     /// Predicted frames appended per call; None: each predictor's T_p.
     pub stride: Option<usize>,
+    /// Which action tokens the ground-truth condition replaces, as in `report`.
     pub history_actions: HistoryActions,
+    /// Hungarian-reorder appended frames before feeding them back, as in `report`.
     pub reorder: bool,
     /// Trajectories per predictor call and per head forward (speed only).
     pub batch: usize,
+    /// Output folder: `sweep.json`, `sweep.md`, `figure3.png` (and `sweep_inputs.safetensors` with
+    /// `dump`).
     pub out: PathBuf,
     /// Also write every head input to `sweep_inputs.safetensors` (for independent checks).
     pub dump: bool,
+    /// Show a progress bar.
     pub progress: bool,
     /// Precision of the predictors' matrix products (`--dtype`); the head runs in f32 either way
     /// (it has no bf16 path).
     pub precision: Precision,
 }
 
+/// The sweep as returned (and written to `out`).
 pub struct SweepOutput {
+    /// `sweep.json`: settings, inputs with their hashes, accuracy per (checkpoint, fraction) with
+    /// intervals, the ground-truth bound and chance.
     pub json: Value,
+    /// `sweep.md`: the accuracy table.
     pub markdown: String,
 }
 
@@ -72,6 +89,8 @@ pub(crate) fn observed_frames(t: usize, f: f64) -> usize {
     ((f * t as f64).round() as usize).min(t)
 }
 
+/// Refuses settings the sweep cannot run with (no predictor, fractions outside (0, 1) or repeated,
+/// zero trajectories, bootstrap, batch or stride); messages name the flags.
 pub fn check_options(o: &SweepOptions) -> Result<()> {
     ensure!(!o.predictors.is_empty(), "give at least one --predictor");
     ensure!(
@@ -117,6 +136,8 @@ fn choose(m: &Manifest, n: usize, seed: u64) -> Result<Vec<Trajectory>> {
     Ok(order.into_iter().map(|i| all[i].clone()).collect())
 }
 
+/// Runs the sweep: rolls each chosen trajectory out from each observed fraction, scores the head's
+/// accuracy on the mixed trajectories and on the ground truth, and writes the outputs.
 pub fn run(o: &SweepOptions, device: &Device) -> Result<SweepOutput> {
     check_options(o)?;
     let m = Manifest::open(&o.slots)?;

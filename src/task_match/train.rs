@@ -43,6 +43,8 @@ use crate::train::rng::{epoch_batch, TrainRng};
 use crate::train::schedule::{Schedule, ScheduleKind};
 use crate::train::trainer::{StepCtx, StepLoss, Trainer, TrainerConfig};
 
+/// File name of the trained head in the run folder: an `aloe_head` file, the EMA weights when the
+/// run keeps an EMA.
 pub const HEAD_FILE: &str = "head.safetensors";
 pub(crate) const EVAL_FILE: &str = "eval.jsonl";
 pub(crate) const CONFIG_FILE: &str = "config.json";
@@ -51,13 +53,21 @@ pub(crate) const CONFIG_FILE: &str = "config.json";
 /// the slots and the instructions).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct HeadShape {
+    /// Frames F every trajectory is resampled to (16).
     pub frames: usize,
+    /// SlotFormer's `input_dim` (16): d_model = (input_dim + 2) · heads.
     pub input_dim: usize,
+    /// Attention heads (8), each one token width wide.
     pub heads: usize,
+    /// Pre-LN encoder layers (12, SlotFormer's).
     pub layers: usize,
+    /// Feed-forward width of each layer (512).
     pub ffn_dim: usize,
+    /// Hidden width of the multiple-choice MLP (128).
     pub cls_mlp_dim: usize,
+    /// Dropout probability (0.1).
     pub dropout: f64,
+    /// L2-normalise the slots over D before the head (true; `--raw-slots` turns it off).
     pub slot_l2norm: bool,
 }
 
@@ -81,21 +91,33 @@ impl Default for HeadShape {
 /// Every knob that changes the numbers of a run (a resume must match it).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AloeTrainConfig {
+    /// Optimiser steps (2000).
     pub steps: u64,
     /// Trajectories per step (four sequences each).
     pub batch: usize,
+    /// Learning rate (1e-3, SlotFormer's ALOE).
     pub lr: f64,
+    /// Decoupled weight decay (0: plain Adam, as SlotFormer).
     pub weight_decay: f64,
+    /// Learning-rate schedule (`warmup-cosine`, SlotFormer's: from lr/100 up and back down to
+    /// lr/100).
     pub schedule: ScheduleKind,
     /// Warm-up steps; `None`: 10 % of the steps (SlotFormer's).
     pub warmup: Option<u64>,
+    /// Max global gradient norm; None: no clipping.
     pub clip: Option<f64>,
+    /// EMA decay; the head file and the evaluations then use the EMA weights. None: no EMA.
     pub ema: Option<f64>,
+    /// Seed of the data order, the choices, dropout and a fresh head's weights.
     pub seed: u64,
+    /// Evaluate on the test split, checkpoint and write the head every this many steps (200), and
+    /// at the end.
     pub eval_every: u64,
     /// Seed of the test split's choices.
     pub eval_seed: u64,
+    /// Also keep the checkpoint of every this many steps (0: none).
     pub keep_every: u64,
+    /// The question of every sequence (`which task does the robot perform`).
     pub question: String,
     /// A fresh head's shape; `None` with `--init` (the file's).
     pub head: Option<HeadShape>,
@@ -107,12 +129,19 @@ impl AloeTrainConfig {
     }
 }
 
+/// Where a task-match head run reads from and writes to; the settings are an `AloeTrainConfig`.
 pub struct AloeTrainInputs {
+    /// The slots folder (`ljepa extract`'s output) whose training split trains and whose test split
+    /// evaluates.
     pub slots: PathBuf,
+    /// Run folder: head.safetensors, checkpoint.safetensors, metrics.jsonl, eval.jsonl,
+    /// config.json.
     pub out: PathBuf,
     /// An exported head to start from (else a fresh one from `seed`).
     pub init: Option<PathBuf>,
+    /// Continue the run in `out` from its checkpoint.
     pub resume: bool,
+    /// Show a progress bar over the steps.
     pub progress: bool,
     /// Trajectories per forward in the evaluations (speed only).
     pub eval_batch: usize,
@@ -175,11 +204,15 @@ pub fn check_settings(c: &AloeTrainConfig) -> Result<()> {
 
 /// One split's trajectories: their slots resampled to the head's frames [n,F,N,D].
 pub struct TrajectorySet {
+    /// Every trajectory of the split, in manifest order.
     pub trajectories: Vec<Trajectory>,
+    /// Their slots resampled to the head's frames, [n,F,N,D].
     pub slots: Tensor,
 }
 
 impl TrajectorySet {
+    /// Every trajectory of `split` with its slots resampled to `frames` frames; an empty split is
+    /// an error.
     pub fn load(m: &Manifest, split: Split, frames: usize, device: &Device) -> Result<Self> {
         let trajectories = trajectories(m, split)?;
         ensure!(
@@ -256,11 +289,16 @@ impl DropoutSource for RunDropout<'_> {
 /// The evaluation of a head on a fixed set: accuracy (ties wrong) and the mean BCE.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct HeadEval {
+    /// Share of trajectories whose answer got the highest logit (ties count as wrong).
     pub accuracy: f64,
+    /// Mean BCE-with-logits over the sequences (four per trajectory).
     pub loss: f64,
+    /// Trajectories evaluated.
     pub n: usize,
 }
 
+/// Scores `model` on `set` with the fixed `choices`, `chunk` trajectories per forward: accuracy and
+/// mean loss.
 pub fn evaluate(
     model: &Aloe,
     vocab: &Vocab,
