@@ -62,8 +62,12 @@ impl crate::util::Choice for Protocol {
     ];
 }
 
+/// The inputs and settings of closed-loop planning in the synthetic world (`ljepa plan
+/// closed-loop`; docs/planning.md §4).
 #[derive(Debug, Clone)]
 pub struct ClosedLoopOptions {
+    /// How episodes are drawn: from held-out demos (`dataset`, the public protocol) or from a
+    /// demo's final frame (`expert-final`).
     pub protocol: Protocol,
     /// The slot encoder; needed when a predictor is given.
     pub encoder: Option<PathBuf>,
@@ -82,6 +86,7 @@ pub struct ClosedLoopOptions {
     pub goal_offset: usize,
     /// `dataset`: the held-out demos' length range (steps), as `synth --min-steps/--max-steps`.
     pub demo_min_steps: usize,
+    /// `dataset`: the held-out demos' longest length (steps), as `synth --max-steps`.
     pub demo_max_steps: usize,
     /// `expert-final`: steps of the expert demo whose final frame is the goal.
     pub demo_steps: usize,
@@ -108,10 +113,16 @@ pub struct ClosedLoopOptions {
     /// slot is the goal slot whose decoder mask holds the most of the patch under the goal
     /// scene's gripper. None: every slot weighs 1 (the public cost).
     pub slot_weights: Option<SlotWeights>,
+    /// The world model's planning cost (the public one by default).
     pub cost: CostOptions,
+    /// Bootstrap resamples of each 95 % interval.
     pub bootstrap: usize,
+    /// Candidates per predictor call (speed only).
     pub batch: usize,
+    /// Output folder: `closed_loop.json`, `closed_loop.md`, `closed_loop_episode.png` and the
+    /// episode log a rerun resumes from.
     pub out: PathBuf,
+    /// Show a progress bar.
     pub progress: bool,
     /// The episode (index over all seeds) drawn as closed_loop_episode.png.
     pub strip_episode: usize,
@@ -123,10 +134,13 @@ pub struct ClosedLoopOptions {
 /// The slot term's weights: the object slots' and the gripper's slot's.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct SlotWeights {
+    /// Weight of every object slot's matched term.
     pub object: f64,
+    /// Weight of the gripper's slot's matched term.
     pub gripper: f64,
 }
 
+/// Refuses settings closed-loop planning cannot run with; messages name the flags.
 pub fn check_options(o: &ClosedLoopOptions) -> Result<()> {
     if let Some(w) = o.slot_weights {
         ensure!(
@@ -252,6 +266,8 @@ pub struct EpisodeSetup {
     pub goal_pos: [f64; 2],
     /// The demo's final frame (upright, `image_size` square).
     pub goal_image: Vec<u8>,
+    /// The goal scene's raw proprio as the demo files record it: ee_pos(3) | ee_ori axis-angle(3) |
+    /// gripper_states(2).
     pub goal_proprio: [f64; 8],
     /// The demo's scene after each of its steps (0 = the start), when asked for (`keep_demo`).
     pub demo: Vec<Scene>,
@@ -339,6 +355,7 @@ fn held_out_rng(seed: u64, e: usize, attempt: usize) -> ChaCha8Rng {
 /// One episode of the `dataset` protocol (or of `expert-final`, where only `setup` is set).
 #[derive(Debug, Clone)]
 pub struct ProtocolEpisode {
+    /// The evaluation seed the episode was drawn for.
     pub seed: u64,
     /// The episode's index within its seed.
     pub index: usize,
@@ -346,6 +363,7 @@ pub struct ProtocolEpisode {
     pub setup: EpisodeSetup,
     /// The held-out demo's length, and the start step in it.
     pub demo_steps: usize,
+    /// The start step within the held-out demo (at least `goal_offset` steps before its end).
     pub start_step: usize,
     /// Draws rejected because they started solved (each a fresh demo and start).
     pub redraws: usize,
@@ -466,10 +484,13 @@ fn draw_episode(o: &ClosedLoopOptions, seed: u64, e: usize) -> Result<ProtocolEp
 /// An episode's outcome.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Outcome {
+    /// Whether the task's object came within `tolerance` of its goal position at any step.
     pub success: bool,
     /// The first step at which the object was within tolerance.
     pub success_step: Option<usize>,
+    /// Distance (m) of the object from its goal position after the budget's last step.
     pub final_distance: f64,
+    /// Distance (m) of the object from its goal position at the start.
     pub initial_distance: f64,
     /// The largest |value| of any executed raw action (the world clamps to 1).
     #[serde(default)]
@@ -521,8 +542,12 @@ fn random_action(rng: &mut ChaCha8Rng) -> [f64; 7] {
 /// (7 × block, the public code) or, with one action per block, 7 values in the normalised units
 /// of the block's first step, repeated for its steps in raw units.
 pub struct SearchSpace {
+    /// Environment steps per block (the slots folder's frameskip).
     pub block: usize,
+    /// Blocks per plan (CEM's horizon).
     pub horizon: usize,
+    /// One action per block, repeated for its steps (7 values per block) instead of the stacked
+    /// block.
     pub block_action: bool,
     /// The manifest's stacked action statistics (7 × block values).
     pub stats: Stats,
@@ -531,6 +556,8 @@ pub struct SearchSpace {
 }
 
 impl SearchSpace {
+    /// The search space for `block` steps per block and `horizon` blocks; `bounded` restricts it to
+    /// the action space [−1, 1], normalised. The statistics must have 7 × block values.
     pub fn new(
         stats: &Stats,
         block: usize,
@@ -1039,8 +1066,12 @@ pub fn wilson(k: usize, n: usize) -> (f64, f64) {
     ((c - h).max(0.0), (c + h).min(1.0))
 }
 
+/// The evaluation as returned (and written to `out`).
 pub struct ClosedLoopOutput {
+    /// `closed_loop.json`: settings, inputs with their hashes, every episode's outcome and success
+    /// rates with intervals per row.
     pub json: Value,
+    /// `closed_loop.md`: the success-rate table.
     pub markdown: String,
 }
 
@@ -1075,6 +1106,8 @@ impl Row<'_> {
     }
 }
 
+/// Runs the closed-loop evaluation: every row (baselines, simulator rungs, world models) on every
+/// episode of every seed; resumes from the episode log in `out`.
 pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
     check_options(o)?;
     let m = Manifest::open(&o.slots)?;

@@ -34,9 +34,13 @@ use crate::report::plot::{line_plot_png_with_refs, RefLine, Series};
 use crate::report::stats::{bootstrap_mean, Estimate};
 use crate::util::Choice;
 
+/// The inputs and settings of the offline planning evaluation (`ljepa plan eval`; docs/protocol.md
+/// §5).
 #[derive(Debug, Clone)]
 pub struct OfflineOptions {
+    /// The slots folder whose test split gives the windows.
     pub slots: PathBuf,
+    /// The predictors to plan with (each scored on the same windows).
     pub predictors: Vec<PathBuf>,
     /// Test windows (seeded choice).
     pub windows: usize,
@@ -44,11 +48,18 @@ pub struct OfflineOptions {
     pub history_frames: usize,
     /// CEM options; `width` is taken from each predictor.
     pub cem: CemOptions,
+    /// How candidates are scored (the public cost by default).
     pub cost: CostOptions,
+    /// Seed of the window choice; each window's CEM noise and random actions come from (seed + 1 +
+    /// window) · 0x9E3779B9, the bootstrap from seed · 1000003 + tag.
     pub seed: u64,
+    /// Bootstrap resamples of each 95 % interval.
     pub bootstrap: usize,
+    /// Candidates per predictor call (speed only).
     pub batch: usize,
+    /// Output folder: `plan.json` and `plan.md`.
     pub out: PathBuf,
+    /// Show a progress bar.
     pub progress: bool,
     /// Precision of the predictors' matrix products (the cost and CEM stay f32).
     pub dtype: Precision,
@@ -57,6 +68,8 @@ pub struct OfflineOptions {
 /// The conditions scored per window, in this order.
 pub const CONDITIONS: [&str; 4] = ["planned", "demo", "random", "zero"];
 
+/// Refuses settings the evaluation cannot run with (no predictor, zero windows, history frames,
+/// bootstrap or batch, or CEM sizes `CemOptions::check` refuses).
 pub fn check_options(o: &OfflineOptions) -> Result<()> {
     ensure!(!o.predictors.is_empty(), "give at least one --predictor");
     ensure!(o.windows >= 1, "--windows must be at least 1");
@@ -89,11 +102,17 @@ struct WindowResult {
     trace: Vec<f64>,
 }
 
+/// The evaluation as returned (and written to `out`).
 pub struct OfflineOutput {
+    /// `plan.json`: settings, inputs with their hashes, per-window results and per-checkpoint
+    /// intervals.
     pub json: Value,
+    /// `plan.md`: the per-checkpoint table.
     pub markdown: String,
 }
 
+/// Runs the evaluation: per checkpoint and window, plans with CEM toward the demo's goal frame and
+/// scores the planned, demo, random and zero sequences under the same cost.
 pub fn run(o: &OfflineOptions, device: &Device) -> Result<OfflineOutput> {
     check_options(o)?;
     let m = Manifest::open(&o.slots)?;
