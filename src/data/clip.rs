@@ -10,6 +10,7 @@ use candle_core::{DType, Device, Tensor};
 
 use super::preprocess::preprocess_rgb;
 
+/// A clip read for `ljepa encode`, normalised and with a batch axis.
 #[derive(Debug)]
 pub struct Clip {
     /// [B,T,3,S,S] normalised frames

@@ -22,11 +22,15 @@ pub const TASKS_TSV: &str = include_str!("libero_tasks.tsv");
 /// One row of the task table.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TaskInfo {
+    /// `libero_10` or `libero_90`.
     pub suite: String,
+    /// The task's index within its suite (`libero_task_map` order, docs/libero.md §9).
     pub idx: usize,
+    /// The task's file-name stem (`<TASK_NAME>` of `<TASK_NAME>_demo.hdf5`).
     pub task_name: String,
     /// Width S of `states` / `init_state` for this task's scene.
     pub state_dim: usize,
+    /// The language instruction derived from the task name.
     pub language: String,
 }
 
@@ -54,9 +58,13 @@ pub fn task_table() -> Vec<TaskInfo> {
 /// (upright but mirrored left–right), `none` keeps the stored bytes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Flip {
+    /// Reverse the rows (`img[::-1]`): upright, the correct fix (the default).
     #[default]
     Vertical,
+    /// Rotate by 180° (`img[::-1, ::-1]`): upright but mirrored left–right, what OpenVLA-trained
+    /// models expect.
     Rotate180,
+    /// Keep the stored bytes (upside down).
     None,
 }
 
@@ -138,10 +146,12 @@ pub enum Variant {
     Derived,
 }
 
+/// One demo of a task file, as listed under `data`.
 #[derive(Debug, Clone)]
 pub struct DemoInfo {
     /// The integer suffix of `demo_<i>`.
     pub index: usize,
+    /// Its group name under `data` (`demo_<i>`).
     pub key: String,
     /// Number of raw steps T.
     pub len: usize,
@@ -150,8 +160,11 @@ pub struct DemoInfo {
 /// An opened and validated task file.
 #[derive(Debug, Clone)]
 pub struct TaskFile {
+    /// Where the file was opened from.
     pub path: PathBuf,
+    /// The task name from the file name (without `_demo.hdf5`).
     pub task_name: String,
+    /// The scene part of the task name (up to the word containing `SCENE`).
     pub scene: String,
     /// Language derived from the file name (what LIBERO's `task.language` uses).
     pub language: String,
@@ -159,6 +172,7 @@ pub struct TaskFile {
     pub language_stored: Option<String>,
     /// `libero_10`, `libero_90`, … from the parent folder, when it names a suite.
     pub suite: Option<String>,
+    /// Released or derived (regenerated) file family.
     pub variant: Variant,
     /// Sorted by demo number.
     pub demos: Vec<DemoInfo>,
@@ -169,16 +183,19 @@ pub struct TaskFile {
 /// One demo's arrays, as the extractor needs them.
 #[derive(Debug, Clone)]
 pub struct Demo {
+    /// The integer suffix of `demo_<i>`.
     pub index: usize,
     /// Raw indices of the frames held in `rgb`.
     pub frames: Vec<usize>,
     /// [frames.len(), H, W, 3] u8, already flipped.
     pub rgb: Vec<u8>,
+    /// (H, W) of each frame in `rgb`.
     pub hw: (usize, usize),
     /// [T, 7] raw actions.
     pub actions: Vec<f64>,
     /// [T, 8] = ee_pos | ee_ori | gripper_states.
     pub proprio: Vec<f64>,
+    /// Number of raw steps T.
     pub len: usize,
 }
 

@@ -16,6 +16,7 @@ use std::path::{Path, PathBuf};
 
 use crate::error::{Context, Result};
 
+/// An advisory `flock` on one task's lock file, held while alive (see the module docs).
 pub struct TaskLock {
     file: fs::File,
     path: PathBuf,
@@ -23,6 +24,7 @@ pub struct TaskLock {
 
 /// What [`TaskLock::try_acquire`] found.
 pub enum Acquired {
+    /// The lock is ours until the value is dropped.
     Mine(TaskLock),
     /// Another live process holds the lock; the text names it (from the lock file).
     HeldBy(String),

@@ -38,10 +38,12 @@ use hdf5::plist::ObjectCopy;
 
 /// `format` root attribute of a sidecar.
 pub const ROBOMIMIC_FORMAT: &str = "ljepa-robomimic";
+/// `format_version` root attribute of a sidecar: the version of its layout.
 pub const ROBOMIMIC_FORMAT_VERSION: i64 = 1;
 /// How slot rows are aligned to raw steps (the `alignment` attribute).
 pub const ALIGNMENT: &str = "hold";
 
+/// The inputs and settings of `ljepa robomimic`: which slots go into which sidecars.
 #[derive(Debug, Clone)]
 pub struct RobomimicOptions {
     /// The output folder of `ljepa extract` (with its manifest).
@@ -59,9 +61,13 @@ pub struct RobomimicOptions {
 /// One sidecar written.
 #[derive(Debug, Clone)]
 pub struct Written {
+    /// The sidecar's path.
     pub path: PathBuf,
+    /// The LIBERO task file it links into.
     pub source: PathBuf,
+    /// Demos the sidecar holds slots for.
     pub demos: usize,
+    /// Raw steps written over all its demos (one slot row each).
     pub steps: usize,
 }
 

@@ -33,6 +33,7 @@ pub const MASK_IMAGE_CONVENTION: &str = "opengl";
 /// The camera the masks belong to (the one the slot encoder sees).
 pub const MASK_CAMERA: &str = "agentview";
 
+/// An object's footprint shape in the synthetic world, as `objects/shape` codes it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ObjectShape {
     /// Drawn as a disc of `radius` on the table.
@@ -50,6 +51,7 @@ impl ObjectShape {
         }
     }
 
+    /// The shape of an `objects/shape` code; None for an unknown code.
     pub fn from_code(c: u8) -> Option<Self> {
         match c {
             0 => Some(ObjectShape::Disc),
@@ -68,6 +70,7 @@ pub struct TruthObject {
     pub radius: f64,
     /// Base colour; the renderer shades it by 0.7 … 1.0 (light from the top left).
     pub color: [u8; 3],
+    /// Its footprint shape.
     pub shape: ObjectShape,
 }
 
@@ -96,10 +99,12 @@ pub struct TruthDemo {
 }
 
 impl TruthDemo {
+    /// Frames T (rows of the mask).
     pub fn len(&self) -> usize {
         self.mask.shape()[0]
     }
 
+    /// Whether the demo has no frames.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
@@ -213,11 +218,16 @@ fn write_demo(data: &hdf5::Group, d: &TruthDemo) -> Result<()> {
 /// An opened side file: its header, checked; demos are read one at a time.
 #[derive(Debug, Clone)]
 pub struct TruthFile {
+    /// Where the side file was opened from.
     pub path: PathBuf,
     /// File name of the task file it describes, and that file's SHA-256 when this was written.
     pub task_file: String,
+    /// SHA-256 of that task file when this side file was written.
     pub task_file_sha256: String,
+    /// Mask id of the background (table, wall, window, floor, shadows), as the file's header
+    /// records it.
     pub background_id: u8,
+    /// Mask id of the gripper (fingers and palm), as the file's header records it.
     pub gripper_id: u8,
     /// Demo numbers, sorted.
     pub demos: Vec<usize>,
