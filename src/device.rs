@@ -3,6 +3,8 @@
 use crate::error::{bail, Result};
 use candle_core::Device;
 
+/// The device a `--device` value names: `cpu`, `cuda` (ordinal 0) or `cuda:N`; anything else is an
+/// error naming the value.
 pub fn parse_device(spec: &str) -> Result<Device> {
     let spec = spec.trim();
     if spec == "cpu" {

@@ -17,8 +17,12 @@ pub const TRAIN_META_VERSION: u32 = 1;
 
 /// Safetensors metadata keys.
 pub const KEY_KIND: &str = "ljepa.kind";
+/// The container's format version (an integer as a string); a file newer than [`FORMAT_VERSION`] is
+/// refused.
 pub const KEY_VERSION: &str = "ljepa.format_version";
+/// The model's configuration (JSON).
 pub const KEY_CONFIG: &str = "ljepa.config";
+/// Where a model came from (optional JSON, docs/formats.md §2).
 pub const KEY_SOURCE: &str = "ljepa.source";
 /// The training state of a fine-tuning checkpoint (JSON).
 pub const KEY_TRAIN: &str = "ljepa.train";

@@ -82,6 +82,7 @@ pub(crate) fn log_position_every(bar: &ProgressBar, every: std::time::Duration) 
 pub struct Shown(u64);
 
 impl Shown {
+    /// Routes log lines around `bar` until this guard is dropped.
     pub fn new(bar: &ProgressBar) -> Self {
         let id = NEXT_GUARD.fetch_add(1, Ordering::Relaxed);
         *SHOWN.lock().unwrap_or_else(|e| e.into_inner()) = Some((id, bar.clone()));

@@ -10,12 +10,15 @@ use rand_distr::{Distribution, StandardNormal};
 /// An option whose value is one of a fixed set of names (a preset, a loss, a schedule …). The
 /// library parses the names; the `ljepa` binary lists them in its help and errors.
 pub trait Choice: Sized + Copy + PartialEq + 'static {
+    /// Every accepted name with its value, in the order help texts list them.
     const CHOICES: &'static [(&'static str, Self)];
 
+    /// The value of `name`; None for a name not in [`Self::CHOICES`].
     fn from_name(name: &str) -> Option<Self> {
         Self::CHOICES.iter().find(|c| c.0 == name).map(|c| c.1)
     }
 
+    /// The name of this value (`?` if `CHOICES` lacks it).
     fn name(self) -> &'static str {
         Self::CHOICES
             .iter()
