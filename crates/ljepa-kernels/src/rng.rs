@@ -7,6 +7,7 @@
 /// The state increment (the golden ratio in 64-bit fixed point).
 pub const GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
 
+/// A SplitMix64 stream; the field is its state, the seed before the first draw.
 #[derive(Debug, Clone)]
 pub struct SplitMix64(pub u64);
 
@@ -26,6 +27,7 @@ impl SplitMix64 {
         Self::mix(seed.wrapping_add(i.wrapping_add(1).wrapping_mul(GAMMA)))
     }
 
+    /// The next output: the state advanced by [`GAMMA`], then mixed.
     pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(GAMMA);
         Self::mix(self.0)

@@ -158,8 +158,11 @@ simd_dispatch!(add_bias_residual_rows => add_bias_residual_rows_generic(o: &mut 
 /// A LayerNorm's affine parameters [D] and eps, for [`layer_norm_rows`] and the fused MLP (`gemm::residual_mlp`).
 #[derive(Clone, Copy)]
 pub struct RowNorm<'a> {
+    /// Scale γ [D].
     pub weight: &'a [f32],
+    /// Shift β [D].
     pub bias: &'a [f32],
+    /// ε added to the (biased) variance inside the square root.
     pub eps: f32,
 }
 

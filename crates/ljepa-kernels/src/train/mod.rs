@@ -44,8 +44,11 @@ pub const ROW_CHUNK: usize = 64;
 /// GELU (the predictor's FFN) or ReLU (the ALOE head's FFN and answer MLPs).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Act {
+    /// No activation: a plain `nn.Linear`'s bias add.
     Identity,
+    /// The exact (erf) GELU, as torch's default `nn.GELU`.
     Gelu,
+    /// max(x, 0).
     Relu,
 }
 
@@ -69,15 +72,22 @@ pub trait Real:
     + MulAssign
     + DivAssign
 {
+    /// 0 in this type.
     const ZERO: Self;
+    /// 1 in this type.
     const ONE: Self;
+    /// −∞ in this type (the masked keys' logit).
     const NEG_INF: Self;
     /// `v` rounded to this type (`as`).
     fn from_f64(v: f64) -> Self;
+    /// eˣ (f32: the kernels' own vectorisable exp; f64: `f64::exp`).
     fn exp_k(self) -> Self;
+    /// The error function (f32: the kernels' own; f64: libm's, which candle's f64 `erf` uses too).
     fn erf_k(self) -> Self;
+    /// √x.
     fn sqrt_k(self) -> Self;
 
+    /// One sample of [`attention_forward`]: packed qkv [L, 3D] in, merged heads [L, D] into `o`.
     #[allow(clippy::too_many_arguments)]
     fn attention_fwd(
         x: &[Self],
@@ -89,6 +99,7 @@ pub trait Real:
         scale: Self,
         ds: Self,
     );
+    /// One sample of [`attention_backward`]: the gradient [L, 3D] of its packed qkv into `dx`.
     #[allow(clippy::too_many_arguments)]
     fn attention_bwd(
         x: &[Self],
@@ -102,7 +113,10 @@ pub trait Real:
         scale: Self,
         ds: Self,
     );
+    /// One chunk of rows of [`layer_norm_forward`] into `y`.
     fn ln_fwd(x: &[Self], w: &[Self], b: &[Self], y: &mut [Self], eps: Self);
+    /// One chunk of rows of [`layer_norm_backward`]: dx into `dx`, the chunk's dw and db into
+    /// `dw`, `db`.
     #[allow(clippy::too_many_arguments)]
     fn ln_bwd(
         x: &[Self],
@@ -113,6 +127,7 @@ pub trait Real:
         db: &mut [Self],
         eps: Self,
     );
+    /// One chunk of rows of [`bias_act_forward`] into `y`.
     fn bias_act_fwd(
         x: &[Self],
         bias: &[Self],
@@ -121,6 +136,7 @@ pub trait Real:
         act: Act,
         ds: Self,
     );
+    /// One chunk of rows of [`bias_act_backward`]: dx into `dx`, the chunk's dbias into `db`.
     #[allow(clippy::too_many_arguments)]
     fn bias_act_bwd(
         x: &[Self],

@@ -57,6 +57,7 @@ impl Bf16Kernel {
             .find(|k| k.available())
     }
 
+    /// Whether this CPU has the instructions the kernel needs (checked at run time).
     pub fn available(self) -> bool {
         match self {
             Self::Amx => has_amx_bf16(),
@@ -245,6 +246,7 @@ impl PackedWeightBf16 {
         (self.n, self.k)
     }
 
+    /// The kernel chosen for this weight when it was packed.
     pub fn kernel(&self) -> Bf16Kernel {
         self.kernel
     }

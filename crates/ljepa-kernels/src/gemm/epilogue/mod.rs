@@ -17,7 +17,9 @@ pub enum Epilogue<'a> {
     BiasRelu(&'a [f32]),
     /// `residual + (y + bias)`, with `residual` [M, N] row-major
     BiasResidual {
+        /// [N], added to every row.
         bias: &'a [f32],
+        /// [M, N] row-major, added after the bias.
         residual: &'a [f32],
     },
 }

@@ -144,6 +144,7 @@ impl PackedWeight {
 pub enum Weights<'a> {
     /// [N, K] row-major, as an `nn.Linear` stores it: packed panel by panel during the call
     Rows(&'a [f32]),
+    /// Already in the kernel's panel layout ([`PackedWeight`]), packed once and reused.
     Packed(&'a PackedWeight),
 }
 
