@@ -376,6 +376,8 @@ pub struct PushPolicy {
     pub goal: [f64; 2],
     phase: u8,
     noise: Normal<f64>,
+    /// Proportional gain of the translation actions (0.5: every LIBERO-named task's expert).
+    gain: f64,
 }
 
 impl PushPolicy {
@@ -385,7 +387,15 @@ impl PushPolicy {
             goal,
             phase: 0,
             noise: Normal::new(0.0, 0.12).expect("valid normal"),
+            gain: 0.5,
         }
+    }
+
+    /// The same expert with translation gain `gain` (1: it closes a gap of up to one step's
+    /// travel in one step; the late-divergence family's, which has under half a demo to push).
+    pub fn with_gain(mut self, gain: f64) -> Self {
+        self.gain = gain;
+        self
     }
 
     pub fn act(&mut self, s: &Scene, rng: &mut ChaCha8Rng) -> [f64; 7] {
@@ -428,7 +438,8 @@ impl PushPolicy {
         };
         let mut a = [0.0; 7];
         for i in 0..3 {
-            a[i] = ((target[i] - g[i]) / POS_SCALE * 0.5 + self.noise.sample(rng)).clamp(-1.0, 1.0);
+            a[i] = ((target[i] - g[i]) / POS_SCALE * self.gain + self.noise.sample(rng))
+                .clamp(-1.0, 1.0);
         }
         a[3] = (0.3 * self.noise.sample(rng)).clamp(-1.0, 1.0);
         a[4] = (0.3 * self.noise.sample(rng)).clamp(-1.0, 1.0);
@@ -614,6 +625,305 @@ pub fn simulate_demo(
     d
 }
 
+/// A task family: tasks written together whose demos with the same number share the scene and
+/// the expert's first part, so that only what happens late tells the tasks apart
+/// (docs/protocol.md §2.2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SynthFamily {
+    /// Four tasks on a three-object table (red disc, green square, blue disc): until the
+    /// divergence step the expert goes to a staging pose above the middle of the red and the blue
+    /// disc and hovers there, driven by a stream shared by the family; after it, each task pushes
+    /// the red or the blue disc to the left or to the right.
+    LateDivergence,
+}
+
+impl crate::util::Choice for SynthFamily {
+    const CHOICES: &'static [(&'static str, Self)] = &[("late-divergence", Self::LateDivergence)];
+}
+
+/// The divergence step of a family demo, as a fraction of its length: steps `0..d` (their
+/// actions, and the frames recorded after them) are the family's, shared by every task.
+pub const DIVERGENCE_FRACTION: f64 = 0.55;
+/// Objects on a late-divergence table: 0 red disc, 1 green square, 2 blue disc (the palette's
+/// and `Scene::random`'s order).
+pub const LATE_DIVERGENCE_OBJECTS: usize = 3;
+/// How far (m, along x) a late-divergence task pushes its object from where it is at the
+/// divergence step; "left" is −x, to the left in the agent view.
+pub const LATE_DIVERGENCE_PUSH: f64 = 0.09;
+/// The family expert's translation gain after the divergence step ([`PushPolicy::with_gain`]).
+const FAMILY_PUSH_GAIN: f64 = 1.0;
+/// The staging pose's height above the table (m), the push policy's approach height.
+const STAGING_Z: f64 = 0.10;
+
+/// One task of a family: its file's task record (name, instruction), and what its expert does
+/// after the divergence step.
+#[derive(Debug, Clone)]
+pub struct FamilyTask {
+    pub info: TaskInfo,
+    /// The pushed object (index into the scene's objects).
+    pub target: usize,
+    /// Displacement of the goal from the object's position at the divergence step (m).
+    pub push: [f64; 2],
+}
+
+/// The tasks of `family`, in order (task k of the family has `info.idx == k`). The task names
+/// follow LIBERO's `<SCENE>_<instruction>` pattern, so readers derive the instruction from the
+/// file name as they do for released files.
+pub fn family_tasks(family: SynthFamily) -> Vec<FamilyTask> {
+    match family {
+        SynthFamily::LateDivergence => [
+            ("red_disc", 0, "left", -1.0),
+            ("red_disc", 0, "right", 1.0),
+            ("blue_disc", 2, "left", -1.0),
+            ("blue_disc", 2, "right", 1.0),
+        ]
+        .iter()
+        .enumerate()
+        .map(|(k, &(object, target, side, sign))| {
+            let task_name = format!("TABLETOP_SCENE1_push_the_{object}_to_the_{side}");
+            FamilyTask {
+                info: TaskInfo {
+                    suite: "synth_late_divergence".into(),
+                    idx: k,
+                    language: format!("push the {} to the {side}", object.replace('_', " ")),
+                    task_name,
+                    // time, 7 joints, 2 fingers, 3 objects × 7, padded like a small LIBERO scene
+                    state_dim: 45,
+                },
+                target,
+                push: [sign * LATE_DIVERGENCE_PUSH, 0.0],
+            }
+        })
+        .collect(),
+    }
+}
+
+/// The divergence step of a family demo of `steps` steps: `round(DIVERGENCE_FRACTION × steps)`,
+/// at least 1 and at most `steps`.
+pub fn divergence_step(steps: usize) -> usize {
+    ((steps as f64 * DIVERGENCE_FRACTION).round() as usize).clamp(1, steps.max(1))
+}
+
+fn splitmix64(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// The seed of the stream shared by every task of `family` for demo `index` of `synth --seed
+/// seed`: the demo's length, its layout and the expert's steps before the divergence step.
+pub fn family_prefix_seed(seed: u64, family: SynthFamily, index: usize) -> u64 {
+    let tag = match family {
+        SynthFamily::LateDivergence => 0x1a7e_d17e_u64,
+    };
+    splitmix64(splitmix64(splitmix64(seed) ^ tag) ^ index as u64)
+}
+
+/// The seed of a family task's own stream (its expert's steps from the divergence step on, demo
+/// after demo, as `task_stream_seed` is for the LIBERO-named tasks). Distinct from every
+/// `task_stream_seed` (those are `seed · 1000003 + [0, 1090)`).
+pub fn family_task_stream_seed(seed: u64, family: SynthFamily, task: &FamilyTask) -> u64 {
+    let base = match family {
+        SynthFamily::LateDivergence => 500_000,
+    };
+    seed.wrapping_mul(1_000_003)
+        .wrapping_add(base + task.info.idx as u64)
+}
+
+/// One step of the family's shared expert: towards `target` at the push policy's gain and noise,
+/// fingers open.
+fn staging_action(
+    s: &Scene,
+    target: [f64; 3],
+    noise: &Normal<f64>,
+    rng: &mut ChaCha8Rng,
+) -> [f64; 7] {
+    let g = s.gripper;
+    let mut a = [0.0; 7];
+    for i in 0..3 {
+        a[i] = ((target[i] - g[i]) / POS_SCALE * 0.5 + noise.sample(rng)).clamp(-1.0, 1.0);
+    }
+    a[3] = (0.3 * noise.sample(rng)).clamp(-1.0, 1.0);
+    a[4] = (0.3 * noise.sample(rng)).clamp(-1.0, 1.0);
+    a[5] = (-s.yaw + 0.5 * noise.sample(rng)).clamp(-1.0, 1.0);
+    a[6] = -1.0;
+    a
+}
+
+/// A late-divergence table: `Scene::random`'s gripper pose, sizes and colours, the objects then
+/// placed again (without overlap) in the middle of the table, |x| < 0.1 m, so that the gripper
+/// can get behind every object on either side and a push either way stays on the table.
+fn family_scene(rng: &mut ChaCha8Rng) -> Scene {
+    let mut scene = Scene::random(LATE_DIVERGENCE_OBJECTS, rng);
+    let mut placed: Vec<([f64; 2], f64)> = vec![];
+    for o in &mut scene.objects {
+        let mut k = 0;
+        let pos = loop {
+            let pos = [rng.random_range(-0.1..0.1), rng.random_range(-0.18..0.14)];
+            k += 1;
+            if k > 1000
+                || placed
+                    .iter()
+                    .all(|&(p, r)| dist(p, pos) > r + o.radius + 0.03)
+            {
+                break pos;
+            }
+        };
+        o.pos = pos;
+        placed.push((pos, o.radius));
+    }
+    scene
+}
+
+/// A simulated family demo and where its task's part began.
+pub struct FamilyDemo {
+    pub demo: SynthDemo,
+    /// Steps `0..divergence` come from the family's shared stream.
+    pub divergence: usize,
+    /// The pushed object's goal (table frame, m), fixed at the divergence step.
+    pub goal: [f64; 2],
+}
+
+/// Simulates demo `index` of family task `task`: length, layout and the steps before the
+/// divergence step from the family's stream of (seed, family, index), the rest from `task_rng`
+/// (the task's own stream), so two tasks' demos of one index agree bit for bit up to the
+/// divergence step.
+#[allow(clippy::too_many_arguments)]
+pub fn simulate_family_demo(
+    family: SynthFamily,
+    task: &FamilyTask,
+    seed: u64,
+    index: usize,
+    (min_steps, max_steps): (usize, usize),
+    image_size: usize,
+    obs_before_action: bool,
+    task_rng: &mut ChaCha8Rng,
+) -> FamilyDemo {
+    let mut shared = ChaCha8Rng::seed_from_u64(family_prefix_seed(seed, family, index));
+    let steps = shared.random_range(min_steps..=max_steps);
+    let mut scene = family_scene(&mut shared);
+    let divergence = divergence_step(steps);
+    let (a, b) = (scene.objects[0].pos, scene.objects[2].pos);
+    let staging = [0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), STAGING_Z];
+    let noise = Normal::new(0.0, 0.12).expect("valid normal");
+    let mut d = SynthDemo {
+        index,
+        actions: vec![],
+        states: vec![],
+        robot_states: vec![],
+        agentview: vec![],
+        eye_in_hand: vec![],
+        ee_pos: vec![],
+        ee_ori: vec![],
+        gripper: vec![],
+        joints: vec![],
+        truth: TruthDemo::default(),
+    };
+    let mut truth = TruthFrames::default();
+    let mut policy: Option<PushPolicy> = None;
+    let mut goal = [0.0; 2];
+    for t in 0..steps {
+        d.states.push(scene.flat_state(task.info.state_dim));
+        let a = if t < divergence {
+            staging_action(&scene, staging, &noise, &mut shared)
+        } else {
+            let p = policy.get_or_insert_with(|| {
+                let o = &scene.objects[task.target];
+                let lim = TABLE - o.radius - 0.02;
+                goal = [
+                    (o.pos[0] + task.push[0]).clamp(-lim, lim),
+                    (o.pos[1] + task.push[1]).clamp(-lim, lim),
+                ];
+                PushPolicy::new(task.target, goal).with_gain(FAMILY_PUSH_GAIN)
+            });
+            p.act(&scene, task_rng)
+        };
+        if obs_before_action {
+            observe(&mut d, &mut truth, &scene, image_size);
+        }
+        scene.step(&a);
+        if !obs_before_action {
+            observe(&mut d, &mut truth, &scene, image_size);
+        }
+        d.actions.push(a);
+    }
+    d.truth = truth.finish(index, &scene.objects, image_size);
+    FamilyDemo {
+        demo: d,
+        divergence,
+        goal,
+    }
+}
+
+/// What `write_task_file` records of a family file: the family and each demo's divergence step.
+struct FamilyFile {
+    family: SynthFamily,
+    divergence: std::collections::BTreeMap<usize, usize>,
+}
+
+/// `write_dataset` for `opts.family`: the family's first `opts.tasks` tasks, one file each under
+/// `<suite>/<TASK>_demo.hdf5`, with their side files.
+fn write_family(
+    out: &Path,
+    opts: &SynthOptions,
+    family: SynthFamily,
+    size: usize,
+) -> Result<Vec<PathBuf>> {
+    use crate::util::Choice;
+    let tasks = family_tasks(family);
+    ensure!(
+        opts.tasks <= tasks.len(),
+        "--tasks {}: the {} family has {} tasks",
+        opts.tasks,
+        family.name(),
+        tasks.len()
+    );
+    let mut files = vec![];
+    for task in &tasks[..opts.tasks] {
+        let mut rng = ChaCha8Rng::seed_from_u64(family_task_stream_seed(opts.seed, family, task));
+        let mut demos = vec![];
+        let mut record = FamilyFile {
+            family,
+            divergence: Default::default(),
+        };
+        for i in 0..opts.demos {
+            let index = match opts.variant {
+                SynthVariant::Released => i,
+                SynthVariant::Openvla => i + i / 3,
+            };
+            let fd = simulate_family_demo(
+                family,
+                task,
+                opts.seed,
+                index,
+                (opts.min_steps, opts.max_steps),
+                size,
+                opts.variant == SynthVariant::Openvla,
+                &mut rng,
+            );
+            record.divergence.insert(index, fd.divergence);
+            demos.push(fd.demo);
+        }
+        let path = out
+            .join(&task.info.suite)
+            .join(format!("{}_demo.hdf5", task.info.task_name));
+        write_task_file(&path, &task.info, &demos, size, opts, Some(&record))?;
+        tracing::info!(file = %path.display(), demos = demos.len(), family = family.name(), "wrote synthetic family task file");
+        let side = truth_path(&path)?;
+        if opts.truth {
+            let truths: Vec<&TruthDemo> = demos.iter().map(|d| &d.truth).collect();
+            write_truth_file(&side, &path, &truths)?;
+        } else if side.exists() {
+            std::fs::remove_file(&side).with_context(|| {
+                format!("{}: cannot remove the stale side file", side.display())
+            })?;
+        }
+        files.push(path);
+    }
+    Ok(files)
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SynthVariant {
     /// The released schema (docs/libero.md §2).
@@ -642,6 +952,9 @@ pub struct SynthOptions {
     pub variant: SynthVariant,
     /// Write each task file's ground-truth side file beside it (docs/formats.md §8).
     pub truth: bool,
+    /// Write a task family's files instead of the LIBERO-named tasks (docs/protocol.md §2.2);
+    /// `None`, the default, is the plain `synth` output, unchanged.
+    pub family: Option<SynthFamily>,
 }
 
 impl Default for SynthOptions {
@@ -656,6 +969,7 @@ impl Default for SynthOptions {
             fixed_strings: false,
             variant: SynthVariant::Released,
             truth: true,
+            family: None,
         }
     }
 }
@@ -707,6 +1021,9 @@ pub fn write_dataset(out: &Path, opts: &SynthOptions) -> Result<Vec<PathBuf>> {
         (MIN_IMAGE_SIZE..=MAX_IMAGE_SIZE).contains(&size),
         "--image-size {size}: must be in {MIN_IMAGE_SIZE}..={MAX_IMAGE_SIZE} pixels"
     );
+    if let Some(family) = opts.family {
+        return write_family(out, opts, family, size);
+    }
     let mut files = vec![];
     for (ti, task) in pick_tasks(opts.tasks, opts.seed).iter().enumerate() {
         let mut rng = ChaCha8Rng::seed_from_u64(task_stream_seed(opts.seed, task));
@@ -731,7 +1048,7 @@ pub fn write_dataset(out: &Path, opts: &SynthOptions) -> Result<Vec<PathBuf>> {
         let path = out
             .join(&task.suite)
             .join(format!("{}_demo.hdf5", task.task_name));
-        write_task_file(&path, task, &demos, size, opts)?;
+        write_task_file(&path, task, &demos, size, opts, None)?;
         tracing::info!(file = %path.display(), demos = demos.len(), "wrote synthetic task file");
         // The side file after the task file, each atomic on its own: a run killed between the
         // two leaves the new task file beside no side file or an earlier run's, which records the
@@ -926,6 +1243,7 @@ fn write_task_file(
     demos: &[SynthDemo],
     size: usize,
     opts: &SynthOptions,
+    family: Option<&FamilyFile>,
 ) -> Result<()> {
     let attrs = opts.variant == SynthVariant::Released;
     let fixed = opts.fixed_strings;
@@ -933,6 +1251,18 @@ fn write_task_file(
         let f =
             hdf5::File::create(tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
         let data = untimed_group(&f, "data")?;
+        if let Some(fam) = family {
+            // what makes the file a family member, beside the released attributes (an OpenVLA
+            // re-render has none of those, but keeps these: they say how the demos were made)
+            str_attr(
+                &data,
+                "ljepa_synth_family",
+                crate::util::Choice::name(fam.family),
+                fixed,
+            )?;
+            scalar_attr::<f64>(&data, "ljepa_divergence_fraction", DIVERGENCE_FRACTION)?;
+            scalar_attr::<i64>(&data, "ljepa_family_seed", opts.seed as i64)?;
+        }
         if attrs {
             str_attr(
                 &data,
@@ -996,6 +1326,10 @@ fn write_task_file(
                     .create("init_state")?;
                 str_attr(&g, "model_file", &model_file(task, d), fixed)?;
                 scalar_attr::<i64>(&g, "num_samples", t as i64)?;
+            }
+            if let Some(fam) = family {
+                let step = fam.divergence.get(&d.index).copied().unwrap_or(t);
+                scalar_attr::<i64>(&g, "ljepa_divergence_step", step as i64)?;
             }
         }
         f.close()?;

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::Args;
 
-use libero_jepa::data::synth::{write_dataset, SynthOptions, SynthVariant};
+use libero_jepa::data::synth::{write_dataset, SynthFamily, SynthOptions, SynthVariant};
 
 #[derive(Args, Debug, Clone)]
 pub struct SynthArgs {
@@ -41,6 +41,11 @@ pub struct SynthArgs {
     /// (one left there by an earlier run is removed, as it would describe the old task file)
     #[arg(long)]
     pub no_truth: bool,
+    /// Write a task family instead of the LIBERO-named tasks: late-divergence, four tasks whose
+    /// demos of one number share the layout and the expert's first 55 % (docs/protocol.md §2.2);
+    /// --tasks then picks the first of its tasks
+    #[arg(long, value_parser = crate::choice::<SynthFamily>())]
+    pub family: Option<SynthFamily>,
 }
 
 pub fn run(a: &SynthArgs) -> Result<()> {
@@ -54,6 +59,7 @@ pub fn run(a: &SynthArgs) -> Result<()> {
         fixed_strings: a.fixed_strings,
         variant: a.variant,
         truth: !a.no_truth,
+        family: a.family,
     };
     let files = write_dataset(&a.out, &opts)?;
     eprintln!("wrote {} task files under {}", files.len(), a.out.display());
