@@ -80,10 +80,11 @@ pub struct FinetuneConfig {
     pub mask_k: usize,
     /// How the masked slots are drawn: a fresh set per batch (presets) or the fixed C-JEPA set.
     pub mask_mode: MaskingMode,
-    /// Base learning rate of the predictor (and proprio encoder) under AdamW (2e-4).
+    /// Learning rate of every trained weight but the action encoder's (predictor, proprio encoder,
+    /// inverse-dynamics head) under AdamW (2e-4).
     pub lr: f64,
-    /// Learning rate of the action encoder (presets: 2e-4; v6e and v6b-lr5: 1e-3, the 5×
-    /// multiplier).
+    /// Learning rate of the action encoder (no preset: 1e-3; presets: 2e-4, but v6e and v6b-lr5
+    /// 1e-3, the 5× multiplier).
     pub action_lr: f64,
     /// AdamW's decoupled weight decay (0.01).
     pub weight_decay: f64,
@@ -167,7 +168,7 @@ pub struct Overrides {
     pub inverse_dynamics: Option<f64>,
     /// `--inv-hidden`: hidden width of the inverse-dynamics head.
     pub inv_hidden: Option<usize>,
-    /// `--fac`: turns future action conditioning on (it cannot turn off the init file's).
+    /// `--fac`: turns future action conditioning on; a flag, so it never turns it off.
     pub fac: bool,
     /// `--mask`: masked object slots k.
     pub mask: Option<usize>,

@@ -50,8 +50,8 @@ pub struct SweepOptions {
     pub fractions: Vec<f64>,
     /// Most test trajectories, a seeded choice (all of them when the split has fewer).
     pub trajectories: usize,
-    /// Seed of the trajectory choice; the choices' order draws from seed + 1, the bootstrap from
-    /// seed · 1000003 + tag.
+    /// Seed of the trajectory choice; each trajectory's four choices draw from seed + 1, the
+    /// bootstrap from seed · 1000003 + tag.
     pub seed: u64,
     /// Bootstrap resamples of each 95 % interval.
     pub bootstrap: usize,
