@@ -34,7 +34,7 @@ use crate::train::trainer::{kept_checkpoint_path, CHECKPOINT_FILE, KEPT_CHECKPOI
 pub enum Split {
     /// The training demos.
     Train,
-    /// The held-out test demos (the report's default).
+    /// The held-out test demos (what `report` scores).
     Test,
 }
 
@@ -51,7 +51,7 @@ pub struct Window {
     pub file: String,
     /// The task's name, for tables and figures.
     pub task: String,
-    /// The demo's index within the task's file.
+    /// The demo's number: `data/demo_<i>` of the task's slot file.
     pub demo: usize,
     /// First history frame (in the slots' frame index).
     pub start: usize,

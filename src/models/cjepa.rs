@@ -98,8 +98,8 @@ pub struct CjepaConfig {
     pub heads: usize,
     /// Hidden width of each block's MLP (public config: 2048).
     pub mlp_dim: usize,
-    /// Dropout probability on the attention weights and the MLP outputs (public: 0.1); only the
-    /// training forward applies it.
+    /// Dropout probability on the attention probabilities and the MLP's hidden and output
+    /// activations (public: 0.1); only the training forward applies it.
     pub dropout: f64,
     /// LayerNorm ε of the blocks, the final norm and the MLP action encoder (1e-5).
     pub ln_eps: f64,

@@ -16,8 +16,8 @@ use super::ops::{
     Precision, WeightPack,
 };
 
-/// The DINOv2 backbone's sizes and checkpoint conventions (`backbone` in a `videosaur` file's
-/// config; DINOv2-S values in docs/formats.md §2.1).
+/// The DINOv2 backbone's sizes and checkpoint conventions (`backbone` in a `videosaur_encoder`
+/// file's config; DINOv2-S values in docs/formats.md §2.1).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Dinov2Config {
     /// Token width C (384).

@@ -36,8 +36,8 @@ pub struct DecoderConfig {
     pub output_dim: usize,
 }
 
-/// The encoder's hyperparameters, as the `ljepa.config` metadata of a `videosaur` file holds them
-/// (docs/formats.md §2.1).
+/// The encoder's hyperparameters, as the `ljepa.config` metadata of a `videosaur_encoder` file
+/// holds them (docs/formats.md §2.1).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct VideoSaurConfig {
     /// Input side in pixels (196); frames are resized to this square before the backbone.

@@ -121,7 +121,8 @@ pub struct PlanHistory {
 pub struct Goal {
     /// The goal's object slots [N,D], matched to the predicted slots.
     pub slots: Tensor,
-    /// The goal's normalised proprio [P]; None skips the proprio term.
+    /// The goal's normalised proprio [P]; None skips the proprio term (an error for a model with a
+    /// proprio token unless the proprio weight is 0).
     pub proprio: Option<Tensor>,
 }
 

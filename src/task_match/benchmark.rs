@@ -127,7 +127,7 @@ pub struct Trajectory {
     pub file: String,
     /// The task's name.
     pub task: String,
-    /// The demo's index within the task's file.
+    /// The demo's number: `data/demo_<i>` of the task's slot file.
     pub demo: usize,
     /// Kept frames (slots rows).
     pub frames: usize,
