@@ -584,7 +584,7 @@ fn trainer_checks_its_own_settings_on_resume() {
     let mut t = tiny_trainer(dir.path(), Some(1.0), false).unwrap();
     t.run(tiny_loss, |s| {
         if s == 2 {
-            return Err(libero_jepa::Error::invalid("stop"));
+            Err(libero_jepa::Error::invalid("stop"))
         } else {
             Ok(())
         }
