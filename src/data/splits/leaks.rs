@@ -14,8 +14,11 @@ use crate::io::sha256_bytes;
 /// One demo of a set: the set, its task file (relative to the set's folder) and the demo number.
 #[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
 pub struct DemoRef {
+    /// The set's name (its folder under the study root).
     pub set: String,
+    /// The task file, relative to the set's folder, with `/` separators.
     pub file: String,
+    /// The demo's number: `demo_<demo>` in the task file.
     pub demo: usize,
 }
 
@@ -29,8 +32,11 @@ impl std::fmt::Display for DemoRef {
 /// input, as stored) and of its whole action sequence (f64, little-endian).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct DemoFingerprint {
+    /// The demo these hashes belong to.
     pub demo: DemoRef,
+    /// One SHA-256 per stored agent-view frame, in frame order (the bytes as stored, unflipped).
     pub frames: Vec<[u8; 32]>,
+    /// SHA-256 of the demo's actions `[T,7]`, row-major, each f64 little-endian.
     pub actions: [u8; 32],
 }
 
@@ -59,11 +65,15 @@ pub fn fingerprint_task_file(path: &Path, set: &str, file: &str) -> Result<Vec<D
 /// A test demo found in a training set.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct Leak {
+    /// The test demo.
     pub test: DemoRef,
+    /// The training demo that holds some of its frames or its action sequence.
     pub training: DemoRef,
+    /// The role of the training demo's set.
     pub role: Role,
     /// How many of the test demo's frames the training demo holds.
     pub shared_frames: usize,
+    /// How many frames the test demo has (the denominator of `shared_frames`).
     pub frames: usize,
     /// The same action sequence.
     pub same_actions: bool,
@@ -72,11 +82,15 @@ pub struct Leak {
 /// What [`SplitManifest::find_leaks`] looked at and found.
 #[derive(Debug, Clone, Serialize)]
 pub struct LeakReport {
+    /// Test demos fingerprinted, over every test set.
     pub test_demos: usize,
+    /// Their stored frames, all together.
     pub test_frames: usize,
     /// Demos and frames of the training sets, by role.
     pub training_demos: BTreeMap<Role, usize>,
+    /// Frames of the training sets' demos, by role.
     pub training_frames: BTreeMap<Role, usize>,
+    /// Every leak found, sorted by test demo then training demo.
     pub leaks: Vec<Leak>,
 }
 

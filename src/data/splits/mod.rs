@@ -52,6 +52,7 @@ pub enum Role {
 }
 
 impl Role {
+    /// The role's name in `splits.json` (its serde spelling) and in messages.
     pub fn as_str(self) -> &'static str {
         match self {
             Role::Encoder => "encoder",
@@ -68,10 +69,15 @@ impl Role {
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SynthCall {
+    /// `--seed`: the call's seed, from which every task file's stream is derived.
     pub seed: u64,
+    /// `--tasks`: task files written (`synth::pick_tasks` chooses them from the seed).
     pub tasks: usize,
+    /// `--demos`: demos per task file.
     pub demos: usize,
+    /// `--min-steps`: the shortest demo (steps).
     pub min_steps: usize,
+    /// `--max-steps`: the longest demo (steps), inclusive.
     pub max_steps: usize,
 }
 
@@ -130,7 +136,9 @@ impl SynthCall {
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Stream {
+    /// The task file, relative to the set's folder (`<suite>/<TASK>_demo.hdf5`).
     pub file: String,
+    /// Seed of the file's random stream ([`task_stream_seed`]).
     pub seed: u64,
 }
 
@@ -140,7 +148,9 @@ pub struct Stream {
 pub struct DemoSet {
     /// Its folder under the study folder; letters, digits, `-` and `_`.
     pub name: String,
+    /// What the set is used for; a stream may serve one role only.
     pub role: Role,
+    /// The `synth` call that writes the set.
     pub synth: SynthCall,
     /// Where the set's definition comes from (a weight file's record, a recipe, the study).
     pub source: String,
@@ -149,6 +159,7 @@ pub struct DemoSet {
 }
 
 impl DemoSet {
+    /// A set of `synth`'s call, its streams derived from the call; `source` says where it is defined.
     pub fn new(name: &str, role: Role, synth: SynthCall, source: &str) -> Self {
         Self {
             name: name.to_string(),
@@ -210,14 +221,19 @@ pub fn committed_demo_sets() -> Vec<DemoSet> {
 pub struct StudySplits {
     /// Task files per set: the same tasks in every set
     pub tasks: usize,
+    /// Fine-tuning demos per task file.
     pub finetune_demos: usize,
+    /// ALOE-head training demos per task file.
     pub aloe_demos: usize,
+    /// Test demos per task file.
     pub test_demos: usize,
     /// Seed of the fine-tuning set; the ALOE set takes seed + 100 and the test set seed + 200.
     /// `synth` picks its tasks by the seed modulo the 100 tasks it knows, so seeds 100 apart
     /// give the same tasks at the same positions, drawn from other streams.
     pub seed: u64,
+    /// Shortest demo of every study set (steps).
     pub min_steps: usize,
+    /// Longest demo of every study set (steps), inclusive.
     pub max_steps: usize,
 }
 
@@ -247,8 +263,11 @@ fn write_set(set: &DemoSet, dir: &Path, truth: bool) -> Result<()> {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SplitManifest {
+    /// Always [`SPLITS_FORMAT`]; checked on reading.
     pub format: String,
+    /// Always [`SPLITS_FORMAT_VERSION`]; checked on reading.
     pub format_version: u32,
+    /// Every set of every role (`study` puts the committed weights' first); names are distinct.
     pub sets: Vec<DemoSet>,
 }
 
@@ -313,6 +332,7 @@ impl SplitManifest {
         Ok(m)
     }
 
+    /// The sets with role `role`, in manifest order.
     pub fn sets_of(&self, role: Role) -> impl Iterator<Item = &DemoSet> {
         self.sets.iter().filter(move |s| s.role == role)
     }

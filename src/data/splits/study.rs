@@ -29,6 +29,7 @@ struct SetRecord {
 /// What [`SplitManifest::write_study`] did with one set.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SetWritten {
+    /// Written now, into `.partial-<name>` and renamed into place.
     Written,
     /// Already there from an earlier run, the same set.
     Kept,
