@@ -56,6 +56,7 @@ const PALETTE: [[u8; 3]; 6] = [
 /// The upright image has a wall at the top and a window in the top-left corner; tests use the
 /// window to tell a vertical flip from a 180° rotation.
 pub const WINDOW_RGB: [u8; 3] = [150, 200, 240];
+/// The wall's colour, filling the upright image's top rows above the table's far edge.
 pub const WALL_RGB: [u8; 3] = [190, 185, 175];
 /// The fingers and palm, unshaded, in both cameras.
 pub const GRIPPER_RGB: [u8; 3] = [60, 60, 70];
@@ -63,11 +64,16 @@ pub const GRIPPER_RGB: [u8; 3] = [60, 60, 70];
 // renderer's readers
 pub use super::truth::{BACKGROUND_ID, GRIPPER_ID};
 
+/// One pushable object on the table; it moves only when the gripper or another object pushes it.
 #[derive(Debug, Clone)]
 pub struct Object {
+    /// Centre on the table (table frame, m).
     pub pos: [f64; 2],
+    /// Footprint radius (m), already scaled by `OBJECT_SCALE`.
     pub radius: f64,
+    /// Base colour, from the palette in placement order; the renderer shades it.
     pub color: [u8; 3],
+    /// Drawn as a square rather than a disc (`Scene::random` makes every second object one).
     pub square: bool,
 }
 
@@ -76,10 +82,13 @@ pub struct Object {
 pub struct Scene {
     /// Gripper x, y (table frame, m) and z (fingertip height above the table, m).
     pub gripper: [f64; 3],
+    /// Gripper rotation about the vertical (rad); 0 points the fingers along the table's axes.
     pub yaw: f64,
     /// One finger's joint position, 0 (closed) … 0.04 (open); the other is its negative.
     pub finger: f64,
+    /// The objects, in drawing order: `objects[k]` has mask id k + 1.
     pub objects: Vec<Object>,
+    /// Simulated time (s): 0.05 per 20 Hz step, stored as the first entry of `flat_state`.
     pub time: f64,
 }
 
@@ -372,7 +381,9 @@ fn push_apart(p: &mut [f64; 2], c: [f64; 2], min: f64) {
 /// The scripted, noisy pushing policy: go behind the target object, descend, close the gripper
 /// and push the object to the goal, then lift and open. Closed-loop on the object's position.
 pub struct PushPolicy {
+    /// The pushed object (index into the scene's objects).
     pub target: usize,
+    /// Where the target object is pushed to (table frame, m).
     pub goal: [f64; 2],
     phase: u8,
     noise: Normal<f64>,
@@ -381,6 +392,8 @@ pub struct PushPolicy {
 }
 
 impl PushPolicy {
+    /// The expert pushing `objects[target]` to `goal`, with the default gain 0.5 and action noise
+    /// of standard deviation 0.12.
     pub fn new(target: usize, goal: [f64; 2]) -> Self {
         Self {
             target,
@@ -398,6 +411,9 @@ impl PushPolicy {
         self
     }
 
+    /// The next action for scene `s`, noise drawn from `rng`; advances the phase (approach,
+    /// descend, push, lift) as the scene reaches each stage, and falls back to the approach when the
+    /// object slides off the fingers.
     pub fn act(&mut self, s: &Scene, rng: &mut ChaCha8Rng) -> [f64; 7] {
         let o = &s.objects[self.target];
         let to_goal = [self.goal[0] - o.pos[0], self.goal[1] - o.pos[1]];
@@ -453,15 +469,27 @@ impl PushPolicy {
 /// `actions[t]`, every `obs[t]` after it (or before it, for OpenVLA-style files).
 #[derive(Debug, Clone)]
 pub struct SynthDemo {
+    /// The demo's number: `demo_<index>` in the task file (gaps in OpenVLA-style files).
     pub index: usize,
+    /// One action per step `[T]` of [dx, dy, dz, drx, dry, drz, g] (see `Scene::step`).
     pub actions: Vec<[f64; 7]>,
+    /// The flattened simulator state before each action `[T]`, each of the task's state width
+    /// (`Scene::flat_state`).
     pub states: Vec<Vec<f64>>,
+    /// `robot_states` per frame `[T]`: the two finger joints, end-effector position (m) and
+    /// quaternion (x, y, z, w).
     pub robot_states: Vec<[f64; 9]>,
+    /// Agent-view frames `[T,H,W,3]` u8, flat, stored row order (upside down, OpenGL's).
     pub agentview: Vec<u8>,
+    /// Eye-in-hand frames `[T,H,W,3]` u8, flat, upside down like `agentview`.
     pub eye_in_hand: Vec<u8>,
+    /// End-effector position per frame, world frame (m).
     pub ee_pos: Vec<[f64; 3]>,
+    /// End-effector orientation per frame, axis-angle (rad), robosuite's `quat2axisangle`.
     pub ee_ori: Vec<[f64; 3]>,
+    /// The two finger joints per frame (m): the opening and its negative.
     pub gripper: Vec<[f64; 2]>,
+    /// The made-up Panda arm joints per frame (`Scene::joints`), present for the schema only.
     pub joints: Vec<[f64; 7]>,
     /// What each observation shows (masks, object and gripper states), for the side file;
     /// row t describes the scene of `agentview[t]`.
@@ -507,10 +535,12 @@ impl TruthFrames {
 }
 
 impl SynthDemo {
+    /// Steps (actions) in the demo; one frame per step.
     pub fn len(&self) -> usize {
         self.actions.len()
     }
 
+    /// Whether the demo has no steps.
     pub fn is_empty(&self) -> bool {
         self.actions.is_empty()
     }
@@ -659,6 +689,7 @@ const STAGING_Z: f64 = 0.10;
 /// after the divergence step.
 #[derive(Debug, Clone)]
 pub struct FamilyTask {
+    /// The task's record in its file: suite, name (hence instruction), index, state width.
     pub info: TaskInfo,
     /// The pushed object (index into the scene's objects).
     pub target: usize,
@@ -778,6 +809,7 @@ fn family_scene(rng: &mut ChaCha8Rng) -> Scene {
 
 /// A simulated family demo and where its task's part began.
 pub struct FamilyDemo {
+    /// The demo itself, with its ground truth.
     pub demo: SynthDemo,
     /// Steps `0..divergence` come from the family's shared stream.
     pub divergence: usize,
@@ -924,6 +956,7 @@ fn write_family(
     Ok(files)
 }
 
+/// Which flavour of task file `synth` writes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SynthVariant {
     /// The released schema (docs/libero.md §2).
@@ -938,17 +971,24 @@ impl crate::util::Choice for SynthVariant {
         &[("released", Self::Released), ("openvla", Self::Openvla)];
 }
 
+/// What `ljepa synth` (`write_dataset`) writes.
 #[derive(Debug, Clone)]
 pub struct SynthOptions {
+    /// Task files to write, one task each (`pick_tasks`, or a family's first tasks).
     pub tasks: usize,
+    /// Demos per task file.
     pub demos: usize,
+    /// Seed of the whole call; every task file draws from its own stream of it (`task_stream_seed`).
     pub seed: u64,
+    /// Shortest demo (steps); each demo's length is drawn uniformly from `min_steps..=max_steps`.
     pub min_steps: usize,
+    /// Longest demo (steps), inclusive.
     pub max_steps: usize,
     /// Image side; `None` = 128 for released files, 256 for OpenVLA ones.
     pub image_size: Option<usize>,
     /// Write string attributes as fixed-length strings instead of vlen UTF-8.
     pub fixed_strings: bool,
+    /// The schema flavour: released, or an OpenVLA-style re-render.
     pub variant: SynthVariant,
     /// Write each task file's ground-truth side file beside it (docs/formats.md §8).
     pub truth: bool,
@@ -974,12 +1014,15 @@ impl Default for SynthOptions {
     }
 }
 
-/// The tasks `synth` writes: spread over the table (both suites, several scenes).
 /// Image sides `synth` accepts: below 16 pixels the objects are under a pixel wide; above 1024
 /// one demo's frames no longer fit comfortably in memory.
 pub const MIN_IMAGE_SIZE: usize = 16;
+/// The largest image side `synth` accepts (see [`MIN_IMAGE_SIZE`]).
 pub const MAX_IMAGE_SIZE: usize = 1024;
 
+/// The `n` tasks (at most the table's 100) `synth --seed seed` writes: evenly spaced over the
+/// task table, starting `seed` rows in (modulo its length), so they cover both suites and several
+/// scenes, and seeds that differ by the table's length pick the same tasks.
 pub fn pick_tasks(n: usize, seed: u64) -> Vec<TaskInfo> {
     let table = task_table();
     (0..n.min(table.len()))
