@@ -20,10 +20,13 @@ use crate::models::cjepa::CjepaConfig;
 /// normalising a condition's raw actions cannot blow up.
 #[derive(Debug, Clone)]
 pub struct Stats {
+    /// Per-dimension mean over the statistics split's rows (`stats.<what>.mean`).
     pub mean: Vec<f32>,
+    /// Per-dimension population std, with stds below [`STD_FLOOR`] replaced by 1.
     pub std: Vec<f32>,
 }
 
+/// The std below which a dimension counts as constant and is left unscaled (docs/protocol.md §2).
 pub const STD_FLOOR: f32 = 1e-6;
 
 impl Stats {
@@ -66,6 +69,8 @@ impl Stats {
         Ok(Self { mean, std })
     }
 
+    /// `(raw - mean) / std` over the last dimension of `raw` (`[.., D]`, D = the stats' width),
+    /// broadcast over the leading ones, in `raw`'s dtype and on its device.
     pub fn normalise(&self, raw: &Tensor) -> Result<Tensor> {
         let d = raw.device();
         let mean = Tensor::new(self.mean.as_slice(), d)?.to_dtype(raw.dtype())?;
@@ -74,33 +79,52 @@ impl Stats {
     }
 }
 
+/// One task file of a slots folder: its entry in the manifest's `tasks`.
 #[derive(Debug, Clone)]
 pub struct TaskEntry {
+    /// The task name (file stem without `_demo`); not unique within a folder (the module docs say
+    /// why), empty when the manifest has none.
     pub task: String,
     /// The task's identity: its output file relative to the slots folder (`output_file`).
     pub file: String,
+    /// The slot file itself: the slots folder joined with `file`.
     pub output_file: PathBuf,
     /// The task's instruction (`language` in the manifest, as LIBERO derives it from the file
     /// name); empty when the manifest has none.
     pub language: String,
+    /// Demo indices (`demo_<i>` numbers) of the training split.
     pub train: Vec<usize>,
+    /// Demo indices of the test split; disjoint from `train`.
     pub test: Vec<usize>,
     /// (demo index, kept frames)
     pub frames: Vec<(usize, usize)>,
 }
 
+/// A slots folder's `manifest.json`, read and checked (docs/formats.md §3.2).
 #[derive(Debug, Clone)]
 pub struct Manifest {
+    /// The slots folder.
     pub dir: PathBuf,
+    /// `<dir>/manifest.json`.
     pub path: PathBuf,
+    /// SHA-256 of the manifest file (hex): what consumers record instead of its path.
     pub sha256: String,
+    /// The whole manifest as read, for the keys no field here carries.
     pub raw: Value,
+    /// Object slots per frame, N.
     pub num_slots: usize,
+    /// Slot width, D.
     pub slot_dim: usize,
+    /// Width of a stacked action row, A = 7K (K = frameskip).
     pub action_dim: usize,
+    /// Proprio width, P: 8 as `extract` writes it, ee_pos(3), ee_ori axis-angle(3),
+    /// gripper_states(2).
     pub proprio_dim: usize,
+    /// Normalisation statistics of the stacked actions (`stats.action`), A wide.
     pub action_stats: Stats,
+    /// Normalisation statistics of the proprio (`stats.proprio`), `proprio_dim` wide.
     pub proprio_stats: Stats,
+    /// The task files, in the manifest's order (sorted by path).
     pub tasks: Vec<TaskEntry>,
 }
 
@@ -277,11 +301,16 @@ impl Manifest {
 /// One demo's extracted arrays: slots [T,N,D], raw stacked actions [T,A], raw proprio [T,P].
 #[derive(Debug, Clone)]
 pub struct DemoArrays {
+    /// The corrected slots of every kept frame, `[T',N,D]` f32.
     pub slots: Tensor,
+    /// Raw stacked actions of every kept frame, `[T',A]` f32, not normalised.
     pub actions: Tensor,
+    /// Raw proprio at every kept frame, `[T',P]` f32, not normalised.
     pub proprio: Tensor,
 }
 
+/// Reads `demo_<demo>` of `task`'s slot file onto `device`: each array's shape is checked
+/// against the manifest's N, D, A and P, and every value must be finite.
 pub fn read_demo(
     m: &Manifest,
     task: &TaskEntry,
