@@ -412,8 +412,8 @@ impl PushPolicy {
     }
 
     /// The next action for scene `s`, noise drawn from `rng`; advances the phase (approach,
-    /// descend, push, lift) as the scene reaches each stage, and falls back to the approach when the
-    /// object slides off the fingers.
+    /// descend, push, lift) as the scene reaches each stage, and falls back to the approach
+    /// when the object slides off the fingers.
     pub fn act(&mut self, s: &Scene, rng: &mut ChaCha8Rng) -> [f64; 7] {
         let o = &s.objects[self.target];
         let to_goal = [self.goal[0] - o.pos[0], self.goal[1] - o.pos[1]];
@@ -978,7 +978,8 @@ pub struct SynthOptions {
     pub tasks: usize,
     /// Demos per task file.
     pub demos: usize,
-    /// Seed of the whole call; every task file draws from its own stream of it (`task_stream_seed`).
+    /// Seed of the whole call; every task file draws from its own stream of it
+    /// (`task_stream_seed`).
     pub seed: u64,
     /// Shortest demo (steps); each demo's length is drawn uniformly from `min_steps..=max_steps`.
     pub min_steps: usize,

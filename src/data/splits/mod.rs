@@ -159,7 +159,8 @@ pub struct DemoSet {
 }
 
 impl DemoSet {
-    /// A set of `synth`'s call, its streams derived from the call; `source` says where it is defined.
+    /// A set written by the `synth` call `synth`, its streams derived from the call; `source`
+    /// says where it is defined.
     pub fn new(name: &str, role: Role, synth: SynthCall, source: &str) -> Self {
         Self {
             name: name.to_string(),
