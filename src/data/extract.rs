@@ -99,7 +99,9 @@ impl SplitRole {
 /// `--shard I/N`: this run handles task files number I, I+N, I+2N, … of the sorted listing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Shard {
+    /// I: this run's shard, 0-based, below `count`.
     pub index: usize,
+    /// N: how many shards the task files are dealt to (at least 1).
     pub count: usize,
 }
 
@@ -140,18 +142,29 @@ pub fn shard_indices(n: usize, shard: Shard) -> Vec<usize> {
     (0..n).filter(|i| i % shard.count == shard.index).collect()
 }
 
+/// What `ljepa extract` is asked to do ([`run`]).
 #[derive(Debug, Clone)]
 pub struct ExtractOptions {
+    /// The exported encoder (a `videosaur_encoder` safetensors file).
     pub encoder: PathBuf,
+    /// The data folder: every `*.hdf5` task file under it, in subfolders too, is extracted.
     pub data: PathBuf,
+    /// The slots folder: one slot file per task file at the same relative path, then
+    /// `manifest.json`; it must not be the data folder.
     pub out: PathBuf,
+    /// K: every K-th raw frame is kept, and each kept frame's row stacks K actions (A = 7K).
     pub frameskip: usize,
     /// Frames per backbone batch.
     pub batch: usize,
+    /// Where the encoder runs.
     pub device: Device,
+    /// Which task files of the sorted listing this run handles (`--shard`).
     pub shard: Shard,
+    /// Redo task files whose output exists (whatever its settings) and drop their cached demos.
     pub force: bool,
+    /// Extraction seed: each demo's slot-init noise is seeded from (seed, task file, demo number).
     pub seed: u64,
+    /// How stored frames are turned upright before encoding (`--flip`).
     pub flip: Flip,
     /// 0: the action of kept frame f is actions[f .. f+K]; 1: actions[f+1 ..= f+K] (the steps
     /// that lead from obs[f] to obs[f+K] in the released time alignment, docs/libero.md §2.4).
@@ -159,6 +172,7 @@ pub struct ExtractOptions {
     pub action_offset: Option<usize>,
     /// Sleep after every demo (for the kill-and-resume test, which needs a slow run).
     pub pause_per_demo: Duration,
+    /// Show the progress bar (frames encoded, ETA).
     pub progress: bool,
     /// Precision of the backbone's matrix products (`--dtype`).
     pub precision: Precision,
@@ -170,11 +184,15 @@ pub struct ExtractOptions {
 /// resume, so outputs of different settings never mix in one folder.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct JobKey {
+    /// SHA-256 (hex) of the encoder file.
     pub encoder_sha256: String,
+    /// K.
     pub frameskip: usize,
     /// The setting (None: by file variant); each output also records the offset it used.
     pub action_offset: Option<usize>,
+    /// The flip's name: `vertical`, `rotate180` or `none`.
     pub flip: String,
+    /// The extraction seed (slot-init noise).
     pub seed: u64,
     /// `--dtype` of the backbone's products: f32 or bf16 slots never mix in one folder.
     #[serde(default = "f32_name")]
@@ -193,11 +211,18 @@ fn f32_name() -> String {
 /// Seconds spent per phase.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Timings {
+    /// SHA-256 of the source task files.
     pub hash: f64,
+    /// Opening task files and reading their demos (images, actions, proprio).
     pub decode: f64,
+    /// Resizing and normalising frames for the encoder (and, on the first demo encoded,
+    /// loading the encoder onto the device).
     pub preprocess: f64,
+    /// The backbone and the feature projection, in batches of `ExtractOptions::batch` frames.
     pub backbone: f64,
+    /// Slot initialisation and the slot-attention scan over each demo's frames.
     pub slot_attention: f64,
+    /// Writing per-demo cache files and the task outputs.
     pub write: f64,
 }
 
@@ -207,24 +232,39 @@ impl Timings {
     }
 }
 
+/// What one `extract` run did, printed by [`report`] and logged as JSON.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Summary {
+    /// Task files in the data folder, outside the slots folder.
     pub tasks_total: usize,
+    /// Of them, those this run's shard handles.
     pub tasks_in_shard: usize,
+    /// Task files extracted by this run.
     pub tasks_done: usize,
+    /// Task files whose output was already there with the same job key.
     pub tasks_skipped: usize,
     /// Task files another live run held the lock of (left to it).
     pub tasks_elsewhere: usize,
+    /// Demos encoded by this run.
     pub demos_encoded: usize,
+    /// Demos taken from the per-demo cache of an earlier, interrupted run.
     pub demos_resumed: usize,
+    /// Kept frames encoded by this run (resumed demos' frames excluded).
     pub frames_encoded: usize,
+    /// Wall time (s) from the listing to the end of the work loop (the manifest excluded).
     pub seconds: f64,
+    /// `frames_encoded` per second of the work loop's wall time (the listing excluded; the
+    /// encoder loads lazily, on the first demo to encode, so its load is inside).
     pub frames_per_second: f64,
     /// CPU time of this process over the work loop (user + system), to tell a slow machine from
     /// a shared one: on an idle machine it is close to seconds × cores used.
     pub cpu_seconds: f64,
+    /// Seconds per phase, summed over the task files.
     pub timings: Timings,
+    /// Task files that failed: (path relative to the data folder, the error).
     pub failed: Vec<(String, String)>,
+    /// The manifest's path, when this run wrote it (the last task file of the folder finished
+    /// here and nothing failed).
     pub manifest: Option<String>,
 }
 
