@@ -36,6 +36,8 @@
 
 // Shapes are written `[B,N,D]` throughout the documentation, which rustdoc would read as links.
 #![allow(rustdoc::broken_intra_doc_links)]
+// Every public item is documented (issue 38); a new one without a doc comment warns.
+#![warn(missing_docs)]
 // Only the kernel crate (crates/ljepa-kernels) uses `unsafe`. `deny` rather than `forbid`
 // because ndarray's `s!` macro expands to an `#[allow(unsafe_code)]`, which `forbid` rejects;
 // no `unsafe` is written in this crate.
