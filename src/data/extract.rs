@@ -186,7 +186,7 @@ pub struct ExtractOptions {
 pub struct JobKey {
     /// SHA-256 (hex) of the encoder file.
     pub encoder_sha256: String,
-    /// K.
+    /// K (`--frameskip`): the kept-frame stride and the actions stacked per row.
     pub frameskip: usize,
     /// The setting (None: by file variant); each output also records the offset it used.
     pub action_offset: Option<usize>,

@@ -82,7 +82,8 @@ pub struct Object {
 pub struct Scene {
     /// Gripper x, y (table frame, m) and z (fingertip height above the table, m).
     pub gripper: [f64; 3],
-    /// Gripper rotation about the vertical (rad); 0 points the fingers along the table's axes.
+    /// Gripper rotation about the vertical (rad), after pointing down (`ee_quat_xyzw`); the
+    /// experts steer it back to 0.
     pub yaw: f64,
     /// One finger's joint position, 0 (closed) … 0.04 (open); the other is its negative.
     pub finger: f64,
