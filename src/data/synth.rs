@@ -536,6 +536,23 @@ impl TruthFrames {
 }
 
 impl SynthDemo {
+    /// A demo of no steps yet, which the simulation loops fill step by step.
+    fn empty(index: usize) -> Self {
+        SynthDemo {
+            index,
+            actions: vec![],
+            states: vec![],
+            robot_states: vec![],
+            agentview: vec![],
+            eye_in_hand: vec![],
+            ee_pos: vec![],
+            ee_ori: vec![],
+            gripper: vec![],
+            joints: vec![],
+            truth: TruthDemo::default(),
+        }
+    }
+
     /// Steps (actions) in the demo; one frame per step.
     pub fn len(&self) -> usize {
         self.actions.len()
@@ -625,19 +642,7 @@ pub fn simulate_demo(
     rng: &mut ChaCha8Rng,
 ) -> SynthDemo {
     let (mut scene, mut policy) = task_setup(task_idx, rng);
-    let mut d = SynthDemo {
-        index,
-        actions: vec![],
-        states: vec![],
-        robot_states: vec![],
-        agentview: vec![],
-        eye_in_hand: vec![],
-        ee_pos: vec![],
-        ee_ori: vec![],
-        gripper: vec![],
-        joints: vec![],
-        truth: TruthDemo::default(),
-    };
+    let mut d = SynthDemo::empty(index);
     let mut truth = TruthFrames::default();
     for _ in 0..steps {
         d.states.push(scene.flat_state(state_dim));
@@ -840,19 +845,7 @@ pub fn simulate_family_demo(
     let (a, b) = (scene.objects[0].pos, scene.objects[2].pos);
     let staging = [0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), STAGING_Z];
     let noise = Normal::new(0.0, 0.12).expect("valid normal");
-    let mut d = SynthDemo {
-        index,
-        actions: vec![],
-        states: vec![],
-        robot_states: vec![],
-        agentview: vec![],
-        eye_in_hand: vec![],
-        ee_pos: vec![],
-        ee_ori: vec![],
-        gripper: vec![],
-        joints: vec![],
-        truth: TruthDemo::default(),
-    };
+    let mut d = SynthDemo::empty(index);
     let mut truth = TruthFrames::default();
     let mut policy: Option<PushPolicy> = None;
     let mut goal = [0.0; 2];
