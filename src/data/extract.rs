@@ -900,7 +900,8 @@ fn run_in(
     let cpu_start = process_cpu_seconds();
     work_loop(opts, &pending, &mut job, &mut summary);
     bar.finish_and_clear();
-    // throughput over the work loop (model load and listing excluded)
+    // throughput over the work loop: the listing is excluded, the encoder's load is not (it
+    // loads lazily, on the first demo to encode)
     let loop_secs = loop_start.elapsed().as_secs_f64();
     summary.cpu_seconds = process_cpu_seconds() - cpu_start;
     summary.timings = job.timings.clone();
