@@ -647,18 +647,39 @@ pub fn simulate_demo(
     for _ in 0..steps {
         d.states.push(scene.flat_state(state_dim));
         let a = policy.act(&scene, rng);
-        if obs_before_action {
-            observe(&mut d, &mut truth, &scene, image_size);
-        }
-        scene.step(&a);
-        if !obs_before_action {
-            observe(&mut d, &mut truth, &scene, image_size);
-        }
-        d.actions.push(a);
+        record_step(
+            &mut d,
+            &mut truth,
+            &mut scene,
+            a,
+            image_size,
+            obs_before_action,
+        );
     }
     // radius, colour and shape never change during a demo; positions are per frame
     d.truth = truth.finish(index, &scene.objects, image_size);
     d
+}
+
+/// One step of a demo in the file's time alignment: the action `a` applied to the scene, its
+/// frame observed after it (the released schema) or before it (OpenVLA-style files), and the
+/// action recorded. The caller records the state before choosing `a`.
+fn record_step(
+    d: &mut SynthDemo,
+    truth: &mut TruthFrames,
+    scene: &mut Scene,
+    a: [f64; 7],
+    image_size: usize,
+    obs_before_action: bool,
+) {
+    if obs_before_action {
+        observe(d, truth, scene, image_size);
+    }
+    scene.step(&a);
+    if !obs_before_action {
+        observe(d, truth, scene, image_size);
+    }
+    d.actions.push(a);
 }
 
 /// A task family: tasks written together whose demos with the same number share the scene and
@@ -865,14 +886,14 @@ pub fn simulate_family_demo(
             });
             p.act(&scene, task_rng)
         };
-        if obs_before_action {
-            observe(&mut d, &mut truth, &scene, image_size);
-        }
-        scene.step(&a);
-        if !obs_before_action {
-            observe(&mut d, &mut truth, &scene, image_size);
-        }
-        d.actions.push(a);
+        record_step(
+            &mut d,
+            &mut truth,
+            &mut scene,
+            a,
+            image_size,
+            obs_before_action,
+        );
     }
     d.truth = truth.finish(index, &scene.objects, image_size);
     FamilyDemo {
