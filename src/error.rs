@@ -175,19 +175,6 @@ impl fmt::Display for Error {
 
 impl StdError for Error {}
 
-impl From<io::Error> for Error {
-    fn from(e: io::Error) -> Self {
-        // io::Error's own Display is its message; its source (a custom error's inner) is not
-        // repeated by it, so walk the chain as for any foreign error, but keep the io kind
-        let kind = io_kind(&e);
-        let mut err = Error::from_foreign(&e);
-        if err.kind() != ErrorKind::WrongType {
-            err = Error::new(kind, err.message().cause());
-        }
-        err
-    }
-}
-
 /// `From` for the foreign error types the library's `?` meets. (A blanket impl over every
 /// `std::error::Error` would include [`Error`] itself, which std's `From<T> for T` already is.)
 macro_rules! from_foreign {
@@ -200,6 +187,8 @@ macro_rules! from_foreign {
     )+};
 }
 from_foreign!(
+    // its kind is the first cause's, the io::Error itself: NotFound or Io
+    io::Error,
     hdf5::Error,
     hdf5::types::StringError,
     ndarray::ShapeError,
