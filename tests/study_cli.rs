@@ -125,13 +125,7 @@ fn study_splits_writes_a_clean_study_and_check_leaks_finds_a_planted_leak() {
             "test"
         ]
     );
-    for role in [
-        Role::Encoder,
-        Role::Predictor,
-        Role::Finetune,
-        Role::Aloe,
-        Role::Test,
-    ] {
+    for role in Role::ALL {
         for s in m.sets_of(role) {
             for stream in &s.streams {
                 assert!(

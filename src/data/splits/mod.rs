@@ -52,6 +52,15 @@ pub enum Role {
 }
 
 impl Role {
+    /// Every role, in the order above.
+    pub const ALL: [Role; 5] = [
+        Role::Encoder,
+        Role::Predictor,
+        Role::Finetune,
+        Role::Aloe,
+        Role::Test,
+    ];
+
     /// The role's name in `splits.json` (its serde spelling) and in messages.
     pub fn as_str(self) -> &'static str {
         match self {
@@ -442,13 +451,7 @@ mod tests {
     #[test]
     fn the_default_study_is_disjoint_and_has_every_role() {
         let m = study();
-        for role in [
-            Role::Encoder,
-            Role::Predictor,
-            Role::Finetune,
-            Role::Aloe,
-            Role::Test,
-        ] {
+        for role in Role::ALL {
             assert!(m.sets_of(role).next().is_some(), "{role:?}");
         }
         let test: Vec<&DemoSet> = m.sets_of(Role::Test).collect();
