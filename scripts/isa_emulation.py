@@ -1134,6 +1134,14 @@ def compare(got, want, tol):
     return passed, worst, same
 
 
+def write_summary(path, summary):
+    """The summary as JSON at `path`, written whole or not at all (a temporary name, then a rename)."""
+    tmp = path + ".part"
+    with open(tmp, "w") as f:
+        json.dump(summary, f, indent=2)
+    os.replace(tmp, path)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--lib", default="target/release/libljepa_isa_check.so")
@@ -1245,10 +1253,7 @@ def main():
         summary.update(skipped=f"the emulator stopped inside this host's libc: {emu['error']}", passed=None)
         print(f"isa-emulation --baseline: skipped, {summary['skipped']}")
         if args.json:
-            tmp = args.json + ".part"
-            with open(tmp, "w") as f:
-                json.dump(summary, f, indent=2)
-            os.replace(tmp, args.json)
+            write_summary(args.json, summary)
         return 0
     want = describe(0) if args.baseline else describe(0b1111 | 3 << 8) if args.amx else describe(0b0111 | 2 << 8)
     if ok and summary["emulated"] != want:
@@ -1285,10 +1290,7 @@ def main():
     if summary["error"]:
         print(f"error: {summary['error']}", file=sys.stderr)
     if args.json:
-        tmp = args.json + ".part"
-        with open(tmp, "w") as f:
-            json.dump(summary, f, indent=2)
-        os.replace(tmp, args.json)
+        write_summary(args.json, summary)
     print(f"{'passed' if ok else 'FAILED'} ({wall:.1f} s in the emulator)")
     return 0 if ok else 1
 
