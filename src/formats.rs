@@ -69,6 +69,8 @@ pub const SPLITS_FORMAT_VERSION: u32 = 1;
 pub const SPLITS_NAME: &str = "splits.json";
 /// `report` field of the action-sensitivity report's report.json.
 pub(crate) const REPORT_ACTION_SENSITIVITY: &str = "action_sensitivity";
+/// `report` field of the study's comparison of recipes, study.json (`ljepa study compare`).
+pub(crate) const REPORT_STUDY_COMPARE: &str = "study_compare";
 /// `report` field of the horizon sweep's sweep.json.
 pub(crate) const REPORT_HORIZON_SWEEP: &str = "horizon_sweep";
 /// `report` field of the offline planning evaluation's plan.json.

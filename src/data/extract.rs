@@ -178,6 +178,9 @@ pub struct ExtractOptions {
     pub precision: Precision,
     /// Which split the demos go to (`--split-role`; default: the per-task test fraction).
     pub split_role: SplitRole,
+    /// Another slots folder whose normalisation statistics this folder's manifest takes
+    /// (`--stats-from`; a study's test set takes its fine-tuning set's) instead of its own.
+    pub stats_from: Option<PathBuf>,
 }
 
 /// Everything an output depends on besides its inputs; stored in each output and checked on
@@ -1077,7 +1080,12 @@ fn finish_manifest(
         .filter(|p| !output_path(&opts.data, &opts.out, p).exists())
         .collect();
     if missing.is_empty() && summary.failed.is_empty() {
-        let m = build_manifest(&opts.data, &opts.out, files, key)?;
+        let stats = opts
+            .stats_from
+            .as_deref()
+            .map(StatsSource::read)
+            .transpose()?;
+        let m = build_manifest(&opts.data, &opts.out, files, key, stats.as_ref())?;
         summary.manifest = Some(m.display().to_string());
     } else if summary.failed.is_empty() {
         tracing::info!(
@@ -1123,8 +1131,59 @@ impl Moments {
     }
 }
 
-/// Reads every task output and writes `<out>/manifest.json` atomically.
-pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) -> Result<PathBuf> {
+/// The normalisation statistics of another slots folder (`--stats-from`), as its manifest holds
+/// them, with where they came from.
+#[derive(Debug, Clone)]
+pub struct StatsSource {
+    /// The folder's `manifest.json`.
+    pub manifest: PathBuf,
+    /// SHA-256 of that manifest.
+    pub sha256: String,
+    /// Its frameskip, which fixes the action statistics' width (7 × K).
+    pub frameskip: usize,
+    /// Its `stats` object (`split`, `action`, `proprio`).
+    pub stats: serde_json::Value,
+}
+
+impl StatsSource {
+    /// Reads the statistics of the slots folder `dir` (its `manifest.json`, checked as
+    /// `report` reads it).
+    pub fn read(dir: &Path) -> Result<Self> {
+        let m = crate::data::slots::Manifest::open(dir)
+            .with_context(|| format!("--stats-from {}", dir.display()))?;
+        let frameskip = m
+            .raw
+            .get("frameskip")
+            .and_then(|v| v.as_u64())
+            .with_context(|| format!("{}: frameskip is missing", m.path.display()))?
+            as usize;
+        Ok(Self {
+            manifest: m.path.clone(),
+            sha256: m.sha256.clone(),
+            frameskip,
+            stats: m.raw["stats"].clone(),
+        })
+    }
+}
+
+/// Reads every task output and writes `<out>/manifest.json` atomically; its statistics are its
+/// own training demos' (or test demos', for a test-only folder), or `stats_from`'s.
+pub fn build_manifest(
+    data: &Path,
+    out: &Path,
+    files: &[PathBuf],
+    key: &JobKey,
+    stats_from: Option<&StatsSource>,
+) -> Result<PathBuf> {
+    if let Some(src) = stats_from {
+        ensure!(
+            src.frameskip == key.frameskip,
+            "--stats-from {}: made with frameskip {}, this folder with {}: its action statistics do not fit",
+            src.manifest.display(),
+            src.frameskip,
+            key.frameskip
+        );
+    }
     let mut tasks = vec![];
     let (mut act, mut pro) = (Moments::default(), Moments::default());
     let (mut n_demos, mut n_train, mut n_frames, mut n_train_frames) =
@@ -1230,7 +1289,13 @@ pub fn build_manifest(data: &Path, out: &Path, files: &[PathBuf], key: &JobKey) 
         "tasks": tasks,
         "totals": {"tasks": files.len(), "demos": n_demos, "train_demos": n_train,
                    "test_demos": n_demos - n_train, "frames": n_frames, "train_frames": n_train_frames},
-        "stats": {"split": stats_split, "action": act.to_json(), "proprio": pro.to_json()},
+        "stats": match stats_from {
+            None => json!({"split": stats_split, "action": act.to_json(), "proprio": pro.to_json()}),
+            // the source's own split stays in `from`; `split` says they are not this folder's
+            Some(src) => json!({"split": "stats-from", "action": src.stats["action"], "proprio": src.stats["proprio"],
+                                "from": {"manifest": src.manifest.display().to_string(), "manifest_sha256": src.sha256,
+                                         "split": src.stats["split"]}}),
+        },
     });
     // recorded when it is not the default, so that a default manifest is that of earlier builds
     if !key.split_role.is_both() {

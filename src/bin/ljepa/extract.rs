@@ -51,6 +51,9 @@ pub struct ExtractArgs {
     /// Which split the demos go to: both (per task, the last 10 % of the demos are test), train (every demo; a study's fine-tuning set) or test (every demo; a study's test set, whose normalisation statistics are then its own); recorded in manifest.json when not both
     #[arg(long, value_parser = crate::choice::<SplitRole>(), default_value = "both")]
     pub split_role: SplitRole,
+    /// Take the normalisation statistics of actions and proprio from this slots folder's manifest (a study's test set takes its fine-tuning set's, so that every model sees its training normalisation) [default: this folder's training demos, or its test demos for --split-role test]
+    #[arg(long, value_name = "SLOTS_DIR")]
+    pub stats_from: Option<PathBuf>,
     /// Hide the progress bar
     #[arg(long)]
     pub no_progress: bool,
@@ -76,6 +79,7 @@ pub fn run(a: &ExtractArgs) -> Result<()> {
         progress: !a.no_progress,
         precision: a.precision.dtype,
         split_role: a.split_role,
+        stats_from: a.stats_from.clone(),
     };
     let summary = run_job(&opts)?;
     Ok(report(&summary)?)

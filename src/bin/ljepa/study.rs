@@ -1,6 +1,6 @@
 //! `ljepa study splits`: a study's split manifest (`splits.json`) and the demos of its sets, then
 //! the leak check; `ljepa study check-leaks`: the leak check alone (`data::splits`,
-//! docs/protocol.md §2.1).
+//! docs/protocol.md §2.1); `ljepa study compare`: Table 1 across recipes and seeds (`report::study`).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -9,6 +9,7 @@ use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 
 use libero_jepa::data::splits::{LeakReport, Role, SetWritten, SplitManifest, StudySplits};
+use libero_jepa::report::study::{CompareOptions, Recipe};
 
 #[derive(Args, Debug, Clone)]
 pub struct StudyArgs {
@@ -23,6 +24,55 @@ pub enum StudyCommand {
     Splits(SplitsArgs),
     /// Check a split manifest's data: no test demo's frames or actions in any training set
     CheckLeaks(CheckLeaksArgs),
+    /// Table 1 across recipes with seeds, and paired differences between recipes, from one `ljepa report` over every run (two-level bootstrap: seeds, then the shared trajectories)
+    Compare(CompareArgs),
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct CompareArgs {
+    /// The action-sensitivity report (`ljepa report --out DIR` wrote DIR/report.json) that scored every run on the same test trajectories
+    #[arg(long)]
+    pub report: PathBuf,
+    /// A recipe and its runs, one per seed, by their checkpoint names in the report (a run folder's name, e.g. `v6b=v6b-s0,v6b-s1,v6b-s2`; the start is a recipe of one run); repeat for each, in table order
+    #[arg(long = "recipe", value_name = "NAME=RUN[,RUN...]", value_parser = parse_recipe, required = true)]
+    pub recipes: Vec<Recipe>,
+    /// A pair of recipes whose Δ (GT − Zero) difference Δ(a) − Δ(b) is estimated at every horizon; repeat for several
+    #[arg(long = "compare", value_name = "A:B", value_parser = parse_pair)]
+    pub comparisons: Vec<(String, String)>,
+    /// Bootstrap resamples of every interval
+    #[arg(long, default_value_t = 2000)]
+    pub resamples: usize,
+    /// Seed of the resampling
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output folder: study.json, study.md, figure1_delta_vs_horizon.png [default: print study.md only]
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+fn parse_recipe(s: &str) -> std::result::Result<Recipe, String> {
+    let (name, runs) = s
+        .split_once('=')
+        .ok_or_else(|| format!("{s:?}: expected NAME=RUN[,RUN...]"))?;
+    let runs: Vec<String> = runs.split(',').map(|r| r.trim().to_string()).collect();
+    if name.trim().is_empty() || runs.iter().any(|r| r.is_empty()) {
+        return Err(format!(
+            "{s:?}: expected NAME=RUN[,RUN...] with no empty name or run"
+        ));
+    }
+    Ok(Recipe {
+        name: name.trim().to_string(),
+        runs,
+    })
+}
+
+fn parse_pair(s: &str) -> std::result::Result<(String, String), String> {
+    match s.split_once(':') {
+        Some((a, b)) if !a.trim().is_empty() && !b.trim().is_empty() => {
+            Ok((a.trim().to_string(), b.trim().to_string()))
+        }
+        _ => Err(format!("{s:?}: expected A:B, two recipe names")),
+    }
 }
 
 #[derive(Args, Debug, Clone)]
@@ -76,6 +126,7 @@ pub fn run(a: &StudyArgs) -> Result<()> {
     match &a.command {
         StudyCommand::Splits(s) => splits(s),
         StudyCommand::CheckLeaks(c) => check_leaks(c),
+        StudyCommand::Compare(c) => compare(c),
     }
 }
 
@@ -170,6 +221,22 @@ fn check_leaks(a: &CheckLeaksArgs) -> Result<()> {
     report
         .ensure_clean()
         .with_context(|| format!("leak check of {}", a.splits.display()))
+}
+
+fn compare(a: &CompareArgs) -> Result<()> {
+    let out = libero_jepa::report::study::compare(&CompareOptions {
+        report: a.report.clone(),
+        recipes: a.recipes.clone(),
+        comparisons: a.comparisons.clone(),
+        resamples: a.resamples,
+        seed: a.seed,
+        out: a.out.clone(),
+    })?;
+    match &a.out {
+        Some(dir) => eprintln!("study compare: wrote {}", dir.join("study.md").display()),
+        None => print!("{}", out.markdown),
+    }
+    Ok(())
 }
 
 /// The folder a manifest's sets lie in: the manifest's own.

@@ -1,0 +1,450 @@
+//! The study's comparison of recipes (`ljepa study compare`, docs/protocol.md §3.6): one
+//! action-sensitivity report (`ljepa report`) scores the start and every fine-tuned run on the
+//! same test trajectories; this groups the runs by recipe (one run per seed) and puts every number
+//! of Table 1 and every difference between recipes on the two-level paired bootstrap of
+//! [`paired_bootstrap`] (seeds, then the shared trajectories), at every horizon.
+//!
+//! Nothing is rolled out again: the per-trajectory values of `report.json` are the input, so the
+//! comparison can be redrawn (other pairs, other resamples) without the predictors.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde_json::{json, Value};
+
+use super::action_sensitivity::CONDITIONS;
+use super::plot::{line_plot_png, Series};
+use super::stats::{paired_bootstrap, Estimate, PairedDifference, SeedPairing};
+use crate::error::{bail, ensure, Context, Result};
+use crate::formats::{REPORT_ACTION_SENSITIVITY, REPORT_STUDY_COMPARE};
+use crate::io::{sha256_file, write_bytes_atomic};
+
+/// One recipe: its name and the report's checkpoint names of its runs, one per seed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recipe {
+    /// The recipe's name in the tables and figures (e.g. `v6b`).
+    pub name: String,
+    /// The checkpoints' names in `report.json` (`checkpoints[].name`), one per seed.
+    pub runs: Vec<String>,
+}
+
+/// The inputs and settings of `ljepa study compare`.
+#[derive(Debug, Clone)]
+pub struct CompareOptions {
+    /// The action-sensitivity report (`report.json`) that scored every run.
+    pub report: PathBuf,
+    /// The recipes, in table order; the start (a recipe of one run) among them.
+    pub recipes: Vec<Recipe>,
+    /// Pairs (a, b) of recipe names: Δ(a) − Δ(b) at every horizon.
+    pub comparisons: Vec<(String, String)>,
+    /// Bootstrap resamples of every interval.
+    pub resamples: usize,
+    /// Seed of the resampling streams (each number has its own stream derived from it).
+    pub seed: u64,
+    /// Output folder: `study.json`, `study.md`, `figure1_delta_vs_horizon.png`.
+    pub out: Option<PathBuf>,
+}
+
+/// What `compare` returns (and, with `out`, writes).
+pub struct CompareOutput {
+    /// `study.json`: settings, the report's hash, every estimate and difference.
+    pub json: Value,
+    /// `study.md`: Table 1 across recipes and the paired differences.
+    pub markdown: String,
+}
+
+/// A recipe's per-seed, per-trajectory values of one quantity at one horizon.
+type Runs = Vec<Vec<f64>>;
+
+/// The quantities of Table 1, each a function of one run's per-trajectory values.
+const QUANTITIES: [&str; 9] = [
+    "gt",
+    "zero",
+    "random",
+    "shuffled",
+    "delta_zero",
+    "delta_random",
+    "delta_shuffled",
+    "persistence",
+    "gt_minus_persistence",
+];
+
+/// The report's per-trajectory numbers, read and checked.
+struct ReportValues {
+    horizons: Vec<usize>,
+    trajectories: usize,
+    /// checkpoint → condition → horizon → per trajectory
+    checkpoints: BTreeMap<String, BTreeMap<String, BTreeMap<usize, Vec<f64>>>>,
+    persistence: BTreeMap<usize, Vec<f64>>,
+}
+
+fn read_report(path: &Path) -> Result<(Value, ReportValues)> {
+    let p = path.display();
+    let text = std::fs::read_to_string(path).with_context(|| format!("{p}: cannot read"))?;
+    let json: Value = serde_json::from_str(&text)
+        .with_context(|| format!("{p}: not JSON (truncated or not a report?)"))?;
+    ensure!(
+        json["report"] == REPORT_ACTION_SENSITIVITY,
+        "{p}: not an action-sensitivity report (`report` is {}, `ljepa report` writes {REPORT_ACTION_SENSITIVITY:?})",
+        json["report"]
+    );
+    let horizons: Vec<usize> = serde_json::from_value(json["config"]["horizons"].clone())
+        .with_context(|| format!("{p}: config.horizons is missing or not a list of integers"))?;
+    ensure!(!horizons.is_empty(), "{p}: config.horizons is empty");
+    let per = &json["per_trajectory"];
+    let parse = |v: &Value, what: &str| -> Result<BTreeMap<usize, Vec<f64>>> {
+        let by_k: BTreeMap<String, Vec<Option<f64>>> = serde_json::from_value(v.clone())
+            .with_context(|| format!("{p}: per_trajectory.{what} is missing or malformed"))?;
+        let mut out = BTreeMap::new();
+        for (k, vals) in by_k {
+            let kk: usize = k
+                .parse()
+                .with_context(|| format!("{p}: per_trajectory.{what}: horizon {k:?}"))?;
+            let vals: Vec<f64> = vals
+                .into_iter()
+                .enumerate()
+                .map(|(i, v)| {
+                    v.filter(|x| x.is_finite()).with_context(|| {
+                        format!("{p}: per_trajectory.{what}, horizon {k}, trajectory {i} is not a finite number")
+                    })
+                })
+                .collect::<Result<_>>()?;
+            out.insert(kk, vals);
+        }
+        Ok(out)
+    };
+    let persistence = parse(&per["persistence"], "persistence")?;
+    let ck_map = per["checkpoints"]
+        .as_object()
+        .with_context(|| format!("{p}: per_trajectory.checkpoints is missing"))?;
+    let mut checkpoints = BTreeMap::new();
+    for (name, conds) in ck_map {
+        let mut by_cond = BTreeMap::new();
+        for c in CONDITIONS {
+            by_cond.insert(
+                c.to_string(),
+                parse(&conds[c], &format!("checkpoints.{name}.{c}"))?,
+            );
+        }
+        checkpoints.insert(name.clone(), by_cond);
+    }
+    let trajectories = persistence.values().next().map_or(0, |v| v.len());
+    ensure!(trajectories > 0, "{p}: no trajectories");
+    for &k in &horizons {
+        let n = persistence.get(&k).map(|v| v.len());
+        ensure!(
+            n == Some(trajectories),
+            "{p}: per_trajectory.persistence has no {trajectories} values at horizon {k}"
+        );
+        for (name, conds) in &checkpoints {
+            for (c, by_k) in conds {
+                ensure!(
+                    by_k.get(&k).map(|v| v.len()) == Some(trajectories),
+                    "{p}: per_trajectory.checkpoints.{name}.{c} has no {trajectories} values at horizon {k}"
+                );
+            }
+        }
+    }
+    Ok((
+        json,
+        ReportValues {
+            horizons,
+            trajectories,
+            checkpoints,
+            persistence,
+        },
+    ))
+}
+
+impl ReportValues {
+    /// One run's per-trajectory values of `quantity` at horizon `k`.
+    fn quantity(&self, run: &str, quantity: &str, k: usize) -> Vec<f64> {
+        let c = &self.checkpoints[run];
+        let v = |cond: &str| &c[cond][&k];
+        let pers = &self.persistence[&k];
+        let diff = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x - y).collect();
+        match quantity {
+            "gt" | "zero" | "random" | "shuffled" => v(quantity).clone(),
+            "delta_zero" => diff(v("gt"), v("zero")),
+            "delta_random" => diff(v("gt"), v("random")),
+            "delta_shuffled" => diff(v("gt"), v("shuffled")),
+            "persistence" => pers.clone(),
+            "gt_minus_persistence" => diff(v("gt"), pers),
+            _ => unreachable!("not a quantity of Table 1: {quantity}"),
+        }
+    }
+
+    fn runs(&self, recipe: &Recipe, quantity: &str, k: usize) -> Runs {
+        recipe
+            .runs
+            .iter()
+            .map(|r| self.quantity(r, quantity, k))
+            .collect()
+    }
+}
+
+/// The mean of a recipe's runs with the two-level interval (seeds, then trajectories).
+fn two_level_mean(runs: &Runs, resamples: usize, seed: u64) -> Result<PairedDifference> {
+    let zeros = vec![vec![0.0; runs[0].len()]];
+    paired_bootstrap(runs, &zeros, SeedPairing::Independent, resamples, seed)
+}
+
+/// A distinct resampling seed per number: the options' seed, the recipe or pair, the quantity
+/// and the horizon (so that no two intervals share a stream, and each is reproducible alone).
+fn stream_seed(seed: u64, group: usize, quantity: usize, horizon: usize) -> u64 {
+    seed.wrapping_mul(1_000_003)
+        .wrapping_add((group as u64) << 24 | (quantity as u64) << 12 | horizon as u64)
+}
+
+fn check_options(opts: &CompareOptions, r: &ReportValues) -> Result<()> {
+    let p = opts.report.display();
+    ensure!(!opts.recipes.is_empty(), "--recipe: give at least one");
+    ensure!(opts.resamples >= 1, "--resamples must be at least 1");
+    let mut seen_runs: Vec<&str> = vec![];
+    for (i, rec) in opts.recipes.iter().enumerate() {
+        ensure!(
+            !rec.name.is_empty() && !rec.runs.is_empty(),
+            "--recipe {}: needs NAME=RUN[,RUN...]",
+            rec.name
+        );
+        ensure!(
+            !opts.recipes[..i].iter().any(|o| o.name == rec.name),
+            "--recipe {}: named twice",
+            rec.name
+        );
+        for run in &rec.runs {
+            if !r.checkpoints.contains_key(run) {
+                let known: Vec<&String> = r.checkpoints.keys().collect();
+                bail!(
+                    "--recipe {}: {p} has no checkpoint named {run:?} (it has {known:?})",
+                    rec.name
+                );
+            }
+            ensure!(
+                !seen_runs.contains(&run.as_str()),
+                "--recipe {}: run {run:?} is given twice (each run is one seed of one recipe)",
+                rec.name
+            );
+            seen_runs.push(run);
+        }
+    }
+    for (a, b) in &opts.comparisons {
+        for n in [a, b] {
+            ensure!(
+                opts.recipes.iter().any(|r| &r.name == n),
+                "--compare {a}:{b}: no recipe named {n:?}"
+            );
+        }
+        ensure!(a != b, "--compare {a}:{b}: a recipe against itself");
+    }
+    Ok(())
+}
+
+/// Runs the comparison: reads the report, computes every estimate and difference, writes the
+/// outputs when `out` is set.
+pub fn compare(opts: &CompareOptions) -> Result<CompareOutput> {
+    let (report, r) = read_report(&opts.report)?;
+    check_options(opts, &r)?;
+    let report_sha = sha256_file(&opts.report)?;
+    let mut table = vec![];
+    for (gi, rec) in opts.recipes.iter().enumerate() {
+        for (hi, &k) in r.horizons.iter().enumerate() {
+            let mut est = serde_json::Map::new();
+            for (qi, q) in QUANTITIES.iter().enumerate() {
+                let runs = r.runs(rec, q, k);
+                let e = two_level_mean(&runs, opts.resamples, stream_seed(opts.seed, gi, qi, hi))
+                    .with_context(|| format!("recipe {}, {q} at horizon {k}", rec.name))?;
+                est.insert(q.to_string(), json!(e));
+            }
+            let per_seed: Vec<f64> = rec
+                .runs
+                .iter()
+                .map(|run| super::stats::mean(&r.quantity(run, "delta_zero", k)))
+                .collect();
+            table.push(
+                json!({"recipe": rec.name, "horizon": k, "seeds": rec.runs.len(),
+                              "estimates": est, "delta_zero_per_seed": per_seed}),
+            );
+        }
+    }
+    let mut diffs = vec![];
+    let offset = opts.recipes.len();
+    for (pi, (a, b)) in opts.comparisons.iter().enumerate() {
+        let ra = opts.recipes.iter().find(|x| &x.name == a).expect("checked");
+        let rb = opts.recipes.iter().find(|x| &x.name == b).expect("checked");
+        for (hi, &k) in r.horizons.iter().enumerate() {
+            let d = paired_bootstrap(
+                &r.runs(ra, "delta_zero", k),
+                &r.runs(rb, "delta_zero", k),
+                // recipes are fine-tuned independently: seed i of one is not seed i of another
+                SeedPairing::Independent,
+                opts.resamples,
+                stream_seed(opts.seed, offset + pi, QUANTITIES.len(), hi),
+            )
+            .with_context(|| format!("--compare {a}:{b} at horizon {k}"))?;
+            diffs.push(
+                json!({"a": a, "b": b, "horizon": k, "quantity": "delta_zero",
+                              "difference": d, "supports": supports(&d)}),
+            );
+        }
+    }
+    let json = json!({
+        "report": REPORT_STUDY_COMPARE,
+        "ljepa_version": env!("CARGO_PKG_VERSION"),
+        "config": {
+            "recipes": opts.recipes.iter().map(|r| json!({"name": r.name, "runs": r.runs})).collect::<Vec<_>>(),
+            "comparisons": opts.comparisons.iter().map(|(a, b)| json!([a, b])).collect::<Vec<_>>(),
+            "resamples": opts.resamples, "seed": opts.seed,
+            "interval": "two-level percentile bootstrap: seeds (runs), then the shared trajectories (src/report/stats.rs paired_bootstrap); recipes' seeds independent",
+        },
+        "inputs": {
+            "report": opts.report.display().to_string(), "report_sha256": report_sha,
+            "slots_manifest_sha256": report["inputs"]["manifest_sha256"],
+            "checkpoints": report["checkpoints"],
+            "trajectories": r.trajectories,
+        },
+        "horizons": r.horizons,
+        "table": table,
+        "differences": diffs,
+    });
+    let markdown = markdown(opts, &r, &json);
+    if let Some(out) = &opts.out {
+        write_outputs(out, &json, &markdown, &r.horizons)?;
+    }
+    Ok(CompareOutput { json, markdown })
+}
+
+/// What an interval supports: a sign where it excludes 0, otherwise nothing.
+fn supports(d: &PairedDifference) -> &'static str {
+    if d.lo > 0.0 {
+        "a > b"
+    } else if d.hi < 0.0 {
+        "a < b"
+    } else {
+        "not resolved (the interval holds 0)"
+    }
+}
+
+fn est_of(v: &Value) -> Estimate {
+    Estimate {
+        mean: v["mean"].as_f64().unwrap_or(f64::NAN),
+        lo: v["lo"].as_f64().unwrap_or(f64::NAN),
+        hi: v["hi"].as_f64().unwrap_or(f64::NAN),
+        n: v["trajectories"].as_u64().unwrap_or(0) as usize,
+    }
+}
+
+fn fmt(v: &Value, prec: usize) -> String {
+    let e = est_of(v);
+    format!("{:.p$} [{:.p$}, {:.p$}]", e.mean, e.lo, e.hi, p = prec)
+}
+
+fn markdown(opts: &CompareOptions, r: &ReportValues, json: &Value) -> String {
+    let mut md = String::from("# The study: Table 1 across recipes (docs/protocol.md §3.6)\n\n");
+    md += &format!(
+        "cos@k on {} test trajectories (the same for every run); each recipe's mean over its seeds and the trajectories, [95 % two-level bootstrap interval: seeds, then trajectories; {} resamples]. Δ = GT − Zero; Pers. = persistence (the last history frame repeated).\n\n",
+        r.trajectories, opts.resamples
+    );
+    let rows = json["table"].as_array().cloned().unwrap_or_default();
+    for &k in &r.horizons {
+        md += &format!("## Horizon k = {k}\n\n| recipe | seeds | GT | Zero | Random | Shuffled | Δ | GT − Rand | GT − Pers. |\n|---|---|---|---|---|---|---|---|---|\n");
+        for row in rows.iter().filter(|x| x["horizon"] == k) {
+            let e = &row["estimates"];
+            md += &format!(
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                row["recipe"].as_str().unwrap_or("?"),
+                row["seeds"],
+                fmt(&e["gt"], 3),
+                fmt(&e["zero"], 3),
+                fmt(&e["random"], 3),
+                fmt(&e["shuffled"], 3),
+                fmt(&e["delta_zero"], 4),
+                fmt(&e["delta_random"], 4),
+                fmt(&e["gt_minus_persistence"], 4),
+            );
+        }
+        if let Some(row) = rows.iter().find(|x| x["horizon"] == k) {
+            md += &format!(
+                "| persistence | – | {} | | | | | | |\n",
+                fmt(&row["estimates"]["persistence"], 3)
+            );
+        }
+        md += "\n";
+    }
+    let diffs = json["differences"].as_array().cloned().unwrap_or_default();
+    if !diffs.is_empty() {
+        md += "## Paired differences between recipes: Δ(a) − Δ(b)\n\n| a | b |";
+        for &k in &r.horizons {
+            md += &format!(" k = {k} |");
+        }
+        md += "\n|---|---|";
+        md += &"---|".repeat(r.horizons.len());
+        md += "\n";
+        for (a, b) in &opts.comparisons {
+            md += &format!("| {a} | {b} |");
+            for &k in &r.horizons {
+                let d = diffs
+                    .iter()
+                    .find(|d| d["a"] == a.as_str() && d["b"] == b.as_str() && d["horizon"] == k);
+                md += &match d {
+                    Some(d) => format!(" {} {} |", fmt(&d["difference"], 4), mark(d)),
+                    None => " – |".into(),
+                };
+            }
+            md += "\n";
+        }
+        md += "\n(+: the interval lies above 0, −: below, ·: it holds 0, nothing shown.)\n";
+    }
+    md
+}
+
+fn mark(d: &Value) -> &'static str {
+    match d["supports"].as_str() {
+        Some("a > b") => "+",
+        Some("a < b") => "−",
+        _ => "·",
+    }
+}
+
+fn write_outputs(out: &Path, json: &Value, md: &str, horizons: &[usize]) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
+    crate::io::remove_dead_temps(out);
+    let mut text = serde_json::to_string_pretty(json)?;
+    text.push('\n');
+    write_bytes_atomic(&out.join("study.json"), text.as_bytes())?;
+    write_bytes_atomic(&out.join("study.md"), md.as_bytes())?;
+    let mut series = vec![];
+    let recipes: Vec<&str> = json["config"]["recipes"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|r| r["name"].as_str()).collect())
+        .unwrap_or_default();
+    for name in recipes {
+        let mut points = vec![];
+        for &k in horizons {
+            if let Some(row) = json["table"]
+                .as_array()
+                .and_then(|t| t.iter().find(|x| x["recipe"] == name && x["horizon"] == k))
+            {
+                points.push((k as f64, est_of(&row["estimates"]["delta_zero"])));
+            }
+        }
+        let seeds = json["config"]["recipes"]
+            .as_array()
+            .and_then(|a| a.iter().find(|r| r["name"] == name))
+            .and_then(|r| r["runs"].as_array().map(|x| x.len()))
+            .unwrap_or(0);
+        let label = if seeds == 1 {
+            format!("{name} (1 run)")
+        } else {
+            format!("{name} ({seeds} seeds)")
+        };
+        series.push(Series { label, points });
+    }
+    line_plot_png(
+        &out.join("figure1_delta_vs_horizon.png"),
+        "Action sensitivity against horizon (mean, 95 % two-level bootstrap interval)",
+        "horizon k (predicted frames)",
+        "Δ = cos@k(GT actions) − cos@k(zero actions)",
+        &series,
+    )
+}
