@@ -292,3 +292,65 @@ fn extract_split_role_test_and_train_take_every_demo_and_the_default_is_unchange
     assert_eq!(code, Some(1), "{err}");
     assert!(err.contains("other settings"), "{err}");
 }
+
+#[test]
+fn extract_stats_from_gives_a_test_set_the_fine_tuning_sets_statistics() {
+    let tmp = tempfile::tempdir().unwrap();
+    let study = tmp.path().join("study");
+    let (code, err) = run(&tiny_splits(&study));
+    assert_eq!(code, Some(0), "{err}");
+    let finetune = tmp.path().join("finetune");
+    let (code, err) = extract(&study.join("finetune"), &finetune, &[]);
+    assert_eq!(code, Some(0), "{err}");
+    let own = tmp.path().join("own");
+    let (code, err) = extract(&study.join("test"), &own, &["--split-role", "test"]);
+    assert_eq!(code, Some(0), "{err}");
+    let taken = tmp.path().join("taken");
+    let (code, err) = extract(
+        &study.join("test"),
+        &taken,
+        &["--split-role", "test", "--stats-from", p(&finetune)],
+    );
+    assert_eq!(code, Some(0), "{err}");
+
+    let (f, o, t) = (
+        manifest_json(&finetune),
+        manifest_json(&own),
+        manifest_json(&taken),
+    );
+    // the statistics are the fine-tuning set's, bit for bit, with where they came from
+    assert_eq!(t["stats"]["action"], f["stats"]["action"]);
+    assert_eq!(t["stats"]["proprio"], f["stats"]["proprio"]);
+    assert_ne!(t["stats"]["action"], o["stats"]["action"]);
+    assert_eq!(t["stats"]["split"], "stats-from");
+    assert_eq!(t["stats"]["from"]["split"], "train");
+    let fm = Manifest::open(&finetune).unwrap();
+    assert_eq!(t["stats"]["from"]["manifest_sha256"], fm.sha256.as_str());
+    // and they are what a reader of the test folder normalises with; nothing else changed
+    let m = Manifest::open(&taken).unwrap();
+    assert_eq!(m.action_stats.mean, fm.action_stats.mean);
+    assert_eq!(m.proprio_stats.std, fm.proprio_stats.std);
+    assert_eq!(t["tasks"], o["tasks"]);
+
+    // a source of another frameskip cannot normalise these actions: refused, naming it
+    let k2 = tmp.path().join("k2");
+    let (code, err) = extract(&study.join("finetune"), &k2, &["--frameskip", "2"]);
+    assert_eq!(code, Some(0), "{err}");
+    let refused = tmp.path().join("refused");
+    let (code, err) = extract(
+        &study.join("test"),
+        &refused,
+        &["--split-role", "test", "--stats-from", p(&k2)],
+    );
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("frameskip 2") && err.contains(p(&k2)), "{err}");
+    assert!(!refused.join("manifest.json").exists());
+    // and a folder with no manifest is named
+    let (code, err) = extract(
+        &study.join("test"),
+        &refused,
+        &["--split-role", "test", "--stats-from", p(&study)],
+    );
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("--stats-from"), "{err}");
+}

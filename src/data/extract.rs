@@ -862,6 +862,15 @@ fn run_in(
         dtype: opts.precision.name().into(),
         split_role: opts.split_role,
     };
+    // read and checked before any work: a source that cannot serve is refused up front
+    let stats_from = opts
+        .stats_from
+        .as_deref()
+        .map(StatsSource::read)
+        .transpose()?;
+    if let Some(src) = &stats_from {
+        src.check_fits(&key)?;
+    }
     let mine = shard_indices(files.len(), opts.shard);
     let mut summary = Summary {
         tasks_total: files.len(),
@@ -914,7 +923,7 @@ fn run_in(
     } else {
         0.0
     };
-    finish_manifest(opts, &files, &key, &mut summary)?;
+    finish_manifest(opts, &files, &key, stats_from.as_ref(), &mut summary)?;
     Ok(summary)
 }
 
@@ -1072,6 +1081,7 @@ fn finish_manifest(
     opts: &ExtractOptions,
     files: &[PathBuf],
     key: &JobKey,
+    stats_from: Option<&StatsSource>,
     summary: &mut Summary,
 ) -> Result<()> {
     // The manifest needs every task file of the folder, whichever shard made it.
@@ -1080,12 +1090,7 @@ fn finish_manifest(
         .filter(|p| !output_path(&opts.data, &opts.out, p).exists())
         .collect();
     if missing.is_empty() && summary.failed.is_empty() {
-        let stats = opts
-            .stats_from
-            .as_deref()
-            .map(StatsSource::read)
-            .transpose()?;
-        let m = build_manifest(&opts.data, &opts.out, files, key, stats.as_ref())?;
+        let m = build_manifest(&opts.data, &opts.out, files, key, stats_from)?;
         summary.manifest = Some(m.display().to_string());
     } else if summary.failed.is_empty() {
         tracing::info!(
@@ -1164,6 +1169,18 @@ impl StatsSource {
             stats: m.raw["stats"].clone(),
         })
     }
+
+    /// Refuses a source whose action statistics do not fit this job's rows (another frameskip).
+    pub fn check_fits(&self, key: &JobKey) -> Result<()> {
+        ensure!(
+            self.frameskip == key.frameskip,
+            "--stats-from {}: made with frameskip {}, this folder with {}: its action statistics do not fit",
+            self.manifest.display(),
+            self.frameskip,
+            key.frameskip
+        );
+        Ok(())
+    }
 }
 
 /// Reads every task output and writes `<out>/manifest.json` atomically; its statistics are its
@@ -1176,13 +1193,7 @@ pub fn build_manifest(
     stats_from: Option<&StatsSource>,
 ) -> Result<PathBuf> {
     if let Some(src) = stats_from {
-        ensure!(
-            src.frameskip == key.frameskip,
-            "--stats-from {}: made with frameskip {}, this folder with {}: its action statistics do not fit",
-            src.manifest.display(),
-            src.frameskip,
-            key.frameskip
-        );
+        src.check_fits(key)?;
     }
     let mut tasks = vec![];
     let (mut act, mut pro) = (Moments::default(), Moments::default());
