@@ -221,6 +221,8 @@ struct Fixture {
     /// version.
     corrupt_study: PathBuf,
     other_version_study: PathBuf,
+    /// A small action-sensitivity report (`ljepa study compare`'s input): one checkpoint `a0`.
+    study_report: PathBuf,
 }
 
 /// The shared fixture, made by the first case to ask for it; a set-up that failed fails every
@@ -502,6 +504,21 @@ fn make_fixture() -> Fixture {
         "{\"format\": \"ljepa-splits\", \"sets\": [",
     );
     let other_version_study = study_dir("other_version_study", &splits);
+    let study_report = {
+        let per_k = serde_json::json!({"1": [0.9, 0.8, 0.7]});
+        let conds =
+            serde_json::json!({"gt": per_k, "zero": per_k, "random": per_k, "shuffled": per_k});
+        let r = serde_json::json!({
+            "report": "action_sensitivity",
+            "config": {"horizons": [1]},
+            "inputs": {},
+            "checkpoints": [{"name": "a0"}],
+            "per_trajectory": {"persistence": per_k, "checkpoints": {"a0": conds}},
+        });
+        let p = inp.join("study_report.json");
+        std::fs::write(&p, serde_json::to_string(&r).unwrap()).unwrap();
+        p
+    };
 
     Fixture {
         made: listing(&base, Some(&outs)),
@@ -557,6 +574,7 @@ fn make_fixture() -> Fixture {
         hist_nan,
         corrupt_study,
         other_version_study,
+        study_report,
     }
 }
 
@@ -1686,6 +1704,35 @@ hostile_cases! { c;
     study_check_leaks_not_a_manifest => ("study check-leaks", "a slots manifest as --splits",
         argv!["study", "check-leaks", "--splits", c.slots.join("manifest.json")],
         s(c.slots.join("manifest.json"))),
+
+    study_compare_missing_report => ("study compare", "--report missing",
+        argv!["study", "compare", "--report", &c.bad.missing, "--recipe", "v6b=a0"], s(&c.bad.missing)),
+    study_compare_folder_as_report => ("study compare", "--report a folder",
+        argv!["study", "compare", "--report", &c.bad.a_folder, "--recipe", "v6b=a0"], s(&c.bad.a_folder)),
+    study_compare_slots_manifest_as_report => ("study compare", "a slots manifest as --report",
+        argv!["study", "compare", "--report", c.slots.join("manifest.json"), "--recipe", "v6b=a0"],
+        "not an action-sensitivity report"),
+    study_compare_unknown_run => ("study compare", "a recipe run the report does not hold",
+        argv!["study", "compare", "--report", &c.study_report, "--recipe", "v6b=a0,a9"], "\"a9\""),
+    study_compare_recipe_without_runs => ("study compare", "--recipe without =RUN",
+        argv!["study", "compare", "--report", &c.study_report, "--recipe", "v6b"], "NAME=RUN"),
+    study_compare_pair_without_colon => ("study compare", "--compare without A:B",
+        argv!["study", "compare", "--report", &c.study_report, "--recipe", "v6b=a0", "--compare", "v6b"], "A:B"),
+    study_compare_unknown_pair => ("study compare", "--compare naming no recipe",
+        argv!["study", "compare", "--report", &c.study_report, "--recipe", "v6b=a0", "--compare", "v6b:v6e"],
+        "no recipe named \"v6e\""),
+    study_compare_zero_resamples => ("study compare", "--resamples 0",
+        argv!["study", "compare", "--report", &c.study_report, "--recipe", "v6b=a0", "--resamples", "0"],
+        "--resamples"),
+    study_compare_out_under_proc => ("study compare", "--out under /proc",
+        argv!["study", "compare", "--report", &c.study_report, "--recipe", "v6b=a0", "--out", &c.proc_out],
+        "/proc/ljepa-test"),
+    extract_stats_from_missing => ("extract", "--stats-from missing",
+        c.extract(&c.encoder, &c.data, &["--stats-from", c.nope.to_str().unwrap()]), s(&c.nope)),
+    extract_stats_from_without_manifest => ("extract", "--stats-from a folder without manifest.json",
+        c.extract(&c.encoder, &c.data, &["--stats-from", c.no_manifest.to_str().unwrap()]), "--stats-from"),
+    extract_stats_from_broken_manifest => ("extract", "--stats-from a folder whose manifest is not JSON",
+        c.extract(&c.encoder, &c.data, &["--stats-from", c.broken_json.to_str().unwrap()]), s(&c.broken_json)),
 
     // ---- no subcommand
     no_subcommand => ("(none)", "no subcommand", vec![], "Usage"),
