@@ -57,6 +57,14 @@ demo: build demo-weights
     {{ljepa}} aloe train --slots out/demo/slots --out out/demo/aloe --steps 600 --batch 16 --layers 2 --frames 8 --input-dim 8 --heads 4 --ffn-dim 64 --cls-mlp-dim 32 --dropout 0 --eval-every 100 --seed 0 --resume
     {{ljepa}} sweep --slots out/demo/slots --aloe out/demo/aloe/head.safetensors --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --seed 0 --out out/demo/sweep
 
+# the embedded study (docs/protocol.md §2.1, §3.6; docs/results.md): splits that cannot leak (checked on
+# the files), the pretrained start and v6b, v6e and v6b-lr5 fine-tuned with three seeds each, Table 1
+# on 100 test trajectories with two-level paired intervals, Figure 1 against horizon, Figure 2, and the
+# Figure 3 sweep on the late-divergence family; writes out/study (stage wall times in
+# out/study/timings.tsv); every stage resumes if killed. Settings: scripts/study.sh's variables
+study: build demo-weights
+    bash scripts/study.sh
+
 # planning with the demo's v6b and v6e checkpoints (after `just demo`): offline on its test slots, and the closed-loop ladder in the
 # synthetic world under the public evaluate-from-dataset protocol (docs/planning.md §4): one seed, 50 episodes; the true-state rung at
 # the public CEM 300 × 30 × 30, the world models at 64 × 8 × 8 (the public size costs ≈ 80 s per plan on a 2-core host); one world-model
