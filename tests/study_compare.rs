@@ -72,6 +72,7 @@ fn opts(report: &Path, recipes: Vec<Recipe>, comparisons: &[(&str, &str)]) -> Co
             .iter()
             .map(|(a, b)| (a.to_string(), b.to_string()))
             .collect(),
+        sweep: None,
         resamples: 400,
         seed: 0,
         out: None,
@@ -298,4 +299,116 @@ fn study_compare_refuses_bad_reports_and_recipes_naming_the_problem() {
     let p = write(tmp.path(), &short);
     let e = err(opts(&p, vec![recipe("v6b", &["a0"])], &[]));
     assert!(e.contains("a0.gt") && e.contains("horizon 1"), "{e}");
+}
+
+/// A sweep over `t` trajectories with fractions 0.5 and 0.8: trajectory i's answer is i % 4;
+/// `right(name, f, i)` says whether the checkpoint's logits put the answer first.
+fn sweep(t: usize, names: &[&str], right: &dyn Fn(&str, f64, usize) -> bool) -> Value {
+    let logits = |ok: bool, i: usize| -> Value {
+        let ans = i % 4;
+        let mut l = vec![0.0f64; 4];
+        // wrong: a distractor ties the answer (a tie counts as wrong) or beats it
+        l[ans] = if ok { 2.0 } else { 1.0 };
+        l[(ans + 1) % 4] = if ok {
+            1.0
+        } else if i % 2 == 0 {
+            1.0
+        } else {
+            3.0
+        };
+        json!(l)
+    };
+    let fr = [0.5, 0.8];
+    let mut cks = serde_json::Map::new();
+    for n in names {
+        let mut by_f = serde_json::Map::new();
+        for f in fr {
+            by_f.insert(
+                format!("{f}"),
+                json!((0..t)
+                    .map(|i| logits(right(n, f, i), i))
+                    .collect::<Vec<_>>()),
+            );
+        }
+        cks.insert(n.to_string(), Value::Object(by_f));
+    }
+    json!({
+        "report": "horizon_sweep",
+        "config": {"fractions": fr, "chance": 0.25},
+        "inputs": {"head": {"file": "head.safetensors", "sha256": "00"}, "manifest_sha256": "00"},
+        "trajectories": (0..t).map(|i| json!({"answer": i % 4, "observed": {"0.5": 5, "0.8": 8}})).collect::<Vec<_>>(),
+        "logits": {
+            "ground_truth": (0..t).map(|i| logits(i % 10 != 0, i)).collect::<Vec<_>>(),
+            "checkpoints": cks,
+        },
+    })
+}
+
+#[test]
+fn study_compare_sweep_is_accuracy_per_recipe_paired_against_ground_truth() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = 40;
+    let a = |i: usize, _k: usize| (0.9 + wobble(i, 1), 0.8);
+    let rpath = write(tmp.path(), &report(4, &[("s", &a), ("e0", &a), ("e1", &a)]));
+    // the start is right on half the trajectories at f = 0.5; e0 and e1 wherever GT is, at 0.8
+    let right = |n: &str, f: f64, i: usize| match (n, f) {
+        ("s", 0.5) => i % 2 == 0,
+        (_, 0.8) => i % 10 != 0,
+        _ => i % 4 == 0,
+    };
+    let spath = tmp.path().join("sweep.json");
+    std::fs::write(
+        &spath,
+        serde_json::to_string(&sweep(t, &["s", "e0", "e1"], &right)).unwrap(),
+    )
+    .unwrap();
+    let mut o = opts(
+        &rpath,
+        vec![recipe("oc-jepa", &["s"]), recipe("v6e", &["e0", "e1"])],
+        &[],
+    );
+    o.sweep = Some(spath.clone());
+    o.out = Some(tmp.path().join("out"));
+    let out = compare(&o).unwrap();
+    let sw = &out.json["sweep"];
+    assert_eq!(sw["trajectories"], t);
+    assert!((sw["ground_truth"]["mean"].as_f64().unwrap() - 0.9).abs() < 1e-12);
+    let row = |r: &str, f: f64| {
+        sw["table"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|x| x["recipe"] == r && x["fraction"].as_f64() == Some(f))
+            .unwrap()
+            .clone()
+    };
+    let s5 = row("oc-jepa", 0.5);
+    assert!((s5["accuracy"]["mean"].as_f64().unwrap() - 0.5).abs() < 1e-12);
+    assert!((s5["minus_ground_truth"]["mean"].as_f64().unwrap() + 0.4).abs() < 1e-12);
+    assert_eq!(s5["supports"], "a < b");
+    assert!((s5["predicted_percent"].as_f64().unwrap() - 50.0).abs() < 1e-9);
+    // equal to ground truth on every trajectory: the difference is exactly 0, not resolved
+    let e8 = row("v6e", 0.8);
+    assert_eq!(e8["minus_ground_truth"]["mean"].as_f64().unwrap(), 0.0);
+    assert_eq!(e8["minus_ground_truth"]["lo"].as_f64().unwrap(), 0.0);
+    assert!(e8["supports"].as_str().unwrap().starts_with("not resolved"));
+    assert!(tmp.path().join("out/figure3_task_match.png").is_file());
+    assert!(out.markdown.contains("## Figure 3"));
+
+    // a recipe the sweep did not score is named
+    let mut bad = sweep(t, &["s", "e0"], &right);
+    std::fs::write(&spath, serde_json::to_string(&bad).unwrap()).unwrap();
+    o.out = None;
+    let e = compare(&o).err().unwrap().to_string();
+    assert!(e.contains("\"e1\"") && e.contains("sweep"), "{e}");
+    // a NaN logit is named by checkpoint, fraction and trajectory
+    bad["logits"]["checkpoints"]["e0"]["0.8"][3][1] = Value::Null;
+    bad["logits"]["checkpoints"]["e1"] = bad["logits"]["checkpoints"]["e0"].clone();
+    std::fs::write(&spath, serde_json::to_string(&bad).unwrap()).unwrap();
+    let e = compare(&o).err().unwrap().to_string();
+    assert!(e.contains("e0.0.8") && e.contains("trajectory 3"), "{e}");
+    // an action-sensitivity report given as the sweep
+    o.sweep = Some(rpath.clone());
+    let e = compare(&o).err().unwrap().to_string();
+    assert!(e.contains("not a horizon sweep"), "{e}");
 }

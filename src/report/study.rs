@@ -13,10 +13,10 @@ use std::path::{Path, PathBuf};
 use serde_json::{json, Value};
 
 use super::action_sensitivity::CONDITIONS;
-use super::plot::{line_plot_png, Series};
+use super::plot::{line_plot_png, line_plot_png_with_refs, RefLine, Series};
 use super::stats::{paired_bootstrap, Estimate, PairedDifference, SeedPairing};
 use crate::error::{bail, ensure, Context, Result};
-use crate::formats::{REPORT_ACTION_SENSITIVITY, REPORT_STUDY_COMPARE};
+use crate::formats::{REPORT_ACTION_SENSITIVITY, REPORT_HORIZON_SWEEP, REPORT_STUDY_COMPARE};
 use crate::io::{sha256_file, write_bytes_atomic};
 
 /// One recipe: its name and the report's checkpoint names of its runs, one per seed.
@@ -37,6 +37,10 @@ pub struct CompareOptions {
     pub recipes: Vec<Recipe>,
     /// Pairs (a, b) of recipe names: Δ(a) − Δ(b) at every horizon.
     pub comparisons: Vec<(String, String)>,
+    /// The horizon sweep (`ljepa sweep`'s sweep.json) over the same checkpoints, for
+    /// Figure 3 across recipes: accuracy per recipe and fraction, paired against the head on
+    /// ground-truth slots over the same trajectories.
+    pub sweep: Option<PathBuf>,
     /// Bootstrap resamples of every interval.
     pub resamples: usize,
     /// Seed of the resampling streams (each number has its own stream derived from it).
@@ -183,6 +187,159 @@ impl ReportValues {
     }
 }
 
+/// The sweep's per-trajectory correctness: 1 where the head's arg-max logit is the answer (a tie
+/// with a distractor counts as wrong, as the sweep scores it), else 0.
+struct SweepValues {
+    /// Observed fractions f, as the sweep lists them.
+    fractions: Vec<f64>,
+    /// Their keys in sweep.json (the shortest decimal).
+    keys: Vec<String>,
+    chance: f64,
+    /// The head on ground-truth slots.
+    ground_truth: Vec<f64>,
+    /// checkpoint → fraction key → per trajectory
+    checkpoints: BTreeMap<String, BTreeMap<String, Vec<f64>>>,
+}
+
+fn correctness(logits: &Value, answers: &[usize], what: &str, p: &str) -> Result<Vec<f64>> {
+    let rows = logits
+        .as_array()
+        .with_context(|| format!("{p}: logits.{what} is missing"))?;
+    ensure!(
+        rows.len() == answers.len(),
+        "{p}: logits.{what} has {} trajectories, the sweep {}",
+        rows.len(),
+        answers.len()
+    );
+    rows.iter()
+        .zip(answers)
+        .enumerate()
+        .map(|(i, (row, &ans))| {
+            let l: Vec<f64> = serde_json::from_value(row.clone()).with_context(|| {
+                format!("{p}: logits.{what}, trajectory {i} is not a list of numbers")
+            })?;
+            ensure!(
+                ans < l.len() && l.iter().all(|x| x.is_finite()),
+                "{p}: logits.{what}, trajectory {i}: {} logits for answer {ans}, or one not finite",
+                l.len()
+            );
+            let right = l.iter().enumerate().all(|(j, &x)| j == ans || x < l[ans]);
+            Ok(if right { 1.0 } else { 0.0 })
+        })
+        .collect()
+}
+
+fn read_sweep(path: &Path) -> Result<(Value, SweepValues)> {
+    let p = path.display().to_string();
+    let text = std::fs::read_to_string(path).with_context(|| format!("{p}: cannot read"))?;
+    let json: Value = serde_json::from_str(&text)
+        .with_context(|| format!("{p}: not JSON (truncated or not a sweep?)"))?;
+    ensure!(
+        json["report"] == REPORT_HORIZON_SWEEP,
+        "{p}: not a horizon sweep (`report` is {}, `ljepa sweep` writes {REPORT_HORIZON_SWEEP:?})",
+        json["report"]
+    );
+    let fractions: Vec<f64> = serde_json::from_value(json["config"]["fractions"].clone())
+        .with_context(|| format!("{p}: config.fractions is missing"))?;
+    let answers: Vec<usize> = json["trajectories"]
+        .as_array()
+        .with_context(|| format!("{p}: trajectories is missing"))?
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            t["answer"]
+                .as_u64()
+                .map(|a| a as usize)
+                .with_context(|| format!("{p}: trajectories[{i}].answer is missing"))
+        })
+        .collect::<Result<_>>()?;
+    ensure!(!answers.is_empty(), "{p}: no trajectories");
+    // the keys as the sweep wrote them: each trajectory's `observed` map is keyed the same way
+    let keys: Vec<String> = fractions
+        .iter()
+        .map(|f| {
+            let k = format!("{f}");
+            ensure!(
+                json["trajectories"][0]["observed"].get(&k).is_some(),
+                "{p}: fraction {f} has no entry in trajectories[0].observed"
+            );
+            Ok(k)
+        })
+        .collect::<Result<_>>()?;
+    let ground_truth = correctness(
+        &json["logits"]["ground_truth"],
+        &answers,
+        "ground_truth",
+        &p,
+    )?;
+    let mut checkpoints = BTreeMap::new();
+    let cks = json["logits"]["checkpoints"]
+        .as_object()
+        .with_context(|| format!("{p}: logits.checkpoints is missing"))?;
+    for (name, by_f) in cks {
+        let mut m = BTreeMap::new();
+        for k in &keys {
+            m.insert(
+                k.clone(),
+                correctness(&by_f[k], &answers, &format!("checkpoints.{name}.{k}"), &p)?,
+            );
+        }
+        checkpoints.insert(name.clone(), m);
+    }
+    let chance = json["config"]["chance"].as_f64().unwrap_or(f64::NAN);
+    Ok((
+        json,
+        SweepValues {
+            fractions,
+            keys,
+            chance,
+            ground_truth,
+            checkpoints,
+        },
+    ))
+}
+
+/// Figure 3 across recipes: per recipe and fraction, the accuracy over its seeds and the
+/// trajectories, and its difference from the ground-truth-slot accuracy on the same
+/// trajectories, both with the two-level interval.
+fn sweep_table(opts: &CompareOptions, sw: &SweepValues, p: &str) -> Result<Vec<Value>> {
+    let mut rows = vec![];
+    let gt = vec![sw.ground_truth.clone()];
+    for (gi, rec) in opts.recipes.iter().enumerate() {
+        for run in &rec.runs {
+            ensure!(
+                sw.checkpoints.contains_key(run),
+                "--recipe {}: the sweep {p} has no checkpoint named {run:?} (it has {:?})",
+                rec.name,
+                sw.checkpoints.keys().collect::<Vec<_>>()
+            );
+        }
+        for (fi, (f, k)) in sw.fractions.iter().zip(&sw.keys).enumerate() {
+            let runs: Runs = rec
+                .runs
+                .iter()
+                .map(|r| sw.checkpoints[r][k].clone())
+                .collect();
+            // tags past the action-sensitivity report's: quantity index QUANTITIES.len() + 1, + 2
+            let q = QUANTITIES.len();
+            let acc = two_level_mean(&runs, opts.resamples, stream_seed(opts.seed, gi, q + 1, fi))?;
+            let vs_gt = paired_bootstrap(
+                &runs,
+                &gt,
+                SeedPairing::Independent,
+                opts.resamples,
+                stream_seed(opts.seed, gi, q + 2, fi),
+            )?;
+            rows.push(
+                json!({"recipe": rec.name, "fraction": f, "predicted_percent": 100.0 * (1.0 - f),
+                             "seeds": rec.runs.len(), "accuracy": acc, "minus_ground_truth": vs_gt,
+                             "supports": supports(&vs_gt)}),
+            );
+        }
+    }
+    Ok(rows)
+}
+
 /// The mean of a recipe's runs with the two-level interval (seeds, then trajectories).
 fn two_level_mean(runs: &Runs, resamples: usize, seed: u64) -> Result<PairedDifference> {
     let zeros = vec![vec![0.0; runs[0].len()]];
@@ -267,6 +424,25 @@ pub fn compare(opts: &CompareOptions) -> Result<CompareOutput> {
             );
         }
     }
+    let sweep = match &opts.sweep {
+        None => None,
+        Some(path) => {
+            let (sj, sw) = read_sweep(path)?;
+            let rows = sweep_table(opts, &sw, &path.display().to_string())?;
+            let gt = two_level_mean(
+                &[sw.ground_truth.clone()].to_vec(),
+                opts.resamples,
+                stream_seed(opts.seed, 0, QUANTITIES.len() + 3, 0),
+            )?;
+            Some(json!({
+                "file": path.display().to_string(), "sha256": sha256_file(path)?,
+                "head": sj["inputs"]["head"]["file"], "head_sha256": sj["inputs"]["head"]["sha256"],
+                "slots_manifest_sha256": sj["inputs"]["manifest_sha256"],
+                "trajectories": sw.ground_truth.len(), "chance": sw.chance,
+                "ground_truth": gt, "table": rows,
+            }))
+        }
+    };
     let mut diffs = vec![];
     let offset = opts.recipes.len();
     for (pi, (a, b)) in opts.comparisons.iter().enumerate() {
@@ -306,6 +482,7 @@ pub fn compare(opts: &CompareOptions) -> Result<CompareOutput> {
         "horizons": r.horizons,
         "table": table,
         "differences": diffs,
+        "sweep": sweep,
     });
     let markdown = markdown(opts, &r, &json);
     if let Some(out) = &opts.out {
@@ -395,7 +572,59 @@ fn markdown(opts: &CompareOptions, r: &ReportValues, json: &Value) -> String {
         }
         md += "\n(+: the interval lies above 0, −: below, ·: it holds 0, nothing shown.)\n";
     }
+    if let Some(sw) = json["sweep"].as_object() {
+        md += &format!(
+            "\n## Figure 3: task-match accuracy against the predicted share\n\nThe frozen head on {} test trajectories of its own family; the first f of each trajectory observed, the rest rolled out under the ground-truth actions. Accuracy (%) over each recipe's seeds and the trajectories, and its difference from the head on ground-truth slots over the same trajectories (two-level intervals). Ground-truth slots: {}; chance {:.1} %.\n\n| recipe | seeds |",
+            sw["trajectories"],
+            pct(&sw["ground_truth"]),
+            100.0 * sw["chance"].as_f64().unwrap_or(f64::NAN)
+        );
+        let rows = sw["table"].as_array().cloned().unwrap_or_default();
+        let mut fracs: Vec<f64> = vec![];
+        for r in &rows {
+            let f = r["fraction"].as_f64().unwrap_or(f64::NAN);
+            if !fracs.contains(&f) {
+                fracs.push(f);
+            }
+        }
+        for f in &fracs {
+            md += &format!(" {:.0} % predicted | − GT |", 100.0 * (1.0 - f));
+        }
+        md += "\n|---|---|";
+        md += &"---|---|".repeat(fracs.len());
+        md += "\n";
+        for rec in &opts.recipes {
+            md += &format!("| {} | {} |", rec.name, rec.runs.len());
+            for f in &fracs {
+                match rows.iter().find(|r| {
+                    r["recipe"] == rec.name.as_str() && r["fraction"].as_f64() == Some(*f)
+                }) {
+                    Some(r) => {
+                        md += &format!(
+                            " {} | {} {} |",
+                            pct(&r["accuracy"]),
+                            pct(&r["minus_ground_truth"]),
+                            mark(r)
+                        )
+                    }
+                    None => md += " – | – |",
+                }
+            }
+            md += "\n";
+        }
+    }
     md
+}
+
+/// An interval in percent.
+fn pct(v: &Value) -> String {
+    let e = est_of(v);
+    format!(
+        "{:.1} [{:.1}, {:.1}]",
+        100.0 * e.mean,
+        100.0 * e.lo,
+        100.0 * e.hi
+    )
 }
 
 fn mark(d: &Value) -> &'static str {
@@ -440,11 +669,75 @@ fn write_outputs(out: &Path, json: &Value, md: &str, horizons: &[usize]) -> Resu
         };
         series.push(Series { label, points });
     }
+    if let Some(sw) = json["sweep"].as_object() {
+        figure3(out, json, sw)?;
+    }
     line_plot_png(
         &out.join("figure1_delta_vs_horizon.png"),
         "Action sensitivity against horizon (mean, 95 % two-level bootstrap interval)",
         "horizon k (predicted frames)",
         "Δ = cos@k(GT actions) − cos@k(zero actions)",
         &series,
+    )
+}
+
+/// figure3_task_match.png: accuracy (%) against the share predicted, one line per recipe (over
+/// its seeds, two-level intervals), the head on ground-truth slots and chance as reference lines.
+fn figure3(out: &Path, json: &Value, sw: &serde_json::Map<String, Value>) -> Result<()> {
+    let pct_est = |v: &Value| {
+        let e = est_of(v);
+        Estimate {
+            mean: 100.0 * e.mean,
+            lo: 100.0 * e.lo,
+            hi: 100.0 * e.hi,
+            n: e.n,
+        }
+    };
+    let rows = sw["table"].as_array().cloned().unwrap_or_default();
+    let mut series = vec![];
+    for rec in json["config"]["recipes"]
+        .as_array()
+        .cloned()
+        .unwrap_or_default()
+    {
+        let name = rec["name"].as_str().unwrap_or("?");
+        let seeds = rec["runs"].as_array().map_or(0, |r| r.len());
+        let mut points: Vec<(f64, Estimate)> = rows
+            .iter()
+            .filter(|r| r["recipe"] == name)
+            .map(|r| {
+                (
+                    r["predicted_percent"].as_f64().unwrap_or(f64::NAN),
+                    pct_est(&r["accuracy"]),
+                )
+            })
+            .collect();
+        points.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let label = if seeds == 1 {
+            format!("{name} (1 run)")
+        } else {
+            format!("{name} ({seeds} seeds)")
+        };
+        series.push(Series { label, points });
+    }
+    let gt = pct_est(&sw["ground_truth"]);
+    let chance = 100.0 * sw["chance"].as_f64().unwrap_or(0.25);
+    let refs = [
+        RefLine {
+            label: Some(format!("ground-truth slots ({:.1} %)", gt.mean)),
+            y: gt.mean,
+        },
+        RefLine {
+            label: Some(format!("chance ({chance:.1} %)")),
+            y: chance,
+        },
+    ];
+    line_plot_png_with_refs(
+        &out.join("figure3_task_match.png"),
+        "Task-match accuracy against prediction horizon (mean, 95 % two-level interval)",
+        "trajectory predicted (% of its frames)",
+        "task-match accuracy (% of test trajectories)",
+        &series,
+        &refs,
     )
 }

@@ -37,7 +37,7 @@ use crate::models::ops::Precision;
 use crate::report::plot::{line_plot_png_with_refs, RefLine, Series};
 use crate::report::stats::{bootstrap_mean, Estimate};
 
-/// The inputs and settings of the horizon sweep (`ljepa aloe sweep`; docs/protocol.md §3.4).
+/// The inputs and settings of the horizon sweep (`ljepa sweep`; docs/protocol.md §3.4).
 #[derive(Debug, Clone)]
 pub struct SweepOptions {
     /// The slots folder whose test split is swept.

@@ -39,6 +39,9 @@ pub struct CompareArgs {
     /// A pair of recipes whose Δ (GT − Zero) difference Δ(a) − Δ(b) is estimated at every horizon; repeat for several
     #[arg(long = "compare", value_name = "A:B", value_parser = parse_pair)]
     pub comparisons: Vec<(String, String)>,
+    /// The horizon sweep (`ljepa sweep --out DIR` wrote DIR/sweep.json) over the same runs: adds Figure 3 across recipes, each paired against the head on ground-truth slots
+    #[arg(long)]
+    pub sweep: Option<PathBuf>,
     /// Bootstrap resamples of every interval
     #[arg(long, default_value_t = 2000)]
     pub resamples: usize,
@@ -228,6 +231,7 @@ fn compare(a: &CompareArgs) -> Result<()> {
         report: a.report.clone(),
         recipes: a.recipes.clone(),
         comparisons: a.comparisons.clone(),
+        sweep: a.sweep.clone(),
         resamples: a.resamples,
         seed: a.seed,
         out: a.out.clone(),
