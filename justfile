@@ -42,13 +42,14 @@ demo-predictor: build
     {{python}} demo/pack_demo_predictor.py out/pretrain/run/checkpoint.safetensors --report out/pretrain/report/report.json --out weights/predictor_demo_trained.safetensors
     {{python}} demo/make_demo_weights.py --out weights
 
-# the main job on the embedded demo data: synthetic LIBERO files -> slots -> fine-tune the demo
+# the main job on the embedded demo data: synthetic LIBERO files (seed 500: streams that no committed
+# weight trained on, tests/study_splits.rs) -> slots -> fine-tune the demo
 # predictor with v6b and v6e -> Table 1 and Figure 1 (the start and both runs), Figure 2 (one
 # trajectory's masks), a small task-match head on the ground-truth slots and the Figure 3 sweep
 # (6 min on a quiet 2-core host, 10 min CPU; a killed run picks up where it stopped: extract, finetune and
 # aloe train resume)
 demo: build demo-weights
-    {{ljepa}} synth --out out/demo/libero --tasks 5 --demos 14 --min-steps 64 --max-steps 88 --seed 0
+    {{ljepa}} synth --out out/demo/libero --tasks 5 --demos 14 --min-steps 64 --max-steps 88 --seed 500
     {{ljepa}} extract --encoder weights/videosaur_demo.safetensors --data out/demo/libero --out out/demo/slots
     {{ljepa}} finetune --init weights/predictor_demo.safetensors --slots out/demo/slots --out out/demo/v6b --preset v6b --steps 200 --batch 8 --eval-every 50 --keep-every 50 --seed 0 --resume
     {{ljepa}} finetune --init weights/predictor_demo.safetensors --slots out/demo/slots --out out/demo/v6e --preset v6e --steps 200 --batch 8 --eval-every 50 --keep-every 50 --seed 0 --resume

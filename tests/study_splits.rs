@@ -269,3 +269,41 @@ fn the_default_study_is_clean_at_full_size() {
         [Some(8 * 60 + 8 * 3), Some(10 * 20), Some(200), Some(100)]
     );
 }
+
+#[test]
+fn just_demo_draws_no_stream_of_the_committed_weights_and_shares_no_frame_with_them() {
+    // `just demo` trains its fine-tuning runs and head on its own folder's training split and
+    // evaluates on its test split: the folder as a whole must be new to the committed weights
+    let flags = recipe_synth_flags("demo");
+    let get = |k: &str| {
+        flags
+            .iter()
+            .find(|(f, _)| f == k)
+            .map(|(_, v)| v.parse::<u64>().unwrap())
+            .unwrap_or_else(|| panic!("demo's synth has no {k}"))
+    };
+    let demo_job = SynthCall {
+        seed: get("--seed"),
+        tasks: get("--tasks") as usize,
+        demos: get("--demos") as usize,
+        min_steps: get("--min-steps") as usize,
+        max_steps: get("--max-steps") as usize,
+    };
+    let mut sets = committed_demo_sets();
+    let tasks = demo_job.tasks;
+    sets.push(DemoSet::new("demo", Role::Test, demo_job, "justfile: demo"));
+    let m = SplitManifest {
+        format: SPLITS_FORMAT.to_string(),
+        format_version: SPLITS_FORMAT_VERSION,
+        sets,
+    };
+    m.validate()
+        .unwrap_or_else(|e| panic!("just demo's synth call shares a stream: {e}"));
+    // and on the files, its first two demos per task file against the weights' first two
+    let cut = m.first_demos(2).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    cut.write_data(dir.path(), &[Role::Test], false).unwrap();
+    let report = cut.find_leaks(dir.path()).unwrap();
+    report.ensure_clean().unwrap();
+    assert_eq!(report.test_demos, tasks * 2);
+}
