@@ -98,7 +98,10 @@ fn study_pipeline_runs_end_to_end_at_a_tiny_size_and_resumes() {
         );
     }
     // every pair at every horizon
-    assert_eq!(cmp["differences"].as_array().unwrap().len(), pairs.len() * 2);
+    assert_eq!(
+        cmp["differences"].as_array().unwrap().len(),
+        pairs.len() * 2
+    );
     for f in [
         "compare/study.md",
         "compare/figure1_delta_vs_horizon.png",
