@@ -30,8 +30,9 @@ fn p(path: &Path) -> &str {
     path.to_str().unwrap()
 }
 
-/// Two tasks, two demos per set (three test demos): the study's sets (finetune, aloe, test) and
-/// the committed weights' sets cut to their first three demos (`--first-demos 3`).
+/// Two tasks, two demos per set (three test demos): the study's sets (finetune, test; aloe and
+/// family-test with the family's four tasks) and the committed weights' sets cut to their first
+/// three demos (`--first-demos 3`).
 fn tiny_splits(out: &Path) -> Vec<String> {
     [
         "study",
@@ -46,6 +47,8 @@ fn tiny_splits(out: &Path) -> Vec<String> {
         "2",
         "--test-demos",
         "3",
+        "--family-test-demos",
+        "2",
         "--min-steps",
         "24",
         "--max-steps",
@@ -95,7 +98,7 @@ fn study_splits_writes_a_clean_study_and_check_leaks_finds_a_planted_leak() {
     };
     let (code, err) = run(&splits_cmd());
     assert_eq!(code, Some(0), "{err}");
-    assert!(err.contains("6 written, 0 already there"), "{err}");
+    assert!(err.contains("7 written, 0 already there"), "{err}");
     assert!(err.contains("0 leak(s) found"), "{err}");
 
     // the manifest: every role, the study's sizes, the committed sets cut to three demos
@@ -103,7 +106,7 @@ fn study_splits_writes_a_clean_study_and_check_leaks_finds_a_planted_leak() {
     let set = |role: Role| m.sets_of(role).next().unwrap();
     assert_eq!(
         [Role::Finetune, Role::Aloe, Role::Test].map(|r| (set(r).synth.tasks, set(r).synth.demos)),
-        [(2, 2), (2, 2), (2, 3)]
+        [(2, 2), (4, 2), (2, 3)]
     );
     assert_eq!(set(Role::Encoder).synth.demos, 3);
     assert_eq!(set(Role::Predictor).synth.demos, 3);
@@ -119,6 +122,7 @@ fn study_splits_writes_a_clean_study_and_check_leaks_finds_a_planted_leak() {
             "aloe",
             "encoder-train",
             "encoder-val",
+            "family-test",
             "finetune",
             "predictor-pretrain",
             SPLITS_NAME,
@@ -142,7 +146,7 @@ fn study_splits_writes_a_clean_study_and_check_leaks_finds_a_planted_leak() {
     let before = tree(&out);
     let (code, err) = run(&splits_cmd());
     assert_eq!(code, Some(0), "{err}");
-    assert!(err.contains("0 written, 6 already there"), "{err}");
+    assert!(err.contains("0 written, 7 already there"), "{err}");
     assert_eq!(tree(&out), before, "a rerun rewrote files");
     let mut other = splits_cmd();
     let i = other.iter().position(|a| a == "--test-demos").unwrap();
@@ -155,7 +159,7 @@ fn study_splits_writes_a_clean_study_and_check_leaks_finds_a_planted_leak() {
     std::fs::rename(out.join("aloe"), out.join(".partial-aloe")).unwrap();
     let (code, err) = run(&splits_cmd());
     assert_eq!(code, Some(0), "{err}");
-    assert!(err.contains("1 written, 5 already there"), "{err}");
+    assert!(err.contains("1 written, 6 already there"), "{err}");
     assert_eq!(tree(&out), before);
 
     // check-leaks alone: the summary
@@ -163,7 +167,7 @@ fn study_splits_writes_a_clean_study_and_check_leaks_finds_a_planted_leak() {
     let (code, err) = ljepa(&["study", "check-leaks", "--splits", p(&splits)]);
     assert_eq!(code, Some(0), "{err}");
     assert!(
-        err.contains("6 test demos checked against 5 training sets"),
+        err.contains("14 test demos checked against 5 training sets"),
         "{err}"
     );
     assert!(err.contains("0 leak(s) found"), "{err}");

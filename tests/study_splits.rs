@@ -104,14 +104,16 @@ fn the_committed_predictor_set_is_what_just_demo_predictor_writes() {
     );
 }
 
-/// A study of three tasks with two demos per set (the committed weights' sets cut to their first
-/// two demos: the same streams, so the same first demos), in `dir`.
+/// A study of three tasks with two demos per set, the family's four in its two (the committed
+/// weights' sets cut to their first two demos: the same streams, so the same first demos), in
+/// `dir`.
 fn tiny_study(dir: &Path) -> SplitManifest {
     let s = StudySplits {
         tasks: 3,
         finetune_demos: 2,
         aloe_demos: 2,
         test_demos: 2,
+        family_test_demos: 2,
         min_steps: 12,
         max_steps: 20,
         ..StudySplits::default()
@@ -128,14 +130,14 @@ fn no_test_demo_appears_in_a_training_set_and_a_planted_one_is_found() {
     let m = tiny_study(dir.path());
     let report = m.find_leaks(dir.path()).unwrap();
     report.ensure_clean().unwrap();
-    assert_eq!(report.test_demos, 3 * 2);
-    assert!(report.test_frames >= 3 * 2 * 12);
+    assert_eq!(report.test_demos, 3 * 2 + 4 * 2);
+    assert!(report.test_frames >= (3 * 2 + 4 * 2) * 12);
     // every training set was read: the encoder's two (8 tasks each), the predictor's (10 tasks),
-    // fine-tuning's and the ALOE head's (3 tasks each), two demos per task file
+    // fine-tuning's (3 tasks) and the ALOE head's (the family's 4), two demos per task file
     let demos = |r: Role| report.training_demos.get(&r).copied();
     assert_eq!(
         [Role::Encoder, Role::Predictor, Role::Finetune, Role::Aloe].map(demos),
-        [Some(32), Some(20), Some(6), Some(6)]
+        [Some(32), Some(20), Some(6), Some(8)]
     );
     assert!(report.training_frames[&Role::Encoder] >= 32 * 64);
     // the scratch copies of the committed sets are gone
@@ -146,9 +148,9 @@ fn no_test_demo_appears_in_a_training_set_and_a_planted_one_is_found() {
         .collect();
     assert!(left.is_empty(), "{left:?}");
 
-    // Plant one ALOE training demo in the test set: `synth` with the ALOE set's call cut to one
-    // task and one demo writes that set's first task file's demo 0 (same task, same position,
-    // same stream), over the test set's file of the same name.
+    // Plant one ALOE training demo in the family's test set: `synth` with the ALOE set's call cut
+    // to one task and one demo writes that set's first task file's demo 0 (same task, same
+    // position, same stream), over the family-test set's file of the same name.
     let aloe = m.sets_of(Role::Aloe).next().unwrap();
     let planted = SynthCall {
         tasks: 1,
@@ -159,16 +161,20 @@ fn no_test_demo_appears_in_a_training_set_and_a_planted_one_is_found() {
     let written = write_dataset(&scratch, &planted.options(false)).unwrap();
     let file = &aloe.streams[0].file;
     assert!(written[0].ends_with(file));
-    std::fs::copy(&written[0], dir.path().join("test").join(file)).unwrap();
+    std::fs::copy(&written[0], dir.path().join("family-test").join(file)).unwrap();
 
     let report = m.find_leaks(dir.path()).unwrap();
     assert_eq!(
         report.test_demos,
-        3 * 2 - 1,
+        3 * 2 + 4 * 2 - 1,
         "the planted file holds one demo"
     );
-    assert_eq!(report.leaks.len(), 1, "{:?}", report.leaks);
-    let leak = &report.leaks[0];
+    // the demo itself (every frame, its actions), and its prefix in the family's other three
+    // tasks' demo 0: the frames before the divergence step, which the family's tasks share
+    assert_eq!(report.leaks.len(), 4, "{:?}", report.leaks);
+    let whole: Vec<_> = report.leaks.iter().filter(|l| l.same_actions).collect();
+    assert_eq!(whole.len(), 1, "{:?}", report.leaks);
+    let leak = whole[0];
     assert_eq!(
         (
             leak.role,
@@ -177,15 +183,22 @@ fn no_test_demo_appears_in_a_training_set_and_a_planted_one_is_found() {
             leak.test.demo,
             leak.training.demo
         ),
-        (Role::Aloe, "test", "aloe", 0, 0)
+        (Role::Aloe, "family-test", "aloe", 0, 0)
     );
     assert_eq!((&leak.test.file, &leak.training.file), (file, file));
-    assert!(leak.same_actions);
     assert_eq!(leak.shared_frames, leak.frames, "every frame of the demo");
+    for prefix in report.leaks.iter().filter(|l| !l.same_actions) {
+        assert_ne!(&prefix.training.file, file);
+        assert_eq!(prefix.training.demo, 0);
+        assert!(
+            prefix.shared_frames > 0 && prefix.shared_frames < prefix.frames,
+            "{prefix:?}"
+        );
+    }
     let e = report.ensure_clean().unwrap_err().to_string();
     assert!(
         e.contains(&format!(
-            "test/{file} demo_0 is in the aloe set as aloe/{file} demo_0"
+            "family-test/{file} demo_0 is in the aloe set as aloe/{file} demo_0"
         )),
         "{e}"
     );
@@ -203,6 +216,7 @@ fn the_demo_jobs_test_file_is_found_in_the_encoders_training_data() {
         demos: 2,
         min_steps: 64,
         max_steps: 88,
+        family: None,
     };
     let encoder = SynthCall {
         demos: 2,
@@ -288,6 +302,7 @@ fn just_demo_draws_no_stream_of_the_committed_weights_and_shares_no_frame_with_t
         demos: get("--demos") as usize,
         min_steps: get("--min-steps") as usize,
         max_steps: get("--max-steps") as usize,
+        family: None,
     };
     let mut sets = committed_demo_sets();
     let tasks = demo_job.tasks;

@@ -80,7 +80,7 @@ fn parse_pair(s: &str) -> std::result::Result<(String, String), String> {
 
 #[derive(Args, Debug, Clone)]
 pub struct SplitsArgs {
-    /// Study folder (created; its parent must exist): splits.json, and one folder per set (finetune/, aloe/, test/: `<suite>/<TASK>_demo.hdf5`, what `ljepa extract --data` reads)
+    /// Study folder (created; its parent must exist): splits.json, and one folder per set (finetune/, aloe/, test/, family-test/: `<suite>/<TASK>_demo.hdf5`, what `ljepa extract --data` reads)
     #[arg(long)]
     pub out: PathBuf,
     /// Task files per set (the same tasks in every set)
@@ -89,13 +89,16 @@ pub struct SplitsArgs {
     /// Demos per task file of the fine-tuning set
     #[arg(long, default_value_t = StudySplits::default().finetune_demos)]
     pub finetune_demos: usize,
-    /// Demos per task file of the ALOE head's training set
+    /// Demos per task of the ALOE head's training set, drawn from the late-divergence family (its four tasks show only after the observed prefix, docs/protocol.md §2.2)
     #[arg(long, default_value_t = StudySplits::default().aloe_demos)]
     pub aloe_demos: usize,
     /// Demos per task file of the test set
     #[arg(long, default_value_t = StudySplits::default().test_demos)]
     pub test_demos: usize,
-    /// Seed of the fine-tuning set; the ALOE set takes seed + 100, the test set seed + 200 (refused when a set would share a stream with another role's)
+    /// Demos per family task of the family's test set (Figure 3's trajectories)
+    #[arg(long, default_value_t = StudySplits::default().family_test_demos)]
+    pub family_test_demos: usize,
+    /// Seed of the fine-tuning set; the ALOE set takes seed + 100, the test set seed + 200, the family's test set seed + 300 (refused when a set would share a stream with another role's)
     #[arg(long, default_value_t = StudySplits::default().seed)]
     pub seed: u64,
     /// Shortest demo, in raw 20 Hz steps
@@ -139,6 +142,7 @@ fn splits(a: &SplitsArgs) -> Result<()> {
         finetune_demos: a.finetune_demos,
         aloe_demos: a.aloe_demos,
         test_demos: a.test_demos,
+        family_test_demos: a.family_test_demos,
         seed: a.seed,
         min_steps: a.min_steps,
         max_steps: a.max_steps,
@@ -153,6 +157,7 @@ fn splits(a: &SplitsArgs) -> Result<()> {
         ("--finetune-demos", a.finetune_demos),
         ("--aloe-demos", a.aloe_demos),
         ("--test-demos", a.test_demos),
+        ("--family-test-demos", a.family_test_demos),
         ("--min-steps", a.min_steps),
     ] {
         anyhow::ensure!(n >= 1, "{flag} must be at least 1");

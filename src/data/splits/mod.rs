@@ -25,10 +25,14 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use super::libero::task_table;
-use super::synth::{pick_tasks, task_stream_seed, write_dataset, SynthOptions};
+use super::synth::{
+    family_task_stream_seed, family_tasks, pick_tasks, task_stream_seed, write_dataset,
+    SynthFamily, SynthOptions,
+};
 use crate::error::{bail, ensure, Context, Result};
 pub use crate::formats::{SPLITS_FORMAT, SPLITS_FORMAT_VERSION, SPLITS_NAME};
 use crate::io::write_bytes_atomic;
+use crate::util::Choice;
 
 mod leaks;
 mod study;
@@ -88,9 +92,18 @@ pub struct SynthCall {
     pub min_steps: usize,
     /// `--max-steps`: the longest demo (steps), inclusive.
     pub max_steps: usize,
+    /// `--family`: a task family's name (`late-divergence`, docs/protocol.md §2.2) instead of the
+    /// LIBERO-named tasks; absent for those.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub family: Option<String>,
 }
 
 impl SynthCall {
+    /// The family the call writes, if any (its name checked by [`check`](Self::check)).
+    fn family(&self) -> Option<SynthFamily> {
+        self.family.as_deref().and_then(SynthFamily::from_name)
+    }
+
     /// The options `data::synth::write_dataset` takes for this call.
     pub fn options(&self, truth: bool) -> SynthOptions {
         SynthOptions {
@@ -100,20 +113,38 @@ impl SynthCall {
             min_steps: self.min_steps,
             max_steps: self.max_steps,
             truth,
+            family: self.family(),
             ..SynthOptions::default()
         }
     }
 
     /// The command line that writes this call's files into `out`.
     pub fn command_line(&self, out: &str) -> String {
+        let family = self
+            .family
+            .as_deref()
+            .map_or(String::new(), |f| format!(" --family {f}"));
         format!(
-            "ljepa synth --out {out} --tasks {} --demos {} --seed {} --min-steps {} --max-steps {}",
+            "ljepa synth --out {out}{family} --tasks {} --demos {} --seed {} --min-steps {} --max-steps {}",
             self.tasks, self.demos, self.seed, self.min_steps, self.max_steps
         )
     }
 
-    /// The task files it writes (relative to its output folder), each with its stream.
+    /// The task files it writes (relative to its output folder), each with its stream. A
+    /// family's tasks share their demos' prefix stream too, keyed by the same seed
+    /// (`family_prefix_seed`): two family calls with one seed share their first task's stream
+    /// as well, so comparing the task streams finds every shared prefix.
     pub fn streams(&self) -> Vec<Stream> {
+        if let Some(family) = self.family() {
+            return family_tasks(family)
+                .iter()
+                .take(self.tasks)
+                .map(|t| Stream {
+                    file: format!("{}/{}_demo.hdf5", t.info.suite, t.info.task_name),
+                    seed: family_task_stream_seed(self.seed, family, t),
+                })
+                .collect();
+        }
         pick_tasks(self.tasks, self.seed)
             .iter()
             .map(|t| Stream {
@@ -124,6 +155,19 @@ impl SynthCall {
     }
 
     fn check(&self) -> Result<()> {
+        if let Some(name) = &self.family {
+            let family = SynthFamily::from_name(name).with_context(|| {
+                format!("family {name:?}: not a task family synth knows (late-divergence)")
+            })?;
+            let known = family_tasks(family).len();
+            ensure!(
+                (1..=known).contains(&self.tasks) && self.demos >= 1,
+                "the {name} family needs 1 to {known} tasks and at least one demo (has {} tasks, {} demos)",
+                self.tasks,
+                self.demos
+            );
+            return self.check_steps();
+        }
         let known = task_table().len();
         ensure!(
             (1..=known).contains(&self.tasks) && self.demos >= 1,
@@ -131,6 +175,10 @@ impl SynthCall {
             self.tasks,
             self.demos
         );
+        self.check_steps()
+    }
+
+    fn check_steps(&self) -> Result<()> {
         ensure!(
             self.min_steps >= 1 && self.max_steps >= self.min_steps,
             "needs 1 <= min_steps <= max_steps (has {} and {})",
@@ -200,6 +248,7 @@ pub fn committed_demo_sets() -> Vec<DemoSet> {
         demos,
         min_steps: 64,
         max_steps: 88,
+        family: None,
     };
     vec![
         DemoSet::new(
@@ -229,17 +278,21 @@ pub fn committed_demo_sets() -> Vec<DemoSet> {
 /// A study's own sets, beside the committed weights' ([`committed_demo_sets`]).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct StudySplits {
-    /// Task files per set: the same tasks in every set
+    /// Task files per LIBERO-named set (fine-tuning and test): the same tasks in both.
     pub tasks: usize,
     /// Fine-tuning demos per task file.
     pub finetune_demos: usize,
-    /// ALOE-head training demos per task file.
+    /// Demos per task of the ALOE head's training set: the late-divergence family's four tasks
+    /// (docs/protocol.md §2.2), whose task shows only after the observed prefix.
     pub aloe_demos: usize,
-    /// Test demos per task file.
+    /// Test demos per task file (Table 1's trajectories).
     pub test_demos: usize,
-    /// Seed of the fine-tuning set; the ALOE set takes seed + 100 and the test set seed + 200.
-    /// `synth` picks its tasks by the seed modulo the 100 tasks it knows, so seeds 100 apart
-    /// give the same tasks at the same positions, drawn from other streams.
+    /// Demos per family task of the family's test set (Figure 3's trajectories).
+    pub family_test_demos: usize,
+    /// Seed of the fine-tuning set; the ALOE set takes seed + 100, the test set seed + 200 and
+    /// the family's test set seed + 300. `synth` picks its named tasks by the seed modulo the
+    /// 100 tasks it knows, so seeds 100 apart give the same tasks at the same positions, drawn
+    /// from other streams.
     pub seed: u64,
     /// Shortest demo of every study set (steps).
     pub min_steps: usize,
@@ -249,19 +302,24 @@ pub struct StudySplits {
 
 impl Default for StudySplits {
     /// 10 tasks (those the demo predictor was pretrained on, from other streams): 200 fine-tuning
-    /// demos, 100 for the ALOE head, 100 test demos; seeds 200, 300 and 400.
+    /// demos and 100 test demos; the family's 4 tasks with 60 demos each for the ALOE head and
+    /// 15 each for its test; seeds 200, 300, 400 and 500.
     fn default() -> Self {
         Self {
             tasks: 10,
             finetune_demos: 20,
-            aloe_demos: 10,
+            aloe_demos: 60,
             test_demos: 10,
+            family_test_demos: 15,
             seed: 200,
             min_steps: 64,
             max_steps: 88,
         }
     }
 }
+
+/// The family the study's ALOE and family-test sets are drawn from (`synth --family`).
+pub const STUDY_FAMILY: &str = "late-divergence";
 
 fn write_set(set: &DemoSet, dir: &Path, truth: bool) -> Result<()> {
     write_dataset(dir, &set.synth.options(truth))
@@ -293,7 +351,8 @@ impl SplitManifest {
         Ok(m)
     }
 
-    /// The committed demo weights' sets and a study's fine-tuning, ALOE and test sets.
+    /// The committed demo weights' sets and a study's fine-tuning, ALOE, test and family-test
+    /// sets.
     pub fn study(s: &StudySplits) -> Result<Self> {
         let call = |seed, demos| SynthCall {
             seed,
@@ -301,6 +360,12 @@ impl SplitManifest {
             demos,
             min_steps: s.min_steps,
             max_steps: s.max_steps,
+            family: None,
+        };
+        let family_call = |seed, demos| SynthCall {
+            tasks: SynthFamily::from_name(STUDY_FAMILY).map_or(0, |f| family_tasks(f).len()),
+            family: Some(STUDY_FAMILY.to_string()),
+            ..call(seed, demos)
         };
         let offset = |k: u64| {
             s.seed
@@ -318,14 +383,20 @@ impl SplitManifest {
             DemoSet::new(
                 "aloe",
                 Role::Aloe,
-                call(offset(100)?, s.aloe_demos),
-                "study: the ALOE head's training",
+                family_call(offset(100)?, s.aloe_demos),
+                "study: the ALOE head's training (the late-divergence family)",
             ),
             DemoSet::new(
                 "test",
                 Role::Test,
                 call(offset(200)?, s.test_demos),
                 "study: test",
+            ),
+            DemoSet::new(
+                "family-test",
+                Role::Test,
+                family_call(offset(300)?, s.family_test_demos),
+                "study: the family's test (Figure 3)",
             ),
         ]);
         Self::new(sets)
@@ -456,9 +527,10 @@ mod tests {
         }
         let test: Vec<&DemoSet> = m.sets_of(Role::Test).collect();
         assert_eq!(test[0].synth.tasks * test[0].synth.demos, 100);
-        // the study's sets have the demo predictor's tasks, from other streams
+        // the study's named sets have the demo predictor's tasks, from other streams (the ALOE
+        // set is the family's, below)
         let predictor = &m.sets_of(Role::Predictor).next().unwrap().streams;
-        for role in [Role::Finetune, Role::Aloe, Role::Test] {
+        for role in [Role::Finetune, Role::Test] {
             let s = &m.sets_of(role).next().unwrap().streams;
             let files = |v: &[Stream]| v.iter().map(|s| s.file.clone()).collect::<Vec<_>>();
             assert_eq!(files(s), files(predictor), "{role:?}");
@@ -476,6 +548,7 @@ mod tests {
             demos: 14,
             min_steps: 64,
             max_steps: 88,
+            family: None,
         };
         sets.push(DemoSet::new("test", Role::Test, demo_job, "just demo"));
         let e = SplitManifest::new(sets).unwrap_err().to_string();
@@ -519,5 +592,59 @@ mod tests {
         moved.write(&path).unwrap();
         let e = format!("{:#}", SplitManifest::read(&path).unwrap_err());
         assert!(e.contains("same synthetic stream"), "{e}");
+    }
+
+    #[test]
+    fn the_family_sets_are_the_families_tasks_and_a_shared_family_seed_is_refused() {
+        let m = study();
+        let aloe = m.sets_of(Role::Aloe).next().unwrap();
+        let family_test = m.sets.iter().find(|s| s.name == "family-test").unwrap();
+        for set in [aloe, family_test] {
+            assert_eq!(set.synth.family.as_deref(), Some(STUDY_FAMILY));
+            assert_eq!(set.streams.len(), 4);
+            assert!(set
+                .streams
+                .iter()
+                .all(|s| s.file.starts_with("synth_late_divergence/")));
+            assert!(set
+                .synth
+                .command_line(&set.name)
+                .contains("--family late-divergence"));
+        }
+        // the family's test set on the ALOE set's seed: the same prefixes, refused by stream
+        let mut sets = m.sets.clone();
+        let ft = sets.iter_mut().find(|s| s.name == "family-test").unwrap();
+        ft.synth.seed = aloe.synth.seed;
+        ft.streams = ft.synth.streams();
+        let e = SplitManifest::new(sets).unwrap_err().to_string();
+        assert!(
+            e.contains("the aloe set `aloe`") && e.contains("same synthetic stream"),
+            "{e}"
+        );
+        // a family of a name synth does not know, and more tasks than the family has
+        let mut bad = m.clone();
+        let ft = bad
+            .sets
+            .iter_mut()
+            .find(|s| s.name == "family-test")
+            .unwrap();
+        ft.synth.family = Some("early-divergence".into());
+        let e = format!("{:#}", bad.validate().unwrap_err());
+        assert!(e.contains("early-divergence"), "{e}");
+        let mut bad = m.clone();
+        let ft = bad
+            .sets
+            .iter_mut()
+            .find(|s| s.name == "family-test")
+            .unwrap();
+        ft.synth.tasks = 5;
+        let e = format!("{:#}", bad.validate().unwrap_err());
+        assert!(e.contains("1 to 4 tasks"), "{e}");
+        // a manifest without `family` keys (written before families) still reads
+        let old =
+            serde_json::json!({"seed": 1, "tasks": 2, "demos": 3, "min_steps": 4, "max_steps": 5});
+        let c: SynthCall = serde_json::from_value(old).unwrap();
+        assert_eq!(c.family, None);
+        assert!(!serde_json::to_string(&c).unwrap().contains("family"));
     }
 }
