@@ -10,9 +10,12 @@ use serde_json::{json, Value};
 
 const HORIZONS: [usize; 2] = [1, 5];
 
+/// A checkpoint's (gt, zero) cos@k as a function of (trajectory, horizon).
+type Values<'a> = &'a dyn Fn(usize, usize) -> (f64, f64);
+
 /// A report with `t` trajectories: per checkpoint, (gt, zero) at every horizon as functions of
 /// the trajectory index; random and shuffled equal zero's, persistence 0.5 + 0.01·i.
-fn report(t: usize, cks: &[(&str, &dyn Fn(usize, usize) -> (f64, f64))]) -> Value {
+fn report(t: usize, cks: &[(&str, Values)]) -> Value {
     let mut per = serde_json::Map::new();
     for (name, f) in cks {
         let mut conds = serde_json::Map::new();
@@ -309,13 +312,7 @@ fn sweep(t: usize, names: &[&str], right: &dyn Fn(&str, f64, usize) -> bool) -> 
         let mut l = vec![0.0f64; 4];
         // wrong: a distractor ties the answer (a tie counts as wrong) or beats it
         l[ans] = if ok { 2.0 } else { 1.0 };
-        l[(ans + 1) % 4] = if ok {
-            1.0
-        } else if i % 2 == 0 {
-            1.0
-        } else {
-            3.0
-        };
+        l[(ans + 1) % 4] = if ok || i.is_multiple_of(2) { 1.0 } else { 3.0 };
         json!(l)
     };
     let fr = [0.5, 0.8];
@@ -338,7 +335,7 @@ fn sweep(t: usize, names: &[&str], right: &dyn Fn(&str, f64, usize) -> bool) -> 
         "inputs": {"head": {"file": "head.safetensors", "sha256": "00"}, "manifest_sha256": "00"},
         "trajectories": (0..t).map(|i| json!({"answer": i % 4, "observed": {"0.5": 5, "0.8": 8}})).collect::<Vec<_>>(),
         "logits": {
-            "ground_truth": (0..t).map(|i| logits(i % 10 != 0, i)).collect::<Vec<_>>(),
+            "ground_truth": (0..t).map(|i| logits(!i.is_multiple_of(10), i)).collect::<Vec<_>>(),
             "checkpoints": cks,
         },
     })
@@ -352,9 +349,9 @@ fn study_compare_sweep_is_accuracy_per_recipe_paired_against_ground_truth() {
     let rpath = write(tmp.path(), &report(4, &[("s", &a), ("e0", &a), ("e1", &a)]));
     // the start is right on half the trajectories at f = 0.5; e0 and e1 wherever GT is, at 0.8
     let right = |n: &str, f: f64, i: usize| match (n, f) {
-        ("s", 0.5) => i % 2 == 0,
-        (_, 0.8) => i % 10 != 0,
-        _ => i % 4 == 0,
+        ("s", 0.5) => i.is_multiple_of(2),
+        (_, 0.8) => !i.is_multiple_of(10),
+        _ => i.is_multiple_of(4),
     };
     let spath = tmp.path().join("sweep.json");
     std::fs::write(
