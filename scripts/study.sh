@@ -10,7 +10,8 @@
 #
 # Settings come from the environment (the defaults are the study; tests/study_pipeline.rs runs a
 # tiny one): OUT, ENCODER, INIT, TASKS, FT_DEMOS, ALOE_DEMOS, TEST_DEMOS, FIRST_DEMOS, SEEDS,
-# RECIPES, STEPS, BATCH, EVAL_EVERY, HORIZONS, RESAMPLES, FAMILY_*.
+# RECIPES, STEPS, BATCH, EVAL_EVERY, HORIZONS, RESAMPLES, FAMILY_TEST_DEMOS, HEAD_ARGS,
+# FAMILY_STEPS, HEAD_BATCH, FRACTIONS.
 set -euo pipefail
 
 LJEPA=${LJEPA:-target/release/ljepa}
@@ -29,6 +30,14 @@ BATCH=${BATCH:-16}
 EVAL_EVERY=${EVAL_EVERY:-100}
 HORIZONS=${HORIZONS:-1,3,5,10}
 RESAMPLES=${RESAMPLES:-2000}
+FAMILY_TEST_DEMOS=${FAMILY_TEST_DEMOS:-15}
+# the task-match head (docs/protocol.md §1.3, §2.2): small, no dropout, raw settings of the family's
+# measurement; FAMILY_STEPS optimiser steps at HEAD_BATCH trajectories
+HEAD_ARGS=${HEAD_ARGS:---layers 2 --heads 4 --input-dim 16 --ffn-dim 128 --cls-mlp-dim 64 --frames 16 --dropout 0 --lr 2e-3}
+HEAD_BATCH=${HEAD_BATCH:-16}
+FAMILY_STEPS=${FAMILY_STEPS:-2500}
+# observed fractions of Figure 3: from well past the family's divergence (0.55 of a demo) to before it
+FRACTIONS=${FRACTIONS:-0.9,0.7,0.5,0.4,0.3}
 THREADS=${THREADS:-}
 PROGRESS=${PROGRESS:---no-progress}
 
@@ -51,6 +60,7 @@ stage() {
 #    files (against the committed demo weights' data too); exit 1 names any leak
 stage splits "$LJEPA" study splits --out "$OUT/splits" --tasks "$TASKS" \
     --finetune-demos "$FT_DEMOS" --aloe-demos "$ALOE_DEMOS" --test-demos "$TEST_DEMOS" \
+    --family-test-demos "$FAMILY_TEST_DEMOS" \
     ${FIRST_DEMOS:+--first-demos "$FIRST_DEMOS"} --no-truth --no-progress
 
 # 2. slots: the fine-tuning set with its per-task validation demos; the test set whole, normalised
@@ -59,6 +69,12 @@ stage extract-finetune "$LJEPA" extract --encoder "$ENCODER" --data "$OUT/splits
     --out "$OUT/slots/finetune" $PROGRESS
 stage extract-test "$LJEPA" extract --encoder "$ENCODER" --data "$OUT/splits/test" \
     --out "$OUT/slots/test" --split-role test --stats-from "$OUT/slots/finetune" $PROGRESS
+# the family's: the head's training set with its per-task split (the head's validation), and the
+# family's test set whole, normalised as the test set (the predictors roll it out)
+stage extract-aloe "$LJEPA" extract --encoder "$ENCODER" --data "$OUT/splits/aloe" \
+    --out "$OUT/slots/aloe" $PROGRESS
+stage extract-family-test "$LJEPA" extract --encoder "$ENCODER" --data "$OUT/splits/family-test" \
+    --out "$OUT/slots/family-test" --split-role test --stats-from "$OUT/slots/finetune" $PROGRESS
 
 # 3. every recipe from the same start, one run per seed (the seed drives the batches, the masks
 #    and the dropout)
@@ -80,7 +96,8 @@ for r in "${runs[@]}"; do predictor_args+=(--predictor "$r"); done
 stage report "$LJEPA" report --slots "$OUT/slots/test" "${predictor_args[@]}" --horizons "$HORIZONS" \
     --trajectories "$trajectories" --seed 0 --out "$OUT/report" $PROGRESS
 
-# 5. the recipes over their seeds, and the paired differences the study asks about
+# 5. the recipes over their seeds, and the paired differences the study asks about (with Figure 3's
+#    sweep, below)
 start=$(basename "$INIT" .safetensors)
 recipe_args=(--recipe "oc-jepa=$start")
 for recipe in $RECIPES; do
@@ -94,10 +111,20 @@ has v6e && has v6b && compare_args+=(--compare v6e:v6b)
 has v6e && has v6b-lr5 && compare_args+=(--compare v6e:v6b-lr5)
 has v6b-lr5 && has v6b && compare_args+=(--compare v6b-lr5:v6b)
 for recipe in $RECIPES; do compare_args+=(--compare "$recipe:oc-jepa"); done
-stage compare "$LJEPA" study compare --report "$OUT/report/report.json" "${recipe_args[@]}" \
-    "${compare_args[@]}" --resamples "$RESAMPLES" --seed 0 --out "$OUT/compare"
+# 6. Figure 3: the task-match head on the family's ground-truth training slots, then the sweep of
+#    the start and every run over the family's test trajectories
+# shellcheck disable=SC2086
+stage aloe-train "$LJEPA" aloe train --slots "$OUT/slots/aloe" --out "$OUT/aloe" $HEAD_ARGS \
+    --steps "$FAMILY_STEPS" --batch "$HEAD_BATCH" --eval-every 250 --seed 0 --resume ${THREADS:+--threads "$THREADS"} $PROGRESS
+family_trajectories=$((4 * ${FIRST_DEMOS:-$FAMILY_TEST_DEMOS}))
+stage sweep "$LJEPA" sweep --slots "$OUT/slots/family-test" --aloe "$OUT/aloe/head.safetensors" \
+    "${predictor_args[@]}" --fractions "$FRACTIONS" --trajectories "$family_trajectories" --seed 0 \
+    --out "$OUT/sweep" $PROGRESS
 
-# 6. Figure 2: the first test trajectory's masks, GT and predicted, for the start and each
+stage compare "$LJEPA" study compare --report "$OUT/report/report.json" --sweep "$OUT/sweep/sweep.json" \
+    "${recipe_args[@]}" "${compare_args[@]}" --resamples "$RESAMPLES" --seed 0 --out "$OUT/compare"
+
+# 7. Figure 2: the first test trajectory's masks, GT and predicted, for the start and each
 #    recipe's first seed
 first_seed=${SEEDS%% *}
 fig_args=(--predictor "$INIT")
@@ -105,4 +132,4 @@ for recipe in $RECIPES; do fig_args+=(--predictor "$OUT/runs/$recipe-s$first_see
 stage figure2 "$LJEPA" figures --slots "$OUT/slots/test" --data "$OUT/splits/test" --encoder "$ENCODER" \
     "${fig_args[@]}" --trajectory 0 --seed 0 --out "$OUT/figures"
 
-echo "study: done; $OUT/compare/study.md, $OUT/figures/figure2.png, timings in $timings" >&2
+echo "study: done; $OUT/compare/study.md (Table 1, the paired differences, Figure 3's data), $OUT/compare/figure1_delta_vs_horizon.png, $OUT/compare/figure3_task_match.png, $OUT/figures/figure2.png; timings in $timings" >&2

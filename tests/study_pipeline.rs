@@ -1,5 +1,6 @@
 //! `just study` (scripts/study.sh) end to end at a tiny size: two task files with two demos per
-//! set, two seeds, two fine-tuning steps, the demo weights. Every stage's output is there, the
+//! set (the family's four tasks with two each), two seeds, two fine-tuning steps, four head steps,
+//! the demo weights. Every stage's output is there, the
 //! comparison has every recipe and pair, and a second run resumes: it trains nothing again and
 //! writes the same comparison.
 
@@ -25,9 +26,8 @@ fn study(out: &Path) -> (bool, String) {
         .env("EVAL_EVERY", "2")
         .env("HORIZONS", "1,3")
         .env("RESAMPLES", "100")
-        .env("FAMILY_DEMOS", "4")
-        .env("FAMILY_TEST_DEMOS", "2")
         .env("FAMILY_STEPS", "4")
+        .env("HEAD_BATCH", "2")
         .env("RUST_LOG", "warn")
         .output()
         .unwrap();
@@ -102,9 +102,22 @@ fn study_pipeline_runs_end_to_end_at_a_tiny_size_and_resumes() {
         cmp["differences"].as_array().unwrap().len(),
         pairs.len() * 2
     );
+    // Figure 3: the head trained on the family's set, swept over the family's test set (its 4
+    // tasks × 2 demos) for the start and every run, paired against ground truth per recipe
+    let sweep = &cmp["sweep"];
+    assert_eq!(sweep["trajectories"], 8);
+    assert_eq!(
+        sweep["table"].as_array().unwrap().len(),
+        recipes.len() * 5,
+        "every recipe at every fraction"
+    );
+    let fam = json(&out.join("slots/family-test/manifest.json"));
+    assert_eq!(fam["stats"]["action"], ft["stats"]["action"]);
     for f in [
         "compare/study.md",
         "compare/figure1_delta_vs_horizon.png",
+        "compare/figure3_task_match.png",
+        "aloe/head.safetensors",
         "figures/figure2.png",
         "timings.tsv",
     ] {
