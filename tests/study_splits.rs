@@ -81,26 +81,31 @@ fn recipe_synth_flags(recipe: &str) -> Vec<(String, String)> {
         .collect()
 }
 
-#[test]
-fn the_committed_predictor_set_is_what_just_demo_predictor_writes() {
-    let flags = recipe_synth_flags("demo-predictor");
+/// The `synth` call of a justfile recipe's one synth line.
+fn recipe_synth_call(recipe: &str) -> SynthCall {
+    let flags = recipe_synth_flags(recipe);
     let get = |k: &str| {
         flags
             .iter()
             .find(|(f, _)| f == k)
             .map(|(_, v)| v.parse::<u64>().unwrap())
-            .unwrap_or_else(|| panic!("demo-predictor's synth has no {k}"))
+            .unwrap_or_else(|| panic!("{recipe}'s synth has no {k}"))
     };
-    let p = committed("predictor-pretrain");
+    SynthCall {
+        seed: get("--seed"),
+        tasks: get("--tasks") as usize,
+        demos: get("--demos") as usize,
+        min_steps: get("--min-steps") as usize,
+        max_steps: get("--max-steps") as usize,
+        family: None,
+    }
+}
+
+#[test]
+fn the_committed_predictor_set_is_what_just_demo_predictor_writes() {
     assert_eq!(
-        (p.seed, p.tasks, p.demos, p.min_steps, p.max_steps),
-        (
-            get("--seed"),
-            get("--tasks") as usize,
-            get("--demos") as usize,
-            get("--min-steps") as usize,
-            get("--max-steps") as usize
-        )
+        recipe_synth_call("demo-predictor"),
+        committed("predictor-pretrain")
     );
 }
 
@@ -261,8 +266,10 @@ fn the_demo_jobs_test_file_is_found_in_the_encoders_training_data() {
 }
 
 /// The default study's manifest on all of its data: the committed weights' sets at full size
-/// (704 demos, written to scratch one set at a time, 3.4 GB at most) and the study's 400 demos.
-/// 106 s on the 2-core host: `cargo test --release --test study_splits -- --ignored`.
+/// (704 demos, written to scratch one set at a time, 3.4 GB at most) and the study's 600 demos
+/// (200 fine-tuning, 240 of the family for the ALOE head, 100 test, 60 family test).
+/// `cargo test --release --test study_splits -- --ignored` (106 s on the 2-core host before the
+/// family sets).
 #[test]
 #[ignore]
 fn the_default_study_is_clean_at_full_size() {
@@ -276,11 +283,11 @@ fn the_default_study_is_clean_at_full_size() {
         report.test_demos, report.test_frames, report.training_demos, report.training_frames
     );
     report.ensure_clean().unwrap();
-    assert_eq!(report.test_demos, 100);
+    assert_eq!(report.test_demos, 100 + 4 * 15);
     let demos = |r: Role| report.training_demos.get(&r).copied();
     assert_eq!(
         [Role::Encoder, Role::Predictor, Role::Finetune, Role::Aloe].map(demos),
-        [Some(8 * 60 + 8 * 3), Some(10 * 20), Some(200), Some(100)]
+        [Some(8 * 60 + 8 * 3), Some(10 * 20), Some(200), Some(4 * 60)]
     );
 }
 
@@ -288,22 +295,7 @@ fn the_default_study_is_clean_at_full_size() {
 fn just_demo_draws_no_stream_of_the_committed_weights_and_shares_no_frame_with_them() {
     // `just demo` trains its fine-tuning runs and head on its own folder's training split and
     // evaluates on its test split: the folder as a whole must be new to the committed weights
-    let flags = recipe_synth_flags("demo");
-    let get = |k: &str| {
-        flags
-            .iter()
-            .find(|(f, _)| f == k)
-            .map(|(_, v)| v.parse::<u64>().unwrap())
-            .unwrap_or_else(|| panic!("demo's synth has no {k}"))
-    };
-    let demo_job = SynthCall {
-        seed: get("--seed"),
-        tasks: get("--tasks") as usize,
-        demos: get("--demos") as usize,
-        min_steps: get("--min-steps") as usize,
-        max_steps: get("--max-steps") as usize,
-        family: None,
-    };
+    let demo_job = recipe_synth_call("demo");
     let mut sets = committed_demo_sets();
     let tasks = demo_job.tasks;
     sets.push(DemoSet::new("demo", Role::Test, demo_job, "justfile: demo"));

@@ -82,16 +82,29 @@ struct ReportValues {
     persistence: BTreeMap<usize, Vec<f64>>,
 }
 
-fn read_report(path: &Path) -> Result<(Value, ReportValues)> {
+/// Reads a report file and checks its `report` kind (`what` names it in messages, `writer` the
+/// command that writes it).
+fn read_kind(path: &Path, kind: &str, what: &str, writer: &str) -> Result<Value> {
     let p = path.display();
     let text = std::fs::read_to_string(path).with_context(|| format!("{p}: cannot read"))?;
     let json: Value = serde_json::from_str(&text)
-        .with_context(|| format!("{p}: not JSON (truncated or not a report?)"))?;
+        .with_context(|| format!("{p}: not JSON (truncated, or not {what}?)"))?;
     ensure!(
-        json["report"] == REPORT_ACTION_SENSITIVITY,
-        "{p}: not an action-sensitivity report (`report` is {}, `ljepa report` writes {REPORT_ACTION_SENSITIVITY:?})",
+        json["report"] == kind,
+        "{p}: not {what} (`report` is {}, `{writer}` writes {kind:?})",
         json["report"]
     );
+    Ok(json)
+}
+
+fn read_report(path: &Path) -> Result<(Value, ReportValues)> {
+    let p = path.display();
+    let json = read_kind(
+        path,
+        REPORT_ACTION_SENSITIVITY,
+        "an action-sensitivity report",
+        "ljepa report",
+    )?;
     let horizons: Vec<usize> = serde_json::from_value(json["config"]["horizons"].clone())
         .with_context(|| format!("{p}: config.horizons is missing or not a list of integers"))?;
     ensure!(!horizons.is_empty(), "{p}: config.horizons is empty");
@@ -231,14 +244,7 @@ fn correctness(logits: &Value, answers: &[usize], what: &str, p: &str) -> Result
 
 fn read_sweep(path: &Path) -> Result<(Value, SweepValues)> {
     let p = path.display().to_string();
-    let text = std::fs::read_to_string(path).with_context(|| format!("{p}: cannot read"))?;
-    let json: Value = serde_json::from_str(&text)
-        .with_context(|| format!("{p}: not JSON (truncated or not a sweep?)"))?;
-    ensure!(
-        json["report"] == REPORT_HORIZON_SWEEP,
-        "{p}: not a horizon sweep (`report` is {}, `ljepa sweep` writes {REPORT_HORIZON_SWEEP:?})",
-        json["report"]
-    );
+    let json = read_kind(path, REPORT_HORIZON_SWEEP, "a horizon sweep", "ljepa sweep")?;
     let fractions: Vec<f64> = serde_json::from_value(json["config"]["fractions"].clone())
         .with_context(|| format!("{p}: config.fractions is missing"))?;
     let answers: Vec<usize> = json["trajectories"]

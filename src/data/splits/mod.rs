@@ -622,23 +622,19 @@ mod tests {
             "{e}"
         );
         // a family of a name synth does not know, and more tasks than the family has
-        let mut bad = m.clone();
-        let ft = bad
-            .sets
-            .iter_mut()
-            .find(|s| s.name == "family-test")
-            .unwrap();
-        ft.synth.family = Some("early-divergence".into());
-        let e = format!("{:#}", bad.validate().unwrap_err());
+        let refused = |edit: &dyn Fn(&mut SynthCall)| {
+            let mut bad = m.clone();
+            let set = bad
+                .sets
+                .iter_mut()
+                .find(|s| s.name == "family-test")
+                .unwrap();
+            edit(&mut set.synth);
+            format!("{:#}", bad.validate().unwrap_err())
+        };
+        let e = refused(&|c| c.family = Some("early-divergence".into()));
         assert!(e.contains("early-divergence"), "{e}");
-        let mut bad = m.clone();
-        let ft = bad
-            .sets
-            .iter_mut()
-            .find(|s| s.name == "family-test")
-            .unwrap();
-        ft.synth.tasks = 5;
-        let e = format!("{:#}", bad.validate().unwrap_err());
+        let e = refused(&|c| c.tasks = 5);
         assert!(e.contains("1 to 4 tasks"), "{e}");
         // a manifest without `family` keys (written before families) still reads
         let old =
