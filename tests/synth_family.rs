@@ -216,7 +216,9 @@ fn family_tasks_share_the_prefix_and_diverge_after_it() {
 }
 
 /// The scripted expert still does its task: the pushed object ends near its goal in most demos
-/// of every family task (at `just demo`'s demo lengths, 64–88 steps).
+/// of every family task (at `just demo`'s demo lengths, 64–88 steps), and the other disc, in its
+/// own lane, stays where it was, so which disc a task pushes is never blurred by the other one
+/// moving too.
 #[test]
 fn the_family_expert_reaches_the_goal() {
     let tasks = family_tasks(FAMILY);
@@ -226,6 +228,8 @@ fn the_family_expert_reaches_the_goal() {
         let n = 30;
         let mut ok = 0;
         let mut moved = 0;
+        let mut still = 0;
+        let other = 1 - task.target;
         for index in 0..n {
             let fd = simulate_family_demo(FAMILY, task, 0, index, (64, 88), 16, false, &mut rng);
             let tr = &fd.demo.truth;
@@ -237,6 +241,11 @@ fn the_family_expert_reaches_the_goal() {
                 ]
             };
             let end = at(last);
+            let drift = (tr.object_pos[[last, other, 0]] - tr.object_pos[[0, other, 0]])
+                .hypot(tr.object_pos[[last, other, 1]] - tr.object_pos[[0, other, 1]]);
+            if drift < 0.01 {
+                still += 1;
+            }
             let start = at(fd.divergence - 1);
             let miss = (end[0] - fd.goal[0]).hypot(end[1] - fd.goal[1]);
             if miss < 0.03 {
@@ -250,8 +259,14 @@ fn the_family_expert_reaches_the_goal() {
             }
         }
         eprintln!(
-            "{}: {ok}/{n} within 3 cm of the goal, {moved}/{n} pushed its way",
+            "{}: {ok}/{n} within 3 cm of the goal, {moved}/{n} pushed its way, the other disc within 1 cm of its start in {still}/{n}",
             task.info.task_name
+        );
+        assert!(
+            still * 10 >= n * 9,
+            "{}: the other disc moved in {} of {n} demos",
+            task.info.task_name,
+            n - still
         );
         assert!(
             ok * 10 >= n * 8,

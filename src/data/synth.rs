@@ -687,10 +687,10 @@ fn record_step(
 /// (docs/protocol.md §2.2).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SynthFamily {
-    /// Four tasks on a three-object table (red disc, green square, blue disc): until the
-    /// divergence step the expert goes to a staging pose above the middle of the red and the blue
-    /// disc and hovers there, driven by a stream shared by the family; after it, each task pushes
-    /// the red or the blue disc to the left or to the right.
+    /// Four tasks on a two-disc table (the red disc in a lane near the camera, the blue disc in
+    /// one far from it): until the divergence step the expert goes to a staging pose above the
+    /// middle of the two discs and hovers there, driven by a stream shared by the family; after
+    /// it, each task pushes the red or the blue disc to the left or to the right.
     LateDivergence,
 }
 
@@ -701,9 +701,15 @@ impl crate::util::Choice for SynthFamily {
 /// The divergence step of a family demo, as a fraction of its length: steps `0..d` (their
 /// actions, and the frames recorded after them) are the family's, shared by every task.
 pub const DIVERGENCE_FRACTION: f64 = 0.55;
-/// Objects on a late-divergence table: 0 red disc, 1 green square, 2 blue disc (the palette's
-/// and `Scene::random`'s order).
-pub const LATE_DIVERGENCE_OBJECTS: usize = 3;
+/// Objects on a late-divergence table: 0 the red disc, 1 the blue disc (the palette's first and
+/// third colours, both discs).
+pub const LATE_DIVERGENCE_OBJECTS: usize = 2;
+/// The red disc's lane (table y, m): near the camera, the bottom of the agent view.
+pub const LATE_DIVERGENCE_RED_LANE: (f64, f64) = (-0.19, -0.13);
+/// The blue disc's lane (table y, m): far from the camera. The lanes are 0.18 m apart at least,
+/// more than the sum of two footprint radii (at most 2 × 0.085), so a disc pushed along x never
+/// touches the other one.
+pub const LATE_DIVERGENCE_BLUE_LANE: (f64, f64) = (0.05, 0.11);
 /// How far (m, along x) a late-divergence task pushes its object from where it is at the
 /// divergence step; "left" is −x, to the left in the agent view.
 pub const LATE_DIVERGENCE_PUSH: f64 = 0.09;
@@ -732,8 +738,8 @@ pub fn family_tasks(family: SynthFamily) -> Vec<FamilyTask> {
         SynthFamily::LateDivergence => [
             ("red_disc", 0, "left", -1.0),
             ("red_disc", 0, "right", 1.0),
-            ("blue_disc", 2, "left", -1.0),
-            ("blue_disc", 2, "right", 1.0),
+            ("blue_disc", 1, "left", -1.0),
+            ("blue_disc", 1, "right", 1.0),
         ]
         .iter()
         .enumerate()
@@ -745,7 +751,7 @@ pub fn family_tasks(family: SynthFamily) -> Vec<FamilyTask> {
                     idx: k,
                     language: format!("push the {} to the {side}", object.replace('_', " ")),
                     task_name,
-                    // time, 7 joints, 2 fingers, 3 objects × 7, padded like a small LIBERO scene
+                    // time, 7 joints, 2 fingers, 2 objects × 7, padded like a small LIBERO scene
                     state_dim: 45,
                 },
                 target,
@@ -809,27 +815,26 @@ fn staging_action(
     a
 }
 
-/// A late-divergence table: `Scene::random`'s gripper pose, sizes and colours, the objects then
-/// placed again (without overlap) in the middle of the table, |x| < 0.1 m, so that the gripper
-/// can get behind every object on either side and a push either way stays on the table.
+/// A late-divergence table: `Scene::random`'s gripper pose and sizes; object 0 the red disc, in
+/// its lane near the camera, object 1 the blue disc, in its lane far from it
+/// ([`LATE_DIVERGENCE_RED_LANE`], [`LATE_DIVERGENCE_BLUE_LANE`]), each at |x| < 0.1 m so that the
+/// gripper can get behind it on either side and a push either way stays on the table. Which disc
+/// a task pushes is then also where on the table the motion happens: on layouts drawn anywhere
+/// (three objects, the first version) the pushed disc often bumped the other one, and a head
+/// trained on the demo encoder's slots learned the direction of the push but not which disc
+/// (docs/protocol.md §2.2).
 fn family_scene(rng: &mut ChaCha8Rng) -> Scene {
     let mut scene = Scene::random(LATE_DIVERGENCE_OBJECTS, rng);
-    let mut placed: Vec<([f64; 2], f64)> = vec![];
-    for o in &mut scene.objects {
-        let mut k = 0;
-        let pos = loop {
-            let pos = [rng.random_range(-0.1..0.1), rng.random_range(-0.18..0.14)];
-            k += 1;
-            if k > 1000
-                || placed
-                    .iter()
-                    .all(|&(p, r)| dist(p, pos) > r + o.radius + 0.03)
-            {
-                break pos;
-            }
-        };
-        o.pos = pos;
-        placed.push((pos, o.radius));
+    for (o, (color, lane)) in scene.objects.iter_mut().zip([
+        (PALETTE[0], LATE_DIVERGENCE_RED_LANE),
+        (PALETTE[2], LATE_DIVERGENCE_BLUE_LANE),
+    ]) {
+        o.color = color;
+        o.square = false;
+        o.pos = [
+            rng.random_range(-0.1..0.1),
+            rng.random_range(lane.0..lane.1),
+        ];
     }
     scene
 }
@@ -863,7 +868,7 @@ pub fn simulate_family_demo(
     let steps = shared.random_range(min_steps..=max_steps);
     let mut scene = family_scene(&mut shared);
     let divergence = divergence_step(steps);
-    let (a, b) = (scene.objects[0].pos, scene.objects[2].pos);
+    let (a, b) = (scene.objects[0].pos, scene.objects[1].pos);
     let staging = [0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), STAGING_Z];
     let noise = Normal::new(0.0, 0.12).expect("valid normal");
     let mut d = SynthDemo::empty(index);
