@@ -820,7 +820,7 @@ fn staging_action(
 /// ([`LATE_DIVERGENCE_RED_LANE`], [`LATE_DIVERGENCE_BLUE_LANE`]), each at |x| < 0.1 m so that the
 /// gripper can get behind it on either side and a push either way stays on the table. Which disc
 /// a task pushes is then also where on the table the motion happens: on layouts drawn anywhere
-/// (three objects, the first version) the pushed disc often bumped the other one, and a head
+/// (three objects, the first version) the other disc moved too in a third of the demos, and a head
 /// trained on the demo encoder's slots learned the direction of the push but not which disc
 /// (docs/protocol.md §2.2).
 fn family_scene(rng: &mut ChaCha8Rng) -> Scene {
