@@ -31,13 +31,13 @@ EVAL_EVERY=${EVAL_EVERY:-100}
 HORIZONS=${HORIZONS:-1,3,5,10}
 RESAMPLES=${RESAMPLES:-2000}
 FAMILY_TEST_DEMOS=${FAMILY_TEST_DEMOS:-15}
-# the task-match head (docs/protocol.md §1.3, §2.2): small, no dropout, raw settings of the family's
-# measurement; FAMILY_STEPS optimiser steps at HEAD_BATCH trajectories
+# the task-match head (docs/protocol.md §1.3, §2.2): small, no dropout, on L2-normalised slots, the
+# settings of the family's measurement; FAMILY_STEPS optimiser steps at HEAD_BATCH trajectories
 HEAD_ARGS=${HEAD_ARGS:---layers 2 --heads 4 --input-dim 16 --ffn-dim 128 --cls-mlp-dim 64 --frames 16 --dropout 0 --lr 2e-3}
 HEAD_BATCH=${HEAD_BATCH:-16}
 FAMILY_STEPS=${FAMILY_STEPS:-2500}
 # observed fractions of Figure 3: from well past the family's divergence (0.55 of a demo) to before it
-FRACTIONS=${FRACTIONS:-0.9,0.7,0.5,0.4,0.3}
+FRACTIONS=${FRACTIONS:-0.9,0.8,0.7,0.6,0.5,0.4,0.3}
 THREADS=${THREADS:-}
 PROGRESS=${PROGRESS:---no-progress}
 

@@ -108,7 +108,7 @@ fn study_pipeline_runs_end_to_end_at_a_tiny_size_and_resumes() {
     assert_eq!(sweep["trajectories"], 8);
     assert_eq!(
         sweep["table"].as_array().unwrap().len(),
-        recipes.len() * 5,
+        recipes.len() * 7,
         "every recipe at every fraction"
     );
     let fam = json(&out.join("slots/family-test/manifest.json"));
