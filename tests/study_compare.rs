@@ -96,7 +96,7 @@ fn diff<'a>(json: &'a Value, a: &str, b: &str, k: usize) -> &'a Value {
         .as_array()
         .unwrap()
         .iter()
-        .find(|d| d["a"] == a && d["b"] == b && d["horizon"] == k)
+        .find(|d| d["a"] == a && d["b"] == b && d["horizon"] == k && d["quantity"] == "delta_zero")
         .unwrap()
 }
 
@@ -210,6 +210,17 @@ fn study_compare_resolves_a_known_difference_and_not_a_null_one() {
         assert!(lo <= 0.0 && hi >= 0.0, "{lo} {hi}");
         assert!(n["supports"].as_str().unwrap().starts_with("not resolved"));
         assert_eq!(d["difference"]["seeds_a"], 3);
+        // the same pair on GT cos@k: v6e's GT is v6b's + 0.05 too (its Zero is the same)
+        let g = out.json["differences"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|d| {
+                d["a"] == "v6e" && d["b"] == "v6b" && d["horizon"] == k && d["quantity"] == "gt"
+            })
+            .unwrap();
+        assert!((g["difference"]["mean"].as_f64().unwrap() - 0.05).abs() < 1e-12);
+        assert_eq!(g["supports"], "a > b");
         assert_eq!(d["difference"]["trajectories"], t);
     }
     assert!(out.markdown.contains("| v6e | v6b |"));

@@ -97,10 +97,10 @@ fn study_pipeline_runs_end_to_end_at_a_tiny_size_and_resumes() {
             "{want:?} in {pairs:?}"
         );
     }
-    // every pair at every horizon
+    // every pair at every horizon, on Δ and on GT
     assert_eq!(
         cmp["differences"].as_array().unwrap().len(),
-        pairs.len() * 2
+        pairs.len() * 2 * 2
     );
     // Figure 3: the head trained on the family's set, swept over the family's test set (its 4
     // tasks × 2 demos) for the start and every run, paired against ground truth per recipe

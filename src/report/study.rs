@@ -73,6 +73,9 @@ const QUANTITIES: [&str; 9] = [
     "gt_minus_persistence",
 ];
 
+/// The quantities each `--compare` pair is differenced on: Δ = GT − Zero, and GT cos@k.
+const PAIR_QUANTITIES: [&str; 2] = ["delta_zero", "gt"];
+
 /// The report's per-trajectory numbers, read and checked.
 struct ReportValues {
     horizons: Vec<usize>,
@@ -454,20 +457,22 @@ pub fn compare(opts: &CompareOptions) -> Result<CompareOutput> {
     for (pi, (a, b)) in opts.comparisons.iter().enumerate() {
         let ra = opts.recipes.iter().find(|x| &x.name == a).expect("checked");
         let rb = opts.recipes.iter().find(|x| &x.name == b).expect("checked");
-        for (hi, &k) in r.horizons.iter().enumerate() {
-            let d = paired_bootstrap(
-                &r.runs(ra, "delta_zero", k),
-                &r.runs(rb, "delta_zero", k),
-                // recipes are fine-tuned independently: seed i of one is not seed i of another
-                SeedPairing::Independent,
-                opts.resamples,
-                stream_seed(opts.seed, offset + pi, QUANTITIES.len(), hi),
-            )
-            .with_context(|| format!("--compare {a}:{b} at horizon {k}"))?;
-            diffs.push(
-                json!({"a": a, "b": b, "horizon": k, "quantity": "delta_zero",
-                              "difference": d, "supports": supports(&d)}),
-            );
+        // Δ, the question; GT cos@k, what the action sensitivity costs (or buys) in accuracy
+        for (di, quantity) in PAIR_QUANTITIES.iter().enumerate() {
+            for (hi, &k) in r.horizons.iter().enumerate() {
+                let d = paired_bootstrap(
+                    &r.runs(ra, quantity, k),
+                    &r.runs(rb, quantity, k),
+                    // recipes are fine-tuned independently: seed i of one is not seed i of another
+                    SeedPairing::Independent,
+                    opts.resamples,
+                    // (delta_zero kept its stream from before GT differences were added)
+                    stream_seed(opts.seed, offset + pi, QUANTITIES.len() + 4 * di, hi),
+                )
+                .with_context(|| format!("--compare {a}:{b}, {quantity} at horizon {k}"))?;
+                diffs.push(json!({"a": a, "b": b, "horizon": k, "quantity": quantity,
+                                  "difference": d, "supports": supports(&d)}));
+            }
         }
     }
     let json = json!({
@@ -556,27 +561,36 @@ fn markdown(opts: &CompareOptions, r: &ReportValues, json: &Value) -> String {
     }
     let diffs = json["differences"].as_array().cloned().unwrap_or_default();
     if !diffs.is_empty() {
-        md += "## Paired differences between recipes: Δ(a) − Δ(b)\n\n| a | b |";
-        for &k in &r.horizons {
-            md += &format!(" k = {k} |");
-        }
-        md += "\n|---|---|";
-        md += &"---|".repeat(r.horizons.len());
-        md += "\n";
-        for (a, b) in &opts.comparisons {
-            md += &format!("| {a} | {b} |");
+        for (quantity, title) in [
+            ("delta_zero", "Δ(a) − Δ(b), the action sensitivity"),
+            ("gt", "GT(a) − GT(b), the accuracy under the true actions"),
+        ] {
+            md += &format!("## Paired differences between recipes: {title}\n\n| a | b |");
             for &k in &r.horizons {
-                let d = diffs
-                    .iter()
-                    .find(|d| d["a"] == a.as_str() && d["b"] == b.as_str() && d["horizon"] == k);
-                md += &match d {
-                    Some(d) => format!(" {} {} |", fmt(&d["difference"], 4), mark(d)),
-                    None => " – |".into(),
-                };
+                md += &format!(" k = {k} |");
+            }
+            md += "\n|---|---|";
+            md += &"---|".repeat(r.horizons.len());
+            md += "\n";
+            for (a, b) in &opts.comparisons {
+                md += &format!("| {a} | {b} |");
+                for &k in &r.horizons {
+                    let d = diffs.iter().find(|d| {
+                        d["a"] == a.as_str()
+                            && d["b"] == b.as_str()
+                            && d["horizon"] == k
+                            && d["quantity"] == quantity
+                    });
+                    md += &match d {
+                        Some(d) => format!(" {} {} |", fmt(&d["difference"], 4), mark(d)),
+                        None => " – |".into(),
+                    };
+                }
+                md += "\n";
             }
             md += "\n";
         }
-        md += "\n(+: the interval lies above 0, −: below, ·: it holds 0, nothing shown.)\n";
+        md += "(+: the interval lies above 0, −: below, ·: it holds 0.)\n";
     }
     if let Some(sw) = json["sweep"].as_object() {
         md += &format!(
