@@ -373,7 +373,7 @@ fn study_compare_sweep_is_accuracy_per_recipe_paired_against_ground_truth() {
     let mut o = opts(
         &rpath,
         vec![recipe("oc-jepa", &["s"]), recipe("v6e", &["e0", "e1"])],
-        &[],
+        &[("v6e", "oc-jepa")],
     );
     o.sweep = Some(spath.clone());
     o.out = Some(tmp.path().join("out"));
@@ -400,6 +400,16 @@ fn study_compare_sweep_is_accuracy_per_recipe_paired_against_ground_truth() {
     assert_eq!(e8["minus_ground_truth"]["mean"].as_f64().unwrap(), 0.0);
     assert_eq!(e8["minus_ground_truth"]["lo"].as_f64().unwrap(), 0.0);
     assert!(e8["supports"].as_str().unwrap().starts_with("not resolved"));
+    // the pair on the sweep at 0.5: v6e right on 1 trajectory in 4, the start on 1 in 2
+    let pair = sw["differences"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|d| d["a"] == "v6e" && d["b"] == "oc-jepa" && d["fraction"].as_f64() == Some(0.5))
+        .unwrap()
+        .clone();
+    assert!((pair["difference"]["mean"].as_f64().unwrap() + 0.25).abs() < 1e-12);
+    assert_eq!(pair["supports"], "a < b");
     assert!(tmp.path().join("out/figure3_task_match.png").is_file());
     assert!(out.markdown.contains("## Figure 3"));
 

@@ -349,6 +349,40 @@ fn sweep_table(opts: &CompareOptions, sw: &SweepValues, p: &str) -> Result<Vec<V
     Ok(rows)
 }
 
+/// Figure 3's pairs: per `--compare` pair and fraction, accuracy(a) − accuracy(b) on the same
+/// trajectories, the two recipes' seeds resampled independently.
+fn sweep_differences(opts: &CompareOptions, sw: &SweepValues) -> Result<Vec<Value>> {
+    let mut diffs = vec![];
+    let runs = |name: &str, k: &str| -> Runs {
+        let rec = opts
+            .recipes
+            .iter()
+            .find(|r| r.name == name)
+            .expect("checked");
+        rec.runs
+            .iter()
+            .map(|r| sw.checkpoints[r][k].clone())
+            .collect()
+    };
+    for (pi, (a, b)) in opts.comparisons.iter().enumerate() {
+        for (fi, (f, k)) in sw.fractions.iter().zip(&sw.keys).enumerate() {
+            let d = paired_bootstrap(
+                &runs(a, k),
+                &runs(b, k),
+                SeedPairing::Independent,
+                opts.resamples,
+                stream_seed(opts.seed, opts.recipes.len() + pi, QUANTITIES.len() + 8, fi),
+            )
+            .with_context(|| format!("--compare {a}:{b}, task match at fraction {f}"))?;
+            diffs.push(
+                json!({"a": a, "b": b, "fraction": f, "predicted_percent": 100.0 * (1.0 - f),
+                              "quantity": "accuracy", "difference": d, "supports": supports(&d)}),
+            );
+        }
+    }
+    Ok(diffs)
+}
+
 /// The mean of a recipe's runs with the two-level interval (seeds, then trajectories).
 fn two_level_mean(runs: &Runs, resamples: usize, seed: u64) -> Result<PairedDifference> {
     let zeros = vec![vec![0.0; runs[0].len()]];
@@ -438,6 +472,7 @@ pub fn compare(opts: &CompareOptions) -> Result<CompareOutput> {
         Some(path) => {
             let (sj, sw) = read_sweep(path)?;
             let rows = sweep_table(opts, &sw, &path.display().to_string())?;
+            let pairs = sweep_differences(opts, &sw)?;
             let gt = two_level_mean(
                 &[sw.ground_truth.clone()].to_vec(),
                 opts.resamples,
@@ -448,7 +483,7 @@ pub fn compare(opts: &CompareOptions) -> Result<CompareOutput> {
                 "head": sj["inputs"]["head"]["file"], "head_sha256": sj["inputs"]["head"]["sha256"],
                 "slots_manifest_sha256": sj["inputs"]["manifest_sha256"],
                 "trajectories": sw.ground_truth.len(), "chance": sw.chance,
-                "ground_truth": gt, "table": rows,
+                "ground_truth": gt, "table": rows, "differences": pairs,
             }))
         }
     };
@@ -631,6 +666,31 @@ fn markdown(opts: &CompareOptions, r: &ReportValues, json: &Value) -> String {
                 }
             }
             md += "\n";
+        }
+        let pairs = sw["differences"].as_array().cloned().unwrap_or_default();
+        if !pairs.is_empty() {
+            md += "\nPaired differences between recipes, accuracy(a) − accuracy(b) (percentage points):\n\n| a | b |";
+            for f in &fracs {
+                md += &format!(" {:.0} % predicted |", 100.0 * (1.0 - f));
+            }
+            md += "\n|---|---|";
+            md += &"---|".repeat(fracs.len());
+            md += "\n";
+            for (a, b) in &opts.comparisons {
+                md += &format!("| {a} | {b} |");
+                for f in &fracs {
+                    let d = pairs.iter().find(|d| {
+                        d["a"] == a.as_str()
+                            && d["b"] == b.as_str()
+                            && d["fraction"].as_f64() == Some(*f)
+                    });
+                    md += &match d {
+                        Some(d) => format!(" {} {} |", pct(&d["difference"]), mark(d)),
+                        None => " – |".into(),
+                    };
+                }
+                md += "\n";
+            }
         }
     }
     md
