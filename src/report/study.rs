@@ -45,7 +45,8 @@ pub struct CompareOptions {
     pub resamples: usize,
     /// Seed of the resampling streams (each number has its own stream derived from it).
     pub seed: u64,
-    /// Output folder: `study.json`, `study.md`, `figure1_delta_vs_horizon.png`.
+    /// Output folder: `study.json`, `study.md`, `figure1_delta_vs_horizon.png` (and with a sweep
+    /// `figure3_task_match.png`).
     pub out: Option<PathBuf>,
 }
 

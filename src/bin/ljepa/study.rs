@@ -48,7 +48,7 @@ pub struct CompareArgs {
     /// Seed of the resampling
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Output folder: study.json, study.md, figure1_delta_vs_horizon.png [default: print study.md only]
+    /// Output folder: study.json, study.md, figure1_delta_vs_horizon.png, and with --sweep figure3_task_match.png [default: print study.md only]
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
