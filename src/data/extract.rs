@@ -39,7 +39,7 @@ use crate::formats::{
 };
 use crate::io::h5::{scalar_attr, untimed_group, vlen_str_attr};
 use crate::io::LjepaFile;
-use crate::io::{crash_point, remove_dead_temps, sha256_file, write_atomic, write_bytes_atomic};
+use crate::io::{crash_point, remove_dead_temps, sha256_file, write_atomic, write_json_atomic};
 use crate::models::ops::Precision;
 use crate::models::videosaur::{VideoSaur, VideoSaurConfig};
 use crate::util::seeded_normal;
@@ -1313,10 +1313,8 @@ pub fn build_manifest(
         manifest["split_role"] = json!(crate::util::Choice::name(key.split_role));
     }
     let path = out.join(MANIFEST_NAME);
-    let mut text = serde_json::to_string_pretty(&manifest)?;
-    text.push('\n');
     remove_dead_temps(out);
-    write_bytes_atomic(&path, text.as_bytes())?;
+    write_json_atomic(&path, &manifest)?;
     tracing::info!(file = %path.display(), tasks = files.len(), demos = n_demos, "manifest written");
     Ok(path)
 }

@@ -31,7 +31,7 @@ use super::loss::{build, Batch, Draws, FinetuneModel, InverseDynamics, Losses, I
 use crate::data::slots::Manifest;
 use crate::formats::kind;
 use crate::io::LjepaFile;
-use crate::io::{sha256_file, write_bytes_atomic};
+use crate::io::{sha256_file, write_bytes_atomic, write_json_atomic};
 use crate::models::cjepa::{
     draw_keep_mask, expected_tensor_names, fixed_mask_indices, Cjepa, CjepaConfig, DropoutSource,
     MaskingConfig, MaskingMode,
@@ -437,9 +437,10 @@ fn trainer_config(
 
 /// `config.json`: the resolved settings and the trained model's configuration.
 fn write_config(out: &Path, c: &FinetuneConfig, cfg: &CjepaConfig) -> Result<()> {
-    let mut cfg_text = serde_json::to_string_pretty(&json!({"finetune": c, "model": cfg}))?;
-    cfg_text.push('\n');
-    write_bytes_atomic(&out.join(CONFIG_FILE), cfg_text.as_bytes())
+    write_json_atomic(
+        &out.join(CONFIG_FILE),
+        &json!({"finetune": c, "model": cfg}),
+    )
 }
 
 /// One step's losses on the batch `b`, with the step's draws from `rng` in a fixed order: the

@@ -122,6 +122,15 @@ pub(crate) fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     })
 }
 
+/// `value` as pretty-printed JSON with a trailing newline, written atomically
+/// ([`write_bytes_atomic`]): the form of every JSON report, manifest and record the toolkit writes.
+pub(crate) fn write_json_atomic(path: &Path, value: &impl serde::Serialize) -> Result<()> {
+    let mut text = serde_json::to_string_pretty(value)
+        .with_context(|| format!("{}: cannot serialise", path.display()))?;
+    text.push('\n');
+    write_bytes_atomic(path, text.as_bytes())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -12,7 +12,9 @@ mod hash;
 mod models;
 mod safetensors;
 
-pub(crate) use atomic::{hostname, remove_dead_temps, temp_path, write_atomic, write_bytes_atomic};
+pub(crate) use atomic::{
+    hostname, remove_dead_temps, temp_path, write_atomic, write_bytes_atomic, write_json_atomic,
+};
 pub(crate) use crash::{crash_point, crash_points_armed};
 pub use exported::{read_header, LjepaFile, TensorEntry};
 pub(crate) use hash::file_label;

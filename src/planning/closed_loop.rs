@@ -40,7 +40,7 @@ use crate::data::slots::{Manifest, Stats};
 use crate::data::synth::{self, Scene};
 use crate::eval::windows::{load_checkpoints, Checkpoint};
 use crate::formats::REPORT_PLAN_CLOSED_LOOP;
-use crate::io::{sha256_file, write_bytes_atomic};
+use crate::io::{sha256_file, write_bytes_atomic, write_json_atomic};
 use crate::models::ops::Precision;
 use crate::models::videosaur::VideoSaur;
 use crate::report::stats::{bootstrap_mean, Estimate};
@@ -1518,9 +1518,7 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
         "\n{solved_at_start} of {n} episodes start with the task's object already within the radius; {redraws} draws were rejected for starting solved and drawn again. Brought closer (pushed away): the object ends more than {} mm nearer its goal (farther from it) than it started.\n",
         CLOSER_BY * 1e3
     ));
-    let mut text = serde_json::to_string_pretty(&json)?;
-    text.push('\n');
-    write_bytes_atomic(&o.out.join("closed_loop.json"), text.as_bytes())?;
+    write_json_atomic(&o.out.join("closed_loop.json"), &json)?;
     write_bytes_atomic(&o.out.join("closed_loop.md"), md.as_bytes())?;
     draw_strip(
         &o.out.join("closed_loop_episode.png"),

@@ -28,7 +28,7 @@ use crate::eval::windows::{
     choose_windows, load_checkpoints, Checkpoint, HistoryActions, Split, Window,
 };
 use crate::formats::REPORT_PLAN_OFFLINE;
-use crate::io::write_bytes_atomic;
+use crate::io::{write_bytes_atomic, write_json_atomic};
 use crate::models::ops::Precision;
 use crate::report::plot::{line_plot_png_with_refs, RefLine, Series};
 use crate::report::stats::{bootstrap_mean, Estimate};
@@ -208,9 +208,7 @@ pub fn run(o: &OfflineOptions, device: &Device) -> Result<OfflineOutput> {
     std::fs::create_dir_all(&o.out)
         .with_context(|| format!("{}: cannot create", o.out.display()))?;
     crate::io::remove_dead_temps(&o.out);
-    let mut text = serde_json::to_string_pretty(&json)?;
-    text.push('\n');
-    write_bytes_atomic(&o.out.join("plan.json"), text.as_bytes())?;
+    write_json_atomic(&o.out.join("plan.json"), &json)?;
     write_bytes_atomic(&o.out.join("plan.md"), md.as_bytes())?;
     convergence_plot(o, &cks, &results, &est)?;
     Ok(OfflineOutput { json, markdown: md })

@@ -22,7 +22,7 @@ use crate::eval::windows::{
     Checkpoint, HistoryActions, Split, Window,
 };
 use crate::formats::REPORT_ACTION_SENSITIVITY;
-use crate::io::{save_safetensors, write_bytes_atomic};
+use crate::io::{save_safetensors, write_bytes_atomic, write_json_atomic};
 use crate::models::ops::Precision;
 
 pub(crate) const CONDITIONS: [&str; 4] = ["gt", "zero", "random", "shuffled"];
@@ -397,9 +397,7 @@ fn write_outputs(
 ) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
     crate::io::remove_dead_temps(out);
-    let mut text = serde_json::to_string_pretty(json)?;
-    text.push('\n');
-    write_bytes_atomic(&out.join("report.json"), text.as_bytes())?;
+    write_json_atomic(&out.join("report.json"), json)?;
     write_bytes_atomic(&out.join("report.md"), md.as_bytes())?;
     draw_plots(
         out,

@@ -32,7 +32,7 @@ use crate::eval::windows::{
 };
 use crate::formats::{kind, metadata};
 use crate::io::LjepaFile;
-use crate::io::{save_safetensors, sha256_file, write_bytes_atomic};
+use crate::io::{save_safetensors, sha256_file, write_bytes_atomic, write_json_atomic};
 use crate::models::ops::Precision;
 use crate::models::videosaur::VideoSaur;
 use crate::util::Choice;
@@ -336,9 +336,7 @@ pub fn run(opts: &FiguresOptions, device: &Device) -> Result<FiguresOutput> {
         &tensors,
         Some(metadata(MASKS_KIND, &cfg)),
     )?;
-    let mut text = serde_json::to_string_pretty(&json)?;
-    text.push('\n');
-    write_bytes_atomic(&opts.out.join(JSON_FILE), text.as_bytes())?;
+    write_json_atomic(&opts.out.join(JSON_FILE), &json)?;
     let png_path = opts.out.join(PNG_FILE);
     write_bytes_atomic(&png_path, &drawn.png)?;
     tracing::info!(file = %png_path.display(), width = drawn.size.0, height = drawn.size.1, "figure written");

@@ -17,7 +17,7 @@ use super::plot::{line_plot_png, line_plot_png_with_refs, RefLine, Series};
 use super::stats::{paired_bootstrap, Estimate, PairedDifference, SeedPairing};
 use crate::error::{bail, ensure, Context, Result};
 use crate::formats::{REPORT_ACTION_SENSITIVITY, REPORT_HORIZON_SWEEP, REPORT_STUDY_COMPARE};
-use crate::io::{sha256_file, write_bytes_atomic};
+use crate::io::{sha256_file, write_bytes_atomic, write_json_atomic};
 
 /// One recipe: its name and the report's checkpoint names of its runs, one per seed.
 #[derive(Debug, Clone, PartialEq)]
@@ -719,9 +719,7 @@ fn mark(d: &Value) -> &'static str {
 fn write_outputs(out: &Path, json: &Value, md: &str, horizons: &[usize]) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
     crate::io::remove_dead_temps(out);
-    let mut text = serde_json::to_string_pretty(json)?;
-    text.push('\n');
-    write_bytes_atomic(&out.join("study.json"), text.as_bytes())?;
+    write_json_atomic(&out.join("study.json"), json)?;
     write_bytes_atomic(&out.join("study.md"), md.as_bytes())?;
     let mut series = vec![];
     let recipes: Vec<&str> = json["config"]["recipes"]

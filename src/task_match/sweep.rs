@@ -32,7 +32,7 @@ use crate::eval::windows::{
     load_checkpoints, load_windows, rollout_condition, Checkpoint, HistoryActions, Split, Window,
 };
 use crate::formats::REPORT_HORIZON_SWEEP;
-use crate::io::{save_safetensors, write_bytes_atomic};
+use crate::io::{save_safetensors, write_bytes_atomic, write_json_atomic};
 use crate::models::ops::Precision;
 use crate::report::plot::{line_plot_png_with_refs, RefLine, Series};
 use crate::report::stats::{bootstrap_mean, Estimate};
@@ -255,9 +255,7 @@ pub fn run(o: &SweepOptions, device: &Device) -> Result<SweepOutput> {
     std::fs::create_dir_all(&o.out)
         .with_context(|| format!("{}: cannot create", o.out.display()))?;
     crate::io::remove_dead_temps(&o.out);
-    let mut text = serde_json::to_string_pretty(&json)?;
-    text.push('\n');
-    write_bytes_atomic(&o.out.join("sweep.json"), text.as_bytes())?;
+    write_json_atomic(&o.out.join("sweep.json"), &json)?;
     write_bytes_atomic(&o.out.join("sweep.md"), md.as_bytes())?;
     figure3(o, &cks, &est, gt_est)?;
     if o.dump {

@@ -34,7 +34,7 @@ use crate::data::slots::{read_demo, Manifest};
 use crate::eval::windows::Split;
 use crate::formats::kind;
 use crate::io::LjepaFile;
-use crate::io::{sha256_file, write_bytes_atomic};
+use crate::io::{sha256_file, write_json_atomic};
 use crate::models::aloe::{Aloe, AloeConfig};
 use crate::models::cjepa::{draw_keep_mask, DropoutSource};
 use crate::train::metrics::{read_evals, MetricsWriter, StepRecord};
@@ -517,10 +517,10 @@ pub fn run(
     };
     let mut trainer = Trainer::new(tcfg, vars, groups)?;
     crate::io::remove_dead_temps(&inp.out);
-    let mut cfg_text =
-        serde_json::to_string_pretty(&json!({"aloe_train": c, "model": cfg, "task_match": spec}))?;
-    cfg_text.push('\n');
-    write_bytes_atomic(&inp.out.join(CONFIG_FILE), cfg_text.as_bytes())?;
+    write_json_atomic(
+        &inp.out.join(CONFIG_FILE),
+        &json!({"aloe_train": c, "model": cfg, "task_match": spec}),
+    )?;
 
     let start = trainer.step();
     let eval_path = inp.out.join(EVAL_FILE);

@@ -31,7 +31,7 @@ use super::synth::{
 };
 use crate::error::{bail, ensure, Context, Result};
 pub use crate::formats::{SPLITS_FORMAT, SPLITS_FORMAT_VERSION, SPLITS_NAME};
-use crate::io::write_bytes_atomic;
+use crate::io::write_json_atomic;
 use crate::util::Choice;
 
 mod leaks;
@@ -493,10 +493,7 @@ impl SplitManifest {
 
     /// Writes the manifest to `path` (atomically).
     pub fn write(&self, path: &Path) -> Result<()> {
-        let mut text = serde_json::to_string_pretty(self)
-            .with_context(|| format!("{}: cannot serialise", path.display()))?;
-        text.push('\n');
-        write_bytes_atomic(path, text.as_bytes())
+        write_json_atomic(path, self)
     }
 
     /// Writes the demos of every set with one of `roles` under `root`

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{write_set, DemoSet, Role, SplitManifest, SPLITS_NAME};
 use crate::error::{bail, ensure, Context, Result};
-use crate::io::write_bytes_atomic;
+use crate::io::write_json_atomic;
 
 /// The record of a written set, `<root>/<name>/set.json`.
 pub const SET_RECORD: &str = "set.json";
@@ -131,10 +131,7 @@ fn write_one(set: &DemoSet, root: &Path, truth: bool) -> Result<SetWritten> {
         })?;
     }
     write_set(set, &partial, truth)?;
-    let mut text = serde_json::to_string_pretty(&record)
-        .with_context(|| format!("{d}: cannot serialise the set's record"))?;
-    text.push('\n');
-    write_bytes_atomic(&partial.join(SET_RECORD), text.as_bytes())?;
+    write_json_atomic(&partial.join(SET_RECORD), &record)?;
     fs::rename(&partial, &dir)
         .with_context(|| format!("{}: cannot rename into place as {d}", partial.display()))?;
     Ok(SetWritten::Written)
