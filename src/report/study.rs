@@ -218,6 +218,17 @@ struct SweepValues {
     checkpoints: BTreeMap<String, BTreeMap<String, Vec<f64>>>,
 }
 
+impl SweepValues {
+    /// A recipe's per-seed, per-trajectory correctness at fraction key `k`.
+    fn runs(&self, recipe: &Recipe, k: &str) -> Runs {
+        recipe
+            .runs
+            .iter()
+            .map(|r| self.checkpoints[r][k].clone())
+            .collect()
+    }
+}
+
 fn correctness(logits: &Value, answers: &[usize], what: &str, p: &str) -> Result<Vec<f64>> {
     let rows = logits
         .as_array()
@@ -325,11 +336,7 @@ fn sweep_table(opts: &CompareOptions, sw: &SweepValues, p: &str) -> Result<Vec<V
             );
         }
         for (fi, (f, k)) in sw.fractions.iter().zip(&sw.keys).enumerate() {
-            let runs: Runs = rec
-                .runs
-                .iter()
-                .map(|r| sw.checkpoints[r][k].clone())
-                .collect();
+            let runs = sw.runs(rec, k);
             // tags past the action-sensitivity report's: quantity index QUANTITIES.len() + 1, + 2
             let q = QUANTITIES.len();
             let acc = two_level_mean(&runs, opts.resamples, stream_seed(opts.seed, gi, q + 1, fi))?;
@@ -360,10 +367,7 @@ fn sweep_differences(opts: &CompareOptions, sw: &SweepValues) -> Result<Vec<Valu
             .iter()
             .find(|r| r.name == name)
             .expect("checked");
-        rec.runs
-            .iter()
-            .map(|r| sw.checkpoints[r][k].clone())
-            .collect()
+        sw.runs(rec, k)
     };
     for (pi, (a, b)) in opts.comparisons.iter().enumerate() {
         for (fi, (f, k)) in sw.fractions.iter().zip(&sw.keys).enumerate() {
@@ -716,17 +720,27 @@ fn mark(d: &Value) -> &'static str {
     }
 }
 
+/// A figure's legend entry for a recipe of `config.recipes`: its name and how many runs it has.
+fn series_label(rec: &Value) -> String {
+    let name = rec["name"].as_str().unwrap_or("?");
+    match rec["runs"].as_array().map_or(0, |r| r.len()) {
+        1 => format!("{name} (1 run)"),
+        seeds => format!("{name} ({seeds} seeds)"),
+    }
+}
+
 fn write_outputs(out: &Path, json: &Value, md: &str, horizons: &[usize]) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
     crate::io::remove_dead_temps(out);
     write_json_atomic(&out.join("study.json"), json)?;
     write_bytes_atomic(&out.join("study.md"), md.as_bytes())?;
     let mut series = vec![];
-    let recipes: Vec<&str> = json["config"]["recipes"]
+    for rec in json["config"]["recipes"]
         .as_array()
-        .map(|a| a.iter().filter_map(|r| r["name"].as_str()).collect())
-        .unwrap_or_default();
-    for name in recipes {
+        .cloned()
+        .unwrap_or_default()
+    {
+        let name = rec["name"].as_str().unwrap_or("?");
         let mut points = vec![];
         for &k in horizons {
             if let Some(row) = json["table"]
@@ -736,17 +750,10 @@ fn write_outputs(out: &Path, json: &Value, md: &str, horizons: &[usize]) -> Resu
                 points.push((k as f64, est_of(&row["estimates"]["delta_zero"])));
             }
         }
-        let seeds = json["config"]["recipes"]
-            .as_array()
-            .and_then(|a| a.iter().find(|r| r["name"] == name))
-            .and_then(|r| r["runs"].as_array().map(|x| x.len()))
-            .unwrap_or(0);
-        let label = if seeds == 1 {
-            format!("{name} (1 run)")
-        } else {
-            format!("{name} ({seeds} seeds)")
-        };
-        series.push(Series { label, points });
+        series.push(Series {
+            label: series_label(&rec),
+            points,
+        });
     }
     if let Some(sw) = json["sweep"].as_object() {
         figure3(out, json, sw)?;
@@ -780,7 +787,6 @@ fn figure3(out: &Path, json: &Value, sw: &serde_json::Map<String, Value>) -> Res
         .unwrap_or_default()
     {
         let name = rec["name"].as_str().unwrap_or("?");
-        let seeds = rec["runs"].as_array().map_or(0, |r| r.len());
         let mut points: Vec<(f64, Estimate)> = rows
             .iter()
             .filter(|r| r["recipe"] == name)
@@ -792,12 +798,10 @@ fn figure3(out: &Path, json: &Value, sw: &serde_json::Map<String, Value>) -> Res
             })
             .collect();
         points.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let label = if seeds == 1 {
-            format!("{name} (1 run)")
-        } else {
-            format!("{name} ({seeds} seeds)")
-        };
-        series.push(Series { label, points });
+        series.push(Series {
+            label: series_label(&rec),
+            points,
+        });
     }
     let gt = pct_est(&sw["ground_truth"]);
     let chance = 100.0 * sw["chance"].as_f64().unwrap_or(0.25);
