@@ -20,3 +20,24 @@ pub use exported::{read_header, LjepaFile, TensorEntry};
 pub(crate) use hash::file_label;
 pub use hash::{hex, sha256_bytes, sha256_file};
 pub use safetensors::{read_input_tensors, save_safetensors};
+
+/// Reads a JSON report and checks its `report` kind (`what` names it in messages, `writer` the
+/// command that writes it), so a truncated file or another command's report is refused by name.
+pub(crate) fn read_report_json(
+    path: &std::path::Path,
+    kind: &str,
+    what: &str,
+    writer: &str,
+) -> crate::error::Result<serde_json::Value> {
+    use crate::error::{ensure, Context};
+    let p = path.display();
+    let text = std::fs::read_to_string(path).with_context(|| format!("{p}: cannot read"))?;
+    let json: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("{p}: not JSON (truncated, or not {what}?)"))?;
+    ensure!(
+        json["report"] == kind,
+        "{p}: not {what} (`report` is {}, `{writer}` writes {kind:?})",
+        json["report"]
+    );
+    Ok(json)
+}

@@ -34,6 +34,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde_json::{json, Value};
 
+use super::ladder::{draw_success, markdown, summarize, RowOutcomes, SUCCESS_FIGURE};
 use super::{cem_bounded, shift_warm_start, CemOptions, CostOptions, Goal, PlanCost, PlanHistory};
 use crate::data::preprocess::preprocess_rgb;
 use crate::data::slots::{Manifest, Stats};
@@ -43,7 +44,6 @@ use crate::formats::REPORT_PLAN_CLOSED_LOOP;
 use crate::io::{sha256_file, write_bytes_atomic, write_json_atomic};
 use crate::models::ops::Precision;
 use crate::models::videosaur::VideoSaur;
-use crate::report::stats::{bootstrap_mean, Estimate};
 use crate::util::seeded_normal;
 
 /// How episodes are drawn.
@@ -1347,87 +1347,21 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
         outcomes.push((v, plans));
     }
     bar.finish_and_clear();
-    let names: Vec<String> = rows.iter().map(|r| r.name(o.protocol)).collect();
-    let bseed = |tag: u64| o.seeds[0].wrapping_mul(1_000_003).wrapping_add(tag);
-    // Episodes whose object already lies within the radius count as successes for every
-    // policy; the dataset protocol redraws them, so there it is 0 by construction.
     let solved_at_start = episodes
         .iter()
         .filter(|e| distance(&e.setup.scene, &e.setup) < o.tolerance)
         .count();
-    let results: Vec<Value> = outcomes
+    let rows: Vec<RowOutcomes> = rows
         .iter()
-        .enumerate()
-        .map(|(i, (v, _))| {
-            let k = v.iter().filter(|x| x.success).count();
-            let (lo, hi) = wilson(k, v.len());
-            let d: Vec<f64> = v.iter().map(|x| x.final_distance).collect();
-            let moved = |sign: f64| {
-                v.iter()
-                    .filter(|x| sign * (x.initial_distance - x.final_distance) > CLOSER_BY)
-                    .count()
-            };
-            let per_seed: Vec<Value> = o
-                .seeds
-                .iter()
-                .enumerate()
-                .map(|(si, &seed)| {
-                    let part = &v[si * o.episodes..(si + 1) * o.episodes];
-                    let k = part.iter().filter(|x| x.success).count();
-                    json!({"seed": seed, "successes": k, "success_rate": k as f64 / o.episodes as f64})
-                })
-                .collect();
-            json!({
-                "policy": names[i], "rung": rows[i].rung(),
-                "successes": k, "episodes": v.len(),
-                "success_rate": {"mean": k as f64 / v.len() as f64, "lo": lo, "hi": hi, "interval": "95 % Wilson score"},
-                "final_distance_m": bootstrap_mean(&d, o.bootstrap, bseed(i as u64)),
-                "closer_episodes": moved(1.0), "farther_episodes": moved(-1.0),
-                "per_seed": per_seed,
-            })
+        .zip(outcomes)
+        .map(|(r, (episodes, plans))| RowOutcomes {
+            name: r.name(o.protocol),
+            rung: r.rung().to_string(),
+            episodes,
+            plans,
         })
         .collect();
-    // paired comparisons over the same episodes: every planning row against random actions,
-    // and every pair of checkpoints (the difference in success, a paired bootstrap interval)
-    let mut pairs: Vec<(usize, usize)> = vec![];
-    for (i, r) in rows.iter().enumerate() {
-        if matches!(r, Row::TrueState | Row::SlotSim | Row::Model(_)) {
-            pairs.push((i, 1));
-        }
-    }
-    let models: Vec<usize> = (0..rows.len())
-        .filter(|&i| matches!(rows[i], Row::Model(_)))
-        .collect();
-    for (a, &i) in models.iter().enumerate() {
-        for &j in &models[a + 1..] {
-            pairs.push((j, i));
-        }
-    }
-    let paired: Vec<(usize, usize, Estimate, usize, usize)> = pairs
-        .iter()
-        .enumerate()
-        .map(|(pi, &(i, j))| {
-            let (a, b) = (&outcomes[i].0, &outcomes[j].0);
-            let diff: Vec<f64> = a
-                .iter()
-                .zip(b)
-                .map(|(x, y)| x.success as u8 as f64 - y.success as u8 as f64)
-                .collect();
-            let only = |p: &[Outcome], q: &[Outcome]| {
-                p.iter()
-                    .zip(q)
-                    .filter(|(x, y)| x.success && !y.success)
-                    .count()
-            };
-            (
-                i,
-                j,
-                bootstrap_mean(&diff, o.bootstrap, bseed(1000 + pi as u64)),
-                only(a, b),
-                only(b, a),
-            )
-        })
-        .collect();
+    let summary = summarize(&rows, &o.seeds, o.episodes, o.bootstrap);
     let json = json!({
         "report": REPORT_PLAN_CLOSED_LOOP,
         "solved_at_start": solved_at_start,
@@ -1445,81 +1379,15 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
             "demo_steps": e.demo_steps, "start_step": e.start_step, "redraws": e.redraws,
             "goal_pos": e.setup.goal_pos,
         })).collect::<Vec<_>>(),
-        "results": results,
-        "paired": paired.iter().map(|(i, j, d, a, b)| json!({
-            "a": names[*i], "b": names[*j], "success_difference": d,
-            "interval": "95 % paired percentile bootstrap over episodes", "a_only": a, "b_only": b,
-        })).collect::<Vec<_>>(),
+        "results": summary.results,
+        "paired": summary.paired,
         "closer_by_m": CLOSER_BY,
-        "outcomes": outcomes.iter().enumerate().map(|(i, (v, p))| json!({"policy": names[i], "episodes": v, "plans": p})).collect::<Vec<_>>(),
+        "outcomes": rows.iter().map(|r| json!({"policy": r.name, "episodes": r.episodes, "plans": r.plans})).collect::<Vec<_>>(),
     });
-    let cem_text =
-        |c: &CemOptions| format!("{} × {}, {} elites", c.samples, c.iterations, c.elites);
-    let mut md = format!(
-        "# Closed-loop planning in the synthetic world\n\nProtocol `{}`: {} episodes per seed, seeds {:?}, {} tasks; {}; eval budget {} steps, success radius {} m; horizon {} blocks of {} steps, {} block(s) executed per plan; world-model CEM {}{}; action bounds {}, one action per block {}. Success with 95 % Wilson intervals.\n\n| row | rung | success | successes | brought closer | pushed away | final distance (m) | per seed |\n|---|---|---|---|---|---|---|---|\n",
-        config["protocol"].as_str().unwrap_or_default(),
-        o.episodes,
-        o.seeds,
-        o.tasks,
-        match o.protocol {
-            Protocol::Dataset => format!("goal {} steps after a start in a held-out demo of {}–{} steps", o.goal_offset, o.demo_min_steps, o.demo_max_steps),
-            Protocol::ExpertFinal => format!("goal the scripted expert's frame after {} steps", o.demo_steps),
-        },
-        o.budget,
-        o.tolerance,
-        h,
-        block,
-        o.receding,
-        cem_text(&cem_model),
-        cem_true.as_ref().map_or(String::new(), |c| format!(", true-state CEM {}", cem_text(c)))
-            + &cem_slot_sim.as_ref().map_or(String::new(), |c| format!(", slot-sim CEM {}", cem_text(c))),
-        if o.action_bounds { "on" } else { "off" },
-        if o.block_action { "on" } else { "off" },
-    );
-    for (i, r) in results.iter().enumerate() {
-        let s = &r["success_rate"];
-        let d = &r["final_distance_m"];
-        let per: Vec<String> = r["per_seed"]
-            .as_array()
-            .map(|a| {
-                a.iter()
-                    .map(|p| format!("{:.2}", p["success_rate"].as_f64().unwrap_or(f64::NAN)))
-                    .collect()
-            })
-            .unwrap_or_default();
-        md.push_str(&format!(
-            "| {} | {} | {:.3} [{:.3}, {:.3}] | {} of {} | {} of {} | {} | {:.4} [{:.4}, {:.4}] | {} |\n",
-            names[i],
-            rows[i].rung(),
-            s["mean"].as_f64().unwrap_or(f64::NAN),
-            s["lo"].as_f64().unwrap_or(f64::NAN),
-            s["hi"].as_f64().unwrap_or(f64::NAN),
-            r["successes"],
-            n,
-            r["closer_episodes"],
-            n,
-            r["farther_episodes"],
-            d["mean"].as_f64().unwrap_or(f64::NAN),
-            d["lo"].as_f64().unwrap_or(f64::NAN),
-            d["hi"].as_f64().unwrap_or(f64::NAN),
-            per.join(" / "),
-        ));
-    }
-    if !paired.is_empty() {
-        md.push_str("\nPaired over the same episodes (success of a − success of b, 95 % paired bootstrap):\n\n| a | b | difference | a only | b only |\n|---|---|---|---|---|\n");
-        for (i, j, d, a, b) in &paired {
-            md.push_str(&format!(
-                "| {} | {} | {:+.3} [{:+.3}, {:+.3}] | {a} | {b} |\n",
-                names[*i], names[*j], d.mean, d.lo, d.hi
-            ));
-        }
-    }
-    md.push_str(&format!(
-        "\n{solved_at_start} of {n} episodes start with the task's object already within the radius; {redraws} draws were rejected for starting solved and drawn again. Brought closer (pushed away): the object ends more than {} mm nearer its goal (farther from it) than it started.\n",
-        CLOSER_BY * 1e3
-    ));
+    let md = markdown(&config, &summary, n, redraws as u64, solved_at_start as u64);
     write_json_atomic(&o.out.join("closed_loop.json"), &json)?;
     write_bytes_atomic(&o.out.join("closed_loop.md"), md.as_bytes())?;
+    draw_success(&o.out.join(SUCCESS_FIGURE), &summary, n)?;
     draw_strip(
         &o.out.join("closed_loop_episode.png"),
         &strip,

@@ -5,6 +5,7 @@
 pub mod cem;
 pub mod closed_loop;
 pub mod cost;
+pub mod ladder;
 pub mod offline;
 
 use std::path::Path;

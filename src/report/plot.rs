@@ -508,6 +508,153 @@ pub(crate) fn line_plot_png_with_refs(
         .map_err(|e| err!("{}: cannot rename into place ({e})", path.display()))
 }
 
+/// One labelled row of an [`interval_rows_png`] chart.
+pub(crate) struct IntervalRow {
+    pub label: String,
+    pub value: Estimate,
+}
+
+/// A dot-and-interval chart, one row per category (top to bottom in the given order): the
+/// mean as a marker, its 95 % interval as a capped bar, the numbers written right of the axis,
+/// and dashed vertical reference lines (a baseline's upper bound). The x axis spans
+/// `x_range`; written to a temporary file and renamed into place.
+pub(crate) fn interval_rows_png(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    x_range: (f64, f64),
+    rows: &[IntervalRow],
+    refs: &[RefLine],
+) -> Result<()> {
+    register_font();
+    if rows.is_empty() {
+        return Err(err!("{}: nothing to plot", path.display()));
+    }
+    let (x0, x1) = x_range;
+    let n = rows.len();
+    let tmp = crate::io::temp_path(path).with_extension("png");
+    {
+        let root = BitMapBackend::new(&tmp, SIZE).into_drawing_area();
+        let err = |e: &dyn std::fmt::Display| err!("{}: cannot draw ({e})", path.display());
+        root.fill(&WHITE).map_err(|e| err(&e))?;
+        let full = root.clone();
+        let font = |px: u32| ("sans-serif", px).into_font();
+        let root = root
+            .margin(18, 0, 0, 0)
+            .titled(title, font(TITLE_PX).color(&BLACK))
+            .map_err(|e| err(&e))?;
+        // the row labels in a column left of the plotting area, as wide as the longest; the
+        // numbers in one right of it
+        let width_of = |s: &str| {
+            root.estimate_text_size(s, &TextStyle::from(font(LEGEND_PX)))
+                .map(|s| s.0 as i32)
+                .unwrap_or(12 * s.chars().count() as i32)
+        };
+        let text = |e: &Estimate| format!("{:.3} [{:.3}, {:.3}]", e.mean, e.lo, e.hi);
+        let label_w = rows.iter().map(|r| width_of(&r.label)).max().unwrap_or(0) + 30;
+        let value_w = rows
+            .iter()
+            .map(|r| width_of(&text(&r.value)))
+            .max()
+            .unwrap_or(0)
+            + 40;
+        let (w, _) = root.dim_in_pixel();
+        let label_w = label_w.min(w as i32 / 2);
+        let (_labels, rest) = root.split_horizontally(label_w);
+        let (w_rest, _) = rest.dim_in_pixel();
+        let (plot, _right) = rest.split_horizontally((w_rest as i32 - value_w).max(200));
+        let mut chart = ChartBuilder::on(&plot)
+            .margin(20)
+            .x_label_area_size(80)
+            .y_label_area_size(10)
+            .build_cartesian_2d(x0..x1, -0.5f64..(n as f64 - 0.5))
+            .map_err(|e| err(&e))?;
+        chart
+            .configure_mesh()
+            .x_desc(x_label)
+            .axis_desc_style(("sans-serif", AXIS_TITLE_PX))
+            .label_style(("sans-serif", TICK_PX))
+            .x_labels(0)
+            .y_labels(0)
+            .disable_mesh()
+            .axis_style(BLACK.stroke_width(2))
+            .draw()
+            .map_err(|e| err(&e))?;
+        let area = chart.plotting_area();
+        // row 0 at the top
+        let px = |x: f64, row: usize| area.map_coordinate(&(x, (n - 1 - row) as f64));
+        let ticks = axis_ticks(&[], x0, x1, false, 10);
+        let tick_style = TextStyle::from(font(TICK_PX))
+            .color(&BLACK)
+            .pos(Pos::new(HPos::Center, VPos::Top));
+        let (top, bottom) = (
+            area.map_coordinate(&(x0, n as f64 - 0.5)).1,
+            area.map_coordinate(&(x0, -0.5)).1,
+        );
+        for &t in &ticks {
+            let x = area.map_coordinate(&(t, 0.0)).0;
+            full.draw(&PathElement::new(
+                vec![(x, top), (x, bottom)],
+                BLACK.mix(0.12),
+            ))
+            .map_err(|e| err(&e))?;
+            full.draw(&PathElement::new(
+                vec![(x, bottom), (x, bottom + 8)],
+                BLACK.stroke_width(2),
+            ))
+            .map_err(|e| err(&e))?;
+            full.draw_text(&tick_label(t, &ticks), &tick_style, (x, bottom + 12))
+                .map_err(|e| err(&e))?;
+        }
+        for (i, r) in refs.iter().enumerate() {
+            let (c, d) = ref_look(i);
+            let x = area.map_coordinate(&(r.y, 0.0)).0;
+            draw_path(&full, &[(x, top), (x, bottom)], c, 2, Some(d)).map_err(|e| err(&e))?;
+            if let Some(l) = &r.label {
+                let st = TextStyle::from(font(TICK_PX))
+                    .color(&c)
+                    .pos(Pos::new(HPos::Left, VPos::Top));
+                full.draw_text(l, &st, (x + 6, top + 4))
+                    .map_err(|e| err(&e))?;
+            }
+        }
+        let label_style = TextStyle::from(font(LEGEND_PX))
+            .color(&BLACK)
+            .pos(Pos::new(HPos::Right, VPos::Center));
+        let value_style = TextStyle::from(font(LEGEND_PX))
+            .color(&BLACK)
+            .pos(Pos::new(HPos::Left, VPos::Center));
+        let (plot_right, _) = area.map_coordinate(&(x1, 0.0));
+        for (i, r) in rows.iter().enumerate() {
+            let l = look(i);
+            let e = &r.value;
+            let (_, y) = px(x0, i);
+            // the label column starts at the image's left edge
+            full.draw_text(&r.label, &label_style, (label_w - 14, y))
+                .map_err(|e| err(&e))?;
+            if e.lo.is_finite() && e.hi.is_finite() {
+                let (a, b) = (px(e.lo, i), px(e.hi, i));
+                let st = l.color.stroke_width(3);
+                for seg in [
+                    vec![a, b],
+                    vec![(a.0, a.1 - 10), (a.0, a.1 + 10)],
+                    vec![(b.0, b.1 - 10), (b.0, b.1 + 10)],
+                ] {
+                    full.draw(&PathElement::new(seg, st)).map_err(|e| err(&e))?;
+                }
+            }
+            if e.mean.is_finite() {
+                draw_marker(&full, px(e.mean, i), l).map_err(|e| err(&e))?;
+            }
+            full.draw_text(&text(e), &value_style, (plot_right + 28, y))
+                .map_err(|e| err(&e))?;
+        }
+        root.present().map_err(|e| err(&e))?;
+    }
+    std::fs::rename(&tmp, path)
+        .map_err(|e| err!("{}: cannot rename into place ({e})", path.display()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

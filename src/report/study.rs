@@ -17,7 +17,7 @@ use super::plot::{line_plot_png, line_plot_png_with_refs, RefLine, Series};
 use super::stats::{paired_bootstrap, Estimate, PairedDifference, SeedPairing};
 use crate::error::{bail, ensure, Context, Result};
 use crate::formats::{REPORT_ACTION_SENSITIVITY, REPORT_HORIZON_SWEEP, REPORT_STUDY_COMPARE};
-use crate::io::{sha256_file, write_bytes_atomic, write_json_atomic};
+use crate::io::{read_report_json, sha256_file, write_bytes_atomic, write_json_atomic};
 
 /// One recipe: its name and the report's checkpoint names of its runs, one per seed.
 #[derive(Debug, Clone, PartialEq)]
@@ -86,24 +86,9 @@ struct ReportValues {
     persistence: BTreeMap<usize, Vec<f64>>,
 }
 
-/// Reads a report file and checks its `report` kind (`what` names it in messages, `writer` the
-/// command that writes it).
-fn read_kind(path: &Path, kind: &str, what: &str, writer: &str) -> Result<Value> {
-    let p = path.display();
-    let text = std::fs::read_to_string(path).with_context(|| format!("{p}: cannot read"))?;
-    let json: Value = serde_json::from_str(&text)
-        .with_context(|| format!("{p}: not JSON (truncated, or not {what}?)"))?;
-    ensure!(
-        json["report"] == kind,
-        "{p}: not {what} (`report` is {}, `{writer}` writes {kind:?})",
-        json["report"]
-    );
-    Ok(json)
-}
-
 fn read_report(path: &Path) -> Result<(Value, ReportValues)> {
     let p = path.display();
-    let json = read_kind(
+    let json = read_report_json(
         path,
         REPORT_ACTION_SENSITIVITY,
         "an action-sensitivity report",
@@ -259,7 +244,7 @@ fn correctness(logits: &Value, answers: &[usize], what: &str, p: &str) -> Result
 
 fn read_sweep(path: &Path) -> Result<(Value, SweepValues)> {
     let p = path.display().to_string();
-    let json = read_kind(path, REPORT_HORIZON_SWEEP, "a horizon sweep", "ljepa sweep")?;
+    let json = read_report_json(path, REPORT_HORIZON_SWEEP, "a horizon sweep", "ljepa sweep")?;
     let fractions: Vec<f64> = serde_json::from_value(json["config"]["fractions"].clone())
         .with_context(|| format!("{p}: config.fractions is missing"))?;
     let answers: Vec<usize> = json["trajectories"]

@@ -43,6 +43,18 @@ pub enum PlanCommand {
     #[command(allow_negative_numbers = true)]
     // boxed: its flags make it ten times the size of the other variants
     ClosedLoop(Box<crate::plan_eval::ClosedLoopArgs>),
+    /// Join closed-loop reports of runs that differ only in their seeds into one report
+    Combine(CombineArgs),
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct CombineArgs {
+    /// A closed-loop report (closed_loop.json, or the folder holding it); two or more, in the order their seeds are to be listed [required]
+    #[arg(long = "report", required = true)]
+    pub reports: Vec<PathBuf>,
+    /// Output folder: closed_loop.md, closed_loop.json, closed_loop_success.png (not one of the reports' folders)
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(Args, Debug, Clone)]
@@ -106,6 +118,12 @@ pub fn run(a: &PlanArgs) -> Result<()> {
         (Some(PlanCommand::Score(s)), _) => score(s),
         (Some(PlanCommand::Eval(e)), _) => crate::plan_eval::run_eval(e),
         (Some(PlanCommand::ClosedLoop(c)), _) => crate::plan_eval::run_closed_loop(c),
+        (Some(PlanCommand::Combine(c)), _) => {
+            let out = planning::ladder::combine(&c.reports, &c.out)?;
+            print!("{}", out.markdown);
+            eprintln!("combined closed-loop report written to {}", c.out.display());
+            Ok(())
+        }
         (None, r) => run_cem(r),
     }
 }

@@ -183,7 +183,7 @@ pub struct ClosedLoopArgs {
     pub exec: ExecArgs,
     #[command(flatten)]
     pub precision: DtypeArg,
-    /// Output folder: closed_loop.md, closed_loop.json, closed_loop_episode.png
+    /// Output folder: closed_loop.md, closed_loop.json, closed_loop_success.png, closed_loop_episode.png
     #[arg(long)]
     pub out: PathBuf,
 }

@@ -1,0 +1,492 @@
+//! The closed-loop report computed from the episodes' outcomes alone (docs/planning.md §4.2):
+//! each row's success with its Wilson interval, the episodes brought closer and pushed away, the
+//! final distance, the success per seed, the paired comparisons over the same episodes, the
+//! markdown table and the success figure. `plan closed-loop` writes it after planning; `plan
+//! combine` ([`combine`]) joins runs over disjoint seeds into the report that one run over all
+//! of those seeds writes — so the three seeds of a ladder can run on three machines, or one
+//! after another, and still be reported (and paired) as one.
+
+use std::path::{Path, PathBuf};
+
+use serde_json::{json, Value};
+
+use super::closed_loop::{wilson, ClosedLoopOutput, Outcome, CLOSER_BY};
+use crate::error::{bail, ensure, Context, Result};
+use crate::formats::REPORT_PLAN_CLOSED_LOOP;
+use crate::io::{read_report_json, sha256_file, write_bytes_atomic, write_json_atomic};
+use crate::report::plot::{interval_rows_png, IntervalRow, RefLine};
+use crate::report::stats::{bootstrap_mean, Estimate};
+
+/// The figure of the ladder: each row's success with its interval.
+pub const SUCCESS_FIGURE: &str = "closed_loop_success.png";
+
+/// One row of the report with its outcomes over every episode (seeds in order, then episodes).
+pub(crate) struct RowOutcomes {
+    /// The row's name (`random actions`, a checkpoint's name, …).
+    pub name: String,
+    /// `baseline`, `a`, `b` or `c`.
+    pub rung: String,
+    pub episodes: Vec<Outcome>,
+    /// The number of plans per episode (empty for the baselines, which do not plan).
+    pub plans: Vec<usize>,
+}
+
+/// The numbers of the report: `results` (one per row) and `paired` (the comparisons).
+pub(crate) struct Summary {
+    pub results: Vec<Value>,
+    pub paired: Vec<Value>,
+}
+
+/// Every row's numbers and the paired comparisons: each planning row (a rung) against random
+/// actions, and every pair of world-model rows (the later minus the earlier). The bootstrap
+/// streams are seeded from the first seed, so a combined report equals one run's.
+pub(crate) fn summarize(
+    rows: &[RowOutcomes],
+    seeds: &[u64],
+    episodes_per_seed: usize,
+    bootstrap: usize,
+) -> Summary {
+    let bseed = |tag: u64| seeds[0].wrapping_mul(1_000_003).wrapping_add(tag);
+    let results: Vec<Value> = rows
+        .iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let v = &r.episodes;
+            let k = v.iter().filter(|x| x.success).count();
+            let (lo, hi) = wilson(k, v.len());
+            let d: Vec<f64> = v.iter().map(|x| x.final_distance).collect();
+            let moved = |sign: f64| {
+                v.iter()
+                    .filter(|x| sign * (x.initial_distance - x.final_distance) > CLOSER_BY)
+                    .count()
+            };
+            let per_seed: Vec<Value> = seeds
+                .iter()
+                .enumerate()
+                .map(|(si, &seed)| {
+                    let part = &v[si * episodes_per_seed..(si + 1) * episodes_per_seed];
+                    let k = part.iter().filter(|x| x.success).count();
+                    json!({"seed": seed, "successes": k, "success_rate": k as f64 / episodes_per_seed as f64})
+                })
+                .collect();
+            json!({
+                "policy": r.name, "rung": r.rung,
+                "successes": k, "episodes": v.len(),
+                "success_rate": {"mean": k as f64 / v.len() as f64, "lo": lo, "hi": hi, "interval": "95 % Wilson score"},
+                "final_distance_m": bootstrap_mean(&d, bootstrap, bseed(i as u64)),
+                "closer_episodes": moved(1.0), "farther_episodes": moved(-1.0),
+                "per_seed": per_seed,
+            })
+        })
+        .collect();
+    let random = rows.iter().position(|r| r.name == "random actions");
+    let mut pairs: Vec<(usize, usize)> = vec![];
+    if let Some(b) = random {
+        for (i, r) in rows.iter().enumerate() {
+            if r.rung != "baseline" {
+                pairs.push((i, b));
+            }
+        }
+    }
+    let models: Vec<usize> = (0..rows.len()).filter(|&i| rows[i].rung == "c").collect();
+    for (a, &i) in models.iter().enumerate() {
+        for &j in &models[a + 1..] {
+            pairs.push((j, i));
+        }
+    }
+    let paired = pairs
+        .iter()
+        .enumerate()
+        .map(|(pi, &(i, j))| {
+            let (a, b) = (&rows[i].episodes, &rows[j].episodes);
+            let diff: Vec<f64> = a
+                .iter()
+                .zip(b)
+                .map(|(x, y)| x.success as u8 as f64 - y.success as u8 as f64)
+                .collect();
+            let only = |p: &[Outcome], q: &[Outcome]| {
+                p.iter()
+                    .zip(q)
+                    .filter(|(x, y)| x.success && !y.success)
+                    .count()
+            };
+            json!({
+                "a": rows[i].name, "b": rows[j].name,
+                "success_difference": bootstrap_mean(&diff, bootstrap, bseed(1000 + pi as u64)),
+                "interval": "95 % paired percentile bootstrap over episodes",
+                "a_only": only(a, b), "b_only": only(b, a),
+            })
+        })
+        .collect();
+    Summary { results, paired }
+}
+
+fn num(v: &Value) -> f64 {
+    v.as_f64().unwrap_or(f64::NAN)
+}
+
+/// `closed_loop.md`: the set-up (from the report's config), the table, the pairs.
+pub(crate) fn markdown(
+    config: &Value,
+    s: &Summary,
+    episodes: usize,
+    redraws: u64,
+    solved_at_start: u64,
+) -> String {
+    let u = |k: &str| config[k].as_u64().unwrap_or_default();
+    let cem_text = |c: &Value| {
+        format!(
+            "{} × {}, {} elites",
+            c["samples"], c["iterations"], c["elites"]
+        )
+    };
+    let seeds: Vec<String> = config["seeds"]
+        .as_array()
+        .map(|a| a.iter().map(Value::to_string).collect())
+        .unwrap_or_default();
+    let protocol = config["protocol"].as_str().unwrap_or_default();
+    let goal = if protocol == "dataset" {
+        format!(
+            "goal {} steps after a start in a held-out demo of {}–{} steps",
+            config["goal_offset"], config["demo_steps"][0], config["demo_steps"][1]
+        )
+    } else {
+        format!(
+            "goal the scripted expert's frame after {} steps",
+            config["demo_steps"]
+        )
+    };
+    let mut other_cem = String::new();
+    if !config["true_state_cem"].is_null() {
+        other_cem += &format!(", true-state CEM {}", cem_text(&config["true_state_cem"]));
+    }
+    if !config["slot_sim_cem"].is_null() {
+        other_cem += &format!(", slot-sim CEM {}", cem_text(&config["slot_sim_cem"]));
+    }
+    let on = |b: bool| if b { "on" } else { "off" };
+    let mut md = format!(
+        "# Closed-loop planning in the synthetic world\n\nProtocol `{protocol}`: {} episodes per seed, seeds [{}], {} tasks; {goal}; eval budget {} steps, success radius {} m; horizon {} blocks of {} steps, {} block(s) executed per plan; world-model CEM {}{other_cem}; action bounds {}, one action per block {}. Success with 95 % Wilson intervals.\n\n| row | rung | success | successes | brought closer | pushed away | final distance (m) | per seed |\n|---|---|---|---|---|---|---|---|\n",
+        u("episodes_per_seed"),
+        seeds.join(", "),
+        u("tasks"),
+        u("eval_budget"),
+        num(&config["tolerance_m"]),
+        config["cem"]["horizon"],
+        u("action_block"),
+        u("receding_blocks"),
+        cem_text(&config["cem"]),
+        on(!config["action_bounds"].is_null()),
+        on(config["block_action"].as_bool().unwrap_or(false)),
+    );
+    for r in &s.results {
+        let (sr, d) = (&r["success_rate"], &r["final_distance_m"]);
+        let per: Vec<String> = r["per_seed"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .map(|p| format!("{:.2}", num(&p["success_rate"])))
+                    .collect()
+            })
+            .unwrap_or_default();
+        md.push_str(&format!(
+            "| {} | {} | {:.3} [{:.3}, {:.3}] | {} of {episodes} | {} of {episodes} | {} | {:.4} [{:.4}, {:.4}] | {} |\n",
+            r["policy"].as_str().unwrap_or_default(),
+            r["rung"].as_str().unwrap_or_default(),
+            num(&sr["mean"]),
+            num(&sr["lo"]),
+            num(&sr["hi"]),
+            r["successes"],
+            r["closer_episodes"],
+            r["farther_episodes"],
+            num(&d["mean"]),
+            num(&d["lo"]),
+            num(&d["hi"]),
+            per.join(" / "),
+        ));
+    }
+    if !s.paired.is_empty() {
+        md.push_str("\nPaired over the same episodes (success of a − success of b, 95 % paired bootstrap):\n\n| a | b | difference | a only | b only |\n|---|---|---|---|---|\n");
+        for p in &s.paired {
+            let d = &p["success_difference"];
+            md.push_str(&format!(
+                "| {} | {} | {:+.3} [{:+.3}, {:+.3}] | {} | {} |\n",
+                p["a"].as_str().unwrap_or_default(),
+                p["b"].as_str().unwrap_or_default(),
+                num(&d["mean"]),
+                num(&d["lo"]),
+                num(&d["hi"]),
+                p["a_only"],
+                p["b_only"]
+            ));
+        }
+    }
+    md.push_str(&format!(
+        "\n{solved_at_start} of {episodes} episodes start with the task's object already within the radius; {redraws} draws were rejected for starting solved and drawn again. Brought closer (pushed away): the object ends more than {} mm nearer its goal (farther from it) than it started.\n",
+        CLOSER_BY * 1e3
+    ));
+    md
+}
+
+/// closed_loop_success.png: every row's success with its 95 % Wilson interval, random actions'
+/// upper bound as a reference line (a planner is above random where its whole interval lies
+/// right of it).
+pub(crate) fn draw_success(path: &Path, s: &Summary, episodes: usize) -> Result<()> {
+    let rows: Vec<IntervalRow> = s
+        .results
+        .iter()
+        .map(|r| {
+            let rung = r["rung"].as_str().unwrap_or_default();
+            let name = r["policy"].as_str().unwrap_or_default();
+            IntervalRow {
+                label: if rung == "baseline" {
+                    name.to_string()
+                } else {
+                    format!("({rung}) {name}")
+                },
+                value: Estimate {
+                    mean: num(&r["success_rate"]["mean"]),
+                    lo: num(&r["success_rate"]["lo"]),
+                    hi: num(&r["success_rate"]["hi"]),
+                    n: episodes,
+                },
+            }
+        })
+        .collect();
+    let refs: Vec<RefLine> = s
+        .results
+        .iter()
+        .filter(|r| r["policy"] == "random actions")
+        .map(|r| RefLine {
+            label: Some("random actions' upper bound".into()),
+            y: num(&r["success_rate"]["hi"]),
+        })
+        .collect();
+    interval_rows_png(
+        path,
+        &format!("Closed-loop success, {episodes} episodes (95 % Wilson intervals)"),
+        "success rate",
+        (0.0, 1.0),
+        &rows,
+        &refs,
+    )
+}
+
+/// Reads `closed_loop.json` (or the folder holding it) with its rows' outcomes.
+fn read_run(path: &Path) -> Result<(PathBuf, Value, Vec<RowOutcomes>)> {
+    let file = if path.is_dir() {
+        path.join("closed_loop.json")
+    } else {
+        path.to_path_buf()
+    };
+    let json = read_report_json(
+        &file,
+        REPORT_PLAN_CLOSED_LOOP,
+        "a closed-loop report",
+        "ljepa plan closed-loop",
+    )?;
+    let p = file.display();
+    let results = json["results"]
+        .as_array()
+        .with_context(|| format!("{p}: no `results` list"))?;
+    let outcomes = json["outcomes"]
+        .as_array()
+        .with_context(|| format!("{p}: no `outcomes` list"))?;
+    ensure!(
+        results.len() == outcomes.len(),
+        "{p}: {} rows in `results` but {} in `outcomes`",
+        results.len(),
+        outcomes.len()
+    );
+    let n = json["episodes"].as_array().map_or(0, Vec::len);
+    let mut rows = vec![];
+    for (r, o) in results.iter().zip(outcomes) {
+        let name = r["policy"].as_str().unwrap_or_default().to_string();
+        ensure!(
+            o["policy"] == r["policy"],
+            "{p}: the outcomes' row {:?} does not match the results' {name:?}",
+            o["policy"]
+        );
+        let episodes: Vec<Outcome> = serde_json::from_value(o["episodes"].clone())
+            .with_context(|| format!("{p}: row {name:?}: the episodes' outcomes do not parse"))?;
+        let plans: Vec<usize> = serde_json::from_value(o["plans"].clone())
+            .with_context(|| format!("{p}: row {name:?}: `plans` is not a list of counts"))?;
+        ensure!(
+            episodes.len() == n && (plans.len() == n || plans.is_empty()),
+            "{p}: row {name:?} has {} outcomes and {} plan counts for {n} episodes",
+            episodes.len(),
+            plans.len()
+        );
+        rows.push(RowOutcomes {
+            name,
+            rung: r["rung"].as_str().unwrap_or_default().to_string(),
+            episodes,
+            plans,
+        });
+    }
+    Ok((file, json, rows))
+}
+
+/// `plan combine`: the reports of runs that differ only in their seeds, joined into one — the
+/// episodes and outcomes of every seed in the order given, each row's numbers and the pairs
+/// recomputed over all of them, the redraws summed. Refused unless every setting, input hash,
+/// checkpoint and row agree and no seed repeats. Writes `closed_loop.json` (with
+/// `combined_from`: each report's file, hash and seeds), `closed_loop.md` and
+/// `closed_loop_success.png` to `out`; the episode strips stay in the runs' folders.
+pub fn combine(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
+    ensure!(
+        reports.len() >= 2,
+        "--report: give at least two closed-loop reports to combine"
+    );
+    let mut runs = vec![];
+    for r in reports {
+        runs.push(read_run(r)?);
+    }
+    let (first_file, first, _) = &runs[0];
+    let without_seeds = |c: &Value| {
+        let mut c = c.clone();
+        if let Some(m) = c.as_object_mut() {
+            m.remove("seeds");
+        }
+        c
+    };
+    // the combined report must not overwrite one of its inputs
+    if let Ok(out_dir) = std::fs::canonicalize(out) {
+        for (file, _, _) in &runs {
+            let dir = file.parent().filter(|d| !d.as_os_str().is_empty());
+            let dir = std::fs::canonicalize(dir.unwrap_or(Path::new("."))).ok();
+            ensure!(
+                dir.as_ref() != Some(&out_dir),
+                "--out {}: {} is in it; write the combined report to another folder",
+                out.display(),
+                file.display()
+            );
+        }
+    }
+    let base = without_seeds(&first["config"]);
+    let mut seeds: Vec<u64> = vec![];
+    for (file, json, rows) in &runs {
+        let p = file.display();
+        let cfg = without_seeds(&json["config"]);
+        if cfg != base {
+            let keys: Vec<&String> = base
+                .as_object()
+                .into_iter()
+                .flat_map(|m| m.keys())
+                .chain(cfg.as_object().into_iter().flat_map(|m| m.keys()))
+                .filter(|k| base[k.as_str()] != cfg[k.as_str()])
+                .collect();
+            bail!(
+                "{p}: its settings differ from {}'s in {keys:?}; only runs that differ in their seeds can be combined",
+                first_file.display()
+            );
+        }
+        for key in ["encoder", "manifest_sha256"] {
+            let (a, b) = (&json["inputs"][key], &first["inputs"][key]);
+            let (a, b) = match key {
+                "encoder" => (&a["sha256"], &b["sha256"]),
+                _ => (a, b),
+            };
+            ensure!(
+                a == b,
+                "{p}: another {} than {}'s ({a} against {b})",
+                if key == "encoder" {
+                    "encoder"
+                } else {
+                    "slot folder manifest"
+                },
+                first_file.display()
+            );
+        }
+        let cks = |j: &Value| -> Vec<Value> {
+            j["checkpoints"]
+                .as_array()
+                .map(|a| a.iter().map(|c| c["sha256"].clone()).collect())
+                .unwrap_or_default()
+        };
+        ensure!(
+            cks(json) == cks(first),
+            "{p}: other checkpoints than {}'s (the files' SHA-256 differ)",
+            first_file.display()
+        );
+        let names = |r: &[RowOutcomes]| -> Vec<(String, String)> {
+            r.iter().map(|x| (x.name.clone(), x.rung.clone())).collect()
+        };
+        ensure!(
+            names(rows) == names(&runs[0].2),
+            "{p}: its rows {:?} are not {}'s {:?}",
+            names(rows),
+            first_file.display(),
+            names(&runs[0].2)
+        );
+        let these: Vec<u64> = serde_json::from_value(json["config"]["seeds"].clone())
+            .with_context(|| format!("{p}: config.seeds is not a list of seeds"))?;
+        for s in &these {
+            ensure!(
+                !seeds.contains(s),
+                "{p}: seed {s} is in another report too; each seed may come from one run only"
+            );
+        }
+        seeds.extend(these);
+    }
+    let per_seed = first["config"]["episodes_per_seed"]
+        .as_u64()
+        .with_context(|| format!("{}: no config.episodes_per_seed", first_file.display()))?
+        as usize;
+    let mut rows: Vec<RowOutcomes> = runs[0]
+        .2
+        .iter()
+        .map(|r| RowOutcomes {
+            name: r.name.clone(),
+            rung: r.rung.clone(),
+            episodes: vec![],
+            plans: vec![],
+        })
+        .collect();
+    let (mut episodes, mut redraws, mut solved) = (vec![], 0u64, 0u64);
+    let mut from = vec![];
+    for (file, json, run_rows) in &runs {
+        for (row, r) in rows.iter_mut().zip(run_rows) {
+            row.episodes.extend(r.episodes.iter().cloned());
+            row.plans.extend(&r.plans);
+        }
+        episodes.extend(json["episodes"].as_array().into_iter().flatten().cloned());
+        redraws += json["redraws"].as_u64().unwrap_or_default();
+        solved += json["solved_at_start"].as_u64().unwrap_or_default();
+        from.push(json!({
+            "file": file.display().to_string(), "sha256": sha256_file(file)?,
+            "seeds": json["config"]["seeds"],
+        }));
+    }
+    ensure!(
+        episodes.len() == seeds.len() * per_seed,
+        "{}: {} episodes for {} seeds of {per_seed}",
+        first_file.display(),
+        episodes.len(),
+        seeds.len()
+    );
+    let mut config = first["config"].clone();
+    config["seeds"] = json!(seeds);
+    let bootstrap = config["bootstrap_resamples"].as_u64().unwrap_or(1000) as usize;
+    let s = summarize(&rows, &seeds, per_seed, bootstrap);
+    let json = json!({
+        "report": REPORT_PLAN_CLOSED_LOOP,
+        "solved_at_start": solved,
+        "redraws": redraws,
+        "ljepa_version": env!("CARGO_PKG_VERSION"),
+        "config": config,
+        "inputs": first["inputs"],
+        "checkpoints": first["checkpoints"],
+        "episodes": episodes,
+        "results": s.results,
+        "paired": s.paired,
+        "closer_by_m": CLOSER_BY,
+        "outcomes": rows.iter().map(|r| json!({"policy": r.name, "episodes": r.episodes, "plans": r.plans})).collect::<Vec<_>>(),
+        "combined_from": from,
+    });
+    let md = markdown(&config, &s, episodes.len(), redraws, solved);
+    std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
+    write_json_atomic(&out.join("closed_loop.json"), &json)?;
+    write_bytes_atomic(&out.join("closed_loop.md"), md.as_bytes())?;
+    draw_success(&out.join(SUCCESS_FIGURE), &s, episodes.len())?;
+    Ok(ClosedLoopOutput { json, markdown: md })
+}
