@@ -773,3 +773,115 @@ fn l1_matched_energy_and_slot_weights_match_hand_computed_costs() {
     let m2 = PlanCost::new(&model, &history, &goal, h, opts(Distance::Mse)).unwrap();
     assert!(m2.with_slot_weights(vec![1.0; n + 1]).is_err());
 }
+
+#[test]
+fn plan_combine_joins_seeds_into_the_report_of_one_run_and_refuses_what_differs() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // one run over seeds 0 and 1, and each seed alone (without the slow slot-sim rung)
+    let args = |out: &Path, seeds: &str, extra: &[&str]| {
+        let mut e = vec!["--seeds", seeds];
+        e.extend_from_slice(extra);
+        let mut a = closed_loop_args(out, "300", &e);
+        a.retain(|x| x != "--slot-sim");
+        a
+    };
+    run(&args(&d.join("both"), "0,1", &[]), "2");
+    run(&args(&d.join("s0"), "0", &[]), "2");
+    run(&args(&d.join("s1"), "1", &[]), "1");
+    let both = d.join("both");
+    assert!(both.join("closed_loop_success.png").exists());
+    let combine = |reports: &[&Path], out: &Path| {
+        let mut a = vec!["plan".to_string(), "combine".into()];
+        for r in reports {
+            a.push("--report".into());
+            a.push(s(r));
+        }
+        a.push("--out".into());
+        a.push(s(out));
+        Command::new(ljepa_bin()).args(a).output().unwrap()
+    };
+    let c = d.join("combined");
+    // a folder or its closed_loop.json
+    let o = combine(&[&d.join("s0"), &d.join("s1").join("closed_loop.json")], &c);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for f in ["closed_loop.md", "closed_loop_success.png"] {
+        assert_eq!(
+            std::fs::read(both.join(f)).unwrap(),
+            std::fs::read(c.join(f)).unwrap(),
+            "{f} differs from the one run's"
+        );
+    }
+    let (one, mut joined) = (json_of(&both), json_of(&c));
+    let from = joined
+        .as_object_mut()
+        .unwrap()
+        .remove("combined_from")
+        .unwrap();
+    assert_eq!(from.as_array().unwrap().len(), 2);
+    assert_eq!(from[1]["seeds"], serde_json::json!([1]));
+    assert_eq!(one, joined, "the combined report is not the one run's");
+
+    // refusals: each names the file or flag and the problem, exit 1
+    run(&args(&d.join("other"), "1", &["--samples", "12"]), "2");
+    std::fs::create_dir_all(d.join("bad")).unwrap();
+    std::fs::write(
+        d.join("bad").join("closed_loop.json"),
+        "{\"report\": \"plan_eva",
+    )
+    .unwrap();
+    let cases: Vec<(&str, Vec<PathBuf>, PathBuf, &str)> = vec![
+        (
+            "other settings",
+            vec![d.join("s0"), d.join("other")],
+            d.join("x1"),
+            "settings differ",
+        ),
+        (
+            "a seed twice",
+            vec![d.join("s1"), d.join("both")],
+            d.join("x2"),
+            "seed 1 is in another report too",
+        ),
+        (
+            "out is an input's folder",
+            vec![d.join("s0"), d.join("s1")],
+            d.join("s0"),
+            "write the combined report to another folder",
+        ),
+        (
+            "a truncated report",
+            vec![d.join("s0"), d.join("bad")],
+            d.join("x3"),
+            "not JSON",
+        ),
+        (
+            "a missing report",
+            vec![d.join("s0"), d.join("nowhere")],
+            d.join("x4"),
+            "cannot read",
+        ),
+        (
+            "one report",
+            vec![d.join("s0")],
+            d.join("x5"),
+            "at least two",
+        ),
+    ];
+    for (name, reports, out, want) in cases {
+        let r: Vec<&Path> = reports.iter().map(PathBuf::as_path).collect();
+        let o = combine(&r, &out);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{name}: {err}");
+        assert!(err.contains(want), "{name}: {err}");
+        assert!(
+            !out.join("closed_loop.md").exists() || name.starts_with("out"),
+            "{name}"
+        );
+    }
+    // the refused --out folder still holds its own report
+    assert_eq!(
+        json_of(&d.join("s0"))["config"]["seeds"],
+        serde_json::json!([0])
+    );
+}

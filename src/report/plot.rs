@@ -713,6 +713,53 @@ mod tests {
     }
 
     #[test]
+    fn interval_rows_put_each_row_at_its_own_height_and_value() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("success.png");
+        let row = |label: &str, m: f64| IntervalRow {
+            label: label.into(),
+            value: Estimate {
+                mean: m,
+                lo: m - 0.1,
+                hi: m + 0.1,
+                n: 50,
+            },
+        };
+        let rows = [row("random actions", 0.2), row("(c) model", 0.8)];
+        let refs = [RefLine {
+            label: Some("upper bound".into()),
+            y: 0.3,
+        }];
+        interval_rows_png(&p, "success", "success rate", (0.0, 1.0), &rows, &refs).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        let mut reader = png::Decoder::new(std::io::Cursor::new(&bytes))
+            .read_info()
+            .unwrap();
+        let mut px = vec![0; reader.output_buffer_size()];
+        let info = reader.next_frame(&mut px).unwrap();
+        assert_eq!((info.width, info.height), SIZE);
+        // the second row's colour (the palette's blue) lies lower and further right than the
+        // first row's marks (black): rows run top to bottom, values left to right
+        let (w, ch) = (info.width as usize, info.color_type.samples());
+        let centre = |c: [u8; 3]| {
+            let (mut sx, mut sy, mut k) = (0usize, 0usize, 0usize);
+            for (i, p) in px.chunks(ch).enumerate() {
+                if p[..3] == c {
+                    sx += i % w;
+                    sy += i / w;
+                    k += 1;
+                }
+            }
+            assert!(k > 0, "no pixel of {c:?}");
+            (sx / k, sy / k)
+        };
+        let (blue, black) = (centre([0, 114, 178]), centre([0, 0, 0]));
+        assert!(blue.1 > black.1 && blue.0 > black.0, "{blue:?} {black:?}");
+        assert!(interval_rows_png(&p, "t", "x", (0.0, 1.0), &[], &refs).is_err());
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
     fn an_axis_of_whole_numbers_gets_whole_ticks() {
         // few whole values: the values themselves (horizons, evaluation steps)
         assert_eq!(
