@@ -75,6 +75,12 @@ demo-plan: build
     {{ljepa}} plan eval --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/plan_eval
     {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --seeds 0 --samples 64 --iterations 8 --elites 8 --sim-samples 300 --sim-iterations 30 --sim-elites 30 --out out/demo/closed_loop
 
+# the same ladder on seeds 1 and 2 (after `just demo-plan`), then joined with demo-plan's seed 0 into one three-seed report,
+# every row and pair over the 150 episodes, as one run over seeds 0,1,2 writes it (`plan combine`): out/demo/closed_loop_3seeds; resumes if killed
+demo-plan-seeds: build
+    {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --seeds 1,2 --samples 64 --iterations 8 --elites 8 --sim-samples 300 --sim-iterations 30 --sim-elites 30 --out out/demo/closed_loop_s12
+    {{ljepa}} plan combine --report out/demo/closed_loop --report out/demo/closed_loop_s12 --out out/demo/closed_loop_3seeds
+
 # the ladder at the public size (after `just demo`): three seeds × 50 episodes, every CEM 300 × 30 × 30 but rung (b)'s (64 × 8 × 8);
 # on a 2-core host the world-model rows take ≈ 80 s per plan (≈ 30 h for three checkpoints): meant for a CUDA host (--device cuda:0); resumes if killed
 plan-study device="cpu": build

@@ -1663,6 +1663,27 @@ hostile_cases! { c;
     plan_closed_loop_folder_as_encoder_file => ("plan closed-loop", "encoder: a folder",
         with_opt(c.closed_loop(&[]), "--encoder", &c.bad.a_folder), s(&c.bad.a_folder)),
 
+    // ---- plan combine
+    plan_combine_missing_report => ("plan combine", "report: missing",
+        argv!["plan", "combine", "--report", &c.bad.missing, "--report", &c.bad.missing,
+            "--out", c.o("combined")], s(&c.bad.missing)),
+    plan_combine_empty_report => ("plan combine", "report: empty",
+        argv!["plan", "combine", "--report", &c.bad.empty, "--report", &c.bad.empty,
+            "--out", c.o("combined")], s(&c.bad.empty)),
+    plan_combine_garbage_report => ("plan combine", "report: garbage",
+        argv!["plan", "combine", "--report", &c.bad.garbage, "--report", &c.bad.garbage,
+            "--out", c.o("combined")], s(&c.bad.garbage)),
+    plan_combine_folder_without_report => ("plan combine", "report: a folder without one",
+        argv!["plan", "combine", "--report", &c.bad.a_folder, "--report", &c.bad.a_folder,
+            "--out", c.o("combined")], s(&c.bad.a_folder)),
+    plan_combine_report_of_another_kind => ("plan combine", "report: a slot manifest",
+        argv!["plan", "combine", "--report", c.slots.join("manifest.json"),
+            "--report", c.slots.join("manifest.json"), "--out", c.o("combined")],
+        s(c.slots.join("manifest.json"))),
+    plan_combine_one_report => ("plan combine", "one report only",
+        argv!["plan", "combine", "--report", &c.bad.missing, "--out", c.o("combined")],
+        "--report"),
+
     // ---- study
     study_splits_out_parent_missing => ("study splits", "--out's parent missing",
         c.study_splits(&c.nope.join("study"), &[]), s(&c.nope)),
