@@ -67,13 +67,15 @@ study: build demo-weights
     bash scripts/study.sh
 
 # planning with the demo's v6b and v6e checkpoints (after `just demo`): offline on its test slots, and the closed-loop ladder in the
-# synthetic world under the public evaluate-from-dataset protocol (docs/planning.md §4): one seed, 50 episodes; the true-state rung at
-# the public CEM 300 × 30 × 30, the world models at 64 × 8 × 8 (the public size costs ≈ 80 s per plan on a 2-core host); one world-model
-# episode took 12.5 s on this 2-core AMD EPYC host, so ≈ 35 min for the three rows (not yet timed whole); rung (b) is left to plan-study
-# (≈ 85 s per episode at its small CEM with the cores shared); resumes if killed
+# synthetic world under the public evaluate-from-dataset protocol (docs/planning.md §4): one seed, 50 episodes of expert replay, random
+# actions, rung (a) at the public CEM 300 × 30 × 30 and the pretrained predictor, v6b and v6e (rung c) at 64 × 8 × 8 (the public size costs
+# ≈ 80 s per plan on a 2-core host) into out/demo/closed_loop; then rung (b), whose every candidate is rendered and encoded by the full
+# encoder (≈ 2 min per episode on 2 cores), at the same 64 × 8 × 8 on the first 10 of those episodes into out/demo/closed_loop_b.
+# Wall time on a 2-core host: docs/planning.md §4.4. Resumes if killed
 demo-plan: build
     {{ljepa}} plan eval --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/plan_eval
     {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --seeds 0 --samples 64 --iterations 8 --elites 8 --sim-samples 300 --sim-iterations 30 --sim-elites 30 --out out/demo/closed_loop
+    {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --episodes 10 --seeds 0 --no-true-state --slot-sim --slot-sim-samples 64 --slot-sim-iterations 8 --slot-sim-elites 8 --out out/demo/closed_loop_b
 
 # the same ladder on seeds 1 and 2 (after `just demo-plan`), then joined with demo-plan's seed 0 into one three-seed report,
 # every row and pair over the 150 episodes, as one run over seeds 0,1,2 writes it (`plan combine`): out/demo/closed_loop_3seeds; resumes if killed
