@@ -34,14 +34,13 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde_json::{json, Value};
 
-use super::ladder::{draw_success, markdown, summarize, RowOutcomes, SUCCESS_FIGURE};
+use super::ladder::{write_report, ReportHead, RowOutcomes};
 use super::{cem_bounded, shift_warm_start, CemOptions, CostOptions, Goal, PlanCost, PlanHistory};
 use crate::data::preprocess::preprocess_rgb;
 use crate::data::slots::{Manifest, Stats};
 use crate::data::synth::{self, Scene};
 use crate::eval::windows::{load_checkpoints, Checkpoint};
-use crate::formats::REPORT_PLAN_CLOSED_LOOP;
-use crate::io::{sha256_file, write_bytes_atomic, write_json_atomic};
+use crate::io::{sha256_file, write_bytes_atomic};
 use crate::models::ops::Precision;
 use crate::models::videosaur::VideoSaur;
 use crate::util::seeded_normal;
@@ -1361,33 +1360,31 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
             plans,
         })
         .collect();
-    let summary = summarize(&rows, &o.seeds, o.episodes, o.bootstrap);
-    let json = json!({
-        "report": REPORT_PLAN_CLOSED_LOOP,
-        "solved_at_start": solved_at_start,
-        "redraws": redraws,
-        "ljepa_version": env!("CARGO_PKG_VERSION"),
-        "config": config,
-        "inputs": {
+    let head = ReportHead {
+        config,
+        inputs: json!({
             "encoder": enc.as_ref().map(|(e, s)| json!({"file": o.encoder.as_ref().map(|p| p.display().to_string()), "sha256": s, "config": e.cfg})),
             "slots_dir": m.dir.display().to_string(), "manifest_sha256": m.sha256,
             "manifest_encoder_sha256": m.raw.get("encoder_sha256"),
-        },
-        "checkpoints": cks.iter().map(|c| json!({"name": c.name, "file": c.path.display().to_string(), "sha256": c.sha256, "step": c.step, "config": c.config})).collect::<Vec<_>>(),
-        "episodes": episodes.iter().map(|e| json!({
+        }),
+        checkpoints: json!(cks.iter().map(|c| json!({"name": c.name, "file": c.path.display().to_string(), "sha256": c.sha256, "step": c.step, "config": c.config})).collect::<Vec<_>>()),
+        episodes: episodes.iter().map(|e| json!({
             "seed": e.seed, "episode": e.index, "task": e.setup.task, "target": e.setup.target,
             "demo_steps": e.demo_steps, "start_step": e.start_step, "redraws": e.redraws,
             "goal_pos": e.setup.goal_pos,
-        })).collect::<Vec<_>>(),
-        "results": summary.results,
-        "paired": summary.paired,
-        "closer_by_m": CLOSER_BY,
-        "outcomes": rows.iter().map(|r| json!({"policy": r.name, "episodes": r.episodes, "plans": r.plans})).collect::<Vec<_>>(),
-    });
-    let md = markdown(&config, &summary, n, redraws as u64, solved_at_start as u64);
-    write_json_atomic(&o.out.join("closed_loop.json"), &json)?;
-    write_bytes_atomic(&o.out.join("closed_loop.md"), md.as_bytes())?;
-    draw_success(&o.out.join(SUCCESS_FIGURE), &summary, n)?;
+        })).collect(),
+        redraws: redraws as u64,
+        solved_at_start: solved_at_start as u64,
+    };
+    let out = write_report(
+        &o.out,
+        &head,
+        &rows,
+        &o.seeds,
+        o.episodes,
+        o.bootstrap,
+        Value::Null,
+    )?;
     draw_strip(
         &o.out.join("closed_loop_episode.png"),
         &strip,
@@ -1397,7 +1394,7 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
     // the report holds every outcome now; a later run starts afresh (a new binary may plan
     // differently)
     done.remove()?;
-    Ok(ClosedLoopOutput { json, markdown: md })
+    Ok(out)
 }
 
 /// The file in the output folder that keeps each finished planner episode until the report is

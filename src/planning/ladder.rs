@@ -271,6 +271,56 @@ pub(crate) fn draw_success(path: &Path, s: &Summary, episodes: usize) -> Result<
     )
 }
 
+/// What a closed-loop report holds besides the outcomes: the settings, the inputs with their
+/// hashes, the checkpoints, the episodes, the redraws and the episodes solved at their start.
+pub(crate) struct ReportHead {
+    pub config: Value,
+    pub inputs: Value,
+    pub checkpoints: Value,
+    pub episodes: Vec<Value>,
+    pub redraws: u64,
+    pub solved_at_start: u64,
+}
+
+/// Summarizes the rows and writes `closed_loop.json` (with `extra`'s keys added),
+/// `closed_loop.md` and the success figure into `out` — the one writer of the report, for a run
+/// and for a combination of runs.
+pub(crate) fn write_report(
+    out: &Path,
+    head: &ReportHead,
+    rows: &[RowOutcomes],
+    seeds: &[u64],
+    episodes_per_seed: usize,
+    bootstrap: usize,
+    extra: Value,
+) -> Result<ClosedLoopOutput> {
+    let s = summarize(rows, seeds, episodes_per_seed, bootstrap);
+    let n = head.episodes.len();
+    let mut json = json!({
+        "report": REPORT_PLAN_CLOSED_LOOP,
+        "solved_at_start": head.solved_at_start,
+        "redraws": head.redraws,
+        "ljepa_version": env!("CARGO_PKG_VERSION"),
+        "config": head.config,
+        "inputs": head.inputs,
+        "checkpoints": head.checkpoints,
+        "episodes": head.episodes,
+        "results": s.results,
+        "paired": s.paired,
+        "closer_by_m": CLOSER_BY,
+        "outcomes": rows.iter().map(|r| json!({"policy": r.name, "episodes": r.episodes, "plans": r.plans})).collect::<Vec<_>>(),
+    });
+    if let (Some(m), Some(x)) = (json.as_object_mut(), extra.as_object()) {
+        m.extend(x.clone());
+    }
+    let md = markdown(&head.config, &s, n, head.redraws, head.solved_at_start);
+    std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
+    write_json_atomic(&out.join("closed_loop.json"), &json)?;
+    write_bytes_atomic(&out.join("closed_loop.md"), md.as_bytes())?;
+    draw_success(&out.join(SUCCESS_FIGURE), &s, n)?;
+    Ok(ClosedLoopOutput { json, markdown: md })
+}
+
 /// Reads `closed_loop.json` (or the folder holding it) with its rows' outcomes.
 fn read_run(path: &Path) -> Result<(PathBuf, Value, Vec<RowOutcomes>)> {
     let file = if path.is_dir() {
@@ -467,26 +517,21 @@ pub fn combine(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
     let mut config = first["config"].clone();
     config["seeds"] = json!(seeds);
     let bootstrap = config["bootstrap_resamples"].as_u64().unwrap_or(1000) as usize;
-    let s = summarize(&rows, &seeds, per_seed, bootstrap);
-    let json = json!({
-        "report": REPORT_PLAN_CLOSED_LOOP,
-        "solved_at_start": solved,
-        "redraws": redraws,
-        "ljepa_version": env!("CARGO_PKG_VERSION"),
-        "config": config,
-        "inputs": first["inputs"],
-        "checkpoints": first["checkpoints"],
-        "episodes": episodes,
-        "results": s.results,
-        "paired": s.paired,
-        "closer_by_m": CLOSER_BY,
-        "outcomes": rows.iter().map(|r| json!({"policy": r.name, "episodes": r.episodes, "plans": r.plans})).collect::<Vec<_>>(),
-        "combined_from": from,
-    });
-    let md = markdown(&config, &s, episodes.len(), redraws, solved);
-    std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
-    write_json_atomic(&out.join("closed_loop.json"), &json)?;
-    write_bytes_atomic(&out.join("closed_loop.md"), md.as_bytes())?;
-    draw_success(&out.join(SUCCESS_FIGURE), &s, episodes.len())?;
-    Ok(ClosedLoopOutput { json, markdown: md })
+    let head = ReportHead {
+        config,
+        inputs: first["inputs"].clone(),
+        checkpoints: first["checkpoints"].clone(),
+        episodes,
+        redraws,
+        solved_at_start: solved,
+    };
+    write_report(
+        out,
+        &head,
+        &rows,
+        &seeds,
+        per_seed,
+        bootstrap,
+        json!({ "combined_from": from }),
+    )
 }
