@@ -510,6 +510,12 @@ fn closed_loop_true_state_rung_succeeds_without_a_network() {
     // expert replay: the demo's own actions reach its goal state at goal_offset
     assert_eq!(res[0]["successes"], 6, "{}", res[0]);
     assert!(v["inputs"]["encoder"].is_null());
+    // the set-up line names the CEMs that ran: no world model here
+    let md = std::fs::read_to_string(out.join("closed_loop.md")).unwrap();
+    assert!(
+        md.contains("executed per plan; true-state CEM 64 × 6, 8 elites; action bounds"),
+        "{md}"
+    );
     // the unbounded public planner executes raw actions beyond the world's [-1, 1] here
     let max_abs = |v: &serde_json::Value| {
         v["outcomes"][2]["episodes"]

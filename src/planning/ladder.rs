@@ -156,16 +156,26 @@ pub(crate) fn markdown(
             config["demo_steps"]
         )
     };
-    let mut other_cem = String::new();
+    // each CEM that ran: the world models' only where a checkpoint row is in the report
+    let mut cems = vec![];
+    if s.results.iter().any(|r| r["rung"] == "c") {
+        cems.push(format!("world-model CEM {}", cem_text(&config["cem"])));
+    }
     if !config["true_state_cem"].is_null() {
-        other_cem += &format!(", true-state CEM {}", cem_text(&config["true_state_cem"]));
+        cems.push(format!(
+            "true-state CEM {}",
+            cem_text(&config["true_state_cem"])
+        ));
     }
     if !config["slot_sim_cem"].is_null() {
-        other_cem += &format!(", slot-sim CEM {}", cem_text(&config["slot_sim_cem"]));
+        cems.push(format!(
+            "slot-sim CEM {}",
+            cem_text(&config["slot_sim_cem"])
+        ));
     }
     let on = |b: bool| if b { "on" } else { "off" };
     let mut md = format!(
-        "# Closed-loop planning in the synthetic world\n\nProtocol `{protocol}`: {} episodes per seed, seeds [{}], {} tasks; {goal}; eval budget {} steps, success radius {} m; horizon {} blocks of {} steps, {} block(s) executed per plan; world-model CEM {}{other_cem}; action bounds {}, one action per block {}. Success with 95 % Wilson intervals.\n\n| row | rung | success | successes | brought closer | pushed away | final distance (m) | per seed |\n|---|---|---|---|---|---|---|---|\n",
+        "# Closed-loop planning in the synthetic world\n\nProtocol `{protocol}`: {} episodes per seed, seeds [{}], {} tasks; {goal}; eval budget {} steps, success radius {} m; horizon {} blocks of {} steps, {} block(s) executed per plan; {}; action bounds {}, one action per block {}. Success with 95 % Wilson intervals.\n\n| row | rung | success | successes | brought closer | pushed away | final distance (m) | per seed |\n|---|---|---|---|---|---|---|---|\n",
         u("episodes_per_seed"),
         seeds.join(", "),
         u("tasks"),
@@ -174,7 +184,7 @@ pub(crate) fn markdown(
         config["cem"]["horizon"],
         u("action_block"),
         u("receding_blocks"),
-        cem_text(&config["cem"]),
+        cems.join(", "),
         on(!config["action_bounds"].is_null()),
         on(config["block_action"].as_bool().unwrap_or(false)),
     );
