@@ -77,6 +77,8 @@ pub(crate) const REPORT_HORIZON_SWEEP: &str = "horizon_sweep";
 pub(crate) const REPORT_PLAN_OFFLINE: &str = "plan_offline";
 /// `report` field of the closed-loop planning report's closed_loop.json.
 pub(crate) const REPORT_PLAN_CLOSED_LOOP: &str = "plan_closed_loop";
+/// `report` field of the closed-loop rows grouped into recipes, closed_loop_recipes.json (`ljepa plan recipes`).
+pub(crate) const REPORT_PLAN_RECIPES: &str = "plan_closed_loop_recipes";
 
 /// The `ljepa.kind`, `ljepa.format_version` and `ljepa.config` metadata of a file this crate
 /// writes (the config as compact JSON).

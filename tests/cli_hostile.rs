@@ -1684,6 +1684,20 @@ hostile_cases! { c;
         argv!["plan", "combine", "--report", &c.bad.missing, "--out", c.o("combined")],
         "--report"),
 
+    // ---- plan recipes
+    plan_recipes_missing_report => ("plan recipes", "report: missing",
+        argv!["plan", "recipes", "--report", &c.bad.missing, "--recipe", "a=b",
+            "--out", c.o("recipes")], s(&c.bad.missing)),
+    plan_recipes_garbage_report => ("plan recipes", "report: garbage",
+        argv!["plan", "recipes", "--report", &c.bad.garbage, "--recipe", "a=b",
+            "--out", c.o("recipes")], s(&c.bad.garbage)),
+    plan_recipes_empty_run_name => ("plan recipes", "--recipe with an empty row name",
+        argv!["plan", "recipes", "--report", &c.bad.missing, "--recipe", "a=b,",
+            "--out", c.o("recipes")], "--recipe"),
+    plan_recipes_resamples_0 => ("plan recipes", "--resamples 0",
+        argv!["plan", "recipes", "--report", &c.bad.missing, "--recipe", "a=b",
+            "--resamples", "0", "--out", c.o("recipes")], "--resamples"),
+
     // ---- study
     study_splits_out_parent_missing => ("study splits", "--out's parent missing",
         c.study_splits(&c.nope.join("study"), &[]), s(&c.nope)),

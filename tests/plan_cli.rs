@@ -891,3 +891,92 @@ fn plan_combine_joins_seeds_into_the_report_of_one_run_and_refuses_what_differs(
         serde_json::json!([0])
     );
 }
+
+#[test]
+fn plan_recipes_groups_rows_by_seed_with_two_level_intervals() {
+    // a closed-loop report written out by hand: four episodes, rows of known successes
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let rows: [(&str, [bool; 4]); 4] = [
+        ("m-s0", [true, true, false, false]),
+        ("m-s1", [true, false, false, false]),
+        ("base", [false; 4]),
+        ("same", [true, false, true, false]),
+    ];
+    let outcome = |ok: bool| {
+        serde_json::json!({"success": ok, "success_step": ok.then_some(3), "final_distance": 0.1,
+            "initial_distance": 0.2})
+    };
+    let report = serde_json::json!({
+        "report": "plan_closed_loop",
+        "episodes": (0..4).map(|e| serde_json::json!({"seed": 0, "episode": e})).collect::<Vec<_>>(),
+        "results": rows.iter().map(|(n, _)| serde_json::json!({"policy": n, "rung": "c"})).collect::<Vec<_>>(),
+        "outcomes": rows.iter().map(|(n, s)| serde_json::json!({"policy": n,
+            "episodes": s.iter().map(|&ok| outcome(ok)).collect::<Vec<_>>(), "plans": [3, 3, 3, 3]})).collect::<Vec<_>>(),
+    });
+    let file = d.join("closed_loop.json");
+    std::fs::write(&file, serde_json::to_vec(&report).unwrap()).unwrap();
+    let recipes = |extra: &[&str]| {
+        let mut a: Vec<String> = ["plan", "recipes", "--report", &s(&file), "--out", &s(d)]
+            .iter()
+            .map(|x| x.to_string())
+            .collect();
+        a.extend(extra.iter().map(|x| x.to_string()));
+        Command::new(ljepa_bin()).args(a).output().unwrap()
+    };
+    let o = recipes(&[
+        "--recipe",
+        "m=m-s0,m-s1",
+        "--recipe",
+        "base=base",
+        "--recipe",
+        "s=same",
+        "--compare",
+        "m:base",
+        "--compare",
+        "s:s",
+        "--resamples",
+        "500",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.join("closed_loop_recipes.json")).unwrap())
+            .unwrap();
+    let f = |x: &serde_json::Value| x.as_f64().unwrap();
+    // the recipe's mean: over its seeds of each seed's mean over the episodes, (0.5 + 0.25) / 2
+    let m = &v["recipes"][0];
+    assert_eq!(m["successes_per_run"], serde_json::json!([2, 1]));
+    assert!((f(&m["success_rate"]["mean"]) - 0.375).abs() < 1e-12, "{m}");
+    let (lo, hi) = (f(&m["success_rate"]["lo"]), f(&m["success_rate"]["hi"]));
+    assert!(lo < 0.375 && 0.375 < hi && lo >= 0.0 && hi <= 1.0, "{m}");
+    // a row that never succeeds: 0 with no spread
+    let b = &v["recipes"][1]["success_rate"];
+    assert_eq!((f(&b["mean"]), f(&b["lo"]), f(&b["hi"])), (0.0, 0.0, 0.0));
+    // m − base: every resample is >= 0; s − s: exactly 0
+    let p = &v["pairs"][0]["success_difference"];
+    assert!(
+        (f(&p["mean"]) - 0.375).abs() < 1e-12 && f(&p["lo"]) >= 0.0,
+        "{p}"
+    );
+    let q = &v["pairs"][1]["success_difference"];
+    assert_eq!((f(&q["mean"]), f(&q["lo"]), f(&q["hi"])), (0.0, 0.0, 0.0));
+    let md = std::fs::read_to_string(d.join("closed_loop_recipes.md")).unwrap();
+    assert!(md.contains("| m | 2 | 2 / 1 | 0.375 ["), "{md}");
+    // refused by name: a row the report lacks, a pair of unknown recipes, a name given twice
+    for (extra, want) in [
+        (&["--recipe", "m=m-s0,m-s9"][..], "has no row \"m-s9\""),
+        (
+            &["--recipe", "m=m-s0", "--compare", "m:zz"][..],
+            "no recipe \"zz\"",
+        ),
+        (
+            &["--recipe", "m=m-s0", "--recipe", "m=m-s1"][..],
+            "named twice",
+        ),
+    ] {
+        let o = recipes(extra);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{extra:?}: {err}");
+        assert!(err.contains(want), "{extra:?}: {err}");
+    }
+}

@@ -12,10 +12,11 @@ use serde_json::{json, Value};
 
 use super::closed_loop::{wilson, ClosedLoopOutput, Outcome, CLOSER_BY};
 use crate::error::{bail, ensure, Context, Result};
-use crate::formats::REPORT_PLAN_CLOSED_LOOP;
+use crate::formats::{REPORT_PLAN_CLOSED_LOOP, REPORT_PLAN_RECIPES};
 use crate::io::{read_report_json, sha256_file, write_bytes_atomic, write_json_atomic};
 use crate::report::plot::{interval_rows_png, IntervalRow, RefLine};
-use crate::report::stats::{bootstrap_mean, Estimate};
+use crate::report::stats::{bootstrap_mean, paired_bootstrap, Estimate, SeedPairing};
+use crate::report::study::{two_level_mean, Recipe};
 
 /// The figure of the ladder: each row's success with its interval.
 pub const SUCCESS_FIGURE: &str = "closed_loop_success.png";
@@ -544,4 +545,146 @@ pub fn combine(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
         bootstrap,
         json!({ "combined_from": from }),
     )
+}
+
+/// The settings of `plan recipes`.
+#[derive(Debug, Clone)]
+pub struct RecipeOptions {
+    /// The closed-loop report (closed_loop.json, or the folder holding it).
+    pub report: PathBuf,
+    /// Recipes in table order, each one or more of the report's checkpoint rows (one per
+    /// fine-tuning seed).
+    pub recipes: Vec<Recipe>,
+    /// Pairs (a, b) of recipe names: success(a) − success(b).
+    pub comparisons: Vec<(String, String)>,
+    /// Bootstrap resamples of every interval.
+    pub resamples: usize,
+    /// Seed of the resampling streams: recipe i uses seed + i, pair j seed + 1000 + j.
+    pub seed: u64,
+    /// Output folder: closed_loop_recipes.json and closed_loop_recipes.md.
+    pub out: PathBuf,
+}
+
+/// `plan recipes`: a closed-loop report's checkpoint rows grouped into recipes (one row per
+/// fine-tuning seed), each recipe's success with the two-level interval of `study compare`
+/// (its seeds resampled, then the shared episodes) and every `comparisons` pair's difference,
+/// the two recipes' seeds resampled independently and the episodes paired — so a difference
+/// between recipes carries the fine-tuning seed's variation, not only the episodes'.
+pub fn recipes(o: &RecipeOptions) -> Result<ClosedLoopOutput> {
+    ensure!(
+        !o.recipes.is_empty(),
+        "--recipe: give at least one recipe (NAME=ROW[,ROW...])"
+    );
+    ensure!(o.resamples >= 1, "--resamples must be at least 1");
+    let (file, _, rows) = read_run(&o.report)?;
+    let p = file.display();
+    let mut runs_of = vec![];
+    for (i, r) in o.recipes.iter().enumerate() {
+        ensure!(
+            !o.recipes[..i].iter().any(|q| q.name == r.name),
+            "--recipe {}: named twice",
+            r.name
+        );
+        let mut runs = vec![];
+        for name in &r.runs {
+            let row = rows.iter().find(|x| &x.name == name).with_context(|| {
+                format!(
+                    "--recipe {}: {p} has no row {name:?} (its rows: {:?})",
+                    r.name,
+                    rows.iter().map(|x| x.name.as_str()).collect::<Vec<_>>()
+                )
+            })?;
+            runs.push(
+                row.episodes
+                    .iter()
+                    .map(|e| e.success as u8 as f64)
+                    .collect::<Vec<f64>>(),
+            );
+        }
+        runs_of.push(runs);
+    }
+    let index = |name: &str| -> Result<usize> {
+        o.recipes
+            .iter()
+            .position(|r| r.name == name)
+            .with_context(|| format!("--compare: no recipe {name:?} (give it with --recipe)"))
+    };
+    let mut table = vec![];
+    for (i, (r, runs)) in o.recipes.iter().zip(&runs_of).enumerate() {
+        let e = two_level_mean(runs, o.resamples, o.seed.wrapping_add(i as u64))?;
+        table.push(json!({
+            "recipe": r.name, "runs": r.runs,
+            "successes_per_run": runs.iter().map(|x| x.iter().sum::<f64>() as u64).collect::<Vec<_>>(),
+            "episodes": runs[0].len(),
+            "success_rate": {"mean": e.mean, "lo": e.lo, "hi": e.hi},
+        }));
+    }
+    let mut pairs = vec![];
+    for (j, (a, b)) in o.comparisons.iter().enumerate() {
+        let (ia, ib) = (index(a)?, index(b)?);
+        let d = paired_bootstrap(
+            &runs_of[ia],
+            &runs_of[ib],
+            SeedPairing::Independent,
+            o.resamples,
+            o.seed.wrapping_add(1000 + j as u64),
+        )?;
+        pairs.push(json!({"a": a, "b": b, "success_difference": d}));
+    }
+    let interval = "95 % two-level percentile bootstrap: a recipe's seeds (runs) resampled, then the episodes shared by every row";
+    let json = json!({
+        "report": REPORT_PLAN_RECIPES,
+        "ljepa_version": env!("CARGO_PKG_VERSION"),
+        "input": {"file": file.display().to_string(), "sha256": sha256_file(&file)?},
+        "config": {
+            "recipes": o.recipes.iter().map(|r| json!({"name": r.name, "runs": r.runs})).collect::<Vec<_>>(),
+            "comparisons": o.comparisons, "resamples": o.resamples, "seed": o.seed,
+            "seed_streams": "recipe i: seed + i; pair j: seed + 1000 + j",
+            "interval": interval,
+        },
+        "recipes": table,
+        "pairs": pairs,
+    });
+    let mut md = format!(
+        "# Closed-loop success by recipe\n\n{} episodes of {p}; {interval}, {} resamples.\n\n| recipe | runs | successes per run | success |\n|---|---|---|---|\n",
+        runs_of[0][0].len(),
+        o.resamples
+    );
+    for r in &table {
+        let s = &r["success_rate"];
+        let per: Vec<String> = r["successes_per_run"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .map(Value::to_string)
+            .collect();
+        md.push_str(&format!(
+            "| {} | {} | {} | {:.3} [{:.3}, {:.3}] |\n",
+            r["recipe"].as_str().unwrap_or_default(),
+            r["runs"].as_array().map_or(0, Vec::len),
+            per.join(" / "),
+            num(&s["mean"]),
+            num(&s["lo"]),
+            num(&s["hi"])
+        ));
+    }
+    if !pairs.is_empty() {
+        md.push_str("\n| a − b | difference in success |\n|---|---|\n");
+        for q in &pairs {
+            let d = &q["success_difference"];
+            md.push_str(&format!(
+                "| {} − {} | {:+.3} [{:+.3}, {:+.3}] |\n",
+                q["a"].as_str().unwrap_or_default(),
+                q["b"].as_str().unwrap_or_default(),
+                num(&d["mean"]),
+                num(&d["lo"]),
+                num(&d["hi"])
+            ));
+        }
+    }
+    std::fs::create_dir_all(&o.out)
+        .with_context(|| format!("{}: cannot create", o.out.display()))?;
+    write_json_atomic(&o.out.join("closed_loop_recipes.json"), &json)?;
+    write_bytes_atomic(&o.out.join("closed_loop_recipes.md"), md.as_bytes())?;
+    Ok(ClosedLoopOutput { json, markdown: md })
 }

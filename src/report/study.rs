@@ -374,7 +374,7 @@ fn sweep_differences(opts: &CompareOptions, sw: &SweepValues) -> Result<Vec<Valu
 }
 
 /// The mean of a recipe's runs with the two-level interval (seeds, then trajectories).
-fn two_level_mean(runs: &Runs, resamples: usize, seed: u64) -> Result<PairedDifference> {
+pub(crate) fn two_level_mean(runs: &Runs, resamples: usize, seed: u64) -> Result<PairedDifference> {
     let zeros = vec![vec![0.0; runs[0].len()]];
     paired_bootstrap(runs, &zeros, SeedPairing::Independent, resamples, seed)
 }

@@ -45,6 +45,30 @@ pub enum PlanCommand {
     ClosedLoop(Box<crate::plan_eval::ClosedLoopArgs>),
     /// Join closed-loop reports of runs that differ only in their seeds into one report
     Combine(CombineArgs),
+    /// A closed-loop report's checkpoint rows grouped into recipes (one row per fine-tuning seed): success and differences with two-level intervals
+    Recipes(RecipesArgs),
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct RecipesArgs {
+    /// The closed-loop report (closed_loop.json, or the folder holding it)
+    #[arg(long)]
+    pub report: PathBuf,
+    /// A recipe and its rows, one per fine-tuning seed, by their names in the report (e.g. `v6b=v6b-s0,v6b-s1,v6b-s2`; a single checkpoint is a recipe of one row); repeat for each, in table order
+    #[arg(long = "recipe", value_name = "NAME=ROW[,ROW...]", value_parser = crate::study::parse_recipe, required = true)]
+    pub recipes: Vec<libero_jepa::report::study::Recipe>,
+    /// A pair of recipes whose difference in success a − b is estimated; repeat for several
+    #[arg(long = "compare", value_name = "A:B", value_parser = crate::study::parse_pair)]
+    pub comparisons: Vec<(String, String)>,
+    /// Bootstrap resamples of every interval
+    #[arg(long, default_value_t = 2000)]
+    pub resamples: usize,
+    /// Seed of the resampling streams
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output folder: closed_loop_recipes.json, closed_loop_recipes.md (the report's own folder is fine)
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(Args, Debug, Clone)]
@@ -118,6 +142,18 @@ pub fn run(a: &PlanArgs) -> Result<()> {
         (Some(PlanCommand::Score(s)), _) => score(s),
         (Some(PlanCommand::Eval(e)), _) => crate::plan_eval::run_eval(e),
         (Some(PlanCommand::ClosedLoop(c)), _) => crate::plan_eval::run_closed_loop(c),
+        (Some(PlanCommand::Recipes(r)), _) => {
+            let out = planning::ladder::recipes(&planning::ladder::RecipeOptions {
+                report: r.report.clone(),
+                recipes: r.recipes.clone(),
+                comparisons: r.comparisons.clone(),
+                resamples: r.resamples,
+                seed: r.seed,
+                out: r.out.clone(),
+            })?;
+            print!("{}", out.markdown);
+            Ok(())
+        }
         (Some(PlanCommand::Combine(c)), _) => {
             let out = planning::ladder::combine(&c.reports, &c.out)?;
             print!("{}", out.markdown);

@@ -53,7 +53,7 @@ pub struct CompareArgs {
     pub out: Option<PathBuf>,
 }
 
-fn parse_recipe(s: &str) -> std::result::Result<Recipe, String> {
+pub(crate) fn parse_recipe(s: &str) -> std::result::Result<Recipe, String> {
     let (name, runs) = s
         .split_once('=')
         .ok_or_else(|| format!("{s:?}: expected NAME=RUN[,RUN...]"))?;
@@ -69,7 +69,7 @@ fn parse_recipe(s: &str) -> std::result::Result<Recipe, String> {
     })
 }
 
-fn parse_pair(s: &str) -> std::result::Result<(String, String), String> {
+pub(crate) fn parse_pair(s: &str) -> std::result::Result<(String, String), String> {
     match s.split_once(':') {
         Some((a, b)) if !a.trim().is_empty() && !b.trim().is_empty() => {
             Ok((a.trim().to_string(), b.trim().to_string()))
