@@ -10,13 +10,58 @@ use std::path::{Path, PathBuf};
 
 use serde_json::{json, Value};
 
-use super::closed_loop::{wilson, ClosedLoopOutput, Outcome, CLOSER_BY};
 use crate::error::{bail, ensure, Context, Result};
 use crate::formats::{REPORT_PLAN_CLOSED_LOOP, REPORT_PLAN_RECIPES};
 use crate::io::{read_report_json, sha256_file, write_bytes_atomic, write_json_atomic};
 use crate::report::plot::{interval_rows_png, IntervalRow, RefLine};
 use crate::report::stats::{bootstrap_mean, paired_bootstrap, Estimate, SeedPairing};
 use crate::report::study::{two_level_mean, Recipe};
+
+/// How much nearer its goal the task's object must end than it started for an episode to count
+/// as brought closer (m), or farther to count as pushed away: above the few millimetres a
+/// gripper brushing past leaves.
+pub const CLOSER_BY: f64 = 0.005;
+
+/// An episode's outcome.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Outcome {
+    /// Whether the task's object came within `tolerance` of its goal position at any step.
+    pub success: bool,
+    /// The first step at which the object was within tolerance.
+    pub success_step: Option<usize>,
+    /// Distance (m) of the object from its goal position after the budget's last step.
+    pub final_distance: f64,
+    /// Distance (m) of the object from its goal position at the start.
+    pub initial_distance: f64,
+    /// The largest |value| of any executed raw action (the world clamps to 1).
+    #[serde(default)]
+    pub max_abs_action: f64,
+    /// With slot weights: the goal slot identified as the gripper's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gripper_slot: Option<usize>,
+}
+
+/// The 95 % Wilson score interval of `k` successes in `n` trials.
+pub fn wilson(k: usize, n: usize) -> (f64, f64) {
+    if n == 0 {
+        return (f64::NAN, f64::NAN);
+    }
+    let (z, nf) = (1.959_963_984_540_054f64, n as f64);
+    let p = k as f64 / nf;
+    let d = 1.0 + z * z / nf;
+    let c = (p + z * z / (2.0 * nf)) / d;
+    let h = z * (p * (1.0 - p) / nf + z * z / (4.0 * nf * nf)).sqrt() / d;
+    ((c - h).max(0.0), (c + h).min(1.0))
+}
+
+/// The evaluation as returned (and written to `out`).
+pub struct ClosedLoopOutput {
+    /// `closed_loop.json`: settings, inputs with their hashes, every episode's outcome and success
+    /// rates with intervals per row.
+    pub json: Value,
+    /// `closed_loop.md`: the success-rate table.
+    pub markdown: String,
+}
 
 /// The figure of the ladder: each row's success with its interval.
 pub const SUCCESS_FIGURE: &str = "closed_loop_success.png";
