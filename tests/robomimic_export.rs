@@ -33,6 +33,14 @@ fn synth_args(seed: &str) -> Vec<&str> {
     a
 }
 
+/// The two tests open HDF5 files in this one process; run side by side, opening a file the
+/// library had just written failed intermittently with HDF5's "unable to lock file, errno = 11"
+/// (seen 2026-12-25; the cause is not found), so they take turns.
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static TURN: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    TURN.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
@@ -69,6 +77,7 @@ fn read_f32(g: &hdf5::Group, name: &str) -> (Vec<usize>, Vec<f32>) {
 
 #[test]
 fn sidecars_hold_every_demos_slots_and_link_the_rest() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let slots = synth_and_extract_tiny(dir.path(), &synth_args("11"));
     let data = dir.path().join("data");
@@ -209,6 +218,7 @@ fn sidecars_hold_every_demos_slots_and_link_the_rest() {
 
 #[test]
 fn refusals_name_the_file() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let slots = synth_and_extract_tiny(dir.path(), &synth_args("11"));
     let data = dir.path().join("data");
