@@ -14,7 +14,9 @@ use crate::error::{bail, ensure, Context, Result};
 use crate::formats::{REPORT_PLAN_CLOSED_LOOP, REPORT_PLAN_RECIPES};
 use crate::io::{read_report_json, sha256_file, write_bytes_atomic, write_json_atomic};
 use crate::report::plot::{interval_rows_png, IntervalRow, RefLine};
-use crate::report::stats::{bootstrap_mean, paired_bootstrap, Estimate, SeedPairing};
+use crate::report::stats::{
+    bootstrap_mean, estimate_of, interval_text, paired_bootstrap, Estimate, SeedPairing,
+};
 use crate::report::study::{two_level_mean, Recipe};
 
 /// How much nearer its goal the task's object must end than it started for an episode to count
@@ -235,7 +237,6 @@ pub(crate) fn markdown(
         on(config["block_action"].as_bool().unwrap_or(false)),
     );
     for r in &s.results {
-        let (sr, d) = (&r["success_rate"], &r["final_distance_m"]);
         let per: Vec<String> = r["per_seed"]
             .as_array()
             .map(|a| {
@@ -245,32 +246,25 @@ pub(crate) fn markdown(
             })
             .unwrap_or_default();
         md.push_str(&format!(
-            "| {} | {} | {:.3} [{:.3}, {:.3}] | {} of {episodes} | {} of {episodes} | {} | {:.4} [{:.4}, {:.4}] | {} |\n",
+            "| {} | {} | {} | {} of {episodes} | {} of {episodes} | {} | {} | {} |\n",
             r["policy"].as_str().unwrap_or_default(),
             r["rung"].as_str().unwrap_or_default(),
-            num(&sr["mean"]),
-            num(&sr["lo"]),
-            num(&sr["hi"]),
+            interval_text(&r["success_rate"], 3, false),
             r["successes"],
             r["closer_episodes"],
             r["farther_episodes"],
-            num(&d["mean"]),
-            num(&d["lo"]),
-            num(&d["hi"]),
+            interval_text(&r["final_distance_m"], 4, false),
             per.join(" / "),
         ));
     }
     if !s.paired.is_empty() {
         md.push_str("\nPaired over the same episodes (success of a − success of b, 95 % paired bootstrap):\n\n| a | b | difference | a only | b only |\n|---|---|---|---|---|\n");
         for p in &s.paired {
-            let d = &p["success_difference"];
             md.push_str(&format!(
-                "| {} | {} | {:+.3} [{:+.3}, {:+.3}] | {} | {} |\n",
+                "| {} | {} | {} | {} | {} |\n",
                 p["a"].as_str().unwrap_or_default(),
                 p["b"].as_str().unwrap_or_default(),
-                num(&d["mean"]),
-                num(&d["lo"]),
-                num(&d["hi"]),
+                interval_text(&p["success_difference"], 3, true),
                 p["a_only"],
                 p["b_only"]
             ));
@@ -300,10 +294,8 @@ pub(crate) fn draw_success(path: &Path, s: &Summary, episodes: usize) -> Result<
                     format!("({rung}) {name}")
                 },
                 value: Estimate {
-                    mean: num(&r["success_rate"]["mean"]),
-                    lo: num(&r["success_rate"]["lo"]),
-                    hi: num(&r["success_rate"]["hi"]),
                     n: episodes,
+                    ..estimate_of(&r["success_rate"])
                 },
             }
         })
@@ -696,7 +688,6 @@ pub fn recipes(o: &RecipeOptions) -> Result<ClosedLoopOutput> {
         o.resamples
     );
     for r in &table {
-        let s = &r["success_rate"];
         let per: Vec<String> = r["successes_per_run"]
             .as_array()
             .into_iter()
@@ -704,26 +695,21 @@ pub fn recipes(o: &RecipeOptions) -> Result<ClosedLoopOutput> {
             .map(Value::to_string)
             .collect();
         md.push_str(&format!(
-            "| {} | {} | {} | {:.3} [{:.3}, {:.3}] |\n",
+            "| {} | {} | {} | {} |\n",
             r["recipe"].as_str().unwrap_or_default(),
             r["runs"].as_array().map_or(0, Vec::len),
             per.join(" / "),
-            num(&s["mean"]),
-            num(&s["lo"]),
-            num(&s["hi"])
+            interval_text(&r["success_rate"], 3, false)
         ));
     }
     if !pairs.is_empty() {
         md.push_str("\n| a − b | difference in success |\n|---|---|\n");
         for q in &pairs {
-            let d = &q["success_difference"];
             md.push_str(&format!(
-                "| {} − {} | {:+.3} [{:+.3}, {:+.3}] |\n",
+                "| {} − {} | {} |\n",
                 q["a"].as_str().unwrap_or_default(),
                 q["b"].as_str().unwrap_or_default(),
-                num(&d["mean"]),
-                num(&d["lo"]),
-                num(&d["hi"])
+                interval_text(&q["success_difference"], 3, true)
             ));
         }
     }

@@ -12,6 +12,29 @@ use crate::error::{ensure, Result};
 // the resampling stream (shared with the dropout masks)
 use ljepa_kernels::rng::SplitMix64;
 
+/// An estimate as a report's JSON holds it (`{"mean", "lo", "hi"}`, with `"trajectories"` where
+/// the report counts them, else n = 0); a missing number reads as NaN.
+pub(crate) fn estimate_of(v: &serde_json::Value) -> Estimate {
+    let f = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+    Estimate {
+        mean: f("mean"),
+        lo: f("lo"),
+        hi: f("hi"),
+        n: v["trajectories"].as_u64().unwrap_or(0) as usize,
+    }
+}
+
+/// A report's estimate as `mean [lo, hi]` with `prec` decimals; `signed` puts a sign on every
+/// number (a difference).
+pub(crate) fn interval_text(v: &serde_json::Value, prec: usize, signed: bool) -> String {
+    let e = estimate_of(v);
+    if signed {
+        format!("{:+.p$} [{:+.p$}, {:+.p$}]", e.mean, e.lo, e.hi, p = prec)
+    } else {
+        format!("{:.p$} [{:.p$}, {:.p$}]", e.mean, e.lo, e.hi, p = prec)
+    }
+}
+
 /// A mean with its 95 % percentile-bootstrap interval (`bootstrap_mean`).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
 pub struct Estimate {

@@ -14,7 +14,9 @@ use serde_json::{json, Value};
 
 use super::action_sensitivity::CONDITIONS;
 use super::plot::{line_plot_png, line_plot_png_with_refs, RefLine, Series};
-use super::stats::{paired_bootstrap, Estimate, PairedDifference, SeedPairing};
+use super::stats::{
+    estimate_of, interval_text, paired_bootstrap, Estimate, PairedDifference, SeedPairing,
+};
 use crate::error::{bail, ensure, Context, Result};
 use crate::formats::{REPORT_ACTION_SENSITIVITY, REPORT_HORIZON_SWEEP, REPORT_STUDY_COMPARE};
 use crate::io::{read_report_json, sha256_file, write_bytes_atomic, write_json_atomic};
@@ -538,20 +540,6 @@ fn supports(d: &PairedDifference) -> &'static str {
     }
 }
 
-fn est_of(v: &Value) -> Estimate {
-    Estimate {
-        mean: v["mean"].as_f64().unwrap_or(f64::NAN),
-        lo: v["lo"].as_f64().unwrap_or(f64::NAN),
-        hi: v["hi"].as_f64().unwrap_or(f64::NAN),
-        n: v["trajectories"].as_u64().unwrap_or(0) as usize,
-    }
-}
-
-fn fmt(v: &Value, prec: usize) -> String {
-    let e = est_of(v);
-    format!("{:.p$} [{:.p$}, {:.p$}]", e.mean, e.lo, e.hi, p = prec)
-}
-
 fn markdown(opts: &CompareOptions, r: &ReportValues, json: &Value) -> String {
     let mut md = String::from("# The study: Table 1 across recipes (docs/protocol.md §3.6)\n\n");
     md += &format!(
@@ -567,19 +555,19 @@ fn markdown(opts: &CompareOptions, r: &ReportValues, json: &Value) -> String {
                 "| {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
                 row["recipe"].as_str().unwrap_or("?"),
                 row["seeds"],
-                fmt(&e["gt"], 3),
-                fmt(&e["zero"], 3),
-                fmt(&e["random"], 3),
-                fmt(&e["shuffled"], 3),
-                fmt(&e["delta_zero"], 4),
-                fmt(&e["delta_random"], 4),
-                fmt(&e["gt_minus_persistence"], 4),
+                interval_text(&e["gt"], 3, false),
+                interval_text(&e["zero"], 3, false),
+                interval_text(&e["random"], 3, false),
+                interval_text(&e["shuffled"], 3, false),
+                interval_text(&e["delta_zero"], 4, false),
+                interval_text(&e["delta_random"], 4, false),
+                interval_text(&e["gt_minus_persistence"], 4, false),
             );
         }
         if let Some(row) = rows.iter().find(|x| x["horizon"] == k) {
             md += &format!(
                 "| persistence | – | {} | | | | | | |\n",
-                fmt(&row["estimates"]["persistence"], 3)
+                interval_text(&row["estimates"]["persistence"], 3, false)
             );
         }
         md += "\n";
@@ -607,7 +595,11 @@ fn markdown(opts: &CompareOptions, r: &ReportValues, json: &Value) -> String {
                             && d["quantity"] == quantity
                     });
                     md += &match d {
-                        Some(d) => format!(" {} {} |", fmt(&d["difference"], 4), mark(d)),
+                        Some(d) => format!(
+                            " {} {} |",
+                            interval_text(&d["difference"], 4, false),
+                            mark(d)
+                        ),
                         None => " – |".into(),
                     };
                 }
@@ -688,7 +680,7 @@ fn markdown(opts: &CompareOptions, r: &ReportValues, json: &Value) -> String {
 
 /// An interval in percent.
 fn pct(v: &Value) -> String {
-    let e = est_of(v);
+    let e = estimate_of(v);
     format!(
         "{:.1} [{:.1}, {:.1}]",
         100.0 * e.mean,
@@ -732,7 +724,7 @@ fn write_outputs(out: &Path, json: &Value, md: &str, horizons: &[usize]) -> Resu
                 .as_array()
                 .and_then(|t| t.iter().find(|x| x["recipe"] == name && x["horizon"] == k))
             {
-                points.push((k as f64, est_of(&row["estimates"]["delta_zero"])));
+                points.push((k as f64, estimate_of(&row["estimates"]["delta_zero"])));
             }
         }
         series.push(Series {
@@ -756,7 +748,7 @@ fn write_outputs(out: &Path, json: &Value, md: &str, horizons: &[usize]) -> Resu
 /// its seeds, two-level intervals), the head on ground-truth slots and chance as reference lines.
 fn figure3(out: &Path, json: &Value, sw: &serde_json::Map<String, Value>) -> Result<()> {
     let pct_est = |v: &Value| {
-        let e = est_of(v);
+        let e = estimate_of(v);
         Estimate {
             mean: 100.0 * e.mean,
             lo: 100.0 * e.lo,
