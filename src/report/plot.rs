@@ -224,6 +224,29 @@ fn draw_path<DB: DrawingBackend>(
     Ok(())
 }
 
+/// One x-axis tick in backend pixels at column `x`: a faint grid line from the axis (`bottom`) up
+/// to `top`, an 8-pixel mark below the axis and its label under that.
+fn draw_x_tick<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    x: i32,
+    top: i32,
+    bottom: i32,
+    label: &str,
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    area.draw(&PathElement::new(
+        vec![(x, bottom), (x, top)],
+        BLACK.mix(0.12),
+    ))?;
+    area.draw(&PathElement::new(
+        vec![(x, bottom), (x, bottom + 8)],
+        BLACK.stroke_width(2),
+    ))?;
+    let style = TextStyle::from(("sans-serif", TICK_PX).into_font())
+        .color(&BLACK)
+        .pos(Pos::new(HPos::Center, VPos::Top));
+    area.draw_text(label, &style, (x, bottom + 12))
+}
+
 /// Tick positions for `lo..hi`: the data's own x values when they are whole numbers and few
 /// (at most 12), otherwise multiples of a 1-2-5 step giving at most `max` ticks (a whole step
 /// of at least 1 on an integer axis).
@@ -405,24 +428,10 @@ pub(crate) fn line_plot_png_with_refs(
         let area = chart.plotting_area();
         // mapped to absolute pixels: the marks are drawn on `full` (the axis range covers them)
         let px = |x: f64, y: f64| area.map_coordinate(&(x, y));
-        let tick_style = TextStyle::from(("sans-serif", TICK_PX).into_font())
-            .color(&BLACK)
-            .pos(Pos::new(HPos::Center, VPos::Top));
         for &t in &ticks {
             let (bottom, top) = (px(t, y0), px(t, y1));
-            full.draw(&PathElement::new(vec![bottom, top], BLACK.mix(0.12)))
+            draw_x_tick(&full, bottom.0, top.1, bottom.1, &tick_label(t, &ticks))
                 .map_err(|e| err(&e))?;
-            full.draw(&PathElement::new(
-                vec![bottom, (bottom.0, bottom.1 + 8)],
-                BLACK.stroke_width(2),
-            ))
-            .map_err(|e| err(&e))?;
-            full.draw_text(
-                &tick_label(t, &ticks),
-                &tick_style,
-                (bottom.0, bottom.1 + 12),
-            )
-            .map_err(|e| err(&e))?;
         }
         let y_tick_style = TextStyle::from(("sans-serif", TICK_PX).into_font())
             .color(&BLACK)
@@ -584,27 +593,13 @@ pub(crate) fn interval_rows_png(
         // row 0 at the top
         let px = |x: f64, row: usize| area.map_coordinate(&(x, (n - 1 - row) as f64));
         let ticks = axis_ticks(&[], x0, x1, false, 10);
-        let tick_style = TextStyle::from(font(TICK_PX))
-            .color(&BLACK)
-            .pos(Pos::new(HPos::Center, VPos::Top));
         let (top, bottom) = (
             area.map_coordinate(&(x0, n as f64 - 0.5)).1,
             area.map_coordinate(&(x0, -0.5)).1,
         );
         for &t in &ticks {
             let x = area.map_coordinate(&(t, 0.0)).0;
-            full.draw(&PathElement::new(
-                vec![(x, top), (x, bottom)],
-                BLACK.mix(0.12),
-            ))
-            .map_err(|e| err(&e))?;
-            full.draw(&PathElement::new(
-                vec![(x, bottom), (x, bottom + 8)],
-                BLACK.stroke_width(2),
-            ))
-            .map_err(|e| err(&e))?;
-            full.draw_text(&tick_label(t, &ticks), &tick_style, (x, bottom + 12))
-                .map_err(|e| err(&e))?;
+            draw_x_tick(&full, x, top, bottom, &tick_label(t, &ticks)).map_err(|e| err(&e))?;
         }
         for (i, r) in refs.iter().enumerate() {
             let (c, d) = ref_look(i);
