@@ -33,9 +33,12 @@ fn synth_args(seed: &str) -> Vec<&str> {
     a
 }
 
-/// The two tests open HDF5 files in this one process; run side by side, opening a file the
-/// library had just written failed intermittently with HDF5's "unable to lock file, errno = 11"
-/// (seen 2026-12-25; the cause is not found), so they take turns.
+/// The two tests take turns. Each opens HDF5 files in this process (write_robomimic, open_rw)
+/// while the other spawns `ljepa`; HDF5 opens its files without close-on-exec and holds an
+/// flock on them, so a child spawned meanwhile inherits the descriptor and keeps the lock for
+/// its whole life, and the next open of that file fails with "unable to lock file, errno = 11"
+/// (2 of 3 runs side by side on 2026-12-25; reproduced with h5py: open, spawn a child without
+/// closing descriptors, close, reopen for writing).
 fn serial() -> std::sync::MutexGuard<'static, ()> {
     static TURN: std::sync::Mutex<()> = std::sync::Mutex::new(());
     TURN.lock().unwrap_or_else(|e| e.into_inner())
