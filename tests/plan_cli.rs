@@ -465,6 +465,55 @@ fn closed_loop_is_byte_identical_across_batches_threads_and_a_kill() {
     }
 }
 
+/// Every row's recorded actions, stepped from its episode's start scene (drawn again from the
+/// report's config), give the recorded success step and final distance to the bit.
+fn replay_reproduces_every_episode(v: &serde_json::Value) {
+    use libero_jepa::planning::closed_loop::{dataset_episode, distance};
+    let c = &v["config"];
+    let u = |x: &serde_json::Value| x.as_u64().unwrap() as usize;
+    let budget = u(&c["eval_budget"]);
+    for (row, o) in v["outcomes"].as_array().unwrap().iter().enumerate() {
+        for (i, (rec, ep)) in o["episodes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(v["episodes"].as_array().unwrap())
+            .enumerate()
+        {
+            let drawn = dataset_episode(
+                ep["seed"].as_u64().unwrap(),
+                u(&ep["episode"]),
+                u(&c["tasks"]),
+                u(&c["goal_offset"]),
+                u(&c["demo_steps"][0]),
+                u(&c["demo_steps"][1]),
+                c["tolerance_m"].as_f64().unwrap(),
+                u(&c["image_size"]),
+                budget,
+            )
+            .unwrap();
+            let actions: Vec<[f64; 7]> = serde_json::from_value(rec["actions"].clone()).unwrap();
+            assert_eq!(actions.len(), budget, "row {row} episode {i}");
+            let mut s = drawn.setup.scene.clone();
+            let mut first = None;
+            for (t, a) in actions.iter().enumerate() {
+                s.step(a);
+                if first.is_none()
+                    && distance(&s, &drawn.setup) < c["tolerance_m"].as_f64().unwrap()
+                {
+                    first = Some(t as u64 + 1);
+                }
+            }
+            assert_eq!(
+                distance(&s, &drawn.setup),
+                rec["final_distance"].as_f64().unwrap(),
+                "row {row} episode {i}"
+            );
+            assert_eq!(first, rec["success_step"].as_u64(), "row {row} episode {i}");
+        }
+    }
+}
+
 #[test]
 fn closed_loop_true_state_rung_succeeds_without_a_network() {
     // rung (a) alone: CEM rolling the simulator, the object's distance to its goal as the cost
@@ -509,6 +558,7 @@ fn closed_loop_true_state_rung_succeeds_without_a_network() {
     assert!(k > res[1]["successes"].as_u64().unwrap(), "{res:?}");
     // expert replay: the demo's own actions reach its goal state at goal_offset
     assert_eq!(res[0]["successes"], 6, "{}", res[0]);
+    replay_reproduces_every_episode(&v);
     assert!(v["inputs"]["encoder"].is_null());
     // the set-up line names the CEMs that ran: no world model here
     let md = std::fs::read_to_string(out.join("closed_loop.md")).unwrap();

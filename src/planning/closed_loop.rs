@@ -485,10 +485,12 @@ fn run_policy(
     let mut s = st.scene.clone();
     let initial_distance = distance(&s, st);
     let (mut success_step, mut max_abs) = (None, 0.0f64);
+    let mut actions = Vec::with_capacity(o.budget);
     for t in 0..o.budget {
         let a = act(t, &s);
         max_abs = a.iter().fold(max_abs, |m, v| m.max(v.abs()));
         s.step(&a);
+        actions.push(a);
         if success_step.is_none() && distance(&s, st) < o.tolerance {
             success_step = Some(t + 1);
         }
@@ -500,6 +502,7 @@ fn run_policy(
         initial_distance,
         max_abs_action: max_abs,
         gripper_slot: None,
+        actions,
     }
 }
 
@@ -964,6 +967,7 @@ fn run_planned(
     let initial_distance = distance(&s, st);
     planner.observe(&s)?;
     let (mut t, mut plans, mut success_step, mut max_abs) = (0usize, 0usize, None, 0.0f64);
+    let mut actions = Vec::with_capacity(o.budget);
     let mut warm: Option<Vec<f32>> = None;
     while t < o.budget {
         let copts = CemOptions {
@@ -996,6 +1000,7 @@ fn run_planned(
                 let a = raw[b * x.block + k];
                 max_abs = a.iter().fold(max_abs, |m, v| m.max(v.abs()));
                 s.step(&a);
+                actions.push(a);
                 t += 1;
                 if let Some(f) = frame.as_mut() {
                     f.executed.push(synth::agentview_pixel(
@@ -1024,6 +1029,7 @@ fn run_planned(
             initial_distance,
             max_abs_action: max_abs,
             gripper_slot: planner.gripper_slot(),
+            actions,
         },
         plans,
     ))
@@ -1165,6 +1171,7 @@ pub fn run(o: &ClosedLoopOptions, device: &Device) -> Result<ClosedLoopOutput> {
             "gripper_slot": "the goal slot whose decoder mask is largest on the patch under the goal scene's gripper, found at each episode's goal",
         })),
         "bootstrap_resamples": o.bootstrap,
+        "episode_record": "per row and episode: success, success_step, initial and final distance, max_abs_action, and actions (the raw action executed at each step of the budget; the start scene stepped through them reproduces the episode)",
         "episode_seed": match o.protocol {
             Protocol::Dataset => format!("held-out demo: ChaCha8 seeded with (seed + episode) * 0x9E3779B97F4A7C15, stream {HELD_OUT_STREAM:#x} + attempt (synth draws every demo from stream 0): the demo's length, scene and expert noise, then the start step; an attempt that starts solved is redrawn; random actions: stream 2"),
             Protocol::ExpertFinal => "ChaCha8 seeded with (seed + episode) * 0x9E3779B97F4A7C15, stream 0: scene and goal demo, 1: expert noise, 2: random actions".to_string(),

@@ -41,6 +41,12 @@ pub struct Outcome {
     /// With slot weights: the goal slot identified as the gripper's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gripper_slot: Option<usize>,
+    /// The raw actions executed, one per environment step of the budget, as the world received
+    /// them (it clamps each value to [−1, 1]): stepping the episode's start scene through them
+    /// reproduces the episode, its success step and its final distance to the bit. Empty in
+    /// reports written before they were recorded.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub actions: Vec<[f64; 7]>,
 }
 
 /// The 95 % Wilson score interval of `k` successes in `n` trials.
