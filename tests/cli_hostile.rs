@@ -1684,6 +1684,21 @@ hostile_cases! { c;
         argv!["plan", "combine", "--report", &c.bad.missing, "--out", c.o("combined")],
         "--report"),
 
+    // ---- plan join
+    plan_join_missing_report => ("plan join", "report: missing",
+        argv!["plan", "join", "--report", &c.bad.missing, "--report", &c.bad.missing,
+            "--out", c.o("joined")], s(&c.bad.missing)),
+    plan_join_garbage_report => ("plan join", "report: garbage",
+        argv!["plan", "join", "--report", &c.bad.garbage, "--report", &c.bad.garbage,
+            "--out", c.o("joined")], s(&c.bad.garbage)),
+    plan_join_report_of_another_kind => ("plan join", "report: a slot manifest",
+        argv!["plan", "join", "--report", c.slots.join("manifest.json"),
+            "--report", c.slots.join("manifest.json"), "--out", c.o("joined")],
+        s(c.slots.join("manifest.json"))),
+    plan_join_one_report => ("plan join", "one report only",
+        argv!["plan", "join", "--report", &c.bad.missing, "--out", c.o("joined")],
+        "--report"),
+
     // ---- plan recipes
     plan_recipes_missing_report => ("plan recipes", "report: missing",
         argv!["plan", "recipes", "--report", &c.bad.missing, "--recipe", "a=b",

@@ -443,15 +443,16 @@ fn closed_loop_is_byte_identical_across_batches_threads_and_a_kill() {
         let row = format!("| {} of {} | {} |", closer, eps.len(), farther);
         assert!(md.contains(&row), "{md}");
     }
-    // paired comparisons: each planning row against random actions, on the same episodes
+    // paired comparisons on the same episodes: each planning row against random actions, then
+    // rung (b) against (a) and the world model against (b)
     let paired = v["paired"].as_array().unwrap();
-    assert_eq!(paired.len(), 3, "{paired:?}");
-    for (pr, row) in paired.iter().zip([2, 3, 4]) {
+    assert_eq!(paired.len(), 5, "{paired:?}");
+    for (pr, (row, base)) in paired.iter().zip([(2, 1), (3, 1), (4, 1), (3, 2), (4, 3)]) {
         assert_eq!(pr["a"], names[row]);
-        assert_eq!(pr["b"], "random actions");
+        assert_eq!(pr["b"], names[base]);
         let (x, y) = (
             &v["outcomes"][row]["episodes"],
-            &v["outcomes"][1]["episodes"],
+            &v["outcomes"][base]["episodes"],
         );
         let diff: f64 = (0..4)
             .map(|i| {
@@ -939,6 +940,144 @@ fn plan_combine_joins_seeds_into_the_report_of_one_run_and_refuses_what_differs(
     assert_eq!(
         json_of(&d.join("s0"))["config"]["seeds"],
         serde_json::json!([0])
+    );
+}
+
+#[test]
+fn plan_join_joins_rungs_run_apart_into_the_report_of_one_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // one run with every row; the world models and rung (a) in one run, rung (b) in another
+    let one: Vec<String> = closed_loop_args(&d.join("one"), "300", &["--seeds", "0"]);
+    let mut models = closed_loop_args(&d.join("models"), "300", &["--seeds", "0"]);
+    models.retain(|x| x != "--slot-sim");
+    let mut slot_sim = closed_loop_args(&d.join("b"), "300", &["--seeds", "0", "--no-true-state"]);
+    let p = slot_sim.iter().position(|x| x == "--predictor").unwrap();
+    slot_sim.drain(p..p + 2);
+    for a in [&one, &models, &slot_sim] {
+        run(a, "2");
+    }
+    let join = |reports: &[&Path], out: &Path| {
+        let mut a = vec!["plan".to_string(), "join".into()];
+        for r in reports {
+            a.push("--report".into());
+            a.push(s(r));
+        }
+        a.push("--out".into());
+        a.push(s(out));
+        Command::new(ljepa_bin()).args(a).output().unwrap()
+    };
+    // rung (b)'s report first: the rows still come in a run's order
+    let j = d.join("joined");
+    let o = join(&[&d.join("b"), &d.join("models")], &j);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for f in ["closed_loop.md", "closed_loop_success.png"] {
+        assert_eq!(
+            std::fs::read(d.join("one").join(f)).unwrap(),
+            std::fs::read(j.join(f)).unwrap(),
+            "{f} differs from the one run's"
+        );
+    }
+    let (whole, mut joined) = (json_of(&d.join("one")), json_of(&j));
+    let from = joined
+        .as_object_mut()
+        .unwrap()
+        .remove("joined_from")
+        .unwrap();
+    assert_eq!(
+        from[0]["rows"],
+        serde_json::json!([
+            "expert replay",
+            "random actions",
+            "true simulator, slot cost"
+        ])
+    );
+    assert_eq!(whole, joined, "the joined report is not the one run's");
+    // the rungs are paired: the slot cost against the true state, the world model against (b)
+    let pairs: Vec<(String, String)> = whole["paired"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| {
+            (
+                p["a"].as_str().unwrap().into(),
+                p["b"].as_str().unwrap().into(),
+            )
+        })
+        .collect();
+    let b = "true simulator, slot cost".to_string();
+    assert!(
+        pairs.contains(&(b.clone(), "true simulator, true-state cost".into())),
+        "{pairs:?}"
+    );
+    assert!(
+        pairs.contains(&("predictor".into(), b.clone())),
+        "{pairs:?}"
+    );
+
+    // refusals, exit 1, naming the problem: a report adding no row; other episodes; a row two
+    // reports share whose outcomes differ (the world model under another CEM, same name)
+    let mut other_seed =
+        closed_loop_args(&d.join("s1"), "300", &["--seeds", "1", "--no-true-state"]);
+    other_seed.retain(|x| x != "--slot-sim");
+    let mut other_cem =
+        closed_loop_args(&d.join("cem"), "300", &["--seeds", "0", "--samples", "12"]);
+    other_cem.retain(|x| x != "--slot-sim");
+    run(&other_seed, "2");
+    run(&other_cem, "2");
+    let cases: Vec<(&str, Vec<PathBuf>, PathBuf, &str)> = vec![
+        (
+            "no new row",
+            vec![d.join("one"), d.join("models")],
+            d.join("x1"),
+            "adds nothing",
+        ),
+        (
+            "other episodes",
+            vec![d.join("models"), d.join("s1")],
+            d.join("x2"),
+            "settings differ",
+        ),
+        (
+            "a shared row differs",
+            vec![d.join("models"), d.join("cem")],
+            d.join("x3"),
+            "\"predictor\" differs from",
+        ),
+        (
+            "out is an input's folder",
+            vec![d.join("models"), d.join("b")],
+            d.join("b"),
+            "write the joined report to another folder",
+        ),
+    ];
+    for (name, reports, out, want) in cases {
+        let r: Vec<&Path> = reports.iter().map(PathBuf::as_path).collect();
+        let o = join(&r, &out);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{name}: {err}");
+        assert!(err.contains(want), "{name}: {err}");
+    }
+    // rung (b) at another precision: the first giver's dtype in config, rung (b)'s with its row
+    let mut bf16 = slot_sim.clone();
+    let p = bf16.iter().position(|x| x == "--out").unwrap();
+    bf16[p + 1] = s(&d.join("b16"));
+    bf16.extend(["--dtype".into(), "bf16".into()]);
+    run(&bf16, "2");
+    let j16 = d.join("joined16");
+    let o = join(&[&d.join("models"), &d.join("b16")], &j16);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v = json_of(&j16);
+    assert_eq!(v["config"]["dtype"], "f32");
+    assert_eq!(
+        v["config"]["row_settings"][&b]["dtype"], "bf16",
+        "{}",
+        v["config"]
+    );
+    let md = std::fs::read_to_string(j16.join("closed_loop.md")).unwrap();
+    assert!(
+        md.contains("settings of their own: true simulator, slot cost: dtype bf16"),
+        "{md}"
     );
 }
 

@@ -92,7 +92,8 @@ pub(crate) struct Summary {
 }
 
 /// Every row's numbers and the paired comparisons: each planning row (a rung) against random
-/// actions, and every pair of world-model rows (the later minus the earlier). The bootstrap
+/// actions, every pair of world-model rows (the later minus the earlier), and rung (b) against
+/// rung (a) and each world model against rung (b). The bootstrap
 /// streams are seeded from the first seed, so a combined report equals one run's.
 pub(crate) fn summarize(
     rows: &[RowOutcomes],
@@ -142,10 +143,23 @@ pub(crate) fn summarize(
             }
         }
     }
-    let models: Vec<usize> = (0..rows.len()).filter(|&i| rows[i].rung == "c").collect();
+    let of_rung =
+        |rung: &str| -> Vec<usize> { (0..rows.len()).filter(|&i| rows[i].rung == rung).collect() };
+    let models = of_rung("c");
     for (a, &i) in models.iter().enumerate() {
         for &j in &models[a + 1..] {
             pairs.push((j, i));
+        }
+    }
+    // a rung against the one below it, where the report has both: the slot cost against the
+    // true state on the true simulator (b − a), the world model against the true simulator under
+    // the same slot cost (c − b), which is what the predictor costs the planner
+    for &b in &of_rung("b") {
+        for &a in &of_rung("a") {
+            pairs.push((b, a));
+        }
+        for &c in &models {
+            pairs.push((c, b));
         }
     }
     let paired = pairs
@@ -275,6 +289,27 @@ pub(crate) fn markdown(
                 p["b_only"]
             ));
         }
+    }
+    if let Some(own) = config["row_settings"].as_object().filter(|m| !m.is_empty()) {
+        let rows: Vec<String> = own
+            .iter()
+            .map(|(row, v)| {
+                let kv: Vec<String> = v
+                    .as_object()
+                    .into_iter()
+                    .flatten()
+                    .map(|(k, x)| match x {
+                        Value::String(t) => format!("{k} {t}"),
+                        _ => format!("{k} {x}"),
+                    })
+                    .collect();
+                format!("{row}: {}", kv.join(", "))
+            })
+            .collect();
+        md.push_str(&format!(
+            "\nRows joined from a run with settings of their own: {}.\n",
+            rows.join("; ")
+        ));
     }
     md.push_str(&format!(
         "\n{solved_at_start} of {episodes} episodes start with the task's object already within the radius; {redraws} draws were rejected for starting solved and drawn again. Brought closer (pushed away): the object ends more than {} mm nearer its goal (farther from it) than it started.\n",
@@ -445,6 +480,7 @@ pub fn combine(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
     for r in reports {
         runs.push(read_run(r)?);
     }
+    refuse_writing_into_inputs(&runs, out, "combined")?;
     let (first_file, first, _) = &runs[0];
     let without_seeds = |c: &Value| {
         let mut c = c.clone();
@@ -453,19 +489,6 @@ pub fn combine(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
         }
         c
     };
-    // the combined report must not overwrite one of its inputs
-    if let Ok(out_dir) = std::fs::canonicalize(out) {
-        for (file, _, _) in &runs {
-            let dir = file.parent().filter(|d| !d.as_os_str().is_empty());
-            let dir = std::fs::canonicalize(dir.unwrap_or(Path::new("."))).ok();
-            ensure!(
-                dir.as_ref() != Some(&out_dir),
-                "--out {}: {} is in it; write the combined report to another folder",
-                out.display(),
-                file.display()
-            );
-        }
-    }
     let base = without_seeds(&first["config"]);
     let mut seeds: Vec<u64> = vec![];
     for (file, json, rows) in &runs {
@@ -587,6 +610,237 @@ pub fn combine(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
         per_seed,
         bootstrap,
         json!({ "combined_from": from }),
+    )
+}
+
+/// A report made of others must not overwrite one of them.
+fn refuse_writing_into_inputs(
+    runs: &[(PathBuf, Value, Vec<RowOutcomes>)],
+    out: &Path,
+    what: &str,
+) -> Result<()> {
+    if let Ok(out_dir) = std::fs::canonicalize(out) {
+        for (file, _, _) in runs {
+            let dir = file.parent().filter(|d| !d.as_os_str().is_empty());
+            let dir = std::fs::canonicalize(dir.unwrap_or(Path::new("."))).ok();
+            ensure!(
+                dir.as_ref() != Some(&out_dir),
+                "--out {}: {} is in it; write the {what} report to another folder",
+                out.display(),
+                file.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// The settings that only some rungs' rows depend on, with those rungs: in a joined report each
+/// comes from the run that contributed those rows (a run without a rung-(b) row still records
+/// its unused slot-sim settings, null or default).
+const RUNG_SETTINGS: &[(&str, &[&str])] = &[
+    ("cem", &["c"]),
+    ("cost", &["c"]),
+    ("slot_weights", &["c"]),
+    ("true_state_cem", &["a"]),
+    ("slot_sim_cem", &["b"]),
+    ("slot_sim_cost", &["b"]),
+    ("slot_sim_encode_chunk", &["b"]),
+    ("dtype", &["b", "c"]),
+    ("matmul_kernel", &["b", "c"]),
+];
+
+/// The order of the rungs' rows in a report, as one run lists them.
+fn rung_rank(rung: &str) -> usize {
+    ["baseline", "a", "b", "c"]
+        .iter()
+        .position(|r| *r == rung)
+        .unwrap_or(4)
+}
+
+/// `plan join`: the reports of runs over the same episodes with different rows — the ladder's
+/// rungs run apart (rung (b) in one run, the world models in another) — joined into the report
+/// that one run with every row writes: the rows in a run's order (baselines, a, b, c), each
+/// row's numbers and the pairs recomputed, so rungs are paired over the same episodes. A row in
+/// two reports (the baselines) must hold the same outcomes in both, which also checks that the
+/// episodes are the same; every setting but those of [`RUNG_SETTINGS`] must agree, and each of
+/// those is taken from the run that contributed its rungs' rows. Where two contributing runs
+/// differ in one (another dtype, say), the first's goes into `config` and the other's rows
+/// carry theirs in `config.row_settings`. Writes `closed_loop.json` (with `joined_from`: each
+/// report's file, hash and the rows it gave), `closed_loop.md` and `closed_loop_success.png`.
+pub fn join(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
+    ensure!(
+        reports.len() >= 2,
+        "--report: give at least two closed-loop reports to join"
+    );
+    let mut runs = vec![];
+    for r in reports {
+        runs.push(read_run(r)?);
+    }
+    refuse_writing_into_inputs(&runs, out, "joined")?;
+    let (first_file, first, _) = &runs[0];
+    let shared = |c: &Value| {
+        let mut c = c.clone();
+        if let Some(m) = c.as_object_mut() {
+            for (k, _) in RUNG_SETTINGS {
+                m.remove(*k);
+            }
+        }
+        c
+    };
+    let base = shared(&first["config"]);
+    let mut rows: Vec<RowOutcomes> = vec![];
+    // for each row, the run it came from
+    let mut origin: Vec<usize> = vec![];
+    let mut from = vec![];
+    let mut inputs = first["inputs"].clone();
+    let mut checkpoints: Vec<Value> = vec![];
+    for (ri, (file, json, run_rows)) in runs.iter().enumerate() {
+        let p = file.display();
+        let cfg = shared(&json["config"]);
+        if cfg != base {
+            let keys: Vec<&String> = base
+                .as_object()
+                .into_iter()
+                .flat_map(|m| m.keys())
+                .chain(cfg.as_object().into_iter().flat_map(|m| m.keys()))
+                .filter(|k| base[k.as_str()] != cfg[k.as_str()])
+                .collect();
+            bail!(
+                "{p}: its settings differ from {}'s in {keys:?}; only runs over the same episodes can be joined (their rows' own settings aside: {:?})",
+                first_file.display(),
+                RUNG_SETTINGS.iter().map(|(k, _)| *k).collect::<Vec<_>>()
+            );
+        }
+        for key in ["episodes", "redraws", "solved_at_start"] {
+            ensure!(
+                json[key] == first[key],
+                "{p}: its `{key}` differ from {}'s; only runs over the same episodes can be joined",
+                first_file.display()
+            );
+        }
+        // the inputs: the same where both have one (the encoder by its hash), else the one given
+        let (Some(have), Some(these)) = (inputs.as_object_mut(), json["inputs"].as_object()) else {
+            bail!("{p}: no `inputs` object");
+        };
+        for (k, v) in these {
+            let old = have.entry(k.clone()).or_insert(Value::Null);
+            if old.is_null() {
+                *old = v.clone();
+            } else if !v.is_null() {
+                let (a, b) = match k.as_str() {
+                    "encoder" => (&v["sha256"], &old["sha256"]),
+                    _ => (v, &*old),
+                };
+                ensure!(
+                    a == b,
+                    "{p}: another {k} than {}'s ({a} against {b})",
+                    first_file.display()
+                );
+            }
+        }
+        let mut gave = vec![];
+        for r in run_rows {
+            if let Some(i) = rows.iter().position(|x| x.name == r.name) {
+                let same = rows[i].rung == r.rung
+                    && serde_json::to_value(&rows[i].episodes).ok()
+                        == serde_json::to_value(&r.episodes).ok();
+                ensure!(
+                    same,
+                    "{p}: its row {:?} differs from {}'s row of that name; a row two reports share must hold the same outcomes",
+                    r.name,
+                    runs[origin[i]].0.display()
+                );
+                continue;
+            }
+            rows.push(RowOutcomes {
+                name: r.name.clone(),
+                rung: r.rung.clone(),
+                episodes: r.episodes.clone(),
+                plans: r.plans.clone(),
+            });
+            origin.push(ri);
+            gave.push(r.name.clone());
+        }
+        ensure!(
+            ri == 0 || !gave.is_empty(),
+            "{p}: every row of it is in an earlier report already; it adds nothing to join"
+        );
+        for c in json["checkpoints"].as_array().into_iter().flatten() {
+            if !checkpoints.iter().any(|x| x["sha256"] == c["sha256"]) {
+                checkpoints.push(c.clone());
+            }
+        }
+        from.push(json!({
+            "file": file.display().to_string(), "sha256": sha256_file(file)?, "rows": gave,
+        }));
+    }
+    // each rung's settings from the run that gave its rows; a second run's other value stays
+    // with its rows
+    let mut config = first["config"].clone();
+    let mut row_settings = serde_json::Map::new();
+    for (key, rungs) in RUNG_SETTINGS {
+        let givers: Vec<(usize, &RowOutcomes)> = rows
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| rungs.contains(&r.rung.as_str()))
+            .map(|(i, r)| (origin[i], r))
+            .collect();
+        let Some(&(chosen, _)) = givers.first() else {
+            continue;
+        };
+        let value = runs[chosen].1["config"][*key].clone();
+        for (run, r) in &givers {
+            let theirs = &runs[*run].1["config"][*key];
+            if *theirs != value {
+                let entry = row_settings
+                    .entry(r.name.clone())
+                    .or_insert_with(|| json!({}));
+                entry[*key] = theirs.clone();
+            }
+        }
+        config[*key] = value;
+    }
+    if !row_settings.is_empty() {
+        config["row_settings"] = Value::Object(row_settings);
+    }
+    // the rows in a run's order: baselines, then rungs a, b, c (stable within a rung)
+    let mut order: Vec<usize> = (0..rows.len()).collect();
+    order.sort_by_key(|&i| rung_rank(&rows[i].rung));
+    let mut slots: Vec<Option<RowOutcomes>> = rows.into_iter().map(Some).collect();
+    let rows: Vec<RowOutcomes> = order.iter().filter_map(|&i| slots[i].take()).collect();
+    let seeds: Vec<u64> = serde_json::from_value(config["seeds"].clone()).with_context(|| {
+        format!(
+            "{}: config.seeds is not a list of seeds",
+            first_file.display()
+        )
+    })?;
+    let per_seed = config["episodes_per_seed"]
+        .as_u64()
+        .with_context(|| format!("{}: no config.episodes_per_seed", first_file.display()))?
+        as usize;
+    ensure!(
+        !seeds.is_empty()
+            && first["episodes"].as_array().map_or(0, Vec::len) == seeds.len() * per_seed,
+        "{}: its episodes are not {per_seed} for each of its seeds {seeds:?}",
+        first_file.display()
+    );
+    let bootstrap = config["bootstrap_resamples"].as_u64().unwrap_or(1000) as usize;
+    let head = ReportHead {
+        config,
+        inputs,
+        checkpoints: Value::Array(checkpoints),
+        episodes: first["episodes"].as_array().cloned().unwrap_or_default(),
+        redraws: first["redraws"].as_u64().unwrap_or_default(),
+        solved_at_start: first["solved_at_start"].as_u64().unwrap_or_default(),
+    };
+    write_report(
+        out,
+        &head,
+        &rows,
+        &seeds,
+        per_seed,
+        bootstrap,
+        json!({ "joined_from": from }),
     )
 }
 

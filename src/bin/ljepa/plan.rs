@@ -45,6 +45,8 @@ pub enum PlanCommand {
     ClosedLoop(Box<crate::plan_eval::ClosedLoopArgs>),
     /// Join closed-loop reports of runs that differ only in their seeds into one report
     Combine(CombineArgs),
+    /// Join closed-loop reports of runs over the same episodes with different rows (rungs run apart) into one report
+    Join(JoinArgs),
     /// A closed-loop report's checkpoint rows grouped into recipes (one row per fine-tuning seed): success and differences with two-level intervals
     Recipes(RecipesArgs),
 }
@@ -74,6 +76,16 @@ pub struct RecipesArgs {
 #[derive(Args, Debug, Clone)]
 pub struct CombineArgs {
     /// A closed-loop report (closed_loop.json, or the folder holding it); two or more, in the order their seeds are to be listed [required]
+    #[arg(long = "report", required = true)]
+    pub reports: Vec<PathBuf>,
+    /// Output folder: closed_loop.md, closed_loop.json, closed_loop_success.png (not one of the reports' folders)
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct JoinArgs {
+    /// A closed-loop report (closed_loop.json, or the folder holding it); two or more over the same episodes, each adding rows [required]
     #[arg(long = "report", required = true)]
     pub reports: Vec<PathBuf>,
     /// Output folder: closed_loop.md, closed_loop.json, closed_loop_success.png (not one of the reports' folders)
@@ -158,6 +170,12 @@ pub fn run(a: &PlanArgs) -> Result<()> {
             let out = planning::ladder::combine(&c.reports, &c.out)?;
             print!("{}", out.markdown);
             eprintln!("combined closed-loop report written to {}", c.out.display());
+            Ok(())
+        }
+        (Some(PlanCommand::Join(j)), _) => {
+            let out = planning::ladder::join(&j.reports, &j.out)?;
+            print!("{}", out.markdown);
+            eprintln!("joined closed-loop report written to {}", j.out.display());
             Ok(())
         }
         (None, r) => run_cem(r),
