@@ -83,6 +83,13 @@ demo-plan-seeds: build
     {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --episodes 50 --seeds 1,2 --samples 64 --iterations 8 --elites 8 --sim-samples 300 --sim-iterations 30 --sim-elites 30 --out out/demo/closed_loop_s12
     {{ljepa}} plan combine --report out/demo/closed_loop --report out/demo/closed_loop_s12 --out out/demo/closed_loop_3seeds
 
+# rung (b) on the same three seeds × 50 episodes (encoder products in bf16: ≈ 40 s an episode on an AVX-512-BF16 host,
+# ≈ 1.7 h), then joined with demo-plan-seeds' three-seed ladder into one report of every rung, paired over the same 150
+# episodes (`plan join`): out/demo/closed_loop_ladder; resumes if killed
+demo-plan-ladder: build
+    {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --episodes 50 --seeds 0,1,2 --no-true-state --slot-sim --slot-sim-samples 64 --slot-sim-iterations 8 --slot-sim-elites 8 --dtype bf16 --out out/demo/closed_loop_b3
+    {{ljepa}} plan join --report out/demo/closed_loop_3seeds --report out/demo/closed_loop_b3 --out out/demo/closed_loop_ladder
+
 # the ladder at the public size (after `just demo`): three seeds × 50 episodes, every CEM 300 × 30 × 30 but rung (b)'s (64 × 8 × 8);
 # on a 2-core host the world-model rows take ≈ 80 s per plan (≈ 30 h for three checkpoints): meant for a CUDA host (--device cuda:0); resumes if killed
 plan-study device="cpu": build

@@ -831,6 +831,18 @@ fn l1_matched_energy_and_slot_weights_match_hand_computed_costs() {
     assert!(m2.with_slot_weights(vec![1.0; n + 1]).is_err());
 }
 
+/// `ljepa plan VERB --report R... --out OUT` (combine or join), its output.
+fn of_reports(verb: &str, reports: &[&Path], out: &Path) -> std::process::Output {
+    let mut a = vec!["plan".to_string(), verb.into()];
+    for r in reports {
+        a.push("--report".into());
+        a.push(s(r));
+    }
+    a.push("--out".into());
+    a.push(s(out));
+    Command::new(ljepa_bin()).args(a).output().unwrap()
+}
+
 #[test]
 fn plan_combine_joins_seeds_into_the_report_of_one_run_and_refuses_what_differs() {
     let dir = tempfile::tempdir().unwrap();
@@ -848,16 +860,7 @@ fn plan_combine_joins_seeds_into_the_report_of_one_run_and_refuses_what_differs(
     run(&args(&d.join("s1"), "1", &[]), "1");
     let both = d.join("both");
     assert!(both.join("closed_loop_success.png").exists());
-    let combine = |reports: &[&Path], out: &Path| {
-        let mut a = vec!["plan".to_string(), "combine".into()];
-        for r in reports {
-            a.push("--report".into());
-            a.push(s(r));
-        }
-        a.push("--out".into());
-        a.push(s(out));
-        Command::new(ljepa_bin()).args(a).output().unwrap()
-    };
+    let combine = |reports: &[&Path], out: &Path| of_reports("combine", reports, out);
     let c = d.join("combined");
     // a folder or its closed_loop.json
     let o = combine(&[&d.join("s0"), &d.join("s1").join("closed_loop.json")], &c);
@@ -957,16 +960,7 @@ fn plan_join_joins_rungs_run_apart_into_the_report_of_one_run() {
     for a in [&one, &models, &slot_sim] {
         run(a, "2");
     }
-    let join = |reports: &[&Path], out: &Path| {
-        let mut a = vec!["plan".to_string(), "join".into()];
-        for r in reports {
-            a.push("--report".into());
-            a.push(s(r));
-        }
-        a.push("--out".into());
-        a.push(s(out));
-        Command::new(ljepa_bin()).args(a).output().unwrap()
-    };
+    let join = |reports: &[&Path], out: &Path| of_reports("join", reports, out);
     // rung (b)'s report first: the rows still come in a run's order
     let j = d.join("joined");
     let o = join(&[&d.join("b"), &d.join("models")], &j);

@@ -472,39 +472,18 @@ fn read_run(path: &Path) -> Result<(PathBuf, Value, Vec<RowOutcomes>)> {
 /// `combined_from`: each report's file, hash and seeds), `closed_loop.md` and
 /// `closed_loop_success.png` to `out`; the episode strips stay in the runs' folders.
 pub fn combine(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
-    ensure!(
-        reports.len() >= 2,
-        "--report: give at least two closed-loop reports to combine"
-    );
-    let mut runs = vec![];
-    for r in reports {
-        runs.push(read_run(r)?);
-    }
-    refuse_writing_into_inputs(&runs, out, "combined")?;
+    let runs = read_runs(reports, out, ("combine", "combined"))?;
     let (first_file, first, _) = &runs[0];
-    let without_seeds = |c: &Value| {
-        let mut c = c.clone();
-        if let Some(m) = c.as_object_mut() {
-            m.remove("seeds");
-        }
-        c
-    };
-    let base = without_seeds(&first["config"]);
+    let base = without_keys(&first["config"], &["seeds"]);
     let mut seeds: Vec<u64> = vec![];
     for (file, json, rows) in &runs {
         let p = file.display();
-        let cfg = without_seeds(&json["config"]);
+        let cfg = without_keys(&json["config"], &["seeds"]);
         if cfg != base {
-            let keys: Vec<&String> = base
-                .as_object()
-                .into_iter()
-                .flat_map(|m| m.keys())
-                .chain(cfg.as_object().into_iter().flat_map(|m| m.keys()))
-                .filter(|k| base[k.as_str()] != cfg[k.as_str()])
-                .collect();
             bail!(
-                "{p}: its settings differ from {}'s in {keys:?}; only runs that differ in their seeds can be combined",
-                first_file.display()
+                "{p}: its settings differ from {}'s in {:?}; only runs that differ in their seeds can be combined",
+                first_file.display(),
+                differing_keys(&base, &cfg)
             );
         }
         for key in ["encoder", "manifest_sha256"] {
@@ -613,25 +592,60 @@ pub fn combine(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
     )
 }
 
-/// A report made of others must not overwrite one of them.
-fn refuse_writing_into_inputs(
-    runs: &[(PathBuf, Value, Vec<RowOutcomes>)],
+/// The reports `plan combine` or `plan join` (`verb`, and its past `made`) makes one of: at
+/// least two, read whole, none of them in `out` (the report made of them must not overwrite one).
+fn read_runs(
+    reports: &[PathBuf],
     out: &Path,
-    what: &str,
-) -> Result<()> {
+    (verb, made): (&str, &str),
+) -> Result<Vec<(PathBuf, Value, Vec<RowOutcomes>)>> {
+    ensure!(
+        reports.len() >= 2,
+        "--report: give at least two closed-loop reports to {verb}"
+    );
+    let mut runs = vec![];
+    for r in reports {
+        runs.push(read_run(r)?);
+    }
     if let Ok(out_dir) = std::fs::canonicalize(out) {
-        for (file, _, _) in runs {
+        for (file, _, _) in &runs {
             let dir = file.parent().filter(|d| !d.as_os_str().is_empty());
             let dir = std::fs::canonicalize(dir.unwrap_or(Path::new("."))).ok();
             ensure!(
                 dir.as_ref() != Some(&out_dir),
-                "--out {}: {} is in it; write the {what} report to another folder",
+                "--out {}: {} is in it; write the {made} report to another folder",
                 out.display(),
                 file.display()
             );
         }
     }
-    Ok(())
+    Ok(runs)
+}
+
+/// A report's config without `keys`.
+fn without_keys(config: &Value, keys: &[&str]) -> Value {
+    let mut c = config.clone();
+    if let Some(m) = c.as_object_mut() {
+        for k in keys {
+            m.remove(*k);
+        }
+    }
+    c
+}
+
+/// The keys whose values differ between two configs (a key one lacks counts).
+fn differing_keys(a: &Value, b: &Value) -> Vec<String> {
+    let mut keys: Vec<String> = a
+        .as_object()
+        .into_iter()
+        .flat_map(|m| m.keys())
+        .chain(b.as_object().into_iter().flat_map(|m| m.keys()))
+        .filter(|k| a[k.as_str()] != b[k.as_str()])
+        .cloned()
+        .collect();
+    keys.sort();
+    keys.dedup();
+    keys
 }
 
 /// The settings that only some rungs' rows depend on, with those rungs: in a joined report each
@@ -668,26 +682,10 @@ fn rung_rank(rung: &str) -> usize {
 /// carry theirs in `config.row_settings`. Writes `closed_loop.json` (with `joined_from`: each
 /// report's file, hash and the rows it gave), `closed_loop.md` and `closed_loop_success.png`.
 pub fn join(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
-    ensure!(
-        reports.len() >= 2,
-        "--report: give at least two closed-loop reports to join"
-    );
-    let mut runs = vec![];
-    for r in reports {
-        runs.push(read_run(r)?);
-    }
-    refuse_writing_into_inputs(&runs, out, "joined")?;
+    let runs = read_runs(reports, out, ("join", "joined"))?;
     let (first_file, first, _) = &runs[0];
-    let shared = |c: &Value| {
-        let mut c = c.clone();
-        if let Some(m) = c.as_object_mut() {
-            for (k, _) in RUNG_SETTINGS {
-                m.remove(*k);
-            }
-        }
-        c
-    };
-    let base = shared(&first["config"]);
+    let rung_keys: Vec<&str> = RUNG_SETTINGS.iter().map(|(k, _)| *k).collect();
+    let base = without_keys(&first["config"], &rung_keys);
     let mut rows: Vec<RowOutcomes> = vec![];
     // for each row, the run it came from
     let mut origin: Vec<usize> = vec![];
@@ -696,19 +694,12 @@ pub fn join(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
     let mut checkpoints: Vec<Value> = vec![];
     for (ri, (file, json, run_rows)) in runs.iter().enumerate() {
         let p = file.display();
-        let cfg = shared(&json["config"]);
+        let cfg = without_keys(&json["config"], &rung_keys);
         if cfg != base {
-            let keys: Vec<&String> = base
-                .as_object()
-                .into_iter()
-                .flat_map(|m| m.keys())
-                .chain(cfg.as_object().into_iter().flat_map(|m| m.keys()))
-                .filter(|k| base[k.as_str()] != cfg[k.as_str()])
-                .collect();
             bail!(
-                "{p}: its settings differ from {}'s in {keys:?}; only runs over the same episodes can be joined (their rows' own settings aside: {:?})",
+                "{p}: its settings differ from {}'s in {:?}; only runs over the same episodes can be joined (their rows' own settings aside: {rung_keys:?})",
                 first_file.display(),
-                RUNG_SETTINGS.iter().map(|(k, _)| *k).collect::<Vec<_>>()
+                differing_keys(&base, &cfg)
             );
         }
         for key in ["episodes", "redraws", "solved_at_start"] {
