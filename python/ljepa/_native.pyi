@@ -338,6 +338,29 @@ class SynthEpisode:
         self, seed: int = 0, episode: int = 0, tasks: int = 5, demo_steps: int = 80,
         image_size: int = 128,
     ) -> None: ...
+    @staticmethod
+    def dataset(
+        seed: int = 0, episode: int = 0, tasks: int = 5, goal_offset: int = 25,
+        demo_min_steps: int = 64, demo_max_steps: int = 88, tolerance: float = 0.03,
+        image_size: int = 128, budget: int = 50,
+    ) -> "SynthEpisode":
+        """Episode ``episode`` of seed ``seed`` as ``ljepa plan closed-loop`` (the public
+        ``--protocol dataset``, with these settings) draws it: a held-out demo, a start at least
+        ``goal_offset`` steps before its end, the goal the demo's state ``goal_offset`` steps on;
+        a start within ``tolerance`` of its goal is drawn again."""
+    @property
+    def demo_steps(self) -> Optional[int]:
+        """The public protocol's held-out demo length (None for an expert-final episode)."""
+    @property
+    def start_step(self) -> Optional[int]:
+        """The public protocol's start step in its demo (None for an expert-final episode)."""
+    @property
+    def redraws(self) -> Optional[int]:
+        """The draws rejected for starting solved (None for an expert-final episode)."""
+    @property
+    def expert_actions(self) -> Optional[List[List[float]]]:
+        """The demo's own raw actions from the start, one per step of the budget: the
+        expert-replay row's policy (None for an expert-final episode)."""
     @property
     def task(self) -> int: ...
     @property
@@ -355,6 +378,7 @@ class SynthEpisode:
     def render(self, stored: bool = False) -> _U8:
         """The agent view ``uint8 [S,S,3]``: upright, or in LIBERO's stored row order."""
     def goal_image(self, stored: bool = False) -> _U8:
-        """The goal frame (the expert demo's last), upright or stored."""
+        """The goal frame (the expert demo's last; in the public protocol the held-out demo's
+        ``goal_offset`` steps after the start), upright or stored."""
     def proprio(self) -> List[float]:
         """The robot's proprio [8], raw: end-effector position, axis-angle, two finger joints."""

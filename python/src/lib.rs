@@ -62,7 +62,9 @@ use libero_jepa::io::LjepaFile;
 use libero_jepa::models::cjepa::{Cjepa, CjepaConfig, MaskingMode};
 use libero_jepa::models::ops::Precision;
 use libero_jepa::models::videosaur::{EncodeOptions, VideoSaur};
-use libero_jepa::planning::closed_loop::{distance, episode_setup, EpisodeSetup};
+use libero_jepa::planning::closed_loop::{
+    dataset_episode, distance, episode_setup, EpisodeSetup, ProtocolEpisode,
+};
 use libero_jepa::planning::{
     self, denormalise, CemOptions, CostFrame, CostOptions, Distance, Goal, PlanCost, PlanHistory,
 };
@@ -1469,7 +1471,8 @@ fn write_robomimic(
 
 /// One episode of `ljepa synth`'s tabletop world, drawn as `ljepa plan closed-loop --protocol
 /// expert-final --seeds seed` draws its episode `episode` (task `episode mod tasks`, its initial scene, and the goal the
-/// scripted expert reaches in `demo_steps` steps). The gymnasium environment
+/// scripted expert reaches in `demo_steps` steps), or with `SynthEpisode.dataset` as the public
+/// protocol (`--protocol dataset`, the CLI's default) draws it. The gymnasium environment
 /// `ljepa/Tabletop-v0` (ljepa.env) is built on it.
 #[pyclass(module = "ljepa._native")]
 struct SynthEpisode {
@@ -1477,6 +1480,9 @@ struct SynthEpisode {
     scene: Scene,
     image_size: usize,
     steps: usize,
+    /// The public protocol's draw: the held-out demo, its start step, the redraws, the demo's
+    /// own actions from the start (None for an expert-final episode).
+    drawn: Option<ProtocolEpisode>,
 }
 
 fn upright_to_stored(mut rgb: Vec<u8>, size: usize) -> Vec<u8> {
@@ -1524,7 +1530,91 @@ impl SynthEpisode {
             setup,
             image_size,
             steps: 0,
+            drawn: None,
         })
+    }
+
+    /// Episode `episode` of seed `seed` as `ljepa plan closed-loop` (`--protocol dataset`, with
+    /// these settings) draws it: a held-out demo of `demo_min_steps..=demo_max_steps` steps, a
+    /// start at least `goal_offset` steps before its end, the goal the demo's state and frame
+    /// `goal_offset` steps on; a draw that starts within `tolerance` of its goal is drawn again.
+    #[staticmethod]
+    #[pyo3(signature = (seed = 0, episode = 0, tasks = 5, goal_offset = 25, demo_min_steps = 64, demo_max_steps = 88, tolerance = 0.03, image_size = 128, budget = 50))]
+    #[allow(clippy::too_many_arguments)]
+    fn dataset(
+        py: Python<'_>,
+        seed: u64,
+        episode: usize,
+        tasks: usize,
+        goal_offset: usize,
+        demo_min_steps: usize,
+        demo_max_steps: usize,
+        tolerance: f64,
+        image_size: usize,
+        budget: usize,
+    ) -> PyResult<Self> {
+        let e = |e| py_err(py, e);
+        if tasks == 0 || goal_offset == 0 || budget == 0 {
+            return Err(e(err!("tasks, goal_offset and budget must be at least 1")));
+        }
+        if !(tolerance.is_finite() && tolerance > 0.0) {
+            return Err(e(err!("tolerance must be positive, not {tolerance}")));
+        }
+        if !(synth::MIN_IMAGE_SIZE..=synth::MAX_IMAGE_SIZE).contains(&image_size) {
+            return Err(e(err!(
+                "image_size must be in {}..={}",
+                synth::MIN_IMAGE_SIZE,
+                synth::MAX_IMAGE_SIZE
+            )));
+        }
+        let drawn = compute(py, move || {
+            dataset_episode(
+                seed,
+                episode,
+                tasks,
+                goal_offset,
+                demo_min_steps,
+                demo_max_steps,
+                tolerance,
+                image_size,
+                budget,
+            )
+        })?;
+        Ok(Self {
+            scene: drawn.setup.scene.clone(),
+            setup: drawn.setup.clone(),
+            image_size,
+            steps: 0,
+            drawn: Some(drawn),
+        })
+    }
+
+    /// The public protocol's episode: the held-out demo's length in steps (None otherwise).
+    #[getter]
+    fn demo_steps(&self) -> Option<usize> {
+        self.drawn.as_ref().map(|d| d.demo_steps)
+    }
+
+    /// The public protocol's episode: the start step in the held-out demo (None otherwise).
+    #[getter]
+    fn start_step(&self) -> Option<usize> {
+        self.drawn.as_ref().map(|d| d.start_step)
+    }
+
+    /// The public protocol's episode: the draws rejected for starting solved (None otherwise).
+    #[getter]
+    fn redraws(&self) -> Option<usize> {
+        self.drawn.as_ref().map(|d| d.redraws)
+    }
+
+    /// The public protocol's episode: the demo's own raw actions from the start, one per step
+    /// of the budget (still, gripper held, past the demo's end) — the expert-replay row's
+    /// policy (None otherwise).
+    #[getter]
+    fn expert_actions(&self) -> Option<Vec<Vec<f64>>> {
+        self.drawn
+            .as_ref()
+            .map(|d| d.replay.iter().map(|a| a.to_vec()).collect())
     }
 
     /// `synth`'s task index of this episode.
@@ -1586,7 +1676,8 @@ impl SynthEpisode {
         image(py, rgb, self.image_size)
     }
 
-    /// The goal frame (the expert demo's last) [S,S,3] u8, upright or stored.
+    /// The goal frame [S,S,3] u8 (the expert demo's last; in the public protocol the held-out
+    /// demo's `goal_offset` steps after the start), upright or stored.
     #[pyo3(signature = (stored = false))]
     fn goal_image<'py>(&self, py: Python<'py>, stored: bool) -> PyResult<Bound<'py, PyAny>> {
         let rgb = self.setup.goal_image.clone();

@@ -24,10 +24,11 @@ def example():
     return mod
 
 
-def test_gymnasium_env_checker_passes():
+@pytest.mark.parametrize("protocol", ["expert-final", "dataset"])
+def test_gymnasium_env_checker_passes(protocol):
     from gymnasium.utils.env_checker import check_env
 
-    env = gym.make("ljepa/Tabletop-v0", image_size=64)
+    env = gym.make("ljepa/Tabletop-v0", image_size=64, protocol=protocol)
     check_env(env.unwrapped)
 
 
@@ -90,3 +91,48 @@ def test_the_closed_loop_in_python_is_the_clis(data, tmp_path):
             assert p["final_distance"] == c["final_distance"], e
     # the comparison is not vacuous: some episode acted and moved the object
     assert any(c["final_distance"] != c["initial_distance"] for c in cli_run["episodes"])
+
+
+def test_the_public_protocol_episodes_are_the_clis(data, tmp_path):
+    """``protocol="dataset"``: each reset is the CLI's episode of the same seed and index (its
+    start step, demo, redraws and initial distance), and stepping a ``closed_loop.json`` row's
+    recorded ``actions`` through the env gives that row's success step and final distance to the
+    bit; the expert-replay row's actions are the env's ``expert_actions``."""
+    out = tmp_path / "a"
+    budget, seed = 24, 3
+    cli("plan", "closed-loop", "--slots", data["slots"], "--episodes", 4, "--seeds", seed,
+        "--sim-samples", 32, "--sim-iterations", 3, "--sim-elites", 4, "--eval-budget", budget,
+        "--horizon", 3, "--receding", 2, "--image-size", 64, "--no-progress", "--out", out)
+    report = json.loads((out / "closed_loop.json").read_text())
+    env = ljepa.env.TabletopEnv(protocol="dataset", budget=budget, image_size=64)
+    rows = {o["policy"]: o["episodes"] for o in report["outcomes"]}
+    assert set(rows) == {"expert replay", "random actions", "true simulator, true-state cost"}
+    for e, ep in enumerate(report["episodes"]):
+        for name, outcomes in rows.items():
+            rec = outcomes[e]
+            _, info = env.reset(seed=seed, options={"episode": e})
+            got = (info["start_step"], info["demo_steps"], info["redraws"], info["task"])
+            assert got == (ep["start_step"], ep["demo_steps"], ep["redraws"], ep["task"]), e
+            assert info["distance"] == rec["initial_distance"], (name, e)
+            if name == "expert replay":
+                assert np.array_equal(info["expert_actions"], np.asarray(rec["actions"])), e
+            first = None
+            for t, a in enumerate(rec["actions"]):
+                _, reward, _, _, info = env.step(a)
+                if reward == 1.0 and first is None:
+                    first = t + 1
+            assert len(rec["actions"]) == budget
+            assert first == rec["success_step"], (name, e)
+            assert info["distance"] == rec["final_distance"], (name, e)
+    # not vacuous: the planner solved some episode that random actions did not
+    solved = lambda n: {i for i, r in enumerate(rows[n]) if r["success"]}  # noqa: E731
+    assert solved("true simulator, true-state cost") - solved("random actions")
+
+
+def test_the_dataset_protocol_refuses_bad_settings():
+    with pytest.raises(ValueError, match="protocol"):
+        ljepa.env.TabletopEnv(protocol="public")
+    env = ljepa.env.TabletopEnv(protocol="dataset", image_size=64)
+    # a goal further on than every held-out demo is long: the CLI's message, as a Python error
+    with pytest.raises(ljepa.InputError, match="longer than every demo"):
+        env.reset(seed=0, options={"goal_offset": 89})
