@@ -1052,6 +1052,18 @@ fn plan_join_joins_rungs_run_apart_into_the_report_of_one_run() {
         assert_eq!(o.status.code(), Some(1), "{name}: {err}");
         assert!(err.contains(want), "{name}: {err}");
     }
+    // the slot folder spelled another way is the same folder: joined (its manifest hash agrees)
+    let mut dotted = slot_sim.clone();
+    let p = dotted.iter().position(|x| x == "--slots").unwrap();
+    dotted[p + 1] = format!("{}/.", dotted[p + 1]);
+    let p = dotted.iter().position(|x| x == "--out").unwrap();
+    dotted[p + 1] = s(&d.join("b_dot"));
+    run(&dotted, "2");
+    let o = join(
+        &[&d.join("models"), &d.join("b_dot")],
+        &d.join("joined_dot"),
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     // rung (b) at another precision: the first giver's dtype in config, rung (b)'s with its row
     let mut bf16 = slot_sim.clone();
     let p = bf16.iter().position(|x| x == "--out").unwrap();

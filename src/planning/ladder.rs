@@ -709,7 +709,9 @@ pub fn join(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
                 first_file.display()
             );
         }
-        // the inputs: the same where both have one (the encoder by its hash), else the one given
+        // the inputs: the encoder (by its hash) and the slot manifest the same where both have
+        // one, as plan combine asks; else the first one given (a slots path may be spelled two
+        // ways for one folder)
         let (Some(have), Some(these)) = (inputs.as_object_mut(), json["inputs"].as_object()) else {
             bail!("{p}: no `inputs` object");
         };
@@ -720,11 +722,17 @@ pub fn join(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
             } else if !v.is_null() {
                 let (a, b) = match k.as_str() {
                     "encoder" => (&v["sha256"], &old["sha256"]),
-                    _ => (v, &*old),
+                    "manifest_sha256" => (v, &*old),
+                    _ => continue,
                 };
                 ensure!(
                     a == b,
-                    "{p}: another {k} than {}'s ({a} against {b})",
+                    "{p}: another {} than {}'s ({a} against {b})",
+                    if k == "encoder" {
+                        "encoder"
+                    } else {
+                        "slot folder manifest"
+                    },
                     first_file.display()
                 );
             }
