@@ -1491,6 +1491,18 @@ fn upright_to_stored(mut rgb: Vec<u8>, size: usize) -> Vec<u8> {
     rgb
 }
 
+/// The synthetic world renders square images of `MIN_IMAGE_SIZE..=MAX_IMAGE_SIZE` pixels.
+fn image_size_in_range(image_size: usize) -> Result<()> {
+    if !(synth::MIN_IMAGE_SIZE..=synth::MAX_IMAGE_SIZE).contains(&image_size) {
+        return Err(err!(
+            "image_size must be in {}..={}",
+            synth::MIN_IMAGE_SIZE,
+            synth::MAX_IMAGE_SIZE
+        ));
+    }
+    Ok(())
+}
+
 fn image<'py>(py: Python<'py>, rgb: Vec<u8>, size: usize) -> PyResult<Bound<'py, PyAny>> {
     Ok(PyArray1::from_vec(py, rgb)
         .reshape(vec![size, size, 3])?
@@ -1513,13 +1525,7 @@ impl SynthEpisode {
         if tasks == 0 || demo_steps == 0 {
             return Err(e(err!("tasks and demo_steps must be at least 1")));
         }
-        if !(synth::MIN_IMAGE_SIZE..=synth::MAX_IMAGE_SIZE).contains(&image_size) {
-            return Err(e(err!(
-                "image_size must be in {}..={}",
-                synth::MIN_IMAGE_SIZE,
-                synth::MAX_IMAGE_SIZE
-            )));
-        }
+        image_size_in_range(image_size).map_err(e)?;
         let setup = compute(py, move || {
             Ok(episode_setup(
                 seed, episode, tasks, demo_steps, image_size, false,
@@ -1560,13 +1566,7 @@ impl SynthEpisode {
         if !(tolerance.is_finite() && tolerance > 0.0) {
             return Err(e(err!("tolerance must be positive, not {tolerance}")));
         }
-        if !(synth::MIN_IMAGE_SIZE..=synth::MAX_IMAGE_SIZE).contains(&image_size) {
-            return Err(e(err!(
-                "image_size must be in {}..={}",
-                synth::MIN_IMAGE_SIZE,
-                synth::MAX_IMAGE_SIZE
-            )));
-        }
+        image_size_in_range(image_size).map_err(e)?;
         let drawn = compute(py, move || {
             dataset_episode(
                 seed,

@@ -136,3 +136,8 @@ def test_the_dataset_protocol_refuses_bad_settings():
     # a goal further on than every held-out demo is long: the CLI's message, as a Python error
     with pytest.raises(ljepa.InputError, match="longer than every demo"):
         env.reset(seed=0, options={"goal_offset": 89})
+    # an image size the world cannot render, under either protocol
+    from ljepa._native import SynthEpisode
+    for make in (SynthEpisode, SynthEpisode.dataset):
+        with pytest.raises(ljepa.InputError, match="image_size must be in"):
+            make(image_size=1)
