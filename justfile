@@ -91,7 +91,8 @@ demo-plan-ladder: build
     {{ljepa}} plan join --report out/demo/closed_loop_3seeds --report out/demo/closed_loop_b3 --out out/demo/closed_loop_ladder
 
 # the ladder at the public size (after `just demo`): three seeds × 50 episodes, every CEM 300 × 30 × 30 but rung (b)'s (64 × 8 × 8);
-# on a 2-core host the world-model rows take ≈ 80 s per plan (≈ 30 h for three checkpoints): meant for a CUDA host (--device cuda:0); resumes if killed
+# on a 2-core AVX-512 host one episode of every row took 580 s (each world model ≈ 50 s per plan, 3 plans), ≈ 24 h for the 150:
+# meant for a CUDA host (--device cuda:0); resumes if killed
 plan-study device="cpu": build
     {{ljepa}} plan closed-loop --encoder weights/videosaur_demo.safetensors --slots out/demo/slots --predictor weights/predictor_demo.safetensors --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --slot-sim --slot-sim-samples 64 --slot-sim-iterations 8 --slot-sim-elites 8 --device {{device}} --out out/demo/plan_study
 
