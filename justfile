@@ -69,7 +69,7 @@ study: build demo-weights
 # planning with the demo's v6b and v6e checkpoints (after `just demo`): offline on its test slots, and the closed-loop ladder in the
 # synthetic world under the public evaluate-from-dataset protocol (docs/planning.md §4): one seed, 50 episodes of expert replay, random
 # actions, rung (a) at the public CEM 300 × 30 × 30 and the pretrained predictor, v6b and v6e (rung c) at 64 × 8 × 8 (the public size costs
-# ≈ 80 s per plan on a 2-core host) into out/demo/closed_loop; then rung (b), whose every candidate is rendered and encoded by the full
+# ≈ 50 s per plan on a 2-core AVX-512 host) into out/demo/closed_loop; then rung (b), whose every candidate is rendered and encoded by the full
 # encoder (≈ 2 min per episode on 2 cores), at the same 64 × 8 × 8 on the first 10 of those episodes into out/demo/closed_loop_b.
 # Wall time on a 2-core host: docs/planning.md §4.4. Resumes if killed
 demo-plan: build
