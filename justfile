@@ -70,7 +70,7 @@ study: build demo-weights
 # synthetic world under the public evaluate-from-dataset protocol (docs/planning.md §4): one seed, 50 episodes of expert replay, random
 # actions, rung (a) at the public CEM 300 × 30 × 30 and the pretrained predictor, v6b and v6e (rung c) at 64 × 8 × 8 (the public size costs
 # ≈ 50 s per plan on a 2-core AVX-512 host) into out/demo/closed_loop; then rung (b), whose every candidate is rendered and encoded by the full
-# encoder (≈ 2 min per episode on 2 cores), at the same 64 × 8 × 8 on the first 10 of those episodes into out/demo/closed_loop_b.
+# encoder (≈ 1.1 min per episode on 2 cores in f32), at the same 64 × 8 × 8 on the first 10 of those episodes into out/demo/closed_loop_b.
 # Wall time on a 2-core host: docs/planning.md §4.4. Resumes if killed
 demo-plan: build
     {{ljepa}} plan eval --slots out/demo/slots --predictor out/demo/v6b/checkpoint.safetensors --predictor out/demo/v6e/checkpoint.safetensors --samples 64 --iterations 8 --elites 8 --seed 0 --out out/demo/plan_eval
