@@ -486,20 +486,14 @@ pub fn combine(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
                 differing_keys(&base, &cfg)
             );
         }
-        for key in ["encoder", "manifest_sha256"] {
-            let (a, b) = (&json["inputs"][key], &first["inputs"][key]);
-            let (a, b) = match key {
-                "encoder" => (&a["sha256"], &b["sha256"]),
-                _ => (a, b),
-            };
+        for (key, what) in IDENTIFYING_INPUTS {
+            let (a, b) = (
+                input_identity(&json["inputs"], key),
+                input_identity(&first["inputs"], key),
+            );
             ensure!(
                 a == b,
-                "{p}: another {} than {}'s ({a} against {b})",
-                if key == "encoder" {
-                    "encoder"
-                } else {
-                    "slot folder manifest"
-                },
+                "{p}: another {what} than {}'s ({a} against {b})",
                 first_file.display()
             );
         }
@@ -622,6 +616,21 @@ fn read_runs(
     Ok(runs)
 }
 
+/// The inputs that make two closed-loop reports comparable, with their names in a refusal.
+const IDENTIFYING_INPUTS: [(&str, &str); 2] = [
+    ("encoder", "encoder"),
+    ("manifest_sha256", "slot folder manifest"),
+];
+
+/// What identifies input `key` of a report's `inputs`: the encoder by its file's hash (its path
+/// may differ), the rest as recorded; null where the run had none.
+fn input_identity<'a>(inputs: &'a Value, key: &str) -> &'a Value {
+    match key {
+        "encoder" => &inputs[key]["sha256"],
+        _ => &inputs[key],
+    }
+}
+
 /// A report's config without `keys`.
 fn without_keys(config: &Value, keys: &[&str]) -> Value {
     let mut c = config.clone();
@@ -709,9 +718,21 @@ pub fn join(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
                 first_file.display()
             );
         }
-        // the inputs: the encoder (by its hash) and the slot manifest the same where both have
-        // one, as plan combine asks; else the first one given (a slots path may be spelled two
-        // ways for one folder)
+        // the inputs: the encoder and the slot manifest those of plan combine where both runs
+        // have one (a run without a world model or rung (b) loads no encoder); the rest, and
+        // what an earlier run lacked, from the first run that has it (a slots path may be
+        // spelled two ways for one folder)
+        for (key, what) in IDENTIFYING_INPUTS {
+            let (a, b) = (
+                input_identity(&json["inputs"], key),
+                input_identity(&inputs, key),
+            );
+            ensure!(
+                a.is_null() || b.is_null() || a == b,
+                "{p}: another {what} than {}'s ({a} against {b})",
+                first_file.display()
+            );
+        }
         let (Some(have), Some(these)) = (inputs.as_object_mut(), json["inputs"].as_object()) else {
             bail!("{p}: no `inputs` object");
         };
@@ -719,22 +740,6 @@ pub fn join(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
             let old = have.entry(k.clone()).or_insert(Value::Null);
             if old.is_null() {
                 *old = v.clone();
-            } else if !v.is_null() {
-                let (a, b) = match k.as_str() {
-                    "encoder" => (&v["sha256"], &old["sha256"]),
-                    "manifest_sha256" => (v, &*old),
-                    _ => continue,
-                };
-                ensure!(
-                    a == b,
-                    "{p}: another {} than {}'s ({a} against {b})",
-                    if k == "encoder" {
-                        "encoder"
-                    } else {
-                        "slot folder manifest"
-                    },
-                    first_file.display()
-                );
             }
         }
         let mut gave = vec![];
@@ -802,11 +807,9 @@ pub fn join(reports: &[PathBuf], out: &Path) -> Result<ClosedLoopOutput> {
     if !row_settings.is_empty() {
         config["row_settings"] = Value::Object(row_settings);
     }
-    // the rows in a run's order: baselines, then rungs a, b, c (stable within a rung)
-    let mut order: Vec<usize> = (0..rows.len()).collect();
-    order.sort_by_key(|&i| rung_rank(&rows[i].rung));
-    let mut slots: Vec<Option<RowOutcomes>> = rows.into_iter().map(Some).collect();
-    let rows: Vec<RowOutcomes> = order.iter().filter_map(|&i| slots[i].take()).collect();
+    // the rows in a run's order: baselines, then rungs a, b, c (the sort is stable, so within
+    // a rung in the order given)
+    rows.sort_by_key(|r| rung_rank(&r.rung));
     let seeds: Vec<u64> = serde_json::from_value(config["seeds"].clone()).with_context(|| {
         format!(
             "{}: config.seeds is not a list of seeds",
